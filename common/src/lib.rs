@@ -1,0 +1,15 @@
+//! mdn-priors core library: the domains, the hand-written neural networks (MLP, Adam, the
+//! mixture density network, DDPG), replay, exploration, file formats and the iceoryx2 fleet
+//! plumbing. Every binary is a thin loop around this crate.
+
+pub mod cli;
+pub mod ddpg;
+pub mod domain;
+pub mod explore;
+pub mod files;
+pub mod ipc;
+pub mod mdn;
+pub mod nn;
+pub mod record;
+pub mod replay;
+pub mod train;
