@@ -10,6 +10,7 @@ pub mod files;
 pub mod ipc;
 pub mod mdn;
 pub mod nn;
+pub mod prior_model;
 pub mod record;
 pub mod replay;
 pub mod train;

@@ -1,0 +1,248 @@
+#![allow(dead_code)] // plot_samples / plot_density are wired up once the MDN lands
+//! `prior plot`: the method's figures as PNG.
+//!
+//! - expert data as arrows coloured by heading (Figures 6.2 / 6.3),
+//! - actions sampled from the prior on a grid of states (6.4 / 6.6),
+//! - the prior's density over the action square at chosen states (6.5 / 6.7).
+//!
+//! Every map draws the domain as background: the cross's corridors (free region light, walls
+//! dark), the pothole box with its potholes.
+
+use anyhow::{anyhow, Context, Result};
+use common::domain::{Domain, Kind, Point};
+use plotters::coord::types::RangedCoordf64;
+use plotters::prelude::*;
+use std::path::Path;
+
+type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// Register the bundled font once (plotters' ab_glyph backend has no system fonts).
+pub fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let bytes: &'static [u8] = include_bytes!("../../common/assets/DejaVuSans.ttf");
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .unwrap_or_else(|_| panic!("the bundled DejaVuSans.ttf is a valid font"));
+    });
+}
+
+fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow!("drawing failed: {e:?}")
+}
+
+/// Heading colour: hue = angle of the action (east red, north green-yellow, ...).
+pub fn heading_colour(a: [f64; 2]) -> HSLColor {
+    let angle = a[1].atan2(a[0]);
+    let hue = (angle / std::f64::consts::TAU).rem_euclid(1.0);
+    HSLColor(hue, 0.85, 0.42)
+}
+
+const FREE: RGBColor = RGBColor(250, 250, 250);
+const WALL: RGBColor = RGBColor(150, 150, 150);
+const HOLE: RGBColor = RGBColor(240, 170, 160);
+const HOLE_EDGE: RGBColor = RGBColor(180, 60, 50);
+
+fn circle(x: f64, y: f64, r: f64) -> Vec<(f64, f64)> {
+    (0..=96).map(|k| {
+        let t = k as f64 / 96.0 * std::f64::consts::TAU;
+        (x + r * t.cos(), y + r * t.sin())
+    })
+    .collect()
+}
+
+/// The domain's free region and obstacles.
+fn draw_domain(chart: &mut Chart, domain: &Domain) -> Result<()> {
+    let (lo, hi) = (domain.lo, domain.hi);
+    match domain.kind {
+        Kind::Cross => {
+            chart.draw_series(std::iter::once(Rectangle::new([(lo, lo), (hi, hi)], WALL.filled()))).map_err(err)?;
+            let (a, b) = (domain.corridor_lo, domain.corridor_hi);
+            chart
+                .draw_series([Rectangle::new([(lo, a), (hi, b)], FREE.filled()), Rectangle::new([(a, lo), (b, hi)], FREE.filled())])
+                .map_err(err)?;
+        }
+        Kind::Pothole => {
+            chart.draw_series(std::iter::once(Rectangle::new([(lo, lo), (hi, hi)], FREE.filled()))).map_err(err)?;
+            for h in &domain.potholes {
+                chart.draw_series(std::iter::once(Polygon::new(circle(h.x, h.y, h.radius), HOLE.filled()))).map_err(err)?;
+                chart.draw_series(std::iter::once(PathElement::new(circle(h.x, h.y, h.radius), HOLE_EDGE.stroke_width(2)))).map_err(err)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// An arrow from `s` along `a` scaled by `len`, with a small head.
+fn arrow(s: Point, a: [f64; 2], len: f64, colour: &HSLColor) -> Vec<PathElement<(f64, f64)>> {
+    let tip = (s[0] + a[0] * len, s[1] + a[1] * len);
+    let norm = a[0].hypot(a[1]);
+    let mut out = vec![PathElement::new(vec![(s[0], s[1]), tip], colour.stroke_width(1))];
+    if norm > 1e-9 {
+        let head = 0.35 * len * norm.min(1.0);
+        let back = a[1].atan2(a[0]) + std::f64::consts::PI;
+        for side in [-0.45, 0.45] {
+            let t = back + side;
+            out.push(PathElement::new(vec![tip, (tip.0 + head * t.cos(), tip.1 + head * t.sin())], colour.stroke_width(1)));
+        }
+    }
+    out
+}
+
+/// A map of the domain with arrows (state, action): the data and the prior's samples.
+fn arrow_map(domain: &Domain, pairs: &[(Point, [f64; 2])], title: &str, out: &Path, len: f64) -> Result<()> {
+    register_font();
+    let root = BitMapBackend::new(out, (980, 860)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let (left, right) = root.split_horizontally(860);
+    {
+        let mut chart = ChartBuilder::on(&left)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(44)
+            .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
+            .map_err(err)?;
+        chart.configure_mesh().disable_mesh().x_desc("x").y_desc("y").label_style(("sans-serif", 14)).draw().map_err(err)?;
+        draw_domain(&mut chart, domain)?;
+        for (s, a) in pairs {
+            chart.draw_series(arrow(*s, *a, len, &heading_colour(*a))).map_err(err)?;
+        }
+    }
+    heading_legend(&right)?;
+    root.present().map_err(err).with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+/// Eight arrows showing the colour of each heading.
+fn heading_legend(area: &DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<()> {
+    let (top, _) = area.split_vertically(150);
+    let mut chart = ChartBuilder::on(&top)
+        .margin(8)
+        .caption("heading", ("sans-serif", 16))
+        .build_cartesian_2d(-1.6..1.6, -1.6..1.6)
+        .map_err(err)?;
+    for k in 0..16 {
+        let t = k as f64 / 16.0 * std::f64::consts::TAU;
+        let a = [t.cos(), t.sin()];
+        chart.draw_series(arrow([0.0, 0.0], a, 1.3, &heading_colour(a))).map_err(err)?;
+    }
+    Ok(())
+}
+
+/// Figures 6.2 / 6.3: the expert data as arrows coloured by heading; at most `max_arrows`
+/// pairs, a seeded uniform subsample when there are more.
+pub fn plot_data(domain: &Domain, states: &[Point], actions: &[[f64; 2]], max_arrows: usize, seed: u64, out: &Path) -> Result<()> {
+    let mut idx: Vec<usize> = (0..states.len()).collect();
+    if idx.len() > max_arrows {
+        use rand::seq::SliceRandom;
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
+        idx.shuffle(&mut rng);
+        idx.truncate(max_arrows);
+        idx.sort_unstable();
+    }
+    let pairs: Vec<(Point, [f64; 2])> = idx.iter().map(|&i| (states[i], actions[i])).collect();
+    let title = format!("expert data, {} domain: {} of {} pairs", domain.name(), pairs.len(), states.len());
+    arrow_map(domain, &pairs, &title, out, (domain.hi - domain.lo) / 45.0)
+}
+
+/// Figures 6.4 / 6.6: actions sampled from the prior at states on a grid over the free region.
+pub fn plot_samples(domain: &Domain, pairs: &[(Point, [f64; 2])], title: &str, out: &Path) -> Result<()> {
+    arrow_map(domain, pairs, title, out, (domain.hi - domain.lo) / 45.0)
+}
+
+/// Grid states over the free region (cell centres, `per_axis` per axis), obstacles excluded.
+pub fn grid_states(domain: &Domain, per_axis: usize) -> Vec<Point> {
+    let step = (domain.hi - domain.lo) / per_axis as f64;
+    let mut out = Vec::new();
+    for j in 0..per_axis {
+        for i in 0..per_axis {
+            let p = [domain.lo + (i as f64 + 0.5) * step, domain.lo + (j as f64 + 0.5) * step];
+            if domain.is_free(p) && !domain.in_pothole(p) {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
+/// Figures 6.5 / 6.7: one panel per state, the density over the action square `[-1, 1]^2`
+/// (`density(state_index, action)` gives the log density); a map of the states beside them.
+pub fn plot_density(
+    domain: &Domain,
+    states: &[Point],
+    log_density: &dyn Fn(usize, [f64; 2]) -> f64,
+    title: &str,
+    out: &Path,
+) -> Result<()> {
+    register_font();
+    let cols = states.len().min(3).max(1);
+    let rows = states.len().div_ceil(cols);
+    let panel = 340u32;
+    let map_w = 420u32;
+    let (w, h) = (map_w + panel * cols as u32, 50 + panel * rows.max(1) as u32);
+    let root = BitMapBackend::new(out, (w, h.max(470))).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
+    let (map, panels) = root.split_horizontally(map_w);
+    {
+        let mut chart = ChartBuilder::on(&map)
+            .margin(12)
+            .x_label_area_size(30)
+            .y_label_area_size(36)
+            .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
+            .map_err(err)?;
+        chart.configure_mesh().disable_mesh().label_style(("sans-serif", 12)).draw().map_err(err)?;
+        draw_domain(&mut chart, domain)?;
+        for (k, s) in states.iter().enumerate() {
+            chart.draw_series(std::iter::once(Circle::new((s[0], s[1]), 5, BLUE.filled()))).map_err(err)?;
+            chart
+                .draw_series(std::iter::once(Text::new(format!("{}", k + 1), (s[0] + 0.8, s[1] + 0.8), ("sans-serif", 15))))
+                .map_err(err)?;
+        }
+    }
+    let cells = panels.split_evenly((rows.max(1), cols));
+    let n = 60usize;
+    for (k, (state, area)) in states.iter().zip(cells.iter()).enumerate() {
+        // Density on an n x n grid of the action square, shown as a linear heat map
+        // normalised to its own maximum.
+        let cell = 2.0 / n as f64;
+        let mut values = vec![0f64; n * n];
+        for j in 0..n {
+            for i in 0..n {
+                let a = [-1.0 + (i as f64 + 0.5) * cell, -1.0 + (j as f64 + 0.5) * cell];
+                values[j * n + i] = log_density(k, a);
+            }
+        }
+        let max = values.iter().cloned().filter(|v| v.is_finite()).fold(f64::NEG_INFINITY, f64::max);
+        let mut chart = ChartBuilder::on(area)
+            .caption(format!("{}: s = ({:.1}, {:.1})", k + 1, state[0], state[1]), ("sans-serif", 15))
+            .margin(8)
+            .x_label_area_size(26)
+            .y_label_area_size(34)
+            .build_cartesian_2d(-1.0..1.0, -1.0..1.0)
+            .map_err(err)?;
+        chart.configure_mesh().disable_mesh().x_desc("ax").y_desc("ay").label_style(("sans-serif", 11)).draw().map_err(err)?;
+        let rects = (0..n * n).map(|idx| {
+            let (i, j) = (idx % n, idx / n);
+            let v = if values[idx].is_finite() { (values[idx] - max).exp() } else { 0.0 };
+            let (x0, y0) = (-1.0 + i as f64 * cell, -1.0 + j as f64 * cell);
+            Rectangle::new([(x0, y0), (x0 + cell, y0 + cell)], heat(v).filled())
+        });
+        chart.draw_series(rects).map_err(err)?;
+    }
+    root.present().map_err(err).with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+/// White (0) through orange to dark red (1).
+fn heat(v: f64) -> RGBColor {
+    let v = v.clamp(0.0, 1.0);
+    let lerp = |a: f64, b: f64, t: f64| (a + (b - a) * t).round() as u8;
+    if v < 0.5 {
+        let t = v / 0.5;
+        RGBColor(255, lerp(255.0, 170.0, t), lerp(255.0, 60.0, t))
+    } else {
+        let t = (v - 0.5) / 0.5;
+        RGBColor(lerp(255.0, 140.0, t), lerp(170.0, 0.0, t), lerp(60.0, 0.0, t))
+    }
+}
