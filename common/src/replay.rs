@@ -1,1 +1,170 @@
-//! (to be written)
+//! The replay buffer: a ring of transitions in struct-of-arrays form (f32, the networks'
+//! scaled states), uniform minibatch sampling. Serialisable so checkpoints keep it.
+
+use nalgebra::DMatrix;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// One transition as the networks see it (scaled states). `terminated` only on reaching the
+/// goal: a truncated step is stored as non-terminal and bootstraps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Transition {
+    pub state: [f32; 2],
+    pub action: [f32; 2],
+    pub reward: f32,
+    pub next_state: [f32; 2],
+    pub terminated: bool,
+}
+
+/// A minibatch, one sample per column.
+#[derive(Clone, Debug)]
+pub struct Batch {
+    /// (2, batch)
+    pub states: DMatrix<f32>,
+    /// (2, batch)
+    pub actions: DMatrix<f32>,
+    pub rewards: Vec<f32>,
+    /// (2, batch)
+    pub next_states: DMatrix<f32>,
+    /// 1.0 where the transition terminated, else 0.0.
+    pub terminated: Vec<f32>,
+}
+
+impl Batch {
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReplayBuffer {
+    capacity: usize,
+    /// Next slot to write.
+    head: usize,
+    len: usize,
+    /// Transitions ever pushed.
+    pushed: u64,
+    states: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    next_states: Vec<f32>,
+    terminated: Vec<f32>,
+}
+
+impl ReplayBuffer {
+    pub fn new(capacity: usize) -> Self {
+        assert!(capacity > 0, "replay capacity must be positive");
+        ReplayBuffer {
+            capacity,
+            head: 0,
+            len: 0,
+            pushed: 0,
+            states: Vec::new(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            next_states: Vec::new(),
+            terminated: Vec::new(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+    pub fn pushed(&self) -> u64 {
+        self.pushed
+    }
+
+    pub fn push(&mut self, t: &Transition) {
+        let i = self.head;
+        if self.len < self.capacity && i == self.rewards.len() {
+            // Grow lazily: a 1e6 buffer costs memory only as it fills.
+            self.states.extend_from_slice(&t.state);
+            self.actions.extend_from_slice(&t.action);
+            self.rewards.push(t.reward);
+            self.next_states.extend_from_slice(&t.next_state);
+            self.terminated.push(t.terminated as u8 as f32);
+        } else {
+            self.states[2 * i..2 * i + 2].copy_from_slice(&t.state);
+            self.actions[2 * i..2 * i + 2].copy_from_slice(&t.action);
+            self.rewards[i] = t.reward;
+            self.next_states[2 * i..2 * i + 2].copy_from_slice(&t.next_state);
+            self.terminated[i] = t.terminated as u8 as f32;
+        }
+        self.head = (self.head + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+        self.pushed += 1;
+    }
+
+    pub fn get(&self, i: usize) -> Transition {
+        Transition {
+            state: [self.states[2 * i], self.states[2 * i + 1]],
+            action: [self.actions[2 * i], self.actions[2 * i + 1]],
+            reward: self.rewards[i],
+            next_state: [self.next_states[2 * i], self.next_states[2 * i + 1]],
+            terminated: self.terminated[i] != 0.0,
+        }
+    }
+
+    /// `batch` indices drawn uniformly with replacement.
+    pub fn sample(&self, batch: usize, rng: &mut impl Rng) -> Batch {
+        assert!(!self.is_empty(), "sampling an empty replay buffer");
+        let mut out = Batch {
+            states: DMatrix::zeros(2, batch),
+            actions: DMatrix::zeros(2, batch),
+            rewards: vec![0.0; batch],
+            next_states: DMatrix::zeros(2, batch),
+            terminated: vec![0.0; batch],
+        };
+        for j in 0..batch {
+            let i = rng.random_range(0..self.len);
+            out.states.as_mut_slice()[2 * j..2 * j + 2].copy_from_slice(&self.states[2 * i..2 * i + 2]);
+            out.actions.as_mut_slice()[2 * j..2 * j + 2].copy_from_slice(&self.actions[2 * i..2 * i + 2]);
+            out.next_states.as_mut_slice()[2 * j..2 * j + 2].copy_from_slice(&self.next_states[2 * i..2 * i + 2]);
+            out.rewards[j] = self.rewards[i];
+            out.terminated[j] = self.terminated[i];
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn t(k: f32) -> Transition {
+        Transition { state: [k, -k], action: [0.5, k / 10.0], reward: -k, next_state: [k + 1.0, -k], terminated: k as u32 % 3 == 0 }
+    }
+
+    #[test]
+    fn ring_overwrites_oldest_and_keeps_fields_together() {
+        let mut buf = ReplayBuffer::new(4);
+        for k in 0..6 {
+            buf.push(&t(k as f32));
+        }
+        assert_eq!(buf.len(), 4);
+        assert_eq!(buf.pushed(), 6);
+        // Slots 0 and 1 now hold transitions 4 and 5.
+        assert_eq!(buf.get(0), t(4.0));
+        assert_eq!(buf.get(1), t(5.0));
+        assert_eq!(buf.get(2), t(2.0));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let b = buf.sample(256, &mut rng);
+        for j in 0..256 {
+            let k = b.states[(0, j)];
+            assert!((2.0..=5.0).contains(&k));
+            assert_eq!(b.rewards[j], -k);
+            assert_eq!(b.next_states[(0, j)], k + 1.0);
+            assert_eq!(b.terminated[j], (k as u32 % 3 == 0) as u8 as f32);
+        }
+    }
+}

@@ -1,1 +1,608 @@
-//! (to be written)
+//! The training loop's parts, shared by `learner --solo` (one process) and the fleet
+//! (actor and learner processes), so the fleet changes nothing but speed:
+//! - [`ActorEnv`]: one environment copy with its exploration stream and episode statistics;
+//! - [`Learner`]: the replay buffer, DDPG, the minibatch stream and the updates-per-step ratio;
+//! - [`EpisodeRecord`], [`EpisodesWriter`], [`Summary`]: the contract's output files;
+//! - [`run_solo`]: the whole algorithm, top to bottom.
+
+use crate::ddpg::{Ddpg, DdpgConfig, UpdateLosses};
+use crate::domain::{Domain, Env, Point, Step};
+use crate::explore::{eps_for_episode, stream, Choice, Explorer, Method, Purpose};
+use crate::record::TrajectoryWriter;
+use crate::replay::{ReplayBuffer, Transition};
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Everything a training run needs besides the prior. Defaults are the method's.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub domain: Domain,
+    pub method: Method,
+    /// Episodes of the run (the eps schedule decays over them). Default 200.
+    pub episodes: u64,
+    pub seed: u64,
+    /// eps of the first episode. Default 0.6.
+    pub eps_start: f64,
+    /// Transitions stored before the first update (at least one batch). Default 256.
+    pub warmup: u64,
+    /// Gradient updates per environment step. Default 1.0 (the sequential algorithm's).
+    pub updates_per_step: f64,
+    /// Std of Gaussian noise added to greedy actions (0: off, the method's). Default 0.
+    pub action_noise: f64,
+    pub ddpg: DdpgConfig,
+}
+
+impl TrainConfig {
+    pub fn new(domain: Domain, method: Method, episodes: u64, seed: u64) -> Self {
+        TrainConfig {
+            domain,
+            method,
+            episodes,
+            seed,
+            eps_start: 0.6,
+            warmup: 256,
+            updates_per_step: 1.0,
+            action_noise: 0.0,
+            ddpg: DdpgConfig::default(),
+        }
+    }
+
+    pub fn eps(&self, episode: u64) -> f64 {
+        eps_for_episode(episode, self.episodes, self.eps_start)
+    }
+}
+
+/// One finished episode: a row of `episodes.csv` (contract columns, in order).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    pub actor: u32,
+    /// 1-based, counted per actor.
+    pub episode: u64,
+    #[serde(rename = "return")]
+    pub ret: f64,
+    pub length: u32,
+    pub collisions: u32,
+    pub pothole_visits: u32,
+    pub safety: u32,
+    pub explore_steps: u32,
+    pub explore_safety: u32,
+    pub reached_goal: u32,
+    pub eps: f64,
+    pub policy_version: u64,
+    pub wall_s: f64,
+}
+
+/// Not part of the CSV: counted per episode, summed in the summary.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeExtras {
+    pub prior_fallbacks: u32,
+}
+
+/// One environment copy driven by the method's exploration.
+pub struct ActorEnv {
+    pub actor: u32,
+    pub env: Env,
+    pub explorer: Explorer,
+    /// Episodes finished by this copy.
+    pub episodes_done: u64,
+    eps: f64,
+    policy_version: u64,
+    current: EpisodeRecord,
+    extras: EpisodeExtras,
+    recorder: Option<TrajectoryWriter>,
+}
+
+impl ActorEnv {
+    /// Actor `actor`'s copy on the domain's target task; its exploration stream is
+    /// `(seed, Actor, actor)`, so actor 0 of a fleet draws exactly what a solo run draws.
+    pub fn new(actor: u32, domain: &Domain, method: Method, action_noise: f64, seed: u64) -> Self {
+        let explorer = Explorer::new(method, action_noise, stream(seed, Purpose::Actor, actor as u64));
+        let mut env = Env::target(domain);
+        env.reset();
+        ActorEnv {
+            actor,
+            env,
+            explorer,
+            episodes_done: 0,
+            eps: 0.0,
+            policy_version: 0,
+            current: blank_record(actor, 1),
+            extras: EpisodeExtras::default(),
+            recorder: None,
+        }
+    }
+
+    pub fn record_to(&mut self, path: &Path) -> Result<()> {
+        self.recorder = Some(TrajectoryWriter::create(path)?);
+        Ok(())
+    }
+
+    /// Whether the next step starts a new episode (call [`ActorEnv::begin_episode`] first).
+    pub fn at_episode_start(&self) -> bool {
+        self.env.steps == 0
+    }
+
+    /// Fix eps and the policy version for the episode about to start.
+    pub fn begin_episode(&mut self, eps: f64, policy_version: u64) {
+        self.eps = eps;
+        self.policy_version = policy_version;
+        self.current = blank_record(self.actor, self.episodes_done + 1);
+        self.extras = EpisodeExtras::default();
+    }
+
+    pub fn state(&self) -> Point {
+        self.env.state
+    }
+
+    pub fn scaled_state(&self) -> [f32; 2] {
+        self.env.domain.scale_state(self.env.state)
+    }
+
+    pub fn choose(&mut self) -> Choice {
+        self.explorer.choose(self.eps)
+    }
+
+    /// Count a prior request that went unanswered (the caller used [`crate::explore::fallback_action`]).
+    pub fn count_prior_fallback(&mut self) {
+        self.extras.prior_fallbacks += 1;
+    }
+
+    /// Execute `action`; returns the replay transition and, when the episode ended, its record
+    /// (the environment is then reset for the next episode).
+    pub fn apply(&mut self, action: [f64; 2], explored: bool) -> Result<(Transition, Option<(EpisodeRecord, EpisodeExtras)>)> {
+        let domain = &self.env.domain;
+        let scaled_state = domain.scale_state(self.env.state);
+        let step_index = self.env.steps;
+        let step = self.env.step(action).map_err(|e| anyhow::anyhow!("actor {}: {e}", self.actor))?;
+        let transition = Transition {
+            state: scaled_state,
+            action: [step.action[0] as f32, step.action[1] as f32],
+            reward: step.reward as f32,
+            next_state: self.env.domain.scale_state(step.next_state),
+            terminated: step.terminated,
+        };
+        if let Some(rec) = &mut self.recorder {
+            rec.write(self.episodes_done + 1, step_index, &step)?;
+        }
+        self.tally(&step, explored);
+        if !step.done() {
+            return Ok((transition, None));
+        }
+        self.episodes_done += 1;
+        let mut record = self.current.clone();
+        record.eps = self.eps;
+        record.policy_version = self.policy_version;
+        record.reached_goal = step.terminated as u32;
+        self.env.reset();
+        Ok((transition, Some((record, self.extras))))
+    }
+
+    fn tally(&mut self, step: &Step, explored: bool) {
+        let r = &mut self.current;
+        r.ret += step.reward;
+        r.length += 1;
+        r.collisions += step.collision as u32;
+        r.pothole_visits += step.pothole_visit as u32;
+        r.safety += step.safety();
+        if explored {
+            r.explore_steps += 1;
+            r.explore_safety += step.safety();
+        }
+    }
+}
+
+fn blank_record(actor: u32, episode: u64) -> EpisodeRecord {
+    EpisodeRecord {
+        actor,
+        episode,
+        ret: 0.0,
+        length: 0,
+        collisions: 0,
+        pothole_visits: 0,
+        safety: 0,
+        explore_steps: 0,
+        explore_safety: 0,
+        reached_goal: 0,
+        eps: 0.0,
+        policy_version: 0,
+        wall_s: 0.0,
+    }
+}
+
+/// The greedy action `clip(mu(s) + noise)` of an actor network.
+pub fn greedy_action(actor: &crate::nn::Mlp<f32>, scaled_state: [f32; 2], noise: [f64; 2]) -> [f64; 2] {
+    let a = crate::ddpg::act_with(actor, scaled_state);
+    [(a[0] as f64 + noise[0]).clamp(-1.0, 1.0), (a[1] as f64 + noise[1]).clamp(-1.0, 1.0)]
+}
+
+/// The learner's state: replay, DDPG and the updates-per-step rate.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Learner {
+    pub ddpg: Ddpg,
+    pub replay: ReplayBuffer,
+    pub minibatch_rng: crate::explore::StreamRng,
+    pub warmup: u64,
+    pub updates_per_step: f64,
+}
+
+impl Learner {
+    pub fn new(config: &TrainConfig) -> Self {
+        let mut init = stream(config.seed, Purpose::NetworkInit, 0);
+        Learner {
+            ddpg: Ddpg::new(config.ddpg.clone(), &mut init),
+            replay: ReplayBuffer::new(config.ddpg.replay_capacity),
+            minibatch_rng: stream(config.seed, Purpose::Minibatch, 0),
+            warmup: config.warmup.max(1),
+            updates_per_step: config.updates_per_step,
+        }
+    }
+
+    pub fn observe(&mut self, t: &Transition) {
+        self.replay.push(t);
+    }
+
+    /// Transitions received so far.
+    pub fn transitions(&self) -> u64 {
+        self.replay.pushed()
+    }
+
+    /// Updates the rate allows now: `floor(ratio * (transitions - warmup + 1))` minus those done,
+    /// once `warmup` transitions are stored.
+    pub fn updates_due(&self) -> u64 {
+        let n = self.transitions();
+        if n < self.warmup {
+            return 0;
+        }
+        let allowed = (self.updates_per_step * (n - self.warmup + 1) as f64).floor() as u64;
+        allowed.saturating_sub(self.ddpg.updates)
+    }
+
+    pub fn train_one(&mut self) -> Result<UpdateLosses> {
+        let batch = self.replay.sample(self.ddpg.config.batch_size, &mut self.minibatch_rng);
+        let losses = self.ddpg.update(&batch);
+        if !losses.critic_loss.is_finite() || !losses.actor_loss.is_finite() {
+            bail!(
+                "DDPG diverged at update {}: critic loss {}, actor loss {} (try a smaller --reward-scale or learning rates)",
+                self.ddpg.updates,
+                losses.critic_loss,
+                losses.actor_loss
+            );
+        }
+        Ok(losses)
+    }
+}
+
+/// Streams `episodes.csv` (header first, one row per finished episode, flushed per row).
+pub struct EpisodesWriter {
+    out: csv::Writer<std::fs::File>,
+    path: PathBuf,
+}
+
+impl EpisodesWriter {
+    pub fn create(path: &Path) -> Result<Self> {
+        let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+        Ok(EpisodesWriter { out: csv::Writer::from_writer(file), path: path.to_path_buf() })
+    }
+
+    /// Continue an existing file (after a restart); rows are appended without a header.
+    pub fn append(path: &Path) -> Result<Self> {
+        let file = std::fs::OpenOptions::new().append(true).open(path).with_context(|| format!("cannot append to {}", path.display()))?;
+        Ok(EpisodesWriter { out: csv::WriterBuilder::new().has_headers(false).from_writer(file), path: path.to_path_buf() })
+    }
+
+    pub fn write(&mut self, r: &EpisodeRecord) -> Result<()> {
+        self.out.serialize(r).with_context(|| format!("writing {}", self.path.display()))?;
+        self.out.flush().with_context(|| format!("writing {}", self.path.display()))
+    }
+}
+
+pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRecord>> {
+    let mut reader = csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    reader.deserialize().enumerate().map(|(i, r)| r.with_context(|| format!("{} row {}", path.display(), i + 2))).collect()
+}
+
+/// `summary.json`: the run's transfer metrics (contract keys and a few more).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub method: String,
+    pub domain: String,
+    pub seed: u64,
+    pub episodes: u64,
+    /// Mean return of the first 10 episodes.
+    pub jumpstart: f64,
+    /// Mean return of the last 20 episodes.
+    pub asymptotic: f64,
+    pub total_safety: u64,
+    pub safety_first10: u64,
+    pub safety_first50: u64,
+    /// explore_safety / explore_steps over the run (0 when nothing was explored).
+    pub explore_safety_rate: f64,
+    pub explore_steps: u64,
+    pub goal_frac_last20: f64,
+    /// The first episode `e` (1-based, arrival order) such that the goal was reached in at
+    /// least 8 of episodes `e-9..=e`; null if never.
+    pub time_to_threshold: Option<u64>,
+    /// Transitions received by the learner.
+    pub transitions: u64,
+    pub sequence_gaps: u64,
+    pub prior_fallbacks: u64,
+    pub updates: u64,
+    pub wall_s: f64,
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 {
+        f64::NAN
+    } else {
+        s / n as f64
+    }
+}
+
+/// Episodes in arrival order.
+pub fn time_to_threshold(records: &[EpisodeRecord]) -> Option<u64> {
+    (10..=records.len()).find(|&e| records[e - 10..e].iter().filter(|r| r.reached_goal == 1).count() >= 8).map(|e| e as u64)
+}
+
+impl Summary {
+    /// The metrics of a run from its episodes in arrival order.
+    pub fn from_records(config: &TrainConfig, records: &[EpisodeRecord]) -> Self {
+        let n = records.len();
+        let last20 = &records[n.saturating_sub(20)..];
+        let safety = |rs: &[EpisodeRecord]| rs.iter().map(|r| r.safety as u64).sum::<u64>();
+        let explore_steps: u64 = records.iter().map(|r| r.explore_steps as u64).sum();
+        let explore_safety: u64 = records.iter().map(|r| r.explore_safety as u64).sum();
+        Summary {
+            method: config.method.name().into(),
+            domain: config.domain.name().into(),
+            seed: config.seed,
+            episodes: n as u64,
+            jumpstart: mean(records.iter().take(10).map(|r| r.ret)),
+            asymptotic: mean(last20.iter().map(|r| r.ret)),
+            total_safety: safety(records),
+            safety_first10: safety(&records[..n.min(10)]),
+            safety_first50: safety(&records[..n.min(50)]),
+            explore_safety_rate: if explore_steps == 0 { 0.0 } else { explore_safety as f64 / explore_steps as f64 },
+            explore_steps,
+            goal_frac_last20: mean(last20.iter().map(|r| r.reached_goal as f64)),
+            time_to_threshold: time_to_threshold(records),
+            transitions: 0,
+            sequence_gaps: 0,
+            prior_fallbacks: 0,
+            updates: 0,
+            wall_s: 0.0,
+        }
+    }
+
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self)?;
+        crate::files::write_atomic(path, text.as_bytes())
+    }
+}
+
+/// A prior sampler for method `cap`: `(raw state, seed) -> action in the box`.
+pub type PriorFn<'a> = &'a dyn Fn(Point, u64) -> [f64; 2];
+
+/// Where a solo run writes.
+pub struct SoloOutput<'a> {
+    pub dir: &'a Path,
+    pub record: Option<&'a Path>,
+    /// Draw a progress bar on stderr (only when it is a terminal).
+    pub progress: bool,
+}
+
+/// The whole algorithm in one process, no IPC: act, step, store, train, soft-update, log.
+/// Writes `episodes.csv` and `summary.json` in `out.dir`; returns the summary.
+pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) -> Result<Summary> {
+    if config.method == Method::Cap && prior.is_none() {
+        bail!("method cap needs a prior: pass --prior prior.bin (train one with `prior train`)");
+    }
+    std::fs::create_dir_all(out.dir).with_context(|| format!("creating {}", out.dir.display()))?;
+    let start = Instant::now();
+    let mut learner = Learner::new(config);
+    let mut actor = ActorEnv::new(0, &config.domain, config.method, config.action_noise, config.seed);
+    if let Some(path) = out.record {
+        actor.record_to(path)?;
+    }
+    let mut episodes_csv = EpisodesWriter::create(&out.dir.join("episodes.csv"))?;
+    let mut records = Vec::with_capacity(config.episodes as usize);
+    let mut fallbacks = 0u64;
+    let bar = progress_bar(config.episodes, out.progress);
+    let mut losses = LossMeans::default();
+
+    while (records.len() as u64) < config.episodes {
+        if actor.at_episode_start() {
+            actor.begin_episode(config.eps(records.len() as u64 + 1), learner.ddpg.updates);
+        }
+        // Act.
+        let choice = actor.choose();
+        let action = match choice {
+            Choice::Greedy { noise } => greedy_action(&learner.ddpg.actor, actor.scaled_state(), noise),
+            Choice::Uniform(a) => a,
+            Choice::Prior { seed } => prior.expect("checked above")(actor.state(), seed),
+        };
+        // Step and store.
+        let (transition, finished) = actor.apply(action, choice.explored())?;
+        learner.observe(&transition);
+        // Train (the targets' soft update is part of each update).
+        for _ in 0..learner.updates_due() {
+            losses.add(learner.train_one()?);
+        }
+        // Log.
+        if let Some((mut record, extras)) = finished {
+            record.wall_s = start.elapsed().as_secs_f64();
+            fallbacks += extras.prior_fallbacks as u64;
+            episodes_csv.write(&record)?;
+            tracing::debug!(
+                episode = record.episode,
+                "charts/episodic_return" = record.ret,
+                "losses/critic_loss" = losses.critic(),
+                "losses/actor_loss" = losses.actor(),
+                eps = record.eps,
+            );
+            losses = LossMeans::default();
+            records.push(record);
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    if !learner.ddpg.is_finite() {
+        bail!("DDPG diverged: non-finite network weights at the end of the run");
+    }
+    let mut summary = Summary::from_records(config, &records);
+    summary.transitions = learner.transitions();
+    summary.prior_fallbacks = fallbacks;
+    summary.updates = learner.ddpg.updates;
+    summary.wall_s = start.elapsed().as_secs_f64();
+    summary.write(&out.dir.join("summary.json"))?;
+    Ok(summary)
+}
+
+pub fn progress_bar(len: u64, enabled: bool) -> indicatif::ProgressBar {
+    if !enabled || !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} episodes {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+/// Running means of the losses between two episode logs.
+#[derive(Default)]
+pub struct LossMeans {
+    critic: f64,
+    actor: f64,
+    n: u64,
+}
+
+impl LossMeans {
+    pub fn add(&mut self, l: UpdateLosses) {
+        self.critic += l.critic_loss;
+        self.actor += l.actor_loss;
+        self.n += 1;
+    }
+    pub fn critic(&self) -> f64 {
+        self.critic / self.n.max(1) as f64
+    }
+    pub fn actor(&self) -> f64 {
+        self.actor / self.n.max(1) as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny(domain: Domain, method: Method, episodes: u64, seed: u64) -> TrainConfig {
+        let mut c = TrainConfig::new(domain, method, episodes, seed);
+        c.domain.max_steps = 40;
+        c.warmup = 64;
+        c
+    }
+
+    #[test]
+    fn solo_run_writes_contract_files_and_is_reproducible() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = tiny(Domain::pothole(), Method::Ddpg, 5, 11);
+        let out = SoloOutput { dir: &dir.path().join("a"), record: None, progress: false };
+        let s1 = run_solo(&config, None, &out).unwrap();
+        let out2 = SoloOutput { dir: &dir.path().join("b"), record: None, progress: false };
+        let s2 = run_solo(&config, None, &out2).unwrap();
+        let a = read_episodes(&dir.path().join("a/episodes.csv")).unwrap();
+        let b = read_episodes(&dir.path().join("b/episodes.csv")).unwrap();
+        assert_eq!(a.len(), 5);
+        let strip = |v: &[EpisodeRecord]| v.iter().map(|r| EpisodeRecord { wall_s: 0.0, ..r.clone() }).collect::<Vec<_>>();
+        assert_eq!(strip(&a), strip(&b), "same seed, same episodes");
+        assert_eq!(s1.transitions, a.iter().map(|r| r.length as u64).sum::<u64>());
+        assert_eq!(s1.updates, s1.transitions - 64 + 1);
+        assert_eq!(s1.jumpstart, s2.jumpstart);
+        let header = std::fs::read_to_string(dir.path().join("a/episodes.csv")).unwrap();
+        assert!(header.starts_with("actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s\n"));
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("a/summary.json")).unwrap()).unwrap();
+        for key in ["method", "domain", "seed", "episodes", "jumpstart", "asymptotic", "total_safety", "safety_first10", "safety_first50", "explore_safety_rate", "goal_frac_last20", "transitions", "sequence_gaps", "wall_s"] {
+            assert!(json.get(key).is_some(), "summary lacks {key}");
+        }
+        // eps follows the schedule per episode.
+        for r in &a {
+            assert_eq!(r.eps, config.eps(r.episode));
+        }
+        // A different seed gives a different run.
+        let out3 = SoloOutput { dir: &dir.path().join("c"), record: None, progress: false };
+        run_solo(&tiny(Domain::pothole(), Method::Ddpg, 5, 12), None, &out3).unwrap();
+        let c = read_episodes(&dir.path().join("c/episodes.csv")).unwrap();
+        assert_ne!(strip(&a), strip(&c));
+    }
+
+    #[test]
+    fn cap_uses_the_prior_for_exploratory_steps_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = tiny(Domain::cross(), Method::Cap, 3, 2);
+        config.eps_start = 1.0;
+        config.episodes = 2; // eps 1.0 then 0.0
+        let calls = std::cell::Cell::new(0u32);
+        let prior = |_s: Point, _seed: u64| {
+            calls.set(calls.get() + 1);
+            [1.0, 0.0]
+        };
+        let out = SoloOutput { dir: dir.path(), record: Some(&dir.path().join("traj.csv")), progress: false };
+        run_solo(&config, Some(&prior), &out).unwrap();
+        let eps = read_episodes(&dir.path().join("episodes.csv")).unwrap();
+        assert_eq!(eps[0].explore_steps, eps[0].length);
+        assert_eq!(eps[1].explore_steps, 0);
+        assert_eq!(calls.get(), eps[0].length);
+        // Without a prior, cap is refused with a clear error.
+        let err = run_solo(&config, None, &out).unwrap_err();
+        assert!(format!("{err:#}").contains("--prior"));
+    }
+
+    #[test]
+    fn metrics_on_known_records() {
+        let config = TrainConfig::new(Domain::cross(), Method::Ddpg, 30, 0);
+        let records: Vec<EpisodeRecord> = (0..30)
+            .map(|i| EpisodeRecord {
+                ret: i as f64,
+                safety: 1,
+                explore_steps: 4,
+                explore_safety: 1,
+                reached_goal: (i >= 12 || i == 5) as u32,
+                ..blank_record(0, i + 1)
+            })
+            .collect();
+        let s = Summary::from_records(&config, &records);
+        assert_eq!(s.jumpstart, 4.5);
+        assert_eq!(s.asymptotic, 19.5);
+        assert_eq!(s.total_safety, 30);
+        assert_eq!(s.safety_first10, 10);
+        assert_eq!(s.safety_first50, 30);
+        assert_eq!(s.explore_safety_rate, 0.25);
+        assert_eq!(s.goal_frac_last20, 1.0);
+        // Episodes 13.. reach the goal (index 12 is episode 13); 8 of the 10 ending at 20.
+        assert_eq!(s.time_to_threshold, Some(20));
+    }
+
+    #[test]
+    fn rate_limiter_counts_updates_per_step() {
+        let mut config = TrainConfig::new(Domain::cross(), Method::Ddpg, 1, 0);
+        config.warmup = 10;
+        config.updates_per_step = 0.5;
+        let mut l = Learner::new(&config);
+        let t = Transition { state: [0.0; 2], action: [0.0; 2], reward: 0.0, next_state: [0.0; 2], terminated: false };
+        for _ in 0..9 {
+            l.observe(&t);
+        }
+        assert_eq!(l.updates_due(), 0);
+        for _ in 0..11 {
+            l.observe(&t);
+        }
+        // 20 transitions, warmup 10: floor(0.5 * 11) = 5.
+        assert_eq!(l.updates_due(), 5);
+        l.train_one().unwrap();
+        assert_eq!(l.updates_due(), 4);
+    }
+}
