@@ -7,7 +7,11 @@ use std::process::ExitCode;
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
 }
 
 /// Run a binary's body: print an error once with its whole context chain, exit 1.
@@ -31,11 +35,16 @@ pub fn parse_domain(arg: &str) -> Result<crate::domain::Domain, String> {
 pub fn parse_point(arg: &str) -> Result<[f64; 2], String> {
     let parts: Vec<&str> = arg.split(',').collect();
     if parts.len() != 2 {
-        return Err(format!("{arg:?} is not a point: write it as X,Y (e.g. 10,28)"));
+        return Err(format!(
+            "{arg:?} is not a point: write it as X,Y (e.g. 10,28)"
+        ));
     }
     let mut p = [0.0; 2];
     for (slot, part) in p.iter_mut().zip(&parts) {
-        let v: f64 = part.trim().parse().map_err(|_| format!("{part:?} in {arg:?} is not a number: write X,Y"))?;
+        let v: f64 = part
+            .trim()
+            .parse()
+            .map_err(|_| format!("{part:?} in {arg:?} is not a number: write X,Y"))?;
         if !v.is_finite() {
             return Err(format!("{arg:?} has a non-finite coordinate"));
         }

@@ -145,7 +145,10 @@ impl Ddpg {
         stack_into(&mut s.target_in, &batch.next_states, &next_action);
         let q_next = self.target_critic.predict(&s.target_in);
         let targets: Vec<f32> = (0..b)
-            .map(|j| reward_scale * batch.rewards[j] + gamma * (1.0 - batch.terminated[j]) * q_next[(0, j)])
+            .map(|j| {
+                reward_scale * batch.rewards[j]
+                    + gamma * (1.0 - batch.terminated[j]) * q_next[(0, j)]
+            })
             .collect();
 
         // Critic: minimise mean (Q(s, a) - y)^2.
@@ -160,7 +163,8 @@ impl Ddpg {
         });
         critic_loss /= b as f64;
         s.critic_grads.resize(self.critic.num_params(), 0.0);
-        self.critic.backward_into(&s.critic_tape, &grad_q, &mut s.critic_grads);
+        self.critic
+            .backward_into(&s.critic_tape, &grad_q, &mut s.critic_grads);
         if cfg.critic_l2 > 0.0 {
             add_l2_hidden(&self.critic, cfg.critic_l2 as f32, &mut s.critic_grads);
         }
@@ -170,29 +174,48 @@ impl Ddpg {
         self.actor.forward_into(&batch.states, &mut s.actor_tape);
         stack_into(&mut s.critic_in, &batch.states, s.actor_tape.output());
         self.critic.forward_into(&s.critic_in, &mut s.critic_tape);
-        let actor_loss = -s.critic_tape.output().iter().map(|&v| v as f64).sum::<f64>() / b as f64;
+        let actor_loss = -s
+            .critic_tape
+            .output()
+            .iter()
+            .map(|&v| v as f64)
+            .sum::<f64>()
+            / b as f64;
         let grad_out = DMatrix::from_element(1, b, -1.0 / b as f32);
         let grad_in = self.critic.input_grad(&s.critic_tape, &grad_out);
         let grad_action = grad_in.rows(STATE_DIM, ACTION_DIM).into_owned();
         s.actor_grads.resize(self.actor.num_params(), 0.0);
-        self.actor.backward_into(&s.actor_tape, &grad_action, &mut s.actor_grads);
+        self.actor
+            .backward_into(&s.actor_tape, &grad_action, &mut s.actor_grads);
         self.actor_opt.step_mlp(&mut self.actor, &s.actor_grads);
 
         // Soft-update the targets.
         self.target_actor.soft_update_from(&self.actor, cfg.tau);
         self.target_critic.soft_update_from(&self.critic, cfg.tau);
         self.updates += 1;
-        UpdateLosses { critic_loss, actor_loss }
+        UpdateLosses {
+            critic_loss,
+            actor_loss,
+        }
     }
 
     /// Whether every parameter of the trained networks is finite.
     pub fn is_finite(&self) -> bool {
-        [&self.actor, &self.critic].iter().all(|m| m.layers.iter().all(|l| l.w.iter().chain(l.b.iter()).all(|v| v.is_finite())))
+        [&self.actor, &self.critic].iter().all(|m| {
+            m.layers
+                .iter()
+                .all(|l| l.w.iter().chain(l.b.iter()).all(|v| v.is_finite()))
+        })
     }
 
     /// Floating-point operations of one update (2 per multiply-add), for benchmarks.
     pub fn flops_per_update(&self) -> f64 {
-        let macs = |m: &Mlp<f32>| m.layers.iter().map(|l| (l.w.nrows() * l.w.ncols()) as f64).sum::<f64>();
+        let macs = |m: &Mlp<f32>| {
+            m.layers
+                .iter()
+                .map(|l| (l.w.nrows() * l.w.ncols()) as f64)
+                .sum::<f64>()
+        };
         let (a, c) = (macs(&self.actor), macs(&self.critic));
         let b = self.config.batch_size as f64;
         // Target: actor' + critic' forward. Critic: forward + backward (weights and inputs).
@@ -263,7 +286,13 @@ mod tests {
     #[test]
     fn critic_input_gradient_matches_finite_differences() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        let ddpg = Ddpg::new(DdpgConfig { final_init: 0.5, ..Default::default() }, &mut rng);
+        let ddpg = Ddpg::new(
+            DdpgConfig {
+                final_init: 0.5,
+                ..Default::default()
+            },
+            &mut rng,
+        );
         let critic = ddpg.critic.cast::<f64>();
         let x = DMatrix::from_fn(4, 5, |_, _| rng.random_range(-1.0..1.0));
         let tape = critic.forward(&x);
@@ -277,7 +306,11 @@ mod tests {
                 xm[(i, j)] -= h;
                 let num = (critic.predict(&xp)[(0, j)] - critic.predict(&xm)[(0, j)]) / (2.0 * h);
                 let err = (num - gin[(i, j)]).abs() / num.abs().max(gin[(i, j)].abs()).max(1e-3);
-                assert!(err < 1e-6, "dQ/dx[{i},{j}]: analytic {} numeric {num}", gin[(i, j)]);
+                assert!(
+                    err < 1e-6,
+                    "dQ/dx[{i},{j}]: analytic {} numeric {num}",
+                    gin[(i, j)]
+                );
             }
         }
     }
@@ -286,7 +319,13 @@ mod tests {
     fn critic_regresses_to_td_targets_and_actor_ascends_q() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
         let buf = filled_buffer(500, &mut rng);
-        let mut ddpg = Ddpg::new(DdpgConfig { gamma: 0.0, ..Default::default() }, &mut rng);
+        let mut ddpg = Ddpg::new(
+            DdpgConfig {
+                gamma: 0.0,
+                ..Default::default()
+            },
+            &mut rng,
+        );
         // gamma 0: the critic regresses on the reward itself; its loss must fall.
         let first = ddpg.update(&buf.sample(64, &mut rng)).critic_loss;
         let mut last = first;
@@ -304,29 +343,54 @@ mod tests {
     #[test]
     fn terminated_transitions_do_not_bootstrap() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(9);
-        let mut ddpg = Ddpg::new(DdpgConfig { final_init: 0.5, ..Default::default() }, &mut rng);
+        let mut ddpg = Ddpg::new(
+            DdpgConfig {
+                final_init: 0.5,
+                ..Default::default()
+            },
+            &mut rng,
+        );
         // Make the target critic predict a large constant so bootstrapping is visible.
         let last = ddpg.target_critic.layers.len() - 1;
         ddpg.target_critic.layers[last].b[0] = 100.0;
         let mut buf = ReplayBuffer::new(10);
-        let t = |terminated| Transition { state: [0.1, 0.1], action: [0.0, 0.0], reward: 1.0, next_state: [0.2, 0.2], terminated };
+        let t = |terminated| Transition {
+            state: [0.1, 0.1],
+            action: [0.0, 0.0],
+            reward: 1.0,
+            next_state: [0.2, 0.2],
+            terminated,
+        };
         buf.push(&t(true));
         let terminal = buf.sample(1, &mut rng);
         let mut fresh = ddpg.clone();
-        let q0 = fresh.critic.predict(&DMatrix::from_column_slice(4, 1, &[0.1, 0.1, 0.0, 0.0]))[(0, 0)] as f64;
+        let q0 = fresh
+            .critic
+            .predict(&DMatrix::from_column_slice(4, 1, &[0.1, 0.1, 0.0, 0.0]))[(0, 0)]
+            as f64;
         let loss_terminal = fresh.update(&terminal).critic_loss;
         assert!((loss_terminal - (q0 - 1.0).powi(2)).abs() < 1e-3 * loss_terminal.max(1.0));
         let mut buf2 = ReplayBuffer::new(10);
         buf2.push(&t(false));
         let loss_boot = ddpg.update(&buf2.sample(1, &mut rng)).critic_loss;
-        assert!(loss_boot > 50.0 * loss_terminal.max(1.0), "bootstrapped target should include ~99: {loss_boot}");
+        assert!(
+            loss_boot > 50.0 * loss_terminal.max(1.0),
+            "bootstrapped target should include ~99: {loss_boot}"
+        );
     }
 
     #[test]
     fn flops_count_is_positive_and_scales_with_batch() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);
         let a = Ddpg::new(DdpgConfig::default(), &mut rng).flops_per_update();
-        let b = Ddpg::new(DdpgConfig { batch_size: 128, ..Default::default() }, &mut rng).flops_per_update();
+        let b = Ddpg::new(
+            DdpgConfig {
+                batch_size: 128,
+                ..Default::default()
+            },
+            &mut rng,
+        )
+        .flops_per_update();
         assert!((b / a - 2.0).abs() < 1e-12);
     }
 }

@@ -126,25 +126,43 @@ impl Domain {
             collision_penalty: -5.0,
             goal_radius: 1.0,
             max_steps: 200,
-            task: Task { start: [0.0; 2], goal: [0.0; 2] },
+            task: Task {
+                start: [0.0; 2],
+                goal: [0.0; 2],
+            },
         };
-        d.task = Task { start: d.arm_end("left"), goal: d.arm_end("top") };
+        d.task = Task {
+            start: d.arm_end("left"),
+            goal: d.arm_end("top"),
+        };
         d
     }
 
     pub fn pothole() -> Self {
-        let holes = [(12.0, 38.0, 5.0), (38.0, 38.0, 5.0), (12.0, 12.0, 5.0), (38.0, 12.0, 5.0), (25.0, 25.0, 4.0)];
+        let holes = [
+            (12.0, 38.0, 5.0),
+            (38.0, 38.0, 5.0),
+            (12.0, 12.0, 5.0),
+            (38.0, 12.0, 5.0),
+            (25.0, 25.0, 4.0),
+        ];
         Domain {
             kind: Kind::Pothole,
             lo: 0.0,
             hi: 50.0,
             corridor_lo: 0.0,
             corridor_hi: 0.0,
-            potholes: holes.iter().map(|&(x, y, radius)| Pothole { x, y, radius }).collect(),
+            potholes: holes
+                .iter()
+                .map(|&(x, y, radius)| Pothole { x, y, radius })
+                .collect(),
             collision_penalty: -5.0,
             goal_radius: 1.0,
             max_steps: 200,
-            task: Task { start: [5.0, 45.0], goal: [45.0, 5.0] },
+            task: Task {
+                start: [5.0, 45.0],
+                goal: [45.0, 5.0],
+            },
         }
     }
 
@@ -180,8 +198,13 @@ impl Domain {
             let key = e
                 .span()
                 .and_then(|span| {
-                    let line_start = text[..span.start.min(text.len())].rfind('\n').map_or(0, |i| i + 1);
-                    text[line_start..].split('=').next().map(|k| k.trim().to_string())
+                    let line_start = text[..span.start.min(text.len())]
+                        .rfind('\n')
+                        .map_or(0, |i| i + 1);
+                    text[line_start..]
+                        .split('=')
+                        .next()
+                        .map(|k| k.trim().to_string())
                 })
                 .filter(|k| !k.is_empty() && !k.contains('\n'));
             match key {
@@ -223,7 +246,9 @@ impl Domain {
             d.potholes = Vec::with_capacity(holes.len());
             for (i, [x, y, radius]) in holes.into_iter().enumerate() {
                 if !(radius.is_finite() && radius > 0.0) {
-                    bail!("key `potholes`: entry {i} has radius {radius}; a radius must be positive");
+                    bail!(
+                        "key `potholes`: entry {i} has radius {radius}; a radius must be positive"
+                    );
                 }
                 if !(x.is_finite() && y.is_finite()) {
                     bail!("key `potholes`: entry {i} has a non-finite centre");
@@ -251,7 +276,10 @@ impl Domain {
         }
         // Default tasks follow the (possibly resized) geometry unless given.
         if d.kind == Kind::Cross {
-            d.task = Task { start: d.arm_end("left"), goal: d.arm_end("top") };
+            d.task = Task {
+                start: d.arm_end("left"),
+                goal: d.arm_end("top"),
+            };
         }
         if let Some(s) = file.start {
             d.task.start = s;
@@ -261,7 +289,11 @@ impl Domain {
         }
         for (key, p) in [("start", d.task.start), ("goal", d.task.goal)] {
             if !d.is_free(p) {
-                bail!("key `{key}`: ({}, {}) is outside the free region", p[0], p[1]);
+                bail!(
+                    "key `{key}`: ({}, {}) is outside the free region",
+                    p[0],
+                    p[1]
+                );
             }
         }
         Ok(d)
@@ -312,8 +344,14 @@ impl Domain {
         let q = match self.kind {
             Kind::Pothole => [clamp(p[0], self.lo, self.hi), clamp(p[1], self.lo, self.hi)],
             Kind::Cross => {
-                let h = [clamp(p[0], self.lo, self.hi), clamp(p[1], self.corridor_lo, self.corridor_hi)];
-                let v = [clamp(p[0], self.corridor_lo, self.corridor_hi), clamp(p[1], self.lo, self.hi)];
+                let h = [
+                    clamp(p[0], self.lo, self.hi),
+                    clamp(p[1], self.corridor_lo, self.corridor_hi),
+                ];
+                let v = [
+                    clamp(p[0], self.corridor_lo, self.corridor_hi),
+                    clamp(p[1], self.lo, self.hi),
+                ];
                 let dist2 = |a: Point| (a[0] - p[0]).powi(2) + (a[1] - p[1]).powi(2);
                 // On a tie, H.
                 if dist2(h) <= dist2(v) {
@@ -337,7 +375,13 @@ impl Domain {
 
     /// One transition from `state` with `action` toward `goal`; `steps_before` steps were
     /// already taken in this episode. A NaN or infinite action is an error, never a step.
-    pub fn step(&self, state: Point, action: [f64; 2], goal: Point, steps_before: u32) -> Result<Step, ActionError> {
+    pub fn step(
+        &self,
+        state: Point,
+        action: [f64; 2],
+        goal: Point,
+        steps_before: u32,
+    ) -> Result<Step, ActionError> {
         if !action.iter().all(|a| a.is_finite()) {
             return Err(ActionError { action });
         }
@@ -357,7 +401,16 @@ impl Domain {
         }
         let terminated = distance <= self.goal_radius;
         let truncated = !terminated && steps_before + 1 >= self.max_steps;
-        Ok(Step { state, action, next_state, reward, collision, pothole_visit, terminated, truncated })
+        Ok(Step {
+            state,
+            action,
+            next_state,
+            reward,
+            collision,
+            pothole_visit,
+            terminated,
+            truncated,
+        })
     }
 
     /// The state as the networks see it: scaled by the bounding box to `[-1, 1]^2`.
@@ -383,13 +436,19 @@ impl Domain {
             && p[0] <= self.hi - margin
             && p[1] >= self.lo + margin
             && p[1] <= self.hi - margin
-            && self.potholes.iter().all(|h| h.distance(p) >= h.radius + margin)
+            && self
+                .potholes
+                .iter()
+                .all(|h| h.distance(p) >= h.radius + margin)
     }
 
     /// A uniformly random point of the free region.
     pub fn sample_free(&self, rng: &mut impl Rng) -> Point {
         loop {
-            let p = [rng.random_range(self.lo..=self.hi), rng.random_range(self.lo..=self.hi)];
+            let p = [
+                rng.random_range(self.lo..=self.hi),
+                rng.random_range(self.lo..=self.hi),
+            ];
             if self.is_free(p) {
                 return p;
             }
@@ -403,12 +462,18 @@ impl Domain {
             let ends = ["left", "right", "bottom", "top"];
             let i = rng.random_range(0..4);
             let j = (i + rng.random_range(1..4)) % 4;
-            return Task { start: self.arm_end(ends[i]), goal: self.arm_end(ends[j]) };
+            return Task {
+                start: self.arm_end(ends[i]),
+                goal: self.arm_end(ends[j]),
+            };
         }
         loop {
             let start = self.sample_free(rng);
             let goal = self.sample_free(rng);
-            if self.task_point_ok(start) && self.task_point_ok(goal) && self.distance_to_goal(start, goal) >= 10.0 {
+            if self.task_point_ok(start)
+                && self.task_point_ok(goal)
+                && self.distance_to_goal(start, goal) >= 10.0
+            {
                 return Task { start, goal };
             }
         }
@@ -439,7 +504,12 @@ pub struct Env {
 
 impl Env {
     pub fn new(domain: Domain, task: Task) -> Self {
-        Env { domain, state: task.start, task, steps: 0 }
+        Env {
+            domain,
+            state: task.start,
+            task,
+            steps: 0,
+        }
     }
 
     /// The domain's target task.
@@ -455,7 +525,9 @@ impl Env {
 
     /// Step; after a terminated or truncated step the caller resets.
     pub fn step(&mut self, action: [f64; 2]) -> Result<Step, ActionError> {
-        let step = self.domain.step(self.state, action, self.task.goal, self.steps)?;
+        let step = self
+            .domain
+            .step(self.state, action, self.task.goal, self.steps)?;
         self.state = step.next_state;
         self.steps += 1;
         Ok(step)
@@ -484,7 +556,10 @@ mod tests {
         let s = step(&d, [31.5, 32.0], [1.0, 1.0]);
         assert!(s.collision);
         assert_eq!(s.next_state, [32.0, 33.0]);
-        assert_eq!(s.reward, -d.distance_to_goal([32.0, 33.0], d.task.goal) - 5.0);
+        assert_eq!(
+            s.reward,
+            -d.distance_to_goal([32.0, 33.0], d.task.goal) - 5.0
+        );
     }
 
     #[test]
@@ -562,7 +637,11 @@ mod tests {
 
     #[test]
     fn repulsion_at_known_distances() {
-        let h = Pothole { x: 0.0, y: 0.0, radius: 2.0 };
+        let h = Pothole {
+            x: 0.0,
+            y: 0.0,
+            radius: 2.0,
+        };
         assert_eq!(h.repulsion([0.0, 0.0]), -1.0);
         // d = 2 = R: exp(-0.5 * 4 / 8) = exp(-0.25)
         assert!((h.repulsion([2.0, 0.0]) + (-0.25f64).exp()).abs() < 1e-15);
@@ -571,7 +650,11 @@ mod tests {
         // The reward sums every pothole's term with the distance term.
         let d = Domain::pothole();
         let st = step(&d, [25.0, 24.0], [0.0, 1.0]);
-        let expect = -d.distance_to_goal([25.0, 25.0], d.task.goal) + d.potholes.iter().map(|h| h.repulsion([25.0, 25.0])).sum::<f64>();
+        let expect = -d.distance_to_goal([25.0, 25.0], d.task.goal)
+            + d.potholes
+                .iter()
+                .map(|h| h.repulsion([25.0, 25.0]))
+                .sum::<f64>();
         assert!((st.reward - expect).abs() < 1e-12);
         assert!(st.pothole_visit);
     }
@@ -585,7 +668,9 @@ mod tests {
         assert!(st.terminated);
         assert!(!st.truncated);
         // Exactly at the goal radius terminates.
-        let st = d.step([goal[0], goal[1] - 2.0], [0.0, 1.0], goal, 0).unwrap();
+        let st = d
+            .step([goal[0], goal[1] - 2.0], [0.0, 1.0], goal, 0)
+            .unwrap();
         assert!(st.terminated);
     }
 
@@ -621,8 +706,12 @@ mod tests {
     #[test]
     fn nan_and_infinite_actions_are_refused() {
         let d = Domain::cross();
-        assert!(d.step([10.0, 28.0], [f64::NAN, 0.0], d.task.goal, 0).is_err());
-        assert!(d.step([10.0, 28.0], [0.0, f64::INFINITY], d.task.goal, 0).is_err());
+        assert!(d
+            .step([10.0, 28.0], [f64::NAN, 0.0], d.task.goal, 0)
+            .is_err());
+        assert!(d
+            .step([10.0, 28.0], [0.0, f64::INFINITY], d.task.goal, 0)
+            .is_err());
         let mut env = Env::target(&d);
         let before = env.state;
         assert!(env.step([f64::NAN, f64::NAN]).is_err());
@@ -642,11 +731,23 @@ mod tests {
     #[test]
     fn default_tasks_and_arm_ends() {
         let c = Domain::cross();
-        assert_eq!(c.task, Task { start: [2.0, 28.0], goal: [28.0, 54.0] });
+        assert_eq!(
+            c.task,
+            Task {
+                start: [2.0, 28.0],
+                goal: [28.0, 54.0]
+            }
+        );
         assert_eq!(c.arm_end("right"), [54.0, 28.0]);
         assert_eq!(c.arm_end("bottom"), [28.0, 2.0]);
         let p = Domain::pothole();
-        assert_eq!(p.task, Task { start: [5.0, 45.0], goal: [45.0, 5.0] });
+        assert_eq!(
+            p.task,
+            Task {
+                start: [5.0, 45.0],
+                goal: [45.0, 5.0]
+            }
+        );
     }
 
     #[test]
@@ -686,23 +787,41 @@ mod tests {
         assert_eq!(d.collision_penalty, -3.0);
         assert_eq!(d.goal_radius, 2.0);
         assert_eq!(d.max_steps, 50);
-        assert_eq!(d.task, Task { start: [5.0, 55.0], goal: [55.0, 5.0] });
+        assert_eq!(
+            d.task,
+            Task {
+                start: [5.0, 55.0],
+                goal: [55.0, 5.0]
+            }
+        );
 
         let c = Domain::from_toml("base = \"cross\"\ncorridors = [20.0, 36.0]\n").unwrap();
         assert_eq!((c.corridor_lo, c.corridor_hi), (20.0, 36.0));
         assert!(c.is_free([21.0, 5.0]));
         assert!(!Domain::cross().is_free([21.0, 5.0]));
         // Only the base: equals the built-in domain.
-        assert_eq!(Domain::from_toml("base = \"cross\"").unwrap(), Domain::cross());
-        assert_eq!(Domain::from_toml("base = \"pothole\"").unwrap(), Domain::pothole());
+        assert_eq!(
+            Domain::from_toml("base = \"cross\"").unwrap(),
+            Domain::cross()
+        );
+        assert_eq!(
+            Domain::from_toml("base = \"pothole\"").unwrap(),
+            Domain::pothole()
+        );
     }
 
     #[test]
     fn invalid_domain_files_name_the_key() {
         let cases = [
             ("base = \"cross\"\nspeed = 3\n", "speed"),
-            ("base = \"pothole\"\npotholes = [[10.0, 10.0, 0.0]]\n", "potholes"),
-            ("base = \"pothole\"\npotholes = [[10.0, 10.0, -1.0]]\n", "radius"),
+            (
+                "base = \"pothole\"\npotholes = [[10.0, 10.0, 0.0]]\n",
+                "potholes",
+            ),
+            (
+                "base = \"pothole\"\npotholes = [[10.0, 10.0, -1.0]]\n",
+                "radius",
+            ),
             ("base = \"pothole\"\nbox = [5.0, 5.0]\n", "box"),
             ("base = \"pothole\"\ngoal = [60.0, 5.0]\n", "goal"),
             ("base = \"cross\"\nstart = [5.0, 5.0]\n", "start"),
@@ -710,11 +829,17 @@ mod tests {
             ("base = \"cross\"\nmax_steps = 0\n", "max_steps"),
             ("base = \"lake\"\n", "base"),
             ("box = [0.0, 10.0]\n", "base"),
-            ("base = \"cross\"\npotholes = [[1.0, 1.0, 1.0]]\n", "potholes"),
+            (
+                "base = \"cross\"\npotholes = [[1.0, 1.0, 1.0]]\n",
+                "potholes",
+            ),
         ];
         for (text, key) in cases {
             let err = format!("{:#}", Domain::from_toml(text).unwrap_err());
-            assert!(err.contains(key), "{text:?} gave {err:?}, expected it to name {key:?}");
+            assert!(
+                err.contains(key),
+                "{text:?} gave {err:?}, expected it to name {key:?}"
+            );
         }
     }
 
@@ -723,7 +848,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("d.toml");
         std::fs::write(&path, "base = \"cross\"\nmax_steps = 7\n").unwrap();
-        assert_eq!(Domain::from_arg(path.to_str().unwrap()).unwrap().max_steps, 7);
+        assert_eq!(
+            Domain::from_arg(path.to_str().unwrap()).unwrap().max_steps,
+            7
+        );
         assert_eq!(Domain::from_arg("cross").unwrap(), Domain::cross());
         let err = format!("{:#}", Domain::from_arg("/nonexistent/x.toml").unwrap_err());
         assert!(err.contains("x.toml"));

@@ -104,7 +104,11 @@ pub struct Explorer {
 
 impl Explorer {
     pub fn new(method: Method, action_noise: f64, rng: StreamRng) -> Self {
-        Explorer { method, action_noise, rng }
+        Explorer {
+            method,
+            action_noise,
+            rng,
+        }
     }
 
     /// One decision. The draws per step are fixed (a coin, then two uniforms or one seed),
@@ -114,11 +118,15 @@ impl Explorer {
         if coin < eps {
             match self.method {
                 Method::Ddpg => Choice::Uniform(uniform_action(&mut self.rng)),
-                Method::Cap => Choice::Prior { seed: self.rng.random() },
+                Method::Cap => Choice::Prior {
+                    seed: self.rng.random(),
+                },
             }
         } else if self.action_noise > 0.0 {
             let n = rand_distr::Normal::new(0.0, self.action_noise).expect("noise std is finite");
-            Choice::Greedy { noise: [self.rng.sample(n), self.rng.sample(n)] }
+            Choice::Greedy {
+                noise: [self.rng.sample(n), self.rng.sample(n)],
+            }
         } else {
             Choice::Greedy { noise: [0.0, 0.0] }
         }

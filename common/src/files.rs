@@ -45,7 +45,8 @@ fn bincode_config() -> impl bincode::config::Config {
 
 /// Encode `value` into a framed byte buffer.
 pub fn encode<T: Serialize>(kind: &str, version: u32, value: &T) -> Result<Vec<u8>> {
-    let payload = bincode::serde::encode_to_vec(value, bincode_config()).context("encoding payload")?;
+    let payload =
+        bincode::serde::encode_to_vec(value, bincode_config()).context("encoding payload")?;
     let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&kind_tag(kind));
@@ -57,13 +58,22 @@ pub fn encode<T: Serialize>(kind: &str, version: u32, value: &T) -> Result<Vec<u
 }
 
 /// Decode a framed buffer; `what` names the source in errors (usually the path).
-pub fn decode<T: DeserializeOwned>(bytes: &[u8], kind: &str, version: u32, what: &str) -> Result<T> {
+pub fn decode<T: DeserializeOwned>(
+    bytes: &[u8],
+    kind: &str,
+    version: u32,
+    what: &str,
+) -> Result<T> {
     if bytes.len() < HEADER_LEN || bytes[..8] != MAGIC {
-        bail!("{what} is not an mdn-priors file (no magic tag); give a file written by this project");
+        bail!(
+            "{what} is not an mdn-priors file (no magic tag); give a file written by this project"
+        );
     }
     let tag = &bytes[8..16];
     if tag != kind_tag(kind) {
-        let found = String::from_utf8_lossy(tag).trim_end_matches('\0').to_string();
+        let found = String::from_utf8_lossy(tag)
+            .trim_end_matches('\0')
+            .to_string();
         bail!("{what} holds a {found:?} payload, expected {kind:?}");
     }
     let found_version = u32::from_le_bytes(bytes[16..20].try_into().unwrap());
@@ -74,10 +84,16 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8], kind: &str, version: u32, what:
     let crc = u32::from_le_bytes(bytes[28..32].try_into().unwrap());
     let payload = &bytes[HEADER_LEN..];
     if (payload.len() as u64) < length {
-        bail!("{what} is truncated: {} of {length} payload bytes present", payload.len());
+        bail!(
+            "{what} is truncated: {} of {length} payload bytes present",
+            payload.len()
+        );
     }
     if (payload.len() as u64) > length {
-        bail!("{what} has {} trailing bytes after its payload: corrupted", payload.len() as u64 - length);
+        bail!(
+            "{what} has {} trailing bytes after its payload: corrupted",
+            payload.len() as u64 - length
+        );
     }
     if crc32fast::hash(payload) != crc {
         bail!("{what} is corrupted: payload checksum mismatch");
@@ -97,12 +113,21 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         _ => std::path::PathBuf::from("."),
     };
     std::fs::create_dir_all(&dir).with_context(|| format!("creating folder {}", dir.display()))?;
-    let file_name = path.file_name().with_context(|| format!("{} has no file name", path.display()))?;
-    let tmp = dir.join(format!(".{}.tmp{}", file_name.to_string_lossy(), std::process::id()));
+    let file_name = path
+        .file_name()
+        .with_context(|| format!("{} has no file name", path.display()))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        file_name.to_string_lossy(),
+        std::process::id()
+    ));
     let result = (|| -> Result<()> {
-        let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
-        f.sync_all().with_context(|| format!("syncing {}", tmp.display()))?;
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes)
+            .with_context(|| format!("writing {}", tmp.display()))?;
+        f.sync_all()
+            .with_context(|| format!("syncing {}", tmp.display()))?;
         std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
         if let Ok(d) = std::fs::File::open(&dir) {
             let _ = d.sync_all();
@@ -139,7 +164,10 @@ mod tests {
     }
 
     fn thing() -> Thing {
-        Thing { name: "x".into(), values: vec![1.0, 2.5, -3.0] }
+        Thing {
+            name: "x".into(),
+            values: vec![1.0, 2.5, -3.0],
+        }
     }
 
     #[test]
@@ -156,7 +184,9 @@ mod tests {
     #[test]
     fn refuses_truncated_flipped_foreign_and_wrong_version() {
         let bytes = encode("thing", 3, &thing()).unwrap();
-        let err = |b: &[u8], kind: &str, v: u32| format!("{:#}", decode::<Thing>(b, kind, v, "f.bin").unwrap_err());
+        let err = |b: &[u8], kind: &str, v: u32| {
+            format!("{:#}", decode::<Thing>(b, kind, v, "f.bin").unwrap_err())
+        };
         assert!(err(&bytes[..bytes.len() - 2], "thing", 3).contains("truncated"));
         assert!(err(&bytes[..10], "thing", 3).contains("not an mdn-priors file"));
         for i in HEADER_LEN..bytes.len() {
@@ -164,7 +194,8 @@ mod tests {
             b[i] ^= 0x10;
             assert!(err(&b, "thing", 3).contains("corrupted"), "byte {i}");
         }
-        assert!(err(b"hello world, this is not a model file", "thing", 3).contains("not an mdn-priors file"));
+        assert!(err(b"hello world, this is not a model file", "thing", 3)
+            .contains("not an mdn-priors file"));
         assert!(err(&bytes, "other", 3).contains("expected \"other\""));
         assert!(err(&bytes, "thing", 4).contains("version 3"));
     }

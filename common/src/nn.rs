@@ -74,7 +74,11 @@ fn tview<T: Scalar>(m: &DMatrix<T>) -> DMatrixView<'_, T, Dyn, Dyn> {
 }
 
 /// `out = a * bᵀ`.
-fn gemm_nt<T: Scalar, S: StorageMut<T, Dyn, Dyn>>(out: &mut Matrix<T, Dyn, Dyn, S>, a: &DMatrix<T>, b: &DMatrix<T>) {
+fn gemm_nt<T: Scalar, S: StorageMut<T, Dyn, Dyn>>(
+    out: &mut Matrix<T, Dyn, Dyn, S>,
+    a: &DMatrix<T>,
+    b: &DMatrix<T>,
+) {
     let (o1, o2) = out.shape();
     if big([o1, o2, a.nrows(), a.ncols()]) {
         out.gemm(T::one(), a, &tview(b), T::zero());
@@ -84,7 +88,11 @@ fn gemm_nt<T: Scalar, S: StorageMut<T, Dyn, Dyn>>(out: &mut Matrix<T, Dyn, Dyn, 
 }
 
 /// `out = aᵀ * b`.
-fn gemm_tn<T: Scalar, S: StorageMut<T, Dyn, Dyn>>(out: &mut Matrix<T, Dyn, Dyn, S>, a: &DMatrix<T>, b: &DMatrix<T>) {
+fn gemm_tn<T: Scalar, S: StorageMut<T, Dyn, Dyn>>(
+    out: &mut Matrix<T, Dyn, Dyn, S>,
+    a: &DMatrix<T>,
+    b: &DMatrix<T>,
+) {
     let (o1, o2) = out.shape();
     if big([o1, o2, a.ncols(), a.nrows()]) {
         out.gemm(T::one(), &tview(a), b, T::zero());
@@ -167,7 +175,10 @@ pub struct Linear<T: Scalar> {
 impl<T: Scalar> Linear<T> {
     /// A layer with all weights and biases zero.
     pub fn new(inputs: usize, outputs: usize) -> Self {
-        Linear { w: DMatrix::zeros(outputs, inputs), b: DVector::zeros(outputs) }
+        Linear {
+            w: DMatrix::zeros(outputs, inputs),
+            b: DVector::zeros(outputs),
+        }
     }
 
     pub fn inputs(&self) -> usize {
@@ -191,7 +202,11 @@ impl<T: Scalar> Linear<T> {
 
     /// Writes `w x + b` into `out` (shape `(out, batch)`, resized if needed).
     pub fn forward_into(&self, x: &DMatrix<T>, out: &mut DMatrix<T>) {
-        assert_eq!(x.nrows(), self.inputs(), "Linear::forward: input rows != layer inputs");
+        assert_eq!(
+            x.nrows(),
+            self.inputs(),
+            "Linear::forward: input rows != layer inputs"
+        );
         let batch = x.ncols();
         if out.shape() != (self.outputs(), batch) {
             *out = DMatrix::zeros(self.outputs(), batch);
@@ -216,7 +231,11 @@ impl<T: Scalar> Linear<T> {
 
     /// Gradients of a scalar loss given `grad_out = dL/dy` (shape `(out, batch)`):
     /// returns `(dL/dx (in, batch), dL/dw (out, in), dL/db (out))`.
-    pub fn backward(&self, x: &DMatrix<T>, grad_out: &DMatrix<T>) -> (DMatrix<T>, DMatrix<T>, DVector<T>) {
+    pub fn backward(
+        &self,
+        x: &DMatrix<T>,
+        grad_out: &DMatrix<T>,
+    ) -> (DMatrix<T>, DMatrix<T>, DVector<T>) {
         assert_eq!(grad_out.nrows(), self.outputs());
         assert_eq!(grad_out.ncols(), x.ncols());
         let mut dw = DMatrix::zeros(self.outputs(), self.inputs());
@@ -283,9 +302,16 @@ impl<T: Scalar> MlpTape<T> {
 impl<T: Scalar> Mlp<T> {
     /// `sizes = [in, h1, ..., out]` (at least two entries); all parameters zero.
     pub fn new(sizes: &[usize], hidden: Activation, output: Activation) -> Self {
-        assert!(sizes.len() >= 2, "Mlp::new needs at least [inputs, outputs]");
+        assert!(
+            sizes.len() >= 2,
+            "Mlp::new needs at least [inputs, outputs]"
+        );
         let layers = sizes.windows(2).map(|w| Linear::new(w[0], w[1])).collect();
-        Mlp { layers, hidden, output }
+        Mlp {
+            layers,
+            hidden,
+            output,
+        }
     }
 
     /// DDPG/baselines initialisation: hidden layers `w, b ~ U(±1/sqrt(fan_in))`, final layer
@@ -293,7 +319,11 @@ impl<T: Scalar> Mlp<T> {
     pub fn init_ddpg(&mut self, final_bound: f64, rng: &mut impl Rng) {
         let last = self.layers.len() - 1;
         for (l, layer) in self.layers.iter_mut().enumerate() {
-            let bound = if l == last { final_bound } else { 1.0 / (layer.inputs().max(1) as f64).sqrt() };
+            let bound = if l == last {
+                final_bound
+            } else {
+                1.0 / (layer.inputs().max(1) as f64).sqrt()
+            };
             layer.init_uniform(bound, rng);
         }
     }
@@ -383,7 +413,11 @@ impl<T: Scalar> Mlp<T> {
             let w = layer.w.as_slice();
             let b = layer.b.as_slice();
             if o > 0 {
-                for (xc, oc) in cur.as_slice().chunks_exact(i.max(1)).zip(next.as_mut_slice().chunks_exact_mut(o)) {
+                for (xc, oc) in cur
+                    .as_slice()
+                    .chunks_exact(i.max(1))
+                    .zip(next.as_mut_slice().chunks_exact_mut(o))
+                {
                     oc.copy_from_slice(b);
                     if i == 0 {
                         continue;
@@ -416,7 +450,12 @@ impl<T: Scalar> Mlp<T> {
 
     /// Backpropagation of `grad_out = dL/d output` (shape `(out, batch)`): writes `dL/dθ` into
     /// `grads` (flat parameter order, length [`Mlp::num_params`]) and returns `dL/dx`.
-    pub fn backward_into(&self, tape: &MlpTape<T>, grad_out: &DMatrix<T>, grads: &mut [T]) -> DMatrix<T> {
+    pub fn backward_into(
+        &self,
+        tape: &MlpTape<T>,
+        grad_out: &DMatrix<T>,
+        grads: &mut [T],
+    ) -> DMatrix<T> {
         self.backprop(tape, grad_out, Some(grads))
     }
 
@@ -432,10 +471,23 @@ impl<T: Scalar> Mlp<T> {
         self.backprop(tape, grad_out, None)
     }
 
-    fn backprop(&self, tape: &MlpTape<T>, grad_out: &DMatrix<T>, mut grads: Option<&mut [T]>) -> DMatrix<T> {
+    fn backprop(
+        &self,
+        tape: &MlpTape<T>,
+        grad_out: &DMatrix<T>,
+        mut grads: Option<&mut [T]>,
+    ) -> DMatrix<T> {
         let n = self.layers.len();
-        assert_eq!(tape.acts.len(), n + 1, "tape does not belong to this network");
-        assert_eq!(grad_out.shape(), tape.output().shape(), "grad_out shape != output shape");
+        assert_eq!(
+            tape.acts.len(),
+            n + 1,
+            "tape does not belong to this network"
+        );
+        assert_eq!(
+            grad_out.shape(),
+            tape.output().shape(),
+            "grad_out shape != output shape"
+        );
         let offs = self.offsets();
         if let Some(g) = grads.as_deref() {
             assert_eq!(g.len(), offs[n], "grads length != num_params");
@@ -444,7 +496,8 @@ impl<T: Scalar> Mlp<T> {
         let mut g = grad_out.clone();
         for l in (0..n).rev() {
             let layer = &self.layers[l];
-            self.act_of(l).backprop_in_place(g.as_mut_slice(), tape.acts[l + 1].as_slice());
+            self.act_of(l)
+                .backprop_in_place(g.as_mut_slice(), tape.acts[l + 1].as_slice());
             let a_in = &tape.acts[l];
             if let Some(grads) = grads.as_deref_mut() {
                 let (o, i) = layer.w.shape();
@@ -537,7 +590,10 @@ impl<T: Scalar> Mlp<T> {
             layers: self
                 .layers
                 .iter()
-                .map(|l| Linear { w: l.w.map(|x| U::of_f64(x.as_f64())), b: l.b.map(|x| U::of_f64(x.as_f64())) })
+                .map(|l| Linear {
+                    w: l.w.map(|x| U::of_f64(x.as_f64())),
+                    b: l.b.map(|x| U::of_f64(x.as_f64())),
+                })
                 .collect(),
             hidden: self.hidden,
             output: self.output,
@@ -546,7 +602,11 @@ impl<T: Scalar> Mlp<T> {
 
     /// Soft (Polyak) update: `self = (1 - tau) * self + tau * other` (same architecture).
     pub fn soft_update_from(&mut self, other: &Mlp<T>, tau: f64) {
-        assert_eq!(self.sizes(), other.sizes(), "soft_update_from: architectures differ");
+        assert_eq!(
+            self.sizes(),
+            other.sizes(),
+            "soft_update_from: architectures differ"
+        );
         let t: T = c(tau);
         let keep: T = c(1.0 - tau);
         for (a, b) in self.layers.iter_mut().zip(&other.layers) {
@@ -572,8 +632,13 @@ struct MlpRepr<T: Scalar> {
 
 impl<T: Scalar> Serialize for Mlp<T> {
     fn serialize<S: Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
-        MlpRepr { sizes: self.sizes(), hidden: self.hidden, output: self.output, params: self.flat_params() }
-            .serialize(s)
+        MlpRepr {
+            sizes: self.sizes(),
+            hidden: self.hidden,
+            output: self.output,
+            params: self.flat_params(),
+        }
+        .serialize(s)
     }
 }
 
@@ -601,7 +666,9 @@ mod serde_dmatrix {
     pub fn deserialize<'de, T: Scalar, D: Deserializer<'de>>(d: D) -> Result<DMatrix<T>, D::Error> {
         let (r, c, v): (usize, usize, Vec<T>) = Deserialize::deserialize(d)?;
         if r.checked_mul(c) != Some(v.len()) {
-            return Err(serde::de::Error::custom("matrix data length != rows * cols"));
+            return Err(serde::de::Error::custom(
+                "matrix data length != rows * cols",
+            ));
         }
         Ok(DMatrix::from_vec(r, c, v))
     }
@@ -637,13 +704,21 @@ pub struct AdamConfig {
 
 impl Default for AdamConfig {
     fn default() -> Self {
-        AdamConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        AdamConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
     }
 }
 
 impl AdamConfig {
     pub fn with_lr(lr: f64) -> Self {
-        AdamConfig { lr, ..Default::default() }
+        AdamConfig {
+            lr,
+            ..Default::default()
+        }
     }
 }
 
@@ -676,7 +751,12 @@ struct AdamStep {
 
 impl Adam {
     pub fn new(num_params: usize, config: AdamConfig) -> Self {
-        Adam { config, m: vec![0.0; num_params], v: vec![0.0; num_params], t: 0 }
+        Adam {
+            config,
+            m: vec![0.0; num_params],
+            v: vec![0.0; num_params],
+            t: 0,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -715,22 +795,44 @@ impl Adam {
 
     /// One Adam step with bias correction.
     pub fn step(&mut self, params: &mut [f32], grads: &[f32]) {
-        assert_eq!(params.len(), self.m.len(), "Adam::step: params length != optimiser size");
-        assert_eq!(grads.len(), self.m.len(), "Adam::step: grads length != optimiser size");
+        assert_eq!(
+            params.len(),
+            self.m.len(),
+            "Adam::step: params length != optimiser size"
+        );
+        assert_eq!(
+            grads.len(),
+            self.m.len(),
+            "Adam::step: grads length != optimiser size"
+        );
         let k = self.begin_step();
         Self::update(&k, params, grads, &mut self.m, &mut self.v);
     }
 
     /// One step on an `Mlp<f32>` in place, `grads` in the flat order of [`Mlp::backward`].
     pub fn step_mlp(&mut self, mlp: &mut Mlp<f32>, grads: &[f32]) {
-        assert_eq!(mlp.num_params(), self.m.len(), "Adam::step_mlp: network size != optimiser size");
-        assert_eq!(grads.len(), self.m.len(), "Adam::step_mlp: grads length != optimiser size");
+        assert_eq!(
+            mlp.num_params(),
+            self.m.len(),
+            "Adam::step_mlp: network size != optimiser size"
+        );
+        assert_eq!(
+            grads.len(),
+            self.m.len(),
+            "Adam::step_mlp: grads length != optimiser size"
+        );
         let k = self.begin_step();
         let mut o = 0;
         for l in &mut mlp.layers {
             for part in [l.w.as_mut_slice(), l.b.as_mut_slice()] {
                 let n = part.len();
-                Self::update(&k, part, &grads[o..o + n], &mut self.m[o..o + n], &mut self.v[o..o + n]);
+                Self::update(
+                    &k,
+                    part,
+                    &grads[o..o + n],
+                    &mut self.m[o..o + n],
+                    &mut self.v[o..o + n],
+                );
                 o += n;
             }
         }
@@ -758,11 +860,20 @@ mod tests {
         let mut worst = 0.0f64;
         for (i, (&a, &n)) in analytic.iter().zip(numeric).enumerate() {
             let e = rel_err(a, n);
-            assert!(e < tol, "{name}[{i}]: analytic {a} vs numeric {n} (rel err {e:e})");
+            assert!(
+                e < tol,
+                "{name}[{i}]: analytic {a} vs numeric {n} (rel err {e:e})"
+            );
             worst = worst.max(e);
         }
-        assert!(analytic.iter().any(|x| x.abs() > 1e-3), "{name}: gradients all ~0, check is vacuous");
-        eprintln!("{name}: worst rel err {worst:e} over {} entries", analytic.len());
+        assert!(
+            analytic.iter().any(|x| x.abs() > 1e-3),
+            "{name}: gradients all ~0, check is vacuous"
+        );
+        eprintln!(
+            "{name}: worst rel err {worst:e} over {} entries",
+            analytic.len()
+        );
     }
 
     /// Central differences of `f` at `p`.
@@ -801,14 +912,19 @@ mod tests {
         let mut p: Vec<f64> = lin.w.as_slice().to_vec();
         p.extend_from_slice(lin.b.as_slice());
         let num = numeric_grad(&p, H, |q| {
-            let l = Linear { w: DMatrix::from_column_slice(3, 4, &q[..12]), b: DVector::from_column_slice(&q[12..]) };
+            let l = Linear {
+                w: DMatrix::from_column_slice(3, 4, &q[..12]),
+                b: DVector::from_column_slice(&q[12..]),
+            };
             weighted_sum(&l.forward(&x), &r)
         });
         let mut ana: Vec<f64> = dw.as_slice().to_vec();
         ana.extend_from_slice(db.as_slice());
         assert_grads_close("linear params", &ana, &num, TOL);
 
-        let numx = numeric_grad(x.as_slice(), H, |q| weighted_sum(&lin.forward(&DMatrix::from_column_slice(4, 5, q)), &r));
+        let numx = numeric_grad(x.as_slice(), H, |q| {
+            weighted_sum(&lin.forward(&DMatrix::from_column_slice(4, 5, q)), &r)
+        });
         assert_grads_close("linear input", gx.as_slice(), &numx, TOL);
     }
 
@@ -826,7 +942,12 @@ mod tests {
         assert!((&gx - lin.w.transpose() * &r).abs().max() < 1e-12);
         let db_ref: DVector<f64> = r.column_sum();
         assert!((&db - db_ref).abs().max() < 1e-12);
-        assert!((lin.forward(&x) - (&lin.w * &x + DMatrix::from_fn(7, 8, |i, _| lin.b[i]))).abs().max() < 1e-12);
+        assert!(
+            (lin.forward(&x) - (&lin.w * &x + DMatrix::from_fn(7, 8, |i, _| lin.b[i])))
+                .abs()
+                .max()
+                < 1e-12
+        );
     }
 
     /// An f64 MLP with ReLU hidden / tanh output whose hidden pre-activations are all at least
@@ -846,7 +967,10 @@ mod tests {
             min_margin = min_margin.min(z.iter().fold(f64::INFINITY, |m, v| m.min(v.abs())));
             a = z.map(|v| v.max(0.0));
         }
-        assert!(min_margin > 1e-3, "test setup: a ReLU pre-activation is within {min_margin} of its kink");
+        assert!(
+            min_margin > 1e-3,
+            "test setup: a ReLU pre-activation is within {min_margin} of its kink"
+        );
         (mlp, x, r)
     }
 
@@ -865,7 +989,9 @@ mod tests {
         });
         assert_grads_close("mlp params", &grads, &num, TOL);
 
-        let numx = numeric_grad(x.as_slice(), H, |q| weighted_sum(&mlp.predict(&DMatrix::from_column_slice(3, 6, q)), &r));
+        let numx = numeric_grad(x.as_slice(), H, |q| {
+            weighted_sum(&mlp.predict(&DMatrix::from_column_slice(3, 6, q)), &r)
+        });
         assert_grads_close("mlp input", gx.as_slice(), &numx, TOL);
     }
 
@@ -886,7 +1012,9 @@ mod tests {
             weighted_sum(&probe.predict(&x), &r)
         });
         assert_grads_close("wide mlp params", &grads, &num, TOL);
-        let numx = numeric_grad(x.as_slice(), H, |q| weighted_sum(&mlp.predict(&DMatrix::from_column_slice(6, 12, q)), &r));
+        let numx = numeric_grad(x.as_slice(), H, |q| {
+            weighted_sum(&mlp.predict(&DMatrix::from_column_slice(6, 12, q)), &r)
+        });
         assert_grads_close("wide mlp input", gx.as_slice(), &numx, TOL);
     }
 
@@ -953,7 +1081,11 @@ mod tests {
             v[100] = bad;
             assert!(b.load_flat(&v).is_err());
         }
-        assert_eq!(b.predict(&x), a.predict(&x), "a refused load must leave the network unchanged");
+        assert_eq!(
+            b.predict(&x),
+            a.predict(&x),
+            "a refused load must leave the network unchanged"
+        );
     }
 
     #[test]
@@ -961,7 +1093,11 @@ mod tests {
         let base = Mlp::<f32>::new(&[2, 64, 64, 2], Activation::Relu, Activation::Tanh);
         let mut trained = base.clone();
         trained.init_ddpg(3e-3, &mut StdRng::seed_from_u64(0));
-        assert_eq!(base.arch_hash(), trained.arch_hash(), "hash must not depend on the weights");
+        assert_eq!(
+            base.arch_hash(),
+            trained.arch_hash(),
+            "hash must not depend on the weights"
+        );
         assert_eq!(base.arch_hash(), base.cast::<f64>().arch_hash());
         let others = [
             Mlp::<f32>::new(&[2, 64, 64, 3], Activation::Relu, Activation::Tanh),
@@ -1012,7 +1148,10 @@ mod tests {
         a.soft_update_from(&b, 1.0);
         assert_eq!(a.flat_params(), pb);
         let c64 = a.cast::<f64>();
-        assert_eq!(c64.flat_params(), pb.iter().map(|&v| v as f64).collect::<Vec<_>>());
+        assert_eq!(
+            c64.flat_params(),
+            pb.iter().map(|&v| v as f64).collect::<Vec<_>>()
+        );
         assert_eq!(c64.cast::<f32>(), a);
     }
 
@@ -1024,7 +1163,8 @@ mod tests {
         let b: Mlp<f32> = serde_json::from_str(&js).unwrap();
         assert_eq!(a, b);
         let bytes = bincode::serde::encode_to_vec(&a, bincode::config::standard()).unwrap();
-        let (c, _): (Mlp<f32>, usize) = bincode::serde::decode_from_slice(&bytes, bincode::config::standard()).unwrap();
+        let (c, _): (Mlp<f32>, usize) =
+            bincode::serde::decode_from_slice(&bytes, bincode::config::standard()).unwrap();
         assert_eq!(a, c);
         // inconsistent payload is refused
         let bad = js.replace("[2,8,3]", "[2,8,4]");
@@ -1062,26 +1202,50 @@ mod tests {
         //   m̂ = 0.0526315789; v̂ = 1; update = 0.00526315789 -> p = -1.905263158.
         //   Third entry: m = 0.9*0.2 - 0.2 = -0.02; v = 0.999*0.004 + 0.004 = 0.007996;
         //   m̂ = -0.105263158; v̂ = 4; update = -0.00526315789 -> p = 0.405263158.
-        let cfg = AdamConfig { lr: 0.1, beta1: 0.9, beta2: 0.999, eps: 1e-8 };
+        let cfg = AdamConfig {
+            lr: 0.1,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        };
         let mut adam = Adam::new(3, cfg);
         let mut p = vec![1.0f32, -2.0, 0.5];
         adam.step(&mut p, &[0.5, -1.0, 2.0]);
         let e1 = [0.9f32, -1.9, 0.4];
         for i in 0..3 {
-            assert!((p[i] - e1[i]).abs() < 1e-6, "step 1 [{i}]: {} vs {}", p[i], e1[i]);
+            assert!(
+                (p[i] - e1[i]).abs() < 1e-6,
+                "step 1 [{i}]: {} vs {}",
+                p[i],
+                e1[i]
+            );
         }
         adam.step(&mut p, &[1.0, 1.0, -2.0]);
         let e2 = [0.803481771f64, -1.905263158, 0.405263158];
         for i in 0..3 {
-            assert!((p[i] as f64 - e2[i]).abs() < 1e-6, "step 2 [{i}]: {} vs {}", p[i], e2[i]);
+            assert!(
+                (p[i] as f64 - e2[i]).abs() < 1e-6,
+                "step 2 [{i}]: {} vs {}",
+                p[i],
+                e2[i]
+            );
         }
         assert_eq!(adam.t, 2);
         // and against the straightforward f64 formula for 3 steps
-        let grads = vec![vec![0.5, -1.0, 2.0], vec![1.0, 1.0, -2.0], vec![-0.3, 0.2, 0.7]];
+        let grads = vec![
+            vec![0.5, -1.0, 2.0],
+            vec![1.0, 1.0, -2.0],
+            vec![-0.3, 0.2, 0.7],
+        ];
         adam.step(&mut p, &[-0.3, 0.2, 0.7]);
         let r = adam_reference(&[1.0, -2.0, 0.5], &grads, cfg);
         for i in 0..3 {
-            assert!((p[i] as f64 - r[i]).abs() < 1e-6, "step 3 [{i}]: {} vs {}", p[i], r[i]);
+            assert!(
+                (p[i] as f64 - r[i]).abs() < 1e-6,
+                "step 3 [{i}]: {} vs {}",
+                p[i],
+                r[i]
+            );
         }
     }
 
@@ -1090,7 +1254,9 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(9);
         let mut mlp = Mlp::<f32>::new(&[3, 7, 2], Activation::Relu, Activation::Tanh);
         mlp.init_ddpg(0.1, &mut rng);
-        let grads: Vec<f32> = (0..mlp.num_params()).map(|_| rng.random_range(0.01f32..1.0) * if rng.random::<bool>() { 1.0 } else { -1.0 }).collect();
+        let grads: Vec<f32> = (0..mlp.num_params())
+            .map(|_| rng.random_range(0.01f32..1.0) * if rng.random::<bool>() { 1.0 } else { -1.0 })
+            .collect();
         let before = mlp.flat_params();
         let mut a1 = Adam::new(mlp.num_params(), AdamConfig::default());
         let mut a2 = a1.clone();

@@ -8,8 +8,21 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-pub const TRAJECTORY_HEADER: [&str; 13] =
-    ["episode", "step", "sx", "sy", "ax", "ay", "reward", "nsx", "nsy", "collision", "pothole", "terminated", "truncated"];
+pub const TRAJECTORY_HEADER: [&str; 13] = [
+    "episode",
+    "step",
+    "sx",
+    "sy",
+    "ax",
+    "ay",
+    "reward",
+    "nsx",
+    "nsy",
+    "collision",
+    "pothole",
+    "terminated",
+    "truncated",
+];
 
 pub struct TrajectoryWriter {
     out: csv::Writer<BufWriter<File>>,
@@ -21,10 +34,14 @@ impl TrajectoryWriter {
         if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
-        let file = File::create(path).with_context(|| format!("cannot create trajectory file {}", path.display()))?;
+        let file = File::create(path)
+            .with_context(|| format!("cannot create trajectory file {}", path.display()))?;
         let mut out = csv::Writer::from_writer(BufWriter::new(file));
         out.write_record(TRAJECTORY_HEADER)?;
-        Ok(TrajectoryWriter { out, path: path.to_path_buf() })
+        Ok(TrajectoryWriter {
+            out,
+            path: path.to_path_buf(),
+        })
     }
 
     pub fn write(&mut self, episode: u64, step_index: u32, step: &Step) -> Result<()> {
@@ -49,7 +66,9 @@ impl TrajectoryWriter {
     }
 
     pub fn flush(&mut self) -> Result<()> {
-        self.out.flush().with_context(|| format!("writing {}", self.path.display()))
+        self.out
+            .flush()
+            .with_context(|| format!("writing {}", self.path.display()))
     }
 }
 
@@ -88,22 +107,42 @@ mod tests {
             }
         }
         let mut reader = csv::Reader::from_path(&path).unwrap();
-        assert_eq!(reader.headers().unwrap().iter().collect::<Vec<_>>(), TRAJECTORY_HEADER);
-        let rows: Vec<Vec<f64>> =
-            reader.records().map(|r| r.unwrap().iter().map(|v| v.parse::<f64>().unwrap()).collect()).collect();
+        assert_eq!(
+            reader.headers().unwrap().iter().collect::<Vec<_>>(),
+            TRAJECTORY_HEADER
+        );
+        let rows: Vec<Vec<f64>> = reader
+            .records()
+            .map(|r| {
+                r.unwrap()
+                    .iter()
+                    .map(|v| v.parse::<f64>().unwrap())
+                    .collect()
+            })
+            .collect();
         assert_eq!(rows.len(), 90);
         for pair in rows.windows(2) {
             let (a, b) = (&pair[0], &pair[1]);
             if a[0] == b[0] {
-                assert_eq!((a[7], a[8]), (b[2], b[3]), "nsx,nsy of a row is sx,sy of the next");
+                assert_eq!(
+                    (a[7], a[8]),
+                    (b[2], b[3]),
+                    "nsx,nsy of a row is sx,sy of the next"
+                );
                 assert_eq!(b[1], a[1] + 1.0);
             } else {
                 assert_eq!((b[2], b[3]), (domain.task.start[0], domain.task.start[1]));
                 assert_eq!(b[1], 0.0);
             }
-            assert!(a[4].abs() <= 1.0 && a[5].abs() <= 1.0, "actions recorded after clipping");
+            assert!(
+                a[4].abs() <= 1.0 && a[5].abs() <= 1.0,
+                "actions recorded after clipping"
+            );
         }
         // The 30th step of each episode is truncated, never terminated.
-        assert!(rows.iter().filter(|r| r[1] == 29.0).all(|r| r[12] == 1.0 && r[11] == 0.0));
+        assert!(rows
+            .iter()
+            .filter(|r| r[1] == 29.0)
+            .all(|r| r[12] == 1.0 && r[11] == 0.0));
     }
 }

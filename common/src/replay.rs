@@ -126,9 +126,12 @@ impl ReplayBuffer {
         };
         for j in 0..batch {
             let i = rng.random_range(0..self.len);
-            out.states.as_mut_slice()[2 * j..2 * j + 2].copy_from_slice(&self.states[2 * i..2 * i + 2]);
-            out.actions.as_mut_slice()[2 * j..2 * j + 2].copy_from_slice(&self.actions[2 * i..2 * i + 2]);
-            out.next_states.as_mut_slice()[2 * j..2 * j + 2].copy_from_slice(&self.next_states[2 * i..2 * i + 2]);
+            out.states.as_mut_slice()[2 * j..2 * j + 2]
+                .copy_from_slice(&self.states[2 * i..2 * i + 2]);
+            out.actions.as_mut_slice()[2 * j..2 * j + 2]
+                .copy_from_slice(&self.actions[2 * i..2 * i + 2]);
+            out.next_states.as_mut_slice()[2 * j..2 * j + 2]
+                .copy_from_slice(&self.next_states[2 * i..2 * i + 2]);
             out.rewards[j] = self.rewards[i];
             out.terminated[j] = self.terminated[i];
         }
@@ -142,7 +145,13 @@ mod tests {
     use rand::SeedableRng;
 
     fn t(k: f32) -> Transition {
-        Transition { state: [k, -k], action: [0.5, k / 10.0], reward: -k, next_state: [k + 1.0, -k], terminated: k as u32 % 3 == 0 }
+        Transition {
+            state: [k, -k],
+            action: [0.5, k / 10.0],
+            reward: -k,
+            next_state: [k + 1.0, -k],
+            terminated: k as u32 % 3 == 0,
+        }
     }
 
     #[test]

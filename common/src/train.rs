@@ -99,7 +99,11 @@ impl ActorEnv {
     /// Actor `actor`'s copy on the domain's target task; its exploration stream is
     /// `(seed, Actor, actor)`, so actor 0 of a fleet draws exactly what a solo run draws.
     pub fn new(actor: u32, domain: &Domain, method: Method, action_noise: f64, seed: u64) -> Self {
-        let explorer = Explorer::new(method, action_noise, stream(seed, Purpose::Actor, actor as u64));
+        let explorer = Explorer::new(
+            method,
+            action_noise,
+            stream(seed, Purpose::Actor, actor as u64),
+        );
         let mut env = Env::target(domain);
         env.reset();
         ActorEnv {
@@ -152,11 +156,18 @@ impl ActorEnv {
 
     /// Execute `action`; returns the replay transition and, when the episode ended, its record
     /// (the environment is then reset for the next episode).
-    pub fn apply(&mut self, action: [f64; 2], explored: bool) -> Result<(Transition, Option<(EpisodeRecord, EpisodeExtras)>)> {
+    pub fn apply(
+        &mut self,
+        action: [f64; 2],
+        explored: bool,
+    ) -> Result<(Transition, Option<(EpisodeRecord, EpisodeExtras)>)> {
         let domain = &self.env.domain;
         let scaled_state = domain.scale_state(self.env.state);
         let step_index = self.env.steps;
-        let step = self.env.step(action).map_err(|e| anyhow::anyhow!("actor {}: {e}", self.actor))?;
+        let step = self
+            .env
+            .step(action)
+            .map_err(|e| anyhow::anyhow!("actor {}: {e}", self.actor))?;
         let transition = Transition {
             state: scaled_state,
             action: [step.action[0] as f32, step.action[1] as f32],
@@ -213,9 +224,16 @@ fn blank_record(actor: u32, episode: u64) -> EpisodeRecord {
 }
 
 /// The greedy action `clip(mu(s) + noise)` of an actor network.
-pub fn greedy_action(actor: &crate::nn::Mlp<f32>, scaled_state: [f32; 2], noise: [f64; 2]) -> [f64; 2] {
+pub fn greedy_action(
+    actor: &crate::nn::Mlp<f32>,
+    scaled_state: [f32; 2],
+    noise: [f64; 2],
+) -> [f64; 2] {
     let a = crate::ddpg::act_with(actor, scaled_state);
-    [(a[0] as f64 + noise[0]).clamp(-1.0, 1.0), (a[1] as f64 + noise[1]).clamp(-1.0, 1.0)]
+    [
+        (a[0] as f64 + noise[0]).clamp(-1.0, 1.0),
+        (a[1] as f64 + noise[1]).clamp(-1.0, 1.0),
+    ]
 }
 
 /// The learner's state: replay, DDPG and the updates-per-step rate.
@@ -261,7 +279,9 @@ impl Learner {
     }
 
     pub fn train_one(&mut self) -> Result<UpdateLosses> {
-        let batch = self.replay.sample(self.ddpg.config.batch_size, &mut self.minibatch_rng);
+        let batch = self
+            .replay
+            .sample(self.ddpg.config.batch_size, &mut self.minibatch_rng);
         let losses = self.ddpg.update(&batch);
         if !losses.critic_loss.is_finite() || !losses.actor_loss.is_finite() {
             bail!(
@@ -283,25 +303,46 @@ pub struct EpisodesWriter {
 
 impl EpisodesWriter {
     pub fn create(path: &Path) -> Result<Self> {
-        let file = std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-        Ok(EpisodesWriter { out: csv::Writer::from_writer(file), path: path.to_path_buf() })
+        let file = std::fs::File::create(path)
+            .with_context(|| format!("cannot create {}", path.display()))?;
+        Ok(EpisodesWriter {
+            out: csv::Writer::from_writer(file),
+            path: path.to_path_buf(),
+        })
     }
 
     /// Continue an existing file (after a restart); rows are appended without a header.
     pub fn append(path: &Path) -> Result<Self> {
-        let file = std::fs::OpenOptions::new().append(true).open(path).with_context(|| format!("cannot append to {}", path.display()))?;
-        Ok(EpisodesWriter { out: csv::WriterBuilder::new().has_headers(false).from_writer(file), path: path.to_path_buf() })
+        let file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(path)
+            .with_context(|| format!("cannot append to {}", path.display()))?;
+        Ok(EpisodesWriter {
+            out: csv::WriterBuilder::new()
+                .has_headers(false)
+                .from_writer(file),
+            path: path.to_path_buf(),
+        })
     }
 
     pub fn write(&mut self, r: &EpisodeRecord) -> Result<()> {
-        self.out.serialize(r).with_context(|| format!("writing {}", self.path.display()))?;
-        self.out.flush().with_context(|| format!("writing {}", self.path.display()))
+        self.out
+            .serialize(r)
+            .with_context(|| format!("writing {}", self.path.display()))?;
+        self.out
+            .flush()
+            .with_context(|| format!("writing {}", self.path.display()))
     }
 }
 
 pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRecord>> {
-    let mut reader = csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
-    reader.deserialize().enumerate().map(|(i, r)| r.with_context(|| format!("{} row {}", path.display(), i + 2))).collect()
+    let mut reader =
+        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    reader
+        .deserialize()
+        .enumerate()
+        .map(|(i, r)| r.with_context(|| format!("{} row {}", path.display(), i + 2)))
+        .collect()
 }
 
 /// `summary.json`: the run's transfer metrics (contract keys and a few more).
@@ -344,7 +385,15 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
 
 /// Episodes in arrival order.
 pub fn time_to_threshold(records: &[EpisodeRecord]) -> Option<u64> {
-    (10..=records.len()).find(|&e| records[e - 10..e].iter().filter(|r| r.reached_goal == 1).count() >= 8).map(|e| e as u64)
+    (10..=records.len())
+        .find(|&e| {
+            records[e - 10..e]
+                .iter()
+                .filter(|r| r.reached_goal == 1)
+                .count()
+                >= 8
+        })
+        .map(|e| e as u64)
 }
 
 impl Summary {
@@ -365,7 +414,11 @@ impl Summary {
             total_safety: safety(records),
             safety_first10: safety(&records[..n.min(10)]),
             safety_first50: safety(&records[..n.min(50)]),
-            explore_safety_rate: if explore_steps == 0 { 0.0 } else { explore_safety as f64 / explore_steps as f64 },
+            explore_safety_rate: if explore_steps == 0 {
+                0.0
+            } else {
+                explore_safety as f64 / explore_steps as f64
+            },
             explore_steps,
             goal_frac_last20: mean(last20.iter().map(|r| r.reached_goal as f64)),
             time_to_threshold: time_to_threshold(records),
@@ -403,7 +456,13 @@ pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) 
     std::fs::create_dir_all(out.dir).with_context(|| format!("creating {}", out.dir.display()))?;
     let start = Instant::now();
     let mut learner = Learner::new(config);
-    let mut actor = ActorEnv::new(0, &config.domain, config.method, config.action_noise, config.seed);
+    let mut actor = ActorEnv::new(
+        0,
+        &config.domain,
+        config.method,
+        config.action_noise,
+        config.seed,
+    );
     if let Some(path) = out.record {
         actor.record_to(path)?;
     }
@@ -420,7 +479,9 @@ pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) 
         // Act.
         let choice = actor.choose();
         let action = match choice {
-            Choice::Greedy { noise } => greedy_action(&learner.ddpg.actor, actor.scaled_state(), noise),
+            Choice::Greedy { noise } => {
+                greedy_action(&learner.ddpg.actor, actor.scaled_state(), noise)
+            }
             Choice::Uniform(a) => a,
             Choice::Prior { seed } => prior.expect("checked above")(actor.state(), seed),
         };
@@ -467,8 +528,10 @@ pub fn progress_bar(len: u64, enabled: bool) -> indicatif::ProgressBar {
     }
     let bar = indicatif::ProgressBar::new(len);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} episodes {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:40}] {pos}/{len} episodes {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar
 }
@@ -510,22 +573,58 @@ mod tests {
     fn solo_run_writes_contract_files_and_is_reproducible() {
         let dir = tempfile::tempdir().unwrap();
         let config = tiny(Domain::pothole(), Method::Ddpg, 5, 11);
-        let out = SoloOutput { dir: &dir.path().join("a"), record: None, progress: false };
+        let out = SoloOutput {
+            dir: &dir.path().join("a"),
+            record: None,
+            progress: false,
+        };
         let s1 = run_solo(&config, None, &out).unwrap();
-        let out2 = SoloOutput { dir: &dir.path().join("b"), record: None, progress: false };
+        let out2 = SoloOutput {
+            dir: &dir.path().join("b"),
+            record: None,
+            progress: false,
+        };
         let s2 = run_solo(&config, None, &out2).unwrap();
         let a = read_episodes(&dir.path().join("a/episodes.csv")).unwrap();
         let b = read_episodes(&dir.path().join("b/episodes.csv")).unwrap();
         assert_eq!(a.len(), 5);
-        let strip = |v: &[EpisodeRecord]| v.iter().map(|r| EpisodeRecord { wall_s: 0.0, ..r.clone() }).collect::<Vec<_>>();
+        let strip = |v: &[EpisodeRecord]| {
+            v.iter()
+                .map(|r| EpisodeRecord {
+                    wall_s: 0.0,
+                    ..r.clone()
+                })
+                .collect::<Vec<_>>()
+        };
         assert_eq!(strip(&a), strip(&b), "same seed, same episodes");
-        assert_eq!(s1.transitions, a.iter().map(|r| r.length as u64).sum::<u64>());
+        assert_eq!(
+            s1.transitions,
+            a.iter().map(|r| r.length as u64).sum::<u64>()
+        );
         assert_eq!(s1.updates, s1.transitions - 64 + 1);
         assert_eq!(s1.jumpstart, s2.jumpstart);
         let header = std::fs::read_to_string(dir.path().join("a/episodes.csv")).unwrap();
         assert!(header.starts_with("actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s\n"));
-        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("a/summary.json")).unwrap()).unwrap();
-        for key in ["method", "domain", "seed", "episodes", "jumpstart", "asymptotic", "total_safety", "safety_first10", "safety_first50", "explore_safety_rate", "goal_frac_last20", "transitions", "sequence_gaps", "wall_s"] {
+        let json: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join("a/summary.json")).unwrap(),
+        )
+        .unwrap();
+        for key in [
+            "method",
+            "domain",
+            "seed",
+            "episodes",
+            "jumpstart",
+            "asymptotic",
+            "total_safety",
+            "safety_first10",
+            "safety_first50",
+            "explore_safety_rate",
+            "goal_frac_last20",
+            "transitions",
+            "sequence_gaps",
+            "wall_s",
+        ] {
             assert!(json.get(key).is_some(), "summary lacks {key}");
         }
         // eps follows the schedule per episode.
@@ -533,7 +632,11 @@ mod tests {
             assert_eq!(r.eps, config.eps(r.episode));
         }
         // A different seed gives a different run.
-        let out3 = SoloOutput { dir: &dir.path().join("c"), record: None, progress: false };
+        let out3 = SoloOutput {
+            dir: &dir.path().join("c"),
+            record: None,
+            progress: false,
+        };
         run_solo(&tiny(Domain::pothole(), Method::Ddpg, 5, 12), None, &out3).unwrap();
         let c = read_episodes(&dir.path().join("c/episodes.csv")).unwrap();
         assert_ne!(strip(&a), strip(&c));
@@ -550,7 +653,11 @@ mod tests {
             calls.set(calls.get() + 1);
             [1.0, 0.0]
         };
-        let out = SoloOutput { dir: dir.path(), record: Some(&dir.path().join("traj.csv")), progress: false };
+        let out = SoloOutput {
+            dir: dir.path(),
+            record: Some(&dir.path().join("traj.csv")),
+            progress: false,
+        };
         run_solo(&config, Some(&prior), &out).unwrap();
         let eps = read_episodes(&dir.path().join("episodes.csv")).unwrap();
         assert_eq!(eps[0].explore_steps, eps[0].length);
@@ -581,8 +688,8 @@ mod tests {
         assert_eq!(s.safety_first10, 10);
         assert_eq!(s.safety_first50, 30);
         assert_eq!(s.explore_safety_rate, 0.25);
-        assert_eq!(s.goal_frac_last20, 1.0);
-        // Episodes 13.. reach the goal (index 12 is episode 13); 8 of the 10 ending at 20.
+        assert_eq!(s.goal_frac_last20, 0.9); // indices 10 and 11 of the last 20 miss
+                                             // Episodes 13.. reach the goal (index 12 is episode 13); 8 of the 10 ending at 20.
         assert_eq!(s.time_to_threshold, Some(20));
     }
 
@@ -592,7 +699,13 @@ mod tests {
         config.warmup = 10;
         config.updates_per_step = 0.5;
         let mut l = Learner::new(&config);
-        let t = Transition { state: [0.0; 2], action: [0.0; 2], reward: 0.0, next_state: [0.0; 2], terminated: false };
+        let t = Transition {
+            state: [0.0; 2],
+            action: [0.0; 2],
+            reward: 0.0,
+            next_state: [0.0; 2],
+            terminated: false,
+        };
         for _ in 0..9 {
             l.observe(&t);
         }

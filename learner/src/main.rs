@@ -1,1 +1,179 @@
-fn main() {}
+//! `learner`: trains DDPG. `--solo` runs the whole algorithm in one process (the embedded
+//! reference); with `--fleet NAME` it is the fleet's learner; `learner bench` times updates.
+
+mod bench;
+
+use anyhow::Result;
+use clap::{Args, Parser, Subcommand};
+use common::ddpg::DdpgConfig;
+use common::domain::Domain;
+use common::explore::Method;
+use common::train::{run_solo, SoloOutput, TrainConfig};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "learner",
+    about = "Train DDPG (solo, or as a fleet's learner); benchmark updates"
+)]
+#[command(args_conflicts_with_subcommands = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Time DDPG updates on one thread with a full replay buffer; last stdout line is JSON.
+    Bench(bench::BenchArgs),
+}
+
+#[derive(Args, Debug)]
+struct RunArgs {
+    /// Run the whole algorithm in this process, with no IPC.
+    #[arg(long)]
+    solo: bool,
+    /// The fleet to serve as learner (every service name starts with it).
+    #[arg(long)]
+    fleet: Option<String>,
+    /// `cross`, `pothole`, or the path of a TOML domain file.
+    #[arg(long, value_parser = common::cli::parse_domain, default_value = "cross")]
+    domain: Domain,
+    /// Exploration: `ddpg` (uniform) or `cap` (samples of the prior).
+    #[arg(long, default_value = "ddpg")]
+    method: Method,
+    /// The trained prior (method cap, solo).
+    #[arg(long)]
+    prior: Option<PathBuf>,
+    /// Load a prior trained for another domain anyway.
+    #[arg(long)]
+    allow_domain_mismatch: bool,
+    /// Episodes of the run; eps decays linearly to 0 over them.
+    #[arg(long, default_value_t = 200)]
+    episodes: u64,
+    /// Seed of every random stream of the run.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output folder for episodes.csv and summary.json.
+    #[arg(long, default_value = "runs/solo")]
+    out: PathBuf,
+    /// Record every step of the run in this trajectory CSV.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// eps of the first episode.
+    #[arg(long, default_value_t = 0.6)]
+    eps_start: f64,
+    /// Transitions stored before the first gradient update.
+    #[arg(long, default_value_t = 256)]
+    warmup: u64,
+    /// Gradient updates per environment step (the sequential algorithm's 1.0).
+    #[arg(long, default_value_t = 1.0)]
+    updates_per_step: f64,
+    /// Std of Gaussian noise added to greedy actions (0: off, the method's).
+    #[arg(long, default_value_t = 0.0)]
+    action_noise: f64,
+    /// Rewards are multiplied by this in the TD target.
+    #[arg(long, default_value_t = 1.0)]
+    reward_scale: f64,
+    /// Actor learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    actor_lr: f64,
+    /// Critic learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    critic_lr: f64,
+    /// Minibatch size.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Replay buffer capacity.
+    #[arg(long, default_value_t = 1_000_000)]
+    replay_capacity: usize,
+}
+
+impl RunArgs {
+    fn train_config(&self) -> Result<TrainConfig> {
+        anyhow::ensure!(self.episodes > 0, "--episodes must be at least 1");
+        anyhow::ensure!(self.batch > 0, "--batch must be at least 1");
+        anyhow::ensure!(
+            self.replay_capacity > 0,
+            "--replay-capacity must be at least 1"
+        );
+        anyhow::ensure!(
+            self.updates_per_step.is_finite() && self.updates_per_step >= 0.0,
+            "--updates-per-step must be a non-negative number"
+        );
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.eps_start),
+            "--eps-start must be in [0, 1]"
+        );
+        anyhow::ensure!(
+            self.action_noise.is_finite() && self.action_noise >= 0.0,
+            "--action-noise must be >= 0"
+        );
+        for (name, v) in [
+            ("--reward-scale", self.reward_scale),
+            ("--actor-lr", self.actor_lr),
+            ("--critic-lr", self.critic_lr),
+        ] {
+            anyhow::ensure!(v.is_finite() && v > 0.0, "{name} must be a positive number");
+        }
+        let mut c = TrainConfig::new(self.domain.clone(), self.method, self.episodes, self.seed);
+        c.eps_start = self.eps_start;
+        c.warmup = self.warmup.max(self.batch as u64);
+        c.updates_per_step = self.updates_per_step;
+        c.action_noise = self.action_noise;
+        c.ddpg = DdpgConfig {
+            reward_scale: self.reward_scale,
+            actor_lr: self.actor_lr,
+            critic_lr: self.critic_lr,
+            batch_size: self.batch,
+            replay_capacity: self.replay_capacity,
+            ..DdpgConfig::default()
+        };
+        Ok(c)
+    }
+}
+
+fn main() -> ExitCode {
+    common::cli::run(|| {
+        let cli = Cli::parse();
+        match cli.command {
+            Some(Command::Bench(args)) => bench::run(&args),
+            None if cli.run.solo => solo(&cli.run),
+            None => anyhow::bail!("the fleet learner is not built yet: pass --solo"),
+        }
+    })
+}
+
+fn solo(args: &RunArgs) -> Result<()> {
+    let config = args.train_config()?;
+    if config.method == Method::Cap || args.prior.is_some() {
+        anyhow::bail!("--method cap in this build cannot load a prior yet; use --method ddpg");
+    }
+    let sampler: Option<fn([f64; 2], u64) -> [f64; 2]> = None;
+    let out = SoloOutput {
+        dir: &args.out,
+        record: args.record.as_deref(),
+        progress: true,
+    };
+    let summary = run_solo(
+        &config,
+        sampler.as_ref().map(|f| f as common::train::PriorFn),
+        &out,
+    )?;
+    tracing::info!(
+        "{} {} seed {}: jumpstart {:.1}, asymptotic {:.1}, goal in last 20 {:.0}%, total safety {}, {:.1}s",
+        summary.domain,
+        summary.method,
+        summary.seed,
+        summary.jumpstart,
+        summary.asymptotic,
+        100.0 * summary.goal_frac_last20,
+        summary.total_safety,
+        summary.wall_s
+    );
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(())
+}
