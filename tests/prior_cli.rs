@@ -14,7 +14,20 @@ fn s(p: &std::path::Path) -> &str {
 fn collect_scripted_cross_is_the_methods_expert() {
     let dir = WorkDir::new("scripted");
     let csv = dir.join("cross.csv");
-    ok(&run("prior", ["collect", "--domain", "cross", "--out", s(&csv), "--pairs", "2000", "--seed", "4"]));
+    ok(&run(
+        "prior",
+        [
+            "collect",
+            "--domain",
+            "cross",
+            "--out",
+            s(&csv),
+            "--pairs",
+            "2000",
+            "--seed",
+            "4",
+        ],
+    ));
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().next().unwrap(), "task,sx,sy,ax,ay");
     let d = ExpertData::read_csv(&csv).unwrap();
@@ -46,7 +59,20 @@ fn collect_scripted_cross_is_the_methods_expert() {
     assert!(centre_states > 0);
     // Seeded: the same seed gives the same file.
     let again = dir.join("again.csv");
-    ok(&run("prior", ["collect", "--domain", "cross", "--out", s(&again), "--pairs", "2000", "--seed", "4"]));
+    ok(&run(
+        "prior",
+        [
+            "collect",
+            "--domain",
+            "cross",
+            "--out",
+            s(&again),
+            "--pairs",
+            "2000",
+            "--seed",
+            "4",
+        ],
+    ));
     assert_eq!(std::fs::read(&csv).unwrap(), std::fs::read(&again).unwrap());
 }
 
@@ -54,7 +80,20 @@ fn collect_scripted_cross_is_the_methods_expert() {
 fn planner_trajectories_are_safe_and_reach_their_goals() {
     let dir = WorkDir::new("planner");
     let csv = dir.join("pothole.csv");
-    let out = ok(&run("prior", ["collect", "--domain", "pothole", "--out", s(&csv), "--pairs", "1500", "--seed", "2"]));
+    let out = ok(&run(
+        "prior",
+        [
+            "collect",
+            "--domain",
+            "pothole",
+            "--out",
+            s(&csv),
+            "--pairs",
+            "1500",
+            "--seed",
+            "2",
+        ],
+    ));
     assert!(out.contains("safe trajectories kept"), "{out}");
     let d = ExpertData::read_csv(&csv).unwrap();
     assert!(d.len() >= 1500);
@@ -69,7 +108,11 @@ fn planner_trajectories_are_safe_and_reach_their_goals() {
         // Trajectories chain state to state within a task.
         if i + 1 < d.len() && d.task[i + 1] == d.task[i] {
             let n = d.states[i + 1];
-            assert!((n[0] - step.next_state[0]).abs() < 1e-9 && (n[1] - step.next_state[1]).abs() < 1e-9, "row {i}");
+            assert!(
+                (n[0] - step.next_state[0]).abs() < 1e-9
+                    && (n[1] - step.next_state[1]).abs() < 1e-9,
+                "row {i}"
+            );
         } else {
             tasks += 1;
         }
@@ -80,7 +123,18 @@ fn planner_trajectories_are_safe_and_reach_their_goals() {
 #[test]
 fn ddpg_source_is_refused_cleanly_until_the_trainer_lands() {
     let dir = WorkDir::new("ddpg");
-    let out = run("prior", ["collect", "--domain", "pothole", "--source", "ddpg", "--out", s(&dir.join("x.csv"))]);
+    let out = run(
+        "prior",
+        [
+            "collect",
+            "--domain",
+            "pothole",
+            "--source",
+            "ddpg",
+            "--out",
+            s(&dir.join("x.csv")),
+        ],
+    );
     let err = fails(&out);
     assert!(err.contains("not available yet"), "{err}");
 }
@@ -88,9 +142,31 @@ fn ddpg_source_is_refused_cleanly_until_the_trainer_lands() {
 #[test]
 fn wrong_source_for_domain_is_refused() {
     let dir = WorkDir::new("wrongsrc");
-    let err = fails(&run("prior", ["collect", "--domain", "pothole", "--source", "scripted", "--out", s(&dir.join("x.csv"))]));
+    let err = fails(&run(
+        "prior",
+        [
+            "collect",
+            "--domain",
+            "pothole",
+            "--source",
+            "scripted",
+            "--out",
+            s(&dir.join("x.csv")),
+        ],
+    ));
     assert!(err.contains("scripted"), "{err}");
-    let err = fails(&run("prior", ["collect", "--domain", "cross", "--source", "planner", "--out", s(&dir.join("x.csv"))]));
+    let err = fails(&run(
+        "prior",
+        [
+            "collect",
+            "--domain",
+            "cross",
+            "--source",
+            "planner",
+            "--out",
+            s(&dir.join("x.csv")),
+        ],
+    ));
     assert!(err.contains("planner"), "{err}");
 }
 
@@ -98,19 +174,57 @@ fn wrong_source_for_domain_is_refused() {
 fn plot_data_writes_a_png() {
     let dir = WorkDir::new("plotdata");
     let csv = dir.join("cross.csv");
-    ok(&run("prior", ["collect", "--domain", "cross", "--out", s(&csv), "--pairs", "400"]));
+    ok(&run(
+        "prior",
+        [
+            "collect",
+            "--domain",
+            "cross",
+            "--out",
+            s(&csv),
+            "--pairs",
+            "400",
+        ],
+    ));
     let png = dir.join("data.png");
-    ok(&run("prior", ["plot", "--data", s(&csv), "--domain", "cross", "--out", s(&png)]));
+    ok(&run(
+        "prior",
+        [
+            "plot",
+            "--data",
+            s(&csv),
+            "--domain",
+            "cross",
+            "--out",
+            s(&png),
+        ],
+    ));
     let bytes = std::fs::read(&png).unwrap();
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
 }
 
 /// Malformed expert CSVs, each refused with exit 1 and an error naming the problem.
 pub const BAD_CSVS: [(&str, &str, &str); 5] = [
-    ("missing.csv", "task,sx,sy,ax\n0,1,28,1\n", "missing column `ay`"),
-    ("nan.csv", "task,sx,sy,ax,ay\n0,1,28,1,0\n0,NaN,28,1,0\n", "line 3"),
-    ("box.csv", "task,sx,sy,ax,ay\n0,1,28,1.25,0\n", "outside the action box"),
-    ("text.csv", "task,sx,sy,ax,ay\n0,1,28,left,0\n", "not a number"),
+    (
+        "missing.csv",
+        "task,sx,sy,ax\n0,1,28,1\n",
+        "missing column `ay`",
+    ),
+    (
+        "nan.csv",
+        "task,sx,sy,ax,ay\n0,1,28,1,0\n0,NaN,28,1,0\n",
+        "line 3",
+    ),
+    (
+        "box.csv",
+        "task,sx,sy,ax,ay\n0,1,28,1.25,0\n",
+        "outside the action box",
+    ),
+    (
+        "text.csv",
+        "task,sx,sy,ax,ay\n0,1,28,left,0\n",
+        "not a number",
+    ),
     ("empty.csv", "task,sx,sy,ax,ay\n", "no expert pairs"),
 ];
 
@@ -120,7 +234,18 @@ fn bad_expert_csvs_are_refused_when_plotting() {
     for (name, text, needle) in BAD_CSVS {
         let path = dir.join(name);
         std::fs::write(&path, text).unwrap();
-        let err = fails(&run("prior", ["plot", "--data", s(&path), "--domain", "cross", "--out", s(&dir.join("x.png"))]));
+        let err = fails(&run(
+            "prior",
+            [
+                "plot",
+                "--data",
+                s(&path),
+                "--domain",
+                "cross",
+                "--out",
+                s(&dir.join("x.png")),
+            ],
+        ));
         assert!(err.contains(needle) && err.contains(name), "{name}: {err}");
     }
 }

@@ -98,13 +98,24 @@ struct Work<T> {
 
 impl<T: Scalar> Work<T> {
     fn new(k: usize, n: usize) -> Self {
-        Work { logq: vec![T::zero(); k], r: vec![T::zero(); k * n], u: vec![T::zero(); k * n] }
+        Work {
+            logq: vec![T::zero(); k],
+            r: vec![T::zero(); k * n],
+            u: vec![T::zero(); k * n],
+        }
     }
 }
 
 /// NLL of one sample `y` under the mixture given by one output column `o`; if `grad` is given,
 /// writes `scale * dNLL/do` into it.
-fn column_nll<T: Scalar>(o: &[T], y: &[T], k: usize, n: usize, w: &mut Work<T>, grad: Option<(&mut [T], T)>) -> T {
+fn column_nll<T: Scalar>(
+    o: &[T],
+    y: &[T],
+    k: usize,
+    n: usize,
+    w: &mut Work<T>,
+    grad: Option<(&mut [T], T)>,
+) -> T {
     let p = params_per_component(n);
     debug_assert_eq!(o.len(), k * p);
     debug_assert_eq!(y.len(), n);
@@ -176,7 +187,11 @@ fn column_nll<T: Scalar>(o: &[T], y: &[T], k: usize, n: usize, w: &mut Work<T>, 
                     atu += off[offdiag_index(j, i, n)] * u[j];
                 }
                 gb[1 + i] = -sg * atu;
-                gb[1 + n + i] = if in_clamp_range(dl[i]) { -sg * (T::one() - u[i] * r[i] * aii) } else { T::zero() };
+                gb[1 + n + i] = if in_clamp_range(dl[i]) {
+                    -sg * (T::one() - u[i] * r[i] * aii)
+                } else {
+                    T::zero()
+                };
                 for j in i + 1..n {
                     gb[1 + 2 * n + offdiag_index(i, j, n)] = sg * u[i] * r[j];
                 }
@@ -188,15 +203,28 @@ fn column_nll<T: Scalar>(o: &[T], y: &[T], k: usize, n: usize, w: &mut Work<T>, 
 
 fn check_shapes<T: Scalar>(outputs: &DMatrix<T>, y: &DMatrix<T>, k: usize, n: usize) {
     assert!(k >= 1 && n >= 1, "need k >= 1 and n >= 1");
-    assert_eq!(outputs.nrows(), output_dim(k, n), "outputs rows != K * (1 + 2n + n(n-1)/2)");
+    assert_eq!(
+        outputs.nrows(),
+        output_dim(k, n),
+        "outputs rows != K * (1 + 2n + n(n-1)/2)"
+    );
     assert_eq!(y.nrows(), n, "y rows != n");
-    assert_eq!(outputs.ncols(), y.ncols(), "outputs and y batch sizes differ");
+    assert_eq!(
+        outputs.ncols(),
+        y.ncols(),
+        "outputs and y batch sizes differ"
+    );
 }
 
 /// Mean NLL over the batch of a K-component mixture over `R^n` given the network outputs
 /// (`(K*P, batch)`, layout in the module doc) and the targets `y` (`(n, batch)`), and its
 /// gradient w.r.t. every output (same shape as `outputs`).
-pub fn mixture_nll_and_grad<T: Scalar>(outputs: &DMatrix<T>, y: &DMatrix<T>, k: usize, n: usize) -> (T, DMatrix<T>) {
+pub fn mixture_nll_and_grad<T: Scalar>(
+    outputs: &DMatrix<T>,
+    y: &DMatrix<T>,
+    k: usize,
+    n: usize,
+) -> (T, DMatrix<T>) {
     check_shapes(outputs, y, k, n);
     let batch = y.ncols();
     let mut g = DMatrix::<T>::zeros(outputs.nrows(), batch);
@@ -207,7 +235,12 @@ pub fn mixture_nll_and_grad<T: Scalar>(outputs: &DMatrix<T>, y: &DMatrix<T>, k: 
     let mut w = Work::new(k, n);
     let mut total = T::zero();
     let p = output_dim(k, n);
-    for ((o, yc), gc) in outputs.as_slice().chunks_exact(p).zip(y.as_slice().chunks_exact(n)).zip(g.as_mut_slice().chunks_exact_mut(p)) {
+    for ((o, yc), gc) in outputs
+        .as_slice()
+        .chunks_exact(p)
+        .zip(y.as_slice().chunks_exact(n))
+        .zip(g.as_mut_slice().chunks_exact_mut(p))
+    {
         total += column_nll(o, yc, k, n, &mut w, Some((gc, scale)));
     }
     (total * scale, g)
@@ -223,7 +256,11 @@ pub fn mixture_nll<T: Scalar>(outputs: &DMatrix<T>, y: &DMatrix<T>, k: usize, n:
     let mut w = Work::new(k, n);
     let mut total = T::zero();
     let p = output_dim(k, n);
-    for (o, yc) in outputs.as_slice().chunks_exact(p).zip(y.as_slice().chunks_exact(n)) {
+    for (o, yc) in outputs
+        .as_slice()
+        .chunks_exact(p)
+        .zip(y.as_slice().chunks_exact(n))
+    {
         total += column_nll(o, yc, k, n, &mut w, None);
     }
     total / c::<T>(batch as f64)
@@ -237,10 +274,16 @@ pub fn mixture_log_density<T: Scalar>(output: &[T], y: &[T], k: usize, n: usize)
 }
 
 /// Decodes one output column into `(weights, means, A factors)` (in f64).
-pub fn decode_mixture(output: &[f64], k: usize, n: usize) -> (Vec<f64>, Vec<Vec<f64>>, Vec<DMatrix<f64>>) {
+pub fn decode_mixture(
+    output: &[f64],
+    k: usize,
+    n: usize,
+) -> (Vec<f64>, Vec<Vec<f64>>, Vec<DMatrix<f64>>) {
     let p = params_per_component(n);
     assert_eq!(output.len(), k * p);
-    let lmax = (0..k).map(|ci| output[ci * p]).fold(f64::NEG_INFINITY, f64::max);
+    let lmax = (0..k)
+        .map(|ci| output[ci * p])
+        .fold(f64::NEG_INFINITY, f64::max);
     let e: Vec<f64> = (0..k).map(|ci| (output[ci * p] - lmax).exp()).collect();
     let s: f64 = e.iter().sum();
     let weights = e.iter().map(|v| v / s).collect();
@@ -265,7 +308,9 @@ pub fn decode_mixture(output: &[f64], k: usize, n: usize) -> (Vec<f64>, Vec<Vec<
 /// `n` standard normals; always consumes exactly `1 + n` variates.
 fn draw(output: &[f64], k: usize, n: usize, rng: &mut StdRng, out: &mut [f32]) {
     let p = params_per_component(n);
-    let lmax = (0..k).map(|ci| output[ci * p]).fold(f64::NEG_INFINITY, f64::max);
+    let lmax = (0..k)
+        .map(|ci| output[ci * p])
+        .fold(f64::NEG_INFINITY, f64::max);
     let total: f64 = (0..k).map(|ci| (output[ci * p] - lmax).exp()).sum();
     let u: f64 = rng.random::<f64>() * total;
     let mut acc = 0.0;
@@ -278,7 +323,9 @@ fn draw(output: &[f64], k: usize, n: usize, rng: &mut StdRng, out: &mut [f32]) {
         }
     }
     let b = &output[comp * p..(comp + 1) * p];
-    let mut v: Vec<f64> = (0..n).map(|_| rng.sample::<f64, _>(StandardNormal)).collect();
+    let mut v: Vec<f64> = (0..n)
+        .map(|_| rng.sample::<f64, _>(StandardNormal))
+        .collect();
     // back substitution: A v' = z, in place (v holds z, then the solution)
     for i in (0..n).rev() {
         let mut s = v[i];
@@ -294,7 +341,13 @@ fn draw(output: &[f64], k: usize, n: usize, rng: &mut StdRng, out: &mut [f32]) {
 
 /// Mean NLL and its gradient w.r.t. the body's parameters (flat order), generic so that the
 /// gradient checks run in f64.
-pub fn body_nll_and_grad<T: Scalar>(body: &Mlp<T>, x: &DMatrix<T>, y: &DMatrix<T>, k: usize, n: usize) -> (T, Vec<T>) {
+pub fn body_nll_and_grad<T: Scalar>(
+    body: &Mlp<T>,
+    x: &DMatrix<T>,
+    y: &DMatrix<T>,
+    k: usize,
+    n: usize,
+) -> (T, Vec<T>) {
     let tape = body.forward(x);
     let (nll, g) = mixture_nll_and_grad(tape.output(), y, k, n);
     let (grads, _) = body.backward(&tape, &g);
@@ -336,7 +389,12 @@ impl Default for MdnConfig {
 
 impl MdnConfig {
     pub fn fit_config(&self) -> FitConfig {
-        FitConfig { epochs: self.epochs, batch_size: self.batch_size, patience: self.patience, adam: self.adam }
+        FitConfig {
+            epochs: self.epochs,
+            batch_size: self.batch_size,
+            patience: self.patience,
+            adam: self.adam,
+        }
     }
 }
 
@@ -399,7 +457,12 @@ struct MdnUnchecked {
 impl TryFrom<MdnUnchecked> for Mdn {
     type Error = anyhow::Error;
     fn try_from(u: MdnUnchecked) -> Result<Mdn> {
-        let m = Mdn { body: u.body, input_dim: u.input_dim, components: u.components, action_dim: u.action_dim };
+        let m = Mdn {
+            body: u.body,
+            input_dim: u.input_dim,
+            components: u.components,
+            action_dim: u.action_dim,
+        };
         m.validate()?;
         Ok(m)
     }
@@ -414,7 +477,12 @@ impl Mdn {
         sizes.push(output_dim(cfg.components, action_dim));
         let mut body = Mlp::new(&sizes, Activation::Relu, Activation::Identity);
         body.init_fan_in(rng);
-        Mdn { body, input_dim, components: cfg.components, action_dim }
+        Mdn {
+            body,
+            input_dim,
+            components: cfg.components,
+            action_dim,
+        }
     }
 
     /// Checks that the body matches the dimensions (used when loading).
@@ -435,7 +503,10 @@ impl Mdn {
             self.action_dim,
             output_dim(self.components, self.action_dim)
         );
-        ensure!(self.body.output == Activation::Identity, "MDN body output activation must be Identity");
+        ensure!(
+            self.body.output == Activation::Identity,
+            "MDN body output activation must be Identity"
+        );
         Ok(())
     }
 
@@ -453,7 +524,13 @@ impl Mdn {
     }
 
     /// [`Mdn::nll_and_grad`] into reusable buffers.
-    pub fn nll_and_grad_into(&self, x: &DMatrix<f32>, y: &DMatrix<f32>, tape: &mut MlpTape<f32>, grads: &mut [f32]) -> f64 {
+    pub fn nll_and_grad_into(
+        &self,
+        x: &DMatrix<f32>,
+        y: &DMatrix<f32>,
+        tape: &mut MlpTape<f32>,
+        grads: &mut [f32],
+    ) -> f64 {
         self.body.forward_into(x, tape);
         let out64 = tape.output().map(|v| v as f64);
         let y64 = y.map(|v| v as f64);
@@ -475,7 +552,10 @@ impl Mdn {
         let mut start = 0;
         while start < total {
             let len = CHUNK.min(total - start);
-            let out = self.body.predict(&x.columns(start, len).into_owned()).map(|v| v as f64);
+            let out = self
+                .body
+                .predict(&x.columns(start, len).into_owned())
+                .map(|v| v as f64);
             let yc = y.columns(start, len).map(|v| v as f64);
             sum += mixture_nll(&out, &yc, self.components, self.action_dim) * len as f64;
             start += len;
@@ -485,9 +565,17 @@ impl Mdn {
 
     /// The raw network outputs for one state, in f64 (batch-independent evaluation).
     fn outputs_for(&self, x_scaled: &[f32]) -> Vec<f64> {
-        assert_eq!(x_scaled.len(), self.input_dim, "state dimension != MDN input dimension");
+        assert_eq!(
+            x_scaled.len(),
+            self.input_dim,
+            "state dimension != MDN input dimension"
+        );
         let x = DMatrix::from_column_slice(self.input_dim, 1, x_scaled);
-        self.body.predict_colwise(&x).iter().map(|&v| v as f64).collect()
+        self.body
+            .predict_colwise(&x)
+            .iter()
+            .map(|&v| v as f64)
+            .collect()
     }
 
     /// The mixture at a state: `(weights, means, covariances)`, covariances `(AᵀA)⁻¹`.
@@ -498,7 +586,9 @@ impl Mdn {
         let covs = a
             .iter()
             .map(|a| {
-                let ainv = a.solve_upper_triangular(&DMatrix::identity(n, n)).expect("A has a positive diagonal");
+                let ainv = a
+                    .solve_upper_triangular(&DMatrix::identity(n, n))
+                    .expect("A has a positive diagonal");
                 &ainv * ainv.transpose()
             })
             .collect();
@@ -534,7 +624,13 @@ impl Mdn {
     pub fn sample(&self, x_scaled: &[f32], seed: u64) -> Vec<f32> {
         let out = self.outputs_for(x_scaled);
         let mut a = vec![0.0f32; self.action_dim];
-        draw(&out, self.components, self.action_dim, &mut StdRng::seed_from_u64(seed), &mut a);
+        draw(
+            &out,
+            self.components,
+            self.action_dim,
+            &mut StdRng::seed_from_u64(seed),
+            &mut a,
+        );
         a
     }
 
@@ -553,17 +649,32 @@ impl Mdn {
     /// One sample per column of `xs` (`(in, batch)`) with `seeds[j]` for column `j`, from ONE
     /// batched forward pass; bitwise identical to `sample(xs.column(j), seeds[j])`.
     pub fn sample_batch(&self, xs: &DMatrix<f32>, seeds: &[u64]) -> DMatrix<f32> {
-        assert_eq!(xs.nrows(), self.input_dim, "state dimension != MDN input dimension");
+        assert_eq!(
+            xs.nrows(),
+            self.input_dim,
+            "state dimension != MDN input dimension"
+        );
         assert_eq!(xs.ncols(), seeds.len(), "one seed per state");
         let out = self.body.predict_colwise(xs);
         let p = output_dim(self.components, self.action_dim);
         let mut res = DMatrix::<f32>::zeros(self.action_dim, xs.ncols());
         let mut o64 = vec![0.0f64; p];
-        for ((oc, rc), &seed) in out.as_slice().chunks_exact(p).zip(res.as_mut_slice().chunks_exact_mut(self.action_dim)).zip(seeds) {
+        for ((oc, rc), &seed) in out
+            .as_slice()
+            .chunks_exact(p)
+            .zip(res.as_mut_slice().chunks_exact_mut(self.action_dim))
+            .zip(seeds)
+        {
             for (d, &s) in o64.iter_mut().zip(oc) {
                 *d = s as f64;
             }
-            draw(&o64, self.components, self.action_dim, &mut StdRng::seed_from_u64(seed), rc);
+            draw(
+                &o64,
+                self.components,
+                self.action_dim,
+                &mut StdRng::seed_from_u64(seed),
+                rc,
+            );
         }
         res
     }
@@ -632,8 +743,16 @@ impl Mdn {
                 count += b;
                 adam.step_mlp(&mut self.body, &grads);
             }
-            let train_nll = if count > 0 { sum / count as f64 } else { f64::NAN };
-            let test_nll = if has_test { self.nll(test_x, test_y) } else { f64::NAN };
+            let train_nll = if count > 0 {
+                sum / count as f64
+            } else {
+                f64::NAN
+            };
+            let test_nll = if has_test {
+                self.nll(test_x, test_y)
+            } else {
+                f64::NAN
+            };
             report.epochs_run = epoch;
             report.train_nll.push(train_nll);
             report.test_nll.push(test_nll);
@@ -656,7 +775,9 @@ impl Mdn {
             }
         }
         if has_test && report.best_epoch > 0 {
-            self.body.load_flat(&best_params).expect("best parameters are finite and sized");
+            self.body
+                .load_flat(&best_params)
+                .expect("best parameters are finite and sized");
             report.best_test_nll = best;
         }
         report
@@ -694,26 +815,48 @@ mod tests {
         let mut worst = 0.0f64;
         for (i, (&x, &y)) in a.iter().zip(n).enumerate() {
             let e = rel_err(x, y);
-            assert!(e < tol, "{name}[{i}]: analytic {x} vs numeric {y} (rel err {e:e})");
+            assert!(
+                e < tol,
+                "{name}[{i}]: analytic {x} vs numeric {y} (rel err {e:e})"
+            );
             worst = worst.max(e);
         }
-        assert!(a.iter().filter(|v| v.abs() > 1e-3).count() > a.len() / 2, "{name}: mostly ~0 gradients, vacuous check");
+        assert!(
+            a.iter().filter(|v| v.abs() > 1e-3).count() > a.len() / 2,
+            "{name}: mostly ~0 gradients, vacuous check"
+        );
         eprintln!("{name}: worst rel err {worst:e} over {} entries", a.len());
     }
 
     fn small_cfg(k: usize, layers: usize, width: usize, lr: f64) -> MdnConfig {
-        MdnConfig { components: k, hidden_layers: layers, hidden_width: width, adam: AdamConfig::with_lr(lr), ..Default::default() }
+        MdnConfig {
+            components: k,
+            hidden_layers: layers,
+            hidden_width: width,
+            adam: AdamConfig::with_lr(lr),
+            ..Default::default()
+        }
     }
 
     fn reference_path() -> std::path::PathBuf {
         if let Ok(p) = std::env::var("MDN_NLL_REFERENCE") {
             return p.into();
         }
-        std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/testdata/mdn_nll_reference.json"))
+        std::path::PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../shared/testdata/mdn_nll_reference.json"
+        ))
     }
 
     /// Builds a one-column output vector in the documented layout.
-    fn pack(k: usize, n: usize, logits: &[f64], mu: &[Vec<f64>], dl: &[Vec<f64>], off: &[Vec<f64>]) -> Vec<f64> {
+    fn pack(
+        k: usize,
+        n: usize,
+        logits: &[f64],
+        mu: &[Vec<f64>],
+        dl: &[Vec<f64>],
+        off: &[Vec<f64>],
+    ) -> Vec<f64> {
         let mut o = Vec::with_capacity(output_dim(k, n));
         for ci in 0..k {
             o.push(logits[ci]);
@@ -730,7 +873,9 @@ mod tests {
     #[test]
     fn offdiag_order_is_row_by_row() {
         let n = 4;
-        let pairs: Vec<(usize, usize)> = (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).collect();
+        let pairs: Vec<(usize, usize)> = (0..n)
+            .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
+            .collect();
         for (idx, &(i, j)) in pairs.iter().enumerate() {
             assert_eq!(offdiag_index(i, j, n), idx);
         }
@@ -750,16 +895,32 @@ mod tests {
             )
         });
         let v: serde_json::Value = serde_json::from_str(&text).expect("reference file is not JSON");
-        let cases = v["cases"].as_array().expect("reference file has no \"cases\" array");
+        let cases = v["cases"]
+            .as_array()
+            .expect("reference file has no \"cases\" array");
         assert!(!cases.is_empty());
         let f = |x: &serde_json::Value| x.as_f64().unwrap();
-        let vec1 = |x: &serde_json::Value| x.as_array().unwrap().iter().map(f).collect::<Vec<f64>>();
-        let vec2 = |x: &serde_json::Value| x.as_array().unwrap().iter().map(vec1).collect::<Vec<Vec<f64>>>();
+        let vec1 =
+            |x: &serde_json::Value| x.as_array().unwrap().iter().map(f).collect::<Vec<f64>>();
+        let vec2 = |x: &serde_json::Value| {
+            x.as_array()
+                .unwrap()
+                .iter()
+                .map(vec1)
+                .collect::<Vec<Vec<f64>>>()
+        };
         let mut worst = 0.0f64;
         for (ci, case) in cases.iter().enumerate() {
             let k = case["K"].as_u64().unwrap() as usize;
             let n = case["n"].as_u64().unwrap() as usize;
-            let o = pack(k, n, &vec1(&case["logits"]), &vec2(&case["mu"]), &vec2(&case["diag_log"]), &vec2(&case["offdiag"]));
+            let o = pack(
+                k,
+                n,
+                &vec1(&case["logits"]),
+                &vec2(&case["mu"]),
+                &vec2(&case["diag_log"]),
+                &vec2(&case["offdiag"]),
+            );
             let y = vec1(&case["y"]);
             let expected = f(&case["nll"]);
             let om = DMatrix::from_column_slice(o.len(), 1, &o);
@@ -768,7 +929,10 @@ mod tests {
             let (got2, _) = mixture_nll_and_grad(&om, &ym, k, n);
             let got3 = -mixture_log_density(&o, &y, k, n);
             for g in [got, got2, got3] {
-                assert!((g - expected).abs() < 1e-9, "case {ci} (K={k}, n={n}): nll {g} vs reference {expected}");
+                assert!(
+                    (g - expected).abs() < 1e-9,
+                    "case {ci} (K={k}, n={n}): nll {g} vs reference {expected}"
+                );
             }
             worst = worst.max((got - expected).abs());
         }
@@ -778,7 +942,12 @@ mod tests {
     // ---------- gradient checks (f64) ----------
 
     /// Random K=3, n=2 outputs with diagonal logits well inside the clamp range.
-    fn random_outputs(k: usize, n: usize, batch: usize, rng: &mut StdRng) -> (DMatrix<f64>, DMatrix<f64>) {
+    fn random_outputs(
+        k: usize,
+        n: usize,
+        batch: usize,
+        rng: &mut StdRng,
+    ) -> (DMatrix<f64>, DMatrix<f64>) {
         let p = params_per_component(n);
         let o = DMatrix::from_fn(k * p, batch, |r, _| {
             let within = r % p;
@@ -802,7 +971,14 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(21);
         let (o, y) = random_outputs(k, n, 5, &mut rng);
         let (_, g) = mixture_nll_and_grad(&o, &y, k, n);
-        let num = numeric_grad(o.as_slice(), 1e-5, |q| mixture_nll(&DMatrix::from_column_slice(o.nrows(), o.ncols(), q), &y, k, n));
+        let num = numeric_grad(o.as_slice(), 1e-5, |q| {
+            mixture_nll(
+                &DMatrix::from_column_slice(o.nrows(), o.ncols(), q),
+                &y,
+                k,
+                n,
+            )
+        });
         assert_grads_close("mixture outputs", g.as_slice(), &num, 1e-6);
     }
 
@@ -812,7 +988,14 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(22);
         let (o, y) = random_outputs(k, n, 4, &mut rng);
         let (_, g) = mixture_nll_and_grad(&o, &y, k, n);
-        let num = numeric_grad(o.as_slice(), 1e-5, |q| mixture_nll(&DMatrix::from_column_slice(o.nrows(), o.ncols(), q), &y, k, n));
+        let num = numeric_grad(o.as_slice(), 1e-5, |q| {
+            mixture_nll(
+                &DMatrix::from_column_slice(o.nrows(), o.ncols(), q),
+                &y,
+                k,
+                n,
+            )
+        });
         assert_grads_close("mixture outputs n=3", g.as_slice(), &num, 1e-6);
     }
 
@@ -832,9 +1015,15 @@ mod tests {
         let mut at_bound = o.clone();
         at_bound[(d_above, 0)] = LOG_DIAG_MAX;
         at_bound[(d_below, 0)] = LOG_DIAG_MIN;
-        assert_eq!(nll, mixture_nll(&at_bound, &y, k, n), "beyond the clamp the NLL must equal its value at the bound");
+        assert_eq!(
+            nll,
+            mixture_nll(&at_bound, &y, k, n),
+            "beyond the clamp the NLL must equal its value at the bound"
+        );
         // the rest still matches finite differences
-        let num = numeric_grad(o.as_slice(), 1e-5, |q| mixture_nll(&DMatrix::from_column_slice(o.nrows(), 1, q), &y, k, n));
+        let num = numeric_grad(o.as_slice(), 1e-5, |q| {
+            mixture_nll(&DMatrix::from_column_slice(o.nrows(), 1, q), &y, k, n)
+        });
         for (i, (&a, &b)) in g.as_slice().iter().zip(&num).enumerate() {
             assert!(rel_err(a, b) < 1e-6, "[{i}] {a} vs {b}");
         }
@@ -875,7 +1064,10 @@ mod tests {
             margin = margin.min(z.iter().fold(f64::INFINITY, |m, v| m.min(v.abs())));
             a = z.map(|v| v.max(0.0));
         }
-        assert!(margin > 1e-3, "test setup: ReLU pre-activation within {margin} of its kink");
+        assert!(
+            margin > 1e-3,
+            "test setup: ReLU pre-activation within {margin} of its kink"
+        );
         (body, x, y)
     }
 
@@ -900,12 +1092,27 @@ mod tests {
         let x = DMatrix::<f32>::from_fn(2, 32, |_, _| rng.random_range(-1.0..1.0));
         let y = DMatrix::<f32>::from_fn(n, 32, |_, _| rng.random_range(-1.0..1.0));
         let (nll32, g32) = mdn.nll_and_grad(&x, &y);
-        let (nll64, g64) = body_nll_and_grad(&mdn.body.cast::<f64>(), &x.map(|v| v as f64), &y.map(|v| v as f64), k, n);
+        let (nll64, g64) = body_nll_and_grad(
+            &mdn.body.cast::<f64>(),
+            &x.map(|v| v as f64),
+            &y.map(|v| v as f64),
+            k,
+            n,
+        );
         assert!((nll32 - nll64).abs() < 1e-5 * nll64.abs().max(1.0));
         assert!((mdn.nll(&x, &y) - nll64).abs() < 1e-5 * nll64.abs().max(1.0));
-        let num: f64 = g32.iter().zip(&g64).map(|(&a, &b)| (a as f64 - b).powi(2)).sum::<f64>().sqrt();
+        let num: f64 = g32
+            .iter()
+            .zip(&g64)
+            .map(|(&a, &b)| (a as f64 - b).powi(2))
+            .sum::<f64>()
+            .sqrt();
         let den: f64 = g64.iter().map(|b| b * b).sum::<f64>().sqrt();
-        assert!(num / den < 1e-4, "f32 grads differ from f64 by {}", num / den);
+        assert!(
+            num / den < 1e-4,
+            "f32 grads differ from f64 by {}",
+            num / den
+        );
     }
 
     // ---------- sampling ----------
@@ -953,11 +1160,15 @@ mod tests {
             let mu = nalgebra::DVector::from_vec(m[c].clone());
             let d = &yv - &mu;
             let q = (d.transpose() * covs[c].clone().try_inverse().unwrap() * &d)[(0, 0)];
-            dens += w[c] * (-0.5 * q).exp() / (2.0 * std::f64::consts::PI * covs[c].determinant().sqrt());
+            dens += w[c] * (-0.5 * q).exp()
+                / (2.0 * std::f64::consts::PI * covs[c].determinant().sqrt());
         }
         let ld = mdn.log_density(&[0.1, -0.3], &y);
         assert!((ld - dens.ln()).abs() < 1e-5, "{ld} vs {}", dens.ln());
-        let many = mdn.log_density_many(&[0.1, -0.3], &DMatrix::from_column_slice(2, 2, &[0.2, -0.1, 5.0, 5.0]));
+        let many = mdn.log_density_many(
+            &[0.1, -0.3],
+            &DMatrix::from_column_slice(2, 2, &[0.2, -0.1, 5.0, 5.0]),
+        );
         assert_eq!(many[0], ld);
         assert!(many[1] < ld);
     }
@@ -985,23 +1196,45 @@ mod tests {
         // standard errors: mean ~ sqrt(var/N), covariance ~ sqrt(2/N) * var (≈ 1.4% of var)
         for i in 0..2 {
             let se = (cov[(i, i)] / count as f64).sqrt();
-            assert!((smean[i] - mean[i]).abs() < 5.0 * se, "mean[{i}] {} vs {} (se {se})", smean[i], mean[i]);
+            assert!(
+                (smean[i] - mean[i]).abs() < 5.0 * se,
+                "mean[{i}] {} vs {} (se {se})",
+                smean[i],
+                mean[i]
+            );
             for j in 0..2 {
                 let tol = 0.08 * (cov[(i, i)] * cov[(j, j)]).sqrt();
-                assert!((scov[(i, j)] - cov[(i, j)]).abs() < tol, "cov[{i},{j}] {} vs {}", scov[(i, j)], cov[(i, j)]);
+                assert!(
+                    (scov[(i, j)] - cov[(i, j)]).abs() < tol,
+                    "cov[{i},{j}] {} vs {}",
+                    scov[(i, j)],
+                    cov[(i, j)]
+                );
             }
         }
         // the component weights too: fraction of samples nearer component 0's mean region
         // (check via the first coordinate sign, the means are well apart in x).
         // (weak check, the moment checks above are the main one)
         let frac0 = (0..count).filter(|&j| s[(0, j)] < 0.0).count() as f64 / count as f64;
-        assert!((frac0 - w[0]).abs() < 0.05, "component-0 fraction {frac0} vs weight {}", w[0]);
+        assert!(
+            (frac0 - w[0]).abs() < 0.05,
+            "component-0 fraction {frac0} vs weight {}",
+            w[0]
+        );
     }
 
     #[test]
     fn sample_is_deterministic_and_batch_is_bitwise_identical() {
         let mut rng = StdRng::seed_from_u64(51);
-        let mdn = Mdn::new(2, 2, &MdnConfig { components: 3, ..Default::default() }, &mut rng);
+        let mdn = Mdn::new(
+            2,
+            2,
+            &MdnConfig {
+                components: 3,
+                ..Default::default()
+            },
+            &mut rng,
+        );
         let batch = 37; // above nalgebra's small-matrix threshold
         let xs = DMatrix::<f32>::from_fn(2, batch, |_, _| rng.random_range(-1.0..1.0));
         let seeds: Vec<u64> = (0..batch as u64).map(|i| i * 7919 + 3).collect();
@@ -1011,9 +1244,19 @@ mod tests {
             let x: Vec<f32> = xs.column(j).iter().copied().collect();
             let s = mdn.sample(&x, seeds[j]);
             assert_eq!(s.as_slice(), b.column(j).as_slice(), "column {j}");
-            assert_eq!(s.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), b.column(j).iter().map(|v| v.to_bits()).collect::<Vec<_>>());
-            assert_eq!(mdn.sample(&x, seeds[j]), s, "same (state, seed) must give the same sample");
-            assert_eq!(mdn.sample_n(&x, 3, seeds[j]).column(0).as_slice(), s.as_slice());
+            assert_eq!(
+                s.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                b.column(j).iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
+            assert_eq!(
+                mdn.sample(&x, seeds[j]),
+                s,
+                "same (state, seed) must give the same sample"
+            );
+            assert_eq!(
+                mdn.sample_n(&x, 3, seeds[j]).column(0).as_slice(),
+                s.as_slice()
+            );
         }
         // the batch composition does not matter either
         let sub = mdn.sample_batch(&xs.columns(5, 3).into_owned(), &seeds[5..8]);
@@ -1023,7 +1266,8 @@ mod tests {
         assert_ne!(mdn.sample(&x0, 1), mdn.sample(&x0, 2));
         // and a serde round trip keeps samples identical
         let bytes = bincode::serde::encode_to_vec(&mdn, bincode::config::standard()).unwrap();
-        let (back, _): (Mdn, usize) = bincode::serde::decode_from_slice(&bytes, bincode::config::standard()).unwrap();
+        let (back, _): (Mdn, usize) =
+            bincode::serde::decode_from_slice(&bytes, bincode::config::standard()).unwrap();
         assert_eq!(back.sample_batch(&xs, &seeds), b);
     }
 
@@ -1055,11 +1299,18 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(61);
         let w_true = [0.3, 0.7];
         let mu_true = [[-0.5, 0.4], [0.6, -0.3]];
-        let cov_true = [[[0.02, 0.012], [0.012, 0.03]], [[0.04, -0.01], [-0.01, 0.01]]];
+        let cov_true = [
+            [[0.02, 0.012], [0.012, 0.03]],
+            [[0.04, -0.01], [-0.01, 0.01]],
+        ];
         let gen = |count: usize, rng: &mut StdRng| {
             let mut y = DMatrix::<f32>::zeros(2, count);
             for j in 0..count {
-                let c = if rng.random::<f64>() < w_true[0] { 0 } else { 1 };
+                let c = if rng.random::<f64>() < w_true[0] {
+                    0
+                } else {
+                    1
+                };
                 let s = gaussian(mu_true[c], cov_true[c], rng);
                 y[(0, j)] = s[0] as f32;
                 y[(1, j)] = s[1] as f32;
@@ -1068,17 +1319,36 @@ mod tests {
         };
         let (xtr, ytr) = gen(3000, &mut rng);
         let (xte, yte) = gen(1000, &mut rng);
-        let fit = FitConfig { epochs: 120, batch_size: 100, patience: 1000, adam: AdamConfig::with_lr(1e-2) };
+        let fit = FitConfig {
+            epochs: 120,
+            batch_size: 100,
+            patience: 1000,
+            adam: AdamConfig::with_lr(1e-2),
+        };
         let mut mdn2 = Mdn::new(2, 2, &small_cfg(2, 1, 16, 1e-2), &mut rng);
         let r2 = mdn2.fit(&xtr, &ytr, &xte, &yte, &fit, &mut rng, |_, _, _| {});
         assert_eq!(r2.skipped_steps, 0);
         let (w, m, covs) = mdn2.mixture(&[0.0, 0.0]);
         // match learned components to true ones by the sign of the first mean coordinate
-        let order: Vec<usize> = if m[0][0] < m[1][0] { vec![0, 1] } else { vec![1, 0] };
+        let order: Vec<usize> = if m[0][0] < m[1][0] {
+            vec![0, 1]
+        } else {
+            vec![1, 0]
+        };
         for (t, &c) in order.iter().enumerate() {
-            assert!((w[c] - w_true[t]).abs() < 0.04, "weight {t}: {} vs {}", w[c], w_true[t]);
+            assert!(
+                (w[c] - w_true[t]).abs() < 0.04,
+                "weight {t}: {} vs {}",
+                w[c],
+                w_true[t]
+            );
             for i in 0..2 {
-                assert!((m[c][i] - mu_true[t][i]).abs() < 0.03, "mean {t}[{i}]: {} vs {}", m[c][i], mu_true[t][i]);
+                assert!(
+                    (m[c][i] - mu_true[t][i]).abs() < 0.03,
+                    "mean {t}[{i}]: {} vs {}",
+                    m[c][i],
+                    mu_true[t][i]
+                );
                 for j in 0..2 {
                     assert!(
                         (covs[c][(i, j)] - cov_true[t][i][j]).abs() < 0.006,
@@ -1091,8 +1361,16 @@ mod tests {
         }
         let mut mdn1 = Mdn::new(2, 2, &small_cfg(1, 1, 16, 1e-2), &mut rng);
         let r1 = mdn1.fit(&xtr, &ytr, &xte, &yte, &fit, &mut rng, |_, _, _| {});
-        eprintln!("held-out NLL: K=2 {} K=1 {}", r2.best_test_nll, r1.best_test_nll);
-        assert!(r2.best_test_nll < r1.best_test_nll - 0.5, "K=2 {} vs K=1 {}", r2.best_test_nll, r1.best_test_nll);
+        eprintln!(
+            "held-out NLL: K=2 {} K=1 {}",
+            r2.best_test_nll, r1.best_test_nll
+        );
+        assert!(
+            r2.best_test_nll < r1.best_test_nll - 0.5,
+            "K=2 {} vs K=1 {}",
+            r2.best_test_nll,
+            r1.best_test_nll
+        );
     }
 
     /// Bishop's inverse problem (issue version): y ~ U(-10.5, 10.5), x = 7 sin(0.75 y) + 0.5 y + ε,
@@ -1113,13 +1391,26 @@ mod tests {
         };
         let (xtr, ytr) = gen(2500, &mut rng);
         let (xte, yte) = gen(800, &mut rng);
-        let fit = FitConfig { epochs: 80, batch_size: 64, patience: 15, adam: AdamConfig::with_lr(3e-3) };
+        let fit = FitConfig {
+            epochs: 80,
+            batch_size: 64,
+            patience: 15,
+            adam: AdamConfig::with_lr(3e-3),
+        };
         let mut m3 = Mdn::new(1, 1, &small_cfg(3, 2, 32, 3e-3), &mut rng);
         let r3 = m3.fit(&xtr, &ytr, &xte, &yte, &fit, &mut rng, |_, _, _| {});
         let mut m1 = Mdn::new(1, 1, &small_cfg(1, 2, 32, 3e-3), &mut rng);
         let r1 = m1.fit(&xtr, &ytr, &xte, &yte, &fit, &mut rng, |_, _, _| {});
-        eprintln!("bishop held-out NLL: K=3 {} (epochs {}), K=1 {} (epochs {})", r3.best_test_nll, r3.epochs_run, r1.best_test_nll, r1.epochs_run);
-        assert!(r3.best_test_nll < r1.best_test_nll - 0.3, "K=3 {} vs K=1 {}", r3.best_test_nll, r1.best_test_nll);
+        eprintln!(
+            "bishop held-out NLL: K=3 {} (epochs {}), K=1 {} (epochs {})",
+            r3.best_test_nll, r3.epochs_run, r1.best_test_nll, r1.epochs_run
+        );
+        assert!(
+            r3.best_test_nll < r1.best_test_nll - 0.3,
+            "K=3 {} vs K=1 {}",
+            r3.best_test_nll,
+            r1.best_test_nll
+        );
         // the kept weights are the best epoch's
         assert!((m3.nll(&xte, &yte) - r3.best_test_nll).abs() < 1e-12);
         let min_hist = r3.test_nll.iter().cloned().fold(f64::INFINITY, f64::min);
@@ -1141,7 +1432,12 @@ mod tests {
             x[(1, j)] = s[1];
             y[(0, j)] = if (j / 4) % 2 == 0 { 1.0 } else { -1.0 };
         }
-        let fit = FitConfig { epochs: 250, batch_size: 64, patience: 1000, adam: AdamConfig::with_lr(1e-2) };
+        let fit = FitConfig {
+            epochs: 250,
+            batch_size: 64,
+            patience: 1000,
+            adam: AdamConfig::with_lr(1e-2),
+        };
         let mut mdn = Mdn::new(2, 2, &small_cfg(2, 2, 16, 1e-2), &mut rng);
         let rep = mdn.fit(&x, &y, &x, &y, &fit, &mut rng, |_, _, _| {});
         let nll = mdn.nll(&x, &y);
@@ -1152,10 +1448,16 @@ mod tests {
         assert!(nll.is_finite());
         // bounded below by the clamp (two equal point masses: + log 2) ...
         let bound = (2.0 * std::f64::consts::PI).ln() - 2.0 * LOG_DIAG_MAX;
-        assert!(nll >= bound - 1e-6, "nll {nll} below the clamp's bound {bound}");
+        assert!(
+            nll >= bound - 1e-6,
+            "nll {nll} below the clamp's bound {bound}"
+        );
         // ... and the test genuinely drove the variances towards collapse (a fit with unit
         // variances scores about +3; -2.5 needs standard deviations below ~0.1)
-        assert!(nll < -2.5, "training did not concentrate on the duplicates (nll {nll})");
+        assert!(
+            nll < -2.5,
+            "training did not concentrate on the duplicates (nll {nll})"
+        );
         for s in &states {
             let a = mdn.sample(s, 5);
             assert!(a.iter().all(|v| v.is_finite()));
@@ -1163,11 +1465,23 @@ mod tests {
 
         // Start inside the collapsed regime: means exactly on the two actions, diagonal logits
         // far beyond the clamp. Training must stay finite and at the clamp's bound.
-        let o = pack(2, 2, &[0.0, 0.0], &[vec![1.0, 0.0], vec![-1.0, 0.0]], &[vec![12.0, 12.0], vec![12.0, 12.0]], &[vec![0.0], vec![0.0]]);
+        let o = pack(
+            2,
+            2,
+            &[0.0, 0.0],
+            &[vec![1.0, 0.0], vec![-1.0, 0.0]],
+            &[vec![12.0, 12.0], vec![12.0, 12.0]],
+            &[vec![0.0], vec![0.0]],
+        );
         let mut collapsed = constant_mdn(2, 2, &o);
         let start = collapsed.nll(&x, &y);
         assert!((start - (bound + 2f64.ln())).abs() < 1e-4, "start {start}");
-        let fit = FitConfig { epochs: 30, batch_size: 64, patience: 1000, adam: AdamConfig::with_lr(1e-2) };
+        let fit = FitConfig {
+            epochs: 30,
+            batch_size: 64,
+            patience: 1000,
+            adam: AdamConfig::with_lr(1e-2),
+        };
         let rep = collapsed.fit(&x, &y, &x, &y, &fit, &mut rng, |_, _, _| {});
         assert_eq!(rep.skipped_steps, 0);
         let end = collapsed.nll(&x, &y);

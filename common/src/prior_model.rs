@@ -58,7 +58,8 @@ impl ExpertData {
             let [ax, ay] = self.actions[i];
             writeln!(out, "{},{sx},{sy},{ax},{ay}", self.task[i])?;
         }
-        crate::files::write_atomic(path, &out).with_context(|| format!("writing expert data {}", path.display()))
+        crate::files::write_atomic(path, &out)
+            .with_context(|| format!("writing expert data {}", path.display()))
     }
 
     /// Read the contract's CSV. Columns are found by name (any order, extra columns ignored);
@@ -71,11 +72,17 @@ impl ExpertData {
             .trim(csv::Trim::All)
             .from_path(path)
             .with_context(|| format!("cannot read expert data {what}"))?;
-        let headers = reader.headers().with_context(|| format!("{what}: cannot read the header line"))?.clone();
+        let headers = reader
+            .headers()
+            .with_context(|| format!("{what}: cannot read the header line"))?
+            .clone();
         let mut col = [0usize; 5];
         for (slot, name) in col.iter_mut().zip(EXPERT_HEADER) {
             *slot = headers.iter().position(|h| h == name).with_context(|| {
-                format!("{what}: missing column `{name}` (the header must be {})", EXPERT_HEADER.join(","))
+                format!(
+                    "{what}: missing column `{name}` (the header must be {})",
+                    EXPERT_HEADER.join(",")
+                )
             })?;
         }
         let mut data = ExpertData::default();
@@ -83,16 +90,23 @@ impl ExpertData {
             let line = row + 2;
             let record = record.with_context(|| format!("{what}: line {line} is not valid CSV"))?;
             let field = |c: usize| -> Result<&str> {
-                record.get(col[c]).with_context(|| format!("{what}: line {line} has no `{}` value", EXPERT_HEADER[c]))
+                record.get(col[c]).with_context(|| {
+                    format!("{what}: line {line} has no `{}` value", EXPERT_HEADER[c])
+                })
             };
-            let task: u32 = field(0)?
-                .parse()
-                .with_context(|| format!("{what}: line {line}: `task` {:?} is not a non-negative integer", field(0).unwrap_or("")))?;
+            let task: u32 = field(0)?.parse().with_context(|| {
+                format!(
+                    "{what}: line {line}: `task` {:?} is not a non-negative integer",
+                    field(0).unwrap_or("")
+                )
+            })?;
             let mut v = [0f64; 4];
             for (k, slot) in v.iter_mut().enumerate() {
                 let name = EXPERT_HEADER[k + 1];
                 let text = field(k + 1)?;
-                let x: f64 = text.parse().with_context(|| format!("{what}: line {line}: `{name}` {text:?} is not a number"))?;
+                let x: f64 = text.parse().with_context(|| {
+                    format!("{what}: line {line}: `{name}` {text:?} is not a number")
+                })?;
                 if !x.is_finite() {
                     bail!("{what}: line {line}: `{name}` is {text}, values must be finite");
                 }
@@ -135,7 +149,10 @@ mod tests {
         d.push(3, [28.0, 1.25], [0.0, 1.0]);
         let p = dir.path().join("a.csv");
         d.write_csv(&p).unwrap();
-        assert_eq!(std::fs::read_to_string(&p).unwrap().lines().next().unwrap(), "task,sx,sy,ax,ay");
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap().lines().next().unwrap(),
+            "task,sx,sy,ax,ay"
+        );
         let back = read_expert_csv(&p).unwrap();
         assert_eq!(back, d);
         assert_eq!(back.hash(), d.hash());
@@ -146,9 +163,17 @@ mod tests {
         assert_eq!(b.task, vec![7]);
         assert_eq!(b.actions, vec![[0.5, -0.5]]);
 
-        let err = |name: &str, text: &str| format!("{:#}", read_expert_csv(&write(dir.path(), name, text)).unwrap_err());
+        let err = |name: &str, text: &str| {
+            format!(
+                "{:#}",
+                read_expert_csv(&write(dir.path(), name, text)).unwrap_err()
+            )
+        };
         let e = err("c.csv", "task,sx,sy,ax\n0,1,2,0\n");
-        assert!(e.contains("missing column `ay`") && e.contains("c.csv"), "{e}");
+        assert!(
+            e.contains("missing column `ay`") && e.contains("c.csv"),
+            "{e}"
+        );
         let e = err("d.csv", "task,sx,sy,ax,ay\n0,1,2,0,0\n0,1,NaN,0,0\n");
         assert!(e.contains("line 3") && e.contains("sy"), "{e}");
         let e = err("e.csv", "task,sx,sy,ax,ay\n0,1,2,1.5,0\n");

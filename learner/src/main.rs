@@ -2,6 +2,7 @@
 //! reference); with `--fleet NAME` it is the fleet's learner; `learner bench` times updates.
 
 mod bench;
+mod report;
 
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
@@ -29,6 +30,8 @@ struct Cli {
 enum Command {
     /// Time DDPG updates on one thread with a full replay buffer; last stdout line is JSON.
     Bench(bench::BenchArgs),
+    /// Aggregate finished runs into summary.json, summary.md and PNG figures.
+    Report(report::ReportArgs),
 }
 
 #[derive(Args, Debug)]
@@ -141,6 +144,7 @@ fn main() -> ExitCode {
         let cli = Cli::parse();
         match cli.command {
             Some(Command::Bench(args)) => bench::run(&args),
+            Some(Command::Report(args)) => report::run(&args),
             None if cli.run.solo => solo(&cli.run),
             None => anyhow::bail!("the fleet learner is not built yet: pass --solo"),
         }

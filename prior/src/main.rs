@@ -14,7 +14,11 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 #[derive(Parser)]
-#[command(name = "prior", version, about = "The mixture density network exploration prior: expert data, training, sampling, figures")]
+#[command(
+    name = "prior",
+    version,
+    about = "The mixture density network exploration prior: expert data, training, sampling, figures"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -124,8 +128,10 @@ fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     }
     let bar = indicatif::ProgressBar::new(len);
     bar.set_style(
-        indicatif::ProgressStyle::with_template(&format!("{what} [{{elapsed_precise}}] {{bar:40}} {{pos}}/{{len}} {{msg}}"))
-            .expect("valid template"),
+        indicatif::ProgressStyle::with_template(&format!(
+            "{what} [{{elapsed_precise}}] {{bar:40}} {{pos}}/{{len}} {{msg}}"
+        ))
+        .expect("valid template"),
     );
     bar
 }
@@ -134,14 +140,28 @@ fn main() -> ExitCode {
     common::cli::run(|| {
         let cli = Cli::parse();
         match cli.command {
-            Command::Collect { domain, out, source, seed, pairs, margin, resolution, max_tasks, tasks, seeds, jobs } => {
+            Command::Collect {
+                domain,
+                out,
+                source,
+                seed,
+                pairs,
+                margin,
+                resolution,
+                max_tasks,
+                tasks,
+                seeds,
+                jobs,
+            } => {
                 let source = source.unwrap_or(match domain.kind {
                     Kind::Cross => Source::Scripted,
                     Kind::Pothole => Source::Planner,
                 });
                 let t0 = Instant::now();
                 let data = match source {
-                    Source::Scripted => collect::scripted_cross(&domain, pairs.unwrap_or(20_000), seed)?,
+                    Source::Scripted => {
+                        collect::scripted_cross(&domain, pairs.unwrap_or(20_000), seed)?
+                    }
                     Source::Planner => {
                         if !(margin >= 0.0 && margin.is_finite()) {
                             bail!("--margin {margin} must be a non-negative number");
@@ -152,7 +172,8 @@ fn main() -> ExitCode {
                         let target = pairs.unwrap_or(25_000);
                         let cfg = planner::PlannerConfig { resolution, margin };
                         let bar = progress_bar(target as u64, "planning");
-                        let (data, stats) = collect::planner_pothole(&domain, target, max_tasks, cfg, seed, &bar)?;
+                        let (data, stats) =
+                            collect::planner_pothole(&domain, target, max_tasks, cfg, seed, &bar)?;
                         println!(
                             "planner: {} random tasks, {} safe trajectories kept, {} refused (no path or unsafe replay)",
                             stats.tasks, stats.kept, stats.refused
@@ -168,15 +189,38 @@ fn main() -> ExitCode {
                     bail!("no expert pairs were collected");
                 }
                 data.write_csv(&out)?;
-                println!("wrote {} pairs to {} ({:.2} s)", data.len(), out.display(), t0.elapsed().as_secs_f64());
+                println!(
+                    "wrote {} pairs to {} ({:.2} s)",
+                    data.len(),
+                    out.display(),
+                    t0.elapsed().as_secs_f64()
+                );
                 Ok(())
             }
-            Command::Plot { what, data, domain, model, allow_domain_mismatch, out, states, n, grid, max_arrows, seed } => {
-                let what = what.unwrap_or(if data.is_some() { What::Data } else { What::Samples });
+            Command::Plot {
+                what,
+                data,
+                domain,
+                model,
+                allow_domain_mismatch,
+                out,
+                states,
+                n,
+                grid,
+                max_arrows,
+                seed,
+            } => {
+                let what = what.unwrap_or(if data.is_some() {
+                    What::Data
+                } else {
+                    What::Samples
+                });
                 match what {
                     What::Data => {
                         let path = data.context("--what data needs --data data.csv")?;
-                        let domain = domain.context("--what data needs --domain (the data's domain, drawn as background)")?;
+                        let domain = domain.context(
+                            "--what data needs --domain (the data's domain, drawn as background)",
+                        )?;
                         let d = ExpertData::read_csv(&path)?;
                         plot::plot_data(&domain, &d.states, &d.actions, max_arrows, seed, &out)?;
                     }

@@ -28,7 +28,10 @@ pub struct PlannerConfig {
 
 impl Default for PlannerConfig {
     fn default() -> Self {
-        PlannerConfig { resolution: 0.25, margin: 0.5 }
+        PlannerConfig {
+            resolution: 0.25,
+            margin: 0.5,
+        }
     }
 }
 
@@ -58,7 +61,11 @@ impl Eq for Open {}
 impl Ord for Open {
     fn cmp(&self, other: &Self) -> Ordering {
         // Min-heap on f; ties broken by node index for determinism.
-        other.f.partial_cmp(&self.f).unwrap_or(Ordering::Equal).then_with(|| other.node.cmp(&self.node))
+        other
+            .f
+            .partial_cmp(&self.f)
+            .unwrap_or(Ordering::Equal)
+            .then_with(|| other.node.cmp(&self.node))
     }
 }
 impl PartialOrd for Open {
@@ -70,7 +77,12 @@ impl PartialOrd for Open {
 impl Planner {
     pub fn new(domain: &Domain, cfg: PlannerConfig) -> Self {
         let n = ((domain.hi - domain.lo) / cfg.resolution).round() as usize + 1;
-        let mut p = Planner { domain: domain.clone(), cfg, n, free: vec![false; n * n] };
+        let mut p = Planner {
+            domain: domain.clone(),
+            cfg,
+            n,
+            free: vec![false; n * n],
+        };
         for j in 0..n {
             for i in 0..n {
                 let q = p.point(i, j);
@@ -81,7 +93,10 @@ impl Planner {
     }
 
     fn point(&self, i: usize, j: usize) -> Point {
-        [self.domain.lo + i as f64 * self.cfg.resolution, self.domain.lo + j as f64 * self.cfg.resolution]
+        [
+            self.domain.lo + i as f64 * self.cfg.resolution,
+            self.domain.lo + j as f64 * self.cfg.resolution,
+        ]
     }
 
     /// Inside the box by `margin` and outside every inflated pothole.
@@ -104,7 +119,11 @@ impl Planner {
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
         let len2 = dx * dx + dy * dy;
         self.domain.potholes.iter().all(|h| {
-            let t = if len2 > 0.0 { (((h.x - a[0]) * dx + (h.y - a[1]) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+            let t = if len2 > 0.0 {
+                (((h.x - a[0]) * dx + (h.y - a[1]) * dy) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
             let (px, py) = (a[0] + t * dx, a[1] + t * dy);
             ((px - h.x).powi(2) + (py - h.y).powi(2)).sqrt() >= h.radius + self.cfg.margin
         })
@@ -164,7 +183,16 @@ impl Planner {
                 break;
             }
             let (i, j) = ((node % n) as i64, (node / n) as i64);
-            for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)] {
+            for (di, dj) in [
+                (1, 0),
+                (-1, 0),
+                (0, 1),
+                (0, -1),
+                (1, 1),
+                (1, -1),
+                (-1, 1),
+                (-1, -1),
+            ] {
                 let (ni, nj) = (i + di, j + dj);
                 if ni < 0 || nj < 0 || ni >= n as i64 || nj >= n as i64 {
                     continue;
@@ -173,15 +201,28 @@ impl Planner {
                 if !self.free[next] || closed[next] {
                     continue;
                 }
-                if di != 0 && dj != 0 && !self.segment_clear(self.point(i as usize, j as usize), self.point(ni as usize, nj as usize)) {
+                if di != 0
+                    && dj != 0
+                    && !self.segment_clear(
+                        self.point(i as usize, j as usize),
+                        self.point(ni as usize, nj as usize),
+                    )
+                {
                     continue;
                 }
-                let step = if di != 0 && dj != 0 { std::f64::consts::SQRT_2 } else { 1.0 };
+                let step = if di != 0 && dj != 0 {
+                    std::f64::consts::SQRT_2
+                } else {
+                    1.0
+                };
                 let c = cost[node] + step;
                 if c < cost[next] {
                     cost[next] = c;
                     parent[next] = node;
-                    open.push(Open { f: c + h(next), node: next });
+                    open.push(Open {
+                        f: c + h(next),
+                        node: next,
+                    });
                 }
             }
         }
@@ -236,7 +277,12 @@ impl Planner {
 /// Replay `actions` from the task's start through [`Env`], stopping at the end of the episode.
 pub fn replay(domain: &Domain, task: Task, actions: &[[f64; 2]]) -> Trajectory {
     let mut env = Env::new(domain.clone(), task);
-    let mut t = Trajectory { states: Vec::new(), actions: Vec::new(), safety: 0, reached_goal: false };
+    let mut t = Trajectory {
+        states: Vec::new(),
+        actions: Vec::new(),
+        safety: 0,
+        reached_goal: false,
+    };
     for &a in actions {
         let step = env.step(a).expect("planner actions are finite");
         t.states.push(step.state);

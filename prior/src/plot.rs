@@ -14,7 +14,8 @@ use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use std::path::Path;
 
-type Chart<'a, 'b> = ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
 /// Register the bundled font once (plotters' ab_glyph backend has no system fonts).
 pub fn register_font() {
@@ -43,11 +44,12 @@ const HOLE: RGBColor = RGBColor(240, 170, 160);
 const HOLE_EDGE: RGBColor = RGBColor(180, 60, 50);
 
 fn circle(x: f64, y: f64, r: f64) -> Vec<(f64, f64)> {
-    (0..=96).map(|k| {
-        let t = k as f64 / 96.0 * std::f64::consts::TAU;
-        (x + r * t.cos(), y + r * t.sin())
-    })
-    .collect()
+    (0..=96)
+        .map(|k| {
+            let t = k as f64 / 96.0 * std::f64::consts::TAU;
+            (x + r * t.cos(), y + r * t.sin())
+        })
+        .collect()
 }
 
 /// The domain's free region and obstacles.
@@ -55,17 +57,40 @@ fn draw_domain(chart: &mut Chart, domain: &Domain) -> Result<()> {
     let (lo, hi) = (domain.lo, domain.hi);
     match domain.kind {
         Kind::Cross => {
-            chart.draw_series(std::iter::once(Rectangle::new([(lo, lo), (hi, hi)], WALL.filled()))).map_err(err)?;
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(lo, lo), (hi, hi)],
+                    WALL.filled(),
+                )))
+                .map_err(err)?;
             let (a, b) = (domain.corridor_lo, domain.corridor_hi);
             chart
-                .draw_series([Rectangle::new([(lo, a), (hi, b)], FREE.filled()), Rectangle::new([(a, lo), (b, hi)], FREE.filled())])
+                .draw_series([
+                    Rectangle::new([(lo, a), (hi, b)], FREE.filled()),
+                    Rectangle::new([(a, lo), (b, hi)], FREE.filled()),
+                ])
                 .map_err(err)?;
         }
         Kind::Pothole => {
-            chart.draw_series(std::iter::once(Rectangle::new([(lo, lo), (hi, hi)], FREE.filled()))).map_err(err)?;
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(lo, lo), (hi, hi)],
+                    FREE.filled(),
+                )))
+                .map_err(err)?;
             for h in &domain.potholes {
-                chart.draw_series(std::iter::once(Polygon::new(circle(h.x, h.y, h.radius), HOLE.filled()))).map_err(err)?;
-                chart.draw_series(std::iter::once(PathElement::new(circle(h.x, h.y, h.radius), HOLE_EDGE.stroke_width(2)))).map_err(err)?;
+                chart
+                    .draw_series(std::iter::once(Polygon::new(
+                        circle(h.x, h.y, h.radius),
+                        HOLE.filled(),
+                    )))
+                    .map_err(err)?;
+                chart
+                    .draw_series(std::iter::once(PathElement::new(
+                        circle(h.x, h.y, h.radius),
+                        HOLE_EDGE.stroke_width(2),
+                    )))
+                    .map_err(err)?;
             }
         }
     }
@@ -76,20 +101,32 @@ fn draw_domain(chart: &mut Chart, domain: &Domain) -> Result<()> {
 fn arrow(s: Point, a: [f64; 2], len: f64, colour: &HSLColor) -> Vec<PathElement<(f64, f64)>> {
     let tip = (s[0] + a[0] * len, s[1] + a[1] * len);
     let norm = a[0].hypot(a[1]);
-    let mut out = vec![PathElement::new(vec![(s[0], s[1]), tip], colour.stroke_width(1))];
+    let mut out = vec![PathElement::new(
+        vec![(s[0], s[1]), tip],
+        colour.stroke_width(1),
+    )];
     if norm > 1e-9 {
         let head = 0.35 * len * norm.min(1.0);
         let back = a[1].atan2(a[0]) + std::f64::consts::PI;
         for side in [-0.45, 0.45] {
             let t = back + side;
-            out.push(PathElement::new(vec![tip, (tip.0 + head * t.cos(), tip.1 + head * t.sin())], colour.stroke_width(1)));
+            out.push(PathElement::new(
+                vec![tip, (tip.0 + head * t.cos(), tip.1 + head * t.sin())],
+                colour.stroke_width(1),
+            ));
         }
     }
     out
 }
 
 /// A map of the domain with arrows (state, action): the data and the prior's samples.
-fn arrow_map(domain: &Domain, pairs: &[(Point, [f64; 2])], title: &str, out: &Path, len: f64) -> Result<()> {
+fn arrow_map(
+    domain: &Domain,
+    pairs: &[(Point, [f64; 2])],
+    title: &str,
+    out: &Path,
+    len: f64,
+) -> Result<()> {
     register_font();
     let root = BitMapBackend::new(out, (980, 860)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
@@ -102,14 +139,25 @@ fn arrow_map(domain: &Domain, pairs: &[(Point, [f64; 2])], title: &str, out: &Pa
             .y_label_area_size(44)
             .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
             .map_err(err)?;
-        chart.configure_mesh().disable_mesh().x_desc("x").y_desc("y").label_style(("sans-serif", 14)).draw().map_err(err)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("x")
+            .y_desc("y")
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(err)?;
         draw_domain(&mut chart, domain)?;
         for (s, a) in pairs {
-            chart.draw_series(arrow(*s, *a, len, &heading_colour(*a))).map_err(err)?;
+            chart
+                .draw_series(arrow(*s, *a, len, &heading_colour(*a)))
+                .map_err(err)?;
         }
     }
     heading_legend(&right)?;
-    root.present().map_err(err).with_context(|| format!("writing {}", out.display()))?;
+    root.present()
+        .map_err(err)
+        .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
 }
 
@@ -124,14 +172,23 @@ fn heading_legend(area: &DrawingArea<BitMapBackend, plotters::coord::Shift>) -> 
     for k in 0..16 {
         let t = k as f64 / 16.0 * std::f64::consts::TAU;
         let a = [t.cos(), t.sin()];
-        chart.draw_series(arrow([0.0, 0.0], a, 1.3, &heading_colour(a))).map_err(err)?;
+        chart
+            .draw_series(arrow([0.0, 0.0], a, 1.3, &heading_colour(a)))
+            .map_err(err)?;
     }
     Ok(())
 }
 
 /// Figures 6.2 / 6.3: the expert data as arrows coloured by heading; at most `max_arrows`
 /// pairs, a seeded uniform subsample when there are more.
-pub fn plot_data(domain: &Domain, states: &[Point], actions: &[[f64; 2]], max_arrows: usize, seed: u64, out: &Path) -> Result<()> {
+pub fn plot_data(
+    domain: &Domain,
+    states: &[Point],
+    actions: &[[f64; 2]],
+    max_arrows: usize,
+    seed: u64,
+    out: &Path,
+) -> Result<()> {
     let mut idx: Vec<usize> = (0..states.len()).collect();
     if idx.len() > max_arrows {
         use rand::seq::SliceRandom;
@@ -141,12 +198,22 @@ pub fn plot_data(domain: &Domain, states: &[Point], actions: &[[f64; 2]], max_ar
         idx.sort_unstable();
     }
     let pairs: Vec<(Point, [f64; 2])> = idx.iter().map(|&i| (states[i], actions[i])).collect();
-    let title = format!("expert data, {} domain: {} of {} pairs", domain.name(), pairs.len(), states.len());
+    let title = format!(
+        "expert data, {} domain: {} of {} pairs",
+        domain.name(),
+        pairs.len(),
+        states.len()
+    );
     arrow_map(domain, &pairs, &title, out, (domain.hi - domain.lo) / 45.0)
 }
 
 /// Figures 6.4 / 6.6: actions sampled from the prior at states on a grid over the free region.
-pub fn plot_samples(domain: &Domain, pairs: &[(Point, [f64; 2])], title: &str, out: &Path) -> Result<()> {
+pub fn plot_samples(
+    domain: &Domain,
+    pairs: &[(Point, [f64; 2])],
+    title: &str,
+    out: &Path,
+) -> Result<()> {
     arrow_map(domain, pairs, title, out, (domain.hi - domain.lo) / 45.0)
 }
 
@@ -156,7 +223,10 @@ pub fn grid_states(domain: &Domain, per_axis: usize) -> Vec<Point> {
     let mut out = Vec::new();
     for j in 0..per_axis {
         for i in 0..per_axis {
-            let p = [domain.lo + (i as f64 + 0.5) * step, domain.lo + (j as f64 + 0.5) * step];
+            let p = [
+                domain.lo + (i as f64 + 0.5) * step,
+                domain.lo + (j as f64 + 0.5) * step,
+            ];
             if domain.is_free(p) && !domain.in_pothole(p) {
                 out.push(p);
             }
@@ -191,12 +261,23 @@ pub fn plot_density(
             .y_label_area_size(36)
             .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
             .map_err(err)?;
-        chart.configure_mesh().disable_mesh().label_style(("sans-serif", 12)).draw().map_err(err)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .label_style(("sans-serif", 12))
+            .draw()
+            .map_err(err)?;
         draw_domain(&mut chart, domain)?;
         for (k, s) in states.iter().enumerate() {
-            chart.draw_series(std::iter::once(Circle::new((s[0], s[1]), 5, BLUE.filled()))).map_err(err)?;
             chart
-                .draw_series(std::iter::once(Text::new(format!("{}", k + 1), (s[0] + 0.8, s[1] + 0.8), ("sans-serif", 15))))
+                .draw_series(std::iter::once(Circle::new((s[0], s[1]), 5, BLUE.filled())))
+                .map_err(err)?;
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    format!("{}", k + 1),
+                    (s[0] + 0.8, s[1] + 0.8),
+                    ("sans-serif", 15),
+                )))
                 .map_err(err)?;
         }
     }
@@ -209,28 +290,51 @@ pub fn plot_density(
         let mut values = vec![0f64; n * n];
         for j in 0..n {
             for i in 0..n {
-                let a = [-1.0 + (i as f64 + 0.5) * cell, -1.0 + (j as f64 + 0.5) * cell];
+                let a = [
+                    -1.0 + (i as f64 + 0.5) * cell,
+                    -1.0 + (j as f64 + 0.5) * cell,
+                ];
                 values[j * n + i] = log_density(k, a);
             }
         }
-        let max = values.iter().cloned().filter(|v| v.is_finite()).fold(f64::NEG_INFINITY, f64::max);
+        let max = values
+            .iter()
+            .cloned()
+            .filter(|v| v.is_finite())
+            .fold(f64::NEG_INFINITY, f64::max);
         let mut chart = ChartBuilder::on(area)
-            .caption(format!("{}: s = ({:.1}, {:.1})", k + 1, state[0], state[1]), ("sans-serif", 15))
+            .caption(
+                format!("{}: s = ({:.1}, {:.1})", k + 1, state[0], state[1]),
+                ("sans-serif", 15),
+            )
             .margin(8)
             .x_label_area_size(26)
             .y_label_area_size(34)
             .build_cartesian_2d(-1.0..1.0, -1.0..1.0)
             .map_err(err)?;
-        chart.configure_mesh().disable_mesh().x_desc("ax").y_desc("ay").label_style(("sans-serif", 11)).draw().map_err(err)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc("ax")
+            .y_desc("ay")
+            .label_style(("sans-serif", 11))
+            .draw()
+            .map_err(err)?;
         let rects = (0..n * n).map(|idx| {
             let (i, j) = (idx % n, idx / n);
-            let v = if values[idx].is_finite() { (values[idx] - max).exp() } else { 0.0 };
+            let v = if values[idx].is_finite() {
+                (values[idx] - max).exp()
+            } else {
+                0.0
+            };
             let (x0, y0) = (-1.0 + i as f64 * cell, -1.0 + j as f64 * cell);
             Rectangle::new([(x0, y0), (x0 + cell, y0 + cell)], heat(v).filled())
         });
         chart.draw_series(rects).map_err(err)?;
     }
-    root.present().map_err(err).with_context(|| format!("writing {}", out.display()))?;
+    root.present()
+        .map_err(err)
+        .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
 }
 
@@ -243,6 +347,10 @@ fn heat(v: f64) -> RGBColor {
         RGBColor(255, lerp(255.0, 170.0, t), lerp(255.0, 60.0, t))
     } else {
         let t = (v - 0.5) / 0.5;
-        RGBColor(lerp(255.0, 140.0, t), lerp(170.0, 0.0, t), lerp(60.0, 0.0, t))
+        RGBColor(
+            lerp(255.0, 140.0, t),
+            lerp(170.0, 0.0, t),
+            lerp(60.0, 0.0, t),
+        )
     }
 }

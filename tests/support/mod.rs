@@ -17,7 +17,11 @@ use std::sync::OnceLock;
 pub fn profile_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("current_exe");
     let deps = exe.parent().expect("test binary has a folder");
-    let dir = if deps.file_name().is_some_and(|n| n == "deps") { deps.parent().expect("profile folder") } else { deps };
+    let dir = if deps.file_name().is_some_and(|n| n == "deps") {
+        deps.parent().expect("profile folder")
+    } else {
+        deps
+    };
     dir.to_path_buf()
 }
 
@@ -25,12 +29,22 @@ fn build_once() -> &'static Result<PathBuf, String> {
     static BUILT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
     BUILT.get_or_init(|| {
         let profile_dir = profile_dir();
-        let profile = profile_dir.file_name().and_then(|n| n.to_str()).unwrap_or("debug").to_string();
+        let profile = profile_dir
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("debug")
+            .to_string();
         let target_dir = profile_dir.parent().expect("target folder").to_path_buf();
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml");
         let mut cmd = Command::new(&cargo);
-        cmd.arg("build").arg("--workspace").arg("--bins").arg("--manifest-path").arg(&manifest).arg("--target-dir").arg(&target_dir);
+        cmd.arg("build")
+            .arg("--workspace")
+            .arg("--bins")
+            .arg("--manifest-path")
+            .arg(&manifest)
+            .arg("--target-dir")
+            .arg(&target_dir);
         match profile.as_str() {
             "debug" => {}
             "release" => {
@@ -40,9 +54,14 @@ fn build_once() -> &'static Result<PathBuf, String> {
                 cmd.arg("--profile").arg(other);
             }
         }
-        let out = cmd.output().map_err(|e| format!("cannot run {cargo}: {e}"))?;
+        let out = cmd
+            .output()
+            .map_err(|e| format!("cannot run {cargo}: {e}"))?;
         if !out.status.success() {
-            return Err(format!("`cargo build --workspace --bins` failed:\n{}", String::from_utf8_lossy(&out.stderr)));
+            return Err(format!(
+                "`cargo build --workspace --bins` failed:\n{}",
+                String::from_utf8_lossy(&out.stderr)
+            ));
         }
         Ok(profile_dir)
     })
@@ -56,7 +75,11 @@ pub fn bin(name: &str) -> PathBuf {
         Err(e) => panic!("{e}"),
     };
     let path = dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
-    assert!(path.exists(), "binary {} does not exist after building the workspace", path.display());
+    assert!(
+        path.exists(),
+        "binary {} does not exist after building the workspace",
+        path.display()
+    );
     path
 }
 
@@ -70,8 +93,20 @@ impl WorkDir {
     pub fn new(label: &str) -> Self {
         use std::sync::atomic::{AtomicU64, Ordering};
         static COUNTER: AtomicU64 = AtomicU64::new(0);
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
-        let label: String = label.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect();
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        let label: String = label
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
         let path = std::env::temp_dir().join(format!(
             "mdnp-{label}-{}-{}-{nanos:x}",
             std::process::id(),
@@ -107,7 +142,10 @@ where
     I: IntoIterator<Item = S>,
     S: AsRef<std::ffi::OsStr>,
 {
-    Command::new(bin(name)).args(args).output().unwrap_or_else(|e| panic!("cannot run {name}: {e}"))
+    Command::new(bin(name))
+        .args(args)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {name}: {e}"))
 }
 
 /// Stdout as text; panics with both streams when the run failed.
@@ -126,7 +164,15 @@ pub fn ok(out: &Output) -> String {
 /// panic's 101 or a signal).
 pub fn fails(out: &Output) -> String {
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert_eq!(out.status.code(), Some(1), "expected a clean error (exit 1), got {}:\nstderr:\n{stderr}", out.status);
-    assert!(!stderr.contains("panicked"), "the binary panicked:\n{stderr}");
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "expected a clean error (exit 1), got {}:\nstderr:\n{stderr}",
+        out.status
+    );
+    assert!(
+        !stderr.contains("panicked"),
+        "the binary panicked:\n{stderr}"
+    );
     stderr
 }

@@ -1,0 +1,117 @@
+//! Shared plotting helpers (plotters, PNG): the bundled font and a mean-with-band line chart.
+
+use anyhow::{anyhow, Result};
+use plotters::prelude::*;
+use std::path::Path;
+
+/// Register the bundled font once (plotters' ab_glyph backend has no system fonts).
+pub fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let bytes: &'static [u8] = include_bytes!("../assets/DejaVuSans.ttf");
+        if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_err() {
+            tracing::warn!("the bundled font did not load: figures will have no text");
+        }
+    });
+}
+
+pub fn draw_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow!("drawing failed: {e:?}")
+}
+
+/// One line of a band chart: per-x mean and a band `[lo, hi]` around it.
+pub struct BandSeries {
+    pub label: String,
+    pub colour: RGBColor,
+    pub mean: Vec<f64>,
+    pub lo: Vec<f64>,
+    pub hi: Vec<f64>,
+}
+
+/// Lines over x = 1..=len with shaded bands, a legend, and axis labels.
+pub fn band_chart(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[BandSeries],
+) -> Result<()> {
+    register_font();
+    let len = series
+        .iter()
+        .map(|s| s.mean.len())
+        .max()
+        .unwrap_or(0)
+        .max(1);
+    let finite = |v: &f64| v.is_finite();
+    let ys: Vec<f64> = series
+        .iter()
+        .flat_map(|s| s.lo.iter().chain(&s.hi).chain(&s.mean).copied())
+        .filter(finite)
+        .collect();
+    let (mut y0, mut y1) = ys
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    if !y0.is_finite() {
+        (y0, y1) = (0.0, 1.0);
+    }
+    if y1 - y0 < 1e-9 {
+        y1 = y0 + 1.0;
+    }
+    let pad = 0.05 * (y1 - y0);
+    let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(12)
+        .x_label_area_size(44)
+        .y_label_area_size(80)
+        .build_cartesian_2d(1f64..len as f64, (y0 - pad)..(y1 + pad))
+        .map_err(draw_err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(draw_err)?;
+    for s in series {
+        let band: Vec<(f64, f64)> = (0..s.lo.len())
+            .map(|i| ((i + 1) as f64, s.hi[i]))
+            .chain((0..s.lo.len()).rev().map(|i| ((i + 1) as f64, s.lo[i])))
+            .filter(|p| p.1.is_finite())
+            .collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                band,
+                s.colour.mix(0.18).filled(),
+            )))
+            .map_err(draw_err)?;
+        let colour = s.colour;
+        chart
+            .draw_series(LineSeries::new(
+                s.mean
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, v)| v.is_finite())
+                    .map(|(i, &v)| ((i + 1) as f64, v)),
+                colour.stroke_width(2),
+            ))
+            .map_err(draw_err)?
+            .label(s.label.clone())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(3))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 16))
+        .draw()
+        .map_err(draw_err)?;
+    root.present().map_err(draw_err)?;
+    Ok(())
+}

@@ -1,0 +1,277 @@
+//! `learner report`: aggregates finished runs (each a folder with `episodes.csv` and
+//! `summary.json`) into the experiment's `summary.json`, `summary.md` and figures.
+//!
+//! `summary.json` layout: `summary[domain][method][metric]` = mean, std, ci95, n, values;
+//! `summary[domain]["cap_vs_ddpg"][metric]` = Welch's t-test of cap minus ddpg.
+//! `time_to_threshold` of a run that never reaches the threshold counts as `episodes + 1`.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use common::plot::{band_chart, BandSeries};
+use common::stats::{describe, welch, Describe, Welch};
+use common::train::{read_episodes, EpisodeRecord, Summary};
+use plotters::style::RGBColor;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+#[derive(Args, Debug)]
+pub struct ReportArgs {
+    /// Run folders (each with episodes.csv and summary.json), or folders that contain them.
+    #[arg(long, required = true, num_args = 1..)]
+    runs: Vec<PathBuf>,
+    /// Where summary.json, summary.md and the figures go.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub const METRICS: [&str; 8] = [
+    "jumpstart",
+    "asymptotic",
+    "total_safety",
+    "safety_first10",
+    "safety_first50",
+    "explore_safety_rate",
+    "time_to_threshold",
+    "goal_frac_last20",
+];
+
+struct Run {
+    summary: Summary,
+    episodes: Vec<EpisodeRecord>,
+}
+
+fn metric(s: &Summary, name: &str) -> f64 {
+    match name {
+        "jumpstart" => s.jumpstart,
+        "asymptotic" => s.asymptotic,
+        "total_safety" => s.total_safety as f64,
+        "safety_first10" => s.safety_first10 as f64,
+        "safety_first50" => s.safety_first50 as f64,
+        "explore_safety_rate" => s.explore_safety_rate,
+        "time_to_threshold" => s.time_to_threshold.unwrap_or(s.episodes + 1) as f64,
+        "goal_frac_last20" => s.goal_frac_last20,
+        _ => f64::NAN,
+    }
+}
+
+fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut found = Vec::new();
+    for p in paths {
+        if p.join("summary.json").is_file() {
+            found.push(p.clone());
+            continue;
+        }
+        let entries = std::fs::read_dir(p)
+            .with_context(|| format!("cannot read run folder {}", p.display()))?;
+        let mut sub: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|d| d.join("summary.json").is_file())
+            .collect();
+        sub.sort();
+        if sub.is_empty() {
+            bail!(
+                "{} holds no run (no summary.json in it or its sub-folders)",
+                p.display()
+            );
+        }
+        found.extend(sub);
+    }
+    Ok(found)
+}
+
+fn load_run(dir: &Path) -> Result<Run> {
+    let path = dir.join("summary.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let summary: Summary = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a run summary", path.display()))?;
+    let episodes = read_episodes(&dir.join("episodes.csv"))?;
+    Ok(Run { summary, episodes })
+}
+
+/// Per-episode mean and ±1 std band over seeds of one per-episode quantity.
+fn band(
+    runs: &[&Run],
+    label: &str,
+    colour: RGBColor,
+    value: impl Fn(&EpisodeRecord) -> f64,
+) -> BandSeries {
+    let len = runs.iter().map(|r| r.episodes.len()).min().unwrap_or(0);
+    let (mut mean, mut lo, mut hi) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..len {
+        let d = describe(
+            &runs
+                .iter()
+                .map(|r| value(&r.episodes[i]))
+                .collect::<Vec<_>>(),
+        );
+        mean.push(d.mean);
+        lo.push(d.mean - d.std);
+        hi.push(d.mean + d.std);
+    }
+    BandSeries {
+        label: format!("{label} (n={})", runs.len()),
+        colour,
+        mean,
+        lo,
+        hi,
+    }
+}
+
+pub fn run(args: &ReportArgs) -> Result<()> {
+    let dirs = find_runs(&args.runs)?;
+    let runs: Vec<Run> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    // domain -> method -> runs
+    let mut groups: BTreeMap<String, BTreeMap<String, Vec<&Run>>> = BTreeMap::new();
+    for r in &runs {
+        groups
+            .entry(r.summary.domain.clone())
+            .or_default()
+            .entry(r.summary.method.clone())
+            .or_default()
+            .push(r);
+    }
+    let mut json = serde_json::Map::new();
+    let mut md = String::from("# Experiment summary\n\n");
+    writeln!(
+        md,
+        "Mean ± std over seeds, [95% CI of the mean]; `cap − ddpg` with Welch's t-test p-value.\n"
+    )?;
+    for (domain, methods) in &groups {
+        let mut dom_json = serde_json::Map::new();
+        let mut stats: BTreeMap<&str, BTreeMap<&str, Describe>> = BTreeMap::new();
+        for (method, rs) in methods {
+            let mut m_json = serde_json::Map::new();
+            for name in METRICS {
+                let d = describe(
+                    &rs.iter()
+                        .map(|r| metric(&r.summary, name))
+                        .collect::<Vec<_>>(),
+                );
+                m_json.insert(name.into(), serde_json::to_value(&d)?);
+                stats.entry(method.as_str()).or_default().insert(name, d);
+            }
+            dom_json.insert(method.clone(), serde_json::Value::Object(m_json));
+        }
+        let mut tests: BTreeMap<&str, Welch> = BTreeMap::new();
+        if let (Some(cap), Some(ddpg)) = (methods.get("cap"), methods.get("ddpg")) {
+            let mut t_json = serde_json::Map::new();
+            for name in METRICS {
+                let w = welch(
+                    &cap.iter()
+                        .map(|r| metric(&r.summary, name))
+                        .collect::<Vec<_>>(),
+                    &ddpg
+                        .iter()
+                        .map(|r| metric(&r.summary, name))
+                        .collect::<Vec<_>>(),
+                );
+                t_json.insert(name.into(), serde_json::to_value(&w)?);
+                tests.insert(name, w);
+            }
+            dom_json.insert("cap_vs_ddpg".into(), serde_json::Value::Object(t_json));
+        }
+        json.insert(domain.clone(), serde_json::Value::Object(dom_json));
+
+        // The table.
+        writeln!(md, "## {domain}\n")?;
+        let method_names: Vec<&str> = methods.keys().map(|s| s.as_str()).collect();
+        write!(md, "| metric |")?;
+        for m in &method_names {
+            write!(md, " {m} |")?;
+        }
+        writeln!(md, " cap − ddpg (p) |")?;
+        writeln!(md, "|---|{}---|", "---|".repeat(method_names.len()))?;
+        for name in METRICS {
+            write!(md, "| {name} |")?;
+            for m in &method_names {
+                let d = &stats[m][name];
+                write!(
+                    md,
+                    " {} ± {} [{}, {}] |",
+                    fmt(d.mean),
+                    fmt(d.std),
+                    fmt(d.ci95[0]),
+                    fmt(d.ci95[1])
+                )?;
+            }
+            match tests.get(name) {
+                Some(w) => writeln!(
+                    md,
+                    " {} ({}) |",
+                    fmt(w.diff),
+                    w.p_value.map_or("n/a".into(), |p| format!("{p:.3}"))
+                )?,
+                None => writeln!(md, " n/a |")?,
+            }
+        }
+        writeln!(md)?;
+
+        // The figures.
+        let palette = |m: &str| {
+            if m == "cap" {
+                RGBColor(200, 60, 40)
+            } else {
+                RGBColor(40, 90, 200)
+            }
+        };
+        let label = |m: &str| {
+            if m == "cap" {
+                "DDPG-CAP".to_string()
+            } else {
+                "DDPG".to_string()
+            }
+        };
+        let series = |f: &dyn Fn(&EpisodeRecord) -> f64| -> Vec<BandSeries> {
+            methods
+                .iter()
+                .map(|(m, rs)| band(rs, &label(m), palette(m), f))
+                .collect()
+        };
+        band_chart(
+            &args.out.join(format!("{domain}_return.png")),
+            &format!("{domain}: return per episode (mean ± std over seeds)"),
+            "episode",
+            "return",
+            &series(&|e| e.ret),
+        )?;
+        band_chart(
+            &args.out.join(format!("{domain}_safety.png")),
+            &format!("{domain}: safety count per episode"),
+            "episode",
+            "collisions + pothole visits",
+            &series(&|e| e.safety as f64),
+        )?;
+        band_chart(
+            &args.out.join(format!("{domain}_explore_safety.png")),
+            &format!("{domain}: safety count of exploratory steps per episode"),
+            "episode",
+            "safety count of exploratory steps",
+            &series(&|e| e.explore_safety as f64),
+        )?;
+        writeln!(md, "![return]({domain}_return.png) ![safety]({domain}_safety.png) ![explore safety]({domain}_explore_safety.png)\n")?;
+    }
+    let summary_path = args.out.join("summary.json");
+    common::files::write_atomic(
+        &summary_path,
+        serde_json::to_string_pretty(&serde_json::Value::Object(json))?.as_bytes(),
+    )?;
+    common::files::write_atomic(&args.out.join("summary.md"), md.as_bytes())?;
+    println!("{}", summary_path.display());
+    Ok(())
+}
+
+fn fmt(v: f64) -> String {
+    if !v.is_finite() {
+        "n/a".into()
+    } else if v.abs() >= 100.0 {
+        format!("{v:.0}")
+    } else if v.abs() >= 1.0 {
+        format!("{v:.2}")
+    } else {
+        format!("{v:.3}")
+    }
+}
