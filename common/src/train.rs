@@ -668,6 +668,31 @@ mod tests {
         assert!(format!("{err:#}").contains("--prior"));
     }
 
+    /// The long measurement (5 seeds, both domains) is `scripts/ddpg_learns.sh`; this keeps
+    /// one seed of the cross task: 200 episodes with the method's defaults must end at the goal.
+    #[test]
+    fn solo_ddpg_learns_the_cross_target_task() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = TrainConfig::new(Domain::cross(), Method::Ddpg, 200, 1);
+        let out = SoloOutput {
+            dir: dir.path(),
+            record: None,
+            progress: false,
+        };
+        let s = run_solo(&config, None, &out).unwrap();
+        assert!(
+            s.goal_frac_last20 >= 0.8,
+            "goal reached in {} of the last 20 episodes",
+            s.goal_frac_last20
+        );
+        assert!(
+            s.asymptotic > s.jumpstart + 1000.0,
+            "{} -> {}",
+            s.jumpstart,
+            s.asymptotic
+        );
+    }
+
     #[test]
     fn metrics_on_known_records() {
         let config = TrainConfig::new(Domain::cross(), Method::Ddpg, 30, 0);
