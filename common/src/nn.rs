@@ -14,7 +14,7 @@
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
 use anyhow::{bail, ensure, Result};
-use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector, Dyn, Matrix, StorageMut};
+use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector, Dyn};
 use rand::Rng;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
@@ -73,31 +73,126 @@ fn tview<T: Scalar>(m: &DMatrix<T>) -> DMatrixView<'_, T, Dyn, Dyn> {
     DMatrixView::<T, Dyn, Dyn>::from_slice_with_strides(m.as_slice(), cc, r, r.max(1), 1)
 }
 
-/// `out = a * bᵀ`.
-fn gemm_nt<T: Scalar, S: StorageMut<T, Dyn, Dyn>>(
-    out: &mut Matrix<T, Dyn, Dyn, S>,
-    a: &DMatrix<T>,
-    b: &DMatrix<T>,
-) {
-    let (o1, o2) = out.shape();
-    if big([o1, o2, a.nrows(), a.ncols()]) {
-        out.gemm(T::one(), a, &tview(b), T::zero());
+/// Rows below which the axpy form's inner loop is too short to be efficient.
+const SHORT: usize = 8;
+
+/// `out (m×n) = a (m×p) * b (p×n)` as axpy over contiguous columns of `a` (inner loop over m).
+fn small_nn_axpy<T: Scalar>(out: &mut [T], m: usize, n: usize, p: usize, a: &[T], b: &[T]) {
+    for j in 0..n {
+        let oc = &mut out[j * m..(j + 1) * m];
+        oc.iter_mut().for_each(|v| *v = T::zero());
+        for k in 0..p {
+            let bkj = b[k + j * p];
+            for (o, &x) in oc.iter_mut().zip(&a[k * m..(k + 1) * m]) {
+                *o += x * bkj;
+            }
+        }
+    }
+}
+
+/// Dot product with 8 independent accumulators (vectorisable; fixed summation order).
+#[inline]
+fn dot<T: Scalar>(a: &[T], b: &[T]) -> T {
+    debug_assert_eq!(a.len(), b.len());
+    let mut acc = [T::zero(); 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    let mut tail = T::zero();
+    for (&x, &y) in ra.iter().zip(rb) {
+        tail += x * y;
+    }
+    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+}
+
+/// `out (m×n) = at (p×m)ᵀ * b (p×n)` as contiguous dot products (inner loop over p).
+fn small_tn_dot<T: Scalar>(out: &mut [T], m: usize, n: usize, p: usize, at: &[T], b: &[T]) {
+    for j in 0..n {
+        let bc = &b[j * p..(j + 1) * p];
+        for i in 0..m {
+            out[i + j * m] = dot(&at[i * p..(i + 1) * p], bc);
+        }
+    }
+}
+
+/// Small-matrix `out = a * b`, choosing the loop order whose inner loop is long.
+fn small_nn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &[T]) {
+    let p = a.ncols();
+    if m >= SHORT || p < SHORT {
+        small_nn_axpy(out, m, n, p, a.as_slice(), b);
     } else {
-        out.gemm(T::one(), a, &b.transpose(), T::zero());
+        let at = a.transpose();
+        small_tn_dot(out, m, n, p, at.as_slice(), b);
+    }
+}
+
+/// `out = a * b` (all column-major, contiguous).
+fn gemm_nn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMatrix<T>) {
+    assert_eq!(out.len(), m * n);
+    let p = a.ncols();
+    assert_eq!(
+        (a.nrows(), b.nrows(), b.ncols()),
+        (m, p, n),
+        "gemm_nn: shape mismatch"
+    );
+    if big([m, n, m, p]) {
+        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, b, T::zero());
+    } else {
+        // nalgebra's small fallback makes one call per column of `a` per column of `b`
+        small_nn(out, m, n, a, b.as_slice());
+    }
+}
+
+/// `out = a * bᵀ`.
+fn gemm_nt<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMatrix<T>) {
+    assert_eq!(out.len(), m * n);
+    let p = a.ncols();
+    assert_eq!(
+        (a.nrows(), b.nrows(), b.ncols()),
+        (m, n, p),
+        "gemm_nt: shape mismatch"
+    );
+    if big([m, n, m, p]) {
+        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &tview(b), T::zero());
+    } else if m >= SHORT {
+        // out[:, j] = Σ_k b[j, k] a[:, k]
+        let (av, bv) = (a.as_slice(), b.as_slice());
+        for j in 0..n {
+            let oc = &mut out[j * m..(j + 1) * m];
+            oc.iter_mut().for_each(|v| *v = T::zero());
+            for k in 0..p {
+                let bjk = bv[j + k * n];
+                for (o, &x) in oc.iter_mut().zip(&av[k * m..(k + 1) * m]) {
+                    *o += x * bjk;
+                }
+            }
+        }
+    } else {
+        let bt = b.transpose();
+        small_nn(out, m, n, a, bt.as_slice());
     }
 }
 
 /// `out = aᵀ * b`.
-fn gemm_tn<T: Scalar, S: StorageMut<T, Dyn, Dyn>>(
-    out: &mut Matrix<T, Dyn, Dyn, S>,
-    a: &DMatrix<T>,
-    b: &DMatrix<T>,
-) {
-    let (o1, o2) = out.shape();
-    if big([o1, o2, a.ncols(), a.nrows()]) {
-        out.gemm(T::one(), &tview(a), b, T::zero());
+fn gemm_tn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMatrix<T>) {
+    assert_eq!(out.len(), m * n);
+    let p = a.nrows();
+    assert_eq!(
+        (a.ncols(), b.nrows(), b.ncols()),
+        (m, p, n),
+        "gemm_tn: shape mismatch"
+    );
+    if big([m, n, m, p]) {
+        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), &tview(a), b, T::zero());
+    } else if p >= SHORT || m < SHORT {
+        small_tn_dot(out, m, n, p, a.as_slice(), b.as_slice());
     } else {
-        out.gemm(T::one(), &a.transpose(), b, T::zero());
+        let at = a.transpose();
+        small_nn_axpy(out, m, n, p, at.as_slice(), b.as_slice());
     }
 }
 
@@ -123,10 +218,10 @@ impl Activation {
         match self {
             Activation::Identity => {}
             Activation::Relu => {
+                // unconditional store of a select: vectorises (a branch per element does not)
+                let z = T::zero();
                 for x in v {
-                    if *x < T::zero() {
-                        *x = T::zero();
-                    }
+                    *x = if *x > z { *x } else { z };
                 }
             }
             Activation::Tanh => {
@@ -145,10 +240,9 @@ impl Activation {
         match self {
             Activation::Identity => {}
             Activation::Relu => {
+                let z = T::zero();
                 for (gi, &ai) in g.iter_mut().zip(a) {
-                    if ai <= T::zero() {
-                        *gi = T::zero();
-                    }
+                    *gi = if ai > z { *gi } else { z };
                 }
             }
             Activation::Tanh => {
@@ -211,7 +305,8 @@ impl<T: Scalar> Linear<T> {
         if out.shape() != (self.outputs(), batch) {
             *out = DMatrix::zeros(self.outputs(), batch);
         }
-        out.gemm(T::one(), &self.w, x, T::zero());
+        let (m, n) = out.shape();
+        gemm_nn(out.as_mut_slice(), m, n, &self.w, x);
         let b = self.b.as_slice();
         if !b.is_empty() {
             for col in out.as_mut_slice().chunks_exact_mut(b.len()) {
@@ -239,11 +334,23 @@ impl<T: Scalar> Linear<T> {
         assert_eq!(grad_out.nrows(), self.outputs());
         assert_eq!(grad_out.ncols(), x.ncols());
         let mut dw = DMatrix::zeros(self.outputs(), self.inputs());
-        gemm_nt(&mut dw, grad_out, x);
+        gemm_nt(
+            dw.as_mut_slice(),
+            self.outputs(),
+            self.inputs(),
+            grad_out,
+            x,
+        );
         let mut db = DVector::zeros(self.outputs());
         row_sums_into(grad_out, db.as_mut_slice());
         let mut gx = DMatrix::zeros(self.inputs(), x.ncols());
-        gemm_tn(&mut gx, &self.w, grad_out);
+        gemm_tn(
+            gx.as_mut_slice(),
+            self.inputs(),
+            x.ncols(),
+            &self.w,
+            grad_out,
+        );
         (gx, dw, db)
     }
 }
@@ -502,12 +609,11 @@ impl<T: Scalar> Mlp<T> {
             if let Some(grads) = grads.as_deref_mut() {
                 let (o, i) = layer.w.shape();
                 let (wpart, bpart) = grads[offs[l]..offs[l + 1]].split_at_mut(o * i);
-                let mut dw = DMatrixViewMut::from_slice(wpart, o, i);
-                gemm_nt(&mut dw, &g, a_in);
+                gemm_nt(wpart, o, i, &g, a_in);
                 row_sums_into(&g, bpart);
             }
             let mut gx = DMatrix::zeros(layer.inputs(), batch);
-            gemm_tn(&mut gx, &layer.w, &g);
+            gemm_tn(gx.as_mut_slice(), layer.inputs(), batch, &layer.w, &g);
             g = gx;
         }
         g
@@ -901,6 +1007,49 @@ mod tests {
     const TOL: f64 = 1e-6;
 
     #[test]
+    fn matmul_kernels_match_reference_on_all_small_and_large_shapes() {
+        let mut rng = StdRng::seed_from_u64(99);
+        for &m in &[1usize, 2, 5, 6, 7, 8, 9, 17] {
+            for &n in &[1usize, 3, 6, 9, 64] {
+                for &p in &[1usize, 4, 6, 8, 13] {
+                    let a = rand_mat(m, p, &mut rng, 1.0);
+                    let b = rand_mat(p, n, &mut rng, 1.0);
+                    let reference = &a * &b; // nalgebra, no strided views
+                    let mut out = vec![0.0; m * n];
+                    gemm_nn(&mut out, m, n, &a, &b);
+                    assert!(
+                        (DMatrix::from_column_slice(m, n, &out) - &reference)
+                            .abs()
+                            .max()
+                            < 1e-12,
+                        "nn {m}x{p}x{n}"
+                    );
+                    let bt = b.transpose();
+                    out.iter_mut().for_each(|v| *v = f64::NAN);
+                    gemm_nt(&mut out, m, n, &a, &bt);
+                    assert!(
+                        (DMatrix::from_column_slice(m, n, &out) - &reference)
+                            .abs()
+                            .max()
+                            < 1e-12,
+                        "nt {m}x{p}x{n}"
+                    );
+                    let at = a.transpose();
+                    out.iter_mut().for_each(|v| *v = f64::NAN);
+                    gemm_tn(&mut out, m, n, &at, &b);
+                    assert!(
+                        (DMatrix::from_column_slice(m, n, &out) - &reference)
+                            .abs()
+                            .max()
+                            < 1e-12,
+                        "tn {m}x{p}x{n}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
     fn linear_gradcheck_params_and_inputs() {
         let mut rng = StdRng::seed_from_u64(1);
         let mut lin = Linear::<f64>::new(4, 3);
@@ -1273,5 +1422,138 @@ mod tests {
         m2.load_flat(&flat).unwrap();
         assert_eq!(m2.flat_params(), after);
         assert_eq!(a1, a2);
+    }
+}
+
+#[cfg(test)]
+mod perf {
+    use super::*;
+    use rand::rngs::StdRng;
+    use rand::SeedableRng;
+
+    /// Rough DDPG-update cost with the networks' primitives (run with
+    /// `cargo test --release -p common --lib nn::perf -- --ignored --nocapture`).
+    #[test]
+    #[ignore]
+    fn ddpg_like_update_rate() {
+        let mut rng = StdRng::seed_from_u64(0);
+        let mut actor = Mlp::<f32>::new(&[2, 64, 64, 2], Activation::Relu, Activation::Tanh);
+        let mut critic = Mlp::<f32>::new(&[4, 64, 64, 1], Activation::Relu, Activation::Identity);
+        actor.init_ddpg(3e-3, &mut rng);
+        critic.init_ddpg(3e-3, &mut rng);
+        let (mut ta, mut tc) = (actor.clone(), critic.clone());
+        let mut oa = Adam::new(actor.num_params(), AdamConfig::default());
+        let mut oc = Adam::new(critic.num_params(), AdamConfig::default());
+        let b = 64;
+        let s = DMatrix::<f32>::from_fn(2, b, |_, _| rng.random_range(-1.0..1.0));
+        let sa = DMatrix::<f32>::from_fn(4, b, |_, _| rng.random_range(-1.0..1.0));
+        let mut cg = vec![0.0f32; critic.num_params()];
+        let mut ag = vec![0.0f32; actor.num_params()];
+        let mut t1 = MlpTape::new();
+        let mut t2 = MlpTape::new();
+        let n = 3000;
+        // on-CPU time of this thread (ns), robust to other processes sharing the cores
+        let cpu_ns = || -> f64 {
+            std::fs::read_to_string("/proc/thread-self/schedstat")
+                .ok()
+                .and_then(|s| s.split_whitespace().next()?.parse().ok())
+                .unwrap_or(f64::NAN)
+        };
+        let cpu0 = cpu_ns();
+        let start = std::time::Instant::now();
+        for _ in 0..n {
+            let a2 = ta.predict(&s);
+            let mut sa2 = sa.clone();
+            sa2.rows_mut(2, 2).copy_from(&a2);
+            let q2 = tc.predict(&sa2);
+            critic.forward_into(&sa, &mut t1);
+            let g = (t1.output() - &q2) * (2.0 / b as f32);
+            critic.backward_into(&t1, &g, &mut cg);
+            oc.step_mlp(&mut critic, &cg);
+            actor.forward_into(&s, &mut t2);
+            let mut sa3 = sa.clone();
+            sa3.rows_mut(2, 2).copy_from(t2.output());
+            critic.forward_into(&sa3, &mut t1);
+            let gq = DMatrix::<f32>::from_element(1, b, -1.0 / b as f32);
+            let dqda = critic.input_grad(&t1, &gq).rows(2, 2).into_owned();
+            actor.backward_into(&t2, &dqda, &mut ag);
+            oa.step_mlp(&mut actor, &ag);
+            ta.soft_update_from(&actor, 1e-3);
+            tc.soft_update_from(&critic, 1e-3);
+        }
+        let dt = start.elapsed().as_secs_f64();
+        let cpu = (cpu_ns() - cpu0) * 1e-9;
+        eprintln!(
+            "{:.0} updates/s wall, {:.0} updates/s of on-CPU time",
+            n as f64 / dt,
+            n as f64 / cpu
+        );
+    }
+}
+
+#[cfg(test)]
+mod perf2 {
+    use super::*;
+    use rand::rngs::StdRng;
+    use rand::SeedableRng;
+    fn time(name: &str, n: usize, mut f: impl FnMut()) {
+        let cpu_ns = || -> f64 {
+            std::fs::read_to_string("/proc/thread-self/schedstat")
+                .ok()
+                .and_then(|s| s.split_whitespace().next()?.parse().ok())
+                .unwrap_or(f64::NAN)
+        };
+        let c0 = cpu_ns();
+        for _ in 0..n {
+            f();
+        }
+        eprintln!("{name}: {:.2} us on-CPU", (cpu_ns() - c0) * 1e-3 / n as f64);
+    }
+    #[test]
+    #[ignore]
+    fn breakdown() {
+        let mut rng = StdRng::seed_from_u64(0);
+        let mut critic = Mlp::<f32>::new(&[4, 64, 64, 1], Activation::Relu, Activation::Identity);
+        critic.init_ddpg(3e-3, &mut rng);
+        let sa = DMatrix::<f32>::from_fn(4, 64, |_, _| rng.random_range(-1.0..1.0));
+        let mut t = MlpTape::new();
+        critic.forward_into(&sa, &mut t);
+        let g = DMatrix::<f32>::from_element(1, 64, 0.1);
+        let mut cg = vec![0.0f32; critic.num_params()];
+        time("critic forward_into", 2000, || {
+            critic.forward_into(&sa, &mut t)
+        });
+        time("critic predict", 2000, || {
+            critic.predict(&sa);
+        });
+        time("critic backward_into", 2000, || {
+            critic.backward_into(&t, &g, &mut cg);
+        });
+        time("critic input_grad", 2000, || {
+            critic.input_grad(&t, &g);
+        });
+        let mut o = Adam::new(critic.num_params(), AdamConfig::default());
+        time("adam", 2000, || o.step_mlp(&mut critic, &cg));
+        let c2 = critic.clone();
+        time("soft", 2000, || critic.soft_update_from(&c2, 1e-3));
+        let a = DMatrix::<f32>::from_fn(64, 64, |_, _| 0.5);
+        let mut out = DMatrix::<f32>::zeros(64, 64);
+        time("gemm 64^3", 2000, || out.gemm(1.0, &a, &a, 0.0));
+        let l = &critic.layers[1];
+        time("layer1 fwd", 2000, || l.forward_into(&a, &mut out));
+        let l0 = &critic.layers[0];
+        time("layer0 fwd", 2000, || l0.forward_into(&sa, &mut out));
+        let l2 = &critic.layers[2];
+        let mut o1 = DMatrix::<f32>::zeros(1, 64);
+        time("layer2 fwd", 2000, || l2.forward_into(&a, &mut o1));
+        time("layer2 bwd", 2000, || {
+            l2.backward(&a, &o1);
+        });
+        time("layer0 bwd", 2000, || {
+            l0.backward(&sa, &out);
+        });
+        time("layer1 bwd", 2000, || {
+            l.backward(&a, &out);
+        });
     }
 }
