@@ -249,3 +249,316 @@ fn bad_expert_csvs_are_refused_when_plotting() {
         assert!(err.contains(needle) && err.contains(name), "{name}: {err}");
     }
 }
+
+/// Small, fast training flags for tests.
+const SMALL: [&str; 6] = ["--layers", "2", "--width", "32", "--batch", "64"];
+
+fn collect_cross(dir: &WorkDir, pairs: &str) -> std::path::PathBuf {
+    let csv = dir.join("cross.csv");
+    ok(&run(
+        "prior",
+        [
+            "collect",
+            "--domain",
+            "cross",
+            "--out",
+            s(&csv),
+            "--pairs",
+            pairs,
+            "--seed",
+            "1",
+        ],
+    ));
+    csv
+}
+
+fn train_cross(dir: &WorkDir, csv: &std::path::Path, extra: &[&str]) -> std::path::PathBuf {
+    let model = dir.join("cross.bin");
+    let mut args = vec![
+        "train",
+        "--data",
+        s(csv),
+        "--domain",
+        "cross",
+        "--components",
+        "2",
+        "--out",
+        s(&model),
+        "--seed",
+        "5",
+    ];
+    args.extend_from_slice(&SMALL);
+    args.extend_from_slice(extra);
+    let out = ok(&run("prior", &args));
+    assert!(
+        out.contains("train NLL") && out.contains("test NLL"),
+        "{out}"
+    );
+    model
+}
+
+#[test]
+fn collect_train_sample_round_trip() {
+    let dir = WorkDir::new("roundtrip");
+    let csv = collect_cross(&dir, "1000");
+    let model = train_cross(&dir, &csv, &["--epochs", "5", "--restarts", "1"]);
+    // The per-epoch log beside the model.
+    let log = std::fs::read_to_string(dir.join("cross.bin.nll.csv")).unwrap();
+    let mut lines = log.lines();
+    assert_eq!(lines.next().unwrap(), "epoch,train_nll,test_nll");
+    assert!(lines.count() >= 1);
+    // The model records the domain and the data hash.
+    let m = common::prior_model::PriorModel::load(&model).unwrap();
+    assert_eq!(m.domain, Domain::cross());
+    assert_eq!(m.data_hash, ExpertData::read_csv(&csv).unwrap().hash());
+    assert_eq!(m.mdn.components, 2);
+    // Sampling: N rows per state, deterministic for a seed, actions in the box.
+    let sample = |seed: &str| {
+        ok(&run(
+            "prior",
+            [
+                "sample",
+                "--model",
+                s(&model),
+                "--state",
+                "10,28",
+                "--state",
+                "28,40",
+                "--n",
+                "25",
+                "--seed",
+                seed,
+            ],
+        ))
+    };
+    let a = sample("3");
+    assert_eq!(a, sample("3"));
+    assert_ne!(a, sample("4"));
+    let rows: Vec<&str> = a.lines().collect();
+    assert_eq!(rows[0], "sx,sy,ax,ay");
+    assert_eq!(rows.len(), 51);
+    assert!(rows[1].starts_with("10,28,") && rows[26].starts_with("28,40,"));
+    for r in &rows[1..] {
+        let v: Vec<f64> = r.split(',').map(|x| x.parse().unwrap()).collect();
+        assert!(v[2].abs() <= 1.0 && v[3].abs() <= 1.0, "{r}");
+    }
+    // --states from a CSV (the expert file itself has sx,sy columns).
+    let states = dir.join("states.csv");
+    std::fs::write(&states, "sx,sy\n10,28\n28,40\n").unwrap();
+    let b = ok(&run(
+        "prior",
+        [
+            "sample",
+            "--model",
+            s(&model),
+            "--states",
+            s(&states),
+            "--n",
+            "25",
+            "--seed",
+            "3",
+        ],
+    ));
+    assert_eq!(a, b);
+}
+
+#[test]
+fn cross_prior_concentrates_on_the_corridors_pure_actions() {
+    let dir = WorkDir::new("crossmodes");
+    let csv = collect_cross(&dir, "4000");
+    let model = train_cross(&dir, &csv, &["--epochs", "150", "--restarts", "4"]);
+    let out = ok(&run(
+        "prior",
+        [
+            "evaluate",
+            "--model",
+            s(&model),
+            "--n",
+            "400",
+            "--episodes",
+            "2",
+        ],
+    ));
+    let json: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let modes = json["modes"].as_array().unwrap();
+    assert_eq!(modes.len(), 5, "{out}");
+    let frac = |i: usize, k: usize| modes[i]["pure"][k].as_f64().unwrap();
+    // Default states: left and right arms (horizontal), bottom and top arms (vertical), centre.
+    for (i, (a, b)) in [(0, (0, 1)), (1, (0, 1)), (2, (2, 3)), (3, (2, 3))] {
+        let (fa, fb) = (frac(i, a), frac(i, b));
+        assert!(
+            fa + fb > 0.8,
+            "state {i}: {fa} + {fb} of samples on the corridor's pure actions\n{out}"
+        );
+        assert!(
+            fa > 0.25 && fb > 0.25,
+            "state {i}: {fa} vs {fb}, expected roughly half each\n{out}"
+        );
+    }
+    // Centre: both axes represented.
+    assert!(
+        frac(4, 0) + frac(4, 1) > 0.05 && frac(4, 2) + frac(4, 3) > 0.05,
+        "centre\n{out}"
+    );
+}
+
+#[test]
+fn bad_model_files_are_refused_with_the_file_named() {
+    let dir = WorkDir::new("badmodel");
+    let csv = collect_cross(&dir, "400");
+    let model = train_cross(&dir, &csv, &["--epochs", "2", "--restarts", "1"]);
+    let bytes = std::fs::read(&model).unwrap();
+    let truncated = dir.join("truncated.bin");
+    std::fs::write(&truncated, &bytes[..bytes.len() - 7]).unwrap();
+    let flipped = dir.join("flipped.bin");
+    let mut f = bytes.clone();
+    let mid = f.len() / 2;
+    f[mid] ^= 0x01;
+    std::fs::write(&flipped, &f).unwrap();
+    let foreign = dir.join("foreign.bin");
+    std::fs::write(&foreign, b"this is not a model at all, just some bytes").unwrap();
+    let missing = dir.join("missing.bin");
+    for (path, needle) in [
+        (&truncated, "truncated"),
+        (&flipped, "corrupted"),
+        (&foreign, "not an mdn-priors file"),
+        (&csv, "not an mdn-priors file"),
+        (&missing, "cannot read"),
+    ] {
+        for cmd in [
+            &["sample", "--model", s(path), "--state", "10,28"][..],
+            &["evaluate", "--model", s(path), "--episodes", "1"][..],
+        ] {
+            let err = fails(&run("prior", cmd));
+            let name = path.file_name().unwrap().to_str().unwrap();
+            assert!(err.contains(name) && err.contains(needle), "{cmd:?}: {err}");
+        }
+    }
+    // A model for another domain: refused unless overridden.
+    let err = fails(&run(
+        "prior",
+        [
+            "sample",
+            "--model",
+            s(&model),
+            "--state",
+            "10,28",
+            "--domain",
+            "pothole",
+        ],
+    ));
+    assert!(
+        err.contains("--allow-domain-mismatch") && err.contains("cross.bin"),
+        "{err}"
+    );
+    ok(&run(
+        "prior",
+        [
+            "sample",
+            "--model",
+            s(&model),
+            "--state",
+            "10,28",
+            "--domain",
+            "pothole",
+            "--allow-domain-mismatch",
+        ],
+    ));
+    ok(&run(
+        "prior",
+        [
+            "sample",
+            "--model",
+            s(&model),
+            "--state",
+            "10,28",
+            "--domain",
+            "cross",
+        ],
+    ));
+    let err = fails(&run(
+        "prior",
+        [
+            "plot",
+            "--model",
+            s(&model),
+            "--what",
+            "density",
+            "--domain",
+            "pothole",
+            "--out",
+            s(&dir.join("d.png")),
+        ],
+    ));
+    assert!(err.contains("another domain"), "{err}");
+}
+
+#[test]
+fn training_refuses_bad_data_and_the_wrong_domain() {
+    let dir = WorkDir::new("badtrain");
+    for (name, text, needle) in BAD_CSVS {
+        let path = dir.join(name);
+        std::fs::write(&path, text).unwrap();
+        let err = fails(&run(
+            "prior",
+            [
+                "train",
+                "--data",
+                s(&path),
+                "--domain",
+                "cross",
+                "--components",
+                "2",
+                "--out",
+                s(&dir.join("m.bin")),
+            ],
+        ));
+        assert!(err.contains(needle) && err.contains(name), "{name}: {err}");
+    }
+    // Cross data (box 0..56) trained as pothole (box 0..50): states outside are refused.
+    let csv = collect_cross(&dir, "2000");
+    let err = fails(&run(
+        "prior",
+        [
+            "train",
+            "--data",
+            s(&csv),
+            "--domain",
+            "pothole",
+            "--components",
+            "2",
+            "--out",
+            s(&dir.join("m.bin")),
+        ],
+    ));
+    assert!(
+        err.contains("outside the pothole domain") && err.contains("cross.csv"),
+        "{err}"
+    );
+    assert!(!dir.join("m.bin").exists());
+}
+
+#[test]
+fn plot_model_figures() {
+    let dir = WorkDir::new("plotmodel");
+    let csv = collect_cross(&dir, "400");
+    let model = train_cross(&dir, &csv, &["--epochs", "2", "--restarts", "1"]);
+    for what in ["samples", "density"] {
+        let png = dir.join(format!("{what}.png"));
+        ok(&run(
+            "prior",
+            [
+                "plot",
+                "--model",
+                s(&model),
+                "--what",
+                what,
+                "--out",
+                s(&png),
+                "--grid",
+                "6",
+            ],
+        ));
+        assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+    }
+}

@@ -5,7 +5,11 @@
 //! - `PriorModel` (below): a trained mixture density network together with the domain it was
 //!   trained for, shared by `prior` (train / sample / serve) and the learner (`--method cap`).
 
+use crate::domain::{Domain, Point};
+use crate::mdn::{Mdn, MdnConfig};
 use anyhow::{bail, Context, Result};
+use nalgebra::DMatrix;
+use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
 
@@ -131,6 +135,198 @@ pub fn read_expert_csv(path: &Path) -> Result<ExpertData> {
     ExpertData::read_csv(path)
 }
 
+/// The framed file's kind tag and format version (see [`crate::files`]).
+pub const PRIOR_KIND: &str = "mdnprior";
+pub const PRIOR_VERSION: u32 = 1;
+
+/// How the prior was trained (recorded in the model file, printed by `prior train`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainInfo {
+    /// Architecture and optimiser settings (K, hidden layers and width, Adam, batch, epochs, patience).
+    pub config: MdnConfig,
+    /// Seed of the split, the initialisation and the minibatch order.
+    pub seed: u64,
+    /// Fraction of the pairs held out as the test set.
+    pub test_fraction: f64,
+    pub train_pairs: usize,
+    pub test_pairs: usize,
+    pub epochs_run: usize,
+    /// The epoch whose weights were kept (best test NLL).
+    pub best_epoch: usize,
+    /// Mean NLL of the kept weights on the train and the test split.
+    pub train_nll: f64,
+    pub test_nll: f64,
+    pub wall_s: f64,
+}
+
+/// A trained prior: the MDN and the domain whose state scaling it was trained with.
+///
+/// The network sees `domain.scale_state(raw_state)`; [`PriorModel::sample`] does the scaling
+/// and clips the sampled action to the action box `[-1, 1]^2` (a Gaussian mixture has
+/// unbounded support; the environment would clip it anyway, and the clip makes the returned
+/// action exactly what is executed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PriorModel {
+    pub domain: Domain,
+    pub mdn: Mdn,
+    /// State and action dimensions (2 and 2 for both domains).
+    pub state_dim: usize,
+    pub action_dim: usize,
+    /// [`ExpertData::hash`] of the training data, and its number of pairs.
+    pub data_hash: u64,
+    pub data_pairs: usize,
+    /// `mdn.body.arch_hash()` at save time.
+    pub arch_hash: u64,
+    pub train: TrainInfo,
+}
+
+/// A seed derived from a base seed and two indices (SplitMix64 finaliser over a combination):
+/// independent-looking streams for (state, draw) pairs.
+pub fn derive_seed(base: u64, a: u64, b: u64) -> u64 {
+    let mut z = base
+        ^ a.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ b.wrapping_mul(0xC2B2_AE3D_27D4_EB4F).rotate_left(17);
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn clip(a: f32) -> f64 {
+    (a as f64).clamp(-1.0, 1.0)
+}
+
+impl PriorModel {
+    /// Write the model crash-consistently (framed bincode: magic, kind, version, CRC).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        crate::files::save(path, PRIOR_KIND, PRIOR_VERSION, self)
+            .with_context(|| format!("saving prior model {}", path.display()))
+    }
+
+    /// Read a model; a truncated, corrupted, foreign or inconsistent file is refused with an
+    /// error naming it.
+    pub fn load(path: &Path) -> Result<Self> {
+        let m: PriorModel = crate::files::load(path, PRIOR_KIND, PRIOR_VERSION)?;
+        let what = path.display();
+        if m.state_dim != 2
+            || m.action_dim != 2
+            || m.mdn.input_dim != m.state_dim
+            || m.mdn.action_dim != m.action_dim
+        {
+            bail!(
+                "{what}: the prior is built for state dim {} / action dim {} (network {} -> {}), this build uses 2 -> 2",
+                m.state_dim,
+                m.action_dim,
+                m.mdn.input_dim,
+                m.mdn.action_dim
+            );
+        }
+        if m.mdn.components != m.train.config.components {
+            bail!(
+                "{what} is inconsistent: network has {} components, its record says {}",
+                m.mdn.components,
+                m.train.config.components
+            );
+        }
+        if m.mdn.body.arch_hash() != m.arch_hash {
+            bail!("{what} is inconsistent: the network's architecture hash differs from the recorded one");
+        }
+        Ok(m)
+    }
+
+    /// [`PriorModel::load`], refusing a model trained for another domain than `domain` unless
+    /// `allow_mismatch` (then a warning is logged and the model keeps using the state scaling
+    /// of the domain it was trained for).
+    pub fn load_for(path: &Path, domain: &Domain, allow_mismatch: bool) -> Result<Self> {
+        let m = Self::load(path)?;
+        if m.domain != *domain {
+            let what = describe_difference(&m.domain, domain);
+            if !allow_mismatch {
+                bail!(
+                    "{} was trained for another domain ({what}); give the matching --domain, or pass --allow-domain-mismatch to use it anyway",
+                    path.display()
+                );
+            }
+            tracing::warn!(
+                "{} was trained for another domain ({what}); used anyway (--allow-domain-mismatch)",
+                path.display()
+            );
+        }
+        Ok(m)
+    }
+
+    /// The network's input for a raw state.
+    pub fn scale(&self, raw_state: Point) -> [f32; 2] {
+        self.domain.scale_state(raw_state)
+    }
+
+    /// One exploratory action at a raw state: a pure function of (model, state, seed); the
+    /// sample is clipped to `[-1, 1]^2`.
+    pub fn sample(&self, raw_state: Point, seed: u64) -> [f64; 2] {
+        let a = self.mdn.sample(&self.scale(raw_state), seed);
+        [clip(a[0]), clip(a[1])]
+    }
+
+    /// One action per state (`seeds[i]` for `raw_states[i]`) from one batched forward pass;
+    /// identical to [`PriorModel::sample`] per state.
+    pub fn sample_batch(&self, raw_states: &[Point], seeds: &[u64]) -> Vec<[f64; 2]> {
+        assert_eq!(raw_states.len(), seeds.len(), "one seed per state");
+        if raw_states.is_empty() {
+            return Vec::new();
+        }
+        let mut xs = DMatrix::<f32>::zeros(2, raw_states.len());
+        for (j, s) in raw_states.iter().enumerate() {
+            let z = self.scale(*s);
+            xs[(0, j)] = z[0];
+            xs[(1, j)] = z[1];
+        }
+        let out = self.mdn.sample_batch(&xs, seeds);
+        out.column_iter()
+            .map(|c| [clip(c[0]), clip(c[1])])
+            .collect()
+    }
+
+    /// `log p(action | raw_state)` of the (unclipped) mixture.
+    pub fn log_density(&self, raw_state: Point, action: [f64; 2]) -> f64 {
+        self.mdn.log_density(
+            &self.scale(raw_state),
+            &[action[0] as f32, action[1] as f32],
+        )
+    }
+
+    /// The mixture at a raw state: `(weights, means, covariances)`.
+    pub fn mixture(&self, raw_state: Point) -> (Vec<f64>, Vec<Vec<f64>>, Vec<DMatrix<f64>>) {
+        self.mdn.mixture(&self.scale(raw_state))
+    }
+}
+
+/// A short description of how two domains differ (for mismatch errors).
+fn describe_difference(trained: &Domain, given: &Domain) -> String {
+    if trained.kind != given.kind {
+        return format!("trained for `{}`, given `{}`", trained.name(), given.name());
+    }
+    let mut diffs = Vec::new();
+    if (trained.lo, trained.hi) != (given.lo, given.hi) {
+        diffs.push(format!(
+            "box [{}, {}] vs [{}, {}]",
+            trained.lo, trained.hi, given.lo, given.hi
+        ));
+    }
+    if (trained.corridor_lo, trained.corridor_hi) != (given.corridor_lo, given.corridor_hi) {
+        diffs.push("corridors differ".to_string());
+    }
+    if trained.potholes != given.potholes {
+        diffs.push("potholes differ".to_string());
+    }
+    if trained.task != given.task {
+        diffs.push("target task differs".to_string());
+    }
+    if diffs.is_empty() {
+        diffs.push("penalty, goal radius or step limit differ".to_string());
+    }
+    format!("both `{}`, but {}", trained.name(), diffs.join(", "))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -186,5 +382,68 @@ mod tests {
         assert!(e.contains("line 2"), "{e}");
         let e = err("i.csv", "task,sx,sy,ax,ay\n-1,1,2,0,0\n");
         assert!(e.contains("task"), "{e}");
+    }
+
+    fn tiny_model(domain: Domain) -> PriorModel {
+        use rand::SeedableRng;
+        let cfg = MdnConfig {
+            components: 2,
+            hidden_layers: 2,
+            hidden_width: 8,
+            ..Default::default()
+        };
+        let mdn = Mdn::new(2, 2, &cfg, &mut rand::rngs::StdRng::seed_from_u64(1));
+        let arch_hash = mdn.body.arch_hash();
+        PriorModel {
+            domain,
+            mdn,
+            state_dim: 2,
+            action_dim: 2,
+            data_hash: 7,
+            data_pairs: 10,
+            arch_hash,
+            train: TrainInfo {
+                config: cfg,
+                seed: 0,
+                test_fraction: 0.1,
+                train_pairs: 9,
+                test_pairs: 1,
+                epochs_run: 0,
+                best_epoch: 0,
+                train_nll: 0.0,
+                test_nll: 0.0,
+                wall_s: 0.0,
+            },
+        }
+    }
+
+    #[test]
+    fn model_round_trip_domain_check_and_sampling() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.bin");
+        let m = tiny_model(Domain::cross());
+        m.save(&p).unwrap();
+        let back = PriorModel::load(&p).unwrap();
+        assert_eq!(back, m);
+        assert!(PriorModel::load_for(&p, &Domain::cross(), false).is_ok());
+        let e = format!(
+            "{:#}",
+            PriorModel::load_for(&p, &Domain::pothole(), false).unwrap_err()
+        );
+        assert!(
+            e.contains("m.bin") && e.contains("--allow-domain-mismatch") && e.contains("pothole"),
+            "{e}"
+        );
+        assert!(PriorModel::load_for(&p, &Domain::pothole(), true).is_ok());
+        // Sampling: deterministic, clipped, batch equals single.
+        let states = [[10.0, 28.0], [28.0, 28.0], [28.0, 50.0]];
+        let seeds = [1u64, 2, 3];
+        let batch = m.sample_batch(&states, &seeds);
+        for i in 0..3 {
+            let a = m.sample(states[i], seeds[i]);
+            assert_eq!(a, batch[i]);
+            assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)));
+        }
+        assert_ne!(derive_seed(0, 1, 2), derive_seed(0, 2, 1));
     }
 }

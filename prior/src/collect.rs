@@ -22,7 +22,7 @@ pub fn scripted_cross(domain: &Domain, pairs: usize, seed: u64) -> Result<Expert
     if domain.kind != Kind::Cross {
         bail!("--source scripted is the cross domain's expert; the {} domain uses --source planner or ddpg", domain.name());
     }
-    if pairs % 2 != 0 {
+    if !pairs.is_multiple_of(2) {
         bail!("--pairs {pairs}: the scripted expert gives each state 2 or 4 actions, so the count must be even");
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);

@@ -1,13 +1,15 @@
 //! `prior`: collect expert data, train / sample / plot / evaluate the mixture density prior.
 
 mod collect;
+mod evaluate;
 mod planner;
 mod plot;
+mod train;
 
 use anyhow::{bail, Context};
 use clap::{Parser, Subcommand, ValueEnum};
 use common::domain::{Domain, Kind, Point};
-use common::prior_model::ExpertData;
+use common::prior_model::{derive_seed, ExpertData, PriorModel};
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -83,6 +85,100 @@ enum Command {
         #[arg(long)]
         jobs: Option<usize>,
     },
+    /// Train the mixture density prior on expert data (prints train and test NLL).
+    Train {
+        /// Expert data CSV (task,sx,sy,ax,ay).
+        #[arg(long)]
+        data: PathBuf,
+        /// Domain of the data: gives the state scaling and is recorded in the model.
+        #[arg(long, value_parser = common::cli::parse_domain)]
+        domain: Domain,
+        /// Mixture components K (the method: 2 for cross, 4 for pothole).
+        #[arg(long)]
+        components: usize,
+        /// Output model path; the per-epoch NLLs go to <out>.nll.csv beside it.
+        #[arg(long)]
+        out: PathBuf,
+        /// Maximum number of epochs.
+        #[arg(long, default_value_t = 200)]
+        epochs: usize,
+        /// Early stopping: epochs without a better test NLL before stopping.
+        #[arg(long, default_value_t = 20)]
+        patience: usize,
+        /// Minibatch size.
+        #[arg(long, default_value_t = 128)]
+        batch: usize,
+        /// Adam learning rate.
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        /// Hidden ReLU layers.
+        #[arg(long, default_value_t = 6)]
+        layers: usize,
+        /// Width of each hidden layer.
+        #[arg(long, default_value_t = 64)]
+        width: usize,
+        /// Fraction of the pairs held out as the test set.
+        #[arg(long, default_value_t = 0.1)]
+        test_fraction: f64,
+        /// Seed of the split, the initialisation and the minibatch order.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Independent trainings (own initialisation and minibatch order, same split); the
+        /// one with the best test NLL is kept. Guards against the mixture's local optima
+        /// (e.g. one component covering both modes of a corridor).
+        #[arg(long, default_value_t = 3)]
+        restarts: usize,
+    },
+    /// Sample actions from a trained prior: CSV sx,sy,ax,ay on stdout, N rows per state.
+    Sample {
+        /// Trained prior.
+        #[arg(long)]
+        model: PathBuf,
+        /// A state X,Y (repeatable).
+        #[arg(long = "state", value_parser = common::cli::parse_point, required_unless_present = "states")]
+        state: Vec<Point>,
+        /// A CSV of states with columns sx,sy (header line; other columns ignored).
+        #[arg(long, conflicts_with = "state")]
+        states: Option<PathBuf>,
+        /// Samples per state.
+        #[arg(long, default_value_t = 1)]
+        n: usize,
+        /// Seed; the output is a pure function of (model, states, n, seed).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Refuse the model unless it was trained for this domain.
+        #[arg(long, value_parser = common::cli::parse_domain)]
+        domain: Option<Domain>,
+        /// Use a model with a --domain other than the one it was trained for.
+        #[arg(long)]
+        allow_domain_mismatch: bool,
+    },
+    /// Measure the prior: sample modes at states, and prior-only (eps = 1) rollouts from the
+    /// target task's start against uniform random actions. Last stdout line: JSON.
+    Evaluate {
+        /// Trained prior.
+        #[arg(long)]
+        model: PathBuf,
+        /// Domain to evaluate in (default: the model's own).
+        #[arg(long, value_parser = common::cli::parse_domain)]
+        domain: Option<Domain>,
+        /// Use a model with a --domain other than the one it was trained for.
+        #[arg(long)]
+        allow_domain_mismatch: bool,
+        /// States for the mode table, repeatable (default: each corridor and the centre for
+        /// cross, near the potholes for pothole).
+        #[arg(long = "state", value_parser = common::cli::parse_point)]
+        states: Vec<Point>,
+        /// Samples per state for the mode table.
+        #[arg(long, default_value_t = 2000)]
+        n: usize,
+        /// Rollout episodes per policy (prior, uniform).
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Draw a figure as PNG: the expert data, the prior's samples, or its density.
     Plot {
         /// What to draw (default: data with --data, samples with --model).
@@ -134,6 +230,94 @@ fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
         .expect("valid template"),
     );
     bar
+}
+
+/// Load a model, checking it against `--domain` when one is given.
+fn load_model(
+    path: &std::path::Path,
+    domain: Option<&Domain>,
+    allow_mismatch: bool,
+) -> anyhow::Result<PriorModel> {
+    match domain {
+        Some(d) => PriorModel::load_for(path, d, allow_mismatch),
+        None => PriorModel::load(path),
+    }
+}
+
+/// Default states for density plots and the mode table: each corridor and the centre for
+/// cross; near the potholes (and the target start) for pothole.
+fn default_states(domain: &Domain) -> Vec<Point> {
+    match domain.kind {
+        Kind::Cross => {
+            let c = (domain.corridor_lo + domain.corridor_hi) / 2.0;
+            let q1 = domain.lo + (domain.hi - domain.lo) * 0.2;
+            let q3 = domain.lo + (domain.hi - domain.lo) * 0.8;
+            vec![[q1, c], [q3, c], [c, q1], [c, q3], [c, c]]
+        }
+        Kind::Pothole => {
+            let mut out = vec![domain.task.start];
+            // Just outside each pothole's rim, on the side facing the box centre, plus the
+            // midpoint between the first two potholes.
+            let mid = (domain.lo + domain.hi) / 2.0;
+            for h in domain.potholes.iter().take(5) {
+                let (dx, dy) = (mid - h.x, mid - h.y);
+                let norm = dx.hypot(dy);
+                let (ux, uy) = if norm > 1e-9 {
+                    (dx / norm, dy / norm)
+                } else {
+                    (0.0, 1.0)
+                };
+                let p = [h.x + ux * (h.radius + 1.5), h.y + uy * (h.radius + 1.5)];
+                if domain.is_free(p) && !domain.in_pothole(p) {
+                    out.push(p);
+                }
+            }
+            out.truncate(6);
+            out
+        }
+    }
+}
+
+/// A CSV of states: columns `sx,sy` by name (header line), other columns ignored.
+fn read_states(path: &std::path::Path) -> anyhow::Result<Vec<Point>> {
+    let what = path.display();
+    let mut r = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("cannot read states {what}"))?;
+    let h = r
+        .headers()
+        .with_context(|| format!("{what}: cannot read the header line"))?
+        .clone();
+    let col = |name: &str| {
+        h.iter()
+            .position(|c| c == name)
+            .with_context(|| format!("{what}: missing column `{name}` (need sx,sy)"))
+    };
+    let (cx, cy) = (col("sx")?, col("sy")?);
+    let mut out = Vec::new();
+    for (i, rec) in r.records().enumerate() {
+        let line = i + 2;
+        let rec = rec.with_context(|| format!("{what}: line {line} is not valid CSV"))?;
+        let mut p = [0.0; 2];
+        for (slot, (c, name)) in p.iter_mut().zip([(cx, "sx"), (cy, "sy")]) {
+            let t = rec
+                .get(c)
+                .with_context(|| format!("{what}: line {line} has no `{name}`"))?;
+            let v: f64 = t
+                .parse()
+                .with_context(|| format!("{what}: line {line}: `{name}` {t:?} is not a number"))?;
+            if !v.is_finite() {
+                bail!("{what}: line {line}: `{name}` is {t}, states must be finite");
+            }
+            *slot = v;
+        }
+        out.push(p);
+    }
+    if out.is_empty() {
+        bail!("{what} holds no states");
+    }
+    Ok(out)
 }
 
 fn main() -> ExitCode {
@@ -197,6 +381,163 @@ fn main() -> ExitCode {
                 );
                 Ok(())
             }
+            Command::Train {
+                data,
+                domain,
+                components,
+                out,
+                epochs,
+                patience,
+                batch,
+                lr,
+                layers,
+                width,
+                test_fraction,
+                seed,
+                restarts,
+            } => {
+                let bar = progress_bar(epochs as u64, "training");
+                let args = train::TrainArgs {
+                    data,
+                    domain,
+                    components,
+                    out: out.clone(),
+                    epochs,
+                    patience,
+                    batch,
+                    lr,
+                    layers,
+                    width,
+                    test_fraction,
+                    seed,
+                    restarts,
+                };
+                let m = train::train(args, &bar)?;
+                let t = &m.train;
+                println!(
+                    "trained K={} on {} pairs ({} train, {} test): {} epochs{}, best epoch {}",
+                    m.mdn.components,
+                    m.data_pairs,
+                    t.train_pairs,
+                    t.test_pairs,
+                    t.epochs_run,
+                    if t.epochs_run < t.config.epochs {
+                        " (early stop)"
+                    } else {
+                        ""
+                    },
+                    t.best_epoch
+                );
+                println!(
+                    "train NLL {:.4}  test NLL {:.4}  wall {:.1} s",
+                    t.train_nll, t.test_nll, t.wall_s
+                );
+                println!(
+                    "wrote {} and {}",
+                    out.display(),
+                    train::nll_log_path(&out).display()
+                );
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "components": m.mdn.components, "pairs": m.data_pairs, "epochs_run": t.epochs_run,
+                        "best_epoch": t.best_epoch, "train_nll": t.train_nll, "test_nll": t.test_nll, "wall_s": t.wall_s,
+                    })
+                );
+                Ok(())
+            }
+            Command::Sample {
+                model,
+                state,
+                states,
+                n,
+                seed,
+                domain,
+                allow_domain_mismatch,
+            } => {
+                let m = load_model(&model, domain.as_ref(), allow_domain_mismatch)?;
+                let states = match states {
+                    Some(path) => read_states(&path)?,
+                    None => state,
+                };
+                let mut out = String::from("sx,sy,ax,ay\n");
+                for (i, st) in states.iter().enumerate() {
+                    let seeds: Vec<u64> = (0..n as u64)
+                        .map(|j| derive_seed(seed, i as u64, j))
+                        .collect();
+                    for a in m.sample_batch(&vec![*st; n], &seeds) {
+                        out.push_str(&format!("{},{},{},{}\n", st[0], st[1], a[0], a[1]));
+                    }
+                }
+                use std::io::Write;
+                std::io::stdout()
+                    .lock()
+                    .write_all(out.as_bytes())
+                    .context("writing samples to stdout")?;
+                Ok(())
+            }
+            Command::Evaluate {
+                model,
+                domain,
+                allow_domain_mismatch,
+                states,
+                n,
+                episodes,
+                seed,
+            } => {
+                let m = load_model(&model, domain.as_ref(), allow_domain_mismatch)?;
+                let domain = domain.unwrap_or_else(|| m.domain.clone());
+                let states = if states.is_empty() {
+                    default_states(&domain)
+                } else {
+                    states
+                };
+                let modes = evaluate::modes(&m, &states, n.max(1), seed);
+                println!("sample modes ({n} samples per state; fraction within 0.35 of each pure action):");
+                println!(
+                    "{:>14} {:>6} {:>6} {:>6} {:>6} {:>6}",
+                    "state", "-x", "+x", "-y", "+y", "other"
+                );
+                for md in &modes {
+                    let st = format!("({:.1},{:.1})", md.state[0], md.state[1]);
+                    let p = md.pure;
+                    println!(
+                        "{st:>14} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3}",
+                        p[0], p[1], p[2], p[3], md.other
+                    );
+                }
+                println!(
+                    "mixture at those states (weight, mean, std devs, correlation per component):"
+                );
+                for st in &states {
+                    let (w, mu, cov) = m.mixture(*st);
+                    let comps: Vec<String> = (0..w.len())
+                        .map(|k| {
+                            let (sx, sy) = (cov[k][(0, 0)].sqrt(), cov[k][(1, 1)].sqrt());
+                            let rho = cov[k][(0, 1)] / (sx * sy);
+                            format!(
+                                "w {:.3} mu ({:+.3},{:+.3}) sd ({:.3},{:.3}) rho {:+.2}",
+                                w[k], mu[k][0], mu[k][1], sx, sy, rho
+                            )
+                        })
+                        .collect();
+                    println!("  ({:.1},{:.1}): {}", st[0], st[1], comps.join(" | "));
+                }
+                let (prior, uniform) = evaluate::prior_vs_uniform(&m, &domain, episodes, seed);
+                let ratio = uniform.safety_per_step / prior.safety_per_step;
+                for (name, r) in [("prior (eps=1)", &prior), ("uniform", &uniform)] {
+                    println!(
+                        "{name:>14}: {} episodes, {} steps, safety {} ({} collisions, {} pothole visits), {:.4} per step, goal reached {}",
+                        r.episodes, r.steps, r.safety, r.collisions, r.pothole_visits, r.safety_per_step, r.reached_goal
+                    );
+                }
+                println!("uniform / prior safety per step: {ratio:.2}");
+                println!(
+                    "{}",
+                    serde_json::json!({ "modes": modes, "prior": prior, "uniform": uniform, "uniform_over_prior_safety_per_step": ratio })
+                );
+                Ok(())
+            }
             Command::Plot {
                 what,
                 data,
@@ -225,8 +566,62 @@ fn main() -> ExitCode {
                         plot::plot_data(&domain, &d.states, &d.actions, max_arrows, seed, &out)?;
                     }
                     What::Samples | What::Density => {
-                        let _ = (model, allow_domain_mismatch, states, n, grid);
-                        bail!("plotting a model is not available yet (the MDN has not landed)");
+                        let path =
+                            model.context("--what samples / density needs --model prior.bin")?;
+                        let m = load_model(&path, domain.as_ref(), allow_domain_mismatch)?;
+                        let name = path
+                            .file_name()
+                            .map(|n| n.to_string_lossy().into_owned())
+                            .unwrap_or_default();
+                        if what == What::Samples {
+                            let grid_states = plot::grid_states(&m.domain, grid.max(1));
+                            let mut pairs = Vec::new();
+                            for (i, st) in grid_states.iter().enumerate() {
+                                let seeds: Vec<u64> = (0..n as u64)
+                                    .map(|j| derive_seed(seed, i as u64, j))
+                                    .collect();
+                                for a in m.sample_batch(&vec![*st; n], &seeds) {
+                                    pairs.push((*st, a));
+                                }
+                            }
+                            let title = format!(
+                                "prior samples, {} domain, K={} ({name}): {n} per state",
+                                m.domain.name(),
+                                m.mdn.components
+                            );
+                            plot::plot_samples(&m.domain, &pairs, &title, &out)?;
+                        } else {
+                            let states = if states.is_empty() {
+                                default_states(&m.domain)
+                            } else {
+                                states
+                            };
+                            let title = format!("prior over the action square (20k samples per state; circles: component means), {} domain, K={} ({name})", m.domain.name(), m.mdn.components);
+                            let panels: Vec<plot::DensityPanel> = states
+                                .iter()
+                                .enumerate()
+                                .map(|(i, st)| {
+                                    let count = 20_000u64;
+                                    let seeds: Vec<u64> = (0..count)
+                                        .map(|j| derive_seed(seed, i as u64, j))
+                                        .collect();
+                                    let samples =
+                                        m.sample_batch(&vec![*st; count as usize], &seeds);
+                                    let (w, mu, _) = m.mixture(*st);
+                                    let components = w
+                                        .iter()
+                                        .zip(&mu)
+                                        .map(|(w, mu)| (*w, [mu[0], mu[1]]))
+                                        .collect();
+                                    plot::DensityPanel {
+                                        state: *st,
+                                        samples,
+                                        components,
+                                    }
+                                })
+                                .collect();
+                            plot::plot_density(&m.domain, &panels, &title, &out)?;
+                        }
                     }
                 }
                 println!("wrote {}", out.display());

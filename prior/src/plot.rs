@@ -1,4 +1,3 @@
-#![allow(dead_code)] // plot_samples / plot_density are wired up once the MDN lands
 //! `prior plot`: the method's figures as PNG.
 //!
 //! - expert data as arrows coloured by heading (Figures 6.2 / 6.3),
@@ -235,25 +234,37 @@ pub fn grid_states(domain: &Domain, per_axis: usize) -> Vec<Point> {
     out
 }
 
-/// Figures 6.5 / 6.7: one panel per state, the density over the action square `[-1, 1]^2`
-/// (`density(state_index, action)` gives the log density); a map of the states beside them.
+/// What a density panel shows at one state.
+pub struct DensityPanel {
+    pub state: Point,
+    /// Samples of the prior at the state (already clipped to the action box).
+    pub samples: Vec<[f64; 2]>,
+    /// The mixture's components: (weight, mean).
+    pub components: Vec<(f64, [f64; 2])>,
+}
+
+/// Figures 6.5 / 6.7: one panel per state showing the prior's probability over the action
+/// square `[-1, 1]^2` as a 50 x 50 histogram of many samples (the mass per cell, square-root
+/// scaled to the panel's maximum: the modes of the experts' data are far narrower than a
+/// grid cell, so evaluating the density at cell centres would miss them), with each
+/// component's mean marked (circle area ~ weight). A map of the states is drawn beside them.
 pub fn plot_density(
     domain: &Domain,
-    states: &[Point],
-    log_density: &dyn Fn(usize, [f64; 2]) -> f64,
+    panels: &[DensityPanel],
     title: &str,
     out: &Path,
 ) -> Result<()> {
     register_font();
-    let cols = states.len().min(3).max(1);
-    let rows = states.len().div_ceil(cols);
+    let cols = panels.len().clamp(1, 3);
+    let rows = panels.len().div_ceil(cols).max(1);
     let panel = 340u32;
     let map_w = 420u32;
-    let (w, h) = (map_w + panel * cols as u32, 50 + panel * rows.max(1) as u32);
+    let (w, h) = (map_w + panel * cols as u32, 50 + panel * rows as u32);
     let root = BitMapBackend::new(out, (w, h.max(470))).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
-    let (map, panels) = root.split_horizontally(map_w);
+    let root = root.titled(title, ("sans-serif", 20)).map_err(err)?;
+    let (map, right) = root.split_horizontally(map_w);
+    let (map, _) = map.split_vertically(map_w);
     {
         let mut chart = ChartBuilder::on(&map)
             .margin(12)
@@ -268,43 +279,35 @@ pub fn plot_density(
             .draw()
             .map_err(err)?;
         draw_domain(&mut chart, domain)?;
-        for (k, s) in states.iter().enumerate() {
+        for (k, p) in panels.iter().enumerate() {
+            let s = p.state;
             chart
                 .draw_series(std::iter::once(Circle::new((s[0], s[1]), 5, BLUE.filled())))
                 .map_err(err)?;
+            let off = (domain.hi - domain.lo) / 70.0;
             chart
                 .draw_series(std::iter::once(Text::new(
                     format!("{}", k + 1),
-                    (s[0] + 0.8, s[1] + 0.8),
+                    (s[0] + off, s[1] + off),
                     ("sans-serif", 15),
                 )))
                 .map_err(err)?;
         }
     }
-    let cells = panels.split_evenly((rows.max(1), cols));
-    let n = 60usize;
-    for (k, (state, area)) in states.iter().zip(cells.iter()).enumerate() {
-        // Density on an n x n grid of the action square, shown as a linear heat map
-        // normalised to its own maximum.
-        let cell = 2.0 / n as f64;
-        let mut values = vec![0f64; n * n];
-        for j in 0..n {
-            for i in 0..n {
-                let a = [
-                    -1.0 + (i as f64 + 0.5) * cell,
-                    -1.0 + (j as f64 + 0.5) * cell,
-                ];
-                values[j * n + i] = log_density(k, a);
-            }
+    let cells = right.split_evenly((rows, cols));
+    let n = 50usize;
+    let cell = 2.0 / n as f64;
+    for (k, (p, area)) in panels.iter().zip(cells.iter()).enumerate() {
+        let mut counts = vec![0u32; n * n];
+        for a in &p.samples {
+            let i = (((a[0] + 1.0) / cell) as usize).min(n - 1);
+            let j = (((a[1] + 1.0) / cell) as usize).min(n - 1);
+            counts[j * n + i] += 1;
         }
-        let max = values
-            .iter()
-            .cloned()
-            .filter(|v| v.is_finite())
-            .fold(f64::NEG_INFINITY, f64::max);
+        let max = counts.iter().copied().max().unwrap_or(0).max(1) as f64;
         let mut chart = ChartBuilder::on(area)
             .caption(
-                format!("{}: s = ({:.1}, {:.1})", k + 1, state[0], state[1]),
+                format!("{}: s = ({:.1}, {:.1})", k + 1, p.state[0], p.state[1]),
                 ("sans-serif", 15),
             )
             .margin(8)
@@ -320,17 +323,20 @@ pub fn plot_density(
             .label_style(("sans-serif", 11))
             .draw()
             .map_err(err)?;
-        let rects = (0..n * n).map(|idx| {
+        let rects = (0..n * n).filter(|&idx| counts[idx] > 0).map(|idx| {
             let (i, j) = (idx % n, idx / n);
-            let v = if values[idx].is_finite() {
-                (values[idx] - max).exp()
-            } else {
-                0.0
-            };
+            let v = (counts[idx] as f64 / max).sqrt();
             let (x0, y0) = (-1.0 + i as f64 * cell, -1.0 + j as f64 * cell);
             Rectangle::new([(x0, y0), (x0 + cell, y0 + cell)], heat(v).filled())
         });
         chart.draw_series(rects).map_err(err)?;
+        for (wgt, mu) in &p.components {
+            let r = (3.0 + 14.0 * wgt.sqrt()).round() as i32;
+            let c = (mu[0].clamp(-1.0, 1.0), mu[1].clamp(-1.0, 1.0));
+            chart
+                .draw_series(std::iter::once(Circle::new(c, r, BLUE.stroke_width(2))))
+                .map_err(err)?;
+        }
     }
     root.present()
         .map_err(err)
