@@ -1,1 +1,1654 @@
-//! (to be written)
+//! iceoryx2 (0.10, `ipc::Service`) plumbing shared by `prior serve`, `actor` and `learner --fleet`.
+//!
+//! # Fleet isolation
+//! Every process of fleet `F` builds its node from [`fleet_config`]`(F, ..)`: iceoryx2's
+//! `global.root_path` is `/tmp/iceoryx2/mdnp/F/` (static service/node files, event sockets) and
+//! `global.prefix` is `mdnp_F.` (every file iceoryx2 creates, including the POSIX shared memory in
+//! `/dev/shm`). Fleet names cannot contain `.`, so the glob `/dev/shm/mdnp_F.*` matches exactly one
+//! fleet; `fleet.sh down F` removes `/tmp/iceoryx2/mdnp/F` and `/dev/shm/mdnp_F.*` (see
+//! [`FleetPaths`] and [`purge_fleet`]). Service names also start with `F/` (contract).
+//!
+//! # Topology (who opens which port)
+//! ```text
+//! service                kind               actor i                  learner                 prior
+//! F/experience           pub/sub, lossless  ExperiencePublisher      ExperienceSubscriber    -
+//! F/learner/wake         event              notifies (after send)    listens                 -
+//! F/prior                request-response   PriorClient              -                       PriorServer
+//! F/prior/wake           event              notifies (after request) -                       listens
+//! F/actor/{i}/wake       event              listens (own id)         -                       notifies actor i after responding
+//! F/policy               pub/sub [f32]+hdr  PolicySubscriber         PolicyPublisher         -
+//!                        history 1
+//! F/control              pub/sub history 1  ControlSubscriber        ControlPublisher        ControlSubscriber
+//! F/broadcast/wake       event              listens                  notifies (after policy  listens
+//!                                                                    or control publish)
+//! ```
+//! Why one event service per actor for prior responses but one broadcast for the learner: a
+//! listener wakes on *every* notification of its service, so a shared "responses" event would wake
+//! all N actors for each of the N responses (N^2 context switches on 2 cores). Policy and control
+//! messages are for everybody, so one broadcast service is exactly right there.
+//!
+//! # Loops
+//! A subscriber cannot be waited on; each data service has a paired event service and every sender
+//! notifies after sending. A receive loop is: drain every port, then [`Waker::wait`] on the
+//! listeners (it spins briefly, then sleeps in a WaitSet) — never the other way round, so no wake-up
+//! is lost. A wait returns [`Wake::Terminate`] after SIGINT/SIGTERM (iceoryx2's handler; installed
+//! by [`open_node`]): loops must then save and exit. Ports are not `Send`: create them in the
+//! thread that uses them.
+//!
+//! # Robustness
+//! * A SIGKILLed peer stays "alive" in shared memory until a node cleans it: [`open_node`] does at
+//!   start-up, [`cleanup_stale`] on demand, and [`ExperiencePublisher`] after a backpressure
+//!   timeout.
+//! * `F/experience` never overflows (backpressure), but a blocked send gives up after
+//!   `backpressure_timeout` ([`Delivery::TimedOut`]) instead of blocking forever on a dead learner.
+//! * [`PriorClient::request`] returns `Ok(None)` on timeout or when no prior is connected: the
+//!   caller falls back (e.g. to uniform exploration) and counts a `prior_fallback`.
+//! * Every receive checks [`MsgHeader`] (schema version and dimensions) and refuses a mismatch with
+//!   an error naming it.
+//! * The learner owns sequence-gap accounting: [`SeqTracker`].
+
+use std::collections::HashMap;
+use std::fmt::Debug;
+use std::mem::MaybeUninit;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::config::Config;
+use iceoryx2::node::{Node, NodeBuilder, NodeState};
+use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo, SendError};
+use iceoryx2::prelude::{
+    BackpressureStrategy, CallbackProgression, FileName, NodeName, Path, PortFactory as _,
+    SemanticString, ServiceName, WaitSetBuilder, ZeroCopySend,
+};
+use iceoryx2::sample::Sample;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFactory;
+use iceoryx2::waitset::WaitSetRunResult;
+
+/// The iceoryx2 service flavour used by every fleet process (inter-process, ports not `Send`).
+pub type Ipc = iceoryx2::service::ipc::Service;
+
+// ---------------------------------------------------------------------------------------------
+// Message header and message types
+// ---------------------------------------------------------------------------------------------
+
+/// Version of every message layout below; bump it whenever any of them changes.
+pub const SCHEMA_VERSION: u32 = 1;
+/// State dimension the messages were built for.
+pub const STATE_DIM: usize = 2;
+/// Action dimension the messages were built for.
+pub const ACTION_DIM: usize = 2;
+
+/// First field of every message: what the sender was built for.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mdnp::MsgHeader")]
+pub struct MsgHeader {
+    /// [`SCHEMA_VERSION`] of the sender.
+    pub schema: u32,
+    /// [`STATE_DIM`] of the sender.
+    pub state_dim: u32,
+    /// [`ACTION_DIM`] of the sender.
+    pub action_dim: u32,
+    /// Zero; room for a later field without changing the layout.
+    pub _reserved: u32,
+}
+
+impl MsgHeader {
+    /// The header this build writes.
+    pub fn current() -> Self {
+        Self {
+            schema: SCHEMA_VERSION,
+            state_dim: STATE_DIM as u32,
+            action_dim: ACTION_DIM as u32,
+            _reserved: 0,
+        }
+    }
+
+    /// Refuses a message written by a build with another schema or other dimensions; `what`
+    /// names the message (e.g. "experience from actor 3").
+    pub fn check(&self, what: &str) -> Result<()> {
+        if self.schema != SCHEMA_VERSION {
+            bail!(
+                "{what}: peer speaks schema {}, this build speaks {}: rebuild all components from the same commit",
+                self.schema,
+                SCHEMA_VERSION
+            );
+        }
+        if self.state_dim != STATE_DIM as u32 || self.action_dim != ACTION_DIM as u32 {
+            bail!(
+                "{what}: peer was built for state_dim {} and action_dim {}, this build for state_dim {} and action_dim {}: rebuild all components from the same commit",
+                self.state_dim,
+                self.action_dim,
+                STATE_DIM,
+                ACTION_DIM
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Most states one prior request can carry.
+pub const MAX_PRIOR_BATCH: usize = 256;
+
+/// Actor -> prior: sample one action for each of `count` states.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("mdnp::PriorRequest")]
+pub struct PriorRequest {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// Id of the requesting actor: the prior notifies `F/actor/{actor}/wake` after responding.
+    pub actor: u32,
+    /// Number of valid entries in `states` and `seeds` (1..=MAX_PRIOR_BATCH).
+    pub count: u32,
+    /// Client-chosen id echoed in the response (per client, increasing).
+    pub request_id: u64,
+    /// States scaled to [-1, 1]^2 by the domain's bounding box (what the networks see).
+    pub states: [[f32; STATE_DIM]; MAX_PRIOR_BATCH],
+    /// One seed per state: a sample is a pure function of (model, state, seed).
+    pub seeds: [u64; MAX_PRIOR_BATCH],
+}
+
+/// Prior -> actor: the sampled actions, in request order.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("mdnp::PriorResponse")]
+pub struct PriorResponse {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// Number of valid entries in `actions` (equals the request's count).
+    pub count: u32,
+    /// Zero.
+    pub _pad: u32,
+    /// The request's `request_id`.
+    pub request_id: u64,
+    /// Sampled actions (not clipped: the environment clips).
+    pub actions: [[f32; ACTION_DIM]; MAX_PRIOR_BATCH],
+}
+
+/// One environment step, in raw (unscaled) coordinates.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("mdnp::Transition")]
+pub struct Transition {
+    /// State before the step (raw coordinates).
+    pub state: [f32; STATE_DIM],
+    /// Action as executed (after clipping).
+    pub action: [f32; ACTION_DIM],
+    /// Reward of the step.
+    pub reward: f32,
+    /// State after the step (raw coordinates).
+    pub next_state: [f32; STATE_DIM],
+    /// 1 when the goal was reached (no bootstrapping), else 0.
+    pub terminated: u8,
+    /// 1 when the step limit ended the episode (bootstrap as usual), else 0.
+    pub truncated: u8,
+    /// 1 when the action was exploratory (prior sample or uniform noise), else 0.
+    pub explored: u8,
+    /// Safety count of the step (collision + pothole visit).
+    pub safety: u8,
+}
+
+/// Statistics of one finished episode (one row of `episodes.csv`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("mdnp::EpisodeStats")]
+pub struct EpisodeStats {
+    /// Actor-local episode index (0-based, per incarnation).
+    pub episode: u64,
+    /// Undiscounted return.
+    pub ret: f64,
+    /// Number of steps.
+    pub length: u32,
+    /// Steps that collided.
+    pub collisions: u32,
+    /// Steps that ended inside a pothole.
+    pub pothole_visits: u32,
+    /// Safety count of the episode.
+    pub safety: u32,
+    /// Steps whose action was exploratory.
+    pub explore_steps: u32,
+    /// Safety count of the exploratory steps.
+    pub explore_safety: u32,
+    /// 1 when the episode terminated at the goal.
+    pub reached_goal: u32,
+    /// Exploratory steps where the prior did not answer in time and uniform noise was used.
+    pub prior_fallbacks: u32,
+    /// Exploration probability used during the episode.
+    pub eps: f32,
+    /// Zero.
+    pub _pad: u32,
+    /// Version of the policy the episode started with.
+    pub policy_version: u64,
+    /// Wall-clock seconds since the actor started, at the episode's end.
+    pub wall_s: f64,
+}
+
+/// Most transitions one [`Experience`] message carries.
+pub const MAX_TRANSITIONS_PER_MSG: usize = 64;
+
+/// `Experience::kind` of a batch of transitions.
+pub const KIND_TRANSITIONS: u32 = 0;
+/// `Experience::kind` of one episode's statistics.
+pub const KIND_EPISODE: u32 = 1;
+
+/// One message kind for all actor->learner traffic so one sequence space detects any loss.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("mdnp::Experience")]
+pub struct Experience {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// Actor id (`--id`).
+    pub actor: u32,
+    /// Distinguishes restarts of the same actor id; a new incarnation restarts `seq` at 0.
+    pub incarnation: u32,
+    /// Per (actor, incarnation) message counter, 0, 1, 2, ... without gaps when nothing is lost.
+    pub seq: u64,
+    /// [`KIND_TRANSITIONS`] or [`KIND_EPISODE`].
+    pub kind: u32,
+    /// Valid entries in `transitions` (kind 0), 0 for kind 1.
+    pub count: u32,
+    /// The transitions (kind 0); entries past `count` are zero.
+    pub transitions: [Transition; MAX_TRANSITIONS_PER_MSG],
+    /// The episode's statistics (kind 1); zero for kind 0.
+    pub episode: EpisodeStats,
+}
+
+impl Experience {
+    /// The valid transitions (empty for an episode message).
+    pub fn transitions(&self) -> &[Transition] {
+        if self.kind == KIND_TRANSITIONS {
+            &self.transitions[..(self.count as usize).min(MAX_TRANSITIONS_PER_MSG)]
+        } else {
+            &[]
+        }
+    }
+
+    /// The episode statistics of a kind-1 message.
+    pub fn episode(&self) -> Option<&EpisodeStats> {
+        (self.kind == KIND_EPISODE).then_some(&self.episode)
+    }
+
+    fn validate(&self) -> Result<()> {
+        let what = format!("experience from actor {} (seq {})", self.actor, self.seq);
+        self.header.check(&what)?;
+        match self.kind {
+            KIND_TRANSITIONS if self.count as usize <= MAX_TRANSITIONS_PER_MSG => Ok(()),
+            KIND_TRANSITIONS => bail!(
+                "{what}: count {} exceeds MAX_TRANSITIONS_PER_MSG {}",
+                self.count,
+                MAX_TRANSITIONS_PER_MSG
+            ),
+            KIND_EPISODE => Ok(()),
+            k => bail!("{what}: unknown kind {k}"),
+        }
+    }
+}
+
+/// User header of the policy message, whose payload is the actor network's flat `[f32]` params.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mdnp::PolicyHeader")]
+pub struct PolicyHeader {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// Policy version, increasing with every publication of one learner.
+    pub version: u64,
+    /// Exploration probability the actors shall use now (the learner owns the schedule).
+    pub eps: f32,
+    /// 1 when the run is over: actors finish and exit.
+    pub stop: u32,
+    /// Number of parameters in the payload slice (checked against the slice length).
+    pub param_count: u32,
+    /// Zero.
+    pub _pad: u32,
+    /// Hash of the actor network's architecture: an actor refuses parameters of another shape.
+    pub arch_hash: u64,
+    /// Gradient updates done when publishing.
+    pub updates: u64,
+    /// Transitions the learner had trained on when publishing.
+    pub env_steps: u64,
+}
+
+impl Default for PolicyHeader {
+    /// The current [`MsgHeader`], everything else zero (iceoryx2 requires a default user header).
+    fn default() -> Self {
+        Self {
+            header: MsgHeader::current(),
+            version: 0,
+            eps: 0.0,
+            stop: 0,
+            param_count: 0,
+            _pad: 0,
+            arch_hash: 0,
+            updates: 0,
+            env_steps: 0,
+        }
+    }
+}
+
+impl PolicyHeader {
+    fn check(&self, param_len: usize) -> Result<()> {
+        let what = format!("policy version {}", self.version);
+        self.header.check(&what)?;
+        if self.param_count as usize != param_len {
+            bail!(
+                "{what}: header says {} parameters but the message carries {}",
+                self.param_count,
+                param_len
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Learner -> everyone (actors and prior).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mdnp::Control")]
+pub struct Control {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// 1: the run is over, finish and exit cleanly.
+    pub stop: u32,
+    /// Zero.
+    pub _pad: u32,
+}
+
+// The layouts are part of the wire contract: a change must bump SCHEMA_VERSION.
+const _: () = {
+    assert!(std::mem::size_of::<MsgHeader>() == 16);
+    assert!(std::mem::size_of::<Transition>() == 32);
+    assert!(std::mem::size_of::<EpisodeStats>() == 72);
+    assert!(std::mem::size_of::<Experience>() == 40 + 32 * MAX_TRANSITIONS_PER_MSG + 72);
+    assert!(std::mem::size_of::<PriorRequest>() == 32 + 16 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorResponse>() == 32 + 8 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PolicyHeader>() == 64);
+    assert!(std::mem::size_of::<Control>() == 24);
+};
+
+// ---------------------------------------------------------------------------------------------
+// Fleet config, nodes, stale cleanup
+// ---------------------------------------------------------------------------------------------
+
+/// Longest accepted fleet name.
+pub const MAX_FLEET_NAME: usize = 32;
+/// Actor slots every service is sized for when the caller knows fewer (or passes 0): processes
+/// that do not know the actor count (an `actor`) then size services exactly like the learner.
+pub const DEFAULT_ACTOR_CAPACITY: usize = 64;
+/// Hard upper bound on the actor count.
+pub const MAX_ACTORS: usize = 1024;
+/// Ports beyond the actor slots: learner, prior, tools, and restarted processes whose dead
+/// predecessor is not cleaned up yet.
+const PORT_HEADROOM: usize = 8;
+/// Per-connection queue (messages) from one actor to the learner before backpressure.
+pub const EXPERIENCE_BUFFER: usize = 32;
+/// Experience subscribers (the learner, plus a restarted learner and tools).
+const EXPERIENCE_SUBSCRIBERS: usize = 4;
+/// Default bound on a blocked experience send.
+pub const DEFAULT_BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(5);
+/// Default busy-wait before sleeping in a wait.
+pub const DEFAULT_SPIN: Duration = Duration::from_micros(20);
+
+/// Root of all fleets' iceoryx2 directories.
+pub const FLEET_ROOT: &str = "/tmp/iceoryx2/mdnp";
+
+/// Refuses a fleet name outside `[A-Za-z0-9_-]{1,32}`.
+pub fn validate_fleet_name(fleet: &str) -> Result<()> {
+    if fleet.is_empty() {
+        bail!("fleet name is empty: use 1 to {MAX_FLEET_NAME} characters of [A-Za-z0-9_-]");
+    }
+    if fleet.len() > MAX_FLEET_NAME {
+        bail!(
+            "fleet name {fleet:?} has {} characters, at most {MAX_FLEET_NAME} are allowed",
+            fleet.len()
+        );
+    }
+    if let Some(c) = fleet
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || *c == '_' || *c == '-'))
+    {
+        bail!("fleet name {fleet:?} contains {c:?}: only [A-Za-z0-9_-] are allowed");
+    }
+    Ok(())
+}
+
+/// Where one fleet's iceoryx2 resources live (for `fleet.sh down`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FleetPaths {
+    /// iceoryx2 `global.root_path`: `/tmp/iceoryx2/mdnp/<fleet>/` (remove recursively).
+    pub root: PathBuf,
+    /// iceoryx2 `global.prefix`: `mdnp_<fleet>.`; shared memory is `/dev/shm/<prefix>*`.
+    pub prefix: String,
+}
+
+impl FleetPaths {
+    /// The paths of `fleet` (validated).
+    pub fn of(fleet: &str) -> Result<Self> {
+        validate_fleet_name(fleet)?;
+        Ok(Self {
+            root: PathBuf::from(format!("{FLEET_ROOT}/{fleet}/")),
+            prefix: format!("mdnp_{fleet}."),
+        })
+    }
+}
+
+fn capacity(actors: usize) -> Result<usize> {
+    if actors > MAX_ACTORS {
+        bail!("{actors} actors requested, at most {MAX_ACTORS} are supported");
+    }
+    Ok(actors.max(DEFAULT_ACTOR_CAPACITY))
+}
+
+/// The iceoryx2 config of fleet `fleet`: own `root_path` and `prefix` (complete isolation from
+/// other fleets and from default iceoryx2 users) and limits sized for `actors` actors (at least
+/// [`DEFAULT_ACTOR_CAPACITY`], so pass 0 when unknown).
+pub fn fleet_config(fleet: &str, actors: usize) -> Result<Config> {
+    let paths = FleetPaths::of(fleet)?;
+    let cap = capacity(actors)?;
+    let ports = cap + PORT_HEADROOM;
+    let nodes = ports + PORT_HEADROOM;
+
+    let mut config = Config::default();
+    let root = paths.root.to_string_lossy().into_owned();
+    let root = Path::new(root.as_bytes())
+        .map_err(|e| anyhow!("fleet {fleet}: root path {root:?} rejected by iceoryx2: {e:?}"))?;
+    config.global.set_root_path(&root);
+    config.global.prefix = FileName::new(paths.prefix.as_bytes()).map_err(|e| {
+        anyhow!(
+            "fleet {fleet}: prefix {:?} rejected by iceoryx2: {e:?}",
+            paths.prefix
+        )
+    })?;
+
+    let ps = &mut config.defaults.publish_subscribe;
+    ps.max_publishers = ports;
+    ps.max_subscribers = ports;
+    ps.max_nodes = nodes;
+    ps.subscriber_max_buffer_size = EXPERIENCE_BUFFER;
+    ps.subscriber_max_borrowed_samples = 4;
+    ps.publisher_max_loaned_samples = 2;
+
+    let ev = &mut config.defaults.event;
+    ev.max_listeners = ports;
+    ev.max_notifiers = ports;
+    ev.max_nodes = nodes;
+
+    let rr = &mut config.defaults.request_response;
+    rr.max_clients = ports;
+    rr.max_servers = 4;
+    rr.max_nodes = nodes;
+    rr.max_active_requests_per_client = 4;
+    rr.max_response_buffer_size = 2;
+    rr.max_loaned_requests = 2;
+    rr.max_borrowed_responses_per_pending_response = 2;
+    Ok(config)
+}
+
+/// Result of a stale-resource sweep.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CleanupReport {
+    /// Nodes of live processes.
+    pub alive: usize,
+    /// Dead nodes whose resources were removed now.
+    pub removed: usize,
+    /// Dead nodes that could not be removed (permissions, another process cleaning them).
+    pub failed: usize,
+}
+
+/// Removes the resources of every dead node (e.g. a SIGKILLed process) of `config`'s fleet.
+pub fn cleanup_stale_config(config: &Config) -> Result<CleanupReport> {
+    let mut report = CleanupReport::default();
+    Node::<Ipc>::list(config, |state| {
+        match state {
+            NodeState::Alive(_) => report.alive += 1,
+            NodeState::Dead(view) => match view.try_remove_stale_resources() {
+                Ok(()) => report.removed += 1,
+                Err(e) => {
+                    tracing::warn!("could not remove a dead iceoryx2 node: {e:?}");
+                    report.failed += 1;
+                }
+            },
+            NodeState::Inaccessible(id) | NodeState::Undefined(id) => {
+                tracing::warn!("iceoryx2 node {id:?} is inaccessible or undefined");
+                report.failed += 1;
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| anyhow!("listing the nodes of the fleet failed: {e:?}"))?;
+    if report.removed > 0 {
+        tracing::info!("removed the resources of {} dead node(s)", report.removed);
+    }
+    Ok(report)
+}
+
+/// [`cleanup_stale_config`] for fleet `fleet` (callable on demand, e.g. by `fleet.sh`).
+pub fn cleanup_stale(fleet: &str, actors: usize) -> Result<CleanupReport> {
+    cleanup_stale_config(&fleet_config(fleet, actors)?).with_context(|| format!("fleet {fleet}"))
+}
+
+/// Creates this process's node of fleet `fleet` (`name` e.g. "learner", "actor-3", "prior"),
+/// after removing the resources of dead nodes so a restart after `kill -9` just works. Also
+/// installs iceoryx2's SIGINT/SIGTERM handler now (not at the first wait), so a termination
+/// request during start-up is seen by the first wait instead of killing the process.
+pub fn open_node(fleet: &str, actors: usize, name: &str) -> Result<Node<Ipc>> {
+    let config = fleet_config(fleet, actors)?;
+    let _ = termination_requested();
+    // Creating a node already cleans dead nodes (cleanup_dead_nodes_on_creation); the explicit
+    // sweep first reports what it found.
+    let report = cleanup_stale_config(&config).with_context(|| format!("fleet {fleet}"))?;
+    if report.failed > 0 {
+        tracing::warn!(
+            "fleet {fleet}: {} dead node(s) could not be cleaned",
+            report.failed
+        );
+    }
+    let node_name = NodeName::new(name)
+        .map_err(|e| anyhow!("fleet {fleet}: node name {name:?} rejected: {e:?}"))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(&config)
+        .create::<Ipc>()
+        .map_err(|e| anyhow!("fleet {fleet}: creating iceoryx2 node {name:?} failed: {e:?}"))
+}
+
+/// Removes every file of fleet `fleet` (its root directory and `/dev/shm/<prefix>*`). Only for
+/// when no process of the fleet is alive (`fleet.sh down` after stopping everything). Returns the
+/// number of shared-memory files removed.
+pub fn purge_fleet(fleet: &str) -> Result<usize> {
+    let paths = FleetPaths::of(fleet)?;
+    if paths.root.exists() {
+        std::fs::remove_dir_all(&paths.root)
+            .with_context(|| format!("removing {}", paths.root.display()))?;
+    }
+    let mut removed = 0;
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for entry in entries.flatten() {
+            if entry
+                .file_name()
+                .to_string_lossy()
+                .starts_with(&paths.prefix)
+            {
+                std::fs::remove_file(entry.path())
+                    .with_context(|| format!("removing {}", entry.path().display()))?;
+                removed += 1;
+            }
+        }
+    }
+    Ok(removed)
+}
+
+/// True once SIGINT or SIGTERM was received (installs iceoryx2's handler on the first call).
+pub fn termination_requested() -> bool {
+    iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
+}
+
+// ---------------------------------------------------------------------------------------------
+// Service names and services
+// ---------------------------------------------------------------------------------------------
+
+/// The service names of one fleet (all start with the fleet name).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Services {
+    /// The fleet name.
+    pub fleet: String,
+}
+
+impl Services {
+    /// Names of fleet `fleet` (validated).
+    pub fn new(fleet: &str) -> Result<Self> {
+        validate_fleet_name(fleet)?;
+        Ok(Self {
+            fleet: fleet.to_string(),
+        })
+    }
+    /// `F/prior`: request-response, actors -> prior.
+    pub fn prior(&self) -> String {
+        format!("{}/prior", self.fleet)
+    }
+    /// `F/prior/wake`: event, actors notify after sending a request.
+    pub fn prior_wake(&self) -> String {
+        format!("{}/prior/wake", self.fleet)
+    }
+    /// `F/actor/{id}/wake`: event, the prior notifies after answering actor `id`.
+    pub fn actor_wake(&self, id: u32) -> String {
+        format!("{}/actor/{id}/wake", self.fleet)
+    }
+    /// `F/experience`: pub/sub, actors -> learner, lossless.
+    pub fn experience(&self) -> String {
+        format!("{}/experience", self.fleet)
+    }
+    /// `F/learner/wake`: event, actors notify after sending experience.
+    pub fn learner_wake(&self) -> String {
+        format!("{}/learner/wake", self.fleet)
+    }
+    /// `F/policy`: pub/sub `[f32]` + [`PolicyHeader`], history 1.
+    pub fn policy(&self) -> String {
+        format!("{}/policy", self.fleet)
+    }
+    /// `F/control`: pub/sub [`Control`], history 1.
+    pub fn control(&self) -> String {
+        format!("{}/control", self.fleet)
+    }
+    /// `F/broadcast/wake`: event, the learner notifies after publishing policy or control.
+    pub fn broadcast_wake(&self) -> String {
+        format!("{}/broadcast/wake", self.fleet)
+    }
+}
+
+fn service_name(name: &str) -> Result<ServiceName> {
+    ServiceName::new(name).map_err(|e| anyhow!("service name {name:?} rejected: {e:?}"))
+}
+
+const REBUILD_HINT: &str =
+    "(an incompatible type or setting means components were built from different commits: rebuild all)";
+
+/// Opens or creates an event service.
+pub fn event_service(node: &Node<Ipc>, name: &str) -> Result<EventFactory<Ipc>> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .open_or_create()
+        .map_err(|e| anyhow!("opening event service {name:?} failed: {e:?}"))
+}
+
+/// Opens or creates `F/experience` (no safe overflow: backpressure instead of loss).
+pub fn experience_service(
+    node: &Node<Ipc>,
+    fleet: &str,
+) -> Result<PubSubFactory<Ipc, Experience, ()>> {
+    let name = Services::new(fleet)?.experience();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Experience>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(EXPERIENCE_BUFFER)
+        .max_subscribers(EXPERIENCE_SUBSCRIBERS)
+        .history_size(0)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Opens or creates `F/policy` (slice of f32 with [`PolicyHeader`], history 1, safe overflow).
+pub fn policy_service(
+    node: &Node<Ipc>,
+    fleet: &str,
+) -> Result<PubSubFactory<Ipc, [f32], PolicyHeader>> {
+    let name = Services::new(fleet)?.policy();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<PolicyHeader>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Opens or creates `F/control` (history 1, safe overflow).
+pub fn control_service(node: &Node<Ipc>, fleet: &str) -> Result<PubSubFactory<Ipc, Control, ()>> {
+    let name = Services::new(fleet)?.control();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Control>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Opens or creates `F/prior` (request-response).
+pub fn prior_service(
+    node: &Node<Ipc>,
+    fleet: &str,
+) -> Result<ReqResFactory<Ipc, PriorRequest, (), PriorResponse, ()>> {
+    let name = Services::new(fleet)?.prior();
+    node.service_builder(&service_name(&name)?)
+        .request_response::<PriorRequest, PriorResponse>()
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+fn notifier(node: &Node<Ipc>, name: &str) -> Result<Notifier<Ipc>> {
+    event_service(node, name)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow!("creating a notifier on {name:?} failed: {e:?}"))
+}
+
+/// A listener on event service `name` (for [`Waker::wait`]).
+pub fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>> {
+    event_service(node, name)?
+        .listener_builder()
+        .create()
+        .map_err(|e| anyhow!("creating a listener on {name:?} failed: {e:?}"))
+}
+
+fn notify(notifier: &Notifier<Ipc>, name: &str) -> Result<()> {
+    notifier
+        .notify()
+        .map(|_| ())
+        .map_err(|e| anyhow!("notifying {name:?} failed: {e:?}"))
+}
+
+/// Loans an uninitialised payload and zeroes it (every message type here is valid all-zero, and
+/// zeroing also clears the padding that goes over the wire).
+fn zero<T>(slot: &mut MaybeUninit<T>) -> &mut T {
+    // SAFETY: all message types are repr(C) structs of integers/floats/arrays: all-zero is valid.
+    unsafe {
+        std::ptr::write_bytes(slot.as_mut_ptr(), 0, 1);
+        slot.assume_init_mut()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Waiting
+// ---------------------------------------------------------------------------------------------
+
+/// What ended a [`Waker::wait`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// At least one listener was notified; bit i set = listener i (of the slice passed).
+    Notified(u64),
+    /// The timeout passed without a notification.
+    Timeout,
+    /// SIGINT or SIGTERM was received: end the loop, save, exit.
+    Terminate,
+}
+
+/// Waits on one or more listeners: a short spin (non-blocking checks with `yield`), then a
+/// WaitSet sleep until a notification, the timeout, or a termination request.
+pub struct Waker {
+    waitset: iceoryx2::waitset::WaitSet<Ipc>,
+    spin: Duration,
+}
+
+impl Waker {
+    /// A waker that spins for `spin` before sleeping ([`DEFAULT_SPIN`] is a good start; use
+    /// `Duration::ZERO` when the peer needs this core).
+    pub fn new(spin: Duration) -> Result<Self> {
+        let waitset = WaitSetBuilder::new()
+            .create::<Ipc>()
+            .map_err(|e| anyhow!("creating a WaitSet failed: {e:?}"))?;
+        Ok(Self { waitset, spin })
+    }
+
+    fn poll(listeners: &[&Listener<Ipc>]) -> Result<u64> {
+        let mut mask = 0u64;
+        for (i, l) in listeners.iter().enumerate() {
+            let n = l
+                .try_wait(|_| {})
+                .map_err(|e| anyhow!("polling listener {i} failed: {e:?}"))?;
+            if n > 0 {
+                mask |= 1 << i.min(63);
+            }
+        }
+        Ok(mask)
+    }
+
+    /// Waits until one of `listeners` (at most 64) is notified, `timeout` passes, or termination
+    /// is requested. Consumes the notifications, so drain the data ports after it returns and
+    /// before the next wait.
+    pub fn wait(&self, listeners: &[&Listener<Ipc>], timeout: Duration) -> Result<Wake> {
+        if listeners.is_empty() || listeners.len() > 64 {
+            bail!(
+                "Waker::wait needs 1 to 64 listeners, got {}",
+                listeners.len()
+            );
+        }
+        if termination_requested() {
+            return Ok(Wake::Terminate);
+        }
+        let start = Instant::now();
+        let mask = Self::poll(listeners)?;
+        if mask != 0 {
+            return Ok(Wake::Notified(mask));
+        }
+        let spin = self.spin.min(timeout);
+        while start.elapsed() < spin {
+            std::thread::yield_now();
+            let mask = Self::poll(listeners)?;
+            if mask != 0 {
+                return Ok(Wake::Notified(mask));
+            }
+        }
+        let remaining = timeout.saturating_sub(start.elapsed());
+        if remaining.is_zero() {
+            return Ok(Wake::Timeout);
+        }
+        let mut guards = Vec::with_capacity(listeners.len());
+        for (i, l) in listeners.iter().enumerate() {
+            guards.push(
+                self.waitset
+                    .attach_notification(*l)
+                    .map_err(|e| anyhow!("attaching listener {i} to the WaitSet failed: {e:?}"))?,
+            );
+        }
+        let mut notified = false;
+        let result = self
+            .waitset
+            .wait_and_process_once_with_timeout(
+                |_| {
+                    notified = true;
+                    CallbackProgression::Continue
+                },
+                remaining,
+            )
+            .map_err(|e| anyhow!("WaitSet wait failed: {e:?}"))?;
+        drop(guards);
+        match result {
+            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => {
+                return Ok(Wake::Terminate)
+            }
+            WaitSetRunResult::StopRequest | WaitSetRunResult::AllEventsHandled => {}
+        }
+        if termination_requested() {
+            return Ok(Wake::Terminate);
+        }
+        let mask = Self::poll(listeners)?;
+        if mask != 0 {
+            Ok(Wake::Notified(mask))
+        } else if notified {
+            // woken but the notification was consumed concurrently: report it anyway
+            Ok(Wake::Notified(0))
+        } else {
+            Ok(Wake::Timeout)
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Experience (actor -> learner)
+// ---------------------------------------------------------------------------------------------
+
+/// Outcome of one experience send.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Delivery {
+    /// Delivered to the learner (and any other subscriber); the sequence number was used.
+    Delivered,
+    /// Nobody subscribes (learner not up, or gone and cleaned): nothing was sent, the sequence
+    /// number was not used; keep the data and retry later.
+    NoSubscriber,
+    /// The learner's queue stayed full for the whole backpressure timeout (dead or stuck
+    /// learner) or termination was requested: not delivered, sequence number not used. Dead
+    /// nodes were cleaned, so a retry either succeeds or reports `NoSubscriber` quickly.
+    TimedOut,
+}
+
+/// Actor side of `F/experience` + `F/learner/wake`.
+pub struct ExperiencePublisher {
+    service: PubSubFactory<Ipc, Experience, ()>,
+    publisher: Publisher<Ipc, Experience, ()>,
+    backpressure_timeout: Duration,
+    wake: Notifier<Ipc>,
+    wake_name: String,
+    config: Config,
+    actor: u32,
+    incarnation: u32,
+    seq: u64,
+}
+
+impl ExperiencePublisher {
+    /// `incarnation` must differ between restarts of actor `actor` (e.g. derived from the pid
+    /// and start time). A send blocked by a full learner queue gives up after
+    /// `backpressure_timeout`.
+    pub fn new(
+        node: &Node<Ipc>,
+        fleet: &str,
+        actor: u32,
+        incarnation: u32,
+        backpressure_timeout: Duration,
+    ) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let service = experience_service(node, fleet)?;
+        let publisher = service
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info: &BackpressureInfo| {
+                if info.elapsed_time >= backpressure_timeout || termination_requested() {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "creating a publisher on {:?} failed: {e:?}",
+                    services.experience()
+                )
+            })?;
+        let wake_name = services.learner_wake();
+        let wake = notifier(node, &wake_name)?;
+        Ok(Self {
+            service,
+            publisher,
+            backpressure_timeout,
+            wake,
+            wake_name,
+            config: node.config().clone(),
+            actor,
+            incarnation,
+            seq: 0,
+        })
+    }
+
+    /// Sequence number the next delivered message gets.
+    pub fn next_seq(&self) -> u64 {
+        self.seq
+    }
+
+    fn send_with(&mut self, fill: &dyn Fn(&mut Experience)) -> Result<Delivery> {
+        let start = Instant::now();
+        loop {
+            let mut sample = self
+                .publisher
+                .loan_uninit()
+                .map_err(|e| anyhow!("loaning an experience sample failed: {e:?}"))?;
+            let msg = zero(sample.payload_mut());
+            msg.header = MsgHeader::current();
+            msg.actor = self.actor;
+            msg.incarnation = self.incarnation;
+            msg.seq = self.seq;
+            fill(msg);
+            // SAFETY: zero() initialised the whole payload.
+            let sample = unsafe { sample.assume_init() };
+            match sample.send() {
+                Ok(0) => {
+                    // Nobody received it. Either nobody subscribes, or the subscriber has not
+                    // connected its end yet (it connects at its first receive) and the queue is
+                    // full: iceoryx2 then drops the sample instead of applying backpressure.
+                    // Retry within the backpressure timeout in the second case.
+                    let subscribers = self.service.dynamic_config().number_of_subscribers();
+                    let elapsed = start.elapsed();
+                    if subscribers == 0 {
+                        return Ok(Delivery::NoSubscriber);
+                    }
+                    if elapsed >= self.backpressure_timeout || termination_requested() {
+                        return self.timed_out();
+                    }
+                    if elapsed < Duration::from_micros(200) {
+                        std::thread::yield_now();
+                    } else {
+                        std::thread::sleep(Duration::from_micros(200));
+                    }
+                }
+                Ok(_) => {
+                    self.seq += 1;
+                    notify(&self.wake, &self.wake_name)?;
+                    return Ok(Delivery::Delivered);
+                }
+                // The backpressure handler gave up: some subscriber's queue stayed full (a dead
+                // learner keeps its connection until someone removes its node).
+                Err(SendError::UnableToDeliver) => return self.timed_out(),
+                Err(e) => bail!("sending experience seq {} failed: {e:?}", self.seq),
+            }
+        }
+    }
+
+    fn timed_out(&mut self) -> Result<Delivery> {
+        let report = cleanup_stale_config(&self.config)?;
+        tracing::warn!(
+            "actor {}: experience seq {} not delivered within the backpressure timeout {:?} (dead nodes cleaned: {})",
+            self.actor,
+            self.seq,
+            self.backpressure_timeout,
+            report.removed
+        );
+        Ok(Delivery::TimedOut)
+    }
+
+    /// Sends up to [`MAX_TRANSITIONS_PER_MSG`] transitions as one message and wakes the learner.
+    pub fn send_transitions(&mut self, transitions: &[Transition]) -> Result<Delivery> {
+        if transitions.is_empty() || transitions.len() > MAX_TRANSITIONS_PER_MSG {
+            bail!(
+                "send_transitions takes 1 to {MAX_TRANSITIONS_PER_MSG} transitions, got {}",
+                transitions.len()
+            );
+        }
+        self.send_with(&|m: &mut Experience| {
+            m.kind = KIND_TRANSITIONS;
+            m.count = transitions.len() as u32;
+            m.transitions[..transitions.len()].copy_from_slice(transitions);
+        })
+    }
+
+    /// Sends one finished episode's statistics and wakes the learner.
+    pub fn send_episode(&mut self, stats: &EpisodeStats) -> Result<Delivery> {
+        self.send_with(&|m: &mut Experience| {
+            m.kind = KIND_EPISODE;
+            m.count = 0;
+            m.episode = *stats;
+        })
+    }
+}
+
+/// A received experience message (zero-copy view into shared memory; drop it soon).
+pub struct ExperienceSample(Sample<Ipc, Experience, ()>);
+
+impl std::ops::Deref for ExperienceSample {
+    type Target = Experience;
+    fn deref(&self) -> &Experience {
+        self.0.payload()
+    }
+}
+
+/// Learner side of `F/experience` + `F/learner/wake`.
+pub struct ExperienceSubscriber {
+    subscriber: Subscriber<Ipc, Experience, ()>,
+    listener: Listener<Ipc>,
+}
+
+impl ExperienceSubscriber {
+    /// Subscribes to fleet `fleet`'s experience.
+    pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let subscriber = experience_service(node, fleet)?
+            .subscriber_builder()
+            .buffer_size(EXPERIENCE_BUFFER)
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "creating a subscriber on {:?} failed: {e:?}",
+                    services.experience()
+                )
+            })?;
+        let listener = listener(node, &services.learner_wake())?;
+        Ok(Self {
+            subscriber,
+            listener,
+        })
+    }
+
+    /// The next message, if any; a header mismatch or malformed message is an error.
+    pub fn receive(&mut self) -> Result<Option<ExperienceSample>> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => {
+                sample.payload().validate()?;
+                Ok(Some(ExperienceSample(sample)))
+            }
+            Ok(None) => Ok(None),
+            Err(e) => Err(anyhow!("receiving experience failed: {e:?}")),
+        }
+    }
+
+    /// Calls `f` on every pending message (validated); returns how many.
+    pub fn drain(&mut self, mut f: impl FnMut(&Experience)) -> Result<usize> {
+        let mut n = 0;
+        while let Some(msg) = self.receive()? {
+            f(&msg);
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// The `F/learner/wake` listener, to combine with others in a [`Waker`].
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+}
+
+/// Per-actor sequence accounting on the learner side.
+#[derive(Debug, Default, Clone)]
+pub struct SeqTracker {
+    next: HashMap<u32, (u32, u64)>,
+    /// Messages missing (sequence gaps) over all actors and incarnations.
+    pub gaps: u64,
+    /// Messages received.
+    pub received: u64,
+    /// Messages that arrived with a sequence number already seen (duplicates/reordering).
+    pub out_of_order: u64,
+}
+
+impl SeqTracker {
+    /// Empty tracker.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Accounts one message; returns the gap it revealed (0 when in sequence). A new incarnation
+    /// of an actor starts over at its first seen sequence number (it should be 0; a higher first
+    /// number counts as a gap).
+    pub fn observe(&mut self, actor: u32, incarnation: u32, seq: u64) -> u64 {
+        self.received += 1;
+        let gap = match self.next.get(&actor) {
+            Some(&(inc, next)) if inc == incarnation => {
+                if seq < next {
+                    self.out_of_order += 1;
+                    return 0;
+                }
+                seq - next
+            }
+            _ => seq,
+        };
+        self.next.insert(actor, (incarnation, seq + 1));
+        self.gaps += gap;
+        gap
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Policy and control (learner -> everyone)
+// ---------------------------------------------------------------------------------------------
+
+/// Learner side of `F/policy` and `F/control`, plus the `F/broadcast/wake` notifier.
+pub struct PolicyPublisher {
+    service: PubSubFactory<Ipc, [f32], PolicyHeader>,
+    publisher: Publisher<Ipc, [f32], PolicyHeader>,
+    wake: Notifier<Ipc>,
+    wake_name: String,
+    param_count: usize,
+    subscribers_seen: usize,
+}
+
+impl PolicyPublisher {
+    /// A publisher of `param_count` parameters per message.
+    pub fn new(node: &Node<Ipc>, fleet: &str, param_count: usize) -> Result<Self> {
+        if param_count == 0 || param_count > u32::MAX as usize {
+            bail!("a policy needs 1..=u32::MAX parameters, got {param_count}");
+        }
+        let services = Services::new(fleet)?;
+        let service = policy_service(node, fleet)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(param_count)
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "creating a publisher on {:?} failed: {e:?}",
+                    services.policy()
+                )
+            })?;
+        let wake_name = services.broadcast_wake();
+        let wake = notifier(node, &wake_name)?;
+        Ok(Self {
+            service,
+            publisher,
+            wake,
+            wake_name,
+            param_count,
+            subscribers_seen: 0,
+        })
+    }
+
+    /// Publishes `params` with `header` (its `header` and `param_count` fields are set here) and
+    /// wakes everyone.
+    pub fn publish(&mut self, header: PolicyHeader, params: &[f32]) -> Result<()> {
+        if params.len() != self.param_count {
+            bail!(
+                "publishing a policy of {} parameters on a publisher made for {}",
+                params.len(),
+                self.param_count
+            );
+        }
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(params.len())
+            .map_err(|e| anyhow!("loaning a policy sample failed: {e:?}"))?;
+        let h = sample.user_header_mut();
+        *h = header;
+        h.header = MsgHeader::current();
+        h.param_count = params.len() as u32;
+        h._pad = 0;
+        let sample = sample.write_from_slice(params);
+        sample
+            .send()
+            .map_err(|e| anyhow!("sending policy version {} failed: {e:?}", header.version))?;
+        self.subscribers_seen = self.service.dynamic_config().number_of_subscribers();
+        notify(&self.wake, &self.wake_name)
+    }
+
+    /// Call regularly (every loop iteration is fine: cheap when nothing changed): hands the
+    /// latest policy to subscribers that joined since the last send (history 1 is delivered by
+    /// the publisher, not fetched by the subscriber) and wakes them.
+    pub fn maintain(&mut self) -> Result<()> {
+        let n = self.service.dynamic_config().number_of_subscribers();
+        if n != self.subscribers_seen {
+            self.publisher
+                .update_connections()
+                .map_err(|e| anyhow!("updating policy connections failed: {e:?}"))?;
+            if n > self.subscribers_seen {
+                notify(&self.wake, &self.wake_name)?;
+            }
+            self.subscribers_seen = n;
+        }
+        Ok(())
+    }
+}
+
+/// A received policy (zero-copy view into shared memory; copy the parameters and drop it).
+pub struct PolicySample(Sample<Ipc, [f32], PolicyHeader>);
+
+impl PolicySample {
+    /// The header (already checked).
+    pub fn header(&self) -> &PolicyHeader {
+        self.0.user_header()
+    }
+    /// The flat actor-network parameters.
+    pub fn params(&self) -> &[f32] {
+        self.0.payload()
+    }
+}
+
+/// Actor side of `F/policy` (plus the `F/broadcast/wake` listener shared with control).
+pub struct PolicySubscriber {
+    subscriber: Subscriber<Ipc, [f32], PolicyHeader>,
+    listener: Listener<Ipc>,
+}
+
+impl PolicySubscriber {
+    /// Subscribes to fleet `fleet`'s policy.
+    pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let subscriber = policy_service(node, fleet)?
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "creating a subscriber on {:?} failed: {e:?}",
+                    services.policy()
+                )
+            })?;
+        let listener = listener(node, &services.broadcast_wake())?;
+        Ok(Self {
+            subscriber,
+            listener,
+        })
+    }
+
+    /// The newest policy received since the last call, if any (older pending ones are skipped).
+    pub fn latest(&mut self) -> Result<Option<PolicySample>> {
+        let mut newest = None;
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    drop(newest.take());
+                    newest = Some(sample);
+                }
+                Ok(None) => break,
+                Err(e) => return Err(anyhow!("receiving a policy failed: {e:?}")),
+            }
+        }
+        match newest {
+            Some(s) => {
+                s.user_header().check(s.payload().len())?;
+                Ok(Some(PolicySample(s)))
+            }
+            None => Ok(None),
+        }
+    }
+
+    /// The `F/broadcast/wake` listener (policy and control), for a [`Waker`].
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+}
+
+/// Learner side of `F/control`.
+pub struct ControlPublisher {
+    service: PubSubFactory<Ipc, Control, ()>,
+    publisher: Publisher<Ipc, Control, ()>,
+    wake: Notifier<Ipc>,
+    wake_name: String,
+    subscribers_seen: usize,
+}
+
+impl ControlPublisher {
+    /// A control publisher for fleet `fleet`.
+    pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let service = control_service(node, fleet)?;
+        let publisher = service.publisher_builder().create().map_err(|e| {
+            anyhow!(
+                "creating a publisher on {:?} failed: {e:?}",
+                services.control()
+            )
+        })?;
+        let wake_name = services.broadcast_wake();
+        let wake = notifier(node, &wake_name)?;
+        Ok(Self {
+            service,
+            publisher,
+            wake,
+            wake_name,
+            subscribers_seen: 0,
+        })
+    }
+
+    /// Publishes `stop` (true: the run is over) and wakes everyone.
+    pub fn send(&mut self, stop: bool) -> Result<()> {
+        let msg = Control {
+            header: MsgHeader::current(),
+            stop: stop as u32,
+            _pad: 0,
+        };
+        self.publisher
+            .send_copy(msg)
+            .map_err(|e| anyhow!("sending control failed: {e:?}"))?;
+        self.subscribers_seen = self.service.dynamic_config().number_of_subscribers();
+        notify(&self.wake, &self.wake_name)
+    }
+
+    /// Like [`PolicyPublisher::maintain`]: late subscribers get the last control message.
+    pub fn maintain(&mut self) -> Result<()> {
+        let n = self.service.dynamic_config().number_of_subscribers();
+        if n != self.subscribers_seen {
+            self.publisher
+                .update_connections()
+                .map_err(|e| anyhow!("updating control connections failed: {e:?}"))?;
+            if n > self.subscribers_seen {
+                notify(&self.wake, &self.wake_name)?;
+            }
+            self.subscribers_seen = n;
+        }
+        Ok(())
+    }
+}
+
+/// Actor/prior side of `F/control` (plus a `F/broadcast/wake` listener).
+pub struct ControlSubscriber {
+    subscriber: Subscriber<Ipc, Control, ()>,
+    listener: Listener<Ipc>,
+    stopped: bool,
+}
+
+impl ControlSubscriber {
+    /// Subscribes to fleet `fleet`'s control messages.
+    pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let subscriber = control_service(node, fleet)?
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "creating a subscriber on {:?} failed: {e:?}",
+                    services.control()
+                )
+            })?;
+        let listener = listener(node, &services.broadcast_wake())?;
+        Ok(Self {
+            subscriber,
+            listener,
+            stopped: false,
+        })
+    }
+
+    /// Reads pending control messages; returns true once a stop was received (sticky).
+    pub fn stop_requested(&mut self) -> Result<bool> {
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    let c = *sample.payload();
+                    c.header.check("control message")?;
+                    if c.stop != 0 {
+                        self.stopped = true;
+                    }
+                }
+                Ok(None) => return Ok(self.stopped),
+                Err(e) => return Err(anyhow!("receiving control failed: {e:?}")),
+            }
+        }
+    }
+
+    /// The `F/broadcast/wake` listener, for a [`Waker`].
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Prior (actors <-> prior)
+// ---------------------------------------------------------------------------------------------
+
+/// Actor side of `F/prior`: batched requests with a timeout.
+pub struct PriorClient {
+    client: Client<Ipc, PriorRequest, (), PriorResponse, ()>,
+    wake: Notifier<Ipc>,
+    wake_name: String,
+    listener: Listener<Ipc>,
+    actor: u32,
+    next_request_id: u64,
+    spin: Duration,
+    actions: Vec<[f32; ACTION_DIM]>,
+}
+
+impl PriorClient {
+    /// The client of actor `actor` (its id routes the prior's wake-up to `F/actor/{actor}/wake`).
+    pub fn new(node: &Node<Ipc>, fleet: &str, actor: u32) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let client = prior_service(node, fleet)?
+            .client_builder()
+            .create()
+            .map_err(|e| anyhow!("creating a client on {:?} failed: {e:?}", services.prior()))?;
+        let wake_name = services.prior_wake();
+        let wake = notifier(node, &wake_name)?;
+        let listener = listener(node, &services.actor_wake(actor))?;
+        Ok(Self {
+            client,
+            wake,
+            wake_name,
+            listener,
+            actor,
+            next_request_id: 0,
+            spin: DEFAULT_SPIN,
+            actions: Vec::with_capacity(MAX_PRIOR_BATCH),
+        })
+    }
+
+    /// Changes the busy-wait before sleeping (default [`DEFAULT_SPIN`]).
+    pub fn set_spin(&mut self, spin: Duration) {
+        self.spin = spin;
+    }
+
+    /// Asks the prior for one action per (scaled) state with its seed. Returns the actions in
+    /// order, or `Ok(None)` when no prior is connected, the timeout passes, or termination was
+    /// requested (check [`termination_requested`]): fall back and count it. A response with a
+    /// mismatching header is an error.
+    pub fn request(
+        &mut self,
+        states: &[[f32; STATE_DIM]],
+        seeds: &[u64],
+        timeout: Duration,
+    ) -> Result<Option<&[[f32; ACTION_DIM]]>> {
+        let n = states.len();
+        if n == 0 || n > MAX_PRIOR_BATCH || seeds.len() != n {
+            bail!(
+                "a prior request takes 1 to {MAX_PRIOR_BATCH} states and as many seeds, got {} states and {} seeds",
+                n,
+                seeds.len()
+            );
+        }
+        let start = Instant::now();
+        let request_id = self.next_request_id;
+        self.next_request_id += 1;
+        let mut request = self
+            .client
+            .loan_uninit()
+            .map_err(|e| anyhow!("loaning a prior request failed: {e:?}"))?;
+        let msg = zero(request.payload_mut());
+        msg.header = MsgHeader::current();
+        msg.actor = self.actor;
+        msg.count = n as u32;
+        msg.request_id = request_id;
+        msg.states[..n].copy_from_slice(states);
+        msg.seeds[..n].copy_from_slice(seeds);
+        // SAFETY: zero() initialised the whole payload.
+        let request = unsafe { request.assume_init() };
+        let pending = request
+            .send()
+            .map_err(|e| anyhow!("sending prior request {request_id} failed: {e:?}"))?;
+        if pending.number_of_server_connections() == 0 {
+            return Ok(None);
+        }
+        notify(&self.wake, &self.wake_name)?;
+
+        loop {
+            // Read the connection state before receiving: the server sends, then drops the
+            // request, so "disconnected" seen first means any response is already readable.
+            let disconnected = !pending.is_connected();
+            match pending.receive() {
+                Ok(Some(response)) => {
+                    let r = response.payload();
+                    r.header.check("prior response")?;
+                    if r.request_id != request_id || r.count as usize != n {
+                        bail!(
+                            "prior response {} with {} actions does not answer request {request_id} of {n} states",
+                            r.request_id,
+                            r.count
+                        );
+                    }
+                    self.actions.clear();
+                    self.actions.extend_from_slice(&r.actions[..n]);
+                    return Ok(Some(&self.actions));
+                }
+                Ok(None) => {}
+                Err(e) => bail!("receiving prior response {request_id} failed: {e:?}"),
+            }
+            let elapsed = start.elapsed();
+            if disconnected || elapsed >= timeout || termination_requested() {
+                return Ok(None);
+            }
+            if elapsed < self.spin {
+                std::thread::yield_now();
+                continue;
+            }
+            // Sleep until the prior notifies `F/actor/{id}/wake` (a stale notification from an
+            // earlier, timed-out request only causes one more loop).
+            match self.listener.timed_wait(|_| {}, timeout - elapsed) {
+                Ok(_) => {}
+                Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
+                Err(e) => bail!("waiting for prior response {request_id} failed: {e:?}"),
+            }
+        }
+    }
+}
+
+/// A drained request, answered by [`PriorServer::respond_all`].
+type PriorActive = ActiveRequest<Ipc, PriorRequest, (), PriorResponse, ()>;
+
+/// Prior side of `F/prior` + `F/prior/wake`, notifying `F/actor/{id}/wake` after responding.
+pub struct PriorServer {
+    server: Server<Ipc, PriorRequest, (), PriorResponse, ()>,
+    listener: Listener<Ipc>,
+    services: Services,
+    pending: Vec<PriorActive>,
+    notifiers: HashMap<u32, Notifier<Ipc>>,
+}
+
+impl PriorServer {
+    /// The server of fleet `fleet`.
+    pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let server = prior_service(node, fleet)?
+            .server_builder()
+            .create()
+            .map_err(|e| anyhow!("creating a server on {:?} failed: {e:?}", services.prior()))?;
+        let listener = listener(node, &services.prior_wake())?;
+        Ok(Self {
+            server,
+            listener,
+            services,
+            pending: Vec::new(),
+            notifiers: HashMap::new(),
+        })
+    }
+
+    /// Receives every pending request (validated). Returns how many are now held; they stay
+    /// held until [`PriorServer::respond_all`]. A request with a mismatching header or a bad
+    /// count is dropped and reported as an error.
+    pub fn drain(&mut self) -> Result<usize> {
+        loop {
+            match self.server.receive() {
+                Ok(Some(active)) => {
+                    let r = active.payload();
+                    let what = format!("prior request {} from actor {}", r.request_id, r.actor);
+                    r.header.check(&what)?;
+                    if r.count == 0 || r.count as usize > MAX_PRIOR_BATCH {
+                        bail!("{what}: count {} is not in 1..={MAX_PRIOR_BATCH}", r.count);
+                    }
+                    self.pending.push(active);
+                }
+                Ok(None) => return Ok(self.pending.len()),
+                Err(e) => bail!("receiving prior requests failed: {e:?}"),
+            }
+        }
+    }
+
+    /// The held requests, in arrival order.
+    pub fn requests(&self) -> impl Iterator<Item = &PriorRequest> {
+        self.pending.iter().map(|a| a.payload())
+    }
+
+    /// Answers every held request: `fill(i, request, actions)` writes `request.count` actions
+    /// for the i-th request (same order as [`PriorServer::requests`]). Then notifies each
+    /// requesting actor's `F/actor/{id}/wake` (notifiers are opened on `node` at first use).
+    /// Returns how many responses were sent (requests whose client already gave up are skipped).
+    pub fn respond_all(
+        &mut self,
+        node: &Node<Ipc>,
+        mut fill: impl FnMut(usize, &PriorRequest, &mut [[f32; ACTION_DIM]]),
+    ) -> Result<usize> {
+        let mut sent = 0;
+        let mut woken: Vec<u32> = Vec::new();
+        for (i, active) in std::mem::take(&mut self.pending).into_iter().enumerate() {
+            let req = *active.payload();
+            let n = req.count as usize;
+            if !active.is_connected() {
+                continue;
+            }
+            let mut response = active
+                .loan_uninit()
+                .map_err(|e| anyhow!("loaning a prior response failed: {e:?}"))?;
+            let msg = zero(response.payload_mut());
+            msg.header = MsgHeader::current();
+            msg.count = req.count;
+            msg.request_id = req.request_id;
+            fill(i, &req, &mut msg.actions[..n]);
+            // SAFETY: zero() initialised the whole payload.
+            let response = unsafe { response.assume_init() };
+            match response.send() {
+                Ok(()) => {
+                    sent += 1;
+                    if !woken.contains(&req.actor) {
+                        woken.push(req.actor);
+                    }
+                }
+                Err(e) => tracing::warn!(
+                    "prior response {} to actor {} not delivered: {e:?}",
+                    req.request_id,
+                    req.actor
+                ),
+            }
+        }
+        for actor in woken {
+            let name = self.services.actor_wake(actor);
+            let notifier = match self.notifiers.entry(actor) {
+                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::hash_map::Entry::Vacant(e) => e.insert(notifier(node, &name)?),
+            };
+            notify(notifier, &name)?;
+        }
+        Ok(sent)
+    }
+
+    /// The `F/prior/wake` listener, to combine with a [`ControlSubscriber`]'s in a [`Waker`].
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+}

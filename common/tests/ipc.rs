@@ -1,0 +1,681 @@
+//! Real shared-memory tests of `common::ipc` (each test uses its own fleet).
+//! Ports are not `Send`: every thread opens its own node and ports.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc;
+use std::thread;
+use std::time::{Duration, Instant};
+
+use common::ipc::*;
+use iceoryx2::node::{Node, NodeState};
+use iceoryx2::prelude::CallbackProgression;
+
+static COUNTER: AtomicUsize = AtomicUsize::new(0);
+
+/// A fleet name unique to this process and call; its resources are purged when dropped.
+struct TestFleet(String);
+
+impl TestFleet {
+    fn new(tag: &str) -> Self {
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let name = format!("t{}-{}-{}", std::process::id(), n, tag);
+        assert!(name.len() <= MAX_FLEET_NAME, "{name}");
+        Self(name)
+    }
+}
+
+impl std::ops::Deref for TestFleet {
+    type Target = str;
+    fn deref(&self) -> &str {
+        &self.0
+    }
+}
+
+impl Drop for TestFleet {
+    fn drop(&mut self) {
+        let _ = purge_fleet(&self.0);
+    }
+}
+
+fn transition(i: u64) -> Transition {
+    Transition {
+        state: [i as f32, 1.0],
+        action: [0.5, -0.5],
+        reward: -(i as f32),
+        next_state: [i as f32 + 1.0, 1.0],
+        terminated: 0,
+        truncated: 0,
+        explored: (i % 2) as u8,
+        safety: 0,
+    }
+}
+
+#[test]
+fn fleet_names_are_validated() {
+    for bad in ["", "a.b", "a/b", "space here", "ü", &"x".repeat(33)] {
+        let err = fleet_config(bad, 4).unwrap_err().to_string();
+        assert!(err.contains("fleet name"), "{bad:?}: {err}");
+    }
+    for good in ["a", "fleet_1", "Fleet-2", &"x".repeat(32)] {
+        fleet_config(good, 4).unwrap();
+    }
+    assert!(fleet_config("ok", MAX_ACTORS + 1).is_err());
+    let p = FleetPaths::of("abc").unwrap();
+    assert_eq!(p.prefix, "mdnp_abc.");
+    assert_eq!(p.root.to_str().unwrap(), "/tmp/iceoryx2/mdnp/abc/");
+    let s = Services::new("abc").unwrap();
+    for name in [
+        s.prior(),
+        s.prior_wake(),
+        s.actor_wake(3),
+        s.experience(),
+        s.learner_wake(),
+        s.policy(),
+        s.control(),
+        s.broadcast_wake(),
+    ] {
+        assert!(name.starts_with("abc/"), "{name}");
+    }
+}
+
+#[test]
+fn header_mismatch_is_named() {
+    MsgHeader::current().check("x").unwrap();
+    let mut h = MsgHeader::current();
+    h.schema = 2;
+    let err = h.check("experience").unwrap_err().to_string();
+    assert!(
+        err.contains("peer speaks schema 2, this build speaks 1: rebuild all components from the same commit"),
+        "{err}"
+    );
+    let mut h = MsgHeader::current();
+    h.state_dim = 3;
+    let err = h.check("policy").unwrap_err().to_string();
+    assert!(
+        err.contains("state_dim 3") && err.contains("policy"),
+        "{err}"
+    );
+}
+
+#[test]
+fn received_message_with_other_schema_is_refused() {
+    let fleet = TestFleet::new("schema");
+    let node = open_node(&fleet, 2, "learner").unwrap();
+    let mut sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+    // a "peer built from another commit": raw iceoryx2 publisher on the same service
+    let service = experience_service(&node, &fleet).unwrap();
+    let raw = service.publisher_builder().create().unwrap();
+    let mut sample = raw.loan_uninit().unwrap();
+    // SAFETY: all-zero is a valid Experience
+    let msg = unsafe {
+        std::ptr::write_bytes(sample.payload_mut().as_mut_ptr(), 0, 1);
+        sample.payload_mut().assume_init_mut()
+    };
+    msg.header = MsgHeader::current();
+    msg.header.schema = 2;
+    msg.actor = 7;
+    let sample = unsafe { sample.assume_init() };
+    assert_eq!(sample.send().unwrap(), 1);
+    let err = match sub.receive() {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a schema-2 message was accepted"),
+    };
+    assert!(
+        err.contains("peer speaks schema 2") && err.contains("actor 7"),
+        "{err}"
+    );
+
+    // and a wrong action dimension on control
+    let control = control_service(&node, &fleet).unwrap();
+    let mut csub = ControlSubscriber::new(&node, &fleet).unwrap();
+    let cpub = control.publisher_builder().create().unwrap();
+    let mut c = Control {
+        header: MsgHeader::current(),
+        stop: 1,
+        _pad: 0,
+    };
+    c.header.action_dim = 3;
+    cpub.send_copy(c).unwrap();
+    let err = csub.stop_requested().unwrap_err().to_string();
+    assert!(err.contains("action_dim 3"), "{err}");
+}
+
+#[test]
+fn prior_round_trip_between_threads() {
+    let fleet = TestFleet::new("prior");
+    const ROUNDS_1: usize = 2000;
+    const ROUNDS_256: usize = 200;
+    const WARMUP: usize = 100;
+    let total = WARMUP + ROUNDS_1 + ROUNDS_256;
+    let (ready_tx, ready_rx) = mpsc::channel();
+    let server_fleet = fleet.0.clone();
+    let server = thread::spawn(move || -> anyhow::Result<usize> {
+        let node = open_node(&server_fleet, 2, "prior")?;
+        let mut server = PriorServer::new(&node, &server_fleet)?;
+        let waker = Waker::new(DEFAULT_SPIN)?;
+        ready_tx.send(()).unwrap();
+        let mut served = 0;
+        while served < total {
+            if server.drain()? == 0 {
+                match waker.wait(&[server.listener()], Duration::from_secs(5))? {
+                    Wake::Timeout => anyhow::bail!("server: no request for 5 s"),
+                    Wake::Terminate => anyhow::bail!("server: terminated"),
+                    Wake::Notified(_) => continue,
+                }
+            }
+            // "model": action = -state + seed
+            served += server.respond_all(&node, |_, req, out| {
+                for (k, a) in out.iter_mut().enumerate() {
+                    let s = req.states[k];
+                    *a = [-s[0] + req.seeds[k] as f32, -s[1]];
+                }
+            })?;
+        }
+        Ok(served)
+    });
+    ready_rx.recv().unwrap();
+
+    let node = open_node(&fleet, 2, "actor-0").unwrap();
+    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
+    let timeout = Duration::from_secs(2);
+    let mut round = |n: usize, i: usize| {
+        let states: Vec<[f32; 2]> = (0..n).map(|k| [k as f32 * 0.01, i as f32]).collect();
+        let seeds: Vec<u64> = (0..n as u64).map(|k| k + i as u64).collect();
+        let actions = client
+            .request(&states, &seeds, timeout)
+            .unwrap()
+            .expect("prior timed out");
+        assert_eq!(actions.len(), n);
+        for k in 0..n {
+            assert_eq!(actions[k], [-states[k][0] + seeds[k] as f32, -states[k][1]]);
+        }
+    };
+    for i in 0..WARMUP {
+        round(1, i);
+    }
+    let t = Instant::now();
+    for i in 0..ROUNDS_1 {
+        round(1, i);
+    }
+    let rt1 = t.elapsed() / ROUNDS_1 as u32;
+    let t = Instant::now();
+    for i in 0..ROUNDS_256 {
+        round(256, i);
+    }
+    let rt256 = t.elapsed() / ROUNDS_256 as u32;
+    println!(
+        "PriorClient round trip (two threads, events + {:?} spin): {:.1} us for 1 state, {:.1} us for 256 states",
+        DEFAULT_SPIN,
+        rt1.as_secs_f64() * 1e6,
+        rt256.as_secs_f64() * 1e6
+    );
+    assert_eq!(server.join().unwrap().unwrap(), total);
+}
+
+#[test]
+fn prior_request_without_server_or_answer_returns_none() {
+    let fleet = TestFleet::new("noprior");
+    let node = open_node(&fleet, 1, "actor-0").unwrap();
+    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
+    let t = Instant::now();
+    assert!(client
+        .request(&[[0.0, 0.0]], &[1], Duration::from_secs(5))
+        .unwrap()
+        .is_none());
+    assert!(
+        t.elapsed() < Duration::from_secs(1),
+        "no server: must not wait"
+    );
+
+    // a server that never answers: the client times out
+    let prior_node = open_node(&fleet, 1, "prior").unwrap();
+    let mut server = PriorServer::new(&prior_node, &fleet).unwrap();
+    let t = Instant::now();
+    let r = client
+        .request(&[[0.0, 0.0]], &[1], Duration::from_millis(100))
+        .unwrap();
+    assert!(r.is_none());
+    let e = t.elapsed();
+    assert!(
+        e >= Duration::from_millis(100) && e < Duration::from_secs(2),
+        "{e:?}"
+    );
+    assert_eq!(server.drain().unwrap(), 1);
+
+    assert!(client.request(&[], &[], Duration::ZERO).is_err());
+    let too_many = vec![[0.0f32; 2]; MAX_PRIOR_BATCH + 1];
+    assert!(client
+        .request(&too_many, &vec![0; MAX_PRIOR_BATCH + 1], Duration::ZERO)
+        .is_err());
+}
+
+#[test]
+fn experience_is_lossless_and_ordered_with_a_slow_subscriber() {
+    let fleet = TestFleet::new("exp");
+    const MESSAGES: u64 = 3000;
+    let (ready_tx, ready_rx) = mpsc::channel();
+    let sub_fleet = fleet.0.clone();
+    let learner = thread::spawn(move || -> anyhow::Result<(u64, SeqTracker)> {
+        let node = open_node(&sub_fleet, 2, "learner")?;
+        let mut sub = ExperienceSubscriber::new(&node, &sub_fleet)?;
+        let waker = Waker::new(Duration::ZERO)?;
+        ready_tx.send(()).unwrap();
+        let mut tracker = SeqTracker::new();
+        let mut transitions = 0u64;
+        let mut episodes = 0u64;
+        while tracker.received < MESSAGES + 1 {
+            let mut got = 0;
+            while let Some(msg) = sub.receive()? {
+                got += 1;
+                assert_eq!(msg.actor, 3);
+                assert_eq!(tracker.observe(msg.actor, msg.incarnation, msg.seq), 0);
+                for t in msg.transitions() {
+                    assert_eq!(*t, transition(transitions));
+                    transitions += 1;
+                }
+                if let Some(ep) = msg.episode() {
+                    assert_eq!(ep.episode, 0);
+                    episodes += 1;
+                }
+                // slow consumer: ~20 us of work per message
+                let t = Instant::now();
+                while t.elapsed() < Duration::from_micros(20) {
+                    std::hint::spin_loop();
+                }
+            }
+            if got == 0 && waker.wait(&[sub.listener()], Duration::from_secs(10))? == Wake::Timeout
+            {
+                anyhow::bail!("learner: no experience for 10 s");
+            }
+        }
+        assert_eq!(episodes, 1);
+        Ok((transitions, tracker))
+    });
+    ready_rx.recv().unwrap();
+
+    let node = open_node(&fleet, 2, "actor-3").unwrap();
+    let mut publ = ExperiencePublisher::new(&node, &fleet, 3, 11, Duration::from_secs(10)).unwrap();
+    let mut next = 0u64;
+    let t = Instant::now();
+    for m in 0..MESSAGES {
+        let n = 1 + (m % MAX_TRANSITIONS_PER_MSG as u64);
+        let batch: Vec<Transition> = (next..next + n).map(transition).collect();
+        next += n;
+        assert_eq!(publ.send_transitions(&batch).unwrap(), Delivery::Delivered);
+    }
+    let ep = EpisodeStats {
+        episode: 0,
+        ret: -1.5,
+        length: 200,
+        ..Default::default()
+    };
+    assert_eq!(publ.send_episode(&ep).unwrap(), Delivery::Delivered);
+    let sent_in = t.elapsed();
+    assert_eq!(publ.next_seq(), MESSAGES + 1);
+    let (transitions, tracker) = learner.join().unwrap().unwrap();
+    assert_eq!(transitions, next);
+    assert_eq!(tracker.gaps, 0);
+    assert_eq!(tracker.out_of_order, 0);
+    // the subscriber needs >= 3000 * 20 us = 60 ms; the publisher was held back by it
+    assert!(sent_in >= Duration::from_millis(50), "{sent_in:?}");
+    println!("experience: {MESSAGES} messages in {sent_in:?} against a 20 us/message subscriber");
+    assert!(publ.send_transitions(&[]).is_err());
+}
+
+#[test]
+fn experience_without_learner_is_reported_not_lost() {
+    let fleet = TestFleet::new("nolearner");
+    let node = open_node(&fleet, 1, "actor-0").unwrap();
+    let mut publ = ExperiencePublisher::new(&node, &fleet, 0, 1, Duration::from_secs(1)).unwrap();
+    assert_eq!(
+        publ.send_transitions(&[transition(0)]).unwrap(),
+        Delivery::NoSubscriber
+    );
+    assert_eq!(
+        publ.next_seq(),
+        0,
+        "an undelivered message must not use a sequence number"
+    );
+}
+
+#[test]
+fn policy_history_reaches_a_late_subscriber() {
+    let fleet = TestFleet::new("policy");
+    let lnode = open_node(&fleet, 2, "learner").unwrap();
+    let params: Vec<f32> = (0..1000).map(|i| i as f32 * 0.5).collect();
+    let mut publ = PolicyPublisher::new(&lnode, &fleet, params.len()).unwrap();
+    for v in 1..=3u64 {
+        let mut p = params.clone();
+        p[0] = v as f32;
+        let h = PolicyHeader {
+            version: v,
+            eps: 0.6,
+            arch_hash: 42,
+            ..Default::default()
+        };
+        publ.publish(h, &p).unwrap();
+    }
+    // an actor joins after three publications
+    let anode = open_node(&fleet, 2, "actor-0").unwrap();
+    let mut sub = PolicySubscriber::new(&anode, &fleet).unwrap();
+    let waker = Waker::new(Duration::ZERO).unwrap();
+    publ.maintain().unwrap(); // the learner loop does this every iteration
+    assert!(matches!(
+        waker
+            .wait(&[sub.listener()], Duration::from_secs(2))
+            .unwrap(),
+        Wake::Notified(_)
+    ));
+    let got = sub
+        .latest()
+        .unwrap()
+        .expect("late subscriber got no policy");
+    assert_eq!(got.header().version, 3);
+    assert_eq!(got.header().param_count, 1000);
+    assert_eq!(got.header().arch_hash, 42);
+    assert_eq!(got.params()[0], 3.0);
+    assert_eq!(&got.params()[1..], &params[1..]);
+    drop(got);
+    assert!(sub.latest().unwrap().is_none());
+
+    // two more publications: only the newest is returned
+    for v in 4..=5u64 {
+        publ.publish(
+            PolicyHeader {
+                version: v,
+                ..Default::default()
+            },
+            &params,
+        )
+        .unwrap();
+    }
+    assert_eq!(sub.latest().unwrap().unwrap().header().version, 5);
+    assert!(publ
+        .publish(PolicyHeader::default(), &params[..10])
+        .is_err());
+}
+
+#[test]
+fn control_stop_reaches_late_subscriber() {
+    let fleet = TestFleet::new("control");
+    let lnode = open_node(&fleet, 1, "learner").unwrap();
+    let mut cpub = ControlPublisher::new(&lnode, &fleet).unwrap();
+    let pnode = open_node(&fleet, 1, "prior").unwrap();
+    let mut early = ControlSubscriber::new(&pnode, &fleet).unwrap();
+    assert!(!early.stop_requested().unwrap());
+    cpub.send(true).unwrap();
+    let waker = Waker::new(Duration::ZERO).unwrap();
+    assert!(matches!(
+        waker
+            .wait(&[early.listener()], Duration::from_secs(2))
+            .unwrap(),
+        Wake::Notified(_)
+    ));
+    assert!(early.stop_requested().unwrap());
+    let mut late = ControlSubscriber::new(&pnode, &fleet).unwrap();
+    cpub.maintain().unwrap();
+    assert!(late.stop_requested().unwrap());
+}
+
+#[test]
+fn two_fleets_do_not_see_each_other() {
+    let a = TestFleet::new("iso");
+    let b = TestFleet::new("iso");
+    let na = open_node(&a, 1, "x").unwrap();
+    let nb = open_node(&b, 1, "x").unwrap();
+    let mut sub_a = ExperienceSubscriber::new(&na, &a).unwrap();
+    let mut sub_b = ExperienceSubscriber::new(&nb, &b).unwrap();
+    let mut pub_a = ExperiencePublisher::new(&na, &a, 1, 1, Duration::from_secs(1)).unwrap();
+    assert_eq!(
+        pub_a.send_transitions(&[transition(5)]).unwrap(),
+        Delivery::Delivered
+    );
+    assert!(sub_b.receive().unwrap().is_none());
+    let got = sub_a.receive().unwrap().unwrap();
+    assert_eq!(got.transitions()[0], transition(5));
+    drop(got);
+    // and b's publisher reaches only b
+    let mut pub_b = ExperiencePublisher::new(&nb, &b, 2, 1, Duration::from_secs(1)).unwrap();
+    assert_eq!(
+        pub_b.send_transitions(&[transition(6)]).unwrap(),
+        Delivery::Delivered
+    );
+    assert!(sub_a.receive().unwrap().is_none());
+    assert_eq!(sub_b.receive().unwrap().unwrap().actor, 2);
+    // the nodes are listed per fleet
+    let mut count = 0;
+    Node::<Ipc>::list(&fleet_config(&a, 1).unwrap(), |_| {
+        count += 1;
+        CallbackProgression::Continue
+    })
+    .unwrap();
+    assert_eq!(count, 1);
+}
+
+#[test]
+fn fleet_files_live_under_its_root_and_prefix_only() {
+    let fleet = TestFleet::new("files");
+    let paths = FleetPaths::of(&fleet).unwrap();
+    {
+        let node = open_node(&fleet, 1, "learner").unwrap();
+        let _sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+        let _pol = PolicyPublisher::new(&node, &fleet, 10).unwrap();
+        let _srv = PriorServer::new(&node, &fleet).unwrap();
+        let _cli = PriorClient::new(&node, &fleet, 0).unwrap();
+        assert!(paths.root.is_dir());
+        let shm: Vec<String> = std::fs::read_dir("/dev/shm")
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains(&*fleet.0))
+            .collect();
+        assert!(!shm.is_empty());
+        for f in &shm {
+            assert!(f.starts_with(&paths.prefix), "{f}");
+        }
+    }
+    purge_fleet(&fleet).unwrap();
+    assert!(!paths.root.exists());
+    let left = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&paths.prefix))
+        .count();
+    assert_eq!(left, 0);
+}
+
+#[test]
+fn waker_times_out_and_reports_notifications() {
+    let fleet = TestFleet::new("waker");
+    let node = open_node(&fleet, 1, "x").unwrap();
+    let s = Services::new(&fleet).unwrap();
+    let l1 = listener(&node, &s.learner_wake()).unwrap();
+    let l2 = listener(&node, &s.prior_wake()).unwrap();
+    let waker = Waker::new(DEFAULT_SPIN).unwrap();
+    let t = Instant::now();
+    assert_eq!(
+        waker.wait(&[&l1, &l2], Duration::from_millis(50)).unwrap(),
+        Wake::Timeout
+    );
+    assert!(t.elapsed() >= Duration::from_millis(50));
+    let n2 = event_service(&node, &s.prior_wake())
+        .unwrap()
+        .notifier_builder()
+        .create()
+        .unwrap();
+    n2.notify().unwrap();
+    assert_eq!(
+        waker.wait(&[&l1, &l2], Duration::from_secs(1)).unwrap(),
+        Wake::Notified(0b10)
+    );
+    // consumed: the next wait times out again
+    assert_eq!(
+        waker.wait(&[&l1, &l2], Duration::from_millis(10)).unwrap(),
+        Wake::Timeout
+    );
+}
+
+/// Child half of `sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded`: does nothing
+/// unless started by it. A learner that consumes exactly one message (so its end of the
+/// connection is established), then stops consuming until it is killed.
+#[test]
+fn child_dead_learner() {
+    let Ok(fleet) = std::env::var("MDNP_IPC_CHILD_FLEET") else {
+        return;
+    };
+    let node = open_node(&fleet, 1, "learner").unwrap();
+    let mut sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+    println!("READY");
+    let waker = Waker::new(Duration::ZERO).unwrap();
+    loop {
+        if sub.receive().unwrap().is_some() {
+            println!("GOT1");
+            break;
+        }
+        if waker
+            .wait(&[sub.listener()], Duration::from_secs(10))
+            .unwrap()
+            != Wake::Notified(1)
+        {
+            panic!("child: no message");
+        }
+    }
+    while waker
+        .wait(&[sub.listener()], Duration::from_secs(1))
+        .unwrap()
+        != Wake::Terminate
+    {}
+}
+
+fn wait_for_line(lines: &mut impl Iterator<Item = std::io::Result<String>>, what: &str) {
+    loop {
+        let line = lines.next().expect("child exited early").unwrap();
+        // libtest prints "test child_dead_learner ... " before the child's first output
+        if line.trim_end().ends_with(what) {
+            return;
+        }
+    }
+}
+
+#[test]
+fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
+    let fleet = TestFleet::new("kill9");
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--exact",
+            "child_dead_learner",
+            "--nocapture",
+            "--test-threads=1",
+        ])
+        .env("MDNP_IPC_CHILD_FLEET", &fleet.0)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    wait_for_line(&mut lines, "READY");
+    let node = open_node(&fleet, 1, "actor-0").unwrap();
+    let timeout = Duration::from_millis(300);
+    let mut publ = ExperiencePublisher::new(&node, &fleet, 0, 1, timeout).unwrap();
+    assert_eq!(
+        publ.send_transitions(&[transition(0)]).unwrap(),
+        Delivery::Delivered
+    );
+    wait_for_line(&mut lines, "GOT1");
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+
+    // the dead learner still looks subscribed and connected: fill its queue
+    for i in 1..=EXPERIENCE_BUFFER as u64 {
+        assert_eq!(
+            publ.send_transitions(&[transition(i)]).unwrap(),
+            Delivery::Delivered
+        );
+    }
+    assert_eq!(
+        count_dead(&fleet),
+        1,
+        "the killed child should be listed as a dead node"
+    );
+    // the next send blocks on the full queue, but only for the timeout, then cleans up
+    let t = Instant::now();
+    assert_eq!(
+        publ.send_transitions(&[transition(99)]).unwrap(),
+        Delivery::TimedOut
+    );
+    let e = t.elapsed();
+    assert!(e >= timeout && e < timeout * 10, "{e:?}");
+    assert_eq!(
+        count_dead(&fleet),
+        0,
+        "the timed-out send cleans dead nodes"
+    );
+    let delivered = 1 + EXPERIENCE_BUFFER as u64;
+    assert_eq!(publ.next_seq(), delivered);
+    let t = Instant::now();
+    assert_eq!(
+        publ.send_transitions(&[transition(99)]).unwrap(),
+        Delivery::NoSubscriber
+    );
+    assert!(t.elapsed() < timeout);
+    // a restarted learner works without manual cleaning
+    let lnode = open_node(&fleet, 1, "learner").unwrap();
+    let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
+    assert_eq!(
+        publ.send_transitions(&[transition(100)]).unwrap(),
+        Delivery::Delivered
+    );
+    let msg = sub.receive().unwrap().unwrap();
+    assert_eq!(msg.seq, delivered);
+    drop(msg);
+    assert_eq!(cleanup_stale(&fleet, 1).unwrap().alive, 2);
+}
+
+/// A subscriber that has not connected yet (it connects at its first receive) while the queue
+/// fills: the publisher must wait for it, not drop (iceoryx2 itself drops in that case).
+#[test]
+fn experience_waits_for_a_subscriber_that_has_not_connected_yet() {
+    let fleet = TestFleet::new("lazy");
+    let lnode = open_node(&fleet, 1, "learner").unwrap();
+    let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
+    let anode = open_node(&fleet, 1, "actor-0").unwrap();
+    let timeout = Duration::from_millis(200);
+    let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 1, timeout).unwrap();
+    for i in 0..EXPERIENCE_BUFFER as u64 {
+        assert_eq!(
+            publ.send_transitions(&[transition(i)]).unwrap(),
+            Delivery::Delivered
+        );
+    }
+    // same thread: nobody can consume, so this must time out (not report NoSubscriber)
+    assert_eq!(
+        publ.send_transitions(&[transition(99)]).unwrap(),
+        Delivery::TimedOut
+    );
+    let mut n = 0;
+    sub.drain(|m| {
+        assert_eq!(m.seq, n);
+        n += 1;
+    })
+    .unwrap();
+    assert_eq!(n, EXPERIENCE_BUFFER as u64);
+    assert_eq!(
+        publ.send_transitions(&[transition(99)]).unwrap(),
+        Delivery::Delivered
+    );
+    assert_eq!(sub.receive().unwrap().unwrap().seq, n);
+}
+
+fn count_dead(fleet: &str) -> usize {
+    let mut dead = 0;
+    Node::<Ipc>::list(&fleet_config(fleet, 1).unwrap(), |s| {
+        if matches!(s, NodeState::Dead(_)) {
+            dead += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .unwrap();
+    dead
+}
