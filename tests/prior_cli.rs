@@ -121,8 +121,9 @@ fn planner_trajectories_are_safe_and_reach_their_goals() {
 }
 
 #[test]
-fn ddpg_source_is_refused_cleanly_until_the_trainer_lands() {
+fn ddpg_source_trains_agents_and_reports_the_experts() {
     let dir = WorkDir::new("ddpg");
+    let csv = dir.join("x.csv");
     let out = run(
         "prior",
         [
@@ -131,12 +132,30 @@ fn ddpg_source_is_refused_cleanly_until_the_trainer_lands() {
             "pothole",
             "--source",
             "ddpg",
+            "--tasks",
+            "2",
+            "--seeds",
+            "1",
+            "--episodes",
+            "3",
+            "--jobs",
+            "2",
             "--out",
-            s(&dir.join("x.csv")),
+            s(&csv),
         ],
     );
-    let err = fails(&out);
-    assert!(err.contains("not available yet"), "{err}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("of 2 agents") && stdout.contains("were experts"),
+        "{stdout}"
+    );
+    if out.status.success() {
+        let d = ExpertData::read_csv(&csv).unwrap();
+        assert!(!d.is_empty());
+    } else {
+        // Three episodes rarely make an expert: a clean error, not a panic.
+        assert!(fails(&out).contains("no expert pairs"));
+    }
 }
 
 #[test]

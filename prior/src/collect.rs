@@ -92,3 +92,135 @@ pub fn planner_pothole(
     progress.finish_and_clear();
     Ok((data, stats))
 }
+
+/// Statistics of a DDPG expert collection.
+#[derive(Debug, Default)]
+pub struct DdpgStats {
+    pub agents: usize,
+    pub experts: usize,
+}
+
+/// Train one DDPG agent (the solo algorithm of `common::train`, method ddpg, `episodes`
+/// episodes) on `task`, then run its greedy policy once; the trajectory when it reaches the
+/// goal with safety count 0 (the method's expert criterion), else `None`.
+pub fn ddpg_agent(
+    domain: &Domain,
+    task: common::domain::Task,
+    episodes: u64,
+    seed: u64,
+) -> Result<Option<crate::planner::Trajectory>> {
+    use common::explore::{Choice, Method};
+    use common::train::{greedy_action, ActorEnv, Learner, TrainConfig};
+    let mut d = domain.clone();
+    d.task = task;
+    let config = TrainConfig::new(d.clone(), Method::Ddpg, episodes, seed);
+    let mut learner = Learner::new(&config);
+    let mut actor = ActorEnv::new(0, &d, Method::Ddpg, config.action_noise, seed);
+    let mut done = 0u64;
+    while done < episodes {
+        if actor.at_episode_start() {
+            actor.begin_episode(config.eps(done + 1), learner.ddpg.updates);
+        }
+        let choice = actor.choose();
+        let action = match choice {
+            Choice::Greedy { noise } => {
+                greedy_action(&learner.ddpg.actor, actor.scaled_state(), noise)
+            }
+            Choice::Uniform(a) => a,
+            Choice::Prior { .. } => bail!("method ddpg never asks the prior"),
+        };
+        let (transition, finished) = actor.apply(action, choice.explored())?;
+        learner.observe(&transition);
+        for _ in 0..learner.updates_due() {
+            learner.train_one()?;
+        }
+        done += finished.is_some() as u64;
+    }
+    // The greedy trajectory, replayed through the environment.
+    let mut env = common::domain::Env::new(d.clone(), task);
+    let mut actions = Vec::new();
+    let mut s = env.reset();
+    loop {
+        let a = greedy_action(&learner.ddpg.actor, d.scale_state(s), [0.0, 0.0]);
+        let step = env.step(a)?;
+        actions.push(step.action);
+        s = step.next_state;
+        if step.done() {
+            break;
+        }
+    }
+    let t = crate::planner::replay(&d, task, &actions);
+    Ok((t.reached_goal && t.safety == 0).then_some(t))
+}
+
+/// The method's expert data: DDPG agents on `tasks` random tasks x `seeds` seeds, trained in
+/// parallel on `jobs` threads; experts' greedy trajectories concatenated in (task, seed) order
+/// (deterministic whatever the scheduling). `task` in the CSV is the random task's index.
+pub fn ddpg_pothole(
+    domain: &Domain,
+    tasks: usize,
+    seeds: usize,
+    episodes: u64,
+    jobs: usize,
+    seed: u64,
+    progress: &indicatif::ProgressBar,
+) -> Result<(ExpertData, DdpgStats)> {
+    if domain.kind != Kind::Pothole {
+        bail!("--source ddpg trains pothole experts; for the cross domain use --source scripted");
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let task_list: Vec<common::domain::Task> =
+        (0..tasks).map(|_| domain.sample_task(&mut rng)).collect();
+    let jobs_list: Vec<(usize, usize)> = (0..tasks)
+        .flat_map(|t| (0..seeds).map(move |s| (t, s)))
+        .collect();
+    progress.set_length(jobs_list.len() as u64);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results = std::sync::Mutex::new(vec![None; jobs_list.len()]);
+    let failure = std::sync::Mutex::new(None::<anyhow::Error>);
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.max(1) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if i >= jobs_list.len() || failure.lock().unwrap().is_some() {
+                    break;
+                }
+                let (t, s) = jobs_list[i];
+                let agent_seed = common::prior_model::derive_seed(seed, t as u64, s as u64);
+                match ddpg_agent(domain, task_list[t], episodes, agent_seed) {
+                    Ok(r) => {
+                        let expert = r.is_some();
+                        results.lock().unwrap()[i] = Some(r);
+                        progress.inc(1);
+                        tracing::debug!(
+                            "task {t} seed {s}: {}",
+                            if expert { "expert" } else { "not an expert" }
+                        );
+                    }
+                    Err(e) => {
+                        *failure.lock().unwrap() =
+                            Some(e.context(format!("training the agent for task {t}, seed {s}")));
+                    }
+                }
+            });
+        }
+    });
+    progress.finish_and_clear();
+    if let Some(e) = failure.into_inner().unwrap() {
+        return Err(e);
+    }
+    let mut data = ExpertData::default();
+    let mut stats = DdpgStats {
+        agents: jobs_list.len(),
+        experts: 0,
+    };
+    for (i, r) in results.into_inner().unwrap().into_iter().enumerate() {
+        if let Some(Some(t)) = r {
+            stats.experts += 1;
+            for (s, a) in t.states.iter().zip(&t.actions) {
+                data.push(jobs_list[i].0 as u32, *s, *a);
+            }
+        }
+    }
+    Ok((data, stats))
+}

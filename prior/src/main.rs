@@ -84,6 +84,9 @@ enum Command {
         /// ddpg: parallel training jobs (default: the number of cores).
         #[arg(long)]
         jobs: Option<usize>,
+        /// ddpg: training episodes per agent (the method's 200).
+        #[arg(long, default_value_t = 200)]
+        episodes: u64,
     },
     /// Train the mixture density prior on expert data (prints train and test NLL).
     Train {
@@ -336,6 +339,7 @@ fn main() -> ExitCode {
                 tasks,
                 seeds,
                 jobs,
+                episodes,
             } => {
                 let source = source.unwrap_or(match domain.kind {
                     Kind::Cross => Source::Scripted,
@@ -365,8 +369,20 @@ fn main() -> ExitCode {
                         data
                     }
                     Source::Ddpg => {
-                        let _ = (tasks, seeds, jobs);
-                        bail!("--source ddpg is not available yet: it needs the solo DDPG trainer (common::train), which has not landed; use --source planner");
+                        let jobs = jobs.unwrap_or_else(|| {
+                            std::thread::available_parallelism()
+                                .map(|n| n.get())
+                                .unwrap_or(1)
+                        });
+                        let bar = progress_bar((tasks * seeds) as u64, "ddpg agents");
+                        let (data, stats) = collect::ddpg_pothole(
+                            &domain, tasks, seeds, episodes, jobs, seed, &bar,
+                        )?;
+                        println!(
+                            "ddpg: {} of {} agents ({} tasks x {} seeds, {} episodes each) were experts (greedy trajectory reaches the goal with safety 0)",
+                            stats.experts, stats.agents, tasks, seeds, episodes
+                        );
+                        data
                     }
                 };
                 if data.is_empty() {
