@@ -2,11 +2,25 @@
 //!
 //! # Fleet isolation
 //! Every process of fleet `F` builds its node from [`fleet_config`]`(F, ..)`: iceoryx2's
-//! `global.root_path` is `/tmp/iceoryx2/mdnp/F/` (static service/node files, event sockets) and
-//! `global.prefix` is `mdnp_F.` (every file iceoryx2 creates, including the POSIX shared memory in
-//! `/dev/shm`). Fleet names cannot contain `.`, so the glob `/dev/shm/mdnp_F.*` matches exactly one
-//! fleet; `fleet.sh down F` removes `/tmp/iceoryx2/mdnp/F` and `/dev/shm/mdnp_F.*` (see
-//! [`FleetPaths`] and [`purge_fleet`]). Service names also start with `F/` (contract).
+//! `global.prefix` is `mdnp_F.` and starts the name of every file iceoryx2 creates: the POSIX
+//! shared memory in `/dev/shm` and, under `global.root_path` = `/tmp/iceoryx2/mdnp/` (shared by
+//! all fleets, separate from default iceoryx2 users), the static service/node files and the event
+//! sockets. iceoryx2 lists nodes and services by prefix, so fleets are isolated completely. Fleet
+//! names cannot contain `.`, so `mdnp_F.*` matches exactly one fleet.
+//!
+//! (A per-fleet root directory would be tidier, but an event socket is
+//! `root + prefix + listener id (up to 39 digits) + ".event"` and unix socket paths are limited
+//! to 107 bytes: with the fleet name in both root and prefix, names longer than 18 characters
+//! fail. With the shared root the longest socket path of a 32-character fleet is 102 bytes.)
+//!
+//! `fleet.sh down F` after stopping every process: [`purge_fleet`], or in shell
+//! ```text
+//! R=/tmp/iceoryx2/mdnp; P="mdnp_F."
+//! for m in "$R"/nodes/"$P"*.node_monitor; do [ -e "$m" ] || continue
+//!   id=${m#"$R/nodes/$P"}; rm -rf "$R/nodes/${id%%.*}"; done   # node detail dirs
+//! find "$R" -name "$P*" -delete; rm -f /dev/shm/"$P"*
+//! ```
+//! Service names also start with `F/` (contract).
 //!
 //! # Topology (who opens which port)
 //! ```text
@@ -31,9 +45,10 @@
 //! A subscriber cannot be waited on; each data service has a paired event service and every sender
 //! notifies after sending. A receive loop is: drain every port, then [`Waker::wait`] on the
 //! listeners (it spins briefly, then sleeps in a WaitSet) — never the other way round, so no wake-up
-//! is lost. A wait returns [`Wake::Terminate`] after SIGINT/SIGTERM (iceoryx2's handler; installed
-//! by [`open_node`]): loops must then save and exit. Ports are not `Send`: create them in the
-//! thread that uses them.
+//! is lost. A wait returns [`Wake::Terminate`] after SIGINT/SIGTERM (iceoryx2's handler, installed
+//! by [`open_node`], so SIGTERM no longer kills the process by itself): loops must then save and
+//! exit. Long computations between waits should poll [`termination_requested`] (sticky; iceoryx2's
+//! own check consumes the signal). Ports are not `Send`: create them in the thread that uses them.
 //!
 //! # Robustness
 //! * A SIGKILLed peer stays "alive" in shared memory until a node cleans it: [`open_node`] does at
@@ -425,10 +440,12 @@ pub fn validate_fleet_name(fleet: &str) -> Result<()> {
     Ok(())
 }
 
-/// Where one fleet's iceoryx2 resources live (for `fleet.sh down`).
+/// Where one fleet's iceoryx2 resources live (for `fleet.sh down`; see the module docs).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FleetPaths {
-    /// iceoryx2 `global.root_path`: `/tmp/iceoryx2/mdnp/<fleet>/` (remove recursively).
+    /// iceoryx2 `global.root_path`: [`FLEET_ROOT`]`/`, shared by all fleets; the fleet's files
+    /// there are `<prefix>*` (anywhere below) and the node detail directories
+    /// `nodes/<node id>/` of its nodes (ids from `nodes/<prefix><id>.node_monitor`).
     pub root: PathBuf,
     /// iceoryx2 `global.prefix`: `mdnp_<fleet>.`; shared memory is `/dev/shm/<prefix>*`.
     pub prefix: String,
@@ -439,7 +456,7 @@ impl FleetPaths {
     pub fn of(fleet: &str) -> Result<Self> {
         validate_fleet_name(fleet)?;
         Ok(Self {
-            root: PathBuf::from(format!("{FLEET_ROOT}/{fleet}/")),
+            root: PathBuf::from(format!("{FLEET_ROOT}/")),
             prefix: format!("mdnp_{fleet}."),
         })
     }
@@ -565,35 +582,86 @@ pub fn open_node(fleet: &str, actors: usize, name: &str) -> Result<Node<Ipc>> {
         .map_err(|e| anyhow!("fleet {fleet}: creating iceoryx2 node {name:?} failed: {e:?}"))
 }
 
-/// Removes every file of fleet `fleet` (its root directory and `/dev/shm/<prefix>*`). Only for
-/// when no process of the fleet is alive (`fleet.sh down` after stopping everything). Returns the
-/// number of shared-memory files removed.
+/// Removes every file of fleet `fleet`: its node detail directories, its `<prefix>*` files under
+/// the root, and `/dev/shm/<prefix>*`. Only for when no process of the fleet is alive
+/// (`fleet.sh down` after stopping everything); other fleets are untouched. Returns the number
+/// of files and directories removed.
 pub fn purge_fleet(fleet: &str) -> Result<usize> {
-    let paths = FleetPaths::of(fleet)?;
-    if paths.root.exists() {
-        std::fs::remove_dir_all(&paths.root)
-            .with_context(|| format!("removing {}", paths.root.display()))?;
-    }
-    let mut removed = 0;
-    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+    fn remove_prefixed(dir: &std::path::Path, prefix: &str, removed: &mut usize) -> Result<()> {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return Ok(());
+        };
         for entry in entries.flatten() {
-            if entry
-                .file_name()
-                .to_string_lossy()
-                .starts_with(&paths.prefix)
-            {
-                std::fs::remove_file(entry.path())
-                    .with_context(|| format!("removing {}", entry.path().display()))?;
+            let path = entry.path();
+            let is_dir = entry.file_type().map(|t| t.is_dir()).unwrap_or(false);
+            if is_dir {
+                remove_prefixed(&path, prefix, removed)?;
+            } else if entry.file_name().to_string_lossy().starts_with(prefix) {
+                match std::fs::remove_file(&path) {
+                    Ok(()) => *removed += 1,
+                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                    Err(e) => {
+                        return Err(e).with_context(|| format!("removing {}", path.display()))
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    let paths = FleetPaths::of(fleet)?;
+    let mut removed = 0;
+    // node detail directories are named by node id; the fleet's ids are in its monitor files
+    let nodes = paths.root.join("nodes");
+    if let Ok(entries) = std::fs::read_dir(&nodes) {
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            let Some(rest) = name.strip_prefix(&paths.prefix) else {
+                continue;
+            };
+            let id = rest.split('.').next().unwrap_or("");
+            if id.is_empty() || !id.bytes().all(|b| b.is_ascii_digit()) {
+                continue;
+            }
+            let dir = nodes.join(id);
+            if dir.is_dir() {
+                std::fs::remove_dir_all(&dir)
+                    .with_context(|| format!("removing {}", dir.display()))?;
                 removed += 1;
             }
         }
     }
+    remove_prefixed(&paths.root, &paths.prefix, &mut removed)?;
+    remove_prefixed(
+        std::path::Path::new("/dev/shm"),
+        &paths.prefix,
+        &mut removed,
+    )?;
     Ok(removed)
 }
 
+static TERMINATION: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
 /// True once SIGINT or SIGTERM was received (installs iceoryx2's handler on the first call).
+///
+/// Sticky: iceoryx2's own `SignalHandler::termination_requested()` *consumes* the signal (and
+/// `WaitSet` and `Node::wait` call it), so a second check would miss it. Use this function (and
+/// [`Waker`], which records what its WaitSet reports) instead of iceoryx2's, and avoid
+/// `Node::wait`.
 pub fn termination_requested() -> bool {
-    iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
+    use std::sync::atomic::Ordering;
+    if TERMINATION.load(Ordering::Relaxed) {
+        return true;
+    }
+    if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
+        TERMINATION.store(true, Ordering::Relaxed);
+        return true;
+    }
+    false
+}
+
+fn record_termination() {
+    TERMINATION.store(true, std::sync::atomic::Ordering::Relaxed);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -762,7 +830,9 @@ fn zero<T>(slot: &mut MaybeUninit<T>) -> &mut T {
 /// What ended a [`Waker::wait`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Wake {
-    /// At least one listener was notified; bit i set = listener i (of the slice passed).
+    /// At least one listener was notified; bit i set = listener i (of the slice passed). `0`
+    /// means woken without a known cause (e.g. a signal other than SIGINT/SIGTERM): just drain
+    /// and wait again.
     Notified(u64),
     /// The timeout passed without a notification.
     Timeout,
@@ -851,9 +921,13 @@ impl Waker {
             .map_err(|e| anyhow!("WaitSet wait failed: {e:?}"))?;
         drop(guards);
         match result {
-            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt => {
-                return Ok(Wake::Terminate)
+            // the WaitSet consumed the signal: remember it
+            WaitSetRunResult::TerminationRequest => {
+                record_termination();
+                return Ok(Wake::Terminate);
             }
+            // EINTR: a signal arrived; it is a termination request if the flag says so
+            WaitSetRunResult::Interrupt => notified = true,
             WaitSetRunResult::StopRequest | WaitSetRunResult::AllEventsHandled => {}
         }
         if termination_requested() {

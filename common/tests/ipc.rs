@@ -64,7 +64,7 @@ fn fleet_names_are_validated() {
     assert!(fleet_config("ok", MAX_ACTORS + 1).is_err());
     let p = FleetPaths::of("abc").unwrap();
     assert_eq!(p.prefix, "mdnp_abc.");
-    assert_eq!(p.root.to_str().unwrap(), "/tmp/iceoryx2/mdnp/abc/");
+    assert_eq!(p.root.to_str().unwrap(), "/tmp/iceoryx2/mdnp/");
     let s = Services::new("abc").unwrap();
     for name in [
         s.prior(),
@@ -455,35 +455,116 @@ fn two_fleets_do_not_see_each_other() {
 }
 
 #[test]
-fn fleet_files_live_under_its_root_and_prefix_only() {
+fn fleet_files_carry_its_prefix_and_purge_removes_only_them() {
     let fleet = TestFleet::new("files");
+    let other = TestFleet::new("files");
     let paths = FleetPaths::of(&fleet).unwrap();
+    let other_node = open_node(&other, 1, "bystander").unwrap();
+    let _other_sub = ExperienceSubscriber::new(&other_node, &other).unwrap();
+    let mine = |paths: &FleetPaths| -> Vec<String> {
+        let mut v: Vec<String> = walk(&paths.root)
+            .into_iter()
+            .chain(walk(std::path::Path::new("/dev/shm")))
+            .map(|p| p.to_string_lossy().into_owned())
+            .filter(|p| p.contains(&paths.prefix))
+            .collect();
+        v.sort();
+        v
+    };
+    let other_before = mine(&FleetPaths::of(&other).unwrap());
     {
         let node = open_node(&fleet, 1, "learner").unwrap();
         let _sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
         let _pol = PolicyPublisher::new(&node, &fleet, 10).unwrap();
         let _srv = PriorServer::new(&node, &fleet).unwrap();
         let _cli = PriorClient::new(&node, &fleet, 0).unwrap();
-        assert!(paths.root.is_dir());
-        let shm: Vec<String> = std::fs::read_dir("/dev/shm")
-            .unwrap()
-            .flatten()
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| n.contains(&*fleet.0))
-            .collect();
-        assert!(!shm.is_empty());
-        for f in &shm {
-            assert!(f.starts_with(&paths.prefix), "{f}");
+        let files = mine(&paths);
+        assert!(
+            files.iter().any(|f| f.starts_with("/dev/shm/")),
+            "{files:?}"
+        );
+        assert!(files.iter().any(|f| f.ends_with(".event")), "{files:?}");
+        // nothing of this fleet without its prefix: every file name containing the fleet
+        // name starts with the prefix
+        for f in walk(&paths.root)
+            .into_iter()
+            .chain(walk(std::path::Path::new("/dev/shm")))
+        {
+            let name = f.file_name().unwrap().to_string_lossy().into_owned();
+            if name.contains(&fleet.0) {
+                assert!(name.starts_with(&paths.prefix), "{name}");
+            }
+        }
+        // simulate kill -9 of the whole fleet: forget the node without cleanup
+        std::mem::forget((_sub, _pol, _srv, _cli, node));
+    }
+    assert!(purge_fleet(&fleet).unwrap() > 0);
+    assert_eq!(mine(&paths), Vec::<String>::new());
+    assert_eq!(
+        mine(&FleetPaths::of(&other).unwrap()),
+        other_before,
+        "purge touched another fleet"
+    );
+    // and the purged fleet starts again from scratch
+    let node = open_node(&fleet, 1, "learner").unwrap();
+    let _sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+}
+
+/// The longest fleet name must work end to end (event sockets live under the root path, and
+/// unix socket paths are limited to 108 bytes).
+#[test]
+fn longest_fleet_name_works_end_to_end() {
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    let mut name = format!("L{}-{}-", std::process::id(), n);
+    while name.len() < MAX_FLEET_NAME {
+        name.push('x');
+    }
+    let fleet = TestFleet(name);
+    let node = open_node(&fleet, 64, "learner").unwrap();
+    let mut sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+    let mut publ = ExperiencePublisher::new(&node, &fleet, 63, 1, Duration::from_secs(1)).unwrap();
+    let _srv = PriorServer::new(&node, &fleet).unwrap();
+    let _cli = PriorClient::new(&node, &fleet, 63).unwrap();
+    let _pol = PolicyPublisher::new(&node, &fleet, 10).unwrap();
+    let _psub = PolicySubscriber::new(&node, &fleet).unwrap();
+    assert_eq!(
+        publ.send_transitions(&[transition(1)]).unwrap(),
+        Delivery::Delivered
+    );
+    let waker = Waker::new(Duration::ZERO).unwrap();
+    assert!(matches!(
+        waker
+            .wait(&[sub.listener()], Duration::from_secs(1))
+            .unwrap(),
+        Wake::Notified(_)
+    ));
+    assert!(sub.receive().unwrap().is_some());
+    let prefix = FleetPaths::of(&fleet).unwrap().prefix;
+    let mut longest = 0;
+    for e in walk(&FleetPaths::of(&fleet).unwrap().root) {
+        let name = e.file_name().unwrap().to_string_lossy().into_owned();
+        if name.starts_with(&prefix) && name.ends_with(".event") {
+            longest = longest.max(e.to_string_lossy().len());
         }
     }
-    purge_fleet(&fleet).unwrap();
-    assert!(!paths.root.exists());
-    let left = std::fs::read_dir("/dev/shm")
-        .unwrap()
-        .flatten()
-        .filter(|e| e.file_name().to_string_lossy().starts_with(&paths.prefix))
-        .count();
-    assert_eq!(left, 0);
+    println!("longest event socket path of a {MAX_FLEET_NAME}-char fleet: {longest} bytes");
+    assert!(longest > 0 && longest < 108, "{longest}");
+}
+
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    // tolerant: tests running in parallel create and remove entries meanwhile
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return out;
+    };
+    for e in entries.flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        }
+        out.push(p);
+    }
+    out
 }
 
 #[test]
@@ -666,6 +747,147 @@ fn experience_waits_for_a_subscriber_that_has_not_connected_yet() {
         Delivery::Delivered
     );
     assert_eq!(sub.receive().unwrap().unwrap().seq, n);
+}
+
+/// Child of `prior_round_trip_across_processes`: the `prior serve` loop in miniature.
+#[test]
+fn child_prior_server() {
+    let Ok(fleet) = std::env::var("MDNP_IPC_CHILD_PRIOR") else {
+        return;
+    };
+    let node = open_node(&fleet, 2, "prior").unwrap();
+    let mut server = PriorServer::new(&node, &fleet).unwrap();
+    let mut control = ControlSubscriber::new(&node, &fleet).unwrap();
+    let waker = Waker::new(DEFAULT_SPIN).unwrap();
+    println!("READY");
+    loop {
+        if control.stop_requested().unwrap() {
+            println!("STOPPED");
+            return;
+        }
+        if server.drain().unwrap() > 0 {
+            server
+                .respond_all(&node, |_, req, out| {
+                    for (k, a) in out.iter_mut().enumerate() {
+                        *a = [req.states[k][1], req.seeds[k] as f32];
+                    }
+                })
+                .unwrap();
+            continue;
+        }
+        match waker
+            .wait(
+                &[server.listener(), control.listener()],
+                Duration::from_secs(10),
+            )
+            .unwrap()
+        {
+            Wake::Notified(_) => {}
+            Wake::Timeout => panic!("child prior: idle for 10 s"),
+            Wake::Terminate => {
+                println!("TERMINATED");
+                return;
+            }
+        }
+    }
+}
+
+fn spawn_child(
+    test: &str,
+    env: &str,
+    fleet: &str,
+) -> (
+    std::process::Child,
+    impl Iterator<Item = std::io::Result<String>>,
+) {
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", test, "--nocapture", "--test-threads=1"])
+        .env(env, fleet)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    (child, lines)
+}
+
+#[test]
+fn prior_round_trip_across_processes() {
+    let fleet = TestFleet::new("xproc");
+    let (mut child, mut lines) = spawn_child("child_prior_server", "MDNP_IPC_CHILD_PRIOR", &fleet);
+    wait_for_line(&mut lines, "READY");
+    let node = open_node(&fleet, 2, "actor-1").unwrap();
+    let mut client = PriorClient::new(&node, &fleet, 1).unwrap();
+    let mut control = ControlPublisher::new(&node, &fleet).unwrap();
+    let timeout = Duration::from_secs(2);
+    let mut measure = |n: usize, rounds: usize| -> Duration {
+        let states: Vec<[f32; 2]> = (0..n).map(|k| [0.0, k as f32]).collect();
+        let seeds: Vec<u64> = (0..n as u64).map(|k| 7 * k).collect();
+        for _ in 0..50 {
+            client.request(&states, &seeds, timeout).unwrap().unwrap();
+        }
+        let t = Instant::now();
+        for _ in 0..rounds {
+            let a = client
+                .request(&states, &seeds, timeout)
+                .unwrap()
+                .expect("prior timed out");
+            assert_eq!(a[n - 1], [(n - 1) as f32, (7 * (n - 1)) as f32]);
+        }
+        t.elapsed() / rounds as u32
+    };
+    let one = measure(1, 2000);
+    let batch = measure(MAX_PRIOR_BATCH, 500);
+    println!(
+        "PriorClient round trip across processes: {:.1} us for 1 state, {:.1} us for {} states",
+        one.as_secs_f64() * 1e6,
+        batch.as_secs_f64() * 1e6,
+        MAX_PRIOR_BATCH
+    );
+    control.send(true).unwrap();
+    wait_for_line(&mut lines, "STOPPED");
+    assert!(child.wait().unwrap().success());
+}
+
+/// Child of `sigterm_ends_a_waiting_loop`: SIGTERM arrives before its first wait.
+#[test]
+fn child_sigterm() {
+    let Ok(fleet) = std::env::var("MDNP_IPC_CHILD_TERM") else {
+        return;
+    };
+    let node = open_node(&fleet, 1, "actor-0").unwrap();
+    let sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+    println!("READY");
+    // block on stdin-less work until the parent has signalled: busy, no wait yet
+    let t = Instant::now();
+    while !termination_requested() && t.elapsed() < Duration::from_secs(10) {
+        std::hint::spin_loop();
+    }
+    let waker = Waker::new(Duration::ZERO).unwrap();
+    match waker
+        .wait(&[sub.listener()], Duration::from_secs(10))
+        .unwrap()
+    {
+        Wake::Terminate => println!("TERMINATED"),
+        other => panic!("child: {other:?}"),
+    }
+}
+
+#[test]
+fn sigterm_ends_a_waiting_loop() {
+    let fleet = TestFleet::new("term");
+    let (mut child, mut lines) = spawn_child("child_sigterm", "MDNP_IPC_CHILD_TERM", &fleet);
+    wait_for_line(&mut lines, "READY");
+    let status = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    wait_for_line(&mut lines, "TERMINATED");
+    assert!(
+        child.wait().unwrap().success(),
+        "the child must exit cleanly"
+    );
 }
 
 fn count_dead(fleet: &str) -> usize {
