@@ -178,6 +178,10 @@ pub fn ddpg_pothole(
     let next = std::sync::atomic::AtomicUsize::new(0);
     let results = std::sync::Mutex::new(vec![None; jobs_list.len()]);
     let failure = std::sync::Mutex::new(None::<anyhow::Error>);
+    let finished = std::sync::atomic::AtomicUsize::new(0);
+    let experts = std::sync::atomic::AtomicUsize::new(0);
+    let total = jobs_list.len();
+    let every = (total / 20).max(1);
     std::thread::scope(|scope| {
         for _ in 0..jobs.max(1) {
             scope.spawn(|| loop {
@@ -192,6 +196,12 @@ pub fn ddpg_pothole(
                         let expert = r.is_some();
                         results.lock().unwrap()[i] = Some(r);
                         progress.inc(1);
+                        use std::sync::atomic::Ordering::Relaxed;
+                        let e = experts.fetch_add(expert as usize, Relaxed) + expert as usize;
+                        let f = finished.fetch_add(1, Relaxed) + 1;
+                        if progress.is_hidden() && (f % every == 0 || f == total) {
+                            tracing::info!("{f}/{total} agents trained, {e} experts so far");
+                        }
                         tracing::debug!(
                             "task {t} seed {s}: {}",
                             if expert { "expert" } else { "not an expert" }
