@@ -469,9 +469,10 @@ fn capacity(actors: usize) -> Result<usize> {
     Ok(actors.max(DEFAULT_ACTOR_CAPACITY))
 }
 
-/// The iceoryx2 config of fleet `fleet`: own `root_path` and `prefix` (complete isolation from
-/// other fleets and from default iceoryx2 users) and limits sized for `actors` actors (at least
-/// [`DEFAULT_ACTOR_CAPACITY`], so pass 0 when unknown).
+/// The iceoryx2 config of fleet `fleet`: own `prefix` (complete isolation from other fleets and
+/// from default iceoryx2 users) and limits sized for `actors` actors (at least
+/// [`DEFAULT_ACTOR_CAPACITY`], so pass 0 when unknown). The first process to open a service fixes
+/// its limits: for more than 64 actors, pass the same count to every process of the fleet.
 pub fn fleet_config(fleet: &str, actors: usize) -> Result<Config> {
     let paths = FleetPaths::of(fleet)?;
     let cap = capacity(actors)?;
@@ -957,9 +958,11 @@ pub enum Delivery {
     /// Nobody subscribes (learner not up, or gone and cleaned): nothing was sent, the sequence
     /// number was not used; keep the data and retry later.
     NoSubscriber,
-    /// The learner's queue stayed full for the whole backpressure timeout (dead or stuck
-    /// learner) or termination was requested: not delivered, sequence number not used. Dead
-    /// nodes were cleaned, so a retry either succeeds or reports `NoSubscriber` quickly.
+    /// A subscriber's queue stayed full for the whole backpressure timeout (dead or stuck
+    /// learner) or termination was requested: sequence number not used. Dead nodes were
+    /// cleaned, so a retry either succeeds or reports `NoSubscriber` quickly. (With a dead *and*
+    /// a live learner subscribed at once, the live one may have received it: the retry then
+    /// arrives as a [`SeqStatus::Duplicate`], which the learner drops.)
     TimedOut,
 }
 
@@ -1176,42 +1179,68 @@ impl ExperienceSubscriber {
     }
 }
 
+/// What [`SeqTracker::observe`] made of one message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SeqStatus {
+    /// The expected next message (or the first of an actor/incarnation starting at 0).
+    InOrder,
+    /// This many messages before it are missing (counted in [`SeqTracker::gaps`]); use it.
+    Gap(u64),
+    /// Its sequence number was already seen: a retried send that had reached this learner
+    /// (see [`Delivery::TimedOut`]); drop it.
+    Duplicate,
+}
+
 /// Per-actor sequence accounting on the learner side.
 #[derive(Debug, Default, Clone)]
 pub struct SeqTracker {
     next: HashMap<u32, (u32, u64)>,
+    resumed: bool,
     /// Messages missing (sequence gaps) over all actors and incarnations.
     pub gaps: u64,
-    /// Messages received.
+    /// Messages received (duplicates included).
     pub received: u64,
-    /// Messages that arrived with a sequence number already seen (duplicates/reordering).
-    pub out_of_order: u64,
+    /// Messages dropped as duplicates.
+    pub duplicates: u64,
 }
 
 impl SeqTracker {
-    /// Empty tracker.
+    /// Tracker of a learner that starts with the fleet: every actor incarnation must start at 0.
     pub fn new() -> Self {
         Self::default()
     }
 
-    /// Accounts one message; returns the gap it revealed (0 when in sequence). A new incarnation
-    /// of an actor starts over at its first seen sequence number (it should be 0; a higher first
-    /// number counts as a gap).
-    pub fn observe(&mut self, actor: u32, incarnation: u32, seq: u64) -> u64 {
+    /// Tracker of a learner restarted into a running fleet: the first message seen from each
+    /// actor incarnation sets its baseline instead of counting the earlier ones as gaps (they
+    /// went to the previous learner). New incarnations seen later must start at 0.
+    pub fn resumed() -> Self {
+        Self {
+            resumed: true,
+            ..Self::default()
+        }
+    }
+
+    /// Accounts one message of `(actor, incarnation)` with sequence number `seq`.
+    pub fn observe(&mut self, actor: u32, incarnation: u32, seq: u64) -> SeqStatus {
         self.received += 1;
         let gap = match self.next.get(&actor) {
             Some(&(inc, next)) if inc == incarnation => {
                 if seq < next {
-                    self.out_of_order += 1;
-                    return 0;
+                    self.duplicates += 1;
+                    return SeqStatus::Duplicate;
                 }
                 seq - next
             }
+            None if self.resumed => 0,
             _ => seq,
         };
         self.next.insert(actor, (incarnation, seq + 1));
         self.gaps += gap;
-        gap
+        if gap == 0 {
+            SeqStatus::InOrder
+        } else {
+            SeqStatus::Gap(gap)
+        }
     }
 }
 

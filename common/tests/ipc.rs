@@ -242,7 +242,18 @@ fn prior_request_without_server_or_answer_returns_none() {
         e >= Duration::from_millis(100) && e < Duration::from_secs(2),
         "{e:?}"
     );
-    assert_eq!(server.drain().unwrap(), 1);
+    // a stuck prior: many timed-out requests pile up on its side, the client keeps working
+    for _ in 0..20 {
+        assert!(client
+            .request(&[[0.0, 0.0]], &[1], Duration::from_millis(2))
+            .unwrap()
+            .is_none());
+    }
+    let held = server.drain().unwrap();
+    assert!(held >= 1, "{held}");
+    // answering requests whose client gave up is harmless
+    server.respond_all(&prior_node, |_, _, _| {}).unwrap();
+    assert_eq!(server.drain().unwrap(), 0);
 
     assert!(client.request(&[], &[], Duration::ZERO).is_err());
     let too_many = vec![[0.0f32; 2]; MAX_PRIOR_BATCH + 1];
@@ -270,7 +281,10 @@ fn experience_is_lossless_and_ordered_with_a_slow_subscriber() {
             while let Some(msg) = sub.receive()? {
                 got += 1;
                 assert_eq!(msg.actor, 3);
-                assert_eq!(tracker.observe(msg.actor, msg.incarnation, msg.seq), 0);
+                assert_eq!(
+                    tracker.observe(msg.actor, msg.incarnation, msg.seq),
+                    SeqStatus::InOrder
+                );
                 for t in msg.transitions() {
                     assert_eq!(*t, transition(transitions));
                     transitions += 1;
@@ -317,11 +331,27 @@ fn experience_is_lossless_and_ordered_with_a_slow_subscriber() {
     let (transitions, tracker) = learner.join().unwrap().unwrap();
     assert_eq!(transitions, next);
     assert_eq!(tracker.gaps, 0);
-    assert_eq!(tracker.out_of_order, 0);
+    assert_eq!(tracker.duplicates, 0);
     // the subscriber needs >= 3000 * 20 us = 60 ms; the publisher was held back by it
     assert!(sent_in >= Duration::from_millis(50), "{sent_in:?}");
     println!("experience: {MESSAGES} messages in {sent_in:?} against a 20 us/message subscriber");
     assert!(publ.send_transitions(&[]).is_err());
+}
+
+#[test]
+fn seq_tracker_counts_gaps_and_drops_duplicates() {
+    let mut t = SeqTracker::new();
+    assert_eq!(t.observe(1, 7, 0), SeqStatus::InOrder);
+    assert_eq!(t.observe(1, 7, 1), SeqStatus::InOrder);
+    assert_eq!(t.observe(1, 7, 4), SeqStatus::Gap(2));
+    assert_eq!(t.observe(1, 7, 4), SeqStatus::Duplicate);
+    assert_eq!(t.observe(2, 1, 3), SeqStatus::Gap(3)); // a fresh learner expects 0
+    assert_eq!(t.observe(1, 8, 0), SeqStatus::InOrder); // restarted actor
+    assert_eq!((t.gaps, t.duplicates, t.received), (5, 1, 6));
+    let mut r = SeqTracker::resumed();
+    assert_eq!(r.observe(1, 7, 500), SeqStatus::InOrder);
+    assert_eq!(r.observe(1, 7, 502), SeqStatus::Gap(1));
+    assert_eq!(r.observe(1, 8, 2), SeqStatus::Gap(2));
 }
 
 #[test]
