@@ -4,7 +4,7 @@
 //! `tau`, the TD target `r + gamma (1 - d) Q'(s', mu'(s'))` where `d` is 1 only on termination,
 //! a mean-squared critic loss and actor ascent on `Q(s, mu(s))`.
 
-use crate::nn::{Activation, Adam, AdamConfig, Mlp, MlpTape};
+use crate::nn::{Activation, Adam, AdamConfig, BackpropWs, Mlp, MlpTape};
 use crate::replay::Batch;
 use nalgebra::DMatrix;
 use rand::Rng;
@@ -70,8 +70,15 @@ struct Scratch {
     target_in: DMatrix<f32>,
     actor_tape: MlpTape<f32>,
     critic_tape: MlpTape<f32>,
+    target_actor_tape: MlpTape<f32>,
+    target_critic_tape: MlpTape<f32>,
     critic_grads: Vec<f32>,
     actor_grads: Vec<f32>,
+    /// dL/dQ of the critic loss, then dL/dQ of the actor loss, `(1, batch)`.
+    grad_q: DMatrix<f32>,
+    /// dQ/da for the actor, `(ACTION_DIM, batch)`.
+    grad_action: DMatrix<f32>,
+    ws: BackpropWs<f32>,
 }
 
 /// Actor, critic, their targets and optimisers. Serialisable for checkpoints.
@@ -141,30 +148,36 @@ impl Ddpg {
         let s = &mut self.scratch;
 
         // Critic target: y = r + gamma (1 - d) Q'(s', mu'(s')).
-        let next_action = self.target_actor.predict(&batch.next_states);
-        stack_into(&mut s.target_in, &batch.next_states, &next_action);
-        let q_next = self.target_critic.predict(&s.target_in);
-        let targets: Vec<f32> = (0..b)
-            .map(|j| {
-                reward_scale * batch.rewards[j]
-                    + gamma * (1.0 - batch.terminated[j]) * q_next[(0, j)]
-            })
-            .collect();
+        self.target_actor
+            .forward_into(&batch.next_states, &mut s.target_actor_tape);
+        stack_into(
+            &mut s.target_in,
+            &batch.next_states,
+            s.target_actor_tape.output(),
+        );
+        self.target_critic
+            .forward_into(&s.target_in, &mut s.target_critic_tape);
+        let q_next = s.target_critic_tape.output().as_slice();
 
         // Critic: minimise mean (Q(s, a) - y)^2.
         stack_into(&mut s.critic_in, &batch.states, &batch.actions);
         self.critic.forward_into(&s.critic_in, &mut s.critic_tape);
-        let q = s.critic_tape.output();
+        let q = s.critic_tape.output().as_slice();
         let mut critic_loss = 0.0f64;
-        let grad_q = DMatrix::from_fn(1, b, |_, j| {
-            let err = q[(0, j)] - targets[j];
+        if s.grad_q.shape() != (1, b) {
+            s.grad_q = DMatrix::zeros(1, b);
+        }
+        for (j, g) in s.grad_q.as_mut_slice().iter_mut().enumerate() {
+            let target =
+                reward_scale * batch.rewards[j] + gamma * (1.0 - batch.terminated[j]) * q_next[j];
+            let err = q[j] - target;
             critic_loss += (err as f64) * (err as f64);
-            2.0 * err / b as f32
-        });
+            *g = 2.0 * err / b as f32;
+        }
         critic_loss /= b as f64;
         s.critic_grads.resize(self.critic.num_params(), 0.0);
         self.critic
-            .backward_into(&s.critic_tape, &grad_q, &mut s.critic_grads);
+            .param_grad_ws(&s.critic_tape, &s.grad_q, &mut s.critic_grads, &mut s.ws);
         if cfg.critic_l2 > 0.0 {
             add_l2_hidden(&self.critic, cfg.critic_l2 as f32, &mut s.critic_grads);
         }
@@ -181,12 +194,18 @@ impl Ddpg {
             .map(|&v| v as f64)
             .sum::<f64>()
             / b as f64;
-        let grad_out = DMatrix::from_element(1, b, -1.0 / b as f32);
-        let grad_in = self.critic.input_grad(&s.critic_tape, &grad_out);
-        let grad_action = grad_in.rows(STATE_DIM, ACTION_DIM).into_owned();
+        s.grad_q.fill(-1.0 / b as f32);
+        let grad_in = self
+            .critic
+            .input_grad_ws(&s.critic_tape, &s.grad_q, &mut s.ws);
+        if s.grad_action.shape() != (ACTION_DIM, b) {
+            s.grad_action = DMatrix::zeros(ACTION_DIM, b);
+        }
+        s.grad_action
+            .copy_from(&grad_in.rows(STATE_DIM, ACTION_DIM));
         s.actor_grads.resize(self.actor.num_params(), 0.0);
         self.actor
-            .backward_into(&s.actor_tape, &grad_action, &mut s.actor_grads);
+            .param_grad_ws(&s.actor_tape, &s.grad_action, &mut s.actor_grads, &mut s.ws);
         self.actor_opt.step_mlp(&mut self.actor, &s.actor_grads);
 
         // Soft-update the targets.
@@ -235,12 +254,14 @@ pub fn act_with(actor: &Mlp<f32>, scaled_state: [f32; 2]) -> [f32; 2] {
 /// `out = [top; bottom]` (rows stacked), reusing `out`'s buffer.
 fn stack_into(out: &mut DMatrix<f32>, top: &DMatrix<f32>, bottom: &DMatrix<f32>) {
     let (rt, rb, b) = (top.nrows(), bottom.nrows(), top.ncols());
+    assert_eq!(bottom.ncols(), b);
     if out.shape() != (rt + rb, b) {
         *out = DMatrix::zeros(rt + rb, b);
     }
-    for j in 0..b {
-        out.view_mut((0, j), (rt, 1)).copy_from(&top.column(j));
-        out.view_mut((rt, j), (rb, 1)).copy_from(&bottom.column(j));
+    let (t, bo) = (top.as_slice(), bottom.as_slice());
+    for (j, col) in out.as_mut_slice().chunks_exact_mut(rt + rb).enumerate() {
+        col[..rt].copy_from_slice(&t[j * rt..(j + 1) * rt]);
+        col[rt..].copy_from_slice(&bo[j * rb..(j + 1) * rb]);
     }
 }
 

@@ -14,7 +14,7 @@
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
 use anyhow::{bail, ensure, Result};
-use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector, Dyn};
+use nalgebra::{DMatrix, DVector};
 use rand::Rng;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
@@ -55,40 +55,337 @@ fn c<T: Scalar>(x: f64) -> T {
     T::of_f64(x)
 }
 
-/// nalgebra hands a dynamic product to matrixmultiply (which honours arbitrary strides) only
-/// when the output and the left operand both have all dimensions > 5; its small-matrix fallback
-/// mis-handles vectors with a row stride > 1 (out-of-bounds reads in 0.33). So transposed
-/// operands are strided views (no copy) on the large path and explicit transposes otherwise.
-const NALGEBRA_SMALL_DIM: usize = 5;
-
-#[inline]
-fn big(dims: [usize; 4]) -> bool {
-    dims.iter().all(|&d| d > NALGEBRA_SMALL_DIM)
+/// What happens to each element of a product as it is stored (fusing the passes that would
+/// otherwise re-read the output).
+#[derive(Clone, Copy)]
+enum Epi<'a, T> {
+    /// The plain product.
+    None,
+    /// Accumulation starts from `bias[i]` (so each element is `b_i + Σ_k ...` summed in `k`
+    /// order), then the activation is applied.
+    BiasAct(&'a [T], Activation),
+    /// The product times the activation's derivative, expressed through the activation's
+    /// output `a` (same `(m, n)` layout as the output): backprop through a hidden layer.
+    Deriv(&'a [T], Activation),
 }
 
-/// A transposed view of a column-major matrix (no copy): `m` is `(r, c)`, the view is `(c, r)`.
-#[inline]
-fn tview<T: Scalar>(m: &DMatrix<T>) -> DMatrixView<'_, T, Dyn, Dyn> {
-    let (r, cc) = m.shape();
-    DMatrixView::<T, Dyn, Dyn>::from_slice_with_strides(m.as_slice(), cc, r, r.max(1), 1)
+/// Applies `epi` to a finished product (used by the kernels that do not fuse it).
+fn apply_epi<T: Scalar>(out: &mut [T], m: usize, epi: Epi<'_, T>) {
+    match epi {
+        Epi::None => {}
+        Epi::BiasAct(b, act) => {
+            if m > 0 {
+                for col in out.chunks_exact_mut(m) {
+                    for (o, &bi) in col.iter_mut().zip(b) {
+                        *o += bi;
+                    }
+                }
+            }
+            act.apply_in_place(out);
+        }
+        Epi::Deriv(a, act) => act.backprop_in_place(out, a),
+    }
 }
 
-/// Rows below which the axpy form's inner loop is too short to be efficient.
-const SHORT: usize = 8;
+/// The core kernel: `out (m×n) = A (m×p) * B (p×n)` with `A` column-major contiguous and
+/// `B[k, j] = b[k * rs + j * cs]`, computed as axpy over `A`'s columns. Every output element is
+/// a single accumulation chain `start; += A[i,k] B[k,j]` for `k = 0, 1, ..., p-1` (start 0 or
+/// the bias), so its value depends only on row `i` of `A` and column `j` of `B`: not on `n`, on
+/// the column's position, or on how columns are blocked (the MDN sampler relies on this).
+/// On x86-64 with AVX-512 the f32 case runs a register-blocked kernel with fused multiply-adds
+/// (one rounding per step); elsewhere a portable loop with separate multiply and add.
+#[allow(clippy::too_many_arguments)]
+fn axpy_gemm<T: Scalar>(
+    out: &mut [T],
+    m: usize,
+    n: usize,
+    p: usize,
+    a: &[T],
+    b: &[T],
+    rs: usize,
+    cs: usize,
+    epi: Epi<'_, T>,
+) {
+    assert_eq!(out.len(), m * n, "axpy_gemm: output size");
+    assert!(a.len() >= m * p, "axpy_gemm: A too short");
+    if n > 0 && p > 0 {
+        assert!(
+            (p - 1) * rs + (n - 1) * cs < b.len(),
+            "axpy_gemm: B too short"
+        );
+    }
+    match epi {
+        Epi::BiasAct(bias, _) => assert_eq!(bias.len(), m, "axpy_gemm: bias length"),
+        Epi::Deriv(d, _) => assert_eq!(d.len(), m * n, "axpy_gemm: derivative length"),
+        Epi::None => {}
+    }
+    if m == 0 || n == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::any::TypeId;
+        if TypeId::of::<T>() == TypeId::of::<f32>() && x86::has_avx512() {
+            // SAFETY: T is f32 (checked above), so the casts are identities; the bounds were
+            // asserted above and the CPU supports AVX-512F.
+            unsafe {
+                let cast = |s: &[T]| std::slice::from_raw_parts(s.as_ptr() as *const f32, s.len());
+                let (bias, deriv, act, mode) = match epi {
+                    Epi::None => (
+                        std::ptr::null(),
+                        std::ptr::null(),
+                        Activation::Identity,
+                        0u8,
+                    ),
+                    Epi::BiasAct(bs, act) => (cast(bs).as_ptr(), std::ptr::null(), act, 1),
+                    Epi::Deriv(d, act) => (std::ptr::null(), cast(d).as_ptr(), act, 2),
+                };
+                let k = x86::Gemm {
+                    out: out.as_mut_ptr() as *mut f32,
+                    m,
+                    n,
+                    p,
+                    a: a.as_ptr() as *const f32,
+                    b: b.as_ptr() as *const f32,
+                    rs,
+                    cs,
+                    bias,
+                    deriv,
+                    act,
+                    mode,
+                };
+                x86::gemm_avx512(&k);
+                if mode == 1 && act == Activation::Tanh {
+                    Activation::Tanh.apply_in_place(out);
+                }
+            }
+            return;
+        }
+    }
+    axpy_gemm_portable(out, m, n, p, a, b, rs, cs, epi);
+}
 
-/// `out (m×n) = a (m×p) * b (p×n)` as axpy over contiguous columns of `a` (inner loop over m).
-fn small_nn_axpy<T: Scalar>(out: &mut [T], m: usize, n: usize, p: usize, a: &[T], b: &[T]) {
+#[allow(clippy::too_many_arguments)]
+fn axpy_gemm_portable<T: Scalar>(
+    out: &mut [T],
+    m: usize,
+    n: usize,
+    p: usize,
+    a: &[T],
+    b: &[T],
+    rs: usize,
+    cs: usize,
+    epi: Epi<'_, T>,
+) {
     for j in 0..n {
         let oc = &mut out[j * m..(j + 1) * m];
-        oc.iter_mut().for_each(|v| *v = T::zero());
+        match epi {
+            Epi::BiasAct(bias, _) => oc.copy_from_slice(bias),
+            _ => oc.iter_mut().for_each(|v| *v = T::zero()),
+        }
         for k in 0..p {
-            let bkj = b[k + j * p];
+            let bkj = b[k * rs + j * cs];
             for (o, &x) in oc.iter_mut().zip(&a[k * m..(k + 1) * m]) {
                 *o += x * bkj;
             }
         }
+        match epi {
+            Epi::None => {}
+            Epi::BiasAct(_, act) => act.apply_in_place(oc),
+            Epi::Deriv(d, act) => act.backprop_in_place(oc, &d[j * m..(j + 1) * m]),
+        }
     }
 }
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::Activation;
+    use std::arch::x86_64::*;
+    use std::sync::atomic::{AtomicU8, Ordering};
+
+    static AVX512: AtomicU8 = AtomicU8::new(0);
+
+    /// Whether the CPU has AVX-512F (detected once). `MDN_PRIORS_NO_AVX512=1` forces the
+    /// portable kernels (for testing them on an AVX-512 machine).
+    #[inline]
+    pub(super) fn has_avx512() -> bool {
+        match AVX512.load(Ordering::Relaxed) {
+            1 => true,
+            2 => false,
+            _ => {
+                let yes = std::is_x86_feature_detected!("avx512f")
+                    && std::env::var_os("MDN_PRIORS_NO_AVX512").is_none();
+                AVX512.store(if yes { 1 } else { 2 }, Ordering::Relaxed);
+                yes
+            }
+        }
+    }
+
+    pub(super) struct Gemm {
+        pub out: *mut f32,
+        pub m: usize,
+        pub n: usize,
+        pub p: usize,
+        pub a: *const f32,
+        pub b: *const f32,
+        pub rs: usize,
+        pub cs: usize,
+        /// mode 1: accumulation start values (length m)
+        pub bias: *const f32,
+        /// mode 2: activation outputs (m×n)
+        pub deriv: *const f32,
+        pub act: Activation,
+        /// 0 plain, 1 bias + activation (tanh applied by the caller), 2 derivative
+        pub mode: u8,
+    }
+
+    /// # Safety
+    /// AVX-512F available; the pointers valid for the sizes in `g`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn gemm_avx512(g: &Gemm) {
+        let mut i0 = 0;
+        while i0 < g.m {
+            let rows = (g.m - i0).min(64);
+            let rem = rows % 16;
+            let last: __mmask16 = if rem == 0 { 0xFFFF } else { (1u16 << rem) - 1 };
+            match rows.div_ceil(16) {
+                4 => panel::<4, 6>(g, i0, last),
+                3 => panel::<3, 8>(g, i0, last),
+                2 => panel::<2, 12>(g, i0, last),
+                _ => panel::<1, 16>(g, i0, last),
+            }
+            i0 += rows;
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn panel<const R: usize, const NR: usize>(g: &Gemm, i0: usize, last: __mmask16) {
+        let mut j0 = 0;
+        while j0 + NR <= g.n {
+            block::<R, NR>(g, i0, j0, last);
+            j0 += NR;
+        }
+        while j0 + 4 <= g.n {
+            block::<R, 4>(g, i0, j0, last);
+            j0 += 4;
+        }
+        while j0 < g.n {
+            block::<R, 1>(g, i0, j0, last);
+            j0 += 1;
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn mask_of<const R: usize>(r: usize, last: __mmask16) -> __mmask16 {
+        if r + 1 == R {
+            last
+        } else {
+            0xFFFF
+        }
+    }
+
+    #[inline(always)]
+    #[allow(clippy::needless_range_loop)]
+    unsafe fn block<const R: usize, const NR: usize>(
+        g: &Gemm,
+        i0: usize,
+        j0: usize,
+        last: __mmask16,
+    ) {
+        let zero = _mm512_setzero_ps();
+        let mut acc = [[zero; NR]; R];
+        if g.mode == 1 {
+            for (r, accr) in acc.iter_mut().enumerate() {
+                let bv = _mm512_maskz_loadu_ps(mask_of::<R>(r, last), g.bias.add(i0 + 16 * r));
+                for v in accr.iter_mut() {
+                    *v = bv;
+                }
+            }
+        }
+        let mut ap = g.a.add(i0);
+        let mut bp = g.b.add(j0 * g.cs);
+        for _ in 0..g.p {
+            let mut av = [zero; R];
+            for (r, v) in av.iter_mut().enumerate() {
+                *v = _mm512_maskz_loadu_ps(mask_of::<R>(r, last), ap.add(16 * r));
+            }
+            for jj in 0..NR {
+                let bv = _mm512_set1_ps(*bp.add(jj * g.cs));
+                for r in 0..R {
+                    acc[r][jj] = _mm512_fmadd_ps(av[r], bv, acc[r][jj]);
+                }
+            }
+            ap = ap.add(g.m);
+            bp = bp.add(g.rs);
+        }
+        let one = _mm512_set1_ps(1.0);
+        for (r, accr) in acc.iter().enumerate() {
+            let mk = mask_of::<R>(r, last);
+            for (jj, &v0) in accr.iter().enumerate() {
+                let off = i0 + 16 * r + (j0 + jj) * g.m;
+                let mut v = v0;
+                match (g.mode, g.act) {
+                    (1, Activation::Relu) => v = _mm512_max_ps(v, zero),
+                    (2, Activation::Relu) => {
+                        let a = _mm512_maskz_loadu_ps(mk, g.deriv.add(off));
+                        v = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, zero), v);
+                    }
+                    (2, Activation::Tanh) => {
+                        let a = _mm512_maskz_loadu_ps(mk, g.deriv.add(off));
+                        v = _mm512_mul_ps(v, _mm512_sub_ps(one, _mm512_mul_ps(a, a)));
+                    }
+                    _ => {}
+                }
+                _mm512_mask_storeu_ps(g.out.add(off), mk, v);
+            }
+        }
+    }
+
+    /// `p -= step * m / (sqrt(v) * isb + eps)` with the moment updates, 16 lanes at a time;
+    /// element-wise IEEE operations in the same order as the scalar loop (bitwise identical).
+    ///
+    /// # Safety
+    /// AVX-512F available.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn adam_avx512(
+        k: [f32; 7],
+        p: &mut [f32],
+        gr: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+    ) {
+        let [b1, b2, omb1, omb2, step, isb, eps] = k.map(|x| _mm512_set1_ps(x));
+        let n = p.len();
+        assert!(gr.len() == n && m.len() == n && v.len() == n);
+        let mut i = 0;
+        while i < n {
+            let mk: __mmask16 = if n - i >= 16 {
+                0xFFFF
+            } else {
+                (1u16 << (n - i)) - 1
+            };
+            let g = _mm512_maskz_loadu_ps(mk, gr.as_ptr().add(i));
+            let mm = _mm512_maskz_loadu_ps(mk, m.as_ptr().add(i));
+            let vv = _mm512_maskz_loadu_ps(mk, v.as_ptr().add(i));
+            let pp = _mm512_maskz_loadu_ps(mk, p.as_ptr().add(i));
+            let mm = _mm512_add_ps(_mm512_mul_ps(b1, mm), _mm512_mul_ps(omb1, g));
+            let vv = _mm512_add_ps(
+                _mm512_mul_ps(b2, vv),
+                _mm512_mul_ps(_mm512_mul_ps(omb2, g), g),
+            );
+            let den = _mm512_add_ps(_mm512_mul_ps(_mm512_sqrt_ps(vv), isb), eps);
+            let pp = _mm512_sub_ps(pp, _mm512_div_ps(_mm512_mul_ps(step, mm), den));
+            _mm512_mask_storeu_ps(m.as_mut_ptr().add(i), mk, mm);
+            _mm512_mask_storeu_ps(v.as_mut_ptr().add(i), mk, vv);
+            _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mk, pp);
+            i += 16;
+        }
+    }
+}
+
+/// Rows below which the axpy form's inner loop is too short to be efficient.
+const SHORT: usize = 8;
 
 /// Dot product with 8 independent accumulators (vectorisable; fixed summation order).
 #[inline]
@@ -119,19 +416,31 @@ fn small_tn_dot<T: Scalar>(out: &mut [T], m: usize, n: usize, p: usize, at: &[T]
     }
 }
 
-/// Small-matrix `out = a * b`, choosing the loop order whose inner loop is long.
-fn small_nn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &[T]) {
-    let p = a.ncols();
-    if m >= SHORT || p < SHORT {
-        small_nn_axpy(out, m, n, p, a.as_slice(), b);
-    } else {
-        let at = a.transpose();
-        small_tn_dot(out, m, n, p, at.as_slice(), b);
+/// Column-major transpose of `a` (`r×c`) into `out` (`c×r`).
+fn transpose_into<T: Scalar>(a: &[T], r: usize, c: usize, out: &mut Vec<T>) {
+    out.clear();
+    out.resize(r * c, T::zero());
+    const BS: usize = 16;
+    for j0 in (0..c).step_by(BS) {
+        for i0 in (0..r).step_by(BS) {
+            for j in j0..(j0 + BS).min(c) {
+                for i in i0..(i0 + BS).min(r) {
+                    out[j + i * c] = a[i + j * r];
+                }
+            }
+        }
     }
 }
 
-/// `out = a * b` (all column-major, contiguous).
-fn gemm_nn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMatrix<T>) {
+/// `out = a * b` (all column-major, contiguous), with the epilogue fused where possible.
+fn gemm_nn<T: Scalar>(
+    out: &mut [T],
+    m: usize,
+    n: usize,
+    a: &DMatrix<T>,
+    b: &DMatrix<T>,
+    epi: Epi<'_, T>,
+) {
     assert_eq!(out.len(), m * n);
     let p = a.ncols();
     assert_eq!(
@@ -139,15 +448,18 @@ fn gemm_nn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMa
         (m, p, n),
         "gemm_nn: shape mismatch"
     );
-    if big([m, n, m, p]) {
-        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, b, T::zero());
+    if m >= SHORT || p < SHORT {
+        axpy_gemm(out, m, n, p, a.as_slice(), b.as_slice(), 1, p, epi);
     } else {
-        // nalgebra's small fallback makes one call per column of `a` per column of `b`
-        small_nn(out, m, n, a, b.as_slice());
+        // few long rows: dot products of the rows of `a` (transposed, small) with `b`'s columns
+        let mut at = Vec::new();
+        transpose_into(a.as_slice(), m, p, &mut at);
+        small_tn_dot(out, m, n, p, &at, b.as_slice());
+        apply_epi(out, m, epi);
     }
 }
 
-/// `out = a * bᵀ`.
+/// `out = a * bᵀ` (`a` is `m×p`, `b` is `n×p`).
 fn gemm_nt<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMatrix<T>) {
     assert_eq!(out.len(), m * n);
     let p = a.ncols();
@@ -156,29 +468,32 @@ fn gemm_nt<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMa
         (m, n, p),
         "gemm_nt: shape mismatch"
     );
-    if big([m, n, m, p]) {
-        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &tview(b), T::zero());
-    } else if m >= SHORT {
-        // out[:, j] = Σ_k b[j, k] a[:, k]
-        let (av, bv) = (a.as_slice(), b.as_slice());
+    if m >= SHORT || n < SHORT {
+        // B[k, j] = b[j, k]
+        axpy_gemm(out, m, n, p, a.as_slice(), b.as_slice(), n, 1, Epi::None);
+    } else if m == 1 {
+        // outᵀ (n×1) = b * aᵀ has the same layout
+        axpy_gemm(out, n, 1, p, b.as_slice(), a.as_slice(), 1, 1, Epi::None);
+    } else {
+        let mut t = vec![T::zero(); m * n];
+        axpy_gemm(&mut t, n, m, p, b.as_slice(), a.as_slice(), m, 1, Epi::None);
         for j in 0..n {
-            let oc = &mut out[j * m..(j + 1) * m];
-            oc.iter_mut().for_each(|v| *v = T::zero());
-            for k in 0..p {
-                let bjk = bv[j + k * n];
-                for (o, &x) in oc.iter_mut().zip(&av[k * m..(k + 1) * m]) {
-                    *o += x * bjk;
-                }
+            for i in 0..m {
+                out[i + j * m] = t[j + i * n];
             }
         }
-    } else {
-        let bt = b.transpose();
-        small_nn(out, m, n, a, bt.as_slice());
     }
 }
 
-/// `out = aᵀ * b`.
-fn gemm_tn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMatrix<T>) {
+/// `out = aᵀ * b` (`a` is `p×m`), with the epilogue fused where possible.
+fn gemm_tn<T: Scalar>(
+    out: &mut [T],
+    m: usize,
+    n: usize,
+    a: &DMatrix<T>,
+    b: &DMatrix<T>,
+    epi: Epi<'_, T>,
+) {
     assert_eq!(out.len(), m * n);
     let p = a.nrows();
     assert_eq!(
@@ -186,13 +501,16 @@ fn gemm_tn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMa
         (m, p, n),
         "gemm_tn: shape mismatch"
     );
-    if big([m, n, m, p]) {
-        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), &tview(a), b, T::zero());
-    } else if p >= SHORT || m < SHORT {
-        small_tn_dot(out, m, n, p, a.as_slice(), b.as_slice());
+    if m >= SHORT && p > 1 {
+        let mut at = Vec::new();
+        transpose_into(a.as_slice(), p, m, &mut at);
+        axpy_gemm(out, m, n, p, &at, b.as_slice(), 1, p, epi);
+    } else if m >= SHORT {
+        // p == 1: aᵀ is a's own storage
+        axpy_gemm(out, m, n, p, a.as_slice(), b.as_slice(), 1, p, epi);
     } else {
-        let at = a.transpose();
-        small_nn_axpy(out, m, n, p, at.as_slice(), b.as_slice());
+        small_tn_dot(out, m, n, p, a.as_slice(), b.as_slice());
+        apply_epi(out, m, epi);
     }
 }
 
@@ -296,6 +614,11 @@ impl<T: Scalar> Linear<T> {
 
     /// Writes `w x + b` into `out` (shape `(out, batch)`, resized if needed).
     pub fn forward_into(&self, x: &DMatrix<T>, out: &mut DMatrix<T>) {
+        self.forward_act_into(x, out, Activation::Identity);
+    }
+
+    /// `act(w x + b)` into `out`, bias and activation fused into the product's store.
+    fn forward_act_into(&self, x: &DMatrix<T>, out: &mut DMatrix<T>, act: Activation) {
         assert_eq!(
             x.nrows(),
             self.inputs(),
@@ -306,15 +629,14 @@ impl<T: Scalar> Linear<T> {
             *out = DMatrix::zeros(self.outputs(), batch);
         }
         let (m, n) = out.shape();
-        gemm_nn(out.as_mut_slice(), m, n, &self.w, x);
-        let b = self.b.as_slice();
-        if !b.is_empty() {
-            for col in out.as_mut_slice().chunks_exact_mut(b.len()) {
-                for (o, &bi) in col.iter_mut().zip(b) {
-                    *o += bi;
-                }
-            }
-        }
+        gemm_nn(
+            out.as_mut_slice(),
+            m,
+            n,
+            &self.w,
+            x,
+            Epi::BiasAct(self.b.as_slice(), act),
+        );
     }
 
     /// `w x + b`, shape `(out, batch)`.
@@ -350,6 +672,7 @@ impl<T: Scalar> Linear<T> {
             x.ncols(),
             &self.w,
             grad_out,
+            Epi::None,
         );
         (gx, dw, db)
     }
@@ -403,6 +726,18 @@ impl<T: Scalar> MlpTape<T> {
     /// All activations (`[input, layer 1 output, ..., network output]`).
     pub fn activations(&self) -> &[DMatrix<T>] {
         &self.acts
+    }
+}
+
+/// Reusable gradient buffers for [`Mlp::param_grad_ws`] and [`Mlp::input_grad_ws`].
+#[derive(Clone, Debug, Default)]
+pub struct BackpropWs<T: Scalar> {
+    bufs: Vec<DMatrix<T>>,
+}
+
+impl<T: Scalar> BackpropWs<T> {
+    pub fn new() -> Self {
+        BackpropWs { bufs: Vec::new() }
     }
 }
 
@@ -481,8 +816,7 @@ impl<T: Scalar> Mlp<T> {
         }
         for l in 0..n {
             let (prev, next) = tape.acts.split_at_mut(l + 1);
-            self.layers[l].forward_into(&prev[l], &mut next[0]);
-            self.act_of(l).apply_in_place(next[0].as_mut_slice());
+            self.layers[l].forward_act_into(&prev[l], &mut next[0], self.act_of(l));
         }
     }
 
@@ -495,64 +829,49 @@ impl<T: Scalar> Mlp<T> {
 
     /// Forward pass without a tape.
     pub fn predict(&self, x: &DMatrix<T>) -> DMatrix<T> {
-        let mut cur = x.clone();
+        let mut cur = DMatrix::zeros(0, 0);
         let mut next = DMatrix::zeros(0, 0);
         for l in 0..self.layers.len() {
-            self.layers[l].forward_into(&cur, &mut next);
-            self.act_of(l).apply_in_place(next.as_mut_slice());
+            let input = if l == 0 { x } else { &cur };
+            self.layers[l].forward_act_into(input, &mut next, self.act_of(l));
             std::mem::swap(&mut cur, &mut next);
+        }
+        if self.layers.is_empty() {
+            return x.clone();
         }
         cur
     }
 
-    /// Forward pass with a plain fixed-order loop: output column `j` depends only on input
-    /// column `j` and is bitwise identical whatever the batch size or the column's position
-    /// (unlike [`Mlp::predict`], whose `gemm` switches algorithms with the matrix size). Slower
-    /// than `predict` for large batches; used where reproducibility across batching matters.
+    /// Forward pass with a fixed-order accumulation per output element: output column `j`
+    /// depends only on input column `j` and is bitwise identical whatever the batch size or the
+    /// column's position (each element is `b_i + Σ_k w_ik x_kj` accumulated in `k` order by the
+    /// axpy kernel, however the columns are blocked). [`Mlp::predict`] may choose a different
+    /// kernel by shape; this one is used where reproducibility across batching matters.
     pub fn predict_colwise(&self, x: &DMatrix<T>) -> DMatrix<T> {
         assert_eq!(x.nrows(), self.input_dim());
         let batch = x.ncols();
         let mut cur = x.clone();
+        let mut next = DMatrix::<T>::zeros(0, 0);
         for l in 0..self.layers.len() {
             let layer = &self.layers[l];
             let (o, i) = layer.w.shape();
-            let mut next = DMatrix::<T>::zeros(o, batch);
-            let w = layer.w.as_slice();
-            let b = layer.b.as_slice();
-            if o > 0 {
-                for (xc, oc) in cur
-                    .as_slice()
-                    .chunks_exact(i.max(1))
-                    .zip(next.as_mut_slice().chunks_exact_mut(o))
-                {
-                    oc.copy_from_slice(b);
-                    if i == 0 {
-                        continue;
-                    }
-                    for (k, &xk) in xc.iter().enumerate() {
-                        let wc = &w[k * o..(k + 1) * o];
-                        for (ov, &wv) in oc.iter_mut().zip(wc) {
-                            *ov += wv * xk;
-                        }
-                    }
-                }
+            if next.shape() != (o, batch) {
+                next = DMatrix::zeros(o, batch);
             }
-            self.act_of(l).apply_in_place(next.as_mut_slice());
-            cur = next;
+            axpy_gemm(
+                next.as_mut_slice(),
+                o,
+                batch,
+                i,
+                layer.w.as_slice(),
+                cur.as_slice(),
+                1,
+                i,
+                Epi::BiasAct(layer.b.as_slice(), self.act_of(l)),
+            );
+            std::mem::swap(&mut cur, &mut next);
         }
         cur
-    }
-
-    /// Flat offsets of each layer's parameters.
-    fn offsets(&self) -> Vec<usize> {
-        let mut offs = Vec::with_capacity(self.layers.len() + 1);
-        let mut o = 0;
-        for l in &self.layers {
-            offs.push(o);
-            o += l.num_params();
-        }
-        offs.push(o);
-        offs
     }
 
     /// Backpropagation of `grad_out = dL/d output` (shape `(out, batch)`): writes `dL/dθ` into
@@ -563,27 +882,59 @@ impl<T: Scalar> Mlp<T> {
         grad_out: &DMatrix<T>,
         grads: &mut [T],
     ) -> DMatrix<T> {
-        self.backprop(tape, grad_out, Some(grads))
+        let mut ws = BackpropWs::new();
+        self.backprop(tape, grad_out, Some(grads), true, &mut ws);
+        std::mem::take(&mut ws.bufs[0])
     }
 
     /// Backpropagation: `(dL/dθ in flat parameter order, dL/dx (in, batch))`.
     pub fn backward(&self, tape: &MlpTape<T>, grad_out: &DMatrix<T>) -> (Vec<T>, DMatrix<T>) {
         let mut grads = vec![T::zero(); self.num_params()];
-        let gx = self.backprop(tape, grad_out, Some(&mut grads));
+        let gx = self.backward_into(tape, grad_out, &mut grads);
         (grads, gx)
     }
 
     /// Only `dL/dx` (e.g. DDPG's dQ/da), skipping the weight gradients.
     pub fn input_grad(&self, tape: &MlpTape<T>, grad_out: &DMatrix<T>) -> DMatrix<T> {
-        self.backprop(tape, grad_out, None)
+        let mut ws = BackpropWs::new();
+        self.backprop(tape, grad_out, None, true, &mut ws);
+        std::mem::take(&mut ws.bufs[0])
     }
 
+    /// [`Mlp::backward_into`] with reusable buffers and without computing `dL/dx` (the hot
+    /// path of a training step).
+    pub fn param_grad_ws(
+        &self,
+        tape: &MlpTape<T>,
+        grad_out: &DMatrix<T>,
+        grads: &mut [T],
+        ws: &mut BackpropWs<T>,
+    ) {
+        self.backprop(tape, grad_out, Some(grads), false, ws);
+    }
+
+    /// [`Mlp::input_grad`] with reusable buffers; the result lives in `ws`.
+    pub fn input_grad_ws<'w>(
+        &self,
+        tape: &MlpTape<T>,
+        grad_out: &DMatrix<T>,
+        ws: &'w mut BackpropWs<T>,
+    ) -> &'w DMatrix<T> {
+        self.backprop(tape, grad_out, None, true, ws);
+        &ws.bufs[0]
+    }
+
+    /// Fills `ws.bufs[l]` with `dL/d(input of layer l)` for `l = n` (the output gradient
+    /// through the output activation's derivative, i.e. `dL/dz` of the last layer), down to
+    /// `l = 1`, and `l = 0` (`dL/dx`) if `input` is set; weight gradients into `grads`.
     fn backprop(
         &self,
         tape: &MlpTape<T>,
         grad_out: &DMatrix<T>,
         mut grads: Option<&mut [T]>,
-    ) -> DMatrix<T> {
+        input: bool,
+        ws: &mut BackpropWs<T>,
+    ) {
         let n = self.layers.len();
         assert_eq!(
             tape.acts.len(),
@@ -595,28 +946,52 @@ impl<T: Scalar> Mlp<T> {
             tape.output().shape(),
             "grad_out shape != output shape"
         );
-        let offs = self.offsets();
         if let Some(g) = grads.as_deref() {
-            assert_eq!(g.len(), offs[n], "grads length != num_params");
+            assert_eq!(g.len(), self.num_params(), "grads length != num_params");
         }
         let batch = grad_out.ncols();
-        let mut g = grad_out.clone();
+        ws.bufs.truncate(n + 1);
+        while ws.bufs.len() < n + 1 {
+            ws.bufs.push(DMatrix::zeros(0, 0));
+        }
+        // bufs[l + 1] holds dL/dz_l (pre-activation gradient of layer l).
+        {
+            let top = &mut ws.bufs[n];
+            if top.shape() == grad_out.shape() {
+                top.copy_from(grad_out);
+            } else {
+                *top = grad_out.clone();
+            }
+            self.output
+                .backprop_in_place(top.as_mut_slice(), tape.acts[n].as_slice());
+        }
+        let mut off = self.num_params();
         for l in (0..n).rev() {
             let layer = &self.layers[l];
-            self.act_of(l)
-                .backprop_in_place(g.as_mut_slice(), tape.acts[l + 1].as_slice());
-            let a_in = &tape.acts[l];
+            let (o, i) = layer.w.shape();
+            off -= o * i + o;
+            let (lo, hi) = ws.bufs.split_at_mut(l + 1);
+            let g = &hi[0];
             if let Some(grads) = grads.as_deref_mut() {
-                let (o, i) = layer.w.shape();
-                let (wpart, bpart) = grads[offs[l]..offs[l + 1]].split_at_mut(o * i);
-                gemm_nt(wpart, o, i, &g, a_in);
-                row_sums_into(&g, bpart);
+                let (wpart, bpart) = grads[off..off + o * i + o].split_at_mut(o * i);
+                gemm_nt(wpart, o, i, g, &tape.acts[l]);
+                row_sums_into(g, bpart);
             }
-            let mut gx = DMatrix::zeros(layer.inputs(), batch);
-            gemm_tn(gx.as_mut_slice(), layer.inputs(), batch, &layer.w, &g);
-            g = gx;
+            if l == 0 && !input {
+                break;
+            }
+            let gx = &mut lo[l];
+            if gx.shape() != (i, batch) {
+                *gx = DMatrix::zeros(i, batch);
+            }
+            // dL/dz_{l-1} = (wᵀ g) ⊙ act'(a_l), fused; plain dL/dx below the first layer
+            let epi = if l == 0 {
+                Epi::None
+            } else {
+                Epi::Deriv(tape.acts[l].as_slice(), self.hidden)
+            };
+            gemm_tn(gx.as_mut_slice(), i, batch, &layer.w, g, epi);
         }
-        g
     }
 
     pub fn num_params(&self) -> usize {
@@ -892,6 +1267,21 @@ impl Adam {
 
     #[inline]
     fn update(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if x86::has_avx512() {
+            let kk = [
+                k.b1,
+                k.b2,
+                k.one_m_b1,
+                k.one_m_b2,
+                k.step,
+                k.inv_sqrt_bc2,
+                k.eps,
+            ];
+            // SAFETY: AVX-512F detected.
+            unsafe { x86::adam_avx512(kk, p, g, m, v) };
+            return;
+        }
         for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
             *m = k.b1 * *m + k.one_m_b1 * g;
             *v = k.b2 * *v + k.one_m_b2 * g * g;
@@ -1016,7 +1406,7 @@ mod tests {
                     let b = rand_mat(p, n, &mut rng, 1.0);
                     let reference = &a * &b; // nalgebra, no strided views
                     let mut out = vec![0.0; m * n];
-                    gemm_nn(&mut out, m, n, &a, &b);
+                    gemm_nn(&mut out, m, n, &a, &b, Epi::None);
                     assert!(
                         (DMatrix::from_column_slice(m, n, &out) - &reference)
                             .abs()
@@ -1036,7 +1426,7 @@ mod tests {
                     );
                     let at = a.transpose();
                     out.iter_mut().for_each(|v| *v = f64::NAN);
-                    gemm_tn(&mut out, m, n, &at, &b);
+                    gemm_tn(&mut out, m, n, &at, &b, Epi::None);
                     assert!(
                         (DMatrix::from_column_slice(m, n, &out) - &reference)
                             .abs()
@@ -1044,6 +1434,95 @@ mod tests {
                             < 1e-12,
                         "tn {m}x{p}x{n}"
                     );
+                }
+            }
+        }
+    }
+
+    /// The f32 kernels (the AVX-512 path on machines that have it) on every row-block and
+    /// column-tail class, each epilogue, against an f64 reference; and per-column results
+    /// bitwise independent of the batch they are computed in.
+    #[test]
+    fn f32_kernels_match_reference_and_are_column_independent() {
+        let mut rng = StdRng::seed_from_u64(17);
+        let acts = [Activation::Identity, Activation::Relu, Activation::Tanh];
+        for &m in &[1usize, 2, 7, 8, 12, 15, 16, 17, 31, 33, 48, 50, 64, 65, 130] {
+            for &n in &[1usize, 3, 4, 5, 6, 7, 12, 13, 17, 40] {
+                for &p in &[0usize, 1, 2, 5, 64] {
+                    let a = rand_mat(m, p, &mut rng, 1.0);
+                    let b = rand_mat(p, n, &mut rng, 1.0);
+                    let bias = rand_mat(m, 1, &mut rng, 1.0);
+                    let d = rand_mat(m, n, &mut rng, 1.0);
+                    let prod = &a * &b;
+                    let (a32, b32) = (a.map(|v| v as f32), b.map(|v| v as f32));
+                    let (bias32, d32) = (bias.map(|v| v as f32), d.map(|v| v as f32));
+                    let tol = 1e-5 * (p as f64 + 1.0);
+                    let check = |got: &[f32], want: &DMatrix<f64>, what: &str| {
+                        for (g, w) in got.iter().zip(want.iter()) {
+                            assert!(
+                                (*g as f64 - w).abs() <= tol,
+                                "{what} {m}x{p}x{n}: {g} vs {w}"
+                            );
+                        }
+                    };
+                    for act in acts {
+                        // bias + activation
+                        let mut out = vec![f32::NAN; m * n];
+                        axpy_gemm(
+                            &mut out,
+                            m,
+                            n,
+                            p,
+                            a32.as_slice(),
+                            b32.as_slice(),
+                            1,
+                            p,
+                            Epi::BiasAct(bias32.as_slice(), act),
+                        );
+                        let mut want = prod.clone();
+                        apply_epi(want.as_mut_slice(), m, Epi::BiasAct(bias.as_slice(), act));
+                        check(&out, &want, "bias-act");
+                        // bitwise column independence
+                        for j in [0, n / 2, n - 1] {
+                            let mut one = vec![f32::NAN; m];
+                            axpy_gemm(
+                                &mut one,
+                                m,
+                                1,
+                                p,
+                                a32.as_slice(),
+                                &b32.as_slice()[j * p..],
+                                1,
+                                p,
+                                Epi::BiasAct(bias32.as_slice(), act),
+                            );
+                            assert_eq!(&one[..], &out[j * m..(j + 1) * m], "{m}x{p}x{n} col {j}");
+                        }
+                        // derivative epilogue
+                        let mut out = vec![f32::NAN; m * n];
+                        axpy_gemm(
+                            &mut out,
+                            m,
+                            n,
+                            p,
+                            a32.as_slice(),
+                            b32.as_slice(),
+                            1,
+                            p,
+                            Epi::Deriv(d32.as_slice(), act),
+                        );
+                        let mut want = prod.clone();
+                        apply_epi(want.as_mut_slice(), m, Epi::Deriv(d.as_slice(), act));
+                        check(&out, &want, "deriv");
+                    }
+                    // the three product forms in f32
+                    let mut out = vec![f32::NAN; m * n];
+                    gemm_nn(&mut out, m, n, &a32, &b32, Epi::None);
+                    check(&out, &prod, "nn");
+                    gemm_nt(&mut out, m, n, &a32, &b32.transpose());
+                    check(&out, &prod, "nt");
+                    gemm_tn(&mut out, m, n, &a32.transpose(), &b32, Epi::None);
+                    check(&out, &prod, "tn");
                 }
             }
         }
@@ -1422,138 +1901,5 @@ mod tests {
         m2.load_flat(&flat).unwrap();
         assert_eq!(m2.flat_params(), after);
         assert_eq!(a1, a2);
-    }
-}
-
-#[cfg(test)]
-mod perf {
-    use super::*;
-    use rand::rngs::StdRng;
-    use rand::SeedableRng;
-
-    /// Rough DDPG-update cost with the networks' primitives (run with
-    /// `cargo test --release -p common --lib nn::perf -- --ignored --nocapture`).
-    #[test]
-    #[ignore]
-    fn ddpg_like_update_rate() {
-        let mut rng = StdRng::seed_from_u64(0);
-        let mut actor = Mlp::<f32>::new(&[2, 64, 64, 2], Activation::Relu, Activation::Tanh);
-        let mut critic = Mlp::<f32>::new(&[4, 64, 64, 1], Activation::Relu, Activation::Identity);
-        actor.init_ddpg(3e-3, &mut rng);
-        critic.init_ddpg(3e-3, &mut rng);
-        let (mut ta, mut tc) = (actor.clone(), critic.clone());
-        let mut oa = Adam::new(actor.num_params(), AdamConfig::default());
-        let mut oc = Adam::new(critic.num_params(), AdamConfig::default());
-        let b = 64;
-        let s = DMatrix::<f32>::from_fn(2, b, |_, _| rng.random_range(-1.0..1.0));
-        let sa = DMatrix::<f32>::from_fn(4, b, |_, _| rng.random_range(-1.0..1.0));
-        let mut cg = vec![0.0f32; critic.num_params()];
-        let mut ag = vec![0.0f32; actor.num_params()];
-        let mut t1 = MlpTape::new();
-        let mut t2 = MlpTape::new();
-        let n = 3000;
-        // on-CPU time of this thread (ns), robust to other processes sharing the cores
-        let cpu_ns = || -> f64 {
-            std::fs::read_to_string("/proc/thread-self/schedstat")
-                .ok()
-                .and_then(|s| s.split_whitespace().next()?.parse().ok())
-                .unwrap_or(f64::NAN)
-        };
-        let cpu0 = cpu_ns();
-        let start = std::time::Instant::now();
-        for _ in 0..n {
-            let a2 = ta.predict(&s);
-            let mut sa2 = sa.clone();
-            sa2.rows_mut(2, 2).copy_from(&a2);
-            let q2 = tc.predict(&sa2);
-            critic.forward_into(&sa, &mut t1);
-            let g = (t1.output() - &q2) * (2.0 / b as f32);
-            critic.backward_into(&t1, &g, &mut cg);
-            oc.step_mlp(&mut critic, &cg);
-            actor.forward_into(&s, &mut t2);
-            let mut sa3 = sa.clone();
-            sa3.rows_mut(2, 2).copy_from(t2.output());
-            critic.forward_into(&sa3, &mut t1);
-            let gq = DMatrix::<f32>::from_element(1, b, -1.0 / b as f32);
-            let dqda = critic.input_grad(&t1, &gq).rows(2, 2).into_owned();
-            actor.backward_into(&t2, &dqda, &mut ag);
-            oa.step_mlp(&mut actor, &ag);
-            ta.soft_update_from(&actor, 1e-3);
-            tc.soft_update_from(&critic, 1e-3);
-        }
-        let dt = start.elapsed().as_secs_f64();
-        let cpu = (cpu_ns() - cpu0) * 1e-9;
-        eprintln!(
-            "{:.0} updates/s wall, {:.0} updates/s of on-CPU time",
-            n as f64 / dt,
-            n as f64 / cpu
-        );
-    }
-}
-
-#[cfg(test)]
-mod perf2 {
-    use super::*;
-    use rand::rngs::StdRng;
-    use rand::SeedableRng;
-    fn time(name: &str, n: usize, mut f: impl FnMut()) {
-        let cpu_ns = || -> f64 {
-            std::fs::read_to_string("/proc/thread-self/schedstat")
-                .ok()
-                .and_then(|s| s.split_whitespace().next()?.parse().ok())
-                .unwrap_or(f64::NAN)
-        };
-        let c0 = cpu_ns();
-        for _ in 0..n {
-            f();
-        }
-        eprintln!("{name}: {:.2} us on-CPU", (cpu_ns() - c0) * 1e-3 / n as f64);
-    }
-    #[test]
-    #[ignore]
-    fn breakdown() {
-        let mut rng = StdRng::seed_from_u64(0);
-        let mut critic = Mlp::<f32>::new(&[4, 64, 64, 1], Activation::Relu, Activation::Identity);
-        critic.init_ddpg(3e-3, &mut rng);
-        let sa = DMatrix::<f32>::from_fn(4, 64, |_, _| rng.random_range(-1.0..1.0));
-        let mut t = MlpTape::new();
-        critic.forward_into(&sa, &mut t);
-        let g = DMatrix::<f32>::from_element(1, 64, 0.1);
-        let mut cg = vec![0.0f32; critic.num_params()];
-        time("critic forward_into", 2000, || {
-            critic.forward_into(&sa, &mut t)
-        });
-        time("critic predict", 2000, || {
-            critic.predict(&sa);
-        });
-        time("critic backward_into", 2000, || {
-            critic.backward_into(&t, &g, &mut cg);
-        });
-        time("critic input_grad", 2000, || {
-            critic.input_grad(&t, &g);
-        });
-        let mut o = Adam::new(critic.num_params(), AdamConfig::default());
-        time("adam", 2000, || o.step_mlp(&mut critic, &cg));
-        let c2 = critic.clone();
-        time("soft", 2000, || critic.soft_update_from(&c2, 1e-3));
-        let a = DMatrix::<f32>::from_fn(64, 64, |_, _| 0.5);
-        let mut out = DMatrix::<f32>::zeros(64, 64);
-        time("gemm 64^3", 2000, || out.gemm(1.0, &a, &a, 0.0));
-        let l = &critic.layers[1];
-        time("layer1 fwd", 2000, || l.forward_into(&a, &mut out));
-        let l0 = &critic.layers[0];
-        time("layer0 fwd", 2000, || l0.forward_into(&sa, &mut out));
-        let l2 = &critic.layers[2];
-        let mut o1 = DMatrix::<f32>::zeros(1, 64);
-        time("layer2 fwd", 2000, || l2.forward_into(&a, &mut o1));
-        time("layer2 bwd", 2000, || {
-            l2.backward(&a, &o1);
-        });
-        time("layer0 bwd", 2000, || {
-            l0.backward(&sa, &out);
-        });
-        time("layer1 bwd", 2000, || {
-            l.backward(&a, &out);
-        });
     }
 }

@@ -116,7 +116,6 @@ impl ReplayBuffer {
 
     /// `batch` indices drawn uniformly with replacement.
     pub fn sample(&self, batch: usize, rng: &mut impl Rng) -> Batch {
-        assert!(!self.is_empty(), "sampling an empty replay buffer");
         let mut out = Batch {
             states: DMatrix::zeros(2, batch),
             actions: DMatrix::zeros(2, batch),
@@ -124,18 +123,38 @@ impl ReplayBuffer {
             next_states: DMatrix::zeros(2, batch),
             terminated: vec![0.0; batch],
         };
+        self.sample_into(batch, rng, &mut out);
+        out
+    }
+
+    /// [`ReplayBuffer::sample`] into a reused batch (resized if its size differs): the same
+    /// draws from `rng` and the same result.
+    pub fn sample_into(&self, batch: usize, rng: &mut impl Rng, out: &mut Batch) {
+        assert!(!self.is_empty(), "sampling an empty replay buffer");
+        if out.states.ncols() != batch {
+            out.states = DMatrix::zeros(2, batch);
+        }
+        if out.actions.ncols() != batch {
+            out.actions = DMatrix::zeros(2, batch);
+        }
+        if out.next_states.ncols() != batch {
+            out.next_states = DMatrix::zeros(2, batch);
+        }
+        out.rewards.resize(batch, 0.0);
+        out.terminated.resize(batch, 0.0);
+        let (st, ac, ns) = (
+            out.states.as_mut_slice(),
+            out.actions.as_mut_slice(),
+            out.next_states.as_mut_slice(),
+        );
         for j in 0..batch {
             let i = rng.random_range(0..self.len);
-            out.states.as_mut_slice()[2 * j..2 * j + 2]
-                .copy_from_slice(&self.states[2 * i..2 * i + 2]);
-            out.actions.as_mut_slice()[2 * j..2 * j + 2]
-                .copy_from_slice(&self.actions[2 * i..2 * i + 2]);
-            out.next_states.as_mut_slice()[2 * j..2 * j + 2]
-                .copy_from_slice(&self.next_states[2 * i..2 * i + 2]);
+            st[2 * j..2 * j + 2].copy_from_slice(&self.states[2 * i..2 * i + 2]);
+            ac[2 * j..2 * j + 2].copy_from_slice(&self.actions[2 * i..2 * i + 2]);
+            ns[2 * j..2 * j + 2].copy_from_slice(&self.next_states[2 * i..2 * i + 2]);
             out.rewards[j] = self.rewards[i];
             out.terminated[j] = self.terminated[i];
         }
-        out
     }
 }
 
@@ -174,6 +193,20 @@ mod tests {
             assert_eq!(b.rewards[j], -k);
             assert_eq!(b.next_states[(0, j)], k + 1.0);
             assert_eq!(b.terminated[j], (k as u32 % 3 == 0) as u8 as f32);
+        }
+        // sample_into: same draws, same batch, whatever size the reused batch had
+        let mut r1 = rand::rngs::StdRng::seed_from_u64(7);
+        let mut r2 = rand::rngs::StdRng::seed_from_u64(7);
+        let mut reused = buf.sample(3, &mut r2);
+        let mut r2 = rand::rngs::StdRng::seed_from_u64(7);
+        for n in [5usize, 5, 2, 9] {
+            let fresh = buf.sample(n, &mut r1);
+            buf.sample_into(n, &mut r2, &mut reused);
+            assert_eq!(fresh.states, reused.states);
+            assert_eq!(fresh.actions, reused.actions);
+            assert_eq!(fresh.next_states, reused.next_states);
+            assert_eq!(fresh.rewards, reused.rewards);
+            assert_eq!(fresh.terminated, reused.terminated);
         }
     }
 }

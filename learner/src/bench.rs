@@ -23,17 +23,32 @@ pub struct BenchArgs {
     replay: usize,
 }
 
-fn matmul_gflops(n: usize, reps: usize) -> f64 {
+/// GFLOP/s of an `n³` f32 product through nalgebra (matrixmultiply): the best of `trials`
+/// timings of `reps` products each, so that a trial slowed by other processes does not count.
+fn matmul_gflops(n: usize, reps: usize, trials: usize) -> f64 {
     let a = DMatrix::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 13) as f32 * 0.01);
     let b = DMatrix::<f32>::from_fn(n, n, |i, j| ((i * 5 + j) % 11) as f32 * 0.01);
     let mut c = DMatrix::<f32>::zeros(n, n);
     c.gemm(1.0, &a, &b, 0.0);
-    let t = Instant::now();
-    for _ in 0..reps {
-        c.gemm(1.0, &a, &b, 0.0);
+    let mut best = 0.0f64;
+    for _ in 0..trials {
+        let t = Instant::now();
+        for _ in 0..reps {
+            c.gemm(1.0, &a, &b, 0.0);
+        }
+        std::hint::black_box(&c);
+        best = best.max(2.0 * (n * n * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
     }
-    std::hint::black_box(&c);
-    2.0 * (n * n * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9
+    best
+}
+
+/// On-CPU time of this thread in seconds (Linux `schedstat`), NaN where unavailable: a rate
+/// per on-CPU second is robust to other processes taking turns on the cores.
+fn thread_cpu_secs() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .map_or(f64::NAN, |ns| ns * 1e-9)
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
@@ -60,39 +75,64 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             terminated: rng.random_bool(0.01),
         });
     }
+    let mut b = replay.sample(args.batch, &mut rng);
     for _ in 0..200 {
-        let b = replay.sample(args.batch, &mut rng);
+        replay.sample_into(args.batch, &mut rng, &mut b);
         ddpg.update(&b);
     }
+    // The updates in 5 timed chunks: the total gives updates_per_s, the fastest chunk the rate
+    // least disturbed by other processes on a shared machine.
+    const CHUNKS: u64 = 5;
+    let per_chunk = args.updates.div_ceil(CHUNKS);
+    let mut best_chunk = 0.0f64;
+    let mut done = 0u64;
     let t = Instant::now();
-    for _ in 0..args.updates {
-        let b = replay.sample(args.batch, &mut rng);
-        ddpg.update(&b);
+    let cpu0 = thread_cpu_secs();
+    while done < args.updates {
+        let n = per_chunk.min(args.updates - done);
+        let tc = Instant::now();
+        for _ in 0..n {
+            replay.sample_into(args.batch, &mut rng, &mut b);
+            ddpg.update(&b);
+        }
+        best_chunk = best_chunk.max(n as f64 / tc.elapsed().as_secs_f64());
+        done += n;
     }
     let secs = t.elapsed().as_secs_f64();
+    let cpu_secs = thread_cpu_secs() - cpu0;
     let updates_per_s = args.updates as f64 / secs;
+    let updates_per_cpu_s = args.updates as f64 / cpu_secs;
     let gflops = ddpg.flops_per_update() * updates_per_s / 1e9;
-    let peak_large = matmul_gflops(512, 20);
-    let peak_64 = matmul_gflops(64, 20_000);
+    let gflops_best = ddpg.flops_per_update() * best_chunk / 1e9;
+    let peak_large = matmul_gflops(512, 10, 5);
+    let peak_64 = matmul_gflops(64, 5_000, 5);
     let peer = 450.0;
     eprintln!(
-        "batch {}: {:.0} updates/s ({:.1}x the SB3 peer's ~{peer}/s), {:.2} GFLOP/s = {:.1}% of the 512^3 f32 matmul's {:.1} GFLOP/s (64^3: {:.1})",
+        "batch {}: {:.0} updates/s (best chunk {:.0}, per on-CPU second {:.0}; {:.1}x the SB3 peer's ~{peer}/s), {:.2} GFLOP/s = {:.1}% of the 512^3 f32 matmul's {:.1} GFLOP/s (best chunk {:.1}%; 64^3: {:.1})",
         args.batch,
         updates_per_s,
+        best_chunk,
+        updates_per_cpu_s,
         updates_per_s / peer,
         gflops,
         100.0 * gflops / peak_large,
         peak_large,
+        100.0 * gflops_best / peak_large,
         peak_64
     );
     let json = serde_json::json!({
         "updates_per_s": updates_per_s,
+        "updates_per_s_best_chunk": best_chunk,
+        "updates_per_cpu_s": updates_per_cpu_s,
+        "gflops_per_cpu_s": ddpg.flops_per_update() * updates_per_cpu_s / 1e9,
         "batch": args.batch,
         "gflops": gflops,
+        "gflops_best_chunk": gflops_best,
         "flops_per_update": ddpg.flops_per_update(),
         "matmul_peak_gflops_512": peak_large,
         "matmul_gflops_64": peak_64,
         "peak_fraction": gflops / peak_large,
+        "peak_fraction_best_chunk": gflops_best / peak_large,
         "speedup_vs_sb3_peer": updates_per_s / peer,
     });
     println!("{json}");
