@@ -374,6 +374,16 @@ mod x86 {
                 _mm512_mul_ps(b2, vv),
                 _mm512_mul_ps(_mm512_mul_ps(omb2, g), g),
             );
+            // flush subnormal moments to zero, as `super::flush` (NaN kept: unordered compare)
+            let minp = _mm512_set1_ps(f32::MIN_POSITIVE);
+            let mm = _mm512_maskz_mov_ps(
+                _mm512_cmp_ps_mask::<_CMP_NLT_UQ>(_mm512_abs_ps(mm), minp),
+                mm,
+            );
+            let vv = _mm512_maskz_mov_ps(
+                _mm512_cmp_ps_mask::<_CMP_NLT_UQ>(_mm512_abs_ps(vv), minp),
+                vv,
+            );
             let den = _mm512_add_ps(_mm512_mul_ps(_mm512_sqrt_ps(vv), isb), eps);
             let pp = _mm512_sub_ps(pp, _mm512_div_ps(_mm512_mul_ps(step, mm), den));
             _mm512_mask_storeu_ps(m.as_mut_ptr().add(i), mk, mm);
@@ -416,18 +426,33 @@ fn small_tn_dot<T: Scalar>(out: &mut [T], m: usize, n: usize, p: usize, at: &[T]
     }
 }
 
-/// Column-major transpose of `a` (`r×c`) into `out` (`c×r`).
+/// Column-major transpose of `a` (`r×c`) into `out` (`c×r`), in 8×8 tiles.
 fn transpose_into<T: Scalar>(a: &[T], r: usize, c: usize, out: &mut Vec<T>) {
+    assert!(a.len() >= r * c);
     out.clear();
     out.resize(r * c, T::zero());
-    const BS: usize = 16;
-    for j0 in (0..c).step_by(BS) {
-        for i0 in (0..r).step_by(BS) {
-            for j in j0..(j0 + BS).min(c) {
-                for i in i0..(i0 + BS).min(r) {
-                    out[j + i * c] = a[i + j * r];
+    const BS: usize = 8;
+    let o = out.as_mut_slice();
+    let (rf, cf) = (r - r % BS, c - c % BS);
+    for j0 in (0..cf).step_by(BS) {
+        for i0 in (0..rf).step_by(BS) {
+            let mut t = [[T::zero(); BS]; BS];
+            for (jj, tj) in t.iter_mut().enumerate() {
+                tj.copy_from_slice(&a[i0 + (j0 + jj) * r..i0 + (j0 + jj) * r + BS]);
+            }
+            for ii in 0..BS {
+                let dst = &mut o[j0 + (i0 + ii) * c..j0 + (i0 + ii) * c + BS];
+                for (jj, d) in dst.iter_mut().enumerate() {
+                    *d = t[jj][ii];
                 }
             }
+        }
+    }
+    // ragged edges
+    for j in 0..c {
+        let i_start = if j < cf { rf } else { 0 };
+        for i in i_start..r {
+            o[j + i * c] = a[i + j * r];
         }
     }
 }
@@ -1217,6 +1242,20 @@ pub struct Adam {
     pub t: u64,
 }
 
+/// Subnormal values to zero (NaN and everything else unchanged). Applied to Adam's moments:
+/// the first moment of a parameter whose gradient stays 0 (a dead ReLU unit) decays into the
+/// subnormal range and then sticks at the smallest subnormal forever (`0.9 * 2^-149` rounds back
+/// to `2^-149`), and every operation on a subnormal costs a microcode assist (~100 cycles) on
+/// x86. Flushing changes a parameter step by at most `lr * 1e-38 / eps`, i.e. nothing.
+#[inline(always)]
+fn flush(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE {
+        0.0
+    } else {
+        x
+    }
+}
+
 /// Per-step constants, computed in f64 then used in f32.
 struct AdamStep {
     b1: f32,
@@ -1283,8 +1322,8 @@ impl Adam {
             return;
         }
         for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-            *m = k.b1 * *m + k.one_m_b1 * g;
-            *v = k.b2 * *v + k.one_m_b2 * g * g;
+            *m = flush(k.b1 * *m + k.one_m_b1 * g);
+            *v = flush(k.b2 * *v + k.one_m_b2 * g * g);
             *p -= k.step * *m / (v.sqrt() * k.inv_sqrt_bc2 + k.eps);
         }
     }
@@ -1875,6 +1914,55 @@ mod tests {
                 r[i]
             );
         }
+    }
+
+    #[test]
+    fn adam_flushes_subnormal_moments_and_vector_path_matches_scalar() {
+        let cfg = AdamConfig::default();
+        let n = 37; // a masked tail on the 16-lane path
+        let mut rng = StdRng::seed_from_u64(21);
+        let mut a = Adam::new(n, cfg);
+        for (i, (m, v)) in a.m.iter_mut().zip(a.v.iter_mut()).enumerate() {
+            *m = if i % 3 == 0 {
+                1e-45
+            } else {
+                rng.random_range(-1e-3f32..1e-3)
+            };
+            *v = if i % 5 == 0 {
+                1e-44
+            } else {
+                rng.random_range(0f32..1e-6)
+            };
+        }
+        let g: Vec<f32> = (0..n)
+            .map(|i| {
+                if i % 3 == 0 {
+                    0.0
+                } else {
+                    rng.random_range(-1f32..1.0)
+                }
+            })
+            .collect();
+        let p0: Vec<f32> = (0..n).map(|_| rng.random_range(-1f32..1.0)).collect();
+        let (mut p, mut b) = (p0.clone(), a.clone());
+        a.step(&mut p, &g);
+        for (i, m) in a.m.iter().enumerate() {
+            assert!(!m.is_subnormal(), "m[{i}] = {m:e}");
+            if i % 3 == 0 {
+                assert_eq!(*m, 0.0);
+            }
+        }
+        assert!(a.v.iter().all(|v| !v.is_subnormal()));
+        // the same step in plain scalar code
+        let k = b.begin_step();
+        let mut q = p0;
+        for i in 0..n {
+            b.m[i] = flush(k.b1 * b.m[i] + k.one_m_b1 * g[i]);
+            b.v[i] = flush(k.b2 * b.v[i] + k.one_m_b2 * g[i] * g[i]);
+            q[i] -= k.step * b.m[i] / (b.v[i].sqrt() * k.inv_sqrt_bc2 + k.eps);
+        }
+        assert_eq!(p, q);
+        assert_eq!(a, b);
     }
 
     #[test]
