@@ -1,5 +1,5 @@
-//! Micro-benchmarks of the network kernels, one DDPG update and MDN sampling:
-//! `CARGO_TARGET_DIR=/work/target cargo bench -p common --bench nn` (add a filter such as
+//! Micro-benchmarks of a layer's products, one DDPG update and MDN sampling:
+//! `cargo bench -p common --bench nn` (add a filter such as
 //! `-- ddpg` to run a subset). Numbers only; behaviour is asserted by the unit tests.
 
 use common::ddpg::{Ddpg, DdpgConfig};

@@ -8,13 +8,15 @@
 //!   (shape `(out, in)`), then `b`;
 //! - training runs in `f32`; gradient checks cast a model to `f64` with [`Mlp::cast`].
 //!
-//! Matrix products go through nalgebra's `gemm`, which hands dynamic `f32`/`f64` products larger
-//! than 5x5 to `matrixmultiply`. Transposed operands are passed as strided views (no copies).
-//! The one exception is [`Mlp::predict_colwise`], a plain loop whose result for a column is
+//! Matrix products go through nalgebra (`gemm`, `tr_mul_to`, `gemv`), which hands dynamic
+//! `f32`/`f64` products with every dimension above 5 to `matrixmultiply`; transposed operands are
+//! strided views there. Below that size nalgebra's fallback needs contiguous operands (see
+//! `NALGEBRA_SMALL`). Bias, activation and activation derivative are element-wise passes over
+//! the product. [`Mlp::predict_colwise`] runs one `gemv` per column, so a column's result is
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
 use anyhow::{bail, ensure, Result};
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, DVector, Dyn};
 use rand::Rng;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
@@ -55,488 +57,151 @@ fn c<T: Scalar>(x: f64) -> T {
     T::of_f64(x)
 }
 
-/// What happens to each element of a product as it is stored (fusing the passes that would
-/// otherwise re-read the output).
-#[derive(Clone, Copy)]
-enum Epi<'a, T> {
-    /// The plain product.
-    None,
-    /// Accumulation starts from `bias[i]` (so each element is `b_i + Σ_k ...` summed in `k`
-    /// order), then the activation is applied.
-    BiasAct(&'a [T], Activation),
-    /// The product times the activation's derivative, expressed through the activation's
-    /// output `a` (same `(m, n)` layout as the output): backprop through a hidden layer.
-    Deriv(&'a [T], Activation),
-}
+/// nalgebra's `gemm` hands a dynamic `f32`/`f64` product to `matrixmultiply` only when the
+/// output's rows and columns and the left operand's rows and columns all exceed this; otherwise
+/// it runs its generic fallback: one `gemv` per output column, i.e. one `axcpy` per column of the
+/// left operand. That fallback walks a column as a slice of `(len - 1) * stride + 1` elements
+/// *times* its stride, so it reads out of bounds for a left operand (or output) whose row
+/// stride is not 1, e.g. a transposed view. Every product below therefore gives nalgebra's
+/// fallback only contiguous (column-major, unit row stride) left operands and outputs,
+/// transposing small operands explicitly into preallocated [`Scratch`] buffers; transposed views
+/// go only to `matrixmultiply` (which takes arbitrary strides) and to `tr_mul_to`, whose dot
+/// products index every element through both strides.
+const NALGEBRA_SMALL: usize = 5;
 
-/// Applies `epi` to a finished product (used by the kernels that do not fuse it).
-fn apply_epi<T: Scalar>(out: &mut [T], m: usize, epi: Epi<'_, T>) {
-    match epi {
-        Epi::None => {}
-        Epi::BiasAct(b, act) => {
-            if m > 0 {
-                for col in out.chunks_exact_mut(m) {
-                    for (o, &bi) in col.iter_mut().zip(b) {
-                        *o += bi;
-                    }
-                }
-            }
-            act.apply_in_place(out);
-        }
-        Epi::Deriv(a, act) => act.backprop_in_place(out, a),
-    }
-}
-
-/// The core kernel: `out (m×n) = A (m×p) * B (p×n)` with `A` column-major contiguous and
-/// `B[k, j] = b[k * rs + j * cs]`, computed as axpy over `A`'s columns. Every output element is
-/// a single accumulation chain `start; += A[i,k] B[k,j]` for `k = 0, 1, ..., p-1` (start 0 or
-/// the bias), so its value depends only on row `i` of `A` and column `j` of `B`: not on `n`, on
-/// the column's position, or on how columns are blocked (the MDN sampler relies on this).
-/// On x86-64 with AVX-512 the f32 case runs a register-blocked kernel with fused multiply-adds
-/// (one rounding per step); elsewhere a portable loop with separate multiply and add.
-#[allow(clippy::too_many_arguments)]
-fn axpy_gemm<T: Scalar>(
-    out: &mut [T],
-    m: usize,
-    n: usize,
-    p: usize,
-    a: &[T],
-    b: &[T],
-    rs: usize,
-    cs: usize,
-    epi: Epi<'_, T>,
-) {
-    assert_eq!(out.len(), m * n, "axpy_gemm: output size");
-    assert!(a.len() >= m * p, "axpy_gemm: A too short");
-    if n > 0 && p > 0 {
-        assert!(
-            (p - 1) * rs + (n - 1) * cs < b.len(),
-            "axpy_gemm: B too short"
-        );
-    }
-    match epi {
-        Epi::BiasAct(bias, _) => assert_eq!(bias.len(), m, "axpy_gemm: bias length"),
-        Epi::Deriv(d, _) => assert_eq!(d.len(), m * n, "axpy_gemm: derivative length"),
-        Epi::None => {}
-    }
-    if m == 0 || n == 0 {
-        return;
-    }
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::any::TypeId;
-        if TypeId::of::<T>() == TypeId::of::<f32>() && x86::has_avx512() {
-            // SAFETY: T is f32 (checked above), so the casts are identities; the bounds were
-            // asserted above and the CPU supports AVX-512F.
-            unsafe {
-                let cast = |s: &[T]| std::slice::from_raw_parts(s.as_ptr() as *const f32, s.len());
-                let (bias, deriv, act, mode) = match epi {
-                    Epi::None => (
-                        std::ptr::null(),
-                        std::ptr::null(),
-                        Activation::Identity,
-                        0u8,
-                    ),
-                    Epi::BiasAct(bs, act) => (cast(bs).as_ptr(), std::ptr::null(), act, 1),
-                    Epi::Deriv(d, act) => (std::ptr::null(), cast(d).as_ptr(), act, 2),
-                };
-                let k = x86::Gemm {
-                    out: out.as_mut_ptr() as *mut f32,
-                    m,
-                    n,
-                    p,
-                    a: a.as_ptr() as *const f32,
-                    b: b.as_ptr() as *const f32,
-                    rs,
-                    cs,
-                    bias,
-                    deriv,
-                    act,
-                    mode,
-                };
-                x86::gemm_avx512(&k);
-                if mode == 1 && act == Activation::Tanh {
-                    Activation::Tanh.apply_in_place(out);
-                }
-            }
-            return;
-        }
-    }
-    axpy_gemm_portable(out, m, n, p, a, b, rs, cs, epi);
-}
-
-#[allow(clippy::too_many_arguments)]
-fn axpy_gemm_portable<T: Scalar>(
-    out: &mut [T],
-    m: usize,
-    n: usize,
-    p: usize,
-    a: &[T],
-    b: &[T],
-    rs: usize,
-    cs: usize,
-    epi: Epi<'_, T>,
-) {
-    for j in 0..n {
-        let oc = &mut out[j * m..(j + 1) * m];
-        match epi {
-            Epi::BiasAct(bias, _) => oc.copy_from_slice(bias),
-            _ => oc.iter_mut().for_each(|v| *v = T::zero()),
-        }
-        for k in 0..p {
-            let bkj = b[k * rs + j * cs];
-            for (o, &x) in oc.iter_mut().zip(&a[k * m..(k + 1) * m]) {
-                *o += x * bkj;
-            }
-        }
-        match epi {
-            Epi::None => {}
-            Epi::BiasAct(_, act) => act.apply_in_place(oc),
-            Epi::Deriv(d, act) => act.backprop_in_place(oc, &d[j * m..(j + 1) * m]),
-        }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-mod x86 {
-    use super::Activation;
-    use std::arch::x86_64::*;
-    use std::sync::atomic::{AtomicU8, Ordering};
-
-    static AVX512: AtomicU8 = AtomicU8::new(0);
-
-    /// Whether the CPU has AVX-512F (detected once). `MDN_PRIORS_NO_AVX512=1` forces the
-    /// portable kernels (for testing them on an AVX-512 machine).
-    #[inline]
-    pub(super) fn has_avx512() -> bool {
-        match AVX512.load(Ordering::Relaxed) {
-            1 => true,
-            2 => false,
-            _ => {
-                let yes = std::is_x86_feature_detected!("avx512f")
-                    && std::env::var_os("MDN_PRIORS_NO_AVX512").is_none();
-                AVX512.store(if yes { 1 } else { 2 }, Ordering::Relaxed);
-                yes
-            }
-        }
-    }
-
-    pub(super) struct Gemm {
-        pub out: *mut f32,
-        pub m: usize,
-        pub n: usize,
-        pub p: usize,
-        pub a: *const f32,
-        pub b: *const f32,
-        pub rs: usize,
-        pub cs: usize,
-        /// mode 1: accumulation start values (length m)
-        pub bias: *const f32,
-        /// mode 2: activation outputs (m×n)
-        pub deriv: *const f32,
-        pub act: Activation,
-        /// 0 plain, 1 bias + activation (tanh applied by the caller), 2 derivative
-        pub mode: u8,
-    }
-
-    /// # Safety
-    /// AVX-512F available; the pointers valid for the sizes in `g`.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn gemm_avx512(g: &Gemm) {
-        let mut i0 = 0;
-        while i0 < g.m {
-            let rows = (g.m - i0).min(64);
-            let rem = rows % 16;
-            let last: __mmask16 = if rem == 0 { 0xFFFF } else { (1u16 << rem) - 1 };
-            match rows.div_ceil(16) {
-                4 => panel::<4, 6>(g, i0, last),
-                3 => panel::<3, 8>(g, i0, last),
-                2 => panel::<2, 12>(g, i0, last),
-                _ => panel::<1, 16>(g, i0, last),
-            }
-            i0 += rows;
-        }
-    }
-
-    #[inline(always)]
-    unsafe fn panel<const R: usize, const NR: usize>(g: &Gemm, i0: usize, last: __mmask16) {
-        let mut j0 = 0;
-        while j0 + NR <= g.n {
-            block::<R, NR>(g, i0, j0, last);
-            j0 += NR;
-        }
-        while j0 + 4 <= g.n {
-            block::<R, 4>(g, i0, j0, last);
-            j0 += 4;
-        }
-        while j0 < g.n {
-            block::<R, 1>(g, i0, j0, last);
-            j0 += 1;
-        }
-    }
-
-    #[inline(always)]
-    unsafe fn mask_of<const R: usize>(r: usize, last: __mmask16) -> __mmask16 {
-        if r + 1 == R {
-            last
-        } else {
-            0xFFFF
-        }
-    }
-
-    #[inline(always)]
-    #[allow(clippy::needless_range_loop)]
-    unsafe fn block<const R: usize, const NR: usize>(
-        g: &Gemm,
-        i0: usize,
-        j0: usize,
-        last: __mmask16,
-    ) {
-        let zero = _mm512_setzero_ps();
-        let mut acc = [[zero; NR]; R];
-        if g.mode == 1 {
-            for (r, accr) in acc.iter_mut().enumerate() {
-                let bv = _mm512_maskz_loadu_ps(mask_of::<R>(r, last), g.bias.add(i0 + 16 * r));
-                for v in accr.iter_mut() {
-                    *v = bv;
-                }
-            }
-        }
-        let mut ap = g.a.add(i0);
-        let mut bp = g.b.add(j0 * g.cs);
-        for _ in 0..g.p {
-            let mut av = [zero; R];
-            for (r, v) in av.iter_mut().enumerate() {
-                *v = _mm512_maskz_loadu_ps(mask_of::<R>(r, last), ap.add(16 * r));
-            }
-            for jj in 0..NR {
-                let bv = _mm512_set1_ps(*bp.add(jj * g.cs));
-                for r in 0..R {
-                    acc[r][jj] = _mm512_fmadd_ps(av[r], bv, acc[r][jj]);
-                }
-            }
-            ap = ap.add(g.m);
-            bp = bp.add(g.rs);
-        }
-        let one = _mm512_set1_ps(1.0);
-        for (r, accr) in acc.iter().enumerate() {
-            let mk = mask_of::<R>(r, last);
-            for (jj, &v0) in accr.iter().enumerate() {
-                let off = i0 + 16 * r + (j0 + jj) * g.m;
-                let mut v = v0;
-                match (g.mode, g.act) {
-                    (1, Activation::Relu) => v = _mm512_max_ps(v, zero),
-                    (2, Activation::Relu) => {
-                        let a = _mm512_maskz_loadu_ps(mk, g.deriv.add(off));
-                        v = _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, zero), v);
-                    }
-                    (2, Activation::Tanh) => {
-                        let a = _mm512_maskz_loadu_ps(mk, g.deriv.add(off));
-                        v = _mm512_mul_ps(v, _mm512_sub_ps(one, _mm512_mul_ps(a, a)));
-                    }
-                    _ => {}
-                }
-                _mm512_mask_storeu_ps(g.out.add(off), mk, v);
-            }
-        }
-    }
-
-    /// `p -= step * m / (sqrt(v) * isb + eps)` with the moment updates, 16 lanes at a time;
-    /// element-wise IEEE operations in the same order as the scalar loop (bitwise identical).
-    ///
-    /// # Safety
-    /// AVX-512F available.
-    #[target_feature(enable = "avx512f")]
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn adam_avx512(
-        k: [f32; 7],
-        p: &mut [f32],
-        gr: &[f32],
-        m: &mut [f32],
-        v: &mut [f32],
-    ) {
-        let [b1, b2, omb1, omb2, step, isb, eps] = k.map(|x| _mm512_set1_ps(x));
-        let n = p.len();
-        assert!(gr.len() == n && m.len() == n && v.len() == n);
-        let mut i = 0;
-        while i < n {
-            let mk: __mmask16 = if n - i >= 16 {
-                0xFFFF
-            } else {
-                (1u16 << (n - i)) - 1
-            };
-            let g = _mm512_maskz_loadu_ps(mk, gr.as_ptr().add(i));
-            let mm = _mm512_maskz_loadu_ps(mk, m.as_ptr().add(i));
-            let vv = _mm512_maskz_loadu_ps(mk, v.as_ptr().add(i));
-            let pp = _mm512_maskz_loadu_ps(mk, p.as_ptr().add(i));
-            let mm = _mm512_add_ps(_mm512_mul_ps(b1, mm), _mm512_mul_ps(omb1, g));
-            let vv = _mm512_add_ps(
-                _mm512_mul_ps(b2, vv),
-                _mm512_mul_ps(_mm512_mul_ps(omb2, g), g),
-            );
-            // flush subnormal moments to zero, as `super::flush` (NaN kept: unordered compare)
-            let minp = _mm512_set1_ps(f32::MIN_POSITIVE);
-            let mm = _mm512_maskz_mov_ps(
-                _mm512_cmp_ps_mask::<_CMP_NLT_UQ>(_mm512_abs_ps(mm), minp),
-                mm,
-            );
-            let vv = _mm512_maskz_mov_ps(
-                _mm512_cmp_ps_mask::<_CMP_NLT_UQ>(_mm512_abs_ps(vv), minp),
-                vv,
-            );
-            let den = _mm512_add_ps(_mm512_mul_ps(_mm512_sqrt_ps(vv), isb), eps);
-            let pp = _mm512_sub_ps(pp, _mm512_div_ps(_mm512_mul_ps(step, mm), den));
-            _mm512_mask_storeu_ps(m.as_mut_ptr().add(i), mk, mm);
-            _mm512_mask_storeu_ps(v.as_mut_ptr().add(i), mk, vv);
-            _mm512_mask_storeu_ps(p.as_mut_ptr().add(i), mk, pp);
-            i += 16;
-        }
-    }
-}
-
-/// Rows below which the axpy form's inner loop is too short to be efficient.
-const SHORT: usize = 8;
-
-/// Dot product with 8 independent accumulators (vectorisable; fixed summation order).
 #[inline]
-fn dot<T: Scalar>(a: &[T], b: &[T]) -> T {
-    debug_assert_eq!(a.len(), b.len());
-    let mut acc = [T::zero(); 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for l in 0..8 {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    let mut tail = T::zero();
-    for (&x, &y) in ra.iter().zip(rb) {
-        tail += x * y;
-    }
-    ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7])) + tail
+fn big(m: usize, n: usize, p: usize) -> bool {
+    m > NALGEBRA_SMALL && n > NALGEBRA_SMALL && p > NALGEBRA_SMALL
 }
 
-/// `out (m×n) = at (p×m)ᵀ * b (p×n)` as contiguous dot products (inner loop over p).
-fn small_tn_dot<T: Scalar>(out: &mut [T], m: usize, n: usize, p: usize, at: &[T], b: &[T]) {
-    for j in 0..n {
-        let bc = &b[j * p..(j + 1) * p];
-        for i in 0..m {
-            out[i + j * m] = dot(&at[i * p..(i + 1) * p], bc);
-        }
-    }
+/// The transpose of a column-major `r×c` matrix as a strided `c×r` view (no copy).
+fn tview<T: Scalar>(m: &DMatrix<T>) -> DMatrixView<'_, T, Dyn, Dyn> {
+    let (r, cc) = m.shape();
+    DMatrixView::<T, Dyn, Dyn>::from_slice_with_strides(m.as_slice(), cc, r, r.max(1), 1)
 }
 
-/// Column-major transpose of `a` (`r×c`) into `out` (`c×r`), in 8×8 tiles.
-fn transpose_into<T: Scalar>(a: &[T], r: usize, c: usize, out: &mut Vec<T>) {
-    assert!(a.len() >= r * c);
-    out.clear();
-    out.resize(r * c, T::zero());
-    const BS: usize = 8;
-    let o = out.as_mut_slice();
-    let (rf, cf) = (r - r % BS, c - c % BS);
-    for j0 in (0..cf).step_by(BS) {
-        for i0 in (0..rf).step_by(BS) {
-            let mut t = [[T::zero(); BS]; BS];
-            for (jj, tj) in t.iter_mut().enumerate() {
-                tj.copy_from_slice(&a[i0 + (j0 + jj) * r..i0 + (j0 + jj) * r + BS]);
-            }
-            for ii in 0..BS {
-                let dst = &mut o[j0 + (i0 + ii) * c..j0 + (i0 + ii) * c + BS];
-                for (jj, d) in dst.iter_mut().enumerate() {
-                    *d = t[jj][ii];
-                }
-            }
-        }
-    }
-    // ragged edges
-    for j in 0..c {
-        let i_start = if j < cf { rf } else { 0 };
-        for i in i_start..r {
-            o[j + i * c] = a[i + j * r];
-        }
+/// Reusable operand and result buffers for the products that need a contiguous transpose.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Scratch<T: Scalar> {
+    lhs: Vec<T>,
+    rhs: Vec<T>,
+    out: Vec<T>,
+}
+
+/// The transpose of `a` (`r×c`) written contiguously into `buf`, as a `c×r` view of it.
+fn transposed<'b, T: Scalar>(a: &DMatrix<T>, buf: &'b mut Vec<T>) -> DMatrixView<'b, T> {
+    let (r, cc) = a.shape();
+    buf.clear();
+    buf.resize(r * cc, T::zero());
+    a.transpose_to(&mut DMatrixViewMut::from_slice(buf, cc, r));
+    DMatrixView::from_slice(buf, cc, r)
+}
+
+/// `out (m×n) = a (m×p) * b (p×n)` (column-major slices).
+fn gemm_nn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMatrix<T>) {
+    let p = a.ncols();
+    assert_eq!(
+        (a.nrows(), b.nrows(), b.ncols(), out.len()),
+        (m, p, n, m * n),
+        "gemm_nn: shape mismatch"
+    );
+    let mut o = DMatrixViewMut::from_slice(out, m, n);
+    if m > NALGEBRA_SMALL {
+        // matrixmultiply if `n` and `p` are large too, else nalgebra's fallback on a
+        // contiguous `a` and output
+        o.gemm(T::one(), a, b, T::zero());
+    } else {
+        // few output rows: dot products of `a`'s rows with `b`'s columns
+        tview(a).tr_mul_to(b, &mut o);
     }
 }
 
-/// `out = a * b` (all column-major, contiguous), with the epilogue fused where possible.
-fn gemm_nn<T: Scalar>(
+/// `out (m×n) = a (m×p) * bᵀ` with `b` of shape `n×p`.
+fn gemm_nt<T: Scalar>(
     out: &mut [T],
     m: usize,
     n: usize,
     a: &DMatrix<T>,
     b: &DMatrix<T>,
-    epi: Epi<'_, T>,
+    s: &mut Scratch<T>,
 ) {
-    assert_eq!(out.len(), m * n);
     let p = a.ncols();
     assert_eq!(
-        (a.nrows(), b.nrows(), b.ncols()),
-        (m, p, n),
-        "gemm_nn: shape mismatch"
-    );
-    if m >= SHORT || p < SHORT {
-        axpy_gemm(out, m, n, p, a.as_slice(), b.as_slice(), 1, p, epi);
-    } else {
-        // few long rows: dot products of the rows of `a` (transposed, small) with `b`'s columns
-        let mut at = Vec::new();
-        transpose_into(a.as_slice(), m, p, &mut at);
-        small_tn_dot(out, m, n, p, &at, b.as_slice());
-        apply_epi(out, m, epi);
-    }
-}
-
-/// `out = a * bᵀ` (`a` is `m×p`, `b` is `n×p`).
-fn gemm_nt<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMatrix<T>) {
-    assert_eq!(out.len(), m * n);
-    let p = a.ncols();
-    assert_eq!(
-        (a.nrows(), b.nrows(), b.ncols()),
-        (m, n, p),
+        (a.nrows(), b.nrows(), b.ncols(), out.len()),
+        (m, n, p, m * n),
         "gemm_nt: shape mismatch"
     );
-    if m >= SHORT || n < SHORT {
-        // B[k, j] = b[j, k]
-        axpy_gemm(out, m, n, p, a.as_slice(), b.as_slice(), n, 1, Epi::None);
-    } else if m == 1 {
-        // outᵀ (n×1) = b * aᵀ has the same layout
-        axpy_gemm(out, n, 1, p, b.as_slice(), a.as_slice(), 1, 1, Epi::None);
-    } else {
-        let mut t = vec![T::zero(); m * n];
-        axpy_gemm(&mut t, n, m, p, b.as_slice(), a.as_slice(), m, 1, Epi::None);
-        for j in 0..n {
-            for i in 0..m {
-                out[i + j * m] = t[j + i * n];
-            }
+    if big(m, n, p) {
+        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &tview(b), T::zero());
+    } else if m > NALGEBRA_SMALL {
+        let bt = transposed(b, &mut s.rhs);
+        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &bt, T::zero());
+    } else if n > NALGEBRA_SMALL {
+        // few output rows: outᵀ (n×m) = b aᵀ with `b` contiguous
+        let at = transposed(a, &mut s.lhs);
+        if m == 1 {
+            // a 1×n matrix and its n×1 transpose have the same storage
+            DMatrixViewMut::from_slice(out, n, m).gemm(T::one(), b, &at, T::zero());
+        } else {
+            s.out.clear();
+            s.out.resize(n * m, T::zero());
+            let mut ot = DMatrixViewMut::from_slice(&mut s.out, n, m);
+            ot.gemm(T::one(), b, &at, T::zero());
+            ot.transpose_to(&mut DMatrixViewMut::from_slice(out, m, n));
         }
+    } else {
+        tview(a).tr_mul_to(&tview(b), &mut DMatrixViewMut::from_slice(out, m, n));
     }
 }
 
-/// `out = aᵀ * b` (`a` is `p×m`), with the epilogue fused where possible.
+/// `out (m×n) = aᵀ * b` with `a` of shape `p×m`.
 fn gemm_tn<T: Scalar>(
     out: &mut [T],
     m: usize,
     n: usize,
     a: &DMatrix<T>,
     b: &DMatrix<T>,
-    epi: Epi<'_, T>,
+    s: &mut Scratch<T>,
 ) {
-    assert_eq!(out.len(), m * n);
     let p = a.nrows();
     assert_eq!(
-        (a.ncols(), b.nrows(), b.ncols()),
-        (m, p, n),
+        (a.ncols(), b.nrows(), b.ncols(), out.len()),
+        (m, p, n, m * n),
         "gemm_tn: shape mismatch"
     );
-    if m >= SHORT && p > 1 {
-        let mut at = Vec::new();
-        transpose_into(a.as_slice(), p, m, &mut at);
-        axpy_gemm(out, m, n, p, &at, b.as_slice(), 1, p, epi);
-    } else if m >= SHORT {
-        // p == 1: aᵀ is a's own storage
-        axpy_gemm(out, m, n, p, a.as_slice(), b.as_slice(), 1, p, epi);
+    let mut o = DMatrixViewMut::from_slice(out, m, n);
+    if big(m, n, p) {
+        o.gemm(T::one(), &tview(a), b, T::zero());
+    } else if m > NALGEBRA_SMALL && p <= NALGEBRA_SMALL {
+        // short inner dimension: nalgebra's fallback on a contiguous aᵀ
+        if p == 1 {
+            // a 1×m matrix and its m×1 transpose have the same storage
+            o.gemm(
+                T::one(),
+                &DMatrixView::from_slice(a.as_slice(), m, 1),
+                b,
+                T::zero(),
+            );
+        } else {
+            let at = transposed(a, &mut s.lhs);
+            o.gemm(T::one(), &at, b, T::zero());
+        }
     } else {
-        small_tn_dot(out, m, n, p, a.as_slice(), b.as_slice());
-        apply_epi(out, m, epi);
+        // dot products of `a`'s and `b`'s contiguous columns
+        a.tr_mul_to(b, &mut o);
     }
+}
+
+/// `out[:, j] += bias` for every column, then the activation.
+fn bias_act<T: Scalar>(out: &mut [T], bias: &[T], act: Activation) {
+    if !bias.is_empty() {
+        for col in out.chunks_exact_mut(bias.len()) {
+            for (o, &bi) in col.iter_mut().zip(bias) {
+                *o += bi;
+            }
+        }
+    }
+    act.apply_in_place(out);
 }
 
 /// Element-wise activation function.
@@ -642,7 +307,7 @@ impl<T: Scalar> Linear<T> {
         self.forward_act_into(x, out, Activation::Identity);
     }
 
-    /// `act(w x + b)` into `out`, bias and activation fused into the product's store.
+    /// `act(w x + b)` into `out`: the product, then one element-wise bias + activation pass.
     fn forward_act_into(&self, x: &DMatrix<T>, out: &mut DMatrix<T>, act: Activation) {
         assert_eq!(
             x.nrows(),
@@ -654,14 +319,8 @@ impl<T: Scalar> Linear<T> {
             *out = DMatrix::zeros(self.outputs(), batch);
         }
         let (m, n) = out.shape();
-        gemm_nn(
-            out.as_mut_slice(),
-            m,
-            n,
-            &self.w,
-            x,
-            Epi::BiasAct(self.b.as_slice(), act),
-        );
+        gemm_nn(out.as_mut_slice(), m, n, &self.w, x);
+        bias_act(out.as_mut_slice(), self.b.as_slice(), act);
     }
 
     /// `w x + b`, shape `(out, batch)`.
@@ -680,6 +339,7 @@ impl<T: Scalar> Linear<T> {
     ) -> (DMatrix<T>, DMatrix<T>, DVector<T>) {
         assert_eq!(grad_out.nrows(), self.outputs());
         assert_eq!(grad_out.ncols(), x.ncols());
+        let mut s = Scratch::default();
         let mut dw = DMatrix::zeros(self.outputs(), self.inputs());
         gemm_nt(
             dw.as_mut_slice(),
@@ -687,6 +347,7 @@ impl<T: Scalar> Linear<T> {
             self.inputs(),
             grad_out,
             x,
+            &mut s,
         );
         let mut db = DVector::zeros(self.outputs());
         row_sums_into(grad_out, db.as_mut_slice());
@@ -697,7 +358,7 @@ impl<T: Scalar> Linear<T> {
             x.ncols(),
             &self.w,
             grad_out,
-            Epi::None,
+            &mut s,
         );
         (gx, dw, db)
     }
@@ -758,11 +419,15 @@ impl<T: Scalar> MlpTape<T> {
 #[derive(Clone, Debug, Default)]
 pub struct BackpropWs<T: Scalar> {
     bufs: Vec<DMatrix<T>>,
+    scratch: Scratch<T>,
 }
 
 impl<T: Scalar> BackpropWs<T> {
     pub fn new() -> Self {
-        BackpropWs { bufs: Vec::new() }
+        BackpropWs {
+            bufs: Vec::new(),
+            scratch: Scratch::default(),
+        }
     }
 }
 
@@ -867,11 +532,11 @@ impl<T: Scalar> Mlp<T> {
         cur
     }
 
-    /// Forward pass with a fixed-order accumulation per output element: output column `j`
-    /// depends only on input column `j` and is bitwise identical whatever the batch size or the
-    /// column's position (each element is `b_i + Σ_k w_ik x_kj` accumulated in `k` order by the
-    /// axpy kernel, however the columns are blocked). [`Mlp::predict`] may choose a different
-    /// kernel by shape; this one is used where reproducibility across batching matters.
+    /// Forward pass computed column by column (one nalgebra `gemv` per column and layer, on
+    /// contiguous operands, then the bias and activation): output column `j` depends only on
+    /// input column `j` and is bitwise identical whatever the batch size or the column's
+    /// position. [`Mlp::predict`] may choose a different product by shape; this one is used
+    /// where reproducibility across batching matters.
     pub fn predict_colwise(&self, x: &DMatrix<T>) -> DMatrix<T> {
         assert_eq!(x.nrows(), self.input_dim());
         let batch = x.ncols();
@@ -880,20 +545,16 @@ impl<T: Scalar> Mlp<T> {
         for l in 0..self.layers.len() {
             let layer = &self.layers[l];
             let (o, i) = layer.w.shape();
+            debug_assert_eq!(cur.nrows(), i);
             if next.shape() != (o, batch) {
                 next = DMatrix::zeros(o, batch);
             }
-            axpy_gemm(
-                next.as_mut_slice(),
-                o,
-                batch,
-                i,
-                layer.w.as_slice(),
-                cur.as_slice(),
-                1,
-                i,
-                Epi::BiasAct(layer.b.as_slice(), self.act_of(l)),
-            );
+            for j in 0..batch {
+                // contiguous `w` and columns: safe on nalgebra's small-matrix path too
+                next.column_mut(j)
+                    .gemv(T::one(), &layer.w, &cur.column(j), T::zero());
+            }
+            bias_act(next.as_mut_slice(), layer.b.as_slice(), self.act_of(l));
             std::mem::swap(&mut cur, &mut next);
         }
         cur
@@ -975,13 +636,14 @@ impl<T: Scalar> Mlp<T> {
             assert_eq!(g.len(), self.num_params(), "grads length != num_params");
         }
         let batch = grad_out.ncols();
-        ws.bufs.truncate(n + 1);
-        while ws.bufs.len() < n + 1 {
-            ws.bufs.push(DMatrix::zeros(0, 0));
+        let BackpropWs { bufs, scratch } = ws;
+        bufs.truncate(n + 1);
+        while bufs.len() < n + 1 {
+            bufs.push(DMatrix::zeros(0, 0));
         }
         // bufs[l + 1] holds dL/dz_l (pre-activation gradient of layer l).
         {
-            let top = &mut ws.bufs[n];
+            let top = &mut bufs[n];
             if top.shape() == grad_out.shape() {
                 top.copy_from(grad_out);
             } else {
@@ -995,11 +657,11 @@ impl<T: Scalar> Mlp<T> {
             let layer = &self.layers[l];
             let (o, i) = layer.w.shape();
             off -= o * i + o;
-            let (lo, hi) = ws.bufs.split_at_mut(l + 1);
+            let (lo, hi) = bufs.split_at_mut(l + 1);
             let g = &hi[0];
             if let Some(grads) = grads.as_deref_mut() {
                 let (wpart, bpart) = grads[off..off + o * i + o].split_at_mut(o * i);
-                gemm_nt(wpart, o, i, g, &tape.acts[l]);
+                gemm_nt(wpart, o, i, g, &tape.acts[l], scratch);
                 row_sums_into(g, bpart);
             }
             if l == 0 && !input {
@@ -1009,13 +671,12 @@ impl<T: Scalar> Mlp<T> {
             if gx.shape() != (i, batch) {
                 *gx = DMatrix::zeros(i, batch);
             }
-            // dL/dz_{l-1} = (wᵀ g) ⊙ act'(a_l), fused; plain dL/dx below the first layer
-            let epi = if l == 0 {
-                Epi::None
-            } else {
-                Epi::Deriv(tape.acts[l].as_slice(), self.hidden)
-            };
-            gemm_tn(gx.as_mut_slice(), i, batch, &layer.w, g, epi);
+            // dL/dz_{l-1} = (wᵀ g) ⊙ act'(a_l); plain dL/dx below the first layer
+            gemm_tn(gx.as_mut_slice(), i, batch, &layer.w, g, scratch);
+            if l > 0 {
+                self.hidden
+                    .backprop_in_place(gx.as_mut_slice(), tape.acts[l].as_slice());
+            }
         }
     }
 
@@ -1304,23 +965,10 @@ impl Adam {
         }
     }
 
+    /// The element-wise update (a plain loop; the compiler vectorises it).
     #[inline]
     fn update(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if x86::has_avx512() {
-            let kk = [
-                k.b1,
-                k.b2,
-                k.one_m_b1,
-                k.one_m_b2,
-                k.step,
-                k.inv_sqrt_bc2,
-                k.eps,
-            ];
-            // SAFETY: AVX-512F detected.
-            unsafe { x86::adam_avx512(kk, p, g, m, v) };
-            return;
-        }
+        assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len());
         for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
             *m = flush(k.b1 * *m + k.one_m_b1 * g);
             *v = flush(k.b2 * *v + k.one_m_b2 * g * g);
@@ -1437,64 +1085,56 @@ mod tests {
 
     #[test]
     fn matmul_kernels_match_reference_on_all_small_and_large_shapes() {
+        // Every dispatch class: all dimensions > 5 (matrixmultiply, strided views), few output
+        // rows, few output columns, short inner dimension (p = 1 and p > 1), in all three
+        // product forms; one scratch reused across shapes; outputs prefilled with NaN (a
+        // product must not read its output).
         let mut rng = StdRng::seed_from_u64(99);
-        for &m in &[1usize, 2, 5, 6, 7, 8, 9, 17] {
-            for &n in &[1usize, 3, 6, 9, 64] {
-                for &p in &[1usize, 4, 6, 8, 13] {
+        let mut s = Scratch::default();
+        for &m in &[1usize, 2, 4, 5, 6, 7, 8, 9, 17, 64] {
+            for &n in &[1usize, 2, 3, 6, 9, 64] {
+                for &p in &[1usize, 2, 4, 6, 8, 13, 64] {
                     let a = rand_mat(m, p, &mut rng, 1.0);
                     let b = rand_mat(p, n, &mut rng, 1.0);
-                    let reference = &a * &b; // nalgebra, no strided views
-                    let mut out = vec![0.0; m * n];
-                    gemm_nn(&mut out, m, n, &a, &b, Epi::None);
-                    assert!(
-                        (DMatrix::from_column_slice(m, n, &out) - &reference)
+                    // naive reference, independent of nalgebra's product code
+                    let reference = DMatrix::from_fn(m, n, |i, j| {
+                        (0..p).map(|k| a[(i, k)] * b[(k, j)]).sum::<f64>()
+                    });
+                    let close = |out: &[f64], what: &str| {
+                        let err = (DMatrix::from_column_slice(m, n, out) - &reference)
                             .abs()
-                            .max()
-                            < 1e-12,
-                        "nn {m}x{p}x{n}"
-                    );
+                            .max();
+                        assert!(err < 1e-12, "{what} {m}x{p}x{n}: error {err}");
+                    };
+                    let mut out = vec![f64::NAN; m * n];
+                    gemm_nn(&mut out, m, n, &a, &b);
+                    close(&out, "nn");
                     let bt = b.transpose();
                     out.iter_mut().for_each(|v| *v = f64::NAN);
-                    gemm_nt(&mut out, m, n, &a, &bt);
-                    assert!(
-                        (DMatrix::from_column_slice(m, n, &out) - &reference)
-                            .abs()
-                            .max()
-                            < 1e-12,
-                        "nt {m}x{p}x{n}"
-                    );
+                    gemm_nt(&mut out, m, n, &a, &bt, &mut s);
+                    close(&out, "nt");
                     let at = a.transpose();
                     out.iter_mut().for_each(|v| *v = f64::NAN);
-                    gemm_tn(&mut out, m, n, &at, &b, Epi::None);
-                    assert!(
-                        (DMatrix::from_column_slice(m, n, &out) - &reference)
-                            .abs()
-                            .max()
-                            < 1e-12,
-                        "tn {m}x{p}x{n}"
-                    );
+                    gemm_tn(&mut out, m, n, &at, &b, &mut s);
+                    close(&out, "tn");
                 }
             }
         }
     }
 
-    /// The f32 kernels (the AVX-512 path on machines that have it) on every row-block and
-    /// column-tail class, each epilogue, against an f64 reference; and per-column results
-    /// bitwise independent of the batch they are computed in.
+    /// The same product forms in f32 (the training type) against f64, and a layer's
+    /// bias + activation and the activation-derivative passes against a direct formula.
     #[test]
-    fn f32_kernels_match_reference_and_are_column_independent() {
+    fn f32_products_and_activation_passes_match_reference() {
         let mut rng = StdRng::seed_from_u64(17);
-        let acts = [Activation::Identity, Activation::Relu, Activation::Tanh];
-        for &m in &[1usize, 2, 7, 8, 12, 15, 16, 17, 31, 33, 48, 50, 64, 65, 130] {
-            for &n in &[1usize, 3, 4, 5, 6, 7, 12, 13, 17, 40] {
-                for &p in &[0usize, 1, 2, 5, 64] {
+        let mut s = Scratch::default();
+        for &m in &[1usize, 2, 7, 16, 33, 64, 65] {
+            for &n in &[1usize, 3, 6, 13, 64] {
+                for &p in &[1usize, 2, 5, 6, 64] {
                     let a = rand_mat(m, p, &mut rng, 1.0);
                     let b = rand_mat(p, n, &mut rng, 1.0);
-                    let bias = rand_mat(m, 1, &mut rng, 1.0);
-                    let d = rand_mat(m, n, &mut rng, 1.0);
                     let prod = &a * &b;
                     let (a32, b32) = (a.map(|v| v as f32), b.map(|v| v as f32));
-                    let (bias32, d32) = (bias.map(|v| v as f32), d.map(|v| v as f32));
                     let tol = 1e-5 * (p as f64 + 1.0);
                     let check = |got: &[f32], want: &DMatrix<f64>, what: &str| {
                         for (g, w) in got.iter().zip(want.iter()) {
@@ -1504,66 +1144,47 @@ mod tests {
                             );
                         }
                     };
-                    for act in acts {
-                        // bias + activation
-                        let mut out = vec![f32::NAN; m * n];
-                        axpy_gemm(
-                            &mut out,
-                            m,
-                            n,
-                            p,
-                            a32.as_slice(),
-                            b32.as_slice(),
-                            1,
-                            p,
-                            Epi::BiasAct(bias32.as_slice(), act),
-                        );
-                        let mut want = prod.clone();
-                        apply_epi(want.as_mut_slice(), m, Epi::BiasAct(bias.as_slice(), act));
-                        check(&out, &want, "bias-act");
-                        // bitwise column independence
-                        for j in [0, n / 2, n - 1] {
-                            let mut one = vec![f32::NAN; m];
-                            axpy_gemm(
-                                &mut one,
-                                m,
-                                1,
-                                p,
-                                a32.as_slice(),
-                                &b32.as_slice()[j * p..],
-                                1,
-                                p,
-                                Epi::BiasAct(bias32.as_slice(), act),
-                            );
-                            assert_eq!(&one[..], &out[j * m..(j + 1) * m], "{m}x{p}x{n} col {j}");
-                        }
-                        // derivative epilogue
-                        let mut out = vec![f32::NAN; m * n];
-                        axpy_gemm(
-                            &mut out,
-                            m,
-                            n,
-                            p,
-                            a32.as_slice(),
-                            b32.as_slice(),
-                            1,
-                            p,
-                            Epi::Deriv(d32.as_slice(), act),
-                        );
-                        let mut want = prod.clone();
-                        apply_epi(want.as_mut_slice(), m, Epi::Deriv(d.as_slice(), act));
-                        check(&out, &want, "deriv");
-                    }
-                    // the three product forms in f32
                     let mut out = vec![f32::NAN; m * n];
-                    gemm_nn(&mut out, m, n, &a32, &b32, Epi::None);
+                    gemm_nn(&mut out, m, n, &a32, &b32);
                     check(&out, &prod, "nn");
-                    gemm_nt(&mut out, m, n, &a32, &b32.transpose());
+                    out.iter_mut().for_each(|v| *v = f32::NAN);
+                    gemm_nt(&mut out, m, n, &a32, &b32.transpose(), &mut s);
                     check(&out, &prod, "nt");
-                    gemm_tn(&mut out, m, n, &a32.transpose(), &b32, Epi::None);
+                    out.iter_mut().for_each(|v| *v = f32::NAN);
+                    gemm_tn(&mut out, m, n, &a32.transpose(), &b32, &mut s);
                     check(&out, &prod, "tn");
                 }
             }
+        }
+        let mut lin = Linear::<f32>::new(6, 9);
+        lin.init_uniform(1.0, &mut rng);
+        let x = DMatrix::<f32>::from_fn(6, 7, |_, _| rng.random_range(-1.0..1.0));
+        let z = DMatrix::from_fn(9, 7, |i, j| {
+            lin.b[i] + (0..6).map(|k| lin.w[(i, k)] * x[(k, j)]).sum::<f32>()
+        });
+        let g = DMatrix::<f32>::from_fn(9, 7, |_, _| rng.random_range(-1.0..1.0));
+        for (act, f) in [
+            (Activation::Identity, (|v| v) as fn(f32) -> f32),
+            (Activation::Relu, |v: f32| v.max(0.0)),
+            (Activation::Tanh, |v: f32| v.tanh()),
+        ] {
+            let mut out = DMatrix::zeros(0, 0);
+            lin.forward_act_into(&x, &mut out, act);
+            assert!((&out - z.map(f)).abs().max() < 1e-5, "{act:?}");
+            let mut d = g.clone();
+            act.backprop_in_place(d.as_mut_slice(), out.as_slice());
+            let want = g.zip_map(&out, |gi, ai| match act {
+                Activation::Identity => gi,
+                Activation::Relu => {
+                    if ai > 0.0 {
+                        gi
+                    } else {
+                        0.0
+                    }
+                }
+                Activation::Tanh => gi * (1.0 - ai * ai),
+            });
+            assert_eq!(d, want, "{act:?}");
         }
     }
 
@@ -1917,9 +1538,9 @@ mod tests {
     }
 
     #[test]
-    fn adam_flushes_subnormal_moments_and_vector_path_matches_scalar() {
+    fn adam_flushes_subnormal_moments_and_matches_scalar_formula() {
         let cfg = AdamConfig::default();
-        let n = 37; // a masked tail on the 16-lane path
+        let n = 37; // not a multiple of any vector width
         let mut rng = StdRng::seed_from_u64(21);
         let mut a = Adam::new(n, cfg);
         for (i, (m, v)) in a.m.iter_mut().zip(a.v.iter_mut()).enumerate() {
