@@ -1,1 +1,357 @@
-fn main() {}
+//! `actor --fleet F --id I --domain D`: steps `--envs M` environment copies with the method's
+//! exploration (a prior request for `cap`, uniform noise for `ddpg`, the latest policy
+//! otherwise) and sends transitions and episode statistics to the learner in batches.
+//! The run's seed, method, eps and policy come from the learner's policy messages.
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use common::ddpg::{new_actor, DdpgConfig};
+use common::domain::Domain;
+use common::explore::{fallback_action, Choice, Method};
+use common::ipc::{
+    self, ControlSubscriber, Delivery, ExperiencePublisher, PolicySubscriber, PriorClient, Wake,
+    Waker,
+};
+use common::nn::Mlp;
+use common::train::{greedy_action, ActorEnv, WireTransition};
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+#[derive(Parser, Debug)]
+#[command(name = "actor", about = "Step environments for a fleet's learner")]
+struct Args {
+    /// The fleet to join (every service name starts with it).
+    #[arg(long)]
+    fleet: String,
+    /// This actor's id (0, 1, ...), unique in the fleet.
+    #[arg(long)]
+    id: u32,
+    /// `cross`, `pothole`, or the path of a TOML domain file (must equal the learner's).
+    #[arg(long, value_parser = common::cli::parse_domain, default_value = "cross")]
+    domain: Domain,
+    /// Environment copies stepped together (their prior requests share one batch).
+    #[arg(long, default_value_t = 1)]
+    envs: u32,
+    /// Record every step of environment copy 0 in this trajectory CSV.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Transitions per experience message (at most 64); lockstep sends every step.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Milliseconds to wait for a prior answer before falling back to uniform exploration.
+    #[arg(long, default_value_t = 200)]
+    prior_timeout_ms: u64,
+    /// Seconds to wait for the learner's first policy.
+    #[arg(long, default_value_t = 60)]
+    learner_timeout_s: u64,
+    /// Messages kept while no learner takes them; beyond this the oldest are dropped and counted.
+    #[arg(long, default_value_t = 100_000)]
+    outbox: usize,
+    /// Write this file once the actor has its first policy (scripts wait for it).
+    #[arg(long)]
+    ready_file: Option<PathBuf>,
+}
+
+fn main() -> ExitCode {
+    common::cli::run(|| run(&Args::parse()))
+}
+
+/// What waits to be sent, in order: episode statistics and transition batches.
+enum Outgoing {
+    Transitions(Vec<WireTransition>),
+    Episode(ipc::EpisodeStats),
+}
+
+/// The bounded outbox: messages wait here while no learner takes them.
+struct Outbox {
+    queue: VecDeque<Outgoing>,
+    capacity: usize,
+    dropped: u64,
+}
+
+impl Outbox {
+    fn push(&mut self, m: Outgoing) {
+        if self.queue.len() >= self.capacity {
+            self.queue.pop_front();
+            self.dropped += 1;
+            tracing::warn!(
+                "outbox full: dropped the oldest message ({} dropped so far)",
+                self.dropped
+            );
+        }
+        self.queue.push_back(m);
+    }
+
+    /// Send in order until the learner stops taking; returns whether everything went out.
+    fn flush(&mut self, publisher: &mut ExperiencePublisher) -> Result<bool> {
+        while let Some(front) = self.queue.front() {
+            let delivery = match front {
+                Outgoing::Transitions(ts) => publisher.send_transitions(ts)?,
+                Outgoing::Episode(e) => publisher.send_episode(e)?,
+            };
+            match delivery {
+                Delivery::Delivered => {
+                    self.queue.pop_front();
+                }
+                Delivery::NoSubscriber | Delivery::TimedOut => return Ok(false),
+            }
+        }
+        Ok(true)
+    }
+}
+
+/// The latest policy: network, version, eps and the run's parameters.
+struct Policy {
+    net: Mlp<f32>,
+    version: u64,
+    eps: f64,
+    env_steps: u64,
+    stop: bool,
+}
+
+fn run(args: &Args) -> Result<()> {
+    if args.envs == 0 || args.batch == 0 || args.batch > ipc::MAX_TRANSITIONS_PER_MSG {
+        bail!(
+            "--envs must be >= 1 and --batch in 1..={}",
+            ipc::MAX_TRANSITIONS_PER_MSG
+        );
+    }
+    if args.envs as usize > ipc::MAX_PRIOR_BATCH {
+        bail!(
+            "--envs must be at most {} (one prior request per step)",
+            ipc::MAX_PRIOR_BATCH
+        );
+    }
+    let fleet = &args.fleet;
+    let node = ipc::open_node(fleet, 0, &format!("actor-{}", args.id))?;
+    let mut policy_sub = PolicySubscriber::new(&node, fleet)?;
+    let mut control = ControlSubscriber::new(&node, fleet)?;
+    // A restarted actor gets a new incarnation, so the learner tells its messages apart.
+    let incarnation = (std::process::id()
+        ^ (std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)?
+            .subsec_nanos()))
+        | 1;
+    let mut publisher =
+        ExperiencePublisher::new(&node, fleet, args.id, incarnation, Duration::from_secs(2))?;
+    let mut prior = PriorClient::new(&node, fleet, args.id)?;
+    let waker = Waker::new(Duration::ZERO)?;
+
+    // The learner's first policy tells the run's seed, method and mode.
+    let deadline = Instant::now() + Duration::from_secs(args.learner_timeout_s);
+    let mut policy = Policy {
+        net: new_actor(&DdpgConfig::default()),
+        version: u64::MAX,
+        eps: 0.0,
+        env_steps: 0,
+        stop: false,
+    };
+    let first = loop {
+        if let Some(sample) = policy_sub.latest()? {
+            let header = *sample.header();
+            take_policy(&sample, &mut policy)?;
+            break header;
+        }
+        if Instant::now() >= deadline {
+            bail!(
+                "no learner in fleet {fleet:?} after {}s: start `learner --fleet {fleet}` first",
+                args.learner_timeout_s
+            );
+        }
+        if waker.wait(&[policy_sub.listener()], Duration::from_millis(200))? == Wake::Terminate {
+            return Ok(());
+        }
+    };
+    if first.domain_fingerprint != args.domain.fingerprint() {
+        bail!("the learner of fleet {fleet:?} runs another domain than --domain {}: give both the same domain", args.domain.name());
+    }
+    let method = match first.method {
+        0 => Method::Ddpg,
+        1 => Method::Cap,
+        m => bail!("the learner announced an unknown method code {m}"),
+    };
+    let lockstep = first.lockstep != 0;
+    if lockstep && (args.id != 0 || args.envs != 1) {
+        bail!("--lockstep fleets have exactly one actor (id 0) with one environment copy");
+    }
+    let mut envs: Vec<ActorEnv> = (0..args.envs)
+        .map(|copy| ActorEnv::new(args.id, copy, &args.domain, method, 0.0, first.seed))
+        .collect();
+    if let Some(path) = &args.record {
+        envs[0].record_to(path)?;
+    }
+    let mut outbox = Outbox {
+        queue: VecDeque::new(),
+        capacity: args.outbox.max(1),
+        dropped: 0,
+    };
+    let mut pending: Vec<WireTransition> = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
+    let mut sent_steps = 0u64;
+    let mut fallbacks_total = 0u64;
+    let prior_timeout = Duration::from_millis(args.prior_timeout_ms);
+    let start = Instant::now();
+    if let Some(p) = &args.ready_file {
+        std::fs::write(p, std::process::id().to_string())
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    tracing::info!(fleet = %fleet, id = args.id, envs = args.envs, %method, lockstep, "actor running");
+
+    let mut prior_states = Vec::with_capacity(envs.len());
+    let mut prior_seeds = Vec::with_capacity(envs.len());
+    let mut prior_slots = Vec::with_capacity(envs.len());
+    loop {
+        if policy.stop || control.stop_requested()? || ipc::termination_requested() {
+            break;
+        }
+        // Act: every copy chooses; the prior answers all exploratory copies in one request.
+        for env in envs.iter_mut().filter(|e| e.at_episode_start()) {
+            env.begin_episode(policy.eps, policy.version);
+        }
+        let choices: Vec<Choice> = envs.iter_mut().map(|e| e.choose()).collect();
+        prior_states.clear();
+        prior_seeds.clear();
+        prior_slots.clear();
+        for (i, c) in choices.iter().enumerate() {
+            if let Choice::Prior { seed } = c {
+                prior_states.push(envs[i].scaled_state());
+                prior_seeds.push(*seed);
+                prior_slots.push(i);
+            }
+        }
+        let mut actions: Vec<[f64; 2]> = choices
+            .iter()
+            .zip(&envs)
+            .map(|(c, e)| match *c {
+                Choice::Greedy { noise } => greedy_action(&policy.net, e.scaled_state(), noise),
+                Choice::Uniform(a) => a,
+                Choice::Prior { seed } => fallback_action(seed),
+            })
+            .collect();
+        if !prior_slots.is_empty() {
+            match prior.request(&prior_states, &prior_seeds, prior_timeout)? {
+                Some(answer) => {
+                    for (k, &i) in prior_slots.iter().enumerate() {
+                        let a = answer[k];
+                        if !(a[0].is_finite() && a[1].is_finite()) {
+                            bail!(
+                                "the prior answered a non-finite action {a:?}: its model is broken"
+                            );
+                        }
+                        actions[i] = [
+                            (a[0] as f64).clamp(-1.0, 1.0),
+                            (a[1] as f64).clamp(-1.0, 1.0),
+                        ];
+                    }
+                }
+                None => {
+                    // No prior answered in time: the baseline's action for these steps.
+                    for &i in &prior_slots {
+                        envs[i].count_prior_fallback();
+                    }
+                    fallbacks_total += prior_slots.len() as u64;
+                    if fallbacks_total == prior_slots.len() as u64 || fallbacks_total % 1000 == 0 {
+                        tracing::warn!("prior did not answer: {fallbacks_total} exploratory steps fell back to uniform");
+                    }
+                }
+            }
+        }
+        // Step and queue: an episode's statistics go before its last transition, so the
+        // learner knows the next episode's eps when it publishes the policy for that step.
+        for (env, (action, choice)) in envs.iter_mut().zip(actions.iter().zip(&choices)) {
+            let (wire, finished) = env.apply(*action, choice.explored())?;
+            if let Some((mut record, extras)) = finished {
+                record.wall_s = start.elapsed().as_secs_f64();
+                if !pending.is_empty() {
+                    outbox.push(Outgoing::Transitions(std::mem::take(&mut pending)));
+                }
+                outbox.push(Outgoing::Episode(record.to_wire(extras)));
+            }
+            pending.push(wire);
+            sent_steps += 1;
+            if pending.len() >= args.batch || lockstep {
+                outbox.push(Outgoing::Transitions(std::mem::take(&mut pending)));
+            }
+        }
+        if !outbox.queue.is_empty() && !outbox.flush(&mut publisher)? {
+            // No learner right now: keep stepping into the outbox unless the learner must answer.
+            if lockstep {
+                wait_a_little(&waker, &policy_sub)?;
+            }
+        }
+        // Lockstep: wait for the policy trained on every step sent so far.
+        if lockstep {
+            while policy.env_steps < sent_steps && !policy.stop {
+                if !outbox.queue.is_empty() {
+                    outbox.flush(&mut publisher)?;
+                }
+                if waker.wait(
+                    &[policy_sub.listener(), control.listener()],
+                    Duration::from_millis(200),
+                )? == Wake::Terminate
+                {
+                    break;
+                }
+                refresh_policy(&mut policy_sub, &mut policy)?;
+                if control.stop_requested()? {
+                    policy.stop = true;
+                }
+            }
+        } else {
+            refresh_policy(&mut policy_sub, &mut policy)?;
+        }
+    }
+    // Deliver what is left (the learner may already be gone at the end of a run).
+    if !pending.is_empty() {
+        outbox.push(Outgoing::Transitions(std::mem::take(&mut pending)));
+    }
+    if !policy.stop {
+        let _ = outbox.flush(&mut publisher);
+    }
+    tracing::info!(
+        "actor {} done: {} steps, {} prior fallbacks, {} messages undelivered, {} dropped",
+        args.id,
+        sent_steps,
+        fallbacks_total,
+        outbox.queue.len(),
+        outbox.dropped
+    );
+    Ok(())
+}
+
+fn wait_a_little(waker: &Waker, policy_sub: &PolicySubscriber) -> Result<()> {
+    let _ = waker.wait(&[policy_sub.listener()], Duration::from_millis(50))?;
+    Ok(())
+}
+
+/// Take the newest policy if there is one.
+fn refresh_policy(sub: &mut PolicySubscriber, policy: &mut Policy) -> Result<()> {
+    match sub.latest()? {
+        Some(sample) => take_policy(&sample, policy),
+        None => Ok(()),
+    }
+}
+
+/// Load a policy sample; non-finite weights are never executed (the old policy stays).
+fn take_policy(sample: &ipc::PolicySample, policy: &mut Policy) -> Result<()> {
+    let h = *sample.header();
+    if h.arch_hash != policy.net.arch_hash() {
+        bail!("the learner published an actor network of another architecture: rebuild all components from one commit");
+    }
+    if h.version != policy.version {
+        if let Err(e) = policy.net.load_flat(sample.params()) {
+            tracing::warn!(
+                "policy version {} refused ({e:#}); keeping version {}",
+                h.version,
+                policy.version
+            );
+            return Ok(());
+        }
+    }
+    policy.version = h.version;
+    policy.eps = h.eps as f64;
+    policy.env_steps = h.env_steps;
+    policy.stop = h.stop != 0;
+    Ok(())
+}

@@ -98,7 +98,7 @@ pub type Ipc = iceoryx2::service::ipc::Service;
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 /// State dimension the messages were built for.
 pub const STATE_DIM: usize = 2;
 /// Action dimension the messages were built for.
@@ -335,6 +335,14 @@ pub struct PolicyHeader {
     pub updates: u64,
     /// Transitions the learner had trained on when publishing.
     pub env_steps: u64,
+    /// The run's seed: actors derive their exploration streams from it.
+    pub seed: u64,
+    /// `Domain::fingerprint` of the learner's domain: an actor on another domain refuses to run.
+    pub domain_fingerprint: u64,
+    /// Exploration method: 0 ddpg (uniform), 1 cap (prior samples).
+    pub method: u32,
+    /// 1 in `--lockstep` mode: actors wait for the policy trained on every step they sent.
+    pub lockstep: u32,
 }
 
 impl Default for PolicyHeader {
@@ -350,6 +358,10 @@ impl Default for PolicyHeader {
             arch_hash: 0,
             updates: 0,
             env_steps: 0,
+            seed: 0,
+            domain_fingerprint: 0,
+            method: 0,
+            lockstep: 0,
         }
     }
 }
@@ -390,7 +402,7 @@ const _: () = {
     assert!(std::mem::size_of::<Experience>() == 40 + 32 * MAX_TRANSITIONS_PER_MSG + 72);
     assert!(std::mem::size_of::<PriorRequest>() == 32 + 16 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PriorResponse>() == 32 + 8 * MAX_PRIOR_BATCH);
-    assert!(std::mem::size_of::<PolicyHeader>() == 64);
+    assert!(std::mem::size_of::<PolicyHeader>() == 88);
     assert!(std::mem::size_of::<Control>() == 24);
 };
 

@@ -96,14 +96,19 @@ pub struct ActorEnv {
 }
 
 impl ActorEnv {
-    /// Actor `actor`'s copy on the domain's target task; its exploration stream is
-    /// `(seed, Actor, actor)`, so actor 0 of a fleet draws exactly what a solo run draws.
-    pub fn new(actor: u32, domain: &Domain, method: Method, action_noise: f64, seed: u64) -> Self {
-        let explorer = Explorer::new(
-            method,
-            action_noise,
-            stream(seed, Purpose::Actor, actor as u64),
-        );
+    /// Copy `copy` of actor `actor` on the domain's target task; its exploration stream is
+    /// `(seed, Actor, copy << 20 | actor)`, so copy 0 of actor 0 draws exactly what a solo run
+    /// draws.
+    pub fn new(
+        actor: u32,
+        copy: u32,
+        domain: &Domain,
+        method: Method,
+        action_noise: f64,
+        seed: u64,
+    ) -> Self {
+        let index = ((copy as u64) << 20) | actor as u64;
+        let explorer = Explorer::new(method, action_noise, stream(seed, Purpose::Actor, index));
         let mut env = Env::target(domain);
         env.reset();
         ActorEnv {
@@ -154,33 +159,25 @@ impl ActorEnv {
         self.extras.prior_fallbacks += 1;
     }
 
-    /// Execute `action`; returns the replay transition and, when the episode ended, its record
-    /// (the environment is then reset for the next episode).
+    /// Execute `action`; returns the step as it crosses the wire (raw f32 coordinates) and,
+    /// when the episode ended, its record (the environment is then reset for the next episode).
     pub fn apply(
         &mut self,
         action: [f64; 2],
         explored: bool,
-    ) -> Result<(Transition, Option<(EpisodeRecord, EpisodeExtras)>)> {
-        let domain = &self.env.domain;
-        let scaled_state = domain.scale_state(self.env.state);
+    ) -> Result<(WireTransition, Option<(EpisodeRecord, EpisodeExtras)>)> {
         let step_index = self.env.steps;
         let step = self
             .env
             .step(action)
             .map_err(|e| anyhow::anyhow!("actor {}: {e}", self.actor))?;
-        let transition = Transition {
-            state: scaled_state,
-            action: [step.action[0] as f32, step.action[1] as f32],
-            reward: step.reward as f32,
-            next_state: self.env.domain.scale_state(step.next_state),
-            terminated: step.terminated,
-        };
         if let Some(rec) = &mut self.recorder {
             rec.write(self.episodes_done + 1, step_index, &step)?;
         }
         self.tally(&step, explored);
+        let wire = wire_transition(&step, explored);
         if !step.done() {
-            return Ok((transition, None));
+            return Ok((wire, None));
         }
         self.episodes_done += 1;
         let mut record = self.current.clone();
@@ -188,7 +185,7 @@ impl ActorEnv {
         record.policy_version = self.policy_version;
         record.reached_goal = step.terminated as u32;
         self.env.reset();
-        Ok((transition, Some((record, self.extras))))
+        Ok((wire, Some((record, self.extras))))
     }
 
     fn tally(&mut self, step: &Step, explored: bool) {
@@ -223,6 +220,81 @@ fn blank_record(actor: u32, episode: u64) -> EpisodeRecord {
     }
 }
 
+/// A step as actors send it: raw coordinates in f32 (the message type of the fleet).
+pub type WireTransition = crate::ipc::Transition;
+
+pub fn wire_transition(step: &Step, explored: bool) -> WireTransition {
+    let f = |p: Point| [p[0] as f32, p[1] as f32];
+    WireTransition {
+        state: f(step.state),
+        action: f(step.action),
+        reward: step.reward as f32,
+        next_state: f(step.next_state),
+        terminated: step.terminated as u8,
+        truncated: step.truncated as u8,
+        explored: explored as u8,
+        safety: step.safety() as u8,
+    }
+}
+
+/// The replay's view of a wire transition: states scaled by the domain (from the f32 raw
+/// values, so solo and fleet runs store bit-identical transitions).
+pub fn replay_transition(domain: &Domain, t: &WireTransition) -> Transition {
+    let scale = |p: [f32; 2]| domain.scale_state([p[0] as f64, p[1] as f64]);
+    Transition {
+        state: scale(t.state),
+        action: t.action,
+        reward: t.reward,
+        next_state: scale(t.next_state),
+        terminated: t.terminated != 0,
+    }
+}
+
+impl EpisodeRecord {
+    /// The fleet message of this episode (`episode` is 0-based on the wire).
+    pub fn to_wire(&self, extras: EpisodeExtras) -> crate::ipc::EpisodeStats {
+        crate::ipc::EpisodeStats {
+            episode: self.episode.saturating_sub(1),
+            ret: self.ret,
+            length: self.length,
+            collisions: self.collisions,
+            pothole_visits: self.pothole_visits,
+            safety: self.safety,
+            explore_steps: self.explore_steps,
+            explore_safety: self.explore_safety,
+            reached_goal: self.reached_goal,
+            prior_fallbacks: extras.prior_fallbacks,
+            eps: self.eps as f32,
+            _pad: 0,
+            policy_version: self.policy_version,
+            wall_s: self.wall_s,
+        }
+    }
+
+    pub fn from_wire(actor: u32, e: &crate::ipc::EpisodeStats) -> (Self, EpisodeExtras) {
+        (
+            EpisodeRecord {
+                actor,
+                episode: e.episode + 1,
+                ret: e.ret,
+                length: e.length,
+                collisions: e.collisions,
+                pothole_visits: e.pothole_visits,
+                safety: e.safety,
+                explore_steps: e.explore_steps,
+                explore_safety: e.explore_safety,
+                reached_goal: e.reached_goal,
+                eps: e.eps as f64,
+                policy_version: e.policy_version,
+                wall_s: e.wall_s,
+            },
+            EpisodeExtras {
+                prior_fallbacks: e.prior_fallbacks,
+            },
+        )
+    }
+}
+
 /// The greedy action `clip(mu(s) + noise)` of an actor network.
 pub fn greedy_action(
     actor: &crate::nn::Mlp<f32>,
@@ -239,6 +311,8 @@ pub fn greedy_action(
 /// The learner's state: replay, DDPG and the updates-per-step rate.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Learner {
+    /// Scales the wire transitions' states for the replay.
+    pub domain: Domain,
     pub ddpg: Ddpg,
     pub replay: ReplayBuffer,
     pub minibatch_rng: crate::explore::StreamRng,
@@ -250,6 +324,7 @@ impl Learner {
     pub fn new(config: &TrainConfig) -> Self {
         let mut init = stream(config.seed, Purpose::NetworkInit, 0);
         Learner {
+            domain: config.domain.clone(),
             ddpg: Ddpg::new(config.ddpg.clone(), &mut init),
             replay: ReplayBuffer::new(config.ddpg.replay_capacity),
             minibatch_rng: stream(config.seed, Purpose::Minibatch, 0),
@@ -258,8 +333,9 @@ impl Learner {
         }
     }
 
-    pub fn observe(&mut self, t: &Transition) {
-        self.replay.push(t);
+    /// Store one transition as actors send it.
+    pub fn observe(&mut self, t: &WireTransition) {
+        self.replay.push(&replay_transition(&self.domain, t));
     }
 
     /// Transitions received so far.
@@ -458,6 +534,7 @@ pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) 
     let mut learner = Learner::new(config);
     let mut actor = ActorEnv::new(
         0,
+        0,
         &config.domain,
         config.method,
         config.action_noise,
@@ -474,7 +551,11 @@ pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) 
 
     while (records.len() as u64) < config.episodes {
         if actor.at_episode_start() {
-            actor.begin_episode(config.eps(records.len() as u64 + 1), learner.ddpg.updates);
+            // eps travels to fleet actors as f32: round it the same way here.
+            actor.begin_episode(
+                config.eps(records.len() as u64 + 1) as f32 as f64,
+                learner.ddpg.updates,
+            );
         }
         // Act.
         let choice = actor.choose();
@@ -629,7 +710,7 @@ mod tests {
         }
         // eps follows the schedule per episode.
         for r in &a {
-            assert_eq!(r.eps, config.eps(r.episode));
+            assert_eq!(r.eps, config.eps(r.episode) as f32 as f64);
         }
         // A different seed gives a different run.
         let out3 = SoloOutput {
@@ -724,13 +805,7 @@ mod tests {
         config.warmup = 10;
         config.updates_per_step = 0.5;
         let mut l = Learner::new(&config);
-        let t = Transition {
-            state: [0.0; 2],
-            action: [0.0; 2],
-            reward: 0.0,
-            next_state: [0.0; 2],
-            terminated: false,
-        };
+        let t = WireTransition::default();
         for _ in 0..9 {
             l.observe(&t);
         }

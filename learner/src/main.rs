@@ -2,9 +2,10 @@
 //! reference); with `--fleet NAME` it is the fleet's learner; `learner bench` times updates.
 
 mod bench;
+mod fleet;
 mod report;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use common::ddpg::DdpgConfig;
 use common::domain::Domain;
@@ -32,6 +33,12 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Aggregate finished runs into summary.json, summary.md and PNG figures.
     Report(report::ReportArgs),
+    /// Remove every shared-memory resource of a fleet (only when none of its processes runs).
+    Purge {
+        /// The fleet whose resources to remove.
+        #[arg(long)]
+        fleet: String,
+    },
 }
 
 #[derive(Args, Debug)]
@@ -93,6 +100,19 @@ struct RunArgs {
     /// Replay buffer capacity.
     #[arg(long, default_value_t = 1_000_000)]
     replay_capacity: usize,
+    /// Fleet: every step of the (single) actor waits for its updates and policy, so the run
+    /// equals `--solo` with the same seed and method, bit for bit.
+    #[arg(long)]
+    lockstep: bool,
+    /// Fleet: republish the policy every this many updates.
+    #[arg(long, default_value_t = 50)]
+    publish_every: u64,
+    /// Fleet: updates allowed to be due before actors are held back by backpressure.
+    #[arg(long, default_value_t = 64)]
+    rate_tolerance: u64,
+    /// Write this file once the learner's ports are open (scripts wait for it).
+    #[arg(long)]
+    ready_file: Option<PathBuf>,
 }
 
 impl RunArgs {
@@ -145,18 +165,36 @@ fn main() -> ExitCode {
         match cli.command {
             Some(Command::Bench(args)) => bench::run(&args),
             Some(Command::Report(args)) => report::run(&args),
+            Some(Command::Purge { fleet }) => {
+                let removed = common::ipc::purge_fleet(&fleet)?;
+                tracing::info!("fleet {fleet}: removed {removed} shared-memory files");
+                Ok(())
+            }
             None if cli.run.solo => solo(&cli.run),
-            None => anyhow::bail!("the fleet learner is not built yet: pass --solo"),
+            None => fleet_learner(&cli.run),
         }
     })
 }
 
 fn solo(args: &RunArgs) -> Result<()> {
     let config = args.train_config()?;
-    if config.method == Method::Cap || args.prior.is_some() {
-        anyhow::bail!("--method cap in this build cannot load a prior yet; use --method ddpg");
-    }
-    let sampler: Option<fn([f64; 2], u64) -> [f64; 2]> = None;
+    let prior = match (&args.prior, config.method) {
+        (Some(path), _) => Some(
+            common::prior_model::PriorModel::load_for(
+                path,
+                &config.domain,
+                args.allow_domain_mismatch,
+            )
+            .with_context(|| format!("loading the prior {}", path.display()))?,
+        ),
+        (None, Method::Cap) => {
+            anyhow::bail!("--method cap needs --prior prior.bin (train one with `prior train`)")
+        }
+        (None, Method::Ddpg) => None,
+    };
+    let sampler = prior
+        .as_ref()
+        .map(|p| move |s: [f64; 2], seed: u64| p.sample(s, seed));
     let out = SoloOutput {
         dir: &args.out,
         record: args.record.as_deref(),
@@ -180,4 +218,27 @@ fn solo(args: &RunArgs) -> Result<()> {
     );
     println!("{}", serde_json::to_string(&summary)?);
     Ok(())
+}
+
+fn fleet_learner(args: &RunArgs) -> Result<()> {
+    let Some(fleet) = &args.fleet else {
+        anyhow::bail!(
+            "pass --solo to train in this process, or --fleet NAME to serve a fleet's actors"
+        );
+    };
+    if args.prior.is_some() {
+        anyhow::bail!(
+            "--prior is for --solo; in a fleet the prior process (`prior serve`) holds the model"
+        );
+    }
+    let config = args.train_config()?;
+    let opts = fleet::FleetOptions {
+        fleet: fleet.clone(),
+        out: args.out.clone(),
+        lockstep: args.lockstep,
+        publish_every: args.publish_every.max(1),
+        rate_tolerance: args.rate_tolerance,
+        ready_file: args.ready_file.clone(),
+    };
+    fleet::run(&config, &opts)
 }

@@ -4,6 +4,7 @@ mod collect;
 mod evaluate;
 mod planner;
 mod plot;
+mod serve;
 mod train;
 
 use anyhow::{bail, Context};
@@ -48,6 +49,18 @@ enum What {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Serve the prior to a fleet's actors over iceoryx2 request-response.
+    Serve {
+        /// The trained prior.
+        #[arg(long)]
+        model: PathBuf,
+        /// The fleet to serve (every service name starts with it).
+        #[arg(long)]
+        fleet: String,
+        /// Write this file once the server port is open (scripts wait for it).
+        #[arg(long)]
+        ready_file: Option<PathBuf>,
+    },
     /// Collect expert state-action pairs into the contract's CSV (task,sx,sy,ax,ay).
     Collect {
         /// Domain: cross, pothole or a TOML domain file.
@@ -327,6 +340,14 @@ fn main() -> ExitCode {
     common::cli::run(|| {
         let cli = Cli::parse();
         match cli.command {
+            Command::Serve {
+                model,
+                fleet,
+                ready_file,
+            } => {
+                let m = PriorModel::load(&model)?;
+                serve::run(&m, &fleet, ready_file.as_deref())
+            }
             Command::Collect {
                 domain,
                 out,

@@ -1,0 +1,159 @@
+//! End-to-end tests of `learner --solo`, `learner report` and the learner's input checks.
+
+mod support;
+
+use support::{fails, ok, run, WorkDir};
+
+fn s(p: &std::path::Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn solo_run_writes_episodes_summary_and_trajectory() {
+    let dir = WorkDir::new("solo");
+    let out = dir.join("run");
+    let traj = dir.join("traj.csv");
+    let domain = dir.join("short.toml");
+    std::fs::write(&domain, "base = \"cross\"\nmax_steps = 30\n").unwrap();
+    let stdout = ok(&run(
+        "learner",
+        [
+            "--solo",
+            "--domain",
+            s(&domain),
+            "--method",
+            "ddpg",
+            "--episodes",
+            "4",
+            "--seed",
+            "3",
+            "--warmup",
+            "64",
+            "--out",
+            s(&out),
+            "--record",
+            s(&traj),
+        ],
+    ));
+    let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["episodes"], 4);
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary, file);
+    let mut episodes = csv::Reader::from_path(out.join("episodes.csv")).unwrap();
+    let lengths: Vec<u64> = episodes
+        .records()
+        .map(|r| r.unwrap()[3].parse().unwrap())
+        .collect();
+    assert_eq!(lengths.len(), 4);
+    // The trajectory has one row per step of every episode.
+    let rows = csv::Reader::from_path(&traj).unwrap().records().count() as u64;
+    assert_eq!(rows, lengths.iter().sum::<u64>());
+    assert_eq!(file["transitions"].as_u64().unwrap(), rows);
+
+    // The same seed reproduces the run's episodes (all but wall time).
+    let out2 = dir.join("run2");
+    ok(&run(
+        "learner",
+        [
+            "--solo",
+            "--domain",
+            s(&domain),
+            "--method",
+            "ddpg",
+            "--episodes",
+            "4",
+            "--seed",
+            "3",
+            "--warmup",
+            "64",
+            "--out",
+            s(&out2),
+        ],
+    ));
+    let strip = |p: &std::path::Path| -> Vec<String> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect()
+    };
+    assert_eq!(
+        strip(&out.join("episodes.csv")),
+        strip(&out2.join("episodes.csv"))
+    );
+
+    // report aggregates it.
+    let report = dir.join("report");
+    ok(&run(
+        "learner",
+        ["report", "--runs", s(&out), s(&out2), "--out", s(&report)],
+    ));
+    let agg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(agg["cross"]["ddpg"]["jumpstart"]["n"], 2);
+    assert!(report.join("cross_return.png").is_file());
+    assert!(std::fs::read_to_string(report.join("summary.md"))
+        .unwrap()
+        .contains("explore_safety_rate"));
+}
+
+#[test]
+fn bad_learner_input_is_refused_cleanly() {
+    let dir = WorkDir::new("learner-bad");
+    let out = s(&dir.join("o")).to_string();
+    // cap without a prior.
+    let err = fails(&run(
+        "learner",
+        [
+            "--solo",
+            "--method",
+            "cap",
+            "--episodes",
+            "1",
+            "--out",
+            &out,
+        ],
+    ));
+    assert!(err.contains("--prior"), "{err}");
+    // A prior file that is not a model.
+    let junk = dir.join("junk.bin");
+    std::fs::write(&junk, b"not a model at all").unwrap();
+    let err = fails(&run(
+        "learner",
+        [
+            "--solo",
+            "--method",
+            "cap",
+            "--prior",
+            s(&junk),
+            "--episodes",
+            "1",
+            "--out",
+            &out,
+        ],
+    ));
+    assert!(err.contains("junk.bin"), "{err}");
+    // Invalid numbers.
+    let err = fails(&run(
+        "learner",
+        ["--solo", "--episodes", "0", "--out", &out],
+    ));
+    assert!(err.contains("--episodes"), "{err}");
+    let err = fails(&run(
+        "learner",
+        ["--solo", "--reward-scale", "NaN", "--out", &out],
+    ));
+    assert!(err.contains("--reward-scale"), "{err}");
+    // A domain file with an unknown key (clap reports it: exit 2, not a panic).
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "base = \"cross\"\nwidth = 3\n").unwrap();
+    let o = run("learner", ["--solo", "--domain", s(&bad), "--out", &out]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && o.status.code() != Some(101), "{err}");
+    assert!(err.contains("width"), "{err}");
+    let o = run("learner", ["--solo", "--method", "sarsa"]);
+    assert!(!o.status.success() && o.status.code() != Some(101));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("sarsa"));
+}
