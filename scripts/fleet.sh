@@ -106,7 +106,9 @@ start() {
     echo "$child" >"$dir/$comp.pid"
     wait "$child" && code=0 || code=$?
     echo "$code" >"$dir/$comp.exit"
-  ) &
+  ) </dev/null >/dev/null 2>&1 &
+  # (The watcher must not hold the caller's stdout/stderr: a caller reading them to EOF would
+  # otherwise wait for the whole run.)
   # The pid file appears right after the fork.
   local waited=0
   while [[ ! -s "$dir/$comp.pid" ]] && ((waited < 200)); do
@@ -151,7 +153,11 @@ write_conf() {
     printf 'domain=%q\nmethod=%q\nactors=%q\nprior_model=%q\nepisodes=%q\n' \
       "$domain" "$method" "$actors" "$prior_model" "$episodes"
     printf 'seed=%q\nlockstep=%q\npin=%q\nenvs=%q\n' "$seed" "$lockstep" "$pin" "$envs"
-    printf 'learner_extra=(%s)\n' "$(printf '%q ' "${learner_extra[@]}")"
+    if ((${#learner_extra[@]})); then
+      printf 'learner_extra=(%s)\n' "$(printf '%q ' "${learner_extra[@]}")"
+    else
+      echo 'learner_extra=()'
+    fi
   } >"$dir/fleet.conf"
 }
 

@@ -190,6 +190,7 @@ fn run(args: &Args) -> Result<()> {
     let mut pending: Vec<WireTransition> = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
     let mut sent_steps = 0u64;
     let mut fallbacks_total = 0u64;
+    let mut waited_for_learner = 0u64;
     let prior_timeout = Duration::from_millis(args.prior_timeout_ms);
     let start = Instant::now();
     if let Some(p) = &args.ready_file {
@@ -257,28 +258,46 @@ fn run(args: &Args) -> Result<()> {
                 }
             }
         }
-        // Step and queue: an episode's statistics go before its last transition, so the
-        // learner knows the next episode's eps when it publishes the policy for that step.
+        // Step and queue. An episode's statistics follow its last transition; in lockstep
+        // they go just before it, so the learner knows the next episode's eps when it
+        // publishes the policy trained on that step.
         for (env, (action, choice)) in envs.iter_mut().zip(actions.iter().zip(&choices)) {
             let (wire, finished) = env.apply(*action, choice.explored())?;
-            if let Some((mut record, extras)) = finished {
+            sent_steps += 1;
+            let episode = finished.map(|(mut record, extras)| {
                 record.wall_s = start.elapsed().as_secs_f64();
-                if !pending.is_empty() {
-                    outbox.push(Outgoing::Transitions(std::mem::take(&mut pending)));
+                record.to_wire(extras)
+            });
+            if lockstep {
+                if let Some(e) = episode {
+                    outbox.push(Outgoing::Episode(e));
                 }
-                outbox.push(Outgoing::Episode(record.to_wire(extras)));
+                outbox.push(Outgoing::Transitions(vec![wire]));
+                continue;
             }
             pending.push(wire);
-            sent_steps += 1;
-            if pending.len() >= args.batch || lockstep {
+            if pending.len() >= args.batch || episode.is_some() {
                 outbox.push(Outgoing::Transitions(std::mem::take(&mut pending)));
             }
-        }
-        if !outbox.queue.is_empty() && !outbox.flush(&mut publisher)? {
-            // No learner right now: keep stepping into the outbox unless the learner must answer.
-            if lockstep {
-                wait_a_little(&waker, &policy_sub)?;
+            if let Some(e) = episode {
+                outbox.push(Outgoing::Episode(e));
             }
+        }
+        // Backpressure reaches the environment loop: while the learner does not take what is
+        // queued (it is behind, or gone), stop stepping and retry; the outbox keeps everything.
+        while !outbox.queue.is_empty() && !outbox.flush(&mut publisher)? {
+            if policy.stop || control.stop_requested()? || ipc::termination_requested() {
+                break;
+            }
+            waited_for_learner += 1;
+            if waited_for_learner == 1 || waited_for_learner % 30 == 0 {
+                tracing::warn!(
+                    "the learner is not taking experience: {} messages wait in the outbox",
+                    outbox.queue.len()
+                );
+            }
+            wait_a_little(&waker, &policy_sub)?;
+            refresh_policy(&mut policy_sub, &mut policy)?;
         }
         // Lockstep: wait for the policy trained on every step sent so far.
         if lockstep {

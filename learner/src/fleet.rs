@@ -114,7 +114,9 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             took = experience.drain(|m| inbox.push(*m))?;
         }
         for msg in &inbox[..took] {
-            state.seq.observe(msg.actor, msg.incarnation, msg.seq);
+            if state.seq.observe(msg.actor, msg.incarnation, msg.seq) == ipc::SeqStatus::Duplicate {
+                continue;
+            }
             for t in msg.transitions() {
                 learner.observe(t);
                 if opts.lockstep {
@@ -142,7 +144,10 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 publish(&learner, state.records.len(), false, &mut policy)?;
                 last_published = learner.ddpg.updates;
             }
-            if state.records.len() as u64 >= config.episodes {
+            // Lockstep actors send an episode's statistics before its last transition: end
+            // after that transition too, as the solo run does.
+            let last_step_in = !opts.lockstep || msg.kind == ipc::KIND_TRANSITIONS;
+            if state.records.len() as u64 >= config.episodes && last_step_in {
                 break 'run;
             }
         }

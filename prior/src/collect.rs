@@ -115,7 +115,7 @@ pub fn ddpg_agent(
     d.task = task;
     let config = TrainConfig::new(d.clone(), Method::Ddpg, episodes, seed);
     let mut learner = Learner::new(&config);
-    let mut actor = ActorEnv::new(0, &d, Method::Ddpg, config.action_noise, seed);
+    let mut actor = ActorEnv::new(0, 0, &d, Method::Ddpg, config.action_noise, seed);
     let mut done = 0u64;
     while done < episodes {
         if actor.at_episode_start() {
