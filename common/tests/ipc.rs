@@ -84,12 +84,13 @@ fn fleet_names_are_validated() {
 fn header_mismatch_is_named() {
     MsgHeader::current().check("x").unwrap();
     let mut h = MsgHeader::current();
-    h.schema = 2;
+    h.schema = SCHEMA_VERSION + 1;
     let err = h.check("experience").unwrap_err().to_string();
-    assert!(
-        err.contains("peer speaks schema 2, this build speaks 1: rebuild all components from the same commit"),
-        "{err}"
+    let expected = format!(
+        "peer speaks schema {}, this build speaks {SCHEMA_VERSION}: rebuild all components from the same commit",
+        SCHEMA_VERSION + 1
     );
+    assert!(err.contains(&expected), "{err}");
     let mut h = MsgHeader::current();
     h.state_dim = 3;
     let err = h.check("policy").unwrap_err().to_string();
@@ -114,16 +115,16 @@ fn received_message_with_other_schema_is_refused() {
         sample.payload_mut().assume_init_mut()
     };
     msg.header = MsgHeader::current();
-    msg.header.schema = 2;
+    msg.header.schema = SCHEMA_VERSION + 1;
     msg.actor = 7;
     let sample = unsafe { sample.assume_init() };
     assert_eq!(sample.send().unwrap(), 1);
     let err = match sub.receive() {
         Err(e) => e.to_string(),
-        Ok(_) => panic!("a schema-2 message was accepted"),
+        Ok(_) => panic!("a message of another schema was accepted"),
     };
     assert!(
-        err.contains("peer speaks schema 2") && err.contains("actor 7"),
+        err.contains(&format!("peer speaks schema {}", SCHEMA_VERSION + 1)) && err.contains("actor 7"),
         "{err}"
     );
 
