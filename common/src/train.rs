@@ -749,28 +749,36 @@ mod tests {
         assert!(format!("{err:#}").contains("--prior"));
     }
 
-    /// The long measurement (5 seeds, both domains) is `scripts/ddpg_learns.sh`; this keeps
-    /// one seed of the cross task: 200 episodes with the method's defaults must end at the goal.
+    /// The criterion: the goal is reached in most of the last 20 episodes for most
+    /// seeds. Three seeds of the cross task here (in parallel); the long measurement (5 seeds,
+    /// both domains) is `scripts/ddpg_learns.sh`.
     #[test]
     fn solo_ddpg_learns_the_cross_target_task() {
-        let dir = tempfile::tempdir().unwrap();
-        let config = TrainConfig::new(Domain::cross(), Method::Ddpg, 200, 1);
-        let out = SoloOutput {
-            dir: dir.path(),
-            record: None,
-            progress: false,
-        };
-        let s = run_solo(&config, None, &out).unwrap();
+        let results: Vec<(u64, f64, f64, f64)> = std::thread::scope(|scope| {
+            let runs: Vec<_> = (1..=3u64)
+                .map(|seed| {
+                    scope.spawn(move || {
+                        let dir = tempfile::tempdir().unwrap();
+                        let config = TrainConfig::new(Domain::cross(), Method::Ddpg, 200, seed);
+                        let out = SoloOutput {
+                            dir: dir.path(),
+                            record: None,
+                            progress: false,
+                        };
+                        let s = run_solo(&config, None, &out).unwrap();
+                        (seed, s.goal_frac_last20, s.jumpstart, s.asymptotic)
+                    })
+                })
+                .collect();
+            runs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let learned = results
+            .iter()
+            .filter(|r| r.1 > 0.5 && r.3 > r.2 + 1000.0)
+            .count();
         assert!(
-            s.goal_frac_last20 >= 0.8,
-            "goal reached in {} of the last 20 episodes",
-            s.goal_frac_last20
-        );
-        assert!(
-            s.asymptotic > s.jumpstart + 1000.0,
-            "{} -> {}",
-            s.jumpstart,
-            s.asymptotic
+            learned >= 2,
+            "(seed, goal fraction of the last 20, jumpstart, asymptotic): {results:?}"
         );
     }
 

@@ -124,7 +124,8 @@ fn received_message_with_other_schema_is_refused() {
         Ok(_) => panic!("a message of another schema was accepted"),
     };
     assert!(
-        err.contains(&format!("peer speaks schema {}", SCHEMA_VERSION + 1)) && err.contains("actor 7"),
+        err.contains(&format!("peer speaks schema {}", SCHEMA_VERSION + 1))
+            && err.contains("actor 7"),
         "{err}"
     );
 
