@@ -70,8 +70,12 @@ for domain in $domains; do
     --out "$out/priors/$domain.bin" --seed 1)
   [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
   stage "train-$domain" "${train[@]}"
-  stage "plot-$domain" "$bin/prior" plot --model "$out/priors/$domain.bin" --data "$out/priors/$domain.csv" \
-    --out "$out/figures-$domain"
+  mkdir -p "$out/figures"
+  "$bin/prior" plot --what data --data "$out/priors/$domain.csv" --domain "$domain" \
+    --out "$out/figures/${domain}_expert_data.png" >/dev/null
+  "$bin/prior" plot --what samples --model "$out/priors/$domain.bin" --out "$out/figures/${domain}_prior_samples.png" >/dev/null
+  "$bin/prior" plot --what density --model "$out/priors/$domain.bin" --out "$out/figures/${domain}_prior_density.png" >/dev/null
+  echo "[plot-$domain] $out/figures/${domain}_*.png"
 done
 
 # Runs: every (domain, method, seed) as its own fleet, $parallel at once.
@@ -123,7 +127,7 @@ stage_s[runs]=$((SECONDS - runs_start))
 ((failed == 0)) || { echo "experiment.sh: $failed run(s) failed" >&2; exit 1; }
 
 stage report "$bin/learner" report --runs "$MDNP_RUNS" --out "$out"
-for f in "$out"/figures-*/*.png; do
+for f in "$out"/figures/*.png; do
   [[ -e "$f" ]] && cp "$f" "$out/"
 done
 echo "[done] total ${SECONDS}s (from start $((SECONDS - t0))s); stages:"
