@@ -526,10 +526,42 @@ pub struct SoloOutput<'a> {
 /// The whole algorithm in one process, no IPC: act, step, store, train, soft-update, log.
 /// Writes `episodes.csv` and `summary.json` in `out.dir`; returns the summary.
 pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) -> Result<Summary> {
+    std::fs::create_dir_all(out.dir).with_context(|| format!("creating {}", out.dir.display()))?;
+    let mut episodes_csv = EpisodesWriter::create(&out.dir.join("episodes.csv"))?;
+    let bar = progress_bar(config.episodes, out.progress);
+    let run = train_solo(config, prior, out.record, |record| {
+        bar.inc(1);
+        episodes_csv.write(record)
+    })?;
+    bar.finish_and_clear();
+    let mut summary = Summary::from_records(config, &run.records);
+    summary.transitions = run.learner.transitions();
+    summary.prior_fallbacks = run.prior_fallbacks;
+    summary.updates = run.learner.ddpg.updates;
+    summary.wall_s = run.wall_s;
+    summary.write(&out.dir.join("summary.json"))?;
+    Ok(summary)
+}
+
+/// What a solo run leaves: the trained learner and every episode's record.
+pub struct SoloRun {
+    pub learner: Learner,
+    pub records: Vec<EpisodeRecord>,
+    pub prior_fallbacks: u64,
+    pub wall_s: f64,
+}
+
+/// The solo algorithm in memory (no files but `record`); `on_episode` sees each finished
+/// episode. [`run_solo`] and the expert collection both run this loop.
+pub fn train_solo(
+    config: &TrainConfig,
+    prior: Option<PriorFn>,
+    record: Option<&Path>,
+    mut on_episode: impl FnMut(&EpisodeRecord) -> Result<()>,
+) -> Result<SoloRun> {
     if config.method == Method::Cap && prior.is_none() {
         bail!("method cap needs a prior: pass --prior prior.bin (train one with `prior train`)");
     }
-    std::fs::create_dir_all(out.dir).with_context(|| format!("creating {}", out.dir.display()))?;
     let start = Instant::now();
     let mut learner = Learner::new(config);
     let mut actor = ActorEnv::new(
@@ -540,13 +572,11 @@ pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) 
         config.action_noise,
         config.seed,
     );
-    if let Some(path) = out.record {
+    if let Some(path) = record {
         actor.record_to(path)?;
     }
-    let mut episodes_csv = EpisodesWriter::create(&out.dir.join("episodes.csv"))?;
     let mut records = Vec::with_capacity(config.episodes as usize);
     let mut fallbacks = 0u64;
-    let bar = progress_bar(config.episodes, out.progress);
     let mut losses = LossMeans::default();
 
     while (records.len() as u64) < config.episodes {
@@ -577,7 +607,7 @@ pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) 
         if let Some((mut record, extras)) = finished {
             record.wall_s = start.elapsed().as_secs_f64();
             fallbacks += extras.prior_fallbacks as u64;
-            episodes_csv.write(&record)?;
+            on_episode(&record)?;
             tracing::debug!(
                 episode = record.episode,
                 "charts/episodic_return" = record.ret,
@@ -587,20 +617,17 @@ pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) 
             );
             losses = LossMeans::default();
             records.push(record);
-            bar.inc(1);
         }
     }
-    bar.finish_and_clear();
     if !learner.ddpg.is_finite() {
         bail!("DDPG diverged: non-finite network weights at the end of the run");
     }
-    let mut summary = Summary::from_records(config, &records);
-    summary.transitions = learner.transitions();
-    summary.prior_fallbacks = fallbacks;
-    summary.updates = learner.ddpg.updates;
-    summary.wall_s = start.elapsed().as_secs_f64();
-    summary.write(&out.dir.join("summary.json"))?;
-    Ok(summary)
+    Ok(SoloRun {
+        learner,
+        records,
+        prior_fallbacks: fallbacks,
+        wall_s: start.elapsed().as_secs_f64(),
+    })
 }
 
 pub fn progress_bar(len: u64, enabled: bool) -> indicatif::ProgressBar {

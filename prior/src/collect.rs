@@ -109,33 +109,12 @@ pub fn ddpg_agent(
     episodes: u64,
     seed: u64,
 ) -> Result<Option<crate::planner::Trajectory>> {
-    use common::explore::{Choice, Method};
-    use common::train::{greedy_action, ActorEnv, Learner, TrainConfig};
+    use common::explore::Method;
+    use common::train::{greedy_action, train_solo, TrainConfig};
     let mut d = domain.clone();
     d.task = task;
     let config = TrainConfig::new(d.clone(), Method::Ddpg, episodes, seed);
-    let mut learner = Learner::new(&config);
-    let mut actor = ActorEnv::new(0, 0, &d, Method::Ddpg, config.action_noise, seed);
-    let mut done = 0u64;
-    while done < episodes {
-        if actor.at_episode_start() {
-            actor.begin_episode(config.eps(done + 1), learner.ddpg.updates);
-        }
-        let choice = actor.choose();
-        let action = match choice {
-            Choice::Greedy { noise } => {
-                greedy_action(&learner.ddpg.actor, actor.scaled_state(), noise)
-            }
-            Choice::Uniform(a) => a,
-            Choice::Prior { .. } => bail!("method ddpg never asks the prior"),
-        };
-        let (transition, finished) = actor.apply(action, choice.explored())?;
-        learner.observe(&transition);
-        for _ in 0..learner.updates_due() {
-            learner.train_one()?;
-        }
-        done += finished.is_some() as u64;
-    }
+    let learner = train_solo(&config, None, None, |_| Ok(()))?.learner;
     // The greedy trajectory, replayed through the environment.
     let mut env = common::domain::Env::new(d.clone(), task);
     let mut actions = Vec::new();
