@@ -241,10 +241,13 @@ case "$cmd" in
     timeout=0
     [[ "${1:-}" == --timeout ]] && timeout=$2
     start_s=$SECONDS
+    gone_s=$SECONDS
     while [[ ! -f "$dir/learner.exit" ]]; do
-      if ! alive learner && [[ ! -f "$dir/learner.exit" ]]; then
-        sleep 0.2
-        [[ -f "$dir/learner.exit" ]] || die "the learner of '$name' is gone without an exit code"
+      # The watcher writes the exit code right after the learner ends; allow it a moment.
+      if alive learner; then
+        gone_s=$SECONDS
+      elif ((SECONDS - gone_s > 10)); then
+        die "the learner of '$name' is gone without an exit code"
       fi
       if ((timeout > 0 && SECONDS - start_s >= timeout)); then
         die "fleet '$name' still running after ${timeout}s"
