@@ -3,6 +3,8 @@
 //! otherwise) and sends transitions and episode statistics to the learner in batches.
 //! The run's seed, method, eps and policy come from the learner's policy messages.
 
+mod bench;
+
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use common::ddpg::{new_actor, DdpgConfig};
@@ -20,7 +22,10 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 #[derive(Parser, Debug)]
-#[command(name = "actor", about = "Step environments for a fleet's learner")]
+#[command(
+    name = "actor",
+    about = "Step environments for a fleet's learner (`actor bench --help`: the step-rate benchmark)"
+)]
 struct Args {
     /// The fleet to join (every service name starts with it).
     #[arg(long)]
@@ -55,6 +60,12 @@ struct Args {
 }
 
 fn main() -> ExitCode {
+    // `actor bench ...`: the step-rate benchmark (bench.rs), a subcommand beside the flags.
+    if std::env::args_os().nth(1).is_some_and(|a| a == "bench") {
+        return common::cli::run(|| {
+            bench::run(&bench::BenchArgs::parse_from(std::env::args_os().skip(1)))
+        });
+    }
     common::cli::run(|| run(&Args::parse()))
 }
 

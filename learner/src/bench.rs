@@ -10,6 +10,8 @@ use nalgebra::DMatrix;
 use rand::Rng;
 use std::time::Instant;
 
+mod report;
+
 #[derive(Args, Debug)]
 pub struct BenchArgs {
     /// Minibatch size.
@@ -21,6 +23,10 @@ pub struct BenchArgs {
     /// Replay buffer size (filled completely before timing).
     #[arg(long, default_value_t = 1_000_000)]
     replay: usize,
+    /// Instead of benchmarking, render BENCHMARKS.md (stdout) from this file of
+    /// `kind<TAB>command<TAB>json` lines that scripts/bench.sh collects.
+    #[arg(long)]
+    report: Option<std::path::PathBuf>,
 }
 
 /// GFLOP/s of an `n³` f32 product through nalgebra (matrixmultiply): the best of `trials`
@@ -52,6 +58,10 @@ fn thread_cpu_secs() -> f64 {
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
+    if let Some(path) = &args.report {
+        print!("{}", report::render(path)?);
+        return Ok(());
+    }
     anyhow::ensure!(
         args.batch > 0 && args.updates > 0 && args.replay > 0,
         "--batch, --updates and --replay must be positive"

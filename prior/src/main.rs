@@ -1,5 +1,6 @@
 //! `prior`: collect expert data, train / sample / plot / evaluate the mixture density prior.
 
+mod bench;
 mod collect;
 mod evaluate;
 mod planner;
@@ -49,6 +50,8 @@ enum What {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Time prior samples in-process and through a live `prior serve`; last stdout line is JSON.
+    Bench(bench::BenchArgs),
     /// Serve the prior to a fleet's actors over iceoryx2 request-response.
     Serve {
         /// The trained prior.
@@ -340,6 +343,7 @@ fn main() -> ExitCode {
     common::cli::run(|| {
         let cli = Cli::parse();
         match cli.command {
+            Command::Bench(args) => bench::run(&args),
             Command::Serve {
                 model,
                 fleet,

@@ -1,0 +1,325 @@
+//! `actor bench`: environment steps per second of one actor's loop, without a learner: the
+//! policy only (eps 0), and at eps 0.6 with the prior in-process (`PriorModel::sample_batch`)
+//! or through a live `prior serve` over iceoryx2 (`PriorClient::request`, one batched request
+//! per step as the actor sends it), each with `--envs` 1 and 64. The step loop is the actor's
+//! (choose, one prior request for the exploratory copies, greedy actions, apply, batch the
+//! wire transitions); only the experience publishing is left out. The prior server is the
+//! `prior` binary beside this one, on a fleet of its own, stopped and purged at the end.
+//! The last stdout line is one JSON object of the figures.
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use common::ddpg::{new_actor, DdpgConfig};
+use common::domain::Domain;
+use common::explore::{fallback_action, Choice, Method};
+use common::ipc::{self, PriorClient};
+use common::nn::Mlp;
+use common::prior_model::PriorModel;
+use common::train::{greedy_action, ActorEnv, WireTransition};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "actor bench",
+    about = "Environment steps per second of one actor (policy only; prior in-process vs IPC)"
+)]
+pub struct BenchArgs {
+    /// The trained prior (its domain is the benchmark's domain).
+    #[arg(long)]
+    model: PathBuf,
+    /// Seconds each configuration runs (after a short warm-up).
+    #[arg(long, default_value_t = 2.0)]
+    seconds: f64,
+    /// Exploration probability of the prior configurations.
+    #[arg(long, default_value_t = 0.6)]
+    eps: f64,
+    /// The `prior` binary to serve the IPC configurations (default: beside this binary).
+    #[arg(long)]
+    prior_bin: Option<PathBuf>,
+    /// Fleet name of the benchmark's server (default: `abench<pid>`); purged at the end.
+    #[arg(long)]
+    fleet: Option<String>,
+}
+
+/// Where exploratory actions come from.
+enum PriorSource<'a> {
+    /// eps 0: never asked.
+    None,
+    InProcess(&'a PriorModel),
+    Ipc(&'a mut PriorClient),
+}
+
+/// Steps `envs` copies for about `seconds` and returns steps per second.
+fn steps_per_s(
+    domain: &Domain,
+    policy: &Mlp<f32>,
+    envs: u32,
+    eps: f64,
+    mut prior: PriorSource,
+    seconds: f64,
+) -> Result<f64> {
+    let mut envs: Vec<ActorEnv> = (0..envs)
+        .map(|copy| ActorEnv::new(0, copy, domain, Method::Cap, 0.0, 7))
+        .collect();
+    let mut pending: Vec<WireTransition> = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
+    let mut prior_states = Vec::with_capacity(envs.len());
+    let mut prior_seeds = Vec::with_capacity(envs.len());
+    let mut prior_raw = Vec::with_capacity(envs.len());
+    let mut prior_slots = Vec::with_capacity(envs.len());
+    let timeout = Duration::from_secs(2);
+    let warmup = Duration::from_secs_f64((seconds * 0.1).min(0.5));
+    let mut steps = 0u64;
+    let mut unanswered = 0u64;
+    let start = Instant::now();
+    let mut timed_from: Option<(Instant, u64)> = None;
+    loop {
+        let now = Instant::now();
+        match timed_from {
+            None if now - start >= warmup => timed_from = Some((now, steps)),
+            Some((t0, s0)) if (now - t0).as_secs_f64() >= seconds => {
+                if unanswered > 0 {
+                    bail!("{unanswered} prior requests went unanswered: the figure would be wrong");
+                }
+                return Ok((steps - s0) as f64 / (now - t0).as_secs_f64());
+            }
+            _ => {}
+        }
+        // The actor's step, as in main.rs.
+        for env in envs.iter_mut().filter(|e| e.at_episode_start()) {
+            env.begin_episode(eps, 0);
+        }
+        let choices: Vec<Choice> = envs.iter_mut().map(|e| e.choose()).collect();
+        prior_states.clear();
+        prior_seeds.clear();
+        prior_raw.clear();
+        prior_slots.clear();
+        for (i, c) in choices.iter().enumerate() {
+            if let Choice::Prior { seed } = c {
+                prior_states.push(envs[i].scaled_state());
+                prior_raw.push(envs[i].state());
+                prior_seeds.push(*seed);
+                prior_slots.push(i);
+            }
+        }
+        let mut actions: Vec<[f64; 2]> = choices
+            .iter()
+            .zip(&envs)
+            .map(|(c, e)| match *c {
+                Choice::Greedy { noise } => greedy_action(policy, e.scaled_state(), noise),
+                Choice::Uniform(a) => a,
+                Choice::Prior { seed } => fallback_action(seed),
+            })
+            .collect();
+        if !prior_slots.is_empty() {
+            match &mut prior {
+                PriorSource::None => bail!("eps 0 asked the prior"),
+                PriorSource::InProcess(model) => {
+                    let answer = model.sample_batch(&prior_raw, &prior_seeds);
+                    for (k, &i) in prior_slots.iter().enumerate() {
+                        actions[i] = answer[k];
+                    }
+                }
+                PriorSource::Ipc(client) => {
+                    match client.request(&prior_states, &prior_seeds, timeout)? {
+                        Some(answer) => {
+                            for (k, &i) in prior_slots.iter().enumerate() {
+                                let a = answer[k];
+                                actions[i] = [
+                                    (a[0] as f64).clamp(-1.0, 1.0),
+                                    (a[1] as f64).clamp(-1.0, 1.0),
+                                ];
+                            }
+                        }
+                        None => unanswered += 1,
+                    }
+                }
+            }
+        }
+        for (env, (action, choice)) in envs.iter_mut().zip(actions.iter().zip(&choices)) {
+            let (wire, finished) = env.apply(*action, choice.explored())?;
+            steps += 1;
+            pending.push(wire);
+            if pending.len() >= ipc::MAX_TRANSITIONS_PER_MSG || finished.is_some() {
+                std::hint::black_box(&pending);
+                pending.clear();
+            }
+            std::hint::black_box(finished);
+        }
+    }
+}
+
+/// A `prior serve` child on its own fleet: stopped (SIGTERM, SIGKILL after 5 s) on
+/// [`PriorChild::stop`]; killed if dropped before.
+struct PriorChild {
+    child: Child,
+}
+
+impl PriorChild {
+    fn spawn(bin: &Path, model: &Path, fleet: &str) -> Result<Self> {
+        let ready = std::env::temp_dir().join(format!("{fleet}.prior.ready"));
+        let _ = std::fs::remove_file(&ready);
+        let child = Command::new(bin)
+            .args(["serve", "--model"])
+            .arg(model)
+            .args(["--fleet", fleet, "--ready-file"])
+            .arg(&ready)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .spawn()
+            .with_context(|| format!("spawning {} serve", bin.display()))?;
+        let mut me = PriorChild { child };
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !ready.exists() {
+            if let Some(status) = me.child.try_wait()? {
+                bail!("`prior serve` exited before it was ready: {status}");
+            }
+            if Instant::now() > deadline {
+                bail!("`prior serve` not ready after 60 s");
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let _ = std::fs::remove_file(&ready);
+        Ok(me)
+    }
+
+    fn stop(&mut self) {
+        // SIGTERM: iceoryx2's handler makes the serve loop end cleanly (the control channel
+        // would need the learner's late-subscriber handshake).
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        tracing::warn!("`prior serve` did not stop on the control message: killing it");
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for PriorChild {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+pub fn run(args: &BenchArgs) -> Result<()> {
+    anyhow::ensure!(
+        args.seconds > 0.0 && (0.0..=1.0).contains(&args.eps),
+        "--seconds must be positive and --eps in [0, 1]"
+    );
+    let model = PriorModel::load(&args.model)?;
+    let domain = model.domain.clone();
+    let policy = new_actor(&DdpgConfig::default());
+    let mut fig = serde_json::Map::new();
+    let mut put = |k: String, v: f64| {
+        fig.insert(k, serde_json::json!(v));
+    };
+    for envs in [1u32, 64] {
+        let v = steps_per_s(&domain, &policy, envs, 0.0, PriorSource::None, args.seconds)?;
+        put(format!("policy_envs{envs}_steps_per_s"), v);
+        let v = steps_per_s(
+            &domain,
+            &policy,
+            envs,
+            args.eps,
+            PriorSource::InProcess(&model),
+            args.seconds,
+        )?;
+        put(format!("prior_inprocess_envs{envs}_steps_per_s"), v);
+    }
+
+    let bin = match &args.prior_bin {
+        Some(b) => b.clone(),
+        None => std::env::current_exe()
+            .context("locating this binary")?
+            .with_file_name("prior"),
+    };
+    let fleet = args
+        .fleet
+        .clone()
+        .unwrap_or_else(|| format!("abench{}", std::process::id()));
+    let measured = (|| -> Result<Vec<(u32, f64)>> {
+        let mut server = PriorChild::spawn(&bin, &args.model, &fleet)?;
+        let node = ipc::open_node(&fleet, 0, "actor-bench")?;
+        let result = (|| {
+            let mut client = PriorClient::new(&node, &fleet, 0)?;
+            // Wait until the server's connection is seen.
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while client
+                .request(&[[0.0, 0.0]], &[0], Duration::from_secs(1))?
+                .is_none()
+            {
+                if Instant::now() > deadline {
+                    bail!("the spawned `prior serve` on fleet {fleet} does not answer");
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            let mut out = Vec::new();
+            for envs in [1u32, 64] {
+                let v = steps_per_s(
+                    &domain,
+                    &policy,
+                    envs,
+                    args.eps,
+                    PriorSource::Ipc(&mut client),
+                    args.seconds,
+                )?;
+                out.push((envs, v));
+            }
+            Ok(out)
+        })();
+        server.stop();
+        result
+    })();
+    let removed = ipc::purge_fleet(&fleet)?;
+    tracing::debug!("fleet {fleet}: purged {removed} files");
+    for (envs, v) in measured? {
+        put(format!("prior_ipc_envs{envs}_steps_per_s"), v);
+    }
+    let get = |fig: &serde_json::Map<String, serde_json::Value>, k: &str| {
+        fig[k].as_f64().unwrap_or(f64::NAN)
+    };
+    let ratios = [
+        (
+            "ipc_over_inprocess_envs1",
+            get(&fig, "prior_ipc_envs1_steps_per_s")
+                / get(&fig, "prior_inprocess_envs1_steps_per_s"),
+        ),
+        (
+            "ipc_over_inprocess_envs64",
+            get(&fig, "prior_ipc_envs64_steps_per_s")
+                / get(&fig, "prior_inprocess_envs64_steps_per_s"),
+        ),
+        (
+            "policy_envs64_over_envs1",
+            get(&fig, "policy_envs64_steps_per_s") / get(&fig, "policy_envs1_steps_per_s"),
+        ),
+    ];
+    for (k, v) in ratios {
+        fig.insert(k.to_string(), serde_json::json!(v));
+    }
+    fig.insert("eps".into(), serde_json::json!(args.eps));
+    fig.insert("domain".into(), serde_json::json!(domain.name()));
+    eprintln!(
+        "steps/s: policy {:.0} (1 env) / {:.0} (64); prior in-process {:.0} / {:.0}; prior IPC {:.0} / {:.0} (eps {})",
+        get(&fig, "policy_envs1_steps_per_s"),
+        get(&fig, "policy_envs64_steps_per_s"),
+        get(&fig, "prior_inprocess_envs1_steps_per_s"),
+        get(&fig, "prior_inprocess_envs64_steps_per_s"),
+        get(&fig, "prior_ipc_envs1_steps_per_s"),
+        get(&fig, "prior_ipc_envs64_steps_per_s"),
+        args.eps
+    );
+    println!("{}", serde_json::Value::Object(fig));
+    Ok(())
+}

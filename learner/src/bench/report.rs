@@ -1,0 +1,243 @@
+//! `learner bench --report FILE`: renders BENCHMARKS.md from what scripts/bench.sh collected,
+//! one `kind<TAB>command<TAB>payload` line per figure source:
+//! - `machine<TAB>key<TAB>text`: facts about the machine (nproc, cpu, load, date, ...);
+//! - `learner` / `prior` / `actor<TAB>command<TAB>json`: a bench command's last stdout line;
+//! - `fleet:N:train|notrain<TAB>command<TAB>json`: a fleet's summary.json (on one line).
+//!
+//! The ratios against the goals and the peers are computed here, not in shell.
+
+use anyhow::{bail, Context, Result};
+use serde_json::Value;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// Stable-Baselines3 DDPG (batch 64, one thread): updates per second.
+const PEER_UPDATES_PER_S: f64 = 450.0;
+/// The peer's environment steps per second at one update per step.
+const PEER_STEPS_PER_S: f64 = 350.0;
+const GOAL_UPDATES_PER_S: f64 = 4_500.0;
+const GOAL_BATCHED_SAMPLES_PER_S: f64 = 200_000.0;
+const GOAL_FLEET_STEPS_PER_S: f64 = 3_500.0;
+
+struct Record {
+    kind: String,
+    command: String,
+    json: Value,
+}
+
+fn num(v: &Value, key: &str) -> f64 {
+    v.get(key).and_then(Value::as_f64).unwrap_or(f64::NAN)
+}
+
+fn fmt(x: f64) -> String {
+    if !x.is_finite() {
+        "n/a".into()
+    } else if x.abs() >= 1000.0 || x.fract() == 0.0 {
+        format!("{x:.0}")
+    } else if x.abs() >= 10.0 {
+        format!("{x:.1}")
+    } else {
+        format!("{x:.2}")
+    }
+}
+
+fn verdict(ok: bool, have: f64) -> &'static str {
+    if !have.is_finite() {
+        "n/a"
+    } else if ok {
+        "yes"
+    } else {
+        "no"
+    }
+}
+
+pub fn render(path: &Path) -> Result<String> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut machine: Vec<(String, String)> = Vec::new();
+    let mut records: Vec<Record> = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let mut parts = line.splitn(3, '\t');
+        let (Some(kind), Some(command), Some(payload)) = (parts.next(), parts.next(), parts.next())
+        else {
+            bail!(
+                "{} line {}: expected kind<TAB>command<TAB>payload",
+                path.display(),
+                i + 1
+            );
+        };
+        if kind == "machine" {
+            machine.push((command.to_string(), payload.trim().to_string()));
+            continue;
+        }
+        let json: Value = serde_json::from_str(payload)
+            .with_context(|| format!("{} line {} ({kind}): not JSON", path.display(), i + 1))?;
+        records.push(Record {
+            kind: kind.to_string(),
+            command: command.to_string(),
+            json,
+        });
+    }
+    let find = |kind: &str| records.iter().find(|r| r.kind == kind).map(|r| &r.json);
+    let null = Value::Null;
+    let learner = find("learner").unwrap_or(&null);
+    let prior = find("prior").unwrap_or(&null);
+    let fleet_rate = |kind: &str| {
+        find(kind).map_or((f64::NAN, f64::NAN), |s| {
+            let wall = num(s, "wall_s");
+            (num(s, "transitions") / wall, num(s, "updates") / wall)
+        })
+    };
+
+    let mut md = String::new();
+    writeln!(md, "# Benchmarks\n")?;
+    writeln!(
+        md,
+        "Written by `scripts/bench.sh` (release build); every figure below with the command that produced it. \
+         The machine is shared: other builds and runs may take cores while it runs, so compare the load below.\n"
+    )?;
+    writeln!(md, "| machine | |\n|---|---|")?;
+    for (k, v) in &machine {
+        writeln!(md, "| {k} | {v} |")?;
+    }
+
+    writeln!(md, "\n## Goals and peers\n")?;
+    writeln!(
+        md,
+        "| figure | measured | goal / reference | ratio | goal met |"
+    )?;
+    writeln!(md, "|---|---|---|---|---|")?;
+    let ups = num(learner, "updates_per_s");
+    writeln!(
+        md,
+        "| learner updates/s (batch {}, one thread) | {} | >= {} | {}x the SB3 peer's ~{}/s | {} |",
+        fmt(num(learner, "batch")),
+        fmt(ups),
+        fmt(GOAL_UPDATES_PER_S),
+        fmt(ups / PEER_UPDATES_PER_S),
+        fmt(PEER_UPDATES_PER_S),
+        verdict(ups >= GOAL_UPDATES_PER_S, ups)
+    )?;
+    let gf = num(learner, "gflops");
+    let peak = num(learner, "matmul_peak_gflops_512");
+    writeln!(
+        md,
+        "| learner GFLOP/s achieved | {} | 512^3 f32 matmul peak {} GFLOP/s | {:.1}% of peak | |",
+        fmt(gf),
+        fmt(peak),
+        100.0 * gf / peak
+    )?;
+    let inproc = num(prior, "inprocess_sample_us_p50");
+    let rt = num(prior, "ipc_roundtrip_us_p50");
+    let rt_goal = 3.0 * inproc + 10.0;
+    writeln!(
+        md,
+        "| prior IPC round trip p50 (us, 1 state) | {} (p99 {}) | <= 3 x in-process {} + 10 = {} | {}x in-process | {} |",
+        fmt(rt),
+        fmt(num(prior, "ipc_roundtrip_us_p99")),
+        fmt(inproc),
+        fmt(rt_goal),
+        fmt(rt / inproc),
+        verdict(rt <= rt_goal, rt)
+    )?;
+    let batched = num(prior, "ipc_batched_samples_per_s");
+    writeln!(
+        md,
+        "| prior IPC samples/s ({} states per request) | {} | >= {} | {}x in-process batched ({}) | {} |",
+        fmt(num(prior, "batch")),
+        fmt(batched),
+        fmt(GOAL_BATCHED_SAMPLES_PER_S),
+        fmt(batched / num(prior, "inprocess_batched_samples_per_s")),
+        fmt(num(prior, "inprocess_batched_samples_per_s")),
+        verdict(batched >= GOAL_BATCHED_SAMPLES_PER_S, batched)
+    )?;
+    for n in [1, 2] {
+        let (steps, fleet_ups) = fleet_rate(&format!("fleet:{n}:train"));
+        writeln!(
+            md,
+            "| fleet env steps/s, {n} actor(s), 1 update/step | {} | >= {} | {}x the peer's ~{}/s | {} |",
+            fmt(steps),
+            fmt(GOAL_FLEET_STEPS_PER_S),
+            fmt(steps / PEER_STEPS_PER_S),
+            fmt(PEER_STEPS_PER_S),
+            verdict(steps >= GOAL_FLEET_STEPS_PER_S, steps)
+        )?;
+        writeln!(
+            md,
+            "| learner updates/s inside that fleet | {} | `learner bench` {} | {:.0}% of the bench | |",
+            fmt(fleet_ups),
+            fmt(ups),
+            100.0 * fleet_ups / ups
+        )?;
+    }
+    let (free1, _) = fleet_rate("fleet:1:notrain");
+    let (free2, _) = fleet_rate("fleet:2:notrain");
+    let ideal = machine
+        .iter()
+        .find(|(k, _)| k == "nproc")
+        .and_then(|(_, v)| v.parse::<f64>().ok())
+        .map_or(2.0, |cores: f64| cores.clamp(1.0, 2.0));
+    writeln!(
+        md,
+        "| fleet env steps/s, training off: 1 / 2 actors | {} / {} | scale with cores (ideal {}x here; learner, prior and actors share the cores) | {}x | {} |",
+        fmt(free1),
+        fmt(free2),
+        fmt(ideal),
+        fmt(free2 / free1),
+        verdict(free2 / free1 >= 0.8 * ideal, free2)
+    )?;
+    if let Some(a) = find("actor") {
+        writeln!(
+            md,
+            "| one actor, steps/s: policy only 1 / 64 envs | {} / {} | | | |",
+            fmt(num(a, "policy_envs1_steps_per_s")),
+            fmt(num(a, "policy_envs64_steps_per_s"))
+        )?;
+        writeln!(
+            md,
+            "| one actor, steps/s at eps {}: prior in-process 1 / 64 envs | {} / {} | | | |",
+            fmt(num(a, "eps")),
+            fmt(num(a, "prior_inprocess_envs1_steps_per_s")),
+            fmt(num(a, "prior_inprocess_envs64_steps_per_s"))
+        )?;
+        writeln!(
+            md,
+            "| one actor, steps/s at eps {}: prior over IPC 1 / 64 envs | {} / {} | | {}x / {}x in-process | |",
+            fmt(num(a, "eps")),
+            fmt(num(a, "prior_ipc_envs1_steps_per_s")),
+            fmt(num(a, "prior_ipc_envs64_steps_per_s")),
+            fmt(num(a, "ipc_over_inprocess_envs1")),
+            fmt(num(a, "ipc_over_inprocess_envs64"))
+        )?;
+    }
+
+    writeln!(md, "\n## Every figure and its command\n")?;
+    for r in &records {
+        writeln!(md, "### {}\n\n```sh\n{}\n```\n", r.kind, r.command)?;
+        writeln!(md, "| key | value |\n|---|---|")?;
+        if let Value::Object(map) = &r.json {
+            for (k, v) in map {
+                let shown = match v {
+                    Value::Number(n) => fmt(n.as_f64().unwrap_or(f64::NAN)),
+                    Value::Null => "null".into(),
+                    other => other.to_string().trim_matches('"').to_string(),
+                };
+                writeln!(md, "| {k} | {shown} |")?;
+            }
+        }
+        if r.kind.starts_with("fleet:") {
+            let wall = num(&r.json, "wall_s");
+            writeln!(
+                md,
+                "| *env steps/s (transitions / wall_s)* | {} |\n| *updates/s (updates / wall_s)* | {} |",
+                fmt(num(&r.json, "transitions") / wall),
+                fmt(num(&r.json, "updates") / wall)
+            )?;
+        }
+        writeln!(md)?;
+    }
+    Ok(md)
+}

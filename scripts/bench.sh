@@ -1,0 +1,113 @@
+#!/usr/bin/env bash
+# Run every benchmark on a release build and write BENCHMARKS.md.
+#
+#   scripts/bench.sh [--out BENCHMARKS.md] [--episodes E] [--free-episodes E] [--quick]
+#
+# learner bench; prior bench and actor bench on a small cross prior trained here; fleets
+# (method cap, pinned) with 1 and 2 actors at one update per step and with training off.
+# The binaries compute every figure and ratio (`learner bench --report` renders the file);
+# this script only runs them and collects their JSON.
+# Environment: MDNP_BIN (folder of the binaries; default: CARGO_TARGET_DIR or target/, built
+# here), MDNP_RUNS (fleet run folders; default: a temporary folder).
+set -euo pipefail
+
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+out=$root/BENCHMARKS.md
+episodes=150
+free_episodes=3000
+quick=0
+while (($#)); do
+  case "$1" in
+    --out) out=$2; shift 2 ;;
+    --episodes) episodes=$2; shift 2 ;;
+    --free-episodes) free_episodes=$2; shift 2 ;;
+    --quick) quick=1; shift ;;
+    -h | --help) sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    *) echo "bench.sh: unknown flag '$1'" >&2; exit 1 ;;
+  esac
+done
+
+if [[ -n "${MDNP_BIN:-}" ]]; then
+  bin=$MDNP_BIN
+else
+  (cd "$root" && cargo build --release --workspace --bins -q)
+  bin=${CARGO_TARGET_DIR:-$root/target}/release
+fi
+export MDNP_BIN=$bin
+
+work=$(mktemp -d "${TMPDIR:-/tmp}/mdnp-bench.XXXXXX")
+export MDNP_RUNS=${MDNP_RUNS:-$work/runs}
+fleets=()
+cleanup() {
+  local f
+  for f in "${fleets[@]}"; do
+    "$root/scripts/fleet.sh" down "$f" >/dev/null 2>&1 || true
+  done
+  rm -rf "$work"
+}
+trap cleanup EXIT
+
+records=$work/records.tsv
+: >"$records"
+machine() { printf 'machine\t%s\t%s\n' "$1" "$2" >>"$records"; }
+# record KIND COMMAND...: run it, keep its last stdout line (JSON) with the command.
+record() {
+  local kind=$1 json
+  shift
+  echo "bench.sh: $*" >&2
+  json=$("$@" | tail -n 1)
+  printf '%s\t%s\t%s\n' "$kind" "${*/#$bin\//}" "$json" >>"$records"
+}
+
+machine date "$(date -u '+%Y-%m-%d %H:%M UTC')"
+machine commit "$(git -C "$root" rev-parse --short HEAD 2>/dev/null || echo unknown)"
+machine nproc "$(nproc)"
+machine cpu "$(grep -m 1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//')"
+machine "load before (uptime)" "$(uptime)"
+
+if ((quick)); then
+  lb=(--updates 1000 --replay 100000)
+  pb=(--samples 2000 --roundtrips 1000 --batches 200)
+  ab=(--seconds 0.5)
+else
+  lb=()
+  pb=()
+  ab=()
+fi
+
+# A small cross prior with the default architecture (the timings depend on its shape, not on
+# how well it is trained).
+"$bin/prior" collect --domain cross --pairs 4000 --out "$work/cross.csv" >/dev/null
+"$bin/prior" train --data "$work/cross.csv" --domain cross --components 2 --epochs 2 \
+  --out "$work/cross.bin" >/dev/null
+model=$work/cross.bin
+
+record learner "$bin/learner" bench "${lb[@]}"
+record prior "$bin/prior" bench --model "$model" "${pb[@]}"
+record actor "$bin/actor" bench --model "$model" "${ab[@]}"
+
+# fleet KIND ACTORS EPISODES [learner flags...]: one pinned cap fleet; its summary.json.
+fleet() {
+  local kind=$1 actors=$2 eps=$3 name
+  shift 3
+  name=bench$$-${kind//:/-}
+  fleets+=("$name")
+  local up=("$root/scripts/fleet.sh" up "$name" --domain cross --method cap --actors "$actors"
+    --prior "$model" --episodes "$eps" --seed 1 --pin)
+  (($#)) && up+=(-- "$@")
+  echo "bench.sh: ${up[*]}" >&2
+  "${up[@]}" >/dev/null
+  "$root/scripts/fleet.sh" wait "$name" --timeout 600
+  printf '%s\t%s\t%s\n' "$kind" "scripts/fleet.sh up $name ${up[*]:3}" \
+    "$(tr -d '\n' <"$MDNP_RUNS/$name/summary.json")" >>"$records"
+  "$root/scripts/fleet.sh" down "$name" >/dev/null 2>&1 || true
+}
+
+fleet fleet:1:train 1 "$episodes"
+fleet fleet:2:train 2 "$episodes"
+fleet fleet:1:notrain 1 "$free_episodes" --updates-per-step 0
+fleet fleet:2:notrain 2 "$free_episodes" --updates-per-step 0
+
+machine "load after (uptime)" "$(uptime)"
+"$bin/learner" bench --report "$records" >"$out"
+echo "bench.sh: wrote $out" >&2
