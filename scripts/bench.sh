@@ -97,9 +97,21 @@ fleet() {
   (($#)) && up+=(-- "$@")
   echo "bench.sh: ${up[*]}" >&2
   "${up[@]}" >/dev/null
+  # The learner's on-CPU and runqueue-wait nanoseconds (/proc/PID/schedstat), last read while
+  # it runs: on a shared machine they tell how much of wall_s it actually had a core.
+  local pid sched="" s
+  pid=$(cat "$MDNP_RUNS/$name/learner.pid")
+  while s=$(cat "/proc/$pid/schedstat" 2>/dev/null); do
+    sched=$s
+    sleep 0.1
+  done
   "$root/scripts/fleet.sh" wait "$name" --timeout 600
+  local run_ns wait_ns
+  read -r run_ns wait_ns _ <<<"${sched:-0 0 0}"
   printf '%s\t%s\t%s\n' "$kind" "scripts/fleet.sh up $name ${up[*]:3}" \
     "$(tr -d '\n' <"$MDNP_RUNS/$name/summary.json")" >>"$records"
+  printf '%s\t%s\t{"learner_run_ns": %s, "learner_runqueue_wait_ns": %s}\n' "cpu:$kind" \
+    "/proc/LEARNER_PID/schedstat while it ran" "$run_ns" "$wait_ns" >>"$records"
   "$root/scripts/fleet.sh" down "$name" >/dev/null 2>&1 || true
 }
 

@@ -172,6 +172,22 @@ pub fn render(path: &Path) -> Result<String> {
             fmt(ups),
             100.0 * fleet_ups / ups
         )?;
+        if let (Some(s), Some(c)) = (
+            find(&format!("fleet:{n}:train")),
+            find(&format!("cpu:fleet:{n}:train")),
+        ) {
+            let run_s = num(c, "learner_run_ns") * 1e-9;
+            let wait_s = num(c, "learner_runqueue_wait_ns") * 1e-9;
+            let wall = num(s, "wall_s");
+            writeln!(
+                md,
+                "| learner updates per on-CPU second inside that fleet | {} | `learner bench` {} per on-CPU second | on a core {:.0}% of wall_s, runnable but waiting for one {:.0}% | |",
+                fmt(num(s, "updates") / run_s),
+                fmt(num(learner, "updates_per_cpu_s")),
+                100.0 * run_s / wall,
+                100.0 * wait_s / wall
+            )?;
+        }
     }
     let (free1, _) = fleet_rate("fleet:1:notrain");
     let (free2, _) = fleet_rate("fleet:2:notrain");
