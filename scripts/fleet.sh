@@ -255,6 +255,10 @@ case "$cmd" in
       sleep 0.1
     done
     code=$(cat "$dir/learner.exit")
+    if [[ "$code" == 0 && ! -f "$dir/summary.json" ]]; then
+      # A SIGTERM/SIGINT stops the learner cleanly (exit 0) after it saved a checkpoint.
+      die "the learner of '$name' was stopped before the run finished (checkpoint $dir/learner.ckpt): 'fleet.sh restart $name learner' continues it"
+    fi
     if [[ "$code" != 0 ]]; then
       echo "fleet.sh: the learner of '$name' exited with $code; its log ends:" >&2
       tail -n 5 "$dir/learner.log" >&2 || true

@@ -66,7 +66,7 @@ fn main() -> ExitCode {
             bench::run(&bench::BenchArgs::parse_from(std::env::args_os().skip(1)))
         });
     }
-    common::cli::run(|| run(&Args::parse()))
+    common::cli::run(|| run(&common::cli::parse::<Args>()))
 }
 
 /// What waits to be sent, in order: episode statistics and transition batches.

@@ -26,6 +26,28 @@ pub fn run(body: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
     }
 }
 
+/// Parse the command line like `T::parse()`, but a malformed one is one `error: ...` line and
+/// exit code 1 (clap's own is several lines and exit 2); `--help` and `--version` as usual.
+pub fn parse<T: clap::Parser>() -> T {
+    match T::try_parse() {
+        Ok(t) => t,
+        Err(e) => match e.kind() {
+            clap::error::ErrorKind::DisplayHelp
+            | clap::error::ErrorKind::DisplayVersion
+            | clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => e.exit(),
+            _ => {
+                let text = e.render().to_string();
+                let line = text
+                    .lines()
+                    .find(|l| !l.trim().is_empty())
+                    .unwrap_or("error: invalid arguments");
+                eprintln!("{line} (see --help)");
+                std::process::exit(1);
+            }
+        },
+    }
+}
+
 /// clap value parser for `--domain`: `cross`, `pothole` or a TOML file's path.
 pub fn parse_domain(arg: &str) -> Result<crate::domain::Domain, String> {
     crate::domain::Domain::from_arg(arg).map_err(|e| format!("{e:#}"))

@@ -1203,8 +1203,9 @@ pub enum SeqStatus {
     Duplicate,
 }
 
-/// Per-actor sequence accounting on the learner side.
-#[derive(Debug, Default, Clone)]
+/// Per-actor sequence accounting on the learner side (serialisable: it is part of the learner's
+/// checkpoint, so a restarted learner counts the messages lost with its predecessor as gaps).
+#[derive(Debug, Default, Clone, serde::Serialize, serde::Deserialize)]
 pub struct SeqTracker {
     next: HashMap<u32, (u32, u64)>,
     resumed: bool,

@@ -2,6 +2,7 @@
 //! mixture density network, DDPG), replay, exploration, file formats and the iceoryx2 fleet
 //! plumbing. Every binary is a thin loop around this crate.
 
+pub mod checkpoint;
 pub mod cli;
 pub mod ddpg;
 pub mod domain;

@@ -206,8 +206,15 @@ impl PriorModel {
     /// Read a model; a truncated, corrupted, foreign or inconsistent file is refused with an
     /// error naming it.
     pub fn load(path: &Path) -> Result<Self> {
-        let m: PriorModel = crate::files::load(path, PRIOR_KIND, PRIOR_VERSION)?;
-        let what = path.display();
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        Self::decode(&bytes, &path.display().to_string())
+    }
+
+    /// [`PriorModel::load`] from bytes; `what` names the source in errors. Never panics, whatever
+    /// the bytes.
+    pub fn decode(bytes: &[u8], what: &str) -> Result<Self> {
+        let m: PriorModel = crate::files::decode(bytes, PRIOR_KIND, PRIOR_VERSION, what)?;
         if m.state_dim != 2
             || m.action_dim != 2
             || m.mdn.input_dim != m.state_dim
@@ -445,5 +452,41 @@ mod tests {
             assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)));
         }
         assert_ne!(derive_seed(0, 1, 2), derive_seed(0, 2, 1));
+    }
+
+    /// Re-frame `payload` with a valid header and CRC, so the decoder gets past the checksum
+    /// and must cope with the mutated payload itself.
+    fn reframe(payload: &[u8]) -> Vec<u8> {
+        let mut out = crate::files::MAGIC.to_vec();
+        let mut tag = [0u8; 8];
+        tag[..PRIOR_KIND.len()].copy_from_slice(PRIOR_KIND.as_bytes());
+        out.extend_from_slice(&tag);
+        out.extend_from_slice(&PRIOR_VERSION.to_le_bytes());
+        out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
+        out.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
+        out.extend_from_slice(payload);
+        out
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(128))]
+        #[test]
+        fn decoding_arbitrary_or_mutated_bytes_never_panics(
+            junk in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..300),
+            flips in proptest::collection::vec((proptest::prelude::any::<usize>(), 1u8..=255), 1..6),
+            cut in proptest::prelude::any::<usize>(),
+        ) {
+            let _ = PriorModel::decode(&junk, "fuzz");
+            let framed = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &tiny_model(Domain::cross())).unwrap();
+            let payload = &framed[32..];
+            let mut mutated = payload.to_vec();
+            for (i, x) in &flips {
+                let n = mutated.len();
+                mutated[i % n] ^= x;
+            }
+            let _ = PriorModel::decode(&reframe(&mutated), "fuzz");
+            let _ = PriorModel::decode(&reframe(&payload[..cut % payload.len()]), "fuzz");
+            let _ = PriorModel::decode(&reframe(&junk), "fuzz");
+        }
     }
 }

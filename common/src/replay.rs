@@ -83,6 +83,21 @@ impl ReplayBuffer {
         self.pushed
     }
 
+    /// Whether the fields agree with each other (a decoded buffer must, before use).
+    pub fn is_consistent(&self) -> bool {
+        let n = self.rewards.len();
+        self.capacity > 0
+            && self.len <= self.capacity
+            && n == self.len
+            && self.head < self.capacity
+            && self.head <= n
+            && self.states.len() == 2 * n
+            && self.actions.len() == 2 * n
+            && self.next_states.len() == 2 * n
+            && self.terminated.len() == n
+            && self.pushed >= self.len as u64
+    }
+
     pub fn push(&mut self, t: &Transition) {
         let i = self.head;
         if self.len < self.capacity && i == self.rewards.len() {

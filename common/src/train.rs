@@ -387,6 +387,11 @@ impl EpisodesWriter {
         })
     }
 
+    /// The header line `create` writes before the first row (the contract columns).
+    pub fn header_line() -> &'static str {
+        "actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s\n"
+    }
+
     /// Continue an existing file (after a restart); rows are appended without a header.
     pub fn append(path: &Path) -> Result<Self> {
         let file = std::fs::OpenOptions::new()

@@ -7,8 +7,18 @@
 //! by backpressure on its lossless experience channel instead of outrunning the learner.
 //! `--lockstep` (one actor): the policy is republished after every transition's updates and the
 //! actor waits for it, which reproduces a solo run bit for bit.
+//!
+//! Checkpoints: every `--checkpoint-every` updates and when a termination request (SIGTERM,
+//! SIGINT) stops it, the learner writes `DIR/learner.ckpt` ([`LearnerCheckpoint`]). A stopped
+//! learner exits 0 *without* a `summary.json` (the run is not finished) and without telling the
+//! fleet to stop: the actors keep their unsent experience in their outboxes until
+//! `learner ... --resume` continues from the checkpoint. The restarted learner rewrites
+//! `episodes.csv` to exactly the checkpoint's records (episodes it had received after the last
+//! checkpoint are lost with it; the actors' messages it missed are counted as sequence gaps)
+//! and its first policy is the checkpoint's actor network. Lockstep runs write no checkpoints.
 
 use anyhow::{bail, Context, Result};
+use common::checkpoint::{LearnerCheckpoint, RunIdentity};
 use common::explore::Method;
 use common::ipc::{
     self, ControlPublisher, ExperienceSubscriber, PolicyHeader, PolicyPublisher, SeqTracker, Wake,
@@ -27,6 +37,10 @@ pub struct FleetOptions {
     /// Updates allowed to be due before the learner stops taking experience.
     pub rate_tolerance: u64,
     pub ready_file: Option<PathBuf>,
+    /// Write `out/learner.ckpt` every this many updates (0: only when stopped by a signal).
+    pub checkpoint_every: u64,
+    /// Continue from `out/learner.ckpt`.
+    pub resume: bool,
 }
 
 /// Everything the learner counts besides the networks.
@@ -51,26 +65,121 @@ pub fn write_ready(path: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
+/// FNV-1a of the actor network's flat weights (little-endian f32): logged when a checkpoint is
+/// saved and when a learner resumes from one, so a restart can be checked from the logs.
+pub fn actor_fingerprint(learner: &Learner) -> u64 {
+    let mut params = vec![0.0f32; learner.ddpg.actor.num_params()];
+    learner.ddpg.actor.write_flat(&mut params);
+    let bytes: Vec<u8> = params.iter().flat_map(|p| p.to_le_bytes()).collect();
+    common::files::fnv1a(&bytes)
+}
+
+/// Rewrite `episodes.csv` to exactly `records` (temp file + rename), then open it for append.
+fn rewrite_episodes(path: &Path, records: &[EpisodeRecord]) -> Result<EpisodesWriter> {
+    let tmp = path.with_extension("csv.resume-tmp");
+    std::fs::write(&tmp, EpisodesWriter::header_line())
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    {
+        let mut w = EpisodesWriter::append(&tmp)?;
+        for r in records {
+            w.write(r)?;
+        }
+    }
+    std::fs::File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .with_context(|| format!("syncing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    EpisodesWriter::append(path)
+}
+
+fn save_checkpoint(
+    path: &Path,
+    config: &TrainConfig,
+    learner: &Learner,
+    state: &RunState,
+    wall_s: f64,
+) -> Result<()> {
+    let ckpt = LearnerCheckpoint {
+        run: RunIdentity::of(config),
+        learner: learner.clone(),
+        records: state.records.clone(),
+        prior_fallbacks: state.prior_fallbacks,
+        seq: state.seq.clone(),
+        wall_s,
+    };
+    ckpt.save(path)?;
+    tracing::info!(
+        "checkpoint saved: {} updates, {} episodes, {} transitions, actor weights fnv {:016x}",
+        learner.ddpg.updates,
+        state.records.len(),
+        learner.transitions(),
+        actor_fingerprint(learner)
+    );
+    Ok(())
+}
+
 pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("creating {}", opts.out.display()))?;
+    let ckpt_path = opts.out.join("learner.ckpt");
+    let episodes_path = opts.out.join("episodes.csv");
+    if opts.resume && opts.lockstep {
+        bail!("--resume does not combine with --lockstep (a lockstep run cannot be continued bit for bit)");
+    }
+    // Load the checkpoint before touching IPC or files: a bad one is refused with nothing changed.
+    let resumed = if opts.resume {
+        Some(LearnerCheckpoint::load_for(&ckpt_path, config).context("--resume")?)
+    } else {
+        None
+    };
     let node = ipc::open_node(&opts.fleet, 0, "learner")?;
     let mut experience = ExperienceSubscriber::new(&node, &opts.fleet)?;
-    let mut learner = Learner::new(config);
+    let (mut learner, mut state, clock0, mut episodes_csv) = match resumed {
+        Some(c) => {
+            let _ = std::fs::remove_file(opts.out.join("summary.json"));
+            let csv = rewrite_episodes(&episodes_path, &c.records)?;
+            tracing::info!(
+                "resumed from {}: {} updates, {} episodes, {} transitions, {} sequence gaps so far, actor weights fnv {:016x}",
+                ckpt_path.display(),
+                c.learner.ddpg.updates,
+                c.records.len(),
+                c.learner.transitions(),
+                c.seq.gaps,
+                actor_fingerprint(&c.learner)
+            );
+            let state = RunState {
+                records: c.records,
+                prior_fallbacks: c.prior_fallbacks,
+                seq: c.seq,
+            };
+            (c.learner, state, c.wall_s, csv)
+        }
+        None => {
+            // A fresh run: an old checkpoint would be resumed by a later restart, so remove it.
+            let _ = std::fs::remove_file(&ckpt_path);
+            let state = RunState {
+                records: Vec::new(),
+                prior_fallbacks: 0,
+                seq: SeqTracker::new(),
+            };
+            (
+                Learner::new(config),
+                state,
+                0.0,
+                EpisodesWriter::create(&episodes_path)?,
+            )
+        }
+    };
     let param_count = learner.ddpg.actor.num_params();
     let mut policy = PolicyPublisher::new(&node, &opts.fleet, param_count)?;
     let mut control = ControlPublisher::new(&node, &opts.fleet)?;
     control.send(false)?;
     let waker = Waker::new(Duration::ZERO)?;
-    let mut episodes_csv = EpisodesWriter::create(&opts.out.join("episodes.csv"))?;
-    let mut state = RunState {
-        records: Vec::new(),
-        prior_fallbacks: 0,
-        seq: SeqTracker::new(),
-    };
     let mut params = vec![0.0f32; param_count];
     let start = Instant::now();
-    let mut last_published = 0u64;
+    let wall = |start: &Instant| clock0 + start.elapsed().as_secs_f64();
+    let mut last_checkpoint = learner.ddpg.updates;
+    let mut last_published = learner.ddpg.updates;
     let mut losses = LossMeans::default();
     let mut publish = |learner: &Learner,
                        records: usize,
@@ -104,7 +213,17 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     tracing::info!(fleet = %opts.fleet, lockstep = opts.lockstep, "learner ready: {} episodes to run", config.episodes);
 
     let mut inbox: Vec<ipc::Experience> = Vec::new();
+    let finished_already = state.records.len() as u64 >= config.episodes;
+    let mut terminated = false;
     'run: loop {
+        if finished_already {
+            break 'run;
+        }
+        // A busy learner may never wait: look for a termination request every round too.
+        if ipc::termination_requested() {
+            terminated = true;
+            break 'run;
+        }
         policy.maintain()?;
         control.maintain()?;
         // Take experience unless the learner is too far behind (then actors are held back).
@@ -127,7 +246,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             }
             if let Some(e) = msg.episode() {
                 let (mut record, extras) = EpisodeRecord::from_wire(msg.actor, e);
-                record.wall_s = start.elapsed().as_secs_f64();
+                record.wall_s = wall(&start);
                 state.prior_fallbacks += extras.prior_fallbacks as u64;
                 episodes_csv.write(&record)?;
                 tracing::debug!(
@@ -167,10 +286,17 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 last_published = learner.ddpg.updates;
             }
         }
+        if !opts.lockstep
+            && opts.checkpoint_every > 0
+            && learner.ddpg.updates >= last_checkpoint + opts.checkpoint_every
+        {
+            save_checkpoint(&ckpt_path, config, &learner, &state, wall(&start))?;
+            last_checkpoint = learner.ddpg.updates;
+        }
         if took == 0 && trained == 0 {
             match waker.wait(&[experience.listener()], Duration::from_millis(200))? {
                 Wake::Terminate => {
-                    tracing::info!("termination requested: stopping the fleet's run early");
+                    terminated = true;
                     break 'run;
                 }
                 Wake::Notified(_) | Wake::Timeout => {}
@@ -178,6 +304,17 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         }
     }
 
+    if terminated {
+        // Stopped, not finished: save, and leave the fleet running (the actors keep their
+        // experience in their outboxes until a learner resumes). No summary.json.
+        if opts.lockstep {
+            tracing::info!("termination requested: lockstep run stopped (no checkpoint)");
+        } else {
+            tracing::info!("termination requested: saving a checkpoint and exiting");
+            save_checkpoint(&ckpt_path, config, &learner, &state, wall(&start))?;
+        }
+        return Ok(());
+    }
     // The end of the run: tell everyone, then write the results.
     publish(&learner, state.records.len(), true, &mut policy)?;
     control.send(true)?;
@@ -186,7 +323,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     summary.sequence_gaps = state.seq.gaps;
     summary.prior_fallbacks = state.prior_fallbacks;
     summary.updates = learner.ddpg.updates;
-    summary.wall_s = start.elapsed().as_secs_f64();
+    summary.wall_s = wall(&start);
     summary.write(&opts.out.join("summary.json"))?;
     tracing::info!(
         "run over: {} episodes, {} transitions, {} updates, {} sequence gaps, {:.1}s",

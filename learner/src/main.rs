@@ -110,6 +110,13 @@ struct RunArgs {
     /// Fleet: updates allowed to be due before actors are held back by backpressure.
     #[arg(long, default_value_t = 64)]
     rate_tolerance: u64,
+    /// Fleet: write the checkpoint DIR/learner.ckpt every this many updates (0: only when a
+    /// SIGTERM/SIGINT stops the learner, which always saves one).
+    #[arg(long, default_value_t = 5000)]
+    checkpoint_every: u64,
+    /// Fleet: continue the run from DIR/learner.ckpt (rewrites DIR/episodes.csv to its records).
+    #[arg(long)]
+    resume: bool,
     /// Write this file once the learner's ports are open (scripts wait for it).
     #[arg(long)]
     ready_file: Option<PathBuf>,
@@ -161,7 +168,7 @@ impl RunArgs {
 
 fn main() -> ExitCode {
     common::cli::run(|| {
-        let cli = Cli::parse();
+        let cli = common::cli::parse::<Cli>();
         match cli.command {
             Some(Command::Bench(args)) => bench::run(&args),
             Some(Command::Report(args)) => report::run(&args),
@@ -177,6 +184,10 @@ fn main() -> ExitCode {
 }
 
 fn solo(args: &RunArgs) -> Result<()> {
+    anyhow::ensure!(
+        !args.resume,
+        "--resume continues a fleet learner (--fleet NAME) from DIR/learner.ckpt; a solo run has no checkpoint"
+    );
     let config = args.train_config()?;
     let prior = match (&args.prior, config.method) {
         (Some(path), _) => Some(
@@ -239,6 +250,8 @@ fn fleet_learner(args: &RunArgs) -> Result<()> {
         publish_every: args.publish_every.max(1),
         rate_tolerance: args.rate_tolerance,
         ready_file: args.ready_file.clone(),
+        checkpoint_every: args.checkpoint_every,
+        resume: args.resume,
     };
     fleet::run(&config, &opts)
 }

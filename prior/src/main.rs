@@ -341,7 +341,7 @@ fn read_states(path: &std::path::Path) -> anyhow::Result<Vec<Point>> {
 
 fn main() -> ExitCode {
     common::cli::run(|| {
-        let cli = Cli::parse();
+        let cli = common::cli::parse::<Cli>();
         match cli.command {
             Command::Bench(args) => bench::run(&args),
             Command::Serve {

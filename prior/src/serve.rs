@@ -27,6 +27,11 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
     );
     let mut served = 0u64;
     loop {
+        // A busy prior may never wait: look for a termination request every round too.
+        if ipc::termination_requested() {
+            tracing::info!("termination requested: {served} samples served");
+            return Ok(());
+        }
         let held = server.drain()?;
         if held > 0 {
             // One batched forward pass over every state of every held request.

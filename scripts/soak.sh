@@ -1,0 +1,152 @@
+#!/usr/bin/env bash
+# Soak test (not in CI): runs fleets (method cap, a prior, a learner, 3 actors) for MINUTES while
+# killing a random component every few seconds (SIGKILL or SIGTERM, at random) and restarting
+# it with `fleet.sh restart`. Each fleet runs to its end, then the invariants are checked:
+#   - the run finished (`fleet.sh wait` exit 0, summary.json written);
+#   - episodes.csv has exactly the requested episodes, each actor's episodes at most once per
+#     incarnation (indices increase, a restarted actor starts again at 1);
+#   - episodes missing inside an incarnation are no more than the reported sequence gaps;
+#   - nothing of the fleet is left in /dev/shm after `fleet.sh down`.
+# Then a new fleet starts, until MINUTES have passed. Prints one line per fleet and the totals.
+#
+#   scripts/soak.sh NAME MINUTES [EPISODES]     (EPISODES per fleet, default 300)
+#
+# Environment: MDNP_BIN, MDNP_RUNS as for fleet.sh; SOAK_SEED seeds the kill schedule.
+set -euo pipefail
+
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+fleet="$root/scripts/fleet.sh"
+runs=${MDNP_RUNS:-$root/runs}
+export MDNP_RUNS=$runs
+
+name=${1:-}
+minutes=${2:-}
+episodes=${3:-300}
+if [[ -z "$name" || ! "$minutes" =~ ^[0-9]+$ || ! "$episodes" =~ ^[0-9]+$ ]]; then
+  sed -n '2,13p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+  exit 1
+fi
+RANDOM=${SOAK_SEED:-$$}
+
+if [[ -z "${MDNP_BIN:-}" ]]; then
+  (cd "$root" && cargo build --release --workspace --bins -q)
+  MDNP_BIN="${CARGO_TARGET_DIR:-$root/target}/release"
+fi
+export MDNP_BIN
+work="$runs/$name-soak"
+mkdir -p "$work"
+# A small prior for the cap fleet and a short domain, so a fleet lasts tens of seconds.
+"$MDNP_BIN/prior" collect --domain cross --out "$work/cross.csv" --pairs 3000 --seed 1 2>/dev/null
+"$MDNP_BIN/prior" train --data "$work/cross.csv" --domain cross --components 2 --epochs 5 \
+  --out "$work/prior.bin" >/dev/null 2>&1
+printf 'base = "cross"\nmax_steps = 40\n' >"$work/domain.toml"
+
+actors=3
+comps=(prior learner)
+for ((i = 0; i < actors; i++)); do comps+=("actor-$i"); done
+
+end=$((SECONDS + 60 * minutes))
+round=0 total_kills=0 total_episodes=0 total_gaps=0 total_fallbacks=0 failures=0
+current=""
+cleanup() {
+  if [[ -n "$current" ]]; then "$fleet" down "$current" >/dev/null 2>&1 || true; fi
+}
+trap cleanup EXIT
+
+# Poll for COMP.exit (bounded): the component's watcher writes it when the process ends.
+await_exit() {
+  local f="$runs/$1/$2.exit" deadline=$((SECONDS + 30))
+  while [[ ! -f "$f" ]]; do
+    ((SECONDS < deadline)) || return 1
+    sleep 0.05
+  done
+}
+
+# Every actor's episode indices increase strictly, except where a new incarnation starts again
+# (at 1, or later when its first episodes were lost with a SIGKILLed learner); such restarts
+# may not outnumber that actor's restarts ($2: "id:count ..."). Prints the indices missing
+# inside incarnations, or fails on what can only be a duplicate.
+check_episodes() {
+  awk -F, -v restarts="$2" 'BEGIN { n = split(restarts, r, " "); for (i = 1; i <= n; i++) { split(r[i], kv, ":"); allowed[kv[1]] = kv[2] } }
+    NR > 1 {
+      a = $1; e = $2 + 0
+      if (a in last) {
+        if (e > last[a]) missing += e - last[a] - 1
+        else {
+          resets[a]++; missing += e - 1
+          if (resets[a] > allowed[a] + 0) { printf "actor %s: episode %d after %d is a duplicate (%d restarts)\n", a, e, last[a], allowed[a] > "/dev/stderr"; bad = 1 }
+        }
+      } else missing += e - 1
+      last[a] = e
+    }
+    END { if (bad) exit 1; print missing + 0 }' "$1"
+}
+
+while ((SECONDS < end)); do
+  round=$((round + 1))
+  current="$name-$round"
+  "$fleet" up "$current" --domain "$work/domain.toml" --method cap --prior "$work/prior.bin" \
+    --actors "$actors" --episodes "$episodes" --seed "$round" -- --checkpoint-every 1000 >/dev/null
+  dir="$runs/$current"
+  kills=0
+  declare -A restarted=()
+  while [[ ! -f "$dir/summary.json" ]] && ((SECONDS < end + 120)); do
+    sleep $((2 + RANDOM % 3))
+    [[ -f "$dir/summary.json" ]] && break
+    comp=${comps[RANDOM % ${#comps[@]}]}
+    sig=KILL
+    ((RANDOM % 2)) && sig=TERM
+    "$fleet" kill "$current" "$comp" --signal "$sig" >/dev/null 2>&1 || continue
+    if ! await_exit "$current" "$comp"; then
+      echo "soak: $comp of $current did not exit after SIG$sig" >&2
+      failures=$((failures + 1))
+      break
+    fi
+    kills=$((kills + 1))
+    code=$(cat "$dir/$comp.exit")
+    if [[ "$sig" == TERM && "$code" != 0 ]]; then
+      echo "soak: $comp of $current exited $code after SIGTERM (want 0)" >&2
+      failures=$((failures + 1))
+    fi
+    # Not after the run's end: a component started then would wait for a learner that is gone.
+    [[ -f "$dir/summary.json" ]] && break
+    "$fleet" restart "$current" "$comp" >/dev/null
+    [[ "$comp" == actor-* ]] && restarted[${comp#actor-}]=$((${restarted[${comp#actor-}]:-0} + 1))
+  done
+  counts=""
+  for ((i = 0; i < actors; i++)); do counts+="$i:${restarted[$i]:-0} "; done
+  if ! "$fleet" wait "$current" --timeout 300; then
+    echo "soak: fleet $current did not finish" >&2
+    failures=$((failures + 1))
+  fi
+  rows=$(($(wc -l <"$dir/episodes.csv") - 1))
+  want=$(jq .episodes "$dir/summary.json")
+  gaps=$(jq .sequence_gaps "$dir/summary.json")
+  fallbacks=$(jq .prior_fallbacks "$dir/summary.json")
+  if ! missing=$(check_episodes "$dir/episodes.csv" "$counts"); then
+    failures=$((failures + 1))
+    missing=-1
+  fi
+  if ((rows != episodes || want != episodes)); then
+    echo "soak: $current has $rows episode rows, summary $want, want $episodes" >&2
+    failures=$((failures + 1))
+  fi
+  if ((missing > gaps)); then
+    echo "soak: $current misses $missing episodes but reports only $gaps sequence gaps" >&2
+    failures=$((failures + 1))
+  fi
+  "$fleet" down "$current" >/dev/null
+  current=""
+  shm=$(find /dev/shm -maxdepth 1 -name "mdnp_$name-$round.*" | wc -l)
+  if ((shm > 0)); then
+    echo "soak: $shm /dev/shm files of $name-$round left after down" >&2
+    failures=$((failures + 1))
+  fi
+  echo "fleet $name-$round: kills $kills, episodes $rows, missing $missing, sequence_gaps $gaps, prior_fallbacks $fallbacks"
+  total_kills=$((total_kills + kills))
+  total_episodes=$((total_episodes + rows))
+  total_gaps=$((total_gaps + gaps))
+  total_fallbacks=$((total_fallbacks + fallbacks))
+done
+echo "soak $name: $round fleets, kills survived $total_kills, episodes $total_episodes, sequence_gaps $total_gaps, prior_fallbacks $total_fallbacks, failures $failures"
+((failures == 0))

@@ -1,0 +1,471 @@
+//! Reliability end-to-end tests: real signals (`fleet.sh kill NAME COMP --signal KILL|TERM`) on
+//! the real `prior`, `learner` and `actor` processes of a running fleet, then
+//! `fleet.sh restart`; the run must finish with every episode at most once per actor
+//! incarnation, and the summary must report (never hide) what was lost. Synchronisation is by
+//! polling files with deadlines, never by fixed sleeps. Every fleet has a unique name and is
+//! taken down by its guard.
+
+mod support;
+
+use support::{
+    check_each_episode_once, episodes, fails, ok, short_domain, summary, tiny_prior, wait_until,
+    Fleet, WorkDir,
+};
+
+/// Generous: the tests share 2 loaded cores with each other.
+const SECS: u64 = 240;
+
+fn wait_finished(fleet: &Fleet) {
+    ok(&fleet.run("wait", &["--timeout", &SECS.to_string()]));
+}
+
+/// The run finished with exactly `n` episode rows, each at most once per actor incarnation,
+/// and every episode missing inside an incarnation is accounted for by a sequence gap.
+fn check_run(
+    fleet: &Fleet,
+    n: usize,
+) -> (
+    serde_json::Value,
+    std::collections::BTreeMap<u32, (usize, u64)>,
+) {
+    let rows = episodes(&fleet.dir().join("episodes.csv"));
+    let s = summary(&fleet.dir());
+    assert_eq!(rows.len(), n, "episodes.csv rows");
+    assert_eq!(s["episodes"].as_u64().unwrap(), n as u64);
+    let per_actor = check_each_episode_once(&rows);
+    let missing: u64 = per_actor.values().map(|(_, m)| m).sum();
+    let gaps = s["sequence_gaps"].as_u64().unwrap();
+    assert!(
+        missing <= gaps,
+        "{missing} episodes missing but only {gaps} sequence gaps reported: {per_actor:?}"
+    );
+    (s, per_actor)
+}
+
+/// A fleet whose learner is the bottleneck (4 updates per step) so a kill lands mid-run.
+fn slow_ddpg_fleet(dir: &WorkDir, label: &str, actors: &str, episodes: &str) -> Fleet {
+    let domain = short_domain(dir, "cross", 30);
+    Fleet::up(
+        dir,
+        label,
+        &[
+            "--domain",
+            &domain,
+            "--method",
+            "ddpg",
+            "--actors",
+            actors,
+            "--episodes",
+            episodes,
+            "--seed",
+            "5",
+            "--",
+            "--updates-per-step",
+            "4",
+            "--checkpoint-every",
+            "300",
+        ],
+    )
+}
+
+#[test]
+fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
+    let dir = WorkDir::new("rel-learner-kill");
+    let fleet = slow_ddpg_fleet(&dir, "lkill", "2", "60");
+    wait_until(SECS, "a checkpoint and 10 episodes", || {
+        fleet.log("learner").contains("checkpoint saved") && fleet.episode_rows() >= 10
+    });
+    fleet.kill("learner", "KILL");
+    assert_eq!(fleet.exit_code("learner", SECS), 128 + 9);
+    // The actors keep running (their outboxes hold the experience) while the learner is gone.
+    let status = String::from_utf8(fleet.run("status", &[]).stdout).unwrap();
+    assert!(
+        status
+            .lines()
+            .any(|l| l.starts_with("actor-0") && l.contains("alive")),
+        "{status}"
+    );
+    ok(&fleet.run("restart", &["learner"]));
+    assert!(
+        fleet.log("learner").contains("resumed from"),
+        "{}",
+        fleet.log("learner")
+    );
+    wait_finished(&fleet);
+    let (s, per_actor) = check_run(&fleet, 60);
+    // No actor restarted: one incarnation each, both contributed.
+    assert_eq!(per_actor.len(), 2, "{per_actor:?}");
+    assert!(
+        per_actor.values().all(|(inc, _)| *inc == 1),
+        "{per_actor:?}"
+    );
+    eprintln!(
+        "learner kill -9: sequence_gaps {}, per actor (incarnations, missing) {per_actor:?}",
+        s["sequence_gaps"]
+    );
+    // Stale resources: after a kill -9 and `down`, nothing of the fleet is left in /dev/shm.
+    ok(&fleet.run("down", &[]));
+    assert!(
+        fleet.shm_files().is_empty(),
+        "left in /dev/shm: {:?}",
+        fleet.shm_files()
+    );
+}
+
+/// Log lines' "actor weights fnv XXXX" values, in order.
+fn fingerprints(log: &str, marker: &str) -> Vec<String> {
+    log.lines()
+        .filter(|l| l.contains(marker))
+        .filter_map(|l| l.split("actor weights fnv ").nth(1))
+        .map(|f| f.trim().to_string())
+        .collect()
+}
+
+#[test]
+fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
+    let dir = WorkDir::new("rel-sigterm");
+    let prior = tiny_prior(&dir);
+    let domain = short_domain(&dir, "cross", 30);
+    let fleet = Fleet::up(
+        &dir,
+        "term",
+        &[
+            "--domain",
+            &domain,
+            "--method",
+            "cap",
+            "--prior",
+            &prior,
+            "--actors",
+            "2",
+            "--episodes",
+            "60",
+            "--seed",
+            "6",
+            "--",
+            "--updates-per-step",
+            "4",
+        ],
+    );
+    wait_until(SECS, "5 episodes", || fleet.episode_rows() >= 5);
+    for comp in ["actor-1", "prior"] {
+        fleet.kill(comp, "TERM");
+        assert_eq!(
+            fleet.exit_code(comp, SECS),
+            0,
+            "{comp}:\n{}",
+            fleet.log(comp)
+        );
+        ok(&fleet.run("restart", &[comp]));
+    }
+    // The learner saves a checkpoint, exits 0 and does not claim the run finished.
+    fleet.kill("learner", "TERM");
+    assert_eq!(
+        fleet.exit_code("learner", SECS),
+        0,
+        "{}",
+        fleet.log("learner")
+    );
+    assert!(fleet.dir().join("learner.ckpt").exists());
+    assert!(!fleet.dir().join("summary.json").exists());
+    let err = fails(&fleet.run("wait", &[]));
+    assert!(err.contains("stopped before the run finished"), "{err}");
+    let saved = fingerprints(&fleet.log("learner"), "checkpoint saved");
+    ok(&fleet.run("restart", &["learner"]));
+    // The restarted learner's first policy is the checkpoint's actor network.
+    let resumed = fingerprints(&fleet.log("learner"), "resumed from");
+    assert_eq!(
+        resumed.last(),
+        saved.last(),
+        "saved {saved:?}, resumed {resumed:?}"
+    );
+    wait_finished(&fleet);
+    let (_, per_actor) = check_run(&fleet, 60);
+    assert!(per_actor[&0].0 == 1, "{per_actor:?}");
+    assert!(
+        per_actor.get(&1).is_some_and(|(inc, _)| *inc <= 2),
+        "{per_actor:?}"
+    );
+}
+
+#[test]
+fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
+    let dir = WorkDir::new("rel-prior-kill");
+    let prior = tiny_prior(&dir);
+    let domain = short_domain(&dir, "cross", 30);
+    let fleet = Fleet::up(
+        &dir,
+        "pkill",
+        &[
+            "--domain",
+            &domain,
+            "--method",
+            "cap",
+            "--prior",
+            &prior,
+            "--actors",
+            "2",
+            "--episodes",
+            "60",
+            "--seed",
+            "7",
+            "--",
+            "--updates-per-step",
+            "4",
+        ],
+    );
+    wait_until(SECS, "3 episodes", || fleet.episode_rows() >= 3);
+    fleet.kill("prior", "KILL");
+    assert_eq!(fleet.exit_code("prior", SECS), 128 + 9);
+    // Episodes finish without the prior (exploratory steps fall back to uniform).
+    let before = fleet.episode_rows();
+    wait_until(SECS, "2 episodes without the prior", || {
+        fleet.episode_rows() >= before + 2
+    });
+    ok(&fleet.run("restart", &["prior"]));
+    wait_finished(&fleet);
+    let (s, _) = check_run(&fleet, 60);
+    assert!(s["prior_fallbacks"].as_u64().unwrap() > 0, "{s}");
+    // The restarted prior answered requests again: it logs how many samples it served when the
+    // learner ends the run (the killed one never logged that line).
+    assert_eq!(fleet.exit_code("prior", SECS), 0);
+    let log = fleet.log("prior");
+    let served: u64 = log
+        .lines()
+        .filter(|l| l.contains("samples served"))
+        .last()
+        .and_then(|l| l.split(": ").last())
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no served count in the prior log:\n{log}"));
+    assert!(served > 0, "{log}");
+}
+
+#[test]
+fn restarted_actor_rejoins_as_a_new_incarnation() {
+    let dir = WorkDir::new("rel-actor-kill");
+    let fleet = slow_ddpg_fleet(&dir, "akill", "2", "60");
+    wait_until(SECS, "2 episodes of actor 1", || {
+        std::fs::read_to_string(fleet.dir().join("episodes.csv"))
+            .map(|t| t.lines().filter(|l| l.starts_with("1,")).count() >= 2)
+            .unwrap_or(false)
+    });
+    fleet.kill("actor-1", "KILL");
+    assert_eq!(fleet.exit_code("actor-1", SECS), 128 + 9);
+    ok(&fleet.run("restart", &["actor-1"]));
+    wait_finished(&fleet);
+    let (s, per_actor) = check_run(&fleet, 60);
+    assert_eq!(per_actor[&0].0, 1, "{per_actor:?}");
+    assert!(per_actor[&1].0 <= 2, "{per_actor:?}");
+    eprintln!(
+        "actor kill -9: sequence_gaps {}, {per_actor:?}",
+        s["sequence_gaps"]
+    );
+    ok(&fleet.run("down", &[]));
+    assert!(
+        fleet.shm_files().is_empty(),
+        "left in /dev/shm: {:?}",
+        fleet.shm_files()
+    );
+}
+
+#[test]
+fn two_fleets_with_the_same_component_names_stay_apart() {
+    let dir = WorkDir::new("rel-isolation");
+    let domain = short_domain(&dir, "cross", 20);
+    let a = Fleet::up(
+        &dir,
+        "isoa",
+        &[
+            "--domain",
+            &domain,
+            "--method",
+            "ddpg",
+            "--actors",
+            "1",
+            "--episodes",
+            "8",
+            "--seed",
+            "1",
+        ],
+    );
+    let b = Fleet::up(
+        &dir,
+        "isob",
+        &[
+            "--domain",
+            &domain,
+            "--method",
+            "ddpg",
+            "--actors",
+            "2",
+            "--episodes",
+            "14",
+            "--seed",
+            "2",
+        ],
+    );
+    wait_finished(&a);
+    wait_finished(&b);
+    let (sa, pa) = check_run(&a, 8);
+    let (sb, pb) = check_run(&b, 14);
+    assert_eq!(
+        (sa["seed"].as_u64(), sb["seed"].as_u64()),
+        (Some(1), Some(2))
+    );
+    // Fleet a has one actor: nothing of fleet b's actor 1 reached its learner.
+    assert_eq!(pa.keys().copied().collect::<Vec<_>>(), vec![0]);
+    assert!(pb.keys().all(|k| *k < 2));
+    assert_eq!(sa["sequence_gaps"], 0);
+    assert_eq!(sb["sequence_gaps"], 0);
+}
+
+#[test]
+fn bad_checkpoints_are_refused_with_one_clear_error() {
+    let dir = WorkDir::new("rel-bad-ckpt");
+    let out = dir.join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    let ckpt = out.join("learner.ckpt");
+    let resume = |fleet: &str| {
+        support::run(
+            "learner",
+            [
+                "--fleet",
+                fleet,
+                "--domain",
+                "cross",
+                "--episodes",
+                "4",
+                "--seed",
+                "1",
+                "--resume",
+                "--out",
+                out.to_str().unwrap(),
+            ],
+        )
+    };
+    let name = support::fleet_name("badckpt");
+    // Missing.
+    let err = fails(&resume(&name));
+    assert!(err.contains("learner.ckpt"), "{err}");
+    // A real checkpoint: SIGTERM a learner that has no actors.
+    let mut child = std::process::Command::new(support::bin("learner"))
+        .args([
+            "--fleet",
+            &name,
+            "--domain",
+            "cross",
+            "--episodes",
+            "4",
+            "--seed",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+            "--ready-file",
+        ])
+        .arg(out.join("ready"))
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_until(SECS, "the learner's ready file", || {
+        out.join("ready").exists()
+    });
+    let pid = child.id().to_string();
+    assert!(std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap()
+        .success());
+    assert!(child.wait().unwrap().success());
+    let good = std::fs::read(&ckpt).unwrap();
+    let _ = std::process::Command::new(support::bin("learner"))
+        .args(["purge", "--fleet", &name])
+        .output();
+    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        ("truncated", good[..good.len() / 2].to_vec(), "truncated"),
+        (
+            "flipped",
+            {
+                let mut b = good.clone();
+                let i = b.len() - 7;
+                b[i] ^= 0x40;
+                b
+            },
+            "corrupted",
+        ),
+        (
+            "foreign",
+            b"#!/bin/sh\necho not a checkpoint\n".to_vec(),
+            "not an mdn-priors file",
+        ),
+        (
+            "wrong kind",
+            {
+                let mut b = good.clone();
+                b[8..16].copy_from_slice(b"mdnprior");
+                b
+            },
+            "expected \"ckpt\"",
+        ),
+        (
+            "wrong version",
+            {
+                let mut b = good.clone();
+                b[16..20].copy_from_slice(&99u32.to_le_bytes());
+                b
+            },
+            "version 99",
+        ),
+    ];
+    for (label, bytes, want) in cases {
+        std::fs::write(&ckpt, &bytes).unwrap();
+        let err = fails(&resume(&name));
+        assert!(
+            err.contains(want) && err.contains("learner.ckpt"),
+            "{label}: {err}"
+        );
+        assert_eq!(
+            err.trim().lines().count(),
+            1,
+            "{label}: one error line, got:\n{err}"
+        );
+    }
+    // Another run's checkpoint (other seed).
+    std::fs::write(&ckpt, &good).unwrap();
+    let o = support::run(
+        "learner",
+        [
+            "--fleet",
+            &name,
+            "--domain",
+            "cross",
+            "--episodes",
+            "4",
+            "--seed",
+            "2",
+            "--resume",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    assert!(fails(&o).contains("another run"));
+}
+
+#[test]
+fn malformed_flags_are_one_error_line_with_exit_1() {
+    for (bin, args) in [
+        (
+            "prior",
+            &["sample", "--model", "m.bin", "--state", "10", "--n", "1"][..],
+        ),
+        ("learner", &["--solo", "--episodes", "many"][..]),
+        ("actor", &["--fleet", "f", "--id", "-3"][..]),
+        ("learner", &["--no-such-flag"][..]),
+    ] {
+        let err = fails(&support::run(bin, args));
+        assert_eq!(err.trim().lines().count(), 1, "{bin} {args:?}:\n{err}");
+        assert!(err.starts_with("error:"), "{bin} {args:?}:\n{err}");
+    }
+    // --help still prints the help and succeeds.
+    assert!(ok(&support::run("learner", ["--help"])).contains("--checkpoint-every"));
+}
