@@ -14,6 +14,9 @@ use support::{
 
 /// Generous: the tests share 2 loaded cores with each other.
 const SECS: u64 = 240;
+/// Episodes of the runs that are killed mid-run (long enough that the kills land mid-run).
+const N: usize = 120;
+const N_ARG: &str = "120";
 
 fn wait_finished(fleet: &Fleet) {
     ok(&fleet.run("wait", &["--timeout", &SECS.to_string()]));
@@ -24,6 +27,7 @@ fn wait_finished(fleet: &Fleet) {
 fn check_run(
     fleet: &Fleet,
     n: usize,
+    restarts: &[(u32, usize)],
 ) -> (
     serde_json::Value,
     std::collections::BTreeMap<u32, (usize, u64)>,
@@ -32,7 +36,7 @@ fn check_run(
     let s = summary(&fleet.dir());
     assert_eq!(rows.len(), n, "episodes.csv rows");
     assert_eq!(s["episodes"].as_u64().unwrap(), n as u64);
-    let per_actor = check_each_episode_once(&rows);
+    let per_actor = check_each_episode_once(&rows, restarts);
     let missing: u64 = per_actor.values().map(|(_, m)| m).sum();
     let gaps = s["sequence_gaps"].as_u64().unwrap();
     assert!(
@@ -71,7 +75,7 @@ fn slow_ddpg_fleet(dir: &WorkDir, label: &str, actors: &str, episodes: &str) -> 
 #[test]
 fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
     let dir = WorkDir::new("rel-learner-kill");
-    let fleet = slow_ddpg_fleet(&dir, "lkill", "2", "60");
+    let fleet = slow_ddpg_fleet(&dir, "lkill", "2", N_ARG);
     wait_until(SECS, "a checkpoint and 10 episodes", || {
         fleet.log("learner").contains("checkpoint saved") && fleet.episode_rows() >= 10
     });
@@ -92,7 +96,7 @@ fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
         fleet.log("learner")
     );
     wait_finished(&fleet);
-    let (s, per_actor) = check_run(&fleet, 60);
+    let (s, per_actor) = check_run(&fleet, N, &[]);
     // No actor restarted: one incarnation each, both contributed.
     assert_eq!(per_actor.len(), 2, "{per_actor:?}");
     assert!(
@@ -139,7 +143,7 @@ fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
             "--actors",
             "2",
             "--episodes",
-            "60",
+            N_ARG,
             "--seed",
             "6",
             "--",
@@ -180,7 +184,7 @@ fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
         "saved {saved:?}, resumed {resumed:?}"
     );
     wait_finished(&fleet);
-    let (_, per_actor) = check_run(&fleet, 60);
+    let (_, per_actor) = check_run(&fleet, N, &[(1, 1)]);
     assert!(per_actor[&0].0 == 1, "{per_actor:?}");
     assert!(
         per_actor.get(&1).is_some_and(|(inc, _)| *inc <= 2),
@@ -206,7 +210,7 @@ fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
             "--actors",
             "2",
             "--episodes",
-            "60",
+            N_ARG,
             "--seed",
             "7",
             "--",
@@ -224,7 +228,7 @@ fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
     });
     ok(&fleet.run("restart", &["prior"]));
     wait_finished(&fleet);
-    let (s, _) = check_run(&fleet, 60);
+    let (s, _) = check_run(&fleet, N, &[]);
     assert!(s["prior_fallbacks"].as_u64().unwrap() > 0, "{s}");
     // The restarted prior answered requests again: it logs how many samples it served when the
     // learner ends the run (the killed one never logged that line).
@@ -244,7 +248,7 @@ fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
 #[test]
 fn restarted_actor_rejoins_as_a_new_incarnation() {
     let dir = WorkDir::new("rel-actor-kill");
-    let fleet = slow_ddpg_fleet(&dir, "akill", "2", "60");
+    let fleet = slow_ddpg_fleet(&dir, "akill", "2", N_ARG);
     wait_until(SECS, "2 episodes of actor 1", || {
         std::fs::read_to_string(fleet.dir().join("episodes.csv"))
             .map(|t| t.lines().filter(|l| l.starts_with("1,")).count() >= 2)
@@ -254,7 +258,7 @@ fn restarted_actor_rejoins_as_a_new_incarnation() {
     assert_eq!(fleet.exit_code("actor-1", SECS), 128 + 9);
     ok(&fleet.run("restart", &["actor-1"]));
     wait_finished(&fleet);
-    let (s, per_actor) = check_run(&fleet, 60);
+    let (s, per_actor) = check_run(&fleet, N, &[(1, 1)]);
     assert_eq!(per_actor[&0].0, 1, "{per_actor:?}");
     assert!(per_actor[&1].0 <= 2, "{per_actor:?}");
     eprintln!(
@@ -307,8 +311,8 @@ fn two_fleets_with_the_same_component_names_stay_apart() {
     );
     wait_finished(&a);
     wait_finished(&b);
-    let (sa, pa) = check_run(&a, 8);
-    let (sb, pb) = check_run(&b, 14);
+    let (sa, pa) = check_run(&a, 8, &[]);
+    let (sb, pb) = check_run(&b, 14, &[]);
     assert_eq!(
         (sa["seed"].as_u64(), sb["seed"].as_u64()),
         (Some(1), Some(2))

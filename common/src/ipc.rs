@@ -1084,6 +1084,21 @@ impl ExperiencePublisher {
                 // The backpressure handler gave up: some subscriber's queue stayed full (a dead
                 // learner keeps its connection until someone removes its node).
                 Err(SendError::UnableToDeliver) => return self.timed_out(),
+                // A learner killed mid-send (its shared memory removed while connected): like a
+                // timeout, clean and let the caller retry. If a live subscriber did get it, the
+                // retry arrives as a duplicate, which the learner drops.
+                Err(
+                    e @ (SendError::InternalError
+                    | SendError::ConnectionCorrupted
+                    | SendError::ConnectionError(_)),
+                ) => {
+                    tracing::warn!(
+                        "actor {}: sending experience seq {} failed ({e:?}): retrying later",
+                        self.actor,
+                        self.seq
+                    );
+                    return self.timed_out();
+                }
                 Err(e) => bail!("sending experience seq {} failed: {e:?}", self.seq),
             }
         }

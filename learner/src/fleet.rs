@@ -219,16 +219,17 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         if finished_already {
             break 'run;
         }
-        // A busy learner may never wait: look for a termination request every round too.
+        // A busy learner may never wait: look for a termination request every round too. Then
+        // take what is already queued (one last drain, no training) before saving, so only
+        // messages sent after it are lost with this learner.
         if ipc::termination_requested() {
             terminated = true;
-            break 'run;
         }
         policy.maintain()?;
         control.maintain()?;
         // Take experience unless the learner is too far behind (then actors are held back).
         let mut took = 0;
-        if opts.lockstep || learner.updates_due() <= opts.rate_tolerance {
+        if terminated || opts.lockstep || learner.updates_due() <= opts.rate_tolerance {
             inbox.clear();
             took = experience.drain(|m| inbox.push(*m))?;
         }
@@ -267,8 +268,13 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             // after that transition too, as the solo run does.
             let last_step_in = !opts.lockstep || msg.kind == ipc::KIND_TRANSITIONS;
             if state.records.len() as u64 >= config.episodes && last_step_in {
+                // The run is complete (even if a termination request came meanwhile).
+                terminated = false;
                 break 'run;
             }
+        }
+        if terminated {
+            break 'run;
         }
         // Train at the rate limit; republish every `publish_every` updates, and whenever an
         // episode ended (actors need the next episode's eps).
@@ -295,10 +301,8 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         }
         if took == 0 && trained == 0 {
             match waker.wait(&[experience.listener()], Duration::from_millis(200))? {
-                Wake::Terminate => {
-                    terminated = true;
-                    break 'run;
-                }
+                // The next round drains what is queued, then stops.
+                Wake::Terminate => terminated = true,
                 Wake::Notified(_) | Wake::Timeout => {}
             }
         }

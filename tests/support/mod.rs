@@ -363,28 +363,36 @@ pub fn episodes_by_actor(rows: &[csv::StringRecord]) -> std::collections::BTreeM
 }
 
 /// Checks every actor's episodes appear at most once per incarnation, in order: an actor's
-/// indices increase strictly, except that a restarted incarnation starts again at 1. Returns,
-/// per actor, (incarnations seen, episode indices missing inside an incarnation).
+/// indices increase strictly, except where a restarted incarnation starts again (at 1, or later
+/// when its first episodes were lost with a learner); such restarts may not outnumber
+/// `restarts[actor]`. Returns, per actor, (incarnations seen, episode indices missing inside
+/// incarnations).
 pub fn check_each_episode_once(
     rows: &[csv::StringRecord],
+    restarts: &[(u32, usize)],
 ) -> std::collections::BTreeMap<u32, (usize, u64)> {
     let mut out = std::collections::BTreeMap::new();
     for (actor, eps) in episodes_by_actor(rows) {
+        let allowed = restarts
+            .iter()
+            .find(|(a, _)| *a == actor)
+            .map_or(0, |(_, n)| *n);
         let mut incarnations = 1;
-        let mut missing = 0;
+        let mut missing = eps[0] - 1;
         for w in eps.windows(2) {
             if w[1] > w[0] {
                 missing += w[1] - w[0] - 1;
             } else {
-                assert_eq!(
-                    w[1], 1,
-                    "actor {actor}: episode {} after {} is a duplicate, not a new incarnation: {eps:?}",
-                    w[1], w[0]
-                );
                 incarnations += 1;
+                missing += w[1] - 1;
+                assert!(
+                    incarnations <= allowed + 1,
+                    "actor {actor}: episode {} after {} is a duplicate ({allowed} restarts): {eps:?}",
+                    w[1],
+                    w[0]
+                );
             }
         }
-        missing += eps[0] - 1;
         out.insert(actor, (incarnations, missing));
     }
     out
