@@ -96,7 +96,9 @@ start() {
     *) die "unknown component '$comp' (prior, learner, actor-N)" ;;
   esac
   args+=(--ready-file "$dir/$comp.ready")
-  rm -f "$dir/$comp.ready" "$dir/$comp.exit"
+  # The pid file too: a restart would otherwise see the previous (dead) process's pid before the
+  # new one is written, and report the component dead before it could start.
+  rm -f "$dir/$comp.ready" "$dir/$comp.exit" "$dir/$comp.pid"
   local pin_prefix
   pin_prefix=$(pin_cmd "$comp")
   # shellcheck disable=SC2086 # pin_prefix is empty or "taskset -c N"

@@ -276,7 +276,7 @@ fn restarted_actor_rejoins_as_a_new_incarnation() {
 #[test]
 fn two_fleets_with_the_same_component_names_stay_apart() {
     let dir = WorkDir::new("rel-isolation");
-    let domain = short_domain(&dir, "cross", 20);
+    let domain = short_domain(&dir, "cross", 30);
     let a = Fleet::up(
         &dir,
         "isoa",
@@ -288,9 +288,13 @@ fn two_fleets_with_the_same_component_names_stay_apart() {
             "--actors",
             "1",
             "--episodes",
-            "8",
+            "40",
             "--seed",
             "1",
+            // The learner is the bottleneck, so the run outlasts the start of every actor.
+            "--",
+            "--updates-per-step",
+            "4",
         ],
     );
     let b = Fleet::up(
@@ -304,15 +308,18 @@ fn two_fleets_with_the_same_component_names_stay_apart() {
             "--actors",
             "2",
             "--episodes",
-            "14",
+            "60",
             "--seed",
             "2",
+            "--",
+            "--updates-per-step",
+            "4",
         ],
     );
     wait_finished(&a);
     wait_finished(&b);
-    let (sa, pa) = check_run(&a, 8, &[]);
-    let (sb, pb) = check_run(&b, 14, &[]);
+    let (sa, pa) = check_run(&a, 40, &[]);
+    let (sb, pb) = check_run(&b, 60, &[]);
     assert_eq!(
         (sa["seed"].as_u64(), sb["seed"].as_u64()),
         (Some(1), Some(2))
