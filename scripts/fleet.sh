@@ -127,6 +127,8 @@ await_ready() {
     for comp in "$@"; do
       [[ -f "$dir/$comp.ready" ]] && continue
       if [[ -f "$dir/$comp.exit" ]] || ! alive "$comp"; then
+        # A short run may write its ready file and finish between the two checks.
+        [[ -f "$dir/$comp.ready" ]] && continue
         echo "fleet.sh: $comp of fleet '$name' exited before it was ready; its log ends:" >&2
         tail -n 5 "$dir/$comp.log" >&2 || true
         exit 1
