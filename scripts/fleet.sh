@@ -126,7 +126,8 @@ await_ready() {
     pending=0
     for comp in "$@"; do
       [[ -f "$dir/$comp.ready" ]] && continue
-      if [[ -f "$dir/$comp.exit" ]] || ! alive "$comp"; then
+      # (No pid file yet: the watcher has not forked it yet on a loaded machine; keep waiting.)
+      if [[ -f "$dir/$comp.exit" ]] || { [[ -s "$dir/$comp.pid" ]] && ! alive "$comp"; }; then
         # A short run may write its ready file and finish between the two checks.
         [[ -f "$dir/$comp.ready" ]] && continue
         echo "fleet.sh: $comp of fleet '$name' exited before it was ready; its log ends:" >&2

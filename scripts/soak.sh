@@ -9,7 +9,7 @@
 #   - nothing of the fleet is left in /dev/shm after `fleet.sh down`.
 # Then a new fleet starts, until MINUTES have passed. Prints one line per fleet and the totals.
 #
-#   scripts/soak.sh NAME MINUTES [EPISODES]     (EPISODES per fleet, default 300)
+#   scripts/soak.sh NAME MINUTES [EPISODES]     (EPISODES per fleet, default 2000)
 #
 # Environment: MDNP_BIN, MDNP_RUNS as for fleet.sh; SOAK_SEED seeds the kill schedule.
 set -euo pipefail
@@ -21,7 +21,7 @@ export MDNP_RUNS=$runs
 
 name=${1:-}
 minutes=${2:-}
-episodes=${3:-300}
+episodes=${3:-2000}
 if [[ -z "$name" || ! "$minutes" =~ ^[0-9]+$ || ! "$episodes" =~ ^[0-9]+$ ]]; then
   sed -n '2,13p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
   exit 1
@@ -85,8 +85,12 @@ check_episodes() {
 while ((SECONDS < end)); do
   round=$((round + 1))
   current="$name-$round"
-  "$fleet" up "$current" --domain "$work/domain.toml" --method cap --prior "$work/prior.bin" \
-    --actors "$actors" --episodes "$episodes" --seed "$round" -- --checkpoint-every 1000 >/dev/null
+  if ! "$fleet" up "$current" --domain "$work/domain.toml" --method cap --prior "$work/prior.bin" \
+    --actors "$actors" --episodes "$episodes" --seed "$round" -- --checkpoint-every 1000 >/dev/null; then
+    echo "soak: fleet $current did not come up" >&2
+    failures=$((failures + 1))
+    break
+  fi
   dir="$runs/$current"
   kills=0
   declare -A restarted=()
@@ -110,7 +114,14 @@ while ((SECONDS < end)); do
     fi
     # Not after the run's end: a component started then would wait for a learner that is gone.
     [[ -f "$dir/summary.json" ]] && break
-    "$fleet" restart "$current" "$comp" >/dev/null
+    if ! "$fleet" restart "$current" "$comp" >/dev/null 2>&1; then
+      # The run may have ended meanwhile: a component started after the end waits for a
+      # learner that is gone and gives up. Anything else is a failure.
+      [[ -f "$dir/summary.json" ]] && break
+      echo "soak: restarting $comp of $current failed" >&2
+      failures=$((failures + 1))
+      break
+    fi
     [[ "$comp" == actor-* ]] && restarted[${comp#actor-}]=$((${restarted[${comp#actor-}]:-0} + 1))
   done
   counts=""
