@@ -24,14 +24,14 @@ fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory()
             "--actors",
             "2",
             "--episodes",
-            "12",
+            "40",
             "--seed",
             "4",
         ],
     );
     ok(&fleet.run("wait", &[]));
     let rows = episodes(&fleet.dir().join("episodes.csv"));
-    assert!(rows.len() >= 12, "{} episodes", rows.len());
+    assert!(rows.len() >= 40, "{} episodes", rows.len());
     for actor in ["0", "1"] {
         let mine: Vec<u64> = rows
             .iter()

@@ -16,8 +16,7 @@ use common::ipc::{self, PriorClient};
 use common::nn::Mlp;
 use common::prior_model::PriorModel;
 use common::train::{greedy_action, ActorEnv, WireTransition};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 #[derive(Parser, Debug)]
@@ -150,68 +149,6 @@ fn steps_per_s(
     }
 }
 
-/// A `prior serve` child on its own fleet: stopped (SIGTERM, SIGKILL after 5 s) on
-/// [`PriorChild::stop`]; killed if dropped before.
-struct PriorChild {
-    child: Child,
-}
-
-impl PriorChild {
-    fn spawn(bin: &Path, model: &Path, fleet: &str) -> Result<Self> {
-        let ready = std::env::temp_dir().join(format!("{fleet}.prior.ready"));
-        let _ = std::fs::remove_file(&ready);
-        let child = Command::new(bin)
-            .args(["serve", "--model"])
-            .arg(model)
-            .args(["--fleet", fleet, "--ready-file"])
-            .arg(&ready)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .spawn()
-            .with_context(|| format!("spawning {} serve", bin.display()))?;
-        let mut me = PriorChild { child };
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while !ready.exists() {
-            if let Some(status) = me.child.try_wait()? {
-                bail!("`prior serve` exited before it was ready: {status}");
-            }
-            if Instant::now() > deadline {
-                bail!("`prior serve` not ready after 60 s");
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        let _ = std::fs::remove_file(&ready);
-        Ok(me)
-    }
-
-    fn stop(&mut self) {
-        // SIGTERM: iceoryx2's handler makes the serve loop end cleanly (the control channel
-        // would need the learner's late-subscriber handshake).
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status();
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        tracing::warn!("`prior serve` did not stop on the control message: killing it");
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for PriorChild {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
-}
-
 pub fn run(args: &BenchArgs) -> Result<()> {
     anyhow::ensure!(
         args.seconds > 0.0 && (0.0..=1.0).contains(&args.eps),
@@ -249,7 +186,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| format!("abench{}", std::process::id()));
     let measured = (|| -> Result<Vec<(u32, f64)>> {
-        let mut server = PriorChild::spawn(&bin, &args.model, &fleet)?;
+        let mut server = common::ipc::PriorServeChild::spawn(&bin, &args.model, &fleet)?;
         let node = ipc::open_node(&fleet, 0, "actor-bench")?;
         let result = (|| {
             let mut client = PriorClient::new(&node, &fleet, 0)?;

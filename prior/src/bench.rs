@@ -8,8 +8,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use common::ipc::{self, PriorClient};
 use common::prior_model::{derive_seed, PriorModel};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 #[derive(Args, Debug)]
@@ -51,68 +50,6 @@ fn states(model: &PriorModel, n: usize) -> Vec<[f64; 2]> {
             [lo + (hi - lo) * u, lo + (hi - lo) * v]
         })
         .collect()
-}
-
-/// The spawned server: stopped (SIGTERM, then SIGKILL after 5 s) and purged on drop.
-struct Server {
-    child: Child,
-}
-
-impl Server {
-    fn spawn(model: &Path, fleet: &str) -> Result<Self> {
-        let exe = std::env::current_exe().context("locating this binary")?;
-        let ready = std::env::temp_dir().join(format!("{fleet}.prior.ready"));
-        let _ = std::fs::remove_file(&ready);
-        let child = Command::new(exe)
-            .args(["serve", "--model"])
-            .arg(model)
-            .args(["--fleet", fleet, "--ready-file"])
-            .arg(&ready)
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .spawn()
-            .context("spawning `prior serve`")?;
-        let mut server = Server { child };
-        let deadline = Instant::now() + Duration::from_secs(60);
-        while !ready.exists() {
-            if let Some(status) = server.child.try_wait()? {
-                bail!("`prior serve` exited before it was ready: {status}");
-            }
-            if Instant::now() > deadline {
-                bail!("`prior serve` not ready after 60 s");
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        let _ = std::fs::remove_file(&ready);
-        Ok(server)
-    }
-
-    fn stop(&mut self) {
-        // SIGTERM: iceoryx2's handler makes the serve loop end cleanly (the control channel
-        // would need the learner's late-subscriber handshake).
-        let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status();
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        tracing::warn!("`prior serve` did not stop on the control message: killing it");
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
@@ -159,7 +96,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| format!("pbench{}", std::process::id()));
     let result = {
-        let mut server = Server::spawn(&args.model, &fleet)?;
+        let mut server = common::ipc::PriorServeChild::spawn(
+            &std::env::current_exe().context("locating this binary")?,
+            &args.model,
+            &fleet,
+        )?;
         let node = ipc::open_node(&fleet, 0, "prior-bench")?;
         let measured = measure_ipc(&node, &fleet, &model, &pool, args);
         server.stop();
