@@ -5,16 +5,26 @@
 # binaries; this script only starts, signals and waits.
 #
 #   fleet.sh up NAME --domain D --method cap|ddpg --actors N [--prior prior.bin] [--episodes E]
-#                    [--seed S] [--lockstep] [--pin] [--envs M] [-- extra learner flags]
-#   fleet.sh wait NAME [--timeout SECONDS]
-#   fleet.sh status NAME
-#   fleet.sh kill NAME COMPONENT [--signal KILL|TERM]     (prior, learner, actor-3, ...)
-#   fleet.sh restart NAME COMPONENT
-#   fleet.sh scale NAME N
-#   fleet.sh down NAME
+#                    [--seed S] [--lockstep] [--pin] [--envs M] [--listen|--connect ENDPOINT]
+#                    [-- extra learner flags]
+#   fleet.sh join NAME@SITE --connect ENDPOINT --domain D --actors N --first-id K
+#                    [--prior prior.bin] [--envs M] [--ack-window W] [--listen ENDPOINT]
+#   fleet.sh wait NAME[@SITE] [--timeout SECONDS]
+#   fleet.sh status NAME[@SITE]
+#   fleet.sh kill NAME[@SITE] COMPONENT [--signal KILL|TERM]   (prior, learner, tunnel, actor-3)
+#   fleet.sh restart NAME[@SITE] COMPONENT
+#   fleet.sh scale NAME[@SITE] N
+#   fleet.sh down NAME[@SITE]
+#   fleet.sh install-tunnel
+#
+# Several hosts (docs/multihost.md): `up` on the learner's host with --listen tcp/0.0.0.0:7447
+# starts a Zenoh tunnel next to the learner; `join NAME@SITE --connect tcp/LEARNER_HOST:7447` on
+# each actor host starts that site's prior replica, its actors and its tunnel. SITE names the
+# host's iceoryx2 system (MDNP_SITE; [a-z0-9]{1,8}); the runs folder is runs/NAME@SITE.
 #
 # Environment: MDNP_BIN (folder of the binaries; default: target/release, built if missing),
-# MDNP_RUNS (default: runs/ in the repository).
+# MDNP_RUNS (default: runs/ in the repository), MDNP_TOOLS (where install-tunnel puts the
+# tunnel; default: target/tools).
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -26,8 +36,24 @@ die() {
 }
 
 usage() {
-  sed -n '2,17p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+  sed -n '2,28p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
   exit "${1:-1}"
+}
+
+tools=${MDNP_TOOLS:-$root/target/tools}
+tunnel_bin=$tools/bin/iox2-link-tunnel-zenoh
+# The iceoryx2 release the project is built on (Cargo.lock); the tunnel must speak the same.
+tunnel_version=0.10.0
+
+install_tunnel() {
+  if [[ -x "$tunnel_bin" ]] && "$tunnel_bin" --version 2>/dev/null | grep -q "$tunnel_version"; then
+    echo "$tunnel_bin"
+    return
+  fi
+  echo "fleet.sh: building iceoryx2's Zenoh tunnel $tunnel_version into $tools (takes minutes)" >&2
+  cargo install --locked --quiet --version "$tunnel_version" \
+    iceoryx2-integrations-zenoh-link-tunnel-cli --root "$tools" >&2
+  echo "$tunnel_bin"
 }
 
 bin_dir() {
@@ -81,28 +107,45 @@ start() {
   bin=$(bin_dir)
   case "$comp" in
     prior)
-      args=("$bin/prior" serve --model "$prior_model" --fleet "$name")
+      args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet")
       ;;
     learner)
-      args=("$bin/learner" --fleet "$name" --domain "$domain" --method "$method" --episodes "$episodes"
+      args=("$bin/learner" --fleet "$fleet" --domain "$domain" --method "$method" --episodes "$episodes"
         --seed "$seed" --out "$dir")
       [[ "$lockstep" == 1 ]] && args+=(--lockstep)
       [[ -f "$dir/learner.ckpt" ]] && args+=(--resume)
       args+=("${learner_extra[@]}")
       ;;
     actor-*)
-      args=("$bin/actor" --fleet "$name" --id "${comp#actor-}" --domain "$domain" --envs "$envs")
+      args=("$bin/actor" --fleet "$fleet" --id "${comp#actor-}" --domain "$domain" --envs "$envs")
+      ((ack_window > 0)) && args+=(--ack-window "$ack_window")
       ;;
-    *) die "unknown component '$comp' (prior, learner, actor-N)" ;;
+    tunnel)
+      [[ -x "$tunnel_bin" ]] || die "no tunnel at $tunnel_bin: run 'fleet.sh install-tunnel' first"
+      local endpoints=() ep targs
+      for ep in "${listen[@]}"; do endpoints+=(--listen "$ep"); done
+      for ep in "${connect[@]}"; do endpoints+=(--connect "$ep"); done
+      # Writes the tunnel's configs and waits until this site's services exist (see there).
+      targs=$("$bin/learner" tunnel-config --fleet "$fleet" --dir "$dir/tunnel" "${endpoints[@]}") ||
+        die "could not prepare the tunnel of '$name'"
+      mapfile -t args <<<"$targs"
+      args=("$tunnel_bin" "${args[@]}")
+      ;;
+    *) die "unknown component '$comp' (prior, learner, tunnel, actor-N)" ;;
   esac
-  args+=(--ready-file "$dir/$comp.ready")
+  # The tunnel has no ready file: it runs as soon as it has started.
+  [[ "$comp" != tunnel ]] && args+=(--ready-file "$dir/$comp.ready")
   # The pid file too: a restart would otherwise see the previous (dead) process's pid before the
   # new one is written, and report the component dead before it could start.
   rm -f "$dir/$comp.ready" "$dir/$comp.exit" "$dir/$comp.pid"
   local pin_prefix
   pin_prefix=$(pin_cmd "$comp")
   # shellcheck disable=SC2086 # pin_prefix is empty or "taskset -c N"
+  local workdir=$dir
+  # iceoryx2 reads the tunnel's config from config/iceoryx2.toml below its working directory.
+  [[ "$comp" == tunnel ]] && workdir=$dir/tunnel
   (
+    cd "$workdir"
     $pin_prefix "${args[@]}" >>"$dir/$comp.log" 2>&1 &
     child=$!
     echo "$child" >"$dir/$comp.pid"
@@ -117,6 +160,8 @@ start() {
     sleep 0.01
     waited=$((waited + 1))
   done
+  [[ "$comp" == tunnel ]] && echo tunnel >"$dir/tunnel.ready"
+  return 0
 }
 
 # Block until every named component has written its ready file; fail if one dies first.
@@ -142,15 +187,44 @@ await_ready() {
   done
 }
 
+# Remove a finished fleet's folder (refusing a running one) and create it empty.
+fresh_fleet_dir() {
+  if [[ -f "$domain" ]]; then
+    domain=$(cd "$(dirname "$domain")" && pwd)/$(basename "$domain")
+  fi
+  if [[ -d "$dir" ]]; then
+    local f c
+    for f in "$dir"/*.pid; do
+      [[ -e "$f" ]] || continue
+      c=$(basename "$f" .pid)
+      alive "$c" && die "fleet '$name' is running ($c alive): 'fleet.sh down $name' first"
+    done
+    rm -rf "$dir"
+  fi
+  mkdir -p "$dir"
+}
+
 components() {
   local comps=()
-  [[ "$method" == cap ]] && comps+=(prior)
-  comps+=(learner)
+  [[ -n "$prior_model" ]] && comps+=(prior)
+  [[ -z "$site" ]] && comps+=(learner)
   local i
-  for ((i = 0; i < actors; i++)); do
+  for ((i = first_id; i < first_id + actors; i++)); do
     comps+=("actor-$i")
   done
+  ((${#listen[@]} + ${#connect[@]})) && comps+=(tunnel)
   echo "${comps[@]}"
+}
+
+# Print `NAME=(values...)` for fleet.conf (`NAME=()` when there are none).
+conf_array() {
+  local var=$1
+  shift
+  if (($#)); then
+    printf '%s=(%s)\n' "$var" "$(printf '%q ' "$@")"
+  else
+    printf '%s=()\n' "$var"
+  fi
 }
 
 write_conf() {
@@ -158,6 +232,9 @@ write_conf() {
     printf 'domain=%q\nmethod=%q\nactors=%q\nprior_model=%q\nepisodes=%q\n' \
       "$domain" "$method" "$actors" "$prior_model" "$episodes"
     printf 'seed=%q\nlockstep=%q\npin=%q\nenvs=%q\n' "$seed" "$lockstep" "$pin" "$envs"
+    printf 'first_id=%q\nack_window=%q\n' "$first_id" "$ack_window"
+    conf_array listen "${listen[@]}"
+    conf_array connect "${connect[@]}"
     if ((${#learner_extra[@]})); then
       printf 'learner_extra=(%s)\n' "$(printf '%q ' "${learner_extra[@]}")"
     else
@@ -183,10 +260,26 @@ stop_component() {
 cmd=${1:-}
 [[ -n "$cmd" ]] || usage
 [[ "$cmd" == -h || "$cmd" == --help || "$cmd" == help ]] && usage 0
+if [[ "$cmd" == install-tunnel ]]; then
+  install_tunnel
+  exit 0
+fi
 name=${2:-}
 [[ -n "$name" ]] || usage
 dir=$(fleet_dir "$name")
 shift 2
+# NAME@SITE: fleet NAME as seen from site SITE (another host's iceoryx2 system).
+fleet=${name%@*}
+site=""
+if [[ "$name" == *@* ]]; then
+  site=${name#*@}
+  [[ "$site" =~ ^[a-z0-9]{1,8}$ ]] || die "site '$site' of '$name' must be 1 to 8 characters of [a-z0-9]"
+  [[ "$cmd" == up ]] && die "'up' starts a learner: on an actor host use 'fleet.sh join $name ...'"
+  export MDNP_SITE=$site
+fi
+[[ "$cmd" == join && -z "$site" ]] && die "join needs NAME@SITE (the site names this host's iceoryx2 system)"
+# Defaults of fleets whose fleet.conf predates these settings.
+first_id=0 ack_window=0 listen=() connect=()
 
 case "$cmd" in
   up)
@@ -203,6 +296,8 @@ case "$cmd" in
         --envs) envs=$2; shift 2 ;;
         --lockstep) lockstep=1; shift ;;
         --pin) pin=1; shift ;;
+        --listen) listen+=("$2"); shift 2 ;;
+        --connect) connect+=("$2"); shift 2 ;;
         --) shift; learner_extra=("$@"); break ;;
         *) die "unknown flag '$1' for up (see fleet.sh --help)" ;;
       esac
@@ -214,18 +309,8 @@ case "$cmd" in
       [[ -f "$prior_model" ]] || die "no prior model at '$prior_model'"
       prior_model=$(cd "$(dirname "$prior_model")" && pwd)/$(basename "$prior_model")
     fi
-    if [[ -f "$domain" ]]; then
-      domain=$(cd "$(dirname "$domain")" && pwd)/$(basename "$domain")
-    fi
-    if [[ -d "$dir" ]]; then
-      for f in "$dir"/*.pid; do
-        [[ -e "$f" ]] || continue
-        c=$(basename "$f" .pid)
-        alive "$c" && die "fleet '$name' is running ($c alive): 'fleet.sh down $name' first"
-      done
-      rm -rf "$dir"
-    fi
-    mkdir -p "$dir"
+    [[ "$method" == cap ]] || prior_model=""
+    fresh_fleet_dir
     write_conf
     read -r -a comps <<<"$(components)"
     # The prior and the learner first: actors wait for the learner's first policy.
@@ -235,17 +320,77 @@ case "$cmd" in
     pre=()
     [[ "$method" == cap ]] && pre+=(prior)
     await_ready "${pre[@]}" learner
+    # The tunnel after the learner has created the services it bridges.
     for comp in "${comps[@]}"; do
-      [[ "$comp" == actor-* ]] && start "$comp"
+      [[ "$comp" == actor-* || "$comp" == tunnel ]] && start "$comp"
     done
     await_ready "${comps[@]}"
     echo "fleet '$name' up: ${comps[*]} (logs in $dir)"
+    ;;
+  join)
+    domain=cross actors=1 prior_model="" envs=1 first_id=0 ack_window=8
+    method="" episodes=0 seed=0 lockstep=0 pin=0 learner_extra=()
+    while (($#)); do
+      case "$1" in
+        --domain) domain=$2; shift 2 ;;
+        --actors) actors=$2; shift 2 ;;
+        --first-id) first_id=$2; shift 2 ;;
+        --prior) prior_model=$2; shift 2 ;;
+        --envs) envs=$2; shift 2 ;;
+        --ack-window) ack_window=$2; shift 2 ;;
+        --listen) listen+=("$2"); shift 2 ;;
+        --connect) connect+=("$2"); shift 2 ;;
+        *) die "unknown flag '$1' for join (see fleet.sh --help)" ;;
+      esac
+    done
+    if ! [[ "$actors" =~ ^[0-9]+$ ]] || ((actors < 1)); then die "--actors must be a positive number"; fi
+    [[ "$first_id" =~ ^[0-9]+$ ]] || die "--first-id must be a number (actor ids must be unique across all hosts)"
+    if ! [[ "$ack_window" =~ ^[0-9]+$ ]] || ((ack_window < 1)); then die "--ack-window must be a positive number"; fi
+    ((${#listen[@]} + ${#connect[@]})) || die "join needs --connect ENDPOINT (the learner host's tunnel, e.g. tcp/learner-host:7447)"
+    if [[ -n "$prior_model" ]]; then
+      [[ -f "$prior_model" ]] || die "no prior model at '$prior_model'"
+      prior_model=$(cd "$(dirname "$prior_model")" && pwd)/$(basename "$prior_model")
+    fi
+    fresh_fleet_dir
+    write_conf
+    read -r -a comps <<<"$(components)"
+    # This site's prior replica, its actors (they create the bridged services here and wait for
+    # the learner's first policy), then the tunnel that brings that policy.
+    if [[ -n "$prior_model" ]]; then
+      start prior
+      await_ready prior
+    fi
+    for comp in "${comps[@]}"; do
+      [[ "$comp" == actor-* ]] && start "$comp"
+    done
+    start tunnel
+    await_ready "${comps[@]}"
+    echo "fleet '$name' joined: ${comps[*]} (logs in $dir)"
     ;;
   wait)
     load_conf
     timeout=0
     [[ "${1:-}" == --timeout ]] && timeout=$2
     start_s=$SECONDS
+    if [[ -n "$site" ]]; then
+      # A joined site has no learner: wait for its actors, which exit when the run ends.
+      code=0
+      for ((i = first_id; i < first_id + actors; i++)); do
+        while [[ ! -f "$dir/actor-$i.exit" ]]; do
+          if ((timeout > 0 && SECONDS - start_s >= timeout)); then
+            die "actors of '$name' still running after ${timeout}s"
+          fi
+          sleep 0.1
+        done
+        c=$(cat "$dir/actor-$i.exit")
+        if [[ "$c" != 0 ]]; then
+          echo "fleet.sh: actor-$i of '$name' exited with $c; its log ends:" >&2
+          tail -n 5 "$dir/actor-$i.log" >&2 || true
+          code=$c
+        fi
+      done
+      exit "$code"
+    fi
     gone_s=$SECONDS
     while [[ ! -f "$dir/learner.exit" ]]; do
       # The watcher writes the exit code right after the learner ends; allow it a moment.
@@ -303,9 +448,11 @@ case "$cmd" in
     comp=${1:-}
     [[ -n "$comp" ]] || die "restart needs a component (prior, learner, actor-N)"
     case "$comp" in
-      prior) [[ "$method" == cap ]] || die "fleet '$name' (method $method) has no prior" ;;
-      learner | actor-*) ;;
-      *) die "unknown component '$comp' (prior, learner, actor-N)" ;;
+      prior) [[ -n "$prior_model" ]] || die "fleet '$name' has no prior" ;;
+      learner) [[ -z "$site" ]] || die "'$name' is a joined site: its learner runs on the learner's host" ;;
+      tunnel) ((${#listen[@]} + ${#connect[@]})) || die "fleet '$name' has no tunnel (start it with --listen or --connect)" ;;
+      actor-*) ;;
+      *) die "unknown component '$comp' (prior, learner, tunnel, actor-N)" ;;
     esac
     stop_component "$comp" TERM
     start "$comp"
@@ -318,13 +465,13 @@ case "$cmd" in
     if ! [[ "$target" =~ ^[0-9]+$ ]] || ((target < 1)); then die "scale needs a positive actor count"; fi
     if ((target > actors)); then
       new=()
-      for ((i = actors; i < target; i++)); do
+      for ((i = first_id + actors; i < first_id + target; i++)); do
         start "actor-$i"
         new+=("actor-$i")
       done
       await_ready "${new[@]}"
     else
-      for ((i = target; i < actors; i++)); do
+      for ((i = first_id + target; i < first_id + actors; i++)); do
         stop_component "actor-$i" TERM
       done
     fi
@@ -343,7 +490,7 @@ case "$cmd" in
       [[ -e "$f" ]] || continue
       stop_component "$(basename "$f" .pid)" TERM
     done
-    "$(bin_dir)/learner" purge --fleet "$name"
+    "$(bin_dir)/learner" purge --fleet "$fleet"
     ;;
   *)
     usage

@@ -57,6 +57,14 @@ struct Args {
     /// Write this file once the actor has its first policy (scripts wait for it).
     #[arg(long)]
     ready_file: Option<PathBuf>,
+    /// Acknowledged delivery with at most this many messages in flight (0: off). For actors
+    /// whose experience crosses a Zenoh tunnel, which drops what it cannot buffer: keep
+    /// (remote actors x window) <= 64. `fleet.sh join` sets it.
+    #[arg(long, default_value_t = 0)]
+    ack_window: usize,
+    /// With --ack-window: milliseconds without ack progress before resending.
+    #[arg(long, default_value_t = 2000)]
+    resend_after_ms: u64,
 }
 
 fn main() -> ExitCode {
@@ -95,8 +103,9 @@ impl Outbox {
         self.queue.push_back(m);
     }
 
-    /// Send in order until the learner stops taking; returns whether everything went out.
-    fn flush(&mut self, publisher: &mut ExperiencePublisher) -> Result<bool> {
+    /// Send in order until the learner stops taking; returns `None` when everything went out,
+    /// else why the front message did not.
+    fn flush(&mut self, publisher: &mut ExperiencePublisher) -> Result<Option<Delivery>> {
         while let Some(front) = self.queue.front() {
             let delivery = match front {
                 Outgoing::Transitions(ts) => publisher.send_transitions(ts)?,
@@ -106,10 +115,12 @@ impl Outbox {
                 Delivery::Delivered => {
                     self.queue.pop_front();
                 }
-                Delivery::NoSubscriber | Delivery::TimedOut => return Ok(false),
+                Delivery::NoSubscriber | Delivery::TimedOut | Delivery::WindowFull => {
+                    return Ok(Some(delivery))
+                }
             }
         }
-        Ok(true)
+        Ok(None)
     }
 }
 
@@ -147,6 +158,14 @@ fn run(args: &Args) -> Result<()> {
         | 1;
     let mut publisher =
         ExperiencePublisher::new(&node, fleet, args.id, incarnation, Duration::from_secs(2))?;
+    if args.ack_window > 0 {
+        publisher.enable_acks(
+            &node,
+            fleet,
+            args.ack_window,
+            Duration::from_millis(args.resend_after_ms.max(1)),
+        )?;
+    }
     let mut prior = PriorClient::new(&node, fleet, args.id)?;
     let waker = Waker::new(Duration::ZERO)?;
 
@@ -184,6 +203,9 @@ fn run(args: &Args) -> Result<()> {
         m => bail!("the learner announced an unknown method code {m}"),
     };
     let lockstep = first.lockstep != 0;
+    if lockstep && args.ack_window > 0 {
+        bail!("--ack-window is for actors beyond a tunnel, and a --lockstep fleet is one actor next to its learner: drop --ack-window");
+    }
     if lockstep && (args.id != 0 || args.envs != 1) {
         bail!("--lockstep fleets have exactly one actor (id 0) with one environment copy");
     }
@@ -296,12 +318,17 @@ fn run(args: &Args) -> Result<()> {
         }
         // Backpressure reaches the environment loop: while the learner does not take what is
         // queued (it is behind, or gone), stop stepping and retry; the outbox keeps everything.
-        while !outbox.queue.is_empty() && !outbox.flush(&mut publisher)? {
+        // (With acks, a full window is the normal way the learner paces a remote actor.)
+        while let Some(blocked) = outbox.flush(&mut publisher)? {
             if policy.stop || control.stop_requested()? || ipc::termination_requested() {
                 break;
             }
-            waited_for_learner += 1;
-            if waited_for_learner == 1 || waited_for_learner % 30 == 0 {
+            if blocked != Delivery::WindowFull {
+                waited_for_learner += 1;
+            }
+            if blocked != Delivery::WindowFull
+                && (waited_for_learner == 1 || waited_for_learner % 30 == 0)
+            {
                 tracing::warn!(
                     "the learner is not taking experience: {} messages wait in the outbox",
                     outbox.queue.len()
@@ -340,12 +367,13 @@ fn run(args: &Args) -> Result<()> {
         let _ = outbox.flush(&mut publisher);
     }
     tracing::info!(
-        "actor {} done: {} steps, {} prior fallbacks, {} messages undelivered, {} dropped",
+        "actor {} done: {} steps, {} prior fallbacks, {} messages undelivered, {} dropped, {} resent",
         args.id,
         sent_steps,
         fallbacks_total,
         outbox.queue.len(),
-        outbox.dropped
+        outbox.dropped,
+        publisher.resent()
     );
     Ok(())
 }

@@ -34,7 +34,9 @@
 //!                        history 1
 //! F/control              pub/sub history 1  ControlSubscriber        ControlPublisher        ControlSubscriber
 //! F/broadcast/wake       event              listens                  notifies (after policy  listens
-//!                                                                    or control publish)
+//!                                                                    control or ack publish)
+//! F/acks                 pub/sub            AckSubscriber (only      AckPublisher            -
+//!                                           with --ack-window)
 //! ```
 //! Why one event service per actor for prior responses but one broadcast for the learner: a
 //! listener wakes on *every* notification of its service, so a shared "responses" event would wake
@@ -62,7 +64,7 @@
 //!   an error naming it.
 //! * The learner owns sequence-gap accounting: [`SeqTracker`].
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::fmt::Debug;
 use std::mem::MaybeUninit;
 use std::path::PathBuf;
@@ -98,7 +100,7 @@ pub type Ipc = iceoryx2::service::ipc::Service;
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 /// State dimension the messages were built for.
 pub const STATE_DIM: usize = 2;
 /// Action dimension the messages were built for.
@@ -257,6 +259,10 @@ pub const MAX_TRANSITIONS_PER_MSG: usize = 64;
 pub const KIND_TRANSITIONS: u32 = 0;
 /// `Experience::kind` of one episode's statistics.
 pub const KIND_EPISODE: u32 = 1;
+/// `Experience::flags` bit: the actor keeps the message until an [`Ack`] covers it and resends
+/// it when none comes (actors beyond a Zenoh tunnel, which may drop messages); the learner takes
+/// such an actor's messages strictly in order ([`SeqTracker::observe_acked`]).
+pub const FLAG_ACKED: u32 = 1;
 
 /// One message kind for all actor->learner traffic so one sequence space detects any loss.
 #[repr(C)]
@@ -275,6 +281,13 @@ pub struct Experience {
     pub kind: u32,
     /// Valid entries in `transitions` (kind 0), 0 for kind 1.
     pub count: u32,
+    /// [`FLAG_ACKED`] or 0.
+    pub flags: u32,
+    /// Zero.
+    pub _pad: u32,
+    /// With [`FLAG_ACKED`]: the lowest sequence number the actor can still resend (messages
+    /// below it were acknowledged, possibly by an earlier learner); otherwise 0.
+    pub resend_from: u64,
     /// The transitions (kind 0); entries past `count` are zero.
     pub transitions: [Transition; MAX_TRANSITIONS_PER_MSG],
     /// The episode's statistics (kind 1); zero for kind 0.
@@ -394,12 +407,29 @@ pub struct Control {
     pub _pad: u32,
 }
 
+/// Learner -> actors with [`FLAG_ACKED`]: every message of `(actor, incarnation)` below
+/// `next_seq` has been taken. Cumulative, so a lost or overwritten ack costs nothing.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mdnp::Ack")]
+pub struct Ack {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// The acknowledged actor.
+    pub actor: u32,
+    /// Its incarnation (acks of a predecessor are ignored).
+    pub incarnation: u32,
+    /// The next sequence number the learner takes from it.
+    pub next_seq: u64,
+}
+
 // The layouts are part of the wire contract: a change must bump SCHEMA_VERSION.
 const _: () = {
     assert!(std::mem::size_of::<MsgHeader>() == 16);
     assert!(std::mem::size_of::<Transition>() == 32);
     assert!(std::mem::size_of::<EpisodeStats>() == 72);
-    assert!(std::mem::size_of::<Experience>() == 40 + 32 * MAX_TRANSITIONS_PER_MSG + 72);
+    assert!(std::mem::size_of::<Experience>() == 56 + 32 * MAX_TRANSITIONS_PER_MSG + 72);
+    assert!(std::mem::size_of::<Ack>() == 32);
     assert!(std::mem::size_of::<PriorRequest>() == 32 + 16 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PriorResponse>() == 32 + 8 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PolicyHeader>() == 88);
@@ -422,8 +452,15 @@ pub const MAX_ACTORS: usize = 1024;
 const PORT_HEADROOM: usize = 8;
 /// Per-connection queue (messages) from one actor to the learner before backpressure.
 pub const EXPERIENCE_BUFFER: usize = 32;
-/// Experience subscribers (the learner, plus a restarted learner and tools).
+/// Experience subscribers (the learner, a Zenoh tunnel, a restarted learner and tools).
 const EXPERIENCE_SUBSCRIBERS: usize = 4;
+/// Acks one actor's queue holds (every actor reads every actor's acks).
+const ACK_BUFFER: usize = 256;
+/// Default most messages an acked actor has in flight: a Zenoh tunnel's receiving side buffers
+/// 64 messages per service and drops beyond, so (remote actors x window) must stay <= 64.
+pub const DEFAULT_ACK_WINDOW: usize = 8;
+/// Default wait for an ack before an acked actor resends what is unacknowledged.
+pub const DEFAULT_RESEND_AFTER: Duration = Duration::from_secs(2);
 /// Default bound on a blocked experience send.
 pub const DEFAULT_BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(5);
 /// Default busy-wait before sleeping in a wait.
@@ -452,25 +489,93 @@ pub fn validate_fleet_name(fleet: &str) -> Result<()> {
     Ok(())
 }
 
+/// Environment variable naming the iceoryx2 *site* a process belongs to (see [`FleetPaths`]).
+pub const SITE_ENV: &str = "MDNP_SITE";
+/// Longest accepted site name.
+pub const MAX_SITE_NAME: usize = 8;
+/// Longest unix socket path (`sun_path` holds 108 bytes with the terminating zero).
+const MAX_SOCKET_PATH: usize = 107;
+/// Longest file name iceoryx2 appends to root + prefix: a listener id (a u128, up to 39 digits)
+/// and `.event`.
+const LONGEST_SUFFIX: usize = 39 + ".event".len();
+
+/// Refuses a site name outside `[a-z0-9]{1,8}` (no `_`: the site ends at the first `_` of the
+/// prefix `mdnp-<site>_<fleet>.`, so two (site, fleet) pairs never share a prefix).
+pub fn validate_site_name(site: &str) -> Result<()> {
+    if site.is_empty()
+        || site.len() > MAX_SITE_NAME
+        || !site
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit())
+    {
+        bail!("site name {site:?} (from {SITE_ENV}) is invalid: use 1 to {MAX_SITE_NAME} characters of [a-z0-9]");
+    }
+    Ok(())
+}
+
+/// The site of this process: `$MDNP_SITE` (validated), or `None` (the default site) when unset
+/// or empty.
+pub fn site_from_env() -> Result<Option<String>> {
+    match std::env::var(SITE_ENV) {
+        Ok(site) if site.is_empty() => Ok(None),
+        Ok(site) => validate_site_name(&site).map(|()| Some(site)),
+        Err(std::env::VarError::NotPresent) => Ok(None),
+        Err(std::env::VarError::NotUnicode(_)) => {
+            bail!("{SITE_ENV} is not valid UTF-8: use 1 to {MAX_SITE_NAME} characters of [a-z0-9]")
+        }
+    }
+}
+
 /// Where one fleet's iceoryx2 resources live (for `fleet.sh down`; see the module docs).
+///
+/// A *site* is one iceoryx2 system: everything that shares its root and prefix sees each other,
+/// nothing else does. A host normally is one site (the default). Several sites on one host stand
+/// in for several hosts (a loopback test of the Zenoh tunnel): the default site of fleet `F` is
+/// root `/tmp/iceoryx2/mdnp/`, prefix `mdnp_F.`; site `S` is root `/tmp/iceoryx2/mdnp-S/`,
+/// prefix `mdnp-S_F.`. A process joins site `S` when `MDNP_SITE=S` is set.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FleetPaths {
-    /// iceoryx2 `global.root_path`: [`FLEET_ROOT`]`/`, shared by all fleets; the fleet's files
-    /// there are `<prefix>*` (anywhere below) and the node detail directories
-    /// `nodes/<node id>/` of its nodes (ids from `nodes/<prefix><id>.node_monitor`).
+    /// iceoryx2 `global.root_path`: [`FLEET_ROOT`]`/` (or [`FLEET_ROOT`]`-<site>/`), shared by
+    /// all fleets of the site; the fleet's files there are `<prefix>*` (anywhere below) and the
+    /// node detail directories `nodes/<node id>/` of its nodes (ids from
+    /// `nodes/<prefix><id>.node_monitor`).
     pub root: PathBuf,
-    /// iceoryx2 `global.prefix`: `mdnp_<fleet>.`; shared memory is `/dev/shm/<prefix>*`.
+    /// iceoryx2 `global.prefix`: `mdnp_<fleet>.` (or `mdnp-<site>_<fleet>.`); shared memory is
+    /// `/dev/shm/<prefix>*`.
     pub prefix: String,
 }
 
 impl FleetPaths {
-    /// The paths of `fleet` (validated).
+    /// The paths of `fleet` (validated) in this process's site ([`site_from_env`]).
     pub fn of(fleet: &str) -> Result<Self> {
+        Self::at(fleet, site_from_env()?.as_deref())
+    }
+
+    /// The paths of `fleet` in site `site` (`None`: the default site).
+    pub fn at(fleet: &str, site: Option<&str>) -> Result<Self> {
         validate_fleet_name(fleet)?;
-        Ok(Self {
-            root: PathBuf::from(format!("{FLEET_ROOT}/")),
-            prefix: format!("mdnp_{fleet}."),
-        })
+        let paths = match site {
+            None => Self {
+                root: PathBuf::from(format!("{FLEET_ROOT}/")),
+                prefix: format!("mdnp_{fleet}."),
+            },
+            Some(site) => {
+                validate_site_name(site)?;
+                Self {
+                    root: PathBuf::from(format!("{FLEET_ROOT}-{site}/")),
+                    prefix: format!("mdnp-{site}_{fleet}."),
+                }
+            }
+        };
+        let longest = paths.root.as_os_str().len() + paths.prefix.len() + LONGEST_SUFFIX;
+        if longest > MAX_SOCKET_PATH {
+            bail!(
+                "fleet {fleet:?} in site {:?}: iceoryx2's event socket paths would reach {longest} bytes, unix sockets allow {MAX_SOCKET_PATH}: shorten the fleet name by {} characters",
+                site.unwrap_or("default"),
+                longest - MAX_SOCKET_PATH
+            );
+        }
+        Ok(paths)
     }
 }
 
@@ -724,9 +829,13 @@ impl Services {
     pub fn control(&self) -> String {
         format!("{}/control", self.fleet)
     }
-    /// `F/broadcast/wake`: event, the learner notifies after publishing policy or control.
+    /// `F/broadcast/wake`: event, the learner notifies after publishing policy, control or acks.
     pub fn broadcast_wake(&self) -> String {
         format!("{}/broadcast/wake", self.fleet)
+    }
+    /// `F/acks`: pub/sub [`Ack`], learner -> actors with [`FLAG_ACKED`].
+    pub fn acks(&self) -> String {
+        format!("{}/acks", self.fleet)
     }
 }
 
@@ -788,6 +897,20 @@ pub fn control_service(node: &Node<Ipc>, fleet: &str) -> Result<PubSubFactory<Ip
         .history_size(1)
         .subscriber_max_buffer_size(1)
         .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Opens or creates `F/acks` (no history: acks are cumulative; safe overflow: a newer ack
+/// replaces an older one nobody read).
+pub fn acks_service(node: &Node<Ipc>, fleet: &str) -> Result<PubSubFactory<Ipc, Ack, ()>> {
+    let name = Services::new(fleet)?.acks();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Ack>()
+        .enable_safe_overflow(true)
+        .history_size(0)
+        .subscriber_max_buffer_size(ACK_BUFFER)
+        .max_publishers(4)
         .open_or_create()
         .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
 }
@@ -976,9 +1099,12 @@ pub enum Delivery {
     /// a live learner subscribed at once, the live one may have received it: the retry then
     /// arrives as a [`SeqStatus::Duplicate`], which the learner drops.)
     TimedOut,
+    /// Acknowledged delivery only: the window of unacknowledged messages is full; nothing was
+    /// sent. Wait for the learner's acks (a `F/broadcast/wake` notification) and retry.
+    WindowFull,
 }
 
-/// Actor side of `F/experience` + `F/learner/wake`.
+/// Actor side of `F/experience` + `F/learner/wake` (and `F/acks` once [`Self::enable_acks`]).
 pub struct ExperiencePublisher {
     service: PubSubFactory<Ipc, Experience, ()>,
     publisher: Publisher<Ipc, Experience, ()>,
@@ -989,6 +1115,22 @@ pub struct ExperiencePublisher {
     actor: u32,
     incarnation: u32,
     seq: u64,
+    acked: Option<AckedSends>,
+}
+
+/// End-to-end delivery for an actor whose messages cross a lossy hop (a Zenoh tunnel, whose
+/// receiving side drops what it cannot buffer): at most `window` messages unacknowledged, each
+/// kept until an [`Ack`] covers it and resent (go-back-N) when no ack progress came for
+/// `resend_after`.
+struct AckedSends {
+    window: usize,
+    resend_after: Duration,
+    acks: Subscriber<Ipc, Ack, ()>,
+    /// Sent, not yet acknowledged, in sequence order.
+    unacked: VecDeque<Box<Experience>>,
+    /// When the oldest unacknowledged message was sent or acknowledgements last progressed.
+    last_progress: Instant,
+    resent: u64,
 }
 
 impl ExperiencePublisher {
@@ -1033,7 +1175,38 @@ impl ExperiencePublisher {
             actor,
             incarnation,
             seq: 0,
+            acked: None,
         })
+    }
+
+    /// Switches to acknowledged delivery (see [`FLAG_ACKED`]): at most `window` messages in
+    /// flight, resent after `resend_after` without ack progress. Acks arrive with a
+    /// `F/broadcast/wake` notification, so wait on the policy listener while
+    /// [`Delivery::WindowFull`].
+    pub fn enable_acks(
+        &mut self,
+        node: &Node<Ipc>,
+        fleet: &str,
+        window: usize,
+        resend_after: Duration,
+    ) -> Result<()> {
+        if window == 0 {
+            bail!("the ack window must be at least 1 message");
+        }
+        let name = Services::new(fleet)?.acks();
+        let acks = acks_service(node, fleet)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| anyhow!("creating a subscriber on {name:?} failed: {e:?}"))?;
+        self.acked = Some(AckedSends {
+            window,
+            resend_after,
+            acks,
+            unacked: VecDeque::with_capacity(window),
+            last_progress: Instant::now(),
+            resent: 0,
+        });
+        Ok(())
     }
 
     /// Sequence number the next delivered message gets.
@@ -1041,7 +1214,118 @@ impl ExperiencePublisher {
         self.seq
     }
 
+    /// Messages sent but not acknowledged yet (0 without acks).
+    pub fn unacked(&self) -> usize {
+        self.acked.as_ref().map_or(0, |a| a.unacked.len())
+    }
+
+    /// Messages resent because no ack came in time (0 without acks).
+    pub fn resent(&self) -> u64 {
+        self.acked.as_ref().map_or(0, |a| a.resent)
+    }
+
+    /// Reads every pending ack, then resends the unacknowledged messages if acks stalled for
+    /// `resend_after`. Called by every send; call it while waiting, too.
+    pub fn service_acks(&mut self) -> Result<()> {
+        let Some(acked) = &mut self.acked else {
+            return Ok(());
+        };
+        while let Some(sample) = acked
+            .acks
+            .receive()
+            .map_err(|e| anyhow!("receiving acks failed: {e:?}"))?
+        {
+            let ack = sample.payload();
+            ack.header.check("ack from the learner")?;
+            if ack.actor != self.actor || ack.incarnation != self.incarnation {
+                continue;
+            }
+            let before = acked.unacked.len();
+            while acked.unacked.front().is_some_and(|m| m.seq < ack.next_seq) {
+                acked.unacked.pop_front();
+            }
+            if acked.unacked.len() < before {
+                acked.last_progress = Instant::now();
+            }
+        }
+        if acked.unacked.is_empty() || acked.last_progress.elapsed() < acked.resend_after {
+            return Ok(());
+        }
+        // Go-back-N: the learner takes only the next expected message, so resend all of them.
+        let unacked = std::mem::take(&mut acked.unacked);
+        let resend_from = unacked.front().map_or(self.seq, |m| m.seq);
+        tracing::warn!(
+            "actor {}: no ack for {:?}: resending {} message(s) from seq {resend_from}",
+            self.actor,
+            self.acked
+                .as_ref()
+                .map(|a| a.resend_after)
+                .unwrap_or_default(),
+            unacked.len()
+        );
+        let mut sent = 0u64;
+        for msg in &unacked {
+            let delivery = self.transmit(&|m: &mut Experience| {
+                *m = **msg;
+                m.resend_from = resend_from;
+            })?;
+            if delivery != Delivery::Delivered {
+                break;
+            }
+            sent += 1;
+        }
+        let acked = self.acked.as_mut().expect("acked sends are enabled");
+        acked.unacked = unacked;
+        acked.resent += sent;
+        acked.last_progress = Instant::now();
+        Ok(())
+    }
+
     fn send_with(&mut self, fill: &dyn Fn(&mut Experience)) -> Result<Delivery> {
+        self.service_acks()?;
+        let (flags, resend_from) = match &self.acked {
+            None => (0, 0),
+            Some(a) if a.unacked.len() >= a.window => return Ok(Delivery::WindowFull),
+            Some(a) => (FLAG_ACKED, a.unacked.front().map_or(self.seq, |m| m.seq)),
+        };
+        let (actor, incarnation, seq) = (self.actor, self.incarnation, self.seq);
+        let mut copy = None;
+        let keep_copy = self.acked.is_some();
+        let delivery = self.transmit(&|m: &mut Experience| {
+            m.header = MsgHeader::current();
+            m.actor = actor;
+            m.incarnation = incarnation;
+            m.seq = seq;
+            m.flags = flags;
+            m.resend_from = resend_from;
+            fill(m);
+        })?;
+        if delivery == Delivery::Delivered {
+            if keep_copy {
+                let mut msg = Box::new(zeroed_experience());
+                msg.header = MsgHeader::current();
+                msg.actor = actor;
+                msg.incarnation = incarnation;
+                msg.seq = seq;
+                msg.flags = flags;
+                msg.resend_from = resend_from;
+                fill(&mut msg);
+                copy = Some(msg);
+            }
+            self.seq += 1;
+        }
+        if let (Some(msg), Some(acked)) = (copy, &mut self.acked) {
+            if acked.unacked.is_empty() {
+                acked.last_progress = Instant::now();
+            }
+            acked.unacked.push_back(msg);
+        }
+        Ok(delivery)
+    }
+
+    /// Loans, fills (`fill` writes every field that matters) and sends one message, retrying
+    /// within the backpressure timeout; wakes the learner on delivery.
+    fn transmit(&mut self, fill: &dyn Fn(&mut Experience)) -> Result<Delivery> {
         let start = Instant::now();
         loop {
             let mut sample = self
@@ -1049,10 +1333,6 @@ impl ExperiencePublisher {
                 .loan_uninit()
                 .map_err(|e| anyhow!("loaning an experience sample failed: {e:?}"))?;
             let msg = zero(sample.payload_mut());
-            msg.header = MsgHeader::current();
-            msg.actor = self.actor;
-            msg.incarnation = self.incarnation;
-            msg.seq = self.seq;
             fill(msg);
             // SAFETY: zero() initialised the whole payload.
             let sample = unsafe { sample.assume_init() };
@@ -1077,7 +1357,6 @@ impl ExperiencePublisher {
                     }
                 }
                 Ok(_) => {
-                    self.seq += 1;
                     notify(&self.wake, &self.wake_name)?;
                     return Ok(Delivery::Delivered);
                 }
@@ -1139,6 +1418,11 @@ impl ExperiencePublisher {
             m.episode = *stats;
         })
     }
+}
+
+fn zeroed_experience() -> Experience {
+    let mut m = MaybeUninit::<Experience>::uninit();
+    *zero(&mut m)
 }
 
 /// A received experience message (zero-copy view into shared memory; drop it soon).
@@ -1216,6 +1500,9 @@ pub enum SeqStatus {
     /// Its sequence number was already seen: a retried send that had reached this learner
     /// (see [`Delivery::TimedOut`]); drop it.
     Duplicate,
+    /// Acknowledged delivery only: a message after a missing one that the actor still holds;
+    /// drop it, the actor resends from the missing one.
+    Early,
 }
 
 /// Per-actor sequence accounting on the learner side (serialisable: it is part of the learner's
@@ -1269,6 +1556,108 @@ impl SeqTracker {
         } else {
             SeqStatus::Gap(gap)
         }
+    }
+
+    /// Accounts one message with [`FLAG_ACKED`]: taken strictly in order. Messages below the
+    /// sender's `resend_from` can never come again (an earlier learner acknowledged them): they
+    /// count as gaps once, and the message at `resend_from` is taken.
+    pub fn observe_acked(
+        &mut self,
+        actor: u32,
+        incarnation: u32,
+        seq: u64,
+        resend_from: u64,
+    ) -> SeqStatus {
+        self.received += 1;
+        let expected = match self.next.get(&actor) {
+            Some(&(inc, next)) if inc == incarnation => next,
+            None if self.resumed => resend_from,
+            _ => 0,
+        };
+        let mut gap = 0;
+        let expected = if expected < resend_from {
+            gap = resend_from - expected;
+            self.gaps += gap;
+            self.next.insert(actor, (incarnation, resend_from));
+            resend_from
+        } else {
+            expected
+        };
+        if seq < expected {
+            self.duplicates += 1;
+            return SeqStatus::Duplicate;
+        }
+        if seq > expected {
+            return SeqStatus::Early;
+        }
+        self.next.insert(actor, (incarnation, seq + 1));
+        if gap == 0 {
+            SeqStatus::InOrder
+        } else {
+            SeqStatus::Gap(gap)
+        }
+    }
+
+    /// The incarnation and next sequence number expected from `actor`, if it was seen.
+    pub fn expected(&self, actor: u32) -> Option<(u32, u64)> {
+        self.next.get(&actor).copied()
+    }
+}
+
+/// Learner side of `F/acks` (with a `F/broadcast/wake` notifier): acknowledges actors that send
+/// with [`FLAG_ACKED`].
+pub struct AckPublisher {
+    publisher: Publisher<Ipc, Ack, ()>,
+    wake: Notifier<Ipc>,
+    wake_name: String,
+}
+
+impl AckPublisher {
+    /// The learner's ack port of fleet `fleet`.
+    pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let publisher = acks_service(node, fleet)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "creating a publisher on {:?} failed: {e:?}",
+                    services.acks()
+                )
+            })?;
+        let wake_name = services.broadcast_wake();
+        let wake = notifier(node, &wake_name)?;
+        Ok(Self {
+            publisher,
+            wake,
+            wake_name,
+        })
+    }
+
+    /// Publishes one ack per `(actor, incarnation, next_seq)`, then wakes everyone once.
+    pub fn send(&mut self, acks: &[(u32, u32, u64)]) -> Result<()> {
+        if acks.is_empty() {
+            return Ok(());
+        }
+        for &(actor, incarnation, next_seq) in acks {
+            let mut sample = self
+                .publisher
+                .loan_uninit()
+                .map_err(|e| anyhow!("loaning an ack failed: {e:?}"))?;
+            let ack = zero(sample.payload_mut());
+            *ack = Ack {
+                header: MsgHeader::current(),
+                actor,
+                incarnation,
+                next_seq,
+            };
+            // SAFETY: the whole payload was written.
+            let sample = unsafe { sample.assume_init() };
+            sample
+                .send()
+                .map_err(|e| anyhow!("sending an ack to actor {actor} failed: {e:?}"))?;
+        }
+        notify(&self.wake, &self.wake_name)
     }
 }
 

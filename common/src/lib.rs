@@ -17,3 +17,4 @@ pub mod record;
 pub mod replay;
 pub mod stats;
 pub mod train;
+pub mod tunnel;

@@ -933,3 +933,192 @@ fn count_dead(fleet: &str) -> usize {
     .unwrap();
     dead
 }
+
+#[test]
+fn sites_have_their_own_root_and_a_prefix_no_other_site_or_fleet_shares() {
+    let default = FleetPaths::at("f1", None).unwrap();
+    assert_eq!(default.prefix, "mdnp_f1.");
+    assert_eq!(
+        default.root,
+        std::path::PathBuf::from("/tmp/iceoryx2/mdnp/")
+    );
+    let b = FleetPaths::at("f1", Some("b")).unwrap();
+    assert_eq!(b.prefix, "mdnp-b_f1.");
+    assert_eq!(b.root, std::path::PathBuf::from("/tmp/iceoryx2/mdnp-b/"));
+    // purging one (site, fleet) removes `<prefix>*` in /dev/shm: no other pair may match it
+    let pairs = [
+        (None, "f1"),
+        (None, "f1_b"),
+        (Some("b"), "f1"),
+        (Some("b"), "f1_x"),
+        (Some("bb"), "f1"),
+    ];
+    for (i, (s1, f1)) in pairs.iter().enumerate() {
+        for (j, (s2, f2)) in pairs.iter().enumerate() {
+            let p1 = FleetPaths::at(f1, *s1).unwrap().prefix;
+            let p2 = FleetPaths::at(f2, *s2).unwrap().prefix;
+            assert_eq!(i == j, p2.starts_with(&p1), "{p1} vs {p2}");
+        }
+    }
+    for bad in ["", "B", "a_b", "a-b", "123456789"] {
+        let err = FleetPaths::at("f1", Some(bad)).unwrap_err().to_string();
+        assert!(err.contains("site name"), "{bad:?}: {err}");
+    }
+    // the longest fleet name fits the default site; a long site name needs a shorter fleet
+    FleetPaths::at(&"x".repeat(MAX_FLEET_NAME), None).unwrap();
+    let err = FleetPaths::at(&"x".repeat(MAX_FLEET_NAME), Some("abcdefgh"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("shorten the fleet name by 13"), "{err}");
+}
+
+#[test]
+fn acked_sequences_are_taken_in_order_and_count_what_can_never_come() {
+    let mut t = SeqTracker::new();
+    assert_eq!(t.observe_acked(1, 7, 0, 0), SeqStatus::InOrder);
+    assert_eq!(t.observe_acked(1, 7, 2, 1), SeqStatus::Early); // seq 1 lost on the way
+    assert_eq!(t.observe_acked(1, 7, 0, 0), SeqStatus::Duplicate);
+    assert_eq!(t.expected(1), Some((7, 1)));
+    assert_eq!(t.observe_acked(1, 7, 1, 1), SeqStatus::InOrder); // resent
+    assert_eq!(t.observe_acked(1, 7, 2, 1), SeqStatus::InOrder);
+    assert_eq!(t.gaps, 0);
+    // an earlier learner acknowledged up to 10: 3..10 can never come, counted once
+    assert_eq!(t.observe_acked(1, 7, 10, 10), SeqStatus::Gap(7));
+    assert_eq!(t.observe_acked(1, 7, 11, 10), SeqStatus::InOrder);
+    assert_eq!(t.gaps, 7);
+    // a restarted actor starts again at 0
+    assert_eq!(t.observe_acked(1, 9, 0, 0), SeqStatus::InOrder);
+    // a resumed learner takes a known actor from its resend point
+    let mut r = SeqTracker::resumed();
+    assert_eq!(r.observe_acked(2, 3, 41, 40), SeqStatus::Early);
+    assert_eq!(r.observe_acked(2, 3, 40, 40), SeqStatus::InOrder);
+    assert_eq!(r.gaps, 0);
+    assert_eq!(t.duplicates, 1);
+}
+
+/// Receives every pending experience message into `(seq, resend_from)` pairs.
+fn drain_seqs(sub: &mut ExperienceSubscriber) -> Vec<(u64, u64, u32)> {
+    let mut got = Vec::new();
+    sub.drain(|m| got.push((m.seq, m.resend_from, m.flags)))
+        .unwrap();
+    got
+}
+
+#[test]
+fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
+    let fleet = TestFleet::new("acked");
+    let lnode = open_node(&fleet, 1, "learner").unwrap();
+    let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
+    let mut acks = AckPublisher::new(&lnode, &fleet).unwrap();
+    let anode = open_node(&fleet, 1, "actor-0").unwrap();
+    let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 5, Duration::from_secs(1)).unwrap();
+    let resend_after = Duration::from_millis(30);
+    publ.enable_acks(&anode, &fleet, 3, resend_after).unwrap();
+
+    for i in 0..3 {
+        assert_eq!(
+            publ.send_transitions(&[transition(i)]).unwrap(),
+            Delivery::Delivered
+        );
+    }
+    assert_eq!(
+        publ.send_transitions(&[transition(3)]).unwrap(),
+        Delivery::WindowFull,
+        "a fourth message exceeds the window of 3"
+    );
+    assert_eq!(
+        publ.next_seq(),
+        3,
+        "a refused message must not use a sequence number"
+    );
+    assert_eq!(
+        drain_seqs(&mut sub),
+        vec![(0, 0, FLAG_ACKED), (1, 0, FLAG_ACKED), (2, 0, FLAG_ACKED)]
+    );
+
+    // The learner takes 0, "loses" 1 (as a tunnel would), sees 2 early, and acks 1.
+    let mut tracker = SeqTracker::new();
+    assert_eq!(tracker.observe_acked(0, 5, 0, 0), SeqStatus::InOrder);
+    assert_eq!(tracker.observe_acked(0, 5, 2, 0), SeqStatus::Early);
+    acks.send(&[(0, 5, tracker.expected(0).unwrap().1)])
+        .unwrap();
+    publ.service_acks().unwrap();
+    assert_eq!(publ.unacked(), 2, "the ack covers seq 0 only");
+    assert_eq!(
+        publ.send_transitions(&[transition(3)]).unwrap(),
+        Delivery::Delivered
+    );
+    assert_eq!(drain_seqs(&mut sub), vec![(3, 1, FLAG_ACKED)]);
+    assert_eq!(tracker.observe_acked(0, 5, 3, 1), SeqStatus::Early);
+
+    // No progress for `resend_after`: everything unacknowledged goes again, in order.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while publ.resent() == 0 {
+        assert!(Instant::now() < deadline, "nothing was resent");
+        publ.service_acks().unwrap();
+        thread::yield_now();
+    }
+    assert_eq!(publ.resent(), 3);
+    let resent = drain_seqs(&mut sub);
+    assert_eq!(
+        resent,
+        vec![(1, 1, FLAG_ACKED), (2, 1, FLAG_ACKED), (3, 1, FLAG_ACKED)]
+    );
+    for (seq, from, _) in resent {
+        assert_eq!(tracker.observe_acked(0, 5, seq, from), SeqStatus::InOrder);
+    }
+    assert_eq!(tracker.gaps, 0);
+    acks.send(&[(0, 5, 4)]).unwrap();
+    // acks of another actor or an earlier incarnation are ignored
+    acks.send(&[(1, 5, 100), (0, 4, 100)]).unwrap();
+    publ.service_acks().unwrap();
+    assert_eq!(publ.unacked(), 0);
+}
+
+#[test]
+fn tunnel_config_files_reproduce_the_fleet_config() {
+    let fleet = TestFleet::new("tunnelcfg");
+    let dir = std::env::temp_dir().join(format!("mdnp-tunnelcfg-{}", &*fleet));
+    let endpoints = common::tunnel::ZenohEndpoints {
+        listen: vec!["tcp/127.0.0.1:7447".into()],
+        connect: vec![],
+    };
+    let files = common::tunnel::write_tunnel_files(&fleet, &dir, &endpoints).unwrap();
+    use iceoryx2::prelude::SemanticString;
+    let path = iceoryx2::prelude::FilePath::new(files.iceoryx2_config.to_str().unwrap().as_bytes())
+        .unwrap();
+    let read = iceoryx2::config::Config::from_file(&path).unwrap();
+    assert_eq!(read, fleet_config(&fleet, 0).unwrap());
+    let zenoh: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&files.zenoh_config).unwrap()).unwrap();
+    assert_eq!(zenoh["listen"]["endpoints"][0], "tcp/127.0.0.1:7447");
+    assert_eq!(zenoh["scouting"]["multicast"]["enabled"], false);
+    let args = common::tunnel::tunnel_args(&fleet, &files, 100).unwrap();
+    let allowed: Vec<&String> = args
+        .iter()
+        .zip(args.iter().skip(1))
+        .filter(|(flag, _)| *flag == "--allow")
+        .map(|(_, v)| v)
+        .collect();
+    assert_eq!(allowed.len(), 6);
+    assert!(allowed
+        .iter()
+        .all(|s| s.starts_with(&format!("{}/", &*fleet))));
+    assert!(
+        !allowed.iter().any(|s| s.contains("prior")),
+        "the prior stays on its site"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    for (listen, connect, want) in [
+        (vec![], vec![], "needs --listen or --connect"),
+        (vec!["127.0.0.1:7447".to_string()], vec![], "no protocol"),
+        (vec![], vec!["tcp/host".to_string()], "no port"),
+        (vec![], vec!["tcp/host:99999".to_string()], "port"),
+    ] {
+        let err = common::tunnel::zenoh_config(&common::tunnel::ZenohEndpoints { listen, connect })
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(want), "{err}");
+    }
+}

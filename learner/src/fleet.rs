@@ -173,6 +173,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     let param_count = learner.ddpg.actor.num_params();
     let mut policy = PolicyPublisher::new(&node, &opts.fleet, param_count)?;
     let mut control = ControlPublisher::new(&node, &opts.fleet)?;
+    let mut acks = ipc::AckPublisher::new(&node, &opts.fleet)?;
     control.send(false)?;
     let waker = Waker::new(Duration::ZERO)?;
     let mut params = vec![0.0f32; param_count];
@@ -213,6 +214,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     tracing::info!(fleet = %opts.fleet, lockstep = opts.lockstep, "learner ready: {} episodes to run", config.episodes);
 
     let mut inbox: Vec<ipc::Experience> = Vec::new();
+    let mut acked_actors: Vec<u32> = Vec::new();
     let finished_already = state.records.len() as u64 >= config.episodes;
     let mut terminated = false;
     'run: loop {
@@ -233,8 +235,19 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             inbox.clear();
             took = experience.drain(|m| inbox.push(*m))?;
         }
+        acked_actors.clear();
         for msg in &inbox[..took] {
-            if state.seq.observe(msg.actor, msg.incarnation, msg.seq) == ipc::SeqStatus::Duplicate {
+            let status = if msg.flags & ipc::FLAG_ACKED != 0 {
+                if !acked_actors.contains(&msg.actor) {
+                    acked_actors.push(msg.actor);
+                }
+                state
+                    .seq
+                    .observe_acked(msg.actor, msg.incarnation, msg.seq, msg.resend_from)
+            } else {
+                state.seq.observe(msg.actor, msg.incarnation, msg.seq)
+            };
+            if matches!(status, ipc::SeqStatus::Duplicate | ipc::SeqStatus::Early) {
                 continue;
             }
             for t in msg.transitions() {
@@ -273,6 +286,13 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 break 'run;
             }
         }
+        // Acknowledge what was taken (a duplicate or early message is re-acknowledged too, so a
+        // lost ack costs one resend at most).
+        let ack_list: Vec<(u32, u32, u64)> = acked_actors
+            .iter()
+            .filter_map(|&a| state.seq.expected(a).map(|(inc, next)| (a, inc, next)))
+            .collect();
+        acks.send(&ack_list)?;
         if terminated {
             break 'run;
         }

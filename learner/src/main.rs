@@ -39,6 +39,32 @@ enum Command {
         #[arg(long)]
         fleet: String,
     },
+    /// Prepare a Zenoh tunnel of this site (MDNP_SITE) to other sites: write its config files
+    /// into DIR, wait until the fleet's bridged services exist here, and print the tunnel's
+    /// arguments, one per line (`scripts/fleet.sh` starts `iox2-link-tunnel-zenoh` with them).
+    TunnelConfig(TunnelConfigArgs),
+}
+
+#[derive(Args, Debug)]
+struct TunnelConfigArgs {
+    /// The fleet to bridge.
+    #[arg(long)]
+    fleet: String,
+    /// Folder for the tunnel's files (config/iceoryx2.toml, zenoh.json5); start the tunnel in it.
+    #[arg(long)]
+    dir: PathBuf,
+    /// Zenoh endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Zenoh endpoint of another site's tunnel (repeatable), e.g. tcp/learner-host:7447.
+    #[arg(long)]
+    connect: Vec<String>,
+    /// Seconds to wait for the local learner or actors to create the bridged services.
+    #[arg(long, default_value_t = 60)]
+    wait_s: u64,
+    /// The tunnel's polling period in milliseconds (a safety net: it wakes on every send).
+    #[arg(long, default_value_t = 100)]
+    poll_ms: u64,
 }
 
 #[derive(Args, Debug)]
@@ -177,10 +203,25 @@ fn main() -> ExitCode {
                 tracing::info!("fleet {fleet}: removed {removed} shared-memory files");
                 Ok(())
             }
+            Some(Command::TunnelConfig(args)) => tunnel_config(&args),
             None if cli.run.solo => solo(&cli.run),
             None => fleet_learner(&cli.run),
         }
     })
+}
+
+fn tunnel_config(args: &TunnelConfigArgs) -> Result<()> {
+    use common::tunnel;
+    let endpoints = tunnel::ZenohEndpoints {
+        listen: args.listen.clone(),
+        connect: args.connect.clone(),
+    };
+    let files = tunnel::write_tunnel_files(&args.fleet, &args.dir, &endpoints)?;
+    tunnel::wait_for_services(&args.fleet, std::time::Duration::from_secs(args.wait_s))?;
+    for arg in tunnel::tunnel_args(&args.fleet, &files, args.poll_ms)? {
+        println!("{arg}");
+    }
+    Ok(())
 }
 
 fn solo(args: &RunArgs) -> Result<()> {

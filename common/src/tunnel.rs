@@ -1,0 +1,168 @@
+//! Files and arguments for iceoryx2's Zenoh tunnel (`iox2-link-tunnel-zenoh`, installed by
+//! `scripts/fleet.sh install-tunnel`), which mirrors a fleet's publish-subscribe and event
+//! services between sites (hosts). See `docs/multihost.md`.
+//!
+//! The tunnel is a separate process: it reads its iceoryx2 config from
+//! `<dir>/config/iceoryx2.toml` (iceoryx2's project-local config file, relative to its working
+//! directory), which must equal the fleet's [`fleet_config`] exactly (root, prefix, limits), and
+//! its Zenoh config from `<dir>/zenoh.json5`.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use iceoryx2::prelude::*;
+use iceoryx2::service::messaging_pattern::MessagingPattern;
+
+use crate::ipc::{fleet_config, Ipc, Services};
+
+/// The services that cross between sites, with their messaging pattern. The prior
+/// (request-response, which the tunnel does not carry) stays local: every site runs a replica,
+/// and its wake events stay local too.
+pub fn bridged_services(fleet: &str) -> Result<Vec<(String, MessagingPattern)>> {
+    let s = Services::new(fleet)?;
+    Ok(vec![
+        (s.experience(), MessagingPattern::PublishSubscribe),
+        (s.learner_wake(), MessagingPattern::Event),
+        (s.policy(), MessagingPattern::PublishSubscribe),
+        (s.control(), MessagingPattern::PublishSubscribe),
+        (s.broadcast_wake(), MessagingPattern::Event),
+        (s.acks(), MessagingPattern::PublishSubscribe),
+    ])
+}
+
+/// How the tunnel's Zenoh session reaches the other sites.
+#[derive(Debug, Clone, Default)]
+pub struct ZenohEndpoints {
+    /// Endpoints to listen on, e.g. `tcp/0.0.0.0:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints of other sites' tunnels to connect to, e.g. `tcp/learner-host:7447`.
+    pub connect: Vec<String>,
+}
+
+/// Refuses an endpoint that is not `proto/address:port` (Zenoh's locator syntax).
+fn validate_endpoint(endpoint: &str) -> Result<()> {
+    let Some((proto, addr)) = endpoint.split_once('/') else {
+        bail!("zenoh endpoint {endpoint:?} has no protocol: write it like tcp/127.0.0.1:7447");
+    };
+    if proto.is_empty() || !proto.bytes().all(|b| b.is_ascii_alphanumeric()) {
+        bail!(
+            "zenoh endpoint {endpoint:?}: protocol {proto:?} is not a word like tcp, udp or quic"
+        );
+    }
+    let Some((host, port)) = addr.rsplit_once(':') else {
+        bail!("zenoh endpoint {endpoint:?} has no port: write it like tcp/127.0.0.1:7447");
+    };
+    if host.is_empty() || port.parse::<u16>().is_err() {
+        bail!(
+            "zenoh endpoint {endpoint:?}: host or port is invalid (want host:port, port 0-65535)"
+        );
+    }
+    Ok(())
+}
+
+/// The Zenoh config (JSON, which is valid JSON5): peer mode, no multicast scouting (sites find
+/// each other only through the given endpoints, so a test on loopback never meets a stranger).
+pub fn zenoh_config(endpoints: &ZenohEndpoints) -> Result<String> {
+    if endpoints.listen.is_empty() && endpoints.connect.is_empty() {
+        bail!(
+            "the tunnel needs --listen or --connect (or both): otherwise it reaches no other site"
+        );
+    }
+    for e in endpoints.listen.iter().chain(&endpoints.connect) {
+        validate_endpoint(e)?;
+    }
+    let config = serde_json::json!({
+        "mode": "peer",
+        "listen": { "endpoints": endpoints.listen },
+        // Keep retrying a peer that is down (a restarted tunnel on the other site) instead of
+        // giving up at start-up.
+        "connect": { "endpoints": endpoints.connect, "exit_on_failure": false, "timeout_ms": -1 },
+        "scouting": { "multicast": { "enabled": false } },
+    });
+    Ok(serde_json::to_string_pretty(&config)?)
+}
+
+/// What [`write_tunnel_files`] wrote.
+#[derive(Debug, Clone)]
+pub struct TunnelFiles {
+    /// The folder to start the tunnel in (iceoryx2 reads `config/iceoryx2.toml` below it).
+    pub dir: PathBuf,
+    /// The iceoryx2 config.
+    pub iceoryx2_config: PathBuf,
+    /// The Zenoh config.
+    pub zenoh_config: PathBuf,
+}
+
+/// Writes the tunnel's two config files for fleet `fleet` in this process's site.
+pub fn write_tunnel_files(
+    fleet: &str,
+    dir: &Path,
+    endpoints: &ZenohEndpoints,
+) -> Result<TunnelFiles> {
+    let config = fleet_config(fleet, 0)?;
+    let toml = toml::to_string(&config).context("serialising the fleet's iceoryx2 config")?;
+    let zenoh = zenoh_config(endpoints)?;
+    let config_dir = dir.join("config");
+    std::fs::create_dir_all(&config_dir)
+        .with_context(|| format!("creating {}", config_dir.display()))?;
+    let iceoryx2_config = config_dir.join("iceoryx2.toml");
+    crate::files::write_atomic(&iceoryx2_config, toml.as_bytes())?;
+    let zenoh_config = dir.join("zenoh.json5");
+    crate::files::write_atomic(&zenoh_config, zenoh.as_bytes())?;
+    Ok(TunnelFiles {
+        dir: dir.to_path_buf(),
+        iceoryx2_config,
+        zenoh_config,
+    })
+}
+
+/// The tunnel's command-line arguments (after the program name): bridge only
+/// [`bridged_services`], wake on Zenoh arrivals and on the fleet's two local wake events, and
+/// poll every `poll_ms` as a safety net.
+pub fn tunnel_args(fleet: &str, files: &TunnelFiles, poll_ms: u64) -> Result<Vec<String>> {
+    let s = Services::new(fleet)?;
+    let mut args = vec![
+        "--zenoh-config".to_string(),
+        files.zenoh_config.to_string_lossy().into_owned(),
+        "--reactive".to_string(),
+        "--poll".to_string(),
+        poll_ms.to_string(),
+    ];
+    // Local senders notify these after every send, so the tunnel forwards at once.
+    for wake in [s.learner_wake(), s.broadcast_wake()] {
+        args.push("--listener".to_string());
+        args.push(wake);
+    }
+    for (name, _) in bridged_services(fleet)? {
+        args.push("--allow".to_string());
+        args.push(name);
+    }
+    Ok(args)
+}
+
+/// Waits until every bridged service exists in this site (created by the local learner or
+/// actors). The tunnel must start after them: a service it mirrors from another site first is
+/// created with the config's defaults, which do not match every service's settings.
+pub fn wait_for_services(fleet: &str, timeout: Duration) -> Result<()> {
+    let config = fleet_config(fleet, 0)?;
+    let deadline = Instant::now() + timeout;
+    for (name, pattern) in bridged_services(fleet)? {
+        let service_name =
+            ServiceName::new(&name).map_err(|e| anyhow!("service name {name:?}: {e:?}"))?;
+        loop {
+            let exists = Ipc::does_exist(&service_name, &config, pattern)
+                .map_err(|e| anyhow!("looking up service {name:?} failed: {e:?}"))?;
+            if exists {
+                break;
+            }
+            if Instant::now() >= deadline {
+                bail!(
+                    "service {name:?} of fleet {fleet} does not exist in this site after {timeout:?}: start the site's learner or actors before its tunnel"
+                );
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    Ok(())
+}
