@@ -122,30 +122,24 @@ start() {
       ;;
     tunnel)
       [[ -x "$tunnel_bin" ]] || die "no tunnel at $tunnel_bin: run 'fleet.sh install-tunnel' first"
-      local endpoints=() ep targs
-      for ep in "${listen[@]}"; do endpoints+=(--listen "$ep"); done
-      for ep in "${connect[@]}"; do endpoints+=(--connect "$ep"); done
-      # Writes the tunnel's configs and waits until this site's services exist (see there).
-      targs=$("$bin/learner" tunnel-config --fleet "$fleet" --dir "$dir/tunnel" "${endpoints[@]}") ||
-        die "could not prepare the tunnel of '$name'"
-      mapfile -t args <<<"$targs"
-      args=("$tunnel_bin" "${args[@]}")
+      # Writes the tunnel's configs, waits until this site's services exist, then runs the
+      # tunnel as its child; on an actor site it restarts the tunnel when acks stall.
+      args=("$bin/learner" tunnel-config --fleet "$fleet" --dir "$dir/tunnel" --run "$tunnel_bin")
+      local ep
+      for ep in "${listen[@]}"; do args+=(--listen "$ep"); done
+      for ep in "${connect[@]}"; do args+=(--connect "$ep"); done
+      [[ -n "$site" ]] && args+=(--restart-after-s "${MDNP_TUNNEL_STALL_S:-6}")
       ;;
     *) die "unknown component '$comp' (prior, learner, tunnel, actor-N)" ;;
   esac
-  # The tunnel has no ready file: it runs as soon as it has started.
-  [[ "$comp" != tunnel ]] && args+=(--ready-file "$dir/$comp.ready")
+  args+=(--ready-file "$dir/$comp.ready")
   # The pid file too: a restart would otherwise see the previous (dead) process's pid before the
   # new one is written, and report the component dead before it could start.
   rm -f "$dir/$comp.ready" "$dir/$comp.exit" "$dir/$comp.pid"
   local pin_prefix
   pin_prefix=$(pin_cmd "$comp")
   # shellcheck disable=SC2086 # pin_prefix is empty or "taskset -c N"
-  local workdir=$dir
-  # iceoryx2 reads the tunnel's config from config/iceoryx2.toml below its working directory.
-  [[ "$comp" == tunnel ]] && workdir=$dir/tunnel
   (
-    cd "$workdir"
     $pin_prefix "${args[@]}" >>"$dir/$comp.log" 2>&1 &
     child=$!
     echo "$child" >"$dir/$comp.pid"
@@ -160,8 +154,6 @@ start() {
     sleep 0.01
     waited=$((waited + 1))
   done
-  [[ "$comp" == tunnel ]] && echo tunnel >"$dir/tunnel.ready"
-  return 0
 }
 
 # Block until every named component has written its ready file; fail if one dies first.
@@ -303,7 +295,10 @@ case "$cmd" in
       esac
     done
     [[ "$method" == cap || "$method" == ddpg ]] || die "--method must be cap or ddpg"
-    if ! [[ "$actors" =~ ^[0-9]+$ ]] || ((actors < 1)); then die "--actors must be a positive number"; fi
+    # (With a tunnel, every actor may be on other hosts.)
+    if ! [[ "$actors" =~ ^[0-9]+$ ]] || ((actors < 1 && ${#listen[@]} + ${#connect[@]} == 0)); then
+      die "--actors must be a positive number (0 only with --listen/--connect: all actors on other hosts)"
+    fi
     if [[ "$method" == cap ]]; then
       [[ -n "$prior_model" ]] || die "--method cap needs --prior prior.bin"
       [[ -f "$prior_model" ]] || die "no prior model at '$prior_model'"

@@ -166,3 +166,191 @@ pub fn wait_for_services(fleet: &str, timeout: Duration) -> Result<()> {
     }
     Ok(())
 }
+
+/// How [`supervise`] runs and restarts the tunnel.
+#[derive(Debug, Clone)]
+pub struct Supervision {
+    /// The tunnel executable and its arguments.
+    pub command: Vec<String>,
+    /// Its working directory ([`TunnelFiles::dir`]).
+    pub dir: PathBuf,
+    /// Written once the tunnel is started (scripts wait for it).
+    pub ready_file: Option<PathBuf>,
+    /// Restart the tunnel when acked actors of this site have had messages unacknowledged for
+    /// this long without any ack progress; `None`: never (the learner's site, whose own actors
+    /// are not acked: a watcher subscribed to their experience would count as a receiver while
+    /// the learner is down, and their outbox guarantee would be lost).
+    pub stall: Option<Duration>,
+}
+
+/// Runs the tunnel of an actor site and restarts it when the bridge stalls, until SIGINT/SIGTERM
+/// (then it stops the tunnel and returns).
+///
+/// Why: the 0.10 tunnel is a prototype, and one of its races loses bridges. A peer's offer is
+/// described by a Zenoh query sent when the offer's liveliness token arrives; when the reply
+/// does not come (the query raced the queryable's declaration; seen in about one start in four
+/// on loopback) the offer stays pending for good and that service is not bridged. A restarted
+/// tunnel on either side re-declares or re-queries every offer. The actor site sees a stall end
+/// to end: its acked actors send (`F/experience` here) and no [`Ack`](crate::ipc::Ack) comes.
+pub fn supervise(fleet: &str, sup: &Supervision) -> Result<()> {
+    use crate::ipc::{self, Wake, Waker, FLAG_ACKED};
+    use std::collections::HashMap;
+
+    let Some(stall) = sup.stall else {
+        return run_unwatched(fleet, sup);
+    };
+    let node = ipc::open_node(fleet, 0, "tunnel-watch")?;
+    let services = Services::new(fleet)?;
+    let mut experience = ipc::ExperienceSubscriber::new(&node, fleet)?;
+    let acks = ipc::acks_service(&node, fleet)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| {
+            anyhow!(
+                "creating a subscriber on {:?} failed: {e:?}",
+                services.acks()
+            )
+        })?;
+    // The learner -> actors direction: a policy must arrive within `stall` of every start.
+    let mut policy = ipc::PolicySubscriber::new(&node, fleet)?;
+    let waker = Waker::new(Duration::ZERO)?;
+    let mut child = spawn_tunnel(sup)?;
+    write_ready(sup)?;
+    let mut started = Instant::now();
+    let mut policy_seen = false;
+    let mut restarts = 0u64;
+    // Per actor: (incarnation, highest seq sent + 1, next seq acknowledged).
+    let mut actors: HashMap<u32, (u32, u64, u64)> = HashMap::new();
+    let mut waiting_since: Option<Instant> = None;
+    loop {
+        let mut progressed = false;
+        experience.drain(|m| {
+            if m.flags & FLAG_ACKED == 0 {
+                return;
+            }
+            let entry = actors
+                .entry(m.actor)
+                .or_insert((m.incarnation, 0, m.resend_from));
+            if entry.0 != m.incarnation {
+                *entry = (m.incarnation, 0, m.resend_from);
+            }
+            entry.1 = entry.1.max(m.seq + 1);
+        })?;
+        while let Some(sample) = acks
+            .receive()
+            .map_err(|e| anyhow!("receiving acks failed: {e:?}"))?
+        {
+            let ack = sample.payload();
+            if let Some(entry) = actors.get_mut(&ack.actor) {
+                if entry.0 == ack.incarnation && ack.next_seq > entry.2 {
+                    entry.2 = ack.next_seq;
+                    progressed = true;
+                }
+            }
+        }
+        if policy.latest()?.is_some() {
+            policy_seen = true;
+        }
+        let outstanding = actors.values().any(|&(_, sent, acked)| sent > acked);
+        waiting_since = match (outstanding, progressed, waiting_since) {
+            (false, _, _) => None,
+            (true, true, _) | (true, false, None) => Some(Instant::now()),
+            (true, false, since) => since,
+        };
+        let no_acks = waiting_since.is_some_and(|t| t.elapsed() >= stall);
+        let no_policy = !policy_seen && started.elapsed() >= stall;
+        if no_acks || no_policy {
+            restarts += 1;
+            let what = if no_acks {
+                "ack"
+            } else {
+                "policy from the learner"
+            };
+            tracing::warn!(
+                "fleet {fleet}: no {what} for {stall:?}: restarting the tunnel (restart {restarts})"
+            );
+            stop_child(&mut child);
+            child = spawn_tunnel(sup)?;
+            started = Instant::now();
+            policy_seen = false;
+            waiting_since = outstanding.then(Instant::now);
+        }
+        if let Some(status) = child.try_wait().context("checking the tunnel process")? {
+            bail!("the tunnel exited by itself ({status}): see its log above");
+        }
+        let listeners = [experience.listener(), policy.listener()];
+        if waker.wait(&listeners, Duration::from_millis(500))? == Wake::Terminate {
+            stop_child(&mut child);
+            tracing::info!("fleet {fleet}: tunnel stopped ({restarts} restarts after stalls)");
+            return Ok(());
+        }
+    }
+}
+
+/// The tunnel as a child, stopped with this process.
+fn run_unwatched(fleet: &str, sup: &Supervision) -> Result<()> {
+    let _ = crate::ipc::termination_requested(); // install the SIGTERM handler now
+    let mut child = spawn_tunnel(sup)?;
+    write_ready(sup)?;
+    // Nothing to wait on but a signal and the child: check both a few times a second.
+    loop {
+        if let Some(status) = child.try_wait().context("checking the tunnel process")? {
+            bail!("the tunnel exited by itself ({status}): see its log above");
+        }
+        if crate::ipc::termination_requested() {
+            stop_child(&mut child);
+            tracing::info!("fleet {fleet}: tunnel stopped");
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+fn write_ready(sup: &Supervision) -> Result<()> {
+    if let Some(path) = &sup.ready_file {
+        std::fs::write(path, std::process::id().to_string())
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn spawn_tunnel(sup: &Supervision) -> Result<std::process::Child> {
+    use std::os::unix::process::CommandExt;
+    let (program, args) = sup
+        .command
+        .split_first()
+        .ok_or_else(|| anyhow!("no tunnel command given"))?;
+    let mut command = std::process::Command::new(program);
+    command.args(args).current_dir(&sup.dir);
+    // SAFETY: prctl is async-signal-safe; it only asks the kernel to SIGKILL the tunnel when
+    // this supervisor dies (even by SIGKILL), so no tunnel outlives it.
+    unsafe {
+        command.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    command.spawn().with_context(|| {
+        format!("starting the tunnel {program}: install it with scripts/fleet.sh install-tunnel")
+    })
+}
+
+fn stop_child(child: &mut std::process::Child) {
+    // SIGTERM first: the tunnel removes its iceoryx2 node on a clean stop.
+    let pid = child.id() as libc::pid_t;
+    // SAFETY: signalling our own child process.
+    unsafe {
+        libc::kill(pid, libc::SIGTERM);
+    }
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while Instant::now() < deadline {
+        if matches!(child.try_wait(), Ok(Some(_))) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+}

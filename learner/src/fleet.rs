@@ -50,6 +50,11 @@ struct RunState {
     seq: SeqTracker,
 }
 
+/// How long a learner with actors beyond a tunnel keeps repeating the stop after its run.
+const STOP_LINGER: Duration = Duration::from_secs(3);
+/// How often an idle learner (no experience coming) republishes its policy.
+const IDLE_REPUBLISH: Duration = Duration::from_secs(1);
+
 pub fn method_code(m: Method) -> u32 {
     match m {
         Method::Ddpg => 0,
@@ -215,6 +220,9 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
 
     let mut inbox: Vec<ipc::Experience> = Vec::new();
     let mut acked_actors: Vec<u32> = Vec::new();
+    let mut idle_republished = Instant::now();
+    // Acked actors were seen (actors beyond a tunnel).
+    let mut remote_actors = false;
     let finished_already = state.records.len() as u64 >= config.episodes;
     let mut terminated = false;
     'run: loop {
@@ -238,6 +246,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         acked_actors.clear();
         for msg in &inbox[..took] {
             let status = if msg.flags & ipc::FLAG_ACKED != 0 {
+                remote_actors = true;
                 if !acked_actors.contains(&msg.actor) {
                     acked_actors.push(msg.actor);
                 }
@@ -323,7 +332,16 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             match waker.wait(&[experience.listener()], Duration::from_millis(200))? {
                 // The next round drains what is queued, then stops.
                 Wake::Terminate => terminated = true,
-                Wake::Notified(_) | Wake::Timeout => {}
+                Wake::Notified(_) => {}
+                // Idle: republish now and then. Within a site the policy's history reaches a
+                // late actor; across a Zenoh tunnel only new samples do, so a site that joins
+                // (or whose tunnel restarts) while the learner waits for experience needs this.
+                Wake::Timeout => {
+                    if idle_republished.elapsed() >= IDLE_REPUBLISH {
+                        publish(&learner, state.records.len(), false, &mut policy)?;
+                        idle_republished = Instant::now();
+                    }
+                }
             }
         }
     }
@@ -358,5 +376,16 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         summary.wall_s
     );
     println!("{}", serde_json::to_string(&summary)?);
+    if remote_actors {
+        // Actors beyond a tunnel get the stop only if the tunnel reads it before this process
+        // (and its ports) is gone, and a tunnel forwards new samples only: repeat it a while.
+        let until = Instant::now() + STOP_LINGER;
+        while Instant::now() < until && !ipc::termination_requested() {
+            let _ = waker.wait(&[experience.listener()], Duration::from_millis(200))?;
+            experience.drain(|_| {})?;
+            publish(&learner, state.records.len(), true, &mut policy)?;
+            control.send(true)?;
+        }
+    }
     Ok(())
 }

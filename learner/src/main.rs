@@ -40,8 +40,8 @@ enum Command {
         fleet: String,
     },
     /// Prepare a Zenoh tunnel of this site (MDNP_SITE) to other sites: write its config files
-    /// into DIR, wait until the fleet's bridged services exist here, and print the tunnel's
-    /// arguments, one per line (`scripts/fleet.sh` starts `iox2-link-tunnel-zenoh` with them).
+    /// into DIR, wait until the fleet's bridged services exist here, then print the tunnel's
+    /// arguments, one per line, or (--run) run and supervise it (`scripts/fleet.sh` does).
     TunnelConfig(TunnelConfigArgs),
 }
 
@@ -65,6 +65,17 @@ struct TunnelConfigArgs {
     /// The tunnel's polling period in milliseconds (a safety net: it wakes on every send).
     #[arg(long, default_value_t = 100)]
     poll_ms: u64,
+    /// Run the tunnel (this executable) as a child instead of printing its arguments; stop it
+    /// on SIGTERM, and never leave it running after this process dies.
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// With --run, on an actor site: restart the tunnel when this site's acked actors get no
+    /// ack for this many seconds (0: never; the learner's site).
+    #[arg(long, default_value_t = 0)]
+    restart_after_s: u64,
+    /// With --run: write this file once the tunnel is started.
+    #[arg(long)]
+    ready_file: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -218,10 +229,23 @@ fn tunnel_config(args: &TunnelConfigArgs) -> Result<()> {
     };
     let files = tunnel::write_tunnel_files(&args.fleet, &args.dir, &endpoints)?;
     tunnel::wait_for_services(&args.fleet, std::time::Duration::from_secs(args.wait_s))?;
-    for arg in tunnel::tunnel_args(&args.fleet, &files, args.poll_ms)? {
-        println!("{arg}");
-    }
-    Ok(())
+    let tunnel_args = tunnel::tunnel_args(&args.fleet, &files, args.poll_ms)?;
+    let Some(program) = &args.run else {
+        for arg in tunnel_args {
+            println!("{arg}");
+        }
+        return Ok(());
+    };
+    let mut command = vec![program.to_string_lossy().into_owned()];
+    command.extend(tunnel_args);
+    let supervision = tunnel::Supervision {
+        command,
+        dir: files.dir.clone(),
+        ready_file: args.ready_file.clone(),
+        stall: (args.restart_after_s > 0)
+            .then(|| std::time::Duration::from_secs(args.restart_after_s)),
+    };
+    tunnel::supervise(&args.fleet, &supervision)
 }
 
 fn solo(args: &RunArgs) -> Result<()> {

@@ -1,0 +1,162 @@
+//! A fleet over two "hosts" on one machine: two iceoryx2 sites (own roots and prefixes, as two
+//! hosts would have) bridged by two `iox2-link-tunnel-zenoh` processes over Zenoh on 127.0.0.1.
+//! The learner runs in the default site, every actor in site `b`.
+//!
+//! Needs iceoryx2's Zenoh tunnel, whose build takes minutes, so these tests are ignored by
+//! default (CI does not build it). Run them with
+//!
+//! ```text
+//! scripts/fleet.sh install-tunnel
+//! cargo test --test multihost -- --ignored
+//! ```
+
+mod support;
+
+use std::path::PathBuf;
+use support::{check_each_episode_once, episodes, ok, repo, summary, wait_until, Fleet, WorkDir};
+
+const SECS: u64 = 240;
+
+fn tunnel_installed() -> PathBuf {
+    let tools = std::env::var_os("MDNP_TOOLS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join("target/tools"));
+    let tunnel = tools.join("bin/iox2-link-tunnel-zenoh");
+    assert!(
+        tunnel.is_file(),
+        "no tunnel at {}: run scripts/fleet.sh install-tunnel first",
+        tunnel.display()
+    );
+    tunnel
+}
+
+/// A TCP port nobody listens on right now, for the learner site's tunnel.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// The learner's fleet (default site, its tunnel listening on `port`) and the joined site `b`
+/// with `actors` actors (ids 0..actors). Drop order: the site first, then the learner's fleet.
+fn two_sites(dir: &WorkDir, label: &str, episodes: &str, actors: &str) -> (Fleet, Fleet) {
+    tunnel_installed();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let learner = Fleet::up(
+        dir,
+        label,
+        &[
+            "--domain",
+            "cross",
+            "--method",
+            "ddpg",
+            "--actors",
+            "0",
+            "--episodes",
+            episodes,
+            "--seed",
+            "3",
+            "--listen",
+            &endpoint,
+        ],
+    );
+    let site = Fleet {
+        name: format!("{}@b", learner.name),
+        runs: learner.runs.clone(),
+    };
+    ok(&site.run(
+        "join",
+        &[
+            "--connect",
+            &endpoint,
+            "--domain",
+            "cross",
+            "--actors",
+            actors,
+            "--first-id",
+            "0",
+        ],
+    ));
+    (learner, site)
+}
+
+/// Shared-memory files of `fleet` in site `b`.
+fn site_shm_files(fleet: &str) -> Vec<String> {
+    let prefix = format!("mdnp-b_{fleet}.");
+    std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(&prefix))
+        .collect()
+}
+
+#[test]
+#[ignore = "needs the Zenoh tunnel: scripts/fleet.sh install-tunnel, then --ignored"]
+fn actors_in_another_site_feed_the_learner_through_the_tunnel_without_gaps() {
+    let dir = WorkDir::new("multihost");
+    let (learner, site) = two_sites(&dir, "mh", "60", "2");
+    ok(&learner.run("wait", &["--timeout", &SECS.to_string()]));
+    ok(&site.run("wait", &["--timeout", "60"]));
+
+    let s = summary(&learner.dir());
+    assert_eq!(s["episodes"], 60);
+    assert_eq!(s["sequence_gaps"], 0);
+    let rows = episodes(&learner.dir().join("episodes.csv"));
+    assert!(rows.len() >= 60, "{} episodes", rows.len());
+    // Every episode came from the other site (the learner's site has no actor), each once.
+    let by_actor = check_each_episode_once(&rows, &[]);
+    assert_eq!(by_actor.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
+    for (actor, (incarnations, missing)) in &by_actor {
+        assert_eq!((*incarnations, *missing), (1, 0), "actor {actor}");
+    }
+    let steps: u64 = rows.iter().map(|r| r[3].parse::<u64>().unwrap()).sum();
+    assert!(s["transitions"].as_u64().unwrap() >= steps);
+
+    ok(&site.run("down", &[]));
+    ok(&learner.run("down", &[]));
+    assert!(
+        site_shm_files(&learner.name).is_empty(),
+        "{:?}",
+        site_shm_files(&learner.name)
+    );
+    assert!(learner.shm_files().is_empty(), "{:?}", learner.shm_files());
+}
+
+#[test]
+#[ignore = "needs the Zenoh tunnel: scripts/fleet.sh install-tunnel, then --ignored"]
+fn killing_either_tunnel_mid_run_loses_nothing() {
+    let dir = WorkDir::new("multihost-kill");
+    let (learner, site) = two_sites(&dir, "mhkill", "600", "2");
+
+    wait_until(SECS, "40 episodes", || learner.episode_rows() >= 40);
+    ok(&site.run("kill", &["tunnel", "--signal", "KILL"]));
+    ok(&site.run("restart", &["tunnel"]));
+    let resumed_at = learner.episode_rows();
+    wait_until(
+        SECS,
+        "episodes through the restarted actor-site tunnel",
+        || learner.episode_rows() >= resumed_at + 40,
+    );
+    ok(&learner.run("kill", &["tunnel", "--signal", "KILL"]));
+    ok(&learner.run("restart", &["tunnel"]));
+
+    ok(&learner.run("wait", &["--timeout", &SECS.to_string()]));
+    ok(&site.run("wait", &["--timeout", "60"]));
+    let s = summary(&learner.dir());
+    assert_eq!(s["episodes"], 600);
+    // What the killed tunnels held was resent by the actors (acknowledged delivery).
+    assert_eq!(s["sequence_gaps"], 0);
+    let rows = episodes(&learner.dir().join("episodes.csv"));
+    let by_actor = check_each_episode_once(&rows, &[]);
+    assert_eq!(by_actor.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
+    for (actor, (incarnations, missing)) in &by_actor {
+        assert_eq!(
+            (*incarnations, *missing),
+            (1, 0),
+            "actor {actor}: an episode was lost"
+        );
+    }
+}
