@@ -6,7 +6,7 @@
 #
 #   fleet.sh up NAME --domain D --method cap|ddpg --actors N [--prior prior.bin] [--episodes E]
 #                    [--seed S] [--lockstep] [--pin] [--envs M] [--listen|--connect ENDPOINT]
-#                    [-- extra learner flags]
+#                    [--ack-window W] [-- extra learner flags]
 #   fleet.sh join NAME@SITE --connect ENDPOINT --domain D --actors N --first-id K
 #                    [--prior prior.bin] [--envs M] [--ack-window W] [--listen ENDPOINT]
 #   fleet.sh wait NAME[@SITE] [--timeout SECONDS]
@@ -119,6 +119,7 @@ start() {
     actor-*)
       args=("$bin/actor" --fleet "$fleet" --id "${comp#actor-}" --domain "$domain" --envs "$envs")
       ((ack_window > 0)) && args+=(--ack-window "$ack_window")
+      args+=(--stats-file "$dir/$comp.stats.json")
       ;;
     tunnel)
       [[ -x "$tunnel_bin" ]] || die "no tunnel at $tunnel_bin: run 'fleet.sh install-tunnel' first"
@@ -290,6 +291,7 @@ case "$cmd" in
         --pin) pin=1; shift ;;
         --listen) listen+=("$2"); shift 2 ;;
         --connect) connect+=("$2"); shift 2 ;;
+        --ack-window) ack_window=$2; shift 2 ;;
         --) shift; learner_extra=("$@"); break ;;
         *) die "unknown flag '$1' for up (see fleet.sh --help)" ;;
       esac
@@ -304,6 +306,7 @@ case "$cmd" in
       [[ -f "$prior_model" ]] || die "no prior model at '$prior_model'"
       prior_model=$(cd "$(dirname "$prior_model")" && pwd)/$(basename "$prior_model")
     fi
+    [[ "$ack_window" =~ ^[0-9]+$ ]] || die "--ack-window must be a number (0: off)"
     [[ "$method" == cap ]] || prior_model=""
     fresh_fleet_dir
     write_conf

@@ -65,6 +65,10 @@ struct Args {
     /// With --ack-window: milliseconds without ack progress before resending.
     #[arg(long, default_value_t = 2000)]
     resend_after_ms: u64,
+    /// Write the actor's delivery figures here as JSON at exit (steps/s, resends, ack round
+    /// trips and policy latencies as percentiles).
+    #[arg(long)]
+    stats_file: Option<PathBuf>,
 }
 
 fn main() -> ExitCode {
@@ -131,6 +135,8 @@ struct Policy {
     eps: f64,
     env_steps: u64,
     stop: bool,
+    /// Publication-to-arrival delay of every new version taken, in microseconds.
+    latencies_us: Vec<u32>,
 }
 
 fn run(args: &Args) -> Result<()> {
@@ -177,6 +183,7 @@ fn run(args: &Args) -> Result<()> {
         eps: 0.0,
         env_steps: 0,
         stop: false,
+        latencies_us: Vec::new(),
     };
     let first = loop {
         if let Some(sample) = policy_sub.latest()? {
@@ -375,7 +382,33 @@ fn run(args: &Args) -> Result<()> {
         outbox.dropped,
         publisher.resent()
     );
+    if let Some(path) = &args.stats_file {
+        let wall_s = start.elapsed().as_secs_f64();
+        let stats = serde_json::json!({
+            "actor": args.id,
+            "steps": sent_steps,
+            "wall_s": wall_s,
+            "steps_per_s": sent_steps as f64 / wall_s.max(1e-9),
+            "ack_window": args.ack_window,
+            "resent": publisher.resent(),
+            "prior_fallbacks": fallbacks_total,
+            "ack_round_trip_us": percentiles(publisher.round_trips_us()),
+            "policy_latency_us": percentiles(&policy.latencies_us),
+        });
+        common::files::write_atomic(path, serde_json::to_string_pretty(&stats)?.as_bytes())?;
+    }
     Ok(())
+}
+
+/// Count, p50, p90 and p99 of `samples` (nulls when empty).
+fn percentiles(samples: &[u32]) -> serde_json::Value {
+    if samples.is_empty() {
+        return serde_json::json!({ "n": 0, "p50": null, "p90": null, "p99": null });
+    }
+    let mut sorted = samples.to_vec();
+    sorted.sort_unstable();
+    let at = |q: f64| sorted[((sorted.len() - 1) as f64 * q).round() as usize];
+    serde_json::json!({ "n": sorted.len(), "p50": at(0.5), "p90": at(0.9), "p99": at(0.99) })
 }
 
 fn wait_a_little(waker: &Waker, policy_sub: &PolicySubscriber) -> Result<()> {
@@ -398,6 +431,10 @@ fn take_policy(sample: &ipc::PolicySample, policy: &mut Policy) -> Result<()> {
         bail!("the learner published an actor network of another architecture: rebuild all components from one commit");
     }
     if h.version != policy.version {
+        if h.published_unix_ns > 0 {
+            let delay = ipc::unix_ns().saturating_sub(h.published_unix_ns) / 1000;
+            policy.latencies_us.push(delay.min(u32::MAX as u64) as u32);
+        }
         if let Err(e) = policy.net.load_flat(sample.params()) {
             tracing::warn!(
                 "policy version {} refused ({e:#}); keeping version {}",

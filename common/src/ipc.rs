@@ -356,6 +356,10 @@ pub struct PolicyHeader {
     pub method: u32,
     /// 1 in `--lockstep` mode: actors wait for the policy trained on every step they sent.
     pub lockstep: u32,
+    /// Wall clock (ns since the Unix epoch) at publication, stamped by [`PolicyPublisher`]:
+    /// actors measure how long weights took to reach them (exact within one host; across
+    /// hosts it includes their clock offset).
+    pub published_unix_ns: u64,
 }
 
 impl Default for PolicyHeader {
@@ -375,6 +379,7 @@ impl Default for PolicyHeader {
             domain_fingerprint: 0,
             method: 0,
             lockstep: 0,
+            published_unix_ns: 0,
         }
     }
 }
@@ -432,7 +437,7 @@ const _: () = {
     assert!(std::mem::size_of::<Ack>() == 32);
     assert!(std::mem::size_of::<PriorRequest>() == 32 + 16 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PriorResponse>() == 32 + 8 * MAX_PRIOR_BATCH);
-    assert!(std::mem::size_of::<PolicyHeader>() == 88);
+    assert!(std::mem::size_of::<PolicyHeader>() == 96);
     assert!(std::mem::size_of::<Control>() == 24);
 };
 
@@ -1126,8 +1131,11 @@ struct AckedSends {
     window: usize,
     resend_after: Duration,
     acks: Subscriber<Ipc, Ack, ()>,
-    /// Sent, not yet acknowledged, in sequence order.
-    unacked: VecDeque<Box<Experience>>,
+    /// Sent, not yet acknowledged, in sequence order, with when they were first sent (`None`
+    /// once resent: their round trip would be ambiguous).
+    unacked: VecDeque<(Box<Experience>, Option<Instant>)>,
+    /// Send-to-ack round trips of messages acknowledged without a resend, in microseconds.
+    round_trips_us: Vec<u32>,
     /// When the oldest unacknowledged message was sent or acknowledgements last progressed.
     last_progress: Instant,
     resent: u64,
@@ -1203,6 +1211,7 @@ impl ExperiencePublisher {
             resend_after,
             acks,
             unacked: VecDeque::with_capacity(window),
+            round_trips_us: Vec::new(),
             last_progress: Instant::now(),
             resent: 0,
         });
@@ -1224,6 +1233,11 @@ impl ExperiencePublisher {
         self.acked.as_ref().map_or(0, |a| a.resent)
     }
 
+    /// Send-to-ack round trips (µs) of the messages acknowledged without a resend.
+    pub fn round_trips_us(&self) -> &[u32] {
+        self.acked.as_ref().map_or(&[], |a| &a.round_trips_us)
+    }
+
     /// Reads every pending ack, then resends the unacknowledged messages if acks stalled for
     /// `resend_after`. Called by every send; call it while waiting, too.
     pub fn service_acks(&mut self) -> Result<()> {
@@ -1241,8 +1255,15 @@ impl ExperiencePublisher {
                 continue;
             }
             let before = acked.unacked.len();
-            while acked.unacked.front().is_some_and(|m| m.seq < ack.next_seq) {
-                acked.unacked.pop_front();
+            while acked
+                .unacked
+                .front()
+                .is_some_and(|(m, _)| m.seq < ack.next_seq)
+            {
+                if let Some((_, Some(sent))) = acked.unacked.pop_front() {
+                    let us = sent.elapsed().as_micros().min(u32::MAX as u128) as u32;
+                    acked.round_trips_us.push(us);
+                }
             }
             if acked.unacked.len() < before {
                 acked.last_progress = Instant::now();
@@ -1252,8 +1273,8 @@ impl ExperiencePublisher {
             return Ok(());
         }
         // Go-back-N: the learner takes only the next expected message, so resend all of them.
-        let unacked = std::mem::take(&mut acked.unacked);
-        let resend_from = unacked.front().map_or(self.seq, |m| m.seq);
+        let mut unacked = std::mem::take(&mut acked.unacked);
+        let resend_from = unacked.front().map_or(self.seq, |(m, _)| m.seq);
         tracing::warn!(
             "actor {}: no ack for {:?}: resending {} message(s) from seq {resend_from}",
             self.actor,
@@ -1264,7 +1285,8 @@ impl ExperiencePublisher {
             unacked.len()
         );
         let mut sent = 0u64;
-        for msg in &unacked {
+        for (msg, first_sent) in unacked.iter_mut() {
+            *first_sent = None;
             let delivery = self.transmit(&|m: &mut Experience| {
                 *m = **msg;
                 m.resend_from = resend_from;
@@ -1286,7 +1308,10 @@ impl ExperiencePublisher {
         let (flags, resend_from) = match &self.acked {
             None => (0, 0),
             Some(a) if a.unacked.len() >= a.window => return Ok(Delivery::WindowFull),
-            Some(a) => (FLAG_ACKED, a.unacked.front().map_or(self.seq, |m| m.seq)),
+            Some(a) => (
+                FLAG_ACKED,
+                a.unacked.front().map_or(self.seq, |(m, _)| m.seq),
+            ),
         };
         let (actor, incarnation, seq) = (self.actor, self.incarnation, self.seq);
         let mut copy = None;
@@ -1318,7 +1343,7 @@ impl ExperiencePublisher {
             if acked.unacked.is_empty() {
                 acked.last_progress = Instant::now();
             }
-            acked.unacked.push_back(msg);
+            acked.unacked.push_back((msg, Some(Instant::now())));
         }
         Ok(delivery)
     }
@@ -1418,6 +1443,13 @@ impl ExperiencePublisher {
             m.episode = *stats;
         })
     }
+}
+
+/// Nanoseconds since the Unix epoch (0 if the clock is before it).
+pub fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 fn zeroed_experience() -> Experience {
@@ -1724,6 +1756,7 @@ impl PolicyPublisher {
         h.header = MsgHeader::current();
         h.param_count = params.len() as u32;
         h._pad = 0;
+        h.published_unix_ns = unix_ns();
         let sample = sample.write_from_slice(params);
         sample
             .send()
