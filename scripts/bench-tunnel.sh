@@ -76,8 +76,8 @@ bench() {
   fleet_sh down "$name"
 }
 
-bench local-notrain "$episodes" local --updates-per-step 0
-bench acked-notrain "$episodes" acked --updates-per-step 0
+[[ -n "${ONLY_TUNNEL:-}" ]] || bench local-notrain "$episodes" local --updates-per-step 0
+[[ -n "${ONLY_TUNNEL:-}" ]] || bench acked-notrain "$episodes" acked --updates-per-step 0
 bench tunnel-notrain "$episodes" tunnel --updates-per-step 0
 bench local-train "$train_episodes" local
 bench tunnel-train "$train_episodes" tunnel

@@ -24,7 +24,9 @@
 #
 # Environment: MDNP_BIN (folder of the binaries; default: target/release, built if missing),
 # MDNP_RUNS (default: runs/ in the repository), MDNP_TOOLS (where install-tunnel puts the
-# tunnel; default: target/tools).
+# tunnel; default: target/tools), MDNP_TUNNEL_POLL_MS (the tunnel's polling period, default
+# 100), MDNP_TUNNEL_STALL_S (an actor site restarts its tunnel after this long without acks,
+# default 6).
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -36,7 +38,7 @@ die() {
 }
 
 usage() {
-  sed -n '2,28p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+  sed -n '2,29p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
   exit "${1:-1}"
 }
 
@@ -130,6 +132,7 @@ start() {
       for ep in "${listen[@]}"; do args+=(--listen "$ep"); done
       for ep in "${connect[@]}"; do args+=(--connect "$ep"); done
       [[ -n "$site" ]] && args+=(--restart-after-s "${MDNP_TUNNEL_STALL_S:-6}")
+      args+=(--poll-ms "${MDNP_TUNNEL_POLL_MS:-100}")
       ;;
     *) die "unknown component '$comp' (prior, learner, tunnel, actor-N)" ;;
   esac

@@ -341,7 +341,14 @@ fn run(args: &Args) -> Result<()> {
                     outbox.queue.len()
                 );
             }
-            wait_a_little(&waker, &policy_sub)?;
+            // Acks come with a broadcast wake, but through a tunnel the wake and the ack travel
+            // separately and the wake may come first: look again soon rather than in 50 ms.
+            let patience = if blocked == Delivery::WindowFull {
+                Duration::from_millis(1)
+            } else {
+                Duration::from_millis(50)
+            };
+            wait_a_little(&waker, &policy_sub, patience)?;
             refresh_policy(&mut policy_sub, &mut policy)?;
         }
         // Lockstep: wait for the policy trained on every step sent so far.
@@ -411,8 +418,8 @@ fn percentiles(samples: &[u32]) -> serde_json::Value {
     serde_json::json!({ "n": sorted.len(), "p50": at(0.5), "p90": at(0.9), "p99": at(0.99) })
 }
 
-fn wait_a_little(waker: &Waker, policy_sub: &PolicySubscriber) -> Result<()> {
-    let _ = waker.wait(&[policy_sub.listener()], Duration::from_millis(50))?;
+fn wait_a_little(waker: &Waker, policy_sub: &PolicySubscriber, timeout: Duration) -> Result<()> {
+    let _ = waker.wait(&[policy_sub.listener()], timeout)?;
     Ok(())
 }
 
@@ -431,7 +438,8 @@ fn take_policy(sample: &ipc::PolicySample, policy: &mut Policy) -> Result<()> {
         bail!("the learner published an actor network of another architecture: rebuild all components from one commit");
     }
     if h.version != policy.version {
-        if h.published_unix_ns > 0 {
+        // (The first policy an actor takes was published before it started: not a delay.)
+        if h.published_unix_ns > 0 && policy.version != u64::MAX {
             let delay = ipc::unix_ns().saturating_sub(h.published_unix_ns) / 1000;
             policy.latencies_us.push(delay.min(u32::MAX as u64) as u32);
         }

@@ -455,14 +455,21 @@ pub const MAX_ACTORS: usize = 1024;
 /// Ports beyond the actor slots: learner, prior, tools, and restarted processes whose dead
 /// predecessor is not cleaned up yet.
 const PORT_HEADROOM: usize = 8;
-/// Per-connection queue (messages) from one actor to the learner before backpressure.
-pub const EXPERIENCE_BUFFER: usize = 32;
+/// Per-connection queue (messages) from one actor (or one Zenoh tunnel) to the learner before
+/// backpressure. A tunnel is one connection for all the actors beyond it: with (remote actors x
+/// ack window) <= this, it never blocks on a learner that is not draining.
+pub const EXPERIENCE_BUFFER: usize = 64;
+/// Largest subscriber queue `F/experience` allows. A Zenoh tunnel subscribes with it and also
+/// receives its own publications (it skips them when it reads): a queue no larger than what it
+/// publishes in one round (up to its 64-frame inbox) would fill with them and block it for good.
+const EXPERIENCE_MAX_BUFFER: usize = 128;
 /// Experience subscribers (the learner, a Zenoh tunnel, a restarted learner and tools).
 const EXPERIENCE_SUBSCRIBERS: usize = 4;
 /// Acks one actor's queue holds (every actor reads every actor's acks).
 const ACK_BUFFER: usize = 256;
 /// Default most messages an acked actor has in flight: a Zenoh tunnel's receiving side buffers
-/// 64 messages per service and drops beyond, so (remote actors x window) must stay <= 64.
+/// 64 messages per service and drops beyond, and the learner queues [`EXPERIENCE_BUFFER`] from
+/// it, so (remote actors x window) must stay <= 64.
 pub const DEFAULT_ACK_WINDOW: usize = 8;
 /// Default wait for an ack before an acked actor resends what is unacknowledged.
 pub const DEFAULT_RESEND_AFTER: Duration = Duration::from_secs(2);
@@ -868,7 +875,7 @@ pub fn experience_service(
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<Experience>()
         .enable_safe_overflow(false)
-        .subscriber_max_buffer_size(EXPERIENCE_BUFFER)
+        .subscriber_max_buffer_size(EXPERIENCE_MAX_BUFFER)
         .max_subscribers(EXPERIENCE_SUBSCRIBERS)
         .history_size(0)
         .open_or_create()
@@ -1131,15 +1138,28 @@ struct AckedSends {
     window: usize,
     resend_after: Duration,
     acks: Subscriber<Ipc, Ack, ()>,
-    /// Sent, not yet acknowledged, in sequence order, with when they were first sent (`None`
-    /// once resent: their round trip would be ambiguous).
-    unacked: VecDeque<(Box<Experience>, Option<Instant>)>,
+    /// Sent, not yet acknowledged, in sequence order.
+    unacked: VecDeque<Pending>,
+    /// Resending after a stall: no new message goes out until every marked one went again.
+    recovering: bool,
     /// Send-to-ack round trips of messages acknowledged without a resend, in microseconds.
     round_trips_us: Vec<u32>,
     /// When the oldest unacknowledged message was sent or acknowledgements last progressed.
     last_progress: Instant,
     resent: u64,
 }
+
+/// One sent, unacknowledged message.
+struct Pending {
+    msg: Box<Experience>,
+    /// When it was first sent; `None` once resent (its round trip would be ambiguous).
+    first_sent: Option<Instant>,
+    /// Marked for resending (recovery after a stall).
+    resend: bool,
+}
+
+/// Messages resent per ack during recovery (x remote actors must fit the tunnel's buffer).
+const RESEND_CHUNK: usize = 4;
 
 impl ExperiencePublisher {
     /// `incarnation` must differ between restarts of actor `actor` (e.g. derived from the pid
@@ -1211,6 +1231,7 @@ impl ExperiencePublisher {
             resend_after,
             acks,
             unacked: VecDeque::with_capacity(window),
+            recovering: false,
             round_trips_us: Vec::new(),
             last_progress: Instant::now(),
             resent: 0,
@@ -1238,12 +1259,13 @@ impl ExperiencePublisher {
         self.acked.as_ref().map_or(&[], |a| &a.round_trips_us)
     }
 
-    /// Reads every pending ack, then resends the unacknowledged messages if acks stalled for
-    /// `resend_after`. Called by every send; call it while waiting, too.
+    /// Reads every pending ack; when acks stalled for `resend_after`, starts resending every
+    /// unacknowledged message, a few at a time. Called by every send; call it while waiting.
     pub fn service_acks(&mut self) -> Result<()> {
         let Some(acked) = &mut self.acked else {
             return Ok(());
         };
+        let mut progressed = false;
         while let Some(sample) = acked
             .acks
             .receive()
@@ -1254,39 +1276,62 @@ impl ExperiencePublisher {
             if ack.actor != self.actor || ack.incarnation != self.incarnation {
                 continue;
             }
-            let before = acked.unacked.len();
             while acked
                 .unacked
                 .front()
-                .is_some_and(|(m, _)| m.seq < ack.next_seq)
+                .is_some_and(|p| p.msg.seq < ack.next_seq)
             {
-                if let Some((_, Some(sent))) = acked.unacked.pop_front() {
+                if let Some(Pending {
+                    first_sent: Some(sent),
+                    ..
+                }) = acked.unacked.pop_front()
+                {
                     let us = sent.elapsed().as_micros().min(u32::MAX as u128) as u32;
                     acked.round_trips_us.push(us);
                 }
-            }
-            if acked.unacked.len() < before {
-                acked.last_progress = Instant::now();
+                progressed = true;
             }
         }
-        if acked.unacked.is_empty() || acked.last_progress.elapsed() < acked.resend_after {
+        if progressed {
+            acked.last_progress = Instant::now();
+        }
+        if acked.unacked.is_empty() {
+            acked.recovering = false;
             return Ok(());
         }
-        // Go-back-N: the learner takes only the next expected message, so resend all of them.
-        let mut unacked = std::mem::take(&mut acked.unacked);
-        let resend_from = unacked.front().map_or(self.seq, |(m, _)| m.seq);
-        tracing::warn!(
-            "actor {}: no ack for {:?}: resending {} message(s) from seq {resend_from}",
-            self.actor,
-            self.acked
-                .as_ref()
-                .map(|a| a.resend_after)
-                .unwrap_or_default(),
-            unacked.len()
-        );
+        if acked.last_progress.elapsed() >= acked.resend_after {
+            // Go-back-N: the learner takes only the next expected message, so everything
+            // unacknowledged goes again. Paced: a burst of a whole window from every actor at
+            // once can overflow the tunnel again and never recover.
+            tracing::warn!(
+                "actor {}: no ack for {:?}: resending {} message(s) from seq {}",
+                self.actor,
+                acked.resend_after,
+                acked.unacked.len(),
+                acked.unacked.front().map_or(self.seq, |p| p.msg.seq)
+            );
+            for p in acked.unacked.iter_mut() {
+                p.resend = true;
+                p.first_sent = None;
+            }
+            acked.recovering = true;
+            acked.last_progress = Instant::now();
+        } else if !(acked.recovering && progressed) {
+            return Ok(());
+        }
+        self.resend_next()
+    }
+
+    /// Resends the next [`RESEND_CHUNK`] messages marked for resending.
+    fn resend_next(&mut self) -> Result<()> {
+        let Some(acked) = &mut self.acked else {
+            return Ok(());
+        };
+        let mut pending = std::mem::take(&mut acked.unacked);
+        let resend_from = pending.front().map_or(self.seq, |p| p.msg.seq);
         let mut sent = 0u64;
-        for (msg, first_sent) in unacked.iter_mut() {
-            *first_sent = None;
+        for p in pending.iter_mut().filter(|p| p.resend).take(RESEND_CHUNK) {
+            let msg = &p.msg;
             let delivery = self.transmit(&|m: &mut Experience| {
                 *m = **msg;
                 m.resend_from = resend_from;
@@ -1294,12 +1339,13 @@ impl ExperiencePublisher {
             if delivery != Delivery::Delivered {
                 break;
             }
+            p.resend = false;
             sent += 1;
         }
         let acked = self.acked.as_mut().expect("acked sends are enabled");
-        acked.unacked = unacked;
+        acked.recovering = pending.iter().any(|p| p.resend);
+        acked.unacked = pending;
         acked.resent += sent;
-        acked.last_progress = Instant::now();
         Ok(())
     }
 
@@ -1307,10 +1353,12 @@ impl ExperiencePublisher {
         self.service_acks()?;
         let (flags, resend_from) = match &self.acked {
             None => (0, 0),
-            Some(a) if a.unacked.len() >= a.window => return Ok(Delivery::WindowFull),
+            Some(a) if a.recovering || a.unacked.len() >= a.window => {
+                return Ok(Delivery::WindowFull)
+            }
             Some(a) => (
                 FLAG_ACKED,
-                a.unacked.front().map_or(self.seq, |(m, _)| m.seq),
+                a.unacked.front().map_or(self.seq, |p| p.msg.seq),
             ),
         };
         let (actor, incarnation, seq) = (self.actor, self.incarnation, self.seq);
@@ -1343,7 +1391,11 @@ impl ExperiencePublisher {
             if acked.unacked.is_empty() {
                 acked.last_progress = Instant::now();
             }
-            acked.unacked.push_back((msg, Some(Instant::now())));
+            acked.unacked.push_back(Pending {
+                msg,
+                first_sent: Some(Instant::now()),
+                resend: false,
+            });
         }
         Ok(delivery)
     }

@@ -1122,3 +1122,47 @@ fn tunnel_config_files_reproduce_the_fleet_config() {
         assert!(err.contains(want), "{err}");
     }
 }
+
+#[test]
+fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
+    let fleet = TestFleet::new("paced");
+    let lnode = open_node(&fleet, 1, "learner").unwrap();
+    let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
+    let mut acks = AckPublisher::new(&lnode, &fleet).unwrap();
+    let anode = open_node(&fleet, 1, "actor-0").unwrap();
+    let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 5, Duration::from_secs(1)).unwrap();
+    publ.enable_acks(&anode, &fleet, 6, Duration::from_millis(30))
+        .unwrap();
+    for i in 0..6 {
+        assert_eq!(
+            publ.send_transitions(&[transition(i)]).unwrap(),
+            Delivery::Delivered
+        );
+    }
+    assert_eq!(drain_seqs(&mut sub).len(), 6); // all lost on the way, say
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while publ.resent() == 0 {
+        assert!(Instant::now() < deadline, "nothing was resent");
+        publ.service_acks().unwrap();
+        thread::yield_now();
+    }
+    let first: Vec<u64> = drain_seqs(&mut sub).iter().map(|m| m.0).collect();
+    assert_eq!(first, vec![0, 1, 2, 3], "the first chunk only");
+    assert_eq!(
+        publ.send_transitions(&[transition(6)]).unwrap(),
+        Delivery::WindowFull,
+        "no new message while resends are pending"
+    );
+    // The learner takes the chunk and acks it: the rest follows at once, then new messages.
+    acks.send(&[(0, 5, 4)]).unwrap();
+    publ.service_acks().unwrap();
+    let rest: Vec<u64> = drain_seqs(&mut sub).iter().map(|m| m.0).collect();
+    assert_eq!(rest, vec![4, 5]);
+    assert_eq!(publ.resent(), 6);
+    acks.send(&[(0, 5, 6)]).unwrap();
+    assert_eq!(
+        publ.send_transitions(&[transition(6)]).unwrap(),
+        Delivery::Delivered
+    );
+    assert_eq!(drain_seqs(&mut sub), vec![(6, 6, FLAG_ACKED)]);
+}

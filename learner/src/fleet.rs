@@ -329,7 +329,14 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             last_checkpoint = learner.ddpg.updates;
         }
         if took == 0 && trained == 0 {
-            match waker.wait(&[experience.listener()], Duration::from_millis(200))? {
+            // Through a tunnel the wake and the experience travel separately and the wake may
+            // come first: with remote actors, look again soon.
+            let patience = if remote_actors {
+                Duration::from_millis(2)
+            } else {
+                Duration::from_millis(200)
+            };
+            match waker.wait(&[experience.listener()], patience)? {
                 // The next round drains what is queued, then stops.
                 Wake::Terminate => terminated = true,
                 Wake::Notified(_) => {}
