@@ -8,7 +8,8 @@
 # tunnel (learner in the default site, actors in site b), each with training off
 # (--updates-per-step 0: the pipeline's own limit) and at one update per step. Prints one JSON
 # line per fleet: the learner's summary figures and every actor's stats file (steps/s, ack
-# round trips, policy latencies; all computed by the binaries).
+# round trips, policy latencies; all computed by the binaries). ONLY_TUNNEL=1 skips the two
+# one-site fleets with training off. Environment as for fleet.sh (MDNP_BIN, MDNP_TUNNEL_POLL_MS).
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
