@@ -59,7 +59,7 @@ struct Args {
     ready_file: Option<PathBuf>,
     /// Acknowledged delivery with at most this many messages in flight (0: off). For actors
     /// whose experience crosses a Zenoh tunnel, which drops what it cannot buffer: keep
-    /// (remote actors x window) <= 64. `fleet.sh join` sets it.
+    /// (remote actors x window) <= 32. `fleet.sh join` sets it.
     #[arg(long, default_value_t = 0)]
     ack_window: usize,
     /// With --ack-window: milliseconds without ack progress before resending.

@@ -458,7 +458,7 @@ const PORT_HEADROOM: usize = 8;
 /// Per-connection queue (messages) from one actor (or one Zenoh tunnel) to the learner before
 /// backpressure. A tunnel is one connection for all the actors beyond it: with (remote actors x
 /// ack window) <= this, it never blocks on a learner that is not draining.
-pub const EXPERIENCE_BUFFER: usize = 64;
+pub const EXPERIENCE_BUFFER: usize = 32;
 /// Largest subscriber queue `F/experience` allows. A Zenoh tunnel subscribes with it and also
 /// receives its own publications (it skips them when it reads): a queue no larger than what it
 /// publishes in one round (up to its 64-frame inbox) would fill with them and block it for good.
@@ -467,9 +467,9 @@ const EXPERIENCE_MAX_BUFFER: usize = 128;
 const EXPERIENCE_SUBSCRIBERS: usize = 4;
 /// Acks one actor's queue holds (every actor reads every actor's acks).
 const ACK_BUFFER: usize = 256;
-/// Default most messages an acked actor has in flight: a Zenoh tunnel's receiving side buffers
-/// 64 messages per service and drops beyond, and the learner queues [`EXPERIENCE_BUFFER`] from
-/// it, so (remote actors x window) must stay <= 64.
+/// Default most messages an acked actor has in flight. The learner queues [`EXPERIENCE_BUFFER`]
+/// messages from a Zenoh tunnel (then the tunnel blocks, and its 64-frame inbox overflows), so
+/// (remote actors x window) must stay <= 32.
 pub const DEFAULT_ACK_WINDOW: usize = 8;
 /// Default wait for an ack before an acked actor resends what is unacknowledged.
 pub const DEFAULT_RESEND_AFTER: Duration = Duration::from_secs(2);
