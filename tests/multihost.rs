@@ -160,3 +160,117 @@ fn killing_either_tunnel_mid_run_loses_nothing() {
         );
     }
 }
+
+/// A network namespace with a veth pair to the root namespace (`ip netns del` on drop): an
+/// actor host with its own network stack, reached over a real interface.
+struct NetNs {
+    name: String,
+}
+
+impl NetNs {
+    /// Needs root and iproute2; returns the namespace and (root side, namespace side) addresses.
+    fn new() -> (NetNs, String, String) {
+        let id = std::process::id() % 250 + 1;
+        let ns = NetNs {
+            name: format!("mdnp{}", std::process::id()),
+        };
+        let (root_if, ns_if) = (format!("mv{id}a"), format!("mv{id}b"));
+        let (root_ip, ns_ip) = (format!("10.78.{id}.1"), format!("10.78.{id}.2"));
+        let ip = |args: &[&str]| {
+            let out = std::process::Command::new("ip")
+                .args(args)
+                .output()
+                .unwrap();
+            assert!(
+                out.status.success(),
+                "ip {args:?}: {} (needs root and iproute2)",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        };
+        ip(&["netns", "add", &ns.name]);
+        ip(&[
+            "link", "add", &root_if, "type", "veth", "peer", "name", &ns_if,
+        ]);
+        ip(&["link", "set", &ns_if, "netns", &ns.name]);
+        ip(&["addr", "add", &format!("{root_ip}/24"), "dev", &root_if]);
+        ip(&["link", "set", &root_if, "up"]);
+        let inside = |args: &[&str]| {
+            let mut all = vec!["netns", "exec", ns.name.as_str(), "ip"];
+            all.extend_from_slice(args);
+            ip(&all);
+        };
+        inside(&["addr", "add", &format!("{ns_ip}/24"), "dev", &ns_if]);
+        inside(&["link", "set", &ns_if, "up"]);
+        inside(&["link", "set", "lo", "up"]);
+        (ns, root_ip, ns_ip)
+    }
+}
+
+impl Drop for NetNs {
+    fn drop(&mut self) {
+        // (Deleting the namespace deletes its end of the veth, and with it the pair.)
+        let _ = std::process::Command::new("ip")
+            .args(["netns", "del", &self.name])
+            .output();
+    }
+}
+
+#[test]
+#[ignore = "needs the Zenoh tunnel (scripts/fleet.sh install-tunnel) and root for ip netns, then --ignored"]
+fn actors_in_their_own_network_namespace_reach_the_learner_over_a_veth() {
+    tunnel_installed();
+    let dir = WorkDir::new("multihost-netns");
+    let (ns, root_ip, _) = NetNs::new();
+    let endpoint = format!("tcp/{root_ip}:{}", free_port());
+    let learner = Fleet::up(
+        &dir,
+        "mhns",
+        &[
+            "--domain",
+            "cross",
+            "--method",
+            "ddpg",
+            "--actors",
+            "0",
+            "--episodes",
+            "100",
+            "--seed",
+            "5",
+            "--listen",
+            &endpoint,
+        ],
+    );
+    let site = Fleet {
+        name: format!("{}@b", learner.name),
+        runs: learner.runs.clone(),
+    };
+    // The whole actor site runs inside the namespace: its tunnel connects over the veth.
+    let bin_dir = support::bin("learner").parent().unwrap().to_path_buf();
+    let join = std::process::Command::new("ip")
+        .args(["netns", "exec", &ns.name])
+        .arg(repo().join("scripts/fleet.sh"))
+        .args([
+            "join",
+            &site.name,
+            "--connect",
+            &endpoint,
+            "--domain",
+            "cross",
+        ])
+        .args(["--actors", "2", "--first-id", "0"])
+        .env("MDNP_BIN", bin_dir)
+        .env("MDNP_RUNS", &site.runs)
+        .output()
+        .unwrap();
+    ok(&join);
+    ok(&learner.run("wait", &["--timeout", &SECS.to_string()]));
+    ok(&site.run("wait", &["--timeout", "60"]));
+    let s = summary(&learner.dir());
+    assert_eq!(s["episodes"], 100);
+    assert_eq!(s["sequence_gaps"], 0);
+    let by_actor = check_each_episode_once(&episodes(&learner.dir().join("episodes.csv")), &[]);
+    assert_eq!(by_actor.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
+    ok(&site.run("down", &[]));
+    ok(&learner.run("down", &[]));
+    drop(ns);
+}
