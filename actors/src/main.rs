@@ -132,6 +132,8 @@ impl Outbox {
 struct Policy {
     net: Mlp<f32>,
     version: u64,
+    /// The publishing learner's epoch (a resumed learner reuses version numbers).
+    epoch: u32,
     eps: f64,
     env_steps: u64,
     stop: bool,
@@ -180,6 +182,7 @@ fn run(args: &Args) -> Result<()> {
     let mut policy = Policy {
         net: new_actor(&DdpgConfig::default()),
         version: u64::MAX,
+        epoch: 0,
         eps: 0.0,
         env_steps: 0,
         stop: false,
@@ -437,7 +440,7 @@ fn take_policy(sample: &ipc::PolicySample, policy: &mut Policy) -> Result<()> {
     if h.arch_hash != policy.net.arch_hash() {
         bail!("the learner published an actor network of another architecture: rebuild all components from one commit");
     }
-    if h.version != policy.version {
+    if (h.epoch, h.version) != (policy.epoch, policy.version) {
         // (The first policy an actor takes was published before it started: not a delay.)
         if h.published_unix_ns > 0 && policy.version != u64::MAX {
             let delay = ipc::unix_ns().saturating_sub(h.published_unix_ns) / 1000;
@@ -453,6 +456,7 @@ fn take_policy(sample: &ipc::PolicySample, policy: &mut Policy) -> Result<()> {
         }
     }
     policy.version = h.version;
+    policy.epoch = h.epoch;
     policy.eps = h.eps as f64;
     policy.env_steps = h.env_steps;
     policy.stop = h.stop != 0;

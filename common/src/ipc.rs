@@ -340,8 +340,9 @@ pub struct PolicyHeader {
     pub stop: u32,
     /// Number of parameters in the payload slice (checked against the slice length).
     pub param_count: u32,
-    /// Zero.
-    pub _pad: u32,
+    /// Differs between learner processes: a resumed learner's versions start again from its
+    /// checkpoint, so (epoch, version) names a policy, not the version alone.
+    pub epoch: u32,
     /// Hash of the actor network's architecture: an actor refuses parameters of another shape.
     pub arch_hash: u64,
     /// Gradient updates done when publishing.
@@ -371,7 +372,7 @@ impl Default for PolicyHeader {
             eps: 0.0,
             stop: 0,
             param_count: 0,
-            _pad: 0,
+            epoch: 0,
             arch_hash: 0,
             updates: 0,
             env_steps: 0,
@@ -1807,7 +1808,6 @@ impl PolicyPublisher {
         *h = header;
         h.header = MsgHeader::current();
         h.param_count = params.len() as u32;
-        h._pad = 0;
         h.published_unix_ns = unix_ns();
         let sample = sample.write_from_slice(params);
         sample

@@ -187,6 +187,12 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     let mut last_checkpoint = learner.ddpg.updates;
     let mut last_published = learner.ddpg.updates;
     let mut losses = LossMeans::default();
+    // This process's policy epoch (see PolicyHeader::epoch).
+    let epoch = (std::process::id()
+        ^ std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos()))
+        | 1;
     let mut publish = |learner: &Learner,
                        records: usize,
                        stop: bool,
@@ -210,6 +216,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             domain_fingerprint: config.domain.fingerprint(),
             method: method_code(config.method),
             lockstep: opts.lockstep as u32,
+            epoch,
             ..Default::default()
         };
         policy.publish(header, &params)
