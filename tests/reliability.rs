@@ -236,8 +236,7 @@ fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
     let log = fleet.log("prior");
     let served: u64 = log
         .lines()
-        .filter(|l| l.contains("samples served"))
-        .last()
+        .rfind(|l| l.contains("samples served"))
         .and_then(|l| l.split(": ").last())
         .and_then(|t| t.split_whitespace().next())
         .and_then(|n| n.parse().ok())

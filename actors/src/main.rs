@@ -295,7 +295,9 @@ fn run(args: &Args) -> Result<()> {
                         envs[i].count_prior_fallback();
                     }
                     fallbacks_total += prior_slots.len() as u64;
-                    if fallbacks_total == prior_slots.len() as u64 || fallbacks_total % 1000 == 0 {
+                    if fallbacks_total == prior_slots.len() as u64
+                        || fallbacks_total.is_multiple_of(1000)
+                    {
                         tracing::warn!("prior did not answer: {fallbacks_total} exploratory steps fell back to uniform");
                     }
                 }
@@ -337,7 +339,7 @@ fn run(args: &Args) -> Result<()> {
                 waited_for_learner += 1;
             }
             if blocked != Delivery::WindowFull
-                && (waited_for_learner == 1 || waited_for_learner % 30 == 0)
+                && (waited_for_learner == 1 || waited_for_learner.is_multiple_of(30))
             {
                 tracing::warn!(
                     "the learner is not taking experience: {} messages wait in the outbox",

@@ -184,7 +184,7 @@ mod tests {
             action: [0.5, k / 10.0],
             reward: -k,
             next_state: [k + 1.0, -k],
-            terminated: k as u32 % 3 == 0,
+            terminated: (k as u32).is_multiple_of(3),
         }
     }
 
@@ -207,7 +207,7 @@ mod tests {
             assert!((2.0..=5.0).contains(&k));
             assert_eq!(b.rewards[j], -k);
             assert_eq!(b.next_states[(0, j)], k + 1.0);
-            assert_eq!(b.terminated[j], (k as u32 % 3 == 0) as u8 as f32);
+            assert_eq!(b.terminated[j], (k as u32).is_multiple_of(3) as u8 as f32);
         }
         // sample_into: same draws, same batch, whatever size the reused batch had
         let mut r1 = rand::rngs::StdRng::seed_from_u64(7);

@@ -178,7 +178,7 @@ pub fn ddpg_pothole(
                         use std::sync::atomic::Ordering::Relaxed;
                         let e = experts.fetch_add(expert as usize, Relaxed) + expert as usize;
                         let f = finished.fetch_add(1, Relaxed) + 1;
-                        if progress.is_hidden() && (f % every == 0 || f == total) {
+                        if progress.is_hidden() && (f.is_multiple_of(every) || f == total) {
                             tracing::info!("{f}/{total} agents trained, {e} experts so far");
                         }
                         tracing::debug!(
