@@ -1363,9 +1363,7 @@ impl ExperiencePublisher {
             ),
         };
         let (actor, incarnation, seq) = (self.actor, self.incarnation, self.seq);
-        let mut copy = None;
-        let keep_copy = self.acked.is_some();
-        let delivery = self.transmit(&|m: &mut Experience| {
+        let stamp = |m: &mut Experience| {
             m.header = MsgHeader::current();
             m.actor = actor;
             m.incarnation = incarnation;
@@ -1373,22 +1371,22 @@ impl ExperiencePublisher {
             m.flags = flags;
             m.resend_from = resend_from;
             fill(m);
-        })?;
-        if delivery == Delivery::Delivered {
-            if keep_copy {
-                let mut msg = Box::new(zeroed_experience());
-                msg.header = MsgHeader::current();
-                msg.actor = actor;
-                msg.incarnation = incarnation;
-                msg.seq = seq;
-                msg.flags = flags;
-                msg.resend_from = resend_from;
-                fill(&mut msg);
-                copy = Some(msg);
+        };
+        if self.acked.is_none() {
+            // Written straight into shared memory: nothing is kept.
+            let delivery = self.transmit(&stamp)?;
+            if delivery == Delivery::Delivered {
+                self.seq += 1;
             }
-            self.seq += 1;
+            return Ok(delivery);
         }
-        if let (Some(msg), Some(acked)) = (copy, &mut self.acked) {
+        // Acked: build the message once, send it, keep it until an ack covers it.
+        let mut msg = Box::new(zeroed_experience());
+        stamp(&mut msg);
+        let delivery = self.transmit(&|m: &mut Experience| *m = *msg)?;
+        if delivery == Delivery::Delivered {
+            self.seq += 1;
+            let acked = self.acked.as_mut().expect("acked sends are enabled");
             if acked.unacked.is_empty() {
                 acked.last_progress = Instant::now();
             }
