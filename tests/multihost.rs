@@ -39,11 +39,15 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// The learner's fleet (default site, its tunnel listening on `port`) and the joined site `b`
-/// with `actors` actors (ids 0..actors). Drop order: the site first, then the learner's fleet.
-fn two_sites(dir: &WorkDir, label: &str, episodes: &str, actors: &str) -> (Fleet, Fleet) {
-    tunnel_installed();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+/// The learner's fleet (default site, no actors, its tunnel listening on `endpoint`) and the
+/// handle of its site `b` (not joined yet). Drop order: the site first, then the learner's fleet.
+fn learner_and_site(
+    dir: &WorkDir,
+    label: &str,
+    episodes: &str,
+    seed: &str,
+    endpoint: &str,
+) -> (Fleet, Fleet) {
     let learner = Fleet::up(
         dir,
         label,
@@ -57,15 +61,23 @@ fn two_sites(dir: &WorkDir, label: &str, episodes: &str, actors: &str) -> (Fleet
             "--episodes",
             episodes,
             "--seed",
-            "3",
+            seed,
             "--listen",
-            &endpoint,
+            endpoint,
         ],
     );
     let site = Fleet {
         name: format!("{}@b", learner.name),
         runs: learner.runs.clone(),
     };
+    (learner, site)
+}
+
+/// [`learner_and_site`] on loopback, with site `b` joined by `actors` actors (ids 0..actors).
+fn two_sites(dir: &WorkDir, label: &str, episodes: &str, actors: &str) -> (Fleet, Fleet) {
+    tunnel_installed();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (learner, site) = learner_and_site(dir, label, episodes, "3", &endpoint);
     ok(&site.run(
         "join",
         &[
@@ -222,28 +234,7 @@ fn actors_in_their_own_network_namespace_reach_the_learner_over_a_veth() {
     let dir = WorkDir::new("multihost-netns");
     let (ns, root_ip, _) = NetNs::new();
     let endpoint = format!("tcp/{root_ip}:{}", free_port());
-    let learner = Fleet::up(
-        &dir,
-        "mhns",
-        &[
-            "--domain",
-            "cross",
-            "--method",
-            "ddpg",
-            "--actors",
-            "0",
-            "--episodes",
-            "100",
-            "--seed",
-            "5",
-            "--listen",
-            &endpoint,
-        ],
-    );
-    let site = Fleet {
-        name: format!("{}@b", learner.name),
-        runs: learner.runs.clone(),
-    };
+    let (learner, site) = learner_and_site(&dir, "mhns", "100", "5", &endpoint);
     // The whole actor site runs inside the namespace: its tunnel connects over the veth.
     let bin_dir = support::bin("learner").parent().unwrap().to_path_buf();
     let join = std::process::Command::new("ip")
