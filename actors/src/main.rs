@@ -5,7 +5,7 @@
 
 mod bench;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::Parser;
 use common::ddpg::{new_actor, DdpgConfig};
 use common::domain::Domain;
@@ -236,10 +236,7 @@ fn run(args: &Args) -> Result<()> {
     let mut waited_for_learner = 0u64;
     let prior_timeout = Duration::from_millis(args.prior_timeout_ms);
     let start = Instant::now();
-    if let Some(p) = &args.ready_file {
-        std::fs::write(p, std::process::id().to_string())
-            .with_context(|| format!("writing {}", p.display()))?;
-    }
+    common::cli::write_ready_file(args.ready_file.as_deref())?;
     tracing::info!(fleet = %fleet, id = args.id, envs = args.envs, %method, lockstep, "actor running");
 
     let mut prior_states = Vec::with_capacity(envs.len());

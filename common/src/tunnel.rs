@@ -215,7 +215,7 @@ pub fn supervise(fleet: &str, sup: &Supervision) -> Result<()> {
     let mut policy = ipc::PolicySubscriber::new(&node, fleet)?;
     let waker = Waker::new(Duration::ZERO)?;
     let mut child = spawn_tunnel(sup)?;
-    write_ready(sup)?;
+    crate::cli::write_ready_file(sup.ready_file.as_deref())?;
     let mut started = Instant::now();
     let mut policy_seen = false;
     let mut restarts = 0u64;
@@ -291,7 +291,7 @@ pub fn supervise(fleet: &str, sup: &Supervision) -> Result<()> {
 fn run_unwatched(fleet: &str, sup: &Supervision) -> Result<()> {
     let _ = crate::ipc::termination_requested(); // install the SIGTERM handler now
     let mut child = spawn_tunnel(sup)?;
-    write_ready(sup)?;
+    crate::cli::write_ready_file(sup.ready_file.as_deref())?;
     // Nothing to wait on but a signal and the child: check both a few times a second.
     loop {
         if let Some(status) = child.try_wait().context("checking the tunnel process")? {
@@ -304,14 +304,6 @@ fn run_unwatched(fleet: &str, sup: &Supervision) -> Result<()> {
         }
         std::thread::sleep(Duration::from_millis(200));
     }
-}
-
-fn write_ready(sup: &Supervision) -> Result<()> {
-    if let Some(path) = &sup.ready_file {
-        std::fs::write(path, std::process::id().to_string())
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
 }
 
 fn spawn_tunnel(sup: &Supervision) -> Result<std::process::Child> {

@@ -62,14 +62,6 @@ pub fn method_code(m: Method) -> u32 {
     }
 }
 
-pub fn write_ready(path: Option<&Path>) -> Result<()> {
-    if let Some(p) = path {
-        std::fs::write(p, std::process::id().to_string())
-            .with_context(|| format!("writing ready file {}", p.display()))?;
-    }
-    Ok(())
-}
-
 /// FNV-1a of the actor network's flat weights (little-endian f32): logged when a checkpoint is
 /// saved and when a learner resumes from one, so a restart can be checked from the logs.
 pub fn actor_fingerprint(learner: &Learner) -> u64 {
@@ -222,7 +214,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         policy.publish(header, &params)
     };
     publish(&learner, 0, false, &mut policy)?;
-    write_ready(opts.ready_file.as_deref())?;
+    common::cli::write_ready_file(opts.ready_file.as_deref())?;
     tracing::info!(fleet = %opts.fleet, lockstep = opts.lockstep, "learner ready: {} episodes to run", config.episodes);
 
     let mut inbox: Vec<ipc::Experience> = Vec::new();

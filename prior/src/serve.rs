@@ -3,7 +3,7 @@
 //! sample is a pure function of (model, state, seed), so answers do not depend on how
 //! requests interleave, and equal `prior sample` / `PriorModel::sample` for the same seed.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use common::ipc::{self, ControlSubscriber, PriorServer, Wake, Waker};
 use common::prior_model::PriorModel;
 use nalgebra::DMatrix;
@@ -15,10 +15,7 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
     let mut server = PriorServer::new(&node, fleet)?;
     let mut control = ControlSubscriber::new(&node, fleet)?;
     let waker = Waker::new(ipc::DEFAULT_SPIN)?;
-    if let Some(p) = ready_file {
-        std::fs::write(p, std::process::id().to_string())
-            .with_context(|| format!("writing {}", p.display()))?;
-    }
+    common::cli::write_ready_file(ready_file)?;
     tracing::info!(
         fleet,
         components = model.mdn.components,
