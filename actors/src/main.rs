@@ -11,11 +11,11 @@ use common::ddpg::{new_actor, DdpgConfig};
 use common::domain::Domain;
 use common::explore::{fallback_action, Choice, Method};
 use common::ipc::{
-    self, ControlSubscriber, Delivery, ExperiencePublisher, PolicySubscriber, PriorClient, Wake,
-    Waker,
+    self, ControlSubscriber, CreditSubscriber, Delivery, ExperiencePublisher, PolicySubscriber,
+    PriorClient, Progress, Wake, Waker,
 };
 use common::nn::Mlp;
-use common::train::{greedy_action, ActorEnv, WireTransition};
+use common::train::{episode_eps, greedy_action, ActorEnv, WireTransition};
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -81,10 +81,11 @@ fn main() -> ExitCode {
     common::cli::run(|| run(&common::cli::parse::<Args>()))
 }
 
-/// What waits to be sent, in order: episode statistics and transition batches.
+/// What waits to be sent, in order: episode statistics and transition batches, each with the
+/// actor's counts as of when it was made.
 enum Outgoing {
-    Transitions(Vec<WireTransition>),
-    Episode(ipc::EpisodeStats),
+    Transitions(Vec<WireTransition>, Progress),
+    Episode(ipc::EpisodeStats, Progress),
 }
 
 /// The bounded outbox: messages wait here while no learner takes them.
@@ -112,8 +113,8 @@ impl Outbox {
     fn flush(&mut self, publisher: &mut ExperiencePublisher) -> Result<Option<Delivery>> {
         while let Some(front) = self.queue.front() {
             let delivery = match front {
-                Outgoing::Transitions(ts) => publisher.send_transitions(ts)?,
-                Outgoing::Episode(e) => publisher.send_episode(e)?,
+                Outgoing::Transitions(ts, p) => publisher.send_transitions(ts, *p)?,
+                Outgoing::Episode(e, p) => publisher.send_episode(e, *p)?,
             };
             match delivery {
                 Delivery::Delivered => {
@@ -134,7 +135,8 @@ struct Policy {
     version: u64,
     /// The publishing learner's epoch (a resumed learner reuses version numbers).
     epoch: u32,
-    eps: f64,
+    /// Gradient updates behind this policy (stamped on every transition it chooses).
+    updates: u64,
     env_steps: u64,
     stop: bool,
     /// Publication-to-arrival delay of every new version taken, in microseconds.
@@ -183,7 +185,7 @@ fn run(args: &Args) -> Result<()> {
         net: new_actor(&DdpgConfig::default()),
         version: u64::MAX,
         epoch: 0,
-        eps: 0.0,
+        updates: 0,
         env_steps: 0,
         stop: false,
         latencies_us: Vec::new(),
@@ -220,8 +222,22 @@ fn run(args: &Args) -> Result<()> {
         bail!("--lockstep fleets have exactly one actor (id 0) with one environment copy");
     }
     let mut envs: Vec<ActorEnv> = (0..args.envs)
-        .map(|copy| ActorEnv::new(args.id, copy, &args.domain, method, 0.0, first.seed))
+        .map(|copy| {
+            ActorEnv::new(
+                args.id,
+                copy,
+                &args.domain,
+                method,
+                first.action_noise,
+                first.seed,
+            )
+        })
         .collect();
+    // The rate limiter's credit (async fleets; a lockstep actor waits for every step's policy).
+    let mut credit = CreditSubscriber::new(&node, fleet, args.id, incarnation)?;
+    let mut granted = 0u64;
+    let mut begun_elsewhere = 0u64;
+    let mut progress = Progress::default();
     if let Some(path) = &args.record {
         envs[0].record_to(path)?;
     }
@@ -230,6 +246,13 @@ fn run(args: &Args) -> Result<()> {
         capacity: args.outbox.max(1),
         dropped: 0,
     };
+    if !lockstep {
+        // Announce this incarnation: the learner gives credit only to actors it has heard of.
+        outbox.push(Outgoing::Transitions(Vec::new(), progress));
+    }
+    let mut announced = Instant::now();
+    let mut announce_due = false;
+    let mut held_total = Duration::ZERO;
     let mut pending: Vec<WireTransition> = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
     let mut sent_steps = 0u64;
     let mut fallbacks_total = 0u64;
@@ -242,13 +265,72 @@ fn run(args: &Args) -> Result<()> {
     let mut prior_states = Vec::with_capacity(envs.len());
     let mut prior_seeds = Vec::with_capacity(envs.len());
     let mut prior_slots = Vec::with_capacity(envs.len());
-    loop {
+    'run: loop {
         if policy.stop || control.stop_requested()? || ipc::termination_requested() {
             break;
         }
+        // Rate limit: once this incarnation has produced what its credit allows, send what it
+        // holds (so a small tolerance cannot deadlock on the batching) and wait for more.
+        if !lockstep {
+            if let Some(line) = credit.refresh()? {
+                granted = line.granted_steps;
+                begun_elsewhere = line.episodes_begun_elsewhere;
+            }
+            if progress.steps_produced >= granted {
+                if !pending.is_empty() {
+                    outbox.push(Outgoing::Transitions(
+                        std::mem::take(&mut pending),
+                        progress,
+                    ));
+                }
+                let held_from = Instant::now();
+                while progress.steps_produced >= granted {
+                    // Queued messages go out first (they may be what the learner waits for).
+                    if outbox.flush(&mut publisher)?.is_none()
+                        && (announce_due || announced.elapsed() >= REANNOUNCE)
+                    {
+                        // A learner that restarted or missed us hears of this actor again.
+                        outbox.push(Outgoing::Transitions(Vec::new(), progress));
+                        announced = Instant::now();
+                        announce_due = false;
+                        continue;
+                    }
+                    let woken = waker.wait(
+                        &[policy_sub.listener(), control.listener()],
+                        Duration::from_millis(50),
+                    )?;
+                    refresh_policy(&mut policy_sub, &mut policy)?;
+                    if woken == Wake::Terminate || policy.stop || control.stop_requested()? {
+                        held_total += held_from.elapsed();
+                        break 'run;
+                    }
+                    match credit.refresh()? {
+                        Some(line) => {
+                            granted = line.granted_steps;
+                            begun_elsewhere = line.episodes_begun_elsewhere;
+                        }
+                        // A new learner that has not heard of this actor yet.
+                        None => announce_due = true,
+                    }
+                }
+                let held = held_from.elapsed();
+                held_total += held;
+                let share = held.as_secs_f64() / envs.len() as f64;
+                for env in envs.iter_mut() {
+                    env.add_held(share);
+                }
+                announced = Instant::now();
+            }
+        }
         // Act: every copy chooses; the prior answers all exploratory copies in one request.
+        // eps follows the fleet-wide count of begun episodes, as in a sequential run.
         for env in envs.iter_mut().filter(|e| e.at_episode_start()) {
-            env.begin_episode(policy.eps, policy.version);
+            let k = begun_elsewhere + progress.episodes_begun + 1;
+            env.begin_episode(
+                episode_eps(k, first.episodes, first.eps_start),
+                policy.version,
+            );
+            progress.episodes_begun += 1;
         }
         let choices: Vec<Choice> = envs.iter_mut().map(|e| e.choose()).collect();
         prior_states.clear();
@@ -304,25 +386,29 @@ fn run(args: &Args) -> Result<()> {
         // they go just before it, so the learner knows the next episode's eps when it
         // publishes the policy trained on that step.
         for (env, (action, choice)) in envs.iter_mut().zip(actions.iter().zip(&choices)) {
-            let (wire, finished) = env.apply(*action, choice.explored())?;
+            let (wire, finished) = env.apply(*action, choice.explored(), policy.updates)?;
             sent_steps += 1;
+            progress.steps_produced += 1;
             let episode = finished.map(|(mut record, extras)| {
                 record.wall_s = start.elapsed().as_secs_f64();
                 record.to_wire(extras)
             });
             if lockstep {
                 if let Some(e) = episode {
-                    outbox.push(Outgoing::Episode(e));
+                    outbox.push(Outgoing::Episode(e, progress));
                 }
-                outbox.push(Outgoing::Transitions(vec![wire]));
+                outbox.push(Outgoing::Transitions(vec![wire], progress));
                 continue;
             }
             pending.push(wire);
             if pending.len() >= args.batch || episode.is_some() {
-                outbox.push(Outgoing::Transitions(std::mem::take(&mut pending)));
+                outbox.push(Outgoing::Transitions(
+                    std::mem::take(&mut pending),
+                    progress,
+                ));
             }
             if let Some(e) = episode {
-                outbox.push(Outgoing::Episode(e));
+                outbox.push(Outgoing::Episode(e, progress));
             }
         }
         // Backpressure reaches the environment loop: while the learner does not take what is
@@ -377,7 +463,10 @@ fn run(args: &Args) -> Result<()> {
     }
     // Deliver what is left (the learner may already be gone at the end of a run).
     if !pending.is_empty() {
-        outbox.push(Outgoing::Transitions(std::mem::take(&mut pending)));
+        outbox.push(Outgoing::Transitions(
+            std::mem::take(&mut pending),
+            progress,
+        ));
     }
     if !policy.stop {
         let _ = outbox.flush(&mut publisher);
@@ -398,6 +487,7 @@ fn run(args: &Args) -> Result<()> {
             "steps": sent_steps,
             "wall_s": wall_s,
             "steps_per_s": sent_steps as f64 / wall_s.max(1e-9),
+            "held_s": held_total.as_secs_f64(),
             "ack_window": args.ack_window,
             "resent": publisher.resent(),
             "prior_fallbacks": fallbacks_total,
@@ -419,6 +509,9 @@ fn percentiles(samples: &[u32]) -> serde_json::Value {
     let at = |q: f64| sorted[((sorted.len() - 1) as f64 * q).round() as usize];
     serde_json::json!({ "n": sorted.len(), "p50": at(0.5), "p90": at(0.9), "p99": at(0.99) })
 }
+
+/// How often an actor held back without credit reminds the learner that it exists.
+const REANNOUNCE: Duration = Duration::from_secs(1);
 
 fn wait_a_little(waker: &Waker, policy_sub: &PolicySubscriber, timeout: Duration) -> Result<()> {
     let _ = waker.wait(&[policy_sub.listener()], timeout)?;
@@ -456,7 +549,7 @@ fn take_policy(sample: &ipc::PolicySample, policy: &mut Policy) -> Result<()> {
     }
     policy.version = h.version;
     policy.epoch = h.epoch;
-    policy.eps = h.eps as f64;
+    policy.updates = h.updates;
     policy.env_steps = h.env_steps;
     policy.stop = h.stop != 0;
     Ok(())

@@ -21,7 +21,7 @@ use std::path::Path;
 /// Payload kind tag of a learner checkpoint.
 pub const CHECKPOINT_KIND: &str = "ckpt";
 /// Format version of [`LearnerCheckpoint`]; bump it whenever the struct (or anything in it) changes.
-pub const CHECKPOINT_VERSION: u32 = 1;
+pub const CHECKPOINT_VERSION: u32 = 2;
 
 /// Identifies the run a checkpoint belongs to.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -54,6 +54,8 @@ pub struct LearnerCheckpoint {
     /// Every episode received, in arrival order (the rows of `episodes.csv`).
     pub records: Vec<EpisodeRecord>,
     pub prior_fallbacks: u64,
+    /// Seconds actors waited for rate-limiter credit in the episodes of `records`.
+    pub actor_held_s: f64,
     /// Per-actor sequence state and the gap/duplicate counters.
     pub seq: SeqTracker,
     /// Wall-clock seconds of the run when the checkpoint was written (the run's clock continues).
@@ -155,6 +157,7 @@ mod tests {
             learner,
             records: Vec::new(),
             prior_fallbacks: 4,
+            actor_held_s: 0.5,
             seq,
             wall_s: 1.5,
         }

@@ -100,7 +100,7 @@ pub type Ipc = iceoryx2::service::ipc::Service;
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 /// State dimension the messages were built for.
 pub const STATE_DIM: usize = 2;
 /// Action dimension the messages were built for.
@@ -215,6 +215,9 @@ pub struct Transition {
     pub explored: u8,
     /// Safety count of the step (collision + pothole visit).
     pub safety: u8,
+    /// `PolicyHeader::updates` of the policy the actor held when it chose the action (the
+    /// learner measures staleness from it).
+    pub policy_updates: u32,
 }
 
 /// Statistics of one finished episode (one row of `episodes.csv`).
@@ -250,6 +253,8 @@ pub struct EpisodeStats {
     pub policy_version: u64,
     /// Wall-clock seconds since the actor started, at the episode's end.
     pub wall_s: f64,
+    /// Seconds the actor waited for rate-limiter credit during the episode.
+    pub held_s: f64,
 }
 
 /// Most transitions one [`Experience`] message carries.
@@ -288,6 +293,11 @@ pub struct Experience {
     /// With [`FLAG_ACKED`]: the lowest sequence number the actor can still resend (messages
     /// below it were acknowledged, possibly by an earlier learner); otherwise 0.
     pub resend_from: u64,
+    /// Steps this incarnation had produced when the message was made (cumulative; the rate
+    /// limiter counts credit from it, so a lost message does not leak credit).
+    pub steps_produced: u64,
+    /// Episodes this incarnation had begun when the message was made (cumulative; for eps).
+    pub episodes_begun: u64,
     /// The transitions (kind 0); entries past `count` are zero.
     pub transitions: [Transition; MAX_TRANSITIONS_PER_MSG],
     /// The episode's statistics (kind 1); zero for kind 0.
@@ -361,6 +371,12 @@ pub struct PolicyHeader {
     /// actors measure how long weights took to reach them (exact within one host; across
     /// hosts it includes their clock offset).
     pub published_unix_ns: u64,
+    /// The run's episode count: with `eps_start`, the eps schedule actors follow.
+    pub episodes: u64,
+    /// eps of the first episode.
+    pub eps_start: f64,
+    /// Std of the Gaussian noise actors add to greedy actions (0: off).
+    pub action_noise: f64,
 }
 
 impl Default for PolicyHeader {
@@ -381,6 +397,9 @@ impl Default for PolicyHeader {
             method: 0,
             lockstep: 0,
             published_unix_ns: 0,
+            episodes: 0,
+            eps_start: 0.0,
+            action_noise: 0.0,
         }
     }
 }
@@ -429,16 +448,59 @@ pub struct Ack {
     pub next_seq: u64,
 }
 
+/// User header of `F/credit`, whose payload is one [`Credit`] per actor the learner knows.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mdnp::CreditHeader")]
+pub struct CreditHeader {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// The publishing learner's policy epoch ([`PolicyHeader::epoch`]).
+    pub epoch: u32,
+    /// Number of entries in the payload.
+    pub count: u32,
+    /// Gradient updates done when publishing.
+    pub updates: u64,
+}
+
+impl Default for CreditHeader {
+    fn default() -> Self {
+        Self {
+            header: MsgHeader::current(),
+            epoch: 0,
+            count: 0,
+            updates: 0,
+        }
+    }
+}
+
+/// Learner -> one actor: rate-limiter credit (common/src/limiter.rs).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mdnp::Credit")]
+pub struct Credit {
+    pub actor: u32,
+    /// Credit of another incarnation is not this actor's.
+    pub incarnation: u32,
+    /// Cumulative steps the incarnation may have produced.
+    pub granted_steps: u64,
+    /// Episodes begun by every other incarnation the learner knows of: an episode starting
+    /// when k episodes have begun fleet-wide uses eps_k.
+    pub episodes_begun_elsewhere: u64,
+}
+
 // The layouts are part of the wire contract: a change must bump SCHEMA_VERSION.
 const _: () = {
     assert!(std::mem::size_of::<MsgHeader>() == 16);
-    assert!(std::mem::size_of::<Transition>() == 32);
-    assert!(std::mem::size_of::<EpisodeStats>() == 72);
-    assert!(std::mem::size_of::<Experience>() == 56 + 32 * MAX_TRANSITIONS_PER_MSG + 72);
+    assert!(std::mem::size_of::<Transition>() == 36);
+    assert!(std::mem::size_of::<EpisodeStats>() == 80);
+    assert!(std::mem::size_of::<Experience>() == 72 + 36 * MAX_TRANSITIONS_PER_MSG + 80);
+    assert!(std::mem::size_of::<CreditHeader>() == 32);
+    assert!(std::mem::size_of::<Credit>() == 24);
     assert!(std::mem::size_of::<Ack>() == 32);
     assert!(std::mem::size_of::<PriorRequest>() == 32 + 16 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PriorResponse>() == 32 + 8 * MAX_PRIOR_BATCH);
-    assert!(std::mem::size_of::<PolicyHeader>() == 96);
+    assert!(std::mem::size_of::<PolicyHeader>() == 120);
     assert!(std::mem::size_of::<Control>() == 24);
 };
 
@@ -850,6 +912,10 @@ impl Services {
     pub fn acks(&self) -> String {
         format!("{}/acks", self.fleet)
     }
+    /// `F/credit`: pub/sub `[Credit]` + [`CreditHeader`], history 1, learner -> actors.
+    pub fn credit(&self) -> String {
+        format!("{}/credit", self.fleet)
+    }
 }
 
 fn service_name(name: &str) -> Result<ServiceName> {
@@ -1097,6 +1163,14 @@ impl Waker {
 // ---------------------------------------------------------------------------------------------
 // Experience (actor -> learner)
 // ---------------------------------------------------------------------------------------------
+
+/// An actor incarnation's cumulative counts as of one message ([`Experience::steps_produced`],
+/// [`Experience::episodes_begun`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Progress {
+    pub steps_produced: u64,
+    pub episodes_begun: u64,
+}
 
 /// Outcome of one experience send.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -1472,10 +1546,16 @@ impl ExperiencePublisher {
     }
 
     /// Sends up to [`MAX_TRANSITIONS_PER_MSG`] transitions as one message and wakes the learner.
-    pub fn send_transitions(&mut self, transitions: &[Transition]) -> Result<Delivery> {
-        if transitions.is_empty() || transitions.len() > MAX_TRANSITIONS_PER_MSG {
+    /// An empty batch is a valid message: an actor that holds nothing announces itself with it
+    /// (the rate limiter gives credit only to actors it has heard of).
+    pub fn send_transitions(
+        &mut self,
+        transitions: &[Transition],
+        progress: Progress,
+    ) -> Result<Delivery> {
+        if transitions.len() > MAX_TRANSITIONS_PER_MSG {
             bail!(
-                "send_transitions takes 1 to {MAX_TRANSITIONS_PER_MSG} transitions, got {}",
+                "send_transitions takes 0 to {MAX_TRANSITIONS_PER_MSG} transitions, got {}",
                 transitions.len()
             );
         }
@@ -1483,15 +1563,19 @@ impl ExperiencePublisher {
             m.kind = KIND_TRANSITIONS;
             m.count = transitions.len() as u32;
             m.transitions[..transitions.len()].copy_from_slice(transitions);
+            m.steps_produced = progress.steps_produced;
+            m.episodes_begun = progress.episodes_begun;
         })
     }
 
     /// Sends one finished episode's statistics and wakes the learner.
-    pub fn send_episode(&mut self, stats: &EpisodeStats) -> Result<Delivery> {
+    pub fn send_episode(&mut self, stats: &EpisodeStats, progress: Progress) -> Result<Delivery> {
         self.send_with(&|m: &mut Experience| {
             m.kind = KIND_EPISODE;
             m.count = 0;
             m.episode = *stats;
+            m.steps_produced = progress.steps_produced;
+            m.episodes_begun = progress.episodes_begun;
         })
     }
 }
@@ -2012,6 +2096,152 @@ impl ControlSubscriber {
     /// The `F/broadcast/wake` listener, for a [`Waker`].
     pub fn listener(&self) -> &Listener<Ipc> {
         &self.listener
+    }
+}
+
+/// Opens or creates `F/credit` (slice of [`Credit`] with [`CreditHeader`], history 1, safe
+/// overflow: each table supersedes the last, so a missed one costs nothing).
+pub fn credit_service(
+    node: &Node<Ipc>,
+    fleet: &str,
+) -> Result<PubSubFactory<Ipc, [Credit], CreditHeader>> {
+    let name = Services::new(fleet)?.credit();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[Credit]>()
+        .user_header::<CreditHeader>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Learner side of `F/credit` (wakes everyone on `F/broadcast/wake`).
+pub struct CreditPublisher {
+    service: PubSubFactory<Ipc, [Credit], CreditHeader>,
+    publisher: Publisher<Ipc, [Credit], CreditHeader>,
+    wake: Notifier<Ipc>,
+    wake_name: String,
+    subscribers_seen: usize,
+}
+
+impl CreditPublisher {
+    pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let service = credit_service(node, fleet)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(MAX_ACTORS)
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "creating a publisher on {:?} failed: {e:?}",
+                    services.credit()
+                )
+            })?;
+        let wake_name = services.broadcast_wake();
+        let wake = notifier(node, &wake_name)?;
+        Ok(Self {
+            service,
+            publisher,
+            wake,
+            wake_name,
+            subscribers_seen: 0,
+        })
+    }
+
+    /// Publishes the whole table (at most [`MAX_ACTORS`] entries) and wakes everyone.
+    pub fn publish(&mut self, epoch: u32, updates: u64, table: &[Credit]) -> Result<()> {
+        if table.len() > MAX_ACTORS {
+            bail!("credit for {} actors: at most {MAX_ACTORS}", table.len());
+        }
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(table.len())
+            .map_err(|e| anyhow!("loaning a credit sample failed: {e:?}"))?;
+        *sample.user_header_mut() = CreditHeader {
+            header: MsgHeader::current(),
+            epoch,
+            count: table.len() as u32,
+            updates,
+        };
+        sample
+            .write_from_slice(table)
+            .send()
+            .map_err(|e| anyhow!("sending credit failed: {e:?}"))?;
+        self.subscribers_seen = self.service.dynamic_config().number_of_subscribers();
+        notify(&self.wake, &self.wake_name)
+    }
+
+    /// Like [`PolicyPublisher::maintain`]: late subscribers get the last table.
+    pub fn maintain(&mut self) -> Result<()> {
+        let n = self.service.dynamic_config().number_of_subscribers();
+        if n != self.subscribers_seen {
+            self.publisher
+                .update_connections()
+                .map_err(|e| anyhow!("updating credit connections failed: {e:?}"))?;
+            if n > self.subscribers_seen {
+                notify(&self.wake, &self.wake_name)?;
+            }
+            self.subscribers_seen = n;
+        }
+        Ok(())
+    }
+}
+
+/// Actor side of `F/credit`: this incarnation's latest line (woken by `F/broadcast/wake`, the
+/// policy listener).
+pub struct CreditSubscriber {
+    subscriber: Subscriber<Ipc, [Credit], CreditHeader>,
+    actor: u32,
+    incarnation: u32,
+    mine: Option<Credit>,
+}
+
+impl CreditSubscriber {
+    pub fn new(node: &Node<Ipc>, fleet: &str, actor: u32, incarnation: u32) -> Result<Self> {
+        let name = Services::new(fleet)?.credit();
+        let subscriber = credit_service(node, fleet)?
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| anyhow!("creating a subscriber on {name:?} failed: {e:?}"))?;
+        Ok(Self {
+            subscriber,
+            actor,
+            incarnation,
+            mine: None,
+        })
+    }
+
+    /// Reads the newest table; returns this incarnation's line (the last one seen if the new
+    /// table has none, e.g. from a learner that has not heard of it yet: then `None`).
+    pub fn refresh(&mut self) -> Result<Option<Credit>> {
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    let h = *sample.user_header();
+                    h.header.check("credit from the learner")?;
+                    if h.count as usize != sample.payload().len() {
+                        bail!(
+                            "credit from the learner: header says {} entries, the message carries {}",
+                            h.count,
+                            sample.payload().len()
+                        );
+                    }
+                    // A new learner's table replaces the old one, even without this actor.
+                    self.mine = sample
+                        .payload()
+                        .iter()
+                        .find(|c| c.actor == self.actor && c.incarnation == self.incarnation)
+                        .copied();
+                }
+                Ok(None) => return Ok(self.mine),
+                Err(e) => return Err(anyhow!("receiving credit failed: {e:?}")),
+            }
+        }
     }
 }
 

@@ -9,6 +9,7 @@ pub mod domain;
 pub mod explore;
 pub mod files;
 pub mod ipc;
+pub mod limiter;
 pub mod mdn;
 pub mod nn;
 pub mod plot;

@@ -8,6 +8,7 @@
 use crate::ddpg::{Ddpg, DdpgConfig, UpdateLosses};
 use crate::domain::{Domain, Env, Point, Step};
 use crate::explore::{eps_for_episode, stream, Choice, Explorer, Method, Purpose};
+use crate::limiter::{updates_allowed, LagHistogram};
 use crate::record::TrajectoryWriter;
 use crate::replay::{ReplayBuffer, Transition};
 use anyhow::{bail, Context, Result};
@@ -51,8 +52,14 @@ impl TrainConfig {
     }
 
     pub fn eps(&self, episode: u64) -> f64 {
-        eps_for_episode(episode, self.episodes, self.eps_start)
+        episode_eps(episode, self.episodes, self.eps_start)
     }
+}
+
+/// eps of the `k`-th episode to begin (1-based, counted over the whole run, fleet-wide), as every
+/// actor uses it: rounded through f32 as it once crossed the wire, so old runs stay comparable.
+pub fn episode_eps(k: u64, episodes: u64, eps_start: f64) -> f64 {
+    eps_for_episode(k, episodes, eps_start) as f32 as f64
 }
 
 /// One finished episode: a row of `episodes.csv` (contract columns, in order).
@@ -79,6 +86,8 @@ pub struct EpisodeRecord {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeExtras {
     pub prior_fallbacks: u32,
+    /// Seconds the actor waited for rate-limiter credit during the episode.
+    pub held_s: f64,
 }
 
 /// One environment copy driven by the method's exploration.
@@ -159,12 +168,19 @@ impl ActorEnv {
         self.extras.prior_fallbacks += 1;
     }
 
-    /// Execute `action`; returns the step as it crosses the wire (raw f32 coordinates) and,
-    /// when the episode ended, its record (the environment is then reset for the next episode).
+    /// Count time the actor waited for rate-limiter credit in this episode.
+    pub fn add_held(&mut self, seconds: f64) {
+        self.extras.held_s += seconds;
+    }
+
+    /// Execute `action`, chosen while the actor held the policy after `policy_updates` updates;
+    /// returns the step as it crosses the wire (raw f32 coordinates) and, when the episode
+    /// ended, its record (the environment is then reset for the next episode).
     pub fn apply(
         &mut self,
         action: [f64; 2],
         explored: bool,
+        policy_updates: u64,
     ) -> Result<(WireTransition, Option<(EpisodeRecord, EpisodeExtras)>)> {
         let step_index = self.env.steps;
         let step = self
@@ -175,7 +191,7 @@ impl ActorEnv {
             rec.write(self.episodes_done + 1, step_index, &step)?;
         }
         self.tally(&step, explored);
-        let wire = wire_transition(&step, explored);
+        let wire = wire_transition(&step, explored, policy_updates);
         if !step.done() {
             return Ok((wire, None));
         }
@@ -223,7 +239,7 @@ fn blank_record(actor: u32, episode: u64) -> EpisodeRecord {
 /// A step as actors send it: raw coordinates in f32 (the message type of the fleet).
 pub type WireTransition = crate::ipc::Transition;
 
-pub fn wire_transition(step: &Step, explored: bool) -> WireTransition {
+pub fn wire_transition(step: &Step, explored: bool, policy_updates: u64) -> WireTransition {
     let f = |p: Point| [p[0] as f32, p[1] as f32];
     WireTransition {
         state: f(step.state),
@@ -234,6 +250,7 @@ pub fn wire_transition(step: &Step, explored: bool) -> WireTransition {
         truncated: step.truncated as u8,
         explored: explored as u8,
         safety: step.safety() as u8,
+        policy_updates: policy_updates.min(u32::MAX as u64) as u32,
     }
 }
 
@@ -268,6 +285,7 @@ impl EpisodeRecord {
             _pad: 0,
             policy_version: self.policy_version,
             wall_s: self.wall_s,
+            held_s: extras.held_s,
         }
     }
 
@@ -290,6 +308,7 @@ impl EpisodeRecord {
             },
             EpisodeExtras {
                 prior_fallbacks: e.prior_fallbacks,
+                held_s: e.held_s,
             },
         )
     }
@@ -318,6 +337,8 @@ pub struct Learner {
     pub minibatch_rng: crate::explore::StreamRng,
     pub warmup: u64,
     pub updates_per_step: f64,
+    /// Staleness of every transition taken into replay.
+    pub lags: LagHistogram,
 }
 
 impl Learner {
@@ -330,11 +351,14 @@ impl Learner {
             minibatch_rng: stream(config.seed, Purpose::Minibatch, 0),
             warmup: config.warmup.max(1),
             updates_per_step: config.updates_per_step,
+            lags: LagHistogram::default(),
         }
     }
 
-    /// Store one transition as actors send it.
+    /// Store one transition as actors send it, and how stale the policy that chose it was.
     pub fn observe(&mut self, t: &WireTransition) {
+        self.lags
+            .add(self.ddpg.updates.saturating_sub(t.policy_updates as u64));
         self.replay.push(&replay_transition(&self.domain, t));
     }
 
@@ -346,12 +370,8 @@ impl Learner {
     /// Updates the rate allows now: `floor(ratio * (transitions - warmup + 1))` minus those done,
     /// once `warmup` transitions are stored.
     pub fn updates_due(&self) -> u64 {
-        let n = self.transitions();
-        if n < self.warmup {
-            return 0;
-        }
-        let allowed = (self.updates_per_step * (n - self.warmup + 1) as f64).floor() as u64;
-        allowed.saturating_sub(self.ddpg.updates)
+        updates_allowed(self.transitions(), self.warmup, self.updates_per_step)
+            .saturating_sub(self.ddpg.updates)
     }
 
     pub fn train_one(&mut self) -> Result<UpdateLosses> {
@@ -452,6 +472,18 @@ pub struct Summary {
     pub sequence_gaps: u64,
     pub prior_fallbacks: u64,
     pub updates: u64,
+    /// Staleness of the transitions taken into replay, in updates: the learner's update count
+    /// at insertion minus that of the policy that chose the action (0 in solo and lockstep).
+    #[serde(default)]
+    pub policy_lag_updates_p50: u64,
+    #[serde(default)]
+    pub policy_lag_updates_p99: u64,
+    #[serde(default)]
+    pub policy_lag_updates_max: u64,
+    /// Seconds actors waited for rate-limiter credit, summed over the episodes (a wall-time
+    /// figure, like `wall_s`).
+    #[serde(default)]
+    pub actor_held_s: f64,
     pub wall_s: f64,
 }
 
@@ -507,8 +539,21 @@ impl Summary {
             sequence_gaps: 0,
             prior_fallbacks: 0,
             updates: 0,
+            policy_lag_updates_p50: 0,
+            policy_lag_updates_p99: 0,
+            policy_lag_updates_max: 0,
+            actor_held_s: 0.0,
             wall_s: 0.0,
         }
+    }
+
+    /// Fill in what the learner counted: transitions, updates and the policy lag.
+    pub fn count_learner(&mut self, learner: &Learner) {
+        self.transitions = learner.transitions();
+        self.updates = learner.ddpg.updates;
+        self.policy_lag_updates_p50 = learner.lags.quantile(0.5);
+        self.policy_lag_updates_p99 = learner.lags.quantile(0.99);
+        self.policy_lag_updates_max = learner.lags.max();
     }
 
     pub fn write(&self, path: &Path) -> Result<()> {
@@ -540,9 +585,8 @@ pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) 
     })?;
     bar.finish_and_clear();
     let mut summary = Summary::from_records(config, &run.records);
-    summary.transitions = run.learner.transitions();
+    summary.count_learner(&run.learner);
     summary.prior_fallbacks = run.prior_fallbacks;
-    summary.updates = run.learner.ddpg.updates;
     summary.wall_s = run.wall_s;
     summary.write(&out.dir.join("summary.json"))?;
     Ok(summary)
@@ -587,10 +631,7 @@ pub fn train_solo(
     while (records.len() as u64) < config.episodes {
         if actor.at_episode_start() {
             // eps travels to fleet actors as f32: round it the same way here.
-            actor.begin_episode(
-                config.eps(records.len() as u64 + 1) as f32 as f64,
-                learner.ddpg.updates,
-            );
+            actor.begin_episode(config.eps(records.len() as u64 + 1), learner.ddpg.updates);
         }
         // Act.
         let choice = actor.choose();
@@ -602,7 +643,8 @@ pub fn train_solo(
             Choice::Prior { seed } => prior.expect("checked above")(actor.state(), seed),
         };
         // Step and store.
-        let (transition, finished) = actor.apply(action, choice.explored())?;
+        let (transition, finished) =
+            actor.apply(action, choice.explored(), learner.ddpg.updates)?;
         learner.observe(&transition);
         // Train (the targets' soft update is part of each update).
         for _ in 0..learner.updates_due() {
@@ -742,7 +784,7 @@ mod tests {
         }
         // eps follows the schedule per episode.
         for r in &a {
-            assert_eq!(r.eps, config.eps(r.episode) as f32 as f64);
+            assert_eq!(r.eps, config.eps(r.episode));
         }
         // A different seed gives a different run.
         let out3 = SoloOutput {

@@ -28,6 +28,7 @@ pub fn bridged_services(fleet: &str) -> Result<Vec<(String, MessagingPattern)>> 
         (s.control(), MessagingPattern::PublishSubscribe),
         (s.broadcast_wake(), MessagingPattern::Event),
         (s.acks(), MessagingPattern::PublishSubscribe),
+        (s.credit(), MessagingPattern::PublishSubscribe),
     ])
 }
 

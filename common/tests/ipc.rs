@@ -49,6 +49,7 @@ fn transition(i: u64) -> Transition {
         truncated: 0,
         explored: (i % 2) as u8,
         safety: 0,
+        policy_updates: i as u32,
     }
 }
 
@@ -319,7 +320,10 @@ fn experience_is_lossless_and_ordered_with_a_slow_subscriber() {
         let n = 1 + (m % MAX_TRANSITIONS_PER_MSG as u64);
         let batch: Vec<Transition> = (next..next + n).map(transition).collect();
         next += n;
-        assert_eq!(publ.send_transitions(&batch).unwrap(), Delivery::Delivered);
+        assert_eq!(
+            publ.send_transitions(&batch, Progress::default()).unwrap(),
+            Delivery::Delivered
+        );
     }
     let ep = EpisodeStats {
         episode: 0,
@@ -327,7 +331,10 @@ fn experience_is_lossless_and_ordered_with_a_slow_subscriber() {
         length: 200,
         ..Default::default()
     };
-    assert_eq!(publ.send_episode(&ep).unwrap(), Delivery::Delivered);
+    assert_eq!(
+        publ.send_episode(&ep, Progress::default()).unwrap(),
+        Delivery::Delivered
+    );
     let sent_in = t.elapsed();
     assert_eq!(publ.next_seq(), MESSAGES + 1);
     let (transitions, tracker) = learner.join().unwrap().unwrap();
@@ -337,7 +344,10 @@ fn experience_is_lossless_and_ordered_with_a_slow_subscriber() {
     // the subscriber needs >= 3000 * 20 us = 60 ms; the publisher was held back by it
     assert!(sent_in >= Duration::from_millis(50), "{sent_in:?}");
     println!("experience: {MESSAGES} messages in {sent_in:?} against a 20 us/message subscriber");
-    assert!(publ.send_transitions(&[]).is_err());
+    let too_many = vec![transition(0); MAX_TRANSITIONS_PER_MSG + 1];
+    assert!(publ
+        .send_transitions(&too_many, Progress::default())
+        .is_err());
 }
 
 #[test]
@@ -362,7 +372,8 @@ fn experience_without_learner_is_reported_not_lost() {
     let node = open_node(&fleet, 1, "actor-0").unwrap();
     let mut publ = ExperiencePublisher::new(&node, &fleet, 0, 1, Duration::from_secs(1)).unwrap();
     assert_eq!(
-        publ.send_transitions(&[transition(0)]).unwrap(),
+        publ.send_transitions(&[transition(0)], Progress::default())
+            .unwrap(),
         Delivery::NoSubscriber
     );
     assert_eq!(
@@ -430,6 +441,34 @@ fn policy_history_reaches_a_late_subscriber() {
 }
 
 #[test]
+fn credit_reaches_a_late_actor_and_only_its_own_incarnation_counts() {
+    let fleet = TestFleet::new("credit");
+    let lnode = open_node(&fleet, 2, "learner").unwrap();
+    let mut publ = CreditPublisher::new(&lnode, &fleet).unwrap();
+    let line = |actor, incarnation, granted_steps| Credit {
+        actor,
+        incarnation,
+        granted_steps,
+        episodes_begun_elsewhere: 3,
+    };
+    publ.publish(1, 10, &[line(0, 5, 64), line(1, 9, 32)])
+        .unwrap();
+    let anode = open_node(&fleet, 2, "actor-1").unwrap();
+    let mut mine = CreditSubscriber::new(&anode, &fleet, 1, 9).unwrap();
+    let mut other_incarnation = CreditSubscriber::new(&anode, &fleet, 1, 8).unwrap();
+    publ.maintain().unwrap();
+    assert_eq!(mine.refresh().unwrap(), Some(line(1, 9, 32)));
+    assert_eq!(other_incarnation.refresh().unwrap(), None);
+    // Newer tables replace older ones; one without this actor (a new learner) clears it.
+    publ.publish(1, 11, &[line(1, 9, 40)]).unwrap();
+    publ.publish(1, 12, &[line(1, 9, 48)]).unwrap();
+    assert_eq!(mine.refresh().unwrap().unwrap().granted_steps, 48);
+    assert_eq!(mine.refresh().unwrap().unwrap().granted_steps, 48);
+    publ.publish(2, 0, &[]).unwrap();
+    assert_eq!(mine.refresh().unwrap(), None);
+}
+
+#[test]
 fn control_stop_reaches_late_subscriber() {
     let fleet = TestFleet::new("control");
     let lnode = open_node(&fleet, 1, "learner").unwrap();
@@ -461,7 +500,9 @@ fn two_fleets_do_not_see_each_other() {
     let mut sub_b = ExperienceSubscriber::new(&nb, &b).unwrap();
     let mut pub_a = ExperiencePublisher::new(&na, &a, 1, 1, Duration::from_secs(1)).unwrap();
     assert_eq!(
-        pub_a.send_transitions(&[transition(5)]).unwrap(),
+        pub_a
+            .send_transitions(&[transition(5)], Progress::default())
+            .unwrap(),
         Delivery::Delivered
     );
     assert!(sub_b.receive().unwrap().is_none());
@@ -471,7 +512,9 @@ fn two_fleets_do_not_see_each_other() {
     // and b's publisher reaches only b
     let mut pub_b = ExperiencePublisher::new(&nb, &b, 2, 1, Duration::from_secs(1)).unwrap();
     assert_eq!(
-        pub_b.send_transitions(&[transition(6)]).unwrap(),
+        pub_b
+            .send_transitions(&[transition(6)], Progress::default())
+            .unwrap(),
         Delivery::Delivered
     );
     assert!(sub_a.receive().unwrap().is_none());
@@ -560,7 +603,8 @@ fn longest_fleet_name_works_end_to_end() {
     let _pol = PolicyPublisher::new(&node, &fleet, 10).unwrap();
     let _psub = PolicySubscriber::new(&node, &fleet).unwrap();
     assert_eq!(
-        publ.send_transitions(&[transition(1)]).unwrap(),
+        publ.send_transitions(&[transition(1)], Progress::default())
+            .unwrap(),
         Delivery::Delivered
     );
     let waker = Waker::new(Duration::ZERO).unwrap();
@@ -693,7 +737,8 @@ fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     let timeout = Duration::from_millis(300);
     let mut publ = ExperiencePublisher::new(&node, &fleet, 0, 1, timeout).unwrap();
     assert_eq!(
-        publ.send_transitions(&[transition(0)]).unwrap(),
+        publ.send_transitions(&[transition(0)], Progress::default())
+            .unwrap(),
         Delivery::Delivered
     );
     wait_for_line(&mut lines, "GOT1");
@@ -703,7 +748,8 @@ fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     // the dead learner still looks subscribed and connected: fill its queue
     for i in 1..=EXPERIENCE_BUFFER as u64 {
         assert_eq!(
-            publ.send_transitions(&[transition(i)]).unwrap(),
+            publ.send_transitions(&[transition(i)], Progress::default())
+                .unwrap(),
             Delivery::Delivered
         );
     }
@@ -715,7 +761,8 @@ fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     // the next send blocks on the full queue, but only for the timeout, then cleans up
     let t = Instant::now();
     assert_eq!(
-        publ.send_transitions(&[transition(99)]).unwrap(),
+        publ.send_transitions(&[transition(99)], Progress::default())
+            .unwrap(),
         Delivery::TimedOut
     );
     let e = t.elapsed();
@@ -729,7 +776,8 @@ fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     assert_eq!(publ.next_seq(), delivered);
     let t = Instant::now();
     assert_eq!(
-        publ.send_transitions(&[transition(99)]).unwrap(),
+        publ.send_transitions(&[transition(99)], Progress::default())
+            .unwrap(),
         Delivery::NoSubscriber
     );
     assert!(t.elapsed() < timeout);
@@ -737,7 +785,8 @@ fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     let lnode = open_node(&fleet, 1, "learner").unwrap();
     let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
     assert_eq!(
-        publ.send_transitions(&[transition(100)]).unwrap(),
+        publ.send_transitions(&[transition(100)], Progress::default())
+            .unwrap(),
         Delivery::Delivered
     );
     let msg = sub.receive().unwrap().unwrap();
@@ -758,13 +807,15 @@ fn experience_waits_for_a_subscriber_that_has_not_connected_yet() {
     let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 1, timeout).unwrap();
     for i in 0..EXPERIENCE_BUFFER as u64 {
         assert_eq!(
-            publ.send_transitions(&[transition(i)]).unwrap(),
+            publ.send_transitions(&[transition(i)], Progress::default())
+                .unwrap(),
             Delivery::Delivered
         );
     }
     // same thread: nobody can consume, so this must time out (not report NoSubscriber)
     assert_eq!(
-        publ.send_transitions(&[transition(99)]).unwrap(),
+        publ.send_transitions(&[transition(99)], Progress::default())
+            .unwrap(),
         Delivery::TimedOut
     );
     let mut n = 0;
@@ -775,7 +826,8 @@ fn experience_waits_for_a_subscriber_that_has_not_connected_yet() {
     .unwrap();
     assert_eq!(n, EXPERIENCE_BUFFER as u64);
     assert_eq!(
-        publ.send_transitions(&[transition(99)]).unwrap(),
+        publ.send_transitions(&[transition(99)], Progress::default())
+            .unwrap(),
         Delivery::Delivered
     );
     assert_eq!(sub.receive().unwrap().unwrap().seq, n);
@@ -1017,12 +1069,14 @@ fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
 
     for i in 0..3 {
         assert_eq!(
-            publ.send_transitions(&[transition(i)]).unwrap(),
+            publ.send_transitions(&[transition(i)], Progress::default())
+                .unwrap(),
             Delivery::Delivered
         );
     }
     assert_eq!(
-        publ.send_transitions(&[transition(3)]).unwrap(),
+        publ.send_transitions(&[transition(3)], Progress::default())
+            .unwrap(),
         Delivery::WindowFull,
         "a fourth message exceeds the window of 3"
     );
@@ -1045,7 +1099,8 @@ fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
     publ.service_acks().unwrap();
     assert_eq!(publ.unacked(), 2, "the ack covers seq 0 only");
     assert_eq!(
-        publ.send_transitions(&[transition(3)]).unwrap(),
+        publ.send_transitions(&[transition(3)], Progress::default())
+            .unwrap(),
         Delivery::Delivered
     );
     assert_eq!(drain_seqs(&mut sub), vec![(3, 1, FLAG_ACKED)]);
@@ -1100,7 +1155,7 @@ fn tunnel_config_files_reproduce_the_fleet_config() {
         .filter(|(flag, _)| *flag == "--allow")
         .map(|(_, v)| v)
         .collect();
-    assert_eq!(allowed.len(), 6);
+    assert_eq!(allowed.len(), 7);
     assert!(allowed
         .iter()
         .all(|s| s.starts_with(&format!("{}/", &*fleet))));
@@ -1135,7 +1190,8 @@ fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
         .unwrap();
     for i in 0..6 {
         assert_eq!(
-            publ.send_transitions(&[transition(i)]).unwrap(),
+            publ.send_transitions(&[transition(i)], Progress::default())
+                .unwrap(),
             Delivery::Delivered
         );
     }
@@ -1149,7 +1205,8 @@ fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
     let first: Vec<u64> = drain_seqs(&mut sub).iter().map(|m| m.0).collect();
     assert_eq!(first, vec![0, 1, 2, 3], "the first chunk only");
     assert_eq!(
-        publ.send_transitions(&[transition(6)]).unwrap(),
+        publ.send_transitions(&[transition(6)], Progress::default())
+            .unwrap(),
         Delivery::WindowFull,
         "no new message while resends are pending"
     );
@@ -1161,7 +1218,8 @@ fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
     assert_eq!(publ.resent(), 6);
     acks.send(&[(0, 5, 6)]).unwrap();
     assert_eq!(
-        publ.send_transitions(&[transition(6)]).unwrap(),
+        publ.send_transitions(&[transition(6)], Progress::default())
+            .unwrap(),
         Delivery::Delivered
     );
     assert_eq!(drain_seqs(&mut sub), vec![(6, 6, FLAG_ACKED)]);

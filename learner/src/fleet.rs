@@ -2,9 +2,10 @@
 //! replay buffer, trains DDPG with the solo trainer's code ([`Learner`]), republishes the actor
 //! network, owns the eps schedule (by global episode count) and the end of the run.
 //!
-//! Rate limiting (in the spirit of Reverb's samples-per-insert): the learner stops draining
-//! experience while more than `--rate-tolerance` updates are due, so a fast fleet is held back
-//! by backpressure on its lossless experience channel instead of outrunning the learner.
+//! Rate limiting (Reverb's samples-per-insert, common/src/limiter.rs): the learner takes every
+//! message as it comes and hands actors credit, so the fleet's steps never run more than
+//! `--rate-tolerance` steps ahead of what its updates have consumed; actors that used their
+//! credit wait. The learner measures every transition's policy lag and reports it.
 //! `--lockstep` (one actor): the policy is republished after every transition's updates and the
 //! actor waits for it, which reproduces a solo run bit for bit.
 //!
@@ -21,9 +22,10 @@ use anyhow::{bail, Context, Result};
 use common::checkpoint::{LearnerCheckpoint, RunIdentity};
 use common::explore::Method;
 use common::ipc::{
-    self, ControlPublisher, ExperienceSubscriber, PolicyHeader, PolicyPublisher, SeqTracker, Wake,
-    Waker,
+    self, ControlPublisher, CreditPublisher, ExperienceSubscriber, PolicyHeader, PolicyPublisher,
+    SeqTracker, Wake, Waker,
 };
+use common::limiter::RateLimiter;
 use common::train::{EpisodeRecord, EpisodesWriter, Learner, LossMeans, Summary, TrainConfig};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -34,7 +36,7 @@ pub struct FleetOptions {
     pub lockstep: bool,
     /// Republish the policy every this many updates.
     pub publish_every: u64,
-    /// Updates allowed to be due before the learner stops taking experience.
+    /// Steps the fleet may run ahead of the learner's updates (the limiter's error buffer).
     pub rate_tolerance: u64,
     pub ready_file: Option<PathBuf>,
     /// Write `out/learner.ckpt` every this many updates (0: only when stopped by a signal).
@@ -47,8 +49,13 @@ pub struct FleetOptions {
 struct RunState {
     records: Vec<EpisodeRecord>,
     prior_fallbacks: u64,
+    actor_held_s: f64,
     seq: SeqTracker,
 }
+
+/// Updates trained between two looks at experience and credit: small, so credit flows to
+/// held actors while the learner works through what is due.
+const TRAIN_CHUNK: u64 = 32;
 
 /// How long a learner with actors beyond a tunnel keeps repeating the stop after its run.
 const STOP_LINGER: Duration = Duration::from_secs(3);
@@ -101,6 +108,7 @@ fn save_checkpoint(
         learner: learner.clone(),
         records: state.records.clone(),
         prior_fallbacks: state.prior_fallbacks,
+        actor_held_s: state.actor_held_s,
         seq: state.seq.clone(),
         wall_s,
     };
@@ -147,6 +155,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             let state = RunState {
                 records: c.records,
                 prior_fallbacks: c.prior_fallbacks,
+                actor_held_s: c.actor_held_s,
                 seq: c.seq,
             };
             (c.learner, state, c.wall_s, csv)
@@ -157,6 +166,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             let state = RunState {
                 records: Vec::new(),
                 prior_fallbacks: 0,
+                actor_held_s: 0.0,
                 seq: SeqTracker::new(),
             };
             (
@@ -171,6 +181,12 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     let mut policy = PolicyPublisher::new(&node, &opts.fleet, param_count)?;
     let mut control = ControlPublisher::new(&node, &opts.fleet)?;
     let mut acks = ipc::AckPublisher::new(&node, &opts.fleet)?;
+    let mut credit = CreditPublisher::new(&node, &opts.fleet)?;
+    let mut limiter = RateLimiter::new(
+        learner.warmup,
+        learner.updates_per_step,
+        opts.rate_tolerance,
+    );
     control.send(false)?;
     let waker = Waker::new(Duration::ZERO)?;
     let mut params = vec![0.0f32; param_count];
@@ -199,6 +215,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         learner.ddpg.actor.write_flat(&mut params);
         let header = PolicyHeader {
             version: learner.ddpg.updates,
+            // Informational: actors compute their episodes' eps from the schedule below.
             eps: config.eps(records as u64 + 1) as f32,
             stop: stop as u32,
             arch_hash: learner.ddpg.actor.arch_hash(),
@@ -209,6 +226,9 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             method: method_code(config.method),
             lockstep: opts.lockstep as u32,
             epoch,
+            episodes: config.episodes,
+            eps_start: config.eps_start,
+            action_noise: config.action_noise,
             ..Default::default()
         };
         policy.publish(header, &params)
@@ -236,12 +256,11 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         }
         policy.maintain()?;
         control.maintain()?;
-        // Take experience unless the learner is too far behind (then actors are held back).
-        let mut took = 0;
-        if terminated || opts.lockstep || learner.updates_due() <= opts.rate_tolerance {
-            inbox.clear();
-            took = experience.drain(|m| inbox.push(*m))?;
-        }
+        credit.maintain()?;
+        // Take everything: the limiter's credit, not a full queue, holds actors back.
+        inbox.clear();
+        let took = experience.drain(|m| inbox.push(*m))?;
+        let now = Instant::now();
         acked_actors.clear();
         for msg in &inbox[..took] {
             let status = if msg.flags & ipc::FLAG_ACKED != 0 {
@@ -258,6 +277,13 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             if matches!(status, ipc::SeqStatus::Duplicate | ipc::SeqStatus::Early) {
                 continue;
             }
+            limiter.observe(
+                msg.actor,
+                msg.incarnation,
+                msg.steps_produced,
+                msg.episodes_begun,
+                now,
+            );
             for t in msg.transitions() {
                 learner.observe(t);
                 if opts.lockstep {
@@ -270,6 +296,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 let (mut record, extras) = EpisodeRecord::from_wire(msg.actor, e);
                 record.wall_s = wall(&start);
                 state.prior_fallbacks += extras.prior_fallbacks as u64;
+                state.actor_held_s += extras.held_s;
                 episodes_csv.write(&record)?;
                 tracing::debug!(
                     actor = record.actor,
@@ -304,20 +331,32 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         if terminated {
             break 'run;
         }
-        // Train at the rate limit; republish every `publish_every` updates, and whenever an
-        // episode ended (actors need the next episode's eps).
+        // Train what is due, a chunk at a time; republish every `publish_every` updates, then
+        // hand out the credit the updates freed (policy first: a held actor woken by its
+        // credit acts with the newest policy).
         let mut trained = 0;
         if !opts.lockstep {
-            // Bounded chunks keep the loop responsive to experience and signals.
-            for _ in 0..learner.updates_due().min(256) {
+            for _ in 0..learner.updates_due().min(TRAIN_CHUNK) {
                 losses.add(learner.train_one()?);
                 trained += 1;
             }
-            let episode_ended = inbox[..took].iter().any(|m| m.kind == ipc::KIND_EPISODE);
             let stale = learner.ddpg.updates >= last_published + opts.publish_every.max(1);
-            if episode_ended || (trained > 0 && stale) {
+            if trained > 0 && stale {
                 publish(&learner, state.records.len(), false, &mut policy)?;
                 last_published = learner.ddpg.updates;
+            }
+            if limiter.grant(learner.transitions(), learner.ddpg.updates, Instant::now()) {
+                let table: Vec<ipc::Credit> = limiter
+                    .lines()
+                    .into_iter()
+                    .map(|l| ipc::Credit {
+                        actor: l.actor,
+                        incarnation: l.incarnation,
+                        granted_steps: l.granted_steps,
+                        episodes_begun_elsewhere: l.episodes_begun_elsewhere,
+                    })
+                    .collect();
+                credit.publish(epoch, learner.ddpg.updates, &table)?;
             }
         }
         if !opts.lockstep
@@ -367,10 +406,10 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     publish(&learner, state.records.len(), true, &mut policy)?;
     control.send(true)?;
     let mut summary = Summary::from_records(config, &state.records);
-    summary.transitions = learner.transitions();
+    summary.count_learner(&learner);
     summary.sequence_gaps = state.seq.gaps;
     summary.prior_fallbacks = state.prior_fallbacks;
-    summary.updates = learner.ddpg.updates;
+    summary.actor_held_s = state.actor_held_s;
     summary.wall_s = wall(&start);
     summary.write(&opts.out.join("summary.json"))?;
     tracing::info!(

@@ -144,8 +144,9 @@ struct RunArgs {
     /// Fleet: republish the policy every this many updates.
     #[arg(long, default_value_t = 50)]
     publish_every: u64,
-    /// Fleet: updates allowed to be due before actors are held back by backpressure.
-    #[arg(long, default_value_t = 64)]
+    /// Fleet: environment steps the fleet may run ahead of the learner's updates (the rate
+    /// limiter's error buffer, shared by all actors; common/src/limiter.rs). At least 1.
+    #[arg(long, default_value_t = common::limiter::DEFAULT_TOLERANCE_STEPS)]
     rate_tolerance: u64,
     /// Fleet: write the checkpoint DIR/learner.ckpt every this many updates (0: only when a
     /// SIGTERM/SIGINT stops the learner, which always saves one).
@@ -308,6 +309,10 @@ fn fleet_learner(args: &RunArgs) -> Result<()> {
         );
     }
     let config = args.train_config()?;
+    anyhow::ensure!(
+        args.rate_tolerance >= 1,
+        "--rate-tolerance must be at least 1 step (the fleet could never step)"
+    );
     let opts = fleet::FleetOptions {
         fleet: fleet.clone(),
         out: args.out.clone(),

@@ -4,6 +4,12 @@
 //! `summary.json` layout: `summary[domain][method][metric]` = mean, std, ci95, n, values;
 //! `summary[domain]["cap_vs_ddpg"][metric]` = Welch's t-test of cap minus ddpg.
 //! `time_to_threshold` of a run that never reaches the threshold counts as `episodes + 1`.
+//! Besides the chapter-6 [`METRICS`], each method gets the [`RUN_FIGURES`] of how its runs
+//! were executed (policy lag, time actors were held back, prior fallbacks).
+//!
+//! `learner report --compare A B --out DIR`: the same metrics of two experiment folders (two
+//! modes of one protocol, e.g. lockstep and async fleets) side by side with Welch's p of B − A,
+//! in `DIR/compare.json` and `DIR/compare.md`.
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -18,9 +24,13 @@ use std::path::{Path, PathBuf};
 #[derive(Args, Debug)]
 pub struct ReportArgs {
     /// Run folders (each with episodes.csv and summary.json), or folders that contain them.
-    #[arg(long, required = true, num_args = 1..)]
+    #[arg(long, num_args = 1.., required_unless_present = "compare")]
     runs: Vec<PathBuf>,
-    /// Where summary.json, summary.md and the figures go.
+    /// Compare two experiment folders (each holding run folders, e.g. its `runs/`): metrics
+    /// of A and B side by side with Welch's p of B − A.
+    #[arg(long, num_args = 2, value_names = ["A", "B"], conflicts_with = "runs")]
+    compare: Vec<PathBuf>,
+    /// Where summary.json, summary.md and the figures (or compare.json and compare.md) go.
     #[arg(long)]
     out: PathBuf,
 }
@@ -34,6 +44,15 @@ pub const METRICS: [&str; 8] = [
     "explore_safety_rate",
     "time_to_threshold",
     "goal_frac_last20",
+];
+
+/// How a run was executed, tabulated beside the metrics (not a claim of the method).
+pub const RUN_FIGURES: [&str; 5] = [
+    "policy_lag_updates_p50",
+    "policy_lag_updates_p99",
+    "policy_lag_updates_max",
+    "actor_held_s",
+    "prior_fallbacks",
 ];
 
 struct Run {
@@ -51,6 +70,11 @@ fn metric(s: &Summary, name: &str) -> f64 {
         "explore_safety_rate" => s.explore_safety_rate,
         "time_to_threshold" => s.time_to_threshold.unwrap_or(s.episodes + 1) as f64,
         "goal_frac_last20" => s.goal_frac_last20,
+        "policy_lag_updates_p50" => s.policy_lag_updates_p50 as f64,
+        "policy_lag_updates_p99" => s.policy_lag_updates_p99 as f64,
+        "policy_lag_updates_max" => s.policy_lag_updates_max as f64,
+        "actor_held_s" => s.actor_held_s,
+        "prior_fallbacks" => s.prior_fallbacks as f64,
         _ => f64::NAN,
     }
 }
@@ -119,14 +143,12 @@ fn band(
     }
 }
 
-pub fn run(args: &ReportArgs) -> Result<()> {
-    let dirs = find_runs(&args.runs)?;
-    let runs: Vec<Run> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
-    // domain -> method -> runs
-    let mut groups: BTreeMap<String, BTreeMap<String, Vec<&Run>>> = BTreeMap::new();
-    for r in &runs {
+/// domain -> method -> runs
+type Groups<'a> = BTreeMap<String, BTreeMap<String, Vec<&'a Run>>>;
+
+fn group(runs: &[Run]) -> Groups<'_> {
+    let mut groups: Groups = BTreeMap::new();
+    for r in runs {
         groups
             .entry(r.summary.domain.clone())
             .or_default()
@@ -134,6 +156,93 @@ pub fn run(args: &ReportArgs) -> Result<()> {
             .or_default()
             .push(r);
     }
+    groups
+}
+
+fn values(runs: &[&Run], name: &str) -> Vec<f64> {
+    runs.iter().map(|r| metric(&r.summary, name)).collect()
+}
+
+/// Mode A against mode B: every metric and run figure of every (domain, method) both have.
+fn compare(a_dir: &Path, b_dir: &Path, out: &Path) -> Result<()> {
+    let load = |d: &Path| -> Result<Vec<Run>> {
+        find_runs(&[d.to_path_buf()])?
+            .iter()
+            .map(|r| load_run(r))
+            .collect()
+    };
+    let (a_runs, b_runs) = (load(a_dir)?, load(b_dir)?);
+    let (a, b) = (group(&a_runs), group(&b_runs));
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut json = serde_json::Map::new();
+    let mut md = format!(
+        "# {} (A) against {} (B)\n\nMean ± std over seeds; B − A with Welch's t-test p-value.\n\n",
+        a_dir.display(),
+        b_dir.display()
+    );
+    let mut compared = 0;
+    for (domain, methods) in &a {
+        for (method, a_rs) in methods {
+            let Some(b_rs) = b.get(domain).and_then(|m| m.get(method)) else {
+                continue;
+            };
+            compared += 1;
+            writeln!(md, "## {domain}, {method}\n")?;
+            writeln!(md, "| metric | A | B | B − A (p) |\n|---|---|---|---|")?;
+            let mut m_json = serde_json::Map::new();
+            for name in METRICS.iter().chain(RUN_FIGURES.iter()) {
+                let (va, vb) = (values(a_rs, name), values(b_rs, name));
+                let (da, db) = (describe(&va), describe(&vb));
+                let w = welch(&vb, &va);
+                writeln!(
+                    md,
+                    "| {name} | {} ± {} | {} ± {} | {} ({}) |",
+                    fmt(da.mean),
+                    fmt(da.std),
+                    fmt(db.mean),
+                    fmt(db.std),
+                    fmt(w.diff),
+                    w.p_value.map_or("n/a".into(), |p| format!("{p:.3}"))
+                )?;
+                m_json.insert(
+                    (*name).into(),
+                    serde_json::json!({ "a": da, "b": db, "b_minus_a": w }),
+                );
+            }
+            writeln!(md)?;
+            json.entry(domain.clone())
+                .or_insert_with(|| serde_json::Value::Object(Default::default()))
+                .as_object_mut()
+                .expect("inserted as an object")
+                .insert(method.clone(), serde_json::Value::Object(m_json));
+        }
+    }
+    if compared == 0 {
+        bail!(
+            "{} and {} have no (domain, method) in common: compare two runs of the same protocol",
+            a_dir.display(),
+            b_dir.display()
+        );
+    }
+    let path = out.join("compare.json");
+    common::files::write_atomic(
+        &path,
+        serde_json::to_string_pretty(&serde_json::Value::Object(json))?.as_bytes(),
+    )?;
+    common::files::write_atomic(&out.join("compare.md"), md.as_bytes())?;
+    println!("{}", path.display());
+    Ok(())
+}
+
+pub fn run(args: &ReportArgs) -> Result<()> {
+    if let [a, b] = args.compare.as_slice() {
+        return compare(a, b, &args.out);
+    }
+    let dirs = find_runs(&args.runs)?;
+    let runs: Vec<Run> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let groups = group(&runs);
     let mut json = serde_json::Map::new();
     let mut md = String::from("# Experiment summary\n\n");
     writeln!(
@@ -145,12 +254,8 @@ pub fn run(args: &ReportArgs) -> Result<()> {
         let mut stats: BTreeMap<&str, BTreeMap<&str, Describe>> = BTreeMap::new();
         for (method, rs) in methods {
             let mut m_json = serde_json::Map::new();
-            for name in METRICS {
-                let d = describe(
-                    &rs.iter()
-                        .map(|r| metric(&r.summary, name))
-                        .collect::<Vec<_>>(),
-                );
+            for name in METRICS.into_iter().chain(RUN_FIGURES) {
+                let d = describe(&values(rs, name));
                 m_json.insert(name.into(), serde_json::to_value(&d)?);
                 stats.entry(method.as_str()).or_default().insert(name, d);
             }
@@ -185,7 +290,7 @@ pub fn run(args: &ReportArgs) -> Result<()> {
         }
         writeln!(md, " cap − ddpg (p) |")?;
         writeln!(md, "|---|{}---|", "---|".repeat(method_names.len()))?;
-        for name in METRICS {
+        for name in METRICS.into_iter().chain(RUN_FIGURES) {
             write!(md, "| {name} |")?;
             for m in &method_names {
                 let d = &stats[m][name];
