@@ -1,4 +1,4 @@
-//! The two continuous navigation domains, exactly as `shared/docs/environments.md` defines them.
+//! The two continuous navigation domains, exactly as `docs/environments.md` defines them.
 //!
 //! Raw coordinates everywhere (environment, files, messages); the networks see
 //! [`Domain::scale_state`]'s `[-1, 1]^2` version. Environment arithmetic is f64.

@@ -3,7 +3,7 @@
 //! Layout (little endian):
 //! ```text
 //! magic    [u8; 8]   b"MDNPRIOR"
-//! kind     [u8; 8]   what the payload is, e.g. b"mdnmodel", b"ckpt\0\0\0\0"
+//! kind     [u8; 8]   what the payload is, e.g. b"mdnprior", b"ckpt\0\0\0\0"
 //! version  u32       the payload's format version
 //! length   u64       payload length in bytes
 //! crc32    u32       CRC-32 of the payload

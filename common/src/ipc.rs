@@ -20,7 +20,7 @@
 //!   id=${m#"$R/nodes/$P"}; rm -rf "$R/nodes/${id%%.*}"; done   # node detail dirs
 //! find "$R" -name "$P*" -delete; rm -f /dev/shm/"$P"*
 //! ```
-//! Service names also start with `F/` (contract).
+//! Service names also start with `F/` (a contract of `docs/design.md`).
 //!
 //! # Topology (who opens which port)
 //! ```text

@@ -1373,7 +1373,7 @@ mod tests {
         );
     }
 
-    /// Bishop's inverse problem (issue version): y ~ U(-10.5, 10.5), x = 7 sin(0.75 y) + 0.5 y + ε,
+    /// Bishop's inverse problem (this variant): y ~ U(-10.5, 10.5), x = 7 sin(0.75 y) + 0.5 y + ε,
     /// ε ~ N(0, 1); predict y from x, both scaled by 1/10. The conditional is multi-modal.
     #[test]
     fn bishop_inverse_problem_multimodal_beats_unimodal() {

@@ -1,6 +1,6 @@
 //! The exploration prior as a file, and the expert data it is trained on.
 //!
-//! - [`ExpertData`]: the contract's expert CSV `task,sx,sy,ax,ay` (raw coordinates), read with
+//! - [`ExpertData`]: the expert CSV `task,sx,sy,ax,ay` of docs/design.md (raw coordinates), read with
 //!   every row checked (missing column, non-number, NaN/inf, action outside `[-1, 1]^2`).
 //! - `PriorModel` (below): a trained mixture density network together with the domain it was
 //!   trained for, shared by `prior` (train / sample / serve) and the learner (`--method cap`).
@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::Path;
 
-/// The contract's expert-data header.
+/// The expert-data header (`docs/design.md`).
 pub const EXPERT_HEADER: [&str; 5] = ["task", "sx", "sy", "ax", "ay"];
 
 /// Expert state-action pairs in raw coordinates; `task[i]` identifies the trajectory / task the
@@ -53,7 +53,7 @@ impl ExpertData {
         crate::files::fnv1a(&bytes)
     }
 
-    /// Write the contract's CSV (header `task,sx,sy,ax,ay`) crash-consistently.
+    /// Write the expert CSV (`docs/design.md`, header `task,sx,sy,ax,ay`) crash-consistently.
     pub fn write_csv(&self, path: &Path) -> Result<()> {
         let mut out = Vec::with_capacity(self.len() * 40 + 32);
         writeln!(out, "{}", EXPERT_HEADER.join(","))?;
@@ -66,7 +66,7 @@ impl ExpertData {
             .with_context(|| format!("writing expert data {}", path.display()))
     }
 
-    /// Read the contract's CSV. Columns are found by name (any order, extra columns ignored);
+    /// Read the expert CSV. Columns are found by name (any order, extra columns ignored);
     /// a missing column, an unparsable or non-finite number, or an action outside `[-1, 1]^2`
     /// is refused with the file and the line number.
     pub fn read_csv(path: &Path) -> Result<Self> {

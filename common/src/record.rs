@@ -1,4 +1,4 @@
-//! Trajectory recording (`--record PATH`) in the contract's CSV format:
+//! Trajectory recording (`--record PATH`) in the trajectory CSV of `docs/design.md`:
 //! `episode,step,sx,sy,ax,ay,reward,nsx,nsy,collision,pothole,terminated,truncated`,
 //! `ax,ay` the action as executed (after clipping); `step` counts from 0 within an episode.
 

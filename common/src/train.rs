@@ -2,7 +2,7 @@
 //! (actor and learner processes), so the fleet changes nothing but speed:
 //! - [`ActorEnv`]: one environment copy with its exploration stream and episode statistics;
 //! - [`Learner`]: the replay buffer, DDPG, the minibatch stream and the updates-per-step ratio;
-//! - [`EpisodeRecord`], [`EpisodesWriter`], [`Summary`]: the contract's output files;
+//! - [`EpisodeRecord`], [`EpisodesWriter`], [`Summary`]: the output files of `docs/design.md`;
 //! - [`run_solo`]: the whole algorithm, top to bottom.
 
 use crate::ddpg::{Ddpg, DdpgConfig, UpdateLosses};
@@ -55,7 +55,7 @@ impl TrainConfig {
     }
 }
 
-/// One finished episode: a row of `episodes.csv` (contract columns, in order).
+/// One finished episode: a row of `episodes.csv` (the columns of `docs/design.md`, in order).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
     pub actor: u32,
@@ -387,7 +387,7 @@ impl EpisodesWriter {
         })
     }
 
-    /// The header line `create` writes before the first row (the contract columns).
+    /// The header line `create` writes before the first row (the columns of `docs/design.md`).
     pub fn header_line() -> &'static str {
         "actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s\n"
     }
@@ -426,7 +426,7 @@ pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRecord>> {
         .collect()
 }
 
-/// `summary.json`: the run's transfer metrics (contract keys and a few more).
+/// `summary.json`: the run's transfer metrics (the keys of `docs/design.md` and a few more).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     pub method: String,
@@ -781,7 +781,7 @@ mod tests {
         assert!(format!("{err:#}").contains("--prior"));
     }
 
-    /// The criterion: the goal is reached in most of the last 20 episodes for most
+    /// Solo DDPG learns a target task: the goal is reached in most of the last 20 episodes for most
     /// seeds. Three seeds of the cross task here (in parallel); the long measurement (5 seeds,
     /// both domains) is `scripts/ddpg_learns.sh`.
     #[test]

@@ -64,7 +64,7 @@ enum Command {
         #[arg(long)]
         ready_file: Option<PathBuf>,
     },
-    /// Collect expert state-action pairs into the contract's CSV (task,sx,sy,ax,ay).
+    /// Collect expert state-action pairs into the expert CSV (task,sx,sy,ax,ay; docs/design.md).
     Collect {
         /// Domain: cross, pothole or a TOML domain file.
         #[arg(long, value_parser = common::cli::parse_domain)]
