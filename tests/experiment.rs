@@ -1,35 +1,26 @@
-//! A tiny end-to-end run of the main job, `scripts/experiment.sh`: both domains, one seed per
-//! method, a few episodes, small data; every output file must exist and be well-formed.
+//! Tiny end-to-end runs of the main job, `scripts/experiment.sh`: both domains, one seed per
+//! method, a few episodes, small data; every output file must exist and be well-formed, and the
+//! default (lockstep) mode must give the same numbers however loaded the machine is.
 
 mod support;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::{AtomicBool, Ordering};
 use support::WorkDir;
 
-#[test]
-fn tiny_experiment_produces_every_output() {
-    let dir = WorkDir::new("experiment");
-    let out = dir.join("results");
+/// Runs `scripts/experiment.sh --quick --seeds 1 --pairs 600 --epochs 2 --tag TAG --out OUT`
+/// plus `extra`, and panics unless it succeeds.
+fn experiment(out: &Path, tag: &str, extra: &[&str]) {
     let bin_dir = support::bin("learner").parent().unwrap().to_path_buf();
-    let tag = format!("e{}", std::process::id());
     let status =
         Command::new(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scripts/experiment.sh"))
             .args([
-                "--quick",
-                "--seeds",
-                "1",
-                "--episodes",
-                "4",
-                "--pairs",
-                "600",
-                "--epochs",
-                "2",
-                "--tag",
-                &tag,
+                "--quick", "--seeds", "1", "--pairs", "600", "--epochs", "2", "--tag", tag,
             ])
+            .args(extra)
             .arg("--out")
-            .arg(&out)
+            .arg(out)
             .env("MDNP_BIN", &bin_dir)
             .output()
             .expect("running scripts/experiment.sh");
@@ -39,6 +30,15 @@ fn tiny_experiment_produces_every_output() {
         String::from_utf8_lossy(&status.stdout),
         String::from_utf8_lossy(&status.stderr)
     );
+}
+
+#[test]
+fn tiny_experiment_produces_every_output() {
+    let dir = WorkDir::new("experiment");
+    let root = dir.join("results");
+    let tag = format!("e{}", std::process::id());
+    experiment(&root, &tag, &["--episodes", "4"]);
+    let out = root.join("lockstep");
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     for domain in ["cross", "pothole"] {
@@ -52,6 +52,9 @@ fn tiny_experiment_produces_every_output() {
                 "explore_safety_rate",
                 "time_to_threshold",
                 "goal_frac_last20",
+                "policy_lag_updates_p99",
+                "actor_held_s",
+                "prior_fallbacks",
             ] {
                 let m = &summary[domain][method][metric];
                 assert!(m["mean"].is_number(), "{domain}/{method}/{metric}: {m}");
@@ -83,7 +86,7 @@ fn tiny_experiment_produces_every_output() {
                 png.display()
             );
         }
-        assert!(out.join("priors").join(format!("{domain}.bin")).is_file());
+        assert!(root.join("priors").join(format!("{domain}.bin")).is_file());
     }
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(
@@ -96,4 +99,42 @@ fn tiny_experiment_produces_every_output() {
         .filter(|n| n.starts_with(&format!("mdnp_{tag}-")))
         .collect();
     assert!(left.is_empty(), "{left:?}");
+}
+
+/// The same command twice, the second time beside two threads that keep both cores busy: the
+/// experiment's summary is identical except for its wall-time figures.
+#[test]
+fn lockstep_experiment_gives_the_same_numbers_beside_a_cpu_hog() {
+    let dir = WorkDir::new("experiment-repro");
+    let tag = format!("r{}", std::process::id());
+    let args = ["--domains", "cross", "--episodes", "6"];
+    experiment(&dir.join("a"), &tag, &args);
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        for _ in 0..2 {
+            scope.spawn(|| {
+                let mut x = 1u64;
+                while !stop.load(Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            });
+        }
+        experiment(&dir.join("b"), &tag, &args);
+        stop.store(true, Ordering::Relaxed);
+    });
+    let read = |run: &str| -> serde_json::Value {
+        let path = dir.join(run).join("lockstep").join("summary.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        // Wall time is the one thing load may change.
+        for methods in v.as_object_mut().unwrap().values_mut() {
+            for figures in methods.as_object_mut().unwrap().values_mut() {
+                figures.as_object_mut().unwrap().remove("actor_held_s");
+            }
+        }
+        v
+    };
+    let (a, b) = (read("a"), read("b"));
+    assert!(a["cross"]["cap"]["jumpstart"]["mean"].is_number(), "{a}");
+    assert_eq!(a, b, "the lockstep experiment differs between two runs");
 }

@@ -91,6 +91,8 @@ fn lockstep_fleet_reproduces_the_solo_run_bit_for_bit() {
             "9",
             "--warmup",
             "64",
+            "--action-noise",
+            "0.2",
             "--out",
             solo.to_str().unwrap(),
         ],
@@ -113,6 +115,8 @@ fn lockstep_fleet_reproduces_the_solo_run_bit_for_bit() {
             "--",
             "--warmup",
             "64",
+            "--action-noise",
+            "0.2",
         ],
     );
     ok(&fleet.run("wait", &[]));
@@ -136,8 +140,72 @@ fn lockstep_fleet_reproduces_the_solo_run_bit_for_bit() {
         "asymptotic",
         "total_safety",
         "explore_safety_rate",
+        "policy_lag_updates_max",
     ] {
         assert_eq!(sa[key], sb[key], "{key}");
+    }
+    assert_eq!(sb["policy_lag_updates_max"], 0);
+}
+
+/// A free-running one-actor fleet under a small tolerance: the actor is held back instead of
+/// running ahead, so no transition's policy is older than the tolerance plus the publication
+/// period, and every episode's eps is the schedule's for its place in the run.
+#[test]
+fn async_fleet_is_held_to_the_rate_limit() {
+    let dir = WorkDir::new("fleet-limit");
+    let domain = short_domain(&dir, "pothole", 20);
+    let (tolerance, publish_every) = (24u64, 8u64);
+    let fleet = Fleet::up(
+        &dir,
+        "limit",
+        &[
+            "--domain",
+            &domain,
+            "--method",
+            "ddpg",
+            "--actors",
+            "1",
+            "--episodes",
+            "40",
+            "--seed",
+            "3",
+            "--",
+            "--warmup",
+            "64",
+            "--rate-tolerance",
+            &tolerance.to_string(),
+            "--publish-every",
+            &publish_every.to_string(),
+        ],
+    );
+    ok(&fleet.run("wait", &[]));
+    let s = summary(&fleet.dir());
+    let lag_max = s["policy_lag_updates_max"].as_u64().unwrap();
+    assert!(
+        lag_max <= tolerance + publish_every,
+        "policy lag {lag_max} > tolerance {tolerance} + publication period {publish_every}: {s}"
+    );
+    assert!(s["policy_lag_updates_p99"].as_u64().unwrap() <= lag_max);
+    assert!(s["actor_held_s"].as_f64().unwrap() > 0.0, "{s}");
+    // 800 steps at one update per step after the warmup of 64.
+    assert_eq!(s["transitions"], 800);
+    assert_eq!(s["updates"], 800 - 64 + 1);
+    let rows = episodes(&fleet.dir().join("episodes.csv"));
+    assert_eq!(rows.len(), 40);
+    for (i, r) in rows.iter().enumerate() {
+        let k = i as f64; // eps_k for k = i + 1: 0.6 * (1 - (k - 1) / 39)
+        let want = (0.6 * (1.0 - k / 39.0)) as f32 as f64;
+        assert_eq!(
+            r[10].parse::<f64>().unwrap(),
+            want,
+            "eps of episode {}",
+            i + 1
+        );
+    }
+    // Within 24 + 8 updates of its learner, the actor starts a later episode on a newer policy.
+    let versions: Vec<u64> = rows.iter().map(|r| r[11].parse().unwrap()).collect();
+    for w in versions.windows(3).skip(4) {
+        assert!(w[2] > w[0], "policy versions {versions:?}");
     }
 }
 

@@ -402,7 +402,11 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         }
         return Ok(());
     }
-    // The end of the run: tell everyone, then write the results.
+    // The end of the run: the updates its last steps are due (as the solo run does them), then
+    // tell everyone and write the results.
+    for _ in 0..learner.updates_due() {
+        losses.add(learner.train_one()?);
+    }
     publish(&learner, state.records.len(), true, &mut policy)?;
     control.send(true)?;
     let mut summary = Summary::from_records(config, &state.records);
