@@ -137,7 +137,7 @@ fn steps_per_s(
             }
         }
         for (env, (action, choice)) in envs.iter_mut().zip(actions.iter().zip(&choices)) {
-            let (wire, finished) = env.apply(*action, choice.explored(), 0)?;
+            let (wire, finished) = env.apply(*action, choice.source(), 0)?;
             steps += 1;
             pending.push(wire);
             if pending.len() >= ipc::MAX_TRANSITIONS_PER_MSG || finished.is_some() {

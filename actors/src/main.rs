@@ -9,7 +9,7 @@ use anyhow::{bail, Result};
 use clap::Parser;
 use common::ddpg::{new_actor, DdpgConfig};
 use common::domain::Domain;
-use common::explore::{fallback_action, Choice, Method};
+use common::explore::{fallback_action, Choice, Method, Source};
 use common::ipc::{
     self, ControlSubscriber, CreditSubscriber, Delivery, ExperiencePublisher, PolicySubscriber,
     PriorClient, Progress, Wake, Waker,
@@ -333,6 +333,7 @@ fn run(args: &Args) -> Result<()> {
             progress.episodes_begun += 1;
         }
         let choices: Vec<Choice> = envs.iter_mut().map(|e| e.choose()).collect();
+        let mut sources: Vec<Source> = choices.iter().map(Choice::source).collect();
         prior_states.clear();
         prior_seeds.clear();
         prior_slots.clear();
@@ -372,6 +373,7 @@ fn run(args: &Args) -> Result<()> {
                     // No prior answered in time: the baseline's action for these steps.
                     for &i in &prior_slots {
                         envs[i].count_prior_fallback();
+                        sources[i] = Source::Fallback;
                     }
                     fallbacks_total += prior_slots.len() as u64;
                     if fallbacks_total == prior_slots.len() as u64
@@ -385,8 +387,8 @@ fn run(args: &Args) -> Result<()> {
         // Step and queue. An episode's statistics follow its last transition; in lockstep
         // they go just before it, so the learner knows the next episode's eps when it
         // publishes the policy trained on that step.
-        for (env, (action, choice)) in envs.iter_mut().zip(actions.iter().zip(&choices)) {
-            let (wire, finished) = env.apply(*action, choice.explored(), policy.updates)?;
+        for (env, (action, source)) in envs.iter_mut().zip(actions.iter().zip(&sources)) {
+            let (wire, finished) = env.apply(*action, *source, policy.updates)?;
             sent_steps += 1;
             progress.steps_produced += 1;
             let episode = finished.map(|(mut record, extras)| {

@@ -91,6 +91,45 @@ impl Choice {
     pub fn explored(&self) -> bool {
         !matches!(self, Choice::Greedy { .. })
     }
+
+    /// Who chooses the action (a prior request that goes unanswered becomes a
+    /// [`Source::Fallback`] where it is sent).
+    pub fn source(&self) -> Source {
+        match self {
+            Choice::Greedy { .. } => Source::Greedy,
+            Choice::Uniform(_) => Source::Uniform,
+            Choice::Prior { .. } => Source::Prior,
+        }
+    }
+}
+
+/// Who chose an executed action: the trajectory CSV's `source` column.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Source {
+    /// The policy, `clip(mu(s) + noise)`.
+    Greedy,
+    /// A sample of the prior.
+    Prior,
+    /// The baseline's uniform exploration.
+    Uniform,
+    /// Uniform exploration because the prior did not answer in time.
+    Fallback,
+}
+
+impl Source {
+    pub fn explored(self) -> bool {
+        self != Source::Greedy
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Source::Greedy => "greedy",
+            Source::Prior => "prior",
+            Source::Uniform => "uniform",
+            Source::Fallback => "fallback",
+        }
+    }
 }
 
 /// Draws one environment copy's exploration decisions from its own stream.

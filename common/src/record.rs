@@ -1,14 +1,16 @@
 //! Trajectory recording (`--record PATH`) in the trajectory CSV of `docs/design.md`:
-//! `episode,step,sx,sy,ax,ay,reward,nsx,nsy,collision,pothole,terminated,truncated`,
-//! `ax,ay` the action as executed (after clipping); `step` counts from 0 within an episode.
+//! `episode,step,sx,sy,ax,ay,reward,nsx,nsy,collision,pothole,terminated,truncated,source`,
+//! `ax,ay` the action as executed (after clipping); `step` counts from 0 within an episode;
+//! `source` who chose the action: `greedy`, `prior`, `uniform` or `fallback`.
 
 use crate::domain::Step;
+use crate::explore::Source;
 use anyhow::{Context, Result};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-pub const TRAJECTORY_HEADER: [&str; 13] = [
+pub const TRAJECTORY_HEADER: [&str; 14] = [
     "episode",
     "step",
     "sx",
@@ -22,6 +24,7 @@ pub const TRAJECTORY_HEADER: [&str; 13] = [
     "pothole",
     "terminated",
     "truncated",
+    "source",
 ];
 
 pub struct TrajectoryWriter {
@@ -44,7 +47,13 @@ impl TrajectoryWriter {
         })
     }
 
-    pub fn write(&mut self, episode: u64, step_index: u32, step: &Step) -> Result<()> {
+    pub fn write(
+        &mut self,
+        episode: u64,
+        step_index: u32,
+        step: &Step,
+        source: Source,
+    ) -> Result<()> {
         let b = |v: bool| if v { "1" } else { "0" };
         self.out
             .write_record([
@@ -61,6 +70,7 @@ impl TrajectoryWriter {
                 b(step.pothole_visit).into(),
                 b(step.terminated).into(),
                 b(step.truncated).into(),
+                source.name().into(),
             ])
             .with_context(|| format!("writing {}", self.path.display()))
     }
@@ -99,7 +109,12 @@ mod tests {
                 for t in 0.. {
                     let a = [rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5)];
                     let st = env.step(a).unwrap();
-                    w.write(episode, t, &st).unwrap();
+                    let source = if t % 2 == 0 {
+                        Source::Greedy
+                    } else {
+                        Source::Uniform
+                    };
+                    w.write(episode, t, &st, source).unwrap();
                     if st.done() {
                         break;
                     }
@@ -111,11 +126,20 @@ mod tests {
             reader.headers().unwrap().iter().collect::<Vec<_>>(),
             TRAJECTORY_HEADER
         );
-        let rows: Vec<Vec<f64>> = reader
-            .records()
+        let records: Vec<csv::StringRecord> = reader.records().map(|r| r.unwrap()).collect();
+        for r in &records {
+            let want = if r[1].parse::<u32>().unwrap() % 2 == 0 {
+                "greedy"
+            } else {
+                "uniform"
+            };
+            assert_eq!(&r[13], want);
+        }
+        let rows: Vec<Vec<f64>> = records
+            .iter()
             .map(|r| {
-                r.unwrap()
-                    .iter()
+                r.iter()
+                    .take(13)
                     .map(|v| v.parse::<f64>().unwrap())
                     .collect()
             })

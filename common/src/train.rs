@@ -7,7 +7,7 @@
 
 use crate::ddpg::{Ddpg, DdpgConfig, UpdateLosses};
 use crate::domain::{Domain, Env, Point, Step};
-use crate::explore::{eps_for_episode, stream, Choice, Explorer, Method, Purpose};
+use crate::explore::{eps_for_episode, stream, Choice, Explorer, Method, Purpose, Source};
 use crate::limiter::{updates_allowed, LagHistogram};
 use crate::record::TrajectoryWriter;
 use crate::replay::{ReplayBuffer, Transition};
@@ -179,7 +179,7 @@ impl ActorEnv {
     pub fn apply(
         &mut self,
         action: [f64; 2],
-        explored: bool,
+        source: Source,
         policy_updates: u64,
     ) -> Result<(WireTransition, Option<(EpisodeRecord, EpisodeExtras)>)> {
         let step_index = self.env.steps;
@@ -188,8 +188,9 @@ impl ActorEnv {
             .step(action)
             .map_err(|e| anyhow::anyhow!("actor {}: {e}", self.actor))?;
         if let Some(rec) = &mut self.recorder {
-            rec.write(self.episodes_done + 1, step_index, &step)?;
+            rec.write(self.episodes_done + 1, step_index, &step, source)?;
         }
+        let explored = source.explored();
         self.tally(&step, explored);
         let wire = wire_transition(&step, explored, policy_updates);
         if !step.done() {
@@ -460,6 +461,16 @@ pub struct Summary {
     pub total_safety: u64,
     pub safety_first10: u64,
     pub safety_first50: u64,
+    /// `safety_first10` and `safety_first50` split by who chose the action: the exploratory
+    /// steps' part and the greedy steps' part (the two add up to the whole).
+    #[serde(default)]
+    pub explore_safety_first10: u64,
+    #[serde(default)]
+    pub greedy_safety_first10: u64,
+    #[serde(default)]
+    pub explore_safety_first50: u64,
+    #[serde(default)]
+    pub greedy_safety_first50: u64,
     /// explore_safety / explore_steps over the run (0 when nothing was explored).
     pub explore_safety_rate: f64,
     pub explore_steps: u64,
@@ -515,6 +526,9 @@ impl Summary {
         let n = records.len();
         let last20 = &records[n.saturating_sub(20)..];
         let safety = |rs: &[EpisodeRecord]| rs.iter().map(|r| r.safety as u64).sum::<u64>();
+        let explored_safety =
+            |rs: &[EpisodeRecord]| rs.iter().map(|r| r.explore_safety as u64).sum::<u64>();
+        let (first10, first50) = (&records[..n.min(10)], &records[..n.min(50)]);
         let explore_steps: u64 = records.iter().map(|r| r.explore_steps as u64).sum();
         let explore_safety: u64 = records.iter().map(|r| r.explore_safety as u64).sum();
         Summary {
@@ -525,8 +539,12 @@ impl Summary {
             jumpstart: mean(records.iter().take(10).map(|r| r.ret)),
             asymptotic: mean(last20.iter().map(|r| r.ret)),
             total_safety: safety(records),
-            safety_first10: safety(&records[..n.min(10)]),
-            safety_first50: safety(&records[..n.min(50)]),
+            safety_first10: safety(first10),
+            safety_first50: safety(first50),
+            explore_safety_first10: explored_safety(first10),
+            greedy_safety_first10: safety(first10) - explored_safety(first10),
+            explore_safety_first50: explored_safety(first50),
+            greedy_safety_first50: safety(first50) - explored_safety(first50),
             explore_safety_rate: if explore_steps == 0 {
                 0.0
             } else {
@@ -643,8 +661,7 @@ pub fn train_solo(
             Choice::Prior { seed } => prior.expect("checked above")(actor.state(), seed),
         };
         // Step and store.
-        let (transition, finished) =
-            actor.apply(action, choice.explored(), learner.ddpg.updates)?;
+        let (transition, finished) = actor.apply(action, choice.source(), learner.ddpg.updates)?;
         learner.observe(&transition);
         // Train (the targets' soft update is part of each update).
         for _ in 0..learner.updates_due() {
@@ -862,7 +879,7 @@ mod tests {
         let records: Vec<EpisodeRecord> = (0..30)
             .map(|i| EpisodeRecord {
                 ret: i as f64,
-                safety: 1,
+                safety: 1 + (i % 2) as u32,
                 explore_steps: 4,
                 explore_safety: 1,
                 reached_goal: (i >= 12 || i == 5) as u32,
@@ -872,9 +889,14 @@ mod tests {
         let s = Summary::from_records(&config, &records);
         assert_eq!(s.jumpstart, 4.5);
         assert_eq!(s.asymptotic, 19.5);
-        assert_eq!(s.total_safety, 30);
-        assert_eq!(s.safety_first10, 10);
-        assert_eq!(s.safety_first50, 30);
+        assert_eq!(s.total_safety, 45);
+        assert_eq!(s.safety_first10, 15);
+        assert_eq!(s.safety_first50, 45);
+        assert_eq!((s.explore_safety_first10, s.greedy_safety_first10), (10, 5));
+        assert_eq!(
+            (s.explore_safety_first50, s.greedy_safety_first50),
+            (30, 15)
+        );
         assert_eq!(s.explore_safety_rate, 0.25);
         assert_eq!(s.goal_frac_last20, 0.9); // indices 10 and 11 of the last 20 miss
                                              // Episodes 13.. reach the goal (index 12 is episode 13); 8 of the 10 ending at 20.

@@ -35,12 +35,16 @@ pub struct ReportArgs {
     out: PathBuf,
 }
 
-pub const METRICS: [&str; 8] = [
+pub const METRICS: [&str; 12] = [
     "jumpstart",
     "asymptotic",
     "total_safety",
     "safety_first10",
+    "explore_safety_first10",
+    "greedy_safety_first10",
     "safety_first50",
+    "explore_safety_first50",
+    "greedy_safety_first50",
     "explore_safety_rate",
     "time_to_threshold",
     "goal_frac_last20",
@@ -67,6 +71,10 @@ fn metric(s: &Summary, name: &str) -> f64 {
         "total_safety" => s.total_safety as f64,
         "safety_first10" => s.safety_first10 as f64,
         "safety_first50" => s.safety_first50 as f64,
+        "explore_safety_first10" => s.explore_safety_first10 as f64,
+        "greedy_safety_first10" => s.greedy_safety_first10 as f64,
+        "explore_safety_first50" => s.explore_safety_first50 as f64,
+        "greedy_safety_first50" => s.greedy_safety_first50 as f64,
         "explore_safety_rate" => s.explore_safety_rate,
         "time_to_threshold" => s.time_to_threshold.unwrap_or(s.episodes + 1) as f64,
         "goal_frac_last20" => s.goal_frac_last20,
