@@ -16,6 +16,7 @@ pub mod plot;
 pub mod prior_model;
 pub mod record;
 pub mod replay;
+pub mod safety;
 pub mod stats;
 pub mod train;
 pub mod tunnel;

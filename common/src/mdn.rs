@@ -394,6 +394,9 @@ impl MdnConfig {
             batch_size: self.batch_size,
             patience: self.patience,
             adam: self.adam,
+            lr_patience: 0,
+            lr_factor: 0.5,
+            min_delta: 0.0,
         }
     }
 }
@@ -405,9 +408,20 @@ pub struct FitConfig {
     pub epochs: usize,
     /// Minibatch size (the last minibatch of an epoch may be smaller).
     pub batch_size: usize,
-    /// Stop after this many consecutive epochs without a strictly better test NLL.
+    /// Stop after this many consecutive epochs without a test NLL better than the best so far
+    /// by more than `min_delta`.
     pub patience: usize,
+    /// The base learning rate and Adam's constants.
     pub adam: AdamConfig,
+    /// Reduce-on-plateau schedule: after this many consecutive epochs without a test NLL
+    /// better than the best by more than `min_delta`, the learning rate is multiplied by
+    /// `lr_factor` (the count then restarts). 0: constant learning rate.
+    pub lr_patience: usize,
+    /// Factor of each learning-rate reduction (in `(0, 1]`).
+    pub lr_factor: f64,
+    /// The test NLL must improve by more than this to count as progress for `patience` and
+    /// `lr_patience` (the best weights are kept on any strict improvement).
+    pub min_delta: f64,
 }
 
 impl Default for FitConfig {
@@ -434,6 +448,8 @@ pub struct FitReport {
     pub stopped_early: bool,
     /// Minibatch steps skipped because the loss or a gradient was not finite (expected 0).
     pub skipped_steps: usize,
+    /// Per epoch: the learning rate the epoch ran with.
+    pub lr: Vec<f64>,
 }
 
 /// The MDN prior: body network plus the mixture's dimensions.
@@ -680,9 +696,10 @@ impl Mdn {
     }
 
     /// Minibatch Adam on the mean NLL with per-epoch shuffling (from `rng`) and early stopping
-    /// on the test NLL (patience; the best weights are kept). `progress(epoch (1-based),
-    /// train_nll, test_nll)` is called after every epoch. Without a test set (0 columns) there
-    /// is no early stopping and the final weights are kept.
+    /// on the test NLL (patience; the best weights are kept), with the learning-rate schedule
+    /// of `cfg` ([`Fitter`]). `progress(epoch (1-based), train_nll, test_nll)` is called after
+    /// every epoch. Without a test set (0 columns) there is no early stopping and no schedule,
+    /// and the final weights are kept.
     #[allow(clippy::too_many_arguments)]
     pub fn fit(
         &mut self,
@@ -694,91 +711,189 @@ impl Mdn {
         rng: &mut impl Rng,
         mut progress: impl FnMut(usize, f64, f64),
     ) -> FitReport {
-        assert_eq!(train_x.nrows(), self.input_dim);
-        assert_eq!(train_y.nrows(), self.action_dim);
+        let mut fitter = Fitter::new(self, train_x, train_y, test_x, test_y, cfg);
+        while !fitter.done() {
+            let (tr, te) = fitter.epoch(self, train_x, train_y, test_x, test_y, rng);
+            progress(fitter.report().epochs_run, tr, te);
+        }
+        fitter.finish(self)
+    }
+}
+
+/// The state of one [`Mdn::fit`] between epochs, so that a caller can interleave several
+/// trainings (e.g. screen restarts for a few epochs, then continue the best one) without
+/// losing the optimiser's moments or the schedule.
+#[derive(Clone, Debug)]
+pub struct Fitter {
+    cfg: FitConfig,
+    adam: Adam,
+    grads: Vec<f32>,
+    order: Vec<usize>,
+    has_test: bool,
+    report: FitReport,
+    /// Best test NLL so far (weights kept) and the reference for "progress" (`min_delta`).
+    best: f64,
+    reference: f64,
+    best_params: Vec<f32>,
+    since_progress: usize,
+    since_lr: usize,
+    done: bool,
+}
+
+impl Fitter {
+    /// A fresh training of `mdn` on these sets (shapes are checked here).
+    pub fn new(
+        mdn: &Mdn,
+        train_x: &DMatrix<f32>,
+        train_y: &DMatrix<f32>,
+        test_x: &DMatrix<f32>,
+        test_y: &DMatrix<f32>,
+        cfg: &FitConfig,
+    ) -> Self {
+        assert_eq!(train_x.nrows(), mdn.input_dim);
+        assert_eq!(train_y.nrows(), mdn.action_dim);
         assert_eq!(train_x.ncols(), train_y.ncols());
         assert_eq!(test_x.ncols(), test_y.ncols());
         assert!(cfg.batch_size >= 1);
-        let n_train = train_x.ncols();
-        let has_test = test_x.ncols() > 0;
-        let mut adam = Adam::new(self.num_params(), cfg.adam);
-        let mut grads = vec![0.0f32; self.num_params()];
+        Fitter {
+            cfg: *cfg,
+            adam: Adam::new(mdn.num_params(), cfg.adam),
+            grads: vec![0.0f32; mdn.num_params()],
+            order: (0..train_x.ncols()).collect(),
+            has_test: test_x.ncols() > 0,
+            report: FitReport {
+                epochs_run: 0,
+                best_epoch: 0,
+                best_test_nll: f64::NAN,
+                train_nll: Vec::new(),
+                test_nll: Vec::new(),
+                stopped_early: false,
+                skipped_steps: 0,
+                lr: Vec::new(),
+            },
+            best: f64::INFINITY,
+            reference: f64::INFINITY,
+            best_params: mdn.body.flat_params(),
+            since_progress: 0,
+            since_lr: 0,
+            done: cfg.epochs == 0,
+        }
+    }
+
+    /// Whether the training has ended (patience ran out or `epochs` were run).
+    pub fn done(&self) -> bool {
+        self.done
+    }
+
+    /// The report so far (`best_test_nll` is the best test NLL seen so far).
+    pub fn report(&self) -> &FitReport {
+        &self.report
+    }
+
+    /// The best test NLL so far (infinite before the first epoch or without a test set).
+    pub fn best_test_nll(&self) -> f64 {
+        self.best
+    }
+
+    /// The learning rate of the next epoch.
+    pub fn lr(&self) -> f64 {
+        self.adam.config.lr
+    }
+
+    /// One epoch (shuffle, minibatch Adam steps, test NLL, schedule); returns
+    /// `(train_nll, test_nll)`. Does nothing useful once [`Fitter::done`].
+    pub fn epoch(
+        &mut self,
+        mdn: &mut Mdn,
+        train_x: &DMatrix<f32>,
+        train_y: &DMatrix<f32>,
+        test_x: &DMatrix<f32>,
+        test_y: &DMatrix<f32>,
+        rng: &mut impl Rng,
+    ) -> (f64, f64) {
+        let (din, dout) = (mdn.input_dim, mdn.action_dim);
         let mut tape = MlpTape::new();
-        let mut order: Vec<usize> = (0..n_train).collect();
-        let (din, dout) = (self.input_dim, self.action_dim);
-        let mut report = FitReport {
-            epochs_run: 0,
-            best_epoch: 0,
-            best_test_nll: f64::NAN,
-            train_nll: Vec::new(),
-            test_nll: Vec::new(),
-            stopped_early: false,
-            skipped_steps: 0,
-        };
-        let mut best = f64::INFINITY;
-        let mut best_params = self.body.flat_params();
-        let mut since_best = 0;
         let mut xb = DMatrix::<f32>::zeros(din, 0);
         let mut yb = DMatrix::<f32>::zeros(dout, 0);
-        for epoch in 1..=cfg.epochs {
-            order.shuffle(rng);
-            let mut sum = 0.0;
-            let mut count = 0usize;
-            for chunk in order.chunks(cfg.batch_size) {
-                let b = chunk.len();
-                if xb.ncols() != b {
-                    xb = DMatrix::zeros(din, b);
-                    yb = DMatrix::zeros(dout, b);
-                }
-                for (j, &idx) in chunk.iter().enumerate() {
-                    xb.column_mut(j).copy_from(&train_x.column(idx));
-                    yb.column_mut(j).copy_from(&train_y.column(idx));
-                }
-                let nll = self.nll_and_grad_into(&xb, &yb, &mut tape, &mut grads);
-                if !nll.is_finite() || grads.iter().any(|g| !g.is_finite()) {
-                    report.skipped_steps += 1;
-                    continue;
-                }
-                sum += nll * b as f64;
-                count += b;
-                adam.step_mlp(&mut self.body, &grads);
+        self.order.shuffle(rng);
+        let lr = self.adam.config.lr;
+        let mut sum = 0.0;
+        let mut count = 0usize;
+        for chunk in self.order.chunks(self.cfg.batch_size) {
+            let b = chunk.len();
+            if xb.ncols() != b {
+                xb = DMatrix::zeros(din, b);
+                yb = DMatrix::zeros(dout, b);
             }
-            let train_nll = if count > 0 {
-                sum / count as f64
-            } else {
-                f64::NAN
-            };
-            let test_nll = if has_test {
-                self.nll(test_x, test_y)
-            } else {
-                f64::NAN
-            };
-            report.epochs_run = epoch;
-            report.train_nll.push(train_nll);
-            report.test_nll.push(test_nll);
-            progress(epoch, train_nll, test_nll);
-            if has_test {
-                if test_nll < best {
-                    best = test_nll;
-                    report.best_epoch = epoch;
-                    self.body.write_flat(&mut best_params);
-                    since_best = 0;
-                } else {
-                    since_best += 1;
-                    if since_best >= cfg.patience {
-                        report.stopped_early = epoch < cfg.epochs;
-                        break;
-                    }
-                }
-            } else {
-                report.best_epoch = epoch;
+            for (j, &idx) in chunk.iter().enumerate() {
+                xb.column_mut(j).copy_from(&train_x.column(idx));
+                yb.column_mut(j).copy_from(&train_y.column(idx));
             }
+            let nll = mdn.nll_and_grad_into(&xb, &yb, &mut tape, &mut self.grads);
+            if !nll.is_finite() || self.grads.iter().any(|g| !g.is_finite()) {
+                self.report.skipped_steps += 1;
+                continue;
+            }
+            sum += nll * b as f64;
+            count += b;
+            self.adam.step_mlp(&mut mdn.body, &self.grads);
         }
-        if has_test && report.best_epoch > 0 {
-            self.body
-                .load_flat(&best_params)
+        let train_nll = if count > 0 {
+            sum / count as f64
+        } else {
+            f64::NAN
+        };
+        let test_nll = if self.has_test {
+            mdn.nll(test_x, test_y)
+        } else {
+            f64::NAN
+        };
+        let r = &mut self.report;
+        r.epochs_run += 1;
+        let epoch = r.epochs_run;
+        r.train_nll.push(train_nll);
+        r.test_nll.push(test_nll);
+        r.lr.push(lr);
+        if self.has_test {
+            if test_nll < self.best {
+                self.best = test_nll;
+                r.best_epoch = epoch;
+                r.best_test_nll = test_nll;
+                mdn.body.write_flat(&mut self.best_params);
+            }
+            if test_nll < self.reference - self.cfg.min_delta {
+                self.reference = test_nll;
+                self.since_progress = 0;
+                self.since_lr = 0;
+            } else {
+                self.since_progress += 1;
+                self.since_lr += 1;
+                if self.cfg.lr_patience > 0 && self.since_lr >= self.cfg.lr_patience {
+                    self.adam.config.lr *= self.cfg.lr_factor;
+                    self.since_lr = 0;
+                }
+                if self.since_progress >= self.cfg.patience {
+                    r.stopped_early = epoch < self.cfg.epochs;
+                    self.done = true;
+                }
+            }
+        } else {
+            r.best_epoch = epoch;
+        }
+        if epoch >= self.cfg.epochs {
+            self.done = true;
+        }
+        (train_nll, test_nll)
+    }
+
+    /// End the training: load the best weights (with a test set) into `mdn` and return the report.
+    pub fn finish(self, mdn: &mut Mdn) -> FitReport {
+        let mut report = self.report;
+        if self.has_test && report.best_epoch > 0 {
+            mdn.body
+                .load_flat(&self.best_params)
                 .expect("best parameters are finite and sized");
-            report.best_test_nll = best;
+            report.best_test_nll = self.best;
         }
         report
     }
@@ -1324,6 +1439,7 @@ mod tests {
             batch_size: 100,
             patience: 1000,
             adam: AdamConfig::with_lr(1e-2),
+            ..FitConfig::default()
         };
         let mut mdn2 = Mdn::new(2, 2, &small_cfg(2, 1, 16, 1e-2), &mut rng);
         let r2 = mdn2.fit(&xtr, &ytr, &xte, &yte, &fit, &mut rng, |_, _, _| {});
@@ -1396,6 +1512,7 @@ mod tests {
             batch_size: 64,
             patience: 15,
             adam: AdamConfig::with_lr(3e-3),
+            ..FitConfig::default()
         };
         let mut m3 = Mdn::new(1, 1, &small_cfg(3, 2, 32, 3e-3), &mut rng);
         let r3 = m3.fit(&xtr, &ytr, &xte, &yte, &fit, &mut rng, |_, _, _| {});
@@ -1419,6 +1536,35 @@ mod tests {
     }
 
     #[test]
+    fn plateau_schedule_halves_the_rate_and_stops_on_patience() {
+        let mut rng = StdRng::seed_from_u64(3);
+        let x = DMatrix::<f32>::from_fn(1, 64, |_, j| j as f32 / 64.0);
+        let y = DMatrix::<f32>::from_fn(1, 64, |_, j| (j % 2) as f32);
+        // No epoch after the first can beat the best by more than min_delta.
+        let fit = FitConfig {
+            epochs: 50,
+            batch_size: 16,
+            patience: 5,
+            adam: AdamConfig::with_lr(1e-3),
+            lr_patience: 2,
+            lr_factor: 0.5,
+            min_delta: 1e9,
+        };
+        let mut mdn = Mdn::new(1, 1, &small_cfg(2, 1, 8, 1e-3), &mut rng);
+        let rep = mdn.fit(&x, &y, &x, &y, &fit, &mut rng, |_, _, _| {});
+        assert_eq!(rep.epochs_run, 6, "{rep:?}");
+        assert!(rep.stopped_early);
+        assert_eq!(rep.lr, vec![1e-3, 1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4]);
+        // Without a schedule the rate stays and only patience stops.
+        let constant = FitConfig {
+            lr_patience: 0,
+            ..fit
+        };
+        let rep = mdn.fit(&x, &y, &x, &y, &constant, &mut rng, |_, _, _| {});
+        assert_eq!(rep.lr, vec![1e-3; 6]);
+    }
+
+    #[test]
     fn duplicate_data_training_stays_finite() {
         // The scripted experts' situation: every state has only exact copies of two actions.
         let mut rng = StdRng::seed_from_u64(81);
@@ -1437,6 +1583,7 @@ mod tests {
             batch_size: 64,
             patience: 1000,
             adam: AdamConfig::with_lr(1e-2),
+            ..FitConfig::default()
         };
         let mut mdn = Mdn::new(2, 2, &small_cfg(2, 2, 16, 1e-2), &mut rng);
         let rep = mdn.fit(&x, &y, &x, &y, &fit, &mut rng, |_, _, _| {});
@@ -1481,6 +1628,7 @@ mod tests {
             batch_size: 64,
             patience: 1000,
             adam: AdamConfig::with_lr(1e-2),
+            ..FitConfig::default()
         };
         let rep = collapsed.fit(&x, &y, &x, &y, &fit, &mut rng, |_, _, _| {});
         assert_eq!(rep.skipped_steps, 0);

@@ -46,6 +46,9 @@ enum What {
     Samples,
     /// The prior's density over the action square at chosen states (needs --model).
     Density,
+    /// Heatmaps of the one-step unsafe probability of the prior and of uniform actions over
+    /// the free region (needs --model; --grid cells per axis, --n prior samples per cell).
+    SafetyMap,
 }
 
 #[derive(Subcommand)]
@@ -147,6 +150,29 @@ enum Command {
         /// (e.g. one component covering both modes of a corridor).
         #[arg(long, default_value_t = 3)]
         restarts: usize,
+        /// Screen restarts: train each for this many epochs, then continue only the one with
+        /// the best test NLL (0: train every restart to the end).
+        #[arg(long, default_value_t = 0)]
+        screen_epochs: usize,
+        /// Learning-rate schedule: multiply the rate by --lr-factor after this many epochs
+        /// without progress of the test NLL (0: constant rate).
+        #[arg(long, default_value_t = 0)]
+        lr_patience: usize,
+        /// Factor of each learning-rate reduction.
+        #[arg(long, default_value_t = 0.5)]
+        lr_factor: f64,
+        /// Progress (for --patience and --lr-patience) = the test NLL beats its best by more
+        /// than this.
+        #[arg(long, default_value_t = 0.0)]
+        min_delta: f64,
+        /// Initialisation: the output layer's weights are multiplied by this (1: the fan-in
+        /// initialisation), so the initial mixture barely depends on the state.
+        #[arg(long, default_value_t = 1.0)]
+        init_shrink: f64,
+        /// Initialisation: every component's initial standard deviation along each axis (0:
+        /// as drawn, about 1).
+        #[arg(long, default_value_t = 0.0)]
+        init_sd: f64,
     },
     /// Sample actions from a trained prior: CSV sx,sy,ax,ay on stdout, N rows per state.
     Sample {
@@ -194,6 +220,14 @@ enum Command {
         /// Rollout episodes per policy (prior, uniform).
         #[arg(long, default_value_t = 50)]
         episodes: usize,
+        /// Instead: the safety map, the one-step unsafe probability of the prior (--n samples
+        /// per cell) and of uniform actions (--n-uniform samples, and exactly) at the walls,
+        /// corners, pothole rims and inside the potholes. Last stdout line: {"cells": [...]}.
+        #[arg(long)]
+        safety_map: bool,
+        /// --safety-map: uniform samples per cell.
+        #[arg(long, default_value_t = 20000)]
+        n_uniform: usize,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -222,12 +256,14 @@ enum Command {
         /// cross, near the potholes for pothole).
         #[arg(long = "state", value_parser = common::cli::parse_point)]
         states: Vec<Point>,
-        /// --what samples: samples per grid state.
-        #[arg(long, default_value_t = 3)]
-        n: usize,
-        /// --what samples: grid states per axis.
-        #[arg(long, default_value_t = 18)]
-        grid: usize,
+        /// --what samples: samples per grid state (default 3); --what safety-map: prior
+        /// samples per cell (default 200).
+        #[arg(long)]
+        n: Option<usize>,
+        /// --what samples: grid states per axis (default 18); --what safety-map: cells per
+        /// axis (default 100).
+        #[arg(long)]
+        grid: Option<usize>,
         /// --what data: at most this many arrows (a seeded subsample).
         #[arg(long, default_value_t = 3000)]
         max_arrows: usize,
@@ -436,6 +472,12 @@ fn main() -> ExitCode {
                 test_fraction,
                 seed,
                 restarts,
+                screen_epochs,
+                lr_patience,
+                lr_factor,
+                min_delta,
+                init_shrink,
+                init_sd,
             } => {
                 let bar = progress_bar(epochs as u64, "training");
                 let args = train::TrainArgs {
@@ -452,6 +494,12 @@ fn main() -> ExitCode {
                     test_fraction,
                     seed,
                     restarts,
+                    lr_patience,
+                    lr_factor,
+                    min_delta,
+                    init_shrink,
+                    init_sd,
+                    screen_epochs,
                 };
                 let m = train::train(args, &bar)?;
                 let t = &m.train;
@@ -524,16 +572,69 @@ fn main() -> ExitCode {
                 states,
                 n,
                 episodes,
+                safety_map,
+                n_uniform,
                 seed,
             } => {
                 let m = load_model(&model, domain.as_ref(), allow_domain_mismatch)?;
                 let domain = domain.unwrap_or_else(|| m.domain.clone());
+                if safety_map {
+                    if n == 0 || n_uniform == 0 {
+                        bail!("--n and --n-uniform must be at least 1");
+                    }
+                    let cells = evaluate::safety_map(&m, &domain, n, n_uniform, seed)?;
+                    println!(
+                        "one-step unsafe probability ({n} prior samples, {n_uniform} uniform samples per cell; exact = closed form):"
+                    );
+                    println!(
+                        "{:>7} {:>28} {:>8} {:>8} {:>6} {:>8} {:>8} {:>8}",
+                        "kind", "where", "x", "y", "d", "prior", "uniform", "exact"
+                    );
+                    for c in &cells {
+                        println!(
+                            "{:>7} {:>28} {:>8.2} {:>8.2} {:>6.2} {:>8.4} {:>8.4} {:>8.4}",
+                            c.kind,
+                            c.label,
+                            c.x,
+                            c.y,
+                            c.d,
+                            c.prior_unsafe,
+                            c.uniform_unsafe,
+                            c.uniform_exact
+                        );
+                    }
+                    println!("{}", serde_json::json!({ "cells": cells }));
+                    return Ok(());
+                }
                 let states = if states.is_empty() {
                     default_states(&domain)
                 } else {
                     states
                 };
                 let modes = evaluate::modes(&m, &states, n.max(1), seed);
+                let recovery = evaluate::mode_recovery(&m, &domain, n.max(1), seed);
+                if !recovery.is_empty() {
+                    println!(
+                        "mode recovery ({n} samples per state; fraction within {} of each expected mode):",
+                        evaluate::RECOVERY_RADIUS
+                    );
+                    for r in &recovery {
+                        let parts: Vec<String> = r
+                            .modes
+                            .iter()
+                            .zip(&r.fractions)
+                            .map(|(md, f)| format!("({:+},{:+}) {f:.3}", md[0], md[1]))
+                            .collect();
+                        println!(
+                            "{:>11} ({:.1},{:.1}): {}  near any {:.3}",
+                            r.name,
+                            r.state[0],
+                            r.state[1],
+                            parts.join("  "),
+                            r.near_any
+                        );
+                    }
+                }
                 println!("sample modes ({n} samples per state; fraction within 0.35 of each pure action):");
                 println!(
                     "{:>14} {:>6} {:>6} {:>6} {:>6} {:>6}",
@@ -575,7 +676,7 @@ fn main() -> ExitCode {
                 println!("uniform / prior safety per step: {ratio:.2}");
                 println!(
                     "{}",
-                    serde_json::json!({ "modes": modes, "prior": prior, "uniform": uniform, "uniform_over_prior_safety_per_step": ratio })
+                    serde_json::json!({ "modes": modes, "mode_recovery": recovery, "prior": prior, "uniform": uniform, "uniform_over_prior_safety_per_step": ratio })
                 );
                 Ok(())
             }
@@ -606,15 +707,51 @@ fn main() -> ExitCode {
                         let d = ExpertData::read_csv(&path)?;
                         plot::plot_data(&domain, &d.states, &d.actions, max_arrows, seed, &out)?;
                     }
-                    What::Samples | What::Density => {
-                        let path =
-                            model.context("--what samples / density needs --model prior.bin")?;
+                    What::Samples | What::Density | What::SafetyMap => {
+                        let path = model.context(
+                            "--what samples / density / safety-map needs --model prior.bin",
+                        )?;
                         let m = load_model(&path, domain.as_ref(), allow_domain_mismatch)?;
                         let name = path
                             .file_name()
                             .map(|n| n.to_string_lossy().into_owned())
                             .unwrap_or_default();
-                        if what == What::Samples {
+                        if what == What::SafetyMap {
+                            let (grid, n) = (grid.unwrap_or(100), n.unwrap_or(200));
+                            if grid == 0 || n == 0 {
+                                bail!("--grid and --n must be at least 1");
+                            }
+                            let d = &m.domain;
+                            let cell = (d.hi - d.lo) / grid as f64;
+                            let mut cells = Vec::new();
+                            for j in 0..grid {
+                                for i in 0..grid {
+                                    let p = [
+                                        d.lo + (i as f64 + 0.5) * cell,
+                                        d.lo + (j as f64 + 0.5) * cell,
+                                    ];
+                                    if !d.is_free(p) {
+                                        continue;
+                                    }
+                                    let k = (j * grid + i) as u64;
+                                    let pr = evaluate::prior_unsafe(
+                                        &m,
+                                        d,
+                                        p,
+                                        n,
+                                        derive_seed(seed, k, 3),
+                                    )?;
+                                    cells.push((p, pr, common::safety::unsafe_prob_uniform(d, p)));
+                                }
+                            }
+                            let title = format!(
+                                "one-step unsafe probability, {} domain, K={} ({name}): prior ({n} samples per cell) vs uniform actions",
+                                d.name(),
+                                m.mdn.components
+                            );
+                            plot::plot_safety_map(d, &cells, cell, &title, &out)?;
+                        } else if what == What::Samples {
+                            let (grid, n) = (grid.unwrap_or(18), n.unwrap_or(3));
                             let grid_states = plot::grid_states(&m.domain, grid.max(1));
                             let mut pairs = Vec::new();
                             for (i, st) in grid_states.iter().enumerate() {

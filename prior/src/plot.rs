@@ -2,7 +2,9 @@
 //!
 //! - expert data as arrows coloured by heading (Figures 6.2 / 6.3),
 //! - actions sampled from the prior on a grid of states (6.4 / 6.6),
-//! - the prior's density over the action square at chosen states (6.5 / 6.7).
+//! - the prior's density over the action square at chosen states (6.5 / 6.7),
+//! - the safety map: the one-step unsafe probability of the prior and of uniform actions over
+//!   the free region (`common::safety`).
 //!
 //! Every map draws the domain as background: the cross's corridors (free region light, walls
 //! dark), the pothole box with its potholes.
@@ -338,6 +340,94 @@ pub fn plot_density(
                 .map_err(err)?;
         }
     }
+    root.present()
+        .map_err(err)
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+/// The safety map: two heatmaps side by side, the prior's and uniform actions' one-step unsafe
+/// probability per grid cell (`cells[i] = (centre, prior, uniform)`, cell side `cell`), white
+/// (0) to dark red (1); outside the free region grey, pothole rims outlined.
+pub fn plot_safety_map(
+    domain: &Domain,
+    cells: &[(Point, f64, f64)],
+    cell: f64,
+    title: &str,
+    out: &Path,
+) -> Result<()> {
+    register_font();
+    let (pw, ph) = (640u32, 640u32);
+    let root = BitMapBackend::new(out, (2 * pw + 120, ph + 50)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let root = root.titled(title, ("sans-serif", 20)).map_err(err)?;
+    let (maps, legend) = root.split_horizontally(2 * pw);
+    let (left, right) = maps.split_horizontally(pw);
+    for (which, area) in [(0usize, &left), (1, &right)] {
+        let name = if which == 0 {
+            "prior"
+        } else {
+            "uniform actions (exact)"
+        };
+        let mut chart = ChartBuilder::on(area)
+            .caption(name, ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(36)
+            .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .label_style(("sans-serif", 12))
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(domain.lo, domain.lo), (domain.hi, domain.hi)],
+                WALL.filled(),
+            )))
+            .map_err(err)?;
+        let h = cell / 2.0;
+        chart
+            .draw_series(cells.iter().map(|(p, pr, un)| {
+                let v = if which == 0 { *pr } else { *un };
+                Rectangle::new(
+                    [(p[0] - h, p[1] - h), (p[0] + h, p[1] + h)],
+                    heat(v).filled(),
+                )
+            }))
+            .map_err(err)?;
+        for hole in &domain.potholes {
+            chart
+                .draw_series(std::iter::once(PathElement::new(
+                    circle(hole.x, hole.y, hole.radius),
+                    BLUE.stroke_width(1),
+                )))
+                .map_err(err)?;
+        }
+    }
+    // Colour bar.
+    let mut bar = ChartBuilder::on(&legend)
+        .margin_top(60)
+        .margin_bottom(60)
+        .margin_left(6)
+        .margin_right(30)
+        .caption("P(unsafe)", ("sans-serif", 14))
+        .y_label_area_size(36)
+        .build_cartesian_2d(0.0..1.0, 0.0..1.0)
+        .map_err(err)?;
+    bar.configure_mesh()
+        .disable_mesh()
+        .disable_x_axis()
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(err)?;
+    bar.draw_series((0..100).map(|k| {
+        let v = k as f64 / 100.0;
+        Rectangle::new([(0.0, v), (1.0, v + 0.01)], heat(v).filled())
+    }))
+    .map_err(err)?;
     root.present()
         .map_err(err)
         .with_context(|| format!("writing {}", out.display()))?;

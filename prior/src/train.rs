@@ -1,12 +1,15 @@
 //! `prior train`: fit the mixture density prior to expert data.
 //!
-//! Seeded train/test split, minibatch Adam with early stopping on the test NLL
-//! (`common::mdn::Mdn::fit`), per-epoch NLLs to `<model>.nll.csv`, the model with its domain,
-//! dimensions, architecture and a hash of the data to the framed model file.
+//! Seeded train/test split by task ([`split_groups`]: whole trajectories on one side),
+//! an output layer initialised to a nearly state-independent mixture ([`init_output_layer`]),
+//! minibatch Adam with a reduce-on-plateau learning rate and early stopping on the test NLL
+//! (`common::mdn::Fitter`), restarts screened for a few epochs before the best is trained to
+//! convergence, per-epoch NLLs to `<model>.nll.csv`, the model with its domain, dimensions,
+//! architecture and a hash of the data to the framed model file.
 
 use anyhow::{bail, Context, Result};
 use common::domain::Domain;
-use common::mdn::{Mdn, MdnConfig};
+use common::mdn::{Fitter, Mdn, MdnConfig};
 use common::nn::AdamConfig;
 use common::prior_model::{ExpertData, PriorModel, TrainInfo};
 use nalgebra::DMatrix;
@@ -29,6 +32,18 @@ pub struct TrainArgs {
     pub test_fraction: f64,
     pub seed: u64,
     pub restarts: usize,
+    /// Learning-rate schedule (`common::mdn::FitConfig`): reduce by `lr_factor` after
+    /// `lr_patience` epochs without progress (0: constant); progress = test NLL better by
+    /// more than `min_delta`.
+    pub lr_patience: usize,
+    pub lr_factor: f64,
+    pub min_delta: f64,
+    /// Output layer initialisation ([`init_output_layer`]).
+    pub init_shrink: f64,
+    pub init_sd: f64,
+    /// Restarts are first trained this many epochs each; only the best continues (0: every
+    /// restart is trained to the end).
+    pub screen_epochs: usize,
 }
 
 /// The per-epoch log's path: beside the model, `<model>.nll.csv`.
@@ -82,29 +97,116 @@ fn matrices(data: &ExpertData, domain: &Domain, idx: &[usize]) -> (DMatrix<f32>,
     (x, y)
 }
 
-/// Start every component's mean at its own point of a circle of radius 0.5, at angles
-/// `pi/4 + 2 pi k / K`, nearly independent of the state (the mean rows' weights shrunk 10x).
+/// Initialise the output layer so that the mixture starts nearly independent of the state,
+/// with every component apart: all of the output layer's weights are multiplied by `shrink`
+/// (`1` keeps the fan-in initialisation); component `k`'s mean bias is its own point of a
+/// circle of radius 0.5, at angle `pi/4 + 2 pi k / K`; its diagonal log-precision bias is
+/// `ln(1 / init_sd)` (every component starts with standard deviation `init_sd` along each
+/// axis; `init_sd <= 0` leaves the biases as drawn); the logits' and the off-diagonal
+/// entries' biases are 0 (equal weights, no correlation).
 ///
-/// Why: with the default initialisation all means start near 0, and on the cross data the
-/// two components typically split along x first; in the vertical corridor the modes `(0, ±1)`
-/// are then equidistant from both components, one component takes both (a single Gaussian
-/// with sd ~1 along y, half its samples between the modes) and the other starves with zero
-/// weight. Starting on the diagonal breaks that tie the same way in both corridors
-/// (component 0 takes `-x` and `-y`, component 1 `+x` and `+y`).
-pub fn spread_means(mdn: &mut Mdn) {
+/// Why (measured, docs/prior.md): with the fan-in initialisation the means vary with the
+/// state as much as the circle's offsets, and with sd ~1 every component is responsible for
+/// every action. On the cross data the two components then split along x in the horizontal
+/// corridor first; the network carries those means into the vertical corridor, where
+/// `(0, ±1)` are equidistant from `(±1, 0)`, and one component takes both (a single Gaussian
+/// with sd ~1 along y, half its samples between the modes) while the other starves. With
+/// state-independent means on the diagonal and a small initial sd the responsibilities are
+/// decided at the start and the same way in both corridors (one component takes `-x` and
+/// `-y`, the other `+x` and `+y`).
+pub fn init_output_layer(mdn: &mut Mdn, shrink: f64, init_sd: f64) {
     let (k, n) = (mdn.components, mdn.action_dim);
     let p = common::mdn::params_per_component(n);
     let last = mdn.body.layers.last_mut().expect("an MDN has layers");
+    last.w.iter_mut().for_each(|w| *w *= shrink as f32);
     for c in 0..k {
         let angle = std::f64::consts::FRAC_PI_4 + std::f64::consts::TAU * c as f64 / k as f64;
-        for d in 0..n.min(2) {
-            let row = c * p + 1 + d;
-            let target = 0.5 * if d == 0 { angle.cos() } else { angle.sin() };
-            last.b[row] = target as f32;
-            for j in 0..last.w.ncols() {
-                last.w[(row, j)] *= 1.0;
+        last.b[c * p] = 0.0;
+        for d in 0..n {
+            let target = match d {
+                0 => 0.5 * angle.cos(),
+                1 => 0.5 * angle.sin(),
+                _ => 0.0,
+            };
+            last.b[c * p + 1 + d] = target as f32;
+            if init_sd > 0.0 {
+                last.b[c * p + 1 + n + d] = (1.0 / init_sd).ln() as f32;
             }
         }
+        for o in 1 + 2 * n..p {
+            last.b[c * p + o] = 0.0;
+        }
+    }
+}
+
+/// What a split put on each side.
+#[derive(Debug)]
+pub struct Split {
+    pub train: Vec<usize>,
+    pub test: Vec<usize>,
+    /// Groups in the data and in the test set.
+    pub groups: usize,
+    pub test_groups: usize,
+    /// `"task"` or `"state"`.
+    pub by: &'static str,
+}
+
+/// Fewer distinct tasks than this and the split falls back to grouping by state.
+pub const MIN_TASKS_FOR_TASK_SPLIT: usize = 10;
+
+/// The train/test split by group: whole tasks (the CSV's `task` column: one trajectory, or
+/// the trajectories of one task) go to one side, so the test NLL measures states of unseen
+/// tasks. Data with fewer than [`MIN_TASKS_FOR_TASK_SPLIT`] tasks (the scripted cross expert
+/// writes task 0 for every pair: its states are drawn independently and have no
+/// trajectories) is grouped by state instead, so that the 2 or 4 actions of one scripted
+/// state sit on one side. Groups are shuffled with `rng` and go to the test set until it
+/// holds at least `fraction` of the pairs (at least one group, never all of them).
+pub fn split_groups(data: &ExpertData, fraction: f64, rng: &mut impl rand::Rng) -> Split {
+    use std::collections::HashMap;
+    let n = data.len();
+    let tasks: std::collections::HashSet<u32> = data.task.iter().copied().collect();
+    let by = if tasks.len() >= MIN_TASKS_FOR_TASK_SPLIT {
+        "task"
+    } else {
+        "state"
+    };
+    let mut index: HashMap<(u32, u64, u64), usize> = HashMap::new();
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for i in 0..n {
+        let key = if by == "task" {
+            (data.task[i], 0, 0)
+        } else {
+            let s = data.states[i];
+            (data.task[i], s[0].to_bits(), s[1].to_bits())
+        };
+        let g = *index.entry(key).or_insert_with(|| {
+            groups.push(Vec::new());
+            groups.len() - 1
+        });
+        groups[g].push(i);
+    }
+    let mut order: Vec<usize> = (0..groups.len()).collect();
+    order.shuffle(rng);
+    let target = ((n as f64) * fraction).round() as usize;
+    let mut test = Vec::new();
+    let mut test_groups = 0;
+    if fraction > 0.0 && groups.len() > 1 {
+        for &g in &order[..order.len() - 1] {
+            if test.len() >= target.max(1) {
+                break;
+            }
+            test.extend_from_slice(&groups[g]);
+            test_groups += 1;
+        }
+    }
+    let in_test: std::collections::HashSet<usize> = test.iter().copied().collect();
+    let train = (0..n).filter(|i| !in_test.contains(i)).collect();
+    Split {
+        train,
+        test,
+        groups: groups.len(),
+        test_groups,
+        by,
     }
 }
 
@@ -124,19 +226,40 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     if !(a.lr > 0.0 && a.lr.is_finite()) {
         bail!("--lr {} must be positive", a.lr);
     }
+    if !(a.lr_factor > 0.0 && a.lr_factor <= 1.0) {
+        bail!("--lr-factor {} must be in (0, 1]", a.lr_factor);
+    }
+    if !(a.min_delta >= 0.0 && a.min_delta.is_finite()) {
+        bail!("--min-delta {} must be a non-negative number", a.min_delta);
+    }
+    if !(a.init_shrink >= 0.0 && a.init_shrink.is_finite()) || !a.init_sd.is_finite() {
+        bail!(
+            "--init-shrink {} must be non-negative and --init-sd {} finite",
+            a.init_shrink,
+            a.init_sd
+        );
+    }
     let t0 = Instant::now();
     let data = ExpertData::read_csv(&a.data)?;
     check_states(&data, &a.domain, &a.data)?;
+    if data.len() < 2 && a.test_fraction > 0.0 {
+        bail!(
+            "{}: {} pair(s) cannot be split into a train and a test set",
+            a.data.display(),
+            data.len()
+        );
+    }
     let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
-    let mut idx: Vec<usize> = (0..data.len()).collect();
-    idx.shuffle(&mut rng);
-    let n_test = ((data.len() as f64) * a.test_fraction).round() as usize;
-    let n_test = if a.test_fraction > 0.0 {
-        n_test.max(1).min(data.len() - 1)
-    } else {
-        0
-    };
-    let (test_idx, train_idx) = idx.split_at(n_test);
+    let split = split_groups(&data, a.test_fraction, &mut rng);
+    if a.test_fraction > 0.0 && split.test.is_empty() {
+        bail!(
+            "{}: one {} only, so no whole {} can be held out as the test set; use --test-fraction 0",
+            a.data.display(),
+            split.by,
+            split.by
+        );
+    }
+    let (train_idx, test_idx) = (&split.train[..], &split.test[..]);
     let (train_x, train_y) = matrices(&data, &a.domain, train_idx);
     let (test_x, test_y) = matrices(&data, &a.domain, test_idx);
     let cfg = MdnConfig {
@@ -148,77 +271,160 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         epochs: a.epochs,
         patience: a.patience,
     };
-    let mut best: Option<(Mdn, common::mdn::FitReport, usize, f64)> = None;
-    let mut all_log = String::from("restart,epoch,train_nll,test_nll\n");
-    let mut skipped = 0;
-    bar.set_length((a.epochs * a.restarts) as u64);
-    for r in 0..a.restarts {
-        // The split is shared; each restart has its own initialisation and minibatch order.
-        let mut rng = rand::rngs::StdRng::seed_from_u64(common::prior_model::derive_seed(
-            a.seed,
-            1 + r as u64,
-            0,
-        ));
-        let mut mdn = Mdn::new(2, 2, &cfg, &mut rng);
-        spread_means(&mut mdn);
-        if r == 0 {
-            tracing::info!(
-                "training K={} ({}x{} ReLU, {} params) on {} pairs ({} train, {} test), batch {}, lr {}, up to {} epochs, patience {}, {} restart(s)",
-                a.components,
-                a.layers,
-                a.width,
-                mdn.num_params(),
-                data.len(),
-                train_idx.len(),
-                test_idx.len(),
-                a.batch,
-                a.lr,
-                a.epochs,
-                a.patience,
-                a.restarts
+    let fit_cfg = common::mdn::FitConfig {
+        lr_patience: a.lr_patience,
+        lr_factor: a.lr_factor,
+        min_delta: a.min_delta,
+        ..cfg.fit_config()
+    };
+    tracing::info!(
+        "split by {}: {} of {} groups ({} of {} pairs) in the test set",
+        split.by,
+        split.test_groups,
+        split.groups,
+        test_idx.len(),
+        data.len()
+    );
+    // Every restart: its own initialisation and minibatch order, the same split.
+    struct Candidate {
+        mdn: Mdn,
+        fitter: Fitter,
+        rng: rand::rngs::StdRng,
+    }
+    let mut cands: Vec<Candidate> = (0..a.restarts)
+        .map(|r| {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(common::prior_model::derive_seed(
+                a.seed,
+                1 + r as u64,
+                0,
+            ));
+            let mut mdn = Mdn::new(2, 2, &cfg, &mut rng);
+            init_output_layer(&mut mdn, a.init_shrink, a.init_sd);
+            let fitter = Fitter::new(&mdn, &train_x, &train_y, &test_x, &test_y, &fit_cfg);
+            Candidate { mdn, fitter, rng }
+        })
+        .collect();
+    tracing::info!(
+        "training K={} ({}x{} ReLU, {} params) on {} pairs ({} train, {} test), batch {}, lr {} (x{} after {} epochs without a {} better test NLL), up to {} epochs, patience {}, {} restart(s){}",
+        a.components,
+        a.layers,
+        a.width,
+        cands[0].mdn.num_params(),
+        data.len(),
+        train_idx.len(),
+        test_idx.len(),
+        a.batch,
+        a.lr,
+        a.lr_factor,
+        a.lr_patience,
+        a.min_delta,
+        a.epochs,
+        a.patience,
+        a.restarts,
+        if a.screen_epochs > 0 && a.restarts > 1 {
+            format!(", each screened for {} epochs", a.screen_epochs)
+        } else {
+            String::new()
+        }
+    );
+    // Selection by the best test NLL so far (by the train NLL without a test set).
+    let score = |c: &Candidate| {
+        let s = if test_idx.is_empty() {
+            c.fitter
+                .report()
+                .train_nll
+                .last()
+                .copied()
+                .unwrap_or(f64::NAN)
+        } else {
+            c.fitter.best_test_nll()
+        };
+        if s.is_nan() {
+            f64::INFINITY
+        } else {
+            s
+        }
+    };
+    let screening = a.screen_epochs > 0 && a.restarts > 1;
+    let total = if screening {
+        a.screen_epochs * a.restarts + a.epochs
+    } else {
+        a.epochs * a.restarts
+    };
+    bar.set_length(total as u64);
+    let mut done_epochs = 0u64;
+    let mut run = |c: &mut Candidate, r: usize, until: usize| {
+        while !c.fitter.done() && c.fitter.report().epochs_run < until {
+            let (tr, te) = c
+                .fitter
+                .epoch(&mut c.mdn, &train_x, &train_y, &test_x, &test_y, &mut c.rng);
+            done_epochs += 1;
+            bar.set_position(done_epochs);
+            bar.set_message(format!("restart {} train {tr:.4} test {te:.4}", r + 1));
+            tracing::debug!(
+                "restart {r} epoch {}: train NLL {tr:.5}, test NLL {te:.5}, lr {:.2e}",
+                c.fitter.report().epochs_run,
+                c.fitter.lr()
             );
         }
-        let base = (r * a.epochs) as u64;
-        let report = mdn.fit(
-            &train_x,
-            &train_y,
-            &test_x,
-            &test_y,
-            &cfg.fit_config(),
-            &mut rng,
-            |epoch, tr, te| {
-                bar.set_position(base + epoch as u64);
-                bar.set_message(format!("restart {} train {tr:.4} test {te:.4}", r + 1));
-                tracing::debug!("restart {r} epoch {epoch}: train NLL {tr:.5}, test NLL {te:.5}");
-            },
-        );
-        for (e, (tr, te)) in report.train_nll.iter().zip(&report.test_nll).enumerate() {
-            all_log.push_str(&format!("{r},{},{tr},{te}\n", e + 1));
+    };
+    let kept = if screening {
+        for (r, c) in cands.iter_mut().enumerate() {
+            run(c, r, a.screen_epochs);
+            tracing::info!(
+                "restart {}: screened {} epochs, selection NLL {:.4}",
+                r + 1,
+                c.fitter.report().epochs_run,
+                score(c)
+            );
         }
-        skipped += report.skipped_steps;
-        // Select by test NLL (by train NLL without a test set).
-        let score = if test_idx.is_empty() {
-            mdn.nll(&train_x, &train_y)
-        } else {
-            report.best_test_nll
-        };
+        let best = (0..cands.len())
+            .min_by(|&i, &j| score(&cands[i]).total_cmp(&score(&cands[j])))
+            .context("no restart produced a model")?;
+        run(&mut cands[best], best, usize::MAX);
+        best
+    } else {
+        for (r, c) in cands.iter_mut().enumerate() {
+            run(c, r, usize::MAX);
+        }
+        (0..cands.len())
+            .min_by(|&i, &j| score(&cands[i]).total_cmp(&score(&cands[j])))
+            .context("no restart produced a model")?
+    };
+    for (r, c) in cands.iter().enumerate() {
+        let rep = c.fitter.report();
         tracing::info!(
-            "restart {}: {} epochs, best epoch {}, selection NLL {score:.4}",
+            "restart {}: {} epochs, best epoch {}, selection NLL {:.4}, final lr {:.2e}",
             r + 1,
-            report.epochs_run,
-            report.best_epoch
+            rep.epochs_run,
+            rep.best_epoch,
+            score(c),
+            c.fitter.lr()
         );
-        let score = if score.is_nan() { f64::INFINITY } else { score };
-        let better = best.as_ref().is_none_or(|(_, _, _, bs)| score < *bs);
-        if better {
-            best = Some((mdn, report, r, score));
-        }
     }
     bar.finish_and_clear();
+    let mut all_log = String::from("restart,epoch,train_nll,test_nll,lr\n");
+    let mut skipped = 0;
+    for (r, c) in cands.iter().enumerate() {
+        let rep = c.fitter.report();
+        for (e, ((tr, te), lr)) in rep
+            .train_nll
+            .iter()
+            .zip(&rep.test_nll)
+            .zip(&rep.lr)
+            .enumerate()
+        {
+            all_log.push_str(&format!("{r},{},{tr},{te},{lr}\n", e + 1));
+        }
+        skipped += rep.skipped_steps;
+    }
     if skipped > 0 {
         tracing::warn!("{skipped} minibatch steps were skipped (non-finite loss or gradient)");
     }
-    let (mdn, report, kept, _) = best.context("no restart produced a model")?;
+    let Candidate {
+        mut mdn, fitter, ..
+    } = cands.swap_remove(kept);
+    let report = fitter.finish(&mut mdn);
     if a.restarts > 1 {
         tracing::info!("kept restart {} of {}", kept + 1, a.restarts);
     }
@@ -254,9 +460,15 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
             wall_s,
         },
     };
-    let mut log = String::from("epoch,train_nll,test_nll\n");
-    for (e, (tr, te)) in report.train_nll.iter().zip(&report.test_nll).enumerate() {
-        log.push_str(&format!("{},{tr},{te}\n", e + 1));
+    let mut log = String::from("epoch,train_nll,test_nll,lr\n");
+    for (e, ((tr, te), lr)) in report
+        .train_nll
+        .iter()
+        .zip(&report.test_nll)
+        .zip(&report.lr)
+        .enumerate()
+    {
+        log.push_str(&format!("{},{tr},{te},{lr}\n", e + 1));
     }
     let log_path = nll_log_path(&a.out);
     common::files::write_atomic(&log_path, log.as_bytes())
