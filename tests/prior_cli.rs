@@ -419,6 +419,135 @@ fn cross_prior_concentrates_on_the_corridors_pure_actions() {
         frac(4, 0) + frac(4, 1) > 0.05 && frac(4, 2) + frac(4, 3) > 0.05,
         "centre\n{out}"
     );
+    // The mode-recovery report at the named states (within 0.3 of each expected mode).
+    let rec = json["mode_recovery"].as_array().unwrap();
+    let names: Vec<&str> = rec.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(
+        names,
+        ["left arm", "right arm", "bottom arm", "top arm", "centre"]
+    );
+    assert_eq!(rec[1]["state"], serde_json::json!([46.0, 29.0]));
+    assert_eq!(rec[3]["state"], serde_json::json!([27.0, 47.0]));
+    for r in &rec[..4] {
+        let f: Vec<f64> = r["fractions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(f.len(), 2);
+        assert!(
+            f[0] + f[1] > 0.8 && f[0] > 0.25 && f[1] > 0.25,
+            "{r}\n{out}"
+        );
+        assert!((r["near_any"].as_f64().unwrap() - f[0] - f[1]).abs() < 1e-12);
+    }
+    assert_eq!(rec[4]["fractions"].as_array().unwrap().len(), 4);
+}
+
+/// The closed form of the uniform one-step collision probability at a safety-map cell of
+/// kind wall or corner: `(1 - d) / 2` per wall (0 from `d >= 1`); a convex corner
+/// `1 - (1 + d)^2 / 4`; the cross's concave centre corners `(1 - d)^2 / 4`.
+fn uniform_closed_form(cell: &serde_json::Value) -> Option<f64> {
+    let d = cell["d"].as_f64().unwrap();
+    match cell["kind"].as_str().unwrap() {
+        "wall" => Some(((1.0 - d) / 2.0).max(0.0)),
+        "corner" if cell["label"].as_str().unwrap().contains("inner") => {
+            Some((1.0 - d).powi(2) / 4.0)
+        }
+        "corner" => Some(1.0 - (1.0 + d).powi(2) / 4.0),
+        _ => None,
+    }
+}
+
+#[test]
+fn safety_map_uniform_column_matches_the_closed_form() {
+    let dir = WorkDir::new("safetymap");
+    let cross_csv = collect_cross(&dir, "400");
+    let cross = train_cross(&dir, &cross_csv, &["--epochs", "2", "--restarts", "1"]);
+    let pot_csv = dir.join("pothole.csv");
+    ok(&run(
+        "prior",
+        [
+            "collect",
+            "--domain",
+            "pothole",
+            "--out",
+            s(&pot_csv),
+            "--pairs",
+            "600",
+            "--seed",
+            "2",
+        ],
+    ));
+    let pothole = dir.join("pothole.bin");
+    let mut args = vec![
+        "train",
+        "--data",
+        s(&pot_csv),
+        "--domain",
+        "pothole",
+        "--components",
+        "4",
+        "--out",
+        s(&pothole),
+        "--epochs",
+        "2",
+        "--restarts",
+        "1",
+    ];
+    args.extend_from_slice(&SMALL);
+    ok(&run("prior", &args));
+    for (model, kinds) in [
+        (&cross, &["wall", "corner"][..]),
+        (&pothole, &["wall", "corner", "rim", "inside"][..]),
+    ] {
+        let out = ok(&run(
+            "prior",
+            ["evaluate", "--model", s(model), "--safety-map", "--n", "50"],
+        ));
+        let json: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+        let cells = json["cells"].as_array().unwrap();
+        for k in kinds {
+            assert!(cells.iter().any(|c| c["kind"] == *k), "no {k} cell\n{out}");
+        }
+        let mut checked = 0;
+        for c in cells {
+            let (p, u, e) = (
+                c["prior_unsafe"].as_f64().unwrap(),
+                c["uniform_unsafe"].as_f64().unwrap(),
+                c["uniform_exact"].as_f64().unwrap(),
+            );
+            assert!((0.0..=1.0).contains(&p), "{c}");
+            // The sampled uniform column agrees with the exact integration everywhere ...
+            assert!((u - e).abs() < 0.02, "{c}");
+            // ... and with the closed form at the walls and corners.
+            if let Some(want) = uniform_closed_form(c) {
+                assert!((u - want).abs() < 0.02, "{c}: closed form {want}");
+                assert!((e - want).abs() < 1e-9, "{c}: closed form {want}");
+                checked += 1;
+            }
+        }
+        assert!(checked >= 60, "{checked} wall/corner cells");
+    }
+    let png = dir.join("safety.png");
+    ok(&run(
+        "prior",
+        [
+            "plot",
+            "--model",
+            s(&pothole),
+            "--what",
+            "safety-map",
+            "--grid",
+            "20",
+            "--n",
+            "20",
+            "--out",
+            s(&png),
+        ],
+    ));
+    assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
 }
 
 #[test]

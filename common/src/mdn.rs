@@ -396,7 +396,9 @@ impl MdnConfig {
             adam: self.adam,
             lr_patience: 0,
             lr_factor: 0.5,
+            min_lr: 0.0,
             min_delta: 0.0,
+            warmup_epochs: 0,
         }
     }
 }
@@ -419,9 +421,17 @@ pub struct FitConfig {
     pub lr_patience: usize,
     /// Factor of each learning-rate reduction (in `(0, 1]`).
     pub lr_factor: f64,
+    /// Convergence: when a reduction would take the rate below this, the training stops
+    /// instead (the test NLL has stalled at every rate down to `min_lr`). 0: never.
+    pub min_lr: f64,
     /// The test NLL must improve by more than this to count as progress for `patience` and
     /// `lr_patience` (the best weights are kept on any strict improvement).
     pub min_delta: f64,
+    /// Mean warm-up: during the first this many epochs only the means are trained (the
+    /// gradient w.r.t. every logit and precision output is zeroed before the backward pass),
+    /// so the mixture keeps its initial weights and covariances while the means learn where
+    /// the data's modes are; neither patience nor the schedule counts these epochs. 0: none.
+    pub warmup_epochs: usize,
 }
 
 impl Default for FitConfig {
@@ -547,11 +557,33 @@ impl Mdn {
         tape: &mut MlpTape<f32>,
         grads: &mut [f32],
     ) -> f64 {
+        self.nll_and_grad_masked_into(x, y, tape, grads, false)
+    }
+
+    /// [`Mdn::nll_and_grad_into`]; with `means_only` the gradient w.r.t. every output other
+    /// than the means (logits, precision entries) is zeroed before the backward pass.
+    pub fn nll_and_grad_masked_into(
+        &self,
+        x: &DMatrix<f32>,
+        y: &DMatrix<f32>,
+        tape: &mut MlpTape<f32>,
+        grads: &mut [f32],
+        means_only: bool,
+    ) -> f64 {
         self.body.forward_into(x, tape);
         let out64 = tape.output().map(|v| v as f64);
         let y64 = y.map(|v| v as f64);
         let (nll, g) = mixture_nll_and_grad(&out64, &y64, self.components, self.action_dim);
-        let g32 = g.map(|v| v as f32);
+        let p = params_per_component(self.action_dim);
+        let n = self.action_dim;
+        let g32 = DMatrix::from_fn(g.nrows(), g.ncols(), |r, c| {
+            let o = r % p;
+            if means_only && !(1..=n).contains(&o) {
+                0.0
+            } else {
+                g[(r, c)] as f32
+            }
+        });
         self.body.backward_into(tape, &g32, grads);
         nll
     }
@@ -817,6 +849,7 @@ impl Fitter {
         let mut yb = DMatrix::<f32>::zeros(dout, 0);
         self.order.shuffle(rng);
         let lr = self.adam.config.lr;
+        let warming = self.report.epochs_run < self.cfg.warmup_epochs;
         let mut sum = 0.0;
         let mut count = 0usize;
         for chunk in self.order.chunks(self.cfg.batch_size) {
@@ -829,7 +862,7 @@ impl Fitter {
                 xb.column_mut(j).copy_from(&train_x.column(idx));
                 yb.column_mut(j).copy_from(&train_y.column(idx));
             }
-            let nll = mdn.nll_and_grad_into(&xb, &yb, &mut tape, &mut self.grads);
+            let nll = mdn.nll_and_grad_masked_into(&xb, &yb, &mut tape, &mut self.grads, warming);
             if !nll.is_finite() || self.grads.iter().any(|g| !g.is_finite()) {
                 self.report.skipped_steps += 1;
                 continue;
@@ -861,18 +894,26 @@ impl Fitter {
                 r.best_test_nll = test_nll;
                 mdn.body.write_flat(&mut self.best_params);
             }
-            if test_nll < self.reference - self.cfg.min_delta {
+            if warming {
+                // Warm-up epochs neither count as progress nor as stagnation.
+            } else if test_nll < self.reference - self.cfg.min_delta {
                 self.reference = test_nll;
                 self.since_progress = 0;
                 self.since_lr = 0;
             } else {
                 self.since_progress += 1;
                 self.since_lr += 1;
+                let mut converged = false;
                 if self.cfg.lr_patience > 0 && self.since_lr >= self.cfg.lr_patience {
-                    self.adam.config.lr *= self.cfg.lr_factor;
+                    let next = self.adam.config.lr * self.cfg.lr_factor;
+                    if next < self.cfg.min_lr {
+                        converged = true;
+                    } else {
+                        self.adam.config.lr = next;
+                    }
                     self.since_lr = 0;
                 }
-                if self.since_progress >= self.cfg.patience {
+                if converged || self.since_progress >= self.cfg.patience {
                     r.stopped_early = epoch < self.cfg.epochs;
                     self.done = true;
                 }
@@ -1548,7 +1589,9 @@ mod tests {
             adam: AdamConfig::with_lr(1e-3),
             lr_patience: 2,
             lr_factor: 0.5,
+            min_lr: 0.0,
             min_delta: 1e9,
+            warmup_epochs: 0,
         };
         let mut mdn = Mdn::new(1, 1, &small_cfg(2, 1, 8, 1e-3), &mut rng);
         let rep = mdn.fit(&x, &y, &x, &y, &fit, &mut rng, |_, _, _| {});
@@ -1562,6 +1605,14 @@ mod tests {
         };
         let rep = mdn.fit(&x, &y, &x, &y, &constant, &mut rng, |_, _, _| {});
         assert_eq!(rep.lr, vec![1e-3; 6]);
+        // A floor on the rate: the second reduction would go below it, so it stops there.
+        let floor = FitConfig {
+            min_lr: 4e-4,
+            ..fit
+        };
+        let rep = mdn.fit(&x, &y, &x, &y, &floor, &mut rng, |_, _, _| {});
+        assert_eq!(rep.lr, vec![1e-3, 1e-3, 1e-3, 5e-4, 5e-4], "{rep:?}");
+        assert!(rep.stopped_early);
     }
 
     #[test]

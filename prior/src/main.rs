@@ -122,7 +122,7 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Maximum number of epochs.
-        #[arg(long, default_value_t = 200)]
+        #[arg(long, default_value_t = 400)]
         epochs: usize,
         /// Early stopping: epochs without a better test NLL before stopping.
         #[arg(long, default_value_t = 20)]
@@ -152,27 +152,34 @@ enum Command {
         restarts: usize,
         /// Screen restarts: train each for this many epochs, then continue only the one with
         /// the best test NLL (0: train every restart to the end).
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 10)]
         screen_epochs: usize,
         /// Learning-rate schedule: multiply the rate by --lr-factor after this many epochs
         /// without progress of the test NLL (0: constant rate).
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 5)]
         lr_patience: usize,
         /// Factor of each learning-rate reduction.
         #[arg(long, default_value_t = 0.5)]
         lr_factor: f64,
+        /// Stop (converged) when a reduction would take the rate below this (0: never).
+        #[arg(long, default_value_t = 2e-5)]
+        min_lr: f64,
         /// Progress (for --patience and --lr-patience) = the test NLL beats its best by more
         /// than this.
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.01)]
         min_delta: f64,
         /// Initialisation: the output layer's weights are multiplied by this (1: the fan-in
         /// initialisation), so the initial mixture barely depends on the state.
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 0.1)]
         init_shrink: f64,
         /// Initialisation: every component's initial standard deviation along each axis (0:
         /// as drawn, about 1).
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.3)]
         init_sd: f64,
+        /// Mean warm-up: the first this many epochs train only the means (weights and
+        /// covariances stay at their initial values).
+        #[arg(long, default_value_t = 5)]
+        warmup_epochs: usize,
     },
     /// Sample actions from a trained prior: CSV sx,sy,ax,ay on stdout, N rows per state.
     Sample {
@@ -475,9 +482,11 @@ fn main() -> ExitCode {
                 screen_epochs,
                 lr_patience,
                 lr_factor,
+                min_lr,
                 min_delta,
                 init_shrink,
                 init_sd,
+                warmup_epochs,
             } => {
                 let bar = progress_bar(epochs as u64, "training");
                 let args = train::TrainArgs {
@@ -496,10 +505,12 @@ fn main() -> ExitCode {
                     restarts,
                     lr_patience,
                     lr_factor,
+                    min_lr,
                     min_delta,
                     init_shrink,
                     init_sd,
                     screen_epochs,
+                    warmup_epochs,
                 };
                 let m = train::train(args, &bar)?;
                 let t = &m.train;

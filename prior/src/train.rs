@@ -37,6 +37,7 @@ pub struct TrainArgs {
     /// more than `min_delta`.
     pub lr_patience: usize,
     pub lr_factor: f64,
+    pub min_lr: f64,
     pub min_delta: f64,
     /// Output layer initialisation ([`init_output_layer`]).
     pub init_shrink: f64,
@@ -44,6 +45,8 @@ pub struct TrainArgs {
     /// Restarts are first trained this many epochs each; only the best continues (0: every
     /// restart is trained to the end).
     pub screen_epochs: usize,
+    /// Epochs of mean-only training first (`common::mdn::FitConfig::warmup_epochs`).
+    pub warmup_epochs: usize,
 }
 
 /// The per-epoch log's path: beside the model, `<model>.nll.csv`.
@@ -102,8 +105,9 @@ fn matrices(data: &ExpertData, domain: &Domain, idx: &[usize]) -> (DMatrix<f32>,
 /// (`1` keeps the fan-in initialisation); component `k`'s mean bias is its own point of a
 /// circle of radius 0.5, at angle `pi/4 + 2 pi k / K`; its diagonal log-precision bias is
 /// `ln(1 / init_sd)` (every component starts with standard deviation `init_sd` along each
-/// axis; `init_sd <= 0` leaves the biases as drawn); the logits' and the off-diagonal
-/// entries' biases are 0 (equal weights, no correlation).
+/// axis, and the weights of every row but the means' are 0, so the initial weights and
+/// covariances do not depend on the state; `init_sd <= 0` leaves the diagonal as drawn); the
+/// logits' and the off-diagonal entries' biases are 0 (equal weights, no correlation).
 ///
 /// Why (measured, docs/prior.md): with the fan-in initialisation the means vary with the
 /// state as much as the circle's offsets, and with sd ~1 every component is responsible for
@@ -119,6 +123,14 @@ pub fn init_output_layer(mdn: &mut Mdn, shrink: f64, init_sd: f64) {
     let p = common::mdn::params_per_component(n);
     let last = mdn.body.layers.last_mut().expect("an MDN has layers");
     last.w.iter_mut().for_each(|w| *w *= shrink as f32);
+    if init_sd > 0.0 {
+        // Logits and precision entries start at exactly their biases (state-independent).
+        for r in 0..k * p {
+            if !(1..=n).contains(&(r % p)) {
+                last.w.row_mut(r).fill(0.0);
+            }
+        }
+    }
     for c in 0..k {
         let angle = std::f64::consts::FRAC_PI_4 + std::f64::consts::TAU * c as f64 / k as f64;
         last.b[c * p] = 0.0;
@@ -274,7 +286,9 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     let fit_cfg = common::mdn::FitConfig {
         lr_patience: a.lr_patience,
         lr_factor: a.lr_factor,
+        min_lr: a.min_lr,
         min_delta: a.min_delta,
+        warmup_epochs: a.warmup_epochs,
         ..cfg.fit_config()
     };
     tracing::info!(
@@ -480,4 +494,99 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     }
     model.save(&a.out)?;
     Ok(model)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn data(tasks: &[u32]) -> ExpertData {
+        let mut d = ExpertData::default();
+        for (i, &t) in tasks.iter().enumerate() {
+            d.push(t, [i as f64, 1.0], [0.0, 1.0]);
+        }
+        d
+    }
+
+    #[test]
+    fn split_keeps_every_task_on_one_side() {
+        // 40 tasks of 1..=12 pairs each.
+        let tasks: Vec<u32> = (0..40u32)
+            .flat_map(|t| std::iter::repeat_n(t, 1 + (t as usize * 7) % 12))
+            .collect();
+        let d = data(&tasks);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let s = split_groups(&d, 0.1, &mut rng);
+        assert_eq!(s.by, "task");
+        assert_eq!(s.groups, 40);
+        assert_eq!(s.train.len() + s.test.len(), d.len());
+        let test_tasks: std::collections::HashSet<u32> =
+            s.test.iter().map(|&i| d.task[i]).collect();
+        assert!(s.train.iter().all(|&i| !test_tasks.contains(&d.task[i])));
+        assert_eq!(test_tasks.len(), s.test_groups);
+        // At least the fraction, and less than one more task beyond it.
+        let target = (d.len() as f64 * 0.1).round() as usize;
+        assert!(
+            s.test.len() >= target && s.test.len() < target + 12,
+            "{}",
+            s.test.len()
+        );
+        // Seeded.
+        let again = split_groups(&d, 0.1, &mut rand::rngs::StdRng::seed_from_u64(1));
+        assert_eq!(again.test, s.test);
+        let other = split_groups(&d, 0.1, &mut rand::rngs::StdRng::seed_from_u64(2));
+        assert_ne!(other.test, s.test);
+    }
+
+    #[test]
+    fn scripted_data_without_tasks_is_split_by_state() {
+        // task 0 everywhere; each state with 2 or 4 actions, as the scripted cross expert.
+        let mut d = ExpertData::default();
+        for i in 0..300 {
+            let s = [i as f64 * 0.1, 28.0];
+            for a in 0..(if i % 5 == 0 { 4 } else { 2 }) {
+                d.push(0, s, [a as f64 / 4.0, 0.0]);
+            }
+        }
+        let s = split_groups(&d, 0.1, &mut rand::rngs::StdRng::seed_from_u64(3));
+        assert_eq!(s.by, "state");
+        assert_eq!(s.groups, 300);
+        let test_states: std::collections::HashSet<u64> =
+            s.test.iter().map(|&i| d.states[i][0].to_bits()).collect();
+        assert!(s
+            .train
+            .iter()
+            .all(|&i| !test_states.contains(&d.states[i][0].to_bits())));
+        assert!(!s.test.is_empty() && !s.train.is_empty());
+        // One group only: nothing can be held out.
+        let one = data(&[0]);
+        assert!(
+            split_groups(&one, 0.1, &mut rand::rngs::StdRng::seed_from_u64(0))
+                .test
+                .is_empty()
+        );
+    }
+
+    #[test]
+    fn init_makes_the_mixture_state_independent_with_the_chosen_sd() {
+        let cfg = MdnConfig {
+            components: 4,
+            hidden_layers: 2,
+            hidden_width: 16,
+            ..Default::default()
+        };
+        let mut mdn = Mdn::new(2, 2, &cfg, &mut rand::rngs::StdRng::seed_from_u64(0));
+        init_output_layer(&mut mdn, 0.0, 0.3);
+        for x in [[-0.9f32, 0.2], [0.5, 0.5]] {
+            let (w, mu, cov) = mdn.mixture(&x);
+            for k in 0..4 {
+                assert!((w[k] - 0.25).abs() < 1e-9);
+                let t = std::f64::consts::FRAC_PI_4 + std::f64::consts::TAU * k as f64 / 4.0;
+                assert!((mu[k][0] - 0.5 * t.cos()).abs() < 1e-6, "{mu:?}");
+                assert!((mu[k][1] - 0.5 * t.sin()).abs() < 1e-6, "{mu:?}");
+                assert!((cov[k][(0, 0)].sqrt() - 0.3).abs() < 1e-6);
+                assert!(cov[k][(0, 1)].abs() < 1e-12);
+            }
+        }
+    }
 }
