@@ -324,7 +324,7 @@ fn collect_train_sample_round_trip() {
     // The per-epoch log beside the model.
     let log = std::fs::read_to_string(dir.join("cross.bin.nll.csv")).unwrap();
     let mut lines = log.lines();
-    assert_eq!(lines.next().unwrap(), "epoch,train_nll,test_nll");
+    assert_eq!(lines.next().unwrap(), "epoch,train_nll,test_nll,lr");
     assert!(lines.count() >= 1);
     // The model records the domain and the data hash.
     let m = common::prior_model::PriorModel::load(&model).unwrap();
