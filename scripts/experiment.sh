@@ -115,7 +115,8 @@ run_one() {
   local up=("$root/scripts/fleet.sh" up "$name" --domain "$domain" --method "$method" --actors "$actors"
     --episodes "$episodes" --seed "$seed")
   ((async)) || up+=(--lockstep)
-  [[ "$method" == cap ]] && up+=(--prior "$out/priors/$domain.bin")
+  # DDPG runs get the prior too: their learner measures the paired exploration metric with it.
+  up+=(--prior "$out/priors/$domain.bin")
   if "${up[@]}" >/dev/null && "$root/scripts/fleet.sh" wait "$name"; then
     "$root/scripts/fleet.sh" down "$name" >/dev/null
     echo "[run] $name finished in $((SECONDS - s))s: $(grep -o '"asymptotic": [^,]*' "$MDNP_RUNS/$name/summary.json")"

@@ -116,6 +116,7 @@ start() {
         --seed "$seed" --out "$dir")
       [[ "$lockstep" == 1 ]] && args+=(--lockstep)
       [[ -f "$dir/learner.ckpt" ]] && args+=(--resume)
+      [[ -n "${measure_prior:-}" ]] && args+=(--prior "$measure_prior")
       args+=("${learner_extra[@]}")
       ;;
     actor-*)
@@ -228,7 +229,7 @@ write_conf() {
     printf 'domain=%q\nmethod=%q\nactors=%q\nprior_model=%q\nepisodes=%q\n' \
       "$domain" "$method" "$actors" "$prior_model" "$episodes"
     printf 'seed=%q\nlockstep=%q\npin=%q\nenvs=%q\n' "$seed" "$lockstep" "$pin" "$envs"
-    printf 'first_id=%q\nack_window=%q\n' "$first_id" "$ack_window"
+    printf 'first_id=%q\nack_window=%q\nmeasure_prior=%q\n' "$first_id" "$ack_window" "${measure_prior:-}"
     conf_array listen "${listen[@]}"
     conf_array connect "${connect[@]}"
     if ((${#learner_extra[@]})); then
@@ -304,11 +305,14 @@ case "$cmd" in
     if ! [[ "$actors" =~ ^[0-9]+$ ]] || ((actors < 1 && ${#listen[@]} + ${#connect[@]} == 0)); then
       die "--actors must be a positive number (0 only with --listen/--connect: all actors on other hosts)"
     fi
-    if [[ "$method" == cap ]]; then
-      [[ -n "$prior_model" ]] || die "--method cap needs --prior prior.bin"
+    [[ "$method" == ddpg || -n "$prior_model" ]] || die "--method cap needs --prior prior.bin"
+    if [[ -n "$prior_model" ]]; then
       [[ -f "$prior_model" ]] || die "no prior model at '$prior_model'"
       prior_model=$(cd "$(dirname "$prior_model")" && pwd)/$(basename "$prior_model")
     fi
+    # The learner measures the paired exploration metric with the prior (either method); only
+    # method cap runs a prior server for its actors.
+    measure_prior=$prior_model
     [[ "$ack_window" =~ ^[0-9]+$ ]] || die "--ack-window must be a number (0: off)"
     [[ "$method" == cap ]] || prior_model=""
     fresh_fleet_dir

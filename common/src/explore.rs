@@ -27,6 +27,8 @@ pub enum Purpose {
     /// Indexed by actor id (and environment copy).
     Actor = 3,
     Tasks = 4,
+    /// The prior samples of the paired exploration metric (`train::paired_exploration`).
+    PairedMetric = 5,
 }
 
 /// The exploration source: the baseline's uniform noise or the learned prior.

@@ -335,7 +335,7 @@ fn describe_difference(trained: &Domain, given: &Domain) -> String {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
@@ -391,7 +391,8 @@ mod tests {
         assert!(e.contains("task"), "{e}");
     }
 
-    fn tiny_model(domain: Domain) -> PriorModel {
+    /// An untrained model of a small architecture (its samples are arbitrary but well-defined).
+    pub(crate) fn tiny_model(domain: Domain) -> PriorModel {
         use rand::SeedableRng;
         let cfg = MdnConfig {
             components: 2,

@@ -9,8 +9,10 @@ use crate::ddpg::{Ddpg, DdpgConfig, UpdateLosses};
 use crate::domain::{Domain, Env, Point, Step};
 use crate::explore::{eps_for_episode, stream, Choice, Explorer, Method, Purpose, Source};
 use crate::limiter::{updates_allowed, LagHistogram};
+use crate::prior_model::{derive_seed, PriorModel};
 use crate::record::TrajectoryWriter;
 use crate::replay::{ReplayBuffer, Transition};
+use crate::safety::{unsafe_prob_sampled, unsafe_prob_uniform};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::io::IsTerminal;
@@ -340,6 +342,9 @@ pub struct Learner {
     pub updates_per_step: f64,
     /// Staleness of every transition taken into replay.
     pub lags: LagHistogram,
+    /// The raw state of every exploratory step taken into replay, in order (for
+    /// [`paired_exploration`]).
+    pub explored_states: Vec<[f32; 2]>,
 }
 
 impl Learner {
@@ -353,6 +358,7 @@ impl Learner {
             warmup: config.warmup.max(1),
             updates_per_step: config.updates_per_step,
             lags: LagHistogram::default(),
+            explored_states: Vec::new(),
         }
     }
 
@@ -360,6 +366,9 @@ impl Learner {
     pub fn observe(&mut self, t: &WireTransition) {
         self.lags
             .add(self.ddpg.updates.saturating_sub(t.policy_updates as u64));
+        if t.explored != 0 {
+            self.explored_states.push(t.state);
+        }
         self.replay.push(&replay_transition(&self.domain, t));
     }
 
@@ -495,6 +504,14 @@ pub struct Summary {
     /// figure, like `wall_s`).
     #[serde(default)]
     pub actor_held_s: f64,
+    /// The paired exploration metric ([`paired_exploration`]): the mean over the run's
+    /// exploratory steps of the one-step unsafe probability of the prior's samples and of
+    /// uniform exploration at the same states (null when there was no exploratory step, or no
+    /// prior to measure).
+    #[serde(default)]
+    pub explore_unsafe_prior: Option<f64>,
+    #[serde(default)]
+    pub explore_unsafe_uniform: Option<f64>,
     pub wall_s: f64,
 }
 
@@ -561,23 +578,84 @@ impl Summary {
             policy_lag_updates_p99: 0,
             policy_lag_updates_max: 0,
             actor_held_s: 0.0,
+            explore_unsafe_prior: None,
+            explore_unsafe_uniform: None,
             wall_s: 0.0,
         }
     }
 
-    /// Fill in what the learner counted: transitions, updates and the policy lag.
-    pub fn count_learner(&mut self, learner: &Learner) {
+    /// Fill in what the learner counted: transitions, updates, the policy lag and (with a prior
+    /// to measure, `seed` the run's) the paired exploration metric.
+    pub fn count_learner(
+        &mut self,
+        learner: &Learner,
+        measure: Option<&PriorModel>,
+        seed: u64,
+    ) -> Result<()> {
+        let (prior, uniform) =
+            paired_exploration(&learner.domain, &learner.explored_states, measure, seed)?;
+        self.explore_unsafe_prior = prior;
+        self.explore_unsafe_uniform = uniform;
         self.transitions = learner.transitions();
         self.updates = learner.ddpg.updates;
         self.policy_lag_updates_p50 = learner.lags.quantile(0.5);
         self.policy_lag_updates_p99 = learner.lags.quantile(0.99);
         self.policy_lag_updates_max = learner.lags.max();
+        Ok(())
     }
 
     pub fn write(&self, path: &Path) -> Result<()> {
         let text = serde_json::to_string_pretty(self)?;
         crate::files::write_atomic(path, text.as_bytes())
     }
+}
+
+/// Prior samples per exploratory state in [`paired_exploration`].
+pub const PAIRED_PRIOR_SAMPLES: usize = 16;
+
+/// The paired exploration metric: at each exploratory step's raw state, the one-step unsafe
+/// probability (common/src/safety.rs) of uniform exploration, in closed form, and of the
+/// prior, from [`PAIRED_PRIOR_SAMPLES`] samples seeded by `(seed, step, i)`; returns their means
+/// over the states (`None` without states; the prior's also `None` without a prior). Both
+/// explorers are measured at the same states, so the comparison does not depend on where
+/// either method's greedy policy took the agent.
+pub fn paired_exploration(
+    domain: &Domain,
+    states: &[[f32; 2]],
+    prior: Option<&PriorModel>,
+    seed: u64,
+) -> Result<(Option<f64>, Option<f64>)> {
+    if states.is_empty() {
+        return Ok((None, None));
+    }
+    let raw = |s: &[f32; 2]| [s[0] as f64, s[1] as f64];
+    let uniform = states
+        .iter()
+        .map(|s| unsafe_prob_uniform(domain, raw(s)))
+        .sum::<f64>()
+        / states.len() as f64;
+    let Some(model) = prior else {
+        return Ok((None, Some(uniform)));
+    };
+    let base = derive_seed(seed, Purpose::PairedMetric as u64, 0);
+    let mut unsafe_sum = 0.0;
+    let mut batch_states = Vec::with_capacity(PAIRED_PRIOR_SAMPLES);
+    let mut seeds = Vec::with_capacity(PAIRED_PRIOR_SAMPLES);
+    for (k, s) in states.iter().enumerate() {
+        batch_states.clear();
+        seeds.clear();
+        for i in 0..PAIRED_PRIOR_SAMPLES {
+            batch_states.push(raw(s));
+            seeds.push(derive_seed(base, k as u64, i as u64));
+        }
+        let actions = model.sample_batch(&batch_states, &seeds);
+        let mut next = actions.iter();
+        unsafe_sum += unsafe_prob_sampled(domain, raw(s), PAIRED_PRIOR_SAMPLES, |_| {
+            *next.next().expect("one action per sample")
+        })
+        .map_err(|e| anyhow::anyhow!("the prior sampled an unusable action: {e}"))?;
+    }
+    Ok((Some(unsafe_sum / states.len() as f64), Some(uniform)))
 }
 
 /// A prior sampler for method `cap`: `(raw state, seed) -> action in the box`.
@@ -587,6 +665,8 @@ pub type PriorFn<'a> = &'a dyn Fn(Point, u64) -> [f64; 2];
 pub struct SoloOutput<'a> {
     pub dir: &'a Path,
     pub record: Option<&'a Path>,
+    /// The prior whose exploration the summary's paired metric measures (any method).
+    pub measure: Option<&'a PriorModel>,
     /// Draw a progress bar on stderr (only when it is a terminal).
     pub progress: bool,
 }
@@ -603,7 +683,7 @@ pub fn run_solo(config: &TrainConfig, prior: Option<PriorFn>, out: &SoloOutput) 
     })?;
     bar.finish_and_clear();
     let mut summary = Summary::from_records(config, &run.records);
-    summary.count_learner(&run.learner);
+    summary.count_learner(&run.learner, out.measure, config.seed)?;
     summary.prior_fallbacks = run.prior_fallbacks;
     summary.wall_s = run.wall_s;
     summary.write(&out.dir.join("summary.json"))?;
@@ -747,12 +827,14 @@ mod tests {
         let config = tiny(Domain::pothole(), Method::Ddpg, 5, 11);
         let out = SoloOutput {
             dir: &dir.path().join("a"),
+            measure: None,
             record: None,
             progress: false,
         };
         let s1 = run_solo(&config, None, &out).unwrap();
         let out2 = SoloOutput {
             dir: &dir.path().join("b"),
+            measure: None,
             record: None,
             progress: false,
         };
@@ -806,6 +888,7 @@ mod tests {
         // A different seed gives a different run.
         let out3 = SoloOutput {
             dir: &dir.path().join("c"),
+            measure: None,
             record: None,
             progress: false,
         };
@@ -827,6 +910,7 @@ mod tests {
         };
         let out = SoloOutput {
             dir: dir.path(),
+            measure: None,
             record: Some(&dir.path().join("traj.csv")),
             progress: false,
         };
@@ -853,6 +937,7 @@ mod tests {
                         let config = TrainConfig::new(Domain::cross(), Method::Ddpg, 200, seed);
                         let out = SoloOutput {
                             dir: dir.path(),
+                            measure: None,
                             record: None,
                             progress: false,
                         };
@@ -901,6 +986,30 @@ mod tests {
         assert_eq!(s.goal_frac_last20, 0.9); // indices 10 and 11 of the last 20 miss
                                              // Episodes 13.. reach the goal (index 12 is episode 13); 8 of the 10 ending at 20.
         assert_eq!(s.time_to_threshold, Some(20));
+    }
+
+    #[test]
+    fn paired_exploration_measures_both_explorers_at_the_same_states() {
+        let domain = Domain::cross();
+        // At the left end wall half of the uniform square collides; at the centre none does.
+        let states = [[0.0f32, 28.0], [28.0, 28.0]];
+        assert_eq!(
+            paired_exploration(&domain, &[], None, 1).unwrap(),
+            (None, None)
+        );
+        let (p, u) = paired_exploration(&domain, &states, None, 1).unwrap();
+        assert_eq!(p, None);
+        assert!((u.unwrap() - 0.25).abs() < 1e-9, "{u:?}");
+        let model = crate::prior_model::tests::tiny_model(domain.clone());
+        let (p1, u1) = paired_exploration(&domain, &states, Some(&model), 1).unwrap();
+        let (p2, _) = paired_exploration(&domain, &states, Some(&model), 1).unwrap();
+        assert_eq!(u1, u);
+        let p1 = p1.unwrap();
+        assert!((0.0..=1.0).contains(&p1));
+        assert_eq!(Some(p1), p2, "a pure function of the states and the seed");
+        // At the centre no action of the box leaves the free region: only the wall state's
+        // samples can count, so the mean over the two states is at most 1/2.
+        assert!(p1 <= 0.5, "{p1}");
     }
 
     #[test]

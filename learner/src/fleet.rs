@@ -43,6 +43,8 @@ pub struct FleetOptions {
     pub checkpoint_every: u64,
     /// Continue from `out/learner.ckpt`.
     pub resume: bool,
+    /// The prior whose exploration the summary's paired metric measures (any method).
+    pub measure: Option<common::prior_model::PriorModel>,
 }
 
 /// Everything the learner counts besides the networks.
@@ -410,7 +412,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     publish(&learner, state.records.len(), true, &mut policy)?;
     control.send(true)?;
     let mut summary = Summary::from_records(config, &state.records);
-    summary.count_learner(&learner);
+    summary.count_learner(&learner, opts.measure.as_ref(), config.seed)?;
     summary.sequence_gaps = state.seq.gaps;
     summary.prior_fallbacks = state.prior_fallbacks;
     summary.actor_held_s = state.actor_held_s;

@@ -92,7 +92,8 @@ struct RunArgs {
     /// Exploration: `ddpg` (uniform) or `cap` (samples of the prior).
     #[arg(long, default_value = "ddpg")]
     method: Method,
-    /// The trained prior (method cap, solo).
+    /// The trained prior: solo method cap samples it; any run (solo or fleet, either method)
+    /// measures the paired exploration metric with it (summary's `explore_unsafe_prior`).
     #[arg(long)]
     prior: Option<PathBuf>,
     /// Load a prior trained for another domain anyway.
@@ -249,32 +250,41 @@ fn tunnel_config(args: &TunnelConfigArgs) -> Result<()> {
     tunnel::supervise(&args.fleet, &supervision)
 }
 
+/// The `--prior` model, checked against the run's domain.
+fn load_prior(
+    args: &RunArgs,
+    config: &TrainConfig,
+) -> Result<Option<common::prior_model::PriorModel>> {
+    args.prior
+        .as_ref()
+        .map(|path| {
+            common::prior_model::PriorModel::load_for(
+                path,
+                &config.domain,
+                args.allow_domain_mismatch,
+            )
+            .with_context(|| format!("loading the prior {}", path.display()))
+        })
+        .transpose()
+}
+
 fn solo(args: &RunArgs) -> Result<()> {
     anyhow::ensure!(
         !args.resume,
         "--resume continues a fleet learner (--fleet NAME) from DIR/learner.ckpt; a solo run has no checkpoint"
     );
     let config = args.train_config()?;
-    let prior = match (&args.prior, config.method) {
-        (Some(path), _) => Some(
-            common::prior_model::PriorModel::load_for(
-                path,
-                &config.domain,
-                args.allow_domain_mismatch,
-            )
-            .with_context(|| format!("loading the prior {}", path.display()))?,
-        ),
-        (None, Method::Cap) => {
-            anyhow::bail!("--method cap needs --prior prior.bin (train one with `prior train`)")
-        }
-        (None, Method::Ddpg) => None,
-    };
+    let prior = load_prior(args, &config)?;
+    if prior.is_none() && config.method == Method::Cap {
+        anyhow::bail!("--method cap needs --prior prior.bin (train one with `prior train`)");
+    }
     let sampler = prior
         .as_ref()
         .map(|p| move |s: [f64; 2], seed: u64| p.sample(s, seed));
     let out = SoloOutput {
         dir: &args.out,
         record: args.record.as_deref(),
+        measure: prior.as_ref(),
         progress: true,
     };
     let summary = run_solo(
@@ -303,12 +313,10 @@ fn fleet_learner(args: &RunArgs) -> Result<()> {
             "pass --solo to train in this process, or --fleet NAME to serve a fleet's actors"
         );
     };
-    if args.prior.is_some() {
-        anyhow::bail!(
-            "--prior is for --solo; in a fleet the prior process (`prior serve`) holds the model"
-        );
-    }
     let config = args.train_config()?;
+    // In a fleet the prior process (`prior serve`) samples for the actors; here the model only
+    // measures the paired exploration metric.
+    let measure = load_prior(args, &config)?;
     anyhow::ensure!(
         args.rate_tolerance >= 1,
         "--rate-tolerance must be at least 1 step (the fleet could never step)"
@@ -322,6 +330,7 @@ fn fleet_learner(args: &RunArgs) -> Result<()> {
         ready_file: args.ready_file.clone(),
         checkpoint_every: args.checkpoint_every,
         resume: args.resume,
+        measure,
     };
     fleet::run(&config, &opts)
 }

@@ -26,7 +26,7 @@ pub struct ReportArgs {
     /// Run folders (each with episodes.csv and summary.json), or folders that contain them.
     #[arg(long, num_args = 1.., required_unless_present = "compare")]
     runs: Vec<PathBuf>,
-    /// Compare two experiment folders (each holding run folders, e.g. its `runs/`): metrics
+    /// Compare two experiment folders (e.g. results/lockstep, or any folder of run folders): metrics
     /// of A and B side by side with Welch's p of B − A.
     #[arg(long, num_args = 2, value_names = ["A", "B"], conflicts_with = "runs")]
     compare: Vec<PathBuf>,
@@ -35,7 +35,7 @@ pub struct ReportArgs {
     out: PathBuf,
 }
 
-pub const METRICS: [&str; 12] = [
+pub const METRICS: [&str; 14] = [
     "jumpstart",
     "asymptotic",
     "total_safety",
@@ -46,6 +46,8 @@ pub const METRICS: [&str; 12] = [
     "explore_safety_first50",
     "greedy_safety_first50",
     "explore_safety_rate",
+    "explore_unsafe_prior",
+    "explore_unsafe_uniform",
     "time_to_threshold",
     "goal_frac_last20",
 ];
@@ -76,6 +78,8 @@ fn metric(s: &Summary, name: &str) -> f64 {
         "explore_safety_first50" => s.explore_safety_first50 as f64,
         "greedy_safety_first50" => s.greedy_safety_first50 as f64,
         "explore_safety_rate" => s.explore_safety_rate,
+        "explore_unsafe_prior" => s.explore_unsafe_prior.unwrap_or(f64::NAN),
+        "explore_unsafe_uniform" => s.explore_unsafe_uniform.unwrap_or(f64::NAN),
         "time_to_threshold" => s.time_to_threshold.unwrap_or(s.episodes + 1) as f64,
         "goal_frac_last20" => s.goal_frac_last20,
         "policy_lag_updates_p50" => s.policy_lag_updates_p50 as f64,
@@ -174,10 +178,13 @@ fn values(runs: &[&Run], name: &str) -> Vec<f64> {
 /// Mode A against mode B: every metric and run figure of every (domain, method) both have.
 fn compare(a_dir: &Path, b_dir: &Path, out: &Path) -> Result<()> {
     let load = |d: &Path| -> Result<Vec<Run>> {
-        find_runs(&[d.to_path_buf()])?
-            .iter()
-            .map(|r| load_run(r))
-            .collect()
+        // An experiment folder keeps its runs in runs/ beside its own summary.json.
+        let runs = if d.join("runs").is_dir() {
+            d.join("runs")
+        } else {
+            d.to_path_buf()
+        };
+        find_runs(&[runs])?.iter().map(|r| load_run(r)).collect()
     };
     let (a_runs, b_runs) = (load(a_dir)?, load(b_dir)?);
     let (a, b) = (group(&a_runs), group(&b_runs));
