@@ -8,8 +8,8 @@
 mod support;
 
 use support::{
-    check_each_episode_once, episodes, fails, ok, short_domain, summary, tiny_prior, wait_until,
-    Fleet, WorkDir,
+    check_each_episode_once, episodes, fails, ok, short_domain, summary, tiny_prior_for,
+    wait_until, Fleet, WorkDir,
 };
 
 /// Generous: the tests share 2 loaded cores with each other.
@@ -128,8 +128,8 @@ fn fingerprints(log: &str, marker: &str) -> Vec<String> {
 #[test]
 fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
     let dir = WorkDir::new("rel-sigterm");
-    let prior = tiny_prior(&dir);
     let domain = short_domain(&dir, "cross", 30);
+    let prior = tiny_prior_for(&dir, &domain);
     let fleet = Fleet::up(
         &dir,
         "term",
@@ -195,8 +195,8 @@ fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
 #[test]
 fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
     let dir = WorkDir::new("rel-prior-kill");
-    let prior = tiny_prior(&dir);
     let domain = short_domain(&dir, "cross", 30);
+    let prior = tiny_prior_for(&dir, &domain);
     let fleet = Fleet::up(
         &dir,
         "pkill",

@@ -272,6 +272,12 @@ pub fn short_domain(dir: &WorkDir, base: &str, steps: u32) -> String {
 
 /// A tiny cross prior trained in the test.
 pub fn tiny_prior(dir: &WorkDir) -> String {
+    tiny_prior_for(dir, "cross")
+}
+
+/// A tiny prior trained in the test for `domain` (a cross domain or domain file: a model is
+/// only served to a fleet of the domain it was trained for).
+pub fn tiny_prior_for(dir: &WorkDir, domain: &str) -> String {
     let data = dir.join("cross.csv");
     let model = dir.join("cross.bin");
     ok(&run(
@@ -279,7 +285,7 @@ pub fn tiny_prior(dir: &WorkDir) -> String {
         [
             "collect",
             "--domain",
-            "cross",
+            domain,
             "--out",
             data.to_str().unwrap(),
             "--pairs",
@@ -295,7 +301,7 @@ pub fn tiny_prior(dir: &WorkDir) -> String {
             "--data",
             data.to_str().unwrap(),
             "--domain",
-            "cross",
+            domain,
             "--components",
             "2",
             "--out",
