@@ -244,7 +244,7 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     if !(a.min_delta >= 0.0 && a.min_delta.is_finite()) {
         bail!("--min-delta {} must be a non-negative number", a.min_delta);
     }
-    if !(a.init_shrink >= 0.0 && a.init_shrink.is_finite()) || !a.init_sd.is_finite() {
+    if !(a.init_shrink >= 0.0 && a.init_shrink.is_finite() && a.init_sd.is_finite()) {
         bail!(
             "--init-shrink {} must be non-negative and --init-sd {} finite",
             a.init_shrink,
