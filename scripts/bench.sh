@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
-# Run every benchmark on a release build and write BENCHMARKS.md.
+# Run every benchmark on a release build and write BENCHMARKS.md, or compare with it.
 #
 #   scripts/bench.sh [--out BENCHMARKS.md] [--episodes E] [--free-episodes E] [--quick]
+#   scripts/bench.sh --compare [BENCHMARKS.md]
 #
 # learner bench; prior bench and actor bench on a small cross prior trained here; fleets
 # (method cap, pinned) with 1 and 2 actors at one update per step and with training off.
 # The binaries compute every figure and ratio (`learner bench --report` renders the file);
 # this script only runs them and collects their JSON.
+# --compare reruns every benchmark, prints committed, new and ratio per figure (`learner bench
+# --compare`), repeats once the benchmarks whose figures look worse, and exits 1 when a guarded
+# figure is still more than 15% worse; it does not write BENCHMARKS.md.
 # Environment: MDNP_BIN (folder of the binaries; default: CARGO_TARGET_DIR or target/, built
 # here), MDNP_RUNS (fleet run folders; default: a temporary folder).
 set -euo pipefail
@@ -16,13 +20,18 @@ out=$root/BENCHMARKS.md
 episodes=150
 free_episodes=3000
 quick=0
+compare=""
 while (($#)); do
   case "$1" in
+    --compare)
+      compare=$root/BENCHMARKS.md
+      if [[ $# -gt 1 && "$2" != --* ]]; then compare=$2; shift; fi
+      shift ;;
     --out) out=$2; shift 2 ;;
     --episodes) episodes=$2; shift 2 ;;
     --free-episodes) free_episodes=$2; shift 2 ;;
     --quick) quick=1; shift ;;
-    -h | --help) sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h | --help) sed -n '2,16p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "bench.sh: unknown flag '$1'" >&2; exit 1 ;;
   esac
 done
@@ -82,9 +91,6 @@ fi
   --out "$work/cross.bin" >/dev/null
 model=$work/cross.bin
 
-record learner "$bin/learner" bench "${lb[@]}"
-record prior "$bin/prior" bench --model "$model" "${pb[@]}"
-record actor "$bin/actor" bench --model "$model" "${ab[@]}"
 
 # fleet KIND ACTORS EPISODES [learner flags...]: one pinned cap fleet; its summary.json.
 fleet() {
@@ -115,11 +121,39 @@ fleet() {
   "$root/scripts/fleet.sh" down "$name" >/dev/null 2>&1 || true
 }
 
-fleet fleet:1:train 1 "$episodes"
-fleet fleet:2:train 2 "$episodes"
-fleet fleet:1:notrain 1 "$free_episodes" --updates-per-step 0
-fleet fleet:2:notrain 2 "$free_episodes" --updates-per-step 0
+# bench KIND: (re)measure one kind of figures.
+bench() {
+  case "$1" in
+    learner) record learner "$bin/learner" bench "${lb[@]}" ;;
+    prior) record prior "$bin/prior" bench --model "$model" "${pb[@]}" ;;
+    actor) record actor "$bin/actor" bench --model "$model" "${ab[@]}" ;;
+    fleet:1:train) fleet fleet:1:train 1 "$episodes" ;;
+    fleet:2:train) fleet fleet:2:train 2 "$episodes" ;;
+    fleet:1:notrain) fleet fleet:1:notrain 1 "$free_episodes" --updates-per-step 0 ;;
+    fleet:2:notrain) fleet fleet:2:notrain 2 "$free_episodes" --updates-per-step 0 ;;
+    *) echo "bench.sh: no benchmark of kind '$1'" >&2; return 1 ;;
+  esac
+}
+
+for kind in learner prior actor fleet:1:train fleet:2:train fleet:1:notrain fleet:2:notrain; do
+  bench "$kind"
+done
 
 machine "load after (uptime)" "$(uptime)"
-"$bin/learner" bench --report "$records" >"$out"
-echo "bench.sh: wrote $out" >&2
+if [[ -z "$compare" ]]; then
+  "$bin/learner" bench --report "$records" >"$out"
+  echo "bench.sh: wrote $out" >&2
+  exit 0
+fi
+# The binaries decide which figures look worse; a busy machine makes a figure look worse now
+# and then, so those benchmarks run once more and the best run counts.
+rerun=$work/rerun.txt
+"$bin/learner" bench --compare "$compare" --records "$records" --rerun-file "$rerun" >/dev/null
+if [[ -s "$rerun" ]]; then
+  echo "bench.sh: looking worse, measured again: $(tr '\n' ' ' <"$rerun")" >&2
+  # fd 3: the benchmarks must not read the list as their stdin
+  while read -r kind <&3; do
+    bench "$kind"
+  done 3<"$rerun"
+fi
+"$bin/learner" bench --compare "$compare" --records "$records"

@@ -109,7 +109,7 @@ start() {
   bin=$(bin_dir)
   case "$comp" in
     prior)
-      args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet")
+      args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet" --domain "$domain")
       ;;
     learner)
       args=("$bin/learner" --fleet "$fleet" --domain "$domain" --method "$method" --episodes "$episodes"

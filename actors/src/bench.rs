@@ -65,7 +65,6 @@ fn steps_per_s(
     let mut pending: Vec<WireTransition> = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
     let mut prior_states = Vec::with_capacity(envs.len());
     let mut prior_seeds = Vec::with_capacity(envs.len());
-    let mut prior_raw = Vec::with_capacity(envs.len());
     let mut prior_slots = Vec::with_capacity(envs.len());
     let timeout = Duration::from_secs(2);
     let warmup = Duration::from_secs_f64((seconds * 0.1).min(0.5));
@@ -92,12 +91,10 @@ fn steps_per_s(
         let choices: Vec<Choice> = envs.iter_mut().map(|e| e.choose()).collect();
         prior_states.clear();
         prior_seeds.clear();
-        prior_raw.clear();
-        prior_slots.clear();
+            prior_slots.clear();
         for (i, c) in choices.iter().enumerate() {
             if let Choice::Prior { seed } = c {
-                prior_states.push(envs[i].scaled_state());
-                prior_raw.push(envs[i].state());
+                prior_states.push(envs[i].state());
                 prior_seeds.push(*seed);
                 prior_slots.push(i);
             }
@@ -115,7 +112,7 @@ fn steps_per_s(
             match &mut prior {
                 PriorSource::None => bail!("eps 0 asked the prior"),
                 PriorSource::InProcess(model) => {
-                    let answer = model.sample_batch(&prior_raw, &prior_seeds);
+                    let answer = model.sample_batch(&prior_states, &prior_seeds);
                     for (k, &i) in prior_slots.iter().enumerate() {
                         actions[i] = answer[k];
                     }
@@ -125,10 +122,7 @@ fn steps_per_s(
                         Some(answer) => {
                             for (k, &i) in prior_slots.iter().enumerate() {
                                 let a = answer[k];
-                                actions[i] = [
-                                    (a[0] as f64).clamp(-1.0, 1.0),
-                                    (a[1] as f64).clamp(-1.0, 1.0),
-                                ];
+                                actions[i] = [a[0] as f64, a[1] as f64];
                             }
                         }
                         None => unanswered += 1,

@@ -177,6 +177,7 @@ fn run(args: &Args) -> Result<()> {
         )?;
     }
     let mut prior = PriorClient::new(&node, fleet, args.id)?;
+    prior.expect_domain(args.domain.fingerprint());
     let waker = Waker::new(Duration::ZERO)?;
 
     // The learner's first policy tells the run's seed, method and mode.
@@ -339,7 +340,7 @@ fn run(args: &Args) -> Result<()> {
         prior_slots.clear();
         for (i, c) in choices.iter().enumerate() {
             if let Choice::Prior { seed } = c {
-                prior_states.push(envs[i].scaled_state());
+                prior_states.push(envs[i].state());
                 prior_seeds.push(*seed);
                 prior_slots.push(i);
             }
@@ -363,10 +364,8 @@ fn run(args: &Args) -> Result<()> {
                                 "the prior answered a non-finite action {a:?}: its model is broken"
                             );
                         }
-                        actions[i] = [
-                            (a[0] as f64).clamp(-1.0, 1.0),
-                            (a[1] as f64).clamp(-1.0, 1.0),
-                        ];
+                        // already PriorModel::sample's clipped action
+                        actions[i] = [a[0] as f64, a[1] as f64];
                     }
                 }
                 None => {

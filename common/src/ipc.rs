@@ -100,7 +100,7 @@ pub type Ipc = iceoryx2::service::ipc::Service;
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 4;
+pub const SCHEMA_VERSION: u32 = 5;
 /// State dimension the messages were built for.
 pub const STATE_DIM: usize = 2;
 /// Action dimension the messages were built for.
@@ -171,8 +171,9 @@ pub struct PriorRequest {
     pub count: u32,
     /// Client-chosen id echoed in the response (per client, increasing).
     pub request_id: u64,
-    /// States scaled to [-1, 1]^2 by the domain's bounding box (what the networks see).
-    pub states: [[f32; STATE_DIM]; MAX_PRIOR_BATCH],
+    /// Raw (unscaled) states, in f64 as the environment holds them: the prior scales them with
+    /// its model's own domain, exactly as `PriorModel::sample` does in solo runs.
+    pub states: [[f64; STATE_DIM]; MAX_PRIOR_BATCH],
     /// One seed per state: a sample is a pure function of (model, state, seed).
     pub seeds: [u64; MAX_PRIOR_BATCH],
 }
@@ -190,7 +191,11 @@ pub struct PriorResponse {
     pub _pad: u32,
     /// The request's `request_id`.
     pub request_id: u64,
-    /// Sampled actions (not clipped: the environment clips).
+    /// `Domain::fingerprint` of the domain the serving model was trained for: an actor of
+    /// another domain refuses the answer.
+    pub domain_fingerprint: u64,
+    /// `PriorModel::sample` of each state: clipped to `[-1, 1]^2`, and exact in f32 (the
+    /// model's f32 sample, clipped), so widening gives solo's f64 action bit for bit.
     pub actions: [[f32; ACTION_DIM]; MAX_PRIOR_BATCH],
 }
 
@@ -498,8 +503,8 @@ const _: () = {
     assert!(std::mem::size_of::<CreditHeader>() == 32);
     assert!(std::mem::size_of::<Credit>() == 24);
     assert!(std::mem::size_of::<Ack>() == 32);
-    assert!(std::mem::size_of::<PriorRequest>() == 32 + 16 * MAX_PRIOR_BATCH);
-    assert!(std::mem::size_of::<PriorResponse>() == 32 + 8 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorRequest>() == 32 + 24 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorResponse>() == 40 + 8 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PolicyHeader>() == 120);
     assert!(std::mem::size_of::<Control>() == 24);
 };
@@ -2258,8 +2263,14 @@ pub struct PriorClient {
     actor: u32,
     next_request_id: u64,
     spin: Duration,
+    /// Recent round trips (exponential average, seconds): how long to keep spinning.
+    recent_s: f64,
+    expect_domain: Option<u64>,
     actions: Vec<[f32; ACTION_DIM]>,
 }
+
+/// Longest a [`PriorClient`] spins (yielding its core) for an answer it expects soon.
+pub const MAX_PRIOR_SPIN: Duration = Duration::from_micros(500);
 
 impl PriorClient {
     /// The client of actor `actor` (its id routes the prior's wake-up to `F/actor/{actor}/wake`).
@@ -2280,22 +2291,34 @@ impl PriorClient {
             actor,
             next_request_id: 0,
             spin: DEFAULT_SPIN,
+            recent_s: 0.0,
+            expect_domain: None,
             actions: Vec::with_capacity(MAX_PRIOR_BATCH),
         })
     }
 
-    /// Changes the busy-wait before sleeping (default [`DEFAULT_SPIN`]).
+    /// Changes the shortest busy-wait before sleeping (default [`DEFAULT_SPIN`]). The client
+    /// spins longer, up to twice its recent round trips (at most [`MAX_PRIOR_SPIN`]): a
+    /// waiting actor has nothing else to do, and a sleep costs a wake-up of several µs (the
+    /// profile of 64-state requests showed the client asleep for every answer).
     pub fn set_spin(&mut self, spin: Duration) {
         self.spin = spin;
     }
 
-    /// Asks the prior for one action per (scaled) state with its seed. Returns the actions in
+    /// Refuse answers of a prior whose model was trained for another domain than the one with
+    /// this `Domain::fingerprint`.
+    pub fn expect_domain(&mut self, fingerprint: u64) {
+        self.expect_domain = Some(fingerprint);
+    }
+
+    /// Asks the prior for one action per raw state with its seed. Returns the actions in
     /// order, or `Ok(None)` when no prior is connected, the timeout passes, or termination was
     /// requested (check [`termination_requested`]): fall back and count it. A response with a
-    /// mismatching header is an error.
+    /// mismatching header, or from a model of another domain than [`PriorClient::expect_domain`]'s,
+    /// is an error.
     pub fn request(
         &mut self,
-        states: &[[f32; STATE_DIM]],
+        states: &[[f64; STATE_DIM]],
         seeds: &[u64],
         timeout: Duration,
     ) -> Result<Option<&[[f32; ACTION_DIM]]>> {
@@ -2330,6 +2353,9 @@ impl PriorClient {
             return Ok(None);
         }
         notify(&self.wake, &self.wake_name)?;
+        let spin = self
+            .spin
+            .max(Duration::from_secs_f64(2.0 * self.recent_s).min(MAX_PRIOR_SPIN));
 
         loop {
             // Read the connection state before receiving: the server sends, then drops the
@@ -2346,6 +2372,20 @@ impl PriorClient {
                             r.count
                         );
                     }
+                    if let Some(want) = self.expect_domain {
+                        if r.domain_fingerprint != want {
+                            bail!(
+                                "the prior serves a model trained for another domain (domain fingerprint {:016x}, this actor's is {want:016x}): give `prior serve` a model trained for this domain, or run the actors with the model's domain",
+                                r.domain_fingerprint
+                            );
+                        }
+                    }
+                    let took = start.elapsed().as_secs_f64();
+                    self.recent_s = if self.recent_s == 0.0 {
+                        took
+                    } else {
+                        0.8 * self.recent_s + 0.2 * took
+                    };
                     self.actions.clear();
                     self.actions.extend_from_slice(&r.actions[..n]);
                     return Ok(Some(&self.actions));
@@ -2357,7 +2397,7 @@ impl PriorClient {
             if disconnected || elapsed >= timeout || termination_requested() {
                 return Ok(None);
             }
-            if elapsed < self.spin {
+            if elapsed < spin {
                 std::thread::yield_now();
                 continue;
             }
@@ -2382,11 +2422,13 @@ pub struct PriorServer {
     services: Services,
     pending: Vec<PriorActive>,
     notifiers: HashMap<u32, Notifier<Ipc>>,
+    domain_fingerprint: u64,
 }
 
 impl PriorServer {
-    /// The server of fleet `fleet`.
-    pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
+    /// The server of fleet `fleet` for a model trained for the domain with this
+    /// `Domain::fingerprint` (every response carries it).
+    pub fn new(node: &Node<Ipc>, fleet: &str, domain_fingerprint: u64) -> Result<Self> {
         let services = Services::new(fleet)?;
         let server = prior_service(node, fleet)?
             .server_builder()
@@ -2399,6 +2441,7 @@ impl PriorServer {
             services,
             pending: Vec::new(),
             notifiers: HashMap::new(),
+            domain_fingerprint,
         })
     }
 
@@ -2410,10 +2453,13 @@ impl PriorServer {
             match self.server.receive() {
                 Ok(Some(active)) => {
                     let r = active.payload();
-                    let what = format!("prior request {} from actor {}", r.request_id, r.actor);
-                    r.header.check(&what)?;
+                    // named only on the error paths (a format per request showed in profiles)
+                    let what = || format!("prior request {} from actor {}", r.request_id, r.actor);
+                    if r.header != MsgHeader::current() {
+                        r.header.check(&what())?;
+                    }
                     if r.count == 0 || r.count as usize > MAX_PRIOR_BATCH {
-                        bail!("{what}: count {} is not in 1..={MAX_PRIOR_BATCH}", r.count);
+                        bail!("{}: count {} is not in 1..={MAX_PRIOR_BATCH}", what(), r.count);
                     }
                     self.pending.push(active);
                 }
@@ -2452,6 +2498,7 @@ impl PriorServer {
             msg.header = MsgHeader::current();
             msg.count = req.count;
             msg.request_id = req.request_id;
+            msg.domain_fingerprint = self.domain_fingerprint;
             fill(i, &req, &mut msg.actions[..n]);
             // SAFETY: zero() initialised the whole payload.
             let response = unsafe { response.assume_init() };

@@ -2,8 +2,10 @@
 //! mixture density network, DDPG), replay, exploration, file formats and the iceoryx2 fleet
 //! plumbing. Every binary is a thin loop around this crate.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod cli;
+pub mod colwise;
 pub mod ddpg;
 pub mod domain;
 pub mod explore;

@@ -31,10 +31,12 @@
 //! A sample is a pure function of (model, state, seed): a fresh `StdRng::seed_from_u64(seed)`,
 //! one uniform to pick the component by `pi`, then `n` standard normals `z` and
 //! `a = mu + A⁻¹ z` by back substitution on the upper-triangular `A` (`Cov(A⁻¹ z) = (AᵀA)⁻¹`).
-//! The network is evaluated with [`Mlp::predict_colwise`], whose per-column result does not
-//! depend on the batch, so [`Mdn::sample_batch`] is bitwise identical to [`Mdn::sample`] per
-//! state. The mixture maths of sampling runs in `f64`, the network in `f32`.
+//! The network is evaluated with [`crate::colwise::forward`] (the numbers of
+//! [`Mlp::predict_colwise`], as blocked matrix products over the batch), whose per-column result
+//! does not depend on the batch, so [`Mdn::sample_batch`] is bitwise identical to
+//! [`Mdn::sample`] per state. The mixture maths of sampling runs in `f64`, the network in `f32`.
 
+use crate::colwise;
 use crate::nn::{Activation, Adam, AdamConfig, Mlp, MlpTape, Scalar};
 use anyhow::{ensure, Result};
 use nalgebra::DMatrix;
@@ -304,39 +306,47 @@ pub fn decode_mixture(
     (weights, means, factors)
 }
 
-/// One draw from the mixture in `output` (f64 column): one uniform picks the component, then
-/// `n` standard normals; always consumes exactly `1 + n` variates.
-fn draw(output: &[f64], k: usize, n: usize, rng: &mut StdRng, out: &mut [f32]) {
+/// One draw from the mixture in `output` (one network output column, widened to f64 element by
+/// element): one uniform picks the component, then `n` standard normals into `z` (length `n`,
+/// scratch, so that a batch allocates nothing per sample); always consumes exactly `1 + n`
+/// variates.
+fn draw(output: &[f32], k: usize, n: usize, rng: &mut StdRng, z: &mut [f64], out: &mut [f32]) {
     let p = params_per_component(n);
-    let lmax = (0..k)
-        .map(|ci| output[ci * p])
-        .fold(f64::NEG_INFINITY, f64::max);
-    let total: f64 = (0..k).map(|ci| (output[ci * p] - lmax).exp()).sum();
+    let o = |i: usize| output[i] as f64;
+    let lmax = (0..k).map(|ci| o(ci * p)).fold(f64::NEG_INFINITY, f64::max);
+    let total: f64 = (0..k).map(|ci| (o(ci * p) - lmax).exp()).sum();
     let u: f64 = rng.random::<f64>() * total;
     let mut acc = 0.0;
     let mut comp = k - 1;
     for ci in 0..k {
-        acc += (output[ci * p] - lmax).exp();
+        acc += (o(ci * p) - lmax).exp();
         if u < acc {
             comp = ci;
             break;
         }
     }
-    let b = &output[comp * p..(comp + 1) * p];
-    let mut v: Vec<f64> = (0..n)
-        .map(|_| rng.sample::<f64, _>(StandardNormal))
-        .collect();
-    // back substitution: A v' = z, in place (v holds z, then the solution)
+    let b = comp * p;
+    for v in z.iter_mut() {
+        *v = rng.sample::<f64, _>(StandardNormal);
+    }
+    // back substitution: A v' = z, in place (z holds z, then the solution)
     for i in (0..n).rev() {
-        let mut s = v[i];
+        let mut s = z[i];
         for j in i + 1..n {
-            s -= b[1 + 2 * n + offdiag_index(i, j, n)] * v[j];
+            s -= o(b + 1 + 2 * n + offdiag_index(i, j, n)) * z[j];
         }
-        v[i] = s / clamp_diag(b[1 + n + i]).exp();
+        z[i] = s / clamp_diag(o(b + 1 + n + i)).exp();
     }
     for i in 0..n {
-        out[i] = (b[1 + i] + v[i]) as f32;
+        out[i] = (o(b + 1 + i) + z[i]) as f32;
     }
+}
+
+/// Reusable buffers of [`Mdn::sample_batch_into`].
+#[derive(Clone, Debug, Default)]
+pub struct SampleWorkspace {
+    net: colwise::Workspace,
+    z: Vec<f64>,
 }
 
 /// Mean NLL and its gradient w.r.t. the body's parameters (flat order), generic so that the
@@ -611,16 +621,21 @@ impl Mdn {
         sum / total as f64
     }
 
-    /// The raw network outputs for one state, in f64 (batch-independent evaluation).
-    fn outputs_for(&self, x_scaled: &[f32]) -> Vec<f64> {
+    /// The raw network outputs for one state (batch-independent evaluation: the same numbers
+    /// as that state's column of any batch, see [`crate::colwise`]).
+    fn outputs_f32(&self, x_scaled: &[f32]) -> Vec<f32> {
         assert_eq!(
             x_scaled.len(),
             self.input_dim,
             "state dimension != MDN input dimension"
         );
-        let x = DMatrix::from_column_slice(self.input_dim, 1, x_scaled);
-        self.body
-            .predict_colwise(&x)
+        let mut ws = colwise::Workspace::default();
+        colwise::forward(&self.body, x_scaled, 1, &mut ws).to_vec()
+    }
+
+    /// [`Mdn::outputs_f32`] widened to f64.
+    fn outputs_for(&self, x_scaled: &[f32]) -> Vec<f64> {
+        self.outputs_f32(x_scaled)
             .iter()
             .map(|&v| v as f64)
             .collect()
@@ -670,13 +685,15 @@ impl Mdn {
     /// One sample at a state: a pure function of (model, `x_scaled`, `seed`). Callers that
     /// sample many states should give each its own seed (equal seeds give correlated noise).
     pub fn sample(&self, x_scaled: &[f32], seed: u64) -> Vec<f32> {
-        let out = self.outputs_for(x_scaled);
+        let out = self.outputs_f32(x_scaled);
         let mut a = vec![0.0f32; self.action_dim];
+        let mut z = vec![0.0f64; self.action_dim];
         draw(
             &out,
             self.components,
             self.action_dim,
             &mut StdRng::seed_from_u64(seed),
+            &mut z,
             &mut a,
         );
         a
@@ -685,11 +702,12 @@ impl Mdn {
     /// `count` samples at one state from one RNG stream seeded with `seed` (column `i` is draw
     /// `i`; column 0 equals `sample(x_scaled, seed)`). Returns `(n, count)`.
     pub fn sample_n(&self, x_scaled: &[f32], count: usize, seed: u64) -> DMatrix<f32> {
-        let out = self.outputs_for(x_scaled);
+        let out = self.outputs_f32(x_scaled);
         let mut rng = StdRng::seed_from_u64(seed);
         let mut res = DMatrix::<f32>::zeros(self.action_dim, count);
+        let mut z = vec![0.0f64; self.action_dim];
         for col in res.as_mut_slice().chunks_exact_mut(self.action_dim) {
-            draw(&out, self.components, self.action_dim, &mut rng, col);
+            draw(&out, self.components, self.action_dim, &mut rng, &mut z, col);
         }
         res
     }
@@ -697,34 +715,55 @@ impl Mdn {
     /// One sample per column of `xs` (`(in, batch)`) with `seeds[j]` for column `j`, from ONE
     /// batched forward pass; bitwise identical to `sample(xs.column(j), seeds[j])`.
     pub fn sample_batch(&self, xs: &DMatrix<f32>, seeds: &[u64]) -> DMatrix<f32> {
-        assert_eq!(
-            xs.nrows(),
-            self.input_dim,
-            "state dimension != MDN input dimension"
-        );
-        assert_eq!(xs.ncols(), seeds.len(), "one seed per state");
-        let out = self.body.predict_colwise(xs);
-        let p = output_dim(self.components, self.action_dim);
         let mut res = DMatrix::<f32>::zeros(self.action_dim, xs.ncols());
-        let mut o64 = vec![0.0f64; p];
-        for ((oc, rc), &seed) in out
-            .as_slice()
+        self.sample_batch_into(
+            xs.as_slice(),
+            seeds,
+            res.as_mut_slice(),
+            &mut SampleWorkspace::default(),
+        );
+        res
+    }
+
+    /// [`Mdn::sample_batch`] on column-major slices (`xs` is `(in, batch)`, `out` is
+    /// `(n, batch)`) with reusable buffers: the forward pass is one blocked matrix product per
+    /// layer over the whole batch, and nothing is allocated per sample.
+    pub fn sample_batch_into(
+        &self,
+        xs: &[f32],
+        seeds: &[u64],
+        out: &mut [f32],
+        ws: &mut SampleWorkspace,
+    ) {
+        let batch = seeds.len();
+        assert_eq!(
+            xs.len(),
+            self.input_dim * batch,
+            "one state of the MDN's input dimension per seed"
+        );
+        assert_eq!(out.len(), self.action_dim * batch, "one action per seed");
+        if batch == 0 {
+            return;
+        }
+        let SampleWorkspace { net, z } = ws;
+        z.clear();
+        z.resize(self.action_dim, 0.0);
+        let o = colwise::forward(&self.body, xs, batch, net);
+        let p = output_dim(self.components, self.action_dim);
+        for ((oc, rc), &seed) in o
             .chunks_exact(p)
-            .zip(res.as_mut_slice().chunks_exact_mut(self.action_dim))
+            .zip(out.chunks_exact_mut(self.action_dim))
             .zip(seeds)
         {
-            for (d, &s) in o64.iter_mut().zip(oc) {
-                *d = s as f64;
-            }
             draw(
-                &o64,
+                oc,
                 self.components,
                 self.action_dim,
                 &mut StdRng::seed_from_u64(seed),
+                z,
                 rc,
             );
         }
-        res
     }
 
     /// Minibatch Adam on the mean NLL with per-epoch shuffling (from `rng`) and early stopping

@@ -6,7 +6,7 @@
 //!   trained for, shared by `prior` (train / sample / serve) and the learner (`--method cap`).
 
 use crate::domain::{Domain, Point};
-use crate::mdn::{Mdn, MdnConfig};
+use crate::mdn::{Mdn, MdnConfig, SampleWorkspace};
 use anyhow::{bail, Context, Result};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
@@ -278,17 +278,11 @@ impl PriorModel {
     /// identical to [`PriorModel::sample`] per state.
     pub fn sample_batch(&self, raw_states: &[Point], seeds: &[u64]) -> Vec<[f64; 2]> {
         assert_eq!(raw_states.len(), seeds.len(), "one seed per state");
-        if raw_states.is_empty() {
-            return Vec::new();
-        }
-        let mut xs = DMatrix::<f32>::zeros(2, raw_states.len());
-        for (j, s) in raw_states.iter().enumerate() {
-            let z = self.scale(*s);
-            xs[(0, j)] = z[0];
-            xs[(1, j)] = z[1];
-        }
-        let out = self.mdn.sample_batch(&xs, seeds);
-        out.column_iter()
+        let xs: Vec<f32> = raw_states.iter().flat_map(|s| self.scale(*s)).collect();
+        let mut out = vec![0f32; 2 * raw_states.len()];
+        self.mdn
+            .sample_batch_into(&xs, seeds, &mut out, &mut SampleWorkspace::default());
+        out.chunks_exact(2)
             .map(|c| [clip(c[0]), clip(c[1])])
             .collect()
     }

@@ -151,12 +151,12 @@ fn prior_round_trip_between_threads() {
     const ROUNDS_1: usize = 2000;
     const ROUNDS_256: usize = 200;
     const WARMUP: usize = 100;
-    let total = WARMUP + ROUNDS_1 + ROUNDS_256;
+    let total = WARMUP + ROUNDS_1 + ROUNDS_256 + 2;
     let (ready_tx, ready_rx) = mpsc::channel();
     let server_fleet = fleet.0.clone();
     let server = thread::spawn(move || -> anyhow::Result<usize> {
         let node = open_node(&server_fleet, 2, "prior")?;
-        let mut server = PriorServer::new(&node, &server_fleet)?;
+        let mut server = PriorServer::new(&node, &server_fleet, 77)?;
         let waker = Waker::new(DEFAULT_SPIN)?;
         ready_tx.send(()).unwrap();
         let mut served = 0;
@@ -172,7 +172,7 @@ fn prior_round_trip_between_threads() {
             served += server.respond_all(&node, |_, req, out| {
                 for (k, a) in out.iter_mut().enumerate() {
                     let s = req.states[k];
-                    *a = [-s[0] + req.seeds[k] as f32, -s[1]];
+                    *a = [(-s[0]) as f32 + req.seeds[k] as f32, (-s[1]) as f32];
                 }
             })?;
         }
@@ -184,7 +184,7 @@ fn prior_round_trip_between_threads() {
     let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
     let timeout = Duration::from_secs(2);
     let mut round = |n: usize, i: usize| {
-        let states: Vec<[f32; 2]> = (0..n).map(|k| [k as f32 * 0.01, i as f32]).collect();
+        let states: Vec<[f64; 2]> = (0..n).map(|k| [k as f64 * 0.01, i as f64]).collect();
         let seeds: Vec<u64> = (0..n as u64).map(|k| k + i as u64).collect();
         let actions = client
             .request(&states, &seeds, timeout)
@@ -192,7 +192,10 @@ fn prior_round_trip_between_threads() {
             .expect("prior timed out");
         assert_eq!(actions.len(), n);
         for k in 0..n {
-            assert_eq!(actions[k], [-states[k][0] + seeds[k] as f32, -states[k][1]]);
+            assert_eq!(
+                actions[k],
+                [(-states[k][0]) as f32 + seeds[k] as f32, (-states[k][1]) as f32]
+            );
         }
     };
     for i in 0..WARMUP {
@@ -208,6 +211,17 @@ fn prior_round_trip_between_threads() {
         round(256, i);
     }
     let rt256 = t.elapsed() / ROUNDS_256 as u32;
+    // the server's model is for domain fingerprint 77: a client of another domain refuses it
+    client.expect_domain(78);
+    let e = format!(
+        "{:#}",
+        client
+            .request(&[[0.0, 0.0]], &[1], timeout)
+            .expect_err("an answer from another domain's model must be refused")
+    );
+    assert!(e.contains("another domain"), "{e}");
+    client.expect_domain(77);
+    assert!(client.request(&[[0.0, 0.0]], &[1], timeout).unwrap().is_some());
     println!(
         "PriorClient round trip (two threads, events + {:?} spin): {:.1} us for 1 state, {:.1} us for 256 states",
         DEFAULT_SPIN,
@@ -234,7 +248,7 @@ fn prior_request_without_server_or_answer_returns_none() {
 
     // a server that never answers: the client times out
     let prior_node = open_node(&fleet, 1, "prior").unwrap();
-    let mut server = PriorServer::new(&prior_node, &fleet).unwrap();
+    let mut server = PriorServer::new(&prior_node, &fleet, 0).unwrap();
     let t = Instant::now();
     let r = client
         .request(&[[0.0, 0.0]], &[1], Duration::from_millis(100))
@@ -259,7 +273,7 @@ fn prior_request_without_server_or_answer_returns_none() {
     assert_eq!(server.drain().unwrap(), 0);
 
     assert!(client.request(&[], &[], Duration::ZERO).is_err());
-    let too_many = vec![[0.0f32; 2]; MAX_PRIOR_BATCH + 1];
+    let too_many = vec![[0.0f64; 2]; MAX_PRIOR_BATCH + 1];
     assert!(client
         .request(&too_many, &vec![0; MAX_PRIOR_BATCH + 1], Duration::ZERO)
         .is_err());
@@ -551,7 +565,7 @@ fn fleet_files_carry_its_prefix_and_purge_removes_only_them() {
         let node = open_node(&fleet, 1, "learner").unwrap();
         let _sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
         let _pol = PolicyPublisher::new(&node, &fleet, 10).unwrap();
-        let _srv = PriorServer::new(&node, &fleet).unwrap();
+        let _srv = PriorServer::new(&node, &fleet, 0).unwrap();
         let _cli = PriorClient::new(&node, &fleet, 0).unwrap();
         let files = mine(&paths);
         assert!(
@@ -598,7 +612,7 @@ fn longest_fleet_name_works_end_to_end() {
     let node = open_node(&fleet, 64, "learner").unwrap();
     let mut sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
     let mut publ = ExperiencePublisher::new(&node, &fleet, 63, 1, Duration::from_secs(1)).unwrap();
-    let _srv = PriorServer::new(&node, &fleet).unwrap();
+    let _srv = PriorServer::new(&node, &fleet, 0).unwrap();
     let _cli = PriorClient::new(&node, &fleet, 63).unwrap();
     let _pol = PolicyPublisher::new(&node, &fleet, 10).unwrap();
     let _psub = PolicySubscriber::new(&node, &fleet).unwrap();
@@ -840,7 +854,7 @@ fn child_prior_server() {
         return;
     };
     let node = open_node(&fleet, 2, "prior").unwrap();
-    let mut server = PriorServer::new(&node, &fleet).unwrap();
+    let mut server = PriorServer::new(&node, &fleet, 0).unwrap();
     let mut control = ControlSubscriber::new(&node, &fleet).unwrap();
     let waker = Waker::new(DEFAULT_SPIN).unwrap();
     println!("READY");
@@ -853,7 +867,7 @@ fn child_prior_server() {
             server
                 .respond_all(&node, |_, req, out| {
                     for (k, a) in out.iter_mut().enumerate() {
-                        *a = [req.states[k][1], req.seeds[k] as f32];
+                        *a = [req.states[k][1] as f32, req.seeds[k] as f32];
                     }
                 })
                 .unwrap();
@@ -905,7 +919,7 @@ fn prior_round_trip_across_processes() {
     let mut control = ControlPublisher::new(&node, &fleet).unwrap();
     let timeout = Duration::from_secs(2);
     let mut measure = |n: usize, rounds: usize| -> Duration {
-        let states: Vec<[f32; 2]> = (0..n).map(|k| [0.0, k as f32]).collect();
+        let states: Vec<[f64; 2]> = (0..n).map(|k| [0.0, k as f64]).collect();
         let seeds: Vec<u64> = (0..n as u64).map(|k| 7 * k).collect();
         for _ in 0..50 {
             client.request(&states, &seeds, timeout).unwrap().unwrap();

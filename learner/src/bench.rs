@@ -10,6 +10,7 @@ use nalgebra::DMatrix;
 use rand::Rng;
 use std::time::Instant;
 
+mod compare;
 mod report;
 
 #[derive(Args, Debug)]
@@ -27,6 +28,21 @@ pub struct BenchArgs {
     /// `kind<TAB>command<TAB>json` lines that scripts/bench.sh collects.
     #[arg(long)]
     report: Option<std::path::PathBuf>,
+    /// Instead of benchmarking, compare the figures of this committed BENCHMARKS.md with the
+    /// new run in --records (scripts/bench.sh --compare); fails when a guarded figure is more
+    /// than --tolerance worse.
+    #[arg(long, requires = "records")]
+    compare: Option<std::path::PathBuf>,
+    /// The new run's `kind<TAB>command<TAB>json` records (with --compare).
+    #[arg(long)]
+    records: Option<std::path::PathBuf>,
+    /// With --compare: write the kinds that hold a worse figure to this file (one per line,
+    /// empty when none) and succeed, so that the script repeats them before the verdict.
+    #[arg(long)]
+    rerun_file: Option<std::path::PathBuf>,
+    /// With --compare: how much worse a guarded figure may be (0.15 = 15%).
+    #[arg(long, default_value_t = 0.15)]
+    tolerance: f64,
 }
 
 /// GFLOP/s of an `n³` f32 product through nalgebra (matrixmultiply): the best of `trials`
@@ -61,6 +77,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     if let Some(path) = &args.report {
         print!("{}", report::render(path)?);
         return Ok(());
+    }
+    if let Some(committed) = &args.compare {
+        let records = args.records.as_deref().expect("clap requires --records");
+        return compare::run(committed, records, args.rerun_file.as_deref(), args.tolerance);
     }
     anyhow::ensure!(
         args.batch > 0 && args.updates > 0 && args.replay > 0,

@@ -1,11 +1,16 @@
 //! `prior bench --model M`: the cost of one prior sample in-process (`PriorModel::sample`) and
-//! through a live `prior serve` over iceoryx2 (`PriorClient::request`, the way an actor asks),
-//! one state per request and 64 states per request. The server is this binary, spawned as
-//! `prior serve` on a fleet of its own, stopped with SIGTERM and purged
-//! at the end. The last stdout line is one JSON object of the figures.
+//! through a live `prior serve` over iceoryx2 (`PriorClient::request`, the way an actor asks):
+//! one-state round trips, and batched throughput at `--batch` states per request and at the
+//! actor's request sizes with 1, 8 and 64 environment copies, in-process
+//! (`PriorModel::sample_batch`, the server's work alone) against IPC in the same rounds. The
+//! server is this binary, spawned as `prior serve` on a fleet of its own, stopped with SIGTERM
+//! and purged at the end. The last stdout line is one JSON object of the figures
+//! ([`common::bench::PriorFigures`]). `MDNP_BENCH_SLOWDOWN=F` stretches every timed section F
+//! times (tests of `learner bench --compare`).
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use common::bench::{self, BatchFigures, PriorFigures, PRIOR_BATCH_SIZES};
 use common::ipc::{self, PriorClient};
 use common::prior_model::{derive_seed, PriorModel};
 use std::path::PathBuf;
@@ -22,9 +27,12 @@ pub struct BenchArgs {
     /// Timed one-state IPC round trips (after 500 warm-up round trips).
     #[arg(long, default_value_t = 5_000)]
     roundtrips: usize,
-    /// Timed batched requests.
+    /// Timed batched requests of `--batch` states (each request size gets as many samples).
     #[arg(long, default_value_t = 2_000)]
     batches: usize,
+    /// Rounds of interleaved in-process and IPC batched timings (medians are reported).
+    #[arg(long, default_value_t = 5)]
+    rounds: usize,
     /// States per batched request (at most 256).
     #[arg(long, default_value_t = 64)]
     batch: usize,
@@ -54,14 +62,15 @@ fn states(model: &PriorModel, n: usize) -> Vec<[f64; 2]> {
 
 pub fn run(args: &BenchArgs) -> Result<()> {
     anyhow::ensure!(
-        args.samples > 0 && args.roundtrips > 0 && args.batches > 0,
-        "--samples, --roundtrips and --batches must be positive"
+        args.samples > 0 && args.roundtrips > 0 && args.batches > 0 && args.rounds > 0,
+        "--samples, --roundtrips, --batches and --rounds must be positive"
     );
     anyhow::ensure!(
         (1..=ipc::MAX_PRIOR_BATCH).contains(&args.batch),
         "--batch must be in 1..={}",
         ipc::MAX_PRIOR_BATCH
     );
+    let slow = bench::slowdown()?;
     let model = PriorModel::load(&args.model)?;
     let pool = states(&model, 4096);
 
@@ -74,21 +83,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let s = pool[i % pool.len()];
         let t = Instant::now();
         std::hint::black_box(model.sample(s, derive_seed(1, i as u64, 0)));
+        bench::stretch(t, slow);
         times.push(t.elapsed());
     }
     let inproc_p50 = quantile_us(&mut times, 0.5);
     let inproc_p99 = quantile_us(&mut times, 0.99);
-    // In-process, batched: the server's forward pass alone.
-    let batch_states: Vec<[f64; 2]> = pool[..args.batch].to_vec();
-    let t = Instant::now();
-    let reps = args.batches;
-    for r in 0..reps {
-        let seeds: Vec<u64> = (0..args.batch as u64)
-            .map(|k| derive_seed(2, r as u64, k))
-            .collect();
-        std::hint::black_box(model.sample_batch(&batch_states, &seeds));
-    }
-    let inproc_batched = (reps * args.batch) as f64 / t.elapsed().as_secs_f64();
 
     // Through a live server.
     let fleet = args
@@ -102,55 +101,78 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             &fleet,
         )?;
         let node = ipc::open_node(&fleet, 0, "prior-bench")?;
-        let measured = measure_ipc(&node, &fleet, &model, &pool, args);
+        let measured = measure_ipc(&node, &fleet, &model, &pool, args, slow);
         server.stop();
         drop(node);
         measured
     };
     let removed = ipc::purge_fleet(&fleet)?;
     tracing::debug!("fleet {fleet}: purged {removed} files");
-    let (mut rt, batched) = result?;
+    let (mut rt, sizes) = result?;
     let ipc_p50 = quantile_us(&mut rt, 0.5);
     let ipc_p99 = quantile_us(&mut rt, 0.99);
     let goal_p50 = 3.0 * inproc_p50 + 10.0;
+    let head = sizes
+        .iter()
+        .find(|f| f.batch == args.batch)
+        .expect("--batch is measured")
+        .clone();
+    let mut fig = PriorFigures {
+        inprocess_sample_us_p50: inproc_p50,
+        inprocess_sample_us_p99: Some(inproc_p99),
+        inprocess_batched_samples_per_s: head.inprocess_samples_per_s,
+        ipc_roundtrip_us_p50: ipc_p50,
+        ipc_roundtrip_us_p99: Some(ipc_p99),
+        ipc_batched_samples_per_s: head.ipc_samples_per_s,
+        ipc_over_inprocess_batched: Some(head.ipc_over_inprocess),
+        batch: args.batch as f64,
+        components: Some(model.mdn.components as f64),
+        ipc_over_inprocess_p50: Some(ipc_p50 / inproc_p50),
+        ipc_p50_goal_us: Some(goal_p50),
+        ipc_p50_meets_goal: Some(ipc_p50 <= goal_p50),
+        batched_meets_goal: Some(head.ipc_samples_per_s >= 200_000.0),
+        ..Default::default()
+    };
+    for f in &sizes {
+        fig.sizes.set(f);
+    }
+    let per_size: Vec<String> = sizes
+        .iter()
+        .map(|f| {
+            format!(
+                "{} states/request: {:.0} samples/s over IPC, {:.0} in-process ({:.2}x)",
+                f.batch, f.ipc_samples_per_s, f.inprocess_samples_per_s, f.ipc_over_inprocess
+            )
+        })
+        .collect();
     eprintln!(
-        "in-process sample p50 {inproc_p50:.2} us (p99 {inproc_p99:.2}); IPC round trip p50 {ipc_p50:.2} us, p99 {ipc_p99:.2} us ({:.1}x in-process; goal p50 <= {goal_p50:.1} us); batched {} states/request: {batched:.0} samples/s over IPC, {inproc_batched:.0} in-process (goal >= 200000)",
+        "in-process sample p50 {inproc_p50:.2} us (p99 {inproc_p99:.2}); IPC round trip p50 {ipc_p50:.2} us, p99 {ipc_p99:.2} us ({:.1}x in-process; goal p50 <= {goal_p50:.1} us); batched (medians of {} rounds): {}",
         ipc_p50 / inproc_p50,
-        args.batch
+        args.rounds,
+        per_size.join("; ")
     );
-    let json = serde_json::json!({
-        "inprocess_sample_us_p50": inproc_p50,
-        "inprocess_sample_us_p99": inproc_p99,
-        "inprocess_batched_samples_per_s": inproc_batched,
-        "ipc_roundtrip_us_p50": ipc_p50,
-        "ipc_roundtrip_us_p99": ipc_p99,
-        "ipc_batched_samples_per_s": batched,
-        "batch": args.batch,
-        "components": model.mdn.components,
-        "ipc_over_inprocess_p50": ipc_p50 / inproc_p50,
-        "ipc_p50_goal_us": goal_p50,
-        "ipc_p50_meets_goal": ipc_p50 <= goal_p50,
-        "batched_meets_goal": batched >= 200_000.0,
-    });
-    println!("{json}");
+    println!("{}", serde_json::to_string(&fig)?);
     Ok(())
 }
 
-/// One-state round trips (each timed) and batched throughput through `fleet`'s server.
+/// One-state round trips (each timed), then for each request size `rounds` rounds of an
+/// in-process batched timing followed by the same requests over IPC: the two figures of a round
+/// share the machine's load at that moment, and the medians over rounds are reported.
 fn measure_ipc(
     node: &iceoryx2::node::Node<ipc::Ipc>,
     fleet: &str,
     model: &PriorModel,
     pool: &[[f64; 2]],
     args: &BenchArgs,
-) -> Result<(Vec<Duration>, f64)> {
+    slow: f64,
+) -> Result<(Vec<Duration>, Vec<BatchFigures>)> {
     let mut client = PriorClient::new(node, fleet, 0)?;
-    let scaled: Vec<[f32; 2]> = pool.iter().map(|s| model.scale(*s)).collect();
+    client.expect_domain(model.domain.fingerprint());
     let timeout = Duration::from_secs(2);
     // Connect: the first requests may find no server connection yet.
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
-        if client.request(&scaled[..1], &[0], timeout)?.is_some() {
+        if client.request(&pool[..1], &[0], timeout)?.is_some() {
             break;
         }
         if Instant::now() > deadline {
@@ -160,40 +182,78 @@ fn measure_ipc(
     }
     let mut unanswered = 0usize;
     for i in 0..500u64 {
-        let k = i as usize % scaled.len();
-        if client.request(&scaled[k..=k], &[i], timeout)?.is_none() {
+        let k = i as usize % pool.len();
+        if client.request(&pool[k..=k], &[i], timeout)?.is_none() {
             unanswered += 1;
         }
     }
     let mut rt = Vec::with_capacity(args.roundtrips);
     for i in 0..args.roundtrips {
-        let k = i % scaled.len();
+        let k = i % pool.len();
         let seed = [derive_seed(3, i as u64, 0)];
         let t = Instant::now();
-        let answer = client.request(&scaled[k..=k], &seed, timeout)?;
+        let answer = client.request(&pool[k..=k], &seed, timeout)?;
+        bench::stretch(t, slow);
         rt.push(t.elapsed());
-        if answer.is_none() {
-            unanswered += 1;
+        match answer {
+            None => unanswered += 1,
+            // what the server answers is what solo sampling gives (also a test)
+            Some(a) if i < 100 => {
+                let want = model.sample(pool[k], seed[0]);
+                if [a[0][0] as f64, a[0][1] as f64] != want {
+                    bail!("the server answered {:?} for state {:?}, PriorModel::sample gives {want:?}", a[0], pool[k]);
+                }
+            }
+            Some(_) => {}
         }
     }
-    let b = args.batch;
-    let mut seeds = vec![0u64; b];
-    let t = Instant::now();
-    for r in 0..args.batches {
-        let k = (r * b) % (scaled.len() - b);
-        for (j, s) in seeds.iter_mut().enumerate() {
-            *s = derive_seed(4, r as u64, j as u64);
-        }
-        if client
-            .request(&scaled[k..k + b], &seeds, timeout)?
-            .is_none()
-        {
-            unanswered += 1;
-        }
+    let mut sizes: Vec<usize> = PRIOR_BATCH_SIZES.to_vec();
+    if !sizes.contains(&args.batch) {
+        sizes.push(args.batch);
     }
-    let batched = (args.batches * b) as f64 / t.elapsed().as_secs_f64();
+    let total = args.batches * args.batch;
+    let mut out = Vec::new();
+    for &b in &sizes {
+        // as many samples per size, at least 200 requests
+        let reps = (total / b / args.rounds).max(200 / args.rounds).max(1);
+        let mut seeds = vec![0u64; b];
+        let (mut inproc, mut over_ipc, mut ratio) = (Vec::new(), Vec::new(), Vec::new());
+        for round in 0..args.rounds {
+            let t = Instant::now();
+            for r in 0..reps {
+                let k = (r * b) % (pool.len() - b);
+                for (j, s) in seeds.iter_mut().enumerate() {
+                    *s = derive_seed(2, (round * reps + r) as u64, j as u64);
+                }
+                std::hint::black_box(model.sample_batch(&pool[k..k + b], &seeds));
+            }
+            bench::stretch(t, slow);
+            let a = (reps * b) as f64 / t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            for r in 0..reps {
+                let k = (r * b) % (pool.len() - b);
+                for (j, s) in seeds.iter_mut().enumerate() {
+                    *s = derive_seed(4, (round * reps + r) as u64, j as u64);
+                }
+                if client.request(&pool[k..k + b], &seeds, timeout)?.is_none() {
+                    unanswered += 1;
+                }
+            }
+            bench::stretch(t, slow);
+            let c = (reps * b) as f64 / t.elapsed().as_secs_f64();
+            inproc.push(a);
+            over_ipc.push(c);
+            ratio.push(c / a);
+        }
+        out.push(BatchFigures {
+            batch: b,
+            inprocess_samples_per_s: bench::median(&inproc),
+            ipc_samples_per_s: bench::median(&over_ipc),
+            ipc_over_inprocess: bench::median(&ratio),
+        });
+    }
     if unanswered > 0 {
         bail!("{unanswered} prior requests went unanswered within {timeout:?}: the figures would be wrong");
     }
-    Ok((rt, batched))
+    Ok((rt, out))
 }

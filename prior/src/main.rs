@@ -66,6 +66,10 @@ enum Command {
         /// Write this file once the server port is open (scripts wait for it).
         #[arg(long)]
         ready_file: Option<PathBuf>,
+        /// The fleet's domain (cross, pothole or a TOML domain file): a model trained for
+        /// another domain is refused. fleet.sh passes it.
+        #[arg(long, value_parser = common::cli::parse_domain)]
+        domain: Option<Domain>,
     },
     /// Collect expert state-action pairs into the expert CSV (task,sx,sy,ax,ay; docs/design.md).
     Collect {
@@ -391,8 +395,12 @@ fn main() -> ExitCode {
                 model,
                 fleet,
                 ready_file,
+                domain,
             } => {
                 let m = PriorModel::load(&model)?;
+                if let Some(d) = &domain {
+                    serve::check_domain(&m, &model, d)?;
+                }
                 serve::run(&m, &fleet, ready_file.as_deref())
             }
             Command::Collect {

@@ -1,18 +1,34 @@
-//! `prior serve --model M --fleet F`: answers the fleet's sampling requests. Each wake-up
-//! drains every pending request and runs one batched forward pass over all their states; a
-//! sample is a pure function of (model, state, seed), so answers do not depend on how
-//! requests interleave, and equal `prior sample` / `PriorModel::sample` for the same seed.
+//! `prior serve --model M --fleet F [--domain D]`: answers the fleet's sampling requests the way
+//! solo sampling does. Requests carry raw states (f64); each wake-up drains every pending request
+//! and answers all their states with one `PriorModel::sample_batch` (the model's own domain
+//! scaling, one batched forward pass, the clip to the action box). A sample is a pure function
+//! of (model, state, seed), so answers do not depend on how requests interleave, and equal
+//! `PriorModel::sample` (what `learner --solo` calls) bit for bit.
 
-use anyhow::Result;
+use anyhow::{bail, Result};
+use common::domain::Domain;
 use common::ipc::{self, ControlSubscriber, PriorServer, Wake, Waker};
 use common::prior_model::PriorModel;
-use nalgebra::DMatrix;
 use std::path::Path;
 use std::time::Duration;
 
+/// Refuses a model trained for another domain than the fleet's (`Domain::fingerprint`).
+pub fn check_domain(model: &PriorModel, model_path: &Path, fleet_domain: &Domain) -> Result<()> {
+    let (have, want) = (model.domain.fingerprint(), fleet_domain.fingerprint());
+    if have != want {
+        bail!(
+            "{} was trained for domain `{}` (fingerprint {have:016x}) but the fleet runs domain `{}` (fingerprint {want:016x}): train a prior for the fleet's domain (`prior train --domain ...`) or start the fleet with the model's domain",
+            model_path.display(),
+            model.domain.name(),
+            fleet_domain.name()
+        );
+    }
+    Ok(())
+}
+
 pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result<()> {
     let node = ipc::open_node(fleet, 0, "prior")?;
-    let mut server = PriorServer::new(&node, fleet)?;
+    let mut server = PriorServer::new(&node, fleet, model.domain.fingerprint())?;
     let mut control = ControlSubscriber::new(&node, fleet)?;
     let waker = Waker::new(ipc::DEFAULT_SPIN)?;
     common::cli::write_ready_file(ready_file)?;
@@ -23,6 +39,8 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
         "prior serving"
     );
     let mut served = 0u64;
+    let mut states: Vec<[f64; 2]> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
+    let mut seeds: Vec<u64> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
     loop {
         // A busy prior may never wait: look for a termination request every round too.
         if ipc::termination_requested() {
@@ -31,18 +49,20 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
         }
         let held = server.drain()?;
         if held > 0 {
-            // One batched forward pass over every state of every held request.
-            let (states, seeds): (Vec<[f32; 2]>, Vec<u64>) = server
-                .requests()
-                .flat_map(|r| (0..r.count as usize).map(move |i| (r.states[i], r.seeds[i])))
-                .unzip();
-            let xs = DMatrix::from_fn(2, states.len(), |r, c| states[c][r]);
-            let actions = model.mdn.sample_batch(&xs, &seeds);
+            // One batched pass over every state of every held request.
+            states.clear();
+            seeds.clear();
+            for r in server.requests() {
+                let n = r.count as usize;
+                states.extend_from_slice(&r.states[..n]);
+                seeds.extend_from_slice(&r.seeds[..n]);
+            }
+            let actions = model.sample_batch(&states, &seeds);
             let mut offset = 0;
             server.respond_all(&node, |_, req, out| {
-                for (k, slot) in out.iter_mut().enumerate() {
-                    let col = actions.column(offset + k);
-                    *slot = [col[0].clamp(-1.0, 1.0), col[1].clamp(-1.0, 1.0)];
+                for (slot, a) in out.iter_mut().zip(&actions[offset..]) {
+                    // exact: a clipped f32 sample (see PriorResponse::actions)
+                    *slot = [a[0] as f32, a[1] as f32];
                 }
                 offset += req.count as usize;
             })?;
@@ -61,7 +81,8 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
                 tracing::info!("termination requested: {served} samples served");
                 return Ok(());
             }
-            Wake::Notified(_) | Wake::Timeout => {}
+            Wake::Notified(_) => {}
+            Wake::Timeout => {}
         }
     }
 }

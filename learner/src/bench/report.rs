@@ -18,40 +18,18 @@ const PEER_STEPS_PER_S: f64 = 350.0;
 const GOAL_UPDATES_PER_S: f64 = 4_500.0;
 const GOAL_BATCHED_SAMPLES_PER_S: f64 = 200_000.0;
 const GOAL_FLEET_STEPS_PER_S: f64 = 3_500.0;
+const GOAL_INPROCESS_BATCHED_SAMPLES_PER_S: f64 = 600_000.0;
+/// Batched prior samples over IPC against in-process, measured in the same rounds.
+const GOAL_IPC_OVER_INPROCESS: f64 = 0.9;
 
-struct Record {
-    kind: String,
-    command: String,
-    json: Value,
+pub(super) struct Record {
+    pub kind: String,
+    pub command: String,
+    pub json: Value,
 }
 
-fn num(v: &Value, key: &str) -> f64 {
-    v.get(key).and_then(Value::as_f64).unwrap_or(f64::NAN)
-}
-
-fn fmt(x: f64) -> String {
-    if !x.is_finite() {
-        "n/a".into()
-    } else if x.abs() >= 1000.0 || x.fract() == 0.0 {
-        format!("{x:.0}")
-    } else if x.abs() >= 10.0 {
-        format!("{x:.1}")
-    } else {
-        format!("{x:.2}")
-    }
-}
-
-fn verdict(ok: bool, have: f64) -> &'static str {
-    if !have.is_finite() {
-        "n/a"
-    } else if ok {
-        "yes"
-    } else {
-        "no"
-    }
-}
-
-pub fn render(path: &Path) -> Result<String> {
+/// The `kind<TAB>command<TAB>payload` lines of `path`: machine facts, then the JSON records.
+pub(super) fn read_records(path: &Path) -> Result<(Vec<(String, String)>, Vec<Record>)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut machine: Vec<(String, String)> = Vec::new();
@@ -81,6 +59,37 @@ pub fn render(path: &Path) -> Result<String> {
             json,
         });
     }
+    Ok((machine, records))
+}
+
+fn num(v: &Value, key: &str) -> f64 {
+    v.get(key).and_then(Value::as_f64).unwrap_or(f64::NAN)
+}
+
+pub(super) fn fmt(x: f64) -> String {
+    if !x.is_finite() {
+        "n/a".into()
+    } else if x.abs() >= 1000.0 || x.fract() == 0.0 {
+        format!("{x:.0}")
+    } else if x.abs() >= 10.0 {
+        format!("{x:.1}")
+    } else {
+        format!("{x:.2}")
+    }
+}
+
+fn verdict(ok: bool, have: f64) -> &'static str {
+    if !have.is_finite() {
+        "n/a"
+    } else if ok {
+        "yes"
+    } else {
+        "no"
+    }
+}
+
+pub fn render(path: &Path) -> Result<String> {
+    let (machine, records) = read_records(path)?;
     let find = |kind: &str| records.iter().find(|r| r.kind == kind).map(|r| &r.json);
     let null = Value::Null;
     let learner = find("learner").unwrap_or(&null);
@@ -154,6 +163,34 @@ pub fn render(path: &Path) -> Result<String> {
         fmt(num(prior, "inprocess_batched_samples_per_s")),
         verdict(batched >= GOAL_BATCHED_SAMPLES_PER_S, batched)
     )?;
+    let inproc_batched = num(prior, "inprocess_batched_samples_per_s");
+    writeln!(
+        md,
+        "| prior in-process batched samples/s ({} states per call) | {} | >= {} | | {} |",
+        fmt(num(prior, "batch")),
+        fmt(inproc_batched),
+        fmt(GOAL_INPROCESS_BATCHED_SAMPLES_PER_S),
+        verdict(
+            inproc_batched >= GOAL_INPROCESS_BATCHED_SAMPLES_PER_S,
+            inproc_batched
+        )
+    )?;
+    for b in common::bench::PRIOR_BATCH_SIZES {
+        let ipc = num(prior, &format!("b{b}_ipc_samples_per_s"));
+        let ratio = num(prior, &format!("b{b}_ipc_over_inprocess"));
+        if ipc.is_nan() {
+            continue;
+        }
+        writeln!(
+            md,
+            "| prior samples/s at {b} state(s) per request: over IPC / in-process | {} / {} | IPC >= {} x in-process (same rounds) | {}x | {} |",
+            fmt(ipc),
+            fmt(num(prior, &format!("b{b}_inprocess_samples_per_s"))),
+            fmt(GOAL_IPC_OVER_INPROCESS),
+            fmt(ratio),
+            verdict(ratio >= GOAL_IPC_OVER_INPROCESS, ratio)
+        )?;
+    }
     for n in [1, 2] {
         let (steps, fleet_ups) = fleet_rate(&format!("fleet:{n}:train"));
         writeln!(

@@ -1,0 +1,383 @@
+//! Benchmark figures shared by the bench commands (`learner bench`, `prior bench`, `actor bench`)
+//! and by `learner bench --report / --compare`: typed, so that the committed BENCHMARKS.md can
+//! be read back and compared figure by figure.
+//!
+//! - Every figure struct is what its command prints as its last stdout line (JSON) and what a
+//!   BENCHMARKS.md section `### kind` lists as `| key | value |` rows.
+//! - [`Figures::guarded`] names the figures that must not get worse, with their direction.
+//! - `MDNP_BENCH_SLOWDOWN=F` (F ≥ 1) makes the timed sections of `prior bench` take F times as
+//!   long (a spin inside the timed region): the tests use it to check that `--compare` catches a
+//!   regression.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Environment variable of a deliberate slowdown factor (tests of the comparison).
+pub const SLOWDOWN_VAR: &str = "MDNP_BENCH_SLOWDOWN";
+
+/// The slowdown factor of [`SLOWDOWN_VAR`] (1 when unset); a value that is not a finite number
+/// ≥ 1 is an error.
+pub fn slowdown() -> Result<f64> {
+    match std::env::var(SLOWDOWN_VAR) {
+        Err(_) => Ok(1.0),
+        Ok(v) => {
+            let f: f64 = v
+                .trim()
+                .parse()
+                .with_context(|| format!("{SLOWDOWN_VAR}={v:?} is not a number"))?;
+            if !(f.is_finite() && f >= 1.0) {
+                bail!("{SLOWDOWN_VAR}={v:?} must be a factor >= 1");
+            }
+            Ok(f)
+        }
+    }
+}
+
+/// Spins until `factor` times the time since `start` has passed (no-op for factor 1): what a
+/// timed section `factor` times slower would have measured.
+pub fn stretch(start: Instant, factor: f64) {
+    if factor > 1.0 {
+        let until = start.elapsed().mul_f64(factor);
+        while start.elapsed() < until {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+/// Whether a larger or a smaller value of a figure is better.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Better {
+    Higher,
+    Lower,
+}
+
+/// One guarded figure: its key, its value (NaN when absent) and its direction.
+pub type Guarded = (String, f64, Better);
+
+/// Typed figures of one bench kind.
+pub trait Figures: Serialize + for<'de> Deserialize<'de> {
+    /// The figures that should not get worse.
+    fn guarded(&self) -> Vec<Guarded>;
+}
+
+fn g(key: &str, v: f64, b: Better) -> Guarded {
+    (key.to_string(), v, b)
+}
+
+fn opt(v: Option<f64>) -> f64 {
+    v.unwrap_or(f64::NAN)
+}
+
+/// `learner bench`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LearnerFigures {
+    pub updates_per_s: f64,
+    #[serde(default)]
+    pub updates_per_s_best_chunk: Option<f64>,
+    #[serde(default)]
+    pub updates_per_cpu_s: Option<f64>,
+    #[serde(default)]
+    pub batch: Option<f64>,
+    #[serde(default)]
+    pub gflops: Option<f64>,
+    #[serde(default)]
+    pub matmul_peak_gflops_512: Option<f64>,
+}
+
+impl Figures for LearnerFigures {
+    fn guarded(&self) -> Vec<Guarded> {
+        vec![
+            g("updates_per_s", self.updates_per_s, Better::Higher),
+            g(
+                "updates_per_cpu_s",
+                opt(self.updates_per_cpu_s),
+                Better::Higher,
+            ),
+        ]
+    }
+}
+
+/// The batch sizes `prior bench` reports batched figures for: the actor's request sizes with
+/// 1, 8 and 64 environment copies.
+pub const PRIOR_BATCH_SIZES: [usize; 3] = [1, 8, 64];
+
+/// Batched figures at one request size.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct BatchFigures {
+    pub batch: usize,
+    pub inprocess_samples_per_s: f64,
+    pub ipc_samples_per_s: f64,
+    /// Median over the rounds of (IPC / in-process) of the same round.
+    pub ipc_over_inprocess: f64,
+}
+
+/// `prior bench`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PriorFigures {
+    pub inprocess_sample_us_p50: f64,
+    #[serde(default)]
+    pub inprocess_sample_us_p99: Option<f64>,
+    pub inprocess_batched_samples_per_s: f64,
+    pub ipc_roundtrip_us_p50: f64,
+    #[serde(default)]
+    pub ipc_roundtrip_us_p99: Option<f64>,
+    pub ipc_batched_samples_per_s: f64,
+    #[serde(default)]
+    pub ipc_over_inprocess_batched: Option<f64>,
+    pub batch: f64,
+    #[serde(default)]
+    pub components: Option<f64>,
+    #[serde(default)]
+    pub ipc_over_inprocess_p50: Option<f64>,
+    #[serde(default)]
+    pub ipc_p50_goal_us: Option<f64>,
+    #[serde(default)]
+    pub ipc_p50_meets_goal: Option<bool>,
+    #[serde(default)]
+    pub batched_meets_goal: Option<bool>,
+    /// Per request size ([`PRIOR_BATCH_SIZES`]), flattened as `b{N}_...` keys.
+    #[serde(default, flatten)]
+    pub sizes: SizeFigures,
+}
+
+/// The figures of [`PRIOR_BATCH_SIZES`] as flat keys (BENCHMARKS.md lists one key per row).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SizeFigures {
+    #[serde(default)]
+    pub b1_inprocess_samples_per_s: Option<f64>,
+    #[serde(default)]
+    pub b1_ipc_samples_per_s: Option<f64>,
+    #[serde(default)]
+    pub b1_ipc_over_inprocess: Option<f64>,
+    #[serde(default)]
+    pub b8_inprocess_samples_per_s: Option<f64>,
+    #[serde(default)]
+    pub b8_ipc_samples_per_s: Option<f64>,
+    #[serde(default)]
+    pub b8_ipc_over_inprocess: Option<f64>,
+    #[serde(default)]
+    pub b64_inprocess_samples_per_s: Option<f64>,
+    #[serde(default)]
+    pub b64_ipc_samples_per_s: Option<f64>,
+    #[serde(default)]
+    pub b64_ipc_over_inprocess: Option<f64>,
+}
+
+impl SizeFigures {
+    /// Sets the figures of one size of [`PRIOR_BATCH_SIZES`] (others are ignored).
+    pub fn set(&mut self, f: &BatchFigures) {
+        let (a, b, c) = match f.batch {
+            1 => (
+                &mut self.b1_inprocess_samples_per_s,
+                &mut self.b1_ipc_samples_per_s,
+                &mut self.b1_ipc_over_inprocess,
+            ),
+            8 => (
+                &mut self.b8_inprocess_samples_per_s,
+                &mut self.b8_ipc_samples_per_s,
+                &mut self.b8_ipc_over_inprocess,
+            ),
+            64 => (
+                &mut self.b64_inprocess_samples_per_s,
+                &mut self.b64_ipc_samples_per_s,
+                &mut self.b64_ipc_over_inprocess,
+            ),
+            _ => return,
+        };
+        *a = Some(f.inprocess_samples_per_s);
+        *b = Some(f.ipc_samples_per_s);
+        *c = Some(f.ipc_over_inprocess);
+    }
+}
+
+impl Figures for PriorFigures {
+    fn guarded(&self) -> Vec<Guarded> {
+        let s = &self.sizes;
+        vec![
+            g(
+                "inprocess_sample_us_p50",
+                self.inprocess_sample_us_p50,
+                Better::Lower,
+            ),
+            g(
+                "inprocess_batched_samples_per_s",
+                self.inprocess_batched_samples_per_s,
+                Better::Higher,
+            ),
+            g(
+                "ipc_roundtrip_us_p50",
+                self.ipc_roundtrip_us_p50,
+                Better::Lower,
+            ),
+            g(
+                "ipc_batched_samples_per_s",
+                self.ipc_batched_samples_per_s,
+                Better::Higher,
+            ),
+            g(
+                "b1_inprocess_samples_per_s",
+                opt(s.b1_inprocess_samples_per_s),
+                Better::Higher,
+            ),
+            g(
+                "b1_ipc_samples_per_s",
+                opt(s.b1_ipc_samples_per_s),
+                Better::Higher,
+            ),
+            g(
+                "b8_inprocess_samples_per_s",
+                opt(s.b8_inprocess_samples_per_s),
+                Better::Higher,
+            ),
+            g(
+                "b8_ipc_samples_per_s",
+                opt(s.b8_ipc_samples_per_s),
+                Better::Higher,
+            ),
+            g(
+                "b64_inprocess_samples_per_s",
+                opt(s.b64_inprocess_samples_per_s),
+                Better::Higher,
+            ),
+            g(
+                "b64_ipc_samples_per_s",
+                opt(s.b64_ipc_samples_per_s),
+                Better::Higher,
+            ),
+        ]
+    }
+}
+
+/// `actor bench`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActorFigures {
+    pub policy_envs1_steps_per_s: f64,
+    pub policy_envs64_steps_per_s: f64,
+    pub prior_inprocess_envs1_steps_per_s: f64,
+    pub prior_inprocess_envs64_steps_per_s: f64,
+    pub prior_ipc_envs1_steps_per_s: f64,
+    pub prior_ipc_envs64_steps_per_s: f64,
+}
+
+impl Figures for ActorFigures {
+    fn guarded(&self) -> Vec<Guarded> {
+        vec![
+            g(
+                "policy_envs1_steps_per_s",
+                self.policy_envs1_steps_per_s,
+                Better::Higher,
+            ),
+            g(
+                "policy_envs64_steps_per_s",
+                self.policy_envs64_steps_per_s,
+                Better::Higher,
+            ),
+            g(
+                "prior_inprocess_envs1_steps_per_s",
+                self.prior_inprocess_envs1_steps_per_s,
+                Better::Higher,
+            ),
+            g(
+                "prior_inprocess_envs64_steps_per_s",
+                self.prior_inprocess_envs64_steps_per_s,
+                Better::Higher,
+            ),
+            g(
+                "prior_ipc_envs1_steps_per_s",
+                self.prior_ipc_envs1_steps_per_s,
+                Better::Higher,
+            ),
+            g(
+                "prior_ipc_envs64_steps_per_s",
+                self.prior_ipc_envs64_steps_per_s,
+                Better::Higher,
+            ),
+        ]
+    }
+}
+
+/// A fleet run's summary.json, as far as the benchmark uses it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FleetFigures {
+    pub transitions: f64,
+    pub updates: f64,
+    pub wall_s: f64,
+}
+
+impl Figures for FleetFigures {
+    fn guarded(&self) -> Vec<Guarded> {
+        vec![g(
+            "env_steps_per_s",
+            self.transitions / self.wall_s,
+            Better::Higher,
+        )]
+    }
+}
+
+/// The median of `v` (NaN when empty).
+pub fn median(v: &[f64]) -> f64 {
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| !x.is_nan()).collect();
+    if s.is_empty() {
+        return f64::NAN;
+    }
+    s.sort_by(f64::total_cmp);
+    let m = s.len() / 2;
+    if s.len() % 2 == 1 {
+        s[m]
+    } else {
+        0.5 * (s[m - 1] + s[m])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn prior_figures_round_trip_with_flattened_sizes_and_old_files_still_read() {
+        let mut f = PriorFigures {
+            inprocess_sample_us_p50: 2.0,
+            inprocess_batched_samples_per_s: 700_000.0,
+            ipc_roundtrip_us_p50: 12.0,
+            ipc_batched_samples_per_s: 650_000.0,
+            batch: 64.0,
+            ..Default::default()
+        };
+        f.sizes.set(&BatchFigures {
+            batch: 8,
+            inprocess_samples_per_s: 1.0,
+            ipc_samples_per_s: 2.0,
+            ipc_over_inprocess: 2.0,
+        });
+        let v = serde_json::to_value(&f).unwrap();
+        assert_eq!(v["b8_ipc_samples_per_s"], 2.0);
+        let back: PriorFigures = serde_json::from_value(v).unwrap();
+        assert_eq!(back, f);
+        // the figures committed before the per-size keys existed
+        let old: PriorFigures = serde_json::from_str(
+            r#"{"batch":64,"inprocess_batched_samples_per_s":256144,"inprocess_sample_us_p50":2.92,
+                "ipc_batched_samples_per_s":262002,"ipc_roundtrip_us_p50":14.0,"ipc_p50_meets_goal":true}"#,
+        )
+        .unwrap();
+        assert_eq!(old.sizes, SizeFigures::default());
+        let gd = old.guarded();
+        assert!(gd
+            .iter()
+            .any(|(k, v, b)| k == "ipc_roundtrip_us_p50" && *v == 14.0 && *b == Better::Lower));
+        assert!(gd
+            .iter()
+            .any(|(k, v, _)| k == "b1_ipc_samples_per_s" && v.is_nan()));
+    }
+
+    #[test]
+    fn stretch_slows_a_section_down_by_the_factor() {
+        let t = Instant::now();
+        std::thread::sleep(Duration::from_millis(5));
+        stretch(t, 3.0);
+        assert!(t.elapsed() >= Duration::from_millis(15));
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), 2.5);
+    }
+}

@@ -1,0 +1,363 @@
+//! A batch-independent dense forward pass for f32 networks, as matrix products over the batch.
+//!
+//! [`Mlp::predict_colwise`] (one nalgebra `gemv` per column) makes a column's result independent
+//! of the batch it is computed in, which the MDN sampler needs (a sample is a pure function of
+//! model, state and seed), but nalgebra's `gemv` on dynamic matrices runs scalar code. This
+//! module computes exactly the same numbers, faster:
+//!
+//! - every output element is `((w[i,0]·x[0] + w[i,1]·x[1]) + ... + w[i,p-1]·x[p-1]) + b[i]`,
+//!   products and sums rounded one at a time in this order (nalgebra's `gemv` order: it starts
+//!   from the first product, not from 0, which matters for the sign of a zero), then the
+//!   activation;
+//! - the kernel computes blocks of 16 rows × `C` columns with the accumulators in registers,
+//!   so one load of a weight column serves `C` states. Blocking changes which elements are
+//!   computed together, never the order of one element's operations, so a column's result is
+//!   bitwise the same for any batch size, position, block shape or instruction set;
+//! - Rust never contracts `a * b + c` into a fused multiply-add, so the AVX2 and AVX-512
+//!   versions (the same generic code compiled with those target features, chosen at run time by
+//!   CPU detection) round exactly like the portable one. The tests check every available
+//!   [`Kernel`] bitwise against the portable one and against [`Mlp::predict_colwise`].
+
+use crate::nn::{Activation, Mlp};
+use std::sync::OnceLock;
+
+/// Rows per register block: 16 f32 are one AVX-512 register or two AVX2 registers.
+const ROWS: usize = 16;
+
+/// The instruction sets the kernel is compiled for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// Whatever the build's baseline target allows (SSE2 on x86_64); runs everywhere.
+    Portable,
+    /// x86_64 with AVX2 (runtime-detected).
+    Avx2,
+    /// x86_64 with AVX-512F (runtime-detected).
+    Avx512,
+}
+
+impl Kernel {
+    /// The fastest kernel this CPU supports (detected once).
+    pub fn detected() -> Kernel {
+        static K: OnceLock<Kernel> = OnceLock::new();
+        *K.get_or_init(|| {
+            let all = Kernel::available();
+            *all.last().expect("the portable kernel is always available")
+        })
+    }
+
+    /// Every kernel this CPU can run, slowest first (the portable one always).
+    pub fn available() -> Vec<Kernel> {
+        #[allow(unused_mut)]
+        let mut v = vec![Kernel::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") {
+                v.push(Kernel::Avx2);
+            }
+            if std::is_x86_feature_detected!("avx512f") {
+                v.push(Kernel::Avx512);
+            }
+        }
+        v
+    }
+}
+
+/// One dense layer `out = act(w x + b)` over `n` columns: `w` column-major `(o, p)`, `x`
+/// column-major `(p, n)`, `out` column-major `(o, n)`.
+#[allow(clippy::too_many_arguments)]
+fn dense(
+    kernel: Kernel,
+    w: &[f32],
+    b: &[f32],
+    o: usize,
+    p: usize,
+    x: &[f32],
+    n: usize,
+    out: &mut [f32],
+    act: Activation,
+) {
+    assert!(p >= 1, "a layer needs at least one input");
+    assert_eq!(w.len(), o * p, "weights are not (out, in)");
+    assert_eq!(b.len(), o, "bias length != outputs");
+    assert_eq!(x.len(), p * n, "input is not (in, batch)");
+    assert_eq!(out.len(), o * n, "output is not (out, batch)");
+    match kernel {
+        Kernel::Portable => dense_generic::<4>(w, b, o, p, x, n, out, act),
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 => {
+            assert!(std::is_x86_feature_detected!("avx2"), "no AVX2 on this CPU");
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { dense_avx2(w, b, o, p, x, n, out, act) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => {
+            assert!(
+                std::is_x86_feature_detected!("avx512f"),
+                "no AVX-512F on this CPU"
+            );
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            unsafe { dense_avx512(w, b, o, p, x, n, out, act) }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        _ => dense_generic::<4>(w, b, o, p, x, n, out, act),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+fn dense_avx2(
+    w: &[f32],
+    b: &[f32],
+    o: usize,
+    p: usize,
+    x: &[f32],
+    n: usize,
+    out: &mut [f32],
+    act: Activation,
+) {
+    // 2 registers per 16 rows, 4 columns: 8 accumulators of the 16 registers
+    dense_generic::<4>(w, b, o, p, x, n, out, act)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+fn dense_avx512(
+    w: &[f32],
+    b: &[f32],
+    o: usize,
+    p: usize,
+    x: &[f32],
+    n: usize,
+    out: &mut [f32],
+    act: Activation,
+) {
+    // 1 register per 16 rows, 8 columns: 8 accumulators of the 32 registers
+    dense_generic::<8>(w, b, o, p, x, n, out, act)
+}
+
+#[inline(always)]
+fn activate(v: f32, act: Activation) -> f32 {
+    match act {
+        Activation::Identity => v,
+        // the select of `bias_act` in nn.rs (a NaN maps to 0 there too)
+        Activation::Relu => {
+            if v > 0.0 {
+                v
+            } else {
+                0.0
+            }
+        }
+        Activation::Tanh => v.tanh(),
+    }
+}
+
+/// Columns in blocks of `C` (then one by one), rows in blocks of [`ROWS`] (then one by one).
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn dense_generic<const C: usize>(
+    w: &[f32],
+    b: &[f32],
+    o: usize,
+    p: usize,
+    x: &[f32],
+    n: usize,
+    out: &mut [f32],
+    act: Activation,
+) {
+    let full = n / C * C;
+    let mut j = 0;
+    while j < full {
+        columns::<C>(w, b, o, p, &x[j * p..(j + C) * p], &mut out[j * o..(j + C) * o], act);
+        j += C;
+    }
+    while j < n {
+        columns::<1>(w, b, o, p, &x[j * p..(j + 1) * p], &mut out[j * o..(j + 1) * o], act);
+        j += 1;
+    }
+}
+
+/// `K` columns: `x` is `(p, K)`, `out` is `(o, K)`.
+#[inline(always)]
+fn columns<const K: usize>(
+    w: &[f32],
+    b: &[f32],
+    o: usize,
+    p: usize,
+    x: &[f32],
+    out: &mut [f32],
+    act: Activation,
+) {
+    let row_blocks = o / ROWS * ROWS;
+    let mut r0 = 0;
+    while r0 < row_blocks {
+        let mut acc = [[0f32; ROWS]; K];
+        let w0: &[f32; ROWS] = w[r0..r0 + ROWS].try_into().expect("16 rows");
+        for c in 0..K {
+            let xv = x[c * p];
+            for i in 0..ROWS {
+                acc[c][i] = w0[i] * xv;
+            }
+        }
+        for k in 1..p {
+            let wk: &[f32; ROWS] = w[k * o + r0..k * o + r0 + ROWS]
+                .try_into()
+                .expect("16 rows");
+            for c in 0..K {
+                let xv = x[c * p + k];
+                for i in 0..ROWS {
+                    acc[c][i] += wk[i] * xv;
+                }
+            }
+        }
+        let bb: &[f32; ROWS] = b[r0..r0 + ROWS].try_into().expect("16 rows");
+        for c in 0..K {
+            let dst = &mut out[c * o + r0..c * o + r0 + ROWS];
+            for i in 0..ROWS {
+                dst[i] = activate(acc[c][i] + bb[i], act);
+            }
+        }
+        r0 += ROWS;
+    }
+    // the last o % 16 rows, same order of operations per element
+    for r in row_blocks..o {
+        for c in 0..K {
+            let xc = &x[c * p..(c + 1) * p];
+            let mut acc = w[r] * xc[0];
+            for k in 1..p {
+                acc += w[k * o + r] * xc[k];
+            }
+            out[c * o + r] = activate(acc + b[r], act);
+        }
+    }
+}
+
+/// Reusable activation buffers for [`forward`].
+#[derive(Clone, Debug, Default)]
+pub struct Workspace {
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+/// The network's output for `n` inputs (`x` column-major `(in, n)`), bitwise equal to
+/// [`Mlp::predict_colwise`] per column; the result lives in `ws` (column-major `(out, n)`).
+pub fn forward<'w>(
+    mlp: &Mlp<f32>,
+    x: &[f32],
+    n: usize,
+    ws: &'w mut Workspace,
+) -> &'w [f32] {
+    forward_with(Kernel::detected(), mlp, x, n, ws)
+}
+
+/// [`forward`] with a chosen kernel (tests run every available one).
+pub fn forward_with<'w>(
+    kernel: Kernel,
+    mlp: &Mlp<f32>,
+    x: &[f32],
+    n: usize,
+    ws: &'w mut Workspace,
+) -> &'w [f32] {
+    assert_eq!(x.len(), mlp.input_dim() * n, "input is not (in, batch)");
+    let layers = mlp.layers.len();
+    assert!(layers >= 1, "an MLP has at least one layer");
+    let Workspace { a, b } = ws;
+    // `a` holds the current layer's input (after the first), `b` its output
+    for (l, layer) in mlp.layers.iter().enumerate() {
+        let (o, p) = layer.w.shape();
+        let act = if l + 1 == layers {
+            mlp.output
+        } else {
+            mlp.hidden
+        };
+        b.clear();
+        b.resize(o * n, 0.0);
+        let input: &[f32] = if l == 0 { x } else { a };
+        dense(
+            kernel,
+            layer.w.as_slice(),
+            layer.b.as_slice(),
+            o,
+            p,
+            input,
+            n,
+            b,
+            act,
+        );
+        std::mem::swap(a, b);
+    }
+    &a[..mlp.output_dim() * n]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::DMatrix;
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// Every kernel, every batch size around the block sizes, odd layer widths: bitwise equal
+    /// to nalgebra's per-column `gemv` (predict_colwise) and independent of the batch.
+    #[test]
+    fn every_kernel_equals_predict_colwise_bitwise() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let kernels = Kernel::available();
+        assert_eq!(kernels[0], Kernel::Portable);
+        eprintln!("kernels on this CPU: {kernels:?}, detected {:?}", Kernel::detected());
+        for sizes in [
+            vec![2, 64, 64, 64, 64, 64, 64, 12],
+            vec![3, 17, 33, 5],
+            vec![2, 16, 1],
+            vec![1, 40, 7],
+        ] {
+            for hidden in [Activation::Relu, Activation::Tanh] {
+                let mut mlp = Mlp::<f32>::new(&sizes, hidden, Activation::Identity);
+                mlp.init_fan_in(&mut rng);
+                // some exact zeros in the weights and inputs: the sign of zero must match too
+                mlp.layers[0].w[(0, 0)] = 0.0;
+                let batch = 37;
+                let mut x = DMatrix::<f32>::from_fn(sizes[0], batch, |_, _| {
+                    rng.random_range(-1.0..1.0)
+                });
+                x[(0, 3)] = 0.0;
+                x[(0, 4)] = -0.0;
+                let reference = mlp.predict_colwise(&x);
+                for &k in &kernels {
+                    for n in [1usize, 3, 4, 5, 8, 9, 16, 37] {
+                        let mut ws = Workspace::default();
+                        let xs = x.columns(0, n).into_owned();
+                        let got = forward_with(k, &mlp, xs.as_slice(), n, &mut ws).to_vec();
+                        assert_eq!(
+                            bits(&got),
+                            bits(reference.columns(0, n).into_owned().as_slice()),
+                            "kernel {k:?}, sizes {sizes:?}, batch {n}"
+                        );
+                    }
+                    // one column at an odd position, alone
+                    let mut ws = Workspace::default();
+                    let one = forward_with(k, &mlp, x.column(29).as_slice(), 1, &mut ws);
+                    assert_eq!(bits(one), bits(reference.column(29).as_slice()));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_detected_kernel_is_available_and_the_fallback_is_portable() {
+        let k = Kernel::detected();
+        assert!(Kernel::available().contains(&k));
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx512f") {
+            assert_eq!(k, Kernel::Avx512);
+        } else if std::is_x86_feature_detected!("avx2") {
+            assert_eq!(k, Kernel::Avx2);
+        } else {
+            assert_eq!(k, Kernel::Portable);
+        }
+    }
+}
