@@ -9,14 +9,14 @@
 //!   products and sums rounded one at a time in this order (nalgebra's `gemv` order: it starts
 //!   from the first product, not from 0, which matters for the sign of a zero), then the
 //!   activation;
-//! - the kernel computes blocks of 16 rows × `C` columns with the accumulators in registers,
-//!   so one load of a weight column serves `C` states. Blocking changes which elements are
+//! - the kernels compute tiles of rows × a few columns with the accumulators in registers, so
+//!   one load of a weight column serves several states. Tiling changes which elements are
 //!   computed together, never the order of one element's operations, so a column's result is
-//!   bitwise the same for any batch size, position, block shape or instruction set;
-//! - Rust never contracts `a * b + c` into a fused multiply-add, so the AVX2 and AVX-512
-//!   versions (the same generic code compiled with those target features, chosen at run time by
-//!   CPU detection) round exactly like the portable one. The tests check every available
-//!   [`Kernel`] bitwise against the portable one and against [`Mlp::predict_colwise`].
+//!   bitwise the same for any batch size, position, tile shape or instruction set;
+//! - the AVX2 and AVX-512 kernels (intrinsics, chosen at run time by CPU detection) use separate
+//!   multiply and add instructions, never a fused multiply-add, and plain Rust never contracts
+//!   `a * b + c` either, so they round exactly like the portable code. The tests check every
+//!   available [`Kernel`] bitwise against [`Mlp::predict_colwise`].
 
 use crate::nn::{Activation, Mlp};
 use std::sync::OnceLock;
@@ -62,6 +62,15 @@ impl Kernel {
     }
 }
 
+/// Zero-padded copies of a layer whose output count is not a multiple of [`ROWS`]: the SIMD
+/// kernels see whole 16-row blocks only (the padding rows compute zeros and are dropped).
+#[derive(Clone, Debug, Default)]
+struct Pad {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    out: Vec<f32>,
+}
+
 /// One dense layer `out = act(w x + b)` over `n` columns: `w` column-major `(o, p)`, `x`
 /// column-major `(p, n)`, `out` column-major `(o, n)`.
 #[allow(clippy::too_many_arguments)]
@@ -75,19 +84,66 @@ fn dense(
     n: usize,
     out: &mut [f32],
     act: Activation,
+    pad: &mut Pad,
 ) {
     assert!(p >= 1, "a layer needs at least one input");
     assert_eq!(w.len(), o * p, "weights are not (out, in)");
     assert_eq!(b.len(), o, "bias length != outputs");
     assert_eq!(x.len(), p * n, "input is not (in, batch)");
     assert_eq!(out.len(), o * n, "output is not (out, batch)");
+    if kernel == Kernel::Portable {
+        dense_generic::<4>(w, b, o, p, x, n, out, act);
+        return;
+    }
+    if o % ROWS != 0 {
+        let o16 = o.div_ceil(ROWS) * ROWS;
+        let Pad {
+            w: pw,
+            b: pb,
+            out: po,
+        } = pad;
+        pw.clear();
+        pw.resize(o16 * p, 0.0);
+        for k in 0..p {
+            pw[k * o16..k * o16 + o].copy_from_slice(&w[k * o..(k + 1) * o]);
+        }
+        pb.clear();
+        pb.resize(o16, 0.0);
+        pb[..o].copy_from_slice(b);
+        po.clear();
+        po.resize(o16 * n, 0.0);
+        simd(kernel, pw, pb, o16, p, x, n, po, act);
+        for j in 0..n {
+            out[j * o..(j + 1) * o].copy_from_slice(&po[j * o16..j * o16 + o]);
+        }
+        return;
+    }
+    simd(kernel, w, b, o, p, x, n, out, act);
+}
+
+/// The SIMD kernels (`o` a multiple of 16; shapes checked by [`dense`]).
+#[allow(clippy::too_many_arguments)]
+fn simd(
+    kernel: Kernel,
+    w: &[f32],
+    b: &[f32],
+    o: usize,
+    p: usize,
+    x: &[f32],
+    n: usize,
+    out: &mut [f32],
+    act: Activation,
+) {
+    assert!(o % ROWS == 0 && w.len() == o * p && b.len() == o);
+    assert!(x.len() == p * n && out.len() == o * n && p >= 1);
     match kernel {
         Kernel::Portable => dense_generic::<4>(w, b, o, p, x, n, out, act),
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 => {
             assert!(std::is_x86_feature_detected!("avx2"), "no AVX2 on this CPU");
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            unsafe { dense_avx2(w, b, o, p, x, n, out, act) }
+            // SAFETY: the CPU supports AVX2 (checked just above); the shapes are checked above,
+            // which is what the kernel's unchecked loads and stores rely on.
+            unsafe { x86::dense256(w, b, o, p, x, n, out, act) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
@@ -95,46 +151,150 @@ fn dense(
                 std::is_x86_feature_detected!("avx512f"),
                 "no AVX-512F on this CPU"
             );
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            unsafe { dense_avx512(w, b, o, p, x, n, out, act) }
+            // SAFETY: as for AVX2, with AVX-512F.
+            unsafe { x86::dense512(w, b, o, p, x, n, out, act) }
         }
         #[cfg(not(target_arch = "x86_64"))]
         _ => dense_generic::<4>(w, b, o, p, x, n, out, act),
     }
 }
 
+/// Intrinsics kernels: a tile of up to 64 rows (AVX-512) or 32 rows (AVX2) times a few columns
+/// is accumulated in registers over the whole input, one weight load serving every column of
+/// the tile. Products and sums are separate `mul` and `add` instructions (never a fused
+/// multiply-add), in the order of the module doc, so every element rounds as in the portable
+/// code. ReLU is `max(v, 0)`, which returns its second operand `+0` when `v` is NaN or a zero of
+/// either sign: the select `if v > 0 { v } else { 0 }` of `bias_act`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-#[allow(clippy::too_many_arguments)]
-fn dense_avx2(
-    w: &[f32],
-    b: &[f32],
-    o: usize,
-    p: usize,
-    x: &[f32],
-    n: usize,
-    out: &mut [f32],
-    act: Activation,
-) {
-    // 2 registers per 16 rows, 4 columns: 8 accumulators of the 16 registers
-    dense_generic::<4>(w, b, o, p, x, n, out, act)
-}
+mod x86 {
+    use super::Activation;
+    use std::arch::x86_64::*;
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-fn dense_avx512(
-    w: &[f32],
-    b: &[f32],
-    o: usize,
-    p: usize,
-    x: &[f32],
-    n: usize,
-    out: &mut [f32],
-    act: Activation,
-) {
-    // 1 register per 16 rows, 8 columns: 8 accumulators of the 32 registers
-    dense_generic::<8>(w, b, o, p, x, n, out, act)
+    macro_rules! kernel {
+        ($name:ident, $rows_fn:ident, $tile:ident, $feature:literal, $vec:ty, $lanes:literal,
+         $max_r:literal, $cols:literal, $zero:ident, $set1:ident, $load:ident, $store:ident,
+         $mul:ident, $add:ident, $max:ident) => {
+            /// # Safety
+            /// The CPU supports the target feature; `o` is a multiple of 16 and the slices have
+            /// the shapes [`super::dense`] checks.
+            #[target_feature(enable = $feature)]
+            #[allow(clippy::too_many_arguments)]
+            pub(super) unsafe fn $name(
+                w: &[f32],
+                b: &[f32],
+                o: usize,
+                p: usize,
+                x: &[f32],
+                n: usize,
+                out: &mut [f32],
+                act: Activation,
+            ) {
+                let mut j = 0;
+                while j + $cols <= n {
+                    $rows_fn::<$cols>(w, b, o, p, x, j, out, act);
+                    j += $cols;
+                }
+                while j < n {
+                    $rows_fn::<1>(w, b, o, p, x, j, out, act);
+                    j += 1;
+                }
+            }
+
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn $rows_fn<const C: usize>(
+                w: &[f32],
+                b: &[f32],
+                o: usize,
+                p: usize,
+                x: &[f32],
+                j: usize,
+                out: &mut [f32],
+                act: Activation,
+            ) {
+                let step = $max_r * $lanes;
+                let mut r0 = 0;
+                while r0 + step <= o {
+                    $tile::<$max_r, C>(w, b, o, p, x, j, r0, out, act);
+                    r0 += step;
+                }
+                // what is left is a multiple of 16 rows
+                match (o - r0) / $lanes {
+                    0 => {}
+                    1 => $tile::<1, C>(w, b, o, p, x, j, r0, out, act),
+                    2 => $tile::<2, C>(w, b, o, p, x, j, r0, out, act),
+                    3 => $tile::<3, C>(w, b, o, p, x, j, r0, out, act),
+                    _ => unreachable!("tiles cover at most {} rows", $max_r * $lanes),
+                }
+            }
+
+            /// Rows `r0 .. r0 + R * lanes`, columns `j .. j + C`.
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn $tile<const R: usize, const C: usize>(
+                w: &[f32],
+                b: &[f32],
+                o: usize,
+                p: usize,
+                x: &[f32],
+                j: usize,
+                r0: usize,
+                out: &mut [f32],
+                act: Activation,
+            ) {
+                let wp = w.as_ptr().add(r0);
+                let xp = x.as_ptr().add(j * p);
+                let mut acc: [[$vec; R]; C] = [[$zero(); R]; C];
+                // the first product starts the sum (not 0 + product: the sign of a zero)
+                for c in 0..C {
+                    let xv = $set1(*xp.add(c * p));
+                    for r in 0..R {
+                        acc[c][r] = $mul($load(wp.add(r * $lanes)), xv);
+                    }
+                }
+                for k in 1..p {
+                    let mut wk: [$vec; R] = [$zero(); R];
+                    for r in 0..R {
+                        wk[r] = $load(wp.add(k * o + r * $lanes));
+                    }
+                    for c in 0..C {
+                        let xv = $set1(*xp.add(c * p + k));
+                        for r in 0..R {
+                            acc[c][r] = $add(acc[c][r], $mul(wk[r], xv));
+                        }
+                    }
+                }
+                for c in 0..C {
+                    for r in 0..R {
+                        let v = $add(acc[c][r], $load(b.as_ptr().add(r0 + r * $lanes)));
+                        let dst = out.as_mut_ptr().add((j + c) * o + r0 + r * $lanes);
+                        match act {
+                            Activation::Identity => $store(dst, v),
+                            Activation::Relu => $store(dst, $max(v, $zero())),
+                            Activation::Tanh => {
+                                $store(dst, v);
+                                for i in 0..$lanes {
+                                    *dst.add(i) = (*dst.add(i)).tanh();
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        };
+    }
+
+    // AVX-512: 32 registers; 4 x 16 rows x 4 columns = 16 accumulators.
+    kernel!(
+        dense512, rows512, tile512, "avx512f", __m512, 16, 4, 4, _mm512_setzero_ps,
+        _mm512_set1_ps, _mm512_loadu_ps, _mm512_storeu_ps, _mm512_mul_ps, _mm512_add_ps,
+        _mm512_max_ps
+    );
+    // AVX2: 16 registers; 4 x 8 rows x 2 columns = 8 accumulators.
+    kernel!(
+        dense256, rows256, tile256, "avx2", __m256, 8, 4, 2, _mm256_setzero_ps, _mm256_set1_ps,
+        _mm256_loadu_ps, _mm256_storeu_ps, _mm256_mul_ps, _mm256_add_ps, _mm256_max_ps
+    );
 }
 
 #[inline(always)]
@@ -238,6 +398,7 @@ fn columns<const K: usize>(
 pub struct Workspace {
     a: Vec<f32>,
     b: Vec<f32>,
+    pad: Pad,
 }
 
 /// The network's output for `n` inputs (`x` column-major `(in, n)`), bitwise equal to
@@ -262,7 +423,7 @@ pub fn forward_with<'w>(
     assert_eq!(x.len(), mlp.input_dim() * n, "input is not (in, batch)");
     let layers = mlp.layers.len();
     assert!(layers >= 1, "an MLP has at least one layer");
-    let Workspace { a, b } = ws;
+    let Workspace { a, b, pad } = ws;
     // `a` holds the current layer's input (after the first), `b` its output
     for (l, layer) in mlp.layers.iter().enumerate() {
         let (o, p) = layer.w.shape();
@@ -284,6 +445,7 @@ pub fn forward_with<'w>(
             n,
             b,
             act,
+            pad,
         );
         std::mem::swap(a, b);
     }
@@ -311,6 +473,7 @@ mod tests {
         eprintln!("kernels on this CPU: {kernels:?}, detected {:?}", Kernel::detected());
         for sizes in [
             vec![2, 64, 64, 64, 64, 64, 64, 12],
+            vec![2, 48, 80, 32, 16, 112],
             vec![3, 17, 33, 5],
             vec![2, 16, 1],
             vec![1, 40, 7],

@@ -2298,9 +2298,10 @@ impl PriorClient {
     }
 
     /// Changes the shortest busy-wait before sleeping (default [`DEFAULT_SPIN`]). The client
-    /// spins longer, up to twice its recent round trips (at most [`MAX_PRIOR_SPIN`]): a
-    /// waiting actor has nothing else to do, and a sleep costs a wake-up of several µs (the
-    /// profile of 64-state requests showed the client asleep for every answer).
+    /// spins (yielding its core) longer, up to twice its recent round trips (at most
+    /// [`MAX_PRIOR_SPIN`]): a waiting actor has nothing else to do, and sleeping costs a
+    /// wake-up (`prior bench` at 64 states per request: 0.69x-0.77x of in-process when
+    /// sleeping after 20 µs, 0.82x-0.95x with this spin).
     pub fn set_spin(&mut self, spin: Duration) {
         self.spin = spin;
     }
@@ -2398,6 +2399,8 @@ impl PriorClient {
                 return Ok(None);
             }
             if elapsed < spin {
+                // yield, never a pure spin: the prior may need this very core (a pure spin
+                // measured 520 us round trips instead of 6 us on the shared 2 cores)
                 std::thread::yield_now();
                 continue;
             }
