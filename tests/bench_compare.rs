@@ -1,0 +1,123 @@
+//! `learner bench --compare` on real `prior bench` figures: unchanged figures pass, and a
+//! slowdown injected through `MDNP_BENCH_SLOWDOWN` fails the comparison naming the figure.
+
+mod support;
+
+use std::path::Path;
+use std::process::Command;
+use support::{bin, ok, run, WorkDir};
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// One `prior bench` on `model` with small budgets; its JSON line.
+fn prior_bench(model: &Path, slowdown: Option<&str>) -> String {
+    let mut cmd = Command::new(bin("prior"));
+    cmd.args([
+        "bench",
+        "--model",
+        s(model),
+        "--samples",
+        "500",
+        "--roundtrips",
+        "300",
+        "--batches",
+        "100",
+        "--rounds",
+        "3",
+    ]);
+    match slowdown {
+        Some(f) => cmd.env("MDNP_BENCH_SLOWDOWN", f),
+        None => cmd.env_remove("MDNP_BENCH_SLOWDOWN"),
+    };
+    let out = ok(&cmd.output().unwrap());
+    out.lines().last().expect("a JSON line").to_string()
+}
+
+fn records(dir: &WorkDir, name: &str, json: &str) -> std::path::PathBuf {
+    let p = dir.join(name);
+    std::fs::write(
+        &p,
+        format!("machine\tload before (uptime)\ttest\nprior\tprior bench --model m.bin\t{json}\n"),
+    )
+    .unwrap();
+    p
+}
+
+#[test]
+fn compare_passes_unchanged_figures_and_fails_an_injected_slowdown_by_name() {
+    let dir = WorkDir::new("bench-compare");
+    let csv = dir.join("cross.csv");
+    ok(&run(
+        "prior",
+        [
+            "collect", "--domain", "cross", "--out", s(&csv), "--pairs", "600", "--seed", "1",
+        ],
+    ));
+    let model = dir.join("cross.bin");
+    ok(&run(
+        "prior",
+        [
+            "train",
+            "--data",
+            s(&csv),
+            "--domain",
+            "cross",
+            "--components",
+            "2",
+            "--out",
+            s(&model),
+            "--epochs",
+            "1",
+        ],
+    ));
+    // "Committed": one run rendered the way scripts/bench.sh writes BENCHMARKS.md.
+    let base = records(&dir, "base.tsv", &prior_bench(&model, None));
+    let committed = dir.join("BENCHMARKS.md");
+    let md = ok(&run("learner", ["bench", "--report", s(&base)]));
+    std::fs::write(&committed, md).unwrap();
+
+    // The same figures read back from the Markdown compare equal.
+    let same = run(
+        "learner",
+        ["bench", "--compare", s(&committed), "--records", s(&base)],
+    );
+    let table = ok(&same);
+    assert!(!table.contains("WORSE"), "{table}");
+
+    // A run made 4x slower: the comparison fails and names the in-process batched figure.
+    let slow = records(&dir, "slow.tsv", &prior_bench(&model, Some("4")));
+    let out = run(
+        "learner",
+        ["bench", "--compare", s(&committed), "--records", s(&slow)],
+    );
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    let table = String::from_utf8_lossy(&out.stdout);
+    let row = table
+        .lines()
+        .find(|l| l.starts_with("| prior | inprocess_batched_samples_per_s |"))
+        .unwrap_or_else(|| panic!("no row for the figure:\n{table}"));
+    assert!(row.ends_with("| WORSE |"), "{row}");
+
+    // With --rerun-file the verdict waits for a repeat: the kind to measure again is listed.
+    let rerun = dir.join("rerun.txt");
+    ok(&run(
+        "learner",
+        [
+            "bench",
+            "--compare",
+            s(&committed),
+            "--records",
+            s(&slow),
+            "--rerun-file",
+            s(&rerun),
+        ],
+    ));
+    assert_eq!(std::fs::read_to_string(&rerun).unwrap(), "prior\n");
+    // and a bad slowdown value is refused
+    let mut cmd = Command::new(bin("prior"));
+    cmd.args(["bench", "--model", s(&model)])
+        .env("MDNP_BENCH_SLOWDOWN", "fast");
+    assert_eq!(cmd.output().unwrap().status.code(), Some(1));
+}
