@@ -9,8 +9,8 @@
 # The binaries compute every figure and ratio (`learner bench --report` renders the file);
 # this script only runs them and collects their JSON.
 # --compare reruns every benchmark, prints committed, new and ratio per figure (`learner bench
-# --compare`), repeats once the benchmarks whose figures look worse, and exits 1 when a guarded
-# figure is still more than 15% worse; it does not write BENCHMARKS.md.
+# --compare`), repeats (up to twice) the benchmarks whose figures look worse, and exits 1 when a
+# guarded figure is still more than 15% worse; it does not write BENCHMARKS.md.
 # Environment: MDNP_BIN (folder of the binaries; default: CARGO_TARGET_DIR or target/, built
 # here), MDNP_RUNS (fleet run folders; default: a temporary folder).
 set -euo pipefail
@@ -146,14 +146,16 @@ if [[ -z "$compare" ]]; then
   exit 0
 fi
 # The binaries decide which figures look worse; a busy machine makes a figure look worse now
-# and then, so those benchmarks run once more and the best run counts.
+# and then (back-to-back runs of one commit here differed by up to 1.5x at load 5-7), so those
+# benchmarks run again, up to twice, and the best run of each figure counts.
 rerun=$work/rerun.txt
-"$bin/learner" bench --compare "$compare" --records "$records" --rerun-file "$rerun" >/dev/null
-if [[ -s "$rerun" ]]; then
-  echo "bench.sh: looking worse, measured again: $(tr '\n' ' ' <"$rerun")" >&2
+for repeat in 1 2; do
+  "$bin/learner" bench --compare "$compare" --records "$records" --rerun-file "$rerun" >/dev/null
+  [[ -s "$rerun" ]] || break
+  echo "bench.sh: looking worse, measured again ($repeat/2): $(tr '\n' ' ' <"$rerun")" >&2
   # fd 3: the benchmarks must not read the list as their stdin
   while read -r kind <&3; do
     bench "$kind"
   done 3<"$rerun"
-fi
+done
 "$bin/learner" bench --compare "$compare" --records "$records"

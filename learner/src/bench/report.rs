@@ -159,7 +159,10 @@ pub fn render(path: &Path) -> Result<String> {
         fmt(num(prior, "batch")),
         fmt(batched),
         fmt(GOAL_BATCHED_SAMPLES_PER_S),
-        fmt(batched / num(prior, "inprocess_batched_samples_per_s")),
+        // the median of same-round ratios where the bench gives it
+        fmt(Some(num(prior, "ipc_over_inprocess_batched"))
+            .filter(|r| r.is_finite())
+            .unwrap_or(batched / num(prior, "inprocess_batched_samples_per_s"))),
         fmt(num(prior, "inprocess_batched_samples_per_s")),
         verdict(batched >= GOAL_BATCHED_SAMPLES_PER_S, batched)
     )?;
