@@ -52,7 +52,15 @@ fn compare_passes_unchanged_figures_and_fails_an_injected_slowdown_by_name() {
     ok(&run(
         "prior",
         [
-            "collect", "--domain", "cross", "--out", s(&csv), "--pairs", "600", "--seed", "1",
+            "collect",
+            "--domain",
+            "cross",
+            "--out",
+            s(&csv),
+            "--pairs",
+            "600",
+            "--seed",
+            "1",
         ],
     ));
     let model = dir.join("cross.bin");

@@ -20,7 +20,15 @@ fn small_model(dir: &WorkDir) -> PathBuf {
     ok(&run(
         "prior",
         [
-            "collect", "--domain", "cross", "--out", s(&csv), "--pairs", "600", "--seed", "1",
+            "collect",
+            "--domain",
+            "cross",
+            "--out",
+            s(&csv),
+            "--pairs",
+            "600",
+            "--seed",
+            "1",
         ],
     ));
     let model = dir.join("cross.bin");
@@ -106,7 +114,10 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
         }
     }
     // not a comparison of clipped corners only
-    assert!(inside > 100, "only {inside} action components inside the box");
+    assert!(
+        inside > 100,
+        "only {inside} action components inside the box"
+    );
 
     // an actor of another domain refuses the answers
     client.expect_domain(Domain::pothole().fingerprint());

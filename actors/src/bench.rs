@@ -91,7 +91,7 @@ fn steps_per_s(
         let choices: Vec<Choice> = envs.iter_mut().map(|e| e.choose()).collect();
         prior_states.clear();
         prior_seeds.clear();
-            prior_slots.clear();
+        prior_slots.clear();
         for (i, c) in choices.iter().enumerate() {
             if let Choice::Prior { seed } = c {
                 prior_states.push(envs[i].state());

@@ -286,14 +286,39 @@ mod x86 {
 
     // AVX-512: 32 registers; 4 x 16 rows x 4 columns = 16 accumulators.
     kernel!(
-        dense512, rows512, tile512, "avx512f", __m512, 16, 4, 4, _mm512_setzero_ps,
-        _mm512_set1_ps, _mm512_loadu_ps, _mm512_storeu_ps, _mm512_mul_ps, _mm512_add_ps,
+        dense512,
+        rows512,
+        tile512,
+        "avx512f",
+        __m512,
+        16,
+        4,
+        4,
+        _mm512_setzero_ps,
+        _mm512_set1_ps,
+        _mm512_loadu_ps,
+        _mm512_storeu_ps,
+        _mm512_mul_ps,
+        _mm512_add_ps,
         _mm512_max_ps
     );
     // AVX2: 16 registers; 4 x 8 rows x 2 columns = 8 accumulators.
     kernel!(
-        dense256, rows256, tile256, "avx2", __m256, 8, 4, 2, _mm256_setzero_ps, _mm256_set1_ps,
-        _mm256_loadu_ps, _mm256_storeu_ps, _mm256_mul_ps, _mm256_add_ps, _mm256_max_ps
+        dense256,
+        rows256,
+        tile256,
+        "avx2",
+        __m256,
+        8,
+        4,
+        2,
+        _mm256_setzero_ps,
+        _mm256_set1_ps,
+        _mm256_loadu_ps,
+        _mm256_storeu_ps,
+        _mm256_mul_ps,
+        _mm256_add_ps,
+        _mm256_max_ps
     );
 }
 
@@ -329,11 +354,27 @@ fn dense_generic<const C: usize>(
     let full = n / C * C;
     let mut j = 0;
     while j < full {
-        columns::<C>(w, b, o, p, &x[j * p..(j + C) * p], &mut out[j * o..(j + C) * o], act);
+        columns::<C>(
+            w,
+            b,
+            o,
+            p,
+            &x[j * p..(j + C) * p],
+            &mut out[j * o..(j + C) * o],
+            act,
+        );
         j += C;
     }
     while j < n {
-        columns::<1>(w, b, o, p, &x[j * p..(j + 1) * p], &mut out[j * o..(j + 1) * o], act);
+        columns::<1>(
+            w,
+            b,
+            o,
+            p,
+            &x[j * p..(j + 1) * p],
+            &mut out[j * o..(j + 1) * o],
+            act,
+        );
         j += 1;
     }
 }
@@ -403,12 +444,7 @@ pub struct Workspace {
 
 /// The network's output for `n` inputs (`x` column-major `(in, n)`), bitwise equal to
 /// [`Mlp::predict_colwise`] per column; the result lives in `ws` (column-major `(out, n)`).
-pub fn forward<'w>(
-    mlp: &Mlp<f32>,
-    x: &[f32],
-    n: usize,
-    ws: &'w mut Workspace,
-) -> &'w [f32] {
+pub fn forward<'w>(mlp: &Mlp<f32>, x: &[f32], n: usize, ws: &'w mut Workspace) -> &'w [f32] {
     forward_with(Kernel::detected(), mlp, x, n, ws)
 }
 
@@ -470,7 +506,10 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(11);
         let kernels = Kernel::available();
         assert_eq!(kernels[0], Kernel::Portable);
-        eprintln!("kernels on this CPU: {kernels:?}, detected {:?}", Kernel::detected());
+        eprintln!(
+            "kernels on this CPU: {kernels:?}, detected {:?}",
+            Kernel::detected()
+        );
         for sizes in [
             vec![2, 64, 64, 64, 64, 64, 64, 12],
             vec![2, 48, 80, 32, 16, 112],
@@ -484,9 +523,8 @@ mod tests {
                 // some exact zeros in the weights and inputs: the sign of zero must match too
                 mlp.layers[0].w[(0, 0)] = 0.0;
                 let batch = 37;
-                let mut x = DMatrix::<f32>::from_fn(sizes[0], batch, |_, _| {
-                    rng.random_range(-1.0..1.0)
-                });
+                let mut x =
+                    DMatrix::<f32>::from_fn(sizes[0], batch, |_, _| rng.random_range(-1.0..1.0));
                 x[(0, 3)] = 0.0;
                 x[(0, 4)] = -0.0;
                 let reference = mlp.predict_colwise(&x);

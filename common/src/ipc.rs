@@ -2462,7 +2462,11 @@ impl PriorServer {
                         r.header.check(&what())?;
                     }
                     if r.count == 0 || r.count as usize > MAX_PRIOR_BATCH {
-                        bail!("{}: count {} is not in 1..={MAX_PRIOR_BATCH}", what(), r.count);
+                        bail!(
+                            "{}: count {} is not in 1..={MAX_PRIOR_BATCH}",
+                            what(),
+                            r.count
+                        );
                     }
                     self.pending.push(active);
                 }

@@ -707,7 +707,14 @@ impl Mdn {
         let mut res = DMatrix::<f32>::zeros(self.action_dim, count);
         let mut z = vec![0.0f64; self.action_dim];
         for col in res.as_mut_slice().chunks_exact_mut(self.action_dim) {
-            draw(&out, self.components, self.action_dim, &mut rng, &mut z, col);
+            draw(
+                &out,
+                self.components,
+                self.action_dim,
+                &mut rng,
+                &mut z,
+                col,
+            );
         }
         res
     }

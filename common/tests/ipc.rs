@@ -194,7 +194,10 @@ fn prior_round_trip_between_threads() {
         for k in 0..n {
             assert_eq!(
                 actions[k],
-                [(-states[k][0]) as f32 + seeds[k] as f32, (-states[k][1]) as f32]
+                [
+                    (-states[k][0]) as f32 + seeds[k] as f32,
+                    (-states[k][1]) as f32
+                ]
             );
         }
     };
@@ -221,7 +224,10 @@ fn prior_round_trip_between_threads() {
     );
     assert!(e.contains("another domain"), "{e}");
     client.expect_domain(77);
-    assert!(client.request(&[[0.0, 0.0]], &[1], timeout).unwrap().is_some());
+    assert!(client
+        .request(&[[0.0, 0.0]], &[1], timeout)
+        .unwrap()
+        .is_some());
     println!(
         "PriorClient round trip (two threads, events + {:?} spin): {:.1} us for 1 state, {:.1} us for 256 states",
         DEFAULT_SPIN,

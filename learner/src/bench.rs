@@ -80,7 +80,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     }
     if let Some(committed) = &args.compare {
         let records = args.records.as_deref().expect("clap requires --records");
-        return compare::run(committed, records, args.rerun_file.as_deref(), args.tolerance);
+        return compare::run(
+            committed,
+            records,
+            args.rerun_file.as_deref(),
+            args.tolerance,
+        );
     }
     anyhow::ensure!(
         args.batch > 0 && args.updates > 0 && args.replay > 0,

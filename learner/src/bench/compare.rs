@@ -255,7 +255,10 @@ pub(super) fn render(rows: &[Row], old_load: &str, new_load: &str, tolerance: f6
         "committed load: {old_load}\nnew load:       {new_load}\nguarded figures fail when more than {:.0}% worse\n",
         tolerance * 100.0
     );
-    let _ = writeln!(s, "| kind | figure | committed | new | new / committed | verdict |");
+    let _ = writeln!(
+        s,
+        "| kind | figure | committed | new | new / committed | verdict |"
+    );
     let _ = writeln!(s, "|---|---|---|---|---|---|");
     for r in rows {
         let ratio = if r.old.is_nan() || r.new.is_nan() {
@@ -287,7 +290,12 @@ fn load_of(machine: &[(String, String)]) -> String {
 /// The command: prints the comparison table; with `rerun_file`, writes the kinds that hold a
 /// worse figure there (empty when none) and succeeds; without, fails naming every figure that is
 /// more than `tolerance` worse or was not measured.
-pub fn run(committed: &Path, records: &Path, rerun_file: Option<&Path>, tolerance: f64) -> Result<()> {
+pub fn run(
+    committed: &Path,
+    records: &Path,
+    rerun_file: Option<&Path>,
+    tolerance: f64,
+) -> Result<()> {
     if !(0.0..1.0).contains(&tolerance) {
         bail!("--tolerance must be in [0, 1), got {tolerance}");
     }
@@ -310,7 +318,12 @@ pub fn run(committed: &Path, records: &Path, rerun_file: Option<&Path>, toleranc
     )?;
     print!(
         "{}",
-        render(&rows, &load_of(&old_machine), &load_of(&new_machine), tolerance)
+        render(
+            &rows,
+            &load_of(&old_machine),
+            &load_of(&new_machine),
+            tolerance
+        )
     );
     let bad: Vec<&Row> = rows
         .iter()
@@ -333,7 +346,13 @@ pub fn run(committed: &Path, records: &Path, rerun_file: Option<&Path>, toleranc
                 if r.verdict == Verdict::Missing {
                     format!("{} {} (not measured)", r.kind, r.figure)
                 } else {
-                    format!("{} {} ({:.2}x of {})", r.kind, r.figure, r.new / r.old, fmt(r.old))
+                    format!(
+                        "{} {} ({:.2}x of {})",
+                        r.kind,
+                        r.figure,
+                        r.new / r.old,
+                        fmt(r.old)
+                    )
                 }
             })
             .collect();
@@ -380,7 +399,10 @@ mod tests {
         assert_eq!(secs[0].kind, "prior");
         assert_eq!(secs[0].json["ipc_roundtrip_us_p50"], 12.0);
         assert_eq!(secs[0].json["ipc_p50_meets_goal"], true);
-        assert!(secs[1].json.get("*env steps/s (transitions / wall_s)*").is_none());
+        assert!(secs[1]
+            .json
+            .get("*env steps/s (transitions / wall_s)*")
+            .is_none());
         let g = guarded("fleet:1:train", &secs[1].json, "t").unwrap();
         assert_eq!(g[0].0, "env_steps_per_s");
         assert_eq!(g[0].1, 1000.0);
@@ -389,7 +411,10 @@ mod tests {
     #[test]
     fn unchanged_figures_pass_and_a_slower_one_fails_by_name() {
         let (_, old) = read_markdown(COMMITTED);
-        let same = [rec("prior", prior(700000.0, 12.0)), rec("fleet:1:train", fleet(1.0))];
+        let same = [
+            rec("prior", prior(700000.0, 12.0)),
+            rec("fleet:1:train", fleet(1.0)),
+        ];
         let rows = compare_figures(&old, &same, 0.15, "old", "new").unwrap();
         assert!(rows
             .iter()
@@ -399,7 +424,10 @@ mod tests {
             .any(|r| r.figure == "b1_ipc_samples_per_s" && r.verdict == Verdict::New));
 
         // in-process 20% slower, round trip 20% longer, the fleet 20% slower
-        let slow = [rec("prior", prior(560000.0, 14.4)), rec("fleet:1:train", fleet(1.25))];
+        let slow = [
+            rec("prior", prior(560000.0, 14.4)),
+            rec("fleet:1:train", fleet(1.25)),
+        ];
         let rows = compare_figures(&old, &slow, 0.15, "old", "new").unwrap();
         let worse: Vec<&str> = rows
             .iter()
@@ -408,10 +436,17 @@ mod tests {
             .collect();
         assert_eq!(
             worse,
-            ["inprocess_batched_samples_per_s", "ipc_roundtrip_us_p50", "env_steps_per_s"]
+            [
+                "inprocess_batched_samples_per_s",
+                "ipc_roundtrip_us_p50",
+                "env_steps_per_s"
+            ]
         );
         // 10% is within the tolerance
-        let near = [rec("prior", prior(630000.0, 13.2)), rec("fleet:1:train", fleet(1.1))];
+        let near = [
+            rec("prior", prior(630000.0, 13.2)),
+            rec("fleet:1:train", fleet(1.1)),
+        ];
         let rows = compare_figures(&old, &near, 0.15, "old", "new").unwrap();
         assert!(rows.iter().all(|r| r.verdict != Verdict::Worse));
         // a repeat that measures well again counts (the best of the runs)
