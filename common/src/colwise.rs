@@ -95,7 +95,7 @@ fn dense(
         dense_generic::<4>(w, b, o, p, x, n, out, act);
         return;
     }
-    if o % ROWS != 0 {
+    if !o.is_multiple_of(ROWS) {
         let o16 = o.div_ceil(ROWS) * ROWS;
         let Pad {
             w: pw,
@@ -134,7 +134,7 @@ fn simd(
     out: &mut [f32],
     act: Activation,
 ) {
-    assert!(o % ROWS == 0 && w.len() == o * p && b.len() == o);
+    assert!(o.is_multiple_of(ROWS) && w.len() == o * p && b.len() == o);
     assert!(x.len() == p * n && out.len() == o * n && p >= 1);
     match kernel {
         Kernel::Portable => dense_generic::<4>(w, b, o, p, x, n, out, act),

@@ -332,8 +332,8 @@ fn draw(output: &[f32], k: usize, n: usize, rng: &mut StdRng, z: &mut [f64], out
     // back substitution: A v' = z, in place (z holds z, then the solution)
     for i in (0..n).rev() {
         let mut s = z[i];
-        for j in i + 1..n {
-            s -= o(b + 1 + 2 * n + offdiag_index(i, j, n)) * z[j];
+        for (j, zj) in z.iter().enumerate().skip(i + 1) {
+            s -= o(b + 1 + 2 * n + offdiag_index(i, j, n)) * zj;
         }
         z[i] = s / clamp_diag(o(b + 1 + n + i)).exp();
     }

@@ -28,8 +28,11 @@ pub(super) struct Record {
     pub json: Value,
 }
 
+/// Machine facts: `(key, text)` in file order.
+pub(super) type Machine = Vec<(String, String)>;
+
 /// The `kind<TAB>command<TAB>payload` lines of `path`: machine facts, then the JSON records.
-pub(super) fn read_records(path: &Path) -> Result<(Vec<(String, String)>, Vec<Record>)> {
+pub(super) fn read_records(path: &Path) -> Result<(Machine, Vec<Record>)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut machine: Vec<(String, String)> = Vec::new();
