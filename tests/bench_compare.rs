@@ -5,7 +5,7 @@ mod support;
 
 use std::path::Path;
 use std::process::Command;
-use support::{bin, ok, run, WorkDir};
+use support::{bin, ok, run, tiny_prior, WorkDir};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -48,38 +48,7 @@ fn records(dir: &WorkDir, name: &str, json: &str) -> std::path::PathBuf {
 #[test]
 fn compare_passes_unchanged_figures_and_fails_an_injected_slowdown_by_name() {
     let dir = WorkDir::new("bench-compare");
-    let csv = dir.join("cross.csv");
-    ok(&run(
-        "prior",
-        [
-            "collect",
-            "--domain",
-            "cross",
-            "--out",
-            s(&csv),
-            "--pairs",
-            "600",
-            "--seed",
-            "1",
-        ],
-    ));
-    let model = dir.join("cross.bin");
-    ok(&run(
-        "prior",
-        [
-            "train",
-            "--data",
-            s(&csv),
-            "--domain",
-            "cross",
-            "--components",
-            "2",
-            "--out",
-            s(&model),
-            "--epochs",
-            "1",
-        ],
-    ));
+    let model = std::path::PathBuf::from(tiny_prior(&dir));
     // "Committed": one run rendered the way scripts/bench.sh writes BENCHMARKS.md.
     let base = records(&dir, "base.tsv", &prior_bench(&model, None));
     let committed = dir.join("BENCHMARKS.md");

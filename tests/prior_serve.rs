@@ -8,7 +8,7 @@ use common::ipc::{self, PriorClient, PriorServeChild};
 use common::prior_model::{derive_seed, PriorModel};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
-use support::{bin, fails, fleet_name, ok, run, WorkDir};
+use support::{bin, fails, fleet_name, run, tiny_prior, WorkDir};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -16,43 +16,7 @@ fn s(p: &Path) -> &str {
 
 /// A small cross prior (the numbers matter, not its quality).
 fn small_model(dir: &WorkDir) -> PathBuf {
-    let csv = dir.join("cross.csv");
-    ok(&run(
-        "prior",
-        [
-            "collect",
-            "--domain",
-            "cross",
-            "--out",
-            s(&csv),
-            "--pairs",
-            "600",
-            "--seed",
-            "1",
-        ],
-    ));
-    let model = dir.join("cross.bin");
-    ok(&run(
-        "prior",
-        [
-            "train",
-            "--data",
-            s(&csv),
-            "--domain",
-            "cross",
-            "--components",
-            "2",
-            "--out",
-            s(&model),
-            "--epochs",
-            "2",
-            "--layers",
-            "2",
-            "--width",
-            "32",
-        ],
-    ));
-    model
+    PathBuf::from(tiny_prior(dir))
 }
 
 #[test]
