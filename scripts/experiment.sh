@@ -35,7 +35,7 @@ while (($#)); do
     --pairs) pairs=$2; shift 2 ;;
     --epochs) epochs=$2; shift 2 ;;
     --tag) tag=$2; shift 2 ;;
-    -h | --help) sed -n '2,19p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h | --help) sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "experiment.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
   esac
 done
