@@ -177,6 +177,10 @@ fn run(args: &Args) -> Result<()> {
         )?;
     }
     let mut prior = PriorClient::new(&node, fleet, args.id)?;
+    // The rate limiter's credit (async fleets; a lockstep actor waits for every step's policy).
+    // Opened with the other ports, before the first policy: on an actor site the tunnel starts
+    // only once every bridged service exists here.
+    let mut credit = CreditSubscriber::new(&node, fleet, args.id, incarnation)?;
     prior.expect_domain(args.domain.fingerprint());
     let waker = Waker::new(Duration::ZERO)?;
 
@@ -234,8 +238,6 @@ fn run(args: &Args) -> Result<()> {
             )
         })
         .collect();
-    // The rate limiter's credit (async fleets; a lockstep actor waits for every step's policy).
-    let mut credit = CreditSubscriber::new(&node, fleet, args.id, incarnation)?;
     let mut granted = 0u64;
     let mut begun_elsewhere = 0u64;
     let mut progress = Progress::default();

@@ -125,6 +125,26 @@ fn save_checkpoint(
     Ok(())
 }
 
+/// Publishes every actor's credit line.
+fn publish_credit(
+    credit: &mut CreditPublisher,
+    epoch: u32,
+    limiter: &RateLimiter,
+    updates: u64,
+) -> Result<()> {
+    let table: Vec<ipc::Credit> = limiter
+        .lines()
+        .into_iter()
+        .map(|l| ipc::Credit {
+            actor: l.actor,
+            incarnation: l.incarnation,
+            granted_steps: l.granted_steps,
+            episodes_begun_elsewhere: l.episodes_begun_elsewhere,
+        })
+        .collect();
+    credit.publish(epoch, updates, &table)
+}
+
 pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("creating {}", opts.out.display()))?;
@@ -347,18 +367,15 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 publish(&learner, state.records.len(), false, &mut policy)?;
                 last_published = learner.ddpg.updates;
             }
-            if limiter.grant(learner.transitions(), learner.ddpg.updates, Instant::now()) {
-                let table: Vec<ipc::Credit> = limiter
-                    .lines()
-                    .into_iter()
-                    .map(|l| ipc::Credit {
-                        actor: l.actor,
-                        incarnation: l.incarnation,
-                        granted_steps: l.granted_steps,
-                        episodes_begun_elsewhere: l.episodes_begun_elsewhere,
-                    })
-                    .collect();
-                credit.publish(epoch, learner.ddpg.updates, &table)?;
+            // Also when an actor announced itself (it waits for credit it may have been given
+            // in a table it never saw, e.g. one lost with a restarted tunnel).
+            let announced = inbox[..took]
+                .iter()
+                .any(|m| m.kind == ipc::KIND_TRANSITIONS && m.count == 0);
+            if limiter.grant(learner.transitions(), learner.ddpg.updates, Instant::now())
+                || announced
+            {
+                publish_credit(&mut credit, epoch, &limiter, learner.ddpg.updates)?;
             }
         }
         if !opts.lockstep
@@ -386,6 +403,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 Wake::Timeout => {
                     if idle_republished.elapsed() >= IDLE_REPUBLISH {
                         publish(&learner, state.records.len(), false, &mut policy)?;
+                        publish_credit(&mut credit, epoch, &limiter, learner.ddpg.updates)?;
                         idle_republished = Instant::now();
                     }
                 }
