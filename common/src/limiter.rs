@@ -74,6 +74,19 @@ struct ActorCredit {
 }
 
 impl ActorCredit {
+    /// An incarnation the learner has just heard of: nothing produced, no credit yet.
+    fn fresh(incarnation: u32, now: Instant) -> Self {
+        Self {
+            incarnation,
+            produced: 0,
+            granted: 0,
+            episodes_begun: 0,
+            last_seen: now,
+            dormant: false,
+            served: 0,
+        }
+    }
+
     fn unused(&self) -> u64 {
         self.granted.saturating_sub(self.produced)
     }
@@ -126,27 +139,14 @@ impl RateLimiter {
         episodes_begun: u64,
         now: Instant,
     ) {
-        let entry = self.actors.entry(actor).or_insert(ActorCredit {
-            incarnation,
-            produced: 0,
-            granted: 0,
-            episodes_begun: 0,
-            last_seen: now,
-            dormant: false,
-            served: 0,
-        });
+        let entry = self
+            .actors
+            .entry(actor)
+            .or_insert_with(|| ActorCredit::fresh(incarnation, now));
         if entry.incarnation != incarnation {
             // A restart: the old incarnation's unused credit is gone with it.
             self.retired_episodes += entry.episodes_begun;
-            *entry = ActorCredit {
-                incarnation,
-                produced: 0,
-                granted: 0,
-                episodes_begun: 0,
-                last_seen: now,
-                dormant: false,
-                served: 0,
-            };
+            *entry = ActorCredit::fresh(incarnation, now);
         }
         entry.produced = entry.produced.max(produced);
         entry.granted = entry.granted.max(entry.produced);
