@@ -879,9 +879,13 @@ mod tests {
             prop_assume!(d.is_free(s));
             let st = d.step(s, [ax, ay], d.task.goal, 0).unwrap();
             prop_assert!(d.is_free(st.next_state));
-            let moved = ((st.next_state[0] - s[0]).powi(2) + (st.next_state[1] - s[1]).powi(2)).sqrt();
-            prop_assert!(moved <= 2f64.sqrt() + 1e-12);
+            let dist = |p: Point, q: Point| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
             let raw = [s[0] + ax.clamp(-1.0, 1.0), s[1] + ay.clamp(-1.0, 1.0)];
+            // The next state is the free point nearest to s + a, so no farther from it than s
+            // is. (It may be farther from s than the action is long: near a concave corner of
+            // the cross the nearest point can lie in the other corridor.)
+            prop_assert!(dist(st.next_state, raw) <= dist(s, raw) + 1e-12);
+            prop_assert!(dist(st.next_state, s) <= 2.0 * 2f64.sqrt() + 1e-12);
             prop_assert_eq!(st.collision, !d.is_free(raw));
             if !st.collision {
                 prop_assert_eq!(st.next_state, raw);
