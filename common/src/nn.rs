@@ -815,6 +815,20 @@ impl<'de, T: Scalar> Deserialize<'de> for Mlp<T> {
         if r.sizes.len() < 2 {
             return Err(serde::de::Error::custom("Mlp needs at least two sizes"));
         }
+        // Check the sizes against the parameters before allocating: corrupt sizes must be an
+        // error, not an overflow or a huge allocation.
+        let count = r.sizes.windows(2).try_fold(0usize, |n, w| {
+            w[0].checked_mul(w[1])
+                .and_then(|weights| weights.checked_add(w[1]))
+                .and_then(|layer| n.checked_add(layer))
+        });
+        if count != Some(r.params.len()) {
+            return Err(serde::de::Error::custom(format!(
+                "Mlp sizes {:?} do not match its {} parameters",
+                r.sizes,
+                r.params.len()
+            )));
+        }
         let mut m = Mlp::new(&r.sizes, r.hidden, r.output);
         m.load_flat(&r.params).map_err(serde::de::Error::custom)?;
         Ok(m)
