@@ -531,6 +531,18 @@ impl Mdn {
             self.body.input_dim(),
             self.input_dim
         );
+        // Checked first: a corrupt file's dimensions must be refused, not overflow.
+        let (k, n) = (self.components, self.action_dim);
+        let per_component = n
+            .checked_mul(n - 1)
+            .and_then(|off| (2 * n as u128 + 1 + (off / 2) as u128).try_into().ok());
+        ensure!(
+            per_component
+                .and_then(|p: usize| p.checked_mul(k))
+                .is_some_and(|outputs| outputs == self.body.output_dim()),
+            "MDN body has {} outputs, which K={k} components over n={n} action dimensions do not give",
+            self.body.output_dim()
+        );
         ensure!(
             self.body.output_dim() == output_dim(self.components, self.action_dim),
             "MDN body has {} outputs, K={} n={} needs {}",
