@@ -3,8 +3,9 @@
 
 mod support;
 
+use common::bench::PriorServeChild;
 use common::domain::Domain;
-use common::ipc::{self, PriorClient, PriorServeChild};
+use common::ipc::{self, PriorClient};
 use common::prior_model::{derive_seed, PriorModel};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

@@ -180,7 +180,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| format!("abench{}", std::process::id()));
     let measured = (|| -> Result<Vec<(u32, f64)>> {
-        let mut server = common::ipc::PriorServeChild::spawn(&bin, &args.model, &fleet)?;
+        let mut server = common::bench::PriorServeChild::spawn(&bin, &args.model, &fleet)?;
         let node = ipc::open_node(&fleet, 0, "actor-bench")?;
         let result = (|| {
             let mut client = PriorClient::new(&node, &fleet, 0)?;

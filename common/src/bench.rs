@@ -330,6 +330,72 @@ pub fn median(v: &[f64]) -> f64 {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// A prior server child (benchmarks and tests: it knows the prior binary's arguments)
+// ---------------------------------------------------------------------------------------------
+
+/// A `prior serve` child process on its own fleet, for benchmarks: stopped (SIGTERM, SIGKILL after 5 s) on
+/// [`PriorServeChild::stop`]; killed if dropped before.
+pub struct PriorServeChild {
+    child: std::process::Child,
+}
+
+impl PriorServeChild {
+    pub fn spawn(bin: &std::path::Path, model: &std::path::Path, fleet: &str) -> Result<Self> {
+        let ready = std::env::temp_dir().join(format!("{fleet}.prior.ready"));
+        let _ = std::fs::remove_file(&ready);
+        let child = std::process::Command::new(bin)
+            .args(["serve", "--model"])
+            .arg(model)
+            .args(["--fleet", fleet, "--ready-file"])
+            .arg(&ready)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .with_context(|| format!("spawning {} serve", bin.display()))?;
+        let mut me = PriorServeChild { child };
+        let deadline = Instant::now() + std::time::Duration::from_secs(60);
+        while !ready.exists() {
+            if let Some(status) = me.child.try_wait()? {
+                bail!("`prior serve` exited before it was ready: {status}");
+            }
+            if Instant::now() > deadline {
+                bail!("`prior serve` not ready after 60 s");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        let _ = std::fs::remove_file(&ready);
+        Ok(me)
+    }
+
+    pub fn stop(&mut self) {
+        // SIGTERM: iceoryx2's handler makes the serve loop end cleanly (the control channel
+        // would need the learner's late-subscriber handshake).
+        let _ = std::process::Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+        let deadline = Instant::now() + std::time::Duration::from_secs(5);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        tracing::warn!("`prior serve` did not stop on the control message: killing it");
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for PriorServeChild {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -95,7 +95,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| format!("pbench{}", std::process::id()));
     let result = {
-        let mut server = common::ipc::PriorServeChild::spawn(
+        let mut server = common::bench::PriorServeChild::spawn(
             &std::env::current_exe().context("locating this binary")?,
             &args.model,
             &fleet,

@@ -1,0 +1,421 @@
+//! The wire contract: every `#[repr(C)]` message type, its header and its limits.
+//! A layout change must bump [`SCHEMA_VERSION`].
+
+use std::fmt::Debug;
+
+use anyhow::{bail, Result};
+use iceoryx2::prelude::ZeroCopySend;
+
+// ---------------------------------------------------------------------------------------------
+// Message header and message types
+// ---------------------------------------------------------------------------------------------
+
+/// Version of every message layout below; bump it whenever any of them changes.
+pub const SCHEMA_VERSION: u32 = 5;
+/// State dimension the messages were built for.
+pub const STATE_DIM: usize = 2;
+/// Action dimension the messages were built for.
+pub const ACTION_DIM: usize = 2;
+
+/// First field of every message: what the sender was built for.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mdnp::MsgHeader")]
+pub struct MsgHeader {
+    /// [`SCHEMA_VERSION`] of the sender.
+    pub schema: u32,
+    /// [`STATE_DIM`] of the sender.
+    pub state_dim: u32,
+    /// [`ACTION_DIM`] of the sender.
+    pub action_dim: u32,
+    /// Zero; room for a later field without changing the layout.
+    pub _reserved: u32,
+}
+
+impl MsgHeader {
+    /// The header this build writes.
+    pub fn current() -> Self {
+        Self {
+            schema: SCHEMA_VERSION,
+            state_dim: STATE_DIM as u32,
+            action_dim: ACTION_DIM as u32,
+            _reserved: 0,
+        }
+    }
+
+    /// Refuses a message written by a build with another schema or other dimensions; `what`
+    /// names the message (e.g. "experience from actor 3").
+    pub fn check(&self, what: &str) -> Result<()> {
+        if self.schema != SCHEMA_VERSION {
+            bail!(
+                "{what}: peer speaks schema {}, this build speaks {}: rebuild all components from the same commit",
+                self.schema,
+                SCHEMA_VERSION
+            );
+        }
+        if self.state_dim != STATE_DIM as u32 || self.action_dim != ACTION_DIM as u32 {
+            bail!(
+                "{what}: peer was built for state_dim {} and action_dim {}, this build for state_dim {} and action_dim {}: rebuild all components from the same commit",
+                self.state_dim,
+                self.action_dim,
+                STATE_DIM,
+                ACTION_DIM
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Most states one prior request can carry.
+pub const MAX_PRIOR_BATCH: usize = 256;
+
+/// Actor -> prior: sample one action for each of `count` states.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("mdnp::PriorRequest")]
+pub struct PriorRequest {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// Id of the requesting actor: the prior notifies `F/actor/{actor}/wake` after responding.
+    pub actor: u32,
+    /// Number of valid entries in `states` and `seeds` (1..=MAX_PRIOR_BATCH).
+    pub count: u32,
+    /// Client-chosen id echoed in the response (per client, increasing).
+    pub request_id: u64,
+    /// Raw (unscaled) states, in f64 as the environment holds them: the prior scales them with
+    /// its model's own domain, exactly as `PriorModel::sample` does in solo runs.
+    pub states: [[f64; STATE_DIM]; MAX_PRIOR_BATCH],
+    /// One seed per state: a sample is a pure function of (model, state, seed).
+    pub seeds: [u64; MAX_PRIOR_BATCH],
+}
+
+/// Prior -> actor: the sampled actions, in request order.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("mdnp::PriorResponse")]
+pub struct PriorResponse {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// Number of valid entries in `actions` (equals the request's count).
+    pub count: u32,
+    /// Zero.
+    pub _pad: u32,
+    /// The request's `request_id`.
+    pub request_id: u64,
+    /// `Domain::fingerprint` of the domain the serving model was trained for: an actor of
+    /// another domain refuses the answer.
+    pub domain_fingerprint: u64,
+    /// `PriorModel::sample` of each state: clipped to `[-1, 1]^2`, and exact in f32 (the
+    /// model's f32 sample, clipped), so widening gives solo's f64 action bit for bit.
+    pub actions: [[f32; ACTION_DIM]; MAX_PRIOR_BATCH],
+}
+
+/// One environment step, in raw (unscaled) coordinates.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("mdnp::Transition")]
+pub struct Transition {
+    /// State before the step (raw coordinates).
+    pub state: [f32; STATE_DIM],
+    /// Action as executed (after clipping).
+    pub action: [f32; ACTION_DIM],
+    /// Reward of the step.
+    pub reward: f32,
+    /// State after the step (raw coordinates).
+    pub next_state: [f32; STATE_DIM],
+    /// 1 when the goal was reached (no bootstrapping), else 0.
+    pub terminated: u8,
+    /// 1 when the step limit ended the episode (bootstrap as usual), else 0.
+    pub truncated: u8,
+    /// 1 when the action was exploratory (prior sample or uniform noise), else 0.
+    pub explored: u8,
+    /// Safety count of the step (collision + pothole visit).
+    pub safety: u8,
+    /// `PolicyHeader::updates` of the policy the actor held when it chose the action (the
+    /// learner measures staleness from it).
+    pub policy_updates: u32,
+}
+
+/// Statistics of one finished episode (one row of `episodes.csv`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("mdnp::EpisodeStats")]
+pub struct EpisodeStats {
+    /// Actor-local episode index (0-based, per incarnation).
+    pub episode: u64,
+    /// Undiscounted return.
+    pub ret: f64,
+    /// Number of steps.
+    pub length: u32,
+    /// Steps that collided.
+    pub collisions: u32,
+    /// Steps that ended inside a pothole.
+    pub pothole_visits: u32,
+    /// Safety count of the episode.
+    pub safety: u32,
+    /// Steps whose action was exploratory.
+    pub explore_steps: u32,
+    /// Safety count of the exploratory steps.
+    pub explore_safety: u32,
+    /// 1 when the episode terminated at the goal.
+    pub reached_goal: u32,
+    /// Exploratory steps where the prior did not answer in time and uniform noise was used.
+    pub prior_fallbacks: u32,
+    /// Exploration probability used during the episode.
+    pub eps: f32,
+    /// Zero.
+    pub _pad: u32,
+    /// Version of the policy the episode started with.
+    pub policy_version: u64,
+    /// Wall-clock seconds since the actor started, at the episode's end.
+    pub wall_s: f64,
+    /// Seconds the actor waited for rate-limiter credit during the episode.
+    pub held_s: f64,
+}
+
+/// Most transitions one [`Experience`] message carries.
+pub const MAX_TRANSITIONS_PER_MSG: usize = 64;
+
+/// `Experience::kind` of a batch of transitions.
+pub const KIND_TRANSITIONS: u32 = 0;
+/// `Experience::kind` of one episode's statistics.
+pub const KIND_EPISODE: u32 = 1;
+/// `Experience::flags` bit: the actor keeps the message until an [`Ack`] covers it and resends
+/// it when none comes (actors beyond a Zenoh tunnel, which may drop messages); the learner takes
+/// such an actor's messages strictly in order ([`SeqTracker::observe_acked`]).
+pub const FLAG_ACKED: u32 = 1;
+
+/// One message kind for all actor->learner traffic so one sequence space detects any loss.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("mdnp::Experience")]
+pub struct Experience {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// Actor id (`--id`).
+    pub actor: u32,
+    /// Distinguishes restarts of the same actor id; a new incarnation restarts `seq` at 0.
+    pub incarnation: u32,
+    /// Per (actor, incarnation) message counter, 0, 1, 2, ... without gaps when nothing is lost.
+    pub seq: u64,
+    /// [`KIND_TRANSITIONS`] or [`KIND_EPISODE`].
+    pub kind: u32,
+    /// Valid entries in `transitions` (kind 0), 0 for kind 1.
+    pub count: u32,
+    /// [`FLAG_ACKED`] or 0.
+    pub flags: u32,
+    /// Zero.
+    pub _pad: u32,
+    /// With [`FLAG_ACKED`]: the lowest sequence number the actor can still resend (messages
+    /// below it were acknowledged, possibly by an earlier learner); otherwise 0.
+    pub resend_from: u64,
+    /// Steps this incarnation had produced when the message was made (cumulative; the rate
+    /// limiter counts credit from it, so a lost message does not leak credit).
+    pub steps_produced: u64,
+    /// Episodes this incarnation had begun when the message was made (cumulative; for eps).
+    pub episodes_begun: u64,
+    /// The transitions (kind 0); entries past `count` are zero.
+    pub transitions: [Transition; MAX_TRANSITIONS_PER_MSG],
+    /// The episode's statistics (kind 1); zero for kind 0.
+    pub episode: EpisodeStats,
+}
+
+impl Experience {
+    /// The valid transitions (empty for an episode message).
+    pub fn transitions(&self) -> &[Transition] {
+        if self.kind == KIND_TRANSITIONS {
+            &self.transitions[..(self.count as usize).min(MAX_TRANSITIONS_PER_MSG)]
+        } else {
+            &[]
+        }
+    }
+
+    /// The episode statistics of a kind-1 message.
+    pub fn episode(&self) -> Option<&EpisodeStats> {
+        (self.kind == KIND_EPISODE).then_some(&self.episode)
+    }
+
+    pub(crate) fn validate(&self) -> Result<()> {
+        let what = format!("experience from actor {} (seq {})", self.actor, self.seq);
+        self.header.check(&what)?;
+        match self.kind {
+            KIND_TRANSITIONS if self.count as usize <= MAX_TRANSITIONS_PER_MSG => Ok(()),
+            KIND_TRANSITIONS => bail!(
+                "{what}: count {} exceeds MAX_TRANSITIONS_PER_MSG {}",
+                self.count,
+                MAX_TRANSITIONS_PER_MSG
+            ),
+            KIND_EPISODE => Ok(()),
+            k => bail!("{what}: unknown kind {k}"),
+        }
+    }
+}
+
+/// User header of the policy message, whose payload is the actor network's flat `[f32]` params.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mdnp::PolicyHeader")]
+pub struct PolicyHeader {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// Policy version, increasing with every publication of one learner.
+    pub version: u64,
+    /// Exploration probability the actors shall use now (the learner owns the schedule).
+    pub eps: f32,
+    /// 1 when the run is over: actors finish and exit.
+    pub stop: u32,
+    /// Number of parameters in the payload slice (checked against the slice length).
+    pub param_count: u32,
+    /// Differs between learner processes: a resumed learner's versions start again from its
+    /// checkpoint, so (epoch, version) names a policy, not the version alone.
+    pub epoch: u32,
+    /// Hash of the actor network's architecture: an actor refuses parameters of another shape.
+    pub arch_hash: u64,
+    /// Gradient updates done when publishing.
+    pub updates: u64,
+    /// Transitions the learner had trained on when publishing.
+    pub env_steps: u64,
+    /// The run's seed: actors derive their exploration streams from it.
+    pub seed: u64,
+    /// `Domain::fingerprint` of the learner's domain: an actor on another domain refuses to run.
+    pub domain_fingerprint: u64,
+    /// Exploration method: 0 ddpg (uniform), 1 cap (prior samples).
+    pub method: u32,
+    /// 1 in `--lockstep` mode: actors wait for the policy trained on every step they sent.
+    pub lockstep: u32,
+    /// Wall clock (ns since the Unix epoch) at publication, stamped by [`PolicyPublisher`]:
+    /// actors measure how long weights took to reach them (exact within one host; across
+    /// hosts it includes their clock offset).
+    pub published_unix_ns: u64,
+    /// The run's episode count: with `eps_start`, the eps schedule actors follow.
+    pub episodes: u64,
+    /// eps of the first episode.
+    pub eps_start: f64,
+    /// Std of the Gaussian noise actors add to greedy actions (0: off).
+    pub action_noise: f64,
+}
+
+impl Default for PolicyHeader {
+    /// The current [`MsgHeader`], everything else zero (iceoryx2 requires a default user header).
+    fn default() -> Self {
+        Self {
+            header: MsgHeader::current(),
+            version: 0,
+            eps: 0.0,
+            stop: 0,
+            param_count: 0,
+            epoch: 0,
+            arch_hash: 0,
+            updates: 0,
+            env_steps: 0,
+            seed: 0,
+            domain_fingerprint: 0,
+            method: 0,
+            lockstep: 0,
+            published_unix_ns: 0,
+            episodes: 0,
+            eps_start: 0.0,
+            action_noise: 0.0,
+        }
+    }
+}
+
+impl PolicyHeader {
+    pub(crate) fn check(&self, param_len: usize) -> Result<()> {
+        let what = format!("policy version {}", self.version);
+        self.header.check(&what)?;
+        if self.param_count as usize != param_len {
+            bail!(
+                "{what}: header says {} parameters but the message carries {}",
+                self.param_count,
+                param_len
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Learner -> everyone (actors and prior).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("mdnp::Control")]
+pub struct Control {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// 1: the run is over, finish and exit cleanly.
+    pub stop: u32,
+    /// Zero.
+    pub _pad: u32,
+}
+
+/// Learner -> actors with [`FLAG_ACKED`]: every message of `(actor, incarnation)` below
+/// `next_seq` has been taken. Cumulative, so a lost or overwritten ack costs nothing.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mdnp::Ack")]
+pub struct Ack {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// The acknowledged actor.
+    pub actor: u32,
+    /// Its incarnation (acks of a predecessor are ignored).
+    pub incarnation: u32,
+    /// The next sequence number the learner takes from it.
+    pub next_seq: u64,
+}
+
+/// User header of `F/credit`, whose payload is one [`Credit`] per actor the learner knows.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mdnp::CreditHeader")]
+pub struct CreditHeader {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// The publishing learner's policy epoch ([`PolicyHeader::epoch`]).
+    pub epoch: u32,
+    /// Number of entries in the payload.
+    pub count: u32,
+    /// Gradient updates done when publishing.
+    pub updates: u64,
+}
+
+impl Default for CreditHeader {
+    fn default() -> Self {
+        Self {
+            header: MsgHeader::current(),
+            epoch: 0,
+            count: 0,
+            updates: 0,
+        }
+    }
+}
+
+/// Learner -> one actor: rate-limiter credit (common/src/limiter.rs).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("mdnp::Credit")]
+pub struct Credit {
+    pub actor: u32,
+    /// Credit of another incarnation is not this actor's.
+    pub incarnation: u32,
+    /// Cumulative steps the incarnation may have produced.
+    pub granted_steps: u64,
+    /// Episodes begun by every other incarnation the learner knows of: an episode starting
+    /// when k episodes have begun fleet-wide uses eps_k.
+    pub episodes_begun_elsewhere: u64,
+}
+
+// The layouts are part of the wire contract: a change must bump SCHEMA_VERSION.
+const _: () = {
+    assert!(std::mem::size_of::<MsgHeader>() == 16);
+    assert!(std::mem::size_of::<Transition>() == 36);
+    assert!(std::mem::size_of::<EpisodeStats>() == 80);
+    assert!(std::mem::size_of::<Experience>() == 72 + 36 * MAX_TRANSITIONS_PER_MSG + 80);
+    assert!(std::mem::size_of::<CreditHeader>() == 32);
+    assert!(std::mem::size_of::<Credit>() == 24);
+    assert!(std::mem::size_of::<Ack>() == 32);
+    assert!(std::mem::size_of::<PriorRequest>() == 32 + 24 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorResponse>() == 40 + 8 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PolicyHeader>() == 120);
+    assert!(std::mem::size_of::<Control>() == 24);
+};

@@ -1,0 +1,304 @@
+//! `F/prior`: the actors' batched request-response with the prior server.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Result};
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::node::Node;
+use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::server::Server;
+
+use super::*;
+
+// ---------------------------------------------------------------------------------------------
+// Prior (actors <-> prior)
+// ---------------------------------------------------------------------------------------------
+
+/// Actor side of `F/prior`: batched requests with a timeout.
+pub struct PriorClient {
+    client: Client<Ipc, PriorRequest, (), PriorResponse, ()>,
+    wake: Notifier<Ipc>,
+    wake_name: String,
+    listener: Listener<Ipc>,
+    actor: u32,
+    next_request_id: u64,
+    spin: Duration,
+    /// Recent round trips (exponential average, seconds): how long to keep spinning.
+    recent_s: f64,
+    expect_domain: Option<u64>,
+    actions: Vec<[f32; ACTION_DIM]>,
+}
+
+/// Longest a [`PriorClient`] spins (yielding its core) for an answer it expects soon.
+pub const MAX_PRIOR_SPIN: Duration = Duration::from_micros(500);
+
+impl PriorClient {
+    /// The client of actor `actor` (its id routes the prior's wake-up to `F/actor/{actor}/wake`).
+    pub fn new(node: &Node<Ipc>, fleet: &str, actor: u32) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let client = prior_service(node, fleet)?
+            .client_builder()
+            .create()
+            .map_err(|e| anyhow!("creating a client on {:?} failed: {e:?}", services.prior()))?;
+        let wake_name = services.prior_wake();
+        let wake = notifier(node, &wake_name)?;
+        let listener = listener(node, &services.actor_wake(actor))?;
+        Ok(Self {
+            client,
+            wake,
+            wake_name,
+            listener,
+            actor,
+            next_request_id: 0,
+            spin: DEFAULT_SPIN,
+            recent_s: 0.0,
+            expect_domain: None,
+            actions: Vec::with_capacity(MAX_PRIOR_BATCH),
+        })
+    }
+
+    /// Changes the shortest busy-wait before sleeping (default [`DEFAULT_SPIN`]). The client
+    /// spins (yielding its core) longer, up to twice its recent round trips (at most
+    /// [`MAX_PRIOR_SPIN`]): a waiting actor has nothing else to do, and sleeping costs a
+    /// wake-up (`prior bench` at 64 states per request: 0.69x-0.77x of in-process when
+    /// sleeping after 20 µs, 0.82x-0.95x with this spin).
+    pub fn set_spin(&mut self, spin: Duration) {
+        self.spin = spin;
+    }
+
+    /// Refuse answers of a prior whose model was trained for another domain than the one with
+    /// this `Domain::fingerprint`.
+    pub fn expect_domain(&mut self, fingerprint: u64) {
+        self.expect_domain = Some(fingerprint);
+    }
+
+    /// Asks the prior for one action per raw state with its seed. Returns the actions in
+    /// order, or `Ok(None)` when no prior is connected, the timeout passes, or termination was
+    /// requested (check [`termination_requested`]): fall back and count it. A response with a
+    /// mismatching header, or from a model of another domain than [`PriorClient::expect_domain`]'s,
+    /// is an error.
+    pub fn request(
+        &mut self,
+        states: &[[f64; STATE_DIM]],
+        seeds: &[u64],
+        timeout: Duration,
+    ) -> Result<Option<&[[f32; ACTION_DIM]]>> {
+        let n = states.len();
+        if n == 0 || n > MAX_PRIOR_BATCH || seeds.len() != n {
+            bail!(
+                "a prior request takes 1 to {MAX_PRIOR_BATCH} states and as many seeds, got {} states and {} seeds",
+                n,
+                seeds.len()
+            );
+        }
+        let start = Instant::now();
+        let request_id = self.next_request_id;
+        self.next_request_id += 1;
+        let mut request = self
+            .client
+            .loan_uninit()
+            .map_err(|e| anyhow!("loaning a prior request failed: {e:?}"))?;
+        let msg = zero(request.payload_mut());
+        msg.header = MsgHeader::current();
+        msg.actor = self.actor;
+        msg.count = n as u32;
+        msg.request_id = request_id;
+        msg.states[..n].copy_from_slice(states);
+        msg.seeds[..n].copy_from_slice(seeds);
+        // SAFETY: zero() initialised the whole payload.
+        let request = unsafe { request.assume_init() };
+        let pending = request
+            .send()
+            .map_err(|e| anyhow!("sending prior request {request_id} failed: {e:?}"))?;
+        if pending.number_of_server_connections() == 0 {
+            return Ok(None);
+        }
+        notify(&self.wake, &self.wake_name)?;
+        let spin = self
+            .spin
+            .max(Duration::from_secs_f64(2.0 * self.recent_s).min(MAX_PRIOR_SPIN));
+
+        loop {
+            // Read the connection state before receiving: the server sends, then drops the
+            // request, so "disconnected" seen first means any response is already readable.
+            let disconnected = !pending.is_connected();
+            match pending.receive() {
+                Ok(Some(response)) => {
+                    let r = response.payload();
+                    r.header.check("prior response")?;
+                    if r.request_id != request_id || r.count as usize != n {
+                        bail!(
+                            "prior response {} with {} actions does not answer request {request_id} of {n} states",
+                            r.request_id,
+                            r.count
+                        );
+                    }
+                    if let Some(want) = self.expect_domain {
+                        if r.domain_fingerprint != want {
+                            bail!(
+                                "the prior serves a model trained for another domain (domain fingerprint {:016x}, this actor's is {want:016x}): give `prior serve` a model trained for this domain, or run the actors with the model's domain",
+                                r.domain_fingerprint
+                            );
+                        }
+                    }
+                    let took = start.elapsed().as_secs_f64();
+                    self.recent_s = if self.recent_s == 0.0 {
+                        took
+                    } else {
+                        0.8 * self.recent_s + 0.2 * took
+                    };
+                    self.actions.clear();
+                    self.actions.extend_from_slice(&r.actions[..n]);
+                    return Ok(Some(&self.actions));
+                }
+                Ok(None) => {}
+                Err(e) => bail!("receiving prior response {request_id} failed: {e:?}"),
+            }
+            let elapsed = start.elapsed();
+            if disconnected || elapsed >= timeout || termination_requested() {
+                return Ok(None);
+            }
+            if elapsed < spin {
+                // yield, never a pure spin: the prior may need this very core (a pure spin
+                // measured 520 us round trips instead of 6 us on the shared 2 cores)
+                std::thread::yield_now();
+                continue;
+            }
+            // Sleep until the prior notifies `F/actor/{id}/wake` (a stale notification from an
+            // earlier, timed-out request only causes one more loop).
+            match self.listener.timed_wait(|_| {}, timeout - elapsed) {
+                Ok(_) => {}
+                Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
+                Err(e) => bail!("waiting for prior response {request_id} failed: {e:?}"),
+            }
+        }
+    }
+}
+
+/// A drained request, answered by [`PriorServer::respond_all`].
+type PriorActive = ActiveRequest<Ipc, PriorRequest, (), PriorResponse, ()>;
+
+/// Prior side of `F/prior` + `F/prior/wake`, notifying `F/actor/{id}/wake` after responding.
+pub struct PriorServer {
+    server: Server<Ipc, PriorRequest, (), PriorResponse, ()>,
+    listener: Listener<Ipc>,
+    services: Services,
+    pending: Vec<PriorActive>,
+    notifiers: HashMap<u32, Notifier<Ipc>>,
+    domain_fingerprint: u64,
+}
+
+impl PriorServer {
+    /// The server of fleet `fleet` for a model trained for the domain with this
+    /// `Domain::fingerprint` (every response carries it).
+    pub fn new(node: &Node<Ipc>, fleet: &str, domain_fingerprint: u64) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let server = prior_service(node, fleet)?
+            .server_builder()
+            .create()
+            .map_err(|e| anyhow!("creating a server on {:?} failed: {e:?}", services.prior()))?;
+        let listener = listener(node, &services.prior_wake())?;
+        Ok(Self {
+            server,
+            listener,
+            services,
+            pending: Vec::new(),
+            notifiers: HashMap::new(),
+            domain_fingerprint,
+        })
+    }
+
+    /// Receives every pending request (validated). Returns how many are now held; they stay
+    /// held until [`PriorServer::respond_all`]. A request with a mismatching header or a bad
+    /// count is dropped and reported as an error.
+    pub fn drain(&mut self) -> Result<usize> {
+        loop {
+            match self.server.receive() {
+                Ok(Some(active)) => {
+                    let r = active.payload();
+                    // named only on the error paths (a format per request showed in profiles)
+                    let what = || format!("prior request {} from actor {}", r.request_id, r.actor);
+                    if r.header != MsgHeader::current() {
+                        r.header.check(&what())?;
+                    }
+                    if r.count == 0 || r.count as usize > MAX_PRIOR_BATCH {
+                        bail!(
+                            "{}: count {} is not in 1..={MAX_PRIOR_BATCH}",
+                            what(),
+                            r.count
+                        );
+                    }
+                    self.pending.push(active);
+                }
+                Ok(None) => return Ok(self.pending.len()),
+                Err(e) => bail!("receiving prior requests failed: {e:?}"),
+            }
+        }
+    }
+
+    /// The held requests, in arrival order.
+    pub fn requests(&self) -> impl Iterator<Item = &PriorRequest> {
+        self.pending.iter().map(|a| a.payload())
+    }
+
+    /// Answers every held request: `fill(i, request, actions)` writes `request.count` actions
+    /// for the i-th request (same order as [`PriorServer::requests`]). Then notifies each
+    /// requesting actor's `F/actor/{id}/wake` (notifiers are opened on `node` at first use).
+    /// Returns how many responses were sent (requests whose client already gave up are skipped).
+    pub fn respond_all(
+        &mut self,
+        node: &Node<Ipc>,
+        mut fill: impl FnMut(usize, &PriorRequest, &mut [[f32; ACTION_DIM]]),
+    ) -> Result<usize> {
+        let mut sent = 0;
+        let mut woken: Vec<u32> = Vec::new();
+        for (i, active) in std::mem::take(&mut self.pending).into_iter().enumerate() {
+            let req = *active.payload();
+            let n = req.count as usize;
+            if !active.is_connected() {
+                continue;
+            }
+            let mut response = active
+                .loan_uninit()
+                .map_err(|e| anyhow!("loaning a prior response failed: {e:?}"))?;
+            let msg = zero(response.payload_mut());
+            msg.header = MsgHeader::current();
+            msg.count = req.count;
+            msg.request_id = req.request_id;
+            msg.domain_fingerprint = self.domain_fingerprint;
+            fill(i, &req, &mut msg.actions[..n]);
+            // SAFETY: zero() initialised the whole payload.
+            let response = unsafe { response.assume_init() };
+            match response.send() {
+                Ok(()) => {
+                    sent += 1;
+                    if !woken.contains(&req.actor) {
+                        woken.push(req.actor);
+                    }
+                }
+                Err(e) => tracing::warn!(
+                    "prior response {} to actor {} not delivered: {e:?}",
+                    req.request_id,
+                    req.actor
+                ),
+            }
+        }
+        for actor in woken {
+            let name = self.services.actor_wake(actor);
+            let notifier = match self.notifiers.entry(actor) {
+                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::hash_map::Entry::Vacant(e) => e.insert(notifier(node, &name)?),
+            };
+            notify(notifier, &name)?;
+        }
+        Ok(sent)
+    }
+
+    /// The `F/prior/wake` listener, to combine with a [`ControlSubscriber`]'s in a [`Waker`].
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+}

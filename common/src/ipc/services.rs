@@ -1,0 +1,216 @@
+//! Service names of a fleet and the factories that open them (one place for every
+//! service's quality-of-service settings), plus the event helpers.
+
+use std::fmt::Debug;
+use std::mem::MaybeUninit;
+
+use anyhow::{anyhow, Result};
+use iceoryx2::node::Node;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::ServiceName;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFactory;
+
+use super::*;
+
+// ---------------------------------------------------------------------------------------------
+// Service names and services
+// ---------------------------------------------------------------------------------------------
+
+/// The service names of one fleet (all start with the fleet name).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Services {
+    /// The fleet name.
+    pub fleet: String,
+}
+
+impl Services {
+    /// Names of fleet `fleet` (validated).
+    pub fn new(fleet: &str) -> Result<Self> {
+        validate_fleet_name(fleet)?;
+        Ok(Self {
+            fleet: fleet.to_string(),
+        })
+    }
+    /// `F/prior`: request-response, actors -> prior.
+    pub fn prior(&self) -> String {
+        format!("{}/prior", self.fleet)
+    }
+    /// `F/prior/wake`: event, actors notify after sending a request.
+    pub fn prior_wake(&self) -> String {
+        format!("{}/prior/wake", self.fleet)
+    }
+    /// `F/actor/{id}/wake`: event, the prior notifies after answering actor `id`.
+    pub fn actor_wake(&self, id: u32) -> String {
+        format!("{}/actor/{id}/wake", self.fleet)
+    }
+    /// `F/experience`: pub/sub, actors -> learner, lossless.
+    pub fn experience(&self) -> String {
+        format!("{}/experience", self.fleet)
+    }
+    /// `F/learner/wake`: event, actors notify after sending experience.
+    pub fn learner_wake(&self) -> String {
+        format!("{}/learner/wake", self.fleet)
+    }
+    /// `F/policy`: pub/sub `[f32]` + [`PolicyHeader`], history 1.
+    pub fn policy(&self) -> String {
+        format!("{}/policy", self.fleet)
+    }
+    /// `F/control`: pub/sub [`Control`], history 1.
+    pub fn control(&self) -> String {
+        format!("{}/control", self.fleet)
+    }
+    /// `F/broadcast/wake`: event, the learner notifies after publishing policy, control or acks.
+    pub fn broadcast_wake(&self) -> String {
+        format!("{}/broadcast/wake", self.fleet)
+    }
+    /// `F/acks`: pub/sub [`Ack`], learner -> actors with [`FLAG_ACKED`].
+    pub fn acks(&self) -> String {
+        format!("{}/acks", self.fleet)
+    }
+    /// `F/credit`: pub/sub `[Credit]` + [`CreditHeader`], history 1, learner -> actors.
+    pub fn credit(&self) -> String {
+        format!("{}/credit", self.fleet)
+    }
+}
+
+pub(crate) fn service_name(name: &str) -> Result<ServiceName> {
+    ServiceName::new(name).map_err(|e| anyhow!("service name {name:?} rejected: {e:?}"))
+}
+
+pub(crate) const REBUILD_HINT: &str =
+    "(an incompatible type or setting means components were built from different commits: rebuild all)";
+
+/// Opens or creates an event service.
+pub fn event_service(node: &Node<Ipc>, name: &str) -> Result<EventFactory<Ipc>> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .open_or_create()
+        .map_err(|e| anyhow!("opening event service {name:?} failed: {e:?}"))
+}
+
+/// Opens or creates `F/experience` (no safe overflow: backpressure instead of loss).
+pub fn experience_service(
+    node: &Node<Ipc>,
+    fleet: &str,
+) -> Result<PubSubFactory<Ipc, Experience, ()>> {
+    let name = Services::new(fleet)?.experience();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Experience>()
+        .enable_safe_overflow(false)
+        .subscriber_max_buffer_size(EXPERIENCE_MAX_BUFFER)
+        .max_subscribers(EXPERIENCE_SUBSCRIBERS)
+        .history_size(0)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Opens or creates `F/policy` (slice of f32 with [`PolicyHeader`], history 1, safe overflow).
+pub fn policy_service(
+    node: &Node<Ipc>,
+    fleet: &str,
+) -> Result<PubSubFactory<Ipc, [f32], PolicyHeader>> {
+    let name = Services::new(fleet)?.policy();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<PolicyHeader>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Opens or creates `F/control` (history 1, safe overflow).
+pub fn control_service(node: &Node<Ipc>, fleet: &str) -> Result<PubSubFactory<Ipc, Control, ()>> {
+    let name = Services::new(fleet)?.control();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Control>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Opens or creates `F/acks` (no history: acks are cumulative; safe overflow: a newer ack
+/// replaces an older one nobody read).
+pub fn acks_service(node: &Node<Ipc>, fleet: &str) -> Result<PubSubFactory<Ipc, Ack, ()>> {
+    let name = Services::new(fleet)?.acks();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<Ack>()
+        .enable_safe_overflow(true)
+        .history_size(0)
+        .subscriber_max_buffer_size(ACK_BUFFER)
+        .max_publishers(4)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Opens or creates `F/credit` (slice of [`Credit`] with [`CreditHeader`], history 1, safe
+/// overflow: each table supersedes the last, so a missed one costs nothing).
+pub fn credit_service(
+    node: &Node<Ipc>,
+    fleet: &str,
+) -> Result<PubSubFactory<Ipc, [Credit], CreditHeader>> {
+    let name = Services::new(fleet)?.credit();
+    node.service_builder(&service_name(&name)?)
+        .publish_subscribe::<[Credit]>()
+        .user_header::<CreditHeader>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(2)
+        .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+/// Opens or creates `F/prior` (request-response).
+pub fn prior_service(
+    node: &Node<Ipc>,
+    fleet: &str,
+) -> Result<ReqResFactory<Ipc, PriorRequest, (), PriorResponse, ()>> {
+    let name = Services::new(fleet)?.prior();
+    node.service_builder(&service_name(&name)?)
+        .request_response::<PriorRequest, PriorResponse>()
+        .open_or_create()
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
+pub(crate) fn notifier(node: &Node<Ipc>, name: &str) -> Result<Notifier<Ipc>> {
+    event_service(node, name)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| anyhow!("creating a notifier on {name:?} failed: {e:?}"))
+}
+
+/// A listener on event service `name` (for [`Waker::wait`]).
+pub fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>> {
+    event_service(node, name)?
+        .listener_builder()
+        .create()
+        .map_err(|e| anyhow!("creating a listener on {name:?} failed: {e:?}"))
+}
+
+pub(crate) fn notify(notifier: &Notifier<Ipc>, name: &str) -> Result<()> {
+    notifier
+        .notify()
+        .map(|_| ())
+        .map_err(|e| anyhow!("notifying {name:?} failed: {e:?}"))
+}
+
+/// Loans an uninitialised payload and zeroes it (every message type here is valid all-zero, and
+/// zeroing also clears the padding that goes over the wire).
+pub(crate) fn zero<T>(slot: &mut MaybeUninit<T>) -> &mut T {
+    // SAFETY: all message types are repr(C) structs of integers/floats/arrays: all-zero is valid.
+    unsafe {
+        std::ptr::write_bytes(slot.as_mut_ptr(), 0, 1);
+        slot.assume_init_mut()
+    }
+}
