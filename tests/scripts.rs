@@ -1,4 +1,5 @@
-//! The scripts stay clean under shellcheck (installed by .ci/run on CI machines).
+//! The scripts stay clean under shellcheck (scripts/test.sh, the README's test command,
+//! installs it).
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -12,16 +13,12 @@ fn scripts_pass_shellcheck() {
             .filter(|p| p.extension().is_some_and(|x| x == "sh"))
             .collect();
     assert!(scripts.len() >= 2, "scripts/*.sh not found");
-    let out = match Command::new("shellcheck").args(&scripts).output() {
-        Ok(out) => out,
-        Err(_) if std::env::var_os("CI").is_none() => {
-            eprintln!(
-                "shellcheck is not installed: skipped here (CI installs it and runs this check)"
-            );
-            return;
-        }
-        Err(e) => panic!("shellcheck is required on CI: {e}"),
-    };
+    let out = Command::new("shellcheck")
+        .args(&scripts)
+        .output()
+        .unwrap_or_else(|e| {
+            panic!("shellcheck cannot run ({e}): run the tests with scripts/test.sh, which installs it")
+        });
     assert!(
         out.status.success(),
         "shellcheck:\n{}",

@@ -8,22 +8,17 @@
 //! The last stdout line is one JSON object of the figures.
 
 use anyhow::{bail, Context, Result};
-use clap::Parser;
 use common::ddpg::{new_actor, DdpgConfig};
 use common::domain::Domain;
-use common::explore::{fallback_action, Choice, Method};
-use common::ipc::{self, PriorClient};
+use common::explore::Method;
+use common::ipc::{self, PriorClient, Transition};
 use common::nn::Mlp;
 use common::prior_model::PriorModel;
-use common::train::{greedy_action, ActorEnv, WireTransition};
+use common::train::{ActorCore, ActorRun, NoPrior, PriorSource};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-#[derive(Parser, Debug)]
-#[command(
-    name = "actor bench",
-    about = "Environment steps per second of one actor (policy only; prior in-process vs IPC)"
-)]
+#[derive(clap::Args, Debug)]
 pub struct BenchArgs {
     /// The trained prior (its domain is the benchmark's domain).
     #[arg(long)]
@@ -42,34 +37,29 @@ pub struct BenchArgs {
     fleet: Option<String>,
 }
 
-/// Where exploratory actions come from.
-enum PriorSource<'a> {
-    /// eps 0: never asked.
-    None,
-    InProcess(&'a PriorModel),
-    Ipc(&'a mut PriorClient),
-}
-
-/// Steps `envs` copies for about `seconds` and returns steps per second.
+/// Steps `envs` copies with the actor core for about `seconds` and returns steps per second.
 fn steps_per_s(
     domain: &Domain,
     policy: &Mlp<f32>,
     envs: u32,
     eps: f64,
-    mut prior: PriorSource,
+    prior: &mut dyn PriorSource,
     seconds: f64,
 ) -> Result<f64> {
-    let mut envs: Vec<ActorEnv> = (0..envs)
-        .map(|copy| ActorEnv::new(0, copy, domain, Method::Cap, 0.0, 7))
-        .collect();
-    let mut pending: Vec<WireTransition> = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
-    let mut prior_states = Vec::with_capacity(envs.len());
-    let mut prior_seeds = Vec::with_capacity(envs.len());
-    let mut prior_slots = Vec::with_capacity(envs.len());
-    let timeout = Duration::from_secs(2);
+    // eps_start = eps over an endless schedule: every episode explores with `eps`.
+    let run = ActorRun {
+        domain,
+        method: Method::Cap,
+        seed: 7,
+        episodes: u64::MAX,
+        eps_start: eps,
+        action_noise: 0.0,
+    };
+    let mut core = ActorCore::new(0, envs, &run);
+    let mut acted = Vec::with_capacity(envs as usize);
+    let mut pending: Vec<Transition> = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
     let warmup = Duration::from_secs_f64((seconds * 0.1).min(0.5));
     let mut steps = 0u64;
-    let mut unanswered = 0u64;
     let start = Instant::now();
     let mut timed_from: Option<(Instant, u64)> = None;
     loop {
@@ -77,68 +67,27 @@ fn steps_per_s(
         match timed_from {
             None if now - start >= warmup => timed_from = Some((now, steps)),
             Some((t0, s0)) if (now - t0).as_secs_f64() >= seconds => {
-                if unanswered > 0 {
-                    bail!("{unanswered} prior requests went unanswered: the figure would be wrong");
+                if core.prior_fallbacks() > 0 {
+                    bail!(
+                        "{} prior requests went unanswered: the figure would be wrong",
+                        core.prior_fallbacks()
+                    );
                 }
                 return Ok((steps - s0) as f64 / (now - t0).as_secs_f64());
             }
             _ => {}
         }
-        // The actor's step, as in main.rs.
-        for env in envs.iter_mut().filter(|e| e.at_episode_start()) {
-            env.begin_episode(eps, 0);
-        }
-        let choices: Vec<Choice> = envs.iter_mut().map(|e| e.choose()).collect();
-        prior_states.clear();
-        prior_seeds.clear();
-        prior_slots.clear();
-        for (i, c) in choices.iter().enumerate() {
-            if let Choice::Prior { seed } = c {
-                prior_states.push(envs[i].state());
-                prior_seeds.push(*seed);
-                prior_slots.push(i);
-            }
-        }
-        let mut actions: Vec<[f64; 2]> = choices
-            .iter()
-            .zip(&envs)
-            .map(|(c, e)| match *c {
-                Choice::Greedy { noise } => greedy_action(policy, e.scaled_state(), noise),
-                Choice::Uniform(a) => a,
-                Choice::Prior { seed } => fallback_action(seed),
-            })
-            .collect();
-        if !prior_slots.is_empty() {
-            match &mut prior {
-                PriorSource::None => bail!("eps 0 asked the prior"),
-                PriorSource::InProcess(model) => {
-                    let answer = model.sample_batch(&prior_states, &prior_seeds);
-                    for (k, &i) in prior_slots.iter().enumerate() {
-                        actions[i] = answer[k];
-                    }
-                }
-                PriorSource::Ipc(client) => {
-                    match client.request(&prior_states, &prior_seeds, timeout)? {
-                        Some(answer) => {
-                            for (k, &i) in prior_slots.iter().enumerate() {
-                                let a = answer[k];
-                                actions[i] = [a[0] as f64, a[1] as f64];
-                            }
-                        }
-                        None => unanswered += 1,
-                    }
-                }
-            }
-        }
-        for (env, (action, choice)) in envs.iter_mut().zip(actions.iter().zip(&choices)) {
-            let (wire, finished) = env.apply(*action, choice.source(), 0)?;
+        // The actor's round without the learner: act, step, batch the transitions.
+        core.select_actions(policy, 0, 0, prior)?;
+        acted.clear();
+        core.step(0, &mut acted)?;
+        for a in &acted {
             steps += 1;
-            pending.push(wire);
-            if pending.len() >= ipc::MAX_TRANSITIONS_PER_MSG || finished.is_some() {
+            pending.push(a.transition);
+            if pending.len() >= ipc::MAX_TRANSITIONS_PER_MSG || a.episode.is_some() {
                 std::hint::black_box(&pending);
                 pending.clear();
             }
-            std::hint::black_box(finished);
         }
     }
 }
@@ -156,16 +105,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         fig.insert(k, serde_json::json!(v));
     };
     for envs in [1u32, 64] {
-        let v = steps_per_s(&domain, &policy, envs, 0.0, PriorSource::None, args.seconds)?;
+        let v = steps_per_s(&domain, &policy, envs, 0.0, &mut NoPrior, args.seconds)?;
         put(format!("policy_envs{envs}_steps_per_s"), v);
-        let v = steps_per_s(
-            &domain,
-            &policy,
-            envs,
-            args.eps,
-            PriorSource::InProcess(&model),
-            args.seconds,
-        )?;
+        let v = steps_per_s(&domain, &policy, envs, args.eps, &mut &model, args.seconds)?;
         put(format!("prior_inprocess_envs{envs}_steps_per_s"), v);
     }
 
@@ -184,6 +126,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let node = ipc::open_node(&fleet, 0, "actor-bench")?;
         let result = (|| {
             let mut client = PriorClient::new(&node, &fleet, 0)?;
+            client.set_timeout(Duration::from_secs(2));
             // Wait until the server's connection is seen.
             let deadline = Instant::now() + Duration::from_secs(10);
             while client
@@ -197,14 +140,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             }
             let mut out = Vec::new();
             for envs in [1u32, 64] {
-                let v = steps_per_s(
-                    &domain,
-                    &policy,
-                    envs,
-                    args.eps,
-                    PriorSource::Ipc(&mut client),
-                    args.seconds,
-                )?;
+                let v = steps_per_s(&domain, &policy, envs, args.eps, &mut client, args.seconds)?;
                 out.push((envs, v));
             }
             Ok(out)

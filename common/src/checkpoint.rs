@@ -13,7 +13,7 @@
 //! each actor incarnation stood).
 
 use crate::ipc::SeqTracker;
-use crate::train::{EpisodeRecord, Learner, TrainConfig};
+use crate::train::{Episode, Learner, TrainConfig};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -52,7 +52,7 @@ pub struct LearnerCheckpoint {
     /// Networks, target networks, both Adam states, the replay buffer and the minibatch RNG.
     pub learner: Learner,
     /// Every episode received, in arrival order (the rows of `episodes.csv`).
-    pub records: Vec<EpisodeRecord>,
+    pub records: Vec<Episode>,
     pub prior_fallbacks: u64,
     /// Seconds actors waited for rate-limiter credit in the episodes of `records`.
     pub actor_held_s: f64,
@@ -124,7 +124,7 @@ mod tests {
     use super::*;
     use crate::domain::Domain;
     use crate::explore::Method;
-    use crate::train::WireTransition;
+    use crate::train::Transition as WireTransition;
 
     fn config() -> TrainConfig {
         let mut c = TrainConfig::new(Domain::cross(), Method::Ddpg, 5, 3);

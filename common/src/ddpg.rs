@@ -10,8 +10,7 @@ use nalgebra::DMatrix;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-pub const STATE_DIM: usize = 2;
-pub const ACTION_DIM: usize = 2;
+pub use crate::domain::{ACTION_DIM, STATE_DIM};
 
 /// DDPG hyper-parameters; defaults as OpenAI baselines' DDPG (the method's implementation).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -10,6 +10,19 @@ use std::path::Path;
 
 pub type Point = [f64; 2];
 
+/// Dimension of a state (a point of the plane); the networks, the prior and the wire use it.
+pub const STATE_DIM: usize = 2;
+/// Dimension of an action (a displacement in the box `[-1, 1]^2`).
+pub const ACTION_DIM: usize = 2;
+/// An action: a displacement in the box `[-1, 1]^2`.
+pub type Action = [f64; ACTION_DIM];
+
+/// The action box `[-1, 1]^2`: every action the environment executes, the greedy policy's with
+/// its noise and the prior's samples are clipped here, and only here.
+pub fn clip_action(a: Action) -> Action {
+    [a[0].clamp(-1.0, 1.0), a[1].clamp(-1.0, 1.0)]
+}
+
 /// Which base domain a configuration starts from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -385,7 +398,7 @@ impl Domain {
         if !action.iter().all(|a| a.is_finite()) {
             return Err(ActionError { action });
         }
-        let action = [action[0].clamp(-1.0, 1.0), action[1].clamp(-1.0, 1.0)];
+        let action = clip_action(action);
         let (next_state, collision) = self.project([state[0] + action[0], state[1] + action[1]]);
         let distance = self.distance_to_goal(next_state, goal);
         let mut reward = -distance;

@@ -192,8 +192,9 @@ pub fn derive_seed(base: u64, a: u64, b: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn clip(a: f32) -> f64 {
-    (a as f64).clamp(-1.0, 1.0)
+/// A network sample in the action box.
+fn clip(a: [f32; 2]) -> [f64; 2] {
+    crate::domain::clip_action([a[0] as f64, a[1] as f64])
 }
 
 impl PriorModel {
@@ -271,7 +272,7 @@ impl PriorModel {
     /// sample is clipped to `[-1, 1]^2`.
     pub fn sample(&self, raw_state: Point, seed: u64) -> [f64; 2] {
         let a = self.mdn.sample(&self.scale(raw_state), seed);
-        [clip(a[0]), clip(a[1])]
+        clip([a[0], a[1]])
     }
 
     /// One action per state (`seeds[i]` for `raw_states[i]`) from one batched forward pass;
@@ -282,9 +283,7 @@ impl PriorModel {
         let mut out = vec![0f32; 2 * raw_states.len()];
         self.mdn
             .sample_batch_into(&xs, seeds, &mut out, &mut SampleWorkspace::default());
-        out.chunks_exact(2)
-            .map(|c| [clip(c[0]), clip(c[1])])
-            .collect()
+        out.chunks_exact(2).map(|c| clip([c[0], c[1]])).collect()
     }
 
     /// `log p(action | raw_state)` of the (unclipped) mixture.

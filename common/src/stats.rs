@@ -17,6 +17,17 @@ pub struct Describe {
     pub values: Vec<f64>,
 }
 
+/// The nearest-rank `q`-quantile (0..=1) of `values` (sorts them); `None` when empty. The one
+/// percentile of the project's figures (latencies, round trips).
+pub fn percentile<T: Copy + Ord>(values: &mut [T], q: f64) -> Option<T> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_unstable();
+    let i = ((values.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+    Some(values[i])
+}
+
 pub fn describe(values: &[f64]) -> Describe {
     let n = values.len();
     let mean = if n == 0 {

@@ -345,7 +345,7 @@ fn experience_is_lossless_and_ordered_with_a_slow_subscriber() {
             Delivery::Delivered
         );
     }
-    let ep = EpisodeStats {
+    let ep = Episode {
         episode: 0,
         ret: -1.5,
         length: 200,
@@ -694,43 +694,10 @@ fn waker_times_out_and_reports_notifications() {
     );
 }
 
-/// Child half of `sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded`: does nothing
-/// unless started by it. A learner that consumes exactly one message (so its end of the
-/// connection is established), then stops consuming until it is killed.
-#[test]
-fn child_dead_learner() {
-    let Ok(fleet) = std::env::var("MDNP_IPC_CHILD_FLEET") else {
-        return;
-    };
-    let node = open_node(&fleet, 1, "learner").unwrap();
-    let mut sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
-    println!("READY");
-    let waker = Waker::new(Duration::ZERO).unwrap();
-    loop {
-        if sub.receive().unwrap().is_some() {
-            println!("GOT1");
-            break;
-        }
-        if waker
-            .wait(&[sub.listener()], Duration::from_secs(10))
-            .unwrap()
-            != Wake::Notified(1)
-        {
-            panic!("child: no message");
-        }
-    }
-    while waker
-        .wait(&[sub.listener()], Duration::from_secs(1))
-        .unwrap()
-        != Wake::Terminate
-    {}
-}
-
 fn wait_for_line(lines: &mut impl Iterator<Item = std::io::Result<String>>, what: &str) {
     loop {
         let line = lines.next().expect("child exited early").unwrap();
-        // libtest prints "test child_dead_learner ... " before the child's first output
-        if line.trim_end().ends_with(what) {
+        if line.trim_end() == what {
             return;
         }
     }
@@ -739,19 +706,7 @@ fn wait_for_line(lines: &mut impl Iterator<Item = std::io::Result<String>>, what
 #[test]
 fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     let fleet = TestFleet::new("kill9");
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args([
-            "--exact",
-            "child_dead_learner",
-            "--nocapture",
-            "--test-threads=1",
-        ])
-        .env("MDNP_IPC_CHILD_FLEET", &fleet.0)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let (mut child, mut lines) = spawn_peer("dead-learner", &fleet);
     wait_for_line(&mut lines, "READY");
     let node = open_node(&fleet, 1, "actor-0").unwrap();
     let timeout = Duration::from_millis(300);
@@ -853,60 +808,17 @@ fn experience_waits_for_a_subscriber_that_has_not_connected_yet() {
     assert_eq!(sub.receive().unwrap().unwrap().seq, n);
 }
 
-/// Child of `prior_round_trip_across_processes`: the `prior serve` loop in miniature.
-#[test]
-fn child_prior_server() {
-    let Ok(fleet) = std::env::var("MDNP_IPC_CHILD_PRIOR") else {
-        return;
-    };
-    let node = open_node(&fleet, 2, "prior").unwrap();
-    let mut server = PriorServer::new(&node, &fleet, 0).unwrap();
-    let mut control = ControlSubscriber::new(&node, &fleet).unwrap();
-    let waker = Waker::new(DEFAULT_SPIN).unwrap();
-    println!("READY");
-    loop {
-        if control.stop_requested().unwrap() {
-            println!("STOPPED");
-            return;
-        }
-        if server.drain().unwrap() > 0 {
-            server
-                .respond_all(&node, |_, req, out| {
-                    for (k, a) in out.iter_mut().enumerate() {
-                        *a = [req.states[k][1] as f32, req.seeds[k] as f32];
-                    }
-                })
-                .unwrap();
-            continue;
-        }
-        match waker
-            .wait(
-                &[server.listener(), control.listener()],
-                Duration::from_secs(10),
-            )
-            .unwrap()
-        {
-            Wake::Notified(_) => {}
-            Wake::Timeout => panic!("child prior: idle for 10 s"),
-            Wake::Terminate => {
-                println!("TERMINATED");
-                return;
-            }
-        }
-    }
-}
-
-fn spawn_child(
-    test: &str,
-    env: &str,
+/// The peer process (common/src/bin/ipc_test_peer.rs) in `role` on `fleet`, with its stdout
+/// lines.
+fn spawn_peer(
+    role: &str,
     fleet: &str,
 ) -> (
     std::process::Child,
     impl Iterator<Item = std::io::Result<String>>,
 ) {
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", test, "--nocapture", "--test-threads=1"])
-        .env(env, fleet)
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ipc_test_peer"))
+        .args([role, fleet])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
@@ -918,7 +830,7 @@ fn spawn_child(
 #[test]
 fn prior_round_trip_across_processes() {
     let fleet = TestFleet::new("xproc");
-    let (mut child, mut lines) = spawn_child("child_prior_server", "MDNP_IPC_CHILD_PRIOR", &fleet);
+    let (mut child, mut lines) = spawn_peer("prior-server", &fleet);
     wait_for_line(&mut lines, "READY");
     let node = open_node(&fleet, 2, "actor-1").unwrap();
     let mut client = PriorClient::new(&node, &fleet, 1).unwrap();
@@ -953,34 +865,10 @@ fn prior_round_trip_across_processes() {
     assert!(child.wait().unwrap().success());
 }
 
-/// Child of `sigterm_ends_a_waiting_loop`: SIGTERM arrives before its first wait.
-#[test]
-fn child_sigterm() {
-    let Ok(fleet) = std::env::var("MDNP_IPC_CHILD_TERM") else {
-        return;
-    };
-    let node = open_node(&fleet, 1, "actor-0").unwrap();
-    let sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
-    println!("READY");
-    // block on stdin-less work until the parent has signalled: busy, no wait yet
-    let t = Instant::now();
-    while !termination_requested() && t.elapsed() < Duration::from_secs(10) {
-        std::hint::spin_loop();
-    }
-    let waker = Waker::new(Duration::ZERO).unwrap();
-    match waker
-        .wait(&[sub.listener()], Duration::from_secs(10))
-        .unwrap()
-    {
-        Wake::Terminate => println!("TERMINATED"),
-        other => panic!("child: {other:?}"),
-    }
-}
-
 #[test]
 fn sigterm_ends_a_waiting_loop() {
     let fleet = TestFleet::new("term");
-    let (mut child, mut lines) = spawn_child("child_sigterm", "MDNP_IPC_CHILD_TERM", &fleet);
+    let (mut child, mut lines) = spawn_peer("sigterm", &fleet);
     wait_for_line(&mut lines, "READY");
     let status = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])

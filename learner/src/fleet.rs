@@ -22,11 +22,11 @@ use anyhow::{bail, Context, Result};
 use common::checkpoint::{LearnerCheckpoint, RunIdentity};
 use common::explore::Method;
 use common::ipc::{
-    self, ControlPublisher, CreditPublisher, ExperienceSubscriber, PolicyHeader, PolicyPublisher,
-    SeqTracker, Wake, Waker,
+    self, ControlPublisher, CreditPublisher, Episode, ExperienceSubscriber, PolicyHeader,
+    PolicyPublisher, SeqTracker, Wake, Waker,
 };
 use common::limiter::RateLimiter;
-use common::train::{EpisodeRecord, EpisodesWriter, Learner, LossMeans, Summary, TrainConfig};
+use common::train::{EpisodesWriter, Learner, LearnerCore, TrainConfig};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -45,14 +45,6 @@ pub struct FleetOptions {
     pub resume: bool,
     /// The prior whose exploration the summary's paired metric measures (any method).
     pub measure: Option<common::prior_model::PriorModel>,
-}
-
-/// Everything the learner counts besides the networks.
-struct RunState {
-    records: Vec<EpisodeRecord>,
-    prior_fallbacks: u64,
-    actor_held_s: f64,
-    seq: SeqTracker,
 }
 
 /// Updates trained between two looks at experience and credit: small, so credit flows to
@@ -80,47 +72,29 @@ pub fn actor_fingerprint(learner: &Learner) -> u64 {
     common::files::fnv1a(&bytes)
 }
 
-/// Rewrite `episodes.csv` to exactly `records` (temp file + rename), then open it for append.
-fn rewrite_episodes(path: &Path, records: &[EpisodeRecord]) -> Result<EpisodesWriter> {
-    let tmp = path.with_extension("csv.resume-tmp");
-    std::fs::write(&tmp, EpisodesWriter::header_line())
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    {
-        let mut w = EpisodesWriter::append(&tmp)?;
-        for r in records {
-            w.write(r)?;
-        }
-    }
-    std::fs::File::open(&tmp)
-        .and_then(|f| f.sync_all())
-        .with_context(|| format!("syncing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
-    EpisodesWriter::append(path)
-}
-
 fn save_checkpoint(
     path: &Path,
     config: &TrainConfig,
-    learner: &Learner,
-    state: &RunState,
+    core: &LearnerCore,
+    seq: &SeqTracker,
     wall_s: f64,
 ) -> Result<()> {
     let ckpt = LearnerCheckpoint {
         run: RunIdentity::of(config),
-        learner: learner.clone(),
-        records: state.records.clone(),
-        prior_fallbacks: state.prior_fallbacks,
-        actor_held_s: state.actor_held_s,
-        seq: state.seq.clone(),
+        learner: core.learner.clone(),
+        records: core.episodes.clone(),
+        prior_fallbacks: core.prior_fallbacks,
+        actor_held_s: core.actor_held_s,
+        seq: seq.clone(),
         wall_s,
     };
     ckpt.save(path)?;
     tracing::info!(
         "checkpoint saved: {} updates, {} episodes, {} transitions, actor weights fnv {:016x}",
-        learner.ddpg.updates,
-        state.records.len(),
-        learner.transitions(),
-        actor_fingerprint(learner)
+        core.learner.ddpg.updates,
+        core.episodes.len(),
+        core.learner.transitions(),
+        actor_fingerprint(&core.learner)
     );
     Ok(())
 }
@@ -161,10 +135,10 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     };
     let node = ipc::open_node(&opts.fleet, 0, "learner")?;
     let mut experience = ExperienceSubscriber::new(&node, &opts.fleet)?;
-    let (mut learner, mut state, clock0, mut episodes_csv) = match resumed {
+    let (mut core, mut seq, clock0, mut episodes_csv) = match resumed {
         Some(c) => {
             let _ = std::fs::remove_file(opts.out.join("summary.json"));
-            let csv = rewrite_episodes(&episodes_path, &c.records)?;
+            let csv = EpisodesWriter::rewrite(&episodes_path, &c.records)?;
             tracing::info!(
                 "resumed from {}: {} updates, {} episodes, {} transitions, {} sequence gaps so far, actor weights fnv {:016x}",
                 ckpt_path.display(),
@@ -174,39 +148,34 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 c.seq.gaps,
                 actor_fingerprint(&c.learner)
             );
-            let state = RunState {
-                records: c.records,
-                prior_fallbacks: c.prior_fallbacks,
-                actor_held_s: c.actor_held_s,
-                seq: c.seq,
-            };
-            (c.learner, state, c.wall_s, csv)
+            let core = LearnerCore::resume(
+                config,
+                c.learner,
+                c.records,
+                c.prior_fallbacks,
+                c.actor_held_s,
+            );
+            (core, c.seq, c.wall_s, csv)
         }
         None => {
             // A fresh run: an old checkpoint would be resumed by a later restart, so remove it.
             let _ = std::fs::remove_file(&ckpt_path);
-            let state = RunState {
-                records: Vec::new(),
-                prior_fallbacks: 0,
-                actor_held_s: 0.0,
-                seq: SeqTracker::new(),
-            };
             (
-                Learner::new(config),
-                state,
+                LearnerCore::new(config),
+                SeqTracker::new(),
                 0.0,
-                EpisodesWriter::create(&episodes_path)?,
+                EpisodesWriter::rewrite(&episodes_path, &[])?,
             )
         }
     };
-    let param_count = learner.ddpg.actor.num_params();
+    let param_count = core.learner.ddpg.actor.num_params();
     let mut policy = PolicyPublisher::new(&node, &opts.fleet, param_count)?;
     let mut control = ControlPublisher::new(&node, &opts.fleet)?;
     let mut acks = ipc::AckPublisher::new(&node, &opts.fleet)?;
     let mut credit = CreditPublisher::new(&node, &opts.fleet)?;
     let mut limiter = RateLimiter::new(
-        learner.warmup,
-        learner.updates_per_step,
+        core.learner.warmup,
+        core.learner.updates_per_step,
         opts.rate_tolerance,
     );
     control.send(false)?;
@@ -214,9 +183,8 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     let mut params = vec![0.0f32; param_count];
     let start = Instant::now();
     let wall = |start: &Instant| clock0 + start.elapsed().as_secs_f64();
-    let mut last_checkpoint = learner.ddpg.updates;
-    let mut last_published = learner.ddpg.updates;
-    let mut losses = LossMeans::default();
+    let mut last_checkpoint = core.learner.ddpg.updates;
+    let mut last_published = core.learner.ddpg.updates;
     // This process's policy epoch (see PolicyHeader::epoch).
     let epoch = (std::process::id()
         ^ std::time::SystemTime::now()
@@ -255,7 +223,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         };
         policy.publish(header, &params)
     };
-    publish(&learner, 0, false, &mut policy)?;
+    publish(&core.learner, 0, false, &mut policy)?;
     common::cli::write_ready_file(opts.ready_file.as_deref())?;
     tracing::info!(fleet = %opts.fleet, lockstep = opts.lockstep, "learner ready: {} episodes to run", config.episodes);
 
@@ -264,7 +232,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     let mut idle_republished = Instant::now();
     // Acked actors were seen (actors beyond a tunnel).
     let mut remote_actors = false;
-    let finished_already = state.records.len() as u64 >= config.episodes;
+    let finished_already = core.done();
     let mut terminated = false;
     'run: loop {
         if finished_already {
@@ -290,11 +258,9 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 if !acked_actors.contains(&msg.actor) {
                     acked_actors.push(msg.actor);
                 }
-                state
-                    .seq
-                    .observe_acked(msg.actor, msg.incarnation, msg.seq, msg.resend_from)
+                seq.observe_acked(msg.actor, msg.incarnation, msg.seq, msg.resend_from)
             } else {
-                state.seq.observe(msg.actor, msg.incarnation, msg.seq)
+                seq.observe(msg.actor, msg.incarnation, msg.seq)
             };
             if matches!(status, ipc::SeqStatus::Duplicate | ipc::SeqStatus::Early) {
                 continue;
@@ -307,37 +273,27 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 now,
             );
             for t in msg.transitions() {
-                learner.observe(t);
+                core.observe(t);
                 if opts.lockstep {
-                    for _ in 0..learner.updates_due() {
-                        losses.add(learner.train_one()?);
-                    }
+                    core.update(u64::MAX)?;
                 }
             }
-            if let Some(e) = msg.episode() {
-                let (mut record, extras) = EpisodeRecord::from_wire(msg.actor, e);
-                record.wall_s = wall(&start);
-                state.prior_fallbacks += extras.prior_fallbacks as u64;
-                state.actor_held_s += extras.held_s;
-                episodes_csv.write(&record)?;
-                tracing::debug!(
-                    actor = record.actor,
-                    episode = record.episode,
-                    "charts/episodic_return" = record.ret,
-                    "losses/critic_loss" = losses.critic(),
-                    "losses/actor_loss" = losses.actor(),
-                );
-                losses = LossMeans::default();
-                state.records.push(record);
+            if let Some(&e) = msg.episode() {
+                let e = Episode {
+                    actor: msg.actor,
+                    wall_s: wall(&start),
+                    ..e
+                };
+                episodes_csv.write(core.observe_episode(e))?;
             }
             if opts.lockstep && msg.kind == ipc::KIND_TRANSITIONS {
-                publish(&learner, state.records.len(), false, &mut policy)?;
-                last_published = learner.ddpg.updates;
+                publish(&core.learner, core.episodes.len(), false, &mut policy)?;
+                last_published = core.learner.ddpg.updates;
             }
             // Lockstep actors send an episode's statistics before its last transition: end
             // after that transition too, as the solo run does.
             let last_step_in = !opts.lockstep || msg.kind == ipc::KIND_TRANSITIONS;
-            if state.records.len() as u64 >= config.episodes && last_step_in {
+            if core.done() && last_step_in {
                 // The run is complete (even if a termination request came meanwhile).
                 terminated = false;
                 break 'run;
@@ -347,7 +303,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         // lost ack costs one resend at most).
         let ack_list: Vec<(u32, u32, u64)> = acked_actors
             .iter()
-            .filter_map(|&a| state.seq.expected(a).map(|(inc, next)| (a, inc, next)))
+            .filter_map(|&a| seq.expected(a).map(|(inc, next)| (a, inc, next)))
             .collect();
         acks.send(&ack_list)?;
         if terminated {
@@ -358,32 +314,28 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         // credit acts with the newest policy).
         let mut trained = 0;
         if !opts.lockstep {
-            for _ in 0..learner.updates_due().min(TRAIN_CHUNK) {
-                losses.add(learner.train_one()?);
-                trained += 1;
-            }
-            let stale = learner.ddpg.updates >= last_published + opts.publish_every.max(1);
+            trained = core.update(TRAIN_CHUNK)?;
+            let stale = core.learner.ddpg.updates >= last_published + opts.publish_every.max(1);
             if trained > 0 && stale {
-                publish(&learner, state.records.len(), false, &mut policy)?;
-                last_published = learner.ddpg.updates;
+                publish(&core.learner, core.episodes.len(), false, &mut policy)?;
+                last_published = core.learner.ddpg.updates;
             }
             // Also when an actor announced itself (it waits for credit it may have been given
             // in a table it never saw, e.g. one lost with a restarted tunnel).
             let announced = inbox[..took]
                 .iter()
                 .any(|m| m.kind == ipc::KIND_TRANSITIONS && m.count == 0);
-            if limiter.grant(learner.transitions(), learner.ddpg.updates, Instant::now())
-                || announced
-            {
-                publish_credit(&mut credit, epoch, &limiter, learner.ddpg.updates)?;
+            let updates = core.learner.ddpg.updates;
+            if limiter.grant(core.learner.transitions(), updates, Instant::now()) || announced {
+                publish_credit(&mut credit, epoch, &limiter, updates)?;
             }
         }
         if !opts.lockstep
             && opts.checkpoint_every > 0
-            && learner.ddpg.updates >= last_checkpoint + opts.checkpoint_every
+            && core.learner.ddpg.updates >= last_checkpoint + opts.checkpoint_every
         {
-            save_checkpoint(&ckpt_path, config, &learner, &state, wall(&start))?;
-            last_checkpoint = learner.ddpg.updates;
+            save_checkpoint(&ckpt_path, config, &core, &seq, wall(&start))?;
+            last_checkpoint = core.learner.ddpg.updates;
         }
         if took == 0 && trained == 0 {
             // Through a tunnel the wake and the experience travel separately and the wake may
@@ -402,8 +354,8 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 // (or whose tunnel restarts) while the learner waits for experience needs this.
                 Wake::Timeout => {
                     if idle_republished.elapsed() >= IDLE_REPUBLISH {
-                        publish(&learner, state.records.len(), false, &mut policy)?;
-                        publish_credit(&mut credit, epoch, &limiter, learner.ddpg.updates)?;
+                        publish(&core.learner, core.episodes.len(), false, &mut policy)?;
+                        publish_credit(&mut credit, epoch, &limiter, core.learner.ddpg.updates)?;
                         idle_republished = Instant::now();
                     }
                 }
@@ -418,22 +370,17 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             tracing::info!("termination requested: lockstep run stopped (no checkpoint)");
         } else {
             tracing::info!("termination requested: saving a checkpoint and exiting");
-            save_checkpoint(&ckpt_path, config, &learner, &state, wall(&start))?;
+            save_checkpoint(&ckpt_path, config, &core, &seq, wall(&start))?;
         }
         return Ok(());
     }
     // The end of the run: the updates its last steps are due (as the solo run does them), then
     // tell everyone and write the results.
-    for _ in 0..learner.updates_due() {
-        losses.add(learner.train_one()?);
-    }
-    publish(&learner, state.records.len(), true, &mut policy)?;
+    core.update(u64::MAX)?;
+    publish(&core.learner, core.episodes.len(), true, &mut policy)?;
     control.send(true)?;
-    let mut summary = Summary::from_records(config, &state.records);
-    summary.count_learner(&learner, opts.measure.as_ref(), config.seed)?;
-    summary.sequence_gaps = state.seq.gaps;
-    summary.prior_fallbacks = state.prior_fallbacks;
-    summary.actor_held_s = state.actor_held_s;
+    let mut summary = core.summary(config, opts.measure.as_ref())?;
+    summary.sequence_gaps = seq.gaps;
     summary.wall_s = wall(&start);
     summary.write(&opts.out.join("summary.json"))?;
     tracing::info!(
@@ -452,7 +399,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         while Instant::now() < until && !ipc::termination_requested() {
             let _ = waker.wait(&[experience.listener()], Duration::from_millis(200))?;
             experience.drain(|_| {})?;
-            publish(&learner, state.records.len(), true, &mut policy)?;
+            publish(&core.learner, core.episodes.len(), true, &mut policy)?;
             control.send(true)?;
         }
     }

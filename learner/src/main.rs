@@ -10,7 +10,7 @@ use clap::{Args, Parser, Subcommand};
 use common::ddpg::DdpgConfig;
 use common::domain::Domain;
 use common::explore::Method;
-use common::train::{run_solo, SoloOutput, TrainConfig};
+use common::train::{run_solo, PriorSource, SoloOutput, TrainConfig};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -278,9 +278,7 @@ fn solo(args: &RunArgs) -> Result<()> {
     if prior.is_none() && config.method == Method::Cap {
         anyhow::bail!("--method cap needs --prior prior.bin (train one with `prior train`)");
     }
-    let sampler = prior
-        .as_ref()
-        .map(|p| move |s: [f64; 2], seed: u64| p.sample(s, seed));
+    let mut sampler = prior.as_ref();
     let out = SoloOutput {
         dir: &args.out,
         record: args.record.as_deref(),
@@ -289,7 +287,7 @@ fn solo(args: &RunArgs) -> Result<()> {
     };
     let summary = run_solo(
         &config,
-        sampler.as_ref().map(|f| f as common::train::PriorFn),
+        sampler.as_mut().map(|p| p as &mut dyn PriorSource),
         &out,
     )?;
     tracing::info!(

@@ -15,7 +15,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use common::plot::{band_chart, BandSeries};
 use common::stats::{describe, welch, Describe, Welch};
-use common::train::{read_episodes, EpisodeRecord, Summary};
+use common::train::{read_episodes, Episode, Summary};
 use plotters::style::RGBColor;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -63,7 +63,7 @@ pub const RUN_FIGURES: [&str; 5] = [
 
 struct Run {
     summary: Summary,
-    episodes: Vec<EpisodeRecord>,
+    episodes: Vec<Episode>,
 }
 
 fn metric(s: &Summary, name: &str) -> f64 {
@@ -131,7 +131,7 @@ fn band(
     runs: &[&Run],
     label: &str,
     colour: RGBColor,
-    value: impl Fn(&EpisodeRecord) -> f64,
+    value: impl Fn(&Episode) -> f64,
 ) -> BandSeries {
     let len = runs.iter().map(|r| r.episodes.len()).min().unwrap_or(0);
     let (mut mean, mut lo, mut hi) = (Vec::new(), Vec::new(), Vec::new());
@@ -345,7 +345,7 @@ pub fn run(args: &ReportArgs) -> Result<()> {
                 "DDPG".to_string()
             }
         };
-        let series = |f: &dyn Fn(&EpisodeRecord) -> f64| -> Vec<BandSeries> {
+        let series = |f: &dyn Fn(&Episode) -> f64| -> Vec<BandSeries> {
             methods
                 .iter()
                 .map(|(m, rs)| band(rs, &label(m), palette(m), f))

@@ -43,9 +43,7 @@ pub struct BenchArgs {
 
 /// The `q`-quantile (0..=1) of `v` in microseconds (sorts `v`).
 fn quantile_us(v: &mut [Duration], q: f64) -> f64 {
-    v.sort_unstable();
-    let i = ((v.len() - 1) as f64 * q).round() as usize;
-    v[i].as_secs_f64() * 1e6
+    common::stats::percentile(v, q).map_or(f64::NAN, |d| d.as_secs_f64() * 1e6)
 }
 
 /// States spread over the domain's box (raw coordinates), deterministic.

@@ -114,7 +114,7 @@ pub fn ddpg_agent(
     let mut d = domain.clone();
     d.task = task;
     let config = TrainConfig::new(d.clone(), Method::Ddpg, episodes, seed);
-    let learner = train_solo(&config, None, None, |_| Ok(()))?.learner;
+    let learner = train_solo(&config, None, None, |_| Ok(()))?.core.learner;
     // The greedy trajectory, replayed through the environment.
     let mut env = common::domain::Env::new(d.clone(), task);
     let mut actions = Vec::new();

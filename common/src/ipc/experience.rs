@@ -429,7 +429,7 @@ impl ExperiencePublisher {
     }
 
     /// Sends one finished episode's statistics and wakes the learner.
-    pub fn send_episode(&mut self, stats: &EpisodeStats, progress: Progress) -> Result<Delivery> {
+    pub fn send_episode(&mut self, stats: &Episode, progress: Progress) -> Result<Delivery> {
         self.send_with(&|m: &mut Experience| {
             m.kind = KIND_EPISODE;
             m.count = 0;

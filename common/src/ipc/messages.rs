@@ -5,17 +5,15 @@ use std::fmt::Debug;
 
 use anyhow::{bail, Result};
 use iceoryx2::prelude::ZeroCopySend;
+use serde::{Deserialize, Serialize};
 
 // ---------------------------------------------------------------------------------------------
 // Message header and message types
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 5;
-/// State dimension the messages were built for.
-pub const STATE_DIM: usize = 2;
-/// Action dimension the messages were built for.
-pub const ACTION_DIM: usize = 2;
+pub const SCHEMA_VERSION: u32 = 6;
+pub use crate::domain::{ACTION_DIM, STATE_DIM};
 
 /// First field of every message: what the sender was built for.
 #[repr(C)]
@@ -136,14 +134,22 @@ pub struct Transition {
     pub policy_updates: u32,
 }
 
-/// Statistics of one finished episode (one row of `episodes.csv`).
+/// One finished episode: what an actor sends, what the learner keeps and one row of
+/// `episodes.csv` (the columns of `docs/design.md`, in order; the fields marked `serde(skip)`
+/// are summed into the summary instead). Solo and fleet runs use this one type.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("mdnp::EpisodeStats")]
-pub struct EpisodeStats {
-    /// Actor-local episode index (0-based, per incarnation).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, Serialize, Deserialize)]
+#[type_name("mdnp::Episode")]
+pub struct Episode {
+    /// Actor id (`--id`; 0 in a solo run).
+    pub actor: u32,
+    /// Exploratory steps where the prior did not answer in time and uniform noise was used.
+    #[serde(skip)]
+    pub prior_fallbacks: u32,
+    /// 1-based, counted per actor incarnation.
     pub episode: u64,
     /// Undiscounted return.
+    #[serde(rename = "return")]
     pub ret: f64,
     /// Number of steps.
     pub length: u32,
@@ -151,7 +157,7 @@ pub struct EpisodeStats {
     pub collisions: u32,
     /// Steps that ended inside a pothole.
     pub pothole_visits: u32,
-    /// Safety count of the episode.
+    /// Safety count of the episode (collisions + pothole visits).
     pub safety: u32,
     /// Steps whose action was exploratory.
     pub explore_steps: u32,
@@ -159,17 +165,18 @@ pub struct EpisodeStats {
     pub explore_safety: u32,
     /// 1 when the episode terminated at the goal.
     pub reached_goal: u32,
-    /// Exploratory steps where the prior did not answer in time and uniform noise was used.
-    pub prior_fallbacks: u32,
-    /// Exploration probability used during the episode.
-    pub eps: f32,
     /// Zero.
+    #[serde(skip)]
     pub _pad: u32,
+    /// Exploration probability used during the episode.
+    pub eps: f64,
     /// Version of the policy the episode started with.
     pub policy_version: u64,
-    /// Wall-clock seconds since the actor started, at the episode's end.
+    /// Wall-clock seconds since the run started, at the episode's end (the learner's clock in
+    /// a fleet).
     pub wall_s: f64,
     /// Seconds the actor waited for rate-limiter credit during the episode.
+    #[serde(skip)]
     pub held_s: f64,
 }
 
@@ -217,7 +224,7 @@ pub struct Experience {
     /// The transitions (kind 0); entries past `count` are zero.
     pub transitions: [Transition; MAX_TRANSITIONS_PER_MSG],
     /// The episode's statistics (kind 1); zero for kind 0.
-    pub episode: EpisodeStats,
+    pub episode: Episode,
 }
 
 impl Experience {
@@ -231,7 +238,7 @@ impl Experience {
     }
 
     /// The episode statistics of a kind-1 message.
-    pub fn episode(&self) -> Option<&EpisodeStats> {
+    pub fn episode(&self) -> Option<&Episode> {
         (self.kind == KIND_EPISODE).then_some(&self.episode)
     }
 
@@ -409,8 +416,8 @@ pub struct Credit {
 const _: () = {
     assert!(std::mem::size_of::<MsgHeader>() == 16);
     assert!(std::mem::size_of::<Transition>() == 36);
-    assert!(std::mem::size_of::<EpisodeStats>() == 80);
-    assert!(std::mem::size_of::<Experience>() == 72 + 36 * MAX_TRANSITIONS_PER_MSG + 80);
+    assert!(std::mem::size_of::<Episode>() == 88);
+    assert!(std::mem::size_of::<Experience>() == 72 + 36 * MAX_TRANSITIONS_PER_MSG + 88);
     assert!(std::mem::size_of::<CreditHeader>() == 32);
     assert!(std::mem::size_of::<Credit>() == 24);
     assert!(std::mem::size_of::<Ack>() == 32);

@@ -12,6 +12,8 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
 
 use super::*;
+use crate::domain::{Action, Point};
+use crate::train::PriorSource;
 
 // ---------------------------------------------------------------------------------------------
 // Prior (actors <-> prior)
@@ -30,7 +32,12 @@ pub struct PriorClient {
     recent_s: f64,
     expect_domain: Option<u64>,
     actions: Vec<[f32; ACTION_DIM]>,
+    /// How long a request as the actor core's [`PriorSource`] waits for its answer.
+    timeout: Duration,
 }
+
+/// How long an actor waits for a prior answer before falling back (`actor --prior-timeout-ms`).
+pub const DEFAULT_PRIOR_TIMEOUT: Duration = Duration::from_millis(200);
 
 /// Longest a [`PriorClient`] spins (yielding its core) for an answer it expects soon.
 pub const MAX_PRIOR_SPIN: Duration = Duration::from_micros(500);
@@ -57,7 +64,13 @@ impl PriorClient {
             recent_s: 0.0,
             expect_domain: None,
             actions: Vec::with_capacity(MAX_PRIOR_BATCH),
+            timeout: DEFAULT_PRIOR_TIMEOUT,
         })
+    }
+
+    /// How long a request made as a [`PriorSource`] waits (default [`DEFAULT_PRIOR_TIMEOUT`]).
+    pub fn set_timeout(&mut self, timeout: Duration) {
+        self.timeout = timeout;
     }
 
     /// Changes the shortest busy-wait before sleeping (default [`DEFAULT_SPIN`]). The client
@@ -300,5 +313,23 @@ impl PriorServer {
     /// The `F/prior/wake` listener, to combine with a [`ControlSubscriber`]'s in a [`Waker`].
     pub fn listener(&self) -> &Listener<Ipc> {
         &self.listener
+    }
+}
+
+/// The prior over iceoryx2, as the actor core asks it: one batched request per step; no answer
+/// within the timeout (or no prior at all) is a fallback, not an error.
+impl PriorSource for PriorClient {
+    fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool> {
+        let timeout = self.timeout;
+        match self.request(states, seeds, timeout)? {
+            Some(answer) => {
+                for (a, r) in out.iter_mut().zip(answer) {
+                    // exact: the server sends PriorModel's clipped samples as f32
+                    *a = [r[0] as f64, r[1] as f64];
+                }
+                Ok(true)
+            }
+            None => Ok(false),
+        }
     }
 }

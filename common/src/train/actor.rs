@@ -1,0 +1,328 @@
+//! The actor core: N environment copies stepped together with the method's exploration. How an
+//! action is chosen (greedy, the baseline's uniform noise or a prior sample, eps by the
+//! fleet-wide episode count) is decided here and only here: `learner --solo`, the `actor`
+//! binary and `actor bench` all drive [`ActorCore`], and the lockstep == solo tests
+//! (tests/fleet.rs) check that a fleet changes nothing but speed.
+
+use crate::domain::{clip_action, Action, Domain, Env, Point, Step, ACTION_DIM};
+use crate::explore::{fallback_action, stream, Choice, Explorer, Method, Purpose, Source};
+use crate::ipc::{Episode, Transition};
+use crate::nn::Mlp;
+use crate::prior_model::PriorModel;
+use crate::record::TrajectoryWriter;
+use anyhow::{bail, Result};
+use std::path::Path;
+
+use super::{blank_episode, episode_eps};
+
+/// Where exploratory actions of method `cap` come from.
+pub trait PriorSource {
+    /// Writes one action in the action box per `(states[i], seeds[i])` into `out[i]` (a
+    /// pure function of model, state and seed); returns false when no answer came in time,
+    /// and the caller then uses the baseline's action for these steps.
+    fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool>;
+}
+
+/// The prior in this process (its own domain scaling and clip).
+impl PriorSource for &PriorModel {
+    fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool> {
+        out.copy_from_slice(&self.sample_batch(states, seeds));
+        Ok(true)
+    }
+}
+
+/// A function `(raw state, seed) -> action in the box` (tests, and callers with a prior of their
+/// own).
+impl<F: FnMut(Point, u64) -> Action> PriorSource for F {
+    fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool> {
+        for ((s, &seed), a) in states.iter().zip(seeds).zip(out.iter_mut()) {
+            *a = self(*s, seed);
+        }
+        Ok(true)
+    }
+}
+
+/// No prior (method `ddpg` never asks; a `cap` actor without one falls back to uniform).
+pub struct NoPrior;
+
+impl PriorSource for NoPrior {
+    fn sample_into(&mut self, _: &[Point], _: &[u64], _: &mut [Action]) -> Result<bool> {
+        Ok(false)
+    }
+}
+
+/// One executed step of one copy: the transition as the learner stores it (raw coordinates
+/// rounded to f32, the precision of the fleet's wire, so solo and fleet store the same bits)
+/// and, when it ended an episode, that episode.
+#[derive(Clone, Copy, Debug)]
+pub struct Acted {
+    pub transition: Transition,
+    pub episode: Option<Episode>,
+}
+
+/// `N` environment copies of one actor on the domain's target task.
+pub struct ActorCore {
+    envs: Vec<ActorEnv>,
+    /// The eps schedule: episodes of the run and eps of the first.
+    episodes: u64,
+    eps_start: f64,
+    episodes_begun: u64,
+    prior_fallbacks: u64,
+    /// Who chose each copy's selected action.
+    sources: Vec<Source>,
+    actions: Vec<[f64; ACTION_DIM]>,
+    prior_states: Vec<Point>,
+    prior_seeds: Vec<u64>,
+    prior_slots: Vec<usize>,
+    prior_actions: Vec<[f64; ACTION_DIM]>,
+}
+
+/// What every actor of a run shares: the run's identity and exploration parameters.
+#[derive(Clone, Debug)]
+pub struct ActorRun<'a> {
+    pub domain: &'a Domain,
+    pub method: Method,
+    pub seed: u64,
+    /// Episodes of the run (the eps schedule decays over them).
+    pub episodes: u64,
+    pub eps_start: f64,
+    pub action_noise: f64,
+}
+
+impl ActorCore {
+    /// Actor `actor`'s `copies` environment copies. Copy `c`'s exploration stream is
+    /// `(seed, Actor, c << 20 | actor)`, so copy 0 of actor 0 draws exactly what a solo run
+    /// draws.
+    pub fn new(actor: u32, copies: u32, run: &ActorRun) -> Self {
+        let n = copies as usize;
+        ActorCore {
+            envs: (0..copies)
+                .map(|copy| ActorEnv::new(actor, copy, run))
+                .collect(),
+            episodes: run.episodes,
+            eps_start: run.eps_start,
+            episodes_begun: 0,
+            prior_fallbacks: 0,
+            sources: Vec::with_capacity(n),
+            actions: Vec::with_capacity(n),
+            prior_states: Vec::with_capacity(n),
+            prior_seeds: Vec::with_capacity(n),
+            prior_slots: Vec::with_capacity(n),
+            prior_actions: Vec::with_capacity(n),
+        }
+    }
+
+    /// Record every step of copy 0 in a trajectory CSV.
+    pub fn record_to(&mut self, path: &Path) -> Result<()> {
+        self.envs[0].recorder = Some(TrajectoryWriter::create(path)?);
+        Ok(())
+    }
+
+    pub fn copies(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Episodes this actor has begun.
+    pub fn episodes_begun(&self) -> u64 {
+        self.episodes_begun
+    }
+
+    /// Exploratory steps whose prior did not answer (they took the baseline's action).
+    pub fn prior_fallbacks(&self) -> u64 {
+        self.prior_fallbacks
+    }
+
+    /// Time the actor waited for rate-limiter credit, shared by the copies' current episodes.
+    pub fn add_held(&mut self, seconds: f64) {
+        let share = seconds / self.envs.len() as f64;
+        for env in &mut self.envs {
+            env.current.held_s += share;
+        }
+    }
+
+    /// Chooses every copy's next action with `policy` (`policy_version` is recorded with the
+    /// episodes it starts): copies at an episode's start begin it with eps of the fleet-wide
+    /// count of begun episodes (`begun_elsewhere` by other actors, as the learner's credit table
+    /// tells it; 0 alone); the exploratory copies of method `cap` get their actions from
+    /// `prior` in one batch. Returns how many of them fell back to the baseline's action.
+    pub fn select_actions(
+        &mut self,
+        policy: &Mlp<f32>,
+        policy_version: u64,
+        begun_elsewhere: u64,
+        prior: &mut dyn PriorSource,
+    ) -> Result<usize> {
+        for env in self.envs.iter_mut().filter(|e| e.env.steps == 0) {
+            let k = begun_elsewhere + self.episodes_begun + 1;
+            env.begin_episode(
+                episode_eps(k, self.episodes, self.eps_start),
+                policy_version,
+            );
+            self.episodes_begun += 1;
+        }
+        self.sources.clear();
+        self.actions.clear();
+        self.prior_states.clear();
+        self.prior_seeds.clear();
+        self.prior_slots.clear();
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            let choice = env.explorer.choose(env.eps);
+            let action = match choice {
+                Choice::Greedy { noise } => greedy_action(policy, env.scaled_state(), noise),
+                Choice::Uniform(a) => a,
+                Choice::Prior { seed } => {
+                    self.prior_states.push(env.env.state);
+                    self.prior_seeds.push(seed);
+                    self.prior_slots.push(i);
+                    fallback_action(seed)
+                }
+            };
+            self.sources.push(choice.source());
+            self.actions.push(action);
+        }
+        if self.prior_slots.is_empty() {
+            return Ok(0);
+        }
+        self.prior_actions.clear();
+        self.prior_actions
+            .resize(self.prior_slots.len(), [0.0; ACTION_DIM]);
+        if prior.sample_into(
+            &self.prior_states,
+            &self.prior_seeds,
+            &mut self.prior_actions,
+        )? {
+            for (&i, a) in self.prior_slots.iter().zip(&self.prior_actions) {
+                if !a.iter().all(|x| x.is_finite()) {
+                    bail!("the prior answered a non-finite action {a:?}: its model is broken");
+                }
+                self.actions[i] = *a;
+            }
+            return Ok(0);
+        }
+        // No answer in time: these steps keep the baseline's action (drawn above).
+        for &i in &self.prior_slots {
+            self.envs[i].current.prior_fallbacks += 1;
+            self.sources[i] = Source::Fallback;
+        }
+        self.prior_fallbacks += self.prior_slots.len() as u64;
+        Ok(self.prior_slots.len())
+    }
+
+    /// Executes the selected actions (chosen with the policy after `policy_updates` updates)
+    /// and appends one [`Acted`] per copy, in copy order, to `out`.
+    pub fn step(&mut self, policy_updates: u64, out: &mut Vec<Acted>) -> Result<()> {
+        for ((env, &action), &source) in self.envs.iter_mut().zip(&self.actions).zip(&self.sources)
+        {
+            out.push(env.apply(action, source, policy_updates)?);
+        }
+        Ok(())
+    }
+}
+
+/// One environment copy with its exploration stream and its current episode's counters.
+struct ActorEnv {
+    actor: u32,
+    env: Env,
+    explorer: Explorer,
+    eps: f64,
+    /// Episodes finished by this copy.
+    episodes_done: u64,
+    current: Episode,
+    recorder: Option<TrajectoryWriter>,
+}
+
+impl ActorEnv {
+    fn new(actor: u32, copy: u32, run: &ActorRun) -> Self {
+        let index = ((copy as u64) << 20) | actor as u64;
+        let explorer = Explorer::new(
+            run.method,
+            run.action_noise,
+            stream(run.seed, Purpose::Actor, index),
+        );
+        let mut env = Env::target(run.domain);
+        env.reset();
+        ActorEnv {
+            actor,
+            env,
+            explorer,
+            eps: 0.0,
+            episodes_done: 0,
+            current: blank_episode(actor, 1),
+            recorder: None,
+        }
+    }
+
+    fn begin_episode(&mut self, eps: f64, policy_version: u64) {
+        self.eps = eps;
+        self.current = blank_episode(self.actor, self.episodes_done + 1);
+        self.current.eps = eps;
+        self.current.policy_version = policy_version;
+    }
+
+    fn scaled_state(&self) -> [f32; 2] {
+        self.env.domain.scale_state(self.env.state)
+    }
+
+    /// Executes `action`; when the episode ends, returns it and resets the environment.
+    fn apply(&mut self, action: [f64; 2], source: Source, policy_updates: u64) -> Result<Acted> {
+        let step_index = self.env.steps;
+        let step = self
+            .env
+            .step(action)
+            .map_err(|e| anyhow::anyhow!("actor {}: {e}", self.actor))?;
+        if let Some(rec) = &mut self.recorder {
+            rec.write(self.episodes_done + 1, step_index, &step, source)?;
+        }
+        let explored = source.explored();
+        self.tally(&step, explored);
+        let transition = transition(&step, explored, policy_updates);
+        if !step.done() {
+            return Ok(Acted {
+                transition,
+                episode: None,
+            });
+        }
+        self.episodes_done += 1;
+        self.current.reached_goal = step.terminated as u32;
+        self.env.reset();
+        Ok(Acted {
+            transition,
+            episode: Some(self.current),
+        })
+    }
+
+    fn tally(&mut self, step: &Step, explored: bool) {
+        let e = &mut self.current;
+        e.ret += step.reward;
+        e.length += 1;
+        e.collisions += step.collision as u32;
+        e.pothole_visits += step.pothole_visit as u32;
+        e.safety += step.safety();
+        if explored {
+            e.explore_steps += 1;
+            e.explore_safety += step.safety();
+        }
+    }
+}
+
+/// A step in the learner's precision (raw coordinates in f32).
+fn transition(step: &Step, explored: bool, policy_updates: u64) -> Transition {
+    let f = |p: Point| [p[0] as f32, p[1] as f32];
+    Transition {
+        state: f(step.state),
+        action: f(step.action),
+        reward: step.reward as f32,
+        next_state: f(step.next_state),
+        terminated: step.terminated as u8,
+        truncated: step.truncated as u8,
+        explored: explored as u8,
+        safety: step.safety() as u8,
+        policy_updates: policy_updates.min(u32::MAX as u64) as u32,
+    }
+}
+
+/// The greedy action `clip(mu(s) + noise)` of an actor network.
+pub fn greedy_action(actor: &Mlp<f32>, scaled_state: [f32; 2], noise: [f64; 2]) -> [f64; 2] {
+    let a = crate::ddpg::act_with(actor, scaled_state);
+    clip_action([a[0] as f64 + noise[0], a[1] as f64 + noise[1]])
+}
