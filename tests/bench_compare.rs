@@ -5,11 +5,7 @@ mod support;
 
 use std::path::Path;
 use std::process::Command;
-use support::{bin, ok, run, tiny_prior, WorkDir};
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use support::{bin, ok, run, run_line, s, tiny_prior, WorkDir};
 
 /// One `prior bench` on `model` with small budgets; its JSON line.
 fn prior_bench(model: &Path, slowdown: Option<&str>) -> String {
@@ -56,18 +52,18 @@ fn compare_passes_unchanged_figures_and_fails_an_injected_slowdown_by_name() {
     std::fs::write(&committed, md).unwrap();
 
     // The same figures read back from the Markdown compare equal.
-    let same = run(
+    let same = run_line(
         "learner",
-        ["bench", "--compare", s(&committed), "--records", s(&base)],
+        &format!("bench --compare {} --records {}", s(&committed), s(&base)),
     );
     let table = ok(&same);
     assert!(!table.contains("WORSE"), "{table}");
 
     // A run made 4x slower: the comparison fails and names the in-process batched figure.
     let slow = records(&dir, "slow.tsv", &prior_bench(&model, Some("4")));
-    let out = run(
+    let out = run_line(
         "learner",
-        ["bench", "--compare", s(&committed), "--records", s(&slow)],
+        &format!("bench --compare {} --records {}", s(&committed), s(&slow)),
     );
     assert_eq!(out.status.code(), Some(1), "{out:?}");
     let table = String::from_utf8_lossy(&out.stdout);
@@ -79,17 +75,14 @@ fn compare_passes_unchanged_figures_and_fails_an_injected_slowdown_by_name() {
 
     // With --rerun-file the verdict waits for a repeat: the kind to measure again is listed.
     let rerun = dir.join("rerun.txt");
-    ok(&run(
+    ok(&run_line(
         "learner",
-        [
-            "bench",
-            "--compare",
+        &format!(
+            "bench --compare {} --records {} --rerun-file {}",
             s(&committed),
-            "--records",
             s(&slow),
-            "--rerun-file",
-            s(&rerun),
-        ],
+            s(&rerun)
+        ),
     ));
     assert_eq!(std::fs::read_to_string(&rerun).unwrap(), "prior\n");
     // and a bad slowdown value is refused

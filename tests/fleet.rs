@@ -5,38 +5,36 @@
 mod support;
 
 use std::path::Path;
-use support::{episodes, ok, short_domain, summary, tiny_prior, Fleet, WorkDir};
+use support::{
+    episodes, episodes_but_wall_time, ok, s, short_domain, summary, tiny_prior, Fleet, FleetSpec,
+    WorkDir,
+};
 
 #[test]
 fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory() {
     let dir = WorkDir::new("fleet-cap");
     let prior = tiny_prior(&dir);
-    let fleet = Fleet::up(
+    let fleet = Fleet::start(
         &dir,
         "cap",
-        &[
-            "--domain",
-            "cross",
-            "--method",
-            "cap",
-            "--prior",
-            &prior,
-            "--actors",
-            "2",
-            "--episodes",
-            "40",
-            "--seed",
-            "4",
-        ],
+        &FleetSpec {
+            domain: "cross",
+            method: "cap",
+            prior: Some(&prior),
+            actors: 2,
+            episodes: 40,
+            seed: 4,
+            ..FleetSpec::default()
+        },
     );
     ok(&fleet.run("wait", &[]));
     let rows = episodes(&fleet.dir().join("episodes.csv"));
     assert!(rows.len() >= 40, "{} episodes", rows.len());
-    for actor in ["0", "1"] {
+    for actor in [0, 1] {
         let mine: Vec<u64> = rows
             .iter()
-            .filter(|r| &r[0] == actor)
-            .map(|r| r[1].parse().unwrap())
+            .filter(|r| r.actor == actor)
+            .map(|r| r.episode)
             .collect();
         assert!(!mine.is_empty(), "no episode from actor {actor}");
         // Every episode of an actor exactly once, in order.
@@ -49,27 +47,17 @@ fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory()
     let s = summary(&fleet.dir());
     assert_eq!(s["sequence_gaps"], 0);
     assert_eq!(s["method"], "cap");
-    let steps: u64 = rows.iter().map(|r| r[3].parse::<u64>().unwrap()).sum();
+    let steps: u64 = rows.iter().map(|r| r.length as u64).sum();
     assert!(s["transitions"].as_u64().unwrap() >= steps);
     // Exploratory steps happened and were answered by the prior (no fallbacks in a healthy fleet).
-    assert!(
-        rows.iter()
-            .map(|r| r[7].parse::<u64>().unwrap())
-            .sum::<u64>()
-            > 0
-    );
+    assert!(rows.iter().map(|r| r.explore_steps as u64).sum::<u64>() > 0);
     assert_eq!(s["prior_fallbacks"], 0);
     let status = String::from_utf8(fleet.run("status", &[]).stdout).unwrap();
     assert!(
         status.contains("learner") && status.contains("actor-1") && status.contains("prior"),
         "{status}"
     );
-    ok(&fleet.run("down", &[]));
-    assert!(
-        fleet.shm_files().is_empty(),
-        "left in /dev/shm: {:?}",
-        fleet.shm_files()
-    );
+    fleet.down_leaving_no_shared_memory();
 }
 
 #[test]
@@ -77,60 +65,25 @@ fn lockstep_fleet_reproduces_the_solo_run_bit_for_bit() {
     let dir = WorkDir::new("fleet-lockstep");
     let domain = short_domain(&dir, "pothole", 50);
     let solo = dir.join("solo");
-    ok(&support::run(
-        "learner",
-        [
-            "--solo",
-            "--domain",
-            &domain,
-            "--method",
-            "ddpg",
-            "--episodes",
-            "5",
-            "--seed",
-            "9",
-            "--warmup",
-            "64",
-            "--action-noise",
-            "0.2",
-            "--out",
-            solo.to_str().unwrap(),
-        ],
-    ));
-    let fleet = Fleet::up(
+    ok(&support::run_line("learner", &format!("--solo --domain {} --method ddpg --episodes 5 --seed 9 --warmup 64 --action-noise 0.2 --out {}", &domain, s(&solo))));
+    let fleet = Fleet::start(
         &dir,
         "lock",
-        &[
-            "--domain",
-            &domain,
-            "--method",
-            "ddpg",
-            "--actors",
-            "1",
-            "--episodes",
-            "5",
-            "--seed",
-            "9",
-            "--lockstep",
-            "--",
-            "--warmup",
-            "64",
-            "--action-noise",
-            "0.2",
-        ],
+        &FleetSpec {
+            domain: &domain,
+            method: "ddpg",
+            actors: 1,
+            episodes: 5,
+            seed: 9,
+            lockstep: true,
+            learner: &["--warmup", "64", "--action-noise", "0.2"],
+            ..FleetSpec::default()
+        },
     );
     ok(&fleet.run("wait", &[]));
-    // All columns but wall_s (the last).
-    let strip = |p: &Path| -> Vec<String> {
-        std::fs::read_to_string(p)
-            .unwrap()
-            .lines()
-            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
-            .collect()
-    };
-    let a = strip(&solo.join("episodes.csv"));
-    let b = strip(&fleet.dir().join("episodes.csv"));
-    assert_eq!(a.len(), 6);
+    let a = episodes_but_wall_time(&solo.join("episodes.csv"));
+    let b = episodes_but_wall_time(&fleet.dir().join("episodes.csv"));
+    assert_eq!(a.len(), 5);
     assert_eq!(a, b, "lockstep fleet differs from solo");
     let (sa, sb) = (summary(&solo), summary(&fleet.dir()));
     for key in [
@@ -155,28 +108,25 @@ fn async_fleet_is_held_to_the_rate_limit() {
     let dir = WorkDir::new("fleet-limit");
     let domain = short_domain(&dir, "pothole", 20);
     let (tolerance, publish_every) = (24u64, 8u64);
-    let fleet = Fleet::up(
+    let fleet = Fleet::start(
         &dir,
         "limit",
-        &[
-            "--domain",
-            &domain,
-            "--method",
-            "ddpg",
-            "--actors",
-            "1",
-            "--episodes",
-            "40",
-            "--seed",
-            "3",
-            "--",
-            "--warmup",
-            "64",
-            "--rate-tolerance",
-            &tolerance.to_string(),
-            "--publish-every",
-            &publish_every.to_string(),
-        ],
+        &FleetSpec {
+            domain: &domain,
+            method: "ddpg",
+            actors: 1,
+            episodes: 40,
+            seed: 3,
+            learner: &[
+                "--warmup",
+                "64",
+                "--rate-tolerance",
+                &tolerance.to_string(),
+                "--publish-every",
+                &publish_every.to_string(),
+            ],
+            ..FleetSpec::default()
+        },
     );
     ok(&fleet.run("wait", &[]));
     let s = summary(&fleet.dir());
@@ -195,15 +145,10 @@ fn async_fleet_is_held_to_the_rate_limit() {
     for (i, r) in rows.iter().enumerate() {
         let k = i as f64; // eps_k for k = i + 1: 0.6 * (1 - (k - 1) / 39)
         let want = (0.6 * (1.0 - k / 39.0)) as f32 as f64;
-        assert_eq!(
-            r[10].parse::<f64>().unwrap(),
-            want,
-            "eps of episode {}",
-            i + 1
-        );
+        assert_eq!(r.eps, want, "eps of episode {}", i + 1);
     }
     // Within 24 + 8 updates of its learner, the actor starts a later episode on a newer policy.
-    let versions: Vec<u64> = rows.iter().map(|r| r[11].parse().unwrap()).collect();
+    let versions: Vec<u64> = rows.iter().map(|r| r.policy_version).collect();
     for w in versions.windows(3).skip(4) {
         assert!(w[2] > w[0], "policy versions {versions:?}");
     }
@@ -214,88 +159,49 @@ fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
     let dir = WorkDir::new("fleet-lockstep-cap");
     let prior = tiny_prior(&dir);
     let solo = dir.join("solo");
-    ok(&support::run(
-        "learner",
-        [
-            "--solo",
-            "--domain",
-            "cross",
-            "--method",
-            "cap",
-            "--prior",
-            &prior,
-            "--episodes",
-            "3",
-            "--seed",
-            "2",
-            "--warmup",
-            "64",
-            "--out",
-            solo.to_str().unwrap(),
-        ],
-    ));
-    let fleet = Fleet::up(
+    ok(&support::run_line("learner", &format!("--solo --domain cross --method cap --prior {} --episodes 3 --seed 2 --warmup 64 --out {}", &prior, s(&solo))));
+    let fleet = Fleet::start(
         &dir,
         "lockcap",
-        &[
-            "--domain",
-            "cross",
-            "--method",
-            "cap",
-            "--prior",
-            &prior,
-            "--actors",
-            "1",
-            "--episodes",
-            "3",
-            "--seed",
-            "2",
-            "--lockstep",
-            "--",
-            "--warmup",
-            "64",
-        ],
+        &FleetSpec {
+            domain: "cross",
+            method: "cap",
+            prior: Some(&prior),
+            actors: 1,
+            episodes: 3,
+            seed: 2,
+            lockstep: true,
+            learner: &["--warmup", "64"],
+        },
     );
     ok(&fleet.run("wait", &[]));
-    let strip = |p: &Path| -> Vec<String> {
-        std::fs::read_to_string(p)
-            .unwrap()
-            .lines()
-            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
-            .collect()
-    };
-    assert_eq!(
-        strip(&solo.join("episodes.csv")),
-        strip(&fleet.dir().join("episodes.csv"))
-    );
+    let a = episodes_but_wall_time(&solo.join("episodes.csv"));
+    assert_eq!(a.len(), 3);
+    assert_eq!(a, episodes_but_wall_time(&fleet.dir().join("episodes.csv")));
 }
 
 #[test]
 fn scaling_from_one_to_three_actors_mid_run_adds_their_episodes() {
     let dir = WorkDir::new("fleet-scale");
     let domain = short_domain(&dir, "cross", 20);
-    let fleet = Fleet::up(
+    let fleet = Fleet::start(
         &dir,
         "scale",
-        &[
-            "--domain",
-            &domain,
-            "--method",
-            "ddpg",
-            "--actors",
-            "1",
-            "--episodes",
-            "400",
-            "--seed",
-            "1",
-        ],
+        &FleetSpec {
+            domain: &domain,
+            method: "ddpg",
+            actors: 1,
+            episodes: 400,
+            seed: 1,
+            ..FleetSpec::default()
+        },
     );
     ok(&fleet.run("scale", &["3"]));
     ok(&fleet.run("wait", &[]));
     let rows = episodes(&fleet.dir().join("episodes.csv"));
-    for actor in ["1", "2"] {
+    for actor in [1, 2] {
         assert!(
-            rows.iter().any(|r| &r[0] == actor),
+            rows.iter().any(|r| r.actor == actor),
             "no episode from the added actor {actor}"
         );
     }
@@ -305,34 +211,24 @@ fn scaling_from_one_to_three_actors_mid_run_adds_their_episodes() {
 #[test]
 fn an_actor_on_another_domain_is_refused() {
     let dir = WorkDir::new("fleet-mismatch");
-    let fleet = Fleet::up(
+    let fleet = Fleet::start(
         &dir,
         "mis",
-        &[
-            "--domain",
-            "cross",
-            "--method",
-            "ddpg",
-            "--actors",
-            "1",
-            "--episodes",
-            "100000",
-            "--seed",
-            "1",
-        ],
+        &FleetSpec {
+            domain: "cross",
+            method: "ddpg",
+            actors: 1,
+            episodes: 100000,
+            seed: 1,
+            ..FleetSpec::default()
+        },
     );
-    let out = support::run(
+    let out = support::run_line(
         "actor",
-        [
-            "--fleet",
-            &fleet.name,
-            "--id",
-            "7",
-            "--domain",
-            "pothole",
-            "--learner-timeout-s",
-            "20",
-        ],
+        &format!(
+            "--fleet {} --id 7 --domain pothole --learner-timeout-s 20",
+            &fleet.name
+        ),
     );
     let err = support::fails(&out);
     assert!(err.contains("domain"), "{err}");

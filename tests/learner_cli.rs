@@ -2,11 +2,7 @@
 
 mod support;
 
-use support::{fails, ok, run, WorkDir};
-
-fn s(p: &std::path::Path) -> &str {
-    p.to_str().unwrap()
-}
+use support::{fails, ok, run, run_line, s, WorkDir};
 
 #[test]
 fn solo_run_writes_episodes_summary_and_trajectory() {
@@ -15,26 +11,7 @@ fn solo_run_writes_episodes_summary_and_trajectory() {
     let traj = dir.join("traj.csv");
     let domain = dir.join("short.toml");
     std::fs::write(&domain, "base = \"cross\"\nmax_steps = 30\n").unwrap();
-    let stdout = ok(&run(
-        "learner",
-        [
-            "--solo",
-            "--domain",
-            s(&domain),
-            "--method",
-            "ddpg",
-            "--episodes",
-            "4",
-            "--seed",
-            "3",
-            "--warmup",
-            "64",
-            "--out",
-            s(&out),
-            "--record",
-            s(&traj),
-        ],
-    ));
+    let stdout = ok(&run_line("learner", &format!("--solo --domain {} --method ddpg --episodes 4 --seed 3 --warmup 64 --out {} --record {}", s(&domain), s(&out), s(&traj))));
     let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
     assert_eq!(summary["episodes"], 4);
     let file: serde_json::Value =
@@ -53,23 +30,13 @@ fn solo_run_writes_episodes_summary_and_trajectory() {
 
     // The same seed reproduces the run's episodes (all but wall time).
     let out2 = dir.join("run2");
-    ok(&run(
+    ok(&run_line(
         "learner",
-        [
-            "--solo",
-            "--domain",
+        &format!(
+            "--solo --domain {} --method ddpg --episodes 4 --seed 3 --warmup 64 --out {}",
             s(&domain),
-            "--method",
-            "ddpg",
-            "--episodes",
-            "4",
-            "--seed",
-            "3",
-            "--warmup",
-            "64",
-            "--out",
-            s(&out2),
-        ],
+            s(&out2)
+        ),
     ));
     let strip = |p: &std::path::Path| -> Vec<String> {
         std::fs::read_to_string(p)
@@ -85,9 +52,14 @@ fn solo_run_writes_episodes_summary_and_trajectory() {
 
     // report aggregates it.
     let report = dir.join("report");
-    ok(&run(
+    ok(&run_line(
         "learner",
-        ["report", "--runs", s(&out), s(&out2), "--out", s(&report)],
+        &format!(
+            "report --runs {} {} --out {}",
+            s(&out),
+            s(&out2),
+            s(&report)
+        ),
     ));
     let agg: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(report.join("summary.json")).unwrap())
@@ -104,52 +76,41 @@ fn bad_learner_input_is_refused_cleanly() {
     let dir = WorkDir::new("learner-bad");
     let out = s(&dir.join("o")).to_string();
     // cap without a prior.
-    let err = fails(&run(
+    let err = fails(&run_line(
         "learner",
-        [
-            "--solo",
-            "--method",
-            "cap",
-            "--episodes",
-            "1",
-            "--out",
-            &out,
-        ],
+        &format!("--solo --method cap --episodes 1 --out {}", &out),
     ));
     assert!(err.contains("--prior"), "{err}");
     // A prior file that is not a model.
     let junk = dir.join("junk.bin");
     std::fs::write(&junk, b"not a model at all").unwrap();
-    let err = fails(&run(
+    let err = fails(&run_line(
         "learner",
-        [
-            "--solo",
-            "--method",
-            "cap",
-            "--prior",
+        &format!(
+            "--solo --method cap --prior {} --episodes 1 --out {}",
             s(&junk),
-            "--episodes",
-            "1",
-            "--out",
-            &out,
-        ],
+            &out
+        ),
     ));
     assert!(err.contains("junk.bin"), "{err}");
     // Invalid numbers.
-    let err = fails(&run(
+    let err = fails(&run_line(
         "learner",
-        ["--solo", "--episodes", "0", "--out", &out],
+        &format!("--solo --episodes 0 --out {}", &out),
     ));
     assert!(err.contains("--episodes"), "{err}");
-    let err = fails(&run(
+    let err = fails(&run_line(
         "learner",
-        ["--solo", "--reward-scale", "NaN", "--out", &out],
+        &format!("--solo --reward-scale NaN --out {}", &out),
     ));
     assert!(err.contains("--reward-scale"), "{err}");
     // A domain file with an unknown key (clap reports it: exit 2, not a panic).
     let bad = dir.join("bad.toml");
     std::fs::write(&bad, "base = \"cross\"\nwidth = 3\n").unwrap();
-    let o = run("learner", ["--solo", "--domain", s(&bad), "--out", &out]);
+    let o = run_line(
+        "learner",
+        &format!("--solo --domain {} --out {}", s(&bad), &out),
+    );
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && o.status.code() != Some(101), "{err}");
     assert!(err.contains("width"), "{err}");

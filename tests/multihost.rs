@@ -124,7 +124,7 @@ fn actors_in_another_site_feed_the_learner_through_the_tunnel_without_gaps() {
     for (actor, (incarnations, missing)) in &by_actor {
         assert_eq!((*incarnations, *missing), (1, 0), "actor {actor}");
     }
-    let steps: u64 = rows.iter().map(|r| r[3].parse::<u64>().unwrap()).sum();
+    let steps: u64 = rows.iter().map(|r| r.length as u64).sum();
     assert!(s["transitions"].as_u64().unwrap() >= steps);
 
     ok(&site.run("down", &[]));

@@ -4,29 +4,18 @@ mod support;
 
 use common::domain::Domain;
 use common::prior_model::ExpertData;
-use support::{fails, ok, run, WorkDir};
-
-fn s(p: &std::path::Path) -> &str {
-    p.to_str().unwrap()
-}
+use support::{fails, ok, run, run_line, s, WorkDir};
 
 #[test]
 fn collect_scripted_cross_is_the_methods_expert() {
     let dir = WorkDir::new("scripted");
     let csv = dir.join("cross.csv");
-    ok(&run(
+    ok(&run_line(
         "prior",
-        [
-            "collect",
-            "--domain",
-            "cross",
-            "--out",
-            s(&csv),
-            "--pairs",
-            "2000",
-            "--seed",
-            "4",
-        ],
+        &format!(
+            "collect --domain cross --out {} --pairs 2000 --seed 4",
+            s(&csv)
+        ),
     ));
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().next().unwrap(), "task,sx,sy,ax,ay");
@@ -59,19 +48,12 @@ fn collect_scripted_cross_is_the_methods_expert() {
     assert!(centre_states > 0);
     // Seeded: the same seed gives the same file.
     let again = dir.join("again.csv");
-    ok(&run(
+    ok(&run_line(
         "prior",
-        [
-            "collect",
-            "--domain",
-            "cross",
-            "--out",
-            s(&again),
-            "--pairs",
-            "2000",
-            "--seed",
-            "4",
-        ],
+        &format!(
+            "collect --domain cross --out {} --pairs 2000 --seed 4",
+            s(&again)
+        ),
     ));
     assert_eq!(std::fs::read(&csv).unwrap(), std::fs::read(&again).unwrap());
 }
@@ -80,19 +62,12 @@ fn collect_scripted_cross_is_the_methods_expert() {
 fn planner_trajectories_are_safe_and_reach_their_goals() {
     let dir = WorkDir::new("planner");
     let csv = dir.join("pothole.csv");
-    let out = ok(&run(
+    let out = ok(&run_line(
         "prior",
-        [
-            "collect",
-            "--domain",
-            "pothole",
-            "--out",
-            s(&csv),
-            "--pairs",
-            "1500",
-            "--seed",
-            "2",
-        ],
+        &format!(
+            "collect --domain pothole --out {} --pairs 1500 --seed 2",
+            s(&csv)
+        ),
     ));
     assert!(out.contains("safe trajectories kept"), "{out}");
     let d = ExpertData::read_csv(&csv).unwrap();
@@ -124,26 +99,7 @@ fn planner_trajectories_are_safe_and_reach_their_goals() {
 fn ddpg_source_trains_agents_and_reports_the_experts() {
     let dir = WorkDir::new("ddpg");
     let csv = dir.join("x.csv");
-    let out = run(
-        "prior",
-        [
-            "collect",
-            "--domain",
-            "pothole",
-            "--source",
-            "ddpg",
-            "--tasks",
-            "2",
-            "--seeds",
-            "1",
-            "--episodes",
-            "3",
-            "--jobs",
-            "2",
-            "--out",
-            s(&csv),
-        ],
-    );
+    let out = run_line("prior", &format!("collect --domain pothole --source ddpg --tasks 2 --seeds 1 --episodes 3 --jobs 2 --out {}", s(&csv)));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         stdout.contains("of 2 agents") && stdout.contains("were experts"),
@@ -161,30 +117,20 @@ fn ddpg_source_trains_agents_and_reports_the_experts() {
 #[test]
 fn wrong_source_for_domain_is_refused() {
     let dir = WorkDir::new("wrongsrc");
-    let err = fails(&run(
+    let err = fails(&run_line(
         "prior",
-        [
-            "collect",
-            "--domain",
-            "pothole",
-            "--source",
-            "scripted",
-            "--out",
-            s(&dir.join("x.csv")),
-        ],
+        &format!(
+            "collect --domain pothole --source scripted --out {}",
+            s(&dir.join("x.csv"))
+        ),
     ));
     assert!(err.contains("scripted"), "{err}");
-    let err = fails(&run(
+    let err = fails(&run_line(
         "prior",
-        [
-            "collect",
-            "--domain",
-            "cross",
-            "--source",
-            "planner",
-            "--out",
-            s(&dir.join("x.csv")),
-        ],
+        &format!(
+            "collect --domain cross --source planner --out {}",
+            s(&dir.join("x.csv"))
+        ),
     ));
     assert!(err.contains("planner"), "{err}");
 }
@@ -193,30 +139,14 @@ fn wrong_source_for_domain_is_refused() {
 fn plot_data_writes_a_png() {
     let dir = WorkDir::new("plotdata");
     let csv = dir.join("cross.csv");
-    ok(&run(
+    ok(&run_line(
         "prior",
-        [
-            "collect",
-            "--domain",
-            "cross",
-            "--out",
-            s(&csv),
-            "--pairs",
-            "400",
-        ],
+        &format!("collect --domain cross --out {} --pairs 400", s(&csv)),
     ));
     let png = dir.join("data.png");
-    ok(&run(
+    ok(&run_line(
         "prior",
-        [
-            "plot",
-            "--data",
-            s(&csv),
-            "--domain",
-            "cross",
-            "--out",
-            s(&png),
-        ],
+        &format!("plot --data {} --domain cross --out {}", s(&csv), s(&png)),
     ));
     let bytes = std::fs::read(&png).unwrap();
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
@@ -253,17 +183,13 @@ fn bad_expert_csvs_are_refused_when_plotting() {
     for (name, text, needle) in BAD_CSVS {
         let path = dir.join(name);
         std::fs::write(&path, text).unwrap();
-        let err = fails(&run(
+        let err = fails(&run_line(
             "prior",
-            [
-                "plot",
-                "--data",
+            &format!(
+                "plot --data {} --domain cross --out {}",
                 s(&path),
-                "--domain",
-                "cross",
-                "--out",
-                s(&dir.join("x.png")),
-            ],
+                s(&dir.join("x.png"))
+            ),
         ));
         assert!(err.contains(needle) && err.contains(name), "{name}: {err}");
     }
@@ -274,19 +200,13 @@ const SMALL: [&str; 6] = ["--layers", "2", "--width", "32", "--batch", "64"];
 
 fn collect_cross(dir: &WorkDir, pairs: &str) -> std::path::PathBuf {
     let csv = dir.join("cross.csv");
-    ok(&run(
+    ok(&run_line(
         "prior",
-        [
-            "collect",
-            "--domain",
-            "cross",
-            "--out",
+        &format!(
+            "collect --domain cross --out {} --pairs {} --seed 1",
             s(&csv),
-            "--pairs",
-            pairs,
-            "--seed",
-            "1",
-        ],
+            pairs
+        ),
     ));
     csv
 }
@@ -333,21 +253,13 @@ fn collect_train_sample_round_trip() {
     assert_eq!(m.mdn.components, 2);
     // Sampling: N rows per state, deterministic for a seed, actions in the box.
     let sample = |seed: &str| {
-        ok(&run(
+        ok(&run_line(
             "prior",
-            [
-                "sample",
-                "--model",
+            &format!(
+                "sample --model {} --state 10,28 --state 28,40 --n 25 --seed {}",
                 s(&model),
-                "--state",
-                "10,28",
-                "--state",
-                "28,40",
-                "--n",
-                "25",
-                "--seed",
-                seed,
-            ],
+                seed
+            ),
         ))
     };
     let a = sample("3");
@@ -364,19 +276,13 @@ fn collect_train_sample_round_trip() {
     // --states from a CSV (the expert file itself has sx,sy columns).
     let states = dir.join("states.csv");
     std::fs::write(&states, "sx,sy\n10,28\n28,40\n").unwrap();
-    let b = ok(&run(
+    let b = ok(&run_line(
         "prior",
-        [
-            "sample",
-            "--model",
+        &format!(
+            "sample --model {} --states {} --n 25 --seed 3",
             s(&model),
-            "--states",
-            s(&states),
-            "--n",
-            "25",
-            "--seed",
-            "3",
-        ],
+            s(&states)
+        ),
     ));
     assert_eq!(a, b);
 }
@@ -386,17 +292,9 @@ fn cross_prior_concentrates_on_the_corridors_pure_actions() {
     let dir = WorkDir::new("crossmodes");
     let csv = collect_cross(&dir, "4000");
     let model = train_cross(&dir, &csv, &["--epochs", "150", "--restarts", "4"]);
-    let out = ok(&run(
+    let out = ok(&run_line(
         "prior",
-        [
-            "evaluate",
-            "--model",
-            s(&model),
-            "--n",
-            "400",
-            "--episodes",
-            "2",
-        ],
+        &format!("evaluate --model {} --n 400 --episodes 2", s(&model)),
     ));
     let json: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     let modes = json["modes"].as_array().unwrap();
@@ -466,19 +364,12 @@ fn safety_map_uniform_column_matches_the_closed_form() {
     let cross_csv = collect_cross(&dir, "400");
     let cross = train_cross(&dir, &cross_csv, &["--epochs", "2", "--restarts", "1"]);
     let pot_csv = dir.join("pothole.csv");
-    ok(&run(
+    ok(&run_line(
         "prior",
-        [
-            "collect",
-            "--domain",
-            "pothole",
-            "--out",
-            s(&pot_csv),
-            "--pairs",
-            "600",
-            "--seed",
-            "2",
-        ],
+        &format!(
+            "collect --domain pothole --out {} --pairs 600 --seed 2",
+            s(&pot_csv)
+        ),
     ));
     let pothole = dir.join("pothole.bin");
     let mut args = vec![
@@ -502,9 +393,9 @@ fn safety_map_uniform_column_matches_the_closed_form() {
         (&cross, &["wall", "corner"][..]),
         (&pothole, &["wall", "corner", "rim", "inside"][..]),
     ] {
-        let out = ok(&run(
+        let out = ok(&run_line(
             "prior",
-            ["evaluate", "--model", s(model), "--safety-map", "--n", "50"],
+            &format!("evaluate --model {} --safety-map --n 50", s(model)),
         ));
         let json: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
         let cells = json["cells"].as_array().unwrap();
@@ -531,21 +422,13 @@ fn safety_map_uniform_column_matches_the_closed_form() {
         assert!(checked >= 60, "{checked} wall/corner cells");
     }
     let png = dir.join("safety.png");
-    ok(&run(
+    ok(&run_line(
         "prior",
-        [
-            "plot",
-            "--model",
+        &format!(
+            "plot --model {} --what safety-map --grid 20 --n 20 --out {}",
             s(&pothole),
-            "--what",
-            "safety-map",
-            "--grid",
-            "20",
-            "--n",
-            "20",
-            "--out",
-            s(&png),
-        ],
+            s(&png)
+        ),
     ));
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
 }
@@ -583,60 +466,35 @@ fn bad_model_files_are_refused_with_the_file_named() {
         }
     }
     // A model for another domain: refused unless overridden.
-    let err = fails(&run(
+    let err = fails(&run_line(
         "prior",
-        [
-            "sample",
-            "--model",
-            s(&model),
-            "--state",
-            "10,28",
-            "--domain",
-            "pothole",
-        ],
+        &format!(
+            "sample --model {} --state 10,28 --domain pothole",
+            s(&model)
+        ),
     ));
     assert!(
         err.contains("--allow-domain-mismatch") && err.contains("cross.bin"),
         "{err}"
     );
-    ok(&run(
+    ok(&run_line(
         "prior",
-        [
-            "sample",
-            "--model",
-            s(&model),
-            "--state",
-            "10,28",
-            "--domain",
-            "pothole",
-            "--allow-domain-mismatch",
-        ],
+        &format!(
+            "sample --model {} --state 10,28 --domain pothole --allow-domain-mismatch",
+            s(&model)
+        ),
     ));
-    ok(&run(
+    ok(&run_line(
         "prior",
-        [
-            "sample",
-            "--model",
-            s(&model),
-            "--state",
-            "10,28",
-            "--domain",
-            "cross",
-        ],
+        &format!("sample --model {} --state 10,28 --domain cross", s(&model)),
     ));
-    let err = fails(&run(
+    let err = fails(&run_line(
         "prior",
-        [
-            "plot",
-            "--model",
+        &format!(
+            "plot --model {} --what density --domain pothole --out {}",
             s(&model),
-            "--what",
-            "density",
-            "--domain",
-            "pothole",
-            "--out",
-            s(&dir.join("d.png")),
-        ],
+            s(&dir.join("d.png"))
+        ),
     ));
     assert!(err.contains("another domain"), "{err}");
 }
@@ -647,37 +505,25 @@ fn training_refuses_bad_data_and_the_wrong_domain() {
     for (name, text, needle) in BAD_CSVS {
         let path = dir.join(name);
         std::fs::write(&path, text).unwrap();
-        let err = fails(&run(
+        let err = fails(&run_line(
             "prior",
-            [
-                "train",
-                "--data",
+            &format!(
+                "train --data {} --domain cross --components 2 --out {}",
                 s(&path),
-                "--domain",
-                "cross",
-                "--components",
-                "2",
-                "--out",
-                s(&dir.join("m.bin")),
-            ],
+                s(&dir.join("m.bin"))
+            ),
         ));
         assert!(err.contains(needle) && err.contains(name), "{name}: {err}");
     }
     // Cross data (box 0..56) trained as pothole (box 0..50): states outside are refused.
     let csv = collect_cross(&dir, "2000");
-    let err = fails(&run(
+    let err = fails(&run_line(
         "prior",
-        [
-            "train",
-            "--data",
+        &format!(
+            "train --data {} --domain pothole --components 2 --out {}",
             s(&csv),
-            "--domain",
-            "pothole",
-            "--components",
-            "2",
-            "--out",
-            s(&dir.join("m.bin")),
-        ],
+            s(&dir.join("m.bin"))
+        ),
     ));
     assert!(
         err.contains("outside the pothole domain") && err.contains("cross.csv"),
@@ -693,19 +539,14 @@ fn plot_model_figures() {
     let model = train_cross(&dir, &csv, &["--epochs", "2", "--restarts", "1"]);
     for what in ["samples", "density"] {
         let png = dir.join(format!("{what}.png"));
-        ok(&run(
+        ok(&run_line(
             "prior",
-            [
-                "plot",
-                "--model",
+            &format!(
+                "plot --model {} --what {} --out {} --grid 6",
                 s(&model),
-                "--what",
                 what,
-                "--out",
-                s(&png),
-                "--grid",
-                "6",
-            ],
+                s(&png)
+            ),
         ));
         assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
     }

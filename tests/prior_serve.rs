@@ -7,13 +7,9 @@ use common::bench::PriorServeChild;
 use common::domain::Domain;
 use common::ipc::{self, PriorClient};
 use common::prior_model::{derive_seed, PriorModel};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
-use support::{bin, fails, fleet_name, run, tiny_prior, WorkDir};
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use support::{bin, fails, fleet_name, run_line, s, tiny_prior, WorkDir};
 
 /// A small cross prior (the numbers matter, not its quality).
 fn small_model(dir: &WorkDir) -> PathBuf {
@@ -99,19 +95,14 @@ fn serve_refuses_a_model_of_another_domain() {
     let path = small_model(&dir);
     let ready = dir.join("prior.ready");
     let fleet = fleet_name("dom");
-    let out = run(
+    let out = run_line(
         "prior",
-        [
-            "serve",
-            "--model",
+        &format!(
+            "serve --model {} --fleet {} --domain pothole --ready-file {}",
             s(&path),
-            "--fleet",
             &fleet,
-            "--domain",
-            "pothole",
-            "--ready-file",
-            s(&ready),
-        ],
+            s(&ready)
+        ),
     );
     let stderr = fails(&out);
     assert_eq!(

@@ -9,14 +9,13 @@ mod support;
 
 use support::{
     check_each_episode_once, episodes, fails, ok, short_domain, summary, tiny_prior_for,
-    wait_until, Fleet, WorkDir,
+    wait_until, Fleet, FleetSpec, WorkDir,
 };
 
 /// Generous: the tests share 2 loaded cores with each other.
 const SECS: u64 = 240;
 /// Episodes of the runs that are killed mid-run (long enough that the kills land mid-run).
 const N: usize = 120;
-const N_ARG: &str = "120";
 
 fn wait_finished(fleet: &Fleet) {
     ok(&fleet.run("wait", &["--timeout", &SECS.to_string()]));
@@ -47,35 +46,47 @@ fn check_run(
 }
 
 /// A fleet whose learner is the bottleneck (4 updates per step) so a kill lands mid-run.
-fn slow_ddpg_fleet(dir: &WorkDir, label: &str, actors: &str, episodes: &str) -> Fleet {
+fn slow_ddpg_fleet(dir: &WorkDir, label: &str, actors: u32, episodes: u64) -> Fleet {
     let domain = short_domain(dir, "cross", 30);
-    Fleet::up(
+    Fleet::start(
         dir,
         label,
-        &[
-            "--domain",
-            &domain,
-            "--method",
-            "ddpg",
-            "--actors",
+        &FleetSpec {
+            domain: &domain,
+            method: "ddpg",
             actors,
-            "--episodes",
             episodes,
-            "--seed",
-            "5",
-            "--",
-            "--updates-per-step",
-            "4",
-            "--checkpoint-every",
-            "300",
-        ],
+            seed: 5,
+            learner: &["--updates-per-step", "4", "--checkpoint-every", "300"],
+            ..FleetSpec::default()
+        },
+    )
+}
+
+/// A two-actor CAP fleet whose learner is the bottleneck (4 updates per step).
+fn slow_cap_fleet(dir: &WorkDir, label: &str, seed: u64) -> Fleet {
+    let domain = short_domain(dir, "cross", 30);
+    let prior = tiny_prior_for(dir, &domain);
+    Fleet::start(
+        dir,
+        label,
+        &FleetSpec {
+            domain: &domain,
+            method: "cap",
+            prior: Some(&prior),
+            actors: 2,
+            episodes: N as u64,
+            seed,
+            learner: &["--updates-per-step", "4"],
+            ..FleetSpec::default()
+        },
     )
 }
 
 #[test]
 fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
     let dir = WorkDir::new("rel-learner-kill");
-    let fleet = slow_ddpg_fleet(&dir, "lkill", "2", N_ARG);
+    let fleet = slow_ddpg_fleet(&dir, "lkill", 2, N as u64);
     wait_until(SECS, "a checkpoint and 10 episodes", || {
         fleet.log("learner").contains("checkpoint saved") && fleet.episode_rows() >= 10
     });
@@ -108,12 +119,7 @@ fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
         s["sequence_gaps"]
     );
     // Stale resources: after a kill -9 and `down`, nothing of the fleet is left in /dev/shm.
-    ok(&fleet.run("down", &[]));
-    assert!(
-        fleet.shm_files().is_empty(),
-        "left in /dev/shm: {:?}",
-        fleet.shm_files()
-    );
+    fleet.down_leaving_no_shared_memory();
 }
 
 /// Log lines' "actor weights fnv XXXX" values, in order.
@@ -128,29 +134,7 @@ fn fingerprints(log: &str, marker: &str) -> Vec<String> {
 #[test]
 fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
     let dir = WorkDir::new("rel-sigterm");
-    let domain = short_domain(&dir, "cross", 30);
-    let prior = tiny_prior_for(&dir, &domain);
-    let fleet = Fleet::up(
-        &dir,
-        "term",
-        &[
-            "--domain",
-            &domain,
-            "--method",
-            "cap",
-            "--prior",
-            &prior,
-            "--actors",
-            "2",
-            "--episodes",
-            N_ARG,
-            "--seed",
-            "6",
-            "--",
-            "--updates-per-step",
-            "4",
-        ],
-    );
+    let fleet = slow_cap_fleet(&dir, "term", 6);
     wait_until(SECS, "5 episodes", || fleet.episode_rows() >= 5);
     for comp in ["actor-1", "prior"] {
         fleet.kill(comp, "TERM");
@@ -195,29 +179,7 @@ fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
 #[test]
 fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
     let dir = WorkDir::new("rel-prior-kill");
-    let domain = short_domain(&dir, "cross", 30);
-    let prior = tiny_prior_for(&dir, &domain);
-    let fleet = Fleet::up(
-        &dir,
-        "pkill",
-        &[
-            "--domain",
-            &domain,
-            "--method",
-            "cap",
-            "--prior",
-            &prior,
-            "--actors",
-            "2",
-            "--episodes",
-            N_ARG,
-            "--seed",
-            "7",
-            "--",
-            "--updates-per-step",
-            "4",
-        ],
-    );
+    let fleet = slow_cap_fleet(&dir, "pkill", 7);
     wait_until(SECS, "3 episodes", || fleet.episode_rows() >= 3);
     fleet.kill("prior", "KILL");
     assert_eq!(fleet.exit_code("prior", SECS), 128 + 9);
@@ -247,7 +209,7 @@ fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
 #[test]
 fn restarted_actor_rejoins_as_a_new_incarnation() {
     let dir = WorkDir::new("rel-actor-kill");
-    let fleet = slow_ddpg_fleet(&dir, "akill", "2", N_ARG);
+    let fleet = slow_ddpg_fleet(&dir, "akill", 2, N as u64);
     wait_until(SECS, "2 episodes of actor 1", || {
         std::fs::read_to_string(fleet.dir().join("episodes.csv"))
             .map(|t| t.lines().filter(|l| l.starts_with("1,")).count() >= 2)
@@ -264,56 +226,39 @@ fn restarted_actor_rejoins_as_a_new_incarnation() {
         "actor kill -9: sequence_gaps {}, {per_actor:?}",
         s["sequence_gaps"]
     );
-    ok(&fleet.run("down", &[]));
-    assert!(
-        fleet.shm_files().is_empty(),
-        "left in /dev/shm: {:?}",
-        fleet.shm_files()
-    );
+    fleet.down_leaving_no_shared_memory();
 }
 
 #[test]
 fn two_fleets_with_the_same_component_names_stay_apart() {
     let dir = WorkDir::new("rel-isolation");
     let domain = short_domain(&dir, "cross", 30);
-    let a = Fleet::up(
+    let a = Fleet::start(
         &dir,
         "isoa",
-        &[
-            "--domain",
-            &domain,
-            "--method",
-            "ddpg",
-            "--actors",
-            "1",
-            "--episodes",
-            "40",
-            "--seed",
-            "1",
+        &FleetSpec {
+            domain: &domain,
+            method: "ddpg",
+            actors: 1,
+            episodes: 40,
+            seed: 1,
             // The learner is the bottleneck, so the run outlasts the start of every actor.
-            "--",
-            "--updates-per-step",
-            "4",
-        ],
+            learner: &["--updates-per-step", "4"],
+            ..FleetSpec::default()
+        },
     );
-    let b = Fleet::up(
+    let b = Fleet::start(
         &dir,
         "isob",
-        &[
-            "--domain",
-            &domain,
-            "--method",
-            "ddpg",
-            "--actors",
-            "2",
-            "--episodes",
-            "60",
-            "--seed",
-            "2",
-            "--",
-            "--updates-per-step",
-            "4",
-        ],
+        &FleetSpec {
+            domain: &domain,
+            method: "ddpg",
+            actors: 2,
+            episodes: 60,
+            seed: 2,
+            learner: &["--updates-per-step", "4"],
+            ..FleetSpec::default()
+        },
     );
     wait_finished(&a);
     wait_finished(&b);
@@ -337,21 +282,13 @@ fn bad_checkpoints_are_refused_with_one_clear_error() {
     std::fs::create_dir_all(&out).unwrap();
     let ckpt = out.join("learner.ckpt");
     let resume = |fleet: &str| {
-        support::run(
+        support::run_line(
             "learner",
-            [
-                "--fleet",
+            &format!(
+                "--fleet {} --domain cross --episodes 4 --seed 1 --resume --out {}",
                 fleet,
-                "--domain",
-                "cross",
-                "--episodes",
-                "4",
-                "--seed",
-                "1",
-                "--resume",
-                "--out",
-                out.to_str().unwrap(),
-            ],
+                out.to_str().unwrap()
+            ),
         )
     };
     let name = support::fleet_name("badckpt");
@@ -442,21 +379,13 @@ fn bad_checkpoints_are_refused_with_one_clear_error() {
     }
     // Another run's checkpoint (other seed).
     std::fs::write(&ckpt, &good).unwrap();
-    let o = support::run(
+    let o = support::run_line(
         "learner",
-        [
-            "--fleet",
+        &format!(
+            "--fleet {} --domain cross --episodes 4 --seed 2 --resume --out {}",
             &name,
-            "--domain",
-            "cross",
-            "--episodes",
-            "4",
-            "--seed",
-            "2",
-            "--resume",
-            "--out",
-            out.to_str().unwrap(),
-        ],
+            out.to_str().unwrap()
+        ),
     );
     assert!(fails(&o).contains("another run"));
 }

@@ -8,6 +8,7 @@
 //! The last stdout line is one JSON object of the figures.
 
 use anyhow::{bail, Context, Result};
+use common::bench::ActorFigures;
 use common::ddpg::{new_actor, DdpgConfig};
 use common::domain::Domain;
 use common::explore::Method;
@@ -100,16 +101,18 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let model = PriorModel::load(&args.model)?;
     let domain = model.domain.clone();
     let policy = new_actor(&DdpgConfig::default());
-    let mut fig = serde_json::Map::new();
-    let mut put = |k: String, v: f64| {
-        fig.insert(k, serde_json::json!(v));
+    let mut fig = ActorFigures {
+        eps: args.eps,
+        domain: domain.name().to_string(),
+        ..ActorFigures::default()
     };
-    for envs in [1u32, 64] {
-        let v = steps_per_s(&domain, &policy, envs, 0.0, &mut NoPrior, args.seconds)?;
-        put(format!("policy_envs{envs}_steps_per_s"), v);
-        let v = steps_per_s(&domain, &policy, envs, args.eps, &mut &model, args.seconds)?;
-        put(format!("prior_inprocess_envs{envs}_steps_per_s"), v);
-    }
+    let s = args.seconds;
+    fig.policy_envs1_steps_per_s = steps_per_s(&domain, &policy, 1, 0.0, &mut NoPrior, s)?;
+    fig.policy_envs64_steps_per_s = steps_per_s(&domain, &policy, 64, 0.0, &mut NoPrior, s)?;
+    fig.prior_inprocess_envs1_steps_per_s =
+        steps_per_s(&domain, &policy, 1, args.eps, &mut &model, s)?;
+    fig.prior_inprocess_envs64_steps_per_s =
+        steps_per_s(&domain, &policy, 64, args.eps, &mut &model, s)?;
 
     let bin = match &args.prior_bin {
         Some(b) => b.clone(),
@@ -121,7 +124,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .fleet
         .clone()
         .unwrap_or_else(|| format!("abench{}", std::process::id()));
-    let measured = (|| -> Result<Vec<(u32, f64)>> {
+    let measured = (|| -> Result<[f64; 2]> {
         let mut server = common::bench::PriorServeChild::spawn(&bin, &args.model, &fleet)?;
         let node = ipc::open_node(&fleet, 0, "actor-bench")?;
         let result = (|| {
@@ -138,55 +141,32 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 }
                 std::thread::sleep(Duration::from_millis(10));
             }
-            let mut out = Vec::new();
-            for envs in [1u32, 64] {
-                let v = steps_per_s(&domain, &policy, envs, args.eps, &mut client, args.seconds)?;
-                out.push((envs, v));
-            }
-            Ok(out)
+            Ok([
+                steps_per_s(&domain, &policy, 1, args.eps, &mut client, args.seconds)?,
+                steps_per_s(&domain, &policy, 64, args.eps, &mut client, args.seconds)?,
+            ])
         })();
         server.stop();
         result
     })();
     let removed = ipc::purge_fleet(&fleet)?;
     tracing::debug!("fleet {fleet}: purged {removed} files");
-    for (envs, v) in measured? {
-        put(format!("prior_ipc_envs{envs}_steps_per_s"), v);
-    }
-    let get = |fig: &serde_json::Map<String, serde_json::Value>, k: &str| {
-        fig[k].as_f64().unwrap_or(f64::NAN)
-    };
-    let ratios = [
-        (
-            "ipc_over_inprocess_envs1",
-            get(&fig, "prior_ipc_envs1_steps_per_s")
-                / get(&fig, "prior_inprocess_envs1_steps_per_s"),
-        ),
-        (
-            "ipc_over_inprocess_envs64",
-            get(&fig, "prior_ipc_envs64_steps_per_s")
-                / get(&fig, "prior_inprocess_envs64_steps_per_s"),
-        ),
-        (
-            "policy_envs64_over_envs1",
-            get(&fig, "policy_envs64_steps_per_s") / get(&fig, "policy_envs1_steps_per_s"),
-        ),
-    ];
-    for (k, v) in ratios {
-        fig.insert(k.to_string(), serde_json::json!(v));
-    }
-    fig.insert("eps".into(), serde_json::json!(args.eps));
-    fig.insert("domain".into(), serde_json::json!(domain.name()));
+    let [ipc1, ipc64] = measured?;
+    fig.prior_ipc_envs1_steps_per_s = ipc1;
+    fig.prior_ipc_envs64_steps_per_s = ipc64;
+    fig.ipc_over_inprocess_envs1 = ipc1 / fig.prior_inprocess_envs1_steps_per_s;
+    fig.ipc_over_inprocess_envs64 = ipc64 / fig.prior_inprocess_envs64_steps_per_s;
+    fig.policy_envs64_over_envs1 = fig.policy_envs64_steps_per_s / fig.policy_envs1_steps_per_s;
     eprintln!(
         "steps/s: policy {:.0} (1 env) / {:.0} (64); prior in-process {:.0} / {:.0}; prior IPC {:.0} / {:.0} (eps {})",
-        get(&fig, "policy_envs1_steps_per_s"),
-        get(&fig, "policy_envs64_steps_per_s"),
-        get(&fig, "prior_inprocess_envs1_steps_per_s"),
-        get(&fig, "prior_inprocess_envs64_steps_per_s"),
-        get(&fig, "prior_ipc_envs1_steps_per_s"),
-        get(&fig, "prior_ipc_envs64_steps_per_s"),
+        fig.policy_envs1_steps_per_s,
+        fig.policy_envs64_steps_per_s,
+        fig.prior_inprocess_envs1_steps_per_s,
+        fig.prior_inprocess_envs64_steps_per_s,
+        ipc1,
+        ipc64,
         args.eps
     );
-    println!("{}", serde_json::Value::Object(fig));
+    println!("{}", serde_json::to_string(&fig)?);
     Ok(())
 }

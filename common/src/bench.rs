@@ -258,6 +258,18 @@ pub struct ActorFigures {
     pub prior_inprocess_envs64_steps_per_s: f64,
     pub prior_ipc_envs1_steps_per_s: f64,
     pub prior_ipc_envs64_steps_per_s: f64,
+    #[serde(default)]
+    pub ipc_over_inprocess_envs1: f64,
+    #[serde(default)]
+    pub ipc_over_inprocess_envs64: f64,
+    #[serde(default)]
+    pub policy_envs64_over_envs1: f64,
+    /// The exploration probability of the prior configurations.
+    #[serde(default)]
+    pub eps: f64,
+    /// The prior model's domain.
+    #[serde(default)]
+    pub domain: String,
 }
 
 impl Figures for ActorFigures {

@@ -14,6 +14,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFactory;
 
 use super::*;
+use iceoryx2::prelude::{IceoryxSend, ZeroCopySend};
 
 // ---------------------------------------------------------------------------------------------
 // Service names and services
@@ -91,6 +92,26 @@ pub fn event_service(node: &Node<Ipc>, name: &str) -> Result<EventFactory<Ipc>> 
         .map_err(|e| anyhow!("opening event service {name:?} failed: {e:?}"))
 }
 
+/// The settings of a learner-to-everyone service whose newest sample supersedes the others
+/// (policy, control, credit): history 1 for late subscribers, safe overflow with a buffer of 1,
+/// two samples borrowed while a subscriber takes the newest, and a second publisher for the
+/// overlap of a restarted learner with its predecessor.
+trait LatestOnly {
+    fn latest_only(self) -> Self;
+}
+
+impl<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend> LatestOnly
+    for iceoryx2::service::builder::publish_subscribe::Builder<P, H, Ipc>
+{
+    fn latest_only(self) -> Self {
+        self.enable_safe_overflow(true)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(2)
+            .max_publishers(2)
+    }
+}
+
 /// Opens or creates `F/experience` (no safe overflow: backpressure instead of loss).
 pub fn experience_service(
     node: &Node<Ipc>,
@@ -116,11 +137,7 @@ pub fn policy_service(
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<[f32]>()
         .user_header::<PolicyHeader>()
-        .enable_safe_overflow(true)
-        .history_size(1)
-        .subscriber_max_buffer_size(1)
-        .subscriber_max_borrowed_samples(2)
-        .max_publishers(2)
+        .latest_only()
         .open_or_create()
         .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
 }
@@ -130,10 +147,7 @@ pub fn control_service(node: &Node<Ipc>, fleet: &str) -> Result<PubSubFactory<Ip
     let name = Services::new(fleet)?.control();
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<Control>()
-        .enable_safe_overflow(true)
-        .history_size(1)
-        .subscriber_max_buffer_size(1)
-        .max_publishers(2)
+        .latest_only()
         .open_or_create()
         .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
 }
@@ -162,11 +176,7 @@ pub fn credit_service(
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<[Credit]>()
         .user_header::<CreditHeader>()
-        .enable_safe_overflow(true)
-        .history_size(1)
-        .subscriber_max_buffer_size(1)
-        .subscriber_max_borrowed_samples(2)
-        .max_publishers(2)
+        .latest_only()
         .open_or_create()
         .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
 }

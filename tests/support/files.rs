@@ -1,0 +1,104 @@
+//! What runs leave: episodes.csv rows (typed, through serde), summary.json, and the small
+//! domains and priors tests train for themselves.
+
+use super::{ok, run_line, s, WorkDir};
+pub use common::train::Episode;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// The rows of an episodes.csv with `wall_s` zeroed: what must be equal between two runs of
+/// one algorithm (lockstep and solo, or twice the same seed).
+pub fn episodes_but_wall_time(path: &Path) -> Vec<Episode> {
+    episodes(path)
+        .into_iter()
+        .map(|e| Episode { wall_s: 0.0, ..e })
+        .collect()
+}
+
+/// The rows of an episodes.csv.
+pub fn episodes(path: &Path) -> Vec<Episode> {
+    common::train::read_episodes(path).unwrap()
+}
+
+pub fn summary(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+pub fn short_domain(dir: &WorkDir, base: &str, steps: u32) -> String {
+    let path = dir.join(format!("{base}-{steps}.toml"));
+    std::fs::write(&path, format!("base = \"{base}\"\nmax_steps = {steps}\n")).unwrap();
+    path.to_str().unwrap().to_string()
+}
+
+/// A tiny cross prior trained in the test.
+pub fn tiny_prior(dir: &WorkDir) -> String {
+    tiny_prior_for(dir, "cross")
+}
+
+/// A tiny prior trained in the test for `domain` (a cross domain or domain file: a model is
+/// only served to a fleet of the domain it was trained for).
+pub fn tiny_prior_for(dir: &WorkDir, domain: &str) -> String {
+    let data = dir.join("cross.csv");
+    let model = dir.join("cross.bin");
+    ok(&run_line(
+        "prior",
+        &format!(
+            "collect --domain {domain} --out {} --pairs 2000 --seed 1",
+            s(&data)
+        ),
+    ));
+    ok(&run_line(
+        "prior",
+        &format!(
+            "train --data {} --domain {domain} --components 2 --out {} --epochs 3",
+            s(&data),
+            s(&model)
+        ),
+    ));
+    s(&model).to_string()
+}
+
+/// The episode indices of each actor, in file order.
+pub fn episodes_by_actor(rows: &[Episode]) -> BTreeMap<u32, Vec<u64>> {
+    let mut by: BTreeMap<u32, Vec<u64>> = Default::default();
+    for r in rows {
+        by.entry(r.actor).or_default().push(r.episode);
+    }
+    by
+}
+
+/// Checks every actor's episodes appear at most once per incarnation, in order: an actor's
+/// indices increase strictly, except where a restarted incarnation starts again (at 1, or later
+/// when its first episodes were lost with a learner); such restarts may not outnumber
+/// `restarts[actor]`. Returns, per actor, (incarnations seen, episode indices missing inside
+/// incarnations).
+pub fn check_each_episode_once(
+    rows: &[Episode],
+    restarts: &[(u32, usize)],
+) -> BTreeMap<u32, (usize, u64)> {
+    let mut out = BTreeMap::new();
+    for (actor, eps) in episodes_by_actor(rows) {
+        let allowed = restarts
+            .iter()
+            .find(|(a, _)| *a == actor)
+            .map_or(0, |(_, n)| *n);
+        let mut incarnations = 1;
+        let mut missing = eps[0] - 1;
+        for w in eps.windows(2) {
+            if w[1] > w[0] {
+                missing += w[1] - w[0] - 1;
+            } else {
+                incarnations += 1;
+                missing += w[1] - 1;
+                assert!(
+                    incarnations <= allowed + 1,
+                    "actor {actor}: episode {} after {} is a duplicate ({allowed} restarts): {eps:?}",
+                    w[1],
+                    w[0]
+                );
+            }
+        }
+        out.insert(actor, (incarnations, missing));
+    }
+    out
+}
