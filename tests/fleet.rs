@@ -4,7 +4,6 @@
 
 mod support;
 
-use std::path::Path;
 use support::{
     episodes, episodes_but_wall_time, ok, s, short_domain, summary, tiny_prior, Fleet, FleetSpec,
     WorkDir,
