@@ -10,11 +10,48 @@ use crate::mdn::{Mdn, MdnConfig, SampleWorkspace};
 use anyhow::{bail, Context, Result};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::Path;
 
 /// The expert-data header (`docs/design.md`).
 pub const EXPERT_HEADER: [&str; 5] = ["task", "sx", "sy", "ax", "ay"];
+
+/// One row of the expert CSV (the fields are [`EXPERT_HEADER`]).
+#[derive(Debug, Serialize, Deserialize)]
+struct ExpertRow {
+    task: u32,
+    sx: f64,
+    sy: f64,
+    ax: f64,
+    ay: f64,
+}
+
+/// A CSV row that does not deserialise, as one line naming the file, the line and, where the
+/// reader tells it, the column and what it must be.
+pub fn csv_row_error(
+    what: &dyn std::fmt::Display,
+    line: usize,
+    headers: &csv::StringRecord,
+    e: csv::Error,
+) -> anyhow::Error {
+    match e.kind() {
+        csv::ErrorKind::Deserialize { err, .. } => {
+            let column = err
+                .field()
+                .and_then(|i| headers.get(i as usize))
+                .unwrap_or("a value");
+            let must = match err.kind() {
+                csv::DeserializeErrorKind::ParseInt(_) => "a non-negative integer",
+                csv::DeserializeErrorKind::ParseFloat(_) => "a number",
+                _ => "a value of its column's type",
+            };
+            anyhow::anyhow!("{what}: line {line}: `{column}` is not {must} ({err})")
+        }
+        csv::ErrorKind::UnequalLengths {
+            len, expected_len, ..
+        } => anyhow::anyhow!("{what}: line {line} has {len} fields, the header {expected_len}"),
+        _ => anyhow::anyhow!("{what}: line {line} is not valid CSV: {e}"),
+    }
+}
 
 /// Expert state-action pairs in raw coordinates; `task[i]` identifies the trajectory / task the
 /// pair came from (0 for the scripted cross expert, which has no tasks).
@@ -55,14 +92,20 @@ impl ExpertData {
 
     /// Write the expert CSV (`docs/design.md`, header `task,sx,sy,ax,ay`) crash-consistently.
     pub fn write_csv(&self, path: &Path) -> Result<()> {
-        let mut out = Vec::with_capacity(self.len() * 40 + 32);
-        writeln!(out, "{}", EXPERT_HEADER.join(","))?;
+        let mut out = csv::Writer::from_writer(Vec::with_capacity(self.len() * 40 + 32));
         for i in 0..self.len() {
-            let [sx, sy] = self.states[i];
-            let [ax, ay] = self.actions[i];
-            writeln!(out, "{},{sx},{sy},{ax},{ay}", self.task[i])?;
+            let ([sx, sy], [ax, ay]) = (self.states[i], self.actions[i]);
+            let task = self.task[i];
+            out.serialize(ExpertRow {
+                task,
+                sx,
+                sy,
+                ax,
+                ay,
+            })?;
         }
-        crate::files::write_atomic(path, &out)
+        let bytes = out.into_inner().context("writing expert data")?;
+        crate::files::write_atomic(path, &bytes)
             .with_context(|| format!("writing expert data {}", path.display()))
     }
 
@@ -80,48 +123,30 @@ impl ExpertData {
             .headers()
             .with_context(|| format!("{what}: cannot read the header line"))?
             .clone();
-        let mut col = [0usize; 5];
-        for (slot, name) in col.iter_mut().zip(EXPERT_HEADER) {
-            *slot = headers.iter().position(|h| h == name).with_context(|| {
-                format!(
-                    "{what}: missing column `{name}` (the header must be {})",
-                    EXPERT_HEADER.join(",")
-                )
-            })?;
+        if let Some(name) = EXPERT_HEADER
+            .iter()
+            .find(|n| !headers.iter().any(|h| h == **n))
+        {
+            bail!(
+                "{what}: missing column `{name}` (the header must be {})",
+                EXPERT_HEADER.join(",")
+            );
         }
         let mut data = ExpertData::default();
-        for (row, record) in reader.records().enumerate() {
+        for (row, record) in reader.deserialize::<ExpertRow>().enumerate() {
             let line = row + 2;
-            let record = record.with_context(|| format!("{what}: line {line} is not valid CSV"))?;
-            let field = |c: usize| -> Result<&str> {
-                record.get(col[c]).with_context(|| {
-                    format!("{what}: line {line} has no `{}` value", EXPERT_HEADER[c])
-                })
-            };
-            let task: u32 = field(0)?.parse().with_context(|| {
-                format!(
-                    "{what}: line {line}: `task` {:?} is not a non-negative integer",
-                    field(0).unwrap_or("")
-                )
-            })?;
-            let mut v = [0f64; 4];
-            for (k, slot) in v.iter_mut().enumerate() {
-                let name = EXPERT_HEADER[k + 1];
-                let text = field(k + 1)?;
-                let x: f64 = text.parse().with_context(|| {
-                    format!("{what}: line {line}: `{name}` {text:?} is not a number")
-                })?;
+            let r = record.map_err(|e| csv_row_error(&what, line, &headers, e))?;
+            for (name, x) in [("sx", r.sx), ("sy", r.sy), ("ax", r.ax), ("ay", r.ay)] {
                 if !x.is_finite() {
-                    bail!("{what}: line {line}: `{name}` is {text}, values must be finite");
-                }
-                *slot = x;
-            }
-            for (k, name) in [(2, "ax"), (3, "ay")] {
-                if !(-1.0..=1.0).contains(&v[k]) {
-                    bail!("{what}: line {line}: action `{name}` = {} is outside the action box [-1, 1]", v[k]);
+                    bail!("{what}: line {line}: `{name}` is {x}, values must be finite");
                 }
             }
-            data.push(task, [v[0], v[1]], [v[2], v[3]]);
+            for (name, x) in [("ax", r.ax), ("ay", r.ay)] {
+                if !(-1.0..=1.0).contains(&x) {
+                    bail!("{what}: line {line}: action `{name}` = {x} is outside the action box [-1, 1]");
+                }
+            }
+            data.push(r.task, [r.sx, r.sy], [r.ax, r.ay]);
         }
         if data.is_empty() {
             bail!("{what} holds no expert pairs (only a header)");

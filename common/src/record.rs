@@ -6,26 +6,29 @@
 use crate::domain::Step;
 use crate::explore::Source;
 use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-pub const TRAJECTORY_HEADER: [&str; 14] = [
-    "episode",
-    "step",
-    "sx",
-    "sy",
-    "ax",
-    "ay",
-    "reward",
-    "nsx",
-    "nsy",
-    "collision",
-    "pothole",
-    "terminated",
-    "truncated",
-    "source",
-];
+/// One row of the trajectory CSV (its fields are the columns, in order).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryRow {
+    pub episode: u64,
+    pub step: u32,
+    pub sx: f64,
+    pub sy: f64,
+    pub ax: f64,
+    pub ay: f64,
+    pub reward: f64,
+    pub nsx: f64,
+    pub nsy: f64,
+    pub collision: u8,
+    pub pothole: u8,
+    pub terminated: u8,
+    pub truncated: u8,
+    pub source: String,
+}
 
 pub struct TrajectoryWriter {
     out: csv::Writer<BufWriter<File>>,
@@ -39,8 +42,7 @@ impl TrajectoryWriter {
         }
         let file = File::create(path)
             .with_context(|| format!("cannot create trajectory file {}", path.display()))?;
-        let mut out = csv::Writer::from_writer(BufWriter::new(file));
-        out.write_record(TRAJECTORY_HEADER)?;
+        let out = csv::Writer::from_writer(BufWriter::new(file));
         Ok(TrajectoryWriter {
             out,
             path: path.to_path_buf(),
@@ -54,24 +56,23 @@ impl TrajectoryWriter {
         step: &Step,
         source: Source,
     ) -> Result<()> {
-        let b = |v: bool| if v { "1" } else { "0" };
         self.out
-            .write_record([
-                episode.to_string(),
-                step_index.to_string(),
-                step.state[0].to_string(),
-                step.state[1].to_string(),
-                step.action[0].to_string(),
-                step.action[1].to_string(),
-                step.reward.to_string(),
-                step.next_state[0].to_string(),
-                step.next_state[1].to_string(),
-                b(step.collision).into(),
-                b(step.pothole_visit).into(),
-                b(step.terminated).into(),
-                b(step.truncated).into(),
-                source.name().into(),
-            ])
+            .serialize(TrajectoryRow {
+                episode,
+                step: step_index,
+                sx: step.state[0],
+                sy: step.state[1],
+                ax: step.action[0],
+                ay: step.action[1],
+                reward: step.reward,
+                nsx: step.next_state[0],
+                nsy: step.next_state[1],
+                collision: step.collision as u8,
+                pothole: step.pothole_visit as u8,
+                terminated: step.terminated as u8,
+                truncated: step.truncated as u8,
+                source: source.name().into(),
+            })
             .with_context(|| format!("writing {}", self.path.display()))
     }
 
@@ -91,6 +92,24 @@ impl Drop for TrajectoryWriter {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The columns of `docs/design.md`.
+    const TRAJECTORY_HEADER: [&str; 14] = [
+        "episode",
+        "step",
+        "sx",
+        "sy",
+        "ax",
+        "ay",
+        "reward",
+        "nsx",
+        "nsy",
+        "collision",
+        "pothole",
+        "terminated",
+        "truncated",
+        "source",
+    ];
     use crate::domain::{Domain, Env};
     use rand::{Rng, SeedableRng};
 
