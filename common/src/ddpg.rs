@@ -361,6 +361,36 @@ mod tests {
         assert_eq!(ddpg.updates, 2001);
     }
 
+    /// A training step gives the same bits on every product kernel this CPU has (the
+    /// portable fallback included), so runs reproduce across x86_64 machines.
+    #[test]
+    fn updates_are_bitwise_the_same_on_every_kernel() {
+        let run = |kernel| {
+            crate::gemm::with_kernel(kernel, || {
+                let mut rng = rand::rngs::StdRng::seed_from_u64(8);
+                let buf = filled_buffer(300, &mut rng);
+                let mut ddpg = Ddpg::new(DdpgConfig::default(), &mut rng);
+                let losses: Vec<_> = (0..30)
+                    .map(|_| ddpg.update(&buf.sample(64, &mut rng)))
+                    .map(|l| (l.critic_loss.to_bits(), l.actor_loss.to_bits()))
+                    .collect();
+                let params: Vec<u32> = [&ddpg.actor, &ddpg.critic, &ddpg.target_critic]
+                    .iter()
+                    .flat_map(|m| m.flat_params())
+                    .map(f32::to_bits)
+                    .collect();
+                (losses, params)
+            })
+        };
+        let reference = run(crate::gemm::Kernel::Portable);
+        for &k in crate::gemm::available() {
+            assert!(
+                run(k) == reference,
+                "{k:?} differs from the portable kernel"
+            );
+        }
+    }
+
     #[test]
     fn terminated_transitions_do_not_bootstrap() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(9);

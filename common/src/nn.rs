@@ -28,6 +28,24 @@ pub trait Scalar:
     fn as_f64(self) -> f64;
     /// Conversion from f64 (rounding for f32).
     fn of_f64(x: f64) -> Self;
+    /// Whether [`Scalar::fast_gemm`] is implemented (`f32`); otherwise the products use
+    /// nalgebra.
+    const HAS_FAST_GEMM: bool = false;
+    /// `out (m×n, column-major) = a (m×p, column-major) · b`, `b`'s element `(k, j)` at
+    /// `b[k * rs + j * cs]`, through [`crate::gemm`]'s packing-free kernels.
+    #[allow(clippy::too_many_arguments)]
+    fn fast_gemm(
+        _m: usize,
+        _n: usize,
+        _p: usize,
+        _a: &[Self],
+        _b: &[Self],
+        _rs: usize,
+        _cs: usize,
+        _out: &mut [Self],
+    ) {
+        unreachable!("fast_gemm is only called where HAS_FAST_GEMM is true")
+    }
 }
 
 impl Scalar for f32 {
@@ -38,6 +56,21 @@ impl Scalar for f32 {
     #[inline]
     fn of_f64(x: f64) -> Self {
         x as f32
+    }
+    const HAS_FAST_GEMM: bool = true;
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    fn fast_gemm(
+        m: usize,
+        n: usize,
+        p: usize,
+        a: &[f32],
+        b: &[f32],
+        rs: usize,
+        cs: usize,
+        out: &mut [f32],
+    ) {
+        crate::gemm::gemm(m, n, p, a, crate::gemm::Rhs { data: b, rs, cs }, out);
     }
 }
 
@@ -97,6 +130,27 @@ fn transposed<'b, T: Scalar>(a: &DMatrix<T>, buf: &'b mut Vec<T>) -> DMatrixView
     DMatrixView::from_slice(buf, cc, r)
 }
 
+/// Rows of one AVX-512 register: an f32 product with fewer output rows than this but more
+/// columns is computed transposed, so that the kernels' registers fill.
+const FAST_ROWS: usize = 16;
+
+/// `dst (c×r, column-major) = srcᵀ` for a column-major `r×c` `src`.
+fn transpose_into<T: Copy>(src: &[T], r: usize, c: usize, dst: &mut [T]) {
+    assert!(
+        src.len() == r * c && dst.len() == r * c,
+        "transpose: not r×c"
+    );
+    if r == 0 || c == 0 {
+        return;
+    }
+    // column j of `src` is row j of `dst`: elements j, j + c, j + 2c, ...
+    for (j, col) in src.chunks_exact(r).enumerate() {
+        for (d, &v) in dst[j..].iter_mut().step_by(c).zip(col) {
+            *d = v;
+        }
+    }
+}
+
 /// `out (m×n) = a (m×p) * b (p×n)` (column-major slices).
 fn gemm_nn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMatrix<T>) {
     let p = a.ncols();
@@ -105,6 +159,10 @@ fn gemm_nn<T: Scalar>(out: &mut [T], m: usize, n: usize, a: &DMatrix<T>, b: &DMa
         (m, p, n, m * n),
         "gemm_nn: shape mismatch"
     );
+    if T::HAS_FAST_GEMM {
+        T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), 1, p, out);
+        return;
+    }
     let mut o = DMatrixViewMut::from_slice(out, m, n);
     if m > NALGEBRA_SMALL {
         // matrixmultiply if `n` and `p` are large too, else nalgebra's fallback on a
@@ -131,6 +189,23 @@ fn gemm_nt<T: Scalar>(
         (m, n, p, m * n),
         "gemm_nt: shape mismatch"
     );
+    if T::HAS_FAST_GEMM {
+        if m < FAST_ROWS && n >= FAST_ROWS {
+            // few output rows (an output layer's weights): outᵀ (n×m) = b aᵀ fills the registers
+            if m == 1 {
+                // a 1×n matrix and its n×1 transpose have the same storage
+                T::fast_gemm(n, m, p, b.as_slice(), a.as_slice(), m, 1, out);
+            } else {
+                s.out.clear();
+                s.out.resize(n * m, T::zero());
+                T::fast_gemm(n, m, p, b.as_slice(), a.as_slice(), m, 1, &mut s.out);
+                transpose_into(&s.out, n, m, out);
+            }
+        } else {
+            T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), n, 1, out);
+        }
+        return;
+    }
     if big(m, n, p) {
         DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &tview(b), T::zero());
     } else if m > NALGEBRA_SMALL {
@@ -169,6 +244,18 @@ fn gemm_tn<T: Scalar>(
         (m, p, n, m * n),
         "gemm_tn: shape mismatch"
     );
+    if T::HAS_FAST_GEMM {
+        // the kernels want a contiguous left operand: aᵀ (a 1×m matrix is its own transpose)
+        if p == 1 {
+            T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), 1, p, out);
+        } else {
+            s.lhs.clear();
+            s.lhs.resize(m * p, T::zero());
+            transpose_into(a.as_slice(), p, m, &mut s.lhs);
+            T::fast_gemm(m, n, p, &s.lhs, b.as_slice(), 1, p, out);
+        }
+        return;
+    }
     let mut o = DMatrixViewMut::from_slice(out, m, n);
     if big(m, n, p) {
         o.gemm(T::one(), &tview(a), b, T::zero());
@@ -194,14 +281,16 @@ fn gemm_tn<T: Scalar>(
 
 /// `out[:, j] += bias` for every column, then the activation.
 fn bias_act<T: Scalar>(out: &mut [T], bias: &[T], act: Activation) {
-    if !bias.is_empty() {
-        for col in out.chunks_exact_mut(bias.len()) {
-            for (o, &bi) in col.iter_mut().zip(bias) {
-                *o += bi;
+    crate::gemm::wide(|| {
+        if !bias.is_empty() {
+            for col in out.chunks_exact_mut(bias.len()) {
+                for (o, &bi) in col.iter_mut().zip(bias) {
+                    *o += bi;
+                }
             }
         }
-    }
-    act.apply_in_place(out);
+        act.apply_in_place(out);
+    })
 }
 
 /// Element-wise activation function.
@@ -245,7 +334,7 @@ impl Activation {
     #[inline]
     fn backprop_in_place<T: Scalar>(self, g: &mut [T], a: &[T]) {
         debug_assert_eq!(g.len(), a.len());
-        match self {
+        crate::gemm::wide(|| match self {
             Activation::Identity => {}
             Activation::Relu => {
                 let z = T::zero();
@@ -258,7 +347,7 @@ impl Activation {
                     *gi *= T::one() - ai * ai;
                 }
             }
-        }
+        })
     }
 }
 
@@ -372,11 +461,13 @@ fn row_sums_into<T: Scalar>(g: &DMatrix<T>, out: &mut [T]) {
     if out.is_empty() {
         return;
     }
-    for col in g.as_slice().chunks_exact(out.len()) {
-        for (o, &v) in out.iter_mut().zip(col) {
-            *o += v;
+    crate::gemm::wide(|| {
+        for col in g.as_slice().chunks_exact(out.len()) {
+            for (o, &v) in out.iter_mut().zip(col) {
+                *o += v;
+            }
         }
-    }
+    })
 }
 
 /// A multilayer perceptron: `hidden` after every layer but the last, `output` after the last.
@@ -776,14 +867,16 @@ impl<T: Scalar> Mlp<T> {
         );
         let t: T = c(tau);
         let keep: T = c(1.0 - tau);
-        for (a, b) in self.layers.iter_mut().zip(&other.layers) {
-            for (x, &y) in a.w.as_mut_slice().iter_mut().zip(b.w.as_slice()) {
-                *x = keep * *x + t * y;
+        crate::gemm::wide(|| {
+            for (a, b) in self.layers.iter_mut().zip(&other.layers) {
+                for (x, &y) in a.w.as_mut_slice().iter_mut().zip(b.w.as_slice()) {
+                    *x = keep * *x + t * y;
+                }
+                for (x, &y) in a.b.as_mut_slice().iter_mut().zip(b.b.as_slice()) {
+                    *x = keep * *x + t * y;
+                }
             }
-            for (x, &y) in a.b.as_mut_slice().iter_mut().zip(b.b.as_slice()) {
-                *x = keep * *x + t * y;
-            }
-        }
+        })
     }
 }
 
@@ -980,7 +1073,7 @@ impl Adam {
     }
 
     /// The element-wise update (a plain loop; the compiler vectorises it).
-    #[inline]
+    #[inline(always)]
     fn update(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
         assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len());
         for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
@@ -1003,7 +1096,7 @@ impl Adam {
             "Adam::step: grads length != optimiser size"
         );
         let k = self.begin_step();
-        Self::update(&k, params, grads, &mut self.m, &mut self.v);
+        crate::gemm::wide(|| Self::update(&k, params, grads, &mut self.m, &mut self.v));
     }
 
     /// One step on an `Mlp<f32>` in place, `grads` in the flat order of [`Mlp::backward`].
@@ -1020,19 +1113,21 @@ impl Adam {
         );
         let k = self.begin_step();
         let mut o = 0;
-        for l in &mut mlp.layers {
-            for part in [l.w.as_mut_slice(), l.b.as_mut_slice()] {
-                let n = part.len();
-                Self::update(
-                    &k,
-                    part,
-                    &grads[o..o + n],
-                    &mut self.m[o..o + n],
-                    &mut self.v[o..o + n],
-                );
-                o += n;
+        crate::gemm::wide(|| {
+            for l in &mut mlp.layers {
+                for part in [l.w.as_mut_slice(), l.b.as_mut_slice()] {
+                    let n = part.len();
+                    Self::update(
+                        &k,
+                        part,
+                        &grads[o..o + n],
+                        &mut self.m[o..o + n],
+                        &mut self.v[o..o + n],
+                    );
+                    o += n;
+                }
             }
-        }
+        })
     }
 }
 
@@ -1489,6 +1584,48 @@ mod tests {
             }
         }
         p
+    }
+
+    /// The f32 products (the packing-free kernels, with the transposed layouts of the
+    /// backward pass) agree with the same network cast to f64, which runs on nalgebra, for
+    /// every branch of `gemm_nn`/`gemm_nt`/`gemm_tn`: output layers of 1 and 2 rows, input
+    /// layers of 2 and 4 columns, batches of 1, 5 and 64.
+    #[test]
+    fn f32_fast_products_match_the_f64_nalgebra_products() {
+        let mut rng = StdRng::seed_from_u64(21);
+        for (sizes, batch) in [
+            (vec![2, 64, 64, 2], 64usize),
+            (vec![4, 64, 64, 1], 64),
+            (vec![4, 64, 64, 1], 5),
+            (vec![2, 17, 3], 1),
+            (vec![3, 20, 9], 33),
+        ] {
+            let mut net = Mlp::<f32>::new(&sizes, Activation::Relu, Activation::Tanh);
+            net.init_fan_in(&mut rng);
+            let x = rand_mat(sizes[0], batch, &mut rng, 1.0);
+            let g = rand_mat(*sizes.last().unwrap(), batch, &mut rng, 1.0);
+            let wide = net.cast::<f64>();
+            let tape64 = wide.forward(&x);
+            let (grads64, gx64) = wide.backward(&tape64, &g);
+            let tape = net.forward(&x.cast::<f32>());
+            let (grads, gx) = net.backward(&tape, &g.cast::<f32>());
+            let close = |what: &str, a: &[f32], b: &[f64]| {
+                assert_eq!(a.len(), b.len());
+                for (i, (&a, &b)) in a.iter().zip(b).enumerate() {
+                    assert!(
+                        (a as f64 - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                        "{sizes:?} batch {batch} {what}[{i}]: f32 {a} vs f64 {b}"
+                    );
+                }
+            };
+            close(
+                "output",
+                tape.output().as_slice(),
+                tape64.output().as_slice(),
+            );
+            close("param grads", &grads, &grads64);
+            close("input grads", gx.as_slice(), gx64.as_slice());
+        }
     }
 
     #[test]

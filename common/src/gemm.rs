@@ -1,0 +1,502 @@
+//! The f32 matrix products of a training step (DDPG's and the MDN's), without packing.
+//!
+//! `matrixmultiply` (nalgebra's product) packs both operands into panels on every call, which
+//! at the 64×64×64 shapes of a DDPG update costs about a third of the product. These kernels
+//! read the operands in place instead: the left operand `a` is column-major and contiguous (a
+//! weight matrix, or an activation), the right operand `b` any strided view (so `xᵀ` costs
+//! nothing), and a tile of up to 64 rows × 6 columns of the output stays in registers over the
+//! whole inner dimension.
+//!
+//! Every output element is `fma(a[i,p-1], b[p-1,j], ... fma(a[i,1], b[1,j], fma(a[i,0], b[0,j],
+//! 0)))`: one fused multiply-add per inner index, in ascending order, from `+0`. Tiling changes
+//! which elements are computed together, never one element's operations, so the result is
+//! bitwise the same for every tile shape and instruction set: the AVX-512 and AVX2+FMA kernels
+//! (chosen at run time by CPU detection) and the portable code (`f32::mul_add`, a correctly
+//! rounded fused multiply-add on every platform) give the same bits, which the tests check, so
+//! a training run gives the same numbers on any x86_64 machine. Rows that do not fill a
+//! register are loaded and stored under a mask.
+
+pub use crate::colwise::Kernel;
+use std::cell::Cell;
+use std::sync::OnceLock;
+
+/// The kernels this module can run on this CPU, slowest first (AVX2 needs FMA too).
+pub fn available() -> &'static [Kernel] {
+    static K: OnceLock<Vec<Kernel>> = OnceLock::new();
+    K.get_or_init(available_uncached)
+}
+
+fn available_uncached() -> Vec<Kernel> {
+    Kernel::available()
+        .into_iter()
+        .filter(|k| match k {
+            Kernel::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => std::is_x86_feature_detected!("fma"),
+            _ => true,
+        })
+        .collect()
+}
+
+/// The fastest available kernel (detected once), or the one `MDNP_GEMM_KERNEL` names
+/// (`portable`, `avx2`, `avx512`; for benchmarks) when this CPU has it.
+pub fn detected() -> Kernel {
+    static K: OnceLock<Kernel> = OnceLock::new();
+    *K.get_or_init(|| {
+        let best = *available().last().expect("portable is always available");
+        let Ok(name) = std::env::var("MDNP_GEMM_KERNEL") else {
+            return best;
+        };
+        let wanted = match name.as_str() {
+            "portable" => Kernel::Portable,
+            "avx2" => Kernel::Avx2,
+            "avx512" => Kernel::Avx512,
+            _ => {
+                tracing::warn!(
+                    "MDNP_GEMM_KERNEL={name} is not portable, avx2 or avx512; using {best:?}"
+                );
+                return best;
+            }
+        };
+        if available().contains(&wanted) {
+            wanted
+        } else {
+            tracing::warn!("MDNP_GEMM_KERNEL={name}: this CPU cannot run it; using {best:?}");
+            best
+        }
+    })
+}
+
+thread_local! {
+    static FORCED: Cell<Option<Kernel>> = const { Cell::new(None) };
+}
+
+/// Runs `f` with every product on this thread computed by `kernel` (tests compare whole
+/// training steps across kernels with it).
+pub fn with_kernel<R>(kernel: Kernel, f: impl FnOnce() -> R) -> R {
+    assert!(
+        available().contains(&kernel),
+        "{kernel:?} is not available on this CPU"
+    );
+    let before = FORCED.with(|c| c.replace(Some(kernel)));
+    let r = f();
+    FORCED.with(|c| c.set(before));
+    r
+}
+
+/// The kernel products on this thread use: the forced one, else [`detected`].
+pub fn current() -> Kernel {
+    FORCED.with(|c| c.get()).unwrap_or_else(detected)
+}
+
+/// Runs `f` compiled for the widest vector instructions of [`current`]'s kernel: for the
+/// element-wise loops around the products (Adam, bias, activations), which the compiler
+/// vectorises. Those are plain IEEE operations (Rust never fuses a multiply and an add), which
+/// round the same at any vector width, so `f` gives the same bits on every kernel.
+#[inline(always)]
+pub fn wide<R>(f: impl FnOnce() -> R) -> R {
+    match current() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `current` only returns kernels this CPU supports.
+        Kernel::Avx512 => unsafe { x86::wide512(f) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        Kernel::Avx2 => unsafe { x86::wide256(f) },
+        _ => f(),
+    }
+}
+
+/// A strided view of the right operand: element `(k, j)` at `data[k * rs + j * cs]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Rhs<'a> {
+    pub data: &'a [f32],
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl<'a> Rhs<'a> {
+    /// A column-major contiguous `p×n` matrix.
+    pub fn colmajor(data: &'a [f32], p: usize) -> Self {
+        Rhs { data, rs: 1, cs: p }
+    }
+
+    /// The transpose of a column-major contiguous `n×p` matrix, as `p×n`.
+    pub fn transposed(data: &'a [f32], n: usize) -> Self {
+        Rhs { data, rs: n, cs: 1 }
+    }
+}
+
+/// `out (m×n, column-major) = a (m×p, column-major) · b (p×n)` with [`current`]'s kernel.
+pub fn gemm(m: usize, n: usize, p: usize, a: &[f32], b: Rhs<'_>, out: &mut [f32]) {
+    gemm_with(current(), m, n, p, a, b, out)
+}
+
+/// [`gemm`] with a chosen kernel.
+pub fn gemm_with(
+    kernel: Kernel,
+    m: usize,
+    n: usize,
+    p: usize,
+    a: &[f32],
+    b: Rhs<'_>,
+    out: &mut [f32],
+) {
+    assert_eq!(a.len(), m * p, "gemm: a is not m×p");
+    assert_eq!(out.len(), m * n, "gemm: out is not m×n");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if p == 0 {
+        out.fill(0.0);
+        return;
+    }
+    // the last element the kernels read, (p-1, n-1), must be inside `b`
+    assert!(
+        (p - 1) * b.rs + (n - 1) * b.cs < b.data.len(),
+        "gemm: b's view does not fit its data"
+    );
+    match kernel {
+        Kernel::Portable => portable(m, n, p, a, b, out),
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 => {
+            assert!(
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+                "no AVX2+FMA on this CPU"
+            );
+            // SAFETY: the CPU has the features (checked above); the shapes and the view's extent
+            // are checked above, which is what the kernel's unchecked accesses rely on.
+            unsafe { x86::gemm256(m, n, p, a, b.data, b.rs, b.cs, out) }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => {
+            assert!(
+                std::is_x86_feature_detected!("avx512f"),
+                "no AVX-512F on this CPU"
+            );
+            if m <= 8 && available().contains(&Kernel::Avx2) {
+                // a few rows fill an AVX2 register better, and its two FMA ports beat the one
+                // 512-bit port of client cores (the same bits either way)
+                // SAFETY: AVX2+FMA are available (checked just above); shapes as below.
+                unsafe { x86::gemm256(m, n, p, a, b.data, b.rs, b.cs, out) }
+            } else {
+                // SAFETY: as for AVX2, with AVX-512F.
+                unsafe { x86::gemm512(m, n, p, a, b.data, b.rs, b.cs, out) }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        _ => portable(m, n, p, a, b, out),
+    }
+}
+
+/// The reference order in plain Rust (the fallback on CPUs without the SIMD kernels).
+fn portable(m: usize, n: usize, p: usize, a: &[f32], b: Rhs<'_>, out: &mut [f32]) {
+    for j in 0..n {
+        let col = &mut out[j * m..(j + 1) * m];
+        col.fill(0.0);
+        for k in 0..p {
+            let bkj = b.data[k * b.rs + j * b.cs];
+            for (o, &aik) in col.iter_mut().zip(&a[k * m..(k + 1) * m]) {
+                *o = aik.mul_add(bkj, *o);
+            }
+        }
+    }
+}
+
+/// Register-tiled kernels. A tile is `R` registers of rows (the last one masked when `m` runs
+/// out) × `C` columns; per inner index it loads `R` registers of `a`'s column, broadcasts `C`
+/// elements of `b` and does `R·C` fused multiply-adds into the accumulators.
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    /// # Safety
+    /// The CPU supports AVX-512F.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn wide512<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+
+    /// # Safety
+    /// The CPU supports AVX2 and FMA.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn wide256<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+
+    macro_rules! kernel {
+        ($name:ident, $tile:ident, $feature:literal, $vec:ty, $mask:ty, $lanes:literal,
+         $max_r:literal, $max_c:literal, $zero:ident, $set1:ident, $fma:ident,
+         $mask_of:ident, $load:ident, $store:ident) => {
+            /// # Safety
+            /// The CPU supports the target features; the slices have the shapes
+            /// [`super::gemm_with`] checks.
+            #[target_feature(enable = $feature)]
+            #[allow(clippy::too_many_arguments)]
+            pub(super) unsafe fn $name(
+                m: usize,
+                n: usize,
+                p: usize,
+                a: &[f32],
+                b: &[f32],
+                rs: usize,
+                cs: usize,
+                out: &mut [f32],
+            ) {
+                let step = $max_r * $lanes;
+                let mut j = 0;
+                while j < n {
+                    let cols = (n - j).min($max_c);
+                    let mut r0 = 0;
+                    while r0 < m {
+                        let regs = (m - r0).div_ceil($lanes).min($max_r);
+                        macro_rules! go {
+                            ($r:literal, $c:literal) => {
+                                $tile::<$r, $c>(m, p, a, b, rs, cs, out, r0, j)
+                            };
+                        }
+                        macro_rules! by_cols {
+                            ($r:literal) => {
+                                match cols {
+                                    1 => go!($r, 1),
+                                    2 => go!($r, 2),
+                                    3 => go!($r, 3),
+                                    4 => go!($r, 4),
+                                    5 => go!($r, 5),
+                                    _ => go!($r, $max_c),
+                                }
+                            };
+                        }
+                        match regs {
+                            1 => by_cols!(1),
+                            2 => by_cols!(2),
+                            3 => by_cols!(3),
+                            _ => by_cols!($max_r),
+                        }
+                        r0 += step;
+                    }
+                    j += cols;
+                }
+            }
+
+            /// Rows `r0 .. min(m, r0 + R·lanes)`, columns `j .. j + C`.
+            #[inline]
+            #[target_feature(enable = $feature)]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn $tile<const R: usize, const C: usize>(
+                m: usize,
+                p: usize,
+                a: &[f32],
+                b: &[f32],
+                rs: usize,
+                cs: usize,
+                out: &mut [f32],
+                r0: usize,
+                j: usize,
+            ) {
+                let mut masks: [$mask; R] = [$mask_of($lanes); R];
+                for (r, mk) in masks.iter_mut().enumerate() {
+                    let left = m.saturating_sub(r0 + r * $lanes);
+                    *mk = $mask_of(left.min($lanes));
+                }
+                let ap = a.as_ptr().add(r0);
+                let bp = b.as_ptr().add(j * cs);
+                let mut acc: [[$vec; R]; C] = [[$zero(); R]; C];
+                for k in 0..p {
+                    let mut ak: [$vec; R] = [$zero(); R];
+                    for r in 0..R {
+                        ak[r] = $load(ap.add(k * m + r * $lanes), masks[r]);
+                    }
+                    let bk = bp.add(k * rs);
+                    for c in 0..C {
+                        let bv = $set1(*bk.add(c * cs));
+                        for r in 0..R {
+                            acc[c][r] = $fma(ak[r], bv, acc[c][r]);
+                        }
+                    }
+                }
+                let op = out.as_mut_ptr().add(r0);
+                for c in 0..C {
+                    for r in 0..R {
+                        $store(op.add((j + c) * m + r * $lanes), masks[r], acc[c][r]);
+                    }
+                }
+            }
+        };
+    }
+
+    #[inline(always)]
+    fn mask512(rows: usize) -> __mmask16 {
+        ((1u32 << rows) - 1) as __mmask16
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn load512(p: *const f32, k: __mmask16) -> __m512 {
+        _mm512_maskz_loadu_ps(k, p)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn store512(p: *mut f32, k: __mmask16, v: __m512) {
+        _mm512_mask_storeu_ps(p, k, v)
+    }
+
+    /// AVX2's mask: `rows` lanes on, as the lane sign bits `maskload`/`maskstore` read; the
+    /// full mask selects the plain load and store.
+    #[derive(Clone, Copy)]
+    struct Mask256 {
+        rows: usize,
+        bits: __m256i,
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn mask256(rows: usize) -> Mask256 {
+        let bits = _mm256_cmpgt_epi32(
+            _mm256_set1_epi32(rows as i32),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        );
+        Mask256 { rows, bits }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn load256(p: *const f32, k: Mask256) -> __m256 {
+        if k.rows == 8 {
+            _mm256_loadu_ps(p)
+        } else {
+            _mm256_maskload_ps(p, k.bits)
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn store256(p: *mut f32, k: Mask256, v: __m256) {
+        if k.rows == 8 {
+            _mm256_storeu_ps(p, v)
+        } else {
+            _mm256_maskstore_ps(p, k.bits, v)
+        }
+    }
+
+    // AVX-512: 32 registers; 4 × 16 rows × 6 columns = 24 accumulators.
+    kernel!(
+        gemm512,
+        tile512,
+        "avx512f",
+        __m512,
+        __mmask16,
+        16,
+        4,
+        6,
+        _mm512_setzero_ps,
+        _mm512_set1_ps,
+        _mm512_fmadd_ps,
+        mask512,
+        load512,
+        store512
+    );
+    // AVX2: 16 registers; 2 × 8 rows × 6 columns = 12 accumulators.
+    kernel!(
+        gemm256,
+        tile256,
+        "avx2,fma",
+        __m256,
+        Mask256,
+        8,
+        2,
+        6,
+        _mm256_setzero_ps,
+        _mm256_set1_ps,
+        _mm256_fmadd_ps,
+        mask256,
+        load256,
+        store256
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::DMatrix;
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    fn random(len: usize, rng: &mut StdRng) -> Vec<f32> {
+        (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
+    }
+
+    /// Every available kernel gives the portable code's bits, and both are nalgebra's product
+    /// within f32 rounding, for every layout the networks use and shapes around the tile sizes.
+    #[test]
+    fn every_kernel_equals_portable_bitwise_and_nalgebra_closely() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let kernels = available();
+        for &m in &[1usize, 2, 4, 7, 8, 9, 16, 17, 33, 64, 65, 70] {
+            for &n in &[1usize, 2, 5, 6, 7, 13, 64] {
+                for &p in &[1usize, 2, 4, 17, 64] {
+                    let a = random(m * p, &mut rng);
+                    let a_na = DMatrix::from_column_slice(m, p, &a);
+                    // b column-major (p×n), and bᵀ stored as a column-major n×p matrix
+                    let b = random(p * n, &mut rng);
+                    let bt = DMatrix::from_column_slice(p, n, &b).transpose();
+                    let views = [
+                        (Rhs::colmajor(&b, p), DMatrix::from_column_slice(p, n, &b)),
+                        (Rhs::transposed(bt.as_slice(), n), bt.transpose()),
+                    ];
+                    for (view, b_na) in views {
+                        let mut reference = vec![f32::NAN; m * n];
+                        gemm_with(Kernel::Portable, m, n, p, &a, view, &mut reference);
+                        let exact = a_na.clone().cast::<f64>() * b_na.clone().cast::<f64>();
+                        let na = &a_na * &b_na;
+                        for (i, (&r, (&e, &x))) in reference
+                            .iter()
+                            .zip(exact.iter().zip(na.iter()))
+                            .enumerate()
+                        {
+                            let tol = 1e-6 * p as f64;
+                            assert!(
+                                (r as f64 - e).abs() <= tol && (x as f64 - e).abs() <= tol,
+                                "{m}x{n}x{p} element {i}: portable {r}, nalgebra {x}, f64 {e}"
+                            );
+                        }
+                        for &k in kernels {
+                            let mut out = vec![f32::NAN; m * n];
+                            gemm_with(k, m, n, p, &a, view, &mut out);
+                            assert_eq!(bits(&out), bits(&reference), "{k:?} {m}x{n}x{p}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The order is the documented one: a sum that cancels in the first terms keeps the tiny
+    /// last one, and a product of `-0` starts from `+0`.
+    #[test]
+    fn one_fused_multiply_add_per_inner_index_from_plus_zero() {
+        let a = [1.0e8f32, -1.0e8, 1.0];
+        let b = [1.0f32, 1.0, 1.0e-8];
+        for &k in available() {
+            let mut out = [f32::NAN];
+            gemm_with(k, 1, 1, 3, &a, Rhs::colmajor(&b, 3), &mut out);
+            assert_eq!(out[0], 1.0e-8, "{k:?}");
+            gemm_with(k, 1, 1, 1, &[-0.0], Rhs::colmajor(&[1.0], 1), &mut out);
+            assert_eq!(out[0].to_bits(), 0.0f32.to_bits(), "{k:?}");
+        }
+    }
+
+    #[test]
+    fn the_detected_kernel_is_available_and_can_be_forced_back_to_portable() {
+        assert!(available().contains(&detected()));
+        assert_eq!(available()[0], Kernel::Portable);
+        with_kernel(Kernel::Portable, || assert_eq!(current(), Kernel::Portable));
+        assert_eq!(current(), detected());
+    }
+}
