@@ -141,6 +141,17 @@ for domain in $domains; do
   done
 done
 echo "[runs] ${#jobs_list[@]} runs ($mode), $parallel at once, $episodes episodes each"
+# The runs' progress and time left (a bar on a terminal), from the files they write; started
+# outside this shell's jobs so that `wait -n` below sees the runs only.
+watch_pid_file=$results/.watch.pid
+("$bin/learner" watch --runs "$MDNP_RUNS" --total "${#jobs_list[@]}" --episodes "$episodes" &
+  echo $! >"$watch_pid_file")
+stop_watch() {
+  [[ -f "$watch_pid_file" ]] || return 0
+  kill "$(cat "$watch_pid_file")" 2>/dev/null || true
+  rm -f "$watch_pid_file"
+}
+trap stop_watch EXIT
 failed=0
 running=0
 for job in "${jobs_list[@]}"; do
@@ -157,9 +168,10 @@ while ((running > 0)); do
   running=$((running - 1))
 done
 stage_s[runs]=$((SECONDS - runs_start))
+stop_watch
 ((failed == 0)) || { echo "experiment.sh: $failed run(s) failed" >&2; exit 1; }
 
-stage report "$bin/learner" report --runs "$MDNP_RUNS" --out "$results"
+stage report "$bin/learner" report --runs "$MDNP_RUNS" --out "$results" --experts "$out/priors"
 for f in "$out"/figures/*.png; do
   [[ -e "$f" ]] && cp "$f" "$results/"
 done
@@ -167,4 +179,10 @@ echo "[done] total ${SECONDS}s (from start $((SECONDS - t0))s); stages:"
 for k in "${!stage_s[@]}"; do
   printf '  %-18s %6ss\n' "$k" "${stage_s[$k]}"
 done | sort
+# The stages' wall times for BENCHMARKS.md (scripts/bench.sh --experiment DIR).
+{
+  printf '{"total_s": %s' "$((SECONDS - t0))"
+  for k in "${!stage_s[@]}"; do printf ', "%s_s": %s' "$k" "${stage_s[$k]}"; done
+  printf ', "runs": %s, "parallel": %s, "uptime_after": "%s"}\n' "${#jobs_list[@]}" "$parallel" "$(uptime)"
+} >"$results/stages.json"
 echo "results: $results/summary.md"

@@ -1,5 +1,6 @@
 //! `learner bench`: DDPG updates per second on one thread with a full replay buffer, the
-//! GFLOP/s they achieve, and a large f32 matrix product's GFLOP/s as the practical peak.
+//! GFLOP/s they achieve, a large f32 matrix product's GFLOP/s as the practical peak, and the
+//! matmul-bound limit (an update's flops at nalgebra's 64^3 rate) with the fraction reached.
 
 use anyhow::Result;
 use clap::Args;
@@ -57,6 +58,24 @@ fn matmul_gflops(n: usize, reps: usize, trials: usize) -> f64 {
         let t = Instant::now();
         for _ in 0..reps {
             c.gemm(1.0, &a, &b, 0.0);
+        }
+        std::hint::black_box(&c);
+        best = best.max(2.0 * (n * n * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    best
+}
+
+/// GFLOP/s of an `n³` f32 product through this crate's training kernels (`common::gemm`, the
+/// detected one), timed as [`matmul_gflops`].
+fn kernel_gflops(n: usize, reps: usize, trials: usize) -> f64 {
+    let a: Vec<f32> = (0..n * n).map(|i| (i % 13) as f32 * 0.01).collect();
+    let b: Vec<f32> = (0..n * n).map(|i| (i % 11) as f32 * 0.01).collect();
+    let mut c = vec![0.0f32; n * n];
+    let mut best = 0.0f64;
+    for _ in 0..trials {
+        let t = Instant::now();
+        for _ in 0..reps {
+            common::gemm::gemm(n, n, n, &a, common::gemm::Rhs::colmajor(&b, n), &mut c);
         }
         std::hint::black_box(&c);
         best = best.max(2.0 * (n * n * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
@@ -141,6 +160,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let gflops_best = ddpg.flops_per_update() * best_chunk / 1e9;
     let peak_large = matmul_gflops(512, 10, 5);
     let peak_64 = matmul_gflops(64, 5_000, 5);
+    let kernel_64 = kernel_gflops(64, 5_000, 5);
+    // The matmul-bound limit: every flop of an update at nalgebra's 64^3 rate. Both that rate
+    // and the best chunk are the least disturbed of several timings, so they compare.
+    let limit = peak_64 * 1e9 / ddpg.flops_per_update();
     let peer = 450.0;
     eprintln!(
         "batch {}: {:.0} updates/s (best chunk {:.0}, per on-CPU second {:.0}; {:.1}x the SB3 peer's ~{peer}/s), {:.2} GFLOP/s = {:.1}% of the 512^3 f32 matmul's {:.1} GFLOP/s (best chunk {:.1}%; 64^3: {:.1})",
@@ -155,6 +178,16 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         100.0 * gflops_best / peak_large,
         peak_64
     );
+    eprintln!(
+        "matmul-bound limit: {:.0} updates/s ({:.0} flops per update at nalgebra's 64^3 {:.1} GFLOP/s); reached {:.1}% (best chunk), {:.1}% (all updates); the {:?} training kernel does 64^3 at {:.1} GFLOP/s",
+        limit,
+        ddpg.flops_per_update(),
+        peak_64,
+        100.0 * best_chunk / limit,
+        100.0 * updates_per_s / limit,
+        common::gemm::detected(),
+        kernel_64
+    );
     let json = serde_json::json!({
         "updates_per_s": updates_per_s,
         "updates_per_s_best_chunk": best_chunk,
@@ -166,6 +199,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "flops_per_update": ddpg.flops_per_update(),
         "matmul_peak_gflops_512": peak_large,
         "matmul_gflops_64": peak_64,
+        "kernel_gflops_64": kernel_64,
+        "kernel": format!("{:?}", common::gemm::detected()),
+        "matmul_limit_updates_per_s": limit,
+        "matmul_limit_fraction": best_chunk / limit,
+        "matmul_limit_fraction_all_updates": updates_per_s / limit,
         "peak_fraction": gflops / peak_large,
         "peak_fraction_best_chunk": gflops_best / peak_large,
         "speedup_vs_sb3_peer": updates_per_s / peer,

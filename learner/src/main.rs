@@ -4,6 +4,7 @@
 mod bench;
 mod fleet;
 mod report;
+mod watch;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -33,6 +34,9 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Aggregate finished runs into summary.json, summary.md and PNG figures.
     Report(report::ReportArgs),
+    /// Show an experiment's progress over its runs (episodes written, time left) until every
+    /// run has finished: a bar on a terminal, else a line per tenth (experiment.sh runs it).
+    Watch(watch::WatchArgs),
     /// Remove every shared-memory resource of a fleet (only when none of its processes runs).
     Purge {
         /// The fleet whose resources to remove.
@@ -211,6 +215,7 @@ fn main() -> ExitCode {
         match cli.command {
             Some(Command::Bench(args)) => bench::run(&args),
             Some(Command::Report(args)) => report::run(&args),
+            Some(Command::Watch(args)) => watch::run(&args),
             Some(Command::Purge { fleet }) => {
                 let removed = common::ipc::purge_fleet(&fleet)?;
                 tracing::info!("fleet {fleet}: removed {removed} shared-memory files");

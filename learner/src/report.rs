@@ -33,6 +33,47 @@ pub struct ReportArgs {
     /// Where summary.json, summary.md and the figures (or compare.json and compare.md) go.
     #[arg(long)]
     out: PathBuf,
+    /// The folder of the priors' expert data: each domain's `DOMAIN.collect.json` (written by
+    /// `prior collect`) names its expert source in summary.md and in `experts.json`.
+    #[arg(long, conflicts_with = "compare")]
+    experts: Option<PathBuf>,
+}
+
+/// One line naming a domain's expert data, from `prior collect`'s facts.
+fn expert_line(facts: &serde_json::Value) -> String {
+    let n = |k: &str| facts[k].as_u64().map_or("?".into(), |v| v.to_string());
+    match facts["source"].as_str() {
+        Some("ddpg") => format!(
+            "the method's DDPG experts: {} of {} agents ({} tasks x {} seeds, {} episodes each) were experts, {} pairs (the method: 138 experts, 26,328 pairs)",
+            n("experts"),
+            n("agents"),
+            n("tasks"),
+            n("seeds"),
+            n("episodes"),
+            n("pairs")
+        ),
+        Some("planner") => format!("the planner experts, {} pairs", n("pairs")),
+        Some("scripted") => format!("the scripted expert, {} pairs", n("pairs")),
+        _ => format!("an unknown source ({facts})"),
+    }
+}
+
+/// Each domain's collection facts from `dir/DOMAIN.collect.json`, `None` where absent.
+fn read_experts(dir: &Path, domains: &[&String]) -> Result<BTreeMap<String, serde_json::Value>> {
+    let mut out = BTreeMap::new();
+    for d in domains {
+        let path = dir.join(format!("{d}.collect.json"));
+        if !path.exists() {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let facts: serde_json::Value = serde_json::from_str(&text).with_context(|| {
+            format!("{} is not JSON: run `prior collect` again", path.display())
+        })?;
+        out.insert(d.to_string(), facts);
+    }
+    Ok(out)
 }
 
 pub const METRICS: [&str; 14] = [
@@ -264,6 +305,16 @@ pub fn run(args: &ReportArgs) -> Result<()> {
         md,
         "Mean ± std over seeds, [95% CI of the mean]; `cap − ddpg` with Welch's t-test p-value.\n"
     )?;
+    let experts = match &args.experts {
+        Some(dir) => Some(read_experts(dir, &groups.keys().collect::<Vec<_>>())?),
+        None => None,
+    };
+    if let Some(e) = &experts {
+        common::files::write_atomic(
+            &args.out.join("experts.json"),
+            serde_json::to_string_pretty(e)?.as_bytes(),
+        )?;
+    }
     for (domain, methods) in &groups {
         let mut dom_json = serde_json::Map::new();
         let mut stats: BTreeMap<&str, BTreeMap<&str, Describe>> = BTreeMap::new();
@@ -298,6 +349,16 @@ pub fn run(args: &ReportArgs) -> Result<()> {
 
         // The table.
         writeln!(md, "## {domain}\n")?;
+        if let (Some(e), Some(dir)) = (&experts, &args.experts) {
+            match e.get(domain.as_str()) {
+                Some(facts) => writeln!(md, "Expert data: {}.\n", expert_line(facts))?,
+                None => writeln!(
+                    md,
+                    "Expert data: not recorded (no {}).\n",
+                    dir.join(format!("{domain}.collect.json")).display()
+                )?,
+            }
+        }
         let method_names: Vec<&str> = methods.keys().map(|s| s.as_str()).collect();
         write!(md, "| metric |")?;
         for m in &method_names {

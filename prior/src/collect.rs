@@ -161,6 +161,7 @@ pub fn ddpg_pothole(
     let experts = std::sync::atomic::AtomicUsize::new(0);
     let total = jobs_list.len();
     let every = (total / 20).max(1);
+    let start = std::time::Instant::now();
     std::thread::scope(|scope| {
         for _ in 0..jobs.max(1) {
             scope.spawn(|| loop {
@@ -179,7 +180,11 @@ pub fn ddpg_pothole(
                         let e = experts.fetch_add(expert as usize, Relaxed) + expert as usize;
                         let f = finished.fetch_add(1, Relaxed) + 1;
                         if progress.is_hidden() && (f.is_multiple_of(every) || f == total) {
-                            tracing::info!("{f}/{total} agents trained, {e} experts so far");
+                            let s = start.elapsed().as_secs_f64();
+                            let left = s / f as f64 * (total - f) as f64;
+                            tracing::info!(
+                                "{f}/{total} agents trained, {e} experts so far, {s:.0} s, about {left:.0} s left"
+                            );
                         }
                         tracing::debug!(
                             "task {t} seed {s}: {}",

@@ -291,7 +291,7 @@ fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);
     bar.set_style(
         indicatif::ProgressStyle::with_template(&format!(
-            "{what} [{{elapsed_precise}}] {{bar:40}} {{pos}}/{{len}} {{msg}}"
+            "{what} [{{elapsed_precise}}] {{bar:40}} {{pos}}/{{len}} (about {{eta}} left) {{msg}}"
         ))
         .expect("valid template"),
     );
@@ -422,6 +422,10 @@ fn main() -> ExitCode {
                     Kind::Pothole => Source::Planner,
                 });
                 let t0 = Instant::now();
+                let mut facts = serde_json::json!({
+                    "domain": domain.name(),
+                    "source": format!("{source:?}").to_lowercase(),
+                });
                 let data = match source {
                     Source::Scripted => {
                         collect::scripted_cross(&domain, pairs.unwrap_or(20_000), seed)?
@@ -458,6 +462,14 @@ fn main() -> ExitCode {
                             "ddpg: {} of {} agents ({} tasks x {} seeds, {} episodes each) were experts (greedy trajectory reaches the goal with safety 0)",
                             stats.experts, stats.agents, tasks, seeds, episodes
                         );
+                        let minutes = t0.elapsed().as_secs_f64() / 60.0;
+                        facts["agents"] = stats.agents.into();
+                        facts["experts"] = stats.experts.into();
+                        facts["tasks"] = tasks.into();
+                        facts["seeds"] = seeds.into();
+                        facts["episodes"] = episodes.into();
+                        facts["jobs"] = jobs.into();
+                        facts["agents_per_minute"] = (stats.agents as f64 / minutes).into();
                         data
                     }
                 };
@@ -471,6 +483,14 @@ fn main() -> ExitCode {
                     out.display(),
                     t0.elapsed().as_secs_f64()
                 );
+                // Where the data came from, beside it (experiment.sh's summary names it) and
+                // as the last stdout line (scripts/bench.sh records it).
+                facts["pairs"] = data.len().into();
+                facts["wall_s"] = t0.elapsed().as_secs_f64().into();
+                let facts_path = out.with_extension("collect.json");
+                common::files::write_atomic(&facts_path, facts.to_string().as_bytes())
+                    .with_context(|| format!("writing {}", facts_path.display()))?;
+                println!("{facts}");
                 Ok(())
             }
             Command::Train {

@@ -21,6 +21,8 @@ const GOAL_FLEET_STEPS_PER_S: f64 = 3_500.0;
 const GOAL_INPROCESS_BATCHED_SAMPLES_PER_S: f64 = 600_000.0;
 /// Batched prior samples over IPC against in-process, measured in the same rounds.
 const GOAL_IPC_OVER_INPROCESS: f64 = 0.9;
+/// The learner's updates/s against the matmul-bound limit `learner bench` measures.
+const GOAL_LIMIT_FRACTION: f64 = 0.85;
 
 pub(super) struct Record {
     pub kind: String,
@@ -141,6 +143,21 @@ pub fn render(path: &Path) -> Result<String> {
         fmt(gf),
         fmt(peak),
         100.0 * gf / peak
+    )?;
+    let limit = num(learner, "matmul_limit_updates_per_s");
+    let reached = num(learner, "matmul_limit_fraction");
+    writeln!(
+        md,
+        "| learner updates/s vs the matmul-bound limit (best chunk) | {} | limit {} ({} flops per update at nalgebra's 64^3 {} GFLOP/s; the {} training kernel: {} GFLOP/s) | {:.1}% of the limit (all updates: {:.1}%) | {} |",
+        fmt(num(learner, "updates_per_s_best_chunk")),
+        fmt(limit),
+        fmt(num(learner, "flops_per_update")),
+        fmt(num(learner, "matmul_gflops_64")),
+        learner["kernel"].as_str().unwrap_or("?"),
+        fmt(num(learner, "kernel_gflops_64")),
+        100.0 * reached,
+        100.0 * num(learner, "matmul_limit_fraction_all_updates"),
+        verdict(reached >= GOAL_LIMIT_FRACTION, reached)
     )?;
     let inproc = num(prior, "inprocess_sample_us_p50");
     let rt = num(prior, "ipc_roundtrip_us_p50");
