@@ -2,10 +2,14 @@
 # Run every benchmark on a release build and write BENCHMARKS.md, or compare with it.
 #
 #   scripts/bench.sh [--out BENCHMARKS.md] [--episodes E] [--free-episodes E] [--quick]
+#                    [--experiment DIR]
 #   scripts/bench.sh --compare [BENCHMARKS.md]
 #
 # learner bench; prior bench and actor bench on a small cross prior trained here; fleets
-# (method cap, pinned) with 1 and 2 actors at one update per step and with training off.
+# (method cap, pinned) with 1 and 2 actors at one update per step and with training off; the
+# DDPG expert collection's throughput (20 agents of the method's pothole collection on every
+# core). --experiment DIR: a finished scripts/experiment.sh run (DIR/lockstep/stages.json and
+# DIR/priors/*.collect.json), whose stages go into the file too.
 # The binaries compute every figure and ratio (`learner bench --report` renders the file);
 # this script only runs them and collects their JSON.
 # --compare reruns every benchmark, prints committed, new and ratio per figure (`learner bench
@@ -21,6 +25,7 @@ episodes=150
 free_episodes=3000
 quick=0
 compare=""
+experiment=""
 while (($#)); do
   case "$1" in
     --compare)
@@ -31,7 +36,8 @@ while (($#)); do
     --episodes) episodes=$2; shift 2 ;;
     --free-episodes) free_episodes=$2; shift 2 ;;
     --quick) quick=1; shift ;;
-    -h | --help) sed -n '2,16p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --experiment) experiment=$2; shift 2 ;;
+    -h | --help) sed -n '2,20p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "bench.sh: unknown flag '$1'" >&2; exit 1 ;;
   esac
 done
@@ -78,10 +84,12 @@ if ((quick)); then
   lb=(--updates 1000 --replay 100000)
   pb=(--samples 2000 --roundtrips 1000 --batches 200)
   ab=(--seconds 0.5)
+  cb=(--tasks 2 --seeds 1)
 else
   lb=()
   pb=()
   ab=()
+  cb=(--tasks 4 --seeds 5)
 fi
 
 # A small cross prior with the default architecture (the timings depend on its shape, not on
@@ -127,6 +135,8 @@ bench() {
     learner) record learner "$bin/learner" bench "${lb[@]}" ;;
     prior) record prior "$bin/prior" bench --model "$model" "${pb[@]}" ;;
     actor) record actor "$bin/actor" bench --model "$model" "${ab[@]}" ;;
+    collect) record collect "$bin/prior" collect --domain pothole --source ddpg --seed 1 \
+      --out "$work/pothole.csv" "${cb[@]}" ;;
     fleet:1:train) fleet fleet:1:train 1 "$episodes" ;;
     fleet:2:train) fleet fleet:2:train 2 "$episodes" ;;
     fleet:1:notrain) fleet fleet:1:notrain 1 "$free_episodes" --updates-per-step 0 ;;
@@ -135,9 +145,19 @@ bench() {
   esac
 }
 
-for kind in learner prior actor fleet:1:train fleet:2:train fleet:1:notrain fleet:2:notrain; do
+for kind in learner prior actor collect fleet:1:train fleet:2:train fleet:1:notrain fleet:2:notrain; do
   bench "$kind"
 done
+if [[ -n "$experiment" ]]; then
+  stages=$experiment/lockstep/stages.json
+  [[ -f "$stages" ]] || { echo "bench.sh: no $stages: run scripts/experiment.sh --out $experiment first" >&2; exit 1; }
+  printf '%s\t%s\t%s\n' experiment "scripts/experiment.sh --out $experiment (its stages.json)" \
+    "$(tr -d '\n' <"$stages")" >>"$records"
+  for f in "$experiment"/priors/*.collect.json; do
+    [[ -e "$f" ]] && printf '%s\t%s\t%s\n' "experts:$(basename "$f" .collect.json)" \
+      "prior collect (its $(basename "$f"))" "$(tr -d '\n' <"$f")" >>"$records"
+  done
+fi
 
 machine "load after (uptime)" "$(uptime)"
 if [[ -z "$compare" ]]; then

@@ -96,6 +96,30 @@ fn tiny_experiment_produces_every_output() {
     assert!(
         md.contains("## cross") && md.contains("## pothole") && md.contains("explore_safety_rate")
     );
+    // Each domain's expert source is named, from what `prior collect` recorded.
+    let experts: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("experts.json")).unwrap()).unwrap();
+    assert_eq!(experts["cross"]["source"], "scripted", "{experts}");
+    assert_eq!(experts["pothole"]["source"], "planner", "{experts}");
+    assert_eq!(experts["cross"]["pairs"], 600, "{experts}");
+    assert!(
+        md.contains("Expert data: the scripted expert, 600 pairs")
+            && md.contains("Expert data: the planner experts"),
+        "{md}"
+    );
+    // The stages' wall times, for BENCHMARKS.md.
+    let stages: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("stages.json")).unwrap()).unwrap();
+    assert_eq!(stages["runs"], 4, "{stages}");
+    for key in [
+        "total_s",
+        "runs_s",
+        "collect-pothole_s",
+        "train-cross_s",
+        "report_s",
+    ] {
+        assert!(stages[key].is_u64(), "{key}: {stages}");
+    }
     // Nothing of the experiment's fleets is left in shared memory.
     let left: Vec<String> = std::fs::read_dir("/dev/shm")
         .unwrap()

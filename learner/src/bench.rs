@@ -47,13 +47,15 @@ pub struct BenchArgs {
 }
 
 /// GFLOP/s of an `n³` f32 product through nalgebra (matrixmultiply): the best of `trials`
-/// timings of `reps` products each, so that a trial slowed by other processes does not count.
-fn matmul_gflops(n: usize, reps: usize, trials: usize) -> f64 {
+/// timings of `reps` products each, so that a trial slowed by other processes does not count,
+/// and the rate per on-CPU second of all trials.
+fn matmul_gflops(n: usize, reps: usize, trials: usize) -> (f64, f64) {
     let a = DMatrix::<f32>::from_fn(n, n, |i, j| ((i * 7 + j * 3) % 13) as f32 * 0.01);
     let b = DMatrix::<f32>::from_fn(n, n, |i, j| ((i * 5 + j) % 11) as f32 * 0.01);
     let mut c = DMatrix::<f32>::zeros(n, n);
     c.gemm(1.0, &a, &b, 0.0);
     let mut best = 0.0f64;
+    let cpu0 = thread_cpu_secs();
     for _ in 0..trials {
         let t = Instant::now();
         for _ in 0..reps {
@@ -62,16 +64,19 @@ fn matmul_gflops(n: usize, reps: usize, trials: usize) -> f64 {
         std::hint::black_box(&c);
         best = best.max(2.0 * (n * n * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
     }
-    best
+    let per_cpu =
+        2.0 * (n * n * n) as f64 * (reps * trials) as f64 / (thread_cpu_secs() - cpu0) / 1e9;
+    (best, per_cpu)
 }
 
 /// GFLOP/s of an `n³` f32 product through this crate's training kernels (`common::gemm`, the
 /// detected one), timed as [`matmul_gflops`].
-fn kernel_gflops(n: usize, reps: usize, trials: usize) -> f64 {
+fn kernel_gflops(n: usize, reps: usize, trials: usize) -> (f64, f64) {
     let a: Vec<f32> = (0..n * n).map(|i| (i % 13) as f32 * 0.01).collect();
     let b: Vec<f32> = (0..n * n).map(|i| (i % 11) as f32 * 0.01).collect();
     let mut c = vec![0.0f32; n * n];
     let mut best = 0.0f64;
+    let cpu0 = thread_cpu_secs();
     for _ in 0..trials {
         let t = Instant::now();
         for _ in 0..reps {
@@ -80,7 +85,9 @@ fn kernel_gflops(n: usize, reps: usize, trials: usize) -> f64 {
         std::hint::black_box(&c);
         best = best.max(2.0 * (n * n * n) as f64 * reps as f64 / t.elapsed().as_secs_f64() / 1e9);
     }
-    best
+    let per_cpu =
+        2.0 * (n * n * n) as f64 * (reps * trials) as f64 / (thread_cpu_secs() - cpu0) / 1e9;
+    (best, per_cpu)
 }
 
 /// On-CPU time of this thread in seconds (Linux `schedstat`), NaN where unavailable: a rate
@@ -158,12 +165,14 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let updates_per_cpu_s = args.updates as f64 / cpu_secs;
     let gflops = ddpg.flops_per_update() * updates_per_s / 1e9;
     let gflops_best = ddpg.flops_per_update() * best_chunk / 1e9;
-    let peak_large = matmul_gflops(512, 10, 5);
-    let peak_64 = matmul_gflops(64, 5_000, 5);
-    let kernel_64 = kernel_gflops(64, 5_000, 5);
-    // The matmul-bound limit: every flop of an update at nalgebra's 64^3 rate. Both that rate
-    // and the best chunk are the least disturbed of several timings, so they compare.
+    let (peak_large, _) = matmul_gflops(512, 10, 5);
+    let (peak_64, peak_64_cpu) = matmul_gflops(64, 5_000, 5);
+    let (kernel_64, _) = kernel_gflops(64, 5_000, 5);
+    // The matmul-bound limit: every flop of an update at nalgebra's 64^3 rate. That rate and
+    // the best chunk are the least disturbed of several timings, so they compare; so do the
+    // two rates per on-CPU second, which other processes on the cores disturb least.
     let limit = peak_64 * 1e9 / ddpg.flops_per_update();
+    let limit_cpu = peak_64_cpu * 1e9 / ddpg.flops_per_update();
     let peer = 450.0;
     eprintln!(
         "batch {}: {:.0} updates/s (best chunk {:.0}, per on-CPU second {:.0}; {:.1}x the SB3 peer's ~{peer}/s), {:.2} GFLOP/s = {:.1}% of the 512^3 f32 matmul's {:.1} GFLOP/s (best chunk {:.1}%; 64^3: {:.1})",
@@ -179,12 +188,14 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         peak_64
     );
     eprintln!(
-        "matmul-bound limit: {:.0} updates/s ({:.0} flops per update at nalgebra's 64^3 {:.1} GFLOP/s); reached {:.1}% (best chunk), {:.1}% (all updates); the {:?} training kernel does 64^3 at {:.1} GFLOP/s",
+        "matmul-bound limit: {:.0} updates/s ({:.0} flops per update at nalgebra's 64^3 {:.1} GFLOP/s); reached {:.1}% (best chunk), {:.1}% (all updates), {:.1}% per on-CPU second (limit {:.0}); the {:?} training kernel does 64^3 at {:.1} GFLOP/s",
         limit,
         ddpg.flops_per_update(),
         peak_64,
         100.0 * best_chunk / limit,
         100.0 * updates_per_s / limit,
+        100.0 * updates_per_cpu_s / limit_cpu,
+        limit_cpu,
         common::gemm::detected(),
         kernel_64
     );
@@ -204,6 +215,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "matmul_limit_updates_per_s": limit,
         "matmul_limit_fraction": best_chunk / limit,
         "matmul_limit_fraction_all_updates": updates_per_s / limit,
+        "matmul_gflops_64_per_cpu_s": peak_64_cpu,
+        "matmul_limit_fraction_per_cpu_s": updates_per_cpu_s / limit_cpu,
         "peak_fraction": gflops / peak_large,
         "peak_fraction_best_chunk": gflops_best / peak_large,
         "speedup_vs_sb3_peer": updates_per_s / peer,

@@ -456,3 +456,22 @@ fn fmt(v: f64) -> String {
         format!("{v:.3}")
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn expert_line_names_the_source_and_the_methods_counts() {
+        let ddpg = serde_json::json!({"source": "ddpg", "agents": 500, "experts": 140,
+            "tasks": 50, "seeds": 10, "episodes": 200, "pairs": 3000});
+        let line = expert_line(&ddpg);
+        assert!(line.starts_with("the method's DDPG experts: 140 of 500 agents (50 tasks x 10 seeds, 200 episodes each)"), "{line}");
+        assert!(
+            line.contains("3000 pairs (the method: 138 experts, 26,328 pairs)"),
+            "{line}"
+        );
+        let planner = serde_json::json!({"source": "planner", "pairs": 25004});
+        assert_eq!(expert_line(&planner), "the planner experts, 25004 pairs");
+    }
+}

@@ -96,3 +96,31 @@ pub fn run(args: &WatchArgs) -> Result<()> {
     bar.finish_and_clear();
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Finished runs count whole; a running one counts the episode lines after the header
+    /// (capped at the run's episodes); a folder without files counts nothing.
+    #[test]
+    fn scan_counts_finished_runs_and_written_episodes() {
+        let dir = std::env::temp_dir().join(format!("mdnp-watch-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        assert_eq!(scan(&dir, 10).unwrap(), (0, 0), "no folder yet");
+        for (name, lines, done) in [("a", 3, true), ("b", 4, false), ("c", 30, false)] {
+            let run = dir.join(name);
+            std::fs::create_dir_all(&run).unwrap();
+            let csv: String = std::iter::once("header\n".to_string())
+                .chain((0..lines).map(|i| format!("{i}\n")))
+                .collect();
+            std::fs::write(run.join("episodes.csv"), csv).unwrap();
+            if done {
+                std::fs::write(run.join("summary.json"), "{}").unwrap();
+            }
+        }
+        std::fs::create_dir_all(dir.join("d")).unwrap();
+        assert_eq!(scan(&dir, 10).unwrap(), (1, 10 + 4 + 10));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

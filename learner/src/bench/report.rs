@@ -148,7 +148,7 @@ pub fn render(path: &Path) -> Result<String> {
     let reached = num(learner, "matmul_limit_fraction");
     writeln!(
         md,
-        "| learner updates/s vs the matmul-bound limit (best chunk) | {} | limit {} ({} flops per update at nalgebra's 64^3 {} GFLOP/s; the {} training kernel: {} GFLOP/s) | {:.1}% of the limit (all updates: {:.1}%) | {} |",
+        "| learner updates/s vs the matmul-bound limit (best chunk) | {} | limit {} ({} flops per update at nalgebra's 64^3 {} GFLOP/s; the {} training kernel: {} GFLOP/s) | {:.1}% of the limit (all updates: {:.1}%; per on-CPU second: {:.1}%) | {} |",
         fmt(num(learner, "updates_per_s_best_chunk")),
         fmt(limit),
         fmt(num(learner, "flops_per_update")),
@@ -157,6 +157,7 @@ pub fn render(path: &Path) -> Result<String> {
         fmt(num(learner, "kernel_gflops_64")),
         100.0 * reached,
         100.0 * num(learner, "matmul_limit_fraction_all_updates"),
+        100.0 * num(learner, "matmul_limit_fraction_per_cpu_s"),
         verdict(reached >= GOAL_LIMIT_FRACTION, reached)
     )?;
     let inproc = num(prior, "inprocess_sample_us_p50");
@@ -289,6 +290,70 @@ pub fn render(path: &Path) -> Result<String> {
             fmt(num(a, "ipc_over_inprocess_envs64"))
         )?;
     }
+
+    if let Some(c) = find("collect") {
+        writeln!(
+            md,
+            "\n## The method's expert collection and the full experiment\n"
+        )?;
+        writeln!(
+            md,
+            "DDPG expert collection (`prior collect --source ddpg`, the method's pothole protocol on a sample of {} agents, {} threads): **{} agents per minute** ({} s; {} experts, {} pairs); the method's 500 agents at that rate: about {} s.\n",
+            fmt(num(c, "agents")),
+            fmt(num(c, "jobs")),
+            fmt(num(c, "agents_per_minute")),
+            fmt(num(c, "wall_s")),
+            fmt(num(c, "experts")),
+            fmt(num(c, "pairs")),
+            fmt(500.0 / num(c, "agents_per_minute") * 60.0)
+        )?;
+    }
+    if let Some(e) = find("experiment") {
+        writeln!(
+            md,
+            "A full `scripts/experiment.sh` run ({} runs, {} at once), wall time per stage:\n",
+            fmt(num(e, "runs")),
+            fmt(num(e, "parallel"))
+        )?;
+        writeln!(md, "| stage | wall s |\n|---|---|")?;
+        if let Value::Object(map) = e {
+            for (k, v) in map {
+                if let (Some(stage), Some(secs)) = (k.strip_suffix("_s"), v.as_f64()) {
+                    writeln!(md, "| {stage} | {} |", fmt(secs))?;
+                }
+            }
+        }
+        writeln!(
+            md,
+            "\nLoad when it ended: `{}`.\n",
+            e["uptime_after"].as_str().unwrap_or("?")
+        )?;
+        for r in records.iter().filter(|r| r.kind.starts_with("experts:")) {
+            let j = &r.json;
+            writeln!(
+                md,
+                "- {}: {} expert data, {} pairs{}",
+                &r.kind["experts:".len()..],
+                j["source"].as_str().unwrap_or("?"),
+                fmt(num(j, "pairs")),
+                if j["source"] == "ddpg" {
+                    format!(
+                        " from {} experts of {} agents, {} agents per minute (the method: 138 experts, 26,328 pairs)",
+                        fmt(num(j, "experts")),
+                        fmt(num(j, "agents")),
+                        fmt(num(j, "agents_per_minute"))
+                    )
+                } else {
+                    String::new()
+                }
+            )?;
+        }
+    }
+    writeln!(
+        md,
+        "\nStable-Baselines3 is not timed by `scripts/bench.sh` (nor installed here: `python3 -c 'import stable_baselines3'` fails); the peer's figure above (~{}/s) is the last one measured on this machine, where it ranged from 335 to 450 DDPG updates/s.\n",
+        fmt(PEER_UPDATES_PER_S)
+    )?;
 
     writeln!(md, "\n## Every figure and its command\n")?;
     for r in &records {
