@@ -85,7 +85,11 @@ mkdir -p "$out/priors"
 for domain in $domains; do
   if [[ -n "$priors_from" ]]; then
     [[ -f "$priors_from/$domain.bin" ]] || { echo "experiment.sh: no $priors_from/$domain.bin: train the priors first (drop --priors)" >&2; exit 1; }
-    [[ "$(cd "$priors_from" && pwd)" == "$out/priors" ]] || cp "$priors_from/$domain.bin" "$priors_from/$domain.csv" "$out/priors/"
+    if [[ "$(cd "$priors_from" && pwd)" != "$out/priors" ]]; then
+      cp "$priors_from/$domain.bin" "$priors_from/$domain.csv" "$out/priors/"
+      # where the data came from (prior collect's facts), for the summary
+      [[ -f "$priors_from/$domain.collect.json" ]] && cp "$priors_from/$domain.collect.json" "$out/priors/"
+    fi
     echo "[priors] $domain: $priors_from/$domain.bin"
     continue
   fi

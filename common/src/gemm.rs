@@ -106,6 +106,40 @@ pub fn wide<R>(f: impl FnOnce() -> R) -> R {
     }
 }
 
+/// `dst (c×r, column-major) = srcᵀ` for a column-major `r×c` `src`: the backward pass's
+/// contiguous copy of a transposed weight matrix. 8×8 blocks go through AVX registers where the
+/// CPU has them, the edges element by element (a copy: the same bits either way).
+pub fn transpose(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
+    transpose_with(current(), src, r, c, dst)
+}
+
+/// [`transpose`] with a chosen kernel.
+pub fn transpose_with(kernel: Kernel, src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
+    assert!(
+        src.len() == r * c && dst.len() == r * c,
+        "transpose: not r×c"
+    );
+    let (r8, c8) = (r / 8 * 8, c / 8 * 8);
+    let blocked = match kernel {
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 | Kernel::Avx512 if r8 > 0 && c8 > 0 => {
+            // SAFETY: AVX2 and AVX-512 CPUs have AVX (the kernel is only chosen where available);
+            // the blocks lie inside both slices, whose lengths are checked above.
+            unsafe { x86::transpose8(src, r, c, r8, c8, dst) };
+            true
+        }
+        _ => false,
+    };
+    let (r0, c0) = if blocked { (r8, c8) } else { (0, 0) };
+    // what the blocks left: rows r0.. of every column, and rows ..r0 of columns c0..
+    for j in 0..c {
+        let from = if j < c0 { r0 } else { 0 };
+        for i in from..r {
+            dst[i * c + j] = src[j * r + i];
+        }
+    }
+}
+
 /// A strided view of the right operand: element `(k, j)` at `data[k * rs + j * cs]`.
 #[derive(Clone, Copy, Debug)]
 pub struct Rhs<'a> {
@@ -223,6 +257,61 @@ mod x86 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn wide256<R>(f: impl FnOnce() -> R) -> R {
         f()
+    }
+
+    /// The 8×8 blocks of rows `..r8` and columns `..c8` of `src` (`r×c`) into `dst` (`c×r`).
+    ///
+    /// # Safety
+    /// The CPU supports AVX; `r8 <= r`, `c8 <= c` are multiples of 8 and both slices hold `r·c`.
+    #[target_feature(enable = "avx")]
+    pub(super) unsafe fn transpose8(
+        src: &[f32],
+        r: usize,
+        c: usize,
+        r8: usize,
+        c8: usize,
+        dst: &mut [f32],
+    ) {
+        let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr());
+        for j0 in (0..c8).step_by(8) {
+            for i0 in (0..r8).step_by(8) {
+                // rows of the block: 8 consecutive elements of src's columns j0..j0+8
+                let mut v = [_mm256_setzero_ps(); 8];
+                for (k, vk) in v.iter_mut().enumerate() {
+                    *vk = _mm256_loadu_ps(sp.add((j0 + k) * r + i0));
+                }
+                let t0 = _mm256_unpacklo_ps(v[0], v[1]);
+                let t1 = _mm256_unpackhi_ps(v[0], v[1]);
+                let t2 = _mm256_unpacklo_ps(v[2], v[3]);
+                let t3 = _mm256_unpackhi_ps(v[2], v[3]);
+                let t4 = _mm256_unpacklo_ps(v[4], v[5]);
+                let t5 = _mm256_unpackhi_ps(v[4], v[5]);
+                let t6 = _mm256_unpacklo_ps(v[6], v[7]);
+                let t7 = _mm256_unpackhi_ps(v[6], v[7]);
+                let u0 = _mm256_shuffle_ps(t0, t2, 0x44);
+                let u1 = _mm256_shuffle_ps(t0, t2, 0xEE);
+                let u2 = _mm256_shuffle_ps(t1, t3, 0x44);
+                let u3 = _mm256_shuffle_ps(t1, t3, 0xEE);
+                let u4 = _mm256_shuffle_ps(t4, t6, 0x44);
+                let u5 = _mm256_shuffle_ps(t4, t6, 0xEE);
+                let u6 = _mm256_shuffle_ps(t5, t7, 0x44);
+                let u7 = _mm256_shuffle_ps(t5, t7, 0xEE);
+                let w = [
+                    _mm256_permute2f128_ps(u0, u4, 0x20),
+                    _mm256_permute2f128_ps(u1, u5, 0x20),
+                    _mm256_permute2f128_ps(u2, u6, 0x20),
+                    _mm256_permute2f128_ps(u3, u7, 0x20),
+                    _mm256_permute2f128_ps(u0, u4, 0x31),
+                    _mm256_permute2f128_ps(u1, u5, 0x31),
+                    _mm256_permute2f128_ps(u2, u6, 0x31),
+                    _mm256_permute2f128_ps(u3, u7, 0x31),
+                ];
+                // w[k] is src's row i0 + k over columns j0..j0+8: dst's column i0 + k
+                for (k, wk) in w.iter().enumerate() {
+                    _mm256_storeu_ps(dp.add((i0 + k) * c + j0), *wk);
+                }
+            }
+        }
     }
 
     macro_rules! kernel {
@@ -489,6 +578,28 @@ mod tests {
             assert_eq!(out[0], 1.0e-8, "{k:?}");
             gemm_with(k, 1, 1, 1, &[-0.0], Rhs::colmajor(&[1.0], 1), &mut out);
             assert_eq!(out[0].to_bits(), 0.0f32.to_bits(), "{k:?}");
+        }
+    }
+
+    #[test]
+    fn transpose_matches_nalgebra_on_every_kernel() {
+        let mut rng = StdRng::seed_from_u64(3);
+        for (r, c) in [
+            (1usize, 1usize),
+            (3, 9),
+            (8, 8),
+            (64, 64),
+            (17, 5),
+            (64, 4),
+            (20, 35),
+        ] {
+            let src = random(r * c, &mut rng);
+            let want = DMatrix::from_column_slice(r, c, &src).transpose();
+            for &k in available() {
+                let mut dst = vec![f32::NAN; r * c];
+                transpose_with(k, &src, r, c, &mut dst);
+                assert_eq!(bits(&dst), bits(want.as_slice()), "{k:?} {r}x{c}");
+            }
         }
     }
 

@@ -46,6 +46,10 @@ pub trait Scalar:
     ) {
         unreachable!("fast_gemm is only called where HAS_FAST_GEMM is true")
     }
+    /// `dst (c×r) = srcᵀ` for a column-major `r×c` `src` (`f32`: [`crate::gemm::transpose`]).
+    fn transpose(src: &[Self], r: usize, c: usize, dst: &mut [Self]) {
+        transpose_into(src, r, c, dst)
+    }
 }
 
 impl Scalar for f32 {
@@ -71,6 +75,9 @@ impl Scalar for f32 {
         out: &mut [f32],
     ) {
         crate::gemm::gemm(m, n, p, a, crate::gemm::Rhs { data: b, rs, cs }, out);
+    }
+    fn transpose(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
+        crate::gemm::transpose(src, r, c, dst)
     }
 }
 
@@ -199,7 +206,7 @@ fn gemm_nt<T: Scalar>(
                 s.out.clear();
                 s.out.resize(n * m, T::zero());
                 T::fast_gemm(n, m, p, b.as_slice(), a.as_slice(), m, 1, &mut s.out);
-                transpose_into(&s.out, n, m, out);
+                T::transpose(&s.out, n, m, out);
             }
         } else {
             T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), n, 1, out);
@@ -251,7 +258,7 @@ fn gemm_tn<T: Scalar>(
         } else {
             s.lhs.clear();
             s.lhs.resize(m * p, T::zero());
-            transpose_into(a.as_slice(), p, m, &mut s.lhs);
+            T::transpose(a.as_slice(), p, m, &mut s.lhs);
             T::fast_gemm(m, n, p, &s.lhs, b.as_slice(), 1, p, out);
         }
         return;
@@ -1024,6 +1031,37 @@ fn flush(x: f32) -> f32 {
     }
 }
 
+/// [`Adam::update`] compiled for the widest vectors of [`crate::gemm::current`]'s kernel (the
+/// same IEEE operations at any width, so the same bits; tested in `ddpg.rs`).
+fn adam_update(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    use crate::gemm::Kernel;
+    match crate::gemm::current() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `current` only returns kernels this CPU supports.
+        Kernel::Avx512 => unsafe { adam_update_512(k, p, g, m, v) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        Kernel::Avx2 => unsafe { adam_update_256(k, p, g, m, v) },
+        _ => Adam::update(k, p, g, m, v),
+    }
+}
+
+/// # Safety
+/// The CPU supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn adam_update_512(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    Adam::update(k, p, g, m, v)
+}
+
+/// # Safety
+/// The CPU supports AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn adam_update_256(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    Adam::update(k, p, g, m, v)
+}
+
 /// Per-step constants, computed in f64 then used in f32.
 struct AdamStep {
     b1: f32,
@@ -1096,7 +1134,7 @@ impl Adam {
             "Adam::step: grads length != optimiser size"
         );
         let k = self.begin_step();
-        crate::gemm::wide(|| Self::update(&k, params, grads, &mut self.m, &mut self.v));
+        adam_update(&k, params, grads, &mut self.m, &mut self.v);
     }
 
     /// One step on an `Mlp<f32>` in place, `grads` in the flat order of [`Mlp::backward`].
@@ -1113,21 +1151,19 @@ impl Adam {
         );
         let k = self.begin_step();
         let mut o = 0;
-        crate::gemm::wide(|| {
-            for l in &mut mlp.layers {
-                for part in [l.w.as_mut_slice(), l.b.as_mut_slice()] {
-                    let n = part.len();
-                    Self::update(
-                        &k,
-                        part,
-                        &grads[o..o + n],
-                        &mut self.m[o..o + n],
-                        &mut self.v[o..o + n],
-                    );
-                    o += n;
-                }
+        for l in &mut mlp.layers {
+            for part in [l.w.as_mut_slice(), l.b.as_mut_slice()] {
+                let n = part.len();
+                adam_update(
+                    &k,
+                    part,
+                    &grads[o..o + n],
+                    &mut self.m[o..o + n],
+                    &mut self.v[o..o + n],
+                );
+                o += n;
             }
-        })
+        }
     }
 }
 
