@@ -8,10 +8,11 @@
 //!   (shape `(out, in)`), then `b`;
 //! - training runs in `f32`; gradient checks cast a model to `f64` with [`Mlp::cast`].
 //!
-//! Matrix products go through nalgebra (`gemm`, `tr_mul_to`, `gemv`), which hands dynamic
-//! `f32`/`f64` products with every dimension above 5 to `matrixmultiply`; transposed operands are
-//! strided views there. Below that size nalgebra's fallback needs contiguous operands (see
-//! `NALGEBRA_SMALL`). Bias, activation and activation derivative are element-wise passes over
+//! `f32` products (training) go through [`crate::gemm`]'s packing-free fused multiply-add
+//! kernels, which give the same bits on every CPU. `f64` products (the gradient checks) go
+//! through nalgebra (`gemm`, `tr_mul_to`, `gemv`), which hands dynamic products with every
+//! dimension above 5 to `matrixmultiply`; transposed operands are strided views there. Below
+//! that size nalgebra's fallback needs contiguous operands (see `NALGEBRA_SMALL`). Bias, activation and activation derivative are element-wise passes over
 //! the product. [`Mlp::predict_colwise`] runs one `gemv` per column, so a column's result is
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
