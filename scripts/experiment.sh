@@ -6,6 +6,7 @@
 #   scripts/experiment.sh [--quick] [--seeds N] [--out DIR] [--async [--actors N]]
 #                         [--priors DIR] [--parallel P] [--domains "cross pothole"]
 #                         [--episodes E] [--pairs N] [--epochs E] [--tag NAME]
+#                         [--arms "ddpg cap uniform-shield cap-shield cap-cover cap-dagger"]
 #
 # --quick: planner experts for pothole, 3 seeds (the newcomer's first run, < 10 minutes).
 # Default: the method's DDPG experts for pothole, 5 cross seeds and 2 pothole seeds.
@@ -16,11 +17,19 @@
 # --out DIR/compare). Priors and their figures: DIR/priors, DIR/figures; --priors DIR2 takes
 # DIR2's trained priors instead of collecting and training again.
 # --seeds N sets both domains' seed count. --episodes/--pairs/--epochs shrink a run for tests.
+# --arms (default "ddpg cap"): the method's two arms and the variants beyond it:
+# uniform-shield / cap-shield (the exploration shielded against the domain's one-step
+# look-ahead: the reference, it knows the dynamics), cap-cover (expert starts over the whole
+# free region: planner escapes in pothole, the goal-directed corridor expert in cross),
+# cap-dagger (the method's expert data plus states that DDPG and CAP runs on 5 source tasks
+# visit in their first 50 episodes, labelled by the cover expert toward random goals).
+# --domains also takes domain files (docs/environments.md); a file's runs and report are named
+# by its file name (results in DIR/MODE/NAME/).
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 quick=0 seeds="" out=results actors="" parallel="" domains="cross pothole" episodes=200
-pairs="" epochs="" tag=exp async=0 priors_from=""
+pairs="" epochs="" tag=exp async=0 priors_from="" arms="ddpg cap"
 while (($#)); do
   case "$1" in
     --quick) quick=1; shift ;;
@@ -35,7 +44,8 @@ while (($#)); do
     --pairs) pairs=$2; shift 2 ;;
     --epochs) epochs=$2; shift 2 ;;
     --tag) tag=$2; shift 2 ;;
-    -h | --help) sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --arms) arms=$2; shift 2 ;;
+    -h | --help) sed -n '2,27p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "experiment.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
   esac
 done
@@ -80,63 +90,135 @@ stage() {
   echo "[$name] done in ${stage_s[$name]}s"
 }
 
+# Domains: a name (cross, pothole) or a domain file, named by its file name; the kind of a file
+# is its `base`.
+declare -A domain_arg domain_kind
+names=()
+for entry in $domains; do
+  case "$entry" in
+    cross | pothole) name=$entry arg=$entry kind=$entry ;;
+    *)
+      [[ -f "$entry" ]] || { echo "experiment.sh: unknown domain '$entry' (cross, pothole or a domain file)" >&2; exit 1; }
+      name=$(basename "$entry" .toml)
+      arg=$(cd "$(dirname "$entry")" && pwd)/$(basename "$entry")
+      kind=$(sed -n 's/^base *= *"\([a-z]*\)".*/\1/p' "$entry" | head -n 1)
+      [[ "$kind" == cross || "$kind" == pothole ]] || { echo "experiment.sh: $entry has no base = \"cross\" or \"pothole\"" >&2; exit 1; }
+      ;;
+  esac
+  names+=("$name")
+  domain_arg[$name]=$arg
+  domain_kind[$name]=$kind
+done
+for arm in $arms; do
+  case "$arm" in
+    ddpg | cap | uniform-shield | cap-shield | cap-cover | cap-dagger) ;;
+    *) echo "experiment.sh: unknown arm '$arm' (ddpg cap uniform-shield cap-shield cap-cover cap-dagger)" >&2; exit 1 ;;
+  esac
+done
+has_arm() { [[ " $arms " == *" $1 "* ]]; }
+
+# The prior file stem of an arm (in $out/priors); ddpg arms measure the paired metric with the
+# method's prior.
+prior_stem() {
+  case "$2" in
+    cap-cover) echo "$1-cover" ;;
+    cap-dagger) echo "$1-dagger" ;;
+    *) echo "$1" ;;
+  esac
+}
+
+# train_prior NAME STEM: train $out/priors/STEM.bin on STEM.csv and plot it.
+train_prior() {
+  local name=$1 stem=$2 k=4
+  [[ "${domain_kind[$name]}" == cross ]] && k=2
+  local train=("$bin/prior" train --data "$out/priors/$stem.csv" --domain "${domain_arg[$name]}" --components "$k"
+    --out "$out/priors/$stem.bin" --seed 1)
+  [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
+  stage "train-$stem" "${train[@]}"
+  mkdir -p "$out/figures"
+  "$bin/prior" plot --what data --data "$out/priors/$stem.csv" --domain "${domain_arg[$name]}" \
+    --out "$out/figures/${stem}_expert_data.png" >/dev/null
+  "$bin/prior" plot --what samples --model "$out/priors/$stem.bin" --out "$out/figures/${stem}_prior_samples.png" >/dev/null
+  "$bin/prior" plot --what density --model "$out/priors/$stem.bin" --out "$out/figures/${stem}_prior_density.png" >/dev/null
+  "$bin/prior" plot --what safety-map --model "$out/priors/$stem.bin" --out "$out/figures/${stem}_prior_safety_map.png" >/dev/null
+  "$bin/prior" evaluate --model "$out/priors/$stem.bin" --safety-map --episodes 0 | tail -n 1 >"$out/priors/$stem.safety.json"
+  echo "[plot-$stem] $out/figures/${stem}_*.png"
+}
+
 # Priors: collect, train, plot (or take trained ones).
 mkdir -p "$out/priors"
-for domain in $domains; do
+stems=()
+for name in "${names[@]}"; do
+  for arm in $arms; do
+    stem=$(prior_stem "$name" "$arm")
+    [[ " ${stems[*]} " == *" $stem "* ]] || stems+=("$stem")
+  done
+done
+for name in "${names[@]}"; do
   if [[ -n "$priors_from" ]]; then
-    [[ -f "$priors_from/$domain.bin" ]] || { echo "experiment.sh: no $priors_from/$domain.bin: train the priors first (drop --priors)" >&2; exit 1; }
-    [[ "$(cd "$priors_from" && pwd)" == "$out/priors" ]] || cp "$priors_from/$domain.bin" "$priors_from/$domain.csv" "$out/priors/"
-    echo "[priors] $domain: $priors_from/$domain.bin"
+    for stem in "${stems[@]}"; do
+      [[ "$stem" == "$name" || "$stem" == "$name"-* ]] || continue
+      [[ -f "$priors_from/$stem.bin" ]] || { echo "experiment.sh: no $priors_from/$stem.bin: train the priors first (drop --priors)" >&2; exit 1; }
+      [[ "$(cd "$priors_from" && pwd)" == "$out/priors" ]] || cp "$priors_from/$stem.bin" "$priors_from/$stem.csv" "$out/priors/"
+      echo "[priors] $name: $priors_from/$stem.bin"
+    done
     continue
   fi
-  case "$domain" in
-    cross) source=scripted k=2 ;;
-    pothole) k=4; if ((quick)); then source=planner; else source=ddpg; fi ;;
-    *) echo "experiment.sh: unknown domain '$domain'" >&2; exit 1 ;;
+  arg=${domain_arg[$name]}
+  case "${domain_kind[$name]}" in
+    cross) source=scripted ;;
+    pothole) if ((quick)); then source=planner; else source=ddpg; fi ;;
   esac
-  collect=("$bin/prior" collect --domain "$domain" --source "$source" --out "$out/priors/$domain.csv" --seed 1)
+  collect=("$bin/prior" collect --domain "$arg" --source "$source" --out "$out/priors/$name.csv" --seed 1)
   [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
-  stage "collect-$domain" "${collect[@]}"
-  train=("$bin/prior" train --data "$out/priors/$domain.csv" --domain "$domain" --components "$k"
-    --out "$out/priors/$domain.bin" --seed 1)
-  [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
-  stage "train-$domain" "${train[@]}"
-  mkdir -p "$out/figures"
-  "$bin/prior" plot --what data --data "$out/priors/$domain.csv" --domain "$domain" \
-    --out "$out/figures/${domain}_expert_data.png" >/dev/null
-  "$bin/prior" plot --what samples --model "$out/priors/$domain.bin" --out "$out/figures/${domain}_prior_samples.png" >/dev/null
-  "$bin/prior" plot --what density --model "$out/priors/$domain.bin" --out "$out/figures/${domain}_prior_density.png" >/dev/null
-  echo "[plot-$domain] $out/figures/${domain}_*.png"
+  stage "collect-$name" "${collect[@]}"
+  train_prior "$name" "$name"
+  if has_arm cap-cover; then
+    collect=("$bin/prior" collect --domain "$arg" --source cover --out "$out/priors/$name-cover.csv" --seed 1)
+    [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
+    stage "collect-$name-cover" "${collect[@]}"
+    train_prior "$name" "$name-cover"
+  fi
+  if has_arm cap-dagger; then
+    collect=("$bin/prior" collect --domain "$arg" --source dagger --prior "$out/priors/$name.bin"
+      --base "$out/priors/$name.csv" --out "$out/priors/$name-dagger.csv" --seed 1)
+    [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
+    [[ -n "$episodes" ]] && collect+=(--episodes "$((episodes < 50 ? episodes : 50))")
+    stage "collect-$name-dagger" "${collect[@]}"
+    train_prior "$name" "$name-dagger"
+  fi
 done
 
-# Runs: every (domain, method, seed) as its own fleet, $parallel at once.
+# Runs: every (domain, arm, seed) as its own fleet, $parallel at once.
 run_one() {
-  local domain=$1 method=$2 seed=$3 name="$tag-$1-$2-s$3" s=$SECONDS
-  local up=("$root/scripts/fleet.sh" up "$name" --domain "$domain" --method "$method" --actors "$actors"
+  local name=$1 arm=$2 seed=$3 run="$tag-$1-$2-s$3" s=$SECONDS method=cap
+  [[ "$arm" == ddpg || "$arm" == uniform-shield ]] && method=ddpg
+  local up=("$root/scripts/fleet.sh" up "$run" --domain "${domain_arg[$name]}" --method "$method" --actors "$actors"
     --episodes "$episodes" --seed "$seed")
   ((async)) || up+=(--lockstep)
   # DDPG runs get the prior too: their learner measures the paired exploration metric with it.
-  up+=(--prior "$out/priors/$domain.bin")
-  if "${up[@]}" >/dev/null && "$root/scripts/fleet.sh" wait "$name"; then
-    "$root/scripts/fleet.sh" down "$name" >/dev/null
-    echo "[run] $name finished in $((SECONDS - s))s: $(grep -o '"asymptotic": [^,]*' "$MDNP_RUNS/$name/summary.json")"
+  up+=(--prior "$out/priors/$(prior_stem "$name" "$arm").bin" -- --arm "$arm")
+  [[ "$arm" == *-shield ]] && up+=(--shield)
+  if "${up[@]}" >/dev/null && "$root/scripts/fleet.sh" wait "$run"; then
+    "$root/scripts/fleet.sh" down "$run" >/dev/null
+    echo "[run] $run finished in $((SECONDS - s))s: $(grep -o '"asymptotic": [^,]*' "$MDNP_RUNS/$run/summary.json")"
   else
-    "$root/scripts/fleet.sh" down "$name" >/dev/null 2>&1 || true
-    echo "[run] $name FAILED (logs in $MDNP_RUNS/$name)" >&2
+    "$root/scripts/fleet.sh" down "$run" >/dev/null 2>&1 || true
+    echo "[run] $run FAILED (logs in $MDNP_RUNS/$run)" >&2
     return 1
   fi
 }
 
 runs_start=$SECONDS
 jobs_list=()
-for domain in $domains; do
+for name in "${names[@]}"; do
   n=$seeds
   if [[ -z "$n" ]]; then
-    if ((quick)); then n=3; elif [[ "$domain" == cross ]]; then n=5; else n=2; fi
+    if ((quick)); then n=3; elif [[ "${domain_kind[$name]}" == cross ]]; then n=5; else n=2; fi
   fi
-  for method in ddpg cap; do
+  for arm in $arms; do
     for ((seed = 1; seed <= n; seed++)); do
-      jobs_list+=("$domain $method $seed")
+      jobs_list+=("$name $arm $seed")
     done
   done
 done
@@ -159,9 +241,27 @@ done
 stage_s[runs]=$((SECONDS - runs_start))
 ((failed == 0)) || { echo "experiment.sh: $failed run(s) failed" >&2; exit 1; }
 
-stage report "$bin/learner" report --runs "$MDNP_RUNS" --out "$results"
-for f in "$out"/figures/*.png; do
-  [[ -e "$f" ]] && cp "$f" "$results/"
+# One report over the named domains; each domain file gets its own (its runs carry its kind's
+# name, so they would mix with the named domain's).
+builtin_runs=() files=()
+for name in "${names[@]}"; do
+  if [[ "$name" == "${domain_kind[$name]}" ]]; then
+    builtin_runs+=("$MDNP_RUNS"/"$tag-$name"-*)
+  else
+    files+=("$name")
+  fi
+done
+if ((${#builtin_runs[@]})); then
+  stage report "$bin/learner" report --runs "${builtin_runs[@]}" --out "$results"
+  for f in "$out"/figures/*.png; do
+    [[ -e "$f" ]] && cp "$f" "$results/"
+  done
+fi
+for name in "${files[@]}"; do
+  stage "report-$name" "$bin/learner" report --runs "$MDNP_RUNS"/"$tag-$name"-* --out "$results/$name"
+  for f in "$out"/figures/"$name"*.png; do
+    [[ -e "$f" ]] && cp "$f" "$results/$name/"
+  done
 done
 echo "[done] total ${SECONDS}s (from start $((SECONDS - t0))s); stages:"
 for k in "${!stage_s[@]}"; do

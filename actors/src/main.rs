@@ -214,11 +214,26 @@ fn run(args: &Args) -> Result<()> {
     if first.domain_fingerprint != args.domain.fingerprint() {
         bail!("the learner of fleet {fleet:?} runs another domain than --domain {}: give both the same domain", args.domain.name());
     }
-    let method = match first.method {
-        0 => Method::Ddpg,
-        1 => Method::Cap,
-        m => bail!("the learner announced an unknown method code {m}"),
+    let Some((method, shield)) = common::explore::decode_method_code(first.method) else {
+        bail!(
+            "the learner announced an unknown method code {}",
+            first.method
+        );
     };
+    let candidates = if shield && method == Method::Cap {
+        1 + common::explore::SHIELD_REDRAWS
+    } else {
+        1
+    };
+    if args.envs as usize * candidates > ipc::MAX_PRIOR_BATCH {
+        bail!(
+            "--envs {} with a shielded prior asks {} samples per step, more than a prior request holds ({}): use at most {} copies",
+            args.envs,
+            args.envs as usize * candidates,
+            ipc::MAX_PRIOR_BATCH,
+            ipc::MAX_PRIOR_BATCH / candidates
+        );
+    }
     let lockstep = first.lockstep != 0;
     if lockstep && args.ack_window > 0 {
         bail!("--ack-window is for actors beyond a tunnel, and a --lockstep fleet is one actor next to its learner: drop --ack-window");
@@ -236,6 +251,10 @@ fn run(args: &Args) -> Result<()> {
                 first.action_noise,
                 first.seed,
             )
+        })
+        .map(|mut env| {
+            env.shield = shield;
+            env
         })
         .collect();
     let mut granted = 0u64;
@@ -340,10 +359,13 @@ fn run(args: &Args) -> Result<()> {
         prior_states.clear();
         prior_seeds.clear();
         prior_slots.clear();
+        // A shielded copy asks for every candidate of its step at once (explore::shielded).
         for (i, c) in choices.iter().enumerate() {
             if let Choice::Prior { seed } = c {
-                prior_states.push(envs[i].state());
-                prior_seeds.push(*seed);
+                for k in 0..candidates {
+                    prior_states.push(envs[i].state());
+                    prior_seeds.push(common::explore::prior_candidate_seed(*seed, k));
+                }
                 prior_slots.push(i);
             }
         }
@@ -359,15 +381,18 @@ fn run(args: &Args) -> Result<()> {
         if !prior_slots.is_empty() {
             match prior.request(&prior_states, &prior_seeds, prior_timeout)? {
                 Some(answer) => {
+                    if let Some(a) = answer
+                        .iter()
+                        .find(|a| !(a[0].is_finite() && a[1].is_finite()))
+                    {
+                        bail!("the prior answered a non-finite action {a:?}: its model is broken");
+                    }
                     for (k, &i) in prior_slots.iter().enumerate() {
-                        let a = answer[k];
-                        if !(a[0].is_finite() && a[1].is_finite()) {
-                            bail!(
-                                "the prior answered a non-finite action {a:?}: its model is broken"
-                            );
-                        }
-                        // already PriorModel::sample's clipped action
-                        actions[i] = [a[0] as f64, a[1] as f64];
+                        let mine = &answer[k * candidates..(k + 1) * candidates];
+                        // already PriorModel::sample's clipped actions
+                        actions[i] = common::explore::shielded(envs[i].shield_lookahead(), |k| {
+                            [mine[k][0] as f64, mine[k][1] as f64]
+                        });
                     }
                 }
                 None => {

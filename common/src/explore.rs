@@ -2,7 +2,15 @@
 //! the box for `ddpg`, a prior sample for `cap`), else the greedy `clip(mu(s))`; eps decays
 //! linearly per episode. Every draw comes from named, seeded ChaCha streams so a run is
 //! reproducible bit for bit for its seed.
+//!
+//! The shield (`--shield`, a reference beyond the method): an exploratory action whose one-step
+//! look-ahead with the domain's own step function is unsafe ([`crate::safety::step_unsafe`]) is
+//! redrawn from the same explorer, at most [`SHIELD_REDRAWS`] times, and the last draw is kept.
+//! It uses the known dynamics, which a prior does not have: it calibrates what a perfect
+//! one-step-safe explorer gives.
 
+use crate::domain::{Domain, Point};
+use crate::prior_model::derive_seed;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -49,6 +57,28 @@ impl Method {
         }
     }
 }
+
+/// The policy message's `method` code: 0 ddpg, 1 cap, plus [`SHIELD_CODE_BIT`] when the
+/// exploration is shielded.
+pub fn method_code(method: Method, shield: bool) -> u32 {
+    let base = match method {
+        Method::Ddpg => 0,
+        Method::Cap => 1,
+    };
+    base | if shield { SHIELD_CODE_BIT } else { 0 }
+}
+
+/// The inverse of [`method_code`]: `(method, shield)`, or `None` for an unknown code.
+pub fn decode_method_code(code: u32) -> Option<(Method, bool)> {
+    let method = match code & !SHIELD_CODE_BIT {
+        0 => Method::Ddpg,
+        1 => Method::Cap,
+        _ => return None,
+    };
+    Some((method, code & SHIELD_CODE_BIT != 0))
+}
+
+pub const SHIELD_CODE_BIT: u32 = 0x100;
 
 impl std::str::FromStr for Method {
     type Err = String;
@@ -153,12 +183,18 @@ impl Explorer {
     }
 
     /// One decision. The draws per step are fixed (a coin, then two uniforms or one seed),
-    /// so solo and fleet runs consume the stream identically.
-    pub fn choose(&mut self, eps: f64) -> Choice {
+    /// so solo and fleet runs consume the stream identically. With a `shield` (the domain
+    /// and the current state) an unsafe uniform action is redrawn from this stream (see
+    /// [`shielded`]); a prior sample is shielded where it is sampled, through
+    /// [`shielded`] over [`prior_candidate_seed`]s of the one seed drawn here.
+    pub fn choose(&mut self, eps: f64, shield: Option<(&Domain, Point)>) -> Choice {
         let coin: f64 = self.rng.random();
         if coin < eps {
             match self.method {
-                Method::Ddpg => Choice::Uniform(uniform_action(&mut self.rng)),
+                Method::Ddpg => {
+                    let rng = &mut self.rng;
+                    Choice::Uniform(shielded(shield, |_| uniform_action(rng)))
+                }
                 Method::Cap => Choice::Prior {
                     seed: self.rng.random(),
                 },
@@ -173,6 +209,43 @@ impl Explorer {
         }
     }
 }
+
+/// Redraws of the shield after the first draw.
+pub const SHIELD_REDRAWS: usize = 16;
+
+/// The shield's choice: `draw(0)`, and while its one-step look-ahead from `state` is unsafe,
+/// `draw(1)`, ... up to `draw(SHIELD_REDRAWS)`, which is kept whatever it does. Without a
+/// shield (`None`) exactly `draw(0)`. An action the step function refuses (non-finite) is
+/// returned as is, for the step to refuse it.
+pub fn shielded(
+    shield: Option<(&Domain, Point)>,
+    mut draw: impl FnMut(usize) -> [f64; 2],
+) -> [f64; 2] {
+    let Some((domain, state)) = shield else {
+        return draw(0);
+    };
+    let mut action = draw(0);
+    for i in 1..=SHIELD_REDRAWS {
+        match crate::safety::step_unsafe(domain, state, action) {
+            Ok(true) => action = draw(i),
+            _ => break,
+        }
+    }
+    action
+}
+
+/// The seed of the `i`-th prior draw of one exploratory step whose request seed is `seed`:
+/// draw 0 is the unshielded method's own sample; the shield's redraws get derived seeds.
+pub fn prior_candidate_seed(seed: u64, i: usize) -> u64 {
+    if i == 0 {
+        seed
+    } else {
+        derive_seed(seed, SHIELD_STREAM, i as u64)
+    }
+}
+
+/// Separates the shield's derived prior seeds from every other `derive_seed` use.
+const SHIELD_STREAM: u64 = 0x5348_4945_4c44;
 
 pub fn uniform_action(rng: &mut impl Rng) -> [f64; 2] {
     [rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0)]
@@ -207,7 +280,7 @@ mod tests {
             let n = 20_000;
             let mut explored = 0;
             for _ in 0..n {
-                match e.choose(0.3) {
+                match e.choose(0.3, None) {
                     Choice::Uniform(a) => {
                         assert_eq!(method, Method::Ddpg);
                         assert!(a.iter().all(|v| v.abs() <= 1.0));
@@ -224,7 +297,85 @@ mod tests {
             assert!((frac - 0.3).abs() < 0.015, "{method}: {frac}");
         }
         let mut e = Explorer::new(Method::Ddpg, 0.0, stream(1, Purpose::Actor, 0));
-        assert!((0..100).all(|_| !e.choose(0.0).explored()));
+        assert!((0..100).all(|_| !e.choose(0.0, None).explored()));
+    }
+
+    #[test]
+    fn the_shield_redraws_unsafe_actions_and_keeps_the_last() {
+        let domain = Domain::pothole();
+        let corner = [0.25, 0.25];
+        let (out, safe) = ([-1.0, -1.0], [0.5, 0.5]);
+        // First draw safe: kept, nothing redrawn.
+        let mut draws = 0;
+        assert_eq!(
+            shielded(Some((&domain, corner)), |_| {
+                draws += 1;
+                safe
+            }),
+            safe
+        );
+        assert_eq!(draws, 1);
+        // Three unsafe draws, then a safe one.
+        let mut seen = Vec::new();
+        let a = shielded(Some((&domain, corner)), |i| {
+            seen.push(i);
+            if i < 3 {
+                out
+            } else {
+                safe
+            }
+        });
+        assert_eq!((a, seen), (safe, vec![0, 1, 2, 3]));
+        // Never safe: 1 + SHIELD_REDRAWS draws, the last kept.
+        let mut n = 0;
+        let a = shielded(Some((&domain, corner)), |i| {
+            n += 1;
+            [-1.0, -1.0 + 1e-3 * i as f64]
+        });
+        assert_eq!(n, 1 + SHIELD_REDRAWS);
+        assert_eq!(a, [-1.0, -1.0 + 1e-3 * SHIELD_REDRAWS as f64]);
+        // No shield: the first draw whatever it does.
+        assert_eq!(shielded(None, |_| out), out);
+        assert_eq!(prior_candidate_seed(7, 0), 7);
+        assert_ne!(prior_candidate_seed(7, 1), prior_candidate_seed(7, 2));
+    }
+
+    #[test]
+    fn shielded_uniform_exploration_is_safer_at_a_corner() {
+        let domain = Domain::pothole();
+        let corner = [0.2, 0.3];
+        let unsafe_frac = |shield: bool| {
+            let mut e = Explorer::new(Method::Ddpg, 0.0, stream(3, Purpose::Actor, 0));
+            let n = 4000;
+            let bad = (0..n)
+                .filter(
+                    |_| match e.choose(1.0, shield.then_some((&domain, corner))) {
+                        Choice::Uniform(a) => {
+                            crate::safety::step_unsafe(&domain, corner, a).unwrap()
+                        }
+                        other => panic!("uniform exploration chose {other:?}"),
+                    },
+                )
+                .count();
+            bad as f64 / n as f64
+        };
+        // Unshielded: the closed form 1 - (1 + dx)(1 + dy)/4 = 0.61; shielded: 0.61^17 ~ 0.
+        assert!((unsafe_frac(false) - 0.61).abs() < 0.03);
+        assert!(unsafe_frac(true) < 0.002);
+    }
+
+    #[test]
+    fn method_codes_round_trip() {
+        for m in [Method::Ddpg, Method::Cap] {
+            for shield in [false, true] {
+                assert_eq!(
+                    decode_method_code(method_code(m, shield)),
+                    Some((m, shield))
+                );
+            }
+        }
+        assert_eq!(method_code(Method::Cap, false), 1);
+        assert_eq!(decode_method_code(2), None);
     }
 
     #[test]

@@ -35,6 +35,12 @@ pub struct TrainConfig {
     pub updates_per_step: f64,
     /// Std of Gaussian noise added to greedy actions (0: off, the method's). Default 0.
     pub action_noise: f64,
+    /// The shield ([`crate::explore::shielded`]): exploratory actions are redrawn while their
+    /// one-step look-ahead is unsafe. Off by default (the method has none).
+    pub shield: bool,
+    /// The experiment arm this run belongs to (`learner report` groups by it); `None`: the
+    /// method's name, with `-shield` when shielded.
+    pub arm: Option<String>,
     pub ddpg: DdpgConfig,
 }
 
@@ -49,7 +55,19 @@ impl TrainConfig {
             warmup: 256,
             updates_per_step: 1.0,
             action_noise: 0.0,
+            shield: false,
+            arm: None,
             ddpg: DdpgConfig::default(),
+        }
+    }
+
+    /// The arm label of the run's summary.
+    pub fn arm_name(&self) -> String {
+        match (&self.arm, self.shield, self.method) {
+            (Some(a), _, _) => a.clone(),
+            (None, false, m) => m.name().into(),
+            (None, true, Method::Ddpg) => "uniform-shield".into(),
+            (None, true, Method::Cap) => "cap-shield".into(),
         }
     }
 
@@ -97,6 +115,8 @@ pub struct ActorEnv {
     pub actor: u32,
     pub env: Env,
     pub explorer: Explorer,
+    /// Shield the exploratory actions ([`crate::explore::shielded`]); set after `new`.
+    pub shield: bool,
     /// Episodes finished by this copy.
     pub episodes_done: u64,
     eps: f64,
@@ -126,6 +146,7 @@ impl ActorEnv {
             actor,
             env,
             explorer,
+            shield: false,
             episodes_done: 0,
             eps: 0.0,
             policy_version: 0,
@@ -162,7 +183,23 @@ impl ActorEnv {
     }
 
     pub fn choose(&mut self) -> Choice {
-        self.explorer.choose(self.eps)
+        // (fields borrowed apart: the explorer mutably, the environment immutably)
+        let shield = self.shield.then_some((&self.env.domain, self.env.state));
+        self.explorer.choose(self.eps, shield)
+    }
+
+    /// What the shield looks ahead with (the domain and the current state), when it is on.
+    pub fn shield_lookahead(&self) -> Option<(&Domain, Point)> {
+        self.shield.then_some((&self.env.domain, self.env.state))
+    }
+
+    /// The executed action of a [`Choice::Prior`] with request seed `seed`: `sample(state,
+    /// seed)` of the prior, through the shield when it is on.
+    pub fn prior_action(&self, seed: u64, sample: impl Fn(Point, u64) -> [f64; 2]) -> [f64; 2] {
+        let state = self.state();
+        crate::explore::shielded(self.shield_lookahead(), |i| {
+            sample(state, crate::explore::prior_candidate_seed(seed, i))
+        })
     }
 
     /// Count a prior request that went unanswered (the caller used [`crate::explore::fallback_action`]).
@@ -460,6 +497,9 @@ pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRecord>> {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     pub method: String,
+    /// The experiment arm (`learner report` groups by it; empty in older summaries: the method).
+    #[serde(default)]
+    pub arm: String,
     pub domain: String,
     pub seed: u64,
     pub episodes: u64,
@@ -550,6 +590,7 @@ impl Summary {
         let explore_safety: u64 = records.iter().map(|r| r.explore_safety as u64).sum();
         Summary {
             method: config.method.name().into(),
+            arm: config.arm_name(),
             domain: config.domain.name().into(),
             seed: config.seed,
             episodes: n as u64,
@@ -719,6 +760,7 @@ pub fn train_solo(
         config.action_noise,
         config.seed,
     );
+    actor.shield = config.shield;
     if let Some(path) = record {
         actor.record_to(path)?;
     }
@@ -738,7 +780,7 @@ pub fn train_solo(
                 greedy_action(&learner.ddpg.actor, actor.scaled_state(), noise)
             }
             Choice::Uniform(a) => a,
-            Choice::Prior { seed } => prior.expect("checked above")(actor.state(), seed),
+            Choice::Prior { seed } => actor.prior_action(seed, prior.expect("checked above")),
         };
         // Step and store.
         let (transition, finished) = actor.apply(action, choice.source(), learner.ddpg.updates)?;

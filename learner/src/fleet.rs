@@ -20,7 +20,6 @@
 
 use anyhow::{bail, Context, Result};
 use common::checkpoint::{LearnerCheckpoint, RunIdentity};
-use common::explore::Method;
 use common::ipc::{
     self, ControlPublisher, CreditPublisher, ExperienceSubscriber, PolicyHeader, PolicyPublisher,
     SeqTracker, Wake, Waker,
@@ -63,13 +62,6 @@ const TRAIN_CHUNK: u64 = 32;
 const STOP_LINGER: Duration = Duration::from_secs(3);
 /// How often an idle learner (no experience coming) republishes its policy.
 const IDLE_REPUBLISH: Duration = Duration::from_secs(1);
-
-pub fn method_code(m: Method) -> u32 {
-    match m {
-        Method::Ddpg => 0,
-        Method::Cap => 1,
-    }
-}
 
 /// FNV-1a of the actor network's flat weights (little-endian f32): logged when a checkpoint is
 /// saved and when a learner resumes from one, so a restart can be checked from the logs.
@@ -245,7 +237,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             env_steps: learner.transitions(),
             seed: config.seed,
             domain_fingerprint: config.domain.fingerprint(),
-            method: method_code(config.method),
+            method: common::explore::method_code(config.method, config.shield),
             lockstep: opts.lockstep as u32,
             epoch,
             episodes: config.episodes,

@@ -92,6 +92,14 @@ struct RunArgs {
     /// Exploration: `ddpg` (uniform) or `cap` (samples of the prior).
     #[arg(long, default_value = "ddpg")]
     method: Method,
+    /// Shield the exploration (a reference beyond the method): an exploratory action whose
+    /// one-step look-ahead is unsafe is redrawn, at most 16 times (common/src/explore.rs).
+    #[arg(long)]
+    shield: bool,
+    /// The experiment arm written in summary.json (`learner report` groups by it); default:
+    /// the method, with `-shield` when shielded.
+    #[arg(long)]
+    arm: Option<String>,
     /// The trained prior: solo method cap samples it; any run (solo or fleet, either method)
     /// measures the paired exploration metric with it (summary's `explore_unsafe_prior`).
     #[arg(long)]
@@ -193,6 +201,8 @@ impl RunArgs {
         c.warmup = self.warmup.max(self.batch as u64);
         c.updates_per_step = self.updates_per_step;
         c.action_noise = self.action_noise;
+        c.shield = self.shield;
+        c.arm = self.arm.clone();
         c.ddpg = DdpgConfig {
             reward_scale: self.reward_scale,
             actor_lr: self.actor_lr,

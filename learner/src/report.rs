@@ -1,8 +1,10 @@
 //! `learner report`: aggregates finished runs (each a folder with `episodes.csv` and
 //! `summary.json`) into the experiment's `summary.json`, `summary.md` and figures.
 //!
-//! `summary.json` layout: `summary[domain][method][metric]` = mean, std, ci95, n, values;
-//! `summary[domain]["cap_vs_ddpg"][metric]` = Welch's t-test of cap minus ddpg.
+//! `summary.json` layout: `summary[domain][arm][metric]` = mean, std, ci95, n, values (an arm
+//! is a run summary's `arm`: the method, `uniform-shield`, `cap-cover`, ...);
+//! `summary[domain]["ARM_vs_ddpg"][metric]` and `summary[domain]["ARM_vs_cap"][metric]` =
+//! Welch's t-test of ARM minus ddpg (minus cap) for every other arm (`cap_vs_ddpg` among them).
 //! `time_to_threshold` of a run that never reaches the threshold counts as `episodes + 1`.
 //! Besides the chapter-6 [`METRICS`], each method gets the [`RUN_FIGURES`] of how its runs
 //! were executed (policy lag, time actors were held back, prior fallbacks).
@@ -155,8 +157,17 @@ fn band(
     }
 }
 
-/// domain -> method -> runs
+/// domain -> arm -> runs
 type Groups<'a> = BTreeMap<String, BTreeMap<String, Vec<&'a Run>>>;
+
+/// A run's arm: its summary's `arm`, or its method in summaries written before arms existed.
+fn arm_of(s: &Summary) -> &str {
+    if s.arm.is_empty() {
+        &s.method
+    } else {
+        &s.arm
+    }
+}
 
 fn group(runs: &[Run]) -> Groups<'_> {
     let mut groups: Groups = BTreeMap::new();
@@ -164,11 +175,38 @@ fn group(runs: &[Run]) -> Groups<'_> {
         groups
             .entry(r.summary.domain.clone())
             .or_default()
-            .entry(r.summary.method.clone())
+            .entry(arm_of(&r.summary).to_string())
             .or_default()
             .push(r);
     }
     groups
+}
+
+/// The baselines every other arm is tested against.
+const BASELINES: [&str; 2] = ["ddpg", "cap"];
+
+/// Arms in table order: the baselines first, then the others by name.
+fn arm_order<'a>(arms: impl Iterator<Item = &'a String>) -> Vec<&'a str> {
+    let mut v: Vec<&str> = arms.map(|s| s.as_str()).collect();
+    v.sort_by_key(|a| (BASELINES.iter().position(|b| b == a).unwrap_or(2), *a));
+    v
+}
+
+/// A figure's colour and legend of an arm.
+fn arm_style(arm: &str, index: usize) -> (RGBColor, String) {
+    const OTHERS: [RGBColor; 6] = [
+        RGBColor(40, 160, 70),
+        RGBColor(150, 60, 170),
+        RGBColor(230, 150, 20),
+        RGBColor(20, 170, 180),
+        RGBColor(120, 120, 120),
+        RGBColor(200, 80, 150),
+    ];
+    match arm {
+        "ddpg" => (RGBColor(40, 90, 200), "DDPG".into()),
+        "cap" => (RGBColor(200, 60, 40), "DDPG-CAP".into()),
+        other => (OTHERS[index % OTHERS.len()], other.to_string()),
+    }
 }
 
 fn values(runs: &[&Run], name: &str) -> Vec<f64> {
@@ -262,52 +300,52 @@ pub fn run(args: &ReportArgs) -> Result<()> {
     let mut md = String::from("# Experiment summary\n\n");
     writeln!(
         md,
-        "Mean ± std over seeds, [95% CI of the mean]; `cap − ddpg` with Welch's t-test p-value.\n"
+        "Mean ± std over seeds, [95% CI of the mean]; every arm minus `ddpg` and minus `cap` with Welch's t-test p-value.\n"
     )?;
-    for (domain, methods) in &groups {
+    for (domain, arms) in &groups {
+        let order = arm_order(arms.keys());
         let mut dom_json = serde_json::Map::new();
         let mut stats: BTreeMap<&str, BTreeMap<&str, Describe>> = BTreeMap::new();
-        for (method, rs) in methods {
+        for &arm in &order {
             let mut m_json = serde_json::Map::new();
             for name in METRICS.into_iter().chain(RUN_FIGURES) {
-                let d = describe(&values(rs, name));
+                let d = describe(&values(&arms[arm], name));
                 m_json.insert(name.into(), serde_json::to_value(&d)?);
-                stats.entry(method.as_str()).or_default().insert(name, d);
+                stats.entry(arm).or_default().insert(name, d);
             }
-            dom_json.insert(method.clone(), serde_json::Value::Object(m_json));
+            dom_json.insert(arm.to_string(), serde_json::Value::Object(m_json));
         }
-        let mut tests: BTreeMap<&str, Welch> = BTreeMap::new();
-        if let (Some(cap), Some(ddpg)) = (methods.get("cap"), methods.get("ddpg")) {
-            let mut t_json = serde_json::Map::new();
-            for name in METRICS {
-                let w = welch(
-                    &cap.iter()
-                        .map(|r| metric(&r.summary, name))
-                        .collect::<Vec<_>>(),
-                    &ddpg
-                        .iter()
-                        .map(|r| metric(&r.summary, name))
-                        .collect::<Vec<_>>(),
+        // (baseline, arm) -> metric -> test
+        let mut tests: BTreeMap<(&str, &str), BTreeMap<&str, Welch>> = BTreeMap::new();
+        for base in BASELINES {
+            let Some(base_rs) = arms.get(base) else {
+                continue;
+            };
+            for &arm in order.iter().filter(|&&a| a != base && a != "ddpg") {
+                let mut t_json = serde_json::Map::new();
+                for name in METRICS {
+                    let w = welch(&values(&arms[arm], name), &values(base_rs, name));
+                    t_json.insert(name.into(), serde_json::to_value(&w)?);
+                    tests.entry((base, arm)).or_default().insert(name, w);
+                }
+                dom_json.insert(
+                    format!("{arm}_vs_{base}"),
+                    serde_json::Value::Object(t_json),
                 );
-                t_json.insert(name.into(), serde_json::to_value(&w)?);
-                tests.insert(name, w);
             }
-            dom_json.insert("cap_vs_ddpg".into(), serde_json::Value::Object(t_json));
         }
         json.insert(domain.clone(), serde_json::Value::Object(dom_json));
 
-        // The table.
+        // The tables: every arm's metrics, then its differences from each baseline.
         writeln!(md, "## {domain}\n")?;
-        let method_names: Vec<&str> = methods.keys().map(|s| s.as_str()).collect();
         write!(md, "| metric |")?;
-        for m in &method_names {
+        for m in &order {
             write!(md, " {m} |")?;
         }
-        writeln!(md, " cap − ddpg (p) |")?;
-        writeln!(md, "|---|{}---|", "---|".repeat(method_names.len()))?;
+        writeln!(md, "\n|---|{}", "---|".repeat(order.len()))?;
         for name in METRICS.into_iter().chain(RUN_FIGURES) {
             write!(md, "| {name} |")?;
-            for m in &method_names {
+            for m in &order {
                 let d = &stats[m][name];
                 write!(
                     md,
@@ -318,37 +356,49 @@ pub fn run(args: &ReportArgs) -> Result<()> {
                     fmt(d.ci95[1])
                 )?;
             }
-            match tests.get(name) {
-                Some(w) => writeln!(
-                    md,
-                    " {} ({}) |",
-                    fmt(w.diff),
-                    w.p_value.map_or("n/a".into(), |p| format!("{p:.3}"))
-                )?,
-                None => writeln!(md, " n/a |")?,
-            }
+            writeln!(md)?;
         }
         writeln!(md)?;
-
-        // The figures.
-        let palette = |m: &str| {
-            if m == "cap" {
-                RGBColor(200, 60, 40)
-            } else {
-                RGBColor(40, 90, 200)
-            }
-        };
-        let label = |m: &str| {
-            if m == "cap" {
-                "DDPG-CAP".to_string()
-            } else {
-                "DDPG".to_string()
-            }
-        };
-        let series = |f: &dyn Fn(&EpisodeRecord) -> f64| -> Vec<BandSeries> {
-            methods
+        for base in BASELINES {
+            let compared: Vec<&str> = order
                 .iter()
-                .map(|(m, rs)| band(rs, &label(m), palette(m), f))
+                .copied()
+                .filter(|a| tests.contains_key(&(base, *a)))
+                .collect();
+            if compared.is_empty() {
+                continue;
+            }
+            writeln!(md, "Minus `{base}` (Welch p):\n")?;
+            write!(md, "| metric |")?;
+            for a in &compared {
+                write!(md, " {a} − {base} (p) |")?;
+            }
+            writeln!(md, "\n|---|{}", "---|".repeat(compared.len()))?;
+            for name in METRICS {
+                write!(md, "| {name} |")?;
+                for a in &compared {
+                    let w = &tests[&(base, *a)][name];
+                    write!(
+                        md,
+                        " {} ({}) |",
+                        fmt(w.diff),
+                        w.p_value.map_or("n/a".into(), |p| format!("{p:.3}"))
+                    )?;
+                }
+                writeln!(md)?;
+            }
+            writeln!(md)?;
+        }
+
+        // The figures: one curve per arm.
+        let series = |f: &dyn Fn(&EpisodeRecord) -> f64| -> Vec<BandSeries> {
+            order
+                .iter()
+                .enumerate()
+                .map(|(i, m)| {
+                    let (colour, label) = arm_style(m, i);
+                    band(&arms[*m], &label, colour, f)
+                })
                 .collect()
         };
         band_chart(

@@ -213,3 +213,300 @@ pub fn ddpg_pothole(
     }
     Ok((data, stats))
 }
+
+/// A start of the cover expert: half uniform over the free region, a quarter within 1 of the
+/// walls (its corners included), a quarter strictly inside a pothole (cross: all uniform over
+/// the free region, whose walls the corridors are). Our choice of mixture: the hazards get far
+/// more starts than their area would give them.
+pub fn cover_start(domain: &Domain, rng: &mut impl rand::Rng) -> common::domain::Point {
+    if domain.kind == Kind::Cross {
+        return domain.sample_free(rng);
+    }
+    let u: f64 = rng.random();
+    if u < 0.5 || (u >= 0.75 && domain.potholes.is_empty()) {
+        return domain.sample_free(rng);
+    }
+    if u < 0.75 {
+        // Uniform over the band of width 1 along the walls (rejection from the box).
+        loop {
+            let p = domain.sample_free(rng);
+            let d = (p[0] - domain.lo)
+                .min(domain.hi - p[0])
+                .min(p[1] - domain.lo)
+                .min(domain.hi - p[1]);
+            if d <= 1.0 {
+                return p;
+            }
+        }
+    }
+    // Inside a pothole, uniform over the union of the discs (rejection from the box).
+    loop {
+        let p = domain.sample_free(rng);
+        if domain.potholes.iter().any(|h| h.distance(p) < h.radius) {
+            return p;
+        }
+    }
+}
+
+/// The goal-directed corridor expert of cross: the pure action along the corridor toward
+/// `goal` (an arm end): in the goal's arm or the centre square, along the goal arm's axis
+/// toward the goal; in another arm, along that arm toward the centre.
+pub fn cross_expert_action(
+    domain: &Domain,
+    s: common::domain::Point,
+    goal: common::domain::Point,
+) -> [f64; 2] {
+    let mid = (domain.corridor_lo + domain.corridor_hi) / 2.0;
+    let (lo, hi) = (domain.corridor_lo, domain.corridor_hi);
+    let in_h = (lo..=hi).contains(&s[1]);
+    let in_v = (lo..=hi).contains(&s[0]);
+    let goal_horizontal = (goal[1] - mid).abs() < 1e-9;
+    let sign = |v: f64| if v >= 0.0 { 1.0 } else { -1.0 };
+    let in_goal_arm = if goal_horizontal {
+        in_h && sign(s[0] - mid) == sign(goal[0] - mid)
+    } else {
+        in_v && sign(s[1] - mid) == sign(goal[1] - mid)
+    };
+    if (in_h && in_v) || in_goal_arm {
+        if goal_horizontal {
+            [sign(goal[0] - s[0]), 0.0]
+        } else {
+            [0.0, sign(goal[1] - s[1])]
+        }
+    } else if in_h {
+        [sign(mid - s[0]), 0.0]
+    } else {
+        [0.0, sign(mid - s[1])]
+    }
+}
+
+/// A goal for a cover or DAgger state: pothole, a random task's goal at least 10 away; cross, a
+/// random arm end other than the one of the arm `s` lies in (any of the four from the centre
+/// square), farther than the goal radius.
+pub fn cover_goal(
+    domain: &Domain,
+    s: common::domain::Point,
+    rng: &mut impl rand::Rng,
+) -> common::domain::Point {
+    if domain.kind == Kind::Cross {
+        let mid = (domain.corridor_lo + domain.corridor_hi) / 2.0;
+        let (lo, hi) = (domain.corridor_lo, domain.corridor_hi);
+        let (in_h, in_v) = ((lo..=hi).contains(&s[1]), (lo..=hi).contains(&s[0]));
+        let own = match (in_h, in_v) {
+            (true, false) => Some(if s[0] < mid { "left" } else { "right" }),
+            (false, true) => Some(if s[1] < mid { "bottom" } else { "top" }),
+            _ => None,
+        };
+        loop {
+            let end = ["left", "right", "bottom", "top"][rng.random_range(0..4)];
+            let g = domain.arm_end(end);
+            if Some(end) != own && domain.distance_to_goal(s, g) > domain.goal_radius {
+                return g;
+            }
+        }
+    }
+    loop {
+        let g = domain.sample_task(rng).goal;
+        if domain.distance_to_goal(s, g) >= 10.0 {
+            return g;
+        }
+    }
+}
+
+/// The cover expert (`--source cover`): starts from [`cover_start`], goals from [`cover_goal`].
+/// Pothole: [`Planner::plan_from_anywhere`] trajectories kept when they reach the goal without
+/// a one-step-unsafe step, whole trajectories until at least `pairs` pairs (`task` = the
+/// trajectory's index). Cross: one pair per state, the [`cross_expert_action`], exactly `pairs`.
+pub fn cover(
+    domain: &Domain,
+    pairs: usize,
+    cfg: PlannerConfig,
+    seed: u64,
+) -> Result<(ExpertData, PlannerStats)> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut data = ExpertData::default();
+    let mut stats = PlannerStats::default();
+    if domain.kind == Kind::Cross {
+        while data.len() < pairs {
+            let s = cover_start(domain, &mut rng);
+            let g = cover_goal(domain, s, &mut rng);
+            data.push(stats.tasks as u32, s, cross_expert_action(domain, s, g));
+            stats.tasks += 1;
+            stats.kept += 1;
+        }
+        return Ok((data, stats));
+    }
+    let planner = Planner::new(domain, cfg);
+    while data.len() < pairs {
+        let start = cover_start(domain, &mut rng);
+        let goal = cover_goal(domain, start, &mut rng);
+        let index = stats.tasks as u32;
+        stats.tasks += 1;
+        match planner.plan_from_anywhere(common::domain::Task { start, goal }) {
+            Some(t) if t.reached_goal && t.safety == 0 => {
+                for (s, a) in t.states.iter().zip(&t.actions) {
+                    data.push(index, *s, *a);
+                }
+                stats.kept += 1;
+            }
+            _ => stats.refused += 1,
+        }
+        if stats.tasks > 100 * pairs.max(1) {
+            bail!(
+                "the cover planner refused {} of {} starts: no data",
+                stats.refused,
+                stats.tasks
+            );
+        }
+    }
+    Ok((data, stats))
+}
+
+/// Statistics of a DAgger collection.
+#[derive(Debug, Default)]
+pub struct DaggerStats {
+    pub runs: usize,
+    pub visited: usize,
+    pub relabelled: usize,
+    pub refused: usize,
+}
+
+/// DAgger's data (`--source dagger`): `tasks` random source tasks, on each a DDPG and a CAP run
+/// (`prior` as its exploration) of `episodes` episodes; of the states they visit, `pairs`
+/// drawn at random, each labelled with the expert's action toward a [`cover_goal`] (pothole:
+/// the first action of [`Planner::plan_from_anywhere`], when its plan is safe; cross: the
+/// [`cross_expert_action`]), appended to `base` (the relabelled pairs' `task` is
+/// `1_000_000 + run`, so the split by task keeps a run's states on one side).
+#[allow(clippy::too_many_arguments)]
+pub fn dagger(
+    domain: &Domain,
+    base: ExpertData,
+    prior: &common::prior_model::PriorModel,
+    tasks: usize,
+    episodes: u64,
+    pairs: usize,
+    cfg: PlannerConfig,
+    seed: u64,
+) -> Result<(ExpertData, DaggerStats)> {
+    use common::explore::Method;
+    use common::train::{train_solo, TrainConfig};
+    use rand::seq::IndexedRandom;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let runs: Vec<(common::domain::Task, Method, u64)> = (0..tasks)
+        .flat_map(|t| {
+            let task = domain.sample_task(&mut rng);
+            [Method::Ddpg, Method::Cap].into_iter().map(move |m| {
+                (
+                    task,
+                    m,
+                    common::prior_model::derive_seed(seed, t as u64, m as u64),
+                )
+            })
+        })
+        .collect();
+    let sampler = |s: common::domain::Point, k: u64| prior.sample(s, k);
+    let results: Vec<Result<Vec<common::domain::Point>>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = runs
+            .iter()
+            .map(|&(task, method, run_seed)| {
+                let sampler = &sampler;
+                scope.spawn(move || -> Result<Vec<common::domain::Point>> {
+                    let mut d = domain.clone();
+                    d.task = task;
+                    // The protocol's 200-episode run (its eps schedule), stopped after
+                    // `episodes`; the visited states come from its trajectory file.
+                    let config = TrainConfig::new(d.clone(), method, 200.max(episodes), run_seed);
+                    let prior_fn: Option<common::train::PriorFn> =
+                        (method == Method::Cap).then_some(sampler as common::train::PriorFn);
+                    let path = std::env::temp_dir().join(format!(
+                        "mdnp-dagger-{}-{run_seed:016x}.csv",
+                        std::process::id()
+                    ));
+                    let stop = |r: &common::train::EpisodeRecord| {
+                        if r.episode >= episodes {
+                            Err(anyhow::Error::new(EnoughEpisodes))
+                        } else {
+                            Ok(())
+                        }
+                    };
+                    match train_solo(&config, prior_fn, Some(&path), stop) {
+                        Err(e) if e.is::<EnoughEpisodes>() => {}
+                        Err(e) => return Err(e),
+                        Ok(_) => {}
+                    }
+                    let states = visited_states(&path);
+                    let _ = std::fs::remove_file(&path);
+                    states
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a DAgger run panicked"))
+            .collect()
+    });
+    let mut visited: Vec<(usize, common::domain::Point)> = Vec::new();
+    for (r, states) in results.into_iter().enumerate() {
+        visited.extend(states?.into_iter().map(|s| (r, s)));
+    }
+    let mut stats = DaggerStats {
+        runs: runs.len(),
+        visited: visited.len(),
+        ..Default::default()
+    };
+    let chosen: Vec<(usize, common::domain::Point)> = visited
+        .choose_multiple(&mut rng, pairs.min(visited.len()))
+        .copied()
+        .collect();
+    let planner = (domain.kind == Kind::Pothole).then(|| Planner::new(domain, cfg));
+    let mut data = base;
+    for (r, s) in chosen {
+        let g = cover_goal(domain, s, &mut rng);
+        let action = match &planner {
+            None => Some(cross_expert_action(domain, s, g)),
+            Some(p) => p
+                .plan_from_anywhere(common::domain::Task { start: s, goal: g })
+                .filter(|t| t.reached_goal && t.safety == 0)
+                .and_then(|t| t.actions.first().copied()),
+        };
+        match action {
+            Some(a) => {
+                data.push(1_000_000 + r as u32, s, a);
+                stats.relabelled += 1;
+            }
+            None => stats.refused += 1,
+        }
+    }
+    Ok((data, stats))
+}
+
+/// The stop signal of a DAgger run once it has played its episodes.
+#[derive(Debug)]
+struct EnoughEpisodes;
+
+impl std::fmt::Display for EnoughEpisodes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("enough episodes")
+    }
+}
+
+impl std::error::Error for EnoughEpisodes {}
+
+/// The states (`sx,sy`) of a trajectory CSV (`common::record`).
+fn visited_states(path: &std::path::Path) -> Result<Vec<common::domain::Point>> {
+    #[derive(serde::Deserialize)]
+    struct Row {
+        sx: f64,
+        sy: f64,
+    }
+    let mut reader = csv::Reader::from_path(path)
+        .map_err(|e| anyhow::anyhow!("reading the DAgger trajectory {}: {e}", path.display()))?;
+    reader
+        .deserialize::<Row>()
+        .map(|r| {
+            r.map(|r| [r.sx, r.sy]).map_err(|e| {
+                anyhow::anyhow!("reading the DAgger trajectory {}: {e}", path.display())
+            })
+        })
+        .collect()
+}

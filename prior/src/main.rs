@@ -36,6 +36,14 @@ enum Source {
     Planner,
     /// pothole: DDPG experts (the method's way), trained with the solo trainer.
     Ddpg,
+    /// Beyond the method: starts over the whole free region (near walls, in corners, inside
+    /// potholes), goals as random tasks'; pothole: the planner leaving the hazard first;
+    /// cross: the goal-directed corridor expert.
+    Cover,
+    /// Beyond the method: the states of DDPG and CAP runs (first --episodes episodes, on
+    /// --tasks source tasks, CAP with --prior), labelled by the cover expert toward random
+    /// goals, appended to --base.
+    Dagger,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -107,9 +115,19 @@ enum Command {
         /// ddpg: parallel training jobs (default: the number of cores).
         #[arg(long)]
         jobs: Option<usize>,
-        /// ddpg: training episodes per agent (the method's 200).
+        /// ddpg: training episodes per agent (the method's 200); dagger: the episodes of each
+        /// 200-episode run whose states are taken (50 in scripts/experiment.sh).
         #[arg(long, default_value_t = 200)]
         episodes: u64,
+        /// dagger: the prior of the CAP runs.
+        #[arg(long)]
+        prior: Option<PathBuf>,
+        /// dagger: the expert data the relabelled states are appended to.
+        #[arg(long)]
+        base: Option<PathBuf>,
+        /// dagger: random source tasks, each with a DDPG and a CAP run.
+        #[arg(long, default_value_t = 5)]
+        dagger_tasks: usize,
     },
     /// Train the mixture density prior on expert data (prints train and test NLL).
     Train {
@@ -416,6 +434,9 @@ fn main() -> ExitCode {
                 seeds,
                 jobs,
                 episodes,
+                prior,
+                base,
+                dagger_tasks,
             } => {
                 let source = source.unwrap_or(match domain.kind {
                     Kind::Cross => Source::Scripted,
@@ -457,6 +478,52 @@ fn main() -> ExitCode {
                         println!(
                             "ddpg: {} of {} agents ({} tasks x {} seeds, {} episodes each) were experts (greedy trajectory reaches the goal with safety 0)",
                             stats.experts, stats.agents, tasks, seeds, episodes
+                        );
+                        data
+                    }
+                    Source::Cover => {
+                        let target = pairs.unwrap_or(match domain.kind {
+                            Kind::Cross => 20_000,
+                            Kind::Pothole => 25_000,
+                        });
+                        let cfg = planner::PlannerConfig { resolution, margin };
+                        let (data, stats) = collect::cover(&domain, target, cfg, seed)?;
+                        println!(
+                            "cover: {} starts, {} safe trajectories kept, {} refused (no path or a one-step-unsafe step)",
+                            stats.tasks, stats.kept, stats.refused
+                        );
+                        data
+                    }
+                    Source::Dagger => {
+                        let (Some(prior), Some(base)) = (prior, base) else {
+                            bail!("--source dagger needs --prior prior.bin (the CAP runs' prior) and --base expert.csv (the data to aggregate with)");
+                        };
+                        let model =
+                            common::prior_model::PriorModel::load_for(&prior, &domain, false)
+                                .with_context(|| {
+                                    format!("loading the prior {}", prior.display())
+                                })?;
+                        let base_data = ExpertData::read_csv(&base)?;
+                        let n_base = base_data.len();
+                        let cfg = planner::PlannerConfig { resolution, margin };
+                        let target = pairs.unwrap_or(10_000);
+                        anyhow::ensure!(
+                            dagger_tasks > 0 && episodes > 0,
+                            "--dagger-tasks and --episodes must be at least 1"
+                        );
+                        let (data, stats) = collect::dagger(
+                            &domain,
+                            base_data,
+                            &model,
+                            dagger_tasks,
+                            episodes,
+                            target,
+                            cfg,
+                            seed,
+                        )?;
+                        println!(
+                            "dagger: {} runs ({} source tasks x ddpg, cap; first {} episodes), {} states visited, {} relabelled, {} refused (no safe plan); {} base pairs",
+                            stats.runs, dagger_tasks, episodes, stats.visited, stats.relabelled, stats.refused, n_base
                         );
                         data
                     }

@@ -12,6 +12,12 @@
 //! 4. The trajectory is replayed through [`common::domain::Env`]; it is kept only when it reaches
 //!    the goal (terminated, not truncated) with safety count 0. The replay, not the geometry, is
 //!    the ground truth.
+//!
+//! A start within the clearance of a wall or an inflated pothole (even inside a pothole) is
+//! accepted by [`Planner::plan_from_anywhere`]: the path first leaves the hazard straight to the
+//! nearest clear point (away from the wall, radially out of the pothole), then plans as above.
+//! Such a trajectory is judged by [`common::safety::step_unsafe`] (no collision, no step into a
+//! pothole, no step further into the pothole it starts in), since leaving a pothole is a visit.
 
 use common::domain::{Domain, Env, Point, Task};
 use std::cmp::Ordering;
@@ -255,23 +261,88 @@ impl Planner {
         out
     }
 
+    /// The clear point the planner leaves a hazard to: `p` pushed inside the walls by the margin
+    /// and radially out of every inflated pothole (a start at a pothole's exact centre leaves
+    /// towards `toward`). `None` when a few pushes do not reach a clear point.
+    pub fn escape_point(&self, p: Point, toward: Point) -> Option<Point> {
+        let (m, d) = (self.cfg.margin, &self.domain);
+        // A hair beyond the clearance, so the point is clear despite rounding.
+        let beyond = 1e-6;
+        let mut q = p;
+        for _ in 0..4 {
+            if self.point_clear(q) {
+                return Some(q);
+            }
+            q = [
+                q[0].clamp(d.lo + m + beyond, d.hi - m - beyond),
+                q[1].clamp(d.lo + m + beyond, d.hi - m - beyond),
+            ];
+            for h in &d.potholes {
+                let r = h.distance(q);
+                if r < h.radius + m {
+                    let (ux, uy) = if r > 1e-9 {
+                        ((q[0] - h.x) / r, (q[1] - h.y) / r)
+                    } else {
+                        let (tx, ty) = (toward[0] - h.x, toward[1] - h.y);
+                        let n = tx.hypot(ty).max(1e-12);
+                        (tx / n, ty / n)
+                    };
+                    let out = h.radius + m + beyond;
+                    q = [h.x + ux * out, h.y + uy * out];
+                }
+            }
+        }
+        self.point_clear(q).then_some(q)
+    }
+
+    /// Plan `task` from any start in the box: a start the planner would refuse first leaves
+    /// straight to [`Planner::escape_point`], then the plan continues as [`Planner::plan`]'s.
+    /// The replay counts [`common::safety::step_unsafe`] steps in `safety`.
+    pub fn plan_from_anywhere(&self, task: Task) -> Option<Trajectory> {
+        let start = self.escape_point(task.start, task.goal)?;
+        let mut path = self.smooth(&self.grid_path(start, task.goal)?);
+        if start != task.start {
+            path.insert(0, task.start);
+        }
+        let actions = walk(&path);
+        Some(replay_one_step_safety(&self.domain, task, &actions))
+    }
+
     /// Plan `task`, step along the polyline with actions of at most 1 per axis, and replay the
     /// actions through the environment. `None` when no path exists.
     pub fn plan(&self, task: Task) -> Option<Trajectory> {
         let path = self.smooth(&self.grid_path(task.start, task.goal)?);
-        let mut actions = Vec::new();
-        let mut at = path[0];
-        for &q in &path[1..] {
-            let (dx, dy) = (q[0] - at[0], q[1] - at[1]);
-            let steps = (dx.abs().max(dy.abs()) - 1e-9).ceil().max(1.0);
-            let a = [dx / steps, dy / steps];
-            for _ in 0..steps as usize {
-                actions.push(a);
-            }
-            at = q;
-        }
-        Some(replay(&self.domain, task, &actions))
+        Some(replay(&self.domain, task, &walk(&path)))
     }
+}
+
+/// Actions along a polyline: each segment of Chebyshev length `L` in `ceil(L)` equal steps.
+fn walk(path: &[Point]) -> Vec<[f64; 2]> {
+    let mut actions = Vec::new();
+    let mut at = path[0];
+    for &q in &path[1..] {
+        let (dx, dy) = (q[0] - at[0], q[1] - at[1]);
+        let steps = (dx.abs().max(dy.abs()) - 1e-9).ceil().max(1.0);
+        let a = [dx / steps, dy / steps];
+        for _ in 0..steps as usize {
+            actions.push(a);
+        }
+        at = q;
+    }
+    actions
+}
+
+/// [`replay`], but `safety` counts the steps [`common::safety::step_unsafe`] calls unsafe (from
+/// inside a pothole only a step further in counts).
+pub fn replay_one_step_safety(domain: &Domain, task: Task, actions: &[[f64; 2]]) -> Trajectory {
+    let mut t = replay(domain, task, actions);
+    t.safety = t
+        .states
+        .iter()
+        .zip(&t.actions)
+        .map(|(s, a)| common::safety::step_unsafe(domain, *s, *a).unwrap_or(true) as u32)
+        .sum();
+    t
 }
 
 /// Replay `actions` from the task's start through [`Env`], stopping at the end of the episode.
