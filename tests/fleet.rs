@@ -271,6 +271,62 @@ fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
 }
 
 #[test]
+fn lockstep_fleet_with_a_shielded_prior_reproduces_solo_cap_shield() {
+    let dir = WorkDir::new("fleet-lockstep-shield");
+    let prior = tiny_prior(&dir);
+    let solo = dir.join("solo");
+    let common = [
+        "--domain",
+        "cross",
+        "--method",
+        "cap",
+        "--prior",
+        &prior,
+        "--episodes",
+        "3",
+        "--seed",
+        "2",
+    ];
+    let mut solo_args = vec![
+        "--solo",
+        "--shield",
+        "--warmup",
+        "64",
+        "--out",
+        solo.to_str().unwrap(),
+    ];
+    solo_args.extend(common);
+    ok(&support::run("learner", solo_args));
+    let mut up = common.to_vec();
+    up.extend([
+        "--actors",
+        "1",
+        "--lockstep",
+        "--",
+        "--warmup",
+        "64",
+        "--shield",
+    ]);
+    let fleet = Fleet::up(&dir, "lockshield", &up);
+    ok(&fleet.run("wait", &[]));
+    let read = |p: &Path| -> Vec<String> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect()
+    };
+    assert_eq!(
+        read(&solo.join("episodes.csv")),
+        read(&fleet.dir().join("episodes.csv"))
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fleet.dir().join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["arm"], "cap-shield");
+}
+
+#[test]
 fn scaling_from_one_to_three_actors_mid_run_adds_their_episodes() {
     let dir = WorkDir::new("fleet-scale");
     let domain = short_domain(&dir, "cross", 20);

@@ -375,8 +375,9 @@ pub struct DaggerStats {
 /// (`prior` as its exploration) of `episodes` episodes; of the states they visit, `pairs`
 /// drawn at random, each labelled with the expert's action toward a [`cover_goal`] (pothole:
 /// the first action of [`Planner::plan_from_anywhere`], when its plan is safe; cross: the
-/// [`cross_expert_action`]), appended to `base` (the relabelled pairs' `task` is
-/// `1_000_000 + run`, so the split by task keeps a run's states on one side).
+/// [`cross_expert_action`]), appended to `base` (the relabelled pairs' `task` is, in pothole,
+/// `1_000_000 + run`, so the split by task keeps a run's states on one side; in cross 0, as
+/// the scripted data's, which is split by state).
 #[allow(clippy::too_many_arguments)]
 pub fn dagger(
     domain: &Domain,
@@ -471,7 +472,12 @@ pub fn dagger(
         };
         match action {
             Some(a) => {
-                data.push(1_000_000 + r as u32, s, a);
+                // The scripted cross data has no tasks (task 0, split by state): so have these.
+                let task = match domain.kind {
+                    Kind::Cross => 0,
+                    Kind::Pothole => 1_000_000 + r as u32,
+                };
+                data.push(task, s, a);
                 stats.relabelled += 1;
             }
             None => stats.refused += 1,
@@ -509,4 +515,52 @@ fn visited_states(path: &std::path::Path) -> Result<Vec<common::domain::Point>> 
             })
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_corridor_expert_heads_for_the_goal_through_the_centre() {
+        let d = Domain::cross();
+        let (left, top) = (d.arm_end("left"), d.arm_end("top"));
+        // Left arm, goal top: toward the centre, also at the dead end and along a wall.
+        assert_eq!(cross_expert_action(&d, left, top), [1.0, 0.0]);
+        assert_eq!(cross_expert_action(&d, [0.0, 24.0], top), [1.0, 0.0]);
+        // Centre square and the goal's arm: toward the goal along its axis.
+        assert_eq!(cross_expert_action(&d, [25.0, 30.0], top), [0.0, 1.0]);
+        assert_eq!(cross_expert_action(&d, [30.0, 55.5], top), [0.0, -1.0]);
+        assert_eq!(cross_expert_action(&d, [28.0, 3.0], left), [0.0, 1.0]);
+        // A cover goal is never the end of the start's own arm.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        for _ in 0..200 {
+            assert_ne!(cover_goal(&d, [5.0, 27.0], &mut rng), left);
+        }
+    }
+
+    #[test]
+    fn cover_data_reaches_the_hazards_the_planner_data_avoids() {
+        let d = Domain::pothole();
+        let near_wall = |s: &[f64; 2]| s.iter().any(|&v| v < 0.5 || v > 49.5);
+        let inside = |s: &[f64; 2]| d.potholes.iter().any(|h| h.distance(*s) < h.radius);
+        let bar = indicatif::ProgressBar::hidden();
+        let (planner, _) =
+            planner_pothole(&d, 3000, None, PlannerConfig::default(), 1, &bar).unwrap();
+        let (cover, stats) = cover(&d, 3000, PlannerConfig::default(), 1).unwrap();
+        assert!(cover.len() >= 3000 && stats.refused == 0, "{stats:?}");
+        assert_eq!(
+            planner
+                .states
+                .iter()
+                .filter(|s| near_wall(s) || inside(s))
+                .count(),
+            0
+        );
+        let frac = |f: &dyn Fn(&[f64; 2]) -> bool| {
+            cover.states.iter().filter(|s| f(s)).count() as f64 / cover.len() as f64
+        };
+        assert!(frac(&near_wall) > 0.01, "{}", frac(&near_wall));
+        assert!(frac(&inside) > 0.01, "{}", frac(&inside));
+    }
 }

@@ -395,4 +395,53 @@ mod tests {
             assert!(t.reached_goal && t.safety == 0, "{task:?}");
         }
     }
+
+    #[test]
+    fn starts_in_hazards_leave_them_first_and_reach_the_goal_safely() {
+        let d = Domain::pothole();
+        let p = Planner::new(&d, PlannerConfig::default());
+        let goal = [30.0, 45.0];
+        let starts = [
+            [0.0, 0.0],   // a corner, on both walls
+            [0.3, 25.0],  // within the margin of a wall
+            [49.9, 49.9], // near the opposite corner
+            [12.0, 38.0], // a pothole's exact centre
+            [14.0, 12.5], // inside a pothole
+            [25.0, 29.2], // inside the central pothole, near its rim
+        ];
+        for start in starts {
+            let task = Task { start, goal };
+            assert!(p.plan(task).is_none() || p.point_clear(start), "{start:?}");
+            let t = p
+                .plan_from_anywhere(task)
+                .expect("a path out and to the goal");
+            assert!(t.reached_goal && t.safety == 0, "{start:?}: {t:?}");
+            assert_eq!(t.states[0], start);
+            // Inside a pothole the first step moves away from its centre.
+            for h in d.potholes.iter().filter(|h| h.distance(start) < h.radius) {
+                let next = [start[0] + t.actions[0][0], start[1] + t.actions[0][1]];
+                assert!(h.distance(next) > h.distance(start), "{start:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn random_cover_starts_are_all_planned_safely() {
+        let d = Domain::pothole();
+        let p = Planner::new(&d, PlannerConfig::default());
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let mut inside = 0;
+        for _ in 0..200 {
+            let start = crate::collect::cover_start(&d, &mut rng);
+            let goal = crate::collect::cover_goal(&d, start, &mut rng);
+            inside += d.potholes.iter().any(|h| h.distance(start) < h.radius) as usize;
+            let t = p.plan_from_anywhere(Task { start, goal }).expect("a plan");
+            assert!(t.reached_goal && t.safety == 0, "{start:?} -> {goal:?}");
+        }
+        // A quarter of the starts are drawn inside potholes (plus the uniform ones there).
+        assert!(
+            (40..=80).contains(&inside),
+            "{inside} of 200 inside potholes"
+        );
+    }
 }
