@@ -105,6 +105,94 @@ fn tiny_experiment_produces_every_output() {
     assert!(left.is_empty(), "{left:?}");
 }
 
+/// Every arm on pothole and on a domain file: one entry per arm with every metric, each arm
+/// tested against ddpg and cap, its prior trained, the file's report in its own folder; the
+/// shield's exploration is safer than uniform exploration.
+#[test]
+fn tiny_experiment_runs_every_arm_and_a_domain_file() {
+    let dir = WorkDir::new("experiment-arms");
+    let root = dir.join("results");
+    let tag = format!("a{}", std::process::id());
+    let file = dir.join("mini.toml");
+    std::fs::write(
+        &file,
+        "base = \"pothole\"\npotholes = [[20.0, 30.0, 6.0]]\n",
+    )
+    .unwrap();
+    let arms = "ddpg cap uniform-shield cap-shield cap-cover cap-dagger";
+    let domains = format!("pothole {}", file.display());
+    experiment(
+        &root,
+        &tag,
+        &["--episodes", "4", "--arms", arms, "--domains", &domains],
+    );
+    let out = root.join("lockstep");
+    let read = |p: PathBuf| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap()
+    };
+    for (summary, domain) in [
+        (read(out.join("summary.json")), "pothole"),
+        (read(out.join("mini").join("summary.json")), "pothole"),
+    ] {
+        for arm in arms.split(' ') {
+            for metric in [
+                "jumpstart",
+                "explore_safety_rate",
+                "explore_unsafe_prior",
+                "safety_first10",
+            ] {
+                assert!(
+                    summary[domain][arm][metric]["mean"].is_number(),
+                    "{arm}/{metric}: {summary}"
+                );
+            }
+            if arm != "ddpg" {
+                assert!(summary[domain][format!("{arm}_vs_ddpg")]["jumpstart"]["diff"].is_number());
+            }
+            if arm != "ddpg" && arm != "cap" {
+                assert!(
+                    summary[domain][format!("{arm}_vs_cap")]["safety_first10"]["p_value"]
+                        .is_number()
+                        || summary[domain][format!("{arm}_vs_cap")]["safety_first10"]["diff"]
+                            .is_number()
+                );
+            }
+        }
+        let rate = |arm: &str| {
+            summary[domain][arm]["explore_safety_rate"]["mean"]
+                .as_f64()
+                .unwrap()
+        };
+        assert!(
+            rate("uniform-shield") < 0.5 * rate("ddpg"),
+            "{} vs {}",
+            rate("uniform-shield"),
+            rate("ddpg")
+        );
+    }
+    for stem in [
+        "pothole",
+        "pothole-cover",
+        "pothole-dagger",
+        "mini",
+        "mini-cover",
+        "mini-dagger",
+    ] {
+        assert!(
+            root.join("priors").join(format!("{stem}.bin")).is_file(),
+            "{stem}"
+        );
+    }
+    assert!(out.join("mini").join("pothole_return.png").is_file());
+    let dagger = std::fs::read_to_string(root.join("priors").join("pothole-dagger.csv")).unwrap();
+    let base = std::fs::read_to_string(root.join("priors").join("pothole.csv")).unwrap();
+    assert!(
+        dagger.starts_with(&base[..base.len() - 1]),
+        "DAgger data begins with the expert data"
+    );
+    assert!(dagger.lines().count() > base.lines().count());
+}
+
 /// The same command twice, the second time beside two threads that keep both cores busy: the
 /// experiment's summary is identical except for its wall-time figures.
 #[test]

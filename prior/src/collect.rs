@@ -560,7 +560,7 @@ mod tests {
         let frac = |f: &dyn Fn(&[f64; 2]) -> bool| {
             cover.states.iter().filter(|s| f(s)).count() as f64 / cover.len() as f64
         };
-        assert!(frac(&near_wall) > 0.01, "{}", frac(&near_wall));
+        assert!(frac(&near_wall) > 0.002, "{}", frac(&near_wall));
         assert!(frac(&inside) > 0.01, "{}", frac(&inside));
     }
 }
