@@ -542,7 +542,7 @@ mod tests {
     #[test]
     fn cover_data_reaches_the_hazards_the_planner_data_avoids() {
         let d = Domain::pothole();
-        let near_wall = |s: &[f64; 2]| s.iter().any(|&v| v < 0.5 || v > 49.5);
+        let near_wall = |s: &[f64; 2]| s.iter().any(|&v| !(0.5..=49.5).contains(&v));
         let inside = |s: &[f64; 2]| d.potholes.iter().any(|h| h.distance(*s) < h.radius);
         let bar = indicatif::ProgressBar::hidden();
         let (planner, _) =
