@@ -3,7 +3,7 @@
 # For each domain: collect expert data, train the prior (K=2 cross, K=4 pothole), run DDPG and
 # DDPG-CAP on the target task over the seeds through scripts/fleet.sh fleets, then aggregate.
 #
-#   scripts/experiment.sh [--quick] [--seeds N] [--out DIR] [--async [--actors N]]
+#   scripts/experiment.sh [--quick] [--seeds N] [--out DIR] [--async [--actors N] | --solo]
 #                         [--priors DIR] [--parallel P] [--domains "cross pothole"]
 #                         [--episodes E] [--pairs N] [--epochs E] [--tag NAME]
 #                         [--arms "ddpg cap uniform-shield cap-shield cap-cover cap-dagger"]
@@ -29,7 +29,7 @@ set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 quick=0 seeds="" out=results actors="" parallel="" domains="cross pothole" episodes=200
-pairs="" epochs="" tag=exp async=0 priors_from="" arms="ddpg cap"
+pairs="" epochs="" tag=exp async=0 solo=0 priors_from="" arms="ddpg cap"
 while (($#)); do
   case "$1" in
     --quick) quick=1; shift ;;
@@ -37,6 +37,7 @@ while (($#)); do
     --out) out=$2; shift 2 ;;
     --actors) actors=$2; shift 2 ;;
     --async) async=1; shift ;;
+    --solo) solo=1; shift ;;
     --priors) priors_from=$2; shift 2 ;;
     --parallel) parallel=$2; shift 2 ;;
     --domains) domains=$2; shift 2 ;;
@@ -50,7 +51,14 @@ while (($#)); do
   esac
 done
 
-if ((async)); then
+if ((async && solo)); then
+  echo "experiment.sh: --solo and --async are two different modes: give one" >&2
+  exit 1
+elif ((solo)); then
+  [[ -z "$actors" ]] || { echo "experiment.sh: --actors N needs --async" >&2; exit 1; }
+  actors=1
+  mode=solo
+elif ((async)); then
   actors=${actors:-1}
   mode=async-$actors
 elif [[ -n "$actors" ]]; then
@@ -193,6 +201,18 @@ done
 run_one() {
   local name=$1 arm=$2 seed=$3 run="$tag-$1-$2-s$3" s=$SECONDS method=cap
   [[ "$arm" == ddpg || "$arm" == uniform-shield ]] && method=ddpg
+  if ((solo)); then
+    mkdir -p "$MDNP_RUNS/$run"
+    local cmd=("$bin/learner" --solo --domain "${domain_arg[$name]}" --method "$method" --episodes "$episodes"
+      --seed "$seed" --prior "$out/priors/$(prior_stem "$name" "$arm").bin" --arm "$arm" --out "$MDNP_RUNS/$run")
+    [[ "$arm" == *-shield ]] && cmd+=(--shield)
+    if "${cmd[@]}" >"$MDNP_RUNS/$run/learner.log" 2>&1; then
+      echo "[run] $run finished in $((SECONDS - s))s: $(grep -o '"asymptotic": [^,]*' "$MDNP_RUNS/$run/summary.json")"
+      return 0
+    fi
+    echo "[run] $run FAILED (log in $MDNP_RUNS/$run/learner.log)" >&2
+    return 1
+  fi
   local up=("$root/scripts/fleet.sh" up "$run" --domain "${domain_arg[$name]}" --method "$method" --actors "$actors"
     --episodes "$episodes" --seed "$seed")
   ((async)) || up+=(--lockstep)

@@ -193,6 +193,45 @@ fn tiny_experiment_runs_every_arm_and_a_domain_file() {
     assert!(dagger.lines().count() > base.lines().count());
 }
 
+/// `--solo` runs every (domain, arm, seed) in one process: the same numbers as the lockstep
+/// fleets, shielded arm included.
+#[test]
+fn solo_mode_gives_the_lockstep_numbers() {
+    let dir = WorkDir::new("experiment-solo");
+    let tag = format!("s{}", std::process::id());
+    let args = [
+        "--domains",
+        "cross",
+        "--episodes",
+        "4",
+        "--arms",
+        "cap uniform-shield",
+    ];
+    experiment(&dir.join("r"), &tag, &args);
+    let mut solo = args.to_vec();
+    solo.extend(["--solo", "--priors"]);
+    let priors = dir.join("r").join("priors");
+    solo.push(priors.to_str().unwrap());
+    experiment(&dir.join("r"), &tag, &solo);
+    let read = |mode: &str| -> serde_json::Value {
+        let path = dir.join("r").join(mode).join("summary.json");
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        for arms in v.as_object_mut().unwrap().values_mut() {
+            for figures in arms.as_object_mut().unwrap().values_mut() {
+                figures.as_object_mut().unwrap().remove("actor_held_s");
+            }
+        }
+        v
+    };
+    let (lockstep, solo) = (read("lockstep"), read("solo"));
+    assert!(
+        lockstep["cross"]["uniform-shield"]["jumpstart"]["mean"].is_number(),
+        "{lockstep}"
+    );
+    assert_eq!(lockstep, solo);
+}
+
 /// The same command twice, the second time beside two threads that keep both cores busy: the
 /// experiment's summary is identical except for its wall-time figures.
 #[test]
