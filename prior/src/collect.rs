@@ -114,7 +114,7 @@ pub fn ddpg_agent(
     let mut d = domain.clone();
     d.task = task;
     let config = TrainConfig::new(d.clone(), Method::Ddpg, episodes, seed);
-    let learner = train_solo(&config, None, None, |_| Ok(()))?.learner;
+    let learner = train_solo(&config, None, None, |_| Ok(()))?.core.learner;
     // The greedy trajectory, replayed through the environment.
     let mut env = common::domain::Env::new(d.clone(), task);
     let mut actions = Vec::new();
@@ -405,32 +405,31 @@ pub fn dagger(
             })
         })
         .collect();
-    let sampler = |s: common::domain::Point, k: u64| prior.sample(s, k);
     let results: Vec<Result<Vec<common::domain::Point>>> = std::thread::scope(|scope| {
         let handles: Vec<_> = runs
             .iter()
             .map(|&(task, method, run_seed)| {
-                let sampler = &sampler;
                 scope.spawn(move || -> Result<Vec<common::domain::Point>> {
                     let mut d = domain.clone();
                     d.task = task;
                     // The protocol's 200-episode run (its eps schedule), stopped after
                     // `episodes`; the visited states come from its trajectory file.
                     let config = TrainConfig::new(d.clone(), method, 200.max(episodes), run_seed);
-                    let prior_fn: Option<common::train::PriorFn> =
-                        (method == Method::Cap).then_some(sampler as common::train::PriorFn);
+                    let mut model = prior;
+                    let prior_source: Option<&mut dyn common::train::PriorSource> =
+                        (method == Method::Cap).then_some(&mut model);
                     let path = std::env::temp_dir().join(format!(
                         "mdnp-dagger-{}-{run_seed:016x}.csv",
                         std::process::id()
                     ));
-                    let stop = |r: &common::train::EpisodeRecord| {
+                    let stop = |r: &common::train::Episode| {
                         if r.episode >= episodes {
                             Err(anyhow::Error::new(EnoughEpisodes))
                         } else {
                             Ok(())
                         }
                     };
-                    match train_solo(&config, prior_fn, Some(&path), stop) {
+                    match train_solo(&config, prior_source, Some(&path), stop) {
                         Err(e) if e.is::<EnoughEpisodes>() => {}
                         Err(e) => return Err(e),
                         Ok(_) => {}
