@@ -184,51 +184,25 @@ fn lockstep_fleet_with_a_shielded_prior_reproduces_solo_cap_shield() {
     let dir = WorkDir::new("fleet-lockstep-shield");
     let prior = tiny_prior(&dir);
     let solo = dir.join("solo");
-    let common = [
-        "--domain",
-        "cross",
-        "--method",
-        "cap",
-        "--prior",
-        &prior,
-        "--episodes",
-        "3",
-        "--seed",
-        "2",
-    ];
-    let mut solo_args = vec![
-        "--solo",
-        "--shield",
-        "--warmup",
-        "64",
-        "--out",
-        solo.to_str().unwrap(),
-    ];
-    solo_args.extend(common);
-    ok(&support::run("learner", solo_args));
-    let mut up = common.to_vec();
-    up.extend([
-        "--actors",
-        "1",
-        "--lockstep",
-        "--",
-        "--warmup",
-        "64",
-        "--shield",
-    ]);
-    let fleet = Fleet::up(&dir, "lockshield", &up);
-    ok(&fleet.run("wait", &[]));
-    let read = |p: &Path| -> Vec<String> {
-        std::fs::read_to_string(p)
-            .unwrap()
-            .lines()
-            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
-            .collect()
-    };
-    assert_eq!(
-        read(&solo.join("episodes.csv")),
-        read(&fleet.dir().join("episodes.csv"))
+    ok(&support::run_line("learner", &format!("--solo --shield --domain cross --method cap --prior {} --episodes 3 --seed 2 --warmup 64 --out {}", &prior, s(&solo))));
+    let fleet = Fleet::start(
+        &dir,
+        "lockshield",
+        &FleetSpec {
+            domain: "cross",
+            method: "cap",
+            prior: Some(&prior),
+            actors: 1,
+            episodes: 3,
+            seed: 2,
+            lockstep: true,
+            learner: &["--warmup", "64", "--shield"],
+        },
     );
+    ok(&fleet.run("wait", &[]));
+    let a = episodes_but_wall_time(&solo.join("episodes.csv"));
+    assert_eq!(a.len(), 3);
+    assert_eq!(a, episodes_but_wall_time(&fleet.dir().join("episodes.csv")));
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fleet.dir().join("summary.json")).unwrap())
             .unwrap();
