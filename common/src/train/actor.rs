@@ -5,7 +5,10 @@
 //! (tests/fleet.rs) check that a fleet changes nothing but speed.
 
 use crate::domain::{clip_action, Action, Domain, Env, Point, Step, ACTION_DIM};
-use crate::explore::{fallback_action, stream, Choice, Explorer, Method, Purpose, Source};
+use crate::explore::{
+    fallback_action, prior_candidate_seed, shielded, stream, Choice, Explorer, Method, Purpose,
+    Source, SHIELD_REDRAWS,
+};
 use crate::ipc::{Episode, Transition};
 use crate::nn::Mlp;
 use crate::prior_model::PriorModel;
@@ -75,6 +78,8 @@ pub struct ActorCore {
     prior_seeds: Vec<u64>,
     prior_slots: Vec<usize>,
     prior_actions: Vec<[f64; ACTION_DIM]>,
+    /// Prior samples per exploratory step (1, or 1 + the shield's redraws).
+    prior_candidates: usize,
 }
 
 /// What every actor of a run shares: the run's identity and exploration parameters.
@@ -87,6 +92,20 @@ pub struct ActorRun<'a> {
     pub episodes: u64,
     pub eps_start: f64,
     pub action_noise: f64,
+    /// Shield the exploratory actions ([`crate::explore::shielded`]; a reference beyond the
+    /// method): a shielded `cap` copy asks the prior for all its candidates at once.
+    pub shield: bool,
+}
+
+impl ActorRun<'_> {
+    /// Prior samples one exploratory step asks for: 1, or every shield candidate.
+    pub fn prior_candidates(&self) -> usize {
+        if self.shield {
+            1 + SHIELD_REDRAWS
+        } else {
+            1
+        }
+    }
 }
 
 impl ActorCore {
@@ -109,6 +128,7 @@ impl ActorCore {
             prior_seeds: Vec::with_capacity(n),
             prior_slots: Vec::with_capacity(n),
             prior_actions: Vec::with_capacity(n),
+            prior_candidates: run.prior_candidates(),
         }
     }
 
@@ -166,13 +186,18 @@ impl ActorCore {
         self.prior_seeds.clear();
         self.prior_slots.clear();
         for (i, env) in self.envs.iter_mut().enumerate() {
-            let choice = env.explorer.choose(env.eps);
+            // The shield looks ahead with the domain's own step from the current state.
+            let shield = env.shield.then_some((&env.env.domain, env.env.state));
+            let choice = env.explorer.choose(env.eps, shield);
             let action = match choice {
                 Choice::Greedy { noise } => greedy_action(policy, env.scaled_state(), noise),
                 Choice::Uniform(a) => a,
                 Choice::Prior { seed } => {
-                    self.prior_states.push(env.env.state);
-                    self.prior_seeds.push(seed);
+                    // A shielded copy asks for every candidate of its step at once.
+                    for k in 0..self.prior_candidates {
+                        self.prior_states.push(env.env.state);
+                        self.prior_seeds.push(prior_candidate_seed(seed, k));
+                    }
                     self.prior_slots.push(i);
                     fallback_action(seed)
                 }
@@ -185,17 +210,25 @@ impl ActorCore {
         }
         self.prior_actions.clear();
         self.prior_actions
-            .resize(self.prior_slots.len(), [0.0; ACTION_DIM]);
+            .resize(self.prior_states.len(), [0.0; ACTION_DIM]);
         if prior.sample_into(
             &self.prior_states,
             &self.prior_seeds,
             &mut self.prior_actions,
         )? {
-            for (&i, a) in self.prior_slots.iter().zip(&self.prior_actions) {
-                if !a.iter().all(|x| x.is_finite()) {
-                    bail!("the prior answered a non-finite action {a:?}: its model is broken");
-                }
-                self.actions[i] = *a;
+            if let Some(a) = self
+                .prior_actions
+                .iter()
+                .find(|a| !a.iter().all(|x| x.is_finite()))
+            {
+                bail!("the prior answered a non-finite action {a:?}: its model is broken");
+            }
+            let c = self.prior_candidates;
+            for (k, &i) in self.prior_slots.iter().enumerate() {
+                let env = &self.envs[i];
+                let mine = &self.prior_actions[k * c..(k + 1) * c];
+                let shield = env.shield.then_some((&env.env.domain, env.env.state));
+                self.actions[i] = shielded(shield, |j| mine[j]);
             }
             return Ok(0);
         }
@@ -224,6 +257,8 @@ struct ActorEnv {
     actor: u32,
     env: Env,
     explorer: Explorer,
+    /// Shield the exploratory actions (the run's `shield`).
+    shield: bool,
     eps: f64,
     /// Episodes finished by this copy.
     episodes_done: u64,
@@ -245,6 +280,7 @@ impl ActorEnv {
             actor,
             env,
             explorer,
+            shield: run.shield,
             eps: 0.0,
             episodes_done: 0,
             current: blank_episode(actor, 1),
