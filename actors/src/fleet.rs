@@ -14,11 +14,42 @@ use common::ipc::{
     PolicySubscriber, PriorClient, Progress, Wake, Waker,
 };
 use common::nn::Mlp;
-use common::train::{ActorCore, ActorRun};
+use common::domain::{Action, Point};
+use common::train::{ActorCore, ActorRun, PriorSource};
 use std::time::{Duration, Instant};
 
 /// How often an actor held back without credit reminds the learner that it exists.
 const REANNOUNCE: Duration = Duration::from_secs(1);
+
+/// How long a lockstep actor waits for one prior answer before it fails.
+const LOCKSTEP_PRIOR_PATIENCE: Duration = Duration::from_secs(120);
+
+/// A lockstep actor's prior: it asks again (the same states and seeds, so the same answer)
+/// until the prior answers, and fails after `patience` instead of falling back.
+struct PatientPrior<'a> {
+    client: &'a mut PriorClient,
+    patience: Duration,
+}
+
+impl PriorSource for PatientPrior<'_> {
+    fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool> {
+        let deadline = Instant::now() + self.patience;
+        while !self.client.sample_into(states, seeds, out)? {
+            if ipc::termination_requested() {
+                return Ok(false);
+            }
+            if Instant::now() >= deadline {
+                bail!(
+                    "the prior did not answer for {} s, and a lockstep run never falls back (that would change its numbers): see the prior's log",
+                    self.patience.as_secs()
+                );
+            }
+            // No prior connected answers at once: do not spin on it.
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        Ok(true)
+    }
+}
 
 /// The latest policy: network, version and the learner's counts.
 struct Policy {
@@ -104,6 +135,13 @@ pub fn run(args: &Args) -> Result<()> {
     if lockstep && (id != 0 || args.envs != 1) {
         bail!("--lockstep fleets have exactly one actor (id 0) with one environment copy");
     }
+    // A lockstep run never falls back to uniform: that would make its numbers depend on the
+    // machine's load (a prior answer later than --prior-timeout-ms under a heavy load did).
+    let mut patient = PatientPrior {
+        client: &mut prior,
+        patience: LOCKSTEP_PRIOR_PATIENCE,
+    };
+    let prior: &mut dyn PriorSource = if lockstep { &mut patient } else { &mut prior };
     let run = ActorRun {
         domain: &args.domain,
         method,
@@ -200,7 +238,7 @@ pub fn run(args: &Args) -> Result<()> {
         }
         // Act (the prior answers all exploratory copies in one request) and step.
         let fell_back =
-            core.select_actions(&policy.net, policy.version, begun_elsewhere, &mut prior)?;
+            core.select_actions(&policy.net, policy.version, begun_elsewhere, prior)?;
         if fell_back > 0 {
             let total = core.prior_fallbacks();
             if total == fell_back as u64 || total / 1000 != (total - fell_back as u64) / 1000 {
