@@ -50,6 +50,13 @@ else
   actors=1
   mode=lockstep
 fi
+# Chapter-6 runs measure environments whose steps cost nothing (common/src/step_cost.rs).
+for domain in $domains; do
+  if [[ -f "$domain" ]] && grep -Eq '^[[:space:]]*step_cost[[:space:]]*=' "$domain"; then
+    echo "experiment.sh: $domain sets step_cost: chapter-6 runs take environments whose steps cost nothing (the cost is for scripts/scaling.sh); remove the key" >&2
+    exit 1
+  fi
+done
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
 results=$out/$mode

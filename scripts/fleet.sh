@@ -6,9 +6,10 @@
 #
 #   fleet.sh up NAME --domain D --method cap|ddpg --actors N [--prior prior.bin] [--episodes E]
 #                    [--seed S] [--lockstep] [--pin] [--envs M] [--listen|--connect ENDPOINT]
-#                    [--ack-window W] [-- extra learner flags]
+#                    [--ack-window W] [--step-cost C] [-- extra learner flags]
 #   fleet.sh join NAME@SITE --connect ENDPOINT --domain D --actors N --first-id K
 #                    [--prior prior.bin] [--envs M] [--ack-window W] [--listen ENDPOINT]
+#                    [--step-cost C]
 #   fleet.sh wait NAME[@SITE] [--timeout SECONDS]
 #   fleet.sh status NAME[@SITE]
 #   fleet.sh kill NAME[@SITE] COMPONENT [--signal KILL|TERM]   (prior, learner, tunnel, actor-3)
@@ -21,6 +22,8 @@
 # starts a Zenoh tunnel next to the learner; `join NAME@SITE --connect tcp/LEARNER_HOST:7447` on
 # each actor host starts that site's prior replica, its actors and its tunnel. SITE names the
 # host's iceoryx2 system (MDNP_SITE; [a-z0-9]{1,8}); the runs folder is runs/NAME@SITE.
+# --step-cost C (none, busy:100us, wait:1ms): what every actor's environment step costs
+# (common/src/step_cost.rs), also recorded by the learner; for scripts/scaling.sh.
 #
 # Environment: MDNP_BIN (folder of the binaries; default: target/release, built if missing),
 # MDNP_RUNS (default: runs/ in the repository), MDNP_TOOLS (where install-tunnel puts the
@@ -38,7 +41,7 @@ die() {
 }
 
 usage() {
-  sed -n '2,29p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+  sed -n '2,32p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
   exit "${1:-1}"
 }
 
@@ -117,11 +120,13 @@ start() {
       [[ "$lockstep" == 1 ]] && args+=(--lockstep)
       [[ -f "$dir/learner.ckpt" ]] && args+=(--resume)
       [[ -n "${measure_prior:-}" ]] && args+=(--prior "$measure_prior")
+      [[ -n "$step_cost" ]] && args+=(--step-cost "$step_cost")
       args+=("${learner_extra[@]}")
       ;;
     actor-*)
       args=("$bin/actor" --fleet "$fleet" --id "${comp#actor-}" --domain "$domain" --envs "$envs")
       ((ack_window > 0)) && args+=(--ack-window "$ack_window")
+      [[ -n "$step_cost" ]] && args+=(--step-cost "$step_cost")
       args+=(--stats-file "$dir/$comp.stats.json")
       ;;
     tunnel)
@@ -230,6 +235,7 @@ write_conf() {
       "$domain" "$method" "$actors" "$prior_model" "$episodes"
     printf 'seed=%q\nlockstep=%q\npin=%q\nenvs=%q\n' "$seed" "$lockstep" "$pin" "$envs"
     printf 'first_id=%q\nack_window=%q\nmeasure_prior=%q\n' "$first_id" "$ack_window" "${measure_prior:-}"
+    printf 'step_cost=%q\n' "$step_cost"
     conf_array listen "${listen[@]}"
     conf_array connect "${connect[@]}"
     if ((${#learner_extra[@]})); then
@@ -276,7 +282,7 @@ if [[ "$name" == *@* ]]; then
 fi
 [[ "$cmd" == join && -z "$site" ]] && die "join needs NAME@SITE (the site names this host's iceoryx2 system)"
 # Defaults of fleets whose fleet.conf predates these settings.
-first_id=0 ack_window=0 listen=() connect=()
+first_id=0 ack_window=0 listen=() connect=() step_cost=""
 
 case "$cmd" in
   up)
@@ -296,6 +302,7 @@ case "$cmd" in
         --listen) listen+=("$2"); shift 2 ;;
         --connect) connect+=("$2"); shift 2 ;;
         --ack-window) ack_window=$2; shift 2 ;;
+        --step-cost) step_cost=$2; shift 2 ;;
         --) shift; learner_extra=("$@"); break ;;
         *) die "unknown flag '$1' for up (see fleet.sh --help)" ;;
       esac
@@ -343,6 +350,7 @@ case "$cmd" in
         --prior) prior_model=$2; shift 2 ;;
         --envs) envs=$2; shift 2 ;;
         --ack-window) ack_window=$2; shift 2 ;;
+        --step-cost) step_cost=$2; shift 2 ;;
         --listen) listen+=("$2"); shift 2 ;;
         --connect) connect+=("$2"); shift 2 ;;
         *) die "unknown flag '$1' for join (see fleet.sh --help)" ;;

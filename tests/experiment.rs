@@ -142,3 +142,25 @@ fn lockstep_experiment_gives_the_same_numbers_beside_a_cpu_hog() {
     assert!(a["cross"]["cap"]["jumpstart"]["mean"].is_number(), "{a}");
     assert_eq!(a, b, "the lockstep experiment differs between two runs");
 }
+
+#[test]
+fn experiment_refuses_a_domain_whose_steps_cost_something() {
+    let dir = WorkDir::new("exp-step-cost");
+    let domain = dir.join("slow.toml");
+    std::fs::write(&domain, "base = \"cross\"\nstep_cost = \"busy:100us\"\n").unwrap();
+    let out = dir.join("out");
+    let run = Command::new(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scripts/experiment.sh"))
+        .args(["--quick", "--domains"])
+        .arg(&domain)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("running scripts/experiment.sh");
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("slow.toml") && stderr.contains("step_cost") && stderr.lines().count() == 1,
+        "{stderr}"
+    );
+    assert!(!out.exists(), "nothing is made before the refusal");
+}

@@ -157,3 +157,88 @@ fn bad_learner_input_is_refused_cleanly() {
     assert!(!o.status.success() && o.status.code() != Some(101));
     assert!(String::from_utf8_lossy(&o.stderr).contains("sarsa"));
 }
+
+#[test]
+fn step_cost_is_recorded_overridable_and_refused_by_report() {
+    let dir = WorkDir::new("step-cost");
+    let domain = dir.join("slow.toml");
+    // A 1 µs cost keeps the test fast; what matters is that it is parsed and recorded.
+    std::fs::write(
+        &domain,
+        "base = \"cross\"\nmax_steps = 20\nstep_cost = \"wait:1us\"\n",
+    )
+    .unwrap();
+    let solo = |out: &std::path::Path, extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "--solo",
+            "--domain",
+            s(&domain),
+            "--method",
+            "ddpg",
+            "--episodes",
+            "2",
+            "--warmup",
+            "64",
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        ok(&run("learner", args));
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap()
+    };
+    let from_file = dir.join("file");
+    assert_eq!(solo(&from_file, &[])["step_cost"], "wait:1us");
+    let from_flag = dir.join("flag");
+    assert_eq!(
+        solo(&from_flag, &["--step-cost", "busy:2us"])["step_cost"],
+        "busy:2us"
+    );
+    let free = dir.join("free");
+    assert_eq!(solo(&free, &["--step-cost", "none"])["step_cost"], "none");
+
+    // A chapter-6 report refuses a run whose steps cost something, naming it.
+    let err = fails(&run(
+        "learner",
+        [
+            "report",
+            "--runs",
+            s(&free),
+            s(&from_flag),
+            "--out",
+            s(&dir.join("report")),
+        ],
+    ));
+    assert!(
+        err.contains("busy:2us") && err.contains("flag") && err.lines().count() == 1,
+        "{err}"
+    );
+    ok(&run(
+        "learner",
+        [
+            "report",
+            "--runs",
+            s(&free),
+            "--out",
+            s(&dir.join("report")),
+        ],
+    ));
+
+    // A malformed cost is one clear line, from the flag and from the file.
+    let err = fails(&run(
+        "learner",
+        [
+            "--solo",
+            "--step-cost",
+            "wait:5s",
+            "--out",
+            s(&dir.join("x")),
+        ],
+    ));
+    assert!(err.contains("--step-cost") && err.contains("unit"), "{err}");
+    std::fs::write(&domain, "base = \"cross\"\nstep_cost = \"spin:1us\"\n").unwrap();
+    let err = fails(&run(
+        "learner",
+        ["--solo", "--domain", s(&domain), "--out", s(&dir.join("x"))],
+    ));
+    assert!(err.contains("step_cost") && err.contains("spin"), "{err}");
+}

@@ -36,6 +36,10 @@ struct Args {
     /// `cross`, `pothole`, or the path of a TOML domain file (must equal the learner's).
     #[arg(long, value_parser = common::cli::parse_domain, default_value = "cross")]
     domain: Domain,
+    /// What every environment step costs, replacing the domain file's `step_cost`: `none`,
+    /// `busy:100us` (CPU work), `wait:1ms` (sleeping). For scaling measurements only.
+    #[arg(long, value_parser = common::step_cost::parse_step_cost)]
+    step_cost: Option<common::step_cost::StepCost>,
     /// Environment copies stepped together (their prior requests share one batch).
     #[arg(long, default_value_t = 1)]
     envs: u32,
@@ -226,12 +230,13 @@ fn run(args: &Args) -> Result<()> {
     if lockstep && (args.id != 0 || args.envs != 1) {
         bail!("--lockstep fleets have exactly one actor (id 0) with one environment copy");
     }
+    let domain = args.domain.clone().with_step_cost(args.step_cost);
     let mut envs: Vec<ActorEnv> = (0..args.envs)
         .map(|copy| {
             ActorEnv::new(
                 args.id,
                 copy,
-                &args.domain,
+                &domain,
                 method,
                 first.action_noise,
                 first.seed,
@@ -262,6 +267,8 @@ fn run(args: &Args) -> Result<()> {
     let mut waited_for_learner = 0u64;
     let prior_timeout = Duration::from_millis(args.prior_timeout_ms);
     let start = Instant::now();
+    // The same instant on the wall clock: a fleet's actors' windows line up (scripts/scaling.sh).
+    let start_unix_s = ipc::unix_ns() as f64 * 1e-9;
     common::cli::write_ready_file(args.ready_file.as_deref())?;
     tracing::info!(fleet = %fleet, id = args.id, envs = args.envs, %method, lockstep, "actor running");
 
@@ -492,6 +499,8 @@ fn run(args: &Args) -> Result<()> {
             "steps_per_s": sent_steps as f64 / wall_s.max(1e-9),
             "held_s": held_total.as_secs_f64(),
             "ack_window": args.ack_window,
+            "step_cost": domain.step_cost,
+            "start_unix_s": start_unix_s,
             "resent": publisher.resent(),
             "prior_fallbacks": fallbacks_total,
             "ack_round_trip_us": percentiles(publisher.round_trips_us()),

@@ -8,6 +8,8 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+use crate::step_cost::StepCost;
+
 pub type Point = [f64; 2];
 
 /// Which base domain a configuration starts from.
@@ -71,6 +73,10 @@ pub struct Domain {
     pub max_steps: u32,
     /// The target task.
     pub task: Task,
+    /// What every step of an [`Env`] costs (key `step_cost`; none by default). Not dynamics:
+    /// left out of the serialised domain, hence of its fingerprint and of model files.
+    #[serde(skip)]
+    pub step_cost: StepCost,
 }
 
 /// The TOML domain file: every key optional, defaulting to the base domain's value.
@@ -87,6 +93,7 @@ struct DomainFile {
     max_steps: Option<u32>,
     start: Option<Point>,
     goal: Option<Point>,
+    step_cost: Option<String>,
 }
 
 /// What one step did. `action` is the action as executed (after clipping).
@@ -130,6 +137,7 @@ impl Domain {
                 start: [0.0; 2],
                 goal: [0.0; 2],
             },
+            step_cost: StepCost::NONE,
         };
         d.task = Task {
             start: d.arm_end("left"),
@@ -163,6 +171,7 @@ impl Domain {
                 start: [5.0, 45.0],
                 goal: [45.0, 5.0],
             },
+            step_cost: StepCost::NONE,
         }
     }
 
@@ -286,6 +295,11 @@ impl Domain {
         }
         if let Some(g) = file.goal {
             d.task.goal = g;
+        }
+        if let Some(cost) = file.step_cost {
+            d.step_cost = cost
+                .parse()
+                .map_err(|e| anyhow::anyhow!("key `step_cost`: {e:#}"))?;
         }
         for (key, p) in [("start", d.task.start), ("goal", d.task.goal)] {
             if !d.is_free(p) {
@@ -479,7 +493,24 @@ impl Domain {
         }
     }
 
-    /// A stable fingerprint of every number of the domain (models record it).
+    /// This domain with its step cost replaced by `cost` when given (an `--step-cost` flag).
+    pub fn with_step_cost(mut self, cost: Option<StepCost>) -> Self {
+        if let Some(cost) = cost {
+            self.step_cost = cost;
+        }
+        self
+    }
+
+    /// Equal but for the step cost: the same environment, however slow (a model trained on
+    /// one serves the other).
+    pub fn same_dynamics(&self, other: &Domain) -> bool {
+        let mut a = self.clone();
+        a.step_cost = other.step_cost;
+        a == *other
+    }
+
+    /// A stable fingerprint of every number of the dynamics and reward (models record it; the
+    /// step cost is not part of it).
     pub fn fingerprint(&self) -> u64 {
         let text = serde_json::to_string(self).expect("domain serialises");
         crate::files::fnv1a(text.as_bytes())
@@ -525,6 +556,7 @@ impl Env {
 
     /// Step; after a terminated or truncated step the caller resets.
     pub fn step(&mut self, action: [f64; 2]) -> Result<Step, ActionError> {
+        self.domain.step_cost.pay();
         let step = self
             .domain
             .step(self.state, action, self.task.goal, self.steps)?;
@@ -839,6 +871,39 @@ mod tests {
             assert!(
                 err.contains(key),
                 "{text:?} gave {err:?}, expected it to name {key:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn step_cost_key_parses_stays_out_of_the_fingerprint_and_is_paid_by_env_steps() {
+        let d = Domain::from_toml("base = \"cross\"\nstep_cost = \"wait:1ms\"\n").unwrap();
+        assert_eq!(d.step_cost.to_string(), "wait:1ms");
+        assert_eq!(Domain::cross().step_cost, StepCost::NONE);
+        // The same environment, only slower: same fingerprint, same dynamics, yet not equal.
+        assert_eq!(d.fingerprint(), Domain::cross().fingerprint());
+        assert!(d.same_dynamics(&Domain::cross()));
+        assert_ne!(d, Domain::cross());
+        assert!(!d.same_dynamics(&Domain::pothole()));
+        // An env keeps its domain's cost (Env::step pays it) and steps exactly as without it.
+        let mut slow = Env::target(
+            &Domain::from_toml("base = \"cross\"\nstep_cost = \"busy:1us\"\n").unwrap(),
+        );
+        let mut fast = Env::target(&Domain::cross());
+        assert_eq!(slow.domain.step_cost.micros, 1);
+        assert_eq!(
+            slow.step([0.5, 0.25]).unwrap(),
+            fast.step([0.5, 0.25]).unwrap()
+        );
+        for (text, reason) in [
+            ("base = \"cross\"\nstep_cost = \"busy\"\n", "busy:DURATION"),
+            ("base = \"cross\"\nstep_cost = \"wait:5s\"\n", "unit"),
+            ("base = \"cross\"\nstep_cost = 100\n", "step_cost"),
+        ] {
+            let err = format!("{:#}", Domain::from_toml(text).unwrap_err());
+            assert!(
+                err.contains("step_cost") && err.contains(reason),
+                "{text:?} gave {err:?}, expected it to name step_cost and {reason:?}"
             );
         }
     }

@@ -20,5 +20,6 @@ pub mod record;
 pub mod replay;
 pub mod safety;
 pub mod stats;
+pub mod step_cost;
 pub mod train;
 pub mod tunnel;

@@ -246,7 +246,7 @@ impl PriorModel {
     /// of the domain it was trained for).
     pub fn load_for(path: &Path, domain: &Domain, allow_mismatch: bool) -> Result<Self> {
         let m = Self::load(path)?;
-        if m.domain != *domain {
+        if !m.domain.same_dynamics(domain) {
             let what = describe_difference(&m.domain, domain);
             if !allow_mismatch {
                 bail!(
@@ -428,6 +428,10 @@ pub(crate) mod tests {
         let back = PriorModel::load(&p).unwrap();
         assert_eq!(back, m);
         assert!(PriorModel::load_for(&p, &Domain::cross(), false).is_ok());
+        // A step cost makes the environment slower, not different: the model still serves it.
+        let mut slow = Domain::cross();
+        slow.step_cost = "wait:1ms".parse().unwrap();
+        assert!(PriorModel::load_for(&p, &slow, false).is_ok());
         let e = format!(
             "{:#}",
             PriorModel::load_for(&p, &Domain::pothole(), false).unwrap_err()

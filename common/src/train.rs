@@ -512,6 +512,9 @@ pub struct Summary {
     pub explore_unsafe_prior: Option<f64>,
     #[serde(default)]
     pub explore_unsafe_uniform: Option<f64>,
+    /// What every environment step cost (common/src/step_cost.rs; `none` in chapter-6 runs).
+    #[serde(default)]
+    pub step_cost: crate::step_cost::StepCost,
     pub wall_s: f64,
 }
 
@@ -580,6 +583,7 @@ impl Summary {
             actor_held_s: 0.0,
             explore_unsafe_prior: None,
             explore_unsafe_uniform: None,
+            step_cost: config.domain.step_cost,
             wall_s: 0.0,
         }
     }

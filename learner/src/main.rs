@@ -4,6 +4,7 @@
 mod bench;
 mod fleet;
 mod report;
+mod scaling;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -33,6 +34,9 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Aggregate finished runs into summary.json, summary.md and PNG figures.
     Report(report::ReportArgs),
+    /// The scaling measurement's cells (`plan`) and its report, model and figure (`report`);
+    /// scripts/scaling.sh runs both.
+    Scaling(scaling::ScalingArgs),
     /// Remove every shared-memory resource of a fleet (only when none of its processes runs).
     Purge {
         /// The fleet whose resources to remove.
@@ -89,6 +93,11 @@ struct RunArgs {
     /// `cross`, `pothole`, or the path of a TOML domain file.
     #[arg(long, value_parser = common::cli::parse_domain, default_value = "cross")]
     domain: Domain,
+    /// What every environment step costs, replacing the domain file's `step_cost` (`none`,
+    /// `busy:100us`, `wait:1ms`): solo runs pay it; a fleet learner records in summary.json
+    /// what its actors were given. For scaling measurements only.
+    #[arg(long, value_parser = common::step_cost::parse_step_cost)]
+    step_cost: Option<common::step_cost::StepCost>,
     /// Exploration: `ddpg` (uniform) or `cap` (samples of the prior).
     #[arg(long, default_value = "ddpg")]
     method: Method,
@@ -188,7 +197,8 @@ impl RunArgs {
         ] {
             anyhow::ensure!(v.is_finite() && v > 0.0, "{name} must be a positive number");
         }
-        let mut c = TrainConfig::new(self.domain.clone(), self.method, self.episodes, self.seed);
+        let domain = self.domain.clone().with_step_cost(self.step_cost);
+        let mut c = TrainConfig::new(domain, self.method, self.episodes, self.seed);
         c.eps_start = self.eps_start;
         c.warmup = self.warmup.max(self.batch as u64);
         c.updates_per_step = self.updates_per_step;
@@ -211,6 +221,7 @@ fn main() -> ExitCode {
         match cli.command {
             Some(Command::Bench(args)) => bench::run(&args),
             Some(Command::Report(args)) => report::run(&args),
+            Some(Command::Scaling(args)) => scaling::run(&args),
             Some(Command::Purge { fleet }) => {
                 let removed = common::ipc::purge_fleet(&fleet)?;
                 tracing::info!("fleet {fleet}: removed {removed} shared-memory files");

@@ -122,6 +122,13 @@ fn load_run(dir: &Path) -> Result<Run> {
         .with_context(|| format!("cannot read {}", path.display()))?;
     let summary: Summary = serde_json::from_str(&text)
         .with_context(|| format!("{} is not a run summary", path.display()))?;
+    if !summary.step_cost.is_none() {
+        bail!(
+            "{} ran with step cost {}: a report aggregates chapter-6 runs, whose environment steps cost nothing (step costs are for scripts/scaling.sh); rerun without step_cost",
+            path.display(),
+            summary.step_cost
+        );
+    }
     let episodes = read_episodes(&dir.join("episodes.csv"))?;
     Ok(Run { summary, episodes })
 }

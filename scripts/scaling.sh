@@ -1,0 +1,126 @@
+#!/usr/bin/env bash
+# What more actors buy: env steps/s and learner updates/s of cap fleets on cross for 1, 2, 4
+# and 8 actors (1 and 16 environment copies each) at step costs none, busy/wait 100us and 1ms
+# (common/src/step_cost.rs), with training on (1 update per step, rate limiter) and off; beside
+# `learner bench` and `prior bench` run here, which the model of docs/scaling.md takes.
+#
+#   scripts/scaling.sh [--quick] [--seconds S] [--out DIR]
+#
+# --quick: only the cells docs/scaling.md's criteria need (about 2 minutes). --seconds: how long
+# each cell should run (default 6). --out: where scaling.json, scaling.md and scaling.png go
+# (default: runs/scaling in the repository). The last stdout line is the JSON
+# `{"cells": [{"actors", "envs", "kind", "cost_us", "training", "steps_per_s", "updates_per_s",
+# ...}], "checks": [...]}`. `learner scaling plan` chooses the cells and their budgets and
+# `learner scaling report` computes every figure; this script only runs the fleets and records
+# each one's CPU (/proc/PID/schedstat) and the load (uptime) when it starts.
+# Environment: MDNP_BIN (folder of the binaries; default: CARGO_TARGET_DIR or target/, built
+# here).
+set -euo pipefail
+
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+quick=0 seconds=6 out=""
+while (($#)); do
+  case "$1" in
+    --quick) quick=1; shift ;;
+    --seconds) seconds=$2; shift 2 ;;
+    --out) out=$2; shift 2 ;;
+    -h | --help) sed -n '2,17p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    *) echo "scaling.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
+  esac
+done
+
+if [[ -n "${MDNP_BIN:-}" ]]; then
+  bin=$MDNP_BIN
+else
+  (cd "$root" && cargo build --release --workspace --bins -q)
+  bin=${CARGO_TARGET_DIR:-$root/target}/release
+fi
+export MDNP_BIN=$bin
+
+work=$(mktemp -d "${TMPDIR:-/tmp}/mdnp-scaling.XXXXXX")
+export MDNP_RUNS=$work/runs
+[[ -n "$out" ]] || out=$root/runs/scaling
+mkdir -p "$out" "$MDNP_RUNS"
+fleets=()
+cleanup() {
+  local f
+  for f in "${fleets[@]}"; do
+    "$root/scripts/fleet.sh" down "$f" >/dev/null 2>&1 || true
+  done
+  rm -rf "$work"
+}
+trap cleanup EXIT
+
+machine=$work/machine.tsv
+{
+  printf 'date\t%s\n' "$(date -u '+%Y-%m-%d %H:%M UTC')"
+  printf 'commit\t%s\n' "$(git -C "$root" rev-parse --short HEAD 2>/dev/null || echo unknown)"
+  printf 'nproc\t%s\n' "$(nproc)"
+  printf 'cpu\t%s\n' "$(grep -m 1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//')"
+  printf 'command\tscripts/scaling.sh%s --seconds %s\n' "$( ((quick)) && echo ' --quick')" "$seconds"
+  printf 'load before (uptime)\t%s\n' "$(uptime)"
+} >"$machine"
+
+# The benchmarks the model takes, measured here on the same machine state.
+if ((quick)); then lb=(--updates 2000 --replay 200000) pb=(--samples 2000 --roundtrips 1000 --batches 200); else lb=() pb=(); fi
+echo "scaling.sh: learner bench ${lb[*]}" >&2
+"$bin/learner" bench "${lb[@]}" | tail -n 1 >"$work/learner-bench.json"
+printf 'load after learner bench (uptime)\t%s\n' "$(uptime)" >>"$machine"
+# A small cross prior with the default architecture (timings depend on its shape only).
+"$bin/prior" collect --domain cross --pairs 4000 --out "$work/cross.csv" >/dev/null
+"$bin/prior" train --data "$work/cross.csv" --domain cross --components 2 --epochs 2 \
+  --out "$work/cross.bin" >/dev/null
+echo "scaling.sh: prior bench ${pb[*]}" >&2
+"$bin/prior" bench --model "$work/cross.bin" "${pb[@]}" | tail -n 1 >"$work/prior-bench.json"
+
+# On-CPU nanoseconds (the first field of /proc/PID/schedstat) of a component, as last read.
+cpu_ns() {
+  local pid=$1 ns _
+  { read -r ns _ <"/proc/$pid/schedstat"; } 2>/dev/null && echo "$ns"
+}
+
+plan_args=(--seconds "$seconds")
+((quick)) && plan_args+=(--quick)
+plan=()
+mapfile -t plan < <("$bin/learner" scaling plan "${plan_args[@]}")
+cells=$work/cells
+mkdir -p "$cells"
+for line in "${plan[@]}"; do
+  IFS=$'\t' read -r name actors envs cost training episodes <<<"$line"
+  fleet=sc$$-$name
+  fleets+=("$fleet")
+  up=("$root/scripts/fleet.sh" up "$fleet" --domain cross --method cap --prior "$work/cross.bin"
+    --actors "$actors" --envs "$envs" --episodes "$episodes" --seed 1)
+  [[ "$cost" != none ]] && up+=(--step-cost "$cost")
+  ((training)) || up+=(-- --updates-per-step 0)
+  load=$(uptime)
+  echo "scaling.sh: $name: ${up[*]:2} (load:${load##*load average:})" >&2
+  "${up[@]}" >/dev/null
+  dir=$MDNP_RUNS/$fleet
+  pids=()
+  for comp in learner prior $(seq -f 'actor-%g' 0 $((actors - 1))); do
+    pids+=("$(cat "$dir/$comp.pid")")
+  done
+  # Poll every component's CPU until the learner exits (the last reading stands).
+  declare -A last=()
+  while [[ -e "/proc/${pids[0]}" ]]; do
+    for pid in "${pids[@]}"; do
+      ns=$(cpu_ns "$pid") && last[$pid]=$ns
+    done
+    sleep 0.1
+  done
+  "$root/scripts/fleet.sh" wait "$fleet" --timeout 600
+  "$root/scripts/fleet.sh" down "$fleet" >/dev/null 2>&1 || true
+  actors_ns=0
+  for pid in "${pids[@]:2}"; do actors_ns=$((actors_ns + ${last[$pid]:-0})); done
+  mkdir -p "$cells/$name"
+  printf '%s\n' "$line" >"$cells/$name/cell.tsv"
+  printf '%s\t%s\t%s\t%s\n' "${last[${pids[0]}]:-0}" "${last[${pids[1]}]:-0}" "$actors_ns" "$load" \
+    >"$cells/$name/measure.tsv"
+  cp "$dir/summary.json" "$dir"/actor-*.stats.json "$cells/$name/"
+  unset last
+done
+printf 'load after (uptime)\t%s\n' "$(uptime)" >>"$machine"
+
+"$bin/learner" scaling report --runs "$cells" --learner-bench "$work/learner-bench.json" \
+  --prior-bench "$work/prior-bench.json" --machine "$machine" --out "$out"
