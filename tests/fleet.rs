@@ -27,9 +27,23 @@ fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory()
             "40",
             "--seed",
             "4",
+            // A tiny step cost: the fleet passes it to every actor, which pays and records it.
+            "--step-cost",
+            "wait:1us",
         ],
     );
     ok(&fleet.run("wait", &[]));
+    for actor in 0..2 {
+        let stats: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(fleet.dir().join(format!("actor-{actor}.stats.json")))
+                .unwrap(),
+        )
+        .unwrap();
+        assert_eq!(stats["step_cost"], "wait:1us", "actor {actor}");
+    }
+    assert!(std::fs::read_to_string(fleet.dir().join("fleet.conf"))
+        .unwrap()
+        .contains("step_cost=wait:1us"));
     let rows = episodes(&fleet.dir().join("episodes.csv"));
     assert!(rows.len() >= 40, "{} episodes", rows.len());
     for actor in ["0", "1"] {
@@ -49,6 +63,7 @@ fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory()
     let s = summary(&fleet.dir());
     assert_eq!(s["sequence_gaps"], 0);
     assert_eq!(s["method"], "cap");
+    assert_eq!(s["step_cost"], "wait:1us");
     let steps: u64 = rows.iter().map(|r| r[3].parse::<u64>().unwrap()).sum();
     assert!(s["transitions"].as_u64().unwrap() >= steps);
     // Exploratory steps happened and were answered by the prior (no fallbacks in a healthy fleet).
