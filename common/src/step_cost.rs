@@ -98,7 +98,7 @@ impl fmt::Display for StepCost {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self.kind {
             CostKind::None => write!(f, "none"),
-            kind if self.micros % 1000 == 0 => {
+            kind if self.micros.is_multiple_of(1000) => {
                 write!(f, "{}:{}ms", kind.name(), self.micros / 1000)
             }
             kind => write!(f, "{}:{}us", kind.name(), self.micros),

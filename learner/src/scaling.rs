@@ -318,7 +318,7 @@ fn load_cell(dir: &Path) -> Result<Measured> {
         last = last.max(start + wall);
     }
     let window = last - first;
-    if !(window > 0.0) || steps == 0 {
+    if window.is_nan() || window <= 0.0 || steps == 0 {
         bail!("{what}: the actors stepped nothing");
     }
     let m = read("measure.tsv")?;
@@ -594,7 +594,7 @@ fn fmt(x: f64) -> String {
     let s = r.abs().to_string();
     let mut out = String::new();
     for (i, ch) in s.chars().enumerate() {
-        if i > 0 && (s.len() - i) % 3 == 0 {
+        if i > 0 && (s.len() - i).is_multiple_of(3) {
             out.push(',');
         }
         out.push(ch);
