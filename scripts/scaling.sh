@@ -7,8 +7,9 @@
 #   scripts/scaling.sh [--quick] [--seconds S] [--out DIR]
 #
 # --quick: only the cells docs/scaling.md's criteria need (about 2 minutes). --seconds: how long
-# each cell should run (default 6). --out: where scaling.json, scaling.md and scaling.png go
-# (default: runs/scaling in the repository). The last stdout line is the JSON
+# each cell should run (default 6). --out: where scaling.json, scaling.md and scaling.png go,
+# with every cell's files in cells/ (`learner scaling report --runs DIR/cells` redoes the
+# report); default runs/scaling in the repository. The last stdout line is the JSON
 # `{"cells": [{"actors", "envs", "kind", "cost_us", "training", "steps_per_s", "updates_per_s",
 # ...}], "checks": [...]}`. `learner scaling plan` chooses the cells and their budgets and
 # `learner scaling report` computes every figure; this script only runs the fleets and records
@@ -24,7 +25,7 @@ while (($#)); do
     --quick) quick=1; shift ;;
     --seconds) seconds=$2; shift 2 ;;
     --out) out=$2; shift 2 ;;
-    -h | --help) sed -n '2,17p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h | --help) sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "scaling.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
   esac
 done
@@ -61,11 +62,16 @@ machine=$work/machine.tsv
   printf 'load before (uptime)\t%s\n' "$(uptime)"
 } >"$machine"
 
-# The benchmarks the model takes, measured here on the same machine state.
+# The benchmarks the model takes, measured here on the same machine.
 if ((quick)); then lb=(--updates 2000 --replay 200000) pb=(--samples 2000 --roundtrips 1000 --batches 200); else lb=() pb=(); fi
-echo "scaling.sh: learner bench ${lb[*]}" >&2
-"$bin/learner" bench "${lb[@]}" | tail -n 1 >"$work/learner-bench.json"
-printf 'load after learner bench (uptime)\t%s\n' "$(uptime)" >>"$machine"
+# `learner bench` runs right before the first training cell, whose flat part it is compared
+# with: on a shared machine, the nearer in time, the more alike the load.
+learner_bench() {
+  [[ -s "$work/learner-bench.json" ]] && return
+  printf 'load before learner bench (uptime)\t%s\n' "$(uptime)" >>"$machine"
+  echo "scaling.sh: learner bench ${lb[*]}" >&2
+  "$bin/learner" bench "${lb[@]}" | tail -n 1 >"$work/learner-bench.json"
+}
 # A small cross prior with the default architecture (timings depend on its shape only).
 "$bin/prior" collect --domain cross --pairs 4000 --out "$work/cross.csv" >/dev/null
 "$bin/prior" train --data "$work/cross.csv" --domain cross --components 2 --epochs 2 \
@@ -83,10 +89,12 @@ plan_args=(--seconds "$seconds")
 ((quick)) && plan_args+=(--quick)
 plan=()
 mapfile -t plan < <("$bin/learner" scaling plan "${plan_args[@]}")
-cells=$work/cells
+cells=$out/cells
+rm -rf "$cells"
 mkdir -p "$cells"
 for line in "${plan[@]}"; do
   IFS=$'\t' read -r name actors envs cost training episodes <<<"$line"
+  ((training)) && learner_bench
   fleet=sc$$-$name
   fleets+=("$fleet")
   up=("$root/scripts/fleet.sh" up "$fleet" --domain cross --method cap --prior "$work/cross.bin"
@@ -120,7 +128,9 @@ for line in "${plan[@]}"; do
   cp "$dir/summary.json" "$dir"/actor-*.stats.json "$cells/$name/"
   unset last
 done
+learner_bench
 printf 'load after (uptime)\t%s\n' "$(uptime)" >>"$machine"
 
-"$bin/learner" scaling report --runs "$cells" --learner-bench "$work/learner-bench.json" \
-  --prior-bench "$work/prior-bench.json" --machine "$machine" --out "$out"
+cp "$work/learner-bench.json" "$work/prior-bench.json" "$machine" "$cells/"
+"$bin/learner" scaling report --runs "$cells" --learner-bench "$cells/learner-bench.json" \
+  --prior-bench "$cells/prior-bench.json" --machine "$cells/machine.tsv" --out "$out"

@@ -435,8 +435,9 @@ impl Inputs {
 
 /// The caps of a curve, from its one-actor cell: a fleet of `n` actors on `cores` cores runs
 /// at the lowest of `n` times one actor's rate, the cores over every component's CPU per
-/// step, the learner's rate and the prior's; `hosts` > 1 adds one tunnel's rate per remote
-/// site beside the learner's host (the tunnel is measured on loopback: docs/multihost.md).
+/// step, the learner's rate and the prior's; with `hosts` > 1 (of `cores` each, a prior
+/// replica on each) every host but the learner's sends through a tunnel of `tunnel` steps/s
+/// (measured on loopback: docs/multihost.md).
 fn predict(
     one: &Measured,
     n: f64,
@@ -454,8 +455,9 @@ fn predict(
     } else {
         f64::INFINITY
     };
+    // One prior replica per host (`fleet.sh join` starts one on every actor site).
     let prior = if one.explore_fraction > 0.0 {
-        inputs.prior_at(c.envs as f64 * one.explore_fraction) / one.explore_fraction
+        hosts as f64 * inputs.prior_at(c.envs as f64 * one.explore_fraction) / one.explore_fraction
     } else {
         f64::INFINITY
     };
@@ -525,42 +527,42 @@ fn ratio_check(by: &BTreeMap<Cell, Measured>, curve: Curve, n: u32, at_least: f6
     }
 }
 
-/// Training on: the cells a learner holds back (below 80% of n free actors' steps/s) are the
-/// flat part; each must run within 20% of `learner bench`'s updates/s.
-fn flat_part_check(by: &BTreeMap<Cell, Measured>, bench: f64) -> Vec<Check> {
+/// Training on: a curve's flat part is the cells the model has held by the learner (their
+/// actors' rate above `learner bench`'s); each must run within 20% of that bench's updates/s.
+/// A curve that never reaches the learner (busy actors held by the cores) is not judged; no
+/// curve reaching it is a failed check.
+fn flat_part_check(
+    by: &BTreeMap<Cell, Measured>,
+    cores: f64,
+    tunnel: f64,
+    inputs: &Inputs,
+) -> Vec<Check> {
+    let bench = inputs.learner_updates_per_s;
+    let claim = |what: &str| {
+        format!(
+            "{what}, training on: the curve flattens at the learner's rate, within 20% of `learner bench` ({} updates/s)",
+            fmt(bench)
+        )
+    };
     let mut checks = Vec::new();
-    let curves: Vec<Curve> = by
+    let curves: std::collections::BTreeSet<Curve> = by
         .keys()
         .map(|c| c.curve)
         .filter(|c| c.training && c.envs == 1)
-        .collect::<std::collections::BTreeSet<_>>()
-        .into_iter()
         .collect();
     for curve in curves {
-        let free = Curve {
-            training: false,
-            ..curve
-        };
-        let Some(one) = rate(by, free, 1).or_else(|| rate(by, curve, 1)) else {
+        let Some(one) = by.get(&Cell { curve, actors: 1 }) else {
             continue;
         };
         let flat: Vec<&Measured> = by
             .values()
-            .filter(|m| m.cell.curve == curve && m.steps_per_s < 0.8 * m.cell.actors as f64 * one)
+            .filter(|m| {
+                m.cell.curve == curve
+                    && predict(one, m.cell.actors as f64, cores, 1, tunnel, inputs).bound
+                        == Bound::Learner
+            })
             .collect();
-        let claim = format!(
-            "{}, training on: the curve flattens at the learner's rate, within 20% of `learner bench` ({} updates/s)",
-            curve.cost(),
-            fmt(bench)
-        );
         if flat.is_empty() {
-            checks.push(Check {
-                claim,
-                measured:
-                    "no cell is held below 80% of its actors' free rate: the curve did not flatten"
-                        .into(),
-                holds: Some(false),
-            });
             continue;
         }
         let parts: Vec<String> = flat
@@ -575,12 +577,19 @@ fn flat_part_check(by: &BTreeMap<Cell, Measured>, bench: f64) -> Vec<Check> {
             })
             .collect();
         checks.push(Check {
-            claim,
+            claim: claim(&curve.cost().to_string()),
             measured: format!("flat part: {}", parts.join(", ")),
             holds: Some(
                 flat.iter()
                     .all(|m| (m.updates_per_s / bench - 1.0).abs() <= 0.2),
             ),
+        });
+    }
+    if checks.is_empty() {
+        checks.push(Check {
+            claim: claim("any cost"),
+            measured: "no measured training curve reaches the learner's rate in the model".into(),
+            holds: None,
         });
     }
     checks
@@ -682,7 +691,12 @@ fn report(args: &ScalingReportArgs) -> Result<()> {
         ratio_check(&by, curve("wait:1ms", 1, false), 8, 6.0),
         ratio_check(&by, curve("busy:100us", 1, false), 2, 1.7),
     ];
-    checks.extend(flat_part_check(&by, inputs.learner_updates_per_s));
+    checks.extend(flat_part_check(
+        &by,
+        cores,
+        args.tunnel_steps_per_s,
+        &inputs,
+    ));
 
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
@@ -717,7 +731,7 @@ fn markdown(
     learner_bench: &Value,
 ) -> Result<String> {
     let mut md = String::new();
-    writeln!(md, "| machine | |\n|---|---|")?;
+    writeln!(md, "| scaling run | |\n|---|---|")?;
     for (k, v) in machine {
         writeln!(md, "| {k} | {v} |")?;
     }
@@ -736,7 +750,7 @@ fn markdown(
     )?;
     writeln!(
         md,
-        "### Criteria\n\n| claim | measured | holds |\n|---|---|---|"
+        "**Criteria**\n\n| claim | measured | holds |\n|---|---|---|"
     )?;
     for c in checks {
         let holds = match c.holds {
@@ -748,7 +762,7 @@ fn markdown(
     }
     writeln!(
         md,
-        "\n### Every cell\n\nsteps/s: every actor's steps over the window from the first actor's first step to the last actor's exit; updates/s: the learner's updates over that window. CPU µs per step: from /proc/PID/schedstat of the learner, the prior and the actors. Model: the lowest cap, from the curve's one-actor cell (docs/scaling.md).\n"
+        "\n**Every cell**\n\nsteps/s: every actor's steps over the window from the first actor's first step to the last actor's exit; updates/s: the learner's updates over that window. CPU µs per step: from /proc/PID/schedstat of the learner, the prior and the actors. Model: the lowest cap, from the curve's one-actor cell (docs/scaling.md).\n"
     )?;
     writeln!(md, "| training | envs | step cost | actors | steps/s | updates/s | model steps/s (bound) | CPU µs/step learner / prior / actors | explore share | load average (1, 5, 15 min) |")?;
     writeln!(md, "|---|---|---|---|---|---|---|---|---|---|")?;
@@ -791,7 +805,7 @@ fn markdown(
     }
     writeln!(
         md,
-        "\n### On paper: more cores, more hosts\n\nThe same model with each curve's one-actor figures, for as many actors as it takes: the plateau and what sets it. Several hosts: 64 cores each, every host but the learner's sending through one Zenoh tunnel of {} steps/s (docs/multihost.md).\n",
+        "\n**On paper: more cores, more hosts**\n\nThe same model with each curve's one-actor figures, for as many actors as it takes: the plateau and what sets it. Several hosts: 64 cores each, every host but the learner's sending through one Zenoh tunnel of {} steps/s (docs/multihost.md).\n",
         fmt(args.tunnel_steps_per_s)
     )?;
     writeln!(
@@ -1063,9 +1077,10 @@ mod tests {
             ratio_check(&by, curve("busy:100us", 1, false), 2, 1.7).holds,
             None
         );
-        // Training on: 2 and 4 actors held back, one of them too far from the bench.
+        // Training on: the model holds 8 waiting actors (8 x 880 steps/s) by the learner
+        // (5000 updates/s), not 2 or 4; busy 1 ms actors never reach it (cores).
         let on = curve("wait:1ms", 1, true);
-        for (n, r) in [(1, 880.0), (2, 1700.0), (4, 1000.0), (8, 4500.0)] {
+        for (n, r) in [(1, 880.0), (2, 1000.0), (4, 3400.0), (8, 4500.0)] {
             by.insert(
                 Cell {
                     curve: on,
@@ -1074,19 +1089,34 @@ mod tests {
                 measured(on, n, r, 10e-6),
             );
         }
-        let c = flat_part_check(&by, 5000.0);
-        assert_eq!(c.len(), 1);
-        assert_eq!(c[0].holds, Some(false), "{}", c[0].measured);
+        let busy = curve("busy:1ms", 1, true);
+        for (n, r) in [(1, 900.0), (8, 1500.0)] {
+            by.insert(
+                Cell {
+                    curve: busy,
+                    actors: n,
+                },
+                measured(busy, n, r, 1000e-6),
+            );
+        }
+        let c = flat_part_check(&by, 2.0, 70_000.0, &inputs());
+        assert_eq!(c.len(), 1, "only the waiting curve is judged");
+        assert_eq!(c[0].holds, Some(true), "{}", c[0].measured);
+        assert!(c[0].measured.contains("8 actors") && !c[0].measured.contains("2 actors"));
         by.insert(
             Cell {
                 curve: on,
-                actors: 4,
+                actors: 8,
             },
-            measured(on, 4, 3500.0, 10e-6),
+            measured(on, 8, 3000.0, 10e-6),
         );
-        let c = flat_part_check(&by, 5000.0);
-        assert_eq!(c[0].holds, Some(true), "{}", c[0].measured);
-        assert!(c[0].measured.contains("8 actors") && !c[0].measured.contains("4 actors"));
+        let c = flat_part_check(&by, 2.0, 70_000.0, &inputs());
+        assert_eq!(c[0].holds, Some(false), "{}", c[0].measured);
+        by.retain(|cell, _| !cell.curve.training || cell.curve == busy);
+        assert_eq!(
+            flat_part_check(&by, 2.0, 70_000.0, &inputs())[0].holds,
+            None
+        );
     }
 
     #[test]

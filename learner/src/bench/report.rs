@@ -273,6 +273,10 @@ pub fn render(path: &Path) -> Result<String> {
         )?;
     }
 
+    writeln!(
+        md,
+        "\n## Scaling\n\nWhat more actors buy when environment steps cost something (steps/s and learner updates/s against actors, the model beside them, and what a larger deployment must replicate first) is measured by `scripts/scaling.sh`, not by this script: [docs/scaling.md](docs/scaling.md)."
+    )?;
     writeln!(md, "\n## Every figure and its command\n")?;
     for r in &records {
         writeln!(md, "### {}\n\n```sh\n{}\n```\n", r.kind, r.command)?;
