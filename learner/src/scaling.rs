@@ -875,7 +875,8 @@ fn plot(
     let panels = root.split_evenly((1, 2));
     let rates: Vec<f64> = by.values().map(|m| m.steps_per_s).collect();
     let lo = rates.iter().cloned().fold(f64::INFINITY, f64::min).max(1.0) / 1.5;
-    let hi = rates.iter().cloned().fold(0.0, f64::max).max(lo * 2.0) * 1.5;
+    // Room above the highest curve for the legend.
+    let hi = rates.iter().cloned().fold(0.0, f64::max).max(lo * 2.0) * 10.0;
     let all_curves: Vec<Curve> = by
         .keys()
         .map(|c| c.curve)
@@ -890,26 +891,27 @@ fn plot(
     }
     for (panel, training) in panels.iter().zip([false, true]) {
         let title = if training {
-            "training on (1 update per step)"
+            "training on, 1 update per step"
         } else {
             "training off"
         };
         let mut chart = ChartBuilder::on(panel)
             .caption(
-                format!("env steps/s against actors, {title}"),
+                format!("steps/s, {title} (dashed: model)"),
                 ("sans-serif", 22),
             )
             .margin(14)
             .x_label_area_size(44)
             .y_label_area_size(80)
-            .build_cartesian_2d((0.9f64..9.0f64).log_scale(), (lo..hi).log_scale())
+            .build_cartesian_2d(-0.15f64..3.15f64, (lo..hi).log_scale())
             .map_err(draw_err)?;
         chart
             .configure_mesh()
             .x_desc("actors (one environment copy each)")
             .y_desc("env steps/s")
-            .x_labels(8)
-            .x_label_formatter(&|x| format!("{x:.0}"))
+            // x is log2(actors): ticks at 1, 2, 4, 8.
+            .x_labels(4)
+            .x_label_formatter(&|x| format!("{:.0}", 2f64.powf(*x)))
             .y_label_formatter(&|y| fmt(*y))
             .label_style(("sans-serif", 15))
             .draw()
@@ -919,12 +921,12 @@ fn plot(
             let points: Vec<(f64, f64)> = by
                 .values()
                 .filter(|m| m.cell.curve == *curve)
-                .map(|m| (m.cell.actors as f64, m.steps_per_s))
+                .map(|m| ((m.cell.actors as f64).log2(), m.steps_per_s))
                 .collect();
             chart
                 .draw_series(LineSeries::new(points.clone(), colour.stroke_width(2)))
                 .map_err(draw_err)?
-                .label(format!("{} measured", curve.label()))
+                .label(format!("step cost {}", curve.label()))
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(3))
                 });
@@ -937,25 +939,19 @@ fn plot(
             }) {
                 let model: Vec<(f64, f64)> = (0..=30)
                     .map(|i| 2f64.powf(i as f64 / 10.0))
-                    .map(|n| (n, predict(one, n, cores, 1, tunnel, inputs).steps_per_s))
+                    .map(|n| {
+                        let p = predict(one, n, cores, 1, tunnel, inputs);
+                        (n.log2(), p.steps_per_s)
+                    })
                     .collect();
                 chart
                     .draw_series(DashedLineSeries::new(model, 8, 6, colour.stroke_width(2)))
-                    .map_err(draw_err)?
-                    .label(format!("{} model", curve.label()))
-                    .legend(move |(x, y)| {
-                        plotters::element::DashedPathElement::new(
-                            vec![(x, y), (x + 20, y)],
-                            5,
-                            3,
-                            colour.stroke_width(2),
-                        )
-                    });
+                    .map_err(draw_err)?;
             }
         }
         chart
             .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
+            .position(SeriesLabelPosition::UpperRight)
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK)
             .label_font(("sans-serif", 14))
