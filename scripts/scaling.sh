@@ -125,7 +125,8 @@ for line in "${plan[@]}"; do
   printf '%s\n' "$line" >"$cells/$name/cell.tsv"
   printf '%s\t%s\t%s\t%s\n' "${last[${pids[0]}]:-0}" "${last[${pids[1]}]:-0}" "$actors_ns" "$load" \
     >"$cells/$name/measure.tsv"
-  cp "$dir/summary.json" "$dir"/actor-*.stats.json "$cells/$name/"
+  # (-p: summary.json's time is when the learner finished, the end of the cell's window.)
+  cp -p "$dir/summary.json" "$dir"/actor-*.stats.json "$cells/$name/"
   unset last
 done
 learner_bench

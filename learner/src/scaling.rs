@@ -297,29 +297,37 @@ fn load_cell(dir: &Path) -> Result<Measured> {
             cell.curve.cost()
         );
     }
-    // The window from the first actor's first step to the last actor's exit, on one clock.
-    let (mut steps, mut first, mut last) = (0u64, f64::INFINITY, f64::NEG_INFINITY);
+    // The window from the first actor's first step to the end of the run, on one clock: the
+    // last actor's exit or the learner's (summary.json's mtime, when the script kept it), as a
+    // learner that ingests slower than actors produce takes their queued steps afterwards.
+    let (mut first, mut last) = (f64::INFINITY, f64::NEG_INFINITY);
     for id in 0..cell.actors {
         let name = format!("actor-{id}.stats.json");
         let v: Value = serde_json::from_str(&read(&name)?)
             .with_context(|| format!("{what}/{name} is not JSON"))?;
-        let (Some(n), Some(start), Some(wall)) = (
-            v["steps"].as_u64(),
-            v["start_unix_s"].as_f64(),
-            v["wall_s"].as_f64(),
-        ) else {
-            bail!("{what}/actor-{id}.stats.json lacks steps, start_unix_s or wall_s");
+        let (Some(start), Some(wall)) = (v["start_unix_s"].as_f64(), v["wall_s"].as_f64()) else {
+            bail!("{what}/{name} lacks start_unix_s or wall_s");
         };
         if v["step_cost"].as_str() != Some(cell.curve.cost().to_string().as_str()) {
-            bail!("{what}/actor-{id}.stats.json: the actor paid another step cost than the cell's");
+            bail!("{what}/{name}: the actor paid another step cost than the cell's");
         }
-        steps += n;
         first = first.min(start);
         last = last.max(start + wall);
     }
+    if let Some(learner_end) = std::fs::metadata(dir.join("summary.json"))
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map(|d| d.as_secs_f64())
+        // (A copy made without keeping the time is younger than the run: ignore it.)
+        .filter(|&t| t < last + 60.0)
+    {
+        last = last.max(learner_end);
+    }
+    let steps = summary.transitions;
     let window = last - first;
     if window.is_nan() || window <= 0.0 || steps == 0 {
-        bail!("{what}: the actors stepped nothing");
+        bail!("{what}: the learner received nothing");
     }
     let m = read("measure.tsv")?;
     let f: Vec<&str> = m.trim_end().splitn(4, '\t').collect();
@@ -762,7 +770,7 @@ fn markdown(
     }
     writeln!(
         md,
-        "\n**Every cell**\n\nsteps/s: every actor's steps over the window from the first actor's first step to the last actor's exit; updates/s: the learner's updates over that window. CPU µs per step: from /proc/PID/schedstat of the learner, the prior and the actors. Model: the lowest cap, from the curve's one-actor cell (docs/scaling.md).\n"
+        "\n**Every cell**\n\nsteps/s: the transitions the learner received over the window from the first actor's first step to the end of the run (the last of the actors' and the learner's exits); updates/s: the learner's updates over that window. CPU µs per step: from /proc/PID/schedstat of the learner, the prior and the actors. Model: the lowest cap, from the curve's one-actor cell (docs/scaling.md).\n"
     )?;
     writeln!(md, "| training | envs | step cost | actors | steps/s | updates/s | model steps/s (bound) | CPU µs/step learner / prior / actors | explore share | load average (1, 5, 15 min) |")?;
     writeln!(md, "|---|---|---|---|---|---|---|---|---|---|")?;
