@@ -8,22 +8,18 @@
 //! The last stdout line is one JSON object of the figures.
 
 use anyhow::{bail, Context, Result};
-use clap::Parser;
+use common::bench::ActorFigures;
 use common::ddpg::{new_actor, DdpgConfig};
 use common::domain::Domain;
-use common::explore::{fallback_action, Choice, Method};
-use common::ipc::{self, PriorClient};
+use common::explore::Method;
+use common::ipc::{self, PriorClient, Transition};
 use common::nn::Mlp;
 use common::prior_model::PriorModel;
-use common::train::{greedy_action, ActorEnv, WireTransition};
+use common::train::{ActorCore, ActorRun, NoPrior, PriorSource};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-#[derive(Parser, Debug)]
-#[command(
-    name = "actor bench",
-    about = "Environment steps per second of one actor (policy only; prior in-process vs IPC)"
-)]
+#[derive(clap::Args, Debug)]
 pub struct BenchArgs {
     /// The trained prior (its domain is the benchmark's domain).
     #[arg(long)]
@@ -42,34 +38,29 @@ pub struct BenchArgs {
     fleet: Option<String>,
 }
 
-/// Where exploratory actions come from.
-enum PriorSource<'a> {
-    /// eps 0: never asked.
-    None,
-    InProcess(&'a PriorModel),
-    Ipc(&'a mut PriorClient),
-}
-
-/// Steps `envs` copies for about `seconds` and returns steps per second.
+/// Steps `envs` copies with the actor core for about `seconds` and returns steps per second.
 fn steps_per_s(
     domain: &Domain,
     policy: &Mlp<f32>,
     envs: u32,
     eps: f64,
-    mut prior: PriorSource,
+    prior: &mut dyn PriorSource,
     seconds: f64,
 ) -> Result<f64> {
-    let mut envs: Vec<ActorEnv> = (0..envs)
-        .map(|copy| ActorEnv::new(0, copy, domain, Method::Cap, 0.0, 7))
-        .collect();
-    let mut pending: Vec<WireTransition> = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
-    let mut prior_states = Vec::with_capacity(envs.len());
-    let mut prior_seeds = Vec::with_capacity(envs.len());
-    let mut prior_slots = Vec::with_capacity(envs.len());
-    let timeout = Duration::from_secs(2);
+    // eps_start = eps over an endless schedule: every episode explores with `eps`.
+    let run = ActorRun {
+        domain,
+        method: Method::Cap,
+        seed: 7,
+        episodes: u64::MAX,
+        eps_start: eps,
+        action_noise: 0.0,
+    };
+    let mut core = ActorCore::new(0, envs, &run);
+    let mut acted = Vec::with_capacity(envs as usize);
+    let mut pending: Vec<Transition> = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
     let warmup = Duration::from_secs_f64((seconds * 0.1).min(0.5));
     let mut steps = 0u64;
-    let mut unanswered = 0u64;
     let start = Instant::now();
     let mut timed_from: Option<(Instant, u64)> = None;
     loop {
@@ -77,68 +68,27 @@ fn steps_per_s(
         match timed_from {
             None if now - start >= warmup => timed_from = Some((now, steps)),
             Some((t0, s0)) if (now - t0).as_secs_f64() >= seconds => {
-                if unanswered > 0 {
-                    bail!("{unanswered} prior requests went unanswered: the figure would be wrong");
+                if core.prior_fallbacks() > 0 {
+                    bail!(
+                        "{} prior requests went unanswered: the figure would be wrong",
+                        core.prior_fallbacks()
+                    );
                 }
                 return Ok((steps - s0) as f64 / (now - t0).as_secs_f64());
             }
             _ => {}
         }
-        // The actor's step, as in main.rs.
-        for env in envs.iter_mut().filter(|e| e.at_episode_start()) {
-            env.begin_episode(eps, 0);
-        }
-        let choices: Vec<Choice> = envs.iter_mut().map(|e| e.choose()).collect();
-        prior_states.clear();
-        prior_seeds.clear();
-        prior_slots.clear();
-        for (i, c) in choices.iter().enumerate() {
-            if let Choice::Prior { seed } = c {
-                prior_states.push(envs[i].state());
-                prior_seeds.push(*seed);
-                prior_slots.push(i);
-            }
-        }
-        let mut actions: Vec<[f64; 2]> = choices
-            .iter()
-            .zip(&envs)
-            .map(|(c, e)| match *c {
-                Choice::Greedy { noise } => greedy_action(policy, e.scaled_state(), noise),
-                Choice::Uniform(a) => a,
-                Choice::Prior { seed } => fallback_action(seed),
-            })
-            .collect();
-        if !prior_slots.is_empty() {
-            match &mut prior {
-                PriorSource::None => bail!("eps 0 asked the prior"),
-                PriorSource::InProcess(model) => {
-                    let answer = model.sample_batch(&prior_states, &prior_seeds);
-                    for (k, &i) in prior_slots.iter().enumerate() {
-                        actions[i] = answer[k];
-                    }
-                }
-                PriorSource::Ipc(client) => {
-                    match client.request(&prior_states, &prior_seeds, timeout)? {
-                        Some(answer) => {
-                            for (k, &i) in prior_slots.iter().enumerate() {
-                                let a = answer[k];
-                                actions[i] = [a[0] as f64, a[1] as f64];
-                            }
-                        }
-                        None => unanswered += 1,
-                    }
-                }
-            }
-        }
-        for (env, (action, choice)) in envs.iter_mut().zip(actions.iter().zip(&choices)) {
-            let (wire, finished) = env.apply(*action, choice.source(), 0)?;
+        // The actor's round without the learner: act, step, batch the transitions.
+        core.select_actions(policy, 0, 0, prior)?;
+        acted.clear();
+        core.step(0, &mut acted)?;
+        for a in &acted {
             steps += 1;
-            pending.push(wire);
-            if pending.len() >= ipc::MAX_TRANSITIONS_PER_MSG || finished.is_some() {
+            pending.push(a.transition);
+            if pending.len() >= ipc::MAX_TRANSITIONS_PER_MSG || a.episode.is_some() {
                 std::hint::black_box(&pending);
                 pending.clear();
             }
-            std::hint::black_box(finished);
         }
     }
 }
@@ -151,23 +101,18 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let model = PriorModel::load(&args.model)?;
     let domain = model.domain.clone();
     let policy = new_actor(&DdpgConfig::default());
-    let mut fig = serde_json::Map::new();
-    let mut put = |k: String, v: f64| {
-        fig.insert(k, serde_json::json!(v));
+    let mut fig = ActorFigures {
+        eps: args.eps,
+        domain: domain.name().to_string(),
+        ..ActorFigures::default()
     };
-    for envs in [1u32, 64] {
-        let v = steps_per_s(&domain, &policy, envs, 0.0, PriorSource::None, args.seconds)?;
-        put(format!("policy_envs{envs}_steps_per_s"), v);
-        let v = steps_per_s(
-            &domain,
-            &policy,
-            envs,
-            args.eps,
-            PriorSource::InProcess(&model),
-            args.seconds,
-        )?;
-        put(format!("prior_inprocess_envs{envs}_steps_per_s"), v);
-    }
+    let s = args.seconds;
+    fig.policy_envs1_steps_per_s = steps_per_s(&domain, &policy, 1, 0.0, &mut NoPrior, s)?;
+    fig.policy_envs64_steps_per_s = steps_per_s(&domain, &policy, 64, 0.0, &mut NoPrior, s)?;
+    fig.prior_inprocess_envs1_steps_per_s =
+        steps_per_s(&domain, &policy, 1, args.eps, &mut &model, s)?;
+    fig.prior_inprocess_envs64_steps_per_s =
+        steps_per_s(&domain, &policy, 64, args.eps, &mut &model, s)?;
 
     let bin = match &args.prior_bin {
         Some(b) => b.clone(),
@@ -179,11 +124,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .fleet
         .clone()
         .unwrap_or_else(|| format!("abench{}", std::process::id()));
-    let measured = (|| -> Result<Vec<(u32, f64)>> {
-        let mut server = common::ipc::PriorServeChild::spawn(&bin, &args.model, &fleet)?;
+    let measured = (|| -> Result<[f64; 2]> {
+        let mut server = common::bench::PriorServeChild::spawn(&bin, &args.model, &fleet)?;
         let node = ipc::open_node(&fleet, 0, "actor-bench")?;
         let result = (|| {
             let mut client = PriorClient::new(&node, &fleet, 0)?;
+            client.set_timeout(Duration::from_secs(2));
             // Wait until the server's connection is seen.
             let deadline = Instant::now() + Duration::from_secs(10);
             while client
@@ -195,62 +141,32 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 }
                 std::thread::sleep(Duration::from_millis(10));
             }
-            let mut out = Vec::new();
-            for envs in [1u32, 64] {
-                let v = steps_per_s(
-                    &domain,
-                    &policy,
-                    envs,
-                    args.eps,
-                    PriorSource::Ipc(&mut client),
-                    args.seconds,
-                )?;
-                out.push((envs, v));
-            }
-            Ok(out)
+            Ok([
+                steps_per_s(&domain, &policy, 1, args.eps, &mut client, args.seconds)?,
+                steps_per_s(&domain, &policy, 64, args.eps, &mut client, args.seconds)?,
+            ])
         })();
         server.stop();
         result
     })();
     let removed = ipc::purge_fleet(&fleet)?;
     tracing::debug!("fleet {fleet}: purged {removed} files");
-    for (envs, v) in measured? {
-        put(format!("prior_ipc_envs{envs}_steps_per_s"), v);
-    }
-    let get = |fig: &serde_json::Map<String, serde_json::Value>, k: &str| {
-        fig[k].as_f64().unwrap_or(f64::NAN)
-    };
-    let ratios = [
-        (
-            "ipc_over_inprocess_envs1",
-            get(&fig, "prior_ipc_envs1_steps_per_s")
-                / get(&fig, "prior_inprocess_envs1_steps_per_s"),
-        ),
-        (
-            "ipc_over_inprocess_envs64",
-            get(&fig, "prior_ipc_envs64_steps_per_s")
-                / get(&fig, "prior_inprocess_envs64_steps_per_s"),
-        ),
-        (
-            "policy_envs64_over_envs1",
-            get(&fig, "policy_envs64_steps_per_s") / get(&fig, "policy_envs1_steps_per_s"),
-        ),
-    ];
-    for (k, v) in ratios {
-        fig.insert(k.to_string(), serde_json::json!(v));
-    }
-    fig.insert("eps".into(), serde_json::json!(args.eps));
-    fig.insert("domain".into(), serde_json::json!(domain.name()));
+    let [ipc1, ipc64] = measured?;
+    fig.prior_ipc_envs1_steps_per_s = ipc1;
+    fig.prior_ipc_envs64_steps_per_s = ipc64;
+    fig.ipc_over_inprocess_envs1 = ipc1 / fig.prior_inprocess_envs1_steps_per_s;
+    fig.ipc_over_inprocess_envs64 = ipc64 / fig.prior_inprocess_envs64_steps_per_s;
+    fig.policy_envs64_over_envs1 = fig.policy_envs64_steps_per_s / fig.policy_envs1_steps_per_s;
     eprintln!(
         "steps/s: policy {:.0} (1 env) / {:.0} (64); prior in-process {:.0} / {:.0}; prior IPC {:.0} / {:.0} (eps {})",
-        get(&fig, "policy_envs1_steps_per_s"),
-        get(&fig, "policy_envs64_steps_per_s"),
-        get(&fig, "prior_inprocess_envs1_steps_per_s"),
-        get(&fig, "prior_inprocess_envs64_steps_per_s"),
-        get(&fig, "prior_ipc_envs1_steps_per_s"),
-        get(&fig, "prior_ipc_envs64_steps_per_s"),
+        fig.policy_envs1_steps_per_s,
+        fig.policy_envs64_steps_per_s,
+        fig.prior_inprocess_envs1_steps_per_s,
+        fig.prior_inprocess_envs64_steps_per_s,
+        ipc1,
+        ipc64,
         args.eps
     );
-    println!("{}", serde_json::Value::Object(fig));
+    println!("{}", serde_json::to_string(&fig)?);
     Ok(())
 }
