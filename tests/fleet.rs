@@ -185,6 +185,7 @@ fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
             seed: 2,
             lockstep: true,
             learner: &["--warmup", "64"],
+            step_cost: None,
         },
     );
     ok(&fleet.run("wait", &[]));
