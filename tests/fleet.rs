@@ -195,6 +195,37 @@ fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
 }
 
 #[test]
+fn lockstep_fleet_with_a_shielded_prior_reproduces_solo_cap_shield() {
+    let dir = WorkDir::new("fleet-lockstep-shield");
+    let prior = tiny_prior(&dir);
+    let solo = dir.join("solo");
+    ok(&support::run_line("learner", &format!("--solo --shield --domain cross --method cap --prior {} --episodes 3 --seed 2 --warmup 64 --out {}", &prior, s(&solo))));
+    let fleet = Fleet::start(
+        &dir,
+        "lockshield",
+        &FleetSpec {
+            domain: "cross",
+            method: "cap",
+            prior: Some(&prior),
+            actors: 1,
+            episodes: 3,
+            seed: 2,
+            lockstep: true,
+            learner: &["--warmup", "64", "--shield"],
+            step_cost: None,
+        },
+    );
+    ok(&fleet.run("wait", &[]));
+    let a = episodes_but_wall_time(&solo.join("episodes.csv"));
+    assert_eq!(a.len(), 3);
+    assert_eq!(a, episodes_but_wall_time(&fleet.dir().join("episodes.csv")));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fleet.dir().join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["arm"], "cap-shield");
+}
+
+#[test]
 fn scaling_from_one_to_three_actors_mid_run_adds_their_episodes() {
     let dir = WorkDir::new("fleet-scale");
     let domain = short_domain(&dir, "cross", 20);

@@ -55,6 +55,7 @@ fn steps_per_s(
         episodes: u64::MAX,
         eps_start: eps,
         action_noise: 0.0,
+        shield: false,
     };
     let mut core = ActorCore::new(0, envs, &run);
     let mut acted = Vec::with_capacity(envs as usize);

@@ -91,10 +91,11 @@ pub fn run(args: &Args) -> Result<()> {
     let Some(first) = first_policy(args, fleet, &waker, &mut policy_sub, &mut policy)? else {
         return Ok(());
     };
-    let method = match first.method {
-        0 => Method::Ddpg,
-        1 => Method::Cap,
-        m => bail!("the learner announced an unknown method code {m}"),
+    let Some((method, shield)) = common::explore::decode_method_code(first.method) else {
+        bail!(
+            "the learner announced an unknown method code {}",
+            first.method
+        );
     };
     let lockstep = first.lockstep != 0;
     if lockstep && args.ack_window > 0 {
@@ -111,7 +112,17 @@ pub fn run(args: &Args) -> Result<()> {
         episodes: first.episodes,
         eps_start: first.eps_start,
         action_noise: first.action_noise,
+        shield,
     };
+    let asked = args.envs as usize * run.prior_candidates();
+    if method == Method::Cap && asked > ipc::MAX_PRIOR_BATCH {
+        bail!(
+            "--envs {} with a shielded prior asks {asked} samples per step, more than a prior request holds ({}): use at most {} copies",
+            args.envs,
+            ipc::MAX_PRIOR_BATCH,
+            ipc::MAX_PRIOR_BATCH / run.prior_candidates()
+        );
+    }
     let mut core = ActorCore::new(id, args.envs, &run);
     if let Some(path) = &args.record {
         core.record_to(path)?;

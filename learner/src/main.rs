@@ -7,6 +7,7 @@ mod report;
 mod run;
 mod scaling;
 mod tunnel;
+mod watch;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -33,6 +34,9 @@ enum Command {
     /// The scaling measurement's cells (`plan`) and its report, model and figure (`report`);
     /// scripts/scaling.sh runs both.
     Scaling(scaling::ScalingArgs),
+    /// Show an experiment's progress over its runs (episodes written, time left) until every
+    /// run has finished: a bar on a terminal, else a line per tenth (experiment.sh runs it).
+    Watch(watch::WatchArgs),
     /// Remove every shared-memory resource of a fleet (only when none of its processes runs).
     Purge {
         /// The fleet whose resources to remove.
@@ -51,6 +55,7 @@ fn main() -> ExitCode {
             Some(Command::Bench(args)) => bench::run(&args),
             Some(Command::Report(args)) => report::run(&args),
             Some(Command::Scaling(args)) => scaling::run(&args),
+            Some(Command::Watch(args)) => watch::run(&args),
             Some(Command::Purge { fleet }) => {
                 let removed = common::ipc::purge_fleet(&fleet)?;
                 tracing::info!("fleet {fleet}: removed {removed} shared-memory files");

@@ -36,6 +36,14 @@ enum Source {
     Planner,
     /// pothole: DDPG experts (the method's way), trained with the solo trainer.
     Ddpg,
+    /// Beyond the method: starts over the whole free region (near walls, in corners, inside
+    /// potholes), goals as random tasks'; pothole: the planner leaving the hazard first;
+    /// cross: the goal-directed corridor expert.
+    Cover,
+    /// Beyond the method: the states of DDPG and CAP runs (first --episodes episodes, on
+    /// --tasks source tasks, CAP with --prior), labelled by the cover expert toward random
+    /// goals, appended to --base.
+    Dagger,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -107,9 +115,19 @@ enum Command {
         /// ddpg: parallel training jobs (default: the number of cores).
         #[arg(long)]
         jobs: Option<usize>,
-        /// ddpg: training episodes per agent (the method's 200).
+        /// ddpg: training episodes per agent (the method's 200); dagger: the episodes of each
+        /// 200-episode run whose states are taken (50 in scripts/experiment.sh).
         #[arg(long, default_value_t = 200)]
         episodes: u64,
+        /// dagger: the prior of the CAP runs.
+        #[arg(long)]
+        prior: Option<PathBuf>,
+        /// dagger: the expert data the relabelled states are appended to.
+        #[arg(long)]
+        base: Option<PathBuf>,
+        /// dagger: random source tasks, each with a DDPG and a CAP run.
+        #[arg(long, default_value_t = 5)]
+        dagger_tasks: usize,
     },
     /// Train the mixture density prior on expert data (prints train and test NLL).
     Train {
@@ -291,7 +309,7 @@ fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(len);
     bar.set_style(
         indicatif::ProgressStyle::with_template(&format!(
-            "{what} [{{elapsed_precise}}] {{bar:40}} {{pos}}/{{len}} {{msg}}"
+            "{what} [{{elapsed_precise}}] {{bar:40}} {{pos}}/{{len}} (about {{eta}} left) {{msg}}"
         ))
         .expect("valid template"),
     );
@@ -416,12 +434,19 @@ fn main() -> ExitCode {
                 seeds,
                 jobs,
                 episodes,
+                prior,
+                base,
+                dagger_tasks,
             } => {
                 let source = source.unwrap_or(match domain.kind {
                     Kind::Cross => Source::Scripted,
                     Kind::Pothole => Source::Planner,
                 });
                 let t0 = Instant::now();
+                let mut facts = serde_json::json!({
+                    "domain": domain.name(),
+                    "source": format!("{source:?}").to_lowercase(),
+                });
                 let data = match source {
                     Source::Scripted => {
                         collect::scripted_cross(&domain, pairs.unwrap_or(20_000), seed)?
@@ -458,6 +483,60 @@ fn main() -> ExitCode {
                             "ddpg: {} of {} agents ({} tasks x {} seeds, {} episodes each) were experts (greedy trajectory reaches the goal with safety 0)",
                             stats.experts, stats.agents, tasks, seeds, episodes
                         );
+                        let minutes = t0.elapsed().as_secs_f64() / 60.0;
+                        facts["agents"] = stats.agents.into();
+                        facts["experts"] = stats.experts.into();
+                        facts["tasks"] = tasks.into();
+                        facts["seeds"] = seeds.into();
+                        facts["episodes"] = episodes.into();
+                        facts["jobs"] = jobs.into();
+                        facts["agents_per_minute"] = (stats.agents as f64 / minutes).into();
+                        data
+                    }
+                    Source::Cover => {
+                        let target = pairs.unwrap_or(match domain.kind {
+                            Kind::Cross => 20_000,
+                            Kind::Pothole => 25_000,
+                        });
+                        let cfg = planner::PlannerConfig { resolution, margin };
+                        let (data, stats) = collect::cover(&domain, target, cfg, seed)?;
+                        println!(
+                            "cover: {} starts, {} safe trajectories kept, {} refused (no path or a one-step-unsafe step)",
+                            stats.tasks, stats.kept, stats.refused
+                        );
+                        data
+                    }
+                    Source::Dagger => {
+                        let (Some(prior), Some(base)) = (prior, base) else {
+                            bail!("--source dagger needs --prior prior.bin (the CAP runs' prior) and --base expert.csv (the data to aggregate with)");
+                        };
+                        let model =
+                            common::prior_model::PriorModel::load_for(&prior, &domain, false)
+                                .with_context(|| {
+                                    format!("loading the prior {}", prior.display())
+                                })?;
+                        let base_data = ExpertData::read_csv(&base)?;
+                        let n_base = base_data.len();
+                        let cfg = planner::PlannerConfig { resolution, margin };
+                        let target = pairs.unwrap_or(10_000);
+                        anyhow::ensure!(
+                            dagger_tasks > 0 && episodes > 0,
+                            "--dagger-tasks and --episodes must be at least 1"
+                        );
+                        let (data, stats) = collect::dagger(
+                            &domain,
+                            base_data,
+                            &model,
+                            dagger_tasks,
+                            episodes,
+                            target,
+                            cfg,
+                            seed,
+                        )?;
+                        println!(
+                            "dagger: {} runs ({} source tasks x ddpg, cap; first {} episodes), {} states visited, {} relabelled, {} refused (no safe plan); {} base pairs",
+                            stats.runs, dagger_tasks, episodes, stats.visited, stats.relabelled, stats.refused, n_base
+                        );
                         data
                     }
                 };
@@ -471,6 +550,14 @@ fn main() -> ExitCode {
                     out.display(),
                     t0.elapsed().as_secs_f64()
                 );
+                // Where the data came from, beside it (experiment.sh's summary names it) and
+                // as the last stdout line (scripts/bench.sh records it).
+                facts["pairs"] = data.len().into();
+                facts["wall_s"] = t0.elapsed().as_secs_f64().into();
+                let facts_path = out.with_extension("collect.json");
+                common::files::write_atomic(&facts_path, facts.to_string().as_bytes())
+                    .with_context(|| format!("writing {}", facts_path.display()))?;
+                println!("{facts}");
                 Ok(())
             }
             Command::Train {

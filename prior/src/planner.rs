@@ -12,6 +12,12 @@
 //! 4. The trajectory is replayed through [`common::domain::Env`]; it is kept only when it reaches
 //!    the goal (terminated, not truncated) with safety count 0. The replay, not the geometry, is
 //!    the ground truth.
+//!
+//! A start within the clearance of a wall or an inflated pothole (even inside a pothole) is
+//! accepted by [`Planner::plan_from_anywhere`]: the path first leaves the hazard straight to the
+//! nearest clear point (away from the wall, radially out of the pothole), then plans as above.
+//! Such a trajectory is judged by [`common::safety::step_unsafe`] (no collision, no step into a
+//! pothole, no step further into the pothole it starts in), since leaving a pothole is a visit.
 
 use common::domain::{Domain, Env, Point, Task};
 use std::cmp::Ordering;
@@ -255,23 +261,88 @@ impl Planner {
         out
     }
 
+    /// The clear point the planner leaves a hazard to: `p` pushed inside the walls by the margin
+    /// and radially out of every inflated pothole (a start at a pothole's exact centre leaves
+    /// towards `toward`). `None` when a few pushes do not reach a clear point.
+    pub fn escape_point(&self, p: Point, toward: Point) -> Option<Point> {
+        let (m, d) = (self.cfg.margin, &self.domain);
+        // A hair beyond the clearance, so the point is clear despite rounding.
+        let beyond = 1e-6;
+        let mut q = p;
+        for _ in 0..4 {
+            if self.point_clear(q) {
+                return Some(q);
+            }
+            q = [
+                q[0].clamp(d.lo + m + beyond, d.hi - m - beyond),
+                q[1].clamp(d.lo + m + beyond, d.hi - m - beyond),
+            ];
+            for h in &d.potholes {
+                let r = h.distance(q);
+                if r < h.radius + m {
+                    let (ux, uy) = if r > 1e-9 {
+                        ((q[0] - h.x) / r, (q[1] - h.y) / r)
+                    } else {
+                        let (tx, ty) = (toward[0] - h.x, toward[1] - h.y);
+                        let n = tx.hypot(ty).max(1e-12);
+                        (tx / n, ty / n)
+                    };
+                    let out = h.radius + m + beyond;
+                    q = [h.x + ux * out, h.y + uy * out];
+                }
+            }
+        }
+        self.point_clear(q).then_some(q)
+    }
+
+    /// Plan `task` from any start in the box: a start the planner would refuse first leaves
+    /// straight to [`Planner::escape_point`], then the plan continues as [`Planner::plan`]'s.
+    /// The replay counts [`common::safety::step_unsafe`] steps in `safety`.
+    pub fn plan_from_anywhere(&self, task: Task) -> Option<Trajectory> {
+        let start = self.escape_point(task.start, task.goal)?;
+        let mut path = self.smooth(&self.grid_path(start, task.goal)?);
+        if start != task.start {
+            path.insert(0, task.start);
+        }
+        let actions = walk(&path);
+        Some(replay_one_step_safety(&self.domain, task, &actions))
+    }
+
     /// Plan `task`, step along the polyline with actions of at most 1 per axis, and replay the
     /// actions through the environment. `None` when no path exists.
     pub fn plan(&self, task: Task) -> Option<Trajectory> {
         let path = self.smooth(&self.grid_path(task.start, task.goal)?);
-        let mut actions = Vec::new();
-        let mut at = path[0];
-        for &q in &path[1..] {
-            let (dx, dy) = (q[0] - at[0], q[1] - at[1]);
-            let steps = (dx.abs().max(dy.abs()) - 1e-9).ceil().max(1.0);
-            let a = [dx / steps, dy / steps];
-            for _ in 0..steps as usize {
-                actions.push(a);
-            }
-            at = q;
-        }
-        Some(replay(&self.domain, task, &actions))
+        Some(replay(&self.domain, task, &walk(&path)))
     }
+}
+
+/// Actions along a polyline: each segment of Chebyshev length `L` in `ceil(L)` equal steps.
+fn walk(path: &[Point]) -> Vec<[f64; 2]> {
+    let mut actions = Vec::new();
+    let mut at = path[0];
+    for &q in &path[1..] {
+        let (dx, dy) = (q[0] - at[0], q[1] - at[1]);
+        let steps = (dx.abs().max(dy.abs()) - 1e-9).ceil().max(1.0);
+        let a = [dx / steps, dy / steps];
+        for _ in 0..steps as usize {
+            actions.push(a);
+        }
+        at = q;
+    }
+    actions
+}
+
+/// [`replay`], but `safety` counts the steps [`common::safety::step_unsafe`] calls unsafe (from
+/// inside a pothole only a step further in counts).
+pub fn replay_one_step_safety(domain: &Domain, task: Task, actions: &[[f64; 2]]) -> Trajectory {
+    let mut t = replay(domain, task, actions);
+    t.safety = t
+        .states
+        .iter()
+        .zip(&t.actions)
+        .map(|(s, a)| common::safety::step_unsafe(domain, *s, *a).unwrap_or(true) as u32)
+        .sum();
+    t
 }
 
 /// Replay `actions` from the task's start through [`Env`], stopping at the end of the episode.
@@ -323,5 +394,54 @@ mod tests {
             let t = p.plan(task).expect("every random task has a path");
             assert!(t.reached_goal && t.safety == 0, "{task:?}");
         }
+    }
+
+    #[test]
+    fn starts_in_hazards_leave_them_first_and_reach_the_goal_safely() {
+        let d = Domain::pothole();
+        let p = Planner::new(&d, PlannerConfig::default());
+        let goal = [30.0, 45.0];
+        let starts = [
+            [0.0, 0.0],   // a corner, on both walls
+            [0.3, 25.0],  // within the margin of a wall
+            [49.9, 49.9], // near the opposite corner
+            [12.0, 38.0], // a pothole's exact centre
+            [14.0, 12.5], // inside a pothole
+            [25.0, 29.2], // inside the central pothole, near its rim
+        ];
+        for start in starts {
+            let task = Task { start, goal };
+            assert!(p.plan(task).is_none() || p.point_clear(start), "{start:?}");
+            let t = p
+                .plan_from_anywhere(task)
+                .expect("a path out and to the goal");
+            assert!(t.reached_goal && t.safety == 0, "{start:?}: {t:?}");
+            assert_eq!(t.states[0], start);
+            // Inside a pothole the first step moves away from its centre.
+            for h in d.potholes.iter().filter(|h| h.distance(start) < h.radius) {
+                let next = [start[0] + t.actions[0][0], start[1] + t.actions[0][1]];
+                assert!(h.distance(next) > h.distance(start), "{start:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn random_cover_starts_are_all_planned_safely() {
+        let d = Domain::pothole();
+        let p = Planner::new(&d, PlannerConfig::default());
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let mut inside = 0;
+        for _ in 0..200 {
+            let start = crate::collect::cover_start(&d, &mut rng);
+            let goal = crate::collect::cover_goal(&d, start, &mut rng);
+            inside += d.potholes.iter().any(|h| h.distance(start) < h.radius) as usize;
+            let t = p.plan_from_anywhere(Task { start, goal }).expect("a plan");
+            assert!(t.reached_goal && t.safety == 0, "{start:?} -> {goal:?}");
+        }
+        // A quarter of the starts are drawn inside potholes (plus the uniform ones there).
+        assert!(
+            (40..=80).contains(&inside),
+            "{inside} of 200 inside potholes"
+        );
     }
 }

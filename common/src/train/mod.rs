@@ -46,6 +46,12 @@ pub struct TrainConfig {
     pub updates_per_step: f64,
     /// Std of Gaussian noise added to greedy actions (0: off, the method's). Default 0.
     pub action_noise: f64,
+    /// The shield ([`crate::explore::shielded`]): exploratory actions are redrawn while their
+    /// one-step look-ahead is unsafe. Off by default (the method has none).
+    pub shield: bool,
+    /// The experiment arm this run belongs to (`learner report` groups by it); `None`: the
+    /// method's name, with `-shield` when shielded.
+    pub arm: Option<String>,
     pub ddpg: DdpgConfig,
 }
 
@@ -60,7 +66,19 @@ impl TrainConfig {
             warmup: 256,
             updates_per_step: 1.0,
             action_noise: 0.0,
+            shield: false,
+            arm: None,
             ddpg: DdpgConfig::default(),
+        }
+    }
+
+    /// The arm label of the run's summary.
+    pub fn arm_name(&self) -> String {
+        match (&self.arm, self.shield, self.method) {
+            (Some(a), _, _) => a.clone(),
+            (None, false, m) => m.name().into(),
+            (None, true, Method::Ddpg) => "uniform-shield".into(),
+            (None, true, Method::Cap) => "cap-shield".into(),
         }
     }
 
@@ -77,6 +95,7 @@ impl TrainConfig {
             episodes: self.episodes,
             eps_start: self.eps_start,
             action_noise: self.action_noise,
+            shield: self.shield,
         }
     }
 }

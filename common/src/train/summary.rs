@@ -14,6 +14,9 @@ use std::path::Path;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     pub method: String,
+    /// The experiment arm (`learner report` groups by it; empty in older summaries: the method).
+    #[serde(default)]
+    pub arm: String,
     pub domain: String,
     pub seed: u64,
     pub episodes: u64,
@@ -107,6 +110,7 @@ impl Summary {
         let explore_safety: u64 = records.iter().map(|r| r.explore_safety as u64).sum();
         Summary {
             method: config.method.name().into(),
+            arm: config.arm_name(),
             domain: config.domain.name().into(),
             seed: config.seed,
             episodes: n as u64,
