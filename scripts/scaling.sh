@@ -125,8 +125,9 @@ for line in "${plan[@]}"; do
   printf '%s\n' "$line" >"$cells/$name/cell.tsv"
   printf '%s\t%s\t%s\t%s\n' "${last[${pids[0]}]:-0}" "${last[${pids[1]}]:-0}" "$actors_ns" "$load" \
     >"$cells/$name/measure.tsv"
-  # (-p: summary.json's time is when the learner finished, the end of the cell's window.)
+  # summary.json's time is when the learner finished: the end of the cell's window.
   cp -p "$dir/summary.json" "$dir"/actor-*.stats.json "$cells/$name/"
+  stat -c %.9Y "$dir/summary.json" >"$cells/$name/learner_end.txt"
   unset last
 done
 learner_bench

@@ -314,14 +314,22 @@ fn load_cell(dir: &Path) -> Result<Measured> {
         first = first.min(start);
         last = last.max(start + wall);
     }
-    if let Some(learner_end) = std::fs::metadata(dir.join("summary.json"))
-        .and_then(|m| m.modified())
-        .ok()
-        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
-        .map(|d| d.as_secs_f64())
-        // (A copy made without keeping the time is younger than the run: ignore it.)
-        .filter(|&t| t < last + 60.0)
-    {
+    // learner_end.txt: the script's reading of summary.json's time; else the file's own time,
+    // unless a copy that did not keep it made it younger than the run.
+    let learner_end = match std::fs::read_to_string(dir.join("learner_end.txt")) {
+        Ok(text) => Some(
+            text.trim()
+                .parse::<f64>()
+                .with_context(|| format!("{what}/learner_end.txt is not a time in seconds"))?,
+        ),
+        Err(_) => std::fs::metadata(dir.join("summary.json"))
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map(|d| d.as_secs_f64())
+            .filter(|&t| t < last + 60.0),
+    };
+    if let Some(learner_end) = learner_end {
         last = last.max(learner_end);
     }
     let steps = summary.transitions;
