@@ -23,10 +23,23 @@ fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory()
             actors: 2,
             episodes: 40,
             seed: 4,
+            // A tiny step cost: the fleet passes it to every actor, which pays and records it.
+            step_cost: Some("wait:1us"),
             ..FleetSpec::default()
         },
     );
     ok(&fleet.run("wait", &[]));
+    for actor in 0..2 {
+        let stats: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(fleet.dir().join(format!("actor-{actor}.stats.json")))
+                .unwrap(),
+        )
+        .unwrap();
+        assert_eq!(stats["step_cost"], "wait:1us", "actor {actor}");
+    }
+    assert!(std::fs::read_to_string(fleet.dir().join("fleet.conf"))
+        .unwrap()
+        .contains("step_cost=wait:1us"));
     let rows = episodes(&fleet.dir().join("episodes.csv"));
     assert!(rows.len() >= 40, "{} episodes", rows.len());
     for actor in [0, 1] {
@@ -46,6 +59,7 @@ fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory()
     let s = summary(&fleet.dir());
     assert_eq!(s["sequence_gaps"], 0);
     assert_eq!(s["method"], "cap");
+    assert_eq!(s["step_cost"], "wait:1us");
     let steps: u64 = rows.iter().map(|r| r.length as u64).sum();
     assert!(s["transitions"].as_u64().unwrap() >= steps);
     // Exploratory steps happened and were answered by the prior (no fallbacks in a healthy fleet).
@@ -171,6 +185,7 @@ fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
             seed: 2,
             lockstep: true,
             learner: &["--warmup", "64"],
+            step_cost: None,
         },
     );
     ok(&fleet.run("wait", &[]));
@@ -197,6 +212,7 @@ fn lockstep_fleet_with_a_shielded_prior_reproduces_solo_cap_shield() {
             seed: 2,
             lockstep: true,
             learner: &["--warmup", "64", "--shield"],
+            step_cost: None,
         },
     );
     ok(&fleet.run("wait", &[]));

@@ -8,13 +8,13 @@ use crate::outbox::{Outbox, Outgoing};
 use crate::Args;
 use anyhow::{bail, Result};
 use common::ddpg::{new_actor, DdpgConfig};
+use common::domain::{Action, Point};
 use common::explore::Method;
 use common::ipc::{
     self, ControlSubscriber, CreditSubscriber, Delivery, ExperiencePublisher, PolicyHeader,
     PolicySubscriber, PriorClient, Progress, Wake, Waker,
 };
 use common::nn::Mlp;
-use common::domain::{Action, Point};
 use common::train::{ActorCore, ActorRun, PriorSource};
 use std::time::{Duration, Instant};
 
@@ -142,8 +142,9 @@ pub fn run(args: &Args) -> Result<()> {
         patience: LOCKSTEP_PRIOR_PATIENCE,
     };
     let prior: &mut dyn PriorSource = if lockstep { &mut patient } else { &mut prior };
+    let domain = args.domain.clone().with_step_cost(args.step_cost);
     let run = ActorRun {
-        domain: &args.domain,
+        domain: &domain,
         method,
         seed: first.seed,
         episodes: first.episodes,
@@ -179,6 +180,8 @@ pub fn run(args: &Args) -> Result<()> {
     let mut acted = Vec::with_capacity(args.envs as usize);
     let mut waited_for_learner = 0u64;
     let start = Instant::now();
+    // The same instant on the wall clock: a fleet's actors' windows line up (scripts/scaling.sh).
+    let start_unix_s = ipc::unix_ns() as f64 * 1e-9;
     common::cli::write_ready_file(args.ready_file.as_deref())?;
     tracing::info!(fleet = %fleet, id, envs = args.envs, %method, lockstep, "actor running");
 
@@ -237,8 +240,7 @@ pub fn run(args: &Args) -> Result<()> {
             }
         }
         // Act (the prior answers all exploratory copies in one request) and step.
-        let fell_back =
-            core.select_actions(&policy.net, policy.version, begun_elsewhere, prior)?;
+        let fell_back = core.select_actions(&policy.net, policy.version, begun_elsewhere, prior)?;
         if fell_back > 0 {
             let total = core.prior_fallbacks();
             if total == fell_back as u64 || total / 1000 != (total - fell_back as u64) / 1000 {
@@ -352,6 +354,8 @@ pub fn run(args: &Args) -> Result<()> {
             "steps_per_s": progress.steps_produced as f64 / wall_s.max(1e-9),
             "held_s": held_total.as_secs_f64(),
             "ack_window": args.ack_window,
+            "step_cost": domain.step_cost,
+            "start_unix_s": start_unix_s,
             "resent": publisher.resent(),
             "prior_fallbacks": core.prior_fallbacks(),
             "ack_round_trip_us": percentiles(publisher.round_trips_us()),

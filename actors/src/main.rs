@@ -44,6 +44,10 @@ pub struct Args {
     /// `cross`, `pothole`, or the path of a TOML domain file (must equal the learner's).
     #[arg(long, value_parser = common::cli::parse_domain, default_value = "cross")]
     domain: Domain,
+    /// What every environment step costs, replacing the domain file's `step_cost`: `none`,
+    /// `busy:100us` (CPU work), `wait:1ms` (sleeping). For scaling measurements only.
+    #[arg(long, value_parser = common::step_cost::parse_step_cost)]
+    step_cost: Option<common::step_cost::StepCost>,
     /// Environment copies stepped together (their prior requests share one batch).
     #[arg(long, default_value_t = 1)]
     envs: u32,

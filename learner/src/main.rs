@@ -5,6 +5,7 @@ mod bench;
 mod fleet;
 mod report;
 mod run;
+mod scaling;
 mod tunnel;
 mod watch;
 
@@ -30,6 +31,9 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Aggregate finished runs into summary.json, summary.md and PNG figures.
     Report(report::ReportArgs),
+    /// The scaling measurement's cells (`plan`) and its report, model and figure (`report`);
+    /// scripts/scaling.sh runs both.
+    Scaling(scaling::ScalingArgs),
     /// Show an experiment's progress over its runs (episodes written, time left) until every
     /// run has finished: a bar on a terminal, else a line per tenth (experiment.sh runs it).
     Watch(watch::WatchArgs),
@@ -50,6 +54,7 @@ fn main() -> ExitCode {
         match cli.command {
             Some(Command::Bench(args)) => bench::run(&args),
             Some(Command::Report(args)) => report::run(&args),
+            Some(Command::Scaling(args)) => scaling::run(&args),
             Some(Command::Watch(args)) => watch::run(&args),
             Some(Command::Purge { fleet }) => {
                 let removed = common::ipc::purge_fleet(&fleet)?;

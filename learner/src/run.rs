@@ -21,6 +21,11 @@ pub struct RunArgs {
     /// `cross`, `pothole`, or the path of a TOML domain file.
     #[arg(long, value_parser = common::cli::parse_domain, default_value = "cross")]
     domain: Domain,
+    /// What every environment step costs, replacing the domain file's `step_cost` (`none`,
+    /// `busy:100us`, `wait:1ms`): solo runs pay it; a fleet learner records in summary.json
+    /// what its actors were given. For scaling measurements only.
+    #[arg(long, value_parser = common::step_cost::parse_step_cost)]
+    step_cost: Option<common::step_cost::StepCost>,
     /// Exploration: `ddpg` (uniform) or `cap` (samples of the prior).
     #[arg(long, default_value = "ddpg")]
     method: Method,
@@ -128,7 +133,8 @@ impl RunArgs {
         ] {
             anyhow::ensure!(v.is_finite() && v > 0.0, "{name} must be a positive number");
         }
-        let mut c = TrainConfig::new(self.domain.clone(), self.method, self.episodes, self.seed);
+        let domain = self.domain.clone().with_step_cost(self.step_cost);
+        let mut c = TrainConfig::new(domain, self.method, self.episodes, self.seed);
         c.eps_start = self.eps_start;
         c.warmup = self.warmup.max(self.batch as u64);
         c.updates_per_step = self.updates_per_step;

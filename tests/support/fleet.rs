@@ -19,6 +19,8 @@ pub struct FleetSpec<'a> {
     pub episodes: u64,
     pub seed: u64,
     pub lockstep: bool,
+    /// `--step-cost` (none when absent).
+    pub step_cost: Option<&'a str>,
     /// The learner's own flags (after `--`).
     pub learner: &'a [&'a str],
 }
@@ -33,6 +35,7 @@ impl Default for FleetSpec<'_> {
             episodes: 40,
             seed: 1,
             lockstep: false,
+            step_cost: None,
             learner: &[],
         }
     }
@@ -58,6 +61,9 @@ impl FleetSpec<'_> {
         ]);
         if self.lockstep {
             a.push("--lockstep".into());
+        }
+        if let Some(c) = self.step_cost {
+            a.extend(["--step-cost".into(), c.into()]);
         }
         if !self.learner.is_empty() {
             a.push("--".into());
