@@ -18,36 +18,8 @@ use rand::SeedableRng;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-pub struct TrainArgs {
-    pub data: PathBuf,
-    pub domain: Domain,
-    pub components: usize,
-    pub out: PathBuf,
-    pub epochs: usize,
-    pub patience: usize,
-    pub batch: usize,
-    pub lr: f64,
-    pub layers: usize,
-    pub width: usize,
-    pub test_fraction: f64,
-    pub seed: u64,
-    pub restarts: usize,
-    /// Learning-rate schedule (`common::mdn::FitConfig`): reduce by `lr_factor` after
-    /// `lr_patience` epochs without progress (0: constant); progress = test NLL better by
-    /// more than `min_delta`.
-    pub lr_patience: usize,
-    pub lr_factor: f64,
-    pub min_lr: f64,
-    pub min_delta: f64,
-    /// Output layer initialisation ([`init_output_layer`]).
-    pub init_shrink: f64,
-    pub init_sd: f64,
-    /// Restarts are first trained this many epochs each; only the best continues (0: every
-    /// restart is trained to the end).
-    pub screen_epochs: usize,
-    /// Epochs of mean-only training first (`common::mdn::FitConfig::warmup_epochs`).
-    pub warmup_epochs: usize,
-}
+/// The flags of `prior train` (prior/src/cmd/train.rs).
+pub use crate::cmd::train::TrainArgs;
 
 /// The per-epoch log's path: beside the model, `<model>.nll.csv`.
 pub fn nll_log_path(model: &Path) -> PathBuf {

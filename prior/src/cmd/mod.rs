@@ -1,0 +1,8 @@
+//! One module per `prior` subcommand: its flags (`Args`) and its `run`.
+
+pub mod collect;
+pub mod evaluate;
+pub mod plot;
+pub mod sample;
+pub mod serve;
+pub mod train;

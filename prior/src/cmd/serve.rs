@@ -1,0 +1,39 @@
+//! Serve the prior to a fleet's actors over iceoryx2 request-response.
+
+use crate::serve;
+use anyhow::Result;
+use common::domain::Domain;
+use common::prior_model::PriorModel;
+use std::path::PathBuf;
+
+/// The flags of `prior serve`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct ServeArgs {
+    /// The trained prior.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// The fleet to serve (every service name starts with it).
+    #[arg(long)]
+    pub fleet: String,
+    /// Write this file once the server port is open (scripts wait for it).
+    #[arg(long)]
+    pub ready_file: Option<PathBuf>,
+    /// The fleet's domain (cross, pothole or a TOML domain file): a model trained for
+    /// another domain is refused. fleet.sh passes it.
+    #[arg(long, value_parser = common::cli::parse_domain)]
+    pub domain: Option<Domain>,
+}
+
+pub fn run(args: &ServeArgs) -> Result<()> {
+    let ServeArgs {
+        model,
+        fleet,
+        ready_file,
+        domain,
+    } = args.clone();
+    let m = PriorModel::load(&model)?;
+    if let Some(d) = &domain {
+        serve::check_domain(&m, &model, d)?;
+    }
+    serve::run(&m, &fleet, ready_file.as_deref())
+}
