@@ -1,0 +1,202 @@
+//! The Adam optimiser on flat `f32` parameter vectors.
+
+use serde::{Deserialize, Serialize};
+
+use super::*;
+
+/// Adam hyper-parameters.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AdamConfig {
+    /// Learning rate (step size). Default 1e-3.
+    pub lr: f64,
+    /// Decay rate of the first-moment (mean) estimate. Default 0.9.
+    pub beta1: f64,
+    /// Decay rate of the second-moment (uncentred variance) estimate. Default 0.999.
+    pub beta2: f64,
+    /// Added to the bias-corrected sqrt of the second moment. Default 1e-8.
+    pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
+    }
+}
+
+impl AdamConfig {
+    pub fn with_lr(lr: f64) -> Self {
+        AdamConfig {
+            lr,
+            ..Default::default()
+        }
+    }
+}
+
+/// Adam (Kingma & Ba 2015, Algorithm 1) on a flat `f32` parameter vector:
+/// `m = b1 m + (1-b1) g; v = b2 v + (1-b2) g²; p -= lr * (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps)`.
+/// The whole state is serialisable for checkpoints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Adam {
+    pub config: AdamConfig,
+    /// First-moment estimates, one per parameter.
+    pub m: Vec<f32>,
+    /// Second-moment estimates, one per parameter.
+    pub v: Vec<f32>,
+    /// Number of steps taken.
+    pub t: u64,
+}
+
+/// Subnormal values to zero (NaN and everything else unchanged). Applied to Adam's moments:
+/// the first moment of a parameter whose gradient stays 0 (a dead ReLU unit) decays into the
+/// subnormal range and then sticks at the smallest subnormal forever (`0.9 * 2^-149` rounds back
+/// to `2^-149`), and every operation on a subnormal costs a microcode assist (~100 cycles) on
+/// x86. Flushing changes a parameter step by at most `lr * 1e-38 / eps`, i.e. nothing.
+#[inline(always)]
+pub(super) fn flush(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE {
+        0.0
+    } else {
+        x
+    }
+}
+
+/// [`Adam::update`] compiled for the widest vectors of [`crate::gemm::current`]'s kernel (the
+/// same IEEE operations at any width, so the same bits; tested in `ddpg.rs`).
+fn adam_update(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    use crate::gemm::Kernel;
+    match crate::gemm::current() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `current` only returns kernels this CPU supports.
+        Kernel::Avx512 => unsafe { adam_update_512(k, p, g, m, v) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        Kernel::Avx2 => unsafe { adam_update_256(k, p, g, m, v) },
+        _ => Adam::update(k, p, g, m, v),
+    }
+}
+
+/// # Safety
+/// The CPU supports AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn adam_update_512(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    Adam::update(k, p, g, m, v)
+}
+
+/// # Safety
+/// The CPU supports AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn adam_update_256(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    Adam::update(k, p, g, m, v)
+}
+
+/// Per-step constants, computed in f64 then used in f32.
+pub(super) struct AdamStep {
+    pub(super) b1: f32,
+    pub(super) b2: f32,
+    pub(super) one_m_b1: f32,
+    pub(super) one_m_b2: f32,
+    /// lr / (1 - b1^t)
+    pub(super) step: f32,
+    /// 1 / sqrt(1 - b2^t)
+    pub(super) inv_sqrt_bc2: f32,
+    pub(super) eps: f32,
+}
+
+impl Adam {
+    pub fn new(num_params: usize, config: AdamConfig) -> Self {
+        Adam {
+            config,
+            m: vec![0.0; num_params],
+            v: vec![0.0; num_params],
+            t: 0,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.m.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.m.is_empty()
+    }
+
+    pub(super) fn begin_step(&mut self) -> AdamStep {
+        self.t += 1;
+        let cfg = self.config;
+        let t = self.t.min(i32::MAX as u64) as i32;
+        let bc1 = 1.0 - cfg.beta1.powi(t);
+        let bc2 = 1.0 - cfg.beta2.powi(t);
+        AdamStep {
+            b1: cfg.beta1 as f32,
+            b2: cfg.beta2 as f32,
+            one_m_b1: (1.0 - cfg.beta1) as f32,
+            one_m_b2: (1.0 - cfg.beta2) as f32,
+            step: (cfg.lr / bc1) as f32,
+            inv_sqrt_bc2: (1.0 / bc2.sqrt()) as f32,
+            eps: cfg.eps as f32,
+        }
+    }
+
+    /// The element-wise update (a plain loop; the compiler vectorises it).
+    #[inline(always)]
+    fn update(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len());
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = flush(k.b1 * *m + k.one_m_b1 * g);
+            *v = flush(k.b2 * *v + k.one_m_b2 * g * g);
+            *p -= k.step * *m / (v.sqrt() * k.inv_sqrt_bc2 + k.eps);
+        }
+    }
+
+    /// One Adam step with bias correction.
+    pub fn step(&mut self, params: &mut [f32], grads: &[f32]) {
+        assert_eq!(
+            params.len(),
+            self.m.len(),
+            "Adam::step: params length != optimiser size"
+        );
+        assert_eq!(
+            grads.len(),
+            self.m.len(),
+            "Adam::step: grads length != optimiser size"
+        );
+        let k = self.begin_step();
+        adam_update(&k, params, grads, &mut self.m, &mut self.v);
+    }
+
+    /// One step on an `Mlp<f32>` in place, `grads` in the flat order of [`Mlp::backward`].
+    pub fn step_mlp(&mut self, mlp: &mut Mlp<f32>, grads: &[f32]) {
+        assert_eq!(
+            mlp.num_params(),
+            self.m.len(),
+            "Adam::step_mlp: network size != optimiser size"
+        );
+        assert_eq!(
+            grads.len(),
+            self.m.len(),
+            "Adam::step_mlp: grads length != optimiser size"
+        );
+        let k = self.begin_step();
+        let mut o = 0;
+        for l in &mut mlp.layers {
+            for part in [l.w.as_mut_slice(), l.b.as_mut_slice()] {
+                let n = part.len();
+                adam_update(
+                    &k,
+                    part,
+                    &grads[o..o + n],
+                    &mut self.m[o..o + n],
+                    &mut self.v[o..o + n],
+                );
+                o += n;
+            }
+        }
+    }
+}

@@ -1,0 +1,220 @@
+//! The products and element-wise passes of the layers: f32 through `crate::gemm`, f64 through
+//! nalgebra (see the module doc of common/src/nn/mod.rs).
+
+use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, Dyn};
+
+use super::*;
+
+#[inline]
+pub(super) fn c<T: Scalar>(x: f64) -> T {
+    T::of_f64(x)
+}
+
+/// nalgebra's `gemm` hands a dynamic `f32`/`f64` product to `matrixmultiply` only when the
+/// output's rows and columns and the left operand's rows and columns all exceed this; otherwise
+/// it runs its generic fallback: one `gemv` per output column, i.e. one `axcpy` per column of the
+/// left operand. That fallback walks a column as a slice of `(len - 1) * stride + 1` elements
+/// *times* its stride, so it reads out of bounds for a left operand (or output) whose row
+/// stride is not 1, e.g. a transposed view. Every product below therefore gives nalgebra's
+/// fallback only contiguous (column-major, unit row stride) left operands and outputs,
+/// transposing small operands explicitly into preallocated [`Scratch`] buffers; transposed views
+/// go only to `matrixmultiply` (which takes arbitrary strides) and to `tr_mul_to`, whose dot
+/// products index every element through both strides.
+pub(super) const NALGEBRA_SMALL: usize = 5;
+
+#[inline]
+pub(super) fn big(m: usize, n: usize, p: usize) -> bool {
+    m > NALGEBRA_SMALL && n > NALGEBRA_SMALL && p > NALGEBRA_SMALL
+}
+
+/// The transpose of a column-major `r×c` matrix as a strided `c×r` view (no copy).
+pub(super) fn tview<T: Scalar>(m: &DMatrix<T>) -> DMatrixView<'_, T, Dyn, Dyn> {
+    let (r, cc) = m.shape();
+    DMatrixView::<T, Dyn, Dyn>::from_slice_with_strides(m.as_slice(), cc, r, r.max(1), 1)
+}
+
+/// Reusable operand and result buffers for the products that need a contiguous transpose.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Scratch<T: Scalar> {
+    lhs: Vec<T>,
+    rhs: Vec<T>,
+    out: Vec<T>,
+}
+
+/// The transpose of `a` (`r×c`) written contiguously into `buf`, as a `c×r` view of it.
+pub(super) fn transposed<'b, T: Scalar>(a: &DMatrix<T>, buf: &'b mut Vec<T>) -> DMatrixView<'b, T> {
+    let (r, cc) = a.shape();
+    buf.clear();
+    buf.resize(r * cc, T::zero());
+    a.transpose_to(&mut DMatrixViewMut::from_slice(buf, cc, r));
+    DMatrixView::from_slice(buf, cc, r)
+}
+
+/// Rows of one AVX-512 register: an f32 product with fewer output rows than this but more
+/// columns is computed transposed, so that the kernels' registers fill.
+pub(super) const FAST_ROWS: usize = 16;
+
+/// `dst (c×r, column-major) = srcᵀ` for a column-major `r×c` `src`.
+pub(super) fn transpose_into<T: Copy>(src: &[T], r: usize, c: usize, dst: &mut [T]) {
+    assert!(
+        src.len() == r * c && dst.len() == r * c,
+        "transpose: not r×c"
+    );
+    if r == 0 || c == 0 {
+        return;
+    }
+    // column j of `src` is row j of `dst`: elements j, j + c, j + 2c, ...
+    for (j, col) in src.chunks_exact(r).enumerate() {
+        for (d, &v) in dst[j..].iter_mut().step_by(c).zip(col) {
+            *d = v;
+        }
+    }
+}
+
+/// `out (m×n) = a (m×p) * b (p×n)` (column-major slices).
+pub(super) fn gemm_nn<T: Scalar>(
+    out: &mut [T],
+    m: usize,
+    n: usize,
+    a: &DMatrix<T>,
+    b: &DMatrix<T>,
+) {
+    let p = a.ncols();
+    assert_eq!(
+        (a.nrows(), b.nrows(), b.ncols(), out.len()),
+        (m, p, n, m * n),
+        "gemm_nn: shape mismatch"
+    );
+    if T::HAS_FAST_GEMM {
+        T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), 1, p, out);
+        return;
+    }
+    let mut o = DMatrixViewMut::from_slice(out, m, n);
+    if m > NALGEBRA_SMALL {
+        // matrixmultiply if `n` and `p` are large too, else nalgebra's fallback on a
+        // contiguous `a` and output
+        o.gemm(T::one(), a, b, T::zero());
+    } else {
+        // few output rows: dot products of `a`'s rows with `b`'s columns
+        tview(a).tr_mul_to(b, &mut o);
+    }
+}
+
+/// `out (m×n) = a (m×p) * bᵀ` with `b` of shape `n×p`.
+pub(super) fn gemm_nt<T: Scalar>(
+    out: &mut [T],
+    m: usize,
+    n: usize,
+    a: &DMatrix<T>,
+    b: &DMatrix<T>,
+    s: &mut Scratch<T>,
+) {
+    let p = a.ncols();
+    assert_eq!(
+        (a.nrows(), b.nrows(), b.ncols(), out.len()),
+        (m, n, p, m * n),
+        "gemm_nt: shape mismatch"
+    );
+    if T::HAS_FAST_GEMM {
+        if m < FAST_ROWS && n >= FAST_ROWS {
+            // few output rows (an output layer's weights): outᵀ (n×m) = b aᵀ fills the registers
+            if m == 1 {
+                // a 1×n matrix and its n×1 transpose have the same storage
+                T::fast_gemm(n, m, p, b.as_slice(), a.as_slice(), m, 1, out);
+            } else {
+                s.out.clear();
+                s.out.resize(n * m, T::zero());
+                T::fast_gemm(n, m, p, b.as_slice(), a.as_slice(), m, 1, &mut s.out);
+                T::transpose(&s.out, n, m, out);
+            }
+        } else {
+            T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), n, 1, out);
+        }
+        return;
+    }
+    if big(m, n, p) {
+        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &tview(b), T::zero());
+    } else if m > NALGEBRA_SMALL {
+        let bt = transposed(b, &mut s.rhs);
+        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &bt, T::zero());
+    } else if n > NALGEBRA_SMALL {
+        // few output rows: outᵀ (n×m) = b aᵀ with `b` contiguous
+        let at = transposed(a, &mut s.lhs);
+        if m == 1 {
+            // a 1×n matrix and its n×1 transpose have the same storage
+            DMatrixViewMut::from_slice(out, n, m).gemm(T::one(), b, &at, T::zero());
+        } else {
+            s.out.clear();
+            s.out.resize(n * m, T::zero());
+            let mut ot = DMatrixViewMut::from_slice(&mut s.out, n, m);
+            ot.gemm(T::one(), b, &at, T::zero());
+            ot.transpose_to(&mut DMatrixViewMut::from_slice(out, m, n));
+        }
+    } else {
+        tview(a).tr_mul_to(&tview(b), &mut DMatrixViewMut::from_slice(out, m, n));
+    }
+}
+
+/// `out (m×n) = aᵀ * b` with `a` of shape `p×m`.
+pub(super) fn gemm_tn<T: Scalar>(
+    out: &mut [T],
+    m: usize,
+    n: usize,
+    a: &DMatrix<T>,
+    b: &DMatrix<T>,
+    s: &mut Scratch<T>,
+) {
+    let p = a.nrows();
+    assert_eq!(
+        (a.ncols(), b.nrows(), b.ncols(), out.len()),
+        (m, p, n, m * n),
+        "gemm_tn: shape mismatch"
+    );
+    if T::HAS_FAST_GEMM {
+        // the kernels want a contiguous left operand: aᵀ (a 1×m matrix is its own transpose)
+        if p == 1 {
+            T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), 1, p, out);
+        } else {
+            s.lhs.clear();
+            s.lhs.resize(m * p, T::zero());
+            T::transpose(a.as_slice(), p, m, &mut s.lhs);
+            T::fast_gemm(m, n, p, &s.lhs, b.as_slice(), 1, p, out);
+        }
+        return;
+    }
+    let mut o = DMatrixViewMut::from_slice(out, m, n);
+    if big(m, n, p) {
+        o.gemm(T::one(), &tview(a), b, T::zero());
+    } else if m > NALGEBRA_SMALL && p <= NALGEBRA_SMALL {
+        // short inner dimension: nalgebra's fallback on a contiguous aᵀ
+        if p == 1 {
+            // a 1×m matrix and its m×1 transpose have the same storage
+            o.gemm(
+                T::one(),
+                &DMatrixView::from_slice(a.as_slice(), m, 1),
+                b,
+                T::zero(),
+            );
+        } else {
+            let at = transposed(a, &mut s.lhs);
+            o.gemm(T::one(), &at, b, T::zero());
+        }
+    } else {
+        // dot products of `a`'s and `b`'s contiguous columns
+        a.tr_mul_to(b, &mut o);
+    }
+}
+
+/// `out[:, j] += bias` for every column, then the activation.
+pub(super) fn bias_act<T: Scalar>(out: &mut [T], bias: &[T], act: Activation) {
+    crate::gemm::wide(|| {
+        if !bias.is_empty() {
+            for col in out.chunks_exact_mut(bias.len()) {
+                for (o, &bi) in col.iter_mut().zip(bias) {
+                    *o += bi;
+                }
+            }
+        }
+        act.apply_in_place(out);
+    })
+}
