@@ -13,6 +13,8 @@
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+# shellcheck source=scripts/lib.sh
+source "$root/scripts/lib.sh"
 episodes=2000
 train_episodes=300
 window=8
@@ -26,12 +28,9 @@ while (($#)); do
   esac
 done
 
-if [[ -z "${MDNP_BIN:-}" ]]; then
-  (cd "$root" && cargo build --release --workspace --bins -q)
-  export MDNP_BIN=${CARGO_TARGET_DIR:-$root/target}/release
-fi
+mdnp_binaries
 "$root/scripts/fleet.sh" install-tunnel >/dev/null
-work=$(mktemp -d "${TMPDIR:-/tmp}/mdnp-bench-tunnel.XXXXXX")
+work=$(mdnp_workdir bench-tunnel)
 export MDNP_RUNS=$work/runs
 fleets=()
 cleanup() {

@@ -20,6 +20,8 @@
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+# shellcheck source=scripts/lib.sh
+source "$root/scripts/lib.sh"
 out=$root/BENCHMARKS.md
 episodes=150
 free_episodes=3000
@@ -42,15 +44,9 @@ while (($#)); do
   esac
 done
 
-if [[ -n "${MDNP_BIN:-}" ]]; then
-  bin=$MDNP_BIN
-else
-  (cd "$root" && cargo build --release --workspace --bins -q)
-  bin=${CARGO_TARGET_DIR:-$root/target}/release
-fi
-export MDNP_BIN=$bin
+mdnp_binaries
 
-work=$(mktemp -d "${TMPDIR:-/tmp}/mdnp-bench.XXXXXX")
+work=$(mdnp_workdir bench)
 export MDNP_RUNS=${MDNP_RUNS:-$work/runs}
 fleets=()
 cleanup() {

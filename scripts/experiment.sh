@@ -28,6 +28,8 @@
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+# shellcheck source=scripts/lib.sh
+source "$root/scripts/lib.sh"
 quick=0 seeds="" out=results actors="" parallel="" domains="cross pothole" episodes=200
 pairs="" epochs="" tag=exp async=0 solo=0 priors_from="" arms="ddpg cap"
 while (($#)); do
@@ -78,11 +80,7 @@ done
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
 results=$out/$mode
-if [[ -z "${MDNP_BIN:-}" ]]; then
-  echo "[build] cargo build --release"
-  (cd "$root" && cargo build --release --workspace --bins -q)
-  export MDNP_BIN="${CARGO_TARGET_DIR:-$root/target}/release"
-fi
+mdnp_binaries
 rm -rf "$results"
 mkdir -p "$results"
 export MDNP_RUNS="$results/runs"

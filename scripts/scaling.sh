@@ -19,6 +19,8 @@
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+# shellcheck source=scripts/lib.sh
+source "$root/scripts/lib.sh"
 quick=0 seconds=6 out=""
 while (($#)); do
   case "$1" in
@@ -30,15 +32,9 @@ while (($#)); do
   esac
 done
 
-if [[ -n "${MDNP_BIN:-}" ]]; then
-  bin=$MDNP_BIN
-else
-  (cd "$root" && cargo build --release --workspace --bins -q)
-  bin=${CARGO_TARGET_DIR:-$root/target}/release
-fi
-export MDNP_BIN=$bin
+mdnp_binaries
 
-work=$(mktemp -d "${TMPDIR:-/tmp}/mdnp-scaling.XXXXXX")
+work=$(mdnp_workdir scaling)
 export MDNP_RUNS=$work/runs
 [[ -n "$out" ]] || out=$root/runs/scaling
 mkdir -p "$out" "$MDNP_RUNS"

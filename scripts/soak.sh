@@ -15,6 +15,8 @@
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+# shellcheck source=scripts/lib.sh
+source "$root/scripts/lib.sh"
 fleet="$root/scripts/fleet.sh"
 runs=${MDNP_RUNS:-$root/runs}
 export MDNP_RUNS=$runs
@@ -28,11 +30,7 @@ if [[ -z "$name" || ! "$minutes" =~ ^[0-9]+$ || ! "$episodes" =~ ^[0-9]+$ ]]; th
 fi
 RANDOM=${SOAK_SEED:-$$}
 
-if [[ -z "${MDNP_BIN:-}" ]]; then
-  (cd "$root" && cargo build --release --workspace --bins -q)
-  MDNP_BIN="${CARGO_TARGET_DIR:-$root/target}/release"
-fi
-export MDNP_BIN
+mdnp_binaries
 work="$runs/$name-soak"
 mkdir -p "$work"
 # A small prior for the cap fleet and a short domain, so a fleet lasts tens of seconds.

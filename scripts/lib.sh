@@ -1,0 +1,20 @@
+# shellcheck shell=bash
+# What the scripts share (sourced, not run): `source "$root/scripts/lib.sh"` after setting root.
+# shellcheck disable=SC2154,SC2034  # root comes from the sourcing script, which uses bin
+
+# The binaries: $MDNP_BIN when set, else the workspace's release build (built now, into
+# CARGO_TARGET_DIR or target/). Exports MDNP_BIN and sets bin to it.
+mdnp_binaries() {
+  if [[ -z "${MDNP_BIN:-}" ]]; then
+    echo "[build] cargo build --release --workspace" >&2
+    (cd "$root" && cargo build --release --workspace --bins -q) >&2
+    MDNP_BIN="${CARGO_TARGET_DIR:-$root/target}/release"
+  fi
+  export MDNP_BIN
+  bin=$MDNP_BIN
+}
+
+# A fresh folder for one run of a script, named after it: `work=$(mdnp_workdir bench)`.
+mdnp_workdir() {
+  mktemp -d "${TMPDIR:-/tmp}/mdnp-$1.XXXXXX"
+}
