@@ -326,7 +326,7 @@ mod x86 {
 fn activate(v: f32, act: Activation) -> f32 {
     match act {
         Activation::Identity => v,
-        // the select of `bias_act` in nn.rs (a NaN maps to 0 there too)
+        // the select of `bias_act` in nn/products.rs (a NaN maps to 0 there too)
         Activation::Relu => {
             if v > 0.0 {
                 v

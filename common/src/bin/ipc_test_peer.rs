@@ -1,4 +1,4 @@
-//! `ipc_test_peer ROLE FLEET`: the other process of common/tests/ipc.rs's cross-process tests
+//! `ipc_test_peer ROLE FLEET`: the other process of common/tests/ipc_*.rs cross-process tests
 //! (not a user command). It prints `READY` once its ports are open, then plays its role:
 //! - `dead-learner`: takes one experience message, then stops consuming until killed;
 //! - `prior-server`: answers prior requests with `[state y, seed]` until the control stop
@@ -25,7 +25,7 @@ enum Role {
 #[derive(Parser, Debug)]
 #[command(
     name = "ipc_test_peer",
-    about = "The peer process of common/tests/ipc.rs"
+    about = "The peer process of common/tests/ipc_*.rs"
 )]
 struct Args {
     role: Role,
