@@ -32,15 +32,7 @@ mdnp_binaries
 "$root/scripts/fleet.sh" install-tunnel >/dev/null
 work=$(mdnp_workdir bench-tunnel)
 export MDNP_RUNS=$work/runs
-fleets=()
-cleanup() {
-  local f
-  for f in "${fleets[@]}"; do
-    "$root/scripts/fleet.sh" down "$f" >/dev/null 2>&1 || true
-  done
-  rm -rf "$work"
-}
-trap cleanup EXIT
+trap mdnp_cleanup EXIT
 fleet_sh() { "$root/scripts/fleet.sh" "$@" >/dev/null; }
 
 # bench KIND EPISODES local|acked|tunnel [learner flags...]

@@ -48,15 +48,7 @@ mdnp_binaries
 
 work=$(mdnp_workdir bench)
 export MDNP_RUNS=${MDNP_RUNS:-$work/runs}
-fleets=()
-cleanup() {
-  local f
-  for f in "${fleets[@]}"; do
-    "$root/scripts/fleet.sh" down "$f" >/dev/null 2>&1 || true
-  done
-  rm -rf "$work"
-}
-trap cleanup EXIT
+trap mdnp_cleanup EXIT
 
 records=$work/records.tsv
 : >"$records"

@@ -18,3 +18,14 @@ mdnp_binaries() {
 mdnp_workdir() {
   mktemp -d "${TMPDIR:-/tmp}/mdnp-$1.XXXXXX"
 }
+
+# The fleets a script started (it appends their names to `fleets`) go down and its work
+# folder is removed: `trap mdnp_cleanup EXIT`.
+fleets=()
+mdnp_cleanup() {
+  local f
+  for f in "${fleets[@]}"; do
+    "$root/scripts/fleet.sh" down "$f" >/dev/null 2>&1 || true
+  done
+  rm -rf "$work"
+}

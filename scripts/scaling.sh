@@ -38,15 +38,7 @@ work=$(mdnp_workdir scaling)
 export MDNP_RUNS=$work/runs
 [[ -n "$out" ]] || out=$root/runs/scaling
 mkdir -p "$out" "$MDNP_RUNS"
-fleets=()
-cleanup() {
-  local f
-  for f in "${fleets[@]}"; do
-    "$root/scripts/fleet.sh" down "$f" >/dev/null 2>&1 || true
-  done
-  rm -rf "$work"
-}
-trap cleanup EXIT
+trap mdnp_cleanup EXIT
 
 machine=$work/machine.tsv
 {

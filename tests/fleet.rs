@@ -167,15 +167,27 @@ fn async_fleet_is_held_to_the_rate_limit() {
     }
 }
 
-#[test]
-fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
-    let dir = WorkDir::new("fleet-lockstep-cap");
-    let prior = tiny_prior(&dir);
+/// A one-actor lockstep CAP fleet with the learner flags `flags` (after `--warmup 64`) gives
+/// `learner --solo` with the same flags episode for episode; returns the fleet's folder.
+fn lockstep_cap_equals_solo(dir: &WorkDir, label: &str, flags: &[&str]) -> std::path::PathBuf {
+    let prior = tiny_prior(dir);
     let solo = dir.join("solo");
-    ok(&support::run_line("learner", &format!("--solo --domain cross --method cap --prior {} --episodes 3 --seed 2 --warmup 64 --out {}", &prior, s(&solo))));
+    ok(&support::run_line(
+        "learner",
+        &format!(
+            "--solo {} --domain cross --method cap --prior {} --episodes 3 --seed 2 --warmup 64 --out {}",
+            flags.join(" "),
+            &prior,
+            s(&solo)
+        ),
+    ));
+    let learner: Vec<&str> = ["--warmup", "64"]
+        .into_iter()
+        .chain(flags.iter().copied())
+        .collect();
     let fleet = Fleet::start(
-        &dir,
-        "lockcap",
+        dir,
+        label,
         &FleetSpec {
             domain: "cross",
             method: "cap",
@@ -184,7 +196,7 @@ fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
             episodes: 3,
             seed: 2,
             lockstep: true,
-            learner: &["--warmup", "64"],
+            learner: &learner,
             step_cost: None,
         },
     );
@@ -192,37 +204,21 @@ fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
     let a = episodes_but_wall_time(&solo.join("episodes.csv"));
     assert_eq!(a.len(), 3);
     assert_eq!(a, episodes_but_wall_time(&fleet.dir().join("episodes.csv")));
+    // The guard takes the fleet down; its files stay in the work folder.
+    fleet.dir()
+}
+
+#[test]
+fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
+    let dir = WorkDir::new("fleet-lockstep-cap");
+    lockstep_cap_equals_solo(&dir, "lockcap", &[]);
 }
 
 #[test]
 fn lockstep_fleet_with_a_shielded_prior_reproduces_solo_cap_shield() {
     let dir = WorkDir::new("fleet-lockstep-shield");
-    let prior = tiny_prior(&dir);
-    let solo = dir.join("solo");
-    ok(&support::run_line("learner", &format!("--solo --shield --domain cross --method cap --prior {} --episodes 3 --seed 2 --warmup 64 --out {}", &prior, s(&solo))));
-    let fleet = Fleet::start(
-        &dir,
-        "lockshield",
-        &FleetSpec {
-            domain: "cross",
-            method: "cap",
-            prior: Some(&prior),
-            actors: 1,
-            episodes: 3,
-            seed: 2,
-            lockstep: true,
-            learner: &["--warmup", "64", "--shield"],
-            step_cost: None,
-        },
-    );
-    ok(&fleet.run("wait", &[]));
-    let a = episodes_but_wall_time(&solo.join("episodes.csv"));
-    assert_eq!(a.len(), 3);
-    assert_eq!(a, episodes_but_wall_time(&fleet.dir().join("episodes.csv")));
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fleet.dir().join("summary.json")).unwrap())
-            .unwrap();
-    assert_eq!(summary["arm"], "cap-shield");
+    let fleet_dir = lockstep_cap_equals_solo(&dir, "lockshield", &["--shield"]);
+    assert_eq!(summary(&fleet_dir)["arm"], "cap-shield");
 }
 
 #[test]
