@@ -33,7 +33,7 @@ fn prior_round_trip_between_threads() {
                 }
             }
             // "model": action = -state + seed
-            served += server.respond_all(&node, |_, req, out| {
+            served += server.respond_all(&node, 0, |_, req, out| {
                 for (k, a) in out.iter_mut().enumerate() {
                     let s = req.states[k];
                     *a = [(-s[0]) as f32 + req.seeds[k] as f32, (-s[1]) as f32];
@@ -101,6 +101,79 @@ fn prior_round_trip_between_threads() {
     assert_eq!(server.join().unwrap().unwrap(), total);
 }
 
+/// The wake-up notifications either side skips while the other promised to keep polling
+/// (`polls_until_ns`), and sends once the promise has passed (a skipped one that was needed
+/// would leave the sleeping side waiting for its timeout).
+#[test]
+fn prior_notifications_are_skipped_only_while_the_peer_promised_to_poll() {
+    let fleet = TestFleet::new("promise");
+    let (ready_tx, ready_rx) = mpsc::channel();
+    let server_fleet = fleet.0.clone();
+    let server = thread::spawn(move || -> anyhow::Result<()> {
+        let node = open_node(&server_fleet, 1, "prior")?;
+        let mut server = PriorServer::new(&node, &server_fleet, 0)?;
+        let waker = Waker::new(Duration::ZERO)?;
+        let answer = |server: &mut PriorServer, promise: u64| {
+            server.respond_all(&node, promise, |_, req, out| {
+                out[0] = [req.seeds[0] as f32, 0.0];
+            })
+        };
+        ready_tx.send(()).unwrap();
+        // 1: the client notifies (no promise of this server yet); answered with a promise
+        // to poll for the next 60 s
+        match waker.wait(&[server.listener()], Duration::from_secs(10))? {
+            Wake::Notified(_) => {}
+            other => anyhow::bail!("request 1 came without a notification: {other:?}"),
+        }
+        anyhow::ensure!(server.drain()? == 1);
+        answer(&mut server, monotonic_ns() + 60_000_000_000)?;
+        // 2: inside that promise the client must not notify: poll the port, then the listener
+        while server.drain()? == 0 {
+            std::hint::spin_loop();
+        }
+        let notified = server
+            .listener()
+            .try_wait(|_| {})
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        anyhow::ensure!(
+            notified == 0,
+            "request 2 was notified although the server promised to poll"
+        );
+        answer(&mut server, 0)?;
+        // 3: no promise: the client notifies, the server can sleep on its listener
+        match waker.wait(&[server.listener()], Duration::from_secs(10))? {
+            Wake::Notified(_) => {}
+            other => anyhow::bail!("request 3 came without a notification: {other:?}"),
+        }
+        anyhow::ensure!(server.drain()? == 1);
+        // ... and is answered only after the client's own promise has passed (it sleeps by
+        // then): the server must notify it, or the client times out
+        let promise = server.requests().next().unwrap().polls_until_ns;
+        anyhow::ensure!(promise > 0, "the client made no promise");
+        while monotonic_ns() < promise + 2_000_000 {
+            std::hint::spin_loop();
+        }
+        let before = server.notifications_sent();
+        answer(&mut server, 0)?;
+        anyhow::ensure!(
+            server.notifications_sent() == before + 1,
+            "request 3 was answered after the client's promise without a notification"
+        );
+        Ok(())
+    });
+    ready_rx.recv().unwrap();
+    let node = open_node(&fleet, 1, "actor-0").unwrap();
+    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
+    for seed in 1..=3u64 {
+        let a = client
+            .request(&[[0.0, 0.0]], &[seed], Duration::from_secs(10))
+            .unwrap()
+            .unwrap_or_else(|| panic!("request {seed} was not answered within 10 s"));
+        assert_eq!(a[0][0], seed as f32);
+    }
+    server.join().unwrap().unwrap();
+}
+
 #[test]
 fn prior_request_without_server_or_answer_returns_none() {
     let fleet = TestFleet::new("noprior");
@@ -139,7 +212,7 @@ fn prior_request_without_server_or_answer_returns_none() {
     let held = server.drain().unwrap();
     assert!(held >= 1, "{held}");
     // answering requests whose client gave up is harmless
-    server.respond_all(&prior_node, |_, _, _| {}).unwrap();
+    server.respond_all(&prior_node, 0, |_, _, _| {}).unwrap();
     assert_eq!(server.drain().unwrap(), 0);
 
     assert!(client.request(&[], &[], Duration::ZERO).is_err());

@@ -10,7 +10,7 @@ use common::domain::Domain;
 use common::ipc::{self, ControlSubscriber, PriorServer, Wake, Waker};
 use common::prior_model::PriorModel;
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Refuses a model trained for another domain than the fleet's (`Domain::fingerprint`).
 pub fn check_domain(model: &PriorModel, model_path: &Path, fleet_domain: &Domain) -> Result<()> {
@@ -42,13 +42,17 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
     let mut served = 0u64;
     let mut states: Vec<[f64; 2]> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
     let mut seeds: Vec<u64> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
-    let mut last_answer = Instant::now();
+    // This server's promise to the actors: it polls its request port until then before it
+    // sleeps, so a request sent well before needs no wake-up notification.
+    let mut polls_until_ns = 0u64;
     loop {
         // A busy prior may never wait: look for a termination request every round too.
         if ipc::termination_requested() {
             tracing::info!("termination requested: {served} samples served");
             return Ok(());
         }
+        // read before the drain, so that the drain before a sleep comes after the promise
+        let polling = ipc::monotonic_ns() < polls_until_ns;
         let held = server.drain()?;
         if held > 0 {
             // One batched pass over every state of every held request.
@@ -61,7 +65,8 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
             }
             let actions = model.sample_batch(&states, &seeds);
             let mut offset = 0;
-            server.respond_all(&node, |_, req, out| {
+            polls_until_ns = ipc::monotonic_ns() + ipc::DEFAULT_SPIN.as_nanos() as u64;
+            server.respond_all(&node, polls_until_ns, |_, req, out| {
                 for (slot, a) in out.iter_mut().zip(&actions[offset..]) {
                     // exact: a clipped f32 sample (see PriorResponse::actions)
                     *slot = [a[0] as f32, a[1] as f32];
@@ -69,7 +74,6 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
                 offset += req.count as usize;
             })?;
             served += states.len() as u64;
-            last_answer = Instant::now();
             continue;
         }
         if control.stop_requested()? {
@@ -80,7 +84,7 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
         // wake-up listener: an actor's next request often follows within microseconds, and each
         // listener poll is a system call (one-state round trips here, back-to-back runs: p50
         // 13.7 us polling the listener, 6.0-6.4 us polling the port).
-        if last_answer.elapsed() < ipc::DEFAULT_SPIN {
+        if polling {
             std::thread::yield_now();
             continue;
         }

@@ -74,7 +74,7 @@ fn prior_server(fleet: &str) -> Result<()> {
             return Ok(());
         }
         if server.drain()? > 0 {
-            server.respond_all(&node, |_, req, out| {
+            server.respond_all(&node, 0, |_, req, out| {
                 for (k, a) in out.iter_mut().enumerate() {
                     *a = [req.states[k][1] as f32, req.seeds[k] as f32];
                 }

@@ -48,6 +48,30 @@ pub const DEFAULT_BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(5);
 /// Default busy-wait before sleeping in a wait.
 pub const DEFAULT_SPIN: Duration = Duration::from_micros(20);
 
+/// `CLOCK_MONOTONIC` in nanoseconds: one clock for every process of a host, so a peer's
+/// "I poll until" promise (`PriorRequest::polls_until_ns`, `PriorResponse::polls_until_ns`)
+/// can be compared with this process's now. Prior requests never leave their host.
+pub fn monotonic_ns() -> u64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid out-pointer; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
+    t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64
+}
+
+/// How long before a peer's promised last poll a message must be sent to skip its wake-up
+/// notification: far more than a store takes to become visible to another core.
+pub const SKIP_NOTIFY_MARGIN_NS: u64 = 5_000;
+
+/// Whether a message sent now reaches a peer that promised to poll at or after
+/// `polls_until_ns` without a notification (a notification is a system call on both sides;
+/// the prior's whole response step, its notification included, measured 2.1 us here).
+pub fn peer_still_polls(polls_until_ns: u64) -> bool {
+    monotonic_ns().saturating_add(SKIP_NOTIFY_MARGIN_NS) < polls_until_ns
+}
+
 /// Root of all fleets' iceoryx2 directories.
 pub const FLEET_ROOT: &str = "/tmp/iceoryx2/mdnp";
 

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 6;
+pub const SCHEMA_VERSION: u32 = 7;
 pub use crate::domain::{ACTION_DIM, STATE_DIM};
 
 /// First field of every message: what the sender was built for.
@@ -80,6 +80,10 @@ pub struct PriorRequest {
     pub count: u32,
     /// Client-chosen id echoed in the response (per client, increasing).
     pub request_id: u64,
+    /// The client polls for its response at least once at or after this [`monotonic_ns`]
+    /// time before it sleeps: a response sent well before it needs no wake-up notification
+    /// (0: always notify).
+    pub polls_until_ns: u64,
     /// Raw (unscaled) states, in f64 as the environment holds them: the prior scales them with
     /// its model's own domain, exactly as `PriorModel::sample` does in solo runs.
     pub states: [[f64; STATE_DIM]; MAX_PRIOR_BATCH],
@@ -103,6 +107,9 @@ pub struct PriorResponse {
     /// `Domain::fingerprint` of the domain the serving model was trained for: an actor of
     /// another domain refuses the answer.
     pub domain_fingerprint: u64,
+    /// The prior polls its request port at least once at or after this [`monotonic_ns`] time
+    /// before it sleeps: a request sent well before it needs no wake-up notification.
+    pub polls_until_ns: u64,
     /// `PriorModel::sample` of each state: clipped to `[-1, 1]^2`, and exact in f32 (the
     /// model's f32 sample, clipped), so widening gives solo's f64 action bit for bit.
     pub actions: [[f32; ACTION_DIM]; MAX_PRIOR_BATCH],
@@ -421,8 +428,8 @@ const _: () = {
     assert!(std::mem::size_of::<CreditHeader>() == 32);
     assert!(std::mem::size_of::<Credit>() == 24);
     assert!(std::mem::size_of::<Ack>() == 32);
-    assert!(std::mem::size_of::<PriorRequest>() == 32 + 24 * MAX_PRIOR_BATCH);
-    assert!(std::mem::size_of::<PriorResponse>() == 40 + 8 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorRequest>() == 40 + 24 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorResponse>() == 48 + 8 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PolicyHeader>() == 120);
     assert!(std::mem::size_of::<Control>() == 24);
 };

@@ -34,6 +34,8 @@ pub struct PriorClient {
     actions: Vec<[f32; ACTION_DIM]>,
     /// How long a request as the actor core's [`PriorSource`] waits for its answer.
     timeout: Duration,
+    /// The prior's promise from its last response (`PriorResponse::polls_until_ns`).
+    server_polls_until_ns: u64,
 }
 
 /// How long an actor waits for a prior answer before falling back (`actor --prior-timeout-ms`).
@@ -65,6 +67,7 @@ impl PriorClient {
             expect_domain: None,
             actions: Vec::with_capacity(MAX_PRIOR_BATCH),
             timeout: DEFAULT_PRIOR_TIMEOUT,
+            server_polls_until_ns: 0,
         })
     }
 
@@ -110,15 +113,25 @@ impl PriorClient {
         let start = Instant::now();
         let request_id = self.next_request_id;
         self.next_request_id += 1;
+        let spin = self
+            .spin
+            .max(Duration::from_secs_f64(2.0 * self.recent_s).min(MAX_PRIOR_SPIN));
+        // The promise this request carries: poll until then before sleeping (the loop below
+        // reads the clock before each receive, so its last receive comes after this time).
+        let polls_until_ns = monotonic_ns() + spin.as_nanos() as u64;
         let mut request = self
             .client
             .loan_uninit()
             .map_err(|e| anyhow!("loaning a prior request failed: {e:?}"))?;
-        let msg = zero(request.payload_mut());
+        let msg = zero_head(
+            request.payload_mut(),
+            std::mem::offset_of!(PriorRequest, states),
+        );
         msg.header = MsgHeader::current();
         msg.actor = self.actor;
         msg.count = n as u32;
         msg.request_id = request_id;
+        msg.polls_until_ns = polls_until_ns;
         msg.states[..n].copy_from_slice(states);
         msg.seeds[..n].copy_from_slice(seeds);
         // SAFETY: zero() initialised the whole payload.
@@ -129,12 +142,12 @@ impl PriorClient {
         if pending.number_of_server_connections() == 0 {
             return Ok(None);
         }
-        notify(&self.wake, &self.wake_name)?;
-        let spin = self
-            .spin
-            .max(Duration::from_secs_f64(2.0 * self.recent_s).min(MAX_PRIOR_SPIN));
+        if !peer_still_polls(self.server_polls_until_ns) {
+            notify(&self.wake, &self.wake_name)?;
+        }
 
         loop {
+            let polling = monotonic_ns() < polls_until_ns;
             // Read the connection state before receiving: the server sends, then drops the
             // request, so "disconnected" seen first means any response is already readable.
             let disconnected = !pending.is_connected();
@@ -157,6 +170,7 @@ impl PriorClient {
                             );
                         }
                     }
+                    self.server_polls_until_ns = r.polls_until_ns;
                     let took = start.elapsed().as_secs_f64();
                     self.recent_s = if self.recent_s == 0.0 {
                         took
@@ -174,14 +188,15 @@ impl PriorClient {
             if disconnected || elapsed >= timeout || termination_requested() {
                 return Ok(None);
             }
-            if elapsed < spin {
+            if polling {
                 // yield, never a pure spin: the prior may need this very core (a pure spin
                 // measured 520 us round trips instead of 6 us on the shared 2 cores)
                 std::thread::yield_now();
                 continue;
             }
-            // Sleep until the prior notifies `F/actor/{id}/wake` (a stale notification from an
-            // earlier, timed-out request only causes one more loop).
+            // Sleep until the prior notifies `F/actor/{id}/wake`: it does for a response sent
+            // later than shortly before `polls_until_ns` (a stale notification from an earlier,
+            // timed-out request only causes one more loop).
             match self.listener.timed_wait(|_| {}, timeout - elapsed) {
                 Ok(_) => {}
                 Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
@@ -202,6 +217,7 @@ pub struct PriorServer {
     pending: Vec<PriorActive>,
     notifiers: HashMap<u32, Notifier<Ipc>>,
     domain_fingerprint: u64,
+    notifications_sent: u64,
 }
 
 impl PriorServer {
@@ -221,6 +237,7 @@ impl PriorServer {
             pending: Vec::new(),
             notifiers: HashMap::new(),
             domain_fingerprint,
+            notifications_sent: 0,
         })
     }
 
@@ -258,56 +275,76 @@ impl PriorServer {
     }
 
     /// Answers every held request: `fill(i, request, actions)` writes `request.count` actions
-    /// for the i-th request (same order as [`PriorServer::requests`]). Then notifies each
-    /// requesting actor's `F/actor/{id}/wake` (notifiers are opened on `node` at first use).
-    /// Returns how many responses were sent (requests whose client already gave up are skipped).
+    /// for the i-th request (same order as [`PriorServer::requests`]); every response carries
+    /// `polls_until_ns`, this server's promise to poll its request port at or after that
+    /// [`monotonic_ns`] time before it sleeps. Then notifies `F/actor/{id}/wake` of each
+    /// requesting actor that is not still polling for its answer (`PriorRequest::polls_until_ns`;
+    /// notifiers are opened on `node` at first use). Returns how many responses were sent
+    /// (requests whose client already gave up are skipped).
     pub fn respond_all(
         &mut self,
         node: &Node<Ipc>,
+        polls_until_ns: u64,
         mut fill: impl FnMut(usize, &PriorRequest, &mut [[f32; ACTION_DIM]]),
     ) -> Result<usize> {
         let mut sent = 0;
-        let mut woken: Vec<u32> = Vec::new();
+        // (actor, the earliest promise among its answered requests)
+        let mut woken: Vec<(u32, u64)> = Vec::new();
         for (i, active) in std::mem::take(&mut self.pending).into_iter().enumerate() {
-            let req = *active.payload();
-            let n = req.count as usize;
             if !active.is_connected() {
                 continue;
             }
+            let req = active.payload();
+            let (n, actor, promise) = (req.count as usize, req.actor, req.polls_until_ns);
             let mut response = active
                 .loan_uninit()
                 .map_err(|e| anyhow!("loaning a prior response failed: {e:?}"))?;
-            let msg = zero(response.payload_mut());
+            let msg = zero_head(
+                response.payload_mut(),
+                std::mem::offset_of!(PriorResponse, actions),
+            );
             msg.header = MsgHeader::current();
             msg.count = req.count;
             msg.request_id = req.request_id;
             msg.domain_fingerprint = self.domain_fingerprint;
-            fill(i, &req, &mut msg.actions[..n]);
+            msg.polls_until_ns = polls_until_ns;
+            fill(i, req, &mut msg.actions[..n]);
             // SAFETY: zero() initialised the whole payload.
             let response = unsafe { response.assume_init() };
             match response.send() {
                 Ok(()) => {
                     sent += 1;
-                    if !woken.contains(&req.actor) {
-                        woken.push(req.actor);
+                    match woken.iter_mut().find(|(a, _)| *a == actor) {
+                        Some((_, p)) => *p = (*p).min(promise),
+                        None => woken.push((actor, promise)),
                     }
                 }
                 Err(e) => tracing::warn!(
-                    "prior response {} to actor {} not delivered: {e:?}",
-                    req.request_id,
-                    req.actor
+                    "prior response {} to actor {actor} not delivered: {e:?}",
+                    req.request_id
                 ),
             }
         }
-        for actor in woken {
+        for (actor, promise) in woken {
+            // read the clock after every send: a skipped notification needs the response
+            // visible before the actor's last promised poll
+            if peer_still_polls(promise) {
+                continue;
+            }
             let name = self.services.actor_wake(actor);
             let notifier = match self.notifiers.entry(actor) {
                 std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
                 std::collections::hash_map::Entry::Vacant(e) => e.insert(notifier(node, &name)?),
             };
             notify(notifier, &name)?;
+            self.notifications_sent += 1;
         }
         Ok(sent)
+    }
+
+    /// How many wake-up notifications [`PriorServer::respond_all`] has sent to actors.
+    pub fn notifications_sent(&self) -> u64 {
+        self.notifications_sent
     }
 
     /// The `F/prior/wake` listener, to combine with a [`ControlSubscriber`]'s in a [`Waker`].

@@ -217,6 +217,25 @@ pub(crate) fn notify(notifier: &Notifier<Ipc>, name: &str) -> Result<()> {
 
 /// Loans an uninitialised payload and zeroes it (every message type here is valid all-zero, and
 /// zeroing also clears the padding that goes over the wire).
+/// Like [`zero`] for the first `head_bytes` bytes only, for a loaned payload of which the
+/// receiver reads a prefix (a prior request's `count` states, a response's `count` actions):
+/// zeroing all of a 6 KB request for a few states made every request take the whole chunk's
+/// cache lines from the core that read it last.
+///
+/// Only for payloads loaned from iceoryx2's shared memory: its bytes come from the OS
+/// zero-filled and are only ever overwritten with message values, so the bytes past
+/// `head_bytes` hold zeros or an earlier message's values (valid for these all-integer/float
+/// types, and never read: the header's count bounds what the receiver reads).
+pub(crate) fn zero_head<T>(slot: &mut MaybeUninit<T>, head_bytes: usize) -> &mut T {
+    assert!(head_bytes <= std::mem::size_of::<T>());
+    // SAFETY: see above: the slot's bytes are initialised shared memory, and every message
+    // type is a repr(C) struct of integers/floats/arrays for which any bytes are valid.
+    unsafe {
+        std::ptr::write_bytes(slot.as_mut_ptr() as *mut u8, 0, head_bytes);
+        slot.assume_init_mut()
+    }
+}
+
 pub(crate) fn zero<T>(slot: &mut MaybeUninit<T>) -> &mut T {
     // SAFETY: all message types are repr(C) structs of integers/floats/arrays: all-zero is valid.
     unsafe {
