@@ -380,6 +380,11 @@ impl PriorServeChild {
         Ok(me)
     }
 
+    /// The server's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
     pub fn stop(&mut self) {
         // SIGTERM: iceoryx2's handler makes the serve loop end cleanly (the control channel
         // would need the learner's late-subscriber handshake).
@@ -406,6 +411,72 @@ impl Drop for PriorServeChild {
             let _ = self.child.wait();
         }
     }
+}
+
+/// The CPUs this process may run on (`sched_getaffinity`), in increasing order.
+pub fn allowed_cpus() -> Result<Vec<usize>> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; the call writes at most its size.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    let rc =
+        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) };
+    if rc != 0 {
+        bail!(
+            "sched_getaffinity failed: {}",
+            std::io::Error::last_os_error()
+        );
+    }
+    // SAFETY: CPU_ISSET reads the set within its bounds.
+    Ok((0..libc::CPU_SETSIZE as usize)
+        .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+        .collect())
+}
+
+/// Moves process (or thread) `pid` (0: the calling thread) onto CPU `cpu` alone.
+pub fn pin_to_cpu(pid: u32, cpu: usize) -> Result<()> {
+    // SAFETY: as in allowed_cpus; CPU_SET writes within the set's bounds (cpu < CPU_SETSIZE).
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    anyhow::ensure!(
+        cpu < libc::CPU_SETSIZE as usize,
+        "CPU {cpu} is out of range"
+    );
+    unsafe { libc::CPU_SET(cpu, &mut set) };
+    let rc = unsafe {
+        libc::sched_setaffinity(
+            pid as libc::pid_t,
+            std::mem::size_of::<libc::cpu_set_t>(),
+            &set,
+        )
+    };
+    if rc != 0 {
+        bail!(
+            "pinning process {pid} to CPU {cpu} failed: {}",
+            std::io::Error::last_os_error()
+        );
+    }
+    Ok(())
+}
+
+/// Gives process (or thread) `pid` back the CPUs in `cpus`.
+pub fn unpin(pid: u32, cpus: &[usize]) -> Result<()> {
+    // SAFETY: as in pin_to_cpu.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    for &c in cpus {
+        unsafe { libc::CPU_SET(c, &mut set) };
+    }
+    let rc = unsafe {
+        libc::sched_setaffinity(
+            pid as libc::pid_t,
+            std::mem::size_of::<libc::cpu_set_t>(),
+            &set,
+        )
+    };
+    if rc != 0 {
+        bail!(
+            "restoring the CPUs of process {pid} failed: {}",
+            std::io::Error::last_os_error()
+        );
+    }
+    Ok(())
 }
 
 #[cfg(test)]

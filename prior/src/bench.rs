@@ -2,9 +2,9 @@
 //! through a live `prior serve` over iceoryx2 (`PriorClient::request`, the way an actor asks):
 //! one-state round trips, and batched throughput at `--batch` states per request and at the
 //! actor's request sizes with 1, 8 and 64 environment copies, in-process
-//! (`PriorModel::sample_batch`, the server's work alone) against IPC in the same rounds. The
-//! server is this binary, spawned as `prior serve` on a fleet of its own, stopped with SIGTERM
-//! and purged at the end. The last stdout line is one JSON object of the figures
+//! (`PriorModel::sample_batch`, the server's work alone, timed on the server's core) against IPC
+//! in the same rounds. The server is this binary, spawned as `prior serve` on a fleet of its
+//! own, stopped with SIGTERM and purged at the end. The last stdout line is one JSON object of the figures
 //! ([`common::bench::PriorFigures`]). `MDNP_BENCH_SLOWDOWN=F` stretches every timed section F
 //! times (tests of `learner bench --compare`).
 
@@ -99,7 +99,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             &fleet,
         )?;
         let node = ipc::open_node(&fleet, 0, "prior-bench")?;
-        let measured = measure_ipc(&node, &fleet, &model, &pool, args, slow);
+        let measured = measure_ipc(&node, &fleet, server.pid(), &model, &pool, args, slow);
         server.stop();
         drop(node);
         measured
@@ -159,6 +159,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
 fn measure_ipc(
     node: &iceoryx2::node::Node<ipc::Ipc>,
     fleet: &str,
+    server_pid: u32,
     model: &PriorModel,
     pool: &[[f64; 2]],
     args: &BenchArgs,
@@ -205,6 +206,39 @@ fn measure_ipc(
             Some(_) => {}
         }
     }
+    // The server and this client get a core each, and every round times the in-process
+    // reference on the server's core. Measured on the 2-core VM: in-process at 64 states per
+    // request ran at 750k to 1,490k samples/s from one run to the next (steady within a run),
+    // and the server independently so, which put single rounds' ratios anywhere from 0.47x to
+    // 1.50x while the reference ran on the client's core.
+    let cpus = bench::allowed_cpus()?;
+    let placement = (cpus.len() >= 2).then(|| (cpus[0], cpus[1]));
+    if let Some((_, server_cpu)) = placement {
+        bench::pin_to_cpu(server_pid, server_cpu)?;
+    }
+    let measured = measure_batched(&mut client, model, pool, args, slow, placement);
+    bench::unpin(0, &cpus)?;
+    let (out, batched_unanswered) = measured?;
+    unanswered += batched_unanswered;
+    if unanswered > 0 {
+        bail!("{unanswered} prior requests went unanswered within {timeout:?}: the figures would be wrong");
+    }
+    Ok((rt, out))
+}
+
+/// For each request size, `rounds` rounds of an in-process batched timing (on the server's
+/// CPU, when `placement` = (client CPU, server CPU) is given) followed by the same requests
+/// over IPC (from the client's CPU). Returns the figures and how many requests went unanswered.
+fn measure_batched(
+    client: &mut PriorClient,
+    model: &PriorModel,
+    pool: &[[f64; 2]],
+    args: &BenchArgs,
+    slow: f64,
+    placement: Option<(usize, usize)>,
+) -> Result<(Vec<BatchFigures>, usize)> {
+    let timeout = Duration::from_secs(2);
+    let mut unanswered = 0usize;
     let mut sizes: Vec<usize> = PRIOR_BATCH_SIZES.to_vec();
     if !sizes.contains(&args.batch) {
         sizes.push(args.batch);
@@ -217,6 +251,9 @@ fn measure_ipc(
         let mut seeds = vec![0u64; b];
         let (mut inproc, mut over_ipc, mut ratio) = (Vec::new(), Vec::new(), Vec::new());
         for round in 0..args.rounds {
+            if let Some((_, server_cpu)) = placement {
+                bench::pin_to_cpu(0, server_cpu)?;
+            }
             let t = Instant::now();
             for r in 0..reps {
                 let k = (r * b) % (pool.len() - b);
@@ -227,6 +264,9 @@ fn measure_ipc(
             }
             bench::stretch(t, slow);
             let a = (reps * b) as f64 / t.elapsed().as_secs_f64();
+            if let Some((client_cpu, _)) = placement {
+                bench::pin_to_cpu(0, client_cpu)?;
+            }
             let t = Instant::now();
             for r in 0..reps {
                 let k = (r * b) % (pool.len() - b);
@@ -250,8 +290,5 @@ fn measure_ipc(
             ipc_over_inprocess: bench::median(&ratio),
         });
     }
-    if unanswered > 0 {
-        bail!("{unanswered} prior requests went unanswered within {timeout:?}: the figures would be wrong");
-    }
-    Ok((rt, out))
+    Ok((out, unanswered))
 }
