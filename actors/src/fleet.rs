@@ -128,6 +128,10 @@ pub fn run(args: &Args) -> Result<()> {
             first.method
         );
     };
+    // A goal-conditioned prior's run: every request carries the target task's goal.
+    if common::explore::prior_goal_in_code(first.method) {
+        prior.set_goal(Some(args.domain.task.goal));
+    }
     let lockstep = first.lockstep != 0;
     if lockstep && args.ack_window > 0 {
         bail!("--ack-window is for actors beyond a tunnel, and a --lockstep fleet is one actor next to its learner: drop --ack-window");

@@ -70,7 +70,7 @@ pub fn method_code(method: Method, shield: bool) -> u32 {
 
 /// The inverse of [`method_code`]: `(method, shield)`, or `None` for an unknown code.
 pub fn decode_method_code(code: u32) -> Option<(Method, bool)> {
-    let method = match code & !SHIELD_CODE_BIT {
+    let method = match code & !(SHIELD_CODE_BIT | PRIOR_GOAL_CODE_BIT) {
         0 => Method::Ddpg,
         1 => Method::Cap,
         _ => return None,
@@ -79,6 +79,15 @@ pub fn decode_method_code(code: u32) -> Option<(Method, bool)> {
 }
 
 pub const SHIELD_CODE_BIT: u32 = 0x100;
+
+/// The `method` code's bit of a run whose prior is asked toward the target task's goal
+/// (`--prior-goal`, a goal-conditioned prior beyond the method): its actors send the goal.
+pub const PRIOR_GOAL_CODE_BIT: u32 = 0x200;
+
+/// Whether a `method` code asks the prior toward the target task's goal.
+pub fn prior_goal_in_code(code: u32) -> bool {
+    code & PRIOR_GOAL_CODE_BIT != 0
+}
 
 impl std::str::FromStr for Method {
     type Err = String;
@@ -376,6 +385,9 @@ mod tests {
         }
         assert_eq!(method_code(Method::Cap, false), 1);
         assert_eq!(decode_method_code(2), None);
+        let goal = method_code(Method::Cap, true) | PRIOR_GOAL_CODE_BIT;
+        assert_eq!(decode_method_code(goal), Some((Method::Cap, true)));
+        assert!(prior_goal_in_code(goal) && !prior_goal_in_code(method_code(Method::Cap, true)));
     }
 
     #[test]

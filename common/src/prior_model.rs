@@ -1,7 +1,8 @@
 //! The exploration prior as a file, and the expert data it is trained on.
 //!
 //! - [`ExpertData`]: the expert CSV `task,sx,sy,ax,ay` of docs/design.md (raw coordinates), read with
-//!   every row checked (missing column, non-number, NaN/inf, action outside `[-1, 1]^2`).
+//!   every row checked (missing column, non-number, NaN/inf, action outside `[-1, 1]^2`); the
+//!   optional columns `gx,gy` record each pair's goal (what a goal-conditioned prior is trained on).
 //! - `PriorModel` (below): a trained mixture density network together with the domain it was
 //!   trained for, shared by `prior` (train / sample / serve) and the learner (`--method cap`).
 
@@ -15,7 +16,11 @@ use std::path::Path;
 /// The expert-data header (`docs/design.md`).
 pub const EXPERT_HEADER: [&str; 5] = ["task", "sx", "sy", "ax", "ay"];
 
-/// One row of the expert CSV (the fields are [`EXPERT_HEADER`]).
+/// The optional goal columns of the expert CSV (both or neither).
+pub const GOAL_COLUMNS: [&str; 2] = ["gx", "gy"];
+
+/// One row of the expert CSV (the fields are [`EXPERT_HEADER`], then the optional
+/// [`GOAL_COLUMNS`]; data without goals is written without them, as before).
 #[derive(Debug, Serialize, Deserialize)]
 struct ExpertRow {
     task: u32,
@@ -23,6 +28,10 @@ struct ExpertRow {
     sy: f64,
     ax: f64,
     ay: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    gx: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    gy: Option<f64>,
 }
 
 /// A CSV row that does not deserialise, as one line naming the file, the line and, where the
@@ -54,12 +63,14 @@ pub fn csv_row_error(
 }
 
 /// Expert state-action pairs in raw coordinates; `task[i]` identifies the trajectory / task the
-/// pair came from (0 for the scripted cross expert, which has no tasks).
+/// pair came from (0 for the scripted cross expert, which has no tasks). `goals` is empty, or
+/// holds each pair's goal (raw coordinates; the CSV's `gx,gy`).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct ExpertData {
     pub task: Vec<u32>,
     pub states: Vec<[f64; 2]>,
     pub actions: Vec<[f64; 2]>,
+    pub goals: Vec<[f64; 2]>,
 }
 
 impl ExpertData {
@@ -71,37 +82,65 @@ impl ExpertData {
         self.states.is_empty()
     }
 
+    /// Appends a pair without a goal (data whose pairs all have none).
     pub fn push(&mut self, task: u32, state: [f64; 2], action: [f64; 2]) {
+        debug_assert!(self.goals.is_empty(), "a pair without a goal in goal-labelled data");
         self.task.push(task);
         self.states.push(state);
         self.actions.push(action);
     }
 
+    /// Appends a pair with the goal its expert was heading for (data whose pairs all have one).
+    pub fn push_toward(&mut self, task: u32, state: [f64; 2], action: [f64; 2], goal: [f64; 2]) {
+        debug_assert_eq!(self.goals.len(), self.len(), "a goal-labelled pair in data without goals");
+        self.task.push(task);
+        self.states.push(state);
+        self.actions.push(action);
+        self.goals.push(goal);
+    }
+
+    /// Whether every pair records its goal (the CSV has `gx,gy`).
+    pub fn has_goals(&self) -> bool {
+        !self.is_empty() && self.goals.len() == self.len()
+    }
+
     /// A stable hash of the data's numbers (models record it): FNV-1a over the little-endian
-    /// bytes of every (task, sx, sy, ax, ay) in order.
+    /// bytes of every (task, sx, sy, ax, ay) in order, then every (gx, gy) when there are goals
+    /// (data without goals hashes as before they existed).
     pub fn hash(&self) -> u64 {
-        let mut bytes = Vec::with_capacity(self.len() * 36);
+        let mut bytes = Vec::with_capacity(self.len() * 52);
         for i in 0..self.len() {
             bytes.extend_from_slice(&self.task[i].to_le_bytes());
             for v in self.states[i].iter().chain(&self.actions[i]) {
                 bytes.extend_from_slice(&v.to_le_bytes());
             }
         }
+        for v in self.goals.iter().flatten() {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
         crate::files::fnv1a(&bytes)
     }
 
-    /// Write the expert CSV (`docs/design.md`, header `task,sx,sy,ax,ay`) crash-consistently.
+    /// Write the expert CSV (`docs/design.md`, header `task,sx,sy,ax,ay`, then `gx,gy` when
+    /// the pairs have goals) crash-consistently.
     pub fn write_csv(&self, path: &Path) -> Result<()> {
-        let mut out = csv::Writer::from_writer(Vec::with_capacity(self.len() * 40 + 32));
+        let mut out = csv::Writer::from_writer(Vec::with_capacity(self.len() * 56 + 32));
+        let goals = self.has_goals();
         for i in 0..self.len() {
             let ([sx, sy], [ax, ay]) = (self.states[i], self.actions[i]);
             let task = self.task[i];
+            let (gx, gy) = match goals {
+                true => (Some(self.goals[i][0]), Some(self.goals[i][1])),
+                false => (None, None),
+            };
             out.serialize(ExpertRow {
                 task,
                 sx,
                 sy,
                 ax,
                 ay,
+                gx,
+                gy,
             })?;
         }
         let bytes = out.into_inner().context("writing expert data")?;
@@ -111,7 +150,8 @@ impl ExpertData {
 
     /// Read the expert CSV. Columns are found by name (any order, extra columns ignored);
     /// a missing column, an unparsable or non-finite number, or an action outside `[-1, 1]^2`
-    /// is refused with the file and the line number.
+    /// is refused with the file and the line number. `gx,gy` are optional: both or neither,
+    /// and with them every row has a goal.
     pub fn read_csv(path: &Path) -> Result<Self> {
         let what = path.display();
         let mut reader = csv::ReaderBuilder::new()
@@ -132,6 +172,12 @@ impl ExpertData {
                 EXPERT_HEADER.join(",")
             );
         }
+        let has = |n: &str| headers.iter().any(|h| h == n);
+        let goals = match (has(GOAL_COLUMNS[0]), has(GOAL_COLUMNS[1])) {
+            (true, true) => true,
+            (false, false) => false,
+            _ => bail!("{what}: the goal columns `gx,gy` come together: give both or neither"),
+        };
         let mut data = ExpertData::default();
         for (row, record) in reader.deserialize::<ExpertRow>().enumerate() {
             let line = row + 2;
@@ -146,7 +192,17 @@ impl ExpertData {
                     bail!("{what}: line {line}: action `{name}` = {x} is outside the action box [-1, 1]");
                 }
             }
-            data.push(r.task, [r.sx, r.sy], [r.ax, r.ay]);
+            if !goals {
+                data.push(r.task, [r.sx, r.sy], [r.ax, r.ay]);
+                continue;
+            }
+            let (Some(gx), Some(gy)) = (r.gx, r.gy) else {
+                bail!("{what}: line {line}: the goal `gx,gy` is empty; a file with goal columns gives every pair its goal");
+            };
+            if !(gx.is_finite() && gy.is_finite()) {
+                bail!("{what}: line {line}: the goal ({gx}, {gy}) must be finite");
+            }
+            data.push_toward(r.task, [r.sx, r.sy], [r.ax, r.ay], [gx, gy]);
         }
         if data.is_empty() {
             bail!("{what} holds no expert pairs (only a header)");
@@ -203,6 +259,11 @@ pub struct PriorModel {
     /// `mdn.body.arch_hash()` at save time.
     pub arch_hash: u64,
     pub train: TrainInfo,
+    /// The goal a goal-conditioned model (network input `2 * state_dim`: the scaled state,
+    /// then the scaled goal) is asked toward; not in the file: a loaded conditioned model is
+    /// asked toward its domain's target goal until [`PriorModel::toward`] sets the run's.
+    #[serde(skip)]
+    pub goal: Option<Point>,
 }
 
 /// A seed derived from a base seed and two indices (SplitMix64 finaliser over a combination):
@@ -240,14 +301,15 @@ impl PriorModel {
     /// [`PriorModel::load`] from bytes; `what` names the source in errors. Never panics, whatever
     /// the bytes.
     pub fn decode(bytes: &[u8], what: &str) -> Result<Self> {
-        let m: PriorModel = crate::files::decode(bytes, PRIOR_KIND, PRIOR_VERSION, what)?;
+        let mut m: PriorModel = crate::files::decode(bytes, PRIOR_KIND, PRIOR_VERSION, what)?;
+        // The network sees the state, or the state and the goal (a goal-conditioned prior).
         if m.state_dim != 2
             || m.action_dim != 2
-            || m.mdn.input_dim != m.state_dim
+            || (m.mdn.input_dim != m.state_dim && m.mdn.input_dim != 2 * m.state_dim)
             || m.mdn.action_dim != m.action_dim
         {
             bail!(
-                "{what}: the prior is built for state dim {} / action dim {} (network {} -> {}), this build uses 2 -> 2",
+                "{what}: the prior is built for state dim {} / action dim {} (network {} -> {}), this build uses 2 (or 2 + a goal of 2) -> 2",
                 m.state_dim,
                 m.action_dim,
                 m.mdn.input_dim,
@@ -264,7 +326,31 @@ impl PriorModel {
         if m.mdn.body.arch_hash() != m.arch_hash {
             bail!("{what} is inconsistent: the network's architecture hash differs from the recorded one");
         }
+        m.goal = m.goal_conditioned().then_some(m.domain.task.goal);
         Ok(m)
+    }
+
+    /// Whether the network takes a goal (`p(a | s, g)`, trained with `prior train
+    /// --goal-conditioned`): the model file's network input is the state and the goal.
+    pub fn goal_conditioned(&self) -> bool {
+        self.mdn.input_dim == 2 * self.state_dim
+    }
+
+    /// This model asked toward `goal` (the run's target goal, or `None` for a run that gives
+    /// none): a goal-conditioned model without a goal, or a goal for a model without one, is
+    /// refused naming `what` (the model's file) and the fix.
+    pub fn toward(mut self, goal: Option<Point>, what: &str) -> Result<Self> {
+        match (self.goal_conditioned(), goal) {
+            (true, None) => bail!(
+                "{what} is a goal-conditioned prior p(a | s, g): give the run the target task's goal (`--prior-goal`, arm cap-goal), or use a prior trained without --goal-conditioned"
+            ),
+            (false, Some(_)) => bail!(
+                "{what} is not goal-conditioned: `--prior-goal` needs a prior trained with `prior train --goal-conditioned` on goal-labelled data"
+            ),
+            _ => {}
+        }
+        self.goal = goal;
+        Ok(self)
     }
 
     /// [`PriorModel::load`], refusing a model trained for another domain than `domain` unless
@@ -288,15 +374,29 @@ impl PriorModel {
         Ok(m)
     }
 
-    /// The network's input for a raw state.
-    pub fn scale(&self, raw_state: Point) -> [f32; 2] {
-        self.domain.scale_state(raw_state)
+    /// The network's input for a raw state: the scaled state, and for a goal-conditioned model
+    /// the scaled [`PriorModel::goal`] (the state's scaling).
+    pub fn input(&self, raw_state: Point) -> Vec<f32> {
+        let mut x = Vec::with_capacity(self.mdn.input_dim);
+        self.input_into(raw_state, self.goal, &mut x);
+        x
     }
 
-    /// One exploratory action at a raw state: a pure function of (model, state, seed); the
-    /// sample is clipped to `[-1, 1]^2`.
+    /// Appends the network's input for `raw_state` toward `goal` to `xs` (the prior server
+    /// gives each request's own goal); a conditioned model without a goal is asked toward its
+    /// domain's target goal, a goal for an unconditioned model is ignored (callers check the
+    /// match first: [`PriorModel::toward`]).
+    pub fn input_into(&self, raw_state: Point, goal: Option<Point>, xs: &mut Vec<f32>) {
+        xs.extend(self.domain.scale_state(raw_state));
+        if self.goal_conditioned() {
+            xs.extend(self.domain.scale_state(goal.unwrap_or(self.domain.task.goal)));
+        }
+    }
+
+    /// One exploratory action at a raw state: a pure function of (model, goal, state, seed);
+    /// the sample is clipped to `[-1, 1]^2`.
     pub fn sample(&self, raw_state: Point, seed: u64) -> [f64; 2] {
-        let a = self.mdn.sample(&self.scale(raw_state), seed);
+        let a = self.mdn.sample(&self.input(raw_state), seed);
         clip([a[0], a[1]])
     }
 
@@ -304,24 +404,31 @@ impl PriorModel {
     /// identical to [`PriorModel::sample`] per state.
     pub fn sample_batch(&self, raw_states: &[Point], seeds: &[u64]) -> Vec<[f64; 2]> {
         assert_eq!(raw_states.len(), seeds.len(), "one seed per state");
-        let xs: Vec<f32> = raw_states.iter().flat_map(|s| self.scale(*s)).collect();
-        let mut out = vec![0f32; 2 * raw_states.len()];
+        let mut xs = Vec::with_capacity(self.mdn.input_dim * raw_states.len());
+        for s in raw_states {
+            self.input_into(*s, self.goal, &mut xs);
+        }
+        self.sample_inputs(&xs, seeds)
+    }
+
+    /// One action per network input (`xs` holds `seeds.len()` inputs of
+    /// [`PriorModel::input_into`]) from one batched forward pass, clipped to the action box.
+    pub fn sample_inputs(&self, xs: &[f32], seeds: &[u64]) -> Vec<[f64; 2]> {
+        let mut out = vec![0f32; 2 * seeds.len()];
         self.mdn
-            .sample_batch_into(&xs, seeds, &mut out, &mut SampleWorkspace::default());
+            .sample_batch_into(xs, seeds, &mut out, &mut SampleWorkspace::default());
         out.chunks_exact(2).map(|c| clip([c[0], c[1]])).collect()
     }
 
     /// `log p(action | raw_state)` of the (unclipped) mixture.
     pub fn log_density(&self, raw_state: Point, action: [f64; 2]) -> f64 {
-        self.mdn.log_density(
-            &self.scale(raw_state),
-            &[action[0] as f32, action[1] as f32],
-        )
+        self.mdn
+            .log_density(&self.input(raw_state), &[action[0] as f32, action[1] as f32])
     }
 
     /// The mixture at a raw state: `(weights, means, covariances)`.
     pub fn mixture(&self, raw_state: Point) -> (Vec<f64>, Vec<Vec<f64>>, Vec<DMatrix<f64>>) {
-        self.mdn.mixture(&self.scale(raw_state))
+        self.mdn.mixture(&self.input(raw_state))
     }
 }
 
@@ -440,6 +547,7 @@ pub(crate) mod tests {
                 test_nll: 0.0,
                 wall_s: 0.0,
             },
+            goal: None,
         }
     }
 

@@ -205,7 +205,12 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             env_steps: learner.transitions(),
             seed: config.seed,
             domain_fingerprint: config.domain.fingerprint(),
-            method: common::explore::method_code(config.method, config.shield),
+            method: common::explore::method_code(config.method, config.shield)
+                | if config.prior_goal {
+                    common::explore::PRIOR_GOAL_CODE_BIT
+                } else {
+                    0
+                },
             lockstep: opts.lockstep as u32,
             epoch,
             episodes: config.episodes,

@@ -33,6 +33,12 @@ pub struct RunArgs {
     /// one-step look-ahead is unsafe is redrawn, at most 16 times (common/src/explore.rs).
     #[arg(long)]
     shield: bool,
+    /// Ask the prior toward the target task's goal: a goal-conditioned prior p(a | s, g)
+    /// (`prior train --goal-conditioned`; beyond the method, whose prior is task-agnostic).
+    /// A conditioned prior without this flag, or this flag with an unconditioned prior, is
+    /// refused.
+    #[arg(long)]
+    prior_goal: bool,
     /// The experiment arm written in summary.json (`learner report` groups by it); default:
     /// the method, with `-shield` when shielded.
     #[arg(long)]
@@ -141,6 +147,7 @@ impl RunArgs {
         c.action_noise = self.action_noise;
         c.shield = self.shield;
         c.arm = self.arm.clone();
+        c.prior_goal = self.prior_goal;
         c.ddpg = DdpgConfig {
             reward_scale: self.reward_scale,
             actor_lr: self.actor_lr,
@@ -153,7 +160,8 @@ impl RunArgs {
     }
 }
 
-/// The `--prior` model, checked against the run's domain.
+/// The `--prior` model, checked against the run's domain and asked toward the run's goal
+/// (`--prior-goal`; a mismatch with the model's kind is refused).
 fn load_prior(
     args: &RunArgs,
     config: &TrainConfig,
@@ -166,6 +174,7 @@ fn load_prior(
                 &config.domain,
                 args.allow_domain_mismatch,
             )
+            .and_then(|m| m.toward(config.prior_goal_point(), &path.display().to_string()))
             .with_context(|| format!("loading the prior {}", path.display()))
         })
         .transpose()
@@ -190,6 +199,10 @@ fn solo(args: &RunArgs) -> Result<()> {
     if prior.is_none() && config.method == Method::Cap {
         anyhow::bail!("--method cap needs --prior prior.bin (train one with `prior train`)");
     }
+    anyhow::ensure!(
+        !config.prior_goal || prior.is_some(),
+        "--prior-goal asks a goal-conditioned prior toward the target goal: give it with --prior"
+    );
     let mut sampler = prior.as_ref();
     let out = SoloOutput {
         dir: &args.out,

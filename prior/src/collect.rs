@@ -10,6 +10,11 @@
 //!   with safety count 0; whole trajectories until at least `pairs` pairs. `task` is the index
 //!   of the random task.
 //! - `ddpg` (pothole, the method's way): needs the solo DDPG trainer (`common::train`).
+//! - `scripted-goal` (cross, beyond the method): the goal-labelled scripted expert of a
+//!   goal-conditioned prior ([`goal_scripted_cross`]).
+//!
+//! The pothole experts record each pair's goal (their task's; the CSV's `gx,gy`): the method's
+//! prior ignores it, a goal-conditioned prior (`prior train --goal-conditioned`) learns from it.
 
 use crate::planner::{Planner, PlannerConfig};
 use anyhow::{bail, Result};
@@ -49,6 +54,33 @@ pub fn scripted_cross(domain: &Domain, pairs: usize, seed: u64) -> Result<Expert
     Ok(data)
 }
 
+/// The goal-labelled scripted cross expert (`--source scripted-goal`, the data of a
+/// goal-conditioned prior): states uniform over the free region as the scripted expert's, each
+/// with a goal drawn uniformly from the four arm ends (redrawn while the state is within the
+/// goal radius of it) and the corridor move toward it through the centre
+/// ([`cross_expert_action`]); one pair per state, exactly `pairs`, `task` = the pair's index
+/// (each pair is its own draw, so the split keeps none together).
+pub fn goal_scripted_cross(domain: &Domain, pairs: usize, seed: u64) -> Result<ExpertData> {
+    use rand::Rng;
+    if domain.kind != Kind::Cross {
+        bail!("--source scripted-goal is the cross domain's goal-labelled expert; the {} domain's planner and ddpg experts already record their task's goal", domain.name());
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut data = ExpertData::default();
+    let ends = ["left", "right", "bottom", "top"];
+    for i in 0..pairs {
+        let s = domain.sample_free(&mut rng);
+        let g = loop {
+            let g = domain.arm_end(ends[rng.random_range(0..4)]);
+            if domain.distance_to_goal(s, g) > domain.goal_radius {
+                break g;
+            }
+        };
+        data.push_toward(i as u32, s, cross_expert_action(domain, s, g), g);
+    }
+    Ok(data)
+}
+
 /// Statistics of a planner collection.
 #[derive(Debug, Default)]
 pub struct PlannerStats {
@@ -81,7 +113,7 @@ pub fn planner_pothole(
         match planner.plan(task) {
             Some(t) if t.reached_goal && t.safety == 0 => {
                 for (s, a) in t.states.iter().zip(&t.actions) {
-                    data.push(index, *s, *a);
+                    data.push_toward(index, *s, *a, task.goal);
                 }
                 stats.kept += 1;
                 progress.set_position(data.len().min(pairs) as u64);
@@ -211,8 +243,9 @@ pub fn ddpg_pothole(
     for (i, r) in results.into_inner().unwrap().into_iter().enumerate() {
         if let Some(Some(t)) = r {
             stats.experts += 1;
+            let t_index = jobs_list[i].0;
             for (s, a) in t.states.iter().zip(&t.actions) {
-                data.push(jobs_list[i].0 as u32, *s, *a);
+                data.push_toward(t_index as u32, *s, *a, task_list[t_index].goal);
             }
         }
     }
@@ -481,7 +514,12 @@ pub fn dagger(
                     Kind::Cross => 0,
                     Kind::Pothole => 1_000_000 + r as u32,
                 };
-                data.push(task, s, a);
+                // Goal-labelled base data (the pothole experts') gets the relabelling goal.
+                if data.has_goals() {
+                    data.push_toward(task, s, a, g);
+                } else {
+                    data.push(task, s, a);
+                }
                 stats.relabelled += 1;
             }
             None => stats.refused += 1,
@@ -541,6 +579,30 @@ mod tests {
         for _ in 0..200 {
             assert_ne!(cover_goal(&d, [5.0, 27.0], &mut rng), left);
         }
+    }
+
+    #[test]
+    fn goal_labelled_experts_record_the_goal_they_head_for() {
+        let d = Domain::cross();
+        let data = goal_scripted_cross(&d, 400, 3).unwrap();
+        assert_eq!((data.len(), data.goals.len()), (400, 400));
+        let ends = ["left", "right", "bottom", "top"].map(|e| d.arm_end(e));
+        for i in 0..data.len() {
+            let (s, g) = (data.states[i], data.goals[i]);
+            assert!(ends.contains(&g) && d.distance_to_goal(s, g) > d.goal_radius);
+            assert_eq!(data.actions[i], cross_expert_action(&d, s, g));
+        }
+        // Every arm end is a goal somewhere.
+        assert!(ends.iter().all(|e| data.goals.contains(e)));
+        assert!(goal_scripted_cross(&Domain::pothole(), 10, 1).is_err());
+        // The planner's pothole pairs carry their task's goal: each trajectory ends near it.
+        let p = Domain::pothole();
+        let bar = indicatif::ProgressBar::hidden();
+        let (data, _) = planner_pothole(&p, 500, None, PlannerConfig::default(), 2, &bar).unwrap();
+        assert!(data.has_goals());
+        let last = data.len() - 1;
+        assert!(p.distance_to_goal(data.states[last], data.goals[last]) < 3.0);
+        assert!(data.goals.windows(2).zip(data.task.windows(2)).all(|(g, t)| t[0] != t[1] || g[0] == g[1]));
     }
 
     #[test]

@@ -3,7 +3,9 @@
 //! and answers all their states with one `PriorModel::sample_batch` (the model's own domain
 //! scaling, one batched forward pass, the clip to the action box). A sample is a pure function
 //! of (model, state, seed), so answers do not depend on how requests interleave, and equal
-//! `PriorModel::sample` (what `learner --solo` calls) bit for bit.
+//! `PriorModel::sample` (what `learner --solo` calls) bit for bit. A goal-conditioned model
+//! answers each request toward the goal it carries; every response says whether the model is
+//! conditioned, and an actor that asked the other kind refuses it.
 
 use anyhow::{bail, Result};
 use common::domain::Domain;
@@ -29,6 +31,7 @@ pub fn check_domain(model: &PriorModel, model_path: &Path, fleet_domain: &Domain
 pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result<()> {
     let node = ipc::open_node(fleet, 0, "prior")?;
     let mut server = PriorServer::new(&node, fleet, model.domain.fingerprint())?;
+    server.set_goal_conditioned(model.goal_conditioned());
     let mut control = ControlSubscriber::new(&node, fleet)?;
     // No spin inside the waker: the loop below spins on the request port itself.
     let waker = Waker::new(Duration::ZERO)?;
@@ -40,7 +43,7 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
         "prior serving"
     );
     let mut served = 0u64;
-    let mut states: Vec<[f64; 2]> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
+    let mut inputs: Vec<f32> = Vec::with_capacity(4 * ipc::MAX_PRIOR_BATCH);
     let mut seeds: Vec<u64> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
     // This server's promise to the actors: it polls its request port until then before it
     // sleeps, so a request sent well before needs no wake-up notification.
@@ -56,14 +59,17 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
         let held = server.drain()?;
         if held > 0 {
             // One batched pass over every state of every held request.
-            states.clear();
+            inputs.clear();
             seeds.clear();
             for r in server.requests() {
                 let n = r.count as usize;
-                states.extend_from_slice(&r.states[..n]);
+                let goal = (r.has_goal != 0).then_some(r.goal);
+                for s in &r.states[..n] {
+                    model.input_into(*s, goal, &mut inputs);
+                }
                 seeds.extend_from_slice(&r.seeds[..n]);
             }
-            let actions = model.sample_batch(&states, &seeds);
+            let actions = model.sample_inputs(&inputs, &seeds);
             let mut offset = 0;
             polls_until_ns = ipc::monotonic_ns() + ipc::DEFAULT_SPIN.as_nanos() as u64;
             server.respond_all(&node, polls_until_ns, |_, req, out| {
@@ -73,7 +79,7 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
                 }
                 offset += req.count as usize;
             })?;
-            served += states.len() as u64;
+            served += seeds.len() as u64;
             continue;
         }
         if control.stop_requested()? {

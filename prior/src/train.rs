@@ -59,13 +59,25 @@ fn check_states(data: &ExpertData, domain: &Domain, path: &Path) -> Result<()> {
     Ok(())
 }
 
-fn matrices(data: &ExpertData, domain: &Domain, idx: &[usize]) -> (DMatrix<f32>, DMatrix<f32>) {
-    let mut x = DMatrix::<f32>::zeros(2, idx.len());
+/// The network's inputs (the scaled state, then with `goals` the scaled goal, scaled as the
+/// state) and the actions of the pairs `idx`.
+fn matrices(
+    data: &ExpertData,
+    domain: &Domain,
+    idx: &[usize],
+    goals: bool,
+) -> (DMatrix<f32>, DMatrix<f32>) {
+    let mut x = DMatrix::<f32>::zeros(if goals { 4 } else { 2 }, idx.len());
     let mut y = DMatrix::<f32>::zeros(2, idx.len());
     for (j, &i) in idx.iter().enumerate() {
         let z = domain.scale_state(data.states[i]);
         x[(0, j)] = z[0];
         x[(1, j)] = z[1];
+        if goals {
+            let g = domain.scale_state(data.goals[i]);
+            x[(2, j)] = g[0];
+            x[(3, j)] = g[1];
+        }
         y[(0, j)] = data.actions[i][0] as f32;
         y[(1, j)] = data.actions[i][1] as f32;
     }
@@ -226,6 +238,12 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     let t0 = Instant::now();
     let data = ExpertData::read_csv(&a.data)?;
     check_states(&data, &a.domain, &a.data)?;
+    if a.goal_conditioned && !data.has_goals() {
+        bail!(
+            "{}: --goal-conditioned trains p(a | s, g) on each pair's goal, and this data has no `gx,gy` columns (collect it with --source goal)",
+            a.data.display()
+        );
+    }
     if data.len() < 2 && a.test_fraction > 0.0 {
         bail!(
             "{}: {} pair(s) cannot be split into a train and a test set",
@@ -244,8 +262,8 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         );
     }
     let (train_idx, test_idx) = (&split.train[..], &split.test[..]);
-    let (train_x, train_y) = matrices(&data, &a.domain, train_idx);
-    let (test_x, test_y) = matrices(&data, &a.domain, test_idx);
+    let (train_x, train_y) = matrices(&data, &a.domain, train_idx, a.goal_conditioned);
+    let (test_x, test_y) = matrices(&data, &a.domain, test_idx, a.goal_conditioned);
     let cfg = MdnConfig {
         components: a.components,
         hidden_layers: a.layers,
@@ -284,7 +302,7 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
                 1 + r as u64,
                 0,
             ));
-            let mut mdn = Mdn::new(2, 2, &cfg, &mut rng);
+            let mut mdn = Mdn::new(train_x.nrows(), 2, &cfg, &mut rng);
             init_output_layer(&mut mdn, a.init_shrink, a.init_sd);
             let fitter = Fitter::new(&mdn, &train_x, &train_y, &test_x, &test_y, &fit_cfg);
             Candidate { mdn, fitter, rng }
@@ -445,7 +463,9 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
             test_nll,
             wall_s,
         },
+        goal: None,
     };
+    let model = model.toward(a.goal_conditioned.then_some(a.domain.task.goal), "the trained prior")?;
     let mut log = String::from("epoch,train_nll,test_nll,lr\n");
     for (e, ((tr, te), lr)) in report
         .train_nll

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 7;
+pub const SCHEMA_VERSION: u32 = 8;
 pub use crate::domain::{ACTION_DIM, STATE_DIM};
 
 /// First field of every message: what the sender was built for.
@@ -84,6 +84,14 @@ pub struct PriorRequest {
     /// time before it sleeps: a response sent well before it needs no wake-up notification
     /// (0: always notify).
     pub polls_until_ns: u64,
+    /// 1 when `goal` is given: the actor asks a goal-conditioned prior toward its target
+    /// task's goal (a prior of the other kind is refused by the actor, see
+    /// `PriorResponse::goal_conditioned`); 0 without a goal.
+    pub has_goal: u32,
+    /// Zero.
+    pub _goal_pad: u32,
+    /// The goal (raw coordinates) when `has_goal` is 1, else zeros.
+    pub goal: [f64; STATE_DIM],
     /// Raw (unscaled) states, in f64 as the environment holds them: the prior scales them with
     /// its model's own domain, exactly as `PriorModel::sample` does in solo runs.
     pub states: [[f64; STATE_DIM]; MAX_PRIOR_BATCH],
@@ -110,6 +118,11 @@ pub struct PriorResponse {
     /// The prior polls its request port at least once at or after this [`monotonic_ns`] time
     /// before it sleeps: a request sent well before it needs no wake-up notification.
     pub polls_until_ns: u64,
+    /// 1 when the serving model is goal-conditioned: an actor that gave no goal refuses the
+    /// answer, as one that gave a goal refuses a 0.
+    pub goal_conditioned: u32,
+    /// Zero.
+    pub _goal_pad: u32,
     /// `PriorModel::sample` of each state: clipped to `[-1, 1]^2`, and exact in f32 (the
     /// model's f32 sample, clipped), so widening gives solo's f64 action bit for bit.
     pub actions: [[f32; ACTION_DIM]; MAX_PRIOR_BATCH],
@@ -428,8 +441,8 @@ const _: () = {
     assert!(std::mem::size_of::<CreditHeader>() == 32);
     assert!(std::mem::size_of::<Credit>() == 24);
     assert!(std::mem::size_of::<Ack>() == 32);
-    assert!(std::mem::size_of::<PriorRequest>() == 40 + 24 * MAX_PRIOR_BATCH);
-    assert!(std::mem::size_of::<PriorResponse>() == 48 + 8 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorRequest>() == 64 + 24 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorResponse>() == 56 + 8 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PolicyHeader>() == 120);
     assert!(std::mem::size_of::<Control>() == 24);
 };

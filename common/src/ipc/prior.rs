@@ -36,6 +36,8 @@ pub struct PriorClient {
     timeout: Duration,
     /// The prior's promise from its last response (`PriorResponse::polls_until_ns`).
     server_polls_until_ns: u64,
+    /// The goal every request carries (a goal-conditioned prior's run), or none.
+    goal: Option<Point>,
 }
 
 /// How long an actor waits for a prior answer before falling back (`actor --prior-timeout-ms`).
@@ -68,6 +70,7 @@ impl PriorClient {
             actions: Vec::with_capacity(MAX_PRIOR_BATCH),
             timeout: DEFAULT_PRIOR_TIMEOUT,
             server_polls_until_ns: 0,
+            goal: None,
         })
     }
 
@@ -83,6 +86,12 @@ impl PriorClient {
     /// sleeping after 20 µs, 0.82x-0.95x with this spin).
     pub fn set_spin(&mut self, spin: Duration) {
         self.spin = spin;
+    }
+
+    /// Ask toward `goal` (the run's target goal, for a goal-conditioned prior) or without one:
+    /// an answer from a prior of the other kind is refused.
+    pub fn set_goal(&mut self, goal: Option<Point>) {
+        self.goal = goal;
     }
 
     /// Refuse answers of a prior whose model was trained for another domain than the one with
@@ -132,6 +141,8 @@ impl PriorClient {
         msg.count = n as u32;
         msg.request_id = request_id;
         msg.polls_until_ns = polls_until_ns;
+        msg.has_goal = self.goal.is_some() as u32;
+        msg.goal = self.goal.unwrap_or_default();
         msg.states[..n].copy_from_slice(states);
         msg.seeds[..n].copy_from_slice(seeds);
         // SAFETY: zero() initialised the whole payload.
@@ -169,6 +180,15 @@ impl PriorClient {
                                 r.domain_fingerprint
                             );
                         }
+                    }
+                    match (r.goal_conditioned != 0, self.goal.is_some()) {
+                        (true, false) => bail!(
+                            "the prior serves a goal-conditioned model and this actor gives it no goal: run the learner with --prior-goal (arm cap-goal), or give `prior serve` a model trained without --goal-conditioned"
+                        ),
+                        (false, true) => bail!(
+                            "this actor asks toward its task's goal (--prior-goal) but the prior serves a model that is not goal-conditioned: give `prior serve` a model trained with --goal-conditioned"
+                        ),
+                        _ => {}
                     }
                     self.server_polls_until_ns = r.polls_until_ns;
                     let took = start.elapsed().as_secs_f64();
@@ -217,6 +237,8 @@ pub struct PriorServer {
     pending: Vec<PriorActive>,
     notifiers: HashMap<u32, Notifier<Ipc>>,
     domain_fingerprint: u64,
+    /// Whether the served model takes a goal (every response says it).
+    goal_conditioned: bool,
     notifications_sent: u64,
 }
 
@@ -237,8 +259,15 @@ impl PriorServer {
             pending: Vec::new(),
             notifiers: HashMap::new(),
             domain_fingerprint,
+            goal_conditioned: false,
             notifications_sent: 0,
         })
+    }
+
+    /// Tell the actors (every response) whether the served model is goal-conditioned
+    /// (default: not).
+    pub fn set_goal_conditioned(&mut self, conditioned: bool) {
+        self.goal_conditioned = conditioned;
     }
 
     /// Receives every pending request (validated). Returns how many are now held; they stay
@@ -308,6 +337,7 @@ impl PriorServer {
             msg.request_id = req.request_id;
             msg.domain_fingerprint = self.domain_fingerprint;
             msg.polls_until_ns = polls_until_ns;
+            msg.goal_conditioned = self.goal_conditioned as u32;
             fill(i, req, &mut msg.actions[..n]);
             // SAFETY: zero() initialised the whole payload.
             let response = unsafe { response.assume_init() };

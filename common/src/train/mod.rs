@@ -52,6 +52,9 @@ pub struct TrainConfig {
     /// The experiment arm this run belongs to (`learner report` groups by it); `None`: the
     /// method's name, with `-shield` when shielded.
     pub arm: Option<String>,
+    /// Ask the prior toward the target task's goal (a goal-conditioned prior, beyond the
+    /// method, whose prior is task-agnostic). Off by default.
+    pub prior_goal: bool,
     pub ddpg: DdpgConfig,
 }
 
@@ -68,6 +71,7 @@ impl TrainConfig {
             action_noise: 0.0,
             shield: false,
             arm: None,
+            prior_goal: false,
             ddpg: DdpgConfig::default(),
         }
     }
@@ -80,6 +84,11 @@ impl TrainConfig {
             (None, true, Method::Ddpg) => "uniform-shield".into(),
             (None, true, Method::Cap) => "cap-shield".into(),
         }
+    }
+
+    /// The goal the run's prior is asked toward: the target task's with `prior_goal`.
+    pub fn prior_goal_point(&self) -> Option<crate::domain::Point> {
+        self.prior_goal.then_some(self.domain.task.goal)
     }
 
     pub fn eps(&self, episode: u64) -> f64 {

@@ -1,4 +1,5 @@
-//! Collect expert state-action pairs into the expert CSV (task,sx,sy,ax,ay; docs/design.md).
+//! Collect expert state-action pairs into the expert CSV (task,sx,sy,ax,ay, and gx,gy where the
+//! expert has a goal; docs/design.md).
 
 use crate::cli::*;
 use crate::{collect, planner};
@@ -13,6 +14,9 @@ use std::time::Instant;
 pub enum Source {
     /// cross: the method's scripted "human expert" (both pure actions per corridor state).
     Scripted,
+    /// cross, beyond the method: the goal-labelled scripted expert (each state's corridor move
+    /// toward a random arm end, with that goal in `gx,gy`), for a goal-conditioned prior.
+    ScriptedGoal,
     /// pothole: an A* planner around the inflated potholes, every trajectory replayed and checked.
     Planner,
     /// pothole: DDPG experts (the method's way), trained with the solo trainer.
@@ -108,6 +112,9 @@ pub fn run(args: &CollectArgs) -> Result<()> {
     });
     let data = match source {
         Source::Scripted => collect::scripted_cross(&domain, pairs.unwrap_or(20_000), seed)?,
+        Source::ScriptedGoal => {
+            collect::goal_scripted_cross(&domain, pairs.unwrap_or(20_000), seed)?
+        }
         Source::Planner => {
             if !(margin >= 0.0 && margin.is_finite()) {
                 bail!("--margin {margin} must be a non-negative number");

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 /// The flags of `prior train`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct TrainArgs {
-    /// Expert data CSV (task,sx,sy,ax,ay).
+    /// Expert data CSV (task,sx,sy,ax,ay, optionally gx,gy).
     #[arg(long)]
     pub data: PathBuf,
     /// Domain of the data: gives the state scaling and is recorded in the model.
@@ -80,6 +80,11 @@ pub struct TrainArgs {
     /// covariances stay at their initial values).
     #[arg(long, default_value_t = 5)]
     pub warmup_epochs: usize,
+    /// Train a goal-conditioned prior p(a | s, g) (beyond the method, whose prior is
+    /// task-agnostic): the network's input is the scaled state and the scaled goal, from the
+    /// data's `gx,gy` columns.
+    #[arg(long)]
+    pub goal_conditioned: bool,
 }
 
 pub fn run(args: &TrainArgs) -> Result<()> {
