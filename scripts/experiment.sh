@@ -6,7 +6,7 @@
 #   scripts/experiment.sh [--quick] [--seeds N] [--out DIR] [--async [--actors N] | --solo]
 #                         [--priors DIR] [--parallel P] [--domains "cross pothole"]
 #                         [--episodes E] [--pairs N] [--epochs E] [--tag NAME]
-#                         [--arms "ddpg cap uniform-shield cap-shield cap-cover cap-dagger"]
+#                         [--arms "ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal"]
 #
 # --quick: planner experts for pothole, 3 seeds (the newcomer's first run, < 10 minutes).
 # Default: the method's DDPG experts for pothole, 5 cross seeds and 2 pothole seeds.
@@ -22,7 +22,10 @@
 # look-ahead: the reference, it knows the dynamics), cap-cover (expert starts over the whole
 # free region: planner escapes in pothole, the goal-directed corridor expert in cross),
 # cap-dagger (the method's expert data plus states that DDPG and CAP runs on 5 source tasks
-# visit in their first 50 episodes, labelled by the cover expert toward random goals).
+# visit in their first 50 episodes, labelled by the cover expert toward random goals),
+# cap-goal (a goal-conditioned prior p(a | s, g), asked toward the target task's goal: trained
+# on the method's pothole expert data with each pair's task goal, in cross on the goal-labelled
+# scripted expert; beyond the method, whose prior is task-agnostic).
 # --domains also takes domain files (docs/environments.md); a file's runs and report are named
 # by its file name (results in DIR/MODE/NAME/).
 set -euo pipefail
@@ -48,7 +51,7 @@ while (($#)); do
     --epochs) epochs=$2; shift 2 ;;
     --tag) tag=$2; shift 2 ;;
     --arms) arms=$2; shift 2 ;;
-    -h | --help) sed -n '2,27p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h | --help) sed -n '2,30p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "experiment.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
   esac
 done
@@ -124,8 +127,8 @@ for entry in $domains; do
 done
 for arm in $arms; do
   case "$arm" in
-    ddpg | cap | uniform-shield | cap-shield | cap-cover | cap-dagger) ;;
-    *) echo "experiment.sh: unknown arm '$arm' (ddpg cap uniform-shield cap-shield cap-cover cap-dagger)" >&2; exit 1 ;;
+    ddpg | cap | uniform-shield | cap-shield | cap-cover | cap-dagger | cap-goal) ;;
+    *) echo "experiment.sh: unknown arm '$arm' (ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal)" >&2; exit 1 ;;
   esac
 done
 has_arm() { [[ " $arms " == *" $1 "* ]]; }
@@ -136,16 +139,18 @@ prior_stem() {
   case "$2" in
     cap-cover) echo "$1-cover" ;;
     cap-dagger) echo "$1-dagger" ;;
+    cap-goal) echo "$1-goal" ;;
     *) echo "$1" ;;
   esac
 }
 
-# train_prior NAME STEM: train $out/priors/STEM.bin on STEM.csv and plot it.
+# train_prior NAME STEM [FLAGS]: train $out/priors/STEM.bin on STEM.csv and plot it.
 train_prior() {
   local name=$1 stem=$2 k=4
+  shift 2
   [[ "${domain_kind[$name]}" == cross ]] && k=2
   local train=("$bin/prior" train --data "$out/priors/$stem.csv" --domain "${domain_arg[$name]}" --components "$k"
-    --out "$out/priors/$stem.bin" --seed 1)
+    --out "$out/priors/$stem.bin" --seed 1 "$@")
   [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
   stage "train-$stem" "${train[@]}"
   mkdir -p "$out/figures"
@@ -204,6 +209,19 @@ for name in "${names[@]}"; do
     stage "collect-$name-dagger" "${collect[@]}"
     train_prior "$name" "$name-dagger"
   fi
+  if has_arm cap-goal; then
+    # pothole: the method's expert data, whose pairs record their task's goal; cross: the
+    # goal-labelled scripted expert.
+    if [[ "${domain_kind[$name]}" == cross ]]; then
+      collect=("$bin/prior" collect --domain "$arg" --source scripted-goal --out "$out/priors/$name-goal.csv" --seed 1)
+      [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
+      stage "collect-$name-goal" "${collect[@]}"
+    else
+      cp "$out/priors/$name.csv" "$out/priors/$name-goal.csv"
+      cp "$out/priors/$name.collect.json" "$out/priors/$name-goal.collect.json"
+    fi
+    train_prior "$name" "$name-goal" --goal-conditioned
+  fi
 done
 
 # Runs: every (domain, arm, seed) as its own fleet, $parallel at once.
@@ -215,6 +233,7 @@ run_one() {
     local cmd=("$bin/learner" --solo --domain "${domain_arg[$name]}" --method "$method" --episodes "$episodes"
       --seed "$seed" --prior "$out/priors/$(prior_stem "$name" "$arm").bin" --arm "$arm" --out "$MDNP_RUNS/$run")
     [[ "$arm" == *-shield ]] && cmd+=(--shield)
+    [[ "$arm" == cap-goal ]] && cmd+=(--prior-goal)
     if "${cmd[@]}" >"$MDNP_RUNS/$run/learner.log" 2>&1; then
       echo "[run] $run finished in $((SECONDS - s))s: $(grep -o '"asymptotic": [^,]*' "$MDNP_RUNS/$run/summary.json")"
       return 0
@@ -228,6 +247,7 @@ run_one() {
   # DDPG runs get the prior too: their learner measures the paired exploration metric with it.
   up+=(--prior "$out/priors/$(prior_stem "$name" "$arm").bin" -- --arm "$arm")
   [[ "$arm" == *-shield ]] && up+=(--shield)
+  [[ "$arm" == cap-goal ]] && up+=(--prior-goal)
   if "${up[@]}" >/dev/null && "$root/scripts/fleet.sh" wait "$run"; then
     "$root/scripts/fleet.sh" down "$run" >/dev/null
     echo "[run] $run finished in $((SECONDS - s))s: $(grep -o '"asymptotic": [^,]*' "$MDNP_RUNS/$run/summary.json")"

@@ -5,8 +5,8 @@
 mod support;
 
 use support::{
-    episodes, episodes_but_wall_time, ok, s, short_domain, summary, tiny_prior, Fleet, FleetSpec,
-    WorkDir,
+    episodes, episodes_but_wall_time, fails, ok, s, short_domain, summary, tiny_goal_prior,
+    tiny_prior, Fleet, FleetSpec, WorkDir,
 };
 
 #[test]
@@ -167,17 +167,22 @@ fn async_fleet_is_held_to_the_rate_limit() {
     }
 }
 
-/// A one-actor lockstep CAP fleet with the learner flags `flags` (after `--warmup 64`) gives
-/// `learner --solo` with the same flags episode for episode; returns the fleet's folder.
-fn lockstep_cap_equals_solo(dir: &WorkDir, label: &str, flags: &[&str]) -> std::path::PathBuf {
-    let prior = tiny_prior(dir);
+/// A one-actor lockstep CAP fleet with `prior` and the learner flags `flags` (after `--warmup
+/// 64`) gives `learner --solo` with the same flags episode for episode; returns the fleet's
+/// folder.
+fn lockstep_cap_equals_solo(
+    dir: &WorkDir,
+    label: &str,
+    prior: &str,
+    flags: &[&str],
+) -> std::path::PathBuf {
     let solo = dir.join("solo");
     ok(&support::run_line(
         "learner",
         &format!(
             "--solo {} --domain cross --method cap --prior {} --episodes 3 --seed 2 --warmup 64 --out {}",
             flags.join(" "),
-            &prior,
+            prior,
             s(&solo)
         ),
     ));
@@ -191,7 +196,7 @@ fn lockstep_cap_equals_solo(dir: &WorkDir, label: &str, flags: &[&str]) -> std::
         &FleetSpec {
             domain: "cross",
             method: "cap",
-            prior: Some(&prior),
+            prior: Some(prior),
             actors: 1,
             episodes: 3,
             seed: 2,
@@ -211,14 +216,52 @@ fn lockstep_cap_equals_solo(dir: &WorkDir, label: &str, flags: &[&str]) -> std::
 #[test]
 fn lockstep_fleet_with_the_prior_reproduces_solo_cap() {
     let dir = WorkDir::new("fleet-lockstep-cap");
-    lockstep_cap_equals_solo(&dir, "lockcap", &[]);
+    let prior = tiny_prior(&dir);
+    lockstep_cap_equals_solo(&dir, "lockcap", &prior, &[]);
 }
 
 #[test]
 fn lockstep_fleet_with_a_shielded_prior_reproduces_solo_cap_shield() {
     let dir = WorkDir::new("fleet-lockstep-shield");
-    let fleet_dir = lockstep_cap_equals_solo(&dir, "lockshield", &["--shield"]);
+    let prior = tiny_prior(&dir);
+    let fleet_dir = lockstep_cap_equals_solo(&dir, "lockshield", &prior, &["--shield"]);
     assert_eq!(summary(&fleet_dir)["arm"], "cap-shield");
+}
+
+#[test]
+fn lockstep_fleet_with_a_goal_conditioned_prior_reproduces_solo_and_a_mismatch_is_refused() {
+    let dir = WorkDir::new("fleet-lockstep-goal");
+    let goal_prior = tiny_goal_prior(&dir);
+    let flags = ["--prior-goal", "--arm", "cap-goal"];
+    let fleet_dir = lockstep_cap_equals_solo(&dir, "lockgoal", &goal_prior, &flags);
+    assert_eq!(summary(&fleet_dir)["arm"], "cap-goal");
+    let plain = tiny_prior(&dir);
+    let solo = |prior: &str, flags: &str, out: &str| {
+        support::run_line(
+            "learner",
+            &format!(
+                "--solo --domain cross --method cap --prior {prior} {flags} --episodes 3 --seed 2 --warmup 64 --out {}",
+                s(&dir.join(out))
+            ),
+        )
+    };
+    // A conditioned prior without the goal, and the goal for a prior without one: one line each.
+    let e = fails(&solo(&goal_prior, "", "no-goal"));
+    assert!(e.contains("goal-conditioned") && e.contains("--prior-goal"), "{e}");
+    assert_eq!(e.lines().filter(|l| l.starts_with("error:")).count(), 1, "{e}");
+    let e = fails(&solo(&plain, "--prior-goal", "goal-for-plain"));
+    assert!(e.contains("not goal-conditioned"), "{e}");
+    assert_eq!(e.lines().filter(|l| l.starts_with("error:")).count(), 1, "{e}");
+    // Training a conditioned prior on data without goals is refused too.
+    let e = fails(&support::run_line(
+        "prior",
+        &format!(
+            "train --data {} --domain cross --components 2 --out {} --epochs 1 --goal-conditioned",
+            s(&dir.join("cross.csv")),
+            s(&dir.join("never.bin"))
+        ),
+    ));
+    assert!(e.contains("gx,gy"), "{e}");
 }
 
 #[test]

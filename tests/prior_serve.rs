@@ -9,7 +9,7 @@ use common::ipc::{self, PriorClient};
 use common::prior_model::{derive_seed, PriorModel};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
-use support::{bin, fails, fleet_name, run_line, s, tiny_prior, WorkDir};
+use support::{bin, fails, fleet_name, run_line, s, tiny_goal_prior, tiny_prior, WorkDir};
 
 /// A small cross prior (the numbers matter, not its quality).
 fn small_model(dir: &WorkDir) -> PathBuf {
@@ -83,6 +83,75 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
     // an actor of another domain refuses the answers
     client.expect_domain(Domain::pothole().fingerprint());
     assert!(client.request(&states[..1], &seeds[..1], timeout).is_err());
+    server.stop();
+    drop(client);
+    drop(node);
+    ipc::purge_fleet(&fleet).unwrap();
+}
+
+/// Asks `client` until the prior answers (its ready file comes before it sees the client).
+fn first_answer(client: &mut PriorClient, state: [f64; 2]) -> anyhow::Result<Vec<[f32; 2]>> {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        if let Some(a) = client.request(&[state], &[1], Duration::from_secs(5))? {
+            return Ok(a.to_vec());
+        }
+        assert!(Instant::now() < deadline, "prior serve does not answer");
+        std::thread::yield_now();
+    }
+}
+
+#[test]
+fn a_goal_conditioned_prior_answers_toward_each_requests_goal_and_a_mismatch_is_refused() {
+    let dir = WorkDir::new("serve-goal");
+    let path = PathBuf::from(tiny_goal_prior(&dir));
+    let loaded = PriorModel::load(&path).unwrap();
+    assert!(loaded.goal_conditioned());
+    let fleet = fleet_name("goal");
+    let mut server = PriorServeChild::spawn(&bin("prior"), &path, &fleet).unwrap();
+    let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
+    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
+    let states: Vec<[f64; 2]> = (0..64)
+        .map(|i| [2.0 + 0.8 * i as f64, 24.5 + (i % 7) as f64])
+        .collect();
+    let seeds: Vec<u64> = (0..64).map(|i| derive_seed(5, i, 1)).collect();
+    let d = &loaded.domain;
+    let mut answers = Vec::new();
+    for goal in [d.arm_end("top"), d.arm_end("left")] {
+        client.set_goal(Some(goal));
+        first_answer(&mut client, states[0]).unwrap();
+        let got = client
+            .request(&states, &seeds, Duration::from_secs(5))
+            .unwrap()
+            .expect("prior serve answered in time")
+            .to_vec();
+        let model = loaded.clone().toward(Some(goal), "test").unwrap();
+        for (k, a) in got.iter().enumerate() {
+            let want = model.sample(states[k], seeds[k]);
+            assert_eq!([a[0] as f64, a[1] as f64], want, "state {:?}", states[k]);
+        }
+        answers.push(got);
+    }
+    // the goal is an input: another goal, other answers
+    assert_ne!(answers[0], answers[1]);
+    // an actor that gives no goal refuses a conditioned prior's answer
+    client.set_goal(None);
+    let e = format!("{:#}", first_answer(&mut client, states[0]).unwrap_err());
+    assert!(e.contains("goal-conditioned") && e.contains("--prior-goal"), "{e}");
+    server.stop();
+    drop(client);
+    drop(node);
+    ipc::purge_fleet(&fleet).unwrap();
+
+    // and an actor that gives a goal refuses a prior without one
+    let plain = PathBuf::from(tiny_prior(&dir));
+    let fleet = fleet_name("plain");
+    let mut server = PriorServeChild::spawn(&bin("prior"), &plain, &fleet).unwrap();
+    let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
+    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
+    client.set_goal(Some(d.arm_end("top")));
+    let e = format!("{:#}", first_answer(&mut client, states[0]).unwrap_err());
+    assert!(e.contains("not goal-conditioned"), "{e}");
     server.stop();
     drop(client);
     drop(node);

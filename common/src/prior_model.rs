@@ -516,8 +516,98 @@ pub(crate) mod tests {
         assert!(e.contains("task"), "{e}");
     }
 
+    #[test]
+    fn expert_csv_goal_columns_are_optional_and_complete() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut d = ExpertData::default();
+        d.push_toward(0, [1.5, 28.0], [1.0, 0.0], [28.0, 55.0]);
+        d.push_toward(1, [28.0, 1.25], [0.0, 1.0], [0.5, 28.0]);
+        let p = dir.path().join("g.csv");
+        d.write_csv(&p).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap().lines().next().unwrap(),
+            "task,sx,sy,ax,ay,gx,gy"
+        );
+        let back = read_expert_csv(&p).unwrap();
+        assert!(back.has_goals());
+        assert_eq!(back, d);
+        // The goals are part of the data's hash; data without goals hashes as it always did.
+        let mut other = d.clone();
+        other.goals[1] = [55.5, 28.0];
+        assert_ne!(other.hash(), d.hash());
+        let mut plain = ExpertData::default();
+        plain.push(0, [1.5, 28.0], [1.0, 0.0]);
+        let mut bytes = Vec::new();
+        bytes.extend_from_slice(&0u32.to_le_bytes());
+        for v in [1.5f64, 28.0, 1.0, 0.0] {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        assert_eq!(plain.hash(), crate::files::fnv1a(&bytes));
+        let err = |name: &str, text: &str| {
+            format!(
+                "{:#}",
+                read_expert_csv(&write(dir.path(), name, text)).unwrap_err()
+            )
+        };
+        let e = err("a.csv", "task,sx,sy,ax,ay,gx\n0,1,2,0,0,3\n");
+        assert!(e.contains("gx,gy") && e.contains("both or neither"), "{e}");
+        let e = err("b.csv", "task,sx,sy,ax,ay,gx,gy\n0,1,2,0,0,3,4\n0,1,2,0,0,,\n");
+        assert!(e.contains("line 3") && e.contains("goal"), "{e}");
+        let e = err("c.csv", "task,sx,sy,ax,ay,gx,gy\n0,1,2,0,0,inf,4\n");
+        assert!(e.contains("line 2") && e.contains("finite"), "{e}");
+    }
+
+    #[test]
+    fn a_goal_conditioned_model_takes_the_goal_and_refuses_a_mismatch() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("g.bin");
+        let cross = Domain::cross();
+        let m = tiny_model_with_input(cross.clone(), 4);
+        assert!(m.goal_conditioned() && !tiny_model(cross.clone()).goal_conditioned());
+        m.save(&p).unwrap();
+        // The file says it is conditioned; loaded, it is asked toward its domain's target goal.
+        let back = PriorModel::load(&p).unwrap();
+        assert!(back.goal_conditioned());
+        assert_eq!(back.goal, Some(cross.task.goal));
+        let (top, left) = (cross.arm_end("top"), cross.arm_end("left"));
+        let to_top = back.clone().toward(Some(top), "g.bin").unwrap();
+        let to_left = back.clone().toward(Some(left), "g.bin").unwrap();
+        let states = [[10.0, 28.0], [28.0, 28.0], [28.0, 50.0]];
+        let seeds = [1u64, 2, 3];
+        // The goal is the network's input beside the scaled state (scaled as a state).
+        assert_eq!(
+            to_left.input(states[0]),
+            [cross.scale_state(states[0]), cross.scale_state(left)].concat()
+        );
+        let (a, b) = (
+            to_top.sample_batch(&states, &seeds),
+            to_left.sample_batch(&states, &seeds),
+        );
+        assert_ne!(a, b);
+        for i in 0..3 {
+            assert_eq!(a[i], to_top.sample(states[i], seeds[i]));
+        }
+        let e = format!("{:#}", back.clone().toward(None, "g.bin").unwrap_err());
+        assert!(e.contains("g.bin is a goal-conditioned") && e.contains("--prior-goal"), "{e}");
+        let e = format!(
+            "{:#}",
+            tiny_model(cross).toward(Some(top), "p.bin").unwrap_err()
+        );
+        assert!(e.contains("p.bin is not goal-conditioned"), "{e}");
+        // Any other input size is refused.
+        let q = dir.path().join("odd.bin");
+        tiny_model_with_input(Domain::cross(), 3).save(&q).unwrap();
+        let e = format!("{:#}", PriorModel::load(&q).unwrap_err());
+        assert!(e.contains("network 3 -> 2"), "{e}");
+    }
+
     /// An untrained model of a small architecture (its samples are arbitrary but well-defined).
     pub(crate) fn tiny_model(domain: Domain) -> PriorModel {
+        tiny_model_with_input(domain, 2)
+    }
+
+    /// [`tiny_model`] with a network input of `input_dim` (4: a goal-conditioned model).
+    fn tiny_model_with_input(domain: Domain, input_dim: usize) -> PriorModel {
         use rand::SeedableRng;
         let cfg = MdnConfig {
             components: 2,
@@ -525,7 +615,7 @@ pub(crate) mod tests {
             hidden_width: 8,
             ..Default::default()
         };
-        let mdn = Mdn::new(2, 2, &cfg, &mut rand::rngs::StdRng::seed_from_u64(1));
+        let mdn = Mdn::new(input_dim, 2, &cfg, &mut rand::rngs::StdRng::seed_from_u64(1));
         let arch_hash = mdn.body.arch_hash();
         PriorModel {
             domain,

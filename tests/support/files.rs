@@ -58,6 +58,29 @@ pub fn tiny_prior_for(dir: &WorkDir, domain: &str) -> String {
     s(&model).to_string()
 }
 
+/// A tiny goal-conditioned cross prior p(a | s, g) trained in the test on the goal-labelled
+/// scripted expert (`prior train --goal-conditioned`).
+pub fn tiny_goal_prior(dir: &WorkDir) -> String {
+    let data = dir.join("cross-goal.csv");
+    let model = dir.join("cross-goal.bin");
+    ok(&run_line(
+        "prior",
+        &format!(
+            "collect --domain cross --source scripted-goal --out {} --pairs 2000 --seed 1",
+            s(&data)
+        ),
+    ));
+    ok(&run_line(
+        "prior",
+        &format!(
+            "train --data {} --domain cross --components 2 --out {} --epochs 3 --goal-conditioned",
+            s(&data),
+            s(&model)
+        ),
+    ));
+    s(&model).to_string()
+}
+
 /// The episode indices of each actor, in file order.
 pub fn episodes_by_actor(rows: &[Episode]) -> BTreeMap<u32, Vec<u64>> {
     let mut by: BTreeMap<u32, Vec<u64>> = Default::default();

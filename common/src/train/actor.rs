@@ -26,7 +26,8 @@ pub trait PriorSource {
     fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool>;
 }
 
-/// The prior in this process (its own domain scaling and clip).
+/// The prior in this process (its own domain scaling and clip; a goal-conditioned model asked
+/// toward its [`PriorModel::goal`]).
 impl PriorSource for &PriorModel {
     fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool> {
         out.copy_from_slice(&self.sample_batch(states, seeds));
