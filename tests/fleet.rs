@@ -247,11 +247,22 @@ fn lockstep_fleet_with_a_goal_conditioned_prior_reproduces_solo_and_a_mismatch_i
     };
     // A conditioned prior without the goal, and the goal for a prior without one: one line each.
     let e = fails(&solo(&goal_prior, "", "no-goal"));
-    assert!(e.contains("goal-conditioned") && e.contains("--prior-goal"), "{e}");
-    assert_eq!(e.lines().filter(|l| l.starts_with("error:")).count(), 1, "{e}");
+    assert!(
+        e.contains("goal-conditioned") && e.contains("--prior-goal"),
+        "{e}"
+    );
+    assert_eq!(
+        e.lines().filter(|l| l.starts_with("error:")).count(),
+        1,
+        "{e}"
+    );
     let e = fails(&solo(&plain, "--prior-goal", "goal-for-plain"));
     assert!(e.contains("not goal-conditioned"), "{e}");
-    assert_eq!(e.lines().filter(|l| l.starts_with("error:")).count(), 1, "{e}");
+    assert_eq!(
+        e.lines().filter(|l| l.starts_with("error:")).count(),
+        1,
+        "{e}"
+    );
     // Training a conditioned prior on data without goals is refused too.
     let e = fails(&support::run_line(
         "prior",

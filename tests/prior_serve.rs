@@ -137,7 +137,10 @@ fn a_goal_conditioned_prior_answers_toward_each_requests_goal_and_a_mismatch_is_
     // an actor that gives no goal refuses a conditioned prior's answer
     client.set_goal(None);
     let e = format!("{:#}", first_answer(&mut client, states[0]).unwrap_err());
-    assert!(e.contains("goal-conditioned") && e.contains("--prior-goal"), "{e}");
+    assert!(
+        e.contains("goal-conditioned") && e.contains("--prior-goal"),
+        "{e}"
+    );
     server.stop();
     drop(client);
     drop(node);

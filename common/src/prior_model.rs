@@ -84,7 +84,10 @@ impl ExpertData {
 
     /// Appends a pair without a goal (data whose pairs all have none).
     pub fn push(&mut self, task: u32, state: [f64; 2], action: [f64; 2]) {
-        debug_assert!(self.goals.is_empty(), "a pair without a goal in goal-labelled data");
+        debug_assert!(
+            self.goals.is_empty(),
+            "a pair without a goal in goal-labelled data"
+        );
         self.task.push(task);
         self.states.push(state);
         self.actions.push(action);
@@ -92,7 +95,11 @@ impl ExpertData {
 
     /// Appends a pair with the goal its expert was heading for (data whose pairs all have one).
     pub fn push_toward(&mut self, task: u32, state: [f64; 2], action: [f64; 2], goal: [f64; 2]) {
-        debug_assert_eq!(self.goals.len(), self.len(), "a goal-labelled pair in data without goals");
+        debug_assert_eq!(
+            self.goals.len(),
+            self.len(),
+            "a goal-labelled pair in data without goals"
+        );
         self.task.push(task);
         self.states.push(state);
         self.actions.push(action);
@@ -389,7 +396,10 @@ impl PriorModel {
     pub fn input_into(&self, raw_state: Point, goal: Option<Point>, xs: &mut Vec<f32>) {
         xs.extend(self.domain.scale_state(raw_state));
         if self.goal_conditioned() {
-            xs.extend(self.domain.scale_state(goal.unwrap_or(self.domain.task.goal)));
+            xs.extend(
+                self.domain
+                    .scale_state(goal.unwrap_or(self.domain.task.goal)),
+            );
         }
     }
 
@@ -422,8 +432,10 @@ impl PriorModel {
 
     /// `log p(action | raw_state)` of the (unclipped) mixture.
     pub fn log_density(&self, raw_state: Point, action: [f64; 2]) -> f64 {
-        self.mdn
-            .log_density(&self.input(raw_state), &[action[0] as f32, action[1] as f32])
+        self.mdn.log_density(
+            &self.input(raw_state),
+            &[action[0] as f32, action[1] as f32],
+        )
     }
 
     /// The mixture at a raw state: `(weights, means, covariances)`.
@@ -551,7 +563,10 @@ pub(crate) mod tests {
         };
         let e = err("a.csv", "task,sx,sy,ax,ay,gx\n0,1,2,0,0,3\n");
         assert!(e.contains("gx,gy") && e.contains("both or neither"), "{e}");
-        let e = err("b.csv", "task,sx,sy,ax,ay,gx,gy\n0,1,2,0,0,3,4\n0,1,2,0,0,,\n");
+        let e = err(
+            "b.csv",
+            "task,sx,sy,ax,ay,gx,gy\n0,1,2,0,0,3,4\n0,1,2,0,0,,\n",
+        );
         assert!(e.contains("line 3") && e.contains("goal"), "{e}");
         let e = err("c.csv", "task,sx,sy,ax,ay,gx,gy\n0,1,2,0,0,inf,4\n");
         assert!(e.contains("line 2") && e.contains("finite"), "{e}");
@@ -588,7 +603,10 @@ pub(crate) mod tests {
             assert_eq!(a[i], to_top.sample(states[i], seeds[i]));
         }
         let e = format!("{:#}", back.clone().toward(None, "g.bin").unwrap_err());
-        assert!(e.contains("g.bin is a goal-conditioned") && e.contains("--prior-goal"), "{e}");
+        assert!(
+            e.contains("g.bin is a goal-conditioned") && e.contains("--prior-goal"),
+            "{e}"
+        );
         let e = format!(
             "{:#}",
             tiny_model(cross).toward(Some(top), "p.bin").unwrap_err()
@@ -615,7 +633,12 @@ pub(crate) mod tests {
             hidden_width: 8,
             ..Default::default()
         };
-        let mdn = Mdn::new(input_dim, 2, &cfg, &mut rand::rngs::StdRng::seed_from_u64(1));
+        let mdn = Mdn::new(
+            input_dim,
+            2,
+            &cfg,
+            &mut rand::rngs::StdRng::seed_from_u64(1),
+        );
         let arch_hash = mdn.body.arch_hash();
         PriorModel {
             domain,

@@ -602,7 +602,11 @@ mod tests {
         assert!(data.has_goals());
         let last = data.len() - 1;
         assert!(p.distance_to_goal(data.states[last], data.goals[last]) < 3.0);
-        assert!(data.goals.windows(2).zip(data.task.windows(2)).all(|(g, t)| t[0] != t[1] || g[0] == g[1]));
+        assert!(data
+            .goals
+            .windows(2)
+            .zip(data.task.windows(2))
+            .all(|(g, t)| t[0] != t[1] || g[0] == g[1]));
     }
 
     #[test]

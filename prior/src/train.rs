@@ -465,7 +465,10 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         },
         goal: None,
     };
-    let model = model.toward(a.goal_conditioned.then_some(a.domain.task.goal), "the trained prior")?;
+    let model = model.toward(
+        a.goal_conditioned.then_some(a.domain.task.goal),
+        "the trained prior",
+    )?;
     let mut log = String::from("epoch,train_nll,test_nll,lr\n");
     for (e, ((tr, te), lr)) in report
         .train_nll
