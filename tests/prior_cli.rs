@@ -4,18 +4,26 @@ mod support;
 
 use common::domain::Domain;
 use common::prior_model::ExpertData;
+use std::path::{Path, PathBuf};
 use support::{fails, ok, run, run_line, s, WorkDir};
+
+/// `prior ARGS` succeeded: its stdout.
+fn prior_ok(args: &str) -> String {
+    ok(&run_line("prior", args))
+}
+
+/// `prior ARGS` failed with exit 1: its stderr.
+fn prior_fails(args: &str) -> String {
+    fails(&run_line("prior", args))
+}
 
 #[test]
 fn collect_scripted_cross_is_the_methods_expert() {
     let dir = WorkDir::new("scripted");
     let csv = dir.join("cross.csv");
-    ok(&run_line(
-        "prior",
-        &format!(
-            "collect --domain cross --out {} --pairs 2000 --seed 4",
-            s(&csv)
-        ),
+    prior_ok(&format!(
+        "collect --domain cross --out {} --pairs 2000 --seed 4",
+        s(&csv)
     ));
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().next().unwrap(), "task,sx,sy,ax,ay");
@@ -48,12 +56,9 @@ fn collect_scripted_cross_is_the_methods_expert() {
     assert!(centre_states > 0);
     // Seeded: the same seed gives the same file.
     let again = dir.join("again.csv");
-    ok(&run_line(
-        "prior",
-        &format!(
-            "collect --domain cross --out {} --pairs 2000 --seed 4",
-            s(&again)
-        ),
+    prior_ok(&format!(
+        "collect --domain cross --out {} --pairs 2000 --seed 4",
+        s(&again)
     ));
     assert_eq!(std::fs::read(&csv).unwrap(), std::fs::read(&again).unwrap());
 }
@@ -62,12 +67,9 @@ fn collect_scripted_cross_is_the_methods_expert() {
 fn planner_trajectories_are_safe_and_reach_their_goals() {
     let dir = WorkDir::new("planner");
     let csv = dir.join("pothole.csv");
-    let out = ok(&run_line(
-        "prior",
-        &format!(
-            "collect --domain pothole --out {} --pairs 1500 --seed 2",
-            s(&csv)
-        ),
+    let out = prior_ok(&format!(
+        "collect --domain pothole --out {} --pairs 1500 --seed 2",
+        s(&csv)
     ));
     assert!(out.contains("safe trajectories kept"), "{out}");
     let d = ExpertData::read_csv(&csv).unwrap();
@@ -117,36 +119,29 @@ fn ddpg_source_trains_agents_and_reports_the_experts() {
 #[test]
 fn wrong_source_for_domain_is_refused() {
     let dir = WorkDir::new("wrongsrc");
-    let err = fails(&run_line(
-        "prior",
-        &format!(
-            "collect --domain pothole --source scripted --out {}",
-            s(&dir.join("x.csv"))
-        ),
-    ));
-    assert!(err.contains("scripted"), "{err}");
-    let err = fails(&run_line(
-        "prior",
-        &format!(
-            "collect --domain cross --source planner --out {}",
-            s(&dir.join("x.csv"))
-        ),
-    ));
-    assert!(err.contains("planner"), "{err}");
+    let csv = dir.join("x.csv");
+    for (domain, source) in [("pothole", "scripted"), ("cross", "planner")] {
+        let out = s(&csv);
+        let err = prior_fails(&format!(
+            "collect --domain {domain} --source {source} --out {out}"
+        ));
+        assert!(err.contains(source), "{err}");
+    }
 }
 
 #[test]
 fn plot_data_writes_a_png() {
     let dir = WorkDir::new("plotdata");
     let csv = dir.join("cross.csv");
-    ok(&run_line(
-        "prior",
-        &format!("collect --domain cross --out {} --pairs 400", s(&csv)),
+    prior_ok(&format!(
+        "collect --domain cross --out {} --pairs 400",
+        s(&csv)
     ));
     let png = dir.join("data.png");
-    ok(&run_line(
-        "prior",
-        &format!("plot --data {} --domain cross --out {}", s(&csv), s(&png)),
+    prior_ok(&format!(
+        "plot --data {} --domain cross --out {}",
+        s(&csv),
+        s(&png)
     ));
     let bytes = std::fs::read(&png).unwrap();
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
@@ -177,55 +172,49 @@ pub const BAD_CSVS: [(&str, &str, &str); 5] = [
     ("empty.csv", "task,sx,sy,ax,ay\n", "no expert pairs"),
 ];
 
-#[test]
-fn bad_expert_csvs_are_refused_when_plotting() {
-    let dir = WorkDir::new("badcsv");
+/// Writes each of [`BAD_CSVS`] into `dir` and checks that `prior <args(its path)>` refuses it,
+/// naming the file and the problem.
+fn each_bad_csv_is_refused(dir: &WorkDir, args: impl Fn(&str) -> String) {
     for (name, text, needle) in BAD_CSVS {
         let path = dir.join(name);
         std::fs::write(&path, text).unwrap();
-        let err = fails(&run_line(
-            "prior",
-            &format!(
-                "plot --data {} --domain cross --out {}",
-                s(&path),
-                s(&dir.join("x.png"))
-            ),
-        ));
+        let err = prior_fails(&args(s(&path)));
         assert!(err.contains(needle) && err.contains(name), "{name}: {err}");
     }
+}
+
+#[test]
+fn bad_expert_csvs_are_refused_when_plotting() {
+    let dir = WorkDir::new("badcsv");
+    let png = dir.join("x.png");
+    each_bad_csv_is_refused(&dir, |csv| {
+        format!("plot --data {csv} --domain cross --out {}", s(&png))
+    });
 }
 
 /// Small, fast training flags for tests.
 const SMALL: [&str; 6] = ["--layers", "2", "--width", "32", "--batch", "64"];
 
-fn collect_cross(dir: &WorkDir, pairs: &str) -> std::path::PathBuf {
-    let csv = dir.join("cross.csv");
-    ok(&run_line(
-        "prior",
-        &format!(
-            "collect --domain cross --out {} --pairs {} --seed 1",
-            s(&csv),
-            pairs
-        ),
+/// `prior collect` of `pairs` expert pairs for `domain` with `seed`, into `dir/<domain>.csv`.
+fn collect(dir: &WorkDir, domain: &str, pairs: &str, seed: &str) -> PathBuf {
+    let csv = dir.join(format!("{domain}.csv"));
+    let out = s(&csv);
+    prior_ok(&format!(
+        "collect --domain {domain} --out {out} --pairs {pairs} --seed {seed}"
     ));
     csv
 }
 
-fn train_cross(dir: &WorkDir, csv: &std::path::Path, extra: &[&str]) -> std::path::PathBuf {
-    let model = dir.join("cross.bin");
-    let mut args = vec![
-        "train",
-        "--data",
-        s(csv),
-        "--domain",
-        "cross",
-        "--components",
-        "2",
-        "--out",
-        s(&model),
-        "--seed",
-        "5",
-    ];
+fn collect_cross(dir: &WorkDir, pairs: &str) -> PathBuf {
+    collect(dir, "cross", pairs, "1")
+}
+
+/// `prior train` of a small network with `components` on `csv` for `domain`, into
+/// `dir/<domain>.bin`, `extra` flags last.
+fn train(dir: &WorkDir, csv: &Path, domain: &str, components: &str, extra: &[&str]) -> PathBuf {
+    let model = dir.join(format!("{domain}.bin"));
+    let mut args = vec!["train", "--data", s(csv), "--domain", domain];
+    args.extend_from_slice(&["--components", components, "--out", s(&model)]);
     args.extend_from_slice(&SMALL);
     args.extend_from_slice(extra);
     let out = ok(&run("prior", &args));
@@ -234,6 +223,10 @@ fn train_cross(dir: &WorkDir, csv: &std::path::Path, extra: &[&str]) -> std::pat
         "{out}"
     );
     model
+}
+
+fn train_cross(dir: &WorkDir, csv: &Path, extra: &[&str]) -> PathBuf {
+    train(dir, csv, "cross", "2", &[&["--seed", "5"], extra].concat())
 }
 
 #[test]
@@ -253,13 +246,10 @@ fn collect_train_sample_round_trip() {
     assert_eq!(m.mdn.components, 2);
     // Sampling: N rows per state, deterministic for a seed, actions in the box.
     let sample = |seed: &str| {
-        ok(&run_line(
-            "prior",
-            &format!(
-                "sample --model {} --state 10,28 --state 28,40 --n 25 --seed {}",
-                s(&model),
-                seed
-            ),
+        prior_ok(&format!(
+            "sample --model {} --state 10,28 --state 28,40 --n 25 --seed {}",
+            s(&model),
+            seed
         ))
     };
     let a = sample("3");
@@ -276,13 +266,10 @@ fn collect_train_sample_round_trip() {
     // --states from a CSV (the expert file itself has sx,sy columns).
     let states = dir.join("states.csv");
     std::fs::write(&states, "sx,sy\n10,28\n28,40\n").unwrap();
-    let b = ok(&run_line(
-        "prior",
-        &format!(
-            "sample --model {} --states {} --n 25 --seed 3",
-            s(&model),
-            s(&states)
-        ),
+    let b = prior_ok(&format!(
+        "sample --model {} --states {} --n 25 --seed 3",
+        s(&model),
+        s(&states)
     ));
     assert_eq!(a, b);
 }
@@ -292,9 +279,9 @@ fn cross_prior_concentrates_on_the_corridors_pure_actions() {
     let dir = WorkDir::new("crossmodes");
     let csv = collect_cross(&dir, "4000");
     let model = train_cross(&dir, &csv, &["--epochs", "150", "--restarts", "4"]);
-    let out = ok(&run_line(
-        "prior",
-        &format!("evaluate --model {} --n 400 --episodes 2", s(&model)),
+    let out = prior_ok(&format!(
+        "evaluate --model {} --n 400 --episodes 2",
+        s(&model)
     ));
     let json: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     let modes = json["modes"].as_array().unwrap();
@@ -363,39 +350,21 @@ fn safety_map_uniform_column_matches_the_closed_form() {
     let dir = WorkDir::new("safetymap");
     let cross_csv = collect_cross(&dir, "400");
     let cross = train_cross(&dir, &cross_csv, &["--epochs", "2", "--restarts", "1"]);
-    let pot_csv = dir.join("pothole.csv");
-    ok(&run_line(
-        "prior",
-        &format!(
-            "collect --domain pothole --out {} --pairs 600 --seed 2",
-            s(&pot_csv)
-        ),
-    ));
-    let pothole = dir.join("pothole.bin");
-    let mut args = vec![
-        "train",
-        "--data",
-        s(&pot_csv),
-        "--domain",
+    let pot_csv = collect(&dir, "pothole", "600", "2");
+    let pothole = train(
+        &dir,
+        &pot_csv,
         "pothole",
-        "--components",
         "4",
-        "--out",
-        s(&pothole),
-        "--epochs",
-        "2",
-        "--restarts",
-        "1",
-    ];
-    args.extend_from_slice(&SMALL);
-    ok(&run("prior", &args));
+        &["--epochs", "2", "--restarts", "1"],
+    );
     for (model, kinds) in [
         (&cross, &["wall", "corner"][..]),
         (&pothole, &["wall", "corner", "rim", "inside"][..]),
     ] {
-        let out = ok(&run_line(
-            "prior",
-            &format!("evaluate --model {} --safety-map --n 50", s(model)),
+        let out = prior_ok(&format!(
+            "evaluate --model {} --safety-map --n 50",
+            s(model)
         ));
         let json: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
         let cells = json["cells"].as_array().unwrap();
@@ -422,13 +391,10 @@ fn safety_map_uniform_column_matches_the_closed_form() {
         assert!(checked >= 60, "{checked} wall/corner cells");
     }
     let png = dir.join("safety.png");
-    ok(&run_line(
-        "prior",
-        &format!(
-            "plot --model {} --what safety-map --grid 20 --n 20 --out {}",
-            s(&pothole),
-            s(&png)
-        ),
+    prior_ok(&format!(
+        "plot --model {} --what safety-map --grid 20 --n 20 --out {}",
+        s(&pothole),
+        s(&png)
     ));
     assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
 }
@@ -466,35 +432,26 @@ fn bad_model_files_are_refused_with_the_file_named() {
         }
     }
     // A model for another domain: refused unless overridden.
-    let err = fails(&run_line(
-        "prior",
-        &format!(
-            "sample --model {} --state 10,28 --domain pothole",
-            s(&model)
-        ),
+    let err = prior_fails(&format!(
+        "sample --model {} --state 10,28 --domain pothole",
+        s(&model)
     ));
     assert!(
         err.contains("--allow-domain-mismatch") && err.contains("cross.bin"),
         "{err}"
     );
-    ok(&run_line(
-        "prior",
-        &format!(
-            "sample --model {} --state 10,28 --domain pothole --allow-domain-mismatch",
-            s(&model)
-        ),
+    prior_ok(&format!(
+        "sample --model {} --state 10,28 --domain pothole --allow-domain-mismatch",
+        s(&model)
     ));
-    ok(&run_line(
-        "prior",
-        &format!("sample --model {} --state 10,28 --domain cross", s(&model)),
+    prior_ok(&format!(
+        "sample --model {} --state 10,28 --domain cross",
+        s(&model)
     ));
-    let err = fails(&run_line(
-        "prior",
-        &format!(
-            "plot --model {} --what density --domain pothole --out {}",
-            s(&model),
-            s(&dir.join("d.png"))
-        ),
+    let err = prior_fails(&format!(
+        "plot --model {} --what density --domain pothole --out {}",
+        s(&model),
+        s(&dir.join("d.png"))
     ));
     assert!(err.contains("another domain"), "{err}");
 }
@@ -502,28 +459,19 @@ fn bad_model_files_are_refused_with_the_file_named() {
 #[test]
 fn training_refuses_bad_data_and_the_wrong_domain() {
     let dir = WorkDir::new("badtrain");
-    for (name, text, needle) in BAD_CSVS {
-        let path = dir.join(name);
-        std::fs::write(&path, text).unwrap();
-        let err = fails(&run_line(
-            "prior",
-            &format!(
-                "train --data {} --domain cross --components 2 --out {}",
-                s(&path),
-                s(&dir.join("m.bin"))
-            ),
-        ));
-        assert!(err.contains(needle) && err.contains(name), "{name}: {err}");
-    }
+    let model = dir.join("m.bin");
+    each_bad_csv_is_refused(&dir, |csv| {
+        format!(
+            "train --data {csv} --domain cross --components 2 --out {}",
+            s(&model)
+        )
+    });
     // Cross data (box 0..56) trained as pothole (box 0..50): states outside are refused.
     let csv = collect_cross(&dir, "2000");
-    let err = fails(&run_line(
-        "prior",
-        &format!(
-            "train --data {} --domain pothole --components 2 --out {}",
-            s(&csv),
-            s(&dir.join("m.bin"))
-        ),
+    let err = prior_fails(&format!(
+        "train --data {} --domain pothole --components 2 --out {}",
+        s(&csv),
+        s(&dir.join("m.bin"))
     ));
     assert!(
         err.contains("outside the pothole domain") && err.contains("cross.csv"),
@@ -539,14 +487,11 @@ fn plot_model_figures() {
     let model = train_cross(&dir, &csv, &["--epochs", "2", "--restarts", "1"]);
     for what in ["samples", "density"] {
         let png = dir.join(format!("{what}.png"));
-        ok(&run_line(
-            "prior",
-            &format!(
-                "plot --model {} --what {} --out {} --grid 6",
-                s(&model),
-                what,
-                s(&png)
-            ),
+        prior_ok(&format!(
+            "plot --model {} --what {} --out {} --grid 6",
+            s(&model),
+            what,
+            s(&png)
         ));
         assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
     }

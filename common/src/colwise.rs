@@ -71,28 +71,26 @@ struct Pad {
     out: Vec<f32>,
 }
 
-/// One dense layer `out = act(w x + b)` over `n` columns: `w` column-major `(o, p)`, `x`
-/// column-major `(p, n)`, `out` column-major `(o, n)`.
-#[allow(clippy::too_many_arguments)]
-fn dense(
-    kernel: Kernel,
-    w: &[f32],
-    b: &[f32],
+/// One dense layer `out = act(w x + b)`: `w` column-major `(o, p)`, `b` of length `o`.
+#[derive(Clone, Copy)]
+struct Dense<'a> {
+    w: &'a [f32],
+    b: &'a [f32],
     o: usize,
     p: usize,
-    x: &[f32],
-    n: usize,
-    out: &mut [f32],
     act: Activation,
-    pad: &mut Pad,
-) {
+}
+
+/// `layer` over `n` columns: `x` column-major `(p, n)`, `out` column-major `(o, n)`.
+fn dense(kernel: Kernel, layer: Dense<'_>, x: &[f32], n: usize, out: &mut [f32], pad: &mut Pad) {
+    let Dense { w, b, o, p, .. } = layer;
     assert!(p >= 1, "a layer needs at least one input");
     assert_eq!(w.len(), o * p, "weights are not (out, in)");
     assert_eq!(b.len(), o, "bias length != outputs");
     assert_eq!(x.len(), p * n, "input is not (in, batch)");
     assert_eq!(out.len(), o * n, "output is not (out, batch)");
     if kernel == Kernel::Portable {
-        dense_generic::<4>(w, b, o, p, x, n, out, act);
+        dense_generic::<4>(layer, x, n, out);
         return;
     }
     if !o.is_multiple_of(ROWS) {
@@ -112,38 +110,34 @@ fn dense(
         pb[..o].copy_from_slice(b);
         po.clear();
         po.resize(o16 * n, 0.0);
-        simd(kernel, pw, pb, o16, p, x, n, po, act);
+        let padded = Dense {
+            w: pw,
+            b: pb,
+            o: o16,
+            ..layer
+        };
+        simd(kernel, padded, x, n, po);
         for j in 0..n {
             out[j * o..(j + 1) * o].copy_from_slice(&po[j * o16..j * o16 + o]);
         }
         return;
     }
-    simd(kernel, w, b, o, p, x, n, out, act);
+    simd(kernel, layer, x, n, out);
 }
 
 /// The SIMD kernels (`o` a multiple of 16; shapes checked by [`dense`]).
-#[allow(clippy::too_many_arguments)]
-fn simd(
-    kernel: Kernel,
-    w: &[f32],
-    b: &[f32],
-    o: usize,
-    p: usize,
-    x: &[f32],
-    n: usize,
-    out: &mut [f32],
-    act: Activation,
-) {
+fn simd(kernel: Kernel, layer: Dense<'_>, x: &[f32], n: usize, out: &mut [f32]) {
+    let Dense { w, b, o, p, .. } = layer;
     assert!(o.is_multiple_of(ROWS) && w.len() == o * p && b.len() == o);
     assert!(x.len() == p * n && out.len() == o * n && p >= 1);
     match kernel {
-        Kernel::Portable => dense_generic::<4>(w, b, o, p, x, n, out, act),
+        Kernel::Portable => dense_generic::<4>(layer, x, n, out),
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 => {
             assert!(std::is_x86_feature_detected!("avx2"), "no AVX2 on this CPU");
             // SAFETY: the CPU supports AVX2 (checked just above); the shapes are checked above,
             // which is what the kernel's unchecked loads and stores rely on.
-            unsafe { x86::dense256(w, b, o, p, x, n, out, act) }
+            unsafe { x86::dense256(layer, x, n, out) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
@@ -152,10 +146,10 @@ fn simd(
                 "no AVX-512F on this CPU"
             );
             // SAFETY: as for AVX2, with AVX-512F.
-            unsafe { x86::dense512(w, b, o, p, x, n, out, act) }
+            unsafe { x86::dense512(layer, x, n, out) }
         }
         #[cfg(not(target_arch = "x86_64"))]
-        _ => dense_generic::<4>(w, b, o, p, x, n, out, act),
+        _ => dense_generic::<4>(layer, x, n, out),
     }
 }
 
@@ -167,7 +161,7 @@ fn simd(
 /// either sign: the select `if v > 0 { v } else { 0 }` of `bias_act`.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::Activation;
+    use super::{Activation, Dense};
     use std::arch::x86_64::*;
 
     macro_rules! kernel {
@@ -178,70 +172,51 @@ mod x86 {
             /// The CPU supports the target feature; `o` is a multiple of 16 and the slices have
             /// the shapes [`super::dense`] checks.
             #[target_feature(enable = $feature)]
-            #[allow(clippy::too_many_arguments)]
-            pub(super) unsafe fn $name(
-                w: &[f32],
-                b: &[f32],
-                o: usize,
-                p: usize,
-                x: &[f32],
-                n: usize,
-                out: &mut [f32],
-                act: Activation,
-            ) {
+            pub(super) unsafe fn $name(layer: Dense<'_>, x: &[f32], n: usize, out: &mut [f32]) {
                 let mut j = 0;
                 while j + $cols <= n {
-                    $rows_fn::<$cols>(w, b, o, p, x, j, out, act);
+                    $rows_fn::<$cols>(layer, x, j, out);
                     j += $cols;
                 }
                 while j < n {
-                    $rows_fn::<1>(w, b, o, p, x, j, out, act);
+                    $rows_fn::<1>(layer, x, j, out);
                     j += 1;
                 }
             }
 
             #[inline(always)]
-            #[allow(clippy::too_many_arguments)]
             unsafe fn $rows_fn<const C: usize>(
-                w: &[f32],
-                b: &[f32],
-                o: usize,
-                p: usize,
+                layer: Dense<'_>,
                 x: &[f32],
                 j: usize,
                 out: &mut [f32],
-                act: Activation,
             ) {
                 let step = $max_r * $lanes;
                 let mut r0 = 0;
-                while r0 + step <= o {
-                    $tile::<$max_r, C>(w, b, o, p, x, j, r0, out, act);
+                while r0 + step <= layer.o {
+                    $tile::<$max_r, C>(layer, x, j, r0, out);
                     r0 += step;
                 }
                 // what is left is a multiple of 16 rows
-                match (o - r0) / $lanes {
+                match (layer.o - r0) / $lanes {
                     0 => {}
-                    1 => $tile::<1, C>(w, b, o, p, x, j, r0, out, act),
-                    2 => $tile::<2, C>(w, b, o, p, x, j, r0, out, act),
-                    3 => $tile::<3, C>(w, b, o, p, x, j, r0, out, act),
+                    1 => $tile::<1, C>(layer, x, j, r0, out),
+                    2 => $tile::<2, C>(layer, x, j, r0, out),
+                    3 => $tile::<3, C>(layer, x, j, r0, out),
                     _ => unreachable!("tiles cover at most {} rows", $max_r * $lanes),
                 }
             }
 
             /// Rows `r0 .. r0 + R * lanes`, columns `j .. j + C`.
             #[inline(always)]
-            #[allow(clippy::too_many_arguments)]
             unsafe fn $tile<const R: usize, const C: usize>(
-                w: &[f32],
-                b: &[f32],
-                o: usize,
-                p: usize,
+                layer: Dense<'_>,
                 x: &[f32],
                 j: usize,
                 r0: usize,
                 out: &mut [f32],
-                act: Activation,
             ) {
+                let Dense { w, b, o, p, act } = layer;
                 let wp = w.as_ptr().add(r0);
                 let xp = x.as_ptr().add(j * p);
                 let mut acc: [[$vec; R]; C] = [[$zero(); R]; C];
@@ -340,56 +315,21 @@ fn activate(v: f32, act: Activation) -> f32 {
 
 /// Columns in blocks of `C` (then one by one), rows in blocks of [`ROWS`] (then one by one).
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn dense_generic<const C: usize>(
-    w: &[f32],
-    b: &[f32],
-    o: usize,
-    p: usize,
-    x: &[f32],
-    n: usize,
-    out: &mut [f32],
-    act: Activation,
-) {
+fn dense_generic<const C: usize>(layer: Dense<'_>, x: &[f32], n: usize, out: &mut [f32]) {
+    let (o, p) = (layer.o, layer.p);
     let full = n / C * C;
-    let mut j = 0;
-    while j < full {
-        columns::<C>(
-            w,
-            b,
-            o,
-            p,
-            &x[j * p..(j + C) * p],
-            &mut out[j * o..(j + C) * o],
-            act,
-        );
-        j += C;
+    for j in (0..full).step_by(C) {
+        columns::<C>(layer, &x[j * p..(j + C) * p], &mut out[j * o..(j + C) * o]);
     }
-    while j < n {
-        columns::<1>(
-            w,
-            b,
-            o,
-            p,
-            &x[j * p..(j + 1) * p],
-            &mut out[j * o..(j + 1) * o],
-            act,
-        );
-        j += 1;
+    for j in full..n {
+        columns::<1>(layer, &x[j * p..(j + 1) * p], &mut out[j * o..(j + 1) * o]);
     }
 }
 
 /// `K` columns: `x` is `(p, K)`, `out` is `(o, K)`.
 #[inline(always)]
-fn columns<const K: usize>(
-    w: &[f32],
-    b: &[f32],
-    o: usize,
-    p: usize,
-    x: &[f32],
-    out: &mut [f32],
-    act: Activation,
-) {
+fn columns<const K: usize>(layer: Dense<'_>, x: &[f32], out: &mut [f32]) {
+    let Dense { w, b, o, p, act } = layer;
     let row_blocks = o / ROWS * ROWS;
     let mut r0 = 0;
     while r0 < row_blocks {
@@ -471,18 +411,14 @@ pub fn forward_with<'w>(
         b.clear();
         b.resize(o * n, 0.0);
         let input: &[f32] = if l == 0 { x } else { a };
-        dense(
-            kernel,
-            layer.w.as_slice(),
-            layer.b.as_slice(),
+        let dense_layer = Dense {
+            w: layer.w.as_slice(),
+            b: layer.b.as_slice(),
             o,
             p,
-            input,
-            n,
-            b,
             act,
-            pad,
-        );
+        };
+        dense(kernel, dense_layer, input, n, b, pad);
         std::mem::swap(a, b);
     }
     &a[..mlp.output_dim() * n]

@@ -140,24 +140,44 @@ pub fn transpose_with(kernel: Kernel, src: &[f32], r: usize, c: usize, dst: &mut
     }
 }
 
-/// A strided view of the right operand: element `(k, j)` at `data[k * rs + j * cs]`.
-#[derive(Clone, Copy, Debug)]
-pub struct Rhs<'a> {
-    pub data: &'a [f32],
+/// A strided view of the right operand: element `(k, j)` at `data[k * rs + j * cs]` (`f32` for
+/// these kernels; generic so that [`crate::nn::Scalar`]'s products name it for `f64` too).
+#[derive(Debug)]
+pub struct Rhs<'a, T = f32> {
+    pub data: &'a [T],
     pub rs: usize,
     pub cs: usize,
 }
 
-impl<'a> Rhs<'a> {
+impl<T> Clone for Rhs<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for Rhs<'_, T> {}
+
+impl<'a, T> Rhs<'a, T> {
     /// A column-major contiguous `p×n` matrix.
-    pub fn colmajor(data: &'a [f32], p: usize) -> Self {
+    pub fn colmajor(data: &'a [T], p: usize) -> Self {
         Rhs { data, rs: 1, cs: p }
     }
 
     /// The transpose of a column-major contiguous `n×p` matrix, as `p×n`.
-    pub fn transposed(data: &'a [f32], n: usize) -> Self {
+    pub fn transposed(data: &'a [T], n: usize) -> Self {
         Rhs { data, rs: n, cs: 1 }
     }
+}
+
+/// One product's operands as the kernels take them: `a` (`m×p`, column-major, contiguous) and
+/// `b` (`p×n`, any strides).
+#[derive(Clone, Copy)]
+struct Operands<'a> {
+    m: usize,
+    n: usize,
+    p: usize,
+    a: &'a [f32],
+    b: Rhs<'a>,
 }
 
 /// `out (m×n, column-major) = a (m×p, column-major) · b (p×n)` with [`current`]'s kernel.
@@ -189,8 +209,9 @@ pub fn gemm_with(
         (p - 1) * b.rs + (n - 1) * b.cs < b.data.len(),
         "gemm: b's view does not fit its data"
     );
+    let ops = Operands { m, n, p, a, b };
     match kernel {
-        Kernel::Portable => portable(m, n, p, a, b, out),
+        Kernel::Portable => portable(ops, out),
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 => {
             assert!(
@@ -199,7 +220,7 @@ pub fn gemm_with(
             );
             // SAFETY: the CPU has the features (checked above); the shapes and the view's extent
             // are checked above, which is what the kernel's unchecked accesses rely on.
-            unsafe { x86::gemm256(m, n, p, a, b.data, b.rs, b.cs, out) }
+            unsafe { x86::gemm256(ops, out) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
@@ -211,19 +232,20 @@ pub fn gemm_with(
                 // a few rows fill an AVX2 register better, and its two FMA ports beat the one
                 // 512-bit port of client cores (the same bits either way)
                 // SAFETY: AVX2+FMA are available (checked just above); shapes as below.
-                unsafe { x86::gemm256(m, n, p, a, b.data, b.rs, b.cs, out) }
+                unsafe { x86::gemm256(ops, out) }
             } else {
                 // SAFETY: as for AVX2, with AVX-512F.
-                unsafe { x86::gemm512(m, n, p, a, b.data, b.rs, b.cs, out) }
+                unsafe { x86::gemm512(ops, out) }
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
-        _ => portable(m, n, p, a, b, out),
+        _ => portable(ops, out),
     }
 }
 
 /// The reference order in plain Rust (the fallback on CPUs without the SIMD kernels).
-fn portable(m: usize, n: usize, p: usize, a: &[f32], b: Rhs<'_>, out: &mut [f32]) {
+fn portable(ops: Operands<'_>, out: &mut [f32]) {
+    let Operands { m, n, p, a, b } = ops;
     for j in 0..n {
         let col = &mut out[j * m..(j + 1) * m];
         col.fill(0.0);
@@ -241,6 +263,7 @@ fn portable(m: usize, n: usize, p: usize, a: &[f32], b: Rhs<'_>, out: &mut [f32]
 /// elements of `b` and does `R·C` fused multiply-adds into the accumulators.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
+    use super::{Operands, Rhs};
     use std::arch::x86_64::*;
 
     /// # Safety
@@ -322,17 +345,8 @@ mod x86 {
             /// The CPU supports the target features; the slices have the shapes
             /// [`super::gemm_with`] checks.
             #[target_feature(enable = $feature)]
-            #[allow(clippy::too_many_arguments)]
-            pub(super) unsafe fn $name(
-                m: usize,
-                n: usize,
-                p: usize,
-                a: &[f32],
-                b: &[f32],
-                rs: usize,
-                cs: usize,
-                out: &mut [f32],
-            ) {
+            pub(super) unsafe fn $name(ops: Operands<'_>, out: &mut [f32]) {
+                let Operands { m, n, .. } = ops;
                 let step = $max_r * $lanes;
                 let mut j = 0;
                 while j < n {
@@ -342,7 +356,7 @@ mod x86 {
                         let regs = (m - r0).div_ceil($lanes).min($max_r);
                         macro_rules! go {
                             ($r:literal, $c:literal) => {
-                                $tile::<$r, $c>(m, p, a, b, rs, cs, out, r0, j)
+                                $tile::<$r, $c>(ops, out, r0, j)
                             };
                         }
                         macro_rules! by_cols {
@@ -372,18 +386,19 @@ mod x86 {
             /// Rows `r0 .. min(m, r0 + R·lanes)`, columns `j .. j + C`.
             #[inline]
             #[target_feature(enable = $feature)]
-            #[allow(clippy::too_many_arguments)]
             unsafe fn $tile<const R: usize, const C: usize>(
-                m: usize,
-                p: usize,
-                a: &[f32],
-                b: &[f32],
-                rs: usize,
-                cs: usize,
+                ops: Operands<'_>,
                 out: &mut [f32],
                 r0: usize,
                 j: usize,
             ) {
+                let Operands {
+                    m,
+                    p,
+                    a,
+                    b: Rhs { data: b, rs, cs },
+                    ..
+                } = ops;
                 let mut masks: [$mask; R] = [$mask_of($lanes); R];
                 for (r, mk) in masks.iter_mut().enumerate() {
                     let left = m.saturating_sub(r0 + r * $lanes);

@@ -16,6 +16,7 @@
 //! the product. [`Mlp::predict_colwise`] runs one `gemv` per column, so a column's result is
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
+use crate::gemm::Rhs;
 use anyhow::{bail, ensure, Result};
 use nalgebra::{DMatrix, DVector};
 use rand::Rng;
@@ -32,19 +33,10 @@ pub trait Scalar:
     /// Whether [`Scalar::fast_gemm`] is implemented (`f32`); otherwise the products use
     /// nalgebra.
     const HAS_FAST_GEMM: bool = false;
-    /// `out (m×n, column-major) = a (m×p, column-major) · b`, `b`'s element `(k, j)` at
-    /// `b[k * rs + j * cs]`, through [`crate::gemm`]'s packing-free kernels.
-    #[allow(clippy::too_many_arguments)]
-    fn fast_gemm(
-        _m: usize,
-        _n: usize,
-        _p: usize,
-        _a: &[Self],
-        _b: &[Self],
-        _rs: usize,
-        _cs: usize,
-        _out: &mut [Self],
-    ) {
+    /// `out (m×n, column-major) = a (m×p, column-major) · b` through [`crate::gemm`]'s
+    /// packing-free kernels.
+    fn fast_gemm(m: usize, n: usize, p: usize, a: &[Self], b: Rhs<'_, Self>, out: &mut [Self]) {
+        let _ = (m, n, p, a, b, out);
         unreachable!("fast_gemm is only called where HAS_FAST_GEMM is true")
     }
     /// `dst (c×r) = srcᵀ` for a column-major `r×c` `src` (`f32`: [`crate::gemm::transpose`]).
@@ -64,18 +56,8 @@ impl Scalar for f32 {
     }
     const HAS_FAST_GEMM: bool = true;
     #[inline]
-    #[allow(clippy::too_many_arguments)]
-    fn fast_gemm(
-        m: usize,
-        n: usize,
-        p: usize,
-        a: &[f32],
-        b: &[f32],
-        rs: usize,
-        cs: usize,
-        out: &mut [f32],
-    ) {
-        crate::gemm::gemm(m, n, p, a, crate::gemm::Rhs { data: b, rs, cs }, out);
+    fn fast_gemm(m: usize, n: usize, p: usize, a: &[f32], b: Rhs<'_>, out: &mut [f32]) {
+        crate::gemm::gemm(m, n, p, a, b, out);
     }
     fn transpose(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
         crate::gemm::transpose(src, r, c, dst)
@@ -215,8 +197,7 @@ impl<T: Scalar> Linear<T> {
         if out.shape() != (self.outputs(), batch) {
             *out = DMatrix::zeros(self.outputs(), batch);
         }
-        let (m, n) = out.shape();
-        gemm_nn(out.as_mut_slice(), m, n, &self.w, x);
+        gemm_nn(out.as_mut_slice(), &self.w, x);
         bias_act(out.as_mut_slice(), self.b.as_slice(), act);
     }
 
@@ -238,25 +219,11 @@ impl<T: Scalar> Linear<T> {
         assert_eq!(grad_out.ncols(), x.ncols());
         let mut s = Scratch::default();
         let mut dw = DMatrix::zeros(self.outputs(), self.inputs());
-        gemm_nt(
-            dw.as_mut_slice(),
-            self.outputs(),
-            self.inputs(),
-            grad_out,
-            x,
-            &mut s,
-        );
+        s.gemm_nt(dw.as_mut_slice(), grad_out, x);
         let mut db = DVector::zeros(self.outputs());
         row_sums_into(grad_out, db.as_mut_slice());
         let mut gx = DMatrix::zeros(self.inputs(), x.ncols());
-        gemm_tn(
-            gx.as_mut_slice(),
-            self.inputs(),
-            x.ncols(),
-            &self.w,
-            grad_out,
-            &mut s,
-        );
+        s.gemm_tn(gx.as_mut_slice(), &self.w, grad_out);
         (gx, dw, db)
     }
 }
@@ -560,7 +527,7 @@ impl<T: Scalar> Mlp<T> {
             let g = &hi[0];
             if let Some(grads) = grads.as_deref_mut() {
                 let (wpart, bpart) = grads[off..off + o * i + o].split_at_mut(o * i);
-                gemm_nt(wpart, o, i, g, &tape.acts[l], scratch);
+                scratch.gemm_nt(wpart, g, &tape.acts[l]);
                 row_sums_into(g, bpart);
             }
             if l == 0 && !input {
@@ -571,7 +538,7 @@ impl<T: Scalar> Mlp<T> {
                 *gx = DMatrix::zeros(i, batch);
             }
             // dL/dz_{l-1} = (wᵀ g) ⊙ act'(a_l); plain dL/dx below the first layer
-            gemm_tn(gx.as_mut_slice(), i, batch, &layer.w, g, scratch);
+            scratch.gemm_tn(gx.as_mut_slice(), &layer.w, g);
             if l > 0 {
                 self.hidden
                     .backprop_in_place(gx.as_mut_slice(), tape.acts[l].as_slice());
@@ -773,15 +740,15 @@ mod tests {
                         assert!(err < 1e-12, "{what} {m}x{p}x{n}: error {err}");
                     };
                     let mut out = vec![f64::NAN; m * n];
-                    gemm_nn(&mut out, m, n, &a, &b);
+                    gemm_nn(&mut out, &a, &b);
                     close(&out, "nn");
                     let bt = b.transpose();
                     out.iter_mut().for_each(|v| *v = f64::NAN);
-                    gemm_nt(&mut out, m, n, &a, &bt, &mut s);
+                    s.gemm_nt(&mut out, &a, &bt);
                     close(&out, "nt");
                     let at = a.transpose();
                     out.iter_mut().for_each(|v| *v = f64::NAN);
-                    gemm_tn(&mut out, m, n, &at, &b, &mut s);
+                    s.gemm_tn(&mut out, &at, &b);
                     close(&out, "tn");
                 }
             }
@@ -811,13 +778,13 @@ mod tests {
                         }
                     };
                     let mut out = vec![f32::NAN; m * n];
-                    gemm_nn(&mut out, m, n, &a32, &b32);
+                    gemm_nn(&mut out, &a32, &b32);
                     check(&out, &prod, "nn");
                     out.iter_mut().for_each(|v| *v = f32::NAN);
-                    gemm_nt(&mut out, m, n, &a32, &b32.transpose(), &mut s);
+                    s.gemm_nt(&mut out, &a32, &b32.transpose());
                     check(&out, &prod, "nt");
                     out.iter_mut().for_each(|v| *v = f32::NAN);
-                    gemm_tn(&mut out, m, n, &a32.transpose(), &b32, &mut s);
+                    s.gemm_tn(&mut out, &a32.transpose(), &b32);
                     check(&out, &prod, "tn");
                 }
             }
@@ -1145,7 +1112,7 @@ mod tests {
 
     /// The f32 products (the packing-free kernels, with the transposed layouts of the
     /// backward pass) agree with the same network cast to f64, which runs on nalgebra, for
-    /// every branch of `gemm_nn`/`gemm_nt`/`gemm_tn`: output layers of 1 and 2 rows, input
+    /// every branch of `gemm_nn`/`Scratch::gemm_nt`/`gemm_tn`: output layers of 1 and 2 rows, input
     /// layers of 2 and 4 columns, batches of 1, 5 and 64.
     #[test]
     fn f32_fast_products_match_the_f64_nalgebra_products() {

@@ -41,13 +41,29 @@ pub(crate) struct Scratch<T: Scalar> {
     out: Vec<T>,
 }
 
+/// `buf` as `len` zeros (a reused buffer, no allocation once it is large enough).
+pub(super) fn zeroed<T: Scalar>(buf: &mut Vec<T>, len: usize) -> &mut [T] {
+    buf.clear();
+    buf.resize(len, T::zero());
+    buf
+}
+
 /// The transpose of `a` (`r×c`) written contiguously into `buf`, as a `c×r` view of it.
 pub(super) fn transposed<'b, T: Scalar>(a: &DMatrix<T>, buf: &'b mut Vec<T>) -> DMatrixView<'b, T> {
     let (r, cc) = a.shape();
-    buf.clear();
-    buf.resize(r * cc, T::zero());
-    a.transpose_to(&mut DMatrixViewMut::from_slice(buf, cc, r));
+    a.transpose_to(&mut DMatrixViewMut::from_slice(zeroed(buf, r * cc), cc, r));
     DMatrixView::from_slice(buf, cc, r)
+}
+
+/// The inner dimension of `out = x · y` for operands of shapes `x` and `y` (as the product
+/// sees them, after any transpose), after checking that they agree and that `out` holds the
+/// `x.0 × y.1` result.
+fn inner_dim(what: &str, out: usize, x: (usize, usize), y: (usize, usize)) -> usize {
+    assert!(
+        x.1 == y.0 && out == x.0 * y.1,
+        "{what}: shape mismatch: {x:?} · {y:?} into {out} elements"
+    );
+    x.1
 }
 
 /// Rows of one AVX-512 register: an f32 product with fewer output rows than this but more
@@ -72,21 +88,11 @@ pub(super) fn transpose_into<T: Copy>(src: &[T], r: usize, c: usize, dst: &mut [
 }
 
 /// `out (m×n) = a (m×p) * b (p×n)` (column-major slices).
-pub(super) fn gemm_nn<T: Scalar>(
-    out: &mut [T],
-    m: usize,
-    n: usize,
-    a: &DMatrix<T>,
-    b: &DMatrix<T>,
-) {
-    let p = a.ncols();
-    assert_eq!(
-        (a.nrows(), b.nrows(), b.ncols(), out.len()),
-        (m, p, n, m * n),
-        "gemm_nn: shape mismatch"
-    );
+pub(super) fn gemm_nn<T: Scalar>(out: &mut [T], a: &DMatrix<T>, b: &DMatrix<T>) {
+    let p = inner_dim("gemm_nn", out.len(), a.shape(), b.shape());
+    let (m, n) = (a.nrows(), b.ncols());
     if T::HAS_FAST_GEMM {
-        T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), 1, p, out);
+        T::fast_gemm(m, n, p, a.as_slice(), Rhs::colmajor(b.as_slice(), p), out);
         return;
     }
     let mut o = DMatrixViewMut::from_slice(out, m, n);
@@ -100,108 +106,84 @@ pub(super) fn gemm_nn<T: Scalar>(
     }
 }
 
-/// `out (m×n) = a (m×p) * bᵀ` with `b` of shape `n×p`.
-pub(super) fn gemm_nt<T: Scalar>(
-    out: &mut [T],
-    m: usize,
-    n: usize,
-    a: &DMatrix<T>,
-    b: &DMatrix<T>,
-    s: &mut Scratch<T>,
-) {
-    let p = a.ncols();
-    assert_eq!(
-        (a.nrows(), b.nrows(), b.ncols(), out.len()),
-        (m, n, p, m * n),
-        "gemm_nt: shape mismatch"
-    );
-    if T::HAS_FAST_GEMM {
-        if m < FAST_ROWS && n >= FAST_ROWS {
-            // few output rows (an output layer's weights): outᵀ (n×m) = b aᵀ fills the registers
+/// The products that need a contiguous transpose of an operand (the backward pass's).
+impl<T: Scalar> Scratch<T> {
+    /// `out (m×n) = a (m×p) * bᵀ` with `b` of shape `n×p`.
+    pub(super) fn gemm_nt(&mut self, out: &mut [T], a: &DMatrix<T>, b: &DMatrix<T>) {
+        let s = self;
+        let (n, bp) = b.shape();
+        let p = inner_dim("gemm_nt", out.len(), a.shape(), (bp, n));
+        let m = a.nrows();
+        if T::HAS_FAST_GEMM {
+            if m < FAST_ROWS && n >= FAST_ROWS {
+                // few output rows (an output layer's weights): outᵀ (n×m) = b aᵀ fills the registers;
+                // a 1×n matrix and its n×1 transpose have the same storage
+                let at = Rhs::transposed(a.as_slice(), m);
+                if m == 1 {
+                    T::fast_gemm(n, m, p, b.as_slice(), at, out);
+                } else {
+                    T::fast_gemm(n, m, p, b.as_slice(), at, zeroed(&mut s.out, n * m));
+                    T::transpose(&s.out, n, m, out);
+                }
+            } else {
+                T::fast_gemm(m, n, p, a.as_slice(), Rhs::transposed(b.as_slice(), n), out);
+            }
+            return;
+        }
+        if big(m, n, p) {
+            DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &tview(b), T::zero());
+        } else if m > NALGEBRA_SMALL {
+            let bt = transposed(b, &mut s.rhs);
+            DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &bt, T::zero());
+        } else if n > NALGEBRA_SMALL {
+            // few output rows: outᵀ (n×m) = b aᵀ with `b` contiguous
+            let at = transposed(a, &mut s.lhs);
             if m == 1 {
                 // a 1×n matrix and its n×1 transpose have the same storage
-                T::fast_gemm(n, m, p, b.as_slice(), a.as_slice(), m, 1, out);
+                DMatrixViewMut::from_slice(out, n, m).gemm(T::one(), b, &at, T::zero());
             } else {
-                s.out.clear();
-                s.out.resize(n * m, T::zero());
-                T::fast_gemm(n, m, p, b.as_slice(), a.as_slice(), m, 1, &mut s.out);
-                T::transpose(&s.out, n, m, out);
+                let mut ot = DMatrixViewMut::from_slice(zeroed(&mut s.out, n * m), n, m);
+                ot.gemm(T::one(), b, &at, T::zero());
+                ot.transpose_to(&mut DMatrixViewMut::from_slice(out, m, n));
             }
         } else {
-            T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), n, 1, out);
+            tview(a).tr_mul_to(&tview(b), &mut DMatrixViewMut::from_slice(out, m, n));
         }
-        return;
     }
-    if big(m, n, p) {
-        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &tview(b), T::zero());
-    } else if m > NALGEBRA_SMALL {
-        let bt = transposed(b, &mut s.rhs);
-        DMatrixViewMut::from_slice(out, m, n).gemm(T::one(), a, &bt, T::zero());
-    } else if n > NALGEBRA_SMALL {
-        // few output rows: outᵀ (n×m) = b aᵀ with `b` contiguous
-        let at = transposed(a, &mut s.lhs);
-        if m == 1 {
-            // a 1×n matrix and its n×1 transpose have the same storage
-            DMatrixViewMut::from_slice(out, n, m).gemm(T::one(), b, &at, T::zero());
-        } else {
-            s.out.clear();
-            s.out.resize(n * m, T::zero());
-            let mut ot = DMatrixViewMut::from_slice(&mut s.out, n, m);
-            ot.gemm(T::one(), b, &at, T::zero());
-            ot.transpose_to(&mut DMatrixViewMut::from_slice(out, m, n));
-        }
-    } else {
-        tview(a).tr_mul_to(&tview(b), &mut DMatrixViewMut::from_slice(out, m, n));
-    }
-}
 
-/// `out (m×n) = aᵀ * b` with `a` of shape `p×m`.
-pub(super) fn gemm_tn<T: Scalar>(
-    out: &mut [T],
-    m: usize,
-    n: usize,
-    a: &DMatrix<T>,
-    b: &DMatrix<T>,
-    s: &mut Scratch<T>,
-) {
-    let p = a.nrows();
-    assert_eq!(
-        (a.ncols(), b.nrows(), b.ncols(), out.len()),
-        (m, p, n, m * n),
-        "gemm_tn: shape mismatch"
-    );
-    if T::HAS_FAST_GEMM {
-        // the kernels want a contiguous left operand: aᵀ (a 1×m matrix is its own transpose)
-        if p == 1 {
-            T::fast_gemm(m, n, p, a.as_slice(), b.as_slice(), 1, p, out);
-        } else {
-            s.lhs.clear();
-            s.lhs.resize(m * p, T::zero());
-            T::transpose(a.as_slice(), p, m, &mut s.lhs);
-            T::fast_gemm(m, n, p, &s.lhs, b.as_slice(), 1, p, out);
+    /// `out (m×n) = aᵀ * b` with `a` of shape `p×m`.
+    pub(super) fn gemm_tn(&mut self, out: &mut [T], a: &DMatrix<T>, b: &DMatrix<T>) {
+        let s = self;
+        let (ap, m) = a.shape();
+        let p = inner_dim("gemm_tn", out.len(), (m, ap), b.shape());
+        let n = b.ncols();
+        if T::HAS_FAST_GEMM {
+            // the kernels want a contiguous left operand: aᵀ (a 1×m matrix is its own transpose)
+            let b = Rhs::colmajor(b.as_slice(), p);
+            if p == 1 {
+                T::fast_gemm(m, n, p, a.as_slice(), b, out);
+            } else {
+                T::transpose(a.as_slice(), p, m, zeroed(&mut s.lhs, m * p));
+                T::fast_gemm(m, n, p, &s.lhs, b, out);
+            }
+            return;
         }
-        return;
-    }
-    let mut o = DMatrixViewMut::from_slice(out, m, n);
-    if big(m, n, p) {
-        o.gemm(T::one(), &tview(a), b, T::zero());
-    } else if m > NALGEBRA_SMALL && p <= NALGEBRA_SMALL {
-        // short inner dimension: nalgebra's fallback on a contiguous aᵀ
-        if p == 1 {
-            // a 1×m matrix and its m×1 transpose have the same storage
-            o.gemm(
-                T::one(),
-                &DMatrixView::from_slice(a.as_slice(), m, 1),
-                b,
-                T::zero(),
-            );
-        } else {
-            let at = transposed(a, &mut s.lhs);
+        let mut o = DMatrixViewMut::from_slice(out, m, n);
+        if big(m, n, p) {
+            o.gemm(T::one(), &tview(a), b, T::zero());
+        } else if m > NALGEBRA_SMALL && p <= NALGEBRA_SMALL {
+            // short inner dimension: nalgebra's fallback on a contiguous aᵀ (a 1×m matrix and its
+            // m×1 transpose have the same storage)
+            let at = if p == 1 {
+                DMatrixView::from_slice(a.as_slice(), m, 1)
+            } else {
+                transposed(a, &mut s.lhs)
+            };
             o.gemm(T::one(), &at, b, T::zero());
+        } else {
+            // dot products of `a`'s and `b`'s contiguous columns
+            a.tr_mul_to(b, &mut o);
         }
-    } else {
-        // dot products of `a`'s and `b`'s contiguous columns
-        a.tr_mul_to(b, &mut o);
     }
 }
 
