@@ -15,6 +15,7 @@ pub mod ipc;
 pub mod limiter;
 pub mod mdn;
 pub mod nn;
+#[cfg(feature = "plot")]
 pub mod plot;
 pub mod prior_model;
 pub mod record;

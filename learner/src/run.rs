@@ -191,17 +191,20 @@ fn solo(args: &RunArgs) -> Result<()> {
         anyhow::bail!("--method cap needs --prior prior.bin (train one with `prior train`)");
     }
     let mut sampler = prior.as_ref();
+    let template = "{elapsed_precise} [{bar:40}] {pos}/{len} episodes {msg}";
+    let bar = crate::watch::progress_bar(config.episodes, template);
     let out = SoloOutput {
         dir: &args.out,
         record: args.record.as_deref(),
         measure: prior.as_ref(),
-        progress: true,
+        progress: Some(&|| bar.inc(1)),
     };
     let summary = run_solo(
         &config,
         sampler.as_mut().map(|p| p as &mut dyn PriorSource),
         &out,
     )?;
+    bar.finish_and_clear();
     tracing::info!(
         "{} {} seed {}: jumpstart {:.1}, asymptotic {:.1}, goal in last 20 {:.0}%, total safety {}, {:.1}s",
         summary.domain,

@@ -49,6 +49,17 @@ fn scan(runs: &Path, episodes: u64) -> Result<(u64, u64)> {
     Ok((finished, written))
 }
 
+/// A progress bar of `len` steps drawn with `template` on stderr, hidden unless stderr is a
+/// terminal.
+pub fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(indicatif::ProgressStyle::with_template(template).expect("valid template"));
+    bar
+}
+
 pub fn run(args: &WatchArgs) -> Result<()> {
     ensure!(
         args.total > 0 && args.episodes > 0,
@@ -60,18 +71,10 @@ pub fn run(args: &WatchArgs) -> Result<()> {
         args.every
     );
     let all = args.total * args.episodes;
-    let bar = if std::io::stderr().is_terminal() {
-        let bar = indicatif::ProgressBar::new(all);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "runs [{elapsed_precise}] {bar:40} {pos}/{len} episodes (about {eta} left) {msg}",
-            )
-            .expect("valid template"),
-        );
-        bar
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
+    let bar = progress_bar(
+        all,
+        "runs [{elapsed_precise}] {bar:40} {pos}/{len} episodes (about {eta} left) {msg}",
+    );
     let start = Instant::now();
     let mut tenth = 0;
     loop {

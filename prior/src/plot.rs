@@ -9,28 +9,17 @@
 //! Every map draws the domain as background: the cross's corridors (free region light, walls
 //! dark), the pothole box with its potholes.
 
-use anyhow::{anyhow, Context, Result};
-use common::domain::{Domain, Kind, Point};
+use anyhow::{Context, Result};
+use common::domain::{Domain, Kind, Point, Pothole};
+use common::plot::{draw_err as err, register_font};
 use plotters::coord::types::RangedCoordf64;
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
 
 type Chart<'a, 'b> =
     ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
-
-/// Register the bundled font once (plotters' ab_glyph backend has no system fonts).
-pub fn register_font() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| {
-        let bytes: &'static [u8] = include_bytes!("../../common/assets/DejaVuSans.ttf");
-        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-            .unwrap_or_else(|_| panic!("the bundled DejaVuSans.ttf is a valid font"));
-    });
-}
-
-fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow!("drawing failed: {e:?}")
-}
+type Area<'b> = DrawingArea<BitMapBackend<'b>, Shift>;
 
 /// Heading colour: hue = angle of the action (east red, north green-yellow, ...).
 pub fn heading_colour(a: [f64; 2]) -> HSLColor {
@@ -53,17 +42,54 @@ fn circle(x: f64, y: f64, r: f64) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// Axes over the domain's box on `area`, without a mesh, with a caption of the given size if
+/// one is given (the density and safety maps).
+fn domain_axes<'a, 'b>(
+    area: &'a Area<'b>,
+    domain: &Domain,
+    caption: Option<(&str, u32)>,
+    margin: u32,
+) -> Result<Chart<'a, 'b>> {
+    let mut builder = ChartBuilder::on(area);
+    if let Some((text, size)) = caption {
+        builder.caption(text, ("sans-serif", size));
+    }
+    let mut chart = builder
+        .margin(margin)
+        .x_label_area_size(30)
+        .y_label_area_size(36)
+        .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(err)?;
+    Ok(chart)
+}
+
+/// The whole box of the domain in one colour.
+fn fill_box(chart: &mut Chart, domain: &Domain, colour: RGBColor) -> Result<()> {
+    let (lo, hi) = (domain.lo, domain.hi);
+    let rect = Rectangle::new([(lo, lo), (hi, hi)], colour.filled());
+    chart.draw_series(std::iter::once(rect)).map_err(err)?;
+    Ok(())
+}
+
+/// A pothole's rim.
+fn draw_rim(chart: &mut Chart, hole: &Pothole, style: ShapeStyle) -> Result<()> {
+    let rim = PathElement::new(circle(hole.x, hole.y, hole.radius), style);
+    chart.draw_series(std::iter::once(rim)).map_err(err)?;
+    Ok(())
+}
+
 /// The domain's free region and obstacles.
 fn draw_domain(chart: &mut Chart, domain: &Domain) -> Result<()> {
     let (lo, hi) = (domain.lo, domain.hi);
     match domain.kind {
         Kind::Cross => {
-            chart
-                .draw_series(std::iter::once(Rectangle::new(
-                    [(lo, lo), (hi, hi)],
-                    WALL.filled(),
-                )))
-                .map_err(err)?;
+            fill_box(chart, domain, WALL)?;
             let (a, b) = (domain.corridor_lo, domain.corridor_hi);
             chart
                 .draw_series([
@@ -73,12 +99,7 @@ fn draw_domain(chart: &mut Chart, domain: &Domain) -> Result<()> {
                 .map_err(err)?;
         }
         Kind::Pothole => {
-            chart
-                .draw_series(std::iter::once(Rectangle::new(
-                    [(lo, lo), (hi, hi)],
-                    FREE.filled(),
-                )))
-                .map_err(err)?;
+            fill_box(chart, domain, FREE)?;
             for h in &domain.potholes {
                 chart
                     .draw_series(std::iter::once(Polygon::new(
@@ -86,12 +107,7 @@ fn draw_domain(chart: &mut Chart, domain: &Domain) -> Result<()> {
                         HOLE.filled(),
                     )))
                     .map_err(err)?;
-                chart
-                    .draw_series(std::iter::once(PathElement::new(
-                        circle(h.x, h.y, h.radius),
-                        HOLE_EDGE.stroke_width(2),
-                    )))
-                    .map_err(err)?;
+                draw_rim(chart, h, HOLE_EDGE.stroke_width(2))?;
             }
         }
     }
@@ -218,22 +234,19 @@ pub fn plot_samples(
     arrow_map(domain, pairs, title, out, (domain.hi - domain.lo) / 45.0)
 }
 
+/// The centres of a `per_axis × per_axis` grid of cells over the domain's box, row by row
+/// (index `j * per_axis + i` for column `i`, row `j`).
+pub fn grid_cells(domain: &Domain, per_axis: usize) -> impl Iterator<Item = Point> + '_ {
+    let step = (domain.hi - domain.lo) / per_axis as f64;
+    let centre = move |k: usize| domain.lo + (k as f64 + 0.5) * step;
+    (0..per_axis * per_axis).map(move |k| [centre(k % per_axis), centre(k / per_axis)])
+}
+
 /// Grid states over the free region (cell centres, `per_axis` per axis), obstacles excluded.
 pub fn grid_states(domain: &Domain, per_axis: usize) -> Vec<Point> {
-    let step = (domain.hi - domain.lo) / per_axis as f64;
-    let mut out = Vec::new();
-    for j in 0..per_axis {
-        for i in 0..per_axis {
-            let p = [
-                domain.lo + (i as f64 + 0.5) * step,
-                domain.lo + (j as f64 + 0.5) * step,
-            ];
-            if domain.is_free(p) && !domain.in_pothole(p) {
-                out.push(p);
-            }
-        }
-    }
-    out
+    grid_cells(domain, per_axis)
+        .filter(|&p| domain.is_free(p) && !domain.in_pothole(p))
+        .collect()
 }
 
 /// What a density panel shows at one state.
@@ -268,18 +281,7 @@ pub fn plot_density(
     let (map, right) = root.split_horizontally(map_w);
     let (map, _) = map.split_vertically(map_w);
     {
-        let mut chart = ChartBuilder::on(&map)
-            .margin(12)
-            .x_label_area_size(30)
-            .y_label_area_size(36)
-            .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .disable_mesh()
-            .label_style(("sans-serif", 12))
-            .draw()
-            .map_err(err)?;
+        let mut chart = domain_axes(&map, domain, None, 12)?;
         draw_domain(&mut chart, domain)?;
         for (k, p) in panels.iter().enumerate() {
             let s = p.state;
@@ -369,25 +371,8 @@ pub fn plot_safety_map(
         } else {
             "uniform actions (exact)"
         };
-        let mut chart = ChartBuilder::on(area)
-            .caption(name, ("sans-serif", 18))
-            .margin(10)
-            .x_label_area_size(30)
-            .y_label_area_size(36)
-            .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
-            .map_err(err)?;
-        chart
-            .configure_mesh()
-            .disable_mesh()
-            .label_style(("sans-serif", 12))
-            .draw()
-            .map_err(err)?;
-        chart
-            .draw_series(std::iter::once(Rectangle::new(
-                [(domain.lo, domain.lo), (domain.hi, domain.hi)],
-                WALL.filled(),
-            )))
-            .map_err(err)?;
+        let mut chart = domain_axes(area, domain, Some((name, 18)), 10)?;
+        fill_box(&mut chart, domain, WALL)?;
         let h = cell / 2.0;
         chart
             .draw_series(cells.iter().map(|(p, pr, un)| {
@@ -399,12 +384,7 @@ pub fn plot_safety_map(
             }))
             .map_err(err)?;
         for hole in &domain.potholes {
-            chart
-                .draw_series(std::iter::once(PathElement::new(
-                    circle(hole.x, hole.y, hole.radius),
-                    BLUE.stroke_width(1),
-                )))
-                .map_err(err)?;
+            draw_rim(&mut chart, hole, BLUE.stroke_width(1))?;
         }
     }
     // Colour bar.

@@ -26,7 +26,6 @@ use crate::explore::{eps_for_episode, Method};
 use crate::prior_model::PriorModel;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use std::io::IsTerminal;
 use std::path::Path;
 use std::time::Instant;
 
@@ -112,8 +111,8 @@ pub struct SoloOutput<'a> {
     pub record: Option<&'a Path>,
     /// The prior whose exploration the summary's paired metric measures (any method).
     pub measure: Option<&'a PriorModel>,
-    /// Draw a progress bar on stderr (only when it is a terminal).
-    pub progress: bool,
+    /// Called after each episode (the caller's progress bar; the library draws none).
+    pub progress: Option<&'a dyn Fn()>,
 }
 
 /// The whole algorithm in one process, no IPC: act, step, store, train, soft-update, log.
@@ -125,12 +124,12 @@ pub fn run_solo(
 ) -> Result<Summary> {
     std::fs::create_dir_all(out.dir).with_context(|| format!("creating {}", out.dir.display()))?;
     let mut episodes_csv = EpisodesWriter::create(&out.dir.join("episodes.csv"))?;
-    let bar = progress_bar(config.episodes, out.progress);
     let run = train_solo(config, prior, out.record, |e| {
-        bar.inc(1);
+        if let Some(tick) = out.progress {
+            tick();
+        }
         episodes_csv.write(e)
     })?;
-    bar.finish_and_clear();
     let mut summary = run.core.summary(config, out.measure)?;
     summary.wall_s = run.wall_s;
     summary.write(&out.dir.join("summary.json"))?;
@@ -187,20 +186,6 @@ pub fn train_solo(
     })
 }
 
-pub fn progress_bar(len: u64, enabled: bool) -> indicatif::ProgressBar {
-    if !enabled || !std::io::stderr().is_terminal() {
-        return indicatif::ProgressBar::hidden();
-    }
-    let bar = indicatif::ProgressBar::new(len);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:40}] {pos}/{len} episodes {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    bar
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -221,14 +206,14 @@ mod tests {
             dir: &dir.path().join("a"),
             measure: None,
             record: None,
-            progress: false,
+            progress: None,
         };
         let s1 = run_solo(&config, None, &out).unwrap();
         let out2 = SoloOutput {
             dir: &dir.path().join("b"),
             measure: None,
             record: None,
-            progress: false,
+            progress: None,
         };
         let s2 = run_solo(&config, None, &out2).unwrap();
         let a = read_episodes(&dir.path().join("a/episodes.csv")).unwrap();
@@ -279,7 +264,7 @@ mod tests {
             dir: &dir.path().join("c"),
             measure: None,
             record: None,
-            progress: false,
+            progress: None,
         };
         run_solo(&tiny(Domain::pothole(), Method::Ddpg, 5, 12), None, &out3).unwrap();
         let c = read_episodes(&dir.path().join("c/episodes.csv")).unwrap();
@@ -301,7 +286,7 @@ mod tests {
             dir: dir.path(),
             measure: None,
             record: Some(&dir.path().join("traj.csv")),
-            progress: false,
+            progress: None,
         };
         run_solo(&config, Some(&mut prior), &out).unwrap();
         let eps = read_episodes(&dir.path().join("episodes.csv")).unwrap();
@@ -328,7 +313,7 @@ mod tests {
                             dir: dir.path(),
                             measure: None,
                             record: None,
-                            progress: false,
+                            progress: None,
                         };
                         let s = run_solo(&config, None, &out).unwrap();
                         (seed, s.goal_frac_last20, s.jumpstart, s.asymptotic)

@@ -105,19 +105,13 @@ pub fn run(args: &PlotArgs) -> Result<()> {
                 let d = &m.domain;
                 let cell = (d.hi - d.lo) / grid as f64;
                 let mut cells = Vec::new();
-                for j in 0..grid {
-                    for i in 0..grid {
-                        let p = [
-                            d.lo + (i as f64 + 0.5) * cell,
-                            d.lo + (j as f64 + 0.5) * cell,
-                        ];
-                        if !d.is_free(p) {
-                            continue;
-                        }
-                        let k = (j * grid + i) as u64;
-                        let pr = evaluate::prior_unsafe(&m, d, p, n, derive_seed(seed, k, 3))?;
-                        cells.push((p, pr, common::safety::unsafe_prob_uniform(d, p)));
+                for (k, p) in plot::grid_cells(d, grid).enumerate() {
+                    if !d.is_free(p) {
+                        continue;
                     }
+                    let seed = derive_seed(seed, k as u64, 3);
+                    let pr = evaluate::prior_unsafe(&m, d, p, n, seed)?;
+                    cells.push((p, pr, common::safety::unsafe_prob_uniform(d, p)));
                 }
                 let title = format!(
                         "one-step unsafe probability, {} domain, K={} ({name}): prior ({n} samples per cell) vs uniform actions",
