@@ -23,8 +23,8 @@ while (($#)); do
     --episodes) episodes=$2; shift 2 ;;
     --train-episodes) train_episodes=$2; shift 2 ;;
     --window) window=$2; shift 2 ;;
-    -h | --help) sed -n '2,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
-    *) echo "bench-tunnel.sh: unknown flag '$1'" >&2; exit 1 ;;
+    -h | --help) mdnp_usage ;;
+    *) mdnp_usage "unknown flag '$1'" ;;
   esac
 done
 

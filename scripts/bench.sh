@@ -39,8 +39,8 @@ while (($#)); do
     --free-episodes) free_episodes=$2; shift 2 ;;
     --quick) quick=1; shift ;;
     --experiment) experiment=$2; shift 2 ;;
-    -h | --help) sed -n '2,20p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
-    *) echo "bench.sh: unknown flag '$1'" >&2; exit 1 ;;
+    -h | --help) mdnp_usage ;;
+    *) mdnp_usage "unknown flag '$1'" ;;
   esac
 done
 

@@ -48,8 +48,8 @@ while (($#)); do
     --epochs) epochs=$2; shift 2 ;;
     --tag) tag=$2; shift 2 ;;
     --arms) arms=$2; shift 2 ;;
-    -h | --help) sed -n '2,27p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
-    *) echo "experiment.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
+    -h | --help) mdnp_usage ;;
+    *) mdnp_usage "unknown flag '$1'" ;;
   esac
 done
 

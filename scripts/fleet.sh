@@ -25,7 +25,7 @@
 # --step-cost C (none, busy:100us, wait:1ms): what every actor's environment step costs
 # (common/src/step_cost.rs), also recorded by the learner; for scripts/scaling.sh.
 #
-# Environment: MDNP_BIN (folder of the binaries; default: target/release, built if missing),
+# Environment: MDNP_BIN (folder of the binaries; default: target/release, built here),
 # MDNP_RUNS (default: runs/ in the repository), MDNP_TOOLS (where install-tunnel puts the
 # tunnel; default: target/tools), MDNP_TUNNEL_POLL_MS (the tunnel's polling period, default
 # 100), MDNP_TUNNEL_STALL_S (an actor site restarts its tunnel after this long without acks,
@@ -33,16 +33,13 @@
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+# shellcheck source=scripts/lib.sh
+source "$root/scripts/lib.sh"
 runs=${MDNP_RUNS:-$root/runs}
 
 die() {
   echo "fleet.sh: $*" >&2
   exit 1
-}
-
-usage() {
-  sed -n '2,32p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
-  exit "${1:-1}"
 }
 
 tools=${MDNP_TOOLS:-$root/target/tools}
@@ -61,20 +58,8 @@ install_tunnel() {
   echo "$tunnel_bin"
 }
 
-bin_dir() {
-  if [[ -n "${MDNP_BIN:-}" ]]; then
-    echo "$MDNP_BIN"
-    return
-  fi
-  local dir="${CARGO_TARGET_DIR:-$root/target}/release"
-  if [[ ! -x "$dir/learner" || ! -x "$dir/actor" || ! -x "$dir/prior" ]]; then
-    (cd "$root" && cargo build --release --workspace --bins -q) >&2
-  fi
-  echo "$dir"
-}
-
 fleet_dir() {
-  [[ -n "${1:-}" ]] || usage
+  [[ -n "${1:-}" ]] || mdnp_usage "no fleet NAME"
   echo "$runs/$1"
 }
 
@@ -108,8 +93,7 @@ pin_cmd() {
 
 # Start one component in the background; its pid, log and exit code go to $dir.
 start() {
-  local comp=$1 bin args=()
-  bin=$(bin_dir)
+  local comp=$1 args=()
   case "$comp" in
     prior)
       args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet" --domain "$domain")
@@ -261,14 +245,14 @@ stop_component() {
 }
 
 cmd=${1:-}
-[[ -n "$cmd" ]] || usage
-[[ "$cmd" == -h || "$cmd" == --help || "$cmd" == help ]] && usage 0
+[[ -n "$cmd" ]] || mdnp_usage "no command"
+[[ "$cmd" == -h || "$cmd" == --help || "$cmd" == help ]] && mdnp_usage
 if [[ "$cmd" == install-tunnel ]]; then
   install_tunnel
   exit 0
 fi
 name=${2:-}
-[[ -n "$name" ]] || usage
+[[ -n "$name" ]] || mdnp_usage "$cmd needs a fleet NAME"
 dir=$(fleet_dir "$name")
 shift 2
 # NAME@SITE: fleet NAME as seen from site SITE (another host's iceoryx2 system).
@@ -281,6 +265,10 @@ if [[ "$name" == *@* ]]; then
   export MDNP_SITE=$site
 fi
 [[ "$cmd" == join && -z "$site" ]] && die "join needs NAME@SITE (the site names this host's iceoryx2 system)"
+# The binaries, for the commands that start or purge something (MDNP_BIN, else a release build).
+case "$cmd" in
+  up | join | restart | scale | down) mdnp_binaries ;;
+esac
 # Defaults of fleets whose fleet.conf predates these settings.
 first_id=0 ack_window=0 listen=() connect=() step_cost=""
 
@@ -304,7 +292,7 @@ case "$cmd" in
         --ack-window) ack_window=$2; shift 2 ;;
         --step-cost) step_cost=$2; shift 2 ;;
         --) shift; learner_extra=("$@"); break ;;
-        *) die "unknown flag '$1' for up (see fleet.sh --help)" ;;
+        *) mdnp_usage "unknown flag '$1' for up" ;;
       esac
     done
     [[ "$method" == cap || "$method" == ddpg ]] || die "--method must be cap or ddpg"
@@ -353,7 +341,7 @@ case "$cmd" in
         --step-cost) step_cost=$2; shift 2 ;;
         --listen) listen+=("$2"); shift 2 ;;
         --connect) connect+=("$2"); shift 2 ;;
-        *) die "unknown flag '$1' for join (see fleet.sh --help)" ;;
+        *) mdnp_usage "unknown flag '$1' for join" ;;
       esac
     done
     if ! [[ "$actors" =~ ^[0-9]+$ ]] || ((actors < 1)); then die "--actors must be a positive number"; fi
@@ -503,9 +491,9 @@ case "$cmd" in
       [[ -e "$f" ]] || continue
       stop_component "$(basename "$f" .pid)" TERM
     done
-    "$(bin_dir)/learner" purge --fleet "$fleet"
+    "$bin/learner" purge --fleet "$fleet"
     ;;
   *)
-    usage
+    mdnp_usage "unknown command '$cmd'"
     ;;
 esac

@@ -14,6 +14,21 @@ mdnp_binaries() {
   bin=$MDNP_BIN
 }
 
+# The script's usage text, its header comment (line 2 to the first line that is not a comment).
+# `mdnp_usage` (for --help) prints it and exits 0; `mdnp_usage "unknown flag '$1'"` (for bad
+# input) prints that message and the text on stderr and exits 1.
+mdnp_usage() {
+  local script=${BASH_SOURCE[1]}
+  local text
+  text=$(awk 'NR > 1 { if (!/^#/) exit; sub(/^# ?/, ""); print }' "$script")
+  if (($#)); then
+    printf '%s: %s\n\n%s\n' "$(basename "$script")" "$1" "$text" >&2
+    exit 1
+  fi
+  printf '%s\n' "$text"
+  exit 0
+}
+
 # A fresh folder for one run of a script, named after it: `work=$(mdnp_workdir bench)`.
 mdnp_workdir() {
   mktemp -d "${TMPDIR:-/tmp}/mdnp-$1.XXXXXX"

@@ -27,8 +27,8 @@ while (($#)); do
     --quick) quick=1; shift ;;
     --seconds) seconds=$2; shift 2 ;;
     --out) out=$2; shift 2 ;;
-    -h | --help) sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
-    *) echo "scaling.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
+    -h | --help) mdnp_usage ;;
+    *) mdnp_usage "unknown flag '$1'" ;;
   esac
 done
 
