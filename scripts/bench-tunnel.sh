@@ -28,11 +28,9 @@ while (($#)); do
   esac
 done
 
-mdnp_binaries
+mdnp_start bench-tunnel
 "$root/scripts/fleet.sh" install-tunnel >/dev/null
-work=$(mdnp_workdir bench-tunnel)
 export MDNP_RUNS=$work/runs
-trap mdnp_cleanup EXIT
 fleet_sh() { "$root/scripts/fleet.sh" "$@" >/dev/null; }
 
 # bench KIND EPISODES local|acked|tunnel [learner flags...]

@@ -44,11 +44,8 @@ while (($#)); do
   esac
 done
 
-mdnp_binaries
-
-work=$(mdnp_workdir bench)
+mdnp_start bench
 export MDNP_RUNS=${MDNP_RUNS:-$work/runs}
-trap mdnp_cleanup EXIT
 
 records=$work/records.tsv
 : >"$records"

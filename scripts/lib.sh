@@ -34,6 +34,14 @@ mdnp_workdir() {
   mktemp -d "${TMPDIR:-/tmp}/mdnp-$1.XXXXXX"
 }
 
+# What a benchmark script starts with: the binaries, and a work folder (`work`) named after it
+# that mdnp_cleanup removes, with the fleets, when the script exits: `mdnp_start bench`.
+mdnp_start() {
+  mdnp_binaries
+  work=$(mdnp_workdir "$1")
+  trap mdnp_cleanup EXIT
+}
+
 # The fleets a script started (it appends their names to `fleets`) go down and its work
 # folder is removed: `trap mdnp_cleanup EXIT`.
 fleets=()

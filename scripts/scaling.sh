@@ -32,13 +32,10 @@ while (($#)); do
   esac
 done
 
-mdnp_binaries
-
-work=$(mdnp_workdir scaling)
+mdnp_start scaling
 export MDNP_RUNS=$work/runs
 [[ -n "$out" ]] || out=$root/runs/scaling
 mkdir -p "$out" "$MDNP_RUNS"
-trap mdnp_cleanup EXIT
 
 machine=$work/machine.tsv
 {

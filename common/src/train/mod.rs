@@ -191,6 +191,16 @@ mod tests {
     use super::*;
     use crate::domain::Point;
 
+    /// Output into `dir` only: no trajectory record, no prior to measure, no progress.
+    fn quiet(dir: &Path) -> SoloOutput<'_> {
+        SoloOutput {
+            dir,
+            record: None,
+            measure: None,
+            progress: None,
+        }
+    }
+
     fn tiny(domain: Domain, method: Method, episodes: u64, seed: u64) -> TrainConfig {
         let mut c = TrainConfig::new(domain, method, episodes, seed);
         c.domain.max_steps = 40;
@@ -202,20 +212,8 @@ mod tests {
     fn solo_run_writes_contract_files_and_is_reproducible() {
         let dir = tempfile::tempdir().unwrap();
         let config = tiny(Domain::pothole(), Method::Ddpg, 5, 11);
-        let out = SoloOutput {
-            dir: &dir.path().join("a"),
-            measure: None,
-            record: None,
-            progress: None,
-        };
-        let s1 = run_solo(&config, None, &out).unwrap();
-        let out2 = SoloOutput {
-            dir: &dir.path().join("b"),
-            measure: None,
-            record: None,
-            progress: None,
-        };
-        let s2 = run_solo(&config, None, &out2).unwrap();
+        let run_in = |sub: &str| run_solo(&config, None, &quiet(&dir.path().join(sub))).unwrap();
+        let (s1, s2) = (run_in("a"), run_in("b"));
         let a = read_episodes(&dir.path().join("a/episodes.csv")).unwrap();
         let b = read_episodes(&dir.path().join("b/episodes.csv")).unwrap();
         assert_eq!(a.len(), 5);
@@ -233,40 +231,31 @@ mod tests {
         assert_eq!(s1.jumpstart, s2.jumpstart);
         let header = std::fs::read_to_string(dir.path().join("a/episodes.csv")).unwrap();
         assert!(header.starts_with("actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s\n"));
-        let json: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(dir.path().join("a/summary.json")).unwrap(),
-        )
-        .unwrap();
-        for key in [
-            "method",
-            "domain",
-            "seed",
-            "episodes",
-            "jumpstart",
-            "asymptotic",
-            "total_safety",
-            "safety_first10",
-            "safety_first50",
-            "explore_safety_rate",
-            "goal_frac_last20",
-            "transitions",
-            "sequence_gaps",
-            "wall_s",
-        ] {
-            assert!(json.get(key).is_some(), "summary lacks {key}");
-        }
+        // summary.json reads back as a summary (the keys of docs/design.md have no default).
+        let written = std::fs::read_to_string(dir.path().join("a/summary.json")).unwrap();
+        let back: Summary = serde_json::from_str(&written).unwrap();
+        assert_eq!(
+            (
+                back.method.as_str(),
+                back.seed,
+                back.episodes,
+                back.transitions
+            ),
+            ("ddpg", 11, 5, s1.transitions)
+        );
+        assert_eq!(back.jumpstart as f32, s1.jumpstart as f32);
         // eps follows the schedule per episode.
         for r in &a {
             assert_eq!(r.eps, config.eps(r.episode));
         }
         // A different seed gives a different run.
-        let out3 = SoloOutput {
-            dir: &dir.path().join("c"),
-            measure: None,
-            record: None,
-            progress: None,
-        };
-        run_solo(&tiny(Domain::pothole(), Method::Ddpg, 5, 12), None, &out3).unwrap();
+        let c = dir.path().join("c");
+        run_solo(
+            &tiny(Domain::pothole(), Method::Ddpg, 5, 12),
+            None,
+            &quiet(&c),
+        )
+        .unwrap();
         let c = read_episodes(&dir.path().join("c/episodes.csv")).unwrap();
         assert_ne!(strip(&a), strip(&c));
     }
@@ -282,11 +271,10 @@ mod tests {
             calls.set(calls.get() + 1);
             [1.0, 0.0]
         };
+        let traj = dir.path().join("traj.csv");
         let out = SoloOutput {
-            dir: dir.path(),
-            measure: None,
-            record: Some(&dir.path().join("traj.csv")),
-            progress: None,
+            record: Some(&traj),
+            ..quiet(dir.path())
         };
         run_solo(&config, Some(&mut prior), &out).unwrap();
         let eps = read_episodes(&dir.path().join("episodes.csv")).unwrap();
@@ -309,13 +297,7 @@ mod tests {
                     scope.spawn(move || {
                         let dir = tempfile::tempdir().unwrap();
                         let config = TrainConfig::new(Domain::cross(), Method::Ddpg, 200, seed);
-                        let out = SoloOutput {
-                            dir: dir.path(),
-                            measure: None,
-                            record: None,
-                            progress: None,
-                        };
-                        let s = run_solo(&config, None, &out).unwrap();
+                        let s = run_solo(&config, None, &quiet(dir.path())).unwrap();
                         (seed, s.goal_frac_last20, s.jumpstart, s.asymptotic)
                     })
                 })
