@@ -93,12 +93,7 @@ fn policy_history_reaches_a_late_subscriber() {
     let mut sub = PolicySubscriber::new(&anode, &fleet).unwrap();
     let waker = Waker::new(Duration::ZERO).unwrap();
     publ.maintain().unwrap(); // the learner loop does this every iteration
-    assert!(matches!(
-        waker
-            .wait(&[sub.listener()], Duration::from_secs(2))
-            .unwrap(),
-        Wake::Notified(_)
-    ));
+    assert!(notified(&waker, sub.listener(), Duration::from_secs(2)));
     let got = sub
         .latest()
         .unwrap()
@@ -166,12 +161,7 @@ fn control_stop_reaches_late_subscriber() {
     assert!(!early.stop_requested().unwrap());
     cpub.send(true).unwrap();
     let waker = Waker::new(Duration::ZERO).unwrap();
-    assert!(matches!(
-        waker
-            .wait(&[early.listener()], Duration::from_secs(2))
-            .unwrap(),
-        Wake::Notified(_)
-    ));
+    assert!(notified(&waker, early.listener(), Duration::from_secs(2)));
     assert!(early.stop_requested().unwrap());
     let mut late = ControlSubscriber::new(&pnode, &fleet).unwrap();
     cpub.maintain().unwrap();

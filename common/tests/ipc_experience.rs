@@ -115,11 +115,7 @@ fn experience_without_learner_is_reported_not_lost() {
     let fleet = TestFleet::new("nolearner");
     let node = open_node(&fleet, 1, "actor-0").unwrap();
     let mut publ = ExperiencePublisher::new(&node, &fleet, 0, 1, Duration::from_secs(1)).unwrap();
-    assert_eq!(
-        publ.send_transitions(&[transition(0)], Progress::default())
-            .unwrap(),
-        Delivery::NoSubscriber
-    );
+    assert_eq!(send_one(&mut publ, 0), Delivery::NoSubscriber);
     assert_eq!(
         publ.next_seq(),
         0,
@@ -138,18 +134,10 @@ fn experience_waits_for_a_subscriber_that_has_not_connected_yet() {
     let timeout = Duration::from_millis(200);
     let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 1, timeout).unwrap();
     for i in 0..EXPERIENCE_BUFFER as u64 {
-        assert_eq!(
-            publ.send_transitions(&[transition(i)], Progress::default())
-                .unwrap(),
-            Delivery::Delivered
-        );
+        assert_eq!(send_one(&mut publ, i), Delivery::Delivered);
     }
     // same thread: nobody can consume, so this must time out (not report NoSubscriber)
-    assert_eq!(
-        publ.send_transitions(&[transition(99)], Progress::default())
-            .unwrap(),
-        Delivery::TimedOut
-    );
+    assert_eq!(send_one(&mut publ, 99), Delivery::TimedOut);
     let mut n = 0;
     sub.drain(|m| {
         assert_eq!(m.seq, n);
@@ -157,11 +145,7 @@ fn experience_waits_for_a_subscriber_that_has_not_connected_yet() {
     })
     .unwrap();
     assert_eq!(n, EXPERIENCE_BUFFER as u64);
-    assert_eq!(
-        publ.send_transitions(&[transition(99)], Progress::default())
-            .unwrap(),
-        Delivery::Delivered
-    );
+    assert_eq!(send_one(&mut publ, 99), Delivery::Delivered);
     assert_eq!(sub.receive().unwrap().unwrap().seq, n);
 }
 
@@ -201,15 +185,10 @@ fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
     publ.enable_acks(&anode, &fleet, 3, resend_after).unwrap();
 
     for i in 0..3 {
-        assert_eq!(
-            publ.send_transitions(&[transition(i)], Progress::default())
-                .unwrap(),
-            Delivery::Delivered
-        );
+        assert_eq!(send_one(&mut publ, i), Delivery::Delivered);
     }
     assert_eq!(
-        publ.send_transitions(&[transition(3)], Progress::default())
-            .unwrap(),
+        send_one(&mut publ, 3),
         Delivery::WindowFull,
         "a fourth message exceeds the window of 3"
     );
@@ -231,11 +210,7 @@ fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
         .unwrap();
     publ.service_acks().unwrap();
     assert_eq!(publ.unacked(), 2, "the ack covers seq 0 only");
-    assert_eq!(
-        publ.send_transitions(&[transition(3)], Progress::default())
-            .unwrap(),
-        Delivery::Delivered
-    );
+    assert_eq!(send_one(&mut publ, 3), Delivery::Delivered);
     assert_eq!(drain_seqs(&mut sub), vec![(3, 1, FLAG_ACKED)]);
     assert_eq!(tracker.observe_acked(0, 5, 3, 1), SeqStatus::Early);
 
@@ -274,11 +249,7 @@ fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
     publ.enable_acks(&anode, &fleet, 6, Duration::from_millis(30))
         .unwrap();
     for i in 0..6 {
-        assert_eq!(
-            publ.send_transitions(&[transition(i)], Progress::default())
-                .unwrap(),
-            Delivery::Delivered
-        );
+        assert_eq!(send_one(&mut publ, i), Delivery::Delivered);
     }
     assert_eq!(drain_seqs(&mut sub).len(), 6); // all lost on the way, say
     let deadline = Instant::now() + Duration::from_secs(10);
@@ -290,8 +261,7 @@ fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
     let first: Vec<u64> = drain_seqs(&mut sub).iter().map(|m| m.0).collect();
     assert_eq!(first, vec![0, 1, 2, 3], "the first chunk only");
     assert_eq!(
-        publ.send_transitions(&[transition(6)], Progress::default())
-            .unwrap(),
+        send_one(&mut publ, 6),
         Delivery::WindowFull,
         "no new message while resends are pending"
     );
@@ -302,10 +272,6 @@ fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
     assert_eq!(rest, vec![4, 5]);
     assert_eq!(publ.resent(), 6);
     acks.send(&[(0, 5, 6)]).unwrap();
-    assert_eq!(
-        publ.send_transitions(&[transition(6)], Progress::default())
-            .unwrap(),
-        Delivery::Delivered
-    );
+    assert_eq!(send_one(&mut publ, 6), Delivery::Delivered);
     assert_eq!(drain_seqs(&mut sub), vec![(6, 6, FLAG_ACKED)]);
 }

@@ -48,24 +48,14 @@ fn two_fleets_do_not_see_each_other() {
     let mut sub_a = ExperienceSubscriber::new(&na, &a).unwrap();
     let mut sub_b = ExperienceSubscriber::new(&nb, &b).unwrap();
     let mut pub_a = ExperiencePublisher::new(&na, &a, 1, 1, Duration::from_secs(1)).unwrap();
-    assert_eq!(
-        pub_a
-            .send_transitions(&[transition(5)], Progress::default())
-            .unwrap(),
-        Delivery::Delivered
-    );
+    assert_eq!(send_one(&mut pub_a, 5), Delivery::Delivered);
     assert!(sub_b.receive().unwrap().is_none());
     let got = sub_a.receive().unwrap().unwrap();
     assert_eq!(got.transitions()[0], transition(5));
     drop(got);
     // and b's publisher reaches only b
     let mut pub_b = ExperiencePublisher::new(&nb, &b, 2, 1, Duration::from_secs(1)).unwrap();
-    assert_eq!(
-        pub_b
-            .send_transitions(&[transition(6)], Progress::default())
-            .unwrap(),
-        Delivery::Delivered
-    );
+    assert_eq!(send_one(&mut pub_b, 6), Delivery::Delivered);
     assert!(sub_a.receive().unwrap().is_none());
     assert_eq!(sub_b.receive().unwrap().unwrap().actor, 2);
     // the nodes are listed per fleet
@@ -151,18 +141,9 @@ fn longest_fleet_name_works_end_to_end() {
     let _cli = PriorClient::new(&node, &fleet, 63).unwrap();
     let _pol = PolicyPublisher::new(&node, &fleet, 10).unwrap();
     let _psub = PolicySubscriber::new(&node, &fleet).unwrap();
-    assert_eq!(
-        publ.send_transitions(&[transition(1)], Progress::default())
-            .unwrap(),
-        Delivery::Delivered
-    );
+    assert_eq!(send_one(&mut publ, 1), Delivery::Delivered);
     let waker = Waker::new(Duration::ZERO).unwrap();
-    assert!(matches!(
-        waker
-            .wait(&[sub.listener()], Duration::from_secs(1))
-            .unwrap(),
-        Wake::Notified(_)
-    ));
+    assert!(notified(&waker, sub.listener(), Duration::from_secs(1)));
     assert!(sub.receive().unwrap().is_some());
     let prefix = FleetPaths::of(&fleet).unwrap().prefix;
     let mut longest = 0;
@@ -265,27 +246,18 @@ fn tunnel_config_files_reproduce_the_fleet_config() {
 #[test]
 fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     let fleet = TestFleet::new("kill9");
-    let (mut child, mut lines) = spawn_peer("dead-learner", &fleet);
-    wait_for_line(&mut lines, "READY");
+    let (mut child, mut lines) = spawn_ready_peer("dead-learner", &fleet);
     let node = open_node(&fleet, 1, "actor-0").unwrap();
     let timeout = Duration::from_millis(300);
     let mut publ = ExperiencePublisher::new(&node, &fleet, 0, 1, timeout).unwrap();
-    assert_eq!(
-        publ.send_transitions(&[transition(0)], Progress::default())
-            .unwrap(),
-        Delivery::Delivered
-    );
+    assert_eq!(send_one(&mut publ, 0), Delivery::Delivered);
     wait_for_line(&mut lines, "GOT1");
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
 
     // the dead learner still looks subscribed and connected: fill its queue
     for i in 1..=EXPERIENCE_BUFFER as u64 {
-        assert_eq!(
-            publ.send_transitions(&[transition(i)], Progress::default())
-                .unwrap(),
-            Delivery::Delivered
-        );
+        assert_eq!(send_one(&mut publ, i), Delivery::Delivered);
     }
     assert_eq!(
         count_dead(&fleet),
@@ -294,11 +266,7 @@ fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     );
     // the next send blocks on the full queue, but only for the timeout, then cleans up
     let t = Instant::now();
-    assert_eq!(
-        publ.send_transitions(&[transition(99)], Progress::default())
-            .unwrap(),
-        Delivery::TimedOut
-    );
+    assert_eq!(send_one(&mut publ, 99), Delivery::TimedOut);
     let e = t.elapsed();
     assert!(e >= timeout && e < timeout * 10, "{e:?}");
     assert_eq!(
@@ -309,20 +277,12 @@ fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     let delivered = 1 + EXPERIENCE_BUFFER as u64;
     assert_eq!(publ.next_seq(), delivered);
     let t = Instant::now();
-    assert_eq!(
-        publ.send_transitions(&[transition(99)], Progress::default())
-            .unwrap(),
-        Delivery::NoSubscriber
-    );
+    assert_eq!(send_one(&mut publ, 99), Delivery::NoSubscriber);
     assert!(t.elapsed() < timeout);
     // a restarted learner works without manual cleaning
     let lnode = open_node(&fleet, 1, "learner").unwrap();
     let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
-    assert_eq!(
-        publ.send_transitions(&[transition(100)], Progress::default())
-            .unwrap(),
-        Delivery::Delivered
-    );
+    assert_eq!(send_one(&mut publ, 100), Delivery::Delivered);
     let msg = sub.receive().unwrap().unwrap();
     assert_eq!(msg.seq, delivered);
     drop(msg);
@@ -332,8 +292,7 @@ fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
 #[test]
 fn sigterm_ends_a_waiting_loop() {
     let fleet = TestFleet::new("term");
-    let (mut child, mut lines) = spawn_peer("sigterm", &fleet);
-    wait_for_line(&mut lines, "READY");
+    let (mut child, mut lines) = spawn_ready_peer("sigterm", &fleet);
     let status = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
         .status()

@@ -152,8 +152,7 @@ fn prior_request_without_server_or_answer_returns_none() {
 #[test]
 fn prior_round_trip_across_processes() {
     let fleet = TestFleet::new("xproc");
-    let (mut child, mut lines) = spawn_peer("prior-server", &fleet);
-    wait_for_line(&mut lines, "READY");
+    let (mut child, mut lines) = spawn_ready_peer("prior-server", &fleet);
     let node = open_node(&fleet, 2, "actor-1").unwrap();
     let mut client = PriorClient::new(&node, &fleet, 1).unwrap();
     let mut control = ControlPublisher::new(&node, &fleet).unwrap();

@@ -97,6 +97,34 @@ pub fn spawn_peer(
     (child, lines)
 }
 
+/// The peer process in `role` on `fleet` once it printed READY.
+pub fn spawn_ready_peer(
+    role: &str,
+    fleet: &str,
+) -> (
+    std::process::Child,
+    impl Iterator<Item = std::io::Result<String>>,
+) {
+    let (child, mut lines) = spawn_peer(role, fleet);
+    wait_for_line(&mut lines, "READY");
+    (child, lines)
+}
+
+/// `transition(i)` sent alone: the delivery it got.
+pub fn send_one(publ: &mut ExperiencePublisher, i: u64) -> Delivery {
+    publ.send_transitions(&[transition(i)], Progress::default())
+        .unwrap()
+}
+
+/// Whether `waker` sees `listener` notified within `timeout` (not a timeout or a signal).
+pub fn notified(
+    waker: &Waker,
+    listener: &iceoryx2::port::listener::Listener<Ipc>,
+    timeout: Duration,
+) -> bool {
+    matches!(waker.wait(&[listener], timeout).unwrap(), Wake::Notified(_))
+}
+
 pub fn count_dead(fleet: &str) -> usize {
     let mut dead = 0;
     Node::<Ipc>::list(&fleet_config(fleet, 1).unwrap(), |s| {
