@@ -32,6 +32,19 @@ fn experiment(out: &Path, tag: &str, extra: &[&str]) {
     );
 }
 
+/// An experiment's `summary.json` in `dir` without `actor_held_s`, a wall time: the one figure
+/// machine load may change.
+fn summary_without_wall_time(dir: &std::path::Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for arms in v.as_object_mut().unwrap().values_mut() {
+        for figures in arms.as_object_mut().unwrap().values_mut() {
+            figures.as_object_mut().unwrap().remove("actor_held_s");
+        }
+    }
+    v
+}
+
 #[test]
 fn tiny_experiment_produces_every_output() {
     let dir = WorkDir::new("experiment");
@@ -237,17 +250,7 @@ fn solo_mode_gives_the_lockstep_numbers() {
     let priors = dir.join("r").join("priors");
     solo.push(priors.to_str().unwrap());
     experiment(&dir.join("r"), &tag, &solo);
-    let read = |mode: &str| -> serde_json::Value {
-        let path = dir.join("r").join(mode).join("summary.json");
-        let mut v: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        for arms in v.as_object_mut().unwrap().values_mut() {
-            for figures in arms.as_object_mut().unwrap().values_mut() {
-                figures.as_object_mut().unwrap().remove("actor_held_s");
-            }
-        }
-        v
-    };
+    let read = |mode: &str| summary_without_wall_time(&dir.join("r").join(mode));
     let (lockstep, solo) = (read("lockstep"), read("solo"));
     assert!(
         lockstep["cross"]["uniform-shield"]["jumpstart"]["mean"].is_number(),
@@ -277,18 +280,7 @@ fn lockstep_experiment_gives_the_same_numbers_beside_a_cpu_hog() {
         experiment(&dir.join("b"), &tag, &args);
         stop.store(true, Ordering::Relaxed);
     });
-    let read = |run: &str| -> serde_json::Value {
-        let path = dir.join(run).join("lockstep").join("summary.json");
-        let mut v: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        // Wall time is the one thing load may change.
-        for methods in v.as_object_mut().unwrap().values_mut() {
-            for figures in methods.as_object_mut().unwrap().values_mut() {
-                figures.as_object_mut().unwrap().remove("actor_held_s");
-            }
-        }
-        v
-    };
+    let read = |run: &str| summary_without_wall_time(&dir.join(run).join("lockstep"));
     let (a, b) = (read("a"), read("b"));
     assert!(a["cross"]["cap"]["jumpstart"]["mean"].is_number(), "{a}");
     assert_eq!(a, b, "the lockstep experiment differs between two runs");

@@ -105,25 +105,39 @@ fn site_shm_files(fleet: &str) -> Vec<String> {
         .collect()
 }
 
+/// Waits for both sites to finish, then checks that the learner counted `episodes` episodes and
+/// no sequence gap, and that every episode came from the other site's actors 0 and 1 (the
+/// learner's site has none), each once, none lost; returns the summary and the episodes.
+fn finished_without_loss(
+    learner: &Fleet,
+    site: &Fleet,
+    episodes_run: u64,
+) -> (serde_json::Value, Vec<common::train::Episode>) {
+    ok(&learner.run("wait", &["--timeout", &SECS.to_string()]));
+    ok(&site.run("wait", &["--timeout", "60"]));
+    let s = summary(&learner.dir());
+    assert_eq!(s["episodes"], episodes_run);
+    assert_eq!(s["sequence_gaps"], 0);
+    let rows = episodes(&learner.dir().join("episodes.csv"));
+    let by_actor = check_each_episode_once(&rows, &[]);
+    assert_eq!(by_actor.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
+    for (actor, (incarnations, missing)) in &by_actor {
+        assert_eq!(
+            (*incarnations, *missing),
+            (1, 0),
+            "actor {actor}: an episode was lost"
+        );
+    }
+    (s, rows)
+}
+
 #[test]
 #[ignore = "needs the Zenoh tunnel: scripts/fleet.sh install-tunnel, then --ignored"]
 fn actors_in_another_site_feed_the_learner_through_the_tunnel_without_gaps() {
     let dir = WorkDir::new("multihost");
     let (learner, site) = two_sites(&dir, "mh", "60", "2");
-    ok(&learner.run("wait", &["--timeout", &SECS.to_string()]));
-    ok(&site.run("wait", &["--timeout", "60"]));
-
-    let s = summary(&learner.dir());
-    assert_eq!(s["episodes"], 60);
-    assert_eq!(s["sequence_gaps"], 0);
-    let rows = episodes(&learner.dir().join("episodes.csv"));
+    let (s, rows) = finished_without_loss(&learner, &site, 60);
     assert!(rows.len() >= 60, "{} episodes", rows.len());
-    // Every episode came from the other site (the learner's site has no actor), each once.
-    let by_actor = check_each_episode_once(&rows, &[]);
-    assert_eq!(by_actor.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
-    for (actor, (incarnations, missing)) in &by_actor {
-        assert_eq!((*incarnations, *missing), (1, 0), "actor {actor}");
-    }
     let steps: u64 = rows.iter().map(|r| r.length as u64).sum();
     assert!(s["transitions"].as_u64().unwrap() >= steps);
 
@@ -155,22 +169,8 @@ fn killing_either_tunnel_mid_run_loses_nothing() {
     ok(&learner.run("kill", &["tunnel", "--signal", "KILL"]));
     ok(&learner.run("restart", &["tunnel"]));
 
-    ok(&learner.run("wait", &["--timeout", &SECS.to_string()]));
-    ok(&site.run("wait", &["--timeout", "60"]));
-    let s = summary(&learner.dir());
-    assert_eq!(s["episodes"], 600);
     // What the killed tunnels held was resent by the actors (acknowledged delivery).
-    assert_eq!(s["sequence_gaps"], 0);
-    let rows = episodes(&learner.dir().join("episodes.csv"));
-    let by_actor = check_each_episode_once(&rows, &[]);
-    assert_eq!(by_actor.keys().copied().collect::<Vec<_>>(), vec![0, 1]);
-    for (actor, (incarnations, missing)) in &by_actor {
-        assert_eq!(
-            (*incarnations, *missing),
-            (1, 0),
-            "actor {actor}: an episode was lost"
-        );
-    }
+    finished_without_loss(&learner, &site, 600);
 }
 
 /// A network namespace with a veth pair to the root namespace (`ip netns del` on drop): an

@@ -194,36 +194,25 @@ mod tests {
         );
     }
 
+    use crate::files::fuzz;
+
     proptest::proptest! {
         #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
         #[test]
         fn decoding_arbitrary_or_mutated_bytes_never_panics(
-            junk in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..300),
-            flips in proptest::collection::vec((proptest::prelude::any::<usize>(), 1u8..=255), 1..6),
-            cut in proptest::prelude::any::<usize>(),
+            (junk, flips, cut) in fuzz::mutations(),
         ) {
             let _ = LearnerCheckpoint::decode(&junk, "fuzz");
             let framed = crate::files::encode(CHECKPOINT_KIND, CHECKPOINT_VERSION, &checkpoint()).unwrap();
             // Flipped bytes anywhere (header or payload) and truncation are refused.
-            let mut mutated = framed.clone();
-            for (i, x) in &flips {
-                let n = mutated.len();
-                mutated[i % n] ^= x;
-            }
+            let mutated = fuzz::flipped(&framed, &flips);
             if mutated != framed {
                 proptest::prop_assert!(LearnerCheckpoint::decode(&mutated, "fuzz").is_err());
             }
             proptest::prop_assert!(LearnerCheckpoint::decode(&framed[..cut % framed.len()], "fuzz").is_err());
             // A mutated payload behind a valid header and CRC must not panic either.
-            let mut payload = framed[32..].to_vec();
-            for (i, x) in &flips {
-                let n = payload.len();
-                payload[i % n] ^= x;
-            }
-            let mut reframed = framed[..20].to_vec();
-            reframed.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-            reframed.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
-            reframed.extend_from_slice(&payload);
+            let payload = fuzz::flipped(&framed[32..], &flips);
+            let reframed = fuzz::reframe(CHECKPOINT_KIND, CHECKPOINT_VERSION, &payload);
             let _ = LearnerCheckpoint::decode(&reframed, "fuzz");
         }
     }

@@ -47,14 +47,48 @@ fn bincode_config() -> impl bincode::config::Config {
 pub fn encode<T: Serialize>(kind: &str, version: u32, value: &T) -> Result<Vec<u8>> {
     let payload =
         bincode::serde::encode_to_vec(value, bincode_config()).context("encoding payload")?;
+    Ok(frame(kind, version, &payload))
+}
+
+/// `payload` behind the header (magic, kind, version, length, CRC).
+fn frame(kind: &str, version: u32, payload: &[u8]) -> Vec<u8> {
     let mut out = Vec::with_capacity(HEADER_LEN + payload.len());
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&kind_tag(kind));
     out.extend_from_slice(&version.to_le_bytes());
     out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-    out.extend_from_slice(&crc32fast::hash(&payload).to_le_bytes());
-    out.extend_from_slice(&payload);
-    Ok(out)
+    out.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
+    out.extend_from_slice(payload);
+    out
+}
+
+/// What the decoders' fuzz tests share (checkpoint.rs, prior_model.rs).
+#[cfg(test)]
+pub(crate) mod fuzz {
+    use proptest::prelude::*;
+
+    /// Arbitrary bytes, byte flips (position, xor mask) and a cut position.
+    pub fn mutations() -> impl Strategy<Value = (Vec<u8>, Vec<(usize, u8)>, usize)> {
+        let junk = proptest::collection::vec(any::<u8>(), 0..300);
+        let flips = proptest::collection::vec((any::<usize>(), 1u8..=255), 1..6);
+        (junk, flips, any::<usize>())
+    }
+
+    /// `bytes` with every flip applied (positions wrap around).
+    pub fn flipped(bytes: &[u8], flips: &[(usize, u8)]) -> Vec<u8> {
+        let mut out = bytes.to_vec();
+        for (i, x) in flips {
+            let n = out.len();
+            out[i % n] ^= x;
+        }
+        out
+    }
+
+    /// `payload` behind a valid header and CRC, so that a decoder gets past the checksum and
+    /// must cope with the payload itself.
+    pub fn reframe(kind: &str, version: u32, payload: &[u8]) -> Vec<u8> {
+        super::frame(kind, version, payload)
+    }
 }
 
 /// Decode a framed buffer; `what` names the source in errors (usually the path).

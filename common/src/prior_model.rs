@@ -25,6 +25,31 @@ struct ExpertRow {
     ay: f64,
 }
 
+/// A CSV file of `kind` (for errors: "expert data", "states") with a header line that has every
+/// column of `need` (by name, any order, others ignored), and that header; a missing column is
+/// refused naming the file and `header_hint`.
+pub fn csv_with_columns(
+    path: &Path,
+    kind: &str,
+    need: &[&str],
+    header_hint: &str,
+) -> Result<(csv::Reader<std::fs::File>, csv::StringRecord)> {
+    let what = path.display();
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(true)
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("cannot read {kind} {what}"))?;
+    let headers = reader
+        .headers()
+        .with_context(|| format!("{what}: cannot read the header line"))?
+        .clone();
+    if let Some(name) = need.iter().find(|n| !headers.iter().any(|h| h == **n)) {
+        bail!("{what}: missing column `{name}` ({header_hint})");
+    }
+    Ok((reader, headers))
+}
+
 /// A CSV row that does not deserialise, as one line naming the file, the line and, where the
 /// reader tells it, the column and what it must be.
 pub fn csv_row_error(
@@ -114,24 +139,8 @@ impl ExpertData {
     /// is refused with the file and the line number.
     pub fn read_csv(path: &Path) -> Result<Self> {
         let what = path.display();
-        let mut reader = csv::ReaderBuilder::new()
-            .has_headers(true)
-            .trim(csv::Trim::All)
-            .from_path(path)
-            .with_context(|| format!("cannot read expert data {what}"))?;
-        let headers = reader
-            .headers()
-            .with_context(|| format!("{what}: cannot read the header line"))?
-            .clone();
-        if let Some(name) = EXPERT_HEADER
-            .iter()
-            .find(|n| !headers.iter().any(|h| h == **n))
-        {
-            bail!(
-                "{what}: missing column `{name}` (the header must be {})",
-                EXPERT_HEADER.join(",")
-            );
-        }
+        let hint = format!("the header must be {}", EXPERT_HEADER.join(","));
+        let (mut reader, headers) = csv_with_columns(path, "expert data", &EXPERT_HEADER, &hint)?;
         let mut data = ExpertData::default();
         for (row, record) in reader.deserialize::<ExpertRow>().enumerate() {
             let line = row + 2;
@@ -480,33 +489,19 @@ pub(crate) mod tests {
     /// Re-frame `payload` with a valid header and CRC, so the decoder gets past the checksum
     /// and must cope with the mutated payload itself.
     fn reframe(payload: &[u8]) -> Vec<u8> {
-        let mut out = crate::files::MAGIC.to_vec();
-        let mut tag = [0u8; 8];
-        tag[..PRIOR_KIND.len()].copy_from_slice(PRIOR_KIND.as_bytes());
-        out.extend_from_slice(&tag);
-        out.extend_from_slice(&PRIOR_VERSION.to_le_bytes());
-        out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-        out.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
-        out.extend_from_slice(payload);
-        out
+        crate::files::fuzz::reframe(PRIOR_KIND, PRIOR_VERSION, payload)
     }
 
     proptest::proptest! {
         #![proptest_config(proptest::prelude::ProptestConfig::with_cases(128))]
         #[test]
         fn decoding_arbitrary_or_mutated_bytes_never_panics(
-            junk in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..300),
-            flips in proptest::collection::vec((proptest::prelude::any::<usize>(), 1u8..=255), 1..6),
-            cut in proptest::prelude::any::<usize>(),
+            (junk, flips, cut) in crate::files::fuzz::mutations(),
         ) {
             let _ = PriorModel::decode(&junk, "fuzz");
             let framed = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &tiny_model(Domain::cross())).unwrap();
             let payload = &framed[32..];
-            let mut mutated = payload.to_vec();
-            for (i, x) in &flips {
-                let n = mutated.len();
-                mutated[i % n] ^= x;
-            }
+            let mutated = crate::files::fuzz::flipped(payload, &flips);
             let _ = PriorModel::decode(&reframe(&mutated), "fuzz");
             let _ = PriorModel::decode(&reframe(&payload[..cut % payload.len()]), "fuzz");
             let _ = PriorModel::decode(&reframe(&junk), "fuzz");

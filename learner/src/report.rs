@@ -469,27 +469,36 @@ pub fn run(args: &ReportArgs) -> Result<()> {
                 })
                 .collect()
         };
-        band_chart(
-            &args.out.join(format!("{domain}_return.png")),
-            &format!("{domain}: return per episode (mean ± std over seeds)"),
-            "episode",
-            "return",
-            &series(&|e| e.ret),
-        )?;
-        band_chart(
-            &args.out.join(format!("{domain}_safety.png")),
-            &format!("{domain}: safety count per episode"),
-            "episode",
-            "collisions + pothole visits",
-            &series(&|e| e.safety as f64),
-        )?;
-        band_chart(
-            &args.out.join(format!("{domain}_explore_safety.png")),
-            &format!("{domain}: safety count of exploratory steps per episode"),
-            "episode",
-            "safety count of exploratory steps",
-            &series(&|e| e.explore_safety as f64),
-        )?;
+        // (file, title, y axis, the per-episode figure)
+        let figures: [(&str, &str, &str, &dyn Fn(&Episode) -> f64); 3] = [
+            (
+                "return",
+                "return per episode (mean ± std over seeds)",
+                "return",
+                &|e| e.ret,
+            ),
+            (
+                "safety",
+                "safety count per episode",
+                "collisions + pothole visits",
+                &|e| e.safety as f64,
+            ),
+            (
+                "explore_safety",
+                "safety count of exploratory steps per episode",
+                "safety count of exploratory steps",
+                &|e| e.explore_safety as f64,
+            ),
+        ];
+        for (file, title, y_label, figure) in figures {
+            band_chart(
+                &args.out.join(format!("{domain}_{file}.png")),
+                &format!("{domain}: {title}"),
+                "episode",
+                y_label,
+                &series(figure),
+            )?;
+        }
         writeln!(md, "![return]({domain}_return.png) ![safety]({domain}_safety.png) ![explore safety]({domain}_explore_safety.png)\n")?;
     }
     let summary_path = args.out.join("summary.json");

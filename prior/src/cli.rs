@@ -1,9 +1,9 @@
 //! What the `prior` subcommands share: progress bars, loading a model against a domain, and
 //! the states they are asked about.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use common::domain::{Domain, Kind, Point};
-use common::prior_model::{csv_row_error, PriorModel};
+use common::prior_model::{csv_row_error, csv_with_columns, PriorModel};
 use serde::Deserialize;
 use std::io::IsTerminal;
 use std::path::Path;
@@ -78,19 +78,7 @@ struct StateRow {
 /// A CSV of states: columns `sx,sy` by name (header line), other columns ignored.
 pub fn read_states(path: &Path) -> Result<Vec<Point>> {
     let what = path.display();
-    let mut r = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_path(path)
-        .with_context(|| format!("cannot read states {what}"))?;
-    let headers = r
-        .headers()
-        .with_context(|| format!("{what}: cannot read the header line"))?
-        .clone();
-    for name in ["sx", "sy"] {
-        if !headers.iter().any(|h| h == name) {
-            bail!("{what}: missing column `{name}` (need sx,sy)");
-        }
-    }
+    let (mut r, headers) = csv_with_columns(path, "states", &["sx", "sy"], "need sx,sy")?;
     let mut out = Vec::new();
     for (i, row) in r.deserialize::<StateRow>().enumerate() {
         let line = i + 2;

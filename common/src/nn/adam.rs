@@ -155,34 +155,23 @@ impl Adam {
         }
     }
 
+    /// Panics unless the parameters and the gradients both have the optimiser's size.
+    fn check_sizes(&self, what: &str, params: usize, grads: usize) {
+        let size = self.m.len();
+        assert_eq!(params, size, "{what}: params length != optimiser size");
+        assert_eq!(grads, size, "{what}: grads length != optimiser size");
+    }
+
     /// One Adam step with bias correction.
     pub fn step(&mut self, params: &mut [f32], grads: &[f32]) {
-        assert_eq!(
-            params.len(),
-            self.m.len(),
-            "Adam::step: params length != optimiser size"
-        );
-        assert_eq!(
-            grads.len(),
-            self.m.len(),
-            "Adam::step: grads length != optimiser size"
-        );
+        self.check_sizes("Adam::step", params.len(), grads.len());
         let k = self.begin_step();
         adam_update(&k, params, grads, &mut self.m, &mut self.v);
     }
 
     /// One step on an `Mlp<f32>` in place, `grads` in the flat order of [`Mlp::backward`].
     pub fn step_mlp(&mut self, mlp: &mut Mlp<f32>, grads: &[f32]) {
-        assert_eq!(
-            mlp.num_params(),
-            self.m.len(),
-            "Adam::step_mlp: network size != optimiser size"
-        );
-        assert_eq!(
-            grads.len(),
-            self.m.len(),
-            "Adam::step_mlp: grads length != optimiser size"
-        );
+        self.check_sizes("Adam::step_mlp", mlp.num_params(), grads.len());
         let k = self.begin_step();
         let mut o = 0;
         for l in &mut mlp.layers {

@@ -6,7 +6,7 @@ use common::ipc::*;
 use iceoryx2::node::{Node, NodeState};
 use iceoryx2::prelude::CallbackProgression;
 use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use std::process::{Child, ChildStdout, Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::thread;
@@ -78,15 +78,12 @@ pub fn wait_for_line(lines: &mut impl Iterator<Item = std::io::Result<String>>, 
     }
 }
 
+/// The lines a peer process prints.
+pub type PeerLines = std::io::Lines<BufReader<ChildStdout>>;
+
 /// The peer process (common/src/bin/ipc_test_peer.rs) in `role` on `fleet`, with its stdout
 /// lines.
-pub fn spawn_peer(
-    role: &str,
-    fleet: &str,
-) -> (
-    std::process::Child,
-    impl Iterator<Item = std::io::Result<String>>,
-) {
+pub fn spawn_peer(role: &str, fleet: &str) -> (Child, PeerLines) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_ipc_test_peer"))
         .args([role, fleet])
         .stdout(Stdio::piped())
@@ -98,13 +95,7 @@ pub fn spawn_peer(
 }
 
 /// The peer process in `role` on `fleet` once it printed READY.
-pub fn spawn_ready_peer(
-    role: &str,
-    fleet: &str,
-) -> (
-    std::process::Child,
-    impl Iterator<Item = std::io::Result<String>>,
-) {
+pub fn spawn_ready_peer(role: &str, fleet: &str) -> (Child, PeerLines) {
     let (child, mut lines) = spawn_peer(role, fleet);
     wait_for_line(&mut lines, "READY");
     (child, lines)
