@@ -20,11 +20,7 @@ fn prior_fails(args: &str) -> String {
 #[test]
 fn collect_scripted_cross_is_the_methods_expert() {
     let dir = WorkDir::new("scripted");
-    let csv = dir.join("cross.csv");
-    prior_ok(&format!(
-        "collect --domain cross --out {} --pairs 2000 --seed 4",
-        s(&csv)
-    ));
+    let csv = collect(&dir, "cross", "2000", "4");
     let text = std::fs::read_to_string(&csv).unwrap();
     assert_eq!(text.lines().next().unwrap(), "task,sx,sy,ax,ay");
     let d = ExpertData::read_csv(&csv).unwrap();
@@ -55,12 +51,8 @@ fn collect_scripted_cross_is_the_methods_expert() {
     }
     assert!(centre_states > 0);
     // Seeded: the same seed gives the same file.
-    let again = dir.join("again.csv");
-    prior_ok(&format!(
-        "collect --domain cross --out {} --pairs 2000 --seed 4",
-        s(&again)
-    ));
-    assert_eq!(std::fs::read(&csv).unwrap(), std::fs::read(&again).unwrap());
+    let first = std::fs::read(&csv).unwrap();
+    assert_eq!(first, std::fs::read(collect(&dir, "cross", "2000", "4")).unwrap());
 }
 
 #[test]

@@ -30,8 +30,7 @@ fn header_mismatch_is_named() {
 #[test]
 fn received_message_with_other_schema_is_refused() {
     let fleet = TestFleet::new("schema");
-    let node = open_node(&fleet, 2, "learner").unwrap();
-    let mut sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+    let (node, mut sub) = learner_subscriber(&fleet, 2);
     // a "peer built from another commit": raw iceoryx2 publisher on the same service
     let service = experience_service(&node, &fleet).unwrap();
     let raw = service.publisher_builder().create().unwrap();

@@ -128,8 +128,7 @@ fn experience_without_learner_is_reported_not_lost() {
 #[test]
 fn experience_waits_for_a_subscriber_that_has_not_connected_yet() {
     let fleet = TestFleet::new("lazy");
-    let lnode = open_node(&fleet, 1, "learner").unwrap();
-    let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
+    let (_lnode, mut sub) = learner_subscriber(&fleet, 1);
     let anode = open_node(&fleet, 1, "actor-0").unwrap();
     let timeout = Duration::from_millis(200);
     let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 1, timeout).unwrap();
@@ -176,13 +175,8 @@ fn acked_sequences_are_taken_in_order_and_count_what_can_never_come() {
 #[test]
 fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
     let fleet = TestFleet::new("acked");
-    let lnode = open_node(&fleet, 1, "learner").unwrap();
-    let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
-    let mut acks = AckPublisher::new(&lnode, &fleet).unwrap();
-    let anode = open_node(&fleet, 1, "actor-0").unwrap();
-    let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 5, Duration::from_secs(1)).unwrap();
     let resend_after = Duration::from_millis(30);
-    publ.enable_acks(&anode, &fleet, 3, resend_after).unwrap();
+    let (_nodes, mut sub, mut acks, mut publ) = acked_link(&fleet, 3, resend_after);
 
     for i in 0..3 {
         assert_eq!(send_one(&mut publ, i), Delivery::Delivered);
@@ -241,13 +235,7 @@ fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
 #[test]
 fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
     let fleet = TestFleet::new("paced");
-    let lnode = open_node(&fleet, 1, "learner").unwrap();
-    let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
-    let mut acks = AckPublisher::new(&lnode, &fleet).unwrap();
-    let anode = open_node(&fleet, 1, "actor-0").unwrap();
-    let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 5, Duration::from_secs(1)).unwrap();
-    publ.enable_acks(&anode, &fleet, 6, Duration::from_millis(30))
-        .unwrap();
+    let (_nodes, mut sub, mut acks, mut publ) = acked_link(&fleet, 6, Duration::from_millis(30));
     for i in 0..6 {
         assert_eq!(send_one(&mut publ, i), Delivery::Delivered);
     }

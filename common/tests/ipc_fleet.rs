@@ -87,8 +87,7 @@ fn fleet_files_carry_its_prefix_and_purge_removes_only_them() {
     };
     let other_before = mine(&FleetPaths::of(&other).unwrap());
     {
-        let node = open_node(&fleet, 1, "learner").unwrap();
-        let _sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+        let (node, _sub) = learner_subscriber(&fleet, 1);
         let _pol = PolicyPublisher::new(&node, &fleet, 10).unwrap();
         let _srv = PriorServer::new(&node, &fleet, 0).unwrap();
         let _cli = PriorClient::new(&node, &fleet, 0).unwrap();
@@ -120,8 +119,7 @@ fn fleet_files_carry_its_prefix_and_purge_removes_only_them() {
         "purge touched another fleet"
     );
     // and the purged fleet starts again from scratch
-    let node = open_node(&fleet, 1, "learner").unwrap();
-    let _sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+    let (_node, _sub) = learner_subscriber(&fleet, 1);
 }
 
 /// The longest fleet name must work end to end (event sockets live under the root path, and
@@ -134,8 +132,7 @@ fn longest_fleet_name_works_end_to_end() {
         name.push('x');
     }
     let fleet = TestFleet(name);
-    let node = open_node(&fleet, 64, "learner").unwrap();
-    let mut sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+    let (node, mut sub) = learner_subscriber(&fleet, 64);
     let mut publ = ExperiencePublisher::new(&node, &fleet, 63, 1, Duration::from_secs(1)).unwrap();
     let _srv = PriorServer::new(&node, &fleet, 0).unwrap();
     let _cli = PriorClient::new(&node, &fleet, 63).unwrap();
@@ -280,8 +277,7 @@ fn sigkilled_learner_is_cleaned_up_and_backpressure_is_bounded() {
     assert_eq!(send_one(&mut publ, 99), Delivery::NoSubscriber);
     assert!(t.elapsed() < timeout);
     // a restarted learner works without manual cleaning
-    let lnode = open_node(&fleet, 1, "learner").unwrap();
-    let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
+    let (_lnode, mut sub) = learner_subscriber(&fleet, 1);
     assert_eq!(send_one(&mut publ, 100), Delivery::Delivered);
     let msg = sub.receive().unwrap().unwrap();
     assert_eq!(msg.seq, delivered);

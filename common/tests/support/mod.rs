@@ -101,6 +101,35 @@ pub fn spawn_ready_peer(role: &str, fleet: &str) -> (Child, PeerLines) {
     (child, lines)
 }
 
+/// The learner's node on `fleet` (sized for `actors`) and its experience subscriber.
+pub fn learner_subscriber(fleet: &str, actors: usize) -> (Node<Ipc>, ExperienceSubscriber) {
+    let node = open_node(fleet, actors, "learner").unwrap();
+    let sub = ExperienceSubscriber::new(&node, fleet).unwrap();
+    (node, sub)
+}
+
+/// The learner (subscriber and ack publisher) and actor 0 (a publisher of 5 slots that holds a
+/// window of `window` unacknowledged messages and resends after `resend_after`) on `fleet`;
+/// the two nodes come first (keep them alive).
+pub fn acked_link(
+    fleet: &str,
+    window: usize,
+    resend_after: Duration,
+) -> (
+    [Node<Ipc>; 2],
+    ExperienceSubscriber,
+    AckPublisher,
+    ExperiencePublisher,
+) {
+    let (lnode, sub) = learner_subscriber(fleet, 1);
+    let acks = AckPublisher::new(&lnode, fleet).unwrap();
+    let anode = open_node(fleet, 1, "actor-0").unwrap();
+    let mut publ = ExperiencePublisher::new(&anode, fleet, 0, 5, Duration::from_secs(1)).unwrap();
+    publ.enable_acks(&anode, fleet, window, resend_after)
+        .unwrap();
+    ([lnode, anode], sub, acks, publ)
+}
+
 /// `transition(i)` sent alone: the delivery it got.
 pub fn send_one(publ: &mut ExperiencePublisher, i: u64) -> Delivery {
     publ.send_transitions(&[transition(i)], Progress::default())
