@@ -499,46 +499,19 @@ impl Mdn {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::gradcheck::{self, numeric_grad, rel_err};
     use nalgebra::DVector;
     use rand_distr::StandardNormal;
 
     // ---------- helpers ----------
 
-    fn rel_err(a: f64, n: f64) -> f64 {
-        (a - n).abs() / a.abs().max(n.abs()).max(1e-3)
-    }
-
-    fn numeric_grad(p: &[f64], h: f64, mut f: impl FnMut(&[f64]) -> f64) -> Vec<f64> {
-        let mut q = p.to_vec();
-        (0..p.len())
-            .map(|i| {
-                let o = q[i];
-                q[i] = o + h;
-                let fp = f(&q);
-                q[i] = o - h;
-                let fm = f(&q);
-                q[i] = o;
-                (fp - fm) / (2.0 * h)
-            })
-            .collect()
-    }
-
+    /// [`gradcheck::assert_grads_close`], and most entries clearly nonzero.
     fn assert_grads_close(name: &str, a: &[f64], n: &[f64], tol: f64) {
-        assert_eq!(a.len(), n.len());
-        let mut worst = 0.0f64;
-        for (i, (&x, &y)) in a.iter().zip(n).enumerate() {
-            let e = rel_err(x, y);
-            assert!(
-                e < tol,
-                "{name}[{i}]: analytic {x} vs numeric {y} (rel err {e:e})"
-            );
-            worst = worst.max(e);
-        }
         assert!(
             a.iter().filter(|v| v.abs() > 1e-3).count() > a.len() / 2,
             "{name}: mostly ~0 gradients, vacuous check"
         );
-        eprintln!("{name}: worst rel err {worst:e} over {} entries", a.len());
+        gradcheck::assert_grads_close(name, a, n, tol);
     }
 
     fn small_cfg(k: usize, layers: usize, width: usize, lr: f64) -> MdnConfig {
@@ -678,38 +651,27 @@ mod tests {
         (o, y)
     }
 
+    /// The mixture NLL's gradient for every output of `batch` random columns (`k` components,
+    /// `n` action dimensions) against central differences.
+    fn check_mixture_grads(name: &str, (k, n): (usize, usize), batch: usize, seed: u64) {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let (o, y) = random_outputs(k, n, batch, &mut rng);
+        let (_, g) = mixture_nll_and_grad(&o, &y, k, n);
+        let (rows, cols) = o.shape();
+        let num = numeric_grad(o.as_slice(), 1e-5, |q| {
+            mixture_nll(&DMatrix::from_column_slice(rows, cols, q), &y, k, n)
+        });
+        assert_grads_close(name, g.as_slice(), &num, 1e-6);
+    }
+
     #[test]
     fn mixture_grad_check_every_output_k3_n2() {
-        let (k, n) = (3, 2);
-        let mut rng = StdRng::seed_from_u64(21);
-        let (o, y) = random_outputs(k, n, 5, &mut rng);
-        let (_, g) = mixture_nll_and_grad(&o, &y, k, n);
-        let num = numeric_grad(o.as_slice(), 1e-5, |q| {
-            mixture_nll(
-                &DMatrix::from_column_slice(o.nrows(), o.ncols(), q),
-                &y,
-                k,
-                n,
-            )
-        });
-        assert_grads_close("mixture outputs", g.as_slice(), &num, 1e-6);
+        check_mixture_grads("mixture outputs", (3, 2), 5, 21);
     }
 
     #[test]
     fn mixture_grad_check_n3() {
-        let (k, n) = (2, 3);
-        let mut rng = StdRng::seed_from_u64(22);
-        let (o, y) = random_outputs(k, n, 4, &mut rng);
-        let (_, g) = mixture_nll_and_grad(&o, &y, k, n);
-        let num = numeric_grad(o.as_slice(), 1e-5, |q| {
-            mixture_nll(
-                &DMatrix::from_column_slice(o.nrows(), o.ncols(), q),
-                &y,
-                k,
-                n,
-            )
-        });
-        assert_grads_close("mixture outputs n=3", g.as_slice(), &num, 1e-6);
+        check_mixture_grads("mixture outputs n=3", (2, 3), 4, 22);
     }
 
     #[test]
@@ -770,17 +732,7 @@ mod tests {
         let body = mdn.body.cast::<f64>();
         let x = DMatrix::from_fn(2, 6, |_, _| rng.random_range(-1.0..1.0));
         let y = DMatrix::from_fn(n, 6, |_, _| rng.random_range(-1.0..1.0));
-        let mut a = x.clone();
-        let mut margin = f64::INFINITY;
-        for l in 0..body.layers.len() - 1 {
-            let z = body.layers[l].forward(&a);
-            margin = margin.min(z.iter().fold(f64::INFINITY, |m, v| m.min(v.abs())));
-            a = z.map(|v| v.max(0.0));
-        }
-        assert!(
-            margin > 1e-3,
-            "test setup: ReLU pre-activation within {margin} of its kink"
-        );
+        gradcheck::assert_kink_free(&body, &x);
         (body, x, y)
     }
 

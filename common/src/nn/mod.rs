@@ -76,6 +76,8 @@ impl Scalar for f64 {
 }
 
 mod adam;
+#[cfg(test)]
+pub(crate) mod gradcheck;
 mod products;
 mod serial;
 
@@ -657,55 +659,13 @@ impl<T: Scalar> Mlp<T> {
 
 #[cfg(test)]
 mod tests {
+    use super::gradcheck::{assert_grads_close, numeric_grad};
     use super::*;
     use rand::rngs::StdRng;
     use rand::SeedableRng;
 
     fn rand_mat(r: usize, c: usize, rng: &mut StdRng, scale: f64) -> DMatrix<f64> {
         DMatrix::from_fn(r, c, |_, _| rng.random_range(-scale..scale))
-    }
-
-    /// Relative error of an analytic gradient `a` against a numerical one `n`, with a floor of
-    /// 1e-3 on the denominator so that entries that are (nearly) zero are judged absolutely.
-    fn rel_err(a: f64, n: f64) -> f64 {
-        (a - n).abs() / a.abs().max(n.abs()).max(1e-3)
-    }
-
-    fn assert_grads_close(name: &str, analytic: &[f64], numeric: &[f64], tol: f64) {
-        assert_eq!(analytic.len(), numeric.len());
-        let mut worst = 0.0f64;
-        for (i, (&a, &n)) in analytic.iter().zip(numeric).enumerate() {
-            let e = rel_err(a, n);
-            assert!(
-                e < tol,
-                "{name}[{i}]: analytic {a} vs numeric {n} (rel err {e:e})"
-            );
-            worst = worst.max(e);
-        }
-        assert!(
-            analytic.iter().any(|x| x.abs() > 1e-3),
-            "{name}: gradients all ~0, check is vacuous"
-        );
-        eprintln!(
-            "{name}: worst rel err {worst:e} over {} entries",
-            analytic.len()
-        );
-    }
-
-    /// Central differences of `f` at `p`.
-    fn numeric_grad(p: &[f64], h: f64, mut f: impl FnMut(&[f64]) -> f64) -> Vec<f64> {
-        let mut q = p.to_vec();
-        (0..p.len())
-            .map(|i| {
-                let orig = q[i];
-                q[i] = orig + h;
-                let fp = f(&q);
-                q[i] = orig - h;
-                let fm = f(&q);
-                q[i] = orig;
-                (fp - fm) / (2.0 * h)
-            })
-            .collect()
     }
 
     /// Loss used by the checks: L = sum(R ∘ output), so dL/d output = R.
@@ -880,40 +840,34 @@ mod tests {
         mlp.init_ddpg(0.5, &mut rng);
         let x = rand_mat(3, 6, &mut rng, 1.0);
         let r = rand_mat(2, 6, &mut rng, 1.0);
-        // Check the margin of each hidden pre-activation.
-        let mut a = x.clone();
-        let mut min_margin = f64::INFINITY;
-        for l in 0..mlp.layers.len() - 1 {
-            let z = mlp.layers[l].forward(&a);
-            min_margin = min_margin.min(z.iter().fold(f64::INFINITY, |m, v| m.min(v.abs())));
-            a = z.map(|v| v.max(0.0));
-        }
-        assert!(
-            min_margin > 1e-3,
-            "test setup: a ReLU pre-activation is within {min_margin} of its kink"
-        );
+        gradcheck::assert_kink_free(&mlp, &x);
         (mlp, x, r)
+    }
+
+    /// `mlp.backward`'s parameter and input gradients of `sum(r ∘ mlp(x))` against central
+    /// differences.
+    fn check_mlp_grads(name: &str, mlp: &Mlp<f64>, x: &DMatrix<f64>, r: &DMatrix<f64>) {
+        let tape = mlp.forward(x);
+        let (grads, gx) = mlp.backward(&tape, r);
+        assert_eq!(grads.len(), mlp.num_params());
+        let p = mlp.flat_params();
+        let mut probe = mlp.clone();
+        let num = numeric_grad(&p, H, |q| {
+            probe.load_flat(q).unwrap();
+            weighted_sum(&probe.predict(x), r)
+        });
+        assert_grads_close(&format!("{name} params"), &grads, &num, TOL);
+        let (rows, cols) = x.shape();
+        let numx = numeric_grad(x.as_slice(), H, |q| {
+            weighted_sum(&mlp.predict(&DMatrix::from_column_slice(rows, cols, q)), r)
+        });
+        assert_grads_close(&format!("{name} input"), gx.as_slice(), &numx, TOL);
     }
 
     #[test]
     fn mlp_gradcheck_params_and_inputs() {
         let (mlp, x, r) = kink_free_mlp();
-        let tape = mlp.forward(&x);
-        let (grads, gx) = mlp.backward(&tape, &r);
-        assert_eq!(grads.len(), mlp.num_params());
-
-        let p = mlp.flat_params();
-        let mut probe = mlp.clone();
-        let num = numeric_grad(&p, H, |q| {
-            probe.load_flat(q).unwrap();
-            weighted_sum(&probe.predict(&x), &r)
-        });
-        assert_grads_close("mlp params", &grads, &num, TOL);
-
-        let numx = numeric_grad(x.as_slice(), H, |q| {
-            weighted_sum(&mlp.predict(&DMatrix::from_column_slice(3, 6, q)), &r)
-        });
-        assert_grads_close("mlp input", gx.as_slice(), &numx, TOL);
+        check_mlp_grads("mlp", &mlp, &x, &r);
     }
 
     #[test]
@@ -924,19 +878,7 @@ mod tests {
         mlp.init_ddpg(0.3, &mut rng);
         let x = rand_mat(6, 12, &mut rng, 1.0);
         let r = rand_mat(7, 12, &mut rng, 1.0);
-        let tape = mlp.forward(&x);
-        let (grads, gx) = mlp.backward(&tape, &r);
-        let p = mlp.flat_params();
-        let mut probe = mlp.clone();
-        let num = numeric_grad(&p, H, |q| {
-            probe.load_flat(q).unwrap();
-            weighted_sum(&probe.predict(&x), &r)
-        });
-        assert_grads_close("wide mlp params", &grads, &num, TOL);
-        let numx = numeric_grad(x.as_slice(), H, |q| {
-            weighted_sum(&mlp.predict(&DMatrix::from_column_slice(6, 12, q)), &r)
-        });
-        assert_grads_close("wide mlp input", gx.as_slice(), &numx, TOL);
+        check_mlp_grads("wide mlp", &mlp, &x, &r);
     }
 
     #[test]
