@@ -52,7 +52,10 @@ fn collect_scripted_cross_is_the_methods_expert() {
     assert!(centre_states > 0);
     // Seeded: the same seed gives the same file.
     let first = std::fs::read(&csv).unwrap();
-    assert_eq!(first, std::fs::read(collect(&dir, "cross", "2000", "4")).unwrap());
+    assert_eq!(
+        first,
+        std::fs::read(collect(&dir, "cross", "2000", "4")).unwrap()
+    );
 }
 
 #[test]

@@ -776,23 +776,11 @@ mod tests {
     #[test]
     fn default_tasks_and_arm_ends() {
         let c = Domain::cross();
-        assert_eq!(
-            c.task,
-            Task {
-                start: [2.0, 28.0],
-                goal: [28.0, 54.0]
-            }
-        );
+        assert_eq!((c.task.start, c.task.goal), ([2.0, 28.0], [28.0, 54.0]));
         assert_eq!(c.arm_end("right"), [54.0, 28.0]);
         assert_eq!(c.arm_end("bottom"), [28.0, 2.0]);
         let p = Domain::pothole();
-        assert_eq!(
-            p.task,
-            Task {
-                start: [5.0, 45.0],
-                goal: [45.0, 5.0]
-            }
-        );
+        assert_eq!((p.task.start, p.task.goal), ([5.0, 45.0], [45.0, 5.0]));
     }
 
     #[test]

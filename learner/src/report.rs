@@ -141,13 +141,7 @@ fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
             found.push(p.clone());
             continue;
         }
-        let entries = std::fs::read_dir(p)
-            .with_context(|| format!("cannot read run folder {}", p.display()))?;
-        let mut sub: Vec<PathBuf> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|d| d.join("summary.json").is_file())
-            .collect();
-        sub.sort();
+        let sub = folders_holding(p, "summary.json", "run folder")?;
         if sub.is_empty() {
             bail!(
                 "{} holds no run (no summary.json in it or its sub-folders)",
@@ -174,6 +168,18 @@ fn load_run(dir: &Path) -> Result<Run> {
     }
     let episodes = read_episodes(&dir.join("episodes.csv"))?;
     Ok(Run { summary, episodes })
+}
+
+/// The sub-folders of `dir` (a `what`, for the error) that hold a file `file`, sorted.
+pub(crate) fn folders_holding(dir: &Path, file: &str, what: &str) -> Result<Vec<PathBuf>> {
+    let entries =
+        std::fs::read_dir(dir).with_context(|| format!("cannot read {what} {}", dir.display()))?;
+    let mut found: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|d| d.join(file).is_file())
+        .collect();
+    found.sort();
+    Ok(found)
 }
 
 /// Per-episode mean and ±1 std band over seeds of one per-episode quantity.

@@ -781,13 +781,25 @@ mod tests {
         }
     }
 
+    /// A `Linear` of `(inputs, outputs)` with uniform weights in `±scale`, a random input batch
+    /// of `batch` columns and a random output weighting `r` (all seeded by `seed`).
+    fn random_linear(
+        seed: u64,
+        (inputs, outputs): (usize, usize),
+        batch: usize,
+        scale: f64,
+    ) -> (Linear<f64>, DMatrix<f64>, DMatrix<f64>) {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let mut lin = Linear::<f64>::new(inputs, outputs);
+        lin.init_uniform(scale, &mut rng);
+        let x = rand_mat(inputs, batch, &mut rng, 1.0);
+        let r = rand_mat(outputs, batch, &mut rng, 1.0);
+        (lin, x, r)
+    }
+
     #[test]
     fn linear_gradcheck_params_and_inputs() {
-        let mut rng = StdRng::seed_from_u64(1);
-        let mut lin = Linear::<f64>::new(4, 3);
-        lin.init_uniform(1.0, &mut rng);
-        let x = rand_mat(4, 5, &mut rng, 1.0);
-        let r = rand_mat(3, 5, &mut rng, 1.0);
+        let (lin, x, r) = random_linear(1, (4, 3), 5, 1.0);
         let (gx, dw, db) = lin.backward(&x, &r);
 
         let mut p: Vec<f64> = lin.w.as_slice().to_vec();
@@ -813,11 +825,7 @@ mod tests {
     fn linear_gradcheck_large_uses_gemm_path() {
         // Above nalgebra's 5x5 threshold the products go through matrixmultiply with strided
         // (transposed) views; check those too.
-        let mut rng = StdRng::seed_from_u64(2);
-        let mut lin = Linear::<f64>::new(9, 7);
-        lin.init_uniform(0.5, &mut rng);
-        let x = rand_mat(9, 8, &mut rng, 1.0);
-        let r = rand_mat(7, 8, &mut rng, 1.0);
+        let (lin, x, r) = random_linear(2, (9, 7), 8, 0.5);
         let (gx, dw, db) = lin.backward(&x, &r);
         assert!((&dw - &r * x.transpose()).abs().max() < 1e-12);
         assert!((&gx - lin.w.transpose() * &r).abs().max() < 1e-12);

@@ -1,13 +1,13 @@
 //! `learner scaling report`: scaling.json, scaling.md and scaling.png.
 
 use anyhow::{bail, Context, Result};
-use common::plot::{draw_err, register_font};
+use common::plot::{draw_err, draw_legend, register_font};
 use common::step_cost::CostKind;
 use plotters::prelude::*;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use super::*;
 
@@ -28,12 +28,7 @@ pub(super) fn report(args: &ScalingReportArgs) -> Result<()> {
         .and_then(|(_, v)| v.trim().parse().ok())
         .context("the machine file has no nproc line")?;
     let mut by: BTreeMap<Cell, Measured> = BTreeMap::new();
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&args.runs)
-        .with_context(|| format!("cannot read {}", args.runs.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|d| d.join("cell.tsv").is_file())
-        .collect();
-    dirs.sort();
+    let dirs = crate::report::folders_holding(&args.runs, "cell.tsv", "the cells' folder")?;
     if dirs.is_empty() {
         bail!(
             "{} holds no measured cell (no */cell.tsv)",
@@ -345,14 +340,7 @@ pub(super) fn plot(
                     .map_err(draw_err)?;
             }
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(draw_err)?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight, 14)?;
     }
     root.present().map_err(draw_err)?;
     Ok(())
