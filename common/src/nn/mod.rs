@@ -899,12 +899,24 @@ mod tests {
         assert!(gx.abs().max() > 1e-3);
     }
 
+    /// An f32 ReLU MLP of `sizes` with `output` activation and DDPG's initialisation (final layer
+    /// ±3e-3) and a batch of `batch` random inputs, seeded by `seed`.
+    fn random_mlp(
+        seed: u64,
+        sizes: &[usize],
+        output: Activation,
+        batch: usize,
+    ) -> (Mlp<f32>, DMatrix<f32>) {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let mut mlp = Mlp::<f32>::new(sizes, Activation::Relu, output);
+        mlp.init_ddpg(3e-3, &mut rng);
+        let x = DMatrix::<f32>::from_fn(sizes[0], batch, |_, _| rng.random_range(-1.0..1.0));
+        (mlp, x)
+    }
+
     #[test]
     fn forward_predict_colwise_and_reused_tape_agree() {
-        let mut rng = StdRng::seed_from_u64(3);
-        let mut mlp = Mlp::<f32>::new(&[2, 64, 64, 9], Activation::Relu, Activation::Identity);
-        mlp.init_ddpg(3e-3, &mut rng);
-        let x = DMatrix::<f32>::from_fn(2, 40, |_, _| rng.random_range(-1.0..1.0));
+        let (mlp, x) = random_mlp(3, &[2, 64, 64, 9], Activation::Identity, 40);
         let p = mlp.predict(&x);
         let t = mlp.forward(&x);
         assert_eq!(t.output(), &p);
@@ -923,10 +935,7 @@ mod tests {
 
     #[test]
     fn flat_params_round_trip_and_validation() {
-        let mut rng = StdRng::seed_from_u64(4);
-        let mut a = Mlp::<f32>::new(&[3, 16, 16, 2], Activation::Relu, Activation::Tanh);
-        a.init_ddpg(3e-3, &mut rng);
-        let x = DMatrix::<f32>::from_fn(3, 10, |_, _| rng.random_range(-1.0..1.0));
+        let (a, x) = random_mlp(4, &[3, 16, 16, 2], Activation::Tanh, 10);
         let flat = a.flat_params();
         assert_eq!(flat.len(), a.num_params());
         assert_eq!(a.num_params(), 3 * 16 + 16 + 16 * 16 + 16 + 16 * 2 + 2);

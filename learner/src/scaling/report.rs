@@ -157,36 +157,32 @@ pub(super) fn markdown(
     )?;
     writeln!(md, "| training | envs | step cost | actors | steps/s | updates/s | model steps/s (bound) | CPU µs/step learner / prior / actors | explore share | load average (1, 5, 15 min) |")?;
     writeln!(md, "|---|---|---|---|---|---|---|---|---|---|")?;
+    // what the model predicts for `actors` on `hosts` hosts of `cores` cores, from a curve's
+    // one-actor cell `one`, as the tables show it: steps/s (bound)
+    let model = |one: &Measured, actors: f64, cores: f64, hosts: u32| {
+        let p = predict(one, actors, cores, hosts, args.tunnel_steps_per_s, inputs);
+        format!("{} ({})", fmt(p.steps_per_s), bound_name(p.bound))
+    };
+    // a curve's first three columns: training, envs, step cost
+    let curve = |c: &Curve| {
+        let training = if c.training { "on" } else { "off" };
+        format!("{training} | {} | {}", c.envs, c.cost())
+    };
     for m in by.values() {
         let c = &m.cell.curve;
-        let model = by
-            .get(&Cell {
-                curve: *c,
-                actors: 1,
-            })
-            .map(|one| {
-                predict(
-                    one,
-                    m.cell.actors as f64,
-                    cores,
-                    1,
-                    args.tunnel_steps_per_s,
-                    inputs,
-                )
-            })
-            .map_or("-".into(), |p| {
-                format!("{} ({})", fmt(p.steps_per_s), bound_name(p.bound))
-            });
+        let one = by.get(&Cell {
+            curve: *c,
+            actors: 1,
+        });
+        let modelled = one.map_or("-".into(), |one| model(one, m.cell.actors as f64, cores, 1));
         writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} | {:.1} / {:.1} / {:.1} | {:.2} | {} |",
-            if c.training { "on" } else { "off" },
-            c.envs,
-            c.cost(),
+            "| {} | {} | {} | {} | {} | {:.1} / {:.1} / {:.1} | {:.2} | {} |",
+            curve(c),
             m.cell.actors,
             fmt(m.steps_per_s),
             fmt(m.updates_per_s),
-            model,
+            modelled,
             m.cpu.learner * 1e6,
             m.cpu.prior * 1e6,
             m.cpu.actors * 1e6,
@@ -205,24 +201,11 @@ pub(super) fn markdown(
     )?;
     writeln!(md, "|---|---|---|---|---|---|---|")?;
     for m in by.values().filter(|m| m.cell.actors == 1) {
-        let c = &m.cell.curve;
-        let at = |cores: f64, hosts: u32| {
-            let p = predict(
-                m,
-                f64::INFINITY,
-                cores,
-                hosts,
-                args.tunnel_steps_per_s,
-                inputs,
-            );
-            format!("{} ({})", fmt(p.steps_per_s), bound_name(p.bound))
-        };
+        let at = |cores: f64, hosts: u32| model(m, f64::INFINITY, cores, hosts);
         writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} |",
-            if c.training { "on" } else { "off" },
-            c.envs,
-            c.cost(),
+            "| {} | {} | {} | {} | {} |",
+            curve(&m.cell.curve),
             at(2.0, 1),
             at(16.0, 1),
             at(64.0, 1),
