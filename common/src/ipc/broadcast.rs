@@ -55,6 +55,18 @@ impl<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend> Broadca
         })
     }
 
+    /// [`Broadcaster::new`] with the publisher's default options.
+    pub fn with_defaults(
+        node: &Node<Ipc>,
+        fleet: &str,
+        service: PubSubFactory<Ipc, P, H>,
+        name: String,
+    ) -> Result<Self> {
+        Self::new(node, fleet, service, name, |s| {
+            s.publisher_builder().create()
+        })
+    }
+
     /// The port, to loan and send a sample; call [`Broadcaster::sent`] afterwards.
     pub fn publisher(&self) -> &Publisher<Ipc, P, H> {
         &self.publisher
@@ -108,11 +120,7 @@ impl AckPublisher {
     /// The learner's ack port of fleet `fleet`.
     pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
         let name = Services::new(fleet)?.acks();
-        let service = acks_service(node, fleet)?;
-        Broadcaster::new(node, fleet, service, name, |s| {
-            s.publisher_builder().create()
-        })
-        .map(Self)
+        Broadcaster::with_defaults(node, fleet, acks_service(node, fleet)?, name).map(Self)
     }
 
     /// Publishes one ack per `(actor, incarnation, next_seq)`, then wakes everyone once.
@@ -270,11 +278,7 @@ impl ControlPublisher {
     /// A control publisher for fleet `fleet`.
     pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
         let name = Services::new(fleet)?.control();
-        let service = control_service(node, fleet)?;
-        Broadcaster::new(node, fleet, service, name, |s| {
-            s.publisher_builder().create()
-        })
-        .map(Self)
+        Broadcaster::with_defaults(node, fleet, control_service(node, fleet)?, name).map(Self)
     }
 
     /// Publishes `stop` (true: the run is over) and wakes everyone.
