@@ -253,23 +253,13 @@ impl Mdn {
     pub fn nll_and_grad(&self, x: &DMatrix<f32>, y: &DMatrix<f32>) -> (f64, Vec<f32>) {
         let mut tape = MlpTape::new();
         let mut grads = vec![0.0; self.num_params()];
-        let nll = self.nll_and_grad_into(x, y, &mut tape, &mut grads);
+        let nll = self.nll_and_grad_masked_into(x, y, &mut tape, &mut grads, false);
         (nll, grads)
     }
 
-    /// [`Mdn::nll_and_grad`] into reusable buffers.
-    pub fn nll_and_grad_into(
-        &self,
-        x: &DMatrix<f32>,
-        y: &DMatrix<f32>,
-        tape: &mut MlpTape<f32>,
-        grads: &mut [f32],
-    ) -> f64 {
-        self.nll_and_grad_masked_into(x, y, tape, grads, false)
-    }
-
-    /// [`Mdn::nll_and_grad_into`]; with `means_only` the gradient w.r.t. every output other
-    /// than the means (logits, precision entries) is zeroed before the backward pass.
+    /// [`Mdn::nll_and_grad`] into reusable buffers; with `means_only` the gradient w.r.t. every
+    /// output other than the means (logits, precision entries) is zeroed before the backward
+    /// pass.
     pub fn nll_and_grad_masked_into(
         &self,
         x: &DMatrix<f32>,
@@ -512,6 +502,18 @@ mod tests {
             "{name}: mostly ~0 gradients, vacuous check"
         );
         gradcheck::assert_grads_close(name, a, n, tol);
+    }
+
+    /// Fit settings with these epochs, minibatch size, patience and learning rate (the rest
+    /// the defaults).
+    fn fit_with(epochs: usize, batch_size: usize, patience: usize, lr: f64) -> FitConfig {
+        FitConfig {
+            epochs,
+            batch_size,
+            patience,
+            adam: AdamConfig::with_lr(lr),
+            ..FitConfig::default()
+        }
     }
 
     fn small_cfg(k: usize, layers: usize, width: usize, lr: f64) -> MdnConfig {
@@ -984,13 +986,7 @@ mod tests {
         };
         let (xtr, ytr) = gen(3000, &mut rng);
         let (xte, yte) = gen(1000, &mut rng);
-        let fit = FitConfig {
-            epochs: 120,
-            batch_size: 100,
-            patience: 1000,
-            adam: AdamConfig::with_lr(1e-2),
-            ..FitConfig::default()
-        };
+        let fit = fit_with(120, 100, 1000, 1e-2);
         let mut mdn2 = Mdn::new(2, 2, &small_cfg(2, 1, 16, 1e-2), &mut rng);
         let r2 = mdn2.fit(&xtr, &ytr, &xte, &yte, &fit, &mut rng, |_, _, _| {});
         assert_eq!(r2.skipped_steps, 0);
@@ -1057,13 +1053,7 @@ mod tests {
         };
         let (xtr, ytr) = gen(2500, &mut rng);
         let (xte, yte) = gen(800, &mut rng);
-        let fit = FitConfig {
-            epochs: 80,
-            batch_size: 64,
-            patience: 15,
-            adam: AdamConfig::with_lr(3e-3),
-            ..FitConfig::default()
-        };
+        let fit = fit_with(80, 64, 15, 3e-3);
         let mut m3 = Mdn::new(1, 1, &small_cfg(3, 2, 32, 3e-3), &mut rng);
         let r3 = m3.fit(&xtr, &ytr, &xte, &yte, &fit, &mut rng, |_, _, _| {});
         let mut m1 = Mdn::new(1, 1, &small_cfg(1, 2, 32, 3e-3), &mut rng);
@@ -1092,15 +1082,12 @@ mod tests {
         let y = DMatrix::<f32>::from_fn(1, 64, |_, j| (j % 2) as f32);
         // No epoch after the first can beat the best by more than min_delta.
         let fit = FitConfig {
-            epochs: 50,
-            batch_size: 16,
-            patience: 5,
-            adam: AdamConfig::with_lr(1e-3),
             lr_patience: 2,
             lr_factor: 0.5,
             min_lr: 0.0,
             min_delta: 1e9,
             warmup_epochs: 0,
+            ..fit_with(50, 16, 5, 1e-3)
         };
         let mut mdn = Mdn::new(1, 1, &small_cfg(2, 1, 8, 1e-3), &mut rng);
         let rep = mdn.fit(&x, &y, &x, &y, &fit, &mut rng, |_, _, _| {});
@@ -1138,13 +1125,7 @@ mod tests {
             x[(1, j)] = s[1];
             y[(0, j)] = if (j / 4) % 2 == 0 { 1.0 } else { -1.0 };
         }
-        let fit = FitConfig {
-            epochs: 250,
-            batch_size: 64,
-            patience: 1000,
-            adam: AdamConfig::with_lr(1e-2),
-            ..FitConfig::default()
-        };
+        let fit = fit_with(250, 64, 1000, 1e-2);
         let mut mdn = Mdn::new(2, 2, &small_cfg(2, 2, 16, 1e-2), &mut rng);
         let rep = mdn.fit(&x, &y, &x, &y, &fit, &mut rng, |_, _, _| {});
         let nll = mdn.nll(&x, &y);
@@ -1183,13 +1164,7 @@ mod tests {
         let mut collapsed = constant_mdn(2, 2, &o);
         let start = collapsed.nll(&x, &y);
         assert!((start - (bound + 2f64.ln())).abs() < 1e-4, "start {start}");
-        let fit = FitConfig {
-            epochs: 30,
-            batch_size: 64,
-            patience: 1000,
-            adam: AdamConfig::with_lr(1e-2),
-            ..FitConfig::default()
-        };
+        let fit = fit_with(30, 64, 1000, 1e-2);
         let rep = collapsed.fit(&x, &y, &x, &y, &fit, &mut rng, |_, _, _| {});
         assert_eq!(rep.skipped_steps, 0);
         let end = collapsed.nll(&x, &y);
