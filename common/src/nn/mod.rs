@@ -1133,25 +1133,9 @@ mod tests {
         let mut adam = Adam::new(3, cfg);
         let mut p = vec![1.0f32, -2.0, 0.5];
         adam.step(&mut p, &[0.5, -1.0, 2.0]);
-        let e1 = [0.9f32, -1.9, 0.4];
-        for i in 0..3 {
-            assert!(
-                (p[i] - e1[i]).abs() < 1e-6,
-                "step 1 [{i}]: {} vs {}",
-                p[i],
-                e1[i]
-            );
-        }
+        assert_within_1e6("step 1", &p, &[0.9, -1.9, 0.4]);
         adam.step(&mut p, &[1.0, 1.0, -2.0]);
-        let e2 = [0.803481771f64, -1.905263158, 0.405263158];
-        for i in 0..3 {
-            assert!(
-                (p[i] as f64 - e2[i]).abs() < 1e-6,
-                "step 2 [{i}]: {} vs {}",
-                p[i],
-                e2[i]
-            );
-        }
+        assert_within_1e6("step 2", &p, &[0.803481771, -1.905263158, 0.405263158]);
         assert_eq!(adam.t, 2);
         // and against the straightforward f64 formula for 3 steps
         let grads = vec![
@@ -1161,13 +1145,14 @@ mod tests {
         ];
         adam.step(&mut p, &[-0.3, 0.2, 0.7]);
         let r = adam_reference(&[1.0, -2.0, 0.5], &grads, cfg);
-        for i in 0..3 {
-            assert!(
-                (p[i] as f64 - r[i]).abs() < 1e-6,
-                "step 3 [{i}]: {} vs {}",
-                p[i],
-                r[i]
-            );
+        assert_within_1e6("step 3", &p, &r);
+    }
+
+    /// Every `got[i]` within 1e-6 of `want[i]`.
+    fn assert_within_1e6(what: &str, got: &[f32], want: &[f64]) {
+        assert_eq!(got.len(), want.len());
+        for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+            assert!((g as f64 - w).abs() < 1e-6, "{what} [{i}]: {g} vs {w}");
         }
     }
 
