@@ -18,6 +18,14 @@ use common::prior_model::ExpertData;
 use rand::SeedableRng;
 
 /// The scripted cross expert.
+/// Refuses the cross domain for a source of pothole experts (`why` says what the source does).
+fn pothole_only(domain: &Domain, why: &str) -> Result<()> {
+    if domain.kind != Kind::Pothole {
+        bail!("{why}; for the cross domain use --source scripted");
+    }
+    Ok(())
+}
+
 pub fn scripted_cross(domain: &Domain, pairs: usize, seed: u64) -> Result<ExpertData> {
     if domain.kind != Kind::Cross {
         bail!("--source scripted is the cross domain's expert; the {} domain uses --source planner or ddpg", domain.name());
@@ -66,9 +74,7 @@ pub fn planner_pothole(
     seed: u64,
     progress: &indicatif::ProgressBar,
 ) -> Result<(ExpertData, PlannerStats)> {
-    if domain.kind != Kind::Pothole {
-        bail!("--source planner plans around potholes; for the cross domain use --source scripted");
-    }
+    pothole_only(domain, "--source planner plans around potholes")?;
     let planner = Planner::new(domain, cfg);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut data = ExpertData::default();
@@ -144,9 +150,7 @@ pub fn ddpg_pothole(
     seed: u64,
     progress: &indicatif::ProgressBar,
 ) -> Result<(ExpertData, DdpgStats)> {
-    if domain.kind != Kind::Pothole {
-        bail!("--source ddpg trains pothole experts; for the cross domain use --source scripted");
-    }
+    pothole_only(domain, "--source ddpg trains pothole experts")?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let task_list: Vec<common::domain::Task> =
         (0..tasks).map(|_| domain.sample_task(&mut rng)).collect();

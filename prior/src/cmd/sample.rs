@@ -33,20 +33,16 @@ pub struct SampleArgs {
 }
 
 pub fn run(args: &SampleArgs) -> Result<()> {
-    let SampleArgs {
-        model,
-        state,
-        states,
-        n,
-        seed,
-        domain,
-        allow_domain_mismatch,
-    } = args.clone();
-    let m = load_model(&model, domain.as_ref(), allow_domain_mismatch)?;
-    let states = match states {
-        Some(path) => read_states(&path)?,
-        None => state,
+    let m = load_model(
+        &args.model,
+        args.domain.as_ref(),
+        args.allow_domain_mismatch,
+    )?;
+    let states = match &args.states {
+        Some(path) => read_states(path)?,
+        None => args.state.clone(),
     };
+    let (n, seed) = (args.n, args.seed);
     let mut out = String::from("sx,sy,ax,ay\n");
     for (i, st) in states.iter().enumerate() {
         let seeds: Vec<u64> = (0..n as u64)
