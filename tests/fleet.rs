@@ -84,8 +84,6 @@ fn lockstep_fleet_reproduces_the_solo_run_bit_for_bit() {
         "lock",
         &FleetSpec {
             domain: &domain,
-            method: "ddpg",
-            actors: 1,
             episodes: 5,
             seed: 9,
             lockstep: true,
@@ -126,8 +124,6 @@ fn async_fleet_is_held_to_the_rate_limit() {
         "limit",
         &FleetSpec {
             domain: &domain,
-            method: "ddpg",
-            actors: 1,
             episodes: 40,
             seed: 3,
             learner: &[
@@ -230,10 +226,7 @@ fn scaling_from_one_to_three_actors_mid_run_adds_their_episodes() {
         "scale",
         &FleetSpec {
             domain: &domain,
-            method: "ddpg",
-            actors: 1,
             episodes: 400,
-            seed: 1,
             ..FleetSpec::default()
         },
     );
@@ -257,10 +250,7 @@ fn an_actor_on_another_domain_is_refused() {
         "mis",
         &FleetSpec {
             domain: "cross",
-            method: "ddpg",
-            actors: 1,
             episodes: 100000,
-            seed: 1,
             ..FleetSpec::default()
         },
     );
