@@ -170,6 +170,9 @@ fn load_run(dir: &Path) -> Result<Run> {
     Ok(Run { summary, episodes })
 }
 
+/// A per-episode figure drawn per domain: (file name part, title, y axis, the figure).
+type EpisodeFigure<'f> = (&'f str, &'f str, &'f str, &'f dyn Fn(&Episode) -> f64);
+
 /// The sub-folders of `dir` (a `what`, for the error) that hold a file `file`, sorted.
 pub(crate) fn folders_holding(dir: &Path, file: &str, what: &str) -> Result<Vec<PathBuf>> {
     let entries =
@@ -475,8 +478,7 @@ pub fn run(args: &ReportArgs) -> Result<()> {
                 })
                 .collect()
         };
-        // (file, title, y axis, the per-episode figure)
-        let figures: [(&str, &str, &str, &dyn Fn(&Episode) -> f64); 3] = [
+        let figures: [EpisodeFigure; 3] = [
             (
                 "return",
                 "return per episode (mean ± std over seeds)",
