@@ -162,14 +162,50 @@ impl ReplayBuffer {
             out.actions.as_mut_slice(),
             out.next_states.as_mut_slice(),
         );
-        for j in 0..batch {
-            let i = rng.random_range(0..self.len);
-            st[2 * j..2 * j + 2].copy_from_slice(&self.states[2 * i..2 * i + 2]);
-            ac[2 * j..2 * j + 2].copy_from_slice(&self.actions[2 * i..2 * i + 2]);
-            ns[2 * j..2 * j + 2].copy_from_slice(&self.next_states[2 * i..2 * i + 2]);
-            out.rewards[j] = self.rewards[i];
-            out.terminated[j] = self.terminated[i];
+        // In chunks: draw the chunk's indices (the same draws in the same order), prefetch
+        // every line they touch, then copy. A large buffer's random rows are cache misses, five
+        // per row (one per column); copying while drawing left them mostly one after another
+        // (sample_into was 12.6% of `learner bench`'s profile).
+        const CHUNK: usize = 64;
+        let mut rows = [0usize; CHUNK];
+        for start in (0..batch).step_by(CHUNK) {
+            let rows = &mut rows[..CHUNK.min(batch - start)];
+            for i in rows.iter_mut() {
+                *i = rng.random_range(0..self.len);
+                self.prefetch_row(*i);
+            }
+            for (k, &i) in rows.iter().enumerate() {
+                let j = start + k;
+                st[2 * j..2 * j + 2].copy_from_slice(&self.states[2 * i..2 * i + 2]);
+                ac[2 * j..2 * j + 2].copy_from_slice(&self.actions[2 * i..2 * i + 2]);
+                ns[2 * j..2 * j + 2].copy_from_slice(&self.next_states[2 * i..2 * i + 2]);
+                out.rewards[j] = self.rewards[i];
+                out.terminated[j] = self.terminated[i];
+            }
         }
+    }
+
+    /// Asks the CPU to bring row `i` of every column into cache (a hint; no effect on results).
+    #[inline]
+    fn prefetch_row(&self, i: usize) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let lines = [
+                self.states[2 * i..].as_ptr(),
+                self.actions[2 * i..].as_ptr(),
+                self.next_states[2 * i..].as_ptr(),
+                self.rewards[i..].as_ptr(),
+                self.terminated[i..].as_ptr(),
+            ];
+            for p in lines {
+                // SAFETY: a prefetch never faults and has no effect on memory; `p` points into
+                // a live buffer anyway (SSE is in the x86_64 baseline).
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(p as *const i8) };
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = i;
     }
 }
 
@@ -185,6 +221,31 @@ mod tests {
             reward: -k,
             next_state: [k + 1.0, -k],
             terminated: (k as u32).is_multiple_of(3),
+        }
+    }
+
+    #[test]
+    fn a_sample_is_the_rows_of_successive_draws_at_any_batch_size() {
+        // sizes below, at and across the 64-row chunks sample_into draws in
+        let mut buf = ReplayBuffer::new(1000);
+        for k in 0..1000 {
+            buf.push(&t(k as f32));
+        }
+        for n in [1usize, 63, 64, 65, 150] {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(n as u64);
+            let mut draws = rng.clone();
+            let b = buf.sample(n, &mut rng);
+            for j in 0..n {
+                let want = buf.get(draws.random_range(0..buf.len()));
+                assert_eq!(b.states[(0, j)], want.state[0], "batch {n}, row {j}");
+                assert_eq!(b.states[(1, j)], want.state[1]);
+                assert_eq!(b.actions[(1, j)], want.action[1]);
+                assert_eq!(b.next_states[(0, j)], want.next_state[0]);
+                assert_eq!(b.rewards[j], want.reward);
+                assert_eq!(b.terminated[j], want.terminated as u8 as f32);
+            }
+            // and the caller's generator is left where those draws leave it
+            assert_eq!(rng.random::<u64>(), draws.random::<u64>());
         }
     }
 
