@@ -433,32 +433,24 @@ pub fn allowed_cpus() -> Result<Vec<usize>> {
 
 /// Moves process (or thread) `pid` (0: the calling thread) onto CPU `cpu` alone.
 pub fn pin_to_cpu(pid: u32, cpu: usize) -> Result<()> {
-    // SAFETY: as in allowed_cpus; CPU_SET writes within the set's bounds (cpu < CPU_SETSIZE).
-    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
     anyhow::ensure!(
         cpu < libc::CPU_SETSIZE as usize,
         "CPU {cpu} is out of range"
     );
-    unsafe { libc::CPU_SET(cpu, &mut set) };
-    let rc = unsafe {
-        libc::sched_setaffinity(
-            pid as libc::pid_t,
-            std::mem::size_of::<libc::cpu_set_t>(),
-            &set,
-        )
-    };
-    if rc != 0 {
-        bail!(
-            "pinning process {pid} to CPU {cpu} failed: {}",
-            std::io::Error::last_os_error()
-        );
-    }
-    Ok(())
+    set_affinity(pid, &[cpu], || {
+        format!("pinning process {pid} to CPU {cpu}")
+    })
 }
 
 /// Gives process (or thread) `pid` back the CPUs in `cpus`.
 pub fn unpin(pid: u32, cpus: &[usize]) -> Result<()> {
-    // SAFETY: as in pin_to_cpu.
+    set_affinity(pid, cpus, || format!("restoring the CPUs of process {pid}"))
+}
+
+/// Lets process (or thread) `pid` run on exactly `cpus` (each below `CPU_SETSIZE`); `what`
+/// names the step in the error.
+fn set_affinity(pid: u32, cpus: &[usize], what: impl Fn() -> String) -> Result<()> {
+    // SAFETY: as in allowed_cpus; CPU_SET writes within the set's bounds (cpu < CPU_SETSIZE).
     let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
     for &c in cpus {
         unsafe { libc::CPU_SET(c, &mut set) };
@@ -471,10 +463,7 @@ pub fn unpin(pid: u32, cpus: &[usize]) -> Result<()> {
         )
     };
     if rc != 0 {
-        bail!(
-            "restoring the CPUs of process {pid} failed: {}",
-            std::io::Error::last_os_error()
-        );
+        bail!("{} failed: {}", what(), std::io::Error::last_os_error());
     }
     Ok(())
 }
