@@ -551,3 +551,68 @@ fn plot_model_figures() {
         assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
     }
 }
+
+#[test]
+fn train_continues_from_a_model_with_a_higher_version_and_the_data_it_saw() {
+    let dir = WorkDir::new("init");
+    let csv = collect_cross(&dir, "600");
+    let first = train_cross(&dir, &csv, &["--epochs", "3", "--restarts", "1"]);
+    let v1 = common::prior_model::PriorModel::load(&first).unwrap();
+    assert_eq!((v1.version, v1.init_data_hash), (1, None));
+    // More data in a second file: trained on both, from the first model's weights.
+    let more = dir.join("more.csv");
+    ok(&run_line(
+        "prior",
+        &format!(
+            "collect --domain cross --out {} --pairs 200 --seed 9",
+            s(&more)
+        ),
+    ));
+    let second = dir.join("v2.bin");
+    let data = format!("{},{}", s(&csv), s(&more));
+    let mut args = vec![
+        "train",
+        "--data",
+        &data,
+        "--domain",
+        "cross",
+        "--components",
+        "2",
+        "--init",
+        s(&first),
+        "--out",
+        s(&second),
+        "--epochs",
+        "2",
+    ];
+    args.extend_from_slice(&SMALL);
+    ok(&run("prior", &args));
+    let v2 = common::prior_model::PriorModel::load(&second).unwrap();
+    assert_eq!(v2.version, 2);
+    assert_eq!(v2.init_data_hash, Some(v1.data_hash));
+    assert_eq!(v2.data_pairs, 800);
+    let names: Vec<&str> = v2.data_sources.iter().map(|d| d.name.as_str()).collect();
+    assert_eq!(names, ["cross.csv", "more.csv"]);
+    assert_eq!(
+        v2.data_sources[1].hash,
+        ExpertData::read_csv(&more).unwrap().hash()
+    );
+    assert_ne!(v2.data_hash, v1.data_hash);
+    // Another K than the model's: one line, nothing written.
+    let refused = dir.join("k4.bin");
+    let err = fails(&run_line(
+        "prior",
+        &format!(
+            "train --data {} --domain cross --components 4 --init {} --out {} --epochs 1",
+            s(&csv),
+            s(&first),
+            s(&refused)
+        ),
+    ));
+    assert!(
+        err.contains("--init") && err.contains("K=2") && err.contains("K=4"),
+        "{err}"
+    );
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(!refused.exists());
+}

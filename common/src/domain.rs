@@ -528,6 +528,26 @@ impl Domain {
         let text = serde_json::to_string(self).expect("domain serialises");
         crate::files::fnv1a(text.as_bytes())
     }
+
+    /// This domain on its base kind's default target task: the environment without the task.
+    fn without_task(&self) -> Domain {
+        let mut d = self.clone();
+        d.task = Self::base(self.kind).task;
+        d
+    }
+
+    /// Equal but for the target task and the step cost: the same environment, whatever task is
+    /// learned in it. A prior is a property of the environment (it is trained on many tasks),
+    /// so a prior of one task serves every other task of the same environment.
+    pub fn same_environment(&self, other: &Domain) -> bool {
+        self.without_task().same_dynamics(&other.without_task())
+    }
+
+    /// [`Domain::fingerprint`] of the environment without its target task: what a prior
+    /// server and its actors compare (two tasks of one environment share one prior).
+    pub fn environment_fingerprint(&self) -> u64 {
+        self.without_task().fingerprint()
+    }
 }
 
 /// A NaN or infinite action was given to the environment.
@@ -898,6 +918,17 @@ mod tests {
         assert!(d.same_dynamics(&Domain::cross()));
         assert_ne!(d, Domain::cross());
         assert!(!d.same_dynamics(&Domain::pothole()));
+        // Another task of the same environment: another domain, the same environment.
+        let mut other_task = Domain::pothole();
+        other_task.task.goal = [40.0, 40.0];
+        assert_ne!(other_task.fingerprint(), Domain::pothole().fingerprint());
+        assert_eq!(
+            other_task.environment_fingerprint(),
+            Domain::pothole().environment_fingerprint()
+        );
+        assert!(other_task.same_environment(&Domain::pothole()));
+        assert!(!other_task.same_dynamics(&Domain::pothole()));
+        assert!(!Domain::cross().same_environment(&Domain::pothole()));
         // An env keeps its domain's cost (Env::step pays it) and steps exactly as without it.
         let mut slow = Env::target(
             &Domain::from_toml("base = \"cross\"\nstep_cost = \"busy:1us\"\n").unwrap(),

@@ -57,6 +57,14 @@ pub fn encode<T: Serialize>(kind: &str, version: u32, value: &T) -> Result<Vec<u
     Ok(out)
 }
 
+/// The format version of a framed buffer of `kind` (None when it is not one).
+pub fn format_version(bytes: &[u8], kind: &str) -> Option<u32> {
+    if bytes.len() < HEADER_LEN || bytes[..8] != MAGIC || bytes[8..16] != kind_tag(kind) {
+        return None;
+    }
+    Some(u32::from_le_bytes(bytes[16..20].try_into().ok()?))
+}
+
 /// Decode a framed buffer; `what` names the source in errors (usually the path).
 pub fn decode<T: DeserializeOwned>(
     bytes: &[u8],

@@ -162,7 +162,18 @@ pub fn read_expert_csv(path: &Path) -> Result<ExpertData> {
 
 /// The framed file's kind tag and format version (see [`crate::files`]).
 pub const PRIOR_KIND: &str = "mdnprior";
-pub const PRIOR_VERSION: u32 = 1;
+/// Version 2 added the model's own version and the data files it was trained on; a version-1
+/// file is refused with one line saying to retrain it.
+pub const PRIOR_VERSION: u32 = 2;
+
+/// One expert CSV a model was trained on: its name, pair count and [`ExpertData::hash`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DataSource {
+    /// The file's name (no folder: the fingerprint, not the location, identifies the data).
+    pub name: String,
+    pub pairs: usize,
+    pub hash: u64,
+}
 
 /// How the prior was trained (recorded in the model file, printed by `prior train`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -203,6 +214,13 @@ pub struct PriorModel {
     /// `mdn.body.arch_hash()` at save time.
     pub arch_hash: u64,
     pub train: TrainInfo,
+    /// The model's version: 1 when trained from scratch, one more than its `--init` model's
+    /// when training continued from one. Prior answers carry it; episodes record it.
+    pub version: u64,
+    /// The expert files of the training data, in order (their concatenation has `data_hash`).
+    pub data_sources: Vec<DataSource>,
+    /// `data_hash` of the `--init` model this one continued from (None: from scratch).
+    pub init_data_hash: Option<u64>,
 }
 
 /// A seed derived from a base seed and two indices (SplitMix64 finaliser over a combination):
@@ -240,6 +258,11 @@ impl PriorModel {
     /// [`PriorModel::load`] from bytes; `what` names the source in errors. Never panics, whatever
     /// the bytes.
     pub fn decode(bytes: &[u8], what: &str) -> Result<Self> {
+        if let Some(found) = crate::files::format_version(bytes, PRIOR_KIND) {
+            if found < PRIOR_VERSION {
+                bail!("{what} is a prior of format version {found} (before model versions and data fingerprints); retrain it with this build's `prior train`");
+            }
+        }
         let m: PriorModel = crate::files::decode(bytes, PRIOR_KIND, PRIOR_VERSION, what)?;
         if m.state_dim != 2
             || m.action_dim != 2
@@ -272,7 +295,8 @@ impl PriorModel {
     /// of the domain it was trained for).
     pub fn load_for(path: &Path, domain: &Domain, allow_mismatch: bool) -> Result<Self> {
         let m = Self::load(path)?;
-        if !m.domain.same_dynamics(domain) {
+        // Another task of the same environment is the same domain to a prior.
+        if !m.domain.same_environment(domain) {
             let what = describe_difference(&m.domain, domain);
             if !allow_mismatch {
                 bail!(
@@ -342,9 +366,6 @@ fn describe_difference(trained: &Domain, given: &Domain) -> String {
     }
     if trained.potholes != given.potholes {
         diffs.push("potholes differ".to_string());
-    }
-    if trained.task != given.task {
-        diffs.push("target task differs".to_string());
     }
     if diffs.is_empty() {
         diffs.push("penalty, goal radius or step limit differ".to_string());
@@ -440,6 +461,13 @@ pub(crate) mod tests {
                 test_nll: 0.0,
                 wall_s: 0.0,
             },
+            version: 1,
+            data_sources: vec![DataSource {
+                name: "tiny.csv".into(),
+                pairs: 10,
+                hash: 7,
+            }],
+            init_data_hash: None,
         }
     }
 
@@ -465,6 +493,10 @@ pub(crate) mod tests {
             "{e}"
         );
         assert!(PriorModel::load_for(&p, &Domain::pothole(), true).is_ok());
+        // Another task of the model's environment: served (a prior is trained on many tasks).
+        let mut other_task = Domain::cross();
+        other_task.task.goal = other_task.arm_end("right");
+        assert!(PriorModel::load_for(&p, &other_task, false).is_ok());
         // Sampling: deterministic, clipped, batch equals single.
         let states = [[10.0, 28.0], [28.0, 28.0], [28.0, 50.0]];
         let seeds = [1u64, 2, 3];
@@ -475,6 +507,26 @@ pub(crate) mod tests {
             assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)));
         }
         assert_ne!(derive_seed(0, 1, 2), derive_seed(0, 2, 1));
+    }
+
+    #[test]
+    fn old_format_and_non_finite_weights_are_refused_with_one_line() {
+        let m = tiny_model(Domain::cross());
+        let old = crate::files::encode(PRIOR_KIND, 1, &m).unwrap();
+        let e = format!("{:#}", PriorModel::decode(&old, "old.bin").unwrap_err());
+        assert!(
+            e.contains("old.bin") && e.contains("version 1") && e.contains("retrain"),
+            "{e}"
+        );
+        assert!(!e.contains('\n'), "{e}");
+        let mut broken = m.clone();
+        broken.mdn.body.layers[1].w[(0, 0)] = f32::NAN;
+        let bytes = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &broken).unwrap();
+        let e = format!("{:#}", PriorModel::decode(&bytes, "nan.bin").unwrap_err());
+        // (the network's deserialiser checks every weight: common/src/nn/mod.rs)
+        assert!(e.contains("nan.bin") && e.contains("not finite"), "{e}");
+        let good = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &m).unwrap();
+        assert_eq!(PriorModel::decode(&good, "good.bin").unwrap().version, 1);
     }
 
     /// Re-frame `payload` with a valid header and CRC, so the decoder gets past the checksum

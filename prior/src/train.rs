@@ -11,7 +11,7 @@ use anyhow::{bail, Context, Result};
 use common::domain::Domain;
 use common::mdn::{Fitter, Mdn, MdnConfig};
 use common::nn::AdamConfig;
-use common::prior_model::{ExpertData, PriorModel, TrainInfo};
+use common::prior_model::{DataSource, ExpertData, PriorModel, TrainInfo};
 use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -57,6 +57,57 @@ fn check_states(data: &ExpertData, domain: &Domain, path: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The expert files, checked against the domain, concatenated in order, and what each was.
+fn read_data(paths: &[PathBuf], domain: &Domain) -> Result<(ExpertData, Vec<DataSource>)> {
+    let mut all = ExpertData::default();
+    let mut sources = Vec::with_capacity(paths.len());
+    for path in paths {
+        let d = ExpertData::read_csv(path)?;
+        check_states(&d, domain, path)?;
+        sources.push(DataSource {
+            name: path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            pairs: d.len(),
+            hash: d.hash(),
+        });
+        for i in 0..d.len() {
+            all.push(d.task[i], d.states[i], d.actions[i]);
+        }
+    }
+    Ok((all, sources))
+}
+
+/// The `--init` model, refused unless it has the architecture `cfg` asks for and was trained
+/// for `domain`'s environment.
+fn load_init(path: &Path, domain: &Domain, cfg: &MdnConfig) -> Result<PriorModel> {
+    let old = PriorModel::load(path)?;
+    let (k, layers, width) = (
+        old.mdn.components,
+        old.train.config.hidden_layers,
+        old.train.config.hidden_width,
+    );
+    if (k, layers, width) != (cfg.components, cfg.hidden_layers, cfg.hidden_width) {
+        bail!(
+            "--init {}: the model has K={k}, {layers} layers of width {width}, this training asks for K={}, {} layers of width {}; give the model's --components, --layers and --width, or train from scratch without --init",
+            path.display(),
+            cfg.components,
+            cfg.hidden_layers,
+            cfg.hidden_width
+        );
+    }
+    if !old.domain.same_environment(domain) {
+        bail!(
+            "--init {}: the model was trained for another `{}` environment than --domain's `{}`; continue it on its own environment's data",
+            path.display(),
+            old.domain.name(),
+            domain.name()
+        );
+    }
+    Ok(old)
 }
 
 fn matrices(data: &ExpertData, domain: &Domain, idx: &[usize]) -> (DMatrix<f32>, DMatrix<f32>) {
@@ -224,12 +275,16 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         );
     }
     let t0 = Instant::now();
-    let data = ExpertData::read_csv(&a.data)?;
-    check_states(&data, &a.domain, &a.data)?;
+    let (data, sources) = read_data(&a.data, &a.domain)?;
+    let data_name = a
+        .data
+        .iter()
+        .map(|p| p.display().to_string())
+        .collect::<Vec<_>>()
+        .join(",");
     if data.len() < 2 && a.test_fraction > 0.0 {
         bail!(
-            "{}: {} pair(s) cannot be split into a train and a test set",
-            a.data.display(),
+            "{data_name}: {} pair(s) cannot be split into a train and a test set",
             data.len()
         );
     }
@@ -237,8 +292,7 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     let split = split_groups(&data, a.test_fraction, &mut rng);
     if a.test_fraction > 0.0 && split.test.is_empty() {
         bail!(
-            "{}: one {} only, so no whole {} can be held out as the test set; use --test-fraction 0",
-            a.data.display(),
+            "{data_name}: one {} only, so no whole {} can be held out as the test set; use --test-fraction 0",
             split.by,
             split.by
         );
@@ -255,12 +309,21 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         epochs: a.epochs,
         patience: a.patience,
     };
+    let init = a
+        .init
+        .as_deref()
+        .map(|p| load_init(p, &a.domain, &cfg))
+        .transpose()?;
+    // Continuing a model: its weights are the one start (no restarts), and its means are
+    // already placed (no mean-only warm-up).
+    let restarts = if init.is_some() { 1 } else { a.restarts };
+    let warmup_epochs = if init.is_some() { 0 } else { a.warmup_epochs };
     let fit_cfg = common::mdn::FitConfig {
         lr_patience: a.lr_patience,
         lr_factor: a.lr_factor,
         min_lr: a.min_lr,
         min_delta: a.min_delta,
-        warmup_epochs: a.warmup_epochs,
+        warmup_epochs,
         ..cfg.fit_config()
     };
     tracing::info!(
@@ -277,15 +340,21 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         fitter: Fitter,
         rng: rand::rngs::StdRng,
     }
-    let mut cands: Vec<Candidate> = (0..a.restarts)
+    let mut cands: Vec<Candidate> = (0..restarts)
         .map(|r| {
             let mut rng = rand::rngs::StdRng::seed_from_u64(common::prior_model::derive_seed(
                 a.seed,
                 1 + r as u64,
                 0,
             ));
-            let mut mdn = Mdn::new(2, 2, &cfg, &mut rng);
-            init_output_layer(&mut mdn, a.init_shrink, a.init_sd);
+            let mdn = match &init {
+                Some(old) => old.mdn.clone(),
+                None => {
+                    let mut mdn = Mdn::new(2, 2, &cfg, &mut rng);
+                    init_output_layer(&mut mdn, a.init_shrink, a.init_sd);
+                    mdn
+                }
+            };
             let fitter = Fitter::new(&mdn, &train_x, &train_y, &test_x, &test_y, &fit_cfg);
             Candidate { mdn, fitter, rng }
         })
@@ -306,8 +375,8 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         a.min_delta,
         a.epochs,
         a.patience,
-        a.restarts,
-        if a.screen_epochs > 0 && a.restarts > 1 {
+        restarts,
+        if a.screen_epochs > 0 && restarts > 1 {
             format!(", each screened for {} epochs", a.screen_epochs)
         } else {
             String::new()
@@ -331,11 +400,11 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
             s
         }
     };
-    let screening = a.screen_epochs > 0 && a.restarts > 1;
+    let screening = a.screen_epochs > 0 && restarts > 1;
     let total = if screening {
         a.screen_epochs * a.restarts + a.epochs
     } else {
-        a.epochs * a.restarts
+        a.epochs * restarts
     };
     bar.set_length(total as u64);
     let mut done_epochs = 0u64;
@@ -411,8 +480,8 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         mut mdn, fitter, ..
     } = cands.swap_remove(kept);
     let report = fitter.finish(&mut mdn);
-    if a.restarts > 1 {
-        tracing::info!("kept restart {} of {}", kept + 1, a.restarts);
+    if restarts > 1 {
+        tracing::info!("kept restart {} of {}", kept + 1, restarts);
     }
     let train_nll = mdn.nll(&train_x, &train_y);
     let test_nll = if test_idx.is_empty() {
@@ -445,6 +514,9 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
             test_nll,
             wall_s,
         },
+        version: init.as_ref().map_or(1, |m| m.version + 1),
+        data_sources: sources,
+        init_data_hash: init.as_ref().map(|m| m.data_hash),
     };
     let mut log = String::from("epoch,train_nll,test_nll,lr\n");
     for (e, ((tr, te), lr)) in report
@@ -459,7 +531,7 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     let log_path = nll_log_path(&a.out);
     common::files::write_atomic(&log_path, log.as_bytes())
         .with_context(|| format!("writing {}", log_path.display()))?;
-    if a.restarts > 1 {
+    if restarts > 1 {
         let all = restarts_log_path(&a.out);
         common::files::write_atomic(&all, all_log.as_bytes())
             .with_context(|| format!("writing {}", all.display()))?;

@@ -9,9 +9,14 @@ use std::path::PathBuf;
 /// The flags of `prior train`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct TrainArgs {
-    /// Expert data CSV (task,sx,sy,ax,ay).
+    /// Expert data CSVs (task,sx,sy,ax,ay), comma-separated: trained on their concatenation.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub data: Vec<PathBuf>,
+    /// Continue training this model (same K, layers and width; its environment) instead of a
+    /// fresh initialisation: one run from its weights, no restarts or mean warm-up; the new
+    /// model's version is one higher.
     #[arg(long)]
-    pub data: PathBuf,
+    pub init: Option<PathBuf>,
     /// Domain of the data: gives the state scaling and is recorded in the model.
     #[arg(long, value_parser = common::cli::parse_domain)]
     pub domain: Domain,
@@ -88,7 +93,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let m = train::train(args.clone(), &bar)?;
     let t = &m.train;
     println!(
-        "trained K={} on {} pairs ({} train, {} test): {} epochs{}, best epoch {}",
+        "trained version {} K={} on {} pairs ({} train, {} test): {} epochs{}, best epoch {}",
+        m.version,
         m.mdn.components,
         m.data_pairs,
         t.train_pairs,
@@ -113,6 +119,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     println!(
         "{}",
         serde_json::json!({
+            "version": m.version, "data_hash": format!("{:016x}", m.data_hash),
             "components": m.mdn.components, "pairs": m.data_pairs, "epochs_run": t.epochs_run,
             "best_epoch": t.best_epoch, "train_nll": t.train_nll, "test_nll": t.test_nll, "wall_s": t.wall_s,
         })
