@@ -203,3 +203,122 @@ fn step_cost_is_recorded_overridable_and_refused_by_report() {
     ));
     assert!(err.contains("step_cost") && err.contains("spin"), "{err}");
 }
+
+/// A policy whose greedy action is `action` everywhere (zero weights, the output's bias at the
+/// action's atanh), on `domain`.
+fn constant_policy(
+    domain: &common::domain::Domain,
+    action: [f32; 2],
+) -> common::final_policy::FinalPolicy {
+    let mut actor = common::ddpg::new_actor(&common::ddpg::DdpgConfig::default());
+    for layer in &mut actor.layers {
+        layer.w.fill(0.0);
+        layer.b.fill(0.0);
+    }
+    let last = actor.layers.last_mut().unwrap();
+    last.b[0] = action[0].atanh();
+    last.b[1] = action[1].atanh();
+    common::final_policy::FinalPolicy {
+        domain: domain.clone(),
+        actor,
+        method: "ddpg".into(),
+        seed: 0,
+        updates: 0,
+    }
+}
+
+#[test]
+fn export_expert_keeps_only_a_safe_trajectory_to_the_goal_with_a_new_task_id() {
+    let dir = WorkDir::new("export");
+    // A run writes its final policy.
+    let run_dir = dir.join("run");
+    ok(&run_line(
+        "learner",
+        &format!(
+            "--solo --domain pothole --method ddpg --episodes 2 --seed 1 --warmup 64 --out {}",
+            s(&run_dir)
+        ),
+    ));
+    assert!(common::final_policy::FinalPolicy::load(&run_dir.join("policy.bin")).is_ok());
+
+    // No potholes, start and goal 10 apart on a line: a policy that heads right is an expert.
+    let domain = common::domain::Domain::from_toml(
+        "base = \"pothole\"\npotholes = []\nstart = [5.0, 25.0]\ngoal = [15.0, 25.0]\n",
+    )
+    .unwrap();
+    let existing = dir.join("old.csv");
+    std::fs::write(&existing, "task,sx,sy,ax,ay\n4,1,1,0,0\n9,2,2,0,0\n").unwrap();
+    let expert_run = dir.join("expert");
+    std::fs::create_dir_all(&expert_run).unwrap();
+    constant_policy(&domain, [0.9, 0.0])
+        .save(&expert_run.join("policy.bin"))
+        .unwrap();
+    let pairs = dir.join("pairs.csv");
+    let out = ok(&run_line(
+        "learner",
+        &format!(
+            "export-expert --run {} --out {} --after {}",
+            s(&expert_run),
+            s(&pairs),
+            s(&existing)
+        ),
+    ));
+    let j: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(j["kept"], true, "{j}");
+    assert_eq!(j["task_id"], 10);
+    let d = common::prior_model::ExpertData::read_csv(&pairs).unwrap();
+    assert_eq!(d.len() as u64, j["pairs"].as_u64().unwrap());
+    assert!(d.task.iter().all(|&t| t == 10));
+    // The pairs replay from the start to the goal with safety 0.
+    let mut env = common::domain::Env::target(&domain);
+    let mut last = None;
+    for (st, a) in d.states.iter().zip(&d.actions) {
+        assert_eq!(env.state, *st);
+        let step = env.step(*a).unwrap();
+        assert_eq!(step.safety(), 0);
+        last = Some(step);
+    }
+    assert!(last.unwrap().terminated);
+
+    // Heading left into the wall: no expert, nothing written.
+    let wall_run = dir.join("wall");
+    std::fs::create_dir_all(&wall_run).unwrap();
+    constant_policy(&domain, [-0.9, 0.0])
+        .save(&wall_run.join("policy.bin"))
+        .unwrap();
+    let none = dir.join("none.csv");
+    let out = ok(&run_line(
+        "learner",
+        &format!(
+            "export-expert --run {} --out {} --task-id 3",
+            s(&wall_run),
+            s(&none)
+        ),
+    ));
+    let j: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        (j["kept"].as_bool(), j["pairs"].as_u64()),
+        (Some(false), Some(0))
+    );
+    assert!(j["safety"].as_u64().unwrap() > 0, "{j}");
+    assert!(!none.exists());
+
+    // A folder without a finished run, and a missing task id: one line each.
+    let err = fails(&run_line(
+        "learner",
+        &format!(
+            "export-expert --run {} --out {} --task-id 1",
+            s(&dir.join("nothing")),
+            s(&none)
+        ),
+    ));
+    assert!(
+        err.contains("policy.bin") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    let err = fails(&run_line(
+        "learner",
+        &format!("export-expert --run {} --out {}", s(&expert_run), s(&none)),
+    ));
+    assert!(err.contains("--task-id"), "{err}");
+}

@@ -10,6 +10,7 @@ pub mod ddpg;
 pub mod domain;
 pub mod explore;
 pub mod files;
+pub mod final_policy;
 pub mod gemm;
 pub mod ipc;
 pub mod limiter;

@@ -375,6 +375,8 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     summary.sequence_gaps = seq.gaps;
     summary.wall_s = wall(&start);
     summary.write(&opts.out.join("summary.json"))?;
+    core.final_policy(config)
+        .save(&opts.out.join(common::final_policy::POLICY_FILE))?;
     tracing::info!(
         "run over: {} episodes, {} transitions, {} updates, {} sequence gaps, {:.1}s",
         summary.episodes,

@@ -2,6 +2,7 @@
 //! reference); with `--fleet NAME` it is the fleet's learner; `learner bench` times updates.
 
 mod bench;
+mod export;
 mod fleet;
 mod report;
 mod run;
@@ -29,6 +30,9 @@ struct Cli {
 enum Command {
     /// Time DDPG updates on one thread with a full replay buffer; last stdout line is JSON.
     Bench(bench::BenchArgs),
+    /// Write the greedy trajectory of a finished run's final policy as expert data when it
+    /// reaches the goal with safety 0 (the method's expert criterion); last stdout line: JSON.
+    ExportExpert(export::ExportArgs),
     /// Aggregate finished runs into summary.json, summary.md and PNG figures.
     Report(report::ReportArgs),
     /// The scaling measurement's cells (`plan`) and its report, model and figure (`report`);
@@ -53,6 +57,7 @@ fn main() -> ExitCode {
         let cli = common::cli::parse::<Cli>();
         match cli.command {
             Some(Command::Bench(args)) => bench::run(&args),
+            Some(Command::ExportExpert(args)) => export::run(&args),
             Some(Command::Report(args)) => report::run(&args),
             Some(Command::Scaling(args)) => scaling::run(&args),
             Some(Command::Watch(args)) => watch::run(&args),

@@ -135,6 +135,17 @@ impl LearnerCore {
         Self::resume(config, Learner::new(config), Vec::new(), 0, 0.0)
     }
 
+    /// The current actor network as the run's final policy (`DIR/policy.bin`).
+    pub fn final_policy(&self, config: &TrainConfig) -> crate::final_policy::FinalPolicy {
+        crate::final_policy::FinalPolicy {
+            domain: config.domain.clone(),
+            actor: self.learner.ddpg.actor.clone(),
+            method: config.method.name().to_string(),
+            seed: config.seed,
+            updates: self.learner.ddpg.updates,
+        }
+    }
+
     /// A core continuing from a checkpoint's parts.
     pub fn resume(
         config: &TrainConfig,

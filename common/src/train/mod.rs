@@ -134,6 +134,9 @@ pub fn run_solo(
     let mut summary = run.core.summary(config, out.measure)?;
     summary.wall_s = run.wall_s;
     summary.write(&out.dir.join("summary.json"))?;
+    run.core
+        .final_policy(config)
+        .save(&out.dir.join(crate::final_policy::POLICY_FILE))?;
     Ok(summary)
 }
 
