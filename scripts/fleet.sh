@@ -15,6 +15,7 @@
 #   fleet.sh kill NAME[@SITE] COMPONENT [--signal KILL|TERM]   (prior, learner, tunnel, actor-3)
 #   fleet.sh restart NAME[@SITE] COMPONENT
 #   fleet.sh scale NAME[@SITE] N
+#   fleet.sh swap-prior NAME[@SITE] new.bin   (the running prior loads, checks and serves it)
 #   fleet.sh down NAME[@SITE]
 #   fleet.sh install-tunnel
 #
@@ -41,7 +42,7 @@ die() {
 }
 
 usage() {
-  sed -n '2,32p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+  sed -n '2,33p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
   exit "${1:-1}"
 }
 
@@ -491,6 +492,20 @@ case "$cmd" in
     actors=$target
     write_conf
     echo "fleet '$name' has $actors actors"
+    ;;
+  swap-prior)
+    load_conf
+    new=${1:-}
+    [[ -n "$new" ]] || die "swap-prior needs the new model's path"
+    [[ -n "$prior_model" ]] || die "fleet '$name' has no prior (method $method)"
+    [[ -f "$new" ]] || die "no prior model at '$new'"
+    alive prior || die "the prior of '$name' is not running: 'fleet.sh restart $name prior' first"
+    new=$(cd "$(dirname "$new")" && pwd)/$(basename "$new")
+    # The prior decides (it loads and checks the file; a refusal is one line, exit 1); a
+    # restarted prior serves the swapped-in model.
+    "$(bin_dir)/prior" swap --fleet "$fleet" --model "$new"
+    prior_model=$new
+    write_conf
     ;;
   down)
     [[ -d "$dir" ]] || die "no fleet '$name' under $runs"

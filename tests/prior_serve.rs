@@ -25,7 +25,7 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
     let mut server = PriorServeChild::spawn(&bin("prior"), &path, &fleet).unwrap();
     let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
     let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
-    client.expect_domain(model.domain.fingerprint());
+    client.expect_domain(model.domain.environment_fingerprint());
     let timeout = Duration::from_secs(5);
     // Raw states with more digits than f32 holds (scaling them in f32 first would round
     // differently), the box's edges and a little outside it.
@@ -81,7 +81,7 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
     );
 
     // an actor of another domain refuses the answers
-    client.expect_domain(Domain::pothole().fingerprint());
+    client.expect_domain(Domain::pothole().environment_fingerprint());
     assert!(client.request(&states[..1], &seeds[..1], timeout).is_err());
     server.stop();
     drop(client);

@@ -49,6 +49,10 @@ impl PriorSource for PatientPrior<'_> {
         }
         Ok(true)
     }
+
+    fn answered_version(&self) -> u64 {
+        self.client.answered_version()
+    }
 }
 
 /// The latest policy: network, version and the learner's counts.
@@ -101,7 +105,7 @@ pub fn run(args: &Args) -> Result<()> {
         )?;
     }
     let mut prior = PriorClient::new(&node, fleet, id)?;
-    prior.expect_domain(args.domain.fingerprint());
+    prior.expect_domain(args.domain.environment_fingerprint());
     prior.set_timeout(Duration::from_millis(args.prior_timeout_ms));
     // The rate limiter's credit (async fleets; a lockstep actor waits for every step's policy).
     // Opened with the other ports, before the first policy: on an actor site the tunnel starts

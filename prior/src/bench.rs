@@ -165,7 +165,7 @@ fn measure_ipc(
     slow: f64,
 ) -> Result<(Vec<Duration>, Vec<BatchFigures>)> {
     let mut client = PriorClient::new(node, fleet, 0)?;
-    client.expect_domain(model.domain.fingerprint());
+    client.expect_domain(model.domain.environment_fingerprint());
     let timeout = Duration::from_secs(2);
     // Connect: the first requests may find no server connection yet.
     let deadline = Instant::now() + Duration::from_secs(10);

@@ -30,6 +30,9 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Serve the prior to a fleet's actors over iceoryx2 request-response.
     Serve(cmd::serve::ServeArgs),
+    /// Make a fleet's running `prior serve` load, check and serve another model (a bad file is
+    /// refused with one line and the old model keeps serving); last stdout line: JSON.
+    Swap(cmd::swap::SwapArgs),
     /// Collect expert state-action pairs into the expert CSV (task,sx,sy,ax,ay; docs/design.md).
     Collect(cmd::collect::CollectArgs),
     /// Train the mixture density prior on expert data (prints train and test NLL).
@@ -47,6 +50,7 @@ fn main() -> ExitCode {
     common::cli::run(|| match common::cli::parse::<Cli>().command {
         Command::Bench(args) => bench::run(&args),
         Command::Serve(args) => cmd::serve::run(&args),
+        Command::Swap(args) => cmd::swap::run(&args),
         Command::Collect(args) => cmd::collect::run(&args),
         Command::Train(args) => cmd::train::run(&args),
         Command::Sample(args) => cmd::sample::run(&args),

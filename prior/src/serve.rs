@@ -4,20 +4,33 @@
 //! scaling, one batched forward pass, the clip to the action box). A sample is a pure function
 //! of (model, state, seed), so answers do not depend on how requests interleave, and equal
 //! `PriorModel::sample` (what `learner --solo` calls) bit for bit.
+//!
+//! Hot swap (`prior swap`, `scripts/fleet.sh swap-prior`): a request on `F/prior/swap` names a
+//! new model file. A helper thread loads and checks it while this loop keeps answering with the
+//! old model; the loop switches between two batches, so every batch is answered by one model
+//! and no request waits for the file. A refused file is answered with its one-line reason and
+//! the old model keeps serving. Every response carries the serving model's version.
 
 use anyhow::{bail, Result};
 use common::domain::Domain;
-use common::ipc::{self, ControlSubscriber, PriorServer, Wake, Waker};
+use common::ipc::{
+    self, ControlSubscriber, PendingSwap, PriorServer, PriorSwapServer, SwapOutcome, Wake, Waker,
+};
 use common::prior_model::PriorModel;
 use std::path::Path;
+use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-/// Refuses a model trained for another domain than the fleet's (`Domain::fingerprint`).
+/// Refuses a model trained for another environment than the fleet's
+/// (`Domain::environment_fingerprint`: any task of the model's environment is served).
 pub fn check_domain(model: &PriorModel, model_path: &Path, fleet_domain: &Domain) -> Result<()> {
-    let (have, want) = (model.domain.fingerprint(), fleet_domain.fingerprint());
+    let (have, want) = (
+        model.domain.environment_fingerprint(),
+        fleet_domain.environment_fingerprint(),
+    );
     if have != want {
         bail!(
-            "{} was trained for domain `{}` (fingerprint {have:016x}) but the fleet runs domain `{}` (fingerprint {want:016x}): train a prior for the fleet's domain (`prior train --domain ...`) or start the fleet with the model's domain",
+            "{} was trained for domain `{}` (environment fingerprint {have:016x}) but the fleet runs domain `{}` (environment fingerprint {want:016x}): train a prior for the fleet's domain (`prior train --domain ...`) or start the fleet with the model's domain",
             model_path.display(),
             model.domain.name(),
             fleet_domain.name()
@@ -26,9 +39,27 @@ pub fn check_domain(model: &PriorModel, model_path: &Path, fleet_domain: &Domain
     Ok(())
 }
 
-pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result<()> {
+/// Loads and checks a replacement: a valid model file of this build (magic, kind, format
+/// version, checksum, dimensions, architecture, finite weights: `PriorModel::load`) for the
+/// serving model's environment.
+fn load_replacement(path: &Path, serving: &Domain) -> Result<PriorModel> {
+    let m = PriorModel::load(path)?;
+    check_domain(&m, path, serving)?;
+    Ok(m)
+}
+
+/// A swap in progress: the request, waiting for its helper thread's result.
+struct Loading {
+    request: PendingSwap,
+    result: mpsc::Receiver<Result<PriorModel>>,
+}
+
+pub fn run(model: PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result<()> {
+    let mut model = model;
     let node = ipc::open_node(fleet, 0, "prior")?;
-    let mut server = PriorServer::new(&node, fleet, model.domain.fingerprint())?;
+    let mut server = PriorServer::new(&node, fleet, model.domain.environment_fingerprint())?;
+    server.set_model_version(model.version);
+    let mut swaps = PriorSwapServer::new(&node, fleet)?;
     let mut control = ControlSubscriber::new(&node, fleet)?;
     // No spin inside the waker: the loop below spins on the request port itself.
     let waker = Waker::new(Duration::ZERO)?;
@@ -37,17 +68,64 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
         fleet,
         components = model.mdn.components,
         domain = model.domain.name(),
+        version = model.version,
         "prior serving"
     );
     let mut served = 0u64;
     let mut states: Vec<[f64; 2]> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
     let mut seeds: Vec<u64> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
     let mut last_answer = Instant::now();
+    let mut loading: Option<Loading> = None;
     loop {
         // A busy prior may never wait: look for a termination request every round too.
         if ipc::termination_requested() {
             tracing::info!("termination requested: {served} samples served");
             return Ok(());
+        }
+        // Between two batches: finish a swap whose file is loaded, or start the next one.
+        if let Some(l) = loading.take() {
+            match l.result.try_recv() {
+                Ok(Ok(new)) => {
+                    tracing::info!(
+                        "swapped the model: version {} -> {} ({}), after {served} samples",
+                        model.version,
+                        new.version,
+                        l.request.path
+                    );
+                    model = new;
+                    server.set_model_version(model.version);
+                    l.request.reply(&SwapOutcome::Accepted {
+                        version: model.version,
+                    })?;
+                }
+                Ok(Err(e)) => {
+                    let reason = format!("{e:#}");
+                    tracing::warn!(
+                        "swap refused, version {} keeps serving: {reason}",
+                        model.version
+                    );
+                    l.request.reply(&SwapOutcome::Refused {
+                        reason,
+                        serving_version: model.version,
+                    })?;
+                }
+                Err(mpsc::TryRecvError::Empty) => loading = Some(l),
+                Err(mpsc::TryRecvError::Disconnected) => bail!("the model loader thread died"),
+            }
+        }
+        if loading.is_none() {
+            if let Some(request) = swaps.next(model.version)? {
+                let (tx, rx) = mpsc::channel();
+                let path = std::path::PathBuf::from(&request.path);
+                let serving = model.domain.clone();
+                std::thread::spawn(move || {
+                    let _ = tx.send(load_replacement(&path, &serving));
+                });
+                loading = Some(Loading {
+                    request,
+                    result: rx,
+                });
+            }
         }
         let held = server.drain()?;
         if held > 0 {
@@ -84,10 +162,13 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
             std::thread::yield_now();
             continue;
         }
-        match waker.wait(
-            &[server.listener(), control.listener()],
-            Duration::from_secs(1),
-        )? {
+        // While a file loads, look back soon (the loader thread does not notify).
+        let wait = if loading.is_some() {
+            Duration::from_millis(1)
+        } else {
+            Duration::from_secs(1)
+        };
+        match waker.wait(&[server.listener(), control.listener()], wait)? {
             Wake::Terminate => {
                 tracing::info!("termination requested: {served} samples served");
                 return Ok(());

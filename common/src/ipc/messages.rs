@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 6;
+pub const SCHEMA_VERSION: u32 = 7;
 pub use crate::domain::{ACTION_DIM, STATE_DIM};
 
 /// First field of every message: what the sender was built for.
@@ -100,9 +100,12 @@ pub struct PriorResponse {
     pub _pad: u32,
     /// The request's `request_id`.
     pub request_id: u64,
-    /// `Domain::fingerprint` of the domain the serving model was trained for: an actor of
-    /// another domain refuses the answer.
+    /// `Domain::environment_fingerprint` of the domain the serving model was trained for
+    /// (its environment, whatever its task): an actor of another environment refuses the answer.
     pub domain_fingerprint: u64,
+    /// `PriorModel::version` of the model that answered (it changes when `prior swap` swaps
+    /// the served model).
+    pub model_version: u64,
     /// `PriorModel::sample` of each state: clipped to `[-1, 1]^2`, and exact in f32 (the
     /// model's f32 sample, clipped), so widening gives solo's f64 action bit for bit.
     pub actions: [[f32; ACTION_DIM]; MAX_PRIOR_BATCH],
@@ -178,6 +181,11 @@ pub struct Episode {
     /// Seconds the actor waited for rate-limiter credit during the episode.
     #[serde(skip)]
     pub held_s: f64,
+    /// `PriorModel::version` of the prior that answered most of the episode's prior samples
+    /// (ties go to the newer version); in an episode without prior answers, the version of the
+    /// actor's last answer (0: none yet, or no prior). Absent in files of older builds.
+    #[serde(default)]
+    pub prior_version: u64,
 }
 
 /// Most transitions one [`Experience`] message carries.
@@ -355,6 +363,44 @@ pub struct Control {
     pub _pad: u32,
 }
 
+/// Longest model path a [`PriorSwap`] carries, in bytes.
+pub const MAX_SWAP_PATH: usize = 512;
+/// Longest refusal a [`PriorSwapReply`] carries, in bytes (a longer one is cut at a char
+/// boundary).
+pub const MAX_SWAP_MESSAGE: usize = 512;
+
+/// `prior swap` -> prior: load the model at `path`, check it and serve it from the next request on.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("mdnp::PriorSwap")]
+pub struct PriorSwap {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// Valid bytes of `path` (UTF-8, 1..=MAX_SWAP_PATH).
+    pub path_len: u32,
+    /// Zero.
+    pub _pad: u32,
+    /// The new model's path, as the prior process can open it (absolute).
+    pub path: [u8; MAX_SWAP_PATH],
+}
+
+/// Prior -> `prior swap`: whether the new model is served now, and why not.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[type_name("mdnp::PriorSwapReply")]
+pub struct PriorSwapReply {
+    /// Schema and dimensions of the sender.
+    pub header: MsgHeader,
+    /// 1: the new model answers every later request; 0: refused, the old one keeps serving.
+    pub accepted: u32,
+    /// Valid bytes of `message` (UTF-8).
+    pub message_len: u32,
+    /// The version served after the request (the new one when accepted, else the old one).
+    pub serving_version: u64,
+    /// Empty when accepted; else the one-line reason.
+    pub message: [u8; MAX_SWAP_MESSAGE],
+}
+
 /// Learner -> actors with [`FLAG_ACKED`]: every message of `(actor, incarnation)` below
 /// `next_seq` has been taken. Cumulative, so a lost or overwritten ack costs nothing.
 #[repr(C)]
@@ -416,13 +462,15 @@ pub struct Credit {
 const _: () = {
     assert!(std::mem::size_of::<MsgHeader>() == 16);
     assert!(std::mem::size_of::<Transition>() == 36);
-    assert!(std::mem::size_of::<Episode>() == 88);
-    assert!(std::mem::size_of::<Experience>() == 72 + 36 * MAX_TRANSITIONS_PER_MSG + 88);
+    assert!(std::mem::size_of::<Episode>() == 96);
+    assert!(std::mem::size_of::<Experience>() == 72 + 36 * MAX_TRANSITIONS_PER_MSG + 96);
     assert!(std::mem::size_of::<CreditHeader>() == 32);
     assert!(std::mem::size_of::<Credit>() == 24);
     assert!(std::mem::size_of::<Ack>() == 32);
     assert!(std::mem::size_of::<PriorRequest>() == 32 + 24 * MAX_PRIOR_BATCH);
-    assert!(std::mem::size_of::<PriorResponse>() == 40 + 8 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorResponse>() == 48 + 8 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorSwap>() == 24 + MAX_SWAP_PATH);
+    assert!(std::mem::size_of::<PriorSwapReply>() == 32 + MAX_SWAP_MESSAGE);
     assert!(std::mem::size_of::<PolicyHeader>() == 120);
     assert!(std::mem::size_of::<Control>() == 24);
 };

@@ -29,6 +29,7 @@
 //! F/learner/wake         event              notifies (after send)    listens                 -
 //! F/prior                request-response   PriorClient              -                       PriorServer
 //! F/prior/wake           event              notifies (after request) -                       listens
+//! F/prior/swap           request-response   (`prior swap` client)    -                       PriorSwapServer
 //! F/actor/{i}/wake       event              listens (own id)         -                       notifies actor i after responding
 //! F/policy               pub/sub [f32]+hdr  PolicySubscriber         PolicyPublisher         -
 //!                        history 1
@@ -74,6 +75,7 @@ mod messages;
 mod prior;
 mod seq;
 mod services;
+mod swap;
 mod waker;
 
 pub use broadcast::*;
@@ -83,4 +85,5 @@ pub use messages::*;
 pub use prior::*;
 pub use seq::*;
 pub use services::*;
+pub use swap::*;
 pub use waker::*;

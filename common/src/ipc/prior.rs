@@ -34,6 +34,8 @@ pub struct PriorClient {
     actions: Vec<[f32; ACTION_DIM]>,
     /// How long a request as the actor core's [`PriorSource`] waits for its answer.
     timeout: Duration,
+    /// `PriorResponse::model_version` of the last answer (0 before the first).
+    answered_version: u64,
 }
 
 /// How long an actor waits for a prior answer before falling back (`actor --prior-timeout-ms`).
@@ -65,6 +67,7 @@ impl PriorClient {
             expect_domain: None,
             actions: Vec::with_capacity(MAX_PRIOR_BATCH),
             timeout: DEFAULT_PRIOR_TIMEOUT,
+            answered_version: 0,
         })
     }
 
@@ -82,8 +85,13 @@ impl PriorClient {
         self.spin = spin;
     }
 
-    /// Refuse answers of a prior whose model was trained for another domain than the one with
-    /// this `Domain::fingerprint`.
+    /// The model version of the last answer (`PriorResponse::model_version`; 0 before one).
+    pub fn answered_version(&self) -> u64 {
+        self.answered_version
+    }
+
+    /// Refuse answers of a prior whose model was trained for another environment than the one
+    /// with this `Domain::environment_fingerprint`.
     pub fn expect_domain(&mut self, fingerprint: u64) {
         self.expect_domain = Some(fingerprint);
     }
@@ -163,6 +171,7 @@ impl PriorClient {
                     } else {
                         0.8 * self.recent_s + 0.2 * took
                     };
+                    self.answered_version = r.model_version;
                     self.actions.clear();
                     self.actions.extend_from_slice(&r.actions[..n]);
                     return Ok(Some(&self.actions));
@@ -202,6 +211,7 @@ pub struct PriorServer {
     pending: Vec<PriorActive>,
     notifiers: HashMap<u32, Notifier<Ipc>>,
     domain_fingerprint: u64,
+    model_version: u64,
 }
 
 impl PriorServer {
@@ -221,7 +231,13 @@ impl PriorServer {
             pending: Vec::new(),
             notifiers: HashMap::new(),
             domain_fingerprint,
+            model_version: 0,
         })
+    }
+
+    /// The model version every later response carries (`PriorResponse::model_version`).
+    pub fn set_model_version(&mut self, version: u64) {
+        self.model_version = version;
     }
 
     /// Receives every pending request (validated). Returns how many are now held; they stay
@@ -282,6 +298,7 @@ impl PriorServer {
             msg.count = req.count;
             msg.request_id = req.request_id;
             msg.domain_fingerprint = self.domain_fingerprint;
+            msg.model_version = self.model_version;
             fill(i, &req, &mut msg.actions[..n]);
             // SAFETY: zero() initialised the whole payload.
             let response = unsafe { response.assume_init() };
@@ -331,5 +348,9 @@ impl PriorSource for PriorClient {
             }
             None => Ok(false),
         }
+    }
+
+    fn answered_version(&self) -> u64 {
+        self.answered_version
     }
 }

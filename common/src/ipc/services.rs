@@ -43,6 +43,10 @@ impl Services {
     pub fn prior_wake(&self) -> String {
         format!("{}/prior/wake", self.fleet)
     }
+    /// `F/prior/swap`: request-response, `prior swap` -> prior (the model to serve next).
+    pub fn prior_swap(&self) -> String {
+        format!("{}/prior/swap", self.fleet)
+    }
     /// `F/actor/{id}/wake`: event, the prior notifies after answering actor `id`.
     pub fn actor_wake(&self, id: u32) -> String {
         format!("{}/actor/{id}/wake", self.fleet)

@@ -24,6 +24,11 @@ pub trait PriorSource {
     /// pure function of model, state and seed); returns false when no answer came in time,
     /// and the caller then uses the baseline's action for these steps.
     fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool>;
+
+    /// `PriorModel::version` of the model that gave the last answer (0: unknown).
+    fn answered_version(&self) -> u64 {
+        0
+    }
 }
 
 /// The prior in this process (its own domain scaling and clip).
@@ -31,6 +36,10 @@ impl PriorSource for &PriorModel {
     fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool> {
         out.copy_from_slice(&self.sample_batch(states, seeds));
         Ok(true)
+    }
+
+    fn answered_version(&self) -> u64 {
+        self.version
     }
 }
 
@@ -80,6 +89,9 @@ pub struct ActorCore {
     prior_actions: Vec<[f64; ACTION_DIM]>,
     /// Prior samples per exploratory step (1, or 1 + the shield's redraws).
     prior_candidates: usize,
+    /// The model version of the prior's last answer (0 before one): the `prior_version` of an
+    /// episode without prior samples.
+    last_prior_version: u64,
 }
 
 /// What every actor of a run shares: the run's identity and exploration parameters.
@@ -129,6 +141,7 @@ impl ActorCore {
             prior_slots: Vec::with_capacity(n),
             prior_actions: Vec::with_capacity(n),
             prior_candidates: run.prior_candidates(),
+            last_prior_version: 0,
         }
     }
 
@@ -224,7 +237,10 @@ impl ActorCore {
                 bail!("the prior answered a non-finite action {a:?}: its model is broken");
             }
             let c = self.prior_candidates;
+            let version = prior.answered_version();
+            self.last_prior_version = version;
             for (k, &i) in self.prior_slots.iter().enumerate() {
+                self.envs[i].prior_versions.count(version);
                 let env = &self.envs[i];
                 let mine = &self.prior_actions[k * c..(k + 1) * c];
                 let shield = env.shield.then_some((&env.env.domain, env.env.state));
@@ -246,7 +262,11 @@ impl ActorCore {
     pub fn step(&mut self, policy_updates: u64, out: &mut Vec<Acted>) -> Result<()> {
         for ((env, &action), &source) in self.envs.iter_mut().zip(&self.actions).zip(&self.sources)
         {
-            out.push(env.apply(action, source, policy_updates)?);
+            let mut acted = env.apply(action, source, policy_updates)?;
+            if let Some(e) = acted.episode.as_mut().filter(|e| e.prior_version == 0) {
+                e.prior_version = self.last_prior_version;
+            }
+            out.push(acted);
         }
         Ok(())
     }
@@ -263,7 +283,30 @@ struct ActorEnv {
     /// Episodes finished by this copy.
     episodes_done: u64,
     current: Episode,
+    /// Prior answers of the current episode by model version.
+    prior_versions: VersionCounts,
     recorder: Option<TrajectoryWriter>,
+}
+
+/// How many prior answers each model version gave (versions only change by a swap, so a few).
+#[derive(Debug, Default)]
+struct VersionCounts(Vec<(u64, u32)>);
+
+impl VersionCounts {
+    fn count(&mut self, version: u64) {
+        match self.0.iter_mut().find(|(v, _)| *v == version) {
+            Some((_, n)) => *n += 1,
+            None => self.0.push((version, 1)),
+        }
+    }
+
+    /// The version of most answers, the newer on a tie; 0 without answers.
+    fn most(&self) -> u64 {
+        self.0
+            .iter()
+            .max_by_key(|(v, n)| (*n, *v))
+            .map_or(0, |(v, _)| *v)
+    }
 }
 
 impl ActorEnv {
@@ -284,6 +327,7 @@ impl ActorEnv {
             eps: 0.0,
             episodes_done: 0,
             current: blank_episode(actor, 1),
+            prior_versions: VersionCounts::default(),
             recorder: None,
         }
     }
@@ -293,6 +337,7 @@ impl ActorEnv {
         self.current = blank_episode(self.actor, self.episodes_done + 1);
         self.current.eps = eps;
         self.current.policy_version = policy_version;
+        self.prior_versions = VersionCounts::default();
     }
 
     fn scaled_state(&self) -> [f32; 2] {
@@ -320,6 +365,7 @@ impl ActorEnv {
         }
         self.episodes_done += 1;
         self.current.reached_goal = step.terminated as u32;
+        self.current.prior_version = self.prior_versions.most();
         self.env.reset();
         Ok(Acted {
             transition,
@@ -361,4 +407,23 @@ fn transition(step: &Step, explored: bool, policy_updates: u64) -> Transition {
 pub fn greedy_action(actor: &Mlp<f32>, scaled_state: [f32; 2], noise: [f64; 2]) -> [f64; 2] {
     let a = crate::ddpg::act_with(actor, scaled_state);
     clip_action([a[0] as f64 + noise[0], a[1] as f64 + noise[1]])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::VersionCounts;
+
+    #[test]
+    fn the_version_of_most_answers_wins_and_a_tie_goes_to_the_newer() {
+        let mut c = VersionCounts::default();
+        assert_eq!(c.most(), 0);
+        for v in [1, 1, 2] {
+            c.count(v);
+        }
+        assert_eq!(c.most(), 1);
+        c.count(2);
+        assert_eq!(c.most(), 2);
+        c.count(1);
+        assert_eq!(c.most(), 1);
+    }
 }

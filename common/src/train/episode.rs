@@ -108,7 +108,7 @@ mod tests {
     fn episodes_round_trip_through_the_csv_with_the_documented_columns() {
         assert_eq!(
             EpisodesWriter::columns().join(","),
-            "actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s"
+            "actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s,prior_version"
         );
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("episodes.csv");

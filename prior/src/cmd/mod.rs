@@ -5,4 +5,5 @@ pub mod evaluate;
 pub mod plot;
 pub mod sample;
 pub mod serve;
+pub mod swap;
 pub mod train;

@@ -35,5 +35,5 @@ pub fn run(args: &ServeArgs) -> Result<()> {
     if let Some(d) = &domain {
         serve::check_domain(&m, &model, d)?;
     }
-    serve::run(&m, &fleet, ready_file.as_deref())
+    serve::run(m, &fleet, ready_file.as_deref())
 }
