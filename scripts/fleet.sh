@@ -6,7 +6,7 @@
 #
 #   fleet.sh up NAME --domain D --method cap|ddpg --actors N [--prior prior.bin] [--episodes E]
 #                    [--seed S] [--lockstep] [--pin] [--envs M] [--listen|--connect ENDPOINT]
-#                    [--ack-window W] [--step-cost C] [-- extra learner flags]
+#                    [--ack-window W] [--step-cost C] [--keep-prior] [-- extra learner flags]
 #   fleet.sh join NAME@SITE --connect ENDPOINT --domain D --actors N --first-id K
 #                    [--prior prior.bin] [--envs M] [--ack-window W] [--listen ENDPOINT]
 #                    [--step-cost C]
@@ -16,6 +16,8 @@
 #   fleet.sh restart NAME[@SITE] COMPONENT
 #   fleet.sh scale NAME[@SITE] N
 #   fleet.sh swap-prior NAME[@SITE] new.bin   (the running prior loads, checks and serves it)
+#   fleet.sh rerun NAME --domain D [--seed S] [--episodes E]   (--keep-prior fleets: a new run
+#                    of learner and actors with the running prior; the last run's files go)
 #   fleet.sh down NAME[@SITE]
 #   fleet.sh install-tunnel
 #
@@ -42,7 +44,7 @@ die() {
 }
 
 usage() {
-  sed -n '2,33p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+  sed -n '2,35p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
   exit "${1:-1}"
 }
 
@@ -114,6 +116,7 @@ start() {
   case "$comp" in
     prior)
       args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet" --domain "$domain")
+      [[ "${keep_prior:-0}" == 1 ]] && args+=(--keep-serving)
       ;;
     learner)
       args=("$bin/learner" --fleet "$fleet" --domain "$domain" --method "$method" --episodes "$episodes"
@@ -236,7 +239,7 @@ write_conf() {
       "$domain" "$method" "$actors" "$prior_model" "$episodes"
     printf 'seed=%q\nlockstep=%q\npin=%q\nenvs=%q\n' "$seed" "$lockstep" "$pin" "$envs"
     printf 'first_id=%q\nack_window=%q\nmeasure_prior=%q\n' "$first_id" "$ack_window" "${measure_prior:-}"
-    printf 'step_cost=%q\n' "$step_cost"
+    printf 'step_cost=%q\nkeep_prior=%q\n' "$step_cost" "${keep_prior:-0}"
     conf_array listen "${listen[@]}"
     conf_array connect "${connect[@]}"
     if ((${#learner_extra[@]})); then
@@ -283,7 +286,7 @@ if [[ "$name" == *@* ]]; then
 fi
 [[ "$cmd" == join && -z "$site" ]] && die "join needs NAME@SITE (the site names this host's iceoryx2 system)"
 # Defaults of fleets whose fleet.conf predates these settings.
-first_id=0 ack_window=0 listen=() connect=() step_cost=""
+first_id=0 ack_window=0 listen=() connect=() step_cost="" keep_prior=0
 
 case "$cmd" in
   up)
@@ -304,6 +307,7 @@ case "$cmd" in
         --connect) connect+=("$2"); shift 2 ;;
         --ack-window) ack_window=$2; shift 2 ;;
         --step-cost) step_cost=$2; shift 2 ;;
+        --keep-prior) keep_prior=1; shift ;;
         --) shift; learner_extra=("$@"); break ;;
         *) die "unknown flag '$1' for up (see fleet.sh --help)" ;;
       esac
@@ -492,6 +496,37 @@ case "$cmd" in
     actors=$target
     write_conf
     echo "fleet '$name' has $actors actors"
+    ;;
+  rerun)
+    load_conf
+    [[ -z "$site" ]] || die "rerun starts a learner: run it on the learner's host"
+    [[ "${keep_prior:-0}" == 1 ]] || die "fleet '$name' was not started with --keep-prior (its prior ends with each run)"
+    while (($#)); do
+      case "$1" in
+        --domain) domain=$2; shift 2 ;;
+        --seed) seed=$2; shift 2 ;;
+        --episodes) episodes=$2; shift 2 ;;
+        *) die "unknown flag '$1' for rerun (see fleet.sh --help)" ;;
+      esac
+    done
+    [[ -f "$domain" ]] && domain=$(cd "$(dirname "$domain")" && pwd)/$(basename "$domain")
+    alive learner && die "the learner of '$name' is still running: 'fleet.sh wait $name' first"
+    alive prior || die "the prior of '$name' is not running: 'fleet.sh restart $name prior' first"
+    for ((i = first_id; i < first_id + actors; i++)); do
+      alive "actor-$i" && die "actor-$i of '$name' is still running: 'fleet.sh wait $name' first"
+    done
+    # The last run's results go (a checkpoint would make the new learner resume it).
+    rm -f "$dir/episodes.csv" "$dir/summary.json" "$dir/policy.bin" "$dir/learner.ckpt"
+    write_conf
+    start learner
+    await_ready learner
+    new=()
+    for ((i = first_id; i < first_id + actors; i++)); do
+      start "actor-$i"
+      new+=("actor-$i")
+    done
+    await_ready "${new[@]}"
+    echo "fleet '$name': a new run on $domain (seed $seed, $episodes episodes)"
     ;;
   swap-prior)
     load_conf

@@ -54,7 +54,13 @@ struct Loading {
     result: mpsc::Receiver<Result<PriorModel>>,
 }
 
-pub fn run(model: PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result<()> {
+/// Serves until termination, or until the learner ends the run unless `keep_serving`.
+pub fn run(
+    model: PriorModel,
+    fleet: &str,
+    ready_file: Option<&Path>,
+    keep_serving: bool,
+) -> Result<()> {
     let mut model = model;
     let node = ipc::open_node(fleet, 0, "prior")?;
     let mut server = PriorServer::new(&node, fleet, model.domain.environment_fingerprint())?;
@@ -150,7 +156,8 @@ pub fn run(model: PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result<
             last_answer = Instant::now();
             continue;
         }
-        if control.stop_requested()? {
+        // (read even when kept serving, so no old stop piles up)
+        if control.stop_requested()? && !keep_serving {
             tracing::info!("the learner ended the run: {served} samples served");
             return Ok(());
         }

@@ -22,6 +22,10 @@ pub struct ServeArgs {
     /// another domain is refused. fleet.sh passes it.
     #[arg(long, value_parser = common::cli::parse_domain)]
     pub domain: Option<Domain>,
+    /// Keep serving when a learner ends its run (stop on SIGTERM only): one prior serves the
+    /// fleet's successive runs (`fleet.sh up --keep-prior`, `fleet.sh rerun`).
+    #[arg(long)]
+    pub keep_serving: bool,
 }
 
 pub fn run(args: &ServeArgs) -> Result<()> {
@@ -30,10 +34,11 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         fleet,
         ready_file,
         domain,
+        keep_serving,
     } = args.clone();
     let m = PriorModel::load(&model)?;
     if let Some(d) = &domain {
         serve::check_domain(&m, &model, d)?;
     }
-    serve::run(m, &fleet, ready_file.as_deref())
+    serve::run(m, &fleet, ready_file.as_deref(), keep_serving)
 }
