@@ -21,8 +21,9 @@ pub struct ExportArgs {
     /// The `task` id of the pairs.
     #[arg(long, conflicts_with = "after")]
     task_id: Option<u32>,
-    /// The expert data these pairs will join: their task id is one more than its highest.
-    #[arg(long)]
+    /// The expert data these pairs will join (comma-separated files): their task id is one
+    /// more than the highest there.
+    #[arg(long, value_delimiter = ',')]
     after: Vec<PathBuf>,
 }
 

@@ -2,6 +2,7 @@
 //! reference); with `--fleet NAME` it is the fleet's learner; `learner bench` times updates.
 
 mod bench;
+mod continual;
 mod export;
 mod fleet;
 mod report;
@@ -30,6 +31,8 @@ struct Cli {
 enum Command {
     /// Time DDPG updates on one thread with a full replay buffer; last stdout line is JSON.
     Bench(bench::BenchArgs),
+    /// The continual experiment's task plan and its report (scripts/continual.sh runs both).
+    Continual(continual::ContinualArgs),
     /// Write the greedy trajectory of a finished run's final policy as expert data when it
     /// reaches the goal with safety 0 (the method's expert criterion); last stdout line: JSON.
     ExportExpert(export::ExportArgs),
@@ -57,6 +60,7 @@ fn main() -> ExitCode {
         let cli = common::cli::parse::<Cli>();
         match cli.command {
             Some(Command::Bench(args)) => bench::run(&args),
+            Some(Command::Continual(args)) => continual::run(&args),
             Some(Command::ExportExpert(args)) => export::run(&args),
             Some(Command::Report(args)) => report::run(&args),
             Some(Command::Scaling(args)) => scaling::run(&args),
