@@ -322,3 +322,112 @@ fn export_expert_keeps_only_a_safe_trajectory_to_the_goal_with_a_new_task_id() {
     ));
     assert!(err.contains("--task-id"), "{err}");
 }
+
+#[test]
+fn continual_plan_is_seeded_and_report_aggregates_the_three_arms() {
+    let dir = WorkDir::new("continual");
+    let exp = dir.join("exp");
+    let plan = |out: &std::path::Path| {
+        ok(&run_line(
+            "learner",
+            &format!(
+                "continual plan --domain pothole --tasks 2 --seeds 2 --out {}",
+                s(out)
+            ),
+        ))
+    };
+    plan(&exp);
+    let again = dir.join("again");
+    plan(&again);
+    let task = |root: &std::path::Path, name: &str| {
+        std::fs::read_to_string(root.join("tasks").join(name)).unwrap()
+    };
+    assert_eq!(task(&exp, "s1-t2.toml"), task(&again, "s1-t2.toml"));
+    assert_ne!(task(&exp, "s0-t1.toml"), task(&exp, "s0-t2.toml"));
+    assert_ne!(task(&exp, "s0-t1.toml"), task(&exp, "s1-t1.toml"));
+    // Every planned task is a valid pothole task.
+    let d = common::domain::Domain::from_path(&exp.join("tasks/s1-t1.toml")).unwrap();
+    assert!(d.same_environment(&common::domain::Domain::pothole()));
+    assert!(d.task_point_ok(d.task.start) && d.task_point_ok(d.task.goal));
+
+    // Tiny runs in every arm's place (the report reads summaries, episodes and exports).
+    let mut jumpstarts = std::collections::HashMap::new();
+    for (i, arm) in ["continual", "frozen", "ddpg"].iter().enumerate() {
+        for seed in 0..2 {
+            for k in 1..=2 {
+                let run_dir = exp.join(arm).join(format!("s{seed}-t{k}"));
+                let out = ok(&run_line("learner", &format!("--solo --domain {} --method ddpg --episodes 2 --warmup 64 --seed {} --out {}", s(&exp.join(format!("tasks/s{seed}-t{k}.toml"))), 10 * i + 3 * seed + k, s(&run_dir))));
+                let summary: serde_json::Value =
+                    serde_json::from_str(out.lines().last().unwrap()).unwrap();
+                jumpstarts.insert(
+                    (arm.to_string(), seed, k),
+                    summary["jumpstart"].as_f64().unwrap(),
+                );
+                if *arm == "continual" {
+                    let export = ok(&run_line(
+                        "learner",
+                        &format!(
+                            "export-expert --run {} --out {} --task-id 1",
+                            s(&run_dir),
+                            s(&run_dir.join("pairs.csv"))
+                        ),
+                    ));
+                    std::fs::write(run_dir.join("export.json"), export.lines().last().unwrap())
+                        .unwrap();
+                }
+            }
+        }
+    }
+    let report = dir.join("report");
+    let md = ok(&run_line(
+        "learner",
+        &format!("continual report --dir {} --out {}", s(&exp), s(&report)),
+    ));
+    assert!(md.contains("| 2 |"), "{md}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("continual.json")).unwrap())
+            .unwrap();
+    let cells = j["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 3 * 3 * 2);
+    let cell = cells
+        .iter()
+        .find(|c| c["arm"] == "frozen" && c["metric"] == "jumpstart" && c["task"] == 2)
+        .unwrap();
+    let want = (jumpstarts[&("frozen".to_string(), 0, 2)]
+        + jumpstarts[&("frozen".to_string(), 1, 2)])
+        / 2.0;
+    assert!(
+        (cell["stats"]["mean"].as_f64().unwrap() - want).abs() < 1e-9,
+        "{cell}"
+    );
+    // Later tasks: per seed the difference at task 2 (the only later task), then the mean.
+    let later = j["later_tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|l| l["metric"] == "jumpstart" && l["a"] == "continual" && l["b"] == "frozen")
+        .unwrap();
+    let d: f64 = (0..2)
+        .map(|s| {
+            jumpstarts[&("continual".to_string(), s, 2)] - jumpstarts[&("frozen".to_string(), s, 2)]
+        })
+        .sum::<f64>()
+        / 2.0;
+    assert!(
+        (later["stats"]["mean"].as_f64().unwrap() - d).abs() < 1e-9,
+        "{later}"
+    );
+    for stem in ["jumpstart", "safety_first10", "explore_safety"] {
+        assert!(report.join(format!("continual_{stem}.png")).exists());
+    }
+    // A missing run is named.
+    std::fs::remove_file(exp.join("ddpg/s1-t2/summary.json")).unwrap();
+    let err = fails(&run_line(
+        "learner",
+        &format!("continual report --dir {} --out {}", s(&exp), s(&report)),
+    ));
+    assert!(
+        err.contains("s1-t2") && err.contains("summary.json"),
+        "{err}"
+    );
+}
