@@ -7,8 +7,8 @@
 mod support;
 
 use support::{
-    episodes, fails, ok, run_line, s, summary, tiny_prior, tiny_prior_for, Fleet, FleetSpec,
-    WorkDir,
+    episodes, episodes_but_wall_time, fails, ok, run_line, s, summary, tiny_prior, tiny_prior_for,
+    Fleet, FleetSpec, WorkDir,
 };
 
 #[test]
@@ -118,4 +118,78 @@ fn swap_prior_needs_a_running_prior_and_an_existing_file() {
         ),
     ));
     assert!(err.contains("no prior serves"), "{err}");
+}
+
+#[test]
+fn a_kept_prior_serves_the_next_run_on_a_new_task_with_the_swapped_model_as_solo_would() {
+    let dir = WorkDir::new("rerun");
+    let first = dir.join("first.toml");
+    std::fs::write(&first, "base = \"cross\"\nmax_steps = 40\n").unwrap();
+    // Another task of the same environment.
+    let second = dir.join("second.toml");
+    std::fs::write(
+        &second,
+        "base = \"cross\"\nmax_steps = 40\nstart = [28.0, 2.0]\ngoal = [28.0, 54.0]\n",
+    )
+    .unwrap();
+    let v1 = tiny_prior_for(&dir, s(&first));
+    let v2 = dir.join("v2.bin");
+    ok(&run_line(
+        "prior",
+        &format!(
+            "train --data {} --domain {} --components 2 --init {v1} --out {} --epochs 2",
+            s(&dir.join("cross.csv")),
+            s(&first),
+            s(&v2)
+        ),
+    ));
+    let fleet = Fleet::up(
+        &dir,
+        "rerun",
+        &[
+            "--domain",
+            s(&first),
+            "--method",
+            "cap",
+            "--prior",
+            &v1,
+            "--episodes",
+            "6",
+            "--seed",
+            "3",
+            "--lockstep",
+            "--keep-prior",
+        ],
+    );
+    ok(&fleet.run("wait", &[]));
+    let prior_pid = std::fs::read_to_string(fleet.dir().join("prior.pid")).unwrap();
+    let first_run = episodes(&fleet.dir().join("episodes.csv"));
+    assert!(first_run.iter().all(|e| e.prior_version == 1));
+    ok(&fleet.run("swap-prior", &[s(&v2)]));
+    ok(&fleet.run("rerun", &["--domain", s(&second), "--seed", "4"]));
+    ok(&fleet.run("wait", &[]));
+    // The same prior process served both runs.
+    assert_eq!(
+        std::fs::read_to_string(fleet.dir().join("prior.pid")).unwrap(),
+        prior_pid
+    );
+    assert!(!fleet.dir().join("prior.exit").exists());
+    let fleet_run = episodes_but_wall_time(&fleet.dir().join("episodes.csv"));
+    assert!(fleet_run.iter().all(|e| e.prior_version == 2));
+    // The lockstep run equals a solo run of the new task with the swapped-in model.
+    let solo = dir.join("solo");
+    ok(&run_line(
+        "learner",
+        &format!(
+            "--solo --domain {} --method cap --prior {} --episodes 6 --seed 4 --out {}",
+            s(&second),
+            s(&v2),
+            s(&solo)
+        ),
+    ));
+    assert_eq!(
+        fleet_run,
+        episodes_but_wall_time(&solo.join("episodes.csv"))
+    );
+    fleet.down_leaving_no_shared_memory();
 }
