@@ -530,16 +530,16 @@ case "$cmd" in
     ;;
   swap-prior)
     load_conf
-    new=${1:-}
-    [[ -n "$new" ]] || die "swap-prior needs the new model's path"
+    model=${1:-}
+    [[ -n "$model" ]] || die "swap-prior needs the new model's path"
     [[ -n "$prior_model" ]] || die "fleet '$name' has no prior (method $method)"
-    [[ -f "$new" ]] || die "no prior model at '$new'"
+    [[ -f "$model" ]] || die "no prior model at '$model'"
     alive prior || die "the prior of '$name' is not running: 'fleet.sh restart $name prior' first"
-    new=$(cd "$(dirname "$new")" && pwd)/$(basename "$new")
+    model=$(cd "$(dirname "$model")" && pwd)/$(basename "$model")
     # The prior decides (it loads and checks the file; a refusal is one line, exit 1); a
     # restarted prior serves the swapped-in model.
-    "$(bin_dir)/prior" swap --fleet "$fleet" --model "$new"
-    prior_model=$new
+    "$(bin_dir)/prior" swap --fleet "$fleet" --model "$model"
+    prior_model=$model
     write_conf
     ;;
   down)
