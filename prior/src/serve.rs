@@ -19,7 +19,7 @@ use common::ipc::{
 use common::prior_model::PriorModel;
 use std::path::Path;
 use std::sync::mpsc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Refuses a model trained for another environment than the fleet's
 /// (`Domain::environment_fingerprint`: any task of the model's environment is served).
@@ -80,8 +80,10 @@ pub fn run(
     let mut served = 0u64;
     let mut states: Vec<[f64; 2]> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
     let mut seeds: Vec<u64> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
-    let mut last_answer = Instant::now();
     let mut loading: Option<Loading> = None;
+    // This server's promise to the actors: it polls its request port until then before it
+    // sleeps, so a request sent well before needs no wake-up notification.
+    let mut polls_until_ns = 0u64;
     loop {
         // A busy prior may never wait: look for a termination request every round too.
         if ipc::termination_requested() {
@@ -133,6 +135,8 @@ pub fn run(
                 });
             }
         }
+        // read before the drain, so that the drain before a sleep comes after the promise
+        let polling = ipc::monotonic_ns() < polls_until_ns;
         let held = server.drain()?;
         if held > 0 {
             // One batched pass over every state of every held request.
@@ -145,7 +149,8 @@ pub fn run(
             }
             let actions = model.sample_batch(&states, &seeds);
             let mut offset = 0;
-            server.respond_all(&node, |_, req, out| {
+            polls_until_ns = ipc::monotonic_ns() + ipc::DEFAULT_SPIN.as_nanos() as u64;
+            server.respond_all(&node, polls_until_ns, |_, req, out| {
                 for (slot, a) in out.iter_mut().zip(&actions[offset..]) {
                     // exact: a clipped f32 sample (see PriorResponse::actions)
                     *slot = [a[0] as f32, a[1] as f32];
@@ -153,7 +158,6 @@ pub fn run(
                 offset += req.count as usize;
             })?;
             served += states.len() as u64;
-            last_answer = Instant::now();
             continue;
         }
         // (read even when kept serving, so no old stop piles up)
@@ -165,7 +169,7 @@ pub fn run(
         // wake-up listener: an actor's next request often follows within microseconds, and each
         // listener poll is a system call (one-state round trips here, back-to-back runs: p50
         // 13.7 us polling the listener, 6.0-6.4 us polling the port).
-        if last_answer.elapsed() < ipc::DEFAULT_SPIN {
+        if polling {
             std::thread::yield_now();
             continue;
         }
