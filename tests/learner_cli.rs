@@ -38,11 +38,11 @@ fn solo_run_writes_episodes_summary_and_trajectory() {
             s(&out2)
         ),
     ));
-    let strip = |p: &std::path::Path| -> Vec<String> {
-        std::fs::read_to_string(p)
+    let strip = |p: &std::path::Path| -> Vec<common::ipc::Episode> {
+        common::train::read_episodes(p)
             .unwrap()
-            .lines()
-            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .into_iter()
+            .map(|e| common::ipc::Episode { wall_s: 0.0, ..e })
             .collect()
     };
     assert_eq!(
