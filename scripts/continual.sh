@@ -31,7 +31,7 @@ while (($#)); do
     --base-tasks) base_tasks=$2; shift 2 ;;
     --parallel) parallel=$2; shift 2 ;;
     --out) out=$2; shift 2 ;;
-    -h | --help) sed -n '2,19p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h | --help) sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "continual.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
   esac
 done
