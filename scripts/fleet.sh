@@ -6,7 +6,7 @@
 #
 #   fleet.sh up NAME --domain D --method cap|ddpg --actors N [--prior prior.bin] [--episodes E]
 #                    [--seed S] [--lockstep] [--pin] [--envs M] [--listen|--connect ENDPOINT]
-#                    [--ack-window W] [--step-cost C] [-- extra learner flags]
+#                    [--ack-window W] [--step-cost C] [--keep-prior] [-- extra learner flags]
 #   fleet.sh join NAME@SITE --connect ENDPOINT --domain D --actors N --first-id K
 #                    [--prior prior.bin] [--envs M] [--ack-window W] [--listen ENDPOINT]
 #                    [--step-cost C]
@@ -15,6 +15,9 @@
 #   fleet.sh kill NAME[@SITE] COMPONENT [--signal KILL|TERM]   (prior, learner, tunnel, actor-3)
 #   fleet.sh restart NAME[@SITE] COMPONENT
 #   fleet.sh scale NAME[@SITE] N
+#   fleet.sh swap-prior NAME[@SITE] new.bin   (the running prior loads, checks and serves it)
+#   fleet.sh rerun NAME --domain D [--seed S] [--episodes E]   (--keep-prior fleets: a new run
+#                    of learner and actors with the running prior; the last run's files go)
 #   fleet.sh down NAME[@SITE]
 #   fleet.sh install-tunnel
 #
@@ -97,6 +100,7 @@ start() {
   case "$comp" in
     prior)
       args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet" --domain "$domain")
+      [[ "${keep_prior:-0}" == 1 ]] && args+=(--keep-serving)
       ;;
     learner)
       args=("$bin/learner" --fleet "$fleet" --domain "$domain" --method "$method" --episodes "$episodes"
@@ -219,7 +223,7 @@ write_conf() {
       "$domain" "$method" "$actors" "$prior_model" "$episodes"
     printf 'seed=%q\nlockstep=%q\npin=%q\nenvs=%q\n' "$seed" "$lockstep" "$pin" "$envs"
     printf 'first_id=%q\nack_window=%q\nmeasure_prior=%q\n' "$first_id" "$ack_window" "${measure_prior:-}"
-    printf 'step_cost=%q\n' "$step_cost"
+    printf 'step_cost=%q\nkeep_prior=%q\n' "$step_cost" "${keep_prior:-0}"
     conf_array listen "${listen[@]}"
     conf_array connect "${connect[@]}"
     if ((${#learner_extra[@]})); then
@@ -267,10 +271,10 @@ fi
 [[ "$cmd" == join && -z "$site" ]] && die "join needs NAME@SITE (the site names this host's iceoryx2 system)"
 # The binaries, for the commands that start or purge something (MDNP_BIN, else a release build).
 case "$cmd" in
-  up | join | restart | scale | down) mdnp_binaries ;;
+  up | join | restart | scale | rerun | swap-prior | down) mdnp_binaries ;;
 esac
 # Defaults of fleets whose fleet.conf predates these settings.
-first_id=0 ack_window=0 listen=() connect=() step_cost=""
+first_id=0 ack_window=0 listen=() connect=() step_cost="" keep_prior=0
 
 case "$cmd" in
   up)
@@ -291,6 +295,7 @@ case "$cmd" in
         --connect) connect+=("$2"); shift 2 ;;
         --ack-window) ack_window=$2; shift 2 ;;
         --step-cost) step_cost=$2; shift 2 ;;
+        --keep-prior) keep_prior=1; shift ;;
         --) shift; learner_extra=("$@"); break ;;
         *) mdnp_usage "unknown flag '$1' for up" ;;
       esac
@@ -479,6 +484,51 @@ case "$cmd" in
     actors=$target
     write_conf
     echo "fleet '$name' has $actors actors"
+    ;;
+  rerun)
+    load_conf
+    [[ -z "$site" ]] || die "rerun starts a learner: run it on the learner's host"
+    [[ "${keep_prior:-0}" == 1 ]] || die "fleet '$name' was not started with --keep-prior (its prior ends with each run)"
+    while (($#)); do
+      case "$1" in
+        --domain) domain=$2; shift 2 ;;
+        --seed) seed=$2; shift 2 ;;
+        --episodes) episodes=$2; shift 2 ;;
+        *) die "unknown flag '$1' for rerun (see fleet.sh --help)" ;;
+      esac
+    done
+    [[ -f "$domain" ]] && domain=$(cd "$(dirname "$domain")" && pwd)/$(basename "$domain")
+    alive learner && die "the learner of '$name' is still running: 'fleet.sh wait $name' first"
+    alive prior || die "the prior of '$name' is not running: 'fleet.sh restart $name prior' first"
+    for ((i = first_id; i < first_id + actors; i++)); do
+      alive "actor-$i" && die "actor-$i of '$name' is still running: 'fleet.sh wait $name' first"
+    done
+    # The last run's results go (a checkpoint would make the new learner resume it).
+    rm -f "$dir/episodes.csv" "$dir/summary.json" "$dir/policy.bin" "$dir/learner.ckpt"
+    write_conf
+    start learner
+    await_ready learner
+    new=()
+    for ((i = first_id; i < first_id + actors; i++)); do
+      start "actor-$i"
+      new+=("actor-$i")
+    done
+    await_ready "${new[@]}"
+    echo "fleet '$name': a new run on $domain (seed $seed, $episodes episodes)"
+    ;;
+  swap-prior)
+    load_conf
+    model=${1:-}
+    [[ -n "$model" ]] || die "swap-prior needs the new model's path"
+    [[ -n "$prior_model" ]] || die "fleet '$name' has no prior (method $method)"
+    [[ -f "$model" ]] || die "no prior model at '$model'"
+    alive prior || die "the prior of '$name' is not running: 'fleet.sh restart $name prior' first"
+    model=$(cd "$(dirname "$model")" && pwd)/$(basename "$model")
+    # The prior decides (it loads and checks the file; a refusal is one line, exit 1); a
+    # restarted prior serves the swapped-in model.
+    "$bin/prior" swap --fleet "$fleet" --model "$model"
+    prior_model=$model
+    write_conf
     ;;
   down)
     [[ -d "$dir" ]] || die "no fleet '$name' under $runs"

@@ -133,6 +133,9 @@ pub fn run_solo(
     let mut summary = run.core.summary(config, out.measure)?;
     summary.wall_s = run.wall_s;
     summary.write(&out.dir.join("summary.json"))?;
+    run.core
+        .final_policy(config)
+        .save(&out.dir.join(crate::final_policy::POLICY_FILE))?;
     Ok(summary)
 }
 
@@ -230,7 +233,7 @@ mod tests {
         assert_eq!(s1.updates, s1.transitions - 64 + 1);
         assert_eq!(s1.jumpstart, s2.jumpstart);
         let header = std::fs::read_to_string(dir.path().join("a/episodes.csv")).unwrap();
-        assert!(header.starts_with("actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s\n"));
+        assert!(header.starts_with("actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s,prior_version\n"));
         // summary.json reads back as a summary (the keys of docs/design.md have no default).
         let written = std::fs::read_to_string(dir.path().join("a/summary.json")).unwrap();
         let back: Summary = serde_json::from_str(&written).unwrap();
