@@ -6,7 +6,7 @@
 #
 #   fleet.sh up NAME --domain D --method cap|ddpg --actors N [--prior prior.bin] [--episodes E]
 #                    [--seed S] [--lockstep] [--pin] [--envs M] [--listen|--connect ENDPOINT]
-#                    [--ack-window W] [--step-cost C] [-- extra learner flags]
+#                    [--ack-window W] [--step-cost C] [--keep-prior] [-- extra learner flags]
 #   fleet.sh join NAME@SITE --connect ENDPOINT --domain D --actors N --first-id K
 #                    [--prior prior.bin] [--envs M] [--ack-window W] [--listen ENDPOINT]
 #                    [--step-cost C]
@@ -15,6 +15,9 @@
 #   fleet.sh kill NAME[@SITE] COMPONENT [--signal KILL|TERM]   (prior, learner, tunnel, actor-3)
 #   fleet.sh restart NAME[@SITE] COMPONENT
 #   fleet.sh scale NAME[@SITE] N
+#   fleet.sh swap-prior NAME[@SITE] new.bin   (the running prior loads, checks and serves it)
+#   fleet.sh rerun NAME --domain D [--seed S] [--episodes E]   (--keep-prior fleets: a new run
+#                    of learner and actors with the running prior; the last run's files go)
 #   fleet.sh down NAME[@SITE]
 #   fleet.sh install-tunnel
 #
@@ -25,7 +28,7 @@
 # --step-cost C (none, busy:100us, wait:1ms): what every actor's environment step costs
 # (common/src/step_cost.rs), also recorded by the learner; for scripts/scaling.sh.
 #
-# Environment: MDNP_BIN (folder of the binaries; default: target/release, built if missing),
+# Environment: MDNP_BIN (folder of the binaries; default: target/release, built here),
 # MDNP_RUNS (default: runs/ in the repository), MDNP_TOOLS (where install-tunnel puts the
 # tunnel; default: target/tools), MDNP_TUNNEL_POLL_MS (the tunnel's polling period, default
 # 100), MDNP_TUNNEL_STALL_S (an actor site restarts its tunnel after this long without acks,
@@ -33,16 +36,13 @@
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+# shellcheck source=scripts/lib.sh
+source "$root/scripts/lib.sh"
 runs=${MDNP_RUNS:-$root/runs}
 
 die() {
   echo "fleet.sh: $*" >&2
   exit 1
-}
-
-usage() {
-  sed -n '2,32p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
-  exit "${1:-1}"
 }
 
 tools=${MDNP_TOOLS:-$root/target/tools}
@@ -61,20 +61,8 @@ install_tunnel() {
   echo "$tunnel_bin"
 }
 
-bin_dir() {
-  if [[ -n "${MDNP_BIN:-}" ]]; then
-    echo "$MDNP_BIN"
-    return
-  fi
-  local dir="${CARGO_TARGET_DIR:-$root/target}/release"
-  if [[ ! -x "$dir/learner" || ! -x "$dir/actor" || ! -x "$dir/prior" ]]; then
-    (cd "$root" && cargo build --release --workspace --bins -q) >&2
-  fi
-  echo "$dir"
-}
-
 fleet_dir() {
-  [[ -n "${1:-}" ]] || usage
+  [[ -n "${1:-}" ]] || mdnp_usage "no fleet NAME"
   echo "$runs/$1"
 }
 
@@ -108,11 +96,11 @@ pin_cmd() {
 
 # Start one component in the background; its pid, log and exit code go to $dir.
 start() {
-  local comp=$1 bin args=()
-  bin=$(bin_dir)
+  local comp=$1 args=()
   case "$comp" in
     prior)
       args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet" --domain "$domain")
+      [[ "${keep_prior:-0}" == 1 ]] && args+=(--keep-serving)
       ;;
     learner)
       args=("$bin/learner" --fleet "$fleet" --domain "$domain" --method "$method" --episodes "$episodes"
@@ -235,7 +223,7 @@ write_conf() {
       "$domain" "$method" "$actors" "$prior_model" "$episodes"
     printf 'seed=%q\nlockstep=%q\npin=%q\nenvs=%q\n' "$seed" "$lockstep" "$pin" "$envs"
     printf 'first_id=%q\nack_window=%q\nmeasure_prior=%q\n' "$first_id" "$ack_window" "${measure_prior:-}"
-    printf 'step_cost=%q\n' "$step_cost"
+    printf 'step_cost=%q\nkeep_prior=%q\n' "$step_cost" "${keep_prior:-0}"
     conf_array listen "${listen[@]}"
     conf_array connect "${connect[@]}"
     if ((${#learner_extra[@]})); then
@@ -261,14 +249,14 @@ stop_component() {
 }
 
 cmd=${1:-}
-[[ -n "$cmd" ]] || usage
-[[ "$cmd" == -h || "$cmd" == --help || "$cmd" == help ]] && usage 0
+[[ -n "$cmd" ]] || mdnp_usage "no command"
+[[ "$cmd" == -h || "$cmd" == --help || "$cmd" == help ]] && mdnp_usage
 if [[ "$cmd" == install-tunnel ]]; then
   install_tunnel
   exit 0
 fi
 name=${2:-}
-[[ -n "$name" ]] || usage
+[[ -n "$name" ]] || mdnp_usage "$cmd needs a fleet NAME"
 dir=$(fleet_dir "$name")
 shift 2
 # NAME@SITE: fleet NAME as seen from site SITE (another host's iceoryx2 system).
@@ -281,8 +269,12 @@ if [[ "$name" == *@* ]]; then
   export MDNP_SITE=$site
 fi
 [[ "$cmd" == join && -z "$site" ]] && die "join needs NAME@SITE (the site names this host's iceoryx2 system)"
+# The binaries, for the commands that start or purge something (MDNP_BIN, else a release build).
+case "$cmd" in
+  up | join | restart | scale | rerun | swap-prior | down) mdnp_binaries ;;
+esac
 # Defaults of fleets whose fleet.conf predates these settings.
-first_id=0 ack_window=0 listen=() connect=() step_cost=""
+first_id=0 ack_window=0 listen=() connect=() step_cost="" keep_prior=0
 
 case "$cmd" in
   up)
@@ -303,8 +295,9 @@ case "$cmd" in
         --connect) connect+=("$2"); shift 2 ;;
         --ack-window) ack_window=$2; shift 2 ;;
         --step-cost) step_cost=$2; shift 2 ;;
+        --keep-prior) keep_prior=1; shift ;;
         --) shift; learner_extra=("$@"); break ;;
-        *) die "unknown flag '$1' for up (see fleet.sh --help)" ;;
+        *) mdnp_usage "unknown flag '$1' for up" ;;
       esac
     done
     [[ "$method" == cap || "$method" == ddpg ]] || die "--method must be cap or ddpg"
@@ -353,7 +346,7 @@ case "$cmd" in
         --step-cost) step_cost=$2; shift 2 ;;
         --listen) listen+=("$2"); shift 2 ;;
         --connect) connect+=("$2"); shift 2 ;;
-        *) die "unknown flag '$1' for join (see fleet.sh --help)" ;;
+        *) mdnp_usage "unknown flag '$1' for join" ;;
       esac
     done
     if ! [[ "$actors" =~ ^[0-9]+$ ]] || ((actors < 1)); then die "--actors must be a positive number"; fi
@@ -492,6 +485,51 @@ case "$cmd" in
     write_conf
     echo "fleet '$name' has $actors actors"
     ;;
+  rerun)
+    load_conf
+    [[ -z "$site" ]] || die "rerun starts a learner: run it on the learner's host"
+    [[ "${keep_prior:-0}" == 1 ]] || die "fleet '$name' was not started with --keep-prior (its prior ends with each run)"
+    while (($#)); do
+      case "$1" in
+        --domain) domain=$2; shift 2 ;;
+        --seed) seed=$2; shift 2 ;;
+        --episodes) episodes=$2; shift 2 ;;
+        *) die "unknown flag '$1' for rerun (see fleet.sh --help)" ;;
+      esac
+    done
+    [[ -f "$domain" ]] && domain=$(cd "$(dirname "$domain")" && pwd)/$(basename "$domain")
+    alive learner && die "the learner of '$name' is still running: 'fleet.sh wait $name' first"
+    alive prior || die "the prior of '$name' is not running: 'fleet.sh restart $name prior' first"
+    for ((i = first_id; i < first_id + actors; i++)); do
+      alive "actor-$i" && die "actor-$i of '$name' is still running: 'fleet.sh wait $name' first"
+    done
+    # The last run's results go (a checkpoint would make the new learner resume it).
+    rm -f "$dir/episodes.csv" "$dir/summary.json" "$dir/policy.bin" "$dir/learner.ckpt"
+    write_conf
+    start learner
+    await_ready learner
+    new=()
+    for ((i = first_id; i < first_id + actors; i++)); do
+      start "actor-$i"
+      new+=("actor-$i")
+    done
+    await_ready "${new[@]}"
+    echo "fleet '$name': a new run on $domain (seed $seed, $episodes episodes)"
+    ;;
+  swap-prior)
+    load_conf
+    model=${1:-}
+    [[ -n "$model" ]] || die "swap-prior needs the new model's path"
+    [[ -n "$prior_model" ]] || die "fleet '$name' has no prior (method $method)"
+    [[ -f "$model" ]] || die "no prior model at '$model'"
+    alive prior || die "the prior of '$name' is not running: 'fleet.sh restart $name prior' first"
+    model=$(cd "$(dirname "$model")" && pwd)/$(basename "$model")
+    # The prior decides (it loads and checks the file; a refusal is one line, exit 1); a
+    # restarted prior serves the swapped-in model.
+    "$bin/prior" swap --fleet "$fleet" --model "$model"
+    prior_model=$model
+    write_conf
+    ;;
   down)
     [[ -d "$dir" ]] || die "no fleet '$name' under $runs"
     for f in "$dir"/*.pid; do
@@ -503,9 +541,9 @@ case "$cmd" in
       [[ -e "$f" ]] || continue
       stop_component "$(basename "$f" .pid)" TERM
     done
-    "$(bin_dir)/learner" purge --fleet "$fleet"
+    "$bin/learner" purge --fleet "$fleet"
     ;;
   *)
-    usage
+    mdnp_usage "unknown command '$cmd'"
     ;;
 esac

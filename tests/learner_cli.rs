@@ -38,11 +38,11 @@ fn solo_run_writes_episodes_summary_and_trajectory() {
             s(&out2)
         ),
     ));
-    let strip = |p: &std::path::Path| -> Vec<String> {
-        std::fs::read_to_string(p)
+    let strip = |p: &std::path::Path| -> Vec<common::ipc::Episode> {
+        common::train::read_episodes(p)
             .unwrap()
-            .lines()
-            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .into_iter()
+            .map(|e| common::ipc::Episode { wall_s: 0.0, ..e })
             .collect()
     };
     assert_eq!(
@@ -202,4 +202,232 @@ fn step_cost_is_recorded_overridable_and_refused_by_report() {
         ["--solo", "--domain", s(&domain), "--out", s(&dir.join("x"))],
     ));
     assert!(err.contains("step_cost") && err.contains("spin"), "{err}");
+}
+
+/// A policy whose greedy action is `action` everywhere (zero weights, the output's bias at the
+/// action's atanh), on `domain`.
+fn constant_policy(
+    domain: &common::domain::Domain,
+    action: [f32; 2],
+) -> common::final_policy::FinalPolicy {
+    let mut actor = common::ddpg::new_actor(&common::ddpg::DdpgConfig::default());
+    for layer in &mut actor.layers {
+        layer.w.fill(0.0);
+        layer.b.fill(0.0);
+    }
+    let last = actor.layers.last_mut().unwrap();
+    last.b[0] = action[0].atanh();
+    last.b[1] = action[1].atanh();
+    common::final_policy::FinalPolicy {
+        domain: domain.clone(),
+        actor,
+        method: "ddpg".into(),
+        seed: 0,
+        updates: 0,
+    }
+}
+
+#[test]
+fn export_expert_keeps_only_a_safe_trajectory_to_the_goal_with_a_new_task_id() {
+    let dir = WorkDir::new("export");
+    // A run writes its final policy.
+    let run_dir = dir.join("run");
+    ok(&run_line(
+        "learner",
+        &format!(
+            "--solo --domain pothole --method ddpg --episodes 2 --seed 1 --warmup 64 --out {}",
+            s(&run_dir)
+        ),
+    ));
+    assert!(common::final_policy::FinalPolicy::load(&run_dir.join("policy.bin")).is_ok());
+
+    // No potholes, start and goal 10 apart on a line: a policy that heads right is an expert.
+    let domain = common::domain::Domain::from_toml(
+        "base = \"pothole\"\npotholes = []\nstart = [5.0, 25.0]\ngoal = [15.0, 25.0]\n",
+    )
+    .unwrap();
+    let existing = dir.join("old.csv");
+    std::fs::write(&existing, "task,sx,sy,ax,ay\n4,1,1,0,0\n9,2,2,0,0\n").unwrap();
+    let expert_run = dir.join("expert");
+    std::fs::create_dir_all(&expert_run).unwrap();
+    constant_policy(&domain, [0.9, 0.0])
+        .save(&expert_run.join("policy.bin"))
+        .unwrap();
+    let pairs = dir.join("pairs.csv");
+    let out = ok(&run_line(
+        "learner",
+        &format!(
+            "export-expert --run {} --out {} --after {}",
+            s(&expert_run),
+            s(&pairs),
+            s(&existing)
+        ),
+    ));
+    let j: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(j["kept"], true, "{j}");
+    assert_eq!(j["task_id"], 10);
+    let d = common::prior_model::ExpertData::read_csv(&pairs).unwrap();
+    assert_eq!(d.len() as u64, j["pairs"].as_u64().unwrap());
+    assert!(d.task.iter().all(|&t| t == 10));
+    // The pairs replay from the start to the goal with safety 0.
+    let mut env = common::domain::Env::target(&domain);
+    let mut last = None;
+    for (st, a) in d.states.iter().zip(&d.actions) {
+        assert_eq!(env.state, *st);
+        let step = env.step(*a).unwrap();
+        assert_eq!(step.safety(), 0);
+        last = Some(step);
+    }
+    assert!(last.unwrap().terminated);
+
+    // Heading left into the wall: no expert, nothing written.
+    let wall_run = dir.join("wall");
+    std::fs::create_dir_all(&wall_run).unwrap();
+    constant_policy(&domain, [-0.9, 0.0])
+        .save(&wall_run.join("policy.bin"))
+        .unwrap();
+    let none = dir.join("none.csv");
+    let out = ok(&run_line(
+        "learner",
+        &format!(
+            "export-expert --run {} --out {} --task-id 3",
+            s(&wall_run),
+            s(&none)
+        ),
+    ));
+    let j: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        (j["kept"].as_bool(), j["pairs"].as_u64()),
+        (Some(false), Some(0))
+    );
+    assert!(j["safety"].as_u64().unwrap() > 0, "{j}");
+    assert!(!none.exists());
+
+    // A folder without a finished run, and a missing task id: one line each.
+    let err = fails(&run_line(
+        "learner",
+        &format!(
+            "export-expert --run {} --out {} --task-id 1",
+            s(&dir.join("nothing")),
+            s(&none)
+        ),
+    ));
+    assert!(
+        err.contains("policy.bin") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    let err = fails(&run_line(
+        "learner",
+        &format!("export-expert --run {} --out {}", s(&expert_run), s(&none)),
+    ));
+    assert!(err.contains("--task-id"), "{err}");
+}
+
+#[test]
+fn continual_plan_is_seeded_and_report_aggregates_the_three_arms() {
+    let dir = WorkDir::new("continual");
+    let exp = dir.join("exp");
+    let plan = |out: &std::path::Path| {
+        ok(&run_line(
+            "learner",
+            &format!(
+                "continual plan --domain pothole --tasks 2 --seeds 2 --out {}",
+                s(out)
+            ),
+        ))
+    };
+    plan(&exp);
+    let again = dir.join("again");
+    plan(&again);
+    let task = |root: &std::path::Path, name: &str| {
+        std::fs::read_to_string(root.join("tasks").join(name)).unwrap()
+    };
+    assert_eq!(task(&exp, "s1-t2.toml"), task(&again, "s1-t2.toml"));
+    assert_ne!(task(&exp, "s0-t1.toml"), task(&exp, "s0-t2.toml"));
+    assert_ne!(task(&exp, "s0-t1.toml"), task(&exp, "s1-t1.toml"));
+    // Every planned task is a valid pothole task.
+    let d = common::domain::Domain::from_path(&exp.join("tasks/s1-t1.toml")).unwrap();
+    assert!(d.same_environment(&common::domain::Domain::pothole()));
+    assert!(d.task_point_ok(d.task.start) && d.task_point_ok(d.task.goal));
+
+    // Tiny runs in every arm's place (the report reads summaries, episodes and exports).
+    let mut jumpstarts = std::collections::HashMap::new();
+    for (i, arm) in ["continual", "frozen", "ddpg"].iter().enumerate() {
+        for seed in 0..2 {
+            for k in 1..=2 {
+                let run_dir = exp.join(arm).join(format!("s{seed}-t{k}"));
+                let out = ok(&run_line("learner", &format!("--solo --domain {} --method ddpg --episodes 2 --warmup 64 --seed {} --out {}", s(&exp.join(format!("tasks/s{seed}-t{k}.toml"))), 10 * i + 3 * seed + k, s(&run_dir))));
+                let summary: serde_json::Value =
+                    serde_json::from_str(out.lines().last().unwrap()).unwrap();
+                jumpstarts.insert(
+                    (arm.to_string(), seed, k),
+                    summary["jumpstart"].as_f64().unwrap(),
+                );
+                if *arm == "continual" {
+                    let export = ok(&run_line(
+                        "learner",
+                        &format!(
+                            "export-expert --run {} --out {} --task-id 1",
+                            s(&run_dir),
+                            s(&run_dir.join("pairs.csv"))
+                        ),
+                    ));
+                    std::fs::write(run_dir.join("export.json"), export.lines().last().unwrap())
+                        .unwrap();
+                }
+            }
+        }
+    }
+    let report = dir.join("report");
+    let md = ok(&run_line(
+        "learner",
+        &format!("continual report --dir {} --out {}", s(&exp), s(&report)),
+    ));
+    assert!(md.contains("| 2 |"), "{md}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("continual.json")).unwrap())
+            .unwrap();
+    let cells = j["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 3 * 3 * 2);
+    let cell = cells
+        .iter()
+        .find(|c| c["arm"] == "frozen" && c["metric"] == "jumpstart" && c["task"] == 2)
+        .unwrap();
+    let want = (jumpstarts[&("frozen".to_string(), 0, 2)]
+        + jumpstarts[&("frozen".to_string(), 1, 2)])
+        / 2.0;
+    assert!(
+        (cell["stats"]["mean"].as_f64().unwrap() - want).abs() < 1e-9,
+        "{cell}"
+    );
+    // Later tasks: per seed the difference at task 2 (the only later task), then the mean.
+    let later = j["later_tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|l| l["metric"] == "jumpstart" && l["a"] == "continual" && l["b"] == "frozen")
+        .unwrap();
+    let d: f64 = (0..2)
+        .map(|s| {
+            jumpstarts[&("continual".to_string(), s, 2)] - jumpstarts[&("frozen".to_string(), s, 2)]
+        })
+        .sum::<f64>()
+        / 2.0;
+    assert!(
+        (later["stats"]["mean"].as_f64().unwrap() - d).abs() < 1e-9,
+        "{later}"
+    );
+    for stem in ["jumpstart", "safety_first10", "explore_safety"] {
+        assert!(report.join(format!("continual_{stem}.png")).exists());
+    }
+    // A missing run is named.
+    std::fs::remove_file(exp.join("ddpg/s1-t2/summary.json")).unwrap();
+    let err = fails(&run_line(
+        "learner",
+        &format!("continual report --dir {} --out {}", s(&exp), s(&report)),
+    ));
+    assert!(
+        err.contains("s1-t2") && err.contains("summary.json"),
+        "{err}"
+    );
 }

@@ -30,8 +30,7 @@ fn header_mismatch_is_named() {
 #[test]
 fn received_message_with_other_schema_is_refused() {
     let fleet = TestFleet::new("schema");
-    let node = open_node(&fleet, 2, "learner").unwrap();
-    let mut sub = ExperienceSubscriber::new(&node, &fleet).unwrap();
+    let (node, mut sub) = learner_subscriber(&fleet, 2);
     // a "peer built from another commit": raw iceoryx2 publisher on the same service
     let service = experience_service(&node, &fleet).unwrap();
     let raw = service.publisher_builder().create().unwrap();
@@ -93,12 +92,7 @@ fn policy_history_reaches_a_late_subscriber() {
     let mut sub = PolicySubscriber::new(&anode, &fleet).unwrap();
     let waker = Waker::new(Duration::ZERO).unwrap();
     publ.maintain().unwrap(); // the learner loop does this every iteration
-    assert!(matches!(
-        waker
-            .wait(&[sub.listener()], Duration::from_secs(2))
-            .unwrap(),
-        Wake::Notified(_)
-    ));
+    assert!(notified(&waker, sub.listener(), Duration::from_secs(2)));
     let got = sub
         .latest()
         .unwrap()
@@ -166,12 +160,7 @@ fn control_stop_reaches_late_subscriber() {
     assert!(!early.stop_requested().unwrap());
     cpub.send(true).unwrap();
     let waker = Waker::new(Duration::ZERO).unwrap();
-    assert!(matches!(
-        waker
-            .wait(&[early.listener()], Duration::from_secs(2))
-            .unwrap(),
-        Wake::Notified(_)
-    ));
+    assert!(notified(&waker, early.listener(), Duration::from_secs(2)));
     assert!(early.stop_requested().unwrap());
     let mut late = ControlSubscriber::new(&pnode, &fleet).unwrap();
     cpub.maintain().unwrap();

@@ -16,6 +16,7 @@
 //! the product. [`Mlp::predict_colwise`] runs one `gemv` per column, so a column's result is
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
+use crate::gemm::Rhs;
 use anyhow::{bail, ensure, Result};
 use nalgebra::{DMatrix, DVector};
 use rand::Rng;
@@ -32,19 +33,10 @@ pub trait Scalar:
     /// Whether [`Scalar::fast_gemm`] is implemented (`f32`); otherwise the products use
     /// nalgebra.
     const HAS_FAST_GEMM: bool = false;
-    /// `out (m×n, column-major) = a (m×p, column-major) · b`, `b`'s element `(k, j)` at
-    /// `b[k * rs + j * cs]`, through [`crate::gemm`]'s packing-free kernels.
-    #[allow(clippy::too_many_arguments)]
-    fn fast_gemm(
-        _m: usize,
-        _n: usize,
-        _p: usize,
-        _a: &[Self],
-        _b: &[Self],
-        _rs: usize,
-        _cs: usize,
-        _out: &mut [Self],
-    ) {
+    /// `out (m×n, column-major) = a (m×p, column-major) · b` through [`crate::gemm`]'s
+    /// packing-free kernels.
+    fn fast_gemm(m: usize, n: usize, p: usize, a: &[Self], b: Rhs<'_, Self>, out: &mut [Self]) {
+        let _ = (m, n, p, a, b, out);
         unreachable!("fast_gemm is only called where HAS_FAST_GEMM is true")
     }
     /// `dst (c×r) = srcᵀ` for a column-major `r×c` `src` (`f32`: [`crate::gemm::transpose`]).
@@ -64,18 +56,8 @@ impl Scalar for f32 {
     }
     const HAS_FAST_GEMM: bool = true;
     #[inline]
-    #[allow(clippy::too_many_arguments)]
-    fn fast_gemm(
-        m: usize,
-        n: usize,
-        p: usize,
-        a: &[f32],
-        b: &[f32],
-        rs: usize,
-        cs: usize,
-        out: &mut [f32],
-    ) {
-        crate::gemm::gemm(m, n, p, a, crate::gemm::Rhs { data: b, rs, cs }, out);
+    fn fast_gemm(m: usize, n: usize, p: usize, a: &[f32], b: Rhs<'_>, out: &mut [f32]) {
+        crate::gemm::gemm(m, n, p, a, b, out);
     }
     fn transpose(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
         crate::gemm::transpose(src, r, c, dst)
@@ -94,6 +76,8 @@ impl Scalar for f64 {
 }
 
 mod adam;
+#[cfg(test)]
+pub(crate) mod gradcheck;
 mod products;
 mod serial;
 
@@ -215,8 +199,7 @@ impl<T: Scalar> Linear<T> {
         if out.shape() != (self.outputs(), batch) {
             *out = DMatrix::zeros(self.outputs(), batch);
         }
-        let (m, n) = out.shape();
-        gemm_nn(out.as_mut_slice(), m, n, &self.w, x);
+        gemm_nn(out.as_mut_slice(), &self.w, x);
         bias_act(out.as_mut_slice(), self.b.as_slice(), act);
     }
 
@@ -238,25 +221,11 @@ impl<T: Scalar> Linear<T> {
         assert_eq!(grad_out.ncols(), x.ncols());
         let mut s = Scratch::default();
         let mut dw = DMatrix::zeros(self.outputs(), self.inputs());
-        gemm_nt(
-            dw.as_mut_slice(),
-            self.outputs(),
-            self.inputs(),
-            grad_out,
-            x,
-            &mut s,
-        );
+        s.gemm_nt(dw.as_mut_slice(), grad_out, x);
         let mut db = DVector::zeros(self.outputs());
         row_sums_into(grad_out, db.as_mut_slice());
         let mut gx = DMatrix::zeros(self.inputs(), x.ncols());
-        gemm_tn(
-            gx.as_mut_slice(),
-            self.inputs(),
-            x.ncols(),
-            &self.w,
-            grad_out,
-            &mut s,
-        );
+        s.gemm_tn(gx.as_mut_slice(), &self.w, grad_out);
         (gx, dw, db)
     }
 }
@@ -560,7 +529,7 @@ impl<T: Scalar> Mlp<T> {
             let g = &hi[0];
             if let Some(grads) = grads.as_deref_mut() {
                 let (wpart, bpart) = grads[off..off + o * i + o].split_at_mut(o * i);
-                gemm_nt(wpart, o, i, g, &tape.acts[l], scratch);
+                scratch.gemm_nt(wpart, g, &tape.acts[l]);
                 row_sums_into(g, bpart);
             }
             if l == 0 && !input {
@@ -571,7 +540,7 @@ impl<T: Scalar> Mlp<T> {
                 *gx = DMatrix::zeros(i, batch);
             }
             // dL/dz_{l-1} = (wᵀ g) ⊙ act'(a_l); plain dL/dx below the first layer
-            gemm_tn(gx.as_mut_slice(), i, batch, &layer.w, g, scratch);
+            scratch.gemm_tn(gx.as_mut_slice(), &layer.w, g);
             if l > 0 {
                 self.hidden
                     .backprop_in_place(gx.as_mut_slice(), tape.acts[l].as_slice());
@@ -690,55 +659,13 @@ impl<T: Scalar> Mlp<T> {
 
 #[cfg(test)]
 mod tests {
+    use super::gradcheck::{assert_grads_close, numeric_grad};
     use super::*;
     use rand::rngs::StdRng;
     use rand::SeedableRng;
 
     fn rand_mat(r: usize, c: usize, rng: &mut StdRng, scale: f64) -> DMatrix<f64> {
         DMatrix::from_fn(r, c, |_, _| rng.random_range(-scale..scale))
-    }
-
-    /// Relative error of an analytic gradient `a` against a numerical one `n`, with a floor of
-    /// 1e-3 on the denominator so that entries that are (nearly) zero are judged absolutely.
-    fn rel_err(a: f64, n: f64) -> f64 {
-        (a - n).abs() / a.abs().max(n.abs()).max(1e-3)
-    }
-
-    fn assert_grads_close(name: &str, analytic: &[f64], numeric: &[f64], tol: f64) {
-        assert_eq!(analytic.len(), numeric.len());
-        let mut worst = 0.0f64;
-        for (i, (&a, &n)) in analytic.iter().zip(numeric).enumerate() {
-            let e = rel_err(a, n);
-            assert!(
-                e < tol,
-                "{name}[{i}]: analytic {a} vs numeric {n} (rel err {e:e})"
-            );
-            worst = worst.max(e);
-        }
-        assert!(
-            analytic.iter().any(|x| x.abs() > 1e-3),
-            "{name}: gradients all ~0, check is vacuous"
-        );
-        eprintln!(
-            "{name}: worst rel err {worst:e} over {} entries",
-            analytic.len()
-        );
-    }
-
-    /// Central differences of `f` at `p`.
-    fn numeric_grad(p: &[f64], h: f64, mut f: impl FnMut(&[f64]) -> f64) -> Vec<f64> {
-        let mut q = p.to_vec();
-        (0..p.len())
-            .map(|i| {
-                let orig = q[i];
-                q[i] = orig + h;
-                let fp = f(&q);
-                q[i] = orig - h;
-                let fm = f(&q);
-                q[i] = orig;
-                (fp - fm) / (2.0 * h)
-            })
-            .collect()
     }
 
     /// Loss used by the checks: L = sum(R ∘ output), so dL/d output = R.
@@ -773,15 +700,15 @@ mod tests {
                         assert!(err < 1e-12, "{what} {m}x{p}x{n}: error {err}");
                     };
                     let mut out = vec![f64::NAN; m * n];
-                    gemm_nn(&mut out, m, n, &a, &b);
+                    gemm_nn(&mut out, &a, &b);
                     close(&out, "nn");
                     let bt = b.transpose();
                     out.iter_mut().for_each(|v| *v = f64::NAN);
-                    gemm_nt(&mut out, m, n, &a, &bt, &mut s);
+                    s.gemm_nt(&mut out, &a, &bt);
                     close(&out, "nt");
                     let at = a.transpose();
                     out.iter_mut().for_each(|v| *v = f64::NAN);
-                    gemm_tn(&mut out, m, n, &at, &b, &mut s);
+                    s.gemm_tn(&mut out, &at, &b);
                     close(&out, "tn");
                 }
             }
@@ -811,13 +738,13 @@ mod tests {
                         }
                     };
                     let mut out = vec![f32::NAN; m * n];
-                    gemm_nn(&mut out, m, n, &a32, &b32);
+                    gemm_nn(&mut out, &a32, &b32);
                     check(&out, &prod, "nn");
                     out.iter_mut().for_each(|v| *v = f32::NAN);
-                    gemm_nt(&mut out, m, n, &a32, &b32.transpose(), &mut s);
+                    s.gemm_nt(&mut out, &a32, &b32.transpose());
                     check(&out, &prod, "nt");
                     out.iter_mut().for_each(|v| *v = f32::NAN);
-                    gemm_tn(&mut out, m, n, &a32.transpose(), &b32, &mut s);
+                    s.gemm_tn(&mut out, &a32.transpose(), &b32);
                     check(&out, &prod, "tn");
                 }
             }
@@ -854,13 +781,25 @@ mod tests {
         }
     }
 
+    /// A `Linear` of `(inputs, outputs)` with uniform weights in `±scale`, a random input batch
+    /// of `batch` columns and a random output weighting `r` (all seeded by `seed`).
+    fn random_linear(
+        seed: u64,
+        (inputs, outputs): (usize, usize),
+        batch: usize,
+        scale: f64,
+    ) -> (Linear<f64>, DMatrix<f64>, DMatrix<f64>) {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let mut lin = Linear::<f64>::new(inputs, outputs);
+        lin.init_uniform(scale, &mut rng);
+        let x = rand_mat(inputs, batch, &mut rng, 1.0);
+        let r = rand_mat(outputs, batch, &mut rng, 1.0);
+        (lin, x, r)
+    }
+
     #[test]
     fn linear_gradcheck_params_and_inputs() {
-        let mut rng = StdRng::seed_from_u64(1);
-        let mut lin = Linear::<f64>::new(4, 3);
-        lin.init_uniform(1.0, &mut rng);
-        let x = rand_mat(4, 5, &mut rng, 1.0);
-        let r = rand_mat(3, 5, &mut rng, 1.0);
+        let (lin, x, r) = random_linear(1, (4, 3), 5, 1.0);
         let (gx, dw, db) = lin.backward(&x, &r);
 
         let mut p: Vec<f64> = lin.w.as_slice().to_vec();
@@ -886,11 +825,7 @@ mod tests {
     fn linear_gradcheck_large_uses_gemm_path() {
         // Above nalgebra's 5x5 threshold the products go through matrixmultiply with strided
         // (transposed) views; check those too.
-        let mut rng = StdRng::seed_from_u64(2);
-        let mut lin = Linear::<f64>::new(9, 7);
-        lin.init_uniform(0.5, &mut rng);
-        let x = rand_mat(9, 8, &mut rng, 1.0);
-        let r = rand_mat(7, 8, &mut rng, 1.0);
+        let (lin, x, r) = random_linear(2, (9, 7), 8, 0.5);
         let (gx, dw, db) = lin.backward(&x, &r);
         assert!((&dw - &r * x.transpose()).abs().max() < 1e-12);
         assert!((&gx - lin.w.transpose() * &r).abs().max() < 1e-12);
@@ -913,40 +848,34 @@ mod tests {
         mlp.init_ddpg(0.5, &mut rng);
         let x = rand_mat(3, 6, &mut rng, 1.0);
         let r = rand_mat(2, 6, &mut rng, 1.0);
-        // Check the margin of each hidden pre-activation.
-        let mut a = x.clone();
-        let mut min_margin = f64::INFINITY;
-        for l in 0..mlp.layers.len() - 1 {
-            let z = mlp.layers[l].forward(&a);
-            min_margin = min_margin.min(z.iter().fold(f64::INFINITY, |m, v| m.min(v.abs())));
-            a = z.map(|v| v.max(0.0));
-        }
-        assert!(
-            min_margin > 1e-3,
-            "test setup: a ReLU pre-activation is within {min_margin} of its kink"
-        );
+        gradcheck::assert_kink_free(&mlp, &x);
         (mlp, x, r)
+    }
+
+    /// `mlp.backward`'s parameter and input gradients of `sum(r ∘ mlp(x))` against central
+    /// differences.
+    fn check_mlp_grads(name: &str, mlp: &Mlp<f64>, x: &DMatrix<f64>, r: &DMatrix<f64>) {
+        let tape = mlp.forward(x);
+        let (grads, gx) = mlp.backward(&tape, r);
+        assert_eq!(grads.len(), mlp.num_params());
+        let p = mlp.flat_params();
+        let mut probe = mlp.clone();
+        let num = numeric_grad(&p, H, |q| {
+            probe.load_flat(q).unwrap();
+            weighted_sum(&probe.predict(x), r)
+        });
+        assert_grads_close(&format!("{name} params"), &grads, &num, TOL);
+        let (rows, cols) = x.shape();
+        let numx = numeric_grad(x.as_slice(), H, |q| {
+            weighted_sum(&mlp.predict(&DMatrix::from_column_slice(rows, cols, q)), r)
+        });
+        assert_grads_close(&format!("{name} input"), gx.as_slice(), &numx, TOL);
     }
 
     #[test]
     fn mlp_gradcheck_params_and_inputs() {
         let (mlp, x, r) = kink_free_mlp();
-        let tape = mlp.forward(&x);
-        let (grads, gx) = mlp.backward(&tape, &r);
-        assert_eq!(grads.len(), mlp.num_params());
-
-        let p = mlp.flat_params();
-        let mut probe = mlp.clone();
-        let num = numeric_grad(&p, H, |q| {
-            probe.load_flat(q).unwrap();
-            weighted_sum(&probe.predict(&x), &r)
-        });
-        assert_grads_close("mlp params", &grads, &num, TOL);
-
-        let numx = numeric_grad(x.as_slice(), H, |q| {
-            weighted_sum(&mlp.predict(&DMatrix::from_column_slice(3, 6, q)), &r)
-        });
-        assert_grads_close("mlp input", gx.as_slice(), &numx, TOL);
+        check_mlp_grads("mlp", &mlp, &x, &r);
     }
 
     #[test]
@@ -957,19 +886,7 @@ mod tests {
         mlp.init_ddpg(0.3, &mut rng);
         let x = rand_mat(6, 12, &mut rng, 1.0);
         let r = rand_mat(7, 12, &mut rng, 1.0);
-        let tape = mlp.forward(&x);
-        let (grads, gx) = mlp.backward(&tape, &r);
-        let p = mlp.flat_params();
-        let mut probe = mlp.clone();
-        let num = numeric_grad(&p, H, |q| {
-            probe.load_flat(q).unwrap();
-            weighted_sum(&probe.predict(&x), &r)
-        });
-        assert_grads_close("wide mlp params", &grads, &num, TOL);
-        let numx = numeric_grad(x.as_slice(), H, |q| {
-            weighted_sum(&mlp.predict(&DMatrix::from_column_slice(6, 12, q)), &r)
-        });
-        assert_grads_close("wide mlp input", gx.as_slice(), &numx, TOL);
+        check_mlp_grads("wide mlp", &mlp, &x, &r);
     }
 
     #[test]
@@ -982,12 +899,24 @@ mod tests {
         assert!(gx.abs().max() > 1e-3);
     }
 
+    /// An f32 ReLU MLP of `sizes` with `output` activation and DDPG's initialisation (final layer
+    /// ±3e-3) and a batch of `batch` random inputs, seeded by `seed`.
+    fn random_mlp(
+        seed: u64,
+        sizes: &[usize],
+        output: Activation,
+        batch: usize,
+    ) -> (Mlp<f32>, DMatrix<f32>) {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let mut mlp = Mlp::<f32>::new(sizes, Activation::Relu, output);
+        mlp.init_ddpg(3e-3, &mut rng);
+        let x = DMatrix::<f32>::from_fn(sizes[0], batch, |_, _| rng.random_range(-1.0..1.0));
+        (mlp, x)
+    }
+
     #[test]
     fn forward_predict_colwise_and_reused_tape_agree() {
-        let mut rng = StdRng::seed_from_u64(3);
-        let mut mlp = Mlp::<f32>::new(&[2, 64, 64, 9], Activation::Relu, Activation::Identity);
-        mlp.init_ddpg(3e-3, &mut rng);
-        let x = DMatrix::<f32>::from_fn(2, 40, |_, _| rng.random_range(-1.0..1.0));
+        let (mlp, x) = random_mlp(3, &[2, 64, 64, 9], Activation::Identity, 40);
         let p = mlp.predict(&x);
         let t = mlp.forward(&x);
         assert_eq!(t.output(), &p);
@@ -1006,10 +935,7 @@ mod tests {
 
     #[test]
     fn flat_params_round_trip_and_validation() {
-        let mut rng = StdRng::seed_from_u64(4);
-        let mut a = Mlp::<f32>::new(&[3, 16, 16, 2], Activation::Relu, Activation::Tanh);
-        a.init_ddpg(3e-3, &mut rng);
-        let x = DMatrix::<f32>::from_fn(3, 10, |_, _| rng.random_range(-1.0..1.0));
+        let (a, x) = random_mlp(4, &[3, 16, 16, 2], Activation::Tanh, 10);
         let flat = a.flat_params();
         assert_eq!(flat.len(), a.num_params());
         assert_eq!(a.num_params(), 3 * 16 + 16 + 16 * 16 + 16 + 16 * 2 + 2);
@@ -1145,7 +1071,7 @@ mod tests {
 
     /// The f32 products (the packing-free kernels, with the transposed layouts of the
     /// backward pass) agree with the same network cast to f64, which runs on nalgebra, for
-    /// every branch of `gemm_nn`/`gemm_nt`/`gemm_tn`: output layers of 1 and 2 rows, input
+    /// every branch of `gemm_nn`/`Scratch::gemm_nt`/`gemm_tn`: output layers of 1 and 2 rows, input
     /// layers of 2 and 4 columns, batches of 1, 5 and 64.
     #[test]
     fn f32_fast_products_match_the_f64_nalgebra_products() {
@@ -1207,25 +1133,9 @@ mod tests {
         let mut adam = Adam::new(3, cfg);
         let mut p = vec![1.0f32, -2.0, 0.5];
         adam.step(&mut p, &[0.5, -1.0, 2.0]);
-        let e1 = [0.9f32, -1.9, 0.4];
-        for i in 0..3 {
-            assert!(
-                (p[i] - e1[i]).abs() < 1e-6,
-                "step 1 [{i}]: {} vs {}",
-                p[i],
-                e1[i]
-            );
-        }
+        assert_within_1e6("step 1", &p, &[0.9, -1.9, 0.4]);
         adam.step(&mut p, &[1.0, 1.0, -2.0]);
-        let e2 = [0.803481771f64, -1.905263158, 0.405263158];
-        for i in 0..3 {
-            assert!(
-                (p[i] as f64 - e2[i]).abs() < 1e-6,
-                "step 2 [{i}]: {} vs {}",
-                p[i],
-                e2[i]
-            );
-        }
+        assert_within_1e6("step 2", &p, &[0.803481771, -1.905263158, 0.405263158]);
         assert_eq!(adam.t, 2);
         // and against the straightforward f64 formula for 3 steps
         let grads = vec![
@@ -1235,13 +1145,14 @@ mod tests {
         ];
         adam.step(&mut p, &[-0.3, 0.2, 0.7]);
         let r = adam_reference(&[1.0, -2.0, 0.5], &grads, cfg);
-        for i in 0..3 {
-            assert!(
-                (p[i] as f64 - r[i]).abs() < 1e-6,
-                "step 3 [{i}]: {} vs {}",
-                p[i],
-                r[i]
-            );
+        assert_within_1e6("step 3", &p, &r);
+    }
+
+    /// Every `got[i]` within 1e-6 of `want[i]`.
+    fn assert_within_1e6(what: &str, got: &[f32], want: &[f64]) {
+        assert_eq!(got.len(), want.len());
+        for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+            assert!((g as f64 - w).abs() < 1e-6, "{what} [{i}]: {g} vs {w}");
         }
     }
 

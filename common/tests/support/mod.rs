@@ -6,7 +6,7 @@ use common::ipc::*;
 use iceoryx2::node::{Node, NodeState};
 use iceoryx2::prelude::CallbackProgression;
 use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
+use std::process::{Child, ChildStdout, Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
 use std::thread;
@@ -78,15 +78,12 @@ pub fn wait_for_line(lines: &mut impl Iterator<Item = std::io::Result<String>>, 
     }
 }
 
+/// The lines a peer process prints.
+pub type PeerLines = std::io::Lines<BufReader<ChildStdout>>;
+
 /// The peer process (common/src/bin/ipc_test_peer.rs) in `role` on `fleet`, with its stdout
 /// lines.
-pub fn spawn_peer(
-    role: &str,
-    fleet: &str,
-) -> (
-    std::process::Child,
-    impl Iterator<Item = std::io::Result<String>>,
-) {
+pub fn spawn_peer(role: &str, fleet: &str) -> (Child, PeerLines) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_ipc_test_peer"))
         .args([role, fleet])
         .stdout(Stdio::piped())
@@ -95,6 +92,57 @@ pub fn spawn_peer(
         .unwrap();
     let lines = BufReader::new(child.stdout.take().unwrap()).lines();
     (child, lines)
+}
+
+/// The peer process in `role` on `fleet` once it printed READY.
+pub fn spawn_ready_peer(role: &str, fleet: &str) -> (Child, PeerLines) {
+    let (child, mut lines) = spawn_peer(role, fleet);
+    wait_for_line(&mut lines, "READY");
+    (child, lines)
+}
+
+/// The learner's node on `fleet` (sized for `actors`) and its experience subscriber.
+pub fn learner_subscriber(fleet: &str, actors: usize) -> (Node<Ipc>, ExperienceSubscriber) {
+    let node = open_node(fleet, actors, "learner").unwrap();
+    let sub = ExperienceSubscriber::new(&node, fleet).unwrap();
+    (node, sub)
+}
+
+/// The learner (subscriber and ack publisher) and actor 0 (a publisher of 5 slots that holds a
+/// window of `window` unacknowledged messages and resends after `resend_after`) on `fleet`;
+/// the two nodes come first (keep them alive).
+pub fn acked_link(
+    fleet: &str,
+    window: usize,
+    resend_after: Duration,
+) -> (
+    [Node<Ipc>; 2],
+    ExperienceSubscriber,
+    AckPublisher,
+    ExperiencePublisher,
+) {
+    let (lnode, sub) = learner_subscriber(fleet, 1);
+    let acks = AckPublisher::new(&lnode, fleet).unwrap();
+    let anode = open_node(fleet, 1, "actor-0").unwrap();
+    let mut publ = ExperiencePublisher::new(&anode, fleet, 0, 5, Duration::from_secs(1)).unwrap();
+    publ.enable_acks(&anode, fleet, window, resend_after)
+        .unwrap();
+    ([lnode, anode], sub, acks, publ)
+}
+
+/// `transition(i)` sent alone: the delivery it got.
+pub fn send_one(publ: &mut ExperiencePublisher, i: u64) -> Delivery {
+    publ.send_transitions(&[transition(i)], Progress::default())
+        .unwrap()
+}
+
+/// Whether `waker` sees `listener` notified within `timeout` (not a timeout or a signal).
+pub fn notified(
+    waker: &Waker,
+    listener: &iceoryx2::port::listener::Listener<Ipc>,
+    timeout: Duration,
+) -> bool {
+    matches!(waker.wait(&[listener], timeout).unwrap(), Wake::Notified(_))
 }
 
 pub fn count_dead(fleet: &str) -> usize {

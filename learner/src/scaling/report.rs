@@ -1,13 +1,13 @@
 //! `learner scaling report`: scaling.json, scaling.md and scaling.png.
 
 use anyhow::{bail, Context, Result};
-use common::plot::{draw_err, register_font};
+use common::plot::{draw_err, draw_legend, register_font};
 use common::step_cost::CostKind;
 use plotters::prelude::*;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use super::*;
 
@@ -28,12 +28,7 @@ pub(super) fn report(args: &ScalingReportArgs) -> Result<()> {
         .and_then(|(_, v)| v.trim().parse().ok())
         .context("the machine file has no nproc line")?;
     let mut by: BTreeMap<Cell, Measured> = BTreeMap::new();
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&args.runs)
-        .with_context(|| format!("cannot read {}", args.runs.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|d| d.join("cell.tsv").is_file())
-        .collect();
-    dirs.sort();
+    let dirs = crate::report::folders_holding(&args.runs, "cell.tsv", "the cells' folder")?;
     if dirs.is_empty() {
         bail!(
             "{} holds no measured cell (no */cell.tsv)",
@@ -162,36 +157,32 @@ pub(super) fn markdown(
     )?;
     writeln!(md, "| training | envs | step cost | actors | steps/s | updates/s | model steps/s (bound) | CPU µs/step learner / prior / actors | explore share | load average (1, 5, 15 min) |")?;
     writeln!(md, "|---|---|---|---|---|---|---|---|---|---|")?;
+    // what the model predicts for `actors` on `hosts` hosts of `cores` cores, from a curve's
+    // one-actor cell `one`, as the tables show it: steps/s (bound)
+    let model = |one: &Measured, actors: f64, cores: f64, hosts: u32| {
+        let p = predict(one, actors, cores, hosts, args.tunnel_steps_per_s, inputs);
+        format!("{} ({})", fmt(p.steps_per_s), bound_name(p.bound))
+    };
+    // a curve's first three columns: training, envs, step cost
+    let curve = |c: &Curve| {
+        let training = if c.training { "on" } else { "off" };
+        format!("{training} | {} | {}", c.envs, c.cost())
+    };
     for m in by.values() {
         let c = &m.cell.curve;
-        let model = by
-            .get(&Cell {
-                curve: *c,
-                actors: 1,
-            })
-            .map(|one| {
-                predict(
-                    one,
-                    m.cell.actors as f64,
-                    cores,
-                    1,
-                    args.tunnel_steps_per_s,
-                    inputs,
-                )
-            })
-            .map_or("-".into(), |p| {
-                format!("{} ({})", fmt(p.steps_per_s), bound_name(p.bound))
-            });
+        let one = by.get(&Cell {
+            curve: *c,
+            actors: 1,
+        });
+        let modelled = one.map_or("-".into(), |one| model(one, m.cell.actors as f64, cores, 1));
         writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} | {:.1} / {:.1} / {:.1} | {:.2} | {} |",
-            if c.training { "on" } else { "off" },
-            c.envs,
-            c.cost(),
+            "| {} | {} | {} | {} | {} | {:.1} / {:.1} / {:.1} | {:.2} | {} |",
+            curve(c),
             m.cell.actors,
             fmt(m.steps_per_s),
             fmt(m.updates_per_s),
-            model,
+            modelled,
             m.cpu.learner * 1e6,
             m.cpu.prior * 1e6,
             m.cpu.actors * 1e6,
@@ -210,24 +201,11 @@ pub(super) fn markdown(
     )?;
     writeln!(md, "|---|---|---|---|---|---|---|")?;
     for m in by.values().filter(|m| m.cell.actors == 1) {
-        let c = &m.cell.curve;
-        let at = |cores: f64, hosts: u32| {
-            let p = predict(
-                m,
-                f64::INFINITY,
-                cores,
-                hosts,
-                args.tunnel_steps_per_s,
-                inputs,
-            );
-            format!("{} ({})", fmt(p.steps_per_s), bound_name(p.bound))
-        };
+        let at = |cores: f64, hosts: u32| model(m, f64::INFINITY, cores, hosts);
         writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} |",
-            if c.training { "on" } else { "off" },
-            c.envs,
-            c.cost(),
+            "| {} | {} | {} | {} | {} |",
+            curve(&m.cell.curve),
             at(2.0, 1),
             at(16.0, 1),
             at(64.0, 1),
@@ -345,14 +323,7 @@ pub(super) fn plot(
                     .map_err(draw_err)?;
             }
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()
-            .map_err(draw_err)?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight, 14)?;
     }
     root.present().map_err(draw_err)?;
     Ok(())
