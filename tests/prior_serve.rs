@@ -90,10 +90,14 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
 }
 
 /// Asks `client` until the prior answers (its ready file comes before it sees the client).
-fn first_answer(client: &mut PriorClient, state: [f64; 2]) -> anyhow::Result<Vec<[f32; 2]>> {
+/// A refused answer is its error's one line.
+fn first_answer(client: &mut PriorClient, state: [f64; 2]) -> Result<Vec<[f32; 2]>, String> {
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
-        if let Some(a) = client.request(&[state], &[1], Duration::from_secs(5))? {
+        let answer = client
+            .request(&[state], &[1], Duration::from_secs(5))
+            .map_err(|e| format!("{e:#}"))?;
+        if let Some(a) = answer {
             return Ok(a.to_vec());
         }
         assert!(Instant::now() < deadline, "prior serve does not answer");
@@ -153,7 +157,7 @@ fn a_goal_conditioned_prior_answers_toward_each_requests_goal_and_a_mismatch_is_
     let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
     let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
     client.set_goal(Some(d.arm_end("top")));
-    let e = format!("{:#}", first_answer(&mut client, states[0]).unwrap_err());
+    let e = first_answer(&mut client, states[0]).unwrap_err();
     assert!(e.contains("not goal-conditioned"), "{e}");
     server.stop();
     drop(client);
