@@ -156,7 +156,7 @@ fn tiny_experiment_runs_every_arm_and_a_domain_file() {
         "base = \"pothole\"\npotholes = [[20.0, 30.0, 6.0]]\n",
     )
     .unwrap();
-    let arms = "ddpg cap uniform-shield cap-shield cap-cover cap-dagger";
+    let arms = "ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal";
     let domains = format!("pothole {}", file.display());
     experiment(
         &root,
