@@ -43,7 +43,7 @@ bench() {
   port=$((20000 + RANDOM % 20000))
   local up=(up "$name" --domain cross --method ddpg --episodes "$eps" --seed 1)
   case "$where" in
-    local) up+=(--actors 2) ;;
+    local) up+=(--actors 2 --ack-window 0) ;;
     acked) up+=(--actors 2 --ack-window "$window") ;;
     tunnel) up+=(--actors 0 --listen "tcp/127.0.0.1:$port") ;;
   esac

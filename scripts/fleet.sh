@@ -112,7 +112,8 @@ start() {
   bin=$(bin_dir)
   case "$comp" in
     prior)
-      args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet" --domain "$domain")
+      args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet" --domain "$domain"
+        --stats-file "$dir/prior.stats.json")
       ;;
     learner)
       args=("$bin/learner" --fleet "$fleet" --domain "$domain" --method "$method" --episodes "$episodes"
@@ -125,7 +126,9 @@ start() {
       ;;
     actor-*)
       args=("$bin/actor" --fleet "$fleet" --id "${comp#actor-}" --domain "$domain" --envs "$envs")
-      ((ack_window > 0)) && args+=(--ack-window "$ack_window")
+      [[ -n "$ack_window" ]] && args+=(--ack-window "$ack_window")
+      # A joined site without a prior replica refuses a cap learner at once.
+      [[ -n "$site" && -z "$prior_model" ]] && args+=(--no-prior)
       [[ -n "$step_cost" ]] && args+=(--step-cost "$step_cost")
       args+=(--stats-file "$dir/$comp.stats.json")
       ;;
@@ -177,6 +180,8 @@ await_ready() {
       if [[ -f "$dir/$comp.exit" ]] || { [[ -s "$dir/$comp.pid" ]] && ! alive "$comp"; }; then
         # A short run may write its ready file and finish between the two checks.
         [[ -f "$dir/$comp.ready" ]] && continue
+        # An actor started after the run ended exits 0 at once (nothing to do): not a failure.
+        [[ "$comp" == actor-* && "$(cat "$dir/$comp.exit" 2>/dev/null)" == 0 ]] && continue
         echo "fleet.sh: $comp of fleet '$name' exited before it was ready; its log ends:" >&2
         tail -n 5 "$dir/$comp.log" >&2 || true
         exit 1
@@ -282,7 +287,7 @@ if [[ "$name" == *@* ]]; then
 fi
 [[ "$cmd" == join && -z "$site" ]] && die "join needs NAME@SITE (the site names this host's iceoryx2 system)"
 # Defaults of fleets whose fleet.conf predates these settings.
-first_id=0 ack_window=0 listen=() connect=() step_cost=""
+first_id=0 ack_window="" listen=() connect=() step_cost=""
 
 case "$cmd" in
   up)
@@ -320,7 +325,7 @@ case "$cmd" in
     # The learner measures the paired exploration metric with the prior (either method); only
     # method cap runs a prior server for its actors.
     measure_prior=$prior_model
-    [[ "$ack_window" =~ ^[0-9]+$ ]] || die "--ack-window must be a number (0: off)"
+    [[ -z "$ack_window" || "$ack_window" =~ ^[0-9]+$ ]] || die "--ack-window must be a number (0: off; default: the actor's)"
     [[ "$method" == cap ]] || prior_model=""
     fresh_fleet_dir
     write_conf
@@ -377,7 +382,12 @@ case "$cmd" in
       [[ "$comp" == actor-* ]] && start "$comp"
     done
     start tunnel
-    await_ready "${comps[@]}"
+    # An actor that refuses the learner (e.g. a cap learner and no --prior here) fails the
+    # join: stop what it started.
+    if ! (await_ready "${comps[@]}"); then
+      for comp in "${comps[@]}"; do stop_component "$comp" TERM; done
+      die "joining '$name' failed (see the lines above); nothing of it is left running"
+    fi
     echo "fleet '$name' joined: ${comps[*]} (logs in $dir)"
     ;;
   wait)

@@ -56,6 +56,17 @@ fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory()
             "actor {actor}"
         );
     }
+    // One incarnation per actor (none restarted), named on each of its rows.
+    for actor in [0, 1] {
+        let mut incarnations: Vec<u32> = rows
+            .iter()
+            .filter(|r| r.actor == actor)
+            .map(|r| r.incarnation)
+            .collect();
+        incarnations.dedup();
+        assert_eq!(incarnations.len(), 1, "actor {actor}: {incarnations:?}");
+        assert_ne!(incarnations[0], 0, "actor {actor}");
+    }
     let s = summary(&fleet.dir());
     assert_eq!(s["sequence_gaps"], 0);
     assert_eq!(s["method"], "cap");
@@ -250,14 +261,16 @@ fn scaling_from_one_to_three_actors_mid_run_adds_their_episodes() {
 }
 
 #[test]
-fn an_actor_on_another_domain_is_refused() {
+fn an_actor_on_another_domain_or_without_the_cap_fleets_prior_is_refused() {
     let dir = WorkDir::new("fleet-mismatch");
+    let prior = tiny_prior(&dir);
     let fleet = Fleet::start(
         &dir,
         "mis",
         &FleetSpec {
             domain: "cross",
-            method: "ddpg",
+            method: "cap",
+            prior: Some(&prior),
             actors: 1,
             episodes: 100000,
             seed: 1,
@@ -273,4 +286,55 @@ fn an_actor_on_another_domain_is_refused() {
     );
     let err = support::fails(&out);
     assert!(err.contains("domain"), "{err}");
+    // What `fleet.sh join` starts on a site without --prior: refused at its first policy, in
+    // one error line, instead of exploring uniformly for the whole run.
+    let out = support::run_line(
+        "actor",
+        &format!(
+            "--fleet {} --id 8 --domain cross --no-prior --learner-timeout-s 20",
+            &fleet.name
+        ),
+    );
+    let err = support::fails(&out);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("--prior"), "{err}");
+}
+
+#[test]
+fn an_actor_started_after_the_run_ended_exits_0_at_once() {
+    let dir = WorkDir::new("fleet-late");
+    let domain = short_domain(&dir, "cross", 20);
+    let fleet = Fleet::start(
+        &dir,
+        "late",
+        &FleetSpec {
+            domain: &domain,
+            episodes: 10,
+            ..FleetSpec::default()
+        },
+    );
+    ok(&fleet.run("wait", &[]));
+    // Restarting an actor of a finished run is not a failure: it exits 0 (it would wait
+    // --learner-timeout-s for a learner, then exit 1, if it did not know the run is over).
+    ok(&fleet.run("restart", &["actor-0"]));
+    assert_eq!(
+        fleet.exit_code("actor-0", 120),
+        0,
+        "{}",
+        fleet.log("actor-0")
+    );
+    let out = support::run_line(
+        "actor",
+        &format!("--fleet {} --id 3 --domain {domain}", &fleet.name),
+    );
+    assert!(out.status.success(), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
+    // `fleet.sh down` removes the mark with the fleet's files: a new run of the name starts clean.
+    fleet.down_leaving_no_shared_memory();
+    assert!(!ipc_marker_exists(&fleet.name));
+}
+
+fn ipc_marker_exists(fleet: &str) -> bool {
+    common::ipc::RunOverMarker::of(fleet).unwrap().is_set()
 }

@@ -18,6 +18,12 @@ use common::nn::Mlp;
 use common::train::{ActorCore, ActorRun, PriorSource};
 use std::time::{Duration, Instant};
 
+/// Messages in flight (sent, not yet taken) of an actor next to its learner.
+const DEFAULT_ACK_WINDOW: usize = 64;
+
+/// How long an actor stopped by SIGTERM waits for a checkpoint to hold what it sent.
+const STOP_PATIENCE: Duration = Duration::from_secs(5);
+
 /// How often an actor held back without credit reminds the learner that it exists.
 const REANNOUNCE: Duration = Duration::from_secs(1);
 
@@ -92,12 +98,16 @@ pub fn run(args: &Args) -> Result<()> {
         | 1;
     let mut publisher =
         ExperiencePublisher::new(&node, fleet, id, incarnation, Duration::from_secs(2))?;
-    if args.ack_window > 0 {
+    // (Before the first policy: on an actor site the tunnel starts only once every bridged
+    // service exists here, `F/acks` among them.)
+    let ack_window = args.ack_window.unwrap_or(DEFAULT_ACK_WINDOW);
+    if ack_window > 0 {
         publisher.enable_acks(
             &node,
             fleet,
-            args.ack_window,
+            ack_window,
             Duration::from_millis(args.resend_after_ms.max(1)),
+            args.outbox,
         )?;
     }
     let mut prior = PriorClient::new(&node, fleet, id)?;
@@ -128,9 +138,18 @@ pub fn run(args: &Args) -> Result<()> {
             first.method
         );
     };
+    if method == Method::Cap && args.no_prior {
+        bail!("the learner of fleet {fleet:?} runs method cap, and this site has no prior replica (--no-prior): join with --prior prior.bin");
+    }
     let lockstep = first.lockstep != 0;
-    if lockstep && args.ack_window > 0 {
+    if lockstep && args.ack_window.is_some_and(|w| w > 0) {
         bail!("--ack-window is for actors beyond a tunnel, and a --lockstep fleet is one actor next to its learner: drop --ack-window");
+    }
+    if lockstep {
+        // No checkpoints to wait for (a lockstep run cannot be resumed).
+        publisher.disable_acks();
+    } else {
+        publisher.expect_learner_epoch(first.epoch);
     }
     if lockstep && (id != 0 || args.envs != 1) {
         bail!("--lockstep fleets have exactly one actor (id 0) with one environment copy");
@@ -195,6 +214,7 @@ pub fn run(args: &Args) -> Result<()> {
             if let Some(line) = credit.refresh()? {
                 granted = line.granted_steps;
                 begun_elsewhere = line.episodes_begun_elsewhere;
+                core.set_episode_base(line.episode_base);
             }
             if progress.steps_produced >= granted {
                 if !pending.is_empty() {
@@ -228,6 +248,7 @@ pub fn run(args: &Args) -> Result<()> {
                         Some(line) => {
                             granted = line.granted_steps;
                             begun_elsewhere = line.episodes_begun_elsewhere;
+                            core.set_episode_base(line.episode_base);
                         }
                         // A new learner that has not heard of this actor yet.
                         None => announce_due = true,
@@ -337,13 +358,19 @@ pub fn run(args: &Args) -> Result<()> {
     if !policy.stop {
         let _ = outbox.flush(&mut publisher);
     }
+    // (Only when stopped by a signal: at the run's end, the learner is gone.)
+    let run_ended = policy.stop || control.stop_requested().unwrap_or(true);
+    if ipc::termination_requested() && !run_ended && publisher.acks_enabled() {
+        stop_when_held(&mut publisher, &mut outbox, progress)?;
+    }
     tracing::info!(
-        "actor {id} done: {} steps, {} prior fallbacks, {} messages undelivered, {} dropped, {} resent",
+        "actor {id} done: {} steps, {} prior fallbacks, {} messages undelivered, {} dropped, {} resent, {} not in a checkpoint",
         progress.steps_produced,
         core.prior_fallbacks(),
         outbox.len(),
         outbox.dropped(),
-        publisher.resent()
+        publisher.resent(),
+        publisher.kept()
     );
     if let Some(path) = &args.stats_file {
         let wall_s = start.elapsed().as_secs_f64();
@@ -353,7 +380,10 @@ pub fn run(args: &Args) -> Result<()> {
             "wall_s": wall_s,
             "steps_per_s": progress.steps_produced as f64 / wall_s.max(1e-9),
             "held_s": held_total.as_secs_f64(),
-            "ack_window": args.ack_window,
+            "ack_window": if publisher.acks_enabled() { ack_window } else { 0 },
+            "kept_at_exit": publisher.kept(),
+            "forgotten": publisher.forgotten(),
+            "outbox_dropped": outbox.dropped(),
             "step_cost": domain.step_cost,
             "start_unix_s": start_unix_s,
             "resent": publisher.resent(),
@@ -362,6 +392,29 @@ pub fn run(args: &Args) -> Result<()> {
             "policy_latency_us": percentiles(&policy.latencies_us),
         });
         common::files::write_atomic(path, serde_json::to_string_pretty(&stats)?.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// A stopping incarnation (SIGTERM, scale down) with acknowledged delivery: says so (the
+/// learner then saves a checkpoint) and waits, at most [`STOP_PATIENCE`], until a checkpoint
+/// holds everything it sent, so a learner killed later loses none of it.
+fn stop_when_held(
+    publisher: &mut ExperiencePublisher,
+    outbox: &mut Outbox,
+    progress: Progress,
+) -> Result<()> {
+    publisher.set_stopping();
+    outbox.push(Outgoing::Transitions(Vec::new(), progress));
+    let deadline = Instant::now() + STOP_PATIENCE;
+    while Instant::now() < deadline {
+        let unsent = outbox.flush(publisher)?.is_some();
+        publisher.service_acks()?;
+        if !unsent && publisher.kept() == 0 {
+            break;
+        }
+        // Termination was requested, so a WaitSet would return at once: poll.
+        std::thread::sleep(Duration::from_millis(5));
     }
     Ok(())
 }
@@ -376,11 +429,17 @@ fn first_policy(
     policy: &mut Policy,
 ) -> Result<Option<PolicyHeader>> {
     let deadline = Instant::now() + Duration::from_secs(args.learner_timeout_s);
+    let run_over = ipc::RunOverMarker::of(fleet)?;
     let first = loop {
         if let Some(sample) = policy_sub.latest()? {
             let header = *sample.header();
             take_policy(&sample, policy)?;
             break header;
+        }
+        if run_over.is_set() {
+            // Started after the learner finished the run: nothing to do.
+            tracing::info!("the run of fleet {fleet:?} is over (its learner finished it): exiting");
+            return Ok(None);
         }
         if Instant::now() >= deadline {
             bail!(

@@ -66,15 +66,21 @@ pub struct Args {
     /// Messages kept while no learner takes them; beyond this the oldest are dropped and counted.
     #[arg(long, default_value_t = 100_000)]
     outbox: usize,
+    /// This site runs no prior replica: refuse a learner of method cap at once (one error line)
+    /// rather than explore uniformly for the whole run. `fleet.sh join` passes it without --prior.
+    #[arg(long)]
+    no_prior: bool,
     /// Write this file once the actor has its first policy (scripts wait for it).
     #[arg(long)]
     ready_file: Option<PathBuf>,
-    /// Acknowledged delivery with at most this many messages in flight (0: off). For actors
-    /// whose experience crosses a Zenoh tunnel, which drops what it cannot buffer: keep
-    /// (remote actors x window) <= 32. `fleet.sh join` sets it.
-    #[arg(long, default_value_t = 0)]
-    ack_window: usize,
-    /// With --ack-window: milliseconds without ack progress before resending.
+    /// Acknowledged delivery with at most this many messages in flight not yet taken by the
+    /// learner; every message is kept until a learner checkpoint holds it, so nothing is lost
+    /// with a killed learner. 0: off (nothing kept; a lockstep fleet, which writes no
+    /// checkpoints, always runs without). Default 64 on one host; beyond a Zenoh tunnel, which
+    /// drops what it cannot buffer, keep (remote actors x window) <= 32 (`fleet.sh join` sets 8).
+    #[arg(long)]
+    ack_window: Option<usize>,
+    /// With acknowledged delivery: milliseconds without ack progress before resending.
     #[arg(long, default_value_t = 2000)]
     resend_after_ms: u64,
     /// Write the actor's delivery figures here as JSON at exit (steps/s, resends, ack round

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 /// One transition as the networks see it (scaled states). `terminated` only on reaching the
 /// goal: a truncated step is stored as non-terminal and bootstraps.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Transition {
     pub state: [f32; 2],
     pub action: [f32; 2],

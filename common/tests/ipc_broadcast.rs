@@ -138,6 +138,7 @@ fn credit_reaches_a_late_actor_and_only_its_own_incarnation_counts() {
         incarnation,
         granted_steps,
         episodes_begun_elsewhere: 3,
+        episode_base: 17,
     };
     publ.publish(1, 10, &[line(0, 5, 64), line(1, 9, 32)])
         .unwrap();

@@ -189,6 +189,19 @@ fn acked_sequences_are_taken_in_order_and_count_what_can_never_come() {
     assert_eq!(t.duplicates, 1);
 }
 
+/// The epoch of the learner in the acked-delivery tests.
+const EPOCH: u32 = 11;
+
+/// An ack saying the learner took everything below `next` and a checkpoint holds it.
+fn taken_and_held(actor: u32, incarnation: u32, next: u64) -> AckLine {
+    AckLine {
+        actor,
+        incarnation,
+        next_seq: next,
+        durable_seq: next,
+    }
+}
+
 #[test]
 fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
     let fleet = TestFleet::new("acked");
@@ -198,7 +211,9 @@ fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
     let anode = open_node(&fleet, 1, "actor-0").unwrap();
     let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 5, Duration::from_secs(1)).unwrap();
     let resend_after = Duration::from_millis(30);
-    publ.enable_acks(&anode, &fleet, 3, resend_after).unwrap();
+    publ.enable_acks(&anode, &fleet, 3, resend_after, 100)
+        .unwrap();
+    publ.expect_learner_epoch(EPOCH);
 
     for i in 0..3 {
         assert_eq!(
@@ -227,8 +242,11 @@ fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
     let mut tracker = SeqTracker::new();
     assert_eq!(tracker.observe_acked(0, 5, 0, 0), SeqStatus::InOrder);
     assert_eq!(tracker.observe_acked(0, 5, 2, 0), SeqStatus::Early);
-    acks.send(&[(0, 5, tracker.expected(0).unwrap().1)])
-        .unwrap();
+    acks.send(
+        EPOCH,
+        &[taken_and_held(0, 5, tracker.expected(0).unwrap().1)],
+    )
+    .unwrap();
     publ.service_acks().unwrap();
     assert_eq!(publ.unacked(), 2, "the ack covers seq 0 only");
     assert_eq!(
@@ -256,9 +274,13 @@ fn acked_delivery_holds_a_window_and_resends_what_was_lost() {
         assert_eq!(tracker.observe_acked(0, 5, seq, from), SeqStatus::InOrder);
     }
     assert_eq!(tracker.gaps, 0);
-    acks.send(&[(0, 5, 4)]).unwrap();
+    acks.send(EPOCH, &[taken_and_held(0, 5, 4)]).unwrap();
     // acks of another actor or an earlier incarnation are ignored
-    acks.send(&[(1, 5, 100), (0, 4, 100)]).unwrap();
+    acks.send(
+        EPOCH,
+        &[taken_and_held(1, 5, 100), taken_and_held(0, 4, 100)],
+    )
+    .unwrap();
     publ.service_acks().unwrap();
     assert_eq!(publ.unacked(), 0);
 }
@@ -271,8 +293,9 @@ fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
     let mut acks = AckPublisher::new(&lnode, &fleet).unwrap();
     let anode = open_node(&fleet, 1, "actor-0").unwrap();
     let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 5, Duration::from_secs(1)).unwrap();
-    publ.enable_acks(&anode, &fleet, 6, Duration::from_millis(30))
+    publ.enable_acks(&anode, &fleet, 6, Duration::from_millis(30), 100)
         .unwrap();
+    publ.expect_learner_epoch(EPOCH);
     for i in 0..6 {
         assert_eq!(
             publ.send_transitions(&[transition(i)], Progress::default())
@@ -296,16 +319,90 @@ fn resends_after_a_stall_go_a_few_at_a_time_and_hold_new_messages_back() {
         "no new message while resends are pending"
     );
     // The learner takes the chunk and acks it: the rest follows at once, then new messages.
-    acks.send(&[(0, 5, 4)]).unwrap();
+    acks.send(EPOCH, &[taken_and_held(0, 5, 4)]).unwrap();
     publ.service_acks().unwrap();
     let rest: Vec<u64> = drain_seqs(&mut sub).iter().map(|m| m.0).collect();
     assert_eq!(rest, vec![4, 5]);
     assert_eq!(publ.resent(), 6);
-    acks.send(&[(0, 5, 6)]).unwrap();
+    acks.send(EPOCH, &[taken_and_held(0, 5, 6)]).unwrap();
     assert_eq!(
         publ.send_transitions(&[transition(6)], Progress::default())
             .unwrap(),
         Delivery::Delivered
     );
     assert_eq!(drain_seqs(&mut sub), vec![(6, 6, FLAG_ACKED)]);
+}
+
+#[test]
+fn kept_messages_wait_for_a_checkpoint_and_go_again_to_a_restarted_learner() {
+    let fleet = TestFleet::new("durable");
+    let lnode = open_node(&fleet, 1, "learner").unwrap();
+    let mut sub = ExperienceSubscriber::new(&lnode, &fleet).unwrap();
+    let mut acks = AckPublisher::new(&lnode, &fleet).unwrap();
+    let anode = open_node(&fleet, 1, "actor-0").unwrap();
+    let mut publ = ExperiencePublisher::new(&anode, &fleet, 0, 5, Duration::from_secs(1)).unwrap();
+    // Resends after a stall never come in this test (an hour).
+    publ.enable_acks(&anode, &fleet, 4, Duration::from_secs(3600), 100)
+        .unwrap();
+    publ.expect_learner_epoch(EPOCH);
+    let send = |publ: &mut ExperiencePublisher, i: u64| {
+        assert_eq!(
+            publ.send_transitions(&[transition(i)], Progress::default())
+                .unwrap(),
+            Delivery::Delivered
+        );
+    };
+    for i in 0..4 {
+        send(&mut publ, i);
+    }
+    assert_eq!(drain_seqs(&mut sub).len(), 4);
+    // Taken but not yet in a checkpoint: the window frees, the copies stay.
+    let taken = |next, durable| AckLine {
+        actor: 0,
+        incarnation: 5,
+        next_seq: next,
+        durable_seq: durable,
+    };
+    acks.send(EPOCH, &[taken(4, 0)]).unwrap();
+    publ.service_acks().unwrap();
+    assert_eq!((publ.unacked(), publ.kept()), (0, 4));
+    for i in 4..7 {
+        send(&mut publ, i);
+    }
+    assert_eq!(drain_seqs(&mut sub).len(), 3);
+    // A checkpoint holds 0..3: those are forgotten, and new messages say so.
+    acks.send(EPOCH, &[taken(7, 3)]).unwrap();
+    publ.service_acks().unwrap();
+    assert_eq!((publ.unacked(), publ.kept()), (0, 4));
+    send(&mut publ, 7);
+    assert_eq!(drain_seqs(&mut sub), vec![(7, 3, FLAG_ACKED)]);
+    // The learner is killed; its successor resumed from that checkpoint and takes from 3: its
+    // first ack (a new epoch) makes the actor resend 3.. at once, a chunk per ack.
+    acks.send(EPOCH + 2, &[taken(3, 3)]).unwrap();
+    publ.service_acks().unwrap();
+    assert_eq!(
+        drain_seqs(&mut sub),
+        vec![
+            (3, 3, FLAG_ACKED),
+            (4, 3, FLAG_ACKED),
+            (5, 3, FLAG_ACKED),
+            (6, 3, FLAG_ACKED)
+        ]
+    );
+    assert_eq!(
+        publ.send_transitions(&[transition(8)], Progress::default())
+            .unwrap(),
+        Delivery::WindowFull,
+        "new messages wait until the resends went"
+    );
+    acks.send(EPOCH + 2, &[taken(7, 3)]).unwrap();
+    publ.service_acks().unwrap();
+    assert_eq!(drain_seqs(&mut sub), vec![(7, 3, FLAG_ACKED)]);
+    assert_eq!(publ.resent(), 5);
+    assert_eq!(publ.kept(), 5);
+    acks.send(EPOCH + 2, &[taken(8, 8)]).unwrap();
+    publ.service_acks().unwrap();
+    assert_eq!((publ.unacked(), publ.kept()), (0, 0));
+    send(&mut publ, 8);
+    assert_eq!(drain_seqs(&mut sub), vec![(8, 8, FLAG_ACKED)]);
 }

@@ -9,23 +9,28 @@
 //! `--lockstep` (one actor): the policy is republished after every transition's updates and the
 //! actor waits for it, which reproduces a solo run bit for bit.
 //!
-//! Checkpoints: every `--checkpoint-every` updates and when a termination request (SIGTERM,
-//! SIGINT) stops it, the learner writes `DIR/learner.ckpt` ([`LearnerCheckpoint`]). A stopped
-//! learner exits 0 *without* a `summary.json` (the run is not finished) and without telling the
-//! fleet to stop: the actors keep their unsent experience in their outboxes until
-//! `learner ... --resume` continues from the checkpoint. The restarted learner rewrites
-//! `episodes.csv` to exactly the checkpoint's records (episodes it had received after the last
-//! checkpoint are lost with it; the actors' messages it missed are counted as sequence gaps)
-//! and its first policy is the checkpoint's actor network. Lockstep runs write no checkpoints.
+//! Checkpoints: every `--checkpoint-every` updates, when a termination request (SIGTERM,
+//! SIGINT) stops it, when an actor restarts or says it stops, the learner writes
+//! `DIR/learner.ckpt` ([`LearnerCheckpoint`], its replay as incremental segments in
+//! `DIR/replay/`). Acked actors (every free-running one by default) keep each message until the
+//! learner's ack says a checkpoint holds it, so a learner killed with `kill -9` loses nothing:
+//! `learner ... --resume` continues from the checkpoint (`episodes.csv` rewritten to exactly its
+//! records), and its acks, of a new epoch, make the actors resend the rest. A stopped learner
+//! exits 0 *without* a `summary.json` (the run is not finished) and without telling the fleet
+//! to stop. Lockstep runs write no checkpoints. `DIR/learner.stats.json` holds the counters the
+//! tests and scripts read (checkpoints saved, their sizes and save times, the resumed one).
 
 use anyhow::{bail, Context, Result};
-use common::checkpoint::{LearnerCheckpoint, RunIdentity};
+use common::checkpoint::{
+    replay_dir, save_checkpoint, CheckpointState, LearnerCheckpoint, ReplayLog, RunIdentity,
+};
 use common::ipc::{
     self, ControlPublisher, CreditPublisher, Episode, ExperienceSubscriber, PolicyHeader,
     PolicyPublisher, SeqTracker, Wake, Waker,
 };
 use common::limiter::RateLimiter;
 use common::train::{EpisodesWriter, Learner, LearnerCore, TrainConfig};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -64,39 +69,130 @@ pub fn actor_fingerprint(learner: &Learner) -> u64 {
     common::files::fnv1a(&bytes)
 }
 
-fn save_checkpoint(
-    path: &Path,
-    config: &TrainConfig,
-    core: &LearnerCore,
-    seq: &SeqTracker,
-    wall_s: f64,
-) -> Result<()> {
-    let ckpt = LearnerCheckpoint {
-        run: RunIdentity::of(config),
-        learner: core.learner.clone(),
-        records: core.episodes.clone(),
-        prior_fallbacks: core.prior_fallbacks,
-        actor_held_s: core.actor_held_s,
-        seq: seq.clone(),
-        wall_s,
-    };
-    ckpt.save(path)?;
-    tracing::info!(
-        "checkpoint saved: {} updates, {} episodes, {} transitions, actor weights fnv {:016x}",
-        core.learner.ddpg.updates,
-        core.episodes.len(),
-        core.learner.transitions(),
-        actor_fingerprint(&core.learner)
-    );
-    Ok(())
+/// `DIR/learner.stats.json`: this learner process's checkpoint counters (rewritten at start
+/// and after every save).
+#[derive(Debug, Default, serde::Serialize)]
+struct LearnerStats {
+    /// The checkpoint this process resumed from (`None`: a fresh run).
+    resumed_from: Option<CheckpointFigures>,
+    checkpoints_saved: u64,
+    last_checkpoint: Option<CheckpointFigures>,
+    /// Seconds spent saving checkpoints (segments included).
+    checkpoint_s: f64,
+    /// Bytes written by those saves.
+    checkpoint_bytes: u64,
+    /// Saves that wrote the whole replay buffer (a new segment chain).
+    replay_bases: u64,
+    /// Updates and transitions when the run ended (`None` while it runs or when stopped).
+    run_over: Option<CheckpointFigures>,
 }
 
-/// Publishes every actor's credit line.
+/// Where a learner stood at a checkpoint.
+#[derive(Debug, Clone, serde::Serialize)]
+struct CheckpointFigures {
+    updates: u64,
+    episodes: usize,
+    transitions: u64,
+    /// FNV-1a of the actor network's weights ([`actor_fingerprint`]).
+    actor_fnv: String,
+}
+
+impl CheckpointFigures {
+    fn of(core: &LearnerCore) -> Self {
+        Self {
+            updates: core.learner.ddpg.updates,
+            episodes: core.episodes.len(),
+            transitions: core.learner.transitions(),
+            actor_fnv: format!("{:016x}", actor_fingerprint(&core.learner)),
+        }
+    }
+}
+
+impl LearnerStats {
+    fn write(&self, out: &Path) -> Result<()> {
+        let path = out.join("learner.stats.json");
+        common::files::write_atomic(&path, serde_json::to_string_pretty(self)?.as_bytes())
+    }
+}
+
+/// Saves the checkpoint; returns the durable positions (what it holds of every actor).
+fn checkpoint(
+    path: &Path,
+    log: &mut ReplayLog,
+    config: &TrainConfig,
+    core: &mut LearnerCore,
+    seq: &SeqTracker,
+    wall_s: f64,
+    stats: &mut LearnerStats,
+    out: &Path,
+) -> Result<HashMap<u32, (u32, u64)>> {
+    let started = Instant::now();
+    let figures = save_checkpoint(
+        path,
+        log,
+        CheckpointState {
+            run: RunIdentity::of(config),
+            learner: &mut core.learner,
+            records: &core.episodes,
+            prior_fallbacks: core.prior_fallbacks,
+            actor_held_s: core.actor_held_s,
+            seq,
+            wall_s,
+        },
+    )?;
+    let at = CheckpointFigures::of(core);
+    stats.checkpoints_saved += 1;
+    stats.checkpoint_s += started.elapsed().as_secs_f64();
+    stats.checkpoint_bytes += figures.checkpoint_bytes + figures.segment.bytes;
+    stats.replay_bases += figures.segment.base as u64;
+    tracing::info!(
+        "checkpoint saved: {} updates, {} episodes, {} transitions, {} + {} bytes, actor weights fnv {}",
+        at.updates,
+        at.episodes,
+        at.transitions,
+        figures.checkpoint_bytes,
+        figures.segment.bytes,
+        at.actor_fnv
+    );
+    stats.last_checkpoint = Some(at);
+    stats.write(out)?;
+    Ok(durable_positions(seq))
+}
+
+fn durable_positions(seq: &SeqTracker) -> HashMap<u32, (u32, u64)> {
+    seq.positions()
+        .into_iter()
+        .map(|(actor, inc, next)| (actor, (inc, next)))
+        .collect()
+}
+
+/// The ack of one actor: what this learner took, and what its last checkpoint holds.
+fn ack_line(
+    actor: u32,
+    seq: &SeqTracker,
+    durable: &HashMap<u32, (u32, u64)>,
+) -> Option<ipc::AckLine> {
+    let (incarnation, next_seq) = seq.expected(actor)?;
+    let durable_seq = match durable.get(&actor) {
+        Some(&(inc, d)) if inc == incarnation => d,
+        _ => 0,
+    };
+    Some(ipc::AckLine {
+        actor,
+        incarnation,
+        next_seq,
+        durable_seq,
+    })
+}
+
+/// Publishes every actor's credit line (with the highest episode number held from its id,
+/// `episode_high`, so a restarted actor continues the numbering).
 fn publish_credit(
     credit: &mut CreditPublisher,
     epoch: u32,
     limiter: &RateLimiter,
     updates: u64,
+    episode_high: &HashMap<u32, u64>,
 ) -> Result<()> {
     let table: Vec<ipc::Credit> = limiter
         .lines()
@@ -106,6 +202,7 @@ fn publish_credit(
             incarnation: l.incarnation,
             granted_steps: l.granted_steps,
             episodes_begun_elsewhere: l.episodes_begun_elsewhere,
+            episode_base: episode_high.get(&l.actor).copied().unwrap_or(0),
         })
         .collect();
     credit.publish(epoch, updates, &table)
@@ -126,9 +223,12 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         None
     };
     let node = ipc::open_node(&opts.fleet, 0, "learner")?;
+    let run_over = ipc::RunOverMarker::of(&opts.fleet)?;
+    run_over.clear()?;
     let mut experience = ExperienceSubscriber::new(&node, &opts.fleet)?;
-    let (mut core, mut seq, clock0, mut episodes_csv) = match resumed {
-        Some(c) => {
+    let mut stats = LearnerStats::default();
+    let (mut core, mut seq, clock0, mut episodes_csv, mut replay_log) = match resumed {
+        Some((c, log)) => {
             let _ = std::fs::remove_file(opts.out.join("summary.json"));
             let csv = EpisodesWriter::rewrite(&episodes_path, &c.records)?;
             tracing::info!(
@@ -147,7 +247,8 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 c.prior_fallbacks,
                 c.actor_held_s,
             );
-            (core, c.seq, c.wall_s, csv)
+            stats.resumed_from = Some(CheckpointFigures::of(&core));
+            (core, c.seq, c.wall_s, csv, log)
         }
         None => {
             // A fresh run: an old checkpoint would be resumed by a later restart, so remove it.
@@ -157,9 +258,19 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 SeqTracker::new(),
                 0.0,
                 EpisodesWriter::rewrite(&episodes_path, &[])?,
+                ReplayLog::create(&replay_dir(&ckpt_path))?,
             )
         }
     };
+    stats.write(&opts.out)?;
+    // What the last checkpoint holds of each actor incarnation (acked actors forget it).
+    let mut durable = durable_positions(&seq);
+    // The highest episode number held from each actor id (restarted actors continue after it).
+    let mut episode_high: HashMap<u32, u64> = HashMap::new();
+    for e in &core.episodes {
+        let high = episode_high.entry(e.actor).or_default();
+        *high = (*high).max(e.episode);
+    }
     let param_count = core.learner.ddpg.actor.num_params();
     let mut policy = PolicyPublisher::new(&node, &opts.fleet, param_count)?;
     let mut control = ControlPublisher::new(&node, &opts.fleet)?;
@@ -216,6 +327,15 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         policy.publish(header, &params)
     };
     publish(&core.learner, 0, false, &mut policy)?;
+    // A resumed learner tells every actor where it stands at once: acks of a new epoch make
+    // them resend what its checkpoint does not hold.
+    let all_acks = |seq: &SeqTracker, durable: &HashMap<u32, (u32, u64)>| -> Vec<ipc::AckLine> {
+        seq.positions()
+            .iter()
+            .filter_map(|&(actor, _, _)| ack_line(actor, seq, durable))
+            .collect()
+    };
+    acks.send(epoch, &all_acks(&seq, &durable))?;
     common::cli::write_ready_file(opts.ready_file.as_deref())?;
     tracing::info!(fleet = %opts.fleet, lockstep = opts.lockstep, "learner ready: {} episodes to run", config.episodes);
 
@@ -226,6 +346,9 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     let mut remote_actors = false;
     let finished_already = core.done();
     let mut terminated = false;
+    // An actor restarted (its predecessor's messages can no longer be resent) or is stopping:
+    // checkpoint now, so what they sent is held.
+    let mut checkpoint_due = false;
     'run: loop {
         if finished_already {
             break 'run;
@@ -245,6 +368,15 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         let now = Instant::now();
         acked_actors.clear();
         for msg in &inbox[..took] {
+            if msg.flags & ipc::FLAG_LAST != 0 {
+                checkpoint_due = true;
+            }
+            if seq
+                .expected(msg.actor)
+                .is_some_and(|(inc, _)| inc != msg.incarnation)
+            {
+                checkpoint_due = true;
+            }
             let status = if msg.flags & ipc::FLAG_ACKED != 0 {
                 remote_actors = true;
                 if !acked_actors.contains(&msg.actor) {
@@ -273,9 +405,12 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             if let Some(&e) = msg.episode() {
                 let e = Episode {
                     actor: msg.actor,
+                    incarnation: msg.incarnation,
                     wall_s: wall(&start),
                     ..e
                 };
+                let high = episode_high.entry(e.actor).or_default();
+                *high = (*high).max(e.episode);
                 episodes_csv.write(core.observe_episode(e))?;
             }
             if opts.lockstep && msg.kind == ipc::KIND_TRANSITIONS {
@@ -293,11 +428,11 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         }
         // Acknowledge what was taken (a duplicate or early message is re-acknowledged too, so a
         // lost ack costs one resend at most).
-        let ack_list: Vec<(u32, u32, u64)> = acked_actors
+        let ack_list: Vec<ipc::AckLine> = acked_actors
             .iter()
-            .filter_map(|&a| seq.expected(a).map(|(inc, next)| (a, inc, next)))
+            .filter_map(|&a| ack_line(a, &seq, &durable))
             .collect();
-        acks.send(&ack_list)?;
+        acks.send(epoch, &ack_list)?;
         if terminated {
             break 'run;
         }
@@ -319,15 +454,25 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 .any(|m| m.kind == ipc::KIND_TRANSITIONS && m.count == 0);
             let updates = core.learner.ddpg.updates;
             if limiter.grant(core.learner.transitions(), updates, Instant::now()) || announced {
-                publish_credit(&mut credit, epoch, &limiter, updates)?;
+                publish_credit(&mut credit, epoch, &limiter, updates, &episode_high)?;
             }
         }
-        if !opts.lockstep
-            && opts.checkpoint_every > 0
-            && core.learner.ddpg.updates >= last_checkpoint + opts.checkpoint_every
-        {
-            save_checkpoint(&ckpt_path, config, &core, &seq, wall(&start))?;
+        let periodic = opts.checkpoint_every > 0
+            && core.learner.ddpg.updates >= last_checkpoint + opts.checkpoint_every;
+        if !opts.lockstep && (periodic || checkpoint_due) {
+            durable = checkpoint(
+                &ckpt_path,
+                &mut replay_log,
+                config,
+                &mut core,
+                &seq,
+                wall(&start),
+                &mut stats,
+                &opts.out,
+            )?;
+            acks.send(epoch, &all_acks(&seq, &durable))?;
             last_checkpoint = core.learner.ddpg.updates;
+            checkpoint_due = false;
         }
         if took == 0 && trained == 0 {
             // Through a tunnel the wake and the experience travel separately and the wake may
@@ -347,7 +492,13 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 Wake::Timeout => {
                     if idle_republished.elapsed() >= IDLE_REPUBLISH {
                         publish(&core.learner, core.episodes.len(), false, &mut policy)?;
-                        publish_credit(&mut credit, epoch, &limiter, core.learner.ddpg.updates)?;
+                        publish_credit(
+                            &mut credit,
+                            epoch,
+                            &limiter,
+                            core.learner.ddpg.updates,
+                            &episode_high,
+                        )?;
                         idle_republished = Instant::now();
                     }
                 }
@@ -362,7 +513,16 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             tracing::info!("termination requested: lockstep run stopped (no checkpoint)");
         } else {
             tracing::info!("termination requested: saving a checkpoint and exiting");
-            save_checkpoint(&ckpt_path, config, &core, &seq, wall(&start))?;
+            checkpoint(
+                &ckpt_path,
+                &mut replay_log,
+                config,
+                &mut core,
+                &seq,
+                wall(&start),
+                &mut stats,
+                &opts.out,
+            )?;
         }
         return Ok(());
     }
@@ -375,6 +535,9 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     summary.sequence_gaps = seq.gaps;
     summary.wall_s = wall(&start);
     summary.write(&opts.out.join("summary.json"))?;
+    stats.run_over = Some(CheckpointFigures::of(&core));
+    stats.write(&opts.out)?;
+    run_over.set()?;
     tracing::info!(
         "run over: {} episodes, {} transitions, {} updates, {} sequence gaps, {:.1}s",
         summary.episodes,

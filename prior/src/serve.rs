@@ -26,7 +26,24 @@ pub fn check_domain(model: &PriorModel, model_path: &Path, fleet_domain: &Domain
     Ok(())
 }
 
-pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result<()> {
+/// Serves until the run ends or a termination request; then writes `stats_file` (JSON:
+/// `samples_served`), if given.
+pub fn run(
+    model: &PriorModel,
+    fleet: &str,
+    ready_file: Option<&Path>,
+    stats_file: Option<&Path>,
+) -> Result<()> {
+    let served = serve(model, fleet, ready_file)?;
+    if let Some(path) = stats_file {
+        let stats = serde_json::json!({ "samples_served": served });
+        common::files::write_atomic(path, serde_json::to_string_pretty(&stats)?.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// The serving loop; returns the number of samples served.
+fn serve(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result<u64> {
     let node = ipc::open_node(fleet, 0, "prior")?;
     let mut server = PriorServer::new(&node, fleet, model.domain.fingerprint())?;
     let mut control = ControlSubscriber::new(&node, fleet)?;
@@ -47,7 +64,7 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
         // A busy prior may never wait: look for a termination request every round too.
         if ipc::termination_requested() {
             tracing::info!("termination requested: {served} samples served");
-            return Ok(());
+            return Ok(served);
         }
         let held = server.drain()?;
         if held > 0 {
@@ -74,7 +91,7 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
         }
         if control.stop_requested()? {
             tracing::info!("the learner ended the run: {served} samples served");
-            return Ok(());
+            return Ok(served);
         }
         // For a while after an answer, poll the request port (shared memory) instead of the
         // wake-up listener: an actor's next request often follows within microseconds, and each
@@ -90,7 +107,7 @@ pub fn run(model: &PriorModel, fleet: &str, ready_file: Option<&Path>) -> Result
         )? {
             Wake::Terminate => {
                 tracing::info!("termination requested: {served} samples served");
-                return Ok(());
+                return Ok(served);
             }
             Wake::Notified(_) => {}
             Wake::Timeout => {}

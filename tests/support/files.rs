@@ -6,12 +6,17 @@ pub use common::train::Episode;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The rows of an episodes.csv with `wall_s` zeroed: what must be equal between two runs of
-/// one algorithm (lockstep and solo, or twice the same seed).
+/// The rows of an episodes.csv with `wall_s` and `incarnation` (a process's identity, 0 in a
+/// solo run) zeroed: what must be equal between two runs of one algorithm (lockstep and solo,
+/// or twice the same seed).
 pub fn episodes_but_wall_time(path: &Path) -> Vec<Episode> {
     episodes(path)
         .into_iter()
-        .map(|e| Episode { wall_s: 0.0, ..e })
+        .map(|e| Episode {
+            wall_s: 0.0,
+            incarnation: 0,
+            ..e
+        })
         .collect()
 }
 

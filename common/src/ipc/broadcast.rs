@@ -101,6 +101,15 @@ fn newest_only<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySen
 // Acks (learner -> actors that send with FLAG_ACKED)
 // ---------------------------------------------------------------------------------------------
 
+/// One actor incarnation's ack ([`Ack`]'s fields).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AckLine {
+    pub actor: u32,
+    pub incarnation: u32,
+    pub next_seq: u64,
+    pub durable_seq: u64,
+}
+
 /// Learner side of `F/acks`; the actors' side is inside [`ExperiencePublisher`].
 pub struct AckPublisher(Broadcaster<Ack, ()>);
 
@@ -115,12 +124,18 @@ impl AckPublisher {
         .map(Self)
     }
 
-    /// Publishes one ack per `(actor, incarnation, next_seq)`, then wakes everyone once.
-    pub fn send(&mut self, acks: &[(u32, u32, u64)]) -> Result<()> {
+    /// Publishes one ack per line, from the learner of `epoch`, then wakes everyone once.
+    pub fn send(&mut self, epoch: u32, acks: &[AckLine]) -> Result<()> {
         if acks.is_empty() {
             return Ok(());
         }
-        for &(actor, incarnation, next_seq) in acks {
+        for &AckLine {
+            actor,
+            incarnation,
+            next_seq,
+            durable_seq,
+        } in acks
+        {
             let mut sample = self
                 .0
                 .publisher()
@@ -131,6 +146,9 @@ impl AckPublisher {
                 actor,
                 incarnation,
                 next_seq,
+                durable_seq,
+                epoch,
+                _pad: 0,
             };
             // SAFETY: the whole payload was written.
             let sample = unsafe { sample.assume_init() };

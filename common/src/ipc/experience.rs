@@ -63,34 +63,61 @@ pub struct ExperiencePublisher {
     incarnation: u32,
     seq: u64,
     acked: Option<AckedSends>,
+    /// [`FLAG_LAST`] once the incarnation is stopping.
+    last_flag: u32,
 }
 
-/// End-to-end delivery for an actor whose messages cross a lossy hop (a Zenoh tunnel, whose
-/// receiving side drops what it cannot buffer): at most `window` messages unacknowledged, each
-/// kept until an [`Ack`] covers it and resent (go-back-N) when no ack progress came for
-/// `resend_after`.
+/// Acknowledged delivery: every message is kept until an [`Ack`] says a checkpoint of the
+/// learner holds it, at most `window` of them not yet taken by the learner; what the learner did
+/// not take is resent (go-back-N): after `resend_after` without ack progress (a message dropped
+/// by a Zenoh tunnel, whose receiving side drops what it cannot buffer), or at once when acks
+/// come from a new learner epoch (a learner restarted from its checkpoint takes again from the
+/// checkpoint's position).
 struct AckedSends {
     window: usize,
     resend_after: Duration,
     acks: Subscriber<Ipc, Ack, ()>,
-    /// Sent, not yet acknowledged, in sequence order.
-    unacked: VecDeque<Pending>,
-    /// Resending after a stall: no new message goes out until every marked one went again.
+    /// Sent and not yet in a checkpoint, in sequence order (contiguous sequence numbers).
+    kept: VecDeque<Pending>,
+    /// The next sequence number the current learner takes: later ones are in flight.
+    taken: u64,
+    /// The epoch of the learner whose acks count (`None`: none seen yet).
+    epoch: Option<u32>,
+    /// Resending: no new message goes out until every marked one went again.
     recovering: bool,
-    /// Send-to-ack round trips of messages acknowledged without a resend, in microseconds.
+    /// Send-to-take round trips of messages taken without a resend, in microseconds.
     round_trips_us: Vec<u32>,
-    /// When the oldest unacknowledged message was sent or acknowledgements last progressed.
+    /// When the oldest message in flight was sent or acknowledgements last progressed.
     last_progress: Instant,
     resent: u64,
+    /// Most messages kept; beyond it the oldest copy is forgotten (and counted).
+    keep_limit: usize,
+    forgotten: u64,
 }
 
-/// One sent, unacknowledged message.
+/// One sent message kept for resending.
 struct Pending {
     msg: Box<Experience>,
-    /// When it was first sent; `None` once resent (its round trip would be ambiguous).
+    /// When it was first sent; `None` once taken or resent (its round trip would be ambiguous).
     first_sent: Option<Instant>,
-    /// Marked for resending (recovery after a stall).
+    /// Marked for resending (recovery after a stall or a learner restart).
     resend: bool,
+}
+
+impl AckedSends {
+    fn front_seq(&self, next: u64) -> u64 {
+        self.kept.front().map_or(next, |p| p.msg.seq)
+    }
+
+    /// Marks every kept message from `from` on for resending.
+    fn resend_from(&mut self, from: u64) {
+        for p in self.kept.iter_mut().filter(|p| p.msg.seq >= from) {
+            p.resend = true;
+            p.first_sent = None;
+        }
+        self.recovering = self.kept.iter().any(|p| p.resend);
+        self.last_progress = Instant::now();
+    }
 }
 
 /// Messages resent per ack during recovery (x remote actors must fit the tunnel's buffer).
@@ -139,19 +166,21 @@ impl ExperiencePublisher {
             incarnation,
             seq: 0,
             acked: None,
+            last_flag: 0,
         })
     }
 
     /// Switches to acknowledged delivery (see [`FLAG_ACKED`]): at most `window` messages in
-    /// flight, resent after `resend_after` without ack progress. Acks arrive with a
-    /// `F/broadcast/wake` notification, so wait on the policy listener while
-    /// [`Delivery::WindowFull`].
+    /// flight, resent after `resend_after` without ack progress, each kept until a checkpoint
+    /// holds it (at most `keep_limit`). Acks arrive with a `F/broadcast/wake` notification, so
+    /// wait on the policy listener while [`Delivery::WindowFull`].
     pub fn enable_acks(
         &mut self,
         node: &Node<Ipc>,
         fleet: &str,
         window: usize,
         resend_after: Duration,
+        keep_limit: usize,
     ) -> Result<()> {
         if window == 0 {
             bail!("the ack window must be at least 1 message");
@@ -165,13 +194,41 @@ impl ExperiencePublisher {
             window,
             resend_after,
             acks,
-            unacked: VecDeque::with_capacity(window),
+            kept: VecDeque::new(),
+            taken: self.seq,
+            epoch: None,
             recovering: false,
             round_trips_us: Vec::new(),
             last_progress: Instant::now(),
             resent: 0,
+            keep_limit: keep_limit.max(window),
+            forgotten: 0,
         });
         Ok(())
+    }
+
+    /// Back to plain delivery (a lockstep fleet, which writes no checkpoints to wait for).
+    pub fn disable_acks(&mut self) {
+        self.acked = None;
+    }
+
+    /// Whether acknowledged delivery is on.
+    pub fn acks_enabled(&self) -> bool {
+        self.acked.is_some()
+    }
+
+    /// The learner epoch this actor has seen (its first policy's): acks of another epoch come
+    /// from a restarted learner.
+    pub fn expect_learner_epoch(&mut self, epoch: u32) {
+        if let Some(acked) = &mut self.acked {
+            acked.epoch.get_or_insert(epoch);
+        }
+    }
+
+    /// The incarnation is stopping: its next messages carry [`FLAG_LAST`], so the learner
+    /// saves a checkpoint soon and [`Self::kept`] drains.
+    pub fn set_stopping(&mut self) {
+        self.last_flag = FLAG_LAST;
     }
 
     /// Sequence number the next delivered message gets.
@@ -179,28 +236,43 @@ impl ExperiencePublisher {
         self.seq
     }
 
-    /// Messages sent but not acknowledged yet (0 without acks).
+    /// Messages sent but not yet taken by the learner (0 without acks).
     pub fn unacked(&self) -> usize {
-        self.acked.as_ref().map_or(0, |a| a.unacked.len())
+        self.acked
+            .as_ref()
+            .map_or(0, |a| self.seq.saturating_sub(a.taken) as usize)
     }
 
-    /// Messages resent because no ack came in time (0 without acks).
+    /// Messages kept until a checkpoint holds them (0 without acks).
+    pub fn kept(&self) -> usize {
+        self.acked.as_ref().map_or(0, |a| a.kept.len())
+    }
+
+    /// Kept copies forgotten because more than the keep limit waited for a checkpoint.
+    pub fn forgotten(&self) -> u64 {
+        self.acked.as_ref().map_or(0, |a| a.forgotten)
+    }
+
+    /// Messages resent (0 without acks).
     pub fn resent(&self) -> u64 {
         self.acked.as_ref().map_or(0, |a| a.resent)
     }
 
-    /// Send-to-ack round trips (µs) of the messages acknowledged without a resend.
+    /// Send-to-take round trips (µs) of the messages taken without a resend.
     pub fn round_trips_us(&self) -> &[u32] {
         self.acked.as_ref().map_or(&[], |a| &a.round_trips_us)
     }
 
-    /// Reads every pending ack; when acks stalled for `resend_after`, starts resending every
-    /// unacknowledged message, a few at a time. Called by every send; call it while waiting.
+    /// Reads every pending ack: forgets what a checkpoint holds, starts resending when acks
+    /// come from a new learner or stalled for `resend_after`, a few messages at a time. Called
+    /// by every send; call it while waiting.
     pub fn service_acks(&mut self) -> Result<()> {
+        let next = self.seq;
         let Some(acked) = &mut self.acked else {
             return Ok(());
         };
         let mut progressed = false;
+        let mut restarted_at = None;
         while let Some(sample) = acked
             .acks
             .receive()
@@ -212,46 +284,65 @@ impl ExperiencePublisher {
                 continue;
             }
             while acked
-                .unacked
+                .kept
                 .front()
-                .is_some_and(|p| p.msg.seq < ack.next_seq)
+                .is_some_and(|p| p.msg.seq < ack.durable_seq)
             {
-                if let Some(Pending {
-                    first_sent: Some(sent),
-                    ..
-                }) = acked.unacked.pop_front()
-                {
-                    let us = sent.elapsed().as_micros().min(u32::MAX as u128) as u32;
-                    acked.round_trips_us.push(us);
+                acked.kept.pop_front();
+            }
+            if acked.epoch != Some(ack.epoch) {
+                // A new learner: it takes from its checkpoint's position on.
+                acked.epoch = Some(ack.epoch);
+                acked.taken = ack.next_seq;
+                restarted_at = Some(ack.next_seq);
+                continue;
+            }
+            if ack.next_seq > acked.taken {
+                let front = acked.front_seq(next);
+                let from = acked.taken.max(front);
+                for seq in from..ack.next_seq.min(next) {
+                    if let Some(p) = acked.kept.get_mut((seq - front) as usize) {
+                        if let Some(sent) = p.first_sent.take() {
+                            let us = sent.elapsed().as_micros().min(u32::MAX as u128) as u32;
+                            acked.round_trips_us.push(us);
+                        }
+                        p.resend = false;
+                    }
                 }
+                acked.taken = ack.next_seq;
                 progressed = true;
             }
         }
+        if let Some(from) = restarted_at {
+            tracing::info!(
+                "actor {}: a restarted learner takes from seq {from}: resending {} message(s)",
+                self.actor,
+                next.saturating_sub(from)
+            );
+            acked.resend_from(from);
+        }
         if progressed {
             acked.last_progress = Instant::now();
+            acked.recovering = acked.kept.iter().any(|p| p.resend);
         }
-        if acked.unacked.is_empty() {
+        if acked.taken >= next {
             acked.recovering = false;
             return Ok(());
         }
-        if acked.last_progress.elapsed() >= acked.resend_after {
-            // Go-back-N: the learner takes only the next expected message, so everything
-            // unacknowledged goes again. Paced: a burst of a whole window from every actor at
-            // once can overflow the tunnel again and never recover.
+        if restarted_at.is_none() && acked.last_progress.elapsed() >= acked.resend_after {
+            // Go-back-N: the learner takes only the next expected message, so everything not
+            // taken goes again. Paced: a burst of a whole window from every actor at once can
+            // overflow the tunnel again and never recover.
             tracing::warn!(
                 "actor {}: no ack for {:?}: resending {} message(s) from seq {}",
                 self.actor,
                 acked.resend_after,
-                acked.unacked.len(),
-                acked.unacked.front().map_or(self.seq, |p| p.msg.seq)
+                next - acked.taken,
+                acked.taken
             );
-            for p in acked.unacked.iter_mut() {
-                p.resend = true;
-                p.first_sent = None;
-            }
-            acked.recovering = true;
-            acked.last_progress = Instant::now();
-        } else if !(acked.recovering && progressed) {
+            let from = acked.taken;
+            acked.resend_from(from);
+        } else if !(acked.recovering && (progressed || restarted_at.is_some())) {
             return Ok(());
         }
         self.resend_next()
@@ -259,13 +350,14 @@ impl ExperiencePublisher {
 
     /// Resends the next [`RESEND_CHUNK`] messages marked for resending.
     fn resend_next(&mut self) -> Result<()> {
+        let next = self.seq;
         let Some(acked) = &mut self.acked else {
             return Ok(());
         };
-        let mut pending = std::mem::take(&mut acked.unacked);
-        let resend_from = pending.front().map_or(self.seq, |p| p.msg.seq);
+        let mut kept = std::mem::take(&mut acked.kept);
+        let resend_from = kept.front().map_or(next, |p| p.msg.seq);
         let mut sent = 0u64;
-        for p in pending.iter_mut().filter(|p| p.resend).take(RESEND_CHUNK) {
+        for p in kept.iter_mut().filter(|p| p.resend).take(RESEND_CHUNK) {
             let msg = &p.msg;
             let delivery = self.transmit(&|m: &mut Experience| {
                 *m = **msg;
@@ -278,8 +370,8 @@ impl ExperiencePublisher {
             sent += 1;
         }
         let acked = self.acked.as_mut().expect("acked sends are enabled");
-        acked.recovering = pending.iter().any(|p| p.resend);
-        acked.unacked = pending;
+        acked.recovering = kept.iter().any(|p| p.resend);
+        acked.kept = kept;
         acked.resent += sent;
         Ok(())
     }
@@ -288,13 +380,10 @@ impl ExperiencePublisher {
         self.service_acks()?;
         let (flags, resend_from) = match &self.acked {
             None => (0, 0),
-            Some(a) if a.recovering || a.unacked.len() >= a.window => {
+            Some(a) if a.recovering || self.seq.saturating_sub(a.taken) >= a.window as u64 => {
                 return Ok(Delivery::WindowFull)
             }
-            Some(a) => (
-                FLAG_ACKED,
-                a.unacked.front().map_or(self.seq, |p| p.msg.seq),
-            ),
+            Some(a) => (FLAG_ACKED | self.last_flag, a.front_seq(self.seq)),
         };
         let (actor, incarnation, seq) = (self.actor, self.incarnation, self.seq);
         let stamp = |m: &mut Experience| {
@@ -319,12 +408,24 @@ impl ExperiencePublisher {
         stamp(&mut msg);
         let delivery = self.transmit(&|m: &mut Experience| *m = *msg)?;
         if delivery == Delivery::Delivered {
-            self.seq += 1;
             let acked = self.acked.as_mut().expect("acked sends are enabled");
-            if acked.unacked.is_empty() {
+            if acked.taken >= self.seq {
                 acked.last_progress = Instant::now();
             }
-            acked.unacked.push_back(Pending {
+            self.seq += 1;
+            if acked.kept.len() >= acked.keep_limit {
+                acked.kept.pop_front();
+                acked.forgotten += 1;
+                if acked.forgotten == 1 || acked.forgotten.is_multiple_of(1000) {
+                    tracing::warn!(
+                        "actor {}: {} messages wait for a checkpoint: forgot the oldest copy ({} so far; a learner killed now loses them)",
+                        self.actor,
+                        acked.keep_limit,
+                        acked.forgotten
+                    );
+                }
+            }
+            acked.kept.push_back(Pending {
                 msg,
                 first_sent: Some(Instant::now()),
                 resend: false,

@@ -161,6 +161,44 @@ impl FleetPaths {
     }
 }
 
+/// The file a fleet's learner leaves in its site's root when its run has ended
+/// (`<root><prefix>run_over`), so an actor started afterwards exits at once instead of waiting
+/// for a learner that will not come. A fresh learner removes it; [`purge_fleet`] removes it with
+/// the fleet's other files.
+pub struct RunOverMarker(PathBuf);
+
+impl RunOverMarker {
+    /// The marker of `fleet` in this process's site.
+    pub fn of(fleet: &str) -> Result<Self> {
+        let paths = FleetPaths::of(fleet)?;
+        Ok(Self(paths.root.join(format!("{}run_over", paths.prefix))))
+    }
+
+    /// Whether the fleet's run has ended.
+    pub fn is_set(&self) -> bool {
+        self.0.exists()
+    }
+
+    /// Marks the run ended.
+    pub fn set(&self) -> Result<()> {
+        if let Some(dir) = self.0.parent() {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        std::fs::write(&self.0, b"the run is over\n")
+            .with_context(|| format!("writing {}", self.0.display()))
+    }
+
+    /// A new run starts: removes a previous run's marker.
+    pub fn clear(&self) -> Result<()> {
+        match std::fs::remove_file(&self.0) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                Err(e).with_context(|| format!("removing {}", self.0.display()))
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
 pub(crate) fn capacity(actors: usize) -> Result<usize> {
     if actors > MAX_ACTORS {
         bail!("{actors} actors requested, at most {MAX_ACTORS} are supported");

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 6;
+pub const SCHEMA_VERSION: u32 = 7;
 pub use crate::domain::{ACTION_DIM, STATE_DIM};
 
 /// First field of every message: what the sender was built for.
@@ -178,6 +178,14 @@ pub struct Episode {
     /// Seconds the actor waited for rate-limiter credit during the episode.
     #[serde(skip)]
     pub held_s: f64,
+    /// The actor incarnation that ran it (`Experience::incarnation`; 0 in a solo run), so a
+    /// restarted actor's episodes, numbered from 1 again, can be told apart. (Files written
+    /// before the column existed read as 0.)
+    #[serde(default)]
+    pub incarnation: u32,
+    /// Zero.
+    #[serde(skip)]
+    pub _pad2: u32,
 }
 
 /// Most transitions one [`Experience`] message carries.
@@ -187,10 +195,14 @@ pub const MAX_TRANSITIONS_PER_MSG: usize = 64;
 pub const KIND_TRANSITIONS: u32 = 0;
 /// `Experience::kind` of one episode's statistics.
 pub const KIND_EPISODE: u32 = 1;
-/// `Experience::flags` bit: the actor keeps the message until an [`Ack`] covers it and resends
-/// it when none comes (actors beyond a Zenoh tunnel, which may drop messages); the learner takes
-/// such an actor's messages strictly in order ([`SeqTracker::observe_acked`]).
+/// `Experience::flags` bit: the actor keeps the message until an [`Ack`] says a checkpoint holds
+/// it, and resends what a learner did not take (a message dropped by a Zenoh tunnel, or lost
+/// with a killed learner); the learner takes such an actor's messages strictly in order
+/// ([`SeqTracker::observe_acked`]).
 pub const FLAG_ACKED: u32 = 1;
+/// `Experience::flags` bit: the incarnation is stopping (SIGTERM, scale down) and waits a
+/// moment for a checkpoint to hold what it sent: the learner saves one soon.
+pub const FLAG_LAST: u32 = 2;
 
 /// One message kind for all actor->learner traffic so one sequence space detects any loss.
 #[repr(C)]
@@ -356,7 +368,10 @@ pub struct Control {
 }
 
 /// Learner -> actors with [`FLAG_ACKED`]: every message of `(actor, incarnation)` below
-/// `next_seq` has been taken. Cumulative, so a lost or overwritten ack costs nothing.
+/// `next_seq` has been taken, and every one below `durable_seq` is in a checkpoint on disk (the
+/// actor may forget it). Cumulative, so a lost or overwritten ack costs nothing. An ack of
+/// another `epoch` than before comes from a restarted learner: the actor resends from
+/// `next_seq`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[type_name("mdnp::Ack")]
@@ -369,6 +384,12 @@ pub struct Ack {
     pub incarnation: u32,
     /// The next sequence number the learner takes from it.
     pub next_seq: u64,
+    /// Messages below it are in the learner's last checkpoint.
+    pub durable_seq: u64,
+    /// The learner process's epoch ([`PolicyHeader::epoch`]).
+    pub epoch: u32,
+    /// Zero.
+    pub _pad: u32,
 }
 
 /// User header of `F/credit`, whose payload is one [`Credit`] per actor the learner knows.
@@ -410,17 +431,20 @@ pub struct Credit {
     /// Episodes begun by every other incarnation the learner knows of: an episode starting
     /// when k episodes have begun fleet-wide uses eps_k.
     pub episodes_begun_elsewhere: u64,
+    /// The highest episode number the learner holds from this actor id: a restarted actor
+    /// numbers its episodes from the one after it, so (actor, episode) stays unique.
+    pub episode_base: u64,
 }
 
 // The layouts are part of the wire contract: a change must bump SCHEMA_VERSION.
 const _: () = {
     assert!(std::mem::size_of::<MsgHeader>() == 16);
     assert!(std::mem::size_of::<Transition>() == 36);
-    assert!(std::mem::size_of::<Episode>() == 88);
-    assert!(std::mem::size_of::<Experience>() == 72 + 36 * MAX_TRANSITIONS_PER_MSG + 88);
+    assert!(std::mem::size_of::<Episode>() == 96);
+    assert!(std::mem::size_of::<Experience>() == 72 + 36 * MAX_TRANSITIONS_PER_MSG + 96);
     assert!(std::mem::size_of::<CreditHeader>() == 32);
-    assert!(std::mem::size_of::<Credit>() == 24);
-    assert!(std::mem::size_of::<Ack>() == 32);
+    assert!(std::mem::size_of::<Credit>() == 32);
+    assert!(std::mem::size_of::<Ack>() == 48);
     assert!(std::mem::size_of::<PriorRequest>() == 32 + 24 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PriorResponse>() == 40 + 8 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PolicyHeader>() == 120);

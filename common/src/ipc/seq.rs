@@ -111,6 +111,17 @@ impl SeqTracker {
         }
     }
 
+    /// Every actor seen: (actor, incarnation, next sequence number expected), in actor order.
+    pub fn positions(&self) -> Vec<(u32, u32, u64)> {
+        let mut all: Vec<(u32, u32, u64)> = self
+            .next
+            .iter()
+            .map(|(&actor, &(inc, next))| (actor, inc, next))
+            .collect();
+        all.sort_unstable();
+        all
+    }
+
     /// The incarnation and next sequence number expected from `actor`, if it was seen.
     pub fn expected(&self, actor: u32) -> Option<(u32, u64)> {
         self.next.get(&actor).copied()

@@ -70,6 +70,8 @@ pub struct ActorCore {
     episodes: u64,
     eps_start: f64,
     episodes_begun: u64,
+    /// Episode numbers start after it ([`ActorCore::set_episode_base`]).
+    episode_base: u64,
     prior_fallbacks: u64,
     /// Who chose each copy's selected action.
     sources: Vec<Source>,
@@ -121,6 +123,7 @@ impl ActorCore {
             episodes: run.episodes,
             eps_start: run.eps_start,
             episodes_begun: 0,
+            episode_base: 0,
             prior_fallbacks: 0,
             sources: Vec::with_capacity(n),
             actions: Vec::with_capacity(n),
@@ -140,6 +143,15 @@ impl ActorCore {
 
     pub fn copies(&self) -> usize {
         self.envs.len()
+    }
+
+    /// Number this actor's episodes after `base` (the highest a predecessor of its id had
+    /// delivered, so a restarted actor's (actor, episode) pairs stay unique). Before the first
+    /// episode only; later calls are ignored.
+    pub fn set_episode_base(&mut self, base: u64) {
+        if self.episodes_begun == 0 {
+            self.episode_base = base;
+        }
     }
 
     /// Episodes this actor has begun.
@@ -175,6 +187,7 @@ impl ActorCore {
         for env in self.envs.iter_mut().filter(|e| e.env.steps == 0) {
             let k = begun_elsewhere + self.episodes_begun + 1;
             env.begin_episode(
+                self.episode_base + self.episodes_begun + 1,
                 episode_eps(k, self.episodes, self.eps_start),
                 policy_version,
             );
@@ -288,9 +301,9 @@ impl ActorEnv {
         }
     }
 
-    fn begin_episode(&mut self, eps: f64, policy_version: u64) {
+    fn begin_episode(&mut self, number: u64, eps: f64, policy_version: u64) {
         self.eps = eps;
-        self.current = blank_episode(self.actor, self.episodes_done + 1);
+        self.current = blank_episode(self.actor, number);
         self.current.eps = eps;
         self.current.policy_version = policy_version;
     }

@@ -108,7 +108,7 @@ mod tests {
     fn episodes_round_trip_through_the_csv_with_the_documented_columns() {
         assert_eq!(
             EpisodesWriter::columns().join(","),
-            "actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s"
+            "actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s,incarnation"
         );
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("episodes.csv");
@@ -117,6 +117,7 @@ mod tests {
         a.safety = 2;
         a.eps = 0.25;
         a.prior_fallbacks = 4; // not a column: read back as 0
+        a.incarnation = 41;
         let b = blank_episode(3, 8);
         EpisodesWriter::rewrite(&path, &[a])
             .unwrap()
@@ -130,6 +131,10 @@ mod tests {
             .unwrap()
             .write(&b)
             .unwrap();
+        assert_eq!(read_episodes(&path).unwrap(), vec![b]);
+        // A file from before the incarnation column reads with incarnation 0.
+        let old = "actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s\n3,8,0,0,0,0,0,0,0,0,0,0,0\n";
+        std::fs::write(&path, old).unwrap();
         assert_eq!(read_episodes(&path).unwrap(), vec![b]);
     }
 }

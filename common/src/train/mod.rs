@@ -247,7 +247,7 @@ mod tests {
         assert_eq!(s1.updates, s1.transitions - 64 + 1);
         assert_eq!(s1.jumpstart, s2.jumpstart);
         let header = std::fs::read_to_string(dir.path().join("a/episodes.csv")).unwrap();
-        assert!(header.starts_with("actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s\n"));
+        assert!(header.starts_with("actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s,incarnation\n"));
         let json: serde_json::Value = serde_json::from_str(
             &std::fs::read_to_string(dir.path().join("a/summary.json")).unwrap(),
         )

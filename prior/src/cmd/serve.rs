@@ -22,6 +22,10 @@ pub struct ServeArgs {
     /// another domain is refused. fleet.sh passes it.
     #[arg(long, value_parser = common::cli::parse_domain)]
     pub domain: Option<Domain>,
+    /// Write `samples_served` here as JSON when serving ends (fleet.sh passes
+    /// `runs/NAME/prior.stats.json`).
+    #[arg(long)]
+    pub stats_file: Option<PathBuf>,
 }
 
 pub fn run(args: &ServeArgs) -> Result<()> {
@@ -30,10 +34,11 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         fleet,
         ready_file,
         domain,
+        stats_file,
     } = args.clone();
     let m = PriorModel::load(&model)?;
     if let Some(d) = &domain {
         serve::check_domain(&m, &model, d)?;
     }
-    serve::run(&m, &fleet, ready_file.as_deref())
+    serve::run(&m, &fleet, ready_file.as_deref(), stats_file.as_deref())
 }

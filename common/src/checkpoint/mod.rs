@@ -1,18 +1,26 @@
 //! The fleet learner's checkpoint `DIR/learner.ckpt`: everything a restarted learner needs to
 //! continue the run as if it had not stopped (`learner --fleet F ... --resume`).
 //!
-//! Written with [`crate::files::save`] (temp file, fsync, rename; magic, kind `ckpt`, format
+//! Written with [`crate::files`] framing (temp file, fsync, rename; magic, kind `ckpt`, format
 //! version, CRC), so a crash while saving leaves the previous checkpoint intact. A truncated,
 //! corrupted, foreign or wrong-version file, or one written for another run (seed, method,
 //! domain, episodes), is refused with an error naming the file.
 //!
-//! What is *not* in it: experience the learner received after the last checkpoint. After a
-//! `kill -9` those transitions and episodes are lost with the learner; the restarted learner
-//! rewrites `episodes.csv` to exactly the checkpoint's records, and the actors' messages it
-//! missed show up as `sequence_gaps` in the summary (the restored [`SeqTracker`] knows where
-//! each actor incarnation stood).
+//! The replay buffer and the exploratory states are not in `learner.ckpt` itself but in the
+//! segment files of `DIR/replay/` ([`ReplayLog`]): each save writes only what arrived since the
+//! previous one, and the checkpoint names the segments it covers.
+//!
+//! What is *not* in it: experience the learner received after the last checkpoint. Actors keep
+//! every message until an ack says a checkpoint holds it (common/src/ipc/experience.rs), so a
+//! learner restarted after a `kill -9` gets those messages again; the restored [`SeqTracker`]
+//! knows where each actor incarnation stood.
+
+mod replay_log;
+
+pub use replay_log::{AppendFigures, ReplayLog, ReplayPosition};
 
 use crate::ipc::SeqTracker;
+use crate::replay::ReplayBuffer;
 use crate::train::{Episode, Learner, TrainConfig};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -21,7 +29,7 @@ use std::path::Path;
 /// Payload kind tag of a learner checkpoint.
 pub const CHECKPOINT_KIND: &str = "ckpt";
 /// Format version of [`LearnerCheckpoint`]; bump it whenever the struct (or anything in it) changes.
-pub const CHECKPOINT_VERSION: u32 = 2;
+pub const CHECKPOINT_VERSION: u32 = 3;
 
 /// Identifies the run a checkpoint belongs to.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -49,8 +57,11 @@ impl RunIdentity {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct LearnerCheckpoint {
     pub run: RunIdentity,
-    /// Networks, target networks, both Adam states, the replay buffer and the minibatch RNG.
+    /// Networks, target networks, both Adam states and the minibatch RNG; the replay buffer and
+    /// the exploratory states once [`LearnerCheckpoint::load_for`] restored them from `replay`.
     pub learner: Learner,
+    /// The replay segments (`DIR/replay/`) that hold its replay buffer.
+    pub replay: ReplayPosition,
     /// Every episode received, in arrival order (the rows of `episodes.csv`).
     pub records: Vec<Episode>,
     pub prior_fallbacks: u64,
@@ -62,15 +73,87 @@ pub struct LearnerCheckpoint {
     pub wall_s: f64,
 }
 
-impl LearnerCheckpoint {
-    /// Write crash-consistently to `path`.
-    pub fn save(&self, path: &Path) -> Result<()> {
-        crate::files::save(path, CHECKPOINT_KIND, CHECKPOINT_VERSION, self)
-            .with_context(|| format!("saving checkpoint {}", path.display()))
-    }
+/// What [`save_checkpoint`] is given: the learner's state, borrowed.
+pub struct CheckpointState<'a> {
+    pub run: RunIdentity,
+    /// Its replay and exploratory states go to the segment log; taken out while the rest is
+    /// encoded, then put back.
+    pub learner: &'a mut Learner,
+    pub records: &'a [Episode],
+    pub prior_fallbacks: u64,
+    pub actor_held_s: f64,
+    pub seq: &'a SeqTracker,
+    pub wall_s: f64,
+}
 
+/// [`LearnerCheckpoint`]'s fields, borrowed (bincode encodes both alike).
+#[derive(Serialize)]
+struct CheckpointView<'a> {
+    run: &'a RunIdentity,
+    learner: &'a Learner,
+    replay: &'a ReplayPosition,
+    records: &'a [Episode],
+    prior_fallbacks: u64,
+    actor_held_s: f64,
+    seq: &'a SeqTracker,
+    wall_s: f64,
+}
+
+/// What one save wrote.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct SaveFigures {
+    pub checkpoint_bytes: u64,
+    pub segment: AppendFigures,
+}
+
+/// Writes `state` crash-consistently: the replay's new segment to `log` first, then `path`
+/// naming it (so every checkpoint on disk names segments that are on disk).
+pub fn save_checkpoint(
+    path: &Path,
+    log: &mut ReplayLog,
+    state: CheckpointState<'_>,
+) -> Result<SaveFigures> {
+    let what = || format!("saving checkpoint {}", path.display());
+    let learner = state.learner;
+    let (at, segment) = log
+        .append(&learner.replay, &learner.explored_states)
+        .with_context(what)?;
+    let capacity = learner.replay.capacity();
+    let replay = std::mem::replace(&mut learner.replay, ReplayBuffer::new(capacity));
+    let explored = std::mem::take(&mut learner.explored_states);
+    let encoded = crate::files::encode(
+        CHECKPOINT_KIND,
+        CHECKPOINT_VERSION,
+        &CheckpointView {
+            run: &state.run,
+            learner,
+            replay: &at,
+            records: state.records,
+            prior_fallbacks: state.prior_fallbacks,
+            actor_held_s: state.actor_held_s,
+            seq: state.seq,
+            wall_s: state.wall_s,
+        },
+    );
+    learner.replay = replay;
+    learner.explored_states = explored;
+    let bytes = encoded.with_context(what)?;
+    crate::files::write_atomic(path, &bytes).with_context(what)?;
+    log.committed()?;
+    Ok(SaveFigures {
+        checkpoint_bytes: bytes.len() as u64,
+        segment,
+    })
+}
+
+/// The replay segments' folder of the checkpoint at `path`: `replay/` beside it.
+pub fn replay_dir(path: &Path) -> std::path::PathBuf {
+    path.with_file_name("replay")
+}
+
+impl LearnerCheckpoint {
     /// Decode a checkpoint from bytes (`what` names the source in errors) and check it is
-    /// internally consistent.
+    /// internally consistent (its replay is not restored).
     pub fn decode(bytes: &[u8], what: &str) -> Result<Self> {
         let c: LearnerCheckpoint =
             crate::files::decode(bytes, CHECKPOINT_KIND, CHECKPOINT_VERSION, what)?;
@@ -78,12 +161,13 @@ impl LearnerCheckpoint {
         Ok(c)
     }
 
-    /// Read `path` and check it belongs to the run `config` describes.
-    pub fn load_for(path: &Path, config: &TrainConfig) -> Result<Self> {
+    /// Read `path`, check it belongs to the run `config` describes, and restore its replay
+    /// from [`replay_dir`]; returns it with the segment log to continue.
+    pub fn load_for(path: &Path, config: &TrainConfig) -> Result<(Self, ReplayLog)> {
         let what = path.display().to_string();
         let bytes =
             std::fs::read(path).with_context(|| format!("cannot read checkpoint {what}"))?;
-        let c = Self::decode(&bytes, &what)?;
+        let mut c = Self::decode(&bytes, &what)?;
         let want = RunIdentity::of(config);
         if c.run != want {
             bail!(
@@ -95,7 +179,12 @@ impl LearnerCheckpoint {
         if c.learner.ddpg.actor.arch_hash() != crate::ddpg::new_actor(&config.ddpg).arch_hash() {
             bail!("{what} holds an actor network of another architecture than this build's");
         }
-        Ok(c)
+        let (log, replay, explored) =
+            ReplayLog::restore(&replay_dir(path), &c.replay, c.learner.replay.capacity())
+                .with_context(|| format!("restoring the replay of {what}"))?;
+        c.learner.replay = replay;
+        c.learner.explored_states = explored;
+        Ok((c, log))
     }
 
     fn validate(&self, what: &str) -> Result<()> {
@@ -155,6 +244,7 @@ mod tests {
         LearnerCheckpoint {
             run: RunIdentity::of(&c),
             learner,
+            replay: ReplayPosition::default(),
             records: Vec::new(),
             prior_fallbacks: 4,
             actor_held_s: 0.5,
@@ -167,11 +257,45 @@ mod tests {
     fn round_trip_restores_everything_and_refuses_another_run() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("learner.ckpt");
-        let c = checkpoint();
-        c.save(&path).unwrap();
-        let mut back = LearnerCheckpoint::load_for(&path, &config()).unwrap();
+        let mut c = checkpoint();
+        let mut log = ReplayLog::create(&replay_dir(&path)).unwrap();
+        let save = |c: &mut LearnerCheckpoint, log: &mut ReplayLog| {
+            save_checkpoint(
+                &path,
+                log,
+                CheckpointState {
+                    run: c.run.clone(),
+                    learner: &mut c.learner,
+                    records: &c.records,
+                    prior_fallbacks: c.prior_fallbacks,
+                    actor_held_s: c.actor_held_s,
+                    seq: &c.seq,
+                    wall_s: c.wall_s,
+                },
+            )
+            .unwrap()
+        };
+        let first = save(&mut c, &mut log);
+        // Saving left the learner whole.
+        assert_eq!(c.learner.replay.len(), 32);
+        // A second save after more transitions writes only the new ones, beside a checkpoint
+        // that does not hold the buffer.
+        for i in 0..5 {
+            c.learner.observe(&WireTransition {
+                state: [i as f32, 0.0],
+                ..Default::default()
+            });
+        }
+        let second = save(&mut c, &mut log);
+        assert!(first.segment.base && !second.segment.base);
+        assert!(
+            second.segment.bytes < first.segment.bytes,
+            "{first:?} {second:?}"
+        );
+        let (mut back, _) = LearnerCheckpoint::load_for(&path, &config()).unwrap();
         assert_eq!(back.learner.ddpg.updates, c.learner.ddpg.updates);
         assert_eq!(back.learner.replay, c.learner.replay);
+        assert_eq!(back.learner.explored_states, c.learner.explored_states);
         assert_eq!(back.seq.gaps, 1);
         assert_eq!(back.prior_fallbacks, 4);
         // The restored state continues exactly as the original would.
@@ -190,6 +314,16 @@ mod tests {
         );
         assert!(
             err.contains("another run") && err.contains("learner.ckpt"),
+            "{err}"
+        );
+        // Without its segments a checkpoint is refused, naming what is missing.
+        std::fs::remove_dir_all(replay_dir(&path)).unwrap();
+        let err = format!(
+            "{:#}",
+            LearnerCheckpoint::load_for(&path, &config()).unwrap_err()
+        );
+        assert!(
+            err.contains("learner.ckpt") && err.contains(".seg"),
             "{err}"
         );
     }
