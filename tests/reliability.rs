@@ -1,9 +1,10 @@
 //! Reliability end-to-end tests: real signals (`fleet.sh kill NAME COMP --signal KILL|TERM`) on
 //! the real `prior`, `learner` and `actor` processes of a running fleet, then
-//! `fleet.sh restart`; the run must finish with every episode at most once per actor
-//! incarnation, and the summary must report (never hide) what was lost. Synchronisation is by
-//! polling files with deadlines, never by fixed sleeps. Every fleet has a unique name and is
-//! taken down by its guard.
+//! `fleet.sh restart`; the run must finish with every episode exactly once (actors keep every
+//! message until a learner checkpoint holds it, and a restarted actor numbers its episodes
+//! after its predecessor's), and no sequence gap. Synchronisation is by polling files (episode
+//! rows, the components' stats files) with deadlines, never by fixed sleeps. Every fleet has a
+//! unique name and is taken down by its guard.
 
 mod support;
 
@@ -21,8 +22,8 @@ fn wait_finished(fleet: &Fleet) {
     ok(&fleet.run("wait", &["--timeout", &SECS.to_string()]));
 }
 
-/// The run finished with exactly `n` episode rows, each at most once per actor incarnation,
-/// and every episode missing inside an incarnation is accounted for by a sequence gap.
+/// The run finished with exactly `n` episode rows, `n` distinct (actor, episode) pairs, each
+/// actor's in order without a hole, and no sequence gap.
 fn check_run(
     fleet: &Fleet,
     n: usize,
@@ -35,14 +36,21 @@ fn check_run(
     let s = summary(&fleet.dir());
     assert_eq!(rows.len(), n, "episodes.csv rows");
     assert_eq!(s["episodes"].as_u64().unwrap(), n as u64);
+    let pairs: std::collections::BTreeSet<(u32, u64)> =
+        rows.iter().map(|r| (r.actor, r.episode)).collect();
+    assert_eq!(pairs.len(), n, "distinct (actor, episode) pairs");
     let per_actor = check_each_episode_once(&rows, restarts);
     let missing: u64 = per_actor.values().map(|(_, m)| m).sum();
-    let gaps = s["sequence_gaps"].as_u64().unwrap();
-    assert!(
-        missing <= gaps,
-        "{missing} episodes missing but only {gaps} sequence gaps reported: {per_actor:?}"
-    );
+    assert_eq!(missing, 0, "episode numbers missing: {per_actor:?}");
+    assert_eq!(s["sequence_gaps"], 0, "{s}");
     (s, per_actor)
+}
+
+/// The learner's checkpoints saved so far by its current process.
+fn checkpoints_saved(fleet: &Fleet) -> u64 {
+    fleet.stats("learner")["checkpoints_saved"]
+        .as_u64()
+        .unwrap_or(0)
 }
 
 /// A fleet whose learner is the bottleneck (4 updates per step) so a kill lands mid-run.
@@ -88,7 +96,7 @@ fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
     let dir = WorkDir::new("rel-learner-kill");
     let fleet = slow_ddpg_fleet(&dir, "lkill", 2, N as u64);
     wait_until(SECS, "a checkpoint and 10 episodes", || {
-        fleet.log("learner").contains("checkpoint saved") && fleet.episode_rows() >= 10
+        checkpoints_saved(&fleet) >= 1 && fleet.episode_rows() >= 10
     });
     fleet.kill("learner", "KILL");
     assert_eq!(fleet.exit_code("learner", SECS), 128 + 9);
@@ -102,9 +110,9 @@ fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
     );
     ok(&fleet.run("restart", &["learner"]));
     assert!(
-        fleet.log("learner").contains("resumed from"),
+        fleet.stats("learner")["resumed_from"].is_object(),
         "{}",
-        fleet.log("learner")
+        fleet.stats("learner")
     );
     wait_finished(&fleet);
     let (s, per_actor) = check_run(&fleet, N, &[]);
@@ -120,15 +128,6 @@ fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
     );
     // Stale resources: after a kill -9 and `down`, nothing of the fleet is left in /dev/shm.
     fleet.down_leaving_no_shared_memory();
-}
-
-/// Log lines' "actor weights fnv XXXX" values, in order.
-fn fingerprints(log: &str, marker: &str) -> Vec<String> {
-    log.lines()
-        .filter(|l| l.contains(marker))
-        .filter_map(|l| l.split("actor weights fnv ").nth(1))
-        .map(|f| f.trim().to_string())
-        .collect()
 }
 
 #[test]
@@ -158,22 +157,15 @@ fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
     assert!(!fleet.dir().join("summary.json").exists());
     let err = fails(&fleet.run("wait", &[]));
     assert!(err.contains("stopped before the run finished"), "{err}");
-    let saved = fingerprints(&fleet.log("learner"), "checkpoint saved");
+    let saved = fleet.stats("learner")["last_checkpoint"]["actor_fnv"].clone();
+    assert!(saved.is_string(), "{}", fleet.stats("learner"));
     ok(&fleet.run("restart", &["learner"]));
     // The restarted learner's first policy is the checkpoint's actor network.
-    let resumed = fingerprints(&fleet.log("learner"), "resumed from");
-    assert_eq!(
-        resumed.last(),
-        saved.last(),
-        "saved {saved:?}, resumed {resumed:?}"
-    );
+    let resumed = fleet.stats("learner")["resumed_from"]["actor_fnv"].clone();
+    assert_eq!(resumed, saved);
     wait_finished(&fleet);
     let (_, per_actor) = check_run(&fleet, N, &[(1, 1)]);
     assert!(per_actor[&0].0 == 1, "{per_actor:?}");
-    assert!(
-        per_actor.get(&1).is_some_and(|(inc, _)| *inc <= 2),
-        "{per_actor:?}"
-    );
 }
 
 #[test]
@@ -192,18 +184,11 @@ fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
     wait_finished(&fleet);
     let (s, _) = check_run(&fleet, N, &[]);
     assert!(s["prior_fallbacks"].as_u64().unwrap() > 0, "{s}");
-    // The restarted prior answered requests again: it logs how many samples it served when the
-    // learner ends the run (the killed one never logged that line).
+    // The restarted prior answered requests again: it writes how many samples it served when
+    // the learner ends the run (the killed one wrote nothing).
     assert_eq!(fleet.exit_code("prior", SECS), 0);
-    let log = fleet.log("prior");
-    let served: u64 = log
-        .lines()
-        .rfind(|l| l.contains("samples served"))
-        .and_then(|l| l.split(": ").last())
-        .and_then(|t| t.split_whitespace().next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no served count in the prior log:\n{log}"));
-    assert!(served > 0, "{log}");
+    let stats = fleet.stats("prior");
+    assert!(stats["samples_served"].as_u64().is_some_and(|n| n > 0), "{stats}");
 }
 
 #[test]
@@ -221,12 +206,60 @@ fn restarted_actor_rejoins_as_a_new_incarnation() {
     wait_finished(&fleet);
     let (s, per_actor) = check_run(&fleet, N, &[(1, 1)]);
     assert_eq!(per_actor[&0].0, 1, "{per_actor:?}");
-    assert!(per_actor[&1].0 <= 2, "{per_actor:?}");
+    assert_eq!(per_actor[&1].0, 2, "{per_actor:?}");
     eprintln!(
         "actor kill -9: sequence_gaps {}, {per_actor:?}",
         s["sequence_gaps"]
     );
     fleet.down_leaving_no_shared_memory();
+}
+
+/// The sequence at a test's size: a two-actor CAP fleet, `kill -9` of an actor, the
+/// prior and the learner in turn, each restarted once the previous one took part again.
+#[test]
+fn kill_9_of_an_actor_the_prior_and_the_learner_in_turn_loses_nothing() {
+    let dir = WorkDir::new("rel-kill-seq");
+    let fleet = slow_cap_fleet(&dir, "kseq", 8);
+    wait_until(SECS, "5 episodes", || fleet.episode_rows() >= 5);
+    fleet.kill("actor-1", "KILL");
+    assert_eq!(fleet.exit_code("actor-1", SECS), 128 + 9);
+    ok(&fleet.run("restart", &["actor-1"]));
+    // The new incarnation of actor 1 delivered an episode.
+    let first = episodes(&fleet.dir().join("episodes.csv"))
+        .iter()
+        .find(|r| r.actor == 1)
+        .map(|r| r.incarnation);
+    wait_until(SECS, "an episode of the restarted actor 1", || {
+        episodes(&fleet.dir().join("episodes.csv"))
+            .iter()
+            .any(|r| r.actor == 1 && Some(r.incarnation) != first)
+    });
+    fleet.kill("prior", "KILL");
+    assert_eq!(fleet.exit_code("prior", SECS), 128 + 9);
+    ok(&fleet.run("restart", &["prior"]));
+    let before = fleet.episode_rows();
+    wait_until(SECS, "3 episodes after the prior's restart", || {
+        fleet.episode_rows() >= before + 3
+    });
+    // The learner dies with episodes it took since its last checkpoint.
+    let saved = checkpoints_saved(&fleet);
+    wait_until(SECS, "a checkpoint, then 3 episodes", || {
+        checkpoints_saved(&fleet) > saved && fleet.episode_rows() >= before + 6
+    });
+    fleet.kill("learner", "KILL");
+    assert_eq!(fleet.exit_code("learner", SECS), 128 + 9);
+    let rows_at_kill = fleet.episode_rows();
+    ok(&fleet.run("restart", &["learner"]));
+    let resumed = fleet.stats("learner")["resumed_from"]["episodes"]
+        .as_u64()
+        .unwrap();
+    wait_finished(&fleet);
+    let (s, per_actor) = check_run(&fleet, N, &[(1, 1)]);
+    assert_eq!(per_actor[&1].0, 2, "{per_actor:?}");
+    eprintln!(
+        "kill sequence: {rows_at_kill} rows when the learner was killed, its checkpoint held {resumed}; sequence_gaps {}, prior_fallbacks {}, {per_actor:?}",
+        s["sequence_gaps"], s["prior_fallbacks"]
+    );
 }
 
 #[test]

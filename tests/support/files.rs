@@ -72,11 +72,10 @@ pub fn episodes_by_actor(rows: &[Episode]) -> BTreeMap<u32, Vec<u64>> {
     by
 }
 
-/// Checks every actor's episodes appear at most once per incarnation, in order: an actor's
-/// indices increase strictly, except where a restarted incarnation starts again (at 1, or later
-/// when its first episodes were lost with a learner); such restarts may not outnumber
-/// `restarts[actor]`. Returns, per actor, (incarnations seen, episode indices missing inside
-/// incarnations).
+/// Checks every actor's episodes appear at most once, in order: an actor's indices increase
+/// strictly through the file, across restarts too (a restarted actor numbers its episodes
+/// after its predecessor's), and it ran in at most `restarts[actor] + 1` incarnations. Returns,
+/// per actor, (incarnations seen, episode indices missing).
 pub fn check_each_episode_once(
     rows: &[Episode],
     restarts: &[(u32, usize)],
@@ -87,23 +86,27 @@ pub fn check_each_episode_once(
             .iter()
             .find(|(a, _)| *a == actor)
             .map_or(0, |(_, n)| *n);
-        let mut incarnations = 1;
         let mut missing = eps[0] - 1;
         for w in eps.windows(2) {
-            if w[1] > w[0] {
-                missing += w[1] - w[0] - 1;
-            } else {
-                incarnations += 1;
-                missing += w[1] - 1;
-                assert!(
-                    incarnations <= allowed + 1,
-                    "actor {actor}: episode {} after {} is a duplicate ({allowed} restarts): {eps:?}",
-                    w[1],
-                    w[0]
-                );
-            }
+            assert!(
+                w[1] > w[0],
+                "actor {actor}: episode {} after {} is a duplicate or out of order: {eps:?}",
+                w[1],
+                w[0]
+            );
+            missing += w[1] - w[0] - 1;
         }
-        out.insert(actor, (incarnations, missing));
+        let incarnations: std::collections::BTreeSet<u32> = rows
+            .iter()
+            .filter(|r| r.actor == actor)
+            .map(|r| r.incarnation)
+            .collect();
+        assert!(
+            incarnations.len() <= allowed + 1,
+            "actor {actor}: {} incarnations, {allowed} restarts",
+            incarnations.len()
+        );
+        out.insert(actor, (incarnations.len(), missing));
     }
     out
 }

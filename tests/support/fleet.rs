@@ -185,6 +185,15 @@ impl Fleet {
             .unwrap_or(0)
     }
 
+    /// The counters `COMP` writes to `COMP.stats.json` (`learner`: at start and after every
+    /// checkpoint; `prior`, `actor-N`: at exit); `Null` while there is none.
+    pub fn stats(&self, comp: &str) -> serde_json::Value {
+        std::fs::read_to_string(self.dir().join(format!("{comp}.stats.json")))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or(serde_json::Value::Null)
+    }
+
     /// The text of `COMP.log` ("" while it does not exist).
     pub fn log(&self, comp: &str) -> String {
         std::fs::read_to_string(self.dir().join(format!("{comp}.log"))).unwrap_or_default()
