@@ -265,3 +265,50 @@ fn actors_in_their_own_network_namespace_reach_the_learner_over_a_veth() {
     ok(&learner.run("down", &[]));
     drop(ns);
 }
+
+#[test]
+#[ignore = "needs the Zenoh tunnel: scripts/fleet.sh install-tunnel, then --ignored"]
+fn joining_a_cap_learner_without_a_prior_is_refused_and_leaves_nothing_running() {
+    tunnel_installed();
+    let dir = WorkDir::new("multihost-noprior");
+    let prior = support::tiny_prior(&dir);
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let learner = Fleet::up(
+        &dir,
+        "mhnp",
+        &[
+            "--domain",
+            "cross",
+            "--method",
+            "cap",
+            "--prior",
+            &prior,
+            "--actors",
+            "0",
+            "--episodes",
+            "1000",
+            "--listen",
+            &endpoint,
+        ],
+    );
+    let site = Fleet {
+        name: format!("{}@b", learner.name),
+        runs: learner.runs.clone(),
+    };
+    let err = support::fails(&site.run(
+        "join",
+        &[
+            "--connect",
+            &endpoint,
+            "--domain",
+            "cross",
+            "--actors",
+            "1",
+            "--first-id",
+            "0",
+        ],
+    ));
+    assert!(err.contains("--prior"), "{err}");
+    let status = String::from_utf8(site.run("status", &[]).stdout).unwrap();
+    assert!(!status.contains(" alive"), "{status}");
+}
