@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
-# Soak test (not in CI): runs fleets (method cap, a prior, a learner, 3 actors) for MINUTES while
-# killing a random component every few seconds (SIGKILL or SIGTERM, at random) and restarting
-# it with `fleet.sh restart`. Each fleet runs to its end, then the invariants are checked:
+# Soak test (not in CI): runs fleets (method cap, a prior, a learner, 3 actors to start with, under
+# the rate limiter) for MINUTES while, every few seconds, either killing a random component
+# (prior, learner or an actor; SIGKILL or SIGTERM, at random) and restarting it with
+# `fleet.sh restart`, or scaling the fleet to 1 to 4 actors (`fleet.sh scale`). Each fleet runs
+# to its end, then the invariants are checked:
 #   - the run finished (`fleet.sh wait` exit 0, summary.json written);
-#   - episodes.csv has exactly the requested episodes, each actor's episodes at most once per
-#     incarnation (indices increase, a restarted actor starts again at 1);
-#   - episodes missing inside an incarnation are no more than the reported sequence gaps;
+#   - episodes.csv has exactly the requested episodes, every (actor, episode) pair once, each
+#     actor's episodes in increasing order without a hole (a restarted actor numbers after its
+#     predecessor), and no sequence gap (nothing lost with a killed learner or actor);
+#   - a component stopped by SIGTERM exits 0;
 #   - nothing of the fleet is left in /dev/shm after `fleet.sh down`.
-# Then a new fleet starts, until MINUTES have passed. Prints one line per fleet and the totals.
+# Then a new fleet starts, until MINUTES have passed. Prints one line per fleet and the totals;
+# exits 1 if any check failed.
 #
 #   scripts/soak.sh NAME MINUTES [EPISODES]     (EPISODES per fleet, default 2000)
 #
@@ -25,7 +29,7 @@ name=${1:-}
 minutes=${2:-}
 episodes=${3:-2000}
 if [[ -z "$name" || ! "$minutes" =~ ^[0-9]+$ || ! "$episodes" =~ ^[0-9]+$ ]]; then
-  sed -n '2,13p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+  sed -n '2,20p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
   exit 1
 fi
 RANDOM=${SOAK_SEED:-$$}
@@ -40,9 +44,7 @@ printf 'base = "cross"\nmax_steps = 40\n' >"$work/domain.toml"
 "$MDNP_BIN/prior" train --data "$work/cross.csv" --domain "$work/domain.toml" --components 2 --epochs 5 \
   --out "$work/prior.bin" >/dev/null 2>&1
 
-actors=3
-comps=(prior learner)
-for ((i = 0; i < actors; i++)); do comps+=("actor-$i"); done
+start_actors=3
 
 end=$((SECONDS + 60 * minutes))
 round=0 total_kills=0 total_episodes=0 total_gaps=0 total_fallbacks=0 failures=0
@@ -61,20 +63,15 @@ await_exit() {
   done
 }
 
-# Every actor's episode indices increase strictly, except where a new incarnation starts again
-# (at 1, or later when its first episodes were lost with a SIGKILLed learner); such restarts
-# may not outnumber that actor's restarts ($2: "id:count ..."). Prints the indices missing
-# inside incarnations, or fails on what can only be a duplicate.
+# Every actor's episode indices increase strictly through the file, restarts included (a
+# restarted actor numbers its episodes after its predecessor's). Prints the indices missing
+# (holes), or fails on a duplicate or out-of-order episode.
 check_episodes() {
-  awk -F, -v restarts="$2" 'BEGIN { n = split(restarts, r, " "); for (i = 1; i <= n; i++) { split(r[i], kv, ":"); allowed[kv[1]] = kv[2] } }
-    NR > 1 {
+  awk -F, 'NR > 1 {
       a = $1; e = $2 + 0
       if (a in last) {
         if (e > last[a]) missing += e - last[a] - 1
-        else {
-          resets[a]++; missing += e - 1
-          if (resets[a] > allowed[a] + 0) { printf "actor %s: episode %d after %d is a duplicate (%d restarts)\n", a, e, last[a], allowed[a] > "/dev/stderr"; bad = 1 }
-        }
+        else { printf "actor %s: episode %d after %d is a duplicate or out of order\n", a, e, last[a] > "/dev/stderr"; bad = 1 }
       } else missing += e - 1
       last[a] = e
     }
@@ -84,6 +81,7 @@ check_episodes() {
 while ((SECONDS < end)); do
   round=$((round + 1))
   current="$name-$round"
+  actors=$start_actors
   if ! "$fleet" up "$current" --domain "$work/domain.toml" --method cap --prior "$work/prior.bin" \
     --actors "$actors" --episodes "$episodes" --seed "$round" -- --checkpoint-every 1000 >/dev/null; then
     echo "soak: fleet $current did not come up" >&2
@@ -91,11 +89,33 @@ while ((SECONDS < end)); do
     break
   fi
   dir="$runs/$current"
-  kills=0
-  declare -A restarted=()
+  kills=0 scales=0
   while [[ ! -f "$dir/summary.json" ]] && ((SECONDS < end + 120)); do
     sleep $((2 + RANDOM % 3))
     [[ -f "$dir/summary.json" ]] && break
+    if ((RANDOM % 6 == 0)); then
+      # Scale up or down (removed actors get SIGTERM and must exit 0).
+      target=$((1 + RANDOM % 4))
+      ((target == actors)) && continue
+      if ! "$fleet" scale "$current" "$target" >/dev/null 2>&1; then
+        [[ -f "$dir/summary.json" ]] && break
+        echo "soak: scaling $current from $actors to $target actors failed" >&2
+        failures=$((failures + 1))
+        break
+      fi
+      for ((i = target; i < actors; i++)); do
+        code=$(cat "$dir/actor-$i.exit" 2>/dev/null || echo none)
+        if [[ "$code" != 0 ]]; then
+          echo "soak: actor-$i of $current exited $code when scaled down (want 0)" >&2
+          failures=$((failures + 1))
+        fi
+      done
+      actors=$target
+      scales=$((scales + 1))
+      continue
+    fi
+    comps=(prior learner)
+    for ((i = 0; i < actors; i++)); do comps+=("actor-$i"); done
     comp=${comps[RANDOM % ${#comps[@]}]}
     sig=KILL
     ((RANDOM % 2)) && sig=TERM
@@ -121,10 +141,7 @@ while ((SECONDS < end)); do
       failures=$((failures + 1))
       break
     fi
-    [[ "$comp" == actor-* ]] && restarted[${comp#actor-}]=$((${restarted[${comp#actor-}]:-0} + 1))
   done
-  counts=""
-  for ((i = 0; i < actors; i++)); do counts+="$i:${restarted[$i]:-0} "; done
   if ! "$fleet" wait "$current" --timeout 300; then
     echo "soak: fleet $current did not finish" >&2
     failures=$((failures + 1))
@@ -133,16 +150,17 @@ while ((SECONDS < end)); do
   want=$(jq .episodes "$dir/summary.json")
   gaps=$(jq .sequence_gaps "$dir/summary.json")
   fallbacks=$(jq .prior_fallbacks "$dir/summary.json")
-  if ! missing=$(check_episodes "$dir/episodes.csv" "$counts"); then
+  if ! missing=$(check_episodes "$dir/episodes.csv"); then
     failures=$((failures + 1))
     missing=-1
   fi
-  if ((rows != episodes || want != episodes)); then
-    echo "soak: $current has $rows episode rows, summary $want, want $episodes" >&2
+  pairs=$(tail -n +2 "$dir/episodes.csv" | cut -d, -f1,2 | sort -u | wc -l)
+  if ((rows != episodes || want != episodes || pairs != episodes)); then
+    echo "soak: $current has $rows episode rows ($pairs distinct (actor, episode) pairs), summary $want, want $episodes" >&2
     failures=$((failures + 1))
   fi
-  if ((missing > gaps)); then
-    echo "soak: $current misses $missing episodes but reports only $gaps sequence gaps" >&2
+  if ((missing != 0 || gaps != 0)); then
+    echo "soak: $current misses $missing episode numbers and reports $gaps sequence gaps (want 0 and 0)" >&2
     failures=$((failures + 1))
   fi
   "$fleet" down "$current" >/dev/null
@@ -152,7 +170,7 @@ while ((SECONDS < end)); do
     echo "soak: $shm /dev/shm files of $name-$round left after down" >&2
     failures=$((failures + 1))
   fi
-  echo "fleet $name-$round: kills $kills, episodes $rows, missing $missing, sequence_gaps $gaps, prior_fallbacks $fallbacks"
+  echo "fleet $name-$round: kills $kills, scales $scales, episodes $rows, missing $missing, sequence_gaps $gaps, prior_fallbacks $fallbacks"
   total_kills=$((total_kills + kills))
   total_episodes=$((total_episodes + rows))
   total_gaps=$((total_gaps + gaps))
