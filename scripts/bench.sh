@@ -6,7 +6,9 @@
 #   scripts/bench.sh --compare [BENCHMARKS.md]
 #
 # learner bench; prior bench and actor bench on a small cross prior trained here; fleets
-# (method cap, pinned) with 1 and 2 actors at one update per step and with training off; the
+# (method cap, pinned) with 1 and 2 actors at one update per step and with training off, the
+# 2-actor ones also without acknowledged delivery (--ack-window 0: the cost of keeping every
+# message until a checkpoint holds it); the
 # DDPG expert collection's throughput (20 agents of the method's pothole collection on every
 # core). --experiment DIR: a finished scripts/experiment.sh run (DIR/lockstep/stages.json and
 # DIR/priors/*.collect.json), whose stages go into the file too.
@@ -88,7 +90,8 @@ fi
 model=$work/cross.bin
 
 
-# fleet KIND ACTORS EPISODES [learner flags...]: one pinned cap fleet; its summary.json.
+# fleet KIND ACTORS EPISODES [learner flags...]: one pinned cap fleet; its summary.json. A KIND
+# ending in :unacked runs the actors without acknowledged delivery (--ack-window 0).
 fleet() {
   local kind=$1 actors=$2 eps=$3 name
   shift 3
@@ -96,6 +99,7 @@ fleet() {
   fleets+=("$name")
   local up=("$root/scripts/fleet.sh" up "$name" --domain cross --method cap --actors "$actors"
     --prior "$model" --episodes "$eps" --seed 1 --pin)
+  [[ "$kind" == *:unacked ]] && up+=(--ack-window 0)
   (($#)) && up+=(-- "$@")
   echo "bench.sh: ${up[*]}" >&2
   "${up[@]}" >/dev/null
@@ -129,11 +133,14 @@ bench() {
     fleet:2:train) fleet fleet:2:train 2 "$episodes" ;;
     fleet:1:notrain) fleet fleet:1:notrain 1 "$free_episodes" --updates-per-step 0 ;;
     fleet:2:notrain) fleet fleet:2:notrain 2 "$free_episodes" --updates-per-step 0 ;;
+    fleet:2:train:unacked) fleet fleet:2:train:unacked 2 "$episodes" ;;
+    fleet:2:notrain:unacked) fleet fleet:2:notrain:unacked 2 "$free_episodes" --updates-per-step 0 ;;
     *) echo "bench.sh: no benchmark of kind '$1'" >&2; return 1 ;;
   esac
 }
 
-for kind in learner prior actor collect fleet:1:train fleet:2:train fleet:1:notrain fleet:2:notrain; do
+for kind in learner prior actor collect fleet:1:train fleet:2:train fleet:2:train:unacked \
+  fleet:1:notrain fleet:2:notrain fleet:2:notrain:unacked; do
   bench "$kind"
 done
 if [[ -n "$experiment" ]]; then

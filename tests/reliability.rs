@@ -188,7 +188,10 @@ fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
     // the learner ends the run (the killed one wrote nothing).
     assert_eq!(fleet.exit_code("prior", SECS), 0);
     let stats = fleet.stats("prior");
-    assert!(stats["samples_served"].as_u64().is_some_and(|n| n > 0), "{stats}");
+    assert!(
+        stats["samples_served"].as_u64().is_some_and(|n| n > 0),
+        "{stats}"
+    );
 }
 
 #[test]

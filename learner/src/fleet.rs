@@ -73,6 +73,9 @@ pub fn actor_fingerprint(learner: &Learner) -> u64 {
 /// and after every save).
 #[derive(Debug, Default, serde::Serialize)]
 struct LearnerStats {
+    /// Where it is written (the run folder).
+    #[serde(skip)]
+    out: PathBuf,
     /// The checkpoint this process resumed from (`None`: a fresh run).
     resumed_from: Option<CheckpointFigures>,
     checkpoints_saved: u64,
@@ -109,8 +112,8 @@ impl CheckpointFigures {
 }
 
 impl LearnerStats {
-    fn write(&self, out: &Path) -> Result<()> {
-        let path = out.join("learner.stats.json");
+    fn write(&self) -> Result<()> {
+        let path = self.out.join("learner.stats.json");
         common::files::write_atomic(&path, serde_json::to_string_pretty(self)?.as_bytes())
     }
 }
@@ -124,7 +127,6 @@ fn checkpoint(
     seq: &SeqTracker,
     wall_s: f64,
     stats: &mut LearnerStats,
-    out: &Path,
 ) -> Result<HashMap<u32, (u32, u64)>> {
     let started = Instant::now();
     let figures = save_checkpoint(
@@ -155,7 +157,7 @@ fn checkpoint(
         at.actor_fnv
     );
     stats.last_checkpoint = Some(at);
-    stats.write(out)?;
+    stats.write()?;
     Ok(durable_positions(seq))
 }
 
@@ -226,7 +228,10 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     let run_over = ipc::RunOverMarker::of(&opts.fleet)?;
     run_over.clear()?;
     let mut experience = ExperienceSubscriber::new(&node, &opts.fleet)?;
-    let mut stats = LearnerStats::default();
+    let mut stats = LearnerStats {
+        out: opts.out.clone(),
+        ..LearnerStats::default()
+    };
     let (mut core, mut seq, clock0, mut episodes_csv, mut replay_log) = match resumed {
         Some((c, log)) => {
             let _ = std::fs::remove_file(opts.out.join("summary.json"));
@@ -262,7 +267,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             )
         }
     };
-    stats.write(&opts.out)?;
+    stats.write()?;
     // What the last checkpoint holds of each actor incarnation (acked actors forget it).
     let mut durable = durable_positions(&seq);
     // The highest episode number held from each actor id (restarted actors continue after it).
@@ -468,7 +473,6 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 &seq,
                 wall(&start),
                 &mut stats,
-                &opts.out,
             )?;
             acks.send(epoch, &all_acks(&seq, &durable))?;
             last_checkpoint = core.learner.ddpg.updates;
@@ -521,7 +525,6 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 &seq,
                 wall(&start),
                 &mut stats,
-                &opts.out,
             )?;
         }
         return Ok(());
@@ -536,7 +539,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     summary.wall_s = wall(&start);
     summary.write(&opts.out.join("summary.json"))?;
     stats.run_over = Some(CheckpointFigures::of(&core));
-    stats.write(&opts.out)?;
+    stats.write()?;
     run_over.set()?;
     tracing::info!(
         "run over: {} episodes, {} transitions, {} updates, {} sequence gaps, {:.1}s",

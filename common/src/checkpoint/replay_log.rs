@@ -239,7 +239,7 @@ mod tests {
             action: [0.1, k / 100.0],
             reward: -k,
             next_state: [k + 1.0, -k],
-            terminated: k as u64 % 5 == 0,
+            terminated: (k as u64).is_multiple_of(5),
         }
     }
 
@@ -248,7 +248,7 @@ mod tests {
         for _ in 0..n {
             let k = replay.pushed();
             replay.push(&t(k));
-            if k % 3 == 0 {
+            if k.is_multiple_of(3) {
                 explored.push([k as f32, 0.5]);
             }
         }

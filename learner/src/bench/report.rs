@@ -2,7 +2,8 @@
 //! one `kind<TAB>command<TAB>payload` line per figure source:
 //! - `machine<TAB>key<TAB>text`: facts about the machine (nproc, cpu, load, date, ...);
 //! - `learner` / `prior` / `actor<TAB>command<TAB>json`: a bench command's last stdout line;
-//! - `fleet:N:train|notrain<TAB>command<TAB>json`: a fleet's summary.json (on one line).
+//! - `fleet:N:train|notrain[:unacked]<TAB>command<TAB>json`: a fleet's summary.json (on one
+//!   line); `:unacked` runs its actors with `--ack-window 0`.
 //!
 //! The ratios against the goals and the peers are computed here, not in shell.
 
@@ -266,6 +267,22 @@ pub fn render(path: &Path) -> Result<String> {
         fmt(free2 / free1),
         verdict(free2 / free1 >= 0.8 * ideal, free2)
     )?;
+    // Acknowledged delivery (the default: a copy of every message until a checkpoint holds
+    // it) against plain delivery (`--ack-window 0`), measured in the same bench.sh run.
+    for (what, kind) in [("1 update/step", "train"), ("training off", "notrain")] {
+        let (acked, _) = fleet_rate(&format!("fleet:2:{kind}"));
+        let (plain, _) = fleet_rate(&format!("fleet:2:{kind}:unacked"));
+        if plain.is_nan() {
+            continue;
+        }
+        writeln!(
+            md,
+            "| fleet env steps/s, 2 actors, {what}: acknowledged delivery (default) / without (`--ack-window 0`) | {} / {} | the cost of keeping every message until a checkpoint holds it | {}x | |",
+            fmt(acked),
+            fmt(plain),
+            fmt(acked / plain)
+        )?;
+    }
     if let Some(a) = find("actor") {
         writeln!(
             md,
