@@ -95,7 +95,8 @@ model=$work/cross.bin
 fleet() {
   local kind=$1 actors=$2 eps=$3 name
   shift 3
-  name=bench$$-${kind//:/-}
+  name=bench$$-${kind#fleet:}
+  name=${name//:/-}
   fleets+=("$name")
   local up=("$root/scripts/fleet.sh" up "$name" --domain cross --method cap --actors "$actors"
     --prior "$model" --episodes "$eps" --seed 1 --pin)
@@ -114,10 +115,15 @@ fleet() {
   "$root/scripts/fleet.sh" wait "$name" --timeout 600
   local run_ns wait_ns
   read -r run_ns wait_ns _ <<<"${sched:-0 0 0}"
-  printf '%s\t%s\t%s\n' "$kind" "scripts/fleet.sh up $name ${up[*]:3}" \
-    "$(tr -d '\n' <"$MDNP_RUNS/$name/summary.json")" >>"$records"
-  printf '%s\t%s\t{"learner_run_ns": %s, "learner_runqueue_wait_ns": %s}\n' "cpu:$kind" \
-    "/proc/LEARNER_PID/schedstat while it ran" "$run_ns" "$wait_ns" >>"$records"
+  {
+    printf '%s\t%s\t%s\n' "$kind" "scripts/fleet.sh up $name ${up[*]:3}" \
+      "$(tr -d '\n' <"$MDNP_RUNS/$name/summary.json")"
+    printf '%s\t%s\t{"learner_run_ns": %s, "learner_runqueue_wait_ns": %s}\n' "cpu:$kind" \
+      "/proc/LEARNER_PID/schedstat while it ran" "$run_ns" "$wait_ns"
+    # What its checkpoints cost (the learner's counters).
+    printf '%s\t%s\t%s\n' "ckpt:$kind" "its learner.stats.json" \
+      "$(tr -d '\n' <"$MDNP_RUNS/$name/learner.stats.json")"
+  } >>"$records"
   "$root/scripts/fleet.sh" down "$name" >/dev/null 2>&1 || true
 }
 

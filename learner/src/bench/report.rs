@@ -283,6 +283,17 @@ pub fn render(path: &Path) -> Result<String> {
             fmt(acked / plain)
         )?;
     }
+    if let (Some(c), Some(f)) = (find("ckpt:fleet:2:train"), find("fleet:2:train")) {
+        let saving = num(c, "checkpoint_s");
+        writeln!(
+            md,
+            "| checkpoints inside the 2-actor fleet at 1 update/step (every 5000 updates, replay as incremental segments) | {} saves, {} s, {} MB | | {:.1}% of its wall_s | |",
+            fmt(num(c, "checkpoints_saved")),
+            fmt(saving),
+            fmt(num(c, "checkpoint_bytes") / 1e6),
+            100.0 * saving / num(f, "wall_s")
+        )?;
+    }
     if let Some(a) = find("actor") {
         writeln!(
             md,
