@@ -20,8 +20,8 @@
 #
 # Several hosts (docs/multihost.md): `up` on the learner's host with --listen tcp/0.0.0.0:7447
 # starts a Zenoh tunnel next to the learner; `join NAME@SITE --connect tcp/LEARNER_HOST:7447` on
-# each actor host starts that site's prior replica, its actors and its tunnel. SITE names the
-# host's iceoryx2 system (MDNP_SITE; [a-z0-9]{1,8}); the runs folder is runs/NAME@SITE.
+# each actor host starts that site's prior replica (without --prior a cap learner is refused),
+# its actors and its tunnel. SITE: the host's iceoryx2 system (MDNP_SITE; [a-z0-9]{1,8}).
 # --step-cost C (none, busy:100us, wait:1ms): what every actor's environment step costs
 # (common/src/step_cost.rs), also recorded by the learner; for scripts/scaling.sh.
 #

@@ -38,16 +38,9 @@ fn solo_run_writes_episodes_summary_and_trajectory() {
             s(&out2)
         ),
     ));
-    let strip = |p: &std::path::Path| -> Vec<String> {
-        std::fs::read_to_string(p)
-            .unwrap()
-            .lines()
-            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
-            .collect()
-    };
     assert_eq!(
-        strip(&out.join("episodes.csv")),
-        strip(&out2.join("episodes.csv"))
+        support::episodes_but_wall_time(&out.join("episodes.csv")),
+        support::episodes_but_wall_time(&out2.join("episodes.csv"))
     );
 
     // report aggregates it.
