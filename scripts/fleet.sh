@@ -157,7 +157,9 @@ start() {
     child=$!
     echo "$child" >"$dir/$comp.pid"
     wait "$child" && code=0 || code=$?
-    echo "$code" >"$dir/$comp.exit"
+    # Renamed into place: a reader polling for the file never sees it empty.
+    echo "$code" >"$dir/$comp.exit.tmp"
+    mv "$dir/$comp.exit.tmp" "$dir/$comp.exit"
   ) </dev/null >/dev/null 2>&1 &
   # (The watcher must not hold the caller's stdout/stderr: a caller reading them to EOF would
   # otherwise wait for the whole run.)

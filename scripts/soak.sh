@@ -57,7 +57,7 @@ trap cleanup EXIT
 # Poll for COMP.exit (bounded): the component's watcher writes it when the process ends.
 await_exit() {
   local f="$runs/$1/$2.exit" deadline=$((SECONDS + 30))
-  while [[ ! -f "$f" ]]; do
+  while [[ ! -s "$f" ]]; do
     ((SECONDS < deadline)) || return 1
     sleep 0.05
   done
