@@ -14,9 +14,32 @@ mdnp_binaries() {
   bin=$MDNP_BIN
 }
 
+# The script's usage text, its header comment (line 2 to the first line that is not a comment).
+# `mdnp_usage` (for --help) prints it and exits 0; `mdnp_usage "unknown flag '$1'"` (for bad
+# input) prints that message and the text on stderr and exits 1.
+mdnp_usage() {
+  local script=${BASH_SOURCE[1]}
+  local text
+  text=$(awk 'NR > 1 { if (!/^#/) exit; sub(/^# ?/, ""); print }' "$script")
+  if (($#)); then
+    printf '%s: %s\n\n%s\n' "$(basename "$script")" "$1" "$text" >&2
+    exit 1
+  fi
+  printf '%s\n' "$text"
+  exit 0
+}
+
 # A fresh folder for one run of a script, named after it: `work=$(mdnp_workdir bench)`.
 mdnp_workdir() {
   mktemp -d "${TMPDIR:-/tmp}/mdnp-$1.XXXXXX"
+}
+
+# What a benchmark script starts with: the binaries, and a work folder (`work`) named after it
+# that mdnp_cleanup removes, with the fleets, when the script exits: `mdnp_start bench`.
+mdnp_start() {
+  mdnp_binaries
+  work=$(mdnp_workdir "$1")
+  trap mdnp_cleanup EXIT
 }
 
 # The fleets a script started (it appends their names to `fleets`) go down and its work

@@ -95,8 +95,6 @@ fn lockstep_fleet_reproduces_the_solo_run_bit_for_bit() {
         "lock",
         &FleetSpec {
             domain: &domain,
-            method: "ddpg",
-            actors: 1,
             episodes: 5,
             seed: 9,
             lockstep: true,
@@ -137,8 +135,6 @@ fn async_fleet_is_held_to_the_rate_limit() {
         "limit",
         &FleetSpec {
             domain: &domain,
-            method: "ddpg",
-            actors: 1,
             episodes: 40,
             seed: 3,
             learner: &[
@@ -241,10 +237,7 @@ fn scaling_from_one_to_three_actors_mid_run_adds_their_episodes() {
         "scale",
         &FleetSpec {
             domain: &domain,
-            method: "ddpg",
-            actors: 1,
             episodes: 400,
-            seed: 1,
             ..FleetSpec::default()
         },
     );
@@ -273,7 +266,6 @@ fn an_actor_on_another_domain_or_without_the_cap_fleets_prior_is_refused() {
             prior: Some(&prior),
             actors: 1,
             episodes: 100000,
-            seed: 1,
             ..FleetSpec::default()
         },
     );

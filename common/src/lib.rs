@@ -10,11 +10,13 @@ pub mod ddpg;
 pub mod domain;
 pub mod explore;
 pub mod files;
+pub mod final_policy;
 pub mod gemm;
 pub mod ipc;
 pub mod limiter;
 pub mod mdn;
 pub mod nn;
+#[cfg(feature = "plot")]
 pub mod plot;
 pub mod prior_model;
 pub mod record;

@@ -25,6 +25,31 @@ struct ExpertRow {
     ay: f64,
 }
 
+/// A CSV file of `kind` (for errors: "expert data", "states") with a header line that has every
+/// column of `need` (by name, any order, others ignored), and that header; a missing column is
+/// refused naming the file and `header_hint`.
+pub fn csv_with_columns(
+    path: &Path,
+    kind: &str,
+    need: &[&str],
+    header_hint: &str,
+) -> Result<(csv::Reader<std::fs::File>, csv::StringRecord)> {
+    let what = path.display();
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(true)
+        .trim(csv::Trim::All)
+        .from_path(path)
+        .with_context(|| format!("cannot read {kind} {what}"))?;
+    let headers = reader
+        .headers()
+        .with_context(|| format!("{what}: cannot read the header line"))?
+        .clone();
+    if let Some(name) = need.iter().find(|n| !headers.iter().any(|h| h == **n)) {
+        bail!("{what}: missing column `{name}` ({header_hint})");
+    }
+    Ok((reader, headers))
+}
+
 /// A CSV row that does not deserialise, as one line naming the file, the line and, where the
 /// reader tells it, the column and what it must be.
 pub fn csv_row_error(
@@ -114,24 +139,8 @@ impl ExpertData {
     /// is refused with the file and the line number.
     pub fn read_csv(path: &Path) -> Result<Self> {
         let what = path.display();
-        let mut reader = csv::ReaderBuilder::new()
-            .has_headers(true)
-            .trim(csv::Trim::All)
-            .from_path(path)
-            .with_context(|| format!("cannot read expert data {what}"))?;
-        let headers = reader
-            .headers()
-            .with_context(|| format!("{what}: cannot read the header line"))?
-            .clone();
-        if let Some(name) = EXPERT_HEADER
-            .iter()
-            .find(|n| !headers.iter().any(|h| h == **n))
-        {
-            bail!(
-                "{what}: missing column `{name}` (the header must be {})",
-                EXPERT_HEADER.join(",")
-            );
-        }
+        let hint = format!("the header must be {}", EXPERT_HEADER.join(","));
+        let (mut reader, headers) = csv_with_columns(path, "expert data", &EXPERT_HEADER, &hint)?;
         let mut data = ExpertData::default();
         for (row, record) in reader.deserialize::<ExpertRow>().enumerate() {
             let line = row + 2;
@@ -162,7 +171,18 @@ pub fn read_expert_csv(path: &Path) -> Result<ExpertData> {
 
 /// The framed file's kind tag and format version (see [`crate::files`]).
 pub const PRIOR_KIND: &str = "mdnprior";
-pub const PRIOR_VERSION: u32 = 1;
+/// Version 2 added the model's own version and the data files it was trained on; a version-1
+/// file is refused with one line saying to retrain it.
+pub const PRIOR_VERSION: u32 = 2;
+
+/// One expert CSV a model was trained on: its name, pair count and [`ExpertData::hash`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DataSource {
+    /// The file's name (no folder: the fingerprint, not the location, identifies the data).
+    pub name: String,
+    pub pairs: usize,
+    pub hash: u64,
+}
 
 /// How the prior was trained (recorded in the model file, printed by `prior train`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -203,6 +223,13 @@ pub struct PriorModel {
     /// `mdn.body.arch_hash()` at save time.
     pub arch_hash: u64,
     pub train: TrainInfo,
+    /// The model's version: 1 when trained from scratch, one more than its `--init` model's
+    /// when training continued from one. Prior answers carry it; episodes record it.
+    pub version: u64,
+    /// The expert files of the training data, in order (their concatenation has `data_hash`).
+    pub data_sources: Vec<DataSource>,
+    /// `data_hash` of the `--init` model this one continued from (None: from scratch).
+    pub init_data_hash: Option<u64>,
 }
 
 /// A seed derived from a base seed and two indices (SplitMix64 finaliser over a combination):
@@ -240,6 +267,11 @@ impl PriorModel {
     /// [`PriorModel::load`] from bytes; `what` names the source in errors. Never panics, whatever
     /// the bytes.
     pub fn decode(bytes: &[u8], what: &str) -> Result<Self> {
+        if let Some(found) = crate::files::format_version(bytes, PRIOR_KIND) {
+            if found < PRIOR_VERSION {
+                bail!("{what} is a prior of format version {found} (before model versions and data fingerprints); retrain it with this build's `prior train`");
+            }
+        }
         let m: PriorModel = crate::files::decode(bytes, PRIOR_KIND, PRIOR_VERSION, what)?;
         if m.state_dim != 2
             || m.action_dim != 2
@@ -272,7 +304,8 @@ impl PriorModel {
     /// of the domain it was trained for).
     pub fn load_for(path: &Path, domain: &Domain, allow_mismatch: bool) -> Result<Self> {
         let m = Self::load(path)?;
-        if !m.domain.same_dynamics(domain) {
+        // Another task of the same environment is the same domain to a prior.
+        if !m.domain.same_environment(domain) {
             let what = describe_difference(&m.domain, domain);
             if !allow_mismatch {
                 bail!(
@@ -342,9 +375,6 @@ fn describe_difference(trained: &Domain, given: &Domain) -> String {
     }
     if trained.potholes != given.potholes {
         diffs.push("potholes differ".to_string());
-    }
-    if trained.task != given.task {
-        diffs.push("target task differs".to_string());
     }
     if diffs.is_empty() {
         diffs.push("penalty, goal radius or step limit differ".to_string());
@@ -440,6 +470,13 @@ pub(crate) mod tests {
                 test_nll: 0.0,
                 wall_s: 0.0,
             },
+            version: 1,
+            data_sources: vec![DataSource {
+                name: "tiny.csv".into(),
+                pairs: 10,
+                hash: 7,
+            }],
+            init_data_hash: None,
         }
     }
 
@@ -465,6 +502,10 @@ pub(crate) mod tests {
             "{e}"
         );
         assert!(PriorModel::load_for(&p, &Domain::pothole(), true).is_ok());
+        // Another task of the model's environment: served (a prior is trained on many tasks).
+        let mut other_task = Domain::cross();
+        other_task.task.goal = other_task.arm_end("right");
+        assert!(PriorModel::load_for(&p, &other_task, false).is_ok());
         // Sampling: deterministic, clipped, batch equals single.
         let states = [[10.0, 28.0], [28.0, 28.0], [28.0, 50.0]];
         let seeds = [1u64, 2, 3];
@@ -477,36 +518,42 @@ pub(crate) mod tests {
         assert_ne!(derive_seed(0, 1, 2), derive_seed(0, 2, 1));
     }
 
+    #[test]
+    fn old_format_and_non_finite_weights_are_refused_with_one_line() {
+        let m = tiny_model(Domain::cross());
+        let old = crate::files::encode(PRIOR_KIND, 1, &m).unwrap();
+        let e = format!("{:#}", PriorModel::decode(&old, "old.bin").unwrap_err());
+        assert!(
+            e.contains("old.bin") && e.contains("version 1") && e.contains("retrain"),
+            "{e}"
+        );
+        assert!(!e.contains('\n'), "{e}");
+        let mut broken = m.clone();
+        broken.mdn.body.layers[1].w[(0, 0)] = f32::NAN;
+        let bytes = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &broken).unwrap();
+        let e = format!("{:#}", PriorModel::decode(&bytes, "nan.bin").unwrap_err());
+        // (the network's deserialiser checks every weight: common/src/nn/mod.rs)
+        assert!(e.contains("nan.bin") && e.contains("not finite"), "{e}");
+        let good = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &m).unwrap();
+        assert_eq!(PriorModel::decode(&good, "good.bin").unwrap().version, 1);
+    }
+
     /// Re-frame `payload` with a valid header and CRC, so the decoder gets past the checksum
     /// and must cope with the mutated payload itself.
     fn reframe(payload: &[u8]) -> Vec<u8> {
-        let mut out = crate::files::MAGIC.to_vec();
-        let mut tag = [0u8; 8];
-        tag[..PRIOR_KIND.len()].copy_from_slice(PRIOR_KIND.as_bytes());
-        out.extend_from_slice(&tag);
-        out.extend_from_slice(&PRIOR_VERSION.to_le_bytes());
-        out.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-        out.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
-        out.extend_from_slice(payload);
-        out
+        crate::files::fuzz::reframe(PRIOR_KIND, PRIOR_VERSION, payload)
     }
 
     proptest::proptest! {
         #![proptest_config(proptest::prelude::ProptestConfig::with_cases(128))]
         #[test]
         fn decoding_arbitrary_or_mutated_bytes_never_panics(
-            junk in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..300),
-            flips in proptest::collection::vec((proptest::prelude::any::<usize>(), 1u8..=255), 1..6),
-            cut in proptest::prelude::any::<usize>(),
+            (junk, flips, cut) in crate::files::fuzz::mutations(),
         ) {
             let _ = PriorModel::decode(&junk, "fuzz");
             let framed = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &tiny_model(Domain::cross())).unwrap();
             let payload = &framed[32..];
-            let mut mutated = payload.to_vec();
-            for (i, x) in &flips {
-                let n = mutated.len();
-                mutated[i % n] ^= x;
-            }
+            let mutated = crate::files::fuzz::flipped(payload, &flips);
             let _ = PriorModel::decode(&reframe(&mutated), "fuzz");
             let _ = PriorModel::decode(&reframe(&payload[..cut % payload.len()]), "fuzz");
             let _ = PriorModel::decode(&reframe(&junk), "fuzz");

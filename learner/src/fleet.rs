@@ -538,6 +538,8 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     summary.sequence_gaps = seq.gaps;
     summary.wall_s = wall(&start);
     summary.write(&opts.out.join("summary.json"))?;
+    core.final_policy(config)
+        .save(&opts.out.join(common::final_policy::POLICY_FILE))?;
     stats.run_over = Some(CheckpointFigures::of(&core));
     stats.write()?;
     run_over.set()?;

@@ -141,13 +141,7 @@ fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
             found.push(p.clone());
             continue;
         }
-        let entries = std::fs::read_dir(p)
-            .with_context(|| format!("cannot read run folder {}", p.display()))?;
-        let mut sub: Vec<PathBuf> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|d| d.join("summary.json").is_file())
-            .collect();
-        sub.sort();
+        let sub = folders_holding(p, "summary.json", "run folder")?;
         if sub.is_empty() {
             bail!(
                 "{} holds no run (no summary.json in it or its sub-folders)",
@@ -174,6 +168,21 @@ fn load_run(dir: &Path) -> Result<Run> {
     }
     let episodes = read_episodes(&dir.join("episodes.csv"))?;
     Ok(Run { summary, episodes })
+}
+
+/// A per-episode figure drawn per domain: (file name part, title, y axis, the figure).
+type EpisodeFigure<'f> = (&'f str, &'f str, &'f str, &'f dyn Fn(&Episode) -> f64);
+
+/// The sub-folders of `dir` (a `what`, for the error) that hold a file `file`, sorted.
+pub(crate) fn folders_holding(dir: &Path, file: &str, what: &str) -> Result<Vec<PathBuf>> {
+    let entries =
+        std::fs::read_dir(dir).with_context(|| format!("cannot read {what} {}", dir.display()))?;
+    let mut found: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|d| d.join(file).is_file())
+        .collect();
+    found.sort();
+    Ok(found)
 }
 
 /// Per-episode mean and ±1 std band over seeds of one per-episode quantity.
@@ -469,27 +478,35 @@ pub fn run(args: &ReportArgs) -> Result<()> {
                 })
                 .collect()
         };
-        band_chart(
-            &args.out.join(format!("{domain}_return.png")),
-            &format!("{domain}: return per episode (mean ± std over seeds)"),
-            "episode",
-            "return",
-            &series(&|e| e.ret),
-        )?;
-        band_chart(
-            &args.out.join(format!("{domain}_safety.png")),
-            &format!("{domain}: safety count per episode"),
-            "episode",
-            "collisions + pothole visits",
-            &series(&|e| e.safety as f64),
-        )?;
-        band_chart(
-            &args.out.join(format!("{domain}_explore_safety.png")),
-            &format!("{domain}: safety count of exploratory steps per episode"),
-            "episode",
-            "safety count of exploratory steps",
-            &series(&|e| e.explore_safety as f64),
-        )?;
+        let figures: [EpisodeFigure; 3] = [
+            (
+                "return",
+                "return per episode (mean ± std over seeds)",
+                "return",
+                &|e| e.ret,
+            ),
+            (
+                "safety",
+                "safety count per episode",
+                "collisions + pothole visits",
+                &|e| e.safety as f64,
+            ),
+            (
+                "explore_safety",
+                "safety count of exploratory steps per episode",
+                "safety count of exploratory steps",
+                &|e| e.explore_safety as f64,
+            ),
+        ];
+        for (file, title, y_label, figure) in figures {
+            band_chart(
+                &args.out.join(format!("{domain}_{file}.png")),
+                &format!("{domain}: {title}"),
+                "episode",
+                y_label,
+                &series(figure),
+            )?;
+        }
         writeln!(md, "![return]({domain}_return.png) ![safety]({domain}_safety.png) ![explore safety]({domain}_explore_safety.png)\n")?;
     }
     let summary_path = args.out.join("summary.json");

@@ -26,7 +26,6 @@ use crate::explore::{eps_for_episode, Method};
 use crate::prior_model::PriorModel;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use std::io::IsTerminal;
 use std::path::Path;
 use std::time::Instant;
 
@@ -112,8 +111,8 @@ pub struct SoloOutput<'a> {
     pub record: Option<&'a Path>,
     /// The prior whose exploration the summary's paired metric measures (any method).
     pub measure: Option<&'a PriorModel>,
-    /// Draw a progress bar on stderr (only when it is a terminal).
-    pub progress: bool,
+    /// Called after each episode (the caller's progress bar; the library draws none).
+    pub progress: Option<&'a dyn Fn()>,
 }
 
 /// The whole algorithm in one process, no IPC: act, step, store, train, soft-update, log.
@@ -125,15 +124,18 @@ pub fn run_solo(
 ) -> Result<Summary> {
     std::fs::create_dir_all(out.dir).with_context(|| format!("creating {}", out.dir.display()))?;
     let mut episodes_csv = EpisodesWriter::create(&out.dir.join("episodes.csv"))?;
-    let bar = progress_bar(config.episodes, out.progress);
     let run = train_solo(config, prior, out.record, |e| {
-        bar.inc(1);
+        if let Some(tick) = out.progress {
+            tick();
+        }
         episodes_csv.write(e)
     })?;
-    bar.finish_and_clear();
     let mut summary = run.core.summary(config, out.measure)?;
     summary.wall_s = run.wall_s;
     summary.write(&out.dir.join("summary.json"))?;
+    run.core
+        .final_policy(config)
+        .save(&out.dir.join(crate::final_policy::POLICY_FILE))?;
     Ok(summary)
 }
 
@@ -187,24 +189,20 @@ pub fn train_solo(
     })
 }
 
-pub fn progress_bar(len: u64, enabled: bool) -> indicatif::ProgressBar {
-    if !enabled || !std::io::stderr().is_terminal() {
-        return indicatif::ProgressBar::hidden();
-    }
-    let bar = indicatif::ProgressBar::new(len);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:40}] {pos}/{len} episodes {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    bar
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::domain::Point;
+
+    /// Output into `dir` only: no trajectory record, no prior to measure, no progress.
+    fn quiet(dir: &Path) -> SoloOutput<'_> {
+        SoloOutput {
+            dir,
+            record: None,
+            measure: None,
+            progress: None,
+        }
+    }
 
     fn tiny(domain: Domain, method: Method, episodes: u64, seed: u64) -> TrainConfig {
         let mut c = TrainConfig::new(domain, method, episodes, seed);
@@ -217,20 +215,8 @@ mod tests {
     fn solo_run_writes_contract_files_and_is_reproducible() {
         let dir = tempfile::tempdir().unwrap();
         let config = tiny(Domain::pothole(), Method::Ddpg, 5, 11);
-        let out = SoloOutput {
-            dir: &dir.path().join("a"),
-            measure: None,
-            record: None,
-            progress: false,
-        };
-        let s1 = run_solo(&config, None, &out).unwrap();
-        let out2 = SoloOutput {
-            dir: &dir.path().join("b"),
-            measure: None,
-            record: None,
-            progress: false,
-        };
-        let s2 = run_solo(&config, None, &out2).unwrap();
+        let run_in = |sub: &str| run_solo(&config, None, &quiet(&dir.path().join(sub))).unwrap();
+        let (s1, s2) = (run_in("a"), run_in("b"));
         let a = read_episodes(&dir.path().join("a/episodes.csv")).unwrap();
         let b = read_episodes(&dir.path().join("b/episodes.csv")).unwrap();
         assert_eq!(a.len(), 5);
@@ -247,41 +233,32 @@ mod tests {
         assert_eq!(s1.updates, s1.transitions - 64 + 1);
         assert_eq!(s1.jumpstart, s2.jumpstart);
         let header = std::fs::read_to_string(dir.path().join("a/episodes.csv")).unwrap();
-        assert!(header.starts_with("actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s,incarnation\n"));
-        let json: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(dir.path().join("a/summary.json")).unwrap(),
-        )
-        .unwrap();
-        for key in [
-            "method",
-            "domain",
-            "seed",
-            "episodes",
-            "jumpstart",
-            "asymptotic",
-            "total_safety",
-            "safety_first10",
-            "safety_first50",
-            "explore_safety_rate",
-            "goal_frac_last20",
-            "transitions",
-            "sequence_gaps",
-            "wall_s",
-        ] {
-            assert!(json.get(key).is_some(), "summary lacks {key}");
-        }
+        assert!(header.starts_with("actor,episode,return,length,collisions,pothole_visits,safety,explore_steps,explore_safety,reached_goal,eps,policy_version,wall_s,prior_version,incarnation\n"));
+        // summary.json reads back as a summary (the keys of docs/design.md have no default).
+        let written = std::fs::read_to_string(dir.path().join("a/summary.json")).unwrap();
+        let back: Summary = serde_json::from_str(&written).unwrap();
+        assert_eq!(
+            (
+                back.method.as_str(),
+                back.seed,
+                back.episodes,
+                back.transitions
+            ),
+            ("ddpg", 11, 5, s1.transitions)
+        );
+        assert_eq!(back.jumpstart as f32, s1.jumpstart as f32);
         // eps follows the schedule per episode.
         for r in &a {
             assert_eq!(r.eps, config.eps(r.episode));
         }
         // A different seed gives a different run.
-        let out3 = SoloOutput {
-            dir: &dir.path().join("c"),
-            measure: None,
-            record: None,
-            progress: false,
-        };
-        run_solo(&tiny(Domain::pothole(), Method::Ddpg, 5, 12), None, &out3).unwrap();
+        let c = dir.path().join("c");
+        run_solo(
+            &tiny(Domain::pothole(), Method::Ddpg, 5, 12),
+            None,
+            &quiet(&c),
+        )
+        .unwrap();
         let c = read_episodes(&dir.path().join("c/episodes.csv")).unwrap();
         assert_ne!(strip(&a), strip(&c));
     }
@@ -297,11 +274,10 @@ mod tests {
             calls.set(calls.get() + 1);
             [1.0, 0.0]
         };
+        let traj = dir.path().join("traj.csv");
         let out = SoloOutput {
-            dir: dir.path(),
-            measure: None,
-            record: Some(&dir.path().join("traj.csv")),
-            progress: false,
+            record: Some(&traj),
+            ..quiet(dir.path())
         };
         run_solo(&config, Some(&mut prior), &out).unwrap();
         let eps = read_episodes(&dir.path().join("episodes.csv")).unwrap();
@@ -324,13 +300,7 @@ mod tests {
                     scope.spawn(move || {
                         let dir = tempfile::tempdir().unwrap();
                         let config = TrainConfig::new(Domain::cross(), Method::Ddpg, 200, seed);
-                        let out = SoloOutput {
-                            dir: dir.path(),
-                            measure: None,
-                            record: None,
-                            progress: false,
-                        };
-                        let s = run_solo(&config, None, &out).unwrap();
+                        let s = run_solo(&config, None, &quiet(dir.path())).unwrap();
                         (seed, s.goal_frac_last20, s.jumpstart, s.asymptotic)
                     })
                 })

@@ -26,6 +26,10 @@ pub struct ServeArgs {
     /// `runs/NAME/prior.stats.json`).
     #[arg(long)]
     pub stats_file: Option<PathBuf>,
+    /// Keep serving when a learner ends its run (stop on SIGTERM only): one prior serves the
+    /// fleet's successive runs (`fleet.sh up --keep-prior`, `fleet.sh rerun`).
+    #[arg(long)]
+    pub keep_serving: bool,
 }
 
 pub fn run(args: &ServeArgs) -> Result<()> {
@@ -35,10 +39,17 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         ready_file,
         domain,
         stats_file,
+        keep_serving,
     } = args.clone();
     let m = PriorModel::load(&model)?;
     if let Some(d) = &domain {
         serve::check_domain(&m, &model, d)?;
     }
-    serve::run(&m, &fleet, ready_file.as_deref(), stats_file.as_deref())
+    serve::run(
+        m,
+        &fleet,
+        ready_file.as_deref(),
+        keep_serving,
+        stats_file.as_deref(),
+    )
 }
