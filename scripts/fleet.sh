@@ -23,8 +23,8 @@
 #
 # Several hosts (docs/multihost.md): `up` on the learner's host with --listen tcp/0.0.0.0:7447
 # starts a Zenoh tunnel next to the learner; `join NAME@SITE --connect tcp/LEARNER_HOST:7447` on
-# each actor host starts that site's prior replica, its actors and its tunnel. SITE names the
-# host's iceoryx2 system (MDNP_SITE; [a-z0-9]{1,8}); the runs folder is runs/NAME@SITE.
+# each actor host starts that site's prior replica (without --prior a cap learner is refused),
+# its actors and its tunnel. SITE: the host's iceoryx2 system (MDNP_SITE; [a-z0-9]{1,8}).
 # --step-cost C (none, busy:100us, wait:1ms): what every actor's environment step costs
 # (common/src/step_cost.rs), also recorded by the learner; for scripts/scaling.sh.
 #
@@ -99,7 +99,8 @@ start() {
   local comp=$1 args=()
   case "$comp" in
     prior)
-      args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet" --domain "$domain")
+      args=("$bin/prior" serve --model "$prior_model" --fleet "$fleet" --domain "$domain"
+        --stats-file "$dir/prior.stats.json")
       [[ "${keep_prior:-0}" == 1 ]] && args+=(--keep-serving)
       ;;
     learner)
@@ -113,7 +114,9 @@ start() {
       ;;
     actor-*)
       args=("$bin/actor" --fleet "$fleet" --id "${comp#actor-}" --domain "$domain" --envs "$envs")
-      ((ack_window > 0)) && args+=(--ack-window "$ack_window")
+      [[ -n "$ack_window" ]] && args+=(--ack-window "$ack_window")
+      # A joined site without a prior replica refuses a cap learner at once.
+      [[ -n "$site" && -z "$prior_model" ]] && args+=(--no-prior)
       [[ -n "$step_cost" ]] && args+=(--step-cost "$step_cost")
       args+=(--stats-file "$dir/$comp.stats.json")
       ;;
@@ -142,7 +145,9 @@ start() {
     child=$!
     echo "$child" >"$dir/$comp.pid"
     wait "$child" && code=0 || code=$?
-    echo "$code" >"$dir/$comp.exit"
+    # Renamed into place: a reader polling for the file never sees it empty.
+    echo "$code" >"$dir/$comp.exit.tmp"
+    mv "$dir/$comp.exit.tmp" "$dir/$comp.exit"
   ) </dev/null >/dev/null 2>&1 &
   # (The watcher must not hold the caller's stdout/stderr: a caller reading them to EOF would
   # otherwise wait for the whole run.)
@@ -165,6 +170,8 @@ await_ready() {
       if [[ -f "$dir/$comp.exit" ]] || { [[ -s "$dir/$comp.pid" ]] && ! alive "$comp"; }; then
         # A short run may write its ready file and finish between the two checks.
         [[ -f "$dir/$comp.ready" ]] && continue
+        # An actor started after the run ended exits 0 at once (nothing to do): not a failure.
+        [[ "$comp" == actor-* && "$(cat "$dir/$comp.exit" 2>/dev/null)" == 0 ]] && continue
         echo "fleet.sh: $comp of fleet '$name' exited before it was ready; its log ends:" >&2
         tail -n 5 "$dir/$comp.log" >&2 || true
         exit 1
@@ -274,7 +281,7 @@ case "$cmd" in
   up | join | restart | scale | rerun | swap-prior | down) mdnp_binaries ;;
 esac
 # Defaults of fleets whose fleet.conf predates these settings.
-first_id=0 ack_window=0 listen=() connect=() step_cost="" keep_prior=0
+first_id=0 ack_window="" listen=() connect=() step_cost="" keep_prior=0
 
 case "$cmd" in
   up)
@@ -313,7 +320,7 @@ case "$cmd" in
     # The learner measures the paired exploration metric with the prior (either method); only
     # method cap runs a prior server for its actors.
     measure_prior=$prior_model
-    [[ "$ack_window" =~ ^[0-9]+$ ]] || die "--ack-window must be a number (0: off)"
+    [[ -z "$ack_window" || "$ack_window" =~ ^[0-9]+$ ]] || die "--ack-window must be a number (0: off; default: the actor's)"
     [[ "$method" == cap ]] || prior_model=""
     fresh_fleet_dir
     write_conf
@@ -370,7 +377,12 @@ case "$cmd" in
       [[ "$comp" == actor-* ]] && start "$comp"
     done
     start tunnel
-    await_ready "${comps[@]}"
+    # An actor that refuses the learner (e.g. a cap learner and no --prior here) fails the
+    # join: stop what it started.
+    if ! (await_ready "${comps[@]}"); then
+      for comp in "${comps[@]}"; do stop_component "$comp" TERM; done
+      die "joining '$name' failed (see the lines above); nothing of it is left running"
+    fi
     echo "fleet '$name' joined: ${comps[*]} (logs in $dir)"
     ;;
   wait)

@@ -38,16 +38,9 @@ fn solo_run_writes_episodes_summary_and_trajectory() {
             s(&out2)
         ),
     ));
-    let strip = |p: &std::path::Path| -> Vec<common::ipc::Episode> {
-        common::train::read_episodes(p)
-            .unwrap()
-            .into_iter()
-            .map(|e| common::ipc::Episode { wall_s: 0.0, ..e })
-            .collect()
-    };
     assert_eq!(
-        strip(&out.join("episodes.csv")),
-        strip(&out2.join("episodes.csv"))
+        support::episodes_but_wall_time(&out.join("episodes.csv")),
+        support::episodes_but_wall_time(&out2.join("episodes.csv"))
     );
 
     // report aggregates it.

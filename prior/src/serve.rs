@@ -56,13 +56,30 @@ struct Loading {
     result: mpsc::Receiver<Result<PriorModel>>,
 }
 
-/// Serves until termination, or until the learner ends the run unless `keep_serving`.
+/// Serves until termination, or until the learner ends the run unless `keep_serving`; then
+/// writes `stats_file` (JSON: `samples_served`), if given.
 pub fn run(
     model: PriorModel,
     fleet: &str,
     ready_file: Option<&Path>,
     keep_serving: bool,
+    stats_file: Option<&Path>,
 ) -> Result<()> {
+    let served = serve(model, fleet, ready_file, keep_serving)?;
+    if let Some(path) = stats_file {
+        let stats = serde_json::json!({ "samples_served": served });
+        common::files::write_atomic(path, serde_json::to_string_pretty(&stats)?.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// The serving loop; returns the number of samples served.
+fn serve(
+    model: PriorModel,
+    fleet: &str,
+    ready_file: Option<&Path>,
+    keep_serving: bool,
+) -> Result<u64> {
     let mut model = model;
     let node = ipc::open_node(fleet, 0, "prior")?;
     let mut server = PriorServer::new(&node, fleet, model.domain.environment_fingerprint())?;
@@ -91,7 +108,7 @@ pub fn run(
         // A busy prior may never wait: look for a termination request every round too.
         if ipc::termination_requested() {
             tracing::info!("termination requested: {served} samples served");
-            return Ok(());
+            return Ok(served);
         }
         // Between two batches: finish a swap whose file is loaded, or start the next one.
         if let Some(l) = loading.take() {
@@ -170,7 +187,7 @@ pub fn run(
         // (read even when kept serving, so no old stop piles up)
         if control.stop_requested()? && !keep_serving {
             tracing::info!("the learner ended the run: {served} samples served");
-            return Ok(());
+            return Ok(served);
         }
         // For a while after an answer, poll the request port (shared memory) instead of the
         // wake-up listener: an actor's next request often follows within microseconds, and each
@@ -189,7 +206,7 @@ pub fn run(
         match waker.wait(&[server.listener(), control.listener()], wait)? {
             Wake::Terminate => {
                 tracing::info!("termination requested: {served} samples served");
-                return Ok(());
+                return Ok(served);
             }
             Wake::Notified(_) => {}
             Wake::Timeout => {}

@@ -108,6 +108,10 @@ pub fn learner_subscriber(fleet: &str, actors: usize) -> (Node<Ipc>, ExperienceS
     (node, sub)
 }
 
+/// The learner epoch [`acked_link`]'s actor expects (acks of another epoch come from a
+/// restarted learner).
+pub const LEARNER_EPOCH: u32 = 11;
+
 /// The learner (subscriber and ack publisher) and actor 0 (a publisher of 5 slots that holds a
 /// window of `window` unacknowledged messages and resends after `resend_after`) on `fleet`;
 /// the two nodes come first (keep them alive).
@@ -125,8 +129,9 @@ pub fn acked_link(
     let acks = AckPublisher::new(&lnode, fleet).unwrap();
     let anode = open_node(fleet, 1, "actor-0").unwrap();
     let mut publ = ExperiencePublisher::new(&anode, fleet, 0, 5, Duration::from_secs(1)).unwrap();
-    publ.enable_acks(&anode, fleet, window, resend_after)
+    publ.enable_acks(&anode, fleet, window, resend_after, 100)
         .unwrap();
+    publ.expect_learner_epoch(LEARNER_EPOCH);
     ([lnode, anode], sub, acks, publ)
 }
 

@@ -22,6 +22,10 @@ pub struct ServeArgs {
     /// another domain is refused. fleet.sh passes it.
     #[arg(long, value_parser = common::cli::parse_domain)]
     pub domain: Option<Domain>,
+    /// Write `samples_served` here as JSON when serving ends (fleet.sh passes
+    /// `runs/NAME/prior.stats.json`).
+    #[arg(long)]
+    pub stats_file: Option<PathBuf>,
     /// Keep serving when a learner ends its run (stop on SIGTERM only): one prior serves the
     /// fleet's successive runs (`fleet.sh up --keep-prior`, `fleet.sh rerun`).
     #[arg(long)]
@@ -34,11 +38,18 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         fleet,
         ready_file,
         domain,
+        stats_file,
         keep_serving,
     } = args.clone();
     let m = PriorModel::load(&model)?;
     if let Some(d) = &domain {
         serve::check_domain(&m, &model, d)?;
     }
-    serve::run(m, &fleet, ready_file.as_deref(), keep_serving)
+    serve::run(
+        m,
+        &fleet,
+        ready_file.as_deref(),
+        keep_serving,
+        stats_file.as_deref(),
+    )
 }
