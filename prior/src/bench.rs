@@ -226,6 +226,23 @@ fn measure_ipc(
     Ok((rt, out))
 }
 
+/// The `r`-th batch of `b` states from `pool`, its seeds (from seed stream `stream`, request
+/// `id`) written into `seeds`: the same for the in-process and the IPC timings.
+fn request<'p>(
+    pool: &'p [[f64; 2]],
+    b: usize,
+    r: usize,
+    stream: u64,
+    id: u64,
+    seeds: &mut [u64],
+) -> &'p [[f64; 2]] {
+    for (j, s) in seeds.iter_mut().enumerate() {
+        *s = derive_seed(stream, id, j as u64);
+    }
+    let k = (r * b) % (pool.len() - b);
+    &pool[k..k + b]
+}
+
 /// For each request size, `rounds` rounds of an in-process batched timing (on the server's
 /// CPU, when `placement` = (client CPU, server CPU) is given) followed by the same requests
 /// over IPC (from the client's CPU). Returns the figures and how many requests went unanswered.
@@ -256,11 +273,8 @@ fn measure_batched(
             }
             let t = Instant::now();
             for r in 0..reps {
-                let k = (r * b) % (pool.len() - b);
-                for (j, s) in seeds.iter_mut().enumerate() {
-                    *s = derive_seed(2, (round * reps + r) as u64, j as u64);
-                }
-                std::hint::black_box(model.sample_batch(&pool[k..k + b], &seeds));
+                let states = request(pool, b, r, 2, (round * reps + r) as u64, &mut seeds);
+                std::hint::black_box(model.sample_batch(states, &seeds));
             }
             bench::stretch(t, slow);
             let a = (reps * b) as f64 / t.elapsed().as_secs_f64();
@@ -269,11 +283,8 @@ fn measure_batched(
             }
             let t = Instant::now();
             for r in 0..reps {
-                let k = (r * b) % (pool.len() - b);
-                for (j, s) in seeds.iter_mut().enumerate() {
-                    *s = derive_seed(4, (round * reps + r) as u64, j as u64);
-                }
-                if client.request(&pool[k..k + b], &seeds, timeout)?.is_none() {
+                let states = request(pool, b, r, 4, (round * reps + r) as u64, &mut seeds);
+                if client.request(states, &seeds, timeout)?.is_none() {
                     unanswered += 1;
                 }
             }
