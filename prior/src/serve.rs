@@ -158,7 +158,18 @@ fn serve(
         }
         // read before the drain, so that the drain before a sleep comes after the promise
         let polling = ipc::monotonic_ns() < polls_until_ns;
-        let held = server.drain()?;
+        let mut held = server.drain()?;
+        if held == 0 && polling {
+            // Look at the request port alone a few times before the round below yields the
+            // core (see `ipc::POLLS_PER_YIELD`); a request found here is answered at once.
+            for _ in 0..ipc::POLLS_PER_YIELD {
+                std::hint::spin_loop();
+                held = server.drain()?;
+                if held > 0 {
+                    break;
+                }
+            }
+        }
         if held > 0 {
             // One batched pass over every state of every held request.
             inputs.clear();

@@ -47,6 +47,11 @@ pub const DEFAULT_RESEND_AFTER: Duration = Duration::from_secs(2);
 pub const DEFAULT_BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(5);
 /// Default busy-wait before sleeping in a wait.
 pub const DEFAULT_SPIN: Duration = Duration::from_micros(20);
+/// How many times a polling loop re-reads one port (shared memory, no system call) with a
+/// spin hint between two yields of its core. A yield is a system call: yielding on every look
+/// put about a microsecond between a message's arrival and its pick-up on each side of a prior
+/// round trip; a few reads in between cost the core's other tasks at most about as long.
+pub const POLLS_PER_YIELD: usize = 8;
 
 /// `CLOCK_MONOTONIC` in nanoseconds: one clock for every process of a host, so a peer's
 /// "I poll until" promise (`PriorRequest::polls_until_ns`, `PriorResponse::polls_until_ns`)

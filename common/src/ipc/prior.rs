@@ -40,7 +40,19 @@ pub struct PriorClient {
     server_polls_until_ns: u64,
     /// The goal every request carries (a goal-conditioned prior's run), or none.
     goal: Option<Point>,
+    /// The next request's chunk, loaned while the last one waited for its answer (the loan is
+    /// then off the next round trip's path).
+    spare: Option<PriorLoan>,
 }
+
+/// A loaned, not yet written request.
+type PriorLoan = iceoryx2::request_mut_uninit::RequestMutUninit<
+    Ipc,
+    std::mem::MaybeUninit<PriorRequest>,
+    (),
+    PriorResponse,
+    (),
+>;
 
 /// How long an actor waits for a prior answer before falling back (`actor --prior-timeout-ms`).
 pub const DEFAULT_PRIOR_TIMEOUT: Duration = Duration::from_millis(200);
@@ -74,6 +86,7 @@ impl PriorClient {
             answered_version: 0,
             server_polls_until_ns: 0,
             goal: None,
+            spare: None,
         })
     }
 
@@ -136,10 +149,13 @@ impl PriorClient {
         // The promise this request carries: poll until then before sleeping (the loop below
         // reads the clock before each receive, so its last receive comes after this time).
         let polls_until_ns = monotonic_ns() + spin.as_nanos() as u64;
-        let mut request = self
-            .client
-            .loan_uninit()
-            .map_err(|e| anyhow!("loaning a prior request failed: {e:?}"))?;
+        let mut request = match self.spare.take() {
+            Some(loan) => loan,
+            None => self
+                .client
+                .loan_uninit()
+                .map_err(|e| anyhow!("loaning a prior request failed: {e:?}"))?,
+        };
         let msg = zero_head(
             request.payload_mut(),
             std::mem::offset_of!(PriorRequest, states),
@@ -170,56 +186,27 @@ impl PriorClient {
             // Read the connection state before receiving: the server sends, then drops the
             // request, so "disconnected" seen first means any response is already readable.
             let disconnected = !pending.is_connected();
-            match pending.receive() {
-                Ok(Some(response)) => {
-                    let r = response.payload();
-                    r.header.check("prior response")?;
-                    if r.request_id != request_id || r.count as usize != n {
-                        bail!(
-                            "prior response {} with {} actions does not answer request {request_id} of {n} states",
-                            r.request_id,
-                            r.count
-                        );
-                    }
-                    if let Some(want) = self.expect_domain {
-                        if r.domain_fingerprint != want {
-                            bail!(
-                                "the prior serves a model trained for another domain (domain fingerprint {:016x}, this actor's is {want:016x}): give `prior serve` a model trained for this domain, or run the actors with the model's domain",
-                                r.domain_fingerprint
-                            );
-                        }
-                    }
-                    match (r.goal_conditioned != 0, self.goal.is_some()) {
-                        (true, false) => bail!(
-                            "the prior serves a goal-conditioned model and this actor gives it no goal: run the learner with --prior-goal (arm cap-goal), or give `prior serve` a model trained without --goal-conditioned"
-                        ),
-                        (false, true) => bail!(
-                            "this actor asks toward its task's goal (--prior-goal) but the prior serves a model that is not goal-conditioned: give `prior serve` a model trained with --goal-conditioned"
-                        ),
-                        _ => {}
-                    }
-                    self.server_polls_until_ns = r.polls_until_ns;
-                    let took = start.elapsed().as_secs_f64();
-                    self.recent_s = if self.recent_s == 0.0 {
-                        took
-                    } else {
-                        0.8 * self.recent_s + 0.2 * took
-                    };
-                    self.answered_version = r.model_version;
-                    self.actions.clear();
-                    self.actions.extend_from_slice(&r.actions[..n]);
-                    return Ok(Some(&self.actions));
-                }
-                Ok(None) => {}
-                Err(e) => bail!("receiving prior response {request_id} failed: {e:?}"),
+            if let Some(response) = receive_response(&pending, request_id)? {
+                return self.accept(response.payload(), request_id, n, start);
             }
             let elapsed = start.elapsed();
             if disconnected || elapsed >= timeout || termination_requested() {
                 return Ok(None);
             }
             if polling {
-                // yield, never a pure spin: the prior may need this very core (a pure spin
-                // measured 520 us round trips instead of 6 us on the shared 2 cores)
+                if self.spare.is_none() {
+                    // (a failed loan is retried, and reported, by the next request)
+                    self.spare = self.client.loan_uninit().ok();
+                }
+                // Look again a few times, then yield, never a pure spin: the prior may need
+                // this very core (a pure spin measured 520 us round trips instead of 6 us on
+                // the shared 2 cores).
+                for _ in 0..POLLS_PER_YIELD {
+                    std::hint::spin_loop();
+                    if let Some(response) = receive_response(&pending, request_id)? {
+                        return self.accept(response.payload(), request_id, n, start);
+                    }
+                }
                 std::thread::yield_now();
                 continue;
             }
@@ -233,7 +220,68 @@ impl PriorClient {
             }
         }
     }
+
+    /// Checks the answer `r` to request `request_id` of `n` states (sent at `start`) and
+    /// keeps its actions and the prior's promise.
+    fn accept(
+        &mut self,
+        r: &PriorResponse,
+        request_id: u64,
+        n: usize,
+        start: Instant,
+    ) -> Result<Option<&[[f32; ACTION_DIM]]>> {
+        r.header.check("prior response")?;
+        if r.request_id != request_id || r.count as usize != n {
+            bail!(
+                "prior response {} with {} actions does not answer request {request_id} of {n} states",
+                r.request_id,
+                r.count
+            );
+        }
+        if let Some(want) = self.expect_domain {
+            if r.domain_fingerprint != want {
+                bail!(
+                    "the prior serves a model trained for another domain (domain fingerprint {:016x}, this actor's is {want:016x}): give `prior serve` a model trained for this domain, or run the actors with the model's domain",
+                    r.domain_fingerprint
+                );
+            }
+        }
+        match (r.goal_conditioned != 0, self.goal.is_some()) {
+            (true, false) => bail!(
+                "the prior serves a goal-conditioned model and this actor gives it no goal: run the learner with --prior-goal (arm cap-goal), or give `prior serve` a model trained without --goal-conditioned"
+            ),
+            (false, true) => bail!(
+                "this actor asks toward its task's goal (--prior-goal) but the prior serves a model that is not goal-conditioned: give `prior serve` a model trained with --goal-conditioned"
+            ),
+            _ => {}
+        }
+        self.server_polls_until_ns = r.polls_until_ns;
+        let took = start.elapsed().as_secs_f64();
+        self.recent_s = if self.recent_s == 0.0 {
+            took
+        } else {
+            0.8 * self.recent_s + 0.2 * took
+        };
+        self.answered_version = r.model_version;
+        self.actions.clear();
+        self.actions.extend_from_slice(&r.actions[..n]);
+        Ok(Some(&self.actions))
+    }
 }
+
+/// The response to request `request_id`, if it has arrived.
+fn receive_response(
+    pending: &PendingPrior,
+    request_id: u64,
+) -> Result<Option<iceoryx2::response::Response<Ipc, PriorResponse, ()>>> {
+    pending
+        .receive()
+        .map_err(|e| anyhow!("receiving prior response {request_id} failed: {e:?}"))
+}
+
+/// A sent request, waiting for its response.
+type PendingPrior =
+    iceoryx2::pending_response::PendingResponse<Ipc, PriorRequest, (), PriorResponse, ()>;
 
 /// A drained request, answered by [`PriorServer::respond_all`].
 type PriorActive = ActiveRequest<Ipc, PriorRequest, (), PriorResponse, ()>;
@@ -250,6 +298,8 @@ pub struct PriorServer {
     goal_conditioned: bool,
     model_version: u64,
     notifications_sent: u64,
+    /// [`PriorServer::respond_all`]'s list of actors to notify, kept for its capacity.
+    woken: Vec<(u32, u64)>,
 }
 
 impl PriorServer {
@@ -272,6 +322,7 @@ impl PriorServer {
             goal_conditioned: false,
             model_version: 0,
             notifications_sent: 0,
+            woken: Vec::new(),
         })
     }
 
@@ -333,9 +384,12 @@ impl PriorServer {
         mut fill: impl FnMut(usize, &PriorRequest, &mut [[f32; ACTION_DIM]]),
     ) -> Result<usize> {
         let mut sent = 0;
-        // (actor, the earliest promise among its answered requests)
-        let mut woken: Vec<(u32, u64)> = Vec::new();
-        for (i, active) in std::mem::take(&mut self.pending).into_iter().enumerate() {
+        // (actor, the earliest promise among its answered requests); both vectors keep their
+        // capacity from one batch to the next
+        let mut woken = std::mem::take(&mut self.woken);
+        woken.clear();
+        let mut pending = std::mem::take(&mut self.pending);
+        for (i, active) in pending.drain(..).enumerate() {
             if !active.is_connected() {
                 continue;
             }
@@ -358,6 +412,7 @@ impl PriorServer {
             fill(i, req, &mut msg.actions[..n]);
             // SAFETY: zero() initialised the whole payload.
             let response = unsafe { response.assume_init() };
+            let request_id = req.request_id;
             match response.send() {
                 Ok(()) => {
                     sent += 1;
@@ -368,11 +423,12 @@ impl PriorServer {
                 }
                 Err(e) => tracing::warn!(
                     "prior response {} to actor {actor} not delivered: {e:?}",
-                    req.request_id
+                    request_id
                 ),
             }
         }
-        for (actor, promise) in woken {
+        self.pending = pending;
+        for &(actor, promise) in &woken {
             // read the clock after every send: a skipped notification needs the response
             // visible before the actor's last promised poll
             if peer_still_polls(promise) {
@@ -386,6 +442,7 @@ impl PriorServer {
             notify(notifier, &name)?;
             self.notifications_sent += 1;
         }
+        self.woken = woken;
         Ok(sent)
     }
 
