@@ -80,17 +80,22 @@ alive() {
 }
 
 pin_cmd() {
-  # Spread components over cores: the learner on core 0, everything else round-robin.
+  # The learner gets core 0 to itself; the prior and the actors share the other cores
+  # (round-robin over cores 1..n-1). On one core everything shares it.
   local comp=$1 cores core
   if [[ "${pin:-0}" != 1 ]] || ! command -v taskset >/dev/null; then
     return
   fi
   cores=$(nproc)
-  case "$comp" in
-    learner) core=0 ;;
-    prior) core=$((1 % cores)) ;;
-    actor-*) core=$(((${comp#actor-} + 1) % cores)) ;;
-  esac
+  if ((cores < 2)); then
+    core=0
+  else
+    case "$comp" in
+      learner) core=0 ;;
+      prior) core=1 ;;
+      actor-*) core=$((1 + ${comp#actor-} % (cores - 1))) ;;
+    esac
+  fi
   echo "taskset -c $core"
 }
 

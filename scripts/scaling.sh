@@ -85,7 +85,9 @@ for line in "${plan[@]}"; do
   up=("$root/scripts/fleet.sh" up "$fleet" --domain cross --method cap --prior "$work/cross.bin"
     --actors "$actors" --envs "$envs" --episodes "$episodes" --seed 1)
   [[ "$cost" != none ]] && up+=(--step-cost "$cost")
-  ((training)) || up+=(-- --updates-per-step 0)
+  # Training: the learner gets a core to itself (fleet.sh --pin), as `learner bench` has, and
+  # the prior and actors share the rest (the model of docs/scaling.md counts them so).
+  if ((training)); then up+=(--pin); else up+=(-- --updates-per-step 0); fi
   load=$(uptime)
   echo "scaling.sh: $name: ${up[*]:2} (load:${load##*load average:})" >&2
   "${up[@]}" >/dev/null

@@ -184,9 +184,21 @@ pub(super) fn rough_steps_per_s(cell: &Cell, cores: f64) -> f64 {
         .min(cores / cpu_per_step)
         .min(120_000.0);
     if c.training {
-        rate = rate.min(5_500.0);
+        // about `learner bench` on this machine (11,900 updates/s)
+        rate = rate.min(12_000.0);
     }
     rate
+}
+
+/// A rough guess of a cell's mean episode length, only to size its episode budget: without
+/// training the policy stays poor and episodes run to `max_steps`; with training they end at
+/// the goal sooner (cross, 700 episodes with training: 79 steps on average, of at most 200).
+pub(super) fn rough_episode_steps(cell: &Cell, max_steps: u32) -> f64 {
+    if cell.curve.training {
+        0.4 * max_steps as f64
+    } else {
+        max_steps as f64
+    }
 }
 
 pub(super) fn plan(args: &PlanArgs) -> Result<()> {
@@ -199,7 +211,7 @@ pub(super) fn plan(args: &PlanArgs) -> Result<()> {
     for cell in plan_cells(args.quick) {
         let steps = args.seconds * rough_steps_per_s(&cell, cores);
         // Enough episodes that no copy is still in its first one when the run ends.
-        let episodes = ((steps / args.max_steps as f64).ceil() as u64)
+        let episodes = ((steps / rough_episode_steps(&cell, args.max_steps)).ceil() as u64)
             .max(2 * (cell.actors * cell.curve.envs) as u64)
             .max(3);
         println!(
@@ -265,6 +277,19 @@ mod tests {
         let p = predict(&busy, 8.0, 2.0, 1, 70_000.0, &inputs());
         assert_eq!(p.bound, Bound::Cores);
         assert!((p.steps_per_s - 2.0 / 105e-6).abs() < 1e-6);
+        // Training: the learner has a core of its own, so its CPU per step does not count
+        // against the cores the others share: 1 / (25 + 45) µs, not 2 / (113 + 25 + 45) µs.
+        let mut on = measured(curve("wait:100us", 1, true), 1, 3600.0, 45e-6);
+        (on.cpu.learner, on.cpu.prior) = (113e-6, 25e-6);
+        let unbounded = Inputs {
+            learner_updates_per_s: 1e9,
+            ..inputs()
+        };
+        let p = predict(&on, 8.0, 2.0, 1, 70_000.0, &unbounded);
+        assert_eq!(p.bound, Bound::Cores);
+        assert!((p.steps_per_s - 1.0 / 70e-6).abs() < 1e-6);
+        let p = predict(&on, 8.0, 2.0, 1, 70_000.0, &inputs());
+        assert_eq!((p.bound, p.steps_per_s), (Bound::Learner, 5000.0));
         // Free steps on many cores: the learner's ingest (1 / 4 µs) binds before the prior's
         // 1-state requests (100k / 0.3) ...
         let mut free = measured(curve("none", 1, false), 1, 100_000.0, 5e-6);

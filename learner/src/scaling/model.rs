@@ -14,7 +14,8 @@ use super::*;
 pub(super) enum Bound {
     /// N actors at one actor's rate: more actors would help.
     Actors,
-    /// Every component's CPU per step, over the cores.
+    /// Every component's CPU per step, over the cores (with training, the prior's and the
+    /// actors' over the cores the pinned learner leaves).
     Cores,
     /// One learner thread: `learner bench`'s updates/s with training, its measured per-step
     /// CPU without.
@@ -81,7 +82,8 @@ impl Inputs {
 
 /// The caps of a curve, from its one-actor cell: a fleet of `n` actors on `cores` cores runs
 /// at the lowest of `n` times one actor's rate, the cores over every component's CPU per
-/// step, the learner's rate and the prior's; with `hosts` > 1 (of `cores` each, a prior
+/// step (training: a pinned learner's core aside, the others' CPU per step), the learner's
+/// rate and the prior's; with `hosts` > 1 (of `cores` each, a prior
 /// replica on each) every host but the learner's sends through a tunnel of `tunnel` steps/s
 /// (measured on loopback: docs/multihost.md).
 pub(super) fn predict(
@@ -107,10 +109,19 @@ pub(super) fn predict(
     } else {
         f64::INFINITY
     };
+    // The CPU per step that shares the cores, and how many cores share it on the learner's
+    // host. A training learner has a core to itself (scripts/scaling.sh pins those cells with
+    // `fleet.sh --pin`) and is capped as `learner` alone; without training it shares.
+    let (shared_cpu, local_cores) = if c.training && cores >= 2.0 {
+        (one.cpu.prior + one.cpu.actors, cores - 1.0)
+    } else {
+        (one.cpu.total(), cores)
+    };
+    let shared_cpu = shared_cpu.max(1e-12);
     let mut caps = vec![
         (n * one.steps_per_s, Bound::Actors),
         (
-            cores * hosts as f64 / one.cpu.total().max(1e-12),
+            (local_cores + cores * (hosts - 1) as f64) / shared_cpu,
             Bound::Cores,
         ),
         (learner, Bound::Learner),
@@ -118,7 +129,7 @@ pub(super) fn predict(
     ];
     if hosts > 1 {
         // The learner's own host steps at its cores' rate; every other host sends through a tunnel.
-        let local = cores / one.cpu.total().max(1e-12);
+        let local = local_cores / shared_cpu;
         caps.push((local + tunnel * (hosts - 1) as f64, Bound::Tunnel));
     }
     let (steps_per_s, bound) = caps
