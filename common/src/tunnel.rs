@@ -206,12 +206,7 @@ pub fn supervise(fleet: &str, sup: &Supervision) -> Result<()> {
     let acks = ipc::acks_service(&node, fleet)?
         .subscriber_builder()
         .create()
-        .map_err(|e| {
-            anyhow!(
-                "creating a subscriber on {:?} failed: {e:?}",
-                services.acks()
-            )
-        })?;
+        .map_err(ipc::port_error("subscriber", &services.acks()))?;
     // The learner -> actors direction: a policy must arrive within `stall` of every start.
     let mut policy = ipc::PolicySubscriber::new(&node, fleet)?;
     let waker = Waker::new(Duration::ZERO)?;

@@ -41,8 +41,7 @@ impl<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend> Broadca
             &PubSubFactory<Ipc, P, H>,
         ) -> Result<Publisher<Ipc, P, H>, PublisherCreateError>,
     ) -> Result<Self> {
-        let publisher = create(&service)
-            .map_err(|e| anyhow!("creating a publisher on {name:?} failed: {e:?}"))?;
+        let publisher = create(&service).map_err(port_error("publisher", &name))?;
         let wake_name = Services::new(fleet)?.broadcast_wake();
         let wake = notifier(node, &wake_name)?;
         Ok(Self {
@@ -104,9 +103,33 @@ fn newest_only<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySen
         .subscriber_builder()
         .buffer_size(1)
         .create()
-        .map_err(|e: SubscriberCreateError| {
-            anyhow!("creating a subscriber on {name:?} failed: {e:?}")
+        .map_err(port_error::<SubscriberCreateError>("subscriber", name))
+}
+
+/// The subscribing half of a learner-to-everyone service that wakes on `F/broadcast/wake`
+/// (policy, control): a [`newest_only`] subscriber and the listener the learner notifies after
+/// it publishes.
+struct BroadcastSubscriber<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend> {
+    subscriber: Subscriber<Ipc, P, H>,
+    listener: Listener<Ipc>,
+}
+
+impl<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend> BroadcastSubscriber<P, H> {
+    /// Subscribes to `service`, fleet `fleet`'s service `which`.
+    fn new(
+        node: &Node<Ipc>,
+        fleet: &str,
+        service: &PubSubFactory<Ipc, P, H>,
+        which: fn(&Services) -> String,
+    ) -> Result<Self> {
+        let services = Services::new(fleet)?;
+        let subscriber = newest_only(service, &which(&services))?;
+        let listener = listener(node, &services.broadcast_wake())?;
+        Ok(Self {
+            subscriber,
+            listener,
         })
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -185,7 +208,7 @@ impl PolicyPublisher {
             bail!("a policy needs 1..=u32::MAX parameters, got {param_count}");
         }
         let name = Services::new(fleet)?.policy();
-        let service = policy_service(node, fleet)?;
+        let service = latest_only_slices(node, fleet, Services::policy)?;
         let port = Broadcaster::new(node, fleet, service, name, |s| {
             s.publisher_builder()
                 .initial_max_slice_len(param_count)
@@ -243,28 +266,20 @@ impl PolicySample {
 
 /// Actor side of `F/policy` (plus the `F/broadcast/wake` listener shared with control and
 /// credit).
-pub struct PolicySubscriber {
-    subscriber: Subscriber<Ipc, [f32], PolicyHeader>,
-    listener: Listener<Ipc>,
-}
+pub struct PolicySubscriber(BroadcastSubscriber<[f32], PolicyHeader>);
 
 impl PolicySubscriber {
     /// Subscribes to fleet `fleet`'s policy.
     pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
-        let services = Services::new(fleet)?;
-        let subscriber = newest_only(&policy_service(node, fleet)?, &services.policy())?;
-        let listener = listener(node, &services.broadcast_wake())?;
-        Ok(Self {
-            subscriber,
-            listener,
-        })
+        let service = latest_only_slices(node, fleet, Services::policy)?;
+        BroadcastSubscriber::new(node, fleet, &service, Services::policy).map(Self)
     }
 
     /// The newest policy received since the last call, if any (older pending ones are skipped).
     pub fn latest(&mut self) -> Result<Option<PolicySample>> {
         let mut newest = None;
         loop {
-            match self.subscriber.receive() {
+            match self.0.subscriber.receive() {
                 Ok(Some(sample)) => newest = Some(sample),
                 Ok(None) => break,
                 Err(e) => return Err(anyhow!("receiving a policy failed: {e:?}")),
@@ -281,7 +296,7 @@ impl PolicySubscriber {
 
     /// The `F/broadcast/wake` listener, for a [`Waker`].
     pub fn listener(&self) -> &Listener<Ipc> {
-        &self.listener
+        &self.0.listener
     }
 }
 
@@ -321,20 +336,17 @@ impl ControlPublisher {
 
 /// Actor/prior side of `F/control` (plus a `F/broadcast/wake` listener).
 pub struct ControlSubscriber {
-    subscriber: Subscriber<Ipc, Control, ()>,
-    listener: Listener<Ipc>,
+    port: BroadcastSubscriber<Control, ()>,
     stopped: bool,
 }
 
 impl ControlSubscriber {
     /// Subscribes to fleet `fleet`'s control messages.
     pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
-        let services = Services::new(fleet)?;
-        let subscriber = newest_only(&control_service(node, fleet)?, &services.control())?;
-        let listener = listener(node, &services.broadcast_wake())?;
+        let service = control_service(node, fleet)?;
+        let port = BroadcastSubscriber::new(node, fleet, &service, Services::control)?;
         Ok(Self {
-            subscriber,
-            listener,
+            port,
             stopped: false,
         })
     }
@@ -342,7 +354,7 @@ impl ControlSubscriber {
     /// Reads pending control messages; returns true once a stop was received (sticky).
     pub fn stop_requested(&mut self) -> Result<bool> {
         loop {
-            match self.subscriber.receive() {
+            match self.port.subscriber.receive() {
                 Ok(Some(sample)) => {
                     let c = *sample.payload();
                     c.header.check("control message")?;
@@ -358,7 +370,7 @@ impl ControlSubscriber {
 
     /// The `F/broadcast/wake` listener, for a [`Waker`].
     pub fn listener(&self) -> &Listener<Ipc> {
-        &self.listener
+        &self.port.listener
     }
 }
 
@@ -372,7 +384,7 @@ pub struct CreditPublisher(Broadcaster<[Credit], CreditHeader>);
 impl CreditPublisher {
     pub fn new(node: &Node<Ipc>, fleet: &str) -> Result<Self> {
         let name = Services::new(fleet)?.credit();
-        let service = credit_service(node, fleet)?;
+        let service = latest_only_slices(node, fleet, Services::credit)?;
         Broadcaster::new(node, fleet, service, name, |s| {
             s.publisher_builder()
                 .initial_max_slice_len(MAX_ACTORS)
@@ -422,7 +434,7 @@ pub struct CreditSubscriber {
 impl CreditSubscriber {
     pub fn new(node: &Node<Ipc>, fleet: &str, actor: u32, incarnation: u32) -> Result<Self> {
         let name = Services::new(fleet)?.credit();
-        let subscriber = newest_only(&credit_service(node, fleet)?, &name)?;
+        let subscriber = newest_only(&latest_only_slices(node, fleet, Services::credit)?, &name)?;
         Ok(Self {
             subscriber,
             actor,

@@ -147,12 +147,7 @@ impl ExperiencePublisher {
                 }
             })
             .create()
-            .map_err(|e| {
-                anyhow!(
-                    "creating a publisher on {:?} failed: {e:?}",
-                    services.experience()
-                )
-            })?;
+            .map_err(port_error("publisher", &services.experience()))?;
         let wake_name = services.learner_wake();
         let wake = notifier(node, &wake_name)?;
         Ok(Self {
@@ -189,7 +184,7 @@ impl ExperiencePublisher {
         let acks = acks_service(node, fleet)?
             .subscriber_builder()
             .create()
-            .map_err(|e| anyhow!("creating a subscriber on {name:?} failed: {e:?}"))?;
+            .map_err(port_error("subscriber", &name))?;
         self.acked = Some(AckedSends {
             window,
             resend_after,
@@ -577,12 +572,7 @@ impl ExperienceSubscriber {
             .subscriber_builder()
             .buffer_size(EXPERIENCE_BUFFER)
             .create()
-            .map_err(|e| {
-                anyhow!(
-                    "creating a subscriber on {:?} failed: {e:?}",
-                    services.experience()
-                )
-            })?;
+            .map_err(port_error("subscriber", &services.experience()))?;
         let listener = listener(node, &services.learner_wake())?;
         Ok(Self {
             subscriber,

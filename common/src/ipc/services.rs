@@ -9,6 +9,7 @@ use iceoryx2::node::Node;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::ServiceName;
+use iceoryx2::service::builder::Builder as ServiceBuilder;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFactory;
@@ -35,50 +36,47 @@ impl Services {
             fleet: fleet.to_string(),
         })
     }
-    /// `F/prior`: request-response, actors -> prior.
-    pub fn prior(&self) -> String {
-        format!("{}/prior", self.fleet)
-    }
-    /// `F/prior/wake`: event, actors notify after sending a request.
-    pub fn prior_wake(&self) -> String {
-        format!("{}/prior/wake", self.fleet)
-    }
-    /// `F/prior/swap`: request-response, `prior swap` -> prior (the model to serve next).
-    pub fn prior_swap(&self) -> String {
-        format!("{}/prior/swap", self.fleet)
-    }
     /// `F/actor/{id}/wake`: event, the prior notifies after answering actor `id`.
     pub fn actor_wake(&self, id: u32) -> String {
         format!("{}/actor/{id}/wake", self.fleet)
     }
+}
+
+/// The [`Services`] methods that name a fleet's service `F/suffix`: `method => "suffix";`.
+macro_rules! service_names {
+    ($($(#[$doc:meta])* $method:ident => $suffix:literal;)*) => {
+        impl Services {
+            $(
+                $(#[$doc])*
+                pub fn $method(&self) -> String {
+                    format!("{}/{}", self.fleet, $suffix)
+                }
+            )*
+        }
+    };
+}
+
+service_names! {
+    /// `F/prior`: request-response, actors -> prior.
+    prior => "prior";
+    /// `F/prior/wake`: event, actors notify after sending a request.
+    prior_wake => "prior/wake";
+    /// `F/prior/swap`: request-response, `prior swap` -> prior (the model to serve next).
+    prior_swap => "prior/swap";
     /// `F/experience`: pub/sub, actors -> learner, lossless.
-    pub fn experience(&self) -> String {
-        format!("{}/experience", self.fleet)
-    }
+    experience => "experience";
     /// `F/learner/wake`: event, actors notify after sending experience.
-    pub fn learner_wake(&self) -> String {
-        format!("{}/learner/wake", self.fleet)
-    }
+    learner_wake => "learner/wake";
     /// `F/policy`: pub/sub `[f32]` + [`PolicyHeader`], history 1.
-    pub fn policy(&self) -> String {
-        format!("{}/policy", self.fleet)
-    }
+    policy => "policy";
     /// `F/control`: pub/sub [`Control`], history 1.
-    pub fn control(&self) -> String {
-        format!("{}/control", self.fleet)
-    }
+    control => "control";
     /// `F/broadcast/wake`: event, the learner notifies after publishing policy, control or acks.
-    pub fn broadcast_wake(&self) -> String {
-        format!("{}/broadcast/wake", self.fleet)
-    }
+    broadcast_wake => "broadcast/wake";
     /// `F/acks`: pub/sub [`Ack`], learner -> actors with [`FLAG_ACKED`].
-    pub fn acks(&self) -> String {
-        format!("{}/acks", self.fleet)
-    }
+    acks => "acks";
     /// `F/credit`: pub/sub `[Credit]` + [`CreditHeader`], history 1, learner -> actors.
-    pub fn credit(&self) -> String {
-        format!("{}/credit", self.fleet)
-    }
+    credit => "credit";
 }
 
 pub(crate) fn service_name(name: &str) -> Result<ServiceName> {
@@ -116,73 +114,84 @@ impl<P: Debug + IceoryxSend + ?Sized, H: Debug + ZeroCopySend> LatestOnly
     }
 }
 
+/// Opens or creates fleet `fleet`'s service `which` (a [`Services`] name) with `open`, which
+/// sets the service's messaging pattern and settings on the builder; a failure names the service.
+pub(crate) fn open_service<F, E: Debug>(
+    node: &Node<Ipc>,
+    fleet: &str,
+    which: fn(&Services) -> String,
+    open: impl FnOnce(ServiceBuilder<Ipc>) -> Result<F, E>,
+) -> Result<F> {
+    let name = which(&Services::new(fleet)?);
+    open(node.service_builder(&service_name(&name)?))
+        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+}
+
 /// Opens or creates `F/experience` (no safe overflow: backpressure instead of loss).
 pub fn experience_service(
     node: &Node<Ipc>,
     fleet: &str,
 ) -> Result<PubSubFactory<Ipc, Experience, ()>> {
-    let name = Services::new(fleet)?.experience();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<Experience>()
-        .enable_safe_overflow(false)
-        .subscriber_max_buffer_size(EXPERIENCE_MAX_BUFFER)
-        .max_subscribers(EXPERIENCE_SUBSCRIBERS)
-        .history_size(0)
-        .open_or_create()
-        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+    open_service(node, fleet, Services::experience, |b| {
+        b.publish_subscribe::<Experience>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(EXPERIENCE_MAX_BUFFER)
+            .max_subscribers(EXPERIENCE_SUBSCRIBERS)
+            .history_size(0)
+            .open_or_create()
+    })
 }
 
-/// Opens or creates `F/policy` (slice of f32 with [`PolicyHeader`], history 1, safe overflow).
-pub fn policy_service(
+/// Opens or creates fleet `fleet`'s learner-to-everyone service `which` of slices of `P` with
+/// user header `H`, whose newest sample supersedes the others ([`LatestOnly`]: history 1, safe
+/// overflow): `F/policy` (slices of f32 with [`PolicyHeader`]) and `F/credit` (slices of
+/// [`Credit`] with [`CreditHeader`]: each table supersedes the last, so a missed one costs
+/// nothing).
+pub fn latest_only_slices<P: Debug + IceoryxSend + ZeroCopySend, H: Debug + ZeroCopySend>(
     node: &Node<Ipc>,
     fleet: &str,
-) -> Result<PubSubFactory<Ipc, [f32], PolicyHeader>> {
-    let name = Services::new(fleet)?.policy();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<[f32]>()
-        .user_header::<PolicyHeader>()
-        .latest_only()
-        .open_or_create()
-        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+    which: fn(&Services) -> String,
+) -> Result<PubSubFactory<Ipc, [P], H>> {
+    open_service(node, fleet, which, |b| {
+        b.publish_subscribe::<[P]>()
+            .user_header::<H>()
+            .latest_only()
+            .open_or_create()
+    })
 }
 
 /// Opens or creates `F/control` (history 1, safe overflow).
 pub fn control_service(node: &Node<Ipc>, fleet: &str) -> Result<PubSubFactory<Ipc, Control, ()>> {
-    let name = Services::new(fleet)?.control();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<Control>()
-        .latest_only()
-        .open_or_create()
-        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+    open_service(node, fleet, Services::control, |b| {
+        b.publish_subscribe::<Control>()
+            .latest_only()
+            .open_or_create()
+    })
 }
 
 /// Opens or creates `F/acks` (no history: acks are cumulative; safe overflow: a newer ack
 /// replaces an older one nobody read).
 pub fn acks_service(node: &Node<Ipc>, fleet: &str) -> Result<PubSubFactory<Ipc, Ack, ()>> {
-    let name = Services::new(fleet)?.acks();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<Ack>()
-        .enable_safe_overflow(true)
-        .history_size(0)
-        .subscriber_max_buffer_size(ACK_BUFFER)
-        .max_publishers(4)
-        .open_or_create()
-        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+    open_service(node, fleet, Services::acks, |b| {
+        b.publish_subscribe::<Ack>()
+            .enable_safe_overflow(true)
+            .history_size(0)
+            .subscriber_max_buffer_size(ACK_BUFFER)
+            .max_publishers(4)
+            .open_or_create()
+    })
 }
 
-/// Opens or creates `F/credit` (slice of [`Credit`] with [`CreditHeader`], history 1, safe
-/// overflow: each table supersedes the last, so a missed one costs nothing).
-pub fn credit_service(
+/// Opens or creates fleet `fleet`'s request-response service `which` (`F/prior`, `F/prior/swap`)
+/// with default settings.
+pub fn request_response_service<Req: Debug + ZeroCopySend, Res: Debug + ZeroCopySend>(
     node: &Node<Ipc>,
     fleet: &str,
-) -> Result<PubSubFactory<Ipc, [Credit], CreditHeader>> {
-    let name = Services::new(fleet)?.credit();
-    node.service_builder(&service_name(&name)?)
-        .publish_subscribe::<[Credit]>()
-        .user_header::<CreditHeader>()
-        .latest_only()
-        .open_or_create()
-        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+    which: fn(&Services) -> String,
+) -> Result<ReqResFactory<Ipc, Req, (), Res, ()>> {
+    open_service(node, fleet, which, |b| {
+        b.request_response::<Req, Res>().open_or_create()
+    })
 }
 
 /// Opens or creates `F/prior` (request-response).
@@ -190,18 +199,23 @@ pub fn prior_service(
     node: &Node<Ipc>,
     fleet: &str,
 ) -> Result<ReqResFactory<Ipc, PriorRequest, (), PriorResponse, ()>> {
-    let name = Services::new(fleet)?.prior();
-    node.service_builder(&service_name(&name)?)
-        .request_response::<PriorRequest, PriorResponse>()
-        .open_or_create()
-        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+    request_response_service(node, fleet, Services::prior)
+}
+
+/// The error of creating a `port` (publisher, subscriber, client, notifier, ...) on the service
+/// named `name`, for `map_err`.
+pub(crate) fn port_error<'a, E: Debug>(
+    port: &'a str,
+    name: &'a str,
+) -> impl FnOnce(E) -> anyhow::Error + 'a {
+    move |e| anyhow!("creating a {port} on {name:?} failed: {e:?}")
 }
 
 pub(crate) fn notifier(node: &Node<Ipc>, name: &str) -> Result<Notifier<Ipc>> {
     event_service(node, name)?
         .notifier_builder()
         .create()
-        .map_err(|e| anyhow!("creating a notifier on {name:?} failed: {e:?}"))
+        .map_err(port_error("notifier", name))
 }
 
 /// A listener on event service `name` (for [`Waker::wait`]).
@@ -209,7 +223,7 @@ pub fn listener(node: &Node<Ipc>, name: &str) -> Result<Listener<Ipc>> {
     event_service(node, name)?
         .listener_builder()
         .create()
-        .map_err(|e| anyhow!("creating a listener on {name:?} failed: {e:?}"))
+        .map_err(port_error("listener", name))
 }
 
 pub(crate) fn notify(notifier: &Notifier<Ipc>, name: &str) -> Result<()> {

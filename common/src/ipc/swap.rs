@@ -19,11 +19,7 @@ pub fn prior_swap_service(
     node: &Node<Ipc>,
     fleet: &str,
 ) -> Result<ReqResFactory<Ipc, PriorSwap, (), PriorSwapReply, ()>> {
-    let name = Services::new(fleet)?.prior_swap();
-    node.service_builder(&service_name(&name)?)
-        .request_response::<PriorSwap, PriorSwapReply>()
-        .open_or_create()
-        .map_err(|e| anyhow!("opening service {name:?} failed: {e:?} {REBUILD_HINT}"))
+    request_response_service(node, fleet, Services::prior_swap)
 }
 
 /// What a swap request got: the version served afterwards, or the refusal.
@@ -155,12 +151,7 @@ pub fn request_swap(
     let client = prior_swap_service(node, fleet)?
         .client_builder()
         .create()
-        .map_err(|e| {
-            anyhow!(
-                "creating a client on {:?} failed: {e:?}",
-                services.prior_swap()
-            )
-        })?;
+        .map_err(port_error("client", &services.prior_swap()))?;
     let wake_name = services.prior_wake();
     let wake = notifier(node, &wake_name)?;
     let mut request = client
