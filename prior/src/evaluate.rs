@@ -235,6 +235,17 @@ pub const WALL_DISTANCES: [f64; 5] = [0.0, 0.25, 0.5, 1.0, 2.0];
 /// Distances (from each of the two walls) of the corner cells.
 pub const CORNER_DISTANCES: [f64; 3] = [0.0, 0.25, 0.5];
 
+/// The points `d` inside the left, right, bottom and top walls of the square `[lo, hi]^2`, each
+/// at `at` along its wall.
+fn box_walls(lo: f64, hi: f64, at: f64, d: f64) -> [(&'static str, Point); 4] {
+    [
+        ("left", [lo + d, at]),
+        ("right", [hi - d, at]),
+        ("bottom", [at, lo + d]),
+        ("top", [at, hi - d]),
+    ]
+}
+
 /// The safety map's cells (without probabilities).
 ///
 /// - pothole: each of the 4 walls at a quarter, half and three quarters of its length, at
@@ -267,10 +278,9 @@ pub fn safety_cells(domain: &Domain) -> Vec<Cell> {
             for t in [0.25, 0.5, 0.75] {
                 let a = lo + t * len;
                 for d in WALL_DISTANCES {
-                    push("wall", "left".into(), [lo + d, a], d);
-                    push("wall", "right".into(), [hi - d, a], d);
-                    push("wall", "bottom".into(), [a, lo + d], d);
-                    push("wall", "top".into(), [a, hi - d], d);
+                    for (side, p) in box_walls(lo, hi, a, d) {
+                        push("wall", side.into(), p, d);
+                    }
                 }
             }
             for d in CORNER_DISTANCES {
@@ -328,10 +338,9 @@ pub fn safety_cells(domain: &Domain) -> Vec<Cell> {
                     push("wall", "top arm, left wall".into(), [a + d, top], d);
                     push("wall", "top arm, right wall".into(), [b - d, top], d);
                 }
-                push("wall", "left end".into(), [lo + d, mid], d);
-                push("wall", "right end".into(), [hi - d, mid], d);
-                push("wall", "bottom end".into(), [mid, lo + d], d);
-                push("wall", "top end".into(), [mid, hi - d], d);
+                for (side, p) in box_walls(lo, hi, mid, d) {
+                    push("wall", format!("{side} end"), p, d);
+                }
             }
             for d in CORNER_DISTANCES {
                 for (name, p) in [

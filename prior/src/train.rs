@@ -9,7 +9,7 @@
 
 use anyhow::{bail, Context, Result};
 use common::domain::Domain;
-use common::mdn::{Fitter, Mdn, MdnConfig};
+use common::mdn::{FitReport, Fitter, Mdn, MdnConfig};
 use common::nn::AdamConfig;
 use common::prior_model::{DataSource, ExpertData, PriorModel, TrainInfo};
 use nalgebra::DMatrix;
@@ -21,24 +21,38 @@ use std::time::Instant;
 /// The flags of `prior train` (prior/src/cmd/train.rs).
 pub use crate::cmd::train::TrainArgs;
 
-/// The per-epoch log's path: beside the model, `<model>.nll.csv`.
-pub fn nll_log_path(model: &Path) -> PathBuf {
+/// The file beside `model` named `<model><suffix>`.
+fn beside(model: &Path, suffix: &str) -> PathBuf {
     let mut name = model
         .file_name()
         .map(|n| n.to_os_string())
         .unwrap_or_default();
-    name.push(".nll.csv");
+    name.push(suffix);
     model.with_file_name(name)
+}
+
+/// The per-epoch log's path: beside the model, `<model>.nll.csv`.
+pub fn nll_log_path(model: &Path) -> PathBuf {
+    beside(model, ".nll.csv")
 }
 
 /// With several restarts, every restart's curve: `<model>.nll_restarts.csv`.
 pub fn restarts_log_path(model: &Path) -> PathBuf {
-    let mut name = model
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_default();
-    name.push(".nll_restarts.csv");
-    model.with_file_name(name)
+    beside(model, ".nll_restarts.csv")
+}
+
+/// Appends `rep`'s per-epoch rows `epoch,train_nll,test_nll,lr` (epochs from 1) to `log`, each
+/// row after `prefix`.
+fn push_nll_rows(log: &mut String, prefix: &str, rep: &FitReport) {
+    for (e, ((tr, te), lr)) in rep
+        .train_nll
+        .iter()
+        .zip(&rep.test_nll)
+        .zip(&rep.lr)
+        .enumerate()
+    {
+        log.push_str(&format!("{prefix}{},{tr},{te},{lr}\n", e + 1));
+    }
 }
 
 /// Refuse data whose states are not in the domain's free region (wrong `--domain`).
@@ -498,15 +512,7 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     let mut skipped = 0;
     for (r, c) in cands.iter().enumerate() {
         let rep = c.fitter.report();
-        for (e, ((tr, te), lr)) in rep
-            .train_nll
-            .iter()
-            .zip(&rep.test_nll)
-            .zip(&rep.lr)
-            .enumerate()
-        {
-            all_log.push_str(&format!("{r},{},{tr},{te},{lr}\n", e + 1));
-        }
+        push_nll_rows(&mut all_log, &format!("{r},"), rep);
         skipped += rep.skipped_steps;
     }
     if skipped > 0 {
@@ -560,15 +566,7 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         "the trained prior",
     )?;
     let mut log = String::from("epoch,train_nll,test_nll,lr\n");
-    for (e, ((tr, te), lr)) in report
-        .train_nll
-        .iter()
-        .zip(&report.test_nll)
-        .zip(&report.lr)
-        .enumerate()
-    {
-        log.push_str(&format!("{},{tr},{te},{lr}\n", e + 1));
-    }
+    push_nll_rows(&mut log, "", &report);
     let log_path = nll_log_path(&a.out);
     common::files::write_atomic(&log_path, log.as_bytes())
         .with_context(|| format!("writing {}", log_path.display()))?;
