@@ -511,19 +511,32 @@ pub(crate) mod tests {
         p
     }
 
+    /// Writes `d` to `name` in `dir`, checks the file's header line is `header` and reads it back.
+    fn written_and_read(dir: &Path, name: &str, d: &ExpertData, header: &str) -> ExpertData {
+        let p = dir.join(name);
+        d.write_csv(&p).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap().lines().next().unwrap(),
+            header
+        );
+        read_expert_csv(&p).unwrap()
+    }
+
+    /// The error (with its causes) of reading `text` as the expert CSV `name` in `dir`.
+    fn read_error(dir: &Path, name: &str, text: &str) -> String {
+        format!(
+            "{:#}",
+            read_expert_csv(&write(dir, name, text)).unwrap_err()
+        )
+    }
+
     #[test]
     fn expert_csv_round_trip_and_refusals() {
         let dir = tempfile::tempdir().unwrap();
         let mut d = ExpertData::default();
         d.push(0, [1.5, 28.0], [-1.0, 0.0]);
         d.push(3, [28.0, 1.25], [0.0, 1.0]);
-        let p = dir.path().join("a.csv");
-        d.write_csv(&p).unwrap();
-        assert_eq!(
-            std::fs::read_to_string(&p).unwrap().lines().next().unwrap(),
-            "task,sx,sy,ax,ay"
-        );
-        let back = read_expert_csv(&p).unwrap();
+        let back = written_and_read(dir.path(), "a.csv", &d, "task,sx,sy,ax,ay");
         assert_eq!(back, d);
         assert_eq!(back.hash(), d.hash());
 
@@ -533,12 +546,7 @@ pub(crate) mod tests {
         assert_eq!(b.task, vec![7]);
         assert_eq!(b.actions, vec![[0.5, -0.5]]);
 
-        let err = |name: &str, text: &str| {
-            format!(
-                "{:#}",
-                read_expert_csv(&write(dir.path(), name, text)).unwrap_err()
-            )
-        };
+        let err = |name: &str, text: &str| read_error(dir.path(), name, text);
         let e = err("c.csv", "task,sx,sy,ax\n0,1,2,0\n");
         assert!(
             e.contains("missing column `ay`") && e.contains("c.csv"),
@@ -564,13 +572,7 @@ pub(crate) mod tests {
         let mut d = ExpertData::default();
         d.push_toward(0, [1.5, 28.0], [1.0, 0.0], [28.0, 55.0]);
         d.push_toward(1, [28.0, 1.25], [0.0, 1.0], [0.5, 28.0]);
-        let p = dir.path().join("g.csv");
-        d.write_csv(&p).unwrap();
-        assert_eq!(
-            std::fs::read_to_string(&p).unwrap().lines().next().unwrap(),
-            "task,sx,sy,ax,ay,gx,gy"
-        );
-        let back = read_expert_csv(&p).unwrap();
+        let back = written_and_read(dir.path(), "g.csv", &d, "task,sx,sy,ax,ay,gx,gy");
         assert!(back.has_goals());
         assert_eq!(back, d);
         // The goals are part of the data's hash; data without goals hashes as it always did.
@@ -585,12 +587,7 @@ pub(crate) mod tests {
             bytes.extend_from_slice(&v.to_le_bytes());
         }
         assert_eq!(plain.hash(), crate::files::fnv1a(&bytes));
-        let err = |name: &str, text: &str| {
-            format!(
-                "{:#}",
-                read_expert_csv(&write(dir.path(), name, text)).unwrap_err()
-            )
-        };
+        let err = |name: &str, text: &str| read_error(dir.path(), name, text);
         let e = err("a.csv", "task,sx,sy,ax,ay,gx\n0,1,2,0,0,3\n");
         assert!(e.contains("gx,gy") && e.contains("both or neither"), "{e}");
         let e = err(

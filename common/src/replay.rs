@@ -210,18 +210,23 @@ impl ReplayBuffer {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::SeedableRng;
 
-    fn t(k: f32) -> Transition {
+    /// Step `k` of the tests' made-up walk: from (k, -k) one to the right, reward -k.
+    pub(crate) fn walk_step(k: f32, action: [f32; 2], terminated: bool) -> Transition {
         Transition {
             state: [k, -k],
-            action: [0.5, k / 10.0],
+            action,
             reward: -k,
             next_state: [k + 1.0, -k],
-            terminated: (k as u32).is_multiple_of(3),
+            terminated,
         }
+    }
+
+    fn t(k: f32) -> Transition {
+        walk_step(k, [0.5, k / 10.0], (k as u32).is_multiple_of(3))
     }
 
     #[test]

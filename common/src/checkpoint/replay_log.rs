@@ -234,13 +234,7 @@ mod tests {
 
     fn t(k: u64) -> Transition {
         let k = k as f32;
-        Transition {
-            state: [k, -k],
-            action: [0.1, k / 100.0],
-            reward: -k,
-            next_state: [k + 1.0, -k],
-            terminated: (k as u64).is_multiple_of(5),
-        }
+        crate::replay::tests::walk_step(k, [0.1, k / 100.0], (k as u64).is_multiple_of(5))
     }
 
     /// Pushes `n` transitions (every third explored) into both.
