@@ -7,7 +7,7 @@ mod support;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
-use support::WorkDir;
+use support::{domain_file, WorkDir};
 
 /// Runs `scripts/experiment.sh --quick --seeds 1 --pairs 600 --epochs 2 --tag TAG --out OUT`
 /// plus `extra`, and panics unless it succeeds.
@@ -150,12 +150,12 @@ fn tiny_experiment_runs_every_arm_and_a_domain_file() {
     let dir = WorkDir::new("experiment-arms");
     let root = dir.join("results");
     let tag = format!("a{}", std::process::id());
-    let file = dir.join("mini.toml");
-    std::fs::write(
-        &file,
-        "base = \"pothole\"\npotholes = [[20.0, 30.0, 6.0]]\n",
-    )
-    .unwrap();
+    let file = domain_file(
+        &dir,
+        "mini.toml",
+        "pothole",
+        "potholes = [[20.0, 30.0, 6.0]]\n",
+    );
     let arms = "ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal";
     let domains = format!("pothole {}", file.display());
     experiment(
@@ -289,8 +289,7 @@ fn lockstep_experiment_gives_the_same_numbers_beside_a_cpu_hog() {
 #[test]
 fn experiment_refuses_a_domain_whose_steps_cost_something() {
     let dir = WorkDir::new("exp-step-cost");
-    let domain = dir.join("slow.toml");
-    std::fs::write(&domain, "base = \"cross\"\nstep_cost = \"busy:100us\"\n").unwrap();
+    let domain = domain_file(&dir, "slow.toml", "cross", "step_cost = \"busy:100us\"\n");
     let out = dir.join("out");
     let run = Command::new(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scripts/experiment.sh"))
         .args(["--quick", "--domains"])

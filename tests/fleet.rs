@@ -282,19 +282,26 @@ fn lockstep_fleet_with_a_goal_conditioned_prior_reproduces_solo_and_a_mismatch_i
     assert!(e.contains("gx,gy"), "{e}");
 }
 
-#[test]
-fn scaling_from_one_to_three_actors_mid_run_adds_their_episodes() {
-    let dir = WorkDir::new("fleet-scale");
-    let domain = short_domain(&dir, "cross", 20);
+/// A default fleet `label` ([`FleetSpec::default`]) of `episodes` episodes on cross cut to 20
+/// steps, and that domain's file.
+fn short_cross_fleet(dir: &WorkDir, label: &str, episodes: u64) -> (Fleet, String) {
+    let domain = short_domain(dir, "cross", 20);
     let fleet = Fleet::start(
-        &dir,
-        "scale",
+        dir,
+        label,
         &FleetSpec {
             domain: &domain,
-            episodes: 400,
+            episodes,
             ..FleetSpec::default()
         },
     );
+    (fleet, domain)
+}
+
+#[test]
+fn scaling_from_one_to_three_actors_mid_run_adds_their_episodes() {
+    let dir = WorkDir::new("fleet-scale");
+    let (fleet, _) = short_cross_fleet(&dir, "scale", 400);
     ok(&fleet.run("scale", &["3"]));
     ok(&fleet.run("wait", &[]));
     let rows = episodes(&fleet.dir().join("episodes.csv"));
@@ -349,16 +356,7 @@ fn an_actor_on_another_domain_or_without_the_cap_fleets_prior_is_refused() {
 #[test]
 fn an_actor_started_after_the_run_ended_exits_0_at_once() {
     let dir = WorkDir::new("fleet-late");
-    let domain = short_domain(&dir, "cross", 20);
-    let fleet = Fleet::start(
-        &dir,
-        "late",
-        &FleetSpec {
-            domain: &domain,
-            episodes: 10,
-            ..FleetSpec::default()
-        },
-    );
+    let (fleet, domain) = short_cross_fleet(&dir, "late", 10);
     ok(&fleet.run("wait", &[]));
     // Restarting an actor of a finished run is not a failure: it exits 0 (it would wait
     // --learner-timeout-s for a learner, then exit 1, if it did not know the run is over).

@@ -2,15 +2,14 @@
 
 mod support;
 
-use support::{fails, ok, run, run_line, s, WorkDir};
+use support::{domain_file, fails, ok, run, run_line, s, WorkDir};
 
 #[test]
 fn solo_run_writes_episodes_summary_and_trajectory() {
     let dir = WorkDir::new("solo");
     let out = dir.join("run");
     let traj = dir.join("traj.csv");
-    let domain = dir.join("short.toml");
-    std::fs::write(&domain, "base = \"cross\"\nmax_steps = 30\n").unwrap();
+    let domain = domain_file(&dir, "short.toml", "cross", "max_steps = 30\n");
     let stdout = ok(&run_line("learner", &format!("--solo --domain {} --method ddpg --episodes 4 --seed 3 --warmup 64 --out {} --record {}", s(&domain), s(&out), s(&traj))));
     let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
     assert_eq!(summary["episodes"], 4);
@@ -98,8 +97,7 @@ fn bad_learner_input_is_refused_cleanly() {
     ));
     assert!(err.contains("--reward-scale"), "{err}");
     // A domain file with an unknown key (clap reports it: exit 2, not a panic).
-    let bad = dir.join("bad.toml");
-    std::fs::write(&bad, "base = \"cross\"\nwidth = 3\n").unwrap();
+    let bad = domain_file(&dir, "bad.toml", "cross", "width = 3\n");
     let o = run_line(
         "learner",
         &format!("--solo --domain {} --out {}", s(&bad), &out),
@@ -115,13 +113,13 @@ fn bad_learner_input_is_refused_cleanly() {
 #[test]
 fn step_cost_is_recorded_overridable_and_refused_by_report() {
     let dir = WorkDir::new("step-cost");
-    let domain = dir.join("slow.toml");
     // A 1 µs cost keeps the test fast; what matters is that it is parsed and recorded.
-    std::fs::write(
-        &domain,
-        "base = \"cross\"\nmax_steps = 20\nstep_cost = \"wait:1us\"\n",
-    )
-    .unwrap();
+    let domain = domain_file(
+        &dir,
+        "slow.toml",
+        "cross",
+        "max_steps = 20\nstep_cost = \"wait:1us\"\n",
+    );
     let solo = |out: &std::path::Path, extra: &[&str]| -> serde_json::Value {
         let mut args = vec![
             "--solo",
@@ -239,22 +237,30 @@ fn export_expert_keeps_only_a_safe_trajectory_to_the_goal_with_a_new_task_id() {
         "base = \"pothole\"\npotholes = []\nstart = [5.0, 25.0]\ngoal = [15.0, 25.0]\n",
     )
     .unwrap();
+    // A run folder `name` with only the final policy of a constant `action`.
+    let policy_run = |name: &str, action: [f32; 2]| {
+        let run = dir.join(name);
+        std::fs::create_dir_all(&run).unwrap();
+        constant_policy(&domain, action)
+            .save(&run.join("policy.bin"))
+            .unwrap();
+        run
+    };
+    // `learner export-expert --run RUN --out OUT REST`.
+    let export = |run: &std::path::Path, out: &std::path::Path, rest: &str| {
+        run_line(
+            "learner",
+            &format!("export-expert --run {} --out {} {rest}", s(run), s(out)),
+        )
+    };
     let existing = dir.join("old.csv");
     std::fs::write(&existing, "task,sx,sy,ax,ay\n4,1,1,0,0\n9,2,2,0,0\n").unwrap();
-    let expert_run = dir.join("expert");
-    std::fs::create_dir_all(&expert_run).unwrap();
-    constant_policy(&domain, [0.9, 0.0])
-        .save(&expert_run.join("policy.bin"))
-        .unwrap();
+    let expert_run = policy_run("expert", [0.9, 0.0]);
     let pairs = dir.join("pairs.csv");
-    let out = ok(&run_line(
-        "learner",
-        &format!(
-            "export-expert --run {} --out {} --after {}",
-            s(&expert_run),
-            s(&pairs),
-            s(&existing)
-        ),
+    let out = ok(&export(
+        &expert_run,
+        &pairs,
+        &format!("--after {}", s(&existing)),
     ));
     let j: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     assert_eq!(j["kept"], true, "{j}");
@@ -274,20 +280,9 @@ fn export_expert_keeps_only_a_safe_trajectory_to_the_goal_with_a_new_task_id() {
     assert!(last.unwrap().terminated);
 
     // Heading left into the wall: no expert, nothing written.
-    let wall_run = dir.join("wall");
-    std::fs::create_dir_all(&wall_run).unwrap();
-    constant_policy(&domain, [-0.9, 0.0])
-        .save(&wall_run.join("policy.bin"))
-        .unwrap();
+    let wall_run = policy_run("wall", [-0.9, 0.0]);
     let none = dir.join("none.csv");
-    let out = ok(&run_line(
-        "learner",
-        &format!(
-            "export-expert --run {} --out {} --task-id 3",
-            s(&wall_run),
-            s(&none)
-        ),
-    ));
+    let out = ok(&export(&wall_run, &none, "--task-id 3"));
     let j: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     assert_eq!(
         (j["kept"].as_bool(), j["pairs"].as_u64()),
@@ -297,22 +292,12 @@ fn export_expert_keeps_only_a_safe_trajectory_to_the_goal_with_a_new_task_id() {
     assert!(!none.exists());
 
     // A folder without a finished run, and a missing task id: one line each.
-    let err = fails(&run_line(
-        "learner",
-        &format!(
-            "export-expert --run {} --out {} --task-id 1",
-            s(&dir.join("nothing")),
-            s(&none)
-        ),
-    ));
+    let err = fails(&export(&dir.join("nothing"), &none, "--task-id 1"));
     assert!(
         err.contains("policy.bin") && err.trim().lines().count() == 1,
         "{err}"
     );
-    let err = fails(&run_line(
-        "learner",
-        &format!("export-expert --run {} --out {}", s(&expert_run), s(&none)),
-    ));
+    let err = fails(&export(&expert_run, &none, ""));
     assert!(err.contains("--task-id"), "{err}");
 }
 

@@ -66,23 +66,26 @@ fn learner_and_site(
             endpoint,
         ],
     );
-    let site = Fleet {
-        name: format!("{}@b", learner.name),
-        runs: learner.runs.clone(),
-    };
+    let site = site_b(&learner);
     (learner, site)
 }
 
-/// [`learner_and_site`] on loopback, with site `b` joined by `actors` actors (ids 0..actors).
-fn two_sites(dir: &WorkDir, label: &str, episodes: &str, actors: &str) -> (Fleet, Fleet) {
-    tunnel_installed();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let (learner, site) = learner_and_site(dir, label, episodes, "3", &endpoint);
-    ok(&site.run(
+/// The handle of `learner`'s fleet in site `b`.
+fn site_b(learner: &Fleet) -> Fleet {
+    Fleet {
+        name: format!("{}@b", learner.name),
+        runs: learner.runs.clone(),
+    }
+}
+
+/// `fleet.sh join` of `site` to the learner's tunnel at `endpoint` with `actors` cross actors
+/// (ids from 0).
+fn join(site: &Fleet, endpoint: &str, actors: &str) -> std::process::Output {
+    site.run(
         "join",
         &[
             "--connect",
-            &endpoint,
+            endpoint,
             "--domain",
             "cross",
             "--actors",
@@ -90,7 +93,15 @@ fn two_sites(dir: &WorkDir, label: &str, episodes: &str, actors: &str) -> (Fleet
             "--first-id",
             "0",
         ],
-    ));
+    )
+}
+
+/// [`learner_and_site`] on loopback, with site `b` joined by `actors` actors (ids 0..actors).
+fn two_sites(dir: &WorkDir, label: &str, episodes: &str, actors: &str) -> (Fleet, Fleet) {
+    tunnel_installed();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let (learner, site) = learner_and_site(dir, label, episodes, "3", &endpoint);
+    ok(&join(&site, &endpoint, actors));
     (learner, site)
 }
 
@@ -291,23 +302,8 @@ fn joining_a_cap_learner_without_a_prior_is_refused_and_leaves_nothing_running()
             &endpoint,
         ],
     );
-    let site = Fleet {
-        name: format!("{}@b", learner.name),
-        runs: learner.runs.clone(),
-    };
-    let err = support::fails(&site.run(
-        "join",
-        &[
-            "--connect",
-            &endpoint,
-            "--domain",
-            "cross",
-            "--actors",
-            "1",
-            "--first-id",
-            "0",
-        ],
-    ));
+    let site = site_b(&learner);
+    let err = support::fails(&join(&site, &endpoint, "1"));
     assert!(err.contains("--prior"), "{err}");
     let status = String::from_utf8(site.run("status", &[]).stdout).unwrap();
     assert!(!status.contains(" alive"), "{status}");

@@ -132,14 +132,11 @@ fn plot_data_writes_a_png() {
         "collect --domain cross --out {} --pairs 400",
         s(&csv)
     ));
-    let png = dir.join("data.png");
-    prior_ok(&format!(
-        "plot --data {} --domain cross --out {}",
-        s(&csv),
-        s(&png)
-    ));
-    let bytes = std::fs::read(&png).unwrap();
-    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    plot_png(
+        &dir,
+        "data.png",
+        &format!("--data {} --domain cross", s(&csv)),
+    );
 }
 
 /// Malformed expert CSVs, each refused with exit 1 and an error naming the problem.
@@ -224,11 +221,26 @@ fn train_cross(dir: &WorkDir, csv: &Path, extra: &[&str]) -> PathBuf {
     train(dir, csv, "cross", "2", &[&["--seed", "5"], extra].concat())
 }
 
+/// [`collect_cross`] of `pairs`, then [`train_cross`] for `epochs` with one restart: the data
+/// and the model.
+fn quick_cross(dir: &WorkDir, pairs: &str, epochs: &str) -> (PathBuf, PathBuf) {
+    let csv = collect_cross(dir, pairs);
+    let model = train_cross(dir, &csv, &["--epochs", epochs, "--restarts", "1"]);
+    (csv, model)
+}
+
+/// `prior plot ARGS --out DIR/NAME`, which must write a PNG file (it starts with the 8-byte
+/// signature).
+fn plot_png(dir: &WorkDir, name: &str, args: &str) {
+    let png = dir.join(name);
+    prior_ok(&format!("plot {args} --out {}", s(&png)));
+    assert_eq!(&std::fs::read(&png).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
+}
+
 #[test]
 fn collect_train_sample_round_trip() {
     let dir = WorkDir::new("roundtrip");
-    let csv = collect_cross(&dir, "1000");
-    let model = train_cross(&dir, &csv, &["--epochs", "5", "--restarts", "1"]);
+    let (csv, model) = quick_cross(&dir, "1000", "5");
     // The per-epoch log beside the model.
     let log = std::fs::read_to_string(dir.join("cross.bin.nll.csv")).unwrap();
     let mut lines = log.lines();
@@ -343,8 +355,7 @@ fn uniform_closed_form(cell: &serde_json::Value) -> Option<f64> {
 #[test]
 fn safety_map_uniform_column_matches_the_closed_form() {
     let dir = WorkDir::new("safetymap");
-    let cross_csv = collect_cross(&dir, "400");
-    let cross = train_cross(&dir, &cross_csv, &["--epochs", "2", "--restarts", "1"]);
+    let (_, cross) = quick_cross(&dir, "400", "2");
     let pot_csv = collect(&dir, "pothole", "600", "2");
     let pothole = train(
         &dir,
@@ -385,20 +396,17 @@ fn safety_map_uniform_column_matches_the_closed_form() {
         }
         assert!(checked >= 60, "{checked} wall/corner cells");
     }
-    let png = dir.join("safety.png");
-    prior_ok(&format!(
-        "plot --model {} --what safety-map --grid 20 --n 20 --out {}",
-        s(&pothole),
-        s(&png)
-    ));
-    assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+    plot_png(
+        &dir,
+        "safety.png",
+        &format!("--model {} --what safety-map --grid 20 --n 20", s(&pothole)),
+    );
 }
 
 #[test]
 fn bad_model_files_are_refused_with_the_file_named() {
     let dir = WorkDir::new("badmodel");
-    let csv = collect_cross(&dir, "400");
-    let model = train_cross(&dir, &csv, &["--epochs", "2", "--restarts", "1"]);
+    let (csv, model) = quick_cross(&dir, "400", "2");
     let bytes = std::fs::read(&model).unwrap();
     let truncated = dir.join("truncated.bin");
     std::fs::write(&truncated, &bytes[..bytes.len() - 7]).unwrap();
@@ -478,25 +486,20 @@ fn training_refuses_bad_data_and_the_wrong_domain() {
 #[test]
 fn plot_model_figures() {
     let dir = WorkDir::new("plotmodel");
-    let csv = collect_cross(&dir, "400");
-    let model = train_cross(&dir, &csv, &["--epochs", "2", "--restarts", "1"]);
+    let (_, model) = quick_cross(&dir, "400", "2");
     for what in ["samples", "density"] {
-        let png = dir.join(format!("{what}.png"));
-        prior_ok(&format!(
-            "plot --model {} --what {} --out {} --grid 6",
-            s(&model),
-            what,
-            s(&png)
-        ));
-        assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+        plot_png(
+            &dir,
+            &format!("{what}.png"),
+            &format!("--model {} --what {what} --grid 6", s(&model)),
+        );
     }
 }
 
 #[test]
 fn train_continues_from_a_model_with_a_higher_version_and_the_data_it_saw() {
     let dir = WorkDir::new("init");
-    let csv = collect_cross(&dir, "600");
-    let first = train_cross(&dir, &csv, &["--epochs", "3", "--restarts", "1"]);
+    let (csv, first) = quick_cross(&dir, "600", "3");
     let v1 = common::prior_model::PriorModel::load(&first).unwrap();
     assert_eq!((v1.version, v1.init_data_hash), (1, None));
     // More data in a second file: trained on both, from the first model's weights.

@@ -6,25 +6,33 @@
 
 mod support;
 
+use std::path::PathBuf;
 use support::{
-    episodes, episodes_but_wall_time, fails, ok, run_line, s, summary, tiny_prior, tiny_prior_for,
-    Fleet, FleetSpec, WorkDir,
+    domain_file, episodes, episodes_but_wall_time, fails, ok, run_line, s, summary, tiny_prior,
+    tiny_prior_for, Fleet, FleetSpec, WorkDir,
 };
+
+/// Version 2 of `dir`'s tiny prior `v1` of `domain` ([`tiny_prior_for`]): 2 more epochs on its
+/// data, training continued from `v1`.
+fn continued(dir: &WorkDir, domain: &str, v1: &str) -> PathBuf {
+    let v2 = dir.join("v2.bin");
+    ok(&run_line(
+        "prior",
+        &format!(
+            "train --data {} --domain {domain} --components 2 --init {v1} --out {} --epochs 2",
+            s(&dir.join("cross.csv")),
+            s(&v2)
+        ),
+    ));
+    v2
+}
 
 #[test]
 fn swap_prior_during_a_run_changes_the_version_once_and_drops_nothing() {
     let dir = WorkDir::new("swap");
     let v1 = tiny_prior(&dir);
     // Version 2: training continued from version 1.
-    let v2 = dir.join("v2.bin");
-    ok(&run_line(
-        "prior",
-        &format!(
-            "train --data {} --domain cross --components 2 --init {v1} --out {} --epochs 2",
-            s(&dir.join("cross.csv")),
-            s(&v2)
-        ),
-    ));
+    let v2 = continued(&dir, "cross", &v1);
     // Bad files: version 2 cut in half, and a prior of the pothole environment.
     let truncated = dir.join("truncated.bin");
     let bytes = std::fs::read(&v2).unwrap();
@@ -123,26 +131,16 @@ fn swap_prior_needs_a_running_prior_and_an_existing_file() {
 #[test]
 fn a_kept_prior_serves_the_next_run_on_a_new_task_with_the_swapped_model_as_solo_would() {
     let dir = WorkDir::new("rerun");
-    let first = dir.join("first.toml");
-    std::fs::write(&first, "base = \"cross\"\nmax_steps = 40\n").unwrap();
+    let first = domain_file(&dir, "first.toml", "cross", "max_steps = 40\n");
     // Another task of the same environment.
-    let second = dir.join("second.toml");
-    std::fs::write(
-        &second,
-        "base = \"cross\"\nmax_steps = 40\nstart = [28.0, 2.0]\ngoal = [28.0, 54.0]\n",
-    )
-    .unwrap();
+    let second = domain_file(
+        &dir,
+        "second.toml",
+        "cross",
+        "max_steps = 40\nstart = [28.0, 2.0]\ngoal = [28.0, 54.0]\n",
+    );
     let v1 = tiny_prior_for(&dir, s(&first));
-    let v2 = dir.join("v2.bin");
-    ok(&run_line(
-        "prior",
-        &format!(
-            "train --data {} --domain {} --components 2 --init {v1} --out {} --epochs 2",
-            s(&dir.join("cross.csv")),
-            s(&first),
-            s(&v2)
-        ),
-    ));
+    let v2 = continued(&dir, s(&first), &v1);
     let fleet = Fleet::up(
         &dir,
         "rerun",

@@ -46,6 +46,12 @@ fn check_run(
     (s, per_actor)
 }
 
+/// `kill -9` of `comp`, which the watcher sees die of SIGKILL.
+fn kill_9(fleet: &Fleet, comp: &str) {
+    fleet.kill(comp, "KILL");
+    assert_eq!(fleet.exit_code(comp, SECS), 128 + 9, "{comp}");
+}
+
 /// The learner's checkpoints saved so far by its current process.
 fn checkpoints_saved(fleet: &Fleet) -> u64 {
     fleet.stats("learner")["checkpoints_saved"]
@@ -53,29 +59,49 @@ fn checkpoints_saved(fleet: &Fleet) -> u64 {
         .unwrap_or(0)
 }
 
-/// A fleet whose learner is the bottleneck (4 updates per step) so a kill lands mid-run.
-fn slow_ddpg_fleet(dir: &WorkDir, label: &str, actors: u32, episodes: u64) -> Fleet {
-    let domain = short_domain(dir, "cross", 30);
+/// A DDPG fleet on `domain` whose learner is the bottleneck (4 updates per step, then `flags`),
+/// so the run outlasts the start of every actor and a kill lands mid-run.
+fn slow_ddpg_fleet_on(
+    dir: &WorkDir,
+    domain: &str,
+    label: &str,
+    actors: u32,
+    episodes: u64,
+    seed: u64,
+    flags: &[&str],
+) -> Fleet {
+    let learner: Vec<&str> = ["--updates-per-step", "4"]
+        .into_iter()
+        .chain(flags.iter().copied())
+        .collect();
     Fleet::start(
         dir,
         label,
         &FleetSpec {
-            domain: &domain,
+            domain,
             method: "ddpg",
             actors,
             episodes,
-            seed: 5,
-            learner: &["--updates-per-step", "4", "--checkpoint-every", "300"],
+            seed,
+            learner: &learner,
             ..FleetSpec::default()
         },
     )
 }
 
-/// A two-actor CAP fleet whose learner is the bottleneck (4 updates per step).
-fn slow_cap_fleet(dir: &WorkDir, label: &str, seed: u64) -> Fleet {
+/// [`slow_ddpg_fleet_on`] cross cut to 30 steps, seed 5, a checkpoint every 300 updates.
+fn slow_ddpg_fleet(dir: &WorkDir, label: &str, actors: u32, episodes: u64) -> Fleet {
+    let domain = short_domain(dir, "cross", 30);
+    let flags = ["--checkpoint-every", "300"];
+    slow_ddpg_fleet_on(dir, &domain, label, actors, episodes, 5, &flags)
+}
+
+/// A two-actor CAP fleet whose learner is the bottleneck (4 updates per step), once it has
+/// written `rows` episodes.
+fn slow_cap_fleet(dir: &WorkDir, label: &str, seed: u64, rows: usize) -> Fleet {
     let domain = short_domain(dir, "cross", 30);
     let prior = tiny_prior_for(dir, &domain);
-    Fleet::start(
+    let fleet = Fleet::start(
         dir,
         label,
         &FleetSpec {
@@ -88,7 +114,26 @@ fn slow_cap_fleet(dir: &WorkDir, label: &str, seed: u64) -> Fleet {
             learner: &["--updates-per-step", "4"],
             ..FleetSpec::default()
         },
-    )
+    );
+    wait_until(SECS, &format!("{rows} episodes"), || {
+        fleet.episode_rows() >= rows
+    });
+    fleet
+}
+
+/// Prints what the run of a `what` (which kill) came to, then `fleet.sh down`: after a kill -9
+/// too, nothing of the fleet is left in /dev/shm (no stale resources).
+fn report_then_down(
+    fleet: &Fleet,
+    what: &str,
+    s: &serde_json::Value,
+    per_actor: &std::collections::BTreeMap<u32, (usize, u64)>,
+) {
+    eprintln!(
+        "{what}: sequence_gaps {}, per actor (incarnations, missing) {per_actor:?}",
+        s["sequence_gaps"]
+    );
+    fleet.down_leaving_no_shared_memory();
 }
 
 #[test]
@@ -98,8 +143,7 @@ fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
     wait_until(SECS, "a checkpoint and 10 episodes", || {
         checkpoints_saved(&fleet) >= 1 && fleet.episode_rows() >= 10
     });
-    fleet.kill("learner", "KILL");
-    assert_eq!(fleet.exit_code("learner", SECS), 128 + 9);
+    kill_9(&fleet, "learner");
     // The actors keep running (their outboxes hold the experience) while the learner is gone.
     let status = String::from_utf8(fleet.run("status", &[]).stdout).unwrap();
     assert!(
@@ -122,19 +166,13 @@ fn learner_killed_mid_run_resumes_from_its_checkpoint_and_the_run_finishes() {
         per_actor.values().all(|(inc, _)| *inc == 1),
         "{per_actor:?}"
     );
-    eprintln!(
-        "learner kill -9: sequence_gaps {}, per actor (incarnations, missing) {per_actor:?}",
-        s["sequence_gaps"]
-    );
-    // Stale resources: after a kill -9 and `down`, nothing of the fleet is left in /dev/shm.
-    fleet.down_leaving_no_shared_memory();
+    report_then_down(&fleet, "learner kill -9", &s, &per_actor);
 }
 
 #[test]
 fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
     let dir = WorkDir::new("rel-sigterm");
-    let fleet = slow_cap_fleet(&dir, "term", 6);
-    wait_until(SECS, "5 episodes", || fleet.episode_rows() >= 5);
+    let fleet = slow_cap_fleet(&dir, "term", 6, 5);
     for comp in ["actor-1", "prior"] {
         fleet.kill(comp, "TERM");
         assert_eq!(
@@ -171,10 +209,8 @@ fn sigterm_stops_each_component_with_exit_0_and_each_restarts() {
 #[test]
 fn prior_killed_mid_run_falls_back_then_serves_again_after_restart() {
     let dir = WorkDir::new("rel-prior-kill");
-    let fleet = slow_cap_fleet(&dir, "pkill", 7);
-    wait_until(SECS, "3 episodes", || fleet.episode_rows() >= 3);
-    fleet.kill("prior", "KILL");
-    assert_eq!(fleet.exit_code("prior", SECS), 128 + 9);
+    let fleet = slow_cap_fleet(&dir, "pkill", 7, 3);
+    kill_9(&fleet, "prior");
     // Episodes finish without the prior (exploratory steps fall back to uniform).
     let before = fleet.episode_rows();
     wait_until(SECS, "2 episodes without the prior", || {
@@ -203,18 +239,13 @@ fn restarted_actor_rejoins_as_a_new_incarnation() {
             .map(|t| t.lines().filter(|l| l.starts_with("1,")).count() >= 2)
             .unwrap_or(false)
     });
-    fleet.kill("actor-1", "KILL");
-    assert_eq!(fleet.exit_code("actor-1", SECS), 128 + 9);
+    kill_9(&fleet, "actor-1");
     ok(&fleet.run("restart", &["actor-1"]));
     wait_finished(&fleet);
     let (s, per_actor) = check_run(&fleet, N, &[(1, 1)]);
     assert_eq!(per_actor[&0].0, 1, "{per_actor:?}");
     assert_eq!(per_actor[&1].0, 2, "{per_actor:?}");
-    eprintln!(
-        "actor kill -9: sequence_gaps {}, {per_actor:?}",
-        s["sequence_gaps"]
-    );
-    fleet.down_leaving_no_shared_memory();
+    report_then_down(&fleet, "actor kill -9", &s, &per_actor);
 }
 
 /// The sequence at a test's size: a two-actor CAP fleet, `kill -9` of an actor, the
@@ -222,10 +253,8 @@ fn restarted_actor_rejoins_as_a_new_incarnation() {
 #[test]
 fn kill_9_of_an_actor_the_prior_and_the_learner_in_turn_loses_nothing() {
     let dir = WorkDir::new("rel-kill-seq");
-    let fleet = slow_cap_fleet(&dir, "kseq", 8);
-    wait_until(SECS, "5 episodes", || fleet.episode_rows() >= 5);
-    fleet.kill("actor-1", "KILL");
-    assert_eq!(fleet.exit_code("actor-1", SECS), 128 + 9);
+    let fleet = slow_cap_fleet(&dir, "kseq", 8, 5);
+    kill_9(&fleet, "actor-1");
     ok(&fleet.run("restart", &["actor-1"]));
     // The new incarnation of actor 1 delivered an episode.
     let first = episodes(&fleet.dir().join("episodes.csv"))
@@ -237,8 +266,7 @@ fn kill_9_of_an_actor_the_prior_and_the_learner_in_turn_loses_nothing() {
             .iter()
             .any(|r| r.actor == 1 && Some(r.incarnation) != first)
     });
-    fleet.kill("prior", "KILL");
-    assert_eq!(fleet.exit_code("prior", SECS), 128 + 9);
+    kill_9(&fleet, "prior");
     ok(&fleet.run("restart", &["prior"]));
     let before = fleet.episode_rows();
     wait_until(SECS, "3 episodes after the prior's restart", || {
@@ -249,8 +277,7 @@ fn kill_9_of_an_actor_the_prior_and_the_learner_in_turn_loses_nothing() {
     wait_until(SECS, "a checkpoint, then 3 episodes", || {
         checkpoints_saved(&fleet) > saved && fleet.episode_rows() >= before + 6
     });
-    fleet.kill("learner", "KILL");
-    assert_eq!(fleet.exit_code("learner", SECS), 128 + 9);
+    kill_9(&fleet, "learner");
     let rows_at_kill = fleet.episode_rows();
     ok(&fleet.run("restart", &["learner"]));
     let resumed = fleet.stats("learner")["resumed_from"]["episodes"]
@@ -269,33 +296,8 @@ fn kill_9_of_an_actor_the_prior_and_the_learner_in_turn_loses_nothing() {
 fn two_fleets_with_the_same_component_names_stay_apart() {
     let dir = WorkDir::new("rel-isolation");
     let domain = short_domain(&dir, "cross", 30);
-    let a = Fleet::start(
-        &dir,
-        "isoa",
-        &FleetSpec {
-            domain: &domain,
-            method: "ddpg",
-            actors: 1,
-            episodes: 40,
-            seed: 1,
-            // The learner is the bottleneck, so the run outlasts the start of every actor.
-            learner: &["--updates-per-step", "4"],
-            ..FleetSpec::default()
-        },
-    );
-    let b = Fleet::start(
-        &dir,
-        "isob",
-        &FleetSpec {
-            domain: &domain,
-            method: "ddpg",
-            actors: 2,
-            episodes: 60,
-            seed: 2,
-            learner: &["--updates-per-step", "4"],
-            ..FleetSpec::default()
-        },
-    );
+    let a = slow_ddpg_fleet_on(&dir, &domain, "isoa", 1, 40, 1, &[]);
+    let b = slow_ddpg_fleet_on(&dir, &domain, "isob", 2, 60, 2, &[]);
     wait_finished(&a);
     wait_finished(&b);
     let (sa, pa) = check_run(&a, 40, &[]);

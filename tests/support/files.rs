@@ -4,7 +4,7 @@
 use super::{ok, run_line, s, WorkDir};
 pub use common::train::Episode;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The rows of an episodes.csv with `wall_s` and `incarnation` (a process's identity, 0 in a
 /// solo run) zeroed: what must be equal between two runs of one algorithm (lockstep and solo,
@@ -29,9 +29,16 @@ pub fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
 }
 
+/// A domain file `name` in `dir`: environment `base` (cross, pothole) with the TOML lines `keys`.
+pub fn domain_file(dir: &WorkDir, name: &str, base: &str, keys: &str) -> PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, format!("base = \"{base}\"\n{keys}")).unwrap();
+    path
+}
+
 pub fn short_domain(dir: &WorkDir, base: &str, steps: u32) -> String {
-    let path = dir.join(format!("{base}-{steps}.toml"));
-    std::fs::write(&path, format!("base = \"{base}\"\nmax_steps = {steps}\n")).unwrap();
+    let name = format!("{base}-{steps}.toml");
+    let path = domain_file(dir, &name, base, &format!("max_steps = {steps}\n"));
     path.to_str().unwrap().to_string()
 }
 
@@ -43,42 +50,34 @@ pub fn tiny_prior(dir: &WorkDir) -> String {
 /// A tiny prior trained in the test for `domain` (a cross domain or domain file: a model is
 /// only served to a fleet of the domain it was trained for).
 pub fn tiny_prior_for(dir: &WorkDir, domain: &str) -> String {
-    let data = dir.join("cross.csv");
-    let model = dir.join("cross.bin");
-    ok(&run_line(
-        "prior",
-        &format!(
-            "collect --domain {domain} --out {} --pairs 2000 --seed 1",
-            s(&data)
-        ),
-    ));
-    ok(&run_line(
-        "prior",
-        &format!(
-            "train --data {} --domain {domain} --components 2 --out {} --epochs 3",
-            s(&data),
-            s(&model)
-        ),
-    ));
-    s(&model).to_string()
+    tiny_trained(dir, "cross", &format!("--domain {domain}"), domain, "")
 }
 
 /// A tiny goal-conditioned cross prior p(a | s, g) trained in the test on the goal-labelled
 /// scripted expert (`prior train --goal-conditioned`).
 pub fn tiny_goal_prior(dir: &WorkDir) -> String {
-    let data = dir.join("cross-goal.csv");
-    let model = dir.join("cross-goal.bin");
+    tiny_trained(
+        dir,
+        "cross-goal",
+        "--domain cross --source scripted-goal",
+        "cross",
+        "--goal-conditioned",
+    )
+}
+
+/// `prior collect COLLECT` of 2000 pairs into `NAME.csv`, then a K=2 prior of `domain` trained
+/// on them for 3 epochs (`prior train ... TRAIN`) into `NAME.bin`; returns the model's path.
+fn tiny_trained(dir: &WorkDir, name: &str, collect: &str, domain: &str, train: &str) -> String {
+    let data = dir.join(format!("{name}.csv"));
+    let model = dir.join(format!("{name}.bin"));
     ok(&run_line(
         "prior",
-        &format!(
-            "collect --domain cross --source scripted-goal --out {} --pairs 2000 --seed 1",
-            s(&data)
-        ),
+        &format!("collect {collect} --out {} --pairs 2000 --seed 1", s(&data)),
     ));
     ok(&run_line(
         "prior",
         &format!(
-            "train --data {} --domain cross --components 2 --out {} --epochs 3 --goal-conditioned",
+            "train --data {} --domain {domain} --components 2 --out {} --epochs 3 {train}",
             s(&data),
             s(&model)
         ),
