@@ -159,7 +159,10 @@ fi
 
 machine "load after (uptime)" "$(uptime)"
 if [[ -z "$compare" ]]; then
-  "$bin/learner" bench --report "$records" >"$out"
+  # (from the repository's root, so that BENCHMARKS.md names docs/scaling.json as a reader finds it)
+  scaling=()
+  [[ -f "$root/docs/scaling.json" ]] && scaling=(--scaling docs/scaling.json)
+  (cd "$root" && "$bin/learner" bench --report "$records" "${scaling[@]}") >"$out"
   echo "bench.sh: wrote $out" >&2
   exit 0
 fi

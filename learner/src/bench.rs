@@ -29,6 +29,10 @@ pub struct BenchArgs {
     /// `kind<TAB>command<TAB>json` lines that scripts/bench.sh collects.
     #[arg(long)]
     report: Option<std::path::PathBuf>,
+    /// With --report: add the scaling table of this `scripts/scaling.sh` JSON
+    /// (docs/scaling.json).
+    #[arg(long, requires = "report")]
+    scaling: Option<std::path::PathBuf>,
     /// Instead of benchmarking, compare the figures of this committed BENCHMARKS.md with the
     /// new run in --records (scripts/bench.sh --compare); fails when a guarded figure is more
     /// than --tolerance worse.
@@ -101,7 +105,7 @@ fn thread_cpu_secs() -> f64 {
 
 pub fn run(args: &BenchArgs) -> Result<()> {
     if let Some(path) = &args.report {
-        print!("{}", report::render(path)?);
+        print!("{}", report::render(path, args.scaling.as_deref())?);
         return Ok(());
     }
     if let Some(committed) = &args.compare {

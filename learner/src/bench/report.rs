@@ -94,7 +94,9 @@ fn verdict(ok: bool, have: f64) -> &'static str {
     }
 }
 
-pub fn render(path: &Path) -> Result<String> {
+/// Renders BENCHMARKS.md from the records at `path`, with the scaling table of a
+/// `scripts/scaling.sh` JSON (docs/scaling.json) when `scaling` is given.
+pub fn render(path: &Path, scaling: Option<&Path>) -> Result<String> {
     let (machine, records) = read_records(path)?;
     let find = |kind: &str| records.iter().find(|r| r.kind == kind).map(|r| &r.json);
     let null = Value::Null;
@@ -387,6 +389,9 @@ pub fn render(path: &Path) -> Result<String> {
         md,
         "\n## Scaling\n\nWhat more actors buy when environment steps cost something (steps/s and learner updates/s against actors, the model beside them, and what a larger deployment must replicate first) is measured by `scripts/scaling.sh`, not by this script: [docs/scaling.md](docs/scaling.md)."
     )?;
+    if let Some(path) = scaling {
+        scaling_table(&mut md, path)?;
+    }
     writeln!(md, "\n## Every figure and its command\n")?;
     for r in &records {
         writeln!(md, "### {}\n\n```sh\n{}\n```\n", r.kind, r.command)?;
@@ -413,4 +418,130 @@ pub fn render(path: &Path) -> Result<String> {
         writeln!(md)?;
     }
     Ok(md)
+}
+
+/// The scaling run's steps/s against actors, one row per curve (with training, the learner's
+/// updates/s beside), and its criteria, from `scripts/scaling.sh`'s JSON at `path`.
+fn scaling_table(md: &mut String, path: &Path) -> Result<()> {
+    let what = path.display();
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {what}"))?;
+    let json: Value = serde_json::from_str(&text)
+        .with_context(|| format!("{what} is not the JSON of scripts/scaling.sh"))?;
+    let cells = json["cells"].as_array().with_context(|| {
+        format!("{what} has no \"cells\" list: give scripts/scaling.sh's last stdout line")
+    })?;
+    let curve = |c: &Value| {
+        (
+            c["training"].as_bool().unwrap_or(false),
+            c["envs"].as_u64().unwrap_or(0),
+            c["kind"].as_str().unwrap_or("?").to_string(),
+            c["cost_us"].as_u64().unwrap_or(0),
+        )
+    };
+    let mut curves = Vec::new();
+    for c in cells {
+        if !curves.contains(&curve(c)) {
+            curves.push(curve(c));
+        }
+    }
+    writeln!(
+        md,
+        "\nThe run documented there ({what}): steps/s for 1, 2, 4 and 8 actors; with training, the learner's updates/s in brackets.\n"
+    )?;
+    writeln!(
+        md,
+        "| training | envs | step cost | 1 actor | 2 actors | 4 actors | 8 actors |\n|---|---|---|---|---|---|---|"
+    )?;
+    for key in &curves {
+        let (training, envs, kind, cost_us) = key;
+        let at = |n: u64| {
+            cells
+                .iter()
+                .find(|c| curve(c) == *key && c["actors"].as_u64() == Some(n))
+        };
+        let shown: Vec<String> = [1, 2, 4, 8]
+            .iter()
+            .map(|&n| match at(n) {
+                Some(c) if *training => format!(
+                    "{} ({})",
+                    fmt(num(c, "steps_per_s")),
+                    fmt(num(c, "updates_per_s"))
+                ),
+                Some(c) => fmt(num(c, "steps_per_s")),
+                None => "–".into(),
+            })
+            .collect();
+        let cost = match (kind.as_str(), cost_us) {
+            ("none", _) => "none".to_string(),
+            (k, us) if us % 1000 == 0 => format!("{k}:{}ms", us / 1000),
+            (k, us) => format!("{k}:{us}us"),
+        };
+        writeln!(
+            md,
+            "| {} | {envs} | {cost} | {} |",
+            if *training { "on" } else { "off" },
+            shown.join(" | ")
+        )?;
+    }
+    writeln!(md)?;
+    for check in json["checks"].as_array().into_iter().flatten() {
+        let holds = match check["holds"].as_bool() {
+            Some(true) => "holds",
+            Some(false) => "**does not hold**",
+            None => "not measured",
+        };
+        writeln!(
+            md,
+            "- {}: {} ({holds})",
+            check["claim"].as_str().unwrap_or("?"),
+            check["measured"].as_str().unwrap_or("?")
+        )?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scaling_table_has_a_row_per_curve_and_every_criterion() {
+        let dir = std::env::temp_dir().join(format!("mdnp-scaling-table-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("scaling.json");
+        let cell = |actors: u32, kind: &str, cost_us: u64, training: bool, steps: f64| {
+            serde_json::json!({"actors": actors, "envs": 1, "kind": kind, "cost_us": cost_us,
+                "training": training, "steps_per_s": steps,
+                "updates_per_s": if training { steps - 10.0 } else { 0.0 }})
+        };
+        let json = serde_json::json!({
+            "cells": [cell(1, "wait", 1000, false, 800.0), cell(8, "wait", 1000, false, 6400.0),
+                      cell(1, "wait", 100, true, 4000.0), cell(2, "none", 0, false, 90000.0)],
+            "checks": [{"claim": "c1", "measured": "m1", "holds": true},
+                       {"claim": "c2", "measured": "m2", "holds": false},
+                       {"claim": "c3", "measured": "m3", "holds": null}]
+        });
+        std::fs::write(&path, json.to_string()).unwrap();
+        let mut md = String::new();
+        scaling_table(&mut md, &path).unwrap();
+        let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| o")).collect();
+        assert_eq!(
+            rows,
+            [
+                "| off | 1 | wait:1ms | 800 | – | – | 6400 |",
+                "| on | 1 | wait:100us | 4000 (3990) | – | – | – |",
+                "| off | 1 | none | – | 90000 | – | – |",
+            ]
+        );
+        assert!(md.contains("- c1: m1 (holds)"));
+        assert!(md.contains("- c2: m2 (**does not hold**)"));
+        assert!(md.contains("- c3: m3 (not measured)"));
+        std::fs::write(&path, "{}").unwrap();
+        let err = scaling_table(&mut String::new(), &path).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("has no \"cells\" list"),
+            "{err:#}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
