@@ -27,6 +27,8 @@
 # its actors and its tunnel. SITE: the host's iceoryx2 system (MDNP_SITE; [a-z0-9]{1,8}).
 # --step-cost C (none, busy:100us, wait:1ms): what every actor's environment step costs
 # (common/src/step_cost.rs), also recorded by the learner; for scripts/scaling.sh.
+# --pin (with taskset): the learner alone on core 0, the prior and the actors round-robin on
+# the other cores (on one core, everything on it).
 #
 # Environment: MDNP_BIN (folder of the binaries; default: target/release, built here),
 # MDNP_RUNS (default: runs/ in the repository), MDNP_TOOLS (where install-tunnel puts the

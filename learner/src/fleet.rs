@@ -291,6 +291,18 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     let mut params = vec![0.0f32; param_count];
     let start = Instant::now();
     let wall = |start: &Instant| clock0 + start.elapsed().as_secs_f64();
+    // Saves a checkpoint (the run's file, its replay log, this process's counters).
+    let mut save = |core: &mut LearnerCore, seq: &SeqTracker, wall_s: f64| {
+        checkpoint(
+            &ckpt_path,
+            &mut replay_log,
+            config,
+            core,
+            seq,
+            wall_s,
+            &mut stats,
+        )
+    };
     let mut last_checkpoint = core.learner.ddpg.updates;
     let mut last_published = core.learner.ddpg.updates;
     // This process's policy epoch (see PolicyHeader::epoch).
@@ -470,15 +482,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         let periodic = opts.checkpoint_every > 0
             && core.learner.ddpg.updates >= last_checkpoint + opts.checkpoint_every;
         if !opts.lockstep && (periodic || checkpoint_due) {
-            durable = checkpoint(
-                &ckpt_path,
-                &mut replay_log,
-                config,
-                &mut core,
-                &seq,
-                wall(&start),
-                &mut stats,
-            )?;
+            durable = save(&mut core, &seq, wall(&start))?;
             acks.send(epoch, &all_acks(&seq, &durable))?;
             last_checkpoint = core.learner.ddpg.updates;
             checkpoint_due = false;
@@ -522,15 +526,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             tracing::info!("termination requested: lockstep run stopped (no checkpoint)");
         } else {
             tracing::info!("termination requested: saving a checkpoint and exiting");
-            checkpoint(
-                &ckpt_path,
-                &mut replay_log,
-                config,
-                &mut core,
-                &seq,
-                wall(&start),
-                &mut stats,
-            )?;
+            save(&mut core, &seq, wall(&start))?;
         }
         return Ok(());
     }
