@@ -262,7 +262,7 @@ pub fn render(path: &Path, scaling: Option<&Path>) -> Result<String> {
         .map_or(2.0, |cores: f64| cores.clamp(1.0, 2.0));
     writeln!(
         md,
-        "| fleet env steps/s, training off: 1 / 2 actors | {} / {} | scale with cores (ideal {}x here; learner, prior and actors share the cores) | {}x | {} |",
+        "| fleet env steps/s, training off: 1 / 2 actors | {} / {} | scale with cores (ideal {}x here; pinned by `fleet.sh --pin`: the learner alone on core 0, the prior and the actors on the other cores) | {}x | {} |",
         fmt(free1),
         fmt(free2),
         fmt(ideal),
