@@ -412,7 +412,6 @@ impl PriorServer {
             fill(i, req, &mut msg.actions[..n]);
             // SAFETY: zero() initialised the whole payload.
             let response = unsafe { response.assume_init() };
-            let request_id = req.request_id;
             match response.send() {
                 Ok(()) => {
                     sent += 1;
@@ -423,7 +422,7 @@ impl PriorServer {
                 }
                 Err(e) => tracing::warn!(
                     "prior response {} to actor {actor} not delivered: {e:?}",
-                    request_id
+                    req.request_id
                 ),
             }
         }
