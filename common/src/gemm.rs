@@ -180,9 +180,66 @@ struct Operands<'a> {
     b: Rhs<'a>,
 }
 
+/// What happens to a finished output element before it is stored: the element-wise pass a
+/// layer would run over the product next, done while the tile is still in registers. The
+/// operations are those of the separate pass (an IEEE add, the select `if x > 0 { x } else
+/// { 0 }`), so the bits are the same either way.
+#[derive(Clone, Copy, Debug)]
+pub enum Epilogue<'a, T = f32> {
+    /// The product as it is.
+    None,
+    /// `relu(product + bias[row])`: a ReLU layer's forward (`bias` has `m` elements).
+    BiasRelu(&'a [T]),
+    /// The product where `gate > 0`, else 0 (`gate` is `m×n` like the output): ReLU's backward,
+    /// gated by the layer's output.
+    ReluGate(&'a [T]),
+}
+
+impl<T> Epilogue<'_, T>
+where
+    T: Copy + PartialOrd + std::ops::Add<Output = T> + Default,
+{
+    /// The epilogue as a pass over a stored `rows`-row output (the portable path, and the
+    /// reference the kernels' fused form is tested against).
+    pub fn apply(self, out: &mut [T], rows: usize) {
+        let zero = T::default();
+        match self {
+            Epilogue::None => {}
+            Epilogue::BiasRelu(bias) => {
+                assert_eq!(bias.len(), rows, "gemm: the bias is not one per row");
+                for col in out.chunks_exact_mut(rows.max(1)) {
+                    for (o, &b) in col.iter_mut().zip(bias) {
+                        let x = *o + b;
+                        *o = if x > zero { x } else { zero };
+                    }
+                }
+            }
+            Epilogue::ReluGate(gate) => {
+                assert_eq!(gate.len(), out.len(), "gemm: the gate is not m×n");
+                for (o, &g) in out.iter_mut().zip(gate) {
+                    *o = if g > zero { *o } else { zero };
+                }
+            }
+        }
+    }
+}
+
 /// `out (m×n, column-major) = a (m×p, column-major) · b (p×n)` with [`current`]'s kernel.
 pub fn gemm(m: usize, n: usize, p: usize, a: &[f32], b: Rhs<'_>, out: &mut [f32]) {
     gemm_with(current(), m, n, p, a, b, out)
+}
+
+/// [`gemm`] followed by `ep` (fused into the kernels' stores).
+pub fn gemm_ep(
+    m: usize,
+    n: usize,
+    p: usize,
+    a: &[f32],
+    b: Rhs<'_>,
+    out: &mut [f32],
+    ep: Epilogue<'_>,
+) {
+    gemm_with_ep(current(), m, n, p, a, b, out, ep)
 }
 
 /// [`gemm`] with a chosen kernel.
@@ -195,13 +252,45 @@ pub fn gemm_with(
     b: Rhs<'_>,
     out: &mut [f32],
 ) {
+    gemm_with_ep(kernel, m, n, p, a, b, out, Epilogue::None)
+}
+
+/// Products with fewer output rows than this (and at least this many columns and inner
+/// indices) are computed transposed, `outᵀ = bᵀ aᵀ`, so that the rows fill the registers: a
+/// one-row tile is bound by its fused multiply-adds' latency, one chain per column.
+const FEW_ROWS: usize = 16;
+
+thread_local! {
+    /// `bᵀ` and `outᵀ` of the transposed products (reused; they never nest).
+    static TRANSPOSED: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// [`gemm_ep`] with a chosen kernel.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_with_ep(
+    kernel: Kernel,
+    m: usize,
+    n: usize,
+    p: usize,
+    a: &[f32],
+    b: Rhs<'_>,
+    out: &mut [f32],
+    ep: Epilogue<'_>,
+) {
     assert_eq!(a.len(), m * p, "gemm: a is not m×p");
     assert_eq!(out.len(), m * n, "gemm: out is not m×n");
+    match ep {
+        Epilogue::None => {}
+        Epilogue::BiasRelu(bias) => assert_eq!(bias.len(), m, "gemm: the bias is not one per row"),
+        Epilogue::ReluGate(gate) => assert_eq!(gate.len(), m * n, "gemm: the gate is not m×n"),
+    }
     if m == 0 || n == 0 {
         return;
     }
     if p == 0 {
         out.fill(0.0);
+        ep.apply(out, m);
         return;
     }
     // the last element the kernels read, (p-1, n-1), must be inside `b`
@@ -209,9 +298,17 @@ pub fn gemm_with(
         (p - 1) * b.rs + (n - 1) * b.cs < b.data.len(),
         "gemm: b's view does not fit its data"
     );
+    if kernel != Kernel::Portable && m < FEW_ROWS && n >= FEW_ROWS && p >= FEW_ROWS {
+        transposed_product(kernel, Operands { m, n, p, a, b }, out);
+        ep.apply(out, m);
+        return;
+    }
     let ops = Operands { m, n, p, a, b };
     match kernel {
-        Kernel::Portable => portable(ops, out),
+        Kernel::Portable => {
+            portable(ops, out);
+            ep.apply(out, m);
+        }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 => {
             assert!(
@@ -220,7 +317,7 @@ pub fn gemm_with(
             );
             // SAFETY: the CPU has the features (checked above); the shapes and the view's extent
             // are checked above, which is what the kernel's unchecked accesses rely on.
-            unsafe { x86::gemm256(ops, out) }
+            unsafe { x86::gemm256(ops, out, ep) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
@@ -232,15 +329,53 @@ pub fn gemm_with(
                 // a few rows fill an AVX2 register better, and its two FMA ports beat the one
                 // 512-bit port of client cores (the same bits either way)
                 // SAFETY: AVX2+FMA are available (checked just above); shapes as below.
-                unsafe { x86::gemm256(ops, out) }
+                unsafe { x86::gemm256(ops, out, ep) }
             } else {
                 // SAFETY: as for AVX2, with AVX-512F.
-                unsafe { x86::gemm512(ops, out) }
+                unsafe { x86::gemm512(ops, out, ep) }
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
-        _ => portable(ops, out),
+        _ => {
+            portable(ops, out);
+            ep.apply(out, m);
+        }
     }
+}
+
+/// `out = a b` as `outᵀ (n×m) = bᵀ (n×p) · aᵀ (p×m)`: `bᵀ` made contiguous (a transposed view
+/// already is), `aᵀ` a strided view, `outᵀ` transposed back (a one-row output is its own
+/// transpose). Every element is the same chain of fused multiply-adds, so the same bits.
+fn transposed_product(kernel: Kernel, ops: Operands<'_>, out: &mut [f32]) {
+    let Operands { m, n, p, a, b } = ops;
+    TRANSPOSED.with(|bufs| {
+        let (bt, ot) = &mut *bufs.borrow_mut();
+        let bt: &[f32] = if b.rs == n && b.cs == 1 {
+            &b.data[..n * p]
+        } else {
+            bt.clear();
+            bt.resize(n * p, 0.0);
+            if b.rs == 1 && b.cs == p {
+                transpose_with(kernel, &b.data[..p * n], p, n, bt);
+            } else {
+                for k in 0..p {
+                    for j in 0..n {
+                        bt[k * n + j] = b.data[k * b.rs + j * b.cs];
+                    }
+                }
+            }
+            bt
+        };
+        let at = Rhs::transposed(a, m);
+        if m == 1 {
+            gemm_with(kernel, n, m, p, bt, at, out);
+        } else {
+            ot.clear();
+            ot.resize(n * m, 0.0);
+            gemm_with(kernel, n, m, p, bt, at, ot);
+            transpose_with(kernel, ot, n, m, out);
+        }
+    })
 }
 
 /// The reference order in plain Rust (the fallback on CPUs without the SIMD kernels).
@@ -263,7 +398,7 @@ fn portable(ops: Operands<'_>, out: &mut [f32]) {
 /// elements of `b` and does `R·C` fused multiply-adds into the accumulators.
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Operands, Rhs};
+    use super::{Epilogue, Operands, Rhs};
     use std::arch::x86_64::*;
 
     /// # Safety
@@ -340,12 +475,12 @@ mod x86 {
     macro_rules! kernel {
         ($name:ident, $tile:ident, $feature:literal, $vec:ty, $mask:ty, $lanes:literal,
          $max_r:literal, $max_c:literal, $zero:ident, $set1:ident, $fma:ident,
-         $mask_of:ident, $load:ident, $store:ident) => {
+         $mask_of:ident, $load:ident, $store:ident, $add:ident, $relu:ident, $gate:ident) => {
             /// # Safety
             /// The CPU supports the target features; the slices have the shapes
-            /// [`super::gemm_with`] checks.
+            /// [`super::gemm_with_ep`] checks.
             #[target_feature(enable = $feature)]
-            pub(super) unsafe fn $name(ops: Operands<'_>, out: &mut [f32]) {
+            pub(super) unsafe fn $name(ops: Operands<'_>, out: &mut [f32], ep: Epilogue<'_>) {
                 let Operands { m, n, .. } = ops;
                 let step = $max_r * $lanes;
                 let mut j = 0;
@@ -356,7 +491,7 @@ mod x86 {
                         let regs = (m - r0).div_ceil($lanes).min($max_r);
                         macro_rules! go {
                             ($r:literal, $c:literal) => {
-                                $tile::<$r, $c>(ops, out, r0, j)
+                                $tile::<$r, $c>(ops, out, ep, r0, j)
                             };
                         }
                         macro_rules! by_cols {
@@ -389,6 +524,7 @@ mod x86 {
             unsafe fn $tile<const R: usize, const C: usize>(
                 ops: Operands<'_>,
                 out: &mut [f32],
+                ep: Epilogue<'_>,
                 r0: usize,
                 j: usize,
             ) {
@@ -421,9 +557,35 @@ mod x86 {
                     }
                 }
                 let op = out.as_mut_ptr().add(r0);
-                for c in 0..C {
-                    for r in 0..R {
-                        $store(op.add((j + c) * m + r * $lanes), masks[r], acc[c][r]);
+                match ep {
+                    Epilogue::None => {
+                        for c in 0..C {
+                            for r in 0..R {
+                                $store(op.add((j + c) * m + r * $lanes), masks[r], acc[c][r]);
+                            }
+                        }
+                    }
+                    Epilogue::BiasRelu(bias) => {
+                        let mut bv: [$vec; R] = [$zero(); R];
+                        for r in 0..R {
+                            bv[r] = $load(bias.as_ptr().add(r0 + r * $lanes), masks[r]);
+                        }
+                        for c in 0..C {
+                            for r in 0..R {
+                                let v = $relu($add(acc[c][r], bv[r]));
+                                $store(op.add((j + c) * m + r * $lanes), masks[r], v);
+                            }
+                        }
+                    }
+                    Epilogue::ReluGate(gate) => {
+                        let gp = gate.as_ptr().add(r0);
+                        for c in 0..C {
+                            for r in 0..R {
+                                let at = (j + c) * m + r * $lanes;
+                                let v = $gate(acc[c][r], $load(gp.add(at), masks[r]));
+                                $store(op.add(at), masks[r], v);
+                            }
+                        }
                     }
                 }
             }
@@ -485,6 +647,36 @@ mod x86 {
         }
     }
 
+    // The epilogues' selects, `if x > 0 { x } else { +0 }` lane by lane (an ordered compare:
+    // a NaN maps to +0, as in the scalar pass).
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn relu512(x: __m512) -> __m512 {
+        _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, _mm512_setzero_ps()), x)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn gate512(x: __m512, gate: __m512) -> __m512 {
+        _mm512_maskz_mov_ps(
+            _mm512_cmp_ps_mask::<_CMP_GT_OQ>(gate, _mm512_setzero_ps()),
+            x,
+        )
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn relu256(x: __m256) -> __m256 {
+        _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(x, _mm256_setzero_ps()), x)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn gate256(x: __m256, gate: __m256) -> __m256 {
+        _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(gate, _mm256_setzero_ps()), x)
+    }
+
     // AVX-512: 32 registers; 4 × 16 rows × 6 columns = 24 accumulators.
     kernel!(
         gemm512,
@@ -500,7 +692,10 @@ mod x86 {
         _mm512_fmadd_ps,
         mask512,
         load512,
-        store512
+        store512,
+        _mm512_add_ps,
+        relu512,
+        gate512
     );
     // AVX2: 16 registers; 2 × 8 rows × 6 columns = 12 accumulators.
     kernel!(
@@ -517,7 +712,10 @@ mod x86 {
         _mm256_fmadd_ps,
         mask256,
         load256,
-        store256
+        store256,
+        _mm256_add_ps,
+        relu256,
+        gate256
     );
 }
 
@@ -575,6 +773,77 @@ mod tests {
                             gemm_with(k, m, n, p, &a, view, &mut out);
                             assert_eq!(bits(&out), bits(&reference), "{k:?} {m}x{n}x{p}");
                         }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The fused epilogues give the bits of the product followed by the separate pass (written
+    /// out here as the layers' element-wise code has it), on every kernel, for contiguous,
+    /// transposed and strided right operands, on the transposed few-row path too; a NaN, a
+    /// negative zero and exact zeros in the product or the gate map as the scalar select does.
+    #[test]
+    fn fused_epilogues_equal_the_separate_passes_bitwise() {
+        let mut rng = StdRng::seed_from_u64(12);
+        for &(m, n, p) in &[
+            (64usize, 64usize, 64usize),
+            (4, 64, 64),
+            (1, 64, 64),
+            (2, 64, 17),
+            (70, 13, 2),
+            (17, 5, 64),
+            (9, 20, 16),
+        ] {
+            let mut a = random(m * p, &mut rng);
+            a[0] = f32::NAN;
+            let b = random(p * 2 * n, &mut rng);
+            let bias: Vec<f32> = (0..m)
+                .map(|i| {
+                    if i % 5 == 0 {
+                        -0.0
+                    } else {
+                        rng.random_range(-1.0..1.0)
+                    }
+                })
+                .collect();
+            let mut gate = random(m * n, &mut rng);
+            gate[1] = 0.0;
+            gate[2] = -0.0;
+            gate[3] = f32::NAN;
+            let views = [
+                Rhs::colmajor(&b[..p * n], p),
+                Rhs::transposed(&b[..p * n], n),
+                Rhs {
+                    data: &b,
+                    rs: 1,
+                    cs: 2 * p,
+                },
+            ];
+            for view in views {
+                let mut product = vec![f32::NAN; m * n];
+                gemm_with(Kernel::Portable, m, n, p, &a, view, &mut product);
+                let mut bias_relu = product.clone();
+                for col in bias_relu.chunks_exact_mut(m) {
+                    for (o, &bi) in col.iter_mut().zip(&bias) {
+                        *o += bi;
+                        *o = if *o > 0.0 { *o } else { 0.0 };
+                    }
+                }
+                let gated: Vec<f32> = product
+                    .iter()
+                    .zip(&gate)
+                    .map(|(&x, &g)| if g > 0.0 { x } else { 0.0 })
+                    .collect();
+                for &k in available() {
+                    for (ep, want) in [
+                        (Epilogue::BiasRelu(&bias), &bias_relu),
+                        (Epilogue::ReluGate(&gate), &gated),
+                        (Epilogue::None, &product),
+                    ] {
+                        let mut out = vec![f32::NAN; m * n];
+                        gemm_with_ep(k, m, n, p, &a, view, &mut out, ep);
+                        assert_eq!(bits(&out), bits(want), "{k:?} {m}x{n}x{p} {ep:?}");
                     }
                 }
             }

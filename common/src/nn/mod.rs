@@ -16,7 +16,7 @@
 //! the product. [`Mlp::predict_colwise`] runs one `gemv` per column, so a column's result is
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
-use crate::gemm::Rhs;
+use crate::gemm::{Epilogue, Rhs};
 use anyhow::{bail, ensure, Result};
 use nalgebra::{DMatrix, DVector};
 use rand::Rng;
@@ -33,10 +33,18 @@ pub trait Scalar:
     /// Whether [`Scalar::fast_gemm`] is implemented (`f32`); otherwise the products use
     /// nalgebra.
     const HAS_FAST_GEMM: bool = false;
-    /// `out (m×n, column-major) = a (m×p, column-major) · b` through [`crate::gemm`]'s
-    /// packing-free kernels.
-    fn fast_gemm(m: usize, n: usize, p: usize, a: &[Self], b: Rhs<'_, Self>, out: &mut [Self]) {
-        let _ = (m, n, p, a, b, out);
+    /// `out (m×n, column-major) = a (m×p, column-major) · b`, then `ep`, through
+    /// [`crate::gemm`]'s packing-free kernels.
+    fn fast_gemm(
+        m: usize,
+        n: usize,
+        p: usize,
+        a: &[Self],
+        b: Rhs<'_, Self>,
+        out: &mut [Self],
+        ep: Epilogue<'_, Self>,
+    ) {
+        let _ = (m, n, p, a, b, out, ep);
         unreachable!("fast_gemm is only called where HAS_FAST_GEMM is true")
     }
     /// `dst (c×r) = srcᵀ` for a column-major `r×c` `src` (`f32`: [`crate::gemm::transpose`]).
@@ -56,8 +64,16 @@ impl Scalar for f32 {
     }
     const HAS_FAST_GEMM: bool = true;
     #[inline]
-    fn fast_gemm(m: usize, n: usize, p: usize, a: &[f32], b: Rhs<'_>, out: &mut [f32]) {
-        crate::gemm::gemm(m, n, p, a, b, out);
+    fn fast_gemm(
+        m: usize,
+        n: usize,
+        p: usize,
+        a: &[f32],
+        b: Rhs<'_>,
+        out: &mut [f32],
+        ep: Epilogue<'_>,
+    ) {
+        crate::gemm::gemm_ep(m, n, p, a, b, out, ep);
     }
     fn transpose(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
         crate::gemm::transpose(src, r, c, dst)
@@ -199,8 +215,7 @@ impl<T: Scalar> Linear<T> {
         if out.shape() != (self.outputs(), batch) {
             *out = DMatrix::zeros(self.outputs(), batch);
         }
-        gemm_nn(out.as_mut_slice(), &self.w, x);
-        bias_act(out.as_mut_slice(), self.b.as_slice(), act);
+        gemm_nn_bias_act(out.as_mut_slice(), &self.w, x, self.b.as_slice(), act);
     }
 
     /// `w x + b`, shape `(out, batch)`.
@@ -540,11 +555,8 @@ impl<T: Scalar> Mlp<T> {
                 *gx = DMatrix::zeros(i, batch);
             }
             // dL/dz_{l-1} = (wᵀ g) ⊙ act'(a_l); plain dL/dx below the first layer
-            scratch.gemm_tn(gx.as_mut_slice(), &layer.w, g);
-            if l > 0 {
-                self.hidden
-                    .backprop_in_place(gx.as_mut_slice(), tape.acts[l].as_slice());
-            }
+            let below = (l > 0).then_some((self.hidden, tape.acts[l].as_slice()));
+            scratch.gemm_tn_backprop(gx.as_mut_slice(), &layer.w, g, below);
         }
     }
 

@@ -92,7 +92,15 @@ pub(super) fn gemm_nn<T: Scalar>(out: &mut [T], a: &DMatrix<T>, b: &DMatrix<T>) 
     let p = inner_dim("gemm_nn", out.len(), a.shape(), b.shape());
     let (m, n) = (a.nrows(), b.ncols());
     if T::HAS_FAST_GEMM {
-        T::fast_gemm(m, n, p, a.as_slice(), Rhs::colmajor(b.as_slice(), p), out);
+        T::fast_gemm(
+            m,
+            n,
+            p,
+            a.as_slice(),
+            Rhs::colmajor(b.as_slice(), p),
+            out,
+            Epilogue::None,
+        );
         return;
     }
     let mut o = DMatrixViewMut::from_slice(out, m, n);
@@ -120,13 +128,29 @@ impl<T: Scalar> Scratch<T> {
                 // a 1×n matrix and its n×1 transpose have the same storage
                 let at = Rhs::transposed(a.as_slice(), m);
                 if m == 1 {
-                    T::fast_gemm(n, m, p, b.as_slice(), at, out);
+                    T::fast_gemm(n, m, p, b.as_slice(), at, out, Epilogue::None);
                 } else {
-                    T::fast_gemm(n, m, p, b.as_slice(), at, zeroed(&mut s.out, n * m));
+                    T::fast_gemm(
+                        n,
+                        m,
+                        p,
+                        b.as_slice(),
+                        at,
+                        zeroed(&mut s.out, n * m),
+                        Epilogue::None,
+                    );
                     T::transpose(&s.out, n, m, out);
                 }
             } else {
-                T::fast_gemm(m, n, p, a.as_slice(), Rhs::transposed(b.as_slice(), n), out);
+                T::fast_gemm(
+                    m,
+                    n,
+                    p,
+                    a.as_slice(),
+                    Rhs::transposed(b.as_slice(), n),
+                    out,
+                    Epilogue::None,
+                );
             }
             return;
         }
@@ -153,21 +177,57 @@ impl<T: Scalar> Scratch<T> {
 
     /// `out (m×n) = aᵀ * b` with `a` of shape `p×m`.
     pub(super) fn gemm_tn(&mut self, out: &mut [T], a: &DMatrix<T>, b: &DMatrix<T>) {
+        self.gemm_tn_backprop(out, a, b, None);
+    }
+
+    /// [`Scratch::gemm_tn`], then, given `(act, a_l)`, times the activation's derivative at its
+    /// output `a_l` (`out`'s shape): one backpropagation step `(wᵀ g) ⊙ act'(a_l)`. A ReLU's
+    /// gate is fused into the f32 kernels' stores.
+    pub(super) fn gemm_tn_backprop(
+        &mut self,
+        out: &mut [T],
+        a: &DMatrix<T>,
+        b: &DMatrix<T>,
+        below: Option<(Activation, &[T])>,
+    ) {
         let s = self;
         let (ap, m) = a.shape();
         let p = inner_dim("gemm_tn", out.len(), (m, ap), b.shape());
         let n = b.ncols();
         if T::HAS_FAST_GEMM {
+            let (ep, after) = match below {
+                Some((Activation::Relu, gate)) => (Epilogue::ReluGate(gate), None),
+                other => (Epilogue::None, other),
+            };
             // the kernels want a contiguous left operand: aᵀ (a 1×m matrix is its own transpose)
             let b = Rhs::colmajor(b.as_slice(), p);
             if p == 1 {
-                T::fast_gemm(m, n, p, a.as_slice(), b, out);
+                T::fast_gemm(m, n, p, a.as_slice(), b, out, ep);
             } else {
                 T::transpose(a.as_slice(), p, m, zeroed(&mut s.lhs, m * p));
-                T::fast_gemm(m, n, p, &s.lhs, b, out);
+                T::fast_gemm(m, n, p, &s.lhs, b, out, ep);
+            }
+            if let Some((act, a_l)) = after {
+                act.backprop_in_place(out, a_l);
             }
             return;
         }
+        s.gemm_tn_nalgebra(out, a, b, m, n, p);
+        if let Some((act, a_l)) = below {
+            act.backprop_in_place(out, a_l);
+        }
+    }
+
+    fn gemm_tn_nalgebra(
+        &mut self,
+        out: &mut [T],
+        a: &DMatrix<T>,
+        b: &DMatrix<T>,
+        m: usize,
+        n: usize,
+        p: usize,
+    ) {
+        let s = self;
         let mut o = DMatrixViewMut::from_slice(out, m, n);
         if big(m, n, p) {
             o.gemm(T::one(), &tview(a), b, T::zero());
@@ -185,6 +245,26 @@ impl<T: Scalar> Scratch<T> {
             a.tr_mul_to(b, &mut o);
         }
     }
+}
+
+/// `out = act(a b + bias)`: for a ReLU in f32 the bias and the select are fused into the
+/// kernels' stores, otherwise [`gemm_nn`] then [`bias_act`] (the same bits).
+pub(super) fn gemm_nn_bias_act<T: Scalar>(
+    out: &mut [T],
+    a: &DMatrix<T>,
+    b: &DMatrix<T>,
+    bias: &[T],
+    act: Activation,
+) {
+    if T::HAS_FAST_GEMM && act == Activation::Relu {
+        let p = inner_dim("gemm_nn", out.len(), a.shape(), b.shape());
+        let (m, n) = (a.nrows(), b.ncols());
+        let b = Rhs::colmajor(b.as_slice(), p);
+        T::fast_gemm(m, n, p, a.as_slice(), b, out, Epilogue::BiasRelu(bias));
+        return;
+    }
+    gemm_nn(out, a, b);
+    bias_act(out, bias, act);
 }
 
 /// `out[:, j] += bias` for every column, then the activation.
