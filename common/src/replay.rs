@@ -1,5 +1,5 @@
-//! The replay buffer: a ring of transitions in struct-of-arrays form (f32, the networks'
-//! scaled states), uniform minibatch sampling. Serialisable so checkpoints keep it.
+//! The replay buffer: a ring of transitions (f32, the networks' scaled states), one 32-byte
+//! row each, uniform minibatch sampling. Serialisable so checkpoints keep it.
 
 use nalgebra::DMatrix;
 use rand::Rng;
@@ -39,7 +39,35 @@ impl Batch {
     }
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// One stored transition: `[state 2, action 2, reward, next_state 2, terminated (0/1)]`, one
+/// per 32-byte line half, so a random minibatch row costs one cache miss (not one per field).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C, align(32))]
+struct Row([f32; 8]);
+
+const STATE: usize = 0;
+const ACTION: usize = 2;
+const REWARD: usize = 4;
+const NEXT_STATE: usize = 5;
+const TERMINATED: usize = 7;
+
+impl Row {
+    fn of(t: &Transition) -> Row {
+        let [s0, s1] = t.state;
+        let [a0, a1] = t.action;
+        let [n0, n1] = t.next_state;
+        Row([s0, s1, a0, a1, t.reward, n0, n1, t.terminated as u8 as f32])
+    }
+
+    fn pair(&self, at: usize) -> [f32; 2] {
+        [self.0[at], self.0[at + 1]]
+    }
+}
+
+/// The buffer; its encoding (checkpoints, replay segments) keeps the struct-of-arrays columns
+/// it always had, whatever the layout in memory.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(try_from = "ReplayColumns")]
 pub struct ReplayBuffer {
     capacity: usize,
     /// Next slot to write.
@@ -47,11 +75,110 @@ pub struct ReplayBuffer {
     len: usize,
     /// Transitions ever pushed.
     pushed: u64,
+    rows: Vec<Row>,
+}
+
+/// [`ReplayBuffer`] as it is encoded: one column per field.
+#[derive(Serialize, Deserialize)]
+struct ReplayColumns {
+    capacity: usize,
+    head: usize,
+    len: usize,
+    pushed: u64,
     states: Vec<f32>,
     actions: Vec<f32>,
     rewards: Vec<f32>,
     next_states: Vec<f32>,
     terminated: Vec<f32>,
+}
+
+/// Fields `at .. at + width` of every row, encoded as one flat sequence (a `Vec<f32>`'s
+/// encoding).
+struct Column<'a> {
+    rows: &'a [Row],
+    at: usize,
+    width: usize,
+}
+
+impl Serialize for Column<'_> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeSeq;
+        let mut seq = s.serialize_seq(Some(self.rows.len() * self.width))?;
+        for r in self.rows {
+            for v in &r.0[self.at..self.at + self.width] {
+                seq.serialize_element(v)?;
+            }
+        }
+        seq.end()
+    }
+}
+
+impl Serialize for ReplayBuffer {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeStruct;
+        let column = |at, width| Column {
+            rows: &self.rows,
+            at,
+            width,
+        };
+        let mut st = s.serialize_struct("ReplayColumns", 9)?;
+        st.serialize_field("capacity", &self.capacity)?;
+        st.serialize_field("head", &self.head)?;
+        st.serialize_field("len", &self.len)?;
+        st.serialize_field("pushed", &self.pushed)?;
+        st.serialize_field("states", &column(STATE, 2))?;
+        st.serialize_field("actions", &column(ACTION, 2))?;
+        st.serialize_field("rewards", &column(REWARD, 1))?;
+        st.serialize_field("next_states", &column(NEXT_STATE, 2))?;
+        st.serialize_field("terminated", &column(TERMINATED, 1))?;
+        st.end()
+    }
+}
+
+impl TryFrom<ReplayColumns> for ReplayBuffer {
+    type Error = String;
+
+    fn try_from(c: ReplayColumns) -> Result<Self, String> {
+        let n = c.rewards.len();
+        if c.states.len() != 2 * n
+            || c.actions.len() != 2 * n
+            || c.next_states.len() != 2 * n
+            || c.terminated.len() != n
+        {
+            return Err(format!(
+                "replay columns of different lengths ({} rewards, {} states, {} actions, {} next states, {} terminated)",
+                n,
+                c.states.len() / 2,
+                c.actions.len() / 2,
+                c.next_states.len() / 2,
+                c.terminated.len()
+            ));
+        }
+        let rows = (0..n)
+            .map(|i| {
+                Row::of(&Transition {
+                    state: [c.states[2 * i], c.states[2 * i + 1]],
+                    action: [c.actions[2 * i], c.actions[2 * i + 1]],
+                    reward: c.rewards[i],
+                    next_state: [c.next_states[2 * i], c.next_states[2 * i + 1]],
+                    terminated: false,
+                })
+            })
+            .zip(&c.terminated)
+            .map(|(mut r, &d)| {
+                // the stored flag as it was, not re-derived
+                r.0[TERMINATED] = d;
+                r
+            })
+            .collect();
+        Ok(ReplayBuffer {
+            capacity: c.capacity,
+            head: c.head,
+            len: c.len,
+            pushed: c.pushed,
+            rows,
+        })
+    }
 }
 
 impl ReplayBuffer {
@@ -62,11 +189,7 @@ impl ReplayBuffer {
             head: 0,
             len: 0,
             pushed: 0,
-            states: Vec::new(),
-            actions: Vec::new(),
-            rewards: Vec::new(),
-            next_states: Vec::new(),
-            terminated: Vec::new(),
+            rows: Vec::new(),
         }
     }
 
@@ -85,34 +208,22 @@ impl ReplayBuffer {
 
     /// Whether the fields agree with each other (a decoded buffer must, before use).
     pub fn is_consistent(&self) -> bool {
-        let n = self.rewards.len();
+        let n = self.rows.len();
         self.capacity > 0
             && self.len <= self.capacity
             && n == self.len
             && self.head < self.capacity
             && self.head <= n
-            && self.states.len() == 2 * n
-            && self.actions.len() == 2 * n
-            && self.next_states.len() == 2 * n
-            && self.terminated.len() == n
             && self.pushed >= self.len as u64
     }
 
     pub fn push(&mut self, t: &Transition) {
         let i = self.head;
-        if self.len < self.capacity && i == self.rewards.len() {
+        if self.len < self.capacity && i == self.rows.len() {
             // Grow lazily: a 1e6 buffer costs memory only as it fills.
-            self.states.extend_from_slice(&t.state);
-            self.actions.extend_from_slice(&t.action);
-            self.rewards.push(t.reward);
-            self.next_states.extend_from_slice(&t.next_state);
-            self.terminated.push(t.terminated as u8 as f32);
+            self.rows.push(Row::of(t));
         } else {
-            self.states[2 * i..2 * i + 2].copy_from_slice(&t.state);
-            self.actions[2 * i..2 * i + 2].copy_from_slice(&t.action);
-            self.rewards[i] = t.reward;
-            self.next_states[2 * i..2 * i + 2].copy_from_slice(&t.next_state);
-            self.terminated[i] = t.terminated as u8 as f32;
+            self.rows[i] = Row::of(t);
         }
         self.head = (self.head + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
@@ -120,12 +231,13 @@ impl ReplayBuffer {
     }
 
     pub fn get(&self, i: usize) -> Transition {
+        let r = &self.rows[i];
         Transition {
-            state: [self.states[2 * i], self.states[2 * i + 1]],
-            action: [self.actions[2 * i], self.actions[2 * i + 1]],
-            reward: self.rewards[i],
-            next_state: [self.next_states[2 * i], self.next_states[2 * i + 1]],
-            terminated: self.terminated[i] != 0.0,
+            state: r.pair(STATE),
+            action: r.pair(ACTION),
+            reward: r.0[REWARD],
+            next_state: r.pair(NEXT_STATE),
+            terminated: r.0[TERMINATED] != 0.0,
         }
     }
 
@@ -163,50 +275,40 @@ impl ReplayBuffer {
             out.next_states.as_mut_slice(),
         );
         // In chunks: draw the chunk's indices (the same draws in the same order), prefetch
-        // every line they touch, then copy. A large buffer's random rows are cache misses, five
-        // per row (one per column); copying while drawing left them mostly one after another
-        // (sample_into was 12.6% of `learner bench`'s profile).
+        // the line of each, then copy. A large buffer's random rows are cache misses; copying
+        // while drawing left them one after another.
         const CHUNK: usize = 64;
         let mut rows = [0usize; CHUNK];
         for start in (0..batch).step_by(CHUNK) {
             let rows = &mut rows[..CHUNK.min(batch - start)];
             for i in rows.iter_mut() {
                 *i = rng.random_range(0..self.len);
-                self.prefetch_row(*i);
+                prefetch(&self.rows[*i]);
             }
             for (k, &i) in rows.iter().enumerate() {
-                let j = start + k;
-                st[2 * j..2 * j + 2].copy_from_slice(&self.states[2 * i..2 * i + 2]);
-                ac[2 * j..2 * j + 2].copy_from_slice(&self.actions[2 * i..2 * i + 2]);
-                ns[2 * j..2 * j + 2].copy_from_slice(&self.next_states[2 * i..2 * i + 2]);
-                out.rewards[j] = self.rewards[i];
-                out.terminated[j] = self.terminated[i];
+                let (j, r) = (start + k, &self.rows[i]);
+                st[2 * j..2 * j + 2].copy_from_slice(&r.0[STATE..STATE + 2]);
+                ac[2 * j..2 * j + 2].copy_from_slice(&r.0[ACTION..ACTION + 2]);
+                ns[2 * j..2 * j + 2].copy_from_slice(&r.0[NEXT_STATE..NEXT_STATE + 2]);
+                out.rewards[j] = r.0[REWARD];
+                out.terminated[j] = r.0[TERMINATED];
             }
         }
     }
+}
 
-    /// Asks the CPU to bring row `i` of every column into cache (a hint; no effect on results).
-    #[inline]
-    fn prefetch_row(&self, i: usize) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-            let lines = [
-                self.states[2 * i..].as_ptr(),
-                self.actions[2 * i..].as_ptr(),
-                self.next_states[2 * i..].as_ptr(),
-                self.rewards[i..].as_ptr(),
-                self.terminated[i..].as_ptr(),
-            ];
-            for p in lines {
-                // SAFETY: a prefetch never faults and has no effect on memory; `p` points into
-                // a live buffer anyway (SSE is in the x86_64 baseline).
-                unsafe { _mm_prefetch::<_MM_HINT_T0>(p as *const i8) };
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        let _ = i;
+/// Asks the CPU to bring `row`'s line into cache (a hint; no effect on results).
+#[inline]
+fn prefetch(row: &Row) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // SAFETY: a prefetch never faults and has no effect on memory; the pointer is a live
+        // row anyway (SSE is in the x86_64 baseline).
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(row as *const Row as *const i8) };
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = row;
 }
 
 #[cfg(test)]
@@ -252,6 +354,42 @@ pub(crate) mod tests {
             // and the caller's generator is left where those draws leave it
             assert_eq!(rng.random::<u64>(), draws.random::<u64>());
         }
+    }
+
+    /// The encoding is the column layout's (so checkpoints and replay segments written before
+    /// the rows kept their format), it decodes to the same buffer, and columns of different
+    /// lengths are refused with a message.
+    #[test]
+    fn encodes_as_its_columns_and_decodes_back() {
+        let mut buf = ReplayBuffer::new(5);
+        for k in 0..7 {
+            buf.push(&t(k as f32));
+        }
+        let rows: Vec<Transition> = (0..5).map(|i| buf.get(i)).collect();
+        let mut columns = ReplayColumns {
+            capacity: 5,
+            head: 2,
+            len: 5,
+            pushed: 7,
+            states: rows.iter().flat_map(|t| t.state).collect(),
+            actions: rows.iter().flat_map(|t| t.action).collect(),
+            rewards: rows.iter().map(|t| t.reward).collect(),
+            next_states: rows.iter().flat_map(|t| t.next_state).collect(),
+            terminated: rows.iter().map(|t| t.terminated as u8 as f32).collect(),
+        };
+        let bytes = crate::files::encode("replay-test", 1, &buf).unwrap();
+        assert_eq!(
+            bytes,
+            crate::files::encode("replay-test", 1, &columns).unwrap()
+        );
+        let back: ReplayBuffer = crate::files::decode(&bytes, "replay-test", 1, "test").unwrap();
+        assert_eq!(back, buf);
+        assert!(back.is_consistent());
+        columns.terminated.pop();
+        let bytes = crate::files::encode("replay-test", 1, &columns).unwrap();
+        let err =
+            crate::files::decode::<ReplayBuffer>(&bytes, "replay-test", 1, "test").unwrap_err();
+        assert!(format!("{err:#}").contains("different lengths"), "{err:#}");
     }
 
     #[test]
