@@ -249,7 +249,7 @@ mod x86 {
                             Activation::Tanh => {
                                 $store(dst, v);
                                 for i in 0..$lanes {
-                                    *dst.add(i) = (*dst.add(i)).tanh();
+                                    *dst.add(i) = crate::tanh::tanh(*dst.add(i));
                                 }
                             }
                         }
@@ -309,7 +309,7 @@ fn activate(v: f32, act: Activation) -> f32 {
                 0.0
             }
         }
-        Activation::Tanh => v.tanh(),
+        Activation::Tanh => crate::tanh::tanh(v),
     }
 }
 

@@ -119,6 +119,39 @@ pub fn transpose_with(kernel: Kernel, src: &[f32], r: usize, c: usize, dst: &mut
         src.len() == r * c && dst.len() == r * c,
         "transpose: not r×c"
     );
+    // the networks' narrow shapes (an output layer's one or two rows, a critic's four inputs)
+    // as interleaving copies, which the compiler vectorises
+    match (r, c) {
+        (1, _) | (_, 1) => {
+            dst.copy_from_slice(src);
+            return;
+        }
+        (_, 2) => {
+            let (x, y) = src.split_at(r);
+            for ((d, &x), &y) in dst.chunks_exact_mut(2).zip(x).zip(y) {
+                (d[0], d[1]) = (x, y);
+            }
+            return;
+        }
+        (2, _) => {
+            let (x, y) = dst.split_at_mut(c);
+            for ((s, x), y) in src.chunks_exact(2).zip(x).zip(y) {
+                (*x, *y) = (s[0], s[1]);
+            }
+            return;
+        }
+        (_, 4) => {
+            let (x, rest) = src.split_at(r);
+            let (y, rest) = rest.split_at(r);
+            let (z, w) = rest.split_at(r);
+            let rows = dst.chunks_exact_mut(4).zip(x).zip(y).zip(z).zip(w);
+            for ((((d, &x), &y), &z), &w) in rows {
+                (d[0], d[1], d[2], d[3]) = (x, y, z, w);
+            }
+            return;
+        }
+        _ => {}
+    }
     let (r8, c8) = (r / 8 * 8, c / 8 * 8);
     let blocked = match kernel {
         #[cfg(target_arch = "x86_64")]
@@ -134,8 +167,10 @@ pub fn transpose_with(kernel: Kernel, src: &[f32], r: usize, c: usize, dst: &mut
     // what the blocks left: rows r0.. of every column, and rows ..r0 of columns c0..
     for j in 0..c {
         let from = if j < c0 { r0 } else { 0 };
-        for i in from..r {
-            dst[i * c + j] = src[j * r + i];
+        let column = &src[j * r + from..(j + 1) * r];
+        for (i, &v) in (from..r).zip(column) {
+            // SAFETY: i < r and j < c, so i·c + j < r·c = dst.len() (checked above)
+            unsafe { *dst.get_unchecked_mut(i * c + j) = v };
         }
     }
 }
@@ -353,8 +388,9 @@ fn transposed_product(kernel: Kernel, ops: Operands<'_>, out: &mut [f32]) {
         let bt: &[f32] = if b.rs == n && b.cs == 1 {
             &b.data[..n * p]
         } else {
-            bt.clear();
+            // every element is written below
             bt.resize(n * p, 0.0);
+            let bt = &mut bt[..n * p];
             if b.rs == 1 && b.cs == p {
                 transpose_with(kernel, &b.data[..p * n], p, n, bt);
             } else {
@@ -370,8 +406,8 @@ fn transposed_product(kernel: Kernel, ops: Operands<'_>, out: &mut [f32]) {
         if m == 1 {
             gemm_with(kernel, n, m, p, bt, at, out);
         } else {
-            ot.clear();
             ot.resize(n * m, 0.0);
+            let ot = &mut ot[..n * m];
             gemm_with(kernel, n, m, p, bt, at, ot);
             transpose_with(kernel, ot, n, m, out);
         }
@@ -433,37 +469,29 @@ mod x86 {
         let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr());
         for j0 in (0..c8).step_by(8) {
             for i0 in (0..r8).step_by(8) {
-                // rows of the block: 8 consecutive elements of src's columns j0..j0+8
-                let mut v = [_mm256_setzero_ps(); 8];
-                for (k, vk) in v.iter_mut().enumerate() {
-                    *vk = _mm256_loadu_ps(sp.add((j0 + k) * r + i0));
+                // column k of the block is 8 consecutive elements of src's column j0 + k; each
+                // register holds the halves of two columns four apart (the loads do the first
+                // step of the transpose), then two rounds of shuffles
+                let at = |k: usize, half: usize| sp.add((j0 + k) * r + i0 + 4 * half);
+                let pair = |k: usize, half: usize| {
+                    _mm256_insertf128_ps::<1>(
+                        _mm256_castps128_ps256(_mm_loadu_ps(at(k, half))),
+                        _mm_loadu_ps(at(k + 4, half)),
+                    )
+                };
+                let mut w = [_mm256_setzero_ps(); 8];
+                for half in 0..2 {
+                    let (r0, r1, r2, r3) =
+                        (pair(0, half), pair(1, half), pair(2, half), pair(3, half));
+                    let t0 = _mm256_unpacklo_ps(r0, r1);
+                    let t1 = _mm256_unpackhi_ps(r0, r1);
+                    let t2 = _mm256_unpacklo_ps(r2, r3);
+                    let t3 = _mm256_unpackhi_ps(r2, r3);
+                    w[4 * half] = _mm256_shuffle_ps::<0x44>(t0, t2);
+                    w[4 * half + 1] = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                    w[4 * half + 2] = _mm256_shuffle_ps::<0x44>(t1, t3);
+                    w[4 * half + 3] = _mm256_shuffle_ps::<0xEE>(t1, t3);
                 }
-                let t0 = _mm256_unpacklo_ps(v[0], v[1]);
-                let t1 = _mm256_unpackhi_ps(v[0], v[1]);
-                let t2 = _mm256_unpacklo_ps(v[2], v[3]);
-                let t3 = _mm256_unpackhi_ps(v[2], v[3]);
-                let t4 = _mm256_unpacklo_ps(v[4], v[5]);
-                let t5 = _mm256_unpackhi_ps(v[4], v[5]);
-                let t6 = _mm256_unpacklo_ps(v[6], v[7]);
-                let t7 = _mm256_unpackhi_ps(v[6], v[7]);
-                let u0 = _mm256_shuffle_ps(t0, t2, 0x44);
-                let u1 = _mm256_shuffle_ps(t0, t2, 0xEE);
-                let u2 = _mm256_shuffle_ps(t1, t3, 0x44);
-                let u3 = _mm256_shuffle_ps(t1, t3, 0xEE);
-                let u4 = _mm256_shuffle_ps(t4, t6, 0x44);
-                let u5 = _mm256_shuffle_ps(t4, t6, 0xEE);
-                let u6 = _mm256_shuffle_ps(t5, t7, 0x44);
-                let u7 = _mm256_shuffle_ps(t5, t7, 0xEE);
-                let w = [
-                    _mm256_permute2f128_ps(u0, u4, 0x20),
-                    _mm256_permute2f128_ps(u1, u5, 0x20),
-                    _mm256_permute2f128_ps(u2, u6, 0x20),
-                    _mm256_permute2f128_ps(u3, u7, 0x20),
-                    _mm256_permute2f128_ps(u0, u4, 0x31),
-                    _mm256_permute2f128_ps(u1, u5, 0x31),
-                    _mm256_permute2f128_ps(u2, u6, 0x31),
-                    _mm256_permute2f128_ps(u3, u7, 0x31),
-                ];
                 // w[k] is src's row i0 + k over columns j0..j0+8: dst's column i0 + k
                 for (k, wk) in w.iter().enumerate() {
                     _mm256_storeu_ps(dp.add((i0 + k) * c + j0), *wk);
@@ -875,6 +903,12 @@ mod tests {
             (64, 64),
             (17, 5),
             (64, 4),
+            (64, 2),
+            (2, 64),
+            (1, 7),
+            (7, 1),
+            (4, 4),
+            (2, 2),
             (20, 35),
         ] {
             let src = random(r * c, &mut rng);

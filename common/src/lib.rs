@@ -24,5 +24,6 @@ pub mod replay;
 pub mod safety;
 pub mod stats;
 pub mod step_cost;
+pub mod tanh;
 pub mod train;
 pub mod tunnel;

@@ -47,6 +47,10 @@ pub trait Scalar:
         let _ = (m, n, p, a, b, out, ep);
         unreachable!("fast_gemm is only called where HAS_FAST_GEMM is true")
     }
+    /// `v[i] = tanh(v[i])` (`f32`: [`crate::tanh`], the same bits on every machine).
+    fn tanh_in_place(v: &mut [Self]) {
+        v.iter_mut().for_each(|x| *x = x.tanh());
+    }
     /// `dst (c×r) = srcᵀ` for a column-major `r×c` `src` (`f32`: [`crate::gemm::transpose`]).
     fn transpose(src: &[Self], r: usize, c: usize, dst: &mut [Self]) {
         transpose_into(src, r, c, dst)
@@ -74,6 +78,9 @@ impl Scalar for f32 {
         ep: Epilogue<'_>,
     ) {
         crate::gemm::gemm_ep(m, n, p, a, b, out, ep);
+    }
+    fn tanh_in_place(v: &mut [f32]) {
+        crate::tanh::tanh_in_place(v);
     }
     fn transpose(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
         crate::gemm::transpose(src, r, c, dst)
@@ -129,11 +136,7 @@ impl Activation {
                     *x = if *x > z { *x } else { z };
                 }
             }
-            Activation::Tanh => {
-                for x in v {
-                    *x = x.tanh();
-                }
-            }
+            Activation::Tanh => T::tanh_in_place(v),
         }
     }
 
@@ -771,7 +774,7 @@ mod tests {
         for (act, f) in [
             (Activation::Identity, (|v| v) as fn(f32) -> f32),
             (Activation::Relu, |v: f32| v.max(0.0)),
-            (Activation::Tanh, |v: f32| v.tanh()),
+            (Activation::Tanh, crate::tanh::tanh),
         ] {
             let mut out = DMatrix::zeros(0, 0);
             lin.forward_act_into(&x, &mut out, act);

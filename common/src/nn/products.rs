@@ -48,6 +48,13 @@ pub(super) fn zeroed<T: Scalar>(buf: &mut Vec<T>, len: usize) -> &mut [T] {
     buf
 }
 
+/// `buf` as `len` elements of whatever it held (for a result the caller overwrites entirely:
+/// the f32 kernels' outputs and transposes, which write every element).
+pub(super) fn sized<T: Scalar>(buf: &mut Vec<T>, len: usize) -> &mut [T] {
+    buf.resize(len, T::zero());
+    &mut buf[..len]
+}
+
 /// The transpose of `a` (`r×c`) written contiguously into `buf`, as a `c×r` view of it.
 pub(super) fn transposed<'b, T: Scalar>(a: &DMatrix<T>, buf: &'b mut Vec<T>) -> DMatrixView<'b, T> {
     let (r, cc) = a.shape();
@@ -136,7 +143,7 @@ impl<T: Scalar> Scratch<T> {
                         p,
                         b.as_slice(),
                         at,
-                        zeroed(&mut s.out, n * m),
+                        sized(&mut s.out, n * m),
                         Epilogue::None,
                     );
                     T::transpose(&s.out, n, m, out);
@@ -204,7 +211,7 @@ impl<T: Scalar> Scratch<T> {
             if p == 1 {
                 T::fast_gemm(m, n, p, a.as_slice(), b, out, ep);
             } else {
-                T::transpose(a.as_slice(), p, m, zeroed(&mut s.lhs, m * p));
+                T::transpose(a.as_slice(), p, m, sized(&mut s.lhs, m * p));
                 T::fast_gemm(m, n, p, &s.lhs, b, out, ep);
             }
             if let Some((act, a_l)) = after {
