@@ -4,7 +4,7 @@
 //! `tau`, the TD target `r + gamma (1 - d) Q'(s', mu'(s'))` where `d` is 1 only on termination,
 //! a mean-squared critic loss and actor ascent on `Q(s, mu(s))`.
 
-use crate::nn::{Activation, Adam, AdamConfig, BackpropWs, Mlp, MlpTape};
+use crate::nn::{Activation, Adam, AdamConfig, BackpropWs, InferWs, Mlp, MlpTape};
 use crate::replay::Batch;
 use nalgebra::DMatrix;
 use rand::Rng;
@@ -69,8 +69,11 @@ struct Scratch {
     target_in: DMatrix<f32>,
     actor_tape: MlpTape<f32>,
     critic_tape: MlpTape<f32>,
-    target_actor_tape: MlpTape<f32>,
-    target_critic_tape: MlpTape<f32>,
+    /// mu'(s') and Q'(s', mu'(s')), `(2, batch)` and `(1, batch)`: the targets are never
+    /// backpropagated, so they run without a tape.
+    target_action: DMatrix<f32>,
+    target_q: DMatrix<f32>,
+    infer_ws: InferWs<f32>,
     critic_grads: Vec<f32>,
     actor_grads: Vec<f32>,
     /// dL/dQ of the critic loss, then dL/dQ of the actor loss, `(1, batch)`.
@@ -148,15 +151,11 @@ impl Ddpg {
 
         // Critic target: y = r + gamma (1 - d) Q'(s', mu'(s')).
         self.target_actor
-            .forward_into(&batch.next_states, &mut s.target_actor_tape);
-        stack_into(
-            &mut s.target_in,
-            &batch.next_states,
-            s.target_actor_tape.output(),
-        );
+            .infer_into(&batch.next_states, &mut s.target_action, &mut s.infer_ws);
+        stack_into(&mut s.target_in, &batch.next_states, &s.target_action);
         self.target_critic
-            .forward_into(&s.target_in, &mut s.target_critic_tape);
-        let q_next = s.target_critic_tape.output().as_slice();
+            .infer_into(&s.target_in, &mut s.target_q, &mut s.infer_ws);
+        let q_next = s.target_q.as_slice();
 
         // Critic: minimise mean (Q(s, a) - y)^2.
         stack_into(&mut s.critic_in, &batch.states, &batch.actions);

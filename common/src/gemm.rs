@@ -228,6 +228,9 @@ pub enum Epilogue<'a, T = f32> {
     /// The product where `gate > 0`, else 0 (`gate` is `m×n` like the output): ReLU's backward,
     /// gated by the layer's output.
     ReluGate(&'a [T]),
+    /// `relu(product + bias[column])` (`bias` has `n` elements): a ReLU layer's forward on a
+    /// batch-major input, one sample per row.
+    ColumnBiasRelu(&'a [T]),
 }
 
 impl<T> Epilogue<'_, T>
@@ -253,6 +256,19 @@ where
                 assert_eq!(gate.len(), out.len(), "gemm: the gate is not m×n");
                 for (o, &g) in out.iter_mut().zip(gate) {
                     *o = if g > zero { *o } else { zero };
+                }
+            }
+            Epilogue::ColumnBiasRelu(bias) => {
+                assert_eq!(
+                    bias.len() * rows,
+                    out.len(),
+                    "gemm: the bias is not one per column"
+                );
+                for (col, &b) in out.chunks_exact_mut(rows.max(1)).zip(bias) {
+                    for o in col {
+                        let x = *o + b;
+                        *o = if x > zero { x } else { zero };
+                    }
                 }
             }
         }
@@ -319,6 +335,9 @@ pub fn gemm_with_ep(
         Epilogue::None => {}
         Epilogue::BiasRelu(bias) => assert_eq!(bias.len(), m, "gemm: the bias is not one per row"),
         Epilogue::ReluGate(gate) => assert_eq!(gate.len(), m * n, "gemm: the gate is not m×n"),
+        Epilogue::ColumnBiasRelu(bias) => {
+            assert_eq!(bias.len(), n, "gemm: the bias is not one per column")
+        }
     }
     if m == 0 || n == 0 {
         return;
@@ -605,6 +624,15 @@ mod x86 {
                             }
                         }
                     }
+                    Epilogue::ColumnBiasRelu(bias) => {
+                        for c in 0..C {
+                            let bv = $set1(*bias.as_ptr().add(j + c));
+                            for r in 0..R {
+                                let v = $relu($add(acc[c][r], bv));
+                                $store(op.add((j + c) * m + r * $lanes), masks[r], v);
+                            }
+                        }
+                    }
                     Epilogue::ReluGate(gate) => {
                         let gp = gate.as_ptr().add(r0);
                         for c in 0..C {
@@ -863,8 +891,17 @@ mod tests {
                     .zip(&gate)
                     .map(|(&x, &g)| if g > 0.0 { x } else { 0.0 })
                     .collect();
+                let column_bias: Vec<f32> = (0..n).map(|j| bias[j % m]).collect();
+                let mut column_bias_relu = product.clone();
+                for (col, &bj) in column_bias_relu.chunks_exact_mut(m).zip(&column_bias) {
+                    for o in col {
+                        *o += bj;
+                        *o = if *o > 0.0 { *o } else { 0.0 };
+                    }
+                }
                 for &k in available() {
                     for (ep, want) in [
+                        (Epilogue::ColumnBiasRelu(&column_bias), &column_bias_relu),
                         (Epilogue::BiasRelu(&bias), &bias_relu),
                         (Epilogue::ReluGate(&gate), &gated),
                         (Epilogue::None, &product),

@@ -301,6 +301,13 @@ impl<T: Scalar> MlpTape<T> {
     }
 }
 
+/// Reusable activations of [`Mlp::infer_into`].
+#[derive(Clone, Debug, Default)]
+pub struct InferWs<T: Scalar> {
+    cur: Vec<T>,
+    next: Vec<T>,
+}
+
 /// Reusable gradient buffers for [`Mlp::param_grad_ws`] and [`Mlp::input_grad_ws`].
 #[derive(Clone, Debug, Default)]
 pub struct BackpropWs<T: Scalar> {
@@ -416,6 +423,52 @@ impl<T: Scalar> Mlp<T> {
             return x.clone();
         }
         cur
+    }
+
+    /// Forward pass without a tape, for networks nothing backpropagates through (DDPG's
+    /// targets), into `out` (`(out, batch)`). In f32 it runs batch-major, one sample per row
+    /// (`yᵀ = act(xᵀ wᵀ + b)`), so every product's rows are the batch and fill the kernels'
+    /// registers, and no activation is transposed but the input and the output; every element
+    /// is the same chain of operations as in [`Mlp::forward_into`], so the same bits.
+    pub fn infer_into(&self, x: &DMatrix<T>, out: &mut DMatrix<T>, ws: &mut InferWs<T>) {
+        assert_eq!(
+            x.nrows(),
+            self.input_dim(),
+            "infer: input rows != network inputs"
+        );
+        if !T::HAS_FAST_GEMM || self.layers.is_empty() {
+            *out = self.predict(x);
+            return;
+        }
+        let batch = x.ncols();
+        let InferWs { cur, next } = ws;
+        T::transpose(x.as_slice(), x.nrows(), batch, sized(cur, x.len()));
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (o, i) = layer.w.shape();
+            let wt = Rhs::transposed(layer.w.as_slice(), o);
+            let y = sized(next, batch * o);
+            let act = self.act_of(l);
+            if act == Activation::Relu {
+                let ep = Epilogue::ColumnBiasRelu(layer.b.as_slice());
+                T::fast_gemm(batch, o, i, &cur[..batch * i], wt, y, ep);
+            } else {
+                T::fast_gemm(batch, o, i, &cur[..batch * i], wt, y, Epilogue::None);
+                crate::gemm::wide(|| {
+                    for (col, &b) in y.chunks_exact_mut(batch.max(1)).zip(layer.b.iter()) {
+                        for v in col {
+                            *v += b;
+                        }
+                    }
+                    act.apply_in_place(y);
+                });
+            }
+            std::mem::swap(cur, next);
+        }
+        let o = self.output_dim();
+        if out.shape() != (o, batch) {
+            *out = DMatrix::zeros(o, batch);
+        }
+        T::transpose(&cur[..batch * o], batch, o, out.as_mut_slice());
     }
 
     /// Forward pass computed column by column (one nalgebra `gemv` per column and layer, on
@@ -946,6 +999,44 @@ mod tests {
             let one = mlp.predict_colwise(&x.columns(j, 1).into_owned());
             assert_eq!(one.as_slice(), cw.column(j).as_slice());
         }
+    }
+
+    /// The tapeless batch-major pass gives the tape's output bitwise, on every kernel, for the
+    /// DDPG shapes, an odd-sized net, the tanh and identity outputs, batches of 1, 7 and 64,
+    /// and a reused workspace (f64 falls back to `predict`).
+    #[test]
+    fn infer_into_equals_the_tape_bitwise() {
+        let mut ws = InferWs::default();
+        let mut out = DMatrix::zeros(0, 0);
+        for &kernel in crate::gemm::available() {
+            for (sizes, act) in [
+                (&[2usize, 64, 64, 2][..], Activation::Tanh),
+                (&[4, 64, 64, 1][..], Activation::Identity),
+                (&[3, 17, 33, 5][..], Activation::Tanh),
+            ] {
+                for batch in [1usize, 7, 64] {
+                    let (mut mlp, x) = random_mlp(5, sizes, act, batch);
+                    // outputs well inside tanh's curve, not only near 0
+                    mlp.init_fan_in(&mut StdRng::seed_from_u64(batch as u64));
+                    crate::gemm::with_kernel(kernel, || {
+                        let tape = mlp.forward(&x);
+                        mlp.infer_into(&x, &mut out, &mut ws);
+                        let bits =
+                            |m: &DMatrix<f32>| m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                        assert_eq!(
+                            bits(&out),
+                            bits(tape.output()),
+                            "{kernel:?} {sizes:?} batch {batch}"
+                        );
+                    });
+                }
+            }
+        }
+        let (mlp, x) = random_mlp(6, &[2, 8, 3], Activation::Tanh, 5);
+        let (mlp, x) = (mlp.cast::<f64>(), x.cast::<f64>());
+        let mut out64 = DMatrix::zeros(0, 0);
+        mlp.infer_into(&x, &mut out64, &mut InferWs::default());
+        assert_eq!(out64, mlp.predict(&x));
     }
 
     #[test]
