@@ -73,6 +73,8 @@ struct Scratch {
     /// backpropagated, so they run without a tape.
     target_action: DMatrix<f32>,
     target_q: DMatrix<f32>,
+    /// Q(s, mu(s)), `(1, batch)`.
+    q_pi: DMatrix<f32>,
     infer_ws: InferWs<f32>,
     critic_grads: Vec<f32>,
     actor_grads: Vec<f32>,
@@ -181,21 +183,15 @@ impl Ddpg {
         }
         self.critic_opt.step_mlp(&mut self.critic, &s.critic_grads);
 
-        // Actor: maximise mean Q(s, mu(s)) through the updated critic.
+        // Actor: maximise mean Q(s, mu(s)) through the updated critic (dQ/da only, so the
+        // critic runs without a tape).
         self.actor.forward_into(&batch.states, &mut s.actor_tape);
         stack_into(&mut s.critic_in, &batch.states, s.actor_tape.output());
-        self.critic.forward_into(&s.critic_in, &mut s.critic_tape);
-        let actor_loss = -s
-            .critic_tape
-            .output()
-            .iter()
-            .map(|&v| v as f64)
-            .sum::<f64>()
-            / b as f64;
         s.grad_q.fill(-1.0 / b as f32);
-        let grad_in = self
-            .critic
-            .input_grad_ws(&s.critic_tape, &s.grad_q, &mut s.ws);
+        let grad_in =
+            self.critic
+                .infer_input_grad(&s.critic_in, &s.grad_q, &mut s.q_pi, &mut s.infer_ws);
+        let actor_loss = -s.q_pi.iter().map(|&v| v as f64).sum::<f64>() / b as f64;
         if s.grad_action.shape() != (ACTION_DIM, b) {
             s.grad_action = DMatrix::zeros(ACTION_DIM, b);
         }

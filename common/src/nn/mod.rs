@@ -301,11 +301,18 @@ impl<T: Scalar> MlpTape<T> {
     }
 }
 
-/// Reusable activations of [`Mlp::infer_into`].
+/// Reusable buffers of [`Mlp::infer_into`] and [`Mlp::infer_input_grad`].
 #[derive(Clone, Debug, Default)]
 pub struct InferWs<T: Scalar> {
+    /// The input, batch-major.
+    input: Vec<T>,
+    /// Layer outputs, batch-major.
+    acts: Vec<Vec<T>>,
+    /// Gradients, batch-major.
     cur: Vec<T>,
     next: Vec<T>,
+    /// `dL/dx` of [`Mlp::infer_input_grad`], `(in, batch)`.
+    grad_in: DMatrix<T>,
 }
 
 /// Reusable gradient buffers for [`Mlp::param_grad_ws`] and [`Mlp::input_grad_ws`].
@@ -440,19 +447,125 @@ impl<T: Scalar> Mlp<T> {
             *out = self.predict(x);
             return;
         }
+        let at = self.forward_batch_major(x, ws, false);
         let batch = x.ncols();
-        let InferWs { cur, next } = ws;
-        T::transpose(x.as_slice(), x.nrows(), batch, sized(cur, x.len()));
+        let o = self.output_dim();
+        if out.shape() != (o, batch) {
+            *out = DMatrix::zeros(o, batch);
+        }
+        T::transpose(&ws.acts[at][..batch * o], batch, o, out.as_mut_slice());
+    }
+
+    /// [`Mlp::infer_into`], then the gradient of a loss with `grad_out = dL/d output` (shape
+    /// `(out, batch)`) with respect to the input, batch-major too (`gᵀ w` per layer, gated by the
+    /// layer's ReLU output): DDPG's dQ/da through the critic, without weight gradients. The same
+    /// bits as [`Mlp::forward_into`] then [`Mlp::input_grad_ws`]; returns `dL/dx`.
+    pub fn infer_input_grad<'w>(
+        &self,
+        x: &DMatrix<T>,
+        grad_out: &DMatrix<T>,
+        out: &mut DMatrix<T>,
+        ws: &'w mut InferWs<T>,
+    ) -> &'w DMatrix<T> {
+        if !T::HAS_FAST_GEMM || self.layers.is_empty() {
+            let tape = self.forward(x);
+            *out = tape.output().clone();
+            ws.grad_in = self.input_grad(&tape, grad_out);
+            return &ws.grad_in;
+        }
+        let batch = x.ncols();
+        let n = self.layers.len();
+        self.forward_batch_major(x, ws, true);
+        let o = self.output_dim();
+        assert_eq!(
+            grad_out.shape(),
+            (o, batch),
+            "grad_out shape != output shape"
+        );
+        if out.shape() != (o, batch) {
+            *out = DMatrix::zeros(o, batch);
+        }
+        let InferWs {
+            acts,
+            cur,
+            next,
+            grad_in,
+            ..
+        } = ws;
+        // acts[l] is layer l's output, batch-major; the network's output is acts[n - 1]
+        T::transpose(&acts[n - 1][..batch * o], batch, o, out.as_mut_slice());
+        // gᵀ at the output's pre-activation: grad_outᵀ ⊙ act'(output)
+        T::transpose(grad_out.as_slice(), o, batch, sized(cur, batch * o));
+        self.output
+            .backprop_in_place(&mut cur[..batch * o], &acts[n - 1][..batch * o]);
+        for l in (0..n).rev() {
+            let layer = &self.layers[l];
+            let (o, i) = layer.w.shape();
+            let w = Rhs::colmajor(layer.w.as_slice(), o);
+            let g = sized(next, batch * i);
+            if l > 0 {
+                let below = &acts[l - 1][..batch * i];
+                match self.hidden {
+                    Activation::Relu => T::fast_gemm(
+                        batch,
+                        i,
+                        o,
+                        &cur[..batch * o],
+                        w,
+                        g,
+                        Epilogue::ReluGate(below),
+                    ),
+                    act => {
+                        T::fast_gemm(batch, i, o, &cur[..batch * o], w, g, Epilogue::None);
+                        act.backprop_in_place(g, below);
+                    }
+                }
+            } else {
+                T::fast_gemm(batch, i, o, &cur[..batch * o], w, g, Epilogue::None);
+            }
+            std::mem::swap(cur, next);
+        }
+        let i = self.input_dim();
+        if grad_in.shape() != (i, batch) {
+            *grad_in = DMatrix::zeros(i, batch);
+        }
+        T::transpose(&cur[..batch * i], batch, i, grad_in.as_mut_slice());
+        grad_in
+    }
+
+    /// The batch-major forward pass of [`Mlp::infer_into`]: layer `l`'s output into `ws.acts[l]`
+    /// (`keep`, for a backward pass) or into two alternating buffers; returns the index of the
+    /// network's output in `ws.acts`.
+    fn forward_batch_major(&self, x: &DMatrix<T>, ws: &mut InferWs<T>, keep: bool) -> usize {
+        let batch = x.ncols();
+        let n = self.layers.len();
+        let InferWs { acts, input, .. } = ws;
+        let slot = |l: usize| if keep { l } else { l % 2 };
+        acts.resize_with(if keep { n } else { 2 }.max(acts.len()), Vec::new);
+        T::transpose(x.as_slice(), x.nrows(), batch, sized(input, x.len()));
         for (l, layer) in self.layers.iter().enumerate() {
             let (o, i) = layer.w.shape();
             let wt = Rhs::transposed(layer.w.as_slice(), o);
-            let y = sized(next, batch * o);
+            let (src, dst): (&[T], &mut Vec<T>) = if l == 0 {
+                (input, &mut acts[slot(0)])
+            } else {
+                let (from, to) = (slot(l - 1), slot(l));
+                if from < to {
+                    let (lo, hi) = acts.split_at_mut(to);
+                    (&lo[from], &mut hi[0])
+                } else {
+                    let (lo, hi) = acts.split_at_mut(from);
+                    (&hi[0], &mut lo[to])
+                }
+            };
+            let src = &src[..batch * i];
+            let y = sized(dst, batch * o);
             let act = self.act_of(l);
             if act == Activation::Relu {
                 let ep = Epilogue::ColumnBiasRelu(layer.b.as_slice());
-                T::fast_gemm(batch, o, i, &cur[..batch * i], wt, y, ep);
+                T::fast_gemm(batch, o, i, src, wt, y, ep);
             } else {
-                T::fast_gemm(batch, o, i, &cur[..batch * i], wt, y, Epilogue::None);
+                T::fast_gemm(batch, o, i, src, wt, y, Epilogue::None);
                 crate::gemm::wide(|| {
                     for (col, &b) in y.chunks_exact_mut(batch.max(1)).zip(layer.b.iter()) {
                         for v in col {
@@ -462,13 +575,8 @@ impl<T: Scalar> Mlp<T> {
                     act.apply_in_place(y);
                 });
             }
-            std::mem::swap(cur, next);
         }
-        let o = self.output_dim();
-        if out.shape() != (o, batch) {
-            *out = DMatrix::zeros(o, batch);
-        }
-        T::transpose(&cur[..batch * o], batch, o, out.as_mut_slice());
+        slot(n - 1)
     }
 
     /// Forward pass computed column by column (one nalgebra `gemv` per column and layer, on
@@ -1001,11 +1109,11 @@ mod tests {
         }
     }
 
-    /// The tapeless batch-major pass gives the tape's output bitwise, on every kernel, for the
-    /// DDPG shapes, an odd-sized net, the tanh and identity outputs, batches of 1, 7 and 64,
-    /// and a reused workspace (f64 falls back to `predict`).
+    /// The batch-major passes give the tape's output and input gradient bitwise, on every
+    /// kernel, for the DDPG shapes, an odd-sized net, the tanh and identity outputs, batches of
+    /// 1, 7 and 64, and a reused workspace (f64 falls back to the tape).
     #[test]
-    fn infer_into_equals_the_tape_bitwise() {
+    fn infer_and_its_input_gradient_equal_the_tape_bitwise() {
         let mut ws = InferWs::default();
         let mut out = DMatrix::zeros(0, 0);
         for &kernel in crate::gemm::available() {
@@ -1018,16 +1126,22 @@ mod tests {
                     let (mut mlp, x) = random_mlp(5, sizes, act, batch);
                     // outputs well inside tanh's curve, not only near 0
                     mlp.init_fan_in(&mut StdRng::seed_from_u64(batch as u64));
+                    let grad_out = DMatrix::<f32>::from_fn(sizes[3], batch, |i, j| {
+                        ((i + 3 * j) % 7) as f32 - 3.0
+                    });
                     crate::gemm::with_kernel(kernel, || {
-                        let tape = mlp.forward(&x);
-                        mlp.infer_into(&x, &mut out, &mut ws);
                         let bits =
                             |m: &DMatrix<f32>| m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-                        assert_eq!(
-                            bits(&out),
-                            bits(tape.output()),
-                            "{kernel:?} {sizes:?} batch {batch}"
-                        );
+                        let what = format!("{kernel:?} {sizes:?} batch {batch}");
+                        let tape = mlp.forward(&x);
+                        mlp.infer_into(&x, &mut out, &mut ws);
+                        assert_eq!(bits(&out), bits(tape.output()), "{what}");
+                        let mut bws = BackpropWs::new();
+                        let want = mlp.input_grad_ws(&tape, &grad_out, &mut bws).clone();
+                        out.fill(f32::NAN);
+                        let got = mlp.infer_input_grad(&x, &grad_out, &mut out, &mut ws);
+                        assert_eq!(bits(got), bits(&want), "dL/dx: {what}");
+                        assert_eq!(bits(&out), bits(tape.output()), "{what}");
                     });
                 }
             }
@@ -1035,8 +1149,12 @@ mod tests {
         let (mlp, x) = random_mlp(6, &[2, 8, 3], Activation::Tanh, 5);
         let (mlp, x) = (mlp.cast::<f64>(), x.cast::<f64>());
         let mut out64 = DMatrix::zeros(0, 0);
-        mlp.infer_into(&x, &mut out64, &mut InferWs::default());
+        let mut ws64 = InferWs::default();
+        mlp.infer_into(&x, &mut out64, &mut ws64);
         assert_eq!(out64, mlp.predict(&x));
+        let g = DMatrix::from_element(3, 5, 1.0);
+        let got = mlp.infer_input_grad(&x, &g, &mut out64, &mut ws64).clone();
+        assert_eq!(got, mlp.input_grad(&mlp.forward(&x), &g));
     }
 
     #[test]
