@@ -407,8 +407,10 @@ fn transposed_product(kernel: Kernel, ops: Operands<'_>, out: &mut [f32]) {
         let bt: &[f32] = if b.rs == n && b.cs == 1 {
             &b.data[..n * p]
         } else {
-            // every element is written below
-            bt.resize(n * p, 0.0);
+            // every element is written below; the buffer never shrinks (no zero-fill again)
+            if bt.len() < n * p {
+                bt.resize(n * p, 0.0);
+            }
             let bt = &mut bt[..n * p];
             if b.rs == 1 && b.cs == p {
                 transpose_with(kernel, &b.data[..p * n], p, n, bt);
@@ -425,7 +427,9 @@ fn transposed_product(kernel: Kernel, ops: Operands<'_>, out: &mut [f32]) {
         if m == 1 {
             gemm_with(kernel, n, m, p, bt, at, out);
         } else {
-            ot.resize(n * m, 0.0);
+            if ot.len() < n * m {
+                ot.resize(n * m, 0.0);
+            }
             let ot = &mut ot[..n * m];
             gemm_with(kernel, n, m, p, bt, at, ot);
             transpose_with(kernel, ot, n, m, out);

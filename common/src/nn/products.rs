@@ -51,7 +51,10 @@ pub(super) fn zeroed<T: Scalar>(buf: &mut Vec<T>, len: usize) -> &mut [T] {
 /// `buf` as `len` elements of whatever it held (for a result the caller overwrites entirely:
 /// the f32 kernels' outputs and transposes, which write every element).
 pub(super) fn sized<T: Scalar>(buf: &mut Vec<T>, len: usize) -> &mut [T] {
-    buf.resize(len, T::zero());
+    // never shrinks, so that buffers reused for several shapes are not zero-filled again
+    if buf.len() < len {
+        buf.resize(len, T::zero());
+    }
     &mut buf[..len]
 }
 
@@ -146,7 +149,7 @@ impl<T: Scalar> Scratch<T> {
                         sized(&mut s.out, n * m),
                         Epilogue::None,
                     );
-                    T::transpose(&s.out, n, m, out);
+                    T::transpose(&s.out[..n * m], n, m, out);
                 }
             } else {
                 T::fast_gemm(
@@ -212,7 +215,7 @@ impl<T: Scalar> Scratch<T> {
                 T::fast_gemm(m, n, p, a.as_slice(), b, out, ep);
             } else {
                 T::transpose(a.as_slice(), p, m, sized(&mut s.lhs, m * p));
-                T::fast_gemm(m, n, p, &s.lhs, b, out, ep);
+                T::fast_gemm(m, n, p, &s.lhs[..m * p], b, out, ep);
             }
             if let Some((act, a_l)) = after {
                 act.backprop_in_place(out, a_l);
