@@ -170,7 +170,8 @@ impl TryFrom<ReplayColumns> for ReplayBuffer {
                 r.0[TERMINATED] = d;
                 r
             })
-            .collect();
+            .collect::<Vec<Row>>();
+        advise_huge_pages(&rows);
         Ok(ReplayBuffer {
             capacity: c.capacity,
             head: c.head,
@@ -221,7 +222,11 @@ impl ReplayBuffer {
         let i = self.head;
         if self.len < self.capacity && i == self.rows.len() {
             // Grow lazily: a 1e6 buffer costs memory only as it fills.
+            let before = self.rows.capacity();
             self.rows.push(Row::of(t));
+            if self.rows.capacity() != before {
+                advise_huge_pages(&self.rows);
+            }
         } else {
             self.rows[i] = Row::of(t);
         }
@@ -295,6 +300,29 @@ impl ReplayBuffer {
             }
         }
     }
+}
+
+/// Asks the kernel to back the rows' allocation with 2 MiB pages where it can (a hint, no
+/// effect on results; `transparent_hugepage` must be `madvise` or `always`): a full 1e6 buffer
+/// spans 8,000 4 KiB pages, more than the TLB holds, so each random minibatch row would miss
+/// the TLB as well as the cache.
+fn advise_huge_pages(rows: &Vec<Row>) {
+    #[cfg(target_os = "linux")]
+    {
+        const PAGE: usize = 4096;
+        let bytes = rows.capacity() * std::mem::size_of::<Row>();
+        if bytes < 2 << 20 {
+            return;
+        }
+        let start = rows.as_ptr() as usize;
+        let aligned = start.next_multiple_of(PAGE);
+        let len = (start + bytes).saturating_sub(aligned) / PAGE * PAGE;
+        // SAFETY: the range lies inside the vector's own allocation; MADV_HUGEPAGE changes no
+        // contents and cannot fault.
+        unsafe { libc::madvise(aligned as *mut libc::c_void, len, libc::MADV_HUGEPAGE) };
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = rows;
 }
 
 /// Asks the CPU to bring `row`'s line into cache (a hint; no effect on results).
