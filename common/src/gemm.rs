@@ -205,14 +205,28 @@ impl<'a, T> Rhs<'a, T> {
 }
 
 /// One product's operands as the kernels take them: `a` (`m×p`, column-major, contiguous) and
-/// `b` (`p×n`, any strides).
-#[derive(Clone, Copy)]
-struct Operands<'a> {
-    m: usize,
-    n: usize,
-    p: usize,
-    a: &'a [f32],
-    b: Rhs<'a>,
+/// `b` (`p×n`, any strides); generic so that [`crate::nn::Scalar`]'s products name it for `f64`.
+#[derive(Debug)]
+pub struct Operands<'a, T = f32> {
+    pub m: usize,
+    pub n: usize,
+    pub p: usize,
+    pub a: &'a [T],
+    pub b: Rhs<'a, T>,
+}
+
+impl<T> Clone for Operands<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for Operands<'_, T> {}
+
+impl<'a, T> Operands<'a, T> {
+    pub fn new(m: usize, n: usize, p: usize, a: &'a [T], b: Rhs<'a, T>) -> Self {
+        Operands { m, n, p, a, b }
+    }
 }
 
 /// What happens to a finished output element before it is stored: the element-wise pass a
@@ -280,19 +294,6 @@ pub fn gemm(m: usize, n: usize, p: usize, a: &[f32], b: Rhs<'_>, out: &mut [f32]
     gemm_with(current(), m, n, p, a, b, out)
 }
 
-/// [`gemm`] followed by `ep` (fused into the kernels' stores).
-pub fn gemm_ep(
-    m: usize,
-    n: usize,
-    p: usize,
-    a: &[f32],
-    b: Rhs<'_>,
-    out: &mut [f32],
-    ep: Epilogue<'_>,
-) {
-    gemm_with_ep(current(), m, n, p, a, b, out, ep)
-}
-
 /// [`gemm`] with a chosen kernel.
 pub fn gemm_with(
     kernel: Kernel,
@@ -303,7 +304,7 @@ pub fn gemm_with(
     b: Rhs<'_>,
     out: &mut [f32],
 ) {
-    gemm_with_ep(kernel, m, n, p, a, b, out, Epilogue::None)
+    gemm_with_ep(kernel, Operands::new(m, n, p, a, b), out, Epilogue::None)
 }
 
 /// Products with fewer output rows than this (and at least this many columns and inner
@@ -317,18 +318,9 @@ thread_local! {
         const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
-/// [`gemm_ep`] with a chosen kernel.
-#[allow(clippy::too_many_arguments)]
-pub fn gemm_with_ep(
-    kernel: Kernel,
-    m: usize,
-    n: usize,
-    p: usize,
-    a: &[f32],
-    b: Rhs<'_>,
-    out: &mut [f32],
-    ep: Epilogue<'_>,
-) {
+/// `out = a · b` with a chosen kernel, followed by `ep` (fused into the kernels' stores).
+pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epilogue<'_>) {
+    let Operands { m, n, p, a, b } = ops;
     assert_eq!(a.len(), m * p, "gemm: a is not m×p");
     assert_eq!(out.len(), m * n, "gemm: out is not m×n");
     match ep {
@@ -353,11 +345,10 @@ pub fn gemm_with_ep(
         "gemm: b's view does not fit its data"
     );
     if kernel != Kernel::Portable && m < FEW_ROWS && n >= FEW_ROWS && p >= FEW_ROWS {
-        transposed_product(kernel, Operands { m, n, p, a, b }, out);
+        transposed_product(kernel, ops, out);
         ep.apply(out, m);
         return;
     }
-    let ops = Operands { m, n, p, a, b };
     match kernel {
         Kernel::Portable => {
             portable(ops, out);
@@ -526,7 +517,7 @@ mod x86 {
     macro_rules! kernel {
         ($name:ident, $tile:ident, $feature:literal, $vec:ty, $mask:ty, $lanes:literal,
          $max_r:literal, $max_c:literal, $zero:ident, $set1:ident, $fma:ident,
-         $mask_of:ident, $load:ident, $store:ident, $add:ident, $relu:ident, $gate:ident) => {
+         $mask_of:ident, $load:ident, $store:ident, $add:ident, $gate:ident) => {
             /// # Safety
             /// The CPU supports the target features; the slices have the shapes
             /// [`super::gemm_with_ep`] checks.
@@ -623,7 +614,8 @@ mod x86 {
                         }
                         for c in 0..C {
                             for r in 0..R {
-                                let v = $relu($add(acc[c][r], bv[r]));
+                                let v = $add(acc[c][r], bv[r]);
+                                let v = $gate(v, v);
                                 $store(op.add((j + c) * m + r * $lanes), masks[r], v);
                             }
                         }
@@ -632,7 +624,8 @@ mod x86 {
                         for c in 0..C {
                             let bv = $set1(*bias.as_ptr().add(j + c));
                             for r in 0..R {
-                                let v = $relu($add(acc[c][r], bv));
+                                let v = $add(acc[c][r], bv);
+                                let v = $gate(v, v);
                                 $store(op.add((j + c) * m + r * $lanes), masks[r], v);
                             }
                         }
@@ -707,14 +700,8 @@ mod x86 {
         }
     }
 
-    // The epilogues' selects, `if x > 0 { x } else { +0 }` lane by lane (an ordered compare:
-    // a NaN maps to +0, as in the scalar pass).
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn relu512(x: __m512) -> __m512 {
-        _mm512_maskz_mov_ps(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, _mm512_setzero_ps()), x)
-    }
+    // The epilogues' select, `x` where `gate > 0`, else +0, lane by lane (an ordered compare: a
+    // NaN gate maps to +0, as in the scalar pass); a ReLU is `x` gated by itself.
 
     #[inline]
     #[target_feature(enable = "avx512f")]
@@ -723,12 +710,6 @@ mod x86 {
             _mm512_cmp_ps_mask::<_CMP_GT_OQ>(gate, _mm512_setzero_ps()),
             x,
         )
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn relu256(x: __m256) -> __m256 {
-        _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(x, _mm256_setzero_ps()), x)
     }
 
     #[inline]
@@ -754,7 +735,6 @@ mod x86 {
         load512,
         store512,
         _mm512_add_ps,
-        relu512,
         gate512
     );
     // AVX2: 16 registers; 2 × 8 rows × 6 columns = 12 accumulators.
@@ -774,7 +754,6 @@ mod x86 {
         load256,
         store256,
         _mm256_add_ps,
-        relu256,
         gate256
     );
 }
@@ -911,7 +890,7 @@ mod tests {
                         (Epilogue::None, &product),
                     ] {
                         let mut out = vec![f32::NAN; m * n];
-                        gemm_with_ep(k, m, n, p, &a, view, &mut out, ep);
+                        gemm_with_ep(k, Operands::new(m, n, p, &a, view), &mut out, ep);
                         assert_eq!(bits(&out), bits(want), "{k:?} {m}x{n}x{p} {ep:?}");
                     }
                 }

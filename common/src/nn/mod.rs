@@ -16,7 +16,7 @@
 //! the product. [`Mlp::predict_colwise`] runs one `gemv` per column, so a column's result is
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
-use crate::gemm::{Epilogue, Rhs};
+use crate::gemm::{Epilogue, Operands, Rhs};
 use anyhow::{bail, ensure, Result};
 use nalgebra::{DMatrix, DVector};
 use rand::Rng;
@@ -35,16 +35,8 @@ pub trait Scalar:
     const HAS_FAST_GEMM: bool = false;
     /// `out (m×n, column-major) = a (m×p, column-major) · b`, then `ep`, through
     /// [`crate::gemm`]'s packing-free kernels.
-    fn fast_gemm(
-        m: usize,
-        n: usize,
-        p: usize,
-        a: &[Self],
-        b: Rhs<'_, Self>,
-        out: &mut [Self],
-        ep: Epilogue<'_, Self>,
-    ) {
-        let _ = (m, n, p, a, b, out, ep);
+    fn fast_gemm(ops: Operands<'_, Self>, out: &mut [Self], ep: Epilogue<'_, Self>) {
+        let _ = (ops, out, ep);
         unreachable!("fast_gemm is only called where HAS_FAST_GEMM is true")
     }
     /// `v[i] = tanh(v[i])` (`f32`: [`crate::tanh`], the same bits on every machine).
@@ -68,16 +60,8 @@ impl Scalar for f32 {
     }
     const HAS_FAST_GEMM: bool = true;
     #[inline]
-    fn fast_gemm(
-        m: usize,
-        n: usize,
-        p: usize,
-        a: &[f32],
-        b: Rhs<'_>,
-        out: &mut [f32],
-        ep: Epilogue<'_>,
-    ) {
-        crate::gemm::gemm_ep(m, n, p, a, b, out, ep);
+    fn fast_gemm(ops: Operands<'_>, out: &mut [f32], ep: Epilogue<'_>) {
+        crate::gemm::gemm_with_ep(crate::gemm::current(), ops, out, ep);
     }
     fn tanh_in_place(v: &mut [f32]) {
         crate::tanh::tanh_in_place(v);
@@ -507,21 +491,25 @@ impl<T: Scalar> Mlp<T> {
                 let below = &acts[l - 1][..batch * i];
                 match self.hidden {
                     Activation::Relu => T::fast_gemm(
-                        batch,
-                        i,
-                        o,
-                        &cur[..batch * o],
-                        w,
+                        Operands::new(batch, i, o, &cur[..batch * o], w),
                         g,
                         Epilogue::ReluGate(below),
                     ),
                     act => {
-                        T::fast_gemm(batch, i, o, &cur[..batch * o], w, g, Epilogue::None);
+                        T::fast_gemm(
+                            Operands::new(batch, i, o, &cur[..batch * o], w),
+                            g,
+                            Epilogue::None,
+                        );
                         act.backprop_in_place(g, below);
                     }
                 }
             } else {
-                T::fast_gemm(batch, i, o, &cur[..batch * o], w, g, Epilogue::None);
+                T::fast_gemm(
+                    Operands::new(batch, i, o, &cur[..batch * o], w),
+                    g,
+                    Epilogue::None,
+                );
             }
             std::mem::swap(cur, next);
         }
@@ -563,9 +551,9 @@ impl<T: Scalar> Mlp<T> {
             let act = self.act_of(l);
             if act == Activation::Relu {
                 let ep = Epilogue::ColumnBiasRelu(layer.b.as_slice());
-                T::fast_gemm(batch, o, i, src, wt, y, ep);
+                T::fast_gemm(Operands::new(batch, o, i, src, wt), y, ep);
             } else {
-                T::fast_gemm(batch, o, i, src, wt, y, Epilogue::None);
+                T::fast_gemm(Operands::new(batch, o, i, src, wt), y, Epilogue::None);
                 crate::gemm::wide(|| {
                     for (col, &b) in y.chunks_exact_mut(batch.max(1)).zip(layer.b.iter()) {
                         for v in col {

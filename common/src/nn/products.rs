@@ -103,11 +103,7 @@ pub(super) fn gemm_nn<T: Scalar>(out: &mut [T], a: &DMatrix<T>, b: &DMatrix<T>) 
     let (m, n) = (a.nrows(), b.ncols());
     if T::HAS_FAST_GEMM {
         T::fast_gemm(
-            m,
-            n,
-            p,
-            a.as_slice(),
-            Rhs::colmajor(b.as_slice(), p),
+            Operands::new(m, n, p, a.as_slice(), Rhs::colmajor(b.as_slice(), p)),
             out,
             Epilogue::None,
         );
@@ -138,14 +134,14 @@ impl<T: Scalar> Scratch<T> {
                 // a 1×n matrix and its n×1 transpose have the same storage
                 let at = Rhs::transposed(a.as_slice(), m);
                 if m == 1 {
-                    T::fast_gemm(n, m, p, b.as_slice(), at, out, Epilogue::None);
+                    T::fast_gemm(
+                        Operands::new(n, m, p, b.as_slice(), at),
+                        out,
+                        Epilogue::None,
+                    );
                 } else {
                     T::fast_gemm(
-                        n,
-                        m,
-                        p,
-                        b.as_slice(),
-                        at,
+                        Operands::new(n, m, p, b.as_slice(), at),
                         sized(&mut s.out, n * m),
                         Epilogue::None,
                     );
@@ -153,11 +149,7 @@ impl<T: Scalar> Scratch<T> {
                 }
             } else {
                 T::fast_gemm(
-                    m,
-                    n,
-                    p,
-                    a.as_slice(),
-                    Rhs::transposed(b.as_slice(), n),
+                    Operands::new(m, n, p, a.as_slice(), Rhs::transposed(b.as_slice(), n)),
                     out,
                     Epilogue::None,
                 );
@@ -212,10 +204,10 @@ impl<T: Scalar> Scratch<T> {
             // the kernels want a contiguous left operand: aᵀ (a 1×m matrix is its own transpose)
             let b = Rhs::colmajor(b.as_slice(), p);
             if p == 1 {
-                T::fast_gemm(m, n, p, a.as_slice(), b, out, ep);
+                T::fast_gemm(Operands::new(m, n, p, a.as_slice(), b), out, ep);
             } else {
                 T::transpose(a.as_slice(), p, m, sized(&mut s.lhs, m * p));
-                T::fast_gemm(m, n, p, &s.lhs[..m * p], b, out, ep);
+                T::fast_gemm(Operands::new(m, n, p, &s.lhs[..m * p], b), out, ep);
             }
             if let Some((act, a_l)) = after {
                 act.backprop_in_place(out, a_l);
@@ -270,7 +262,11 @@ pub(super) fn gemm_nn_bias_act<T: Scalar>(
         let p = inner_dim("gemm_nn", out.len(), a.shape(), b.shape());
         let (m, n) = (a.nrows(), b.ncols());
         let b = Rhs::colmajor(b.as_slice(), p);
-        T::fast_gemm(m, n, p, a.as_slice(), b, out, Epilogue::BiasRelu(bias));
+        T::fast_gemm(
+            Operands::new(m, n, p, a.as_slice(), b),
+            out,
+            Epilogue::BiasRelu(bias),
+        );
         return;
     }
     gemm_nn(out, a, b);
