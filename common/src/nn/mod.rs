@@ -13,7 +13,9 @@
 //! through nalgebra (`gemm`, `tr_mul_to`, `gemv`), which hands dynamic products with every
 //! dimension above 5 to `matrixmultiply`; transposed operands are strided views there. Below
 //! that size nalgebra's fallback needs contiguous operands (see `NALGEBRA_SMALL`). Bias, activation and activation derivative are element-wise passes over
-//! the product. [`Mlp::predict_colwise`] runs one `gemv` per column, so a column's result is
+//! the product (for a ReLU in f32, fused into the kernels' stores: [`crate::gemm::Epilogue`]).
+//! [`Mlp::infer_into`] and [`Mlp::infer_input_grad`] run f32 networks batch-major without a
+//! tape, for the passes nothing takes weight gradients of. [`Mlp::predict_colwise`] runs one `gemv` per column, so a column's result is
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
 use crate::gemm::{Epilogue, Operands, Rhs};
@@ -487,29 +489,17 @@ impl<T: Scalar> Mlp<T> {
             let (o, i) = layer.w.shape();
             let w = Rhs::colmajor(layer.w.as_slice(), o);
             let g = sized(next, batch * i);
-            if l > 0 {
-                let below = &acts[l - 1][..batch * i];
-                match self.hidden {
-                    Activation::Relu => T::fast_gemm(
-                        Operands::new(batch, i, o, &cur[..batch * o], w),
-                        g,
-                        Epilogue::ReluGate(below),
-                    ),
-                    act => {
-                        T::fast_gemm(
-                            Operands::new(batch, i, o, &cur[..batch * o], w),
-                            g,
-                            Epilogue::None,
-                        );
-                        act.backprop_in_place(g, below);
+            let ops = Operands::new(batch, i, o, &cur[..batch * o], w);
+            // below the first layer, times the hidden activation's derivative at its output
+            let below = (l > 0).then(|| &acts[l - 1][..batch * i]);
+            match (below, self.hidden) {
+                (Some(gate), Activation::Relu) => T::fast_gemm(ops, g, Epilogue::ReluGate(gate)),
+                (below, act) => {
+                    T::fast_gemm(ops, g, Epilogue::None);
+                    if let Some(a) = below {
+                        act.backprop_in_place(g, a);
                     }
                 }
-            } else {
-                T::fast_gemm(
-                    Operands::new(batch, i, o, &cur[..batch * o], w),
-                    g,
-                    Epilogue::None,
-                );
             }
             std::mem::swap(cur, next);
         }

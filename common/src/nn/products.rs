@@ -220,6 +220,7 @@ impl<T: Scalar> Scratch<T> {
         }
     }
 
+    /// The f64 (nalgebra) path of [`Scratch::gemm_tn_backprop`]'s product.
     fn gemm_tn_nalgebra(
         &mut self,
         out: &mut [T],
