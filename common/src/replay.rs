@@ -154,21 +154,12 @@ impl TryFrom<ReplayColumns> for ReplayBuffer {
                 c.terminated.len()
             ));
         }
+        let (st, ac, ns) = (&c.states, &c.actions, &c.next_states);
         let rows = (0..n)
             .map(|i| {
-                Row::of(&Transition {
-                    state: [c.states[2 * i], c.states[2 * i + 1]],
-                    action: [c.actions[2 * i], c.actions[2 * i + 1]],
-                    reward: c.rewards[i],
-                    next_state: [c.next_states[2 * i], c.next_states[2 * i + 1]],
-                    terminated: false,
-                })
-            })
-            .zip(&c.terminated)
-            .map(|(mut r, &d)| {
-                // the stored flag as it was, not re-derived
-                r.0[TERMINATED] = d;
-                r
+                let (a, b) = (2 * i, 2 * i + 1);
+                let (r, d) = (c.rewards[i], c.terminated[i]);
+                Row([st[a], st[b], ac[a], ac[b], r, ns[a], ns[b], d])
             })
             .collect::<Vec<Row>>();
         advise_huge_pages(&rows);

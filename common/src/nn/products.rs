@@ -196,10 +196,15 @@ impl<T: Scalar> Scratch<T> {
         let (ap, m) = a.shape();
         let p = inner_dim("gemm_tn", out.len(), (m, ap), b.shape());
         let n = b.ncols();
+        // a ReLU's gate is fused into the f32 kernels; any other derivative is a pass after
+        let mut after = below;
         if T::HAS_FAST_GEMM {
-            let (ep, after) = match below {
-                Some((Activation::Relu, gate)) => (Epilogue::ReluGate(gate), None),
-                other => (Epilogue::None, other),
+            let ep = match below {
+                Some((Activation::Relu, gate)) => {
+                    after = None;
+                    Epilogue::ReluGate(gate)
+                }
+                _ => Epilogue::None,
             };
             // the kernels want a contiguous left operand: aᵀ (a 1×m matrix is its own transpose)
             let b = Rhs::colmajor(b.as_slice(), p);
@@ -209,13 +214,10 @@ impl<T: Scalar> Scratch<T> {
                 T::transpose(a.as_slice(), p, m, sized(&mut s.lhs, m * p));
                 T::fast_gemm(Operands::new(m, n, p, &s.lhs[..m * p], b), out, ep);
             }
-            if let Some((act, a_l)) = after {
-                act.backprop_in_place(out, a_l);
-            }
-            return;
+        } else {
+            s.gemm_tn_nalgebra(out, a, b, m, n, p);
         }
-        s.gemm_tn_nalgebra(out, a, b, m, n, p);
-        if let Some((act, a_l)) = below {
+        if let Some((act, a_l)) = after {
             act.backprop_in_place(out, a_l);
         }
     }
