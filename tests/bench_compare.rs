@@ -46,9 +46,24 @@ fn compare_passes_unchanged_figures_and_fails_an_injected_slowdown_by_name() {
     let dir = WorkDir::new("bench-compare");
     let model = std::path::PathBuf::from(tiny_prior(&dir));
     // "Committed": one run rendered the way scripts/bench.sh writes BENCHMARKS.md.
-    let base = records(&dir, "base.tsv", &prior_bench(&model, None));
+    let unchanged = prior_bench(&model, None);
+    // Every request size reports the in-process timing repeated after the IPC one, as a ratio
+    // of the same work timed twice, and the rendered table shows it.
+    let figures: serde_json::Value = serde_json::from_str(&unchanged).unwrap();
+    for key in [
+        "b1_inprocess_repeat",
+        "b8_inprocess_repeat",
+        "b64_inprocess_repeat",
+        "inprocess_repeat_batched",
+    ] {
+        let r = figures[key].as_f64().unwrap_or_else(|| panic!("no {key}: {unchanged}"));
+        assert!(r.is_finite() && r > 0.0, "{key} = {r}");
+    }
+    assert_eq!(figures["inprocess_repeat_batched"], figures["b64_inprocess_repeat"]);
+    let base = records(&dir, "base.tsv", &unchanged);
     let committed = dir.join("BENCHMARKS.md");
     let md = ok(&run("learner", ["bench", "--report", s(&base)]));
+    assert!(md.contains("(in-process timed again: "), "{md}");
     std::fs::write(&committed, md).unwrap();
 
     // The same figures read back from the Markdown compare equal.

@@ -110,6 +110,10 @@ pub struct BatchFigures {
     pub ipc_samples_per_s: f64,
     /// Median over the rounds of (IPC / in-process) of the same round.
     pub ipc_over_inprocess: f64,
+    /// Median over the rounds of (a second in-process timing after the IPC one / the first) of
+    /// the same round: the same work timed twice, so how far this machine moves the ratio
+    /// above at that moment (1.0 on a steady machine).
+    pub inprocess_repeat: f64,
 }
 
 /// `prior bench`.
@@ -136,6 +140,10 @@ pub struct PriorFigures {
     pub ipc_p50_meets_goal: Option<bool>,
     #[serde(default)]
     pub batched_meets_goal: Option<bool>,
+    /// [`BatchFigures::inprocess_repeat`] at `batch`: `ipc_over_inprocess_batched` is not a
+    /// difference unless it lies further from 1 than this does.
+    #[serde(default)]
+    pub inprocess_repeat_batched: Option<f64>,
     /// Per request size ([`PRIOR_BATCH_SIZES`]), flattened as `b{N}_...` keys.
     #[serde(default, flatten)]
     pub sizes: SizeFigures,
@@ -151,43 +159,53 @@ pub struct SizeFigures {
     #[serde(default)]
     pub b1_ipc_over_inprocess: Option<f64>,
     #[serde(default)]
+    pub b1_inprocess_repeat: Option<f64>,
+    #[serde(default)]
     pub b8_inprocess_samples_per_s: Option<f64>,
     #[serde(default)]
     pub b8_ipc_samples_per_s: Option<f64>,
     #[serde(default)]
     pub b8_ipc_over_inprocess: Option<f64>,
     #[serde(default)]
+    pub b8_inprocess_repeat: Option<f64>,
+    #[serde(default)]
     pub b64_inprocess_samples_per_s: Option<f64>,
     #[serde(default)]
     pub b64_ipc_samples_per_s: Option<f64>,
     #[serde(default)]
     pub b64_ipc_over_inprocess: Option<f64>,
+    #[serde(default)]
+    pub b64_inprocess_repeat: Option<f64>,
 }
 
 impl SizeFigures {
     /// Sets the figures of one size of [`PRIOR_BATCH_SIZES`] (others are ignored).
     pub fn set(&mut self, f: &BatchFigures) {
-        let (a, b, c) = match f.batch {
+        let (a, b, c, d) = match f.batch {
             1 => (
                 &mut self.b1_inprocess_samples_per_s,
                 &mut self.b1_ipc_samples_per_s,
                 &mut self.b1_ipc_over_inprocess,
+                &mut self.b1_inprocess_repeat,
             ),
             8 => (
                 &mut self.b8_inprocess_samples_per_s,
                 &mut self.b8_ipc_samples_per_s,
                 &mut self.b8_ipc_over_inprocess,
+                &mut self.b8_inprocess_repeat,
             ),
             64 => (
                 &mut self.b64_inprocess_samples_per_s,
                 &mut self.b64_ipc_samples_per_s,
                 &mut self.b64_ipc_over_inprocess,
+                &mut self.b64_inprocess_repeat,
             ),
             _ => return,
         };
         *a = Some(f.inprocess_samples_per_s);
         *b = Some(f.ipc_samples_per_s);
         *c = Some(f.ipc_over_inprocess);
+        *d = Some(f.inprocess_repeat);
     }
 }
 
@@ -488,9 +506,11 @@ mod tests {
             inprocess_samples_per_s: 1.0,
             ipc_samples_per_s: 2.0,
             ipc_over_inprocess: 2.0,
+            inprocess_repeat: 0.98,
         });
         let v = serde_json::to_value(&f).unwrap();
         assert_eq!(v["b8_ipc_samples_per_s"], 2.0);
+        assert_eq!(v["b8_inprocess_repeat"], 0.98);
         let back: PriorFigures = serde_json::from_value(v).unwrap();
         assert_eq!(back, f);
         // the figures committed before the per-size keys existed

@@ -3,7 +3,8 @@
 //! one-state round trips, and batched throughput at `--batch` states per request and at the
 //! actor's request sizes with 1, 8 and 64 environment copies, in-process
 //! (`PriorModel::sample_batch`, the server's work alone, timed on the server's core) against IPC
-//! in the same rounds. The server is this binary, spawned as `prior serve` on a fleet of its
+//! in the same rounds, and the in-process timing repeated after the IPC one (how far the
+//! machine alone moves the ratio: `inprocess_repeat`). The server is this binary, spawned as `prior serve` on a fleet of its
 //! own, stopped with SIGTERM and purged at the end. The last stdout line is one JSON object of the figures
 //! ([`common::bench::PriorFigures`]). `MDNP_BENCH_SLOWDOWN=F` stretches every timed section F
 //! times (tests of `learner bench --compare`).
@@ -123,6 +124,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         ipc_roundtrip_us_p99: Some(ipc_p99),
         ipc_batched_samples_per_s: head.ipc_samples_per_s,
         ipc_over_inprocess_batched: Some(head.ipc_over_inprocess),
+        inprocess_repeat_batched: Some(head.inprocess_repeat),
         batch: args.batch as f64,
         components: Some(model.mdn.components as f64),
         ipc_over_inprocess_p50: Some(ipc_p50 / inproc_p50),
@@ -138,8 +140,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         .iter()
         .map(|f| {
             format!(
-                "{} states/request: {:.0} samples/s over IPC, {:.0} in-process ({:.2}x)",
-                f.batch, f.ipc_samples_per_s, f.inprocess_samples_per_s, f.ipc_over_inprocess
+                "{} states/request: {:.0} samples/s over IPC, {:.0} in-process ({:.2}x; in-process again {:.2}x)",
+                f.batch,
+                f.ipc_samples_per_s,
+                f.inprocess_samples_per_s,
+                f.ipc_over_inprocess,
+                f.inprocess_repeat
             )
         })
         .collect();
@@ -154,8 +160,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
 }
 
 /// One-state round trips (each timed), then for each request size `rounds` rounds of an
-/// in-process batched timing followed by the same requests over IPC: the two figures of a round
-/// share the machine's load at that moment, and the medians over rounds are reported.
+/// in-process batched timing followed by the same requests over IPC and the in-process timing
+/// again: the figures of a round share the machine's load at that moment, and the medians over
+/// rounds are reported.
 fn measure_ipc(
     node: &iceoryx2::node::Node<ipc::Ipc>,
     fleet: &str,
@@ -244,8 +251,10 @@ fn request<'p>(
 }
 
 /// For each request size, `rounds` rounds of an in-process batched timing (on the server's
-/// CPU, when `placement` = (client CPU, server CPU) is given) followed by the same requests
-/// over IPC (from the client's CPU). Returns the figures and how many requests went unanswered.
+/// CPU, when `placement` = (client CPU, server CPU) is given), then as many requests over IPC
+/// (from the client's CPU), then the first timing's work once more in-process: the IPC ratio
+/// compares the first two, and the third over the first says how far the machine alone moves
+/// such a ratio at that moment. Returns the figures and how many requests went unanswered.
 fn measure_batched(
     client: &mut PriorClient,
     model: &PriorModel,
@@ -266,18 +275,24 @@ fn measure_batched(
         // as many samples per size, at least 200 requests
         let reps = (total / b / args.rounds).max(200 / args.rounds).max(1);
         let mut seeds = vec![0u64; b];
-        let (mut inproc, mut over_ipc, mut ratio) = (Vec::new(), Vec::new(), Vec::new());
-        for round in 0..args.rounds {
+        let (mut inproc, mut over_ipc, mut ratio, mut repeat) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        // The round's in-process timing (on the server's CPU): `model.sample_batch` on the
+        // requests of seed stream 2, in samples per second.
+        let inprocess = |round: usize, seeds: &mut [u64]| -> Result<f64> {
             if let Some((_, server_cpu)) = placement {
                 bench::pin_to_cpu(0, server_cpu)?;
             }
             let t = Instant::now();
             for r in 0..reps {
-                let states = request(pool, b, r, 2, (round * reps + r) as u64, &mut seeds);
-                std::hint::black_box(model.sample_batch(states, &seeds));
+                let states = request(pool, b, r, 2, (round * reps + r) as u64, seeds);
+                std::hint::black_box(model.sample_batch(states, seeds));
             }
             bench::stretch(t, slow);
-            let a = (reps * b) as f64 / t.elapsed().as_secs_f64();
+            Ok((reps * b) as f64 / t.elapsed().as_secs_f64())
+        };
+        for round in 0..args.rounds {
+            let a = inprocess(round, &mut seeds)?;
             if let Some((client_cpu, _)) = placement {
                 bench::pin_to_cpu(0, client_cpu)?;
             }
@@ -290,15 +305,19 @@ fn measure_batched(
             }
             bench::stretch(t, slow);
             let c = (reps * b) as f64 / t.elapsed().as_secs_f64();
+            // the same in-process work again: the ratio's noise at this moment
+            let again = inprocess(round, &mut seeds)?;
             inproc.push(a);
             over_ipc.push(c);
             ratio.push(c / a);
+            repeat.push(again / a);
         }
         out.push(BatchFigures {
             batch: b,
             inprocess_samples_per_s: bench::median(&inproc),
             ipc_samples_per_s: bench::median(&over_ipc),
             ipc_over_inprocess: bench::median(&ratio),
+            inprocess_repeat: bench::median(&repeat),
         });
     }
     Ok((out, unanswered))

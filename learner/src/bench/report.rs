@@ -210,11 +210,12 @@ pub fn render(path: &Path, scaling: Option<&Path>) -> Result<String> {
         }
         writeln!(
             md,
-            "| prior samples/s at {b} state(s) per request: over IPC / in-process | {} / {} | IPC >= {} x in-process (same rounds) | {}x | {} |",
+            "| prior samples/s at {b} state(s) per request: over IPC / in-process | {} / {} | IPC >= {} x in-process (same rounds) | {}x (in-process timed again: {}x) | {} |",
             fmt(ipc),
             fmt(num(prior, &format!("b{b}_inprocess_samples_per_s"))),
             fmt(GOAL_IPC_OVER_INPROCESS),
             fmt(ratio),
+            fmt(num(prior, &format!("b{b}_inprocess_repeat"))),
             verdict(ratio >= GOAL_IPC_OVER_INPROCESS, ratio)
         )?;
     }
