@@ -164,7 +164,9 @@ mod tests {
         let line = one_line(&e);
         assert_eq!(line.lines().count(), 1, "{line}");
         assert!(
-            line.starts_with("error: ") && line.contains("--lr <LR>") && line.contains("--out <OUT>"),
+            line.starts_with("error: ")
+                && line.contains("--lr <LR>")
+                && line.contains("--out <OUT>"),
             "{line}"
         );
     }

@@ -1,0 +1,66 @@
+//! Bad input to the binaries, end to end: each case is refused with exit 1 and exactly one
+//! `error: ...` line naming the flag or file and what to give instead (no panic, no endless
+//! loop, no allocation abort, no empty or wrong output accepted in silence).
+
+mod support;
+
+use std::process::Output;
+use support::{fails, ok, run_line, s, WorkDir};
+
+/// The one stderr line of a run refused cleanly (exit 1, no panic); it must hold every
+/// `needle`.
+fn one_error(out: &Output, needles: &[&str]) -> String {
+    let err = fails(out);
+    let lines: Vec<&str> = err.trim().lines().collect();
+    assert_eq!(lines.len(), 1, "expected one error line:\n{err}");
+    assert!(lines[0].starts_with("error: "), "{err}");
+    for n in needles {
+        assert!(lines[0].contains(n), "no {n:?} in: {err}");
+    }
+    lines[0].to_string()
+}
+
+/// `prior collect` of `pairs` cross pairs into `dir/cross.csv`.
+fn cross_data(dir: &WorkDir, pairs: usize) -> String {
+    let csv = dir.join("cross.csv");
+    ok(&run_line(
+        "prior",
+        &format!(
+            "collect --domain cross --out {} --pairs {pairs} --seed 1",
+            s(&csv)
+        ),
+    ));
+    s(&csv).to_string()
+}
+
+#[test]
+fn a_missing_required_flag_and_a_negative_value_are_named() {
+    let dir = WorkDir::new("badflags");
+    let csv = cross_data(&dir, 200);
+    // Was "the following required arguments were not provided: (see --help)", names dropped.
+    one_error(
+        &run_line("prior", &format!("train --data {csv}")),
+        &[
+            "--domain <DOMAIN>",
+            "--components <COMPONENTS>",
+            "--out <OUT>",
+        ],
+    );
+    one_error(&run_line("actor", "--id 1"), &["--fleet <FLEET>"]);
+    // Was "unexpected argument '-1' found", the flag unnamed.
+    let out = s(&dir.join("m.bin")).to_string();
+    one_error(
+        &run_line(
+            "prior",
+            &format!("train --data {csv} --domain cross --components 2 --out {out} --lr -1"),
+        ),
+        &["--lr -1 must be positive"],
+    );
+    one_error(
+        &run_line(
+            "prior",
+            &format!("train --data {csv} --domain cross --components -1 --out {out}"),
+        ),
+        &["'-1'", "--components"],
+    );
+}
