@@ -64,3 +64,29 @@ fn a_missing_required_flag_and_a_negative_value_are_named() {
         &["'-1'", "--components"],
     );
 }
+
+#[test]
+fn training_refuses_a_nan_or_negative_min_lr_and_a_negative_init_sd() {
+    let dir = WorkDir::new("badtrainflags");
+    let csv = cross_data(&dir, 400);
+    let model = dir.join("m.bin");
+    for (flag, needle) in [
+        // Were accepted: NaN never stops, -1 is no rate.
+        ("--min-lr nan", "--min-lr NaN"),
+        ("--min-lr=-1", "--min-lr -1"),
+        // Was taken as 0 (as drawn) in silence.
+        ("--init-sd=-1", "--init-sd -1"),
+    ] {
+        one_error(
+            &run_line(
+                "prior",
+                &format!(
+                    "train --data {csv} --domain cross --components 2 --epochs 1 --out {} {flag}",
+                    s(&model)
+                ),
+            ),
+            &[needle],
+        );
+    }
+    assert!(!model.exists());
+}

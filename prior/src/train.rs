@@ -56,7 +56,7 @@ fn push_nll_rows(log: &mut String, prefix: &str, rep: &FitReport) {
 }
 
 /// Refuse data whose states are not in the domain's free region (wrong `--domain`).
-fn check_states(data: &ExpertData, domain: &Domain, path: &Path) -> Result<()> {
+pub(crate) fn check_states(data: &ExpertData, domain: &Domain, path: &Path) -> Result<()> {
     for (i, s) in data.states.iter().enumerate() {
         let (q, _) = domain.project(*s);
         if (q[0] - s[0]).hypot(q[1] - s[1]) > 1e-6 {
@@ -303,10 +303,22 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     if !(a.min_delta >= 0.0 && a.min_delta.is_finite()) {
         bail!("--min-delta {} must be a non-negative number", a.min_delta);
     }
+    if !(a.min_lr >= 0.0 && a.min_lr.is_finite()) {
+        bail!(
+            "--min-lr {} must be a non-negative number (0: never stop on the rate)",
+            a.min_lr
+        );
+    }
     if !(a.init_shrink >= 0.0 && a.init_shrink.is_finite() && a.init_sd.is_finite()) {
         bail!(
             "--init-shrink {} must be non-negative and --init-sd {} finite",
             a.init_shrink,
+            a.init_sd
+        );
+    }
+    if a.init_sd < 0.0 {
+        bail!(
+            "--init-sd {} must be non-negative (a standard deviation; 0: as drawn)",
             a.init_sd
         );
     }
