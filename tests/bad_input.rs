@@ -90,3 +90,85 @@ fn training_refuses_a_nan_or_negative_min_lr_and_a_negative_init_sd() {
     }
     assert!(!model.exists());
 }
+
+#[test]
+fn planner_flags_that_cannot_plan_are_refused_before_planning() {
+    let dir = WorkDir::new("badplanner");
+    let out = s(&dir.join("x.csv")).to_string();
+    let collect = |flags: &str| {
+        run_line(
+            "prior",
+            &format!("collect --domain pothole --out {out} {flags}"),
+        )
+    };
+    for (flags, needles) in [
+        // Was a panic in the escape point's clamp.
+        (
+            "--source cover --margin 1000 --pairs 10",
+            &["--margin 1000", "less than 25"][..],
+        ),
+        // Were accepted by cover (only the planner source checked them).
+        (
+            "--source cover --resolution 0 --pairs 10",
+            &["--resolution 0", "positive"][..],
+        ),
+        (
+            "--source cover --resolution nan --pairs 10",
+            &["--resolution NaN"][..],
+        ),
+        (
+            "--source cover --margin -5 --pairs 10",
+            &["--margin -5", "non-negative"][..],
+        ),
+        // Was an allocation abort (a grid of 5e7 x 5e7 nodes).
+        (
+            "--resolution 1e-6 --pairs 10",
+            &["--resolution", "at least 0.0125"][..],
+        ),
+        // Was an endless loop: no clear node, every task refused.
+        (
+            "--margin 20 --pairs 10",
+            &["--margin 20", "no point", "lower --margin"][..],
+        ),
+        // Some clear nodes, but no task can be planned: was an endless loop too.
+        (
+            "--margin 8 --pairs 10",
+            &["refused each of the first 1000", "lower --margin"][..],
+        ),
+        // Zero counts: were "no expert pairs were collected" or silently 1.
+        ("--pairs 0", &["--pairs must be at least 1"][..]),
+        (
+            "--max-tasks 0 --pairs 10",
+            &["--max-tasks must be at least 1"][..],
+        ),
+        (
+            "--source ddpg --tasks 1 --seeds 1 --episodes 2 --jobs 0 --pairs 10",
+            &["--jobs"][..],
+        ),
+    ] {
+        one_error(&collect(flags), needles);
+    }
+    assert!(!dir.join("x.csv").exists());
+}
+
+#[test]
+fn dagger_refuses_base_data_of_another_domain() {
+    let dir = WorkDir::new("baddagger");
+    let cross = cross_data(&dir, 200);
+    // (in a folder of its own: the helper writes its data as cross.csv)
+    let prior_dir = WorkDir::new("baddagger-prior");
+    let pothole = support::tiny_prior_for(&prior_dir, "pothole");
+    let out = dir.join("dagger.csv");
+    // Was accepted: cross states appended to pothole data without a word.
+    one_error(
+        &run_line(
+            "prior",
+            &format!(
+                "collect --domain pothole --source dagger --prior {pothole} --base {cross} --out {} --pairs 10 --dagger-tasks 1 --episodes 1",
+                s(&out)
+            ),
+        ),
+        &["cross.csv", "outside the pothole domain"],
+    );
+    assert!(!out.exists());
+}

@@ -97,6 +97,24 @@ pub struct PlannerStats {
     pub refused: usize,
 }
 
+/// The planner refuses this many random tasks in a row from the start, none kept, and the
+/// collection gives up rather than loop for ever.
+pub const MAX_TASKS_WITHOUT_A_PLAN: usize = 1000;
+
+/// The planner of `cfg` over `domain`, refused when no grid node keeps the clearance.
+fn clear_planner(domain: &Domain, cfg: PlannerConfig) -> Result<Planner> {
+    cfg.check(domain)?;
+    let planner = Planner::new(domain, cfg);
+    if !planner.has_clear_node() {
+        bail!(
+            "--margin {} leaves no point of the {} domain clear of its walls and inflated potholes: no task can be planned; lower --margin (default 0.5)",
+            cfg.margin,
+            domain.name()
+        );
+    }
+    Ok(planner)
+}
+
 /// The planner expert on random tasks until at least `pairs` pairs (or `max_tasks` tasks).
 pub fn planner_pothole(
     domain: &Domain,
@@ -107,7 +125,7 @@ pub fn planner_pothole(
     progress: &indicatif::ProgressBar,
 ) -> Result<(ExpertData, PlannerStats)> {
     pothole_only(domain, "--source planner plans around potholes")?;
-    let planner = Planner::new(domain, cfg);
+    let planner = clear_planner(domain, cfg)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut data = ExpertData::default();
     let mut stats = PlannerStats::default();
@@ -125,6 +143,14 @@ pub fn planner_pothole(
                 progress.set_position(data.len().min(pairs) as u64);
             }
             _ => stats.refused += 1,
+        }
+        if stats.kept == 0 && stats.tasks >= MAX_TASKS_WITHOUT_A_PLAN {
+            bail!(
+                "the planner refused each of the first {} random tasks (no safe path with --margin {} and --resolution {}): no data; lower --margin (default 0.5)",
+                stats.tasks,
+                cfg.margin,
+                cfg.resolution
+            );
         }
     }
     progress.finish_and_clear();
@@ -378,7 +404,7 @@ pub fn cover(
         }
         return Ok((data, stats));
     }
-    let planner = Planner::new(domain, cfg);
+    let planner = clear_planner(domain, cfg)?;
     while data.len() < pairs {
         let start = cover_start(domain, &mut rng);
         let goal = cover_goal(domain, start, &mut rng);
@@ -500,7 +526,10 @@ pub fn dagger(
         .choose_multiple(&mut rng, pairs.min(visited.len()))
         .copied()
         .collect();
-    let planner = (domain.kind == Kind::Pothole).then(|| Planner::new(domain, cfg));
+    let planner = match domain.kind {
+        Kind::Pothole => Some(clear_planner(domain, cfg)?),
+        Kind::Cross => None,
+    };
     let mut data = base;
     for (r, s) in chosen {
         let g = cover_goal(domain, s, &mut rng);

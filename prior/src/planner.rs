@@ -32,6 +32,43 @@ pub struct PlannerConfig {
     pub margin: f64,
 }
 
+/// The most grid nodes per axis [`PlannerConfig::check`] lets a `--resolution` ask for (the
+/// defaults give 201 over pothole's box of 50): beyond it the grid and the A* arrays outgrow
+/// memory.
+pub const MAX_GRID_NODES_PER_AXIS: usize = 4001;
+
+impl PlannerConfig {
+    /// Refuses a margin or a resolution the planner cannot work with in `domain`: not finite,
+    /// a negative margin or one that leaves no room between the walls, a resolution that is not
+    /// positive or makes the grid too fine to hold (`--margin`, `--resolution` are the flags).
+    pub fn check(&self, domain: &Domain) -> anyhow::Result<()> {
+        let (m, r) = (self.margin, self.resolution);
+        let size = domain.hi - domain.lo;
+        anyhow::ensure!(
+            m.is_finite() && m >= 0.0,
+            "--margin {m} must be a non-negative number (default 0.5)"
+        );
+        anyhow::ensure!(
+            2.0 * m < size,
+            "--margin {m} keeps no room between the walls of the {} domain's box of {size}; give less than {} (default 0.5)",
+            domain.name(),
+            size / 2.0
+        );
+        anyhow::ensure!(
+            r.is_finite() && r > 0.0,
+            "--resolution {r} must be a positive number (default 0.25)"
+        );
+        let finest = size / (MAX_GRID_NODES_PER_AXIS - 1) as f64;
+        anyhow::ensure!(
+            r >= finest,
+            "--resolution {r} makes a grid of {:.0} nodes per axis over the {} domain's box; give at least {finest} (default 0.25)",
+            size / r + 1.0,
+            domain.name()
+        );
+        Ok(())
+    }
+}
+
 impl Default for PlannerConfig {
     fn default() -> Self {
         PlannerConfig {
@@ -96,6 +133,12 @@ impl Planner {
             }
         }
         p
+    }
+
+    /// Whether any grid node keeps the clearance (a margin as wide as the free space leaves
+    /// none, and then no task can be planned).
+    pub fn has_clear_node(&self) -> bool {
+        self.free.iter().any(|&f| f)
     }
 
     fn point(&self, i: usize, j: usize) -> Point {

@@ -105,6 +105,16 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         Kind::Cross => Source::Scripted,
         Kind::Pothole => Source::Planner,
     });
+    if pairs == Some(0) {
+        bail!("--pairs must be at least 1 (or leave it out for the source's default)");
+    }
+    if max_tasks == Some(0) {
+        bail!("--max-tasks must be at least 1 (or leave it out to plan until --pairs)");
+    }
+    let cfg = planner::PlannerConfig { resolution, margin };
+    if matches!(source, Source::Planner | Source::Cover | Source::Dagger) {
+        cfg.check(&domain)?;
+    }
     let t0 = Instant::now();
     let mut facts = serde_json::json!({
         "domain": domain.name(),
@@ -116,14 +126,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
             collect::goal_scripted_cross(&domain, pairs.unwrap_or(20_000), seed)?
         }
         Source::Planner => {
-            if !(margin >= 0.0 && margin.is_finite()) {
-                bail!("--margin {margin} must be a non-negative number");
-            }
-            if !(resolution > 0.0 && resolution.is_finite()) {
-                bail!("--resolution {resolution} must be positive");
-            }
             let target = pairs.unwrap_or(25_000);
-            let cfg = planner::PlannerConfig { resolution, margin };
             let bar = progress_bar(target as u64, "planning");
             let (data, stats) =
                 collect::planner_pothole(&domain, target, max_tasks, cfg, seed, &bar)?;
@@ -134,6 +137,9 @@ pub fn run(args: &CollectArgs) -> Result<()> {
             data
         }
         Source::Ddpg => {
+            if tasks == 0 || seeds == 0 || episodes == 0 || jobs == Some(0) {
+                bail!("--tasks, --seeds, --episodes and --jobs must be at least 1");
+            }
             let jobs = jobs.unwrap_or_else(|| {
                 std::thread::available_parallelism()
                     .map(|n| n.get())
@@ -161,7 +167,6 @@ pub fn run(args: &CollectArgs) -> Result<()> {
                 Kind::Cross => 20_000,
                 Kind::Pothole => 25_000,
             });
-            let cfg = planner::PlannerConfig { resolution, margin };
             let (data, stats) = collect::cover(&domain, target, cfg, seed)?;
             println!(
                     "cover: {} starts, {} safe trajectories kept, {} refused (no path or a one-step-unsafe step)",
@@ -176,8 +181,8 @@ pub fn run(args: &CollectArgs) -> Result<()> {
             let model = common::prior_model::PriorModel::load_for(&prior, &domain, false)
                 .with_context(|| format!("loading the prior {}", prior.display()))?;
             let base_data = ExpertData::read_csv(&base)?;
+            crate::train::check_states(&base_data, &domain, &base)?;
             let n_base = base_data.len();
-            let cfg = planner::PlannerConfig { resolution, margin };
             let target = pairs.unwrap_or(10_000);
             anyhow::ensure!(
                 dagger_tasks > 0 && episodes > 0,
