@@ -172,3 +172,106 @@ fn dagger_refuses_base_data_of_another_domain() {
     );
     assert!(!out.exists());
 }
+
+#[test]
+fn zero_counts_and_states_outside_the_domain_are_refused_by_sample_evaluate_and_plot() {
+    let dir = WorkDir::new("badquery");
+    let model = support::tiny_prior(&dir);
+    let png = s(&dir.join("x.png")).to_string();
+    let states = dir.join("far.csv");
+    std::fs::write(&states, "sx,sy\n10,28\n1000,1000\n").unwrap();
+    let far = s(&states).to_string();
+    for (args, needles) in [
+        // Were exit 0 with nothing but a header (sample), empty rollouts (evaluate), an empty
+        // figure (plot) or --grid 0 silently taken as 1.
+        (
+            format!("sample --model {model} --state 10,28 --n 0"),
+            &["--n"][..],
+        ),
+        (
+            format!("evaluate --model {model} --episodes 0"),
+            &["--episodes"][..],
+        ),
+        (
+            format!("evaluate --model {model} --episodes 1 --n 0"),
+            &["--n"][..],
+        ),
+        (
+            format!("plot --model {model} --what samples --n 0 --out {png}"),
+            &["--n"][..],
+        ),
+        (
+            format!("plot --model {model} --what samples --grid 0 --out {png}"),
+            &["--grid"][..],
+        ),
+        // Were answered from outside the free region (the network extrapolating).
+        (
+            format!("sample --model {model} --state 1000,1000"),
+            &["--state", "(1000, 1000)", "outside the cross domain"][..],
+        ),
+        (
+            format!("sample --model {model} --states {far}"),
+            &["far.csv", "(1000, 1000)"][..],
+        ),
+        (
+            format!("sample --model {model} --state 10,10"),
+            &["(10, 10)", "free region"][..],
+        ),
+        (
+            format!("evaluate --model {model} --episodes 1 --n 10 --state 1000,1000"),
+            &["--state", "(1000, 1000)"][..],
+        ),
+        (
+            format!("plot --model {model} --what density --state 1000,1000 --out {png}"),
+            &["--state", "(1000, 1000)"][..],
+        ),
+    ] {
+        one_error(&run_line("prior", &args), needles);
+    }
+    assert!(!dir.join("x.png").exists());
+}
+
+#[test]
+fn plotting_data_refuses_no_arrows_and_data_of_another_domain() {
+    let dir = WorkDir::new("badplotdata");
+    let csv = cross_data(&dir, 400);
+    let png = dir.join("x.png");
+    one_error(
+        &run_line(
+            "prior",
+            &format!(
+                "plot --data {csv} --domain cross --max-arrows 0 --out {}",
+                s(&png)
+            ),
+        ),
+        &["--max-arrows"],
+    );
+    // Was drawn: cross's arms over pothole's box, without a word.
+    one_error(
+        &run_line(
+            "prior",
+            &format!("plot --data {csv} --domain pothole --out {}", s(&png)),
+        ),
+        &["cross.csv", "outside the pothole domain"],
+    );
+    assert!(!png.exists());
+}
+
+#[test]
+fn sample_streams_its_rows_in_batches_with_the_same_samples() {
+    let dir = WorkDir::new("samplechunks");
+    let model = support::tiny_prior(&dir);
+    let rows = |n: usize| {
+        ok(&run_line(
+            "prior",
+            &format!("sample --model {model} --state 10,28 --state 28,40 --n {n} --seed 3"),
+        ))
+    };
+    let (big, small) = (rows(5000), rows(4096));
+    let big: Vec<&str> = big.lines().collect();
+    assert_eq!(big.len(), 1 + 2 * 5000);
+    // The first state's first 4096 samples are one batch either way.
+    let small: Vec<&str> = small.lines().collect();
+    assert_eq!(big[..1 + 4096], small[..1 + 4096]);
+    assert!(big[1 + 5000].starts_with("28,40,"), "{}", big[1 + 5000]);
+}

@@ -77,13 +77,17 @@ pub fn run(args: &EvaluateArgs) -> Result<()> {
         println!("{}", serde_json::json!({ "cells": cells }));
         return Ok(());
     }
+    if n == 0 || episodes == 0 {
+        bail!("--n (samples per state) and --episodes (rollouts per policy) must be at least 1");
+    }
+    check_states_in(&domain, &states, "--state")?;
     let states = if states.is_empty() {
         default_states(&domain)
     } else {
         states
     };
-    let modes = evaluate::modes(&m, &states, n.max(1), seed);
-    let recovery = evaluate::mode_recovery(&m, &domain, n.max(1), seed);
+    let modes = evaluate::modes(&m, &states, n, seed);
+    let recovery = evaluate::mode_recovery(&m, &domain, n, seed);
     if !recovery.is_empty() {
         println!(
             "mode recovery ({n} samples per state; fraction within {} of each expected mode):",

@@ -86,7 +86,11 @@ pub fn run(args: &PlotArgs) -> Result<()> {
             let path = data.context("--what data needs --data data.csv")?;
             let domain = domain
                 .context("--what data needs --domain (the data's domain, drawn as background)")?;
+            if max_arrows == 0 {
+                bail!("--max-arrows must be at least 1");
+            }
             let d = ExpertData::read_csv(&path)?;
+            crate::train::check_states(&d, &domain, &path)?;
             plot::plot_data(&domain, &d.states, &d.actions, max_arrows, seed, &out)?;
         }
         What::Samples | What::Density | What::SafetyMap => {
@@ -121,7 +125,10 @@ pub fn run(args: &PlotArgs) -> Result<()> {
                 plot::plot_safety_map(d, &cells, cell, &title, &out)?;
             } else if what == What::Samples {
                 let (grid, n) = (grid.unwrap_or(18), n.unwrap_or(3));
-                let grid_states = plot::grid_states(&m.domain, grid.max(1));
+                if grid == 0 || n == 0 {
+                    bail!("--grid and --n must be at least 1");
+                }
+                let grid_states = plot::grid_states(&m.domain, grid);
                 let mut pairs = Vec::new();
                 for (i, st) in grid_states.iter().enumerate() {
                     let seeds: Vec<u64> = (0..n as u64)
@@ -138,6 +145,7 @@ pub fn run(args: &PlotArgs) -> Result<()> {
                 );
                 plot::plot_samples(&m.domain, &pairs, &title, &out)?;
             } else {
+                check_states_in(&m.domain, &states, "--state")?;
                 let states = if states.is_empty() {
                     default_states(&m.domain)
                 } else {

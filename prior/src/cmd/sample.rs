@@ -1,7 +1,7 @@
 //! Sample actions from a trained prior: CSV sx,sy,ax,ay on stdout, N rows per state.
 
 use crate::cli::*;
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use common::domain::{Domain, Point};
 use common::prior_model::derive_seed;
 use std::path::PathBuf;
@@ -32,30 +32,38 @@ pub struct SampleArgs {
     pub allow_domain_mismatch: bool,
 }
 
+/// States sampled in one batch: the output streams, so `--n` is not bounded by memory.
+const CHUNK: usize = 4096;
+
 pub fn run(args: &SampleArgs) -> Result<()> {
+    if args.n == 0 {
+        bail!("--n must be at least 1 (samples per state)");
+    }
     let m = load_model(
         &args.model,
         args.domain.as_ref(),
         args.allow_domain_mismatch,
     )?;
-    let states = match &args.states {
-        Some(path) => read_states(path)?,
-        None => args.state.clone(),
+    let (states, what) = match &args.states {
+        Some(path) => (read_states(path)?, path.display().to_string()),
+        None => (args.state.clone(), "--state".to_string()),
     };
+    check_states_in(args.domain.as_ref().unwrap_or(&m.domain), &states, &what)?;
     let (n, seed) = (args.n, args.seed);
-    let mut out = String::from("sx,sy,ax,ay\n");
+    use std::io::Write;
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    let write_err = "writing samples to stdout";
+    out.write_all(b"sx,sy,ax,ay\n").context(write_err)?;
     for (i, st) in states.iter().enumerate() {
-        let seeds: Vec<u64> = (0..n as u64)
-            .map(|j| derive_seed(seed, i as u64, j))
-            .collect();
-        for a in m.sample_batch(&vec![*st; n], &seeds) {
-            out.push_str(&format!("{},{},{},{}\n", st[0], st[1], a[0], a[1]));
+        for first in (0..n).step_by(CHUNK) {
+            let seeds: Vec<u64> = (first..n.min(first + CHUNK))
+                .map(|j| derive_seed(seed, i as u64, j as u64))
+                .collect();
+            for a in m.sample_batch(&vec![*st; seeds.len()], &seeds) {
+                writeln!(out, "{},{},{},{}", st[0], st[1], a[0], a[1]).context(write_err)?;
+            }
         }
     }
-    use std::io::Write;
-    std::io::stdout()
-        .lock()
-        .write_all(out.as_bytes())
-        .context("writing samples to stdout")?;
+    out.flush().context(write_err)?;
     Ok(())
 }
