@@ -275,3 +275,20 @@ fn sample_streams_its_rows_in_batches_with_the_same_samples() {
     assert_eq!(big[..1 + 4096], small[..1 + 4096]);
     assert!(big[1 + 5000].starts_with("28,40,"), "{}", big[1 + 5000]);
 }
+
+#[test]
+fn a_minibatch_larger_than_the_replay_buffer_is_refused() {
+    let dir = WorkDir::new("badbatch");
+    // Was exit 0 with 0 updates: the buffer never holds a minibatch.
+    one_error(
+        &run_line(
+            "learner",
+            &format!(
+                "--solo --episodes 2 --batch 64 --replay-capacity 10 --out {}",
+                s(&dir.join("run"))
+            ),
+        ),
+        &["--batch 64", "--replay-capacity 10"],
+    );
+    assert!(!dir.join("run").exists());
+}

@@ -121,6 +121,12 @@ impl RunArgs {
             "--replay-capacity must be at least 1"
         );
         anyhow::ensure!(
+            self.batch <= self.replay_capacity,
+            "--batch {} is larger than --replay-capacity {}: the buffer could never fill a minibatch and the run would never train; give a smaller --batch or a larger --replay-capacity",
+            self.batch,
+            self.replay_capacity
+        );
+        anyhow::ensure!(
             self.updates_per_step.is_finite() && self.updates_per_step >= 0.0,
             "--updates-per-step must be a non-negative number"
         );
