@@ -292,3 +292,38 @@ fn a_minibatch_larger_than_the_replay_buffer_is_refused() {
     );
     assert!(!dir.join("run").exists());
 }
+
+#[test]
+fn report_refuses_a_nan_in_episodes_csv_and_a_missing_experts_folder() {
+    let dir = WorkDir::new("badreport");
+    let run = dir.join("run");
+    ok(&run_line(
+        "learner",
+        &format!("--solo --episodes 2 --out {}", s(&run)),
+    ));
+    let out = s(&dir.join("report")).to_string();
+    // Was exit 0: a folder that does not exist given as --experts.
+    one_error(
+        &run_line(
+            "learner",
+            &format!(
+                "report --runs {} --out {out} --experts {}",
+                s(&run),
+                s(&dir.join("nowhere"))
+            ),
+        ),
+        &["--experts", "nowhere", "not a folder"],
+    );
+    // Was exit 0 with the NaN drawn into the return figure.
+    let csv = run.join("episodes.csv");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let mut cells: Vec<&str> = lines[1].split(',').collect();
+    cells[2] = "NaN";
+    lines[1] = cells.join(",");
+    std::fs::write(&csv, lines.join("\n") + "\n").unwrap();
+    one_error(
+        &run_line("learner", &format!("report --runs {} --out {out}", s(&run))),
+        &["episodes.csv row 2", "`return` is NaN"],
+    );
+}

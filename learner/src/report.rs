@@ -62,6 +62,12 @@ fn expert_line(facts: &serde_json::Value) -> String {
 
 /// Each domain's collection facts from `dir/DOMAIN.collect.json`, `None` where absent.
 fn read_experts(dir: &Path, domains: &[&String]) -> Result<BTreeMap<String, serde_json::Value>> {
+    if !dir.is_dir() {
+        bail!(
+            "--experts {} is not a folder: give the folder of the priors' expert data (where `prior collect` wrote DOMAIN.collect.json)",
+            dir.display()
+        );
+    }
     let mut out = BTreeMap::new();
     for d in domains {
         let path = dir.join(format!("{d}.collect.json"));

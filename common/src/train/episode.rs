@@ -90,19 +90,50 @@ impl EpisodesWriter {
     }
 }
 
+/// The rows of an episodes.csv; a row that does not parse, or a non-finite number in it (a run
+/// never writes one), is refused with its line.
 pub fn read_episodes(path: &Path) -> Result<Vec<Episode>> {
     let mut reader =
         csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
     reader
         .deserialize()
         .enumerate()
-        .map(|(i, r)| r.with_context(|| format!("{} row {}", path.display(), i + 2)))
+        .map(|(i, r)| {
+            let e: Episode = r.with_context(|| format!("{} row {}", path.display(), i + 2))?;
+            for (name, v) in [("return", e.ret), ("eps", e.eps), ("wall_s", e.wall_s)] {
+                anyhow::ensure!(
+                    v.is_finite(),
+                    "{} row {}: `{name}` is {v}; an episodes.csv holds finite numbers (is the file damaged? rerun the run)",
+                    path.display(),
+                    i + 2
+                );
+            }
+            Ok(e)
+        })
         .collect()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_non_finite_number_in_episodes_csv_is_refused_with_its_row() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("episodes.csv");
+        let mut a = blank_episode(0, 1);
+        a.ret = -3.0;
+        let mut b = blank_episode(0, 2);
+        b.ret = f64::NAN;
+        EpisodesWriter::rewrite(&path, &[a, b]).unwrap();
+        let err = format!("{:#}", read_episodes(&path).unwrap_err());
+        assert!(
+            err.contains("row 3") && err.contains("`return` is NaN"),
+            "{err}"
+        );
+        EpisodesWriter::rewrite(&path, &[a]).unwrap();
+        assert_eq!(read_episodes(&path).unwrap(), vec![a]);
+    }
 
     #[test]
     fn episodes_round_trip_through_the_csv_with_the_documented_columns() {
