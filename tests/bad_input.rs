@@ -327,3 +327,23 @@ fn report_refuses_a_nan_in_episodes_csv_and_a_missing_experts_folder() {
         &["episodes.csv row 2", "`return` is NaN"],
     );
 }
+
+#[test]
+fn watch_refuses_a_file_for_runs_and_bench_report_an_empty_records_file() {
+    let dir = WorkDir::new("badwatch");
+    let file = dir.join("records.tsv");
+    std::fs::write(&file, "").unwrap();
+    // Was an endless wait: a file is never a folder of runs.
+    one_error(
+        &run_line(
+            "learner",
+            &format!("watch --runs {} --total 1 --episodes 2", s(&file)),
+        ),
+        &["--runs", "records.tsv", "not a folder"],
+    );
+    // Was exit 0 with a BENCHMARKS.md of empty tables.
+    one_error(
+        &run_line("learner", &format!("bench --report {}", s(&file))),
+        &["records.tsv", "no benchmark records"],
+    );
+}

@@ -70,6 +70,11 @@ pub fn run(args: &WatchArgs) -> Result<()> {
         "--every {} must be a positive number of seconds",
         args.every
     );
+    ensure!(
+        !args.runs.exists() || args.runs.is_dir(),
+        "--runs {} is not a folder: give the folder of the run folders (experiment.sh's MDNP_RUNS)",
+        args.runs.display()
+    );
     let all = args.total * args.episodes;
     let bar = progress_bar(
         all,

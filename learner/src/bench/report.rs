@@ -65,6 +65,12 @@ pub(super) fn read_records(path: &Path) -> Result<(Machine, Vec<Record>)> {
             json,
         });
     }
+    if records.is_empty() {
+        bail!(
+            "{} holds no benchmark records (kind<TAB>command<TAB>json lines): give the file scripts/bench.sh collects",
+            path.display()
+        );
+    }
     Ok((machine, records))
 }
 
