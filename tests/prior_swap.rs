@@ -1,15 +1,16 @@
 //! End-to-end test of the prior's hot swap: `scripts/fleet.sh swap-prior` during a running
-//! cap fleet. A truncated and a wrong-domain model are refused with one line while the old
-//! model keeps serving; the good one is served from one request on: no request unanswered (a
-//! free-running actor counts an unanswered or late request as a prior fallback), the run
-//! completes, and episodes.csv's `prior_version` changes exactly once, from 1 to 2.
+//! cap fleet. A truncated, a wrong-domain and a goal-conditioned model are refused with one
+//! line while the old model keeps serving; the good one is served from one request on: no
+//! request unanswered (a free-running actor counts an unanswered or late request as a prior
+//! fallback), the run completes, and episodes.csv's `prior_version` changes exactly once, from
+//! 1 to 2.
 
 mod support;
 
 use std::path::PathBuf;
 use support::{
-    domain_file, episodes, episodes_but_wall_time, fails, ok, run_line, s, summary, tiny_prior,
-    tiny_prior_for, Fleet, FleetSpec, WorkDir,
+    domain_file, episodes, episodes_but_wall_time, fails, ok, run_line, s, summary,
+    tiny_goal_prior, tiny_prior, tiny_prior_for, Fleet, FleetSpec, WorkDir,
 };
 
 /// Version 2 of `dir`'s tiny prior `v1` of `domain` ([`tiny_prior_for`]): 2 more epochs on its
@@ -39,6 +40,8 @@ fn swap_prior_during_a_run_changes_the_version_once_and_drops_nothing() {
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
     let pothole_dir = WorkDir::new("swap-pothole");
     let pothole = tiny_prior_for(&pothole_dir, "pothole");
+    // A goal-conditioned prior of the same domain: the running actors ask without a goal.
+    let goal = tiny_goal_prior(&dir);
 
     let episodes_to_run = 150;
     let fleet = Fleet::start(
@@ -54,7 +57,7 @@ fn swap_prior_during_a_run_changes_the_version_once_and_drops_nothing() {
         },
     );
     support::wait_until(120, "the first episodes", || fleet.episode_rows() >= 3);
-    for bad in [s(&truncated), pothole.as_str()] {
+    for bad in [s(&truncated), pothole.as_str(), goal.as_str()] {
         let err = fails(&fleet.run("swap-prior", &[bad]));
         let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
         assert_eq!(lines.len(), 1, "{err}");
@@ -65,6 +68,12 @@ fn swap_prior_during_a_run_changes_the_version_once_and_drops_nothing() {
     let err = fails(&fleet.run("swap-prior", &[&pothole]));
     assert!(
         err.contains("pothole") && err.contains("fingerprint"),
+        "{err}"
+    );
+    let err = fails(&fleet.run("swap-prior", &[&goal]));
+    assert!(
+        err.contains("cross-goal.bin is goal-conditioned")
+            && err.contains("serving model is not goal-conditioned"),
         "{err}"
     );
     let out = ok(&fleet.run("swap-prior", &[s(&v2)]));

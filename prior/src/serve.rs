@@ -44,9 +44,24 @@ pub fn check_domain(model: &PriorModel, model_path: &Path, fleet_domain: &Domain
 /// Loads and checks a replacement: a valid model file of this build (magic, kind, format
 /// version, checksum, dimensions, architecture, finite weights: `PriorModel::load`) for the
 /// serving model's environment.
-fn load_replacement(path: &Path, serving: &Domain) -> Result<PriorModel> {
+/// A replacement of the other kind (goal-conditioned or not) is refused too: the running actors
+/// ask the kind they were started for, and would refuse every answer of the other.
+fn load_replacement(path: &Path, serving: &PriorModel) -> Result<PriorModel> {
     let m = PriorModel::load(path)?;
-    check_domain(&m, path, serving)?;
+    check_domain(&m, path, &serving.domain)?;
+    let kind = |conditioned: bool| match conditioned {
+        true => "goal-conditioned",
+        false => "not goal-conditioned",
+    };
+    if m.goal_conditioned() != serving.goal_conditioned() {
+        bail!(
+            "{} is {} and the serving model is {}: the fleet's actors ask for the serving kind; swap in a model trained {} --goal-conditioned",
+            path.display(),
+            kind(m.goal_conditioned()),
+            kind(serving.goal_conditioned()),
+            if serving.goal_conditioned() { "with" } else { "without" }
+        );
+    }
     Ok(m)
 }
 
@@ -146,7 +161,7 @@ fn serve(
             if let Some(request) = swaps.next(model.version)? {
                 let (tx, rx) = mpsc::channel();
                 let path = std::path::PathBuf::from(&request.path);
-                let serving = model.domain.clone();
+                let serving = model.clone();
                 std::thread::spawn(move || {
                     let _ = tx.send(load_replacement(&path, &serving));
                 });
