@@ -1,0 +1,349 @@
+//! Bad input to the binaries, end to end: each case is refused with exit 1 and exactly one
+//! `error: ...` line naming the flag or file and what to give instead (no panic, no endless
+//! loop, no allocation abort, no empty or wrong output accepted in silence).
+
+mod support;
+
+use std::process::Output;
+use support::{fails, ok, run_line, s, WorkDir};
+
+/// The one stderr line of a run refused cleanly (exit 1, no panic); it must hold every
+/// `needle`.
+fn one_error(out: &Output, needles: &[&str]) -> String {
+    let err = fails(out);
+    let lines: Vec<&str> = err.trim().lines().collect();
+    assert_eq!(lines.len(), 1, "expected one error line:\n{err}");
+    assert!(lines[0].starts_with("error: "), "{err}");
+    for n in needles {
+        assert!(lines[0].contains(n), "no {n:?} in: {err}");
+    }
+    lines[0].to_string()
+}
+
+/// `prior collect` of `pairs` cross pairs into `dir/cross.csv`.
+fn cross_data(dir: &WorkDir, pairs: usize) -> String {
+    let csv = dir.join("cross.csv");
+    ok(&run_line(
+        "prior",
+        &format!(
+            "collect --domain cross --out {} --pairs {pairs} --seed 1",
+            s(&csv)
+        ),
+    ));
+    s(&csv).to_string()
+}
+
+#[test]
+fn a_missing_required_flag_and_a_negative_value_are_named() {
+    let dir = WorkDir::new("badflags");
+    let csv = cross_data(&dir, 200);
+    // Was "the following required arguments were not provided: (see --help)", names dropped.
+    one_error(
+        &run_line("prior", &format!("train --data {csv}")),
+        &[
+            "--domain <DOMAIN>",
+            "--components <COMPONENTS>",
+            "--out <OUT>",
+        ],
+    );
+    one_error(&run_line("actor", "--id 1"), &["--fleet <FLEET>"]);
+    // Was "unexpected argument '-1' found", the flag unnamed.
+    let out = s(&dir.join("m.bin")).to_string();
+    one_error(
+        &run_line(
+            "prior",
+            &format!("train --data {csv} --domain cross --components 2 --out {out} --lr -1"),
+        ),
+        &["--lr -1 must be positive"],
+    );
+    one_error(
+        &run_line(
+            "prior",
+            &format!("train --data {csv} --domain cross --components -1 --out {out}"),
+        ),
+        &["'-1'", "--components"],
+    );
+}
+
+#[test]
+fn training_refuses_a_nan_or_negative_min_lr_and_a_negative_init_sd() {
+    let dir = WorkDir::new("badtrainflags");
+    let csv = cross_data(&dir, 400);
+    let model = dir.join("m.bin");
+    for (flag, needle) in [
+        // Were accepted: NaN never stops, -1 is no rate.
+        ("--min-lr nan", "--min-lr NaN"),
+        ("--min-lr=-1", "--min-lr -1"),
+        // Was taken as 0 (as drawn) in silence.
+        ("--init-sd=-1", "--init-sd -1"),
+    ] {
+        one_error(
+            &run_line(
+                "prior",
+                &format!(
+                    "train --data {csv} --domain cross --components 2 --epochs 1 --out {} {flag}",
+                    s(&model)
+                ),
+            ),
+            &[needle],
+        );
+    }
+    assert!(!model.exists());
+}
+
+#[test]
+fn planner_flags_that_cannot_plan_are_refused_before_planning() {
+    let dir = WorkDir::new("badplanner");
+    let out = s(&dir.join("x.csv")).to_string();
+    let collect = |flags: &str| {
+        run_line(
+            "prior",
+            &format!("collect --domain pothole --out {out} {flags}"),
+        )
+    };
+    for (flags, needles) in [
+        // Was a panic in the escape point's clamp.
+        (
+            "--source cover --margin 1000 --pairs 10",
+            &["--margin 1000", "less than 25"][..],
+        ),
+        // Were accepted by cover (only the planner source checked them).
+        (
+            "--source cover --resolution 0 --pairs 10",
+            &["--resolution 0", "positive"][..],
+        ),
+        (
+            "--source cover --resolution nan --pairs 10",
+            &["--resolution NaN"][..],
+        ),
+        (
+            "--source cover --margin -5 --pairs 10",
+            &["--margin -5", "non-negative"][..],
+        ),
+        // Was an allocation abort (a grid of 5e7 x 5e7 nodes).
+        (
+            "--resolution 1e-6 --pairs 10",
+            &["--resolution", "at least 0.0125"][..],
+        ),
+        // Was an endless loop: no clear node, every task refused.
+        (
+            "--margin 20 --pairs 10",
+            &["--margin 20", "no point", "lower --margin"][..],
+        ),
+        // Some clear nodes, but no task can be planned: was an endless loop too.
+        (
+            "--margin 8 --pairs 10",
+            &["refused each of the first 1000", "lower --margin"][..],
+        ),
+        // Zero counts: were "no expert pairs were collected" or silently 1.
+        ("--pairs 0", &["--pairs must be at least 1"][..]),
+        (
+            "--max-tasks 0 --pairs 10",
+            &["--max-tasks must be at least 1"][..],
+        ),
+        (
+            "--source ddpg --tasks 1 --seeds 1 --episodes 2 --jobs 0 --pairs 10",
+            &["--jobs"][..],
+        ),
+    ] {
+        one_error(&collect(flags), needles);
+    }
+    assert!(!dir.join("x.csv").exists());
+}
+
+#[test]
+fn dagger_refuses_base_data_of_another_domain() {
+    let dir = WorkDir::new("baddagger");
+    let cross = cross_data(&dir, 200);
+    // (in a folder of its own: the helper writes its data as cross.csv)
+    let prior_dir = WorkDir::new("baddagger-prior");
+    let pothole = support::tiny_prior_for(&prior_dir, "pothole");
+    let out = dir.join("dagger.csv");
+    // Was accepted: cross states appended to pothole data without a word.
+    one_error(
+        &run_line(
+            "prior",
+            &format!(
+                "collect --domain pothole --source dagger --prior {pothole} --base {cross} --out {} --pairs 10 --dagger-tasks 1 --episodes 1",
+                s(&out)
+            ),
+        ),
+        &["cross.csv", "outside the pothole domain"],
+    );
+    assert!(!out.exists());
+}
+
+#[test]
+fn zero_counts_and_states_outside_the_domain_are_refused_by_sample_evaluate_and_plot() {
+    let dir = WorkDir::new("badquery");
+    let model = support::tiny_prior(&dir);
+    let png = s(&dir.join("x.png")).to_string();
+    let states = dir.join("far.csv");
+    std::fs::write(&states, "sx,sy\n10,28\n1000,1000\n").unwrap();
+    let far = s(&states).to_string();
+    for (args, needles) in [
+        // Were exit 0 with nothing but a header (sample), empty rollouts (evaluate), an empty
+        // figure (plot) or --grid 0 silently taken as 1.
+        (
+            format!("sample --model {model} --state 10,28 --n 0"),
+            &["--n"][..],
+        ),
+        (
+            format!("evaluate --model {model} --episodes 0"),
+            &["--episodes"][..],
+        ),
+        (
+            format!("evaluate --model {model} --episodes 1 --n 0"),
+            &["--n"][..],
+        ),
+        (
+            format!("plot --model {model} --what samples --n 0 --out {png}"),
+            &["--n"][..],
+        ),
+        (
+            format!("plot --model {model} --what samples --grid 0 --out {png}"),
+            &["--grid"][..],
+        ),
+        // Were answered from outside the free region (the network extrapolating).
+        (
+            format!("sample --model {model} --state 1000,1000"),
+            &["--state", "(1000, 1000)", "outside the cross domain"][..],
+        ),
+        (
+            format!("sample --model {model} --states {far}"),
+            &["far.csv", "(1000, 1000)"][..],
+        ),
+        (
+            format!("sample --model {model} --state 10,10"),
+            &["(10, 10)", "free region"][..],
+        ),
+        (
+            format!("evaluate --model {model} --episodes 1 --n 10 --state 1000,1000"),
+            &["--state", "(1000, 1000)"][..],
+        ),
+        (
+            format!("plot --model {model} --what density --state 1000,1000 --out {png}"),
+            &["--state", "(1000, 1000)"][..],
+        ),
+    ] {
+        one_error(&run_line("prior", &args), needles);
+    }
+    assert!(!dir.join("x.png").exists());
+}
+
+#[test]
+fn plotting_data_refuses_no_arrows_and_data_of_another_domain() {
+    let dir = WorkDir::new("badplotdata");
+    let csv = cross_data(&dir, 400);
+    let png = dir.join("x.png");
+    one_error(
+        &run_line(
+            "prior",
+            &format!(
+                "plot --data {csv} --domain cross --max-arrows 0 --out {}",
+                s(&png)
+            ),
+        ),
+        &["--max-arrows"],
+    );
+    // Was drawn: cross's arms over pothole's box, without a word.
+    one_error(
+        &run_line(
+            "prior",
+            &format!("plot --data {csv} --domain pothole --out {}", s(&png)),
+        ),
+        &["cross.csv", "outside the pothole domain"],
+    );
+    assert!(!png.exists());
+}
+
+#[test]
+fn sample_streams_its_rows_in_batches_with_the_same_samples() {
+    let dir = WorkDir::new("samplechunks");
+    let model = support::tiny_prior(&dir);
+    let rows = |n: usize| {
+        ok(&run_line(
+            "prior",
+            &format!("sample --model {model} --state 10,28 --state 28,40 --n {n} --seed 3"),
+        ))
+    };
+    let (big, small) = (rows(5000), rows(4096));
+    let big: Vec<&str> = big.lines().collect();
+    assert_eq!(big.len(), 1 + 2 * 5000);
+    // The first state's first 4096 samples are one batch either way.
+    let small: Vec<&str> = small.lines().collect();
+    assert_eq!(big[..1 + 4096], small[..1 + 4096]);
+    assert!(big[1 + 5000].starts_with("28,40,"), "{}", big[1 + 5000]);
+}
+
+#[test]
+fn a_minibatch_larger_than_the_replay_buffer_is_refused() {
+    let dir = WorkDir::new("badbatch");
+    // Was exit 0 with 0 updates: the buffer never holds a minibatch.
+    one_error(
+        &run_line(
+            "learner",
+            &format!(
+                "--solo --episodes 2 --batch 64 --replay-capacity 10 --out {}",
+                s(&dir.join("run"))
+            ),
+        ),
+        &["--batch 64", "--replay-capacity 10"],
+    );
+    assert!(!dir.join("run").exists());
+}
+
+#[test]
+fn report_refuses_a_nan_in_episodes_csv_and_a_missing_experts_folder() {
+    let dir = WorkDir::new("badreport");
+    let run = dir.join("run");
+    ok(&run_line(
+        "learner",
+        &format!("--solo --episodes 2 --out {}", s(&run)),
+    ));
+    let out = s(&dir.join("report")).to_string();
+    // Was exit 0: a folder that does not exist given as --experts.
+    one_error(
+        &run_line(
+            "learner",
+            &format!(
+                "report --runs {} --out {out} --experts {}",
+                s(&run),
+                s(&dir.join("nowhere"))
+            ),
+        ),
+        &["--experts", "nowhere", "not a folder"],
+    );
+    // Was exit 0 with the NaN drawn into the return figure.
+    let csv = run.join("episodes.csv");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let mut cells: Vec<&str> = lines[1].split(',').collect();
+    cells[2] = "NaN";
+    lines[1] = cells.join(",");
+    std::fs::write(&csv, lines.join("\n") + "\n").unwrap();
+    one_error(
+        &run_line("learner", &format!("report --runs {} --out {out}", s(&run))),
+        &["episodes.csv row 2", "`return` is NaN"],
+    );
+}
+
+#[test]
+fn watch_refuses_a_file_for_runs_and_bench_report_an_empty_records_file() {
+    let dir = WorkDir::new("badwatch");
+    let file = dir.join("records.tsv");
+    std::fs::write(&file, "").unwrap();
+    // Was an endless wait: a file is never a folder of runs.
+    one_error(
+        &run_line(
+            "learner",
+            &format!("watch --runs {} --total 1 --episodes 2", s(&file)),
+        ),
+        &["--runs", "records.tsv", "not a folder"],
+    );
+    // Was exit 0 with a BENCHMARKS.md of empty tables.
+    one_error(
+        &run_line("learner", &format!("bench --report {}", s(&file))),
+        &["records.tsv", "no benchmark records"],
+    );
+}
