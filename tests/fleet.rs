@@ -69,6 +69,17 @@ fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory()
     }
     let s = summary(&fleet.dir());
     assert_eq!(s["sequence_gaps"], 0);
+    // The learner's training interval: every update of the run, within its wall time.
+    let learner = fleet.stats("learner");
+    assert_eq!(learner["training_updates"], s["updates"]);
+    let (training_s, wall_s) = (
+        learner["training_s"].as_f64().unwrap(),
+        s["wall_s"].as_f64().unwrap(),
+    );
+    assert!(
+        training_s > 0.0 && training_s < wall_s,
+        "{training_s} of {wall_s}"
+    );
     assert_eq!(s["method"], "cap");
     assert_eq!(s["step_cost"], "wait:1us");
     let steps: u64 = rows.iter().map(|r| r.length as u64).sum();

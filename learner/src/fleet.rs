@@ -88,6 +88,12 @@ struct LearnerStats {
     replay_bases: u64,
     /// Updates and transitions when the run ended (`None` while it runs or when stopped).
     run_over: Option<CheckpointFigures>,
+    /// Wall seconds from the start of this process's first update to the end of the run's
+    /// last one (`None` while it runs or when stopped): the run's `wall_s` also holds the start
+    /// (actors connecting, the warmup steps) and the end (the summary's metrics, the files).
+    training_s: Option<f64>,
+    /// The updates this process did in `training_s`.
+    training_updates: Option<u64>,
 }
 
 /// Where a learner stood at a checkpoint.
@@ -371,10 +377,16 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     // An actor restarted (its predecessor's messages can no longer be resent) or is stopping:
     // checkpoint now, so what they sent is held.
     let mut checkpoint_due = false;
+    // When this process's first update began: the start of the round that did it (the last
+    // round's, if no earlier one did).
+    let updates_at_start = core.learner.ddpg.updates;
+    let mut first_update_at: Option<Instant> = None;
+    let mut round_start = Instant::now();
     'run: loop {
         if finished_already {
             break 'run;
         }
+        round_start = Instant::now();
         // A busy learner may never wait: look for a termination request every round too. Then
         // take what is already queued (one last drain, no training) before saving, so only
         // messages sent after it are lost with this learner.
@@ -487,6 +499,9 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             last_checkpoint = core.learner.ddpg.updates;
             checkpoint_due = false;
         }
+        if first_update_at.is_none() && core.learner.ddpg.updates > updates_at_start {
+            first_update_at = Some(round_start);
+        }
         if took == 0 && trained == 0 {
             // Through a tunnel the wake and the experience travel separately and the wake may
             // come first: with remote actors, look again soon.
@@ -533,6 +548,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     // The end of the run: the updates its last steps are due (as the solo run does them), then
     // tell everyone and write the results.
     core.update(u64::MAX)?;
+    let training_done = Instant::now();
     publish(&core.learner, core.episodes.len(), true, &mut policy)?;
     control.send(true)?;
     let mut summary = core.summary(config, opts.measure.as_ref())?;
@@ -542,6 +558,11 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     core.final_policy(config)
         .save(&opts.out.join(common::final_policy::POLICY_FILE))?;
     stats.run_over = Some(CheckpointFigures::of(&core));
+    if core.learner.ddpg.updates > updates_at_start {
+        let first = first_update_at.unwrap_or(round_start);
+        stats.training_s = Some((training_done - first).as_secs_f64());
+        stats.training_updates = Some(core.learner.ddpg.updates - updates_at_start);
+    }
     stats.write()?;
     run_over.set()?;
     tracing::info!(

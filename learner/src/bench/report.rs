@@ -243,6 +243,19 @@ pub fn render(path: &Path, scaling: Option<&Path>) -> Result<String> {
             fmt(ups),
             100.0 * fleet_ups / ups
         )?;
+        // wall_s also holds the run's start and end: the rate between its first and last update
+        if let Some(k) = find(&format!("ckpt:fleet:{n}:train")) {
+            let training = num(k, "training_updates") / num(k, "training_s");
+            if training.is_finite() {
+                writeln!(
+                    md,
+                    "| learner updates/s inside that fleet while it trains (its first update to its last) | {} | `learner bench` {} | {:.0}% of the bench | |",
+                    fmt(training),
+                    fmt(ups),
+                    100.0 * training / ups
+                )?;
+            }
+        }
         if let (Some(s), Some(c)) = (
             find(&format!("fleet:{n}:train")),
             find(&format!("cpu:fleet:{n}:train")),
