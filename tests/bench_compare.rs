@@ -56,10 +56,15 @@ fn compare_passes_unchanged_figures_and_fails_an_injected_slowdown_by_name() {
         "b64_inprocess_repeat",
         "inprocess_repeat_batched",
     ] {
-        let r = figures[key].as_f64().unwrap_or_else(|| panic!("no {key}: {unchanged}"));
+        let r = figures[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("no {key}: {unchanged}"));
         assert!(r.is_finite() && r > 0.0, "{key} = {r}");
     }
-    assert_eq!(figures["inprocess_repeat_batched"], figures["b64_inprocess_repeat"]);
+    assert_eq!(
+        figures["inprocess_repeat_batched"],
+        figures["b64_inprocess_repeat"]
+    );
     let base = records(&dir, "base.tsv", &unchanged);
     let committed = dir.join("BENCHMARKS.md");
     let md = ok(&run("learner", ["bench", "--report", s(&base)]));
