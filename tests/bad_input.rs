@@ -20,6 +20,11 @@ fn one_error(out: &Output, needles: &[&str]) -> String {
     lines[0].to_string()
 }
 
+/// `program args` fails with [`one_error`].
+fn refused(program: &str, args: &str, needles: &[&str]) -> String {
+    one_error(&run_line(program, args), needles)
+}
+
 /// `prior collect` of `pairs` cross pairs into `dir/cross.csv`.
 fn cross_data(dir: &WorkDir, pairs: usize) -> String {
     let csv = dir.join("cross.csv");
@@ -38,29 +43,26 @@ fn a_missing_required_flag_and_a_negative_value_are_named() {
     let dir = WorkDir::new("badflags");
     let csv = cross_data(&dir, 200);
     // Was "the following required arguments were not provided: (see --help)", names dropped.
-    one_error(
-        &run_line("prior", &format!("train --data {csv}")),
+    refused(
+        "prior",
+        &format!("train --data {csv}"),
         &[
             "--domain <DOMAIN>",
             "--components <COMPONENTS>",
             "--out <OUT>",
         ],
     );
-    one_error(&run_line("actor", "--id 1"), &["--fleet <FLEET>"]);
+    refused("actor", "--id 1", &["--fleet <FLEET>"]);
     // Was "unexpected argument '-1' found", the flag unnamed.
     let out = s(&dir.join("m.bin")).to_string();
-    one_error(
-        &run_line(
-            "prior",
-            &format!("train --data {csv} --domain cross --components 2 --out {out} --lr -1"),
-        ),
+    refused(
+        "prior",
+        &format!("train --data {csv} --domain cross --components 2 --out {out} --lr -1"),
         &["--lr -1 must be positive"],
     );
-    one_error(
-        &run_line(
-            "prior",
-            &format!("train --data {csv} --domain cross --components -1 --out {out}"),
-        ),
+    refused(
+        "prior",
+        &format!("train --data {csv} --domain cross --components -1 --out {out}"),
         &["'-1'", "--components"],
     );
 }
@@ -77,13 +79,11 @@ fn training_refuses_a_nan_or_negative_min_lr_and_a_negative_init_sd() {
         // Was taken as 0 (as drawn) in silence.
         ("--init-sd=-1", "--init-sd -1"),
     ] {
-        one_error(
-            &run_line(
-                "prior",
-                &format!(
-                    "train --data {csv} --domain cross --components 2 --epochs 1 --out {} {flag}",
-                    s(&model)
-                ),
+        refused(
+            "prior",
+            &format!(
+                "train --data {csv} --domain cross --components 2 --epochs 1 --out {} {flag}",
+                s(&model)
             ),
             &[needle],
         );
@@ -160,16 +160,10 @@ fn dagger_refuses_base_data_of_another_domain() {
     let pothole = support::tiny_prior_for(&prior_dir, "pothole");
     let out = dir.join("dagger.csv");
     // Was accepted: cross states appended to pothole data without a word.
-    one_error(
-        &run_line(
-            "prior",
-            &format!(
+    refused("prior", &format!(
                 "collect --domain pothole --source dagger --prior {pothole} --base {cross} --out {} --pairs 10 --dagger-tasks 1 --episodes 1",
                 s(&out)
-            ),
-        ),
-        &["cross.csv", "outside the pothole domain"],
-    );
+            ), &["cross.csv", "outside the pothole domain"]);
     assert!(!out.exists());
 }
 
@@ -226,7 +220,7 @@ fn zero_counts_and_states_outside_the_domain_are_refused_by_sample_evaluate_and_
             &["--state", "(1000, 1000)"][..],
         ),
     ] {
-        one_error(&run_line("prior", &args), needles);
+        refused("prior", &args, needles);
     }
     assert!(!dir.join("x.png").exists());
 }
@@ -236,22 +230,18 @@ fn plotting_data_refuses_no_arrows_and_data_of_another_domain() {
     let dir = WorkDir::new("badplotdata");
     let csv = cross_data(&dir, 400);
     let png = dir.join("x.png");
-    one_error(
-        &run_line(
-            "prior",
-            &format!(
-                "plot --data {csv} --domain cross --max-arrows 0 --out {}",
-                s(&png)
-            ),
+    refused(
+        "prior",
+        &format!(
+            "plot --data {csv} --domain cross --max-arrows 0 --out {}",
+            s(&png)
         ),
         &["--max-arrows"],
     );
     // Was drawn: cross's arms over pothole's box, without a word.
-    one_error(
-        &run_line(
-            "prior",
-            &format!("plot --data {csv} --domain pothole --out {}", s(&png)),
-        ),
+    refused(
+        "prior",
+        &format!("plot --data {csv} --domain pothole --out {}", s(&png)),
         &["cross.csv", "outside the pothole domain"],
     );
     assert!(!png.exists());
@@ -280,13 +270,11 @@ fn sample_streams_its_rows_in_batches_with_the_same_samples() {
 fn a_minibatch_larger_than_the_replay_buffer_is_refused() {
     let dir = WorkDir::new("badbatch");
     // Was exit 0 with 0 updates: the buffer never holds a minibatch.
-    one_error(
-        &run_line(
-            "learner",
-            &format!(
-                "--solo --episodes 2 --batch 64 --replay-capacity 10 --out {}",
-                s(&dir.join("run"))
-            ),
+    refused(
+        "learner",
+        &format!(
+            "--solo --episodes 2 --batch 64 --replay-capacity 10 --out {}",
+            s(&dir.join("run"))
         ),
         &["--batch 64", "--replay-capacity 10"],
     );
@@ -303,14 +291,12 @@ fn report_refuses_a_nan_in_episodes_csv_and_a_missing_experts_folder() {
     ));
     let out = s(&dir.join("report")).to_string();
     // Was exit 0: a folder that does not exist given as --experts.
-    one_error(
-        &run_line(
-            "learner",
-            &format!(
-                "report --runs {} --out {out} --experts {}",
-                s(&run),
-                s(&dir.join("nowhere"))
-            ),
+    refused(
+        "learner",
+        &format!(
+            "report --runs {} --out {out} --experts {}",
+            s(&run),
+            s(&dir.join("nowhere"))
         ),
         &["--experts", "nowhere", "not a folder"],
     );
@@ -322,8 +308,9 @@ fn report_refuses_a_nan_in_episodes_csv_and_a_missing_experts_folder() {
     cells[2] = "NaN";
     lines[1] = cells.join(",");
     std::fs::write(&csv, lines.join("\n") + "\n").unwrap();
-    one_error(
-        &run_line("learner", &format!("report --runs {} --out {out}", s(&run))),
+    refused(
+        "learner",
+        &format!("report --runs {} --out {out}", s(&run)),
         &["episodes.csv row 2", "`return` is NaN"],
     );
 }
@@ -334,16 +321,15 @@ fn watch_refuses_a_file_for_runs_and_bench_report_an_empty_records_file() {
     let file = dir.join("records.tsv");
     std::fs::write(&file, "").unwrap();
     // Was an endless wait: a file is never a folder of runs.
-    one_error(
-        &run_line(
-            "learner",
-            &format!("watch --runs {} --total 1 --episodes 2", s(&file)),
-        ),
+    refused(
+        "learner",
+        &format!("watch --runs {} --total 1 --episodes 2", s(&file)),
         &["--runs", "records.tsv", "not a folder"],
     );
     // Was exit 0 with a BENCHMARKS.md of empty tables.
-    one_error(
-        &run_line("learner", &format!("bench --report {}", s(&file))),
+    refused(
+        "learner",
+        &format!("bench --report {}", s(&file)),
         &["records.tsv", "no benchmark records"],
     );
 }
