@@ -282,6 +282,37 @@ fn a_minibatch_larger_than_the_replay_buffer_is_refused() {
 }
 
 #[test]
+fn an_arm_name_of_other_characters_and_a_figure_that_is_no_png_file_are_refused() {
+    let dir = WorkDir::new("badarmplot");
+    // Was accepted (an empty name too): the report's tables and legends name the arm.
+    refused(
+        "learner",
+        &format!(
+            "--solo --episodes 2 --arm a|b --out {}",
+            s(&dir.join("run"))
+        ),
+        &["--arm", "a|b", "[A-Za-z0-9._-]"],
+    );
+    assert!(!dir.join("run").exists());
+    // Were plotters' own error, BackendError(DrawingError(...)), naming neither the path nor a fix.
+    let model = support::tiny_prior(&dir);
+    let folder = dir.join("figures");
+    std::fs::create_dir_all(&folder).unwrap();
+    refused(
+        "prior",
+        &format!("plot --model {model} --what density --out {}", s(&folder)),
+        &["figures is a folder", ".png"],
+    );
+    let txt = dir.join("density.txt");
+    refused(
+        "prior",
+        &format!("plot --model {model} --what density --out {}", s(&txt)),
+        &["density.txt", ".png"],
+    );
+    assert!(!txt.exists());
+}
+
+#[test]
 fn report_refuses_a_nan_in_episodes_csv_and_a_missing_experts_folder() {
     let dir = WorkDir::new("badreport");
     let run = dir.join("run");

@@ -15,6 +15,31 @@ pub fn register_font() {
     });
 }
 
+/// Refuses a figure path plotters could not write as a PNG (a folder, another extension) with
+/// one line saying what to give, and creates its missing parent folders.
+pub fn png_target(path: &Path) -> Result<()> {
+    if path.is_dir() {
+        anyhow::bail!(
+            "{} is a folder: give a file name ending in .png",
+            path.display()
+        );
+    }
+    let png = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    if !png {
+        anyhow::bail!(
+            "{}: figures are written as PNG; give a file name ending in .png",
+            path.display()
+        );
+    }
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| anyhow!("creating folder {} for the figure: {e}", dir.display()))?;
+    }
+    Ok(())
+}
+
 pub fn draw_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("drawing failed: {e:?}")
 }
@@ -54,6 +79,7 @@ pub fn band_chart(
     series: &[BandSeries],
 ) -> Result<()> {
     register_font();
+    png_target(path)?;
     let len = series
         .iter()
         .map(|s| s.mean.len())
@@ -125,4 +151,23 @@ pub fn band_chart(
     draw_legend(&mut chart, SeriesLabelPosition::MiddleRight, 16)?;
     root.present().map_err(draw_err)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_figure_path_must_be_a_png_file_and_its_folders_are_made() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = png_target(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("is a folder") && e.contains(".png"), "{e}");
+        let e = png_target(&dir.path().join("p.txt"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("p.txt") && e.contains(".png"), "{e}");
+        let nested = dir.path().join("a/b/fig.PNG");
+        png_target(&nested).unwrap();
+        assert!(dir.path().join("a/b").is_dir());
+    }
 }

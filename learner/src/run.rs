@@ -115,6 +115,17 @@ pub struct RunArgs {
 impl RunArgs {
     pub fn train_config(&self) -> Result<TrainConfig> {
         anyhow::ensure!(self.episodes > 0, "--episodes must be at least 1");
+        if let Some(arm) = &self.arm {
+            // `learner report` groups runs by it and names it in tables and figure legends
+            anyhow::ensure!(
+                !arm.is_empty()
+                    && arm.len() <= 64
+                    && arm
+                        .chars()
+                        .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)),
+                "--arm {arm:?} must be 1 to 64 characters of [A-Za-z0-9._-] (e.g. cap-dagger)"
+            );
+        }
         anyhow::ensure!(self.batch > 0, "--batch must be at least 1");
         anyhow::ensure!(
             self.replay_capacity > 0,

@@ -76,6 +76,7 @@ pub fn run(args: &PlotArgs) -> Result<()> {
         max_arrows,
         seed,
     } = args.clone();
+    common::plot::png_target(&out)?;
     let what = what.unwrap_or(if data.is_some() {
         What::Data
     } else {
