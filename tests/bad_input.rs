@@ -270,45 +270,42 @@ fn sample_streams_its_rows_in_batches_with_the_same_samples() {
 fn a_minibatch_larger_than_the_replay_buffer_is_refused() {
     let dir = WorkDir::new("badbatch");
     // Was exit 0 with 0 updates: the buffer never holds a minibatch.
-    refused(
-        "learner",
-        &format!(
-            "--solo --episodes 2 --batch 64 --replay-capacity 10 --out {}",
-            s(&dir.join("run"))
-        ),
+    solo_refused(
+        &dir,
+        "--batch 64 --replay-capacity 10",
         &["--batch 64", "--replay-capacity 10"],
     );
-    assert!(!dir.join("run").exists());
+}
+
+/// `learner --solo --episodes 2 FLAGS --out DIR/run` fails with [`one_error`] before it makes
+/// the run folder.
+fn solo_refused(dir: &WorkDir, flags: &str, needles: &[&str]) {
+    let run = dir.join("run");
+    refused(
+        "learner",
+        &format!("--solo --episodes 2 {flags} --out {}", s(&run)),
+        needles,
+    );
+    assert!(!run.exists());
 }
 
 #[test]
 fn an_arm_name_of_other_characters_and_a_figure_that_is_no_png_file_are_refused() {
     let dir = WorkDir::new("badarmplot");
     // Was accepted (an empty name too): the report's tables and legends name the arm.
-    refused(
-        "learner",
-        &format!(
-            "--solo --episodes 2 --arm a|b --out {}",
-            s(&dir.join("run"))
-        ),
-        &["--arm", "a|b", "[A-Za-z0-9._-]"],
-    );
-    assert!(!dir.join("run").exists());
+    solo_refused(&dir, "--arm a|b", &["--arm", "a|b", "[A-Za-z0-9._-]"]);
     // Were plotters' own error, BackendError(DrawingError(...)), naming neither the path nor a fix.
     let model = support::tiny_prior(&dir);
     let folder = dir.join("figures");
     std::fs::create_dir_all(&folder).unwrap();
-    refused(
-        "prior",
-        &format!("plot --model {model} --what density --out {}", s(&folder)),
-        &["figures is a folder", ".png"],
-    );
     let txt = dir.join("density.txt");
-    refused(
-        "prior",
-        &format!("plot --model {model} --what density --out {}", s(&txt)),
-        &["density.txt", ".png"],
-    );
+    for (out, needles) in [
+        (&folder, &["figures is a folder", ".png"]),
+        (&txt, &["density.txt", ".png"]),
+    ] {
+        let line = format!("plot --model {model} --what density --out {}", s(out));
+        refused("prior", &line, needles);
+    }
     assert!(!txt.exists());
 }
 
