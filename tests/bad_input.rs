@@ -361,3 +361,26 @@ fn watch_refuses_a_file_for_runs_and_bench_report_an_empty_records_file() {
         &["records.tsv", "no benchmark records"],
     );
 }
+
+#[test]
+fn actor_flags_it_cannot_use_are_refused_before_it_waits_for_a_learner() {
+    let dir = WorkDir::new("badactor");
+    let folder = dir.join("traj");
+    std::fs::create_dir_all(&folder).unwrap();
+    // Were taken (an outbox of 0 as 1) or found only once a learner's first policy came; with
+    // no learner at all the actor waited for --learner-timeout-s first.
+    for (flags, needles) in [
+        ("--outbox 0".to_string(), &["--outbox"][..]),
+        (
+            "--prior-timeout-ms 0".to_string(),
+            &["--prior-timeout-ms"][..],
+        ),
+        (
+            format!("--record {}", s(&folder)),
+            &["traj is a folder"][..],
+        ),
+    ] {
+        let line = format!("--fleet badactor{} --id 0 {flags}", std::process::id());
+        refused("actor", &line, needles);
+    }
+}

@@ -91,6 +91,16 @@ pub fn run(args: &Args) -> Result<()> {
             ipc::MAX_PRIOR_BATCH
         );
     }
+    // Checked before waiting for a learner, not when its first policy comes.
+    if args.outbox == 0 || args.prior_timeout_ms == 0 || args.learner_timeout_s == 0 {
+        bail!("--outbox, --prior-timeout-ms and --learner-timeout-s must be at least 1");
+    }
+    if let Some(path) = args.record.as_deref().filter(|p| p.is_dir()) {
+        bail!(
+            "--record {} is a folder: give the trajectory CSV's file name",
+            path.display()
+        );
+    }
     let node = ipc::open_node(fleet, 0, &format!("actor-{id}"))?;
     let mut policy_sub = PolicySubscriber::new(&node, fleet)?;
     let mut control = ControlSubscriber::new(&node, fleet)?;
