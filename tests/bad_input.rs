@@ -348,18 +348,20 @@ fn watch_refuses_a_file_for_runs_and_bench_report_an_empty_records_file() {
     let dir = WorkDir::new("badwatch");
     let file = dir.join("records.tsv");
     std::fs::write(&file, "").unwrap();
-    // Was an endless wait: a file is never a folder of runs.
-    refused(
-        "learner",
-        &format!("watch --runs {} --total 1 --episodes 2", s(&file)),
-        &["--runs", "records.tsv", "not a folder"],
-    );
-    // Was exit 0 with a BENCHMARKS.md of empty tables.
-    refused(
-        "learner",
-        &format!("bench --report {}", s(&file)),
-        &["records.tsv", "no benchmark records"],
-    );
+    for (line, needles) in [
+        // Was an endless wait: a file is never a folder of runs.
+        (
+            format!("watch --runs {} --total 1 --episodes 2", s(&file)),
+            &["--runs", "records.tsv", "not a folder"][..],
+        ),
+        // Was exit 0 with a BENCHMARKS.md of empty tables.
+        (
+            format!("bench --report {}", s(&file)),
+            &["records.tsv", "no benchmark records"][..],
+        ),
+    ] {
+        refused("learner", &line, needles);
+    }
 }
 
 #[test]
