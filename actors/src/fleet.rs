@@ -39,8 +39,22 @@ struct PatientPrior<'a> {
 
 impl PriorSource for PatientPrior<'_> {
     fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool> {
+        self.sample_overlapped(states, seeds, out, &mut || {})
+    }
+
+    /// `meanwhile` overlaps the first request only.
+    fn sample_overlapped(
+        &mut self,
+        states: &[Point],
+        seeds: &[u64],
+        out: &mut [Action],
+        meanwhile: &mut dyn FnMut(),
+    ) -> Result<bool> {
         let deadline = Instant::now() + self.patience;
-        while !self.client.sample_into(states, seeds, out)? {
+        let mut answered = self
+            .client
+            .sample_overlapped(states, seeds, out, meanwhile)?;
+        while !answered {
             if ipc::termination_requested() {
                 return Ok(false);
             }
@@ -52,6 +66,7 @@ impl PriorSource for PatientPrior<'_> {
             }
             // No prior connected answers at once: do not spin on it.
             std::thread::sleep(Duration::from_millis(20));
+            answered = self.client.sample_into(states, seeds, out)?;
         }
         Ok(true)
     }

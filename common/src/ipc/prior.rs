@@ -132,6 +132,15 @@ impl PriorClient {
         seeds: &[u64],
         timeout: Duration,
     ) -> Result<Option<&[[f32; ACTION_DIM]]>> {
+        match self.send(states, seeds)? {
+            Some(sent) => self.wait(sent, timeout),
+            None => Ok(None),
+        }
+    }
+
+    /// The first half of [`PriorClient::request`]: sends the request (`None`: no prior is
+    /// connected). [`PriorClient::wait`] takes its answer.
+    fn send(&mut self, states: &[[f64; STATE_DIM]], seeds: &[u64]) -> Result<Option<Sent>> {
         let n = states.len();
         if n == 0 || n > MAX_PRIOR_BATCH || seeds.len() != n {
             bail!(
@@ -146,8 +155,8 @@ impl PriorClient {
         let spin = self
             .spin
             .max(Duration::from_secs_f64(2.0 * self.recent_s).min(MAX_PRIOR_SPIN));
-        // The promise this request carries: poll until then before sleeping (the loop below
-        // reads the clock before each receive, so its last receive comes after this time).
+        // The promise this request carries: poll until then before sleeping (the wait reads
+        // the clock before each receive, so its last receive comes after this time).
         let polls_until_ns = monotonic_ns() + spin.as_nanos() as u64;
         let mut request = match self.spare.take() {
             Some(loan) => loan,
@@ -180,7 +189,25 @@ impl PriorClient {
         if !peer_still_polls(self.server_polls_until_ns) {
             notify(&self.wake, &self.wake_name)?;
         }
+        Ok(Some(Sent {
+            pending,
+            request_id,
+            n,
+            start,
+            polls_until_ns,
+        }))
+    }
 
+    /// The second half of [`PriorClient::request`]: the answer to `sent`, or `Ok(None)` when
+    /// the timeout (counted from the send) passes, the prior goes, or termination was requested.
+    fn wait(&mut self, sent: Sent, timeout: Duration) -> Result<Option<&[[f32; ACTION_DIM]]>> {
+        let Sent {
+            pending,
+            request_id,
+            n,
+            start,
+            polls_until_ns,
+        } = sent;
         loop {
             let polling = monotonic_ns() < polls_until_ns;
             // Read the connection state before receiving: the server sends, then drops the
@@ -282,6 +309,15 @@ fn receive_response(
 /// A sent request, waiting for its response.
 type PendingPrior =
     iceoryx2::pending_response::PendingResponse<Ipc, PriorRequest, (), PriorResponse, ()>;
+
+/// A request [`PriorClient::send`] sent, for [`PriorClient::wait`].
+struct Sent {
+    pending: PendingPrior,
+    request_id: u64,
+    n: usize,
+    start: Instant,
+    polls_until_ns: u64,
+}
 
 /// A drained request, answered by [`PriorServer::respond_all`].
 type PriorActive = ActiveRequest<Ipc, PriorRequest, (), PriorResponse, ()>;
@@ -460,8 +496,26 @@ impl PriorServer {
 /// within the timeout (or no prior at all) is a fallback, not an error.
 impl PriorSource for PriorClient {
     fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool> {
+        self.sample_overlapped(states, seeds, out, &mut || {})
+    }
+
+    /// Runs `meanwhile` between sending the request and waiting for its answer (always, also
+    /// when no prior is connected), so the actor's own work overlaps the prior's.
+    fn sample_overlapped(
+        &mut self,
+        states: &[Point],
+        seeds: &[u64],
+        out: &mut [Action],
+        meanwhile: &mut dyn FnMut(),
+    ) -> Result<bool> {
+        let sent = self.send(states, seeds);
+        meanwhile();
         let timeout = self.timeout;
-        match self.request(states, seeds, timeout)? {
+        let answer = match sent? {
+            Some(sent) => self.wait(sent, timeout)?,
+            None => None,
+        };
+        match answer {
             Some(answer) => {
                 for (a, r) in out.iter_mut().zip(answer) {
                     // exact: the server sends PriorModel's clipped samples as f32

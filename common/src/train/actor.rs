@@ -25,6 +25,20 @@ pub trait PriorSource {
     /// and the caller then uses the baseline's action for these steps.
     fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool>;
 
+    /// [`PriorSource::sample_into`], running `meanwhile` while the answer is computed: a prior
+    /// in another process works on the request while this one does (the default, for a prior
+    /// in this process, runs `meanwhile` first).
+    fn sample_overlapped(
+        &mut self,
+        states: &[Point],
+        seeds: &[u64],
+        out: &mut [Action],
+        meanwhile: &mut dyn FnMut(),
+    ) -> Result<bool> {
+        meanwhile();
+        self.sample_into(states, seeds, out)
+    }
+
     /// `PriorModel::version` of the model that gave the last answer (0: unknown).
     fn answered_version(&self) -> u64 {
         0
@@ -90,6 +104,8 @@ pub struct ActorCore {
     prior_seeds: Vec<u64>,
     prior_slots: Vec<usize>,
     prior_actions: Vec<[f64; ACTION_DIM]>,
+    /// The greedy copies of this step and their noise, acted on while the prior answers.
+    greedy: Vec<(usize, [f64; 2])>,
     /// Prior samples per exploratory step (1, or 1 + the shield's redraws).
     prior_candidates: usize,
     /// The model version of the prior's last answer (0 before one): the `prior_version` of an
@@ -144,6 +160,7 @@ impl ActorCore {
             prior_seeds: Vec::with_capacity(n),
             prior_slots: Vec::with_capacity(n),
             prior_actions: Vec::with_capacity(n),
+            greedy: Vec::with_capacity(n),
             prior_candidates: run.prior_candidates(),
             last_prior_version: 0,
         }
@@ -212,12 +229,17 @@ impl ActorCore {
         self.prior_states.clear();
         self.prior_seeds.clear();
         self.prior_slots.clear();
+        self.greedy.clear();
         for (i, env) in self.envs.iter_mut().enumerate() {
             // The shield looks ahead with the domain's own step from the current state.
             let shield = env.shield.then_some((&env.env.domain, env.env.state));
             let choice = env.explorer.choose(env.eps, shield);
             let action = match choice {
-                Choice::Greedy { noise } => greedy_action(policy, env.scaled_state(), noise),
+                // (computed below, while the prior answers: a pure function of state and noise)
+                Choice::Greedy { noise } => {
+                    self.greedy.push((i, noise));
+                    [0.0; ACTION_DIM]
+                }
                 Choice::Uniform(a) => a,
                 Choice::Prior { seed } => {
                     // A shielded copy asks for every candidate of its step at once.
@@ -232,16 +254,24 @@ impl ActorCore {
             self.sources.push(choice.source());
             self.actions.push(action);
         }
+        let (envs, actions, greedy) = (&self.envs, &mut self.actions, &self.greedy);
+        let mut act_greedy = || {
+            for &(i, noise) in greedy {
+                actions[i] = greedy_action(policy, envs[i].scaled_state(), noise);
+            }
+        };
         if self.prior_slots.is_empty() {
+            act_greedy();
             return Ok(0);
         }
         self.prior_actions.clear();
         self.prior_actions
             .resize(self.prior_states.len(), [0.0; ACTION_DIM]);
-        if prior.sample_into(
+        if prior.sample_overlapped(
             &self.prior_states,
             &self.prior_seeds,
             &mut self.prior_actions,
+            &mut act_greedy,
         )? {
             if let Some(a) = self
                 .prior_actions

@@ -272,6 +272,75 @@ mod tests {
         assert_ne!(strip(&a), strip(&c));
     }
 
+    /// A prior that answers first and runs the caller's `meanwhile` after (the default runs it
+    /// first; a prior in another process answers while it runs); counts its requests and the
+    /// greedy copies acted on meanwhile.
+    struct AnswerFirst<P> {
+        prior: P,
+        requests: u32,
+        mixed: u32,
+    }
+
+    impl<P: PriorSource> PriorSource for AnswerFirst<P> {
+        fn sample_into(
+            &mut self,
+            s: &[Point],
+            seeds: &[u64],
+            out: &mut [[f64; 2]],
+        ) -> Result<bool> {
+            self.prior.sample_into(s, seeds, out)
+        }
+
+        fn sample_overlapped(
+            &mut self,
+            s: &[Point],
+            seeds: &[u64],
+            out: &mut [[f64; 2]],
+            meanwhile: &mut dyn FnMut(),
+        ) -> Result<bool> {
+            let answered = self.prior.sample_into(s, seeds, out)?;
+            self.requests += 1;
+            self.mixed += (s.len() < 8) as u32;
+            meanwhile();
+            Ok(answered)
+        }
+    }
+
+    #[test]
+    fn greedy_copies_acted_on_while_the_prior_answers_give_the_same_steps() {
+        let mut config = tiny(Domain::cross(), Method::Cap, 50, 5);
+        config.eps_start = 0.6;
+        // (a freshly made actor answers 0 everywhere: random weights, so greedy actions differ)
+        let mut policy = crate::ddpg::new_actor(&crate::ddpg::DdpgConfig::default());
+        policy.init_fan_in(&mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3));
+        let prior = |s: Point, seed: u64| {
+            let u = (seed % 1000) as f64 / 500.0 - 1.0;
+            [u, (s[0] * 0.01).sin()]
+        };
+        let run = |source: &mut dyn PriorSource| {
+            let mut core = ActorCore::new(0, 8, &config.actor_run());
+            let mut acted = Vec::new();
+            for step in 0..300 {
+                core.select_actions(&policy, step, 0, source).unwrap();
+                core.step(step, &mut acted).unwrap();
+            }
+            acted.iter().map(|a| a.transition).collect::<Vec<_>>()
+        };
+        let mut first = prior;
+        let mut answer_first = AnswerFirst {
+            prior,
+            requests: 0,
+            mixed: 0,
+        };
+        let a = run(&mut first);
+        let b = run(&mut answer_first);
+        assert_eq!(a.len(), 8 * 300);
+        assert!(a.iter().all(|t| t.action != [0.0, 0.0]));
+        assert_eq!(a, b);
+        // steps with both prior and greedy copies happened
+        assert!(answer_first.mixed > 0 && answer_first.requests > 0);
+    }
+
     #[test]
     fn cap_uses_the_prior_for_exploratory_steps_only() {
         let dir = tempfile::tempdir().unwrap();
