@@ -37,24 +37,12 @@ struct PatientPrior<'a> {
     patience: Duration,
 }
 
+// (Its default `sample_overlapped` overlaps nothing: a lockstep actor has one copy, so a
+// step asks the prior or acts greedily, never both.)
 impl PriorSource for PatientPrior<'_> {
     fn sample_into(&mut self, states: &[Point], seeds: &[u64], out: &mut [Action]) -> Result<bool> {
-        self.sample_overlapped(states, seeds, out, &mut || {})
-    }
-
-    /// `meanwhile` overlaps the first request only.
-    fn sample_overlapped(
-        &mut self,
-        states: &[Point],
-        seeds: &[u64],
-        out: &mut [Action],
-        meanwhile: &mut dyn FnMut(),
-    ) -> Result<bool> {
         let deadline = Instant::now() + self.patience;
-        let mut answered = self
-            .client
-            .sample_overlapped(states, seeds, out, meanwhile)?;
-        while !answered {
+        while !self.client.sample_into(states, seeds, out)? {
             if ipc::termination_requested() {
                 return Ok(false);
             }
@@ -66,7 +54,6 @@ impl PriorSource for PatientPrior<'_> {
             }
             // No prior connected answers at once: do not spin on it.
             std::thread::sleep(Duration::from_millis(20));
-            answered = self.client.sample_into(states, seeds, out)?;
         }
         Ok(true)
     }
