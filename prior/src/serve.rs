@@ -43,23 +43,27 @@ pub fn check_domain(model: &PriorModel, model_path: &Path, fleet_domain: &Domain
 
 /// Loads and checks a replacement: a valid model file of this build (magic, kind, format
 /// version, checksum, dimensions, architecture, finite weights: `PriorModel::load`) for the
-/// serving model's environment.
-/// A replacement of the other kind (goal-conditioned or not) is refused too: the running actors
-/// ask the kind they were started for, and would refuse every answer of the other.
-fn load_replacement(path: &Path, serving: &PriorModel) -> Result<PriorModel> {
+/// serving model's environment (`serving`) and of its kind (`serving_conditioned`: whether it
+/// is goal-conditioned). A replacement of the other kind is refused: the running actors ask the
+/// kind they were started for, and would refuse every answer of the other.
+fn load_replacement(
+    path: &Path,
+    serving: &Domain,
+    serving_conditioned: bool,
+) -> Result<PriorModel> {
     let m = PriorModel::load(path)?;
-    check_domain(&m, path, &serving.domain)?;
+    check_domain(&m, path, serving)?;
     let kind = |conditioned: bool| match conditioned {
         true => "goal-conditioned",
         false => "not goal-conditioned",
     };
-    if m.goal_conditioned() != serving.goal_conditioned() {
+    if m.goal_conditioned() != serving_conditioned {
         bail!(
             "{} is {} and the serving model is {}: the fleet's actors ask for the serving kind; swap in a model trained {} --goal-conditioned",
             path.display(),
             kind(m.goal_conditioned()),
-            kind(serving.goal_conditioned()),
-            if serving.goal_conditioned() { "with" } else { "without" }
+            kind(serving_conditioned),
+            if serving_conditioned { "with" } else { "without" }
         );
     }
     Ok(m)
@@ -161,9 +165,10 @@ fn serve(
             if let Some(request) = swaps.next(model.version)? {
                 let (tx, rx) = mpsc::channel();
                 let path = std::path::PathBuf::from(&request.path);
-                let serving = model.clone();
+                // (the domain and the kind, not a copy of the whole model)
+                let (serving, conditioned) = (model.domain.clone(), model.goal_conditioned());
                 std::thread::spawn(move || {
-                    let _ = tx.send(load_replacement(&path, &serving));
+                    let _ = tx.send(load_replacement(&path, &serving, conditioned));
                 });
                 loading = Some(Loading {
                     request,
