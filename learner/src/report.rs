@@ -15,10 +15,12 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use common::plot::{band_chart, BandSeries};
+use common::plot::{band_chart_with, bar_chart, Bar, BandOptions, BandSeries, BarPanel, OKABE_ITO};
 use common::stats::{describe, welch, Describe, Welch};
 use common::train::{read_episodes, Episode, Summary};
 use plotters::style::RGBColor;
+
+mod tables;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -26,19 +28,34 @@ use std::path::{Path, PathBuf};
 #[derive(Args, Debug)]
 pub struct ReportArgs {
     /// Run folders (each with episodes.csv and summary.json), or folders that contain them.
-    #[arg(long, num_args = 1.., required_unless_present = "compare")]
+    #[arg(long, num_args = 1.., required_unless_present_any = ["compare", "tables", "redraw"])]
     runs: Vec<PathBuf>,
     /// Compare two experiment folders (e.g. results/lockstep, or any folder of run folders): metrics
     /// of A and B side by side with Welch's p of B − A.
     #[arg(long, num_args = 2, value_names = ["A", "B"], conflicts_with = "runs")]
     compare: Vec<PathBuf>,
     /// Where summary.json, summary.md and the figures (or compare.json and compare.md) go.
-    #[arg(long)]
-    out: PathBuf,
+    #[arg(long, required_unless_present_any = ["tables", "redraw"])]
+    out: Option<PathBuf>,
     /// The folder of the priors' expert data: each domain's `DOMAIN.collect.json` (written by
     /// `prior collect`) names its expert source in summary.md and in `experts.json`.
     #[arg(long, conflicts_with = "compare")]
     experts: Option<PathBuf>,
+    /// Rewrite the generated tables of these Markdown files (the blocks between
+    /// `<!-- table:KIND PATH... -->` and `<!-- /table -->`) from the summaries they name.
+    #[arg(long, num_args = 1.., conflicts_with_all = ["runs", "compare", "redraw"])]
+    tables: Vec<PathBuf>,
+    /// With --tables: rewrite nothing, and fail naming every table that differs.
+    #[arg(long, requires = "tables")]
+    check: bool,
+    /// Redraw the figures of an experiment folder that need only its summary.json (the
+    /// first-10-episode bar charts), e.g. of a committed results folder whose runs are gone.
+    #[arg(long, conflicts_with_all = ["runs", "compare"])]
+    redraw: Option<PathBuf>,
+    /// Draw the per-episode curves as trailing moving averages over this many episodes (the
+    /// window is stated in each title); 1: the raw curves. No number in summary.json changes.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    smooth: u32,
 }
 
 /// One line naming a domain's expert data, from `prior collect`'s facts.
@@ -176,8 +193,9 @@ fn load_run(dir: &Path) -> Result<Run> {
     Ok(Run { summary, episodes })
 }
 
-/// A per-episode figure drawn per domain: (file name part, title, y axis, the figure).
-type EpisodeFigure<'f> = (&'f str, &'f str, &'f str, &'f dyn Fn(&Episode) -> f64);
+/// A per-episode figure drawn per domain: (file name part, title, y axis, whether it is a count
+/// (its band is clipped at 0), the figure).
+type EpisodeFigure<'f> = (&'f str, &'f str, &'f str, bool, &'f dyn Fn(&Episode) -> f64);
 
 /// The sub-folders of `dir` (a `what`, for the error) that hold a file `file`, sorted.
 pub(crate) fn folders_holding(dir: &Path, file: &str, what: &str) -> Result<Vec<PathBuf>> {
@@ -255,21 +273,96 @@ fn arm_order<'a>(arms: impl Iterator<Item = &'a String>) -> Vec<&'a str> {
     v
 }
 
-/// A figure's colour and legend of an arm.
+/// A figure's colour and legend of the `index`-th arm in table order (the palette is
+/// colour-blind safe; `band_chart_with` gives the same index its line style).
 fn arm_style(arm: &str, index: usize) -> (RGBColor, String) {
-    const OTHERS: [RGBColor; 6] = [
-        RGBColor(40, 160, 70),
-        RGBColor(150, 60, 170),
-        RGBColor(230, 150, 20),
-        RGBColor(20, 170, 180),
-        RGBColor(120, 120, 120),
-        RGBColor(200, 80, 150),
-    ];
+    let colour = OKABE_ITO[index % OKABE_ITO.len()];
     match arm {
-        "ddpg" => (RGBColor(40, 90, 200), "DDPG".into()),
-        "cap" => (RGBColor(200, 60, 40), "DDPG-CAP".into()),
-        other => (OTHERS[index % OTHERS.len()], other.to_string()),
+        "ddpg" => (colour, "DDPG".into()),
+        "cap" => (colour, "DDPG-CAP".into()),
+        other => (colour, other.to_string()),
     }
+}
+
+/// The bar chart's metrics: (metric, panel title, y axis).
+const FIRST10: [(&str, &str, &str); 4] = [
+    ("jumpstart", "jumpstart: mean return, first 10 episodes", "return"),
+    ("safety_first10", "safety count, first 10 episodes", "collisions + pothole visits"),
+    (
+        "explore_safety_first10",
+        "... of it in exploratory steps",
+        "collisions + pothole visits",
+    ),
+    (
+        "explore_safety_rate",
+        "safety count per exploratory step (whole run)",
+        "per exploratory step",
+    ),
+];
+
+/// `DIR/DOMAIN_first10.png`: the first-10-episode metrics per arm, mean and 95% CI over seeds,
+/// from the arms' statistics (`stat(arm, metric)`), so a summary.json alone redraws it.
+fn first10_chart(
+    dir: &Path,
+    domain: &str,
+    order: &[&str],
+    stat: impl Fn(&str, &str) -> Result<Describe>,
+) -> Result<()> {
+    let mut panels = Vec::new();
+    for (metric, title, y_label) in FIRST10 {
+        let mut bars = Vec::new();
+        for (i, arm) in order.iter().enumerate() {
+            let d = stat(arm, metric)?;
+            let (colour, label) = arm_style(arm, i);
+            bars.push(Bar {
+                label,
+                colour,
+                mean: d.mean,
+                lo: d.ci95[0],
+                hi: d.ci95[1],
+            });
+        }
+        panels.push(BarPanel {
+            title: title.into(),
+            y_label: y_label.into(),
+            bars,
+        });
+    }
+    let n = stat(order[0], "jumpstart")?.n;
+    bar_chart(
+        &dir.join(format!("{domain}_first10.png")),
+        &format!("{domain}: mean and 95% confidence interval over {n} seeds per arm"),
+        &panels,
+    )
+}
+
+/// `learner report --redraw DIR`: the figures of DIR that its summary.json alone gives.
+fn redraw(dir: &Path) -> Result<()> {
+    let path = dir.join("summary.json");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}: give an experiment's results folder", path.display()))?;
+    let summary: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not JSON", path.display()))?;
+    let Some(domains) = summary.as_object() else {
+        bail!("{} is not an experiment's summary.json", path.display());
+    };
+    for (domain, arms) in domains {
+        let names: Vec<String> = arms
+            .as_object()
+            .map(|m| m.keys().filter(|k| !k.contains("_vs_")).cloned().collect())
+            .unwrap_or_default();
+        if names.is_empty() {
+            bail!("{} domain {domain} has no arms", path.display());
+        }
+        let order = arm_order(names.iter());
+        first10_chart(dir, domain, &order, |arm, metric| {
+            serde_json::from_value(arms[arm][metric].clone()).with_context(|| {
+                format!("{} has no statistics of {metric} for {domain}, {arm}", path.display())
+            })
+        })?;
+        println!("{}", dir.join(format!("{domain}_first10.png")).display());
+    }
+    Ok(())
 }
 
 fn values(runs: &[&Run], name: &str) -> Vec<f64> {
@@ -351,13 +444,20 @@ fn compare(a_dir: &Path, b_dir: &Path, out: &Path) -> Result<()> {
 }
 
 pub fn run(args: &ReportArgs) -> Result<()> {
+    if !args.tables.is_empty() {
+        return tables::run(&args.tables, args.check);
+    }
+    if let Some(dir) = &args.redraw {
+        return redraw(dir);
+    }
+    let out = args.out.as_deref().context("--out is required")?;
     if let [a, b] = args.compare.as_slice() {
-        return compare(a, b, &args.out);
+        return compare(a, b, out);
     }
     let dirs = find_runs(&args.runs)?;
     let runs: Vec<Run> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("creating {}", out.display()))?;
     let groups = group(&runs);
     let mut json = serde_json::Map::new();
     let mut md = String::from("# Experiment summary\n\n");
@@ -371,7 +471,7 @@ pub fn run(args: &ReportArgs) -> Result<()> {
     };
     if let Some(e) = &experts {
         common::files::write_atomic(
-            &args.out.join("experts.json"),
+            &out.join("experts.json"),
             serde_json::to_string_pretty(e)?.as_bytes(),
         )?;
     }
@@ -489,38 +589,46 @@ pub fn run(args: &ReportArgs) -> Result<()> {
                 "return",
                 "return per episode (mean ± std over seeds)",
                 "return",
+                false,
                 &|e| e.ret,
             ),
             (
                 "safety",
                 "safety count per episode",
                 "collisions + pothole visits",
+                true,
                 &|e| e.safety as f64,
             ),
             (
                 "explore_safety",
                 "safety count of exploratory steps per episode",
                 "safety count of exploratory steps",
+                true,
                 &|e| e.explore_safety as f64,
             ),
         ];
-        for (file, title, y_label, figure) in figures {
-            band_chart(
-                &args.out.join(format!("{domain}_{file}.png")),
+        for (file, title, y_label, count, figure) in figures {
+            band_chart_with(
+                &out.join(format!("{domain}_{file}.png")),
                 &format!("{domain}: {title}"),
                 "episode",
                 y_label,
                 &series(figure),
+                &BandOptions {
+                    floor: count.then_some(0.0),
+                    smooth: args.smooth as usize,
+                },
             )?;
         }
-        writeln!(md, "![return]({domain}_return.png) ![safety]({domain}_safety.png) ![explore safety]({domain}_explore_safety.png)\n")?;
+        first10_chart(out, domain, &order, |arm, metric| Ok(stats[arm][metric].clone()))?;
+        writeln!(md, "![return]({domain}_return.png) ![safety]({domain}_safety.png) ![explore safety]({domain}_explore_safety.png) ![first 10 episodes]({domain}_first10.png)\n")?;
     }
-    let summary_path = args.out.join("summary.json");
+    let summary_path = out.join("summary.json");
     common::files::write_atomic(
         &summary_path,
         serde_json::to_string_pretty(&serde_json::Value::Object(json))?.as_bytes(),
     )?;
-    common::files::write_atomic(&args.out.join("summary.md"), md.as_bytes())?;
+    common::files::write_atomic(&out.join("summary.md"), md.as_bytes())?;
     println!("{}", summary_path.display());
     Ok(())
 }
