@@ -317,6 +317,7 @@ pub fn band_chart_with(
         .x_desc(x_label)
         .y_desc(y_label)
         .label_style(("sans-serif", 16))
+        .light_line_style(RGBColor(238, 238, 238))
         .x_labels(ticks)
         .x_label_formatter(&|x| {
             if (x.round() - x).abs() < 1e-6 {

@@ -11,7 +11,7 @@
 
 use anyhow::{Context, Result};
 use common::domain::{Domain, Kind, Point, Pothole};
-use common::plot::{draw_err as err, register_font};
+use common::plot::{draw_err as err, register_font, tick_text};
 use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -64,6 +64,8 @@ fn domain_axes<'a, 'b>(
         .configure_mesh()
         .disable_mesh()
         .label_style(("sans-serif", 12))
+        .x_label_formatter(&|v| tick_text(*v))
+        .y_label_formatter(&|v| tick_text(*v))
         .draw()
         .map_err(err)?;
     Ok(chart)
@@ -152,8 +154,8 @@ fn arrow_map(
         let mut chart = ChartBuilder::on(&left)
             .caption(title, ("sans-serif", 22))
             .margin(12)
-            .x_label_area_size(36)
-            .y_label_area_size(44)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
             .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
             .map_err(err)?;
         chart
@@ -162,6 +164,8 @@ fn arrow_map(
             .x_desc("x")
             .y_desc("y")
             .label_style(("sans-serif", 14))
+            .x_label_formatter(&|v| tick_text(*v))
+            .y_label_formatter(&|v| tick_text(*v))
             .draw()
             .map_err(err)?;
         draw_domain(&mut chart, domain)?;
@@ -315,8 +319,8 @@ pub fn plot_density(
                 ("sans-serif", 15),
             )
             .margin(8)
-            .x_label_area_size(26)
-            .y_label_area_size(34)
+            .x_label_area_size(32)
+            .y_label_area_size(48)
             .build_cartesian_2d(-1.0..1.0, -1.0..1.0)
             .map_err(err)?;
         chart
@@ -325,6 +329,8 @@ pub fn plot_density(
             .x_desc("ax")
             .y_desc("ay")
             .label_style(("sans-serif", 11))
+            .x_label_formatter(&|v| tick_text(*v))
+            .y_label_formatter(&|v| tick_text(*v))
             .draw()
             .map_err(err)?;
         let rects = (0..n * n).filter(|&idx| counts[idx] > 0).map(|idx| {
