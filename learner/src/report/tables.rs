@@ -16,7 +16,10 @@
 //!   ratios of and differences from `ddpg`, p against `ddpg`; later summaries add the arms the
 //!   earlier ones lack (a second run of the same protocol with other arms);
 //! - `compare COMPARE [COMPARE...]`: the jumpstart and policy lag of `learner report
-//!   --compare`'s `compare.json` files, one row per (domain, method, file).
+//!   --compare`'s `compare.json` files, one row per (domain, method, file);
+//! - `stages STAGES`: the wall time of each stage of an experiment (its `stages.json`);
+//! - `experts EXPERTS`: each domain's expert data (an experiment's `experts.json`), one line
+//!   per domain as `summary.md` names it.
 //!
 //! A `provenance.json` beside a summary (`date`, `commit`, `machine`, `command`) is cited
 //! above its table. `--check` rewrites nothing and fails naming every table that differs.
@@ -26,7 +29,7 @@ use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::{arm_order, fmt};
+use super::{arm_order, expert_line, fmt};
 
 const OPEN: &str = "<!-- table:";
 const CLOSE: &str = "<!-- /table -->";
@@ -177,7 +180,7 @@ fn arms(paths: &[PathBuf]) -> Result<String> {
     }
     writeln!(
         md,
-        "| domain | arm | explore_safety_rate (x DDPG) | safety_first10 (x DDPG) | jumpstart | asymptotic | goal, last 20 | paired: prior / uniform unsafe |\n|---|---|---|---|---|---|---|---|"
+        "| domain | arm | explore_safety_rate (x DDPG) | safety_first10 (x DDPG) | jumpstart | asymptotic | goal, last 20 | paired: prior / uniform unsafe | gap closed: rate, first10 |\n|---|---|---|---|---|---|---|---|---|"
     )?;
     let value = Value::Object(s.clone());
     for (domain, d) in &s {
@@ -205,9 +208,18 @@ fn arms(paths: &[PathBuf]) -> Result<String> {
                     p(m)
                 )
             };
+            // (cap − arm) / (cap − uniform-shield): 0 is the method's prior, 1 the shield
+            let gap = |m: &str| -> String {
+                match (d.get("cap"), d.get("uniform-shield")) {
+                    (Some(cap), Some(shield)) => {
+                        format!("{:.2}", (mean(cap, m) - mean(v, m)) / (mean(cap, m) - mean(shield, m)))
+                    }
+                    _ => "n/a".into(),
+                }
+            };
             writeln!(
                 md,
-                "| {domain} | {a} | {} | {} | {}{} | {}{} | {} | {} / {} |",
+                "| {domain} | {a} | {} | {} | {}{} | {}{} | {} | {} / {} | {}, {} |",
                 ratio("explore_safety_rate"),
                 ratio("safety_first10"),
                 fmt(mean(v, "jumpstart")),
@@ -217,6 +229,8 @@ fn arms(paths: &[PathBuf]) -> Result<String> {
                 fmt(mean(v, "goal_frac_last20")),
                 fmt(mean(v, "explore_unsafe_prior")),
                 fmt(mean(v, "explore_unsafe_uniform")),
+                gap("explore_safety_rate"),
+                gap("safety_first10"),
             )?;
         }
     }
@@ -226,7 +240,7 @@ fn arms(paths: &[PathBuf]) -> Result<String> {
         .map_or(0, |d| d["ddpg"]["jumpstart"]["n"].as_u64().unwrap_or(0));
     writeln!(
         md,
-        "\nMean over {n} seeds; `x DDPG` the ratio of means; p: Welch's t-test against `ddpg`; paired: the one-step unsafe probability of the prior's samples (for `ddpg` and the shields the method's prior, unshielded) and of uniform actions at the same exploratory states."
+        "\nMean over {n} seeds; `x DDPG` the ratio of means; p: Welch's t-test against `ddpg`; paired: the one-step unsafe probability of the prior's samples (for `ddpg` and the shields the method's prior, unshielded) and of uniform actions at the same exploratory states; gap closed: `(cap − arm) / (cap − uniform-shield)`, 0 the method's prior, 1 the shielded uniform explorer."
     )?;
     Ok(md)
 }
@@ -269,6 +283,40 @@ fn compare(paths: &[PathBuf]) -> Result<String> {
     Ok(md)
 }
 
+fn stages(path: &Path) -> Result<String> {
+    let v = read_json(path)?;
+    let Value::Object(m) = &v else {
+        bail!("{} is not an experiment's stages.json", path.display());
+    };
+    let mut md = String::from("| stage | wall time |\n|---|---|\n");
+    // stages in the order they run: collections, trainings, runs, report; the total last
+    let rank = |k: &str| ["collect", "train", "runs", "report", "total"].iter().position(|p| k.starts_with(p)).unwrap_or(5);
+    let mut keys: Vec<&String> = m.keys().filter(|k| k.ends_with("_s")).collect();
+    keys.sort_by_key(|k| (rank(k), k.as_str()));
+    for k in keys {
+        writeln!(md, "| {} | {:.0} s |", &k[..k.len() - 2], num(&m[k.as_str()]))?;
+    }
+    writeln!(
+        md,
+        "\n{:.0} runs, {:.0} at once; load when it ended: `{}`.",
+        num(&m["runs"]),
+        num(&m["parallel"]),
+        m["uptime_after"].as_str().unwrap_or("?").trim()
+    )?;
+    Ok(md)
+}
+
+fn experts(path: &Path) -> Result<String> {
+    let Value::Object(m) = read_json(path)? else {
+        bail!("{} is not an experiment's experts.json", path.display());
+    };
+    let mut md = String::new();
+    for (domain, facts) in &m {
+        writeln!(md, "- {domain}: {}", expert_line(facts))?;
+    }
+    Ok(md)
+}
+
 /// The generated body of one marker `spec` (`KIND PATH...`) of a file in `dir`.
 fn render(spec: &str, dir: &Path) -> Result<String> {
     let mut words = spec.split_whitespace();
@@ -282,7 +330,10 @@ fn render(spec: &str, dir: &Path) -> Result<String> {
         "headline" => bail!("a headline table is of one summary, `{spec}` names {}", paths.len()),
         "arms" => arms(&paths),
         "compare" => compare(&paths),
-        other => bail!("unknown table kind `{other}` (headline, arms, compare)"),
+        "stages" if paths.len() == 1 => stages(&paths[0]),
+        "experts" if paths.len() == 1 => experts(&paths[0]),
+        "stages" | "experts" => bail!("a {kind} table is of one file, `{spec}` names {}", paths.len()),
+        other => bail!("unknown table kind `{other}` (headline, arms, compare, stages, experts)"),
     }
 }
 
