@@ -54,7 +54,7 @@ pub struct ReportArgs {
     redraw: Option<PathBuf>,
     /// Draw the per-episode curves as trailing moving averages over this many episodes (the
     /// window is stated in each title); 1: the raw curves. No number in summary.json changes.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=1000))]
     smooth: u32,
 }
 
