@@ -162,7 +162,8 @@ if [[ -z "$compare" ]]; then
   # (from the repository's root, so that BENCHMARKS.md names docs/scaling.json as a reader finds it)
   scaling=()
   [[ -f "$root/docs/scaling.json" ]] && scaling=(--scaling docs/scaling.json)
-  (cd "$root" && "$bin/learner" bench --report "$records" "${scaling[@]}") >"$out"
+  # the records beside it as JSON (BENCHMARKS.json), which --compare reads back
+  (cd "$root" && "$bin/learner" bench --report "$records" --json "${out%.md}.json" "${scaling[@]}") >"$out"
   echo "bench.sh: wrote $out" >&2
   exit 0
 fi

@@ -67,9 +67,19 @@ fn compare_passes_unchanged_figures_and_fails_an_injected_slowdown_by_name() {
     );
     let base = records(&dir, "base.tsv", &unchanged);
     let committed = dir.join("BENCHMARKS.md");
-    let md = ok(&run("learner", ["bench", "--report", s(&base)]));
+    let json = dir.join("BENCHMARKS.json");
+    let md = ok(&run(
+        "learner",
+        ["bench", "--report", s(&base), "--json", s(&json)],
+    ));
     assert!(md.contains("(in-process timed again: "), "{md}");
+    assert!(md.contains("[BENCHMARKS.json](BENCHMARKS.json)"), "{md}");
     std::fs::write(&committed, md).unwrap();
+    // The records read back: rendering them again gives the same file.
+    assert_eq!(
+        ok(&run("learner", ["bench", "--report", s(&json)])),
+        std::fs::read_to_string(&committed).unwrap()
+    );
 
     // The same figures read back from the Markdown compare equal.
     let same = run_line(

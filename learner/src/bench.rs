@@ -26,16 +26,20 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 1_000_000)]
     replay: usize,
     /// Instead of benchmarking, render BENCHMARKS.md (stdout) from this file of
-    /// `kind<TAB>command<TAB>json` lines that scripts/bench.sh collects.
+    /// `kind<TAB>command<TAB>json` lines that scripts/bench.sh collects, or from a
+    /// BENCHMARKS.json.
     #[arg(long)]
     report: Option<std::path::PathBuf>,
-    /// With --report: add the scaling table of this `scripts/scaling.sh` JSON
-    /// (docs/scaling.json).
+    /// With --report: also write the records as JSON here (BENCHMARKS.json beside
+    /// BENCHMARKS.md, which --compare reads back).
+    #[arg(long, requires = "report")]
+    json: Option<std::path::PathBuf>,
+    /// With --report: add the criteria of this `scripts/scaling.sh` JSON (docs/scaling.json).
     #[arg(long, requires = "report")]
     scaling: Option<std::path::PathBuf>,
-    /// Instead of benchmarking, compare the figures of this committed BENCHMARKS.md with the
-    /// new run in --records (scripts/bench.sh --compare); fails when a guarded figure is more
-    /// than --tolerance worse.
+    /// Instead of benchmarking, compare the committed figures (a BENCHMARKS.json, or the
+    /// BENCHMARKS.json beside this BENCHMARKS.md) with the new run in --records
+    /// (scripts/bench.sh --compare); fails when a guarded figure is more than --tolerance worse.
     #[arg(long, requires = "records")]
     compare: Option<std::path::PathBuf>,
     /// The new run's `kind<TAB>command<TAB>json` records (with --compare).
@@ -105,7 +109,17 @@ fn thread_cpu_secs() -> f64 {
 
 pub fn run(args: &BenchArgs) -> Result<()> {
     if let Some(path) = &args.report {
-        print!("{}", report::render(path, args.scaling.as_deref())?);
+        let json_name = args
+            .json
+            .as_deref()
+            .and_then(|j| j.file_name())
+            .map_or("BENCHMARKS.json".into(), |n| n.to_string_lossy().into_owned());
+        let md = report::render(path, args.scaling.as_deref(), &json_name)?;
+        if let Some(out) = &args.json {
+            let (machine, records) = report::read_records(path)?;
+            common::files::write_atomic(out, report::records_json(&machine, &records)?.as_bytes())?;
+        }
+        print!("{md}");
         return Ok(());
     }
     if let Some(committed) = &args.compare {

@@ -1,8 +1,9 @@
 //! `learner bench --compare BENCHMARKS.md --records NEW.tsv`: the committed figures against a
 //! new run of every benchmark, figure by figure.
 //!
-//! The committed file is read back typed: each `### kind` section's `| key | value |` rows
-//! become a JSON object, deserialised into that kind's figure struct
+//! The committed figures are read back typed: each record of the BENCHMARKS.json beside the
+//! BENCHMARKS.md (or, in a file written before the records moved there, each `### kind`
+//! section's `| key | value |` rows) is a JSON object, deserialised into that kind's figure struct
 //! ([`common::bench::Figures`]), which names the figures that must not get worse and their
 //! direction. The new run is scripts/bench.sh's records file (a kind measured more than once
 //! counts with its best value per figure: a repeat is how a figure that only looked worse
@@ -299,15 +300,32 @@ pub fn run(
     if !(0.0..1.0).contains(&tolerance) {
         bail!("--tolerance must be in [0, 1), got {tolerance}");
     }
-    let text = std::fs::read_to_string(committed)
-        .with_context(|| format!("reading {}", committed.display()))?;
-    let (old_machine, old) = read_markdown(&text);
-    if old.is_empty() {
-        bail!(
-            "{} holds no `### kind` figure sections: is it a BENCHMARKS.md written by scripts/bench.sh?",
-            committed.display()
-        );
-    }
+    // The committed figures: a BENCHMARKS.json, the one beside a BENCHMARKS.md, or the
+    // `### kind` sections of a BENCHMARKS.md written before the records moved to JSON.
+    let beside = committed.with_extension("json");
+    let (old_machine, old) = if committed.extension().is_some_and(|e| e == "json") || beside.is_file() {
+        let path = if beside.is_file() { beside.as_path() } else { committed };
+        let (machine, records) = read_records(path)?;
+        let sections = records
+            .into_iter()
+            .map(|r| Section {
+                kind: r.kind,
+                json: r.json,
+            })
+            .collect();
+        (machine, sections)
+    } else {
+        let text = std::fs::read_to_string(committed)
+            .with_context(|| format!("reading {}", committed.display()))?;
+        let (machine, sections) = read_markdown(&text);
+        if sections.is_empty() {
+            bail!(
+                "{} holds no figures: give a BENCHMARKS.md with its BENCHMARKS.json beside it (scripts/bench.sh writes both)",
+                committed.display()
+            );
+        }
+        (machine, sections)
+    };
     let (new_machine, new) = read_records(records)?;
     let rows = compare_figures(
         &old,

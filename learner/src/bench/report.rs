@@ -1,5 +1,8 @@
-//! `learner bench --report FILE`: renders BENCHMARKS.md from what scripts/bench.sh collected,
-//! one `kind<TAB>command<TAB>payload` line per figure source:
+//! `learner bench --report FILE [--json OUT]`: renders BENCHMARKS.md from what scripts/bench.sh
+//! collected, and with `--json` writes the same records as JSON (BENCHMARKS.json beside
+//! BENCHMARKS.md: `{"machine": [[key, text], ...], "records": [{"kind", "command", "json"}]}`),
+//! which `--report` also reads back. The collected file holds one `kind<TAB>command<TAB>payload`
+//! line per figure source:
 //! - `machine<TAB>key<TAB>text`: facts about the machine (nproc, cpu, load, date, ...);
 //! - `learner` / `prior` / `actor<TAB>command<TAB>json`: a bench command's last stdout line;
 //! - `fleet:N:train|notrain[:unacked]<TAB>command<TAB>json`: a fleet's summary.json (on one
@@ -38,6 +41,9 @@ pub(super) type Machine = Vec<(String, String)>;
 pub(super) fn read_records(path: &Path) -> Result<(Machine, Vec<Record>)> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    if text.trim_start().starts_with('{') {
+        return records_from_json(&text, path);
+    }
     let mut machine: Vec<(String, String)> = Vec::new();
     let mut records: Vec<Record> = Vec::new();
     for (i, line) in text.lines().enumerate() {
@@ -74,6 +80,52 @@ pub(super) fn read_records(path: &Path) -> Result<(Machine, Vec<Record>)> {
     Ok((machine, records))
 }
 
+/// The records of a BENCHMARKS.json (see the top of this file).
+fn records_from_json(text: &str, path: &Path) -> Result<(Machine, Vec<Record>)> {
+    #[derive(serde::Deserialize)]
+    struct File {
+        machine: Vec<(String, String)>,
+        records: Vec<JsonRecord>,
+    }
+    #[derive(serde::Deserialize)]
+    struct JsonRecord {
+        kind: String,
+        command: String,
+        json: Value,
+    }
+    let f: File = serde_json::from_str(text).with_context(|| {
+        format!(
+            "{} is not a BENCHMARKS.json ({{\"machine\": [[key, text]...], \"records\": [{{kind, command, json}}...]}})",
+            path.display()
+        )
+    })?;
+    if f.records.is_empty() {
+        bail!("{} holds no benchmark records", path.display());
+    }
+    let records = f
+        .records
+        .into_iter()
+        .map(|r| Record {
+            kind: r.kind,
+            command: r.command,
+            json: r.json,
+        })
+        .collect();
+    Ok((f.machine, records))
+}
+
+/// The records as BENCHMARKS.json's text (see the top of this file).
+pub(super) fn records_json(machine: &Machine, records: &[Record]) -> Result<String> {
+    let records: Vec<Value> = records
+        .iter()
+        .map(|r| serde_json::json!({"kind": r.kind, "command": r.command, "json": r.json}))
+        .collect();
+    let mut text =
+        serde_json::to_string_pretty(&serde_json::json!({"machine": machine, "records": records}))?;
+    text.push('\n');
+    Ok(text)
+}
+
 fn num(v: &Value, key: &str) -> f64 {
     v.get(key).and_then(Value::as_f64).unwrap_or(f64::NAN)
 }
@@ -102,7 +154,7 @@ fn verdict(ok: bool, have: f64) -> &'static str {
 
 /// Renders BENCHMARKS.md from the records at `path`, with the scaling table of a
 /// `scripts/scaling.sh` JSON (docs/scaling.json) when `scaling` is given.
-pub fn render(path: &Path, scaling: Option<&Path>) -> Result<String> {
+pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<String> {
     let (machine, records) = read_records(path)?;
     let find = |kind: &str| records.iter().find(|r| r.kind == kind).map(|r| &r.json);
     let null = Value::Null;
@@ -119,7 +171,8 @@ pub fn render(path: &Path, scaling: Option<&Path>) -> Result<String> {
     writeln!(md, "# Benchmarks\n")?;
     writeln!(
         md,
-        "Written by `scripts/bench.sh` (release build); every figure below with the command that produced it. \
+        "Written by `scripts/bench.sh` (release build) with `learner bench --report`. Every benchmark's command and every figure it printed: \
+         [{json_name}]({json_name}), which `scripts/bench.sh --compare` reads back. \
          The machine is shared: other builds and runs may take cores while it runs, so compare the load below.\n"
     )?;
     writeln!(md, "| machine | |\n|---|---|")?;
@@ -154,7 +207,8 @@ pub fn render(path: &Path, scaling: Option<&Path>) -> Result<String> {
         100.0 * gf / peak
     )?;
     let limit = num(learner, "matmul_limit_updates_per_s");
-    let reached = num(learner, "matmul_limit_fraction");
+    // the bench's fractions, from its figures (as `learner bench` computes them)
+    let reached = num(learner, "updates_per_s_best_chunk") / limit;
     writeln!(
         md,
         "| learner updates/s vs the matmul-bound limit (best chunk) | {} | limit {} ({} flops per update at nalgebra's 64^3 {} GFLOP/s; the {} training kernel: {} GFLOP/s) | {:.1}% of the limit (all updates: {:.1}%; per on-CPU second: {:.1}%) | {} |",
@@ -165,8 +219,9 @@ pub fn render(path: &Path, scaling: Option<&Path>) -> Result<String> {
         learner["kernel"].as_str().unwrap_or("?"),
         fmt(num(learner, "kernel_gflops_64")),
         100.0 * reached,
-        100.0 * num(learner, "matmul_limit_fraction_all_updates"),
-        100.0 * num(learner, "matmul_limit_fraction_per_cpu_s"),
+        100.0 * ups / limit,
+        100.0 * num(learner, "updates_per_cpu_s")
+            / (num(learner, "matmul_gflops_64_per_cpu_s") * 1e9 / num(learner, "flops_per_update")),
         verdict(reached >= GOAL_LIMIT_FRACTION, reached)
     )?;
     let inproc = num(prior, "inprocess_sample_us_p50");
@@ -410,101 +465,30 @@ pub fn render(path: &Path, scaling: Option<&Path>) -> Result<String> {
         "\n## Scaling\n\nWhat more actors buy when environment steps cost something (steps/s and learner updates/s against actors, the model beside them, and what a larger deployment must replicate first) is measured by `scripts/scaling.sh`, not by this script: [docs/scaling.md](docs/scaling.md)."
     )?;
     if let Some(path) = scaling {
-        scaling_table(&mut md, path)?;
+        scaling_criteria(&mut md, path)?;
     }
-    writeln!(md, "\n## Every figure and its command\n")?;
+    writeln!(
+        md,
+        "\n## Every benchmark and its command\n\nOne line per record of [{json_name}]({json_name}), which holds its figures:\n"
+    )?;
     for r in &records {
-        writeln!(md, "### {}\n\n```sh\n{}\n```\n", r.kind, r.command)?;
-        writeln!(md, "| key | value |\n|---|---|")?;
-        if let Value::Object(map) = &r.json {
-            for (k, v) in map {
-                let shown = match v {
-                    Value::Number(n) => fmt(n.as_f64().unwrap_or(f64::NAN)),
-                    Value::Null => "null".into(),
-                    other => other.to_string().trim_matches('"').to_string(),
-                };
-                writeln!(md, "| {k} | {shown} |")?;
-            }
-        }
-        if r.kind.starts_with("fleet:") {
-            let wall = num(&r.json, "wall_s");
-            writeln!(
-                md,
-                "| *env steps/s (transitions / wall_s)* | {} |\n| *updates/s (updates / wall_s)* | {} |",
-                fmt(num(&r.json, "transitions") / wall),
-                fmt(num(&r.json, "updates") / wall)
-            )?;
-        }
-        writeln!(md)?;
+        writeln!(md, "- `{}`: `{}`", r.kind, r.command)?;
     }
     Ok(md)
 }
 
-/// The scaling run's steps/s against actors, one row per curve (with training, the learner's
-/// updates/s beside), and its criteria, from `scripts/scaling.sh`'s JSON at `path`.
-fn scaling_table(md: &mut String, path: &Path) -> Result<()> {
+/// The scaling run's criteria, from `scripts/scaling.sh`'s JSON at `path` (its steps/s
+/// against actors are tabled in docs/scaling.md).
+fn scaling_criteria(md: &mut String, path: &Path) -> Result<()> {
     let what = path.display();
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {what}"))?;
     let json: Value = serde_json::from_str(&text)
         .with_context(|| format!("{what} is not the JSON of scripts/scaling.sh"))?;
-    let cells = json["cells"].as_array().with_context(|| {
-        format!("{what} has no \"cells\" list: give scripts/scaling.sh's last stdout line")
+    let checks = json["checks"].as_array().with_context(|| {
+        format!("{what} has no \"checks\" list: give scripts/scaling.sh's last stdout line")
     })?;
-    let curve = |c: &Value| {
-        (
-            c["training"].as_bool().unwrap_or(false),
-            c["envs"].as_u64().unwrap_or(0),
-            c["kind"].as_str().unwrap_or("?").to_string(),
-            c["cost_us"].as_u64().unwrap_or(0),
-        )
-    };
-    let mut curves = Vec::new();
-    for c in cells {
-        if !curves.contains(&curve(c)) {
-            curves.push(curve(c));
-        }
-    }
-    writeln!(
-        md,
-        "\nThe run documented there ({what}): steps/s for 1, 2, 4 and 8 actors; with training, the learner's updates/s in brackets.\n"
-    )?;
-    writeln!(
-        md,
-        "| training | envs | step cost | 1 actor | 2 actors | 4 actors | 8 actors |\n|---|---|---|---|---|---|---|"
-    )?;
-    for key in &curves {
-        let (training, envs, kind, cost_us) = key;
-        let at = |n: u64| {
-            cells
-                .iter()
-                .find(|c| curve(c) == *key && c["actors"].as_u64() == Some(n))
-        };
-        let shown: Vec<String> = [1, 2, 4, 8]
-            .iter()
-            .map(|&n| match at(n) {
-                Some(c) if *training => format!(
-                    "{} ({})",
-                    fmt(num(c, "steps_per_s")),
-                    fmt(num(c, "updates_per_s"))
-                ),
-                Some(c) => fmt(num(c, "steps_per_s")),
-                None => "–".into(),
-            })
-            .collect();
-        let cost = match (kind.as_str(), cost_us) {
-            ("none", _) => "none".to_string(),
-            (k, us) if us % 1000 == 0 => format!("{k}:{}ms", us / 1000),
-            (k, us) => format!("{k}:{us}us"),
-        };
-        writeln!(
-            md,
-            "| {} | {envs} | {cost} | {} |",
-            if *training { "on" } else { "off" },
-            shown.join(" | ")
-        )?;
-    }
-    writeln!(md)?;
-    for check in json["checks"].as_array().into_iter().flatten() {
+    writeln!(md, "\nThe criteria of the run documented there ({what}):\n")?;
+    for check in checks {
         let holds = match check["holds"].as_bool() {
             Some(true) => "holds",
             Some(false) => "**does not hold**",
@@ -525,43 +509,53 @@ mod tests {
     use super::*;
 
     #[test]
-    fn scaling_table_has_a_row_per_curve_and_every_criterion() {
+    fn scaling_criteria_are_one_line_each() {
         let dir = std::env::temp_dir().join(format!("mdnp-scaling-table-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("scaling.json");
-        let cell = |actors: u32, kind: &str, cost_us: u64, training: bool, steps: f64| {
-            serde_json::json!({"actors": actors, "envs": 1, "kind": kind, "cost_us": cost_us,
-                "training": training, "steps_per_s": steps,
-                "updates_per_s": if training { steps - 10.0 } else { 0.0 }})
-        };
         let json = serde_json::json!({
-            "cells": [cell(1, "wait", 1000, false, 800.0), cell(8, "wait", 1000, false, 6400.0),
-                      cell(1, "wait", 100, true, 4000.0), cell(2, "none", 0, false, 90000.0)],
+            "cells": [],
             "checks": [{"claim": "c1", "measured": "m1", "holds": true},
                        {"claim": "c2", "measured": "m2", "holds": false},
                        {"claim": "c3", "measured": "m3", "holds": null}]
         });
         std::fs::write(&path, json.to_string()).unwrap();
         let mut md = String::new();
-        scaling_table(&mut md, &path).unwrap();
-        let rows: Vec<&str> = md.lines().filter(|l| l.starts_with("| o")).collect();
-        assert_eq!(
-            rows,
-            [
-                "| off | 1 | wait:1ms | 800 | – | – | 6400 |",
-                "| on | 1 | wait:100us | 4000 (3990) | – | – | – |",
-                "| off | 1 | none | – | 90000 | – | – |",
-            ]
-        );
-        assert!(md.contains("- c1: m1 (holds)"));
-        assert!(md.contains("- c2: m2 (**does not hold**)"));
-        assert!(md.contains("- c3: m3 (not measured)"));
+        scaling_criteria(&mut md, &path).unwrap();
+        assert!(md.contains("- c1: m1 (holds)\n"));
+        assert!(md.contains("- c2: m2 (**does not hold**)\n"));
+        assert!(md.contains("- c3: m3 (not measured)\n"));
         std::fs::write(&path, "{}").unwrap();
-        let err = scaling_table(&mut String::new(), &path).unwrap_err();
+        let err = scaling_criteria(&mut String::new(), &path).unwrap_err();
         assert!(
-            format!("{err:#}").contains("has no \"cells\" list"),
+            format!("{err:#}").contains("has no \"checks\" list"),
             "{err:#}"
         );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn records_read_back_from_their_json() {
+        let dir = std::env::temp_dir().join(format!("mdnp-bench-json-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let tsv = dir.join("r.tsv");
+        std::fs::write(
+            &tsv,
+            "machine\tnproc\t2\nlearner\tlearner bench\t{\"updates_per_s\": 15631.25, \"batch\": 64}\n",
+        )
+        .unwrap();
+        let (machine, records) = read_records(&tsv).unwrap();
+        let json = dir.join("BENCHMARKS.json");
+        std::fs::write(&json, records_json(&machine, &records).unwrap()).unwrap();
+        let (m2, r2) = read_records(&json).unwrap();
+        assert_eq!(m2, machine);
+        assert_eq!(r2.len(), 1);
+        assert_eq!((r2[0].kind.as_str(), r2[0].command.as_str()), ("learner", "learner bench"));
+        assert_eq!(r2[0].json, records[0].json);
+        assert_eq!(render(&json, None, "B.json").unwrap(), render(&tsv, None, "B.json").unwrap());
+        std::fs::write(&json, "{\"machine\": []}").unwrap();
+        let err = format!("{:#}", read_records(&json).unwrap_err());
+        assert!(err.contains("is not a BENCHMARKS.json"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
