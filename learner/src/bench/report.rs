@@ -554,7 +554,10 @@ mod tests {
         assert_eq!(r2[0].json, records[0].json);
         assert_eq!(render(&json, None, "B.json").unwrap(), render(&tsv, None, "B.json").unwrap());
         std::fs::write(&json, "{\"machine\": []}").unwrap();
-        let err = format!("{:#}", read_records(&json).unwrap_err());
+        let Err(err) = read_records(&json) else {
+            panic!("a file without records read back")
+        };
+        let err = format!("{err:#}");
         assert!(err.contains("is not a BENCHMARKS.json"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
