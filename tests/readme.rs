@@ -20,7 +20,11 @@ fn by_hand_block() -> String {
         .split_once("```sh\n")
         .expect("a ```sh block in `## By hand`")
         .1;
-    block.split_once("```").expect("the block ends").0.to_string()
+    block
+        .split_once("```")
+        .expect("the block ends")
+        .0
+        .to_string()
 }
 
 #[test]
@@ -37,7 +41,10 @@ fn the_readmes_by_hand_commands_run_as_written() {
         "scripts/fleet.sh kill demo actor-1",
         "scripts/fleet.sh down demo",
     ] {
-        assert!(block.contains(step), "the README's block lacks `{step}`:\n{block}");
+        assert!(
+            block.contains(step),
+            "the README's block lacks `{step}`:\n{block}"
+        );
     }
     let dir = WorkDir::new("readme");
     let name = fleet_name("readme");
@@ -50,8 +57,11 @@ fn the_readmes_by_hand_commands_run_as_written() {
             } else {
                 l.to_string()
             };
-            l.replace("scripts/fleet.sh", &format!("{}/fleet.sh", scripts.display()))
-                .replace(" demo", &format!(" {name}"))
+            l.replace(
+                "scripts/fleet.sh",
+                &format!("{}/fleet.sh", scripts.display()),
+            )
+            .replace(" demo", &format!(" {name}"))
         })
         .collect::<Vec<_>>()
         .join("\n");
@@ -87,7 +97,11 @@ fn the_readmes_by_hand_commands_run_as_written() {
     );
     // The expert data and the prior.
     let csv = std::fs::read_to_string(dir.join("cross.csv")).unwrap();
-    assert_eq!(csv.lines().count(), 20_001, "header + 20,000 scripted pairs");
+    assert_eq!(
+        csv.lines().count(),
+        20_001,
+        "header + 20,000 scripted pairs"
+    );
     assert!(dir.join("cross.bin").is_file());
     // The solo run.
     let solo = summary(&dir.join("solo"));

@@ -57,12 +57,19 @@ fn a_table_edited_by_hand_or_a_changed_summary_fails_the_check_by_name() {
     std::fs::copy(repo().join("docs/results-full/summary.json"), &summary).unwrap();
     let md = generated_file(&dir, &summary);
     let text = std::fs::read_to_string(&md).unwrap();
-    assert!(text.contains("| pothole | jumpstart (mean return, first 10 episodes) |"), "{text}");
+    assert!(
+        text.contains("| pothole | jumpstart (mean return, first 10 episodes) |"),
+        "{text}"
+    );
     assert!(text.ends_with("<!-- /table -->\n\nafter\n"), "{text}");
     ok(&check(&md));
 
     // A number typed over: the check fails naming the file and the table's line.
-    std::fs::write(&md, text.replacen("-423 (p = 0.013)", "-451 (p = 0.020)", 1)).unwrap();
+    std::fs::write(
+        &md,
+        text.replacen("-423 (p = 0.013)", "-451 (p = 0.020)", 1),
+    )
+    .unwrap();
     let err = fails(&check(&md));
     assert!(err.contains("t.md line 3: headline"), "{err}");
     // Rewriting restores what the summary gives.
@@ -82,9 +89,15 @@ fn a_table_edited_by_hand_or_a_changed_summary_fails_the_check_by_name() {
 fn a_bad_table_marker_is_one_error_line() {
     let dir = WorkDir::new("tables-bad");
     let cases = [
-        ("<!-- table:nosuch x.json -->\n<!-- /table -->\n", "unknown table kind `nosuch`"),
+        (
+            "<!-- table:nosuch x.json -->\n<!-- /table -->\n",
+            "unknown table kind `nosuch`",
+        ),
         ("<!-- table:headline x.json -->\nno end\n", "has no closing"),
-        ("<!-- table:headline missing.json -->\n<!-- /table -->\n", "missing.json"),
+        (
+            "<!-- table:headline missing.json -->\n<!-- /table -->\n",
+            "missing.json",
+        ),
         ("no marker at all\n", "holds no table marker"),
     ];
     for (text, want) in cases {
@@ -142,7 +155,14 @@ fn figures_change_no_number_of_the_summary_and_redraw_needs_only_the_summary() {
         };
         let out = dir.join(format!("runs/{method}-{seed}"));
         let mut args: Vec<String> = [
-            "--solo", "--domain", &domain, "--method", method, "--episodes", "12", "--seed",
+            "--solo",
+            "--domain",
+            &domain,
+            "--method",
+            method,
+            "--episodes",
+            "12",
+            "--seed",
         ]
         .iter()
         .map(|a| a.to_string())
@@ -171,20 +191,35 @@ fn figures_change_no_number_of_the_summary_and_redraw_needs_only_the_summary() {
     let summary = |d: &Path| std::fs::read_to_string(d.join("summary.json")).unwrap();
     assert_eq!(summary(&raw), summary(&smooth));
     for f in ["return", "safety", "explore_safety", "first10"] {
-        assert!(raw.join(format!("cross_{f}.png")).is_file(), "cross_{f}.png");
+        assert!(
+            raw.join(format!("cross_{f}.png")).is_file(),
+            "cross_{f}.png"
+        );
     }
     // The curves differ (smoothed), the bar chart does not depend on the window.
     let bytes = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
-    assert_ne!(bytes(&raw, "cross_return.png"), bytes(&smooth, "cross_return.png"));
-    assert_eq!(bytes(&raw, "cross_first10.png"), bytes(&smooth, "cross_first10.png"));
+    assert_ne!(
+        bytes(&raw, "cross_return.png"),
+        bytes(&smooth, "cross_return.png")
+    );
+    assert_eq!(
+        bytes(&raw, "cross_first10.png"),
+        bytes(&smooth, "cross_first10.png")
+    );
 
     // --redraw: the bar chart again from summary.json alone, the summary untouched.
     let alone = dir.join("alone");
     std::fs::create_dir_all(&alone).unwrap();
     std::fs::copy(raw.join("summary.json"), alone.join("summary.json")).unwrap();
     ok(&run("learner", ["report", "--redraw", s(&alone)]));
-    assert_eq!(bytes(&alone, "cross_first10.png"), bytes(&raw, "cross_first10.png"));
+    assert_eq!(
+        bytes(&alone, "cross_first10.png"),
+        bytes(&raw, "cross_first10.png")
+    );
     assert_eq!(summary(&alone), summary(&raw));
-    let err = fails(&run("learner", ["report", "--redraw", s(&dir.join("nothing"))]));
+    let err = fails(&run(
+        "learner",
+        ["report", "--redraw", s(&dir.join("nothing"))],
+    ));
     assert!(err.contains("summary.json"), "{err}");
 }

@@ -203,7 +203,9 @@ fn side_legend<DB: DrawingBackend>(
             }
         }
         match style {
-            LineStyle::Marked(Marker::Circle) => area.draw(&Circle::new((26, y), 5, colour.filled())),
+            LineStyle::Marked(Marker::Circle) => {
+                area.draw(&Circle::new((26, y), 5, colour.filled()))
+            }
             LineStyle::Marked(Marker::Triangle) => {
                 area.draw(&TriangleMarker::new((26, y), 6, colour.filled()))
             }
@@ -227,7 +229,14 @@ pub fn band_chart(
     y_label: &str,
     series: &[BandSeries],
 ) -> Result<()> {
-    band_chart_with(path, title, x_label, y_label, series, &BandOptions::default())
+    band_chart_with(
+        path,
+        title,
+        x_label,
+        y_label,
+        series,
+        &BandOptions::default(),
+    )
 }
 
 /// [`band_chart`] with [`BandOptions`]: the i-th series in the i-th [`LINE_STYLES`], integer
@@ -391,7 +400,12 @@ pub fn bar_chart(path: &Path, title: &str, panels: &[BarPanel]) -> Result<()> {
     register_font();
     png_target(path)?;
     let rows = panels.len().div_ceil(2).max(1);
-    let n_max = panels.iter().map(|p| p.bars.len()).max().unwrap_or(1).max(1);
+    let n_max = panels
+        .iter()
+        .map(|p| p.bars.len())
+        .max()
+        .unwrap_or(1)
+        .max(1);
     let panel_h = 110 + 44 * n_max as u32;
     let root = BitMapBackend::new(path, (1260, 50 + panel_h * rows as u32)).into_drawing_area();
     root.fill(&WHITE).map_err(draw_err)?;
@@ -446,7 +460,10 @@ pub fn bar_chart(path: &Path, title: &str, panels: &[BarPanel]) -> Result<()> {
         for (i, b) in panel.bars.iter().enumerate() {
             let k = seg(i);
             let mut rect = Rectangle::new(
-                [(0.0, SegmentValue::Exact(k)), (b.mean, SegmentValue::Exact(k + 1))],
+                [
+                    (0.0, SegmentValue::Exact(k)),
+                    (b.mean, SegmentValue::Exact(k + 1)),
+                ],
                 b.colour.mix(0.8).filled(),
             );
             rect.set_margin(7, 7, 0, 0);
@@ -494,7 +511,10 @@ mod tests {
 
     #[test]
     fn the_moving_average_is_trailing_and_starts_over_what_there_is() {
-        assert_eq!(moving_average(&[1.0, 3.0, 5.0, 7.0], 2), vec![1.0, 2.0, 4.0, 6.0]);
+        assert_eq!(
+            moving_average(&[1.0, 3.0, 5.0, 7.0], 2),
+            vec![1.0, 2.0, 4.0, 6.0]
+        );
         assert_eq!(moving_average(&[1.0, 3.0], 1), vec![1.0, 3.0]);
         assert_eq!(moving_average(&[2.0, 4.0, 9.0], 5), vec![2.0, 3.0, 5.0]);
     }

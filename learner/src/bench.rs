@@ -113,7 +113,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             .json
             .as_deref()
             .and_then(|j| j.file_name())
-            .map_or("BENCHMARKS.json".into(), |n| n.to_string_lossy().into_owned());
+            .map_or("BENCHMARKS.json".into(), |n| {
+                n.to_string_lossy().into_owned()
+            });
         let md = report::render(path, args.scaling.as_deref(), &json_name)?;
         if let Some(out) = &args.json {
             let (machine, records) = report::read_records(path)?;

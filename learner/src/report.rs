@@ -15,7 +15,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use common::plot::{band_chart_with, bar_chart, Bar, BandOptions, BandSeries, BarPanel, OKABE_ITO};
+use common::plot::{band_chart_with, bar_chart, BandOptions, BandSeries, Bar, BarPanel, OKABE_ITO};
 use common::stats::{describe, welch, Describe, Welch};
 use common::train::{read_episodes, Episode, Summary};
 use plotters::style::RGBColor;
@@ -286,8 +286,16 @@ fn arm_style(arm: &str, index: usize) -> (RGBColor, String) {
 
 /// The bar chart's metrics: (metric, panel title, y axis).
 const FIRST10: [(&str, &str, &str); 4] = [
-    ("jumpstart", "jumpstart: mean return, first 10 episodes", "return"),
-    ("safety_first10", "safety count, first 10 episodes", "collisions + pothole visits"),
+    (
+        "jumpstart",
+        "jumpstart: mean return, first 10 episodes",
+        "return",
+    ),
+    (
+        "safety_first10",
+        "safety count, first 10 episodes",
+        "collisions + pothole visits",
+    ),
     (
         "explore_safety_first10",
         "... of it in exploratory steps",
@@ -339,10 +347,14 @@ fn first10_chart(
 /// `learner report --redraw DIR`: the figures of DIR that its summary.json alone gives.
 fn redraw(dir: &Path) -> Result<()> {
     let path = dir.join("summary.json");
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cannot read {}: give an experiment's results folder", path.display()))?;
-    let summary: serde_json::Value = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not JSON", path.display()))?;
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "cannot read {}: give an experiment's results folder",
+            path.display()
+        )
+    })?;
+    let summary: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
     let Some(domains) = summary.as_object() else {
         bail!("{} is not an experiment's summary.json", path.display());
     };
@@ -357,7 +369,10 @@ fn redraw(dir: &Path) -> Result<()> {
         let order = arm_order(names.iter());
         first10_chart(dir, domain, &order, |arm, metric| {
             serde_json::from_value(arms[arm][metric].clone()).with_context(|| {
-                format!("{} has no statistics of {metric} for {domain}, {arm}", path.display())
+                format!(
+                    "{} has no statistics of {metric} for {domain}, {arm}",
+                    path.display()
+                )
             })
         })?;
         println!("{}", dir.join(format!("{domain}_first10.png")).display());
@@ -456,8 +471,7 @@ pub fn run(args: &ReportArgs) -> Result<()> {
     }
     let dirs = find_runs(&args.runs)?;
     let runs: Vec<Run> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("creating {}", out.display()))?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let groups = group(&runs);
     let mut json = serde_json::Map::new();
     let mut md = String::from("# Experiment summary\n\n");
@@ -620,7 +634,9 @@ pub fn run(args: &ReportArgs) -> Result<()> {
                 },
             )?;
         }
-        first10_chart(out, domain, &order, |arm, metric| Ok(stats[arm][metric].clone()))?;
+        first10_chart(out, domain, &order, |arm, metric| {
+            Ok(stats[arm][metric].clone())
+        })?;
         writeln!(md, "![return]({domain}_return.png) ![safety]({domain}_safety.png) ![explore safety]({domain}_explore_safety.png) ![first 10 episodes]({domain}_first10.png)\n")?;
     }
     let summary_path = out.join("summary.json");

@@ -303,8 +303,14 @@ pub fn run(
     // The committed figures: a BENCHMARKS.json, the one beside a BENCHMARKS.md, or the
     // `### kind` sections of a BENCHMARKS.md written before the records moved to JSON.
     let beside = committed.with_extension("json");
-    let (old_machine, old) = if committed.extension().is_some_and(|e| e == "json") || beside.is_file() {
-        let path = if beside.is_file() { beside.as_path() } else { committed };
+    let (old_machine, old) = if committed.extension().is_some_and(|e| e == "json")
+        || beside.is_file()
+    {
+        let path = if beside.is_file() {
+            beside.as_path()
+        } else {
+            committed
+        };
         let (machine, records) = read_records(path)?;
         let sections = records
             .into_iter()

@@ -550,9 +550,15 @@ mod tests {
         let (m2, r2) = read_records(&json).unwrap();
         assert_eq!(m2, machine);
         assert_eq!(r2.len(), 1);
-        assert_eq!((r2[0].kind.as_str(), r2[0].command.as_str()), ("learner", "learner bench"));
+        assert_eq!(
+            (r2[0].kind.as_str(), r2[0].command.as_str()),
+            ("learner", "learner bench")
+        );
         assert_eq!(r2[0].json, records[0].json);
-        assert_eq!(render(&json, None, "B.json").unwrap(), render(&tsv, None, "B.json").unwrap());
+        assert_eq!(
+            render(&json, None, "B.json").unwrap(),
+            render(&tsv, None, "B.json").unwrap()
+        );
         std::fs::write(&json, "{\"machine\": []}").unwrap();
         let Err(err) = read_records(&json) else {
             panic!("a file without records read back")

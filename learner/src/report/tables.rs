@@ -49,8 +49,12 @@ const HEADLINE: [(&str, &str); 10] = [
 ];
 
 fn read_json(path: &Path) -> Result<Value> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read {}: the table names a missing file", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| {
+        format!(
+            "cannot read {}: the table names a missing file",
+            path.display()
+        )
+    })?;
     serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))
 }
 
@@ -84,7 +88,10 @@ fn provenance(path: &Path) -> Result<Option<String>> {
     let v = read_json(&p)?;
     let field = |k: &str| -> Result<String> {
         v[k].as_str().map(str::to_string).with_context(|| {
-            format!("{} has no text field `{k}` (date, commit, machine, command)", p.display())
+            format!(
+                "{} has no text field `{k}` (date, commit, machine, command)",
+                p.display()
+            )
         })
     };
     Ok(Some(format!(
@@ -125,10 +132,19 @@ fn headline(path: &Path) -> Result<String> {
         "| domain | metric | DDPG-CAP | DDPG | CAP − DDPG (Welch) |\n|---|---|---|---|---|"
     )?;
     for domain in domains.keys() {
-        let (cap, ddpg) = (arm(&s, domain, "cap", path)?, arm(&s, domain, "ddpg", path)?);
+        let (cap, ddpg) = (
+            arm(&s, domain, "cap", path)?,
+            arm(&s, domain, "ddpg", path)?,
+        );
         let test = arm(&s, domain, "cap_vs_ddpg", path)?;
         for (metric, label) in HEADLINE {
-            let ms = |v: &Value| format!("{} ± {}", fmt(num(&v[metric]["mean"])), fmt(num(&v[metric]["std"])));
+            let ms = |v: &Value| {
+                format!(
+                    "{} ± {}",
+                    fmt(num(&v[metric]["mean"])),
+                    fmt(num(&v[metric]["std"]))
+                )
+            };
             writeln!(
                 md,
                 "| {domain} | {label} | {} | {} | {} ({}) |",
@@ -212,7 +228,10 @@ fn arms(paths: &[PathBuf]) -> Result<String> {
             let gap = |m: &str| -> String {
                 match (d.get("cap"), d.get("uniform-shield")) {
                     (Some(cap), Some(shield)) => {
-                        format!("{:.2}", (mean(cap, m) - mean(v, m)) / (mean(cap, m) - mean(shield, m)))
+                        format!(
+                            "{:.2}",
+                            (mean(cap, m) - mean(v, m)) / (mean(cap, m) - mean(shield, m))
+                        )
                     }
                     _ => "n/a".into(),
                 }
@@ -251,12 +270,21 @@ fn compare(paths: &[PathBuf]) -> Result<String> {
     );
     for p in paths {
         let Value::Object(domains) = read_json(p)? else {
-            bail!("{} is not a compare.json of `learner report --compare`", p.display());
+            bail!(
+                "{} is not a compare.json of `learner report --compare`",
+                p.display()
+            );
         };
-        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         for (domain, methods) in &domains {
             let Value::Object(methods) = methods else {
-                bail!("{} domain {domain} is not an object of methods", p.display());
+                bail!(
+                    "{} domain {domain} is not an object of methods",
+                    p.display()
+                );
             };
             for (method, m) in methods {
                 let j = &m["jumpstart"];
@@ -290,11 +318,21 @@ fn stages(path: &Path) -> Result<String> {
     };
     let mut md = String::from("| stage | wall time |\n|---|---|\n");
     // stages in the order they run: collections, trainings, runs, report; the total last
-    let rank = |k: &str| ["collect", "train", "runs", "report", "total"].iter().position(|p| k.starts_with(p)).unwrap_or(5);
+    let rank = |k: &str| {
+        ["collect", "train", "runs", "report", "total"]
+            .iter()
+            .position(|p| k.starts_with(p))
+            .unwrap_or(5)
+    };
     let mut keys: Vec<&String> = m.keys().filter(|k| k.ends_with("_s")).collect();
     keys.sort_by_key(|k| (rank(k), k.as_str()));
     for k in keys {
-        writeln!(md, "| {} | {:.0} s |", &k[..k.len() - 2], num(&m[k.as_str()]))?;
+        writeln!(
+            md,
+            "| {} | {:.0} s |",
+            &k[..k.len() - 2],
+            num(&m[k.as_str()])
+        )?;
     }
     writeln!(
         md,
@@ -327,12 +365,18 @@ fn render(spec: &str, dir: &Path) -> Result<String> {
     }
     match kind {
         "headline" if paths.len() == 1 => headline(&paths[0]),
-        "headline" => bail!("a headline table is of one summary, `{spec}` names {}", paths.len()),
+        "headline" => bail!(
+            "a headline table is of one summary, `{spec}` names {}",
+            paths.len()
+        ),
         "arms" => arms(&paths),
         "compare" => compare(&paths),
         "stages" if paths.len() == 1 => stages(&paths[0]),
         "experts" if paths.len() == 1 => experts(&paths[0]),
-        "stages" | "experts" => bail!("a {kind} table is of one file, `{spec}` names {}", paths.len()),
+        "stages" | "experts" => bail!(
+            "a {kind} table is of one file, `{spec}` names {}",
+            paths.len()
+        ),
         other => bail!("unknown table kind `{other}` (headline, arms, compare, stages, experts)"),
     }
 }
@@ -348,7 +392,11 @@ fn refresh(text: &str, dir: &Path, file: &Path) -> Result<(String, Vec<String>)>
             continue;
         };
         let spec = rest.strip_suffix("-->").map(str::trim).with_context(|| {
-            format!("{} line {}: a table marker ends with `-->`", file.display(), i + 1)
+            format!(
+                "{} line {}: a table marker ends with `-->`",
+                file.display(),
+                i + 1
+            )
         })?;
         let mut old = String::new();
         loop {
@@ -385,7 +433,10 @@ pub fn run(files: &[PathBuf], check: bool) -> Result<()> {
         let dir = file.parent().unwrap_or(Path::new("."));
         let (new, changed) = refresh(&text, dir, file)?;
         if !text.contains(OPEN) {
-            bail!("{} holds no table marker (`{OPEN}KIND PATH -->`)", file.display());
+            bail!(
+                "{} holds no table marker (`{OPEN}KIND PATH -->`)",
+                file.display()
+            );
         }
         if check {
             stale.extend(changed.iter().map(|c| format!("{} {c}", file.display())));
