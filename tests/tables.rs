@@ -63,6 +63,9 @@ fn a_table_edited_by_hand_or_a_changed_summary_fails_the_check_by_name() {
     );
     assert!(text.ends_with("<!-- /table -->\n\nafter\n"), "{text}");
     ok(&check(&md));
+    // --headline prints the same table (what scripts/experiment.sh can show at its end).
+    let printed = ok(&run("learner", ["report", "--headline", s(&summary)]));
+    assert!(text.contains(&printed), "{printed}");
 
     // A number typed over: the check fails naming the file and the table's line.
     std::fs::write(

@@ -28,14 +28,14 @@ use std::path::{Path, PathBuf};
 #[derive(Args, Debug)]
 pub struct ReportArgs {
     /// Run folders (each with episodes.csv and summary.json), or folders that contain them.
-    #[arg(long, num_args = 1.., required_unless_present_any = ["compare", "tables", "redraw"])]
+    #[arg(long, num_args = 1.., required_unless_present_any = ["compare", "tables", "redraw", "headline"])]
     runs: Vec<PathBuf>,
     /// Compare two experiment folders (e.g. results/lockstep, or any folder of run folders): metrics
     /// of A and B side by side with Welch's p of B − A.
     #[arg(long, num_args = 2, value_names = ["A", "B"], conflicts_with = "runs")]
     compare: Vec<PathBuf>,
     /// Where summary.json, summary.md and the figures (or compare.json and compare.md) go.
-    #[arg(long, required_unless_present_any = ["tables", "redraw"])]
+    #[arg(long, required_unless_present_any = ["tables", "redraw", "headline"])]
     out: Option<PathBuf>,
     /// The folder of the priors' expert data: each domain's `DOMAIN.collect.json` (written by
     /// `prior collect`) names its expert source in summary.md and in `experts.json`.
@@ -52,6 +52,10 @@ pub struct ReportArgs {
     /// first-10-episode bar charts), e.g. of a committed results folder whose runs are gone.
     #[arg(long, conflicts_with_all = ["runs", "compare"])]
     redraw: Option<PathBuf>,
+    /// Print the headline table (cap against ddpg, every domain; the README's) of this
+    /// experiment summary.json to stdout, e.g. at the end of scripts/experiment.sh.
+    #[arg(long, conflicts_with_all = ["runs", "compare", "tables", "redraw"])]
+    headline: Option<PathBuf>,
     /// Draw the per-episode curves as trailing moving averages over this many episodes (the
     /// window is stated in each title); 1: the raw curves. No number in summary.json changes.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=1000))]
@@ -464,6 +468,10 @@ pub fn run(args: &ReportArgs) -> Result<()> {
     }
     if let Some(dir) = &args.redraw {
         return redraw(dir);
+    }
+    if let Some(summary) = &args.headline {
+        print!("{}", tables::headline(summary)?);
+        return Ok(());
     }
     let out = args.out.as_deref().context("--out is required")?;
     if let [a, b] = args.compare.as_slice() {

@@ -115,7 +115,8 @@ fn arm<'a>(summary: &'a Value, domain: &str, arm: &str, path: &Path) -> Result<&
     Ok(v)
 }
 
-fn headline(path: &Path) -> Result<String> {
+/// The headline table of the summary at `path` (also `learner report --headline`).
+pub(super) fn headline(path: &Path) -> Result<String> {
     let s = read_json(path)?;
     let Value::Object(domains) = &s else {
         bail!("{} is not an experiment's summary.json", path.display());
