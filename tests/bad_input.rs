@@ -386,3 +386,143 @@ fn actor_flags_it_cannot_use_are_refused_before_it_waits_for_a_learner() {
         refused("actor", &line, needles);
     }
 }
+
+#[test]
+fn conflicting_flags_are_refused_with_one_line_each() {
+    let dir = WorkDir::new("conflicts");
+    let out = s(&dir.join("run")).to_string();
+    for (program, args, needles) in [
+        // Was a solo run in silence.
+        (
+            "learner",
+            "--solo --fleet x",
+            &["'--solo'", "'--fleet <FLEET>'"][..],
+        ),
+        // Fleet-only flags without a fleet (or with --solo) were ignored.
+        ("learner", "--lockstep", &["--fleet <FLEET>"][..]),
+        ("learner", "--resume", &["--fleet <FLEET>"][..]),
+        (
+            "learner",
+            "--solo --lockstep",
+            &["'--solo'", "'--lockstep'"][..],
+        ),
+        (
+            "learner",
+            "--solo --resume",
+            &["'--solo'", "'--resume'"][..],
+        ),
+        (
+            "learner",
+            "--solo --checkpoint-every 5",
+            &["'--solo'", "--checkpoint-every"][..],
+        ),
+        (
+            "learner",
+            "--solo --publish-every 5",
+            &["'--solo'", "--publish-every"][..],
+        ),
+        (
+            "learner",
+            "--solo --rate-tolerance 5",
+            &["'--solo'", "--rate-tolerance"][..],
+        ),
+        (
+            "learner",
+            "--solo --ready-file r",
+            &["'--solo'", "--ready-file"][..],
+        ),
+        (
+            "learner",
+            "--fleet x --lockstep --resume",
+            &["'--lockstep'", "'--resume'"][..],
+        ),
+        (
+            "learner",
+            "--fleet x --lockstep --checkpoint-every 5",
+            &["'--lockstep'", "--checkpoint-every"][..],
+        ),
+        // A fleet learner records nothing itself (its actors do, `actor --record`).
+        (
+            "learner",
+            "--fleet x --record r.csv",
+            &["'--record <RECORD>'", "'--fleet <FLEET>'"][..],
+        ),
+        // Flags about a prior without one.
+        ("learner", "--solo --prior-goal", &["--prior <PRIOR>"][..]),
+        (
+            "learner",
+            "--solo --allow-domain-mismatch",
+            &["--prior <PRIOR>"][..],
+        ),
+        // Neither mode.
+        ("learner", "--episodes 1", &["--solo", "--fleet NAME"][..]),
+    ] {
+        refused(program, &format!("{args} --out {out}"), needles);
+    }
+    assert!(
+        !dir.join("run").exists(),
+        "a refused command wrote its folder"
+    );
+}
+
+#[test]
+fn every_binary_has_a_version_and_logs_without_colour_into_a_file() {
+    for program in ["learner", "actor", "prior"] {
+        let version = ok(&run_line(program, "--version"));
+        assert_eq!(
+            version.trim(),
+            format!("{program} {}", env!("CARGO_PKG_VERSION"))
+        );
+    }
+    // stderr is a pipe here, as a log file is: no ANSI escape in it (there were, on every line).
+    let dir = WorkDir::new("nocolour");
+    let out = run_line(
+        "learner",
+        &format!("--solo --episodes 1 --out {}", s(&dir.join("run"))),
+    );
+    ok(&out);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("INFO"), "{stderr}");
+    assert!(
+        !stderr.contains('\u{1b}'),
+        "colour codes in a log: {stderr:?}"
+    );
+}
+
+#[test]
+fn domain_files_give_the_line_and_column_and_refuse_endpoints_in_hazards() {
+    let dir = WorkDir::new("baddomainfile");
+    for (name, text, needles) in [
+        // Was "invalid array (see --help)": no file, line or column.
+        (
+            "syntax.toml",
+            "base = \"pothole\"\npotholes = [[1.0, 2.0, 3.0]\n",
+            &["syntax.toml:3:1:", "invalid array"][..],
+        ),
+        (
+            "value.toml",
+            "base = \"cross\"\nmax_steps = -3\n",
+            &["value.toml:2:13:", "max_steps"][..],
+        ),
+        // Were accepted.
+        (
+            "start.toml",
+            "base = \"pothole\"\nstart = [25.0, 26.0]\n",
+            &["key `start`", "(25, 26)", "inside pothole 4"][..],
+        ),
+        (
+            "goal.toml",
+            "base = \"cross\"\ngoal = [50.0, 50.0]\n",
+            &["key `goal`", "(50, 50)", "inside a wall"][..],
+        ),
+    ] {
+        let path = dir.join(name);
+        std::fs::write(&path, text).unwrap();
+        let run = s(&dir.join("run")).to_string();
+        refused(
+            "learner",
+            &format!("--solo --episodes 1 --domain {} --out {run}", s(&path)),
+            needles,
+        );
+    }
+}

@@ -15,6 +15,7 @@ use std::process::ExitCode;
 #[derive(Parser, Debug)]
 #[command(
     name = "actor",
+    version,
     about = "Step environments for a fleet's learner",
     args_conflicts_with_subcommands = true,
     subcommand_negates_reqs = true

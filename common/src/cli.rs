@@ -3,15 +3,23 @@
 
 use std::process::ExitCode;
 
-/// Logs go to stderr; `RUST_LOG` overrides the default `info` level.
+/// Logs go to stderr; `RUST_LOG` overrides the default `info` level. Colour only when stderr
+/// is a terminal and `NO_COLOR` is unset (a log file or a pipe gets plain text).
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(colour(std::io::IsTerminal::is_terminal(&std::io::stderr())))
         .with_target(false)
         .try_init();
+}
+
+/// Whether output to a stream that `is_terminal` may be coloured: never with `NO_COLOR` set
+/// to anything but the empty string (https://no-color.org).
+pub fn colour(is_terminal: bool) -> bool {
+    is_terminal && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty())
 }
 
 /// Run a binary's body: print an error once with its whole context chain, exit 1.

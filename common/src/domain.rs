@@ -204,7 +204,8 @@ impl Domain {
                 let text = std::fs::read_to_string(path).with_context(|| {
                     format!("cannot read domain file {path:?} (--domain takes cross, pothole or a TOML file)")
                 })?;
-                Self::from_toml(&text).with_context(|| format!("invalid domain file {path:?}"))
+                Self::parse_toml(&text, path)
+                    .with_context(|| format!("invalid domain file {path:?}"))
             }
         }
     }
@@ -213,25 +214,43 @@ impl Domain {
         Self::from_arg(&path.to_string_lossy())
     }
 
-    /// Parse a domain file's text; an unknown key or an invalid value is an error naming the key.
+    /// Parse a domain file's text; an unknown key or an invalid value is an error naming the key
+    /// (and, for a TOML error, `line:column:` where it is).
     pub fn from_toml(text: &str) -> Result<Self> {
+        Self::parse_toml(text, "line")
+    }
+
+    /// [`Self::from_toml`] of the file `origin`: a TOML error starts `origin:LINE:COLUMN:`, as
+    /// compilers print it (`origin` "line": `line LINE, column COLUMN:`).
+    fn parse_toml(text: &str, origin: &str) -> Result<Self> {
         let file: DomainFile = toml::from_str(text).map_err(|e| {
-            // One line: the key whose line the error points at, then toml's message.
+            // One line: where (1-based line and column of toml's span), the key on that line,
+            // then toml's message.
+            let start = e.span().map_or(0, |span| span.start.min(text.len()));
+            let line_start = text[..start].rfind('\n').map_or(0, |i| i + 1);
+            let line = text[..start].matches('\n').count() + 1;
+            let column = text[line_start..start].chars().count() + 1;
+            let at = if origin == "line" {
+                format!("line {line}, column {column}")
+            } else {
+                format!("{origin}:{line}:{column}")
+            };
             let key = e
                 .span()
-                .and_then(|span| {
-                    let line_start = text[..span.start.min(text.len())]
-                        .rfind('\n')
-                        .map_or(0, |i| i + 1);
-                    text[line_start..]
-                        .split('=')
-                        .next()
-                        .map(|k| k.trim().to_string())
-                })
+                .and_then(|_| text[line_start..].split('=').next())
+                .map(|k| k.trim().to_string())
                 .filter(|k| !k.is_empty() && !k.contains('\n'));
+            // toml's message may span lines ("invalid array\nexpected `]`").
+            let message: Vec<&str> = e
+                .message()
+                .lines()
+                .map(str::trim)
+                .filter(|l| !l.is_empty())
+                .collect();
+            let message = message.join("; ");
             match key {
-                Some(key) => anyhow::anyhow!("key `{key}`: {}", e.message().trim()),
-                None => anyhow::anyhow!("{}", e.message().trim()),
+                Some(key) => anyhow::anyhow!("{at}: key `{key}`: {message}"),
+                None => anyhow::anyhow!("{at}: {message}"),
             }
         })?;
         let mut d = Self::base(file.base.unwrap_or(Kind::Pothole));
@@ -315,15 +334,47 @@ impl Domain {
                 .map_err(|e| anyhow::anyhow!("key `step_cost`: {e:#}"))?;
         }
         for (key, p) in [("start", d.task.start), ("goal", d.task.goal)] {
-            if !d.is_free(p) {
-                bail!(
-                    "key `{key}`: ({}, {}) is outside the free region",
-                    p[0],
-                    p[1]
-                );
-            }
+            d.check_endpoint(p)
+                .with_context(|| format!("key `{key}`"))?;
         }
         Ok(d)
+    }
+
+    /// Refuses a task endpoint (a start or a goal) that is not finite, outside the box, inside
+    /// a wall (a cross outside its corridors) or inside a pothole, naming which.
+    pub fn check_endpoint(&self, p: Point) -> Result<()> {
+        let at = format!("({}, {})", p[0], p[1]);
+        if !(p[0].is_finite() && p[1].is_finite()) {
+            bail!("{at} is not a finite point");
+        }
+        if !self.in_box(p) {
+            bail!(
+                "{at} is outside the free region: outside the box [{}, {}]^2",
+                self.lo,
+                self.hi
+            );
+        }
+        if !self.is_free(p) {
+            bail!(
+                "{at} is outside the free region: inside a wall (the cross is free only in its corridors [{}, {}])",
+                self.corridor_lo,
+                self.corridor_hi
+            );
+        }
+        if let Some((i, h)) = self
+            .potholes
+            .iter()
+            .enumerate()
+            .find(|(_, h)| h.distance(p) < h.radius)
+        {
+            bail!(
+                "{at} is inside pothole {i} (centre ({}, {}), radius {}): move it out of the pothole",
+                h.x,
+                h.y,
+                h.radius
+            );
+        }
+        Ok(())
     }
 
     pub fn name(&self) -> &'static str {
@@ -894,6 +945,66 @@ mod tests {
                 "{text:?} gave {err:?}, expected it to name {key:?}"
             );
         }
+    }
+
+    #[test]
+    fn toml_errors_give_line_and_column_and_endpoints_in_hazards_are_named() {
+        // Was "invalid array" with no position.
+        let err = format!(
+            "{:#}",
+            Domain::parse_toml(
+                "base = \"pothole\"\npotholes = [[1.0, 2.0, 3.0]\n",
+                "d.toml"
+            )
+            .unwrap_err()
+        );
+        // (toml points at where the `]` is missing: the end of the file)
+        assert_eq!(err, "d.toml:3:1: invalid array; expected `]`");
+        let err = format!(
+            "{:#}",
+            Domain::from_toml("base = \"cross\"\nmax_steps = x\n").unwrap_err()
+        );
+        assert!(
+            err.starts_with("line 2, column 13: key `max_steps`"),
+            "{err}"
+        );
+        // Were accepted: a start inside a pothole, a goal inside a wall.
+        let err = format!(
+            "{:#}",
+            Domain::from_toml("base = \"pothole\"\nstart = [12.0, 37.0]\n").unwrap_err()
+        );
+        assert!(
+            err.contains("key `start`") && err.contains("inside pothole 0"),
+            "{err}"
+        );
+        let err = format!(
+            "{:#}",
+            Domain::from_toml("base = \"cross\"\ngoal = [5.0, 5.0]\n").unwrap_err()
+        );
+        assert!(
+            err.contains("key `goal`") && err.contains("inside a wall"),
+            "{err}"
+        );
+        let err = format!(
+            "{:#}",
+            Domain::from_toml("base = \"pothole\"\ngoal = [60.0, 5.0]\n").unwrap_err()
+        );
+        assert!(
+            err.contains("key `goal`") && err.contains("outside the box"),
+            "{err}"
+        );
+        // The built-in layouts and every held-out one still load, their tasks checked.
+        for d in [Domain::cross(), Domain::pothole()] {
+            d.check_endpoint(d.task.start).unwrap();
+            d.check_endpoint(d.task.goal).unwrap();
+        }
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../domains/heldout");
+        let mut loaded = 0;
+        for entry in std::fs::read_dir(dir).unwrap() {
+            Domain::from_path(&entry.unwrap().path()).unwrap();
+            loaded += 1;
+        }
+        assert!(loaded >= 5, "{loaded} held-out layouts");
     }
 
     #[test]

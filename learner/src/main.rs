@@ -17,6 +17,7 @@ use std::process::ExitCode;
 #[derive(Parser, Debug)]
 #[command(
     name = "learner",
+    version,
     about = "Train DDPG (solo, or as a fleet's learner); benchmark updates"
 )]
 #[command(args_conflicts_with_subcommands = true)]

@@ -12,8 +12,13 @@ use std::path::PathBuf;
 
 #[derive(Args, Debug)]
 pub struct RunArgs {
-    /// Run the whole algorithm in this process, with no IPC.
-    #[arg(long)]
+    /// Run the whole algorithm in this process, with no IPC. (clap takes a flag's `requires`
+    /// as met when an argument conflicting with the required one is given, so the fleet-only
+    /// flags are listed here too.)
+    #[arg(long, conflicts_with_all = [
+        "fleet", "lockstep", "publish_every", "rate_tolerance", "checkpoint_every", "resume",
+        "ready_file",
+    ])]
     solo: bool,
     /// The fleet to serve as learner (every service name starts with it).
     #[arg(long)]
@@ -37,7 +42,7 @@ pub struct RunArgs {
     /// (`prior train --goal-conditioned`; beyond the method, whose prior is task-agnostic).
     /// A conditioned prior without this flag, or this flag with an unconditioned prior, is
     /// refused.
-    #[arg(long)]
+    #[arg(long, requires = "prior")]
     prior_goal: bool,
     /// The experiment arm written in summary.json (`learner report` groups by it); default:
     /// the method, with `-shield` when shielded.
@@ -48,7 +53,7 @@ pub struct RunArgs {
     #[arg(long)]
     prior: Option<PathBuf>,
     /// Load a prior trained for another domain anyway.
-    #[arg(long)]
+    #[arg(long, requires = "prior")]
     allow_domain_mismatch: bool,
     /// Episodes of the run; eps decays linearly to 0 over them.
     #[arg(long, default_value_t = 200)]
@@ -59,8 +64,9 @@ pub struct RunArgs {
     /// Output folder for episodes.csv and summary.json.
     #[arg(long, default_value = "runs/solo")]
     out: PathBuf,
-    /// Record every step of the run in this trajectory CSV.
-    #[arg(long)]
+    /// Record every step of the run in this trajectory CSV (solo; a fleet's actors record
+    /// with `actor --record`).
+    #[arg(long, conflicts_with = "fleet")]
     record: Option<PathBuf>,
     /// eps of the first episode.
     #[arg(long, default_value_t = 0.6)]
@@ -91,24 +97,29 @@ pub struct RunArgs {
     replay_capacity: usize,
     /// Fleet: every step of the (single) actor waits for its updates and policy, so the run
     /// equals `--solo` with the same seed and method, bit for bit.
-    #[arg(long)]
+    #[arg(long, requires = "fleet")]
     lockstep: bool,
     /// Fleet: republish the policy every this many updates.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, requires = "fleet")]
     publish_every: u64,
     /// Fleet: environment steps the fleet may run ahead of the learner's updates (the rate
     /// limiter's error buffer, shared by all actors; common/src/limiter.rs). At least 1.
-    #[arg(long, default_value_t = common::limiter::DEFAULT_TOLERANCE_STEPS)]
+    #[arg(long, default_value_t = common::limiter::DEFAULT_TOLERANCE_STEPS, requires = "fleet")]
     rate_tolerance: u64,
     /// Fleet: write the checkpoint DIR/learner.ckpt every this many updates (0: only when a
     /// SIGTERM/SIGINT stops the learner, which always saves one).
-    #[arg(long, default_value_t = 5000)]
+    #[arg(
+        long,
+        default_value_t = 5000,
+        requires = "fleet",
+        conflicts_with = "lockstep"
+    )]
     checkpoint_every: u64,
     /// Fleet: continue the run from DIR/learner.ckpt (rewrites DIR/episodes.csv to its records).
-    #[arg(long)]
+    #[arg(long, requires = "fleet", conflicts_with = "lockstep")]
     resume: bool,
     /// Write this file once the learner's ports are open (scripts wait for it).
-    #[arg(long)]
+    #[arg(long, requires = "fleet")]
     ready_file: Option<PathBuf>,
 }
 
@@ -207,10 +218,6 @@ pub fn run(args: &RunArgs) -> Result<()> {
 }
 
 fn solo(args: &RunArgs) -> Result<()> {
-    anyhow::ensure!(
-        !args.resume,
-        "--resume continues a fleet learner (--fleet NAME) from DIR/learner.ckpt; a solo run has no checkpoint"
-    );
     let config = args.train_config()?;
     let prior = load_prior(args, &config)?;
     if prior.is_none() && config.method == Method::Cap {
