@@ -73,6 +73,11 @@ load_conf() {
   [[ -f "$conf" ]] || die "no fleet '$name' (missing $conf): start it with 'fleet.sh up $name ...'"
   # shellcheck source=/dev/null
   source "$conf"
+  # A restarted or added component rejoins the fleet's instance (written by `up`).
+  if [[ -f "$dir/instance" ]]; then
+    MDNP_INSTANCE=$(cat "$dir/instance")
+    export MDNP_INSTANCE
+  fi
 }
 
 alive() {
@@ -329,7 +334,13 @@ case "$cmd" in
     measure_prior=$prior_model
     [[ -z "$ack_window" || "$ack_window" =~ ^[0-9]+$ ]] || die "--ack-window must be a number (0: off; default: the actor's)"
     [[ "$method" == cap ]] || prior_model=""
+    # One fleet name, one fleet, machine-wide: the learner decides (one line naming the other
+    # fleet's folder and pid, exit 1) before anything here is touched or launched; the claim
+    # gives this fleet its instance, which every component gets (common/src/ipc/claim.rs).
+    "$bin/learner" claim --fleet "$fleet" --dir "$dir" --check || exit 1
     fresh_fleet_dir
+    MDNP_INSTANCE=$("$bin/learner" claim --fleet "$fleet" --dir "$dir" --pid $$) || exit 1
+    export MDNP_INSTANCE
     write_conf
     read -r -a comps <<<"$(components)"
     # The prior and the learner first: actors wait for the learner's first policy.

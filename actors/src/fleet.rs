@@ -396,6 +396,7 @@ pub fn run(args: &Args) -> Result<()> {
         let wall_s = start.elapsed().as_secs_f64();
         let stats = serde_json::json!({
             "actor": id,
+            "incarnation": incarnation,
             "steps": progress.steps_produced,
             "wall_s": wall_s,
             "steps_per_s": progress.steps_produced as f64 / wall_s.max(1e-9),
@@ -410,6 +411,7 @@ pub fn run(args: &Args) -> Result<()> {
             "prior_fallbacks": core.prior_fallbacks(),
             "ack_round_trip_us": percentiles(publisher.round_trips_us()),
             "policy_latency_us": percentiles(&policy.latencies_us),
+            "dropped_messages": common::ipc::dropped_messages(),
         });
         common::files::write_atomic(path, serde_json::to_string_pretty(&stats)?.as_bytes())?;
     }

@@ -94,6 +94,9 @@ struct LearnerStats {
     training_s: Option<f64>,
     /// The updates this process did in `training_s`.
     training_updates: Option<u64>,
+    /// Messages this process dropped at the door (common/src/ipc/admit.rs), per reason and
+    /// kind: of another fleet instance, or malformed.
+    dropped_messages: ipc::DroppedMessages,
 }
 
 /// Where a learner stood at a checkpoint.
@@ -118,7 +121,8 @@ impl CheckpointFigures {
 }
 
 impl LearnerStats {
-    fn write(&self) -> Result<()> {
+    fn write(&mut self) -> Result<()> {
+        self.dropped_messages = ipc::dropped_messages();
         let path = self.out.join("learner.stats.json");
         common::files::write_atomic(&path, serde_json::to_string_pretty(self)?.as_bytes())
     }
@@ -230,10 +234,18 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     } else {
         None
     };
+    // One fleet name, one fleet: refused while another run folder's fleet of this name lives.
+    let instance = ipc::claim_fleet(&opts.fleet, &opts.out, std::process::id(), false)?;
+    tracing::info!(
+        "fleet {} instance {}",
+        opts.fleet,
+        ipc::format_instance(instance)
+    );
     let node = ipc::open_node(&opts.fleet, 0, "learner")?;
     let run_over = ipc::RunOverMarker::of(&opts.fleet)?;
     run_over.clear()?;
     let mut experience = ExperienceSubscriber::new(&node, &opts.fleet)?;
+    experience.set_state_box(ipc::StateBox::of(&config.domain));
     let mut stats = LearnerStats {
         out: opts.out.clone(),
         ..LearnerStats::default()

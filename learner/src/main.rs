@@ -45,6 +45,24 @@ enum Command {
     /// Show an experiment's progress over its runs (episodes written, time left) until every
     /// run has finished: a bar on a terminal, else a line per tenth (experiment.sh runs it).
     Watch(watch::WatchArgs),
+    /// Claim a fleet name for a run folder (`fleet.sh up` does, before it launches anything):
+    /// refused with one line while a fleet of that name runs from another folder on this
+    /// machine; else prints the new fleet instance (16 hex digits) and records it in
+    /// DIR/instance and the machine-wide owner record (common/src/ipc/claim.rs).
+    Claim {
+        /// The fleet name.
+        #[arg(long)]
+        fleet: String,
+        /// The fleet's run folder.
+        #[arg(long)]
+        dir: std::path::PathBuf,
+        /// The claiming process (fleet.sh passes its own; the learner claims again).
+        #[arg(long)]
+        pid: Option<u32>,
+        /// Only check that the name is free: print and write nothing.
+        #[arg(long)]
+        check: bool,
+    },
     /// Remove every shared-memory resource of a fleet (only when none of its processes runs).
     Purge {
         /// The fleet whose resources to remove.
@@ -66,6 +84,21 @@ fn main() -> ExitCode {
             Some(Command::Report(args)) => report::run(&args),
             Some(Command::Scaling(args)) => scaling::run(&args),
             Some(Command::Watch(args)) => watch::run(&args),
+            Some(Command::Claim {
+                fleet,
+                dir,
+                pid,
+                check,
+            }) => {
+                if check {
+                    common::ipc::check_fleet_free(&fleet, &dir)?;
+                } else {
+                    let pid = pid.unwrap_or_else(std::process::id);
+                    let id = common::ipc::claim_fleet(&fleet, &dir, pid, true)?;
+                    println!("{}", common::ipc::format_instance(id));
+                }
+                Ok(())
+            }
             Some(Command::Purge { fleet }) => {
                 let removed = common::ipc::purge_fleet(&fleet)?;
                 tracing::info!("fleet {fleet}: removed {removed} shared-memory files");

@@ -86,7 +86,10 @@ pub fn run(
 ) -> Result<()> {
     let served = serve(model, fleet, ready_file, keep_serving)?;
     if let Some(path) = stats_file {
-        let stats = serde_json::json!({ "samples_served": served });
+        let stats = serde_json::json!({
+            "samples_served": served,
+            "dropped_messages": ipc::dropped_messages(),
+        });
         common::files::write_atomic(path, serde_json::to_string_pretty(&stats)?.as_bytes())?;
     }
     Ok(())
@@ -104,6 +107,7 @@ fn serve(
     let mut server = PriorServer::new(&node, fleet, model.domain.environment_fingerprint())?;
     server.set_model_version(model.version);
     server.set_goal_conditioned(model.goal_conditioned());
+    server.set_state_box(ipc::StateBox::of(&model.domain));
     let mut swaps = PriorSwapServer::new(&node, fleet)?;
     let mut control = ControlSubscriber::new(&node, fleet)?;
     // No spin inside the waker: the loop below spins on the request port itself.
@@ -142,6 +146,7 @@ fn serve(
                     model = new;
                     server.set_model_version(model.version);
                     server.set_goal_conditioned(model.goal_conditioned());
+                    server.set_state_box(ipc::StateBox::of(&model.domain));
                     l.request.reply(&SwapOutcome::Accepted {
                         version: model.version,
                     })?;

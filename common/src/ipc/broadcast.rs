@@ -280,18 +280,16 @@ impl PolicySubscriber {
         let mut newest = None;
         loop {
             match self.0.subscriber.receive() {
-                Ok(Some(sample)) => newest = Some(sample),
+                Ok(Some(s)) => {
+                    if admit(MsgKind::Policy, check_policy(s.user_header(), s.payload())) {
+                        newest = Some(s);
+                    }
+                }
                 Ok(None) => break,
                 Err(e) => return Err(anyhow!("receiving a policy failed: {e:?}")),
             }
         }
-        match newest {
-            Some(s) => {
-                s.user_header().check(s.payload().len())?;
-                Ok(Some(PolicySample(s)))
-            }
-            None => Ok(None),
-        }
+        Ok(newest.map(PolicySample))
     }
 
     /// The `F/broadcast/wake` listener, for a [`Waker`].
@@ -357,7 +355,9 @@ impl ControlSubscriber {
             match self.port.subscriber.receive() {
                 Ok(Some(sample)) => {
                     let c = *sample.payload();
-                    c.header.check("control message")?;
+                    if !admit(MsgKind::Control, check_control(&c)) {
+                        continue;
+                    }
                     if c.stop != 0 {
                         self.stopped = true;
                     }
@@ -450,13 +450,8 @@ impl CreditSubscriber {
             match self.subscriber.receive() {
                 Ok(Some(sample)) => {
                     let h = *sample.user_header();
-                    h.header.check("credit from the learner")?;
-                    if h.count as usize != sample.payload().len() {
-                        bail!(
-                            "credit from the learner: header says {} entries, the message carries {}",
-                            h.count,
-                            sample.payload().len()
-                        );
+                    if !admit(MsgKind::Credit, check_credit(&h, sample.payload())) {
+                        continue;
                     }
                     // A new learner's table replaces the old one, even without this actor.
                     self.mine = sample

@@ -274,7 +274,9 @@ impl ExperiencePublisher {
             .map_err(|e| anyhow!("receiving acks failed: {e:?}"))?
         {
             let ack = sample.payload();
-            ack.header.check("ack from the learner")?;
+            if !admit(MsgKind::Ack, check_ack(ack)) {
+                continue;
+            }
             if ack.actor != self.actor || ack.incarnation != self.incarnation {
                 continue;
             }
@@ -562,6 +564,8 @@ impl std::ops::Deref for ExperienceSample {
 pub struct ExperienceSubscriber {
     subscriber: Subscriber<Ipc, Experience, ()>,
     listener: Listener<Ipc>,
+    /// States of an admitted message lie in it (when set).
+    bounds: Option<StateBox>,
 }
 
 impl ExperienceSubscriber {
@@ -577,18 +581,31 @@ impl ExperienceSubscriber {
         Ok(Self {
             subscriber,
             listener,
+            bounds: None,
         })
     }
 
-    /// The next message, if any; a header mismatch or malformed message is an error.
+    /// From now on a message with a state outside `bounds` (the domain's box) is dropped.
+    pub fn set_state_box(&mut self, bounds: StateBox) {
+        self.bounds = Some(bounds);
+    }
+
+    /// The next admitted message, if any: one that fails [`check_experience`] is dropped and
+    /// counted ([`admit`]).
     pub fn receive(&mut self) -> Result<Option<ExperienceSample>> {
-        match self.subscriber.receive() {
-            Ok(Some(sample)) => {
-                sample.payload().validate()?;
-                Ok(Some(ExperienceSample(sample)))
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => {
+                    if admit(
+                        MsgKind::Experience,
+                        check_experience(sample.payload(), self.bounds),
+                    ) {
+                        return Ok(Some(ExperienceSample(sample)));
+                    }
+                }
+                Ok(None) => return Ok(None),
+                Err(e) => return Err(anyhow!("receiving experience failed: {e:?}")),
             }
-            Ok(None) => Ok(None),
-            Err(e) => Err(anyhow!("receiving experience failed: {e:?}")),
         }
     }
 

@@ -330,6 +330,7 @@ pub fn cleanup_stale(fleet: &str, actors: usize) -> Result<CleanupReport> {
 /// request during start-up is seen by the first wait instead of killing the process.
 pub fn open_node(fleet: &str, actors: usize, name: &str) -> Result<Node<Ipc>> {
     let config = fleet_config(fleet, actors)?;
+    adopt_instance(fleet)?;
     let _ = termination_requested();
     // Creating a node already cleans dead nodes (cleanup_dead_nodes_on_creation); the explicit
     // sweep first reports what it found.

@@ -12,8 +12,21 @@ use serde::{Deserialize, Serialize};
 // ---------------------------------------------------------------------------------------------
 
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 10;
+pub const SCHEMA_VERSION: u32 = 11;
 pub use crate::domain::{ACTION_DIM, STATE_DIM};
+
+/// This process's fleet instance (see [`MsgHeader::instance`]; 0 until set).
+static INSTANCE: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// The fleet instance this process stamps on its messages and accepts (0: none known).
+pub fn instance() -> u64 {
+    INSTANCE.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Sets this process's fleet instance ([`super::open_node`] and the learner's claim do).
+pub fn set_instance(id: u64) {
+    INSTANCE.store(id, std::sync::atomic::Ordering::Relaxed)
+}
 
 /// First field of every message: what the sender was built for.
 #[repr(C)]
@@ -28,6 +41,9 @@ pub struct MsgHeader {
     pub action_dim: u32,
     /// Zero; room for a later field without changing the layout.
     pub _reserved: u32,
+    /// The fleet instance of the sender ([`instance`]): a receiver drops and counts a message
+    /// of another instance (common/src/ipc/admit.rs). 0: a process that knows no instance.
+    pub instance: u64,
 }
 
 impl MsgHeader {
@@ -38,6 +54,7 @@ impl MsgHeader {
             state_dim: STATE_DIM as u32,
             action_dim: ACTION_DIM as u32,
             _reserved: 0,
+            instance: instance(),
         }
     }
 
@@ -281,21 +298,6 @@ impl Experience {
     pub fn episode(&self) -> Option<&Episode> {
         (self.kind == KIND_EPISODE).then_some(&self.episode)
     }
-
-    pub(crate) fn validate(&self) -> Result<()> {
-        let what = format!("experience from actor {} (seq {})", self.actor, self.seq);
-        self.header.check(&what)?;
-        match self.kind {
-            KIND_TRANSITIONS if self.count as usize <= MAX_TRANSITIONS_PER_MSG => Ok(()),
-            KIND_TRANSITIONS => bail!(
-                "{what}: count {} exceeds MAX_TRANSITIONS_PER_MSG {}",
-                self.count,
-                MAX_TRANSITIONS_PER_MSG
-            ),
-            KIND_EPISODE => Ok(()),
-            k => bail!("{what}: unknown kind {k}"),
-        }
-    }
 }
 
 /// User header of the policy message, whose payload is the actor network's flat `[f32]` params.
@@ -364,21 +366,6 @@ impl Default for PolicyHeader {
             eps_start: 0.0,
             action_noise: 0.0,
         }
-    }
-}
-
-impl PolicyHeader {
-    pub(crate) fn check(&self, param_len: usize) -> Result<()> {
-        let what = format!("policy version {}", self.version);
-        self.header.check(&what)?;
-        if self.param_count as usize != param_len {
-            bail!(
-                "{what}: header says {} parameters but the message carries {}",
-                self.param_count,
-                param_len
-            );
-        }
-        Ok(())
     }
 }
 
@@ -504,17 +491,17 @@ pub struct Credit {
 
 // The layouts are part of the wire contract: a change must bump SCHEMA_VERSION.
 const _: () = {
-    assert!(std::mem::size_of::<MsgHeader>() == 16);
+    assert!(std::mem::size_of::<MsgHeader>() == 24);
     assert!(std::mem::size_of::<Transition>() == 36);
     assert!(std::mem::size_of::<Episode>() == 104);
-    assert!(std::mem::size_of::<Experience>() == 72 + 36 * MAX_TRANSITIONS_PER_MSG + 104);
-    assert!(std::mem::size_of::<CreditHeader>() == 32);
+    assert!(std::mem::size_of::<Experience>() == 80 + 36 * MAX_TRANSITIONS_PER_MSG + 104);
+    assert!(std::mem::size_of::<CreditHeader>() == 40);
     assert!(std::mem::size_of::<Credit>() == 32);
-    assert!(std::mem::size_of::<Ack>() == 48);
-    assert!(std::mem::size_of::<PriorRequest>() == 64 + 24 * MAX_PRIOR_BATCH);
-    assert!(std::mem::size_of::<PriorResponse>() == 64 + 8 * MAX_PRIOR_BATCH);
-    assert!(std::mem::size_of::<PriorSwap>() == 24 + MAX_SWAP_PATH);
-    assert!(std::mem::size_of::<PriorSwapReply>() == 32 + MAX_SWAP_MESSAGE);
-    assert!(std::mem::size_of::<PolicyHeader>() == 120);
-    assert!(std::mem::size_of::<Control>() == 24);
+    assert!(std::mem::size_of::<Ack>() == 56);
+    assert!(std::mem::size_of::<PriorRequest>() == 72 + 24 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorResponse>() == 72 + 8 * MAX_PRIOR_BATCH);
+    assert!(std::mem::size_of::<PriorSwap>() == 32 + MAX_SWAP_PATH);
+    assert!(std::mem::size_of::<PriorSwapReply>() == 40 + MAX_SWAP_MESSAGE);
+    assert!(std::mem::size_of::<PolicyHeader>() == 128);
+    assert!(std::mem::size_of::<Control>() == 32);
 };

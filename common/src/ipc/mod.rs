@@ -68,7 +68,9 @@
 /// The iceoryx2 service flavour used by every fleet process (inter-process, ports not `Send`).
 pub type Ipc = iceoryx2::service::ipc::Service;
 
+mod admit;
 mod broadcast;
+mod claim;
 mod experience;
 mod fleet;
 mod messages;
@@ -78,7 +80,9 @@ mod services;
 mod swap;
 mod waker;
 
+pub use admit::*;
 pub use broadcast::*;
+pub use claim::*;
 pub use experience::*;
 pub use fleet::*;
 pub use messages::*;

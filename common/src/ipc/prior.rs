@@ -257,13 +257,12 @@ impl PriorClient {
         n: usize,
         start: Instant,
     ) -> Result<Option<&[[f32; ACTION_DIM]]>> {
-        r.header.check("prior response")?;
-        if r.request_id != request_id || r.count as usize != n {
-            bail!(
-                "prior response {} with {} actions does not answer request {request_id} of {n} states",
-                r.request_id,
-                r.count
-            );
+        // A refused answer is as good as none: the caller falls back (a prior_fallback).
+        if !admit(
+            MsgKind::PriorResponse,
+            check_prior_response(r, request_id, n),
+        ) {
+            return Ok(None);
         }
         if let Some(want) = self.expect_domain {
             if r.domain_fingerprint != want {
@@ -336,6 +335,8 @@ pub struct PriorServer {
     notifications_sent: u64,
     /// [`PriorServer::respond_all`]'s list of actors to notify, kept for its capacity.
     woken: Vec<(u32, u64)>,
+    /// States of an admitted request lie in it (when set).
+    bounds: Option<StateBox>,
 }
 
 impl PriorServer {
@@ -359,7 +360,13 @@ impl PriorServer {
             model_version: 0,
             notifications_sent: 0,
             woken: Vec::new(),
+            bounds: None,
         })
+    }
+
+    /// From now on a request with a state (or goal) outside `bounds` is dropped.
+    pub fn set_state_box(&mut self, bounds: StateBox) {
+        self.bounds = Some(bounds);
     }
 
     /// Tell the actors (every response) whether the served model is goal-conditioned
@@ -373,27 +380,21 @@ impl PriorServer {
         self.model_version = version;
     }
 
-    /// Receives every pending request (validated). Returns how many are now held; they stay
-    /// held until [`PriorServer::respond_all`]. A request with a mismatching header or a bad
-    /// count is dropped and reported as an error.
+    /// Receives every pending request. Returns how many are now held; they stay held until
+    /// [`PriorServer::respond_all`]. A request that fails [`check_prior_request`] is dropped
+    /// and counted ([`admit`]).
     pub fn drain(&mut self) -> Result<usize> {
         loop {
             match self.server.receive() {
                 Ok(Some(active)) => {
-                    let r = active.payload();
-                    // named only on the error paths (a format per request showed in profiles)
-                    let what = || format!("prior request {} from actor {}", r.request_id, r.actor);
-                    if r.header != MsgHeader::current() {
-                        r.header.check(&what())?;
+                    // A refused request is dropped unanswered: its client times out and
+                    // falls back to uniform exploration (a counted prior_fallback).
+                    if admit(
+                        MsgKind::PriorRequest,
+                        check_prior_request(active.payload(), self.bounds),
+                    ) {
+                        self.pending.push(active);
                     }
-                    if r.count == 0 || r.count as usize > MAX_PRIOR_BATCH {
-                        bail!(
-                            "{}: count {} is not in 1..={MAX_PRIOR_BATCH}",
-                            what(),
-                            r.count
-                        );
-                    }
-                    self.pending.push(active);
                 }
                 Ok(None) => return Ok(self.pending.len()),
                 Err(e) => bail!("receiving prior requests failed: {e:?}"),

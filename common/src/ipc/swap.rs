@@ -105,24 +105,18 @@ impl PriorSwapServer {
                 return Ok(None);
             };
             let r = active.payload();
-            let checked = r.header.check("swap request").and_then(|()| {
-                let n = r.path_len as usize;
-                if n == 0 || n > MAX_SWAP_PATH {
-                    bail!("swap request: path length {n} is not in 1..={MAX_SWAP_PATH}");
-                }
-                std::str::from_utf8(&r.path[..n])
-                    .map(str::to_string)
-                    .map_err(|_| anyhow!("swap request: the path is not UTF-8"))
-            });
+            let checked = check_prior_swap(r).map(str::to_string);
             let path = match checked {
                 Ok(p) => p,
                 Err(e) => {
+                    // Counted and logged as every refused message; the requester gets the reason.
+                    admit(MsgKind::PriorSwap, Err(e.clone()));
                     let pending = PendingSwap {
                         active,
                         path: String::new(),
                     };
                     pending.reply(&SwapOutcome::Refused {
-                        reason: format!("{e:#}"),
+                        reason: format!("swap request: {e}"),
                         serving_version,
                     })?;
                     continue;
@@ -178,15 +172,20 @@ pub fn request_swap(
             .map_err(|e| anyhow!("receiving the swap reply failed: {e:?}"))?
         {
             let r = reply.payload();
-            r.header.check("swap reply")?;
+            let message = match check_prior_swap_reply(r) {
+                Ok(m) => m,
+                Err(e) => {
+                    admit(MsgKind::PriorSwapReply, Err(e.clone()));
+                    bail!("the prior of fleet {fleet} sent a malformed swap reply: {e}")
+                }
+            };
             if r.accepted == 1 {
                 return Ok(SwapOutcome::Accepted {
                     version: r.serving_version,
                 });
             }
-            let n = (r.message_len as usize).min(MAX_SWAP_MESSAGE);
             return Ok(SwapOutcome::Refused {
-                reason: String::from_utf8_lossy(&r.message[..n]).into_owned(),
+                reason: message.to_string(),
                 serving_version: r.serving_version,
             });
         }
