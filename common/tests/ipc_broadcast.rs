@@ -27,32 +27,45 @@ fn header_mismatch_is_named() {
     );
 }
 
-#[test]
-fn received_message_with_other_schema_is_refused() {
-    let fleet = TestFleet::new("schema");
-    let (node, mut sub) = learner_subscriber(&fleet, 2);
-    // a "peer built from another commit": raw iceoryx2 publisher on the same service
-    let service = experience_service(&node, &fleet).unwrap();
-    let raw = service.publisher_builder().create().unwrap();
+type RawPublisher = iceoryx2::port::publisher::Publisher<Ipc, Experience, ()>;
+
+/// A raw iceoryx2 publisher on the experience service (its samples are readable only while it
+/// lives).
+fn raw_publisher(node: &iceoryx2::node::Node<Ipc>, fleet: &str) -> RawPublisher {
+    let service = experience_service(node, fleet).unwrap();
+    service.publisher_builder().create().unwrap()
+}
+
+/// Sends an all-zero experience message with `header` and `actor` on `raw`.
+fn send_raw_experience(raw: &RawPublisher, header: MsgHeader, actor: u32) {
     let mut sample = raw.loan_uninit().unwrap();
     // SAFETY: all-zero is a valid Experience
     let msg = unsafe {
         std::ptr::write_bytes(sample.payload_mut().as_mut_ptr(), 0, 1);
         sample.payload_mut().assume_init_mut()
     };
-    msg.header = MsgHeader::current();
-    msg.header.schema = SCHEMA_VERSION + 1;
-    msg.actor = 7;
+    msg.header = header;
+    msg.actor = actor;
     let sample = unsafe { sample.assume_init() };
     assert_eq!(sample.send().unwrap(), 1);
-    let err = match sub.receive() {
-        Err(e) => e.to_string(),
-        Ok(_) => panic!("a message of another schema was accepted"),
-    };
-    assert!(
-        err.contains(&format!("peer speaks schema {}", SCHEMA_VERSION + 1))
-            && err.contains("actor 7"),
-        "{err}"
+}
+
+#[test]
+fn received_message_with_other_schema_is_dropped_and_counted() {
+    let fleet = TestFleet::new("schema");
+    let (node, mut sub) = learner_subscriber(&fleet, 2);
+    let before = dropped_messages();
+    // a "peer built from another commit": raw iceoryx2 publisher on the same service
+    let raw = raw_publisher(&node, &fleet);
+    let mut h = MsgHeader::current();
+    h.schema = SCHEMA_VERSION + 1;
+    send_raw_experience(&raw, h, 7);
+    // Was an error that ended the learner; now dropped (never used) and counted.
+    assert!(sub.receive().unwrap().is_none());
+    let after = dropped_messages();
+    assert_eq!(
+        after.invalid["experience"],
+        before.invalid["experience"] + 1
     );
 
     // and a wrong action dimension on control
@@ -66,8 +79,45 @@ fn received_message_with_other_schema_is_refused() {
     };
     c.header.action_dim = 3;
     cpub.send_copy(c).unwrap();
-    let err = csub.stop_requested().unwrap_err().to_string();
-    assert!(err.contains("action_dim 3"), "{err}");
+    assert!(
+        !csub.stop_requested().unwrap(),
+        "a malformed stop was obeyed"
+    );
+    assert_eq!(
+        dropped_messages().invalid["control"],
+        before.invalid["control"] + 1
+    );
+    // a valid one still is
+    c.header = MsgHeader::current();
+    cpub.send_copy(c).unwrap();
+    assert!(csub.stop_requested().unwrap());
+}
+
+#[test]
+fn a_message_of_another_fleet_instance_is_dropped_and_counted() {
+    let fleet = TestFleet::new("instance");
+    // (The instance is this process's: every other test here sends and receives with it too.)
+    set_instance(0x1111_2222_3333_4444);
+    let (node, mut sub) = learner_subscriber(&fleet, 2);
+    let before = dropped_messages();
+    let raw = raw_publisher(&node, &fleet);
+    let mut theirs = MsgHeader::current();
+    theirs.instance = 0x5555_6666_7777_8888;
+    send_raw_experience(&raw, theirs, 3);
+    assert!(sub.receive().unwrap().is_none());
+    let after = dropped_messages();
+    assert_eq!(
+        after.other_instance["experience"],
+        before.other_instance["experience"] + 1
+    );
+    assert_eq!(after.invalid["experience"], before.invalid["experience"]);
+    // its own instance, and a sender that knows none (0), are taken
+    send_raw_experience(&raw, MsgHeader::current(), 3);
+    assert_eq!(sub.receive().unwrap().unwrap().actor, 3);
+    let mut unknown = MsgHeader::current();
+    unknown.instance = 0;
+    send_raw_experience(&raw, unknown, 4);
+    assert_eq!(sub.receive().unwrap().unwrap().actor, 4);
 }
 
 #[test]

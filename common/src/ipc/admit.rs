@@ -346,8 +346,9 @@ pub fn check_prior_response(r: &PriorResponse, request_id: u64, n: usize) -> Ver
         ));
     }
     flag01("goal_conditioned", r.goal_conditioned)?;
-    if !r.actions[..n].iter().all(|a| unit_action(a)) {
-        return invalid("an action is not finite or outside [-1, 1]");
+    // (Finite is enough: the environment clips every action it executes.)
+    if !r.actions[..n].iter().flatten().all(|a| a.is_finite()) {
+        return invalid("an action is not finite");
     }
     Ok(())
 }
@@ -372,4 +373,338 @@ pub fn check_prior_swap_reply(r: &PriorSwapReply) -> Result<&str, Refusal> {
     check_header(&r.header)?;
     flag01("accepted", r.accepted)?;
     text_field(&r.message, r.message_len, true)
+}
+
+#[cfg(test)]
+mod tests {
+    //! Every receive path's validation and decoding fed random and mutated payloads: no panic,
+    //! and whatever is admitted holds what the users of the message rely on.
+
+    use super::*;
+    use proptest::prelude::*;
+    use rand::{Rng, RngCore, SeedableRng};
+
+    /// Cases per message type (issue 29: at least 100,000).
+    const CASES: u32 = 100_000;
+
+    const BOX: StateBox = StateBox { lo: 0.0, hi: 56.0 };
+
+    /// A payload of `T`: random bytes (`random`), or `valid` with `flips` bytes overwritten.
+    fn payload<T: Copy>(
+        seed: u64,
+        random: bool,
+        valid: impl Fn(&mut rand::rngs::StdRng) -> T,
+        flips: &[(usize, u8)],
+    ) -> T {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut value = valid(&mut rng);
+        let size = std::mem::size_of::<T>();
+        // SAFETY: every message type is plain old data (integers, floats and arrays of them,
+        // `#[repr(C)]`): any bytes are a valid value, and `value` is `size` bytes.
+        let bytes =
+            unsafe { std::slice::from_raw_parts_mut(&mut value as *mut T as *mut u8, size) };
+        if random {
+            rng.fill_bytes(bytes);
+        }
+        for &(at, b) in flips {
+            bytes[at % size] = b;
+        }
+        value
+    }
+
+    fn header() -> MsgHeader {
+        MsgHeader::current()
+    }
+
+    fn point(rng: &mut impl Rng) -> [f64; 2] {
+        [rng.random_range(0.0..56.0), rng.random_range(0.0..56.0)]
+    }
+
+    fn experience(rng: &mut rand::rngs::StdRng) -> Experience {
+        let mut m = Experience {
+            header: header(),
+            actor: rng.random_range(0..4),
+            incarnation: 1,
+            seq: rng.random_range(0..100),
+            kind: rng.random_range(0..2),
+            count: 0,
+            flags: rng.random_range(0..4),
+            _pad: 0,
+            resend_from: 0,
+            steps_produced: 0,
+            episodes_begun: 0,
+            transitions: [Transition::default(); MAX_TRANSITIONS_PER_MSG],
+            episode: Episode {
+                length: 10,
+                eps: 0.5,
+                ..Episode::default()
+            },
+        };
+        if m.kind == KIND_TRANSITIONS {
+            m.count = rng.random_range(0..=MAX_TRANSITIONS_PER_MSG as u32);
+            for t in &mut m.transitions[..m.count as usize] {
+                let (s, n) = (point(rng), point(rng));
+                t.state = [s[0] as f32, s[1] as f32];
+                t.next_state = [n[0] as f32, n[1] as f32];
+                t.action = [rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0)];
+                t.reward = rng.random_range(-10.0..0.0);
+            }
+        }
+        m
+    }
+
+    fn policy(rng: &mut rand::rngs::StdRng) -> (PolicyHeader, [f32; 8]) {
+        let mut params = [0f32; 8];
+        for p in &mut params {
+            *p = rng.random_range(-1.0..1.0);
+        }
+        let h = PolicyHeader {
+            param_count: params.len() as u32,
+            method: rng.random_range(0..2),
+            eps: 0.3,
+            eps_start: 0.6,
+            ..PolicyHeader::default()
+        };
+        (h, params)
+    }
+
+    fn prior_request(rng: &mut rand::rngs::StdRng) -> PriorRequest {
+        let count = rng.random_range(1..=MAX_PRIOR_BATCH);
+        let mut r = PriorRequest {
+            header: header(),
+            actor: 0,
+            count: count as u32,
+            request_id: 9,
+            polls_until_ns: 0,
+            has_goal: rng.random_range(0..2),
+            _goal_pad: 0,
+            goal: point(rng),
+            states: [[0.0; STATE_DIM]; MAX_PRIOR_BATCH],
+            seeds: [0; MAX_PRIOR_BATCH],
+        };
+        for s in &mut r.states[..count] {
+            *s = point(rng);
+        }
+        r
+    }
+
+    fn prior_response(rng: &mut rand::rngs::StdRng) -> PriorResponse {
+        let count = rng.random_range(1..=MAX_PRIOR_BATCH);
+        let mut r = PriorResponse {
+            header: header(),
+            count: count as u32,
+            _pad: 0,
+            request_id: 9,
+            domain_fingerprint: 1,
+            model_version: 1,
+            polls_until_ns: 0,
+            goal_conditioned: 0,
+            _goal_pad: 0,
+            actions: [[0.0; ACTION_DIM]; MAX_PRIOR_BATCH],
+        };
+        for a in &mut r.actions[..count] {
+            *a = [rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0)];
+        }
+        r
+    }
+
+    fn swap(rng: &mut rand::rngs::StdRng) -> PriorSwap {
+        let mut s = PriorSwap {
+            header: header(),
+            path_len: rng.random_range(1..=20),
+            _pad: 0,
+            path: [0; MAX_SWAP_PATH],
+        };
+        s.path[..20].copy_from_slice(b"/tmp/some/prior.bin.");
+        s
+    }
+
+    fn swap_reply(rng: &mut rand::rngs::StdRng) -> PriorSwapReply {
+        let mut r = PriorSwapReply {
+            header: header(),
+            accepted: rng.random_range(0..2),
+            message_len: rng.random_range(0..=9),
+            serving_version: 2,
+            message: [0; MAX_SWAP_MESSAGE],
+        };
+        r.message[..9].copy_from_slice("refusé: x".as_bytes()[..9].try_into().unwrap());
+        r
+    }
+
+    fn in_box(p: impl IntoIterator<Item = f64>) -> bool {
+        p.into_iter()
+            .all(|x| x.is_finite() && (-0.1..=56.1).contains(&x))
+    }
+
+    fn config() -> ProptestConfig {
+        ProptestConfig {
+            cases: CASES,
+            failure_persistence: None,
+            ..ProptestConfig::default()
+        }
+    }
+
+    fn flips() -> impl Strategy<Value = Vec<(usize, u8)>> {
+        proptest::collection::vec((any::<usize>(), any::<u8>()), 0..6)
+    }
+
+    proptest! {
+        #![proptest_config(config())]
+
+        #[test]
+        fn experience_payloads(seed: u64, random: bool, flips in flips()) {
+            let m = payload(seed, random, experience, &flips);
+            if admit(MsgKind::Experience, check_experience(&m, Some(BOX))) {
+                // what the learner does with it: its transitions into the replay buffer, its
+                // episode into episodes.csv
+                for t in m.transitions() {
+                    prop_assert!(in_box(t.state.iter().chain(&t.next_state).map(|&x| x as f64)));
+                    prop_assert!(t.action.iter().all(|a| (-1.0..=1.0).contains(a)));
+                    prop_assert!(t.reward.is_finite());
+                }
+                if let Some(e) = m.episode() {
+                    prop_assert!(e.ret.is_finite() && (0.0..=1.0).contains(&e.eps));
+                }
+                prop_assert!(m.kind == KIND_TRANSITIONS || m.kind == KIND_EPISODE);
+            }
+            // without a box, finite states are enough
+            let _ = check_experience(&m, None);
+        }
+
+        #[test]
+        fn policy_payloads(seed: u64, random: bool, flips in flips(), len in 0usize..10) {
+            let (h, params) = payload(seed, random, policy, &flips);
+            let params = &params[..len.min(params.len())];
+            if admit(MsgKind::Policy, check_policy(&h, params)) {
+                prop_assert_eq!(h.param_count as usize, params.len());
+                prop_assert!(params.iter().all(|p| p.is_finite()));
+                prop_assert!(crate::explore::decode_method_code(h.method).is_some());
+            }
+        }
+
+        #[test]
+        fn control_payloads(seed: u64, random: bool, flips in flips()) {
+            let c = payload(seed, random, |_| Control { header: header(), stop: 1, _pad: 0 }, &flips);
+            if admit(MsgKind::Control, check_control(&c)) {
+                prop_assert!(c.stop <= 1);
+            }
+        }
+
+        #[test]
+        fn credit_payloads(seed: u64, random: bool, flips in flips(), len in 0usize..4) {
+            let (h, table) = payload(
+                seed,
+                random,
+                |_| (CreditHeader { count: 3, ..CreditHeader::default() }, [Credit::default(); 3]),
+                &flips,
+            );
+            let table = &table[..len.min(3)];
+            if admit(MsgKind::Credit, check_credit(&h, table)) {
+                prop_assert_eq!(h.count as usize, table.len());
+            }
+        }
+
+        #[test]
+        fn ack_payloads(seed: u64, random: bool, flips in flips()) {
+            let a = payload(
+                seed,
+                random,
+                |rng| Ack {
+                    header: header(),
+                    actor: 1,
+                    incarnation: 1,
+                    next_seq: 10,
+                    durable_seq: rng.random_range(0..=10),
+                    epoch: 3,
+                    _pad: 0,
+                },
+                &flips,
+            );
+            if admit(MsgKind::Ack, check_ack(&a)) {
+                prop_assert!(a.durable_seq <= a.next_seq);
+            }
+        }
+
+        #[test]
+        fn prior_request_payloads(seed: u64, random: bool, flips in flips()) {
+            let r = payload(seed, random, prior_request, &flips);
+            if admit(MsgKind::PriorRequest, check_prior_request(&r, Some(BOX))) {
+                // what the prior samples at
+                let n = r.count as usize;
+                prop_assert!((1..=MAX_PRIOR_BATCH).contains(&n));
+                prop_assert!(r.states[..n].iter().all(|s| in_box(*s)));
+                prop_assert!(r.has_goal == 0 || in_box(r.goal));
+            }
+        }
+
+        #[test]
+        fn prior_response_payloads(seed: u64, random: bool, flips in flips(), n in 0usize..300) {
+            let r = payload(seed, random, prior_response, &flips);
+            let n = if n < 257 { r.count as usize } else { n };
+            if admit(MsgKind::PriorResponse, check_prior_response(&r, 9, n)) {
+                prop_assert!(r.actions[..n].iter().flatten().all(|a| a.is_finite()));
+            }
+        }
+
+        #[test]
+        fn prior_swap_payloads(seed: u64, random: bool, flips in flips()) {
+            let s = payload(seed, random, swap, &flips);
+            let admitted = check_prior_swap(&s);
+            if let Ok(path) = admitted {
+                prop_assert!(!path.is_empty() && path.len() <= MAX_SWAP_PATH);
+            } else {
+                admit(MsgKind::PriorSwap, admitted.map(|_| ()));
+            }
+        }
+
+        #[test]
+        fn prior_swap_reply_payloads(seed: u64, random: bool, flips in flips()) {
+            let r = payload(seed, random, swap_reply, &flips);
+            match check_prior_swap_reply(&r) {
+                Ok(message) => prop_assert!(message.len() <= MAX_SWAP_MESSAGE && r.accepted <= 1),
+                Err(e) => prop_assert!(!admit(MsgKind::PriorSwapReply, Err(e))),
+            }
+        }
+    }
+
+    #[test]
+    fn valid_messages_are_admitted_and_each_kind_of_damage_is_named() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let mut m = experience(&mut rng);
+        m.kind = KIND_TRANSITIONS;
+        m.count = 1;
+        m.transitions[0] = Transition {
+            state: [10.0, 28.0],
+            next_state: [11.0, 28.0],
+            action: [0.5, 0.0],
+            ..Transition::default()
+        };
+        assert_eq!(check_experience(&m, Some(BOX)), Ok(()));
+        let named = |m: &Experience, needle: &str| {
+            let e = check_experience(m, Some(BOX)).unwrap_err().to_string();
+            assert!(e.contains(needle), "{e}");
+        };
+        let mut bad = m;
+        bad.transitions[0].state[0] = 1e9;
+        named(&bad, "outside the domain's box");
+        let mut bad = m;
+        bad.transitions[0].reward = f32::NAN;
+        named(&bad, "reward is NaN");
+        let mut bad = m;
+        bad.count = 65;
+        named(&bad, "exceeds MAX_TRANSITIONS_PER_MSG");
+        let mut bad = m;
+        bad.header.schema += 1;
+        named(&bad, "schema");
+        let mut bad = m;
+        bad.kind = 7;
+        named(&bad, "unknown kind 7");
+        let (mut h, params) = policy(&mut rng);
+        assert_eq!(check_policy(&h, &params), Ok(()));
+        h.method = 0x400;
+        assert!(check_policy(&h, &params)
+            .unwrap_err()
+            .to_string()
+            .contains("unknown method code 0x400"));
+    }
 }
