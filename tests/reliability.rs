@@ -446,3 +446,101 @@ fn malformed_flags_are_one_error_line_with_exit_1() {
     // --help still prints the help and succeeds.
     assert!(ok(&support::run("learner", ["--help"])).contains("--checkpoint-every"));
 }
+
+/// The learner's checkpoint figures of `key` (`last_checkpoint`, `resumed_from`): its updates.
+fn checkpoint_updates(fleet: &Fleet, key: &str) -> Option<u64> {
+    fleet.stats("learner")[key]["updates"].as_u64()
+}
+
+#[test]
+fn a_learner_killed_inside_a_checkpoint_write_resumes_from_the_last_complete_one_and_a_failing_disk_does_not_stop_training(
+) {
+    let dir = WorkDir::new("rel-ckpt-crash");
+    let domain = short_domain(&dir, "cross", 30);
+    let label = "ckcrash";
+    let fleet = Fleet {
+        name: support::fleet_name(label),
+        runs: dir.join("runs"),
+    };
+    let spec = FleetSpec {
+        domain: &domain,
+        actors: 2,
+        episodes: N as u64,
+        seed: 5,
+        learner: &["--updates-per-step", "4", "--checkpoint-every", "300"],
+        ..FleetSpec::default()
+    };
+    let args = spec.args();
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    // The learner aborts in the middle of writing its second checkpoint.
+    ok(&fleet.run_env("up", &args, &[("MDNP_TEST_CRASH_IN_CHECKPOINT", "2")]));
+    assert_eq!(fleet.exit_code("learner", SECS), 128 + 6, "SIGABRT");
+    let complete = checkpoint_updates(&fleet, "last_checkpoint").expect("the first checkpoint");
+    // Resumed from the first one (the second never replaced it); every later save of this
+    // process fails as on a full disk, and training goes on to the end of the run.
+    ok(&fleet.run_env(
+        "restart",
+        &["learner"],
+        &[("MDNP_TEST_CHECKPOINT_WRITE_FAILS", "1")],
+    ));
+    assert_eq!(checkpoint_updates(&fleet, "resumed_from"), Some(complete));
+    let stats = fleet.stats("learner");
+    assert!(
+        stats["resumed_file"]
+            .as_str()
+            .unwrap()
+            .ends_with("/learner.ckpt"),
+        "{stats}"
+    );
+    wait_finished(&fleet);
+    let (s, per_actor) = check_run(&fleet, N, &[]);
+    let stats = fleet.stats("learner");
+    assert!(
+        stats["checkpoint_failures"].as_u64().unwrap() >= 1,
+        "{stats}"
+    );
+    assert_eq!(stats["checkpoints_saved"], 0, "{stats}");
+    report_then_down(
+        &fleet,
+        "learner aborted inside a checkpoint",
+        &s,
+        &per_actor,
+    );
+}
+
+#[test]
+fn a_checkpoint_with_a_flipped_byte_is_refused_and_the_previous_one_resumed() {
+    let dir = WorkDir::new("rel-ckpt-flip");
+    let fleet = slow_ddpg_fleet(&dir, "ckflip", 1, 60);
+    wait_until(SECS, "two checkpoints", || checkpoints_saved(&fleet) >= 2);
+    kill_9(&fleet, "learner");
+    let ckpt = fleet.dir().join("learner.ckpt");
+    let prev = fleet.dir().join("learner.prev.ckpt");
+    assert!(prev.exists(), "no previous checkpoint kept");
+    let mut bytes = std::fs::read(&ckpt).unwrap();
+    let i = bytes.len() / 2;
+    bytes[i] ^= 0x10;
+    std::fs::write(&ckpt, &bytes).unwrap();
+    ok(&fleet.run("restart", &["learner"]));
+    let stats = fleet.stats("learner");
+    assert!(
+        stats["resumed_file"]
+            .as_str()
+            .unwrap()
+            .ends_with("/learner.prev.ckpt"),
+        "{stats}"
+    );
+    // The damaged file is kept aside, and a newest checkpoint exists again.
+    assert!(fleet.dir().join("learner.damaged.ckpt").exists());
+    assert!(ckpt.exists());
+    wait_finished(&fleet);
+    // (What only the damaged checkpoint held is lost: the actors had forgotten it. The summary
+    // counts it in sequence_gaps.)
+    let s = summary(&fleet.dir());
+    assert_eq!(s["episodes"], 60, "{s}");
+    eprintln!(
+        "flipped byte: resumed from the previous checkpoint, sequence_gaps {}",
+        s["sequence_gaps"]
+    );
+    fleet.down_leaving_no_shared_memory();
+}

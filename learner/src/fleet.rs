@@ -78,6 +78,11 @@ struct LearnerStats {
     out: PathBuf,
     /// The checkpoint this process resumed from (`None`: a fresh run).
     resumed_from: Option<CheckpointFigures>,
+    /// Its file: `learner.ckpt`, or `learner.prev.ckpt` when the newest was damaged.
+    resumed_file: Option<PathBuf>,
+    /// Saves that failed (a full disk, a write error): each logged as one line; the run went
+    /// on and the last checkpoint saved stayed the one to resume from.
+    checkpoint_failures: u64,
     checkpoints_saved: u64,
     last_checkpoint: Option<CheckpointFigures>,
     /// Seconds spent saving checkpoints (segments included).
@@ -128,7 +133,9 @@ impl LearnerStats {
     }
 }
 
-/// Saves the checkpoint; returns the durable positions (what it holds of every actor).
+/// Saves the checkpoint; returns the durable positions (what it holds of every actor), or
+/// `None` when the save failed (logged and counted: training goes on, the last checkpoint
+/// saved stays the one to resume from and the actors keep what it does not hold).
 fn checkpoint(
     path: &Path,
     log: &mut ReplayLog,
@@ -137,9 +144,9 @@ fn checkpoint(
     seq: &SeqTracker,
     wall_s: f64,
     stats: &mut LearnerStats,
-) -> Result<HashMap<u32, (u32, u64)>> {
+) -> Result<Option<HashMap<u32, (u32, u64)>>> {
     let started = Instant::now();
-    let figures = save_checkpoint(
+    let saved = save_checkpoint(
         path,
         log,
         CheckpointState {
@@ -151,7 +158,16 @@ fn checkpoint(
             seq,
             wall_s,
         },
-    )?;
+    );
+    let figures = match saved {
+        Ok(f) => f,
+        Err(e) => {
+            stats.checkpoint_failures += 1;
+            tracing::error!("checkpoint not saved, training goes on: {e:#}");
+            stats.write()?;
+            return Ok(None);
+        }
+    };
     let at = CheckpointFigures::of(core);
     stats.checkpoints_saved += 1;
     stats.checkpoint_s += started.elapsed().as_secs_f64();
@@ -168,7 +184,7 @@ fn checkpoint(
     );
     stats.last_checkpoint = Some(at);
     stats.write()?;
-    Ok(durable_positions(seq))
+    Ok(Some(durable_positions(seq)))
 }
 
 fn durable_positions(seq: &SeqTracker) -> HashMap<u32, (u32, u64)> {
@@ -230,7 +246,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     }
     // Load the checkpoint before touching IPC or files: a bad one is refused with nothing changed.
     let resumed = if opts.resume {
-        Some(LearnerCheckpoint::load_for(&ckpt_path, config).context("--resume")?)
+        Some(LearnerCheckpoint::load_latest_for(&ckpt_path, config).context("--resume")?)
     } else {
         None
     };
@@ -251,7 +267,8 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         ..LearnerStats::default()
     };
     let (mut core, mut seq, clock0, mut episodes_csv, mut replay_log) = match resumed {
-        Some((c, log)) => {
+        Some((c, log, file)) => {
+            stats.resumed_file = Some(file);
             let _ = std::fs::remove_file(opts.out.join("summary.json"));
             let csv = EpisodesWriter::rewrite(&episodes_path, &c.records)?;
             tracing::info!(
@@ -276,6 +293,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         None => {
             // A fresh run: an old checkpoint would be resumed by a later restart, so remove it.
             let _ = std::fs::remove_file(&ckpt_path);
+            let _ = std::fs::remove_file(common::checkpoint::previous_path(&ckpt_path));
             (
                 LearnerCore::new(config),
                 SeqTracker::new(),
@@ -506,8 +524,10 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         let periodic = opts.checkpoint_every > 0
             && core.learner.ddpg.updates >= last_checkpoint + opts.checkpoint_every;
         if !opts.lockstep && (periodic || checkpoint_due) {
-            durable = save(&mut core, &seq, wall(&start))?;
-            acks.send(epoch, &all_acks(&seq, &durable))?;
+            if let Some(d) = save(&mut core, &seq, wall(&start))? {
+                durable = d;
+                acks.send(epoch, &all_acks(&seq, &durable))?;
+            }
             last_checkpoint = core.learner.ddpg.updates;
             checkpoint_due = false;
         }
@@ -553,7 +573,9 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             tracing::info!("termination requested: lockstep run stopped (no checkpoint)");
         } else {
             tracing::info!("termination requested: saving a checkpoint and exiting");
-            save(&mut core, &seq, wall(&start))?;
+            if save(&mut core, &seq, wall(&start))?.is_none() {
+                bail!("stopped without a new checkpoint (see the line above): --resume continues from the last one saved");
+            }
         }
         return Ok(());
     }

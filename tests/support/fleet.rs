@@ -96,14 +96,27 @@ pub struct Fleet {
 
 impl Fleet {
     pub fn script(runs: &Path, args: &[&str]) -> Output {
+        Fleet::script_env(runs, args, &[])
+    }
+
+    /// [`Fleet::script`] with `env` set for the script and what it starts (test hooks).
+    pub fn script_env(runs: &Path, args: &[&str], env: &[(&str, &str)]) -> Output {
         // Build the binaries once (support::bin) and point the script at them.
         let bin_dir = bin("learner").parent().unwrap().to_path_buf();
         Command::new(repo().join("scripts/fleet.sh"))
             .args(args)
             .env("MDNP_BIN", bin_dir)
             .env("MDNP_RUNS", runs)
+            .envs(env.iter().copied())
             .output()
             .expect("running scripts/fleet.sh")
+    }
+
+    /// `fleet.sh VERB NAME REST...` with `env` set (test hooks).
+    pub fn run_env(&self, verb: &str, rest: &[&str], env: &[(&str, &str)]) -> Output {
+        let mut all = vec![verb, self.name.as_str()];
+        all.extend_from_slice(rest);
+        Fleet::script_env(&self.runs, &all, env)
     }
 
     /// `fleet.sh up` of `spec`.

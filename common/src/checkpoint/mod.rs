@@ -106,14 +106,43 @@ pub struct SaveFigures {
     pub segment: AppendFigures,
 }
 
+/// The previous checkpoint of the one at `path`: `learner.prev.ckpt` beside `learner.ckpt`,
+/// what `--resume` takes when the newest is damaged.
+pub fn previous_path(path: &Path) -> std::path::PathBuf {
+    path.with_extension("prev.ckpt")
+}
+
+/// Test-only fault injection (the tests in tests/reliability.rs): `MDNP_TEST_CRASH_IN_CHECKPOINT=N`
+/// aborts the process in the middle of its N-th save (its replay segment and half of the
+/// checkpoint's temporary file written), `MDNP_TEST_CHECKPOINT_WRITE_FAILS=N` makes its N-th
+/// and later saves fail as a full disk does.
+pub const CRASH_ENV: &str = "MDNP_TEST_CRASH_IN_CHECKPOINT";
+/// See [`CRASH_ENV`].
+pub const WRITE_FAILS_ENV: &str = "MDNP_TEST_CHECKPOINT_WRITE_FAILS";
+
+static SAVES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+fn fault_at(var: &str) -> Option<u64> {
+    std::env::var(var).ok().and_then(|v| v.trim().parse().ok())
+}
+
 /// Writes `state` crash-consistently: the replay's new segment to `log` first, then `path`
-/// naming it (so every checkpoint on disk names segments that are on disk).
+/// naming it (so every checkpoint on disk names segments that are on disk); the checkpoint it
+/// replaces becomes [`previous_path`] (the newest file is never missing: it is linked there
+/// before the new one is renamed over it).
 pub fn save_checkpoint(
     path: &Path,
     log: &mut ReplayLog,
     state: CheckpointState<'_>,
 ) -> Result<SaveFigures> {
     let what = || format!("saving checkpoint {}", path.display());
+    let save = SAVES.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+    if fault_at(WRITE_FAILS_ENV).is_some_and(|n| save >= n) {
+        return Err(anyhow::Error::from(std::io::Error::from_raw_os_error(
+            libc::ENOSPC,
+        )))
+        .with_context(|| format!("{} (injected by {WRITE_FAILS_ENV})", what()));
+    }
     let learner = state.learner;
     let (at, segment) = log
         .append(&learner.replay, &learner.explored_states)
@@ -138,6 +167,20 @@ pub fn save_checkpoint(
     learner.replay = replay;
     learner.explored_states = explored;
     let bytes = encoded.with_context(what)?;
+    if fault_at(CRASH_ENV) == Some(save) {
+        // Half a temporary file, as a process killed while writing it leaves.
+        let tmp = path.with_extension("ckpt.crash-tmp");
+        let _ = std::fs::write(&tmp, &bytes[..bytes.len() / 2]);
+        std::process::abort();
+    }
+    if path.exists() {
+        let prev = previous_path(path);
+        let link = prev.with_extension("ckpt.tmp");
+        let _ = std::fs::remove_file(&link);
+        std::fs::hard_link(path, &link)
+            .and_then(|()| std::fs::rename(&link, &prev))
+            .with_context(|| format!("keeping the previous checkpoint as {}", prev.display()))?;
+    }
     crate::files::write_atomic(path, &bytes).with_context(what)?;
     log.committed()?;
     Ok(SaveFigures {
@@ -152,6 +195,38 @@ pub fn replay_dir(path: &Path) -> std::path::PathBuf {
 }
 
 impl LearnerCheckpoint {
+    /// [`Self::load_for`] of `path`; when that file is damaged or missing and
+    /// [`previous_path`] exists, of the previous checkpoint instead (one logged line; the
+    /// damaged file is kept as `learner.damaged.ckpt` and the previous one linked in its place,
+    /// so a newest checkpoint always exists). Returns the file resumed from too.
+    pub fn load_latest_for(
+        path: &Path,
+        config: &TrainConfig,
+    ) -> Result<(Self, ReplayLog, std::path::PathBuf)> {
+        let newest = match Self::load_for(path, config) {
+            Ok((c, log)) => return Ok((c, log, path.to_path_buf())),
+            Err(e) => e,
+        };
+        let prev = previous_path(path);
+        if !prev.exists() {
+            return Err(newest);
+        }
+        let (c, log) = Self::load_for(&prev, config)
+            .with_context(|| format!("{newest:#}; and the previous checkpoint"))?;
+        tracing::warn!(
+            "{newest:#}: resuming from the previous checkpoint {}",
+            prev.display()
+        );
+        if path.exists() {
+            let damaged = path.with_extension("damaged.ckpt");
+            std::fs::rename(path, &damaged)
+                .with_context(|| format!("moving {} aside", path.display()))?;
+        }
+        std::fs::hard_link(&prev, path)
+            .with_context(|| format!("linking {} to {}", prev.display(), path.display()))?;
+        Ok((c, log, prev))
+    }
+
     /// Decode a checkpoint from bytes (`what` names the source in errors) and check it is
     /// internally consistent (its replay is not restored).
     pub fn decode(bytes: &[u8], what: &str) -> Result<Self> {

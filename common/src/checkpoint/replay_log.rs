@@ -9,7 +9,8 @@
 //! which the next save overwrites. A new chain (a base) starts when the deltas would not fit
 //! the ring (more pushed since the last save than it holds) or add up to more than it holds (so
 //! the files stay within about twice the buffer); the older chains are removed once a
-//! checkpoint names the new one.
+//! checkpoint names the new one, except the chain of the checkpoint before it (kept as
+//! `learner.prev.ckpt`, the fallback of a damaged newest one).
 
 use crate::replay::{ReplayBuffer, Transition};
 use anyhow::{bail, Context, Result};
@@ -58,6 +59,9 @@ pub struct ReplayLog {
     delta_transitions: u64,
     /// A chain was started since the last [`ReplayLog::committed`].
     new_chain: bool,
+    /// The chain of the last committed checkpoint: kept with the newest one's, so the checkpoint
+    /// before the newest (`learner.prev.ckpt`, common/src/checkpoint/mod.rs) stays restorable.
+    previous_chain: u64,
 }
 
 /// What one [`ReplayLog::append`] wrote.
@@ -79,6 +83,7 @@ impl ReplayLog {
             at: ReplayPosition::default(),
             delta_transitions: 0,
             new_chain: true,
+            previous_chain: 0,
         })
     }
 
@@ -140,6 +145,7 @@ impl ReplayLog {
             at: at.clone(),
             delta_transitions,
             new_chain: false,
+            previous_chain: at.chain,
         };
         Ok((log, replay, explored))
     }
@@ -204,9 +210,10 @@ impl ReplayLog {
         Ok((self.at.clone(), figures))
     }
 
-    /// A checkpoint naming the current position is on disk: segments of older chains, and any
-    /// beyond the position, are no longer needed.
+    /// A checkpoint naming the current position is on disk: segments of chains other than its
+    /// own and the previous checkpoint's are no longer needed.
     pub fn committed(&mut self) -> Result<()> {
+        let previous = std::mem::replace(&mut self.previous_chain, self.at.chain);
         if !std::mem::take(&mut self.new_chain) {
             return Ok(());
         }
@@ -216,7 +223,7 @@ impl ReplayLog {
         for entry in entries.flatten() {
             let name = entry.file_name().to_string_lossy().into_owned();
             let chain = name.split('-').next().and_then(|c| c.parse::<u64>().ok());
-            if chain.is_some_and(|c| c != self.at.chain) {
+            if chain.is_some_and(|c| c != self.at.chain && c != previous) {
                 let _ = std::fs::remove_file(entry.path());
             }
         }
@@ -257,6 +264,7 @@ mod tests {
         let mut explored = Vec::new();
         let mut log = ReplayLog::create(&path).unwrap();
         let mut bases = 0;
+        let mut previous: Option<(ReplayPosition, ReplayBuffer, Vec<[f32; 2]>)> = None;
         // Small steps (deltas), a step larger than the ring (a new chain), an empty step.
         for n in [0u64, 7, 20, 13, 0, 30, 120, 5, 9] {
             grow(&mut replay, &mut explored, n);
@@ -266,12 +274,20 @@ mod tests {
             let (_, back, back_explored) = ReplayLog::restore(&path, &at, capacity).unwrap();
             assert_eq!(back, replay, "after {} pushed", replay.pushed());
             assert_eq!(back_explored, explored);
-            // Only the current chain's files are kept.
+            // The checkpoint before still restores (learner.prev.ckpt names it).
+            if let Some((prev_at, prev_replay, prev_explored)) = &previous {
+                let (_, back, back_explored) =
+                    ReplayLog::restore(&path, prev_at, capacity).unwrap();
+                assert_eq!(&back, prev_replay);
+                assert_eq!(&back_explored, prev_explored);
+            }
+            previous = Some((at, replay.clone(), explored.clone()));
+            // Only the current chain's files and the previous checkpoint's are kept.
             let chains: std::collections::BTreeSet<String> = std::fs::read_dir(&path)
                 .unwrap()
                 .map(|e| e.unwrap().file_name().to_string_lossy()[..6].to_string())
                 .collect();
-            assert_eq!(chains.len(), 1, "{chains:?}");
+            assert!(chains.len() <= 2, "{chains:?}");
         }
         // The first save, the jump of 120 and the deltas reaching the capacity start chains.
         assert!(bases >= 3, "{bases} bases");
