@@ -61,8 +61,10 @@
 //!   `backpressure_timeout` ([`Delivery::TimedOut`]) instead of blocking forever on a dead learner.
 //! * [`PriorClient::request`] returns `Ok(None)` on timeout or when no prior is connected: the
 //!   caller falls back (e.g. to uniform exploration) and counts a `prior_fallback`.
-//! * Every receive checks [`MsgHeader`] (schema version and dimensions) and refuses a mismatch with
-//!   an error naming it.
+//! * Every receive validates the message first (admit.rs: [`MsgHeader`]'s schema, dimensions
+//!   and fleet instance, lengths, finite floats, states in the domain's box): a bad one is
+//!   dropped, counted ([`dropped_messages`]) and logged once per kind, never used.
+//! * One fleet name is one fleet machine-wide: claim.rs.
 //! * The learner owns sequence-gap accounting: [`SeqTracker`].
 
 /// The iceoryx2 service flavour used by every fleet process (inter-process, ports not `Send`).
