@@ -28,7 +28,8 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
     client.expect_domain(model.domain.environment_fingerprint());
     let timeout = Duration::from_secs(5);
     // Raw states with more digits than f32 holds (scaling them in f32 first would round
-    // differently), the box's edges and a little outside it.
+    // differently) and the box's edges. (A state outside the box is dropped at the door:
+    // below.)
     let (lo, hi) = (model.domain.lo, model.domain.hi);
     let states: Vec<[f64; 2]> = (0..256)
         .map(|i| {
@@ -37,7 +38,7 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
             match i {
                 0 => [lo, lo],
                 1 => [hi, hi],
-                2 => [lo - 0.5, hi + 0.25],
+                2 => [lo, hi],
                 _ => [lo + (hi - lo) * u, lo + (hi - lo) * v],
             }
         })
@@ -79,6 +80,16 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
         inside > 100,
         "only {inside} action components inside the box"
     );
+
+    // a request with a state outside the domain's box is dropped unanswered (a fallback)
+    assert!(client
+        .request(&[[lo - 0.5, hi + 0.25]], &seeds[..1], timeout)
+        .unwrap()
+        .is_none());
+    assert!(client
+        .request(&states[..1], &seeds[..1], timeout)
+        .unwrap()
+        .is_some());
 
     // an actor of another domain refuses the answers
     client.expect_domain(Domain::pothole().environment_fingerprint());
