@@ -78,6 +78,11 @@ struct LearnerStats {
     out: PathBuf,
     /// The checkpoint this process resumed from (`None`: a fresh run).
     resumed_from: Option<CheckpointFigures>,
+    /// Its file: `learner.ckpt`, or `learner.prev.ckpt` when the newest was damaged.
+    resumed_file: Option<PathBuf>,
+    /// Saves that failed (a full disk, a write error): each logged as one line; the run went
+    /// on and the last checkpoint saved stayed the one to resume from.
+    checkpoint_failures: u64,
     checkpoints_saved: u64,
     last_checkpoint: Option<CheckpointFigures>,
     /// Seconds spent saving checkpoints (segments included).
@@ -94,6 +99,9 @@ struct LearnerStats {
     training_s: Option<f64>,
     /// The updates this process did in `training_s`.
     training_updates: Option<u64>,
+    /// Messages this process dropped at the door (common/src/ipc/admit.rs), per reason and
+    /// kind: of another fleet instance, or malformed.
+    dropped_messages: ipc::DroppedMessages,
 }
 
 /// Where a learner stood at a checkpoint.
@@ -118,13 +126,16 @@ impl CheckpointFigures {
 }
 
 impl LearnerStats {
-    fn write(&self) -> Result<()> {
+    fn write(&mut self) -> Result<()> {
+        self.dropped_messages = ipc::dropped_messages();
         let path = self.out.join("learner.stats.json");
         common::files::write_atomic(&path, serde_json::to_string_pretty(self)?.as_bytes())
     }
 }
 
-/// Saves the checkpoint; returns the durable positions (what it holds of every actor).
+/// Saves the checkpoint; returns the durable positions (what it holds of every actor), or
+/// `None` when the save failed (logged and counted: training goes on, the last checkpoint
+/// saved stays the one to resume from and the actors keep what it does not hold).
 fn checkpoint(
     path: &Path,
     log: &mut ReplayLog,
@@ -133,9 +144,9 @@ fn checkpoint(
     seq: &SeqTracker,
     wall_s: f64,
     stats: &mut LearnerStats,
-) -> Result<HashMap<u32, (u32, u64)>> {
+) -> Result<Option<HashMap<u32, (u32, u64)>>> {
     let started = Instant::now();
-    let figures = save_checkpoint(
+    let saved = save_checkpoint(
         path,
         log,
         CheckpointState {
@@ -147,7 +158,16 @@ fn checkpoint(
             seq,
             wall_s,
         },
-    )?;
+    );
+    let figures = match saved {
+        Ok(f) => f,
+        Err(e) => {
+            stats.checkpoint_failures += 1;
+            tracing::error!("checkpoint not saved, training goes on: {e:#}");
+            stats.write()?;
+            return Ok(None);
+        }
+    };
     let at = CheckpointFigures::of(core);
     stats.checkpoints_saved += 1;
     stats.checkpoint_s += started.elapsed().as_secs_f64();
@@ -164,7 +184,7 @@ fn checkpoint(
     );
     stats.last_checkpoint = Some(at);
     stats.write()?;
-    Ok(durable_positions(seq))
+    Ok(Some(durable_positions(seq)))
 }
 
 fn durable_positions(seq: &SeqTracker) -> HashMap<u32, (u32, u64)> {
@@ -226,20 +246,29 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     }
     // Load the checkpoint before touching IPC or files: a bad one is refused with nothing changed.
     let resumed = if opts.resume {
-        Some(LearnerCheckpoint::load_for(&ckpt_path, config).context("--resume")?)
+        Some(LearnerCheckpoint::load_latest_for(&ckpt_path, config).context("--resume")?)
     } else {
         None
     };
+    // One fleet name, one fleet: refused while another run folder's fleet of this name lives.
+    let instance = ipc::claim_fleet(&opts.fleet, &opts.out, std::process::id(), false)?;
+    tracing::info!(
+        "fleet {} instance {}",
+        opts.fleet,
+        ipc::format_instance(instance)
+    );
     let node = ipc::open_node(&opts.fleet, 0, "learner")?;
     let run_over = ipc::RunOverMarker::of(&opts.fleet)?;
     run_over.clear()?;
     let mut experience = ExperienceSubscriber::new(&node, &opts.fleet)?;
+    experience.set_state_box(ipc::StateBox::of(&config.domain));
     let mut stats = LearnerStats {
         out: opts.out.clone(),
         ..LearnerStats::default()
     };
     let (mut core, mut seq, clock0, mut episodes_csv, mut replay_log) = match resumed {
-        Some((c, log)) => {
+        Some((c, log, file)) => {
+            stats.resumed_file = Some(file);
             let _ = std::fs::remove_file(opts.out.join("summary.json"));
             let csv = EpisodesWriter::rewrite(&episodes_path, &c.records)?;
             tracing::info!(
@@ -264,6 +293,7 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         None => {
             // A fresh run: an old checkpoint would be resumed by a later restart, so remove it.
             let _ = std::fs::remove_file(&ckpt_path);
+            let _ = std::fs::remove_file(common::checkpoint::previous_path(&ckpt_path));
             (
                 LearnerCore::new(config),
                 SeqTracker::new(),
@@ -494,8 +524,10 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
         let periodic = opts.checkpoint_every > 0
             && core.learner.ddpg.updates >= last_checkpoint + opts.checkpoint_every;
         if !opts.lockstep && (periodic || checkpoint_due) {
-            durable = save(&mut core, &seq, wall(&start))?;
-            acks.send(epoch, &all_acks(&seq, &durable))?;
+            if let Some(d) = save(&mut core, &seq, wall(&start))? {
+                durable = d;
+                acks.send(epoch, &all_acks(&seq, &durable))?;
+            }
             last_checkpoint = core.learner.ddpg.updates;
             checkpoint_due = false;
         }
@@ -541,7 +573,9 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
             tracing::info!("termination requested: lockstep run stopped (no checkpoint)");
         } else {
             tracing::info!("termination requested: saving a checkpoint and exiting");
-            save(&mut core, &seq, wall(&start))?;
+            if save(&mut core, &seq, wall(&start))?.is_none() {
+                bail!("stopped without a new checkpoint (see the line above): --resume continues from the last one saved");
+            }
         }
         return Ok(());
     }
