@@ -5,7 +5,7 @@
 #
 #   scripts/experiment.sh [--quick] [--seeds N] [--out DIR] [--async [--actors N] | --solo]
 #                         [--priors DIR] [--parallel P] [--domains "cross pothole"]
-#                         [--episodes E] [--pairs N] [--epochs E] [--tag NAME]
+#                         [--episodes E] [--pairs N] [--epochs E] [--tag NAME] [--force]
 #                         [--arms "ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal"]
 #
 # --quick: planner experts for pothole, 3 seeds (the newcomer's first run, < 10 minutes).
@@ -28,47 +28,70 @@
 # scripted expert; beyond the method, whose prior is task-agnostic).
 # --domains also takes domain files (docs/environments.md); a file's runs and report are named
 # by its file name (results in DIR/MODE/NAME/).
+# Safety: every argument is checked before any work. An existing DIR/MODE (or DIR/priors, when
+# this run would train new ones) is never replaced without --force; the run writes into
+# DIR/MODE.partial.XXXXXX and moves it into place only when complete, so a failed or
+# interrupted run leaves earlier results as they were. Fleets are named TAG-ID-N, ID unique to
+# this invocation (two experiments at once never share a fleet); the run folders are named
+# TAG-DOMAIN-ARM-sSEED. Ctrl-C or SIGTERM stops every fleet and process it started, removes
+# their shared memory and names the partial output.
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 # shellcheck source=scripts/lib.sh
 source "$root/scripts/lib.sh"
 quick=0 seeds="" out=results actors="" parallel="" domains="cross pothole" episodes=200
-pairs="" epochs="" tag=exp async=0 solo=0 priors_from="" arms="ddpg cap"
+pairs="" epochs="" tag=exp async=0 solo=0 priors_from="" arms="ddpg cap" force=0
+die() {
+  echo "experiment.sh: $*" >&2
+  exit 1
+}
 while (($#)); do
   case "$1" in
-    --quick) quick=1; shift ;;
-    --seeds) seeds=$2; shift 2 ;;
-    --out) out=$2; shift 2 ;;
-    --actors) actors=$2; shift 2 ;;
-    --async) async=1; shift ;;
-    --solo) solo=1; shift ;;
-    --priors) priors_from=$2; shift 2 ;;
-    --parallel) parallel=$2; shift 2 ;;
-    --domains) domains=$2; shift 2 ;;
-    --episodes) episodes=$2; shift 2 ;;
-    --pairs) pairs=$2; shift 2 ;;
-    --epochs) epochs=$2; shift 2 ;;
-    --tag) tag=$2; shift 2 ;;
-    --arms) arms=$2; shift 2 ;;
+    --quick) quick=1; shift; continue ;;
+    --async) async=1; shift; continue ;;
+    --solo) solo=1; shift; continue ;;
+    --force) force=1; shift; continue ;;
     -h | --help) mdnp_usage ;;
+    --seeds | --out | --actors | --priors | --parallel | --domains | --episodes | --pairs | --epochs | --tag | --arms)
+      (($# >= 2)) || die "$1 needs a value (see --help)" ;;
     *) mdnp_usage "unknown flag '$1'" ;;
   esac
+  case "$1" in
+    --seeds) seeds=$2 ;;
+    --out) out=$2 ;;
+    --actors) actors=$2 ;;
+    --priors) priors_from=$2 ;;
+    --parallel) parallel=$2 ;;
+    --domains) domains=$2 ;;
+    --episodes) episodes=$2 ;;
+    --pairs) pairs=$2 ;;
+    --epochs) epochs=$2 ;;
+    --tag) tag=$2 ;;
+    --arms) arms=$2 ;;
+  esac
+  shift 2
 done
-
+for flag in seeds actors parallel pairs epochs; do
+  [[ -z "${!flag}" ]] || mdnp_count experiment.sh "--$flag" "${!flag}"
+done
+mdnp_count experiment.sh --episodes "$episodes"
+# The tag starts every fleet name, which iceoryx2's paths limit (docs/design.md).
+[[ "$tag" =~ ^[A-Za-z0-9_-]{1,16}$ ]] || die "--tag must be 1 to 16 characters of [A-Za-z0-9_-], not '$tag'"
+[[ -n "$out" ]] || die "--out needs a folder"
+[[ -n "${domains// /}" ]] || die "--domains needs at least one domain (cross, pothole or a domain file)"
+[[ -n "${arms// /}" ]] || die "--arms needs at least one arm (ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal)"
 if ((async && solo)); then
-  echo "experiment.sh: --solo and --async are two different modes: give one" >&2
-  exit 1
+  die "--solo and --async are two different modes: give one"
 elif ((solo)); then
-  [[ -z "$actors" ]] || { echo "experiment.sh: --actors N needs --async" >&2; exit 1; }
+  [[ -z "$actors" ]] || die "--actors N needs --async"
   actors=1
   mode=solo
 elif ((async)); then
   actors=${actors:-1}
   mode=async-$actors
 elif [[ -n "$actors" ]]; then
-  echo "experiment.sh: --actors N needs --async (the default lockstep mode has one actor per fleet)" >&2
-  exit 1
+  die "--actors N needs --async (the default lockstep mode has one actor per fleet)"
 else
   actors=1
   mode=lockstep
@@ -76,36 +99,9 @@ fi
 # Chapter-6 runs measure environments whose steps cost nothing (common/src/step_cost.rs).
 for domain in $domains; do
   if [[ -f "$domain" ]] && grep -Eq '^[[:space:]]*step_cost[[:space:]]*=' "$domain"; then
-    echo "experiment.sh: $domain sets step_cost: chapter-6 runs take environments whose steps cost nothing (the cost is for scripts/scaling.sh); remove the key" >&2
-    exit 1
+    die "$domain sets step_cost: chapter-6 runs take environments whose steps cost nothing (the cost is for scripts/scaling.sh); remove the key"
   fi
 done
-mkdir -p "$out"
-out=$(cd "$out" && pwd)
-results=$out/$mode
-mdnp_binaries
-rm -rf "$results"
-mkdir -p "$results"
-export MDNP_RUNS="$results/runs"
-bin=$MDNP_BIN
-# Fleets at once. A lockstep fleet's learner and actor take turns (one core); a free-running
-# one keeps its learner and actors busy at once.
-if [[ -z "$parallel" ]]; then
-  if ((async)); then per_fleet=$((actors + 1)); else per_fleet=1; fi
-  parallel=$(( $(nproc) / per_fleet > 0 ? $(nproc) / per_fleet : 1 ))
-fi
-t0=$SECONDS
-declare -A stage_s
-
-stage() {
-  local name=$1 s=$SECONDS
-  shift
-  echo "[$name] $*"
-  "$@"
-  stage_s[$name]=$((SECONDS - s))
-  echo "[$name] done in ${stage_s[$name]}s"
-}
-
 # Domains: a name (cross, pothole) or a domain file, named by its file name; the kind of a file
 # is its `base`.
 declare -A domain_arg domain_kind
@@ -114,26 +110,30 @@ for entry in $domains; do
   case "$entry" in
     cross | pothole) name=$entry arg=$entry kind=$entry ;;
     *)
-      [[ -f "$entry" ]] || { echo "experiment.sh: unknown domain '$entry' (cross, pothole or a domain file)" >&2; exit 1; }
+      [[ -f "$entry" ]] || die "--domains: unknown domain '$entry' (cross, pothole or a domain file)"
       name=$(basename "$entry" .toml)
       arg=$(cd "$(dirname "$entry")" && pwd)/$(basename "$entry")
       kind=$(sed -n 's/^base *= *"\([a-z]*\)".*/\1/p' "$entry" | head -n 1)
-      [[ "$kind" == cross || "$kind" == pothole ]] || { echo "experiment.sh: $entry has no base = \"cross\" or \"pothole\"" >&2; exit 1; }
+      [[ "$kind" == cross || "$kind" == pothole ]] || die "--domains: $entry has no base = \"cross\" or \"pothole\""
       ;;
   esac
+  [[ -z "${domain_arg[$name]:-}" ]] || die "--domains names '$name' twice (its runs and report would mix): rename the domain file"
   names+=("$name")
   domain_arg[$name]=$arg
   domain_kind[$name]=$kind
 done
+seen=" "
 for arm in $arms; do
   case "$arm" in
     ddpg | cap | uniform-shield | cap-shield | cap-cover | cap-dagger | cap-goal) ;;
-    *) echo "experiment.sh: unknown arm '$arm' (ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal)" >&2; exit 1 ;;
+    *) die "--arms: unknown arm '$arm' (ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal)" ;;
   esac
+  [[ "$seen" != *" $arm "* ]] || die "--arms names '$arm' twice"
+  seen+="$arm "
 done
 has_arm() { [[ " $arms " == *" $1 "* ]]; }
 
-# The prior file stem of an arm (in $out/priors); ddpg arms measure the paired metric with the
+# The prior file stem of an arm (in DIR/priors); ddpg arms measure the paired metric with the
 # method's prior.
 prior_stem() {
   case "$2" in
@@ -144,27 +144,7 @@ prior_stem() {
   esac
 }
 
-# train_prior NAME STEM [FLAGS]: train $out/priors/STEM.bin on STEM.csv and plot it.
-train_prior() {
-  local name=$1 stem=$2 k=4
-  shift 2
-  [[ "${domain_kind[$name]}" == cross ]] && k=2
-  local train=("$bin/prior" train --data "$out/priors/$stem.csv" --domain "${domain_arg[$name]}" --components "$k"
-    --out "$out/priors/$stem.bin" --seed 1 "$@")
-  [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
-  stage "train-$stem" "${train[@]}"
-  mkdir -p "$out/figures"
-  "$bin/prior" plot --what data --data "$out/priors/$stem.csv" --domain "${domain_arg[$name]}" \
-    --out "$out/figures/${stem}_expert_data.png" >/dev/null
-  "$bin/prior" plot --what samples --model "$out/priors/$stem.bin" --out "$out/figures/${stem}_prior_samples.png" >/dev/null
-  "$bin/prior" plot --what density --model "$out/priors/$stem.bin" --out "$out/figures/${stem}_prior_density.png" >/dev/null
-  "$bin/prior" plot --what safety-map --model "$out/priors/$stem.bin" --out "$out/figures/${stem}_prior_safety_map.png" >/dev/null
-  "$bin/prior" evaluate --model "$out/priors/$stem.bin" --safety-map --episodes 0 | tail -n 1 >"$out/priors/$stem.safety.json"
-  echo "[plot-$stem] $out/figures/${stem}_*.png"
-}
-
-# Priors: collect, train, plot (or take trained ones).
-mkdir -p "$out/priors"
+# The prior stems the arms need.
 stems=()
 for name in "${names[@]}"; do
   for arm in $arms; do
@@ -172,15 +152,154 @@ for name in "${names[@]}"; do
     [[ " ${stems[*]} " == *" $stem "* ]] || stems+=("$stem")
   done
 done
+# The runs: every (domain, arm, seed).
+jobs_list=()
+declare -A seeds_of
+for name in "${names[@]}"; do
+  n=$seeds
+  if [[ -z "$n" ]]; then
+    if ((quick)); then n=3; elif [[ "${domain_kind[$name]}" == cross ]]; then n=5; else n=2; fi
+  fi
+  seeds_of[$name]=$n
+  for arm in $arms; do
+    for ((seed = 1; seed <= n; seed++)); do
+      jobs_list+=("$name $arm $seed")
+    done
+  done
+done
+out=$(realpath -m "$out")
+final=$out/$mode
+# Priors: trained here (into the partial folder, then DIR/priors), or taken from --priors DIR2
+# (read in place when DIR2 is DIR/priors, else copied).
+train_here=1 write_priors=1
+if [[ -n "$priors_from" ]]; then
+  [[ -d "$priors_from" ]] || die "--priors: no folder '$priors_from'"
+  priors_from=$(cd "$priors_from" && pwd)
+  for stem in "${stems[@]}"; do
+    [[ -f "$priors_from/$stem.bin" ]] || die "--priors: no $priors_from/$stem.bin: train the priors first (drop --priors)"
+  done
+  train_here=0
+  [[ "$priors_from" != "$out/priors" ]] || write_priors=0
+fi
+if [[ -e "$final" ]] && ((!force)); then
+  die "$final exists; --force to replace it or --out another"
+fi
+if ((write_priors)) && [[ -e "$out/priors" ]] && ((!force)); then
+  die "$out/priors exists; --priors $out/priors to reuse its priors, --force to replace it, or --out another"
+fi
+
+mdnp_binaries
+mkdir -p "$out"
+partial=$(mktemp -d "$final.partial.XXXXXX")
+results=$partial/results
+pri=$out/priors figs=$out/figures
+if ((write_priors)); then pri=$partial/priors; fi
+if ((train_here)); then figs=$partial/figures; fi
+mkdir -p "$results/runs" "$pri"
+export MDNP_RUNS="$results/runs"
+# Fleet names: the tag, an id unique to this invocation (the pid, unique among running
+# processes, and random bits against a dead run's leftovers) and the run's number.
+uid=$(printf '%x%03x' $$ $((RANDOM % 4096)))
+# Fleets at once. A lockstep fleet's learner and actor take turns (one core); a free-running
+# one keeps its learner and actors busy at once.
+if [[ -z "$parallel" ]]; then
+  if ((async)); then per_fleet=$((actors + 1)); else per_fleet=1; fi
+  parallel=$(( $(nproc) / per_fleet > 0 ? $(nproc) / per_fleet : 1 ))
+fi
+t0=$SECONDS
+declare -A stage_s
+
+# A failed or interrupted run: one line saying where its partial output is; the results folder
+# of an earlier run is as it was.
+reported=0
+kept() {
+  if [[ -e "$final" ]]; then echo "; $final is as it was"; fi
+}
+on_exit() {
+  local code=$?
+  stop_watch
+  if ((code != 0 && !reported)); then
+    echo "experiment.sh: the run did not complete; partial output in $partial$(kept)" >&2
+  fi
+}
+# SIGINT/SIGTERM: mdnp_trap_interrupts (scripts/lib.sh) has ended every process this script
+# started; the fleets whose up or wait had already returned go down here.
+on_interrupt() {
+  local f n=0
+  for f in "$MDNP_RUNS/$tag-$uid"-*; do
+    [[ -d "$f" ]] || continue
+    "$root/scripts/fleet.sh" down "$(basename "$f")" >/dev/null 2>&1 || true
+    n=$((n + 1))
+  done
+  stop_watch
+  reported=1
+  echo "experiment.sh: interrupted (SIG$1): stopped every process of the run and its $n unfinished fleet(s), their shared memory removed; partial output in $partial$(kept)" >&2
+}
+watch_pid_file=$partial/.watch.pid
+stop_watch() {
+  [[ -f "$watch_pid_file" ]] || return 0
+  kill "$(cat "$watch_pid_file")" 2>/dev/null || true
+  rm -f "$watch_pid_file"
+}
+trap on_exit EXIT
+mdnp_trap_interrupts on_interrupt
+
+# The plan, and an ETA from the stage times of the full protocol on this project's 2-core
+# machine when idle (docs/results-full/stages.json: 40 runs of 200 episodes, 2 at once, in 69 s;
+# 171 s for the DDPG experts' collection; a few seconds per prior trained).
+plan_seeds=""
+for name in "${names[@]}"; do plan_seeds+=" $name ${seeds_of[$name]},"; done
+echo "[plan] $mode: domains ${names[*]}; arms $arms; seeds${plan_seeds%,}; $episodes episodes per run"
+eta_s=$(( ${#jobs_list[@]} * episodes * 173 / 10000 / parallel ))
+if ((train_here)); then
+  eta_s=$((eta_s + 5 * ${#stems[@]}))
+  for name in "${names[@]}"; do
+    if [[ "${domain_kind[$name]}" == pothole ]] && ((!quick)); then eta_s=$((eta_s + 175)); fi
+  done
+  echo "[plan] stages: collect and train ${#stems[@]} prior(s) (${stems[*]}), ${#jobs_list[@]} runs ($parallel at once), report; into $final"
+else
+  echo "[plan] stages: priors from $priors_from, ${#jobs_list[@]} runs ($parallel at once), report; into $final"
+fi
+read -r load _ </proc/loadavg
+echo "[plan] ETA about $(( (eta_s + 59) / 60 )) min on $(nproc) idle cores (load now $load: longer when busy); the runs stage shows its own time left"
+
+stage() {
+  local name=$1 s=$SECONDS
+  shift
+  echo "[$name] $*"
+  mdnp_run "$@"
+  stage_s[$name]=$((SECONDS - s))
+  echo "[$name] done in ${stage_s[$name]}s"
+}
+
+# train_prior NAME STEM [FLAGS]: train $pri/STEM.bin on STEM.csv and plot it.
+train_prior() {
+  local name=$1 stem=$2 k=4
+  shift 2
+  [[ "${domain_kind[$name]}" == cross ]] && k=2
+  local train=("$bin/prior" train --data "$pri/$stem.csv" --domain "${domain_arg[$name]}" --components "$k"
+    --out "$pri/$stem.bin" --seed 1 "$@")
+  [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
+  stage "train-$stem" "${train[@]}"
+  mkdir -p "$figs"
+  "$bin/prior" plot --what data --data "$pri/$stem.csv" --domain "${domain_arg[$name]}" \
+    --out "$figs/${stem}_expert_data.png" >/dev/null
+  "$bin/prior" plot --what samples --model "$pri/$stem.bin" --out "$figs/${stem}_prior_samples.png" >/dev/null
+  "$bin/prior" plot --what density --model "$pri/$stem.bin" --out "$figs/${stem}_prior_density.png" >/dev/null
+  "$bin/prior" plot --what safety-map --model "$pri/$stem.bin" --out "$figs/${stem}_prior_safety_map.png" >/dev/null
+  "$bin/prior" evaluate --model "$pri/$stem.bin" --safety-map --episodes 0 | tail -n 1 >"$pri/$stem.safety.json"
+  echo "[plot-$stem] $figs/${stem}_*.png"
+}
+
+# Priors: collect, train, plot (or take trained ones).
 for name in "${names[@]}"; do
   if [[ -n "$priors_from" ]]; then
     for stem in "${stems[@]}"; do
       [[ "$stem" == "$name" || "$stem" == "$name"-* ]] || continue
-      [[ -f "$priors_from/$stem.bin" ]] || { echo "experiment.sh: no $priors_from/$stem.bin: train the priors first (drop --priors)" >&2; exit 1; }
-      if [[ "$(cd "$priors_from" && pwd)" != "$out/priors" ]]; then
-        cp "$priors_from/$stem.bin" "$priors_from/$stem.csv" "$out/priors/"
+      if ((write_priors)); then
+        cp "$priors_from/$stem.bin" "$priors_from/$stem.csv" "$pri/"
         # where the data came from (prior collect's facts), for the summary
-        if [[ -f "$priors_from/$stem.collect.json" ]]; then cp "$priors_from/$stem.collect.json" "$out/priors/"; fi
+        if [[ -f "$priors_from/$stem.collect.json" ]]; then cp "$priors_from/$stem.collect.json" "$pri/"; fi
       fi
       echo "[priors] $name: $priors_from/$stem.bin"
     done
@@ -191,19 +310,19 @@ for name in "${names[@]}"; do
     cross) source=scripted ;;
     pothole) if ((quick)); then source=planner; else source=ddpg; fi ;;
   esac
-  collect=("$bin/prior" collect --domain "$arg" --source "$source" --out "$out/priors/$name.csv" --seed 1)
+  collect=("$bin/prior" collect --domain "$arg" --source "$source" --out "$pri/$name.csv" --seed 1)
   [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
   stage "collect-$name" "${collect[@]}"
   train_prior "$name" "$name"
   if has_arm cap-cover; then
-    collect=("$bin/prior" collect --domain "$arg" --source cover --out "$out/priors/$name-cover.csv" --seed 1)
+    collect=("$bin/prior" collect --domain "$arg" --source cover --out "$pri/$name-cover.csv" --seed 1)
     [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
     stage "collect-$name-cover" "${collect[@]}"
     train_prior "$name" "$name-cover"
   fi
   if has_arm cap-dagger; then
-    collect=("$bin/prior" collect --domain "$arg" --source dagger --prior "$out/priors/$name.bin"
-      --base "$out/priors/$name.csv" --out "$out/priors/$name-dagger.csv" --seed 1)
+    collect=("$bin/prior" collect --domain "$arg" --source dagger --prior "$pri/$name.bin"
+      --base "$pri/$name.csv" --out "$pri/$name-dagger.csv" --seed 1)
     [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
     [[ -n "$episodes" ]] && collect+=(--episodes "$((episodes < 50 ? episodes : 50))")
     stage "collect-$name-dagger" "${collect[@]}"
@@ -213,25 +332,27 @@ for name in "${names[@]}"; do
     # pothole: the method's expert data, whose pairs record their task's goal; cross: the
     # goal-labelled scripted expert.
     if [[ "${domain_kind[$name]}" == cross ]]; then
-      collect=("$bin/prior" collect --domain "$arg" --source scripted-goal --out "$out/priors/$name-goal.csv" --seed 1)
+      collect=("$bin/prior" collect --domain "$arg" --source scripted-goal --out "$pri/$name-goal.csv" --seed 1)
       [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
       stage "collect-$name-goal" "${collect[@]}"
     else
-      cp "$out/priors/$name.csv" "$out/priors/$name-goal.csv"
-      cp "$out/priors/$name.collect.json" "$out/priors/$name-goal.collect.json"
+      cp "$pri/$name.csv" "$pri/$name-goal.csv"
+      cp "$pri/$name.collect.json" "$pri/$name-goal.collect.json"
     fi
     train_prior "$name" "$name-goal" --goal-conditioned
   fi
 done
 
 # Runs: every (domain, arm, seed) as its own fleet, $parallel at once.
+# run_one NAME ARM SEED N: run number N. A fleet's folder is named by the fleet and renamed to
+# the run's name once the fleet is down.
 run_one() {
-  local name=$1 arm=$2 seed=$3 run="$tag-$1-$2-s$3" s=$SECONDS method=cap
+  local name=$1 arm=$2 seed=$3 run="$tag-$1-$2-s$3" fleet="$tag-$uid-$4" s=$SECONDS method=cap
   [[ "$arm" == ddpg || "$arm" == uniform-shield ]] && method=ddpg
   if ((solo)); then
     mkdir -p "$MDNP_RUNS/$run"
     local cmd=("$bin/learner" --solo --domain "${domain_arg[$name]}" --method "$method" --episodes "$episodes"
-      --seed "$seed" --prior "$out/priors/$(prior_stem "$name" "$arm").bin" --arm "$arm" --out "$MDNP_RUNS/$run")
+      --seed "$seed" --prior "$pri/$(prior_stem "$name" "$arm").bin" --arm "$arm" --out "$MDNP_RUNS/$run")
     [[ "$arm" == *-shield ]] && cmd+=(--shield)
     [[ "$arm" == cap-goal ]] && cmd+=(--prior-goal)
     if "${cmd[@]}" >"$MDNP_RUNS/$run/learner.log" 2>&1; then
@@ -241,53 +362,43 @@ run_one() {
     echo "[run] $run FAILED (log in $MDNP_RUNS/$run/learner.log)" >&2
     return 1
   fi
-  local up=("$root/scripts/fleet.sh" up "$run" --domain "${domain_arg[$name]}" --method "$method" --actors "$actors"
+  local up=("$root/scripts/fleet.sh" up "$fleet" --domain "${domain_arg[$name]}" --method "$method" --actors "$actors"
     --episodes "$episodes" --seed "$seed")
   ((async)) || up+=(--lockstep)
   # DDPG runs get the prior too: their learner measures the paired exploration metric with it.
-  up+=(--prior "$out/priors/$(prior_stem "$name" "$arm").bin" -- --arm "$arm")
+  up+=(--prior "$pri/$(prior_stem "$name" "$arm").bin" -- --arm "$arm")
   [[ "$arm" == *-shield ]] && up+=(--shield)
   [[ "$arm" == cap-goal ]] && up+=(--prior-goal)
-  if "${up[@]}" >/dev/null && "$root/scripts/fleet.sh" wait "$run"; then
-    "$root/scripts/fleet.sh" down "$run" >/dev/null
+  # fleet.sh's own lines go to a file, shown when the run fails (not when it was interrupted).
+  local err=$MDNP_RUNS/$fleet.err
+  if "${up[@]}" >/dev/null 2>"$err" && "$root/scripts/fleet.sh" wait "$fleet" 2>>"$err"; then
+    "$root/scripts/fleet.sh" down "$fleet" >/dev/null
+    mv "$MDNP_RUNS/$fleet" "$MDNP_RUNS/$run"
+    rm -f "$err"
     echo "[run] $run finished in $((SECONDS - s))s: $(grep -o '"asymptotic": [^,]*' "$MDNP_RUNS/$run/summary.json")"
   else
-    "$root/scripts/fleet.sh" down "$run" >/dev/null 2>&1 || true
+    "$root/scripts/fleet.sh" down "$fleet" >/dev/null 2>&1 || true
+    [[ -d "$MDNP_RUNS/$fleet" ]] && mv "$MDNP_RUNS/$fleet" "$MDNP_RUNS/$run"
+    cat "$err" >&2 || true
+    rm -f "$err"
     echo "[run] $run FAILED (logs in $MDNP_RUNS/$run)" >&2
     return 1
   fi
 }
 
 runs_start=$SECONDS
-jobs_list=()
-for name in "${names[@]}"; do
-  n=$seeds
-  if [[ -z "$n" ]]; then
-    if ((quick)); then n=3; elif [[ "${domain_kind[$name]}" == cross ]]; then n=5; else n=2; fi
-  fi
-  for arm in $arms; do
-    for ((seed = 1; seed <= n; seed++)); do
-      jobs_list+=("$name $arm $seed")
-    done
-  done
-done
 echo "[runs] ${#jobs_list[@]} runs ($mode), $parallel at once, $episodes episodes each"
 # The runs' progress and time left (a bar on a terminal), from the files they write; started
 # outside this shell's jobs so that `wait -n` below sees the runs only.
-watch_pid_file=$results/.watch.pid
 ("$bin/learner" watch --runs "$MDNP_RUNS" --total "${#jobs_list[@]}" --episodes "$episodes" &
   echo $! >"$watch_pid_file")
-stop_watch() {
-  [[ -f "$watch_pid_file" ]] || return 0
-  kill "$(cat "$watch_pid_file")" 2>/dev/null || true
-  rm -f "$watch_pid_file"
-}
-trap stop_watch EXIT
 failed=0
 running=0
+j=0
 for job in "${jobs_list[@]}"; do
   read -r d m s <<<"$job"
-  run_one "$d" "$m" "$s" &
+  j=$((j + 1))
+  run_one "$d" "$m" "$s" "$j" &
   running=$((running + 1))
   if ((running >= parallel)); then
     wait -n || failed=$((failed + 1))
@@ -300,27 +411,35 @@ while ((running > 0)); do
 done
 stage_s[runs]=$((SECONDS - runs_start))
 stop_watch
-((failed == 0)) || { echo "experiment.sh: $failed run(s) failed" >&2; exit 1; }
+((failed == 0)) || die "$failed run(s) failed"
 
 # One report over the named domains; each domain file gets its own (its runs carry its kind's
 # name, so they would mix with the named domain's).
 builtin_runs=() files=()
+runs_of() {
+  local job d m s
+  for job in "${jobs_list[@]}"; do
+    read -r d m s <<<"$job"
+    [[ "$d" == "$1" ]] && echo "$MDNP_RUNS/$tag-$d-$m-s$s"
+  done
+}
 for name in "${names[@]}"; do
   if [[ "$name" == "${domain_kind[$name]}" ]]; then
-    builtin_runs+=("$MDNP_RUNS"/"$tag-$name"-*)
+    mapfile -t -O "${#builtin_runs[@]}" builtin_runs < <(runs_of "$name")
   else
     files+=("$name")
   fi
 done
 if ((${#builtin_runs[@]})); then
-  stage report "$bin/learner" report --runs "${builtin_runs[@]}" --out "$results" --experts "$out/priors"
-  for f in "$out"/figures/*.png; do
+  stage report "$bin/learner" report --runs "${builtin_runs[@]}" --out "$results" --experts "$pri"
+  for f in "$figs"/*.png; do
     [[ -e "$f" ]] && cp "$f" "$results/"
   done
 fi
 for name in "${files[@]}"; do
-  stage "report-$name" "$bin/learner" report --runs "$MDNP_RUNS"/"$tag-$name"-* --out "$results/$name" --experts "$out/priors"
-  for f in "$out"/figures/"$name"*.png; do
+  mapfile -t file_runs < <(runs_of "$name")
+  stage "report-$name" "$bin/learner" report --runs "${file_runs[@]}" --out "$results/$name" --experts "$pri"
+  for f in "$figs"/"$name"*.png; do
     [[ -e "$f" ]] && cp "$f" "$results/$name/"
   done
 done
@@ -334,4 +453,30 @@ done | sort
   for k in "${!stage_s[@]}"; do printf ', "%s_s": %s' "$k" "${stage_s[$k]}"; done
   printf ', "runs": %s, "parallel": %s, "uptime_after": "%s"}\n' "${#jobs_list[@]}" "$parallel" "$(uptime)"
 } >"$results/stages.json"
-echo "results: $results/summary.md"
+
+# Complete: into place (an earlier folder, --force, goes only now).
+replace() {
+  if [[ -e "$2" ]]; then
+    mv "$2" "$partial/replaced"
+    rm -rf "$partial/replaced"
+  fi
+  mv "$1" "$2"
+}
+if ((write_priors)); then replace "$pri" "$out/priors"; fi
+if ((train_here)); then replace "$figs" "$out/figures"; fi
+replace "$results" "$final"
+rmdir "$partial"
+reported=1
+
+# The headline: summary.md's first-10-episode rows (jumpstart, safety, exploration safety),
+# per domain and table.
+for md in "$final/summary.md" "$final"/*/summary.md; do
+  [[ -f "$md" ]] || continue
+  echo "[headline] ${md#"$out/"}: mean ± std [95% CI]; arm − arm (Welch p)"
+  awk '/^## / { print "  " $0; next }
+    /^\| metric \|/ { header = $0; next }
+    /^\| (jumpstart|safety_first10|explore_safety_rate) \|/ {
+      if (header != "") { print "  " header; header = "" }
+      print "  " $0 }' "$md"
+done
+echo "results: $final/summary.md"

@@ -144,6 +144,7 @@ start() {
   # The pid file too: a restart would otherwise see the previous (dead) process's pid before the
   # new one is written, and report the component dead before it could start.
   rm -f "$dir/$comp.ready" "$dir/$comp.exit" "$dir/$comp.pid"
+  starting=$comp
   local pin_prefix
   pin_prefix=$(pin_cmd "$comp")
   # shellcheck disable=SC2086 # pin_prefix is empty or "taskset -c N"
@@ -164,6 +165,7 @@ start() {
     sleep 0.01
     waited=$((waited + 1))
   done
+  starting=""
 }
 
 # Block until every named component has written its ready file; fail if one dies first.
@@ -262,6 +264,43 @@ stop_component() {
   fi
 }
 
+# Every component ends (SIGTERM, SIGKILL after 10 s) and the fleet's shared memory goes.
+down_fleet() {
+  local f
+  for f in "$dir"/*.pid; do
+    [[ -e "$f" ]] || continue
+    if alive "$(basename "$f" .pid)"; then kill -s TERM "$(cat "$f")" 2>/dev/null || true; fi
+  done
+  for f in "$dir"/*.pid; do
+    [[ -e "$f" ]] || continue
+    stop_component "$(basename "$f" .pid)" TERM
+  done
+  "$bin/learner" purge --fleet "$fleet"
+}
+
+# SIGINT/SIGTERM of `up` or `wait`: the fleet goes down and one line says so (a script that
+# started this fleet.sh, MDNP_NESTED, reports its interrupt itself).
+starting=""
+interrupted() {
+  trap '' INT TERM
+  # A component being started has its pid file written right after the fork.
+  local waited=0
+  while [[ -n "$starting" && ! -s "$dir/$starting.pid" ]] && ((waited < 100)); do
+    sleep 0.02
+    waited=$((waited + 1))
+  done
+  bin=${bin:-${MDNP_BIN:-${CARGO_TARGET_DIR:-$root/target}/release}}
+  down_fleet >/dev/null 2>&1 || true
+  if [[ -z "${MDNP_NESTED:-}" ]]; then
+    echo "fleet.sh: interrupted (SIG$1): fleet '$name' is down, every component ended and its shared memory removed; its logs and partial output are in $dir" >&2
+  fi
+  if [[ "$1" == INT ]]; then exit 130; else exit 143; fi
+}
+trap_interrupts() {
+  trap 'interrupted INT' INT
+  trap 'interrupted TERM' TERM
+}
+
 cmd=${1:-}
 [[ -n "$cmd" ]] || mdnp_usage "no command"
 [[ "$cmd" == -h || "$cmd" == --help || "$cmd" == help ]] && mdnp_usage
@@ -330,6 +369,7 @@ case "$cmd" in
     [[ -z "$ack_window" || "$ack_window" =~ ^[0-9]+$ ]] || die "--ack-window must be a number (0: off; default: the actor's)"
     [[ "$method" == cap ]] || prior_model=""
     fresh_fleet_dir
+    trap_interrupts
     write_conf
     read -r -a comps <<<"$(components)"
     # The prior and the learner first: actors wait for the learner's first policy.
@@ -394,6 +434,7 @@ case "$cmd" in
     ;;
   wait)
     load_conf
+    trap_interrupts
     timeout=0
     [[ "${1:-}" == --timeout ]] && timeout=$2
     start_s=$SECONDS
@@ -551,16 +592,7 @@ case "$cmd" in
     ;;
   down)
     [[ -d "$dir" ]] || die "no fleet '$name' under $runs"
-    for f in "$dir"/*.pid; do
-      [[ -e "$f" ]] || continue
-      comp=$(basename "$f" .pid)
-      if alive "$comp"; then kill -s TERM "$(cat "$f")" 2>/dev/null || true; fi
-    done
-    for f in "$dir"/*.pid; do
-      [[ -e "$f" ]] || continue
-      stop_component "$(basename "$f" .pid)" TERM
-    done
-    "$bin/learner" purge --fleet "$fleet"
+    down_fleet
     ;;
   *)
     mdnp_usage "unknown command '$cmd'"

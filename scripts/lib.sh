@@ -6,8 +6,9 @@
 # CARGO_TARGET_DIR or target/). Exports MDNP_BIN and sets bin to it.
 mdnp_binaries() {
   if [[ -z "${MDNP_BIN:-}" ]]; then
-    echo "[build] cargo build --release --workspace" >&2
-    (cd "$root" && cargo build --release --workspace --bins -q) >&2
+    # Cargo's own progress (a fresh clone's first build takes minutes).
+    echo "[build] cargo build --release --workspace --bins" >&2
+    (cd "$root" && cargo build --release --workspace --bins) >&2
     MDNP_BIN="${CARGO_TARGET_DIR:-$root/target}/release"
   fi
   export MDNP_BIN
@@ -16,15 +17,15 @@ mdnp_binaries() {
 
 # The script's usage text, its header comment (line 2 to the first line that is not a comment).
 # `mdnp_usage` (for --help) prints it and exits 0; `mdnp_usage "unknown flag '$1'"` (for bad
-# input) prints that message and the text on stderr and exits 1.
+# input) prints that message as one line on stderr and exits 1.
 mdnp_usage() {
   local script=${BASH_SOURCE[1]}
   local text
-  text=$(awk 'NR > 1 { if (!/^#/) exit; sub(/^# ?/, ""); print }' "$script")
   if (($#)); then
-    printf '%s: %s\n\n%s\n' "$(basename "$script")" "$1" "$text" >&2
+    printf '%s: %s (--help lists the commands and flags)\n' "$(basename "$script")" "$1" >&2
     exit 1
   fi
+  text=$(awk 'NR > 1 { if (!/^#/) exit; sub(/^# ?/, ""); print }' "$script")
   printf '%s\n' "$text"
   exit 0
 }
@@ -51,4 +52,77 @@ mdnp_cleanup() {
     "$root/scripts/fleet.sh" down "$f" >/dev/null 2>&1 || true
   done
   rm -rf "$work"
+}
+
+# A whole number of at least MIN (default 1) for FLAG, or one line naming the flag and exit 1:
+# `mdnp_count experiment.sh --seeds "$seeds"`.
+mdnp_count() {
+  local script=$1 flag=$2 value=$3 min=${4:-1}
+  if ! [[ "$value" =~ ^[0-9]+$ ]] || ((10#$value < min)); then
+    echo "$script: $flag must be a whole number of at least $min, not '$value'" >&2
+    exit 1
+  fi
+}
+
+# Interrupts. A script that starts long commands runs each through `mdnp_run CMD...` (in the
+# background, so that a signal is handled at once, not when the command ends) and calls
+# `mdnp_trap_interrupts HOOK` once: on SIGINT or SIGTERM every process the script started
+# (its whole process tree) gets SIGTERM and is waited for, then `HOOK SIGNAL` takes the fleets
+# down and prints the one line saying what was stopped and where the partial output is, and
+# the script exits 130 (INT) or 143 (TERM). MDNP_NESTED tells a fleet.sh started inside such a
+# script that its parent reports the interrupt (fleet.sh then stops its fleet quietly).
+mdnp_run() {
+  "$@" &
+  wait "$!"
+}
+
+mdnp_trap_interrupts() {
+  mdnp_interrupt_hook=$1
+  export MDNP_NESTED=1
+  trap 'mdnp_interrupted INT' INT
+  trap 'mdnp_interrupted TERM' TERM
+}
+
+# The live descendants of process PID (from /proc: PID PPID of every process), parents first.
+mdnp_descendants() {
+  cat /proc/[0-9]*/stat 2>/dev/null | sed -n 's/^\([0-9]*\) .*) [A-Za-z] \([0-9]*\) .*/\1 \2/p' |
+    awk -v root="$1" '{ kids[$2] = kids[$2] " " $1 }
+      END { q[1] = root; n = 1
+        for (i = 1; i <= n; i++) { c = split(kids[q[i]], k, " "); for (j = 1; j <= c; j++) { print k[j]; q[++n] = k[j] } } }'
+}
+
+# Whether process PID has ended (gone, or a zombie waiting to be reaped).
+mdnp_ended() {
+  local stat
+  stat=$(cat "/proc/$1/stat" 2>/dev/null) || return 0
+  stat=${stat##*) }
+  [[ "${stat:0:1}" == Z ]]
+}
+
+# SIGTERM to every process the script started, then wait (bounded) until all have ended;
+# SIGKILL for any left after 20 s.
+mdnp_end_children() {
+  local pids p waited=0
+  pids=$(mdnp_descendants $$)
+  [[ -n "$pids" ]] || return 0
+  # shellcheck disable=SC2086 # one pid a word
+  kill -s TERM $pids 2>/dev/null || true
+  for p in $pids; do
+    while ! mdnp_ended "$p" && ((waited < 400)); do
+      sleep 0.05
+      waited=$((waited + 1))
+    done
+  done
+  # shellcheck disable=SC2086
+  kill -s KILL $pids 2>/dev/null || true
+  wait 2>/dev/null || true
+}
+
+mdnp_interrupted() {
+  local sig=$1
+  # A second Ctrl-C must not cut the cleanup short.
+  trap '' INT TERM
+  mdnp_end_children
+  "$mdnp_interrupt_hook" "$sig"
+  if [[ "$sig" == INT ]]; then exit 130; else exit 143; fi
 }
