@@ -261,7 +261,8 @@ else
   echo "[plan] stages: priors from $priors_from, ${#jobs_list[@]} runs ($parallel at once), report; into $final"
 fi
 read -r load _ </proc/loadavg
-echo "[plan] ETA about $(( (eta_s + 59) / 60 )) min on $(nproc) idle cores (load now $load: longer when busy); the runs stage shows its own time left"
+if ((eta_s < 120)); then eta="$((eta_s + 1)) s"; else eta="$(((eta_s + 59) / 60)) min"; fi
+echo "[plan] ETA about $eta on $(nproc) idle cores (load now $load: longer when busy); the runs stage shows its own time left"
 
 stage() {
   local name=$1 s=$SECONDS

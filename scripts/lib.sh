@@ -85,7 +85,8 @@ mdnp_trap_interrupts() {
 
 # The live descendants of process PID (from /proc: PID PPID of every process), parents first.
 mdnp_descendants() {
-  cat /proc/[0-9]*/stat 2>/dev/null | sed -n 's/^\([0-9]*\) .*) [A-Za-z] \([0-9]*\) .*/\1 \2/p' |
+  # (A process may end while cat reads: not an error.)
+  { cat /proc/[0-9]*/stat 2>/dev/null || true; } | sed -n 's/^\([0-9]*\) .*) [A-Za-z] \([0-9]*\) .*/\1 \2/p' |
     awk -v root="$1" '{ kids[$2] = kids[$2] " " $1 }
       END { q[1] = root; n = 1
         for (i = 1; i <= n; i++) { c = split(kids[q[i]], k, " "); for (j = 1; j <= c; j++) { print k[j]; q[++n] = k[j] } } }'
