@@ -5,7 +5,7 @@
 # Compared on the same tasks and seeds with the first prior throughout (frozen) and with DDPG.
 #
 #   scripts/continual.sh [--tasks 10] [--seeds 5] [--domain pothole|cross] [--episodes 200]
-#                        [--base-tasks 10] [--parallel P] [--out DIR]
+#                        [--base-tasks 10] [--parallel P] [--out DIR] [--force]
 #
 # Decisions live in the binaries: `learner continual plan` draws the tasks, `learner
 # export-expert` applies the expert criterion (goal reached with safety 0), `prior train --init`
@@ -16,24 +16,35 @@
 # Base prior: pothole: the planner expert on --base-tasks random tasks (collect seed 1000);
 # cross: the scripted expert, 2000 pairs. K = 4 (pothole), 2 (cross).
 # Results: DIR (default results/continual): plan.json, tasks/, priors/, ARM/s{s}-t{k}/, report/.
+# An existing DIR is replaced only with --force. Ctrl-C or SIGTERM stops every process and
+# fleet of the run and removes their shared memory; the partial output stays in DIR.
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 # shellcheck source=scripts/lib.sh
 source "$root/scripts/lib.sh"
-tasks=10 seeds=5 domain=pothole episodes=200 base_tasks=10 parallel="" out=results/continual
+tasks=10 seeds=5 domain=pothole episodes=200 base_tasks=10 parallel="" out=results/continual force=0
 while (($#)); do
   case "$1" in
-    --tasks) tasks=$2; shift 2 ;;
-    --seeds) seeds=$2; shift 2 ;;
-    --domain) domain=$2; shift 2 ;;
-    --episodes) episodes=$2; shift 2 ;;
-    --base-tasks) base_tasks=$2; shift 2 ;;
-    --parallel) parallel=$2; shift 2 ;;
-    --out) out=$2; shift 2 ;;
-    -h | --help) sed -n '2,18p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --force) force=1; shift; continue ;;
+    -h | --help) sed -n '2,21p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    --tasks | --seeds | --domain | --episodes | --base-tasks | --parallel | --out)
+      (($# >= 2)) || { echo "continual.sh: $1 needs a value (see --help)" >&2; exit 1; } ;;
     *) echo "continual.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
   esac
+  case "$1" in
+    --tasks) tasks=$2 ;;
+    --seeds) seeds=$2 ;;
+    --domain) domain=$2 ;;
+    --episodes) episodes=$2 ;;
+    --base-tasks) base_tasks=$2 ;;
+    --parallel) parallel=$2 ;;
+    --out) out=$2 ;;
+  esac
+  shift 2
+done
+for flag in tasks seeds episodes base_tasks parallel; do
+  [[ -z "${!flag}" ]] || mdnp_count continual.sh "--${flag/_/-}" "${!flag}"
 done
 case "$domain" in
   pothole) components=4 ;;
@@ -41,6 +52,10 @@ case "$domain" in
   *) echo "continual.sh: --domain must be pothole or cross" >&2; exit 1 ;;
 esac
 parallel=${parallel:-$(nproc)}
+if [[ -e "$out" ]] && ((!force)); then
+  echo "continual.sh: $out exists; --force to replace it or --out another" >&2
+  exit 1
+fi
 mdnp_binaries
 rm -rf "$out"
 mkdir -p "$out"
@@ -49,21 +64,26 @@ export MDNP_RUNS="$out/fleets"
 fleets=()
 work=$(mdnp_workdir continual)
 trap mdnp_cleanup EXIT
+on_interrupt() {
+  mdnp_cleanup
+  echo "continual.sh: interrupted (SIG$1): stopped every process and fleet of the run, their shared memory removed; partial output in $out" >&2
+}
+mdnp_trap_interrupts on_interrupt
 t0=$SECONDS
 
 echo "[plan] $tasks tasks x $seeds seeds in $domain"
-"$bin/learner" continual plan --domain "$domain" --tasks "$tasks" --seeds "$seeds" --out "$out" >/dev/null
+mdnp_run "$bin/learner" continual plan --domain "$domain" --tasks "$tasks" --seeds "$seeds" --out "$out" >/dev/null
 
 echo "[base prior]"
 mkdir -p "$out/priors"
 if [[ "$domain" == pothole ]]; then
-  "$bin/prior" collect --domain pothole --source planner --pairs 100000000 --max-tasks "$base_tasks" \
+  mdnp_run "$bin/prior" collect --domain pothole --source planner --pairs 100000000 --max-tasks "$base_tasks" \
     --seed 1000 --out "$out/priors/base.csv" >"$out/priors/base.collect.json" 2>/dev/null
 else
-  "$bin/prior" collect --domain cross --source scripted --pairs 2000 --seed 1000 \
+  mdnp_run "$bin/prior" collect --domain cross --source scripted --pairs 2000 --seed 1000 \
     --out "$out/priors/base.csv" >"$out/priors/base.collect.json"
 fi
-"$bin/prior" train --data "$out/priors/base.csv" --domain "$domain" --components "$components" \
+mdnp_run "$bin/prior" train --data "$out/priors/base.csv" --domain "$domain" --components "$components" \
   --seed 0 --out "$out/priors/v1.bin" >"$out/priors/v1.train.log" 2>&1
 
 # solo ARM SEED K: one run of the frozen or ddpg arm.
@@ -134,5 +154,5 @@ if [[ -s "$work/failed" ]]; then
 fi
 
 echo "[report]"
-"$bin/learner" continual report --dir "$out" --out "$out/report" >/dev/null
+mdnp_run "$bin/learner" continual report --dir "$out" --out "$out/report" >/dev/null
 echo "continual.sh: done in $((SECONDS - t0))s; report in $out/report/continual.md"

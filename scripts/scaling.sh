@@ -16,7 +16,8 @@
 # `learner scaling report` computes every figure; this script only runs the fleets and records
 # each one's CPU (/proc/PID/schedstat) and the load (uptime) when it starts.
 # Environment: MDNP_BIN (folder of the binaries; default: CARGO_TARGET_DIR or target/, built
-# here).
+# here). Ctrl-C or SIGTERM stops every fleet and process of the run (their shared memory
+# removed); the cells measured so far stay in DIR/cells.
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -33,9 +34,15 @@ while (($#)); do
   esac
 done
 
+mdnp_count scaling.sh --seconds "$seconds"
 mdnp_start scaling
 export MDNP_RUNS=$work/runs
 [[ -n "$out" ]] || out=$root/runs/scaling
+on_interrupt() {
+  mdnp_cleanup
+  echo "scaling.sh: interrupted (SIG$1): stopped every fleet and process of the run, their shared memory removed; the cells measured so far are in $out/cells" >&2
+}
+mdnp_trap_interrupts on_interrupt
 mkdir -p "$out" "$MDNP_RUNS"
 
 machine=$work/machine.tsv
@@ -56,14 +63,16 @@ learner_bench() {
   [[ -s "$work/learner-bench.json" ]] && return
   printf 'load before learner bench (uptime)\t%s\n' "$(uptime)" >>"$machine"
   echo "scaling.sh: learner bench ${lb[*]}" >&2
-  "$bin/learner" bench "${lb[@]}" | tail -n 1 >"$work/learner-bench.json"
+  mdnp_run "$bin/learner" bench "${lb[@]}" >"$work/learner-bench.out"
+  tail -n 1 "$work/learner-bench.out" >"$work/learner-bench.json"
 }
 # A small cross prior with the default architecture (timings depend on its shape only).
-"$bin/prior" collect --domain cross --pairs 4000 --out "$work/cross.csv" >/dev/null
-"$bin/prior" train --data "$work/cross.csv" --domain cross --components 2 --epochs 2 \
+mdnp_run "$bin/prior" collect --domain cross --pairs 4000 --out "$work/cross.csv" >/dev/null
+mdnp_run "$bin/prior" train --data "$work/cross.csv" --domain cross --components 2 --epochs 2 \
   --out "$work/cross.bin" >/dev/null
 echo "scaling.sh: prior bench ${pb[*]}" >&2
-"$bin/prior" bench --model "$work/cross.bin" "${pb[@]}" | tail -n 1 >"$work/prior-bench.json"
+mdnp_run "$bin/prior" bench --model "$work/cross.bin" "${pb[@]}" >"$work/prior-bench.out"
+tail -n 1 "$work/prior-bench.out" >"$work/prior-bench.json"
 
 # On-CPU nanoseconds (the first field of /proc/PID/schedstat) of a component, as last read.
 cpu_ns() {
@@ -105,7 +114,7 @@ for line in "${plan[@]}"; do
     done
     sleep 0.1
   done
-  "$root/scripts/fleet.sh" wait "$fleet" --timeout 600
+  mdnp_run "$root/scripts/fleet.sh" wait "$fleet" --timeout 600
   "$root/scripts/fleet.sh" down "$fleet" >/dev/null 2>&1 || true
   actors_ns=0
   for pid in "${pids[@]:2}"; do actors_ns=$((actors_ns + ${last[$pid]:-0})); done
@@ -122,5 +131,5 @@ learner_bench
 printf 'load after (uptime)\t%s\n' "$(uptime)" >>"$machine"
 
 cp "$work/learner-bench.json" "$work/prior-bench.json" "$machine" "$cells/"
-"$bin/learner" scaling report --runs "$cells" --learner-bench "$cells/learner-bench.json" \
+mdnp_run "$bin/learner" scaling report --runs "$cells" --learner-bench "$cells/learner-bench.json" \
   --prior-bench "$cells/prior-bench.json" --machine "$cells/machine.tsv" --out "$out"

@@ -16,6 +16,8 @@
 #   scripts/soak.sh NAME MINUTES [EPISODES]     (EPISODES per fleet, default 2000)
 #
 # Environment: MDNP_BIN, MDNP_RUNS as for fleet.sh; SOAK_SEED seeds the kill schedule.
+# Ctrl-C or SIGTERM stops the current fleet and every process of the soak (their shared memory
+# removed) and says where the fleets' folders are.
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -40,8 +42,8 @@ mkdir -p "$work"
 # A small prior for the cap fleet and a short domain, so a fleet lasts tens of seconds.
 # (A prior is only served to a fleet of the domain it was trained for.)
 printf 'base = "cross"\nmax_steps = 40\n' >"$work/domain.toml"
-"$MDNP_BIN/prior" collect --domain "$work/domain.toml" --out "$work/cross.csv" --pairs 3000 --seed 1 2>/dev/null
-"$MDNP_BIN/prior" train --data "$work/cross.csv" --domain "$work/domain.toml" --components 2 --epochs 5 \
+mdnp_run "$MDNP_BIN/prior" collect --domain "$work/domain.toml" --out "$work/cross.csv" --pairs 3000 --seed 1 2>/dev/null
+mdnp_run "$MDNP_BIN/prior" train --data "$work/cross.csv" --domain "$work/domain.toml" --components 2 --epochs 5 \
   --out "$work/prior.bin" >/dev/null 2>&1
 
 start_actors=3
@@ -53,6 +55,13 @@ cleanup() {
   if [[ -n "$current" ]]; then "$fleet" down "$current" >/dev/null 2>&1 || true; fi
 }
 trap cleanup EXIT
+on_interrupt() {
+  cleanup
+  local what="fleet ${current:-none}"
+  current=""
+  echo "soak.sh: interrupted (SIG$1) after $round fleet(s), $failures failure(s): stopped $what and every process of the soak, their shared memory removed; the fleets' folders are in $runs/$name-*" >&2
+}
+mdnp_trap_interrupts on_interrupt
 
 # Poll for COMP.exit (bounded): the component's watcher writes it when the process ends.
 await_exit() {
@@ -91,7 +100,7 @@ while ((SECONDS < end)); do
   dir="$runs/$current"
   kills=0 scales=0
   while [[ ! -f "$dir/summary.json" ]] && ((SECONDS < end + 120)); do
-    sleep $((2 + RANDOM % 3))
+    mdnp_run sleep $((2 + RANDOM % 3))
     [[ -f "$dir/summary.json" ]] && break
     if ((RANDOM % 6 == 0)); then
       # Scale up or down (removed actors get SIGTERM and must exit 0).
@@ -142,7 +151,7 @@ while ((SECONDS < end)); do
       break
     fi
   done
-  if ! "$fleet" wait "$current" --timeout 300; then
+  if ! mdnp_run "$fleet" wait "$current" --timeout 300; then
     echo "soak: fleet $current did not finish" >&2
     failures=$((failures + 1))
   fi
