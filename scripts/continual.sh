@@ -29,7 +29,7 @@ while (($#)); do
     --force) force=1; shift; continue ;;
     -h | --help) sed -n '2,21p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
     --tasks | --seeds | --domain | --episodes | --base-tasks | --parallel | --out)
-      (($# >= 2)) || { echo "continual.sh: $1 needs a value (see --help)" >&2; exit 1; } ;;
+      if (($# < 2)) || [[ "$2" == --* ]]; then echo "continual.sh: $1 needs a value (see --help)" >&2; exit 1; fi ;;
     *) echo "continual.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
   esac
   case "$1" in

@@ -54,7 +54,7 @@ while (($#)); do
     --force) force=1; shift; continue ;;
     -h | --help) mdnp_usage ;;
     --seeds | --out | --actors | --priors | --parallel | --domains | --episodes | --pairs | --epochs | --tag | --arms)
-      (($# >= 2)) || die "$1 needs a value (see --help)" ;;
+      if (($# < 2)) || [[ "$2" == --* ]]; then die "$1 needs a value (see --help)"; fi ;;
     *) mdnp_usage "unknown flag '$1'" ;;
   esac
   case "$1" in
@@ -373,7 +373,7 @@ run_one() {
   # fleet.sh's own lines go to a file, shown when the run fails (not when it was interrupted).
   local err=$MDNP_RUNS/$fleet.err
   if "${up[@]}" >/dev/null 2>"$err" && "$root/scripts/fleet.sh" wait "$fleet" 2>>"$err"; then
-    "$root/scripts/fleet.sh" down "$fleet" >/dev/null
+    "$root/scripts/fleet.sh" down "$fleet" >/dev/null 2>>"$err"
     mv "$MDNP_RUNS/$fleet" "$MDNP_RUNS/$run"
     rm -f "$err"
     echo "[run] $run finished in $((SECONDS - s))s: $(grep -o '"asymptotic": [^,]*' "$MDNP_RUNS/$run/summary.json")"
