@@ -246,7 +246,7 @@ mdnp_trap_interrupts on_interrupt
 
 # The plan, and an ETA from the stage times of the full protocol on this project's 2-core
 # machine when idle (docs/results-full/stages.json: 40 runs of 200 episodes, 2 at once, in 69 s;
-# 171 s for the DDPG experts' collection; a few seconds per prior trained).
+# 171 s for the DDPG experts' collection; a few seconds per prior trained), scaled by the load.
 plan_seeds=""
 for name in "${names[@]}"; do plan_seeds+=" $name ${seeds_of[$name]},"; done
 echo "[plan] $mode: domains ${names[*]}; arms $arms; seeds${plan_seeds%,}; $episodes episodes per run"
@@ -260,9 +260,12 @@ if ((train_here)); then
 else
   echo "[plan] stages: priors from $priors_from, ${#jobs_list[@]} runs ($parallel at once), report; into $final"
 fi
+# On a busy machine each process gets about nproc / (load + this run's processes) of a core.
 read -r load _ </proc/loadavg
-if ((eta_s < 120)); then eta="$((eta_s + 1)) s"; else eta="$(((eta_s + 59) / 60)) min"; fi
-echo "[plan] ETA about $eta on $(nproc) idle cores (load now $load: longer when busy); the runs stage shows its own time left"
+human() { if (($1 < 120)); then echo "$(($1 + 1)) s"; else echo "$((($1 + 59) / 60)) min"; fi; }
+busy_s=$(awk -v t="$eta_s" -v l="$load" -v p="$parallel" -v n="$(nproc)" \
+  'BEGIN { f = (l + p) / n; if (f < 1) f = 1; printf "%d", t * f }')
+echo "[plan] ETA about $(human "$busy_s") at the load now ($load on $(nproc) cores; $(human "$eta_s") when idle); the runs stage shows its own time left"
 
 stage() {
   local name=$1 s=$SECONDS

@@ -268,6 +268,14 @@ fn lockstep_experiment_gives_the_same_numbers_beside_a_cpu_hog() {
     let args = ["--domains", "cross", "--episodes", "6"];
     experiment(&dir.join("a"), &tag, &args);
     let stop = AtomicBool::new(false);
+    // Stops the hogs however the run ends: a failed run panics, and the scope would otherwise
+    // wait for the hogs forever.
+    struct Stop<'a>(&'a AtomicBool);
+    impl Drop for Stop<'_> {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::Relaxed);
+        }
+    }
     std::thread::scope(|scope| {
         for _ in 0..2 {
             scope.spawn(|| {
@@ -277,8 +285,8 @@ fn lockstep_experiment_gives_the_same_numbers_beside_a_cpu_hog() {
                 }
             });
         }
+        let _stop = Stop(&stop);
         experiment(&dir.join("b"), &tag, &args);
-        stop.store(true, Ordering::Relaxed);
     });
     let read = |run: &str| summary_without_wall_time(&dir.join(run).join("lockstep"));
     let (a, b) = (read("a"), read("b"));
