@@ -283,6 +283,7 @@ down_fleet() {
 starting=""
 interrupted() {
   trap '' INT TERM
+  if [[ -n "$awaiting" ]]; then kill "$awaiting" 2>/dev/null || true; fi
   # A component being started has its pid file written right after the fork.
   local waited=0
   while [[ -n "$starting" && ! -s "$dir/$starting.pid" ]] && ((waited < 100)); do
@@ -295,6 +296,17 @@ interrupted() {
     echo "fleet.sh: interrupted (SIG$1): fleet '$name' is down, every component ended and its shared memory removed; its logs and partial output are in $dir" >&2
   fi
   if [[ "$1" == INT ]]; then exit 130; else exit 143; fi
+}
+# `up` waits for its components in the background, so that an interrupt is handled at once.
+awaiting=""
+up_ready() {
+  await_ready "$@" &
+  awaiting=$!
+  if ! wait "$awaiting"; then
+    down_fleet >/dev/null 2>&1 || true
+    die "fleet '$name' did not come up; nothing of it is left running (logs in $dir)"
+  fi
+  awaiting=""
 }
 trap_interrupts() {
   trap 'interrupted INT' INT
@@ -378,12 +390,13 @@ case "$cmd" in
     done
     pre=()
     [[ "$method" == cap ]] && pre+=(prior)
-    await_ready "${pre[@]}" learner
+    # A component that fails to start fails the up (its lines above): the rest is stopped too.
+    up_ready "${pre[@]}" learner
     # The tunnel after the learner has created the services it bridges.
     for comp in "${comps[@]}"; do
       [[ "$comp" == actor-* || "$comp" == tunnel ]] && start "$comp"
     done
-    await_ready "${comps[@]}"
+    up_ready "${comps[@]}"
     echo "fleet '$name' up: ${comps[*]} (logs in $dir)"
     ;;
   join)
