@@ -179,6 +179,12 @@ await_ready() {
       if [[ -f "$dir/$comp.exit" ]] || { [[ -s "$dir/$comp.pid" ]] && ! alive "$comp"; }; then
         # A short run may write its ready file and finish between the two checks.
         [[ -f "$dir/$comp.ready" ]] && continue
+        # The watcher writes the exit code right after the process ends: allow it 5 s.
+        local w=0
+        while [[ ! -f "$dir/$comp.exit" ]] && ((w < 250)); do
+          sleep 0.02
+          w=$((w + 1))
+        done
         # An actor started after the run ended exits 0 at once (nothing to do): not a failure.
         [[ "$comp" == actor-* && "$(cat "$dir/$comp.exit" 2>/dev/null)" == 0 ]] && continue
         echo "fleet.sh: $comp of fleet '$name' exited before it was ready; its log ends:" >&2
