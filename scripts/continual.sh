@@ -27,10 +27,10 @@ tasks=10 seeds=5 domain=pothole episodes=200 base_tasks=10 parallel="" out=resul
 while (($#)); do
   case "$1" in
     --force) force=1; shift; continue ;;
-    -h | --help) sed -n '2,21p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h | --help) mdnp_usage ;;
     --tasks | --seeds | --domain | --episodes | --base-tasks | --parallel | --out)
       if (($# < 2)) || [[ "$2" == --* ]]; then echo "continual.sh: $1 needs a value (see --help)" >&2; exit 1; fi ;;
-    *) echo "continual.sh: unknown flag '$1' (see --help)" >&2; exit 1 ;;
+    *) mdnp_usage "unknown flag '$1'" ;;
   esac
   case "$1" in
     --tasks) tasks=$2 ;;
