@@ -472,15 +472,12 @@ replace "$results" "$final"
 rmdir "$partial"
 reported=1
 
-# The headline: summary.md's first-10-episode rows (jumpstart, safety, exploration safety),
-# per domain and table.
-for md in "$final/summary.md" "$final"/*/summary.md; do
-  [[ -f "$md" ]] || continue
-  echo "[headline] ${md#"$out/"}: mean ± std [95% CI]; arm − arm (Welch p)"
-  awk '/^## / { print "  " $0; next }
-    /^\| metric \|/ { header = $0; next }
-    /^\| (jumpstart|safety_first10|explore_safety_rate) \|/ {
-      if (header != "") { print "  " header; header = "" }
-      print "  " $0 }' "$md"
-done
+# The headline: `learner report --headline` (cap against ddpg), per report.
+if has_arm ddpg && has_arm cap; then
+  for summary in "$final/summary.json" "$final"/*/summary.json; do
+    [[ -f "$summary" ]] || continue
+    echo "[headline] ${summary#"$out/"}"
+    "$bin/learner" report --headline "$summary" || true
+  done
+fi
 echo "results: $final/summary.md"

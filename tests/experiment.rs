@@ -10,8 +10,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use support::{domain_file, WorkDir};
 
 /// Runs `scripts/experiment.sh --quick --seeds 1 --pairs 600 --epochs 2 --tag TAG --out OUT`
-/// plus `extra`, and panics unless it succeeds.
-fn experiment(out: &Path, tag: &str, extra: &[&str]) {
+/// plus `extra`, panics unless it succeeds, and returns its stdout.
+fn experiment(out: &Path, tag: &str, extra: &[&str]) -> String {
     let bin_dir = support::bin("learner").parent().unwrap().to_path_buf();
     let status =
         Command::new(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scripts/experiment.sh"))
@@ -30,6 +30,7 @@ fn experiment(out: &Path, tag: &str, extra: &[&str]) {
         String::from_utf8_lossy(&status.stdout),
         String::from_utf8_lossy(&status.stderr)
     );
+    String::from_utf8_lossy(&status.stdout).into_owned()
 }
 
 /// An experiment's `summary.json` in `dir` without `actor_held_s`, a wall time: the one figure
@@ -50,8 +51,18 @@ fn tiny_experiment_produces_every_output() {
     let dir = WorkDir::new("experiment");
     let root = dir.join("results");
     let tag = format!("e{}", std::process::id());
-    experiment(&root, &tag, &["--episodes", "4"]);
+    let stdout = experiment(&root, &tag, &["--episodes", "4"]);
     let out = root.join("lockstep");
+    // The plan and an ETA first, the headline table of the summary last.
+    let plan = stdout.find("[plan] stages:").expect("the plan");
+    assert!(stdout.contains("[plan] ETA about"), "{stdout}");
+    let headline = support::ok(&support::run(
+        "learner",
+        ["report", "--headline", support::s(&out.join("summary.json"))],
+    ));
+    assert!(headline.contains("jumpstart"), "{headline}");
+    let at = stdout.find(&headline).expect("the headline table");
+    assert!(plan < stdout.find("[runs]").unwrap() && at > stdout.find("[report]").unwrap());
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     for domain in ["cross", "pothole"] {
