@@ -149,6 +149,7 @@ start() {
   # The pid file too: a restart would otherwise see the previous (dead) process's pid before the
   # new one is written, and report the component dead before it could start.
   rm -f "$dir/$comp.ready" "$dir/$comp.exit" "$dir/$comp.pid"
+  starting=$comp
   local pin_prefix
   pin_prefix=$(pin_cmd "$comp")
   # shellcheck disable=SC2086 # pin_prefix is empty or "taskset -c N"
@@ -169,6 +170,7 @@ start() {
     sleep 0.01
     waited=$((waited + 1))
   done
+  starting=""
 }
 
 # Block until every named component has written its ready file; fail if one dies first.
@@ -182,6 +184,12 @@ await_ready() {
       if [[ -f "$dir/$comp.exit" ]] || { [[ -s "$dir/$comp.pid" ]] && ! alive "$comp"; }; then
         # A short run may write its ready file and finish between the two checks.
         [[ -f "$dir/$comp.ready" ]] && continue
+        # The watcher writes the exit code right after the process ends: allow it 5 s.
+        local w=0
+        while [[ ! -f "$dir/$comp.exit" ]] && ((w < 250)); do
+          sleep 0.02
+          w=$((w + 1))
+        done
         # An actor started after the run ended exits 0 at once (nothing to do): not a failure.
         [[ "$comp" == actor-* && "$(cat "$dir/$comp.exit" 2>/dev/null)" == 0 ]] && continue
         echo "fleet.sh: $comp of fleet '$name' exited before it was ready; its log ends:" >&2
@@ -267,6 +275,55 @@ stop_component() {
   fi
 }
 
+# Every component ends (SIGTERM, SIGKILL after 10 s) and the fleet's shared memory goes.
+down_fleet() {
+  local f
+  for f in "$dir"/*.pid; do
+    [[ -e "$f" ]] || continue
+    if alive "$(basename "$f" .pid)"; then kill -s TERM "$(cat "$f")" 2>/dev/null || true; fi
+  done
+  for f in "$dir"/*.pid; do
+    [[ -e "$f" ]] || continue
+    stop_component "$(basename "$f" .pid)" TERM
+  done
+  "$bin/learner" purge --fleet "$fleet"
+}
+
+# SIGINT/SIGTERM of `up` or `wait`: the fleet goes down and one line says so (a script that
+# started this fleet.sh, MDNP_NESTED, reports its interrupt itself).
+starting=""
+interrupted() {
+  trap '' INT TERM
+  if [[ -n "$awaiting" ]]; then kill "$awaiting" 2>/dev/null || true; fi
+  # A component being started has its pid file written right after the fork.
+  local waited=0
+  while [[ -n "$starting" && ! -s "$dir/$starting.pid" ]] && ((waited < 100)); do
+    sleep 0.02
+    waited=$((waited + 1))
+  done
+  bin=${bin:-${MDNP_BIN:-${CARGO_TARGET_DIR:-$root/target}/release}}
+  down_fleet >/dev/null 2>&1 || true
+  if [[ -z "${MDNP_NESTED:-}" ]]; then
+    echo "fleet.sh: interrupted (SIG$1): fleet '$name' is down, every component ended and its shared memory removed; its logs and partial output are in $dir" >&2
+  fi
+  if [[ "$1" == INT ]]; then exit 130; else exit 143; fi
+}
+# `up` waits for its components in the background, so that an interrupt is handled at once.
+awaiting=""
+up_ready() {
+  await_ready "$@" &
+  awaiting=$!
+  if ! wait "$awaiting"; then
+    down_fleet >/dev/null 2>&1 || true
+    die "fleet '$name' did not come up; nothing of it is left running (logs in $dir)"
+  fi
+  awaiting=""
+}
+trap_interrupts() {
+  trap 'interrupted INT' INT
+  trap 'interrupted TERM' TERM
+}
+
 cmd=${1:-}
 [[ -n "$cmd" ]] || mdnp_usage "no command"
 [[ "$cmd" == -h || "$cmd" == --help || "$cmd" == help ]] && mdnp_usage
@@ -341,6 +398,7 @@ case "$cmd" in
     fresh_fleet_dir
     MDNP_INSTANCE=$("$bin/learner" claim --fleet "$fleet" --dir "$dir" --pid $$) || exit 1
     export MDNP_INSTANCE
+    trap_interrupts
     write_conf
     read -r -a comps <<<"$(components)"
     # The prior and the learner first: actors wait for the learner's first policy.
@@ -349,12 +407,13 @@ case "$cmd" in
     done
     pre=()
     [[ "$method" == cap ]] && pre+=(prior)
-    await_ready "${pre[@]}" learner
+    # A component that fails to start fails the up (its lines above): the rest is stopped too.
+    up_ready "${pre[@]}" learner
     # The tunnel after the learner has created the services it bridges.
     for comp in "${comps[@]}"; do
       [[ "$comp" == actor-* || "$comp" == tunnel ]] && start "$comp"
     done
-    await_ready "${comps[@]}"
+    up_ready "${comps[@]}"
     echo "fleet '$name' up: ${comps[*]} (logs in $dir)"
     ;;
   join)
@@ -405,6 +464,7 @@ case "$cmd" in
     ;;
   wait)
     load_conf
+    trap_interrupts
     timeout=0
     [[ "${1:-}" == --timeout ]] && timeout=$2
     start_s=$SECONDS
@@ -562,16 +622,7 @@ case "$cmd" in
     ;;
   down)
     [[ -d "$dir" ]] || die "no fleet '$name' under $runs"
-    for f in "$dir"/*.pid; do
-      [[ -e "$f" ]] || continue
-      comp=$(basename "$f" .pid)
-      if alive "$comp"; then kill -s TERM "$(cat "$f")" 2>/dev/null || true; fi
-    done
-    for f in "$dir"/*.pid; do
-      [[ -e "$f" ]] || continue
-      stop_component "$(basename "$f" .pid)" TERM
-    done
-    "$bin/learner" purge --fleet "$fleet"
+    down_fleet
     ;;
   *)
     mdnp_usage "unknown command '$cmd'"
