@@ -345,6 +345,57 @@ impl Figures for FleetFigures {
     }
 }
 
+/// States spread over the domain's box (raw coordinates), deterministic: `prior bench`'s pool.
+pub fn prior_state_pool(domain: &crate::domain::Domain, n: usize) -> Vec<[f64; 2]> {
+    let (lo, hi) = (domain.lo, domain.hi);
+    (0..n)
+        .map(|i| {
+            let u = (i as f64 * 0.618_033_988_75).fract();
+            let v = (i as f64 * 0.754_877_666_25).fract();
+            [lo + (hi - lo) * u, lo + (hi - lo) * v]
+        })
+        .collect()
+}
+
+/// The `r`-th batch of `b` states from `pool`, its seeds (from seed stream `stream`, request
+/// `id`) written into `seeds`: the same for the in-process and the IPC timings.
+pub fn prior_request<'p>(
+    pool: &'p [[f64; 2]],
+    b: usize,
+    r: usize,
+    stream: u64,
+    id: u64,
+    seeds: &mut [u64],
+) -> &'p [[f64; 2]] {
+    for (j, s) in seeds.iter_mut().enumerate() {
+        *s = crate::prior_model::derive_seed(stream, id, j as u64);
+    }
+    let k = (r * b) % (pool.len() - b);
+    &pool[k..k + b]
+}
+
+/// `prior bench`'s in-process batched timing, and `mdn_priors.bench`'s reference in the same
+/// process: `reps` calls of [`PriorModel::sample_batch`] on the requests of `b` states of seed
+/// stream 2 (round `round`) from `pool`, in samples per second (`seeds` holds `b` seeds;
+/// `slow`: [`slowdown`]).
+pub fn time_inprocess_batched(
+    model: &crate::prior_model::PriorModel,
+    pool: &[[f64; 2]],
+    b: usize,
+    reps: usize,
+    round: usize,
+    seeds: &mut [u64],
+    slow: f64,
+) -> f64 {
+    let t = Instant::now();
+    for r in 0..reps {
+        let states = prior_request(pool, b, r, 2, (round * reps + r) as u64, seeds);
+        std::hint::black_box(model.sample_batch(states, seeds));
+    }
+    stretch(t, slow);
+    (reps * b) as f64 / t.elapsed().as_secs_f64()
+}
+
 /// The median of `v` (NaN when empty).
 pub fn median(v: &[f64]) -> f64 {
     let mut s: Vec<f64> = v.iter().copied().filter(|x| !x.is_nan()).collect();

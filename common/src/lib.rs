@@ -19,6 +19,7 @@ pub mod nn;
 #[cfg(feature = "plot")]
 pub mod plot;
 pub mod prior_model;
+pub mod prior_train;
 pub mod record;
 pub mod replay;
 pub mod safety;

@@ -1,6 +1,7 @@
 //! Shared plotting helpers (plotters, PNG): the bundled font and a mean-with-band line chart.
 
 use anyhow::{anyhow, Result};
+use crate::domain::{Domain, Kind, Point, Pothole};
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -153,6 +154,115 @@ pub fn band_chart(
     Ok(())
 }
 
+/// A chart over a domain's box (raw coordinates) on a bitmap.
+pub type Chart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// The free region's, the walls', a pothole's and its rim's colours on every map.
+pub const FREE: RGBColor = RGBColor(250, 250, 250);
+pub const WALL: RGBColor = RGBColor(150, 150, 150);
+pub const HOLE: RGBColor = RGBColor(240, 170, 160);
+pub const HOLE_EDGE: RGBColor = RGBColor(180, 60, 50);
+
+pub fn circle(x: f64, y: f64, r: f64) -> Vec<(f64, f64)> {
+    (0..=96)
+        .map(|k| {
+            let t = k as f64 / 96.0 * std::f64::consts::TAU;
+            (x + r * t.cos(), y + r * t.sin())
+        })
+        .collect()
+}
+
+/// The whole box of the domain in one colour.
+pub fn fill_box(chart: &mut Chart, domain: &Domain, colour: RGBColor) -> Result<()> {
+    let (lo, hi) = (domain.lo, domain.hi);
+    let rect = Rectangle::new([(lo, lo), (hi, hi)], colour.filled());
+    chart.draw_series(std::iter::once(rect)).map_err(draw_err)?;
+    Ok(())
+}
+
+/// A pothole's rim.
+pub fn draw_rim(chart: &mut Chart, hole: &Pothole, style: ShapeStyle) -> Result<()> {
+    let rim = PathElement::new(circle(hole.x, hole.y, hole.radius), style);
+    chart.draw_series(std::iter::once(rim)).map_err(draw_err)?;
+    Ok(())
+}
+
+/// The domain's free region and obstacles.
+pub fn draw_domain(chart: &mut Chart, domain: &Domain) -> Result<()> {
+    let (lo, hi) = (domain.lo, domain.hi);
+    match domain.kind {
+        Kind::Cross => {
+            fill_box(chart, domain, WALL)?;
+            let (a, b) = (domain.corridor_lo, domain.corridor_hi);
+            chart
+                .draw_series([
+                    Rectangle::new([(lo, a), (hi, b)], FREE.filled()),
+                    Rectangle::new([(a, lo), (b, hi)], FREE.filled()),
+                ])
+                .map_err(draw_err)?;
+        }
+        Kind::Pothole => {
+            fill_box(chart, domain, FREE)?;
+            for h in &domain.potholes {
+                chart
+                    .draw_series(std::iter::once(Polygon::new(
+                        circle(h.x, h.y, h.radius),
+                        HOLE.filled(),
+                    )))
+                    .map_err(draw_err)?;
+                draw_rim(chart, h, HOLE_EDGE.stroke_width(2))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// An RGB picture (`height` rows of `width` pixels, 3 bytes each, top row first) of the
+/// domain's layout, the goal (its radius, green), the path the agent went (blue) and the agent
+/// at the path's last point (red): what a Gymnasium environment's `render()` returns.
+pub fn render_rgb(
+    domain: &Domain,
+    goal: Point,
+    path: &[Point],
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>> {
+    anyhow::ensure!(
+        (8..=4096).contains(&width) && (8..=4096).contains(&height),
+        "a picture of {width} x {height} pixels: give 8 to 4096 pixels along each side"
+    );
+    let mut buf = vec![0u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        root.fill(&WALL).map_err(draw_err)?;
+        let mut chart = ChartBuilder::on(&root)
+            .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
+            .map_err(draw_err)?;
+        draw_domain(&mut chart, domain)?;
+        let goal_disc = Polygon::new(
+            circle(goal[0], goal[1], domain.goal_radius),
+            RGBColor(60, 170, 80).filled(),
+        );
+        chart.draw_series(std::iter::once(goal_disc)).map_err(draw_err)?;
+        let line = PathElement::new(
+            path.iter().map(|p| (p[0], p[1])).collect::<Vec<_>>(),
+            RGBColor(40, 80, 200).stroke_width(2),
+        );
+        chart.draw_series(std::iter::once(line)).map_err(draw_err)?;
+        if let Some(p) = path.last() {
+            let size = (width.min(height) / 60).max(3) as i32;
+            let agent = Circle::new((p[0], p[1]), size, RGBColor(220, 40, 40).filled());
+            chart.draw_series(std::iter::once(agent)).map_err(draw_err)?;
+        }
+        root.present().map_err(draw_err)?;
+    }
+    Ok(buf)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -169,5 +279,33 @@ mod tests {
         let nested = dir.path().join("a/b/fig.PNG");
         png_target(&nested).unwrap();
         assert!(dir.path().join("a/b").is_dir());
+    }
+
+    #[test]
+    fn render_draws_the_layout_the_goal_the_path_and_the_agent() {
+        let d = Domain::cross();
+        let (w, h) = (112u32, 112u32);
+        // The picture's pixel (column, row) at raw point p (row 0 at the top: y = hi).
+        let px = |img: &[u8], p: Point| {
+            let c = ((p[0] - d.lo) / (d.hi - d.lo) * w as f64) as usize;
+            let r = ((d.hi - p[1]) / (d.hi - d.lo) * h as f64) as usize;
+            let i = (r.min(h as usize - 1) * w as usize + c.min(w as usize - 1)) * 3;
+            [img[i], img[i + 1], img[i + 2]]
+        };
+        let path = [[2.0, 28.0], [10.0, 28.0], [20.0, 28.0]];
+        let img = render_rgb(&d, d.task.goal, &path, w, h).unwrap();
+        assert_eq!(img.len(), (w * h * 3) as usize);
+        let rgb = |c: RGBColor| [c.0, c.1, c.2];
+        assert_eq!(px(&img, [5.0, 5.0]), rgb(WALL));
+        assert_eq!(px(&img, [40.0, 28.0]), rgb(FREE));
+        assert_eq!(px(&img, d.task.goal), [60, 170, 80]);
+        assert_eq!(px(&img, [20.0, 28.0]), [220, 40, 40]);
+        assert_eq!(px(&img, [6.0, 28.0]), [40, 80, 200]);
+        let p = Domain::pothole();
+        let img = render_rgb(&p, p.task.goal, &[], w, h).unwrap();
+        assert_eq!(px(&img, [12.0, 12.0]), rgb(HOLE));
+        assert_eq!(px(&img, [5.0, 45.0]), rgb(FREE));
+        let e = render_rgb(&p, p.task.goal, &[], 0, 10).unwrap_err().to_string();
+        assert!(e.contains("0 x 10"), "{e}");
     }
 }

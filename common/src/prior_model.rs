@@ -465,16 +465,55 @@ impl PriorModel {
 
     /// `log p(action | raw_state)` of the (unclipped) mixture.
     pub fn log_density(&self, raw_state: Point, action: [f64; 2]) -> f64 {
-        self.mdn.log_density(
-            &self.input(raw_state),
-            &[action[0] as f32, action[1] as f32],
-        )
+        self.log_density_toward(raw_state, self.goal, action)
+    }
+
+    /// [`PriorModel::log_density`] toward `goal` (a goal-conditioned model; `None`: its domain's
+    /// target goal; ignored by a model without one, see [`PriorModel::input_into`]).
+    pub fn log_density_toward(&self, raw_state: Point, goal: Option<Point>, action: [f64; 2]) -> f64 {
+        let mut x = Vec::with_capacity(self.mdn.input_dim);
+        self.input_into(raw_state, goal, &mut x);
+        self.mdn
+            .log_density(&x, &[action[0] as f32, action[1] as f32])
     }
 
     /// The mixture at a raw state: `(weights, means, covariances)`.
     pub fn mixture(&self, raw_state: Point) -> (Vec<f64>, Vec<Vec<f64>>, Vec<DMatrix<f64>>) {
-        self.mdn.mixture(&self.input(raw_state))
+        self.mixture_toward(raw_state, self.goal)
     }
+
+    /// [`PriorModel::mixture`] toward `goal` (as [`PriorModel::log_density_toward`]).
+    pub fn mixture_toward(
+        &self,
+        raw_state: Point,
+        goal: Option<Point>,
+    ) -> (Vec<f64>, Vec<Vec<f64>>, Vec<DMatrix<f64>>) {
+        let mut x = Vec::with_capacity(self.mdn.input_dim);
+        self.input_into(raw_state, goal, &mut x);
+        self.mdn.mixture(&x)
+    }
+
+    /// The model file's bytes: what [`PriorModel::save`] writes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        crate::files::encode(PRIOR_KIND, PRIOR_VERSION, self)
+    }
+}
+
+/// Refuses a state the agent of `domain` can never be in (outside its free region): the
+/// prior's answer there is an extrapolation, not what it learned. `what` names where the
+/// states came from (`--state`, a states file).
+pub fn check_states_in(domain: &Domain, states: &[Point], what: &str) -> Result<()> {
+    if let Some(s) = states.iter().find(|s| !domain.is_free(**s)) {
+        bail!(
+            "{what}: state ({}, {}) is outside the {} domain's free region (box {}..{}); give a state the agent can be in",
+            s[0],
+            s[1],
+            domain.name(),
+            domain.lo,
+            domain.hi
+        );
+    }
+    Ok(())
 }
 
 /// A short description of how two domains differ (for mismatch errors).
@@ -734,6 +773,28 @@ pub(crate) mod tests {
             assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)));
         }
         assert_ne!(derive_seed(0, 1, 2), derive_seed(0, 2, 1));
+        // The file's bytes are to_bytes'.
+        assert_eq!(std::fs::read(&p).unwrap(), m.to_bytes().unwrap());
+    }
+
+    #[test]
+    fn density_and_mixture_toward_a_goal_are_the_network_at_the_state_and_the_goal() {
+        let cross = Domain::cross();
+        let m = tiny_model_with_input(cross.clone(), 4);
+        let m = m.toward(Some(cross.task.goal), "g.bin").unwrap();
+        let (s, a, left) = ([10.0, 28.0], [0.25, -0.5], cross.arm_end("left"));
+        // None: the model's own goal; another goal: another density.
+        assert_eq!(m.log_density(s, a), m.log_density_toward(s, None, a));
+        assert_ne!(m.log_density(s, a), m.log_density_toward(s, Some(left), a));
+        let x = [cross.scale_state(s), cross.scale_state(left)].concat();
+        assert_eq!(m.mixture_toward(s, Some(left)), m.mdn.mixture(&x));
+        assert_eq!(
+            m.log_density_toward(s, Some(left), a),
+            m.mdn.log_density(&x, &[0.25, -0.5])
+        );
+        // A model without a goal ignores one.
+        let plain = tiny_model(cross.clone());
+        assert_eq!(plain.mixture_toward(s, Some(left)), plain.mixture(s));
     }
 
     #[test]

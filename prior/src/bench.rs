@@ -47,18 +47,6 @@ fn quantile_us(v: &mut [Duration], q: f64) -> f64 {
     common::stats::percentile(v, q).map_or(f64::NAN, |d| d.as_secs_f64() * 1e6)
 }
 
-/// States spread over the domain's box (raw coordinates), deterministic.
-fn states(model: &PriorModel, n: usize) -> Vec<[f64; 2]> {
-    let (lo, hi) = (model.domain.lo, model.domain.hi);
-    (0..n)
-        .map(|i| {
-            let u = (i as f64 * 0.618_033_988_75).fract();
-            let v = (i as f64 * 0.754_877_666_25).fract();
-            [lo + (hi - lo) * u, lo + (hi - lo) * v]
-        })
-        .collect()
-}
-
 pub fn run(args: &BenchArgs) -> Result<()> {
     anyhow::ensure!(
         args.samples > 0 && args.roundtrips > 0 && args.batches > 0 && args.rounds > 0,
@@ -71,7 +59,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     );
     let slow = bench::slowdown()?;
     let model = PriorModel::load(&args.model)?;
-    let pool = states(&model, 4096);
+    let pool = bench::prior_state_pool(&model.domain, 4096);
 
     // In-process: one state per call, as the solo trainer asks.
     for (i, s) in pool.iter().enumerate().take(1000) {
@@ -233,23 +221,6 @@ fn measure_ipc(
     Ok((rt, out))
 }
 
-/// The `r`-th batch of `b` states from `pool`, its seeds (from seed stream `stream`, request
-/// `id`) written into `seeds`: the same for the in-process and the IPC timings.
-fn request<'p>(
-    pool: &'p [[f64; 2]],
-    b: usize,
-    r: usize,
-    stream: u64,
-    id: u64,
-    seeds: &mut [u64],
-) -> &'p [[f64; 2]] {
-    for (j, s) in seeds.iter_mut().enumerate() {
-        *s = derive_seed(stream, id, j as u64);
-    }
-    let k = (r * b) % (pool.len() - b);
-    &pool[k..k + b]
-}
-
 /// For each request size, `rounds` rounds of an in-process batched timing (on the server's
 /// CPU, when `placement` = (client CPU, server CPU) is given), then as many requests over IPC
 /// (from the client's CPU), then the first timing's work once more in-process: the IPC ratio
@@ -283,13 +254,7 @@ fn measure_batched(
             if let Some((_, server_cpu)) = placement {
                 bench::pin_to_cpu(0, server_cpu)?;
             }
-            let t = Instant::now();
-            for r in 0..reps {
-                let states = request(pool, b, r, 2, (round * reps + r) as u64, seeds);
-                std::hint::black_box(model.sample_batch(states, seeds));
-            }
-            bench::stretch(t, slow);
-            Ok((reps * b) as f64 / t.elapsed().as_secs_f64())
+            Ok(bench::time_inprocess_batched(model, pool, b, reps, round, seeds, slow))
         };
         for round in 0..args.rounds {
             let a = inprocess(round, &mut seeds)?;
@@ -298,7 +263,7 @@ fn measure_batched(
             }
             let t = Instant::now();
             for r in 0..reps {
-                let states = request(pool, b, r, 4, (round * reps + r) as u64, &mut seeds);
+                let states = bench::prior_request(pool, b, r, 4, (round * reps + r) as u64, &mut seeds);
                 if client.request(states, &seeds, timeout)?.is_none() {
                     unanswered += 1;
                 }

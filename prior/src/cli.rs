@@ -68,22 +68,7 @@ pub fn default_states(domain: &Domain) -> Vec<Point> {
     }
 }
 
-/// Refuses a state the agent of `domain` can never be in (outside its free region): the
-/// prior's answer there is an extrapolation, not what it learned. `what` names where the
-/// states came from (`--state`, a states file).
-pub fn check_states_in(domain: &Domain, states: &[Point], what: &str) -> Result<()> {
-    if let Some(s) = states.iter().find(|s| !domain.is_free(**s)) {
-        bail!(
-            "{what}: state ({}, {}) is outside the {} domain's free region (box {}..{}); give a state the agent can be in",
-            s[0],
-            s[1],
-            domain.name(),
-            domain.lo,
-            domain.hi
-        );
-    }
-    Ok(())
-}
+pub use common::prior_model::check_states_in;
 
 /// One row of a states CSV (`sx,sy`; other columns ignored).
 #[derive(Deserialize)]

@@ -39,6 +39,8 @@ enum Command {
     Train(cmd::train::TrainArgs),
     /// Sample actions from a trained prior: CSV sx,sy,ax,ay on stdout, N rows per state.
     Sample(cmd::sample::SampleArgs),
+    /// The prior's log-density of state-action pairs: CSV sx,sy,ax,ay,log_prob on stdout.
+    Logprob(cmd::logprob::LogprobArgs),
     /// Measure the prior: sample modes at states, and prior-only (eps = 1) rollouts from the
     /// target task's start against uniform random actions. Last stdout line: JSON.
     Evaluate(cmd::evaluate::EvaluateArgs),
@@ -54,6 +56,7 @@ fn main() -> ExitCode {
         Command::Collect(args) => cmd::collect::run(&args),
         Command::Train(args) => cmd::train::run(&args),
         Command::Sample(args) => cmd::sample::run(&args),
+        Command::Logprob(args) => cmd::logprob::run(&args),
         Command::Evaluate(args) => cmd::evaluate::run(&args),
         Command::Plot(args) => cmd::plot::run(&args),
     })

@@ -10,15 +10,12 @@
 //! dark), the pothole box with its potholes.
 
 use anyhow::{Context, Result};
-use common::domain::{Domain, Kind, Point, Pothole};
-use common::plot::{draw_err as err, register_font};
-use plotters::coord::types::RangedCoordf64;
+use common::domain::{Domain, Point};
+use common::plot::{draw_domain, draw_err as err, draw_rim, fill_box, register_font, Chart, WALL};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
 
-type Chart<'a, 'b> =
-    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 type Area<'b> = DrawingArea<BitMapBackend<'b>, Shift>;
 
 /// Heading colour: hue = angle of the action (east red, north green-yellow, ...).
@@ -26,20 +23,6 @@ pub fn heading_colour(a: [f64; 2]) -> HSLColor {
     let angle = a[1].atan2(a[0]);
     let hue = (angle / std::f64::consts::TAU).rem_euclid(1.0);
     HSLColor(hue, 0.85, 0.42)
-}
-
-const FREE: RGBColor = RGBColor(250, 250, 250);
-const WALL: RGBColor = RGBColor(150, 150, 150);
-const HOLE: RGBColor = RGBColor(240, 170, 160);
-const HOLE_EDGE: RGBColor = RGBColor(180, 60, 50);
-
-fn circle(x: f64, y: f64, r: f64) -> Vec<(f64, f64)> {
-    (0..=96)
-        .map(|k| {
-            let t = k as f64 / 96.0 * std::f64::consts::TAU;
-            (x + r * t.cos(), y + r * t.sin())
-        })
-        .collect()
 }
 
 /// Axes over the domain's box on `area`, without a mesh, with a caption of the given size if
@@ -67,51 +50,6 @@ fn domain_axes<'a, 'b>(
         .draw()
         .map_err(err)?;
     Ok(chart)
-}
-
-/// The whole box of the domain in one colour.
-fn fill_box(chart: &mut Chart, domain: &Domain, colour: RGBColor) -> Result<()> {
-    let (lo, hi) = (domain.lo, domain.hi);
-    let rect = Rectangle::new([(lo, lo), (hi, hi)], colour.filled());
-    chart.draw_series(std::iter::once(rect)).map_err(err)?;
-    Ok(())
-}
-
-/// A pothole's rim.
-fn draw_rim(chart: &mut Chart, hole: &Pothole, style: ShapeStyle) -> Result<()> {
-    let rim = PathElement::new(circle(hole.x, hole.y, hole.radius), style);
-    chart.draw_series(std::iter::once(rim)).map_err(err)?;
-    Ok(())
-}
-
-/// The domain's free region and obstacles.
-fn draw_domain(chart: &mut Chart, domain: &Domain) -> Result<()> {
-    let (lo, hi) = (domain.lo, domain.hi);
-    match domain.kind {
-        Kind::Cross => {
-            fill_box(chart, domain, WALL)?;
-            let (a, b) = (domain.corridor_lo, domain.corridor_hi);
-            chart
-                .draw_series([
-                    Rectangle::new([(lo, a), (hi, b)], FREE.filled()),
-                    Rectangle::new([(a, lo), (b, hi)], FREE.filled()),
-                ])
-                .map_err(err)?;
-        }
-        Kind::Pothole => {
-            fill_box(chart, domain, FREE)?;
-            for h in &domain.potholes {
-                chart
-                    .draw_series(std::iter::once(Polygon::new(
-                        circle(h.x, h.y, h.radius),
-                        HOLE.filled(),
-                    )))
-                    .map_err(err)?;
-                draw_rim(chart, h, HOLE_EDGE.stroke_width(2))?;
-            }
-        }
-    }
-    Ok(())
 }
 
 /// An arrow from `s` along `a` scaled by `len`, with a small head.

@@ -2,6 +2,7 @@
 
 pub mod collect;
 pub mod evaluate;
+pub mod logprob;
 pub mod plot;
 pub mod sample;
 pub mod serve;

@@ -20,81 +20,17 @@ pub struct TrainArgs {
     /// Domain of the data: gives the state scaling and is recorded in the model.
     #[arg(long, value_parser = common::cli::parse_domain)]
     pub domain: Domain,
-    /// Mixture components K (the method: 2 for cross, 4 for pothole).
-    #[arg(long)]
-    pub components: usize,
     /// Output model path; the per-epoch NLLs go to <out>.nll.csv beside it.
     #[arg(long)]
     pub out: PathBuf,
-    /// Maximum number of epochs.
-    #[arg(long, default_value_t = 400)]
-    pub epochs: usize,
-    /// Early stopping: epochs without a better test NLL before stopping.
-    #[arg(long, default_value_t = 20)]
-    pub patience: usize,
-    /// Minibatch size.
-    #[arg(long, default_value_t = 128)]
-    pub batch: usize,
-    /// Adam learning rate.
-    #[arg(long, default_value_t = 1e-3)]
-    pub lr: f64,
-    /// Hidden ReLU layers.
-    #[arg(long, default_value_t = 6)]
-    pub layers: usize,
-    /// Width of each hidden layer.
-    #[arg(long, default_value_t = 64)]
-    pub width: usize,
-    /// Fraction of the pairs held out as the test set.
-    #[arg(long, default_value_t = 0.1)]
-    pub test_fraction: f64,
-    /// Seed of the split, the initialisation and the minibatch order.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Independent trainings (own initialisation and minibatch order, same split); the
-    /// one with the best test NLL is kept. Guards against the mixture's local optima
-    /// (e.g. one component covering both modes of a corridor).
-    #[arg(long, default_value_t = 3)]
-    pub restarts: usize,
-    /// Screen restarts: train each for this many epochs, then continue only the one with
-    /// the best test NLL (0: train every restart to the end).
-    #[arg(long, default_value_t = 10)]
-    pub screen_epochs: usize,
-    /// Learning-rate schedule: multiply the rate by --lr-factor after this many epochs
-    /// without progress of the test NLL (0: constant rate).
-    #[arg(long, default_value_t = 5)]
-    pub lr_patience: usize,
-    /// Factor of each learning-rate reduction.
-    #[arg(long, default_value_t = 0.5)]
-    pub lr_factor: f64,
-    /// Stop (converged) when a reduction would take the rate below this (0: never).
-    #[arg(long, default_value_t = 2e-5)]
-    pub min_lr: f64,
-    /// Progress (for --patience and --lr-patience) = the test NLL beats its best by more
-    /// than this.
-    #[arg(long, default_value_t = 0.01)]
-    pub min_delta: f64,
-    /// Initialisation: the output layer's weights are multiplied by this (1: the fan-in
-    /// initialisation), so the initial mixture barely depends on the state.
-    #[arg(long, default_value_t = 0.1)]
-    pub init_shrink: f64,
-    /// Initialisation: every component's initial standard deviation along each axis (0:
-    /// as drawn, about 1).
-    #[arg(long, default_value_t = 0.3)]
-    pub init_sd: f64,
-    /// Mean warm-up: the first this many epochs train only the means (weights and
-    /// covariances stay at their initial values).
-    #[arg(long, default_value_t = 5)]
-    pub warmup_epochs: usize,
-    /// Train a goal-conditioned prior p(a | s, g) (beyond the method, whose prior is
-    /// task-agnostic): the network's input is the scaled state and the scaled goal, from the
-    /// data's `gx,gy` columns.
-    #[arg(long)]
-    pub goal_conditioned: bool,
+    /// How to train.
+    #[command(flatten)]
+    pub options: common::prior_train::TrainOptions,
 }
 
 pub fn run(args: &TrainArgs) -> Result<()> {
     let out = args.out.clone();
-    let bar = progress_bar(args.epochs as u64, "training");
+    let bar = progress_bar(args.options.epochs as u64, "training");
     let m = train::train(args.clone(), &bar)?;
     let t = &m.train;
     println!(
