@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The tests, on a new machine too (what CI runs, via .ci/run): installs what the tests need
-# besides crates (shellcheck, for the script lint test), then runs the whole workspace's tests.
+# besides crates (shellcheck, for the script lint test), then runs the whole workspace's tests
+# and the Python package's (below).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if ! command -v shellcheck >/dev/null 2>&1; then
@@ -18,3 +19,25 @@ if ! command -v shellcheck >/dev/null 2>&1; then
 fi
 cargo --version
 cargo test --workspace --locked "$@"
+
+# The Python package (python/, docs/python.md): a virtual environment kept under the target
+# folder, the package built by `pip install ./python` (maturin, release, its own target folder
+# kept between runs), then its tests. The tests run the workspace's debug binaries.
+target="${CARGO_TARGET_DIR:-$PWD/target}"
+venv="$target/py-venv"
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+fi
+"$venv/bin/python" -m pip install -q --upgrade pip
+"$venv/bin/python" -m pip install -q numpy gymnasium pytest maturin
+cargo build --workspace --bins --locked
+start=$(date +%s)
+CARGO_TARGET_DIR="$target/python" "$venv/bin/python" -m pip install -q ./python
+echo "test.sh: pip install ./python took $(( $(date +%s) - start )) s"
+rc=0
+MDN_PRIORS_BIN_DIR="$target/debug" "$venv/bin/python" -m pytest -q python/tests || rc=$?
+if [ "$rc" = 5 ]; then
+  echo "test.sh: pytest collected no tests in python/tests: that is a failure, not a pass" >&2
+  exit 1
+fi
+exit "$rc"

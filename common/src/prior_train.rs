@@ -20,7 +20,8 @@ use std::time::Instant;
 
 /// How to train (the flags of `prior train` besides its files, and `train_prior`'s keyword
 /// arguments in Python; the defaults are [`TrainOptions::DEFAULT`]).
-#[derive(clap::Args, Clone, Debug, PartialEq)]
+#[derive(clap::Args, Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrainOptions {
     /// Mixture components K (the method: 2 for cross, 4 for pothole).
     #[arg(long)]
@@ -89,6 +90,12 @@ pub struct TrainOptions {
     /// data's `gx,gy` columns.
     #[arg(long)]
     pub goal_conditioned: bool,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
 }
 
 impl TrainOptions {
