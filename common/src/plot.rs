@@ -1,7 +1,8 @@
-//! Shared plotting helpers (plotters, PNG): the bundled font and a mean-with-band line chart.
+//! Shared plotting helpers (plotters, PNG): the bundled font, a mean-with-band line chart, the
+//! domain drawn as every map's background, and `render_rgb` (a Gymnasium environment's picture).
 
-use anyhow::{anyhow, Result};
 use crate::domain::{Domain, Kind, Point, Pothole};
+use anyhow::{anyhow, Result};
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -247,7 +248,9 @@ pub fn render_rgb(
             circle(goal[0], goal[1], domain.goal_radius),
             RGBColor(60, 170, 80).filled(),
         );
-        chart.draw_series(std::iter::once(goal_disc)).map_err(draw_err)?;
+        chart
+            .draw_series(std::iter::once(goal_disc))
+            .map_err(draw_err)?;
         let line = PathElement::new(
             path.iter().map(|p| (p[0], p[1])).collect::<Vec<_>>(),
             RGBColor(40, 80, 200).stroke_width(2),
@@ -256,7 +259,9 @@ pub fn render_rgb(
         if let Some(p) = path.last() {
             let size = (width.min(height) / 60).max(3) as i32;
             let agent = Circle::new((p[0], p[1]), size, RGBColor(220, 40, 40).filled());
-            chart.draw_series(std::iter::once(agent)).map_err(draw_err)?;
+            chart
+                .draw_series(std::iter::once(agent))
+                .map_err(draw_err)?;
         }
         root.present().map_err(draw_err)?;
     }
@@ -305,7 +310,9 @@ mod tests {
         let img = render_rgb(&p, p.task.goal, &[], w, h).unwrap();
         assert_eq!(px(&img, [12.0, 12.0]), rgb(HOLE));
         assert_eq!(px(&img, [5.0, 45.0]), rgb(FREE));
-        let e = render_rgb(&p, p.task.goal, &[], 0, 10).unwrap_err().to_string();
+        let e = render_rgb(&p, p.task.goal, &[], 0, 10)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("0 x 10"), "{e}");
     }
 }

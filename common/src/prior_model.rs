@@ -470,7 +470,12 @@ impl PriorModel {
 
     /// [`PriorModel::log_density`] toward `goal` (a goal-conditioned model; `None`: its domain's
     /// target goal; ignored by a model without one, see [`PriorModel::input_into`]).
-    pub fn log_density_toward(&self, raw_state: Point, goal: Option<Point>, action: [f64; 2]) -> f64 {
+    pub fn log_density_toward(
+        &self,
+        raw_state: Point,
+        goal: Option<Point>,
+        action: [f64; 2],
+    ) -> f64 {
         let mut x = Vec::with_capacity(self.mdn.input_dim);
         self.input_into(raw_state, goal, &mut x);
         self.mdn

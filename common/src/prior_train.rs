@@ -748,9 +748,15 @@ mod tests {
         }];
         let mut calls = 0;
         let mut train = |o: &TrainOptions| {
-            train_prior(&d, sources.clone(), &domain, o, None, "d", &mut |_, _, _, _, _| {
-                calls += 1
-            })
+            train_prior(
+                &d,
+                sources.clone(),
+                &domain,
+                o,
+                None,
+                "d",
+                &mut |_, _, _, _, _| calls += 1,
+            )
         };
         let mut a = train(&opts).unwrap();
         let mut b = train(&opts).unwrap();
@@ -759,21 +765,41 @@ mod tests {
         assert_eq!(a.model.to_bytes().unwrap(), b.model.to_bytes().unwrap());
         assert_eq!(a.nll_log, b.nll_log);
         assert!(a.restarts_log.is_some());
-        let mut c = train(&TrainOptions { seed: 1, ..opts.clone() }).unwrap();
+        let mut c = train(&TrainOptions {
+            seed: 1,
+            ..opts.clone()
+        })
+        .unwrap();
         c.model.train.wall_s = 0.0;
         assert_ne!(a.model, c.model);
         drop(train);
         assert!(calls >= 3 * 4, "{calls} progress calls");
         // Bad options and data of another domain are refused naming what is wrong.
-        let e = train_prior(&d, vec![], &domain, &TrainOptions::DEFAULT, None, "d", &mut |_, _, _, _, _| {})
-            .err()
-            .unwrap()
-            .to_string();
+        let e = train_prior(
+            &d,
+            vec![],
+            &domain,
+            &TrainOptions::DEFAULT,
+            None,
+            "d",
+            &mut |_, _, _, _, _| {},
+        )
+        .err()
+        .unwrap()
+        .to_string();
         assert!(e.contains("--components"), "{e}");
-        let e = train_prior(&d, vec![], &Domain::pothole(), &opts, None, "arrays", &mut |_, _, _, _, _| {})
-            .err()
-            .unwrap()
-            .to_string();
+        let e = train_prior(
+            &d,
+            vec![],
+            &Domain::pothole(),
+            &opts,
+            None,
+            "arrays",
+            &mut |_, _, _, _, _| {},
+        )
+        .err()
+        .unwrap()
+        .to_string();
         assert!(e.contains("arrays: pair") && e.contains("pothole"), "{e}");
     }
 }

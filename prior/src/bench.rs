@@ -254,7 +254,9 @@ fn measure_batched(
             if let Some((_, server_cpu)) = placement {
                 bench::pin_to_cpu(0, server_cpu)?;
             }
-            Ok(bench::time_inprocess_batched(model, pool, b, reps, round, seeds, slow))
+            Ok(bench::time_inprocess_batched(
+                model, pool, b, reps, round, seeds, slow,
+            ))
         };
         for round in 0..args.rounds {
             let a = inprocess(round, &mut seeds)?;
@@ -263,7 +265,8 @@ fn measure_batched(
             }
             let t = Instant::now();
             for r in 0..reps {
-                let states = bench::prior_request(pool, b, r, 4, (round * reps + r) as u64, &mut seeds);
+                let states =
+                    bench::prior_request(pool, b, r, 4, (round * reps + r) as u64, &mut seeds);
                 if client.request(states, &seeds, timeout)?.is_none() {
                     unanswered += 1;
                 }

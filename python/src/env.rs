@@ -176,9 +176,10 @@ impl Env {
     }
     /// One step (the action is clipped to `[-1, 1]^2`; a NaN or infinite one is refused).
     fn step(&mut self, action: Point) -> PyResult<StepTuple> {
-        let s = self.env.step(finite_action(action)?).map_err(|e| {
-            PyValueError::new_err(e.to_string())
-        })?;
+        let s = self
+            .env
+            .step(finite_action(action)?)
+            .map_err(|e| PyValueError::new_err(e.to_string()))?;
         Ok(step_tuple(&s))
     }
     #[getter]
@@ -209,13 +210,11 @@ impl Env {
         height: u32,
     ) -> PyResult<Bound<'py, PyArray3<u8>>> {
         let path = points(&path, "path")?;
-        let rgb = common::plot::render_rgb(&self.env.domain, self.env.task.goal, path, width, height)
-            .map_err(value_error)?;
-        let a = numpy::ndarray::Array::from_shape_vec(
-            Ix3(height as usize, width as usize, 3),
-            rgb,
-        )
-        .expect("the picture fills the shape");
+        let rgb =
+            common::plot::render_rgb(&self.env.domain, self.env.task.goal, path, width, height)
+                .map_err(value_error)?;
+        let a = numpy::ndarray::Array::from_shape_vec(Ix3(height as usize, width as usize, 3), rgb)
+            .expect("the picture fills the shape");
         Ok(PyArray::from_owned_array(py, a))
     }
 }

@@ -42,7 +42,10 @@ fn train_prior(
         Ok(())
     };
     rows("actions", a.len())?;
-    if let Some(i) = a.iter().position(|a| a.iter().any(|v| !(-1.0..=1.0).contains(v))) {
+    if let Some(i) = a
+        .iter()
+        .position(|a| a.iter().any(|v| !(-1.0..=1.0).contains(v)))
+    {
         return Err(PyValueError::new_err(format!(
             "actions[{i}] = ({}, {}) is outside the action box [-1, 1]^2",
             a[i][0], a[i][1]
@@ -59,7 +62,9 @@ fn train_prior(
                 .enumerate()
                 .map(|(i, &v)| {
                     u32::try_from(v).map_err(|_| {
-                        PyValueError::new_err(format!("tasks[{i}] = {v} is not a task id (0 to 4294967295)"))
+                        PyValueError::new_err(format!(
+                            "tasks[{i}] = {v} is not a task id (0 to 4294967295)"
+                        ))
                     })
                 })
                 .collect::<PyResult<_>>()?
@@ -81,7 +86,15 @@ fn train_prior(
     }];
     let trained = py
         .detach(|| {
-            train(&data, sources, &domain, &options, None, &name, &mut |_, _, _, _, _| {})
+            train(
+                &data,
+                sources,
+                &domain,
+                &options,
+                None,
+                &name,
+                &mut |_, _, _, _, _| {},
+            )
         })
         .map_err(value_error)?;
     Ok(Prior {

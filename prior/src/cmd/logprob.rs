@@ -69,7 +69,8 @@ pub fn run(args: &LogprobArgs) -> Result<()> {
     use std::io::Write;
     let mut out = std::io::BufWriter::new(std::io::stdout().lock());
     let write_err = "writing log-densities to stdout";
-    out.write_all(b"sx,sy,ax,ay,log_prob\n").context(write_err)?;
+    out.write_all(b"sx,sy,ax,ay,log_prob\n")
+        .context(write_err)?;
     for (s, a) in &pairs {
         let lp = m.log_density(*s, *a);
         writeln!(out, "{},{},{},{},{lp}", s[0], s[1], a[0], a[1]).context(write_err)?;
