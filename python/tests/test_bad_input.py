@@ -122,3 +122,23 @@ def test_bad_files_domains_and_options(tmp_path, cross_data):
         mdn_priors.train_prior(s, a, "cross", 2, tasks=np.full(10, -1))
     with raises(ValueError, "seed"):
         mdn_priors.Prior.load(cross_data.parent / "cross.bin").sample([[10.0, 28.0]], seed=-1)
+
+
+def test_prior_logprob_refuses_bad_pairs_with_one_line(bins, cross_prior, tmp_path):
+    import subprocess
+    cases = [
+        ("sx,sy,ax\n10,28,0\n", ["missing column `ay`"]),
+        ("sx,sy,ax,ay\n10,28,0,0\n10,NaN,0,0\n", ["line 3", "`sy`", "finite"]),
+        ("sx,sy,ax,ay\n5,5,0,0\n", ["(5, 5)", "outside"]),
+        ("sx,sy,ax,ay\n", ["no pairs"]),
+    ]
+    for i, (text, needles) in enumerate(cases):
+        p = tmp_path / f"p{i}.csv"
+        p.write_text(text)
+        r = subprocess.run([bins["prior"], "logprob", "--model", str(cross_prior), "--pairs",
+                            str(p)], capture_output=True, text=True)
+        assert r.returncode == 1 and r.stdout == "", text
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1, r.stderr
+        for n in needles:
+            assert n in lines[0], (text, lines[0])
