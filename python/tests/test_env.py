@@ -170,3 +170,12 @@ def test_make_env_reads_a_domain_file(tmp_path):
     env.reset()
     truncs = [env.step([0.0, 0.0])[3] for _ in range(7)]
     assert truncs == [False] * 6 + [True]
+
+
+def test_make_vec_builds_the_vector_env():
+    v = gymnasium.make_vec("mdn_priors/Pothole-v0", num_envs=8,
+                           vectorization_mode="vector_entry_point")
+    assert isinstance(v.unwrapped, mdn_priors.VectorEnv) and v.num_envs == 8
+    obs, _ = v.reset(seed=0)
+    assert obs.shape == (8, 2) and v.observation_space.contains(obs)
+    assert v.action_space.shape == (8, 2)
