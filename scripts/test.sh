@@ -32,8 +32,9 @@ fi
 "$venv/bin/python" -m pip install -q numpy gymnasium pytest maturin
 cargo build --workspace --bins --locked
 start=$(date +%s)
-# (maturin from the venv: no isolated build environment to download each run)
-CARGO_TARGET_DIR="$target/python" "$venv/bin/python" -m pip install -q --no-build-isolation ./python
+# (the venv's maturin, on PATH for its build hook: no isolated build environment each run)
+PATH="$venv/bin:$PATH" CARGO_TARGET_DIR="$target/python" \
+  "$venv/bin/python" -m pip install -q --no-build-isolation ./python
 echo "test.sh: pip install ./python took $(( $(date +%s) - start )) s"
 rc=0
 MDN_PRIORS_BIN_DIR="$target/debug" "$venv/bin/python" -m pytest -q python/tests || rc=$?
