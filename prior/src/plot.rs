@@ -11,7 +11,9 @@
 
 use anyhow::{Context, Result};
 use common::domain::{Domain, Point};
-use common::plot::{draw_domain, draw_err as err, draw_rim, fill_box, register_font, Chart, WALL};
+use common::plot::{
+    draw_domain, draw_err as err, draw_rim, fill_box, register_font, tick_text, Chart, WALL,
+};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::path::Path;
@@ -47,6 +49,8 @@ fn domain_axes<'a, 'b>(
         .configure_mesh()
         .disable_mesh()
         .label_style(("sans-serif", 12))
+        .x_label_formatter(&|v| tick_text(*v))
+        .y_label_formatter(&|v| tick_text(*v))
         .draw()
         .map_err(err)?;
     Ok(chart)
@@ -90,8 +94,8 @@ fn arrow_map(
         let mut chart = ChartBuilder::on(&left)
             .caption(title, ("sans-serif", 22))
             .margin(12)
-            .x_label_area_size(36)
-            .y_label_area_size(44)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
             .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
             .map_err(err)?;
         chart
@@ -100,6 +104,8 @@ fn arrow_map(
             .x_desc("x")
             .y_desc("y")
             .label_style(("sans-serif", 14))
+            .x_label_formatter(&|v| tick_text(*v))
+            .y_label_formatter(&|v| tick_text(*v))
             .draw()
             .map_err(err)?;
         draw_domain(&mut chart, domain)?;
@@ -253,8 +259,8 @@ pub fn plot_density(
                 ("sans-serif", 15),
             )
             .margin(8)
-            .x_label_area_size(26)
-            .y_label_area_size(34)
+            .x_label_area_size(32)
+            .y_label_area_size(48)
             .build_cartesian_2d(-1.0..1.0, -1.0..1.0)
             .map_err(err)?;
         chart
@@ -263,6 +269,8 @@ pub fn plot_density(
             .x_desc("ax")
             .y_desc("ay")
             .label_style(("sans-serif", 11))
+            .x_label_formatter(&|v| tick_text(*v))
+            .y_label_formatter(&|v| tick_text(*v))
             .draw()
             .map_err(err)?;
         let rects = (0..n * n).filter(|&idx| counts[idx] > 0).map(|idx| {
