@@ -6,8 +6,10 @@ use pyo3::prelude::*;
 
 mod arrays;
 mod bench;
+mod client;
 mod env;
 mod prior;
+mod run;
 mod train;
 
 #[pymodule]
@@ -16,5 +18,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     prior::register(m)?;
     train::register(m)?;
     bench::register(m)?;
+    client::register(m)?;
+    run::register(m)?;
     Ok(())
 }
