@@ -7,10 +7,11 @@ Importing registers ``mdn_priors/Cross-v0`` and ``mdn_priors/Pothole-v0`` with G
 import gymnasium
 
 from ._native import Domain
+from .client import PriorClient
 from .envs import NavEnv, VectorEnv, make_env
 from .prior import Prior, train_prior
 
-__all__ = ["Domain", "NavEnv", "VectorEnv", "make_env", "Prior", "train_prior"]
+__all__ = ["Domain", "NavEnv", "VectorEnv", "make_env", "Prior", "PriorClient", "train_prior"]
 
 
 def register_envs():

@@ -15,6 +15,7 @@ import argparse
 import json
 import statistics
 import sys
+import tempfile
 import time
 
 import gymnasium
@@ -95,6 +96,8 @@ def main(argv=None):
     ap.add_argument("--domain", default="pothole", choices=["cross", "pothole"])
     ap.add_argument("--prior", help="a trained prior file (default: see above)")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds per figure")
+    ap.add_argument("--prior-bin", help="the `prior` binary: also time PriorClient's round trip "
+                    "beside the Rust client's on a `prior serve` it starts (mdn_priors.client_bench)")
     ap.add_argument("--budget", type=float, default=0.3,
                     help="seconds of each timing (one round of one side)")
     a = ap.parse_args(argv)
@@ -121,6 +124,11 @@ def main(argv=None):
     out["sample_over_rust_at_1024"] = py["1024"] / rust["1024"]
     out["sample_over_rust_goal"] = 0.8
     out["sample_over_rust_meets_goal"] = out["sample_over_rust_at_1024"] >= 0.8
+    if a.prior_bin:
+        from . import client_bench
+        with tempfile.TemporaryDirectory() as d:
+            path = a.prior or prior.save(f"{d}/bench.bin") or f"{d}/bench.bin"
+            out.update(client_bench.figures(a.prior_bin, path, prior.domain, rounds=a.rounds))
     print(json.dumps(out), flush=True)
     return 0
 

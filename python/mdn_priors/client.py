@@ -58,6 +58,12 @@ class PriorClient:
         return self._c.timeout_s
 
     @property
+    def goal_conditioned(self) -> bool:
+        """Whether the served model is goal-conditioned (then ``goals=None`` asks toward the
+        domain's target goal, as :meth:`Prior.sample` does)."""
+        return self._c.goal_conditioned
+
+    @property
     def version(self) -> int:
         """The served model's version (``PriorModel::version``) of the last answer."""
         return self._c.version

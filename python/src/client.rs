@@ -68,6 +68,9 @@ pub struct PriorClient {
     fleet: String,
     domain: LibDomain,
     timeout: Duration,
+    /// Whether the served model is goal-conditioned (learned by the first answer): then a
+    /// call without goals asks toward the domain's target goal, as `Prior.sample` does.
+    goal_conditioned: bool,
 }
 
 impl PriorClient {
@@ -82,10 +85,11 @@ impl PriorClient {
         let timeout = self.timeout;
         let conn = OnThisThread(&mut self.conn);
         let answers = &mut out;
+        let target = self.goal_conditioned.then_some(self.domain.task.goal);
         let result = py.detach(move || {
             let conn = conn;
             match goals {
-                None => ask(conn.0, states, seeds, None, timeout, answers),
+                None => ask(conn.0, states, seeds, target, timeout, answers),
                 // One request per run of equal goals (a request carries one goal).
                 Some(g) => {
                     let mut start = 0;
@@ -153,9 +157,20 @@ impl PriorClient {
             fleet: fleet.to_string(),
             domain,
             timeout: Duration::from_secs_f64(connect_timeout_s),
+            goal_conditioned: false,
         };
         let start = [me.domain.task.start];
-        me.sample_rows(py, &start, &[0], None)?;
+        if let Err(first) = me.sample_rows(py, &start, &[0], None) {
+            // A goal-conditioned model refuses a request without a goal (the library's check):
+            // asked toward the target goal it answers, and is one.
+            if !first.is_instance_of::<PyRuntimeError>(py) {
+                return Err(first);
+            }
+            me.goal_conditioned = true;
+            if me.sample_rows(py, &start, &[0], None).is_err() {
+                return Err(first);
+            }
+        }
         me.timeout = Duration::from_secs_f64(timeout_s);
         Ok(me)
     }
@@ -175,6 +190,12 @@ impl PriorClient {
         }
         let goals = match &goals {
             None => None,
+            Some(_) if !self.goal_conditioned => {
+                return Err(PyValueError::new_err(format!(
+                    "goals given, but fleet {}'s prior is task-agnostic (trained without goal_conditioned): call it without goals",
+                    self.fleet
+                )))
+            }
             Some(g) => {
                 let g = states_in(g, "goals", &self.domain)?.to_vec();
                 if g.len() != rows.len() {
@@ -211,6 +232,11 @@ impl PriorClient {
         Domain {
             inner: self.domain.clone(),
         }
+    }
+
+    #[getter]
+    fn goal_conditioned(&self) -> bool {
+        self.goal_conditioned
     }
 
     /// `PriorModel::version` of the served model's last answer.
