@@ -119,6 +119,8 @@ fn serve(
     let mut served = 0u64;
     let mut inputs: Vec<f32> = Vec::with_capacity(4 * ipc::MAX_PRIOR_BATCH);
     let mut seeds: Vec<u64> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
+    // Where each held request's actions start in the batch.
+    let mut starts: Vec<usize> = Vec::new();
     let mut loading: Option<Loading> = None;
     // This server's promise to the actors: it polls its request port until then before it
     // sleeps, so a request sent well before needs no wake-up notification.
@@ -194,7 +196,9 @@ fn serve(
             // One batched pass over every state of every held request.
             inputs.clear();
             seeds.clear();
+            starts.clear();
             for r in server.requests() {
+                starts.push(seeds.len());
                 let n = r.count as usize;
                 let goal = (r.has_goal != 0).then_some(r.goal);
                 for s in &r.states[..n] {
@@ -203,14 +207,15 @@ fn serve(
                 seeds.extend_from_slice(&r.seeds[..n]);
             }
             let actions = model.sample_inputs(&inputs, &seeds);
-            let mut offset = 0;
             polls_until_ns = ipc::monotonic_ns() + ipc::DEFAULT_SPIN.as_nanos() as u64;
-            server.respond_all(&node, polls_until_ns, |_, req, out| {
-                for (slot, a) in out.iter_mut().zip(&actions[offset..]) {
+            // By the request's index, not a running offset: respond_all skips the requests
+            // whose client has gone (a timed-out request), and a running offset then gave the
+            // next request the gone one's actions (python/tests/test_client.py, a stopped prior).
+            server.respond_all(&node, polls_until_ns, |i, _, out| {
+                for (slot, a) in out.iter_mut().zip(&actions[starts[i]..]) {
                     // exact: a clipped f32 sample (see PriorResponse::actions)
                     *slot = [a[0] as f32, a[1] as f32];
                 }
-                offset += req.count as usize;
             })?;
             served += seeds.len() as u64;
             continue;

@@ -17,9 +17,10 @@ use pyo3::exceptions::{PyRuntimeError, PyTimeoutError, PyValueError};
 use pyo3::prelude::*;
 use std::time::{Duration, Instant};
 
-/// The library client and its node. iceoryx2's `ipc` ports are not `Send`: the object is
-/// `unsendable` (used from the thread that made it), and [`OnThisThread`] only lets the GIL go
-/// while this thread waits.
+/// The library client and its node. iceoryx2's `ipc` ports are not `Send`: they are used on
+/// the thread that made them only ([`PriorClient::owned`] refuses every other thread with a
+/// Python exception, and a drop elsewhere leaks them), and [`OnThisThread`] only lets the GIL
+/// go while this thread waits.
 struct Connection {
     client: ipc::PriorClient,
     _node: Node<Ipc>,
@@ -62,9 +63,10 @@ fn ask(
     Ok(())
 }
 
-#[pyclass(module = "mdn_priors._native", unsendable)]
+#[pyclass(module = "mdn_priors._native")]
 pub struct PriorClient {
-    conn: Connection,
+    conn: std::mem::ManuallyDrop<Connection>,
+    owner: std::thread::ThreadId,
     fleet: String,
     domain: LibDomain,
     timeout: Duration,
@@ -73,7 +75,33 @@ pub struct PriorClient {
     goal_conditioned: bool,
 }
 
+// SAFETY: the ports are touched on the owner thread only: every method checks it first
+// (`owned`), and `Drop` leaks them on any other thread; PyO3's borrow checking keeps the
+// accesses of that one thread exclusive.
+unsafe impl Send for PriorClient {}
+unsafe impl Sync for PriorClient {}
+
+impl Drop for PriorClient {
+    fn drop(&mut self) {
+        if std::thread::current().id() == self.owner {
+            // SAFETY: dropped once, here.
+            unsafe { std::mem::ManuallyDrop::drop(&mut self.conn) }
+        }
+    }
+}
+
 impl PriorClient {
+    /// Refuses a call from another thread than the one that made the client.
+    fn owned(&self) -> PyResult<()> {
+        if std::thread::current().id() == self.owner {
+            return Ok(());
+        }
+        Err(PyRuntimeError::new_err(format!(
+            "this PriorClient of fleet {} was made on another thread: iceoryx2's ports stay on their thread; make one client per thread",
+            self.fleet
+        )))
+    }
+
     fn sample_rows(
         &mut self,
         py: Python<'_>,
@@ -83,7 +111,7 @@ impl PriorClient {
     ) -> PyResult<Vec<f64>> {
         let mut out = Vec::with_capacity(2 * states.len());
         let timeout = self.timeout;
-        let conn = OnThisThread(&mut self.conn);
+        let conn = OnThisThread(&mut *self.conn);
         let answers = &mut out;
         let target = self.goal_conditioned.then_some(self.domain.task.goal);
         let result = py.detach(move || {
@@ -153,7 +181,8 @@ impl PriorClient {
         })()
         .map_err(value_error)?;
         let mut me = PriorClient {
-            conn,
+            conn: std::mem::ManuallyDrop::new(conn),
+            owner: std::thread::current().id(),
             fleet: fleet.to_string(),
             domain,
             timeout: Duration::from_secs_f64(connect_timeout_s),
@@ -184,6 +213,7 @@ impl PriorClient {
         seed: Option<u64>,
         goals: Option<PyReadonlyArray2<'py, f64>>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        self.owned()?;
         let rows = states_in(&states, "states", &self.domain)?.to_vec();
         if rows.is_empty() {
             return Ok(array(py, Ix2(0, 2), Vec::new()));
@@ -241,8 +271,9 @@ impl PriorClient {
 
     /// `PriorModel::version` of the served model's last answer.
     #[getter]
-    fn version(&self) -> u64 {
-        self.conn.client.answered_version()
+    fn version(&self) -> PyResult<u64> {
+        self.owned()?;
+        Ok(self.conn.client.answered_version())
     }
 
     fn __repr__(&self) -> String {

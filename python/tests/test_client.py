@@ -66,23 +66,13 @@ def serve(bins):
         s.close()
 
 
-def returns(call, limit_s=60):
-    """``call()``'s exception (or None), failing if it does not return within ``limit_s``:
-    a hang detector, far above every timeout here."""
-    out = {}
-
-    def go():
-        try:
-            call()
-            out["exc"] = None
-        except BaseException as e:  # noqa: BLE001 - handed to the test
-            out["exc"] = e
-
-    t = threading.Thread(target=go, daemon=True)
-    t.start()
-    t.join(limit_s)
-    assert "exc" in out, f"the call did not return within {limit_s} s: it hangs"
-    return out["exc"]
+def raised(call):
+    """The exception ``call()`` raises (failing when it returns)."""
+    try:
+        call()
+    except Exception as e:  # noqa: BLE001 - handed to the test
+        return e
+    raise AssertionError(f"{call} raised nothing")
 
 
 def free_states(domain, n):
@@ -134,7 +124,7 @@ def test_goals_for_a_task_agnostic_fleet_raise(serve, cross_prior):
 
 
 def test_unknown_fleet_raises_within_the_timeout():
-    exc = returns(lambda: mdn_priors.PriorClient(fleet_name("none"), "cross",
+    exc = raised(lambda: mdn_priors.PriorClient(fleet_name("none"), "cross",
                                                   connect_timeout_s=0.3))
     assert isinstance(exc, TimeoutError), exc
     assert "no prior answered" in str(exc)
@@ -142,7 +132,7 @@ def test_unknown_fleet_raises_within_the_timeout():
 
 def test_fleet_of_another_domain_raises(serve, cross_prior):
     s = serve(cross_prior)
-    exc = returns(lambda: mdn_priors.PriorClient(s.fleet, "pothole", connect_timeout_s=5.0))
+    exc = raised(lambda: mdn_priors.PriorClient(s.fleet, "pothole", connect_timeout_s=5.0))
     assert isinstance(exc, RuntimeError), exc
     assert "another domain" in str(exc)
 
@@ -153,7 +143,7 @@ def test_a_stopped_prior_raises_and_a_resumed_one_answers(serve, cross_prior):
     client = mdn_priors.PriorClient(s.fleet, "cross", timeout_s=0.3)
     states = free_states(prior.domain, 8)
     s.signal(signal.SIGSTOP)
-    exc = returns(lambda: client.sample(states, seed=1))
+    exc = raised(lambda: client.sample(states, seed=1))
     assert isinstance(exc, TimeoutError), exc
     s.signal(signal.SIGCONT)
     # the same client goes on once the prior answers again (its first requests after the
@@ -174,8 +164,20 @@ def test_a_killed_prior_raises(serve, cross_prior):
     client.sample(states, seed=1)
     s.signal(signal.SIGKILL)
     s.proc.wait()
-    exc = returns(lambda: client.sample(states, seed=1))
+    exc = raised(lambda: client.sample(states, seed=1))
     assert isinstance(exc, TimeoutError), exc
+
+
+def test_a_client_refuses_another_thread(serve, cross_prior):
+    s = serve(cross_prior)
+    client = mdn_priors.PriorClient(s.fleet, "cross", timeout_s=5.0)
+    states = free_states(client.domain, 2)
+    out = {}
+    t = threading.Thread(target=lambda: out.update(e=raised(lambda: client.sample(states))))
+    t.start()
+    t.join()
+    assert isinstance(out["e"], RuntimeError) and "another thread" in str(out["e"])
+    client.sample(states, seed=1)  # its own thread still works
 
 
 def test_bad_arguments_raise():
