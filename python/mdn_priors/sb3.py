@@ -260,6 +260,10 @@ class EpisodesCsv(BaseCallback):
                 e["wall_s"] = time.perf_counter() - self._t0
                 self.episodes.append(e)
                 self._open[i] = self._blank()
+                if self.verbose and len(self.episodes) % 20 == 0:
+                    last = self.episodes[-20:]
+                    print(f"episode {len(self.episodes)}: eps {e['eps']:.3f}, goal in "
+                          f"{sum(x['reached_goal'] for x in last)}/20 of the last 20", flush=True)
         return True
 
     def _on_training_end(self) -> None:
@@ -340,7 +344,7 @@ def run(out: str | Path, method: str, seed: int, episodes: int = 200, domain: st
                                     prior_states=scale.states, device="cpu", **kwargs)
     init_like_the_method(model)
     log = EpisodesCsv(out, env_domain, method, seed, arm=method, measure=prior,
-                      prior_states=scale.states)
+                      prior_states=scale.states, verbose=1)
     model.learn(total_timesteps=episodes * env_domain.max_steps,
                 callback=CallbackList([log, StopTrainingOnMaxEpisodes(episodes)]))
     return log.summary
