@@ -58,7 +58,11 @@ fn tiny_experiment_produces_every_output() {
     assert!(stdout.contains("[plan] ETA about"), "{stdout}");
     let headline = support::ok(&support::run(
         "learner",
-        ["report", "--headline", support::s(&out.join("summary.json"))],
+        [
+            "report",
+            "--headline",
+            support::s(&out.join("summary.json")),
+        ],
     ));
     assert!(headline.contains("jumpstart"), "{headline}");
     let at = stdout.find(&headline).expect("the headline table");

@@ -45,7 +45,11 @@ fn previous_results(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     std::fs::create_dir_all(dir.join("runs/exp-cross-cap-s1")).unwrap();
     std::fs::write(dir.join("summary.md"), "# an earlier summary\n").unwrap();
     std::fs::write(dir.join("summary.json"), "{\"cross\": {}}\n").unwrap();
-    std::fs::write(dir.join("runs/exp-cross-cap-s1/episodes.csv"), "actor,episode\n").unwrap();
+    std::fs::write(
+        dir.join("runs/exp-cross-cap-s1/episodes.csv"),
+        "actor,episode\n",
+    )
+    .unwrap();
     snapshot(dir)
 }
 
@@ -78,7 +82,12 @@ fn processes_mentioning(needle: &str) -> Vec<String> {
     std::fs::read_dir("/proc")
         .unwrap()
         .flatten()
-        .filter(|e| e.file_name().to_string_lossy().bytes().all(|b| b.is_ascii_digit()))
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .bytes()
+                .all(|b| b.is_ascii_digit())
+        })
         .filter(|e| e.file_name().to_string_lossy() != me)
         .filter_map(|e| {
             let cmd = std::fs::read(e.path().join("cmdline")).ok()?;
@@ -111,7 +120,10 @@ fn signal(child: &Child, sig: &str) {
 /// The child's exit code and stderr, once it ended (bounded: it must end by itself).
 fn finish(child: Child) -> (Option<i32>, String) {
     let out: Output = child.wait_with_output().unwrap();
-    (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 /// After an interrupt: the exit code of the signal, one line on stderr that starts with `what`
@@ -126,9 +138,16 @@ fn assert_clean_interrupt(
     needle: &str,
 ) {
     let want = if sig == "INT" { 130 } else { 143 };
-    assert_eq!(code, Some(want), "exit code after SIG{sig}; stderr:\n{stderr}");
+    assert_eq!(
+        code,
+        Some(want),
+        "exit code after SIG{sig}; stderr:\n{stderr}"
+    );
     let line = format!("{what}: interrupted (SIG{sig})");
-    let lines: Vec<&str> = stderr.lines().filter(|l| l.contains("interrupted")).collect();
+    let lines: Vec<&str> = stderr
+        .lines()
+        .filter(|l| l.contains("interrupted"))
+        .collect();
     assert_eq!(lines.len(), 1, "one line about the interrupt:\n{stderr}");
     assert!(
         lines[0].starts_with(&line) && lines[0].contains(partial),
@@ -183,7 +202,10 @@ fn experiment_checks_every_argument_before_any_work() {
             stderr.starts_with("experiment.sh: ") && stderr.contains(flag),
             "{args:?}: names {flag}:\n{stderr}"
         );
-        assert!(!out.exists(), "{args:?}: nothing is made before the refusal");
+        assert!(
+            !out.exists(),
+            "{args:?}: nothing is made before the refusal"
+        );
     }
 }
 
@@ -225,7 +247,10 @@ fn experiment_refuses_to_replace_results_without_force() {
             && stderr.lines().count() == 1,
         "{stderr}"
     );
-    assert_eq!(std::fs::read(out.join("priors/cross.bin")).unwrap(), b"an earlier prior");
+    assert_eq!(
+        std::fs::read(out.join("priors/cross.bin")).unwrap(),
+        b"an earlier prior"
+    );
     assert!(!out.join("solo").exists());
 }
 
@@ -241,7 +266,16 @@ fn failed_experiment_leaves_the_previous_results_byte_identical() {
     std::fs::write(out.join("priors/cross.csv"), b"task,sx,sy,ax,ay\n").unwrap();
     let tag = format!("f{}", std::process::id());
     let run = script("experiment.sh")
-        .args(["--domains", "cross", "--arms", "cap", "--seeds", "1", "--episodes", "4"])
+        .args([
+            "--domains",
+            "cross",
+            "--arms",
+            "cap",
+            "--seeds",
+            "1",
+            "--episodes",
+            "4",
+        ])
         .args(["--tag", &tag, "--force", "--priors"])
         .arg(out.join("priors"))
         .arg("--out")
@@ -297,7 +331,10 @@ fn two_experiments_at_once_give_a_lone_runs_numbers() {
         v
     };
     let lone = summary("lone");
-    assert!(lone["cross"]["cap"]["jumpstart"]["mean"].is_number(), "{lone}");
+    assert!(
+        lone["cross"]["cap"]["jumpstart"]["mean"].is_number(),
+        "{lone}"
+    );
     assert_eq!(summary("a"), lone);
     assert_eq!(summary("b"), lone);
     assert!(ipc_files(&format!("mdnp_{tag}-")).is_empty());
@@ -313,7 +350,9 @@ fn interrupted_experiment_stops_everything_and_keeps_the_previous_results() {
     let tag = format!("i{}", std::process::id());
     let child = script("experiment.sh")
         .args(["--domains", "cross", "--seeds", "2", "--episodes", "2000"])
-        .args(["--pairs", "600", "--epochs", "2", "--tag", &tag, "--force", "--out"])
+        .args([
+            "--pairs", "600", "--epochs", "2", "--tag", &tag, "--force", "--out",
+        ])
         .arg(&out)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -328,18 +367,28 @@ fn interrupted_experiment_stops_everything_and_keeps_the_previous_results() {
     };
     let runs_started = || {
         partial().is_some_and(|p| {
-            std::fs::read_dir(p.join("results/runs")).is_ok_and(|d| {
-                d.flatten().any(|e| e.path().join("episodes.csv").is_file())
-            })
+            std::fs::read_dir(p.join("results/runs"))
+                .is_ok_and(|d| d.flatten().any(|e| e.path().join("episodes.csv").is_file()))
         })
     };
     wait_until(180, "a run's episodes.csv", runs_started);
     let needle = format!("mdnp_{tag}-");
-    assert!(!ipc_files(&needle).is_empty(), "the running fleets' files are seen");
+    assert!(
+        !ipc_files(&needle).is_empty(),
+        "the running fleets' files are seen"
+    );
     signal(&child, "INT");
     let (code, stderr) = finish(child);
     let partial = partial().expect("the partial folder stays");
-    assert_clean_interrupt(code, &stderr, "INT", "experiment.sh", s(&partial), dir.path(), &needle);
+    assert_clean_interrupt(
+        code,
+        &stderr,
+        "INT",
+        "experiment.sh",
+        s(&partial),
+        dir.path(),
+        &needle,
+    );
     assert!(stderr.contains("is as it was"), "{stderr}");
     assert_eq!(snapshot(&out.join("lockstep")), before);
 }
@@ -370,9 +419,20 @@ fn interrupted_fleet_wait_takes_the_fleet_down() {
     let (code, stderr) = finish(child);
     let needle = format!("mdnp_{}.", fleet.name);
     let folder = s(&fleet.dir()).to_string();
-    assert_clean_interrupt(code, &stderr, "TERM", "fleet.sh", &folder, dir.path(), &needle);
+    assert_clean_interrupt(
+        code,
+        &stderr,
+        "TERM",
+        "fleet.sh",
+        &folder,
+        dir.path(),
+        &needle,
+    );
     for pid in pids {
-        assert!(!Path::new(&format!("/proc/{}", pid.trim())).exists(), "{pid} alive");
+        assert!(
+            !Path::new(&format!("/proc/{}", pid.trim())).exists(),
+            "{pid} alive"
+        );
     }
 }
 
@@ -402,16 +462,30 @@ fn interrupted_fleet_up_stops_what_it_started() {
     let learner_pid = runs.join(&name).join("learner.pid");
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
     while !(catches_term(child.id()) && learner_pid.metadata().is_ok_and(|m| m.len() > 0)) {
-        assert!(std::time::Instant::now() < deadline, "fleet.sh up never started its learner");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "fleet.sh up never started its learner"
+        );
         std::thread::yield_now();
     }
     signal(&child, "TERM");
     let (code, stderr) = finish(child);
     let needle = format!("mdnp_{name}.");
     let folder = s(&runs.join(&name)).to_string();
-    assert_clean_interrupt(code, &stderr, "TERM", "fleet.sh", &folder, dir.path(), &needle);
+    assert_clean_interrupt(
+        code,
+        &stderr,
+        "TERM",
+        "fleet.sh",
+        &folder,
+        dir.path(),
+        &needle,
+    );
     let pid = std::fs::read_to_string(&learner_pid).unwrap();
-    assert!(!Path::new(&format!("/proc/{}", pid.trim())).exists(), "the learner {pid} is alive");
+    assert!(
+        !Path::new(&format!("/proc/{}", pid.trim())).exists(),
+        "the learner {pid} is alive"
+    );
 }
 
 /// soak.sh, continual.sh and scaling.sh, each interrupted once its first fleet runs.
@@ -439,7 +513,15 @@ fn interrupt_once_a_fleet_runs(
     });
     signal(&child, "TERM");
     let (code, stderr) = finish(child);
-    assert_clean_interrupt(code, &stderr, "TERM", what, &partial(&dir), dir.path(), &needle);
+    assert_clean_interrupt(
+        code,
+        &stderr,
+        "TERM",
+        what,
+        &partial(&dir),
+        dir.path(),
+        &needle,
+    );
 }
 
 #[test]
@@ -460,8 +542,18 @@ fn interrupted_continual_stops_everything() {
         "continual-interrupt",
         "continual.sh",
         &[
-            "--domain", "cross", "--tasks", "2", "--seeds", "1", "--episodes", "5000",
-            "--parallel", "1", "--out", "DIR/continual",
+            "--domain",
+            "cross",
+            "--tasks",
+            "2",
+            "--seeds",
+            "1",
+            "--episodes",
+            "5000",
+            "--parallel",
+            "1",
+            "--out",
+            "DIR/continual",
         ],
         |pid| format!("ct{pid}-"),
         |dir| s(&dir.join("continual")).to_string(),
