@@ -1,7 +1,7 @@
 //! `learner scaling report`: scaling.json, scaling.md and scaling.png.
 
 use anyhow::{bail, Context, Result};
-use common::plot::{draw_err, draw_legend, register_font};
+use common::plot::{draw_err, draw_legend, register_font, OKABE_ITO};
 use common::step_cost::CostKind;
 use plotters::prelude::*;
 use serde_json::Value;
@@ -225,15 +225,6 @@ pub(super) fn bound_name(b: Bound) -> &'static str {
     }
 }
 
-pub(super) const PALETTE: [RGBColor; 6] = [
-    RGBColor(0x1f, 0x77, 0xb4),
-    RGBColor(0xd6, 0x27, 0x28),
-    RGBColor(0x2c, 0xa0, 0x2c),
-    RGBColor(0xff, 0x7f, 0x0e),
-    RGBColor(0x94, 0x67, 0xbd),
-    RGBColor(0x8c, 0x56, 0x4b),
-];
-
 /// steps/s against actors (log-log), training off and on side by side; one colour per step
 /// cost (one environment copy per actor): measured points joined by lines, the model dashed.
 pub(super) fn plot(
@@ -260,7 +251,7 @@ pub(super) fn plot(
         .collect();
     let mut colour_of: BTreeMap<(CostKind, u64), RGBColor> = BTreeMap::new();
     for c in &all_curves {
-        let next = PALETTE[colour_of.len() % PALETTE.len()];
+        let next = OKABE_ITO[colour_of.len() % OKABE_ITO.len()];
         colour_of.entry((c.kind, c.cost_us)).or_insert(next);
     }
     for (panel, training) in panels.iter().zip([false, true]) {
