@@ -27,6 +27,11 @@ fn header_mismatch_is_named() {
     );
 }
 
+/// Held by the tests that read the process-wide drop counters or set the instance: they run
+/// on parallel threads of one process, and one's drop must not land between another's two
+/// readings.
+static PROCESS_GLOBALS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 type RawPublisher = iceoryx2::port::publisher::Publisher<Ipc, Experience, ()>;
 
 /// A raw iceoryx2 publisher on the experience service (its samples are readable only while it
@@ -52,6 +57,7 @@ fn send_raw_experience(raw: &RawPublisher, header: MsgHeader, actor: u32) {
 
 #[test]
 fn received_message_with_other_schema_is_dropped_and_counted() {
+    let _globals = PROCESS_GLOBALS.lock().unwrap_or_else(|e| e.into_inner());
     let fleet = TestFleet::new("schema");
     let (node, mut sub) = learner_subscriber(&fleet, 2);
     let before = dropped_messages();
@@ -95,6 +101,7 @@ fn received_message_with_other_schema_is_dropped_and_counted() {
 
 #[test]
 fn a_message_of_another_fleet_instance_is_dropped_and_counted() {
+    let _globals = PROCESS_GLOBALS.lock().unwrap_or_else(|e| e.into_inner());
     let fleet = TestFleet::new("instance");
     // (The instance is this process's: every other test here sends and receives with it too.)
     set_instance(0x1111_2222_3333_4444);

@@ -100,7 +100,7 @@ pub(crate) fn adopt_instance(fleet: &str) -> Result<()> {
             None => 0,
         },
     };
-    set_instance(id);
+    adopt_instance_if_unset(id);
     Ok(())
 }
 

@@ -23,9 +23,17 @@ pub fn instance() -> u64 {
     INSTANCE.load(std::sync::atomic::Ordering::Relaxed)
 }
 
-/// Sets this process's fleet instance ([`super::open_node`] and the learner's claim do).
+/// Sets this process's fleet instance (the learner's claim does).
 pub fn set_instance(id: u64) {
     INSTANCE.store(id, std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Sets this process's fleet instance to `id` only if it has none yet ([`super::open_node`]
+/// does): one compare-and-swap, so a node opened on another thread cannot overwrite an
+/// instance set meanwhile.
+pub fn adopt_instance_if_unset(id: u64) {
+    use std::sync::atomic::Ordering;
+    let _ = INSTANCE.compare_exchange(0, id, Ordering::Relaxed, Ordering::Relaxed);
 }
 
 /// First field of every message: what the sender was built for.
