@@ -18,49 +18,11 @@
 //!   `a * b + c` either, so they round exactly like the portable code. The tests check every
 //!   available [`Kernel`] bitwise against [`Mlp::predict_colwise`].
 
+use crate::cpu::{self, Kernel};
 use crate::nn::{Activation, Mlp};
-use std::sync::OnceLock;
 
 /// Rows per register block: 16 f32 are one AVX-512 register or two AVX2 registers.
 const ROWS: usize = 16;
-
-/// The instruction sets the kernel is compiled for.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Kernel {
-    /// Whatever the build's baseline target allows (SSE2 on x86_64); runs everywhere.
-    Portable,
-    /// x86_64 with AVX2 (runtime-detected).
-    Avx2,
-    /// x86_64 with AVX-512F (runtime-detected).
-    Avx512,
-}
-
-impl Kernel {
-    /// The fastest kernel this CPU supports (detected once).
-    pub fn detected() -> Kernel {
-        static K: OnceLock<Kernel> = OnceLock::new();
-        *K.get_or_init(|| {
-            let all = Kernel::available();
-            *all.last().expect("the portable kernel is always available")
-        })
-    }
-
-    /// Every kernel this CPU can run, slowest first (the portable one always).
-    pub fn available() -> Vec<Kernel> {
-        #[allow(unused_mut)]
-        let mut v = vec![Kernel::Portable];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx2") {
-                v.push(Kernel::Avx2);
-            }
-            if std::is_x86_feature_detected!("avx512f") {
-                v.push(Kernel::Avx512);
-            }
-        }
-        v
-    }
-}
 
 /// Zero-padded copies of a layer whose output count is not a multiple of [`ROWS`]: the SIMD
 /// kernels see whole 16-row blocks only (the padding rows compute zeros and are dropped).
@@ -385,7 +347,7 @@ pub struct Workspace {
 /// The network's output for `n` inputs (`x` column-major `(in, n)`), bitwise equal to
 /// [`Mlp::predict_colwise`] per column; the result lives in `ws` (column-major `(out, n)`).
 pub fn forward<'w>(mlp: &Mlp<f32>, x: &[f32], n: usize, ws: &'w mut Workspace) -> &'w [f32] {
-    forward_with(Kernel::detected(), mlp, x, n, ws)
+    forward_with(cpu::detected(), mlp, x, n, ws)
 }
 
 /// [`forward`] with a chosen kernel (tests run every available one).
@@ -440,11 +402,11 @@ mod tests {
     #[test]
     fn every_kernel_equals_predict_colwise_bitwise() {
         let mut rng = StdRng::seed_from_u64(11);
-        let kernels = Kernel::available();
+        let kernels = cpu::available();
         assert_eq!(kernels[0], Kernel::Portable);
         eprintln!(
             "kernels on this CPU: {kernels:?}, detected {:?}",
-            Kernel::detected()
+            cpu::detected()
         );
         for sizes in [
             vec![2, 64, 64, 64, 64, 64, 64, 12],
@@ -464,7 +426,7 @@ mod tests {
                 x[(0, 3)] = 0.0;
                 x[(0, 4)] = -0.0;
                 let reference = mlp.predict_colwise(&x);
-                for &k in &kernels {
+                for &k in kernels {
                     for n in [1usize, 3, 4, 5, 8, 9, 16, 37] {
                         let mut ws = Workspace::default();
                         let xs = x.columns(0, n).into_owned();
@@ -481,20 +443,6 @@ mod tests {
                     assert_eq!(bits(one), bits(reference.column(29).as_slice()));
                 }
             }
-        }
-    }
-
-    #[test]
-    fn the_detected_kernel_is_available_and_the_fallback_is_portable() {
-        let k = Kernel::detected();
-        assert!(Kernel::available().contains(&k));
-        #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx512f") {
-            assert_eq!(k, Kernel::Avx512);
-        } else if std::is_x86_feature_detected!("avx2") {
-            assert_eq!(k, Kernel::Avx2);
-        } else {
-            assert_eq!(k, Kernel::Portable);
         }
     }
 }

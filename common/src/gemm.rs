@@ -16,56 +16,8 @@
 //! a training run gives the same numbers on any x86_64 machine. Rows that do not fill a
 //! register are loaded and stored under a mask.
 
-pub use crate::colwise::Kernel;
+pub use crate::cpu::{available, detected, Kernel};
 use std::cell::Cell;
-use std::sync::OnceLock;
-
-/// The kernels this module can run on this CPU, slowest first (AVX2 needs FMA too).
-pub fn available() -> &'static [Kernel] {
-    static K: OnceLock<Vec<Kernel>> = OnceLock::new();
-    K.get_or_init(available_uncached)
-}
-
-fn available_uncached() -> Vec<Kernel> {
-    Kernel::available()
-        .into_iter()
-        .filter(|k| match k {
-            Kernel::Portable => true,
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => std::is_x86_feature_detected!("fma"),
-            _ => true,
-        })
-        .collect()
-}
-
-/// The fastest available kernel (detected once), or the one `MDNP_GEMM_KERNEL` names
-/// (`portable`, `avx2`, `avx512`; for benchmarks) when this CPU has it.
-pub fn detected() -> Kernel {
-    static K: OnceLock<Kernel> = OnceLock::new();
-    *K.get_or_init(|| {
-        let best = *available().last().expect("portable is always available");
-        let Ok(name) = std::env::var("MDNP_GEMM_KERNEL") else {
-            return best;
-        };
-        let wanted = match name.as_str() {
-            "portable" => Kernel::Portable,
-            "avx2" => Kernel::Avx2,
-            "avx512" => Kernel::Avx512,
-            _ => {
-                tracing::warn!(
-                    "MDNP_GEMM_KERNEL={name} is not portable, avx2 or avx512; using {best:?}"
-                );
-                return best;
-            }
-        };
-        if available().contains(&wanted) {
-            wanted
-        } else {
-            tracing::warn!("MDNP_GEMM_KERNEL={name}: this CPU cannot run it; using {best:?}");
-            best
-        }
-    })
-}
 
 thread_local! {
     static FORCED: Cell<Option<Kernel>> = const { Cell::new(None) };

@@ -6,6 +6,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod cli;
 pub mod colwise;
+pub mod cpu;
 pub mod ddpg;
 pub mod domain;
 pub mod explore;

@@ -19,7 +19,7 @@
 //! > Permission to use, copy, modify, and distribute this software is freely granted, provided
 //! > that this notice is preserved.
 
-use crate::gemm::Kernel;
+use crate::cpu::Kernel;
 
 // fdlibm's constants, by their bits
 const HUGE: f32 = f32::from_bits(0x7149_f2ca); // 1.0e30
