@@ -137,16 +137,7 @@ pub fn parse_point(arg: &str) -> Result<[f64; 2], String> {
     Ok(p)
 }
 
-/// Writes this process's pid to `path`, if given: the "ready file" every fleet component
-/// writes once it can do its work (`scripts/fleet.sh` waits for it).
-pub fn write_ready_file(path: Option<&std::path::Path>) -> anyhow::Result<()> {
-    use anyhow::Context;
-    if let Some(p) = path {
-        std::fs::write(p, std::process::id().to_string())
-            .with_context(|| format!("writing ready file {}", p.display()))?;
-    }
-    Ok(())
-}
+pub use crate::files::write_ready_file;
 
 #[cfg(test)]
 mod tests {

@@ -63,6 +63,17 @@ fn frame(kind: &str, version: u32, payload: &[u8]) -> Vec<u8> {
 }
 
 /// What the decoders' fuzz tests share (checkpoint.rs, prior_model.rs).
+/// Writes this process's pid to `path`, if given: the "ready file" every fleet component
+/// writes once it can do its work (`scripts/fleet.sh` waits for it).
+pub fn write_ready_file(path: Option<&std::path::Path>) -> anyhow::Result<()> {
+    use anyhow::Context;
+    if let Some(p) = path {
+        std::fs::write(p, std::process::id().to_string())
+            .with_context(|| format!("writing ready file {}", p.display()))?;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 pub(crate) mod fuzz {
     use proptest::prelude::*;

@@ -2,7 +2,7 @@
 //! trained on, written by `learner --solo` and by a fleet's learner when the run ends, read by
 //! `learner export-expert` (the greedy trajectory that may become expert data).
 
-use crate::domain::{Domain, Env, Point};
+use crate::domain::{clip_action, Domain, Env, Point};
 use crate::nn::Mlp;
 use crate::prior_model::ExpertData;
 use anyhow::{Context, Result};
@@ -87,7 +87,7 @@ impl FinalPolicy {
         let mut t = GreedyTrajectory::default();
         let mut s = env.reset();
         loop {
-            let a = crate::train::greedy_action(&self.actor, domain.scale_state(s), [0.0, 0.0]);
+            let a = greedy_action(&self.actor, domain.scale_state(s), [0.0, 0.0]);
             let step = env.step(a)?;
             t.states.push(step.state);
             t.actions.push(step.action);
@@ -99,6 +99,12 @@ impl FinalPolicy {
             }
         }
     }
+}
+
+/// The greedy action `clip(mu(s) + noise)` of an actor network.
+pub fn greedy_action(actor: &Mlp<f32>, scaled_state: [f32; 2], noise: [f64; 2]) -> [f64; 2] {
+    let a = crate::ddpg::act_with(actor, scaled_state);
+    clip_action([a[0] as f64 + noise[0], a[1] as f64 + noise[1]])
 }
 
 #[cfg(test)]

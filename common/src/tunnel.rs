@@ -14,7 +14,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::prelude::*;
 use iceoryx2::service::messaging_pattern::MessagingPattern;
 
-use crate::ipc::{fleet_config, Ipc, Services};
+use crate::ipc::{fleet_config, termination_requested, Ipc, Services};
 
 /// The services that cross between sites, with their messaging pattern. The prior
 /// (request-response, which the tunnel does not carry) stays local: every site runs a replica,
@@ -211,7 +211,7 @@ pub fn supervise(fleet: &str, sup: &Supervision) -> Result<()> {
     let mut policy = ipc::PolicySubscriber::new(&node, fleet)?;
     let waker = Waker::new(Duration::ZERO)?;
     let mut child = spawn_tunnel(sup)?;
-    crate::cli::write_ready_file(sup.ready_file.as_deref())?;
+    crate::files::write_ready_file(sup.ready_file.as_deref())?;
     let mut started = Instant::now();
     let mut policy_seen = false;
     let mut restarts = 0u64;
@@ -285,15 +285,15 @@ pub fn supervise(fleet: &str, sup: &Supervision) -> Result<()> {
 
 /// The tunnel as a child, stopped with this process.
 fn run_unwatched(fleet: &str, sup: &Supervision) -> Result<()> {
-    let _ = crate::ipc::termination_requested(); // install the SIGTERM handler now
+    let _ = termination_requested(); // install the SIGTERM handler now
     let mut child = spawn_tunnel(sup)?;
-    crate::cli::write_ready_file(sup.ready_file.as_deref())?;
+    crate::files::write_ready_file(sup.ready_file.as_deref())?;
     // Nothing to wait on but a signal and the child: check both a few times a second.
     loop {
         if let Some(status) = child.try_wait().context("checking the tunnel process")? {
             bail!("the tunnel exited by itself ({status}): see its log above");
         }
-        if crate::ipc::termination_requested() {
+        if termination_requested() {
             stop_child(&mut child);
             tracing::info!("fleet {fleet}: tunnel stopped");
             return Ok(());

@@ -4,12 +4,13 @@
 //! binary and `actor bench` all drive [`ActorCore`], and the lockstep == solo tests
 //! (tests/fleet.rs) check that a fleet changes nothing but speed.
 
-use crate::domain::{clip_action, Action, Domain, Env, Point, Step, ACTION_DIM};
+use super::{Episode, Transition};
+use crate::domain::{Action, Domain, Env, Point, Step, ACTION_DIM};
 use crate::explore::{
     fallback_action, prior_candidate_seed, shielded, stream, Choice, Explorer, Method, Purpose,
     Source, SHIELD_REDRAWS,
 };
-use crate::ipc::{Episode, Transition};
+use crate::final_policy::greedy_action;
 use crate::nn::Mlp;
 use crate::prior_model::PriorModel;
 use crate::record::TrajectoryWriter;
@@ -445,12 +446,6 @@ fn transition(step: &Step, explored: bool, policy_updates: u64) -> Transition {
         safety: step.safety() as u8,
         policy_updates: policy_updates.min(u32::MAX as u64) as u32,
     }
-}
-
-/// The greedy action `clip(mu(s) + noise)` of an actor network.
-pub fn greedy_action(actor: &Mlp<f32>, scaled_state: [f32; 2], noise: [f64; 2]) -> [f64; 2] {
-    let a = crate::ddpg::act_with(actor, scaled_state);
-    clip_action([a[0] as f64 + noise[0], a[1] as f64 + noise[1]])
 }
 
 #[cfg(test)]

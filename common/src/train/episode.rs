@@ -1,7 +1,7 @@
 //! `episodes.csv`: one [`Episode`] per row, written and read through serde (the columns of
 //! `docs/design.md` are the type's fields, in order).
 
-use crate::ipc::Episode;
+use super::Episode;
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 

@@ -2,11 +2,11 @@
 //! checkpoint holds), and [`LearnerCore`], which also keeps the run's episodes and counters and
 //! makes the summary. `learner --solo` and `learner --fleet` both drive [`LearnerCore`].
 
+use super::{Episode, Transition as WireTransition};
 use super::{Summary, TrainConfig};
 use crate::ddpg::{Ddpg, UpdateLosses};
 use crate::domain::Domain;
 use crate::explore::{stream, Purpose};
-use crate::ipc::{Episode, Transition as WireTransition};
 use crate::limiter::{updates_allowed, LagHistogram};
 use crate::prior_model::PriorModel;
 use crate::replay::{ReplayBuffer, Transition};

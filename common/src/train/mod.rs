@@ -11,14 +11,16 @@
 mod actor;
 mod episode;
 mod learner;
+mod records;
 mod summary;
 
-pub use actor::{greedy_action, Acted, ActorCore, ActorRun, NoPrior, PriorSource};
+pub use actor::{Acted, ActorCore, ActorRun, NoPrior, PriorSource};
 pub use episode::{blank_episode, read_episodes, EpisodesWriter};
 pub use learner::{replay_transition, Learner, LearnerCore, LossMeans};
 pub use summary::{paired_exploration, time_to_threshold, Summary, PAIRED_PRIOR_SAMPLES};
 
-pub use crate::ipc::{Episode, Transition};
+pub use crate::final_policy::greedy_action;
+pub use records::{Episode, Transition};
 
 use crate::ddpg::DdpgConfig;
 use crate::domain::Domain;

@@ -1,9 +1,9 @@
 //! `summary.json`: a run's transfer metrics, and the paired exploration metric.
 
+use super::Episode;
 use super::{Learner, TrainConfig};
 use crate::domain::Domain;
 use crate::explore::Purpose;
-use crate::ipc::Episode;
 use crate::prior_model::{derive_seed, PriorModel};
 use crate::safety::{unsafe_prob_sampled, unsafe_prob_uniform};
 use anyhow::Result;
