@@ -1,31 +1,26 @@
-//! mdn-priors core library: the domains, the hand-written neural networks (MLP, Adam, the
-//! mixture density network, DDPG), replay, exploration, file formats and the iceoryx2 fleet
-//! plumbing. Every binary is a thin loop around this crate.
+//! mdn-priors' facade: the layered crates under `common/` (docs/architecture.md) under the
+//! paths the binaries and tests use (`common::nn`, `common::train`, `common::ipc`, ...), and
+//! the tools of the binaries that stay here: flags (clap), benches, plots, statistics and the
+//! prior's training options.
+//!
+//! Layers, each a crate that may use only those below it: `mdnp-kernels` (cpu, gemm, tanh) ->
+//! `mdnp-nn` (layers, MLP, Adam, the MDN, the column-wise forward) -> `mdnp-core` (domains,
+//! exploration, replay, DDPG, prior models, training cores, files) -> `mdnp-ipc` (iceoryx2, the
+//! tunnel) -> this crate -> the binaries.
+
+pub use mdnp_core::{
+    checkpoint, ddpg, domain, explore, files, final_policy, limiter, prior_model, record, replay,
+    safety, step_cost, train,
+};
+pub use mdnp_ipc as ipc;
+pub use mdnp_ipc::tunnel;
+pub use mdnp_kernels::{cpu, gemm, tanh};
+pub use mdnp_nn as nn;
+pub use mdnp_nn::{colwise, mdn};
 
 pub mod bench;
-pub mod checkpoint;
 pub mod cli;
-pub mod colwise;
-pub mod cpu;
-pub mod ddpg;
-pub mod domain;
-pub mod explore;
-pub mod files;
-pub mod final_policy;
-pub mod gemm;
-pub mod ipc;
-pub mod limiter;
-pub mod mdn;
-pub mod nn;
 #[cfg(feature = "plot")]
 pub mod plot;
-pub mod prior_model;
 pub mod prior_train;
-pub mod record;
-pub mod replay;
-pub mod safety;
 pub mod stats;
-pub mod step_cost;
-pub mod tanh;
-pub mod train;
-pub mod tunnel;

@@ -18,7 +18,9 @@
 //! tape, for the passes nothing takes weight gradients of. [`Mlp::predict_colwise`] runs one `gemv` per column, so a column's result is
 //! bitwise independent of the batch it is computed in (used by the MDN sampler).
 
-use crate::gemm::{Epilogue, Operands, Rhs};
+use mdnp_kernels::gemm::{Epilogue, Operands, Rhs};
+// the kernels under the names the files use (`crate::gemm`, `crate::tanh`, `crate::cpu`)
+use mdnp_kernels::{cpu, gemm, tanh};
 use anyhow::{bail, ensure, Result};
 use nalgebra::{DMatrix, DVector};
 use rand::Rng;
@@ -85,6 +87,8 @@ impl Scalar for f64 {
 }
 
 mod adam;
+pub mod colwise;
+pub mod mdn;
 #[cfg(test)]
 pub(crate) mod gradcheck;
 mod products;

@@ -37,7 +37,7 @@
 //! [`Mdn::sample`] per state. The mixture maths of sampling runs in `f64`, the network in `f32`.
 
 use crate::colwise;
-use crate::nn::{Activation, AdamConfig, Mlp, MlpTape};
+use crate::{Activation, AdamConfig, Mlp, MlpTape};
 use anyhow::{ensure, Result};
 use nalgebra::DMatrix;
 use rand::rngs::StdRng;
@@ -489,7 +489,7 @@ impl Mdn {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::gradcheck::{self, numeric_grad, rel_err};
+    use crate::gradcheck::{self, numeric_grad, rel_err};
     use nalgebra::DVector;
     use rand_distr::StandardNormal;
 

@@ -77,10 +77,14 @@ mod experience;
 mod fleet;
 mod messages;
 mod prior;
-mod seq;
 mod services;
 mod swap;
 mod waker;
+
+pub mod tunnel;
+
+// The core modules under the names the files use (`crate::domain`, `crate::train`, ...).
+use mdnp_core::{domain, explore, files, train};
 
 pub use admit::*;
 pub use broadcast::*;
@@ -89,7 +93,7 @@ pub use experience::*;
 pub use fleet::*;
 pub use messages::*;
 pub use prior::*;
-pub use seq::*;
+pub use mdnp_core::seq::*;
 pub use services::*;
 pub use swap::*;
 pub use waker::*;

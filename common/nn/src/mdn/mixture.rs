@@ -1,7 +1,7 @@
 //! The mixture maths of one network output column: the NLL and its gradient, the density,
 //! the decoded mixture and one draw (the layout and the clamp: common/src/mdn/mod.rs).
 
-use crate::nn::{Mlp, Scalar};
+use crate::{Mlp, Scalar};
 use nalgebra::DMatrix;
 use rand::rngs::StdRng;
 use rand::Rng;

@@ -19,7 +19,7 @@ mod replay_log;
 
 pub use replay_log::{AppendFigures, ReplayLog, ReplayPosition};
 
-use crate::ipc::SeqTracker;
+use crate::seq::SeqTracker;
 use crate::replay::ReplayBuffer;
 use crate::train::{Episode, Learner, TrainConfig};
 use anyhow::{bail, Context, Result};
@@ -380,7 +380,7 @@ mod tests {
             back.learner.train_one().unwrap().critic_loss
         );
         // The tracker continues where it stood: the next in-order message is no gap.
-        assert_eq!(back.seq.observe(0, 7, 3), crate::ipc::SeqStatus::InOrder);
+        assert_eq!(back.seq.observe(0, 7, 3), crate::seq::SeqStatus::InOrder);
         let mut other = config();
         other.seed = 4;
         let err = format!(

@@ -14,7 +14,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use iceoryx2::prelude::*;
 use iceoryx2::service::messaging_pattern::MessagingPattern;
 
-use crate::ipc::{fleet_config, termination_requested, Ipc, Services};
+use crate::{fleet_config, termination_requested, Ipc, Services};
 
 /// The services that cross between sites, with their messaging pattern. The prior
 /// (request-response, which the tunnel does not carry) stays local: every site runs a replica,
@@ -194,7 +194,7 @@ pub struct Supervision {
 /// tunnel on either side re-declares or re-queries every offer. The actor site sees a stall end
 /// to end: its acked actors send (`F/experience` here) and no [`Ack`](crate::ipc::Ack) comes.
 pub fn supervise(fleet: &str, sup: &Supervision) -> Result<()> {
-    use crate::ipc::{self, Wake, Waker, FLAG_ACKED};
+    use crate::{self as ipc, Wake, Waker, FLAG_ACKED};
     use std::collections::HashMap;
 
     let Some(stall) = sup.stall else {

@@ -19,7 +19,7 @@
 //!   available [`Kernel`] bitwise against [`Mlp::predict_colwise`].
 
 use crate::cpu::{self, Kernel};
-use crate::nn::{Activation, Mlp};
+use crate::{Activation, Mlp};
 
 /// Rows per register block: 16 f32 are one AVX-512 register or two AVX2 registers.
 const ROWS: usize = 16;

@@ -998,7 +998,7 @@ mod tests {
             d.check_endpoint(d.task.start).unwrap();
             d.check_endpoint(d.task.goal).unwrap();
         }
-        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../domains/heldout");
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../domains/heldout");
         let mut loaded = 0;
         for entry in std::fs::read_dir(dir).unwrap() {
             Domain::from_path(&entry.unwrap().path()).unwrap();

@@ -1,7 +1,7 @@
 //! Training an [`Mdn`] by epochs: Adam, mini-batches, early stopping on the test NLL and a
 //! plateau schedule of the learning rate.
 
-use crate::nn::Adam;
+use crate::Adam;
 use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
 use rand::Rng;
