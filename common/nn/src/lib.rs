@@ -20,8 +20,8 @@
 
 use mdnp_kernels::gemm::{Epilogue, Operands, Rhs};
 // the kernels under the names the files use (`crate::gemm`, `crate::tanh`, `crate::cpu`)
-use mdnp_kernels::{cpu, gemm, tanh};
 use anyhow::{bail, ensure, Result};
+use mdnp_kernels::{cpu, gemm, tanh};
 use nalgebra::{DMatrix, DVector};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -88,9 +88,9 @@ impl Scalar for f64 {
 
 mod adam;
 pub mod colwise;
-pub mod mdn;
 #[cfg(test)]
 pub(crate) mod gradcheck;
+pub mod mdn;
 mod products;
 mod serial;
 

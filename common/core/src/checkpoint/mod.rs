@@ -19,8 +19,8 @@ mod replay_log;
 
 pub use replay_log::{AppendFigures, ReplayLog, ReplayPosition};
 
-use crate::seq::SeqTracker;
 use crate::replay::ReplayBuffer;
+use crate::seq::SeqTracker;
 use crate::train::{Episode, Learner, TrainConfig};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
