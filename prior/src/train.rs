@@ -8,8 +8,27 @@ use common::mdn::MdnConfig;
 use common::prior_model::{DataSource, ExpertData, PriorModel};
 use std::path::{Path, PathBuf};
 
-/// The flags of `prior train` (prior/src/cmd/train.rs).
-pub use crate::cmd::train::TrainArgs;
+/// The flags of `prior train`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct TrainArgs {
+    /// Expert data CSVs (task,sx,sy,ax,ay, optionally gx,gy), comma-separated: trained on their concatenation.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub data: Vec<PathBuf>,
+    /// Continue training this model (same K, layers and width; its environment) instead of a
+    /// fresh initialisation: one run from its weights, no restarts or mean warm-up; the new
+    /// model's version is one higher.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Domain of the data: gives the state scaling and is recorded in the model.
+    #[arg(long, value_parser = common::cli::parse_domain)]
+    pub domain: Domain,
+    /// Output model path; the per-epoch NLLs go to <out>.nll.csv beside it.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// How to train.
+    #[command(flatten)]
+    pub options: common::prior_train::TrainOptions,
+}
 
 /// The file beside `model` named `<model><suffix>`.
 fn beside(model: &Path, suffix: &str) -> PathBuf {

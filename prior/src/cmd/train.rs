@@ -3,30 +3,8 @@
 use crate::cli::*;
 use crate::train;
 use anyhow::Result;
-use common::domain::Domain;
-use std::path::PathBuf;
 
-/// The flags of `prior train`.
-#[derive(clap::Args, Clone, Debug)]
-pub struct TrainArgs {
-    /// Expert data CSVs (task,sx,sy,ax,ay, optionally gx,gy), comma-separated: trained on their concatenation.
-    #[arg(long, value_delimiter = ',', required = true)]
-    pub data: Vec<PathBuf>,
-    /// Continue training this model (same K, layers and width; its environment) instead of a
-    /// fresh initialisation: one run from its weights, no restarts or mean warm-up; the new
-    /// model's version is one higher.
-    #[arg(long)]
-    pub init: Option<PathBuf>,
-    /// Domain of the data: gives the state scaling and is recorded in the model.
-    #[arg(long, value_parser = common::cli::parse_domain)]
-    pub domain: Domain,
-    /// Output model path; the per-epoch NLLs go to <out>.nll.csv beside it.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// How to train.
-    #[command(flatten)]
-    pub options: common::prior_train::TrainOptions,
-}
+pub use crate::train::TrainArgs;
 
 pub fn run(args: &TrainArgs) -> Result<()> {
     let out = args.out.clone();
