@@ -26,7 +26,7 @@
 # each actor host starts that site's prior replica (without --prior a cap learner is refused),
 # its actors and its tunnel. SITE: the host's iceoryx2 system (MDNP_SITE; [a-z0-9]{1,8}).
 # --step-cost C (none, busy:100us, wait:1ms): what every actor's environment step costs
-# (common/src/step_cost.rs), also recorded by the learner; for scripts/scaling.sh.
+# (common/core/src/step_cost.rs), also recorded by the learner; for scripts/scaling.sh.
 # --pin (with taskset): the learner alone on core 0, the prior and the actors round-robin on
 # the other cores (on one core, everything on it).
 #
@@ -393,7 +393,7 @@ case "$cmd" in
     [[ "$method" == cap ]] || prior_model=""
     # One fleet name, one fleet, machine-wide: the learner decides (one line naming the other
     # fleet's folder and pid, exit 1) before anything here is touched or launched; the claim
-    # gives this fleet its instance, which every component gets (common/src/ipc/claim.rs).
+    # gives this fleet its instance, which every component gets (common/ipc/src/claim.rs).
     "$bin/learner" claim --fleet "$fleet" --dir "$dir" --check || exit 1
     fresh_fleet_dir
     MDNP_INSTANCE=$("$bin/learner" claim --fleet "$fleet" --dir "$dir" --pid $$) || exit 1

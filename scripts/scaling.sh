@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # What more actors buy: env steps/s and learner updates/s of cap fleets on cross for 1, 2, 4
 # and 8 actors (1 and 16 environment copies each) at step costs none, busy/wait 100us and 1ms
-# (common/src/step_cost.rs), with training on (1 update per step, rate limiter; the learner
+# (common/core/src/step_cost.rs), with training on (1 update per step, rate limiter; the learner
 # pinned to a core of its own, `fleet.sh --pin`) and off; beside
 # `learner bench` and `prior bench` run here, which the model of docs/scaling.md takes.
 #

@@ -266,7 +266,7 @@ def cmd_graph(root, out):
     for n in sorted(deps):
         rows.setdefault(level[n], []).append(n)
     bw, bh, gap, vgap = 150, 36, 30, 60
-    width = max(len(r) for r in rows.values()) * (bw + gap) + gap
+    width = max(len(r) for r in rows.values()) * (bw + gap) + gap + 25 * len(rows)
     height = len(rows) * (bh + vgap) + vgap
     pos = {}
     for lv, names_ in rows.items():
@@ -283,7 +283,15 @@ def cmd_graph(root, out):
         x, y = pos[n]
         for d in ds:
             dx, dy = pos[d]
-            svg.append(f'<line x1="{x + bw / 2}" y1="{y + bh}" x2="{dx + bw / 2}" y2="{dy}" '
+            x1, y1, x2, y2 = x + bw / 2, y + bh, dx + bw / 2, dy
+            span = level[n] - level[d]
+            if span > 1:  # past the layers between: bow out to the right of their boxes
+                x1, x2 = x + bw, dx + bw
+                c = max(x1, x2) + 25 * span
+                svg.append(f'<path d="M{x1},{y1 - bh / 2} C{c},{y1} {c},{y2} {x2},{y2 + bh / 2}" '
+                           'fill="none" stroke="#999" marker-end="url(#a)"/>')
+                continue
+            svg.append(f'<line x1="{x1}" y1="{y1}" x2="{x2}" y2="{y2}" '
                        'stroke="#555" marker-end="url(#a)"/>')
     for n, (x, y) in sorted(pos.items()):
         svg.append(f'<rect x="{x}" y="{y}" width="{bw}" height="{bh}" rx="6" fill="#e8f1fa" '

@@ -1,4 +1,4 @@
-//! The actor in a fleet: the actor core (common/src/train/actor.rs) wired to the learner's
+//! The actor in a fleet: the actor core (common/core/src/train/actor.rs) wired to the learner's
 //! policy, control and credit broadcasts, the prior server and the experience channel.
 //! Per round: wait for credit if out of it (async fleets), select actions, step, queue the
 //! experience, send it (backpressure stops the stepping), take the newest policy; a lockstep

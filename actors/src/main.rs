@@ -1,5 +1,5 @@
 //! `actor --fleet F --id I --domain D`: steps `--envs M` environment copies with the method's
-//! exploration (common/src/train/actor.rs) and sends transitions and episodes to the learner in
+//! exploration (common/core/src/train/actor.rs) and sends transitions and episodes to the learner in
 //! batches; the run's seed, method, eps schedule and policy come from the learner's policy
 //! messages. `actor bench`: the step-rate benchmark.
 

@@ -2,7 +2,7 @@
 //! replay buffer, trains DDPG with the solo trainer's code ([`Learner`]), republishes the actor
 //! network, owns the eps schedule (by global episode count) and the end of the run.
 //!
-//! Rate limiting (Reverb's samples-per-insert, common/src/limiter.rs): the learner takes every
+//! Rate limiting (Reverb's samples-per-insert, common/core/src/limiter.rs): the learner takes every
 //! message as it comes and hands actors credit, so the fleet's steps never run more than
 //! `--rate-tolerance` steps ahead of what its updates have consumed; actors that used their
 //! credit wait. The learner measures every transition's policy lag and reports it.
@@ -99,7 +99,7 @@ struct LearnerStats {
     training_s: Option<f64>,
     /// The updates this process did in `training_s`.
     training_updates: Option<u64>,
-    /// Messages this process dropped at the door (common/src/ipc/admit.rs), per reason and
+    /// Messages this process dropped at the door (common/ipc/src/admit.rs), per reason and
     /// kind: of another fleet instance, or malformed.
     dropped_messages: ipc::DroppedMessages,
 }

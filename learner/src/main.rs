@@ -48,7 +48,7 @@ enum Command {
     /// Claim a fleet name for a run folder (`fleet.sh up` does, before it launches anything):
     /// refused with one line while a fleet of that name runs from another folder on this
     /// machine; else prints the new fleet instance (16 hex digits) and records it in
-    /// DIR/instance and the machine-wide owner record (common/src/ipc/claim.rs).
+    /// DIR/instance and the machine-wide owner record (common/ipc/src/claim.rs).
     Claim {
         /// The fleet name.
         #[arg(long)]

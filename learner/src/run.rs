@@ -35,7 +35,7 @@ pub struct RunArgs {
     #[arg(long, default_value = "ddpg")]
     method: Method,
     /// Shield the exploration (a reference beyond the method): an exploratory action whose
-    /// one-step look-ahead is unsafe is redrawn, at most 16 times (common/src/explore.rs).
+    /// one-step look-ahead is unsafe is redrawn, at most 16 times (common/core/src/explore.rs).
     #[arg(long)]
     shield: bool,
     /// Ask the prior toward the target task's goal: a goal-conditioned prior p(a | s, g)
@@ -103,7 +103,7 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 50, requires = "fleet")]
     publish_every: u64,
     /// Fleet: environment steps the fleet may run ahead of the learner's updates (the rate
-    /// limiter's error buffer, shared by all actors; common/src/limiter.rs). At least 1.
+    /// limiter's error buffer, shared by all actors; common/core/src/limiter.rs). At least 1.
     #[arg(long, default_value_t = common::limiter::DEFAULT_TOLERANCE_STEPS, requires = "fleet")]
     rate_tolerance: u64,
     /// Fleet: write the checkpoint DIR/learner.ckpt every this many updates (0: only when a

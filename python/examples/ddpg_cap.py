@@ -3,7 +3,7 @@
 DDPG whose exploration is the method's: at every step, with probability eps a sample of the
 prior (a mixture density network trained on earlier agents' actions) at the current state,
 otherwise the policy's action; eps decays linearly from 0.6 to 0 over the run's episodes. The
-hyper-parameters are the method's (common/src/ddpg.rs, common/src/train/mod.rs). The run's
+hyper-parameters are the method's (common/core/src/ddpg.rs, common/core/src/train/mod.rs). The run's
 episodes.csv and summary.json are written in the project's format, so `learner report` takes it:
 
     python python/examples/ddpg_cap.py --prior pothole.bin --seed 1 --out runs/cleanrl-cap-s1

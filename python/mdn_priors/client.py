@@ -9,13 +9,13 @@ import numpy as np
 from . import _arrays, _native
 
 #: The actor id a client's wake-ups are routed by when none is given: the last of the fleet's
-#: id range (common/src/ipc/fleet.rs MAX_ACTORS), which no actor of a smaller fleet has.
+#: id range (common/ipc/src/fleet.rs MAX_ACTORS), which no actor of a smaller fleet has.
 DEFAULT_CLIENT_ID = 1023
 
 
 class PriorClient:
     """Asks fleet ``fleet``'s ``prior serve`` for samples over the fleet's iceoryx2 channels,
-    as its actors do (the library's own client, common/src/ipc/prior.rs).
+    as its actors do (the library's own client, common/ipc/src/prior.rs).
 
     ``domain`` is the environment the caller acts in (``"cross"``, ``"pothole"``, a domain
     file or a :class:`mdn_priors.Domain`): a fleet whose prior serves a model trained for

@@ -1,4 +1,4 @@
-"""Gymnasium environments over the library's own domains (common/src/domain.rs, through
+"""Gymnasium environments over the library's own domains (common/core/src/domain.rs, through
 python/src/env.rs): no dynamics here, only the Gymnasium API.
 
 Observations are the raw state ``(x, y)`` and actions the displacement ``(ax, ay)``, both

@@ -1,4 +1,4 @@
-"""The mixture density network action prior (common/src/prior_model.rs, through
+"""The mixture density network action prior (common/core/src/prior_model.rs, through
 python/src/prior.rs) as numpy calls, and its trainer (common/src/prior_train.rs)."""
 
 import json

@@ -1,7 +1,7 @@
 """DDPG-CAP for Stable-Baselines3 (docs/python.md, "Stable-Baselines3").
 
 :class:`CapDDPG` and :class:`CapTD3` are SB3's ``DDPG`` and ``TD3`` whose exploration is the
-method's (common/src/explore.rs): at every step, with probability eps a sample of the prior at
+method's (common/core/src/explore.rs): at every step, with probability eps a sample of the prior at
 the current state, otherwise the policy's action; eps decays linearly from ``eps_start`` (0.6)
 to 0 over the run's ``total_episodes`` as ``learner`` schedules it
 (``common::train::episode_eps``: episode ``k`` of ``n`` gets ``eps_start * (1 - (k-1)/(n-1))``,
@@ -280,7 +280,7 @@ class EpisodesCsv(BaseCallback):
 # The method's hyper-parameters in SB3, and one run (scripts/sb3_cap.sh)
 # ---------------------------------------------------------------------------------------------
 
-#: ``learner``'s DDPG (common/src/ddpg.rs ``DdpgConfig::default`` and ``TrainConfig::new``) as SB3
+#: ``learner``'s DDPG (common/core/src/ddpg.rs ``DdpgConfig::default`` and ``TrainConfig::new``) as SB3
 #: keywords; what SB3 cannot express is listed in docs/python.md ("Differences").
 METHOD_KWARGS: dict[str, Any] = {
     "learning_rate": 1e-4,          # actor_lr
@@ -300,7 +300,7 @@ METHOD_KWARGS: dict[str, Any] = {
 
 
 def init_like_the_method(model: Any, final_bound: float = 3e-3) -> None:
-    """The method's initialisation (common/src/nn/mod.rs ``Mlp::init_ddpg``): both final layers
+    """The method's initialisation (common/nn/src/lib.rs ``Mlp::init_ddpg``): both final layers
     ``U(+-final_bound)``; the hidden layers' ``U(+-1/sqrt(fan_in))`` is PyTorch's default.
     The targets are copied from the networks again."""
     import torch as th

@@ -1,5 +1,5 @@
 //! `PriorClient`: a running fleet's `prior serve` asked from Python over the fleet's own
-//! iceoryx2 channels, through the library's client (common/src/ipc/prior.rs), the one the
+//! iceoryx2 channels, through the library's client (common/ipc/src/prior.rs), the one the
 //! actors use: the same message layout, header check, wake-up protocol and domain check
 //! (`PriorClient::expect_domain`), so a change of the wire format reaches Python with the
 //! library. Seeds are derived as `Prior.sample` derives them (python/src/prior.rs), so a served

@@ -1,4 +1,4 @@
-//! The domains and their environments (common/src/domain.rs): one copy (`Env`, under
+//! The domains and their environments (common/core/src/domain.rs): one copy (`Env`, under
 //! Gymnasium's `Env`) and many copies stepped in one call (`VecEnv`, under Gymnasium's
 //! `VectorEnv`, autoresetting on the next step as Gymnasium 1.x does by default).
 

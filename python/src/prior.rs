@@ -1,4 +1,4 @@
-//! The prior (common/src/prior_model.rs): a trained mixture density network with its domain.
+//! The prior (common/core/src/prior_model.rs): a trained mixture density network with its domain.
 //! `sample` draws as `prior sample` does (state `i` of a call with seed `s` gets
 //! `derive_seed(s, i, 0)`: prior/src/cmd/sample.rs with one sample per state).
 
@@ -93,7 +93,7 @@ impl Prior {
     fn version(&self) -> u64 {
         self.model.version
     }
-    /// How it was trained (`TrainInfo` of common/src/prior_model.rs) as JSON text.
+    /// How it was trained (`TrainInfo` of common/core/src/prior_model.rs) as JSON text.
     #[getter]
     fn train_info_json(&self) -> PyResult<String> {
         serde_json::to_string(&self.model.train).map_err(|e| value_error(e.into()))

@@ -816,7 +816,7 @@ pub(crate) mod tests {
         broken.mdn.body.layers[1].w[(0, 0)] = f32::NAN;
         let bytes = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &broken).unwrap();
         let e = format!("{:#}", PriorModel::decode(&bytes, "nan.bin").unwrap_err());
-        // (the network's deserialiser checks every weight: common/src/nn/mod.rs)
+        // (the network's deserialiser checks every weight: common/nn/src/lib.rs)
         assert!(e.contains("nan.bin") && e.contains("not finite"), "{e}");
         let good = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &m).unwrap();
         assert_eq!(PriorModel::decode(&good, "good.bin").unwrap().version, 1);

@@ -4,7 +4,7 @@
 //! kind and reason; it never stops the process nor reaches the replay buffer.
 //!
 //! Two reasons: [`Refusal::OtherInstance`], a message of another fleet instance (two fleets of
-//! one name: defence in depth behind the claim of common/src/ipc/claim.rs), and
+//! one name: defence in depth behind the claim of common/ipc/src/claim.rs), and
 //! [`Refusal::Invalid`], anything malformed (another schema or dimensions, a length out of
 //! bounds, a non-finite float, a state outside the domain's box, an unknown method bit).
 

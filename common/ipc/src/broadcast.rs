@@ -375,7 +375,7 @@ impl ControlSubscriber {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Credit (the rate limiter's table: common/src/limiter.rs)
+// Credit (the rate limiter's table: common/core/src/limiter.rs)
 // ---------------------------------------------------------------------------------------------
 
 /// Learner side of `F/credit`.

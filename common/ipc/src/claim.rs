@@ -1,5 +1,5 @@
 //! One fleet name, one fleet, machine-wide. Fleets are told apart by name only (the iceoryx2
-//! prefix, see the module docs of common/src/ipc/mod.rs), whatever folder they run from, so a
+//! prefix, see the module docs of common/ipc/src/lib.rs), whatever folder they run from, so a
 //! second fleet of a name already running would talk to the first one's processes. The fleet's
 //! learner (and `fleet.sh up` before it launches anything, through `learner claim`) *claims*
 //! the name: it is refused while a fleet of that name from another run folder lives, and the
@@ -9,7 +9,7 @@
 //! A claim also fixes the fleet's *instance*, a random 64-bit id kept in the run folder's
 //! `instance` file, so a restarted learner or component rejoins the same instance. Every
 //! message carries the sender's instance ([`MsgHeader::instance`]) and every receiver drops
-//! and counts one of another instance (common/src/ipc/admit.rs). A process learns its instance
+//! and counts one of another instance (common/ipc/src/admit.rs). A process learns its instance
 //! from `MDNP_INSTANCE` (fleet.sh sets it for every component), else from its site's owner
 //! record; one that finds neither (a process started before any learner, or in another site
 //! beyond a Zenoh tunnel) has instance 0 and accepts and is accepted by every instance.

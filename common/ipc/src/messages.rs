@@ -51,7 +51,7 @@ pub struct MsgHeader {
     /// Zero; room for a later field without changing the layout.
     pub _reserved: u32,
     /// The fleet instance of the sender ([`instance`]): a receiver drops and counts a message
-    /// of another instance (common/src/ipc/admit.rs). 0: a process that knows no instance.
+    /// of another instance (common/ipc/src/admit.rs). 0: a process that knows no instance.
     pub instance: u64,
 }
 
@@ -403,7 +403,7 @@ impl Default for CreditHeader {
     }
 }
 
-/// Learner -> one actor: rate-limiter credit (common/src/limiter.rs).
+/// Learner -> one actor: rate-limiter credit (common/core/src/limiter.rs).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
 #[type_name("mdnp::Credit")]

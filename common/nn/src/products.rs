@@ -1,5 +1,5 @@
 //! The products and element-wise passes of the layers: f32 through `crate::gemm`, f64 through
-//! nalgebra (see the module doc of common/src/nn/mod.rs).
+//! nalgebra (see the module doc of common/nn/src/lib.rs).
 
 use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut, Dyn};
 

@@ -11,7 +11,7 @@
 //! previous one, and the checkpoint names the segments it covers.
 //!
 //! What is *not* in it: experience the learner received after the last checkpoint. Actors keep
-//! every message until an ack says a checkpoint holds it (common/src/ipc/experience.rs), so a
+//! every message until an ack says a checkpoint holds it (common/ipc/src/experience.rs), so a
 //! learner restarted after a `kill -9` gets those messages again; the restored [`SeqTracker`]
 //! knows where each actor incarnation stood.
 

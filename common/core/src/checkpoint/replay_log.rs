@@ -60,7 +60,7 @@ pub struct ReplayLog {
     /// A chain was started since the last [`ReplayLog::committed`].
     new_chain: bool,
     /// The chain of the last committed checkpoint: kept with the newest one's, so the checkpoint
-    /// before the newest (`learner.prev.ckpt`, common/src/checkpoint/mod.rs) stays restorable.
+    /// before the newest (`learner.prev.ckpt`, common/core/src/checkpoint/mod.rs) stays restorable.
     previous_chain: u64,
 }
 

@@ -69,7 +69,7 @@ pub struct Summary {
     pub explore_unsafe_prior: Option<f64>,
     #[serde(default)]
     pub explore_unsafe_uniform: Option<f64>,
-    /// What every environment step cost (common/src/step_cost.rs; `none` in chapter-6 runs).
+    /// What every environment step cost (common/core/src/step_cost.rs; `none` in chapter-6 runs).
     #[serde(default)]
     pub step_cost: crate::step_cost::StepCost,
     pub wall_s: f64,
@@ -176,7 +176,7 @@ impl Summary {
 pub const PAIRED_PRIOR_SAMPLES: usize = 16;
 
 /// The paired exploration metric: at each exploratory step's raw state, the one-step unsafe
-/// probability (common/src/safety.rs) of uniform exploration, in closed form, and of the
+/// probability (common/core/src/safety.rs) of uniform exploration, in closed form, and of the
 /// prior, from [`PAIRED_PRIOR_SAMPLES`] samples seeded by `(seed, step, i)`; returns their means
 /// over the states (`None` without states; the prior's also `None` without a prior). Both
 /// explorers are measured at the same states, so the comparison does not depend on where

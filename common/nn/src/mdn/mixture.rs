@@ -1,5 +1,5 @@
 //! The mixture maths of one network output column: the NLL and its gradient, the density,
-//! the decoded mixture and one draw (the layout and the clamp: common/src/mdn/mod.rs).
+//! the decoded mixture and one draw (the layout and the clamp: common/nn/src/mdn/mod.rs).
 
 use crate::{Mlp, Scalar};
 use nalgebra::DMatrix;

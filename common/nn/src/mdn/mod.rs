@@ -13,7 +13,7 @@
 //! - precision `Σ_k⁻¹ = A_kᵀ A_k`, `A_k` upper triangular with
 //!   `A_ii = exp(clamp(diag_log_i, LOG_DIAG_MIN, LOG_DIAG_MAX))` and the entries above the
 //!   diagonal taken raw, row by row: `(0,1), (0,2), ..., (0,n-1), (1,2), ...` (the order of the
-//!   reference file `common/testdata/mdn_nll_reference.json`).
+//!   reference file `common/nn/testdata/mdn_nll_reference.json`).
 //!
 //! `log N(y; mu, Σ) = -n/2 log(2π) + Σ_i log A_ii - ½ ||A (y - mu)||²` and
 //! `NLL = -log Σ_k pi_k N_k`, computed entirely in log space (log-softmax + log-sum-exp), so no
@@ -578,7 +578,7 @@ mod tests {
         let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
             panic!(
                 "MDN reference file {} is missing or unreadable ({e}); it is part of the repository, \
-                 at common/testdata/mdn_nll_reference.json (or set MDN_NLL_REFERENCE to its path)",
+                 at common/nn/testdata/mdn_nll_reference.json (or set MDN_NLL_REFERENCE to its path)",
                 path.display()
             )
         });
