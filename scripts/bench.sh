@@ -4,6 +4,7 @@
 #   scripts/bench.sh [--out BENCHMARKS.md] [--episodes E] [--free-episodes E] [--quick]
 #                    [--experiment DIR]
 #   scripts/bench.sh --compare [BENCHMARKS.md]
+#   scripts/bench.sh --against REV [--against-bin DIR] [--rounds N] [--kinds "KIND..."] [--quick]
 #
 # learner bench; prior bench and actor bench on a small cross prior trained here; fleets
 # (method cap, pinned) with 1 and 2 actors at one update per step and with training off, the
@@ -16,7 +17,17 @@
 # this script only runs them and collects their JSON.
 # --compare reruns every benchmark, prints committed, new and ratio per figure (`learner bench
 # --compare`), repeats (up to twice) the benchmarks whose figures look worse, and exits 1 when a
-# guarded figure is still more than 15% worse; it does not write BENCHMARKS.md.
+# guarded figure is still more than 15% worse; it does not write BENCHMARKS.md. It refuses to
+# judge when the committed figures were measured on another CPU model (use --against).
+# --against REV: the build of this tree (the candidate) against the build of REV (the
+# baseline; git worktree and target folder under $MDNP_BENCH_CACHE, default
+# target/bench-against/COMMIT, kept between runs), on this machine, alternately: per round and
+# kind both builds run back to back (A B, then B A the next round), --rounds N (default 3, at
+# least 3); --kinds picks the benchmarks (default "learner prior actor"; any kind above, e.g.
+# fleet:1:train). `learner bench --baseline --candidate` prints per figure the median
+# candidate/baseline ratio with the lowest and highest round's, and exits 1 naming the figures
+# worse than 15% in every round. --against-bin DIR: the baseline's binaries, already built.
+# MDNP_BENCH_SLOWDOWN=F reaches the candidate's runs only (the test of the verdict).
 # Environment: MDNP_BIN (folder of the binaries; default: CARGO_TARGET_DIR or target/, built
 # here), MDNP_RUNS (fleet run folders; default: a temporary folder).
 set -euo pipefail
@@ -24,12 +35,37 @@ set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 # shellcheck source=scripts/lib.sh
 source "$root/scripts/lib.sh"
+
+# bench_baseline REV [BIN]: the folder of REV's release binaries (BIN when given), built in a
+# git worktree of REV with its own target folder, both kept between runs.
+bench_baseline() {
+  local rev=$1 given=$2 sha cache
+  if [[ -n "$given" ]]; then
+    [[ -x "$given/learner" ]] || { echo "bench.sh: --against-bin $given holds no learner binary" >&2; exit 1; }
+    (cd "$given" && pwd)
+    return
+  fi
+  sha=$(git -C "$root" rev-parse --verify --quiet "$rev^{commit}") ||
+    { echo "bench.sh: --against $rev is not a commit of $root (git rev-parse)" >&2; exit 1; }
+  cache=${MDNP_BENCH_CACHE:-$root/target/bench-against}/$sha
+  if [[ ! -e "$cache/src/Cargo.toml" ]]; then
+    mkdir -p "$cache"
+    git -C "$root" worktree add --detach "$cache/src" "$sha" >&2
+  fi
+  echo "[build] the baseline $rev ($sha) in $cache/src" >&2
+  (cd "$cache/src" && CARGO_TARGET_DIR=$cache/target cargo build --release --workspace --bins --locked) >&2
+  echo "$cache/target/release"
+}
 out=$root/BENCHMARKS.md
 episodes=150
 free_episodes=3000
 quick=0
 compare=""
 experiment=""
+against=""
+against_bin=""
+rounds=3
+kinds="learner prior actor"
 while (($#)); do
   case "$1" in
     --compare)
@@ -41,11 +77,23 @@ while (($#)); do
     --free-episodes) free_episodes=$2; shift 2 ;;
     --quick) quick=1; shift ;;
     --experiment) experiment=$2; shift 2 ;;
+    --against) against=$2; shift 2 ;;
+    --against-bin) against_bin=$2; shift 2 ;;
+    --rounds) rounds=$2; shift 2 ;;
+    --kinds) kinds=$2; shift 2 ;;
     -h | --help) mdnp_usage ;;
     *) mdnp_usage "unknown flag '$1'" ;;
   esac
 done
 
+[[ -n "$against_bin" && -z "$against" ]] && mdnp_usage "--against-bin needs --against REV"
+mdnp_count bench.sh --rounds "$rounds" 3
+# The injected slowdown is the candidate's only (--against); the baseline runs without it.
+slowdown=${MDNP_BENCH_SLOWDOWN:-}
+unset MDNP_BENCH_SLOWDOWN
+if [[ -n "$against" ]]; then
+  baseline_bin=$(bench_baseline "$against" "$against_bin")
+fi
 mdnp_start bench
 export MDNP_RUNS=${MDNP_RUNS:-$work/runs}
 
@@ -66,6 +114,8 @@ machine commit "$(git -C "$root" rev-parse --short HEAD 2>/dev/null || echo unkn
 machine nproc "$(nproc)"
 machine cpu "$(grep -m 1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//')"
 machine "load before (uptime)" "$(uptime)"
+# another CPU model's figures are not judged: say so before running anything
+[[ -n "$compare" ]] && "$bin/learner" bench --compare "$compare" --records "$records" --cpu-only
 
 if ((quick)); then
   lb=(--updates 1000 --replay 100000)
@@ -81,9 +131,15 @@ fi
 
 # A small cross prior with the default architecture (the timings depend on its shape, not on
 # how well it is trained).
-"$bin/prior" collect --domain cross --pairs 4000 --out "$work/cross.csv" >/dev/null
-"$bin/prior" train --data "$work/cross.csv" --domain cross --components 2 --epochs 2 \
-  --out "$work/cross.bin" >/dev/null
+# small_prior DIR: writes DIR/cross.bin with $bin's prior.
+small_prior() {
+  mkdir -p "$1"
+  # its log only when it fails
+  { "$bin/prior" collect --domain cross --pairs 4000 --out "$1/cross.csv" &&
+    "$bin/prior" train --data "$1/cross.csv" --domain cross --components 2 --epochs 2 \
+      --out "$1/cross.bin"; } >/dev/null 2>"$1/prior.log" || { cat "$1/prior.log" >&2; return 1; }
+}
+small_prior "$work"
 model=$work/cross.bin
 
 
@@ -100,7 +156,7 @@ fleet() {
   [[ "$kind" == *:unacked ]] && up+=(--ack-window 0)
   (($#)) && up+=(-- "$@")
   echo "bench.sh: ${up[*]}" >&2
-  "${up[@]}" >/dev/null
+  MDNP_BIN=$bin "${up[@]}" >/dev/null
   # The learner's on-CPU and runqueue-wait nanoseconds (/proc/PID/schedstat), last read while
   # it runs: on a shared machine they tell how much of wall_s it actually had a core.
   local pid sched="" s
@@ -124,6 +180,55 @@ fleet() {
   "$root/scripts/fleet.sh" down "$name" >/dev/null 2>&1 || true
 }
 
+# side a|b: the next benchmarks run the baseline's (a) or the candidate's (b) build, with its
+# own prior and records file; only the candidate's see MDNP_BENCH_SLOWDOWN.
+candidate_bin=$bin
+side() {
+  records=$work/$1.tsv
+  model=$work/$1/cross.bin
+  unset MDNP_BENCH_SLOWDOWN
+  if [[ $1 == a ]]; then
+    bin=$baseline_bin
+  else
+    bin=$candidate_bin
+    [[ -n "$slowdown" ]] && export MDNP_BENCH_SLOWDOWN=$slowdown
+  fi
+  return 0
+}
+
+# bench_against: --rounds rounds of every --kinds kind on both builds (A B, then B A), then
+# the candidate's learner judges the pairs.
+bench_against() {
+  local s round kind order
+  for s in a b; do
+    side "$s"
+    : >"$records"
+    if [[ $s == a ]]; then
+      machine commit "baseline $against ($baseline_bin)"
+    else
+      machine commit "candidate: this tree at $(git -C "$root" rev-parse --short HEAD) ($bin)"
+    fi
+    machine cpu "$(grep -m 1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//')"
+    machine "load before (uptime)" "$(uptime)"
+    small_prior "$work/$s"
+  done
+  for ((round = 1; round <= rounds; round++)); do
+    for kind in $kinds; do
+      order="a b"
+      ((round % 2)) || order="b a"
+      for s in $order; do
+        side "$s"
+        bench "$kind"
+      done
+    done
+  done
+  for s in a b; do
+    side "$s"
+    machine "load after (uptime)" "$(uptime)"
+  done
+  "$candidate_bin/learner" bench --baseline "$work/a.tsv" --candidate "$work/b.tsv"
+}
+
 # bench KIND: (re)measure one kind of figures.
 bench() {
   case "$1" in
@@ -142,6 +247,10 @@ bench() {
   esac
 }
 
+if [[ -n "$against" ]]; then
+  bench_against
+  exit 0
+fi
 for kind in learner prior actor collect fleet:1:train fleet:2:train fleet:2:train:unacked \
   fleet:1:notrain fleet:2:notrain fleet:2:notrain:unacked; do
   bench "$kind"

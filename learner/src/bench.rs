@@ -1,17 +1,23 @@
-//! `learner bench`: DDPG updates per second on one thread with a full replay buffer, the
-//! GFLOP/s they achieve, a large f32 matrix product's GFLOP/s as the practical peak, and the
-//! matmul-bound limit (an update's flops at nalgebra's 64^3 rate) with the fraction reached.
+//! `learner bench`: the learner's DDPG updates (`Learner::train_one`) per second on one thread
+//! with a full replay buffer, the GFLOP/s they achieve, and, measured in the same process, what
+//! they are put against: the project's own 64^3 product kernel, an FMA peak probe
+//! ([`peak`]), nalgebra's 64^3 and 512^3 products (the older matmul-bound limit).
 
 use anyhow::Result;
 use clap::Args;
-use common::ddpg::{Ddpg, DdpgConfig};
-use common::explore::{stream, Purpose};
-use common::replay::{ReplayBuffer, Transition};
+use common::ddpg::DdpgConfig;
+use common::domain::Domain;
+use common::explore::{stream, Method, Purpose};
+use common::replay::Transition;
+use common::train::{Learner, TrainConfig};
 use nalgebra::DMatrix;
 use rand::Rng;
 use std::time::Instant;
 
+mod ab;
 mod compare;
+mod counts;
+mod peak;
 mod report;
 
 #[derive(Args, Debug)]
@@ -49,9 +55,25 @@ pub struct BenchArgs {
     /// empty when none) and succeed, so that the script repeats them before the verdict.
     #[arg(long)]
     rerun_file: Option<std::path::PathBuf>,
-    /// With --compare: how much worse a guarded figure may be (0.15 = 15%).
+    /// Instead of benchmarking, run one CPU-bound path a fixed number of times for callgrind
+    /// to count its instructions (tests/instruction_counts.rs): ddpg-update, mdn-train-step,
+    /// mdn-samples-64, env-steps-64 or actor-step-64.
+    #[arg(long)]
+    count: Option<String>,
+    /// With --compare: only check that the committed figures were measured on this CPU model
+    /// (the --records file's `machine cpu` line), before any benchmark runs.
+    #[arg(long, requires = "compare")]
+    cpu_only: bool,
+    /// With --compare or --baseline: how much worse a guarded figure may be (0.15 = 15%).
     #[arg(long, default_value_t = 0.15)]
     tolerance: f64,
+    /// Instead of benchmarking, judge two builds measured alternately on this machine: the
+    /// baseline's records (scripts/bench.sh --against REV; one record per kind and round)...
+    #[arg(long, requires = "candidate")]
+    baseline: Option<std::path::PathBuf>,
+    /// ...against the candidate's records of the same rounds.
+    #[arg(long, requires = "baseline")]
+    candidate: Option<std::path::PathBuf>,
 }
 
 /// GFLOP/s of an `n³` f32 product through nalgebra (matrixmultiply): the best of `trials`
@@ -131,24 +153,42 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             records,
             args.rerun_file.as_deref(),
             args.tolerance,
+            args.cpu_only,
         );
+    }
+    if let Some(path) = &args.count {
+        return counts::run(path);
+    }
+    if let (Some(a), Some(b)) = (&args.baseline, &args.candidate) {
+        return ab::run(a, b, args.tolerance);
     }
     anyhow::ensure!(
         args.batch > 0 && args.updates > 0 && args.replay > 0,
         "--batch, --updates and --replay must be positive"
     );
-    let mut rng = stream(0, Purpose::Minibatch, 0);
-    let config = DdpgConfig {
+    let slow = common::bench::slowdown()?;
+    let mut learner = filled_learner(args);
+    let t = time_updates(&mut learner, args.updates, slow)?;
+    let lim = Limits::measure();
+    print_figures(args, &learner, &t, &lim);
+    Ok(())
+}
+
+/// A learner as `learner --solo` makes it, its replay filled with `args.replay` random
+/// transitions, after 200 warm-up updates.
+fn filled_learner(args: &BenchArgs) -> Learner {
+    let mut config = TrainConfig::new(Domain::cross(), Method::Ddpg, 1, 0);
+    config.ddpg = DdpgConfig {
         batch_size: args.batch,
         replay_capacity: args.replay,
         ..DdpgConfig::default()
     };
-    let mut ddpg = Ddpg::new(config, &mut rng);
-    let mut replay = ReplayBuffer::new(args.replay);
+    let mut learner = Learner::new(&config);
+    let mut rng = stream(0, Purpose::Actor, 0);
     for _ in 0..args.replay {
         let s = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
         let a = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
-        replay.push(&Transition {
+        learner.replay.push(&Transition {
             state: s,
             action: a,
             reward: -rng.random_range(0.0..50.0f32),
@@ -156,91 +196,131 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             terminated: rng.random_bool(0.01),
         });
     }
-    let mut b = replay.sample(args.batch, &mut rng);
     for _ in 0..200 {
-        replay.sample_into(args.batch, &mut rng, &mut b);
-        ddpg.update(&b);
+        // random transitions: the losses stay finite
+        let _ = learner.train_one();
     }
-    // The updates in 5 timed chunks: the total gives updates_per_s, the fastest chunk the rate
-    // least disturbed by other processes on a shared machine.
+    learner
+}
+
+/// The timed updates: their wall and on-CPU seconds and the fastest of 5 chunks.
+struct Timing {
+    updates: u64,
+    secs: f64,
+    cpu_secs: f64,
+    best_chunk: f64,
+}
+
+/// `updates` calls of [`Learner::train_one`] (the learner process's update) in 5 chunks: the
+/// total gives updates_per_s, the fastest chunk the rate least disturbed by other processes on
+/// a shared machine. `slow` > 1 stretches every chunk ([`common::bench::stretch`]).
+fn time_updates(learner: &mut Learner, updates: u64, slow: f64) -> Result<Timing> {
     const CHUNKS: u64 = 5;
-    let per_chunk = args.updates.div_ceil(CHUNKS);
+    let per_chunk = updates.div_ceil(CHUNKS);
     let mut best_chunk = 0.0f64;
     let mut done = 0u64;
     let t = Instant::now();
     let cpu0 = thread_cpu_secs();
-    while done < args.updates {
-        let n = per_chunk.min(args.updates - done);
+    while done < updates {
+        let n = per_chunk.min(updates - done);
         let tc = Instant::now();
         for _ in 0..n {
-            replay.sample_into(args.batch, &mut rng, &mut b);
-            ddpg.update(&b);
+            learner.train_one()?;
         }
+        common::bench::stretch(tc, slow);
         best_chunk = best_chunk.max(n as f64 / tc.elapsed().as_secs_f64());
         done += n;
     }
-    let secs = t.elapsed().as_secs_f64();
-    let cpu_secs = thread_cpu_secs() - cpu0;
-    let updates_per_s = args.updates as f64 / secs;
-    let updates_per_cpu_s = args.updates as f64 / cpu_secs;
-    let gflops = ddpg.flops_per_update() * updates_per_s / 1e9;
-    let gflops_best = ddpg.flops_per_update() * best_chunk / 1e9;
-    let (peak_large, _) = matmul_gflops(512, 10, 5);
-    let (peak_64, peak_64_cpu) = matmul_gflops(64, 5_000, 5);
-    let (kernel_64, _) = kernel_gflops(64, 5_000, 5);
+    Ok(Timing {
+        updates,
+        secs: t.elapsed().as_secs_f64(),
+        cpu_secs: thread_cpu_secs() - cpu0,
+        best_chunk,
+    })
+}
+
+/// What the update is put against, measured in this process after the updates.
+struct Limits {
+    peak_large: f64,
+    peak_64: f64,
+    peak_64_cpu: f64,
+    kernel_64: f64,
+    fma_peak: f64,
+}
+
+impl Limits {
+    fn measure() -> Self {
+        let (peak_large, _) = matmul_gflops(512, 10, 5);
+        let (peak_64, peak_64_cpu) = matmul_gflops(64, 5_000, 5);
+        let (kernel_64, _) = kernel_gflops(64, 5_000, 5);
+        Limits {
+            peak_large,
+            peak_64,
+            peak_64_cpu,
+            kernel_64,
+            fma_peak: peak::fma_peak_gflops(20_000_000, 5),
+        }
+    }
+}
+
+fn print_figures(args: &BenchArgs, learner: &Learner, t: &Timing, l: &Limits) {
+    let flops = learner.ddpg.flops_per_update();
+    let updates_per_s = t.updates as f64 / t.secs;
+    let updates_per_cpu_s = t.updates as f64 / t.cpu_secs;
+    let gflops = flops * updates_per_s / 1e9;
+    let gflops_best = flops * t.best_chunk / 1e9;
     // The matmul-bound limit: every flop of an update at nalgebra's 64^3 rate. That rate and
     // the best chunk are the least disturbed of several timings, so they compare; so do the
     // two rates per on-CPU second, which other processes on the cores disturb least.
-    let limit = peak_64 * 1e9 / ddpg.flops_per_update();
-    let limit_cpu = peak_64_cpu * 1e9 / ddpg.flops_per_update();
+    let limit = l.peak_64 * 1e9 / flops;
+    let limit_cpu = l.peak_64_cpu * 1e9 / flops;
+    // every flop at the project's own 64^3 kernel's rate, and at the FMA peak
+    let kernel_fraction = gflops / l.kernel_64;
+    let fma_fraction = gflops / l.fma_peak;
     let peer = 450.0;
     eprintln!(
-        "batch {}: {:.0} updates/s (best chunk {:.0}, per on-CPU second {:.0}; {:.1}x the SB3 peer's ~{peer}/s), {:.2} GFLOP/s = {:.1}% of the 512^3 f32 matmul's {:.1} GFLOP/s (best chunk {:.1}%; 64^3: {:.1})",
+        "batch {}: {:.0} updates/s (best chunk {:.0}, per on-CPU second {:.0}; {:.1}x the SB3 peer's ~{peer}/s), {:.2} GFLOP/s = {:.1}% of the {:?} 64^3 kernel's {:.1} GFLOP/s and {:.1}% of the {} FMA peak {:.1} GFLOP/s (over all updates); 512^3 nalgebra {:.1}, 64^3 nalgebra {:.1} GFLOP/s",
         args.batch,
         updates_per_s,
-        best_chunk,
+        t.best_chunk,
         updates_per_cpu_s,
         updates_per_s / peer,
         gflops,
-        100.0 * gflops / peak_large,
-        peak_large,
-        100.0 * gflops_best / peak_large,
-        peak_64
-    );
-    eprintln!(
-        "matmul-bound limit: {:.0} updates/s ({:.0} flops per update at nalgebra's 64^3 {:.1} GFLOP/s); reached {:.1}% (best chunk), {:.1}% (all updates), {:.1}% per on-CPU second (limit {:.0}); the {:?} training kernel does 64^3 at {:.1} GFLOP/s",
-        limit,
-        ddpg.flops_per_update(),
-        peak_64,
-        100.0 * best_chunk / limit,
-        100.0 * updates_per_s / limit,
-        100.0 * updates_per_cpu_s / limit_cpu,
-        limit_cpu,
+        100.0 * kernel_fraction,
         common::gemm::detected(),
-        kernel_64
+        l.kernel_64,
+        100.0 * fma_fraction,
+        peak::unit().0,
+        l.fma_peak,
+        l.peak_large,
+        l.peak_64
     );
     let json = serde_json::json!({
         "updates_per_s": updates_per_s,
-        "updates_per_s_best_chunk": best_chunk,
+        "updates_per_s_best_chunk": t.best_chunk,
         "updates_per_cpu_s": updates_per_cpu_s,
-        "gflops_per_cpu_s": ddpg.flops_per_update() * updates_per_cpu_s / 1e9,
+        "gflops_per_cpu_s": flops * updates_per_cpu_s / 1e9,
         "batch": args.batch,
         "gflops": gflops,
         "gflops_best_chunk": gflops_best,
-        "flops_per_update": ddpg.flops_per_update(),
-        "matmul_peak_gflops_512": peak_large,
-        "matmul_gflops_64": peak_64,
-        "kernel_gflops_64": kernel_64,
+        "flops_per_update": flops,
+        "matmul_peak_gflops_512": l.peak_large,
+        "matmul_gflops_64": l.peak_64,
+        "kernel_gflops_64": l.kernel_64,
         "kernel": format!("{:?}", common::gemm::detected()),
+        "kernel_fraction_all_updates": kernel_fraction,
+        "fma_peak_gflops": l.fma_peak,
+        "fma_peak_unit": peak::unit().0,
+        "fma_peak_fraction_all_updates": fma_fraction,
         "matmul_limit_updates_per_s": limit,
-        "matmul_limit_fraction": best_chunk / limit,
+        "matmul_limit_fraction": t.best_chunk / limit,
         "matmul_limit_fraction_all_updates": updates_per_s / limit,
-        "matmul_gflops_64_per_cpu_s": peak_64_cpu,
+        "matmul_gflops_64_per_cpu_s": l.peak_64_cpu,
         "matmul_limit_fraction_per_cpu_s": updates_per_cpu_s / limit_cpu,
-        "peak_fraction": gflops / peak_large,
-        "peak_fraction_best_chunk": gflops_best / peak_large,
+        "peak_fraction": gflops / l.peak_large,
+        "peak_fraction_best_chunk": gflops_best / l.peak_large,
         "speedup_vs_sb3_peer": updates_per_s / peer,
+        "slowdown": common::bench::slowdown().unwrap_or(1.0),
     });
     println!("{json}");
-    Ok(())
 }

@@ -41,6 +41,9 @@ pub struct Learner {
     /// The raw state of every exploratory step taken into replay, in order (for
     /// [`paired_exploration`]).
     pub explored_states: Vec<[f32; 2]>,
+    /// The minibatch [`Learner::train_one`] refills (not state: a checkpoint does not hold it).
+    #[serde(skip)]
+    batch: Option<crate::replay::Batch>,
 }
 
 impl Learner {
@@ -55,6 +58,7 @@ impl Learner {
             updates_per_step: config.updates_per_step,
             lags: LagHistogram::default(),
             explored_states: Vec::new(),
+            batch: None,
         }
     }
 
@@ -81,10 +85,16 @@ impl Learner {
     }
 
     pub fn train_one(&mut self) -> Result<UpdateLosses> {
-        let batch = self
-            .replay
-            .sample(self.ddpg.config.batch_size, &mut self.minibatch_rng);
-        let losses = self.ddpg.update(&batch);
+        // sample_into draws what sample would (replay.rs), into the batch kept from the last update
+        let n = self.ddpg.config.batch_size;
+        let batch = match &mut self.batch {
+            Some(b) => {
+                self.replay.sample_into(n, &mut self.minibatch_rng, b);
+                b
+            }
+            slot => slot.insert(self.replay.sample(n, &mut self.minibatch_rng)),
+        };
+        let losses = self.ddpg.update(batch);
         if !losses.critic_loss.is_finite() || !losses.actor_loss.is_finite() {
             bail!(
                 "DDPG diverged at update {}: critic loss {}, actor loss {} (try a smaller --reward-scale or learning rates)",

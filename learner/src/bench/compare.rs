@@ -12,6 +12,8 @@
 //! figures are written there instead, for the script to repeat them before the final verdict.
 
 use super::report::{fmt, read_records, Record};
+#[cfg(test)]
+use super::report::records_json;
 use anyhow::{bail, Context, Result};
 use common::bench::{
     ActorFigures, Better, Figures, FleetFigures, Guarded, LearnerFigures, PriorFigures,
@@ -288,6 +290,34 @@ fn load_of(machine: &[(String, String)]) -> String {
         .map_or_else(|| "unknown".to_string(), |(_, v)| v.clone())
 }
 
+/// The `cpu` fact of the `machine` lines of a records file (or a BENCHMARKS.json).
+fn cpu_of_records(path: &Path) -> Result<Option<String>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    if text.trim_start().starts_with('{') {
+        return Ok(read_records(path)?.0.into_iter().find(|(k, _)| k == "cpu").map(|(_, v)| v));
+    }
+    Ok(text.lines().find_map(|l| {
+        l.strip_prefix("machine\tcpu\t")
+            .map(|v| v.trim().to_string())
+    }))
+}
+
+/// Absolute figures do not compare across CPU models: an error when the committed file names
+/// another CPU than the new records (a file that names none is compared, as before).
+fn same_cpu(old_machine: &[(String, String)], records: &Path, committed: &Path) -> Result<()> {
+    let old = old_machine.iter().find(|(k, _)| k == "cpu").map(|(_, v)| v);
+    if let (Some(old), Some(new)) = (old, cpu_of_records(records)?) {
+        if *old != new {
+            bail!(
+                "not judged: {} was measured on a {old}, this machine is a {new}; absolute figures do not compare across CPUs (run scripts/bench.sh --against REV, which measures both builds here, or write a new BENCHMARKS.md on this machine)",
+                committed.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// The command: prints the comparison table; with `rerun_file`, writes the kinds that hold a
 /// worse figure there (empty when none) and succeeds; without, fails naming every figure that is
 /// more than `tolerance` worse or was not measured.
@@ -296,6 +326,7 @@ pub fn run(
     records: &Path,
     rerun_file: Option<&Path>,
     tolerance: f64,
+    cpu_only: bool,
 ) -> Result<()> {
     if !(0.0..1.0).contains(&tolerance) {
         bail!("--tolerance must be in [0, 1), got {tolerance}");
@@ -332,6 +363,10 @@ pub fn run(
         }
         (machine, sections)
     };
+    same_cpu(&old_machine, records, committed)?;
+    if cpu_only {
+        return Ok(());
+    }
     let (new_machine, new) = read_records(records)?;
     let rows = compare_figures(
         &old,
@@ -497,5 +532,29 @@ mod tests {
             compare_figures(&old, &broken, 0.15, "old.md", "new.tsv").unwrap_err()
         );
         assert!(e.contains("new.tsv") && e.contains("prior"), "{e}");
+    }
+
+    #[test]
+    fn figures_of_another_cpu_model_are_not_judged() {
+        let dir = std::env::temp_dir().join(format!("mdnp-cpu-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let committed = dir.join("BENCHMARKS.json");
+        let line = |cpu: &str| {
+            format!("machine\tcpu\t{cpu}\nlearner\tlearner bench\t{{\"updates_per_s\": 100}}\n")
+        };
+        let old = dir.join("old.tsv");
+        std::fs::write(&old, line("AMD EPYC 9R14")).unwrap();
+        let (m, r) = read_records(&old).unwrap();
+        std::fs::write(&committed, records_json(&m, &r).unwrap()).unwrap();
+        let new = dir.join("new.tsv");
+        std::fs::write(&new, line("Intel(R) Xeon(R) Processor")).unwrap();
+        for cpu_only in [true, false] {
+            let e = run(&committed, &new, None, 0.15, cpu_only).unwrap_err().to_string();
+            assert!(e.starts_with("not judged") && e.contains("AMD EPYC 9R14"), "{e}");
+        }
+        // the same CPU compares (and passes: the same figures)
+        std::fs::write(&new, line("AMD EPYC 9R14")).unwrap();
+        run(&committed, &new, None, 0.15, false).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
