@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The tests, on a new machine too (what CI runs, via .ci/run): installs what the tests need
-# besides crates (shellcheck, for the script lint test), then runs the whole workspace's tests
+# besides crates (shellcheck, for the script lint test; valgrind, for the instruction-count
+# gate tests/instruction_counts.rs), then runs the whole workspace's tests
 # and the Python package's (below).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,6 +17,13 @@ if ! command -v shellcheck >/dev/null 2>&1; then
     export PATH
   fi
   command -v shellcheck >/dev/null 2>&1 || echo "test.sh: could not install shellcheck: the lint test will fail" >&2
+fi
+if ! command -v valgrind >/dev/null 2>&1; then
+  echo "test.sh: installing valgrind (the instruction-count gate needs it)" >&2
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    (apt-get update -qq && apt-get install -y -qq valgrind) >/dev/null 2>&1 || true
+  fi
+  command -v valgrind >/dev/null 2>&1 || echo "test.sh: could not install valgrind: the instruction-count gate will fail" >&2
 fi
 cargo --version
 cargo test --workspace --locked "$@"
