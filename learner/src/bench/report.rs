@@ -27,6 +27,8 @@ const GOAL_INPROCESS_BATCHED_SAMPLES_PER_S: f64 = 600_000.0;
 const GOAL_IPC_OVER_INPROCESS: f64 = 0.9;
 /// The learner's updates/s against the matmul-bound limit `learner bench` measures.
 const GOAL_LIMIT_FRACTION: f64 = 0.85;
+/// The learner's GFLOP/s over all updates against the project's own 64^3 kernel's (issue 34).
+const GOAL_KERNEL_FRACTION: f64 = 0.8;
 
 pub(super) struct Record {
     pub kind: String,
@@ -154,20 +156,42 @@ fn verdict(ok: bool, have: f64) -> &'static str {
 
 /// Renders BENCHMARKS.md from the records at `path`, with the scaling table of a
 /// `scripts/scaling.sh` JSON (docs/scaling.json) when `scaling` is given.
-pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<String> {
-    let (machine, records) = read_records(path)?;
-    let find = |kind: &str| records.iter().find(|r| r.kind == kind).map(|r| &r.json);
-    let null = Value::Null;
-    let learner = find("learner").unwrap_or(&null);
-    let prior = find("prior").unwrap_or(&null);
-    let fleet_rate = |kind: &str| {
-        find(kind).map_or((f64::NAN, f64::NAN), |s| {
+/// The records by kind (the first of each kind counts).
+struct Kinds<'a>(&'a [Record]);
+
+impl<'a> Kinds<'a> {
+    fn find(&self, kind: &str) -> Option<&'a Value> {
+        self.0.iter().find(|r| r.kind == kind).map(|r| &r.json)
+    }
+    /// A kind's figures, or null (every figure NaN) when it was not measured.
+    fn get(&self, kind: &str) -> &'a Value {
+        static NULL: Value = Value::Null;
+        self.find(kind).unwrap_or(&NULL)
+    }
+    /// A fleet's env steps/s and learner updates/s over its wall_s.
+    fn fleet_rate(&self, kind: &str) -> (f64, f64) {
+        self.find(kind).map_or((f64::NAN, f64::NAN), |s| {
             let wall = num(s, "wall_s");
             (num(s, "transitions") / wall, num(s, "updates") / wall)
         })
-    };
+    }
+}
 
+pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<String> {
+    let (machine, records) = read_records(path)?;
+    let k = Kinds(&records);
     let mut md = String::new();
+    header(&mut md, &machine, json_name)?;
+    learner_rows(&mut md, k.get("learner"))?;
+    prior_rows(&mut md, k.get("prior"))?;
+    fleet_rows(&mut md, &k, &machine)?;
+    actor_rows(&mut md, &k)?;
+    experiment(&mut md, &k, &records)?;
+    footer(&mut md, &records, scaling, json_name)?;
+    Ok(md)
+}
+
+fn header(md: &mut String, machine: &Machine, json_name: &str) -> Result<()> {
     writeln!(md, "# Benchmarks\n")?;
     writeln!(
         md,
@@ -176,10 +200,15 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
          The machine is shared: other builds and runs may take cores while it runs, so compare the load below.\n"
     )?;
     writeln!(md, "| machine | |\n|---|---|")?;
-    for (k, v) in &machine {
+    for (k, v) in machine {
         writeln!(md, "| {k} | {v} |")?;
     }
 
+    Ok(())
+}
+
+/// The learner's rows of the goals table: its rate, and what it is put against.
+fn learner_rows(md: &mut String, learner: &Value) -> Result<()> {
     writeln!(md, "\n## Goals and peers\n")?;
     writeln!(
         md,
@@ -198,6 +227,22 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
         verdict(ups >= GOAL_UPDATES_PER_S, ups)
     )?;
     let gf = num(learner, "gflops");
+    let kernel_fraction = num(learner, "kernel_fraction_all_updates");
+    if kernel_fraction.is_finite() {
+        writeln!(
+            md,
+            "| learner GFLOP/s over all updates against the limits measured in the same process | {} | the project's {} 64^3 product kernel {} GFLOP/s; the {} FMA peak probe {} GFLOP/s | {:.1}% of the kernel (goal >= {:.0}%), {:.1}% of the FMA peak | {} |",
+            fmt(gf),
+            learner["kernel"].as_str().unwrap_or("?"),
+            fmt(num(learner, "kernel_gflops_64")),
+            learner["fma_peak_unit"].as_str().unwrap_or("?"),
+            fmt(num(learner, "fma_peak_gflops")),
+            100.0 * kernel_fraction,
+            100.0 * GOAL_KERNEL_FRACTION,
+            100.0 * num(learner, "fma_peak_fraction_all_updates"),
+            verdict(kernel_fraction >= GOAL_KERNEL_FRACTION, kernel_fraction)
+        )?;
+    }
     let peak = num(learner, "matmul_peak_gflops_512");
     writeln!(
         md,
@@ -224,6 +269,10 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
             / (num(learner, "matmul_gflops_64_per_cpu_s") * 1e9 / num(learner, "flops_per_update")),
         verdict(reached >= GOAL_LIMIT_FRACTION, reached)
     )?;
+    Ok(())
+}
+
+fn prior_rows(md: &mut String, prior: &Value) -> Result<()> {
     let inproc = num(prior, "inprocess_sample_us_p50");
     let rt = num(prior, "ipc_roundtrip_us_p50");
     let rt_goal = 3.0 * inproc + 10.0;
@@ -280,6 +329,14 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
             verdict(ratio >= GOAL_IPC_OVER_INPROCESS, ratio)
         )?;
     }
+    Ok(())
+}
+
+fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
+    let find = |kind: &str| k.find(kind);
+    let fleet_rate = |kind: &str| k.fleet_rate(kind);
+    let learner = k.get("learner");
+    let ups = num(learner, "updates_per_s");
     for n in [1, 2] {
         let (steps, fleet_ups) = fleet_rate(&format!("fleet:{n}:train"));
         writeln!(
@@ -371,7 +428,11 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
             100.0 * saving / num(f, "wall_s")
         )?;
     }
-    if let Some(a) = find("actor") {
+    Ok(())
+}
+
+fn actor_rows(md: &mut String, k: &Kinds) -> Result<()> {
+    if let Some(a) = k.find("actor") {
         writeln!(
             md,
             "| one actor, steps/s: policy only 1 / 64 envs | {} / {} | | | |",
@@ -396,6 +457,12 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
         )?;
     }
 
+    Ok(())
+}
+
+/// The expert collection's throughput and a full experiment's stages, when measured.
+fn experiment(md: &mut String, k: &Kinds, records: &[Record]) -> Result<()> {
+    let find = |kind: &str| k.find(kind);
     if let Some(c) = find("collect") {
         writeln!(
             md,
@@ -454,6 +521,10 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
             )?;
         }
     }
+    Ok(())
+}
+
+fn footer(md: &mut String, records: &[Record], scaling: Option<&Path>, json_name: &str) -> Result<()> {
     writeln!(
         md,
         "\nStable-Baselines3 is not timed by `scripts/bench.sh` (nor installed here: `python3 -c 'import stable_baselines3'` fails); the peer's figure above (~{}/s) is the last one measured on this machine, where it ranged from 335 to 450 DDPG updates/s.\n",
@@ -465,16 +536,16 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
         "\n## Scaling\n\nWhat more actors buy when environment steps cost something (steps/s and learner updates/s against actors, the model beside them, and what a larger deployment must replicate first) is measured by `scripts/scaling.sh`, not by this script: [docs/scaling.md](docs/scaling.md)."
     )?;
     if let Some(path) = scaling {
-        scaling_criteria(&mut md, path)?;
+        scaling_criteria(md, path)?;
     }
     writeln!(
         md,
         "\n## Every benchmark and its command\n\nOne line per record of [{json_name}]({json_name}), which holds its figures:\n"
     )?;
-    for r in &records {
+    for r in records {
         writeln!(md, "- `{}`: `{}`", r.kind, r.command)?;
     }
-    Ok(md)
+    Ok(())
 }
 
 /// The scaling run's criteria, from `scripts/scaling.sh`'s JSON at `path` (its steps/s
