@@ -29,6 +29,8 @@ const GOAL_IPC_OVER_INPROCESS: f64 = 0.9;
 const GOAL_LIMIT_FRACTION: f64 = 0.85;
 /// The learner's GFLOP/s over all updates against the project's own 64^3 kernel's (issue 34).
 const GOAL_KERNEL_FRACTION: f64 = 0.8;
+/// A 2-actor training fleet's env steps/s with acknowledged delivery against without (issue 34).
+const GOAL_ACKED_OVER_UNACKED: f64 = 0.95;
 
 pub(super) struct Record {
     pub kind: String,
@@ -411,12 +413,24 @@ fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
         }
         writeln!(
             md,
-            "| fleet env steps/s, 2 actors, {what}: acknowledged delivery (default) / without (`--ack-window 0`) | {} / {} | the cost of keeping every message until a checkpoint holds it | {}x | |",
+            "| fleet env steps/s, 2 actors, {what}: acknowledged delivery (default) / without (`--ack-window 0`) | {} / {} | the cost of keeping every message until a checkpoint holds it{} | {}x | {} |",
             fmt(acked),
             fmt(plain),
-            fmt(acked / plain)
+            if kind == "train" { " (goal >= 0.95x)" } else { "" },
+            fmt(acked / plain),
+            if kind == "train" { verdict(acked / plain >= GOAL_ACKED_OVER_UNACKED, acked) } else { "" }
         )?;
     }
+    let (one, _) = fleet_rate("fleet:1:train");
+    let (two, _) = fleet_rate("fleet:2:train");
+    writeln!(
+        md,
+        "| fleet env steps/s, 1 update/step: 2 / 1 actors | {} / {} | 2 training actors at least one's rate (goal >= 1.0x) | {}x | {} |",
+        fmt(two),
+        fmt(one),
+        fmt(two / one),
+        verdict(two / one >= 1.0, two)
+    )?;
     if let (Some(c), Some(f)) = (find("ckpt:fleet:2:train"), find("fleet:2:train")) {
         let saving = num(c, "checkpoint_s");
         writeln!(
