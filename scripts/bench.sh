@@ -2,7 +2,7 @@
 # Run every benchmark on a release build and write BENCHMARKS.md, or compare with it.
 #
 #   scripts/bench.sh [--out BENCHMARKS.md] [--episodes E] [--free-episodes E] [--quick]
-#                    [--experiment DIR]
+#                    [--experiment DIR] [--kinds "KIND..."] [--no-peers]
 #   scripts/bench.sh --compare [BENCHMARKS.md]
 #   scripts/bench.sh --against REV [--against-bin DIR] [--rounds N] [--kinds "KIND..."] [--quick]
 #
@@ -13,6 +13,12 @@
 # DDPG expert collection's throughput (20 agents of the method's pothole collection on every
 # core). --experiment DIR: a finished scripts/experiment.sh run (DIR/lockstep/stages.json and
 # DIR/priors/*.collect.json), whose stages go into the file too.
+# Peers (not with --compare or --against; --no-peers skips them): the learner's update beside
+# a jit-compiled JAX DDPG update (scripts/peers/jax_ddpg.py: a Python loop, and one lax.scan of
+# 1,000 updates) and SB3's DDPG (scripts/peers/sb3_ddpg.py), alternately for 3 rounds, all
+# three pinned to one core (taskset); each in a venv the script makes under
+# $MDNP_BENCH_PEERS (default target/bench-peers; kept). MDNP_SB3_VENV=DIR uses that venv for
+# SB3 instead (one with stable_baselines3 and torch: torch is a multi-GB download).
 # The binaries compute every figure and ratio (`learner bench --report` renders the file);
 # this script only runs them and collects their JSON.
 # --compare reruns every benchmark, prints committed, new and ratio per figure (`learner bench
@@ -20,8 +26,8 @@
 # guarded figure is still more than 15% worse; it does not write BENCHMARKS.md. It refuses to
 # judge when the committed figures were measured on another CPU model (use --against).
 # --against REV: the build of this tree (the candidate) against the build of REV (the
-# baseline; git worktree and target folder under $MDNP_BENCH_CACHE, default
-# target/bench-against/COMMIT, kept between runs), on this machine, alternately: per round and
+# baseline; one git worktree and target folder under $MDNP_BENCH_CACHE, default
+# target/bench-against, kept between runs), on this machine, alternately: per round and
 # kind both builds run back to back (A B, then B A the next round), --rounds N (default 3, at
 # least 3); --kinds picks the benchmarks (default "learner prior actor"; any kind above, e.g.
 # fleet:1:train). `learner bench --baseline --candidate` prints per figure the median
@@ -47,10 +53,13 @@ bench_baseline() {
   fi
   sha=$(git -C "$root" rev-parse --verify --quiet "$rev^{commit}") ||
     { echo "bench.sh: --against $rev is not a commit of $root (git rev-parse)" >&2; exit 1; }
-  cache=${MDNP_BENCH_CACHE:-$root/target/bench-against}/$sha
+  # one worktree and one target folder for every baseline: a new REV rebuilds only what changed
+  cache=${MDNP_BENCH_CACHE:-$root/target/bench-against}
   if [[ ! -e "$cache/src/Cargo.toml" ]]; then
     mkdir -p "$cache"
     git -C "$root" worktree add --detach "$cache/src" "$sha" >&2
+  else
+    git -C "$cache/src" checkout --detach --quiet "$sha" >&2
   fi
   echo "[build] the baseline $rev ($sha) in $cache/src" >&2
   (cd "$cache/src" && CARGO_TARGET_DIR=$cache/target cargo build --release --workspace --bins --locked) >&2
@@ -65,7 +74,8 @@ experiment=""
 against=""
 against_bin=""
 rounds=3
-kinds="learner prior actor"
+kinds=""
+peers=1
 while (($#)); do
   case "$1" in
     --compare)
@@ -81,6 +91,7 @@ while (($#)); do
     --against-bin) against_bin=$2; shift 2 ;;
     --rounds) rounds=$2; shift 2 ;;
     --kinds) kinds=$2; shift 2 ;;
+    --no-peers) peers=0; shift ;;
     -h | --help) mdnp_usage ;;
     *) mdnp_usage "unknown flag '$1'" ;;
   esac
@@ -122,11 +133,15 @@ if ((quick)); then
   pb=(--samples 2000 --roundtrips 1000 --batches 200)
   ab=(--seconds 0.5)
   cb=(--tasks 2 --seeds 1)
+  jb=(--updates 500 --replay 20000 --trials 1)
+  sb=(--updates 200 --replay 20000 --trials 1)
 else
   lb=()
   pb=()
   ab=()
   cb=(--tasks 4 --seeds 5)
+  jb=()
+  sb=()
 fi
 
 # A small cross prior with the default architecture (the timings depend on its shape, not on
@@ -200,6 +215,7 @@ side() {
 # the candidate's learner judges the pairs.
 bench_against() {
   local s round kind order
+  kinds=${kinds:-learner prior actor}
   for s in a b; do
     side "$s"
     : >"$records"
@@ -229,6 +245,37 @@ bench_against() {
   "$candidate_bin/learner" bench --baseline "$work/a.tsv" --candidate "$work/b.tsv"
 }
 
+# peer_python NAME MODULE PACKAGES...: the python of a venv for one peer (made once, kept).
+peer_python() {
+  local name=$1 module=$2 venv
+  shift 2
+  venv=${MDNP_BENCH_PEERS:-$root/target/bench-peers}/$name
+  if ! "$venv/bin/python" -c "import $module" 2>/dev/null; then
+    echo "bench.sh: making the $name venv in $venv (pip install $*)" >&2
+    python3 -m venv "$venv" >&2
+    "$venv/bin/python" -m pip install -q "$@" >&2
+  fi
+  echo "$venv/bin/python"
+}
+
+# bench_peers: the learner's update, the JAX update and SB3's, alternately, on one core.
+bench_peers() {
+  local jax sb3 round one=()
+  jax=$(peer_python jax optax jax optax numpy)
+  if [[ -n "${MDNP_SB3_VENV:-}" ]]; then
+    sb3=$MDNP_SB3_VENV/bin/python
+  else
+    sb3=$(peer_python sb3 stable_baselines3 stable-baselines3 gymnasium numpy)
+  fi
+  # the last core (fleets pin their learner to core 0)
+  if command -v taskset >/dev/null; then one=(taskset -c "$(($(nproc) - 1))"); fi
+  for ((round = 1; round <= 3; round++)); do
+    record peer:learner "${one[@]}" "$bin/learner" bench "${lb[@]}"
+    record peer:jax "${one[@]}" "$jax" "$root/scripts/peers/jax_ddpg.py" "${jb[@]}"
+    record peer:sb3 "${one[@]}" "$sb3" "$root/scripts/peers/sb3_ddpg.py" "${sb[@]}"
+  done
+}
+
 # bench KIND: (re)measure one kind of figures.
 bench() {
   case "$1" in
@@ -251,10 +298,11 @@ if [[ -n "$against" ]]; then
   bench_against
   exit 0
 fi
-for kind in learner prior actor collect fleet:1:train fleet:2:train fleet:2:train:unacked \
-  fleet:1:notrain fleet:2:notrain fleet:2:notrain:unacked; do
+for kind in ${kinds:-learner prior actor collect fleet:1:train fleet:2:train \
+  fleet:2:train:unacked fleet:1:notrain fleet:2:notrain fleet:2:notrain:unacked}; do
   bench "$kind"
 done
+[[ -z "$compare" ]] && ((peers)) && bench_peers
 if [[ -n "$experiment" ]]; then
   stages=$experiment/lockstep/stages.json
   [[ -f "$stages" ]] || { echo "bench.sh: no $stages: run scripts/experiment.sh --out $experiment first" >&2; exit 1; }

@@ -31,6 +31,10 @@ const GOAL_LIMIT_FRACTION: f64 = 0.85;
 const GOAL_KERNEL_FRACTION: f64 = 0.8;
 /// A 2-actor training fleet's env steps/s with acknowledged delivery against without (issue 34).
 const GOAL_ACKED_OVER_UNACKED: f64 = 0.95;
+/// The learner's update against the JAX update inside one lax.scan, and against SB3's, in every
+/// alternating round (issue 34).
+const GOAL_OVER_JAX: f64 = 2.0;
+const GOAL_OVER_SB3: f64 = 30.0;
 
 pub(super) struct Record {
     pub kind: String,
@@ -189,6 +193,7 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
     fleet_rows(&mut md, &k, &machine)?;
     actor_rows(&mut md, &k)?;
     experiment(&mut md, &k, &records)?;
+    peer_rows(&mut md, &records)?;
     footer(&mut md, &records, scaling, json_name)?;
     Ok(md)
 }
@@ -538,12 +543,78 @@ fn experiment(md: &mut String, k: &Kinds, records: &[Record]) -> Result<()> {
     Ok(())
 }
 
-fn footer(md: &mut String, records: &[Record], scaling: Option<&Path>, json_name: &str) -> Result<()> {
+/// The learner's update beside the Python peers, round by round (scripts/bench.sh runs the
+/// three alternately on one core), and the goals against them in every round.
+fn peer_rows(md: &mut String, records: &[Record]) -> Result<()> {
+    let of = |kind: &str, key: &str| -> Vec<f64> {
+        records
+            .iter()
+            .filter(|r| r.kind == kind)
+            .map(|r| num(&r.json, key))
+            .collect()
+    };
+    let learner = of("peer:learner", "updates_per_s");
+    let scan = of("peer:jax", "scan_updates_per_s");
+    let lp = of("peer:jax", "python_loop_updates_per_s");
+    let sb3 = of("peer:sb3", "updates_per_s");
+    let rounds = learner.len().min(scan.len()).min(sb3.len());
+    if rounds == 0 {
+        return Ok(());
+    }
     writeln!(
         md,
-        "\nStable-Baselines3 is not timed by `scripts/bench.sh` (nor installed here: `python3 -c 'import stable_baselines3'` fails); the peer's figure above (~{}/s) is the last one measured on this machine, where it ranged from 335 to 450 DDPG updates/s.\n",
-        fmt(PEER_UPDATES_PER_S)
+        "\n## The learner's update beside the Python peers\n\n`learner bench`, the JAX DDPG update and SB3's DDPG, alternately, each pinned to the same core, batch 64, the same networks and hyper-parameters; updates/s:\n"
     )?;
+    writeln!(md, "| round | learner | JAX, one lax.scan | JAX, Python loop | SB3 | learner / JAX scan | learner / SB3 |\n|---|---|---|---|---|---|---|")?;
+    let (mut min_jax, mut min_sb3) = (f64::INFINITY, f64::INFINITY);
+    for i in 0..rounds {
+        let (rj, rs) = (learner[i] / scan[i], learner[i] / sb3[i]);
+        min_jax = min_jax.min(rj);
+        min_sb3 = min_sb3.min(rs);
+        writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {}x | {}x |",
+            i + 1,
+            fmt(learner[i]),
+            fmt(scan[i]),
+            fmt(lp.get(i).copied().unwrap_or(f64::NAN)),
+            fmt(sb3[i]),
+            fmt(rj),
+            fmt(rs)
+        )?;
+    }
+    writeln!(
+        md,
+        "\n- learner >= {}x the JAX lax.scan update in every round: {} (lowest {}x)\n- learner >= {}x SB3 in every round: {} (lowest {}x)",
+        fmt(GOAL_OVER_JAX),
+        verdict(min_jax >= GOAL_OVER_JAX, min_jax),
+        fmt(min_jax),
+        fmt(GOAL_OVER_SB3),
+        verdict(min_sb3 >= GOAL_OVER_SB3, min_sb3),
+        fmt(min_sb3)
+    )?;
+    for kind in ["peer:jax", "peer:sb3"] {
+        if let Some(r) = records.iter().find(|r| r.kind == kind) {
+            writeln!(
+                md,
+                "- {}: {} (`{}`)",
+                &kind[5..],
+                r.json["how"].as_str().unwrap_or("?"),
+                r.command
+            )?;
+        }
+    }
+    Ok(())
+}
+
+fn footer(md: &mut String, records: &[Record], scaling: Option<&Path>, json_name: &str) -> Result<()> {
+    if !records.iter().any(|r| r.kind == "peer:sb3") {
+        writeln!(
+            md,
+            "\nStable-Baselines3 was not timed in this run (`scripts/bench.sh --no-peers`, or a file written before it timed the peers); the peer's figure above (~{}/s) is the last one measured on this machine, where it ranged from 335 to 450 DDPG updates/s.\n",
+            fmt(PEER_UPDATES_PER_S)
+        )?;
+    }
 
     writeln!(
         md,
