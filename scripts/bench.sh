@@ -18,7 +18,9 @@
 # 1,000 updates) and SB3's DDPG (scripts/peers/sb3_ddpg.py), alternately for 3 rounds, all
 # three pinned to one core (taskset); each in a venv the script makes under
 # $MDNP_BENCH_PEERS (default target/bench-peers; kept). MDNP_SB3_VENV=DIR uses that venv for
-# SB3 instead (one with stable_baselines3 and torch: torch is a multi-GB download).
+# SB3 instead (one with stable_baselines3 and torch: torch is a multi-GB download). Also the
+# Python package's own figures (`python -m mdn_priors.bench --prior-bin`, docs/python.md), in
+# a venv with the package built from this tree (MDNP_PY_VENV=DIR to give one).
 # The binaries compute every figure and ratio (`learner bench --report` renders the file);
 # this script only runs them and collects their JSON.
 # --compare reruns every benchmark, prints committed, new and ratio per figure (`learner bench
@@ -135,6 +137,7 @@ if ((quick)); then
   cb=(--tasks 2 --seeds 1)
   jb=(--updates 500 --replay 20000 --trials 1)
   sb=(--updates 200 --replay 20000 --trials 1)
+  yb=(--rounds 1 --budget 0.1)
 else
   lb=()
   pb=()
@@ -142,6 +145,7 @@ else
   cb=(--tasks 4 --seeds 5)
   jb=()
   sb=()
+  yb=()
 fi
 
 # A small cross prior with the default architecture (the timings depend on its shape, not on
@@ -258,6 +262,20 @@ peer_python() {
   echo "$venv/bin/python"
 }
 
+# python_package: the python of a venv with this tree's Python package (MDNP_PY_VENV, else
+# made once under $MDNP_BENCH_PEERS/mdn-priors, as scripts/test.sh makes its own).
+python_package() {
+  local venv=${MDNP_PY_VENV:-${MDNP_BENCH_PEERS:-$root/target/bench-peers}/mdn-priors}
+  if ! "$venv/bin/python" -c "import mdn_priors" 2>/dev/null; then
+    echo "bench.sh: building the Python package into $venv (pip install ./python: minutes)" >&2
+    python3 -m venv "$venv" >&2
+    "$venv/bin/python" -m pip install -q numpy gymnasium maturin >&2
+    PATH="$venv/bin:$PATH" CARGO_TARGET_DIR="$venv/target" \
+      "$venv/bin/python" -m pip install -q --no-build-isolation "$root/python" >&2
+  fi
+  echo "$venv/bin/python"
+}
+
 # bench_peers: the learner's update, the JAX update and SB3's, alternately, on one core.
 bench_peers() {
   local jax sb3 round one=()
@@ -269,6 +287,7 @@ bench_peers() {
   fi
   # the last core (fleets pin their learner to core 0)
   if command -v taskset >/dev/null; then one=(taskset -c "$(($(nproc) - 1))"); fi
+  record python "$(python_package)" -m mdn_priors.bench --prior-bin "$bin/prior" "${yb[@]}"
   for ((round = 1; round <= 3; round++)); do
     record peer:learner "${one[@]}" "$bin/learner" bench "${lb[@]}"
     record peer:jax "${one[@]}" "$jax" "$root/scripts/peers/jax_ddpg.py" "${jb[@]}"

@@ -194,6 +194,7 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
     actor_rows(&mut md, &k)?;
     experiment(&mut md, &k, &records)?;
     peer_rows(&mut md, &records)?;
+    python_rows(&mut md, &k)?;
     footer(&mut md, &records, scaling, json_name)?;
     Ok(md)
 }
@@ -607,6 +608,54 @@ fn peer_rows(md: &mut String, records: &[Record]) -> Result<()> {
     Ok(())
 }
 
+/// The Python package's figures (`python -m mdn_priors.bench`, docs/python.md), one process.
+fn python_rows(md: &mut String, k: &Kinds) -> Result<()> {
+    let Some(p) = k.find("python") else {
+        return Ok(());
+    };
+    let at = |key: &str, n: &str| fmt(p[key][n].as_f64().unwrap_or(f64::NAN));
+    writeln!(
+        md,
+        "\n## The Python package\n\n`python -m mdn_priors.bench` ({} domain, prior K = {}, {} alternating round(s) of {} s; medians), per second:\n",
+        p["domain"].as_str().unwrap_or("?"),
+        fmt(num(p, "components")),
+        fmt(num(p, "rounds")),
+        fmt(num(p, "budget_s"))
+    )?;
+    writeln!(md, "| figure | 1 | 64 | 256 / 1024 |\n|---|---|---|---|")?;
+    for (what, key, big) in [
+        ("`VectorEnv` steps", "vector_env_steps_per_s", "256"),
+        ("Gymnasium `SyncVectorEnv` over the pure-Python reference, steps", "sync_reference_steps_per_s", "256"),
+        ("`Prior.sample` samples", "prior_sample_per_s", "1024"),
+        ("Rust in-process samples (`prior bench`'s loop), same model and states", "rust_inprocess_sample_per_s", "1024"),
+    ] {
+        writeln!(md, "| {what} | {} | {} | {} ({big}) |", at(key, "1"), at(key, "64"), at(key, big))?;
+    }
+    writeln!(
+        md,
+        "\n- `VectorEnv` over `SyncVectorEnv` at 256 copies: {}x (goal >= {}x): {}\n- `Prior.sample` over the Rust rate at 1024 states: {}x (goal >= {}x): {}",
+        fmt(num(p, "vector_over_sync_at_256")),
+        fmt(num(p, "vector_over_sync_goal")),
+        verdict(p["vector_over_sync_meets_goal"] == true, num(p, "vector_over_sync_at_256")),
+        fmt(num(p, "sample_over_rust_at_1024")),
+        fmt(num(p, "sample_over_rust_goal")),
+        verdict(p["sample_over_rust_meets_goal"] == true, num(p, "sample_over_rust_at_1024"))
+    )?;
+    if p.get("prior_client_roundtrip_us_p50").is_some() {
+        writeln!(
+            md,
+            "- one-state round trip to a `prior serve`, p50 / p99 us: `PriorClient` {} / {}, the Rust client {} / {} (p50 gap goal <= {} us): {}",
+            fmt(num(p, "prior_client_roundtrip_us_p50")),
+            fmt(num(p, "prior_client_roundtrip_us_p99")),
+            fmt(num(p, "rust_client_roundtrip_us_p50")),
+            fmt(num(p, "rust_client_roundtrip_us_p99")),
+            fmt(num(p, "prior_client_gap_goal_us")),
+            verdict(p["prior_client_meets_goal"] == true, num(p, "prior_client_minus_rust_p50_us"))
+        )?;
+    }
+    Ok(())
+}
+
 fn footer(md: &mut String, records: &[Record], scaling: Option<&Path>, json_name: &str) -> Result<()> {
     if !records.iter().any(|r| r.kind == "peer:sb3") {
         writeln!(
@@ -722,5 +771,42 @@ mod tests {
         let err = format!("{err:#}");
         assert!(err.contains("is not a BENCHMARKS.json"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_peer_goals_hold_only_when_they_hold_in_every_round() {
+        let rec = |kind: &str, json: Value| Record {
+            kind: kind.into(),
+            command: format!("{kind} command"),
+            json,
+        };
+        let rounds = |learner: [f64; 3]| -> Vec<Record> {
+            (0..3)
+                .flat_map(|i| {
+                    [
+                        rec("peer:learner", serde_json::json!({"updates_per_s": learner[i]})),
+                        rec(
+                            "peer:jax",
+                            serde_json::json!({"scan_updates_per_s": 5000.0, "python_loop_updates_per_s": 2500.0, "how": "jit"}),
+                        ),
+                        rec("peer:sb3", serde_json::json!({"updates_per_s": 300.0, "how": "sb3"})),
+                    ]
+                })
+                .collect()
+        };
+        let mut md = String::new();
+        peer_rows(&mut md, &rounds([12_000.0, 11_000.0, 10_500.0])).unwrap();
+        assert!(md.contains("| 3 | 10500 | 5000 | 2500 | 300 | 2.10x | 35x |"), "{md}");
+        assert!(md.contains("every round: yes (lowest 2.10x)"), "{md}");
+        assert!(md.contains("SB3 in every round: yes (lowest 35x)"), "{md}");
+        // one round below the goal fails it
+        let mut md = String::new();
+        peer_rows(&mut md, &rounds([12_000.0, 9_000.0, 12_000.0])).unwrap();
+        assert!(md.contains("every round: no (lowest 1.80x)"), "{md}");
+        assert!(md.contains("SB3 in every round: yes (lowest 30x)"), "{md}");
+        // no peers measured: no section
+        let mut md = String::new();
+        peer_rows(&mut md, &[]).unwrap();
+        assert!(md.is_empty());
     }
 }
