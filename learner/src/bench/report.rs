@@ -27,6 +27,14 @@ const GOAL_INPROCESS_BATCHED_SAMPLES_PER_S: f64 = 600_000.0;
 const GOAL_IPC_OVER_INPROCESS: f64 = 0.9;
 /// The learner's updates/s against the matmul-bound limit `learner bench` measures.
 const GOAL_LIMIT_FRACTION: f64 = 0.85;
+/// The learner's GFLOP/s over all updates against the project's own 64^3 kernel's (issue 34).
+const GOAL_KERNEL_FRACTION: f64 = 0.8;
+/// A 2-actor training fleet's env steps/s with acknowledged delivery against without (issue 34).
+const GOAL_ACKED_OVER_UNACKED: f64 = 0.95;
+/// The learner's update against the JAX update inside one lax.scan, and against SB3's, in every
+/// alternating round (issue 34).
+const GOAL_OVER_JAX: f64 = 2.0;
+const GOAL_OVER_SB3: f64 = 30.0;
 
 pub(super) struct Record {
     pub kind: String,
@@ -154,20 +162,44 @@ fn verdict(ok: bool, have: f64) -> &'static str {
 
 /// Renders BENCHMARKS.md from the records at `path`, with the scaling table of a
 /// `scripts/scaling.sh` JSON (docs/scaling.json) when `scaling` is given.
-pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<String> {
-    let (machine, records) = read_records(path)?;
-    let find = |kind: &str| records.iter().find(|r| r.kind == kind).map(|r| &r.json);
-    let null = Value::Null;
-    let learner = find("learner").unwrap_or(&null);
-    let prior = find("prior").unwrap_or(&null);
-    let fleet_rate = |kind: &str| {
-        find(kind).map_or((f64::NAN, f64::NAN), |s| {
+/// The records by kind (the first of each kind counts).
+struct Kinds<'a>(&'a [Record]);
+
+impl<'a> Kinds<'a> {
+    fn find(&self, kind: &str) -> Option<&'a Value> {
+        self.0.iter().find(|r| r.kind == kind).map(|r| &r.json)
+    }
+    /// A kind's figures, or null (every figure NaN) when it was not measured.
+    fn get(&self, kind: &str) -> &'a Value {
+        static NULL: Value = Value::Null;
+        self.find(kind).unwrap_or(&NULL)
+    }
+    /// A fleet's env steps/s and learner updates/s over its wall_s.
+    fn fleet_rate(&self, kind: &str) -> (f64, f64) {
+        self.find(kind).map_or((f64::NAN, f64::NAN), |s| {
             let wall = num(s, "wall_s");
             (num(s, "transitions") / wall, num(s, "updates") / wall)
         })
-    };
+    }
+}
 
+pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<String> {
+    let (machine, records) = read_records(path)?;
+    let k = Kinds(&records);
     let mut md = String::new();
+    header(&mut md, &machine, json_name)?;
+    learner_rows(&mut md, k.get("learner"))?;
+    prior_rows(&mut md, k.get("prior"))?;
+    fleet_rows(&mut md, &k, &machine)?;
+    actor_rows(&mut md, &k)?;
+    experiment(&mut md, &k, &records)?;
+    peer_rows(&mut md, &records)?;
+    python_rows(&mut md, &k)?;
+    footer(&mut md, &records, scaling, json_name)?;
+    Ok(md)
+}
+
+fn header(md: &mut String, machine: &Machine, json_name: &str) -> Result<()> {
     writeln!(md, "# Benchmarks\n")?;
     writeln!(
         md,
@@ -176,10 +208,15 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
          The machine is shared: other builds and runs may take cores while it runs, so compare the load below.\n"
     )?;
     writeln!(md, "| machine | |\n|---|---|")?;
-    for (k, v) in &machine {
+    for (k, v) in machine {
         writeln!(md, "| {k} | {v} |")?;
     }
 
+    Ok(())
+}
+
+/// The learner's rows of the goals table: its rate, and what it is put against.
+fn learner_rows(md: &mut String, learner: &Value) -> Result<()> {
     writeln!(md, "\n## Goals and peers\n")?;
     writeln!(
         md,
@@ -198,6 +235,22 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
         verdict(ups >= GOAL_UPDATES_PER_S, ups)
     )?;
     let gf = num(learner, "gflops");
+    let kernel_fraction = num(learner, "kernel_fraction_all_updates");
+    if kernel_fraction.is_finite() {
+        writeln!(
+            md,
+            "| learner GFLOP/s over all updates against the limits measured in the same process | {} | the project's {} 64^3 product kernel {} GFLOP/s; the {} FMA peak probe {} GFLOP/s | {:.1}% of the kernel (goal >= {:.0}%), {:.1}% of the FMA peak | {} |",
+            fmt(gf),
+            learner["kernel"].as_str().unwrap_or("?"),
+            fmt(num(learner, "kernel_gflops_64")),
+            learner["fma_peak_unit"].as_str().unwrap_or("?"),
+            fmt(num(learner, "fma_peak_gflops")),
+            100.0 * kernel_fraction,
+            100.0 * GOAL_KERNEL_FRACTION,
+            100.0 * num(learner, "fma_peak_fraction_all_updates"),
+            verdict(kernel_fraction >= GOAL_KERNEL_FRACTION, kernel_fraction)
+        )?;
+    }
     let peak = num(learner, "matmul_peak_gflops_512");
     writeln!(
         md,
@@ -224,6 +277,10 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
             / (num(learner, "matmul_gflops_64_per_cpu_s") * 1e9 / num(learner, "flops_per_update")),
         verdict(reached >= GOAL_LIMIT_FRACTION, reached)
     )?;
+    Ok(())
+}
+
+fn prior_rows(md: &mut String, prior: &Value) -> Result<()> {
     let inproc = num(prior, "inprocess_sample_us_p50");
     let rt = num(prior, "ipc_roundtrip_us_p50");
     let rt_goal = 3.0 * inproc + 10.0;
@@ -280,6 +337,14 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
             verdict(ratio >= GOAL_IPC_OVER_INPROCESS, ratio)
         )?;
     }
+    Ok(())
+}
+
+fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
+    let find = |kind: &str| k.find(kind);
+    let fleet_rate = |kind: &str| k.fleet_rate(kind);
+    let learner = k.get("learner");
+    let ups = num(learner, "updates_per_s");
     for n in [1, 2] {
         let (steps, fleet_ups) = fleet_rate(&format!("fleet:{n}:train"));
         writeln!(
@@ -354,12 +419,24 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
         }
         writeln!(
             md,
-            "| fleet env steps/s, 2 actors, {what}: acknowledged delivery (default) / without (`--ack-window 0`) | {} / {} | the cost of keeping every message until a checkpoint holds it | {}x | |",
+            "| fleet env steps/s, 2 actors, {what}: acknowledged delivery (default) / without (`--ack-window 0`) | {} / {} | the cost of keeping every message until a checkpoint holds it{} | {}x | {} |",
             fmt(acked),
             fmt(plain),
-            fmt(acked / plain)
+            if kind == "train" { " (goal >= 0.95x)" } else { "" },
+            fmt(acked / plain),
+            if kind == "train" { verdict(acked / plain >= GOAL_ACKED_OVER_UNACKED, acked) } else { "" }
         )?;
     }
+    let (one, _) = fleet_rate("fleet:1:train");
+    let (two, _) = fleet_rate("fleet:2:train");
+    writeln!(
+        md,
+        "| fleet env steps/s, 1 update/step: 2 / 1 actors | {} / {} | 2 training actors at least one's rate (goal >= 1.0x) | {}x | {} |",
+        fmt(two),
+        fmt(one),
+        fmt(two / one),
+        verdict(two / one >= 1.0, two)
+    )?;
     if let (Some(c), Some(f)) = (find("ckpt:fleet:2:train"), find("fleet:2:train")) {
         let saving = num(c, "checkpoint_s");
         writeln!(
@@ -371,7 +448,11 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
             100.0 * saving / num(f, "wall_s")
         )?;
     }
-    if let Some(a) = find("actor") {
+    Ok(())
+}
+
+fn actor_rows(md: &mut String, k: &Kinds) -> Result<()> {
+    if let Some(a) = k.find("actor") {
         writeln!(
             md,
             "| one actor, steps/s: policy only 1 / 64 envs | {} / {} | | | |",
@@ -396,6 +477,12 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
         )?;
     }
 
+    Ok(())
+}
+
+/// The expert collection's throughput and a full experiment's stages, when measured.
+fn experiment(md: &mut String, k: &Kinds, records: &[Record]) -> Result<()> {
+    let find = |kind: &str| k.find(kind);
     if let Some(c) = find("collect") {
         writeln!(
             md,
@@ -454,27 +541,145 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
             )?;
         }
     }
+    Ok(())
+}
+
+/// The learner's update beside the Python peers, round by round (scripts/bench.sh runs the
+/// three alternately on one core), and the goals against them in every round.
+fn peer_rows(md: &mut String, records: &[Record]) -> Result<()> {
+    let of = |kind: &str, key: &str| -> Vec<f64> {
+        records
+            .iter()
+            .filter(|r| r.kind == kind)
+            .map(|r| num(&r.json, key))
+            .collect()
+    };
+    let learner = of("peer:learner", "updates_per_s");
+    let scan = of("peer:jax", "scan_updates_per_s");
+    let lp = of("peer:jax", "python_loop_updates_per_s");
+    let sb3 = of("peer:sb3", "updates_per_s");
+    let rounds = learner.len().min(scan.len()).min(sb3.len());
+    if rounds == 0 {
+        return Ok(());
+    }
     writeln!(
         md,
-        "\nStable-Baselines3 is not timed by `scripts/bench.sh` (nor installed here: `python3 -c 'import stable_baselines3'` fails); the peer's figure above (~{}/s) is the last one measured on this machine, where it ranged from 335 to 450 DDPG updates/s.\n",
-        fmt(PEER_UPDATES_PER_S)
+        "\n## The learner's update beside the Python peers\n\n`learner bench`, the JAX DDPG update and SB3's DDPG, alternately, each pinned to the same core, batch 64, the same networks and hyper-parameters; updates/s:\n"
     )?;
+    writeln!(md, "| round | learner | JAX, one lax.scan | JAX, Python loop | SB3 | learner / JAX scan | learner / SB3 |\n|---|---|---|---|---|---|---|")?;
+    let (mut min_jax, mut min_sb3) = (f64::INFINITY, f64::INFINITY);
+    for i in 0..rounds {
+        let (rj, rs) = (learner[i] / scan[i], learner[i] / sb3[i]);
+        min_jax = min_jax.min(rj);
+        min_sb3 = min_sb3.min(rs);
+        writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {}x | {}x |",
+            i + 1,
+            fmt(learner[i]),
+            fmt(scan[i]),
+            fmt(lp.get(i).copied().unwrap_or(f64::NAN)),
+            fmt(sb3[i]),
+            fmt(rj),
+            fmt(rs)
+        )?;
+    }
+    writeln!(
+        md,
+        "\n- learner >= {}x the JAX lax.scan update in every round: {} (lowest {}x)\n- learner >= {}x SB3 in every round: {} (lowest {}x)",
+        fmt(GOAL_OVER_JAX),
+        verdict(min_jax >= GOAL_OVER_JAX, min_jax),
+        fmt(min_jax),
+        fmt(GOAL_OVER_SB3),
+        verdict(min_sb3 >= GOAL_OVER_SB3, min_sb3),
+        fmt(min_sb3)
+    )?;
+    for kind in ["peer:jax", "peer:sb3"] {
+        if let Some(r) = records.iter().find(|r| r.kind == kind) {
+            writeln!(
+                md,
+                "- {}: {} (`{}`)",
+                &kind[5..],
+                r.json["how"].as_str().unwrap_or("?"),
+                r.command
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// The Python package's figures (`python -m mdn_priors.bench`, docs/python.md), one process.
+fn python_rows(md: &mut String, k: &Kinds) -> Result<()> {
+    let Some(p) = k.find("python") else {
+        return Ok(());
+    };
+    let at = |key: &str, n: &str| fmt(p[key][n].as_f64().unwrap_or(f64::NAN));
+    writeln!(
+        md,
+        "\n## The Python package\n\n`python -m mdn_priors.bench` ({} domain, prior K = {}, {} alternating round(s) of {} s; medians), per second:\n",
+        p["domain"].as_str().unwrap_or("?"),
+        fmt(num(p, "components")),
+        fmt(num(p, "rounds")),
+        fmt(num(p, "budget_s"))
+    )?;
+    writeln!(md, "| figure | 1 | 64 | 256 / 1024 |\n|---|---|---|---|")?;
+    for (what, key, big) in [
+        ("`VectorEnv` steps", "vector_env_steps_per_s", "256"),
+        ("Gymnasium `SyncVectorEnv` over the pure-Python reference, steps", "sync_reference_steps_per_s", "256"),
+        ("`Prior.sample` samples", "prior_sample_per_s", "1024"),
+        ("Rust in-process samples (`prior bench`'s loop), same model and states", "rust_inprocess_sample_per_s", "1024"),
+    ] {
+        writeln!(md, "| {what} | {} | {} | {} ({big}) |", at(key, "1"), at(key, "64"), at(key, big))?;
+    }
+    writeln!(
+        md,
+        "\n- `VectorEnv` over `SyncVectorEnv` at 256 copies: {}x (goal >= {}x): {}\n- `Prior.sample` over the Rust rate at 1024 states: {}x (goal >= {}x): {}",
+        fmt(num(p, "vector_over_sync_at_256")),
+        fmt(num(p, "vector_over_sync_goal")),
+        verdict(p["vector_over_sync_meets_goal"] == true, num(p, "vector_over_sync_at_256")),
+        fmt(num(p, "sample_over_rust_at_1024")),
+        fmt(num(p, "sample_over_rust_goal")),
+        verdict(p["sample_over_rust_meets_goal"] == true, num(p, "sample_over_rust_at_1024"))
+    )?;
+    if p.get("prior_client_roundtrip_us_p50").is_some() {
+        writeln!(
+            md,
+            "- one-state round trip to a `prior serve`, p50 / p99 us: `PriorClient` {} / {}, the Rust client {} / {} (p50 gap goal <= {} us): {}",
+            fmt(num(p, "prior_client_roundtrip_us_p50")),
+            fmt(num(p, "prior_client_roundtrip_us_p99")),
+            fmt(num(p, "rust_client_roundtrip_us_p50")),
+            fmt(num(p, "rust_client_roundtrip_us_p99")),
+            fmt(num(p, "prior_client_gap_goal_us")),
+            verdict(p["prior_client_meets_goal"] == true, num(p, "prior_client_minus_rust_p50_us"))
+        )?;
+    }
+    Ok(())
+}
+
+fn footer(md: &mut String, records: &[Record], scaling: Option<&Path>, json_name: &str) -> Result<()> {
+    if !records.iter().any(|r| r.kind == "peer:sb3") {
+        writeln!(
+            md,
+            "\nStable-Baselines3 was not timed in this run (`scripts/bench.sh --no-peers`, or a file written before it timed the peers); the peer's figure above (~{}/s) is the last one measured on this machine, where it ranged from 335 to 450 DDPG updates/s.\n",
+            fmt(PEER_UPDATES_PER_S)
+        )?;
+    }
 
     writeln!(
         md,
         "\n## Scaling\n\nWhat more actors buy when environment steps cost something (steps/s and learner updates/s against actors, the model beside them, and what a larger deployment must replicate first) is measured by `scripts/scaling.sh`, not by this script: [docs/scaling.md](docs/scaling.md)."
     )?;
     if let Some(path) = scaling {
-        scaling_criteria(&mut md, path)?;
+        scaling_criteria(md, path)?;
     }
     writeln!(
         md,
         "\n## Every benchmark and its command\n\nOne line per record of [{json_name}]({json_name}), which holds its figures:\n"
     )?;
-    for r in &records {
+    for r in records {
         writeln!(md, "- `{}`: `{}`", r.kind, r.command)?;
     }
-    Ok(md)
+    Ok(())
 }
 
 /// The scaling run's criteria, from `scripts/scaling.sh`'s JSON at `path` (its steps/s
@@ -566,5 +771,42 @@ mod tests {
         let err = format!("{err:#}");
         assert!(err.contains("is not a BENCHMARKS.json"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_peer_goals_hold_only_when_they_hold_in_every_round() {
+        let rec = |kind: &str, json: Value| Record {
+            kind: kind.into(),
+            command: format!("{kind} command"),
+            json,
+        };
+        let rounds = |learner: [f64; 3]| -> Vec<Record> {
+            (0..3)
+                .flat_map(|i| {
+                    [
+                        rec("peer:learner", serde_json::json!({"updates_per_s": learner[i]})),
+                        rec(
+                            "peer:jax",
+                            serde_json::json!({"scan_updates_per_s": 5000.0, "python_loop_updates_per_s": 2500.0, "how": "jit"}),
+                        ),
+                        rec("peer:sb3", serde_json::json!({"updates_per_s": 300.0, "how": "sb3"})),
+                    ]
+                })
+                .collect()
+        };
+        let mut md = String::new();
+        peer_rows(&mut md, &rounds([12_000.0, 11_000.0, 10_500.0])).unwrap();
+        assert!(md.contains("| 3 | 10500 | 5000 | 2500 | 300 | 2.10x | 35x |"), "{md}");
+        assert!(md.contains("every round: yes (lowest 2.10x)"), "{md}");
+        assert!(md.contains("SB3 in every round: yes (lowest 35x)"), "{md}");
+        // one round below the goal fails it
+        let mut md = String::new();
+        peer_rows(&mut md, &rounds([12_000.0, 9_000.0, 12_000.0])).unwrap();
+        assert!(md.contains("every round: no (lowest 1.80x)"), "{md}");
+        assert!(md.contains("SB3 in every round: yes (lowest 30x)"), "{md}");
+        // no peers measured: no section
+        let mut md = String::new();
+        peer_rows(&mut md, &[]).unwrap();
+        assert!(md.is_empty());
     }
 }
