@@ -237,128 +237,486 @@ fn publish_credit(
 }
 
 pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
-    std::fs::create_dir_all(&opts.out)
-        .with_context(|| format!("creating {}", opts.out.display()))?;
-    let ckpt_path = opts.out.join("learner.ckpt");
-    let episodes_path = opts.out.join("episodes.csv");
-    if opts.resume && opts.lockstep {
-        bail!("--resume does not combine with --lockstep (a lockstep run cannot be continued bit for bit)");
-    }
-    // Load the checkpoint before touching IPC or files: a bad one is refused with nothing changed.
-    let resumed = if opts.resume {
-        Some(LearnerCheckpoint::load_latest_for(&ckpt_path, config).context("--resume")?)
-    } else {
-        None
-    };
-    // One fleet name, one fleet: refused while another run folder's fleet of this name lives.
-    let instance = ipc::claim_fleet(&opts.fleet, &opts.out, std::process::id(), false)?;
-    tracing::info!(
-        "fleet {} instance {}",
-        opts.fleet,
-        ipc::format_instance(instance)
-    );
-    let node = ipc::open_node(&opts.fleet, 0, "learner")?;
-    let run_over = ipc::RunOverMarker::of(&opts.fleet)?;
-    run_over.clear()?;
-    let mut experience = ExperienceSubscriber::new(&node, &opts.fleet)?;
-    experience.set_state_box(ipc::StateBox::of(&config.domain));
-    let mut stats = LearnerStats {
-        out: opts.out.clone(),
-        ..LearnerStats::default()
-    };
-    let (mut core, mut seq, clock0, mut episodes_csv, mut replay_log) = match resumed {
-        Some((c, log, file)) => {
-            stats.resumed_file = Some(file);
-            let _ = std::fs::remove_file(opts.out.join("summary.json"));
-            let csv = EpisodesWriter::rewrite(&episodes_path, &c.records)?;
-            tracing::info!(
-                "resumed from {}: {} updates, {} episodes, {} transitions, {} sequence gaps so far, actor weights fnv {:016x}",
-                ckpt_path.display(),
-                c.learner.ddpg.updates,
-                c.records.len(),
-                c.learner.transitions(),
-                c.seq.gaps,
-                actor_fingerprint(&c.learner)
-            );
-            let core = LearnerCore::resume(
-                config,
-                c.learner,
-                c.records,
-                c.prior_fallbacks,
-                c.actor_held_s,
-            );
-            stats.resumed_from = Some(CheckpointFigures::of(&core));
-            (core, c.seq, c.wall_s, csv, log)
+    let mut learner = LearnerService::open(config, opts)?;
+    learner.announce()?;
+    if !learner.core.done() {
+        loop {
+            match learner.round()? {
+                Round::Continue => {}
+                Round::Finished => break,
+                Round::Terminated => return learner.stop(),
+            }
         }
-        None => {
-            // A fresh run: an old checkpoint would be resumed by a later restart, so remove it.
-            let _ = std::fs::remove_file(&ckpt_path);
-            let _ = std::fs::remove_file(common::checkpoint::previous_path(&ckpt_path));
-            (
-                LearnerCore::new(config),
-                SeqTracker::new(),
-                0.0,
-                EpisodesWriter::rewrite(&episodes_path, &[])?,
-                ReplayLog::create(&replay_dir(&ckpt_path))?,
-            )
-        }
-    };
-    stats.write()?;
-    // What the last checkpoint holds of each actor incarnation (acked actors forget it).
-    let mut durable = durable_positions(&seq);
-    // The highest episode number held from each actor id (restarted actors continue after it).
-    let mut episode_high: HashMap<u32, u64> = HashMap::new();
-    for e in &core.episodes {
-        let high = episode_high.entry(e.actor).or_default();
-        *high = (*high).max(e.episode);
     }
-    let param_count = core.learner.ddpg.actor.num_params();
-    let mut policy = PolicyPublisher::new(&node, &opts.fleet, param_count)?;
-    let mut control = ControlPublisher::new(&node, &opts.fleet)?;
-    let mut acks = ipc::AckPublisher::new(&node, &opts.fleet)?;
-    let mut credit = CreditPublisher::new(&node, &opts.fleet)?;
-    let mut limiter = RateLimiter::new(
-        core.learner.warmup,
-        core.learner.updates_per_step,
-        opts.rate_tolerance,
-    );
-    control.send(false)?;
-    let waker = Waker::new(Duration::ZERO)?;
-    let mut params = vec![0.0f32; param_count];
-    let start = Instant::now();
-    let wall = |start: &Instant| clock0 + start.elapsed().as_secs_f64();
-    // Saves a checkpoint (the run's file, its replay log, this process's counters).
-    let mut save = |core: &mut LearnerCore, seq: &SeqTracker, wall_s: f64| {
-        checkpoint(
-            &ckpt_path,
-            &mut replay_log,
+    learner.finish()
+}
+
+/// How a round of the learner's loop ended.
+enum Round {
+    Continue,
+    /// The run is complete: the updates its last steps are due, then the results.
+    Finished,
+    /// A termination request: save and exit, leaving the fleet running.
+    Terminated,
+}
+
+/// The learner process: the training core, its ports and what the loop keeps between rounds.
+/// A round drains the experience queue, acknowledges it, trains what is due, republishes the
+/// policy, hands out credit and checkpoints; an idle round waits.
+struct LearnerService<'a> {
+    config: &'a TrainConfig,
+    opts: &'a FleetOptions,
+    core: LearnerCore,
+    seq: SeqTracker,
+    /// What the last checkpoint holds of each actor incarnation (acked actors forget it).
+    durable: HashMap<u32, (u32, u64)>,
+    /// The highest episode number held from each actor id (restarted actors continue after it).
+    episode_high: HashMap<u32, u64>,
+    experience: ExperienceSubscriber,
+    policy: PolicyPublisher,
+    control: ControlPublisher,
+    acks: ipc::AckPublisher,
+    credit: CreditPublisher,
+    limiter: RateLimiter,
+    waker: Waker,
+    run_over: ipc::RunOverMarker,
+    episodes_csv: EpisodesWriter,
+    replay_log: ReplayLog,
+    ckpt_path: PathBuf,
+    stats: LearnerStats,
+    params: Vec<f32>,
+    /// This process's policy epoch (see PolicyHeader::epoch).
+    epoch: u32,
+    start: Instant,
+    clock0: f64,
+    last_checkpoint: u64,
+    last_published: u64,
+    inbox: Vec<ipc::Experience>,
+    /// Messages the last drain took (the start of `inbox`).
+    took: usize,
+    acked_actors: Vec<u32>,
+    idle_republished: Instant,
+    /// Acked actors were seen (actors beyond a tunnel).
+    remote_actors: bool,
+    terminated: bool,
+    /// An actor restarted (its predecessor's messages can no longer be resent) or is
+    /// stopping: checkpoint now, so what they sent is held.
+    checkpoint_due: bool,
+    /// When this process's first update began: the start of the round that did it (the last
+    /// round's, if no earlier one did).
+    updates_at_start: u64,
+    first_update_at: Option<Instant>,
+    round_start: Instant,
+    /// Last: the ports above need it alive.
+    _node: ipc::IpcNode,
+}
+
+impl<'a> LearnerService<'a> {
+    /// The run folder, the checkpoint (with `--resume`), the fleet claim and every port.
+    fn open(config: &'a TrainConfig, opts: &'a FleetOptions) -> Result<Self> {
+        std::fs::create_dir_all(&opts.out)
+            .with_context(|| format!("creating {}", opts.out.display()))?;
+        let ckpt_path = opts.out.join("learner.ckpt");
+        let episodes_path = opts.out.join("episodes.csv");
+        if opts.resume && opts.lockstep {
+            bail!("--resume does not combine with --lockstep (a lockstep run cannot be continued bit for bit)");
+        }
+        // Load the checkpoint before touching IPC or files: a bad one is refused with nothing
+        // changed.
+        let resumed = if opts.resume {
+            Some(LearnerCheckpoint::load_latest_for(&ckpt_path, config).context("--resume")?)
+        } else {
+            None
+        };
+        // One fleet name, one fleet: refused while another run folder's fleet of this name lives.
+        let instance = ipc::claim_fleet(&opts.fleet, &opts.out, std::process::id(), false)?;
+        tracing::info!(
+            "fleet {} instance {}",
+            opts.fleet,
+            ipc::format_instance(instance)
+        );
+        let node = ipc::open_node(&opts.fleet, 0, "learner")?;
+        let run_over = ipc::RunOverMarker::of(&opts.fleet)?;
+        run_over.clear()?;
+        let mut experience = ExperienceSubscriber::new(&node, &opts.fleet)?;
+        experience.set_state_box(ipc::StateBox::of(&config.domain));
+        let mut stats = LearnerStats {
+            out: opts.out.clone(),
+            ..LearnerStats::default()
+        };
+        let (core, seq, clock0, episodes_csv, replay_log) = match resumed {
+            Some((c, log, file)) => {
+                stats.resumed_file = Some(file);
+                let _ = std::fs::remove_file(opts.out.join("summary.json"));
+                let csv = EpisodesWriter::rewrite(&episodes_path, &c.records)?;
+                tracing::info!(
+                    "resumed from {}: {} updates, {} episodes, {} transitions, {} sequence gaps so far, actor weights fnv {:016x}",
+                    ckpt_path.display(),
+                    c.learner.ddpg.updates,
+                    c.records.len(),
+                    c.learner.transitions(),
+                    c.seq.gaps,
+                    actor_fingerprint(&c.learner)
+                );
+                let core = LearnerCore::resume(
+                    config,
+                    c.learner,
+                    c.records,
+                    c.prior_fallbacks,
+                    c.actor_held_s,
+                );
+                stats.resumed_from = Some(CheckpointFigures::of(&core));
+                (core, c.seq, c.wall_s, csv, log)
+            }
+            None => {
+                // A fresh run: an old checkpoint would be resumed by a later restart, so remove it.
+                let _ = std::fs::remove_file(&ckpt_path);
+                let _ = std::fs::remove_file(common::checkpoint::previous_path(&ckpt_path));
+                (
+                    LearnerCore::new(config),
+                    SeqTracker::new(),
+                    0.0,
+                    EpisodesWriter::rewrite(&episodes_path, &[])?,
+                    ReplayLog::create(&replay_dir(&ckpt_path))?,
+                )
+            }
+        };
+        stats.write()?;
+        let durable = durable_positions(&seq);
+        let mut episode_high: HashMap<u32, u64> = HashMap::new();
+        for e in &core.episodes {
+            let high = episode_high.entry(e.actor).or_default();
+            *high = (*high).max(e.episode);
+        }
+        let param_count = core.learner.ddpg.actor.num_params();
+        let policy = PolicyPublisher::new(&node, &opts.fleet, param_count)?;
+        let mut control = ControlPublisher::new(&node, &opts.fleet)?;
+        let acks = ipc::AckPublisher::new(&node, &opts.fleet)?;
+        let credit = CreditPublisher::new(&node, &opts.fleet)?;
+        let limiter = RateLimiter::new(
+            core.learner.warmup,
+            core.learner.updates_per_step,
+            opts.rate_tolerance,
+        );
+        control.send(false)?;
+        let waker = Waker::new(Duration::ZERO)?;
+        let start = Instant::now();
+        let updates = core.learner.ddpg.updates;
+        let epoch = (std::process::id()
+            ^ std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.subsec_nanos()))
+            | 1;
+        Ok(Self {
             config,
+            opts,
             core,
             seq,
-            wall_s,
-            &mut stats,
+            durable,
+            episode_high,
+            experience,
+            policy,
+            control,
+            acks,
+            credit,
+            limiter,
+            waker,
+            run_over,
+            episodes_csv,
+            replay_log,
+            ckpt_path,
+            stats,
+            params: vec![0.0f32; param_count],
+            epoch,
+            start,
+            clock0,
+            last_checkpoint: updates,
+            last_published: updates,
+            inbox: Vec::new(),
+            took: 0,
+            acked_actors: Vec::new(),
+            idle_republished: Instant::now(),
+            remote_actors: false,
+            terminated: false,
+            checkpoint_due: false,
+            updates_at_start: updates,
+            first_update_at: None,
+            round_start: Instant::now(),
+            _node: node,
+        })
+    }
+
+    /// Seconds since the run started (a resumed run continues its checkpoint's clock).
+    fn wall(&self) -> f64 {
+        self.clock0 + self.start.elapsed().as_secs_f64()
+    }
+
+    /// The first policy, every actor's acks (a resumed learner's, of a new epoch, make them
+    /// resend what its checkpoint does not hold), the ready file.
+    fn announce(&mut self) -> Result<()> {
+        self.publish(0, false)?;
+        self.send_all_acks()?;
+        common::cli::write_ready_file(self.opts.ready_file.as_deref())?;
+        tracing::info!(fleet = %self.opts.fleet, lockstep = self.opts.lockstep, "learner ready: {} episodes to run", self.config.episodes);
+        Ok(())
+    }
+
+    /// One round: drain, acknowledge, train, publish, credit, checkpoint; wait when idle.
+    fn round(&mut self) -> Result<Round> {
+        self.round_start = Instant::now();
+        // A busy learner may never wait: look for a termination request every round too. Then
+        // take what is already queued (one last drain, no training) before saving, so only
+        // messages sent after it are lost with this learner.
+        if ipc::termination_requested() {
+            self.terminated = true;
+        }
+        self.policy.maintain()?;
+        self.control.maintain()?;
+        self.credit.maintain()?;
+        if self.drain()? {
+            return Ok(Round::Finished);
+        }
+        self.ack_taken()?;
+        if self.terminated {
+            return Ok(Round::Terminated);
+        }
+        // Train what is due, a chunk at a time; republish every `publish_every` updates, then
+        // hand out the credit the updates freed (policy first: a held actor woken by its
+        // credit acts with the newest policy).
+        let mut trained = 0;
+        if !self.opts.lockstep {
+            trained = self.train_due()?;
+            self.maybe_publish(trained)?;
+            self.grant_credit()?;
+        }
+        self.maybe_checkpoint()?;
+        if self.first_update_at.is_none() && self.core.learner.ddpg.updates > self.updates_at_start
+        {
+            self.first_update_at = Some(self.round_start);
+        }
+        if self.took == 0 && trained == 0 {
+            self.idle()?;
+        }
+        Ok(Round::Continue)
+    }
+
+    /// Takes every queued message (the limiter's credit, not a full queue, holds actors back)
+    /// into the replay buffer, the episodes and the limiter; true when the run is complete.
+    fn drain(&mut self) -> Result<bool> {
+        let mut inbox = std::mem::take(&mut self.inbox);
+        inbox.clear();
+        self.took = self.experience.drain(|m| inbox.push(*m))?;
+        let now = Instant::now();
+        self.acked_actors.clear();
+        let mut finished = Ok(false);
+        for msg in &inbox[..self.took] {
+            finished = self.take(msg, now);
+            if !matches!(finished, Ok(false)) {
+                break;
+            }
+        }
+        self.inbox = inbox;
+        finished
+    }
+
+    /// One message: its sequence number, credit, transitions and episode; true when it
+    /// completes the run.
+    fn take(&mut self, msg: &ipc::Experience, now: Instant) -> Result<bool> {
+        if msg.flags & ipc::FLAG_LAST != 0 {
+            self.checkpoint_due = true;
+        }
+        if self
+            .seq
+            .expected(msg.actor)
+            .is_some_and(|(inc, _)| inc != msg.incarnation)
+        {
+            self.checkpoint_due = true;
+        }
+        let status = if msg.flags & ipc::FLAG_ACKED != 0 {
+            self.remote_actors = true;
+            if !self.acked_actors.contains(&msg.actor) {
+                self.acked_actors.push(msg.actor);
+            }
+            self.seq
+                .observe_acked(msg.actor, msg.incarnation, msg.seq, msg.resend_from)
+        } else {
+            self.seq.observe(msg.actor, msg.incarnation, msg.seq)
+        };
+        if matches!(status, ipc::SeqStatus::Duplicate | ipc::SeqStatus::Early) {
+            return Ok(false);
+        }
+        self.limiter.observe(
+            msg.actor,
+            msg.incarnation,
+            msg.steps_produced,
+            msg.episodes_begun,
+            now,
+        );
+        for t in msg.transitions() {
+            self.core.observe(t);
+            if self.opts.lockstep {
+                self.core.update(u64::MAX)?;
+            }
+        }
+        if let Some(&e) = msg.episode() {
+            let e = Episode {
+                actor: msg.actor,
+                incarnation: msg.incarnation,
+                wall_s: self.wall(),
+                ..e
+            };
+            let high = self.episode_high.entry(e.actor).or_default();
+            *high = (*high).max(e.episode);
+            self.episodes_csv.write(self.core.observe_episode(e))?;
+        }
+        if self.opts.lockstep && msg.kind == ipc::KIND_TRANSITIONS {
+            self.publish(self.core.episodes.len(), false)?;
+            self.last_published = self.core.learner.ddpg.updates;
+        }
+        // Lockstep actors send an episode's statistics before its last transition: end
+        // after that transition too, as the solo run does.
+        let last_step_in = !self.opts.lockstep || msg.kind == ipc::KIND_TRANSITIONS;
+        if self.core.done() && last_step_in {
+            // The run is complete (even if a termination request came meanwhile).
+            self.terminated = false;
+            return Ok(true);
+        }
+        Ok(false)
+    }
+
+    /// Acknowledges what was taken (a duplicate or early message is re-acknowledged too, so a
+    /// lost ack costs one resend at most).
+    fn ack_taken(&mut self) -> Result<()> {
+        let ack_list: Vec<ipc::AckLine> = self
+            .acked_actors
+            .iter()
+            .filter_map(|&a| ack_line(a, &self.seq, &self.durable))
+            .collect();
+        self.acks.send(self.epoch, &ack_list)
+    }
+
+    /// Every actor's ack line, of this epoch.
+    fn send_all_acks(&mut self) -> Result<()> {
+        let all: Vec<ipc::AckLine> = self
+            .seq
+            .positions()
+            .iter()
+            .filter_map(|&(actor, _, _)| ack_line(actor, &self.seq, &self.durable))
+            .collect();
+        self.acks.send(self.epoch, &all)
+    }
+
+    /// The updates due, a chunk at a time; how many ran.
+    fn train_due(&mut self) -> Result<u64> {
+        self.core.update(TRAIN_CHUNK)
+    }
+
+    /// Republishes the policy when this round trained and `publish_every` updates passed.
+    fn maybe_publish(&mut self, trained: u64) -> Result<()> {
+        let updates = self.core.learner.ddpg.updates;
+        let stale = updates >= self.last_published + self.opts.publish_every.max(1);
+        if trained > 0 && stale {
+            self.publish(self.core.episodes.len(), false)?;
+            self.last_published = self.core.learner.ddpg.updates;
+        }
+        Ok(())
+    }
+
+    /// Hands out the credit the updates freed; also when an actor announced itself (it waits
+    /// for credit it may have been given in a table it never saw, e.g. one lost with a
+    /// restarted tunnel).
+    fn grant_credit(&mut self) -> Result<()> {
+        let announced = self.inbox[..self.took]
+            .iter()
+            .any(|m| m.kind == ipc::KIND_TRANSITIONS && m.count == 0);
+        let updates = self.core.learner.ddpg.updates;
+        let granted = self
+            .limiter
+            .grant(self.core.learner.transitions(), updates, Instant::now());
+        if granted || announced {
+            self.publish_credit()?;
+        }
+        Ok(())
+    }
+
+    fn publish_credit(&mut self) -> Result<()> {
+        let updates = self.core.learner.ddpg.updates;
+        publish_credit(
+            &mut self.credit,
+            self.epoch,
+            &self.limiter,
+            updates,
+            &self.episode_high,
         )
-    };
-    let mut last_checkpoint = core.learner.ddpg.updates;
-    let mut last_published = core.learner.ddpg.updates;
-    // This process's policy epoch (see PolicyHeader::epoch).
-    let epoch = (std::process::id()
-        ^ std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.subsec_nanos()))
-        | 1;
-    let mut publish = |learner: &Learner,
-                       records: usize,
-                       stop: bool,
-                       policy: &mut PolicyPublisher|
-     -> Result<()> {
+    }
+
+    /// Every `--checkpoint-every` updates, or when an actor restarted or stops (not in
+    /// lockstep runs).
+    fn maybe_checkpoint(&mut self) -> Result<()> {
+        let periodic = self.opts.checkpoint_every > 0
+            && self.core.learner.ddpg.updates >= self.last_checkpoint + self.opts.checkpoint_every;
+        if !self.opts.lockstep && (periodic || self.checkpoint_due) {
+            if let Some(d) = self.save()? {
+                self.durable = d;
+                self.send_all_acks()?;
+            }
+            self.last_checkpoint = self.core.learner.ddpg.updates;
+            self.checkpoint_due = false;
+        }
+        Ok(())
+    }
+
+    /// Waits for experience; idle, republishes now and then.
+    fn idle(&mut self) -> Result<()> {
+        // Through a tunnel the wake and the experience travel separately and the wake may
+        // come first: with remote actors, look again soon.
+        let patience = if self.remote_actors {
+            Duration::from_millis(2)
+        } else {
+            Duration::from_millis(200)
+        };
+        match self.waker.wait(&[self.experience.listener()], patience)? {
+            // The next round drains what is queued, then stops.
+            Wake::Terminate => self.terminated = true,
+            Wake::Notified(_) => {}
+            // Idle: republish now and then. Within a site the policy's history reaches a
+            // late actor; across a Zenoh tunnel only new samples do, so a site that joins
+            // (or whose tunnel restarts) while the learner waits for experience needs this.
+            Wake::Timeout => {
+                if self.idle_republished.elapsed() >= IDLE_REPUBLISH {
+                    self.publish(self.core.episodes.len(), false)?;
+                    self.publish_credit()?;
+                    self.idle_republished = Instant::now();
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Saves a checkpoint (the run's file, its replay log, this process's counters).
+    fn save(&mut self) -> Result<Option<HashMap<u32, (u32, u64)>>> {
+        let wall_s = self.wall();
+        checkpoint(
+            &self.ckpt_path,
+            &mut self.replay_log,
+            self.config,
+            &mut self.core,
+            &self.seq,
+            wall_s,
+            &mut self.stats,
+        )
+    }
+
+    /// Publishes the actor network (refused when it diverged).
+    fn publish(&mut self, records: usize, stop: bool) -> Result<()> {
+        let (config, learner) = (self.config, &self.core.learner);
         if !learner.ddpg.is_finite() {
             bail!(
                 "DDPG diverged after {} updates: refusing to publish non-finite weights (try a smaller --reward-scale or learning rates)",
                 learner.ddpg.updates
             );
         }
-        learner.ddpg.actor.write_flat(&mut params);
+        learner.ddpg.actor.write_flat(&mut self.params);
         let header = PolicyHeader {
             version: learner.ddpg.updates,
             // Informational: actors compute their episodes' eps from the schedule below.
@@ -375,249 +733,76 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
                 } else {
                     0
                 },
-            lockstep: opts.lockstep as u32,
-            epoch,
+            lockstep: self.opts.lockstep as u32,
+            epoch: self.epoch,
             episodes: config.episodes,
             eps_start: config.eps_start,
             action_noise: config.action_noise,
             ..Default::default()
         };
-        policy.publish(header, &params)
-    };
-    publish(&core.learner, 0, false, &mut policy)?;
-    // A resumed learner tells every actor where it stands at once: acks of a new epoch make
-    // them resend what its checkpoint does not hold.
-    let all_acks = |seq: &SeqTracker, durable: &HashMap<u32, (u32, u64)>| -> Vec<ipc::AckLine> {
-        seq.positions()
-            .iter()
-            .filter_map(|&(actor, _, _)| ack_line(actor, seq, durable))
-            .collect()
-    };
-    acks.send(epoch, &all_acks(&seq, &durable))?;
-    common::cli::write_ready_file(opts.ready_file.as_deref())?;
-    tracing::info!(fleet = %opts.fleet, lockstep = opts.lockstep, "learner ready: {} episodes to run", config.episodes);
-
-    let mut inbox: Vec<ipc::Experience> = Vec::new();
-    let mut acked_actors: Vec<u32> = Vec::new();
-    let mut idle_republished = Instant::now();
-    // Acked actors were seen (actors beyond a tunnel).
-    let mut remote_actors = false;
-    let finished_already = core.done();
-    let mut terminated = false;
-    // An actor restarted (its predecessor's messages can no longer be resent) or is stopping:
-    // checkpoint now, so what they sent is held.
-    let mut checkpoint_due = false;
-    // When this process's first update began: the start of the round that did it (the last
-    // round's, if no earlier one did).
-    let updates_at_start = core.learner.ddpg.updates;
-    let mut first_update_at: Option<Instant> = None;
-    let mut round_start = Instant::now();
-    'run: loop {
-        if finished_already {
-            break 'run;
-        }
-        round_start = Instant::now();
-        // A busy learner may never wait: look for a termination request every round too. Then
-        // take what is already queued (one last drain, no training) before saving, so only
-        // messages sent after it are lost with this learner.
-        if ipc::termination_requested() {
-            terminated = true;
-        }
-        policy.maintain()?;
-        control.maintain()?;
-        credit.maintain()?;
-        // Take everything: the limiter's credit, not a full queue, holds actors back.
-        inbox.clear();
-        let took = experience.drain(|m| inbox.push(*m))?;
-        let now = Instant::now();
-        acked_actors.clear();
-        for msg in &inbox[..took] {
-            if msg.flags & ipc::FLAG_LAST != 0 {
-                checkpoint_due = true;
-            }
-            if seq
-                .expected(msg.actor)
-                .is_some_and(|(inc, _)| inc != msg.incarnation)
-            {
-                checkpoint_due = true;
-            }
-            let status = if msg.flags & ipc::FLAG_ACKED != 0 {
-                remote_actors = true;
-                if !acked_actors.contains(&msg.actor) {
-                    acked_actors.push(msg.actor);
-                }
-                seq.observe_acked(msg.actor, msg.incarnation, msg.seq, msg.resend_from)
-            } else {
-                seq.observe(msg.actor, msg.incarnation, msg.seq)
-            };
-            if matches!(status, ipc::SeqStatus::Duplicate | ipc::SeqStatus::Early) {
-                continue;
-            }
-            limiter.observe(
-                msg.actor,
-                msg.incarnation,
-                msg.steps_produced,
-                msg.episodes_begun,
-                now,
-            );
-            for t in msg.transitions() {
-                core.observe(t);
-                if opts.lockstep {
-                    core.update(u64::MAX)?;
-                }
-            }
-            if let Some(&e) = msg.episode() {
-                let e = Episode {
-                    actor: msg.actor,
-                    incarnation: msg.incarnation,
-                    wall_s: wall(&start),
-                    ..e
-                };
-                let high = episode_high.entry(e.actor).or_default();
-                *high = (*high).max(e.episode);
-                episodes_csv.write(core.observe_episode(e))?;
-            }
-            if opts.lockstep && msg.kind == ipc::KIND_TRANSITIONS {
-                publish(&core.learner, core.episodes.len(), false, &mut policy)?;
-                last_published = core.learner.ddpg.updates;
-            }
-            // Lockstep actors send an episode's statistics before its last transition: end
-            // after that transition too, as the solo run does.
-            let last_step_in = !opts.lockstep || msg.kind == ipc::KIND_TRANSITIONS;
-            if core.done() && last_step_in {
-                // The run is complete (even if a termination request came meanwhile).
-                terminated = false;
-                break 'run;
-            }
-        }
-        // Acknowledge what was taken (a duplicate or early message is re-acknowledged too, so a
-        // lost ack costs one resend at most).
-        let ack_list: Vec<ipc::AckLine> = acked_actors
-            .iter()
-            .filter_map(|&a| ack_line(a, &seq, &durable))
-            .collect();
-        acks.send(epoch, &ack_list)?;
-        if terminated {
-            break 'run;
-        }
-        // Train what is due, a chunk at a time; republish every `publish_every` updates, then
-        // hand out the credit the updates freed (policy first: a held actor woken by its
-        // credit acts with the newest policy).
-        let mut trained = 0;
-        if !opts.lockstep {
-            trained = core.update(TRAIN_CHUNK)?;
-            let stale = core.learner.ddpg.updates >= last_published + opts.publish_every.max(1);
-            if trained > 0 && stale {
-                publish(&core.learner, core.episodes.len(), false, &mut policy)?;
-                last_published = core.learner.ddpg.updates;
-            }
-            // Also when an actor announced itself (it waits for credit it may have been given
-            // in a table it never saw, e.g. one lost with a restarted tunnel).
-            let announced = inbox[..took]
-                .iter()
-                .any(|m| m.kind == ipc::KIND_TRANSITIONS && m.count == 0);
-            let updates = core.learner.ddpg.updates;
-            if limiter.grant(core.learner.transitions(), updates, Instant::now()) || announced {
-                publish_credit(&mut credit, epoch, &limiter, updates, &episode_high)?;
-            }
-        }
-        let periodic = opts.checkpoint_every > 0
-            && core.learner.ddpg.updates >= last_checkpoint + opts.checkpoint_every;
-        if !opts.lockstep && (periodic || checkpoint_due) {
-            if let Some(d) = save(&mut core, &seq, wall(&start))? {
-                durable = d;
-                acks.send(epoch, &all_acks(&seq, &durable))?;
-            }
-            last_checkpoint = core.learner.ddpg.updates;
-            checkpoint_due = false;
-        }
-        if first_update_at.is_none() && core.learner.ddpg.updates > updates_at_start {
-            first_update_at = Some(round_start);
-        }
-        if took == 0 && trained == 0 {
-            // Through a tunnel the wake and the experience travel separately and the wake may
-            // come first: with remote actors, look again soon.
-            let patience = if remote_actors {
-                Duration::from_millis(2)
-            } else {
-                Duration::from_millis(200)
-            };
-            match waker.wait(&[experience.listener()], patience)? {
-                // The next round drains what is queued, then stops.
-                Wake::Terminate => terminated = true,
-                Wake::Notified(_) => {}
-                // Idle: republish now and then. Within a site the policy's history reaches a
-                // late actor; across a Zenoh tunnel only new samples do, so a site that joins
-                // (or whose tunnel restarts) while the learner waits for experience needs this.
-                Wake::Timeout => {
-                    if idle_republished.elapsed() >= IDLE_REPUBLISH {
-                        publish(&core.learner, core.episodes.len(), false, &mut policy)?;
-                        publish_credit(
-                            &mut credit,
-                            epoch,
-                            &limiter,
-                            core.learner.ddpg.updates,
-                            &episode_high,
-                        )?;
-                        idle_republished = Instant::now();
-                    }
-                }
-            }
-        }
+        self.policy.publish(header, &self.params)
     }
 
-    if terminated {
-        // Stopped, not finished: save, and leave the fleet running (the actors keep their
-        // experience in their outboxes until a learner resumes). No summary.json.
-        if opts.lockstep {
+    /// Stopped, not finished: save, and leave the fleet running (the actors keep their
+    /// experience in their outboxes until a learner resumes). No summary.json.
+    fn stop(mut self) -> Result<()> {
+        if self.opts.lockstep {
             tracing::info!("termination requested: lockstep run stopped (no checkpoint)");
         } else {
             tracing::info!("termination requested: saving a checkpoint and exiting");
-            if save(&mut core, &seq, wall(&start))?.is_none() {
+            if self.save()?.is_none() {
                 bail!("stopped without a new checkpoint (see the line above): --resume continues from the last one saved");
             }
         }
-        return Ok(());
+        Ok(())
     }
-    // The end of the run: the updates its last steps are due (as the solo run does them), then
-    // tell everyone and write the results.
-    core.update(u64::MAX)?;
-    let training_done = Instant::now();
-    publish(&core.learner, core.episodes.len(), true, &mut policy)?;
-    control.send(true)?;
-    let mut summary = core.summary(config, opts.measure.as_ref())?;
-    summary.sequence_gaps = seq.gaps;
-    summary.wall_s = wall(&start);
-    summary.write(&opts.out.join("summary.json"))?;
-    core.final_policy(config)
-        .save(&opts.out.join(common::final_policy::POLICY_FILE))?;
-    stats.run_over = Some(CheckpointFigures::of(&core));
-    if core.learner.ddpg.updates > updates_at_start {
-        let first = first_update_at.unwrap_or(round_start);
-        stats.training_s = Some((training_done - first).as_secs_f64());
-        stats.training_updates = Some(core.learner.ddpg.updates - updates_at_start);
-    }
-    stats.write()?;
-    run_over.set()?;
-    tracing::info!(
-        "run over: {} episodes, {} transitions, {} updates, {} sequence gaps, {:.1}s",
-        summary.episodes,
-        summary.transitions,
-        summary.updates,
-        summary.sequence_gaps,
-        summary.wall_s
-    );
-    println!("{}", serde_json::to_string(&summary)?);
-    if remote_actors {
-        // Actors beyond a tunnel get the stop only if the tunnel reads it before this process
-        // (and its ports) is gone, and a tunnel forwards new samples only: repeat it a while.
-        let until = Instant::now() + STOP_LINGER;
-        while Instant::now() < until && !ipc::termination_requested() {
-            let _ = waker.wait(&[experience.listener()], Duration::from_millis(200))?;
-            experience.drain(|_| {})?;
-            publish(&core.learner, core.episodes.len(), true, &mut policy)?;
-            control.send(true)?;
+
+    /// The end of the run: the updates its last steps are due (as the solo run does them),
+    /// then tell everyone and write the results.
+    fn finish(mut self) -> Result<()> {
+        let (config, opts) = (self.config, self.opts);
+        self.core.update(u64::MAX)?;
+        let training_done = Instant::now();
+        self.publish(self.core.episodes.len(), true)?;
+        self.control.send(true)?;
+        let mut summary = self.core.summary(config, opts.measure.as_ref())?;
+        summary.sequence_gaps = self.seq.gaps;
+        summary.wall_s = self.wall();
+        summary.write(&opts.out.join("summary.json"))?;
+        self.core
+            .final_policy(config)
+            .save(&opts.out.join(common::final_policy::POLICY_FILE))?;
+        self.stats.run_over = Some(CheckpointFigures::of(&self.core));
+        if self.core.learner.ddpg.updates > self.updates_at_start {
+            let first = self.first_update_at.unwrap_or(self.round_start);
+            self.stats.training_s = Some((training_done - first).as_secs_f64());
+            self.stats.training_updates =
+                Some(self.core.learner.ddpg.updates - self.updates_at_start);
         }
+        self.stats.write()?;
+        self.run_over.set()?;
+        tracing::info!(
+            "run over: {} episodes, {} transitions, {} updates, {} sequence gaps, {:.1}s",
+            summary.episodes,
+            summary.transitions,
+            summary.updates,
+            summary.sequence_gaps,
+            summary.wall_s
+        );
+        println!("{}", serde_json::to_string(&summary)?);
+        if self.remote_actors {
+            // Actors beyond a tunnel get the stop only if the tunnel reads it before this process
+            // (and its ports) is gone, and a tunnel forwards new samples only: repeat it a while.
+            let until = Instant::now() + STOP_LINGER;
+            while Instant::now() < until && !ipc::termination_requested() {
+                let _ = self
+                    .waker
+                    .wait(&[self.experience.listener()], Duration::from_millis(200))?;
+                self.experience.drain(|_| {})?;
+                self.publish(self.core.episodes.len(), true)?;
+                self.control.send(true)?;
+            }
+        }
+        Ok(())
     }
-    Ok(())
 }

@@ -70,6 +70,9 @@
 /// The iceoryx2 service flavour used by every fleet process (inter-process, ports not `Send`).
 pub type Ipc = iceoryx2::service::ipc::Service;
 
+/// A fleet process's iceoryx2 node ([`open_node`]); its ports need it alive.
+pub type IpcNode = iceoryx2::node::Node<Ipc>;
+
 mod admit;
 mod broadcast;
 mod claim;
