@@ -8,14 +8,14 @@ use crate::outbox::{Outbox, Outgoing};
 use crate::Args;
 use anyhow::{bail, Result};
 use common::ddpg::{new_actor, DdpgConfig};
-use common::domain::{Action, Point};
+use common::domain::{Action, Domain, Point};
 use common::explore::Method;
 use common::ipc::{
     self, ControlSubscriber, CreditSubscriber, Delivery, ExperiencePublisher, PolicyHeader,
     PolicySubscriber, PriorClient, Progress, Wake, Waker,
 };
 use common::nn::Mlp;
-use common::train::{ActorCore, ActorRun, PriorSource};
+use common::train::{Acted, ActorCore, ActorRun, PriorSource};
 use std::time::{Duration, Instant};
 
 /// Messages in flight (sent, not yet taken) of an actor next to its learner.
@@ -78,6 +78,31 @@ struct Policy {
 }
 
 pub fn run(args: &Args) -> Result<()> {
+    let (fleet, id) = check_args(args)?;
+    let ports = Ports::open(args, fleet, id)?;
+    let Some(mut actor) = ActorService::join(args, fleet, id, ports)? else {
+        return Ok(());
+    };
+    actor.announce()?;
+    loop {
+        if actor.stop_requested()? {
+            break;
+        }
+        // Rate limit: once this incarnation has produced what its credit allows, send what it
+        // holds and wait for more.
+        if !actor.lockstep && actor.wait_for_credit()? {
+            break;
+        }
+        actor.act()?;
+        actor.queue();
+        actor.send()?;
+        actor.await_policy()?;
+    }
+    actor.finish()
+}
+
+/// The flags an actor checks before it opens a port: (fleet, id).
+fn check_args(args: &Args) -> Result<(&str, u32)> {
     let (Some(fleet), Some(id)) = (args.fleet.as_deref(), args.id) else {
         bail!("an actor needs --fleet NAME and --id N");
     };
@@ -103,236 +128,357 @@ pub fn run(args: &Args) -> Result<()> {
             path.display()
         );
     }
-    let node = ipc::open_node(fleet, 0, &format!("actor-{id}"))?;
-    let mut policy_sub = PolicySubscriber::new(&node, fleet)?;
-    let mut control = ControlSubscriber::new(&node, fleet)?;
-    // A restarted actor gets a new incarnation, so the learner tells its messages apart.
-    let incarnation = (std::process::id()
-        ^ (std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)?
-            .subsec_nanos()))
-        | 1;
-    let mut publisher =
-        ExperiencePublisher::new(&node, fleet, id, incarnation, Duration::from_secs(2))?;
-    // (Before the first policy: on an actor site the tunnel starts only once every bridged
-    // service exists here, `F/acks` among them.)
-    let ack_window = args.ack_window.unwrap_or(DEFAULT_ACK_WINDOW);
-    if ack_window > 0 {
-        publisher.enable_acks(
-            &node,
-            fleet,
+    Ok((fleet, id))
+}
+
+/// An actor's ports, all opened before the first policy: on an actor site the tunnel starts
+/// only once every bridged service exists here (`F/acks` and `F/credit` among them).
+struct Ports {
+    policy_sub: PolicySubscriber,
+    control: ControlSubscriber,
+    publisher: ExperiencePublisher,
+    prior: PriorClient,
+    /// The rate limiter's credit (async fleets; a lockstep actor waits for every step's policy).
+    credit: CreditSubscriber,
+    waker: Waker,
+    incarnation: u32,
+    ack_window: usize,
+    /// Last: the ports above need it alive.
+    _node: ipc::IpcNode,
+}
+
+impl Ports {
+    fn open(args: &Args, fleet: &str, id: u32) -> Result<Self> {
+        let node = ipc::open_node(fleet, 0, &format!("actor-{id}"))?;
+        let policy_sub = PolicySubscriber::new(&node, fleet)?;
+        let control = ControlSubscriber::new(&node, fleet)?;
+        // A restarted actor gets a new incarnation, so the learner tells its messages apart.
+        let incarnation = (std::process::id()
+            ^ (std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)?
+                .subsec_nanos()))
+            | 1;
+        let mut publisher =
+            ExperiencePublisher::new(&node, fleet, id, incarnation, Duration::from_secs(2))?;
+        let ack_window = args.ack_window.unwrap_or(DEFAULT_ACK_WINDOW);
+        if ack_window > 0 {
+            publisher.enable_acks(
+                &node,
+                fleet,
+                ack_window,
+                Duration::from_millis(args.resend_after_ms.max(1)),
+                args.outbox,
+            )?;
+        }
+        let mut prior = PriorClient::new(&node, fleet, id)?;
+        prior.expect_domain(args.domain.environment_fingerprint());
+        prior.set_timeout(Duration::from_millis(args.prior_timeout_ms));
+        let credit = CreditSubscriber::new(&node, fleet, id, incarnation)?;
+        let waker = Waker::new(Duration::ZERO)?;
+        Ok(Self {
+            policy_sub,
+            control,
+            publisher,
+            prior,
+            credit,
+            waker,
+            incarnation,
             ack_window,
-            Duration::from_millis(args.resend_after_ms.max(1)),
-            args.outbox,
-        )?;
+            _node: node,
+        })
     }
-    let mut prior = PriorClient::new(&node, fleet, id)?;
-    prior.expect_domain(args.domain.environment_fingerprint());
-    prior.set_timeout(Duration::from_millis(args.prior_timeout_ms));
-    // The rate limiter's credit (async fleets; a lockstep actor waits for every step's policy).
-    // Opened with the other ports, before the first policy: on an actor site the tunnel starts
-    // only once every bridged service exists here.
-    let mut credit = CreditSubscriber::new(&node, fleet, id, incarnation)?;
-    let waker = Waker::new(Duration::ZERO)?;
+}
 
-    // The learner's first policy tells the run's seed, method and mode.
-    let mut policy = Policy {
-        net: new_actor(&DdpgConfig::default()),
-        version: u64::MAX,
-        epoch: 0,
-        updates: 0,
-        env_steps: 0,
-        stop: false,
-        latencies_us: Vec::new(),
-    };
-    let Some(first) = first_policy(args, fleet, &waker, &mut policy_sub, &mut policy)? else {
-        return Ok(());
-    };
-    let Some((method, shield)) = common::explore::decode_method_code(first.method) else {
-        bail!(
-            "the learner announced an unknown method code {}",
-            first.method
-        );
-    };
-    if method == Method::Cap && args.no_prior {
-        bail!("the learner of fleet {fleet:?} runs method cap, and this site has no prior replica (--no-prior): join with --prior prior.bin");
-    }
-    // A goal-conditioned prior's run: every request carries the target task's goal.
-    if common::explore::prior_goal_in_code(first.method) {
-        prior.set_goal(Some(args.domain.task.goal));
-    }
-    let lockstep = first.lockstep != 0;
-    if lockstep && args.ack_window.is_some_and(|w| w > 0) {
-        bail!("--ack-window is for actors beyond a tunnel, and a --lockstep fleet is one actor next to its learner: drop --ack-window");
-    }
-    if lockstep {
-        // No checkpoints to wait for (a lockstep run cannot be resumed).
-        publisher.disable_acks();
-    } else {
-        publisher.expect_learner_epoch(first.epoch);
-    }
-    if lockstep && (id != 0 || args.envs != 1) {
-        bail!("--lockstep fleets have exactly one actor (id 0) with one environment copy");
-    }
-    // A lockstep run never falls back to uniform: that would make its numbers depend on the
-    // machine's load (a prior answer later than --prior-timeout-ms under a heavy load did).
-    let mut patient = PatientPrior {
-        client: &mut prior,
-        patience: LOCKSTEP_PRIOR_PATIENCE,
-    };
-    let prior: &mut dyn PriorSource = if lockstep { &mut patient } else { &mut prior };
-    let domain = args.domain.clone().with_step_cost(args.step_cost);
-    let run = ActorRun {
-        domain: &domain,
-        method,
-        seed: first.seed,
-        episodes: first.episodes,
-        eps_start: first.eps_start,
-        action_noise: first.action_noise,
-        shield,
-    };
-    let asked = args.envs as usize * run.prior_candidates();
-    if method == Method::Cap && asked > ipc::MAX_PRIOR_BATCH {
-        bail!(
-            "--envs {} with a shielded prior asks {asked} samples per step, more than a prior request holds ({}): use at most {} copies",
-            args.envs,
-            ipc::MAX_PRIOR_BATCH,
-            ipc::MAX_PRIOR_BATCH / run.prior_candidates()
-        );
-    }
-    let mut core = ActorCore::new(id, args.envs, &run);
-    if let Some(path) = &args.record {
-        core.record_to(path)?;
-    }
-    let mut granted = 0u64;
-    let mut begun_elsewhere = 0u64;
-    let mut progress = Progress::default();
-    let mut outbox = Outbox::new(args.outbox);
-    if !lockstep {
-        // Announce this incarnation: the learner gives credit only to actors it has heard of.
-        outbox.push(Outgoing::Transitions(Vec::new(), progress));
-    }
-    let mut announced = Instant::now();
-    let mut announce_due = false;
-    let mut held_total = Duration::ZERO;
-    let mut pending = Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG);
-    let mut acted = Vec::with_capacity(args.envs as usize);
-    let mut waited_for_learner = 0u64;
-    let start = Instant::now();
-    // The same instant on the wall clock: a fleet's actors' windows line up (scripts/scaling.sh).
-    let start_unix_s = ipc::unix_ns() as f64 * 1e-9;
-    common::cli::write_ready_file(args.ready_file.as_deref())?;
-    tracing::info!(fleet = %fleet, id, envs = args.envs, %method, lockstep, "actor running");
+/// The actor process: its environment copies (`ActorCore`), its ports, the policy it acts
+/// with and what the loop keeps between steps. A round waits for credit, acts and steps every
+/// copy, queues the experience, sends it and takes the newest policy.
+struct ActorService<'a> {
+    args: &'a Args,
+    id: u32,
+    lockstep: bool,
+    ports: Ports,
+    policy: Policy,
+    core: ActorCore,
+    domain: Domain,
+    granted: u64,
+    begun_elsewhere: u64,
+    progress: Progress,
+    outbox: Outbox,
+    announced: Instant,
+    announce_due: bool,
+    held_total: Duration,
+    pending: Vec<ipc::Transition>,
+    acted: Vec<Acted>,
+    waited_for_learner: u64,
+    start: Instant,
+    /// The same instant on the wall clock: a fleet's actors' windows line up
+    /// (scripts/scaling.sh).
+    start_unix_s: f64,
+}
 
-    'run: loop {
-        if policy.stop || control.stop_requested()? || ipc::termination_requested() {
-            break;
+impl<'a> ActorService<'a> {
+    /// Waits for the learner's first policy, which tells the run's seed, method and mode, and
+    /// checks this actor against it; `None` when there is nothing to do.
+    fn join(args: &'a Args, fleet: &str, id: u32, mut ports: Ports) -> Result<Option<Self>> {
+        let mut policy = Policy {
+            net: new_actor(&DdpgConfig::default()),
+            version: u64::MAX,
+            epoch: 0,
+            updates: 0,
+            env_steps: 0,
+            stop: false,
+            latencies_us: Vec::new(),
+        };
+        let Some(first) = first_policy(
+            args,
+            fleet,
+            &ports.waker,
+            &mut ports.policy_sub,
+            &mut policy,
+        )?
+        else {
+            return Ok(None);
+        };
+        let Some(ipc::MethodCode {
+            method,
+            shield,
+            prior_goal,
+        }) = ipc::MethodCode::decode(first.method)
+        else {
+            bail!(
+                "the learner announced an unknown method code {}",
+                first.method
+            );
+        };
+        if method == Method::Cap && args.no_prior {
+            bail!("the learner of fleet {fleet:?} runs method cap, and this site has no prior replica (--no-prior): join with --prior prior.bin");
         }
-        // Rate limit: once this incarnation has produced what its credit allows, send what it
-        // holds (so a small tolerance cannot deadlock on the batching) and wait for more.
-        if !lockstep {
-            if let Some(line) = credit.refresh()? {
-                granted = line.granted_steps;
-                begun_elsewhere = line.episodes_begun_elsewhere;
-                core.set_episode_base(line.episode_base);
+        // A goal-conditioned prior's run: every request carries the target task's goal.
+        if prior_goal {
+            ports.prior.set_goal(Some(args.domain.task.goal));
+        }
+        let lockstep = first.lockstep != 0;
+        if lockstep && args.ack_window.is_some_and(|w| w > 0) {
+            bail!("--ack-window is for actors beyond a tunnel, and a --lockstep fleet is one actor next to its learner: drop --ack-window");
+        }
+        if lockstep {
+            // No checkpoints to wait for (a lockstep run cannot be resumed).
+            ports.publisher.disable_acks();
+        } else {
+            ports.publisher.expect_learner_epoch(first.epoch);
+        }
+        if lockstep && (id != 0 || args.envs != 1) {
+            bail!("--lockstep fleets have exactly one actor (id 0) with one environment copy");
+        }
+        let domain = args.domain.clone().with_step_cost(args.step_cost);
+        let run = ActorRun {
+            domain: &domain,
+            method,
+            seed: first.seed,
+            episodes: first.episodes,
+            eps_start: first.eps_start,
+            action_noise: first.action_noise,
+            shield,
+        };
+        let asked = args.envs as usize * run.prior_candidates();
+        if method == Method::Cap && asked > ipc::MAX_PRIOR_BATCH {
+            bail!(
+                "--envs {} with a shielded prior asks {asked} samples per step, more than a prior request holds ({}): use at most {} copies",
+                args.envs,
+                ipc::MAX_PRIOR_BATCH,
+                ipc::MAX_PRIOR_BATCH / run.prior_candidates()
+            );
+        }
+        let mut core = ActorCore::new(id, args.envs, &run);
+        if let Some(path) = &args.record {
+            core.record_to(path)?;
+        }
+        tracing::info!(fleet = %fleet, id, envs = args.envs, %method, lockstep, "actor running");
+        Ok(Some(Self {
+            args,
+            id,
+            lockstep,
+            ports,
+            policy,
+            core,
+            domain,
+            granted: 0,
+            begun_elsewhere: 0,
+            progress: Progress::default(),
+            outbox: Outbox::new(args.outbox),
+            announced: Instant::now(),
+            announce_due: false,
+            held_total: Duration::ZERO,
+            pending: Vec::with_capacity(ipc::MAX_TRANSITIONS_PER_MSG),
+            acted: Vec::with_capacity(args.envs as usize),
+            waited_for_learner: 0,
+            start: Instant::now(),
+            start_unix_s: ipc::unix_ns() as f64 * 1e-9,
+        }))
+    }
+
+    /// Announces this incarnation (the learner gives credit only to actors it has heard of)
+    /// and writes the ready file.
+    fn announce(&mut self) -> Result<()> {
+        if !self.lockstep {
+            self.outbox
+                .push(Outgoing::Transitions(Vec::new(), self.progress));
+        }
+        self.announced = Instant::now();
+        self.start = Instant::now();
+        self.start_unix_s = ipc::unix_ns() as f64 * 1e-9;
+        common::cli::write_ready_file(self.args.ready_file.as_deref())
+    }
+
+    /// The run is over, the learner said stop, or a termination was requested.
+    fn stop_requested(&mut self) -> Result<bool> {
+        Ok(
+            self.policy.stop
+                || self.ports.control.stop_requested()?
+                || ipc::termination_requested(),
+        )
+    }
+
+    fn take_credit(&mut self, line: ipc::Credit) {
+        self.granted = line.granted_steps;
+        self.begun_elsewhere = line.episodes_begun_elsewhere;
+        self.core.set_episode_base(line.episode_base);
+    }
+
+    /// Once this incarnation has produced what its credit allows, sends what it holds (so a
+    /// small tolerance cannot deadlock on the batching) and waits for more; true when the run
+    /// ends meanwhile.
+    fn wait_for_credit(&mut self) -> Result<bool> {
+        if let Some(line) = self.ports.credit.refresh()? {
+            self.take_credit(line);
+        }
+        if self.progress.steps_produced < self.granted {
+            return Ok(false);
+        }
+        if !self.pending.is_empty() {
+            self.outbox.push(Outgoing::Transitions(
+                std::mem::take(&mut self.pending),
+                self.progress,
+            ));
+        }
+        let held_from = Instant::now();
+        while self.progress.steps_produced >= self.granted {
+            // Queued messages go out first (they may be what the learner waits for).
+            if self.outbox.flush(&mut self.ports.publisher)?.is_none()
+                && (self.announce_due || self.announced.elapsed() >= REANNOUNCE)
+            {
+                // A learner that restarted or missed us hears of this actor again.
+                self.outbox
+                    .push(Outgoing::Transitions(Vec::new(), self.progress));
+                self.announced = Instant::now();
+                self.announce_due = false;
+                continue;
             }
-            if progress.steps_produced >= granted {
-                if !pending.is_empty() {
-                    outbox.push(Outgoing::Transitions(
-                        std::mem::take(&mut pending),
-                        progress,
-                    ));
-                }
-                let held_from = Instant::now();
-                while progress.steps_produced >= granted {
-                    // Queued messages go out first (they may be what the learner waits for).
-                    if outbox.flush(&mut publisher)?.is_none()
-                        && (announce_due || announced.elapsed() >= REANNOUNCE)
-                    {
-                        // A learner that restarted or missed us hears of this actor again.
-                        outbox.push(Outgoing::Transitions(Vec::new(), progress));
-                        announced = Instant::now();
-                        announce_due = false;
-                        continue;
-                    }
-                    let woken = waker.wait(
-                        &[policy_sub.listener(), control.listener()],
-                        Duration::from_millis(50),
-                    )?;
-                    refresh_policy(&mut policy_sub, &mut policy)?;
-                    if woken == Wake::Terminate || policy.stop || control.stop_requested()? {
-                        held_total += held_from.elapsed();
-                        break 'run;
-                    }
-                    match credit.refresh()? {
-                        Some(line) => {
-                            granted = line.granted_steps;
-                            begun_elsewhere = line.episodes_begun_elsewhere;
-                            core.set_episode_base(line.episode_base);
-                        }
-                        // A new learner that has not heard of this actor yet.
-                        None => announce_due = true,
-                    }
-                }
-                let held = held_from.elapsed();
-                held_total += held;
-                core.add_held(held.as_secs_f64());
-                announced = Instant::now();
+            let woken = self.ports.waker.wait(
+                &[
+                    self.ports.policy_sub.listener(),
+                    self.ports.control.listener(),
+                ],
+                Duration::from_millis(50),
+            )?;
+            refresh_policy(&mut self.ports.policy_sub, &mut self.policy)?;
+            if woken == Wake::Terminate
+                || self.policy.stop
+                || self.ports.control.stop_requested()?
+            {
+                self.held_total += held_from.elapsed();
+                return Ok(true);
+            }
+            match self.ports.credit.refresh()? {
+                Some(line) => self.take_credit(line),
+                // A new learner that has not heard of this actor yet.
+                None => self.announce_due = true,
             }
         }
-        // Act (the prior answers all exploratory copies in one request) and step.
-        let fell_back = core.select_actions(&policy.net, policy.version, begun_elsewhere, prior)?;
+        let held = held_from.elapsed();
+        self.held_total += held;
+        self.core.add_held(held.as_secs_f64());
+        self.announced = Instant::now();
+        Ok(false)
+    }
+
+    /// Acts (the prior answers all exploratory copies in one request) and steps.
+    fn act(&mut self) -> Result<()> {
+        let (net, version) = (&self.policy.net, self.policy.version);
+        let fell_back = if self.lockstep {
+            // A lockstep run never falls back to uniform: that would make its numbers depend
+            // on the machine's load (a prior answer later than --prior-timeout-ms under a
+            // heavy load did).
+            let mut patient = PatientPrior {
+                client: &mut self.ports.prior,
+                patience: LOCKSTEP_PRIOR_PATIENCE,
+            };
+            self.core
+                .select_actions(net, version, self.begun_elsewhere, &mut patient)?
+        } else {
+            self.core
+                .select_actions(net, version, self.begun_elsewhere, &mut self.ports.prior)?
+        };
         if fell_back > 0 {
-            let total = core.prior_fallbacks();
+            let total = self.core.prior_fallbacks();
             if total == fell_back as u64 || total / 1000 != (total - fell_back as u64) / 1000 {
                 tracing::warn!(
                     "prior did not answer: {total} exploratory steps fell back to uniform"
                 );
             }
         }
-        acted.clear();
-        core.step(policy.updates, &mut acted)?;
-        progress.episodes_begun = core.episodes_begun();
-        // Queue. An episode follows its last transition; in lockstep it goes just before it,
-        // so the learner knows the next episode's eps when it publishes the policy trained on
-        // that step.
-        for a in &acted {
-            progress.steps_produced += 1;
+        self.acted.clear();
+        self.core.step(self.policy.updates, &mut self.acted)?;
+        self.progress.episodes_begun = self.core.episodes_begun();
+        Ok(())
+    }
+
+    /// Queues the steps. An episode follows its last transition; in lockstep it goes just
+    /// before it, so the learner knows the next episode's eps when it publishes the policy
+    /// trained on that step.
+    fn queue(&mut self) {
+        for a in &self.acted {
+            self.progress.steps_produced += 1;
             let episode = a.episode.map(|mut e| {
-                e.wall_s = start.elapsed().as_secs_f64();
+                e.wall_s = self.start.elapsed().as_secs_f64();
                 e
             });
-            if lockstep {
+            if self.lockstep {
                 if let Some(e) = episode {
-                    outbox.push(Outgoing::Episode(e, progress));
+                    self.outbox.push(Outgoing::Episode(e, self.progress));
                 }
-                outbox.push(Outgoing::Transitions(vec![a.transition], progress));
+                self.outbox
+                    .push(Outgoing::Transitions(vec![a.transition], self.progress));
                 continue;
             }
-            pending.push(a.transition);
-            if pending.len() >= args.batch || episode.is_some() {
-                outbox.push(Outgoing::Transitions(
-                    std::mem::take(&mut pending),
-                    progress,
+            self.pending.push(a.transition);
+            if self.pending.len() >= self.args.batch || episode.is_some() {
+                self.outbox.push(Outgoing::Transitions(
+                    std::mem::take(&mut self.pending),
+                    self.progress,
                 ));
             }
             if let Some(e) = episode {
-                outbox.push(Outgoing::Episode(e, progress));
+                self.outbox.push(Outgoing::Episode(e, self.progress));
             }
         }
-        // Backpressure reaches the environment loop: while the learner does not take what is
-        // queued (it is behind, or gone), stop stepping and retry; the outbox keeps everything.
-        // (With acks, a full window is the normal way the learner paces a remote actor.)
-        while let Some(blocked) = outbox.flush(&mut publisher)? {
-            if policy.stop || control.stop_requested()? || ipc::termination_requested() {
+    }
+
+    /// Sends what is queued. Backpressure reaches the environment loop: while the learner
+    /// does not take it (it is behind, or gone), stop stepping and retry; the outbox keeps
+    /// everything. (With acks, a full window is the normal way the learner paces a remote
+    /// actor.)
+    fn send(&mut self) -> Result<()> {
+        while let Some(blocked) = self.outbox.flush(&mut self.ports.publisher)? {
+            if self.stop_requested()? {
                 break;
             }
             if blocked != Delivery::WindowFull {
-                waited_for_learner += 1;
-                if waited_for_learner == 1 || waited_for_learner.is_multiple_of(30) {
+                self.waited_for_learner += 1;
+                if self.waited_for_learner == 1 || self.waited_for_learner.is_multiple_of(30) {
                     tracing::warn!(
                         "the learner is not taking experience: {} messages wait in the outbox",
-                        outbox.len()
+                        self.outbox.len()
                     );
                 }
             }
@@ -343,79 +489,104 @@ pub fn run(args: &Args) -> Result<()> {
             } else {
                 Duration::from_millis(50)
             };
-            let _ = waker.wait(&[policy_sub.listener()], patience)?;
-            refresh_policy(&mut policy_sub, &mut policy)?;
+            let _ = self
+                .ports
+                .waker
+                .wait(&[self.ports.policy_sub.listener()], patience)?;
+            refresh_policy(&mut self.ports.policy_sub, &mut self.policy)?;
         }
-        // Lockstep: wait for the policy trained on every step sent so far.
-        if lockstep {
-            while policy.env_steps < progress.steps_produced && !policy.stop {
-                if !outbox.is_empty() {
-                    outbox.flush(&mut publisher)?;
-                }
-                if waker.wait(
-                    &[policy_sub.listener(), control.listener()],
-                    Duration::from_millis(200),
-                )? == Wake::Terminate
-                {
-                    break;
-                }
-                refresh_policy(&mut policy_sub, &mut policy)?;
-                if control.stop_requested()? {
-                    policy.stop = true;
-                }
+        Ok(())
+    }
+
+    /// Takes the newest policy; in lockstep, waits for the one trained on every step sent so
+    /// far.
+    fn await_policy(&mut self) -> Result<()> {
+        if !self.lockstep {
+            return refresh_policy(&mut self.ports.policy_sub, &mut self.policy);
+        }
+        while self.policy.env_steps < self.progress.steps_produced && !self.policy.stop {
+            if !self.outbox.is_empty() {
+                self.outbox.flush(&mut self.ports.publisher)?;
             }
-        } else {
-            refresh_policy(&mut policy_sub, &mut policy)?;
+            if self.ports.waker.wait(
+                &[
+                    self.ports.policy_sub.listener(),
+                    self.ports.control.listener(),
+                ],
+                Duration::from_millis(200),
+            )? == Wake::Terminate
+            {
+                break;
+            }
+            refresh_policy(&mut self.ports.policy_sub, &mut self.policy)?;
+            if self.ports.control.stop_requested()? {
+                self.policy.stop = true;
+            }
         }
+        Ok(())
     }
-    // Deliver what is left (the learner may already be gone at the end of a run).
-    if !pending.is_empty() {
-        outbox.push(Outgoing::Transitions(
-            std::mem::take(&mut pending),
-            progress,
-        ));
+
+    /// Delivers what is left (the learner may already be gone at the end of a run), waits for
+    /// a checkpoint when stopped by a signal, writes the stats file.
+    fn finish(mut self) -> Result<()> {
+        if !self.pending.is_empty() {
+            self.outbox.push(Outgoing::Transitions(
+                std::mem::take(&mut self.pending),
+                self.progress,
+            ));
+        }
+        let Ports {
+            publisher, control, ..
+        } = &mut self.ports;
+        if !self.policy.stop {
+            let _ = self.outbox.flush(publisher);
+        }
+        // (Only when stopped by a signal: at the run's end, the learner is gone.)
+        let run_ended = self.policy.stop || control.stop_requested().unwrap_or(true);
+        if ipc::termination_requested() && !run_ended && publisher.acks_enabled() {
+            stop_when_held(publisher, &mut self.outbox, self.progress)?;
+        }
+        tracing::info!(
+            "actor {} done: {} steps, {} prior fallbacks, {} messages undelivered, {} dropped, {} resent, {} not in a checkpoint",
+            self.id,
+            self.progress.steps_produced,
+            self.core.prior_fallbacks(),
+            self.outbox.len(),
+            self.outbox.dropped(),
+            publisher.resent(),
+            publisher.kept()
+        );
+        if let Some(path) = &self.args.stats_file {
+            self.write_stats(path)?;
+        }
+        Ok(())
     }
-    if !policy.stop {
-        let _ = outbox.flush(&mut publisher);
-    }
-    // (Only when stopped by a signal: at the run's end, the learner is gone.)
-    let run_ended = policy.stop || control.stop_requested().unwrap_or(true);
-    if ipc::termination_requested() && !run_ended && publisher.acks_enabled() {
-        stop_when_held(&mut publisher, &mut outbox, progress)?;
-    }
-    tracing::info!(
-        "actor {id} done: {} steps, {} prior fallbacks, {} messages undelivered, {} dropped, {} resent, {} not in a checkpoint",
-        progress.steps_produced,
-        core.prior_fallbacks(),
-        outbox.len(),
-        outbox.dropped(),
-        publisher.resent(),
-        publisher.kept()
-    );
-    if let Some(path) = &args.stats_file {
-        let wall_s = start.elapsed().as_secs_f64();
+
+    fn write_stats(&self, path: &std::path::Path) -> Result<()> {
+        let publisher = &self.ports.publisher;
+        let steps = self.progress.steps_produced;
+        let wall_s = self.start.elapsed().as_secs_f64();
         let stats = serde_json::json!({
-            "actor": id,
-            "incarnation": incarnation,
-            "steps": progress.steps_produced,
+            "actor": self.id,
+            "incarnation": self.ports.incarnation,
+            "steps": steps,
             "wall_s": wall_s,
-            "steps_per_s": progress.steps_produced as f64 / wall_s.max(1e-9),
-            "held_s": held_total.as_secs_f64(),
-            "ack_window": if publisher.acks_enabled() { ack_window } else { 0 },
+            "steps_per_s": steps as f64 / wall_s.max(1e-9),
+            "held_s": self.held_total.as_secs_f64(),
+            "ack_window": if publisher.acks_enabled() { self.ports.ack_window } else { 0 },
             "kept_at_exit": publisher.kept(),
             "forgotten": publisher.forgotten(),
-            "outbox_dropped": outbox.dropped(),
-            "step_cost": domain.step_cost,
-            "start_unix_s": start_unix_s,
+            "outbox_dropped": self.outbox.dropped(),
+            "step_cost": self.domain.step_cost,
+            "start_unix_s": self.start_unix_s,
             "resent": publisher.resent(),
-            "prior_fallbacks": core.prior_fallbacks(),
+            "prior_fallbacks": self.core.prior_fallbacks(),
             "ack_round_trip_us": percentiles(publisher.round_trips_us()),
-            "policy_latency_us": percentiles(&policy.latencies_us),
+            "policy_latency_us": percentiles(&self.policy.latencies_us),
             "dropped_messages": common::ipc::dropped_messages(),
         });
-        common::files::write_atomic(path, serde_json::to_string_pretty(&stats)?.as_bytes())?;
+        common::files::write_atomic(path, serde_json::to_string_pretty(&stats)?.as_bytes())
     }
-    Ok(())
 }
 
 /// A stopping incarnation (SIGTERM, scale down) with acknowledged delivery: says so (the
@@ -500,7 +671,7 @@ fn take_policy(sample: &ipc::PolicySample, policy: &mut Policy) -> Result<()> {
     if h.arch_hash != policy.net.arch_hash() {
         bail!("the learner published an actor network of another architecture: rebuild all components from one commit");
     }
-    if (h.epoch, h.version) != (policy.epoch, policy.version) {
+    if (h.epoch, h.updates) != (policy.epoch, policy.version) {
         // (The first policy an actor takes was published before it started: not a delay.)
         if h.published_unix_ns > 0 && policy.version != u64::MAX {
             let delay = ipc::unix_ns().saturating_sub(h.published_unix_ns) / 1000;
@@ -509,13 +680,13 @@ fn take_policy(sample: &ipc::PolicySample, policy: &mut Policy) -> Result<()> {
         if let Err(e) = policy.net.load_flat(sample.params()) {
             tracing::warn!(
                 "policy version {} refused ({e:#}); keeping version {}",
-                h.version,
+                h.updates,
                 policy.version
             );
             return Ok(());
         }
     }
-    policy.version = h.version;
+    policy.version = h.updates;
     policy.epoch = h.epoch;
     policy.updates = h.updates;
     policy.env_steps = h.env_steps;

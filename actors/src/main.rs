@@ -1,7 +1,6 @@
-//! `actor --fleet F --id I --domain D`: steps `--envs M` environment copies with the method's
-//! exploration (common/core/src/train/actor.rs) and sends transitions and episodes to the learner in
-//! batches; the run's seed, method, eps schedule and policy come from the learner's policy
-//! messages. `actor bench`: the step-rate benchmark.
+//! `actor --fleet F --id I --domain D`: steps `--envs M` environment copies (exploration:
+//! common/core/src/train/actor.rs), sends their experience to the learner, whose policy messages
+//! give the run's seed, method, eps schedule and policy. `actor bench`: the step-rate benchmark.
 
 mod bench;
 mod fleet;

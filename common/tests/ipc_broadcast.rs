@@ -137,8 +137,7 @@ fn policy_history_reaches_a_late_subscriber() {
         let mut p = params.clone();
         p[0] = v as f32;
         let h = PolicyHeader {
-            version: v,
-            eps: 0.6,
+            updates: v,
             arch_hash: 42,
             ..Default::default()
         };
@@ -154,7 +153,7 @@ fn policy_history_reaches_a_late_subscriber() {
         .latest()
         .unwrap()
         .expect("late subscriber got no policy");
-    assert_eq!(got.header().version, 3);
+    assert_eq!(got.header().updates, 3);
     assert_eq!(got.header().param_count, 1000);
     assert_eq!(got.header().arch_hash, 42);
     assert_eq!(got.params()[0], 3.0);
@@ -166,14 +165,14 @@ fn policy_history_reaches_a_late_subscriber() {
     for v in 4..=5u64 {
         publ.publish(
             PolicyHeader {
-                version: v,
+                updates: v,
                 ..Default::default()
             },
             &params,
         )
         .unwrap();
     }
-    assert_eq!(sub.latest().unwrap().unwrap().header().version, 5);
+    assert_eq!(sub.latest().unwrap().unwrap().header().updates, 5);
     assert!(publ
         .publish(PolicyHeader::default(), &params[..10])
         .is_err());

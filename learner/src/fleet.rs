@@ -251,6 +251,55 @@ pub fn run(config: &TrainConfig, opts: &FleetOptions) -> Result<()> {
     learner.finish()
 }
 
+/// The learner's state: the checkpoint's (`--resume`: its records rewritten to
+/// `episodes.csv`) or a fresh one (an old checkpoint removed).
+fn resume_or_start(
+    config: &TrainConfig,
+    opts: &FleetOptions,
+    resumed: Option<(LearnerCheckpoint, ReplayLog, PathBuf)>,
+    stats: &mut LearnerStats,
+) -> Result<(LearnerCore, SeqTracker, f64, EpisodesWriter, ReplayLog)> {
+    let ckpt_path = opts.out.join("learner.ckpt");
+    let episodes_path = opts.out.join("episodes.csv");
+    Ok(match resumed {
+        Some((c, log, file)) => {
+            stats.resumed_file = Some(file);
+            let _ = std::fs::remove_file(opts.out.join("summary.json"));
+            let csv = EpisodesWriter::rewrite(&episodes_path, &c.records)?;
+            tracing::info!(
+                "resumed from {}: {} updates, {} episodes, {} transitions, {} sequence gaps so far, actor weights fnv {:016x}",
+                ckpt_path.display(),
+                c.learner.ddpg.updates,
+                c.records.len(),
+                c.learner.transitions(),
+                c.seq.gaps,
+                actor_fingerprint(&c.learner)
+            );
+            let core = LearnerCore::resume(
+                config,
+                c.learner,
+                c.records,
+                c.prior_fallbacks,
+                c.actor_held_s,
+            );
+            stats.resumed_from = Some(CheckpointFigures::of(&core));
+            (core, c.seq, c.wall_s, csv, log)
+        }
+        None => {
+            // A fresh run: an old checkpoint would be resumed by a later restart, so remove it.
+            let _ = std::fs::remove_file(&ckpt_path);
+            let _ = std::fs::remove_file(common::checkpoint::previous_path(&ckpt_path));
+            (
+                LearnerCore::new(config),
+                SeqTracker::new(),
+                0.0,
+                EpisodesWriter::rewrite(&episodes_path, &[])?,
+                ReplayLog::create(&replay_dir(&ckpt_path))?,
+            )
+        }
+    })
+}
+
 /// How a round of the learner's loop ended.
 enum Round {
     Continue,
@@ -317,7 +366,6 @@ impl<'a> LearnerService<'a> {
         std::fs::create_dir_all(&opts.out)
             .with_context(|| format!("creating {}", opts.out.display()))?;
         let ckpt_path = opts.out.join("learner.ckpt");
-        let episodes_path = opts.out.join("episodes.csv");
         if opts.resume && opts.lockstep {
             bail!("--resume does not combine with --lockstep (a lockstep run cannot be continued bit for bit)");
         }
@@ -344,43 +392,8 @@ impl<'a> LearnerService<'a> {
             out: opts.out.clone(),
             ..LearnerStats::default()
         };
-        let (core, seq, clock0, episodes_csv, replay_log) = match resumed {
-            Some((c, log, file)) => {
-                stats.resumed_file = Some(file);
-                let _ = std::fs::remove_file(opts.out.join("summary.json"));
-                let csv = EpisodesWriter::rewrite(&episodes_path, &c.records)?;
-                tracing::info!(
-                    "resumed from {}: {} updates, {} episodes, {} transitions, {} sequence gaps so far, actor weights fnv {:016x}",
-                    ckpt_path.display(),
-                    c.learner.ddpg.updates,
-                    c.records.len(),
-                    c.learner.transitions(),
-                    c.seq.gaps,
-                    actor_fingerprint(&c.learner)
-                );
-                let core = LearnerCore::resume(
-                    config,
-                    c.learner,
-                    c.records,
-                    c.prior_fallbacks,
-                    c.actor_held_s,
-                );
-                stats.resumed_from = Some(CheckpointFigures::of(&core));
-                (core, c.seq, c.wall_s, csv, log)
-            }
-            None => {
-                // A fresh run: an old checkpoint would be resumed by a later restart, so remove it.
-                let _ = std::fs::remove_file(&ckpt_path);
-                let _ = std::fs::remove_file(common::checkpoint::previous_path(&ckpt_path));
-                (
-                    LearnerCore::new(config),
-                    SeqTracker::new(),
-                    0.0,
-                    EpisodesWriter::rewrite(&episodes_path, &[])?,
-                    ReplayLog::create(&replay_dir(&ckpt_path))?,
-                )
-            }
-        };
+        let (core, seq, clock0, episodes_csv, replay_log) =
+            resume_or_start(config, opts, resumed, &mut stats)?;
         stats.write()?;
         let durable = durable_positions(&seq);
         let mut episode_high: HashMap<u32, u64> = HashMap::new();
@@ -454,7 +467,7 @@ impl<'a> LearnerService<'a> {
     /// The first policy, every actor's acks (a resumed learner's, of a new epoch, make them
     /// resend what its checkpoint does not hold), the ready file.
     fn announce(&mut self) -> Result<()> {
-        self.publish(0, false)?;
+        self.publish(false)?;
         self.send_all_acks()?;
         common::cli::write_ready_file(self.opts.ready_file.as_deref())?;
         tracing::info!(fleet = %self.opts.fleet, lockstep = self.opts.lockstep, "learner ready: {} episodes to run", self.config.episodes);
@@ -570,7 +583,7 @@ impl<'a> LearnerService<'a> {
             self.episodes_csv.write(self.core.observe_episode(e))?;
         }
         if self.opts.lockstep && msg.kind == ipc::KIND_TRANSITIONS {
-            self.publish(self.core.episodes.len(), false)?;
+            self.publish(false)?;
             self.last_published = self.core.learner.ddpg.updates;
         }
         // Lockstep actors send an episode's statistics before its last transition: end
@@ -616,7 +629,7 @@ impl<'a> LearnerService<'a> {
         let updates = self.core.learner.ddpg.updates;
         let stale = updates >= self.last_published + self.opts.publish_every.max(1);
         if trained > 0 && stale {
-            self.publish(self.core.episodes.len(), false)?;
+            self.publish(false)?;
             self.last_published = self.core.learner.ddpg.updates;
         }
         Ok(())
@@ -684,7 +697,7 @@ impl<'a> LearnerService<'a> {
             // (or whose tunnel restarts) while the learner waits for experience needs this.
             Wake::Timeout => {
                 if self.idle_republished.elapsed() >= IDLE_REPUBLISH {
-                    self.publish(self.core.episodes.len(), false)?;
+                    self.publish(false)?;
                     self.publish_credit()?;
                     self.idle_republished = Instant::now();
                 }
@@ -708,7 +721,7 @@ impl<'a> LearnerService<'a> {
     }
 
     /// Publishes the actor network (refused when it diverged).
-    fn publish(&mut self, records: usize, stop: bool) -> Result<()> {
+    fn publish(&mut self, stop: bool) -> Result<()> {
         let (config, learner) = (self.config, &self.core.learner);
         if !learner.ddpg.is_finite() {
             bail!(
@@ -718,21 +731,18 @@ impl<'a> LearnerService<'a> {
         }
         learner.ddpg.actor.write_flat(&mut self.params);
         let header = PolicyHeader {
-            version: learner.ddpg.updates,
-            // Informational: actors compute their episodes' eps from the schedule below.
-            eps: config.eps(records as u64 + 1) as f32,
             stop: stop as u32,
             arch_hash: learner.ddpg.actor.arch_hash(),
             updates: learner.ddpg.updates,
             env_steps: learner.transitions(),
             seed: config.seed,
             domain_fingerprint: config.domain.fingerprint(),
-            method: common::explore::method_code(config.method, config.shield)
-                | if config.prior_goal {
-                    common::explore::PRIOR_GOAL_CODE_BIT
-                } else {
-                    0
-                },
+            method: ipc::MethodCode {
+                method: config.method,
+                shield: config.shield,
+                prior_goal: config.prior_goal,
+            }
+            .encode(),
             lockstep: self.opts.lockstep as u32,
             epoch: self.epoch,
             episodes: config.episodes,
@@ -763,7 +773,7 @@ impl<'a> LearnerService<'a> {
         let (config, opts) = (self.config, self.opts);
         self.core.update(u64::MAX)?;
         let training_done = Instant::now();
-        self.publish(self.core.episodes.len(), true)?;
+        self.publish(true)?;
         self.control.send(true)?;
         let mut summary = self.core.summary(config, opts.measure.as_ref())?;
         summary.sequence_gaps = self.seq.gaps;
@@ -799,7 +809,7 @@ impl<'a> LearnerService<'a> {
                     .waker
                     .wait(&[self.experience.listener()], Duration::from_millis(200))?;
                 self.experience.drain(|_| {})?;
-                self.publish(self.core.episodes.len(), true)?;
+                self.publish(true)?;
                 self.control.send(true)?;
             }
         }

@@ -174,25 +174,15 @@ pub fn ddpg_agent(
     seed: u64,
 ) -> Result<Option<crate::planner::Trajectory>> {
     use common::explore::Method;
-    use common::train::{greedy_action, train_solo, TrainConfig};
+    use common::train::{train_solo, TrainConfig};
     let mut d = domain.clone();
     d.task = task;
     let config = TrainConfig::new(d.clone(), Method::Ddpg, episodes, seed);
     let learner = train_solo(&config, None, None, |_| Ok(()))?.core.learner;
     // The greedy trajectory, replayed through the environment.
     let mut env = common::domain::Env::new(d.clone(), task);
-    let mut actions = Vec::new();
-    let mut s = env.reset();
-    loop {
-        let a = greedy_action(&learner.ddpg.actor, d.scale_state(s), [0.0, 0.0]);
-        let step = env.step(a)?;
-        actions.push(step.action);
-        s = step.next_state;
-        if step.done() {
-            break;
-        }
-    }
-    let t = crate::planner::replay(&d, task, &actions);
+    let greedy = common::final_policy::greedy_rollout(&learner.ddpg.actor, &d, &mut env)?;
+    let t = crate::planner::replay(&d, task, &greedy.actions);
     Ok((t.reached_goal && t.safety == 0).then_some(t))
 }
 

@@ -498,13 +498,6 @@ impl Domain {
         [((s[0] - mid) / half) as f32, ((s[1] - mid) / half) as f32]
     }
 
-    /// Inverse of [`Domain::scale_state`].
-    pub fn unscale_state(&self, z: [f32; 2]) -> Point {
-        let half = (self.hi - self.lo) / 2.0;
-        let mid = (self.hi + self.lo) / 2.0;
-        [z[0] as f64 * half + mid, z[1] as f64 * half + mid]
-    }
-
     /// Whether `p` is a valid random-task endpoint: free, at least 1.0 from every pothole's
     /// rim and from the walls.
     pub fn task_point_ok(&self, p: Point) -> bool {
@@ -840,8 +833,6 @@ mod tests {
         let d = Domain::cross();
         assert_eq!(d.scale_state([0.0, 56.0]), [-1.0, 1.0]);
         assert_eq!(d.scale_state([28.0, 28.0]), [0.0, 0.0]);
-        let p = d.unscale_state(d.scale_state([13.0, 40.0]));
-        assert!((p[0] - 13.0).abs() < 1e-5 && (p[1] - 40.0).abs() < 1e-5);
     }
 
     #[test]

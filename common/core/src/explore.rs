@@ -58,37 +58,6 @@ impl Method {
     }
 }
 
-/// The policy message's `method` code: 0 ddpg, 1 cap, plus [`SHIELD_CODE_BIT`] when the
-/// exploration is shielded.
-pub fn method_code(method: Method, shield: bool) -> u32 {
-    let base = match method {
-        Method::Ddpg => 0,
-        Method::Cap => 1,
-    };
-    base | if shield { SHIELD_CODE_BIT } else { 0 }
-}
-
-/// The inverse of [`method_code`]: `(method, shield)`, or `None` for an unknown code.
-pub fn decode_method_code(code: u32) -> Option<(Method, bool)> {
-    let method = match code & !(SHIELD_CODE_BIT | PRIOR_GOAL_CODE_BIT) {
-        0 => Method::Ddpg,
-        1 => Method::Cap,
-        _ => return None,
-    };
-    Some((method, code & SHIELD_CODE_BIT != 0))
-}
-
-pub const SHIELD_CODE_BIT: u32 = 0x100;
-
-/// The `method` code's bit of a run whose prior is asked toward the target task's goal
-/// (`--prior-goal`, a goal-conditioned prior beyond the method): its actors send the goal.
-pub const PRIOR_GOAL_CODE_BIT: u32 = 0x200;
-
-/// Whether a `method` code asks the prior toward the target task's goal.
-pub fn prior_goal_in_code(code: u32) -> bool {
-    code & PRIOR_GOAL_CODE_BIT != 0
-}
-
 impl std::str::FromStr for Method {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -371,23 +340,6 @@ mod tests {
         // Unshielded: the closed form 1 - (1 + dx)(1 + dy)/4 = 0.61; shielded: 0.61^17 ~ 0.
         assert!((unsafe_frac(false) - 0.61).abs() < 0.03);
         assert!(unsafe_frac(true) < 0.002);
-    }
-
-    #[test]
-    fn method_codes_round_trip() {
-        for m in [Method::Ddpg, Method::Cap] {
-            for shield in [false, true] {
-                assert_eq!(
-                    decode_method_code(method_code(m, shield)),
-                    Some((m, shield))
-                );
-            }
-        }
-        assert_eq!(method_code(Method::Cap, false), 1);
-        assert_eq!(decode_method_code(2), None);
-        let goal = method_code(Method::Cap, true) | PRIOR_GOAL_CODE_BIT;
-        assert_eq!(decode_method_code(goal), Some((Method::Cap, true)));
-        assert!(prior_goal_in_code(goal) && !prior_goal_in_code(method_code(Method::Cap, true)));
     }
 
     #[test]

@@ -83,20 +83,30 @@ impl FinalPolicy {
         // The domain's step cost is the speed of a measurement, not of this replay.
         let mut domain = self.domain.clone();
         domain.step_cost = crate::step_cost::StepCost::NONE;
-        let mut env = Env::target(&domain);
-        let mut t = GreedyTrajectory::default();
-        let mut s = env.reset();
-        loop {
-            let a = greedy_action(&self.actor, domain.scale_state(s), [0.0, 0.0]);
-            let step = env.step(a)?;
-            t.states.push(step.state);
-            t.actions.push(step.action);
-            t.safety += step.safety();
-            s = step.next_state;
-            if step.done() {
-                t.reached_goal = step.terminated;
-                return Ok(t);
-            }
+        greedy_rollout(&self.actor, &domain, &mut Env::target(&domain))
+    }
+}
+
+/// `actor`'s greedy policy (no noise) in `env` from its reset until the goal or the step
+/// limit; `domain` scales the states as in training. The one greedy rollout: the finished
+/// policy's trajectory and `prior collect`'s DDPG experts (prior/src/collect.rs) both use it.
+pub fn greedy_rollout(
+    actor: &Mlp<f32>,
+    domain: &Domain,
+    env: &mut Env,
+) -> Result<GreedyTrajectory> {
+    let mut t = GreedyTrajectory::default();
+    let mut s = env.reset();
+    loop {
+        let a = greedy_action(actor, domain.scale_state(s), [0.0, 0.0]);
+        let step = env.step(a)?;
+        t.states.push(step.state);
+        t.actions.push(step.action);
+        t.safety += step.safety();
+        s = step.next_state;
+        if step.done() {
+            t.reached_goal = step.terminated;
+            return Ok(t);
         }
     }
 }

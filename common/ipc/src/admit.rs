@@ -13,7 +13,6 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use serde::Serialize;
 
 use super::messages::*;
-use crate::explore::decode_method_code;
 
 /// What a process receives, for the drop counters.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -268,12 +267,11 @@ pub fn check_policy(h: &PolicyHeader, params: &[f32]) -> Verdict {
             params.len()
         ));
     }
-    if decode_method_code(h.method).is_none() {
+    if MethodCode::decode(h.method).is_none() {
         return invalid(format!("unknown method code {:#x}", h.method));
     }
     flag01("stop", h.stop)?;
     flag01("lockstep", h.lockstep)?;
-    finite("eps", h.eps as f64)?;
     for (name, v) in [("eps_start", h.eps_start), ("action_noise", h.action_noise)] {
         finite(name, v)?;
     }
@@ -461,7 +459,6 @@ mod tests {
         let h = PolicyHeader {
             param_count: params.len() as u32,
             method: rng.random_range(0..2),
-            eps: 0.3,
             eps_start: 0.6,
             ..PolicyHeader::default()
         };
@@ -578,7 +575,7 @@ mod tests {
             if admit(MsgKind::Policy, check_policy(&h, params)) {
                 prop_assert_eq!(h.param_count as usize, params.len());
                 prop_assert!(params.iter().all(|p| p.is_finite()));
-                prop_assert!(crate::explore::decode_method_code(h.method).is_some());
+                prop_assert!(MethodCode::decode(h.method).is_some());
             }
         }
 

@@ -237,10 +237,12 @@ impl PolicyPublisher {
         h.header = MsgHeader::current();
         h.param_count = params.len() as u32;
         h.published_unix_ns = unix_ns();
-        sample
-            .write_from_slice(params)
-            .send()
-            .map_err(|e| anyhow!("sending policy version {} failed: {e:?}", header.version))?;
+        sample.write_from_slice(params).send().map_err(|e| {
+            anyhow!(
+                "sending the policy of {} updates failed: {e:?}",
+                header.updates
+            )
+        })?;
         self.port.sent()
     }
 

@@ -10,10 +10,56 @@ use iceoryx2::prelude::ZeroCopySend;
 // Message header and message types
 // ---------------------------------------------------------------------------------------------
 
+use crate::explore::Method;
 pub use crate::train::{Episode, Transition};
 
+/// [`PolicyHeader::method`]: a bit field. Bits 0-7 are the exploration method
+/// ([`METHOD_DDPG`], [`METHOD_CAP`]); the flags above them say how it explores.
+pub const METHOD_DDPG: u32 = 0;
+/// See [`METHOD_DDPG`].
+pub const METHOD_CAP: u32 = 1;
+/// The exploratory actions are shielded (`--shield`).
+pub const METHOD_SHIELD_BIT: u32 = 0x100;
+/// The prior is asked toward the target task's goal (`--prior-goal`, a goal-conditioned
+/// prior beyond the method): the actors send the goal.
+pub const METHOD_PRIOR_GOAL_BIT: u32 = 0x200;
+
+/// What a [`PolicyHeader::method`] code says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MethodCode {
+    pub method: Method,
+    pub shield: bool,
+    pub prior_goal: bool,
+}
+
+impl MethodCode {
+    /// The code's bits.
+    pub fn encode(self) -> u32 {
+        let base = match self.method {
+            Method::Ddpg => METHOD_DDPG,
+            Method::Cap => METHOD_CAP,
+        };
+        let flag = |on: bool, bit: u32| if on { bit } else { 0 };
+        base | flag(self.shield, METHOD_SHIELD_BIT) | flag(self.prior_goal, METHOD_PRIOR_GOAL_BIT)
+    }
+
+    /// The inverse of [`MethodCode::encode`], or `None` for an unknown method or bit.
+    pub fn decode(code: u32) -> Option<Self> {
+        let method = match code & !(METHOD_SHIELD_BIT | METHOD_PRIOR_GOAL_BIT) {
+            METHOD_DDPG => Method::Ddpg,
+            METHOD_CAP => Method::Cap,
+            _ => return None,
+        };
+        Some(Self {
+            method,
+            shield: code & METHOD_SHIELD_BIT != 0,
+            prior_goal: code & METHOD_PRIOR_GOAL_BIT != 0,
+        })
+    }
+}
+
 /// Version of every message layout below; bump it whenever any of them changes.
-pub const SCHEMA_VERSION: u32 = 11;
+pub const SCHEMA_VERSION: u32 = 12;
 pub use crate::domain::{ACTION_DIM, STATE_DIM};
 
 /// This process's fleet instance (see [`MsgHeader::instance`]; 0 until set).
@@ -239,20 +285,19 @@ impl Experience {
 pub struct PolicyHeader {
     /// Schema and dimensions of the sender.
     pub header: MsgHeader,
-    /// Policy version, increasing with every publication of one learner.
-    pub version: u64,
-    /// Exploration probability the actors shall use now (the learner owns the schedule).
-    pub eps: f32,
     /// 1 when the run is over: actors finish and exit.
     pub stop: u32,
     /// Number of parameters in the payload slice (checked against the slice length).
     pub param_count: u32,
-    /// Differs between learner processes: a resumed learner's versions start again from its
-    /// checkpoint, so (epoch, version) names a policy, not the version alone.
+    /// Differs between learner processes: a resumed learner's update counts start again from
+    /// its checkpoint, so (epoch, updates) names a policy, not the updates alone.
     pub epoch: u32,
+    /// Zero.
+    pub _pad: u32,
     /// Hash of the actor network's architecture: an actor refuses parameters of another shape.
     pub arch_hash: u64,
-    /// Gradient updates done when publishing.
+    /// Gradient updates done when publishing: the policy's version (an idle learner republishes
+    /// the same one).
     pub updates: u64,
     /// Transitions the learner had trained on when publishing.
     pub env_steps: u64,
@@ -260,7 +305,8 @@ pub struct PolicyHeader {
     pub seed: u64,
     /// `Domain::fingerprint` of the learner's domain: an actor on another domain refuses to run.
     pub domain_fingerprint: u64,
-    /// Exploration method: 0 ddpg (uniform), 1 cap (prior samples).
+    /// The exploration: a [`MethodCode`] (bits: [`METHOD_CAP`], [`METHOD_SHIELD_BIT`],
+    /// [`METHOD_PRIOR_GOAL_BIT`]).
     pub method: u32,
     /// 1 in `--lockstep` mode: actors wait for the policy trained on every step they sent.
     pub lockstep: u32,
@@ -281,11 +327,10 @@ impl Default for PolicyHeader {
     fn default() -> Self {
         Self {
             header: MsgHeader::current(),
-            version: 0,
-            eps: 0.0,
             stop: 0,
             param_count: 0,
             epoch: 0,
+            _pad: 0,
             arch_hash: 0,
             updates: 0,
             env_steps: 0,
@@ -388,7 +433,8 @@ pub struct CreditHeader {
     pub epoch: u32,
     /// Number of entries in the payload.
     pub count: u32,
-    /// Gradient updates done when publishing.
+    /// Gradient updates done when publishing: the policy's version (an idle learner republishes
+    /// the same one).
     pub updates: u64,
 }
 
@@ -434,6 +480,44 @@ const _: () = {
     assert!(std::mem::size_of::<PriorResponse>() == 72 + 8 * MAX_PRIOR_BATCH);
     assert!(std::mem::size_of::<PriorSwap>() == 32 + MAX_SWAP_PATH);
     assert!(std::mem::size_of::<PriorSwapReply>() == 40 + MAX_SWAP_MESSAGE);
-    assert!(std::mem::size_of::<PolicyHeader>() == 128);
+    assert!(std::mem::size_of::<PolicyHeader>() == 120);
     assert!(std::mem::size_of::<Control>() == 32);
 };
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn method_codes_round_trip() {
+        for method in [Method::Ddpg, Method::Cap] {
+            for shield in [false, true] {
+                for prior_goal in [false, true] {
+                    let code = MethodCode {
+                        method,
+                        shield,
+                        prior_goal,
+                    };
+                    assert_eq!(MethodCode::decode(code.encode()), Some(code));
+                }
+            }
+        }
+        let cap = MethodCode {
+            method: Method::Cap,
+            shield: false,
+            prior_goal: false,
+        };
+        assert_eq!(cap.encode(), METHOD_CAP);
+        assert_eq!(MethodCode::decode(2), None);
+        assert_eq!(MethodCode::decode(METHOD_CAP | 0x400), None);
+        let goal = MethodCode::decode(METHOD_CAP | METHOD_SHIELD_BIT | METHOD_PRIOR_GOAL_BIT);
+        assert_eq!(
+            goal,
+            Some(MethodCode {
+                method: Method::Cap,
+                shield: true,
+                prior_goal: true
+            })
+        );
+    }
+}

@@ -95,15 +95,6 @@ impl PriorClient {
         self.timeout = timeout;
     }
 
-    /// Changes the shortest busy-wait before sleeping (default [`DEFAULT_SPIN`]). The client
-    /// spins (yielding its core) longer, up to twice its recent round trips (at most
-    /// [`MAX_PRIOR_SPIN`]): a waiting actor has nothing else to do, and sleeping costs a
-    /// wake-up (`prior bench` at 64 states per request: 0.69x-0.77x of in-process when
-    /// sleeping after 20 µs, 0.82x-0.95x with this spin).
-    pub fn set_spin(&mut self, spin: Duration) {
-        self.spin = spin;
-    }
-
     /// Ask toward `goal` (the run's target goal, for a goal-conditioned prior) or without one:
     /// an answer from a prior of the other kind is refused.
     pub fn set_goal(&mut self, goal: Option<Point>) {
