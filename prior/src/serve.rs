@@ -129,6 +129,7 @@ fn serve(
     // This server's promise to the actors: it polls its request port until then before it
     // sleeps, so a request sent well before needs no wake-up notification.
     let mut polls_until_ns = 0u64;
+    let mut backoff = ipc::SpinBackoff::default();
     loop {
         // A busy prior may never wait: look for a termination request every round too.
         if ipc::termination_requested() {
@@ -212,7 +213,9 @@ fn serve(
                 seeds.extend_from_slice(&r.seeds[..n]);
             }
             let actions = model.sample_inputs(&inputs, &seeds);
-            polls_until_ns = ipc::monotonic_ns() + ipc::DEFAULT_SPIN.as_nanos() as u64;
+            // on a contended core, promise no polling: the actors notify, the wake-up preempts
+            let spin = if backoff.may_spin() { ipc::DEFAULT_SPIN } else { Duration::ZERO };
+            polls_until_ns = ipc::monotonic_ns() + spin.as_nanos() as u64;
             // By the request's index, not a running offset: respond_all skips the requests
             // whose client has gone (a timed-out request), and a running offset then gave the
             // next request the gone one's actions (python/tests/test_client.py, a stopped prior).
@@ -235,7 +238,7 @@ fn serve(
         // listener poll is a system call (one-state round trips here, back-to-back runs: p50
         // 13.7 us polling the listener, 6.0-6.4 us polling the port).
         if polling {
-            std::thread::yield_now();
+            backoff.yield_now();
             continue;
         }
         // While a file loads, look back soon (the loader thread does not notify).

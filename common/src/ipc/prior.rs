@@ -43,6 +43,8 @@ pub struct PriorClient {
     /// The next request's chunk, loaned while the last one waited for its answer (the loan is
     /// then off the next round trip's path).
     spare: Option<PriorLoan>,
+    /// Off while the core is contended (contention.rs).
+    backoff: super::SpinBackoff,
 }
 
 /// A loaned, not yet written request.
@@ -87,6 +89,7 @@ impl PriorClient {
             server_polls_until_ns: 0,
             goal: None,
             spare: None,
+            backoff: super::SpinBackoff::default(),
         })
     }
 
@@ -152,9 +155,13 @@ impl PriorClient {
         let start = Instant::now();
         let request_id = self.next_request_id;
         self.next_request_id += 1;
-        let spin = self
-            .spin
-            .max(Duration::from_secs_f64(2.0 * self.recent_s).min(MAX_PRIOR_SPIN));
+        let spin = if self.backoff.may_spin() {
+            self.spin
+                .max(Duration::from_secs_f64(2.0 * self.recent_s).min(MAX_PRIOR_SPIN))
+        } else {
+            // a contended core: promise no polling, sleep until the prior notifies
+            Duration::ZERO
+        };
         // The promise this request carries: poll until then before sleeping (the wait reads
         // the clock before each receive, so its last receive comes after this time).
         let polls_until_ns = monotonic_ns() + spin.as_nanos() as u64;
@@ -234,7 +241,7 @@ impl PriorClient {
                         return self.accept(response.payload(), request_id, n, start);
                     }
                 }
-                std::thread::yield_now();
+                self.backoff.yield_now();
                 continue;
             }
             // Sleep until the prior notifies `F/actor/{id}/wake`: it does for a response sent
