@@ -13,6 +13,9 @@
 # DDPG expert collection's throughput (20 agents of the method's pothole collection on every
 # core). --experiment DIR: a finished scripts/experiment.sh run (DIR/lockstep/stages.json and
 # DIR/priors/*.collect.json), whose stages go into the file too.
+# actor:hogs: the actor with 64 copies exploring with the prior over IPC against in-process
+# (`actor bench`), idle and beside 1 and 2 CPU hogs (`yes > /dev/null` processes this script
+# starts and stops), alternately for 2 rounds; the load (uptime) before each goes with it.
 # Peers (not with --compare or --against; --no-peers skips them): the learner's update beside
 # a jit-compiled JAX DDPG update (scripts/peers/jax_ddpg.py: a Python loop, and one lax.scan of
 # 1,000 updates) and SB3's DDPG (scripts/peers/sb3_ddpg.py), alternately for 3 rounds, all
@@ -295,12 +298,45 @@ bench_peers() {
   done
 }
 
+# with_hogs N CMD...: CMD beside N busy loops, stopped after it (and by the EXIT trap).
+hogs=()
+stop_hogs() {
+  ((${#hogs[@]})) || return 0
+  kill "${hogs[@]}" 2>/dev/null || true
+  wait "${hogs[@]}" 2>/dev/null || true
+  hogs=()
+}
+trap 'stop_hogs; mdnp_cleanup' EXIT
+with_hogs() {
+  local n=$1 i rc=0
+  shift
+  for ((i = 0; i < n; i++)); do
+    yes >/dev/null &
+    hogs+=("$!")
+  done
+  "$@" || rc=$?
+  stop_hogs
+  return "$rc"
+}
+
+# bench_hogs: actor bench idle, beside 1 and 2 hogs, alternately.
+bench_hogs() {
+  local round n
+  for ((round = 1; round <= 2; round++)); do
+    for n in 0 1 2; do
+      machine "load before actor:hogs:$n round $round (uptime)" "$(uptime)"
+      with_hogs "$n" record "actor:hogs:$n" "$bin/actor" bench --model "$model" "${ab[@]}"
+    done
+  done
+}
+
 # bench KIND: (re)measure one kind of figures.
 bench() {
   case "$1" in
     learner) record learner "$bin/learner" bench "${lb[@]}" ;;
     prior) record prior "$bin/prior" bench --model "$model" "${pb[@]}" ;;
     actor) record actor "$bin/actor" bench --model "$model" "${ab[@]}" ;;
+    actor:hogs) bench_hogs ;;
     collect) record collect "$bin/prior" collect --domain pothole --source ddpg --seed 1 \
       --out "$work/pothole.csv" "${cb[@]}" ;;
     fleet:1:train) fleet fleet:1:train 1 "$episodes" ;;
@@ -317,7 +353,7 @@ if [[ -n "$against" ]]; then
   bench_against
   exit 0
 fi
-for kind in ${kinds:-learner prior actor collect fleet:1:train fleet:2:train \
+for kind in ${kinds:-learner prior actor actor:hogs collect fleet:1:train fleet:2:train \
   fleet:2:train:unacked fleet:1:notrain fleet:2:notrain fleet:2:notrain:unacked}; do
   bench "$kind"
 done

@@ -192,6 +192,7 @@ pub fn render(path: &Path, scaling: Option<&Path>, json_name: &str) -> Result<St
     prior_rows(&mut md, k.get("prior"))?;
     fleet_rows(&mut md, &k, &machine)?;
     actor_rows(&mut md, &k)?;
+    hog_rows(&mut md, &records)?;
     experiment(&mut md, &k, &records)?;
     peer_rows(&mut md, &records)?;
     python_rows(&mut md, &k)?;
@@ -477,6 +478,50 @@ fn actor_rows(md: &mut String, k: &Kinds) -> Result<()> {
         )?;
     }
 
+    Ok(())
+}
+
+/// The actor with 64 copies and the prior over IPC against in-process, idle and beside CPU
+/// hogs, per alternating round (scripts/bench.sh's `actor:hogs`), with the goals.
+fn hog_rows(md: &mut String, records: &[Record]) -> Result<()> {
+    let rounds = |n: usize| -> Vec<(f64, f64, f64)> {
+        records
+            .iter()
+            .filter(|r| r.kind == format!("actor:hogs:{n}"))
+            .map(|r| {
+                let j = &r.json;
+                (
+                    num(j, "prior_ipc_envs64_steps_per_s"),
+                    num(j, "prior_inprocess_envs64_steps_per_s"),
+                    num(j, "ipc_over_inprocess_envs64"),
+                )
+            })
+            .collect()
+    };
+    if rounds(0).is_empty() {
+        return Ok(());
+    }
+    writeln!(
+        md,
+        "\n## The prior over IPC beside CPU hogs\n\nOne actor, 64 copies, eps 0.6 (`actor bench`), the prior over IPC / in-process, idle and beside `yes > /dev/null` processes, alternately; steps/s per round:\n"
+    )?;
+    writeln!(md, "| hogs | rounds: over IPC / in-process (ratio) | lowest ratio | goal | goal met in every round |\n|---|---|---|---|---|")?;
+    for (n, goal) in [(0, 0.95), (1, 0.8), (2, 0.5)] {
+        let r = rounds(n);
+        let cells: Vec<String> = r
+            .iter()
+            .map(|(ipc, inproc, ratio)| format!("{} / {} ({}x)", fmt(*ipc), fmt(*inproc), fmt(*ratio)))
+            .collect();
+        let low = r.iter().map(|x| x.2).fold(f64::INFINITY, f64::min);
+        writeln!(
+            md,
+            "| {n} | {} | {}x | >= {}x | {} |",
+            cells.join("; "),
+            fmt(low),
+            fmt(goal),
+            verdict(!r.is_empty() && low >= goal, low)
+        )?;
+    }
     Ok(())
 }
 
