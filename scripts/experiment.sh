@@ -6,7 +6,8 @@
 #   scripts/experiment.sh [--quick] [--seeds N] [--out DIR] [--async [--actors N] | --solo]
 #                         [--priors DIR] [--parallel P] [--domains "cross pothole"]
 #                         [--episodes E] [--pairs N] [--epochs E] [--tag NAME] [--force]
-#                         [--arms "ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal"]
+#                         [--arms "ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal
+#                                  cap-portable cap-portable-dagger cap-gated"]
 #
 # --quick: planner experts for pothole, 3 seeds (the newcomer's first run, < 10 minutes).
 # Default: the method's DDPG experts for pothole, 5 cross seeds and 2 pothole seeds.
@@ -26,6 +27,11 @@
 # cap-goal (a goal-conditioned prior p(a | s, g), asked toward the target task's goal: trained
 # on the method's pothole expert data with each pair's task goal, in cross on the goal-labelled
 # scripted expert; beyond the method, whose prior is task-agnostic).
+# cap-portable / cap-portable-dagger (docs/portable.md): one prior on perception features,
+# trained once on the built-in pothole and cross layouts' expert (or DAgger) data and used
+# unchanged on every domain, which it never collects or trains on; cap-gated: the method's
+# prior with the gate w(s) (an exploratory step takes its sample with probability w(s), a
+# uniform action otherwise).
 # --domains also takes domain files (docs/environments.md); a file's runs and report are named
 # by its file name (results in DIR/MODE/NAME/).
 # Safety: every argument is checked before any work. An existing DIR/MODE (or DIR/priors, when
@@ -80,7 +86,8 @@ mdnp_count experiment.sh --episodes "$episodes"
 [[ "$tag" =~ ^[A-Za-z0-9_-]{1,16}$ ]] || die "--tag must be 1 to 16 characters of [A-Za-z0-9_-], not '$tag'"
 [[ -n "$out" ]] || die "--out needs a folder"
 [[ -n "${domains// /}" ]] || die "--domains needs at least one domain (cross, pothole or a domain file)"
-[[ -n "${arms// /}" ]] || die "--arms needs at least one arm (ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal)"
+all_arms="ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal cap-portable cap-portable-dagger cap-gated"
+[[ -n "${arms// /}" ]] || die "--arms needs at least one arm ($all_arms)"
 if ((async && solo)); then
   die "--solo and --async are two different modes: give one"
 elif ((solo)); then
@@ -126,7 +133,8 @@ seen=" "
 for arm in $arms; do
   case "$arm" in
     ddpg | cap | uniform-shield | cap-shield | cap-cover | cap-dagger | cap-goal) ;;
-    *) die "--arms: unknown arm '$arm' (ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal)" ;;
+    cap-portable | cap-portable-dagger | cap-gated) ;;
+    *) die "--arms: unknown arm '$arm' ($all_arms)" ;;
   esac
   [[ "$seen" != *" $arm "* ]] || die "--arms names '$arm' twice"
   seen+="$arm "
@@ -140,6 +148,10 @@ prior_stem() {
     cap-cover) echo "$1-cover" ;;
     cap-dagger) echo "$1-dagger" ;;
     cap-goal) echo "$1-goal" ;;
+    cap-gated) echo "$1-gated" ;;
+    # one prior for every domain, trained on the sources only
+    cap-portable) echo portable ;;
+    cap-portable-dagger) echo portable-dagger ;;
     *) echo "$1" ;;
   esac
 }
@@ -295,11 +307,64 @@ train_prior() {
   echo "[plot-$stem] $figs/${stem}_*.png"
 }
 
+# The portable priors (docs/portable.md), once for every domain: the built-in layouts' expert
+# data (and DAgger data), as src-pothole and src-cross, the perception MDN on both.
+portable_sources() {
+  local src kind source collect
+  domain_arg[src-pothole]=pothole domain_kind[src-pothole]=pothole
+  domain_arg[src-cross]=cross domain_kind[src-cross]=cross
+  for kind in pothole cross; do
+    src=src-$kind
+    source=scripted
+    [[ "$kind" == pothole ]] && { if ((quick)); then source=planner; else source=ddpg; fi; }
+    collect=("$bin/prior" collect --domain "$kind" --source "$source" --out "$pri/$src.csv" --seed 1)
+    [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
+    stage "collect-$src" "${collect[@]}"
+    if has_arm cap-portable-dagger; then
+      train_prior "$src" "$src"
+      collect=("$bin/prior" collect --domain "$kind" --source dagger --prior "$pri/$src.bin"
+        --base "$pri/$src.csv" --out "$pri/$src-dagger.csv" --seed 1)
+      [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
+      [[ -n "$episodes" ]] && collect+=(--episodes "$((episodes < 50 ? episodes : 50))")
+      stage "collect-$src-dagger" "${collect[@]}"
+    fi
+  done
+  local stem suffix train
+  for stem in portable portable-dagger; do
+    has_arm "cap-$stem" || continue
+    suffix=${stem#portable}
+    train=("$bin/prior" train --perception --data "$pri/src-pothole$suffix.csv,$pri/src-cross$suffix.csv"
+      --data-domains pothole,cross --domain pothole --components 4 --out "$pri/$stem.bin" --seed 1)
+    [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
+    stage "train-$stem" "${train[@]}"
+  done
+}
+
+# Each portable prior's safety map on every domain (PRIORS/NAME-STEM.safety.json, the figure
+# beside the domain's).
+portable_maps() {
+  local name stem
+  for stem in portable portable-dagger; do
+    has_arm "cap-$stem" || continue
+    for name in "${names[@]}"; do
+      mkdir -p "$figs"
+      "$bin/prior" plot --what safety-map --model "$pri/$stem.bin" --domain "${domain_arg[$name]}" \
+        --out "$figs/$name-${stem}_prior_safety_map.png" >/dev/null
+      "$bin/prior" evaluate --model "$pri/$stem.bin" --domain "${domain_arg[$name]}" --safety-map \
+        --episodes 0 | tail -n 1 >"$pri/$name-$stem.safety.json"
+      echo "[plot-$name-$stem] $figs/$name-${stem}_prior_safety_map.png"
+    done
+  done
+}
+
 # Priors: collect, train, plot (or take trained ones).
+if [[ -z "$priors_from" ]] && { has_arm cap-portable || has_arm cap-portable-dagger; }; then
+  portable_sources
+fi
 for name in "${names[@]}"; do
   if [[ -n "$priors_from" ]]; then
     for stem in "${stems[@]}"; do
-      [[ "$stem" == "$name" || "$stem" == "$name"-* ]] || continue
+      [[ "$stem" == "$name" || "$stem" == "$name"-* || ("$stem" == portable* && "$name" == "${names[0]}") ]] || continue
       if ((write_priors)); then
         cp "$priors_from/$stem.bin" "$priors_from/$stem.csv" "$pri/"
         # where the data came from (prior collect's facts), for the summary
@@ -345,7 +410,14 @@ for name in "${names[@]}"; do
     fi
     train_prior "$name" "$name-goal" --goal-conditioned
   fi
+  if has_arm cap-gated; then
+    # the method's data and training (so the method's network), with the gate's data
+    cp "$pri/$name.csv" "$pri/$name-gated.csv"
+    cp "$pri/$name.collect.json" "$pri/$name-gated.collect.json"
+    train_prior "$name" "$name-gated" --gate
+  fi
 done
+if ((train_here)); then portable_maps; fi
 
 # Runs: every (domain, arm, seed) as its own fleet, $parallel at once.
 # run_one NAME ARM SEED N: run number N. A fleet's folder is named by the fleet and renamed to

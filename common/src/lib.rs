@@ -11,11 +11,13 @@ pub mod domain;
 pub mod explore;
 pub mod files;
 pub mod final_policy;
+pub mod gate;
 pub mod gemm;
 pub mod ipc;
 pub mod limiter;
 pub mod mdn;
 pub mod nn;
+pub mod perception;
 #[cfg(feature = "plot")]
 pub mod plot;
 pub mod prior_model;

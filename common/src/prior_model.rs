@@ -234,9 +234,19 @@ pub fn read_expert_csv(path: &Path) -> Result<ExpertData> {
 
 /// The framed file's kind tag and format version (see [`crate::files`]).
 pub const PRIOR_KIND: &str = "mdnprior";
-/// Version 2 added the model's own version and the data files it was trained on; a version-1
-/// file is refused with one line saying to retrain it.
-pub const PRIOR_VERSION: u32 = 2;
+/// Version 2 added the model's own version and the data files it was trained on, version 3
+/// the input features and the gate (docs/portable.md); an older file is refused with one line
+/// saying to retrain it.
+pub const PRIOR_VERSION: u32 = 3;
+
+/// What the network takes besides an optional goal: the scaled position (the method's), or
+/// the perception features of the state in the layout it runs on (a portable prior).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub enum Features {
+    #[default]
+    Position,
+    Perception(crate::perception::Spec),
+}
 
 /// One expert CSV a model was trained on: its name, pair count and [`ExpertData::hash`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -298,6 +308,12 @@ pub struct PriorModel {
     pub data_sources: Vec<DataSource>,
     /// `data_hash` of the `--init` model this one continued from (None: from scratch).
     pub init_data_hash: Option<u64>,
+    /// The network's input features. A perception model's `domain` is the layout it is run
+    /// on: the first source when saved, the run's domain once loaded for it
+    /// ([`PriorModel::load_for`], [`PriorModel::adopt`]).
+    pub features: Features,
+    /// `cap-gated`'s gate over the training inputs (`prior train --gate`; None: ungated).
+    pub gate: Option<crate::gate::Gate>,
 }
 
 /// A seed derived from a base seed and two indices (SplitMix64 finaliser over a combination):
@@ -337,18 +353,23 @@ impl PriorModel {
     pub fn decode(bytes: &[u8], what: &str) -> Result<Self> {
         if let Some(found) = crate::files::format_version(bytes, PRIOR_KIND) {
             if found < PRIOR_VERSION {
-                bail!("{what} is a prior of format version {found} (before model versions and data fingerprints); retrain it with this build's `prior train`");
+                bail!("{what} is a prior of format version {found} (before model versions, data fingerprints and input features); retrain it with this build's `prior train`");
             }
         }
         let mut m: PriorModel = crate::files::decode(bytes, PRIOR_KIND, PRIOR_VERSION, what)?;
-        // The network sees the state, or the state and the goal (a goal-conditioned prior).
+        m.check_features(what)?;
+        // The network sees the state, or the state and the goal (a goal-conditioned prior),
+        // or the perception features.
+        let position = m.features == Features::Position
+            && (m.mdn.input_dim == m.state_dim || m.mdn.input_dim == 2 * m.state_dim);
+        let perception = m.perception() && m.mdn.input_dim == crate::perception::DIM;
         if m.state_dim != 2
             || m.action_dim != 2
-            || (m.mdn.input_dim != m.state_dim && m.mdn.input_dim != 2 * m.state_dim)
+            || !(position || perception)
             || m.mdn.action_dim != m.action_dim
         {
             bail!(
-                "{what}: the prior is built for state dim {} / action dim {} (network {} -> {}), this build uses 2 (or 2 + a goal of 2) -> 2",
+                "{what}: the prior is built for state dim {} / action dim {} (network {} -> {}), this build uses 2 (or 2 + a goal of 2, or 18 perception features) -> 2",
                 m.state_dim,
                 m.action_dim,
                 m.mdn.input_dim,
@@ -372,7 +393,41 @@ impl PriorModel {
     /// Whether the network takes a goal (`p(a | s, g)`, trained with `prior train
     /// --goal-conditioned`): the model file's network input is the state and the goal.
     pub fn goal_conditioned(&self) -> bool {
-        self.mdn.input_dim == 2 * self.state_dim
+        self.features == Features::Position && self.mdn.input_dim == 2 * self.state_dim
+    }
+
+    /// Whether the network takes perception features (a portable prior, `prior train
+    /// --perception`).
+    pub fn perception(&self) -> bool {
+        matches!(self.features, Features::Perception(_))
+    }
+
+    /// Refuses perception features other than this build's, and a gate of another input size.
+    fn check_features(&self, what: &str) -> Result<()> {
+        if let Features::Perception(spec) = self.features {
+            let build = crate::perception::Spec::BUILD;
+            if spec != build {
+                bail!(
+                    "{what} takes perception features of {} rays to range {}, this build computes {} rays to range {}: retrain it with this build's `prior train --perception`",
+                    spec.rays, spec.range, build.rays, build.range
+                );
+            }
+        }
+        if let Some(g) = &self.gate {
+            if g.dim != self.mdn.input_dim || g.inputs.len() % g.dim.max(1) != 0 || g.full == 0 {
+                bail!("{what} is inconsistent: its gate's inputs do not match the network's input size");
+            }
+        }
+        Ok(())
+    }
+
+    /// A perception model runs on `domain` (its features are computed there); returns whether
+    /// it was one. A position model is left as it is.
+    pub fn adopt(&mut self, domain: &Domain) -> bool {
+        if self.perception() {
+            self.domain = domain.clone();
+        }
+        self.perception()
     }
 
     /// This model asked toward `goal` (the run's target goal, or `None` for a run that gives
@@ -396,7 +451,11 @@ impl PriorModel {
     /// `allow_mismatch` (then a warning is logged and the model keeps using the state scaling
     /// of the domain it was trained for).
     pub fn load_for(path: &Path, domain: &Domain, allow_mismatch: bool) -> Result<Self> {
-        let m = Self::load(path)?;
+        let mut m = Self::load(path)?;
+        // A portable prior senses the run's layout: any domain is its own.
+        if m.adopt(domain) {
+            return Ok(m);
+        }
         // Another task of the same environment is the same domain to a prior.
         if !m.domain.same_environment(domain) {
             let what = describe_difference(&m.domain, domain);
@@ -427,6 +486,10 @@ impl PriorModel {
     /// domain's target goal, a goal for an unconditioned model is ignored (callers check the
     /// match first: [`PriorModel::toward`]).
     pub fn input_into(&self, raw_state: Point, goal: Option<Point>, xs: &mut Vec<f32>) {
+        if self.perception() {
+            crate::perception::push_features(&self.domain, raw_state, xs);
+            return;
+        }
         xs.extend(self.domain.scale_state(raw_state));
         if self.goal_conditioned() {
             xs.extend(
@@ -439,8 +502,23 @@ impl PriorModel {
     /// One exploratory action at a raw state: a pure function of (model, goal, state, seed);
     /// the sample is clipped to `[-1, 1]^2`.
     pub fn sample(&self, raw_state: Point, seed: u64) -> [f64; 2] {
-        let a = self.mdn.sample(&self.input(raw_state), seed);
-        clip([a[0], a[1]])
+        let x = self.input(raw_state);
+        let a = self.mdn.sample(&x, seed);
+        self.gated(&x, seed, clip([a[0], a[1]]))
+    }
+
+    /// The answer of a gated model (`cap-gated`, `crate::gate`) for input `x`: the prior's
+    /// `sample` with probability `w(x)`, else a uniform action; an ungated model's is `sample`.
+    fn gated(&self, x: &[f32], seed: u64, sample: [f64; 2]) -> [f64; 2] {
+        match &self.gate {
+            None => sample,
+            Some(g) => crate::gate::Gate::choose(g.weight(x), seed, sample),
+        }
+    }
+
+    /// The gate's weight `w(s)` at a raw state (1 for an ungated model).
+    pub fn gate_weight(&self, raw_state: Point) -> f64 {
+        self.gate.as_ref().map_or(1.0, |g| g.weight(&self.input(raw_state)))
     }
 
     /// One action per state (`seeds[i]` for `raw_states[i]`) from one batched forward pass;
@@ -460,7 +538,23 @@ impl PriorModel {
         let mut out = vec![0f32; 2 * seeds.len()];
         self.mdn
             .sample_batch_into(xs, seeds, &mut out, &mut SampleWorkspace::default());
-        out.chunks_exact(2).map(|c| clip([c[0], c[1]])).collect()
+        let d = self.mdn.input_dim;
+        // A batch often repeats one state (safety maps): its gate weight is counted once.
+        let mut last: Option<(&[f32], f64)> = None;
+        out.chunks_exact(2)
+            .zip(xs.chunks_exact(d))
+            .zip(seeds)
+            .map(|((c, x), &seed)| {
+                let a = clip([c[0], c[1]]);
+                let Some(g) = &self.gate else { return a };
+                let w = match last {
+                    Some((px, w)) if px == x => w,
+                    _ => g.weight(x),
+                };
+                last = Some((x, w));
+                crate::gate::Gate::choose(w, seed, a)
+            })
+            .collect()
     }
 
     /// `log p(action | raw_state)` of the (unclipped) mixture.
@@ -739,6 +833,8 @@ pub(crate) mod tests {
                 hash: 7,
             }],
             init_data_hash: None,
+            features: Features::Position,
+            gate: None,
         }
     }
 

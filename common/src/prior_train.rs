@@ -11,7 +11,7 @@
 use crate::domain::Domain;
 use crate::mdn::{FitReport, Fitter, Mdn, MdnConfig};
 use crate::nn::AdamConfig;
-use crate::prior_model::{DataSource, ExpertData, PriorModel, TrainInfo};
+use crate::prior_model::{DataSource, ExpertData, Features, PriorModel, TrainInfo};
 use anyhow::{bail, Context, Result};
 use nalgebra::DMatrix;
 use rand::seq::SliceRandom;
@@ -90,6 +90,15 @@ pub struct TrainOptions {
     /// data's `gx,gy` columns.
     #[arg(long)]
     pub goal_conditioned: bool,
+    /// Train a portable prior (beyond the method, docs/portable.md): the network's input is
+    /// the perception features of the state in its own layout (`common::perception`), not
+    /// the position.
+    #[arg(long)]
+    pub perception: bool,
+    /// Record the gate of `cap-gated` in the model (docs/portable.md): the training inputs,
+    /// over which `w(s)` counts; the network is trained as without it.
+    #[arg(long)]
+    pub gate: bool,
 }
 
 impl Default for TrainOptions {
@@ -120,6 +129,8 @@ impl TrainOptions {
         init_sd: 0.3,
         warmup_epochs: 5,
         goal_conditioned: false,
+        perception: false,
+        gate: false,
     };
 }
 
@@ -185,25 +196,43 @@ fn push_nll_rows(log: &mut String, prefix: &str, rep: &FitReport) {
     }
 }
 
-/// The network's inputs (the scaled state, then with `goals` the scaled goal, scaled as the
-/// state) and the actions of the pairs `idx`.
+/// Every pair's network input, column after column: the scaled state (then with
+/// `goal_conditioned` the scaled goal, scaled as the state), or with `perception` the
+/// perception features of the state in its own layout (`domains[i]`); and the input size.
+fn all_inputs(data: &ExpertData, domains: &[&Domain], a: &TrainOptions) -> (usize, Vec<f32>) {
+    let dim = if a.perception {
+        crate::perception::DIM
+    } else if a.goal_conditioned {
+        4
+    } else {
+        2
+    };
+    let mut xs = Vec::with_capacity(dim * data.len());
+    for (i, d) in domains.iter().enumerate() {
+        if a.perception {
+            crate::perception::push_features(d, data.states[i], &mut xs);
+        } else {
+            xs.extend(d.scale_state(data.states[i]));
+            if a.goal_conditioned {
+                xs.extend(d.scale_state(data.goals[i]));
+            }
+        }
+    }
+    (dim, xs)
+}
+
+/// The inputs (of [`all_inputs`]) and the actions of the pairs `idx`, one column per pair.
 fn matrices(
     data: &ExpertData,
-    domain: &Domain,
+    inputs: &[f32],
+    dim: usize,
     idx: &[usize],
-    goals: bool,
 ) -> (DMatrix<f32>, DMatrix<f32>) {
-    let mut x = DMatrix::<f32>::zeros(if goals { 4 } else { 2 }, idx.len());
+    let mut x = DMatrix::<f32>::zeros(dim, idx.len());
     let mut y = DMatrix::<f32>::zeros(2, idx.len());
     for (j, &i) in idx.iter().enumerate() {
-        let z = domain.scale_state(data.states[i]);
-        x[(0, j)] = z[0];
-        x[(1, j)] = z[1];
-        if goals {
-            let g = domain.scale_state(data.goals[i]);
-            x[(2, j)] = g[0];
-            x[(3, j)] = g[1];
-        }
+        x.column_mut(j)
+            .copy_from_slice(&inputs[i * dim..(i + 1) * dim]);
         y[(0, j)] = data.actions[i][0] as f32;
         y[(1, j)] = data.actions[i][1] as f32;
     }
@@ -349,7 +378,17 @@ pub fn check_states(
     what: &str,
     row: &dyn Fn(usize) -> String,
 ) -> Result<()> {
-    for (i, s) in data.states.iter().enumerate() {
+    check_pairs(data, &vec![domain; data.len()], what, row)
+}
+
+/// [`check_states`] with each pair's own domain (`domains[i]`).
+fn check_pairs(
+    data: &ExpertData,
+    domains: &[&Domain],
+    what: &str,
+    row: &dyn Fn(usize) -> String,
+) -> Result<()> {
+    for (i, (s, domain)) in data.states.iter().zip(domains).enumerate() {
         let (q, _) = domain.project(*s);
         if (q[0] - s[0]).hypot(q[1] - s[1]) > 1e-6 {
             bail!(
@@ -378,9 +417,175 @@ pub fn train_prior(
     data_name: &str,
     progress: &mut dyn FnMut(u64, u64, usize, f64, f64),
 ) -> Result<Trained> {
+    train_prior_on(
+        data,
+        sources,
+        std::slice::from_ref(domain),
+        a,
+        init,
+        data_name,
+        progress,
+    )
+}
+
+/// [`train_prior`] on data of several layouts: `domains[k]` is the domain of the pairs of
+/// `sources[k]` (one domain: every pair's). Only a perception prior (`a.perception`) takes
+/// layouts of different environments; it records the first as its domain.
+pub fn train_prior_on(
+    data: &ExpertData,
+    sources: Vec<DataSource>,
+    domains: &[Domain],
+    a: &TrainOptions,
+    init: Option<&PriorModel>,
+    data_name: &str,
+    progress: &mut dyn FnMut(u64, u64, usize, f64, f64),
+) -> Result<Trained> {
     a.check()?;
-    check_states(data, domain, data_name, &|i| format!("pair {i} (from 0)"))?;
     let t0 = Instant::now();
+    let prep = prepare(data, &sources, domains, a, data_name)?;
+    let cfg = MdnConfig {
+        components: a.components,
+        hidden_layers: a.layers,
+        hidden_width: a.width,
+        adam: AdamConfig::with_lr(a.lr),
+        batch_size: a.batch,
+        epochs: a.epochs,
+        patience: a.patience,
+    };
+    if let Some(old) = init {
+        if old.goal_conditioned() != a.goal_conditioned || old.perception() != a.perception {
+            bail!(
+                "--init: the model is {}goal-conditioned and {}perception-conditioned, this training {}goal-conditioned and {}perception-conditioned: continue a model of the same kind (--goal-conditioned, --perception)",
+                if old.goal_conditioned() { "" } else { "not " },
+                if old.perception() { "" } else { "not " },
+                if a.goal_conditioned { "" } else { "not " },
+                if a.perception { "" } else { "not " },
+            );
+        }
+    }
+    let (mdn, report, restarts_log) = fit(&prep, &cfg, a, init, progress)?;
+    let Prepared {
+        dim,
+        inputs,
+        train_x,
+        train_y,
+        test_x,
+        test_y,
+        split,
+    } = prep;
+    let train_nll = mdn.nll(&train_x, &train_y);
+    let test_nll = if split.test.is_empty() {
+        f64::NAN
+    } else {
+        mdn.nll(&test_x, &test_y)
+    };
+    if !train_nll.is_finite() {
+        bail!("training diverged: the train NLL is {train_nll}");
+    }
+    let wall_s = t0.elapsed().as_secs_f64();
+    let arch_hash = mdn.body.arch_hash();
+    let domain = &domains[0];
+    let model = PriorModel {
+        domain: domain.clone(),
+        mdn,
+        state_dim: 2,
+        action_dim: 2,
+        data_hash: data.hash(),
+        data_pairs: data.len(),
+        arch_hash,
+        train: TrainInfo {
+            config: cfg,
+            seed: a.seed,
+            test_fraction: a.test_fraction,
+            train_pairs: split.train.len(),
+            test_pairs: split.test.len(),
+            epochs_run: report.epochs_run,
+            best_epoch: report.best_epoch,
+            train_nll,
+            test_nll,
+            wall_s,
+        },
+        goal: None,
+        version: init.map_or(1, |m| m.version + 1),
+        data_sources: sources,
+        init_data_hash: init.map(|m| m.data_hash),
+        features: if a.perception {
+            Features::Perception(crate::perception::Spec::BUILD)
+        } else {
+            Features::Position
+        },
+        gate: a.gate.then(|| crate::gate::Gate::new(dim, inputs)),
+    };
+    let model = model.toward(
+        a.goal_conditioned.then_some(domain.task.goal),
+        "the trained prior",
+    )?;
+    let mut nll_log = String::from("epoch,train_nll,test_nll,lr\n");
+    push_nll_rows(&mut nll_log, "", &report);
+    Ok(Trained {
+        model,
+        nll_log,
+        restarts_log,
+    })
+}
+
+/// The checked data as the network's inputs, split.
+struct Prepared {
+    dim: usize,
+    /// Every pair's input, column after column (the gate's data).
+    inputs: Vec<f32>,
+    train_x: DMatrix<f32>,
+    train_y: DMatrix<f32>,
+    test_x: DMatrix<f32>,
+    test_y: DMatrix<f32>,
+    split: Split,
+}
+
+/// Each pair's domain: `domains[k]` for the pairs of `sources[k]`, or the one domain.
+fn pair_domains<'a>(
+    data: &ExpertData,
+    sources: &[DataSource],
+    domains: &'a [Domain],
+    data_name: &str,
+) -> Result<Vec<&'a Domain>> {
+    match domains {
+        [] => bail!("{data_name}: no domain given for the data"),
+        [one] => Ok(vec![one; data.len()]),
+        _ => {
+            if domains.len() != sources.len()
+                || sources.iter().map(|s| s.pairs).sum::<usize>() != data.len()
+            {
+                bail!(
+                    "{data_name}: {} data domains for {} data files: give one domain per file (--data-domains)",
+                    domains.len(),
+                    sources.len()
+                );
+            }
+            Ok(sources
+                .iter()
+                .zip(domains)
+                .flat_map(|(s, d)| std::iter::repeat_n(d, s.pairs))
+                .collect())
+        }
+    }
+}
+
+/// Checks the data and the options against each other, computes the inputs and splits them.
+fn prepare(
+    data: &ExpertData,
+    sources: &[DataSource],
+    domains: &[Domain],
+    a: &TrainOptions,
+    data_name: &str,
+) -> Result<Prepared> {
+    let per_pair = pair_domains(data, sources, domains, data_name)?;
+    if !a.perception && domains.iter().any(|d| !d.same_environment(&domains[0])) {
+        bail!("{data_name}: the data files are of different layouts and a position prior knows one: train a portable prior with --perception, or give one --domain");
+    }
+    if a.perception && a.goal_conditioned {
+        bail!("--perception and --goal-conditioned: a perception prior takes no goal; give one of them");
+    }
+    check_pairs(data, &per_pair, data_name, &|i| format!("pair {i} (from 0)"))?;
     if a.goal_conditioned && !data.has_goals() {
         bail!(
             "{data_name}: --goal-conditioned trains p(a | s, g) on each pair's goal, and this data has no `gx,gy` columns in every file (cross: collect it with --source scripted-goal; the pothole experts write them)"
@@ -393,7 +598,13 @@ pub fn train_prior(
         );
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(a.seed);
-    let split = split_groups(&data, a.test_fraction, &mut rng);
+    // Files of several layouts are split each on its own (the scripted cross expert has no
+    // tasks, a pothole expert's file many: one split by task would hold out all of cross).
+    let split = if domains.iter().any(|d| d != &domains[0]) {
+        split_per_source(data, sources, a.test_fraction, &mut rng)
+    } else {
+        split_groups(data, a.test_fraction, &mut rng)
+    };
     if a.test_fraction > 0.0 && split.test.is_empty() {
         bail!(
             "{data_name}: one {} only, so no whole {} can be held out as the test set; use --test-fraction 0",
@@ -401,27 +612,72 @@ pub fn train_prior(
             split.by
         );
     }
-    let (train_idx, test_idx) = (&split.train[..], &split.test[..]);
-    let (train_x, train_y) = matrices(&data, domain, train_idx, a.goal_conditioned);
-    let (test_x, test_y) = matrices(&data, domain, test_idx, a.goal_conditioned);
-    let cfg = MdnConfig {
-        components: a.components,
-        hidden_layers: a.layers,
-        hidden_width: a.width,
-        adam: AdamConfig::with_lr(a.lr),
-        batch_size: a.batch,
-        epochs: a.epochs,
-        patience: a.patience,
+    tracing::info!(
+        "split by {}: {} of {} groups ({} of {} pairs) in the test set",
+        split.by,
+        split.test_groups,
+        split.groups,
+        split.test.len(),
+        data.len()
+    );
+    let (dim, inputs) = all_inputs(data, &per_pair, a);
+    let (train_x, train_y) = matrices(data, &inputs, dim, &split.train);
+    let (test_x, test_y) = matrices(data, &inputs, dim, &split.test);
+    Ok(Prepared {
+        dim,
+        inputs,
+        train_x,
+        train_y,
+        test_x,
+        test_y,
+        split,
+    })
+}
+
+/// [`split_groups`] of each source file's pairs on its own (with one `rng`), merged.
+fn split_per_source(
+    data: &ExpertData,
+    sources: &[DataSource],
+    fraction: f64,
+    rng: &mut impl rand::Rng,
+) -> Split {
+    let mut all = Split {
+        train: Vec::new(),
+        test: Vec::new(),
+        groups: 0,
+        test_groups: 0,
+        by: "file, then task or state",
     };
-    if let Some(old) = init {
-        if old.goal_conditioned() != a.goal_conditioned {
-            bail!(
-                "--init: the model is {}goal-conditioned and this training {}: continue a model of the same kind (--goal-conditioned or not)",
-                if old.goal_conditioned() { "" } else { "not " },
-                if a.goal_conditioned { "is" } else { "is not" }
-            );
+    let mut start = 0;
+    for s in sources {
+        let mut part = ExpertData::default();
+        for i in start..start + s.pairs {
+            part.push(data.task[i], data.states[i], data.actions[i]);
         }
+        let p = split_groups(&part, fraction, rng);
+        all.train.extend(p.train.iter().map(|i| i + start));
+        all.test.extend(p.test.iter().map(|i| i + start));
+        all.groups += p.groups;
+        all.test_groups += p.test_groups;
+        start += s.pairs;
     }
+    all
+}
+
+/// One restart: its network, fitter and minibatch stream.
+struct Candidate {
+    mdn: Mdn,
+    fitter: Fitter,
+    rng: rand::rngs::StdRng,
+}
+
+/// The restarts' start (or `init`'s weights, one run, no warm-up).
+fn candidates(
+    p: &Prepared,
+    cfg: &MdnConfig,
+    a: &TrainOptions,
+    init: Option<&PriorModel>,
+) -> Vec<Candidate> {
     // Continuing a model: its weights are the one start (no restarts), and its means are
     // already placed (no mean-only warm-up).
     let restarts = if init.is_some() { 1 } else { a.restarts };
@@ -434,21 +690,8 @@ pub fn train_prior(
         warmup_epochs,
         ..cfg.fit_config()
     };
-    tracing::info!(
-        "split by {}: {} of {} groups ({} of {} pairs) in the test set",
-        split.by,
-        split.test_groups,
-        split.groups,
-        test_idx.len(),
-        data.len()
-    );
     // Every restart: its own initialisation and minibatch order, the same split.
-    struct Candidate {
-        mdn: Mdn,
-        fitter: Fitter,
-        rng: rand::rngs::StdRng,
-    }
-    let mut cands: Vec<Candidate> = (0..restarts)
+    (0..restarts)
         .map(|r| {
             let mut rng = rand::rngs::StdRng::seed_from_u64(crate::prior_model::derive_seed(
                 a.seed,
@@ -458,24 +701,37 @@ pub fn train_prior(
             let mdn = match &init {
                 Some(old) => old.mdn.clone(),
                 None => {
-                    let mut mdn = Mdn::new(train_x.nrows(), 2, &cfg, &mut rng);
+                    let mut mdn = Mdn::new(p.train_x.nrows(), 2, cfg, &mut rng);
                     init_output_layer(&mut mdn, a.init_shrink, a.init_sd);
                     mdn
                 }
             };
-            let fitter = Fitter::new(&mdn, &train_x, &train_y, &test_x, &test_y, &fit_cfg);
+            let fitter = Fitter::new(&mdn, &p.train_x, &p.train_y, &p.test_x, &p.test_y, &fit_cfg);
             Candidate { mdn, fitter, rng }
         })
-        .collect();
+        .collect()
+}
+
+/// Trains the restarts (screened first when several) and keeps the best: its network (the
+/// best epoch's weights), its report and, with several restarts, every restart's log.
+fn fit(
+    p: &Prepared,
+    cfg: &MdnConfig,
+    a: &TrainOptions,
+    init: Option<&PriorModel>,
+    progress: &mut dyn FnMut(u64, u64, usize, f64, f64),
+) -> Result<(Mdn, FitReport, Option<String>)> {
+    let mut cands = candidates(p, cfg, a, init);
+    let restarts = cands.len();
     tracing::info!(
         "training K={} ({}x{} ReLU, {} params) on {} pairs ({} train, {} test), batch {}, lr {} (x{} after {} epochs without a {} better test NLL), up to {} epochs, patience {}, {} restart(s){}",
         a.components,
         a.layers,
         a.width,
         cands[0].mdn.num_params(),
-        data.len(),
-        train_idx.len(),
-        test_idx.len(),
+        p.split.train.len() + p.split.test.len(),
+        p.split.train.len(),
+        p.split.test.len(),
         a.batch,
         a.lr,
         a.lr_factor,
@@ -490,15 +746,12 @@ pub fn train_prior(
             String::new()
         }
     );
+    let no_test = p.split.test.is_empty();
     // Selection by the best test NLL so far (by the train NLL without a test set).
     let score = |c: &Candidate| {
-        let s = if test_idx.is_empty() {
-            c.fitter
-                .report()
-                .train_nll
-                .last()
-                .copied()
-                .unwrap_or(f64::NAN)
+        let s = if no_test {
+            let train = &c.fitter.report().train_nll;
+            train.last().copied().unwrap_or(f64::NAN)
         } else {
             c.fitter.best_test_nll()
         };
@@ -517,9 +770,9 @@ pub fn train_prior(
     let mut done_epochs = 0u64;
     let mut run = |c: &mut Candidate, r: usize, until: usize| {
         while !c.fitter.done() && c.fitter.report().epochs_run < until {
-            let (tr, te) = c
-                .fitter
-                .epoch(&mut c.mdn, &train_x, &train_y, &test_x, &test_y, &mut c.rng);
+            let (tr, te) =
+                c.fitter
+                    .epoch(&mut c.mdn, &p.train_x, &p.train_y, &p.test_x, &p.test_y, &mut c.rng);
             done_epochs += 1;
             progress(done_epochs, total as u64, r, tr, te);
             tracing::debug!(
@@ -529,29 +782,41 @@ pub fn train_prior(
             );
         }
     };
+    let best = |cands: &[Candidate]| {
+        (0..cands.len())
+            .min_by(|&i, &j| score(&cands[i]).total_cmp(&score(&cands[j])))
+            .context("no restart produced a model")
+    };
     let kept = if screening {
         for (r, c) in cands.iter_mut().enumerate() {
             run(c, r, a.screen_epochs);
-            tracing::info!(
-                "restart {}: screened {} epochs, selection NLL {:.4}",
-                r + 1,
-                c.fitter.report().epochs_run,
-                score(c)
-            );
+            let (n, s) = (c.fitter.report().epochs_run, score(c));
+            tracing::info!("restart {}: screened {n} epochs, selection NLL {s:.4}", r + 1);
         }
-        let best = (0..cands.len())
-            .min_by(|&i, &j| score(&cands[i]).total_cmp(&score(&cands[j])))
-            .context("no restart produced a model")?;
-        run(&mut cands[best], best, usize::MAX);
-        best
+        let b = best(&cands)?;
+        run(&mut cands[b], b, usize::MAX);
+        b
     } else {
         for (r, c) in cands.iter_mut().enumerate() {
             run(c, r, usize::MAX);
         }
-        (0..cands.len())
-            .min_by(|&i, &j| score(&cands[i]).total_cmp(&score(&cands[j])))
-            .context("no restart produced a model")?
+        best(&cands)?
     };
+    let all_log = restarts_log(&cands, &score);
+    let Candidate {
+        mut mdn, fitter, ..
+    } = cands.swap_remove(kept);
+    let report = fitter.finish(&mut mdn);
+    if restarts > 1 {
+        tracing::info!("kept restart {} of {}", kept + 1, restarts);
+    }
+    Ok((mdn, report, (restarts > 1).then_some(all_log)))
+}
+
+/// Every restart's rows `restart,epoch,train_nll,test_nll,lr` (and its summary in the log).
+fn restarts_log(cands: &[Candidate], score: &dyn Fn(&Candidate) -> f64) -> String {
+    let mut all_log = String::from("restart,epoch,train_nll,test_nll,lr\n");
+    let mut skipped = 0;
     for (r, c) in cands.iter().enumerate() {
         let rep = c.fitter.report();
         tracing::info!(
@@ -562,71 +827,13 @@ pub fn train_prior(
             score(c),
             c.fitter.lr()
         );
-    }
-    let mut all_log = String::from("restart,epoch,train_nll,test_nll,lr\n");
-    let mut skipped = 0;
-    for (r, c) in cands.iter().enumerate() {
-        let rep = c.fitter.report();
         push_nll_rows(&mut all_log, &format!("{r},"), rep);
         skipped += rep.skipped_steps;
     }
     if skipped > 0 {
         tracing::warn!("{skipped} minibatch steps were skipped (non-finite loss or gradient)");
     }
-    let Candidate {
-        mut mdn, fitter, ..
-    } = cands.swap_remove(kept);
-    let report = fitter.finish(&mut mdn);
-    if restarts > 1 {
-        tracing::info!("kept restart {} of {}", kept + 1, restarts);
-    }
-    let train_nll = mdn.nll(&train_x, &train_y);
-    let test_nll = if test_idx.is_empty() {
-        f64::NAN
-    } else {
-        mdn.nll(&test_x, &test_y)
-    };
-    if !train_nll.is_finite() {
-        bail!("training diverged: the train NLL is {train_nll}");
-    }
-    let wall_s = t0.elapsed().as_secs_f64();
-    let arch_hash = mdn.body.arch_hash();
-    let model = PriorModel {
-        domain: domain.clone(),
-        mdn,
-        state_dim: 2,
-        action_dim: 2,
-        data_hash: data.hash(),
-        data_pairs: data.len(),
-        arch_hash,
-        train: TrainInfo {
-            config: cfg,
-            seed: a.seed,
-            test_fraction: a.test_fraction,
-            train_pairs: train_idx.len(),
-            test_pairs: test_idx.len(),
-            epochs_run: report.epochs_run,
-            best_epoch: report.best_epoch,
-            train_nll,
-            test_nll,
-            wall_s,
-        },
-        goal: None,
-        version: init.map_or(1, |m| m.version + 1),
-        data_sources: sources,
-        init_data_hash: init.map(|m| m.data_hash),
-    };
-    let model = model.toward(
-        a.goal_conditioned.then_some(domain.task.goal),
-        "the trained prior",
-    )?;
-    let mut nll_log = String::from("epoch,train_nll,test_nll,lr\n");
-    push_nll_rows(&mut nll_log, "", &report);
-    Ok(Trained {
-        model,
-        nll_log,
-        restarts_log: (restarts > 1).then_some(all_log),
-    })
+    all_log
 }
 
 #[cfg(test)]

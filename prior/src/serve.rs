@@ -24,8 +24,16 @@ use std::sync::mpsc;
 use std::time::Duration;
 
 /// Refuses a model trained for another environment than the fleet's
-/// (`Domain::environment_fingerprint`: any task of the model's environment is served).
-pub fn check_domain(model: &PriorModel, model_path: &Path, fleet_domain: &Domain) -> Result<()> {
+/// (`Domain::environment_fingerprint`: any task of the model's environment is served); a
+/// portable (perception) model serves any layout: it takes the fleet's.
+pub fn check_domain(
+    model: &mut PriorModel,
+    model_path: &Path,
+    fleet_domain: &Domain,
+) -> Result<()> {
+    if model.adopt(fleet_domain) {
+        return Ok(());
+    }
     let (have, want) = (
         model.domain.environment_fingerprint(),
         fleet_domain.environment_fingerprint(),
@@ -51,8 +59,8 @@ fn load_replacement(
     serving: &Domain,
     serving_conditioned: bool,
 ) -> Result<PriorModel> {
-    let m = PriorModel::load(path)?;
-    check_domain(&m, path, serving)?;
+    let mut m = PriorModel::load(path)?;
+    check_domain(&mut m, path, serving)?;
     let kind = |conditioned: bool| match conditioned {
         true => "goal-conditioned",
         false => "not goal-conditioned",

@@ -38,12 +38,20 @@ pub(crate) fn check_states(data: &ExpertData, domain: &Domain, path: &Path) -> R
     })
 }
 
-/// The expert files, checked against the domain, concatenated in order, and what each was.
-fn read_data(paths: &[PathBuf], domain: &Domain) -> Result<(ExpertData, Vec<DataSource>)> {
+/// The expert files, each checked against its domain (`domains[i]`, or the one domain),
+/// concatenated in order, and what each was.
+fn read_data(paths: &[PathBuf], domains: &[Domain]) -> Result<(ExpertData, Vec<DataSource>)> {
+    if domains.len() != 1 && domains.len() != paths.len() {
+        bail!(
+            "--data-domains names {} domains for {} --data files: give one per file, in order",
+            domains.len(),
+            paths.len()
+        );
+    }
     let mut files = Vec::with_capacity(paths.len());
-    for path in paths {
+    for (i, path) in paths.iter().enumerate() {
         let d = ExpertData::read_csv(path)?;
-        check_states(&d, domain, path)?;
+        check_states(&d, &domains[i.min(domains.len() - 1)], path)?;
         files.push(d);
     }
     // The goals are kept when every file has them (a goal-conditioned prior's data).
@@ -102,7 +110,12 @@ fn load_init(path: &Path, domain: &Domain, cfg: &MdnConfig) -> Result<PriorModel
 pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
     let o = &a.options;
     o.check()?;
-    let (data, sources) = read_data(&a.data, &a.domain)?;
+    let domains = if a.data_domains.is_empty() {
+        vec![a.domain.clone()]
+    } else {
+        a.data_domains.clone()
+    };
+    let (data, sources) = read_data(&a.data, &domains)?;
     let data_name = a
         .data
         .iter()
@@ -120,10 +133,10 @@ pub fn train(a: TrainArgs, bar: &indicatif::ProgressBar) -> Result<PriorModel> {
         .as_deref()
         .map(|p| load_init(p, &a.domain, &cfg))
         .transpose()?;
-    let trained = common::prior_train::train_prior(
+    let trained = common::prior_train::train_prior_on(
         &data,
         sources,
-        &a.domain,
+        &domains,
         o,
         init.as_ref(),
         &data_name,

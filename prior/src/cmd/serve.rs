@@ -41,9 +41,9 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         stats_file,
         keep_serving,
     } = args.clone();
-    let m = PriorModel::load(&model)?;
+    let mut m = PriorModel::load(&model)?;
     if let Some(d) = &domain {
-        serve::check_domain(&m, &model, d)?;
+        serve::check_domain(&mut m, &model, d)?;
     }
     serve::run(
         m,

@@ -20,6 +20,10 @@ pub struct TrainArgs {
     /// Domain of the data: gives the state scaling and is recorded in the model.
     #[arg(long, value_parser = common::cli::parse_domain)]
     pub domain: Domain,
+    /// The domain of each --data file, comma-separated, in the same order (a portable prior,
+    /// `--perception`, trained on several layouts); default: --domain for every file.
+    #[arg(long, value_delimiter = ',', value_parser = common::cli::parse_domain)]
+    pub data_domains: Vec<Domain>,
     /// Output model path; the per-epoch NLLs go to <out>.nll.csv beside it.
     #[arg(long)]
     pub out: PathBuf,
