@@ -105,6 +105,9 @@ mod tests {
         assert_eq!(Gate::choose(0.0, 7, sample), Gate::choose(0.0, 7, sample));
         let xs: Vec<f64> = (0..1000).map(|s| Gate::choose(0.0, s, sample)[0]).collect();
         let mean = xs.iter().sum::<f64>() / xs.len() as f64;
-        assert!(mean.abs() < 0.06 && xs.iter().all(|v| v.abs() <= 1.0), "{mean}");
+        assert!(
+            mean.abs() < 0.06 && xs.iter().all(|v| v.abs() <= 1.0),
+            "{mean}"
+        );
     }
 }

@@ -74,10 +74,7 @@ fn slab(r: &[f64; 4], s: Point, u: Point) -> Option<(f64, f64)> {
 /// How far `s + t u` (t >= 0) stays in the free region: the end of the union of the
 /// rectangles' intervals that contains 0 (0 when `s` is not free).
 fn wall_range(d: &Domain, s: Point, u: Point) -> f64 {
-    let spans: Vec<(f64, f64)> = free_rects(d)
-        .iter()
-        .filter_map(|r| slab(r, s, u))
-        .collect();
+    let spans: Vec<(f64, f64)> = free_rects(d).iter().filter_map(|r| slab(r, s, u)).collect();
     let mut end = 0.0f64;
     if !spans.iter().any(|&(a, b)| a <= 0.0 && 0.0 <= b) {
         return 0.0;
@@ -161,11 +158,17 @@ mod tests {
         assert_eq!((f[RAYS], f[RAYS + 1]), (1.0, 1.0));
         // Halfway to its rim: leaving it 2 to the right, 6 to the left.
         let f = features(&d, [27.0, 25.0]);
-        assert!(close(f[0], 2.0 / RANGE) && close(f[8], 6.0 / RANGE), "{f:?}");
+        assert!(
+            close(f[0], 2.0 / RANGE) && close(f[8], 6.0 / RANGE),
+            "{f:?}"
+        );
         assert!(close(f[RAYS + 1], 0.5));
         // On the left wall: 0 toward it, the wall itself is free along it.
         let f = features(&d, [0.0, 25.0]);
-        assert!(close(f[8], 0.0) && close(f[4], 1.0) && close(f[12], 1.0), "{f:?}");
+        assert!(
+            close(f[8], 0.0) && close(f[4], 1.0) && close(f[12], 1.0),
+            "{f:?}"
+        );
         // 1.5 from a corner's two walls, diagonal ray to the corner: 1.5 sqrt 2.
         let f = features(&d, [48.5, 48.5]);
         assert!(close(f[2], 1.5 * 2f64.sqrt() / RANGE), "{}", f[2]);
@@ -182,7 +185,11 @@ mod tests {
         let f = features(&d, [23.0, 28.0]);
         assert!(close(f[4], 0.5), "{}", f[4]);
         let f = features(&d, [25.0, 28.0]);
-        assert!(close(f[4], 1.0), "in the square, up the vertical corridor: {}", f[4]);
+        assert!(
+            close(f[4], 1.0),
+            "in the square, up the vertical corridor: {}",
+            f[4]
+        );
         assert_eq!(f[RAYS], 0.0);
     }
 
@@ -197,10 +204,19 @@ mod tests {
             "base = \"pothole\"\npotholes = [[40.0, 30.0, 4.0], [26.0, 36.0, 6.0], [20.0, 16.0, 5.0]]",
         )
         .unwrap();
-        for s in [[7.0, 31.0], [21.5, 36.0], [33.0, 20.0], [2.0, 2.0], [12.25, 44.5]] {
+        for s in [
+            [7.0, 31.0],
+            [21.5, 36.0],
+            [33.0, 20.0],
+            [2.0, 2.0],
+            [12.25, 44.5],
+        ] {
             let (a, b) = (features(&d, s), features(&m, [50.0 - s[0], s[1]]));
             for k in 0..RAYS {
-                assert!((a[k] - b[(RAYS + 8 - k) % RAYS]).abs() < 1e-9, "{s:?} ray {k}");
+                assert!(
+                    (a[k] - b[(RAYS + 8 - k) % RAYS]).abs() < 1e-9,
+                    "{s:?} ray {k}"
+                );
             }
             assert_eq!(a[RAYS..], b[RAYS..]);
         }

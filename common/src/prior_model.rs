@@ -518,7 +518,9 @@ impl PriorModel {
 
     /// The gate's weight `w(s)` at a raw state (1 for an ungated model).
     pub fn gate_weight(&self, raw_state: Point) -> f64 {
-        self.gate.as_ref().map_or(1.0, |g| g.weight(&self.input(raw_state)))
+        self.gate
+            .as_ref()
+            .map_or(1.0, |g| g.weight(&self.input(raw_state)))
     }
 
     /// One action per state (`seeds[i]` for `raw_states[i]`) from one batched forward pass;
@@ -735,6 +737,88 @@ pub(crate) mod tests {
         assert!(e.contains("line 3") && e.contains("goal"), "{e}");
         let e = err("c.csv", "task,sx,sy,ax,ay,gx,gy\n0,1,2,0,0,inf,4\n");
         assert!(e.contains("line 2") && e.contains("finite"), "{e}");
+    }
+
+    #[test]
+    fn a_perception_model_runs_on_any_layout_and_refuses_features_of_another_build() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("portable.bin");
+        let mut m = tiny_model_with_input(Domain::pothole(), crate::perception::DIM);
+        m.features = Features::Perception(crate::perception::Spec::BUILD);
+        m.save(&p).unwrap();
+        assert!(PriorModel::load(&p).unwrap().perception());
+        // Loaded for a layout of the other environment: no refusal, the layout becomes its own
+        // and its input is the features there.
+        let target = Domain::from_toml("base = \"cross\"\ncorridors = [20.0, 36.0]").unwrap();
+        let back = PriorModel::load_for(&p, &target, false).unwrap();
+        assert_eq!(back.domain, target);
+        let s = [10.0, 30.0];
+        let want: Vec<f32> = crate::perception::features(&target, s)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        assert_eq!(back.input(s), want);
+        assert!(!back.goal_conditioned());
+        // Features of another spec, or a network that does not take them, are refused.
+        let mut other = m.clone();
+        other.features = Features::Perception(crate::perception::Spec {
+            rays: 8,
+            range: 8.0,
+        });
+        let bytes = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &other).unwrap();
+        let e = format!("{:#}", PriorModel::decode(&bytes, "p8.bin").unwrap_err());
+        assert!(
+            e.contains("p8.bin") && e.contains("8 rays") && e.contains("--perception"),
+            "{e}"
+        );
+        assert!(!e.contains('\n'));
+        let mut flat = tiny_model(Domain::pothole());
+        flat.features = Features::Perception(crate::perception::Spec::BUILD);
+        let bytes = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &flat).unwrap();
+        let e = format!("{:#}", PriorModel::decode(&bytes, "flat.bin").unwrap_err());
+        assert!(e.contains("network 2 -> 2"), "{e}");
+    }
+
+    #[test]
+    fn a_gated_model_answers_the_prior_where_its_data_is_and_uniform_where_not() {
+        let domain = Domain::pothole();
+        let plain = tiny_model(domain.clone());
+        let (known, unknown) = ([10.0, 10.0], [40.0, 40.0]);
+        // Ten training inputs at `known`, none near `unknown`.
+        let inputs: Vec<f32> = (0..10).flat_map(|_| domain.scale_state(known)).collect();
+        let mut gated = plain.clone();
+        gated.gate = Some(crate::gate::Gate::new(2, inputs));
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("gated.bin");
+        gated.save(&p).unwrap();
+        let gated = PriorModel::load(&p).unwrap();
+        assert_eq!(
+            (gated.gate_weight(known), gated.gate_weight(unknown)),
+            (1.0, 0.0)
+        );
+        assert_eq!(plain.gate_weight(unknown), 1.0);
+        let seeds: Vec<u64> = (0..50).collect();
+        for &seed in &seeds {
+            assert_eq!(gated.sample(known, seed), plain.sample(known, seed));
+            let a = gated.sample(unknown, seed);
+            assert_ne!(a, plain.sample(unknown, seed));
+            assert_eq!(a, crate::gate::Gate::choose(0.0, seed, [9.0, 9.0]));
+        }
+        // The batch (prior serve, the paired metric) answers as one state at a time.
+        let states: Vec<Point> = seeds
+            .iter()
+            .map(|&s| if s % 3 == 0 { known } else { unknown })
+            .collect();
+        let batch = gated.sample_batch(&states, &seeds);
+        for (i, &seed) in seeds.iter().enumerate() {
+            assert_eq!(batch[i], gated.sample(states[i], seed));
+        }
+        // A gate of another input size is refused.
+        let mut bad = gated.clone();
+        bad.gate.as_mut().unwrap().dim = 3;
+        let bytes = crate::files::encode(PRIOR_KIND, PRIOR_VERSION, &bad).unwrap();
+        let e = format!("{:#}", PriorModel::decode(&bytes, "bad.bin").unwrap_err());
+        assert!(e.contains("bad.bin") && e.contains("gate"), "{e}");
     }
 
     #[test]

@@ -585,7 +585,9 @@ fn prepare(
     if a.perception && a.goal_conditioned {
         bail!("--perception and --goal-conditioned: a perception prior takes no goal; give one of them");
     }
-    check_pairs(data, &per_pair, data_name, &|i| format!("pair {i} (from 0)"))?;
+    check_pairs(data, &per_pair, data_name, &|i| {
+        format!("pair {i} (from 0)")
+    })?;
     if a.goal_conditioned && !data.has_goals() {
         bail!(
             "{data_name}: --goal-conditioned trains p(a | s, g) on each pair's goal, and this data has no `gx,gy` columns in every file (cross: collect it with --source scripted-goal; the pothole experts write them)"
@@ -770,9 +772,9 @@ fn fit(
     let mut done_epochs = 0u64;
     let mut run = |c: &mut Candidate, r: usize, until: usize| {
         while !c.fitter.done() && c.fitter.report().epochs_run < until {
-            let (tr, te) =
-                c.fitter
-                    .epoch(&mut c.mdn, &p.train_x, &p.train_y, &p.test_x, &p.test_y, &mut c.rng);
+            let (tr, te) = c.fitter.epoch(
+                &mut c.mdn, &p.train_x, &p.train_y, &p.test_x, &p.test_y, &mut c.rng,
+            );
             done_epochs += 1;
             progress(done_epochs, total as u64, r, tr, te);
             tracing::debug!(
@@ -791,7 +793,10 @@ fn fit(
         for (r, c) in cands.iter_mut().enumerate() {
             run(c, r, a.screen_epochs);
             let (n, s) = (c.fitter.report().epochs_run, score(c));
-            tracing::info!("restart {}: screened {n} epochs, selection NLL {s:.4}", r + 1);
+            tracing::info!(
+                "restart {}: screened {n} epochs, selection NLL {s:.4}",
+                r + 1
+            );
         }
         let b = best(&cands)?;
         run(&mut cands[b], b, usize::MAX);
@@ -928,6 +933,90 @@ mod tests {
                 assert!(cov[k][(0, 1)].abs() < 1e-12);
             }
         }
+    }
+
+    #[test]
+    fn a_perception_prior_trains_on_several_layouts_each_split_on_its_own() {
+        let (pothole, cross) = (Domain::pothole(), Domain::cross());
+        let mut d = ExpertData::default();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        // 20 pothole tasks of 10 pairs, then 200 cross pairs of task 0.
+        for i in 0..200u32 {
+            d.push(i / 10, pothole.sample_free(&mut rng), [1.0, 0.0]);
+        }
+        for _ in 0..200 {
+            d.push(0, cross.sample_free(&mut rng), [0.0, 1.0]);
+        }
+        let sources = vec![
+            DataSource {
+                name: "p.csv".into(),
+                pairs: 200,
+                hash: 1,
+            },
+            DataSource {
+                name: "c.csv".into(),
+                pairs: 200,
+                hash: 2,
+            },
+        ];
+        let opts = TrainOptions {
+            components: 2,
+            epochs: 2,
+            layers: 1,
+            width: 8,
+            restarts: 1,
+            perception: true,
+            gate: true,
+            ..TrainOptions::DEFAULT
+        };
+        let domains = [pothole.clone(), cross.clone()];
+        let t = train_prior_on(
+            &d,
+            sources.clone(),
+            &domains,
+            &opts,
+            None,
+            "d",
+            &mut |_, _, _, _, _| {},
+        )
+        .unwrap();
+        let m = &t.model;
+        assert!(m.perception() && m.mdn.input_dim == crate::perception::DIM);
+        assert_eq!(m.domain, pothole);
+        // Both files are on both sides of the split (one split by task would hold out cross's
+        // one task whole).
+        let mut rng = rand::rngs::StdRng::seed_from_u64(opts.seed);
+        let split = split_per_source(&d, &sources, opts.test_fraction, &mut rng);
+        assert_eq!(m.train.test_pairs, split.test.len());
+        for side in [&split.train, &split.test] {
+            assert!(side.iter().any(|&i| i < 200) && side.iter().any(|&i| i >= 200));
+        }
+        // The gate holds every pair's features, each in its own layout.
+        let g = m.gate.as_ref().unwrap();
+        assert_eq!(g.inputs.len(), crate::perception::DIM * d.len());
+        let f = crate::perception::features(&cross, d.states[300]);
+        let want: Vec<f32> = f.iter().map(|&v| v as f32).collect();
+        assert_eq!(
+            g.inputs[300 * crate::perception::DIM..301 * crate::perception::DIM],
+            want[..]
+        );
+        // A position prior knows one layout: several are refused, naming the fix.
+        let e = train_prior_on(
+            &d,
+            sources,
+            &domains,
+            &TrainOptions {
+                perception: false,
+                ..opts
+            },
+            None,
+            "d",
+            &mut |_, _, _, _, _| {},
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(e.contains("--perception"), "{e}");
     }
 
     #[test]
