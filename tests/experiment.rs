@@ -329,3 +329,81 @@ fn experiment_refuses_a_domain_whose_steps_cost_something() {
     );
     assert!(!out.exists(), "nothing is made before the refusal");
 }
+
+/// The portable arms (docs/portable.md): one perception prior, trained on the built-in
+/// layouts' data only, serves every target unchanged; a target changes nothing of it (the same
+/// model from an experiment on other targets), and `cap-gated`'s prior is the method's network
+/// with the gate.
+#[test]
+fn portable_priors_never_collect_or_train_on_the_target() {
+    use common::prior_model::PriorModel;
+    let dir = WorkDir::new("experiment-portable");
+    let tag = format!("p{}", std::process::id());
+    let pothole = domain_file(
+        &dir,
+        "tp.toml",
+        "pothole",
+        "potholes = [[20.0, 30.0, 6.0]]\n",
+    );
+    let cross = domain_file(&dir, "tc.toml", "cross", "corridors = [20.0, 36.0]\n");
+    let arms = "ddpg cap-portable cap-portable-dagger cap-gated";
+    let both = format!("{} {}", pothole.display(), cross.display());
+    experiment(
+        &dir.join("a"),
+        &tag,
+        &["--episodes", "4", "--arms", arms, "--domains", &both],
+    );
+    let cross_only = cross.display().to_string();
+    experiment(
+        &dir.join("b"),
+        &tag,
+        &[
+            "--episodes",
+            "4",
+            "--arms",
+            "cap-portable",
+            "--domains",
+            &cross_only,
+        ],
+    );
+    let priors = |run: &str| dir.join(run).join("priors");
+    let load = |path: PathBuf| {
+        let mut m = PriorModel::load(&path).unwrap();
+        m.train.wall_s = 0.0;
+        m
+    };
+    let names =
+        |m: &PriorModel| -> Vec<String> { m.data_sources.iter().map(|s| s.name.clone()).collect() };
+    let portable = load(priors("a").join("portable.bin"));
+    assert!(portable.perception());
+    assert_eq!(names(&portable), ["src-pothole.csv", "src-cross.csv"]);
+    let dagger = load(priors("a").join("portable-dagger.bin"));
+    assert_eq!(
+        names(&dagger),
+        ["src-pothole-dagger.csv", "src-cross-dagger.csv"]
+    );
+    // Other targets, the same prior.
+    assert_eq!(load(priors("b").join("portable.bin")), portable);
+    for target in ["tp", "tc"] {
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("a/lockstep").join(target).join("summary.json"))
+                .unwrap(),
+        )
+        .unwrap();
+        let kind = if target == "tp" { "pothole" } else { "cross" };
+        for arm in arms.split(' ') {
+            assert!(
+                summary[kind][arm]["explore_safety_rate"]["mean"].is_number(),
+                "{target}/{arm}: {summary}"
+            );
+        }
+        // Its safety map on the target; nothing portable trained on the target's data.
+        assert!(priors("a")
+            .join(format!("{target}-portable.safety.json"))
+            .is_file());
+        let method = load(priors("a").join(format!("{target}.bin")));
+        let gated = load(priors("a").join(format!("{target}-gated.bin")));
+        assert_eq!(gated.mdn, method.mdn);
+        assert!(gated.gate.is_some() && method.gate.is_none());
+    }
+}
