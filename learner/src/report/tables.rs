@@ -19,7 +19,10 @@
 //!   --compare`'s `compare.json` files, one row per (domain, method, file);
 //! - `stages STAGES`: the wall time of each stage of an experiment (its `stages.json`);
 //! - `experts EXPERTS`: each domain's expert data (an experiment's `experts.json`), one line
-//!   per domain as `summary.md` names it.
+//!   per domain as `summary.md` names it;
+//! - `safety MAP [MAP...]`: safety maps (`prior evaluate --safety-map`'s JSON) of one layout,
+//!   the mean one-step unsafe probability of each prior over the cells of each (kind,
+//!   distance), one column per file (named by its stem), then uniform's exact value.
 //!
 //! A `provenance.json` beside a summary (`date`, `commit`, `machine`, `command`) is cited
 //! above its table. `--check` rewrites nothing and fails naming every table that differs.
@@ -356,6 +359,62 @@ fn experts(path: &Path) -> Result<String> {
     Ok(md)
 }
 
+/// The safety maps' cell groups (kind, distance, in the first map's order), each prior's
+/// mean unsafe probability over them, and uniform's exact one.
+fn safety(paths: &[PathBuf]) -> Result<String> {
+    let maps = paths
+        .iter()
+        .map(|p| {
+            read_json(p)?["cells"]
+                .as_array()
+                .cloned()
+                .with_context(|| format!("{} is not a safety map (no `cells`)", p.display()))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let key = |c: &Value| {
+        format!(
+            "{} | {}",
+            c["kind"].as_str().unwrap_or("?"),
+            fmt(num(&c["d"]))
+        )
+    };
+    let mut groups: Vec<String> = Vec::new();
+    for c in &maps[0] {
+        if !groups.contains(&key(c)) {
+            groups.push(key(c));
+        }
+    }
+    let mean = |cells: &[Value], g: &str, field: &str| {
+        let v: Vec<f64> = cells
+            .iter()
+            .filter(|c| key(c) == g)
+            .map(|c| num(&c[field]))
+            .collect();
+        (v.len(), v.iter().sum::<f64>() / v.len() as f64)
+    };
+    let stem = |p: &PathBuf| {
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        name.trim_end_matches(".safety.json").to_string()
+    };
+    let mut md = format!(
+        "| cells | d | n | {} | uniform (exact) |\n|---|---|---|{}---|\n",
+        paths.iter().map(stem).collect::<Vec<_>>().join(" | "),
+        "---|".repeat(paths.len())
+    );
+    for g in &groups {
+        let (n, uniform) = mean(&maps[0], g, "uniform_exact");
+        let priors: Vec<String> = maps
+            .iter()
+            .map(|m| format!("{:.3}", mean(m, g, "prior_unsafe").1))
+            .collect();
+        writeln!(md, "| {g} | {n} | {} | {uniform:.3} |", priors.join(" | "))?;
+    }
+    Ok(md)
+}
+
 /// The generated body of one marker `spec` (`KIND PATH...`) of a file in `dir`.
 fn render(spec: &str, dir: &Path) -> Result<String> {
     let mut words = spec.split_whitespace();
@@ -371,6 +430,7 @@ fn render(spec: &str, dir: &Path) -> Result<String> {
             paths.len()
         ),
         "arms" => arms(&paths),
+        "safety" => safety(&paths),
         "compare" => compare(&paths),
         "stages" if paths.len() == 1 => stages(&paths[0]),
         "experts" if paths.len() == 1 => experts(&paths[0]),
@@ -378,7 +438,9 @@ fn render(spec: &str, dir: &Path) -> Result<String> {
             "a {kind} table is of one file, `{spec}` names {}",
             paths.len()
         ),
-        other => bail!("unknown table kind `{other}` (headline, arms, compare, stages, experts)"),
+        other => {
+            bail!("unknown table kind `{other}` (headline, arms, compare, stages, experts, safety)")
+        }
     }
 }
 
