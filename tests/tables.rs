@@ -13,7 +13,12 @@ fn repo() -> PathBuf {
 }
 
 /// The Markdown files whose tables are generated.
-const GENERATED: [&str; 3] = ["README.md", "docs/results.md", "docs/arms.md"];
+const GENERATED: [&str; 4] = [
+    "README.md",
+    "docs/results.md",
+    "docs/arms.md",
+    "docs/portable.md",
+];
 
 #[test]
 fn every_committed_table_equals_what_its_summary_gives() {
