@@ -366,7 +366,9 @@ for name in "${names[@]}"; do
     for stem in "${stems[@]}"; do
       [[ "$stem" == "$name" || "$stem" == "$name"-* || ("$stem" == portable* && "$name" == "${names[0]}") ]] || continue
       if ((write_priors)); then
-        cp "$priors_from/$stem.bin" "$priors_from/$stem.csv" "$pri/"
+        cp "$priors_from/$stem.bin" "$pri/"
+        # (a portable prior's data are the sources' files, src-*.csv)
+        [[ "$stem" == portable* ]] || cp "$priors_from/$stem.csv" "$pri/"
         # where the data came from (prior collect's facts), for the summary
         if [[ -f "$priors_from/$stem.collect.json" ]]; then cp "$priors_from/$stem.collect.json" "$pri/"; fi
       fi
