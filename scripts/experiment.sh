@@ -329,12 +329,14 @@ portable_sources() {
       stage "collect-$src-dagger" "${collect[@]}"
     fi
   done
-  local stem suffix train
+  local stem suffix train data
   for stem in portable portable-dagger; do
     has_arm "cap-$stem" || continue
     suffix=${stem#portable}
-    train=("$bin/prior" train --perception --data "$pri/src-pothole$suffix.csv,$pri/src-cross$suffix.csv"
-      --data-domains pothole,cross --domain pothole --components 4 --out "$pri/$stem.bin" --seed 1)
+    # one --data list, the files' domains in the same order
+    data="$pri/src-pothole$suffix.csv,$pri/src-cross$suffix.csv"
+    train=("$bin/prior" train --perception --data "$data" --data-domains "pothole,cross"
+      --domain pothole --components 4 --out "$pri/$stem.bin" --seed 1)
     [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
     stage "train-$stem" "${train[@]}"
   done

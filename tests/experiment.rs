@@ -331,8 +331,8 @@ fn experiment_refuses_a_domain_whose_steps_cost_something() {
 }
 
 /// The portable arms (docs/portable.md): one perception prior, trained on the built-in
-/// layouts' data only, serves every target unchanged; a target changes nothing of it (the same
-/// model from an experiment on other targets), and `cap-gated`'s prior is the method's network
+/// layouts' data only (the files any experiment collects for them, whatever its targets),
+/// serves every target's lockstep runs unchanged; `cap-gated`'s prior is the method's network
 /// with the gate.
 #[test]
 fn portable_priors_never_collect_or_train_on_the_target() {
@@ -353,19 +353,6 @@ fn portable_priors_never_collect_or_train_on_the_target() {
         &tag,
         &["--episodes", "4", "--arms", arms, "--domains", &both],
     );
-    let cross_only = cross.display().to_string();
-    experiment(
-        &dir.join("b"),
-        &tag,
-        &[
-            "--episodes",
-            "4",
-            "--arms",
-            "cap-portable",
-            "--domains",
-            &cross_only,
-        ],
-    );
     let priors = |run: &str| dir.join(run).join("priors");
     let load = |path: PathBuf| {
         let mut m = PriorModel::load(&path).unwrap();
@@ -382,8 +369,29 @@ fn portable_priors_never_collect_or_train_on_the_target() {
         names(&dagger),
         ["src-pothole-dagger.csv", "src-cross-dagger.csv"]
     );
-    // Other targets, the same prior.
-    assert_eq!(load(priors("b").join("portable.bin")), portable);
+    // Its data are the built-in layouts' experts as `prior collect` writes them for any
+    // experiment (whatever its targets): the same fingerprints.
+    for (source, domain, file) in [
+        (&portable.data_sources[0], "pothole", "planner"),
+        (&portable.data_sources[1], "cross", "scripted"),
+    ] {
+        let fresh = dir.join(format!("{domain}.csv"));
+        let out = Command::new(support::bin("prior"))
+            .args([
+                "collect", "--domain", domain, "--source", file, "--pairs", "600",
+            ])
+            .args(["--seed", "1", "--out"])
+            .arg(&fresh)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let data = common::prior_model::ExpertData::read_csv(&fresh).unwrap();
+        assert_eq!((source.pairs, source.hash), (data.len(), data.hash()));
+    }
     for target in ["tp", "tc"] {
         let summary: serde_json::Value = serde_json::from_str(
             &std::fs::read_to_string(dir.join("a/lockstep").join(target).join("summary.json"))
