@@ -7,17 +7,23 @@
 
 mod support;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use support::{bin, fails, ok, repo, s, WorkDir};
 
-fn bench_against(dir: &WorkDir, extra: &[&str], slowdown: Option<&str>) -> Output {
-    let bin_dir: PathBuf = bin("learner").parent().unwrap().to_path_buf();
+/// `scripts/bench.sh --against HEAD` on the learner: with `given` (the test's binaries) as both
+/// builds, or (None) as a user runs it, the candidate this tree's release build and the
+/// baseline HEAD's, built in the worktree (release builds both: a debug-profile candidate
+/// against a release baseline is not an A/A run).
+fn bench_against(dir: &WorkDir, given: Option<&Path>, extra: &[&str], slowdown: Option<&str>) -> Output {
     let mut cmd = Command::new(repo().join("scripts/bench.sh"));
     cmd.args(["--against", "HEAD", "--quick", "--kinds", "learner", "--rounds", "3"])
         .args(extra)
-        .env("MDNP_BIN", &bin_dir)
         .env("TMPDIR", dir.path());
+    match given {
+        Some(b) => cmd.env("MDNP_BIN", b).args(["--against-bin", s(b)]),
+        None => cmd.env_remove("MDNP_BIN"),
+    };
     match slowdown {
         Some(f) => cmd.env("MDNP_BENCH_SLOWDOWN", f),
         None => cmd.env_remove("MDNP_BENCH_SLOWDOWN"),
@@ -37,15 +43,15 @@ fn verdicts(stdout: &str) -> Vec<(String, String)> {
         .collect()
 }
 
-fn check(extra: &[&str]) {
+fn check(given: Option<&Path>) {
     let dir = WorkDir::new("bench-against");
-    let same = bench_against(&dir, extra, None);
+    let same = bench_against(&dir, given, &[], None);
     let table = ok(&same);
     let v = verdicts(&table);
     assert_eq!(v.len(), 2, "updates_per_s and updates_per_cpu_s:\n{table}");
     assert!(v.iter().all(|(_, x)| x == "ok"), "{table}");
 
-    let slow = bench_against(&dir, extra, Some("1.5"));
+    let slow = bench_against(&dir, given, &[], Some("1.5"));
     let err = fails(&slow);
     let v = verdicts(&String::from_utf8_lossy(&slow.stdout));
     let worse: Vec<&str> = v
@@ -61,20 +67,21 @@ fn check(extra: &[&str]) {
 
 #[test]
 fn an_aa_run_passes_and_a_slowdown_of_the_candidate_fails_naming_the_figure() {
-    let given = bin("learner").parent().unwrap().to_path_buf();
-    check(&["--against-bin", s(&given)]);
+    let given: PathBuf = bin("learner").parent().unwrap().to_path_buf();
+    check(Some(&given));
 }
 
 #[test]
 #[ignore = "builds HEAD in a worktree (a whole release build): run it with --ignored"]
 fn against_head_built_in_a_worktree() {
-    check(&[]);
+    check(None);
 }
 
 #[test]
 fn bad_flags_are_one_line_each() {
     let dir = WorkDir::new("bench-against-flags");
-    let out = bench_against(&dir, &["--rounds", "2"], None);
+    let given: PathBuf = bin("learner").parent().unwrap().to_path_buf();
+    let out = bench_against(&dir, Some(&given), &["--rounds", "2"], None);
     assert!(fails(&out).contains("--rounds must be a whole number of at least 3"));
     let out = Command::new(repo().join("scripts/bench.sh"))
         .args(["--against", "no-such-rev-xyz", "--kinds", "learner"])
