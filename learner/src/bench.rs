@@ -213,7 +213,7 @@ struct Timing {
 
 /// `updates` calls of [`Learner::train_one`] (the learner process's update) in 5 chunks: the
 /// total gives updates_per_s, the fastest chunk the rate least disturbed by other processes on
-/// a shared machine. `slow` > 1 stretches every chunk ([`common::bench::stretch`]).
+/// a shared machine. `slow` > 1 stretches every chunk ([`stretch_cpu`]).
 fn time_updates(learner: &mut Learner, updates: u64, slow: f64) -> Result<Timing> {
     const CHUNKS: u64 = 5;
     let per_chunk = updates.div_ceil(CHUNKS);
@@ -224,10 +224,11 @@ fn time_updates(learner: &mut Learner, updates: u64, slow: f64) -> Result<Timing
     while done < updates {
         let n = per_chunk.min(updates - done);
         let tc = Instant::now();
+        let cc = thread_cpu_secs();
         for _ in 0..n {
             learner.train_one()?;
         }
-        common::bench::stretch(tc, slow);
+        stretch_cpu(cc, slow);
         best_chunk = best_chunk.max(n as f64 / tc.elapsed().as_secs_f64());
         done += n;
     }
@@ -237,6 +238,18 @@ fn time_updates(learner: &mut Learner, updates: u64, slow: f64) -> Result<Timing
         cpu_secs: thread_cpu_secs() - cpu0,
         best_chunk,
     })
+}
+
+/// Spins until this thread has been on a core `factor` times as long as since `cpu0`: what
+/// code `factor` times slower would have cost. (On CPU time, not wall time: a wall-time spin
+/// on a contended core is descheduled part of the time and costs less than the factor.)
+fn stretch_cpu(cpu0: f64, factor: f64) {
+    if factor > 1.0 {
+        let until = cpu0 + (thread_cpu_secs() - cpu0) * factor;
+        while thread_cpu_secs() < until {
+            std::hint::spin_loop();
+        }
+    }
 }
 
 /// What the update is put against, measured in this process after the updates.
