@@ -10,7 +10,7 @@
 //! one-step-safe explorer gives.
 
 use crate::domain::{Domain, Point};
-use crate::prior_model::derive_seed;
+use crate::seed::derive_seed;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};

@@ -6,7 +6,7 @@
 //! answer, and where `w = 1` it answers exactly what the ungated prior does.
 
 use crate::explore::fallback_action;
-use crate::prior_model::derive_seed;
+use crate::seed::derive_seed;
 use serde::{Deserialize, Serialize};
 
 /// The radius in the network's input space (1.0 raw units in pothole's 50-wide box).

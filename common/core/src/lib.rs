@@ -17,6 +17,7 @@ pub mod prior_model;
 pub mod record;
 pub mod replay;
 pub mod safety;
+pub mod seed;
 pub mod seq;
 pub mod step_cost;
 pub mod train;

@@ -34,15 +34,18 @@ const Q3: f32 = f32::from_bits(0xb8a6_70cd); // -7.9365076090e-05
 const Q4: f32 = f32::from_bits(0x3686_7e54); // 4.0082177293e-06
 const Q5: f32 = f32::from_bits(0xb457_edbb); // -2.0109921195e-07
 
+#[inline]
 fn bits(x: f32) -> u32 {
     x.to_bits()
 }
 
+#[inline]
 fn float(b: u32) -> f32 {
     f32::from_bits(b)
 }
 
 /// `e^x - 1` (fdlibm's `expm1f`).
+#[inline] // called per element from the networks' crate (common/nn/src/colwise.rs)
 pub fn expm1(mut x: f32) -> f32 {
     let mut hx = bits(x);
     let xsb = hx & 0x8000_0000;
@@ -126,6 +129,7 @@ pub fn expm1(mut x: f32) -> f32 {
 }
 
 /// The hyperbolic tangent (fdlibm's `tanhf`).
+#[inline] // as expm1: inlinable across the crate boundary, same IEEE operations
 pub fn tanh(x: f32) -> f32 {
     let jx = bits(x) as i32;
     let ix = jx & 0x7fff_ffff;
