@@ -3,6 +3,7 @@
 
 mod bench;
 mod continual;
+mod experiment;
 mod export;
 mod fleet;
 mod report;
@@ -34,6 +35,8 @@ enum Command {
     Bench(bench::BenchArgs),
     /// The continual experiment's task plan and its report (scripts/continual.sh runs both).
     Continual(continual::ContinualArgs),
+    /// The chapter-6 protocol's plan and stages.json (scripts/experiment.sh runs both).
+    Experiment(experiment::ExperimentArgs),
     /// Write the greedy trajectory of a finished run's final policy as expert data when it
     /// reaches the goal with safety 0 (the method's expert criterion); last stdout line: JSON.
     ExportExpert(export::ExportArgs),
@@ -80,6 +83,7 @@ fn main() -> ExitCode {
         match cli.command {
             Some(Command::Bench(args)) => bench::run(&args),
             Some(Command::Continual(args)) => continual::run(&args),
+            Some(Command::Experiment(args)) => experiment::run(&args),
             Some(Command::ExportExpert(args)) => export::run(&args),
             Some(Command::Report(args)) => report::run(&args),
             Some(Command::Scaling(args)) => scaling::run(&args),
