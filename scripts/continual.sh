@@ -47,8 +47,7 @@ for flag in tasks seeds episodes base_tasks parallel; do
   [[ -z "${!flag}" ]] || mdnp_count continual.sh "--${flag/_/-}" "${!flag}"
 done
 case "$domain" in
-  pothole) components=4 ;;
-  cross) components=2 ;;
+  pothole | cross) ;;
   *) echo "continual.sh: --domain must be pothole or cross" >&2; exit 1 ;;
 esac
 parallel=${parallel:-$(nproc)}
@@ -57,6 +56,8 @@ if [[ -e "$out" ]] && ((!force)); then
   exit 1
 fi
 mdnp_binaries
+# K, the prior's components: the experiment's per-domain choice (learner/src/experiment.rs).
+components=$("$bin/learner" experiment plan --domains "$domain" | awk -F'\t' '$1 == "domain" { print $5 }')
 rm -rf "$out"
 mkdir -p "$out"
 out=$(cd "$out" && pwd)

@@ -111,8 +111,8 @@ for domain in $domains; do
 done
 # Domains: a name (cross, pothole) or a domain file, named by its file name; the kind of a file
 # is its `base`.
-declare -A domain_arg domain_kind
-names=()
+declare -A domain_arg
+names=() plan_domains=()
 for entry in $domains; do
   case "$entry" in
     cross | pothole) name=$entry arg=$entry kind=$entry ;;
@@ -127,7 +127,7 @@ for entry in $domains; do
   [[ -z "${domain_arg[$name]:-}" ]] || die "--domains names '$name' twice (its runs and report would mix): rename the domain file"
   names+=("$name")
   domain_arg[$name]=$arg
-  domain_kind[$name]=$kind
+  plan_domains+=("$arg")
 done
 seen=" "
 for arm in $arms; do
@@ -141,44 +141,6 @@ for arm in $arms; do
 done
 has_arm() { [[ " $arms " == *" $1 "* ]]; }
 
-# The prior file stem of an arm (in DIR/priors); ddpg arms measure the paired metric with the
-# method's prior.
-prior_stem() {
-  case "$2" in
-    cap-cover) echo "$1-cover" ;;
-    cap-dagger) echo "$1-dagger" ;;
-    cap-goal) echo "$1-goal" ;;
-    cap-gated) echo "$1-gated" ;;
-    # one prior for every domain, trained on the sources only
-    cap-portable) echo portable ;;
-    cap-portable-dagger) echo portable-dagger ;;
-    *) echo "$1" ;;
-  esac
-}
-
-# The prior stems the arms need.
-stems=()
-for name in "${names[@]}"; do
-  for arm in $arms; do
-    stem=$(prior_stem "$name" "$arm")
-    [[ " ${stems[*]} " == *" $stem "* ]] || stems+=("$stem")
-  done
-done
-# The runs: every (domain, arm, seed).
-jobs_list=()
-declare -A seeds_of
-for name in "${names[@]}"; do
-  n=$seeds
-  if [[ -z "$n" ]]; then
-    if ((quick)); then n=3; elif [[ "${domain_kind[$name]}" == cross ]]; then n=5; else n=2; fi
-  fi
-  seeds_of[$name]=$n
-  for arm in $arms; do
-    for ((seed = 1; seed <= n; seed++)); do
-      jobs_list+=("$name $arm $seed")
-    done
-  done
-done
 out=$(realpath -m "$out")
 final=$out/$mode
 # Priors: trained here (into the partial folder, then DIR/priors), or taken from --priors DIR2
@@ -187,9 +149,6 @@ train_here=1 write_priors=1
 if [[ -n "$priors_from" ]]; then
   [[ -d "$priors_from" ]] || die "--priors: no folder '$priors_from'"
   priors_from=$(cd "$priors_from" && pwd)
-  for stem in "${stems[@]}"; do
-    [[ -f "$priors_from/$stem.bin" ]] || die "--priors: no $priors_from/$stem.bin: train the priors first (drop --priors)"
-  done
   train_here=0
   [[ "$priors_from" != "$out/priors" ]] || write_priors=0
 fi
@@ -201,6 +160,36 @@ if ((write_priors)) && [[ -e "$out/priors" ]] && ((!force)); then
 fi
 
 mdnp_binaries
+# The protocol's decisions (learner/src/experiment.rs): per domain its kind, K, expert source
+# and seeds; per arm its method and flags; the prior stems; the runs, "DOMAIN ARM SEED STEM".
+plan_args=(--domains "${plan_domains[*]}" --arms "$arms" --episodes "$episodes")
+((quick)) && plan_args+=(--quick)
+((solo)) && plan_args+=(--solo)
+((async)) && plan_args+=(--async --actors "$actors")
+[[ -n "$seeds" ]] && plan_args+=(--seeds "$seeds")
+plan_lines=$("$bin/learner" experiment plan "${plan_args[@]}") || exit 1
+declare -A domain_kind domain_k domain_source seeds_of arm_method arm_run arm_train
+stems=() jobs_list=()
+while IFS=$'\t' read -r what a b c d e f; do
+  case "$what" in
+    domain | source)
+      domain_kind[$a]=$c domain_k[$a]=$d domain_source[$a]=$e seeds_of[$a]=$f
+      [[ "$what" == domain ]] || domain_arg[$a]=$b
+      ;;
+    arm)
+      [[ "$c" != - ]] || c=""
+      [[ "$d" != - ]] || d=""
+      arm_method[$a]=$b arm_run[$a]=$c arm_train[$a]=$d
+      ;;
+    stem) stems+=("$a") ;;
+    run) jobs_list+=("$a $b $c $d") ;;
+  esac
+done <<<"$plan_lines"
+if [[ -n "$priors_from" ]]; then
+  for stem in "${stems[@]}"; do
+    [[ -f "$priors_from/$stem.bin" ]] || die "--priors: no $priors_from/$stem.bin: train the priors first (drop --priors)"
+  done
+fi
 mkdir -p "$out"
 partial=$(mktemp -d "$final.partial.XXXXXX")
 results=$partial/results
@@ -208,6 +197,7 @@ pri=$out/priors figs=$out/figures
 if ((write_priors)); then pri=$partial/priors; fi
 if ((train_here)); then figs=$partial/figures; fi
 mkdir -p "$results/runs" "$pri"
+"$bin/learner" experiment plan "${plan_args[@]}" --json >"$results/plan.json"
 export MDNP_RUNS="$results/runs"
 # Fleet names: the tag, an id unique to this invocation (the pid, unique among running
 # processes, and random bits against a dead run's leftovers) and the run's number.
@@ -290,10 +280,9 @@ stage() {
 
 # train_prior NAME STEM [FLAGS]: train $pri/STEM.bin on STEM.csv and plot it.
 train_prior() {
-  local name=$1 stem=$2 k=4
+  local name=$1 stem=$2
   shift 2
-  [[ "${domain_kind[$name]}" == cross ]] && k=2
-  local train=("$bin/prior" train --data "$pri/$stem.csv" --domain "${domain_arg[$name]}" --components "$k"
+  local train=("$bin/prior" train --data "$pri/$stem.csv" --domain "${domain_arg[$name]}" --components "${domain_k[$name]}"
     --out "$pri/$stem.bin" --seed 1 "$@")
   [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
   stage "train-$stem" "${train[@]}"
@@ -310,14 +299,10 @@ train_prior() {
 # The portable priors (docs/portable.md), once for every domain: the built-in layouts' expert
 # data (and DAgger data), as src-pothole and src-cross, the perception MDN on both.
 portable_sources() {
-  local src kind source collect
-  domain_arg[src-pothole]=pothole domain_kind[src-pothole]=pothole
-  domain_arg[src-cross]=cross domain_kind[src-cross]=cross
+  local src kind collect
   for kind in pothole cross; do
     src=src-$kind
-    source=scripted
-    [[ "$kind" == pothole ]] && { if ((quick)); then source=planner; else source=ddpg; fi; }
-    collect=("$bin/prior" collect --domain "$kind" --source "$source" --out "$pri/$src.csv" --seed 1)
+    collect=("$bin/prior" collect --domain "$kind" --source "${domain_source[$src]}" --out "$pri/$src.csv" --seed 1)
     [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
     stage "collect-$src" "${collect[@]}"
     if has_arm cap-portable-dagger; then
@@ -379,11 +364,7 @@ for name in "${names[@]}"; do
     continue
   fi
   arg=${domain_arg[$name]}
-  case "${domain_kind[$name]}" in
-    cross) source=scripted ;;
-    pothole) if ((quick)); then source=planner; else source=ddpg; fi ;;
-  esac
-  collect=("$bin/prior" collect --domain "$arg" --source "$source" --out "$pri/$name.csv" --seed 1)
+  collect=("$bin/prior" collect --domain "$arg" --source "${domain_source[$name]}" --out "$pri/$name.csv" --seed 1)
   [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
   stage "collect-$name" "${collect[@]}"
   train_prior "$name" "$name"
@@ -412,29 +393,29 @@ for name in "${names[@]}"; do
       cp "$pri/$name.csv" "$pri/$name-goal.csv"
       cp "$pri/$name.collect.json" "$pri/$name-goal.collect.json"
     fi
-    train_prior "$name" "$name-goal" --goal-conditioned
+    read -ra flags <<<"${arm_train[cap-goal]}"
+    train_prior "$name" "$name-goal" "${flags[@]}"
   fi
   if has_arm cap-gated; then
     # the method's data and training (so the method's network), with the gate's data
     cp "$pri/$name.csv" "$pri/$name-gated.csv"
     cp "$pri/$name.collect.json" "$pri/$name-gated.collect.json"
-    train_prior "$name" "$name-gated" --gate
+    read -ra flags <<<"${arm_train[cap-gated]}"
+    train_prior "$name" "$name-gated" "${flags[@]}"
   fi
 done
 if ((train_here)); then portable_maps; fi
 
 # Runs: every (domain, arm, seed) as its own fleet, $parallel at once.
-# run_one NAME ARM SEED N: run number N. A fleet's folder is named by the fleet and renamed to
-# the run's name once the fleet is down.
+# run_one NAME ARM SEED STEM N: run number N, with the prior STEM. A fleet's folder is named by
+# the fleet and renamed to the run's name once the fleet is down.
 run_one() {
-  local name=$1 arm=$2 seed=$3 run="$tag-$1-$2-s$3" fleet="$tag-$uid-$4" s=$SECONDS method=cap
-  [[ "$arm" == ddpg || "$arm" == uniform-shield ]] && method=ddpg
+  local name=$1 arm=$2 seed=$3 stem=$4 run="$tag-$1-$2-s$3" fleet="$tag-$uid-$5" s=$SECONDS flags
+  read -ra flags <<<"${arm_run[$arm]}"
   if ((solo)); then
     mkdir -p "$MDNP_RUNS/$run"
-    local cmd=("$bin/learner" --solo --domain "${domain_arg[$name]}" --method "$method" --episodes "$episodes"
-      --seed "$seed" --prior "$pri/$(prior_stem "$name" "$arm").bin" --arm "$arm" --out "$MDNP_RUNS/$run")
-    [[ "$arm" == *-shield ]] && cmd+=(--shield)
-    [[ "$arm" == cap-goal ]] && cmd+=(--prior-goal)
+    local cmd=("$bin/learner" --solo --domain "${domain_arg[$name]}" --method "${arm_method[$arm]}" --episodes "$episodes"
+      --seed "$seed" --prior "$pri/$stem.bin" --arm "$arm" --out "$MDNP_RUNS/$run" "${flags[@]}")
     if "${cmd[@]}" >"$MDNP_RUNS/$run/learner.log" 2>&1; then
       echo "[run] $run finished in $((SECONDS - s))s: $(grep -o '"asymptotic": [^,]*' "$MDNP_RUNS/$run/summary.json")"
       return 0
@@ -442,13 +423,11 @@ run_one() {
     echo "[run] $run FAILED (log in $MDNP_RUNS/$run/learner.log)" >&2
     return 1
   fi
-  local up=("$root/scripts/fleet.sh" up "$fleet" --domain "${domain_arg[$name]}" --method "$method" --actors "$actors"
-    --episodes "$episodes" --seed "$seed")
+  local up=("$root/scripts/fleet.sh" up "$fleet" --domain "${domain_arg[$name]}" --method "${arm_method[$arm]}"
+    --actors "$actors" --episodes "$episodes" --seed "$seed")
   ((async)) || up+=(--lockstep)
   # DDPG runs get the prior too: their learner measures the paired exploration metric with it.
-  up+=(--prior "$pri/$(prior_stem "$name" "$arm").bin" -- --arm "$arm")
-  [[ "$arm" == *-shield ]] && up+=(--shield)
-  [[ "$arm" == cap-goal ]] && up+=(--prior-goal)
+  up+=(--prior "$pri/$stem.bin" -- --arm "$arm" "${flags[@]}")
   # fleet.sh's own lines go to a file, shown when the run fails (not when it was interrupted).
   local err=$MDNP_RUNS/$fleet.err
   if "${up[@]}" >/dev/null 2>"$err" && "$root/scripts/fleet.sh" wait "$fleet" 2>>"$err"; then
@@ -476,9 +455,9 @@ failed=0
 running=0
 j=0
 for job in "${jobs_list[@]}"; do
-  read -r d m s <<<"$job"
+  read -r d m s st <<<"$job"
   j=$((j + 1))
-  run_one "$d" "$m" "$s" "$j" &
+  run_one "$d" "$m" "$s" "$st" "$j" &
   running=$((running + 1))
   if ((running >= parallel)); then
     wait -n || failed=$((failed + 1))
@@ -499,7 +478,7 @@ builtin_runs=() files=()
 runs_of() {
   local job d m s
   for job in "${jobs_list[@]}"; do
-    read -r d m s <<<"$job"
+    read -r d m s _ <<<"$job"
     [[ "$d" == "$1" ]] && echo "$MDNP_RUNS/$tag-$d-$m-s$s"
   done
 }
@@ -528,11 +507,10 @@ for k in "${!stage_s[@]}"; do
   printf '  %-18s %6ss\n' "$k" "${stage_s[$k]}"
 done | sort
 # The stages' wall times for BENCHMARKS.md (scripts/bench.sh --experiment DIR).
-{
-  printf '{"total_s": %s' "$((SECONDS - t0))"
-  for k in "${!stage_s[@]}"; do printf ', "%s_s": %s' "$k" "${stage_s[$k]}"; done
-  printf ', "runs": %s, "parallel": %s, "uptime_after": "%s"}\n' "${#jobs_list[@]}" "$parallel" "$(uptime)"
-} >"$results/stages.json"
+stage_list=()
+for k in "${!stage_s[@]}"; do stage_list+=("$k=${stage_s[$k]}"); done
+"$bin/learner" experiment stages --total "$((SECONDS - t0))" --runs "${#jobs_list[@]}" --parallel "$parallel" \
+  --uptime "$(uptime)" --out "$results/stages.json" -- "${stage_list[@]}"
 
 # Complete: into place (an earlier folder, --force, goes only now).
 replace() {
