@@ -275,27 +275,7 @@ pub fn band_chart_with(
         .max()
         .unwrap_or(0)
         .max(2);
-    let ys: Vec<f64> = drawn
-        .iter()
-        .flat_map(|(m, lo, hi)| lo.iter().chain(hi).chain(m).copied())
-        .filter(|v| v.is_finite())
-        .collect();
-    let (mut y0, mut y1) = ys
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
-            (a.min(v), b.max(v))
-        });
-    if !y0.is_finite() {
-        (y0, y1) = (0.0, 1.0);
-    }
-    if y1 - y0 < 1e-9 {
-        y1 = y0 + 1.0;
-    }
-    let pad = 0.05 * (y1 - y0);
-    let y_lo = match opts.floor {
-        Some(f) => (y0 - pad).max(f),
-        None => y0 - pad,
-    };
+    let (y_lo, y_hi) = y_range(&drawn, opts.floor);
     let title = if opts.smooth > 1 {
         format!("{title}, moving average over {} {x_label}s", opts.smooth)
     } else {
@@ -310,18 +290,9 @@ pub fn band_chart_with(
         .margin_right(36)
         .x_label_area_size(48)
         .y_label_area_size(86)
-        .build_cartesian_2d(1f64..len as f64, y_lo..(y1 + pad))
+        .build_cartesian_2d(1f64..len as f64, y_lo..y_hi)
         .map_err(draw_err)?;
-    // Whole-number ticks: at most 10, on a step of 1, 2 or 5 times a power of ten.
-    let step = {
-        let raw = (len as f64 / 10.0).max(1.0);
-        let p = 10f64.powf(raw.log10().floor());
-        [1.0, 2.0, 5.0, 10.0]
-            .into_iter()
-            .map(|m| m * p)
-            .find(|s| *s >= raw)
-            .unwrap_or(10.0 * p)
-    };
+    let step = tick_step(len);
     let ticks = (len as f64 / step).floor() as usize + 1;
     chart
         .configure_mesh()
@@ -366,6 +337,44 @@ pub fn band_chart_with(
     side_legend(&legend_area, &legend, 60)?;
     root.present().map_err(draw_err)?;
     Ok(())
+}
+
+/// The y axis of a band chart: the finite values of every drawn line and band, 5% padding,
+/// not below `floor`.
+fn y_range(drawn: &[(Vec<f64>, Vec<f64>, Vec<f64>)], floor: Option<f64>) -> (f64, f64) {
+    let ys: Vec<f64> = drawn
+        .iter()
+        .flat_map(|(m, lo, hi)| lo.iter().chain(hi).chain(m).copied())
+        .filter(|v| v.is_finite())
+        .collect();
+    let (mut y0, mut y1) = ys
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    if !y0.is_finite() {
+        (y0, y1) = (0.0, 1.0);
+    }
+    if y1 - y0 < 1e-9 {
+        y1 = y0 + 1.0;
+    }
+    let pad = 0.05 * (y1 - y0);
+    let y_lo = match floor {
+        Some(f) => (y0 - pad).max(f),
+        None => y0 - pad,
+    };
+    (y_lo, y1 + pad)
+}
+
+/// Whole-number x ticks over 1..=len: at most 10, on a step of 1, 2 or 5 times a power of ten.
+fn tick_step(len: usize) -> f64 {
+    let raw = (len as f64 / 10.0).max(1.0);
+    let p = 10f64.powf(raw.log10().floor());
+    [1.0, 2.0, 5.0, 10.0]
+        .into_iter()
+        .map(|m| m * p)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * p)
 }
 
 /// One bar of a [`bar_chart`] panel: a mean and its interval.

@@ -216,6 +216,9 @@ fn served_version(episodes: &Path) -> Result<u64> {
         .map_or(0, |(v, _)| v))
 }
 
+/// values[arm][metric][task-1][seed]
+type Values = Vec<Vec<Vec<Vec<f64>>>>;
+
 fn report(a: &ReportArgs) -> Result<()> {
     let plan_path = a.dir.join("plan.json");
     let plan: Plan = serde_json::from_str(
@@ -226,8 +229,8 @@ fn report(a: &ReportArgs) -> Result<()> {
     let out = a.out.clone().unwrap_or_else(|| a.dir.join("report"));
     std::fs::create_dir_all(&out)?;
     let run_dir = |arm: &str, seed: u32, k: u32| a.dir.join(arm).join(format!("s{seed}-t{k}"));
-    // values[arm][metric][task-1][seed]
-    let mut values = vec![vec![vec![Vec::new(); plan.tasks as usize]; METRICS.len()]; ARMS.len()];
+    let mut values: Values =
+        vec![vec![vec![Vec::new(); plan.tasks as usize]; METRICS.len()]; ARMS.len()];
     for (ai, arm) in ARMS.iter().enumerate() {
         for seed in 0..plan.seeds {
             for k in 1..=plan.tasks {
@@ -272,6 +275,25 @@ fn report(a: &ReportArgs) -> Result<()> {
             }
         }
     }
+    let loops = seed_loops(&plan, &run_dir)?;
+    draw_figures(&out, &plan, &values)?;
+    let json = serde_json::json!({
+        "domain": plan.domain, "tasks": plan.tasks, "seeds": plan.seeds,
+        "cells": cells, "later_tasks": later, "loops": loops,
+    });
+    common::files::write_atomic(
+        &out.join("continual.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
+    )?;
+    let md = markdown(&plan, &cells, &later, &loops);
+    common::files::write_atomic(&out.join("continual.md"), md.as_bytes())?;
+    print!("{md}");
+    Ok(())
+}
+
+/// Each seed's pass through the continual arm's tasks: what each export kept, the prior
+/// version that served it, its fallbacks.
+fn seed_loops(plan: &Plan, run_dir: &dyn Fn(&str, u32, u32) -> PathBuf) -> Result<Vec<SeedLoop>> {
     let mut loops = Vec::new();
     for seed in 0..plan.seeds {
         let mut l = SeedLoop {
@@ -293,7 +315,11 @@ fn report(a: &ReportArgs) -> Result<()> {
         }
         loops.push(l);
     }
-    // Figures: one per metric, the three arms with their 95% CI bands.
+    Ok(loops)
+}
+
+/// One figure per metric in OUT, the three arms with their 95% CI bands.
+fn draw_figures(out: &Path, plan: &Plan, values: &Values) -> Result<()> {
     let colours = [
         RGBColor(200, 60, 40),
         RGBColor(40, 110, 200),
@@ -327,17 +353,6 @@ fn report(a: &ReportArgs) -> Result<()> {
             &series,
         )?;
     }
-    let json = serde_json::json!({
-        "domain": plan.domain, "tasks": plan.tasks, "seeds": plan.seeds,
-        "cells": cells, "later_tasks": later, "loops": loops,
-    });
-    common::files::write_atomic(
-        &out.join("continual.json"),
-        serde_json::to_string_pretty(&json)?.as_bytes(),
-    )?;
-    let md = markdown(&plan, &cells, &later, &loops);
-    common::files::write_atomic(&out.join("continual.md"), md.as_bytes())?;
-    print!("{md}");
     Ok(())
 }
 

@@ -2,6 +2,7 @@
 //! reference); with `--fleet NAME` it is the fleet's learner; `learner bench` times updates.
 
 mod bench;
+mod claim;
 mod continual;
 mod export;
 mod fleet;
@@ -49,26 +50,9 @@ enum Command {
     /// refused with one line while a fleet of that name runs from another folder on this
     /// machine; else prints the new fleet instance (16 hex digits) and records it in
     /// DIR/instance and the machine-wide owner record (common/ipc/src/claim.rs).
-    Claim {
-        /// The fleet name.
-        #[arg(long)]
-        fleet: String,
-        /// The fleet's run folder.
-        #[arg(long)]
-        dir: std::path::PathBuf,
-        /// The claiming process (fleet.sh passes its own; the learner claims again).
-        #[arg(long)]
-        pid: Option<u32>,
-        /// Only check that the name is free: print and write nothing.
-        #[arg(long)]
-        check: bool,
-    },
+    Claim(claim::ClaimArgs),
     /// Remove every shared-memory resource of a fleet (only when none of its processes runs).
-    Purge {
-        /// The fleet whose resources to remove.
-        #[arg(long)]
-        fleet: String,
-    },
+    Purge(claim::PurgeArgs),
     /// Prepare a Zenoh tunnel of this site (MDNP_SITE) to other sites: write its config files
     /// into DIR, wait until the fleet's bridged services exist here, then print the tunnel's
     /// arguments, one per line, or (--run) run and supervise it (`scripts/fleet.sh` does).
@@ -84,26 +68,8 @@ fn main() -> ExitCode {
             Some(Command::Report(args)) => report::run(&args),
             Some(Command::Scaling(args)) => scaling::run(&args),
             Some(Command::Watch(args)) => watch::run(&args),
-            Some(Command::Claim {
-                fleet,
-                dir,
-                pid,
-                check,
-            }) => {
-                if check {
-                    common::ipc::check_fleet_free(&fleet, &dir)?;
-                } else {
-                    let pid = pid.unwrap_or_else(std::process::id);
-                    let id = common::ipc::claim_fleet(&fleet, &dir, pid, true)?;
-                    println!("{}", common::ipc::format_instance(id));
-                }
-                Ok(())
-            }
-            Some(Command::Purge { fleet }) => {
-                let removed = common::ipc::purge_fleet(&fleet)?;
-                tracing::info!("fleet {fleet}: removed {removed} shared-memory files");
-                Ok(())
-            }
+            Some(Command::Claim(args)) => claim::claim(&args),
+            Some(Command::Purge(args)) => claim::purge(&args),
             Some(Command::TunnelConfig(args)) => tunnel::run(&args),
             None => run::run(&cli.run),
         }

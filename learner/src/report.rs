@@ -477,6 +477,12 @@ pub fn run(args: &ReportArgs) -> Result<()> {
     if let [a, b] = args.compare.as_slice() {
         return compare(a, b, out);
     }
+    summarize(args, out)
+}
+
+/// The runs under `--runs` aggregated into OUT: summary.json, summary.md, experts.json (with
+/// `--experts`) and each domain's figures.
+fn summarize(args: &ReportArgs, out: &Path) -> Result<()> {
     let dirs = find_runs(&args.runs)?;
     let runs: Vec<Run> = dirs.iter().map(|d| load_run(d)).collect::<Result<_>>()?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -499,18 +505,58 @@ pub fn run(args: &ReportArgs) -> Result<()> {
     }
     for (domain, arms) in &groups {
         let order = arm_order(arms.keys());
-        let mut dom_json = serde_json::Map::new();
+        let mut stats = DomainStats::of(arms, &order)?;
+        let dom_json = std::mem::take(&mut stats.json);
+        json.insert(domain.clone(), serde_json::Value::Object(dom_json));
+
+        writeln!(md, "## {domain}\n")?;
+        if let (Some(e), Some(dir)) = (&experts, &args.experts) {
+            match e.get(domain.as_str()) {
+                Some(facts) => writeln!(md, "Expert data: {}.\n", expert_line(facts))?,
+                None => writeln!(
+                    md,
+                    "Expert data: not recorded (no {}).\n",
+                    dir.join(format!("{domain}.collect.json")).display()
+                )?,
+            }
+        }
+        write_tables(&mut md, &order, &stats)?;
+        draw_figures(out, domain, arms, &order, &stats, args.smooth as usize)?;
+        writeln!(md, "![return]({domain}_return.png) ![safety]({domain}_safety.png) ![explore safety]({domain}_explore_safety.png) ![first 10 episodes]({domain}_first10.png)\n")?;
+    }
+    let summary_path = out.join("summary.json");
+    common::files::write_atomic(
+        &summary_path,
+        serde_json::to_string_pretty(&serde_json::Value::Object(json))?.as_bytes(),
+    )?;
+    common::files::write_atomic(&out.join("summary.md"), md.as_bytes())?;
+    println!("{}", summary_path.display());
+    Ok(())
+}
+
+/// One domain's statistics over seeds, per arm and against each baseline.
+struct DomainStats<'a> {
+    /// The domain's entry in summary.json.
+    json: serde_json::Map<String, serde_json::Value>,
+    /// arm -> metric -> mean, std and CI over seeds
+    stats: BTreeMap<&'a str, BTreeMap<&'static str, Describe>>,
+    /// (baseline, arm) -> metric -> test
+    tests: BTreeMap<(&'static str, &'a str), BTreeMap<&'static str, Welch>>,
+}
+
+impl<'a> DomainStats<'a> {
+    fn of(arms: &BTreeMap<String, Vec<&Run>>, order: &[&'a str]) -> Result<Self> {
+        let mut json = serde_json::Map::new();
         let mut stats: BTreeMap<&str, BTreeMap<&str, Describe>> = BTreeMap::new();
-        for &arm in &order {
+        for &arm in order {
             let mut m_json = serde_json::Map::new();
             for name in METRICS.into_iter().chain(RUN_FIGURES) {
                 let d = describe(&values(&arms[arm], name));
                 m_json.insert(name.into(), serde_json::to_value(&d)?);
                 stats.entry(arm).or_default().insert(name, d);
             }
-            dom_json.insert(arm.to_string(), serde_json::Value::Object(m_json));
+            json.insert(arm.to_string(), serde_json::Value::Object(m_json));
         }
-        // (baseline, arm) -> metric -> test
         let mut tests: BTreeMap<(&str, &str), BTreeMap<&str, Welch>> = BTreeMap::new();
         for base in BASELINES {
             let Some(base_rs) = arms.get(base) else {
@@ -523,138 +569,132 @@ pub fn run(args: &ReportArgs) -> Result<()> {
                     t_json.insert(name.into(), serde_json::to_value(&w)?);
                     tests.entry((base, arm)).or_default().insert(name, w);
                 }
-                dom_json.insert(
+                json.insert(
                     format!("{arm}_vs_{base}"),
                     serde_json::Value::Object(t_json),
                 );
             }
         }
-        json.insert(domain.clone(), serde_json::Value::Object(dom_json));
+        Ok(DomainStats { json, stats, tests })
+    }
+}
 
-        // The tables: every arm's metrics, then its differences from each baseline.
-        writeln!(md, "## {domain}\n")?;
-        if let (Some(e), Some(dir)) = (&experts, &args.experts) {
-            match e.get(domain.as_str()) {
-                Some(facts) => writeln!(md, "Expert data: {}.\n", expert_line(facts))?,
-                None => writeln!(
-                    md,
-                    "Expert data: not recorded (no {}).\n",
-                    dir.join(format!("{domain}.collect.json")).display()
-                )?,
-            }
+/// summary.md's tables of one domain: every arm's metrics, then its differences from each
+/// baseline.
+fn write_tables(md: &mut String, order: &[&str], s: &DomainStats) -> Result<()> {
+    write!(md, "| metric |")?;
+    for m in order {
+        write!(md, " {m} |")?;
+    }
+    writeln!(md, "\n|---|{}", "---|".repeat(order.len()))?;
+    for name in METRICS.into_iter().chain(RUN_FIGURES) {
+        write!(md, "| {name} |")?;
+        for m in order {
+            let d = &s.stats[m][name];
+            write!(
+                md,
+                " {} ± {} [{}, {}] |",
+                fmt(d.mean),
+                fmt(d.std),
+                fmt(d.ci95[0]),
+                fmt(d.ci95[1])
+            )?;
         }
+        writeln!(md)?;
+    }
+    writeln!(md)?;
+    for base in BASELINES {
+        let compared: Vec<&str> = order
+            .iter()
+            .copied()
+            .filter(|a| s.tests.contains_key(&(base, *a)))
+            .collect();
+        if compared.is_empty() {
+            continue;
+        }
+        writeln!(md, "Minus `{base}` (Welch p):\n")?;
         write!(md, "| metric |")?;
-        for m in &order {
-            write!(md, " {m} |")?;
+        for a in &compared {
+            write!(md, " {a} − {base} (p) |")?;
         }
-        writeln!(md, "\n|---|{}", "---|".repeat(order.len()))?;
-        for name in METRICS.into_iter().chain(RUN_FIGURES) {
+        writeln!(md, "\n|---|{}", "---|".repeat(compared.len()))?;
+        for name in METRICS {
             write!(md, "| {name} |")?;
-            for m in &order {
-                let d = &stats[m][name];
+            for a in &compared {
+                let w = &s.tests[&(base, *a)][name];
                 write!(
                     md,
-                    " {} ± {} [{}, {}] |",
-                    fmt(d.mean),
-                    fmt(d.std),
-                    fmt(d.ci95[0]),
-                    fmt(d.ci95[1])
+                    " {} ({}) |",
+                    fmt(w.diff),
+                    w.p_value.map_or("n/a".into(), |p| format!("{p:.3}"))
                 )?;
             }
             writeln!(md)?;
         }
         writeln!(md)?;
-        for base in BASELINES {
-            let compared: Vec<&str> = order
-                .iter()
-                .copied()
-                .filter(|a| tests.contains_key(&(base, *a)))
-                .collect();
-            if compared.is_empty() {
-                continue;
-            }
-            writeln!(md, "Minus `{base}` (Welch p):\n")?;
-            write!(md, "| metric |")?;
-            for a in &compared {
-                write!(md, " {a} − {base} (p) |")?;
-            }
-            writeln!(md, "\n|---|{}", "---|".repeat(compared.len()))?;
-            for name in METRICS {
-                write!(md, "| {name} |")?;
-                for a in &compared {
-                    let w = &tests[&(base, *a)][name];
-                    write!(
-                        md,
-                        " {} ({}) |",
-                        fmt(w.diff),
-                        w.p_value.map_or("n/a".into(), |p| format!("{p:.3}"))
-                    )?;
-                }
-                writeln!(md)?;
-            }
-            writeln!(md)?;
-        }
-
-        // The figures: one curve per arm.
-        let series = |f: &dyn Fn(&Episode) -> f64| -> Vec<BandSeries> {
-            order
-                .iter()
-                .enumerate()
-                .map(|(i, m)| {
-                    let (colour, label) = arm_style(m, i);
-                    band(&arms[*m], &label, colour, f)
-                })
-                .collect()
-        };
-        let figures: [EpisodeFigure; 3] = [
-            (
-                "return",
-                "return per episode (mean ± std over seeds)",
-                "return",
-                false,
-                &|e| e.ret,
-            ),
-            (
-                "safety",
-                "safety count per episode",
-                "collisions + pothole visits",
-                true,
-                &|e| e.safety as f64,
-            ),
-            (
-                "explore_safety",
-                "safety count of exploratory steps per episode",
-                "safety count of exploratory steps",
-                true,
-                &|e| e.explore_safety as f64,
-            ),
-        ];
-        for (file, title, y_label, count, figure) in figures {
-            band_chart_with(
-                &out.join(format!("{domain}_{file}.png")),
-                &format!("{domain}: {title}"),
-                "episode",
-                y_label,
-                &series(figure),
-                &BandOptions {
-                    floor: count.then_some(0.0),
-                    smooth: args.smooth as usize,
-                },
-            )?;
-        }
-        first10_chart(out, domain, &order, |arm, metric| {
-            Ok(stats[arm][metric].clone())
-        })?;
-        writeln!(md, "![return]({domain}_return.png) ![safety]({domain}_safety.png) ![explore safety]({domain}_explore_safety.png) ![first 10 episodes]({domain}_first10.png)\n")?;
     }
-    let summary_path = out.join("summary.json");
-    common::files::write_atomic(
-        &summary_path,
-        serde_json::to_string_pretty(&serde_json::Value::Object(json))?.as_bytes(),
-    )?;
-    common::files::write_atomic(&out.join("summary.md"), md.as_bytes())?;
-    println!("{}", summary_path.display());
     Ok(())
+}
+
+/// One domain's figures in OUT: a curve per arm of each per-episode quantity, and the
+/// first-10-episode bars.
+fn draw_figures(
+    out: &Path,
+    domain: &str,
+    arms: &BTreeMap<String, Vec<&Run>>,
+    order: &[&str],
+    s: &DomainStats,
+    smooth: usize,
+) -> Result<()> {
+    let series = |f: &dyn Fn(&Episode) -> f64| -> Vec<BandSeries> {
+        order
+            .iter()
+            .enumerate()
+            .map(|(i, m)| {
+                let (colour, label) = arm_style(m, i);
+                band(&arms[*m], &label, colour, f)
+            })
+            .collect()
+    };
+    let figures: [EpisodeFigure; 3] = [
+        (
+            "return",
+            "return per episode (mean ± std over seeds)",
+            "return",
+            false,
+            &|e| e.ret,
+        ),
+        (
+            "safety",
+            "safety count per episode",
+            "collisions + pothole visits",
+            true,
+            &|e| e.safety as f64,
+        ),
+        (
+            "explore_safety",
+            "safety count of exploratory steps per episode",
+            "safety count of exploratory steps",
+            true,
+            &|e| e.explore_safety as f64,
+        ),
+    ];
+    for (file, title, y_label, count, figure) in figures {
+        band_chart_with(
+            &out.join(format!("{domain}_{file}.png")),
+            &format!("{domain}: {title}"),
+            "episode",
+            y_label,
+            &series(figure),
+            &BandOptions {
+                floor: count.then_some(0.0),
+                smooth,
+            },
+        )?;
+    }
+    first10_chart(out, domain, order, |arm, metric| {
+        Ok(s.stats[arm][metric].clone())
+    })
 }
 
 fn fmt(v: f64) -> String {
