@@ -113,9 +113,7 @@ fn serve(
     let mut model = model;
     let node = ipc::open_node(fleet, 0, "prior")?;
     let mut server = PriorServer::new(&node, fleet, model.domain.environment_fingerprint())?;
-    server.set_model_version(model.version);
-    server.set_goal_conditioned(model.goal_conditioned());
-    server.set_state_box(ipc::StateBox::of(&model.domain));
+    describe_model(&mut server, &model);
     let mut swaps = PriorSwapServer::new(&node, fleet)?;
     let mut control = ControlSubscriber::new(&node, fleet)?;
     // No spin inside the waker: the loop below spins on the request port itself.
@@ -129,10 +127,7 @@ fn serve(
         "prior serving"
     );
     let mut served = 0u64;
-    let mut inputs: Vec<f32> = Vec::with_capacity(4 * ipc::MAX_PRIOR_BATCH);
-    let mut seeds: Vec<u64> = Vec::with_capacity(ipc::MAX_PRIOR_BATCH);
-    // Where each held request's actions start in the batch.
-    let mut starts: Vec<usize> = Vec::new();
+    let mut batch = Batch::default();
     let mut loading: Option<Loading> = None;
     // This server's promise to the actors: it polls its request port until then before it
     // sleeps, so a request sent well before needs no wake-up notification.
@@ -146,51 +141,10 @@ fn serve(
         }
         // Between two batches: finish a swap whose file is loaded, or start the next one.
         if let Some(l) = loading.take() {
-            match l.result.try_recv() {
-                Ok(Ok(new)) => {
-                    tracing::info!(
-                        "swapped the model: version {} -> {} ({}), after {served} samples",
-                        model.version,
-                        new.version,
-                        l.request.path
-                    );
-                    model = new;
-                    server.set_model_version(model.version);
-                    server.set_goal_conditioned(model.goal_conditioned());
-                    server.set_state_box(ipc::StateBox::of(&model.domain));
-                    l.request.reply(&SwapOutcome::Accepted {
-                        version: model.version,
-                    })?;
-                }
-                Ok(Err(e)) => {
-                    let reason = format!("{e:#}");
-                    tracing::warn!(
-                        "swap refused, version {} keeps serving: {reason}",
-                        model.version
-                    );
-                    l.request.reply(&SwapOutcome::Refused {
-                        reason,
-                        serving_version: model.version,
-                    })?;
-                }
-                Err(mpsc::TryRecvError::Empty) => loading = Some(l),
-                Err(mpsc::TryRecvError::Disconnected) => bail!("the model loader thread died"),
-            }
+            loading = finish_swap(l, &mut model, &mut server, served)?;
         }
         if loading.is_none() {
-            if let Some(request) = swaps.next(model.version)? {
-                let (tx, rx) = mpsc::channel();
-                let path = std::path::PathBuf::from(&request.path);
-                // (the domain and the kind, not a copy of the whole model)
-                let (serving, conditioned) = (model.domain.clone(), model.goal_conditioned());
-                std::thread::spawn(move || {
-                    let _ = tx.send(load_replacement(&path, &serving, conditioned));
-                });
-                loading = Some(Loading {
-                    request,
-                    result: rx,
-                });
-            }
+            loading = start_swap(&mut swaps, &model)?;
         }
         // read before the drain, so that the drain before a sleep comes after the promise
         let polling = ipc::monotonic_ns() < polls_until_ns;
@@ -207,20 +161,7 @@ fn serve(
             }
         }
         if held > 0 {
-            // One batched pass over every state of every held request.
-            inputs.clear();
-            seeds.clear();
-            starts.clear();
-            for r in server.requests() {
-                starts.push(seeds.len());
-                let n = r.count as usize;
-                let goal = (r.has_goal != 0).then_some(r.goal);
-                for s in &r.states[..n] {
-                    model.input_into(*s, goal, &mut inputs);
-                }
-                seeds.extend_from_slice(&r.seeds[..n]);
-            }
-            let actions = model.sample_inputs(&inputs, &seeds);
+            let actions = batch.sample(&server, &model);
             // on a contended core, promise no polling: the actors notify, the wake-up preempts
             let spin = if backoff.may_spin() { ipc::DEFAULT_SPIN } else { Duration::ZERO };
             polls_until_ns = ipc::monotonic_ns() + spin.as_nanos() as u64;
@@ -228,12 +169,12 @@ fn serve(
             // whose client has gone (a timed-out request), and a running offset then gave the
             // next request the gone one's actions (python/tests/test_client.py, a stopped prior).
             server.respond_all(&node, polls_until_ns, |i, _, out| {
-                for (slot, a) in out.iter_mut().zip(&actions[starts[i]..]) {
+                for (slot, a) in out.iter_mut().zip(&actions[batch.starts[i]..]) {
                     // exact: a clipped f32 sample (see PriorResponse::actions)
                     *slot = [a[0] as f32, a[1] as f32];
                 }
             })?;
-            served += seeds.len() as u64;
+            served += batch.seeds.len() as u64;
             continue;
         }
         // (read even when kept serving, so no old stop piles up)
@@ -264,4 +205,105 @@ fn serve(
             Wake::Timeout => {}
         }
     }
+}
+
+/// Between two batches: a loaded replacement becomes the model (or is refused, the model
+/// serving on); a swap still loading is handed back.
+fn finish_swap(
+    l: Loading,
+    model: &mut PriorModel,
+    server: &mut PriorServer,
+    served: u64,
+) -> Result<Option<Loading>> {
+    match l.result.try_recv() {
+        Ok(Ok(new)) => {
+            tracing::info!(
+                "swapped the model: version {} -> {} ({}), after {served} samples",
+                model.version,
+                new.version,
+                l.request.path
+            );
+            *model = new;
+            describe_model(server, model);
+            l.request.reply(&SwapOutcome::Accepted {
+                version: model.version,
+            })?;
+        }
+        Ok(Err(e)) => {
+            let reason = format!("{e:#}");
+            tracing::warn!(
+                "swap refused, version {} keeps serving: {reason}",
+                model.version
+            );
+            l.request.reply(&SwapOutcome::Refused {
+                reason,
+                serving_version: model.version,
+            })?;
+        }
+        Err(mpsc::TryRecvError::Empty) => return Ok(Some(l)),
+        Err(mpsc::TryRecvError::Disconnected) => bail!("the model loader thread died"),
+    }
+    Ok(None)
+}
+
+/// The next swap request, if any, its file loading on a thread of its own.
+fn start_swap(swaps: &mut PriorSwapServer, model: &PriorModel) -> Result<Option<Loading>> {
+    let Some(request) = swaps.next(model.version)? else {
+        return Ok(None);
+    };
+    let (tx, rx) = mpsc::channel();
+    let path = std::path::PathBuf::from(&request.path);
+    // (the domain and the kind, not a copy of the whole model)
+    let (serving, conditioned) = (model.domain.clone(), model.goal_conditioned());
+    std::thread::spawn(move || {
+        let _ = tx.send(load_replacement(&path, &serving, conditioned));
+    });
+    Ok(Some(Loading {
+        request,
+        result: rx,
+    }))
+}
+
+/// The states of every held request as one batch (buffers kept across rounds).
+struct Batch {
+    inputs: Vec<f32>,
+    seeds: Vec<u64>,
+    /// Where each held request's actions start in the batch.
+    starts: Vec<usize>,
+}
+
+impl Default for Batch {
+    fn default() -> Self {
+        Batch {
+            inputs: Vec::with_capacity(4 * ipc::MAX_PRIOR_BATCH),
+            seeds: Vec::with_capacity(ipc::MAX_PRIOR_BATCH),
+            starts: Vec::new(),
+        }
+    }
+}
+
+impl Batch {
+    /// One batched pass over every state of every held request.
+    fn sample(&mut self, server: &PriorServer, model: &PriorModel) -> Vec<[f64; 2]> {
+        self.inputs.clear();
+        self.seeds.clear();
+        self.starts.clear();
+        for r in server.requests() {
+            self.starts.push(self.seeds.len());
+            let n = r.count as usize;
+            let goal = (r.has_goal != 0).then_some(r.goal);
+            for s in &r.states[..n] {
+                model.input_into(*s, goal, &mut self.inputs);
+            }
+            self.seeds.extend_from_slice(&r.seeds[..n]);
+        }
+        model.sample_inputs(&self.inputs, &self.seeds)
+    }
+}
+
+/// The server's record of the model it serves: version, kind and state box.
+fn describe_model(server: &mut PriorServer, model: &PriorModel) {
+    server.set_model_version(model.version);
+    server.set_goal_conditioned(model.goal_conditioned());
+    server.set_state_box(ipc::StateBox::of(&model.domain));
 }

@@ -93,13 +93,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         margin,
         resolution,
         max_tasks,
-        tasks,
-        seeds,
-        jobs,
-        episodes,
-        prior,
-        base,
-        dagger_tasks,
+        ..
     } = args.clone();
     let source = source.unwrap_or(match domain.kind {
         Kind::Cross => Source::Scripted,
@@ -136,32 +130,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
                 );
             data
         }
-        Source::Ddpg => {
-            if tasks == 0 || seeds == 0 || episodes == 0 || jobs == Some(0) {
-                bail!("--tasks, --seeds, --episodes and --jobs must be at least 1");
-            }
-            let jobs = jobs.unwrap_or_else(|| {
-                std::thread::available_parallelism()
-                    .map(|n| n.get())
-                    .unwrap_or(1)
-            });
-            let bar = progress_bar((tasks * seeds) as u64, "ddpg agents");
-            let (data, stats) =
-                collect::ddpg_pothole(&domain, tasks, seeds, episodes, jobs, seed, &bar)?;
-            println!(
-                    "ddpg: {} of {} agents ({} tasks x {} seeds, {} episodes each) were experts (greedy trajectory reaches the goal with safety 0)",
-                    stats.experts, stats.agents, tasks, seeds, episodes
-                );
-            let minutes = t0.elapsed().as_secs_f64() / 60.0;
-            facts["agents"] = stats.agents.into();
-            facts["experts"] = stats.experts.into();
-            facts["tasks"] = tasks.into();
-            facts["seeds"] = seeds.into();
-            facts["episodes"] = episodes.into();
-            facts["jobs"] = jobs.into();
-            facts["agents_per_minute"] = (stats.agents as f64 / minutes).into();
-            data
-        }
+        Source::Ddpg => ddpg(args, &domain, t0, &mut facts)?,
         Source::Cover => {
             let target = pairs.unwrap_or(match domain.kind {
                 Kind::Cross => 20_000,
@@ -174,36 +143,7 @@ pub fn run(args: &CollectArgs) -> Result<()> {
                 );
             data
         }
-        Source::Dagger => {
-            let (Some(prior), Some(base)) = (prior, base) else {
-                bail!("--source dagger needs --prior prior.bin (the CAP runs' prior) and --base expert.csv (the data to aggregate with)");
-            };
-            let model = common::prior_model::PriorModel::load_for(&prior, &domain, false)
-                .with_context(|| format!("loading the prior {}", prior.display()))?;
-            let base_data = ExpertData::read_csv(&base)?;
-            crate::train::check_states(&base_data, &domain, &base)?;
-            let n_base = base_data.len();
-            let target = pairs.unwrap_or(10_000);
-            anyhow::ensure!(
-                dagger_tasks > 0 && episodes > 0,
-                "--dagger-tasks and --episodes must be at least 1"
-            );
-            let (data, stats) = collect::dagger(
-                &domain,
-                base_data,
-                &model,
-                dagger_tasks,
-                episodes,
-                target,
-                cfg,
-                seed,
-            )?;
-            println!(
-                    "dagger: {} runs ({} source tasks x ddpg, cap; first {} episodes), {} states visited, {} relabelled, {} refused (no safe plan); {} base pairs",
-                    stats.runs, dagger_tasks, episodes, stats.visited, stats.relabelled, stats.refused, n_base
-                );
-            data
-        }
+        Source::Dagger => dagger(args, &domain, cfg)?,
     };
     if data.is_empty() {
         bail!("no expert pairs were collected");
@@ -224,4 +164,85 @@ pub fn run(args: &CollectArgs) -> Result<()> {
         .with_context(|| format!("writing {}", facts_path.display()))?;
     println!("{facts}");
     Ok(())
+}
+
+/// `--source ddpg`: DDPG experts trained per random task; their counts and rate go into
+/// `facts`.
+fn ddpg(
+    args: &CollectArgs,
+    domain: &Domain,
+    t0: Instant,
+    facts: &mut serde_json::Value,
+) -> Result<ExpertData> {
+    let CollectArgs {
+        tasks,
+        seeds,
+        episodes,
+        jobs,
+        seed,
+        ..
+    } = *args;
+    if tasks == 0 || seeds == 0 || episodes == 0 || jobs == Some(0) {
+        bail!("--tasks, --seeds, --episodes and --jobs must be at least 1");
+    }
+    let jobs = jobs.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    });
+    let bar = progress_bar((tasks * seeds) as u64, "ddpg agents");
+    let (data, stats) = collect::ddpg_pothole(domain, tasks, seeds, episodes, jobs, seed, &bar)?;
+    println!(
+            "ddpg: {} of {} agents ({} tasks x {} seeds, {} episodes each) were experts (greedy trajectory reaches the goal with safety 0)",
+            stats.experts, stats.agents, tasks, seeds, episodes
+        );
+    let minutes = t0.elapsed().as_secs_f64() / 60.0;
+    facts["agents"] = stats.agents.into();
+    facts["experts"] = stats.experts.into();
+    facts["tasks"] = tasks.into();
+    facts["seeds"] = seeds.into();
+    facts["episodes"] = episodes.into();
+    facts["jobs"] = jobs.into();
+    facts["agents_per_minute"] = (stats.agents as f64 / minutes).into();
+    Ok(data)
+}
+
+/// `--source dagger`: the states of DDPG and CAP runs relabelled by the cover expert,
+/// appended to `--base`.
+fn dagger(args: &CollectArgs, domain: &Domain, cfg: planner::PlannerConfig) -> Result<ExpertData> {
+    let CollectArgs {
+        pairs,
+        episodes,
+        dagger_tasks,
+        seed,
+        ..
+    } = *args;
+    let (Some(prior), Some(base)) = (&args.prior, &args.base) else {
+        bail!("--source dagger needs --prior prior.bin (the CAP runs' prior) and --base expert.csv (the data to aggregate with)");
+    };
+    let model = common::prior_model::PriorModel::load_for(prior, domain, false)
+        .with_context(|| format!("loading the prior {}", prior.display()))?;
+    let base_data = ExpertData::read_csv(base)?;
+    crate::train::check_states(&base_data, domain, base)?;
+    let n_base = base_data.len();
+    let target = pairs.unwrap_or(10_000);
+    anyhow::ensure!(
+        dagger_tasks > 0 && episodes > 0,
+        "--dagger-tasks and --episodes must be at least 1"
+    );
+    let (data, stats) = collect::dagger(
+        domain,
+        base_data,
+        &model,
+        dagger_tasks,
+        episodes,
+        target,
+        cfg,
+        seed,
+    )?;
+    println!(
+            "dagger: {} runs ({} source tasks x ddpg, cap; first {} episodes), {} states visited, {} relabelled, {} refused (no safe plan); {} base pairs",
+            stats.runs, dagger_tasks, episodes, stats.visited, stats.relabelled, stats.refused, n_base
+        );
+    Ok(data)
 }
