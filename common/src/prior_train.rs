@@ -845,6 +845,28 @@ fn restarts_log(cands: &[Candidate], score: &dyn Fn(&Candidate) -> f64) -> Strin
 mod tests {
     use super::*;
 
+    /// The error of a training that must be refused.
+    fn refused(
+        d: &ExpertData,
+        sources: Vec<DataSource>,
+        domains: &[Domain],
+        opts: &TrainOptions,
+        data_name: &str,
+    ) -> String {
+        train_prior_on(
+            d,
+            sources,
+            domains,
+            opts,
+            None,
+            data_name,
+            &mut |_, _, _, _, _| {},
+        )
+        .err()
+        .unwrap()
+        .to_string()
+    }
+
     fn data(tasks: &[u32]) -> ExpertData {
         let mut d = ExpertData::default();
         for (i, &t) in tasks.iter().enumerate() {
@@ -1001,7 +1023,7 @@ mod tests {
             want[..]
         );
         // A position prior knows one layout: several are refused, naming the fix.
-        let e = train_prior_on(
+        let e = refused(
             &d,
             sources,
             &domains,
@@ -1009,13 +1031,8 @@ mod tests {
                 perception: false,
                 ..opts
             },
-            None,
             "d",
-            &mut |_, _, _, _, _| {},
-        )
-        .err()
-        .unwrap()
-        .to_string();
+        );
         assert!(e.contains("--perception"), "{e}");
     }
 
@@ -1071,31 +1088,15 @@ mod tests {
         drop(train);
         assert!(calls >= 3 * 4, "{calls} progress calls");
         // Bad options and data of another domain are refused naming what is wrong.
-        let e = train_prior(
+        let e = refused(
             &d,
             vec![],
-            &domain,
+            std::slice::from_ref(&domain),
             &TrainOptions::DEFAULT,
-            None,
             "d",
-            &mut |_, _, _, _, _| {},
-        )
-        .err()
-        .unwrap()
-        .to_string();
+        );
         assert!(e.contains("--components"), "{e}");
-        let e = train_prior(
-            &d,
-            vec![],
-            &Domain::pothole(),
-            &opts,
-            None,
-            "arrays",
-            &mut |_, _, _, _, _| {},
-        )
-        .err()
-        .unwrap()
-        .to_string();
+        let e = refused(&d, vec![], &[Domain::pothole()], &opts, "arrays");
         assert!(e.contains("arrays: pair") && e.contains("pothole"), "{e}");
     }
 }
