@@ -101,51 +101,52 @@ fn planner_flags_that_cannot_plan_are_refused_before_planning() {
             &format!("collect --domain pothole --out {out} {flags}"),
         )
     };
-    for (flags, needles) in [
+    let cases: &[(&str, &[&str])] = &[
         // Was a panic in the escape point's clamp.
         (
             "--source cover --margin 1000 --pairs 10",
-            &["--margin 1000", "less than 25"][..],
+            &["--margin 1000", "less than 25"],
         ),
         // Were accepted by cover (only the planner source checked them).
         (
             "--source cover --resolution 0 --pairs 10",
-            &["--resolution 0", "positive"][..],
+            &["--resolution 0", "positive"],
         ),
         (
             "--source cover --resolution nan --pairs 10",
-            &["--resolution NaN"][..],
+            &["--resolution NaN"],
         ),
         (
             "--source cover --margin -5 --pairs 10",
-            &["--margin -5", "non-negative"][..],
+            &["--margin -5", "non-negative"],
         ),
         // Was an allocation abort (a grid of 5e7 x 5e7 nodes).
         (
             "--resolution 1e-6 --pairs 10",
-            &["--resolution", "at least 0.0125"][..],
+            &["--resolution", "at least 0.0125"],
         ),
         // Was an endless loop: no clear node, every task refused.
         (
             "--margin 20 --pairs 10",
-            &["--margin 20", "no point", "lower --margin"][..],
+            &["--margin 20", "no point", "lower --margin"],
         ),
         // Some clear nodes, but no task can be planned: was an endless loop too.
         (
             "--margin 8 --pairs 10",
-            &["refused each of the first 1000", "lower --margin"][..],
+            &["refused each of the first 1000", "lower --margin"],
         ),
         // Zero counts: were "no expert pairs were collected" or silently 1.
-        ("--pairs 0", &["--pairs must be at least 1"][..]),
+        ("--pairs 0", &["--pairs must be at least 1"]),
         (
             "--max-tasks 0 --pairs 10",
-            &["--max-tasks must be at least 1"][..],
+            &["--max-tasks must be at least 1"],
         ),
         (
             "--source ddpg --tasks 1 --seeds 1 --episodes 2 --jobs 0 --pairs 10",
-            &["--jobs"][..],
+            &["--jobs"],
         ),
-    ] {
+    ];
+    for &(flags, needles) in cases {
         one_error(&collect(flags), needles);
     }
     assert!(!dir.join("x.csv").exists());
@@ -175,51 +176,52 @@ fn zero_counts_and_states_outside_the_domain_are_refused_by_sample_evaluate_and_
     let states = dir.join("far.csv");
     std::fs::write(&states, "sx,sy\n10,28\n1000,1000\n").unwrap();
     let far = s(&states).to_string();
-    for (args, needles) in [
+    let cases: &[(String, &[&str])] = &[
         // Were exit 0 with nothing but a header (sample), empty rollouts (evaluate), an empty
         // figure (plot) or --grid 0 silently taken as 1.
         (
             format!("sample --model {model} --state 10,28 --n 0"),
-            &["--n"][..],
+            &["--n"],
         ),
         (
             format!("evaluate --model {model} --episodes 0"),
-            &["--episodes"][..],
+            &["--episodes"],
         ),
         (
             format!("evaluate --model {model} --episodes 1 --n 0"),
-            &["--n"][..],
+            &["--n"],
         ),
         (
             format!("plot --model {model} --what samples --n 0 --out {png}"),
-            &["--n"][..],
+            &["--n"],
         ),
         (
             format!("plot --model {model} --what samples --grid 0 --out {png}"),
-            &["--grid"][..],
+            &["--grid"],
         ),
         // Were answered from outside the free region (the network extrapolating).
         (
             format!("sample --model {model} --state 1000,1000"),
-            &["--state", "(1000, 1000)", "outside the cross domain"][..],
+            &["--state", "(1000, 1000)", "outside the cross domain"],
         ),
         (
             format!("sample --model {model} --states {far}"),
-            &["far.csv", "(1000, 1000)"][..],
+            &["far.csv", "(1000, 1000)"],
         ),
         (
             format!("sample --model {model} --state 10,10"),
-            &["(10, 10)", "free region"][..],
+            &["(10, 10)", "free region"],
         ),
         (
             format!("evaluate --model {model} --episodes 1 --n 10 --state 1000,1000"),
-            &["--state", "(1000, 1000)"][..],
+            &["--state", "(1000, 1000)"],
         ),
         (
             format!("plot --model {model} --what density --state 1000,1000 --out {png}"),
-            &["--state", "(1000, 1000)"][..],
+            &["--state", "(1000, 1000)"],
         ),
-    ] {
+    ];
+    for (args, needles) in cases {
         refused("prior", &args, needles);
     }
     assert!(!dir.join("x.png").exists());
@@ -348,18 +350,19 @@ fn watch_refuses_a_file_for_runs_and_bench_report_an_empty_records_file() {
     let dir = WorkDir::new("badwatch");
     let file = dir.join("records.tsv");
     std::fs::write(&file, "").unwrap();
-    for (line, needles) in [
+    let cases: &[(String, &[&str])] = &[
         // Was an endless wait: a file is never a folder of runs.
         (
             format!("watch --runs {} --total 1 --episodes 2", s(&file)),
-            &["--runs", "records.tsv", "not a folder"][..],
+            &["--runs", "records.tsv", "not a folder"],
         ),
         // Was exit 0 with a BENCHMARKS.md of empty tables.
         (
             format!("bench --report {}", s(&file)),
-            &["records.tsv", "no benchmark records"][..],
+            &["records.tsv", "no benchmark records"],
         ),
-    ] {
+    ];
+    for (line, needles) in cases {
         refused("learner", &line, needles);
     }
 }
@@ -371,17 +374,12 @@ fn actor_flags_it_cannot_use_are_refused_before_it_waits_for_a_learner() {
     std::fs::create_dir_all(&folder).unwrap();
     // Were taken (an outbox of 0 as 1) or found only once a learner's first policy came; with
     // no learner at all the actor waited for --learner-timeout-s first.
-    for (flags, needles) in [
-        ("--outbox 0".to_string(), &["--outbox"][..]),
-        (
-            "--prior-timeout-ms 0".to_string(),
-            &["--prior-timeout-ms"][..],
-        ),
-        (
-            format!("--record {}", s(&folder)),
-            &["traj is a folder"][..],
-        ),
-    ] {
+    let cases: &[(String, &[&str])] = &[
+        ("--outbox 0".to_string(), &["--outbox"]),
+        ("--prior-timeout-ms 0".to_string(), &["--prior-timeout-ms"]),
+        (format!("--record {}", s(&folder)), &["traj is a folder"]),
+    ];
+    for (flags, needles) in cases {
         let line = format!("--fleet badactor{} --id 0 {flags}", std::process::id());
         refused("actor", &line, needles);
     }
@@ -391,72 +389,69 @@ fn actor_flags_it_cannot_use_are_refused_before_it_waits_for_a_learner() {
 fn conflicting_flags_are_refused_with_one_line_each() {
     let dir = WorkDir::new("conflicts");
     let out = s(&dir.join("run")).to_string();
-    for (program, args, needles) in [
+    let cases: &[(&str, &str, &[&str])] = &[
         // Was a solo run in silence.
         (
             "learner",
             "--solo --fleet x",
-            &["'--solo'", "'--fleet <FLEET>'"][..],
+            &["'--solo'", "'--fleet <FLEET>'"],
         ),
         // Fleet-only flags without a fleet (or with --solo) were ignored.
-        ("learner", "--lockstep", &["--fleet <FLEET>"][..]),
-        ("learner", "--resume", &["--fleet <FLEET>"][..]),
+        ("learner", "--lockstep", &["--fleet <FLEET>"]),
+        ("learner", "--resume", &["--fleet <FLEET>"]),
         (
             "learner",
             "--solo --lockstep",
-            &["'--solo'", "'--lockstep'"][..],
+            &["'--solo'", "'--lockstep'"],
         ),
-        (
-            "learner",
-            "--solo --resume",
-            &["'--solo'", "'--resume'"][..],
-        ),
+        ("learner", "--solo --resume", &["'--solo'", "'--resume'"]),
         (
             "learner",
             "--solo --checkpoint-every 5",
-            &["'--solo'", "--checkpoint-every"][..],
+            &["'--solo'", "--checkpoint-every"],
         ),
         (
             "learner",
             "--solo --publish-every 5",
-            &["'--solo'", "--publish-every"][..],
+            &["'--solo'", "--publish-every"],
         ),
         (
             "learner",
             "--solo --rate-tolerance 5",
-            &["'--solo'", "--rate-tolerance"][..],
+            &["'--solo'", "--rate-tolerance"],
         ),
         (
             "learner",
             "--solo --ready-file r",
-            &["'--solo'", "--ready-file"][..],
+            &["'--solo'", "--ready-file"],
         ),
         (
             "learner",
             "--fleet x --lockstep --resume",
-            &["'--lockstep'", "'--resume'"][..],
+            &["'--lockstep'", "'--resume'"],
         ),
         (
             "learner",
             "--fleet x --lockstep --checkpoint-every 5",
-            &["'--lockstep'", "--checkpoint-every"][..],
+            &["'--lockstep'", "--checkpoint-every"],
         ),
         // A fleet learner records nothing itself (its actors do, `actor --record`).
         (
             "learner",
             "--fleet x --record r.csv",
-            &["'--record <RECORD>'", "'--fleet <FLEET>'"][..],
+            &["'--record <RECORD>'", "'--fleet <FLEET>'"],
         ),
         // Flags about a prior without one.
-        ("learner", "--solo --prior-goal", &["--prior <PRIOR>"][..]),
+        ("learner", "--solo --prior-goal", &["--prior <PRIOR>"]),
         (
             "learner",
             "--solo --allow-domain-mismatch",
-            &["--prior <PRIOR>"][..],
+            &["--prior <PRIOR>"],
         ),
         // Neither mode.
-        ("learner", "--episodes 1", &["--solo", "--fleet NAME"][..]),
-    ] {
+        ("learner", "--episodes 1", &["--solo", "--fleet NAME"]),
+    ];
+    for &(program, args, needles) in cases {
         refused(program, &format!("{args} --out {out}"), needles);
     }
     assert!(
@@ -492,30 +487,31 @@ fn every_binary_has_a_version_and_logs_without_colour_into_a_file() {
 #[test]
 fn domain_files_give_the_line_and_column_and_refuse_endpoints_in_hazards() {
     let dir = WorkDir::new("baddomainfile");
-    for (name, text, needles) in [
+    let cases: &[(&str, &str, &[&str])] = &[
         // Was "invalid array (see --help)": no file, line or column.
         (
             "syntax.toml",
             "base = \"pothole\"\npotholes = [[1.0, 2.0, 3.0]\n",
-            &["syntax.toml:3:1:", "invalid array"][..],
+            &["syntax.toml:3:1:", "invalid array"],
         ),
         (
             "value.toml",
             "base = \"cross\"\nmax_steps = -3\n",
-            &["value.toml:2:13:", "max_steps"][..],
+            &["value.toml:2:13:", "max_steps"],
         ),
         // Were accepted.
         (
             "start.toml",
             "base = \"pothole\"\nstart = [25.0, 26.0]\n",
-            &["key `start`", "(25, 26)", "inside pothole 4"][..],
+            &["key `start`", "(25, 26)", "inside pothole 4"],
         ),
         (
             "goal.toml",
             "base = \"cross\"\ngoal = [50.0, 50.0]\n",
-            &["key `goal`", "(50, 50)", "inside a wall"][..],
+            &["key `goal`", "(50, 50)", "inside a wall"],
         ),
-    ] {
+    ];
+    for &(name, text, needles) in cases {
         let path = dir.join(name);
         std::fs::write(&path, text).unwrap();
         let run = s(&dir.join("run")).to_string();

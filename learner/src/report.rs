@@ -452,12 +452,22 @@ fn compare(a_dir: &Path, b_dir: &Path, out: &Path) -> Result<()> {
             b_dir.display()
         );
     }
-    let path = out.join("compare.json");
+    write_json_and_md(out, "compare", json, &md)
+}
+
+/// OUT/STEM.json (pretty) and OUT/STEM.md; prints the JSON file's path.
+fn write_json_and_md(
+    out: &Path,
+    stem: &str,
+    json: serde_json::Map<String, serde_json::Value>,
+    md: &str,
+) -> Result<()> {
+    let path = out.join(format!("{stem}.json"));
     common::files::write_atomic(
         &path,
         serde_json::to_string_pretty(&serde_json::Value::Object(json))?.as_bytes(),
     )?;
-    common::files::write_atomic(&out.join("compare.md"), md.as_bytes())?;
+    common::files::write_atomic(&out.join(format!("{stem}.md")), md.as_bytes())?;
     println!("{}", path.display());
     Ok(())
 }
@@ -524,14 +534,7 @@ fn summarize(args: &ReportArgs, out: &Path) -> Result<()> {
         draw_figures(out, domain, arms, &order, &stats, args.smooth as usize)?;
         writeln!(md, "![return]({domain}_return.png) ![safety]({domain}_safety.png) ![explore safety]({domain}_explore_safety.png) ![first 10 episodes]({domain}_first10.png)\n")?;
     }
-    let summary_path = out.join("summary.json");
-    common::files::write_atomic(
-        &summary_path,
-        serde_json::to_string_pretty(&serde_json::Value::Object(json))?.as_bytes(),
-    )?;
-    common::files::write_atomic(&out.join("summary.md"), md.as_bytes())?;
-    println!("{}", summary_path.display());
-    Ok(())
+    write_json_and_md(out, "summary", json, &md)
 }
 
 /// One domain's statistics over seeds, per arm and against each baseline.
