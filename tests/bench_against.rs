@@ -15,11 +15,24 @@ use support::{bin, fails, ok, repo, s, WorkDir};
 /// builds, or (None) as a user runs it, the candidate this tree's release build and the
 /// baseline HEAD's, built in the worktree (release builds both: a debug-profile candidate
 /// against a release baseline is not an A/A run).
-fn bench_against(dir: &WorkDir, given: Option<&Path>, extra: &[&str], slowdown: Option<&str>) -> Output {
+fn bench_against(
+    dir: &WorkDir,
+    given: Option<&Path>,
+    extra: &[&str],
+    slowdown: Option<&str>,
+) -> Output {
     let mut cmd = Command::new(repo().join("scripts/bench.sh"));
-    cmd.args(["--against", "HEAD", "--quick", "--kinds", "learner", "--rounds", "3"])
-        .args(extra)
-        .env("TMPDIR", dir.path());
+    cmd.args([
+        "--against",
+        "HEAD",
+        "--quick",
+        "--kinds",
+        "learner",
+        "--rounds",
+        "3",
+    ])
+    .args(extra)
+    .env("TMPDIR", dir.path());
     match given {
         Some(b) => cmd.env("MDNP_BIN", b).args(["--against-bin", s(b)]),
         None => cmd.env_remove("MDNP_BIN"),
@@ -61,7 +74,10 @@ fn check(given: Option<&Path>) {
         .collect();
     assert!(!worse.is_empty(), "{v:?}");
     for f in worse {
-        assert!(err.contains(&format!("learner {f}")), "{f} not named:\n{err}");
+        assert!(
+            err.contains(&format!("learner {f}")),
+            "{f} not named:\n{err}"
+        );
     }
 }
 

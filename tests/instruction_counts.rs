@@ -45,10 +45,22 @@ fn count(dir: &WorkDir, path: &str) -> u64 {
     let text = std::fs::read_to_string(&out_file).unwrap();
     let total = text
         .lines()
-        .find_map(|l| l.strip_prefix("summary: ").or_else(|| l.strip_prefix("totals: ")))
+        .find_map(|l| {
+            l.strip_prefix("summary: ")
+                .or_else(|| l.strip_prefix("totals: "))
+        })
         .unwrap_or_else(|| panic!("{}: no summary line", out_file.display()));
-    let n: u64 = total.trim().split_whitespace().next().unwrap().parse().unwrap();
-    assert!(n > 0, "{path}: nothing counted: the toggle did not match `counted`");
+    let n: u64 = total
+        .trim()
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(
+        n > 0,
+        "{path}: nothing counted: the toggle did not match `counted`"
+    );
     n
 }
 

@@ -9,8 +9,8 @@
 //! tunnel) -> this crate -> the binaries.
 
 pub use mdnp_core::{
-    checkpoint, ddpg, domain, explore, files, final_policy, gate, limiter, perception,
-    prior_model, record, replay, safety, step_cost, train,
+    checkpoint, ddpg, domain, explore, files, final_policy, gate, limiter, perception, prior_model,
+    record, replay, safety, step_cost, train,
 };
 pub use mdnp_ipc as ipc;
 pub use mdnp_ipc::tunnel;

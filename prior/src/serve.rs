@@ -163,7 +163,11 @@ fn serve(
         if held > 0 {
             let actions = batch.sample(&server, &model);
             // on a contended core, promise no polling: the actors notify, the wake-up preempts
-            let spin = if backoff.may_spin() { ipc::DEFAULT_SPIN } else { Duration::ZERO };
+            let spin = if backoff.may_spin() {
+                ipc::DEFAULT_SPIN
+            } else {
+                Duration::ZERO
+            };
             polls_until_ns = ipc::monotonic_ns() + spin.as_nanos() as u64;
             // By the request's index, not a running offset: respond_all skips the requests
             // whose client has gone (a timed-out request), and a running offset then gave the

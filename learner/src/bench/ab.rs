@@ -76,7 +76,10 @@ impl AbRow {
 }
 
 /// The guarded figures of `records`, per (kind, figure), in round order.
-fn rounds(records: &[Record], what: &str) -> Result<BTreeMap<(String, String), (Better, Vec<f64>)>> {
+fn rounds(
+    records: &[Record],
+    what: &str,
+) -> Result<BTreeMap<(String, String), (Better, Vec<f64>)>> {
     let mut out: BTreeMap<(String, String), (Better, Vec<f64>)> = BTreeMap::new();
     for r in records {
         for (figure, v, better) in super::compare::guarded(&r.kind, &r.json, what)? {
@@ -146,7 +149,11 @@ pub(super) fn render(rows: &[AbRow], tolerance: f64, loads: &[String]) -> String
             "| {} | {} | {} | {} | {} | {} | {:.3} [{:.3}, {:.3}] | {} |",
             r.kind,
             r.figure,
-            if r.better == Better::Higher { "higher" } else { "lower" },
+            if r.better == Better::Higher {
+                "higher"
+            } else {
+                "lower"
+            },
             r.ratios().len(),
             fmt(median(&mut r.baseline.clone())),
             fmt(median(&mut r.candidate.clone())),
@@ -259,7 +266,10 @@ mod tests {
         assert_eq!(rows[0].ratios(), vec![0.5, 0.5, 0.5]);
         assert!(rows.iter().all(|r| r.worse(0.15)));
         let e = pair(&a, &b[..2]).unwrap_err().to_string();
-        assert!(e.contains("3 baseline rounds but 2 candidate rounds"), "{e}");
+        assert!(
+            e.contains("3 baseline rounds but 2 candidate rounds"),
+            "{e}"
+        );
         let e = pair(&a, &[]).unwrap_err().to_string();
         assert!(e.contains("the candidate's records lack learner"), "{e}");
     }

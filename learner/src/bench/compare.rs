@@ -11,9 +11,9 @@
 //! worse than the committed one fails the comparison; with `--rerun-file` the kinds holding such
 //! figures are written there instead, for the script to repeat them before the final verdict.
 
-use super::report::{fmt, read_records, Record};
 #[cfg(test)]
 use super::report::records_json;
+use super::report::{fmt, read_records, Record};
 use anyhow::{bail, Context, Result};
 use common::bench::{
     ActorFigures, Better, Figures, FleetFigures, Guarded, LearnerFigures, PriorFigures,
@@ -295,7 +295,11 @@ fn cpu_of_records(path: &Path) -> Result<Option<String>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     if text.trim_start().starts_with('{') {
-        return Ok(read_records(path)?.0.into_iter().find(|(k, _)| k == "cpu").map(|(_, v)| v));
+        return Ok(read_records(path)?
+            .0
+            .into_iter()
+            .find(|(k, _)| k == "cpu")
+            .map(|(_, v)| v));
     }
     Ok(text.lines().find_map(|l| {
         l.strip_prefix("machine\tcpu\t")
@@ -549,8 +553,13 @@ mod tests {
         let new = dir.join("new.tsv");
         std::fs::write(&new, line("Intel(R) Xeon(R) Processor")).unwrap();
         for cpu_only in [true, false] {
-            let e = run(&committed, &new, None, 0.15, cpu_only).unwrap_err().to_string();
-            assert!(e.starts_with("not judged") && e.contains("AMD EPYC 9R14"), "{e}");
+            let e = run(&committed, &new, None, 0.15, cpu_only)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("not judged") && e.contains("AMD EPYC 9R14"),
+                "{e}"
+            );
         }
         // the same CPU compares (and passes: the same figures)
         std::fs::write(&new, line("AMD EPYC 9R14")).unwrap();

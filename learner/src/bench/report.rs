@@ -510,7 +510,9 @@ fn hog_rows(md: &mut String, records: &[Record]) -> Result<()> {
         let r = rounds(n);
         let cells: Vec<String> = r
             .iter()
-            .map(|(ipc, inproc, ratio)| format!("{} / {} ({}x)", fmt(*ipc), fmt(*inproc), fmt(*ratio)))
+            .map(|(ipc, inproc, ratio)| {
+                format!("{} / {} ({}x)", fmt(*ipc), fmt(*inproc), fmt(*ratio))
+            })
             .collect();
         let low = r.iter().map(|x| x.2).fold(f64::INFINITY, f64::min);
         writeln!(
@@ -670,11 +672,25 @@ fn python_rows(md: &mut String, k: &Kinds) -> Result<()> {
     writeln!(md, "| figure | 1 | 64 | 256 / 1024 |\n|---|---|---|---|")?;
     for (what, key, big) in [
         ("`VectorEnv` steps", "vector_env_steps_per_s", "256"),
-        ("Gymnasium `SyncVectorEnv` over the pure-Python reference, steps", "sync_reference_steps_per_s", "256"),
+        (
+            "Gymnasium `SyncVectorEnv` over the pure-Python reference, steps",
+            "sync_reference_steps_per_s",
+            "256",
+        ),
         ("`Prior.sample` samples", "prior_sample_per_s", "1024"),
-        ("Rust in-process samples (`prior bench`'s loop), same model and states", "rust_inprocess_sample_per_s", "1024"),
+        (
+            "Rust in-process samples (`prior bench`'s loop), same model and states",
+            "rust_inprocess_sample_per_s",
+            "1024",
+        ),
     ] {
-        writeln!(md, "| {what} | {} | {} | {} ({big}) |", at(key, "1"), at(key, "64"), at(key, big))?;
+        writeln!(
+            md,
+            "| {what} | {} | {} | {} ({big}) |",
+            at(key, "1"),
+            at(key, "64"),
+            at(key, big)
+        )?;
     }
     writeln!(
         md,
@@ -701,7 +717,12 @@ fn python_rows(md: &mut String, k: &Kinds) -> Result<()> {
     Ok(())
 }
 
-fn footer(md: &mut String, records: &[Record], scaling: Option<&Path>, json_name: &str) -> Result<()> {
+fn footer(
+    md: &mut String,
+    records: &[Record],
+    scaling: Option<&Path>,
+    json_name: &str,
+) -> Result<()> {
     if !records.iter().any(|r| r.kind == "peer:sb3") {
         writeln!(
             md,
@@ -841,7 +862,10 @@ mod tests {
         };
         let mut md = String::new();
         peer_rows(&mut md, &rounds([12_000.0, 11_000.0, 10_500.0])).unwrap();
-        assert!(md.contains("| 3 | 10500 | 5000 | 2500 | 300 | 2.10x | 35x |"), "{md}");
+        assert!(
+            md.contains("| 3 | 10500 | 5000 | 2500 | 300 | 2.10x | 35x |"),
+            "{md}"
+        );
         assert!(md.contains("every round: yes (lowest 2.10x)"), "{md}");
         assert!(md.contains("SB3 in every round: yes (lowest 35x)"), "{md}");
         // one round below the goal fails it
