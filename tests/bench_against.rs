@@ -1,6 +1,9 @@
 //! `scripts/bench.sh --against`: two builds run alternately and judged per figure. An A/A run
-//! passes; `MDNP_BENCH_SLOWDOWN=1.5` reaches the candidate only, so its learner figures are
-//! worse in every round and the script exits 1 naming them. The CI test gives the script the
+//! passes; `MDNP_BENCH_SLOWDOWN` reaches the candidate only, so its learner figures are worse
+//! in every round and the script exits 1 naming them. The CI test injects 3x: a round's own
+//! noise on a loaded 2-core machine reached 1.5x (learner bench's figures from 6,812 to 11,361
+//! updates/s in one run), which once let a 1.5x candidate beat its baseline in one round; the
+//! `#[ignore]`d test injects the 1.5x. The CI test gives the script the
 //! test's own binaries as the baseline (`--against-bin`); the `#[ignore]`d one builds HEAD in
 //! a worktree, as a user runs it (target/bench-against, kept between runs: the first run is a
 //! whole release build).
@@ -56,7 +59,7 @@ fn verdicts(stdout: &str) -> Vec<(String, String)> {
         .collect()
 }
 
-fn check(given: Option<&Path>) {
+fn check(given: Option<&Path>, factor: &str) {
     let dir = WorkDir::new("bench-against");
     let same = bench_against(&dir, given, &[], None);
     let table = ok(&same);
@@ -64,7 +67,7 @@ fn check(given: Option<&Path>) {
     assert_eq!(v.len(), 2, "updates_per_s and updates_per_cpu_s:\n{table}");
     assert!(v.iter().all(|(_, x)| x == "ok"), "{table}");
 
-    let slow = bench_against(&dir, given, &[], Some("1.5"));
+    let slow = bench_against(&dir, given, &[], Some(factor));
     let err = fails(&slow);
     let v = verdicts(&String::from_utf8_lossy(&slow.stdout));
     let worse: Vec<&str> = v
@@ -84,13 +87,13 @@ fn check(given: Option<&Path>) {
 #[test]
 fn an_aa_run_passes_and_a_slowdown_of_the_candidate_fails_naming_the_figure() {
     let given: PathBuf = bin("learner").parent().unwrap().to_path_buf();
-    check(Some(&given));
+    check(Some(&given), "3");
 }
 
 #[test]
 #[ignore = "builds HEAD in a worktree (a whole release build): run it with --ignored"]
 fn against_head_built_in_a_worktree() {
-    check(None);
+    check(None, "1.5");
 }
 
 #[test]
