@@ -520,6 +520,10 @@ fn a_checkpoint_with_a_flipped_byte_is_refused_and_the_previous_one_resumed() {
     let mut bytes = std::fs::read(&ckpt).unwrap();
     let i = bytes.len() / 2;
     bytes[i] ^= 0x10;
+    // A new file, not a write in place: killed inside a save, between keeping the previous
+    // checkpoint (a hard link to the newest) and renaming the new one in, both names are one
+    // file, and a write in place would damage both (common/core/src/checkpoint/mod.rs).
+    std::fs::remove_file(&ckpt).unwrap();
     std::fs::write(&ckpt, &bytes).unwrap();
     ok(&fleet.run("restart", &["learner"]));
     let stats = fleet.stats("learner");
