@@ -37,6 +37,11 @@ pub struct FleetOwner {
     pub run_dir: PathBuf,
     /// The claiming process: the learner, or `fleet.sh up` until the learner has claimed.
     pub pid: u32,
+    /// That process's start time (clock ticks after boot, `/proc/<pid>/stat` field 22), so a
+    /// later process that reuses the pid is not taken for the owner (absent in older records,
+    /// which are judged by the pid alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pid_start: Option<u64>,
 }
 
 fn owner_path(fleet: &str) -> Result<PathBuf> {
@@ -114,6 +119,29 @@ fn pid_alive(pid: u32) -> bool {
             || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM))
 }
 
+/// The start time of process `pid` (field 22 of `/proc/<pid>/stat`), if it can be read.
+fn pid_start_time(pid: u32) -> Option<u64> {
+    start_time_in_stat(&std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?)
+}
+
+/// Field 22 of a `/proc/<pid>/stat` line.
+fn start_time_in_stat(stat: &str) -> Option<u64> {
+    // The command name (field 2) is in parentheses and may hold spaces or ')': the fields
+    // after the last ')' start at field 3.
+    let rest = &stat[stat.rfind(')')? + 1..];
+    rest.split_whitespace().nth(22 - 3)?.parse().ok()
+}
+
+/// Whether the process that wrote `owner` still runs: its pid lives and, when the record
+/// has one, with the same start time (not a new process that got the recycled pid).
+fn owner_alive(owner: &FleetOwner) -> bool {
+    pid_alive(owner.pid)
+        && match (owner.pid_start, pid_start_time(owner.pid)) {
+            (Some(recorded), Some(now)) => recorded == now,
+            _ => true,
+        }
+}
+
 /// Live iceoryx2 nodes of `fleet` in this site (dead ones are cleaned on the way).
 fn live_nodes(fleet: &str) -> Result<usize> {
     let config = fleet_config(fleet, 0)?;
@@ -148,7 +176,7 @@ pub fn check_fleet_free(fleet: &str, run_dir: &Path) -> Result<Option<FleetOwner
         Some(o) if o.run_dir == run_dir => Ok(Some(o)),
         Some(o) => {
             let nodes = live_nodes(fleet)?;
-            if pid_alive(o.pid) || nodes > 0 {
+            if owner_alive(&o) || nodes > 0 {
                 bail!(
                     "fleet {fleet} is already running from {} (pid {}, {nodes} live processes): give this fleet another name, or stop that one first (MDNP_RUNS={} scripts/fleet.sh down {fleet})",
                     o.run_dir.display(),
@@ -189,6 +217,7 @@ pub fn claim_fleet(fleet: &str, run_dir: &Path, pid: u32, fresh: bool) -> Result
         instance: format_instance(id),
         run_dir: absolute(run_dir)?,
         pid,
+        pid_start: pid_start_time(pid),
     };
     let record = owner_path(fleet)?;
     if let Some(root) = record.parent() {
@@ -205,5 +234,51 @@ fn new_instance() -> u64 {
         if id != 0 {
             return id;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn owner_record(fleet: &str, pid_start: Option<u64>) -> FleetOwner {
+        let owner = FleetOwner {
+            instance: format_instance(7),
+            run_dir: PathBuf::from("/nonexistent/another-run"),
+            pid: std::process::id(),
+            pid_start,
+        };
+        let record = owner_path(fleet).unwrap();
+        std::fs::create_dir_all(record.parent().unwrap()).unwrap();
+        crate::files::write_atomic(&record, serde_json::to_string(&owner).unwrap().as_bytes())
+            .unwrap();
+        owner
+    }
+
+    #[test]
+    fn a_live_pid_with_another_start_time_is_a_recycled_pid_and_frees_the_name() {
+        let fleet = format!("claimpid{}", std::process::id());
+        let here = std::env::temp_dir().join(format!("{fleet}-here"));
+        let start = pid_start_time(std::process::id()).expect("this process's start time");
+        // The owner record names this (live) process, started when it was: refused.
+        owner_record(&fleet, Some(start));
+        let refused = check_fleet_free(&fleet, &here).unwrap_err().to_string();
+        assert!(refused.contains("already running"), "{refused}");
+        // A record without a start time (an older one) is judged by the pid: refused too.
+        owner_record(&fleet, None);
+        assert!(check_fleet_free(&fleet, &here).is_err());
+        // The same pid with another start time is another process: the name is free.
+        owner_record(&fleet, Some(start + 1));
+        assert_eq!(check_fleet_free(&fleet, &here).unwrap(), None);
+        purge_fleet(&fleet).unwrap();
+    }
+
+    #[test]
+    fn the_start_time_is_read_past_a_command_name_with_spaces_and_parentheses() {
+        let fields: Vec<String> = (3..=30).map(|f| (f * 10).to_string()).collect();
+        let line = format!("4242 (a b) (c)) {}", fields.join(" "));
+        assert_eq!(start_time_in_stat(&line), Some(220));
+        assert_eq!(start_time_in_stat("4242 (cut"), None);
+        assert_eq!(pid_start_time(u32::MAX), None);
     }
 }
