@@ -24,28 +24,8 @@ root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 # shellcheck source=scripts/lib.sh
 source "$root/scripts/lib.sh"
 tasks=10 seeds=5 domain=pothole episodes=200 base_tasks=10 parallel="" out=results/continual force=0
-while (($#)); do
-  case "$1" in
-    --force) force=1; shift; continue ;;
-    -h | --help) mdnp_usage ;;
-    --tasks | --seeds | --domain | --episodes | --base-tasks | --parallel | --out)
-      if (($# < 2)) || [[ "$2" == --* ]]; then echo "continual.sh: $1 needs a value (see --help)" >&2; exit 1; fi ;;
-    *) mdnp_usage "unknown flag '$1'" ;;
-  esac
-  case "$1" in
-    --tasks) tasks=$2 ;;
-    --seeds) seeds=$2 ;;
-    --domain) domain=$2 ;;
-    --episodes) episodes=$2 ;;
-    --base-tasks) base_tasks=$2 ;;
-    --parallel) parallel=$2 ;;
-    --out) out=$2 ;;
-  esac
-  shift 2
-done
-for flag in tasks seeds episodes base_tasks parallel; do
-  [[ -z "${!flag}" ]] || mdnp_count continual.sh "--${flag/_/-}" "${!flag}"
-done
+mdnp_flags force "tasks seeds domain episodes base-tasks parallel out" "$@"
+mdnp_counts tasks seeds episodes base_tasks parallel
 case "$domain" in
   pothole | cross) ;;
   *) echo "continual.sh: --domain must be pothole or cross" >&2; exit 1 ;;

@@ -50,102 +50,19 @@ root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 # shellcheck source=scripts/lib.sh
 source "$root/scripts/lib.sh"
 quick=0 seeds="" out=results actors="" parallel="" domains="cross pothole" episodes=200
-pairs="" epochs="" tag=exp async=0 solo=0 priors_from="" arms="ddpg cap" force=0
+pairs="" epochs="" tag=exp async=0 solo=0 priors="" arms="ddpg cap" force=0
 die() {
   echo "experiment.sh: $*" >&2
   exit 1
 }
-while (($#)); do
-  case "$1" in
-    --quick) quick=1; shift; continue ;;
-    --async) async=1; shift; continue ;;
-    --solo) solo=1; shift; continue ;;
-    --force) force=1; shift; continue ;;
-    -h | --help) mdnp_usage ;;
-    --seeds | --out | --actors | --priors | --parallel | --domains | --episodes | --pairs | --epochs | --tag | --arms)
-      if (($# < 2)) || [[ "$2" == --* ]]; then die "$1 needs a value (see --help)"; fi ;;
-    *) mdnp_usage "unknown flag '$1'" ;;
-  esac
-  case "$1" in
-    --seeds) seeds=$2 ;;
-    --out) out=$2 ;;
-    --actors) actors=$2 ;;
-    --priors) priors_from=$2 ;;
-    --parallel) parallel=$2 ;;
-    --domains) domains=$2 ;;
-    --episodes) episodes=$2 ;;
-    --pairs) pairs=$2 ;;
-    --epochs) epochs=$2 ;;
-    --tag) tag=$2 ;;
-    --arms) arms=$2 ;;
-  esac
-  shift 2
-done
-for flag in seeds actors parallel pairs epochs; do
-  [[ -z "${!flag}" ]] || mdnp_count experiment.sh "--$flag" "${!flag}"
-done
+mdnp_flags "quick async solo force" "seeds out actors priors parallel domains episodes pairs epochs tag arms" "$@"
+priors_from=$priors
+mdnp_counts seeds actors parallel pairs epochs
 mdnp_count experiment.sh --episodes "$episodes"
-# The tag starts every fleet name, which iceoryx2's paths limit (docs/design.md).
-[[ "$tag" =~ ^[A-Za-z0-9_-]{1,16}$ ]] || die "--tag must be 1 to 16 characters of [A-Za-z0-9_-], not '$tag'"
 [[ -n "$out" ]] || die "--out needs a folder"
-[[ -n "${domains// /}" ]] || die "--domains needs at least one domain (cross, pothole or a domain file)"
-all_arms="ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal cap-portable cap-portable-dagger cap-gated"
-[[ -n "${arms// /}" ]] || die "--arms needs at least one arm ($all_arms)"
-if ((async && solo)); then
-  die "--solo and --async are two different modes: give one"
-elif ((solo)); then
-  [[ -z "$actors" ]] || die "--actors N needs --async"
-  actors=1
-  mode=solo
-elif ((async)); then
-  actors=${actors:-1}
-  mode=async-$actors
-elif [[ -n "$actors" ]]; then
-  die "--actors N needs --async (the default lockstep mode has one actor per fleet)"
-else
-  actors=1
-  mode=lockstep
-fi
-# Chapter-6 runs measure environments whose steps cost nothing (common/src/step_cost.rs).
-for domain in $domains; do
-  if [[ -f "$domain" ]] && grep -Eq '^[[:space:]]*step_cost[[:space:]]*=' "$domain"; then
-    die "$domain sets step_cost: chapter-6 runs take environments whose steps cost nothing (the cost is for scripts/scaling.sh); remove the key"
-  fi
-done
-# Domains: a name (cross, pothole) or a domain file, named by its file name; the kind of a file
-# is its `base`.
-declare -A domain_arg
-names=() plan_domains=()
-for entry in $domains; do
-  case "$entry" in
-    cross | pothole) name=$entry arg=$entry kind=$entry ;;
-    *)
-      [[ -f "$entry" ]] || die "--domains: unknown domain '$entry' (cross, pothole or a domain file)"
-      name=$(basename "$entry" .toml)
-      arg=$(cd "$(dirname "$entry")" && pwd)/$(basename "$entry")
-      kind=$(sed -n 's/^base *= *"\([a-z]*\)".*/\1/p' "$entry" | head -n 1)
-      [[ "$kind" == cross || "$kind" == pothole ]] || die "--domains: $entry has no base = \"cross\" or \"pothole\""
-      ;;
-  esac
-  [[ -z "${domain_arg[$name]:-}" ]] || die "--domains names '$name' twice (its runs and report would mix): rename the domain file"
-  names+=("$name")
-  domain_arg[$name]=$arg
-  plan_domains+=("$arg")
-done
-seen=" "
-for arm in $arms; do
-  case "$arm" in
-    ddpg | cap | uniform-shield | cap-shield | cap-cover | cap-dagger | cap-goal) ;;
-    cap-portable | cap-portable-dagger | cap-gated) ;;
-    *) die "--arms: unknown arm '$arm' ($all_arms)" ;;
-  esac
-  [[ "$seen" != *" $arm "* ]] || die "--arms names '$arm' twice"
-  seen+="$arm "
-done
 has_arm() { [[ " $arms " == *" $1 "* ]]; }
 
 out=$(realpath -m "$out")
-final=$out/$mode
 # Priors: trained here (into the partial folder, then DIR/priors), or taken from --priors DIR2
 # (read in place when DIR2 is DIR/priors, else copied).
 train_here=1 write_priors=1
@@ -155,43 +72,56 @@ if [[ -n "$priors_from" ]]; then
   train_here=0
   [[ "$priors_from" != "$out/priors" ]] || write_priors=0
 fi
+# Domain files by their absolute paths (the runs read them from other folders).
+plan_domains=()
+for entry in $domains; do
+  [[ ! -f "$entry" ]] || entry=$(cd "$(dirname "$entry")" && pwd)/$(basename "$entry")
+  plan_domains+=("$entry")
+done
+
+mdnp_binaries
+# The protocol's decisions (learner/src/experiment.rs), which also checks the arguments that
+# are decisions (arms, domains, modes, the tag): per domain its kind, K, expert source and
+# seeds; per arm its method and flags; the prior stems; the steps that make each prior; the
+# runs, "DOMAIN ARM SEED STEM".
+plan_args=(--domains "${plan_domains[*]}" --arms "$arms" --episodes "$episodes" --tag "$tag")
+((quick)) && plan_args+=(--quick)
+((solo)) && plan_args+=(--solo)
+((async)) && plan_args+=(--async)
+[[ -n "$actors" ]] && plan_args+=(--actors "$actors")
+[[ -n "$seeds" ]] && plan_args+=(--seeds "$seeds")
+[[ -n "$pairs" ]] && plan_args+=(--pairs "$pairs")
+[[ -n "$epochs" ]] && plan_args+=(--epochs "$epochs")
+[[ -n "$priors_from" ]] && plan_args+=(--priors "$priors_from")
+((write_priors)) || plan_args+=(--priors-in-place)
+# (its one error line, without the binary's "error: ", as this script's)
+plan_lines=$("$bin/learner" experiment plan "${plan_args[@]}" 2>&1) || die "${plan_lines#error: }"
+actors=${actors:-1}
+declare -A domain_arg domain_kind seeds_of arm_method arm_run
+names=() stems=() steps=() jobs_list=()
+while IFS= read -r line; do
+  IFS=$'\t' read -r what a b c d _ f <<<"$line"
+  case "$what" in
+    mode) mode=$a ;;
+    domain | source)
+      domain_arg[$a]=$b domain_kind[$a]=$c seeds_of[$a]=$f
+      [[ "$what" == source ]] || names+=("$a")
+      ;;
+    arm)
+      [[ "$c" != - ]] || c=""
+      arm_method[$a]=$b arm_run[$a]=$c
+      ;;
+    stem) stems+=("$a") ;;
+    stage | quiet | last-line | copy | say) steps+=("$line") ;;
+    run) jobs_list+=("$a $b $c $d") ;;
+  esac
+done <<<"$plan_lines"
+final=$out/$mode
 if [[ -e "$final" ]] && ((!force)); then
   die "$final exists; --force to replace it or --out another"
 fi
 if ((write_priors)) && [[ -e "$out/priors" ]] && ((!force)); then
   die "$out/priors exists; --priors $out/priors to reuse its priors, --force to replace it, or --out another"
-fi
-
-mdnp_binaries
-# The protocol's decisions (learner/src/experiment.rs): per domain its kind, K, expert source
-# and seeds; per arm its method and flags; the prior stems; the runs, "DOMAIN ARM SEED STEM".
-plan_args=(--domains "${plan_domains[*]}" --arms "$arms" --episodes "$episodes")
-((quick)) && plan_args+=(--quick)
-((solo)) && plan_args+=(--solo)
-((async)) && plan_args+=(--async --actors "$actors")
-[[ -n "$seeds" ]] && plan_args+=(--seeds "$seeds")
-plan_lines=$("$bin/learner" experiment plan "${plan_args[@]}") || exit 1
-declare -A domain_kind domain_k domain_source seeds_of arm_method arm_run arm_train
-stems=() jobs_list=()
-while IFS=$'\t' read -r what a b c d e f; do
-  case "$what" in
-    domain | source)
-      domain_kind[$a]=$c domain_k[$a]=$d domain_source[$a]=$e seeds_of[$a]=$f
-      [[ "$what" == domain ]] || domain_arg[$a]=$b
-      ;;
-    arm)
-      [[ "$c" != - ]] || c=""
-      [[ "$d" != - ]] || d=""
-      arm_method[$a]=$b arm_run[$a]=$c arm_train[$a]=$d
-      ;;
-    stem) stems+=("$a") ;;
-    run) jobs_list+=("$a $b $c $d") ;;
-  esac
-done <<<"$plan_lines"
-if [[ -n "$priors_from" ]]; then
-  for stem in "${stems[@]}"; do
-    [[ -f "$priors_from/$stem.bin" ]] || die "--priors: no $priors_from/$stem.bin: train the priors first (drop --priors)"
-  done
 fi
 mkdir -p "$out"
 partial=$(mktemp -d "$final.partial.XXXXXX")
@@ -200,6 +130,7 @@ pri=$out/priors figs=$out/figures
 if ((write_priors)); then pri=$partial/priors; fi
 if ((train_here)); then figs=$partial/figures; fi
 mkdir -p "$results/runs" "$pri"
+if ((train_here)); then mkdir -p "$figs"; fi
 "$bin/learner" experiment plan "${plan_args[@]}" --json >"$results/plan.json"
 export MDNP_RUNS="$results/runs"
 # Fleet names: the tag, an id unique to this invocation (the pid, unique among running
@@ -281,133 +212,20 @@ stage() {
   echo "[$name] done in ${stage_s[$name]}s"
 }
 
-# train_prior NAME STEM [FLAGS]: train $pri/STEM.bin on STEM.csv and plot it.
-train_prior() {
-  local name=$1 stem=$2
-  shift 2
-  local train=("$bin/prior" train --data "$pri/$stem.csv" --domain "${domain_arg[$name]}" --components "${domain_k[$name]}"
-    --out "$pri/$stem.bin" --seed 1 "$@")
-  [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
-  stage "train-$stem" "${train[@]}"
-  mkdir -p "$figs"
-  "$bin/prior" plot --what data --data "$pri/$stem.csv" --domain "${domain_arg[$name]}" \
-    --out "$figs/${stem}_expert_data.png" >/dev/null
-  "$bin/prior" plot --what samples --model "$pri/$stem.bin" --out "$figs/${stem}_prior_samples.png" >/dev/null
-  "$bin/prior" plot --what density --model "$pri/$stem.bin" --out "$figs/${stem}_prior_density.png" >/dev/null
-  "$bin/prior" plot --what safety-map --model "$pri/$stem.bin" --out "$figs/${stem}_prior_safety_map.png" >/dev/null
-  "$bin/prior" evaluate --model "$pri/$stem.bin" --safety-map --episodes 0 | tail -n 1 >"$pri/$stem.safety.json"
-  echo "[plot-$stem] $figs/${stem}_*.png"
-}
-
-# The portable priors (docs/portable.md), once for every domain: the built-in layouts' expert
-# data (and DAgger data), as src-pothole and src-cross, the perception MDN on both.
-portable_sources() {
-  local src kind collect
-  for kind in pothole cross; do
-    src=src-$kind
-    collect=("$bin/prior" collect --domain "$kind" --source "${domain_source[$src]}" --out "$pri/$src.csv" --seed 1)
-    [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
-    stage "collect-$src" "${collect[@]}"
-    if has_arm cap-portable-dagger; then
-      train_prior "$src" "$src"
-      collect=("$bin/prior" collect --domain "$kind" --source dagger --prior "$pri/$src.bin"
-        --base "$pri/$src.csv" --out "$pri/$src-dagger.csv" --seed 1)
-      [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
-      [[ -n "$episodes" ]] && collect+=(--episodes "$((episodes < 50 ? episodes : 50))")
-      stage "collect-$src-dagger" "${collect[@]}"
-    fi
-  done
-  local stem suffix train data
-  for stem in portable portable-dagger; do
-    has_arm "cap-$stem" || continue
-    suffix=${stem#portable}
-    # one --data list, the files' domains in the same order
-    data="$pri/src-pothole$suffix.csv,$pri/src-cross$suffix.csv"
-    train=("$bin/prior" train --perception --data "$data" --data-domains "pothole,cross"
-      --domain pothole --components 4 --out "$pri/$stem.bin" --seed 1)
-    [[ -n "$epochs" ]] && train+=(--epochs "$epochs")
-    stage "train-$stem" "${train[@]}"
-  done
-}
-
-# Each portable prior's safety map on every domain (PRIORS/NAME-STEM.safety.json, the figure
-# beside the domain's).
-portable_maps() {
-  local name stem
-  for stem in portable portable-dagger; do
-    has_arm "cap-$stem" || continue
-    for name in "${names[@]}"; do
-      mkdir -p "$figs"
-      "$bin/prior" plot --what safety-map --model "$pri/$stem.bin" --domain "${domain_arg[$name]}" \
-        --out "$figs/$name-${stem}_prior_safety_map.png" >/dev/null
-      "$bin/prior" evaluate --model "$pri/$stem.bin" --domain "${domain_arg[$name]}" --safety-map \
-        --episodes 0 | tail -n 1 >"$pri/$name-$stem.safety.json"
-      echo "[plot-$name-$stem] $figs/$name-${stem}_prior_safety_map.png"
-    done
-  done
-}
-
-# Priors: collect, train, plot (or take trained ones).
-if [[ -z "$priors_from" ]] && { has_arm cap-portable || has_arm cap-portable-dagger; }; then
-  portable_sources
-fi
-for name in "${names[@]}"; do
-  if [[ -n "$priors_from" ]]; then
-    for stem in "${stems[@]}"; do
-      [[ "$stem" == "$name" || "$stem" == "$name"-* || ("$stem" == portable* && "$name" == "${names[0]}") ]] || continue
-      if ((write_priors)); then
-        cp "$priors_from/$stem.bin" "$pri/"
-        # (a portable prior's data are the sources' files, src-*.csv)
-        [[ "$stem" == portable* ]] || cp "$priors_from/$stem.csv" "$pri/"
-        # where the data came from (prior collect's facts), for the summary
-        if [[ -f "$priors_from/$stem.collect.json" ]]; then cp "$priors_from/$stem.collect.json" "$pri/"; fi
-      fi
-      echo "[priors] $name: $priors_from/$stem.bin"
-    done
-    continue
-  fi
-  arg=${domain_arg[$name]}
-  collect=("$bin/prior" collect --domain "$arg" --source "${domain_source[$name]}" --out "$pri/$name.csv" --seed 1)
-  [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
-  stage "collect-$name" "${collect[@]}"
-  train_prior "$name" "$name"
-  if has_arm cap-cover; then
-    collect=("$bin/prior" collect --domain "$arg" --source cover --out "$pri/$name-cover.csv" --seed 1)
-    [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
-    stage "collect-$name-cover" "${collect[@]}"
-    train_prior "$name" "$name-cover"
-  fi
-  if has_arm cap-dagger; then
-    collect=("$bin/prior" collect --domain "$arg" --source dagger --prior "$pri/$name.bin"
-      --base "$pri/$name.csv" --out "$pri/$name-dagger.csv" --seed 1)
-    [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
-    [[ -n "$episodes" ]] && collect+=(--episodes "$((episodes < 50 ? episodes : 50))")
-    stage "collect-$name-dagger" "${collect[@]}"
-    train_prior "$name" "$name-dagger"
-  fi
-  if has_arm cap-goal; then
-    # pothole: the method's expert data, whose pairs record their task's goal; cross: the
-    # goal-labelled scripted expert.
-    if [[ "${domain_kind[$name]}" == cross ]]; then
-      collect=("$bin/prior" collect --domain "$arg" --source scripted-goal --out "$pri/$name-goal.csv" --seed 1)
-      [[ -n "$pairs" ]] && collect+=(--pairs "$pairs")
-      stage "collect-$name-goal" "${collect[@]}"
-    else
-      cp "$pri/$name.csv" "$pri/$name-goal.csv"
-      cp "$pri/$name.collect.json" "$pri/$name-goal.collect.json"
-    fi
-    read -ra flags <<<"${arm_train[cap-goal]}"
-    train_prior "$name" "$name-goal" "${flags[@]}"
-  fi
-  if has_arm cap-gated; then
-    # the method's data and training (so the method's network), with the gate's data
-    cp "$pri/$name.csv" "$pri/$name-gated.csv"
-    cp "$pri/$name.collect.json" "$pri/$name-gated.collect.json"
-    read -ra flags <<<"${arm_train[cap-gated]}"
-    train_prior "$name" "$name-gated" "${flags[@]}"
-  fi
+# Priors: the plan's steps that collect, train and plot them (or copy trained ones), in its
+# order; their paths name the priors and figures folders {priors} and {figures}.
+for step in "${steps[@]}"; do
+  IFS=$'\t' read -ra f <<<"$step"
+  f=("${f[@]//"{priors}"/$pri}")
+  f=("${f[@]//"{figures}"/$figs}")
+  case "${f[0]}" in
+    stage) stage "${f[1]}" "$bin/${f[2]}" "${f[@]:3}" ;;
+    quiet) "$bin/${f[1]}" "${f[@]:2}" >/dev/null ;;
+    last-line) "$bin/${f[2]}" "${f[@]:3}" | tail -n 1 >"${f[1]}" ;;
+    copy) cp "${f[1]}" "${f[2]}" ;;
+    say) echo "${f[1]}" ;;
+  esac
 done
-if ((train_here)); then portable_maps; fi
 
 # Runs: every (domain, arm, seed) as its own fleet, $parallel at once.
 # run_one NAME ARM SEED STEM N: run number N, with the prior STEM. A fleet's folder is named by

@@ -19,7 +19,8 @@ mdnp_binaries() {
 # `mdnp_usage` (for --help) prints it and exits 0; `mdnp_usage "unknown flag '$1'"` (for bad
 # input) prints that message as one line on stderr and exits 1.
 mdnp_usage() {
-  local script=${BASH_SOURCE[1]}
+  # (the script run, at the bottom of the call stack: mdnp_flags calls this too)
+  local script=${BASH_SOURCE[${#BASH_SOURCE[@]} - 1]}
   local text
   if (($#)); then
     printf '%s: %s (--help lists the commands and flags)\n' "$(basename "$script")" "$1" >&2
@@ -28,6 +29,41 @@ mdnp_usage() {
   text=$(awk 'NR > 1 { if (!/^#/) exit; sub(/^# ?/, ""); print }' "$script")
   printf '%s\n' "$text"
   exit 0
+}
+
+# The command line of a script: `mdnp_flags "BOOL..." "VALUE..." "$@"` with the flags' names
+# without their dashes; `--some-flag` sets the variable some_flag (to 1, or to its value).
+# --help prints the usage; a value flag without a value, or an unknown flag, is one line and exit 1.
+mdnp_flags() {
+  local bools=" $1 " values=" $2 " name
+  shift 2
+  while (($#)); do
+    name=${1#--}
+    if [[ "$1" == -h || "$1" == --help ]]; then
+      mdnp_usage
+    elif [[ "$1" == --* && "$bools" == *" $name "* ]]; then
+      printf -v "${name//-/_}" 1
+      shift
+    elif [[ "$1" == --* && "$values" == *" $name "* ]]; then
+      if (($# < 2)) || [[ "$2" == --* ]]; then
+        echo "$(basename "${BASH_SOURCE[${#BASH_SOURCE[@]} - 1]}"): $1 needs a value (see --help)" >&2
+        exit 1
+      fi
+      printf -v "${name//-/_}" '%s' "$2"
+      shift 2
+    else
+      mdnp_usage "unknown flag '$1'"
+    fi
+  done
+}
+
+# Each named variable that is set must be a whole number of at least 1 (mdnp_count, its flag
+# named from the variable): `mdnp_counts seeds base_tasks`.
+mdnp_counts() {
+  local var
+  for var in "$@"; do
+    [[ -z "${!var}" ]] || mdnp_count "$(basename "${BASH_SOURCE[${#BASH_SOURCE[@]} - 1]}")" "--${var//_/-}" "${!var}"
+  done
 }
 
 # A fresh folder for one run of a script, named after it: `work=$(mdnp_workdir bench)`.

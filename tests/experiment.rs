@@ -314,11 +314,13 @@ fn experiment_refuses_a_domain_whose_steps_cost_something() {
     let dir = WorkDir::new("exp-step-cost");
     let domain = domain_file(&dir, "slow.toml", "cross", "step_cost = \"busy:100us\"\n");
     let out = dir.join("out");
+    let bin_dir = support::bin("learner").parent().unwrap().to_path_buf();
     let run = Command::new(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("scripts/experiment.sh"))
         .args(["--quick", "--domains"])
         .arg(&domain)
         .arg("--out")
         .arg(&out)
+        .env("MDNP_BIN", bin_dir)
         .output()
         .expect("running scripts/experiment.sh");
     let stderr = String::from_utf8_lossy(&run.stderr);

@@ -161,7 +161,10 @@ fn assert_clean_interrupt(
 }
 
 /// Every bad value is one line naming its flag, exit 1, and nothing made: not the --out folder,
-/// not a build (MDNP_BIN points nowhere, so a check that came too late would fail differently).
+/// not a build. The script's own checks (values, flags, folders) come before it needs the
+/// binaries (MDNP_BIN points nowhere, so a check that came too late would fail differently);
+/// the protocol's (arms, domains, modes, the tag) are `learner experiment plan`'s, run before
+/// anything is made.
 #[test]
 fn experiment_checks_every_argument_before_any_work() {
     let dir = WorkDir::new("exp-args");
@@ -175,6 +178,10 @@ fn experiment_checks_every_argument_before_any_work() {
         (&["--epochs", "1.5"], "--epochs"),
         (&["--parallel", "two"], "--parallel"),
         (&["--async", "--actors", "0"], "--actors"),
+        (&["--priors", "/nonexistent/priors"], "--priors"),
+        (&["--bogus"], "--bogus"),
+    ];
+    let plans: &[(&[&str], &str)] = &[
         (&["--actors", "2"], "--actors"),
         (&["--solo", "--async"], "--solo"),
         (&["--arms", "ddpg bogus"], "bogus"),
@@ -184,17 +191,27 @@ fn experiment_checks_every_argument_before_any_work() {
         (&["--domains", "cross cross"], "--domains"),
         (&["--tag", "a/b"], "--tag"),
         (&["--tag", "a-tag-that-is-far-too-long"], "--tag"),
-        (&["--priors", "/nonexistent/priors"], "--priors"),
-        (&["--bogus"], "--bogus"),
     ];
-    for (args, flag) in cases {
-        let run = Command::new(support::repo().join("scripts/experiment.sh"))
-            .args(*args)
+    let nowhere = dir.join("no-binaries");
+    let with_bins = |args: &[&str]| {
+        script("experiment.sh")
+            .args(args)
             .arg("--out")
             .arg(&out)
-            .env("MDNP_BIN", dir.join("no-binaries"))
             .output()
-            .unwrap();
+    };
+    let without = |args: &[&str]| {
+        Command::new(support::repo().join("scripts/experiment.sh"))
+            .args(args)
+            .arg("--out")
+            .arg(&out)
+            .env("MDNP_BIN", &nowhere)
+            .output()
+    };
+    let runs = cases.iter().map(|(a, f)| (*a, *f, without(a)));
+    let runs = runs.chain(plans.iter().map(|(a, f)| (*a, *f, with_bins(a))));
+    for (args, flag, run) in runs {
+        let run = run.unwrap();
         let stderr = String::from_utf8_lossy(&run.stderr);
         assert_eq!(run.status.code(), Some(1), "{args:?}: {stderr}");
         assert_eq!(stderr.lines().count(), 1, "{args:?}: one line:\n{stderr}");

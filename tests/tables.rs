@@ -231,3 +231,51 @@ fn figures_change_no_number_of_the_summary_and_redraw_needs_only_the_summary() {
     ));
     assert!(err.contains("summary.json"), "{err}");
 }
+
+/// `learner report` aggregates its runs in run folder name order (what a shell glob gives), so
+/// summary.json is byte-identical whatever the order of the `--runs` arguments (three seeds:
+/// with two, every sum is the same either way).
+#[test]
+fn report_does_not_depend_on_the_order_of_its_runs() {
+    let dir = WorkDir::new("tables-order");
+    let domain = short_domain(&dir, "cross", 40);
+    let runs: Vec<PathBuf> = [1, 2, 10]
+        .iter()
+        .map(|seed| {
+            let out = dir.join(format!("runs/ddpg-s{seed}"));
+            let (seed, episodes) = (seed.to_string(), "12");
+            ok(&run(
+                "learner",
+                [
+                    "--solo",
+                    "--domain",
+                    &domain,
+                    "--method",
+                    "ddpg",
+                    "--episodes",
+                    episodes,
+                    "--seed",
+                    &seed,
+                    "--out",
+                    s(&out),
+                ],
+            ));
+            out
+        })
+        .collect();
+    let summary = |name: &str, order: &[usize]| -> Vec<u8> {
+        let out = dir.join(name);
+        let mut args = vec!["report".to_string(), "--runs".into()];
+        args.extend(order.iter().map(|&i| s(&runs[i]).to_string()));
+        args.extend(["--out".into(), s(&out).into()]);
+        ok(&run("learner", &args));
+        std::fs::read(out.join("summary.json")).unwrap()
+    };
+    let (seed_order, reversed) = (summary("a", &[0, 1, 2]), summary("b", &[2, 1, 0]));
+    assert!(!seed_order.is_empty());
+    assert!(
+        seed_order == reversed,
+        "summary.json depends on the order of --runs"
+    );
+    assert_eq!(seed_order, summary("c", &[1, 0, 2]));
+}

@@ -1,16 +1,19 @@
 //! `learner experiment plan|stages`: the chapter-6 protocol's decisions (scripts/experiment.sh
-//! checks the arguments, launches what the plan says and schedules the jobs).
+//! executes the plan's steps, launches its runs and schedules them).
 //!
-//! - `plan`: the mode, per domain its kind, the prior's components K, the expert source and the
-//!   seed count; per arm its method, the flags of its runs and of its prior's training and the
-//!   prior file stem it takes; the prior stems to train and every (domain, arm, seed) run. As
-//!   JSON (`--json`) or as tab-separated lines for the script (one record a line, `-` for none).
+//! - `plan`: checks the protocol's arguments (one line each); the mode, per domain its kind,
+//!   the prior's components K, the expert source and the seed count; per arm its method, the
+//!   flags of its runs and of its prior's training and the prior file stem it takes; the prior
+//!   stems the runs take, the ordered steps that make every prior (commands and copies, with the
+//!   stems each needs first) and every (domain, arm, seed) run. As JSON (`--json`) or as
+//!   tab-separated lines for the script (one record a line, `-` for none).
 //! - `stages`: the stages' wall times (`NAME=SECONDS`) as `stages.json`, for BENCHMARKS.md
 //!   (scripts/bench.sh --experiment, learner/src/report/tables.rs `stages`).
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use common::domain::{Domain, Kind};
+use common::step_cost::StepCost;
 use serde::Serialize;
 use std::path::Path;
 
@@ -52,6 +55,21 @@ pub(crate) struct PlanArgs {
     free: bool,
     #[arg(long)]
     actors: Option<u32>,
+    /// Expert pairs per collection (`prior collect --pairs`; default: its own).
+    #[arg(long)]
+    pairs: Option<u32>,
+    /// Training epochs per prior (`prior train --epochs`; default: its own).
+    #[arg(long)]
+    epochs: Option<u32>,
+    /// The runs' and fleets' name prefix (checked here: iceoryx2's paths limit its length).
+    #[arg(long, default_value = "exp")]
+    tag: String,
+    /// Take the trained priors in DIR (an absolute path) instead of collecting and training.
+    #[arg(long, value_name = "DIR")]
+    priors: Option<String>,
+    /// With --priors: DIR is the experiment's own priors folder, read in place (no copies).
+    #[arg(long, requires = "priors")]
+    priors_in_place: bool,
     /// JSON instead of the script's lines.
     #[arg(long)]
     json: bool,
@@ -136,15 +154,17 @@ pub(crate) const ARMS: &[Arm] = &[
     },
 ];
 
+fn all_arms() -> String {
+    let all: Vec<_> = ARMS.iter().map(|a| a.name).collect();
+    all.join(" ")
+}
+
 impl Arm {
     fn by_name(name: &str) -> Result<Arm> {
         ARMS.iter()
             .copied()
             .find(|a| a.name == name)
-            .with_context(|| {
-                let all: Vec<_> = ARMS.iter().map(|a| a.name).collect();
-                format!("--arms: unknown arm '{name}' ({})", all.join(" "))
-            })
+            .with_context(|| format!("--arms: unknown arm '{name}' ({})", all_arms()))
     }
     pub fn prior_stem(&self, domain: &str) -> String {
         if self.shared {
@@ -189,8 +209,49 @@ pub(crate) struct Plan {
     pub arms: Vec<Arm>,
     /// The prior files (stems in DIR/priors) the runs take, in first-use order.
     pub stems: Vec<String>,
+    /// What makes each prior (and each portable prior's safety map per domain), in the order
+    /// the script executes them.
+    pub priors: Vec<Make>,
     /// Domain-major, then arm, then seed: the order the runs are launched in.
     pub runs: Vec<RunPlan>,
+}
+
+/// Where the steps' paths point: the script puts its priors and figures folders in place of
+/// these (they are temporary until the run completes).
+pub(crate) const PRIORS: &str = "{priors}";
+pub(crate) const FIGURES: &str = "{figures}";
+
+/// The steps that make one stem's files in the priors folder, after the stems it `needs`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub(crate) struct Make {
+    pub stem: String,
+    pub needs: Vec<String>,
+    pub steps: Vec<Step>,
+}
+
+/// One step: a binary of the workspace (`bin`) with its arguments, or a copy, or a line to show.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(tag = "do", rename_all = "kebab-case")]
+pub(crate) enum Step {
+    /// A timed stage (its name, its wall time in stages.json), its output shown.
+    Stage {
+        name: String,
+        bin: &'static str,
+        args: Vec<String>,
+    },
+    /// Its output dropped, or its last stdout line written to `last_line` (a file).
+    Quiet {
+        bin: &'static str,
+        args: Vec<String>,
+        last_line: Option<String>,
+    },
+    Copy {
+        from: String,
+        to: String,
+    },
+    Say {
+        text: String,
+    },
 }
 
 /// K per domain kind (also scripts/continual.sh's, through `components`).
@@ -224,7 +285,12 @@ fn domain_plan(entry: &str, a: &PlanArgs) -> Result<DomainPlan> {
                 .unwrap_or_default()
                 .to_string_lossy();
             let name = file.strip_suffix(".toml").unwrap_or(&file).to_string();
-            (name, Domain::from_arg(path).context("--domains")?.kind)
+            let d = Domain::from_arg(path).context("--domains")?;
+            if d.step_cost != StepCost::NONE {
+                // (common/core/src/step_cost.rs)
+                bail!("{path} sets step_cost: chapter-6 runs take environments whose steps cost nothing (the cost is for scripts/scaling.sh); remove the key");
+            }
+            (name, d.kind)
         }
     };
     let seeds = a.seeds.unwrap_or(match (a.quick, kind) {
@@ -243,9 +309,23 @@ fn domain_plan(entry: &str, a: &PlanArgs) -> Result<DomainPlan> {
 }
 
 pub(crate) fn plan(a: &PlanArgs) -> Result<Plan> {
+    let tag_ok = (1..=16).contains(&a.tag.len())
+        && a.tag
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+    if !tag_ok {
+        // The tag starts every fleet name, which iceoryx2's paths limit (docs/design.md).
+        bail!(
+            "--tag must be 1 to 16 characters of [A-Za-z0-9_-], not '{}'",
+            a.tag
+        );
+    }
     let mode = match (a.solo, a.free, a.actors) {
         (true, true, _) => bail!("--solo and --async are two different modes: give one"),
-        (_, false, Some(_)) => bail!("--actors N needs --async"),
+        (true, false, Some(_)) => bail!("--actors N needs --async"),
+        (false, false, Some(_)) => {
+            bail!("--actors N needs --async (the default lockstep mode has one actor per fleet)")
+        }
         (true, false, None) => "solo".to_string(),
         (false, true, n) => format!("async-{}", n.unwrap_or(1)),
         (false, false, None) => "lockstep".to_string(),
@@ -259,7 +339,7 @@ pub(crate) fn plan(a: &PlanArgs) -> Result<Plan> {
         arms.push(arm);
     }
     if arms.is_empty() {
-        bail!("--arms needs at least one arm");
+        bail!("--arms needs at least one arm ({})", all_arms());
     }
     let mut domains: Vec<DomainPlan> = Vec::new();
     for entry in a.domains.split_whitespace() {
@@ -304,6 +384,10 @@ pub(crate) fn plan(a: &PlanArgs) -> Result<Plan> {
     } else {
         Vec::new()
     };
+    let priors = match &a.priors {
+        Some(from) => taken(a, from, &domains, &runs)?,
+        None => trained(a, &domains, &sources, &arms),
+    };
     Ok(Plan {
         mode,
         actors: a.actors.unwrap_or(1),
@@ -312,13 +396,317 @@ pub(crate) fn plan(a: &PlanArgs) -> Result<Plan> {
         sources,
         arms,
         stems,
+        priors,
         runs,
     })
 }
 
+fn strings(args: &[&str]) -> Vec<String> {
+    args.iter().map(|s| s.to_string()).collect()
+}
+
+fn in_priors(file: &str) -> String {
+    format!("{PRIORS}/{file}")
+}
+
+/// `prior collect` of `stem`.csv on `domain` from `source`, as a stage; `--pairs` when given.
+fn collect(a: &PlanArgs, stem: &str, domain: &str, source: &[&str]) -> Step {
+    let mut args = strings(&["collect", "--domain", domain, "--source"]);
+    args.extend(strings(source));
+    args.extend(["--out".into(), in_priors(&format!("{stem}.csv"))]);
+    args.extend(strings(&["--seed", "1"]));
+    if let Some(n) = a.pairs {
+        args.extend(["--pairs".into(), n.to_string()]);
+    }
+    let name = format!("collect-{stem}");
+    Step::Stage {
+        name,
+        bin: "prior",
+        args,
+    }
+}
+
+/// DAgger data `stem`-dagger.csv: `stem`'s expert data plus the states its prior's runs visit
+/// (at most 50 episodes).
+fn collect_dagger(a: &PlanArgs, stem: &str, domain: &str) -> Step {
+    let (model, base) = (
+        in_priors(&format!("{stem}.bin")),
+        in_priors(&format!("{stem}.csv")),
+    );
+    let src = ["dagger", "--prior", &model, "--base", &base];
+    let mut step = collect(a, &format!("{stem}-dagger"), domain, &src);
+    if let Step::Stage { args, .. } = &mut step {
+        args.extend(["--episodes".into(), a.episodes.min(50).to_string()]);
+    }
+    step
+}
+
+/// `prior train` of `stem`.bin on `stem`.csv, then its figures and its safety map.
+fn train(a: &PlanArgs, stem: &str, domain: &str, k: u32, flags: &[&str]) -> Vec<Step> {
+    let (csv, bin) = (
+        in_priors(&format!("{stem}.csv")),
+        in_priors(&format!("{stem}.bin")),
+    );
+    let mut args = strings(&["train", "--data", &csv, "--domain", domain]);
+    args.extend([
+        "--components".into(),
+        k.to_string(),
+        "--out".into(),
+        bin.clone(),
+    ]);
+    args.extend(strings(&["--seed", "1"]));
+    args.extend(strings(flags));
+    if let Some(n) = a.epochs {
+        args.extend(["--epochs".into(), n.to_string()]);
+    }
+    let name = format!("train-{stem}");
+    let mut steps = vec![Step::Stage {
+        name,
+        bin: "prior",
+        args,
+    }];
+    let figure = |what: &str| format!("{FIGURES}/{stem}_{what}.png");
+    let plot = |what: &str, input: [&str; 2], file: &str| Step::Quiet {
+        bin: "prior",
+        args: strings(&["plot", "--what", what, input[0], input[1]])
+            .into_iter()
+            .chain(if what == "data" {
+                strings(&["--domain", domain])
+            } else {
+                Vec::new()
+            })
+            .chain(["--out".into(), figure(file)])
+            .collect(),
+        last_line: None,
+    };
+    steps.push(plot("data", ["--data", &csv], "expert_data"));
+    steps.push(plot("samples", ["--model", &bin], "prior_samples"));
+    steps.push(plot("density", ["--model", &bin], "prior_density"));
+    steps.push(plot("safety-map", ["--model", &bin], "prior_safety_map"));
+    let evaluate = [
+        "evaluate",
+        "--model",
+        &bin,
+        "--safety-map",
+        "--episodes",
+        "0",
+    ];
+    steps.push(Step::Quiet {
+        bin: "prior",
+        args: strings(&evaluate),
+        last_line: Some(in_priors(&format!("{stem}.safety.json"))),
+    });
+    let text = format!("[plot-{stem}] {FIGURES}/{stem}_*.png");
+    steps.push(Step::Say { text });
+    steps
+}
+
+/// Copies of `from`'s data and facts to `stem`'s (a prior trained on another's data).
+fn copy_data(from: &str, stem: &str) -> Vec<Step> {
+    let copy = |ext: &str| Step::Copy {
+        from: in_priors(&format!("{from}.{ext}")),
+        to: in_priors(&format!("{stem}.{ext}")),
+    };
+    vec![copy("csv"), copy("collect.json")]
+}
+
+fn has(arms: &[Arm], name: &str) -> bool {
+    arms.iter().any(|a| a.name == name)
+}
+
+/// The steps that collect and train every prior: the portable priors' sources and the
+/// portable priors first, then per domain the method's prior and each arm's; last each
+/// portable prior's safety map on every domain.
+fn trained(
+    a: &PlanArgs,
+    domains: &[DomainPlan],
+    sources: &[DomainPlan],
+    arms: &[Arm],
+) -> Vec<Make> {
+    let make = |stem: &str, needs: &[&str], steps: Vec<Step>| Make {
+        stem: stem.to_string(),
+        needs: strings(needs),
+        steps,
+    };
+    let mut out = Vec::new();
+    let portable: Vec<&str> = ["portable", "portable-dagger"]
+        .into_iter()
+        .filter(|stem| has(arms, &format!("cap-{stem}")))
+        .collect();
+    for src in sources {
+        let mut steps = vec![collect(a, &src.name, &src.arg, &[src.source])];
+        if has(arms, "cap-portable-dagger") {
+            steps.extend(train(a, &src.name, &src.arg, src.components, &[]));
+            steps.push(collect_dagger(a, &src.name, &src.arg));
+        }
+        out.push(make(&src.name, &[], steps));
+    }
+    for stem in &portable {
+        let suffix = stem.strip_prefix("portable").unwrap_or_default();
+        // one --data list, the files' domains in the same order
+        let data: Vec<String> = sources
+            .iter()
+            .map(|s| in_priors(&format!("{}{suffix}.csv", s.name)))
+            .collect();
+        let kinds: Vec<&str> = sources.iter().map(|s| s.kind.name()).collect();
+        let mut args = strings(&["train", "--perception", "--data", &data.join(",")]);
+        args.extend(["--data-domains".into(), kinds.join(",")]);
+        let k = components(Kind::Pothole).to_string();
+        args.extend(strings(&["--domain", "pothole", "--components", &k]));
+        args.extend(["--out".into(), in_priors(&format!("{stem}.bin"))]);
+        args.extend(strings(&["--seed", "1"]));
+        if let Some(n) = a.epochs {
+            args.extend(["--epochs".into(), n.to_string()]);
+        }
+        let name = format!("train-{stem}");
+        let needs: Vec<&str> = sources.iter().map(|s| s.name.as_str()).collect();
+        let bin = "prior";
+        out.push(make(stem, &needs, vec![Step::Stage { name, bin, args }]));
+    }
+    let flags = |arm: &str| {
+        ARMS.iter()
+            .find(|a| a.name == arm)
+            .map_or(&[][..], |a| a.train_flags)
+    };
+    for d in domains {
+        let (name, arg, k) = (d.name.as_str(), d.arg.as_str(), d.components);
+        let stem = |arm: &str| {
+            format!(
+                "{name}{}",
+                ARMS.iter().find(|a| a.name == arm).map_or("", |a| a.stem)
+            )
+        };
+        let mut steps = vec![collect(a, name, arg, &[d.source])];
+        steps.extend(train(a, name, arg, k, &[]));
+        out.push(make(name, &[], steps));
+        if has(arms, "cap-cover") {
+            let s = stem("cap-cover");
+            let mut steps = vec![collect(a, &s, arg, &["cover"])];
+            steps.extend(train(a, &s, arg, k, &[]));
+            out.push(make(&s, &[], steps));
+        }
+        if has(arms, "cap-dagger") {
+            let s = stem("cap-dagger");
+            let mut steps = vec![collect_dagger(a, name, arg)];
+            steps.extend(train(a, &s, arg, k, &[]));
+            out.push(make(&s, &[name], steps));
+        }
+        if has(arms, "cap-goal") {
+            // pothole: the method's expert data, whose pairs record their task's goal; cross:
+            // the goal-labelled scripted expert.
+            let s = stem("cap-goal");
+            let (mut steps, needs) = if d.kind == Kind::Cross {
+                (vec![collect(a, &s, arg, &["scripted-goal"])], vec![])
+            } else {
+                (copy_data(name, &s), vec![name])
+            };
+            steps.extend(train(a, &s, arg, k, flags("cap-goal")));
+            out.push(make(&s, &needs, steps));
+        }
+        if has(arms, "cap-gated") {
+            // the method's data and training (so the method's network), with the gate's data
+            let s = stem("cap-gated");
+            let mut steps = copy_data(name, &s);
+            steps.extend(train(a, &s, arg, k, flags("cap-gated")));
+            out.push(make(&s, &[name], steps));
+        }
+    }
+    // Each portable prior's safety map on every domain (NAME-STEM.safety.json, the figure
+    // beside the domain's).
+    for stem in &portable {
+        for d in domains {
+            let (name, arg) = (d.name.as_str(), d.arg.as_str());
+            let (model, png) = (
+                in_priors(&format!("{stem}.bin")),
+                format!("{FIGURES}/{name}-{stem}_prior_safety_map.png"),
+            );
+            let map = ["--model", &model, "--domain", arg];
+            let plot = [
+                "plot",
+                "--what",
+                "safety-map",
+                map[0],
+                map[1],
+                map[2],
+                map[3],
+                "--out",
+                &png,
+            ];
+            let evaluate = [
+                "evaluate",
+                map[0],
+                map[1],
+                map[2],
+                map[3],
+                "--safety-map",
+                "--episodes",
+                "0",
+            ];
+            let steps = vec![
+                Step::Quiet {
+                    bin: "prior",
+                    args: strings(&plot),
+                    last_line: None,
+                },
+                Step::Quiet {
+                    bin: "prior",
+                    args: strings(&evaluate),
+                    last_line: Some(in_priors(&format!("{name}-{stem}.safety.json"))),
+                },
+                Step::Say {
+                    text: format!("[plot-{name}-{stem}] {png}"),
+                },
+            ];
+            out.push(make(&format!("{name}-{stem}"), &[stem], steps));
+        }
+    }
+    out
+}
+
+/// Trained priors taken from `from`: every stem the runs take must be there; copied into the
+/// priors folder (with its data and, when recorded, where the data came from) unless read in
+/// place. A stem belongs to the domain whose runs take it first.
+fn taken(a: &PlanArgs, from: &str, domains: &[DomainPlan], runs: &[RunPlan]) -> Result<Vec<Make>> {
+    let mut out: Vec<Make> = Vec::new();
+    for d in domains {
+        for r in runs.iter().filter(|r| r.domain == d.name) {
+            let stem = &r.prior;
+            if out.iter().any(|m| m.stem == *stem) {
+                continue;
+            }
+            let bin = format!("{from}/{stem}.bin");
+            if !Path::new(&bin).is_file() {
+                bail!("--priors: no {bin}: train the priors first (drop --priors)");
+            }
+            let mut steps = Vec::new();
+            let copy = |ext: &str| Step::Copy {
+                from: format!("{from}/{stem}.{ext}"),
+                to: format!("{PRIORS}/"),
+            };
+            if !a.priors_in_place {
+                steps.push(copy("bin"));
+                // (a portable prior's data are the sources' files, src-*.csv)
+                if !stem.starts_with("portable") {
+                    steps.push(copy("csv"));
+                }
+                // where the data came from (prior collect's facts), for the summary
+                if Path::new(&format!("{from}/{stem}.collect.json")).is_file() {
+                    steps.push(copy("collect.json"));
+                }
+            }
+            let text = format!("[priors] {}: {bin}", d.name);
+            steps.push(Step::Say { text });
+            let (stem, needs) = (stem.clone(), Vec::new());
+            out.push(Make { stem, needs, steps });
+        }
+    }
+    Ok(out)
+}
+
 /// The script's lines: `domain|source NAME ARG KIND K SOURCE SEEDS`, `arm NAME METHOD
-/// RUN_FLAGS TRAIN_FLAGS`, `stem STEM`, `run DOMAIN ARM SEED STEM`, tab-separated, flags
-/// space-separated (`-` for none: bash's `read` joins empty tab fields).
+/// RUN_FLAGS TRAIN_FLAGS`, `stem STEM`, `make STEM NEEDS` followed by its steps
+/// ([`step_line`]), `run DOMAIN ARM SEED STEM`, tab-separated, flags space-separated, needs
+/// comma-separated (`-` for none: bash's `read` joins empty tab fields).
 pub(crate) fn lines(p: &Plan) -> String {
     let flags = |f: &[&str]| {
         if f.is_empty() {
@@ -342,10 +730,46 @@ pub(crate) fn lines(p: &Plan) -> String {
     for s in &p.stems {
         out += &format!("stem\t{s}\n");
     }
+    for m in &p.priors {
+        let needs = if m.needs.is_empty() {
+            "-".to_string()
+        } else {
+            m.needs.join(",")
+        };
+        out += &format!("make\t{}\t{needs}\n", m.stem);
+        for step in &m.steps {
+            out += &step_line(step);
+        }
+    }
     for r in &p.runs {
         out += &format!("run\t{}\t{}\t{}\t{}\n", r.domain, r.arm, r.seed, r.prior);
     }
     out
+}
+
+/// A step as the script reads it: `stage NAME BIN ARGS...`, `quiet BIN ARGS...`, `last-line
+/// FILE BIN ARGS...`, `copy FROM TO`, `say TEXT`, every field tab-separated.
+fn step_line(step: &Step) -> String {
+    let fields: Vec<&str> = match step {
+        Step::Stage { name, bin, args } => [&["stage", name, bin][..], &as_strs(args)].concat(),
+        Step::Quiet {
+            bin,
+            args,
+            last_line: None,
+        } => [&["quiet", bin][..], &as_strs(args)].concat(),
+        Step::Quiet {
+            bin,
+            args,
+            last_line: Some(file),
+        } => [&["last-line", file, bin][..], &as_strs(args)].concat(),
+        Step::Copy { from, to } => vec!["copy", from, to],
+        Step::Say { text } => vec!["say", text],
+    };
+    fields.join("\t") + "\n"
+}
+
+fn as_strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
 }
 
 fn stages(a: &StagesArgs) -> Result<()> {

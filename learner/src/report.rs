@@ -177,6 +177,9 @@ fn find_runs(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
         }
         found.extend(sub);
     }
+    // By run folder name, byte order (a shell glob's order): the aggregates' sums then do not
+    // depend on the order of the arguments, to the last bit.
+    found.sort_by(|a, b| a.file_name().cmp(&b.file_name()).then_with(|| a.cmp(b)));
     Ok(found)
 }
 
