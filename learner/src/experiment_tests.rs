@@ -65,6 +65,14 @@ fn facts(p: &Plan) -> Vec<(&str, u32, &str, u32)> {
         .collect()
 }
 
+/// The method's two arms on the domains `want` lists (name, K, expert source, seeds), the runs
+/// as the bash listed them.
+fn the_method(p: &Plan, want: [(&str, u32, &str, u32); 2]) {
+    assert_eq!(facts(p), want);
+    let seeds: Vec<(&str, u32)> = want.iter().map(|w| (w.0, w.3)).collect();
+    assert_eq!(runs(p), bash_runs(&seeds, &["ddpg", "cap"]));
+}
+
 #[test]
 fn every_arm_maps_as_the_bash_did() {
     let all: Vec<&str> = BASH.iter().map(|r| r.0).collect();
@@ -89,14 +97,7 @@ fn the_default_plan_is_the_bash_protocol() {
     let p = plan(&args(&[])).unwrap();
     assert_eq!(p.mode, "lockstep");
     assert_eq!(p.episodes, 200);
-    assert_eq!(
-        facts(&p),
-        [("cross", 2, "scripted", 5), ("pothole", 4, "ddpg", 2)]
-    );
-    assert_eq!(
-        runs(&p),
-        bash_runs(&[("cross", 5), ("pothole", 2)], &["ddpg", "cap"])
-    );
+    the_method(&p, [("cross", 2, "scripted", 5), ("pothole", 4, "ddpg", 2)]);
     assert_eq!(p.stems, ["cross", "pothole"]);
     assert!(p.sources.is_empty());
     // --seeds sets both domains' count (the full protocol: docs/results-full/provenance.json)
@@ -111,13 +112,9 @@ fn the_default_plan_is_the_bash_protocol() {
 fn the_quick_plan_is_the_bash_protocol() {
     let p = plan(&args(&["--quick", "--solo"])).unwrap();
     assert_eq!(p.mode, "solo");
-    assert_eq!(
-        facts(&p),
-        [("cross", 2, "scripted", 3), ("pothole", 4, "planner", 3)]
-    );
-    assert_eq!(
-        runs(&p),
-        bash_runs(&[("cross", 3), ("pothole", 3)], &["ddpg", "cap"])
+    the_method(
+        &p,
+        [("cross", 2, "scripted", 3), ("pothole", 4, "planner", 3)],
     );
     let p = plan(&args(&["--async", "--actors", "3"])).unwrap();
     assert_eq!((&*p.mode, p.actors), ("async-3", 3));
