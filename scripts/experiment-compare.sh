@@ -141,12 +141,13 @@ for c in "${cases[@]}"; do
   run new "$new_bin" "$c" "$n"
   lines=$(wc -l <"$work/new-$n.log")
   if diff -u "$work/old-$n.log" "$work/new-$n.log" >"$work/diff-$n"; then
-    echo "same: experiment.sh ${c//|/ } ($lines commands)"
+    echo "same: experiment.sh ${c//|/ } ($lines lines: commands, then its output)"
   else
     echo "DIFFERENT: experiment.sh ${c//|/ }" >&2
     head -n 40 "$work/diff-$n" >&2
     failed=1
   fi
-  ((lines > 1)) || { echo "experiment-compare.sh: case '$c' ran $lines command(s): $(tail -n 3 "$work/new-$n.log.stdout")" >&2; failed=1; }
+  cmds=$(grep -vc '^exit ' "$work/new-$n.log.sed" || true)
+  ((cmds > 1)) || { echo "experiment-compare.sh: case '$c' ran $cmds command(s): $(tail -n 3 "$work/new-$n.log.stdout")" >&2; failed=1; }
 done
 exit "$failed"
