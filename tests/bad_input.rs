@@ -314,11 +314,7 @@ fn an_arm_name_of_other_characters_and_a_figure_that_is_no_png_file_are_refused(
 #[test]
 fn report_refuses_a_nan_in_episodes_csv_and_a_missing_experts_folder() {
     let dir = WorkDir::new("badreport");
-    let run = dir.join("run");
-    ok(&run_line(
-        "learner",
-        &format!("--solo --episodes 2 --out {}", s(&run)),
-    ));
+    let run = support::solo_run(&dir, "--episodes 2");
     let out = s(&dir.join("report")).to_string();
     // Was exit 0: a folder that does not exist given as --experts.
     refused(

@@ -9,6 +9,9 @@ use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
 use support::{domain_file, WorkDir};
 
+/// The small held-out pothole layout the experiment tests target.
+const ONE_POTHOLE: &str = "potholes = [[20.0, 30.0, 6.0]]\n";
+
 /// Runs `scripts/experiment.sh --quick --seeds 1 --pairs 600 --epochs 2 --tag TAG --out OUT`
 /// plus `extra`, panics unless it succeeds, and returns its stdout.
 fn experiment(out: &Path, tag: &str, extra: &[&str]) -> String {
@@ -165,12 +168,7 @@ fn tiny_experiment_runs_every_arm_and_a_domain_file() {
     let dir = WorkDir::new("experiment-arms");
     let root = dir.join("results");
     let tag = format!("a{}", std::process::id());
-    let file = domain_file(
-        &dir,
-        "mini.toml",
-        "pothole",
-        "potholes = [[20.0, 30.0, 6.0]]\n",
-    );
+    let file = domain_file(&dir, "mini.toml", "pothole", ONE_POTHOLE);
     let arms = "ddpg cap uniform-shield cap-shield cap-cover cap-dagger cap-goal";
     let domains = format!("pothole {}", file.display());
     experiment(
@@ -339,12 +337,7 @@ fn portable_priors_never_collect_or_train_on_the_target() {
     use common::prior_model::PriorModel;
     let dir = WorkDir::new("experiment-portable");
     let tag = format!("p{}", std::process::id());
-    let pothole = domain_file(
-        &dir,
-        "tp.toml",
-        "pothole",
-        "potholes = [[20.0, 30.0, 6.0]]\n",
-    );
+    let pothole = domain_file(&dir, "tp.toml", "pothole", ONE_POTHOLE);
     let cross = domain_file(&dir, "tc.toml", "cross", "corridors = [20.0, 36.0]\n");
     let arms = "ddpg cap-portable cap-portable-dagger cap-gated";
     let both = format!("{} {}", pothole.display(), cross.display());
@@ -376,19 +369,13 @@ fn portable_priors_never_collect_or_train_on_the_target() {
         (&portable.data_sources[1], "cross", "scripted"),
     ] {
         let fresh = dir.join(format!("{domain}.csv"));
-        let out = Command::new(support::bin("prior"))
-            .args([
-                "collect", "--domain", domain, "--source", file, "--pairs", "600",
-            ])
-            .args(["--seed", "1", "--out"])
-            .arg(&fresh)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        support::ok(&support::run_line(
+            "prior",
+            &format!(
+                "collect --domain {domain} --source {file} --pairs 600 --seed 1 --out {}",
+                support::s(&fresh)
+            ),
+        ));
         let data = common::prior_model::ExpertData::read_csv(&fresh).unwrap();
         assert_eq!((source.pairs, source.hash), (data.len(), data.hash()));
     }

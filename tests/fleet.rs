@@ -17,15 +17,11 @@ fn cap_fleet_with_two_actors_finishes_without_gaps_and_leaves_no_shared_memory()
         &dir,
         "cap",
         &FleetSpec {
-            domain: "cross",
-            method: "cap",
-            prior: Some(&prior),
             actors: 2,
-            episodes: 40,
             seed: 4,
             // A tiny step cost: the fleet passes it to every actor, which pays and records it.
             step_cost: Some("wait:1us"),
-            ..FleetSpec::default()
+            ..FleetSpec::cap(&prior)
         },
     );
     ok(&fleet.run("wait", &[]));
@@ -212,15 +208,11 @@ fn lockstep_cap_equals_solo(
         dir,
         label,
         &FleetSpec {
-            domain: "cross",
-            method: "cap",
-            prior: Some(prior),
-            actors: 1,
             episodes: 3,
             seed: 2,
             lockstep: true,
             learner: &learner,
-            step_cost: None,
+            ..FleetSpec::cap(prior)
         },
     );
     ok(&fleet.run("wait", &[]));
@@ -333,12 +325,8 @@ fn an_actor_on_another_domain_or_without_the_cap_fleets_prior_is_refused() {
         &dir,
         "mis",
         &FleetSpec {
-            domain: "cross",
-            method: "cap",
-            prior: Some(&prior),
-            actors: 1,
             episodes: 100000,
-            ..FleetSpec::default()
+            ..FleetSpec::cap(&prior)
         },
     );
     let out = support::run_line(

@@ -222,14 +222,10 @@ fn constant_policy(
 fn export_expert_keeps_only_a_safe_trajectory_to_the_goal_with_a_new_task_id() {
     let dir = WorkDir::new("export");
     // A run writes its final policy.
-    let run_dir = dir.join("run");
-    ok(&run_line(
-        "learner",
-        &format!(
-            "--solo --domain pothole --method ddpg --episodes 2 --seed 1 --warmup 64 --out {}",
-            s(&run_dir)
-        ),
-    ));
+    let run_dir = support::solo_run(
+        &dir,
+        "--domain pothole --method ddpg --episodes 2 --seed 1 --warmup 64",
+    );
     assert!(common::final_policy::FinalPolicy::load(&run_dir.join("policy.bin")).is_ok());
 
     // No potholes, start and goal 10 apart on a line: a policy that heads right is an expert.

@@ -48,12 +48,9 @@ fn swap_prior_during_a_run_changes_the_version_once_and_drops_nothing() {
         &dir,
         "swap",
         &FleetSpec {
-            domain: "cross",
-            method: "cap",
-            prior: Some(&v1),
             episodes: episodes_to_run,
             seed: 2,
-            ..FleetSpec::default()
+            ..FleetSpec::cap(&v1)
         },
     );
     support::wait_until(120, "the first episodes", || fleet.episode_rows() >= 3);

@@ -88,13 +88,7 @@ fn the_readmes_by_hand_commands_run_as_written() {
         .env("MDNP_RUNS", &runs)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "the README's block failed ({}):\n{script}\nstdout:\n{}\nstderr:\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    support::ok_what(&out, &format!("the README's block\n{script}\n"));
     // The expert data and the prior.
     let csv = std::fs::read_to_string(dir.join("cross.csv")).unwrap();
     assert_eq!(

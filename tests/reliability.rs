@@ -452,6 +452,13 @@ fn checkpoint_updates(fleet: &Fleet, key: &str) -> Option<u64> {
     fleet.stats("learner")[key]["updates"].as_u64()
 }
 
+/// The learner resumed from the checkpoint file named `file` in the fleet's folder.
+fn assert_resumed_file(fleet: &Fleet, file: &str) {
+    let stats = fleet.stats("learner");
+    let resumed = stats["resumed_file"].as_str().unwrap_or_default();
+    assert!(resumed.ends_with(&format!("/{file}")), "{stats}");
+}
+
 #[test]
 fn a_learner_killed_inside_a_checkpoint_write_resumes_from_the_last_complete_one_and_a_failing_disk_does_not_stop_training(
 ) {
@@ -484,14 +491,7 @@ fn a_learner_killed_inside_a_checkpoint_write_resumes_from_the_last_complete_one
         &[("MDNP_TEST_CHECKPOINT_WRITE_FAILS", "1")],
     ));
     assert_eq!(checkpoint_updates(&fleet, "resumed_from"), Some(complete));
-    let stats = fleet.stats("learner");
-    assert!(
-        stats["resumed_file"]
-            .as_str()
-            .unwrap()
-            .ends_with("/learner.ckpt"),
-        "{stats}"
-    );
+    assert_resumed_file(&fleet, "learner.ckpt");
     wait_finished(&fleet);
     let (s, per_actor) = check_run(&fleet, N, &[]);
     let stats = fleet.stats("learner");
@@ -526,14 +526,7 @@ fn a_checkpoint_with_a_flipped_byte_is_refused_and_the_previous_one_resumed() {
     std::fs::remove_file(&ckpt).unwrap();
     std::fs::write(&ckpt, &bytes).unwrap();
     ok(&fleet.run("restart", &["learner"]));
-    let stats = fleet.stats("learner");
-    assert!(
-        stats["resumed_file"]
-            .as_str()
-            .unwrap()
-            .ends_with("/learner.prev.ckpt"),
-        "{stats}"
-    );
+    assert_resumed_file(&fleet, "learner.prev.ckpt");
     // The damaged file is kept aside, and a newest checkpoint exists again.
     assert!(fleet.dir().join("learner.damaged.ckpt").exists());
     assert!(ckpt.exists());

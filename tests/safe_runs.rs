@@ -42,14 +42,14 @@ fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
 
 /// An earlier run's results folder: a few files, one nested.
 fn previous_results(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    std::fs::create_dir_all(dir.join("runs/exp-cross-cap-s1")).unwrap();
-    std::fs::write(dir.join("summary.md"), "# an earlier summary\n").unwrap();
-    std::fs::write(dir.join("summary.json"), "{\"cross\": {}}\n").unwrap();
-    std::fs::write(
-        dir.join("runs/exp-cross-cap-s1/episodes.csv"),
-        "actor,episode\n",
-    )
-    .unwrap();
+    support::write_files(
+        dir,
+        &[
+            ("summary.md", "# an earlier summary\n"),
+            ("summary.json", "{\"cross\": {}}\n"),
+            ("runs/exp-cross-cap-s1/episodes.csv", "actor,episode\n"),
+        ],
+    );
     snapshot(dir)
 }
 
@@ -158,6 +158,21 @@ fn assert_clean_interrupt(
     assert!(left.is_empty(), "processes left: {left:?}");
     let files = ipc_files(needle);
     assert!(files.is_empty(), "iceoryx2 files left: {files:?}");
+}
+
+/// Sends `sig` to `child`, waits for it to end and checks that it ended cleanly
+/// ([`assert_clean_interrupt`]).
+fn interrupt_cleanly(
+    child: Child,
+    sig: &str,
+    what: &str,
+    partial: &str,
+    folder: &Path,
+    needle: &str,
+) {
+    signal(&child, sig);
+    let (code, stderr) = finish(child);
+    assert_clean_interrupt(code, &stderr, sig, what, partial, folder, needle);
 }
 
 /// Every bad value is one line naming its flag, exit 1, and nothing made: not the --out folder,
@@ -415,19 +430,9 @@ fn interrupted_fleet_wait_takes_the_fleet_down() {
         .spawn()
         .unwrap();
     wait_until(30, "fleet.sh wait's trap", || catches_term(child.id()));
-    signal(&child, "TERM");
-    let (code, stderr) = finish(child);
     let needle = format!("mdnp_{}.", fleet.name);
-    let folder = s(&fleet.dir()).to_string();
-    assert_clean_interrupt(
-        code,
-        &stderr,
-        "TERM",
-        "fleet.sh",
-        &folder,
-        dir.path(),
-        &needle,
-    );
+    let folder = fleet.dir();
+    interrupt_cleanly(child, "TERM", "fleet.sh", s(&folder), dir.path(), &needle);
     for pid in pids {
         assert!(
             !Path::new(&format!("/proc/{}", pid.trim())).exists(),
@@ -468,19 +473,9 @@ fn interrupted_fleet_up_stops_what_it_started() {
         );
         std::thread::yield_now();
     }
-    signal(&child, "TERM");
-    let (code, stderr) = finish(child);
     let needle = format!("mdnp_{name}.");
-    let folder = s(&runs.join(&name)).to_string();
-    assert_clean_interrupt(
-        code,
-        &stderr,
-        "TERM",
-        "fleet.sh",
-        &folder,
-        dir.path(),
-        &needle,
-    );
+    let folder = runs.join(&name);
+    interrupt_cleanly(child, "TERM", "fleet.sh", s(&folder), dir.path(), &needle);
     let pid = std::fs::read_to_string(&learner_pid).unwrap();
     assert!(
         !Path::new(&format!("/proc/{}", pid.trim())).exists(),
@@ -489,14 +484,14 @@ fn interrupted_fleet_up_stops_what_it_started() {
 }
 
 /// soak.sh, continual.sh and scaling.sh, each interrupted once its first fleet runs.
+/// `partial` is the folder (below the work folder) whose partial results must be kept.
 fn interrupt_once_a_fleet_runs(
-    label: &str,
     what: &str,
     args: &[&str],
     fleet_prefix: impl Fn(u32) -> String,
-    partial: impl Fn(&WorkDir) -> String,
+    partial: &str,
 ) {
-    let dir = WorkDir::new(label);
+    let dir = WorkDir::new(&format!("{}-interrupt", what.trim_end_matches(".sh")));
     let runs = dir.join("runs");
     let child = script(what)
         .args(args.iter().map(|a| a.replace("DIR", s(dir.path()))))
@@ -511,35 +506,24 @@ fn interrupt_once_a_fleet_runs(
     wait_until(300, "the first fleet's shared memory", || {
         !ipc_files(&needle).is_empty()
     });
-    signal(&child, "TERM");
-    let (code, stderr) = finish(child);
-    assert_clean_interrupt(
-        code,
-        &stderr,
-        "TERM",
-        what,
-        &partial(&dir),
-        dir.path(),
-        &needle,
-    );
+    let partial = dir.join(partial);
+    interrupt_cleanly(child, "TERM", what, s(&partial), dir.path(), &needle);
 }
 
 #[test]
 fn interrupted_soak_stops_everything() {
     let name = fleet_name("soak");
     interrupt_once_a_fleet_runs(
-        "soak-interrupt",
         "soak.sh",
         &[&name, "5", "100000"],
         |_| format!("{name}-"),
-        |dir| s(&dir.join("runs")).to_string(),
+        "runs",
     );
 }
 
 #[test]
 fn interrupted_continual_stops_everything() {
     interrupt_once_a_fleet_runs(
-        "continual-interrupt",
         "continual.sh",
         &[
             "--domain",
@@ -556,17 +540,16 @@ fn interrupted_continual_stops_everything() {
             "DIR/continual",
         ],
         |pid| format!("ct{pid}-"),
-        |dir| s(&dir.join("continual")).to_string(),
+        "continual",
     );
 }
 
 #[test]
 fn interrupted_scaling_stops_everything() {
     interrupt_once_a_fleet_runs(
-        "scaling-interrupt",
         "scaling.sh",
         &["--quick", "--seconds", "30", "--out", "DIR/scaling"],
         |pid| format!("sc{pid}-"),
-        |dir| s(&dir.join("scaling/cells")).to_string(),
+        "scaling/cells",
     );
 }

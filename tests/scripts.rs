@@ -60,20 +60,22 @@ fn the_module_cycle_check_finds_a_cycle() {
     let work = WorkDir::new("structure-cycle");
     let dir = work.path();
     let src = dir.join("demo/src");
-    std::fs::create_dir_all(&src).unwrap();
-    std::fs::write(dir.join("demo/Cargo.toml"), "[package]\nname = \"demo\"\n").unwrap();
-    std::fs::write(src.join("lib.rs"), "mod a;\nmod b;\nmod c;\n").unwrap();
-    std::fs::write(
-        src.join("a.rs"),
-        "use crate::b::B;\n// crate::c in a comment\n",
-    )
-    .unwrap();
-    std::fs::write(
-        src.join("c.rs"),
-        "pub struct C;\n#[cfg(test)]\nmod t { use crate::a; }\n",
-    )
-    .unwrap();
-    std::fs::write(src.join("b.rs"), "pub struct B;\nfn f() { super::c::C; }\n").unwrap();
+    support::write_files(
+        dir,
+        &[
+            ("demo/Cargo.toml", "[package]\nname = \"demo\"\n"),
+            ("demo/src/lib.rs", "mod a;\nmod b;\nmod c;\n"),
+            (
+                "demo/src/a.rs",
+                "use crate::b::B;\n// crate::c in a comment\n",
+            ),
+            (
+                "demo/src/c.rs",
+                "pub struct C;\n#[cfg(test)]\nmod t { use crate::a; }\n",
+            ),
+            ("demo/src/b.rs", "pub struct B;\nfn f() { super::c::C; }\n"),
+        ],
+    );
     let (code, out) = structure_cycles(dir);
     assert_eq!(code, Some(0), "a -> b -> c is no cycle:\n{out}");
     std::fs::write(

@@ -48,6 +48,17 @@ pub fn draw_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("drawing failed: {e:?}")
 }
 
+/// A white canvas of `size` pixels drawn into the PNG `path`, the bundled font registered.
+pub fn canvas(
+    path: &Path,
+    size: (u32, u32),
+) -> Result<DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>> {
+    register_font();
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    Ok(root)
+}
+
 /// The series' legend at `position`, labels of `font_size`, on a translucent white box.
 pub fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
     chart: &mut ChartContext<'a, DB, CT>,
@@ -251,7 +262,6 @@ pub fn band_chart_with(
     series: &[BandSeries],
     opts: &BandOptions,
 ) -> Result<()> {
-    register_font();
     png_target(path)?;
     let floor = |v: Vec<f64>| -> Vec<f64> {
         match opts.floor {
@@ -269,20 +279,14 @@ pub fn band_chart_with(
             )
         })
         .collect();
-    let len = series
-        .iter()
-        .map(|s| s.mean.len())
-        .max()
-        .unwrap_or(0)
-        .max(2);
+    let len = series.iter().map(|s| s.mean.len()).fold(2, usize::max);
     let (y_lo, y_hi) = y_range(&drawn, opts.floor);
     let title = if opts.smooth > 1 {
         format!("{title}, moving average over {} {x_label}s", opts.smooth)
     } else {
         title.to_string()
     };
-    let root = BitMapBackend::new(path, (1180, 600)).into_drawing_area();
-    root.fill(&WHITE).map_err(draw_err)?;
+    let root = canvas(path, (1180, 600))?;
     let (plot_area, legend_area) = root.split_horizontally(900);
     let mut chart = ChartBuilder::on(&plot_area)
         .caption(&title, ("sans-serif", 20))
@@ -408,18 +412,11 @@ pub fn tick_text(v: f64) -> String {
 /// Panels of horizontal bars with interval whiskers, two panels a row, the bars' labels left
 /// of each panel (first bar on top).
 pub fn bar_chart(path: &Path, title: &str, panels: &[BarPanel]) -> Result<()> {
-    register_font();
     png_target(path)?;
     let rows = panels.len().div_ceil(2).max(1);
-    let n_max = panels
-        .iter()
-        .map(|p| p.bars.len())
-        .max()
-        .unwrap_or(1)
-        .max(1);
+    let n_max = panels.iter().map(|p| p.bars.len()).fold(1, usize::max);
     let panel_h = 110 + 44 * n_max as u32;
-    let root = BitMapBackend::new(path, (1260, 50 + panel_h * rows as u32)).into_drawing_area();
-    root.fill(&WHITE).map_err(draw_err)?;
+    let root = canvas(path, (1260, 50 + panel_h * rows as u32))?;
     let root = root.titled(title, ("sans-serif", 22)).map_err(draw_err)?;
     let areas = root.split_evenly((rows, 2));
     for (panel, area) in panels.iter().zip(areas.iter()) {

@@ -464,20 +464,11 @@ pub fn train_prior_on(
         }
     }
     let (mdn, report, restarts_log) = fit(&prep, &cfg, a, init, progress)?;
-    let Prepared {
-        dim,
-        inputs,
-        train_x,
-        train_y,
-        test_x,
-        test_y,
-        split,
-    } = prep;
-    let train_nll = mdn.nll(&train_x, &train_y);
-    let test_nll = if split.test.is_empty() {
+    let train_nll = mdn.nll(&prep.train_x, &prep.train_y);
+    let test_nll = if prep.split.test.is_empty() {
         f64::NAN
     } else {
-        mdn.nll(&test_x, &test_y)
+        mdn.nll(&prep.test_x, &prep.test_y)
     };
     if !train_nll.is_finite() {
         bail!("training diverged: the train NLL is {train_nll}");
@@ -497,8 +488,8 @@ pub fn train_prior_on(
             config: cfg,
             seed: a.seed,
             test_fraction: a.test_fraction,
-            train_pairs: split.train.len(),
-            test_pairs: split.test.len(),
+            train_pairs: prep.split.train.len(),
+            test_pairs: prep.split.test.len(),
             epochs_run: report.epochs_run,
             best_epoch: report.best_epoch,
             train_nll,
@@ -514,7 +505,9 @@ pub fn train_prior_on(
         } else {
             Features::Position
         },
-        gate: a.gate.then(|| crate::gate::Gate::new(dim, inputs)),
+        gate: a
+            .gate
+            .then(|| crate::gate::Gate::new(prep.dim, prep.inputs)),
     };
     let model = model.toward(
         a.goal_conditioned.then_some(domain.task.goal),

@@ -55,6 +55,19 @@ fn send_raw_experience(raw: &RawPublisher, header: MsgHeader, actor: u32) {
     assert_eq!(sample.send().unwrap(), 1);
 }
 
+/// Sends an experience message with `header` on `raw`, checks that `sub` drops it (it never
+/// reaches the caller), and returns the drop counters after.
+fn send_dropped(
+    raw: &RawPublisher,
+    sub: &mut ExperienceSubscriber,
+    header: MsgHeader,
+    actor: u32,
+) -> DroppedMessages {
+    send_raw_experience(raw, header, actor);
+    assert!(sub.receive().unwrap().is_none());
+    dropped_messages()
+}
+
 #[test]
 fn received_message_with_other_schema_is_dropped_and_counted() {
     let _globals = PROCESS_GLOBALS.lock().unwrap_or_else(|e| e.into_inner());
@@ -65,10 +78,8 @@ fn received_message_with_other_schema_is_dropped_and_counted() {
     let raw = raw_publisher(&node, &fleet);
     let mut h = MsgHeader::current();
     h.schema = SCHEMA_VERSION + 1;
-    send_raw_experience(&raw, h, 7);
     // Was an error that ended the learner; now dropped (never used) and counted.
-    assert!(sub.receive().unwrap().is_none());
-    let after = dropped_messages();
+    let after = send_dropped(&raw, &mut sub, h, 7);
     assert_eq!(
         after.invalid["experience"],
         before.invalid["experience"] + 1
@@ -110,9 +121,7 @@ fn a_message_of_another_fleet_instance_is_dropped_and_counted() {
     let raw = raw_publisher(&node, &fleet);
     let mut theirs = MsgHeader::current();
     theirs.instance = 0x5555_6666_7777_8888;
-    send_raw_experience(&raw, theirs, 3);
-    assert!(sub.receive().unwrap().is_none());
-    let after = dropped_messages();
+    let after = send_dropped(&raw, &mut sub, theirs, 3);
     assert_eq!(
         after.other_instance["experience"],
         before.other_instance["experience"] + 1

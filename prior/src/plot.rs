@@ -12,7 +12,7 @@
 use anyhow::{Context, Result};
 use common::domain::{Domain, Point};
 use common::plot::{
-    draw_domain, draw_err as err, draw_rim, fill_box, register_font, tick_text, Chart, WALL,
+    canvas, draw_domain, draw_err as err, draw_rim, fill_box, tick_text, Chart, WALL,
 };
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -45,15 +45,30 @@ fn domain_axes<'a, 'b>(
         .y_label_area_size(36)
         .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
         .map_err(err)?;
-    chart
-        .configure_mesh()
-        .disable_mesh()
-        .label_style(("sans-serif", 12))
-        .x_label_formatter(&|v| tick_text(*v))
-        .y_label_formatter(&|v| tick_text(*v))
-        .draw()
-        .map_err(err)?;
+    plain_axes(&mut chart, None, 12)?;
     Ok(chart)
+}
+
+/// Tick labels on `chart` without a mesh, of font `size`, the axes named `names` (x, y) if
+/// given.
+fn plain_axes(chart: &mut Chart, names: Option<(&str, &str)>, size: u32) -> Result<()> {
+    let ticks = |v: &f64| tick_text(*v);
+    let mut mesh = chart.configure_mesh();
+    mesh.disable_mesh()
+        .label_style(("sans-serif", size))
+        .x_label_formatter(&ticks)
+        .y_label_formatter(&ticks);
+    if let Some((x, y)) = names {
+        mesh.x_desc(x).y_desc(y);
+    }
+    mesh.draw().map_err(err)
+}
+
+/// Writes the figure drawn on `root` to `out`.
+fn save(root: &Area, out: &Path) -> Result<()> {
+    root.present()
+        .map_err(err)
+        .with_context(|| format!("writing {}", out.display()))
 }
 
 /// An arrow from `s` along `a` scaled by `len`, with a small head.
@@ -86,9 +101,7 @@ fn arrow_map(
     out: &Path,
     len: f64,
 ) -> Result<()> {
-    register_font();
-    let root = BitMapBackend::new(out, (980, 860)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
+    let root = canvas(out, (980, 860))?;
     let (left, right) = root.split_horizontally(860);
     {
         let mut chart = ChartBuilder::on(&left)
@@ -98,16 +111,7 @@ fn arrow_map(
             .y_label_area_size(64)
             .build_cartesian_2d(domain.lo..domain.hi, domain.lo..domain.hi)
             .map_err(err)?;
-        chart
-            .configure_mesh()
-            .disable_mesh()
-            .x_desc("x")
-            .y_desc("y")
-            .label_style(("sans-serif", 14))
-            .x_label_formatter(&|v| tick_text(*v))
-            .y_label_formatter(&|v| tick_text(*v))
-            .draw()
-            .map_err(err)?;
+        plain_axes(&mut chart, Some(("x", "y")), 14)?;
         draw_domain(&mut chart, domain)?;
         for (s, a) in pairs {
             chart
@@ -116,10 +120,7 @@ fn arrow_map(
         }
     }
     heading_legend(&right)?;
-    root.present()
-        .map_err(err)
-        .with_context(|| format!("writing {}", out.display()))?;
-    Ok(())
+    save(&root, out)
 }
 
 /// Eight arrows showing the colour of each heading.
@@ -213,14 +214,12 @@ pub fn plot_density(
     title: &str,
     out: &Path,
 ) -> Result<()> {
-    register_font();
     let cols = panels.len().clamp(1, 3);
     let rows = panels.len().div_ceil(cols).max(1);
     let panel = 340u32;
     let map_w = 420u32;
     let (w, h) = (map_w + panel * cols as u32, 50 + panel * rows as u32);
-    let root = BitMapBackend::new(out, (w, h.max(470))).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
+    let root = canvas(out, (w, h.max(470)))?;
     let root = root.titled(title, ("sans-serif", 20)).map_err(err)?;
     let (map, right) = root.split_horizontally(map_w);
     let (map, _) = map.split_vertically(map_w);
@@ -263,16 +262,7 @@ pub fn plot_density(
             .y_label_area_size(48)
             .build_cartesian_2d(-1.0..1.0, -1.0..1.0)
             .map_err(err)?;
-        chart
-            .configure_mesh()
-            .disable_mesh()
-            .x_desc("ax")
-            .y_desc("ay")
-            .label_style(("sans-serif", 11))
-            .x_label_formatter(&|v| tick_text(*v))
-            .y_label_formatter(&|v| tick_text(*v))
-            .draw()
-            .map_err(err)?;
+        plain_axes(&mut chart, Some(("ax", "ay")), 11)?;
         let rects = (0..n * n).filter(|&idx| counts[idx] > 0).map(|idx| {
             let (i, j) = (idx % n, idx / n);
             let v = (counts[idx] as f64 / max).sqrt();
@@ -288,10 +278,7 @@ pub fn plot_density(
                 .map_err(err)?;
         }
     }
-    root.present()
-        .map_err(err)
-        .with_context(|| format!("writing {}", out.display()))?;
-    Ok(())
+    save(&root, out)
 }
 
 /// The safety map: two heatmaps side by side, the prior's and uniform actions' one-step unsafe
@@ -304,10 +291,8 @@ pub fn plot_safety_map(
     title: &str,
     out: &Path,
 ) -> Result<()> {
-    register_font();
     let (pw, ph) = (640u32, 640u32);
-    let root = BitMapBackend::new(out, (2 * pw + 120, ph + 50)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
+    let root = canvas(out, (2 * pw + 120, ph + 50))?;
     let root = root.titled(title, ("sans-serif", 20)).map_err(err)?;
     let (maps, legend) = root.split_horizontally(2 * pw);
     let (left, right) = maps.split_horizontally(pw);
@@ -354,10 +339,7 @@ pub fn plot_safety_map(
         Rectangle::new([(0.0, v), (1.0, v + 0.01)], heat(v).filled())
     }))
     .map_err(err)?;
-    root.present()
-        .map_err(err)
-        .with_context(|| format!("writing {}", out.display()))?;
-    Ok(())
+    save(&root, out)
 }
 
 /// White (0) through orange to dark red (1).

@@ -8,6 +8,11 @@ import numpy as np
 from . import _arrays, _native
 
 
+def _native_attribute(name):
+    """A read-only property: the native model's attribute ``name``."""
+    return property(lambda self: getattr(self._p, name))
+
+
 class Prior:
     """A trained prior: ``Prior.load(path)``.
 
@@ -35,21 +40,10 @@ class Prior:
         """The model file's bytes (what ``save`` writes)."""
         return self._p.to_bytes()
 
-    @property
-    def domain(self):
-        return self._p.domain
-
-    @property
-    def goal_conditioned(self):
-        return self._p.goal_conditioned
-
-    @property
-    def components(self):
-        return self._p.components
-
-    @property
-    def version(self):
-        return self._p.version
+    domain = _native_attribute("domain")
+    goal_conditioned = _native_attribute("goal_conditioned")
+    components = _native_attribute("components")
+    version = _native_attribute("version")
 
     @property
     def train_info(self):

@@ -26,6 +26,20 @@ struct Connection {
     _node: Node<Ipc>,
 }
 
+impl Connection {
+    /// A client of fleet `fleet`'s prior on a node named `role`, refusing answers of a model
+    /// for another environment than `domain`'s.
+    fn open(fleet: &str, role: &str, client_id: u32, domain: &LibDomain) -> anyhow::Result<Self> {
+        let node = ipc::open_node(fleet, 0, role)?;
+        let mut client = ipc::PriorClient::new(&node, fleet, client_id)?;
+        client.expect_domain(domain.environment_fingerprint());
+        Ok(Connection {
+            client,
+            _node: node,
+        })
+    }
+}
+
 /// Lets a borrow of the connection into `Python::detach`, whose closure runs on the calling
 /// thread (it releases the GIL, it does not move the work): the ports never change thread.
 struct OnThisThread<'a>(&'a mut Connection);
@@ -173,13 +187,8 @@ impl PriorClient {
                 "client_id {client_id} must be below {MAX_ACTORS} (the fleet's actor id range)"
             )));
         }
-        let conn = (|| -> anyhow::Result<Connection> {
-            let node = ipc::open_node(fleet, 0, "python-prior-client")?;
-            let mut client = ipc::PriorClient::new(&node, fleet, client_id)?;
-            client.expect_domain(domain.environment_fingerprint());
-            Ok(Connection { client, _node: node })
-        })()
-        .map_err(value_error)?;
+        let conn = Connection::open(fleet, "python-prior-client", client_id, &domain)
+            .map_err(value_error)?;
         let mut me = PriorClient {
             conn: std::mem::ManuallyDrop::new(conn),
             owner: std::thread::current().id(),
@@ -299,9 +308,8 @@ fn rust_client_roundtrips_us(
 ) -> PyResult<Vec<f64>> {
     let domain = domain_arg(domain)?;
     py.detach(|| -> anyhow::Result<Vec<f64>> {
-        let node = ipc::open_node(fleet, 0, "python-bench-client")?;
-        let mut client = ipc::PriorClient::new(&node, fleet, client_id)?;
-        client.expect_domain(domain.environment_fingerprint());
+        let mut conn = Connection::open(fleet, "python-bench-client", client_id, &domain)?;
+        let client = &mut conn.client;
         let pool = common::bench::prior_state_pool(&domain, 4096);
         let timeout = Duration::from_secs(2);
         let deadline = Instant::now() + Duration::from_secs(10);

@@ -29,6 +29,25 @@ pub fn summary(dir: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
 }
 
+/// A `learner --solo` run with `flags` into `dir/run` (it must succeed); returns that folder.
+pub fn solo_run(dir: &WorkDir, flags: &str) -> PathBuf {
+    let run = dir.join("run");
+    ok(&run_line(
+        "learner",
+        &format!("--solo {flags} --out {}", s(&run)),
+    ));
+    run
+}
+
+/// Writes each `(path below dir, text)`, creating the folders on the way.
+pub fn write_files(dir: &Path, files: &[(&str, &str)]) {
+    for (path, text) in files {
+        let path = dir.join(path);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, text).unwrap();
+    }
+}
+
 /// A domain file `name` in `dir`: environment `base` (cross, pothole) with the TOML lines `keys`.
 pub fn domain_file(dir: &WorkDir, name: &str, base: &str, keys: &str) -> PathBuf {
     let path = dir.join(name);

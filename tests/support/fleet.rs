@@ -41,7 +41,16 @@ impl Default for FleetSpec<'_> {
     }
 }
 
-impl FleetSpec<'_> {
+impl<'a> FleetSpec<'a> {
+    /// A `cap` fleet on cross asking `prior`, the rest as [`FleetSpec::default`].
+    pub fn cap(prior: &'a str) -> Self {
+        FleetSpec {
+            method: "cap",
+            prior: Some(prior),
+            ..FleetSpec::default()
+        }
+    }
+
     /// The arguments of `fleet.sh up NAME ...`.
     pub fn args(&self) -> Vec<String> {
         let mut a: Vec<String> = ["--domain", self.domain, "--method", self.method]

@@ -163,9 +163,14 @@ pub fn s(p: &Path) -> &str {
 
 /// Stdout as text; panics with both streams when the run failed.
 pub fn ok(out: &Output) -> String {
+    ok_what(out, "command")
+}
+
+/// [`ok`], its panic naming `what` failed.
+pub fn ok_what(out: &Output, what: &str) -> String {
     assert!(
         out.status.success(),
-        "command failed ({}):\nstdout:\n{}\nstderr:\n{}",
+        "{what} failed ({}):\nstdout:\n{}\nstderr:\n{}",
         out.status,
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)

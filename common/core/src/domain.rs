@@ -960,30 +960,30 @@ mod tests {
             "{err}"
         );
         // Were accepted: a start inside a pothole, a goal inside a wall.
-        let err = format!(
-            "{:#}",
-            Domain::from_toml("base = \"pothole\"\nstart = [12.0, 37.0]\n").unwrap_err()
-        );
-        assert!(
-            err.contains("key `start`") && err.contains("inside pothole 0"),
-            "{err}"
-        );
-        let err = format!(
-            "{:#}",
-            Domain::from_toml("base = \"cross\"\ngoal = [5.0, 5.0]\n").unwrap_err()
-        );
-        assert!(
-            err.contains("key `goal`") && err.contains("inside a wall"),
-            "{err}"
-        );
-        let err = format!(
-            "{:#}",
-            Domain::from_toml("base = \"pothole\"\ngoal = [60.0, 5.0]\n").unwrap_err()
-        );
-        assert!(
-            err.contains("key `goal`") && err.contains("outside the box"),
-            "{err}"
-        );
+        let cases = [
+            (
+                "base = \"pothole\"\nstart = [12.0, 37.0]\n",
+                "key `start`",
+                "inside pothole 0",
+            ),
+            (
+                "base = \"cross\"\ngoal = [5.0, 5.0]\n",
+                "key `goal`",
+                "inside a wall",
+            ),
+            (
+                "base = \"pothole\"\ngoal = [60.0, 5.0]\n",
+                "key `goal`",
+                "outside the box",
+            ),
+        ];
+        for (text, key, why) in cases {
+            let err = format!("{:#}", Domain::from_toml(text).unwrap_err());
+            assert!(
+                err.contains(key) && err.contains(why),
+                "{text:?} gave {err}"
+            );
+        }
         // The built-in layouts and every held-out one still load, their tasks checked.
         for d in [Domain::cross(), Domain::pothole()] {
             d.check_endpoint(d.task.start).unwrap();

@@ -116,6 +116,28 @@ pub fn admit(kind: MsgKind, verdict: Verdict) -> bool {
     false
 }
 
+/// The next pending message `receive` gives that `check` lets [`admit`] (the refused ones on
+/// the way are dropped and counted), or None once none is pending; a failing `receive` is an
+/// error naming `what` was received.
+pub(crate) fn receive_admitted<T, E: std::fmt::Debug>(
+    kind: MsgKind,
+    what: &str,
+    mut receive: impl FnMut() -> Result<Option<T>, E>,
+    check: impl Fn(&T) -> Verdict,
+) -> anyhow::Result<Option<T>> {
+    loop {
+        match receive() {
+            Ok(Some(msg)) => {
+                if admit(kind, check(&msg)) {
+                    return Ok(Some(msg));
+                }
+            }
+            Ok(None) => return Ok(None),
+            Err(e) => anyhow::bail!("receiving {what} failed: {e:?}"),
+        }
+    }
+}
+
 /// Messages this process dropped, per reason and kind (every kind listed, zeros included).
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
 pub struct DroppedMessages {

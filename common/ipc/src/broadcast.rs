@@ -280,16 +280,13 @@ impl PolicySubscriber {
     /// The newest policy received since the last call, if any (older pending ones are skipped).
     pub fn latest(&mut self) -> Result<Option<PolicySample>> {
         let mut newest = None;
-        loop {
-            match self.0.subscriber.receive() {
-                Ok(Some(s)) => {
-                    if admit(MsgKind::Policy, check_policy(s.user_header(), s.payload())) {
-                        newest = Some(s);
-                    }
-                }
-                Ok(None) => break,
-                Err(e) => return Err(anyhow!("receiving a policy failed: {e:?}")),
-            }
+        while let Some(s) = receive_admitted(
+            MsgKind::Policy,
+            "a policy",
+            || self.0.subscriber.receive(),
+            |s| check_policy(s.user_header(), s.payload()),
+        )? {
+            newest = Some(s);
         }
         Ok(newest.map(PolicySample))
     }
@@ -353,21 +350,17 @@ impl ControlSubscriber {
 
     /// Reads pending control messages; returns true once a stop was received (sticky).
     pub fn stop_requested(&mut self) -> Result<bool> {
-        loop {
-            match self.port.subscriber.receive() {
-                Ok(Some(sample)) => {
-                    let c = *sample.payload();
-                    if !admit(MsgKind::Control, check_control(&c)) {
-                        continue;
-                    }
-                    if c.stop != 0 {
-                        self.stopped = true;
-                    }
-                }
-                Ok(None) => return Ok(self.stopped),
-                Err(e) => return Err(anyhow!("receiving control failed: {e:?}")),
+        while let Some(sample) = receive_admitted(
+            MsgKind::Control,
+            "control",
+            || self.port.subscriber.receive(),
+            |s| check_control(s.payload()),
+        )? {
+            if sample.payload().stop != 0 {
+                self.stopped = true;
             }
         }
+        Ok(self.stopped)
     }
 
     /// The `F/broadcast/wake` listener, for a [`Waker`].
@@ -448,23 +441,19 @@ impl CreditSubscriber {
     /// Reads the newest table; returns this incarnation's line (the last one seen if the new
     /// table has none, e.g. from a learner that has not heard of it yet: then `None`).
     pub fn refresh(&mut self) -> Result<Option<Credit>> {
-        loop {
-            match self.subscriber.receive() {
-                Ok(Some(sample)) => {
-                    let h = *sample.user_header();
-                    if !admit(MsgKind::Credit, check_credit(&h, sample.payload())) {
-                        continue;
-                    }
-                    // A new learner's table replaces the old one, even without this actor.
-                    self.mine = sample
-                        .payload()
-                        .iter()
-                        .find(|c| c.actor == self.actor && c.incarnation == self.incarnation)
-                        .copied();
-                }
-                Ok(None) => return Ok(self.mine),
-                Err(e) => return Err(anyhow!("receiving credit failed: {e:?}")),
-            }
+        while let Some(sample) = receive_admitted(
+            MsgKind::Credit,
+            "credit",
+            || self.subscriber.receive(),
+            |s| check_credit(s.user_header(), s.payload()),
+        )? {
+            // A new learner's table replaces the old one, even without this actor.
+            self.mine = sample
+                .payload()
+                .iter()
+                .find(|c| c.actor == self.actor && c.incarnation == self.incarnation)
+                .copied();
         }
+        Ok(self.mine)
     }
 }

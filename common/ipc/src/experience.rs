@@ -593,20 +593,13 @@ impl ExperienceSubscriber {
     /// The next admitted message, if any: one that fails [`check_experience`] is dropped and
     /// counted ([`admit`]).
     pub fn receive(&mut self) -> Result<Option<ExperienceSample>> {
-        loop {
-            match self.subscriber.receive() {
-                Ok(Some(sample)) => {
-                    if admit(
-                        MsgKind::Experience,
-                        check_experience(sample.payload(), self.bounds),
-                    ) {
-                        return Ok(Some(ExperienceSample(sample)));
-                    }
-                }
-                Ok(None) => return Ok(None),
-                Err(e) => return Err(anyhow!("receiving experience failed: {e:?}")),
-            }
-        }
+        let sample = receive_admitted(
+            MsgKind::Experience,
+            "experience",
+            || self.subscriber.receive(),
+            |s| check_experience(s.payload(), self.bounds),
+        )?;
+        Ok(sample.map(ExperienceSample))
     }
 
     /// Calls `f` on every pending message (validated); returns how many.

@@ -1,6 +1,7 @@
 //! `F/prior`: the actors' batched request-response with the prior server.
 
 use std::collections::HashMap;
+use std::fmt::Debug;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Result};
@@ -10,6 +11,7 @@ use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
+use iceoryx2::prelude::ZeroCopySend;
 
 use super::*;
 use crate::domain::{Action, Point};
@@ -62,16 +64,28 @@ pub const DEFAULT_PRIOR_TIMEOUT: Duration = Duration::from_millis(200);
 /// Longest a [`PriorClient`] spins (yielding its core) for an answer it expects soon.
 pub const MAX_PRIOR_SPIN: Duration = Duration::from_micros(500);
 
+/// A client on fleet `fleet`'s request-response service `which` (`F/prior`, `F/prior/swap`),
+/// with the notifier that wakes the prior (`F/prior/wake`) and that notifier's name.
+pub(crate) fn prior_client<Req: Debug + ZeroCopySend, Res: Debug + ZeroCopySend>(
+    node: &Node<Ipc>,
+    fleet: &str,
+    which: fn(&Services) -> String,
+) -> Result<(Client<Ipc, Req, (), Res, ()>, Notifier<Ipc>, String)> {
+    let services = Services::new(fleet)?;
+    let client = request_response_service(node, fleet, which)?
+        .client_builder()
+        .create()
+        .map_err(port_error("client", &which(&services)))?;
+    let wake_name = services.prior_wake();
+    let wake = notifier(node, &wake_name)?;
+    Ok((client, wake, wake_name))
+}
+
 impl PriorClient {
     /// The client of actor `actor` (its id routes the prior's wake-up to `F/actor/{actor}/wake`).
     pub fn new(node: &Node<Ipc>, fleet: &str, actor: u32) -> Result<Self> {
+        let (client, wake, wake_name) = prior_client(node, fleet, Services::prior)?;
         let services = Services::new(fleet)?;
-        let client = prior_service(node, fleet)?
-            .client_builder()
-            .create()
-            .map_err(|e| anyhow!("creating a client on {:?} failed: {e:?}", services.prior()))?;
-        let wake_name = services.prior_wake();
-        let wake = notifier(node, &wake_name)?;
         let listener = listener(node, &services.actor_wake(actor))?;
         Ok(Self {
             client,
@@ -345,7 +359,7 @@ impl PriorServer {
         let server = prior_service(node, fleet)?
             .server_builder()
             .create()
-            .map_err(|e| anyhow!("creating a server on {:?} failed: {e:?}", services.prior()))?;
+            .map_err(port_error("server", &services.prior()))?;
         let listener = listener(node, &services.prior_wake())?;
         Ok(Self {
             server,
@@ -382,22 +396,17 @@ impl PriorServer {
     /// [`PriorServer::respond_all`]. A request that fails [`check_prior_request`] is dropped
     /// and counted ([`admit`]).
     pub fn drain(&mut self) -> Result<usize> {
-        loop {
-            match self.server.receive() {
-                Ok(Some(active)) => {
-                    // A refused request is dropped unanswered: its client times out and
-                    // falls back to uniform exploration (a counted prior_fallback).
-                    if admit(
-                        MsgKind::PriorRequest,
-                        check_prior_request(active.payload(), self.bounds),
-                    ) {
-                        self.pending.push(active);
-                    }
-                }
-                Ok(None) => return Ok(self.pending.len()),
-                Err(e) => bail!("receiving prior requests failed: {e:?}"),
-            }
+        // A refused request is dropped unanswered: its client times out and falls back to
+        // uniform exploration (a counted prior_fallback).
+        while let Some(active) = receive_admitted(
+            MsgKind::PriorRequest,
+            "prior requests",
+            || self.server.receive(),
+            |a| check_prior_request(a.payload(), self.bounds),
+        )? {
+            self.pending.push(active);
         }
+        Ok(self.pending.len())
     }
 
     /// The held requests, in arrival order.

@@ -141,13 +141,8 @@ pub fn request_swap(
             path.len()
         );
     }
-    let services = Services::new(fleet)?;
-    let client = prior_swap_service(node, fleet)?
-        .client_builder()
-        .create()
-        .map_err(port_error("client", &services.prior_swap()))?;
-    let wake_name = services.prior_wake();
-    let wake = notifier(node, &wake_name)?;
+    let (client, wake, wake_name) =
+        prior_client::<PriorSwap, PriorSwapReply>(node, fleet, Services::prior_swap)?;
     let mut request = client
         .loan_uninit()
         .map_err(|e| anyhow!("loaning a swap request failed: {e:?}"))?;

@@ -1,7 +1,7 @@
 //! `learner scaling report`: scaling.json, scaling.md and scaling.png.
 
 use anyhow::{bail, Context, Result};
-use common::plot::{draw_err, draw_legend, register_font, OKABE_ITO};
+use common::plot::{canvas, draw_err, draw_legend, OKABE_ITO};
 use common::step_cost::CostKind;
 use plotters::prelude::*;
 use serde_json::Value;
@@ -234,9 +234,7 @@ pub(super) fn plot(
     tunnel: f64,
     inputs: &Inputs,
 ) -> Result<()> {
-    register_font();
-    let root = BitMapBackend::new(path, (1400, 620)).into_drawing_area();
-    root.fill(&WHITE).map_err(draw_err)?;
+    let root = canvas(path, (1400, 620))?;
     let panels = root.split_evenly((1, 2));
     let rates: Vec<f64> = by.values().map(|m| m.steps_per_s).collect();
     let lo = rates.iter().cloned().fold(f64::INFINITY, f64::min).max(1.0) / 1.5;
