@@ -181,7 +181,14 @@ impl Ddpg {
         if cfg.critic_l2 > 0.0 {
             add_l2_hidden(&self.critic, cfg.critic_l2 as f32, &mut s.critic_grads);
         }
-        self.critic_opt.step_mlp(&mut self.critic, &s.critic_grads);
+        // the target critic's soft update rides on the step's pass (nothing reads it again in
+        // this update)
+        self.critic_opt.step_mlp_polyak(
+            &mut self.critic,
+            &s.critic_grads,
+            &mut self.target_critic,
+            cfg.tau,
+        );
 
         // Actor: maximise mean Q(s, mu(s)) through the updated critic (dQ/da only, so the
         // critic runs without a tape).
@@ -200,11 +207,12 @@ impl Ddpg {
         s.actor_grads.resize(self.actor.num_params(), 0.0);
         self.actor
             .param_grad_ws(&s.actor_tape, &s.grad_action, &mut s.actor_grads, &mut s.ws);
-        self.actor_opt.step_mlp(&mut self.actor, &s.actor_grads);
-
-        // Soft-update the targets.
-        self.target_actor.soft_update_from(&self.actor, cfg.tau);
-        self.target_critic.soft_update_from(&self.critic, cfg.tau);
+        self.actor_opt.step_mlp_polyak(
+            &mut self.actor,
+            &s.actor_grads,
+            &mut self.target_actor,
+            cfg.tau,
+        );
         self.updates += 1;
         UpdateLosses {
             critic_loss,

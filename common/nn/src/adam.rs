@@ -65,18 +65,33 @@ pub(super) fn flush(x: f32) -> f32 {
     }
 }
 
+/// A target network's Polyak average, fused into the optimiser's pass over the parameters
+/// ([`Adam::step_mlp_polyak`]): `target = keep * target + t * p` with `p` just stepped.
+pub(super) struct PolyakStep<'a> {
+    pub(super) target: &'a mut [f32],
+    pub(super) keep: f32,
+    pub(super) t: f32,
+}
+
 /// [`Adam::update`] compiled for the widest vectors of [`crate::gemm::current`]'s kernel (the
 /// same IEEE operations at any width, so the same bits; tested in `ddpg.rs`).
-fn adam_update(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+fn adam_update(
+    k: &AdamStep,
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    polyak: Option<PolyakStep<'_>>,
+) {
     use crate::gemm::Kernel;
     match crate::gemm::current() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `current` only returns kernels this CPU supports.
-        Kernel::Avx512 => unsafe { adam_update_512(k, p, g, m, v) },
+        Kernel::Avx512 => unsafe { adam_update_512(k, p, g, m, v, polyak) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
-        Kernel::Avx2 => unsafe { adam_update_256(k, p, g, m, v) },
-        _ => Adam::update(k, p, g, m, v),
+        Kernel::Avx2 => unsafe { adam_update_256(k, p, g, m, v, polyak) },
+        _ => Adam::update(k, p, g, m, v, polyak),
     }
 }
 
@@ -84,16 +99,30 @@ fn adam_update(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f
 /// The CPU supports AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn adam_update_512(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
-    Adam::update(k, p, g, m, v)
+unsafe fn adam_update_512(
+    k: &AdamStep,
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    polyak: Option<PolyakStep<'_>>,
+) {
+    Adam::update(k, p, g, m, v, polyak)
 }
 
 /// # Safety
 /// The CPU supports AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn adam_update_256(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
-    Adam::update(k, p, g, m, v)
+unsafe fn adam_update_256(
+    k: &AdamStep,
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    polyak: Option<PolyakStep<'_>>,
+) {
+    Adam::update(k, p, g, m, v, polyak)
 }
 
 /// Per-step constants, computed in f64 then used in f32.
@@ -144,14 +173,36 @@ impl Adam {
         }
     }
 
-    /// The element-wise update (a plain loop; the compiler vectorises it).
+    /// The element-wise update (a plain loop; the compiler vectorises it), then, given
+    /// `polyak`, the target's average toward the stepped parameter in the same pass.
     #[inline(always)]
-    fn update(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+    fn update(
+        k: &AdamStep,
+        p: &mut [f32],
+        g: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        polyak: Option<PolyakStep<'_>>,
+    ) {
         assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len());
-        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        #[inline(always)]
+        fn one(k: &AdamStep, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
             *m = flush(k.b1 * *m + k.one_m_b1 * g);
             *v = flush(k.b2 * *v + k.one_m_b2 * g * g);
             *p -= k.step * *m / (v.sqrt() * k.inv_sqrt_bc2 + k.eps);
+        }
+        if let Some(pk) = &polyak {
+            assert_eq!(pk.target.len(), p.len(), "Polyak target of another size");
+        }
+        let params = p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut());
+        match polyak {
+            None => params.for_each(|(((p, &g), m), v)| one(k, p, g, m, v)),
+            Some(PolyakStep { target, keep, t }) => {
+                for ((((p, &g), m), v), x) in params.zip(target.iter_mut()) {
+                    one(k, p, g, m, v);
+                    *x = super::polyak(keep, t, *x, *p);
+                }
+            }
         }
     }
 
@@ -166,23 +217,60 @@ impl Adam {
     pub fn step(&mut self, params: &mut [f32], grads: &[f32]) {
         self.check_sizes("Adam::step", params.len(), grads.len());
         let k = self.begin_step();
-        adam_update(&k, params, grads, &mut self.m, &mut self.v);
+        adam_update(&k, params, grads, &mut self.m, &mut self.v, None);
     }
 
     /// One step on an `Mlp<f32>` in place, `grads` in the flat order of [`Mlp::backward`].
     pub fn step_mlp(&mut self, mlp: &mut Mlp<f32>, grads: &[f32]) {
+        self.step_mlp_with(mlp, grads, None);
+    }
+
+    /// [`Adam::step_mlp`], then `target.soft_update_from(mlp, tau)` in the same pass over the
+    /// parameters (the same operations on every value, so the same bits as the two calls; one
+    /// read of the parameters instead of two).
+    pub fn step_mlp_polyak(
+        &mut self,
+        mlp: &mut Mlp<f32>,
+        grads: &[f32],
+        target: &mut Mlp<f32>,
+        tau: f64,
+    ) {
+        assert!(
+            target.same_shapes(mlp),
+            "step_mlp_polyak: architectures differ"
+        );
+        self.step_mlp_with(mlp, grads, Some((target, tau)));
+    }
+
+    fn step_mlp_with(
+        &mut self,
+        mlp: &mut Mlp<f32>,
+        grads: &[f32],
+        mut target: Option<(&mut Mlp<f32>, f64)>,
+    ) {
         self.check_sizes("Adam::step_mlp", mlp.num_params(), grads.len());
         let k = self.begin_step();
+        let (keep, t) = match &target {
+            Some((_, tau)) => polyak_weights::<f32>(*tau),
+            None => (0.0, 0.0),
+        };
         let mut o = 0;
-        for l in &mut mlp.layers {
-            for part in [l.w.as_mut_slice(), l.b.as_mut_slice()] {
+        for (li, l) in mlp.layers.iter_mut().enumerate() {
+            let tl = target.as_mut().map(|(tg, _)| &mut tg.layers[li]);
+            let (tw, tb) = match tl {
+                Some(tl) => (Some(tl.w.as_mut_slice()), Some(tl.b.as_mut_slice())),
+                None => (None, None),
+            };
+            for (part, tpart) in [(l.w.as_mut_slice(), tw), (l.b.as_mut_slice(), tb)] {
                 let n = part.len();
+                let polyak = tpart.map(|target| PolyakStep { target, keep, t });
                 adam_update(
                     &k,
                     part,
                     &grads[o..o + n],
                     &mut self.m[o..o + n],
                     &mut self.v[o..o + n],
+                    polyak,
                 );
                 o += n;
             }

@@ -238,19 +238,47 @@ impl<T: Scalar> Linear<T> {
     }
 }
 
-/// `out[i] = sum_j g[i, j]`.
+/// `out[i] = sum_j g[i, j]`, each sum from `+0` in column order.
 #[inline]
 fn row_sums_into<T: Scalar>(g: &DMatrix<T>, out: &mut [T]) {
     debug_assert_eq!(out.len(), g.nrows());
-    out.iter_mut().for_each(|o| *o = T::zero());
-    if out.is_empty() {
+    let rows = out.len();
+    if rows == 0 {
         return;
     }
-    crate::gemm::wide(|| {
-        for col in g.as_slice().chunks_exact(out.len()) {
-            for (o, &v) in out.iter_mut().zip(col) {
-                *o += v;
+    // blocks of rows summed in a fixed-size local array, which stays in registers across the
+    // columns (sums kept in `out` went through memory on every column); the same additions in
+    // the same order either way
+    #[inline(always)]
+    fn block<T: Scalar, const W: usize>(g: &[T], rows: usize, at: usize, out: &mut [T]) {
+        let mut acc = [T::zero(); W];
+        for col in g.chunks_exact(rows) {
+            let col: &[T; W] = col[at..at + W].try_into().expect("a block of W rows");
+            for (a, &v) in acc.iter_mut().zip(col) {
+                *a += v;
             }
+        }
+        out.copy_from_slice(&acc);
+    }
+    let g = g.as_slice();
+    crate::gemm::wide(|| {
+        let mut at = 0;
+        while at < rows {
+            let o = &mut out[at..(at + 64).min(rows)];
+            match o.len() {
+                64 => block::<T, 64>(g, rows, at, o),
+                1 => block::<T, 1>(g, rows, at, o),
+                2 => block::<T, 2>(g, rows, at, o),
+                _ => {
+                    o.iter_mut().for_each(|o| *o = T::zero());
+                    for col in g.chunks_exact(rows) {
+                        for (o, &v) in o.iter_mut().zip(&col[at..]) {
+                            *o += v;
+                        }
+                    }
+                }
+            }
+            at += o.len();
         }
     })
 }
@@ -793,26 +821,45 @@ impl<T: Scalar> Mlp<T> {
         }
     }
 
+    /// Whether `other`'s layers have this network's shapes (without allocating, unlike
+    /// comparing [`Mlp::sizes`]: it runs on every update).
+    pub fn same_shapes(&self, other: &Mlp<T>) -> bool {
+        self.layers.len() == other.layers.len()
+            && self.layers.iter().zip(&other.layers).all(|(a, b)| {
+                a.w.shape() == b.w.shape() && a.b.len() == b.b.len()
+            })
+    }
+
     /// Soft (Polyak) update: `self = (1 - tau) * self + tau * other` (same architecture).
     pub fn soft_update_from(&mut self, other: &Mlp<T>, tau: f64) {
-        assert_eq!(
-            self.sizes(),
-            other.sizes(),
+        assert!(
+            self.same_shapes(other),
             "soft_update_from: architectures differ"
         );
-        let t: T = c(tau);
-        let keep: T = c(1.0 - tau);
+        let (keep, t) = polyak_weights::<T>(tau);
         crate::gemm::wide(|| {
             for (a, b) in self.layers.iter_mut().zip(&other.layers) {
                 for (x, &y) in a.w.as_mut_slice().iter_mut().zip(b.w.as_slice()) {
-                    *x = keep * *x + t * y;
+                    *x = polyak(keep, t, *x, y);
                 }
                 for (x, &y) in a.b.as_mut_slice().iter_mut().zip(b.b.as_slice()) {
-                    *x = keep * *x + t * y;
+                    *x = polyak(keep, t, *x, y);
                 }
             }
         })
     }
+}
+
+/// `(1 - tau, tau)` in `T`, the weights of [`polyak`].
+pub(crate) fn polyak_weights<T: Scalar>(tau: f64) -> (T, T) {
+    (c(1.0 - tau), c(tau))
+}
+
+/// One element of a Polyak average, `keep * x + t * y` (two products and a sum, never fused):
+/// [`Mlp::soft_update_from`] and the pass fused into [`Adam::step_mlp_polyak`].
+#[inline(always)]
+pub(crate) fn polyak<T: Scalar>(keep: T, t: T, x: T, y: T) -> T {
+    keep * x + t * y
 }
 
 #[cfg(test)]
@@ -1435,5 +1482,58 @@ mod tests {
         m2.load_flat(&flat).unwrap();
         assert_eq!(m2.flat_params(), after);
         assert_eq!(a1, a2);
+    }
+
+    /// The fused step-and-average gives the bits of `step_mlp` then `soft_update_from`, on
+    /// every kernel (so at every vector width), over several steps (moments not zero), for a
+    /// network with layers wider than a register and parts shorter than one.
+    #[test]
+    fn step_mlp_polyak_equals_step_then_soft_update_bitwise() {
+        for &k in crate::gemm::available() {
+            crate::gemm::with_kernel(k, || {
+                let mut rng = StdRng::seed_from_u64(21);
+                let mut mlp = Mlp::<f32>::new(&[3, 37, 2], Activation::Relu, Activation::Tanh);
+                mlp.init_ddpg(0.1, &mut rng);
+                let mut target = mlp.clone();
+                target.init_ddpg(0.5, &mut rng);
+                let (mut mlp2, mut target2) = (mlp.clone(), target.clone());
+                let mut a1 = Adam::new(mlp.num_params(), AdamConfig::default());
+                let mut a2 = a1.clone();
+                for _ in 0..5 {
+                    let grads: Vec<f32> = (0..mlp.num_params())
+                        .map(|_| rng.random_range(-1.0f32..1.0))
+                        .collect();
+                    a1.step_mlp(&mut mlp, &grads);
+                    target.soft_update_from(&mlp, 0.01);
+                    a2.step_mlp_polyak(&mut mlp2, &grads, &mut target2, 0.01);
+                }
+                let bits = |m: &Mlp<f32>| -> Vec<u32> {
+                    m.flat_params().iter().map(|v| v.to_bits()).collect()
+                };
+                assert_eq!(bits(&mlp2), bits(&mlp), "{k:?}: parameters");
+                assert_eq!(bits(&target2), bits(&target), "{k:?}: target");
+                assert_ne!(bits(&target2), bits(&mlp), "{k:?}: the target was not averaged");
+                assert_eq!(a1, a2, "{k:?}: optimiser state");
+            })
+        }
+    }
+
+    /// The blocked row sums equal a plain column-order sum bitwise, for the block widths and
+    /// the generic remainder (row counts 1, 2, 3, 64, 65, 130), on every kernel.
+    #[test]
+    fn row_sums_equal_a_column_order_sum_bitwise() {
+        let mut rng = StdRng::seed_from_u64(22);
+        for rows in [1usize, 2, 3, 64, 65, 130] {
+            let g = DMatrix::<f32>::from_fn(rows, 9, |_, _| rng.random_range(-1.0..1.0));
+            let want: Vec<u32> = (0..rows)
+                .map(|i| (0..9).fold(0.0f32, |s, j| s + g[(i, j)]).to_bits())
+                .collect();
+            for &k in crate::gemm::available() {
+                let mut out = vec![f32::NAN; rows];
+                crate::gemm::with_kernel(k, || row_sums_into(&g, &mut out));
+                let got: Vec<u32> = out.iter().map(|v| v.to_bits()).collect();
+                assert_eq!(got, want, "{k:?} rows {rows}");
+            }
+        }
     }
 }
