@@ -825,9 +825,11 @@ impl<T: Scalar> Mlp<T> {
     /// comparing [`Mlp::sizes`]: it runs on every update).
     pub fn same_shapes(&self, other: &Mlp<T>) -> bool {
         self.layers.len() == other.layers.len()
-            && self.layers.iter().zip(&other.layers).all(|(a, b)| {
-                a.w.shape() == b.w.shape() && a.b.len() == b.b.len()
-            })
+            && self
+                .layers
+                .iter()
+                .zip(&other.layers)
+                .all(|(a, b)| a.w.shape() == b.w.shape() && a.b.len() == b.b.len())
     }
 
     /// Soft (Polyak) update: `self = (1 - tau) * self + tau * other` (same architecture).
@@ -1512,7 +1514,11 @@ mod tests {
                 };
                 assert_eq!(bits(&mlp2), bits(&mlp), "{k:?}: parameters");
                 assert_eq!(bits(&target2), bits(&target), "{k:?}: target");
-                assert_ne!(bits(&target2), bits(&mlp), "{k:?}: the target was not averaged");
+                assert_ne!(
+                    bits(&target2),
+                    bits(&mlp),
+                    "{k:?}: the target was not averaged"
+                );
                 assert_eq!(a1, a2, "{k:?}: optimiser state");
             })
         }
