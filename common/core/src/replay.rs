@@ -250,6 +250,26 @@ impl ReplayBuffer {
         out
     }
 
+    /// One uniform row index, as every sample draws it.
+    #[inline]
+    fn draw(&self, rng: &mut impl Rng) -> usize {
+        rng.random_range(0..self.len)
+    }
+
+    /// Asks the CPU to bring in the rows the next [`ReplayBuffer::sample_into`] with `rng` will
+    /// read, drawing from a copy of it (`rng` is untouched): called before an update, the
+    /// update's time hides the next batch's cache misses. A hint only: rows pushed in between
+    /// change the draws, and then some of the lines are wasted, nothing else.
+    pub fn prefetch_sample<R: Rng + Clone>(&self, batch: usize, rng: &R) {
+        if self.is_empty() {
+            return;
+        }
+        let mut ahead = rng.clone();
+        for _ in 0..batch {
+            prefetch(&self.rows[self.draw(&mut ahead)]);
+        }
+    }
+
     /// [`ReplayBuffer::sample`] into a reused batch (resized if its size differs): the same
     /// draws from `rng` and the same result.
     pub fn sample_into(&self, batch: usize, rng: &mut impl Rng, out: &mut Batch) {
@@ -278,7 +298,7 @@ impl ReplayBuffer {
         for start in (0..batch).step_by(CHUNK) {
             let rows = &mut rows[..CHUNK.min(batch - start)];
             for i in rows.iter_mut() {
-                *i = rng.random_range(0..self.len);
+                *i = self.draw(rng);
                 prefetch(&self.rows[*i]);
             }
             for (k, &i) in rows.iter().enumerate() {

@@ -94,6 +94,8 @@ impl Learner {
             }
             slot => slot.insert(self.replay.sample(n, &mut self.minibatch_rng)),
         };
+        // the next batch's rows, fetched while this update computes
+        self.replay.prefetch_sample(n, &self.minibatch_rng);
         let losses = self.ddpg.update(batch);
         if !losses.critic_loss.is_finite() || !losses.actor_loss.is_finite() {
             bail!(
