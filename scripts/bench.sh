@@ -9,17 +9,20 @@
 # learner bench; prior bench and actor bench on a small cross prior trained here; fleets
 # (method cap, pinned) with 1 and 2 actors at one update per step and with training off, the
 # 2-actor ones also without acknowledged delivery (--ack-window 0: the cost of keeping every
-# message until a checkpoint holds it); the
+# message until a checkpoint holds it); the training fleets that are compared (kinds
+# fleet:1:train, fleet:2:train, fleet:2:train:unacked: kind fleet:rounds) run alternately for 3
+# rounds, the order rotated each round, and BENCHMARKS.md gives per comparison the median ratio
+# with the lowest and highest round's; the
 # DDPG expert collection's throughput (20 agents of the method's pothole collection on every
 # core). --experiment DIR: a finished scripts/experiment.sh run (DIR/lockstep/stages.json and
 # DIR/priors/*.collect.json), whose stages go into the file too.
 # actor:hogs: the actor with 64 copies exploring with the prior over IPC against in-process
 # (`actor bench`), idle and beside 1 and 2 CPU hogs (`yes > /dev/null` processes this script
-# starts and stops), alternately for 2 rounds; the load (uptime) before each goes with it.
+# starts and stops), alternately for 3 rounds; the load (uptime) before each goes with it.
 # Peers (not with --compare or --against; --no-peers skips them): the learner's update beside
 # a jit-compiled JAX DDPG update (scripts/peers/jax_ddpg.py: a Python loop, and one lax.scan of
 # 1,000 updates) and SB3's DDPG (scripts/peers/sb3_ddpg.py), alternately for 3 rounds, all
-# three pinned to one core (taskset); each in a venv the script makes under
+# three pinned to one core (taskset; BENCHMARKS.md says how each ran); each in a venv the script makes under
 # $MDNP_BENCH_PEERS (default target/bench-peers; kept). MDNP_SB3_VENV=DIR uses that venv for
 # SB3 instead (one with stable_baselines3 and torch: torch is a multi-GB download). Also the
 # Python package's own figures (`python -m mdn_priors.bench --prior-bin`, docs/python.md), in
@@ -38,6 +41,10 @@
 # fleet:1:train). `learner bench --baseline --candidate` prints per figure the median
 # candidate/baseline ratio with the lowest and highest round's, and exits 1 naming the figures
 # worse than 15% in every round. --against-bin DIR: the baseline's binaries, already built.
+# The worktree stays registered in this repository (`git worktree list` shows it) and is
+# reused by the next --against; `git worktree remove --force target/bench-against/src` drops
+# it. Deleting target/ by hand, or a `git worktree prune` after that, is fine: the next run
+# registers or relinks it again.
 # MDNP_BENCH_SLOWDOWN=F reaches the candidate's runs only (the test of the verdict).
 # Environment: MDNP_BIN (folder of the binaries; default: CARGO_TARGET_DIR or target/, built
 # here), MDNP_RUNS (fleet run folders; default: a temporary folder).
@@ -60,15 +67,27 @@ bench_baseline() {
     { echo "bench.sh: --against $rev is not a commit of $root (git rev-parse)" >&2; exit 1; }
   # one worktree and one target folder for every baseline: a new REV rebuilds only what changed
   cache=${MDNP_BENCH_CACHE:-$root/target/bench-against}
-  if [[ ! -e "$cache/src/Cargo.toml" ]]; then
-    mkdir -p "$cache"
-    git -C "$root" worktree add --detach "$cache/src" "$sha" >&2
-  else
-    git -C "$cache/src" checkout --detach --quiet "$sha" >&2
-  fi
+  bench_worktree "$cache/src" "$sha"
   echo "[build] the baseline $rev ($sha) in $cache/src" >&2
   (cd "$cache/src" && CARGO_TARGET_DIR=$cache/target cargo build --release --workspace --bins --locked) >&2
   echo "$cache/target/release"
+}
+# bench_worktree DIR SHA: DIR a registered worktree of this repository at SHA, reused. A DIR
+# deleted by hand is still registered: its registration goes first, else the new one would be a
+# duplicate entry, which `git worktree prune` removes, unlinking the folder; a folder so
+# unlinked is relinked (`git worktree repair`), or made again.
+bench_worktree() {
+  local src=$1 sha=$2
+  # (a .git of its own: else git -C would act on this repository's checkout)
+  if [[ -e "$src/Cargo.toml" && -e "$src/.git" ]]; then
+    git -C "$root" worktree repair "$src" >/dev/null 2>&1 || true
+    git -C "$src" checkout --detach --quiet "$sha" >&2 && return
+    echo "bench.sh: $src is no longer a worktree of $root: made again" >&2
+    rm -rf "$src"
+  fi
+  git -C "$root" worktree remove --force "$src" >/dev/null 2>&1 || true
+  mkdir -p "$(dirname "$src")"
+  git -C "$root" worktree add --detach "$src" "$sha" >&2
 }
 out=$root/BENCHMARKS.md
 episodes=150
@@ -170,7 +189,9 @@ model=$work/cross.bin
 fleet() {
   local kind=$1 actors=$2 eps=$3 name
   shift 3
-  name=bench$$-${kind#fleet:}
+  # one run folder per run (a kind runs once per round)
+  fleet_runs=$((fleet_runs + 1))
+  name=bench$$-$fleet_runs-${kind#fleet:}
   name=${name//:/-}
   fleets+=("$name")
   local up=("$root/scripts/fleet.sh" up "$name" --domain cross --method cap --actors "$actors"
@@ -200,6 +221,21 @@ fleet() {
       "$(tr -d '\n' <"$MDNP_RUNS/$name/learner.stats.json")"
   } >>"$records"
   "$root/scripts/fleet.sh" down "$name" >/dev/null 2>&1 || true
+}
+
+fleet_runs=0
+
+# bench_fleet_rounds: the training fleets that BENCHMARKS.md compares, alternately for 3
+# rounds, each round starting one later in the list (the first kind of one round is not always
+# the same).
+bench_fleet_rounds() {
+  local compared=(fleet:1:train fleet:2:train fleet:2:train:unacked) round i n=3
+  for ((round = 0; round < 3; round++)); do
+    machine "load before fleet:rounds round $((round + 1)) (uptime)" "$(uptime)"
+    for ((i = 0; i < n; i++)); do
+      bench "${compared[(round + i) % n]}"
+    done
+  done
 }
 
 # side a|b: the next benchmarks run the baseline's (a) or the candidate's (b) build, with its
@@ -322,7 +358,7 @@ with_hogs() {
 # bench_hogs: actor bench idle, beside 1 and 2 hogs, alternately.
 bench_hogs() {
   local round n
-  for ((round = 1; round <= 2; round++)); do
+  for ((round = 1; round <= 3; round++)); do
     for n in 0 1 2; do
       machine "load before actor:hogs:$n round $round (uptime)" "$(uptime)"
       with_hogs "$n" record "actor:hogs:$n" "$bin/actor" bench --model "$model" "${ab[@]}"
@@ -337,6 +373,7 @@ bench() {
     prior) record prior "$bin/prior" bench --model "$model" "${pb[@]}" ;;
     actor) record actor "$bin/actor" bench --model "$model" "${ab[@]}" ;;
     actor:hogs) bench_hogs ;;
+    fleet:rounds) bench_fleet_rounds ;;
     collect) record collect "$bin/prior" collect --domain pothole --source ddpg --seed 1 \
       --out "$work/pothole.csv" "${cb[@]}" ;;
     fleet:1:train) fleet fleet:1:train 1 "$episodes" ;;
@@ -353,8 +390,8 @@ if [[ -n "$against" ]]; then
   bench_against
   exit 0
 fi
-for kind in ${kinds:-learner prior actor actor:hogs collect fleet:1:train fleet:2:train \
-  fleet:2:train:unacked fleet:1:notrain fleet:2:notrain fleet:2:notrain:unacked}; do
+for kind in ${kinds:-learner prior actor actor:hogs collect fleet:rounds fleet:1:notrain \
+  fleet:2:notrain fleet:2:notrain:unacked}; do
   bench "$kind"
 done
 [[ -z "$compare" ]] && ((peers)) && bench_peers

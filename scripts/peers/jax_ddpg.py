@@ -154,8 +154,10 @@ def main():
                 "batch": BATCH,
                 "jax": jax.__version__,
                 "threads": 1,
-                "how": "jit-compiled CleanRL-style DDPG update (optax Adam), XLA CPU on one "
-                "thread; best of the trials; the Python loop samples with numpy",
+                "how": "the CleanRL-style DDPG update (optax Adam) jit-compiled (jax.jit), "
+                "XLA's CPU client on one thread (XLA_FLAGS); timed called from a Python loop "
+                f"that samples with numpy, and as {args.scan} updates inside one lax.scan "
+                f"(sampling on device); best of {args.trials} trial(s) of each",
             }
         )
     )

@@ -79,8 +79,9 @@ def main():
                 "sb3": __import__("stable_baselines3").__version__,
                 "torch": torch.__version__,
                 "threads": 1,
-                "how": "SB3 DDPG model.train(gradient_steps=N), torch.set_num_threads(1); "
-                "best of the trials",
+                "how": "SB3 DDPG model.train(gradient_steps=N): a Python loop over the "
+                "updates, torch eager (no jit), torch.set_num_threads(1); best of "
+                f"{args.trials} trial(s)",
             }
         )
     )

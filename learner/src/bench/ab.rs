@@ -11,7 +11,7 @@
 //! that the machine's load caused does not fail the run, a build that is slower in every
 //! alternating round does.
 
-use super::report::{fmt, read_records, Record};
+use super::report::{fmt, read_records, table, Record};
 use anyhow::{bail, Result};
 use common::bench::Better;
 use std::collections::BTreeMap;
@@ -20,6 +20,40 @@ use std::path::Path;
 
 /// The fewest rounds a verdict rests on.
 pub const MIN_ROUNDS: usize = 3;
+
+/// Per-round ratios put as every same-machine comparison of the benchmarks puts them: their
+/// median with the lowest and the highest round's (`--baseline/--candidate`, and
+/// BENCHMARKS.md's fleet and hog comparisons, learner/src/bench/report.rs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Spread {
+    pub median: f64,
+    pub lo: f64,
+    pub hi: f64,
+    pub rounds: usize,
+}
+
+impl Spread {
+    pub fn of(ratios: &[f64]) -> Spread {
+        let mut r = ratios.to_vec();
+        Spread {
+            lo: r.iter().copied().fold(f64::INFINITY, f64::min),
+            hi: r.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            median: median(&mut r),
+            rounds: r.len(),
+        }
+    }
+
+    /// `median [lowest, highest]` with `digits` decimals.
+    pub fn cell(&self, digits: usize) -> String {
+        format!(
+            "{:.d$} [{:.d$}, {:.d$}]",
+            self.median,
+            self.lo,
+            self.hi,
+            d = digits
+        )
+    }
+}
 
 /// One guarded figure over the rounds.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,7 +65,7 @@ pub(super) struct AbRow {
     pub candidate: Vec<f64>,
 }
 
-fn median(v: &mut [f64]) -> f64 {
+pub(super) fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
@@ -55,12 +89,9 @@ impl AbRow {
             .collect()
     }
 
-    /// (median, lowest, highest) of [`AbRow::ratios`].
-    pub fn interval(&self) -> (f64, f64, f64) {
-        let mut r = self.ratios();
-        let lo = r.iter().copied().fold(f64::INFINITY, f64::min);
-        let hi = r.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        (median(&mut r), lo, hi)
+    /// The spread of [`AbRow::ratios`].
+    pub fn interval(&self) -> Spread {
+        Spread::of(&self.ratios())
     }
 
     /// Worse with confidence: at least [`MIN_ROUNDS`] paired rounds, each past the tolerance
@@ -120,6 +151,28 @@ pub(super) fn pair(baseline: &[Record], candidate: &[Record]) -> Result<Vec<AbRo
     Ok(rows)
 }
 
+/// The records of kind `candidate` against those of kind `baseline` of one run, paired round
+/// by round as two builds are ([`pair`]): how BENCHMARKS.md compares two configurations
+/// measured alternately (learner/src/bench/report.rs). None measured: no rows.
+pub(super) fn versus(records: &[Record], baseline: &str, candidate: &str) -> Result<Vec<AbRow>> {
+    let side = |kind: &str| -> Vec<Record> {
+        records
+            .iter()
+            .filter(|r| r.kind == kind)
+            .map(|r| Record {
+                kind: format!("{candidate} / {baseline}"),
+                command: r.command.clone(),
+                json: r.json.clone(),
+            })
+            .collect()
+    };
+    let (a, b) = (side(baseline), side(candidate));
+    if a.is_empty() || b.is_empty() {
+        return Ok(Vec::new());
+    }
+    pair(&a, &b)
+}
+
 pub(super) fn render(rows: &[AbRow], tolerance: f64, loads: &[String]) -> String {
     let mut s = String::new();
     for l in loads {
@@ -130,13 +183,7 @@ pub(super) fn render(rows: &[AbRow], tolerance: f64, loads: &[String]) -> String
         "a figure fails when every alternating round is more than {:.0}% worse\n",
         tolerance * 100.0
     );
-    let _ = writeln!(
-        s,
-        "| kind | figure | better | rounds | baseline median | candidate median | candidate / baseline: median [lowest, highest round] | verdict |"
-    );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|");
-    for r in rows {
-        let (m, lo, hi) = r.interval();
+    let cells = rows.iter().map(|r| {
         let verdict = if r.worse(tolerance) {
             "WORSE"
         } else if r.ratios().len() < MIN_ROUNDS {
@@ -144,25 +191,36 @@ pub(super) fn render(rows: &[AbRow], tolerance: f64, loads: &[String]) -> String
         } else {
             "ok"
         };
-        let _ = writeln!(
-            s,
-            "| {} | {} | {} | {} | {} | {} | {:.3} [{:.3}, {:.3}] | {} |",
-            r.kind,
-            r.figure,
+        vec![
+            r.kind.clone(),
+            r.figure.clone(),
             if r.better == Better::Higher {
                 "higher"
             } else {
                 "lower"
-            },
-            r.ratios().len(),
+            }
+            .to_string(),
+            r.ratios().len().to_string(),
             fmt(median(&mut r.baseline.clone())),
             fmt(median(&mut r.candidate.clone())),
-            m,
-            lo,
-            hi,
-            verdict
-        );
-    }
+            r.interval().cell(3),
+            verdict.to_string(),
+        ]
+    });
+    table(
+        &mut s,
+        &[
+            "kind",
+            "figure",
+            "better",
+            "rounds",
+            "baseline median",
+            "candidate median",
+            "candidate / baseline: median [lowest, highest round]",
+            "verdict",
+        ],
+        cells,
+    );
     s
 }
 
@@ -197,10 +255,7 @@ pub fn run(baseline: &Path, candidate: &Path, tolerance: f64) -> Result<()> {
     let bad: Vec<String> = rows
         .iter()
         .filter(|r| r.worse(tolerance))
-        .map(|r| {
-            let (m, lo, hi) = r.interval();
-            format!("{} {} ({m:.2}x [{lo:.2}, {hi:.2}])", r.kind, r.figure)
-        })
+        .map(|r| format!("{} {} ({}x)", r.kind, r.figure, r.interval().cell(2)))
         .collect();
     if !bad.is_empty() {
         bail!(
@@ -246,8 +301,9 @@ mod tests {
         // one bad round among three (a busy moment) does not fail
         let noisy = row(Better::Higher, &[100.0, 100.0, 100.0], &[60.0, 101.0, 97.0]);
         assert!(!noisy.worse(0.15));
-        let (m, lo, hi) = noisy.interval();
-        assert_eq!((m, lo, hi), (0.97, 0.6, 1.01));
+        let sp = noisy.interval();
+        assert_eq!((sp.median, sp.lo, sp.hi, sp.rounds), (0.97, 0.6, 1.01, 3));
+        assert_eq!(sp.cell(2), "0.97 [0.60, 1.01]");
         // lower-is-better figures fail when larger
         assert!(row(Better::Lower, &[1.0; 3], &[1.3; 3]).worse(0.15));
         assert!(!row(Better::Lower, &[1.0; 3], &[0.5; 3]).worse(0.15));

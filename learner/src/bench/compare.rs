@@ -13,7 +13,7 @@
 
 #[cfg(test)]
 use super::report::records_json;
-use super::report::{fmt, read_records, Record};
+use super::report::{fmt, read_records, table, Record};
 use anyhow::{bail, Context, Result};
 use common::bench::{
     ActorFigures, Better, Figures, FleetFigures, Guarded, LearnerFigures, PriorFigures,
@@ -113,6 +113,36 @@ pub(super) fn guarded(kind: &str, json: &Value, what: &str) -> Result<Vec<Guarde
         k if k.starts_with("fleet:") => typed::<FleetFigures>(kind, json, what),
         _ => Ok(Vec::new()),
     }
+}
+
+/// One section per kind: a kind committed once per round (the fleets bench.sh runs alternately)
+/// counts with the median of its rounds per number, as BENCHMARKS.md shows it; its other
+/// values are its first round's.
+pub(super) fn merge_rounds(sections: Vec<Section>) -> Vec<Section> {
+    let mut out: Vec<(Section, Vec<Value>)> = Vec::new();
+    for sec in sections {
+        match out.iter_mut().find(|(s, _)| s.kind == sec.kind) {
+            Some((_, rounds)) => rounds.push(sec.json),
+            None => {
+                let first = sec.json.clone();
+                out.push((sec, vec![first]));
+            }
+        }
+    }
+    out.into_iter()
+        .map(|(mut sec, rounds)| {
+            if let (Value::Object(map), true) = (&mut sec.json, rounds.len() > 1) {
+                for (k, v) in map.iter_mut() {
+                    let mut xs: Vec<f64> =
+                        rounds.iter().filter_map(|j| j.get(k)?.as_f64()).collect();
+                    if xs.len() == rounds.len() {
+                        *v = serde_json::json!(super::ab::median(&mut xs));
+                    }
+                }
+            }
+            sec
+        })
+        .collect()
 }
 
 /// How one figure compares.
@@ -258,28 +288,33 @@ pub(super) fn render(rows: &[Row], old_load: &str, new_load: &str, tolerance: f6
         "committed load: {old_load}\nnew load:       {new_load}\nguarded figures fail when more than {:.0}% worse\n",
         tolerance * 100.0
     );
-    let _ = writeln!(
-        s,
-        "| kind | figure | committed | new | new / committed | verdict |"
-    );
-    let _ = writeln!(s, "|---|---|---|---|---|---|");
-    for r in rows {
+    let cells = rows.iter().map(|r| {
         let ratio = if r.old.is_nan() || r.new.is_nan() {
             "".to_string()
         } else {
             format!("{:.2}", r.new / r.old)
         };
-        let _ = writeln!(
-            s,
-            "| {} | {} | {} | {} | {} | {} |",
-            r.kind,
-            r.figure,
+        vec![
+            r.kind.clone(),
+            r.figure.clone(),
             fmt(r.old),
             fmt(r.new),
             ratio,
-            r.verdict.label()
-        );
-    }
+            r.verdict.label().to_string(),
+        ]
+    });
+    table(
+        &mut s,
+        &[
+            "kind",
+            "figure",
+            "committed",
+            "new",
+            "new / committed",
+            "verdict",
+        ],
+        cells,
+    );
     s
 }
 
@@ -367,6 +402,7 @@ pub fn run(
         }
         (machine, sections)
     };
+    let old = merge_rounds(old);
     same_cpu(&old_machine, records, committed)?;
     if cpu_only {
         return Ok(());
@@ -432,6 +468,36 @@ pub fn run(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_kind_committed_once_per_round_counts_with_its_medians() {
+        let sec = |kind: &str, json: Value| Section {
+            kind: kind.into(),
+            json,
+        };
+        let merged = merge_rounds(vec![
+            sec(
+                "fleet:1:train",
+                serde_json::json!({"wall_s": 10.0, "transitions": 100.0, "domain": "cross"}),
+            ),
+            sec("learner", serde_json::json!({"updates_per_s": 5.0})),
+            sec(
+                "fleet:1:train",
+                serde_json::json!({"wall_s": 30.0, "transitions": 300.0, "domain": "x"}),
+            ),
+            sec(
+                "fleet:1:train",
+                serde_json::json!({"wall_s": 20.0, "transitions": 900.0, "domain": "y"}),
+            ),
+        ]);
+        assert_eq!(merged.len(), 2);
+        assert_eq!(merged[0].kind, "fleet:1:train");
+        assert_eq!(
+            merged[0].json,
+            serde_json::json!({"wall_s": 20.0, "transitions": 300.0, "domain": "cross"})
+        );
+        assert_eq!(merged[1].json, serde_json::json!({"updates_per_s": 5.0}));
+    }
+
     use super::*;
 
     const COMMITTED: &str = "# Benchmarks\n\n| machine | |\n|---|---|\n| nproc | 2 |\n| load before (uptime) | load average: 1.00 |\n\n## Every figure and its command\n\n### prior\n\n```sh\nprior bench --model m.bin\n```\n\n| key | value |\n|---|---|\n| batch | 64 |\n| inprocess_batched_samples_per_s | 700000 |\n| inprocess_sample_us_p50 | 2.00 |\n| ipc_batched_samples_per_s | 650000 |\n| ipc_roundtrip_us_p50 | 12.0 |\n| ipc_p50_meets_goal | true |\n\n### fleet:1:train\n\n```sh\nscripts/fleet.sh up x\n```\n\n| key | value |\n|---|---|\n| transitions | 1000 |\n| updates | 900 |\n| wall_s | 1.00 |\n| *env steps/s (transitions / wall_s)* | 1000 |\n";

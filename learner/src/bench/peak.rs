@@ -9,43 +9,50 @@ use std::time::Instant;
 /// with the two constants still within 16 vector registers.
 const ACC: usize = 12;
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn fma_avx512(iters: u64) -> f32 {
-    use std::arch::x86_64::*;
-    let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
-    let mut acc = [_mm512_set1_ps(1.0); ACC];
-    for _ in 0..iters {
-        for v in acc.iter_mut() {
-            *v = _mm512_fmadd_ps(*v, a, b);
+/// One kernel per vector unit: `ACC` accumulators of x <- x a + b, added into one vector,
+/// which `|s| reduce` sums to a scalar (the units differ only in their intrinsics).
+macro_rules! fma_kernel {
+    ($name:ident, $features:literal, $set1:ident, $fmadd:ident, $add:ident, |$s:ident| $reduce:block) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name(iters: u64) -> f32 {
+            use std::arch::x86_64::*;
+            let (a, b) = ($set1(0.999_999), $set1(1e-7));
+            let mut acc = [$set1(1.0); ACC];
+            for _ in 0..iters {
+                for v in acc.iter_mut() {
+                    *v = $fmadd(*v, a, b);
+                }
+            }
+            let mut $s = acc[0];
+            for v in &acc[1..] {
+                $s = $add($s, *v);
+            }
+            $reduce
         }
-    }
-    let mut s = acc[0];
-    for v in &acc[1..] {
-        s = _mm512_add_ps(s, *v);
-    }
-    _mm512_reduce_add_ps(s)
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn fma_avx2(iters: u64) -> f32 {
-    use std::arch::x86_64::*;
-    let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
-    let mut acc = [_mm256_set1_ps(1.0); ACC];
-    for _ in 0..iters {
-        for v in acc.iter_mut() {
-            *v = _mm256_fmadd_ps(*v, a, b);
-        }
+fma_kernel!(
+    fma_avx512,
+    "avx512f",
+    _mm512_set1_ps,
+    _mm512_fmadd_ps,
+    _mm512_add_ps,
+    |s| { _mm512_reduce_add_ps(s) }
+);
+fma_kernel!(
+    fma_avx2,
+    "avx2,fma",
+    _mm256_set1_ps,
+    _mm256_fmadd_ps,
+    _mm256_add_ps,
+    |s| {
+        let mut out = [0.0f32; 8];
+        _mm256_storeu_ps(out.as_mut_ptr(), s);
+        out.iter().sum()
     }
-    let mut out = [0.0f32; 8];
-    let mut s = acc[0];
-    for v in &acc[1..] {
-        s = _mm256_add_ps(s, *v);
-    }
-    _mm256_storeu_ps(out.as_mut_ptr(), s);
-    out.iter().sum()
-}
+);
 
 /// 8 lanes per accumulator, multiply then add (2 flops, not fused without FMA hardware).
 fn fma_portable(iters: u64) -> f32 {

@@ -10,7 +10,9 @@
 //!
 //! The ratios against the goals and the peers are computed here, not in shell.
 
+use super::ab::{median, versus, AbRow};
 use anyhow::{bail, Context, Result};
+use common::bench::Better;
 use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -31,6 +33,8 @@ const GOAL_LIMIT_FRACTION: f64 = 0.85;
 const GOAL_KERNEL_FRACTION: f64 = 0.8;
 /// A 2-actor training fleet's env steps/s with acknowledged delivery against without (issue 34).
 const GOAL_ACKED_OVER_UNACKED: f64 = 0.95;
+/// 2 training actors' env steps/s against one's (issue 34).
+const GOAL_TWO_OVER_ONE: f64 = 1.0;
 /// The learner's update against the JAX update inside one lax.scan, and against SB3's, in every
 /// alternating round (issue 34).
 const GOAL_OVER_JAX: f64 = 2.0;
@@ -150,6 +154,18 @@ pub(super) fn fmt(x: f64) -> String {
     }
 }
 
+/// A markdown table: its header, the separator, one line per row of cells.
+pub(super) fn table(md: &mut String, header: &[&str], rows: impl IntoIterator<Item = Vec<String>>) {
+    let line = |md: &mut String, cells: &[&str]| {
+        let _ = writeln!(md, "| {} |", cells.join(" | "));
+    };
+    line(md, header);
+    let _ = writeln!(md, "|{}", "---|".repeat(header.len()));
+    for r in rows {
+        line(md, &r.iter().map(String::as_str).collect::<Vec<_>>());
+    }
+}
+
 fn verdict(ok: bool, have: f64) -> &'static str {
     if !have.is_finite() {
         "n/a"
@@ -174,12 +190,22 @@ impl<'a> Kinds<'a> {
         static NULL: Value = Value::Null;
         self.find(kind).unwrap_or(&NULL)
     }
-    /// A fleet's env steps/s and learner updates/s over its wall_s.
+    /// A fleet's env steps/s and learner updates/s over its wall_s: the medians of its
+    /// rounds.
     fn fleet_rate(&self, kind: &str) -> (f64, f64) {
-        self.find(kind).map_or((f64::NAN, f64::NAN), |s| {
-            let wall = num(s, "wall_s");
-            (num(s, "transitions") / wall, num(s, "updates") / wall)
-        })
+        let (mut steps, mut ups): (Vec<f64>, Vec<f64>) = self
+            .0
+            .iter()
+            .filter(|r| r.kind == kind)
+            .map(|r| {
+                let wall = num(&r.json, "wall_s");
+                (
+                    num(&r.json, "transitions") / wall,
+                    num(&r.json, "updates") / wall,
+                )
+            })
+            .unzip();
+        (median(&mut steps), median(&mut ups))
     }
 }
 
@@ -411,33 +437,48 @@ fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
         verdict(free2 / free1 >= 0.8 * ideal, free2)
     )?;
     // Acknowledged delivery (the default: a copy of every message until a checkpoint holds
-    // it) against plain delivery (`--ack-window 0`), measured in the same bench.sh run.
-    for (what, kind) in [("1 update/step", "train"), ("training off", "notrain")] {
-        let (acked, _) = fleet_rate(&format!("fleet:2:{kind}"));
-        let (plain, _) = fleet_rate(&format!("fleet:2:{kind}:unacked"));
-        if plain.is_nan() {
+    // it) against plain delivery (`--ack-window 0`), and 2 training actors against 1, measured
+    // in the same bench.sh run (the training ones alternately, `fleet:rounds`): per round the
+    // ratio of env steps/s, the goal judged on the median.
+    let cost = "the cost of keeping every message until a checkpoint holds it";
+    for (what, candidate, baseline, reference, goal) in [
+        (
+            "2 actors, 1 update/step: acknowledged delivery (default) / without (`--ack-window 0`)",
+            "fleet:2:train",
+            "fleet:2:train:unacked",
+            cost,
+            Some(GOAL_ACKED_OVER_UNACKED),
+        ),
+        (
+            "2 actors, training off: acknowledged delivery (default) / without (`--ack-window 0`)",
+            "fleet:2:notrain",
+            "fleet:2:notrain:unacked",
+            cost,
+            None,
+        ),
+        (
+            "1 update/step: 2 / 1 actors",
+            "fleet:2:train",
+            "fleet:1:train",
+            "2 training actors at least one's rate",
+            Some(GOAL_TWO_OVER_ONE),
+        ),
+    ] {
+        let Some(row) = versus(&k.0, baseline, candidate)?.pop() else {
             continue;
-        }
+        };
+        let spread = row.interval();
         writeln!(
             md,
-            "| fleet env steps/s, 2 actors, {what}: acknowledged delivery (default) / without (`--ack-window 0`) | {} / {} | the cost of keeping every message until a checkpoint holds it{} | {}x | {} |",
-            fmt(acked),
-            fmt(plain),
-            if kind == "train" { " (goal >= 0.95x)" } else { "" },
-            fmt(acked / plain),
-            if kind == "train" { verdict(acked / plain >= GOAL_ACKED_OVER_UNACKED, acked) } else { "" }
+            "| fleet env steps/s, {what} (median of {} round(s)) | {} / {} | {reference}{} | {}x (median [lowest, highest round]) | {} |",
+            spread.rounds,
+            fmt(median(&mut row.candidate.clone())),
+            fmt(median(&mut row.baseline.clone())),
+            goal.map_or(String::new(), |g| format!(" (goal >= {}x)", fmt(g))),
+            spread.cell(2),
+            goal.map_or("", |g| verdict(spread.median >= g, spread.median))
         )?;
     }
-    let (one, _) = fleet_rate("fleet:1:train");
-    let (two, _) = fleet_rate("fleet:2:train");
-    writeln!(
-        md,
-        "| fleet env steps/s, 1 update/step: 2 / 1 actors | {} / {} | 2 training actors at least one's rate (goal >= 1.0x) | {}x | {} |",
-        fmt(two),
-        fmt(one),
-        fmt(two / one),
-        verdict(two / one >= 1.0, two)
-    )?;
     if let (Some(c), Some(f)) = (find("ckpt:fleet:2:train"), find("fleet:2:train")) {
         let saving = num(c, "checkpoint_s");
         writeln!(
@@ -453,77 +494,98 @@ fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
 }
 
 fn actor_rows(md: &mut String, k: &Kinds) -> Result<()> {
-    if let Some(a) = k.find("actor") {
+    let Some(a) = k.find("actor") else {
+        return Ok(());
+    };
+    let eps = format!(" at eps {}", fmt(num(a, "eps")));
+    // (what, key stem, the stem's ratio to in-process)
+    for (what, how, over) in [
+        ("policy only", "policy", None),
+        ("prior in-process", "prior_inprocess", None),
+        ("prior over IPC", "prior_ipc", Some("ipc_over_inprocess")),
+    ] {
         writeln!(
             md,
-            "| one actor, steps/s: policy only 1 / 64 envs | {} / {} | | | |",
-            fmt(num(a, "policy_envs1_steps_per_s")),
-            fmt(num(a, "policy_envs64_steps_per_s"))
-        )?;
-        writeln!(
-            md,
-            "| one actor, steps/s at eps {}: prior in-process 1 / 64 envs | {} / {} | | | |",
-            fmt(num(a, "eps")),
-            fmt(num(a, "prior_inprocess_envs1_steps_per_s")),
-            fmt(num(a, "prior_inprocess_envs64_steps_per_s"))
-        )?;
-        writeln!(
-            md,
-            "| one actor, steps/s at eps {}: prior over IPC 1 / 64 envs | {} / {} | | {}x / {}x in-process | |",
-            fmt(num(a, "eps")),
-            fmt(num(a, "prior_ipc_envs1_steps_per_s")),
-            fmt(num(a, "prior_ipc_envs64_steps_per_s")),
-            fmt(num(a, "ipc_over_inprocess_envs1")),
-            fmt(num(a, "ipc_over_inprocess_envs64"))
+            "| one actor, steps/s{}: {what} 1 / 64 envs | {} / {} | | {} | |",
+            if how == "policy" { "" } else { &eps },
+            fmt(num(a, &format!("{how}_envs1_steps_per_s"))),
+            fmt(num(a, &format!("{how}_envs64_steps_per_s"))),
+            over.map_or(String::new(), |o| format!(
+                "{}x / {}x in-process",
+                fmt(num(a, &format!("{o}_envs1"))),
+                fmt(num(a, &format!("{o}_envs64")))
+            ))
         )?;
     }
-
     Ok(())
 }
 
 /// The actor with 64 copies and the prior over IPC against in-process, idle and beside CPU
 /// hogs, per alternating round (scripts/bench.sh's `actor:hogs`), with the issue's goals.
 fn hog_rows(md: &mut String, records: &[Record]) -> Result<()> {
-    let rounds = |n: usize| -> Vec<(f64, f64, f64)> {
-        records
-            .iter()
-            .filter(|r| r.kind == format!("actor:hogs:{n}"))
-            .map(|r| {
-                let j = &r.json;
-                (
-                    num(j, "prior_ipc_envs64_steps_per_s"),
-                    num(j, "prior_inprocess_envs64_steps_per_s"),
-                    num(j, "ipc_over_inprocess_envs64"),
-                )
-            })
-            .collect()
+    // per condition and copies: IPC (the candidate) against in-process, round by round
+    let rounds = |n: usize, copies: usize| -> AbRow {
+        let of = |how: &str| -> Vec<f64> {
+            records
+                .iter()
+                .filter(|r| r.kind == format!("actor:hogs:{n}"))
+                .map(|r| num(&r.json, &format!("prior_{how}_envs{copies}_steps_per_s")))
+                .collect()
+        };
+        AbRow {
+            kind: format!("actor:hogs:{n}"),
+            figure: format!("ipc_over_inprocess_envs{copies}"),
+            better: Better::Higher,
+            baseline: of("inprocess"),
+            candidate: of("ipc"),
+        }
     };
-    if rounds(0).is_empty() {
+    if rounds(0, 64).baseline.is_empty() {
         return Ok(());
     }
     writeln!(
         md,
-        "\n## The prior over IPC beside CPU hogs\n\nOne actor, 64 copies, eps 0.6 (`actor bench`), the prior over IPC / in-process, idle and beside `yes > /dev/null` processes, alternately; steps/s per round:\n"
+        "\n## The prior over IPC beside CPU hogs\n\nOne actor, 64 copies and 1 copy, eps 0.6 (`actor bench`), the prior over IPC / in-process, idle and beside `yes > /dev/null` processes, alternately; steps/s per round, and the ratio's median with the lowest and highest round's (the goals, for 64 copies, must hold in every round):\n"
     )?;
-    writeln!(md, "| hogs | rounds: over IPC / in-process (ratio) | lowest ratio | goal | goal met in every round |\n|---|---|---|---|---|")?;
+    let mut rows = Vec::new();
     for (n, goal) in [(0, 0.95), (1, 0.8), (2, 0.5)] {
-        let r = rounds(n);
-        let cells: Vec<String> = r
-            .iter()
-            .map(|(ipc, inproc, ratio)| {
-                format!("{} / {} ({}x)", fmt(*ipc), fmt(*inproc), fmt(*ratio))
-            })
-            .collect();
-        let low = r.iter().map(|x| x.2).fold(f64::INFINITY, f64::min);
-        writeln!(
-            md,
-            "| {n} | {} | {}x | >= {}x | {} |",
-            cells.join("; "),
-            fmt(low),
-            fmt(goal),
-            verdict(!r.is_empty() && low >= goal, low)
-        )?;
+        for copies in [64, 1] {
+            let r = rounds(n, copies);
+            let spread = r.interval();
+            let cells: Vec<String> = r
+                .baseline
+                .iter()
+                .zip(&r.candidate)
+                .map(|(inproc, ipc)| format!("{} / {}", fmt(*ipc), fmt(*inproc)))
+                .collect();
+            let (goal, met) = if copies == 64 {
+                let met = verdict(spread.rounds > 0 && spread.lo >= goal, spread.lo);
+                (format!(">= {}x", fmt(goal)), met)
+            } else {
+                (String::new(), "")
+            };
+            rows.push(vec![
+                n.to_string(),
+                copies.to_string(),
+                cells.join("; "),
+                format!("{}x", spread.cell(2)),
+                goal,
+                met.to_string(),
+            ]);
+        }
     }
+    table(
+        md,
+        &[
+            "hogs",
+            "copies",
+            "rounds: over IPC / in-process",
+            "IPC / in-process: median [lowest, highest round]",
+            "goal",
+            "goal met in every round",
+        ],
+        rows,
+    );
     Ok(())
 }
 
@@ -641,13 +703,30 @@ fn peer_rows(md: &mut String, records: &[Record]) -> Result<()> {
         verdict(min_sb3 >= GOAL_OVER_SB3, min_sb3),
         fmt(min_sb3)
     )?;
-    for kind in ["peer:jax", "peer:sb3"] {
+    // how each ran: threads and pinning from its figures and command, the rest its own words
+    for kind in ["peer:learner", "peer:jax", "peer:sb3"] {
         if let Some(r) = records.iter().find(|r| r.kind == kind) {
+            let pinned = r
+                .command
+                .strip_prefix("taskset -c ")
+                .and_then(|c| c.split_whitespace().next())
+                .map_or("not pinned (no taskset)".to_string(), |core| {
+                    format!("pinned to core {core} (taskset)")
+                });
+            let how = if kind == "peer:learner" {
+                "the Rust update compiled ahead of time (no jit), no Python"
+            } else {
+                r.json["how"].as_str().unwrap_or("?")
+            };
             writeln!(
                 md,
-                "- {}: {} (`{}`)",
+                "- {}: {} thread(s), {pinned}; {how} (`{}`)",
                 &kind[5..],
-                r.json["how"].as_str().unwrap_or("?"),
+                if kind == "peer:learner" {
+                    "1".to_string()
+                } else {
+                    fmt(num(&r.json, "threads"))
+                },
                 r.command
             )?;
         }
@@ -839,13 +918,131 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
-    #[test]
-    fn the_peer_goals_hold_only_when_they_hold_in_every_round() {
-        let rec = |kind: &str, json: Value| Record {
+    fn rec(kind: &str, json: Value) -> Record {
+        Record {
             kind: kind.into(),
             command: format!("{kind} command"),
             json,
+        }
+    }
+
+    /// A fleet round: `steps` env steps/s over 10 s.
+    fn fleet(kind: &str, steps: f64) -> Record {
+        rec(
+            kind,
+            serde_json::json!({"transitions": steps * 10.0, "updates": steps * 10.0, "wall_s": 10.0}),
+        )
+    }
+
+    #[test]
+    fn fleet_comparisons_give_the_median_round_ratio_with_its_range_and_judge_the_median() {
+        // rounds in bench.sh's rotated order; acked / unacked 0.90, 1.00, 0.96; 2 / 1 actors
+        // 1.10, 0.95, 1.05
+        let mut records = Vec::new();
+        for (one, two, unacked) in [
+            (100.0, 110.0, 122.0),
+            (120.0, 114.0, 114.0),
+            (100.0, 105.0, 109.375),
+        ] {
+            records.extend([
+                fleet("fleet:1:train", one),
+                fleet("fleet:2:train", two),
+                fleet("fleet:2:train:unacked", unacked),
+            ]);
+        }
+        let mut md = String::new();
+        fleet_rows(&mut md, &Kinds(&records), &Vec::new()).unwrap();
+        let line = |what: &str| {
+            md.lines()
+                .find(|l| l.contains(what))
+                .unwrap_or_else(|| panic!("no {what} row:\n{md}"))
+                .to_string()
         };
+        let acked = line("1 update/step: acknowledged delivery");
+        assert!(
+            acked.contains("(median of 3 round(s)) | 110 / 114 |"),
+            "{acked}"
+        );
+        assert!(
+            acked.contains("| 0.96 [0.90, 1.00]x (median [lowest, highest round]) | yes |"),
+            "{acked}"
+        );
+        let two = line("2 / 1 actors");
+        assert!(
+            two.contains("| 1.05 [0.95, 1.10]x (median [lowest, highest round]) | yes |"),
+            "{two}"
+        );
+        // the single rate rows are the rounds' medians too
+        assert!(
+            line("fleet env steps/s, 1 actor(s)").contains("| 100 |"),
+            "{md}"
+        );
+        // training off was not measured: no row
+        assert!(!md.contains("training off: acknowledged"), "{md}");
+
+        // a median below the goal fails it, whatever the best round
+        let slow: Vec<Record> = records
+            .iter()
+            .map(|r| match r.kind.as_str() {
+                "fleet:2:train:unacked" => fleet(&r.kind, 130.0),
+                _ => fleet(&r.kind, num(&r.json, "transitions") / 10.0),
+            })
+            .collect();
+        let mut md = String::new();
+        fleet_rows(&mut md, &Kinds(&slow), &Vec::new()).unwrap();
+        let acked = md
+            .lines()
+            .find(|l| l.contains("1 update/step: acknowledged"))
+            .unwrap();
+        assert!(
+            acked.contains("| 0.85 [0.81, 0.88]x (median [lowest, highest round]) | no |"),
+            "{acked}"
+        );
+        // unequal rounds are one error naming both kinds
+        let err = fleet_rows(&mut String::new(), &Kinds(&records[..8]), &Vec::new()).unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("fleet:2:train / fleet:2:train:unacked"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn hog_rows_give_per_condition_and_copies_the_median_and_range_and_every_rounds_goal() {
+        let actor = |n: usize, ipc64: f64, ipc1: f64| {
+            rec(
+                &format!("actor:hogs:{n}"),
+                serde_json::json!({"prior_ipc_envs64_steps_per_s": ipc64, "prior_inprocess_envs64_steps_per_s": 1000.0,
+                    "prior_ipc_envs1_steps_per_s": ipc1, "prior_inprocess_envs1_steps_per_s": 100.0}),
+            )
+        };
+        let mut records = Vec::new();
+        for (i64_, i1) in [(990.0, 50.0), (940.0, 60.0), (1000.0, 40.0)] {
+            records.extend([
+                actor(0, i64_, i1),
+                actor(1, 0.9 * i64_, i1),
+                actor(2, 0.4 * i64_, i1),
+            ]);
+        }
+        let mut md = String::new();
+        hog_rows(&mut md, &records).unwrap();
+        assert!(
+            md.contains("| 0 | 64 | 990 / 1000; 940 / 1000; 1000 / 1000 | 0.99 [0.94, 1.00]x | >= 0.95x | no |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| 0 | 1 | 50 / 100; 60 / 100; 40 / 100 | 0.50 [0.40, 0.60]x |  |  |"),
+            "{md}"
+        );
+        assert!(md.contains("| 1 | 64 | 891 / 1000; 846 / 1000; 900 / 1000 | 0.89 [0.85, 0.90]x | >= 0.80x | yes |"), "{md}");
+        assert!(md.contains("| 2 | 64 | 396 / 1000; 376 / 1000; 400 / 1000 | 0.40 [0.38, 0.40]x | >= 0.50x | no |"), "{md}");
+        let mut md = String::new();
+        hog_rows(&mut md, &[]).unwrap();
+        assert!(md.is_empty());
+    }
+
+    #[test]
+    fn the_peer_goals_hold_only_when_they_hold_in_every_round() {
         let rounds = |learner: [f64; 3]| -> Vec<Record> {
             (0..3)
                 .flat_map(|i| {
@@ -855,7 +1052,13 @@ mod tests {
                             "peer:jax",
                             serde_json::json!({"scan_updates_per_s": 5000.0, "python_loop_updates_per_s": 2500.0, "how": "jit"}),
                         ),
-                        rec("peer:sb3", serde_json::json!({"updates_per_s": 300.0, "how": "sb3"})),
+                        Record {
+                            command: "taskset -c 1 python sb3_ddpg.py".into(),
+                            ..rec(
+                                "peer:sb3",
+                                serde_json::json!({"updates_per_s": 300.0, "how": "sb3", "threads": 1}),
+                            )
+                        },
                     ]
                 })
                 .collect()
@@ -868,6 +1071,13 @@ mod tests {
         );
         assert!(md.contains("every round: yes (lowest 2.10x)"), "{md}");
         assert!(md.contains("SB3 in every round: yes (lowest 35x)"), "{md}");
+        // how each ran
+        assert!(md.contains("- learner: 1 thread(s), not pinned (no taskset); the Rust update compiled ahead of time"), "{md}");
+        assert!(
+            md.contains("- jax: n/a thread(s), not pinned (no taskset); jit (`peer:jax command`)"),
+            "{md}"
+        );
+        assert!(md.contains("- sb3: 1 thread(s), pinned to core 1 (taskset); sb3 (`taskset -c 1 python sb3_ddpg.py`)"), "{md}");
         // one round below the goal fails it
         let mut md = String::new();
         peer_rows(&mut md, &rounds([12_000.0, 9_000.0, 12_000.0])).unwrap();
