@@ -34,9 +34,10 @@
 # uniform action otherwise).
 # --domains also takes domain files (docs/environments.md); a file's runs and report are named
 # by its file name (results in DIR/MODE/NAME/).
-# The protocol's decisions (each arm's method and flags, K, expert sources, seeds, the runs) are
-# `learner experiment plan`'s (learner/src/experiment.rs), kept as DIR/MODE/plan.json; this
-# script checks the arguments, launches what the plan says and schedules the runs.
+# The protocol's decisions (each arm's method and flags, K, expert sources, seeds, the steps
+# that make each prior, the runs) and its argument checks are `learner experiment plan`'s
+# (learner/src/experiment.rs), kept as DIR/MODE/plan.json; this script checks its flags'
+# values and folders, executes the plan's steps, launches its runs and schedules them.
 # Safety: every argument is checked before any work. An existing DIR/MODE (or DIR/priors, when
 # this run would train new ones) is never replaced without --force; the run writes into
 # DIR/MODE.partial.XXXXXX and moves it into place only when complete, so a failed or
