@@ -95,8 +95,16 @@ plan_args=(--domains "${plan_domains[*]}" --arms "$arms" --episodes "$episodes" 
 [[ -n "$epochs" ]] && plan_args+=(--epochs "$epochs")
 [[ -n "$priors_from" ]] && plan_args+=(--priors "$priors_from")
 ((write_priors)) || plan_args+=(--priors-in-place)
-# (its one error line, without the binary's "error: ", as this script's)
-plan_lines=$("$bin/learner" experiment plan "${plan_args[@]}" 2>&1) || die "${plan_lines#error: }"
+# (its one error line, without the binary's "error: ", as this script's; its stderr is kept
+# apart, so that a line it logs can never be read as part of the plan)
+plan_err=$(mktemp)
+if ! plan_lines=$("$bin/learner" experiment plan "${plan_args[@]}" 2>"$plan_err"); then
+  plan_msg=$(<"$plan_err")
+  rm -f "$plan_err"
+  die "${plan_msg#error: }"
+fi
+cat "$plan_err" >&2
+rm -f "$plan_err"
 actors=${actors:-1}
 declare -A domain_arg domain_kind seeds_of arm_method arm_run
 names=() stems=() steps=() jobs_list=()
