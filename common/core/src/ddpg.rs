@@ -261,9 +261,32 @@ fn stack_into(out: &mut DMatrix<f32>, top: &DMatrix<f32>, bottom: &DMatrix<f32>)
         *out = DMatrix::zeros(rt + rb, b);
     }
     let (t, bo) = (top.as_slice(), bottom.as_slice());
+    // DDPG's 2 + 2 rows with lengths known at compile time: a `copy_from_slice` of a length
+    // known only at run time is a call to memcpy per column
+    if (rt, rb) == (STATE_DIM, ACTION_DIM) {
+        stack_fixed::<STATE_DIM, ACTION_DIM>(out.as_mut_slice(), t, bo);
+        return;
+    }
     for (j, col) in out.as_mut_slice().chunks_exact_mut(rt + rb).enumerate() {
         col[..rt].copy_from_slice(&t[j * rt..(j + 1) * rt]);
         col[rt..].copy_from_slice(&bo[j * rb..(j + 1) * rb]);
+    }
+}
+
+/// [`stack_into`]'s loop for `T` top and `B` bottom rows.
+fn stack_fixed<const T: usize, const B: usize>(out: &mut [f32], top: &[f32], bottom: &[f32]) {
+    let cols = out
+        .chunks_exact_mut(T + B)
+        .zip(top.chunks_exact(T))
+        .zip(bottom.chunks_exact(B));
+    for ((col, t), b) in cols {
+        let (ct, cb) = col.split_at_mut(T);
+        <&mut [f32; T]>::try_from(ct)
+            .expect("T rows")
+            .copy_from_slice(t);
+        <&mut [f32; B]>::try_from(cb)
+            .expect("B rows")
+            .copy_from_slice(b);
     }
 }
 
