@@ -95,35 +95,27 @@ fn adam_update(
     }
 }
 
-/// # Safety
-/// The CPU supports AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn adam_update_512(
-    k: &AdamStep,
-    p: &mut [f32],
-    g: &[f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    polyak: Option<PolyakStep<'_>>,
-) {
-    Adam::update(k, p, g, m, v, polyak)
+/// [`Adam::update`] compiled for a wider vector unit: the same code, so the same bits.
+macro_rules! adam_update_for {
+    ($name:ident, $features:literal) => {
+        /// # Safety
+        #[doc = concat!("The CPU supports ", $features, ".")]
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name(
+            k: &AdamStep,
+            p: &mut [f32],
+            g: &[f32],
+            m: &mut [f32],
+            v: &mut [f32],
+            polyak: Option<PolyakStep<'_>>,
+        ) {
+            Adam::update(k, p, g, m, v, polyak)
+        }
+    };
 }
-
-/// # Safety
-/// The CPU supports AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn adam_update_256(
-    k: &AdamStep,
-    p: &mut [f32],
-    g: &[f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    polyak: Option<PolyakStep<'_>>,
-) {
-    Adam::update(k, p, g, m, v, polyak)
-}
+adam_update_for!(adam_update_512, "avx512f");
+adam_update_for!(adam_update_256, "avx2,fma");
 
 /// Per-step constants, computed in f64 then used in f32.
 pub(super) struct AdamStep {
