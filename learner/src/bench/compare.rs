@@ -115,34 +115,19 @@ pub(super) fn guarded(kind: &str, json: &Value, what: &str) -> Result<Vec<Guarde
     }
 }
 
-/// One section per kind: a kind committed once per round (the fleets bench.sh runs alternately)
-/// counts with the median of its rounds per number, as BENCHMARKS.md shows it; its other
-/// values are its first round's.
-pub(super) fn merge_rounds(sections: Vec<Section>) -> Vec<Section> {
-    let mut out: Vec<(Section, Vec<Value>)> = Vec::new();
-    for sec in sections {
-        match out.iter_mut().find(|(s, _)| s.kind == sec.kind) {
-            Some((_, rounds)) => rounds.push(sec.json),
-            None => {
-                let first = sec.json.clone();
-                out.push((sec, vec![first]));
+/// A kind committed once per round (the fleets bench.sh runs alternately) as one JSON: each
+/// number the median of its rounds, the other values its first round's.
+pub(super) fn merge_rounds(rounds: &[&Value]) -> Value {
+    let mut json = rounds.first().map_or(Value::Null, |j| (*j).clone());
+    if let Value::Object(map) = &mut json {
+        for (k, v) in map.iter_mut() {
+            let mut xs: Vec<f64> = rounds.iter().filter_map(|j| j.get(k)?.as_f64()).collect();
+            if xs.len() == rounds.len() {
+                *v = serde_json::json!(super::ab::median(&mut xs));
             }
         }
     }
-    out.into_iter()
-        .map(|(mut sec, rounds)| {
-            if let (Value::Object(map), true) = (&mut sec.json, rounds.len() > 1) {
-                for (k, v) in map.iter_mut() {
-                    let mut xs: Vec<f64> =
-                        rounds.iter().filter_map(|j| j.get(k)?.as_f64()).collect();
-                    if xs.len() == rounds.len() {
-                        *v = serde_json::json!(super::ab::median(&mut xs));
-                    }
-                }
-            }
-            sec
-        })
-        .collect()
+    json
 }
 
 /// How one figure compares.
@@ -216,9 +201,33 @@ pub(super) fn compare_figures(
     new_what: &str,
 ) -> Result<Vec<Row>> {
     let mut rows = Vec::new();
+    let mut kinds: Vec<&str> = Vec::new();
     for sec in old {
+        if !kinds.contains(&sec.kind.as_str()) {
+            kinds.push(&sec.kind);
+        }
+    }
+    for kind in kinds {
+        // a kind committed once per round counts with its rounds' medians (as BENCHMARKS.md
+        // shows them), its guarded figures each the median of the rounds' figures
+        let rounds: Vec<&Value> = old
+            .iter()
+            .filter(|s| s.kind == kind)
+            .map(|s| &s.json)
+            .collect();
+        let sec = Section {
+            kind: kind.to_string(),
+            json: merge_rounds(&rounds),
+        };
+        let mut old_guarded = guarded(kind, rounds[0], old_what)?;
+        for (i, (_, v, _)) in old_guarded.iter_mut().enumerate() {
+            let mut xs = Vec::new();
+            for j in &rounds {
+                xs.push(guarded(kind, j, old_what)?[i].1);
+            }
+            *v = super::ab::median(&mut xs);
+        }
         let runs: Vec<&Record> = new.iter().filter(|r| r.kind == sec.kind).collect();
-        let old_guarded = guarded(&sec.kind, &sec.json, old_what)?;
         // per guarded figure: the best of the new runs
         let mut best: BTreeMap<String, f64> = BTreeMap::new();
         for r in &runs {
@@ -402,7 +411,6 @@ pub fn run(
         }
         (machine, sections)
     };
-    let old = merge_rounds(old);
     same_cpu(&old_machine, records, committed)?;
     if cpu_only {
         return Ok(());
@@ -470,32 +478,36 @@ pub fn run(
 mod tests {
     #[test]
     fn a_kind_committed_once_per_round_counts_with_its_medians() {
-        let sec = |kind: &str, json: Value| Section {
+        let sec = |kind: &str, wall: f64, transitions: f64, domain: &str| Section {
             kind: kind.into(),
-            json,
+            json: serde_json::json!({"wall_s": wall, "transitions": transitions, "updates": 1.0, "domain": domain}),
         };
-        let merged = merge_rounds(vec![
-            sec(
-                "fleet:1:train",
-                serde_json::json!({"wall_s": 10.0, "transitions": 100.0, "domain": "cross"}),
-            ),
-            sec("learner", serde_json::json!({"updates_per_s": 5.0})),
-            sec(
-                "fleet:1:train",
-                serde_json::json!({"wall_s": 30.0, "transitions": 300.0, "domain": "x"}),
-            ),
-            sec(
-                "fleet:1:train",
-                serde_json::json!({"wall_s": 20.0, "transitions": 900.0, "domain": "y"}),
-            ),
-        ]);
-        assert_eq!(merged.len(), 2);
-        assert_eq!(merged[0].kind, "fleet:1:train");
+        let old = vec![
+            sec("fleet:1:train", 10.0, 100.0, "cross"),
+            sec("fleet:1:train", 30.0, 300.0, "x"),
+            sec("fleet:1:train", 20.0, 900.0, "y"),
+        ];
+        let merged = merge_rounds(&old.iter().map(|s| &s.json).collect::<Vec<_>>());
         assert_eq!(
-            merged[0].json,
-            serde_json::json!({"wall_s": 20.0, "transitions": 300.0, "domain": "cross"})
+            merged,
+            serde_json::json!({"wall_s": 20.0, "transitions": 300.0, "updates": 1.0, "domain": "cross"})
         );
-        assert_eq!(merged[1].json, serde_json::json!({"updates_per_s": 5.0}));
+        // env steps/s of the rounds 10, 10 and 45: committed 10, one row per figure
+        let new = [Record {
+            kind: "fleet:1:train".into(),
+            command: "c".into(),
+            json: serde_json::json!({"wall_s": 1.0, "transitions": 10.0, "updates": 1.0}),
+        }];
+        let rows = compare_figures(&old, &new, 0.15, "old", "new").unwrap();
+        let steps: Vec<&Row> = rows
+            .iter()
+            .filter(|r| r.figure == "env_steps_per_s")
+            .collect();
+        assert_eq!(steps.len(), 1);
+        assert_eq!(
+            (steps[0].old, steps[0].new, steps[0].verdict),
+            (10.0, 10.0, Verdict::Ok)
+        );
     }
 
     use super::*;

@@ -474,7 +474,7 @@ fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
             spread.rounds,
             fmt(median(&mut row.candidate.clone())),
             fmt(median(&mut row.baseline.clone())),
-            goal.map_or(String::new(), |g| format!(" (goal >= {}x)", fmt(g))),
+            goal.map_or(String::new(), |g| format!(" (goal >= {g:.2}x)")),
             spread.cell(2),
             goal.map_or("", |g| verdict(spread.median >= g, spread.median))
         )?;
@@ -717,6 +717,15 @@ fn peer_rows(md: &mut String, records: &[Record]) -> Result<()> {
                 "the Rust update compiled ahead of time (no jit), no Python"
             } else {
                 r.json["how"].as_str().unwrap_or("?")
+            };
+            let versions: Vec<String> = ["jax", "sb3", "torch"]
+                .iter()
+                .filter_map(|k| Some(format!("{k} {}", r.json.get(*k)?.as_str()?)))
+                .collect();
+            let how = if versions.is_empty() {
+                how.to_string()
+            } else {
+                format!("{how}; {}", versions.join(", "))
             };
             writeln!(
                 md,
@@ -1056,7 +1065,7 @@ mod tests {
                             command: "taskset -c 1 python sb3_ddpg.py".into(),
                             ..rec(
                                 "peer:sb3",
-                                serde_json::json!({"updates_per_s": 300.0, "how": "sb3", "threads": 1}),
+                                serde_json::json!({"updates_per_s": 300.0, "how": "sb3", "threads": 1, "sb3": "2.9", "torch": "2.1"}),
                             )
                         },
                     ]
@@ -1077,7 +1086,7 @@ mod tests {
             md.contains("- jax: n/a thread(s), not pinned (no taskset); jit (`peer:jax command`)"),
             "{md}"
         );
-        assert!(md.contains("- sb3: 1 thread(s), pinned to core 1 (taskset); sb3 (`taskset -c 1 python sb3_ddpg.py`)"), "{md}");
+        assert!(md.contains("- sb3: 1 thread(s), pinned to core 1 (taskset); sb3; sb3 2.9, torch 2.1 (`taskset -c 1 python sb3_ddpg.py`)"), "{md}");
         // one round below the goal fails it
         let mut md = String::new();
         peer_rows(&mut md, &rounds([12_000.0, 9_000.0, 12_000.0])).unwrap();
