@@ -106,12 +106,12 @@ impl AbRow {
     }
 }
 
+/// Per (kind, figure): its direction and its values, in round order.
+type Rounds = BTreeMap<(String, String), (Better, Vec<f64>)>;
+
 /// The guarded figures of `records`, per (kind, figure), in round order.
-fn rounds(
-    records: &[Record],
-    what: &str,
-) -> Result<BTreeMap<(String, String), (Better, Vec<f64>)>> {
-    let mut out: BTreeMap<(String, String), (Better, Vec<f64>)> = BTreeMap::new();
+fn rounds(records: &[Record], what: &str) -> Result<Rounds> {
+    let mut out = Rounds::new();
     for r in records {
         for (figure, v, better) in super::compare::guarded(&r.kind, &r.json, what)? {
             out.entry((r.kind.clone(), figure))

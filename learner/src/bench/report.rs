@@ -464,7 +464,7 @@ fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
             Some(GOAL_TWO_OVER_ONE),
         ),
     ] {
-        let Some(row) = versus(&k.0, baseline, candidate)?.pop() else {
+        let Some(row) = versus(k.0, baseline, candidate)?.pop() else {
             continue;
         };
         let spread = row.interval();
