@@ -42,9 +42,9 @@
 # candidate/baseline ratio with the lowest and highest round's, and exits 1 naming the figures
 # worse than 15% in every round. --against-bin DIR: the baseline's binaries, already built.
 # The worktree stays registered in this repository (`git worktree list` shows it) and is
-# reused by the next --against; `git worktree remove --force target/bench-against/src` drops
-# it. Deleting target/ by hand, or a `git worktree prune` after that, is fine: the next run
-# registers or relinks it again.
+# reused by the next --against; `git worktree remove --force target/bench-against/src` (or
+# $MDNP_BENCH_CACHE/src) drops it. Deleting target/ by hand, or a `git worktree prune` after
+# that, is fine: the next run registers or relinks it again.
 # MDNP_BENCH_SLOWDOWN=F reaches the candidate's runs only (the test of the verdict).
 # Environment: MDNP_BIN (folder of the binaries; default: CARGO_TARGET_DIR or target/, built
 # here), MDNP_RUNS (fleet run folders; default: a temporary folder).
