@@ -523,144 +523,169 @@ fn trained(
     sources: &[DomainPlan],
     arms: &[Arm],
 ) -> Vec<Make> {
-    let make = |stem: &str, needs: &[&str], steps: Vec<Step>| Make {
-        stem: stem.to_string(),
-        needs: strings(needs),
-        steps,
-    };
-    let mut out = Vec::new();
     let portable: Vec<&str> = ["portable", "portable-dagger"]
         .into_iter()
         .filter(|stem| has(arms, &format!("cap-{stem}")))
         .collect();
+    let mut out = Vec::new();
     for src in sources {
-        let mut steps = vec![collect(a, &src.name, &src.arg, &[src.source])];
-        if has(arms, "cap-portable-dagger") {
-            steps.extend(train(a, &src.name, &src.arg, src.components, &[]));
-            steps.push(collect_dagger(a, &src.name, &src.arg));
-        }
-        out.push(make(&src.name, &[], steps));
+        out.push(source_prior(a, src, arms));
     }
     for stem in &portable {
-        let suffix = stem.strip_prefix("portable").unwrap_or_default();
-        // one --data list, the files' domains in the same order
-        let data: Vec<String> = sources
-            .iter()
-            .map(|s| in_priors(&format!("{}{suffix}.csv", s.name)))
-            .collect();
-        let kinds: Vec<&str> = sources.iter().map(|s| s.kind.name()).collect();
-        let mut args = strings(&["train", "--perception", "--data", &data.join(",")]);
-        args.extend(["--data-domains".into(), kinds.join(",")]);
-        let k = components(Kind::Pothole).to_string();
-        args.extend(strings(&["--domain", "pothole", "--components", &k]));
-        args.extend(["--out".into(), in_priors(&format!("{stem}.bin"))]);
-        args.extend(strings(&["--seed", "1"]));
-        if let Some(n) = a.epochs {
-            args.extend(["--epochs".into(), n.to_string()]);
-        }
-        let name = format!("train-{stem}");
-        let needs: Vec<&str> = sources.iter().map(|s| s.name.as_str()).collect();
-        let bin = "prior";
-        out.push(make(stem, &needs, vec![Step::Stage { name, bin, args }]));
+        out.push(portable_prior(a, stem, sources));
     }
+    for d in domains {
+        out.extend(domain_priors(a, d, arms));
+    }
+    for stem in &portable {
+        for d in domains {
+            out.push(portable_safety_map(stem, d));
+        }
+    }
+    out
+}
+
+fn make(stem: &str, needs: &[&str], steps: Vec<Step>) -> Make {
+    Make {
+        stem: stem.to_string(),
+        needs: strings(needs),
+        steps,
+    }
+}
+
+/// A portable prior's source: its expert data (and, for the DAgger variant, a prior trained
+/// on it and the states it labels).
+fn source_prior(a: &PlanArgs, src: &DomainPlan, arms: &[Arm]) -> Make {
+    let mut steps = vec![collect(a, &src.name, &src.arg, &[src.source])];
+    if has(arms, "cap-portable-dagger") {
+        steps.extend(train(a, &src.name, &src.arg, src.components, &[]));
+        steps.push(collect_dagger(a, &src.name, &src.arg));
+    }
+    make(&src.name, &[], steps)
+}
+
+/// A portable prior: trained once on every source's data, on perception features.
+fn portable_prior(a: &PlanArgs, stem: &str, sources: &[DomainPlan]) -> Make {
+    let suffix = stem.strip_prefix("portable").unwrap_or_default();
+    // one --data list, the files' domains in the same order
+    let data: Vec<String> = sources
+        .iter()
+        .map(|s| in_priors(&format!("{}{suffix}.csv", s.name)))
+        .collect();
+    let kinds: Vec<&str> = sources.iter().map(|s| s.kind.name()).collect();
+    let mut args = strings(&["train", "--perception", "--data", &data.join(",")]);
+    args.extend(["--data-domains".into(), kinds.join(",")]);
+    let k = components(Kind::Pothole).to_string();
+    args.extend(strings(&["--domain", "pothole", "--components", &k]));
+    args.extend(["--out".into(), in_priors(&format!("{stem}.bin"))]);
+    args.extend(strings(&["--seed", "1"]));
+    if let Some(n) = a.epochs {
+        args.extend(["--epochs".into(), n.to_string()]);
+    }
+    let name = format!("train-{stem}");
+    let needs: Vec<&str> = sources.iter().map(|s| s.name.as_str()).collect();
+    let bin = "prior";
+    make(stem, &needs, vec![Step::Stage { name, bin, args }])
+}
+
+/// A domain's priors: the method's, then each arm's that has its own.
+fn domain_priors(a: &PlanArgs, d: &DomainPlan, arms: &[Arm]) -> Vec<Make> {
     let flags = |arm: &str| {
         ARMS.iter()
             .find(|a| a.name == arm)
             .map_or(&[][..], |a| a.train_flags)
     };
-    for d in domains {
-        let (name, arg, k) = (d.name.as_str(), d.arg.as_str(), d.components);
-        let stem = |arm: &str| {
-            format!(
-                "{name}{}",
-                ARMS.iter().find(|a| a.name == arm).map_or("", |a| a.stem)
-            )
-        };
-        let mut steps = vec![collect(a, name, arg, &[d.source])];
-        steps.extend(train(a, name, arg, k, &[]));
-        out.push(make(name, &[], steps));
-        if has(arms, "cap-cover") {
-            let s = stem("cap-cover");
-            let mut steps = vec![collect(a, &s, arg, &["cover"])];
-            steps.extend(train(a, &s, arg, k, &[]));
-            out.push(make(&s, &[], steps));
-        }
-        if has(arms, "cap-dagger") {
-            let s = stem("cap-dagger");
-            let mut steps = vec![collect_dagger(a, name, arg)];
-            steps.extend(train(a, &s, arg, k, &[]));
-            out.push(make(&s, &[name], steps));
-        }
-        if has(arms, "cap-goal") {
-            // pothole: the method's expert data, whose pairs record their task's goal; cross:
-            // the goal-labelled scripted expert.
-            let s = stem("cap-goal");
-            let (mut steps, needs) = if d.kind == Kind::Cross {
-                (vec![collect(a, &s, arg, &["scripted-goal"])], vec![])
-            } else {
-                (copy_data(name, &s), vec![name])
-            };
-            steps.extend(train(a, &s, arg, k, flags("cap-goal")));
-            out.push(make(&s, &needs, steps));
-        }
-        if has(arms, "cap-gated") {
-            // the method's data and training (so the method's network), with the gate's data
-            let s = stem("cap-gated");
-            let mut steps = copy_data(name, &s);
-            steps.extend(train(a, &s, arg, k, flags("cap-gated")));
-            out.push(make(&s, &[name], steps));
-        }
+    let (name, arg, k) = (d.name.as_str(), d.arg.as_str(), d.components);
+    let stem = |arm: &str| {
+        format!(
+            "{name}{}",
+            ARMS.iter().find(|a| a.name == arm).map_or("", |a| a.stem)
+        )
+    };
+    let mut out = Vec::new();
+    let mut steps = vec![collect(a, name, arg, &[d.source])];
+    steps.extend(train(a, name, arg, k, &[]));
+    out.push(make(name, &[], steps));
+    if has(arms, "cap-cover") {
+        let s = stem("cap-cover");
+        let mut steps = vec![collect(a, &s, arg, &["cover"])];
+        steps.extend(train(a, &s, arg, k, &[]));
+        out.push(make(&s, &[], steps));
     }
-    // Each portable prior's safety map on every domain (NAME-STEM.safety.json, the figure
-    // beside the domain's).
-    for stem in &portable {
-        for d in domains {
-            let (name, arg) = (d.name.as_str(), d.arg.as_str());
-            let (model, png) = (
-                in_priors(&format!("{stem}.bin")),
-                format!("{FIGURES}/{name}-{stem}_prior_safety_map.png"),
-            );
-            let map = ["--model", &model, "--domain", arg];
-            let plot = [
-                "plot",
-                "--what",
-                "safety-map",
-                map[0],
-                map[1],
-                map[2],
-                map[3],
-                "--out",
-                &png,
-            ];
-            let evaluate = [
-                "evaluate",
-                map[0],
-                map[1],
-                map[2],
-                map[3],
-                "--safety-map",
-                "--episodes",
-                "0",
-            ];
-            let steps = vec![
-                Step::Quiet {
-                    bin: "prior",
-                    args: strings(&plot),
-                    last_line: None,
-                },
-                Step::Quiet {
-                    bin: "prior",
-                    args: strings(&evaluate),
-                    last_line: Some(in_priors(&format!("{name}-{stem}.safety.json"))),
-                },
-                Step::Say {
-                    text: format!("[plot-{name}-{stem}] {png}"),
-                },
-            ];
-            out.push(make(&format!("{name}-{stem}"), &[stem], steps));
-        }
+    if has(arms, "cap-dagger") {
+        let s = stem("cap-dagger");
+        let mut steps = vec![collect_dagger(a, name, arg)];
+        steps.extend(train(a, &s, arg, k, &[]));
+        out.push(make(&s, &[name], steps));
+    }
+    if has(arms, "cap-goal") {
+        // pothole: the method's expert data, whose pairs record their task's goal; cross:
+        // the goal-labelled scripted expert.
+        let s = stem("cap-goal");
+        let (mut steps, needs) = if d.kind == Kind::Cross {
+            (vec![collect(a, &s, arg, &["scripted-goal"])], vec![])
+        } else {
+            (copy_data(name, &s), vec![name])
+        };
+        steps.extend(train(a, &s, arg, k, flags("cap-goal")));
+        out.push(make(&s, &needs, steps));
+    }
+    if has(arms, "cap-gated") {
+        // the method's data and training (so the method's network), with the gate's data
+        let s = stem("cap-gated");
+        let mut steps = copy_data(name, &s);
+        steps.extend(train(a, &s, arg, k, flags("cap-gated")));
+        out.push(make(&s, &[name], steps));
     }
     out
+}
+
+/// A portable prior's safety map on one domain (NAME-STEM.safety.json, the figure beside the
+/// domain's).
+fn portable_safety_map(stem: &str, d: &DomainPlan) -> Make {
+    let (name, arg) = (d.name.as_str(), d.arg.as_str());
+    let (model, png) = (
+        in_priors(&format!("{stem}.bin")),
+        format!("{FIGURES}/{name}-{stem}_prior_safety_map.png"),
+    );
+    let map = ["--model", &model, "--domain", arg];
+    let plot = [
+        "plot",
+        "--what",
+        "safety-map",
+        map[0],
+        map[1],
+        map[2],
+        map[3],
+        "--out",
+        &png,
+    ];
+    let evaluate = [
+        "evaluate",
+        map[0],
+        map[1],
+        map[2],
+        map[3],
+        "--safety-map",
+        "--episodes",
+        "0",
+    ];
+    let steps = vec![
+        Step::Quiet {
+            bin: "prior",
+            args: strings(&plot),
+            last_line: None,
+        },
+        Step::Quiet {
+            bin: "prior",
+            args: strings(&evaluate),
+            last_line: Some(in_priors(&format!("{name}-{stem}.safety.json"))),
+        },
+        Step::Say {
+            text: format!("[plot-{name}-{stem}] {png}"),
+        },
+    ];
+    make(&format!("{name}-{stem}"), &[stem], steps)
 }
 
 /// Trained priors taken from `from`: every stem the runs take must be there; copied into the

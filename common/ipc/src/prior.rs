@@ -64,13 +64,16 @@ pub const DEFAULT_PRIOR_TIMEOUT: Duration = Duration::from_millis(200);
 /// Longest a [`PriorClient`] spins (yielding its core) for an answer it expects soon.
 pub const MAX_PRIOR_SPIN: Duration = Duration::from_micros(500);
 
+/// A request-response client, the notifier that wakes its server, and that notifier's name.
+pub(crate) type ClientAndWake<Req, Res> = (Client<Ipc, Req, (), Res, ()>, Notifier<Ipc>, String);
+
 /// A client on fleet `fleet`'s request-response service `which` (`F/prior`, `F/prior/swap`),
 /// with the notifier that wakes the prior (`F/prior/wake`) and that notifier's name.
 pub(crate) fn prior_client<Req: Debug + ZeroCopySend, Res: Debug + ZeroCopySend>(
     node: &Node<Ipc>,
     fleet: &str,
     which: fn(&Services) -> String,
-) -> Result<(Client<Ipc, Req, (), Res, ()>, Notifier<Ipc>, String)> {
+) -> Result<ClientAndWake<Req, Res>> {
     let services = Services::new(fleet)?;
     let client = request_response_service(node, fleet, which)?
         .client_builder()

@@ -367,75 +367,63 @@ fn prior_rows(md: &mut String, prior: &Value) -> Result<()> {
     Ok(())
 }
 
-fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
+/// The rows of the `n`-actor fleet at one update per step: its rates against the peer and
+/// against `learner bench`.
+fn training_fleet_rows(md: &mut String, k: &Kinds, n: usize) -> Result<()> {
     let find = |kind: &str| k.find(kind);
-    let fleet_rate = |kind: &str| k.fleet_rate(kind);
     let learner = k.get("learner");
     let ups = num(learner, "updates_per_s");
-    for n in [1, 2] {
-        let (steps, fleet_ups) = fleet_rate(&format!("fleet:{n}:train"));
-        writeln!(
-            md,
-            "| fleet env steps/s, {n} actor(s), 1 update/step | {} | >= {} | {}x the peer's ~{}/s | {} |",
-            fmt(steps),
-            fmt(GOAL_FLEET_STEPS_PER_S),
-            fmt(steps / PEER_STEPS_PER_S),
-            fmt(PEER_STEPS_PER_S),
-            verdict(steps >= GOAL_FLEET_STEPS_PER_S, steps)
-        )?;
-        writeln!(
-            md,
-            "| learner updates/s inside that fleet | {} | `learner bench` {} | {:.0}% of the bench | |",
-            fmt(fleet_ups),
-            fmt(ups),
-            100.0 * fleet_ups / ups
-        )?;
-        // wall_s also holds the run's start and end: the rate between its first and last update
-        if let Some(k) = find(&format!("ckpt:fleet:{n}:train")) {
-            let training = num(k, "training_updates") / num(k, "training_s");
-            if training.is_finite() {
-                writeln!(
-                    md,
-                    "| learner updates/s inside that fleet while it trains (its first update to its last) | {} | `learner bench` {} | {:.0}% of the bench | |",
-                    fmt(training),
-                    fmt(ups),
-                    100.0 * training / ups
-                )?;
-            }
-        }
-        if let (Some(s), Some(c)) = (
-            find(&format!("fleet:{n}:train")),
-            find(&format!("cpu:fleet:{n}:train")),
-        ) {
-            let run_s = num(c, "learner_run_ns") * 1e-9;
-            let wait_s = num(c, "learner_runqueue_wait_ns") * 1e-9;
-            let wall = num(s, "wall_s");
+    let (steps, fleet_ups) = k.fleet_rate(&format!("fleet:{n}:train"));
+    writeln!(
+        md,
+        "| fleet env steps/s, {n} actor(s), 1 update/step | {} | >= {} | {}x the peer's ~{}/s | {} |",
+        fmt(steps),
+        fmt(GOAL_FLEET_STEPS_PER_S),
+        fmt(steps / PEER_STEPS_PER_S),
+        fmt(PEER_STEPS_PER_S),
+        verdict(steps >= GOAL_FLEET_STEPS_PER_S, steps)
+    )?;
+    writeln!(
+        md,
+        "| learner updates/s inside that fleet | {} | `learner bench` {} | {:.0}% of the bench | |",
+        fmt(fleet_ups),
+        fmt(ups),
+        100.0 * fleet_ups / ups
+    )?;
+    // wall_s also holds the run's start and end: the rate between its first and last update
+    if let Some(k) = find(&format!("ckpt:fleet:{n}:train")) {
+        let training = num(k, "training_updates") / num(k, "training_s");
+        if training.is_finite() {
             writeln!(
                 md,
-                "| learner updates per on-CPU second inside that fleet | {} | `learner bench` {} per on-CPU second | on a core {:.0}% of wall_s, runnable but waiting for one {:.0}% | |",
-                fmt(num(s, "updates") / run_s),
-                fmt(num(learner, "updates_per_cpu_s")),
-                100.0 * run_s / wall,
-                100.0 * wait_s / wall
+                "| learner updates/s inside that fleet while it trains (its first update to its last) | {} | `learner bench` {} | {:.0}% of the bench | |",
+                fmt(training),
+                fmt(ups),
+                100.0 * training / ups
             )?;
         }
     }
-    let (free1, _) = fleet_rate("fleet:1:notrain");
-    let (free2, _) = fleet_rate("fleet:2:notrain");
-    let ideal = machine
-        .iter()
-        .find(|(k, _)| k == "nproc")
-        .and_then(|(_, v)| v.parse::<f64>().ok())
-        .map_or(2.0, |cores: f64| cores.clamp(1.0, 2.0));
-    writeln!(
-        md,
-        "| fleet env steps/s, training off: 1 / 2 actors | {} / {} | scale with cores (ideal {}x here; pinned by `fleet.sh --pin`: the learner alone on core 0, the prior and the actors on the other cores) | {}x | {} |",
-        fmt(free1),
-        fmt(free2),
-        fmt(ideal),
-        fmt(free2 / free1),
-        verdict(free2 / free1 >= 0.8 * ideal, free2)
-    )?;
+    if let (Some(s), Some(c)) = (
+        find(&format!("fleet:{n}:train")),
+        find(&format!("cpu:fleet:{n}:train")),
+    ) {
+        let run_s = num(c, "learner_run_ns") * 1e-9;
+        let wait_s = num(c, "learner_runqueue_wait_ns") * 1e-9;
+        let wall = num(s, "wall_s");
+        writeln!(
+            md,
+            "| learner updates per on-CPU second inside that fleet | {} | `learner bench` {} per on-CPU second | on a core {:.0}% of wall_s, runnable but waiting for one {:.0}% | |",
+            fmt(num(s, "updates") / run_s),
+            fmt(num(learner, "updates_per_cpu_s")),
+            100.0 * run_s / wall,
+            100.0 * wait_s / wall
+        )?;
+    }
+    Ok(())
+}
+
+/// Acknowledged delivery against plain, and 2 training actors against 1, each per round.
+fn fleet_comparison_rows(md: &mut String, k: &Kinds) -> Result<()> {
     // Acknowledged delivery (the default: a copy of every message until a checkpoint holds
     // it) against plain delivery (`--ack-window 0`), and 2 training actors against 1, measured
     // in the same bench.sh run (the training ones alternately, `fleet:rounds`): per round the
@@ -479,6 +467,32 @@ fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
             goal.map_or("", |g| verdict(spread.median >= g, spread.median))
         )?;
     }
+    Ok(())
+}
+
+fn fleet_rows(md: &mut String, k: &Kinds, machine: &Machine) -> Result<()> {
+    let find = |kind: &str| k.find(kind);
+    let fleet_rate = |kind: &str| k.fleet_rate(kind);
+    for n in [1, 2] {
+        training_fleet_rows(md, k, n)?;
+    }
+    let (free1, _) = fleet_rate("fleet:1:notrain");
+    let (free2, _) = fleet_rate("fleet:2:notrain");
+    let ideal = machine
+        .iter()
+        .find(|(k, _)| k == "nproc")
+        .and_then(|(_, v)| v.parse::<f64>().ok())
+        .map_or(2.0, |cores: f64| cores.clamp(1.0, 2.0));
+    writeln!(
+        md,
+        "| fleet env steps/s, training off: 1 / 2 actors | {} / {} | scale with cores (ideal {}x here; pinned by `fleet.sh --pin`: the learner alone on core 0, the prior and the actors on the other cores) | {}x | {} |",
+        fmt(free1),
+        fmt(free2),
+        fmt(ideal),
+        fmt(free2 / free1),
+        verdict(free2 / free1 >= 0.8 * ideal, free2)
+    )?;
+    fleet_comparison_rows(md, k)?;
     if let (Some(c), Some(f)) = (find("ckpt:fleet:2:train"), find("fleet:2:train")) {
         let saving = num(c, "checkpoint_s");
         writeln!(
