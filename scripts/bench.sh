@@ -26,7 +26,8 @@
 # $MDNP_BENCH_PEERS (default target/bench-peers; kept). MDNP_SB3_VENV=DIR uses that venv for
 # SB3 instead (one with stable_baselines3 and torch: torch is a multi-GB download). Also the
 # Python package's own figures (`python -m mdn_priors.bench --prior-bin`, docs/python.md), in
-# a venv with the package built from this tree (MDNP_PY_VENV=DIR to give one).
+# a venv with the package built from this tree (kept, and built again when python/ or common/
+# is not what it was built from; MDNP_PY_VENV=DIR gives one, used as it is).
 # The binaries compute every figure and ratio (`learner bench --report` renders the file);
 # this script only runs them and collects their JSON.
 # --compare reruns every benchmark, prints committed, new and ratio per figure (`learner bench
@@ -301,16 +302,34 @@ peer_python() {
   echo "$venv/bin/python"
 }
 
-# python_package: the python of a venv with this tree's Python package (MDNP_PY_VENV, else
-# made once under $MDNP_BENCH_PEERS/mdn-priors, as scripts/test.sh makes its own).
+# package_source: what the Python package is built from (the tree hashes of python/ and
+# common/ at HEAD), or "unknown" outside a git checkout or with changes there not committed.
+package_source() {
+  local changed
+  changed=$(git -C "$root" status --porcelain -- python common 2>/dev/null) || { echo unknown; return; }
+  [[ -z "$changed" ]] || { echo unknown; return; }
+  git -C "$root" rev-parse HEAD:python HEAD:common 2>/dev/null | tr '\n' ' ' || echo unknown
+}
+
+# python_package: the python of a venv with this tree's Python package: MDNP_PY_VENV as given,
+# else one made under $MDNP_BENCH_PEERS/mdn-priors (as scripts/test.sh makes its own), whose
+# package is built again when its sources are not the ones it was built from.
 python_package() {
-  local venv=${MDNP_PY_VENV:-${MDNP_BENCH_PEERS:-$root/target/bench-peers}/mdn-priors}
-  if ! "$venv/bin/python" -c "import mdn_priors" 2>/dev/null; then
+  local venv=${MDNP_PY_VENV:-${MDNP_BENCH_PEERS:-$root/target/bench-peers}/mdn-priors} source
+  if [[ -n "${MDNP_PY_VENV:-}" ]]; then
+    echo "$venv/bin/python"
+    return
+  fi
+  source=$(package_source)
+  if ! "$venv/bin/python" -c "import mdn_priors" 2>/dev/null || [[ "$source" == unknown ]] ||
+    [[ "$(cat "$venv/mdnp-source" 2>/dev/null)" != "$source" ]]; then
     echo "bench.sh: building the Python package into $venv (pip install ./python: minutes)" >&2
-    python3 -m venv "$venv" >&2
-    "$venv/bin/python" -m pip install -q numpy gymnasium maturin >&2
+    [[ -x "$venv/bin/python" ]] || python3 -m venv "$venv" >&2
+    # (python/pyproject.toml's dependencies, then the package alone, replacing an older build)
+    "$venv/bin/python" -m pip install -q "numpy>=1.21" "gymnasium>=1.0,<2" maturin >&2
     PATH="$venv/bin:$PATH" CARGO_TARGET_DIR="$venv/target" \
-      "$venv/bin/python" -m pip install -q --no-build-isolation "$root/python" >&2
+      "$venv/bin/python" -m pip install -q --no-build-isolation --force-reinstall --no-deps "$root/python" >&2
+    echo "$source" >"$venv/mdnp-source"
   fi
   echo "$venv/bin/python"
 }
