@@ -21,6 +21,10 @@ class Prior:
     ``log_prob(states, actions)``; ``mixture(states)`` gives the weights (n x K), means
     (n x K x 2) and covariances (n x K x 2 x 2). ``goals`` (n x 2) only for a goal-conditioned
     prior; without them it is asked toward its domain's target goal, as ``prior sample`` does.
+    A portable prior (``prior train --perception``) takes positions too and computes their
+    perception features itself. A gated prior (``prior train --gate``, docs/portable.md)
+    samples through its gate w(s), as ``prior sample`` and the fleet do; its ``log_prob`` and
+    ``mixture`` are its network's, without the gate.
     """
 
     def __init__(self, native):
