@@ -10,20 +10,22 @@ from conftest import TINY, read_csv, run
 from test_prior import STATES, states_csv
 
 
+def trained(bins, cross_data, name, flag):
+    """A tiny cross prior trained by `prior train` with `flag` on the shared cross data."""
+    model = cross_data.parent / name
+    run([bins["prior"], "train", "--data", str(cross_data), "--domain", "cross",
+         "--components", "2", flag, "--out", str(model), *TINY])
+    return model
+
+
 @pytest.fixture(scope="module")
 def gated_prior(bins, cross_data):
-    model = cross_data.parent / "cross-gated.bin"
-    run([bins["prior"], "train", "--data", str(cross_data), "--domain", "cross",
-         "--components", "2", "--gate", "--out", str(model), *TINY])
-    return model
+    return trained(bins, cross_data, "cross-gated.bin", "--gate")
 
 
 @pytest.fixture(scope="module")
 def portable_prior(bins, cross_data):
-    model = cross_data.parent / "cross-portable.bin"
-    run([bins["prior"], "train", "--data", str(cross_data), "--domain", "cross",
-         "--components", "2", "--perception", "--out", str(model), *TINY])
-    return model
+    return trained(bins, cross_data, "cross-portable.bin", "--perception")
 
 
 @pytest.mark.parametrize("which", ["gated_prior", "portable_prior"])
