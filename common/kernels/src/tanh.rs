@@ -1,5 +1,5 @@
-//! `tanh` for f32 as fdlibm computes it (`tanhf` through `expm1f`), in plain Rust and for 16
-//! lanes at a time with AVX-512.
+//! `tanh` for f32 as fdlibm computes it (`tanhf` through `expm1f`), in plain Rust, for 16
+//! lanes at a time with AVX-512 and for 8 with AVX2.
 //!
 //! The actor's output layer calls tanh 128 times per minibatch; the C library's scalar `tanhf`
 //! took about 10 ns a call, 3% of a DDPG update. This is the same algorithm, operation by
@@ -185,6 +185,12 @@ pub fn tanh_in_place_with(kernel: Kernel, v: &mut [f32]) {
             // SAFETY: the CPU has AVX-512F (checked above).
             unsafe { x86::tanh_in_place(v) }
         }
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 => {
+            assert!(std::is_x86_feature_detected!("avx2"), "no AVX2 on this CPU");
+            // SAFETY: the CPU has AVX2 (checked above).
+            unsafe { x86::tanh_in_place_256(v) }
+        }
         _ => v.iter_mut().for_each(|x| *x = tanh(*x)),
     }
 }
@@ -330,6 +336,197 @@ mod x86 {
         // x <= -27 ln2: -1
         let minus_one = negative & _mm512_cmpge_epi32_mask(hx, i(0x4195_b844));
         _mm512_mask_mov_ps(r, minus_one, _mm512_sub_ps(f(TINY), f(1.0)))
+    }
+
+    /// # Safety
+    /// The CPU supports AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn tanh_in_place_256(v: &mut [f32]) {
+        let mut chunks = v.chunks_exact_mut(8);
+        for chunk in &mut chunks {
+            let x = _mm256_loadu_ps(chunk.as_ptr());
+            if !all_finite8(x) {
+                chunk.iter_mut().for_each(|x| *x = tanh(*x));
+                continue;
+            }
+            _mm256_storeu_ps(chunk.as_mut_ptr(), tanh8(x));
+        }
+        // the tail through a zero-padded register (tanh(0) is computed and dropped)
+        let tail = chunks.into_remainder();
+        if !tail.is_empty() {
+            let mut lanes = [0.0f32; 8];
+            lanes[..tail.len()].copy_from_slice(tail);
+            let x = _mm256_loadu_ps(lanes.as_ptr());
+            if all_finite8(x) {
+                _mm256_storeu_ps(lanes.as_mut_ptr(), tanh8(x));
+                tail.copy_from_slice(&lanes[..tail.len()]);
+            } else {
+                tail.iter_mut().for_each(|x| *x = tanh(*x));
+            }
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn all_finite8(x: __m256) -> bool {
+        let ix = _mm256_and_si256(_mm256_castps_si256(x), int8(0x7fff_ffff));
+        // |x| >= inf (as integers) is a NaN or an infinity
+        _mm256_movemask_epi8(_mm256_cmpgt_epi32(ix, int8(0x7f7f_ffff))) == 0
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn flt8(x: f32) -> __m256 {
+        _mm256_set1_ps(x)
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn int8(x: i32) -> __m256i {
+        _mm256_set1_epi32(x)
+    }
+
+    /// A lane mask (all ones or zeros) as floats, for `blendv`/`and`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn m8(m: __m256i) -> __m256 {
+        _mm256_castsi256_ps(m)
+    }
+
+    /// `a >= b` lane by lane as signed integers.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn ge8(a: __m256i, b: i32) -> __m256i {
+        _mm256_cmpgt_epi32(a, int8(b - 1))
+    }
+
+    /// `a < b` lane by lane as signed integers.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn lt8(a: __m256i, b: i32) -> __m256i {
+        _mm256_cmpgt_epi32(int8(b), a)
+    }
+
+    /// `b` where `mask`, else `a` (the AVX-512 code's `mask_blend(mask, a, b)`).
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn pick8(mask: __m256i, a: __m256, b: __m256) -> __m256 {
+        _mm256_blendv_ps(a, b, m8(mask))
+    }
+
+    /// [`super::tanh`] of 8 finite lanes: [`tanh16`]'s operations, 8 lanes wide.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn tanh8(x: __m256) -> __m256 {
+        let jx = _mm256_castps_si256(x);
+        let ix = _mm256_and_si256(jx, int8(0x7fff_ffff));
+        let ax = _mm256_castsi256_ps(ix);
+        let big = ge8(ix, 0x3f80_0000); // |x| >= 1
+        let arg = pick8(big, _mm256_mul_ps(flt8(-2.0), ax), _mm256_mul_ps(flt8(2.0), ax));
+        let t = expm1_8(arg);
+        let t2 = _mm256_add_ps(t, flt8(2.0));
+        let z_big = _mm256_sub_ps(flt8(1.0), _mm256_div_ps(flt8(2.0), t2));
+        let minus_t = _mm256_castsi256_ps(_mm256_xor_si256(_mm256_castps_si256(t), int8(i32::MIN)));
+        let z_small = _mm256_div_ps(minus_t, t2);
+        let mut z = pick8(big, z_small, z_big);
+        let beyond_22 = ge8(ix, 0x41b0_0000);
+        z = pick8(beyond_22, z, _mm256_sub_ps(flt8(1.0), flt8(TINY)));
+        // -z for a negative x: its sign bit
+        let sign = _mm256_and_si256(jx, int8(i32::MIN));
+        let signed = _mm256_castsi256_ps(_mm256_xor_si256(_mm256_castps_si256(z), sign));
+        // |x| < 2^-55, zeros included: x (1 + x)
+        let tiny = lt8(ix, 0x2400_0000);
+        let small = _mm256_mul_ps(x, _mm256_add_ps(flt8(1.0), x));
+        pick8(tiny, signed, small)
+    }
+
+    /// [`super::expm1`] of 8 lanes whose arguments are below 27 ln2 or negative: [`expm1_16`]'s
+    /// operations, 8 lanes wide.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn expm1_8(x0: __m256) -> __m256 {
+        let bits0 = _mm256_castps_si256(x0);
+        let hx = _mm256_and_si256(bits0, int8(0x7fff_ffff));
+        let negative = lt8(bits0, 0);
+        // argument reduction
+        let reduce = _mm256_cmpgt_epi32(hx, int8(0x3eb1_7218));
+        let near = lt8(hx, 0x3f85_1592);
+        let half = pick8(negative, flt8(0.5), flt8(-0.5));
+        let k_far = _mm256_cvttps_epi32(_mm256_add_ps(_mm256_mul_ps(flt8(INVLN2), x0), half));
+        let k_near = _mm256_castps_si256(pick8(
+            negative,
+            _mm256_castsi256_ps(int8(1)),
+            _mm256_castsi256_ps(int8(-1)),
+        ));
+        let k_reduced = _mm256_castps_si256(pick8(
+            near,
+            _mm256_castsi256_ps(k_far),
+            _mm256_castsi256_ps(k_near),
+        ));
+        let k = _mm256_and_si256(reduce, k_reduced);
+        let tk = _mm256_cvtepi32_ps(k);
+        let hi = _mm256_sub_ps(x0, _mm256_mul_ps(tk, flt8(LN2_HI)));
+        let lo = _mm256_mul_ps(tk, flt8(LN2_LO));
+        let reduced = _mm256_sub_ps(hi, lo);
+        let x = pick8(reduce, x0, reduced);
+        let c = _mm256_and_ps(m8(reduce), _mm256_sub_ps(_mm256_sub_ps(hi, reduced), lo));
+        // the primary range
+        let hfx = _mm256_mul_ps(flt8(0.5), x);
+        let hxs = _mm256_mul_ps(x, hfx);
+        let mut poly = _mm256_add_ps(flt8(Q4), _mm256_mul_ps(hxs, flt8(Q5)));
+        poly = _mm256_add_ps(flt8(Q3), _mm256_mul_ps(hxs, poly));
+        poly = _mm256_add_ps(flt8(Q2), _mm256_mul_ps(hxs, poly));
+        poly = _mm256_add_ps(flt8(Q1), _mm256_mul_ps(hxs, poly));
+        let r1 = _mm256_add_ps(flt8(1.0), _mm256_mul_ps(hxs, poly));
+        let t = _mm256_sub_ps(flt8(3.0), _mm256_mul_ps(r1, hfx));
+        let e = _mm256_mul_ps(
+            hxs,
+            _mm256_div_ps(
+                _mm256_sub_ps(r1, t),
+                _mm256_sub_ps(flt8(6.0), _mm256_mul_ps(x, t)),
+            ),
+        );
+        let r_k0 = _mm256_sub_ps(x, _mm256_sub_ps(_mm256_mul_ps(x, e), hxs));
+        let e = _mm256_sub_ps(_mm256_sub_ps(_mm256_mul_ps(x, _mm256_sub_ps(e, c)), c), hxs);
+        let r_km1 = _mm256_sub_ps(_mm256_mul_ps(flt8(0.5), _mm256_sub_ps(x, e)), flt8(0.5));
+        let below_quarter = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(x, flt8(-0.25)));
+        let r_k1 = pick8(
+            below_quarter,
+            _mm256_add_ps(flt8(1.0), _mm256_mul_ps(flt8(2.0), _mm256_sub_ps(x, e))),
+            _mm256_mul_ps(flt8(-2.0), _mm256_sub_ps(e, _mm256_add_ps(x, flt8(0.5)))),
+        );
+        let scale = |y: __m256| {
+            _mm256_castsi256_ps(_mm256_add_epi32(
+                _mm256_castps_si256(y),
+                _mm256_slli_epi32::<23>(k),
+            ))
+        };
+        let e_minus_x = _mm256_sub_ps(e, x);
+        let r_far = _mm256_sub_ps(scale(_mm256_sub_ps(flt8(1.0), e_minus_x)), flt8(1.0));
+        let one_minus = _mm256_castsi256_ps(_mm256_sub_epi32(
+            int8(0x3f80_0000),
+            _mm256_srlv_epi32(int8(0x0100_0000), k),
+        ));
+        let r_mid = scale(_mm256_sub_ps(one_minus, e_minus_x));
+        let two_minus_k =
+            _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_sub_epi32(int8(0x7f), k)));
+        let r_high = scale(_mm256_add_ps(
+            _mm256_sub_ps(x, _mm256_add_ps(e, two_minus_k)),
+            flt8(1.0),
+        ));
+        // each lane's branch, in the scalar code's order of tests
+        let mut r = r_high;
+        r = pick8(lt8(k, 23), r, r_mid);
+        let far = _mm256_or_si256(lt8(k, -1), _mm256_cmpgt_epi32(k, int8(56)));
+        r = pick8(far, r, r_far);
+        r = pick8(_mm256_cmpeq_epi32(k, int8(1)), r, r_k1);
+        r = pick8(_mm256_cmpeq_epi32(k, int8(-1)), r, r_km1);
+        r = pick8(_mm256_cmpeq_epi32(k, _mm256_setzero_si256()), r, r_k0);
+        // |x| < 2^-25 (not reduced): x itself
+        r = pick8(lt8(hx, 0x3300_0000), r, x0);
+        // x <= -27 ln2: -1
+        let minus_one = _mm256_and_si256(negative, ge8(hx, 0x4195_b844));
+        pick8(minus_one, r, _mm256_sub_ps(flt8(TINY), flt8(1.0)))
     }
 }
 
