@@ -468,7 +468,7 @@ mod x86 {
 
     macro_rules! kernel {
         ($name:ident, $tile:ident, $feature:literal, $vec:ty, $mask:ty, $lanes:literal,
-         $max_r:literal, $max_c:literal, $zero:ident, $set1:ident, $fma:ident,
+         $max_r:literal, $max_c:literal, $narrow:expr, $zero:ident, $set1:ident, $fma:ident,
          $mask_of:ident, $load:ident, $store:ident, $add:ident, $gate:ident) => {
             /// # Safety
             /// The CPU supports the target features; the slices have the shapes
@@ -476,13 +476,18 @@ mod x86 {
             #[target_feature(enable = $feature)]
             pub(super) unsafe fn $name(ops: Operands<'_>, out: &mut [f32], ep: Epilogue<'_>) {
                 let Operands { m, n, .. } = ops;
-                let step = $max_r * $lanes;
+                // registers of rows per tile for 1, 2, 3, ... columns: a tile of few columns
+                // takes more rows, so that enough independent accumulators hide the fused
+                // multiply-adds' latency (the same element-wise chains, so the same bits)
+                let narrow: [usize; $max_c] = $narrow;
                 let mut j = 0;
                 while j < n {
                     let cols = (n - j).min($max_c);
+                    let max_r = narrow[cols - 1];
+                    let step = max_r * $lanes;
                     let mut r0 = 0;
                     while r0 < m {
-                        let regs = (m - r0).div_ceil($lanes).min($max_r);
+                        let regs = (m - r0).div_ceil($lanes).min(max_r);
                         macro_rules! go {
                             ($r:literal, $c:literal) => {
                                 $tile::<$r, $c>(ops, out, ep, r0, j)
@@ -500,10 +505,13 @@ mod x86 {
                                 }
                             };
                         }
-                        match regs {
-                            1 => by_cols!(1),
-                            2 => by_cols!(2),
-                            3 => by_cols!(3),
+                        match (regs, cols) {
+                            (1, _) => by_cols!(1),
+                            (2, _) => by_cols!(2),
+                            (3, _) => by_cols!(3),
+                            (4, _) => by_cols!(4),
+                            // the narrow tiles' rows (only where `narrow` allows them)
+                            (5..=8, 1) => go!(8, 1),
                             _ => by_cols!($max_r),
                         }
                         r0 += step;
@@ -537,18 +545,30 @@ mod x86 {
                 let ap = a.as_ptr().add(r0);
                 let bp = b.as_ptr().add(j * cs);
                 let mut acc: [[$vec; R]; C] = [[$zero(); R]; C];
-                for k in 0..p {
-                    let mut ak: [$vec; R] = [$zero(); R];
-                    for r in 0..R {
-                        ak[r] = $load(ap.add(k * m + r * $lanes), masks[r]);
-                    }
-                    let bk = bp.add(k * rs);
-                    for c in 0..C {
-                        let bv = $set1(*bk.add(c * cs));
-                        for r in 0..R {
-                            acc[c][r] = $fma(ak[r], bv, acc[c][r]);
+                // the inner loop, with the rows' loads given as `$ld(pointer, r)`
+                macro_rules! inner {
+                    ($ld:expr) => {
+                        for k in 0..p {
+                            let mut ak: [$vec; R] = [$zero(); R];
+                            for r in 0..R {
+                                ak[r] = $ld(ap.add(k * m + r * $lanes), r);
+                            }
+                            let bk = bp.add(k * rs);
+                            for c in 0..C {
+                                let bv = $set1(*bk.add(c * cs));
+                                for r in 0..R {
+                                    acc[c][r] = $fma(ak[r], bv, acc[c][r]);
+                                }
+                            }
                         }
-                    }
+                    };
+                }
+                if r0 + R * $lanes <= m {
+                    // every row of the tile is inside `a`: plain loads, no mask to test per load
+                    let full = $mask_of($lanes);
+                    inner!(|p: *const f32, _r: usize| $load(p, full));
+                } else {
+                    inner!(|p: *const f32, r: usize| $load(p, masks[r]));
                 }
                 let op = out.as_mut_ptr().add(r0);
                 match ep {
@@ -680,6 +700,7 @@ mod x86 {
         16,
         4,
         6,
+        [4; 6],
         _mm512_setzero_ps,
         _mm512_set1_ps,
         _mm512_fmadd_ps,
@@ -689,7 +710,8 @@ mod x86 {
         _mm512_add_ps,
         gate512
     );
-    // AVX2: 16 registers; 2 × 8 rows × 6 columns = 12 accumulators.
+    // AVX2: 16 registers; 2 × 8 rows × 6 columns = 12 accumulators; tiles of fewer columns
+    // take more rows (8 × 1, 4 × 2, 3 × 3: 8 or 9 accumulators beside the rows' loads).
     kernel!(
         gemm256,
         tile256,
@@ -699,6 +721,7 @@ mod x86 {
         8,
         2,
         6,
+        [8, 4, 3, 2, 2, 2],
         _mm256_setzero_ps,
         _mm256_set1_ps,
         _mm256_fmadd_ps,
@@ -731,8 +754,8 @@ mod tests {
     fn every_kernel_equals_portable_bitwise_and_nalgebra_closely() {
         let mut rng = StdRng::seed_from_u64(11);
         let kernels = available();
-        for &m in &[1usize, 2, 4, 7, 8, 9, 16, 17, 33, 64, 65, 70] {
-            for &n in &[1usize, 2, 5, 6, 7, 13, 64] {
+        for &m in &[1usize, 2, 4, 7, 8, 9, 16, 17, 24, 25, 33, 40, 64, 65, 70] {
+            for &n in &[1usize, 2, 3, 4, 5, 6, 7, 13, 64] {
                 for &p in &[1usize, 2, 4, 17, 64] {
                     let a = random(m * p, &mut rng);
                     let a_na = DMatrix::from_column_slice(m, p, &a);
@@ -785,6 +808,9 @@ mod tests {
             (70, 13, 2),
             (17, 5, 64),
             (9, 20, 16),
+            (64, 3, 64),
+            (40, 2, 64),
+            (25, 9, 8),
         ] {
             let mut a = random(m * p, &mut rng);
             a[0] = f32::NAN;

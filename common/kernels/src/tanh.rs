@@ -422,7 +422,11 @@ mod x86 {
         let ix = _mm256_and_si256(jx, int8(0x7fff_ffff));
         let ax = _mm256_castsi256_ps(ix);
         let big = ge8(ix, 0x3f80_0000); // |x| >= 1
-        let arg = pick8(big, _mm256_mul_ps(flt8(-2.0), ax), _mm256_mul_ps(flt8(2.0), ax));
+        let arg = pick8(
+            big,
+            _mm256_mul_ps(flt8(-2.0), ax),
+            _mm256_mul_ps(flt8(2.0), ax),
+        );
         let t = expm1_8(arg);
         let t2 = _mm256_add_ps(t, flt8(2.0));
         let z_big = _mm256_sub_ps(flt8(1.0), _mm256_div_ps(flt8(2.0), t2));
