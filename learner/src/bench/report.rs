@@ -40,6 +40,7 @@ const GOAL_TWO_OVER_ONE: f64 = 1.0;
 const GOAL_OVER_JAX: f64 = 2.0;
 const GOAL_OVER_SB3: f64 = 30.0;
 
+#[derive(serde::Deserialize)]
 pub(super) struct Record {
     pub kind: String,
     pub command: String,
@@ -97,13 +98,7 @@ fn records_from_json(text: &str, path: &Path) -> Result<(Machine, Vec<Record>)> 
     #[derive(serde::Deserialize)]
     struct File {
         machine: Vec<(String, String)>,
-        records: Vec<JsonRecord>,
-    }
-    #[derive(serde::Deserialize)]
-    struct JsonRecord {
-        kind: String,
-        command: String,
-        json: Value,
+        records: Vec<Record>,
     }
     let f: File = serde_json::from_str(text).with_context(|| {
         format!(
@@ -114,16 +109,7 @@ fn records_from_json(text: &str, path: &Path) -> Result<(Machine, Vec<Record>)> 
     if f.records.is_empty() {
         bail!("{} holds no benchmark records", path.display());
     }
-    let records = f
-        .records
-        .into_iter()
-        .map(|r| Record {
-            kind: r.kind,
-            command: r.command,
-            json: r.json,
-        })
-        .collect();
-    Ok((f.machine, records))
+    Ok((f.machine, f.records))
 }
 
 /// The records as BENCHMARKS.json's text (see the top of this file).
