@@ -57,3 +57,19 @@ pub fn array<'py, D: Dimension>(
     let a = Array::from_shape_vec(shape, values).expect("the values fill the shape");
     PyArray::from_owned_array(py, a)
 }
+
+/// The `(n, 2)` array `goals`, one goal per state of `n` states, each in `domain`'s free region.
+pub fn goal_rows<'a>(
+    goals: &'a PyReadonlyArray2<'_, f64>,
+    n: usize,
+    domain: &Domain,
+) -> PyResult<&'a [Point]> {
+    let rows = states_in(goals, "goals", domain)?;
+    if rows.len() != n {
+        return Err(PyValueError::new_err(format!(
+            "goals has {} rows for {n} states: give one goal per state",
+            rows.len()
+        )));
+    }
+    Ok(rows)
+}

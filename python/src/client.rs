@@ -5,7 +5,7 @@
 //! library. Seeds are derived as `Prior.sample` derives them (python/src/prior.rs), so a served
 //! model answers exactly what the same model gives in-process.
 
-use crate::arrays::{array, states_in, value_error};
+use crate::arrays::{array, goal_rows, states_in, value_error};
 use crate::env::{domain_arg, Domain};
 use common::domain::{Domain as LibDomain, Point};
 use common::ipc::{self, Ipc, MAX_ACTORS, MAX_PRIOR_BATCH};
@@ -59,7 +59,10 @@ fn ask(
     out: &mut Vec<f64>,
 ) -> Result<(), Option<anyhow::Error>> {
     conn.client.set_goal(goal);
-    for (s, k) in states.chunks(MAX_PRIOR_BATCH).zip(seeds.chunks(MAX_PRIOR_BATCH)) {
+    for (s, k) in states
+        .chunks(MAX_PRIOR_BATCH)
+        .zip(seeds.chunks(MAX_PRIOR_BATCH))
+    {
         let first = Instant::now();
         loop {
             match conn.client.request(s, k, timeout).map_err(Some)? {
@@ -81,11 +84,13 @@ fn ask(
 pub struct PriorClient {
     conn: std::mem::ManuallyDrop<Connection>,
     owner: std::thread::ThreadId,
+    #[pyo3(get)]
     fleet: String,
     domain: LibDomain,
     timeout: Duration,
     /// Whether the served model is goal-conditioned (learned by the first answer): then a
     /// call without goals asks toward the domain's target goal, as `Prior.sample` does.
+    #[pyo3(get)]
     goal_conditioned: bool,
 }
 
@@ -136,9 +141,15 @@ impl PriorClient {
                 Some(g) => {
                     let mut start = 0;
                     while start < states.len() {
-                        let end = start
-                            + g[start..].iter().take_while(|x| **x == g[start]).count();
-                        ask(conn.0, &states[start..end], &seeds[start..end], Some(g[start]), timeout, answers)?;
+                        let end = start + g[start..].iter().take_while(|x| **x == g[start]).count();
+                        ask(
+                            conn.0,
+                            &states[start..end],
+                            &seeds[start..end],
+                            Some(g[start]),
+                            timeout,
+                            answers,
+                        )?;
                         start = end;
                     }
                     Ok(())
@@ -175,7 +186,10 @@ impl PriorClient {
         client_id: u32,
     ) -> PyResult<Self> {
         let domain = domain_arg(domain)?;
-        for (name, v) in [("timeout_s", timeout_s), ("connect_timeout_s", connect_timeout_s)] {
+        for (name, v) in [
+            ("timeout_s", timeout_s),
+            ("connect_timeout_s", connect_timeout_s),
+        ] {
             if !(v.is_finite() && v > 0.0 && v <= 3600.0) {
                 return Err(PyValueError::new_err(format!(
                     "{name} is {v}: give seconds in (0, 3600]"
@@ -235,17 +249,7 @@ impl PriorClient {
                     self.fleet
                 )))
             }
-            Some(g) => {
-                let g = states_in(g, "goals", &self.domain)?.to_vec();
-                if g.len() != rows.len() {
-                    return Err(PyValueError::new_err(format!(
-                        "goals has {} rows for {} states: give one goal per state",
-                        g.len(),
-                        rows.len()
-                    )));
-                }
-                Some(g)
-            }
+            Some(g) => Some(goal_rows(g, rows.len(), &self.domain)?.to_vec()),
         };
         let seed = seed.unwrap_or_else(rand::random);
         let seeds: Vec<u64> = (0..rows.len())
@@ -262,20 +266,8 @@ impl PriorClient {
     }
 
     #[getter]
-    fn fleet(&self) -> String {
-        self.fleet.clone()
-    }
-
-    #[getter]
     fn domain(&self) -> Domain {
-        Domain {
-            inner: self.domain.clone(),
-        }
-    }
-
-    #[getter]
-    fn goal_conditioned(&self) -> bool {
-        self.goal_conditioned
+        Domain::from(&self.domain)
     }
 
     /// `PriorModel::version` of the served model's last answer.
@@ -314,7 +306,10 @@ fn rust_client_roundtrips_us(
         let timeout = Duration::from_secs(2);
         let deadline = Instant::now() + Duration::from_secs(10);
         while client.request(&pool[..1], &[0], timeout)?.is_none() {
-            anyhow::ensure!(Instant::now() < deadline, "fleet {fleet}: the prior does not answer");
+            anyhow::ensure!(
+                Instant::now() < deadline,
+                "fleet {fleet}: the prior does not answer"
+            );
             std::thread::yield_now();
         }
         let mut out = Vec::with_capacity(n);
@@ -325,7 +320,10 @@ fn rust_client_roundtrips_us(
                 .request(&pool[k..=k], &[derive_seed(3, i as u64, 0)], timeout)?
                 .is_some();
             out.push(t.elapsed().as_secs_f64() * 1e6);
-            anyhow::ensure!(answered, "fleet {fleet}: round trip {i} went unanswered in {timeout:?}");
+            anyhow::ensure!(
+                answered,
+                "fleet {fleet}: round trip {i} went unanswered in {timeout:?}"
+            );
         }
         Ok(out)
     })

@@ -17,6 +17,13 @@ pub struct Domain {
     pub inner: domain::Domain,
 }
 
+/// The Python object of a library domain (a copy).
+impl From<&domain::Domain> for Domain {
+    fn from(d: &domain::Domain) -> Self {
+        Domain { inner: d.clone() }
+    }
+}
+
 #[pymethods]
 impl Domain {
     #[new]
@@ -196,9 +203,7 @@ impl Env {
     }
     #[getter]
     fn domain(&self) -> Domain {
-        Domain {
-            inner: self.env.domain.clone(),
-        }
+        Domain::from(&self.env.domain)
     }
     /// An RGB picture `(height, width, 3)` of the layout, the goal, `path` (an `(n, 2)`
     /// array of the states visited) and the agent at its last row (common::plot::render_rgb).

@@ -2,7 +2,7 @@
 //! `sample` draws as `prior sample` does (state `i` of a call with seed `s` gets
 //! `derive_seed(s, i, 0)`: prior/src/cmd/sample.rs with one sample per state).
 
-use crate::arrays::{array, points, states_in, value_error};
+use crate::arrays::{array, goal_rows, points, states_in, value_error};
 use crate::env::{domain_arg, Domain};
 use common::domain::Point;
 use common::prior_model::{derive_seed, PriorModel};
@@ -42,13 +42,7 @@ impl Prior {
                 "goals given to a task-agnostic prior (trained without goal_conditioned): it takes states only; call it without goals",
             ));
         }
-        let rows = states_in(g, "goals", &self.model.domain)?;
-        if rows.len() != n {
-            return Err(PyValueError::new_err(format!(
-                "goals has {} rows for {n} states: give one goal per state",
-                rows.len()
-            )));
-        }
+        let rows = goal_rows(g, n, &self.model.domain)?;
         Ok(rows.iter().map(|g| Some(*g)).collect())
     }
 }
@@ -76,9 +70,7 @@ impl Prior {
     }
     #[getter]
     fn domain(&self) -> Domain {
-        Domain {
-            inner: self.model.domain.clone(),
-        }
+        Domain::from(&self.model.domain)
     }
     #[getter]
     fn goal_conditioned(&self) -> bool {

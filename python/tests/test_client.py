@@ -104,11 +104,16 @@ def test_goal_conditioned_prior_served(serve, goal_prior):
     s = serve(goal_prior, "g")
     prior = mdn_priors.Prior.load(goal_prior)
     client = mdn_priors.PriorClient(s.fleet, "cross", timeout_s=5.0)
-    assert client.goal_conditioned
+    assert client.goal_conditioned and client.fleet == s.fleet
     states = free_states(prior.domain, 40)
     goals = np.repeat(states[[5, 9]], 20, axis=0)[np.r_[0:10, 20:30, 10:20, 30:40]]
     np.testing.assert_array_equal(client.sample(states, seed=3, goals=goals),
                                   prior.sample(states, seed=3, goals=goals))
+    # one goal per state: the native classes refuse other counts alike (python/src/arrays.rs
+    # goal_rows), also when called without the Python wrappers' own check
+    for native in (client._c, prior._p):
+        with pytest.raises(ValueError, match=r"goals has 2 rows for 40 states: give one goal"):
+            native.sample(states, 3, np.ascontiguousarray(goals[:2]))
     # without goals: toward the domain's target goal, as Prior.sample
     np.testing.assert_array_equal(client.sample(states, seed=4), prior.sample(states, seed=4))
 
