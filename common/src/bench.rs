@@ -116,6 +116,16 @@ pub struct BatchFigures {
     pub inprocess_repeat: f64,
 }
 
+/// `prior bench`'s goal for the IPC round trip's p50 (us, one state): at most 3 times the
+/// in-process sample's p50 plus 10 us ([`PriorFigures::ipc_p50_goal_us`]).
+pub fn prior_ipc_p50_goal_us(inprocess_p50_us: f64) -> f64 {
+    3.0 * inprocess_p50_us + 10.0
+}
+
+/// `prior bench`'s goal for batched samples per second over IPC
+/// ([`PriorFigures::batched_meets_goal`]).
+pub const PRIOR_IPC_BATCHED_GOAL_SAMPLES_PER_S: f64 = 200_000.0;
+
 /// `prior bench`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PriorFigures {

@@ -98,7 +98,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let (mut rt, sizes) = result?;
     let ipc_p50 = quantile_us(&mut rt, 0.5);
     let ipc_p99 = quantile_us(&mut rt, 0.99);
-    let goal_p50 = 3.0 * inproc_p50 + 10.0;
+    let goal_p50 = common::bench::prior_ipc_p50_goal_us(inproc_p50);
     let head = sizes
         .iter()
         .find(|f| f.batch == args.batch)
@@ -118,7 +118,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         ipc_over_inprocess_p50: Some(ipc_p50 / inproc_p50),
         ipc_p50_goal_us: Some(goal_p50),
         ipc_p50_meets_goal: Some(ipc_p50 <= goal_p50),
-        batched_meets_goal: Some(head.ipc_samples_per_s >= 200_000.0),
+        batched_meets_goal: Some(
+            head.ipc_samples_per_s >= common::bench::PRIOR_IPC_BATCHED_GOAL_SAMPLES_PER_S,
+        ),
         ..Default::default()
     };
     for f in &sizes {

@@ -12,7 +12,7 @@
 
 use super::ab::{median, versus, AbRow};
 use anyhow::{bail, Context, Result};
-use common::bench::Better;
+use common::bench::{prior_ipc_p50_goal_us, Better, PRIOR_IPC_BATCHED_GOAL_SAMPLES_PER_S};
 use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -22,7 +22,6 @@ const PEER_UPDATES_PER_S: f64 = 450.0;
 /// The peer's environment steps per second at one update per step.
 const PEER_STEPS_PER_S: f64 = 350.0;
 const GOAL_UPDATES_PER_S: f64 = 4_500.0;
-const GOAL_BATCHED_SAMPLES_PER_S: f64 = 200_000.0;
 const GOAL_FLEET_STEPS_PER_S: f64 = 3_500.0;
 const GOAL_INPROCESS_BATCHED_SAMPLES_PER_S: f64 = 600_000.0;
 /// Batched prior samples over IPC against in-process, measured in the same rounds.
@@ -296,7 +295,7 @@ fn learner_rows(md: &mut String, learner: &Value) -> Result<()> {
 fn prior_rows(md: &mut String, prior: &Value) -> Result<()> {
     let inproc = num(prior, "inprocess_sample_us_p50");
     let rt = num(prior, "ipc_roundtrip_us_p50");
-    let rt_goal = 3.0 * inproc + 10.0;
+    let rt_goal = prior_ipc_p50_goal_us(inproc);
     writeln!(
         md,
         "| prior IPC round trip p50 (us, 1 state) | {} (p99 {}) | <= 3 x in-process {} + 10 = {} | {}x in-process | {} |",
@@ -313,13 +312,13 @@ fn prior_rows(md: &mut String, prior: &Value) -> Result<()> {
         "| prior IPC samples/s ({} states per request) | {} | >= {} | {}x in-process batched ({}) | {} |",
         fmt(num(prior, "batch")),
         fmt(batched),
-        fmt(GOAL_BATCHED_SAMPLES_PER_S),
+        fmt(PRIOR_IPC_BATCHED_GOAL_SAMPLES_PER_S),
         // the median of same-round ratios where the bench gives it
         fmt(Some(num(prior, "ipc_over_inprocess_batched"))
             .filter(|r| r.is_finite())
             .unwrap_or(batched / num(prior, "inprocess_batched_samples_per_s"))),
         fmt(num(prior, "inprocess_batched_samples_per_s")),
-        verdict(batched >= GOAL_BATCHED_SAMPLES_PER_S, batched)
+        verdict(batched >= PRIOR_IPC_BATCHED_GOAL_SAMPLES_PER_S, batched)
     )?;
     let inproc_batched = num(prior, "inprocess_batched_samples_per_s");
     writeln!(
