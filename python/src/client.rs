@@ -28,8 +28,12 @@ struct Connection {
 
 impl Connection {
     /// A client of fleet `fleet`'s prior on a node named `role`, refusing answers of a model
-    /// for another environment than `domain`'s.
+    /// for another environment than `domain`'s; `client_id` routes its wake-ups as an actor id.
     fn open(fleet: &str, role: &str, client_id: u32, domain: &LibDomain) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            (client_id as usize) < MAX_ACTORS,
+            "client_id {client_id} must be below {MAX_ACTORS} (the fleet's actor id range)"
+        );
         let node = ipc::open_node(fleet, 0, role)?;
         let mut client = ipc::PriorClient::new(&node, fleet, client_id)?;
         client.expect_domain(domain.environment_fingerprint());
@@ -195,11 +199,6 @@ impl PriorClient {
                     "{name} is {v}: give seconds in (0, 3600]"
                 )));
             }
-        }
-        if client_id as usize >= MAX_ACTORS {
-            return Err(PyValueError::new_err(format!(
-                "client_id {client_id} must be below {MAX_ACTORS} (the fleet's actor id range)"
-            )));
         }
         let conn = Connection::open(fleet, "python-prior-client", client_id, &domain)
             .map_err(value_error)?;

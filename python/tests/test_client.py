@@ -190,5 +190,8 @@ def test_bad_arguments_raise():
         mdn_priors.PriorClient(fleet_name("x"), "cross", timeout_s=0)
     with pytest.raises(ValueError, match="client_id"):
         mdn_priors.PriorClient(fleet_name("x"), "cross", client_id=5000)
+    # the bench's own connection checks the id as PriorClient's does, before it waits for a prior
+    with pytest.raises(RuntimeError, match="client_id 5000 must be below"):
+        _native.rust_client_roundtrips_us(fleet_name("x"), "cross", 1, 5000)
     with pytest.raises(ValueError, match="fleet name"):
         mdn_priors.PriorClient("no spaces allowed", "cross", connect_timeout_s=0.1)
