@@ -73,28 +73,29 @@ pub(super) struct PolyakStep<'a> {
     pub(super) t: f32,
 }
 
-/// What one [`Adam::update`] works on: a run of parameters with their gradients and both
-/// moments (all of one length), and, given `polyak`, the target network's copy of the run.
-struct AdamSlices<'a> {
-    p: &'a mut [f32],
-    g: &'a [f32],
-    m: &'a mut [f32],
-    v: &'a mut [f32],
-    polyak: Option<PolyakStep<'a>>,
-}
-
 /// [`Adam::update`] compiled for the widest vectors of [`crate::gemm::current`]'s kernel (the
 /// same IEEE operations at any width, so the same bits; tested in `ddpg.rs`).
-fn adam_update(k: &AdamStep, s: AdamSlices<'_>) {
+///
+/// The slices stay separate arguments down to the target-feature functions: gathered in one
+/// struct they cost 0.16% more instructions per DDPG update (callgrind, release, the extra
+/// inside `adam_update_256`'s loop), the same bits.
+fn adam_update(
+    k: &AdamStep,
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    polyak: Option<PolyakStep<'_>>,
+) {
     use crate::gemm::Kernel;
     match crate::gemm::current() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `current` only returns kernels this CPU supports.
-        Kernel::Avx512 => unsafe { adam_update_512(k, s) },
+        Kernel::Avx512 => unsafe { adam_update_512(k, p, g, m, v, polyak) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
-        Kernel::Avx2 => unsafe { adam_update_256(k, s) },
-        _ => Adam::update(k, s),
+        Kernel::Avx2 => unsafe { adam_update_256(k, p, g, m, v, polyak) },
+        _ => Adam::update(k, p, g, m, v, polyak),
     }
 }
 
@@ -105,8 +106,15 @@ macro_rules! adam_update_for {
         #[doc = concat!("The CPU supports ", $features, ".")]
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
-        unsafe fn $name(k: &AdamStep, s: AdamSlices<'_>) {
-            Adam::update(k, s)
+        unsafe fn $name(
+            k: &AdamStep,
+            p: &mut [f32],
+            g: &[f32],
+            m: &mut [f32],
+            v: &mut [f32],
+            polyak: Option<PolyakStep<'_>>,
+        ) {
+            Adam::update(k, p, g, m, v, polyak)
         }
     };
 }
@@ -164,8 +172,14 @@ impl Adam {
     /// The element-wise update (a plain loop; the compiler vectorises it), then, given
     /// `polyak`, the target's average toward the stepped parameter in the same pass.
     #[inline(always)]
-    fn update(k: &AdamStep, s: AdamSlices<'_>) {
-        let AdamSlices { p, g, m, v, polyak } = s;
+    fn update(
+        k: &AdamStep,
+        p: &mut [f32],
+        g: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        polyak: Option<PolyakStep<'_>>,
+    ) {
         assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len());
         #[inline(always)]
         fn one(k: &AdamStep, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
@@ -199,16 +213,7 @@ impl Adam {
     pub fn step(&mut self, params: &mut [f32], grads: &[f32]) {
         self.check_sizes("Adam::step", params.len(), grads.len());
         let k = self.begin_step();
-        adam_update(
-            &k,
-            AdamSlices {
-                p: params,
-                g: grads,
-                m: &mut self.m,
-                v: &mut self.v,
-                polyak: None,
-            },
-        );
+        adam_update(&k, params, grads, &mut self.m, &mut self.v, None);
     }
 
     /// One step on an `Mlp<f32>` in place, `grads` in the flat order of [`Mlp::backward`].
@@ -257,13 +262,11 @@ impl Adam {
                 let polyak = tpart.map(|target| PolyakStep { target, keep, t });
                 adam_update(
                     &k,
-                    AdamSlices {
-                        p: part,
-                        g: &grads[o..o + n],
-                        m: &mut self.m[o..o + n],
-                        v: &mut self.v[o..o + n],
-                        polyak,
-                    },
+                    part,
+                    &grads[o..o + n],
+                    &mut self.m[o..o + n],
+                    &mut self.v[o..o + n],
+                    polyak,
                 );
                 o += n;
             }
