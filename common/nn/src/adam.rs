@@ -75,6 +75,10 @@ pub(super) struct PolyakStep<'a> {
 
 /// [`Adam::update`] compiled for the widest vectors of [`crate::gemm::current`]'s kernel (the
 /// same IEEE operations at any width, so the same bits; tested in `ddpg.rs`).
+///
+/// The slices stay separate arguments down to the target-feature functions: gathered in one
+/// struct they cost 0.16% more instructions per DDPG update (callgrind, release, the extra
+/// inside `adam_update_256`'s loop), the same bits.
 fn adam_update(
     k: &AdamStep,
     p: &mut [f32],
