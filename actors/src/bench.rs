@@ -130,8 +130,6 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let node = ipc::open_node(&fleet, 0, "actor-bench")?;
         let result = (|| {
             let mut client = PriorClient::new(&node, &fleet, 0)?;
-            // as the actor binary does (in-process figures above are measured without it)
-            ipc::use_latency_slice("actor bench")?;
             client.set_timeout(Duration::from_secs(2));
             // Wait until the server's connection is seen.
             let deadline = Instant::now() + Duration::from_secs(10);

@@ -171,9 +171,6 @@ impl Ports {
             )?;
         }
         let mut prior = PriorClient::new(&node, fleet, id)?;
-        // It waits for every prior answer: a short time slice lets the prior's wake-up preempt
-        // a CPU hog (contention.rs).
-        ipc::use_latency_slice(&format!("actor {id}"))?;
         prior.expect_domain(args.domain.environment_fingerprint());
         prior.set_timeout(Duration::from_millis(args.prior_timeout_ms));
         let credit = CreditSubscriber::new(&node, fleet, id, incarnation)?;

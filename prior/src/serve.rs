@@ -111,8 +111,6 @@ fn serve(
     keep_serving: bool,
 ) -> Result<u64> {
     let mut model = model;
-    // Woken by every request: a short time slice lets the wake-up preempt a CPU hog (contention.rs).
-    ipc::use_latency_slice("prior serve")?;
     let node = ipc::open_node(fleet, 0, "prior")?;
     let mut server = PriorServer::new(&node, fleet, model.domain.environment_fingerprint())?;
     describe_model(&mut server, &model);
