@@ -222,7 +222,7 @@ fn zero_counts_and_states_outside_the_domain_are_refused_by_sample_evaluate_and_
         ),
     ];
     for (args, needles) in cases {
-        refused("prior", &args, needles);
+        refused("prior", args, needles);
     }
     assert!(!dir.join("x.png").exists());
 }
@@ -359,7 +359,7 @@ fn watch_refuses_a_file_for_runs_and_bench_report_an_empty_records_file() {
         ),
     ];
     for (line, needles) in cases {
-        refused("learner", &line, needles);
+        refused("learner", line, needles);
     }
 }
 

@@ -50,13 +50,7 @@ fn count(dir: &WorkDir, path: &str) -> u64 {
                 .or_else(|| l.strip_prefix("totals: "))
         })
         .unwrap_or_else(|| panic!("{}: no summary line", out_file.display()));
-    let n: u64 = total
-        .trim()
-        .split_whitespace()
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap();
+    let n: u64 = total.split_whitespace().next().unwrap().parse().unwrap();
     assert!(
         n > 0,
         "{path}: nothing counted: the toggle did not match `counted`"

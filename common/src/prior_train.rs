@@ -1078,7 +1078,6 @@ mod tests {
         .unwrap();
         c.model.train.wall_s = 0.0;
         assert_ne!(a.model, c.model);
-        drop(train);
         assert!(calls >= 3 * 4, "{calls} progress calls");
         // Bad options and data of another domain are refused naming what is wrong.
         let e = refused(

@@ -259,7 +259,7 @@ fn show(step: &Step) -> String {
     }
 }
 
-fn steps_of<'p>(p: &'p Plan, stem: &str) -> Vec<String> {
+fn steps_of(p: &Plan, stem: &str) -> Vec<String> {
     let m = p.priors.iter().find(|m| m.stem == stem).unwrap();
     m.steps.iter().map(show).collect()
 }
