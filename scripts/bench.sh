@@ -148,7 +148,7 @@ record() {
 machine date "$(date -u '+%Y-%m-%d %H:%M UTC')"
 machine commit "$(git -C "$root" rev-parse --short HEAD 2>/dev/null || echo unknown)"
 machine nproc "$(nproc)"
-machine cpu "$(grep -m 1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//')"
+machine cpu "$(cpu_identity)"
 machine "load before (uptime)" "$(uptime)"
 # another CPU model's figures are not judged: say so before running anything
 [[ -n "$compare" ]] && "$bin/learner" bench --compare "$compare" --records "$records" --cpu-only
@@ -268,7 +268,7 @@ bench_against() {
     else
       machine commit "candidate: this tree at $(git -C "$root" rev-parse --short HEAD) ($bin)"
     fi
-    machine cpu "$(grep -m 1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//')"
+    machine cpu "$(cpu_identity)"
     machine "load before (uptime)" "$(uptime)"
     small_prior "$work/$s"
   done

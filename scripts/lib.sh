@@ -163,3 +163,19 @@ mdnp_interrupted() {
   "$mdnp_interrupt_hook" "$sig"
   if [[ "$sig" == INT ]]; then exit 130; else exit 143; fi
 }
+
+# cpu_identity: the CPU as BENCHMARKS.md records it and `--compare` matches it: the model name
+# and, since a VM's model name can be as vague as "AMD EPYC" for different generations, the
+# family, the model number and the widest vector unit.
+cpu_identity() {
+  local name family model unit=portable
+  name=$(grep -m 1 '^model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//')
+  family=$(grep -m 1 '^cpu family' /proc/cpuinfo | cut -d: -f2- | tr -d ' ')
+  model=$(grep -m 1 '^model[[:space:]]*:' /proc/cpuinfo | cut -d: -f2- | tr -d ' ')
+  if grep -m 1 '^flags' /proc/cpuinfo | grep -qw avx512f; then
+    unit=avx512
+  elif grep -m 1 '^flags' /proc/cpuinfo | grep -qw avx2; then
+    unit=avx2
+  fi
+  printf '%s (family %s, model %s, %s)\n' "${name:-unknown}" "${family:-?}" "${model:-?}" "$unit"
+}

@@ -50,7 +50,7 @@ machine=$work/machine.tsv
   printf 'date\t%s\n' "$(date -u '+%Y-%m-%d %H:%M UTC')"
   printf 'commit\t%s\n' "$(git -C "$root" rev-parse --short HEAD 2>/dev/null || echo unknown)"
   printf 'nproc\t%s\n' "$(nproc)"
-  printf 'cpu\t%s\n' "$(grep -m 1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ *//')"
+  printf 'cpu\t%s\n' "$(cpu_identity)"
   printf 'command\tscripts/scaling.sh%s --seconds %s\n' "$( ((quick)) && echo ' --quick')" "$seconds"
   printf 'load before (uptime)\t%s\n' "$(uptime)"
 } >"$machine"
