@@ -21,22 +21,8 @@ root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 # shellcheck source=scripts/lib.sh
 source "$root/scripts/lib.sh"
 seeds=5 episodes=200 out=results-sb3 parallel=$(nproc) venv="" pairs="" epochs=""
-while (($#)); do
-  case "$1" in
-    --seeds) seeds=$2; shift 2 ;;
-    --episodes) episodes=$2; shift 2 ;;
-    --out) out=$2; shift 2 ;;
-    --parallel) parallel=$2; shift 2 ;;
-    --venv) venv=$2; shift 2 ;;
-    --pairs) pairs=$2; shift 2 ;;
-    --epochs) epochs=$2; shift 2 ;;
-    -h | --help) mdnp_usage ;;
-    *) mdnp_usage "unknown flag '$1'" ;;
-  esac
-done
-for v in seeds episodes parallel; do
-  [[ "${!v}" =~ ^[1-9][0-9]*$ ]] || mdnp_usage "--$v ${!v} is not a positive whole number"
-done
+mdnp_flags "" "seeds episodes out parallel venv pairs epochs" "$@"
+mdnp_counts seeds episodes parallel
 mdnp_binaries
 bin=$MDNP_BIN
 mkdir -p "$out"
