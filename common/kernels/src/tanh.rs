@@ -214,128 +214,8 @@ mod x86 {
                 chunk.iter_mut().for_each(|x| *x = tanh(*x));
                 continue;
             }
-            _mm512_mask_storeu_ps(chunk.as_mut_ptr(), mask, tanh16(x));
+            _mm512_mask_storeu_ps(chunk.as_mut_ptr(), mask, avx512::tanh_lanes(x));
         }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn f(x: f32) -> __m512 {
-        _mm512_set1_ps(x)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn i(x: i32) -> __m512i {
-        _mm512_set1_epi32(x)
-    }
-
-    /// [`super::tanh`] of 16 finite lanes.
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn tanh16(x: __m512) -> __m512 {
-        let jx = _mm512_castps_si512(x);
-        let ix = _mm512_and_si512(jx, i(0x7fff_ffff));
-        let ax = _mm512_castsi512_ps(ix);
-        let big = _mm512_cmpge_epi32_mask(ix, i(0x3f80_0000)); // |x| >= 1
-        let arg = _mm512_mask_blend_ps(big, _mm512_mul_ps(f(-2.0), ax), _mm512_mul_ps(f(2.0), ax));
-        let t = expm1_16(arg);
-        let t2 = _mm512_add_ps(t, f(2.0));
-        let z_big = _mm512_sub_ps(f(1.0), _mm512_div_ps(f(2.0), t2));
-        let minus_t = _mm512_castsi512_ps(_mm512_xor_si512(_mm512_castps_si512(t), i(i32::MIN)));
-        let z_small = _mm512_div_ps(minus_t, t2);
-        let mut z = _mm512_mask_blend_ps(big, z_small, z_big);
-        let beyond_22 = _mm512_cmpge_epi32_mask(ix, i(0x41b0_0000));
-        z = _mm512_mask_mov_ps(z, beyond_22, _mm512_sub_ps(f(1.0), f(TINY)));
-        // -z for a negative x: its sign bit
-        let sign = _mm512_and_si512(jx, i(i32::MIN));
-        let signed = _mm512_castsi512_ps(_mm512_xor_si512(_mm512_castps_si512(z), sign));
-        // |x| < 2^-55, zeros included: x (1 + x)
-        let tiny = _mm512_cmplt_epi32_mask(ix, i(0x2400_0000));
-        let small = _mm512_mul_ps(x, _mm512_add_ps(f(1.0), x));
-        _mm512_mask_mov_ps(signed, tiny, small)
-    }
-
-    /// [`super::expm1`] of 16 lanes whose arguments are below 27 ln2 or negative (what tanh
-    /// passes; others are computed but not used).
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn expm1_16(x0: __m512) -> __m512 {
-        let bits0 = _mm512_castps_si512(x0);
-        let hx = _mm512_and_si512(bits0, i(0x7fff_ffff));
-        let negative = _mm512_cmplt_epi32_mask(bits0, _mm512_setzero_si512());
-        // argument reduction
-        let reduce = _mm512_cmpgt_epi32_mask(hx, i(0x3eb1_7218));
-        let near = _mm512_cmplt_epi32_mask(hx, i(0x3f85_1592));
-        let half = _mm512_mask_blend_ps(negative, f(0.5), f(-0.5));
-        let k_far = _mm512_cvttps_epi32(_mm512_add_ps(_mm512_mul_ps(f(INVLN2), x0), half));
-        let k_near = _mm512_mask_blend_epi32(negative, i(1), i(-1));
-        let k_reduced = _mm512_mask_blend_epi32(near, k_far, k_near);
-        let k = _mm512_maskz_mov_epi32(reduce, k_reduced);
-        let tk = _mm512_cvtepi32_ps(k);
-        let hi = _mm512_sub_ps(x0, _mm512_mul_ps(tk, f(LN2_HI)));
-        let lo = _mm512_mul_ps(tk, f(LN2_LO));
-        let reduced = _mm512_sub_ps(hi, lo);
-        let x = _mm512_mask_blend_ps(reduce, x0, reduced);
-        let c = _mm512_maskz_mov_ps(reduce, _mm512_sub_ps(_mm512_sub_ps(hi, reduced), lo));
-        // the primary range
-        let hfx = _mm512_mul_ps(f(0.5), x);
-        let hxs = _mm512_mul_ps(x, hfx);
-        let mut poly = _mm512_add_ps(f(Q4), _mm512_mul_ps(hxs, f(Q5)));
-        poly = _mm512_add_ps(f(Q3), _mm512_mul_ps(hxs, poly));
-        poly = _mm512_add_ps(f(Q2), _mm512_mul_ps(hxs, poly));
-        poly = _mm512_add_ps(f(Q1), _mm512_mul_ps(hxs, poly));
-        let r1 = _mm512_add_ps(f(1.0), _mm512_mul_ps(hxs, poly));
-        let t = _mm512_sub_ps(f(3.0), _mm512_mul_ps(r1, hfx));
-        let e = _mm512_mul_ps(
-            hxs,
-            _mm512_div_ps(
-                _mm512_sub_ps(r1, t),
-                _mm512_sub_ps(f(6.0), _mm512_mul_ps(x, t)),
-            ),
-        );
-        let r_k0 = _mm512_sub_ps(x, _mm512_sub_ps(_mm512_mul_ps(x, e), hxs));
-        let e = _mm512_sub_ps(_mm512_sub_ps(_mm512_mul_ps(x, _mm512_sub_ps(e, c)), c), hxs);
-        let r_km1 = _mm512_sub_ps(_mm512_mul_ps(f(0.5), _mm512_sub_ps(x, e)), f(0.5));
-        let below_quarter = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, f(-0.25));
-        let r_k1 = _mm512_mask_blend_ps(
-            below_quarter,
-            _mm512_add_ps(f(1.0), _mm512_mul_ps(f(2.0), _mm512_sub_ps(x, e))),
-            _mm512_mul_ps(f(-2.0), _mm512_sub_ps(e, _mm512_add_ps(x, f(0.5)))),
-        );
-        let scale = |y: __m512| {
-            _mm512_castsi512_ps(_mm512_add_epi32(
-                _mm512_castps_si512(y),
-                _mm512_slli_epi32::<23>(k),
-            ))
-        };
-        let e_minus_x = _mm512_sub_ps(e, x);
-        let r_far = _mm512_sub_ps(scale(_mm512_sub_ps(f(1.0), e_minus_x)), f(1.0));
-        let one_minus = _mm512_castsi512_ps(_mm512_sub_epi32(
-            i(0x3f80_0000),
-            _mm512_srlv_epi32(i(0x0100_0000), k),
-        ));
-        let r_mid = scale(_mm512_sub_ps(one_minus, e_minus_x));
-        let two_minus_k =
-            _mm512_castsi512_ps(_mm512_slli_epi32::<23>(_mm512_sub_epi32(i(0x7f), k)));
-        let r_high = scale(_mm512_add_ps(
-            _mm512_sub_ps(x, _mm512_add_ps(e, two_minus_k)),
-            f(1.0),
-        ));
-        // each lane's branch, in the scalar code's order of tests
-        let mut r = r_high;
-        r = _mm512_mask_mov_ps(r, _mm512_cmplt_epi32_mask(k, i(23)), r_mid);
-        let far = _mm512_cmple_epi32_mask(k, i(-2)) | _mm512_cmpgt_epi32_mask(k, i(56));
-        r = _mm512_mask_mov_ps(r, far, r_far);
-        r = _mm512_mask_mov_ps(r, _mm512_cmpeq_epi32_mask(k, i(1)), r_k1);
-        r = _mm512_mask_mov_ps(r, _mm512_cmpeq_epi32_mask(k, i(-1)), r_km1);
-        r = _mm512_mask_mov_ps(r, _mm512_cmpeq_epi32_mask(k, i(0)), r_k0);
-        // |x| < 2^-25 (not reduced): x itself
-        let tiny = _mm512_cmplt_epi32_mask(hx, i(0x3300_0000));
-        r = _mm512_mask_mov_ps(r, tiny, x0);
-        // x <= -27 ln2: -1
-        let minus_one = negative & _mm512_cmpge_epi32_mask(hx, i(0x4195_b844));
-        _mm512_mask_mov_ps(r, minus_one, _mm512_sub_ps(f(TINY), f(1.0)))
     }
 
     /// # Safety
@@ -349,7 +229,7 @@ mod x86 {
                 chunk.iter_mut().for_each(|x| *x = tanh(*x));
                 continue;
             }
-            _mm256_storeu_ps(chunk.as_mut_ptr(), tanh8(x));
+            _mm256_storeu_ps(chunk.as_mut_ptr(), avx2::tanh_lanes(x));
         }
         // the tail through a zero-padded register (tanh(0) is computed and dropped)
         let tail = chunks.into_remainder();
@@ -358,7 +238,7 @@ mod x86 {
             lanes[..tail.len()].copy_from_slice(tail);
             let x = _mm256_loadu_ps(lanes.as_ptr());
             if all_finite8(x) {
-                _mm256_storeu_ps(lanes.as_mut_ptr(), tanh8(x));
+                _mm256_storeu_ps(lanes.as_mut_ptr(), avx2::tanh_lanes(x));
                 tail.copy_from_slice(&lanes[..tail.len()]);
             } else {
                 tail.iter_mut().for_each(|x| *x = tanh(*x));
@@ -369,168 +249,182 @@ mod x86 {
     #[inline]
     #[target_feature(enable = "avx2")]
     unsafe fn all_finite8(x: __m256) -> bool {
-        let ix = _mm256_and_si256(_mm256_castps_si256(x), int8(0x7fff_ffff));
+        let ix = _mm256_and_si256(_mm256_castps_si256(x), _mm256_set1_epi32(0x7fff_ffff));
         // |x| >= inf (as integers) is a NaN or an infinity
-        _mm256_movemask_epi8(_mm256_cmpgt_epi32(ix, int8(0x7f7f_ffff))) == 0
+        _mm256_movemask_epi8(_mm256_cmpgt_epi32(ix, _mm256_set1_epi32(0x7f7f_ffff))) == 0
     }
 
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn flt8(x: f32) -> __m256 {
-        _mm256_set1_ps(x)
-    }
+    /// The vector algorithm, once for every instruction set: [`super::tanh`] and
+    /// [`super::expm1`] operation by operation, each scalar branch computed for all lanes and
+    /// each lane's result selected by the scalar code's conditions, in its order of tests. It is
+    /// written in the operations of `instruction_sets!` (`F` floats, `I` integers, `M` a lane
+    /// mask), which each module defines for its own vectors.
+    macro_rules! lanes {
+        ($features:literal) => {
+            /// `tanh` of finite lanes.
+            #[inline]
+            #[target_feature(enable = $features)]
+            pub(super) unsafe fn tanh_lanes(x: F) -> F {
+                let jx = as_int(x);
+                let ix = and(jx, i(0x7fff_ffff));
+                let ax = as_float(ix);
+                let big = ge(ix, 0x3f80_0000); // |x| >= 1
+                let arg = pick(big, mul(f(-2.0), ax), mul(f(2.0), ax));
+                let t = expm1_lanes(arg);
+                let t2 = add(t, f(2.0));
+                let z_big = sub(f(1.0), div(f(2.0), t2));
+                let minus_t = as_float(xor(as_int(t), i(i32::MIN)));
+                let z_small = div(minus_t, t2);
+                let mut z = pick(big, z_small, z_big);
+                let beyond_22 = ge(ix, 0x41b0_0000);
+                z = pick(beyond_22, z, sub(f(1.0), f(TINY)));
+                // -z for a negative x: its sign bit
+                let sign = and(jx, i(i32::MIN));
+                let signed = as_float(xor(as_int(z), sign));
+                // |x| < 2^-55, zeros included: x (1 + x)
+                let tiny = lt(ix, 0x2400_0000);
+                let small = mul(x, add(f(1.0), x));
+                pick(tiny, signed, small)
+            }
 
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn int8(x: i32) -> __m256i {
-        _mm256_set1_epi32(x)
-    }
-
-    /// A lane mask (all ones or zeros) as floats, for `blendv`/`and`.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn m8(m: __m256i) -> __m256 {
-        _mm256_castsi256_ps(m)
-    }
-
-    /// `a >= b` lane by lane as signed integers.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn ge8(a: __m256i, b: i32) -> __m256i {
-        _mm256_cmpgt_epi32(a, int8(b - 1))
-    }
-
-    /// `a < b` lane by lane as signed integers.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn lt8(a: __m256i, b: i32) -> __m256i {
-        _mm256_cmpgt_epi32(int8(b), a)
-    }
-
-    /// `b` where `mask`, else `a` (the AVX-512 code's `mask_blend(mask, a, b)`).
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn pick8(mask: __m256i, a: __m256, b: __m256) -> __m256 {
-        _mm256_blendv_ps(a, b, m8(mask))
-    }
-
-    /// [`super::tanh`] of 8 finite lanes: [`tanh16`]'s operations, 8 lanes wide.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn tanh8(x: __m256) -> __m256 {
-        let jx = _mm256_castps_si256(x);
-        let ix = _mm256_and_si256(jx, int8(0x7fff_ffff));
-        let ax = _mm256_castsi256_ps(ix);
-        let big = ge8(ix, 0x3f80_0000); // |x| >= 1
-        let arg = pick8(
-            big,
-            _mm256_mul_ps(flt8(-2.0), ax),
-            _mm256_mul_ps(flt8(2.0), ax),
-        );
-        let t = expm1_8(arg);
-        let t2 = _mm256_add_ps(t, flt8(2.0));
-        let z_big = _mm256_sub_ps(flt8(1.0), _mm256_div_ps(flt8(2.0), t2));
-        let minus_t = _mm256_castsi256_ps(_mm256_xor_si256(_mm256_castps_si256(t), int8(i32::MIN)));
-        let z_small = _mm256_div_ps(minus_t, t2);
-        let mut z = pick8(big, z_small, z_big);
-        let beyond_22 = ge8(ix, 0x41b0_0000);
-        z = pick8(beyond_22, z, _mm256_sub_ps(flt8(1.0), flt8(TINY)));
-        // -z for a negative x: its sign bit
-        let sign = _mm256_and_si256(jx, int8(i32::MIN));
-        let signed = _mm256_castsi256_ps(_mm256_xor_si256(_mm256_castps_si256(z), sign));
-        // |x| < 2^-55, zeros included: x (1 + x)
-        let tiny = lt8(ix, 0x2400_0000);
-        let small = _mm256_mul_ps(x, _mm256_add_ps(flt8(1.0), x));
-        pick8(tiny, signed, small)
-    }
-
-    /// [`super::expm1`] of 8 lanes whose arguments are below 27 ln2 or negative: [`expm1_16`]'s
-    /// operations, 8 lanes wide.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    unsafe fn expm1_8(x0: __m256) -> __m256 {
-        let bits0 = _mm256_castps_si256(x0);
-        let hx = _mm256_and_si256(bits0, int8(0x7fff_ffff));
-        let negative = lt8(bits0, 0);
-        // argument reduction
-        let reduce = _mm256_cmpgt_epi32(hx, int8(0x3eb1_7218));
-        let near = lt8(hx, 0x3f85_1592);
-        let half = pick8(negative, flt8(0.5), flt8(-0.5));
-        let k_far = _mm256_cvttps_epi32(_mm256_add_ps(_mm256_mul_ps(flt8(INVLN2), x0), half));
-        let k_near = _mm256_castps_si256(pick8(
-            negative,
-            _mm256_castsi256_ps(int8(1)),
-            _mm256_castsi256_ps(int8(-1)),
-        ));
-        let k_reduced = _mm256_castps_si256(pick8(
-            near,
-            _mm256_castsi256_ps(k_far),
-            _mm256_castsi256_ps(k_near),
-        ));
-        let k = _mm256_and_si256(reduce, k_reduced);
-        let tk = _mm256_cvtepi32_ps(k);
-        let hi = _mm256_sub_ps(x0, _mm256_mul_ps(tk, flt8(LN2_HI)));
-        let lo = _mm256_mul_ps(tk, flt8(LN2_LO));
-        let reduced = _mm256_sub_ps(hi, lo);
-        let x = pick8(reduce, x0, reduced);
-        let c = _mm256_and_ps(m8(reduce), _mm256_sub_ps(_mm256_sub_ps(hi, reduced), lo));
-        // the primary range
-        let hfx = _mm256_mul_ps(flt8(0.5), x);
-        let hxs = _mm256_mul_ps(x, hfx);
-        let mut poly = _mm256_add_ps(flt8(Q4), _mm256_mul_ps(hxs, flt8(Q5)));
-        poly = _mm256_add_ps(flt8(Q3), _mm256_mul_ps(hxs, poly));
-        poly = _mm256_add_ps(flt8(Q2), _mm256_mul_ps(hxs, poly));
-        poly = _mm256_add_ps(flt8(Q1), _mm256_mul_ps(hxs, poly));
-        let r1 = _mm256_add_ps(flt8(1.0), _mm256_mul_ps(hxs, poly));
-        let t = _mm256_sub_ps(flt8(3.0), _mm256_mul_ps(r1, hfx));
-        let e = _mm256_mul_ps(
-            hxs,
-            _mm256_div_ps(
-                _mm256_sub_ps(r1, t),
-                _mm256_sub_ps(flt8(6.0), _mm256_mul_ps(x, t)),
-            ),
-        );
-        let r_k0 = _mm256_sub_ps(x, _mm256_sub_ps(_mm256_mul_ps(x, e), hxs));
-        let e = _mm256_sub_ps(_mm256_sub_ps(_mm256_mul_ps(x, _mm256_sub_ps(e, c)), c), hxs);
-        let r_km1 = _mm256_sub_ps(_mm256_mul_ps(flt8(0.5), _mm256_sub_ps(x, e)), flt8(0.5));
-        let below_quarter = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(x, flt8(-0.25)));
-        let r_k1 = pick8(
-            below_quarter,
-            _mm256_add_ps(flt8(1.0), _mm256_mul_ps(flt8(2.0), _mm256_sub_ps(x, e))),
-            _mm256_mul_ps(flt8(-2.0), _mm256_sub_ps(e, _mm256_add_ps(x, flt8(0.5)))),
-        );
-        let scale = |y: __m256| {
-            _mm256_castsi256_ps(_mm256_add_epi32(
-                _mm256_castps_si256(y),
-                _mm256_slli_epi32::<23>(k),
-            ))
+            /// `expm1` of lanes whose arguments are below 27 ln2 or negative (what
+            /// tanh passes; others are computed but not used).
+            #[inline]
+            #[target_feature(enable = $features)]
+            unsafe fn expm1_lanes(x0: F) -> F {
+                let bits0 = as_int(x0);
+                let hx = and(bits0, i(0x7fff_ffff));
+                let negative = lt(bits0, 0);
+                // argument reduction
+                let reduce = gt(hx, 0x3eb1_7218);
+                let near = lt(hx, 0x3f85_1592);
+                let half = pick(negative, f(0.5), f(-0.5));
+                let k_far = to_int(add(mul(f(INVLN2), x0), half));
+                let k_near = pick_int(negative, i(1), i(-1));
+                let k_reduced = pick_int(near, k_far, k_near);
+                let k = only_int(reduce, k_reduced);
+                let tk = to_float(k);
+                let hi = sub(x0, mul(tk, f(LN2_HI)));
+                let lo = mul(tk, f(LN2_LO));
+                let reduced = sub(hi, lo);
+                let x = pick(reduce, x0, reduced);
+                let c = only(reduce, sub(sub(hi, reduced), lo));
+                // the primary range
+                let hfx = mul(f(0.5), x);
+                let hxs = mul(x, hfx);
+                let mut poly = add(f(Q4), mul(hxs, f(Q5)));
+                poly = add(f(Q3), mul(hxs, poly));
+                poly = add(f(Q2), mul(hxs, poly));
+                poly = add(f(Q1), mul(hxs, poly));
+                let r1 = add(f(1.0), mul(hxs, poly));
+                let t = sub(f(3.0), mul(r1, hfx));
+                let e = mul(hxs, div(sub(r1, t), sub(f(6.0), mul(x, t))));
+                let r_k0 = sub(x, sub(mul(x, e), hxs));
+                let e = sub(sub(mul(x, sub(e, c)), c), hxs);
+                let r_km1 = sub(mul(f(0.5), sub(x, e)), f(0.5));
+                let below_quarter = lt_float(x, f(-0.25));
+                let r_k1 = pick(
+                    below_quarter,
+                    add(f(1.0), mul(f(2.0), sub(x, e))),
+                    mul(f(-2.0), sub(e, add(x, f(0.5)))),
+                );
+                let scale = |y: F| as_float(add_int(as_int(y), shl::<23>(k)));
+                let e_minus_x = sub(e, x);
+                let r_far = sub(scale(sub(f(1.0), e_minus_x)), f(1.0));
+                let one_minus = as_float(sub_int(i(0x3f80_0000), shr(i(0x0100_0000), k)));
+                let r_mid = scale(sub(one_minus, e_minus_x));
+                let two_minus_k = as_float(shl::<23>(sub_int(i(0x7f), k)));
+                let r_high = scale(add(sub(x, add(e, two_minus_k)), f(1.0)));
+                // each lane's branch, in the scalar code's order of tests
+                let mut r = r_high;
+                r = pick(lt(k, 23), r, r_mid);
+                let far = either(le(k, -2), gt(k, 56));
+                r = pick(far, r, r_far);
+                r = pick(eq(k, 1), r, r_k1);
+                r = pick(eq(k, -1), r, r_km1);
+                r = pick(eq(k, 0), r, r_k0);
+                // |x| < 2^-25 (not reduced): x itself
+                r = pick(lt(hx, 0x3300_0000), r, x0);
+                // x <= -27 ln2: -1
+                let minus_one = both(negative, ge(hx, 0x4195_b844));
+                pick(minus_one, r, sub(f(TINY), f(1.0)))
+            }
         };
-        let e_minus_x = _mm256_sub_ps(e, x);
-        let r_far = _mm256_sub_ps(scale(_mm256_sub_ps(flt8(1.0), e_minus_x)), flt8(1.0));
-        let one_minus = _mm256_castsi256_ps(_mm256_sub_epi32(
-            int8(0x3f80_0000),
-            _mm256_srlv_epi32(int8(0x0100_0000), k),
-        ));
-        let r_mid = scale(_mm256_sub_ps(one_minus, e_minus_x));
-        let two_minus_k =
-            _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_sub_epi32(int8(0x7f), k)));
-        let r_high = scale(_mm256_add_ps(
-            _mm256_sub_ps(x, _mm256_add_ps(e, two_minus_k)),
-            flt8(1.0),
-        ));
-        // each lane's branch, in the scalar code's order of tests
-        let mut r = r_high;
-        r = pick8(lt8(k, 23), r, r_mid);
-        let far = _mm256_or_si256(lt8(k, -1), _mm256_cmpgt_epi32(k, int8(56)));
-        r = pick8(far, r, r_far);
-        r = pick8(_mm256_cmpeq_epi32(k, int8(1)), r, r_k1);
-        r = pick8(_mm256_cmpeq_epi32(k, int8(-1)), r, r_km1);
-        r = pick8(_mm256_cmpeq_epi32(k, _mm256_setzero_si256()), r, r_k0);
-        // |x| < 2^-25 (not reduced): x itself
-        r = pick8(lt8(hx, 0x3300_0000), r, x0);
-        // x <= -27 ln2: -1
-        let minus_one = _mm256_and_si256(negative, ge8(hx, 0x4195_b844));
-        pick8(minus_one, r, _mm256_sub_ps(flt8(TINY), flt8(1.0)))
+    }
+
+    /// The operations `lanes!` is written in, each with its AVX-512 form and its AVX2 form,
+    /// side by side: one module per instruction set, with its vector types and `lanes!`'s
+    /// functions. AVX-512 keeps its masks in mask registers; AVX2 has lanes of all ones or
+    /// zeros, compares signed integers only by `>` and `==`, and selects by `blendv`.
+    macro_rules! instruction_sets {
+        (
+            $(use $alias:ident = $avx512_alias:ident, $avx2_alias:ident;)*
+            $(fn $op:ident($($a:ident: $t:ident),*) -> $r:ident = $avx512:expr, $avx2:expr;)*
+        ) => {
+            instruction_sets!(@isa avx512, "avx512f", __m512, __m512i, __mmask16;
+                $(use $alias = $avx512_alias;)* $(fn $op($($a: $t),*) -> $r = $avx512;)*);
+            instruction_sets!(@isa avx2, "avx2", __m256, __m256i, __m256i;
+                $(use $alias = $avx2_alias;)* $(fn $op($($a: $t),*) -> $r = $avx2;)*);
+        };
+        (@isa $isa:ident, $features:literal, $f:ty, $i:ty, $m:ty;
+            $(use $alias:ident = $intrinsic:ident;)*
+            $(fn $op:ident($($a:ident: $t:ident),*) -> $r:ident = $body:expr;)*) => {
+            mod $isa {
+                use super::*;
+                $(use std::arch::x86_64::$intrinsic as $alias;)*
+                type F = $f;
+                type I = $i;
+                type M = $m;
+                $(
+                    #[inline]
+                    #[target_feature(enable = $features)]
+                    unsafe fn $op($($a: $t),*) -> $r {
+                        $body
+                    }
+                )*
+                lanes!($features);
+            }
+        };
+    }
+
+    instruction_sets! {
+        // one intrinsic each, taken as it is
+        use add = _mm512_add_ps, _mm256_add_ps;
+        use sub = _mm512_sub_ps, _mm256_sub_ps;
+        use mul = _mm512_mul_ps, _mm256_mul_ps;
+        use div = _mm512_div_ps, _mm256_div_ps;
+        use as_int = _mm512_castps_si512, _mm256_castps_si256;
+        use as_float = _mm512_castsi512_ps, _mm256_castsi256_ps;
+        use to_int = _mm512_cvttps_epi32, _mm256_cvttps_epi32;
+        use to_float = _mm512_cvtepi32_ps, _mm256_cvtepi32_ps;
+        use and = _mm512_and_si512, _mm256_and_si256;
+        use xor = _mm512_xor_si512, _mm256_xor_si256;
+        use add_int = _mm512_add_epi32, _mm256_add_epi32;
+        use sub_int = _mm512_sub_epi32, _mm256_sub_epi32;
+        use shl = _mm512_slli_epi32, _mm256_slli_epi32;
+        use shr = _mm512_srlv_epi32, _mm256_srlv_epi32;
+        fn f(x: f32) -> F = _mm512_set1_ps(x), _mm256_set1_ps(x);
+        fn i(x: i32) -> I = _mm512_set1_epi32(x), _mm256_set1_epi32(x);
+        // lane masks of signed integer compares with a constant
+        fn gt(a: I, b: i32) -> M = _mm512_cmpgt_epi32_mask(a, i(b)), _mm256_cmpgt_epi32(a, i(b));
+        fn ge(a: I, b: i32) -> M = _mm512_cmpge_epi32_mask(a, i(b)), _mm256_cmpgt_epi32(a, i(b - 1));
+        fn lt(a: I, b: i32) -> M = _mm512_cmplt_epi32_mask(a, i(b)), _mm256_cmpgt_epi32(i(b), a);
+        fn le(a: I, b: i32) -> M = _mm512_cmple_epi32_mask(a, i(b)), _mm256_cmpgt_epi32(i(b + 1), a);
+        fn eq(a: I, b: i32) -> M = _mm512_cmpeq_epi32_mask(a, i(b)), _mm256_cmpeq_epi32(a, i(b));
+        fn lt_float(a: F, b: F) -> M =
+            _mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, b),
+            _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LT_OQ>(a, b));
+        fn both(a: M, b: M) -> M = a & b, _mm256_and_si256(a, b);
+        fn either(a: M, b: M) -> M = a | b, _mm256_or_si256(a, b);
+        // `b` where `m`, else `a`; `only`: `a` where `m`, else 0
+        fn pick(m: M, a: F, b: F) -> F =
+            _mm512_mask_blend_ps(m, a, b),
+            _mm256_blendv_ps(a, b, as_float(m));
+        fn pick_int(m: M, a: I, b: I) -> I =
+            _mm512_mask_blend_epi32(m, a, b),
+            as_int(_mm256_blendv_ps(as_float(a), as_float(b), as_float(m)));
+        fn only(m: M, a: F) -> F = _mm512_maskz_mov_ps(m, a), _mm256_and_ps(as_float(m), a);
+        fn only_int(m: M, a: I) -> I = _mm512_maskz_mov_epi32(m, a), _mm256_and_si256(m, a);
     }
 }
 
