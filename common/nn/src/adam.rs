@@ -73,53 +73,85 @@ pub(super) struct PolyakStep<'a> {
     pub(super) t: f32,
 }
 
-/// [`Adam::update`] compiled for the widest vectors of [`crate::gemm::current`]'s kernel (the
-/// same IEEE operations at any width, so the same bits; tested in `ddpg.rs`).
+/// `fn NAME(ARGS) BODY` as the function `NAME` that runs `BODY` compiled for the widest vectors
+/// of [`crate::gemm::current`]'s kernel: `BODY` inlined into one target-feature function per
+/// vector unit and into the portable fallback, the signature written once. For element-wise
+/// loops the compiler vectorises: the same IEEE operations at any width, so the same bits.
 ///
-/// The slices stay separate arguments down to the target-feature functions: gathered in one
-/// struct they cost 0.16% more instructions per DDPG update (callgrind, release, the extra
-/// inside `adam_update_256`'s loop), the same bits.
-fn adam_update(
-    k: &AdamStep,
-    p: &mut [f32],
-    g: &[f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    polyak: Option<PolyakStep<'_>>,
-) {
-    use crate::gemm::Kernel;
-    match crate::gemm::current() {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: `current` only returns kernels this CPU supports.
-        Kernel::Avx512 => unsafe { adam_update_512(k, p, g, m, v, polyak) },
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: as above.
-        Kernel::Avx2 => unsafe { adam_update_256(k, p, g, m, v, polyak) },
-        _ => Adam::update(k, p, g, m, v, polyak),
-    }
-}
+/// The arguments stay separate down to the target-feature functions: gathered in one struct
+/// they cost 0.16% more instructions per DDPG update (callgrind, release, the extra inside the
+/// AVX2 function's loop), the same bits.
+macro_rules! widest {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$doc])*
+        fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $body
 
-/// [`Adam::update`] compiled for a wider vector unit: the same code, so the same bits.
-macro_rules! adam_update_for {
-    ($name:ident, $features:literal) => {
-        /// # Safety
-        #[doc = concat!("The CPU supports ", $features, ".")]
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = $features)]
-        unsafe fn $name(
-            k: &AdamStep,
-            p: &mut [f32],
-            g: &[f32],
-            m: &mut [f32],
-            v: &mut [f32],
-            polyak: Option<PolyakStep<'_>>,
-        ) {
-            Adam::update(k, p, g, m, v, polyak)
+            /// # Safety
+            /// The CPU supports AVX-512F.
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f")]
+            unsafe fn avx512($($arg: $ty),*) {
+                body($($arg),*)
+            }
+
+            /// # Safety
+            /// The CPU supports AVX2 and FMA.
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2($($arg: $ty),*) {
+                body($($arg),*)
+            }
+
+            use crate::gemm::Kernel;
+            match crate::gemm::current() {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `current` only returns kernels this CPU supports.
+                Kernel::Avx512 => unsafe { avx512($($arg),*) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: as above.
+                Kernel::Avx2 => unsafe { avx2($($arg),*) },
+                _ => body($($arg),*),
+            }
         }
     };
 }
-adam_update_for!(adam_update_512, "avx512f");
-adam_update_for!(adam_update_256, "avx2,fma");
+
+widest! {
+    /// Adam's element-wise update (a plain loop; the compiler vectorises it; tested for the same
+    /// bits on every kernel in `ddpg.rs`), then, given `polyak`, the target's average toward
+    /// the stepped parameter in the same pass.
+    fn adam_update(
+        k: &AdamStep,
+        p: &mut [f32],
+        g: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        polyak: Option<PolyakStep<'_>>,
+    ) {
+        assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len());
+        #[inline(always)]
+        fn one(k: &AdamStep, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
+            *m = flush(k.b1 * *m + k.one_m_b1 * g);
+            *v = flush(k.b2 * *v + k.one_m_b2 * g * g);
+            *p -= k.step * *m / (v.sqrt() * k.inv_sqrt_bc2 + k.eps);
+        }
+        if let Some(pk) = &polyak {
+            assert_eq!(pk.target.len(), p.len(), "Polyak target of another size");
+        }
+        let params = p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut());
+        match polyak {
+            None => params.for_each(|(((p, &g), m), v)| one(k, p, g, m, v)),
+            Some(PolyakStep { target, keep, t }) => {
+                for ((((p, &g), m), v), x) in params.zip(target.iter_mut()) {
+                    one(k, p, g, m, v);
+                    *x = super::polyak(keep, t, *x, *p);
+                }
+            }
+        }
+    }
+}
 
 /// Per-step constants, computed in f64 then used in f32.
 pub(super) struct AdamStep {
@@ -166,39 +198,6 @@ impl Adam {
             step: (cfg.lr / bc1) as f32,
             inv_sqrt_bc2: (1.0 / bc2.sqrt()) as f32,
             eps: cfg.eps as f32,
-        }
-    }
-
-    /// The element-wise update (a plain loop; the compiler vectorises it), then, given
-    /// `polyak`, the target's average toward the stepped parameter in the same pass.
-    #[inline(always)]
-    fn update(
-        k: &AdamStep,
-        p: &mut [f32],
-        g: &[f32],
-        m: &mut [f32],
-        v: &mut [f32],
-        polyak: Option<PolyakStep<'_>>,
-    ) {
-        assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len());
-        #[inline(always)]
-        fn one(k: &AdamStep, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
-            *m = flush(k.b1 * *m + k.one_m_b1 * g);
-            *v = flush(k.b2 * *v + k.one_m_b2 * g * g);
-            *p -= k.step * *m / (v.sqrt() * k.inv_sqrt_bc2 + k.eps);
-        }
-        if let Some(pk) = &polyak {
-            assert_eq!(pk.target.len(), p.len(), "Polyak target of another size");
-        }
-        let params = p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut());
-        match polyak {
-            None => params.for_each(|(((p, &g), m), v)| one(k, p, g, m, v)),
-            Some(PolyakStep { target, keep, t }) => {
-                for ((((p, &g), m), v), x) in params.zip(target.iter_mut()) {
-                    one(k, p, g, m, v);
-                    *x = super::polyak(keep, t, *x, *p);
-                }
-            }
         }
     }
 
