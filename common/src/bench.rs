@@ -73,10 +73,15 @@ fn opt(v: Option<f64>) -> f64 {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct LearnerFigures {
     pub updates_per_s: f64,
+    #[serde(default)]
     pub updates_per_s_best_chunk: Option<f64>,
+    #[serde(default)]
     pub updates_per_cpu_s: Option<f64>,
+    #[serde(default)]
     pub batch: Option<f64>,
+    #[serde(default)]
     pub gflops: Option<f64>,
+    #[serde(default)]
     pub matmul_peak_gflops_512: Option<f64>,
 }
 
@@ -125,20 +130,29 @@ pub const PRIOR_IPC_BATCHED_GOAL_SAMPLES_PER_S: f64 = 200_000.0;
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PriorFigures {
     pub inprocess_sample_us_p50: f64,
+    #[serde(default)]
     pub inprocess_sample_us_p99: Option<f64>,
     pub inprocess_batched_samples_per_s: f64,
     pub ipc_roundtrip_us_p50: f64,
+    #[serde(default)]
     pub ipc_roundtrip_us_p99: Option<f64>,
     pub ipc_batched_samples_per_s: f64,
+    #[serde(default)]
     pub ipc_over_inprocess_batched: Option<f64>,
     pub batch: f64,
+    #[serde(default)]
     pub components: Option<f64>,
+    #[serde(default)]
     pub ipc_over_inprocess_p50: Option<f64>,
+    #[serde(default)]
     pub ipc_p50_goal_us: Option<f64>,
+    #[serde(default)]
     pub ipc_p50_meets_goal: Option<bool>,
+    #[serde(default)]
     pub batched_meets_goal: Option<bool>,
     /// [`BatchFigures::inprocess_repeat`] at `batch`: `ipc_over_inprocess_batched` is not a
     /// difference unless it lies further from 1 than this does.
+    #[serde(default)]
     pub inprocess_repeat_batched: Option<f64>,
     /// Per request size ([`PRIOR_BATCH_SIZES`]), flattened as `b{N}_...` keys.
     #[serde(default, flatten)]
@@ -148,17 +162,29 @@ pub struct PriorFigures {
 /// The figures of [`PRIOR_BATCH_SIZES`] as flat keys (BENCHMARKS.md lists one key per row).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct SizeFigures {
+    #[serde(default)]
     pub b1_inprocess_samples_per_s: Option<f64>,
+    #[serde(default)]
     pub b1_ipc_samples_per_s: Option<f64>,
+    #[serde(default)]
     pub b1_ipc_over_inprocess: Option<f64>,
+    #[serde(default)]
     pub b1_inprocess_repeat: Option<f64>,
+    #[serde(default)]
     pub b8_inprocess_samples_per_s: Option<f64>,
+    #[serde(default)]
     pub b8_ipc_samples_per_s: Option<f64>,
+    #[serde(default)]
     pub b8_ipc_over_inprocess: Option<f64>,
+    #[serde(default)]
     pub b8_inprocess_repeat: Option<f64>,
+    #[serde(default)]
     pub b64_inprocess_samples_per_s: Option<f64>,
+    #[serde(default)]
     pub b64_ipc_samples_per_s: Option<f64>,
+    #[serde(default)]
     pub b64_ipc_over_inprocess: Option<f64>,
+    #[serde(default)]
     pub b64_inprocess_repeat: Option<f64>,
 }
 

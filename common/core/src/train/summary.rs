@@ -65,7 +65,9 @@ pub struct Summary {
     /// exploratory steps of the one-step unsafe probability of the prior's samples and of
     /// uniform exploration at the same states (null when there was no exploratory step, or no
     /// prior to measure).
+    #[serde(default)]
     pub explore_unsafe_prior: Option<f64>,
+    #[serde(default)]
     pub explore_unsafe_uniform: Option<f64>,
     /// What every environment step cost (common/core/src/step_cost.rs; `none` in chapter-6 runs).
     #[serde(default)]
