@@ -59,8 +59,9 @@ pub fn wide<R>(f: impl FnOnce() -> R) -> R {
 }
 
 /// `dst (c×r, column-major) = srcᵀ` for a column-major `r×c` `src`: the backward pass's
-/// contiguous copy of a transposed weight matrix. 8×8 blocks go through AVX registers where the
-/// CPU has them, the edges element by element (a copy: the same bits either way).
+/// contiguous copy of a transposed weight matrix. 16×16 blocks go through AVX-512 registers,
+/// else 8×8 blocks through AVX ones where the CPU has them, the edges element by element (a
+/// copy: the same bits either way).
 pub fn transpose(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
     transpose_with(current(), src, r, c, dst)
 }
@@ -92,6 +93,16 @@ pub fn transpose_with(kernel: Kernel, src: &[f32], r: usize, c: usize, dst: &mut
             }
             return;
         }
+        (4, _) => {
+            let (x, rest) = dst.split_at_mut(c);
+            let (y, rest) = rest.split_at_mut(c);
+            let (z, w) = rest.split_at_mut(c);
+            let cols = src.chunks_exact(4).zip(x).zip(y).zip(z).zip(w);
+            for ((((s, x), y), z), w) in cols {
+                (*x, *y, *z, *w) = (s[0], s[1], s[2], s[3]);
+            }
+            return;
+        }
         (_, 4) => {
             let (x, rest) = src.split_at(r);
             let (y, rest) = rest.split_at(r);
@@ -105,17 +116,25 @@ pub fn transpose_with(kernel: Kernel, src: &[f32], r: usize, c: usize, dst: &mut
         _ => {}
     }
     let (r8, c8) = (r / 8 * 8, c / 8 * 8);
-    let blocked = match kernel {
+    let (r16, c16) = (r / 16 * 16, c / 16 * 16);
+    // the rows and columns the blocks cover
+    let (r0, c0) = match kernel {
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 if r16 > 0 && c16 > 0 => {
+            // SAFETY: the kernel is only chosen where AVX-512F is available; the blocks lie
+            // inside both slices, whose lengths are checked above.
+            unsafe { x86::transpose16(src, r, c, r16, c16, dst) };
+            (r16, c16)
+        }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 | Kernel::Avx512 if r8 > 0 && c8 > 0 => {
             // SAFETY: AVX2 and AVX-512 CPUs have AVX (the kernel is only chosen where available);
             // the blocks lie inside both slices, whose lengths are checked above.
             unsafe { x86::transpose8(src, r, c, r8, c8, dst) };
-            true
+            (r8, c8)
         }
-        _ => false,
+        _ => (0, 0),
     };
-    let (r0, c0) = if blocked { (r8, c8) } else { (0, 0) };
     // what the blocks left: rows r0.. of every column, and rows ..r0 of columns c0..
     for j in 0..c {
         let from = if j < c0 { r0 } else { 0 };
@@ -399,7 +418,7 @@ fn portable(ops: Operands<'_>, out: &mut [f32]) {
 /// out) × `C` columns; per inner index it loads `R` registers of `a`'s column, broadcasts `C`
 /// elements of `b` and does `R·C` fused multiply-adds into the accumulators.
 #[cfg(target_arch = "x86_64")]
-mod x86 {
+pub(crate) mod x86 {
     use super::{Epilogue, Operands, Rhs};
     use std::arch::x86_64::*;
 
@@ -461,6 +480,67 @@ mod x86 {
                 // w[k] is src's row i0 + k over columns j0..j0+8: dst's column i0 + k
                 for (k, wk) in w.iter().enumerate() {
                     _mm256_storeu_ps(dp.add((i0 + k) * c + j0), *wk);
+                }
+            }
+        }
+    }
+
+    /// The 16×16 blocks of rows `..r16` and columns `..c16` of `src` (`r×c`) into `dst` (`c×r`):
+    /// 16 loads, four rounds of 16 shuffles, 16 stores per block (half the 8×8 blocks'
+    /// instructions per element).
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F; `r16 <= r`, `c16 <= c` are multiples of 16 and both slices
+    /// hold `r·c`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn transpose16(
+        src: &[f32],
+        r: usize,
+        c: usize,
+        r16: usize,
+        c16: usize,
+        dst: &mut [f32],
+    ) {
+        let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr());
+        let (lo, hi) = (
+            |x: __m512, y: __m512| {
+                _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(x), _mm512_castps_pd(y)))
+            },
+            |x: __m512, y: __m512| {
+                _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(x), _mm512_castps_pd(y)))
+            },
+        );
+        for j0 in (0..c16).step_by(16) {
+            for i0 in (0..r16).step_by(16) {
+                // v[k]: rows i0.. of src's column j0 + k
+                let mut v: [__m512; 16] =
+                    std::array::from_fn(|k| _mm512_loadu_ps(sp.add((j0 + k) * r + i0)));
+                let mut t = [_mm512_setzero_ps(); 16];
+                // interleave pairs of columns by 1, then by 2 elements
+                for i in 0..8 {
+                    t[2 * i] = _mm512_unpacklo_ps(v[2 * i], v[2 * i + 1]);
+                    t[2 * i + 1] = _mm512_unpackhi_ps(v[2 * i], v[2 * i + 1]);
+                }
+                for b in (0..16).step_by(4) {
+                    v[b] = lo(t[b], t[b + 2]);
+                    v[b + 1] = hi(t[b], t[b + 2]);
+                    v[b + 2] = lo(t[b + 1], t[b + 3]);
+                    v[b + 3] = hi(t[b + 1], t[b + 3]);
+                }
+                // then the 128-bit lanes, in two rounds
+                for b in [0, 8] {
+                    for i in 0..4 {
+                        t[b + i] = _mm512_shuffle_f32x4::<0x88>(v[b + i], v[b + i + 4]);
+                        t[b + i + 4] = _mm512_shuffle_f32x4::<0xdd>(v[b + i], v[b + i + 4]);
+                    }
+                }
+                for i in 0..8 {
+                    v[i] = _mm512_shuffle_f32x4::<0x88>(t[i], t[i + 8]);
+                    v[i + 8] = _mm512_shuffle_f32x4::<0xdd>(t[i], t[i + 8]);
+                }
+                // v[k] is src's row i0 + k over columns j0..j0+16: dst's column i0 + k
+                for (k, vk) in v.iter().enumerate() {
+                    _mm512_storeu_ps(dp.add((i0 + k) * c + j0), *vk);
                 }
             }
         }
@@ -618,33 +698,33 @@ mod x86 {
     }
 
     #[inline(always)]
-    fn mask512(rows: usize) -> __mmask16 {
+    pub(crate) fn mask512(rows: usize) -> __mmask16 {
         ((1u32 << rows) - 1) as __mmask16
     }
 
     #[inline]
     #[target_feature(enable = "avx512f")]
-    unsafe fn load512(p: *const f32, k: __mmask16) -> __m512 {
+    pub(crate) unsafe fn load512(p: *const f32, k: __mmask16) -> __m512 {
         _mm512_maskz_loadu_ps(k, p)
     }
 
     #[inline]
     #[target_feature(enable = "avx512f")]
-    unsafe fn store512(p: *mut f32, k: __mmask16, v: __m512) {
+    pub(crate) unsafe fn store512(p: *mut f32, k: __mmask16, v: __m512) {
         _mm512_mask_storeu_ps(p, k, v)
     }
 
     /// AVX2's mask: `rows` lanes on, as the lane sign bits `maskload`/`maskstore` read; the
     /// full mask selects the plain load and store.
     #[derive(Clone, Copy)]
-    struct Mask256 {
+    pub(crate) struct Mask256 {
         rows: usize,
         bits: __m256i,
     }
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn mask256(rows: usize) -> Mask256 {
+    pub(crate) unsafe fn mask256(rows: usize) -> Mask256 {
         let bits = _mm256_cmpgt_epi32(
             _mm256_set1_epi32(rows as i32),
             _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
@@ -654,7 +734,7 @@ mod x86 {
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn load256(p: *const f32, k: Mask256) -> __m256 {
+    pub(crate) unsafe fn load256(p: *const f32, k: Mask256) -> __m256 {
         if k.rows == 8 {
             _mm256_loadu_ps(p)
         } else {
@@ -664,7 +744,7 @@ mod x86 {
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn store256(p: *mut f32, k: Mask256, v: __m256) {
+    pub(crate) unsafe fn store256(p: *mut f32, k: Mask256, v: __m256) {
         if k.rows == 8 {
             _mm256_storeu_ps(p, v)
         } else {
@@ -908,6 +988,12 @@ mod tests {
             (4, 4),
             (2, 2),
             (20, 35),
+            (4, 64),
+            (4, 7),
+            (16, 16),
+            (32, 48),
+            (48, 17),
+            (33, 70),
         ] {
             let src = random(r * c, &mut rng);
             let want = DMatrix::from_column_slice(r, c, &src).transpose();

@@ -1,7 +1,8 @@
 //! Layer 1 of mdn-priors (docs/architecture.md): the numeric kernels over plain slices. One CPU
-//! detection ([`cpu`]), the packing-free f32 products ([`gemm`]) and a tanh with the same bits
-//! on every machine ([`tanh`]). Knows nothing of networks, domains or transport.
+//! detection ([`cpu`]), the packing-free f32 products ([`gemm`]), the bias gradients' row sums
+//! ([`rowsum`]) and a tanh with the same bits on every machine ([`tanh`]). Knows nothing of networks, domains or transport.
 
 pub mod cpu;
 pub mod gemm;
+pub mod rowsum;
 pub mod tanh;

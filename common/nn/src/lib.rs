@@ -51,6 +51,18 @@ pub trait Scalar:
     fn transpose(src: &[Self], r: usize, c: usize, dst: &mut [Self]) {
         transpose_into(src, r, c, dst)
     }
+    /// `out[i] = sum_j g[i, j]` for a column-major `g` of `rows` rows, each sum from `+0` in
+    /// column order (`f32`: [`mdnp_kernels::rowsum`], the same bits on every kernel).
+    fn row_sums(g: &[Self], rows: usize, out: &mut [Self]) {
+        out.iter_mut().for_each(|o| *o = Self::zero());
+        if rows > 0 {
+            for col in g.chunks_exact(rows) {
+                for (o, &v) in out.iter_mut().zip(col) {
+                    *o += v;
+                }
+            }
+        }
+    }
 }
 
 impl Scalar for f32 {
@@ -72,6 +84,10 @@ impl Scalar for f32 {
     }
     fn transpose(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
         crate::gemm::transpose(src, r, c, dst)
+    }
+    #[inline]
+    fn row_sums(g: &[f32], rows: usize, out: &mut [f32]) {
+        mdnp_kernels::rowsum::row_sums(g, rows, out)
     }
 }
 
@@ -242,45 +258,7 @@ impl<T: Scalar> Linear<T> {
 #[inline]
 fn row_sums_into<T: Scalar>(g: &DMatrix<T>, out: &mut [T]) {
     debug_assert_eq!(out.len(), g.nrows());
-    let rows = out.len();
-    if rows == 0 {
-        return;
-    }
-    // blocks of rows summed in a fixed-size local array, which stays in registers across the
-    // columns (sums kept in `out` went through memory on every column); the same additions in
-    // the same order either way
-    #[inline(always)]
-    fn block<T: Scalar, const W: usize>(g: &[T], rows: usize, at: usize, out: &mut [T]) {
-        let mut acc = [T::zero(); W];
-        for col in g.chunks_exact(rows) {
-            let col: &[T; W] = col[at..at + W].try_into().expect("a block of W rows");
-            for (a, &v) in acc.iter_mut().zip(col) {
-                *a += v;
-            }
-        }
-        out.copy_from_slice(&acc);
-    }
-    let g = g.as_slice();
-    crate::gemm::wide(|| {
-        let mut at = 0;
-        while at < rows {
-            let o = &mut out[at..(at + 64).min(rows)];
-            match o.len() {
-                64 => block::<T, 64>(g, rows, at, o),
-                1 => block::<T, 1>(g, rows, at, o),
-                2 => block::<T, 2>(g, rows, at, o),
-                _ => {
-                    o.iter_mut().for_each(|o| *o = T::zero());
-                    for col in g.chunks_exact(rows) {
-                        for (o, &v) in o.iter_mut().zip(&col[at..]) {
-                            *o += v;
-                        }
-                    }
-                }
-            }
-            at += o.len();
-        }
-    })
+    T::row_sums(g.as_slice(), out.len(), out);
 }
 
 /// A multilayer perceptron: `hidden` after every layer but the last, `output` after the last.
@@ -1524,8 +1502,8 @@ mod tests {
         }
     }
 
-    /// The blocked row sums equal a plain column-order sum bitwise, for the block widths and
-    /// the generic remainder (row counts 1, 2, 3, 64, 65, 130), on every kernel.
+    /// The bias gradients' row sums (common/kernels/src/rowsum.rs for f32) equal a plain
+    /// column-order sum bitwise (row counts 1, 2, 3, 64, 65, 130), on every kernel.
     #[test]
     fn row_sums_equal_a_column_order_sum_bitwise() {
         let mut rng = StdRng::seed_from_u64(22);
