@@ -135,8 +135,10 @@ pub fn transpose_with(kernel: Kernel, src: &[f32], r: usize, c: usize, dst: &mut
         }
         _ => (0, 0),
     };
-    // what the blocks left: rows r0.. of every column, and rows ..r0 of columns c0..
-    for j in 0..c {
+    // what the blocks left: rows r0.. of every column, and rows ..r0 of columns c0.. (only the
+    // latter when the blocks cover every row: no pass over the covered columns)
+    let cols = if r0 < r { 0..c } else { c0..c };
+    for j in cols {
         let from = if j < c0 { r0 } else { 0 };
         let column = &src[j * r + from..(j + 1) * r];
         for (i, &v) in (from..r).zip(column) {
@@ -513,8 +515,10 @@ pub(crate) mod x86 {
         for j0 in (0..c16).step_by(16) {
             for i0 in (0..r16).step_by(16) {
                 // v[k]: rows i0.. of src's column j0 + k
-                let mut v: [__m512; 16] =
-                    std::array::from_fn(|k| _mm512_loadu_ps(sp.add((j0 + k) * r + i0)));
+                let mut v = [_mm512_setzero_ps(); 16];
+                for (k, vk) in v.iter_mut().enumerate() {
+                    *vk = _mm512_loadu_ps(sp.add((j0 + k) * r + i0));
+                }
                 let mut t = [_mm512_setzero_ps(); 16];
                 // interleave pairs of columns by 1, then by 2 elements
                 for i in 0..8 {
