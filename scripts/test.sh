@@ -26,11 +26,16 @@ if ! command -v valgrind >/dev/null 2>&1; then
   command -v valgrind >/dev/null 2>&1 || echo "test.sh: could not install valgrind: the instruction-count gate will fail" >&2
 fi
 cargo --version
+# The binaries the end-to-end tests and pytest run, built with the test targets in one cargo
+# run: `--tests` gives the binaries the features `cargo test --workspace` resolves
+# (dev-dependencies included), so the workspace compiles once, not a second time for `--bins`
+# alone (tests/support/mod.rs builds the same way).
+cargo build --workspace --bins --tests --locked
 cargo test --workspace --locked "$@"
 
 # The Python package (python/, docs/python.md): a virtual environment kept under the target
 # folder, the package built by `pip install ./python` (maturin, release, its own target folder
-# kept between runs), then its tests. The tests run the workspace's debug binaries.
+# kept between runs), then its tests. The tests run the workspace's debug binaries (built above).
 target="${CARGO_TARGET_DIR:-$PWD/target}"
 venv="$target/py-venv"
 if [ ! -x "$venv/bin/python" ]; then
@@ -38,7 +43,6 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 "$venv/bin/python" -m pip install -q --upgrade pip
 "$venv/bin/python" -m pip install -q numpy gymnasium pytest maturin
-cargo build --workspace --bins --locked
 start=$(date +%s)
 # (the venv's maturin, on PATH for its build hook: no isolated build environment each run)
 PATH="$venv/bin:$PATH" CARGO_TARGET_DIR="$target/python" \

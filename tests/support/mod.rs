@@ -40,9 +40,13 @@ fn build_once() -> &'static Result<PathBuf, String> {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml");
         let mut cmd = Command::new(&cargo);
+        // `--tests` resolves features as `cargo test --workspace` does (dev-dependencies
+        // included), so the binaries link the units the tests were built from instead of a
+        // second build of the workspace under other features (scripts/test.sh builds the same).
         cmd.arg("build")
             .arg("--workspace")
             .arg("--bins")
+            .arg("--tests")
             .arg("--manifest-path")
             .arg(&manifest)
             .arg("--target-dir")
@@ -61,7 +65,7 @@ fn build_once() -> &'static Result<PathBuf, String> {
             .map_err(|e| format!("cannot run {cargo}: {e}"))?;
         if !out.status.success() {
             return Err(format!(
-                "`cargo build --workspace --bins` failed:\n{}",
+                "`cargo build --workspace --bins --tests` failed:\n{}",
                 String::from_utf8_lossy(&out.stderr)
             ));
         }
