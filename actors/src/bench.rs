@@ -80,8 +80,9 @@ fn steps_per_s(
             _ => {}
         }
         // The actor's round without the learner: act, step, batch the transitions.
+        core.select_actions(policy, 0, 0, prior)?;
         acted.clear();
-        core.act(policy, 0, 0, 0, prior, &mut acted)?;
+        core.step(0, &mut acted)?;
         for a in &acted {
             steps += 1;
             pending.push(a.transition);
