@@ -200,3 +200,60 @@ fn serve_refuses_a_model_of_another_domain() {
     assert!(!ready.exists(), "a refused server must never be ready");
     ipc::purge_fleet(&fleet).unwrap();
 }
+
+/// An actor of 64 copies with `prior serve` (two requests in flight: `ActorCore::act`) steps
+/// exactly as the same actor with the model in its own process.
+#[test]
+fn an_actor_with_two_requests_in_flight_steps_as_with_the_prior_in_process() {
+    use common::ddpg::{new_actor, DdpgConfig};
+    use common::explore::Method;
+    use common::train::{ActorCore, ActorRun, PriorSource, SPLIT_COPIES};
+    let dir = WorkDir::new("serve-halves");
+    let path = small_model(&dir);
+    let model = PriorModel::load(&path).unwrap();
+    let fleet = fleet_name("halves");
+    let mut server = PriorServeChild::spawn(&bin("prior"), &path, &fleet).unwrap();
+    let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
+    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
+    client.expect_domain(model.domain.environment_fingerprint());
+    client.set_timeout(Duration::from_secs(30));
+    first_answer(&mut client, [0.0, 0.0]).unwrap();
+    let mut domain = model.domain.clone();
+    domain.max_steps = 30;
+    let run = ActorRun {
+        domain: &domain,
+        method: Method::Cap,
+        seed: 3,
+        episodes: 400,
+        eps_start: 0.9,
+        action_noise: 0.2,
+        shield: false,
+    };
+    let policy = new_actor(&DdpgConfig::default());
+    let steps = |prior: &mut dyn PriorSource| {
+        let mut core = ActorCore::new(1, 2 * SPLIT_COPIES as u32, &run);
+        let mut acted = Vec::new();
+        for step in 0..150 {
+            core.act(&policy, 2, step / 4, step, prior, &mut acted)
+                .unwrap();
+        }
+        assert_eq!(core.prior_fallbacks(), 0);
+        acted
+            .iter()
+            .map(|a| (a.transition, a.episode))
+            .collect::<Vec<_>>()
+    };
+    let served = steps(&mut client);
+    let in_process = steps(&mut &model);
+    server.stop();
+    drop(client);
+    drop(node);
+    ipc::purge_fleet(&fleet).unwrap();
+    assert_eq!(served.len(), 64 * 150);
+    let explored = served.iter().filter(|(t, _)| t.explored == 1).count();
+    assert!(explored > 2000, "{explored} prior steps");
+    assert!(served.iter().filter(|(_, e)| e.is_some()).count() > 100);
+    for (k, (a, b)) in served.iter().zip(&in_process).enumerate() {
+        assert_eq!(a, b, "step {} copy {}", k / 64, k % 64);
+    }
+}

@@ -80,9 +80,8 @@ fn steps_per_s(
             _ => {}
         }
         // The actor's round without the learner: act, step, batch the transitions.
-        core.select_actions(policy, 0, 0, prior)?;
         acted.clear();
-        core.step(0, &mut acted)?;
+        core.act(policy, 0, 0, 0, prior, &mut acted)?;
         for a in &acted {
             steps += 1;
             pending.push(a.transition);

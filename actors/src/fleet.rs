@@ -402,9 +402,10 @@ impl<'a> ActorService<'a> {
         Ok(false)
     }
 
-    /// Acts (the prior answers all exploratory copies in one request) and steps.
+    /// Acts (the prior answers the exploratory copies: `ActorCore::act`) and steps.
     fn act(&mut self) -> Result<()> {
-        let (net, version) = (&self.policy.net, self.policy.version);
+        let (net, version, updates) = (&self.policy.net, self.policy.version, self.policy.updates);
+        self.acted.clear();
         let fell_back = if self.lockstep {
             // A lockstep run never falls back to uniform: that would make its numbers depend
             // on the machine's load (a prior answer later than --prior-timeout-ms under a
@@ -413,11 +414,25 @@ impl<'a> ActorService<'a> {
                 client: &mut self.ports.prior,
                 patience: LOCKSTEP_PRIOR_PATIENCE,
             };
-            self.core
-                .select_actions(net, version, self.begun_elsewhere, &mut patient)?
+            let elsewhere = self.begun_elsewhere;
+            self.core.act(
+                net,
+                version,
+                elsewhere,
+                updates,
+                &mut patient,
+                &mut self.acted,
+            )?
         } else {
-            self.core
-                .select_actions(net, version, self.begun_elsewhere, &mut self.ports.prior)?
+            let prior = &mut self.ports.prior;
+            self.core.act(
+                net,
+                version,
+                self.begun_elsewhere,
+                updates,
+                prior,
+                &mut self.acted,
+            )?
         };
         if fell_back > 0 {
             let total = self.core.prior_fallbacks();
@@ -427,8 +442,6 @@ impl<'a> ActorService<'a> {
                 );
             }
         }
-        self.acted.clear();
-        self.core.step(self.policy.updates, &mut self.acted)?;
         self.progress.episodes_begun = self.core.episodes_begun();
         Ok(())
     }

@@ -15,7 +15,7 @@ use iceoryx2::prelude::ZeroCopySend;
 
 use super::*;
 use crate::domain::{Action, Point};
-use crate::train::PriorSource;
+use crate::train::{InFlightPrior, PriorSource};
 
 // ---------------------------------------------------------------------------------------------
 // Prior (actors <-> prior)
@@ -47,6 +47,8 @@ pub struct PriorClient {
     spare: Option<PriorLoan>,
     /// Off while the core is contended (contention.rs).
     backoff: super::SpinBackoff,
+    /// Requests sent as an [`InFlightPrior`], oldest first.
+    in_flight: Vec<Sent>,
 }
 
 /// A loaned, not yet written request.
@@ -60,6 +62,10 @@ type PriorLoan = iceoryx2::request_mut_uninit::RequestMutUninit<
 
 /// How long an actor waits for a prior answer before falling back (`actor --prior-timeout-ms`).
 pub const DEFAULT_PRIOR_TIMEOUT: Duration = Duration::from_millis(200);
+
+/// Requests a [`PriorClient`] holds as an [`InFlightPrior`] (the actor core keeps two; the
+/// service allows each client four active requests, common/ipc/src/fleet.rs).
+const MAX_IN_FLIGHT: usize = 2;
 
 /// Longest a [`PriorClient`] spins (yielding its core) for an answer it expects soon.
 pub const MAX_PRIOR_SPIN: Duration = Duration::from_micros(500);
@@ -107,6 +113,7 @@ impl PriorClient {
             goal: None,
             spare: None,
             backoff: super::SpinBackoff::default(),
+            in_flight: Vec::with_capacity(MAX_IN_FLIGHT),
         })
     }
 
@@ -528,10 +535,7 @@ impl PriorSource for PriorClient {
         };
         match answer {
             Some(answer) => {
-                for (a, r) in out.iter_mut().zip(answer) {
-                    // exact: the server sends PriorModel's clipped samples as f32
-                    *a = [r[0] as f64, r[1] as f64];
-                }
+                copy_actions(answer, out);
                 Ok(true)
             }
             None => Ok(false),
@@ -540,5 +544,55 @@ impl PriorSource for PriorClient {
 
     fn answered_version(&self) -> u64 {
         self.answered_version
+    }
+
+    fn in_flight(&mut self) -> Option<&mut dyn InFlightPrior> {
+        Some(self)
+    }
+}
+
+/// Two requests in flight (the actor core's halves); the ticket is the request id.
+impl InFlightPrior for PriorClient {
+    fn send(&mut self, states: &[Point], seeds: &[u64]) -> Result<Option<u64>> {
+        let Some(sent) = PriorClient::send(self, states, seeds)? else {
+            return Ok(None);
+        };
+        if self.in_flight.len() == MAX_IN_FLIGHT {
+            // one no caller waits for any more (its actor core is gone): its slot is needed
+            self.in_flight.remove(0);
+        }
+        let ticket = sent.request_id;
+        self.in_flight.push(sent);
+        Ok(Some(ticket))
+    }
+
+    fn receive(&mut self, ticket: u64, out: &mut [Action]) -> Result<Option<u64>> {
+        let Some(k) = self.in_flight.iter().position(|s| s.request_id == ticket) else {
+            bail!("prior request {ticket} is not in flight on this client");
+        };
+        let sent = self.in_flight.remove(k);
+        let timeout = self.timeout;
+        // The spin follows how long a wait takes, not send to answer: that time includes the
+        // actor's own work between the two (docs/performance.md, two requests in flight).
+        let (before, waited_from) = (self.recent_s, Instant::now());
+        let Some(answer) = self.wait(sent, timeout)? else {
+            return Ok(None);
+        };
+        copy_actions(answer, out);
+        let waited = waited_from.elapsed().as_secs_f64();
+        self.recent_s = if before == 0.0 {
+            waited
+        } else {
+            0.8 * before + 0.2 * waited
+        };
+        Ok(Some(self.answered_version))
+    }
+}
+
+/// The answer's f32 actions as the actor's.
+fn copy_actions(answer: &[[f32; ACTION_DIM]], out: &mut [Action]) {
+    for (a, r) in out.iter_mut().zip(answer) {
+        // exact: the server sends PriorModel's clipped samples as f32
+        *a = [r[0] as f64, r[1] as f64];
     }
 }

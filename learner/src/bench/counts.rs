@@ -128,9 +128,7 @@ fn actor_step(reps: u32) -> Result<()> {
     let mut result = Ok(());
     counted(reps, || {
         acted.clear();
-        let r = core
-            .select_actions(&policy, 0, 0, &mut NoPrior)
-            .and_then(|_| core.step(0, &mut acted));
+        let r = core.act(&policy, 0, 0, 0, &mut NoPrior, &mut acted);
         if let Err(e) = r {
             result = Err(e);
         }

@@ -44,7 +44,31 @@ pub trait PriorSource {
     fn answered_version(&self) -> u64 {
         0
     }
+
+    /// The same prior, able to hold two requests at once (a prior in another process): an
+    /// actor with [`SPLIT_COPIES`] copies or more then keeps two in flight (see
+    /// [`ActorCore::act`]). None (the default): one request per step.
+    fn in_flight(&mut self) -> Option<&mut dyn InFlightPrior> {
+        None
+    }
 }
+
+/// A prior that answers requests while its caller works: [`InFlightPrior::send`] now,
+/// [`InFlightPrior::receive`] later, with another request sent in between.
+pub trait InFlightPrior {
+    /// Sends one action request per `(states[i], seeds[i])`; returns its ticket, or `None`
+    /// when no prior is connected (its steps fall back).
+    fn send(&mut self, states: &[Point], seeds: &[u64]) -> Result<Option<u64>>;
+
+    /// Waits for the answer to `ticket` and writes it into `out` (as
+    /// [`PriorSource::sample_into`] does); returns the answering model's version, or `None`
+    /// when no answer came in time. A ticket this prior does not hold is an error.
+    fn receive(&mut self, ticket: u64, out: &mut [Action]) -> Result<Option<u64>>;
+}
+
+/// Copies from which an actor keeps two prior requests in flight (two of the kernels' 16-row
+/// blocks, common/nn/src/products.rs's `FAST_ROWS`); fewer ask once per step.
+pub const SPLIT_COPIES: usize = 32;
 
 /// The prior in this process (its own domain scaling and clip; a goal-conditioned model asked
 /// toward its [`PriorModel::goal`]).
@@ -101,10 +125,8 @@ pub struct ActorCore {
     /// Who chose each copy's selected action.
     sources: Vec<Source>,
     actions: Vec<[f64; ACTION_DIM]>,
-    prior_states: Vec<Point>,
-    prior_seeds: Vec<u64>,
-    prior_slots: Vec<usize>,
-    prior_actions: Vec<[f64; ACTION_DIM]>,
+    /// The prior request of this step's exploratory copies chosen in this call.
+    asked: Asked,
     /// The greedy copies of this step and their noise, acted on while the prior answers.
     greedy: Vec<(usize, [f64; 2])>,
     /// Prior samples per exploratory step (1, or 1 + the shield's redraws).
@@ -112,6 +134,49 @@ pub struct ActorCore {
     /// The model version of the prior's last answer (0 before one): the `prior_version` of an
     /// episode without prior samples.
     last_prior_version: u64,
+    /// Two in flight: the next step's choice of the first half's copies, made at the end of
+    /// the last call ...
+    chosen: Vec<Option<Choice>>,
+    /// ... and their prior request, sent then (`Some(None)`: no prior was connected).
+    early: Asked,
+    early_ticket: Option<Option<u64>>,
+    /// Copies whose action waits for this call's prior answer.
+    waiting: Vec<bool>,
+    /// Steps taken so far in this call, by copy (handed out in copy order).
+    stepped: Vec<Option<Acted>>,
+}
+
+/// One prior request: the states and seeds (a copy's candidates in a row), the copies that
+/// asked, and the answers.
+#[derive(Default)]
+struct Asked {
+    states: Vec<Point>,
+    seeds: Vec<u64>,
+    slots: Vec<usize>,
+    answers: Vec<Action>,
+}
+
+impl Asked {
+    fn clear(&mut self) {
+        self.states.clear();
+        self.seeds.clear();
+        self.slots.clear();
+    }
+
+    /// Copy `copy` asks for its step's `candidates` samples at `state`.
+    fn push(&mut self, copy: usize, state: Point, seed: u64, candidates: usize) {
+        for k in 0..candidates {
+            self.states.push(state);
+            self.seeds.push(prior_candidate_seed(seed, k));
+        }
+        self.slots.push(copy);
+    }
+
+    /// Makes room for the answer: one action per state.
+    fn size_answers(&mut self) {
+        self.answers.clear();
+        self.answers.resize(self.states.len(), [0.0; ACTION_DIM]);
+    }
 }
 
 /// What every actor of a run shares: the run's identity and exploration parameters.
@@ -157,13 +222,15 @@ impl ActorCore {
             prior_fallbacks: 0,
             sources: Vec::with_capacity(n),
             actions: Vec::with_capacity(n),
-            prior_states: Vec::with_capacity(n),
-            prior_seeds: Vec::with_capacity(n),
-            prior_slots: Vec::with_capacity(n),
-            prior_actions: Vec::with_capacity(n),
+            asked: Asked::default(),
             greedy: Vec::with_capacity(n),
             prior_candidates: run.prior_candidates(),
             last_prior_version: 0,
+            chosen: vec![None; n],
+            early: Asked::default(),
+            early_ticket: None,
+            waiting: Vec::with_capacity(n),
+            stepped: Vec::with_capacity(n),
         }
     }
 
@@ -204,18 +271,49 @@ impl ActorCore {
         }
     }
 
-    /// Chooses every copy's next action with `policy` (`policy_version` is recorded with the
-    /// episodes it starts): copies at an episode's start begin it with eps of the fleet-wide
-    /// count of begun episodes (`begun_elsewhere` by other actors, as the learner's credit table
-    /// tells it; 0 alone); the exploratory copies of method `cap` get their actions from
-    /// `prior` in one batch. Returns how many of them fell back to the baseline's action.
-    pub fn select_actions(
+    /// One step of every copy with `policy` (`policy_version` is recorded with the episodes
+    /// it starts, `policy_updates` with the transitions): copies at an episode's start begin it
+    /// with eps of the fleet-wide count of begun episodes (`begun_elsewhere` by other actors,
+    /// as the learner's credit table tells it; 0 alone); the exploratory copies of method `cap`
+    /// get their actions from `prior`. Appends one [`Acted`] per copy, in copy order, to
+    /// `out`; returns how many exploratory steps fell back to the baseline's action.
+    ///
+    /// With [`SPLIT_COPIES`] copies or more and a prior that can hold two requests
+    /// ([`PriorSource::in_flight`]), the first half's next choices are drawn and asked for as
+    /// soon as those copies have stepped, so the prior samples them while this actor waits
+    /// for, and steps, the rest, and while its caller works between two calls. Every copy
+    /// draws from its own stream and a copy chosen early is one in mid-episode (its eps is
+    /// fixed), so the choices, the episodes' numbers and every step are the same either way.
+    pub fn act(
         &mut self,
         policy: &Mlp<f32>,
         policy_version: u64,
         begun_elsewhere: u64,
+        policy_updates: u64,
         prior: &mut dyn PriorSource,
+        out: &mut Vec<Acted>,
     ) -> Result<usize> {
+        let split = self.envs.len() >= SPLIT_COPIES && prior.in_flight().is_some();
+        if !split && self.early_ticket.is_some() {
+            bail!("this actor was given another prior while a request to its first was in flight");
+        }
+        self.choose(policy_version, begun_elsewhere);
+        if !split {
+            let fell_back = self.ask_once(policy, prior)?;
+            for i in 0..self.envs.len() {
+                let acted = self.apply(i, policy_updates)?;
+                out.push(acted);
+            }
+            return Ok(fell_back);
+        }
+        let prior = prior.in_flight().expect("checked above");
+        self.act_split(policy, policy_updates, prior, out)
+    }
+
+    /// Begins the episodes of the copies at an episode's start, in copy order, and draws every
+    /// copy's choice not drawn early; the exploratory `cap` copies among them go into
+    /// `self.asked`.
+    fn choose(&mut self, policy_version: u64, begun_elsewhere: u64) {
         for env in self.envs.iter_mut().filter(|e| e.env.steps == 0) {
             let k = begun_elsewhere + self.episodes_begun + 1;
             env.begin_episode(
@@ -227,96 +325,188 @@ impl ActorCore {
         }
         self.sources.clear();
         self.actions.clear();
-        self.prior_states.clear();
-        self.prior_seeds.clear();
-        self.prior_slots.clear();
+        self.asked.clear();
         self.greedy.clear();
         for (i, env) in self.envs.iter_mut().enumerate() {
-            // The shield looks ahead with the domain's own step from the current state.
-            let shield = env.shield.then_some((&env.env.domain, env.env.state));
-            let choice = env.explorer.choose(env.eps, shield);
+            let early = self.chosen[i].take();
+            let choice = early.unwrap_or_else(|| env.choose());
             let action = match choice {
-                // (computed below, while the prior answers: a pure function of state and noise)
+                // (computed while the prior answers: a pure function of state and noise)
                 Choice::Greedy { noise } => {
                     self.greedy.push((i, noise));
                     [0.0; ACTION_DIM]
                 }
                 Choice::Uniform(a) => a,
                 Choice::Prior { seed } => {
-                    // A shielded copy asks for every candidate of its step at once.
-                    for k in 0..self.prior_candidates {
-                        self.prior_states.push(env.env.state);
-                        self.prior_seeds.push(prior_candidate_seed(seed, k));
+                    // (an early choice's request is in `self.early`)
+                    if early.is_none() {
+                        self.asked
+                            .push(i, env.env.state, seed, self.prior_candidates);
                     }
-                    self.prior_slots.push(i);
                     fallback_action(seed)
                 }
             };
             self.sources.push(choice.source());
             self.actions.push(action);
         }
+    }
+
+    /// The greedy copies' actions.
+    fn act_greedy(&mut self, policy: &Mlp<f32>) {
+        for &(i, noise) in &self.greedy {
+            self.actions[i] = greedy_action(policy, self.envs[i].scaled_state(), noise);
+        }
+    }
+
+    /// One request for every exploratory copy, the greedy actions computed while it is
+    /// answered; returns the fallbacks.
+    fn ask_once(&mut self, policy: &Mlp<f32>, prior: &mut dyn PriorSource) -> Result<usize> {
+        if self.asked.slots.is_empty() {
+            self.act_greedy(policy);
+            return Ok(0);
+        }
+        let mut asked = std::mem::take(&mut self.asked);
         let (envs, actions, greedy) = (&self.envs, &mut self.actions, &self.greedy);
         let mut act_greedy = || {
             for &(i, noise) in greedy {
                 actions[i] = greedy_action(policy, envs[i].scaled_state(), noise);
             }
         };
-        if self.prior_slots.is_empty() {
-            act_greedy();
-            return Ok(0);
-        }
-        self.prior_actions.clear();
-        self.prior_actions
-            .resize(self.prior_states.len(), [0.0; ACTION_DIM]);
-        if prior.sample_overlapped(
-            &self.prior_states,
-            &self.prior_seeds,
-            &mut self.prior_actions,
+        asked.size_answers();
+        let answered = prior.sample_overlapped(
+            &asked.states,
+            &asked.seeds,
+            &mut asked.answers,
             &mut act_greedy,
-        )? {
-            if let Some(a) = self
-                .prior_actions
-                .iter()
-                .find(|a| !a.iter().all(|x| x.is_finite()))
-            {
-                bail!("the prior answered a non-finite action {a:?}: its model is broken");
-            }
-            let c = self.prior_candidates;
-            let version = prior.answered_version();
-            self.last_prior_version = version;
-            for (k, &i) in self.prior_slots.iter().enumerate() {
-                self.envs[i].prior_versions.count(version);
-                let env = &self.envs[i];
-                let mine = &self.prior_actions[k * c..(k + 1) * c];
-                let shield = env.shield.then_some((&env.env.domain, env.env.state));
-                self.actions[i] = shielded(shield, |j| mine[j]);
-            }
-            return Ok(0);
-        }
-        // No answer in time: these steps keep the baseline's action (drawn above).
-        for &i in &self.prior_slots {
-            self.envs[i].current.prior_fallbacks += 1;
-            self.sources[i] = Source::Fallback;
-        }
-        self.prior_fallbacks += self.prior_slots.len() as u64;
-        Ok(self.prior_slots.len())
+        )?;
+        let version = answered.then(|| prior.answered_version());
+        let fell_back = self.settle(&asked, version);
+        self.asked = asked;
+        fell_back
     }
 
-    /// Executes the selected actions (chosen with the policy after `policy_updates` updates)
-    /// and appends one [`Acted`] per copy, in copy order, to `out`.
-    pub fn step(&mut self, policy_updates: u64, out: &mut Vec<Acted>) -> Result<()> {
-        for ((env, &action), &source) in self.envs.iter_mut().zip(&self.actions).zip(&self.sources)
-        {
-            let mut acted = env.apply(action, source, policy_updates)?;
-            if let Some(e) = acted.episode.as_mut().filter(|e| e.prior_version == 0) {
-                e.prior_version = self.last_prior_version;
-            }
-            out.push(acted);
+    /// Two requests in flight (see [`ActorCore::act`]).
+    fn act_split(
+        &mut self,
+        policy: &Mlp<f32>,
+        policy_updates: u64,
+        prior: &mut dyn InFlightPrior,
+        out: &mut Vec<Acted>,
+    ) -> Result<usize> {
+        let n = self.envs.len();
+        let late_ticket = match self.asked.slots.is_empty() {
+            true => None,
+            false => Some(prior.send(&self.asked.states, &self.asked.seeds)?),
+        };
+        self.act_greedy(policy);
+        let mut fell_back = 0;
+        if let Some(ticket) = self.early_ticket.take() {
+            let mut early = std::mem::take(&mut self.early);
+            fell_back += receive(prior, ticket, &mut early)
+                .and_then(|version| self.settle(&early, version))?;
+            self.early = early;
         }
-        Ok(())
+        self.waiting.clear();
+        self.waiting.resize(n, false);
+        for &i in &self.asked.slots {
+            self.waiting[i] = true;
+        }
+        self.stepped.clear();
+        self.stepped.resize(n, None);
+        for i in 0..n {
+            if !self.waiting[i] {
+                self.stepped[i] = Some(self.apply(i, policy_updates)?);
+            }
+        }
+        // The first half's next step, asked for now: the prior samples it while the rest
+        // waits and steps.
+        self.early.clear();
+        for i in (0..n / 2).filter(|&i| !self.waiting[i]) {
+            let env = &mut self.envs[i];
+            if env.env.steps == 0 {
+                // (an episode's first choice waits for the call that begins it)
+                continue;
+            }
+            let choice = env.choose();
+            if let Choice::Prior { seed } = choice {
+                self.early
+                    .push(i, env.env.state, seed, self.prior_candidates);
+            }
+            self.chosen[i] = Some(choice);
+        }
+        if !self.early.slots.is_empty() {
+            self.early_ticket = Some(prior.send(&self.early.states, &self.early.seeds)?);
+        }
+        if let Some(ticket) = late_ticket {
+            let mut asked = std::mem::take(&mut self.asked);
+            fell_back += receive(prior, ticket, &mut asked)
+                .and_then(|version| self.settle(&asked, version))?;
+            self.asked = asked;
+        }
+        for k in 0..self.asked.slots.len() {
+            let i = self.asked.slots[k];
+            self.stepped[i] = Some(self.apply(i, policy_updates)?);
+        }
+        out.extend(self.stepped.iter().flatten());
+        Ok(fell_back)
+    }
+
+    /// Takes the answer (`version`: the answering model's; `None`: no answer in time) to
+    /// request `asked`; returns how many of its steps fell back.
+    fn settle(&mut self, asked: &Asked, version: Option<u64>) -> Result<usize> {
+        let Some(version) = version else {
+            // No answer in time: these steps keep the baseline's action (drawn with the choice).
+            for &i in &asked.slots {
+                self.envs[i].current.prior_fallbacks += 1;
+                self.sources[i] = Source::Fallback;
+            }
+            self.prior_fallbacks += asked.slots.len() as u64;
+            return Ok(asked.slots.len());
+        };
+        if let Some(a) = asked
+            .answers
+            .iter()
+            .find(|a| !a.iter().all(|x| x.is_finite()))
+        {
+            bail!("the prior answered a non-finite action {a:?}: its model is broken");
+        }
+        let c = self.prior_candidates;
+        self.last_prior_version = version;
+        for (k, &i) in asked.slots.iter().enumerate() {
+            self.envs[i].prior_versions.count(version);
+            let env = &self.envs[i];
+            let mine = &asked.answers[k * c..(k + 1) * c];
+            let shield = env.shield.then_some((&env.env.domain, env.env.state));
+            self.actions[i] = shielded(shield, |j| mine[j]);
+        }
+        Ok(0)
+    }
+
+    /// Executes copy `i`'s selected action (chosen with the policy after `policy_updates`
+    /// updates).
+    fn apply(&mut self, i: usize, policy_updates: u64) -> Result<Acted> {
+        let mut acted = self.envs[i].apply(self.actions[i], self.sources[i], policy_updates)?;
+        if let Some(e) = acted.episode.as_mut().filter(|e| e.prior_version == 0) {
+            e.prior_version = self.last_prior_version;
+        }
+        Ok(acted)
     }
 }
 
+/// The answer to `ticket` (`None`: no prior was connected) into `asked`'s answers.
+fn receive(
+    prior: &mut dyn InFlightPrior,
+    ticket: Option<u64>,
+    asked: &mut Asked,
+) -> Result<Option<u64>> {
+    match ticket {
+        Some(t) => {
+            asked.size_answers();
+            prior.receive(t, &mut asked.answers)
+        }
+        None => Ok(None),
+    }
+}
 /// One environment copy with its exploration stream and its current episode's counters.
 struct ActorEnv {
     actor: u32,
@@ -383,6 +573,13 @@ impl ActorEnv {
         self.current.eps = eps;
         self.current.policy_version = policy_version;
         self.prior_versions = VersionCounts::default();
+    }
+
+    /// The next step's choice.
+    fn choose(&mut self) -> Choice {
+        // The shield looks ahead with the domain's own step from the current state.
+        let shield = self.shield.then_some((&self.env.domain, self.env.state));
+        self.explorer.choose(self.eps, shield)
     }
 
     fn scaled_state(&self) -> [f32; 2] {

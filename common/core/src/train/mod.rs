@@ -14,7 +14,7 @@ mod learner;
 mod records;
 mod summary;
 
-pub use actor::{Acted, ActorCore, ActorRun, NoPrior, PriorSource};
+pub use actor::{Acted, ActorCore, ActorRun, InFlightPrior, NoPrior, PriorSource, SPLIT_COPIES};
 pub use episode::{blank_episode, read_episodes, EpisodesWriter};
 pub use learner::{replay_transition, Learner, LearnerCore, LossMeans};
 pub use summary::{paired_exploration, time_to_threshold, Summary, PAIRED_PRIOR_SAMPLES};
@@ -178,11 +178,16 @@ pub fn train_solo(
     let mut acted = Vec::with_capacity(1);
     while !core.done() {
         let updates = core.learner.ddpg.updates;
-        // Act.
-        actor.select_actions(&core.learner.ddpg.actor, updates, 0, prior)?;
-        // Step.
+        // Act and step.
         acted.clear();
-        actor.step(updates, &mut acted)?;
+        actor.act(
+            &core.learner.ddpg.actor,
+            updates,
+            0,
+            updates,
+            prior,
+            &mut acted,
+        )?;
         for a in &acted {
             // Store, then train what is due (the targets' soft update is part of each update).
             core.observe(&a.transition);
@@ -323,8 +328,8 @@ mod tests {
             let mut core = ActorCore::new(0, 8, &config.actor_run());
             let mut acted = Vec::new();
             for step in 0..300 {
-                core.select_actions(&policy, step, 0, source).unwrap();
-                core.step(step, &mut acted).unwrap();
+                core.act(&policy, step, 0, step, source, &mut acted)
+                    .unwrap();
             }
             acted.iter().map(|a| a.transition).collect::<Vec<_>>()
         };
@@ -341,6 +346,136 @@ mod tests {
         assert_eq!(a, b);
         // steps with both prior and greedy copies happened
         assert!(answer_first.mixed > 0 && answer_first.requests > 0);
+    }
+
+    /// A prior that holds its requests as a prior in another process does: a ticket is
+    /// answered when it is received (a pure function of state and seed), and the most
+    /// requests held at once are counted.
+    struct Deferred<P> {
+        prior: P,
+        held: Vec<(u64, Vec<Point>, Vec<u64>)>,
+        next_ticket: u64,
+        most_held: usize,
+    }
+
+    impl<P: FnMut(Point, u64) -> [f64; 2]> PriorSource for Deferred<P> {
+        fn sample_into(
+            &mut self,
+            s: &[Point],
+            seeds: &[u64],
+            out: &mut [[f64; 2]],
+        ) -> Result<bool> {
+            self.prior.sample_into(s, seeds, out)
+        }
+
+        fn in_flight(&mut self) -> Option<&mut dyn InFlightPrior> {
+            Some(self)
+        }
+    }
+
+    impl<P: FnMut(Point, u64) -> [f64; 2]> InFlightPrior for Deferred<P> {
+        fn send(&mut self, s: &[Point], seeds: &[u64]) -> Result<Option<u64>> {
+            self.next_ticket += 1;
+            self.held
+                .push((self.next_ticket, s.to_vec(), seeds.to_vec()));
+            self.most_held = self.most_held.max(self.held.len());
+            Ok(Some(self.next_ticket))
+        }
+
+        fn receive(&mut self, ticket: u64, out: &mut [[f64; 2]]) -> Result<Option<u64>> {
+            let Some(k) = self.held.iter().position(|h| h.0 == ticket) else {
+                anyhow::bail!("ticket {ticket} is not held");
+            };
+            let (_, s, seeds) = self.held.remove(k);
+            self.prior.sample_into(&s, &seeds, out)?;
+            // (the version a closure's answers report)
+            Ok(Some(0))
+        }
+    }
+
+    #[test]
+    fn two_requests_in_flight_give_every_copy_the_same_steps_and_episodes() {
+        // (a freshly made actor answers 0 everywhere: random weights, so greedy actions differ;
+        // two policies, alternated by step, so an early greedy action would show)
+        let policies: Vec<_> = (3..5)
+            .map(|seed| {
+                let mut p = crate::ddpg::new_actor(&crate::ddpg::DdpgConfig::default());
+                p.init_fan_in(&mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed));
+                p
+            })
+            .collect();
+        let prior = |s: Point, seed: u64| {
+            let u = (seed % 1000) as f64 / 500.0 - 1.0;
+            [u, (s[0] * 0.01).sin()]
+        };
+        for shield in [false, true] {
+            let mut config = tiny(Domain::cross(), Method::Cap, 600, 5);
+            config.eps_start = 0.8;
+            config.action_noise = 0.1;
+            config.shield = shield;
+            let run = |source: &mut dyn PriorSource| {
+                let mut core = ActorCore::new(0, SPLIT_COPIES as u32 * 2, &config.actor_run());
+                core.set_episode_base(7);
+                let mut acted = Vec::new();
+                for step in 0..200u64 {
+                    // other actors begin episodes meanwhile: eps and numbers follow the count
+                    let policy = &policies[(step % 2) as usize];
+                    let fell_back = core
+                        .act(policy, step, step / 3, step + 1, source, &mut acted)
+                        .unwrap();
+                    assert_eq!(fell_back, 0);
+                }
+                acted
+                    .iter()
+                    .map(|a| (a.transition, a.episode))
+                    .collect::<Vec<_>>()
+            };
+            let mut once = prior;
+            let mut deferred = Deferred {
+                prior,
+                held: Vec::new(),
+                next_ticket: 0,
+                most_held: 0,
+            };
+            let (a, b) = (run(&mut once), run(&mut deferred));
+            assert_eq!(a.len(), 64 * 200);
+            assert_eq!(deferred.most_held, 2, "shield {shield}");
+            let episodes = a.iter().filter(|(_, e)| e.is_some()).count();
+            let explored = a.iter().filter(|(t, _)| t.explored == 1).count();
+            // episodes end and begin throughout, with prior and greedy steps
+            assert!(
+                episodes > 200 && explored > 3000 && explored < 10_000,
+                "{episodes} {explored}"
+            );
+            for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+                assert_eq!(x, y, "step {} copy {} (shield {shield})", k / 64, k % 64);
+            }
+        }
+    }
+
+    #[test]
+    fn a_prior_changed_while_a_request_is_in_flight_is_an_error() {
+        let config = tiny(Domain::cross(), Method::Cap, 50, 5);
+        let policy = crate::ddpg::new_actor(&crate::ddpg::DdpgConfig::default());
+        let prior = |_: Point, seed: u64| [(seed % 7) as f64 / 7.0, 0.0];
+        let mut deferred = Deferred {
+            prior,
+            held: Vec::new(),
+            next_ticket: 0,
+            most_held: 0,
+        };
+        let mut core = ActorCore::new(0, SPLIT_COPIES as u32, &config.actor_run());
+        let mut acted = Vec::new();
+        for step in 0..3 {
+            core.act(&policy, 0, 0, step, &mut deferred, &mut acted)
+                .unwrap();
+        }
+        assert_eq!(deferred.held.len(), 1);
+        let mut other = prior;
+        let err = core
+            .act(&policy, 0, 0, 3, &mut other, &mut acted)
+            .unwrap_err();
+        assert!(format!("{err:#}").contains("in flight"), "{err:#}");
     }
 
     #[test]
