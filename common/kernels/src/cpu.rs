@@ -14,6 +14,27 @@ pub enum Kernel {
     Avx512,
 }
 
+impl Kernel {
+    /// Panics unless this CPU has what the kernel is compiled for (AVX2 with FMA, or
+    /// AVX-512F): every kernel entry point checks this before its `unsafe` target-feature code,
+    /// since a caller may name a kernel the CPU lacks (a test may; `detected` never does).
+    #[inline]
+    pub fn assert_runs_here(self) {
+        #[cfg(target_arch = "x86_64")]
+        match self {
+            Kernel::Portable => {}
+            Kernel::Avx2 => assert!(
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+                "no AVX2+FMA on this CPU"
+            ),
+            Kernel::Avx512 => assert!(
+                std::is_x86_feature_detected!("avx512f"),
+                "no AVX-512F on this CPU"
+            ),
+        }
+    }
+}
+
 /// The kernels this CPU can run, slowest first (the portable one always; AVX2 needs FMA too,
 /// which the products use).
 pub fn available() -> &'static [Kernel] {

@@ -329,20 +329,14 @@ pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epil
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 => {
-            assert!(
-                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
-                "no AVX2+FMA on this CPU"
-            );
+            kernel.assert_runs_here();
             // SAFETY: the CPU has the features (checked above); the shapes and the view's extent
             // are checked above, which is what the kernel's unchecked accesses rely on.
             unsafe { x86::gemm256(ops, out, ep) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
-            assert!(
-                std::is_x86_feature_detected!("avx512f"),
-                "no AVX-512F on this CPU"
-            );
+            kernel.assert_runs_here();
             if m <= 8 && available().contains(&Kernel::Avx2) {
                 // a few rows fill an AVX2 register better, and its two FMA ports beat the one
                 // 512-bit port of client cores (the same bits either way)

@@ -28,19 +28,13 @@ pub fn row_sums_with(kernel: Kernel, g: &[f32], rows: usize, out: &mut [f32]) {
     match kernel {
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
-            assert!(
-                std::is_x86_feature_detected!("avx512f"),
-                "no AVX-512F on this CPU"
-            );
+            kernel.assert_runs_here();
             // SAFETY: the CPU has AVX-512F (checked above); the shapes are checked above.
             unsafe { x86::sums512(g, rows, out) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 => {
-            assert!(
-                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
-                "no AVX2+FMA on this CPU"
-            );
+            kernel.assert_runs_here();
             // SAFETY: as above, with AVX2.
             unsafe { x86::sums256(g, rows, out) }
         }

@@ -178,16 +178,13 @@ pub fn tanh_in_place_with(kernel: Kernel, v: &mut [f32]) {
     match kernel {
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
-            assert!(
-                std::is_x86_feature_detected!("avx512f"),
-                "no AVX-512F on this CPU"
-            );
+            kernel.assert_runs_here();
             // SAFETY: the CPU has AVX-512F (checked above).
             unsafe { x86::tanh_in_place(v) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 => {
-            assert!(std::is_x86_feature_detected!("avx2"), "no AVX2 on this CPU");
+            kernel.assert_runs_here();
             // SAFETY: the CPU has AVX2 (checked above).
             unsafe { x86::tanh_in_place_256(v) }
         }

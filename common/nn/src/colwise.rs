@@ -96,17 +96,14 @@ fn simd(kernel: Kernel, layer: Dense<'_>, x: &[f32], n: usize, out: &mut [f32]) 
         Kernel::Portable => dense_generic::<4>(layer, x, n, out),
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 => {
-            assert!(std::is_x86_feature_detected!("avx2"), "no AVX2 on this CPU");
+            kernel.assert_runs_here();
             // SAFETY: the CPU supports AVX2 (checked just above); the shapes are checked above,
             // which is what the kernel's unchecked loads and stores rely on.
             unsafe { x86::dense256(layer, x, n, out) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
-            assert!(
-                std::is_x86_feature_detected!("avx512f"),
-                "no AVX-512F on this CPU"
-            );
+            kernel.assert_runs_here();
             // SAFETY: as for AVX2, with AVX-512F.
             unsafe { x86::dense512(layer, x, n, out) }
         }
