@@ -279,16 +279,36 @@ mod tests {
         assert_ne!(strip(&a), strip(&c));
     }
 
-    /// A prior that answers first and runs the caller's `meanwhile` after (the default runs it
-    /// first; a prior in another process answers while it runs); counts its requests and the
-    /// greedy copies acted on meanwhile.
-    struct AnswerFirst<P> {
+    /// A closure prior (a pure function of state and seed) as a prior in another process
+    /// meets the actor: `answer_first` answers and then runs the caller's `meanwhile` (the
+    /// default runs it first; a prior in another process answers while it runs); `deferred`
+    /// holds its requests in flight, a ticket answered when it is received. Counts the
+    /// requests, those mixed with greedy copies (fewer than 8 states), and the most held at once.
+    struct TestPrior<P> {
         prior: P,
+        deferred: bool,
         requests: u32,
         mixed: u32,
+        held: Vec<(u64, Vec<Point>, Vec<u64>)>,
+        next_ticket: u64,
+        most_held: usize,
     }
 
-    impl<P: PriorSource> PriorSource for AnswerFirst<P> {
+    impl<P> TestPrior<P> {
+        fn new(prior: P, deferred: bool) -> Self {
+            TestPrior {
+                prior,
+                deferred,
+                requests: 0,
+                mixed: 0,
+                held: Vec::new(),
+                next_ticket: 0,
+                most_held: 0,
+            }
+        }
+    }
+
+    impl<P: FnMut(Point, u64) -> [f64; 2]> PriorSource for TestPrior<P> {
         fn sample_into(
             &mut self,
             s: &[Point],
@@ -305,75 +325,28 @@ mod tests {
             out: &mut [[f64; 2]],
             meanwhile: &mut dyn FnMut(),
         ) -> Result<bool> {
+            if self.deferred {
+                meanwhile();
+            }
             let answered = self.prior.sample_into(s, seeds, out)?;
             self.requests += 1;
             self.mixed += (s.len() < 8) as u32;
-            meanwhile();
-            Ok(answered)
-        }
-    }
-
-    #[test]
-    fn greedy_copies_acted_on_while_the_prior_answers_give_the_same_steps() {
-        let mut config = tiny(Domain::cross(), Method::Cap, 50, 5);
-        config.eps_start = 0.6;
-        // (a freshly made actor answers 0 everywhere: random weights, so greedy actions differ)
-        let mut policy = crate::ddpg::new_actor(&crate::ddpg::DdpgConfig::default());
-        policy.init_fan_in(&mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3));
-        let prior = |s: Point, seed: u64| {
-            let u = (seed % 1000) as f64 / 500.0 - 1.0;
-            [u, (s[0] * 0.01).sin()]
-        };
-        let run = |source: &mut dyn PriorSource| {
-            let mut core = ActorCore::new(0, 8, &config.actor_run());
-            let mut acted = Vec::new();
-            for step in 0..300 {
-                core.act(&policy, step, 0, step, source, &mut acted)
-                    .unwrap();
+            if !self.deferred {
+                meanwhile();
             }
-            acted.iter().map(|a| a.transition).collect::<Vec<_>>()
-        };
-        let mut first = prior;
-        let mut answer_first = AnswerFirst {
-            prior,
-            requests: 0,
-            mixed: 0,
-        };
-        let a = run(&mut first);
-        let b = run(&mut answer_first);
-        assert_eq!(a.len(), 8 * 300);
-        assert!(a.iter().all(|t| t.action != [0.0, 0.0]));
-        assert_eq!(a, b);
-        // steps with both prior and greedy copies happened
-        assert!(answer_first.mixed > 0 && answer_first.requests > 0);
-    }
-
-    /// A prior that holds its requests as a prior in another process does: a ticket is
-    /// answered when it is received (a pure function of state and seed), and the most
-    /// requests held at once are counted.
-    struct Deferred<P> {
-        prior: P,
-        held: Vec<(u64, Vec<Point>, Vec<u64>)>,
-        next_ticket: u64,
-        most_held: usize,
-    }
-
-    impl<P: FnMut(Point, u64) -> [f64; 2]> PriorSource for Deferred<P> {
-        fn sample_into(
-            &mut self,
-            s: &[Point],
-            seeds: &[u64],
-            out: &mut [[f64; 2]],
-        ) -> Result<bool> {
-            self.prior.sample_into(s, seeds, out)
+            Ok(answered)
         }
 
         fn in_flight(&mut self) -> Option<&mut dyn InFlightPrior> {
-            Some(self)
+            if self.deferred {
+                Some(self)
+            } else {
+                None
+            }
         }
     }
 
-    impl<P: FnMut(Point, u64) -> [f64; 2]> InFlightPrior for Deferred<P> {
+    impl<P: FnMut(Point, u64) -> [f64; 2]> InFlightPrior for TestPrior<P> {
         fn send(&mut self, s: &[Point], seeds: &[u64]) -> Result<Option<u64>> {
             self.next_ticket += 1;
             self.held
@@ -393,21 +366,53 @@ mod tests {
         }
     }
 
+    /// An actor network with fan-in initialised weights of `seed` (a freshly made actor
+    /// answers 0 everywhere).
+    fn seeded_actor(seed: u64) -> crate::nn::Mlp<f32> {
+        let mut p = crate::ddpg::new_actor(&crate::ddpg::DdpgConfig::default());
+        p.init_fan_in(&mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed));
+        p
+    }
+
+    /// A prior that depends on state and seed.
+    fn closure_prior(s: Point, seed: u64) -> [f64; 2] {
+        let u = (seed % 1000) as f64 / 500.0 - 1.0;
+        [u, (s[0] * 0.01).sin()]
+    }
+
+    #[test]
+    fn greedy_copies_acted_on_while_the_prior_answers_give_the_same_steps() {
+        let mut config = tiny(Domain::cross(), Method::Cap, 50, 5);
+        config.eps_start = 0.6;
+        // (random weights, so greedy actions differ)
+        let policy = seeded_actor(3);
+        let prior = closure_prior;
+        let run = |source: &mut dyn PriorSource| {
+            let mut core = ActorCore::new(0, 8, &config.actor_run());
+            let mut acted = Vec::new();
+            for step in 0..300 {
+                core.act(&policy, step, 0, step, source, &mut acted)
+                    .unwrap();
+            }
+            acted.iter().map(|a| a.transition).collect::<Vec<_>>()
+        };
+        let mut first = prior;
+        let mut answer_first = TestPrior::new(prior, false);
+        let a = run(&mut first);
+        let b = run(&mut answer_first);
+        assert_eq!(a.len(), 8 * 300);
+        assert!(a.iter().all(|t| t.action != [0.0, 0.0]));
+        assert_eq!(a, b);
+        // steps with both prior and greedy copies happened
+        assert!(answer_first.mixed > 0 && answer_first.requests > 0);
+    }
+
     #[test]
     fn two_requests_in_flight_give_every_copy_the_same_steps_and_episodes() {
-        // (a freshly made actor answers 0 everywhere: random weights, so greedy actions differ;
-        // two policies, alternated by step, so an early greedy action would show)
-        let policies: Vec<_> = (3..5)
-            .map(|seed| {
-                let mut p = crate::ddpg::new_actor(&crate::ddpg::DdpgConfig::default());
-                p.init_fan_in(&mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed));
-                p
-            })
-            .collect();
-        let prior = |s: Point, seed: u64| {
-            let u = (seed % 1000) as f64 / 500.0 - 1.0;
-            [u, (s[0] * 0.01).sin()]
-        };
+        // (random weights, so greedy actions differ; two policies, alternated by step, so an
+        // early greedy action would show)
+        let policies: Vec<_> = (3..5).map(seeded_actor).collect();
+        let prior = closure_prior;
         for shield in [false, true] {
             let mut config = tiny(Domain::cross(), Method::Cap, 600, 5);
             config.eps_start = 0.8;
@@ -431,12 +436,7 @@ mod tests {
                     .collect::<Vec<_>>()
             };
             let mut once = prior;
-            let mut deferred = Deferred {
-                prior,
-                held: Vec::new(),
-                next_ticket: 0,
-                most_held: 0,
-            };
+            let mut deferred = TestPrior::new(prior, true);
             let (a, b) = (run(&mut once), run(&mut deferred));
             assert_eq!(a.len(), 64 * 200);
             assert_eq!(deferred.most_held, 2, "shield {shield}");
@@ -458,12 +458,7 @@ mod tests {
         let config = tiny(Domain::cross(), Method::Cap, 50, 5);
         let policy = crate::ddpg::new_actor(&crate::ddpg::DdpgConfig::default());
         let prior = |_: Point, seed: u64| [(seed % 7) as f64 / 7.0, 0.0];
-        let mut deferred = Deferred {
-            prior,
-            held: Vec::new(),
-            next_ticket: 0,
-            most_held: 0,
-        };
+        let mut deferred = TestPrior::new(prior, true);
         let mut core = ActorCore::new(0, SPLIT_COPIES as u32, &config.actor_run());
         let mut acted = Vec::new();
         for step in 0..3 {
