@@ -58,14 +58,14 @@ mdnp_run "$bin/learner" continual plan --domain "$domain" --tasks "$tasks" --see
 echo "[base prior]"
 mkdir -p "$out/priors"
 if [[ "$domain" == pothole ]]; then
-  mdnp_run "$bin/prior" collect --domain pothole --source planner --pairs 100000000 --max-tasks "$base_tasks" \
-    --seed 1000 --out "$out/priors/base.csv" >"$out/priors/base.collect.json" 2>/dev/null
+  mdnp_run --out "$out/priors/base.collect.json" --err /dev/null "$bin/prior" collect --domain pothole \
+    --source planner --pairs 100000000 --max-tasks "$base_tasks" --seed 1000 --out "$out/priors/base.csv"
 else
   mdnp_run "$bin/prior" collect --domain cross --source scripted --pairs 2000 --seed 1000 \
     --out "$out/priors/base.csv" >"$out/priors/base.collect.json"
 fi
-mdnp_run "$bin/prior" train --data "$out/priors/base.csv" --domain "$domain" --components "$components" \
-  --seed 0 --out "$out/priors/v1.bin" >"$out/priors/v1.train.log" 2>&1
+mdnp_run --log "$out/priors/v1.train.log" "$bin/prior" train --data "$out/priors/base.csv" --domain "$domain" \
+  --components "$components" --seed 0 --out "$out/priors/v1.bin"
 
 # solo ARM SEED K: one run of the frozen or ddpg arm.
 solo() {

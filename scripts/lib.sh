@@ -107,8 +107,30 @@ mdnp_count() {
 # down and prints the one line saying what was stopped and where the partial output is, and
 # the script exits 130 (INT) or 143 (TERM). MDNP_NESTED tells a fleet.sh started inside such a
 # script that its parent reports the interrupt (fleet.sh then stops its fleet quietly).
+# `mdnp_run [--out FILE] [--err FILE] [--log FILE] CMD...` sends CMD's stdout, stderr or both
+# to FILE: redirect stderr there, never on the call itself (`mdnp_run CMD 2>/dev/null`), since
+# the trap runs inside the interrupted call, with that call's redirections, and the one line
+# saying what was stopped would go to the same place.
 mdnp_run() {
-  "$@" &
+  # (prefixed names: the trap runs inside this function and sees its locals)
+  local mdnp_run_out="" mdnp_run_err=""
+  while :; do
+    case "$1" in
+      --out) mdnp_run_out=$2; shift 2 ;;
+      --err) mdnp_run_err=$2; shift 2 ;;
+      --log) mdnp_run_out=$2; mdnp_run_err=$2; shift 2 ;;
+      *) break ;;
+    esac
+  done
+  (
+    if [[ -n "$mdnp_run_out" ]]; then exec >"$mdnp_run_out"; fi
+    if [[ -n "$mdnp_run_err" && "$mdnp_run_err" == "$mdnp_run_out" ]]; then
+      exec 2>&1
+    elif [[ -n "$mdnp_run_err" ]]; then
+      exec 2>"$mdnp_run_err"
+    fi
+    "$@"
+  ) &
   wait "$!"
 }
 

@@ -42,9 +42,9 @@ mkdir -p "$work"
 # A small prior for the cap fleet and a short domain, so a fleet lasts tens of seconds.
 # (A prior is only served to a fleet of the domain it was trained for.)
 printf 'base = "cross"\nmax_steps = 40\n' >"$work/domain.toml"
-mdnp_run "$MDNP_BIN/prior" collect --domain "$work/domain.toml" --out "$work/cross.csv" --pairs 3000 --seed 1 2>/dev/null
-mdnp_run "$MDNP_BIN/prior" train --data "$work/cross.csv" --domain "$work/domain.toml" --components 2 --epochs 5 \
-  --out "$work/prior.bin" >/dev/null 2>&1
+mdnp_run --err /dev/null "$MDNP_BIN/prior" collect --domain "$work/domain.toml" --out "$work/cross.csv" --pairs 3000 --seed 1
+mdnp_run --log /dev/null "$MDNP_BIN/prior" train --data "$work/cross.csv" --domain "$work/domain.toml" \
+  --components 2 --epochs 5 --out "$work/prior.bin"
 
 start_actors=3
 

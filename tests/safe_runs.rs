@@ -570,3 +570,36 @@ fn interrupted_scaling_stops_everything() {
         "scaling/cells",
     );
 }
+
+/// ddpg_learns.sh interrupted while a solo run is in progress: the run ends at once and the
+/// script's one line reaches stderr although the run's own output goes to /dev/null (a trap
+/// runs inside the interrupted call, with its redirections: scripts/lib.sh's `mdnp_run --log`).
+#[test]
+fn interrupted_ddpg_learns_stops_its_run_and_says_so() {
+    let dir = WorkDir::new("ddpg-learns-interrupt");
+    let out = dir.join("out");
+    let child = script("ddpg_learns.sh")
+        .arg("5")
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_until(120, "the first solo run's folder", || {
+        out.join("cross-ddpg-s1").exists()
+    });
+    let needle = dir
+        .path()
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .into_owned();
+    interrupt_cleanly(
+        child,
+        "TERM",
+        "ddpg_learns.sh",
+        s(&out),
+        dir.path(),
+        &needle,
+    );
+}
