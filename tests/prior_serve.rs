@@ -7,7 +7,7 @@ use common::bench::PriorServeChild;
 use common::domain::Domain;
 use common::ipc::{self, PriorClient};
 use common::prior_model::{derive_seed, PriorModel};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 use support::{bin, fails, fleet_name, run_line, s, tiny_goal_prior, tiny_prior, WorkDir};
 
@@ -16,16 +16,61 @@ fn small_model(dir: &WorkDir) -> PathBuf {
     PathBuf::from(tiny_prior(dir))
 }
 
-#[test]
-fn served_samples_equal_prior_model_sample_bit_for_bit() {
-    let dir = WorkDir::new("serve-bits");
+/// `prior serve` of the model at `path` on a fresh fleet (`fleet_name(tag)`) and actor 0's
+/// client of it (the node's type is iceoryx2's, which these tests do not name).
+struct Served<N> {
+    client: PriorClient,
+    node: N,
+    server: PriorServeChild,
+    fleet: String,
+}
+
+fn serve(path: &Path, tag: &str) -> Served<impl Sized> {
+    let fleet = fleet_name(tag);
+    let server = PriorServeChild::spawn(&bin("prior"), path, &fleet).unwrap();
+    let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
+    let client = PriorClient::new(&node, &fleet, 0).unwrap();
+    Served {
+        client,
+        node,
+        server,
+        fleet,
+    }
+}
+
+/// [`serve`] of the small cross prior, in a fresh work folder, its model loaded here, and the
+/// client expecting its domain.
+fn serve_small(label: &str, tag: &str) -> (WorkDir, PriorModel, Served<impl Sized>) {
+    let dir = WorkDir::new(label);
     let path = small_model(&dir);
     let model = PriorModel::load(&path).unwrap();
-    let fleet = fleet_name("bits");
-    let mut server = PriorServeChild::spawn(&bin("prior"), &path, &fleet).unwrap();
-    let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
-    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
-    client.expect_domain(model.domain.environment_fingerprint());
+    let mut served = serve(&path, tag);
+    served
+        .client
+        .expect_domain(model.domain.environment_fingerprint());
+    (dir, model, served)
+}
+
+impl<N> Served<N> {
+    /// The server ends, the client's ports and node close, and the fleet's shared memory goes.
+    fn stop(self) {
+        let Served {
+            client,
+            node,
+            mut server,
+            fleet,
+        } = self;
+        server.stop();
+        drop(client);
+        drop(node);
+        ipc::purge_fleet(&fleet).unwrap();
+    }
+}
+
+#[test]
+fn served_samples_equal_prior_model_sample_bit_for_bit() {
+    let (_dir, model, mut served) = serve_small("serve-bits", "bits");
+    let client = &mut served.client;
     let timeout = Duration::from_secs(5);
     // Raw states with more digits than f32 holds (scaling them in f32 first would round
     // differently) and the box's edges. (A state outside the box is dropped at the door:
@@ -44,17 +89,7 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
         })
         .collect();
     let seeds: Vec<u64> = (0..256).map(|i| derive_seed(9, i, 3)).collect();
-    // The ready file is written before the client's connection is seen: the first requests
-    // may find no server yet (answered `None` at once).
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while client
-        .request(&states[..1], &seeds[..1], timeout)
-        .unwrap()
-        .is_none()
-    {
-        assert!(Instant::now() < deadline, "prior serve does not answer");
-        std::thread::yield_now();
-    }
+    first_answer(client, states[0]).unwrap();
     let mut inside = 0;
     for (start, n) in [(0usize, 1usize), (3, 7), (10, 64), (0, 256)] {
         let answer = client
@@ -94,10 +129,7 @@ fn served_samples_equal_prior_model_sample_bit_for_bit() {
     // an actor of another domain refuses the answers
     client.expect_domain(Domain::pothole().environment_fingerprint());
     assert!(client.request(&states[..1], &seeds[..1], timeout).is_err());
-    server.stop();
-    drop(client);
-    drop(node);
-    ipc::purge_fleet(&fleet).unwrap();
+    served.stop();
 }
 
 /// Asks `client` until the prior answers (its ready file comes before it sees the client).
@@ -122,10 +154,8 @@ fn a_goal_conditioned_prior_answers_toward_each_requests_goal_and_a_mismatch_is_
     let path = PathBuf::from(tiny_goal_prior(&dir));
     let loaded = PriorModel::load(&path).unwrap();
     assert!(loaded.goal_conditioned());
-    let fleet = fleet_name("goal");
-    let mut server = PriorServeChild::spawn(&bin("prior"), &path, &fleet).unwrap();
-    let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
-    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
+    let mut served = serve(&path, "goal");
+    let client = &mut served.client;
     let states: Vec<[f64; 2]> = (0..64)
         .map(|i| [2.0 + 0.8 * i as f64, 24.5 + (i % 7) as f64])
         .collect();
@@ -134,7 +164,7 @@ fn a_goal_conditioned_prior_answers_toward_each_requests_goal_and_a_mismatch_is_
     let mut answers = Vec::new();
     for goal in [d.arm_end("top"), d.arm_end("left")] {
         client.set_goal(Some(goal));
-        first_answer(&mut client, states[0]).unwrap();
+        first_answer(client, states[0]).unwrap();
         let got = client
             .request(&states, &seeds, Duration::from_secs(5))
             .unwrap()
@@ -151,29 +181,20 @@ fn a_goal_conditioned_prior_answers_toward_each_requests_goal_and_a_mismatch_is_
     assert_ne!(answers[0], answers[1]);
     // an actor that gives no goal refuses a conditioned prior's answer
     client.set_goal(None);
-    let e = format!("{:#}", first_answer(&mut client, states[0]).unwrap_err());
+    let e = format!("{:#}", first_answer(client, states[0]).unwrap_err());
     assert!(
         e.contains("goal-conditioned") && e.contains("--prior-goal"),
         "{e}"
     );
-    server.stop();
-    drop(client);
-    drop(node);
-    ipc::purge_fleet(&fleet).unwrap();
+    served.stop();
 
     // and an actor that gives a goal refuses a prior without one
     let plain = PathBuf::from(tiny_prior(&dir));
-    let fleet = fleet_name("plain");
-    let mut server = PriorServeChild::spawn(&bin("prior"), &plain, &fleet).unwrap();
-    let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
-    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
-    client.set_goal(Some(d.arm_end("top")));
-    let e = first_answer(&mut client, states[0]).unwrap_err();
+    let mut served = serve(&plain, "plain");
+    served.client.set_goal(Some(d.arm_end("top")));
+    let e = first_answer(&mut served.client, states[0]).unwrap_err();
     assert!(e.contains("not goal-conditioned"), "{e}");
-    server.stop();
-    drop(client);
-    drop(node);
-    ipc::purge_fleet(&fleet).unwrap();
+    served.stop();
 }
 
 #[test]
@@ -208,16 +229,10 @@ fn an_actor_with_two_requests_in_flight_steps_as_with_the_prior_in_process() {
     use common::ddpg::{new_actor, DdpgConfig};
     use common::explore::Method;
     use common::train::{ActorCore, ActorRun, PriorSource, SPLIT_COPIES};
-    let dir = WorkDir::new("serve-halves");
-    let path = small_model(&dir);
-    let model = PriorModel::load(&path).unwrap();
-    let fleet = fleet_name("halves");
-    let mut server = PriorServeChild::spawn(&bin("prior"), &path, &fleet).unwrap();
-    let node = ipc::open_node(&fleet, 0, "actor-0").unwrap();
-    let mut client = PriorClient::new(&node, &fleet, 0).unwrap();
-    client.expect_domain(model.domain.environment_fingerprint());
+    let (_dir, model, mut served) = serve_small("serve-halves", "halves");
+    let client = &mut served.client;
     client.set_timeout(Duration::from_secs(30));
-    first_answer(&mut client, [0.0, 0.0]).unwrap();
+    first_answer(client, [0.0, 0.0]).unwrap();
     let mut domain = model.domain.clone();
     domain.max_steps = 30;
     let run = ActorRun {
@@ -243,17 +258,14 @@ fn an_actor_with_two_requests_in_flight_steps_as_with_the_prior_in_process() {
             .map(|a| (a.transition, a.episode))
             .collect::<Vec<_>>()
     };
-    let served = steps(&mut client);
+    let over_ipc = steps(client);
     let in_process = steps(&mut &model);
-    server.stop();
-    drop(client);
-    drop(node);
-    ipc::purge_fleet(&fleet).unwrap();
-    assert_eq!(served.len(), 64 * 150);
-    let explored = served.iter().filter(|(t, _)| t.explored == 1).count();
+    served.stop();
+    assert_eq!(over_ipc.len(), 64 * 150);
+    let explored = over_ipc.iter().filter(|(t, _)| t.explored == 1).count();
     assert!(explored > 2000, "{explored} prior steps");
-    assert!(served.iter().filter(|(_, e)| e.is_some()).count() > 100);
-    for (k, (a, b)) in served.iter().zip(&in_process).enumerate() {
+    assert!(over_ipc.iter().filter(|(_, e)| e.is_some()).count() > 100);
+    for (k, (a, b)) in over_ipc.iter().zip(&in_process).enumerate() {
         assert_eq!(a, b, "step {} copy {}", k / 64, k % 64);
     }
 }
