@@ -82,7 +82,11 @@ struct Scratch {
     grad_q: DMatrix<f32>,
     /// dQ/da for the actor, `(ACTION_DIM, batch)`.
     grad_action: DMatrix<f32>,
-    ws: BackpropWs<f32>,
+    /// One backpropagation workspace per network: its top buffer takes the output's shape
+    /// (`(1, batch)` for the critic, `(2, batch)` for the actor), so a shared one would be
+    /// reallocated twice per update.
+    critic_ws: BackpropWs<f32>,
+    actor_ws: BackpropWs<f32>,
 }
 
 /// Actor, critic, their targets and optimisers. Serialisable for checkpoints.
@@ -176,8 +180,12 @@ impl Ddpg {
         }
         critic_loss /= b as f64;
         s.critic_grads.resize(self.critic.num_params(), 0.0);
-        self.critic
-            .param_grad_ws(&s.critic_tape, &s.grad_q, &mut s.critic_grads, &mut s.ws);
+        self.critic.param_grad_ws(
+            &s.critic_tape,
+            &s.grad_q,
+            &mut s.critic_grads,
+            &mut s.critic_ws,
+        );
         if cfg.critic_l2 > 0.0 {
             add_l2_hidden(&self.critic, cfg.critic_l2 as f32, &mut s.critic_grads);
         }
@@ -202,11 +210,23 @@ impl Ddpg {
         if s.grad_action.shape() != (ACTION_DIM, b) {
             s.grad_action = DMatrix::zeros(ACTION_DIM, b);
         }
-        s.grad_action
-            .copy_from(&grad_in.rows(STATE_DIM, ACTION_DIM));
+        assert_eq!(grad_in.shape(), (STATE_DIM + ACTION_DIM, b));
+        // dQ/da: the action rows of each column (fixed lengths: no per-column memcpy call, no
+        // strided view)
+        let cols = s.grad_action.as_mut_slice().chunks_exact_mut(ACTION_DIM);
+        for (dst, col) in cols.zip(grad_in.as_slice().chunks_exact(STATE_DIM + ACTION_DIM)) {
+            let src: &[f32; ACTION_DIM] = col[STATE_DIM..].try_into().expect("action rows");
+            <&mut [f32; ACTION_DIM]>::try_from(dst)
+                .expect("action rows")
+                .copy_from_slice(src);
+        }
         s.actor_grads.resize(self.actor.num_params(), 0.0);
-        self.actor
-            .param_grad_ws(&s.actor_tape, &s.grad_action, &mut s.actor_grads, &mut s.ws);
+        self.actor.param_grad_ws(
+            &s.actor_tape,
+            &s.grad_action,
+            &mut s.actor_grads,
+            &mut s.actor_ws,
+        );
         self.actor_opt.step_mlp_polyak(
             &mut self.actor,
             &s.actor_grads,
