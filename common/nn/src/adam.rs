@@ -130,26 +130,97 @@ widest! {
         v: &mut [f32],
         polyak: Option<PolyakStep<'_>>,
     ) {
-        assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len());
-        #[inline(always)]
-        fn one(k: &AdamStep, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
-            *m = flush(k.b1 * *m + k.one_m_b1 * g);
-            *v = flush(k.b2 * *v + k.one_m_b2 * g * g);
-            *p -= k.step * *m / (v.sqrt() * k.inv_sqrt_bc2 + k.eps);
-        }
-        if let Some(pk) = &polyak {
-            assert_eq!(pk.target.len(), p.len(), "Polyak target of another size");
-        }
-        let params = p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut());
-        match polyak {
-            None => params.for_each(|(((p, &g), m), v)| one(k, p, g, m, v)),
-            Some(PolyakStep { target, keep, t }) => {
-                for ((((p, &g), m), v), x) in params.zip(target.iter_mut()) {
-                    one(k, p, g, m, v);
-                    *x = super::polyak(keep, t, *x, *p);
+        update_part(k, p, g, m, v, polyak)
+    }
+}
+
+widest! {
+    /// [`adam_update`] over every weight matrix and bias of `layers` in the flat parameter
+    /// order (`grads`, `m` and `v` hold them in turn), the target's layers averaged alongside:
+    /// one dispatch and one target-feature function for the whole network, not one per part.
+    fn adam_layers(
+        k: &AdamStep,
+        layers: &mut [Linear<f32>],
+        grads: &[f32],
+        m: &mut [f32],
+        v: &mut [f32],
+        target: Option<(&mut [Linear<f32>], f32, f32)>,
+    ) {
+        let (mut tlayers, keep, t) = match target {
+            Some((tl, keep, t)) => (Some(tl), keep, t),
+            None => (None, 0.0, 0.0),
+        };
+        let mut o = 0;
+        for (li, l) in layers.iter_mut().enumerate() {
+            let (tw, tb) = match tlayers.as_deref_mut() {
+                Some(tl) => {
+                    let tl = &mut tl[li];
+                    (Some(tl.w.as_mut_slice()), Some(tl.b.as_mut_slice()))
                 }
+                None => (None, None),
+            };
+            for (part, tpart) in [(l.w.as_mut_slice(), tw), (l.b.as_mut_slice(), tb)] {
+                let n = part.len();
+                let polyak = tpart.map(|target| PolyakStep { target, keep, t });
+                let (g, mo, vo) = (&grads[o..o + n], &mut m[o..o + n], &mut v[o..o + n]);
+                update_part(k, part, g, mo, vo, polyak);
+                o += n;
             }
         }
+    }
+}
+
+/// The body of [`adam_update`] (inlined into each caller's target-feature function).
+#[inline(always)]
+fn update_part(
+    k: &AdamStep,
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    polyak: Option<PolyakStep<'_>>,
+) {
+    assert!(g.len() == p.len() && m.len() == p.len() && v.len() == p.len());
+    #[inline(always)]
+    fn one(k: &AdamStep, p: &mut f32, g: f32, m: &mut f32, v: &mut f32) {
+        *m = flush(k.b1 * *m + k.one_m_b1 * g);
+        *v = flush(k.b2 * *v + k.one_m_b2 * g * g);
+        *p -= k.step * *m / (v.sqrt() * k.inv_sqrt_bc2 + k.eps);
+    }
+    if let Some(pk) = &polyak {
+        assert_eq!(pk.target.len(), p.len(), "Polyak target of another size");
+    }
+    let params = p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut());
+    match polyak {
+        None => params.for_each(|(((p, &g), m), v)| one(k, p, g, m, v)),
+        Some(PolyakStep { target, keep, t }) => {
+            for ((((p, &g), m), v), x) in params.zip(target.iter_mut()) {
+                one(k, p, g, m, v);
+                *x = super::polyak(keep, t, *x, *p);
+            }
+        }
+    }
+}
+
+/// `x.powi(n)` by the multiplications of Rust's `powi` in their order (compiler-builtins'
+/// `__powidf2`, which `powi` with a run-time exponent calls: the running product times each
+/// square `x^(2^i)` whose bit `i` of `n` is set, lowest bit first), so the same bits (tested
+/// in this file). The bit picks the factor, `sq` or 1.0 (a product with 1.0 is exact), by an
+/// integer mask rather than a branch: with a new `n` every step, `__powidf2`'s branch (and a
+/// plain `if`, which the compiler turns back into one) mispredicts (docs/performance.md).
+#[inline]
+fn powi_same(x: f64, n: u32) -> f64 {
+    const ONE: u64 = 0x3ff0_0000_0000_0000; // 1.0f64's bits
+    let (mut acc, mut sq, mut n) = (1.0f64, x, n);
+    loop {
+        // all ones if bit 0 is set: the factor's bits are sq's, else 1.0's
+        let mask = 0u64.wrapping_sub(u64::from(n & 1));
+        acc *= f64::from_bits(ONE.wrapping_add(sq.to_bits().wrapping_sub(ONE) & mask));
+        n >>= 1;
+        if n == 0 {
+            return acc;
+        }
+        sq *= sq;
     }
 }
 
@@ -187,9 +258,9 @@ impl Adam {
     pub(super) fn begin_step(&mut self) -> AdamStep {
         self.t += 1;
         let cfg = self.config;
-        let t = self.t.min(i32::MAX as u64) as i32;
-        let bc1 = 1.0 - cfg.beta1.powi(t);
-        let bc2 = 1.0 - cfg.beta2.powi(t);
+        let t = self.t.min(i32::MAX as u64) as u32;
+        let bc1 = 1.0 - powi_same(cfg.beta1, t);
+        let bc2 = 1.0 - powi_same(cfg.beta2, t);
         AdamStep {
             b1: cfg.beta1 as f32,
             b2: cfg.beta2 as f32,
@@ -241,34 +312,70 @@ impl Adam {
         &mut self,
         mlp: &mut Mlp<f32>,
         grads: &[f32],
-        mut target: Option<(&mut Mlp<f32>, f64)>,
+        target: Option<(&mut Mlp<f32>, f64)>,
     ) {
         self.check_sizes("Adam::step_mlp", mlp.num_params(), grads.len());
         let k = self.begin_step();
-        let (keep, t) = match &target {
-            Some((_, tau)) => polyak_weights::<f32>(*tau),
-            None => (0.0, 0.0),
-        };
-        let mut o = 0;
-        for (li, l) in mlp.layers.iter_mut().enumerate() {
-            let tl = target.as_mut().map(|(tg, _)| &mut tg.layers[li]);
-            let (tw, tb) = match tl {
-                Some(tl) => (Some(tl.w.as_mut_slice()), Some(tl.b.as_mut_slice())),
-                None => (None, None),
-            };
-            for (part, tpart) in [(l.w.as_mut_slice(), tw), (l.b.as_mut_slice(), tb)] {
-                let n = part.len();
-                let polyak = tpart.map(|target| PolyakStep { target, keep, t });
-                adam_update(
-                    &k,
-                    part,
-                    &grads[o..o + n],
-                    &mut self.m[o..o + n],
-                    &mut self.v[o..o + n],
-                    polyak,
+        let target = target.map(|(tg, tau)| {
+            let (keep, t) = polyak_weights::<f32>(tau);
+            (tg.layers.as_mut_slice(), keep, t)
+        });
+        adam_layers(&k, &mut mlp.layers, grads, &mut self.m, &mut self.v, target);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// [`powi_same`] gives `powi`'s bits: every exponent up to 2^17 (Adam's `t` over a long
+    /// run), random ones up to `i32::MAX` (where `t` is capped) and the edges, for Adam's
+    /// default betas and a few other bases.
+    #[test]
+    fn powi_same_gives_the_bits_of_powi() {
+        use std::hint::black_box;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(34);
+        let mut exps: Vec<u32> = (0..=1 << 17).collect();
+        exps.extend((0..20_000).map(|_| rng.random_range(0..=i32::MAX as u32)));
+        exps.extend([i32::MAX as u32, i32::MAX as u32 - 1, 1 << 30, (1 << 30) - 1]);
+        for x in [0.9f64, 0.999, 0.5, 0.99, 1.0 - 1e-9, 1.5, 1e-3, -0.7] {
+            for &n in &exps {
+                let want = black_box(x).powi(black_box(n as i32));
+                let got = powi_same(x, n);
+                assert_eq!(
+                    got.to_bits(),
+                    want.to_bits(),
+                    "{x}^{n}: {got:e} != {want:e}"
                 );
-                o += n;
             }
+        }
+    }
+
+    /// [`Adam::step_mlp`] (one pass over all layers) gives the bits of [`Adam::step`] on the
+    /// flat parameters, on every kernel, over several steps, for layers wider than a vector
+    /// register and parts shorter than one.
+    #[test]
+    fn step_mlp_equals_the_flat_step_bitwise_on_every_kernel() {
+        for &kernel in crate::gemm::available() {
+            crate::gemm::with_kernel(kernel, || {
+                let mut rng = rand::rngs::StdRng::seed_from_u64(35);
+                let mut mlp = Mlp::<f32>::new(&[3, 37, 19, 2], Activation::Relu, Activation::Tanh);
+                mlp.init_ddpg(0.1, &mut rng);
+                let mut flat = mlp.flat_params();
+                let mut a1 = Adam::new(mlp.num_params(), AdamConfig::default());
+                let mut a2 = a1.clone();
+                for _ in 0..4 {
+                    let g: Vec<f32> = (0..flat.len())
+                        .map(|_| rng.random_range(-1.0f32..1.0))
+                        .collect();
+                    a1.step_mlp(&mut mlp, &g);
+                    a2.step(&mut flat, &g);
+                }
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&mlp.flat_params()), bits(&flat), "{kernel:?}");
+                assert_eq!(a1, a2, "{kernel:?}: optimiser state");
+            })
         }
     }
 }
