@@ -256,40 +256,103 @@ impl ReplayBuffer {
         rng.random_range(0..self.len)
     }
 
-    /// Asks the CPU to bring in the rows the next [`ReplayBuffer::sample_into`] with `rng` will
-    /// read, drawing from a copy of it (`rng` is untouched): called before an update, the
-    /// update's time hides the next batch's cache misses. A hint only: rows pushed in between
-    /// change the draws, and then some of the lines are wasted, nothing else.
-    pub fn prefetch_sample<R: Rng + Clone>(&self, batch: usize, rng: &R) {
-        if self.is_empty() {
+    /// Draws the next minibatch's generator words from a copy of `rng` (`rng` is untouched)
+    /// into `ahead` and asks the CPU to bring in the rows they pick: called before an update,
+    /// the update's time hides the next batch's cache misses, and the next
+    /// [`ReplayBuffer::sample_ahead`] uses the words instead of drawing them again. The words
+    /// do not depend on the buffer, so rows pushed in between change only which lines were
+    /// worth fetching.
+    pub fn draw_ahead<R: Rng + Clone>(&self, batch: usize, rng: &R, ahead: &mut Option<Ahead<R>>) {
+        let Some(len) = self.len_u32() else {
+            *ahead = None;
             return;
-        }
-        let mut ahead = rng.clone();
+        };
+        let a = ahead.get_or_insert_with(|| Ahead {
+            from: rng.clone(),
+            to: rng.clone(),
+            words: Vec::new(),
+            fresh: false,
+        });
+        a.from.clone_from(rng);
+        a.to.clone_from(rng);
+        a.words.clear();
+        let Ahead { to, words, .. } = a;
         for _ in 0..batch {
-            prefetch(&self.rows[self.draw(&mut ahead)]);
+            let i = index_from_words(len, || {
+                let w = to.next_u32();
+                words.push(w);
+                w
+            });
+            prefetch(&self.rows[i]);
         }
+        a.fresh = true;
+    }
+
+    /// [`ReplayBuffer::sample_into`] (the same draws from `rng`, the same batch, `rng` left
+    /// where those draws leave it), from the words [`ReplayBuffer::draw_ahead`] drew when
+    /// `rng` has not moved since; else by drawing.
+    pub fn sample_ahead<R: Rng + Clone + PartialEq>(
+        &self,
+        batch: usize,
+        rng: &mut R,
+        out: &mut Batch,
+        ahead: &mut Option<Ahead<R>>,
+    ) {
+        let (Some(len), Some(a)) = (self.len_u32(), ahead.as_mut()) else {
+            return self.sample_into(batch, rng, out);
+        };
+        if !a.fresh || a.from != *rng {
+            return self.sample_into(batch, rng, out);
+        }
+        a.fresh = false;
+        shape(out, batch);
+        let Ahead { to, words, .. } = a;
+        let mut used = 0;
+        for j in 0..batch {
+            // the words drawn ahead, then (a different batch size, or a longer buffer needing
+            // more second words) more from where they end
+            let i = index_from_words(len, || {
+                if used == words.len() {
+                    words.push(to.next_u32());
+                }
+                used += 1;
+                words[used - 1]
+            });
+            self.copy_row(i, j, out);
+        }
+        if used == words.len() {
+            std::mem::swap(rng, to);
+        } else {
+            // fewer words than drawn ahead: the generator after `used` of them
+            rng.clone_from(&a.from);
+            for _ in 0..used {
+                rng.next_u32();
+            }
+        }
+    }
+
+    /// The length as the `u32` range [`index_from_words`] draws in, if it is one (not empty).
+    fn len_u32(&self) -> Option<u32> {
+        u32::try_from(self.len).ok().filter(|&n| n > 0)
+    }
+
+    /// Row `i` into column `j` of `out`.
+    #[inline]
+    fn copy_row(&self, i: usize, j: usize, out: &mut Batch) {
+        let r = &self.rows[i];
+        out.states.as_mut_slice()[2 * j..2 * j + 2].copy_from_slice(&r.0[STATE..STATE + 2]);
+        out.actions.as_mut_slice()[2 * j..2 * j + 2].copy_from_slice(&r.0[ACTION..ACTION + 2]);
+        out.next_states.as_mut_slice()[2 * j..2 * j + 2]
+            .copy_from_slice(&r.0[NEXT_STATE..NEXT_STATE + 2]);
+        out.rewards[j] = r.0[REWARD];
+        out.terminated[j] = r.0[TERMINATED];
     }
 
     /// [`ReplayBuffer::sample`] into a reused batch (resized if its size differs): the same
     /// draws from `rng` and the same result.
     pub fn sample_into(&self, batch: usize, rng: &mut impl Rng, out: &mut Batch) {
         assert!(!self.is_empty(), "sampling an empty replay buffer");
-        if out.states.ncols() != batch {
-            out.states = DMatrix::zeros(2, batch);
-        }
-        if out.actions.ncols() != batch {
-            out.actions = DMatrix::zeros(2, batch);
-        }
-        if out.next_states.ncols() != batch {
-            out.next_states = DMatrix::zeros(2, batch);
-        }
-        out.rewards.resize(batch, 0.0);
-        out.terminated.resize(batch, 0.0);
-        let (st, ac, ns) = (
-            out.states.as_mut_slice(),
-            out.actions.as_mut_slice(),
-            out.next_states.as_mut_slice(),
-        );
+        shape(out, batch);
         // In chunks: draw the chunk's indices (the same draws in the same order), prefetch
         // the line of each, then copy. A large buffer's random rows are cache misses; copying
         // while drawing left them one after another.
@@ -302,15 +365,53 @@ impl ReplayBuffer {
                 prefetch(&self.rows[*i]);
             }
             for (k, &i) in rows.iter().enumerate() {
-                let (j, r) = (start + k, &self.rows[i]);
-                st[2 * j..2 * j + 2].copy_from_slice(&r.0[STATE..STATE + 2]);
-                ac[2 * j..2 * j + 2].copy_from_slice(&r.0[ACTION..ACTION + 2]);
-                ns[2 * j..2 * j + 2].copy_from_slice(&r.0[NEXT_STATE..NEXT_STATE + 2]);
-                out.rewards[j] = r.0[REWARD];
-                out.terminated[j] = r.0[TERMINATED];
+                self.copy_row(i, start + k, out);
             }
         }
     }
+}
+
+/// The next minibatch's generator words, drawn ahead by [`ReplayBuffer::draw_ahead`] for
+/// [`ReplayBuffer::sample_ahead`].
+#[derive(Clone, Debug)]
+pub struct Ahead<R> {
+    /// The generator as it was when the words were drawn (one moved since is noticed).
+    from: R,
+    /// `from` after the words.
+    to: R,
+    words: Vec<u32>,
+    /// The words are unused.
+    fresh: bool,
+}
+
+/// `out` resized to `batch` columns where its size differs (every element is then written).
+fn shape(out: &mut Batch, batch: usize) {
+    for m in [&mut out.states, &mut out.actions, &mut out.next_states] {
+        if m.ncols() != batch {
+            *m = DMatrix::zeros(2, batch);
+        }
+    }
+    out.rewards.resize(batch, 0.0);
+    out.terminated.resize(batch, 0.0);
+}
+
+/// A uniform index below `len` from successive generator words `next()`, as
+/// `rng.random_range(0..len)` draws a `usize` below 2^32 (rand 0.9's `UniformUsize` by way of
+/// `UniformInt<u32>::sample_single_inclusive`, Canon's method): the high half of
+/// `word * len`, plus the carry of the next word's high half when the low half is within `len`
+/// of overflowing. Tested against `random_range`, so a change in rand shows there.
+#[inline]
+fn index_from_words(len: u32, mut next: impl FnMut() -> u32) -> usize {
+    let wmul = |w: u32| {
+        let p = u64::from(w) * u64::from(len);
+        ((p >> 32) as u32, p as u32)
+    };
+    let (mut hi, lo) = wmul(next());
+    if lo > len.wrapping_neg() {
+        let (more, _) = wmul(next());
+        hi += u32::from(lo.checked_add(more).is_none());
+    }
+    hi as usize
 }
 
 /// Asks the kernel to back the rows' allocation with 2 MiB pages where it can (a hint, no
@@ -353,7 +454,7 @@ fn prefetch(row: &Row) {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use rand::SeedableRng;
+    use rand::{RngCore, SeedableRng};
 
     /// Step `k` of the tests' made-up walk: from (k, -k) one to the right, reward -k.
     pub(crate) fn walk_step(k: f32, action: [f32; 2], terminated: bool) -> Transition {
@@ -393,6 +494,87 @@ pub(crate) mod tests {
             // and the caller's generator is left where those draws leave it
             assert_eq!(rng.random::<u64>(), draws.random::<u64>());
         }
+    }
+
+    /// [`index_from_words`] gives `random_range`'s draws and consumes the same words, for
+    /// lengths where the second word is rare and where it is most draws (3e9, near 2^32).
+    #[test]
+    fn index_from_words_draws_as_random_range() {
+        use rand_chacha::ChaCha8Rng;
+        for len in [
+            1u32,
+            2,
+            3,
+            7,
+            1000,
+            100_000,
+            1 << 31,
+            (1 << 31) + 1,
+            3_000_000_000,
+        ]
+        .into_iter()
+        .chain([u32::MAX - 1, u32::MAX])
+        {
+            let mut a = ChaCha8Rng::seed_from_u64(len as u64);
+            let mut b = a.clone();
+            let mut words = 0;
+            for k in 0..5000 {
+                let want = a.random_range(0..len as usize);
+                let got = index_from_words(len, || {
+                    words += 1;
+                    b.next_u32()
+                });
+                assert_eq!(got, want, "len {len}, draw {k}");
+            }
+            assert!(a == b, "len {len}: the generators differ after the draws");
+            if len >= 3_000_000_000 {
+                assert!(words > 7000, "len {len}: only {words} words");
+            }
+        }
+    }
+
+    /// `sample_ahead` after `draw_ahead` gives `sample_into`'s batch and leaves the generator
+    /// where `sample_into` does: with nothing in between, rows pushed in between (the length,
+    /// which the draws depend on, changes; the ring wraps), another batch size, the generator
+    /// moved in between, and no fresh draws at all.
+    #[test]
+    fn sample_ahead_gives_the_batch_and_generator_of_sample_into() {
+        use rand_chacha::ChaCha8Rng;
+        let mut buf = ReplayBuffer::new(600);
+        for k in 0..500 {
+            buf.push(&t(k as f32));
+        }
+        let mut plain = ChaCha8Rng::seed_from_u64(11);
+        let mut fast = plain.clone();
+        let (mut want, mut got) = (buf.sample(64, &mut plain), buf.sample(64, &mut fast));
+        let mut ahead = None;
+        for round in 0..60 {
+            let n = [64usize, 64, 10, 100, 1][round % 5];
+            if round % 7 != 3 {
+                buf.draw_ahead(64, &fast, &mut ahead);
+            }
+            match round % 4 {
+                1 => {
+                    for k in 0..10 {
+                        buf.push(&t((1000 + 10 * round + k) as f32));
+                    }
+                }
+                2 if round % 3 == 0 => {
+                    plain.next_u32();
+                    fast.next_u32();
+                }
+                _ => {}
+            }
+            buf.sample_into(n, &mut plain, &mut want);
+            buf.sample_ahead(n, &mut fast, &mut got, &mut ahead);
+            assert_eq!(got.states, want.states, "round {round}");
+            assert_eq!(got.actions, want.actions, "round {round}");
+            assert_eq!(got.next_states, want.next_states, "round {round}");
+            assert_eq!(got.rewards, want.rewards, "round {round}");
+            assert_eq!(got.terminated, want.terminated, "round {round}");
+            assert!(fast == plain, "round {round}: the generators differ");
+        }
+        assert_eq!(buf.len(), 600, "the ring did not wrap");
     }
 
     /// The encoding is the column layout's (so checkpoints and replay segments written before

@@ -44,6 +44,9 @@ pub struct Learner {
     /// The minibatch [`Learner::train_one`] refills (not state: a checkpoint does not hold it).
     #[serde(skip)]
     batch: Option<crate::replay::Batch>,
+    /// The next minibatch's draws, made during the last update (not state either).
+    #[serde(skip)]
+    ahead: Option<crate::replay::Ahead<crate::explore::StreamRng>>,
 }
 
 impl Learner {
@@ -59,6 +62,7 @@ impl Learner {
             lags: LagHistogram::default(),
             explored_states: Vec::new(),
             batch: None,
+            ahead: None,
         }
     }
 
@@ -85,17 +89,20 @@ impl Learner {
     }
 
     pub fn train_one(&mut self) -> Result<UpdateLosses> {
-        // sample_into draws what sample would (replay.rs), into the batch kept from the last update
+        // sample_ahead draws what sample would (replay.rs), into the batch kept from the last
+        // update, from the words drawn ahead during it
         let n = self.ddpg.config.batch_size;
         let batch = match &mut self.batch {
             Some(b) => {
-                self.replay.sample_into(n, &mut self.minibatch_rng, b);
+                let rng = &mut self.minibatch_rng;
+                self.replay.sample_ahead(n, rng, b, &mut self.ahead);
                 b
             }
             slot => slot.insert(self.replay.sample(n, &mut self.minibatch_rng)),
         };
-        // the next batch's rows, fetched while this update computes
-        self.replay.prefetch_sample(n, &self.minibatch_rng);
+        // the next batch's words, and its rows fetched while this update computes
+        self.replay
+            .draw_ahead(n, &self.minibatch_rng, &mut self.ahead);
         let losses = self.ddpg.update(batch);
         if !losses.critic_loss.is_finite() || !losses.actor_loss.is_finite() {
             bail!(
