@@ -167,18 +167,26 @@ impl Ddpg {
         stack_into(&mut s.critic_in, &batch.states, &batch.actions);
         self.critic.forward_into(&s.critic_in, &mut s.critic_tape);
         let q = s.critic_tape.output().as_slice();
-        let mut critic_loss = 0.0f64;
         if s.grad_q.shape() != (1, b) {
             s.grad_q = DMatrix::zeros(1, b);
         }
-        for (j, g) in s.grad_q.as_mut_slice().iter_mut().enumerate() {
-            let target =
-                reward_scale * batch.rewards[j] + gamma * (1.0 - batch.terminated[j]) * q_next[j];
-            let err = q[j] - target;
-            critic_loss += (err as f64) * (err as f64);
-            *g = 2.0 * err / b as f32;
+        // the errors, their squares summed in order in f64, then dL/dQ = 2 err / b: three
+        // loops over slices, so that the element-wise two are vectorised (the in-order sum
+        // kept the single loop scalar, a division per sample)
+        let errs = s.grad_q.as_mut_slice();
+        let (r, d) = (&batch.rewards[..b], &batch.terminated[..b]);
+        let inputs = r.iter().zip(d).zip(&q_next[..b]).zip(&q[..b]);
+        for (e, (((&r, &d), &q_next), &q)) in errs.iter_mut().zip(inputs) {
+            let target = reward_scale * r + gamma * (1.0 - d) * q_next;
+            *e = q - target;
         }
-        critic_loss /= b as f64;
+        let sq_sum = errs
+            .iter()
+            .fold(0.0f64, |l, &e| l + (e as f64) * (e as f64));
+        let critic_loss = sq_sum / b as f64;
+        for g in errs.iter_mut() {
+            *g = 2.0 * *g / b as f32;
+        }
         s.critic_grads.resize(self.critic.num_params(), 0.0);
         self.critic.param_grad_ws(
             &s.critic_tape,
@@ -202,11 +210,12 @@ impl Ddpg {
         // critic runs without a tape).
         self.actor.forward_into(&batch.states, &mut s.actor_tape);
         stack_into(&mut s.critic_in, &batch.states, s.actor_tape.output());
-        s.grad_q.fill(-1.0 / b as f32);
+        // over the slice: nalgebra's `fill` walks a strided iterator, two elements a step
+        s.grad_q.as_mut_slice().fill(-1.0 / b as f32);
         let grad_in =
             self.critic
                 .infer_input_grad(&s.critic_in, &s.grad_q, &mut s.q_pi, &mut s.infer_ws);
-        let actor_loss = -s.q_pi.iter().map(|&v| v as f64).sum::<f64>() / b as f64;
+        let actor_loss = -s.q_pi.as_slice().iter().map(|&v| v as f64).sum::<f64>() / b as f64;
         if s.grad_action.shape() != (ACTION_DIM, b) {
             s.grad_action = DMatrix::zeros(ACTION_DIM, b);
         }
