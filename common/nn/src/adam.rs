@@ -119,23 +119,14 @@ macro_rules! widest {
 }
 
 widest! {
-    /// Adam's element-wise update (a plain loop; the compiler vectorises it; tested for the same
-    /// bits on every kernel in `ddpg.rs`), then, given `polyak`, the target's average toward
-    /// the stepped parameter in the same pass.
-    fn adam_update(
-        k: &AdamStep,
-        p: &mut [f32],
-        g: &[f32],
-        m: &mut [f32],
-        v: &mut [f32],
-        polyak: Option<PolyakStep<'_>>,
-    ) {
-        update_part(k, p, g, m, v, polyak)
+    /// [`update_part`] on a flat parameter vector, no target.
+    fn adam_flat(k: &AdamStep, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        update_part(k, p, g, m, v, None)
     }
 }
 
 widest! {
-    /// [`adam_update`] over every weight matrix and bias of `layers` in the flat parameter
+    /// [`update_part`] over every weight matrix and bias of `layers` in the flat parameter
     /// order (`grads`, `m` and `v` hold them in turn), the target's layers averaged alongside:
     /// one dispatch and one target-feature function for the whole network, not one per part.
     fn adam_layers(
@@ -170,7 +161,10 @@ widest! {
     }
 }
 
-/// The body of [`adam_update`] (inlined into each caller's target-feature function).
+/// Adam's element-wise update (a plain loop; the compiler vectorises it; tested for the same
+/// bits on every kernel here and in `ddpg.rs`), then, given `polyak`, the target's average
+/// toward the stepped parameter in the same pass. Inlined into each caller's target-feature
+/// function.
 #[inline(always)]
 fn update_part(
     k: &AdamStep,
@@ -283,7 +277,7 @@ impl Adam {
     pub fn step(&mut self, params: &mut [f32], grads: &[f32]) {
         self.check_sizes("Adam::step", params.len(), grads.len());
         let k = self.begin_step();
-        adam_update(&k, params, grads, &mut self.m, &mut self.v, None);
+        adam_flat(&k, params, grads, &mut self.m, &mut self.v);
     }
 
     /// One step on an `Mlp<f32>` in place, `grads` in the flat order of [`Mlp::backward`].
