@@ -82,7 +82,11 @@ struct Scratch {
     grad_q: DMatrix<f32>,
     /// dQ/da for the actor, `(ACTION_DIM, batch)`.
     grad_action: DMatrix<f32>,
-    ws: BackpropWs<f32>,
+    /// One backpropagation workspace per network: its top buffer takes the output's shape
+    /// (`(1, batch)` for the critic, `(2, batch)` for the actor), so a shared one would be
+    /// reallocated twice per update.
+    critic_ws: BackpropWs<f32>,
+    actor_ws: BackpropWs<f32>,
 }
 
 /// Actor, critic, their targets and optimisers. Serialisable for checkpoints.
@@ -163,21 +167,33 @@ impl Ddpg {
         stack_into(&mut s.critic_in, &batch.states, &batch.actions);
         self.critic.forward_into(&s.critic_in, &mut s.critic_tape);
         let q = s.critic_tape.output().as_slice();
-        let mut critic_loss = 0.0f64;
         if s.grad_q.shape() != (1, b) {
             s.grad_q = DMatrix::zeros(1, b);
         }
-        for (j, g) in s.grad_q.as_mut_slice().iter_mut().enumerate() {
-            let target =
-                reward_scale * batch.rewards[j] + gamma * (1.0 - batch.terminated[j]) * q_next[j];
-            let err = q[j] - target;
-            critic_loss += (err as f64) * (err as f64);
-            *g = 2.0 * err / b as f32;
+        // the errors, their squares summed in order in f64, then dL/dQ = 2 err / b: three
+        // loops over slices, so that the element-wise two are vectorised (the in-order sum
+        // kept the single loop scalar, a division per sample)
+        let errs = s.grad_q.as_mut_slice();
+        let (r, d) = (&batch.rewards[..b], &batch.terminated[..b]);
+        let inputs = r.iter().zip(d).zip(&q_next[..b]).zip(&q[..b]);
+        for (e, (((&r, &d), &q_next), &q)) in errs.iter_mut().zip(inputs) {
+            let target = reward_scale * r + gamma * (1.0 - d) * q_next;
+            *e = q - target;
         }
-        critic_loss /= b as f64;
+        let sq_sum = errs
+            .iter()
+            .fold(0.0f64, |l, &e| l + (e as f64) * (e as f64));
+        let critic_loss = sq_sum / b as f64;
+        for g in errs.iter_mut() {
+            *g = 2.0 * *g / b as f32;
+        }
         s.critic_grads.resize(self.critic.num_params(), 0.0);
-        self.critic
-            .param_grad_ws(&s.critic_tape, &s.grad_q, &mut s.critic_grads, &mut s.ws);
+        self.critic.param_grad_ws(
+            &s.critic_tape,
+            &s.grad_q,
+            &mut s.critic_grads,
+            &mut s.critic_ws,
+        );
         if cfg.critic_l2 > 0.0 {
             add_l2_hidden(&self.critic, cfg.critic_l2 as f32, &mut s.critic_grads);
         }
@@ -194,19 +210,32 @@ impl Ddpg {
         // critic runs without a tape).
         self.actor.forward_into(&batch.states, &mut s.actor_tape);
         stack_into(&mut s.critic_in, &batch.states, s.actor_tape.output());
-        s.grad_q.fill(-1.0 / b as f32);
+        // over the slice: nalgebra's `fill` walks a strided iterator, two elements a step
+        s.grad_q.as_mut_slice().fill(-1.0 / b as f32);
         let grad_in =
             self.critic
                 .infer_input_grad(&s.critic_in, &s.grad_q, &mut s.q_pi, &mut s.infer_ws);
-        let actor_loss = -s.q_pi.iter().map(|&v| v as f64).sum::<f64>() / b as f64;
+        let actor_loss = -s.q_pi.as_slice().iter().map(|&v| v as f64).sum::<f64>() / b as f64;
         if s.grad_action.shape() != (ACTION_DIM, b) {
             s.grad_action = DMatrix::zeros(ACTION_DIM, b);
         }
-        s.grad_action
-            .copy_from(&grad_in.rows(STATE_DIM, ACTION_DIM));
+        assert_eq!(grad_in.shape(), (STATE_DIM + ACTION_DIM, b));
+        // dQ/da: the action rows of each column (fixed lengths: no per-column memcpy call, no
+        // strided view)
+        let cols = s.grad_action.as_mut_slice().chunks_exact_mut(ACTION_DIM);
+        for (dst, col) in cols.zip(grad_in.as_slice().chunks_exact(STATE_DIM + ACTION_DIM)) {
+            let src: &[f32; ACTION_DIM] = col[STATE_DIM..].try_into().expect("action rows");
+            <&mut [f32; ACTION_DIM]>::try_from(dst)
+                .expect("action rows")
+                .copy_from_slice(src);
+        }
         s.actor_grads.resize(self.actor.num_params(), 0.0);
-        self.actor
-            .param_grad_ws(&s.actor_tape, &s.grad_action, &mut s.actor_grads, &mut s.ws);
+        self.actor.param_grad_ws(
+            &s.actor_tape,
+            &s.grad_action,
+            &mut s.actor_grads,
+            &mut s.actor_ws,
+        );
         self.actor_opt.step_mlp_polyak(
             &mut self.actor,
             &s.actor_grads,
