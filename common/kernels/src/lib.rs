@@ -4,5 +4,7 @@
 
 pub mod cpu;
 pub mod gemm;
+#[cfg(feature = "profile")]
+pub mod profile;
 pub mod rowsum;
 pub mod tanh;

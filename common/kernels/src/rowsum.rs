@@ -17,6 +17,15 @@ pub fn row_sums(g: &[f32], rows: usize, out: &mut [f32]) {
 /// `out[i] = sum_j g[i, j]` for a column-major `g` of `rows` rows (`out.len() == rows`).
 pub fn row_sums_with(kernel: Kernel, g: &[f32], rows: usize, out: &mut [f32]) {
     assert_eq!(out.len(), rows, "row sums: out is not one per row");
+    #[cfg(feature = "profile")]
+    let _timer = crate::profile::Timer::start(crate::profile::Key {
+        op: "rowsum",
+        m: rows,
+        n: g.len() / rows.max(1),
+        p: 0,
+        rhs: "-",
+        ep: "-",
+    });
     if rows == 0 {
         return;
     }
