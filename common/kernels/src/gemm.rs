@@ -570,7 +570,7 @@ pub(crate) mod x86 {
     macro_rules! kernel {
         ($name:ident, $tile:ident, $feature:literal, $vec:ty, $mask:ty, $lanes:literal,
          $max_r:literal, $max_c:literal, $narrow:expr, $zero:ident, $set1:ident, $fma:ident,
-         $mask_of:ident, $load:ident, $store:ident, $add:ident, $gate:ident) => {
+         $mask_of:ident, $load:ident, $store:ident, $add:ident, $gate:ident, $relu:ident) => {
             /// # Safety
             /// The CPU supports the target features; the slices have the shapes
             /// [`super::gemm_with_ep`] checks.
@@ -688,7 +688,7 @@ pub(crate) mod x86 {
                         for c in 0..C {
                             for r in 0..R {
                                 let v = $add(acc[c][r], bv[r]);
-                                let v = $gate(v, v);
+                                let v = $relu(v);
                                 $store(op.add((j + c) * m + r * $lanes), masks[r], v);
                             }
                         }
@@ -698,7 +698,7 @@ pub(crate) mod x86 {
                             let bv = $set1(*bias.as_ptr().add(j + c));
                             for r in 0..R {
                                 let v = $add(acc[c][r], bv);
-                                let v = $gate(v, v);
+                                let v = $relu(v);
                                 $store(op.add((j + c) * m + r * $lanes), masks[r], v);
                             }
                         }
@@ -791,6 +791,21 @@ pub(crate) mod x86 {
         _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(gate, _mm256_setzero_ps()), x)
     }
 
+    // A ReLU in one instruction: `max(x, +0)` returns its second operand unless the first is
+    // greater (x86's MAXPS: also for a NaN or two zeros), which is the select `x > 0 ? x : +0`.
+
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn relu512(x: __m512) -> __m512 {
+        _mm512_max_ps(x, _mm512_setzero_ps())
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn relu256(x: __m256) -> __m256 {
+        _mm256_max_ps(x, _mm256_setzero_ps())
+    }
+
     // AVX-512: 32 registers; 4 × 16 rows × 6 columns = 24 accumulators.
     kernel!(
         gemm512,
@@ -809,7 +824,8 @@ pub(crate) mod x86 {
         load512,
         store512,
         _mm512_add_ps,
-        gate512
+        gate512,
+        relu512
     );
     // AVX2: 16 registers; 2 × 8 rows × 6 columns = 12 accumulators; tiles of fewer columns
     // take more rows (8 × 1, 4 × 2, 3 × 3: 8 or 9 accumulators beside the rows' loads).
@@ -830,7 +846,8 @@ pub(crate) mod x86 {
         load256,
         store256,
         _mm256_add_ps,
-        gate256
+        gate256,
+        relu256
     );
 }
 
@@ -897,7 +914,8 @@ mod tests {
     /// The fused epilogues give the bits of the product followed by the separate pass (written
     /// out here as the layers' element-wise code has it), on every kernel, for contiguous,
     /// transposed and strided right operands, on the transposed few-row path too; a NaN, a
-    /// negative zero and exact zeros in the product or the gate map as the scalar select does.
+    /// negative zero and exact zeros in the product, the bias or the gate map as the scalar
+    /// select does.
     #[test]
     fn fused_epilogues_equal_the_separate_passes_bitwise() {
         let mut rng = StdRng::seed_from_u64(12);
@@ -920,6 +938,8 @@ mod tests {
                 .map(|i| {
                     if i % 5 == 0 {
                         -0.0
+                    } else if i % 7 == 1 {
+                        f32::NAN
                     } else {
                         rng.random_range(-1.0..1.0)
                     }
