@@ -302,6 +302,33 @@ thread_local! {
 
 /// `out = a · b` with a chosen kernel, followed by `ep` (fused into the kernels' stores).
 pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epilogue<'_>) {
+    gemm_and_sums(kernel, ops, out, ep, None)
+}
+
+/// `out = a · b` with a chosen kernel, and `sums[i] = Σ_k a[i, k]`, each sum from `+0` in
+/// ascending `k` ([`crate::rowsum::row_sums_with`]'s bits): a layer's weight and bias gradients,
+/// `g xᵀ` and `g 1`, in one pass over `g`, the SIMD kernels adding up the rows they load for
+/// their first columns anyway.
+pub fn gemm_row_sums_with(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], sums: &mut [f32]) {
+    assert_eq!(sums.len(), ops.m, "gemm: the row sums are not one per row");
+    gemm_and_sums(kernel, ops, out, Epilogue::None, Some(sums))
+}
+
+/// Whether a product is computed transposed ([`FEW_ROWS`]).
+fn few_rows(kernel: Kernel, m: usize, n: usize, p: usize) -> bool {
+    kernel != Kernel::Portable && m < FEW_ROWS && n >= FEW_ROWS && p >= FEW_ROWS
+}
+
+/// [`gemm_with_ep`], and with `sums` [`gemm_row_sums_with`]'s row sums of `a`: fused into the
+/// SIMD kernels, else (the portable code, the transposed few-row products, empty shapes) as a
+/// separate pass.
+fn gemm_and_sums(
+    kernel: Kernel,
+    ops: Operands<'_>,
+    out: &mut [f32],
+    ep: Epilogue<'_>,
+    sums: Option<&mut [f32]>,
+) {
     let Operands { m, n, p, a, b } = ops;
     #[cfg(feature = "profile")]
     let _timer = crate::profile::Timer::start(crate::profile::Key {
@@ -311,6 +338,7 @@ pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epil
         p,
         rhs: crate::profile::layout(b.rs, b.cs, p, n),
         ep: match ep {
+            Epilogue::None if sums.is_some() => "row-sums",
             Epilogue::None => "-",
             Epilogue::BiasRelu(_) => "bias-relu",
             Epilogue::ReluGate(_) => "relu-gate",
@@ -327,6 +355,20 @@ pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epil
             assert_eq!(bias.len(), n, "gemm: the bias is not one per column")
         }
     }
+    let fused = cfg!(target_arch = "x86_64")
+        && kernel != Kernel::Portable
+        && m > 0
+        && n > 0
+        && p > 0
+        && !few_rows(kernel, m, n, p);
+    let sums = match sums {
+        Some(s) if fused => s.as_mut_ptr(),
+        Some(s) => {
+            crate::rowsum::row_sums_with(kernel, a, m, s);
+            std::ptr::null_mut()
+        }
+        None => std::ptr::null_mut(),
+    };
     if m == 0 || n == 0 {
         return;
     }
@@ -340,7 +382,7 @@ pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epil
         (p - 1) * b.rs + (n - 1) * b.cs < b.data.len(),
         "gemm: b's view does not fit its data"
     );
-    if kernel != Kernel::Portable && m < FEW_ROWS && n >= FEW_ROWS && p >= FEW_ROWS {
+    if few_rows(kernel, m, n, p) {
         transposed_product(kernel, ops, out);
         ep.apply(out, m);
         return;
@@ -354,8 +396,9 @@ pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epil
         Kernel::Avx2 => {
             kernel.assert_runs_here();
             // SAFETY: the CPU has the features (checked above); the shapes and the view's extent
-            // are checked above, which is what the kernel's unchecked accesses rely on.
-            unsafe { x86::gemm256(ops, out, ep) }
+            // are checked above, which is what the kernel's unchecked accesses rely on; `sums`
+            // is null or `m` elements (checked by `gemm_row_sums_with`).
+            unsafe { x86::gemm256(ops, out, ep, sums) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
@@ -364,10 +407,10 @@ pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epil
                 // a few rows fill an AVX2 register better, and its two FMA ports beat the one
                 // 512-bit port of client cores (the same bits either way)
                 // SAFETY: AVX2+FMA are available (checked just above); shapes as below.
-                unsafe { x86::gemm256(ops, out, ep) }
+                unsafe { x86::gemm256(ops, out, ep, sums) }
             } else {
                 // SAFETY: as for AVX2, with AVX-512F.
-                unsafe { x86::gemm512(ops, out, ep) }
+                unsafe { x86::gemm512(ops, out, ep, sums) }
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -571,11 +614,19 @@ pub(crate) mod x86 {
         ($name:ident, $tile:ident, $feature:literal, $vec:ty, $mask:ty, $lanes:literal,
          $max_r:literal, $max_c:literal, $narrow:expr, $zero:ident, $set1:ident, $fma:ident,
          $mask_of:ident, $load:ident, $store:ident, $add:ident, $gate:ident, $relu:ident) => {
+            /// With a non-null `sums`, also `sums[i] = Σ_k a[i, k]` (the first columns' tiles
+            /// add the rows' loads they make anyway).
+            ///
             /// # Safety
             /// The CPU supports the target features; the slices have the shapes
-            /// [`super::gemm_with_ep`] checks.
+            /// [`super::gemm_with_ep`] checks; `sums` is null or points to `m` elements.
             #[target_feature(enable = $feature)]
-            pub(super) unsafe fn $name(ops: Operands<'_>, out: &mut [f32], ep: Epilogue<'_>) {
+            pub(super) unsafe fn $name(
+                ops: Operands<'_>,
+                out: &mut [f32],
+                ep: Epilogue<'_>,
+                sums: *mut f32,
+            ) {
                 let Operands { m, n, .. } = ops;
                 // registers of rows per tile for 1, 2, 3, ... columns: a tile of few columns
                 // takes more rows, so that enough independent accumulators hide the fused
@@ -583,7 +634,11 @@ pub(crate) mod x86 {
                 let narrow: [usize; $max_c] = $narrow;
                 let mut j = 0;
                 while j < n {
-                    let cols = (n - j).min($max_c);
+                    let sums = if j == 0 { sums } else { std::ptr::null_mut() };
+                    // the sums' registers take one column's accumulators (the widest tile
+                    // would spill)
+                    let widest = if sums.is_null() { $max_c } else { $max_c - 1 };
+                    let cols = (n - j).min(widest);
                     let max_r = narrow[cols - 1];
                     let step = max_r * $lanes;
                     let mut r0 = 0;
@@ -591,7 +646,7 @@ pub(crate) mod x86 {
                         let regs = (m - r0).div_ceil($lanes).min(max_r);
                         macro_rules! go {
                             ($r:literal, $c:literal) => {
-                                $tile::<$r, $c>(ops, out, ep, r0, j)
+                                $tile::<$r, $c>(ops, out, ep, sums, r0, j)
                             };
                         }
                         macro_rules! by_cols {
@@ -621,13 +676,15 @@ pub(crate) mod x86 {
                 }
             }
 
-            /// Rows `r0 .. min(m, r0 + R·lanes)`, columns `j .. j + C`.
+            /// Rows `r0 .. min(m, r0 + R·lanes)`, columns `j .. j + C`; with a non-null `sums`,
+            /// also those rows' sums over every column of `a`, from `+0` in column order.
             #[inline]
             #[target_feature(enable = $feature)]
             unsafe fn $tile<const R: usize, const C: usize>(
                 ops: Operands<'_>,
                 out: &mut [f32],
                 ep: Epilogue<'_>,
+                sums: *mut f32,
                 r0: usize,
                 j: usize,
             ) {
@@ -646,13 +703,20 @@ pub(crate) mod x86 {
                 let ap = a.as_ptr().add(r0);
                 let bp = b.as_ptr().add(j * cs);
                 let mut acc: [[$vec; R]; C] = [[$zero(); R]; C];
-                // the inner loop, with the rows' loads given as `$ld(pointer, r)`
+                let mut sum: [$vec; R] = [$zero(); R];
+                // the inner loop, with the rows' loads given as `$ld(pointer, r)`, adding them
+                // into `sum` if `$sum`
                 macro_rules! inner {
-                    ($ld:expr) => {
+                    ($ld:expr, $sum:literal) => {
                         for k in 0..p {
                             let mut ak: [$vec; R] = [$zero(); R];
                             for r in 0..R {
                                 ak[r] = $ld(ap.add(k * m + r * $lanes), r);
+                            }
+                            if $sum {
+                                for r in 0..R {
+                                    sum[r] = $add(sum[r], ak[r]);
+                                }
                             }
                             let bk = bp.add(k * rs);
                             for c in 0..C {
@@ -664,12 +728,18 @@ pub(crate) mod x86 {
                         }
                     };
                 }
-                if r0 + R * $lanes <= m {
-                    // every row of the tile is inside `a`: plain loads, no mask to test per load
-                    let full = $mask_of($lanes);
-                    inner!(|p: *const f32, _r: usize| $load(p, full));
-                } else {
-                    inner!(|p: *const f32, r: usize| $load(p, masks[r]));
+                // every row of the tile inside `a`: plain loads, no mask to test per load
+                let full = $mask_of($lanes);
+                match (r0 + R * $lanes <= m, sums.is_null()) {
+                    (true, true) => inner!(|p: *const f32, _r: usize| $load(p, full), false),
+                    (true, false) => inner!(|p: *const f32, _r: usize| $load(p, full), true),
+                    (false, true) => inner!(|p: *const f32, r: usize| $load(p, masks[r]), false),
+                    (false, false) => inner!(|p: *const f32, r: usize| $load(p, masks[r]), true),
+                }
+                if !sums.is_null() {
+                    for r in 0..R {
+                        $store(sums.add(r0 + r * $lanes), masks[r], sum[r]);
+                    }
                 }
                 let op = out.as_mut_ptr().add(r0);
                 match ep {
@@ -992,6 +1062,49 @@ mod tests {
                         gemm_with_ep(k, Operands::new(m, n, p, &a, view), &mut out, ep);
                         assert_eq!(bits(&out), bits(want), "{k:?} {m}x{n}x{p} {ep:?}");
                     }
+                }
+            }
+        }
+    }
+
+    /// The product with the left operand's row sums gives the bits of the product and of the
+    /// portable row sums, on every kernel: fused (rows in several tiles, masked rows, one and
+    /// many column tiles, the AVX2 tiles of few rows on AVX-512) or not (the transposed few-row
+    /// products, an empty inner dimension); a NaN and negative zeros in `a` included.
+    #[test]
+    fn products_with_row_sums_equal_the_product_and_the_portable_row_sums_bitwise() {
+        let mut rng = StdRng::seed_from_u64(13);
+        for &(m, n, p) in &[
+            (64usize, 64usize, 64usize),
+            (64, 4, 64),
+            (64, 2, 64),
+            (70, 13, 17),
+            (130, 7, 5),
+            (8, 9, 3),
+            (5, 1, 64),
+            (17, 6, 1),
+            (2, 64, 64),
+            (1, 20, 16),
+            (9, 3, 0),
+        ] {
+            let mut a = random(m * p, &mut rng);
+            if m * p > 3 {
+                a[1] = f32::NAN;
+                a[2] = -0.0;
+            }
+            let b = random(p * n, &mut rng);
+            for view in [Rhs::colmajor(&b, p), Rhs::transposed(&b, n)] {
+                let ops = Operands::new(m, n, p, &a, view);
+                let mut product = vec![f32::NAN; m * n];
+                gemm_with(Kernel::Portable, m, n, p, &a, view, &mut product);
+                let mut want = vec![f32::NAN; m];
+                crate::rowsum::row_sums_with(Kernel::Portable, &a, m, &mut want);
+                for &k in available() {
+                    let mut out = vec![f32::NAN; m * n];
+                    let mut sums = vec![f32::NAN; m];
+                    gemm_row_sums_with(k, ops, &mut out, &mut sums);
+                    assert_eq!(bits(&out), bits(&product), "{k:?} {m}x{n}x{p}");
+                    assert_eq!(bits(&sums), bits(&want), "{k:?} {m}x{n}x{p} sums");
                 }
             }
         }
