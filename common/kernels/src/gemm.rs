@@ -382,6 +382,21 @@ fn gemm_and_sums(
         (p - 1) * b.rs + (n - 1) * b.cs < b.data.len(),
         "gemm: b's view does not fit its data"
     );
+    #[cfg(target_arch = "x86_64")]
+    if kernel == Kernel::Avx512 && (m == 1 || m == 2) && b.rs == 1 && n % 16 == 0 && p % 16 == 0 {
+        kernel.assert_runs_here();
+        // SAFETY: the CPU has AVX-512F (checked just above); the shapes and the view's extent
+        // are checked above, and the view has unit row stride.
+        unsafe {
+            if m == 1 {
+                x86::few_rows512::<1>(ops, out)
+            } else {
+                x86::few_rows512::<2>(ops, out)
+            }
+        }
+        ep.apply(out, m);
+        return;
+    }
     if few_rows(kernel, m, n, p) {
         transposed_product(kernel, ops, out);
         ep.apply(out, m);
@@ -564,6 +579,27 @@ pub(crate) mod x86 {
         dst: &mut [f32],
     ) {
         let (sp, dp) = (src.as_ptr(), dst.as_mut_ptr());
+        for j0 in (0..c16).step_by(16) {
+            for i0 in (0..r16).step_by(16) {
+                // v[k]: rows i0.. of src's column j0 + k
+                let mut v = [_mm512_setzero_ps(); 16];
+                for (k, vk) in v.iter_mut().enumerate() {
+                    *vk = _mm512_loadu_ps(sp.add((j0 + k) * r + i0));
+                }
+                let v = transpose16x16(v);
+                // v[k] is src's row i0 + k over columns j0..j0+16: dst's column i0 + k
+                for (k, vk) in v.iter().enumerate() {
+                    _mm512_storeu_ps(dp.add((i0 + k) * c + j0), *vk);
+                }
+            }
+        }
+    }
+
+    /// The transpose of a 16×16 block held as 16 registers: `v[k]` lane `i` becomes lane `k`
+    /// of the result's register `i` (four rounds of 16 shuffles).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn transpose16x16(mut v: [__m512; 16]) -> [__m512; 16] {
         let (lo, hi) = (
             |x: __m512, y: __m512| {
                 _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(x), _mm512_castps_pd(y)))
@@ -572,40 +608,108 @@ pub(crate) mod x86 {
                 _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(x), _mm512_castps_pd(y)))
             },
         );
-        for j0 in (0..c16).step_by(16) {
-            for i0 in (0..r16).step_by(16) {
-                // v[k]: rows i0.. of src's column j0 + k
+        let mut t = [_mm512_setzero_ps(); 16];
+        // interleave pairs of columns by 1, then by 2 elements
+        for i in 0..8 {
+            t[2 * i] = _mm512_unpacklo_ps(v[2 * i], v[2 * i + 1]);
+            t[2 * i + 1] = _mm512_unpackhi_ps(v[2 * i], v[2 * i + 1]);
+        }
+        for b in (0..16).step_by(4) {
+            v[b] = lo(t[b], t[b + 2]);
+            v[b + 1] = hi(t[b], t[b + 2]);
+            v[b + 2] = lo(t[b + 1], t[b + 3]);
+            v[b + 3] = hi(t[b + 1], t[b + 3]);
+        }
+        // then the 128-bit lanes, in two rounds
+        for b in [0, 8] {
+            for i in 0..4 {
+                t[b + i] = _mm512_shuffle_f32x4::<0x88>(v[b + i], v[b + i + 4]);
+                t[b + i + 4] = _mm512_shuffle_f32x4::<0xdd>(v[b + i], v[b + i + 4]);
+            }
+        }
+        for i in 0..8 {
+            v[i] = _mm512_shuffle_f32x4::<0x88>(t[i], t[i + 8]);
+            v[i + 8] = _mm512_shuffle_f32x4::<0xdd>(t[i], t[i + 8]);
+        }
+        v
+    }
+
+    /// `out (M×n) = a (M×p) · b` for one or two rows, `b` with unit row stride, `n` and `p`
+    /// multiples of 16, without the transposed product's copies: each 16×16 block of `b` is
+    /// transposed in registers, so that a register holds row `k` of `b` over 16 columns and
+    /// every output element is the chain of fused multiply-adds over `k` in ascending order
+    /// from `+0`, as in every kernel.
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F; `a` holds `M·p` elements, `out` `M·n`, and `b`'s view
+    /// (`rs == 1`) fits its data, as [`super::gemm_with_ep`] checks.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn few_rows512<const M: usize>(ops: Operands<'_>, out: &mut [f32]) {
+        let Operands {
+            n,
+            p,
+            a,
+            b: Rhs { data: b, cs, .. },
+            ..
+        } = ops;
+        let (ap, bp, op) = (a.as_ptr(), b.as_ptr(), out.as_mut_ptr());
+        let mut j0 = 0;
+        // four blocks of columns at a time: four times the independent chains, to hide the
+        // fused multiply-adds' latency
+        while j0 + 64 <= n {
+            few_rows_blocks::<M, 4>(ap, bp, cs, p, op, j0);
+            j0 += 64;
+        }
+        while j0 < n {
+            few_rows_blocks::<M, 1>(ap, bp, cs, p, op, j0);
+            j0 += 16;
+        }
+    }
+
+    /// Columns `j0 .. j0 + 16·B` of [`few_rows512`]'s product.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn few_rows_blocks<const M: usize, const B: usize>(
+        ap: *const f32,
+        bp: *const f32,
+        cs: usize,
+        p: usize,
+        op: *mut f32,
+        j0: usize,
+    ) {
+        let mut acc = [[_mm512_setzero_ps(); M]; B];
+        for k0 in (0..p).step_by(16) {
+            for (blk, acc) in acc.iter_mut().enumerate() {
+                let j = j0 + 16 * blk;
                 let mut v = [_mm512_setzero_ps(); 16];
-                for (k, vk) in v.iter_mut().enumerate() {
-                    *vk = _mm512_loadu_ps(sp.add((j0 + k) * r + i0));
+                for (c, vc) in v.iter_mut().enumerate() {
+                    *vc = _mm512_loadu_ps(bp.add((j + c) * cs + k0));
                 }
-                let mut t = [_mm512_setzero_ps(); 16];
-                // interleave pairs of columns by 1, then by 2 elements
-                for i in 0..8 {
-                    t[2 * i] = _mm512_unpacklo_ps(v[2 * i], v[2 * i + 1]);
-                    t[2 * i + 1] = _mm512_unpackhi_ps(v[2 * i], v[2 * i + 1]);
-                }
-                for b in (0..16).step_by(4) {
-                    v[b] = lo(t[b], t[b + 2]);
-                    v[b + 1] = hi(t[b], t[b + 2]);
-                    v[b + 2] = lo(t[b + 1], t[b + 3]);
-                    v[b + 3] = hi(t[b + 1], t[b + 3]);
-                }
-                // then the 128-bit lanes, in two rounds
-                for b in [0, 8] {
-                    for i in 0..4 {
-                        t[b + i] = _mm512_shuffle_f32x4::<0x88>(v[b + i], v[b + i + 4]);
-                        t[b + i + 4] = _mm512_shuffle_f32x4::<0xdd>(v[b + i], v[b + i + 4]);
+                // t[kk]: row k0 + kk of b over columns j..j+16
+                let t = transpose16x16(v);
+                for (kk, tk) in t.iter().enumerate() {
+                    for (i, acc) in acc.iter_mut().enumerate() {
+                        let aik = _mm512_set1_ps(*ap.add((k0 + kk) * M + i));
+                        *acc = _mm512_fmadd_ps(aik, *tk, *acc);
                     }
                 }
-                for i in 0..8 {
-                    v[i] = _mm512_shuffle_f32x4::<0x88>(t[i], t[i + 8]);
-                    v[i + 8] = _mm512_shuffle_f32x4::<0xdd>(t[i], t[i + 8]);
-                }
-                // v[k] is src's row i0 + k over columns j0..j0+16: dst's column i0 + k
-                for (k, vk) in v.iter().enumerate() {
-                    _mm512_storeu_ps(dp.add((i0 + k) * c + j0), *vk);
-                }
+            }
+        }
+        // out (M×n, column-major): element (i, j) at j·M + i
+        for (blk, acc) in acc.iter().enumerate() {
+            let j = j0 + 16 * blk;
+            if M == 1 {
+                _mm512_storeu_ps(op.add(j), acc[0]);
+            } else {
+                // two rows interleaved: (0, j), (1, j), (0, j + 1), ...
+                let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+                let hi =
+                    _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+                _mm512_storeu_ps(op.add(2 * j), _mm512_permutex2var_ps(acc[0], lo, acc[1]));
+                _mm512_storeu_ps(
+                    op.add(2 * j + 16),
+                    _mm512_permutex2var_ps(acc[0], hi, acc[1]),
+                );
             }
         }
     }
@@ -1061,6 +1165,38 @@ mod tests {
                         let mut out = vec![f32::NAN; m * n];
                         gemm_with_ep(k, Operands::new(m, n, p, &a, view), &mut out, ep);
                         assert_eq!(bits(&out), bits(want), "{k:?} {m}x{n}x{p} {ep:?}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// One- and two-row products over whole 16×16 blocks (the AVX-512 kernel that transposes
+    /// `b` in registers) give the portable bits, for contiguous and strided right operands.
+    #[test]
+    fn few_row_products_over_whole_blocks_equal_portable_bitwise() {
+        let mut rng = StdRng::seed_from_u64(14);
+        for m in [1usize, 2] {
+            for n in [16usize, 32, 64, 80] {
+                for p in [16usize, 48, 64] {
+                    let a = random(m * p, &mut rng);
+                    let b = random((p + 3) * n, &mut rng);
+                    let views = [
+                        Rhs::colmajor(&b[..p * n], p),
+                        Rhs {
+                            data: &b,
+                            rs: 1,
+                            cs: p + 3,
+                        },
+                    ];
+                    for view in views {
+                        let mut want = vec![f32::NAN; m * n];
+                        gemm_with(Kernel::Portable, m, n, p, &a, view, &mut want);
+                        for &k in available() {
+                            let mut out = vec![f32::NAN; m * n];
+                            gemm_with(k, m, n, p, &a, view, &mut out);
+                            assert_eq!(bits(&out), bits(&want), "{k:?} {m}x{n}x{p}");
+                        }
                     }
                 }
             }
