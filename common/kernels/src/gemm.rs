@@ -750,7 +750,11 @@ pub(crate) mod x86 {
                         let regs = (m - r0).div_ceil($lanes).min(max_r);
                         macro_rules! go {
                             ($r:literal, $c:literal) => {
-                                $tile::<$r, $c>(ops, out, ep, sums, r0, j)
+                                if sums.is_null() {
+                                    $tile::<$r, $c, false>(ops, out, ep, sums, r0, j)
+                                } else {
+                                    $tile::<$r, $c, true>(ops, out, ep, sums, r0, j)
+                                }
                             };
                         }
                         macro_rules! by_cols {
@@ -780,11 +784,12 @@ pub(crate) mod x86 {
                 }
             }
 
-            /// Rows `r0 .. min(m, r0 + R·lanes)`, columns `j .. j + C`; with a non-null `sums`,
-            /// also those rows' sums over every column of `a`, from `+0` in column order.
+            /// Rows `r0 .. min(m, r0 + R·lanes)`, columns `j .. j + C`; with `SUMS`, also those
+            /// rows' sums over every column of `a` into `sums`, from `+0` in column order (a
+            /// parameter of the type, so that the tiles without sums compile as before).
             #[inline]
             #[target_feature(enable = $feature)]
-            unsafe fn $tile<const R: usize, const C: usize>(
+            unsafe fn $tile<const R: usize, const C: usize, const SUMS: bool>(
                 ops: Operands<'_>,
                 out: &mut [f32],
                 ep: Epilogue<'_>,
@@ -834,13 +839,13 @@ pub(crate) mod x86 {
                 }
                 // every row of the tile inside `a`: plain loads, no mask to test per load
                 let full = $mask_of($lanes);
-                match (r0 + R * $lanes <= m, sums.is_null()) {
-                    (true, true) => inner!(|p: *const f32, _r: usize| $load(p, full), false),
-                    (true, false) => inner!(|p: *const f32, _r: usize| $load(p, full), true),
-                    (false, true) => inner!(|p: *const f32, r: usize| $load(p, masks[r]), false),
-                    (false, false) => inner!(|p: *const f32, r: usize| $load(p, masks[r]), true),
+                match (r0 + R * $lanes <= m, SUMS) {
+                    (true, false) => inner!(|p: *const f32, _r: usize| $load(p, full), false),
+                    (true, true) => inner!(|p: *const f32, _r: usize| $load(p, full), true),
+                    (false, false) => inner!(|p: *const f32, r: usize| $load(p, masks[r]), false),
+                    (false, true) => inner!(|p: *const f32, r: usize| $load(p, masks[r]), true),
                 }
-                if !sums.is_null() {
+                if SUMS {
                     for r in 0..R {
                         $store(sums.add(r0 + r * $lanes), masks[r], sum[r]);
                     }
