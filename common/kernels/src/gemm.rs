@@ -355,19 +355,22 @@ fn gemm_and_sums(
             assert_eq!(bias.len(), n, "gemm: the bias is not one per column")
         }
     }
-    let fused = cfg!(target_arch = "x86_64")
-        && kernel != Kernel::Portable
-        && m > 0
-        && n > 0
-        && p > 0
-        && !few_rows(kernel, m, n, p);
     let sums = match sums {
-        Some(s) if fused => s.as_mut_ptr(),
-        Some(s) => {
-            crate::rowsum::row_sums_with(kernel, a, m, s);
-            std::ptr::null_mut()
-        }
         None => std::ptr::null_mut(),
+        Some(s) => {
+            let fused = cfg!(target_arch = "x86_64")
+                && kernel != Kernel::Portable
+                && m > 0
+                && n > 0
+                && p > 0
+                && !few_rows(kernel, m, n, p);
+            if fused {
+                s.as_mut_ptr()
+            } else {
+                crate::rowsum::row_sums_with(kernel, a, m, s);
+                std::ptr::null_mut()
+            }
+        }
     };
     if m == 0 || n == 0 {
         return;
@@ -412,8 +415,14 @@ fn gemm_and_sums(
             kernel.assert_runs_here();
             // SAFETY: the CPU has the features (checked above); the shapes and the view's extent
             // are checked above, which is what the kernel's unchecked accesses rely on; `sums`
-            // is null or `m` elements (checked by `gemm_row_sums_with`).
-            unsafe { x86::gemm256(ops, out, ep, sums) }
+            // is null or `m` elements (checked by `gemm_row_sums_with`, whose `ep` is `None`).
+            unsafe {
+                if sums.is_null() {
+                    x86::gemm256::<false>(ops, out, ep, sums)
+                } else {
+                    x86::gemm256::<true>(ops, out, ep, sums)
+                }
+            }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
@@ -422,10 +431,22 @@ fn gemm_and_sums(
                 // a few rows fill an AVX2 register better, and its two FMA ports beat the one
                 // 512-bit port of client cores (the same bits either way)
                 // SAFETY: AVX2+FMA are available (checked just above); shapes as below.
-                unsafe { x86::gemm256(ops, out, ep, sums) }
+                unsafe {
+                    if sums.is_null() {
+                        x86::gemm256::<false>(ops, out, ep, sums)
+                    } else {
+                        x86::gemm256::<true>(ops, out, ep, sums)
+                    }
+                }
             } else {
                 // SAFETY: as for AVX2, with AVX-512F.
-                unsafe { x86::gemm512(ops, out, ep, sums) }
+                unsafe {
+                    if sums.is_null() {
+                        x86::gemm512::<false>(ops, out, ep, sums)
+                    } else {
+                        x86::gemm512::<true>(ops, out, ep, sums)
+                    }
+                }
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -718,31 +739,32 @@ pub(crate) mod x86 {
         ($name:ident, $tile:ident, $feature:literal, $vec:ty, $mask:ty, $lanes:literal,
          $max_r:literal, $max_c:literal, $narrow:expr, $zero:ident, $set1:ident, $fma:ident,
          $mask_of:ident, $load:ident, $store:ident, $add:ident, $gate:ident, $relu:ident) => {
-            /// With a non-null `sums`, also `sums[i] = Σ_k a[i, k]` (the first columns' tiles
-            /// add the rows' loads they make anyway).
+            /// With `SUMS`, also `sums[i] = Σ_k a[i, k]`: the first column block's tiles add
+            /// the rows' loads they make anyway, then the other columns are a product of their
+            /// own (a parameter of the type, so that the products without sums compile as if
+            /// there were none).
             ///
             /// # Safety
             /// The CPU supports the target features; the slices have the shapes
-            /// [`super::gemm_with_ep`] checks; `sums` is null or points to `m` elements.
+            /// [`super::gemm_with_ep`] checks; with `SUMS`, `sums` points to `m` elements and
+            /// `ep` is `Epilogue::None`.
             #[target_feature(enable = $feature)]
-            pub(super) unsafe fn $name(
+            pub(super) unsafe fn $name<const SUMS: bool>(
                 ops: Operands<'_>,
                 out: &mut [f32],
                 ep: Epilogue<'_>,
                 sums: *mut f32,
             ) {
-                let Operands { m, n, .. } = ops;
+                let Operands { m, n, p, a, b } = ops;
                 // registers of rows per tile for 1, 2, 3, ... columns: a tile of few columns
                 // takes more rows, so that enough independent accumulators hide the fused
                 // multiply-adds' latency (the same element-wise chains, so the same bits)
                 let narrow: [usize; $max_c] = $narrow;
                 let mut j = 0;
                 while j < n {
-                    let sums = if j == 0 { sums } else { std::ptr::null_mut() };
                     // the sums' registers take one column's accumulators (the widest tile
                     // would spill)
-                    let widest = if sums.is_null() { $max_c } else { $max_c - 1 };
-                    let cols = (n - j).min(widest);
+                    let cols = (n - j).min(if SUMS { $max_c - 1 } else { $max_c });
                     let max_r = narrow[cols - 1];
                     let step = max_r * $lanes;
                     let mut r0 = 0;
@@ -750,11 +772,7 @@ pub(crate) mod x86 {
                         let regs = (m - r0).div_ceil($lanes).min(max_r);
                         macro_rules! go {
                             ($r:literal, $c:literal) => {
-                                if sums.is_null() {
-                                    $tile::<$r, $c, false>(ops, out, ep, sums, r0, j)
-                                } else {
-                                    $tile::<$r, $c, true>(ops, out, ep, sums, r0, j)
-                                }
+                                $tile::<$r, $c, SUMS>(ops, out, ep, sums, r0, j)
                             };
                         }
                         macro_rules! by_cols {
@@ -781,6 +799,15 @@ pub(crate) mod x86 {
                         r0 += step;
                     }
                     j += cols;
+                    if SUMS && j < n {
+                        let b = Rhs {
+                            data: &b.data[j * b.cs..],
+                            ..b
+                        };
+                        let rest = Operands::new(m, n - j, p, a, b);
+                        let null = std::ptr::null_mut();
+                        return $name::<false>(rest, &mut out[j * m..], Epilogue::None, null);
+                    }
                 }
             }
 
