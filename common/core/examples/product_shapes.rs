@@ -118,18 +118,13 @@ fn alone_ns(k: &Key) -> Option<f64> {
         _ => Epilogue::None,
     };
     let mut out = vec![0.0f32; m * n];
-    let mut sums = vec![0.0f32; m];
     let reps = 2_000;
     let best = (0..5)
         .map(|_| {
             let t0 = cpu_ns();
             for _ in 0..reps {
                 let ops = Operands::new(m, n, p, std::hint::black_box(&a), rhs);
-                if k.ep == "row-sums" {
-                    gemm::gemm_row_sums_with(gemm::current(), ops, &mut out, &mut sums);
-                } else {
-                    gemm::gemm_with_ep(gemm::current(), ops, &mut out, ep);
-                }
+                gemm::gemm_with_ep(gemm::current(), ops, &mut out, ep);
                 std::hint::black_box(&mut out);
             }
             (cpu_ns() - t0) / reps as f64

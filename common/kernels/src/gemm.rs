@@ -302,33 +302,6 @@ thread_local! {
 
 /// `out = a · b` with a chosen kernel, followed by `ep` (fused into the kernels' stores).
 pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epilogue<'_>) {
-    gemm_and_sums(kernel, ops, out, ep, None)
-}
-
-/// `out = a · b` with a chosen kernel, and `sums[i] = Σ_k a[i, k]`, each sum from `+0` in
-/// ascending `k` ([`crate::rowsum::row_sums_with`]'s bits): a layer's weight and bias gradients,
-/// `g xᵀ` and `g 1`, in one pass over `g`, the SIMD kernels adding up the rows they load for
-/// their first columns anyway.
-pub fn gemm_row_sums_with(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], sums: &mut [f32]) {
-    assert_eq!(sums.len(), ops.m, "gemm: the row sums are not one per row");
-    gemm_and_sums(kernel, ops, out, Epilogue::None, Some(sums))
-}
-
-/// Whether a product is computed transposed ([`FEW_ROWS`]).
-fn few_rows(kernel: Kernel, m: usize, n: usize, p: usize) -> bool {
-    kernel != Kernel::Portable && m < FEW_ROWS && n >= FEW_ROWS && p >= FEW_ROWS
-}
-
-/// [`gemm_with_ep`], and with `sums` [`gemm_row_sums_with`]'s row sums of `a`: fused into the
-/// SIMD kernels, else (the portable code, the transposed few-row products, empty shapes) as a
-/// separate pass.
-fn gemm_and_sums(
-    kernel: Kernel,
-    ops: Operands<'_>,
-    out: &mut [f32],
-    ep: Epilogue<'_>,
-    sums: Option<&mut [f32]>,
-) {
     let Operands { m, n, p, a, b } = ops;
     #[cfg(feature = "profile")]
     let _timer = crate::profile::Timer::start(crate::profile::Key {
@@ -338,7 +311,6 @@ fn gemm_and_sums(
         p,
         rhs: crate::profile::layout(b.rs, b.cs, p, n),
         ep: match ep {
-            Epilogue::None if sums.is_some() => "row-sums",
             Epilogue::None => "-",
             Epilogue::BiasRelu(_) => "bias-relu",
             Epilogue::ReluGate(_) => "relu-gate",
@@ -355,23 +327,6 @@ fn gemm_and_sums(
             assert_eq!(bias.len(), n, "gemm: the bias is not one per column")
         }
     }
-    let sums = match sums {
-        None => std::ptr::null_mut(),
-        Some(s) => {
-            let fused = cfg!(target_arch = "x86_64")
-                && kernel != Kernel::Portable
-                && m > 0
-                && n > 0
-                && p > 0
-                && !few_rows(kernel, m, n, p);
-            if fused {
-                s.as_mut_ptr()
-            } else {
-                crate::rowsum::row_sums_with(kernel, a, m, s);
-                std::ptr::null_mut()
-            }
-        }
-    };
     if m == 0 || n == 0 {
         return;
     }
@@ -400,7 +355,7 @@ fn gemm_and_sums(
         ep.apply(out, m);
         return;
     }
-    if few_rows(kernel, m, n, p) {
+    if kernel != Kernel::Portable && m < FEW_ROWS && n >= FEW_ROWS && p >= FEW_ROWS {
         transposed_product(kernel, ops, out);
         ep.apply(out, m);
         return;
@@ -414,15 +369,8 @@ fn gemm_and_sums(
         Kernel::Avx2 => {
             kernel.assert_runs_here();
             // SAFETY: the CPU has the features (checked above); the shapes and the view's extent
-            // are checked above, which is what the kernel's unchecked accesses rely on; `sums`
-            // is null or `m` elements (checked by `gemm_row_sums_with`, whose `ep` is `None`).
-            unsafe {
-                if sums.is_null() {
-                    x86::gemm256::<false>(ops, out, ep, sums)
-                } else {
-                    x86::gemm256::<true>(ops, out, ep, sums)
-                }
-            }
+            // are checked above, which is what the kernel's unchecked accesses rely on.
+            unsafe { x86::gemm256(ops, out, ep) }
         }
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx512 => {
@@ -431,22 +379,10 @@ fn gemm_and_sums(
                 // a few rows fill an AVX2 register better, and its two FMA ports beat the one
                 // 512-bit port of client cores (the same bits either way)
                 // SAFETY: AVX2+FMA are available (checked just above); shapes as below.
-                unsafe {
-                    if sums.is_null() {
-                        x86::gemm256::<false>(ops, out, ep, sums)
-                    } else {
-                        x86::gemm256::<true>(ops, out, ep, sums)
-                    }
-                }
+                unsafe { x86::gemm256(ops, out, ep) }
             } else {
                 // SAFETY: as for AVX2, with AVX-512F.
-                unsafe {
-                    if sums.is_null() {
-                        x86::gemm512::<false>(ops, out, ep, sums)
-                    } else {
-                        x86::gemm512::<true>(ops, out, ep, sums)
-                    }
-                }
+                unsafe { x86::gemm512(ops, out, ep) }
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
@@ -739,32 +675,19 @@ pub(crate) mod x86 {
         ($name:ident, $tile:ident, $feature:literal, $vec:ty, $mask:ty, $lanes:literal,
          $max_r:literal, $max_c:literal, $narrow:expr, $zero:ident, $set1:ident, $fma:ident,
          $mask_of:ident, $load:ident, $store:ident, $add:ident, $gate:ident, $relu:ident) => {
-            /// With `SUMS`, also `sums[i] = Σ_k a[i, k]`: the first column block's tiles add
-            /// the rows' loads they make anyway, then the other columns are a product of their
-            /// own (a parameter of the type, so that the products without sums compile as if
-            /// there were none).
-            ///
             /// # Safety
             /// The CPU supports the target features; the slices have the shapes
-            /// [`super::gemm_with_ep`] checks; with `SUMS`, `sums` points to `m` elements and
-            /// `ep` is `Epilogue::None`.
+            /// [`super::gemm_with_ep`] checks.
             #[target_feature(enable = $feature)]
-            pub(super) unsafe fn $name<const SUMS: bool>(
-                ops: Operands<'_>,
-                out: &mut [f32],
-                ep: Epilogue<'_>,
-                sums: *mut f32,
-            ) {
-                let Operands { m, n, p, a, b } = ops;
+            pub(super) unsafe fn $name(ops: Operands<'_>, out: &mut [f32], ep: Epilogue<'_>) {
+                let Operands { m, n, .. } = ops;
                 // registers of rows per tile for 1, 2, 3, ... columns: a tile of few columns
                 // takes more rows, so that enough independent accumulators hide the fused
                 // multiply-adds' latency (the same element-wise chains, so the same bits)
                 let narrow: [usize; $max_c] = $narrow;
                 let mut j = 0;
                 while j < n {
-                    // the sums' registers take one column's accumulators (the widest tile
-                    // would spill)
-                    let cols = (n - j).min(if SUMS { $max_c - 1 } else { $max_c });
+                    let cols = (n - j).min($max_c);
                     let max_r = narrow[cols - 1];
                     let step = max_r * $lanes;
                     let mut r0 = 0;
@@ -772,7 +695,7 @@ pub(crate) mod x86 {
                         let regs = (m - r0).div_ceil($lanes).min(max_r);
                         macro_rules! go {
                             ($r:literal, $c:literal) => {
-                                $tile::<$r, $c, SUMS>(ops, out, ep, sums, r0, j)
+                                $tile::<$r, $c>(ops, out, ep, r0, j)
                             };
                         }
                         macro_rules! by_cols {
@@ -799,28 +722,16 @@ pub(crate) mod x86 {
                         r0 += step;
                     }
                     j += cols;
-                    if SUMS && j < n {
-                        let b = Rhs {
-                            data: &b.data[j * b.cs..],
-                            ..b
-                        };
-                        let rest = Operands::new(m, n - j, p, a, b);
-                        let null = std::ptr::null_mut();
-                        return $name::<false>(rest, &mut out[j * m..], Epilogue::None, null);
-                    }
                 }
             }
 
-            /// Rows `r0 .. min(m, r0 + R·lanes)`, columns `j .. j + C`; with `SUMS`, also those
-            /// rows' sums over every column of `a` into `sums`, from `+0` in column order (a
-            /// parameter of the type, so that the tiles without sums compile as before).
+            /// Rows `r0 .. min(m, r0 + R·lanes)`, columns `j .. j + C`.
             #[inline]
             #[target_feature(enable = $feature)]
-            unsafe fn $tile<const R: usize, const C: usize, const SUMS: bool>(
+            unsafe fn $tile<const R: usize, const C: usize>(
                 ops: Operands<'_>,
                 out: &mut [f32],
                 ep: Epilogue<'_>,
-                sums: *mut f32,
                 r0: usize,
                 j: usize,
             ) {
@@ -839,20 +750,13 @@ pub(crate) mod x86 {
                 let ap = a.as_ptr().add(r0);
                 let bp = b.as_ptr().add(j * cs);
                 let mut acc: [[$vec; R]; C] = [[$zero(); R]; C];
-                let mut sum: [$vec; R] = [$zero(); R];
-                // the inner loop, with the rows' loads given as `$ld(pointer, r)`, adding them
-                // into `sum` if `$sum`
+                // the inner loop, with the rows' loads given as `$ld(pointer, r)`
                 macro_rules! inner {
-                    ($ld:expr, $sum:literal) => {
+                    ($ld:expr) => {
                         for k in 0..p {
                             let mut ak: [$vec; R] = [$zero(); R];
                             for r in 0..R {
                                 ak[r] = $ld(ap.add(k * m + r * $lanes), r);
-                            }
-                            if $sum {
-                                for r in 0..R {
-                                    sum[r] = $add(sum[r], ak[r]);
-                                }
                             }
                             let bk = bp.add(k * rs);
                             for c in 0..C {
@@ -864,18 +768,12 @@ pub(crate) mod x86 {
                         }
                     };
                 }
-                // every row of the tile inside `a`: plain loads, no mask to test per load
-                let full = $mask_of($lanes);
-                match (r0 + R * $lanes <= m, SUMS) {
-                    (true, false) => inner!(|p: *const f32, _r: usize| $load(p, full), false),
-                    (true, true) => inner!(|p: *const f32, _r: usize| $load(p, full), true),
-                    (false, false) => inner!(|p: *const f32, r: usize| $load(p, masks[r]), false),
-                    (false, true) => inner!(|p: *const f32, r: usize| $load(p, masks[r]), true),
-                }
-                if SUMS {
-                    for r in 0..R {
-                        $store(sums.add(r0 + r * $lanes), masks[r], sum[r]);
-                    }
+                if r0 + R * $lanes <= m {
+                    // every row of the tile is inside `a`: plain loads, no mask to test per load
+                    let full = $mask_of($lanes);
+                    inner!(|p: *const f32, _r: usize| $load(p, full));
+                } else {
+                    inner!(|p: *const f32, r: usize| $load(p, masks[r]));
                 }
                 let op = out.as_mut_ptr().add(r0);
                 match ep {
@@ -1230,49 +1128,6 @@ mod tests {
                             assert_eq!(bits(&out), bits(&want), "{k:?} {m}x{n}x{p}");
                         }
                     }
-                }
-            }
-        }
-    }
-
-    /// The product with the left operand's row sums gives the bits of the product and of the
-    /// portable row sums, on every kernel: fused (rows in several tiles, masked rows, one and
-    /// many column tiles, the AVX2 tiles of few rows on AVX-512) or not (the transposed few-row
-    /// products, an empty inner dimension); a NaN and negative zeros in `a` included.
-    #[test]
-    fn products_with_row_sums_equal_the_product_and_the_portable_row_sums_bitwise() {
-        let mut rng = StdRng::seed_from_u64(13);
-        for &(m, n, p) in &[
-            (64usize, 64usize, 64usize),
-            (64, 4, 64),
-            (64, 2, 64),
-            (70, 13, 17),
-            (130, 7, 5),
-            (8, 9, 3),
-            (5, 1, 64),
-            (17, 6, 1),
-            (2, 64, 64),
-            (1, 20, 16),
-            (9, 3, 0),
-        ] {
-            let mut a = random(m * p, &mut rng);
-            if m * p > 3 {
-                a[1] = f32::NAN;
-                a[2] = -0.0;
-            }
-            let b = random(p * n, &mut rng);
-            for view in [Rhs::colmajor(&b, p), Rhs::transposed(&b, n)] {
-                let ops = Operands::new(m, n, p, &a, view);
-                let mut product = vec![f32::NAN; m * n];
-                gemm_with(Kernel::Portable, m, n, p, &a, view, &mut product);
-                let mut want = vec![f32::NAN; m];
-                crate::rowsum::row_sums_with(Kernel::Portable, &a, m, &mut want);
-                for &k in available() {
-                    let mut out = vec![f32::NAN; m * n];
-                    let mut sums = vec![f32::NAN; m];
-                    gemm_row_sums_with(k, ops, &mut out, &mut sums);
-                    assert_eq!(bits(&out), bits(&product), "{k:?} {m}x{n}x{p}");
-                    assert_eq!(bits(&sums), bits(&want), "{k:?} {m}x{n}x{p} sums");
                 }
             }
         }

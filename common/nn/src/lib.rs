@@ -43,12 +43,6 @@ pub trait Scalar:
         let _ = (ops, out, ep);
         unreachable!("fast_gemm is only called where HAS_FAST_GEMM is true")
     }
-    /// [`Scalar::fast_gemm`] without an epilogue, and `sums` the row sums of `ops.a` with
-    /// [`Scalar::row_sums`]'s bits (`f32`: [`crate::gemm::gemm_row_sums_with`], one pass over `a`).
-    fn fast_gemm_row_sums(ops: Operands<'_, Self>, out: &mut [Self], sums: &mut [Self]) {
-        let _ = (ops, out, sums);
-        unreachable!("fast_gemm_row_sums is only called where HAS_FAST_GEMM is true")
-    }
     /// `v[i] = tanh(v[i])` (`f32`: [`crate::tanh`], the same bits on every machine).
     fn tanh_in_place(v: &mut [Self]) {
         v.iter_mut().for_each(|x| *x = x.tanh());
@@ -84,10 +78,6 @@ impl Scalar for f32 {
     #[inline]
     fn fast_gemm(ops: Operands<'_>, out: &mut [f32], ep: Epilogue<'_>) {
         crate::gemm::gemm_with_ep(crate::gemm::current(), ops, out, ep);
-    }
-    #[inline]
-    fn fast_gemm_row_sums(ops: Operands<'_>, out: &mut [f32], sums: &mut [f32]) {
-        crate::gemm::gemm_row_sums_with(crate::gemm::current(), ops, out, sums);
     }
     fn tanh_in_place(v: &mut [f32]) {
         crate::tanh::tanh_in_place(v);
@@ -706,7 +696,8 @@ impl<T: Scalar> Mlp<T> {
             let g = &hi[0];
             if let Some(grads) = grads.as_deref_mut() {
                 let (wpart, bpart) = grads[off..off + o * i + o].split_at_mut(o * i);
-                scratch.gemm_nt_row_sums(wpart, g, &tape.acts[l], bpart);
+                scratch.gemm_nt(wpart, g, &tape.acts[l]);
+                row_sums_into(g, bpart);
             }
             if l == 0 && !input {
                 break;

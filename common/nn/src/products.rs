@@ -177,28 +177,6 @@ impl<T: Scalar> Scratch<T> {
         }
     }
 
-    /// [`Scratch::gemm_nt`], and `sums[i] = Σ_k a[i, k]` with [`Scalar::row_sums`]'s bits: a
-    /// layer's weight and bias gradients, in one pass over `a` where the f32 kernels take the
-    /// product as it is (not the few-row products, which run transposed).
-    pub(super) fn gemm_nt_row_sums(
-        &mut self,
-        out: &mut [T],
-        a: &DMatrix<T>,
-        b: &DMatrix<T>,
-        sums: &mut [T],
-    ) {
-        let (n, bp) = b.shape();
-        let m = a.nrows();
-        if T::HAS_FAST_GEMM && !(m < FAST_ROWS && n >= FAST_ROWS) {
-            let p = inner_dim("gemm_nt", out.len(), a.shape(), (bp, n));
-            let ops = Operands::new(m, n, p, a.as_slice(), Rhs::transposed(b.as_slice(), n));
-            T::fast_gemm_row_sums(ops, out, sums);
-        } else {
-            self.gemm_nt(out, a, b);
-            T::row_sums(a.as_slice(), m, sums);
-        }
-    }
-
     /// `out (m×n) = aᵀ * b` with `a` of shape `p×m`.
     pub(super) fn gemm_tn(&mut self, out: &mut [T], a: &DMatrix<T>, b: &DMatrix<T>) {
         self.gemm_tn_backprop(out, a, b, None);
