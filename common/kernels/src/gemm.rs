@@ -340,22 +340,22 @@ pub fn gemm_with_ep(kernel: Kernel, ops: Operands<'_>, out: &mut [f32], ep: Epil
         (p - 1) * b.rs + (n - 1) * b.cs < b.data.len(),
         "gemm: b's view does not fit its data"
     );
-    #[cfg(target_arch = "x86_64")]
-    if kernel == Kernel::Avx512 && (m == 1 || m == 2) && b.rs == 1 && n % 16 == 0 && p % 16 == 0 {
-        kernel.assert_runs_here();
-        // SAFETY: the CPU has AVX-512F (checked just above); the shapes and the view's extent
-        // are checked above, and the view has unit row stride.
-        unsafe {
-            if m == 1 {
-                x86::few_rows512::<1>(ops, out)
-            } else {
-                x86::few_rows512::<2>(ops, out)
-            }
-        }
-        ep.apply(out, m);
-        return;
-    }
     if kernel != Kernel::Portable && m < FEW_ROWS && n >= FEW_ROWS && p >= FEW_ROWS {
+        #[cfg(target_arch = "x86_64")]
+        if kernel == Kernel::Avx512 && m <= 2 && b.rs == 1 && n % 16 == 0 && p % 16 == 0 {
+            kernel.assert_runs_here();
+            // SAFETY: the CPU has AVX-512F (checked just above); the shapes and the view's
+            // extent are checked above, and the view has unit row stride.
+            unsafe {
+                if m == 1 {
+                    x86::few_rows512::<1>(ops, out)
+                } else {
+                    x86::few_rows512::<2>(ops, out)
+                }
+            }
+            ep.apply(out, m);
+            return;
+        }
         transposed_product(kernel, ops, out);
         ep.apply(out, m);
         return;
@@ -895,8 +895,8 @@ pub(crate) mod x86 {
         _mm256_and_ps(_mm256_cmp_ps::<_CMP_GT_OQ>(gate, _mm256_setzero_ps()), x)
     }
 
-    // A ReLU in one instruction: `max(x, +0)` returns its second operand unless the first is
-    // greater (x86's MAXPS: also for a NaN or two zeros), which is the select `x > 0 ? x : +0`.
+    // AVX-512's ReLU in one instruction: `max(x, +0)` returns its second operand unless the
+    // first is greater (x86's MAXPS: also for a NaN or two zeros), the select `x > 0 ? x : +0`.
 
     #[inline]
     #[target_feature(enable = "avx512f")]
@@ -904,10 +904,12 @@ pub(crate) mod x86 {
         _mm512_max_ps(x, _mm512_setzero_ps())
     }
 
+    /// AVX2's ReLU stays the select: its `max` took more instructions around the products of
+    /// one column (callgrind's `actor-step-64`, tests/instruction_counts.rs), for the same bits.
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn relu256(x: __m256) -> __m256 {
-        _mm256_max_ps(x, _mm256_setzero_ps())
+        gate256(x, x)
     }
 
     // AVX-512: 32 registers; 4 × 16 rows × 6 columns = 24 accumulators.
