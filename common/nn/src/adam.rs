@@ -347,28 +347,49 @@ mod tests {
     }
 
     /// [`Adam::step_mlp`] (one pass over all layers) gives the bits of [`Adam::step`] on the
-    /// flat parameters, on every kernel, over several steps, for layers wider than a vector
-    /// register and parts shorter than one.
+    /// flat parameters, and the fused step-and-average [`Adam::step_mlp_polyak`] those of
+    /// `step_mlp` then `soft_update_from`, on every kernel (so at every vector width), over
+    /// several steps (moments not zero), for layers wider than a vector register and parts
+    /// shorter than one.
     #[test]
-    fn step_mlp_equals_the_flat_step_bitwise_on_every_kernel() {
+    fn step_mlp_equals_the_flat_step_and_the_fused_polyak_bitwise_on_every_kernel() {
         for &kernel in crate::gemm::available() {
             crate::gemm::with_kernel(kernel, || {
                 let mut rng = rand::rngs::StdRng::seed_from_u64(35);
                 let mut mlp = Mlp::<f32>::new(&[3, 37, 19, 2], Activation::Relu, Activation::Tanh);
                 mlp.init_ddpg(0.1, &mut rng);
+                let mut target = mlp.clone();
+                target.init_ddpg(0.5, &mut rng);
                 let mut flat = mlp.flat_params();
+                let (mut fused, mut fused_target) = (mlp.clone(), target.clone());
                 let mut a1 = Adam::new(mlp.num_params(), AdamConfig::default());
-                let mut a2 = a1.clone();
-                for _ in 0..4 {
+                let (mut a2, mut a3) = (a1.clone(), a1.clone());
+                for _ in 0..5 {
                     let g: Vec<f32> = (0..flat.len())
                         .map(|_| rng.random_range(-1.0f32..1.0))
                         .collect();
                     a1.step_mlp(&mut mlp, &g);
+                    target.soft_update_from(&mlp, 0.01);
                     a2.step(&mut flat, &g);
+                    a3.step_mlp_polyak(&mut fused, &g, &mut fused_target, 0.01);
                 }
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                assert_eq!(bits(&mlp.flat_params()), bits(&flat), "{kernel:?}");
+                let params = bits(&mlp.flat_params());
+                assert_eq!(params, bits(&flat), "{kernel:?}: the flat step");
+                assert_eq!(
+                    params,
+                    bits(&fused.flat_params()),
+                    "{kernel:?}: fused, parameters"
+                );
+                let averaged = bits(&target.flat_params());
+                assert_eq!(
+                    averaged,
+                    bits(&fused_target.flat_params()),
+                    "{kernel:?}: fused, target"
+                );
+                assert_ne!(averaged, params, "{kernel:?}: the target was not averaged");
                 assert_eq!(a1, a2, "{kernel:?}: optimiser state");
+                assert_eq!(a1, a3, "{kernel:?}: fused, optimiser state");
             })
         }
     }

@@ -1464,44 +1464,6 @@ mod tests {
         assert_eq!(a1, a2);
     }
 
-    /// The fused step-and-average gives the bits of `step_mlp` then `soft_update_from`, on
-    /// every kernel (so at every vector width), over several steps (moments not zero), for a
-    /// network with layers wider than a register and parts shorter than one.
-    #[test]
-    fn step_mlp_polyak_equals_step_then_soft_update_bitwise() {
-        for &k in crate::gemm::available() {
-            crate::gemm::with_kernel(k, || {
-                let mut rng = StdRng::seed_from_u64(21);
-                let mut mlp = Mlp::<f32>::new(&[3, 37, 2], Activation::Relu, Activation::Tanh);
-                mlp.init_ddpg(0.1, &mut rng);
-                let mut target = mlp.clone();
-                target.init_ddpg(0.5, &mut rng);
-                let (mut mlp2, mut target2) = (mlp.clone(), target.clone());
-                let mut a1 = Adam::new(mlp.num_params(), AdamConfig::default());
-                let mut a2 = a1.clone();
-                for _ in 0..5 {
-                    let grads: Vec<f32> = (0..mlp.num_params())
-                        .map(|_| rng.random_range(-1.0f32..1.0))
-                        .collect();
-                    a1.step_mlp(&mut mlp, &grads);
-                    target.soft_update_from(&mlp, 0.01);
-                    a2.step_mlp_polyak(&mut mlp2, &grads, &mut target2, 0.01);
-                }
-                let bits = |m: &Mlp<f32>| -> Vec<u32> {
-                    m.flat_params().iter().map(|v| v.to_bits()).collect()
-                };
-                assert_eq!(bits(&mlp2), bits(&mlp), "{k:?}: parameters");
-                assert_eq!(bits(&target2), bits(&target), "{k:?}: target");
-                assert_ne!(
-                    bits(&target2),
-                    bits(&mlp),
-                    "{k:?}: the target was not averaged"
-                );
-                assert_eq!(a1, a2, "{k:?}: optimiser state");
-            })
-        }
-    }
-
     /// The bias gradients' row sums (common/kernels/src/rowsum.rs for f32) equal a plain
     /// column-order sum bitwise (row counts 1, 2, 3, 64, 65, 130), on every kernel.
     #[test]
