@@ -401,10 +401,7 @@ impl ActorCore {
         self.act_greedy(policy);
         let mut fell_back = 0;
         if let Some(ticket) = self.early_ticket.take() {
-            let mut early = std::mem::take(&mut self.early);
-            fell_back += receive(prior, ticket, &mut early)
-                .and_then(|version| self.settle(&early, version))?;
-            self.early = early;
+            fell_back += self.receive_and_settle(prior, ticket, |core| &mut core.early)?;
         }
         self.waiting.clear();
         self.waiting.resize(n, false);
@@ -438,10 +435,7 @@ impl ActorCore {
             self.early_ticket = Some(prior.send(&self.early.states, &self.early.seeds)?);
         }
         if let Some(ticket) = late_ticket {
-            let mut asked = std::mem::take(&mut self.asked);
-            fell_back += receive(prior, ticket, &mut asked)
-                .and_then(|version| self.settle(&asked, version))?;
-            self.asked = asked;
+            fell_back += self.receive_and_settle(prior, ticket, |core| &mut core.asked)?;
         }
         for k in 0..self.asked.slots.len() {
             let i = self.asked.slots[k];
@@ -449,6 +443,22 @@ impl ActorCore {
         }
         out.extend(self.stepped.iter().flatten());
         Ok(fell_back)
+    }
+
+    /// [`receive`]s the answer to `ticket` into the request `which` picks (`self.early` or
+    /// `self.asked`) and [`ActorCore::settle`]s it; returns how many of its steps fell back.
+    fn receive_and_settle(
+        &mut self,
+        prior: &mut dyn InFlightPrior,
+        ticket: Option<u64>,
+        which: fn(&mut ActorCore) -> &mut Asked,
+    ) -> Result<usize> {
+        // (out of `self` while `settle` borrows it)
+        let mut asked = std::mem::take(which(self));
+        let fell_back =
+            receive(prior, ticket, &mut asked).and_then(|version| self.settle(&asked, version));
+        *which(self) = asked;
+        fell_back
     }
 
     /// Takes the answer (`version`: the answering model's; `None`: no answer in time) to
